@@ -1,0 +1,1 @@
+//! Blensor-style LiDAR and depth-camera simulator with ground truth (being written).

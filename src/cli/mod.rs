@@ -1,0 +1,53 @@
+//! Subcommand definitions and dispatch. One file per subcommand; each exposes an `Args`
+//! struct (clap) and a `run(args) -> anyhow::Result<()>`.
+
+use clap::{Parser, Subcommand};
+
+/// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
+/// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
+///
+/// Points are f32 xyz. Object clouds are evaluated in the unit-sphere frame of the ground
+/// truth (bounding-box centre, max norm); metrics print raw values unless a flag says otherwise.
+#[derive(Parser, Debug)]
+#[command(name = "gpcd", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    /// Log filter (tracing `EnvFilter` syntax), e.g. `info`, `gpcd=debug`. Also read from RUST_LOG.
+    #[arg(long, global = true, env = "GPCD_LOG", default_value = "warn")]
+    pub log: String,
+
+    /// Worker threads for compute (rayon). Default: all cores.
+    #[arg(long, global = true, env = "GPCD_THREADS")]
+    pub threads: Option<usize>,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {}
+
+/// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
+pub fn run() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    init_logging(&cli.log);
+    if let Some(n) = cli.threads {
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(n)
+            .build_global()
+            .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
+    }
+    match cli.command {}
+}
+
+fn init_logging(filter: &str) {
+    use tracing_subscriber::EnvFilter;
+    let filter = std::env::var("RUST_LOG")
+        .ok()
+        .and_then(|f| EnvFilter::try_new(f).ok())
+        .or_else(|| EnvFilter::try_new(filter).ok())
+        .unwrap_or_else(|| EnvFilter::new("warn"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}

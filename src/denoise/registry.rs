@@ -1,0 +1,62 @@
+//! Method names → denoisers. The CLI (`--method`), the daemon config and the benches all
+//! build methods here, so adding a method is one entry in [`build`] and [`METHODS`].
+
+use crate::denoise::Denoiser;
+use crate::denoise::laplacian::Laplacian;
+use crate::error::{Error, Result};
+use std::path::PathBuf;
+
+/// A method request: its name plus optional weights and `key=value` parameters.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MethodSpec {
+    /// Method name, e.g. `laplacian`, `score`, `gpcd-psr`.
+    pub name: String,
+    /// Weights file overriding the method's default, for learned methods.
+    pub weights: Option<PathBuf>,
+    /// Method parameters as `key=value` strings (units documented per method).
+    pub params: Vec<(String, String)>,
+}
+
+impl MethodSpec {
+    /// A spec with just a name.
+    pub fn named(name: &str) -> Self {
+        MethodSpec {
+            name: name.to_string(),
+            ..MethodSpec::default()
+        }
+    }
+
+    /// Parameter `key` parsed as `T`, or `default` when absent.
+    pub fn param<T: std::str::FromStr>(&self, key: &str, default: T) -> Result<T> {
+        match self.params.iter().rev().find(|(k, _)| k == key) {
+            None => Ok(default),
+            Some((_, v)) => v.parse().map_err(|_| {
+                Error::invalid(format!("{}.{key}", self.name), format!("cannot parse {v:?}"))
+            }),
+        }
+    }
+}
+
+/// Every method name [`build`] knows, with a one-line description.
+pub const METHODS: &[(&str, &str)] = &[(
+    "laplacian",
+    "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
+)];
+
+/// Builds the denoiser named by `spec`.
+pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
+    match spec.name.as_str() {
+        "laplacian" => Ok(Box::new(Laplacian {
+            k: spec.param("k", 10)?,
+            lambda: spec.param("lambda", 0.5)?,
+            iterations: spec.param("iterations", 3)?,
+        })),
+        other => Err(Error::invalid(
+            "method",
+            format!(
+                "unknown method {other:?} (known: {})",
+                METHODS.iter().map(|m| m.0).collect::<Vec<_>>().join(", ")
+            ),
+        )),
+    }
+}

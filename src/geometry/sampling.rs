@@ -1,0 +1,1 @@
+//! Surface sampling of meshes (area-weighted random, Poisson disk). (Being written.)

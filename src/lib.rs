@@ -1,0 +1,19 @@
+//! # gpcd — GPCD++ point-cloud denoising
+//!
+//! A learned gradient field (the Score-based or PSR backbone) pulls noisy points towards the
+//! underlying surface by gradient ascent; after each step the small UniNet graph network
+//! moves them along the surface so they end up uniformly spread.
+//!
+//! The crate reads like the pipeline:
+//! - [`geometry`]: clouds, normalisation, kNN, FPS, meshes, BVH, sampling;
+//! - [`io`]: point and mesh file formats;
+//! - [`noise`]: the paper's noise models;
+//! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
+//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it.
+
+pub mod denoise;
+pub mod error;
+pub mod geometry;
+pub mod util;
+
+pub use error::{Error, Result};

@@ -1,0 +1,7 @@
+//! Small shared utilities: a reproducible RNG, timing spans, progress bars.
+
+pub mod paths;
+pub mod progress;
+pub mod rng;
+
+pub use rng::Rng;
