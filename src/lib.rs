@@ -14,6 +14,9 @@
 pub mod denoise;
 pub mod error;
 pub mod geometry;
+pub mod io;
+pub mod metrics;
+pub mod noise;
 pub mod util;
 
 pub use error::{Error, Result};

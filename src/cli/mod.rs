@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod methods;
+
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
 ///
@@ -24,7 +26,10 @@ pub struct Cli {
 }
 
 #[derive(Subcommand, Debug)]
-pub enum Command {}
+pub enum Command {
+    /// List the denoising methods `--method` accepts.
+    Methods(methods::Args),
+}
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
 pub fn run() -> anyhow::Result<()> {
@@ -36,7 +41,9 @@ pub fn run() -> anyhow::Result<()> {
             .build_global()
             .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
     }
-    match cli.command {}
+    match cli.command {
+        Command::Methods(a) => methods::run(a),
+    }
 }
 
 fn init_logging(filter: &str) {

@@ -130,7 +130,9 @@ fn build_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<S
             continue;
         }
         let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-        let axis = (0..3).max_by(|&a, &b| ext[a].total_cmp(&ext[b])).unwrap_or(0);
+        let axis = (0..3)
+            .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
+            .unwrap_or(0);
         let mid = (end - start) / 2;
         order[start..end].select_nth_unstable_by(mid, |&a, &b| {
             points[a as usize][axis].total_cmp(&points[b as usize][axis])
@@ -243,7 +245,9 @@ impl Engine {
             let _s = tracing::debug_span!("tiling").entered();
             build_splits(points, &mut order, max_owned)
         };
-        let leaves: Vec<usize> = (0..nodes.len()).filter(|&i| nodes[i].children.is_none()).collect();
+        let leaves: Vec<usize> = (0..nodes.len())
+            .filter(|&i| nodes[i].children.is_none())
+            .collect();
         tracing::debug!(tiles = leaves.len(), max_owned, halo, "tiled");
 
         let results: Vec<TileResult> = leaves
@@ -251,7 +255,9 @@ impl Engine {
             .map(|&li| -> Result<TileResult> {
                 let leaf = &nodes[li];
                 let owned: Vec<u32> = order[leaf.start..leaf.end].to_vec();
-                let ext = (0..3).map(|a| leaf.hi[a] - leaf.lo[a]).fold(0.0f32, f32::max);
+                let ext = (0..3)
+                    .map(|a| leaf.hi[a] - leaf.lo[a])
+                    .fold(0.0f32, f32::max);
                 let m = halo * ext;
                 let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
                 let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
@@ -263,7 +269,9 @@ impl Engine {
                 let norm = match cfg.frame {
                     FrameMode::CloudUnitSphere => cloud_norm.unwrap_or(Normalization::IDENTITY),
                     FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
-                    FrameMode::Metric { units_per_model_unit } => Normalization {
+                    FrameMode::Metric {
+                        units_per_model_unit,
+                    } => Normalization {
                         center: [
                             (leaf.lo[0] as f64 + leaf.hi[0] as f64) / 2.0,
                             (leaf.lo[1] as f64 + leaf.hi[1] as f64) / 2.0,
@@ -318,7 +326,12 @@ impl Engine {
             rep.steps_max = rep.steps_max.max(t.report.steps_done);
         }
         rep.elapsed = started.elapsed();
-        tracing::debug!(elapsed_ms = rep.elapsed.as_secs_f64() * 1e3, tiles = rep.tiles, cut = rep.cut_tiles, "engine done");
+        tracing::debug!(
+            elapsed_ms = rep.elapsed.as_secs_f64() * 1e3,
+            tiles = rep.tiles,
+            cut = rep.cut_tiles,
+            "engine done"
+        );
         Ok(out)
     }
 }
@@ -339,14 +352,21 @@ mod tests {
             "shift"
         }
         fn tile_spec(&self) -> TileSpec {
-            TileSpec { max_owned: 100, halo: 0.2, min_points: 1 }
+            TileSpec {
+                max_owned: 100,
+                halo: 0.2,
+                min_points: 1,
+            }
         }
         fn denoise_patch(&self, p: &mut Patch<'_>, _c: &StepControl) -> Result<PatchReport> {
             self.seen.fetch_add(p.n_owned, Ordering::Relaxed);
             for q in p.points.iter_mut() {
                 q[0] += 1.0;
             }
-            Ok(PatchReport { steps_done: 1, steps_planned: 1 })
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
         }
     }
 
@@ -354,12 +374,22 @@ mod tests {
     fn every_point_owned_once_order_kept_nonfinite_passed_through() {
         let mut r = Rng::new(3);
         let mut pts: Vec<Point3> = (0..2345)
-            .map(|_| [r.range(0.0, 10.0) as f32, r.range(0.0, 5.0) as f32, r.range(0.0, 1.0) as f32])
+            .map(|_| {
+                [
+                    r.range(0.0, 10.0) as f32,
+                    r.range(0.0, 5.0) as f32,
+                    r.range(0.0, 1.0) as f32,
+                ]
+            })
             .collect();
         pts[17] = [f32::NAN, 0.0, 0.0];
-        let d = Shift { seen: AtomicUsize::new(0) };
+        let d = Shift {
+            seen: AtomicUsize::new(0),
+        };
         let cfg = EngineConfig {
-            frame: FrameMode::Metric { units_per_model_unit: 2.0 },
+            frame: FrameMode::Metric {
+                units_per_model_unit: 2.0,
+            },
             ..EngineConfig::default()
         };
         let out = Engine::run(&d, &pts, &cfg).unwrap();
@@ -374,7 +404,10 @@ mod tests {
             }
             // +1 model unit = +2 cloud units in x, nothing else changes.
             assert!((b[0] - a[0] - 2.0).abs() < 1e-4, "point {i}");
-            assert!((a[1] - b[1]).abs() < 1e-5 && (a[2] - b[2]).abs() < 1e-5, "point {i}");
+            assert!(
+                (a[1] - b[1]).abs() < 1e-5 && (a[2] - b[2]).abs() < 1e-5,
+                "point {i}"
+            );
         }
     }
 
@@ -383,15 +416,27 @@ mod tests {
         use crate::denoise::laplacian::Laplacian;
         let mut r = Rng::new(4);
         let pts: Vec<Point3> = (0..3000)
-            .map(|_| [r.uniform() as f32, r.uniform() as f32, 0.01 * r.normal() as f32])
+            .map(|_| {
+                [
+                    r.uniform() as f32,
+                    r.uniform() as f32,
+                    0.01 * r.normal() as f32,
+                ]
+            })
             .collect();
         let cfg = EngineConfig {
-            control: StepControl { deadline: Some(Instant::now()), max_steps: None },
+            control: StepControl {
+                deadline: Some(Instant::now()),
+                max_steps: None,
+            },
             ..EngineConfig::default()
         };
         let out = Engine::run(&Laplacian::default(), &pts, &cfg).unwrap();
         assert_eq!(out.report.cut_tiles, out.report.tiles);
-        assert!(out.points == pts, "a cut-before-start run must return the input unchanged");
+        assert!(
+            out.points == pts,
+            "a cut-before-start run must return the input unchanged"
+        );
         // Without a deadline the same method moves points and reduces the noise (z spread).
         let out = Engine::run(&Laplacian::default(), &pts, &EngineConfig::default()).unwrap();
         assert_eq!(out.report.cut_tiles, 0);

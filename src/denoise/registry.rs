@@ -31,7 +31,10 @@ impl MethodSpec {
         match self.params.iter().rev().find(|(k, _)| k == key) {
             None => Ok(default),
             Some((_, v)) => v.parse().map_err(|_| {
-                Error::invalid(format!("{}.{key}", self.name), format!("cannot parse {v:?}"))
+                Error::invalid(
+                    format!("{}.{key}", self.name),
+                    format!("cannot parse {v:?}"),
+                )
             }),
         }
     }

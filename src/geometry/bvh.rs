@@ -144,7 +144,11 @@ impl Build<'_> {
             return;
         }
         // Binned SAH over the axis of largest centroid extent.
-        let ext = [cb.hi[0] - cb.lo[0], cb.hi[1] - cb.lo[1], cb.hi[2] - cb.lo[2]];
+        let ext = [
+            cb.hi[0] - cb.lo[0],
+            cb.hi[1] - cb.lo[1],
+            cb.hi[2] - cb.lo[2],
+        ];
         let axis = if ext[0] >= ext[1] && ext[0] >= ext[2] {
             0
         } else if ext[1] >= ext[2] {
@@ -207,7 +211,11 @@ impl Build<'_> {
                     slice.swap(i, j);
                 }
             }
-            split_mid = if i == 0 || i == count { first + count / 2 } else { first + i };
+            split_mid = if i == 0 || i == count {
+                first + count / 2
+            } else {
+                first + i
+            };
         }
         let left = self.nodes.len();
         self.nodes.push(self.nodes[ni]);
@@ -264,7 +272,11 @@ impl Bvh {
         if n > 0 {
             build.subdivide(0, 0, n, 0);
         }
-        let sorted: Vec<[Point3; 3]> = build.order.iter().map(|&i| build.tris[i as usize]).collect();
+        let sorted: Vec<[Point3; 3]> = build
+            .order
+            .iter()
+            .map(|&i| build.tris[i as usize])
+            .collect();
         Bvh {
             nodes: build.nodes,
             tris: sorted,
@@ -368,7 +380,13 @@ impl Bvh {
             } else {
                 let l = node.first as usize;
                 let tl = ray_box(origin, inv, self.nodes[l].lo, self.nodes[l].hi, t_best);
-                let tr = ray_box(origin, inv, self.nodes[l + 1].lo, self.nodes[l + 1].hi, t_best);
+                let tr = ray_box(
+                    origin,
+                    inv,
+                    self.nodes[l + 1].lo,
+                    self.nodes[l + 1].hi,
+                    t_best,
+                );
                 match (tl, tr) {
                     (Some(a), Some(b)) => {
                         let (near, far) = if a <= b { (l, l + 1) } else { (l + 1, l) };
@@ -422,7 +440,11 @@ mod tests {
         let bvh = Bvh::new(&mesh);
         let mut r = Rng::new(12);
         for _ in 0..300 {
-            let p = [r.range(-1.5, 1.5) as f32, r.range(-1.5, 1.5) as f32, r.range(-1.5, 1.5) as f32];
+            let p = [
+                r.range(-1.5, 1.5) as f32,
+                r.range(-1.5, 1.5) as f32,
+                r.range(-1.5, 1.5) as f32,
+            ];
             let brute = (0..mesh.faces.len())
                 .map(|fi| {
                     let [a, b, c] = mesh.triangle(fi);
@@ -430,7 +452,12 @@ mod tests {
                 })
                 .fold(f64::INFINITY, f64::min);
             let hit = bvh.closest(p).unwrap();
-            assert!((hit.dist2 - brute).abs() <= 1e-12 * brute.max(1.0), "{} vs {}", hit.dist2, brute);
+            assert!(
+                (hit.dist2 - brute).abs() <= 1e-12 * brute.max(1.0),
+                "{} vs {}",
+                hit.dist2,
+                brute
+            );
             let [a, b, c] = mesh.triangle(hit.face as usize);
             assert!((point_triangle_dist2(p, a, b, c) - brute).abs() < 1e-12);
         }

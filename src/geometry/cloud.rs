@@ -122,7 +122,10 @@ impl PointCloud {
 
     /// The attribute called `name`, if any.
     pub fn attribute(&self, name: &str) -> Option<&AttributeData> {
-        self.attributes.iter().find(|a| a.name == name).map(|a| &a.data)
+        self.attributes
+            .iter()
+            .find(|a| a.name == name)
+            .map(|a| &a.data)
     }
 
     /// Checks that every attribute column has one entry per point.
@@ -165,7 +168,9 @@ impl PointCloud {
 /// Fails when `points` is empty or holds a non-finite coordinate.
 pub fn check_points(points: &[Point3], what: &str) -> Result<()> {
     if points.is_empty() {
-        return Err(Error::Empty { what: what.to_string() });
+        return Err(Error::Empty {
+            what: what.to_string(),
+        });
     }
     if let Some(index) = points.iter().position(|p| !p.iter().all(|c| c.is_finite())) {
         return Err(Error::NonFinite {
@@ -274,7 +279,12 @@ mod tests {
 
     #[test]
     fn unit_sphere_roundtrip_and_max_norm_is_one() {
-        let pts = vec![[1.0, 2.0, 3.0], [3.0, 2.0, 1.0], [2.0, 5.0, 2.0], [0.0, 0.0, 0.0]];
+        let pts = vec![
+            [1.0, 2.0, 3.0],
+            [3.0, 2.0, 1.0],
+            [2.0, 5.0, 2.0],
+            [0.0, 0.0, 0.0],
+        ];
         let n = Normalization::unit_sphere(&pts).unwrap();
         assert_eq!(n.center, [1.5, 2.5, 1.5]);
         let q = n.applied(&pts);
@@ -294,7 +304,10 @@ mod tests {
 
     #[test]
     fn empty_and_nan_are_errors() {
-        assert!(matches!(Normalization::unit_sphere(&[]), Err(Error::Empty { .. })));
+        assert!(matches!(
+            Normalization::unit_sphere(&[]),
+            Err(Error::Empty { .. })
+        ));
         let e = Normalization::unit_sphere(&[[0.0, f32::NAN, 0.0]]).unwrap_err();
         assert!(matches!(e, Error::NonFinite { index: 0, .. }));
     }
@@ -302,8 +315,14 @@ mod tests {
     #[test]
     fn attribute_length_is_checked() {
         let c = PointCloud::new(vec![[0.0; 3]; 3]);
-        assert!(c.clone().with_attribute("i", AttributeData::U8(vec![1, 2])).is_err());
-        let c = c.with_attribute("i", AttributeData::U8(vec![1, 2, 3])).unwrap();
+        assert!(
+            c.clone()
+                .with_attribute("i", AttributeData::U8(vec![1, 2]))
+                .is_err()
+        );
+        let c = c
+            .with_attribute("i", AttributeData::U8(vec![1, 2, 3]))
+            .unwrap();
         let s = c.select(&[2, 0]);
         assert_eq!(s.attribute("i"), Some(&AttributeData::U8(vec![3, 1])));
     }

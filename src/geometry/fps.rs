@@ -45,7 +45,11 @@ pub fn farthest_point_sampling(points: &[Point3], m: usize) -> Vec<usize> {
             .reduce(
                 || (f32::NEG_INFINITY, usize::MAX),
                 |a, b| {
-                    if b.0 > a.0 || (b.0 == a.0 && b.1 < a.1) { b } else { a }
+                    if b.0 > a.0 || (b.0 == a.0 && b.1 < a.1) {
+                        b
+                    } else {
+                        a
+                    }
                 },
             );
         current = best.1;
@@ -76,7 +80,11 @@ mod tests {
         assert_eq!(s.len(), 50);
         // Brute-force check of the second pick: the farthest point from point 0.
         let far = (0..pts.len())
-            .max_by(|&i, &j| dist2(pts[i], pts[0]).total_cmp(&dist2(pts[j], pts[0])).then(j.cmp(&i)))
+            .max_by(|&i, &j| {
+                dist2(pts[i], pts[0])
+                    .total_cmp(&dist2(pts[j], pts[0]))
+                    .then(j.cmp(&i))
+            })
             .unwrap();
         assert_eq!(a[1], far);
     }

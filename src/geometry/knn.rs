@@ -57,7 +57,12 @@ impl KnnIndex {
             ImmutableKdTree::new_from_slice(points)
         }
         // Construction fails only for more than u32::MAX points, which no cloud here reaches.
-        .unwrap_or_else(|e| panic!("k-d tree construction failed for {} points: {e:?}", points.len()));
+        .unwrap_or_else(|e| {
+            panic!(
+                "k-d tree construction failed for {} points: {e:?}",
+                points.len()
+            )
+        });
         KnnIndex {
             tree,
             len: points.len(),
@@ -93,7 +98,11 @@ impl KnnIndex {
         if self.len == 0 {
             return None;
         }
-        let r = self.tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
+        let r = self
+            .tree
+            .query(q)
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute();
         Some((r.item, r.distance))
     }
 
@@ -128,10 +137,18 @@ impl KnnIndex {
             .zip(queries.par_iter())
             .for_each(|((ri, rd), q)| {
                 let hits = self.knn(q, ask);
-                let hits = if skip_first && !hits.is_empty() { &hits[1..] } else { &hits[..] };
+                let hits = if skip_first && !hits.is_empty() {
+                    &hits[1..]
+                } else {
+                    &hits[..]
+                };
                 for j in 0..k {
                     // Pad short rows with the last neighbour (or the query's own first hit).
-                    let (i, d) = hits.get(j).or(hits.last()).copied().unwrap_or((0, f32::INFINITY));
+                    let (i, d) = hits
+                        .get(j)
+                        .or(hits.last())
+                        .copied()
+                        .unwrap_or((0, f32::INFINITY));
                     ri[j] = i;
                     rd[j] = d;
                 }

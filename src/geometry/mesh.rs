@@ -51,7 +51,9 @@ impl TriMesh {
 
     /// Total surface area.
     pub fn area(&self) -> f64 {
-        (0..self.faces.len()).map(|f| self.face_area(f) as f64).sum()
+        (0..self.faces.len())
+            .map(|f| self.face_area(f) as f64)
+            .sum()
     }
 
     /// Unit normal of face `f` (zero for a degenerate face).
@@ -59,7 +61,11 @@ impl TriMesh {
         let [a, b, c] = self.triangle(f);
         let n = cross(sub(b, a), sub(c, a));
         let l = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-        if l > 0.0 { [n[0] / l, n[1] / l, n[2] / l] } else { [0.0; 3] }
+        if l > 0.0 {
+            [n[0] / l, n[1] / l, n[2] / l]
+        } else {
+            [0.0; 3]
+        }
     }
 
     /// The unit-sphere normalisation of the vertices (the P2M convention).
@@ -79,7 +85,11 @@ impl TriMesh {
     pub fn append(&mut self, other: &TriMesh) {
         let base = self.vertices.len() as u32;
         self.vertices.extend_from_slice(&other.vertices);
-        self.faces
-            .extend(other.faces.iter().map(|f| [f[0] + base, f[1] + base, f[2] + base]));
+        self.faces.extend(
+            other
+                .faces
+                .iter()
+                .map(|f| [f[0] + base, f[1] + base, f[2] + base]),
+        );
     }
 }

@@ -156,7 +156,10 @@ mod tests {
 
     #[test]
     fn face_region_is_height_squared() {
-        assert!(close(point_triangle_dist2([0.25, 0.25, 0.5], A, B, C), 0.25));
+        assert!(close(
+            point_triangle_dist2([0.25, 0.25, 0.5], A, B, C),
+            0.25
+        ));
         assert!(close(point_triangle_dist2([0.1, 0.1, -2.0], A, B, C), 4.0));
         // A point in the plane, inside: distance 0.
         assert!(close(point_triangle_dist2([0.2, 0.3, 0.0], A, B, C), 0.0));

@@ -16,7 +16,9 @@ pub fn shared_dir() -> Option<PathBuf> {
         PathBuf::from("../shared"),
         PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../shared")),
     ];
-    candidates.into_iter().find(|d| d.join("spec").is_dir() || d.join("models").is_dir())
+    candidates
+        .into_iter()
+        .find(|d| d.join("spec").is_dir() || d.join("models").is_dir())
 }
 
 /// A file or folder under the shared folder, if it exists.
