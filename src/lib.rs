@@ -16,6 +16,7 @@ pub mod error;
 pub mod geometry;
 pub mod io;
 pub mod metrics;
+pub mod model;
 pub mod noise;
 pub mod util;
 

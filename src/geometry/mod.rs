@@ -8,6 +8,7 @@ pub mod cloud;
 pub mod fps;
 pub mod knn;
 pub mod mesh;
+pub mod primitives;
 pub mod sampling;
 pub mod triangle;
 

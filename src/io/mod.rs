@@ -2,6 +2,7 @@
 //! extension, plus atomic writes. (Readers and writers being written; signatures are fixed.)
 
 pub mod atomic;
+pub mod frame;
 
 use crate::error::Result;
 use crate::geometry::{PointCloud, TriMesh};
