@@ -54,12 +54,14 @@ impl Default for Trajectory {
 }
 
 impl Trajectory {
-    /// The default drive through a procedural street: right lane, roof height 1.73 m
-    /// (KITTI's HDL-64E mount), 10 m/s along +x, starting 40 m before the middle.
+    /// The default drive through a procedural street: the right travel lane (3.5 m in from the
+    /// kerb, clear of parked cars), roof height 1.73 m (KITTI's HDL-64E mount), 10 m/s along
+    /// +x, starting up to 40 m before the middle.
     pub fn street_drive(st: &StreetParams) -> Trajectory {
         let start_x = -(st.length as f64 / 2.0 * 0.8).min(40.0);
+        let y = -(st.road_width as f64 / 2.0 - 3.5).max(0.0);
         Trajectory::Drive {
-            start: [start_x, -(st.road_width as f64) / 4.0, 1.73],
+            start: [start_x, y, 1.73],
             velocity: [10.0, 0.0, 0.0],
             yaw_deg: None,
             pitch_deg: 0.0,

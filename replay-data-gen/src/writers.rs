@@ -97,7 +97,7 @@ pub fn write_pcd(
             if p[0].is_finite() {
                 writeln!(
                     w,
-                    "{} {} {} {} {}",
+                    "{} {} {} {:e} {}",
                     p[0],
                     p[1],
                     p[2],
@@ -105,7 +105,7 @@ pub fn write_pcd(
                     scan.object_id[i]
                 )
             } else {
-                writeln!(w, "nan nan nan {} 0", pack_rgb([0, 0, 0]))
+                writeln!(w, "nan nan nan {:e} 0", pack_rgb([0, 0, 0]))
             }
             .map_err(&e)?;
         }

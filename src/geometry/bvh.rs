@@ -103,6 +103,7 @@ fn ray_box(origin: Point3, inv: Point3, lo: Point3, hi: Point3, t_max: f32) -> O
         let tb = (hi[a] - origin[a]) * inv[a];
         let (near, far) = if ta <= tb { (ta, tb) } else { (tb, ta) };
         // NaN (0·∞ on a slab boundary) keeps the current interval: max/min ignore NaN.
+        // (`intersect` never passes an infinite inverse, see there.)
         t0 = t0.max(near);
         t1 = t1.min(far);
         if t0 > t1 {
@@ -277,8 +278,18 @@ impl Bvh {
             .iter()
             .map(|&i| build.tris[i as usize])
             .collect();
+        // Grow every box by a hair so rays grazing a shared edge (which ray_triangle accepts
+        // within RAY_EDGE_EPS) are not culled by f32 rounding of the slab test.
+        let mut nodes = build.nodes;
+        for nd in &mut nodes {
+            for a in 0..3 {
+                let pad = 1e-6 * (1.0 + nd.lo[a].abs().max(nd.hi[a].abs()));
+                nd.lo[a] -= pad;
+                nd.hi[a] += pad;
+            }
+        }
         Bvh {
-            nodes: build.nodes,
+            nodes,
             tris: sorted,
             face_ids: build.order,
         }
@@ -352,17 +363,26 @@ impl Bvh {
         if self.tris.is_empty() {
             return None;
         }
-        let inv = [1.0 / dir[0], 1.0 / dir[1], 1.0 / dir[2]];
+        // A zero direction component would give 0·∞ = NaN on a slab boundary; a tiny
+        // stand-in keeps the slab test exact (a finite, huge inverse).
+        let nz = |d: f32| if d == 0.0 { 1e-30 } else { d };
+        let inv = [1.0 / nz(dir[0]), 1.0 / nz(dir[1]), 1.0 / nz(dir[2])];
         let mut best: Option<RayHit> = None;
         let mut t_best = t_max;
-        let mut stack = [0u32; 64];
+        let root = &self.nodes[0];
+        let t_root = ray_box(origin, inv, root.lo, root.hi, t_best)?;
+        // Each entry carries the ray's entry distance into its box, tested once when pushed:
+        // a popped node is skipped if a closer hit was found meanwhile.
+        let mut stack = [(0u32, 0.0f32); 64];
+        stack[0] = (0, t_root);
         let mut sp = 1;
         while sp > 0 {
             sp -= 1;
-            let node = &self.nodes[stack[sp] as usize];
-            if ray_box(origin, inv, node.lo, node.hi, t_best).is_none() {
+            let (ni, t_entry) = stack[sp];
+            if t_entry > t_best {
                 continue;
             }
+            let node = &self.nodes[ni as usize];
             if node.count > 0 {
                 let first = node.first as usize;
                 for i in first..first + node.count as usize {
@@ -389,17 +409,21 @@ impl Bvh {
                 );
                 match (tl, tr) {
                     (Some(a), Some(b)) => {
-                        let (near, far) = if a <= b { (l, l + 1) } else { (l + 1, l) };
-                        stack[sp] = far as u32;
-                        stack[sp + 1] = near as u32;
+                        let (near, far) = if a <= b {
+                            ((l, a), (l + 1, b))
+                        } else {
+                            ((l + 1, b), (l, a))
+                        };
+                        stack[sp] = (far.0 as u32, far.1);
+                        stack[sp + 1] = (near.0 as u32, near.1);
                         sp += 2;
                     }
-                    (Some(_), None) => {
-                        stack[sp] = l as u32;
+                    (Some(a), None) => {
+                        stack[sp] = (l as u32, a);
                         sp += 1;
                     }
-                    (None, Some(_)) => {
-                        stack[sp] = (l + 1) as u32;
+                    (None, Some(b)) => {
+                        stack[sp] = ((l + 1) as u32, b);
                         sp += 1;
                     }
                     (None, None) => {}
@@ -488,6 +512,30 @@ mod tests {
             }
         }
         assert!(hits > 50);
+    }
+
+    #[test]
+    fn rays_along_shared_edges_and_axes_are_not_lost() {
+        // A tessellated plane z = 0: rays from above along the grid lines (direction
+        // components exactly zero, hits exactly on shared edges and vertices) must all hit.
+        let mesh = crate::geometry::primitives::plane(400.0, 4);
+        let bvh = Bvh::new(&mesh);
+        for k in 0..360 {
+            for el in [-10.0f64, -20.0, -35.0] {
+                let (az, e) = ((k as f64).to_radians(), el.to_radians());
+                let d = [
+                    (e.cos() * az.cos()) as f32,
+                    (e.cos() * az.sin()) as f32,
+                    e.sin() as f32,
+                ];
+                let h = bvh.intersect([0.0, 0.0, 2.0], d, 120.0);
+                let expect = 2.0 / (-e).sin();
+                assert!(
+                    h.is_some_and(|h| (h.t as f64 - expect).abs() < 1e-4),
+                    "az {k} el {el}: {h:?}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -106,9 +106,15 @@ fn closest64(p: [f64; 3], a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [f64; 3] {
     ]
 }
 
+/// Tolerance on the barycentric inside test of [`ray_triangle`]: triangles are grown by this
+/// fraction of their size so that a ray through a shared edge or vertex is not lost between
+/// two neighbours to f32 rounding (a hit on an edge may then be reported by both; callers
+/// keep the nearest).
+pub const RAY_EDGE_EPS: f32 = 1e-6;
+
 /// Möller–Trumbore ray–triangle intersection. Returns `(t, u, v)` with the hit at
 /// `origin + t·dir` and barycentrics `(1 − u − v, u, v)`, for `t` in `(t_min, t_max)`.
-/// Both faces count (no back-face culling).
+/// Both faces count (no back-face culling). Edges are inclusive up to [`RAY_EDGE_EPS`].
 #[inline]
 pub fn ray_triangle(
     origin: Point3,
@@ -130,12 +136,12 @@ pub fn ray_triangle(
     let inv = 1.0 / det;
     let tv = sub(origin, a);
     let u = dot(tv, pv) * inv;
-    if !(0.0..=1.0).contains(&u) {
+    if !(-RAY_EDGE_EPS..=1.0 + RAY_EDGE_EPS).contains(&u) {
         return None;
     }
     let qv = cross(tv, e1);
     let v = dot(dir, qv) * inv;
-    if v < 0.0 || u + v > 1.0 {
+    if v < -RAY_EDGE_EPS || u + v > 1.0 + RAY_EDGE_EPS {
         return None;
     }
     let t = dot(e2, qv) * inv;

@@ -25,6 +25,20 @@ impl MeshBuf {
     /// Appends a horizontal rectangle `[x0, x1] × [y0, y1]` at height `z`, split into cells of
     /// at most `cell` metres, facing up (`up = true`) or down.
     pub fn grid(&mut self, x0: f32, x1: f32, y0: f32, y1: f32, z: f32, cell: f32, up: bool) {
+        self.grid_fn(x0, x1, y0, y1, cell, up, |_, _| z);
+    }
+
+    /// [`MeshBuf::grid`] with the height of each vertex given by `z(x, y)`.
+    pub fn grid_fn(
+        &mut self,
+        x0: f32,
+        x1: f32,
+        y0: f32,
+        y1: f32,
+        cell: f32,
+        up: bool,
+        z: impl Fn(f32, f32) -> f32,
+    ) {
         let nx = (((x1 - x0) / cell).ceil() as u32).max(1);
         let ny = (((y1 - y0) / cell).ceil() as u32).max(1);
         let base = self.mesh.vertices.len() as u32;
@@ -32,7 +46,7 @@ impl MeshBuf {
             for i in 0..=nx {
                 let x = x0 + (x1 - x0) * i as f32 / nx as f32;
                 let y = y0 + (y1 - y0) * j as f32 / ny as f32;
-                self.mesh.vertices.push([x, y, z]);
+                self.mesh.vertices.push([x, y, z(x, y)]);
             }
         }
         for j in 0..ny {

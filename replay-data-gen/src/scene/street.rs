@@ -19,12 +19,14 @@ use serde::{Deserialize, Serialize};
 pub struct StreetParams {
     /// Street length along x.
     pub length: f32,
-    /// Road width (kerb to kerb).
+    /// Road width, kerb to kerb (a parking strip of about 2 m on each side included).
     pub road_width: f32,
     /// Sidewalk width on each side.
     pub sidewalk_width: f32,
-    /// Kerb height above the road.
+    /// Kerb height above the road edge.
     pub kerb_height: f32,
+    /// Road camber: cross slope from the crown (centre line) down to the kerbs (0.02 = 2 %).
+    pub road_camber: f32,
     /// Ground tessellation cell size.
     pub ground_cell: f32,
     /// Building width range (along the street).
@@ -59,9 +61,10 @@ impl Default for StreetParams {
     fn default() -> Self {
         StreetParams {
             length: 200.0,
-            road_width: 8.0,
+            road_width: 10.0,
             sidewalk_width: 3.5,
             kerb_height: 0.15,
+            road_camber: 0.02,
             ground_cell: 1.0,
             building_width: [10.0, 24.0],
             building_height: [7.0, 22.0],
@@ -73,8 +76,8 @@ impl Default for StreetParams {
             window_recess: 0.25,
             cars_per_100m: 14.0,
             poles_per_100m: 4.0,
-            trees_per_100m: 12.0,
-            pedestrians_per_100m: 10.0,
+            trees_per_100m: 16.0,
+            pedestrians_per_100m: 14.0,
             tree_detail: 3,
         }
     }
@@ -97,16 +100,20 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
     let marking = b.material("marking")?;
     let road = b.object(ObjectClass::Road, "road");
     let mut m = MeshBuf::default();
-    m.grid(-half, half, -rw, rw, 0.0, p.ground_cell, true);
+    let camber = p.road_camber;
+    // Two halves so the crown line is a row of vertices.
+    m.grid_fn(-half, half, -rw, 0.0, p.ground_cell, true, |_, y| camber * (rw + y));
+    m.grid_fn(-half, half, 0.0, rw, p.ground_cell, true, |_, y| camber * (rw - y));
     b.add(road, &m.finish(), asphalt);
+    let mz = camber * rw + 0.004;
     let mut m = MeshBuf::default();
     let mut x = -half;
     while x + 3.0 <= half {
         m.quad(
-            [x, -0.06, 0.003],
-            [x + 3.0, -0.06, 0.003],
-            [x + 3.0, 0.06, 0.003],
-            [x, 0.06, 0.003],
+            [x, -0.06, mz],
+            [x + 3.0, -0.06, mz],
+            [x + 3.0, 0.06, mz],
+            [x, 0.06, mz],
         );
         x += 9.0;
     }
@@ -208,7 +215,11 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
                 yaw + rng.range(-0.03, 0.03),
                 0.0,
                 0.0,
-                [(x + 2.2) as f64, (side * (rw - 1.15)) as f64, 0.0],
+                [
+                    (x + 2.2) as f64,
+                    (side * (rw - 1.15)) as f64,
+                    (p.road_camber * 1.15) as f64,
+                ],
             );
             let (body, cabin, wheels) = car();
             b.add(id, &transformed(&body, [1.0; 3], &pose), paint);
@@ -385,6 +396,13 @@ fn building(f: &Facade, p: &StreetParams) -> (gpcd::geometry::TriMesh, gpcd::geo
                 }
             }
             rect(&mut win, wx0, wx1, wz0, wz1, r);
+            // Window frame: a mullion and a transom, 6 cm square, in front of the glass.
+            let (xm, zt) = ((wx0 + wx1) / 2.0, wz0 + 0.62 * wh);
+            let (d0, d1) = (r - 0.06, r);
+            let (ya, yb) = (f.y + s * d0, f.y + s * d1);
+            let (ya, yb) = (ya.min(yb), ya.max(yb));
+            wall.mesh.append(&aabb([xm - 0.03, ya, wz0], [xm + 0.03, yb, wz1]));
+            wall.mesh.append(&aabb([wx0, ya, zt - 0.03], [wx1, yb, zt + 0.03]));
         }
     }
     // Side walls and the back wall (normals outwards).
@@ -409,7 +427,7 @@ fn car() -> (
     let body = aabb([-2.2, -0.88, 0.3], [2.2, 0.88, 0.95]);
     let cabin = tapered_box([-1.3, -0.8, 0.95], [1.0, 0.8, 1.45], 0.18);
     let mut wheels = MeshBuf::default();
-    let wheel = cylinder(0.33, 0.24, 16);
+    let wheel = cylinder(0.33, 0.24, 20);
     for (x, y) in [(-1.35, -0.9), (-1.35, 0.66), (1.35, -0.9), (1.35, 0.66)] {
         // Axis along y: roll the z-axis cylinder by −90° about x.
         let pose = Pose::from_ypr(0.0, 0.0, -std::f64::consts::FRAC_PI_2, [x, y, 0.33]);
