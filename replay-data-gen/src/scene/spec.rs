@@ -353,6 +353,12 @@ impl SceneSpec {
         }
         for (i, m) in self.meshes.iter().enumerate() {
             let path = self.resolve(&m.path)?;
+            if !path.is_file() {
+                return Err(Error::config(
+                    format!("mesh {:?}", m.path),
+                    format!("{} is not a file", path.display()),
+                ));
+            }
             let mesh = gpcd::io::read_mesh(&path)?;
             let placed = place_mesh(&mesh, m).map_err(|reason| {
                 Error::config(format!("mesh {}", path.display()), reason)
