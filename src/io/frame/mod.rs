@@ -1,9 +1,10 @@
 //! Point-cloud *frames*: the unit a sensor stream carries. Layout follows ROS 2
 //! `sensor_msgs/PointCloud2` (named fields at byte offsets inside fixed-size point records),
 //! so every field of the input (intensity, ring, time, …) travels with its point untouched and
-//! only x/y/z are rewritten. Codecs: [`native`] (ours) and `ros2` (CDR as rmw_zenoh carries it).
+//! only x/y/z are rewritten. Codecs: [`native`] (ours) and [`ros2`] (CDR as rmw_zenoh carries it).
 
 pub mod native;
+pub mod ros2;
 
 use crate::error::{Error, Result};
 use crate::geometry::{Attribute, AttributeData, Point3, PointCloud};
