@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod import_weights;
 mod methods;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -27,6 +28,8 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Convert an original PyTorch backbone checkpoint into safetensors.
+    ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
 }
@@ -42,6 +45,7 @@ pub fn run() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
     }
     match cli.command {
+        Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
     }
 }

@@ -3,6 +3,7 @@
 
 pub mod atomic;
 pub mod frame;
+pub mod torch;
 
 use crate::error::Result;
 use crate::geometry::{PointCloud, TriMesh};
