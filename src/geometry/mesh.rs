@@ -31,6 +31,38 @@ impl TriMesh {
         Ok(TriMesh { vertices, faces })
     }
 
+    /// Fails with a one-line error unless the mesh has at least one face, every face names
+    /// existing vertices and every vertex is finite; `what` names the mesh in the message.
+    pub fn check(&self, what: &str) -> Result<()> {
+        if self.faces.is_empty() {
+            return Err(Error::Empty {
+                what: format!("{what} (no faces)"),
+            });
+        }
+        let n = self.vertices.len();
+        if let Some((fi, f)) = self
+            .faces
+            .iter()
+            .enumerate()
+            .find(|(_, f)| f.iter().any(|&v| v as usize >= n))
+        {
+            return Err(Error::Mismatch(format!(
+                "{what}: face {fi} refers to vertex {f:?} but the mesh has {n} vertices"
+            )));
+        }
+        if let Some(index) = self
+            .vertices
+            .iter()
+            .position(|p| !p.iter().all(|c| c.is_finite()))
+        {
+            return Err(Error::NonFinite {
+                what: format!("{what} vertices"),
+                index,
+            });
+        }
+        Ok(())
+    }
+
     /// The three corners of face `f`.
     #[inline]
     pub fn triangle(&self, f: usize) -> [Point3; 3] {

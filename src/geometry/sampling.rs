@@ -21,35 +21,16 @@ const ALPHA: f64 = 8.0;
 const BETA: f64 = 0.65;
 const GAMMA: f64 = 1.5;
 
-/// Checks that `mesh` can be sampled: at least one face, valid indices, finite vertices of
-/// used faces and a positive total area. Returns the cumulative face areas (f64).
+/// Checks that `mesh` can be sampled ([`TriMesh::check`] and a positive total area). Returns the cumulative face areas (f64).
 fn cumulative_areas(mesh: &TriMesh) -> Result<Vec<f64>> {
-    if mesh.faces.is_empty() {
-        return Err(Error::Empty {
-            what: "mesh (no faces)".into(),
-        });
-    }
-    let nv = mesh.vertices.len();
+    mesh.check("mesh")?;
     let mut cum = Vec::with_capacity(mesh.faces.len());
     let mut total = 0.0f64;
-    for (fi, f) in mesh.faces.iter().enumerate() {
-        if let Some(&v) = f.iter().find(|&&v| v as usize >= nv) {
-            return Err(Error::Mismatch(format!(
-                "face {fi} refers to vertex {v} but the mesh has {nv} vertices"
-            )));
-        }
-        for &v in f {
-            if !mesh.vertices[v as usize].iter().all(|c| c.is_finite()) {
-                return Err(Error::NonFinite {
-                    what: "mesh vertices".into(),
-                    index: v as usize,
-                });
-            }
-        }
+    for fi in 0..mesh.faces.len() {
         total += face_area64(mesh.triangle(fi));
         cum.push(total);
     }
-    if !(total > 0.0) || !total.is_finite() {
+    if total.is_nan() || total <= 0.0 || !total.is_finite() {
         return Err(Error::invalid(
             "mesh",
             format!("total surface area is {total} (every face is degenerate)"),

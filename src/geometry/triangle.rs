@@ -48,6 +48,20 @@ fn closest_on_segment(p: [f64; 3], a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     axpy(a, t, ab)
 }
 
+/// Closest point of the best of the three edges (for degenerate triangles).
+fn closest_on_edges(p: [f64; 3], a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [f64; 3] {
+    let cands = [
+        closest_on_segment(p, a, b),
+        closest_on_segment(p, b, c),
+        closest_on_segment(p, a, c),
+    ];
+    let dd = |x: &[f64; 3]| d(s(p, *x), s(p, *x));
+    cands
+        .into_iter()
+        .min_by(|x, y| dd(x).total_cmp(&dd(y)))
+        .unwrap_or(a)
+}
+
 fn closest64(p: [f64; 3], a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [f64; 3] {
     let ab = s(b, a);
     let ac = s(c, a);
@@ -63,8 +77,13 @@ fn closest64(p: [f64; 3], a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [f64; 3] {
     if d3 >= 0.0 && d4 <= d3 {
         return b; // vertex region B
     }
+    // Each edge-region denominator is that edge's squared length; zero means two corners
+    // coincide, and the triangle is handled as its edges.
     let vc = d1 * d4 - d3 * d2;
     if vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0 {
+        if d1 - d3 <= 0.0 {
+            return closest_on_edges(p, a, b, c);
+        }
         let v = d1 / (d1 - d3);
         return axpy(a, v, ab); // edge AB
     }
@@ -76,26 +95,24 @@ fn closest64(p: [f64; 3], a: [f64; 3], b: [f64; 3], c: [f64; 3]) -> [f64; 3] {
     }
     let vb = d5 * d2 - d1 * d6;
     if vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0 {
+        if d2 - d6 <= 0.0 {
+            return closest_on_edges(p, a, b, c);
+        }
         let w = d2 / (d2 - d6);
         return axpy(a, w, ac); // edge AC
     }
     let va = d3 * d6 - d5 * d4;
     if va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0 {
+        if (d4 - d3) + (d5 - d6) <= 0.0 {
+            return closest_on_edges(p, a, b, c);
+        }
         let w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
         return axpy(b, w, s(c, b)); // edge BC
     }
     let denom = va + vb + vc;
     if denom.abs() <= f64::MIN_POSITIVE || !denom.is_finite() {
         // Degenerate triangle that slipped through the region tests: take the best edge.
-        let cands = [
-            closest_on_segment(p, a, b),
-            closest_on_segment(p, b, c),
-            closest_on_segment(p, a, c),
-        ];
-        return cands
-            .into_iter()
-            .min_by(|x, y| d(s(p, *x), s(p, *x)).total_cmp(&d(s(p, *y), s(p, *y))))
-            .unwrap_or(a);
+        return closest_on_edges(p, a, b, c);
     }
     let v = vb / denom;
     let w = vc / denom;
@@ -189,6 +206,31 @@ mod tests {
         assert!(close(d, 1.0));
         // All three equal: a point.
         assert!(close(point_triangle_dist2([0.0, 0.0, 3.0], A, A, A), 9.0));
+        // Two corners equal, in every position: the segment A–B (used to give NaN).
+        for p in [
+            [0.5f32, 1.0, 0.0],
+            [2.0, 1.0, 0.0],
+            [-1.0, 0.0, 2.0],
+            [0.3, 0.0, 0.0],
+        ] {
+            let seg = closest_on_segment(to64(p), to64(A), to64(B));
+            let e = s(to64(p), seg);
+            let want = e[0] * e[0] + e[1] * e[1] + e[2] * e[2];
+            for (a, b, c) in [
+                (A, A, B),
+                (A, B, A),
+                (B, A, A),
+                (A, B, B),
+                (B, B, A),
+                (B, A, B),
+            ] {
+                let got = point_triangle_dist2(p, a, b, c);
+                assert!(
+                    close(got, want),
+                    "{p:?} on {a:?} {b:?} {c:?}: {got} vs {want}"
+                );
+            }
+        }
     }
 
     #[test]

@@ -46,7 +46,7 @@ pub fn cholesky3(a: &[[f64; 3]; 3]) -> Option<[[f64; 3]; 3]> {
             let s: f64 = (0..j).map(|k| l[i][k] * l[j][k]).sum();
             if i == j {
                 let d = a[i][i] - s;
-                if !(d > 0.0) {
+                if d.is_nan() || d <= 0.0 {
                     return None;
                 }
                 l[i][i] = d.sqrt();
@@ -81,7 +81,7 @@ fn displacement(kind: NoiseKind, s: f64, chol: &[[f64; 3]; 3], rng: &mut Rng) ->
             let k = rng.below(10);
             let mut d = [0.0; 3];
             if k < 6 {
-                d[k / 2] = if k % 2 == 0 { s } else { -s };
+                d[k / 2] = if k.is_multiple_of(2) { s } else { -s };
             }
             d
         }

@@ -1,0 +1,427 @@
+//! GPCD++'s modified PU-GAN uniformity metric (shared/spec/metrics.md, "Uniformity").
+//!
+//! Seeds: ⌊seed_fraction · N_gt⌋ GT points by farthest point sampling from index 0. For each
+//! ball fraction p the ball of radius √p around every seed (strict membership ‖x − seed‖ < √p,
+//! no cap) gives n̂ GT and n predicted points; imbalance = (n − n̂)²/n̂, d̂ = mean NN distance
+//! among the ball's GT points, clutter = mean over the ball's predicted points of
+//! (d − d̂)²/d̂ with d the NN distance among the ball's predicted points. U(p) is the mean of
+//! imbalance × clutter over kept balls and Uni = Σ_p U(p).
+
+use crate::error::{Error, Result};
+use crate::geometry::knn::knn_self;
+use crate::geometry::{KnnIndex, Point3, dist2, farthest_point_sampling};
+use crate::metrics::check_cloud;
+use rayon::prelude::*;
+
+/// Balls larger than this use a k-d tree for their nearest neighbours instead of all pairs.
+const BRUTE_FORCE_MAX: usize = 256;
+
+/// Switches of the uniformity metric (defaults are the spec's).
+#[derive(Clone, Debug, PartialEq)]
+pub struct UniformityConfig {
+    /// Fraction of GT points used as FPS ball seeds (0.05). At least one seed is used.
+    pub seed_fraction: f64,
+    /// Ball area fractions p; radius r = √p (0.004, 0.006, 0.008, 0.010), in the
+    /// normalised (unit-sphere) frame.
+    pub ps: Vec<f64>,
+    /// Balls with fewer predicted points than this are skipped (5; at least 2, so that
+    /// nearest-neighbour distances exist).
+    pub min_pred_points: usize,
+}
+
+impl Default for UniformityConfig {
+    fn default() -> Self {
+        UniformityConfig {
+            seed_fraction: 0.05,
+            ps: vec![0.004, 0.006, 0.008, 0.010],
+            min_pred_points: 5,
+        }
+    }
+}
+
+impl UniformityConfig {
+    /// Fails with a one-line error for a value outside its valid range.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.seed_fraction > 0.0 && self.seed_fraction <= 1.0) {
+            return Err(Error::invalid(
+                "uniformity seed fraction",
+                format!("{} (must be in (0, 1])", self.seed_fraction),
+            ));
+        }
+        if self.ps.is_empty() {
+            return Err(Error::invalid("uniformity ball fractions", "none given"));
+        }
+        if let Some(p) = self.ps.iter().find(|p| !(p.is_finite() && **p > 0.0)) {
+            return Err(Error::invalid(
+                "uniformity ball fraction",
+                format!("{p} (must be finite and > 0)"),
+            ));
+        }
+        if self.min_pred_points < 2 {
+            return Err(Error::invalid(
+                "uniformity min_pred_points",
+                format!("{} (must be ≥ 2)", self.min_pred_points),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Number of FPS seeds for a GT cloud of `n_gt` points: ⌊seed_fraction · n_gt⌋, at least 1.
+    pub fn seeds_for(&self, n_gt: usize) -> usize {
+        ((self.seed_fraction * n_gt as f64).floor() as usize).clamp(1, n_gt.max(1))
+    }
+}
+
+/// Result of the uniformity metric.
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct UniformityReport {
+    /// Σ_p U(p) — the reported "Uni" (raw; papers print ×10³). NaN when some p kept no ball.
+    pub uni: f64,
+    /// U(p) per ball fraction, in `UniformityConfig::ps` order (NaN when no ball was kept).
+    pub per_p: Vec<f64>,
+    /// Balls evaluated in total (seeds × ps).
+    pub balls: usize,
+    /// Balls skipped for having too few predicted points (holes hide there).
+    pub skipped: usize,
+    /// Balls skipped because their GT points define no spacing (fewer than 2 GT points, or
+    /// all coincident). Only very sparse GT clouds have these.
+    pub degenerate: usize,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Ball {
+    Kept(f64),
+    Skipped,
+    Degenerate,
+}
+
+#[derive(Default)]
+struct Scratch {
+    gt: Vec<Point3>,
+    pred: Vec<Point3>,
+    nn: Vec<f32>,
+}
+
+/// Squared nearest-neighbour distance of every point among the others (self excluded).
+fn nn_dist2(pts: &[Point3], out: &mut Vec<f32>) {
+    out.clear();
+    let n = pts.len();
+    if n > BRUTE_FORCE_MAX {
+        out.extend_from_slice(&knn_self(pts, 1, false).dist2);
+        return;
+    }
+    out.resize(n, f32::INFINITY);
+    for i in 0..n {
+        let pi = pts[i];
+        let mut best = out[i];
+        for j in i + 1..n {
+            let d = dist2(pi, pts[j]);
+            best = best.min(d);
+            if d < out[j] {
+                out[j] = d;
+            }
+        }
+        out[i] = best;
+    }
+}
+
+fn ball_value(gt: &[Point3], pred: &[Point3], min_pred: usize, nn: &mut Vec<f32>) -> Ball {
+    if pred.len() < min_pred {
+        return Ball::Skipped;
+    }
+    if gt.len() < 2 {
+        return Ball::Degenerate;
+    }
+    nn_dist2(gt, nn);
+    let d_hat = nn.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / gt.len() as f64;
+    if d_hat.is_nan() || d_hat <= 0.0 {
+        return Ball::Degenerate;
+    }
+    let n_hat = gt.len() as f64;
+    let imbalance = (pred.len() as f64 - n_hat).powi(2) / n_hat;
+    nn_dist2(pred, nn);
+    let clutter = nn
+        .iter()
+        .map(|&d| ((d as f64).sqrt() - d_hat).powi(2) / d_hat)
+        .sum::<f64>()
+        / pred.len() as f64;
+    Ball::Kept(imbalance * clutter)
+}
+
+/// GPCD++'s modified PU-GAN uniformity of `pred` against `gt` (same frame).
+///
+/// Both clouds must already be in the frame the radii refer to (the GT's unit sphere; see
+/// [`crate::metrics::evaluate`]). Fails for an empty cloud, a non-finite coordinate or an
+/// invalid configuration.
+pub fn uniformity(
+    pred: &[Point3],
+    gt: &[Point3],
+    cfg: &UniformityConfig,
+) -> Result<UniformityReport> {
+    check_cloud(pred, "prediction")?;
+    check_cloud(gt, "ground truth")?;
+    cfg.validate()?;
+    let (pi, gi) = rayon::join(|| KnnIndex::new(pred), || KnnIndex::new(gt));
+    Ok(uniformity_indexed(pred, &pi, gt, &gi, cfg))
+}
+
+/// [`uniformity`] with prebuilt indices over `pred` and `gt` (inputs already validated).
+pub(crate) fn uniformity_indexed(
+    pred: &[Point3],
+    pred_index: &KnnIndex,
+    gt: &[Point3],
+    gt_index: &KnnIndex,
+    cfg: &UniformityConfig,
+) -> UniformityReport {
+    let m = cfg.seeds_for(gt.len());
+    let _span = tracing::debug_span!(
+        "uniformity",
+        n_pred = pred.len(),
+        n_gt = gt.len(),
+        seeds = m
+    )
+    .entered();
+    let seeds = farthest_point_sampling(gt, m);
+    let np = cfg.ps.len();
+    let p32: Vec<f32> = cfg.ps.iter().map(|&p| p as f32).collect();
+    let r2_max = p32.iter().copied().fold(0.0f32, f32::max);
+    let mut cells = vec![Ball::Skipped; seeds.len() * np];
+    cells
+        .par_chunks_mut(np)
+        .zip(seeds.par_iter())
+        .for_each_init(Scratch::default, |s, (row, &si)| {
+            let c = gt[si];
+            // Sorted by distance, so each smaller ball is a prefix of the largest one.
+            let g_hits = gt_index.within(&c, r2_max);
+            let p_hits = pred_index.within(&c, r2_max);
+            s.gt.clear();
+            s.gt.extend(g_hits.iter().map(|h| gt[h.0 as usize]));
+            s.pred.clear();
+            s.pred.extend(p_hits.iter().map(|h| pred[h.0 as usize]));
+            for (cell, &p) in row.iter_mut().zip(&p32) {
+                let ng = g_hits.partition_point(|h| h.1 < p);
+                let npr = p_hits.partition_point(|h| h.1 < p);
+                *cell = ball_value(&s.gt[..ng], &s.pred[..npr], cfg.min_pred_points, &mut s.nn);
+            }
+        });
+    let mut sums = vec![0.0f64; np];
+    let mut kept = vec![0usize; np];
+    let (mut skipped, mut degenerate) = (0, 0);
+    for row in cells.chunks(np) {
+        for (k, cell) in row.iter().enumerate() {
+            match cell {
+                Ball::Kept(v) => {
+                    sums[k] += v;
+                    kept[k] += 1;
+                }
+                Ball::Skipped => skipped += 1,
+                Ball::Degenerate => degenerate += 1,
+            }
+        }
+    }
+    let per_p: Vec<f64> = sums
+        .iter()
+        .zip(&kept)
+        .map(|(&s, &k)| if k > 0 { s / k as f64 } else { f64::NAN })
+        .collect();
+    UniformityReport {
+        uni: per_p.iter().sum(),
+        per_p,
+        balls: cells.len(),
+        skipped,
+        degenerate,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::primitives::icosphere;
+    use crate::geometry::sampling::{poisson_disk, sample_area_weighted};
+    use crate::util::Rng;
+
+    #[test]
+    fn hand_computed_single_ball() {
+        // GT: the seed at the origin and two neighbours 0.05 away (d̂ = 0.05), plus a far point
+        // so that ⌊0.25 · 4⌋ = 1 seed. Prediction: 4 points in the ball of radius 0.1.
+        let gt = vec![
+            [0.0, 0.0, 0.0],
+            [0.05, 0.0, 0.0],
+            [-0.05, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+        ];
+        let pred = vec![
+            [0.0, 0.0, 0.0],
+            [0.02, 0.0, 0.0],
+            [0.06, 0.0, 0.0],
+            [0.09, 0.0, 0.0],
+            [1.0, 0.0, 0.0],
+        ];
+        let cfg = UniformityConfig {
+            seed_fraction: 0.25,
+            ps: vec![0.01],
+            min_pred_points: 2,
+        };
+        let r = uniformity(&pred, &gt, &cfg).unwrap();
+        // imbalance (4 − 3)²/3; NN distances 0.02, 0.02, 0.03, 0.03 → clutter
+        // mean((d − 0.05)²)/0.05 = 0.00065/0.05 = 0.013.
+        let expect = (1.0 / 3.0) * 0.013;
+        assert!((r.uni - expect).abs() < 1e-7, "{} vs {expect}", r.uni);
+        assert_eq!((r.balls, r.skipped, r.degenerate), (1, 0, 0));
+        // With the default minimum of 5 predicted points the ball is skipped.
+        let cfg5 = UniformityConfig {
+            min_pred_points: 5,
+            ..cfg.clone()
+        };
+        let r5 = uniformity(&pred, &gt, &cfg5).unwrap();
+        assert_eq!(r5.skipped, 1);
+        assert!(r5.uni.is_nan());
+        // Membership is strict: a point exactly on the sphere of radius √p is outside.
+        let mut on_edge = pred.clone();
+        on_edge[3] = [0.1, 0.0, 0.0];
+        let r = uniformity(&on_edge, &gt, &cfg).unwrap();
+        // Now 3 points, imbalance 0: the ball contributes 0.
+        assert_eq!(r.uni, 0.0);
+    }
+
+    /// Straightforward reference: no trees, no prefix tricks.
+    fn reference(pred: &[Point3], gt: &[Point3], cfg: &UniformityConfig) -> (f64, usize) {
+        let seeds = farthest_point_sampling(gt, cfg.seeds_for(gt.len()));
+        let mean_nn = |pts: &[Point3]| -> Vec<f64> {
+            (0..pts.len())
+                .map(|i| {
+                    (0..pts.len())
+                        .filter(|&j| j != i)
+                        .map(|j| (dist2(pts[i], pts[j]) as f64).sqrt())
+                        .fold(f64::INFINITY, f64::min)
+                })
+                .collect()
+        };
+        let mut uni = 0.0;
+        let mut skipped = 0;
+        for &p in &cfg.ps {
+            let (mut sum, mut kept) = (0.0, 0);
+            for &s in &seeds {
+                let inside = |pts: &[Point3]| -> Vec<Point3> {
+                    pts.iter()
+                        .copied()
+                        .filter(|q| dist2(*q, gt[s]) < p as f32)
+                        .collect()
+                };
+                let (g, q) = (inside(gt), inside(pred));
+                if q.len() < cfg.min_pred_points {
+                    skipped += 1;
+                    continue;
+                }
+                let dh = mean_nn(&g).iter().sum::<f64>() / g.len() as f64;
+                let imb = (q.len() as f64 - g.len() as f64).powi(2) / g.len() as f64;
+                let cl = mean_nn(&q)
+                    .iter()
+                    .map(|d| (d - dh).powi(2) / dh)
+                    .sum::<f64>()
+                    / q.len() as f64;
+                sum += imb * cl;
+                kept += 1;
+            }
+            uni += sum / kept as f64;
+        }
+        (uni, skipped)
+    }
+
+    #[test]
+    fn equals_reference_implementation() {
+        let mesh = icosphere(1.0, 3);
+        let gt = poisson_disk(&mesh, 2000, 1).unwrap();
+        let (mut pred, _) = sample_area_weighted(&mesh, 1500, 2).unwrap();
+        crate::noise::add_noise(&mut pred, crate::noise::NoiseKind::Gaussian, 0.02, 3);
+        // A dense clump so that some balls take the k-d tree path.
+        let mut r = Rng::new(4);
+        pred.extend((0..400).map(|_| {
+            let d = r.in_ball(0.03);
+            [
+                gt[0][0] + d[0] as f32,
+                gt[0][1] + d[1] as f32,
+                gt[0][2] + d[2] as f32,
+            ]
+        }));
+        let cfg = UniformityConfig::default();
+        let got = uniformity(&pred, &gt, &cfg).unwrap();
+        let (uni, skipped) = reference(&pred, &gt, &cfg);
+        assert!(
+            (got.uni - uni).abs() < 1e-9 * uni.max(1.0),
+            "{} vs {uni}",
+            got.uni
+        );
+        assert_eq!(got.skipped, skipped);
+        assert_eq!(got.balls, 100 * 4);
+        assert_eq!(got.degenerate, 0);
+    }
+
+    #[test]
+    fn poisson_disk_is_far_more_uniform_than_a_clustered_sample() {
+        let mesh = icosphere(1.0, 4);
+        let gt = poisson_disk(&mesh, 10_000, 1).unwrap();
+        let cfg = UniformityConfig::default();
+        let pd = poisson_disk(&mesh, 10_000, 2).unwrap();
+        // Clustered: 10 000 points in tight clumps around 1 000 random surface points.
+        let (centres, _) = sample_area_weighted(&mesh, 1000, 3).unwrap();
+        let mut r = Rng::new(4);
+        let clustered: Vec<Point3> = (0..10_000)
+            .map(|i| {
+                let c = centres[i % 1000];
+                let d = r.in_ball(0.02);
+                let q = [c[0] + d[0] as f32, c[1] + d[1] as f32, c[2] + d[2] as f32];
+                let n = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt();
+                [q[0] / n, q[1] / n, q[2] / n]
+            })
+            .collect();
+        let (random, _) = sample_area_weighted(&mesh, 10_000, 5).unwrap();
+        let u_pd = uniformity(&pd, &gt, &cfg).unwrap();
+        let u_rand = uniformity(&random, &gt, &cfg).unwrap();
+        let u_cl = uniformity(&clustered, &gt, &cfg).unwrap();
+        assert!(u_pd.uni.is_finite() && u_cl.uni.is_finite());
+        assert!(u_pd.uni * 10.0 < u_cl.uni, "{} vs {}", u_pd.uni, u_cl.uni);
+        assert!(
+            u_pd.uni * 2.0 < u_rand.uni,
+            "{} vs {}",
+            u_pd.uni,
+            u_rand.uni
+        );
+        assert!(u_rand.uni < u_cl.uni);
+        assert_eq!(u_pd.skipped, 0);
+    }
+
+    #[test]
+    fn bad_configs_are_errors() {
+        let pts = vec![[0.0f32; 3], [1.0, 0.0, 0.0]];
+        let bad = [
+            UniformityConfig {
+                seed_fraction: 0.0,
+                ..Default::default()
+            },
+            UniformityConfig {
+                seed_fraction: f64::NAN,
+                ..Default::default()
+            },
+            UniformityConfig {
+                ps: vec![],
+                ..Default::default()
+            },
+            UniformityConfig {
+                ps: vec![0.01, -1.0],
+                ..Default::default()
+            },
+            UniformityConfig {
+                min_pred_points: 1,
+                ..Default::default()
+            },
+        ];
+        for cfg in bad {
+            assert!(matches!(
+                uniformity(&pts, &pts, &cfg),
+                Err(Error::InvalidArgument { .. })
+            ));
+        }
+        assert!(uniformity(&[], &pts, &UniformityConfig::default()).is_err());
+    }
+}
