@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_metrics;
 mod methods;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -29,6 +30,8 @@ pub struct Cli {
 pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Time CD, P2M and uniformity at the papers' 50K-point scale.
+    BenchMetrics(bench_metrics::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -43,6 +46,7 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::Methods(a) => methods::run(a),
+        Command::BenchMetrics(a) => bench_metrics::run(a),
     }
 }
 

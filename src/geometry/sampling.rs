@@ -15,8 +15,13 @@ const CHUNK: usize = 4096;
 /// Oversampling factor of the dense random sample that Poisson-disk elimination starts from.
 pub const POISSON_OVERSAMPLING: usize = 5;
 
-/// Weight exponent α of sample elimination (Yuksel's default).
-const ALPHA: f64 = 8.0;
+/// Weight exponent α = 8 of sample elimination (Yuksel's default), applied as three squarings.
+#[inline]
+fn pow8(x: f64) -> f64 {
+    let x2 = x * x;
+    let x4 = x2 * x2;
+    x4 * x4
+}
 /// Weight-limiting constants β, γ (Yuksel's defaults): r_min = r_max·β·(1 − (N/M)^γ).
 const BETA: f64 = 0.65;
 const GAMMA: f64 = 1.5;
@@ -138,7 +143,7 @@ fn eliminate(samples: &[Point3], n: usize, area: f64) -> Vec<Point3> {
     let r_min = r_max * BETA * (1.0 - (n as f64 / m as f64).powf(GAMMA));
     let weight = |d2: f32| -> f64 {
         let d = (d2 as f64).sqrt().max(r_min);
-        (1.0 - d / d_max).max(0.0).powf(ALPHA)
+        pow8((1.0 - d / d_max).max(0.0))
     };
 
     // Neighbour lists (CSR) within 2·r_max, built per chunk in parallel.

@@ -9,12 +9,12 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::knn::knn_self;
-use crate::geometry::{KnnIndex, Point3, dist2, farthest_point_sampling};
+use crate::geometry::{KnnIndex, Point3, farthest_point_sampling};
 use crate::metrics::check_cloud;
 use rayon::prelude::*;
 
 /// Balls larger than this use a k-d tree for their nearest neighbours instead of all pairs.
-const BRUTE_FORCE_MAX: usize = 256;
+const BRUTE_FORCE_MAX: usize = 2048;
 
 /// Switches of the uniformity metric (defaults are the spec's).
 #[derive(Clone, Debug, PartialEq)]
@@ -95,57 +95,164 @@ enum Ball {
     Degenerate,
 }
 
+/// Per-thread buffers (reused across seeds: no allocation per ball).
 #[derive(Default)]
 struct Scratch {
     gt: Vec<Point3>,
     pred: Vec<Point3>,
+    nn: NestedNn,
+    /// Per ball fraction: d̂ (GT spacing) and the sum of (d − d̂)²/d̂ over predicted points.
+    d_hat: Vec<f64>,
+    clutter: Vec<f64>,
+}
+
+#[inline(always)]
+fn fmin(a: f32, b: f32) -> f32 {
+    if b < a { b } else { a }
+}
+
+/// Nearest-neighbour distances within nested prefixes of one point list.
+///
+/// The points of a ball come sorted by distance from the seed, so every smaller ball is a
+/// prefix of the largest. One pass over the pairs (i < j) of the largest prefix gives the
+/// self-excluded NN distance of every point within every prefix: `after[i]` holds the best
+/// partner j > i seen so far, `before[i]` the best partner j < i; at the prefix end e the NN of
+/// i < e is min(after[i], before[i]). Coordinates are kept SoA so the inner loop vectorises.
+#[derive(Default)]
+struct NestedNn {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    z: Vec<f32>,
+    after: Vec<f32>,
+    before: Vec<f32>,
     nn: Vec<f32>,
 }
 
-/// Squared nearest-neighbour distance of every point among the others (self excluded).
-fn nn_dist2(pts: &[Point3], out: &mut Vec<f32>) {
-    out.clear();
-    let n = pts.len();
-    if n > BRUTE_FORCE_MAX {
-        out.extend_from_slice(&knn_self(pts, 1, false).dist2);
-        return;
-    }
-    out.resize(n, f32::INFINITY);
-    for i in 0..n {
-        let pi = pts[i];
-        let mut best = out[i];
-        for j in i + 1..n {
-            let d = dist2(pi, pts[j]);
-            best = best.min(d);
-            if d < out[j] {
-                out[j] = d;
+impl NestedNn {
+    /// Calls `visit(k, nn)` for every prefix size `ends[k]` (ascending), with `nn[i]` the
+    /// squared NN distance of point i among the first `ends[k]` points (∞ for a lone point).
+    fn run(&mut self, pts: &[Point3], ends: &[usize], mut visit: impl FnMut(usize, &[f32])) {
+        let Some(&n) = ends.last() else { return };
+        debug_assert!(ends.windows(2).all(|w| w[0] <= w[1]) && n <= pts.len());
+        if n > BRUTE_FORCE_MAX {
+            for (k, &e) in ends.iter().enumerate() {
+                let nb = knn_self(&pts[..e], 1, false);
+                visit(k, &nb.dist2);
             }
+            return;
         }
-        out[i] = best;
+        for v in [&mut self.x, &mut self.y, &mut self.z] {
+            v.clear();
+        }
+        for p in &pts[..n] {
+            self.x.push(p[0]);
+            self.y.push(p[1]);
+            self.z.push(p[2]);
+        }
+        self.after.clear();
+        self.after.resize(n, f32::INFINITY);
+        self.before.clear();
+        self.before.resize(n, f32::INFINITY);
+        let mut k = 0;
+        for j in 0..=n {
+            while k < ends.len() && ends[k] == j {
+                self.nn.clear();
+                self.nn.extend(
+                    self.after[..j]
+                        .iter()
+                        .zip(&self.before[..j])
+                        .map(|(&a, &b)| fmin(a, b)),
+                );
+                visit(k, &self.nn);
+                k += 1;
+            }
+            if j == n {
+                break;
+            }
+            let (xj, yj, zj) = (self.x[j], self.y[j], self.z[j]);
+            let (xs, ys, zs) = (&self.x[..j], &self.y[..j], &self.z[..j]);
+            let after = &mut self.after[..j];
+            // 8 independent lanes for the min-reduction, so the loop vectorises.
+            let mut lanes = [f32::INFINITY; 8];
+            let full = j / 8 * 8;
+            for c in (0..full).step_by(8) {
+                for l in 0..8 {
+                    let i = c + l;
+                    let (dx, dy, dz) = (xs[i] - xj, ys[i] - yj, zs[i] - zj);
+                    let d = dx * dx + dy * dy + dz * dz;
+                    after[i] = fmin(after[i], d);
+                    lanes[l] = fmin(lanes[l], d);
+                }
+            }
+            let mut m = lanes.iter().copied().fold(f32::INFINITY, fmin);
+            for i in full..j {
+                let (dx, dy, dz) = (xs[i] - xj, ys[i] - yj, zs[i] - zj);
+                let d = dx * dx + dy * dy + dz * dz;
+                after[i] = fmin(after[i], d);
+                m = fmin(m, d);
+            }
+            self.before[j] = m;
+        }
     }
 }
 
-fn ball_value(gt: &[Point3], pred: &[Point3], min_pred: usize, nn: &mut Vec<f32>) -> Ball {
-    if pred.len() < min_pred {
-        return Ball::Skipped;
+/// The cells of one seed's row: ball k has `ng[k]` GT and `npr[k]` predicted points.
+/// `order` lists the ball indices by ascending p (hence ascending sizes).
+fn seed_row(
+    s: &mut Scratch,
+    ng: &[usize],
+    npr: &[usize],
+    order: &[usize],
+    min_pred: usize,
+    row: &mut [Ball],
+) {
+    // Which balls need the NN pass: enough predicted points and at least 2 GT points.
+    for k in 0..row.len() {
+        row[k] = if npr[k] < min_pred {
+            Ball::Skipped
+        } else if ng[k] < 2 {
+            Ball::Degenerate
+        } else {
+            Ball::Kept(0.0)
+        };
     }
-    if gt.len() < 2 {
-        return Ball::Degenerate;
-    }
-    nn_dist2(gt, nn);
-    let d_hat = nn.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / gt.len() as f64;
-    if d_hat.is_nan() || d_hat <= 0.0 {
-        return Ball::Degenerate;
-    }
-    let n_hat = gt.len() as f64;
-    let imbalance = (pred.len() as f64 - n_hat).powi(2) / n_hat;
-    nn_dist2(pred, nn);
-    let clutter = nn
+    let live: Vec<usize> = order
         .iter()
-        .map(|&d| ((d as f64).sqrt() - d_hat).powi(2) / d_hat)
-        .sum::<f64>()
-        / pred.len() as f64;
-    Ball::Kept(imbalance * clutter)
+        .copied()
+        .filter(|&k| matches!(row[k], Ball::Kept(_)))
+        .collect();
+    if live.is_empty() {
+        return;
+    }
+    s.d_hat.clear();
+    s.d_hat.resize(row.len(), 0.0);
+    s.clutter.clear();
+    s.clutter.resize(row.len(), 0.0);
+    let ends: Vec<usize> = live.iter().map(|&k| ng[k]).collect();
+    let d_hat = &mut s.d_hat;
+    s.nn.run(&s.gt, &ends, |li, nn| {
+        d_hat[live[li]] = nn.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / nn.len() as f64;
+    });
+    let ends: Vec<usize> = live.iter().map(|&k| npr[k]).collect();
+    let (d_hat, clutter) = (&s.d_hat, &mut s.clutter);
+    s.nn.run(&s.pred, &ends, |li, nn| {
+        let dh = d_hat[live[li]];
+        clutter[live[li]] = nn
+            .iter()
+            .map(|&d| ((d as f64).sqrt() - dh).powi(2) / dh)
+            .sum::<f64>()
+            / nn.len() as f64;
+    });
+    for &k in &live {
+        let dh = s.d_hat[k];
+        row[k] = if dh.is_nan() || dh <= 0.0 {
+            Ball::Degenerate
+        } else {
+            let n_hat = ng[k] as f64;
+            let imbalance = (npr[k] as f64 - n_hat).powi(2) / n_hat;
+            Ball::Kept(imbalance * s.clutter[k])
+        };
+    }
 }
 
 /// GPCD++'s modified PU-GAN uniformity of `pred` against `gt` (same frame).
@@ -185,6 +292,8 @@ pub(crate) fn uniformity_indexed(
     let np = cfg.ps.len();
     let p32: Vec<f32> = cfg.ps.iter().map(|&p| p as f32).collect();
     let r2_max = p32.iter().copied().fold(0.0f32, f32::max);
+    let mut order: Vec<usize> = (0..np).collect();
+    order.sort_by(|&a, &b| p32[a].total_cmp(&p32[b]));
     let mut cells = vec![Ball::Skipped; seeds.len() * np];
     cells
         .par_chunks_mut(np)
@@ -198,11 +307,15 @@ pub(crate) fn uniformity_indexed(
             s.gt.extend(g_hits.iter().map(|h| gt[h.0 as usize]));
             s.pred.clear();
             s.pred.extend(p_hits.iter().map(|h| pred[h.0 as usize]));
-            for (cell, &p) in row.iter_mut().zip(&p32) {
-                let ng = g_hits.partition_point(|h| h.1 < p);
-                let npr = p_hits.partition_point(|h| h.1 < p);
-                *cell = ball_value(&s.gt[..ng], &s.pred[..npr], cfg.min_pred_points, &mut s.nn);
-            }
+            let ng: Vec<usize> = p32
+                .iter()
+                .map(|&p| g_hits.partition_point(|h| h.1 < p))
+                .collect();
+            let npr: Vec<usize> = p32
+                .iter()
+                .map(|&p| p_hits.partition_point(|h| h.1 < p))
+                .collect();
+            seed_row(s, &ng, &npr, &order, cfg.min_pred_points, row);
         });
     let mut sums = vec![0.0f64; np];
     let mut kept = vec![0usize; np];
@@ -236,6 +349,7 @@ pub(crate) fn uniformity_indexed(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::geometry::dist2;
     use crate::geometry::primitives::icosphere;
     use crate::geometry::sampling::{poisson_disk, sample_area_weighted};
     use crate::util::Rng;
@@ -336,7 +450,7 @@ mod tests {
         crate::noise::add_noise(&mut pred, crate::noise::NoiseKind::Gaussian, 0.02, 3);
         // A dense clump so that some balls take the k-d tree path.
         let mut r = Rng::new(4);
-        pred.extend((0..400).map(|_| {
+        pred.extend((0..2 * BRUTE_FORCE_MAX).map(|_| {
             let d = r.in_ball(0.03);
             [
                 gt[0][0] + d[0] as f32,
