@@ -37,6 +37,8 @@ pub struct Args {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     gpcd::noise::check_level(args.noise)?;
+    anyhow::ensure!(args.points > 0, "--points must be > 0");
+    anyhow::ensure!(args.reps > 0, "--reps must be > 0");
     let default_mesh = "data/cgal-meshes/ChineseDragon-10kv.off";
     let (mesh, source) = match (&args.mesh, args.procedural) {
         (Some(p), _) => (

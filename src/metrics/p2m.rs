@@ -6,6 +6,12 @@
 //! the triangle lies within U + R of g. U starts as the exact distance of the points nearest to
 //! g and to the corners; candidates are visited by distance from g and the scan stops once
 //! ‖q − g‖ − R can no longer beat the best distance. The result equals brute force.
+//!
+//! Cost of the mesh → points half: per face, the points within U + R of its centroid. On
+//! real predictions that is a few dozen (50K points × 20K faces ≈ 0.1 s); it degrades towards
+//! faces × points only when many points sit almost equidistant from many faces, e.g. a
+//! prediction collapsed into a tiny blob far from the surface (measured: 2 000 such points ×
+//! 20 480 faces take ≈ 10 s).
 
 use crate::error::Result;
 use crate::geometry::triangle::point_triangle_dist2;
