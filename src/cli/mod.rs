@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod import_weights;
+mod bench_metrics;
 mod methods;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -32,6 +33,8 @@ pub enum Command {
     ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Time CD, P2M and uniformity at the papers' 50K-point scale.
+    BenchMetrics(bench_metrics::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -47,6 +50,7 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        Command::BenchMetrics(a) => bench_metrics::run(a),
     }
 }
 
