@@ -3,7 +3,12 @@
 
 use clap::{Parser, Subcommand};
 
+mod common;
+mod demo;
+mod eval;
 mod methods;
+mod noise;
+mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -29,6 +34,10 @@ pub struct Cli {
 pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    Sample(sample::Args),
+    Noise(noise::Args),
+    Eval(eval::Args),
+    Demo(demo::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -43,6 +52,10 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::Methods(a) => methods::run(a),
+        Command::Sample(a) => sample::run(a),
+        Command::Noise(a) => noise::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 

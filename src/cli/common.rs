@@ -1,0 +1,56 @@
+//! Input loading and validation shared by the subcommands: every input is checked before any
+//! computation starts, so bad input gives one `error: ...` line (exit code 2), never a panic.
+
+use anyhow::{Context, bail};
+use gpcd::geometry::cloud::check_points;
+use gpcd::geometry::{PointCloud, TriMesh};
+use std::path::Path;
+
+/// Reads a cloud and rejects an empty one or one with NaN/inf coordinates. `role` names the
+/// input in messages (`--pred`, `input`, …).
+pub fn load_cloud(path: &Path, role: &str) -> anyhow::Result<PointCloud> {
+    let cloud = gpcd::io::read_cloud(path)?;
+    cloud.check_finite_nonempty(&format!("{} ({role})", path.display()))?;
+    Ok(cloud)
+}
+
+/// Reads a mesh and rejects one without faces, with NaN/inf vertices or with zero area.
+pub fn load_mesh(path: &Path, role: &str) -> anyhow::Result<TriMesh> {
+    let mesh = gpcd::io::read_mesh(path)?;
+    let what = format!("{} ({role})", path.display());
+    check_points(&mesh.vertices, &format!("{what} vertex list"))?;
+    if mesh.faces.is_empty() {
+        bail!("{what} has no faces");
+    }
+    if mesh.area() <= 0.0 {
+        bail!("{what} has zero surface area");
+    }
+    Ok(mesh)
+}
+
+/// Fails early when `path` does not name a writable cloud format or its folder is missing
+/// (before any work is done).
+pub fn check_cloud_output(path: &Path) -> anyhow::Result<()> {
+    gpcd::io::cloud_format(path)?;
+    check_folder(path)
+}
+
+/// Fails early when `path` does not name a writable mesh format or its folder is missing.
+pub fn check_mesh_output(path: &Path) -> anyhow::Result<()> {
+    gpcd::io::mesh_format(path)?;
+    check_folder(path)
+}
+
+fn check_folder(path: &Path) -> anyhow::Result<()> {
+    match path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        Some(dir) if !dir.is_dir() => {
+            bail!("cannot write {}: folder {} does not exist", path.display(), dir.display())
+        }
+        _ => Ok(()),
+    }
+}
+
+/// Writes a cloud, naming the file on failure.
+pub fn save_cloud(path: &Path, cloud: &PointCloud) -> anyhow::Result<()> {
+    gpcd::io::write_cloud(path, cloud).with_context(|| format!("cannot write {}", path.display()))
+}
