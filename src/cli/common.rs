@@ -44,7 +44,11 @@ pub fn check_mesh_output(path: &Path) -> anyhow::Result<()> {
 fn check_folder(path: &Path) -> anyhow::Result<()> {
     match path.parent().filter(|p| !p.as_os_str().is_empty()) {
         Some(dir) if !dir.is_dir() => {
-            bail!("cannot write {}: folder {} does not exist", path.display(), dir.display())
+            bail!(
+                "cannot write {}: folder {} does not exist",
+                path.display(),
+                dir.display()
+            )
         }
         _ => Ok(()),
     }
