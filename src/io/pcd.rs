@@ -561,7 +561,7 @@ TYPE F F F F U\nCOUNT 1 1 1 3 1\nWIDTH 2\nHEIGHT 2\nVIEWPOINT 0 0 0 1 0 0 0\nPOI
             (head.to_string(), "no DATA"),
         ] {
             let e = parse(src.as_bytes(), p()).unwrap_err().to_string();
-            assert!(e.contains(&want), "{e} (wanted {want})");
+            assert!(e.contains(want), "{e} (wanted {want})");
         }
     }
 
