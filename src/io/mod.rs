@@ -177,3 +177,133 @@ pub fn write_mesh(path: &Path, mesh: &TriMesh) -> Result<()> {
         .map_err(|e| Error::io(path, e))
     })
 }
+
+#[cfg(test)]
+mod robustness {
+    //! Every prefix and many random corruptions of a valid file, in every format and
+    //! encoding, must parse to `Ok` or `Err` — never panic, never allocate absurdly.
+
+    use super::*;
+    use crate::geometry::{AttributeData, primitives};
+    use crate::util::Rng;
+
+    type Parser = fn(&[u8], &Path) -> Result<()>;
+
+    fn fixtures() -> Vec<(&'static str, Vec<u8>, Parser)> {
+        let mesh = primitives::icosphere(1.0, 0);
+        let cloud = PointCloud::new(mesh.vertices.clone())
+            .with_attribute("i", AttributeData::U16((0..12).collect()))
+            .unwrap()
+            .with_attribute(
+                "t",
+                AttributeData::F64((0..12).map(|v| v as f64 * 0.1).collect()),
+            )
+            .unwrap();
+        let p = Path::new("f");
+        let mut out: Vec<(&'static str, Vec<u8>, Parser)> = Vec::new();
+        let buf = |f: &dyn Fn(&mut Vec<u8>) -> std::io::Result<()>| {
+            let mut v = Vec::new();
+            f(&mut v).unwrap();
+            v
+        };
+        for (name, enc) in [
+            ("ply ascii", ply::PlyEncoding::Ascii),
+            ("ply le", ply::PlyEncoding::BinaryLittleEndian),
+            ("ply be", ply::PlyEncoding::BinaryBigEndian),
+        ] {
+            out.push((name, buf(&|w| ply::write_mesh_to(w, &mesh, enc)), |d, p| {
+                ply::parse_mesh(d, p).map(|_| ())
+            }));
+            out.push((
+                name,
+                buf(&|w| ply::write_cloud_to(w, &cloud, enc)),
+                |d, p| ply::parse_cloud(d, p).map(|_| ()),
+            ));
+        }
+        for enc in [pcd::PcdEncoding::Ascii, pcd::PcdEncoding::Binary] {
+            out.push((
+                "pcd",
+                buf(&|w| pcd::write_cloud_to(w, &cloud, enc)),
+                |d, p| pcd::parse(d, p).map(|_| ()),
+            ));
+        }
+        // binary_compressed: the binary file's records transposed per field, LZF-packed.
+        let n = cloud.len();
+        let mut soa = Vec::new();
+        for a in 0..3 {
+            for q in &cloud.xyz {
+                soa.extend_from_slice(&q[a].to_le_bytes());
+            }
+        }
+        for a in &cloud.attributes {
+            for i in 0..n {
+                columns::write_bin(&a.data, i, false, &mut soa).unwrap();
+            }
+        }
+        let comp = lzf::compress(&soa);
+        let mut f = format!(
+            "VERSION 0.7\nFIELDS x y z i t\nSIZE 4 4 4 2 8\nTYPE F F F U F\nCOUNT 1 1 1 1 1\n\
+WIDTH {n}\nHEIGHT 1\nPOINTS {n}\nDATA binary_compressed\n"
+        )
+        .into_bytes();
+        f.extend_from_slice(&(comp.len() as u32).to_le_bytes());
+        f.extend_from_slice(&(soa.len() as u32).to_le_bytes());
+        f.extend_from_slice(&comp);
+        let back = pcd::parse(&f, p).unwrap();
+        assert_eq!(back, cloud);
+        out.push(("pcd compressed", f, |d, p| pcd::parse(d, p).map(|_| ())));
+        out.push(("npy", buf(&|w| npy::write(w, &cloud)), |d, p| {
+            npy::parse(d, p).map(|_| ())
+        }));
+        out.push(("xyz", buf(&|w| xyz::write(w, &cloud)), |d, p| {
+            xyz::parse(d, p).map(|_| ())
+        }));
+        out.push(("off", buf(&|w| off::write(w, &mesh)), |d, p| {
+            off::parse(d, p).map(|_| ())
+        }));
+        out.push(("obj", buf(&|w| obj::write(w, &mesh)), |d, p| {
+            obj::parse(d, p).map(|_| ())
+        }));
+        out
+    }
+
+    #[test]
+    fn truncations_and_corruptions_never_panic() {
+        let p = Path::new("f");
+        let mut rng = Rng::new(42);
+        for (name, data, parse) in fixtures() {
+            assert!(
+                parse(&data, p).is_ok(),
+                "{name}: the fixture itself must parse"
+            );
+            let mut short_failures = 0;
+            for len in 0..data.len() {
+                if parse(&data[..len], p).is_err() {
+                    short_failures += 1;
+                }
+            }
+            // Formats with declared counts notice most truncations (a text file cut at a line
+            // boundary may still be valid); OBJ and XYZ declare nothing, so any prefix that
+            // ends on a whole line is a valid smaller file.
+            let declares_counts = !matches!(name, "obj" | "xyz");
+            assert!(
+                !declares_counts || short_failures * 2 > data.len(),
+                "{name}: {short_failures} of {}",
+                data.len()
+            );
+            for _ in 0..5000 {
+                let mut d = data.clone();
+                for _ in 0..1 + rng.below(4) {
+                    let i = rng.below(d.len());
+                    d[i] = match rng.below(4) {
+                        0 => 0xff,
+                        1 => b'9',
+                        2 => b'\n',
+                        _ => rng.next_u64() as u8,
+                    };
+                }
+                let _ = parse(&d, p);
+            }
+        }
+    }
+}
