@@ -5,7 +5,12 @@ use clap::{Parser, Subcommand};
 
 mod import_weights;
 mod bench_metrics;
+mod common;
+mod demo;
+mod eval;
 mod methods;
+mod noise;
+mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -35,6 +40,10 @@ pub enum Command {
     Methods(methods::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
+    Sample(sample::Args),
+    Noise(noise::Args),
+    Eval(eval::Args),
+    Demo(demo::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -51,6 +60,10 @@ pub fn run() -> anyhow::Result<()> {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
+        Command::Sample(a) => sample::run(a),
+        Command::Noise(a) => noise::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 
