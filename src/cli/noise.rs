@@ -50,11 +50,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     gpcd::noise::add_noise(&mut cloud.xyz, args.kind, s as f32, args.seed);
     save_cloud(&args.output, &cloud)?;
+    let how = if args.absolute {
+        "absolute".to_string()
+    } else {
+        format!("{} × radius {radius:.6}", args.level)
+    };
     eprintln!(
-        "wrote {} points with {:?} noise, s = {s:.6} ({} × radius {radius:.6}) to {}",
+        "wrote {} points with {} noise, s = {s:.6} ({how}) to {}",
         cloud.len(),
-        args.kind,
-        args.level,
+        crate::cli::demo::kind_name(args.kind),
         args.output.display()
     );
     Ok(())
