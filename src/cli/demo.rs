@@ -80,8 +80,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.points < 100 || args.points > 1_000_000 {
         bail!("invalid --points {}: need 100 to 1000000", args.points);
     }
-    if !args.level.is_finite() || args.level < 0.0 {
-        bail!("invalid --level {}: need a finite value >= 0", args.level);
+    if !(0.0..=1.0).contains(&args.level) {
+        bail!(
+            "invalid --level {}: need 0 to 1 (a fraction of the radius)",
+            args.level
+        );
     }
     let denoiser = pick_method(args.method.as_deref())?;
     let (mesh, mesh_name): (TriMesh, String) = match &args.mesh {
