@@ -117,12 +117,16 @@ fn table(args: &Args, r: &EvalReport, uni: &UniformityConfig, faces: Option<usiz
         Some(p) => s += &format!("{:<10} {:>14.6e}  {:>12} ×1e4\n", "P2M", p, scaled(p, 1e4)),
         None => s += &format!("{:<10} {:>14}\n", "P2M", "(no --mesh)"),
     }
-    s += &format!(
-        "{:<10} {:>14.6e}  {:>12} ×1e3\n",
-        "Uni",
-        r.uni,
-        scaled(r.uni, 1e3)
-    );
+    if r.uni.is_finite() {
+        s += &format!(
+            "{:<10} {:>14.6e}  {:>12} ×1e3\n",
+            "Uni",
+            r.uni,
+            scaled(r.uni, 1e3)
+        );
+    } else {
+        s += &format!("{:<10} {:>14}\n", "Uni", "n/a (every ball skipped)");
+    }
     s += &format!(
         "{:<10} {:>14.6e}  {:>12}\n",
         "Hausdorff", r.hausdorff, "(raw)"
