@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod import_weights;
+mod bench_metrics;
 mod common;
 mod demo;
 mod eval;
@@ -32,8 +34,12 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Convert an original PyTorch backbone checkpoint into safetensors.
+    ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Time CD, P2M and uniformity at the papers' 50K-point scale.
+    BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
     Noise(noise::Args),
     Eval(eval::Args),
@@ -51,7 +57,9 @@ pub fn run() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
     }
     match cli.command {
+        Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
         Command::Eval(a) => eval::run(a),

@@ -19,6 +19,7 @@
 pub mod atomic;
 pub(crate) mod columns;
 pub mod frame;
+pub mod torch;
 pub(crate) mod lzf;
 pub mod npy;
 pub mod obj;
