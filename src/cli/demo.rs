@@ -80,8 +80,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.points < 100 || args.points > 1_000_000 {
         bail!("invalid --points {}: need 100 to 1000000", args.points);
     }
-    if !args.level.is_finite() || args.level < 0.0 {
-        bail!("invalid --level {}: need a finite value >= 0", args.level);
+    if !(0.0..=1.0).contains(&args.level) {
+        bail!(
+            "invalid --level {}: need 0 to 1 (a fraction of the radius)",
+            args.level
+        );
     }
     let denoiser = pick_method(args.method.as_deref())?;
     let (mesh, mesh_name): (TriMesh, String) = match &args.mesh {
@@ -134,8 +137,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         t_sample.as_secs_f64()
     );
     println!(
-        "noise:   {:?}, level {} of the radius (s = {s:.4}), seed {}",
-        args.kind,
+        "noise:   {}, level {} of the radius (s = {s:.4}), seed {}",
+        kind_name(args.kind),
         args.level,
         args.seed.wrapping_add(1)
     );
@@ -159,6 +162,14 @@ gpcd eval --pred {0}/denoised.xyz --gt {0}/gt.xyz --mesh {0}/mesh.off",
         args.out.display()
     );
     Ok(())
+}
+
+/// The command-line spelling of a noise kind (`gaussian`, `laplace`, …).
+pub fn kind_name(kind: NoiseKind) -> String {
+    use clap::ValueEnum;
+    kind.to_possible_value()
+        .map(|v| v.get_name().to_string())
+        .unwrap_or_else(|| format!("{kind:?}"))
 }
 
 fn row(name: &str, r: &EvalReport) -> String {
