@@ -1,0 +1,12 @@
+//! Training: a compact reverse-mode tape for our layers, parameter sets and Adam, the EMD
+//! (auction + Hungarian), the training data pipeline, procedural shapes and the trainers
+//! (`gpcd train uninet`, `gpcd train backbone`).
+
+pub mod emd;
+pub mod graph;
+pub mod params;
+pub mod tensor;
+
+pub use graph::{Graph, Var};
+pub use params::{Adam, GradBuf, ParamSet};
+pub use tensor::Mat;
