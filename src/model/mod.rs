@@ -4,3 +4,4 @@
 pub mod backbone;
 
 pub use backbone::GradientField;
+pub mod uninet;

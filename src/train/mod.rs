@@ -4,6 +4,7 @@
 
 pub mod emd;
 pub mod graph;
+pub mod nets;
 pub mod params;
 pub mod tensor;
 

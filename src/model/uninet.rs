@@ -1,0 +1,483 @@
+//! UniNet: GPCD++'s small graph network that moves points so they spread uniformly
+//! (shared/spec/gpcdpp.md), applied after each backbone step from the activation step on:
+//! `X(t+1) = X'(t) + s_t · UniNet(X'(t))`.
+//!
+//! Structure (paper): a shared per-point MLP, **L = 2** densely connected EdgeConv layers on
+//! the **Euclidean K = 8** nearest-neighbour graph of the input points, channel-wise max-pool
+//! over neighbours, a shared per-point output MLP. Widths (ours, 21,251 parameters, within
+//! the paper's ≈19–20 K budget range 15–25 K):
+//!
+//! - `mlp_in`: 3 → 32, ReLU, on the point's offset from its neighbours' centroid;
+//! - `edge.l` (l = 0, 1) on per-point features `F` (c channels): edge feature
+//!   `e_ij = [F_i, F_j − F_i, (p_j − p_i)/h]` (2c + 3), three dense FC layers of growth 16
+//!   (`a = ReLU(FC(e))`, `b = ReLU(FC([a, e]))`, `c = FC([b, a, e])`, newest first), output
+//!   `[max_j [c, b, a], F_i]` (48 + c): 32 → 80 → 128 channels;
+//! - `mlp_out`: 128 → 64 (ReLU) → 3; the last layer starts at zero so an untrained UniNet is
+//!   the identity (`X(t+1) = X'(t)`).
+//!
+//! **Scale-free frame (ours).** All geometric inputs are divided by `h`, the patch's mean
+//! distance to its K nearest neighbours, and the output is multiplied by `h`; so UniNet is
+//! equivariant to uniform scaling and translation and works unchanged at 10K or 50K points,
+//! on 1K training patches or on the engine's tiles. `h` and the kNN graph are functions of
+//! the (detached) input and carry no gradient.
+//!
+//! Weights: safetensors, names as listed by [`UniNetConfig::tensor_shapes`]; the trainer
+//! writes them (`gpcd train uninet`) and [`UniNet::load`] reads them. The training forward
+//! (`gpcd::train::nets::uninet_forward` on the reverse-mode tape) and the inference forward
+//! here (factorised EdgeConv, no per-edge matmul for the `F_i`/`F_j` parts) are tied by a
+//! parity test.
+
+use crate::error::{Error, Result};
+use crate::geometry::Point3;
+use crate::geometry::knn::knn_self;
+use crate::train::params::ParamSet;
+use crate::train::tensor::{Mat, matmul};
+use crate::util::Rng;
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// UniNet's hyper-parameters (the defaults are the shipped architecture).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UniNetConfig {
+    /// Neighbours per point in the Euclidean kNN graph (self excluded). Paper: 8.
+    pub k: usize,
+    /// Width of the input MLP.
+    pub in_width: usize,
+    /// Growth per dense FC layer inside an EdgeConv.
+    pub growth: usize,
+    /// Dense FC layers per EdgeConv.
+    pub dense_layers: usize,
+    /// EdgeConv layers. Paper: 2.
+    pub edge_layers: usize,
+    /// Hidden width of the output MLP.
+    pub out_hidden: usize,
+}
+
+impl Default for UniNetConfig {
+    fn default() -> Self {
+        UniNetConfig {
+            k: 8,
+            in_width: 32,
+            growth: 16,
+            dense_layers: 3,
+            edge_layers: 2,
+            out_hidden: 64,
+        }
+    }
+}
+
+impl UniNetConfig {
+    /// Channels of the per-point features entering EdgeConv `l` (and, for
+    /// `l = edge_layers`, entering the output MLP).
+    pub fn feature_width(&self, l: usize) -> usize {
+        self.in_width + l * self.growth * self.dense_layers
+    }
+
+    /// Input channels of dense layer `d` of EdgeConv `l`.
+    pub fn dense_in(&self, l: usize, d: usize) -> usize {
+        2 * self.feature_width(l) + 3 + d * self.growth
+    }
+
+    /// Every tensor name with its shape, in file order.
+    pub fn tensor_shapes(&self) -> Vec<(String, Vec<usize>)> {
+        let mut v = vec![
+            ("mlp_in.weight".to_string(), vec![self.in_width, 3]),
+            ("mlp_in.bias".to_string(), vec![self.in_width]),
+        ];
+        for l in 0..self.edge_layers {
+            for d in 0..self.dense_layers {
+                v.push((
+                    format!("edge.{l}.dense.{d}.weight"),
+                    vec![self.growth, self.dense_in(l, d)],
+                ));
+                v.push((format!("edge.{l}.dense.{d}.bias"), vec![self.growth]));
+            }
+        }
+        let f = self.feature_width(self.edge_layers);
+        v.push(("mlp_out.0.weight".to_string(), vec![self.out_hidden, f]));
+        v.push(("mlp_out.0.bias".to_string(), vec![self.out_hidden]));
+        v.push(("mlp_out.1.weight".to_string(), vec![3, self.out_hidden]));
+        v.push(("mlp_out.1.bias".to_string(), vec![3]));
+        v
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.k == 0
+            || self.in_width == 0
+            || self.growth == 0
+            || self.dense_layers == 0
+            || self.out_hidden == 0
+        {
+            return Err(Error::invalid(
+                "uninet config",
+                format!("all widths and k must be positive: {self:?}"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// Tensor ids of one UniNet inside its [`ParamSet`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct UniNetIds {
+    /// `mlp_in` (weight, bias).
+    pub mlp_in: (usize, usize),
+    /// `edge[l][d]` (weight, bias).
+    pub edge: Vec<Vec<(usize, usize)>>,
+    /// `mlp_out` layers (weight, bias).
+    pub mlp_out: [(usize, usize); 2],
+}
+
+/// A UniNet with its weights.
+#[derive(Clone, Debug, PartialEq)]
+pub struct UniNet {
+    /// Architecture.
+    pub cfg: UniNetConfig,
+    /// Weights (all trainable), names per [`UniNetConfig::tensor_shapes`].
+    pub params: ParamSet,
+    /// Where each layer's tensors sit in `params`.
+    pub ids: UniNetIds,
+}
+
+/// The per-patch geometry both forwards share: kNN graph, neighbourhood scale and the
+/// scale-normalised relative coordinates. Computed from the input points, no gradient.
+#[derive(Clone, Debug)]
+pub struct UniGeometry {
+    /// Points in the patch.
+    pub n: usize,
+    /// Neighbours per point.
+    pub k: usize,
+    /// Neighbour indices, row-major `n × k` (self excluded).
+    pub idx: Vec<u32>,
+    /// Indices of the centre of every edge (`i` repeated `k` times), `n·k`.
+    pub centre: Vec<u32>,
+    /// `(p_j − p_i)/h` per edge, `n·k × 3`.
+    pub rel: Mat,
+    /// `(p_i − mean_j p_j)/h` per point, `n × 3`.
+    pub offset: Mat,
+    /// Mean distance to the K nearest neighbours over the patch (model units), > 0.
+    pub h: f32,
+}
+
+impl UniGeometry {
+    /// The geometry of `points` for K neighbours. Needs more than `k` points; a patch whose
+    /// points all coincide gets `h = 0` and must be passed through (see [`UniNet::forward`]).
+    pub fn new(points: &[Point3], k: usize) -> Result<Self> {
+        crate::geometry::cloud::check_points(points, "UniNet input")?;
+        let n = points.len();
+        if n <= k {
+            return Err(Error::invalid(
+                "UniNet input",
+                format!("needs more than k = {k} points, got {n}"),
+            ));
+        }
+        let nb = knn_self(points, k, false);
+        let mut sum = 0f64;
+        for d in &nb.dist2 {
+            sum += (*d as f64).sqrt();
+        }
+        let h = (sum / nb.dist2.len() as f64) as f32;
+        let inv = if h > 0.0 { 1.0 / h } else { 0.0 };
+        let mut rel = Mat::zeros(n * k, 3);
+        let mut offset = Mat::zeros(n, 3);
+        let mut centre = Vec::with_capacity(n * k);
+        for i in 0..n {
+            let p = points[i];
+            let mut mean = [0f32; 3];
+            for (jj, &j) in nb.row(i).iter().enumerate() {
+                let q = points[j as usize];
+                for a in 0..3 {
+                    let r = (q[a] - p[a]) * inv;
+                    rel.data[(i * k + jj) * 3 + a] = r;
+                    mean[a] += r;
+                }
+                centre.push(i as u32);
+            }
+            for a in 0..3 {
+                offset.data[i * 3 + a] = -mean[a] / k as f32;
+            }
+        }
+        Ok(UniGeometry {
+            n,
+            k,
+            idx: nb.idx,
+            centre,
+            rel,
+            offset,
+            h,
+        })
+    }
+}
+
+impl UniNet {
+    /// A freshly initialised UniNet: PyTorch's default uniform init `U(±1/√fan_in)` for every
+    /// layer but the last, which is zero, so the untrained net outputs exactly zero.
+    pub fn init(cfg: UniNetConfig, seed: u64) -> Result<Self> {
+        cfg.validate()?;
+        let mut params = ParamSet::new();
+        let mut rng = Rng::new(seed);
+        let shapes = cfg.tensor_shapes();
+        let n_tensors = shapes.len();
+        for (i, (name, shape)) in shapes.iter().enumerate() {
+            let n: usize = shape.iter().product();
+            let last_layer = i >= n_tensors - 2;
+            let fan_in = if name.ends_with(".weight") {
+                shape[1]
+            } else {
+                // A bias follows its weight: same fan-in.
+                shapes[i - 1].1[1]
+            };
+            let bound = 1.0 / (fan_in as f64).sqrt();
+            let data = if last_layer {
+                vec![0.0; n]
+            } else {
+                (0..n).map(|_| rng.range(-bound, bound) as f32).collect()
+            };
+            params.add(name, shape, data, true)?;
+        }
+        let ids = Self::ids(&cfg, &params)?;
+        Ok(UniNet { cfg, params, ids })
+    }
+
+    fn ids(cfg: &UniNetConfig, params: &ParamSet) -> Result<UniNetIds> {
+        let pair = |base: &str| -> Result<(usize, usize)> {
+            Ok((
+                params.id(&format!("{base}.weight"))?,
+                params.id(&format!("{base}.bias"))?,
+            ))
+        };
+        Ok(UniNetIds {
+            mlp_in: pair("mlp_in")?,
+            edge: (0..cfg.edge_layers)
+                .map(|l| {
+                    (0..cfg.dense_layers)
+                        .map(|d| pair(&format!("edge.{l}.dense.{d}")))
+                        .collect::<Result<Vec<_>>>()
+                })
+                .collect::<Result<Vec<_>>>()?,
+            mlp_out: [pair("mlp_out.0")?, pair("mlp_out.1")?],
+        })
+    }
+
+    /// Number of parameters.
+    pub fn parameter_count(&self) -> usize {
+        self.params.trainable_count()
+    }
+
+    /// Metadata stored with the weights (architecture, so a file describes itself).
+    pub fn metadata(&self) -> BTreeMap<String, String> {
+        let mut m = BTreeMap::new();
+        m.insert("format".into(), "gpcd-uninet-v1".into());
+        m.insert(
+            "uninet_config".into(),
+            serde_json::to_string(&self.cfg).unwrap_or_default(),
+        );
+        m
+    }
+
+    /// Writes the weights (safetensors) with the architecture in the metadata plus `extra`
+    /// metadata (provenance: backbone, command, iterations, …).
+    pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+        let mut m = self.metadata();
+        m.extend(extra.clone());
+        self.params.save(path, &m)
+    }
+
+    /// Reads weights written by [`UniNet::save`] (or the trainer's checkpoints): the
+    /// architecture comes from the file's metadata (defaults when absent), every tensor must be
+    /// present with its shape.
+    pub fn load(path: &Path) -> Result<Self> {
+        let file = crate::train::params::TensorFile::read(path)?;
+        let cfg: UniNetConfig = match file.metadata.get("uninet_config") {
+            Some(s) => serde_json::from_str(s).map_err(|e| Error::Weights {
+                path: path.to_path_buf(),
+                reason: format!("bad uninet_config metadata: {e}"),
+            })?,
+            None => UniNetConfig::default(),
+        };
+        let mut net = UniNet::init(cfg, 0)?;
+        for (id, e) in net.params.entries().to_vec().iter().enumerate() {
+            let (shape, data) = file.get(&e.name).ok_or_else(|| Error::Weights {
+                path: path.to_path_buf(),
+                reason: format!("missing tensor {}", e.name),
+            })?;
+            if shape != e.shape {
+                return Err(Error::Weights {
+                    path: path.to_path_buf(),
+                    reason: format!("{}: shape {shape:?}, {:?} expected", e.name, e.shape),
+                });
+            }
+            if let Some(bad) = data.iter().position(|v| !v.is_finite()) {
+                return Err(Error::Weights {
+                    path: path.to_path_buf(),
+                    reason: format!("{}: non-finite value at {bad}", e.name),
+                });
+            }
+            net.params.get_mut(id).data = data;
+        }
+        Ok(net)
+    }
+
+    /// The displacement `UniNet(X)` of every point (model units, same order), without the
+    /// step size. Patches with at most K points, or whose points all coincide, get zeros.
+    pub fn forward(&self, points: &[Point3]) -> Result<Vec<Point3>> {
+        if points.len() <= self.cfg.k {
+            crate::geometry::cloud::check_points(points, "UniNet input").or_else(|e| {
+                if points.is_empty() {
+                    Ok(())
+                } else {
+                    Err(e)
+                }
+            })?;
+            return Ok(vec![[0.0; 3]; points.len()]);
+        }
+        let geo = UniGeometry::new(points, self.cfg.k)?;
+        Ok(self.forward_geometry(&geo))
+    }
+
+    /// [`UniNet::forward`] on precomputed geometry.
+    pub fn forward_geometry(&self, geo: &UniGeometry) -> Vec<Point3> {
+        let _span = tracing::debug_span!("uninet", n = geo.n).entered();
+        if geo.h <= 0.0 || !geo.h.is_finite() {
+            return vec![[0.0; 3]; geo.n];
+        }
+        let p = |id: usize| self.params.get(id);
+        let (n, k, g) = (geo.n, geo.k, self.cfg.growth);
+        // Input MLP on the offsets.
+        let mut feat = dense_rows(&geo.offset, p(self.ids.mlp_in.0), p(self.ids.mlp_in.1));
+        relu(&mut feat.data);
+        for layer in &self.ids.edge {
+            let c = feat.cols;
+            // Factorised first parts: W·[F_i, F_j − F_i] = (W_a − W_b)·F_i + W_b·F_j.
+            let mut pq: Vec<(Mat, Mat, Mat, Mat)> = Vec::with_capacity(layer.len());
+            for &(w, b) in layer {
+                let wm = p(w);
+                let bm = p(b);
+                let mut wa_minus_wb = Mat::zeros(g, c);
+                let mut wb = Mat::zeros(g, c);
+                let mut wrel = Mat::zeros(g, 3);
+                let mut wnew = Mat::zeros(g, wm.cols - 2 * c - 3);
+                // Dense input order: [new (newest first) …, F_i, F_j − F_i, rel].
+                let n_new = wm.cols - 2 * c - 3;
+                for o in 0..g {
+                    let row = wm.row(o);
+                    wnew.row_mut(o).copy_from_slice(&row[..n_new]);
+                    for ch in 0..c {
+                        wa_minus_wb.data[o * c + ch] = row[n_new + ch] - row[n_new + c + ch];
+                        wb.data[o * c + ch] = row[n_new + c + ch];
+                    }
+                    wrel.row_mut(o).copy_from_slice(&row[n_new + 2 * c..]);
+                }
+                let q = dense_rows(&feat, &wa_minus_wb, bm);
+                let pj = dense_rows(&feat, &wb, &Mat::zeros(1, g));
+                pq.push((q, pj, wrel, wnew));
+            }
+            let nd = layer.len();
+            let out_new = nd * g;
+            let mut next = Mat::zeros(n, out_new + c);
+            next.data
+                .par_chunks_mut(out_new + c)
+                .enumerate()
+                .for_each(|(i, out)| {
+                    let maxes = &mut out[..out_new];
+                    maxes.fill(f32::NEG_INFINITY);
+                    // new = [c, b, a] newest first, per edge.
+                    let mut new = vec![0f32; out_new];
+                    for jj in 0..k {
+                        let e = i * k + jj;
+                        let j = geo.idx[e] as usize;
+                        let rel = geo.rel.row(e);
+                        for (d, (q, pj, wrel, wnew)) in pq.iter().enumerate() {
+                            // This layer's output goes in front of the previous ones.
+                            let have = d * g; // previous outputs occupy new[out_new − have ..]
+                            let (front, prev) = new.split_at_mut(out_new - have);
+                            let dst = &mut front[out_new - have - g..];
+                            for o in 0..g {
+                                let mut s = q.data[i * g + o] + pj.data[j * g + o];
+                                let wr = wrel.row(o);
+                                s += wr[0] * rel[0] + wr[1] * rel[1] + wr[2] * rel[2];
+                                let wn = wnew.row(o);
+                                for (a, b) in wn.iter().zip(prev.iter()) {
+                                    s += a * b;
+                                }
+                                dst[o] = if d + 1 < nd { s.max(0.0) } else { s };
+                            }
+                        }
+                        for (m, v) in maxes.iter_mut().zip(&new) {
+                            if *v > *m {
+                                *m = *v;
+                            }
+                        }
+                    }
+                    out[out_new..].copy_from_slice(feat.row(i));
+                });
+            feat = next;
+        }
+        let mut hid = dense_rows(&feat, p(self.ids.mlp_out[0].0), p(self.ids.mlp_out[0].1));
+        relu(&mut hid.data);
+        let out = dense_rows(&hid, p(self.ids.mlp_out[1].0), p(self.ids.mlp_out[1].1));
+        out.data
+            .chunks_exact(3)
+            .map(|d| [d[0] * geo.h, d[1] * geo.h, d[2] * geo.h])
+            .collect()
+    }
+}
+
+/// `x·wᵀ + b` for row-major `x` (n × in), `w` (out × in), `b` (out values).
+fn dense_rows(x: &Mat, w: &Mat, b: &Mat) -> Mat {
+    let (n, cin, cout) = (x.rows, x.cols, w.rows);
+    debug_assert_eq!(w.cols, cin);
+    let mut y = Mat::zeros(n, cout);
+    matmul(&mut y.data, &x.data, false, &w.data, true, n, cin, cout, false);
+    for r in y.data.chunks_mut(cout) {
+        for (a, c) in r.iter_mut().zip(&b.data) {
+            *a += c;
+        }
+    }
+    y
+}
+
+fn relu(v: &mut [f32]) {
+    for x in v {
+        *x = x.max(0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_architecture_has_21251_parameters_in_the_paper_budget() {
+        let net = UniNet::init(UniNetConfig::default(), 1).unwrap();
+        assert_eq!(net.parameter_count(), 21_251);
+        assert!((15_000..=25_000).contains(&net.parameter_count()));
+    }
+
+    #[test]
+    fn untrained_uninet_is_the_identity() {
+        let net = UniNet::init(UniNetConfig::default(), 3).unwrap();
+        let mut r = Rng::new(5);
+        let pts: Vec<Point3> = (0..300)
+            .map(|_| {
+                let v = r.unit_vector();
+                [v[0] as f32, v[1] as f32, v[2] as f32]
+            })
+            .collect();
+        let d = net.forward(&pts).unwrap();
+        assert_eq!(d.len(), pts.len());
+        assert!(d.iter().flatten().all(|v| *v == 0.0));
+    }
+
+    #[test]
+    fn bad_and_tiny_inputs() {
+        let net = UniNet::init(UniNetConfig::default(), 3).unwrap();
+        assert!(net.forward(&[]).unwrap().is_empty());
+        assert_eq!(net.forward(&[[0.0; 3]; 5]).unwrap(), vec![[0.0; 3]; 5]);
+        assert!(net.forward(&[[f32::NAN, 0.0, 0.0]; 20]).is_err());
+        // All points equal: h = 0, passed through.
+        assert_eq!(net.forward(&[[1.0; 3]; 20]).unwrap(), vec![[0.0; 3]; 20]);
+    }
+}
