@@ -4,4 +4,5 @@
 pub mod backbone;
 
 pub use backbone::GradientField;
+pub mod gpcdpp;
 pub mod uninet;

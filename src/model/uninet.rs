@@ -115,6 +115,12 @@ impl UniNetConfig {
                 format!("all widths and k must be positive: {self:?}"),
             ));
         }
+        if ![4, 8, 16, 32].contains(&self.growth) {
+            return Err(Error::invalid(
+                "uninet config",
+                format!("growth must be 4, 8, 16 or 32, got {}", self.growth),
+            ));
+        }
         Ok(())
     }
 }
@@ -324,13 +330,8 @@ impl UniNet {
     /// step size. Patches with at most K points, or whose points all coincide, get zeros.
     pub fn forward(&self, points: &[Point3]) -> Result<Vec<Point3>> {
         if points.len() <= self.cfg.k {
-            crate::geometry::cloud::check_points(points, "UniNet input").or_else(|e| {
-                if points.is_empty() {
-                    Ok(())
-                } else {
-                    Err(e)
-                }
-            })?;
+            crate::geometry::cloud::check_points(points, "UniNet input")
+                .or_else(|e| if points.is_empty() { Ok(()) } else { Err(e) })?;
             return Ok(vec![[0.0; 3]; points.len()]);
         }
         let geo = UniGeometry::new(points, self.cfg.k)?;
@@ -344,75 +345,55 @@ impl UniNet {
             return vec![[0.0; 3]; geo.n];
         }
         let p = |id: usize| self.params.get(id);
-        let (n, k, g) = (geo.n, geo.k, self.cfg.growth);
+        let (n, g) = (geo.n, self.cfg.growth);
         // Input MLP on the offsets.
         let mut feat = dense_rows(&geo.offset, p(self.ids.mlp_in.0), p(self.ids.mlp_in.1));
         relu(&mut feat.data);
         for layer in &self.ids.edge {
             let c = feat.cols;
-            // Factorised first parts: W·[F_i, F_j − F_i] = (W_a − W_b)·F_i + W_b·F_j.
-            let mut pq: Vec<(Mat, Mat, Mat, Mat)> = Vec::with_capacity(layer.len());
-            for &(w, b) in layer {
-                let wm = p(w);
-                let bm = p(b);
-                let mut wa_minus_wb = Mat::zeros(g, c);
-                let mut wb = Mat::zeros(g, c);
-                let mut wrel = Mat::zeros(g, 3);
-                let mut wnew = Mat::zeros(g, wm.cols - 2 * c - 3);
-                // Dense input order: [new (newest first) …, F_i, F_j − F_i, rel].
-                let n_new = wm.cols - 2 * c - 3;
-                for o in 0..g {
-                    let row = wm.row(o);
-                    wnew.row_mut(o).copy_from_slice(&row[..n_new]);
-                    for ch in 0..c {
-                        wa_minus_wb.data[o * c + ch] = row[n_new + ch] - row[n_new + c + ch];
-                        wb.data[o * c + ch] = row[n_new + c + ch];
-                    }
-                    wrel.row_mut(o).copy_from_slice(&row[n_new + 2 * c..]);
-                }
-                let q = dense_rows(&feat, &wa_minus_wb, bm);
-                let pj = dense_rows(&feat, &wb, &Mat::zeros(1, g));
-                pq.push((q, pj, wrel, wnew));
-            }
             let nd = layer.len();
             let out_new = nd * g;
-            let mut next = Mat::zeros(n, out_new + c);
-            next.data
-                .par_chunks_mut(out_new + c)
-                .enumerate()
-                .for_each(|(i, out)| {
-                    let maxes = &mut out[..out_new];
-                    maxes.fill(f32::NEG_INFINITY);
-                    // new = [c, b, a] newest first, per edge.
-                    let mut new = vec![0f32; out_new];
-                    for jj in 0..k {
-                        let e = i * k + jj;
-                        let j = geo.idx[e] as usize;
-                        let rel = geo.rel.row(e);
-                        for (d, (q, pj, wrel, wnew)) in pq.iter().enumerate() {
-                            // This layer's output goes in front of the previous ones.
-                            let have = d * g; // previous outputs occupy new[out_new − have ..]
-                            let (front, prev) = new.split_at_mut(out_new - have);
-                            let dst = &mut front[out_new - have - g..];
-                            for o in 0..g {
-                                let mut s = q.data[i * g + o] + pj.data[j * g + o];
-                                let wr = wrel.row(o);
-                                s += wr[0] * rel[0] + wr[1] * rel[1] + wr[2] * rel[2];
-                                let wn = wnew.row(o);
-                                for (a, b) in wn.iter().zip(prev.iter()) {
-                                    s += a * b;
-                                }
-                                dst[o] = if d + 1 < nd { s.max(0.0) } else { s };
-                            }
+            // Per dense layer: Q = (W_a − W_b)·F + b and P = W_b·F per point (the factorised
+            // F_i / F_j − F_i parts), and the per-edge weights transposed to (in × g) so the
+            // per-edge products are axpys over the g outputs.
+            let parts: Vec<Parts> = layer
+                .iter()
+                .map(|&(w, b)| {
+                    let wm = p(w);
+                    // Dense input order: [new (newest first) …, F_i, F_j − F_i, rel].
+                    let n_new = wm.cols - 2 * c - 3;
+                    let mut wa_minus_wb = Mat::zeros(g, c);
+                    let mut wb = Mat::zeros(g, c);
+                    let mut wt = vec![0f32; (3 + n_new) * g];
+                    for o in 0..g {
+                        let row = wm.row(o);
+                        for ch in 0..c {
+                            wa_minus_wb.data[o * c + ch] = row[n_new + ch] - row[n_new + c + ch];
+                            wb.data[o * c + ch] = row[n_new + c + ch];
                         }
-                        for (m, v) in maxes.iter_mut().zip(&new) {
-                            if *v > *m {
-                                *m = *v;
-                            }
+                        for a in 0..3 {
+                            wt[a * g + o] = row[n_new + 2 * c + a];
+                        }
+                        for m in 0..n_new {
+                            wt[(3 + m) * g + o] = row[m];
                         }
                     }
-                    out[out_new..].copy_from_slice(feat.row(i));
-                });
+                    Parts {
+                        q: dense_rows(&feat, &wa_minus_wb, p(b)),
+                        pj: dense_rows(&feat, &wb, &Mat::zeros(1, g)),
+                        wt,
+                        n_new,
+                    }
+                })
+                .collect();
+            let mut next = Mat::zeros(n, out_new + c);
+            match g {
+                4 => edge_layer::<4>(geo, &parts, &feat, &mut next),
+                8 => edge_layer::<8>(geo, &parts, &feat, &mut next),
+                16 => edge_layer::<16>(geo, &parts, &feat, &mut next),
+                32 => edge_layer::<32>(geo, &parts, &feat, &mut next),
+                _ => unreachable!("growth validated to 4, 8, 16 or 32"),
+            }
             feat = next;
         }
         let mut hid = dense_rows(&feat, p(self.ids.mlp_out[0].0), p(self.ids.mlp_out[0].1));
@@ -425,12 +406,92 @@ impl UniNet {
     }
 }
 
+/// One dense layer of an EdgeConv in factorised form.
+struct Parts {
+    /// `(W_a − W_b)·F_i + b` per point (`n × g`).
+    q: Mat,
+    /// `W_b·F_j` per point (`n × g`).
+    pj: Mat,
+    /// Per-edge weights transposed, `(3 + n_new) × g`: the 3 rel channels, then the previous
+    /// layers' outputs (newest first).
+    wt: Vec<f32>,
+    /// Previous layers' output channels this layer reads.
+    n_new: usize,
+}
+
+/// One EdgeConv: per point, the dense layers on each of its K edges, max-pooled, followed
+/// by the point's own features. `G` is the growth (compile-time so the per-edge products
+/// are fixed-width vector operations).
+fn edge_layer<const G: usize>(geo: &UniGeometry, parts: &[Parts], feat: &Mat, next: &mut Mat) {
+    let nd = parts.len();
+    let out_new = nd * G;
+    let width = next.cols;
+    let k = geo.k;
+    next.data
+        .par_chunks_mut(width)
+        .enumerate()
+        .for_each(|(i, out)| {
+            let (maxes, centre) = out.split_at_mut(out_new);
+            maxes.fill(f32::NEG_INFINITY);
+            // `new` = [c, b, a] newest first for the current edge.
+            let mut new = vec![0f32; out_new];
+            for jj in 0..k {
+                let e = i * k + jj;
+                let j = geo.idx[e] as usize;
+                let rel = geo.rel.row(e);
+                for (d, pt) in parts.iter().enumerate() {
+                    let mut s = [0f32; G];
+                    let q = &pt.q.data[i * G..(i + 1) * G];
+                    let pj = &pt.pj.data[j * G..(j + 1) * G];
+                    for o in 0..G {
+                        s[o] = q[o] + pj[o];
+                    }
+                    let (wrel, wprev) = pt.wt.split_at(3 * G);
+                    for (a, w) in wrel.chunks_exact(G).enumerate() {
+                        let x = rel[a];
+                        for o in 0..G {
+                            s[o] += w[o] * x;
+                        }
+                    }
+                    let prev = &new[out_new - pt.n_new..];
+                    for (w, &x) in wprev.chunks_exact(G).zip(prev) {
+                        for o in 0..G {
+                            s[o] += w[o] * x;
+                        }
+                    }
+                    let dst = &mut new[out_new - pt.n_new - G..out_new - pt.n_new];
+                    if d + 1 < nd {
+                        for o in 0..G {
+                            dst[o] = s[o].max(0.0);
+                        }
+                    } else {
+                        dst.copy_from_slice(&s);
+                    }
+                }
+                for (m, v) in maxes.iter_mut().zip(&new) {
+                    *m = m.max(*v);
+                }
+            }
+            centre.copy_from_slice(feat.row(i));
+        });
+}
+
 /// `x·wᵀ + b` for row-major `x` (n × in), `w` (out × in), `b` (out values).
 fn dense_rows(x: &Mat, w: &Mat, b: &Mat) -> Mat {
     let (n, cin, cout) = (x.rows, x.cols, w.rows);
     debug_assert_eq!(w.cols, cin);
     let mut y = Mat::zeros(n, cout);
-    matmul(&mut y.data, &x.data, false, &w.data, true, n, cin, cout, false);
+    matmul(
+        &mut y.data,
+        &x.data,
+        false,
+        &w.data,
+        true,
+        n,
+        cin,
+        cout,
+        false,
+    );
     for r in y.data.chunks_mut(cout) {
         for (a, c) in r.iter_mut().zip(&b.data) {
             *a += c;
@@ -479,5 +540,52 @@ mod tests {
         assert!(net.forward(&[[f32::NAN, 0.0, 0.0]; 20]).is_err());
         // All points equal: h = 0, passed through.
         assert_eq!(net.forward(&[[1.0; 3]; 20]).unwrap(), vec![[0.0; 3]; 20]);
+    }
+}
+#[cfg(test)]
+mod tmp_timing {
+    use super::*;
+    fn cpu_ns() -> u64 {
+        let mut t = 0;
+        for e in std::fs::read_dir("/proc/self/task").unwrap() {
+            let p = e.unwrap().path().join("schedstat");
+            if let Ok(s) = std::fs::read_to_string(p) {
+                t += s.split_whitespace().next().unwrap().parse::<u64>().unwrap();
+            }
+        }
+        t
+    }
+    #[test]
+    fn tmp_time_uninet() {
+        let net = UniNet::init(UniNetConfig::default(), 3).unwrap();
+        let mut r = Rng::new(5);
+        for n in [1000usize, 10000] {
+            let pts: Vec<Point3> = (0..n)
+                .map(|_| {
+                    let v = r.unit_vector();
+                    [v[0] as f32, v[1] as f32, v[2] as f32]
+                })
+                .collect();
+            let t = cpu_ns();
+            let geo = UniGeometry::new(&pts, 8).unwrap();
+            let tg = cpu_ns() - t;
+            let t = cpu_ns();
+            for _ in 0..5 {
+                let _ = net.forward_geometry(&geo);
+            }
+            eprintln!(
+                "n {n}: geometry {} ms cpu, forward {} ms cpu",
+                tg as f64 / 1e6,
+                (cpu_ns() - t) as f64 / 5e6
+            );
+            let t = cpu_ns();
+            for _ in 0..3 {
+                let mut g = crate::train::Graph::new();
+                let out = crate::train::nets::uninet_forward(&mut g, &net, &geo);
+                let seed = g.value(out).clone();
+                let _ = g.backward(out, seed);
+            }
+            eprintln!("n {n}: tape fwd+bwd {} ms cpu", (cpu_ns() - t) as f64 / 3e6);
+        }
     }
 }

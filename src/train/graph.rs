@@ -17,7 +17,7 @@
 //! loss with respect to one output (the caller computes the loss and its gradient, e.g. the
 //! EMD or an MSE). Parameter gradients come back keyed by the caller's parameter id.
 
-use crate::train::tensor::{Mat, matmul};
+use crate::train::tensor::{Mat, View, matmul_view};
 
 /// A value on the tape (index of its node).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -38,10 +38,15 @@ pub enum BnMode<'a> {
 enum Op {
     Constant,
     Param(usize),
+    /// `y = Σ_p x_p · W[:, off_p .. off_p + c_p]ᵀ + b`.
     Linear {
-        x: Var,
+        parts: Vec<(Var, usize)>,
         w: Var,
         b: Option<Var>,
+    },
+    Columns {
+        x: Var,
+        from: usize,
     },
     Relu(Var),
     Add(Var, Var),
@@ -165,25 +170,40 @@ impl Graph {
 
     /// `y = x·wᵀ + b`: x is `n × in`, w is `out × in` (PyTorch layout), b has `out` values.
     pub fn linear(&mut self, x: Var, w: Var, b: Option<Var>) -> Var {
-        let (xv, wv) = (self.value(x), self.value(w));
+        let cin = self.value(x).cols;
         assert_eq!(
-            xv.cols, wv.cols,
-            "linear: input has {} channels, weight expects {}",
-            xv.cols, wv.cols
-        );
-        let (n, cin, cout) = (xv.rows, xv.cols, wv.rows);
-        let mut y = Mat::zeros(n, cout);
-        matmul(
-            &mut y.data,
-            &xv.data,
-            false,
-            &wv.data,
-            true,
-            n,
             cin,
-            cout,
-            false,
+            self.value(w).cols,
+            "linear: input has {cin} channels, weight expects {}",
+            self.value(w).cols
         );
+        self.linear_parts(&[(x, 0)], w, b)
+    }
+
+    /// A linear layer on inputs given in column blocks, without concatenating them:
+    /// `y = Σ_p x_p · W[:, off_p .. off_p + cols(x_p)]ᵀ + b`. Blocks of `w` not named by a
+    /// part are unused (their gradient stays zero).
+    pub fn linear_parts(&mut self, parts: &[(Var, usize)], w: Var, b: Option<Var>) -> Var {
+        let wv = self.value(w);
+        let (cout, win) = (wv.rows, wv.cols);
+        let n = self.value(parts[0].0).rows;
+        let mut y = Mat::zeros(n, cout);
+        for (i, &(x, off)) in parts.iter().enumerate() {
+            let xv = self.value(x);
+            assert_eq!(xv.rows, n, "linear: parts have different rows");
+            assert!(
+                off + xv.cols <= win,
+                "linear: part exceeds the weight's columns"
+            );
+            let wb = View {
+                data: &wv.data,
+                offset: off,
+                rs: 1,
+                cs: win,
+            };
+            let xa = View::dense(&xv.data, n, xv.cols, false);
+            matmul_view(&mut y.data, 0, cout, xa, wb, n, xv.cols, cout, i > 0);
+        }
         if let Some(b) = b {
             let bv = &self.value(b).data;
             assert_eq!(bv.len(), cout, "linear: bias length");
@@ -193,8 +213,28 @@ impl Graph {
                 }
             }
         }
-        let ng = self.ng(x) || self.ng(w) || b.is_some_and(|b| self.ng(b));
-        self.push(y, Op::Linear { x, w, b }, ng)
+        let ng = parts.iter().any(|p| self.ng(p.0)) || self.ng(w) || b.is_some_and(|b| self.ng(b));
+        self.push(
+            y,
+            Op::Linear {
+                parts: parts.to_vec(),
+                w,
+                b,
+            },
+            ng,
+        )
+    }
+
+    /// Columns `from .. to` of `x`.
+    pub fn columns(&mut self, x: Var, from: usize, to: usize) -> Var {
+        let xv = self.value(x);
+        assert!(from <= to && to <= xv.cols, "columns: range");
+        let mut y = Mat::zeros(xv.rows, to - from);
+        for r in 0..xv.rows {
+            y.row_mut(r).copy_from_slice(&xv.row(r)[from..to]);
+        }
+        let ng = self.ng(x);
+        self.push(y, Op::Columns { x, from }, ng)
     }
 
     /// Element-wise `max(x, 0)`.
@@ -444,34 +484,30 @@ impl Graph {
     fn backward_node(&self, node: &Node, dy: &Mat, grads: &mut [Option<Mat>]) {
         match &node.op {
             Op::Constant | Op::Param(_) => {}
-            Op::Linear { x, w, b } => {
-                let (xv, wv) = (self.value(*x), self.value(*w));
-                let (n, cin, cout) = (xv.rows, xv.cols, wv.rows);
-                if let Some(dx) = self.acc(grads, *x) {
-                    matmul(
-                        &mut dx.data,
-                        &dy.data,
-                        false,
-                        &wv.data,
-                        false,
-                        n,
-                        cout,
-                        cin,
-                        true,
-                    );
-                }
-                if let Some(dw) = self.acc(grads, *w) {
-                    matmul(
-                        &mut dw.data,
-                        &dy.data,
-                        true,
-                        &xv.data,
-                        false,
-                        cout,
-                        n,
-                        cin,
-                        true,
-                    );
+            Op::Linear { parts, w, b } => {
+                let wv = self.value(*w);
+                let (cout, win) = (wv.rows, wv.cols);
+                let n = dy.rows;
+                let dyv = View::dense(&dy.data, n, cout, false);
+                for &(x, off) in parts {
+                    let xv = self.value(x);
+                    let c = xv.cols;
+                    if let Some(dx) = self.acc(grads, x) {
+                        // dx (n × c) += dy (n × out) · W[:, off..off+c] (out × c)
+                        let wb = View {
+                            data: &wv.data,
+                            offset: off,
+                            rs: win,
+                            cs: 1,
+                        };
+                        matmul_view(&mut dx.data, 0, c, dyv, wb, n, cout, c, true);
+                    }
+                    if let Some(dw) = self.acc(grads, *w) {
+                        // dW[:, off..off+c] (out × c) += dyᵀ (out × n) · x (n × c)
+                        let dyt = View::dense(&dy.data, cout, n, true);
+                        let xa = View::dense(&xv.data, n, c, false);
+                        matmul_view(&mut dw.data, off, win, dyt, xa, cout, n, c, true);
+                    }
                 }
                 if let Some(b) = b
                     && let Some(db) = self.acc(grads, *b)
@@ -479,6 +515,16 @@ impl Graph {
                     for r in dy.data.chunks(cout) {
                         for (a, c) in db.data.iter_mut().zip(r) {
                             *a += c;
+                        }
+                    }
+                }
+            }
+            Op::Columns { x, from } => {
+                if let Some(dx) = self.acc(grads, *x) {
+                    let w = dy.cols;
+                    for r in 0..dy.rows {
+                        for (d, g) in dx.row_mut(r)[*from..*from + w].iter_mut().zip(dy.row(r)) {
+                            *d += g;
                         }
                     }
                 }
@@ -692,6 +738,41 @@ mod tests {
             1e-3,
             2e-3,
         );
+    }
+
+    #[test]
+    fn linear_parts_and_columns_gradients() {
+        let mut r = Rng::new(7);
+        let x1 = rand_mat(5, 2, &mut r);
+        let x2 = rand_mat(5, 3, &mut r);
+        let w = rand_mat(4, 7, &mut r);
+        let b = rand_mat(1, 4, &mut r);
+        grad_check(
+            vec![x1, x2, w, b],
+            &|g, v| {
+                // Parts at column offsets 0 and 4 of a 7-wide weight (block 2..4 unused),
+                // plus a difference of two column blocks used as a second weight.
+                let y = g.linear_parts(&[(v[0], 0), (v[1], 4)], v[2], Some(v[3]));
+                let wa = g.columns(v[2], 0, 3);
+                let wb = g.columns(v[2], 4, 7);
+                let wab = g.sub(wa, wb);
+                let z = g.linear(v[1], wab, None);
+                g.add(y, z)
+            },
+            1e-2,
+            1e-3,
+        );
+        // linear_parts equals linear on the concatenation.
+        let mut g = Graph::new();
+        let a = g.constant(rand_mat(3, 2, &mut r));
+        let c = g.constant(rand_mat(3, 5, &mut r));
+        let w = g.constant(rand_mat(4, 7, &mut r));
+        let y1 = g.linear_parts(&[(a, 0), (c, 2)], w, None);
+        let cat = g.concat(&[a, c]);
+        let y2 = g.linear(cat, w, None);
+        for (p, q) in g.value(y1).data.iter().zip(&g.value(y2).data) {
+            assert!((p - q).abs() < 1e-5);
+        }
     }
 
     #[test]

@@ -10,32 +10,43 @@ use crate::train::graph::{Graph, Var};
 
 /// Records UniNet on `geo` and returns its displacement (`n × 3`, model units, already
 /// multiplied by the scale `h`, not by the step size).
+///
+/// Factorised like the inference forward: the `[F_i, F_j − F_i]` part of each dense layer is
+/// `(W_a − W_b)·F_i + W_b·F_j`, computed per point and gathered per edge, so no edge-level
+/// feature matrix of width `2c + 3` is ever built (the same values, far less memory traffic).
 pub fn uninet_forward(g: &mut Graph, net: &UniNet, geo: &UniGeometry) -> Var {
     let p = |g: &mut Graph, id: usize| g.param(id, net.params.get(id));
-    let lin = |g: &mut Graph, x: Var, (w, b): (usize, usize)| {
-        let wv = p(g, w);
-        let bv = p(g, b);
-        g.linear(x, wv, Some(bv))
-    };
     let off = g.constant(geo.offset.clone());
-    let f0 = lin(g, off, net.ids.mlp_in);
+    let (w, b) = net.ids.mlp_in;
+    let (wv, bv) = (p(g, w), p(g, b));
+    let f0 = g.linear(off, wv, Some(bv));
     let mut f = g.relu(f0);
+    let rel = g.constant(geo.rel.clone());
     for layer in &net.ids.edge {
-        let fi = g.gather(f, geo.centre.clone());
-        let fj = g.gather(f, geo.idx.clone());
-        let diff = g.sub(fj, fi);
-        let rel = g.constant(geo.rel.clone());
-        let e = g.concat(&[fi, diff, rel]);
+        let c = g.value(f).cols;
         let mut news: Vec<Var> = Vec::new(); // newest first
-        for (d, &wb) in layer.iter().enumerate() {
-            let mut parts = news.clone();
-            parts.push(e);
-            let input = if parts.len() == 1 {
-                e
-            } else {
-                g.concat(&parts)
-            };
-            let y = lin(g, input, wb);
+        for (d, &(w, b)) in layer.iter().enumerate() {
+            let wv = p(g, w);
+            let bv = p(g, b);
+            // Input blocks of W: [new (newest first) | F_i | F_j − F_i | rel].
+            let n_new = g.value(wv).cols - 2 * c - 3;
+            let wa = g.columns(wv, n_new, n_new + c);
+            let wb = g.columns(wv, n_new + c, n_new + 2 * c);
+            let wab = g.sub(wa, wb);
+            let q = g.linear(f, wab, Some(bv));
+            let pj = g.linear(f, wb, None);
+            let qe = g.gather(q, geo.centre.clone());
+            let pe = g.gather(pj, geo.idx.clone());
+            let mut parts: Vec<(Var, usize)> = Vec::new();
+            let mut col = 0;
+            for &nv in &news {
+                parts.push((nv, col));
+                col += g.value(nv).cols;
+            }
+            parts.push((rel, n_new + 2 * c));
+            let r = g.linear_parts(&parts, wv, None);
+            let s = g.add(qe, pe);
+            let y = g.add(s, r);
             let y = if d + 1 < layer.len() { g.relu(y) } else { y };
             news.insert(0, y);
         }
@@ -43,9 +54,13 @@ pub fn uninet_forward(g: &mut Graph, net: &UniNet, geo: &UniGeometry) -> Var {
         let pooled = g.group_max(stacked, geo.k);
         f = g.concat(&[pooled, f]);
     }
-    let hid = lin(g, f, net.ids.mlp_out[0]);
+    let (w, b) = net.ids.mlp_out[0];
+    let (wv, bv) = (p(g, w), p(g, b));
+    let hid = g.linear(f, wv, Some(bv));
     let hid = g.relu(hid);
-    let out = lin(g, hid, net.ids.mlp_out[1]);
+    let (w, b) = net.ids.mlp_out[1];
+    let (wv, bv) = (p(g, w), p(g, b));
+    let out = g.linear(hid, wv, Some(bv));
     g.scale(out, geo.h)
 }
 
@@ -99,7 +114,10 @@ mod tests {
             }
         }
         assert!(max_abs > 1e-3, "outputs are trivially zero");
-        assert!(max_diff <= 1e-5 * max_abs.max(1.0), "{max_diff} vs scale {max_abs}");
+        assert!(
+            max_diff <= 1e-5 * max_abs.max(1.0),
+            "{max_diff} vs scale {max_abs}"
+        );
     }
 
     #[test]
@@ -170,7 +188,10 @@ mod tests {
             );
             checked += 1;
         }
-        assert!(checked * 4 >= net.params.len() * 3, "{kinks} kinks vs {checked} checked");
+        assert!(
+            checked * 4 >= net.params.len() * 3,
+            "{kinks} kinks vs {checked} checked"
+        );
         assert!(buf.norm() > 0.0);
     }
 }

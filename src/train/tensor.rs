@@ -85,6 +85,117 @@ impl Mat {
 /// dominates small products; the trainer parallelises over patches instead).
 const PAR_THRESHOLD: usize = 1 << 22;
 
+/// A strided view of a matrix operand: element `(r, c)` is `data[offset + r·rs + c·cs]`.
+#[derive(Clone, Copy, Debug)]
+pub struct View<'a> {
+    /// Backing storage.
+    pub data: &'a [f32],
+    /// Index of element (0, 0).
+    pub offset: usize,
+    /// Row stride.
+    pub rs: usize,
+    /// Column stride.
+    pub cs: usize,
+}
+
+impl<'a> View<'a> {
+    /// A row-major `rows × cols` matrix (`transposed`: stored as `cols × rows`, viewed
+    /// transposed).
+    pub fn dense(data: &'a [f32], rows: usize, cols: usize, transposed: bool) -> Self {
+        if transposed {
+            View {
+                data,
+                offset: 0,
+                rs: 1,
+                cs: rows,
+            }
+        } else {
+            View {
+                data,
+                offset: 0,
+                rs: cols,
+                cs: 1,
+            }
+        }
+    }
+
+    fn check(&self, rows: usize, cols: usize, what: &str) {
+        if rows == 0 || cols == 0 {
+            return;
+        }
+        let last = self.offset + (rows - 1) * self.rs + (cols - 1) * self.cs;
+        assert!(
+            last < self.data.len(),
+            "matmul: {what} view {rows}x{cols} (offset {}, strides {}/{}) exceeds {} values",
+            self.offset,
+            self.rs,
+            self.cs,
+            self.data.len()
+        );
+    }
+}
+
+/// `c (m×n) [+]= a (m×k) · b (k×n)` on strided views. `c` is written at
+/// `c[c_offset + r·c_rs + col]` (unit column stride). With `accumulate` the product is
+/// added, otherwise `c` is overwritten.
+pub fn matmul_view(
+    c: &mut [f32],
+    c_offset: usize,
+    c_rs: usize,
+    a: View<'_>,
+    b: View<'_>,
+    m: usize,
+    k: usize,
+    n: usize,
+    accumulate: bool,
+) {
+    if m == 0 || n == 0 {
+        return;
+    }
+    let last_c = c_offset + (m - 1) * c_rs + (n - 1);
+    assert!(last_c < c.len(), "matmul: output view exceeds its buffer");
+    if k == 0 {
+        if !accumulate {
+            for r in 0..m {
+                c[c_offset + r * c_rs..c_offset + r * c_rs + n].fill(0.0);
+            }
+        }
+        return;
+    }
+    a.check(m, k, "left");
+    b.check(k, n, "right");
+    let par = if m * n * k >= PAR_THRESHOLD {
+        gemm::Parallelism::Rayon(rayon::current_num_threads())
+    } else {
+        gemm::Parallelism::None
+    };
+    // SAFETY: `check` and the assert above guarantee that every element the strided views
+    // address lies inside its slice; `c` is borrowed mutably and cannot alias `a` or `b`.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            c.as_mut_ptr().add(c_offset),
+            1,
+            c_rs as isize,
+            accumulate,
+            a.data.as_ptr().add(a.offset),
+            a.cs as isize,
+            a.rs as isize,
+            b.data.as_ptr().add(b.offset),
+            b.cs as isize,
+            b.rs as isize,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            par,
+        );
+    }
+}
+
 /// `c (m×n) = [c +] op(a) · op(b)` where `op(a)` is `m×k` and `op(b)` is `k×n`.
 ///
 /// `a` is stored row-major as `m×k`, or as `k×m` when `a_t` (so `op(a) = aᵀ`); likewise `b`
@@ -101,56 +212,17 @@ pub fn matmul(
     n: usize,
     accumulate: bool,
 ) {
-    assert!(c.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
-    if m == 0 || n == 0 {
-        return;
-    }
-    if k == 0 {
-        if !accumulate {
-            c[..m * n].fill(0.0);
-        }
-        return;
-    }
-    let (a_rs, a_cs) = if a_t {
-        (1isize, m as isize)
-    } else {
-        (k as isize, 1isize)
-    };
-    let (b_rs, b_cs) = if b_t {
-        (1isize, k as isize)
-    } else {
-        (n as isize, 1isize)
-    };
-    let par = if m * n * k >= PAR_THRESHOLD {
-        gemm::Parallelism::Rayon(rayon::current_num_threads())
-    } else {
-        gemm::Parallelism::None
-    };
-    // SAFETY: the asserts above guarantee every strided access stays inside the slices:
-    // a has m·k, b has k·n and c has m·n elements laid out with the strides computed here.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            a.as_ptr(),
-            a_cs,
-            a_rs,
-            b.as_ptr(),
-            b_cs,
-            b_rs,
-            1.0,
-            1.0,
-            false,
-            false,
-            false,
-            par,
-        );
-    }
+    matmul_view(
+        c,
+        0,
+        n,
+        View::dense(a, m, k, a_t),
+        View::dense(b, k, n, b_t),
+        m,
+        k,
+        n,
+        accumulate,
+    );
 }
 
 #[cfg(test)]

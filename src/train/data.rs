@@ -1,0 +1,456 @@
+//! Training data: clean clouds (unit-sphere normalised), and noisy 1K-point training patches
+//! whose ground truth is the noise-free position of the very same points.
+//!
+//! A patch (shared/spec/gpcdpp.md, backbones.md): pick a random seed point of a clean cloud;
+//! take its `patch_size · 1.5` nearest clean points; add Gaussian noise σ ~ U(σ_min, σ_max)
+//! (unit-sphere units); keep the `patch_size` noisy points nearest the noisy seed (the same as
+//! taking the seed's kNN in a fully noised cloud, without noising the whole cloud); apply a
+//! random scale U(s_min, s_max) and a uniformly random rotation; centre on the noisy seed
+//! (the Score protocol's patch frame). Every random choice comes from
+//! `Rng::stream(seed, index)`, so patch `index` is the same in every run and on any number
+//! of threads — which is what makes training deterministic and resumable.
+//!
+//! Clean clouds are Poisson-disk samples (10K–50K points) of meshes: the procedural shapes
+//! of [`crate::train::shapes`] and the CGAL meshes that are not PU-Net test shapes. They are
+//! cached in one safetensors file (`clean.{i}` tensors, names in the metadata) so a resumed
+//! run does not resample.
+
+use crate::error::{Error, Result};
+use crate::geometry::knn::KnnIndex;
+use crate::geometry::{Normalization, Point3, TriMesh, dist2};
+use crate::train::params::{ParamSet, TensorFile};
+use crate::util::Rng;
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// A clean cloud in its unit-sphere frame, with a spatial index.
+pub struct CleanCloud {
+    /// Where it came from (`proc/blob-3`, `cgal/bunny00`, …).
+    pub name: String,
+    /// Points, unit-sphere normalised (bounding-box centre, max norm 1).
+    pub points: Vec<Point3>,
+    index: KnnIndex,
+}
+
+impl CleanCloud {
+    /// Normalises `points` to the unit sphere and indexes them.
+    pub fn new(name: &str, points: Vec<Point3>) -> Result<Self> {
+        let norm = Normalization::unit_sphere(&points)?;
+        let points = norm.applied(&points);
+        let index = KnnIndex::new(&points);
+        Ok(CleanCloud {
+            name: name.to_string(),
+            points,
+            index,
+        })
+    }
+}
+
+/// How patches are cut and perturbed.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PatchConfig {
+    /// Points per patch (1000).
+    pub patch_size: usize,
+    /// Gaussian noise σ range in unit-sphere units ([0.005, 0.02]).
+    pub sigma: [f32; 2],
+    /// Random scale range ([0.8, 1.2]).
+    pub scale: [f32; 2],
+    /// Uniformly random rotation (true).
+    pub rotate: bool,
+}
+
+impl Default for PatchConfig {
+    fn default() -> Self {
+        PatchConfig {
+            patch_size: 1000,
+            sigma: [0.005, 0.02],
+            scale: [0.8, 1.2],
+            rotate: true,
+        }
+    }
+}
+
+impl PatchConfig {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<()> {
+        let ok_range = |r: [f32; 2]| r[0].is_finite() && r[1].is_finite() && r[0] <= r[1];
+        if self.patch_size < 16 {
+            return Err(Error::invalid("patch_size", "must be at least 16"));
+        }
+        if !ok_range(self.sigma) || self.sigma[0] < 0.0 {
+            return Err(Error::invalid(
+                "sigma",
+                format!("bad range {:?}", self.sigma),
+            ));
+        }
+        if !ok_range(self.scale) || self.scale[0] <= 0.0 {
+            return Err(Error::invalid(
+                "scale",
+                format!("bad range {:?}", self.scale),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// One training patch.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainPatch {
+    /// Noisy points (model frame: scaled, rotated, centred on the noisy seed).
+    pub noisy: Vec<Point3>,
+    /// Noise-free positions of the same points, same order and frame.
+    pub clean: Vec<Point3>,
+    /// Noise σ used, in the patch frame (σ times the random scale).
+    pub sigma: f32,
+    /// Index of the source cloud.
+    pub cloud: usize,
+}
+
+/// A uniformly random rotation matrix (from a random unit quaternion).
+pub fn random_rotation(rng: &mut Rng) -> [[f32; 3]; 3] {
+    let (u1, u2, u3) = (rng.uniform(), rng.uniform(), rng.uniform());
+    let tau = std::f64::consts::TAU;
+    let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+    let (x, y, z, w) = (
+        a * (tau * u2).sin(),
+        a * (tau * u2).cos(),
+        b * (tau * u3).sin(),
+        b * (tau * u3).cos(),
+    );
+    let m = [
+        [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+        ],
+        [
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+        ],
+        [
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+        ],
+    ];
+    m.map(|r| r.map(|v| v as f32))
+}
+
+fn rotate(m: &[[f32; 3]; 3], p: Point3) -> Point3 {
+    [
+        m[0][0] * p[0] + m[0][1] * p[1] + m[0][2] * p[2],
+        m[1][0] * p[0] + m[1][1] * p[1] + m[1][2] * p[2],
+        m[2][0] * p[0] + m[2][1] * p[1] + m[2][2] * p[2],
+    ]
+}
+
+/// Cuts training patch `index` from `cloud` (deterministic in `(seed, index)`).
+pub fn make_patch(cloud: &CleanCloud, cfg: &PatchConfig, seed: u64, index: u64) -> TrainPatch {
+    let mut rng = Rng::stream(seed, index);
+    let n = cloud.points.len();
+    let size = cfg.patch_size.min(n);
+    let centre = rng.below(n);
+    let sigma = rng.range(cfg.sigma[0] as f64, cfg.sigma[1] as f64) as f32;
+    let scale = rng.range(cfg.scale[0] as f64, cfg.scale[1] as f64) as f32;
+    // Always drawn, so switching rotation off leaves the rest of the stream unchanged.
+    let drawn = random_rotation(&mut rng);
+    let rot = if cfg.rotate {
+        drawn
+    } else {
+        [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
+    };
+    let ask = (size + size / 2).min(n);
+    let cand: Vec<u32> = cloud
+        .index
+        .knn(&cloud.points[centre], ask)
+        .into_iter()
+        .map(|(i, _)| i)
+        .collect();
+    let noise = |rng: &mut Rng| -> Point3 {
+        [
+            (rng.normal() * sigma as f64) as f32,
+            (rng.normal() * sigma as f64) as f32,
+            (rng.normal() * sigma as f64) as f32,
+        ]
+    };
+    let noisy_all: Vec<Point3> = cand
+        .iter()
+        .map(|&i| {
+            let p = cloud.points[i as usize];
+            let d = noise(&mut rng);
+            [p[0] + d[0], p[1] + d[1], p[2] + d[2]]
+        })
+        .collect();
+    // The seed is the first candidate (distance 0); keep the nearest noisy points to it.
+    let s = noisy_all[0];
+    let mut order: Vec<usize> = (0..cand.len()).collect();
+    order.sort_by(|&a, &b| {
+        dist2(noisy_all[a], s)
+            .total_cmp(&dist2(noisy_all[b], s))
+            .then(a.cmp(&b))
+    });
+    order.truncate(size);
+    let frame = |p: Point3| -> Point3 {
+        let q = [
+            (p[0] - s[0]) * scale,
+            (p[1] - s[1]) * scale,
+            (p[2] - s[2]) * scale,
+        ];
+        rotate(&rot, q)
+    };
+    let noisy = order.iter().map(|&o| frame(noisy_all[o])).collect();
+    let clean = order
+        .iter()
+        .map(|&o| frame(cloud.points[cand[o] as usize]))
+        .collect();
+    TrainPatch {
+        noisy,
+        clean,
+        sigma: sigma * scale,
+        cloud: 0,
+    }
+}
+
+/// Train and validation clouds.
+#[derive(Default)]
+pub struct Dataset {
+    /// Training clouds.
+    pub train: Vec<CleanCloud>,
+    /// Held-out validation clouds (never used for gradients).
+    pub val: Vec<CleanCloud>,
+}
+
+/// Which split a patch comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Split {
+    /// Training clouds.
+    Train,
+    /// Held-out clouds.
+    Val,
+}
+
+impl Dataset {
+    /// Patch `index` of `split`: the cloud is chosen uniformly (weighted by nothing), then cut
+    /// by [`make_patch`]. The validation stream is disjoint from the training stream.
+    pub fn patch(
+        &self,
+        split: Split,
+        cfg: &PatchConfig,
+        seed: u64,
+        index: u64,
+    ) -> Result<TrainPatch> {
+        let (clouds, salt) = match split {
+            Split::Train => (&self.train, 0x7472_6169_6e00_0000u64),
+            Split::Val => (&self.val, 0x7661_6c00_0000_0000u64),
+        };
+        if clouds.is_empty() {
+            return Err(Error::Empty {
+                what: format!("{split:?} split of the dataset"),
+            });
+        }
+        let mut pick = Rng::stream(seed ^ salt, index);
+        let c = pick.below(clouds.len());
+        let mut p = make_patch(&clouds[c], cfg, seed ^ salt ^ 1, index);
+        p.cloud = c;
+        Ok(p)
+    }
+
+    /// Writes every clean cloud into one safetensors file (`train.{i}` / `val.{i}`, names in
+    /// the metadata).
+    pub fn save(&self, path: &Path, metadata: &BTreeMap<String, String>) -> Result<()> {
+        let mut ps = ParamSet::new();
+        let mut meta = metadata.clone();
+        for (split, clouds) in [("train", &self.train), ("val", &self.val)] {
+            for (i, c) in clouds.iter().enumerate() {
+                let data: Vec<f32> = c.points.iter().flatten().copied().collect();
+                ps.add(&format!("{split}.{i}"), &[c.points.len(), 3], data, false)?;
+                meta.insert(format!("{split}.{i}"), c.name.clone());
+            }
+        }
+        ps.save(path, &meta)
+    }
+
+    /// Reads a file written by [`Dataset::save`]; returns it with the file's metadata.
+    pub fn load(path: &Path) -> Result<(Self, BTreeMap<String, String>)> {
+        let file = TensorFile::read(path)?;
+        let mut ds = Dataset::default();
+        for (split, dst) in [("train", &mut ds.train), ("val", &mut ds.val)] {
+            for i in 0.. {
+                let key = format!("{split}.{i}");
+                let Some((shape, data)) = file.get(&key) else {
+                    break;
+                };
+                if shape.len() != 2 || shape[1] != 3 {
+                    return Err(Error::malformed(
+                        path,
+                        "dataset",
+                        format!("{key}: shape {shape:?}"),
+                    ));
+                }
+                let pts: Vec<Point3> = data.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+                let name = file.metadata.get(&key).cloned().unwrap_or(key.clone());
+                dst.push(CleanCloud::new(&name, pts)?);
+            }
+        }
+        Ok((ds, file.metadata))
+    }
+}
+
+/// One source mesh of the dataset and how many points to sample from it.
+pub struct MeshSource {
+    /// Name (`proc/…` or `cgal/…`).
+    pub name: String,
+    /// The mesh.
+    pub mesh: TriMesh,
+    /// Poisson-disk sample size.
+    pub points: usize,
+    /// Validation (held out) or training.
+    pub val: bool,
+}
+
+/// Poisson-disk samples every source (in parallel) into a [`Dataset`].
+pub fn sample_sources(sources: &[MeshSource], seed: u64) -> Result<Dataset> {
+    let _span = tracing::info_span!("sample_sources", n = sources.len()).entered();
+    let clouds: Vec<(bool, CleanCloud)> = sources
+        .par_iter()
+        .enumerate()
+        .map(|(i, s)| -> Result<(bool, CleanCloud)> {
+            let pts = crate::geometry::sampling::poisson_disk(
+                &s.mesh,
+                s.points,
+                Rng::stream(seed, i as u64).next_u64(),
+            )?;
+            Ok((s.val, CleanCloud::new(&s.name, pts)?))
+        })
+        .collect::<Result<_>>()?;
+    let mut ds = Dataset::default();
+    for (val, c) in clouds {
+        if val {
+            ds.val.push(c);
+        } else {
+            ds.train.push(c);
+        }
+    }
+    Ok(ds)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sphere_cloud(n: usize) -> CleanCloud {
+        // Fibonacci sphere: uniform, deterministic.
+        let pts = (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let r = (1.0 - y * y).sqrt();
+                let th = i as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                [(r * th.cos()) as f32, y as f32, (r * th.sin()) as f32]
+            })
+            .collect();
+        CleanCloud::new("sphere", pts).unwrap()
+    }
+
+    #[test]
+    fn rotations_are_orthonormal_with_det_one() {
+        let mut r = Rng::new(1);
+        for _ in 0..20 {
+            let m = random_rotation(&mut r);
+            for i in 0..3 {
+                for j in 0..3 {
+                    let d: f32 = (0..3).map(|k| m[i][k] * m[j][k]).sum();
+                    assert!((d - if i == j { 1.0 } else { 0.0 }).abs() < 1e-5);
+                }
+            }
+            let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+                - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+                + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+            assert!((det - 1.0).abs() < 1e-5);
+        }
+    }
+
+    #[test]
+    fn patches_are_deterministic_and_gt_is_the_same_points_without_noise() {
+        let cloud = sphere_cloud(20_000);
+        let cfg = PatchConfig {
+            rotate: false,
+            scale: [1.0, 1.0],
+            ..PatchConfig::default()
+        };
+        let a = make_patch(&cloud, &cfg, 5, 17);
+        let b = make_patch(&cloud, &cfg, 5, 17);
+        assert_eq!(a, b);
+        assert_ne!(a, make_patch(&cloud, &cfg, 5, 18));
+        assert_eq!(a.noisy.len(), 1000);
+        assert_eq!(a.clean.len(), 1000);
+        // Without rotation/scale the clean points are sphere points shifted by the seed offset,
+        // and noisy − clean has the drawn σ per coordinate.
+        let mut var = 0f64;
+        for (n, c) in a.noisy.iter().zip(&a.clean) {
+            for k in 0..3 {
+                var += ((n[k] - c[k]) as f64).powi(2);
+            }
+        }
+        let sd = (var / 3000.0).sqrt();
+        assert!(
+            (sd / a.sigma as f64 - 1.0).abs() < 0.1,
+            "sd {sd} vs σ {}",
+            a.sigma
+        );
+        assert!(a.sigma >= 0.005 && a.sigma <= 0.02);
+        // Centred on the noisy seed: the first point of the patch.
+        assert!(a.noisy.iter().any(|p| p == &[0.0, 0.0, 0.0]));
+    }
+
+    #[test]
+    fn rotation_and_scale_preserve_the_noisy_clean_geometry() {
+        let cloud = sphere_cloud(5_000);
+        let cfg = PatchConfig::default();
+        let p = make_patch(&cloud, &cfg, 1, 3);
+        // Distances between clean points scale uniformly: compare to the unscaled patch.
+        let plain = make_patch(
+            &cloud,
+            &PatchConfig {
+                rotate: false,
+                scale: [1.0, 1.0],
+                ..cfg.clone()
+            },
+            1,
+            3,
+        );
+        let d = |v: &[Point3], i: usize, j: usize| dist2(v[i], v[j]).sqrt();
+        let ratio = d(&p.clean, 0, 10) / d(&plain.clean, 0, 10);
+        let ratio2 = d(&p.clean, 5, 400) / d(&plain.clean, 5, 400);
+        assert!((ratio - ratio2).abs() < 1e-3 && (0.8..=1.2).contains(&ratio));
+    }
+
+    #[test]
+    fn dataset_round_trips_and_splits_are_disjoint_streams() {
+        let ds = Dataset {
+            train: vec![sphere_cloud(3000), sphere_cloud(2000)],
+            val: vec![sphere_cloud(2500)],
+        };
+        let dir = std::env::temp_dir().join(format!("gpcd-ds-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("clean.safetensors");
+        ds.save(&path, &BTreeMap::new()).unwrap();
+        let (back, meta) = Dataset::load(&path).unwrap();
+        assert_eq!(back.train.len(), 2);
+        assert_eq!(back.val.len(), 1);
+        assert_eq!(back.train[1].points, ds.train[1].points);
+        assert_eq!(meta.get("val.0").map(String::as_str), Some("sphere"));
+        let cfg = PatchConfig {
+            patch_size: 500,
+            ..PatchConfig::default()
+        };
+        let t = ds.patch(Split::Train, &cfg, 9, 0).unwrap();
+        let v = ds.patch(Split::Val, &cfg, 9, 0).unwrap();
+        assert_eq!(v.cloud, 0);
+        assert_ne!(t.noisy, v.noisy);
+        assert!(Dataset::default().patch(Split::Val, &cfg, 9, 0).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
