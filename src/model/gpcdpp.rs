@@ -277,6 +277,44 @@ pub(crate) mod tests {
         }
     }
 
+    /// Translation- and rotation-invariant stand-in backbone for training tests: each point
+    /// moves towards the centroid of its 8 nearest neighbours among the current points
+    /// (Laplacian smoothing as a "gradient field"), 10 steps of 0.5·0.9^t.
+    pub struct LaplacianField;
+
+    impl GradientField for LaplacianField {
+        type Context = ();
+        fn name(&self) -> &str {
+            "laplacian"
+        }
+        fn default_steps(&self) -> u32 {
+            10
+        }
+        fn step_size(&self, t: u32) -> f32 {
+            0.5 * 0.9f32.powi(t as i32)
+        }
+        fn prepare(&self, _noisy: &[Point3]) -> Result<()> {
+            Ok(())
+        }
+        fn step(&self, _ctx: &(), current: &mut [Point3], t: u32) -> Result<()> {
+            let s = self.step_size(t);
+            let nb = crate::geometry::knn::knn_self(current, 8, false);
+            let old = current.to_vec();
+            for (i, p) in current.iter_mut().enumerate() {
+                let mut c = [0f32; 3];
+                for &j in nb.row(i) {
+                    for a in 0..3 {
+                        c[a] += old[j as usize][a] / 8.0;
+                    }
+                }
+                for a in 0..3 {
+                    p[a] += s * (c[a] - old[i][a]);
+                }
+            }
+            Ok(())
+        }
+    }
+
     fn noisy_sphere(n: usize, sigma: f64, seed: u64) -> Vec<Point3> {
         let mut r = crate::util::Rng::new(seed);
         (0..n)

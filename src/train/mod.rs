@@ -8,6 +8,8 @@ pub mod graph;
 pub mod nets;
 pub mod params;
 pub mod tensor;
+pub mod trainer;
+pub mod uninet;
 
 pub use graph::{Graph, Var};
 pub use params::{Adam, GradBuf, ParamSet};

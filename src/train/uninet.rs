@@ -1,0 +1,646 @@
+//! Training UniNet on top of a frozen backbone (shared/spec/gpcdpp.md, "Training").
+//!
+//! Per patch: the backbone prepares its context on the noisy patch, then the GPCD++
+//! iteration runs with the *current* UniNet ([`crate::model::gpcdpp::iterate`], the same
+//! schedule inference uses). At a supervised activated step `t` the input `X'(t)` is taken as
+//! a constant (detached from earlier steps), UniNet is recorded on the tape,
+//! `X(t+1) = X'(t) + s_t·UniNet(X'(t))`, and the loss `EMD(X(t+1), Y)` (auction, φ fixed) is
+//! back-propagated; the patch loss is the sum over its supervised steps. The trajectory then
+//! continues from `X(t+1)`, so UniNet is trained on the inputs it will meet at inference.
+//!
+//! `supervised_steps` (ours, for CPU budget) supervises a random subset of the activated
+//! steps per patch (0 = all, the spec's choice); the other activated steps still apply the
+//! current UniNet so the trajectory is the inference one. Patches of a batch run in parallel
+//! and their gradients are summed in patch order (deterministic).
+
+use crate::error::{Error, Result};
+use crate::geometry::Point3;
+use crate::model::backbone::GradientField;
+use crate::model::gpcdpp::{apply_uninet, default_activation, iterate};
+use crate::model::uninet::{UniGeometry, UniNet};
+use crate::train::data::{Dataset, PatchConfig, Split, TrainPatch};
+use crate::train::emd::{AuctionConfig, emd_loss};
+use crate::train::graph::Graph;
+use crate::train::nets::uninet_forward;
+use crate::train::params::{Adam, GradBuf};
+use crate::train::tensor::Mat;
+use crate::train::trainer::{JsonLog, OptimConfig, RunState, load_checkpoint, save_checkpoint};
+use crate::util::Rng;
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// The GPCD++ schedule during training.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScheduleConfig {
+    /// Steps per patch; 0 = the backbone's published schedule (Score 30, PSR 50).
+    pub steps: u32,
+    /// Activation step; negative = the paper's (Score 20, PSR 0).
+    pub activation: i64,
+    /// Supervised activated steps per patch, drawn at random; 0 = all.
+    pub supervised_steps: u32,
+}
+
+impl Default for ScheduleConfig {
+    fn default() -> Self {
+        ScheduleConfig {
+            steps: 0,
+            activation: -1,
+            supervised_steps: 0,
+        }
+    }
+}
+
+/// Validation and checkpoint cadence.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LogConfig {
+    /// Validate every this many iterations (0 = only at the end).
+    pub val_every: u64,
+    /// Fixed validation patches (from the held-out clouds).
+    pub val_patches: u64,
+    /// Write a checkpoint every this many iterations (and always at the end).
+    pub checkpoint_every: u64,
+    /// Compute CD and uniformity in validation (EMD is always computed).
+    pub val_metrics: bool,
+}
+
+impl Default for LogConfig {
+    fn default() -> Self {
+        LogConfig {
+            val_every: 100,
+            val_patches: 16,
+            checkpoint_every: 25,
+            val_metrics: true,
+        }
+    }
+}
+
+/// Everything that determines a UniNet training run (the `[uninet]`-independent parts of
+/// config/train-uninet.toml; data sources are configured by the caller).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UniNetTrainConfig {
+    /// Master seed.
+    pub seed: u64,
+    /// UniNet architecture.
+    pub uninet: crate::model::uninet::UniNetConfig,
+    /// Patches.
+    pub patch: PatchConfig,
+    /// Optimiser.
+    pub optim: OptimConfig,
+    /// GPCD++ schedule.
+    pub schedule: ScheduleConfig,
+    /// Cadence.
+    pub log: LogConfig,
+}
+
+impl Default for UniNetTrainConfig {
+    fn default() -> Self {
+        UniNetTrainConfig {
+            seed: 1,
+            uninet: Default::default(),
+            patch: Default::default(),
+            optim: Default::default(),
+            schedule: Default::default(),
+            log: Default::default(),
+        }
+    }
+}
+
+impl UniNetTrainConfig {
+    /// The config as the JSON stored in checkpoints, with the fields that may change between
+    /// sittings (`optim.epochs`, cadence) blanked, for the resume compatibility check.
+    fn identity_json(&self) -> String {
+        let mut c = self.clone();
+        c.optim.epochs = 0;
+        c.log = LogConfig::default();
+        serde_json::to_string(&c).unwrap_or_default()
+    }
+}
+
+/// One validation pass.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct Validation {
+    /// Mean EMD (`Σ‖x − y_φ‖²/N`) of the final output to the GT patch.
+    pub emd: f64,
+    /// Mean Chamfer distance to the GT patch (when computed).
+    pub cd: Option<f64>,
+    /// Mean uniformity against the GT patch (when computed).
+    pub uni: Option<f64>,
+    /// Patches evaluated.
+    pub patches: usize,
+}
+
+/// What one training patch produced.
+struct PatchOutcome {
+    loss: f64,
+    supervised: u32,
+    grads: GradBuf,
+}
+
+/// A UniNet trainer on a frozen backbone.
+pub struct UniNetTrainer<'a, B: GradientField> {
+    /// Frozen backbone.
+    pub backbone: &'a B,
+    /// Clean clouds.
+    pub data: &'a Dataset,
+    /// Run configuration.
+    pub cfg: UniNetTrainConfig,
+    /// The UniNet being trained.
+    pub net: UniNet,
+    /// Optimiser state.
+    pub opt: Adam,
+    /// Progress.
+    pub state: RunState,
+    steps: u32,
+    activation: u32,
+    auction: AuctionConfig,
+}
+
+impl<'a, B: GradientField> UniNetTrainer<'a, B> {
+    /// A fresh run (UniNet initialised as the identity from the seed).
+    pub fn new(backbone: &'a B, data: &'a Dataset, cfg: UniNetTrainConfig) -> Result<Self> {
+        cfg.optim.validate()?;
+        cfg.patch.validate()?;
+        let net = UniNet::init(cfg.uninet.clone(), cfg.seed)?;
+        let opt = Adam::new(&net.params);
+        let steps = if cfg.schedule.steps == 0 {
+            backbone.default_steps()
+        } else {
+            cfg.schedule.steps
+        };
+        let activation = if cfg.schedule.activation < 0 {
+            default_activation(backbone.name())
+        } else {
+            cfg.schedule.activation as u32
+        };
+        if activation >= steps {
+            return Err(Error::invalid(
+                "schedule.activation",
+                format!("activation {activation} leaves no UniNet step of {steps}"),
+            ));
+        }
+        Ok(UniNetTrainer {
+            backbone,
+            data,
+            cfg,
+            net,
+            opt,
+            state: RunState {
+                iteration: 0,
+                wall_s: 0.0,
+                sittings: 1,
+            },
+            steps,
+            activation,
+            auction: AuctionConfig::default(),
+        })
+    }
+
+    /// Continues from a checkpoint written by [`UniNetTrainer::save`]; the stored config must
+    /// match this one (except `optim.epochs` and the cadence, which may change).
+    pub fn resume(&mut self, path: &Path) -> Result<()> {
+        let (state, cfg_json) = load_checkpoint(path, &mut self.net.params, &mut self.opt)?;
+        let stored: UniNetTrainConfig =
+            serde_json::from_str(&cfg_json).map_err(|e| Error::Weights {
+                path: path.to_path_buf(),
+                reason: format!("checkpoint config unreadable: {e}"),
+            })?;
+        if stored.identity_json() != self.cfg.identity_json() {
+            return Err(Error::Mismatch(format!(
+                "{} was trained with a different configuration; resume needs the same config \
+                 (only optim.epochs and [log] may change)",
+                path.display()
+            )));
+        }
+        self.state = state;
+        Ok(())
+    }
+
+    /// Steps per patch and the activation step in use.
+    pub fn schedule(&self) -> (u32, u32) {
+        (self.steps, self.activation)
+    }
+
+    /// Total iterations of the configured run.
+    pub fn total_iters(&self) -> u64 {
+        self.cfg.optim.total_iters()
+    }
+
+    /// The activated steps supervised for training patch `global` (sorted).
+    fn supervised_set(&self, global: u64) -> Vec<u32> {
+        let mut steps: Vec<u32> = (self.activation..self.steps).collect();
+        let want = self.cfg.schedule.supervised_steps as usize;
+        if want > 0 && want < steps.len() {
+            let mut rng = Rng::stream(self.cfg.seed ^ 0x5355_5045_5256_4953, global);
+            rng.shuffle(&mut steps);
+            steps.truncate(want);
+            steps.sort_unstable();
+        }
+        steps
+    }
+
+    /// Runs the GPCD++ trajectory on one patch with supervision at `supervised` steps.
+    fn train_patch(&self, patch: &TrainPatch, supervised: &[u32]) -> Result<PatchOutcome> {
+        let ctx = self.backbone.prepare(&patch.noisy)?;
+        let mut x = patch.noisy.clone();
+        let mut grads = GradBuf::zeros(&self.net.params);
+        let mut loss = 0.0;
+        let mut count = 0;
+        let k = self.net.cfg.k;
+        iterate(
+            self.backbone,
+            &ctx,
+            &mut x,
+            self.steps,
+            self.activation,
+            &crate::denoise::StepControl::UNLIMITED,
+            |t, xp, s| {
+                if supervised.binary_search(&t).is_err() {
+                    return apply_uninet(&self.net, xp, s);
+                }
+                let geo = UniGeometry::new(xp, k)?;
+                let mut g = Graph::new();
+                let d = uninet_forward(&mut g, &self.net, &geo);
+                let dv = g.value(d);
+                for (i, p) in xp.iter_mut().enumerate() {
+                    for a in 0..3 {
+                        p[a] += s * dv.data[i * 3 + a];
+                    }
+                }
+                let (l, grad, _) = emd_loss(xp, &patch.clean, &self.auction)?;
+                if !l.is_finite() {
+                    return Err(Error::Other(format!("non-finite EMD loss at step {t}")));
+                }
+                let seed: Vec<f32> = grad.iter().flatten().map(|v| v * s).collect();
+                let back = g.backward(d, Mat::from_vec(xp.len(), 3, seed)?);
+                grads.add(&back);
+                loss += l;
+                count += 1;
+                Ok(())
+            },
+        )?;
+        Ok(PatchOutcome {
+            loss,
+            supervised: count,
+            grads,
+        })
+    }
+
+    /// One optimiser step on batch `self.state.iteration`; returns the mean patch loss.
+    pub fn step(&mut self) -> Result<f64> {
+        let it = self.state.iteration;
+        let b = self.cfg.optim.batch;
+        let outcomes: Vec<PatchOutcome> = (0..b as u64)
+            .into_par_iter()
+            .map(|j| -> Result<PatchOutcome> {
+                let global = it * b as u64 + j;
+                let patch =
+                    self.data
+                        .patch(Split::Train, &self.cfg.patch, self.cfg.seed, global)?;
+                self.train_patch(&patch, &self.supervised_set(global))
+            })
+            .collect::<Result<_>>()?;
+        let mut total = GradBuf::zeros(&self.net.params);
+        let mut loss = 0.0;
+        for o in &outcomes {
+            total.add_buf(&o.grads);
+            loss += o.loss;
+            debug_assert!(o.supervised > 0);
+        }
+        total.scale(1.0 / b as f32);
+        let clip = self.cfg.optim.clip_norm;
+        if clip > 0.0 {
+            let norm = total.norm() as f32;
+            if norm > clip {
+                total.scale(clip / norm);
+            }
+        }
+        if total.g.iter().any(|m| !m.all_finite()) {
+            return Err(Error::Other(format!(
+                "non-finite gradient at iteration {it}"
+            )));
+        }
+        let lr = self.cfg.optim.lr_at(it);
+        self.opt.step(&mut self.net.params, &total, lr);
+        self.state.iteration += 1;
+        Ok(loss / b as f64)
+    }
+
+    /// GPCD++ with the current UniNet (or, with `uninet_off`, the backbone alone) on the
+    /// fixed validation patches.
+    pub fn validate(&self, uninet_off: bool) -> Result<Validation> {
+        let n = self.cfg.log.val_patches;
+        if n == 0 {
+            return Ok(Validation::default());
+        }
+        let per: Vec<(f64, Option<f64>, Option<f64>)> = (0..n)
+            .into_par_iter()
+            .map(|i| -> Result<(f64, Option<f64>, Option<f64>)> {
+                let patch = self
+                    .data
+                    .patch(Split::Val, &self.cfg.patch, self.cfg.seed, i)?;
+                let out = self.denoise(&patch.noisy, uninet_off)?;
+                let emd = emd_loss(&out, &patch.clean, &self.auction)?.0;
+                let (cd, uni) = if self.cfg.log.val_metrics {
+                    let cd = crate::metrics::chamfer(&out, &patch.clean)?;
+                    let uni = crate::metrics::uniformity(
+                        &out,
+                        &patch.clean,
+                        &crate::metrics::UniformityConfig::default(),
+                    )?
+                    .uni;
+                    (Some(cd), Some(uni))
+                } else {
+                    (None, None)
+                };
+                Ok((emd, cd, uni))
+            })
+            .collect::<Result<_>>()?;
+        let m = per.len() as f64;
+        let mean_opt = |f: &dyn Fn(&(f64, Option<f64>, Option<f64>)) -> Option<f64>| {
+            per.iter().map(f).sum::<Option<f64>>().map(|s| s / m)
+        };
+        Ok(Validation {
+            emd: per.iter().map(|p| p.0).sum::<f64>() / m,
+            cd: mean_opt(&|p| p.1),
+            uni: mean_opt(&|p| p.2),
+            patches: per.len(),
+        })
+    }
+
+    /// The GPCD++ output for one patch with the current weights.
+    pub fn denoise(&self, noisy: &[Point3], uninet_off: bool) -> Result<Vec<Point3>> {
+        let ctx = self.backbone.prepare(noisy)?;
+        let mut x = noisy.to_vec();
+        iterate(
+            self.backbone,
+            &ctx,
+            &mut x,
+            self.steps,
+            if uninet_off {
+                u32::MAX
+            } else {
+                self.activation
+            },
+            &crate::denoise::StepControl::UNLIMITED,
+            |_, xp, s| apply_uninet(&self.net, xp, s),
+        )?;
+        Ok(x)
+    }
+
+    /// Writes the checkpoint (weights + optimiser + state + config) to `path`.
+    pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+        let mut meta = self.net.metadata();
+        meta.extend(extra.clone());
+        meta.insert("backbone".into(), self.backbone.name().to_string());
+        save_checkpoint(
+            path,
+            &self.net.params,
+            &self.opt,
+            &self.state,
+            &serde_json::to_string(&self.cfg).unwrap_or_default(),
+            &meta,
+        )
+    }
+}
+
+/// Files of a run directory.
+pub struct RunFiles {
+    /// Latest checkpoint (resume from here).
+    pub checkpoint: PathBuf,
+    /// Latest UniNet weights alone (what `gpcd denoise` loads).
+    pub weights: PathBuf,
+    /// JSON-lines log.
+    pub log: PathBuf,
+}
+
+impl RunFiles {
+    /// The files inside `dir`.
+    pub fn in_dir(dir: &Path) -> Self {
+        RunFiles {
+            checkpoint: dir.join("checkpoint.safetensors"),
+            weights: dir.join("uninet.safetensors"),
+            log: dir.join("log.jsonl"),
+        }
+    }
+}
+
+/// Runs (or continues) training until the configured epochs are done or `stop` says so,
+/// checkpointing and validating per the config, logging to `files.log`; `progress(it, loss)`
+/// is called after every step. Returns the final validation.
+pub fn run<B: GradientField>(
+    trainer: &mut UniNetTrainer<'_, B>,
+    files: &RunFiles,
+    provenance: &BTreeMap<String, String>,
+    mut progress: impl FnMut(u64, f64),
+    stop: &dyn Fn() -> bool,
+) -> Result<Validation> {
+    let mut log = JsonLog::open(&files.log)?;
+    let total = trainer.total_iters();
+    let sitting_start = Instant::now();
+    let wall_before = trainer.state.wall_s;
+    let (steps, activation) = trainer.schedule();
+    log.write(&serde_json::json!({
+        "event": "start", "iteration": trainer.state.iteration, "total": total,
+        "sitting": trainer.state.sittings, "steps": steps, "activation": activation,
+        "backbone": trainer.backbone.name(), "params": trainer.net.parameter_count(),
+        "config": &trainer.cfg,
+    }))?;
+    if trainer.state.iteration == 0 && trainer.cfg.log.val_patches > 0 {
+        let base = trainer.validate(true)?;
+        log.write(&serde_json::json!({"event": "val_backbone", "iteration": 0, "val": base}))?;
+    }
+    let save = |t: &UniNetTrainer<'_, B>| -> Result<()> {
+        t.save(&files.checkpoint, provenance)?;
+        let mut meta = provenance.clone();
+        meta.insert("backbone".into(), t.backbone.name().to_string());
+        meta.insert("iteration".into(), t.state.iteration.to_string());
+        meta.insert("wall_s".into(), format!("{:.1}", t.state.wall_s));
+        t.net.save(&files.weights, &meta)
+    };
+    let mut last_val = None;
+    while trainer.state.iteration < total && !stop() {
+        let t0 = Instant::now();
+        let loss = trainer.step()?;
+        let it = trainer.state.iteration;
+        trainer.state.wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
+        log.write(&serde_json::json!({
+            "event": "step", "iteration": it, "loss": loss,
+            "lr": trainer.cfg.optim.lr_at(it - 1), "step_s": t0.elapsed().as_secs_f64(),
+            "wall_s": trainer.state.wall_s,
+        }))?;
+        progress(it, loss);
+        let ve = trainer.cfg.log.val_every;
+        if ve > 0 && it % ve == 0 {
+            let v = trainer.validate(false)?;
+            log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
+            last_val = Some(v);
+        }
+        let ce = trainer.cfg.log.checkpoint_every;
+        if ce > 0 && it % ce == 0 {
+            save(trainer)?;
+        }
+    }
+    trainer.state.wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
+    save(trainer)?;
+    let v = match last_val {
+        Some(v) if trainer.state.iteration % trainer.cfg.log.val_every.max(1) == 0 => v,
+        _ => {
+            let v = trainer.validate(false)?;
+            log.write(&serde_json::json!({
+                "event": "val", "iteration": trainer.state.iteration, "val": v
+            }))?;
+            v
+        }
+    };
+    log.write(&serde_json::json!({
+        "event": "end", "iteration": trainer.state.iteration, "wall_s": trainer.state.wall_s
+    }))?;
+    Ok(v)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::gpcdpp::tests::LaplacianField;
+    use crate::train::data::CleanCloud;
+
+    fn fib_sphere(n: usize) -> Vec<Point3> {
+        (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let r = (1.0 - y * y).sqrt();
+                let th = i as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                [(r * th.cos()) as f32, y as f32, (r * th.sin()) as f32]
+            })
+            .collect()
+    }
+
+    pub(crate) fn sphere_data() -> Dataset {
+        Dataset {
+            train: vec![CleanCloud::new("s1", fib_sphere(3000)).unwrap()],
+            val: vec![CleanCloud::new("s2", fib_sphere(2500)).unwrap()],
+        }
+    }
+
+    fn tiny_cfg() -> UniNetTrainConfig {
+        UniNetTrainConfig {
+            seed: 3,
+            patch: PatchConfig {
+                patch_size: 200,
+                sigma: [0.01, 0.02],
+                ..PatchConfig::default()
+            },
+            optim: OptimConfig {
+                lr: 2e-3,
+                epochs: 2,
+                iters_per_epoch: 10,
+                batch: 2,
+                decay_epochs: vec![1],
+                ..OptimConfig::default()
+            },
+            schedule: ScheduleConfig {
+                steps: 6,
+                activation: 2,
+                supervised_steps: 2,
+            },
+            log: LogConfig {
+                val_every: 0,
+                val_patches: 4,
+                checkpoint_every: 5,
+                val_metrics: false,
+            },
+            ..UniNetTrainConfig::default()
+        }
+    }
+
+    #[test]
+    fn tiny_training_run_lowers_the_loss_and_validation_emd() {
+        let data = sphere_data();
+        let field = LaplacianField;
+        let mut t = UniNetTrainer::new(&field, &data, tiny_cfg()).unwrap();
+        let base = t.validate(false).unwrap();
+        let backbone_only = t.validate(true).unwrap();
+        // Untrained UniNet is the identity: same as the backbone alone.
+        assert_eq!(base, backbone_only);
+        let mut losses = Vec::new();
+        for _ in 0..20 {
+            losses.push(t.step().unwrap());
+        }
+        let first: f64 = losses[..4].iter().sum();
+        let last: f64 = losses[16..].iter().sum();
+        assert!(last < 0.9 * first, "loss did not fall: {losses:?}");
+        let after = t.validate(false).unwrap();
+        assert!(
+            after.emd < base.emd,
+            "validation EMD {} → {}",
+            base.emd,
+            after.emd
+        );
+    }
+
+    #[test]
+    fn resume_continues_bit_identically() {
+        let data = sphere_data();
+        let field = LaplacianField;
+        let dir = std::env::temp_dir().join(format!("gpcd-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let ck = dir.join("ck.safetensors");
+        // Straight run of 6 steps.
+        let mut a = UniNetTrainer::new(&field, &data, tiny_cfg()).unwrap();
+        for _ in 0..6 {
+            a.step().unwrap();
+        }
+        // 3 steps, checkpoint, new trainer resumes, 3 more.
+        let mut b = UniNetTrainer::new(&field, &data, tiny_cfg()).unwrap();
+        for _ in 0..3 {
+            b.step().unwrap();
+        }
+        b.save(&ck, &BTreeMap::new()).unwrap();
+        let mut c = UniNetTrainer::new(&field, &data, tiny_cfg()).unwrap();
+        c.resume(&ck).unwrap();
+        assert_eq!(c.state.iteration, 3);
+        assert_eq!(c.state.sittings, 2);
+        for _ in 0..3 {
+            c.step().unwrap();
+        }
+        assert_eq!(a.net.params, c.net.params);
+        assert_eq!(a.opt, c.opt);
+        // A different config refuses to resume.
+        let mut other = tiny_cfg();
+        other.optim.lr = 1e-3;
+        let mut d = UniNetTrainer::new(&field, &data, other).unwrap();
+        assert!(d.resume(&ck).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn run_writes_weights_checkpoint_and_log() {
+        let data = sphere_data();
+        let field = LaplacianField;
+        let dir = std::env::temp_dir().join(format!("gpcd-run-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let files = RunFiles::in_dir(&dir);
+        let mut cfg = tiny_cfg();
+        cfg.optim.epochs = 1;
+        cfg.optim.iters_per_epoch = 3;
+        let mut t = UniNetTrainer::new(&field, &data, cfg).unwrap();
+        let mut seen = 0;
+        let v = run(&mut t, &files, &BTreeMap::new(), |_, _| seen += 1, &|| {
+            false
+        })
+        .unwrap();
+        assert_eq!(seen, 3);
+        assert_eq!(v.patches, 4);
+        let net = UniNet::load(&files.weights).unwrap();
+        assert_eq!(net.params, t.net.params);
+        let log = std::fs::read_to_string(&files.log).unwrap();
+        assert_eq!(log.lines().filter(|l| l.contains("\"step\"")).count(), 3);
+        assert!(log.contains("val_backbone"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
