@@ -3,7 +3,14 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_metrics;
+mod common;
+mod demo;
+mod eval;
+mod import_weights;
 mod methods;
+mod noise;
+mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -27,8 +34,16 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Convert an original PyTorch backbone checkpoint into safetensors.
+    ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Time CD, P2M and uniformity at the papers' 50K-point scale.
+    BenchMetrics(bench_metrics::Args),
+    Sample(sample::Args),
+    Noise(noise::Args),
+    Eval(eval::Args),
+    Demo(demo::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -42,7 +57,13 @@ pub fn run() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
     }
     match cli.command {
+        Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        Command::BenchMetrics(a) => bench_metrics::run(a),
+        Command::Sample(a) => sample::run(a),
+        Command::Noise(a) => noise::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 
