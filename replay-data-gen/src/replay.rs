@@ -7,7 +7,8 @@
 //! number (1-based, continuing across loops) and the wall-clock publish time as its stamp.
 
 use crate::error::{Error, Result};
-use gpcd::io::frame::{Frame, native};
+use gpcd::io::frame::ros2::{Attachment, TopicKey};
+use gpcd::io::frame::{Frame, native, ros2};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use zenoh::Wait;
 use zenoh::bytes::{Encoding, ZBytes};
@@ -18,7 +19,8 @@ use zenoh::qos::{CongestionControl, Priority};
 pub enum WireEncoding {
     /// gpcd's native frame encoding (`gpcd::io::frame::native`).
     Native,
-    /// ROS 2 `sensor_msgs/PointCloud2` as CDR with the rmw_zenoh attachment.
+    /// ROS 2 `sensor_msgs/PointCloud2` as CDR (`gpcd::io::frame::ros2`) with the rmw_zenoh
+    /// attachment (seq, source timestamp, GID).
     Ros2,
 }
 
@@ -31,6 +33,12 @@ impl std::str::FromStr for WireEncoding {
             o => Err(Error::config("encoding", format!("{o:?} is not native or ros2"))),
         }
     }
+}
+
+/// The rmw_zenoh key expression of a ROS 2 PointCloud2 topic (`/points_raw` on `domain`),
+/// with the RIHS01 type hash (Jazzy and later).
+pub fn ros2_topic_key(domain: u32, topic: &str) -> Result<String> {
+    Ok(TopicKey::pointcloud2(domain, topic)?.key_expr())
 }
 
 /// The zenoh encoding tag of native frames.
@@ -87,6 +95,18 @@ pub struct Replayer {
     publisher: zenoh::pubsub::Publisher<'static>,
     cfg: ReplayConfig,
     next_seq: u64,
+    gid: [u8; 16],
+}
+
+/// A 16-byte source GID from the session's zenoh id (its hex digits, zero-padded).
+fn gid_of(session: &zenoh::Session) -> [u8; 16] {
+    let hex = session.zid().to_string();
+    let mut gid = [0u8; 16];
+    for (i, pair) in hex.as_bytes().chunks(2).take(16).enumerate() {
+        let s = std::str::from_utf8(pair).unwrap_or("0");
+        gid[i] = u8::from_str_radix(s, 16).unwrap_or(0);
+    }
+    gid
 }
 
 impl Replayer {
@@ -115,6 +135,7 @@ impl Replayer {
             publisher,
             cfg,
             next_seq: 1,
+            gid: gid_of(session),
         })
     }
 
@@ -140,12 +161,13 @@ impl Replayer {
     /// Encodes and publishes one frame now (restamped per the config); returns the sequence
     /// number it carried.
     pub async fn publish(&mut self, frame: &Frame) -> Result<u64> {
-        let (payload, _) = self.encode(frame)?;
-        let seq = self.publish_bytes(payload, frame).await?;
+        let (payload, attachment, seq) = self.encode(frame)?;
+        self.put(payload, attachment).await?;
         Ok(seq)
     }
 
-    fn encode(&mut self, frame: &Frame) -> Result<(Vec<u8>, u64)> {
+    /// The payload, the attachment (ros2 only) and the sequence number of the next publication.
+    fn encode(&mut self, frame: &Frame) -> Result<(Vec<u8>, Option<Vec<u8>>, u64)> {
         let mut f = std::borrow::Cow::Borrowed(frame);
         if self.cfg.restamp {
             let g = f.to_mut();
@@ -153,26 +175,27 @@ impl Replayer {
             g.stamp_ns = now_ns();
         }
         let seq = f.seq;
-        let bytes = match self.cfg.encoding {
-            WireEncoding::Native => native::encode(&f),
+        Ok(match self.cfg.encoding {
+            WireEncoding::Native => (native::encode(&f), None, seq),
             WireEncoding::Ros2 => {
-                return Err(Error::config(
-                    "encoding ros2",
-                    "the PointCloud2 CDR codec (gpcd::io::frame::ros2) has not landed yet; use --encoding native",
-                ));
+                let att = Attachment {
+                    seq: seq.min(i64::MAX as u64) as i64,
+                    source_timestamp_ns: f.stamp_ns,
+                    gid: self.gid,
+                };
+                (ros2::encode(&f)?, Some(att.encode().to_vec()), seq)
             }
-        };
-        Ok((bytes, seq))
+        })
     }
 
-    async fn publish_bytes(&mut self, payload: Vec<u8>, frame: &Frame) -> Result<u64> {
-        let seq = if self.cfg.restamp { self.next_seq } else { frame.seq };
-        self.publisher
-            .put(ZBytes::from(payload))
-            .await
-            .map_err(|e| Error::Zenoh(e.to_string()))?;
+    async fn put(&mut self, payload: Vec<u8>, attachment: Option<Vec<u8>>) -> Result<()> {
+        let mut put = self.publisher.put(ZBytes::from(payload));
+        if let Some(a) = attachment {
+            put = put.attachment(ZBytes::from(a));
+        }
+        put.await.map_err(|e| Error::Zenoh(e.to_string()))?;
         self.next_seq += 1;
-        Ok(seq)
+        Ok(())
     }
 
     /// Publishes `frames` in order at the configured rate, `loops` times (None = forever).
@@ -192,9 +215,9 @@ impl Replayer {
                 if tokio::time::Instant::now() > slot + period {
                     stats.late += 1;
                 }
-                let (payload, _) = self.encode(f)?;
+                let (payload, attachment, _) = self.encode(f)?;
                 stats.bytes += payload.len() as u64;
-                self.publish_bytes(payload, f).await?;
+                self.put(payload, attachment).await?;
                 stats.published += 1;
                 k += 1;
             }

@@ -161,12 +161,57 @@ fn run_folder_has_every_format_and_reads_back() {
     let ply = std::fs::read(dir.join("scene.ply")).unwrap();
     let head = String::from_utf8_lossy(&ply[..400]);
     assert!(head.contains(&format!("element face {}", scene.triangles())));
+    // gpcd's own mesh reader takes it (per-face tags are extra properties).
+    let back = gpcd::io::read_mesh(&dir.join("scene.ply")).unwrap();
+    assert_eq!(back, scene.mesh);
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
     assert_eq!(meta["frames"].as_array().unwrap().len(), 2);
     assert_eq!(meta["frames"][1]["file"], "frame_00001.gpcf");
     assert_eq!(meta["fields"][12]["name"], "object_id");
     std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn shared_meshes_can_be_placed_and_scanned() {
+    let Some(_) = gpcd::util::paths::shared_or_skip(
+        "data/cgal-meshes/bunny00.off",
+        "shared_meshes_can_be_placed_and_scanned",
+    ) else {
+        return;
+    };
+    let spec = SceneSpec::load("bunny-turntable").unwrap();
+    let scene = spec.build(1).unwrap();
+    let bunny = scene.objects.iter().find(|o| o.name == "bunny").unwrap().id;
+    // Fitted to 1 m, standing on the floor.
+    let (mut lo, mut hi) = ([f32::MAX; 3], [f32::MIN; 3]);
+    for (f, tri) in scene.mesh.faces.iter().enumerate() {
+        if scene.face_object[f] != bunny {
+            continue;
+        }
+        for &v in tri {
+            let p = scene.mesh.vertices[v as usize];
+            for a in 0..3 {
+                lo[a] = lo[a].min(p[a]);
+                hi[a] = hi[a].max(p[a]);
+            }
+        }
+    }
+    let ext = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
+    assert!((ext - 1.0).abs() < 1e-4 && lo[2].abs() < 1e-5, "{lo:?} {hi:?}");
+    let sensor = SensorSpec::load("tof").unwrap();
+    let opts = SimOptions {
+        seed: 1,
+        start_ns: DEFAULT_START_NS,
+        output_frame: OutputFrame::World,
+        trajectory: spec.default_trajectory(),
+    };
+    let sim = Simulator::new(&scene, sensor, opts).unwrap();
+    for k in 0..3 {
+        let s = sim.scan(k).unwrap();
+        let on_bunny = s.object_id.iter().filter(|&&id| id == bunny).count();
+        assert!(on_bunny > 500, "frame {k}: {on_bunny} pixels on the bunny");
+    }
 }
 
 #[test]

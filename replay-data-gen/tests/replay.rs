@@ -70,6 +70,55 @@ async fn replay_delivers_every_frame_once_in_order() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
+    use gpcd::io::frame::ros2::{Attachment, TopicKey};
+    let frames = replay_data_gen::simulate("street-small", "hokuyo", 2, 3).unwrap();
+    let ep = format!("tcp/127.0.0.1:{}", free_port());
+    let a = zenoh::open(peer_config(std::slice::from_ref(&ep), &[]).unwrap())
+        .await
+        .unwrap();
+    let b = zenoh::open(peer_config(&[], std::slice::from_ref(&ep)).unwrap())
+        .await
+        .unwrap();
+    let key = replay_data_gen::replay::ros2_topic_key(0, "/points_raw").unwrap();
+    assert!(key.starts_with("0/points_raw/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_"));
+    // Subscribe as a ROS-side reader would: any type hash.
+    let sub = b
+        .declare_subscriber(TopicKey::pointcloud2(0, "/points_raw").unwrap().subscribe_expr())
+        .await
+        .unwrap();
+    let mut rep = Replayer::new(
+        &a,
+        ReplayConfig {
+            key,
+            rate_hz: 50.0,
+            encoding: WireEncoding::Ros2,
+            restamp: true,
+        },
+    )
+    .await
+    .unwrap();
+    assert!(rep.wait_for_subscriber(Duration::from_secs(10)).await.unwrap());
+    rep.run(&frames, Some(1)).await.unwrap();
+    for (i, f) in frames.iter().enumerate() {
+        let s = tokio::time::timeout(Duration::from_secs(5), sub.recv_async())
+            .await
+            .unwrap()
+            .unwrap();
+        let msg = gpcd::io::frame::ros2::decode(&s.payload().to_bytes()).unwrap();
+        let att = Attachment::decode(&s.attachment().unwrap().to_bytes()).unwrap();
+        assert_eq!(att.seq, i as i64 + 1);
+        assert_eq!(att.source_timestamp_ns, msg.stamp_ns);
+        assert_eq!(msg.data, f.data);
+        assert_eq!(msg.fields, f.fields);
+        assert_eq!((msg.width, msg.height, &msg.frame_id), (f.width, f.height, &f.frame_id));
+    }
+    rep.close().unwrap();
+    b.close().await.unwrap();
+    a.close().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn replay_refuses_bad_settings() {
     let s = zenoh::open(peer_config(&[], &[]).unwrap()).await.unwrap();
     let cfg = |rate: f64, key: &str| ReplayConfig {

@@ -1,7 +1,7 @@
 //! `replay-data-gen replay`: publish a folder's native frames over zenoh at sensor rate.
 
 use anyhow::Context;
-use replay_data_gen::replay::{ReplayConfig, Replayer, WireEncoding, peer_config};
+use replay_data_gen::replay::{ReplayConfig, Replayer, WireEncoding, peer_config, ros2_topic_key};
 use std::path::PathBuf;
 use std::time::Duration;
 
@@ -9,9 +9,14 @@ use std::time::Duration;
 pub struct Args {
     /// Folder written by `scan` (its frame_*.gpcf files are published in name order).
     dir: PathBuf,
-    /// Zenoh key expression to publish on, e.g. `lidar/front/raw`.
+    /// Zenoh key expression to publish on, e.g. `lidar/front/raw`. With `--encoding ros2`, a
+    /// ROS topic starting with `/` (e.g. `/points_raw`) becomes its rmw_zenoh key
+    /// `<domain>/points_raw/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_…`.
     #[arg(long)]
     key: String,
+    /// ROS 2 domain id for a `/topic` key with `--encoding ros2`.
+    #[arg(long, default_value_t = 0)]
+    domain: u32,
     /// Frames per second.
     #[arg(long, default_value_t = 10.0)]
     rate: f64,
@@ -38,6 +43,11 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let encoding: WireEncoding = a.encoding.parse()?;
+    let key = if encoding == WireEncoding::Ros2 && a.key.starts_with('/') {
+        ros2_topic_key(a.domain, &a.key)?
+    } else {
+        a.key.clone()
+    };
     let frames = replay_data_gen::load_frames(&a.dir)?;
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -52,7 +62,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let mut rep = Replayer::new(
             &session,
             ReplayConfig {
-                key: a.key.clone(),
+                key,
                 rate_hz: a.rate,
                 encoding,
                 restamp: !a.keep_stamps,
