@@ -100,8 +100,6 @@ impl MaterialTable {
 
     /// Material `i` (the default material for an out-of-range index).
     pub fn get(&self, i: u16) -> &Material {
-        self.materials
-            .get(i as usize)
-            .unwrap_or(&self.materials[0])
+        self.materials.get(i as usize).unwrap_or(&self.materials[0])
     }
 }

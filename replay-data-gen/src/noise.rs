@@ -141,7 +141,13 @@ impl NoiseSpec {
     pub fn validate(&self, n_lasers: usize) -> Result<()> {
         let bad = |what: &str, why: String| Err(Error::config(format!("noise.{what}"), why));
         if !(self.sigma >= 0.0 && self.sigma.is_finite() && self.mu.is_finite()) {
-            return bad("sigma", format!("must be finite and ≥ 0 (sigma {}, mu {})", self.sigma, self.mu));
+            return bad(
+                "sigma",
+                format!(
+                    "must be finite and ≥ 0 (sigma {}, mu {})",
+                    self.sigma, self.mu
+                ),
+            );
         }
         if !(0.0..=1.0).contains(&self.dropout) {
             return bad("dropout", format!("{} is not a probability", self.dropout));
@@ -154,7 +160,10 @@ impl NoiseSpec {
         if self.error_table.iter().flatten().any(|v| !v.is_finite())
             || self.error_table.iter().any(|r| r[2] < 0.0)
         {
-            return bad("error_table", "entries must be finite with sigma ≥ 0".into());
+            return bad(
+                "error_table",
+                "entries must be finite with sigma ≥ 0".into(),
+            );
         }
         match &self.bias {
             BiasSpec::Fixed { values } if values.len() != n_lasers => {
@@ -173,7 +182,10 @@ impl NoiseSpec {
         if let Some(m) = &self.mixed_pixels
             && !(m.divergence_mrad > 0.0 && m.edge_threshold > 0.0)
         {
-            return bad("mixed_pixels", "divergence_mrad and edge_threshold must be > 0".into());
+            return bad(
+                "mixed_pixels",
+                "divergence_mrad and edge_threshold must be > 0".into(),
+            );
         }
         Ok(())
     }
@@ -243,7 +255,9 @@ mod tests {
         };
         assert!(bad.validate(1).is_err());
         let bad = NoiseSpec {
-            bias: BiasSpec::Fixed { values: vec![0.0; 3] },
+            bias: BiasSpec::Fixed {
+                values: vec![0.0; 3],
+            },
             ..NoiseSpec::default()
         };
         assert!(bad.validate(4).is_err());

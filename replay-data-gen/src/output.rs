@@ -217,8 +217,8 @@ pub fn run_to_dir(
             .collect(),
         frames: &metas,
     };
-    let json = serde_json::to_vec_pretty(&meta)
-        .map_err(|e| Error::config("meta.json", e.to_string()))?;
+    let json =
+        serde_json::to_vec_pretty(&meta).map_err(|e| Error::config("meta.json", e.to_string()))?;
     let mp = dir.join("meta.json");
     gpcd::io::atomic::write_atomic(&mp, |w| {
         std::io::Write::write_all(w, &json).map_err(|e| gpcd::Error::io(&mp, e))
@@ -253,7 +253,11 @@ fn scene_centre(scene: &Scene) -> [f64; 3] {
             hi[a] = hi[a].max(p[a] as f64);
         }
     }
-    [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0, (lo[2] + hi[2]) / 2.0]
+    [
+        (lo[0] + hi[0]) / 2.0,
+        (lo[1] + hi[1]) / 2.0,
+        (lo[2] + hi[2]) / 2.0,
+    ]
 }
 
 /// The native frame files of a run folder, sorted by name.
@@ -284,9 +288,8 @@ pub fn load_frames(dir: &Path) -> Result<Vec<gpcd::io::frame::Frame>> {
         .iter()
         .map(|p| {
             let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
-            gpcd::io::frame::native::decode(&b).map_err(|e| {
-                Error::Core(gpcd::Error::malformed(p, "native frame", e.to_string()))
-            })
+            gpcd::io::frame::native::decode(&b)
+                .map_err(|e| Error::Core(gpcd::Error::malformed(p, "native frame", e.to_string())))
         })
         .collect()
 }

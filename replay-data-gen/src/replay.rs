@@ -30,7 +30,10 @@ impl std::str::FromStr for WireEncoding {
         match s {
             "native" => Ok(WireEncoding::Native),
             "ros2" => Ok(WireEncoding::Ros2),
-            o => Err(Error::config("encoding", format!("{o:?} is not native or ros2"))),
+            o => Err(Error::config(
+                "encoding",
+                format!("{o:?} is not native or ros2"),
+            )),
         }
     }
 }
@@ -74,12 +77,15 @@ pub fn peer_config(listen: &[String], connect: &[String]) -> Result<zenoh::Confi
     let z = |e: Box<dyn std::error::Error + Send + Sync>| Error::Zenoh(e.to_string());
     let mut c = zenoh::Config::default();
     c.insert_json5("mode", r#""peer""#).map_err(z)?;
-    c.insert_json5("scouting/multicast/enabled", "false").map_err(z)?;
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .map_err(z)?;
     let list = |v: &[String]| {
         serde_json::to_string(v).map_err(|e| Error::config("endpoints", e.to_string()))
     };
-    c.insert_json5("listen/endpoints", &list(listen)?).map_err(z)?;
-    c.insert_json5("connect/endpoints", &list(connect)?).map_err(z)?;
+    c.insert_json5("listen/endpoints", &list(listen)?)
+        .map_err(z)?;
+    c.insert_json5("connect/endpoints", &list(connect)?)
+        .map_err(z)?;
     Ok(c)
 }
 
@@ -113,7 +119,10 @@ impl Replayer {
     /// Declares the publisher on `session`.
     pub async fn new(session: &zenoh::Session, cfg: ReplayConfig) -> Result<Replayer> {
         if !(cfg.rate_hz > 0.0 && cfg.rate_hz.is_finite()) {
-            return Err(Error::config("rate", format!("must be > 0, got {}", cfg.rate_hz)));
+            return Err(Error::config(
+                "rate",
+                format!("must be > 0, got {}", cfg.rate_hz),
+            ));
         }
         let key = zenoh::key_expr::KeyExpr::try_from(cfg.key.clone())
             .map_err(|e| Error::config(format!("key {:?}", cfg.key), e.to_string()))?;

@@ -184,7 +184,11 @@ pub const MAX_RAYS: usize = 16 << 20;
 fn wrap_pi(a: f64) -> f64 {
     let t = std::f64::consts::TAU;
     let w = (a + std::f64::consts::PI).rem_euclid(t) - std::f64::consts::PI;
-    if w >= std::f64::consts::PI { -std::f64::consts::PI } else { w }
+    if w >= std::f64::consts::PI {
+        -std::f64::consts::PI
+    } else {
+        w
+    }
 }
 
 impl SensorSpec {
@@ -201,7 +205,10 @@ impl SensorSpec {
     /// A built-in preset by name, or a preset file by path.
     pub fn load(name_or_path: &str) -> Result<SensorSpec> {
         if let Some((_, text)) = BUILTIN_SENSORS.iter().find(|(n, _)| *n == name_or_path) {
-            return SensorSpec::parse(text, Path::new(&format!("<built-in sensor {name_or_path}>")));
+            return SensorSpec::parse(
+                text,
+                Path::new(&format!("<built-in sensor {name_or_path}>")),
+            );
         }
         let p = Path::new(name_or_path);
         if !p.exists() {
@@ -223,7 +230,10 @@ impl SensorSpec {
         let what = format!("sensor {:?}", self.name);
         let bad = |why: String| Err(Error::config(what.clone(), why));
         if !(self.rate_hz > 0.0 && self.rate_hz.is_finite() && self.rate_hz <= 10_000.0) {
-            return bad(format!("rate_hz must be in (0, 10000], got {}", self.rate_hz));
+            return bad(format!(
+                "rate_hz must be in (0, 10000], got {}",
+                self.rate_hz
+            ));
         }
         let n_lasers = match self.kind {
             SensorKind::Lidar => {
@@ -257,7 +267,11 @@ impl SensorSpec {
                 if c.width == 0 || c.height == 0 {
                     return bad("camera width and height must be ≥ 1".into());
                 }
-                if !(c.hfov_deg > 0.0 && c.hfov_deg < 180.0 && c.vfov_deg > 0.0 && c.vfov_deg < 180.0) {
+                if !(c.hfov_deg > 0.0
+                    && c.hfov_deg < 180.0
+                    && c.vfov_deg > 0.0
+                    && c.vfov_deg < 180.0)
+                {
                     return bad("camera fields of view must be in (0°, 180°)".into());
                 }
                 if !(c.max_range > c.min_range && c.min_range >= 0.0 && c.max_range.is_finite()) {
@@ -265,16 +279,24 @@ impl SensorSpec {
                 }
                 if self.kind == SensorKind::StructuredLight {
                     let Some(s) = &self.structured_light else {
-                        return bad("kind = \"structured_light\" needs a [structured_light] section".into());
+                        return bad(
+                            "kind = \"structured_light\" needs a [structured_light] section".into(),
+                        );
                     };
-                    if !(s.baseline > 0.0 && s.disparity_step_px > 0.0 && s.disparity_sigma_px >= 0.0) {
+                    if !(s.baseline > 0.0
+                        && s.disparity_step_px > 0.0
+                        && s.disparity_sigma_px >= 0.0)
+                    {
                         return bad("structured_light needs baseline > 0, disparity_step_px > 0, disparity_sigma_px ≥ 0".into());
                     }
                     if s.window % 2 == 0 || s.window > 63 {
                         return bad("structured_light.window must be odd and ≤ 63".into());
                     }
                     if !(0.0..=1.0).contains(&s.window_min_fraction) || !(s.inlier_px >= 0.0) {
-                        return bad("structured_light.window_min_fraction must be in [0, 1], inlier_px ≥ 0".into());
+                        return bad(
+                            "structured_light.window_min_fraction must be in [0, 1], inlier_px ≥ 0"
+                                .into(),
+                        );
                     }
                 }
                 1
@@ -282,7 +304,9 @@ impl SensorSpec {
         };
         let rays = self.ray_count();
         if rays > MAX_RAYS {
-            return bad(format!("{rays} rays per frame exceeds the limit {MAX_RAYS}"));
+            return bad(format!(
+                "{rays} rays per frame exceeds the limit {MAX_RAYS}"
+            ));
         }
         self.noise.validate(n_lasers)
     }
@@ -319,11 +343,17 @@ impl SensorSpec {
         self.validate()?;
         match self.kind {
             SensorKind::Lidar => {
-                let l = self.lidar.as_ref().ok_or_else(|| Error::config("sensor", "no [lidar]"))?;
+                let l = self
+                    .lidar
+                    .as_ref()
+                    .ok_or_else(|| Error::config("sensor", "no [lidar]"))?;
                 Ok(lidar_rays(l, self.rate_hz))
             }
             _ => {
-                let c = self.camera.as_ref().ok_or_else(|| Error::config("sensor", "no [camera]"))?;
+                let c = self
+                    .camera
+                    .as_ref()
+                    .ok_or_else(|| Error::config("sensor", "no [camera]"))?;
                 Ok(camera_rays(c))
             }
         }
@@ -341,7 +371,11 @@ fn lidar_rays(l: &LidarSpec, rate_hz: f64) -> RayPattern {
     let nl = l.vertical_deg.len();
     // Ring = rank of the elevation, 0 = lowest (ties by firing index).
     let mut order: Vec<usize> = (0..nl).collect();
-    order.sort_by(|&a, &b| l.vertical_deg[a].total_cmp(&l.vertical_deg[b]).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| {
+        l.vertical_deg[a]
+            .total_cmp(&l.vertical_deg[b])
+            .then(a.cmp(&b))
+    });
     let mut ring_of = vec![0u16; nl];
     for (r, &i) in order.iter().enumerate() {
         ring_of[i] = r as u16;

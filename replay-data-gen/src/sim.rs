@@ -222,7 +222,16 @@ impl<'a> Simulator<'a> {
                 let mut rng = Rng::stream(fseed, i as u64);
                 let dir = pose.rotate(self.rays.dirs[i]);
                 let b = bias[self.rays.laser[i] as usize];
-                let mut r = cast_radial(self.scene, &self.spec.noise, origin, dir, min_r, max_r, b, &mut rng)?;
+                let mut r = cast_radial(
+                    self.scene,
+                    &self.spec.noise,
+                    origin,
+                    dir,
+                    min_r,
+                    max_r,
+                    b,
+                    &mut rng,
+                )?;
                 if let Some(a) = wrap
                     && r.measured >= a
                 {
@@ -253,21 +262,28 @@ impl<'a> Simulator<'a> {
                 let body = self.rays.dirs[i];
                 let dir = pose.rotate(body);
                 let t_max = c.max_range / body[0];
-                let h = self.scene.bvh.intersect(to32(origin), to32(dir), t_max as f32)?;
+                let h = self
+                    .scene
+                    .bvh
+                    .intersect(to32(origin), to32(dir), t_max as f32)?;
                 let t = h.t as f64;
                 let depth = t * body[0];
                 if depth < c.min_range || depth > c.max_range {
                     return None;
                 }
                 let p = axpy3(origin, t, dir);
-                let v = [p[0] - projector[0], p[1] - projector[1], p[2] - projector[2]];
+                let v = [
+                    p[0] - projector[0],
+                    p[1] - projector[1],
+                    p[2] - projector[2],
+                ];
                 let l = dot3(v, v).sqrt();
                 let tol = (1e-4 * l).max(1e-3);
-                if let Some(ph) = self.scene.bvh.intersect(
-                    to32(projector),
-                    to32(normalize3(v)),
-                    (l - tol) as f32,
-                ) && (ph.t as f64) < l - tol
+                if let Some(ph) =
+                    self.scene
+                        .bvh
+                        .intersect(to32(projector), to32(normalize3(v)), (l - tol) as f32)
+                    && (ph.t as f64) < l - tol
                 {
                     return None; // in the projector's shadow
                 }
@@ -415,7 +431,11 @@ fn cast_radial(
     if noise.mirror_ghosts {
         let mut p = axpy3(origin, d, dir);
         let mut bounces = 0;
-        while scene.materials.get(scene.face_material[face as usize]).mirror {
+        while scene
+            .materials
+            .get(scene.face_material[face as usize])
+            .mirror
+        {
             if bounces >= noise.max_bounces {
                 return None;
             }
@@ -480,7 +500,11 @@ fn footprint_range(
     mp: &crate::noise::MixedPixels,
 ) -> (bool, f64) {
     // Two unit vectors perpendicular to dir.
-    let helper = if dir[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+    let helper = if dir[2].abs() < 0.9 {
+        [0.0, 0.0, 1.0]
+    } else {
+        [1.0, 0.0, 0.0]
+    };
     let u = normalize3([
         dir[1] * helper[2] - dir[2] * helper[1],
         dir[2] * helper[0] - dir[0] * helper[2],
@@ -518,7 +542,12 @@ fn footprint_range(
 
 /// Simulates `frames` frames of `sensor` over `scene` (both built-in names or TOML paths)
 /// with the scene's default trajectory, in the world frame, from `seed`. Returns the scans.
-pub fn simulate_scans(scene: &str, sensor: &str, frames: usize, seed: u64) -> Result<(Scene, Vec<Scan>)> {
+pub fn simulate_scans(
+    scene: &str,
+    sensor: &str,
+    frames: usize,
+    seed: u64,
+) -> Result<(Scene, Vec<Scan>)> {
     let spec = crate::scene::SceneSpec::load(scene)?;
     let built = spec.build(seed)?;
     let sensor = SensorSpec::load(sensor)?;
@@ -530,7 +559,9 @@ pub fn simulate_scans(scene: &str, sensor: &str, frames: usize, seed: u64) -> Re
     };
     let scans = {
         let sim = Simulator::new(&built, sensor, opts)?;
-        (0..frames).map(|k| sim.scan(k)).collect::<Result<Vec<_>>>()?
+        (0..frames)
+            .map(|k| sim.scan(k))
+            .collect::<Result<Vec<_>>>()?
     };
     Ok((built, scans))
 }

@@ -97,7 +97,11 @@ impl Trajectory {
                 if *radius <= 0.0 {
                     return Err(Error::config("turntable trajectory", "radius must be > 0"));
                 }
-                [centre.as_slice(), &[*radius, *height, *start_deg, *deg_per_frame]].concat()
+                [
+                    centre.as_slice(),
+                    &[*radius, *height, *start_deg, *deg_per_frame],
+                ]
+                .concat()
             }
         };
         if nums.iter().any(|v| !v.is_finite()) {
@@ -184,11 +188,7 @@ mod tests {
             let p = t.pose(k, 10.0);
             // Forward axis points at the centre.
             let f = p.rotate([1.0, 0.0, 0.0]);
-            let to_c = [
-                -p.translation[0],
-                -p.translation[1],
-                0.5 - p.translation[2],
-            ];
+            let to_c = [-p.translation[0], -p.translation[1], 0.5 - p.translation[2]];
             let l = (to_c[0] * to_c[0] + to_c[1] * to_c[1] + to_c[2] * to_c[2]).sqrt();
             let cos = (f[0] * to_c[0] + f[1] * to_c[1] + f[2] * to_c[2]) / l;
             assert!((cos - 1.0).abs() < 1e-9, "frame {k}: {cos}");

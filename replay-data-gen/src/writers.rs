@@ -20,7 +20,9 @@ pub fn native_name(k: usize) -> String {
 /// Writes a scan as one native gpcd frame file (`gpcd::io::frame::native` encoding).
 pub fn write_native(path: &Path, scan: &Scan) -> Result<()> {
     let bytes = native::encode(&scan_to_frame(scan));
-    write_atomic(path, |w| w.write_all(&bytes).map_err(|e| gpcd::Error::io(path, e)))?;
+    write_atomic(path, |w| {
+        w.write_all(&bytes).map_err(|e| gpcd::Error::io(path, e))
+    })?;
     Ok(())
 }
 
@@ -38,16 +40,36 @@ pub fn quaternion(r: &[[f64; 3]; 3]) -> [f64; 4] {
     let tr = r[0][0] + r[1][1] + r[2][2];
     let q = if tr > 0.0 {
         let s = (tr + 1.0).sqrt() * 2.0;
-        [0.25 * s, (r[2][1] - r[1][2]) / s, (r[0][2] - r[2][0]) / s, (r[1][0] - r[0][1]) / s]
+        [
+            0.25 * s,
+            (r[2][1] - r[1][2]) / s,
+            (r[0][2] - r[2][0]) / s,
+            (r[1][0] - r[0][1]) / s,
+        ]
     } else if r[0][0] > r[1][1] && r[0][0] > r[2][2] {
         let s = (1.0 + r[0][0] - r[1][1] - r[2][2]).sqrt() * 2.0;
-        [(r[2][1] - r[1][2]) / s, 0.25 * s, (r[0][1] + r[1][0]) / s, (r[0][2] + r[2][0]) / s]
+        [
+            (r[2][1] - r[1][2]) / s,
+            0.25 * s,
+            (r[0][1] + r[1][0]) / s,
+            (r[0][2] + r[2][0]) / s,
+        ]
     } else if r[1][1] > r[2][2] {
         let s = (1.0 + r[1][1] - r[0][0] - r[2][2]).sqrt() * 2.0;
-        [(r[0][2] - r[2][0]) / s, (r[0][1] + r[1][0]) / s, 0.25 * s, (r[1][2] + r[2][1]) / s]
+        [
+            (r[0][2] - r[2][0]) / s,
+            (r[0][1] + r[1][0]) / s,
+            0.25 * s,
+            (r[1][2] + r[2][1]) / s,
+        ]
     } else {
         let s = (1.0 + r[2][2] - r[0][0] - r[1][1]).sqrt() * 2.0;
-        [(r[1][0] - r[0][1]) / s, (r[0][2] + r[2][0]) / s, (r[1][2] + r[2][1]) / s, 0.25 * s]
+        [
+            (r[1][0] - r[0][1]) / s,
+            (r[0][2] + r[2][0]) / s,
+            (r[1][2] + r[2][1]) / s,
+            0.25 * s,
+        ]
     };
     let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
     [q[0] / n, q[1] / n, q[2] / n, q[3] / n]
@@ -125,7 +147,13 @@ pub fn write_pcd_pair(
     world: bool,
 ) -> Result<()> {
     let vp = if world { scan.pose } else { Pose::IDENTITY };
-    write_pcd(&dir.join(format!("{name}{k:05}.pcd")), scan, true, materials, &vp)?;
+    write_pcd(
+        &dir.join(format!("{name}{k:05}.pcd")),
+        scan,
+        true,
+        materials,
+        &vp,
+    )?;
     write_pcd(
         &dir.join(format!("{name}_noisy{k:05}.pcd")),
         scan,

@@ -17,7 +17,11 @@ fn plane_ranges_are_height_over_sine_of_depression() {
     for i in 0..s.len() {
         let el = [-10.0f64, -20.0, -35.0][i % 3].to_radians();
         let expect = h / (-el).sin();
-        assert!((s.range[i] as f64 - expect).abs() < 1e-4, "{} vs {expect}", s.range[i]);
+        assert!(
+            (s.range[i] as f64 - expect).abs() < 1e-4,
+            "{} vs {expect}",
+            s.range[i]
+        );
         assert!(s.clean[i][2].abs() < 1e-5, "clean point on the plane");
         assert_eq!(s.noisy[i], s.clean[i], "no noise configured");
         assert_eq!(s.object_id[i], 1);
@@ -27,7 +31,10 @@ fn plane_ranges_are_height_over_sine_of_depression() {
 #[test]
 fn sphere_ranges_follow_the_closed_form() {
     let (r, d) = (1.0f64, 5.0f64);
-    let scene = scene_of(&[(at(icosphere(r as f32, 6), [d, 0.0, 0.0]), "default")], &[]);
+    let scene = scene_of(
+        &[(at(icosphere(r as f32, 6), [d, 0.0, 0.0]), "default")],
+        &[],
+    );
     let spec = lidar(&[0.0], (-8.0, 8.0, 0.5), 120.0);
     let sim = Simulator::new(&scene, spec, standing([0.0; 3], 1)).unwrap();
     let s = sim.scan(0).unwrap();
@@ -38,7 +45,10 @@ fn sphere_ranges_follow_the_closed_form() {
         let a = s.azimuth[i] as f64;
         let expect = d * a.cos() - (r * r - d * d * a.sin() * a.sin()).sqrt();
         let got = s.range[i] as f64;
-        assert!(got >= expect - 1e-4 && got <= expect + 2e-3, "az {a}: {got} vs {expect}");
+        assert!(
+            got >= expect - 1e-4 && got <= expect + 2e-3,
+            "az {a}: {got} vs {expect}"
+        );
     }
     let mid = s.azimuth.iter().position(|a| a.abs() < 1e-6).unwrap();
     assert!((s.range[mid] as f64 - (d - r)).abs() < 2e-4);
@@ -47,7 +57,10 @@ fn sphere_ranges_follow_the_closed_form() {
 #[test]
 fn box_face_ranges_and_misses() {
     // Unit-half-size cube centred at x = 4: the face x = 3 spans |y| ≤ 1.
-    let scene = scene_of(&[(at(cuboid([1.0, 1.0, 1.0]), [4.0, 0.0, 0.0]), "default")], &[]);
+    let scene = scene_of(
+        &[(at(cuboid([1.0, 1.0, 1.0]), [4.0, 0.0, 0.0]), "default")],
+        &[],
+    );
     let spec = lidar(&[0.0], (-30.0, 30.0, 1.0), 120.0);
     let sim = Simulator::new(&scene, spec, standing([0.0; 3], 1)).unwrap();
     let s = sim.scan(0).unwrap();
@@ -72,7 +85,11 @@ fn box_face_ranges_and_misses() {
 fn ring_and_azimuth_counts_per_turn_match_the_presets() {
     // A closed sphere around the sensor: every ray of every preset hits.
     let scene = scene_of(&[(icosphere(20.0, 3), "plaster")], &[]);
-    for (name, lasers, steps) in [("hdl64", 64, 2083), ("hdl32", 32, 2083), ("vlp16", 16, 1800)] {
+    for (name, lasers, steps) in [
+        ("hdl64", 64, 2083),
+        ("hdl32", 32, 2083),
+        ("vlp16", 16, 1800),
+    ] {
         let spec = SensorSpec::load(name).unwrap();
         let sim = Simulator::new(&scene, spec, standing([0.0, 0.0, 0.0], 3)).unwrap();
         let s = sim.scan(0).unwrap();
@@ -117,18 +134,30 @@ fn tof_is_organised_and_backfolds() {
     let wall = at(cuboid([0.5, 50.0, 50.0]), [7.5, 0.0, 0.0]);
     let scene = scene_of(&[(wall, "plaster")], &[]);
     for backfold in [false, true] {
-        let sim = Simulator::new(&scene, tof(16, 12, 30.0, 10.0, backfold), standing([0.0; 3], 1)).unwrap();
+        let sim = Simulator::new(
+            &scene,
+            tof(16, 12, 30.0, 10.0, backfold),
+            standing([0.0; 3], 1),
+        )
+        .unwrap();
         let s = sim.scan(0).unwrap();
         assert_eq!((s.height, s.width, s.len()), (12, 16, 192));
         for i in 0..s.len() {
             let true_r = common::dist(s.clean[i], [0.0; 3]);
             let expect = if backfold { true_r - 5.0 } else { true_r };
-            assert!((s.range[i] as f64 - expect).abs() < 1e-4, "{} vs {expect}", s.range[i]);
+            assert!(
+                (s.range[i] as f64 - expect).abs() < 1e-4,
+                "{} vs {expect}",
+                s.range[i]
+            );
             assert_eq!(s.ring[i] as usize, i / 16, "ring = image row");
         }
     }
     // Misses stay in the grid as NaN.
-    let tiny = scene_of(&[(at(cuboid([0.1, 0.1, 0.1]), [3.0, 0.0, 0.0]), "plaster")], &[]);
+    let tiny = scene_of(
+        &[(at(cuboid([0.1, 0.1, 0.1]), [3.0, 0.0, 0.0]), "plaster")],
+        &[],
+    );
     let sim = Simulator::new(&tiny, tof(16, 12, 30.0, 10.0, false), standing([0.0; 3], 1)).unwrap();
     let s = sim.scan(0).unwrap();
     assert_eq!(s.len(), 192);

@@ -55,7 +55,10 @@ fn gaussian_noise_along_the_ray_has_the_configured_sigma() {
     let (m, sd) = mean_std(&e);
     // Standard errors: 0.05/√18000 = 3.7e-4 for the mean; σ/√(2n) = 2.6e-4 for σ.
     assert!((m - 0.01).abs() < 4.0 * 0.05 / n.sqrt(), "mean {m}");
-    assert!((sd - 0.05).abs() < 4.0 * 0.05 / (2.0 * n).sqrt(), "sigma {sd}");
+    assert!(
+        (sd - 0.05).abs() < 4.0 * 0.05 / (2.0 * n).sqrt(),
+        "sigma {sd}"
+    );
     // Gaussian: ≈ 68.3 % within one σ of the mean.
     let within = e.iter().filter(|x| (*x - 0.01).abs() < 0.05).count() as f64 / n;
     assert!((within - 0.6827).abs() < 0.015, "{within}");
@@ -86,8 +89,14 @@ fn per_laser_bias_fixed_and_redrawn() {
     // Redrawn per frame: Gaussian with σ_bias; the per-laser means change between frames and
     // over many lasers and frames spread with σ_bias.
     for bias in [
-        BiasSpec::Gaussian { mu: 0.0, sigma: 0.078 },
-        BiasSpec::Laplace { mu: 0.0, sigma: 0.078 },
+        BiasSpec::Gaussian {
+            mu: 0.0,
+            sigma: 0.078,
+        },
+        BiasSpec::Laplace {
+            mu: 0.0,
+            sigma: 0.078,
+        },
     ] {
         let laplace = matches!(bias, BiasSpec::Laplace { .. });
         let elev: Vec<f64> = (0..64).map(|i| -30.0 + i as f64 * 0.9).collect();
@@ -138,7 +147,10 @@ fn reflectivity_drop_rule_beyond_fifty_metres() {
         (52.0, "faint", false),
     ];
     for (radius, mat, kept) in cases {
-        let scene = scene_of(&[(icosphere(radius, 3), mat)], &[dark.clone(), faint.clone()]);
+        let scene = scene_of(
+            &[(icosphere(radius, 3), mat)],
+            &[dark.clone(), faint.clone()],
+        );
         let mut spec = lidar(&[0.0], (0.0, 360.0, 1.0), 120.0);
         spec.noise.reflectivity = Some(rule.clone());
         let sim = Simulator::new(&scene, spec, standing([0.0; 3], 1)).unwrap();
@@ -175,10 +187,17 @@ fn mirrors_make_ghosts_along_the_original_ray() {
         assert_eq!(s.len(), 1);
         if ghosts {
             assert_eq!(s.return_type[0], RETURN_GHOST);
-            assert!((s.range[0] as f64 - 3.0 * 2f64.sqrt()).abs() < 1e-3, "{}", s.range[0]);
+            assert!(
+                (s.range[0] as f64 - 3.0 * 2f64.sqrt()).abs() < 1e-3,
+                "{}",
+                s.range[0]
+            );
             assert_eq!(s.object_id[0], 2, "the ghost carries the wall's id");
             let p = s.clean[0];
-            assert!((p[0] - 3.0).abs() < 1e-3 && (p[1] - 3.0).abs() < 1e-3, "{p:?}");
+            assert!(
+                (p[0] - 3.0).abs() < 1e-3 && (p[1] - 3.0).abs() < 1e-3,
+                "{p:?}"
+            );
         } else {
             assert!((s.range[0] as f64 - 2.0 * 2f64.sqrt()).abs() < 1e-3);
             assert_eq!(s.object_id[0], 1);
@@ -199,7 +218,9 @@ fn mixed_pixels_appear_at_depth_edges_only() {
     });
     let sim = Simulator::new(&scene, spec, standing([0.0; 3], 1)).unwrap();
     let s = sim.scan(0).unwrap();
-    let mixed: Vec<usize> = (0..s.len()).filter(|&i| s.return_type[i] == RETURN_MIXED).collect();
+    let mixed: Vec<usize> = (0..s.len())
+        .filter(|&i| s.return_type[i] == RETURN_MIXED)
+        .collect();
     assert!(!mixed.is_empty());
     for &i in &mixed {
         // Only within the beam half-angle (1.5 mrad) of the edge, with a range in between.
@@ -239,7 +260,10 @@ fn structured_light_quantises_disparity_and_casts_shadows() {
     let depth_q = |i: usize| s.noisy[i][0] as f64; // x is depth for a camera looking along +x
     for i in (0..s.len()).filter(|&i| s.noisy[i][0].is_finite()) {
         let q = fb / depth_q(i);
-        assert!((q * 8.0 - (q * 8.0).round()).abs() < 1e-3, "disparity {q} not on 1/8 px");
+        assert!(
+            (q * 8.0 - (q * 8.0).round()).abs() < 1e-3,
+            "disparity {q} not on 1/8 px"
+        );
         assert!((depth_q(i) - 2.345).abs() < 2.345 * 2.345 / fb * 0.0625 + 1e-4);
         assert!((s.clean[i][0] as f64 - 2.345).abs() < 1e-4);
     }
@@ -249,8 +273,12 @@ fn structured_light_quantises_disparity_and_casts_shadows() {
     let scene2 = scene_of(&[(wall, "plaster"), (pole, "plaster")], &[]);
     let sim2 = Simulator::new(&scene2, spec, standing([0.0; 3], 1)).unwrap();
     let s2 = sim2.scan(0).unwrap();
-    assert!(s2.returns() < s.returns(), "shadow and pole edges invalidate pixels");
+    assert!(
+        s2.returns() < s.returns(),
+        "shadow and pole edges invalidate pixels"
+    );
     let row = 24 * 64;
-    let centre = (0..64).filter(|&u| s2.object_id[row + u] == 1 && s2.noisy[row + u][0].is_finite());
+    let centre =
+        (0..64).filter(|&u| s2.object_id[row + u] == 1 && s2.noisy[row + u][0].is_finite());
     assert!(centre.count() > 20);
 }

@@ -77,7 +77,10 @@ fn clean_points_lie_on_the_mesh_and_noisy_ones_do_not() {
     // (less at grazing incidence), far above the clean points'.
     assert!(mean_noisy > 0.1 * sigma * sigma, "noisy P2M {mean_noisy}");
     let off = noisy.iter().filter(|&&d| d > 1e-6).count() as f64 / noisy.len() as f64;
-    assert!(off > 0.9, "only {off} of the noisy points are off the surface");
+    assert!(
+        off > 0.9,
+        "only {off} of the noisy points are off the surface"
+    );
 }
 
 #[test]
@@ -118,7 +121,17 @@ fn run_folder_has_every_format_and_reads_back() {
     let sim = Simulator::new(&scene, sensor, opts).unwrap();
     let formats = Formats::parse("native,pcd,las,laz").unwrap();
     let mut calls = 0;
-    let sum = run_to_dir(&sim, &scene, 2, 5, OutputFrame::World, formats, &dir, |_| calls += 1).unwrap();
+    let sum = run_to_dir(
+        &sim,
+        &scene,
+        2,
+        5,
+        OutputFrame::World,
+        formats,
+        &dir,
+        |_| calls += 1,
+    )
+    .unwrap();
     assert_eq!(calls, 2);
     let frames = load_frames(&dir).unwrap();
     assert_eq!(frames.len(), 2);
@@ -137,14 +150,28 @@ fn run_folder_has_every_format_and_reads_back() {
     }
     let clean_pcd = std::fs::read_to_string(dir.join("pcd/vlp1600001.pcd")).unwrap();
     let scan1 = frame_to_scan(&frames[1]).unwrap();
-    let p: Vec<f32> = clean_pcd.lines().nth(11).unwrap().split(' ').take(3).map(|v| v.parse().unwrap()).collect();
+    let p: Vec<f32> = clean_pcd
+        .lines()
+        .nth(11)
+        .unwrap()
+        .split(' ')
+        .take(3)
+        .map(|v| v.parse().unwrap())
+        .collect();
     assert_eq!(p, scan1.clean[0].to_vec());
     // LAS and LAZ: every return, clean xyz in the extra bytes (described by the VLR).
     for file in ["scan.las", "scan.laz"] {
         let mut r = las::Reader::from_path(dir.join(file)).unwrap();
         let h = r.header().clone();
-        assert_eq!(h.number_of_points() as usize, frames[0].len() + frames[1].len());
-        let vlr = h.vlrs().iter().find(|v| v.user_id == "LASF_Spec" && v.record_id == 4).unwrap();
+        assert_eq!(
+            h.number_of_points() as usize,
+            frames[0].len() + frames[1].len()
+        );
+        let vlr = h
+            .vlrs()
+            .iter()
+            .find(|v| v.user_id == "LASF_Spec" && v.record_id == 4)
+            .unwrap();
         assert_eq!(vlr.data.len() % 192, 0);
         assert_eq!(&vlr.data[4..11], b"clean_x");
         let pts: Vec<las::Point> = r.read_all().unwrap().points().map(|p| p.unwrap()).collect();
@@ -198,7 +225,10 @@ fn shared_meshes_can_be_placed_and_scanned() {
         }
     }
     let ext = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
-    assert!((ext - 1.0).abs() < 1e-4 && lo[2].abs() < 1e-5, "{lo:?} {hi:?}");
+    assert!(
+        (ext - 1.0).abs() < 1e-4 && lo[2].abs() < 1e-5,
+        "{lo:?} {hi:?}"
+    );
     let sensor = SensorSpec::load("tof").unwrap();
     let opts = SimOptions {
         seed: 1,
@@ -219,9 +249,20 @@ fn bad_inputs_are_errors_not_panics() {
     assert!(simulate("no-such-scene", "vlp16", 1, 1).is_err());
     assert!(simulate("street-small", "no-such-sensor", 1, 1).is_err());
     let p = std::path::Path::new("x.toml");
-    assert!(SceneSpec::parse("name = \"x\"\n[street]\nlength = -5.0", p, ".".into()).unwrap().build(1).is_err());
+    assert!(
+        SceneSpec::parse("name = \"x\"\n[street]\nlength = -5.0", p, ".".into())
+            .unwrap()
+            .build(1)
+            .is_err()
+    );
     assert!(SceneSpec::parse("name = \"x\"\n[street]\nlengthh = 5.0", p, ".".into()).is_err());
-    assert!(SceneSpec::parse("name = \"x\"", p, ".".into()).unwrap().build(1).is_err(), "empty scene");
+    assert!(
+        SceneSpec::parse("name = \"x\"", p, ".".into())
+            .unwrap()
+            .build(1)
+            .is_err(),
+        "empty scene"
+    );
     let nan_traj = "name = \"x\"\n[ground]\nsize = 4.0\n[trajectory]\nkind = \"static\"\nposition = [0.0, nan, 1.0]";
     let spec = SceneSpec::parse(nan_traj, p, ".".into()).unwrap();
     let scene = spec.build(1).unwrap();

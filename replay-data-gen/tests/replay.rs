@@ -37,7 +37,11 @@ async fn replay_delivers_every_frame_once_in_order() {
     )
     .await
     .unwrap();
-    assert!(rep.wait_for_subscriber(Duration::from_secs(10)).await.unwrap());
+    assert!(
+        rep.wait_for_subscriber(Duration::from_secs(10))
+            .await
+            .unwrap()
+    );
     let t0 = std::time::Instant::now();
     let stats = rep.run(&frames, Some(2)).await.unwrap();
     let took = t0.elapsed().as_secs_f64();
@@ -84,7 +88,11 @@ async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
     assert!(key.starts_with("0/points_raw/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_"));
     // Subscribe as a ROS-side reader would: any type hash.
     let sub = b
-        .declare_subscriber(TopicKey::pointcloud2(0, "/points_raw").unwrap().subscribe_expr())
+        .declare_subscriber(
+            TopicKey::pointcloud2(0, "/points_raw")
+                .unwrap()
+                .subscribe_expr(),
+        )
         .await
         .unwrap();
     let mut rep = Replayer::new(
@@ -98,7 +106,11 @@ async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
     )
     .await
     .unwrap();
-    assert!(rep.wait_for_subscriber(Duration::from_secs(10)).await.unwrap());
+    assert!(
+        rep.wait_for_subscriber(Duration::from_secs(10))
+            .await
+            .unwrap()
+    );
     rep.run(&frames, Some(1)).await.unwrap();
     for (i, f) in frames.iter().enumerate() {
         let s = tokio::time::timeout(Duration::from_secs(5), sub.recv_async())
@@ -111,7 +123,10 @@ async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
         assert_eq!(att.source_timestamp_ns, msg.stamp_ns);
         assert_eq!(msg.data, f.data);
         assert_eq!(msg.fields, f.fields);
-        assert_eq!((msg.width, msg.height, &msg.frame_id), (f.width, f.height, &f.frame_id));
+        assert_eq!(
+            (msg.width, msg.height, &msg.frame_id),
+            (f.width, f.height, &f.frame_id)
+        );
     }
     rep.close().unwrap();
     b.close().await.unwrap();

@@ -1,10 +1,10 @@
 //! `replay-data-gen bench`: BVH build time, one frame's worth of bare ray casts (first hit
 //! only), and one fully simulated frame (noise, drop rule, assembly), best and median of N.
 
+use rayon::prelude::*;
 use replay_data_gen::pose::to32;
 use replay_data_gen::sim::{DEFAULT_START_NS, OutputFrame, SimOptions, Simulator};
 use replay_data_gen::{SceneSpec, SensorSpec};
-use rayon::prelude::*;
 use std::time::Instant;
 
 #[derive(clap::Args, Debug)]
@@ -59,7 +59,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let sim = Simulator::new(&scene, sensor, opts)?;
     let pose = sim.pose(0);
     let o = to32(pose.translation);
-    let dirs: Vec<[f32; 3]> = sim.rays().dirs.iter().map(|d| to32(pose.rotate(*d))).collect();
+    let dirs: Vec<[f32; 3]> = sim
+        .rays()
+        .dirs
+        .iter()
+        .map(|d| to32(pose.rotate(*d)))
+        .collect();
     let max_r = sim.sensor().max_range() as f32;
     let mut cast = Vec::new();
     let mut hits = 0;

@@ -74,7 +74,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .wait_for_subscriber(Duration::from_secs_f64(a.wait_subscriber))
                 .await?;
             if !found {
-                eprintln!("no subscriber after {} s; publishing anyway", a.wait_subscriber);
+                eprintln!(
+                    "no subscriber after {} s; publishing anyway",
+                    a.wait_subscriber
+                );
             }
         }
         eprintln!(
@@ -82,7 +85,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             frames.len(),
             rep.key(),
             a.rate,
-            if a.looping { " (looping; Ctrl-C stops)" } else { "" }
+            if a.looping {
+                " (looping; Ctrl-C stops)"
+            } else {
+                ""
+            }
         );
         let loops = if a.looping { None } else { Some(1) };
         let stats = tokio::select! {

@@ -38,7 +38,9 @@ impl ObjectClass {
     /// (unclassified).
     pub fn las_class(self) -> u8 {
         match self {
-            ObjectClass::Road | ObjectClass::Sidewalk | ObjectClass::Kerb | ObjectClass::Ground => 2,
+            ObjectClass::Road | ObjectClass::Sidewalk | ObjectClass::Kerb | ObjectClass::Ground => {
+                2
+            }
             ObjectClass::Tree => 5,
             ObjectClass::Building => 6,
             _ => 1,

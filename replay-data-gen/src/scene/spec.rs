@@ -40,10 +40,7 @@ use std::path::{Path, PathBuf};
 
 /// Built-in scene files: (name, TOML text).
 pub const BUILTIN_SCENES: &[(&str, &str)] = &[
-    (
-        "street",
-        include_str!("../../../config/scenes/street.toml"),
-    ),
+    ("street", include_str!("../../../config/scenes/street.toml")),
     (
         "street-small",
         include_str!("../../../config/scenes/street-small.toml"),
@@ -171,7 +168,9 @@ impl Shape {
                 minor,
                 segments,
             } => primitives::torus(major, minor, segments, (segments / 2).max(3)),
-            Shape::Box { size } => primitives::cuboid([size[0] / 2.0, size[1] / 2.0, size[2] / 2.0]),
+            Shape::Box { size } => {
+                primitives::cuboid([size[0] / 2.0, size[1] / 2.0, size[2] / 2.0])
+            }
             Shape::Plane { size, cells } => primitives::plane(size, cells.clamp(1, 2048)),
             Shape::Cylinder {
                 radius,
@@ -346,10 +345,17 @@ impl SceneSpec {
         }
         for (i, p) in self.primitives.iter().enumerate() {
             let mat = b.material(&p.material)?;
-            let name = p.name.clone().unwrap_or_else(|| format!("primitive_{}", i + 1));
+            let name = p
+                .name
+                .clone()
+                .unwrap_or_else(|| format!("primitive_{}", i + 1));
             let id = b.object(p.class, name);
             let pose = placement(p.position, p.rotation_deg);
-            b.add(id, &shapes::transformed(&p.shape.mesh(), [1.0; 3], &pose), mat);
+            b.add(
+                id,
+                &shapes::transformed(&p.shape.mesh(), [1.0; 3], &pose),
+                mat,
+            );
         }
         for (i, m) in self.meshes.iter().enumerate() {
             let path = self.resolve(&m.path)?;
@@ -360,9 +366,8 @@ impl SceneSpec {
                 ));
             }
             let mesh = gpcd::io::read_mesh(&path)?;
-            let placed = place_mesh(&mesh, m).map_err(|reason| {
-                Error::config(format!("mesh {}", path.display()), reason)
-            })?;
+            let placed = place_mesh(&mesh, m)
+                .map_err(|reason| Error::config(format!("mesh {}", path.display()), reason))?;
             let mat = b.material(&m.material)?;
             let name = m.name.clone().unwrap_or_else(|| {
                 path.file_stem()
@@ -422,7 +427,10 @@ fn validate_street(st: &StreetParams) -> Result<()> {
         }
     }
     if st.building_width[0] <= 0.5 {
-        return Err(Error::config("street.building_width", "minimum must exceed 0.5 m"));
+        return Err(Error::config(
+            "street.building_width",
+            "minimum must exceed 0.5 m",
+        ));
     }
     Ok(())
 }
@@ -448,7 +456,8 @@ fn place_mesh(mesh: &TriMesh, m: &MeshSpec) -> std::result::Result<TriMesh, Stri
     if !(s > 0.0 && s.is_finite()) {
         return Err(format!("scale must be positive, got {s}"));
     }
-    v.iter_mut().for_each(|p| *p = [p[0] * s, p[1] * s, p[2] * s]);
+    v.iter_mut()
+        .for_each(|p| *p = [p[0] * s, p[1] * s, p[2] * s]);
     let (mut lo, mut hi) = ([f32::INFINITY; 3], [f32::NEG_INFINITY; 3]);
     for p in &v {
         for a in 0..3 {
@@ -459,10 +468,13 @@ fn place_mesh(mesh: &TriMesh, m: &MeshSpec) -> std::result::Result<TriMesh, Stri
     if let Some(fit) = m.fit {
         let ext = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
         if !(fit > 0.0 && fit.is_finite() && ext > 0.0) {
-            return Err(format!("fit must be positive and the mesh non-degenerate (fit {fit}, extent {ext})"));
+            return Err(format!(
+                "fit must be positive and the mesh non-degenerate (fit {fit}, extent {ext})"
+            ));
         }
         let k = fit / ext;
-        v.iter_mut().for_each(|p| *p = [p[0] * k, p[1] * k, p[2] * k]);
+        v.iter_mut()
+            .for_each(|p| *p = [p[0] * k, p[1] * k, p[2] * k]);
         for a in 0..3 {
             lo[a] *= k;
             hi[a] *= k;

@@ -102,8 +102,12 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
     let mut m = MeshBuf::default();
     let camber = p.road_camber;
     // Two halves so the crown line is a row of vertices.
-    m.grid_fn(-half, half, -rw, 0.0, p.ground_cell, true, |_, y| camber * (rw + y));
-    m.grid_fn(-half, half, 0.0, rw, p.ground_cell, true, |_, y| camber * (rw - y));
+    m.grid_fn(-half, half, -rw, 0.0, p.ground_cell, true, |_, y| {
+        camber * (rw + y)
+    });
+    m.grid_fn(-half, half, 0.0, rw, p.ground_cell, true, |_, y| {
+        camber * (rw - y)
+    });
     b.add(road, &m.finish(), asphalt);
     let mz = camber * rw + 0.004;
     let mut m = MeshBuf::default();
@@ -124,12 +128,25 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
         let y = side * kerb_y;
         // Vertical face towards the road.
         if side > 0.0 {
-            m.quad([-half, y, 0.0], [-half, y, kh], [half, y, kh], [half, y, 0.0]);
+            m.quad(
+                [-half, y, 0.0],
+                [-half, y, kh],
+                [half, y, kh],
+                [half, y, 0.0],
+            );
         } else {
-            m.quad([-half, y, 0.0], [half, y, 0.0], [half, y, kh], [-half, y, kh]);
+            m.quad(
+                [-half, y, 0.0],
+                [half, y, 0.0],
+                [half, y, kh],
+                [-half, y, kh],
+            );
         }
         b.add(kerb, &m.finish(), concrete);
-        let walk = b.object(ObjectClass::Sidewalk, format!("sidewalk_{}", side_name(side)));
+        let walk = b.object(
+            ObjectClass::Sidewalk,
+            format!("sidewalk_{}", side_name(side)),
+        );
         let mut m = MeshBuf::default();
         let (y0, y1) = if side > 0.0 {
             (kerb_y, far_y)
@@ -171,7 +188,11 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
             b.add(id, &win, glass);
             let top = aabb(
                 [x, spec.y.min(spec.y + side * p.building_depth), kh + h],
-                [x + w, spec.y.max(spec.y + side * p.building_depth), kh + h + 0.3],
+                [
+                    x + w,
+                    spec.y.max(spec.y + side * p.building_depth),
+                    kh + h + 0.3,
+                ],
             );
             b.add(id, &top, roof);
             x += w + rng.range(p.building_gap[0] as f64, p.building_gap[1] as f64) as f32;
@@ -210,7 +231,11 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
             n_car += 1;
             let id = b.object(ObjectClass::Car, format!("car_{n_car}"));
             let paint = (paint_base + rng.below(palette.len())) as u16;
-            let yaw = if side > 0.0 { std::f64::consts::PI } else { 0.0 };
+            let yaw = if side > 0.0 {
+                std::f64::consts::PI
+            } else {
+                0.0
+            };
             let pose = Pose::from_ypr(
                 yaw + rng.range(-0.03, 0.03),
                 0.0,
@@ -247,8 +272,10 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
             );
             // Arm over the road and a lamp head.
             let (ya, yb) = (y - side * 1.6, y);
-            m.mesh
-                .append(&aabb([x - 0.05, ya.min(yb), kh + 6.3], [x + 0.05, ya.max(yb), kh + 6.4]));
+            m.mesh.append(&aabb(
+                [x - 0.05, ya.min(yb), kh + 6.3],
+                [x + 0.05, ya.max(yb), kh + 6.4],
+            ));
             m.mesh.append(&aabb(
                 [x - 0.25, ya - 0.15, kh + 6.1],
                 [x + 0.25, ya + 0.15, kh + 6.3],
@@ -284,7 +311,12 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
         let crown = transformed(
             &crown,
             [r, r, r * 1.15],
-            &Pose::from_ypr(0.0, 0.0, 0.0, [x as f64, y as f64, (kh + trunk_h + r) as f64]),
+            &Pose::from_ypr(
+                0.0,
+                0.0,
+                0.0,
+                [x as f64, y as f64, (kh + trunk_h + r) as f64],
+            ),
         );
         b.add(id, &crown, foliage);
     }
@@ -307,16 +339,30 @@ pub fn build_street(b: &mut SceneBuilder, p: &StreetParams, seed: u64) -> Result
         let s = rng.range(0.9, 1.08) as f32;
         let id = b.object(ObjectClass::Pedestrian, format!("pedestrian_{}", k + 1));
         let mut body = MeshBuf::default();
-        body.mesh.append(&aabb([-0.1, -0.17, 0.0], [0.1, -0.03, 0.85])); // legs
-        body.mesh.append(&aabb([-0.1, 0.03, 0.0], [0.1, 0.17, 0.85]));
-        body.mesh.append(&aabb([-0.13, -0.22, 0.85], [0.13, 0.22, 1.45])); // torso
-        body.mesh.append(&aabb([-0.06, -0.3, 0.8], [0.06, -0.22, 1.42])); // arms
-        body.mesh.append(&aabb([-0.06, 0.22, 0.8], [0.06, 0.3, 1.42]));
+        body.mesh
+            .append(&aabb([-0.1, -0.17, 0.0], [0.1, -0.03, 0.85])); // legs
+        body.mesh
+            .append(&aabb([-0.1, 0.03, 0.0], [0.1, 0.17, 0.85]));
+        body.mesh
+            .append(&aabb([-0.13, -0.22, 0.85], [0.13, 0.22, 1.45])); // torso
+        body.mesh
+            .append(&aabb([-0.06, -0.3, 0.8], [0.06, -0.22, 1.42])); // arms
+        body.mesh
+            .append(&aabb([-0.06, 0.22, 0.8], [0.06, 0.3, 1.42]));
         b.add(id, &transformed(&body.finish(), [s; 3], &pose), clothing);
-        let h = transformed(&head, [s; 3], &pose_then(&pose, [0.0, 0.0, 1.58 * s as f64]));
+        let h = transformed(
+            &head,
+            [s; 3],
+            &pose_then(&pose, [0.0, 0.0, 1.58 * s as f64]),
+        );
         b.add(id, &h, skin);
     }
-    tracing::debug!(buildings = n_building, cars = n_car, trees = n_trees, "street laid out");
+    tracing::debug!(
+        buildings = n_building,
+        cars = n_car,
+        trees = n_trees,
+        "street laid out"
+    );
     Ok(())
 }
 
@@ -364,7 +410,10 @@ fn building(f: &Facade, p: &StreetParams) -> (gpcd::geometry::TriMesh, gpcd::geo
     let bays = (((f.x1 - f.x0) / p.bay_width).floor() as usize).max(1);
     let bay = (f.x1 - f.x0) / bays as f32;
     let fh = f.height / floors as f32;
-    let (ww, wh) = (p.window_size[0].min(bay * 0.8), p.window_size[1].min(fh * 0.8));
+    let (ww, wh) = (
+        p.window_size[0].min(bay * 0.8),
+        p.window_size[1].min(fh * 0.8),
+    );
     let r = p.window_recess;
     for i in 0..floors {
         let (ca, cb) = (z0 + i as f32 * fh, z0 + (i + 1) as f32 * fh);
@@ -384,10 +433,30 @@ fn building(f: &Facade, p: &StreetParams) -> (gpcd::geometry::TriMesh, gpcd::geo
             rect(&mut wall, xa, wx0, wz0, wz1, 0.0);
             rect(&mut wall, wx1, xb, wz0, wz1, 0.0);
             // Reveals: sill, lintel, jambs, facing into the recess.
-            let sill = [at(wx0, wz0, 0.0), at(wx1, wz0, 0.0), at(wx1, wz0, r), at(wx0, wz0, r)];
-            let lintel = [at(wx0, wz1, 0.0), at(wx0, wz1, r), at(wx1, wz1, r), at(wx1, wz1, 0.0)];
-            let left = [at(wx0, wz0, 0.0), at(wx0, wz0, r), at(wx0, wz1, r), at(wx0, wz1, 0.0)];
-            let right = [at(wx1, wz0, 0.0), at(wx1, wz1, 0.0), at(wx1, wz1, r), at(wx1, wz0, r)];
+            let sill = [
+                at(wx0, wz0, 0.0),
+                at(wx1, wz0, 0.0),
+                at(wx1, wz0, r),
+                at(wx0, wz0, r),
+            ];
+            let lintel = [
+                at(wx0, wz1, 0.0),
+                at(wx0, wz1, r),
+                at(wx1, wz1, r),
+                at(wx1, wz1, 0.0),
+            ];
+            let left = [
+                at(wx0, wz0, 0.0),
+                at(wx0, wz0, r),
+                at(wx0, wz1, r),
+                at(wx0, wz1, 0.0),
+            ];
+            let right = [
+                at(wx1, wz0, 0.0),
+                at(wx1, wz1, 0.0),
+                at(wx1, wz1, r),
+                at(wx1, wz0, r),
+            ];
             for q in [sill, lintel, left, right] {
                 if s > 0.0 {
                     wall.quad(q[0], q[1], q[2], q[3]);
@@ -401,18 +470,40 @@ fn building(f: &Facade, p: &StreetParams) -> (gpcd::geometry::TriMesh, gpcd::geo
             let (d0, d1) = (r - 0.06, r);
             let (ya, yb) = (f.y + s * d0, f.y + s * d1);
             let (ya, yb) = (ya.min(yb), ya.max(yb));
-            wall.mesh.append(&aabb([xm - 0.03, ya, wz0], [xm + 0.03, yb, wz1]));
-            wall.mesh.append(&aabb([wx0, ya, zt - 0.03], [wx1, yb, zt + 0.03]));
+            wall.mesh
+                .append(&aabb([xm - 0.03, ya, wz0], [xm + 0.03, yb, wz1]));
+            wall.mesh
+                .append(&aabb([wx0, ya, zt - 0.03], [wx1, yb, zt + 0.03]));
         }
     }
     // Side walls and the back wall (normals outwards).
     let (ya, yb) = (f.y.min(back), f.y.max(back));
-    wall.quad([f.x0, ya, z0], [f.x0, ya, z1], [f.x0, yb, z1], [f.x0, yb, z0]);
-    wall.quad([f.x1, ya, z0], [f.x1, yb, z0], [f.x1, yb, z1], [f.x1, ya, z1]);
+    wall.quad(
+        [f.x0, ya, z0],
+        [f.x0, ya, z1],
+        [f.x0, yb, z1],
+        [f.x0, yb, z0],
+    );
+    wall.quad(
+        [f.x1, ya, z0],
+        [f.x1, yb, z0],
+        [f.x1, yb, z1],
+        [f.x1, ya, z1],
+    );
     if s > 0.0 {
-        wall.quad([f.x0, yb, z0], [f.x0, yb, z1], [f.x1, yb, z1], [f.x1, yb, z0]);
+        wall.quad(
+            [f.x0, yb, z0],
+            [f.x0, yb, z1],
+            [f.x1, yb, z1],
+            [f.x1, yb, z0],
+        );
     } else {
-        wall.quad([f.x0, ya, z0], [f.x1, ya, z0], [f.x1, ya, z1], [f.x0, ya, z1]);
+        wall.quad(
+            [f.x0, ya, z0],
+            [f.x1, ya, z0],
+            [f.x1, ya, z1],
+            [f.x0, ya, z1],
+        );
     }
     (wall.finish(), win.finish())
 }
