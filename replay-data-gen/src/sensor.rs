@@ -243,7 +243,11 @@ impl SensorSpec {
                 if l.vertical_deg.is_empty() || l.vertical_deg.len() > u16::MAX as usize {
                     return bad("lidar.vertical_deg needs 1–65535 angles".into());
                 }
-                if l.vertical_deg.iter().any(|a| !(a.abs() <= 90.0)) {
+                if !l
+                    .vertical_deg
+                    .iter()
+                    .all(|a| a.is_finite() && a.abs() <= 90.0)
+                {
                     return bad("lidar.vertical_deg entries must be within ±90°".into());
                 }
                 if !(l.azimuth_step_deg > 0.0 && l.azimuth_step_deg.is_finite()) {
@@ -292,7 +296,10 @@ impl SensorSpec {
                     if s.window % 2 == 0 || s.window > 63 {
                         return bad("structured_light.window must be odd and ≤ 63".into());
                     }
-                    if !(0.0..=1.0).contains(&s.window_min_fraction) || !(s.inlier_px >= 0.0) {
+                    if !((0.0..=1.0).contains(&s.window_min_fraction)
+                        && s.inlier_px.is_finite()
+                        && s.inlier_px >= 0.0)
+                    {
                         return bad(
                             "structured_light.window_min_fraction must be in [0, 1], inlier_px ≥ 0"
                                 .into(),
