@@ -29,6 +29,39 @@ fn plane_ranges_are_height_over_sine_of_depression() {
 }
 
 #[test]
+fn incidence_intensity_and_sensor_frame_output() {
+    let scene = scene_of(&[(plane(400.0, 4), "default")], &[]);
+    let mut spec = lidar(&[-10.0, -40.0], (0.0, 360.0, 10.0), 120.0);
+    spec.noise.incidence_intensity = true;
+    let mut opts = standing([3.0, -2.0, 2.0], 1);
+    opts.trajectory = replay_data_gen::Trajectory::Static {
+        position: [3.0, -2.0, 2.0],
+        yaw_deg: 30.0,
+        pitch_deg: 0.0,
+    };
+    opts.output_frame = replay_data_gen::OutputFrame::Sensor;
+    let sim = Simulator::new(&scene, spec, opts).unwrap();
+    let s = sim.scan(0).unwrap();
+    assert_eq!(s.len(), 72);
+    for i in 0..s.len() {
+        let el = [-10.0f64, -40.0][i % 2].to_radians();
+        // Reflectivity 0.5 ("default") × cos(incidence) = 0.5·sin(depression) on a floor.
+        assert!((s.intensity[i] as f64 - 0.5 * (-el).sin()).abs() < 1e-5);
+        // Sensor frame: the point is range × the body direction.
+        let p = s.clean[i];
+        assert!((dist(p, [0.0; 3]) - s.range[i] as f64).abs() < 1e-4);
+        assert!((p[2] as f64 - s.range[i] as f64 * el.sin()).abs() < 1e-4);
+        let az = (p[1] as f64).atan2(p[0] as f64);
+        let d = (az - s.azimuth[i] as f64).rem_euclid(std::f64::consts::TAU);
+        assert!(
+            d.min(std::f64::consts::TAU - d) < 1e-4,
+            "{az} vs {}",
+            s.azimuth[i]
+        );
+    }
+}
+
+#[test]
 fn sphere_ranges_follow_the_closed_form() {
     let (r, d) = (1.0f64, 5.0f64);
     let scene = scene_of(
