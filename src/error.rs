@@ -53,6 +53,9 @@ pub enum Error {
     /// A wire frame (native or ROS 2) that cannot be decoded.
     #[error("malformed frame: {0}")]
     Frame(String),
+    /// A zenoh session, declaration or publication failure (daemon).
+    #[error("zenoh: {0}")]
+    Zenoh(String),
     /// Anything else, with a message.
     #[error("{0}")]
     Other(String),

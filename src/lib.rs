@@ -9,8 +9,11 @@
 //! - [`io`]: point and mesh file formats;
 //! - [`noise`]: the paper's noise models;
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
-//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it.
+//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
+//! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
 
+#[cfg(feature = "daemon")]
+pub mod daemon;
 pub mod denoise;
 pub mod error;
 pub mod geometry;

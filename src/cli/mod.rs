@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "daemon")]
+mod daemon;
 mod methods;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -29,6 +31,9 @@ pub struct Cli {
 pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
+    #[cfg(feature = "daemon")]
+    Daemon(daemon::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -43,6 +48,8 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::Methods(a) => methods::run(a),
+        #[cfg(feature = "daemon")]
+        Command::Daemon(a) => daemon::run(a),
     }
 }
 

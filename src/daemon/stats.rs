@@ -1,0 +1,360 @@
+//! Per-stream counters and latency histograms, their JSON snapshot (served on the stats
+//! queryable) and the Prometheus text exposition.
+//!
+//! Histograms are lock-free log-bucketed (16 buckets per octave, ≤ 4.4 % relative error on
+//! quantiles) from 1 µs to ~134 s; recording is one atomic add per field.
+
+use serde::Serialize;
+use std::fmt::Write as _;
+use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::time::Duration;
+
+const SUB: f64 = 16.0;
+const BUCKETS: usize = 16 * 27 + 1;
+
+/// A latency histogram.
+pub struct Histogram {
+    buckets: Box<[AtomicU64]>,
+    count: AtomicU64,
+    sum_ns: AtomicU64,
+    max_ns: AtomicU64,
+}
+
+impl Default for Histogram {
+    fn default() -> Self {
+        Histogram {
+            buckets: (0..BUCKETS).map(|_| AtomicU64::new(0)).collect(),
+            count: AtomicU64::new(0),
+            sum_ns: AtomicU64::new(0),
+            max_ns: AtomicU64::new(0),
+        }
+    }
+}
+
+/// Bucket `i ≥ 1` holds values in `(2^((i-1)/16), 2^(i/16)]` µs; bucket 0 holds ≤ 1 µs.
+fn bucket(ns: u64) -> usize {
+    let us = ns as f64 / 1e3;
+    if us <= 1.0 {
+        return 0;
+    }
+    ((us.log2() * SUB).ceil() as usize).min(BUCKETS - 1)
+}
+
+fn upper_ms(i: usize) -> f64 {
+    2f64.powf(i as f64 / SUB) / 1e3
+}
+
+/// Quantiles of a histogram in milliseconds.
+#[derive(Clone, Debug, Default, Serialize, PartialEq)]
+pub struct LatencySummary {
+    /// Samples recorded.
+    pub count: u64,
+    /// Mean (exact).
+    pub mean_ms: f64,
+    /// Median (bucket upper bound).
+    pub p50_ms: f64,
+    /// 90th percentile.
+    pub p90_ms: f64,
+    /// 99th percentile.
+    pub p99_ms: f64,
+    /// Largest sample (exact).
+    pub max_ms: f64,
+}
+
+impl Histogram {
+    /// Adds one sample.
+    pub fn record(&self, d: Duration) {
+        let ns = d.as_nanos().min(u64::MAX as u128) as u64;
+        self.buckets[bucket(ns)].fetch_add(1, Ordering::Relaxed);
+        self.count.fetch_add(1, Ordering::Relaxed);
+        self.sum_ns.fetch_add(ns, Ordering::Relaxed);
+        self.max_ns.fetch_max(ns, Ordering::Relaxed);
+    }
+
+    /// The `q`-quantile (0..=1) in ms: the upper bound of the bucket holding that rank,
+    /// capped at the exact maximum; 0 when empty.
+    pub fn quantile_ms(&self, q: f64) -> f64 {
+        let n = self.count.load(Ordering::Relaxed);
+        if n == 0 {
+            return 0.0;
+        }
+        let rank = ((q.clamp(0.0, 1.0) * n as f64).ceil() as u64).max(1);
+        let max = self.max_ns.load(Ordering::Relaxed) as f64 / 1e6;
+        let mut seen = 0;
+        for (i, b) in self.buckets.iter().enumerate() {
+            seen += b.load(Ordering::Relaxed);
+            if seen >= rank {
+                return upper_ms(i).min(max);
+            }
+        }
+        max
+    }
+
+    /// Count, mean and quantiles.
+    pub fn summary(&self) -> LatencySummary {
+        let count = self.count.load(Ordering::Relaxed);
+        let sum = self.sum_ns.load(Ordering::Relaxed) as f64 / 1e6;
+        LatencySummary {
+            count,
+            mean_ms: if count > 0 { sum / count as f64 } else { 0.0 },
+            p50_ms: self.quantile_ms(0.5),
+            p90_ms: self.quantile_ms(0.9),
+            p99_ms: self.quantile_ms(0.99),
+            max_ms: self.max_ns.load(Ordering::Relaxed) as f64 / 1e6,
+        }
+    }
+
+    /// Sum of all samples in seconds.
+    pub fn sum_s(&self) -> f64 {
+        self.sum_ns.load(Ordering::Relaxed) as f64 / 1e9
+    }
+}
+
+macro_rules! counters {
+    ($( $(#[$doc:meta])* $name:ident ),* $(,)?) => {
+        /// Monotonic per-stream counters.
+        #[derive(Default)]
+        pub struct Counters { $( $(#[$doc])* pub $name: AtomicU64, )* }
+
+        /// A copy of [`Counters`] at one instant.
+        #[derive(Clone, Debug, Default, Serialize, PartialEq, Eq)]
+        pub struct CounterSnapshot { $( $(#[$doc])* pub $name: u64, )* }
+
+        impl Counters {
+            /// Reads every counter.
+            pub fn snapshot(&self) -> CounterSnapshot {
+                CounterSnapshot { $( $name: self.$name.load(Ordering::Relaxed), )* }
+            }
+        }
+
+        impl CounterSnapshot {
+            /// `(name, value)` of every counter, in declaration order.
+            pub fn pairs(&self) -> Vec<(&'static str, u64)> {
+                vec![ $( (stringify!($name), self.$name), )* ]
+            }
+        }
+    };
+}
+
+counters! {
+    /// Samples received on the input key.
+    received,
+    /// Frames refused: undecodable, inconsistent layout, zero points, too many points,
+    /// non-finite points in a frame declared dense.
+    malformed,
+    /// Frames evicted from the full latest-wins queue by a newer one.
+    dropped_stale,
+    /// Frames abandoned past the hard limit with `on_overrun = "drop"`.
+    dropped_overrun,
+    /// Frames still queued when the drain timeout expired at shutdown, or arriving after.
+    dropped_shutdown,
+    /// Frames published on the output key.
+    published,
+    /// Published frames whose positions are the input's (overrun or method error).
+    passthrough,
+    /// Computations abandoned past `overrun_factor × deadline`.
+    overrun,
+    /// Method failures on well-formed frames (published as passthrough).
+    method_errors,
+    /// zenoh put failures.
+    publish_errors,
+    /// Published frames where at least one tile stopped at the deadline.
+    deadline_cut,
+    /// Tiles stopped at the deadline, in total.
+    cut_tiles,
+    /// Steps down the degradation ladder.
+    degraded,
+    /// Steps back up the ladder.
+    recovered,
+    /// Frames processed by the fallback method.
+    fallback_frames,
+    /// Frames missing upstream, from gaps in the source sequence numbers.
+    seq_gaps,
+    /// Non-finite points passed through untouched, in total.
+    nonfinite_points,
+    /// Points in published frames, in total.
+    points,
+}
+
+/// Everything the daemon tracks for one stream.
+#[derive(Default)]
+pub struct StreamStats {
+    /// Counters.
+    pub c: Counters,
+    /// Arrival → publication.
+    pub e2e: Histogram,
+    /// Time waiting in the input queue.
+    pub queue: Histogram,
+    /// Decode + engine + encode on the compute pool.
+    pub compute: Histogram,
+    /// Source stamp (wall clock) → publication, when the stamp is within an hour of now.
+    pub source_age: Histogram,
+    /// Current degradation level (0 = full schedule).
+    pub level: AtomicU32,
+    /// Current step cap (0 = none).
+    pub step_cap: AtomicU32,
+}
+
+/// One stream in a stats snapshot.
+#[derive(Clone, Debug, Serialize)]
+pub struct StreamSnapshot {
+    pub name: String,
+    pub input: String,
+    pub output: String,
+    pub method: String,
+    pub deadline_ms: f64,
+    /// 0 = full schedule, then step caps, last = fallback method.
+    pub level: u32,
+    /// 0 = none.
+    pub step_cap: u32,
+    pub counters: CounterSnapshot,
+    pub e2e: LatencySummary,
+    pub queue: LatencySummary,
+    pub compute: LatencySummary,
+    pub source_age: LatencySummary,
+}
+
+/// The daemon's stats (the JSON the stats queryable returns).
+#[derive(Clone, Debug, Serialize)]
+pub struct StatsSnapshot {
+    pub node: String,
+    pub zid: String,
+    pub uptime_s: f64,
+    pub streams: Vec<StreamSnapshot>,
+}
+
+impl StreamStats {
+    /// A snapshot labelled with the stream's identity.
+    pub fn snapshot(
+        &self,
+        name: &str,
+        input: &str,
+        output: &str,
+        method: &str,
+        deadline_ms: f64,
+    ) -> StreamSnapshot {
+        StreamSnapshot {
+            name: name.into(),
+            input: input.into(),
+            output: output.into(),
+            method: method.into(),
+            deadline_ms,
+            level: self.level.load(Ordering::Relaxed),
+            step_cap: self.step_cap.load(Ordering::Relaxed),
+            counters: self.c.snapshot(),
+            e2e: self.e2e.summary(),
+            queue: self.queue.summary(),
+            compute: self.compute.summary(),
+            source_age: self.source_age.summary(),
+        }
+    }
+}
+
+impl StatsSnapshot {
+    /// The stream called `name`.
+    pub fn stream(&self, name: &str) -> Option<&StreamSnapshot> {
+        self.streams.iter().find(|s| s.name == name)
+    }
+
+    /// Prometheus text exposition (version 0.0.4): counters as `gpcd_<name>_total`,
+    /// latencies as summaries `gpcd_latency_seconds{stage=…}`.
+    pub fn prometheus(&self) -> String {
+        let mut out = String::new();
+        let _ = writeln!(
+            out,
+            "# HELP gpcd_uptime_seconds Seconds since the daemon started.\n\
+             # TYPE gpcd_uptime_seconds gauge\ngpcd_uptime_seconds{{node=\"{}\"}} {}",
+            self.node, self.uptime_s
+        );
+        if let Some(first) = self.streams.first() {
+            for (i, (name, _)) in first.counters.pairs().iter().enumerate() {
+                let _ = writeln!(out, "# TYPE gpcd_{name}_total counter");
+                for s in &self.streams {
+                    let v = s.counters.pairs()[i].1;
+                    let _ = writeln!(out, "gpcd_{name}_total{{stream=\"{}\"}} {v}", s.name);
+                }
+            }
+        }
+        let _ = writeln!(out, "# TYPE gpcd_degradation_level gauge");
+        for s in &self.streams {
+            let _ = writeln!(
+                out,
+                "gpcd_degradation_level{{stream=\"{}\"}} {}",
+                s.name, s.level
+            );
+        }
+        let _ = writeln!(out, "# TYPE gpcd_latency_seconds summary");
+        for s in &self.streams {
+            for (stage, l) in [
+                ("e2e", &s.e2e),
+                ("queue", &s.queue),
+                ("compute", &s.compute),
+                ("source_age", &s.source_age),
+            ] {
+                let lab = format!("stream=\"{}\",stage=\"{stage}\"", s.name);
+                for (q, v) in [("0.5", l.p50_ms), ("0.9", l.p90_ms), ("0.99", l.p99_ms)] {
+                    let _ = writeln!(
+                        out,
+                        "gpcd_latency_seconds{{{lab},quantile=\"{q}\"}} {}",
+                        v / 1e3
+                    );
+                }
+                let _ = writeln!(
+                    out,
+                    "gpcd_latency_seconds_sum{{{lab}}} {}",
+                    l.mean_ms * l.count as f64 / 1e3
+                );
+                let _ = writeln!(out, "gpcd_latency_seconds_count{{{lab}}} {}", l.count);
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_are_within_bucket_resolution() {
+        let h = Histogram::default();
+        // 1..=1000 ms uniformly: p50 = 500 ms, p99 = 990 ms.
+        for i in 1..=1000u64 {
+            h.record(Duration::from_millis(i));
+        }
+        let s = h.summary();
+        assert_eq!(s.count, 1000);
+        assert!((s.mean_ms - 500.5).abs() < 1e-9);
+        let tol = 2f64.powf(1.0 / 16.0);
+        assert!(s.p50_ms >= 500.0 && s.p50_ms <= 500.0 * tol, "{}", s.p50_ms);
+        assert!(s.p99_ms >= 990.0 && s.p99_ms <= 990.0 * tol, "{}", s.p99_ms);
+        assert_eq!(s.max_ms, 1000.0);
+        assert_eq!(h.quantile_ms(1.0), 1000.0);
+        assert_eq!(Histogram::default().summary(), LatencySummary::default());
+        // Extremes land in the end buckets without panicking.
+        h.record(Duration::ZERO);
+        h.record(Duration::from_secs(100_000));
+        assert_eq!(h.quantile_ms(0.0), upper_ms(0).min(100_000_000.0));
+    }
+
+    #[test]
+    fn prometheus_text_has_every_counter_per_stream() {
+        let s = StreamStats::default();
+        s.c.received.fetch_add(3, Ordering::Relaxed);
+        s.e2e.record(Duration::from_millis(10));
+        let snap = StatsSnapshot {
+            node: "n".into(),
+            zid: "z".into(),
+            uptime_s: 1.0,
+            streams: vec![s.snapshot("front", "i", "o", "laplacian", 100.0)],
+        };
+        let text = snap.prometheus();
+        assert!(text.contains("gpcd_received_total{stream=\"front\"} 3"));
+        assert!(text.contains("gpcd_malformed_total{stream=\"front\"} 0"));
+        assert!(text.contains("gpcd_latency_seconds_count{stream=\"front\",stage=\"e2e\"} 1"));
+        for line in text.lines().filter(|l| !l.starts_with('#')) {
+            let v = line.rsplit(' ').next().unwrap();
+            assert!(v.parse::<f64>().is_ok(), "bad sample line {line:?}");
+        }
+    }
+}

@@ -1,0 +1,439 @@
+//! One stream: zenoh samples → latest-wins queue → decode + engine + encode on the compute
+//! pool under the frame's deadline → publish. Every received sample ends as exactly one of:
+//! published (denoised or passthrough), malformed, dropped_stale, dropped_overrun,
+//! dropped_shutdown or publish_errors.
+
+use super::config::{OverrunPolicy, StreamConfig, WireEncoding};
+use super::degrade::{Degrader, Level, Outcome};
+use super::queue::LatestQueue;
+use super::stats::StreamStats;
+use crate::denoise::{Denoiser, Engine, EngineConfig, RunReport, StepControl};
+use crate::error::Error;
+use crate::io::frame::native;
+use crate::io::frame::ros2::{self, Attachment, POINTCLOUD2_TYPE, TopicKey};
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+use tokio::sync::oneshot;
+use zenoh::bytes::ZBytes;
+
+/// A received sample waiting for the worker.
+pub(crate) struct Incoming {
+    pub payload: ZBytes,
+    pub attachment: Option<ZBytes>,
+    /// Key the sample arrived on (checked for ros2 streams: type name).
+    pub key: String,
+    pub arrived: Instant,
+}
+
+/// What the compute job made of one frame.
+struct Processed {
+    out: Vec<u8>,
+    report: RunReport,
+    points: usize,
+    nonfinite: usize,
+    seq: u64,
+    stamp_ns: i64,
+    decode: Duration,
+    engine: Duration,
+    encode: Duration,
+    engine_end: Instant,
+}
+
+/// Why a frame produced no denoised output.
+enum JobError {
+    /// The input is not a usable frame: counted as malformed, nothing published.
+    Malformed(String),
+    /// The frame is fine but the method failed: the input is published unchanged.
+    Method(String),
+}
+
+/// Everything a stream worker owns.
+pub(crate) struct Worker {
+    pub cfg: StreamConfig,
+    pub stats: Arc<StreamStats>,
+    pub queue: Arc<LatestQueue<Incoming>>,
+    pub publisher: zenoh::pubsub::Publisher<'static>,
+    pub pool: Arc<rayon::ThreadPool>,
+    pub primary: Arc<dyn Denoiser>,
+    pub fallback: Option<Arc<dyn Denoiser>>,
+    pub gid: [u8; 16],
+}
+
+/// Logs at most one warning per second per stream, counting the ones it swallowed.
+struct WarnLimiter {
+    last: Option<Instant>,
+    suppressed: u64,
+}
+
+impl WarnLimiter {
+    fn warn(&mut self, stream: &str, what: &str, msg: &str) {
+        let now = Instant::now();
+        if self
+            .last
+            .is_none_or(|l| now.duration_since(l) >= Duration::from_secs(1))
+        {
+            tracing::warn!(
+                stream,
+                suppressed = self.suppressed,
+                "{what}: {msg} (frame skipped)"
+            );
+            self.last = Some(now);
+            self.suppressed = 0;
+        } else {
+            self.suppressed += 1;
+        }
+    }
+}
+
+fn wall_ns() -> i64 {
+    SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as i64)
+}
+
+/// Decodes, checks, denoises and re-encodes one frame. Runs on the compute pool.
+fn process(
+    inc: &Incoming,
+    enc: WireEncoding,
+    max_points: u64,
+    denoiser: &dyn Denoiser,
+    engine: &EngineConfig,
+) -> Result<Processed, JobError> {
+    let t0 = Instant::now();
+    let bytes = inc.payload.to_bytes();
+    let malformed = |e: Error| JobError::Malformed(e.to_string());
+    let mut frame = {
+        let _s = tracing::debug_span!("decode", bytes = bytes.len()).entered();
+        match enc {
+            WireEncoding::Native => native::decode(&bytes).map_err(malformed)?,
+            WireEncoding::Ros2 => {
+                let key = TopicKey::parse(&inc.key).map_err(malformed)?;
+                if key.type_name != POINTCLOUD2_TYPE {
+                    return Err(JobError::Malformed(format!(
+                        "type {:?} on {:?} is not PointCloud2",
+                        key.type_name, inc.key
+                    )));
+                }
+                let mut f = ros2::decode(&bytes).map_err(malformed)?;
+                if let Some(a) = &inc.attachment {
+                    // rmw_zenoh's attachment carries the sequence number; a missing or
+                    // foreign attachment does not make the cloud itself unusable.
+                    if let Ok(a) = Attachment::decode(&a.to_bytes()) {
+                        f.seq = a.seq.max(0) as u64;
+                    }
+                }
+                f
+            }
+        }
+    };
+    let n = frame.len();
+    if n == 0 {
+        return Err(JobError::Malformed("frame has zero points".into()));
+    }
+    if n as u64 > max_points {
+        return Err(JobError::Malformed(format!(
+            "{n} points exceeds the stream's max_points {max_points}"
+        )));
+    }
+    let xyz = frame.xyz().map_err(malformed)?;
+    let nonfinite = xyz
+        .iter()
+        .filter(|p| !p.iter().all(|c| c.is_finite()))
+        .count();
+    if frame.is_dense && nonfinite > 0 {
+        return Err(JobError::Malformed(format!(
+            "declared dense but {nonfinite} of {n} points are NaN/inf"
+        )));
+    }
+    if nonfinite == n {
+        return Err(JobError::Malformed(format!(
+            "none of the {n} points is finite"
+        )));
+    }
+    let t1 = Instant::now();
+    let out = Engine::run(denoiser, &xyz, engine).map_err(|e| JobError::Method(e.to_string()))?;
+    let engine_end = Instant::now();
+    frame
+        .set_xyz(&out.points)
+        .map_err(|e| JobError::Method(e.to_string()))?;
+    let bytes = {
+        let _s = tracing::debug_span!("encode").entered();
+        match enc {
+            WireEncoding::Native => native::encode(&frame),
+            WireEncoding::Ros2 => ros2::encode(&frame).map_err(malformed)?,
+        }
+    };
+    let t3 = Instant::now();
+    Ok(Processed {
+        out: bytes,
+        report: out.report,
+        points: n,
+        nonfinite,
+        seq: frame.seq,
+        stamp_ns: frame.stamp_ns,
+        decode: t1 - t0,
+        engine: engine_end - t1,
+        encode: t3 - engine_end,
+        engine_end,
+    })
+}
+
+/// Mutable per-stream state owned by the worker task.
+struct State {
+    degrader: Degrader,
+    /// Exponential average of one engine step's wall time, seconds.
+    step_estimate: f64,
+    /// A computation abandoned at the hard limit that may still occupy the pool.
+    abandoned: Option<oneshot::Receiver<Result<Processed, JobError>>>,
+    last_seq: Option<u64>,
+    out_seq: i64,
+    warn: WarnLimiter,
+}
+
+impl Worker {
+    /// Runs until the queue is closed and drained.
+    pub async fn run(self) {
+        let mut st = State {
+            degrader: Degrader::new(
+                self.cfg.degrade.clone(),
+                self.cfg.deadline(),
+                self.fallback.is_some(),
+            ),
+            step_estimate: 0.0,
+            abandoned: None,
+            last_seq: None,
+            out_seq: 0,
+            warn: WarnLimiter {
+                last: None,
+                suppressed: 0,
+            },
+        };
+        while let Some(inc) = self.queue.pop().await {
+            self.handle(inc, &mut st).await;
+        }
+        tracing::debug!(stream = self.cfg.name, "worker drained");
+    }
+
+    async fn publish(&self, bytes: Vec<u8>, st: &mut State) -> bool {
+        let mut put = self.publisher.put(ZBytes::from(bytes));
+        if self.cfg.encoding == WireEncoding::Ros2 {
+            st.out_seq += 1;
+            let a = Attachment {
+                seq: st.out_seq,
+                source_timestamp_ns: wall_ns(),
+                gid: self.gid,
+            };
+            put = put.attachment(ZBytes::from(a.encode().to_vec()));
+        }
+        match put.await {
+            Ok(()) => {
+                self.stats.c.published.fetch_add(1, Ordering::Relaxed);
+                true
+            }
+            Err(e) => {
+                self.stats.c.publish_errors.fetch_add(1, Ordering::Relaxed);
+                st.warn
+                    .warn(&self.cfg.name, "publish failed", &e.to_string());
+                false
+            }
+        }
+    }
+
+    /// Publishes the input unchanged (or drops it) after an overrun.
+    async fn overrun(&self, inc: &Incoming, st: &mut State, why: &str) {
+        let c = &self.stats.c;
+        c.overrun.fetch_add(1, Ordering::Relaxed);
+        st.warn.warn(&self.cfg.name, "overrun", why);
+        match self.cfg.on_overrun {
+            OverrunPolicy::Drop => {
+                c.dropped_overrun.fetch_add(1, Ordering::Relaxed);
+            }
+            OverrunPolicy::Passthrough => {
+                if self.publish(inc.payload.to_bytes().into_owned(), st).await {
+                    c.passthrough.fetch_add(1, Ordering::Relaxed);
+                    self.stats.e2e.record(inc.arrived.elapsed());
+                }
+            }
+        }
+    }
+
+    fn apply_transition(&self, st: &State, t: Option<super::degrade::Transition>) {
+        let (level, cap) = st.degrader.gauges();
+        self.stats.level.store(level, Ordering::Relaxed);
+        self.stats.step_cap.store(cap, Ordering::Relaxed);
+        let Some(t) = t else { return };
+        if t.down {
+            self.stats.c.degraded.fetch_add(1, Ordering::Relaxed);
+            tracing::warn!(stream = self.cfg.name, from = ?t.from, to = ?t.to, "degrading: frames keep missing the deadline");
+        } else {
+            self.stats.c.recovered.fetch_add(1, Ordering::Relaxed);
+            tracing::info!(stream = self.cfg.name, from = ?t.from, to = ?t.to, "recovering: frames finish with slack");
+        }
+    }
+
+    async fn handle(&self, inc: Incoming, st: &mut State) {
+        let stats = &self.stats;
+        let c = &stats.c;
+        let deadline = self.cfg.deadline();
+        stats.queue.record(inc.arrived.elapsed());
+        let span = tracing::info_span!(
+            "frame",
+            stream = self.cfg.name.as_str(),
+            seq = tracing::field::Empty
+        );
+
+        // The pool is still busy with an abandoned computation: do not queue behind it.
+        if let Some(rx) = &mut st.abandoned {
+            match rx.try_recv() {
+                Err(oneshot::error::TryRecvError::Empty) => {
+                    self.overrun(&inc, st, "compute pool still busy with an abandoned frame")
+                        .await;
+                    let t = st.degrader.observe(&Outcome {
+                        overrun: true,
+                        ..Outcome::default()
+                    });
+                    self.apply_transition(st, t);
+                    return;
+                }
+                _ => st.abandoned = None,
+            }
+        }
+
+        let level = st.degrader.level();
+        let denoiser = match (level, &self.fallback) {
+            (Level::Fallback, Some(f)) => {
+                c.fallback_frames.fetch_add(1, Ordering::Relaxed);
+                f.clone()
+            }
+            _ => self.primary.clone(),
+        };
+        let cap = st.degrader.step_cap();
+        let reserve = Duration::from_secs_f64(self.cfg.reserve_ms / 1e3 + st.step_estimate);
+        let engine_deadline = inc.arrived + deadline.saturating_sub(reserve);
+        let engine = EngineConfig {
+            frame: self.cfg.engine_frame(),
+            max_owned: self.cfg.max_owned,
+            halo: self.cfg.halo,
+            control: StepControl {
+                deadline: Some(engine_deadline),
+                max_steps: cap,
+            },
+        };
+        let hard = inc.arrived + deadline.mul_f64(self.cfg.overrun_factor);
+
+        let (tx, mut rx) = oneshot::channel();
+        let inc = Arc::new(inc);
+        {
+            let inc = inc.clone();
+            let (enc, max_points) = (self.cfg.encoding, self.cfg.max_points);
+            let span = span.clone();
+            self.pool.spawn(move || {
+                let r =
+                    span.in_scope(|| process(&inc, enc, max_points, denoiser.as_ref(), &engine));
+                let _ = tx.send(r);
+            });
+        }
+        let result = tokio::time::timeout_at(hard.into(), &mut rx).await;
+        let r = match result {
+            Err(_) => {
+                st.abandoned = Some(rx);
+                self.overrun(
+                    &inc,
+                    st,
+                    &format!(
+                        "computation exceeded {:.0} ms",
+                        (hard - inc.arrived).as_secs_f64() * 1e3
+                    ),
+                )
+                .await;
+                let t = st.degrader.observe(&Outcome {
+                    overrun: true,
+                    ..Outcome::default()
+                });
+                self.apply_transition(st, t);
+                return;
+            }
+            Ok(Err(_)) => Err(JobError::Method("compute job vanished".into())),
+            Ok(Ok(r)) => r,
+        };
+        match r {
+            Err(JobError::Malformed(m)) => {
+                c.malformed.fetch_add(1, Ordering::Relaxed);
+                st.warn.warn(&self.cfg.name, "malformed frame", &m);
+            }
+            Err(JobError::Method(m)) => {
+                c.method_errors.fetch_add(1, Ordering::Relaxed);
+                st.warn.warn(&self.cfg.name, "method failed", &m);
+                if self.publish(inc.payload.to_bytes().into_owned(), st).await {
+                    c.passthrough.fetch_add(1, Ordering::Relaxed);
+                    stats.e2e.record(inc.arrived.elapsed());
+                }
+            }
+            Ok(p) => {
+                span.record("seq", p.seq);
+                if let Some(last) = st.last_seq
+                    && p.seq > last + 1
+                {
+                    c.seq_gaps.fetch_add(p.seq - last - 1, Ordering::Relaxed);
+                }
+                if p.seq > 0 {
+                    st.last_seq = Some(p.seq);
+                }
+                stats.compute.record(p.decode + p.engine + p.encode);
+                let rep = &p.report;
+                let deadline_cut =
+                    rep.cut_tiles > 0 && (cap.is_none() || p.engine_end >= engine_deadline);
+                if rep.steps_max > 0 {
+                    let step = rep.elapsed.as_secs_f64() / rep.steps_max as f64;
+                    st.step_estimate = if st.step_estimate == 0.0 {
+                        step
+                    } else {
+                        0.8 * st.step_estimate + 0.2 * step
+                    };
+                }
+                let t_pub = Instant::now();
+                let ok = self.publish(p.out, st).await;
+                let e2e = inc.arrived.elapsed();
+                if ok {
+                    stats.e2e.record(e2e);
+                    c.points.fetch_add(p.points as u64, Ordering::Relaxed);
+                    c.nonfinite_points
+                        .fetch_add(p.nonfinite as u64, Ordering::Relaxed);
+                    if deadline_cut {
+                        c.deadline_cut.fetch_add(1, Ordering::Relaxed);
+                        c.cut_tiles
+                            .fetch_add(rep.cut_tiles as u64, Ordering::Relaxed);
+                    }
+                    let age = wall_ns() - p.stamp_ns;
+                    if (0..3_600_000_000_000).contains(&age) {
+                        stats.source_age.record(Duration::from_nanos(age as u64));
+                    }
+                }
+                let _e = span.enter();
+                tracing::debug!(
+                    points = p.points,
+                    tiles = rep.tiles,
+                    cut_tiles = rep.cut_tiles,
+                    steps_min = rep.steps_min,
+                    steps_max = rep.steps_max,
+                    decode_ms = p.decode.as_secs_f64() * 1e3,
+                    engine_ms = p.engine.as_secs_f64() * 1e3,
+                    encode_ms = p.encode.as_secs_f64() * 1e3,
+                    publish_ms = t_pub.elapsed().as_secs_f64() * 1e3,
+                    e2e_ms = e2e.as_secs_f64() * 1e3,
+                    "frame done"
+                );
+                drop(_e);
+                let t = st.degrader.observe(&Outcome {
+                    deadline_cut,
+                    overrun: false,
+                    steps_min: rep.steps_min,
+                    steps_max: rep.steps_max,
+                    latency: e2e,
+                });
+                self.apply_transition(st, t);
+            }
+        }
+    }
+}
