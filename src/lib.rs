@@ -12,6 +12,7 @@
 //! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
 //! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
 
+pub mod bench;
 #[cfg(feature = "daemon")]
 pub mod daemon;
 pub mod denoise;

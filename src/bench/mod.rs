@@ -1,0 +1,3 @@
+//! Benchmark drivers behind the `gpcd bench-*` commands, and their synthetic inputs.
+
+pub mod scan;

@@ -1,0 +1,318 @@
+//! End-to-end daemon tests: in-process zenoh peers on loopback (explicit 127.0.0.1 endpoints
+//! on free ports, multicast off), each bounded in time.
+#![cfg(feature = "daemon")]
+
+mod daemon_support;
+
+use daemon_support::*;
+use gpcd::bench::scan::{SensorClass, synthetic_scan};
+use gpcd::daemon::{Daemon, StreamConfig};
+use gpcd::geometry::Point3;
+use gpcd::io::frame::ros2::{self, Attachment, HUMBLE_TYPE_HASH, TopicKey};
+use gpcd::io::frame::{Frame, native};
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+use zenoh::bytes::ZBytes;
+
+type Received = Arc<Mutex<Vec<(Vec<u8>, Option<Vec<u8>>)>>>;
+
+async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
+    let got: Received = Arc::default();
+    let g = got.clone();
+    let sub = s
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let att = sample.attachment().map(|a| a.to_bytes().into_owned());
+            g.lock()
+                .unwrap()
+                .push((sample.payload().to_bytes().into_owned(), att));
+        })
+        .await
+        .unwrap();
+    (sub, got)
+}
+
+/// Every byte of every record except x, y, z (offsets 0..12) and the row padding.
+fn non_xyz_bytes(f: &Frame) -> Vec<u8> {
+    let mut out = Vec::new();
+    for r in 0..f.height as usize {
+        for c in 0..f.width as usize {
+            let at = r * f.row_step as usize + c * f.point_step as usize;
+            out.extend_from_slice(&f.data[at + 12..at + f.point_step as usize]);
+        }
+        let row_end = (r + 1) * f.row_step as usize;
+        out.extend_from_slice(
+            &f.data[row_end - (f.row_step - f.width * f.point_step) as usize..row_end],
+        );
+    }
+    out
+}
+
+/// Laplacian smoothing tuned for ring-structured LiDAR (k = 4: neighbours along the ring;
+/// the registry default k = 10 drifts points along the ring and raises CD to the samples).
+fn laplacian(stream: StreamConfig, deadline_ms: f64) -> StreamConfig {
+    StreamConfig {
+        deadline_ms,
+        params: lidar_params(),
+        ..stream
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn native_frames_come_back_denoised_with_every_other_byte_and_lower_cd() {
+    bounded(120, async {
+        let s = laplacian(
+            StreamConfig {
+                queue_depth: 16,
+                ..StreamConfig::native("front", "test/a/raw", "test/a/denoised")
+            },
+            // Generous: this test checks the result, not the timing.
+            5000.0,
+        );
+        let (cfg, port) = daemon_config("e2e-native", vec![s]);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/a/denoised").await;
+        let p = matched_publisher(&z, "test/a/raw".into()).await;
+        let n = 6u64;
+        let mut sent = BTreeMap::new();
+        for seq in 1..=n {
+            let (f, gt) = synthetic_scan(SensorClass::Vlp16, seq, 0.03, 42).unwrap();
+            p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+            sent.insert(seq, (f, gt));
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(
+            wait_until(Duration::from_secs(60), || got.lock().unwrap().len() as u64
+                == n)
+            .await,
+            "got {} of {n} outputs; stats {:?}",
+            got.lock().unwrap().len(),
+            d.snapshot().streams[0].counters
+        );
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!((c.received, c.published, c.malformed), (n, n, 0), "{c:?}");
+        assert_eq!(
+            c.dropped_stale + c.dropped_overrun + c.passthrough,
+            0,
+            "{c:?}"
+        );
+        for (bytes, _) in got.lock().unwrap().iter() {
+            let out = native::decode(bytes).unwrap();
+            let (inp, gt) = &sent[&out.seq];
+            assert_eq!(out.len(), inp.len());
+            assert_eq!(
+                (
+                    out.stamp_ns,
+                    &out.frame_id,
+                    &out.fields,
+                    out.height,
+                    out.width
+                ),
+                (
+                    inp.stamp_ns,
+                    &inp.frame_id,
+                    &inp.fields,
+                    inp.height,
+                    inp.width
+                )
+            );
+            assert_eq!(non_xyz_bytes(&out), non_xyz_bytes(inp), "frame {}", out.seq);
+            let (xi, xo) = (inp.xyz().unwrap(), out.xyz().unwrap());
+            // Order kept: each output point stays near its own input point.
+            let far = xi
+                .iter()
+                .zip(&xo)
+                .filter(|(a, b)| gpcd::geometry::dist2(**a, **b) > 0.5f32.powi(2))
+                .count();
+            assert!(far * 1000 < xi.len(), "{far} points moved > 0.5 m");
+            let (cd_in, cd_out) = (chamfer(&xi, gt), chamfer(&xo, gt));
+            assert!(
+                cd_out < 0.8 * cd_in,
+                "frame {}: CD {cd_out:.3e} not below input {cd_in:.3e}",
+                out.seq
+            );
+        }
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ros2_pointcloud2_roundtrips_byte_for_byte_and_keeps_attributes_when_denoised() {
+    bounded(120, async {
+        let identity = StreamConfig {
+            params: [("iterations".to_string(), toml::Value::Integer(0))].into(),
+            queue_depth: 16,
+            deadline_ms: 5000.0,
+            ..StreamConfig::ros2("ident", "/robot/points_raw", "/robot/points_same")
+        };
+        let denoise = StreamConfig {
+            params: lidar_params(),
+            queue_depth: 16,
+            deadline_ms: 5000.0,
+            ros_type_hash: "humble".into(),
+            ..StreamConfig::ros2("clean", "/robot/points_raw", "/robot/points_clean")
+        };
+        let (cfg, port) = daemon_config("e2e-ros2", vec![identity, denoise]);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_s1, same) = collect(&z, "0/robot/points_same/*/*").await;
+        let (_s2, clean) = collect(
+            &z,
+            &TopicKey::pointcloud2(0, "/robot/points_clean")
+                .unwrap()
+                .with_hash(HUMBLE_TYPE_HASH)
+                .key_expr(),
+        )
+        .await;
+        // A Jazzy-style publisher (RIHS01 hash) and a Humble-style one are both accepted.
+        let jazzy = TopicKey::pointcloud2(0, "/robot/points_raw").unwrap();
+        let humble = jazzy.clone().with_hash(HUMBLE_TYPE_HASH);
+        let pj = matched_publisher(&z, jazzy.key_expr()).await;
+        let ph = matched_publisher(&z, humble.key_expr()).await;
+        let mut inputs = Vec::new();
+        for seq in 1..=4i64 {
+            let (mut f, _) = synthetic_scan(SensorClass::Vlp16, seq as u64, 0.03, 7).unwrap();
+            f.seq = 0;
+            // Organised cloud with NaN returns (is_dense = false).
+            f.data[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+            f.is_dense = false;
+            let bytes = ros2::encode(&f).unwrap();
+            let att = Attachment {
+                seq,
+                source_timestamp_ns: f.stamp_ns,
+                gid: [9; 16],
+            };
+            let p = if seq % 2 == 0 { &pj } else { &ph };
+            p.put(ZBytes::from(bytes.clone()))
+                .attachment(ZBytes::from(att.encode().to_vec()))
+                .await
+                .unwrap();
+            inputs.push((f, bytes));
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        let ok = wait_until(Duration::from_secs(60), || {
+            same.lock().unwrap().len() == 4 && clean.lock().unwrap().len() == 4
+        })
+        .await;
+        let snap = d.shutdown().await.unwrap();
+        assert!(
+            ok,
+            "{:?}",
+            snap.streams.iter().map(|s| &s.counters).collect::<Vec<_>>()
+        );
+        // The identity stream returns every payload byte for byte, with our own attachment.
+        let same = same.lock().unwrap();
+        for (i, (bytes, att)) in same.iter().enumerate() {
+            assert!(
+                inputs.iter().any(|(_, b)| b == bytes),
+                "output {i} is not byte-identical to an input"
+            );
+            let a = Attachment::decode(att.as_deref().expect("attachment")).unwrap();
+            assert_eq!(a.seq, i as i64 + 1);
+            assert_ne!(a.gid, [9; 16]);
+        }
+        // The denoising stream keeps header, layout, NaN points and every non-xyz byte.
+        for (bytes, _) in clean.lock().unwrap().iter() {
+            let out = ros2::decode(bytes).unwrap();
+            let (inp, _) = inputs
+                .iter()
+                .find(|(f, _)| f.stamp_ns == out.stamp_ns)
+                .expect("output stamp matches an input");
+            assert_eq!(out.frame_id, inp.frame_id);
+            assert_eq!(out.fields, inp.fields);
+            assert_eq!(
+                (out.height, out.width, out.is_dense),
+                (inp.height, inp.width, false)
+            );
+            assert_eq!(non_xyz_bytes(&out), non_xyz_bytes(inp));
+            let xo: Vec<Point3> = out.xyz().unwrap();
+            assert!(xo[0][0].is_nan());
+            assert_ne!(xo, inp.xyz().unwrap());
+        }
+        let c = &snap.stream("clean").unwrap().counters;
+        assert_eq!((c.received, c.published, c.nonfinite_points), (4, 4, 4));
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
+    bounded(120, async {
+        let s = StreamConfig {
+            queue_depth: 64,
+            deadline_ms: 5000.0,
+            max_points: 50_000,
+            ..StreamConfig::native("m", "test/m/raw", "test/m/out")
+        };
+        let (cfg, port) = daemon_config("e2e-malformed", vec![s]);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/m/out").await;
+        let p = matched_publisher(&z, "test/m/raw".into()).await;
+        let (good, _) = synthetic_scan(SensorClass::Vlp16, 1, 0.03, 1).unwrap();
+        let enc = native::encode(&good);
+        let mut bad: Vec<Vec<u8>> = Vec::new();
+        bad.push(b"definitely not a frame".to_vec());
+        bad.push(enc[..enc.len() / 2].to_vec()); // truncated
+        bad.push(Vec::new()); // empty payload
+        let mut f = good.clone();
+        f.point_step = 8; // fields run past the record
+        bad.push(native::encode(&f));
+        let mut f = good.clone();
+        f.width = 0;
+        f.row_step = 0;
+        f.data.clear(); // zero points
+        bad.push(native::encode(&f));
+        let mut f = good.clone();
+        f.data[4..8].copy_from_slice(&f32::INFINITY.to_le_bytes()); // inf in a "dense" frame
+        bad.push(native::encode(&f));
+        let mut f = good.clone();
+        f.width = u32::MAX; // absurd size
+        bad.push(native::encode(&f));
+        let (big, _) = synthetic_scan(SensorClass::Hdl64e, 2, 0.03, 1).unwrap();
+        bad.push(native::encode(&big)); // over this stream's max_points
+        let mut ros = ros2::encode(&good).unwrap();
+        ros.truncate(100);
+        bad.push(ros); // a ROS message on a native stream
+        let n_bad = bad.len() as u64;
+        let mut n_good = 0u64;
+        for b in bad {
+            p.put(ZBytes::from(b)).await.unwrap();
+            let mut g = good.clone();
+            n_good += 1;
+            g.seq = n_good;
+            p.put(ZBytes::from(native::encode(&g))).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(30)).await;
+        }
+        let done = wait_until(Duration::from_secs(60), || {
+            let c = d.snapshot().streams[0].counters.clone();
+            c.malformed + c.published == n_bad + n_good
+        })
+        .await;
+        assert!(done, "{:?}", d.snapshot().streams[0].counters);
+        assert!(
+            wait_until(Duration::from_secs(5), || got.lock().unwrap().len() as u64
+                == n_good)
+            .await
+        );
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!(c.received, n_bad + n_good);
+        assert_eq!(
+            (c.malformed, c.published, c.dropped_stale),
+            (n_bad, n_good, 0),
+            "{c:?}"
+        );
+        let seqs: Vec<u64> = got
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(b, _)| native::decode(b).unwrap().seq)
+            .collect();
+        assert_eq!(seqs, (1..=n_good).collect::<Vec<_>>());
+    })
+    .await
+}

@@ -1,0 +1,120 @@
+//! Shared helpers of the daemon tests: loopback sessions on free ports, waiting with a
+//! bound, the synthetic scans, and a Chamfer helper (kNN through `gpcd::geometry`).
+#![allow(dead_code)]
+
+use gpcd::daemon::{DaemonConfig, StreamConfig};
+use gpcd::geometry::{KnnIndex, Point3};
+use std::future::Future;
+use std::time::{Duration, Instant};
+
+/// A TCP port that was free a moment ago on 127.0.0.1.
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("no free loopback port")
+}
+
+/// A daemon config on a fresh loopback port (multicast off), with `streams`.
+pub fn daemon_config(name: &str, streams: Vec<StreamConfig>) -> (DaemonConfig, u16) {
+    let port = free_port();
+    let mut c = DaemonConfig {
+        streams,
+        ..DaemonConfig::default()
+    };
+    c.node.name = name.into();
+    c.node.compute_threads = 2;
+    c.node.drain_timeout_ms = 10_000;
+    c.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
+    c.zenoh.multicast_scouting = false;
+    c.metrics.log_interval_s = 0;
+    (c, port)
+}
+
+/// A peer session that connects to the daemon at `port` (no listening, no multicast).
+pub async fn client_session(port: u16) -> zenoh::Session {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"peer\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("listen/endpoints", "[]").unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .unwrap();
+    zenoh::open(c).await.expect("open test session")
+}
+
+/// Polls `cond` every 20 ms until it holds or `limit` passes; returns whether it held.
+pub async fn wait_until<F: FnMut() -> bool>(limit: Duration, mut cond: F) -> bool {
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if cond() {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    cond()
+}
+
+/// Runs `f` with a hard time bound so a hung test fails instead of blocking CI.
+pub async fn bounded<T>(secs: u64, f: impl Future<Output = T>) -> T {
+    tokio::time::timeout(Duration::from_secs(secs), f)
+        .await
+        .unwrap_or_else(|_| panic!("test exceeded {secs} s"))
+}
+
+/// A publisher that waits (Block) rather than drops, once a subscriber matches.
+pub async fn matched_publisher(
+    s: &zenoh::Session,
+    key: String,
+) -> zenoh::pubsub::Publisher<'static> {
+    let p = s
+        .declare_publisher(key)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .await
+        .expect("declare publisher");
+    let t0 = Instant::now();
+    while !p
+        .matching_status()
+        .await
+        .map(|m| m.matching())
+        .unwrap_or(false)
+    {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "daemon never subscribed"
+        );
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    // Let our own subscriber declarations reach the daemon too.
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    p
+}
+
+/// Chamfer distance (mean squared NN distance both ways) over the finite points.
+pub fn chamfer(a: &[Point3], b: &[Point3]) -> f64 {
+    let fin = |p: &[Point3]| -> Vec<Point3> {
+        p.iter()
+            .copied()
+            .filter(|q| q.iter().all(|c| c.is_finite()))
+            .collect()
+    };
+    let (a, b) = (fin(a), fin(b));
+    let one = |from: &[Point3], to: &[Point3]| {
+        let idx = KnnIndex::new(to);
+        from.iter()
+            .map(|p| idx.nearest(p).map_or(f64::INFINITY, |(_, d)| d as f64))
+            .sum::<f64>()
+            / from.len() as f64
+    };
+    one(&a, &b) + one(&b, &a)
+}
+
+/// Laplacian parameters for ring-structured LiDAR frames: k = 4, λ = 0.5, 3 iterations.
+pub fn lidar_params() -> std::collections::BTreeMap<String, toml::Value> {
+    [
+        ("k".to_string(), toml::Value::Integer(4)),
+        ("lambda".to_string(), toml::Value::Float(0.5)),
+        ("iterations".to_string(), toml::Value::Integer(3)),
+    ]
+    .into()
+}
