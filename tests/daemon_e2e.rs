@@ -75,6 +75,7 @@ async fn native_frames_come_back_denoised_with_every_other_byte_and_lower_cd() {
         let z = client_session(port).await;
         let (_sub, got) = collect(&z, "test/a/denoised").await;
         let p = matched_publisher(&z, "test/a/raw".into()).await;
+        outputs_matched(&d).await;
         let n = 6u64;
         let mut sent = BTreeMap::new();
         for seq in 1..=n {
@@ -172,6 +173,7 @@ async fn ros2_pointcloud2_roundtrips_byte_for_byte_and_keeps_attributes_when_den
         let humble = jazzy.clone().with_hash(HUMBLE_TYPE_HASH);
         let pj = matched_publisher(&z, jazzy.key_expr()).await;
         let ph = matched_publisher(&z, humble.key_expr()).await;
+        outputs_matched(&d).await;
         let mut inputs = Vec::new();
         for seq in 1..=4i64 {
             let (mut f, _) = synthetic_scan(SensorClass::Vlp16, seq as u64, 0.03, 7).unwrap();
@@ -252,6 +254,7 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
         let z = client_session(port).await;
         let (_sub, got) = collect(&z, "test/m/out").await;
         let p = matched_publisher(&z, "test/m/raw".into()).await;
+        outputs_matched(&d).await;
         let (good, _) = synthetic_scan(SensorClass::Vlp16, 1, 0.03, 1).unwrap();
         let enc = native::encode(&good);
         let mut bad: Vec<Vec<u8>> = Vec::new();
@@ -313,6 +316,307 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
             .map(|(b, _)| native::decode(b).unwrap().seq)
             .collect();
         assert_eq!(seqs, (1..=n_good).collect::<Vec<_>>());
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn stats_queryable_liveliness_and_prometheus_report_the_node() {
+    bounded(120, async {
+        let (mut cfg, port) = daemon_config(
+            "obs",
+            vec![StreamConfig {
+                params: lidar_params(),
+                deadline_ms: 5000.0,
+                queue_depth: 4,
+                ..StreamConfig::native("front", "test/o/raw", "test/o/out")
+            }],
+        );
+        cfg.metrics.prometheus_listen = "127.0.0.1:0".into();
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/o/out").await;
+        let p = matched_publisher(&z, "test/o/raw".into()).await;
+        outputs_matched(&d).await;
+        let (f, _) = synthetic_scan(SensorClass::Vlp16, 1, 0.03, 3).unwrap();
+        p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+        p.put(ZBytes::from(b"junk".to_vec())).await.unwrap();
+        assert!(
+            wait_until(Duration::from_secs(60), || got.lock().unwrap().len() == 1).await,
+            "{:?}",
+            d.snapshot().streams[0]
+        );
+        assert!(
+            wait_until(Duration::from_secs(10), || d.snapshot().streams[0]
+                .counters
+                .malformed
+                == 1)
+            .await
+        );
+
+        // Liveliness: the node is visible, and its token goes away at shutdown.
+        let alive = z.liveliness().get("gpcd/node/*").await.unwrap();
+        let r = alive.recv_async().await.unwrap();
+        assert_eq!(r.result().unwrap().key_expr().as_str(), "gpcd/node/obs");
+        let (tx, rx) = std::sync::mpsc::channel();
+        let _watch = z
+            .liveliness()
+            .declare_subscriber("gpcd/node/obs")
+            .callback(move |s| {
+                let _ = tx.send(s.kind());
+            })
+            .await
+            .unwrap();
+
+        // Stats queryable: JSON with the counters and latency summaries.
+        let replies = z.get("gpcd/node/obs/stats").await.unwrap();
+        let r = replies.recv_async().await.unwrap();
+        let json: serde_json::Value =
+            serde_json::from_slice(&r.result().unwrap().payload().to_bytes()).unwrap();
+        let s = &json["streams"][0];
+        assert_eq!(s["name"], "front");
+        assert_eq!(s["counters"]["received"], 2);
+        assert_eq!(s["counters"]["published"], 1);
+        assert_eq!(s["counters"]["malformed"], 1);
+        assert_eq!(s["e2e"]["count"], 1);
+        assert!(s["e2e"]["p99_ms"].as_f64().unwrap() > 0.0);
+
+        // Prometheus text over HTTP.
+        let addr = d.prometheus_addr().unwrap();
+        let text = tokio::task::spawn_blocking(move || {
+            use std::io::{Read, Write};
+            let mut c = std::net::TcpStream::connect(addr).unwrap();
+            c.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
+                .unwrap();
+            let mut s = String::new();
+            c.read_to_string(&mut s).unwrap();
+            s
+        })
+        .await
+        .unwrap();
+        assert!(text.starts_with("HTTP/1.1 200 OK"), "{text}");
+        assert!(
+            text.contains("gpcd_received_total{stream=\"front\"} 2"),
+            "{text}"
+        );
+        assert!(text.contains("gpcd_malformed_total{stream=\"front\"} 1"));
+
+        d.shutdown().await.unwrap();
+        let kind = tokio::task::spawn_blocking(move || rx.recv_timeout(Duration::from_secs(10)))
+            .await
+            .unwrap();
+        assert_eq!(kind.ok(), Some(zenoh::sample::SampleKind::Delete));
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_flood_drops_stale_frames_and_every_frame_is_accounted_for() {
+    bounded(120, async {
+        let (mut cfg, port) = daemon_config(
+            "flood",
+            vec![StreamConfig {
+                params: lidar_params(),
+                deadline_ms: 5000.0,
+                queue_depth: 1,
+                ..StreamConfig::native("front", "test/f/raw", "test/f/out")
+            }],
+        );
+        // The shipped default: zenoh may shed an output on a congested link.
+        cfg.streams[0].congestion_control = gpcd::daemon::config::Congestion::Drop;
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/f/out").await;
+        let p = matched_publisher(&z, "test/f/raw".into()).await;
+        outputs_matched(&d).await;
+        let n = 40u64;
+        for seq in 1..=n {
+            let (f, _) = synthetic_scan(SensorClass::Vlp16, seq, 0.03, 5).unwrap();
+            p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+        }
+        let settled = wait_until(Duration::from_secs(60), || {
+            let c = d.snapshot().streams[0].counters.clone();
+            c.received == n && c.published + c.dropped_stale == n
+        })
+        .await;
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert!(settled, "{c:?}");
+        assert!(
+            c.dropped_stale > 0,
+            "a flood must evict stale frames: {c:?}"
+        );
+        assert_eq!(
+            c.malformed + c.dropped_overrun + c.publish_errors,
+            0,
+            "{c:?}"
+        );
+        // Outputs arrive in order, each at most once, and never more than were published.
+        wait_until(Duration::from_secs(5), || {
+            got.lock().unwrap().len() as u64 == c.published
+        })
+        .await;
+        let seqs: Vec<u64> = got
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(b, _)| native::decode(b).unwrap().seq)
+            .collect();
+        assert!(!seqs.is_empty() && seqs.len() as u64 <= c.published);
+        assert!(seqs.windows(2).all(|w| w[0] < w[1]), "{seqs:?}");
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn missed_deadlines_are_cut_counted_and_degrade_to_the_fallback() {
+    bounded(120, async {
+        let mut s = StreamConfig {
+            params: lidar_params(),
+            // Far below what an HDL-64E-class frame needs: every tile is cut.
+            deadline_ms: 2.0,
+            reserve_ms: 0.5,
+            overrun_factor: 5000.0,
+            queue_depth: 16,
+            fallback_method: Some("laplacian".into()),
+            fallback_params: [("iterations".to_string(), toml::Value::Integer(1))].into(),
+            ..StreamConfig::native("front", "test/d/raw", "test/d/out")
+        };
+        s.degrade.cut_frames = 1;
+        let (cfg, port) = daemon_config("cut", vec![s]);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/d/out").await;
+        let p = matched_publisher(&z, "test/d/raw".into()).await;
+        outputs_matched(&d).await;
+        let n = 6u64;
+        let mut inputs = Vec::new();
+        for seq in 1..=n {
+            let (f, _) = synthetic_scan(SensorClass::Hdl64e, seq, 0.03, 5).unwrap();
+            p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+            inputs.push(f);
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        assert!(
+            wait_until(Duration::from_secs(60), || got.lock().unwrap().len() as u64
+                == n)
+            .await,
+            "got {}: {:?}",
+            got.lock().unwrap().len(),
+            d.snapshot().streams[0]
+        );
+        let snap = d.shutdown().await.unwrap();
+        let st = &snap.streams[0];
+        let c = &st.counters;
+        assert_eq!((c.received, c.published), (n, n), "{c:?}");
+        assert!(c.deadline_cut >= n - 1, "{c:?}");
+        assert!(c.cut_tiles > 0);
+        // Full → step cap 1 → fallback, one step per cut frame.
+        assert_eq!(c.degraded, 2, "{c:?}");
+        assert!(c.fallback_frames >= 1, "{c:?}");
+        assert_eq!(st.level, 2);
+        // A frame cut before any step is published with the input's positions, bit for bit.
+        for (b, _) in got.lock().unwrap().iter() {
+            let out = native::decode(b).unwrap();
+            let inp = &inputs[out.seq as usize - 1];
+            assert_eq!(out.data.len(), inp.data.len());
+        }
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_drains_queued_and_in_flight_frames() {
+    bounded(120, async {
+        let (cfg, port) = daemon_config(
+            "drain",
+            vec![StreamConfig {
+                params: lidar_params(),
+                deadline_ms: 10_000.0,
+                queue_depth: 8,
+                ..StreamConfig::native("front", "test/s/raw", "test/s/out")
+            }],
+        );
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/s/out").await;
+        let p = matched_publisher(&z, "test/s/raw".into()).await;
+        outputs_matched(&d).await;
+        for seq in 1..=3 {
+            let (f, _) = synthetic_scan(SensorClass::Hdl32e, seq, 0.03, 5).unwrap();
+            p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+        }
+        assert!(
+            wait_until(Duration::from_secs(30), || d.snapshot().streams[0]
+                .counters
+                .received
+                == 3)
+            .await
+        );
+        let before = d.snapshot().streams[0].counters.published;
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert!(
+            before < 3,
+            "frames were still in flight when shutdown began"
+        );
+        assert_eq!((c.published, c.dropped_shutdown), (3, 0), "{c:?}");
+        assert!(wait_until(Duration::from_secs(10), || got.lock().unwrap().len() == 3).await);
+    })
+    .await
+}
+
+/// The binary: a bad config is one error line and exit code 2; SIGTERM drains and exits 0.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_binary_validates_config_and_stops_cleanly_on_sigterm() {
+    bounded(120, async {
+        let exe = env!("CARGO_BIN_EXE_gpcd");
+        let out = std::process::Command::new(exe)
+            .args(["daemon", "--set", "stream.0.deadline_ms=-1"])
+            .output()
+            .unwrap();
+        assert_eq!(out.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            err.starts_with("error: ") && err.contains("deadline_ms"),
+            "{err}"
+        );
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+
+        let port = free_port();
+        let child = std::process::Command::new(exe)
+            .args([
+                "daemon",
+                "--listen",
+                &format!("tcp/127.0.0.1:{port}"),
+                "--set",
+                "node.name=sig",
+            ])
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let z = client_session(port).await;
+        let up = wait_until_async(Duration::from_secs(30), || async {
+            match z.liveliness().get("gpcd/node/sig").await {
+                Ok(r) => r.recv_async().await.is_ok(),
+                Err(_) => false,
+            }
+        })
+        .await;
+        assert!(up, "the daemon never announced itself");
+        let pid = child.id().to_string();
+        let kill = std::process::Command::new("kill")
+            .args(["-TERM", &pid])
+            .status()
+            .unwrap();
+        assert!(kill.success());
+        let out = tokio::task::spawn_blocking(move || child.wait_with_output())
+            .await
+            .unwrap()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "{:?}: {err}", out.status);
+        assert!(err.contains("front: received 0 published 0"), "{err}");
     })
     .await
 }

@@ -80,6 +80,13 @@ pub struct ZenohConfig {
     pub shared_memory: bool,
     /// Largest message accepted from the network, bytes (zenoh default is 1 GiB).
     pub max_message_bytes: u64,
+    /// Batches (64 KiB each, 1..=16) in each link's real-time TX queue: room for one
+    /// fragmented frame while the TX task catches up (zenoh's default is 2).
+    pub tx_queue_batches: u32,
+    /// How long a `drop` publication of a single-batch message waits for queue space, µs.
+    pub drop_wait_us: u64,
+    /// How long a `drop` publication of a fragmented (large) message may wait in total, µs.
+    pub drop_wait_fragments_us: u64,
     /// Optional zenoh JSON5 config file, loaded first; the keys above override it.
     pub config_file: Option<PathBuf>,
 }
@@ -93,6 +100,9 @@ impl Default for ZenohConfig {
             multicast_scouting: false,
             shared_memory: true,
             max_message_bytes: 256 << 20,
+            tx_queue_batches: 16,
+            drop_wait_us: 1000,
+            drop_wait_fragments_us: 50_000,
             config_file: None,
         }
     }
@@ -150,6 +160,16 @@ pub enum OverrunPolicy {
     Passthrough,
     /// Publish nothing (counted as `overrun` and `dropped`).
     Drop,
+}
+
+/// zenoh congestion control of a stream's publisher.
+#[derive(Clone, Copy, Debug, Serialize, Deserialize, PartialEq, Eq)]
+#[serde(rename_all = "lowercase")]
+pub enum Congestion {
+    /// Shed a frame when the link is congested (bounded latency; the default).
+    Drop,
+    /// Wait for the link (no loss, but a stalled subscriber delays the stream).
+    Block,
 }
 
 /// `[stream.degrade]`: the degradation ladder (full schedule → step cap → fallback method).
@@ -241,6 +261,9 @@ pub struct StreamConfig {
     /// Frames with more points are refused as malformed.
     #[serde(default = "d_max_points")]
     pub max_points: u64,
+    /// Publisher congestion control: `drop` (default) or `block`.
+    #[serde(default = "d_congestion")]
+    pub congestion_control: Congestion,
     /// Degradation ladder.
     #[serde(default)]
     pub degrade: DegradeConfig,
@@ -276,6 +299,9 @@ fn d_frame_mode() -> FrameModeName {
 fn d_max_points() -> u64 {
     2_000_000
 }
+fn d_congestion() -> Congestion {
+    Congestion::Drop
+}
 
 impl StreamConfig {
     /// A native stream with every default.
@@ -302,6 +328,7 @@ impl StreamConfig {
             max_owned: None,
             halo: None,
             max_points: d_max_points(),
+            congestion_control: d_congestion(),
             degrade: DegradeConfig::default(),
         }
     }
@@ -469,6 +496,9 @@ impl DaemonConfig {
                 "zenoh.connect",
                 "client mode needs a router endpoint, e.g. [\"tcp/127.0.0.1:7447\"]",
             ));
+        }
+        if !(1..=16).contains(&z.tx_queue_batches) {
+            return Err(bad("zenoh.tx_queue_batches", "must be in 1..=16"));
         }
         if z.max_message_bytes < 1024 {
             return Err(bad("zenoh.max_message_bytes", "must be at least 1024"));

@@ -70,6 +70,18 @@ pub fn zenoh_config(z: &ZenohConfig) -> Result<zenoh::Config> {
         "transport/link/rx/max_message_size",
         z.max_message_bytes.to_string(),
     )?;
+    set(
+        "transport/link/tx/queue/size/real_time",
+        z.tx_queue_batches.to_string(),
+    )?;
+    set(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        z.drop_wait_us.to_string(),
+    )?;
+    set(
+        "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments",
+        z.drop_wait_fragments_us.to_string(),
+    )?;
     Ok(c)
 }
 
@@ -185,11 +197,23 @@ impl Daemon {
             let publisher = session
                 .declare_publisher(keys.1.clone())
                 .encoding(encoding)
-                .congestion_control(CongestionControl::Drop)
+                .congestion_control(match s.congestion_control {
+                    config::Congestion::Drop => CongestionControl::Drop,
+                    config::Congestion::Block => CongestionControl::Block,
+                })
                 .priority(Priority::RealTime)
                 .express(true)
                 .await
                 .map_err(zerr("cannot declare publisher"))?;
+            {
+                let st = stats.clone();
+                publisher
+                    .matching_listener()
+                    .callback(move |m| st.output_matched.store(m.matching(), Ordering::Relaxed))
+                    .background()
+                    .await
+                    .map_err(zerr("cannot declare a matching listener"))?;
+            }
             let sub = {
                 let (q, st) = (queue.clone(), stats.clone());
                 let name = s.name.clone();

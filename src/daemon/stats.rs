@@ -6,7 +6,7 @@
 
 use serde::Serialize;
 use std::fmt::Write as _;
-use std::sync::atomic::{AtomicU32, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::Duration;
 
 const SUB: f64 = 16.0;
@@ -193,6 +193,8 @@ pub struct StreamStats {
     pub level: AtomicU32,
     /// Current step cap (0 = none).
     pub step_cap: AtomicU32,
+    /// Whether any subscriber matches the output key right now.
+    pub output_matched: AtomicBool,
 }
 
 /// One stream in a stats snapshot.
@@ -207,6 +209,8 @@ pub struct StreamSnapshot {
     pub level: u32,
     /// 0 = none.
     pub step_cap: u32,
+    /// Some subscriber matches the output key.
+    pub output_matched: bool,
     pub counters: CounterSnapshot,
     pub e2e: LatencySummary,
     pub queue: LatencySummary,
@@ -241,6 +245,7 @@ impl StreamStats {
             deadline_ms,
             level: self.level.load(Ordering::Relaxed),
             step_cap: self.step_cap.load(Ordering::Relaxed),
+            output_matched: self.output_matched.load(Ordering::Relaxed),
             counters: self.c.snapshot(),
             e2e: self.e2e.summary(),
             queue: self.queue.summary(),

@@ -16,8 +16,15 @@ pub fn free_port() -> u16 {
 }
 
 /// A daemon config on a fresh loopback port (multicast off), with `streams`.
-pub fn daemon_config(name: &str, streams: Vec<StreamConfig>) -> (DaemonConfig, u16) {
+///
+/// Outputs are published with `block` so tests can count every output at the subscriber
+/// even on a saturated CI machine (with `drop`, zenoh may shed a frame there, unseen by the
+/// daemon); the flood test switches back to the default `drop`.
+pub fn daemon_config(name: &str, mut streams: Vec<StreamConfig>) -> (DaemonConfig, u16) {
     let port = free_port();
+    for s in &mut streams {
+        s.congestion_control = gpcd::daemon::config::Congestion::Block;
+    }
     let mut c = DaemonConfig {
         streams,
         ..DaemonConfig::default()
@@ -62,6 +69,15 @@ pub async fn bounded<T>(secs: u64, f: impl Future<Output = T>) -> T {
         .unwrap_or_else(|_| panic!("test exceeded {secs} s"))
 }
 
+/// Waits until every stream of `d` sees a subscriber on its output.
+pub async fn outputs_matched(d: &gpcd::daemon::Daemon) {
+    let ok = wait_until(Duration::from_secs(20), || {
+        d.snapshot().streams.iter().all(|s| s.output_matched)
+    })
+    .await;
+    assert!(ok, "the daemon never saw the test's output subscribers");
+}
+
 /// A publisher that waits (Block) rather than drops, once a subscriber matches.
 pub async fn matched_publisher(
     s: &zenoh::Session,
@@ -85,8 +101,6 @@ pub async fn matched_publisher(
         );
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    // Let our own subscriber declarations reach the daemon too.
-    tokio::time::sleep(Duration::from_millis(300)).await;
     p
 }
 
@@ -117,4 +131,20 @@ pub fn lidar_params() -> std::collections::BTreeMap<String, toml::Value> {
         ("iterations".to_string(), toml::Value::Integer(3)),
     ]
     .into()
+}
+
+/// Like [`wait_until`] with an async condition.
+pub async fn wait_until_async<F, Fut>(limit: Duration, mut cond: F) -> bool
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = bool>,
+{
+    let t0 = Instant::now();
+    while t0.elapsed() < limit {
+        if cond().await {
+            return true;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    false
 }
