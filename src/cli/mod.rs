@@ -3,9 +3,16 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_metrics;
+mod common;
 #[cfg(feature = "daemon")]
 mod daemon;
+mod demo;
+mod eval;
+mod import_weights;
 mod methods;
+mod noise;
+mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -29,11 +36,19 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Convert an original PyTorch backbone checkpoint into safetensors.
+    ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
     /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
     #[cfg(feature = "daemon")]
     Daemon(daemon::Args),
+    /// Time CD, P2M and uniformity at the papers' 50K-point scale.
+    BenchMetrics(bench_metrics::Args),
+    Sample(sample::Args),
+    Noise(noise::Args),
+    Eval(eval::Args),
+    Demo(demo::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -47,9 +62,15 @@ pub fn run() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
     }
     match cli.command {
+        Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
+        Command::BenchMetrics(a) => bench_metrics::run(a),
+        Command::Sample(a) => sample::run(a),
+        Command::Noise(a) => noise::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 

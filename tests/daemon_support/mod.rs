@@ -1,9 +1,9 @@
 //! Shared helpers of the daemon tests: loopback sessions on free ports, waiting with a
-//! bound, the synthetic scans, and a Chamfer helper (kNN through `gpcd::geometry`).
+//! bound, parameters for LiDAR frames, and Chamfer through `gpcd::metrics`.
 #![allow(dead_code)]
 
 use gpcd::daemon::{DaemonConfig, StreamConfig};
-use gpcd::geometry::{KnnIndex, Point3};
+use gpcd::geometry::Point3;
 use std::future::Future;
 use std::time::{Duration, Instant};
 
@@ -104,7 +104,7 @@ pub async fn matched_publisher(
     p
 }
 
-/// Chamfer distance (mean squared NN distance both ways) over the finite points.
+/// Chamfer distance ([`gpcd::metrics::chamfer`]) over the finite points of both clouds.
 pub fn chamfer(a: &[Point3], b: &[Point3]) -> f64 {
     let fin = |p: &[Point3]| -> Vec<Point3> {
         p.iter()
@@ -112,15 +112,7 @@ pub fn chamfer(a: &[Point3], b: &[Point3]) -> f64 {
             .filter(|q| q.iter().all(|c| c.is_finite()))
             .collect()
     };
-    let (a, b) = (fin(a), fin(b));
-    let one = |from: &[Point3], to: &[Point3]| {
-        let idx = KnnIndex::new(to);
-        from.iter()
-            .map(|p| idx.nearest(p).map_or(f64::INFINITY, |(_, d)| d as f64))
-            .sum::<f64>()
-            / from.len() as f64
-    };
-    one(&a, &b) + one(&b, &a)
+    gpcd::metrics::chamfer(&fin(a), &fin(b)).expect("chamfer of two non-empty clouds")
 }
 
 /// Laplacian parameters for ring-structured LiDAR frames: k = 4, λ = 0.5, 3 iterations.
