@@ -9,9 +9,12 @@
 //! - [`io`]: point and mesh file formats;
 //! - [`noise`]: the paper's noise models;
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
-//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it.
+//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
+//! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
 
 pub mod bench;
+#[cfg(feature = "daemon")]
+pub mod daemon;
 pub mod denoise;
 pub mod error;
 pub mod geometry;

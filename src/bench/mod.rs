@@ -1,7 +1,8 @@
-//! Benchmark drivers behind the `gpcd bench-*` commands. Each returns plain timing records;
-//! the CLI prints them. Timings are wall clock, best of N repetitions after one warm-up.
+//! Benchmark drivers behind the `gpcd bench-*` commands, and their synthetic inputs. Each
+//! driver returns plain timing records; the CLI prints them. Timings are wall clock.
 
 pub mod metrics;
+pub mod scan;
 
 use std::time::Instant;
 

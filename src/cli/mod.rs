@@ -5,6 +5,8 @@ use clap::{Parser, Subcommand};
 
 mod bench_metrics;
 mod common;
+#[cfg(feature = "daemon")]
+mod daemon;
 mod demo;
 mod eval;
 mod import_weights;
@@ -38,6 +40,9 @@ pub enum Command {
     ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
+    #[cfg(feature = "daemon")]
+    Daemon(daemon::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
@@ -59,6 +64,8 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        #[cfg(feature = "daemon")]
+        Command::Daemon(a) => daemon::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
