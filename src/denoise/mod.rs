@@ -5,6 +5,7 @@
 //! parallelism and deadlines, so every entry point (CLI files, LAS batches, the zenoh daemon)
 //! runs the same pipeline and every method (learned or classical) plugs in the same way.
 
+pub mod classical;
 pub mod engine;
 pub mod laplacian;
 pub mod registry;

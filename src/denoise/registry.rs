@@ -2,6 +2,7 @@
 //! build methods here, so adding a method is one entry in [`build`] and [`METHODS`].
 
 use crate::denoise::Denoiser;
+use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, StatisticalOutliers, Wlop};
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
@@ -28,9 +29,14 @@ impl MethodSpec {
 
     /// Parameter `key` parsed as `T`, or `default` when absent.
     pub fn param<T: std::str::FromStr>(&self, key: &str, default: T) -> Result<T> {
+        Ok(self.param_opt(key)?.unwrap_or(default))
+    }
+
+    /// Parameter `key` parsed as `T`, or `None` when absent (the last occurrence wins).
+    pub fn param_opt<T: std::str::FromStr>(&self, key: &str) -> Result<Option<T>> {
         match self.params.iter().rev().find(|(k, _)| k == key) {
-            None => Ok(default),
-            Some((_, v)) => v.parse().map_err(|_| {
+            None => Ok(None),
+            Some((_, v)) => v.parse().map(Some).map_err(|_| {
                 Error::invalid(
                     format!("{}.{key}", self.name),
                     format!("cannot parse {v:?}"),
@@ -38,13 +44,51 @@ impl MethodSpec {
             }),
         }
     }
+
+    /// Fails when a parameter other than `allowed` was given (catches typos such as
+    /// `sigma=` for `sigma_d=`).
+    pub fn check_keys(&self, allowed: &[&str]) -> Result<()> {
+        match self
+            .params
+            .iter()
+            .find(|(k, _)| !allowed.contains(&k.as_str()))
+        {
+            None => Ok(()),
+            Some((k, _)) => Err(Error::invalid(
+                format!("{}.{k}", self.name),
+                format!("unknown parameter (known: {})", allowed.join(", ")),
+            )),
+        }
+    }
 }
 
 /// Every method name [`build`] knows, with a one-line description.
-pub const METHODS: &[(&str, &str)] = &[(
-    "laplacian",
-    "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
-)];
+pub const METHODS: &[(&str, &str)] = &[
+    (
+        "laplacian",
+        "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
+    ),
+    (
+        "bilateral",
+        "bilateral filter along PCA normals (k=20, sigma_d=, sigma_n= [cloud units; auto from spacing], iterations=3)",
+    ),
+    (
+        "jet",
+        "jet smoothing: project onto a fitted osculating jet (k=24, degree=2, max_radius= [cloud units], iterations=1)",
+    ),
+    (
+        "outlier-stat",
+        "flag points whose mean k-NN distance > mean + alpha*std (k=16, alpha=2); does not move points",
+    ),
+    (
+        "outlier-radius",
+        "flag points with fewer than min_neighbours within radius (radius= [cloud units; auto 3x spacing], min_neighbours=4)",
+    ),
+    (
+        "wlop",
+        "weighted locally optimal projection, denoise + resample keeping the count (k=32, h= [cloud units; auto 5x spacing], mu=0.45, iterations=10)",
+    ),
+];
 
 /// Builds the denoiser named by `spec`.
 pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
@@ -54,6 +98,11 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
             lambda: spec.param("lambda", 0.5)?,
             iterations: spec.param("iterations", 3)?,
         })),
+        "bilateral" => Ok(Box::new(Bilateral::from_spec(spec)?)),
+        "jet" => Ok(Box::new(Jet::from_spec(spec)?)),
+        "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
+        "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
+        "wlop" => Ok(Box::new(Wlop::from_spec(spec)?)),
         other => Err(Error::invalid(
             "method",
             format!(
