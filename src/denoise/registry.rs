@@ -2,7 +2,7 @@
 //! build methods here, so adding a method is one entry in [`build`] and [`METHODS`].
 
 use crate::denoise::Denoiser;
-use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, StatisticalOutliers, Wlop};
+use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
 use std::path::PathBuf;
@@ -78,15 +78,15 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "outlier-stat",
-        "flag points whose mean k-NN distance > mean + alpha*std (k=16, alpha=2); does not move points",
+        "flag points whose mean k-NN distance > mean + alpha*std (k=16, alpha=1); does not move points",
     ),
     (
         "outlier-radius",
-        "flag points with fewer than min_neighbours within radius (radius= [cloud units; auto 3x spacing], min_neighbours=4)",
+        "flag points with fewer than min_neighbours within radius (radius= [cloud units; auto 5x NN spacing], min_neighbours=4)",
     ),
     (
-        "wlop",
-        "weighted locally optimal projection, denoise + resample keeping the count (k=32, h= [cloud units; auto 5x spacing], mu=0.45, iterations=10)",
+        "resample",
+        "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=10, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
     ),
 ];
 
@@ -102,7 +102,7 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         "jet" => Ok(Box::new(Jet::from_spec(spec)?)),
         "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
         "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
-        "wlop" => Ok(Box::new(Wlop::from_spec(spec)?)),
+        "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
         other => Err(Error::invalid(
             "method",
             format!(

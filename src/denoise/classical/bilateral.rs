@@ -96,7 +96,7 @@ impl Denoiser for Bilateral {
         while done < planned && control.may_start(done) {
             let pts: &[Point3] = patch.points;
             // Row i: the point itself first, then its k neighbours.
-            let nb = knn_self(pts, k, true);
+            let nb = knn_self(pts, k + 1, true);
             par_fill(&mut normals, n, [0.0; 3], |i| {
                 let mut m = Moments::new(pts[i]);
                 for &j in nb.row(i) {
@@ -131,7 +131,7 @@ impl Denoiser for Bilateral {
                 let row = nb.row(i);
                 let d2 = nb.row_dist2(i);
                 let sd = model_length(self.sigma_d, upm, 0.5 * (d2[k] as f64).sqrt());
-                if !(sd > 0.0) {
+                if sd.is_nan() || sd <= 0.0 {
                     return p;
                 }
                 let inv_2sd2 = 1.0 / (2.0 * sd * sd);

@@ -121,7 +121,7 @@ impl Jet {
             }
         }
         let lp = frame.to_local(p);
-        if !(rho > 0.0) {
+        if rho.is_nan() || rho <= 0.0 {
             return frame.to_world([lp[0], lp[1], 0.0]);
         }
         let inv = 1.0 / rho;
@@ -214,7 +214,7 @@ impl Denoiser for Jet {
         let mut next: Vec<Point3> = Vec::with_capacity(n);
         while done < planned && control.may_start(done) {
             let pts: &[Point3] = patch.points;
-            let nb = knn_self(pts, k, true);
+            let nb = knn_self(pts, k + 1, true);
             par_fill(&mut next, n, [0.0; 3], |i| {
                 self.project(pts, i, nb.row(i), nb.row_dist2(i), r2max)
             });

@@ -8,7 +8,7 @@
 //! | `jet` (Cazals & Pouget 2003, order-2 osculating jets) | onto the fitted jet | [`jet`] |
 //! | `outlier-stat` (mean k-NN distance > μ + α·σ) | no, sets flags | [`outlier`] |
 //! | `outlier-radius` (fewer than m neighbours within r) | no, sets flags | [`outlier`] |
-//! | `wlop` (weighted locally optimal projection, keeps the count) | denoise + resample | [`wlop`] |
+//! | `resample` (jet/bilateral, then WLOP repulsion on the denoised surface; keeps the count) | denoise + spread | [`resample`] |
 //!
 //! Every length parameter is given in the **cloud's own units** and converted to the patch
 //! frame with `Patch::units_per_model_unit`; when left out it is derived from the local point
@@ -20,9 +20,9 @@ pub mod bilateral;
 pub mod jet;
 pub mod local;
 pub mod outlier;
-pub mod wlop;
+pub mod resample;
 
 pub use bilateral::Bilateral;
 pub use jet::Jet;
 pub use outlier::{RadiusOutliers, StatisticalOutliers};
-pub use wlop::Wlop;
+pub use resample::{Prefilter, Resample};

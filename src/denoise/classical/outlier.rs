@@ -22,13 +22,13 @@ use crate::geometry::knn::knn_self;
 pub struct StatisticalOutliers {
     /// Neighbours per point (self excluded). Default 16.
     pub k: usize,
-    /// Threshold in standard deviations above the mean. Default 2.0.
+    /// Threshold in standard deviations above the mean. Default 1.0.
     pub alpha: f64,
 }
 
 impl Default for StatisticalOutliers {
     fn default() -> Self {
-        StatisticalOutliers { k: 16, alpha: 2.0 }
+        StatisticalOutliers { k: 16, alpha: 1.0 }
     }
 }
 
@@ -36,8 +36,9 @@ impl Default for StatisticalOutliers {
 /// points lie within `radius` of it.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RadiusOutliers {
-    /// Ball radius in the cloud's own units. Default: 3 × the patch's median
-    /// nearest-neighbour distance (≈ 28 neighbours on a uniformly sampled surface).
+    /// Ball radius in the cloud's own units. Default: 5 × the patch's median
+    /// nearest-neighbour distance (≈ 17 neighbours expected on a surface sampled by a
+    /// Poisson process, more on blue-noise samples).
     pub radius: Option<f64>,
     /// Fewest neighbours (self excluded) an inlier has within `radius`. Default 4.
     pub min_neighbours: usize,
@@ -161,7 +162,7 @@ impl Denoiser for RadiusOutliers {
             Some(_) => model_length(self.radius, patch.units_per_model_unit, 0.0),
             None => {
                 let first = knn_self(patch.points, 1, false);
-                3.0 * median_spacing(&first)
+                5.0 * median_spacing(&first)
             }
         };
         let r2 = (r * r) as f32;
