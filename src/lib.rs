@@ -9,7 +9,8 @@
 //! - [`io`]: point and mesh file formats;
 //! - [`noise`]: the paper's noise models;
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
-//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it.
+//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
+//! - [`render`]: software point renderer and small plots (PNG) for figures.
 
 pub mod denoise;
 pub mod error;
@@ -18,6 +19,7 @@ pub mod io;
 pub mod metrics;
 pub mod model;
 pub mod noise;
+pub mod render;
 pub mod util;
 
 pub use error::{Error, Result};

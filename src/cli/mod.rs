@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod methods;
+mod render;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -29,6 +30,8 @@ pub struct Cli {
 pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
+    Render(render::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -43,6 +46,7 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::Methods(a) => methods::run(a),
+        Command::Render(a) => render::run(a),
     }
 }
 
