@@ -9,6 +9,7 @@
 //! up axis ([`UpAxis`]), elevation lifts towards it; distance is in bounding-sphere radii.
 
 pub mod colormap;
+pub mod figure;
 pub mod font;
 pub mod image;
 pub mod plot;

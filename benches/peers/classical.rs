@@ -1,0 +1,144 @@
+//! Runs gpcd's methods (any registry name, e.g. the classical baselines) on a list of .xyz
+//! inputs in the peers' layout — OUT/<method>/<input file name> plus OUT/<method>/timings.tsv
+//! — so `benches/peers/score.py`, `reconstruct.py` and `gpcd eval` score ours and the peers'
+//! outputs alike. Optionally writes comparison strips (noisy / GT / each method) as PNG.
+//!
+//! ```text
+//! cargo bench --no-default-features --bench classical_peers -- \
+//!     --out DIR [--methods bilateral,jet,resample] [--gt-dir GT --figures FIGDIR] IN.xyz ...
+//! ```
+//! A method may carry parameters: `jet:k=30,degree=2`. Seconds per cloud are the engine's
+//! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
+
+use gpcd::denoise::registry::{self, MethodSpec};
+use gpcd::denoise::{Engine, EngineConfig};
+use gpcd::geometry::PointCloud;
+use gpcd::render::figure::{Panel, StripOptions, comparison_strip};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+fn parse_method(s: &str) -> anyhow::Result<(String, MethodSpec)> {
+    let (name, params) = s.split_once(':').unwrap_or((s, ""));
+    let mut spec = MethodSpec::named(name);
+    for kv in params.split(',').filter(|p| !p.is_empty()) {
+        let (k, v) = kv
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("method parameter {kv:?} is not key=value"))?;
+        spec.params.push((k.to_string(), v.to_string()));
+    }
+    let label = if params.is_empty() {
+        name.to_string()
+    } else {
+        format!("{name}_{}", params.replace(['=', ','], "-"))
+    };
+    Ok((label, spec))
+}
+
+fn main() -> anyhow::Result<()> {
+    let mut out: Option<PathBuf> = None;
+    let mut methods = "bilateral,jet,resample".to_string();
+    let mut gt_dir: Option<PathBuf> = None;
+    let mut figures: Option<PathBuf> = None;
+    let mut inputs: Vec<PathBuf> = Vec::new();
+    let mut args = std::env::args().skip(1);
+    while let Some(a) = args.next() {
+        let mut value = |what: &str| {
+            args.next()
+                .ok_or_else(|| anyhow::anyhow!("{what} needs a value"))
+        };
+        match a.as_str() {
+            "--bench" => {}
+            "--out" => out = Some(value("--out")?.into()),
+            "--methods" => methods = value("--methods")?,
+            "--gt-dir" => gt_dir = Some(value("--gt-dir")?.into()),
+            "--figures" => figures = Some(value("--figures")?.into()),
+            _ if a.starts_with("--") => anyhow::bail!("unknown option {a}"),
+            _ => inputs.push(a.into()),
+        }
+    }
+    let out = out.ok_or_else(|| anyhow::anyhow!("--out DIR is required"))?;
+    if inputs.is_empty() {
+        anyhow::bail!("no input .xyz files given");
+    }
+    // Method names like "jet:k=30" split on ';' so parameters can use ','.
+    let methods: Vec<(String, MethodSpec)> = methods
+        .split(';')
+        .flat_map(|group| {
+            if group.contains(':') {
+                vec![group.to_string()]
+            } else {
+                group.split(',').map(str::to_string).collect()
+            }
+        })
+        .filter(|m| !m.is_empty())
+        .map(|m| parse_method(&m))
+        .collect::<anyhow::Result<_>>()?;
+    let clouds: Vec<(String, PointCloud)> = inputs
+        .iter()
+        .map(|p| -> anyhow::Result<_> {
+            let name = p
+                .file_name()
+                .and_then(|n| n.to_str())
+                .ok_or_else(|| anyhow::anyhow!("bad input name {}", p.display()))?
+                .to_string();
+            Ok((name, gpcd::io::read_cloud(p)?))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let mut outputs: Vec<Vec<PointCloud>> = Vec::new();
+    for (label, spec) in &methods {
+        let d = registry::build(spec)?;
+        let dir = out.join(label);
+        std::fs::create_dir_all(&dir)?;
+        let mut tsv = String::from("file\tseconds\tn_in\tn_out\tnote\n");
+        let mut outs = Vec::new();
+        for (name, cloud) in &clouds {
+            let res = Engine::run(d.as_ref(), &cloud.xyz, &EngineConfig::default())?;
+            let secs = res.report.elapsed.as_secs_f64();
+            let o = PointCloud::new(res.points);
+            gpcd::io::write_cloud(&dir.join(name), &o)?;
+            tsv.push_str(&format!(
+                "{name}\t{secs:.4}\t{}\t{}\t\n",
+                cloud.len(),
+                o.len()
+            ));
+            println!("{label:18} {name:28} {:7} points {secs:8.3} s", cloud.len());
+            outs.push(o);
+        }
+        std::fs::File::create(dir.join("timings.tsv"))?.write_all(tsv.as_bytes())?;
+        outputs.push(outs);
+    }
+    if let (Some(fig), Some(gt_dir)) = (figures, gt_dir) {
+        std::fs::create_dir_all(&fig)?;
+        for (ci, (name, noisy)) in clouds.iter().enumerate() {
+            let gt_path = gt_dir.join(name);
+            if !Path::new(&gt_path).exists() {
+                continue;
+            }
+            let gt = gpcd::io::read_cloud(&gt_path)?;
+            let mut panels = vec![
+                Panel {
+                    title: "noisy".into(),
+                    points: &noisy.xyz,
+                },
+                Panel {
+                    title: "GT".into(),
+                    points: &gt.xyz,
+                },
+            ];
+            for (mi, (label, _)) in methods.iter().enumerate() {
+                panels.push(Panel {
+                    title: label.clone(),
+                    points: &outputs[mi][ci].xyz,
+                });
+            }
+            let opt = StripOptions {
+                caption: Some(name.trim_end_matches(".xyz").to_string()),
+                ..StripOptions::default()
+            };
+            let png = fig.join(format!("{}.png", name.trim_end_matches(".xyz")));
+            comparison_strip(&gt.xyz, &panels, &opt)?.write_png(&png)?;
+            println!("figure {}", png.display());
+        }
+    }
+    Ok(())
+}
