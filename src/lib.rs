@@ -12,6 +12,7 @@
 //! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
 //! - [`render`]: software point renderer and small plots (PNG) for figures.
 
+pub mod bench;
 pub mod denoise;
 pub mod error;
 pub mod geometry;

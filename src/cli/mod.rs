@@ -3,8 +3,15 @@
 
 use clap::{Parser, Subcommand};
 
+mod import_weights;
+mod bench_metrics;
+mod common;
+mod demo;
+mod eval;
 mod methods;
 mod render;
+mod noise;
+mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -28,10 +35,18 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Convert an original PyTorch backbone checkpoint into safetensors.
+    ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
     /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
     Render(render::Args),
+    /// Time CD, P2M and uniformity at the papers' 50K-point scale.
+    BenchMetrics(bench_metrics::Args),
+    Sample(sample::Args),
+    Noise(noise::Args),
+    Eval(eval::Args),
+    Demo(demo::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -45,8 +60,14 @@ pub fn run() -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("cannot set up {n} threads: {e}"))?;
     }
     match cli.command {
+        Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
         Command::Render(a) => render::run(a),
+        Command::BenchMetrics(a) => bench_metrics::run(a),
+        Command::Sample(a) => sample::run(a),
+        Command::Noise(a) => noise::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Demo(a) => demo::run(a),
     }
 }
 
