@@ -8,19 +8,12 @@ use gpcd::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, Statist
 use gpcd::denoise::laplacian::Laplacian;
 use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::denoise::{Denoiser, Engine, EngineConfig};
-use gpcd::geometry::{KnnIndex, Point3};
+use gpcd::geometry::Point3;
 use gpcd::util::Rng;
 
-/// Chamfer distance (squared, both directions, no ½) through the crate's kiddo index.
+/// Chamfer distance (squared, both directions, no ½) in the given frame.
 fn chamfer(a: &[Point3], b: &[Point3]) -> f64 {
-    let one_way = |x: &[Point3], y: &[Point3]| {
-        let idx = KnnIndex::new(y);
-        x.iter()
-            .map(|p| idx.nearest(p).map_or(f64::INFINITY, |h| h.1 as f64))
-            .sum::<f64>()
-            / x.len() as f64
-    };
-    one_way(a, b) + one_way(b, a)
+    gpcd::metrics::chamfer(a, b).unwrap()
 }
 
 fn add_noise(points: &[Point3], sigma: f64, seed: u64) -> Vec<Point3> {
