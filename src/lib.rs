@@ -11,6 +11,7 @@
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
 //! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
 //! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
+//! - [`render`]: software point renderer and small plots (PNG) for figures.
 
 pub mod bench;
 #[cfg(feature = "daemon")]
@@ -23,6 +24,7 @@ pub mod metrics;
 pub mod model;
 pub mod noise;
 pub mod train;
+pub mod render;
 pub mod util;
 
 pub use error::{Error, Result};

@@ -11,6 +11,7 @@ mod demo;
 mod eval;
 mod import_weights;
 mod methods;
+mod render;
 mod noise;
 mod sample;
 
@@ -43,6 +44,8 @@ pub enum Command {
     /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
     #[cfg(feature = "daemon")]
     Daemon(daemon::Args),
+    /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
+    Render(render::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
@@ -66,6 +69,7 @@ pub fn run() -> anyhow::Result<()> {
         Command::Methods(a) => methods::run(a),
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
+        Command::Render(a) => render::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
