@@ -23,8 +23,8 @@ pub mod io;
 pub mod metrics;
 pub mod model;
 pub mod noise;
-pub mod train;
 pub mod render;
+pub mod train;
 pub mod util;
 
 pub use error::{Error, Result};

@@ -11,8 +11,8 @@ mod demo;
 mod eval;
 mod import_weights;
 mod methods;
-mod render;
 mod noise;
+mod render;
 mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
