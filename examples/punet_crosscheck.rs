@@ -7,8 +7,6 @@
 //! Usage: cargo run --release --no-default-features --example punet_crosscheck [-- SHAPE ...]
 //! Reads ../shared/data/cgal-meshes and $PUNET_DIR (default /work/data/PointCloudDenoise-data)
 //! at run time; prints CD, P2M ×1e4 and Uni ×1e3. Skips a part whose files are absent.
-//!
-//! The readers below are a stop-gap until `gpcd::io` lands on main (then use `io::read_*`).
 
 use gpcd::geometry::{Point3, TriMesh, sampling::poisson_disk};
 use gpcd::metrics::{UniformityConfig, evaluate};
@@ -16,39 +14,13 @@ use gpcd::noise::{NoiseKind, add_noise};
 use std::path::{Path, PathBuf};
 
 fn read_xyz(path: &Path) -> Vec<Point3> {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    text.lines()
-        .filter_map(|l| {
-            let v: Vec<f32> = l
-                .split_whitespace()
-                .filter_map(|t| t.parse().ok())
-                .collect();
-            (v.len() >= 3).then(|| [v[0], v[1], v[2]])
-        })
-        .collect()
+    gpcd::io::read_cloud(path)
+        .unwrap_or_else(|e| panic!("{e}"))
+        .xyz
 }
 
-/// Plain OFF: "OFF", counts, vertices, then "k i0 .. ik-1" polygons (fan-triangulated).
 fn read_off(path: &Path) -> TriMesh {
-    let text = std::fs::read_to_string(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let body = text.trim_start().strip_prefix("OFF").expect("OFF header");
-    let mut it = body.split_whitespace();
-    let mut next = || it.next().expect("truncated OFF");
-    let nv: usize = next().parse().unwrap();
-    let nf: usize = next().parse().unwrap();
-    let _ne: usize = next().parse().unwrap();
-    let vertices: Vec<Point3> = (0..nv)
-        .map(|_| std::array::from_fn(|_| next().parse::<f32>().unwrap()))
-        .collect();
-    let mut faces = Vec::new();
-    for _ in 0..nf {
-        let k: usize = next().parse().unwrap();
-        let idx: Vec<u32> = (0..k).map(|_| next().parse().unwrap()).collect();
-        for j in 1..k - 1 {
-            faces.push([idx[0], idx[j], idx[j + 1]]);
-        }
-    }
-    TriMesh::new(vertices, faces).unwrap()
+    gpcd::io::read_mesh(path).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn line(label: &str, r: &gpcd::metrics::EvalReport) {
