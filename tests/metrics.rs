@@ -61,3 +61,78 @@ fn noisier_predictions_score_worse_on_every_metric() {
         last = Some(r);
     }
 }
+
+/// Two independent pipelines agree: our Poisson-disk sampling + 2 % Gaussian noise on each
+/// PU-Net test mesh scores the same CD and P2M as the published noisy inputs against their
+/// GT (score-denoise data, read at run time from $PUNET_DIR or /work/data/PointCloudDenoise-data;
+/// skipped when absent).
+#[test]
+fn matches_published_punet_noisy_inputs() {
+    let root = std::path::PathBuf::from(
+        std::env::var("PUNET_DIR").unwrap_or_else(|_| "/work/data/PointCloudDenoise-data".into()),
+    );
+    let meshes = root.join("PUNet/meshes/test");
+    let Ok(dir) = std::fs::read_dir(&meshes) else {
+        eprintln!(
+            "SKIP matches_published_punet_noisy_inputs: {} not found",
+            meshes.display()
+        );
+        return;
+    };
+    let mut shapes: Vec<String> = dir
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            e.file_name()
+                .to_str()?
+                .strip_suffix(".off")
+                .map(String::from)
+        })
+        .collect();
+    shapes.sort();
+    let cfg = UniformityConfig::default();
+    let (mut ours, mut theirs) = ((0.0, 0.0), (0.0, 0.0));
+    let mut n = 0;
+    for shape in &shapes {
+        let noisy = root.join(format!("examples/PUNet_10000_poisson_0.02/{shape}.xyz"));
+        let gt = root.join(format!("PUNet/pointclouds/test/10000_poisson/{shape}.xyz"));
+        if !noisy.exists() || !gt.exists() {
+            continue;
+        }
+        let mesh = gpcd::io::read_mesh(&meshes.join(format!("{shape}.off"))).unwrap();
+        let noisy = gpcd::io::read_cloud(&noisy).unwrap().xyz;
+        let gt = gpcd::io::read_cloud(&gt).unwrap().xyz;
+        let pub_r = evaluate(&noisy, &gt, Some(&mesh), &cfg).unwrap();
+
+        let unit = mesh.transformed(&mesh.unit_sphere().unwrap());
+        let our_gt = poisson_disk(&unit, 10_000, 1).unwrap();
+        let mut pred = our_gt.clone();
+        add_noise(&mut pred, NoiseKind::Gaussian, 0.02, 2);
+        let our_r = evaluate(&pred, &our_gt, Some(&unit), &cfg).unwrap();
+
+        let (pc, pp) = (pub_r.cd, pub_r.p2m.unwrap());
+        let (oc, op) = (our_r.cd, our_r.p2m.unwrap());
+        assert!(
+            (oc / pc - 1.0).abs() < 0.1,
+            "{shape}: CD ours {oc} vs published {pc}"
+        );
+        assert!(
+            (op / pp - 1.0).abs() < 0.1,
+            "{shape}: P2M ours {op} vs published {pp}"
+        );
+        ours = (ours.0 + oc, ours.1 + op);
+        theirs = (theirs.0 + pc, theirs.1 + pp);
+        n += 1;
+    }
+    if n == 0 {
+        eprintln!("SKIP matches_published_punet_noisy_inputs: no noisy inputs found");
+        return;
+    }
+    assert!(
+        (ours.0 / theirs.0 - 1.0).abs() < 0.05,
+        "mean CD {ours:?} vs {theirs:?}"
+    );
+    assert!(
+        (ours.1 / theirs.1 - 1.0).abs() < 0.05,
+        "mean P2M {ours:?} vs {theirs:?}"
+    );
+}
