@@ -8,7 +8,8 @@ use std::path::PathBuf;
 ///
 /// The mesh is normalised to the unit sphere and Poisson-disk sampled to N points (the GT);
 /// the prediction is the GT plus Gaussian noise. Each metric runs once untimed, then --reps
-/// times; the best and median wall times are printed in seconds.
+/// times; the best and median wall times are printed in seconds, with the median CPU time
+/// (all threads) per repetition, which other jobs on a shared machine disturb less.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Mesh to sample (.off/.obj/.ply). Default: ../shared/data/cgal-meshes/ChineseDragon-10kv.off
@@ -69,10 +70,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "bench-metrics: mesh {source} ({} faces), {} points, noise {}, {} threads, best of {}",
         r.faces, r.points, args.noise, r.threads, args.reps
     );
-    println!("{:<44} {:>10} {:>10}", "operation", "best s", "median s");
+    println!(
+        "{:<44} {:>10} {:>10} {:>10}",
+        "operation", "best s", "median s", "cpu s"
+    );
     for t in &r.timings {
-        println!("{:<44} {:>10.4} {:>10.4}", t.name, t.best_s, t.median_s);
+        let cpu = t.cpu_s.map_or("-".to_string(), |c| format!("{c:.4}"));
+        println!(
+            "{:<44} {:>10.4} {:>10.4} {:>10}",
+            t.name, t.best_s, t.median_s, cpu
+        );
     }
+    println!(
+        "(cpu s: median CPU time of all threads per repetition; wall ≈ cpu / threads when idle)"
+    );
     println!(
         "values (raw, unit sphere): CD {:.4e}  P2M {:.4e}  Uni {:.4e}  (x1e4: CD {:.3}, P2M {:.3}; Uni x1e3 {:.3})",
         r.cd,

@@ -3,11 +3,11 @@
 
 use clap::{Parser, Subcommand};
 
-mod import_weights;
 mod bench_metrics;
 mod common;
 mod demo;
 mod eval;
+mod import_weights;
 mod methods;
 mod noise;
 mod sample;
