@@ -7,6 +7,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3, TriMesh, dist2};
 use crate::util::Rng;
+use crate::util::heap::IndexedMaxHeap;
 use rayon::prelude::*;
 
 /// Samples drawn from one RNG stream (fixed, so results do not depend on the thread count).
@@ -200,7 +201,7 @@ fn eliminate(samples: &[Point3], n: usize, area: f64) -> Vec<Point3> {
             let k = k as usize;
             if alive[k] {
                 let dw = weight(dist2(samples[i], samples[k]));
-                heap.decrease(k, dw);
+                heap.lower(k, heap.key(k) - dw);
             }
         }
     }
@@ -209,87 +210,6 @@ fn eliminate(samples: &[Point3], n: usize, area: f64) -> Vec<Point3> {
         .zip(&alive)
         .filter_map(|(p, &a)| a.then_some(*p))
         .collect()
-}
-
-/// A binary max-heap over item ids `0..n` keyed by f64 weights, with decrease-key.
-/// Ties pop the lowest id first, so elimination is deterministic.
-struct IndexedMaxHeap {
-    key: Vec<f64>,
-    heap: Vec<u32>,
-    /// Position of each id in `heap`; `u32::MAX` once popped.
-    pos: Vec<u32>,
-}
-
-impl IndexedMaxHeap {
-    fn new(key: Vec<f64>) -> Self {
-        let n = key.len();
-        let mut h = IndexedMaxHeap {
-            key,
-            heap: (0..n as u32).collect(),
-            pos: (0..n as u32).collect(),
-        };
-        for i in (0..n / 2).rev() {
-            h.sift_down(i);
-        }
-        h
-    }
-
-    /// True when heap slot `a` should be above slot `b`.
-    #[inline]
-    fn above(&self, a: usize, b: usize) -> bool {
-        let (ia, ib) = (self.heap[a] as usize, self.heap[b] as usize);
-        let (ka, kb) = (self.key[ia], self.key[ib]);
-        ka > kb || (ka == kb && ia < ib)
-    }
-
-    #[inline]
-    fn swap(&mut self, a: usize, b: usize) {
-        self.heap.swap(a, b);
-        self.pos[self.heap[a] as usize] = a as u32;
-        self.pos[self.heap[b] as usize] = b as u32;
-    }
-
-    fn sift_down(&mut self, mut i: usize) {
-        let n = self.heap.len();
-        loop {
-            let l = 2 * i + 1;
-            if l >= n {
-                return;
-            }
-            let mut c = l;
-            if l + 1 < n && self.above(l + 1, l) {
-                c = l + 1;
-            }
-            if self.above(c, i) {
-                self.swap(c, i);
-                i = c;
-            } else {
-                return;
-            }
-        }
-    }
-
-    fn pop(&mut self) -> Option<usize> {
-        let top = *self.heap.first()? as usize;
-        let last = self.heap.len() - 1;
-        self.swap(0, last);
-        self.heap.pop();
-        self.pos[top] = u32::MAX;
-        if !self.heap.is_empty() {
-            self.sift_down(0);
-        }
-        Some(top)
-    }
-
-    /// Lowers the key of a live id by `by` (≥ 0) and restores the heap order.
-    fn decrease(&mut self, id: usize, by: f64) {
-        let p = self.pos[id];
-        if p == u32::MAX {
-            return;
-        }
-        self.key[id] -= by;
-        self.sift_down(p as usize);
-    }
 }
 
 #[cfg(test)]
@@ -301,29 +221,6 @@ mod tests {
     fn nn_dists(p: &[Point3]) -> Vec<f64> {
         let nb = knn::knn_self(p, 1, false);
         nb.dist2.iter().map(|&d| (d as f64).sqrt()).collect()
-    }
-
-    #[test]
-    fn heap_pops_in_descending_order_with_updates() {
-        let mut r = Rng::new(4);
-        let keys: Vec<f64> = (0..500).map(|_| r.uniform()).collect();
-        let mut h = IndexedMaxHeap::new(keys.clone());
-        let mut cur = keys.clone();
-        // Lower some keys, then every pop must be the current maximum.
-        for i in (0..500).step_by(7) {
-            h.decrease(i, 0.5);
-            cur[i] -= 0.5;
-        }
-        let mut alive = vec![true; 500];
-        while let Some(i) = h.pop() {
-            let best = (0..500)
-                .filter(|&j| alive[j])
-                .max_by(|&a, &b| cur[a].total_cmp(&cur[b]).then(b.cmp(&a)))
-                .unwrap();
-            assert_eq!(i, best);
-            alive[i] = false;
-        }
-        assert!(alive.iter().all(|a| !a));
     }
 
     #[test]
