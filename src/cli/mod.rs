@@ -5,11 +5,14 @@ use clap::{Parser, Subcommand};
 
 mod bench_metrics;
 mod common;
+#[cfg(feature = "daemon")]
+mod daemon;
 mod demo;
 mod eval;
 mod import_weights;
 mod methods;
 mod noise;
+mod render;
 mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -38,6 +41,11 @@ pub enum Command {
     ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
+    #[cfg(feature = "daemon")]
+    Daemon(daemon::Args),
+    /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
+    Render(render::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
@@ -59,6 +67,9 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        #[cfg(feature = "daemon")]
+        Command::Daemon(a) => daemon::run(a),
+        Command::Render(a) => render::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
