@@ -105,7 +105,10 @@ impl IndexedMaxHeap {
         if p == u32::MAX {
             return;
         }
-        debug_assert!(key.is_nan() || key <= self.key[id], "lower() may not raise a key");
+        debug_assert!(
+            key.is_nan() || key <= self.key[id],
+            "lower() may not raise a key"
+        );
         self.key[id] = key;
         self.sift_down(p as usize);
     }
