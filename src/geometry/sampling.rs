@@ -13,6 +13,10 @@ use rayon::prelude::*;
 /// Samples drawn from one RNG stream (fixed, so results do not depend on the thread count).
 const CHUNK: usize = 4096;
 
+/// Largest sample count accepted (2²⁸ points ≈ 4 GiB with face ids): larger requests are an
+/// error instead of an allocation failure.
+pub const MAX_SAMPLES: usize = 1 << 28;
+
 /// Oversampling factor of the dense random sample that Poisson-disk elimination starts from.
 pub const POISSON_OVERSAMPLING: usize = 5;
 
@@ -91,6 +95,12 @@ pub fn sample_area_weighted(
     seed: u64,
 ) -> Result<(Vec<Point3>, Vec<u32>)> {
     let _span = tracing::debug_span!("sample_area_weighted", faces = mesh.faces.len(), n).entered();
+    if n > MAX_SAMPLES {
+        return Err(Error::invalid(
+            "points",
+            format!("{n} is more than the {MAX_SAMPLES} a sample may hold"),
+        ));
+    }
     let cum = cumulative_areas(mesh)?;
     let mut pts = vec![[0.0f32; 3]; n];
     let mut faces = vec![0u32; n];
@@ -126,8 +136,15 @@ pub fn poisson_disk(mesh: &TriMesh, n: usize, seed: u64) -> Result<Vec<Point3>> 
     }
     let m = n
         .checked_mul(POISSON_OVERSAMPLING)
-        .filter(|&m| m < u32::MAX as usize)
-        .ok_or_else(|| Error::invalid("points", format!("{n} is too many to sample")))?;
+        .filter(|&m| m <= MAX_SAMPLES)
+        .ok_or_else(|| {
+            Error::invalid(
+                "points",
+                format!(
+                    "{n} is too many: Poisson-disk sampling draws {POISSON_OVERSAMPLING}× that, at most {MAX_SAMPLES}"
+                ),
+            )
+        })?;
     let (dense, _) = sample_area_weighted(mesh, m, seed)?;
     let area = cum[cum.len() - 1];
     Ok(eliminate(&dense, n, area))
@@ -346,5 +363,10 @@ mod tests {
         ));
         assert!(poisson_disk(&icosphere(1.0, 1), 0, 0).unwrap().is_empty());
         assert!(poisson_disk(&icosphere(1.0, 1), usize::MAX / 2, 0).is_err());
+        assert!(poisson_disk(&icosphere(1.0, 1), MAX_SAMPLES, 0).is_err());
+        assert!(matches!(
+            sample_area_weighted(&icosphere(1.0, 1), usize::MAX, 0),
+            Err(Error::InvalidArgument { .. })
+        ));
     }
 }
