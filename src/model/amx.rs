@@ -154,10 +154,10 @@ fn detect() -> bool {
 pub unsafe fn forward(
     w: &AmxWeights,
     bias: &[f32],
-    x: &[f32],
+    x: *const f32,
     ldx: usize,
     rows: usize,
-    y: &mut [f32],
+    y: *mut f32,
     ldy: usize,
     epi: Epilogue,
 ) {
@@ -172,10 +172,10 @@ pub unsafe fn forward(
 pub unsafe fn forward(
     _w: &AmxWeights,
     _bias: &[f32],
-    _x: &[f32],
+    _x: *const f32,
     _ldx: usize,
     _rows: usize,
-    _y: &mut [f32],
+    _y: *mut f32,
     _ldy: usize,
     _epi: Epilogue,
 ) {
@@ -208,10 +208,10 @@ mod imp {
     pub(super) unsafe fn forward(
         w: &AmxWeights,
         bias: &[f32],
-        x: &[f32],
+        x: *const f32,
         ldx: usize,
         rows: usize,
-        y: &mut [f32],
+        y: *mut f32,
         ldy: usize,
         epi: Epilogue,
     ) {
@@ -235,7 +235,7 @@ mod imp {
                     dst.fill(0);
                     continue;
                 }
-                let src = x.as_ptr().wrapping_add((r0 + r) * ldx);
+                let src = x.wrapping_add((r0 + r) * ldx);
                 let mut kk = 0;
                 while kk < kpad {
                     let l0 = n_in_real.saturating_sub(kk).min(16);
@@ -308,7 +308,7 @@ mod imp {
             let zero = _mm512_setzero_ps();
             for r in 0..mr {
                 let crow = &c_blk[r * npad..];
-                let yrow = unsafe { y.as_mut_ptr().add((r0 + r) * ldy) };
+                let yrow = unsafe { y.add((r0 + r) * ldy) };
                 let mut j = 0;
                 while j < w.n_out {
                     let lanes = (w.n_out - j).min(16);

@@ -240,21 +240,80 @@ impl Dense {
             y.len() >= (rows - 1) * ldy + self.n_out,
             "Dense output too short"
         );
+        // SAFETY: bounds checked above; x and y are distinct borrows.
+        unsafe { self.forward_ptr(backend, prec, x.as_ptr(), ldx, rows, y.as_mut_ptr(), ldy, epi) }
+    }
+
+    /// In-place variant over one row-major buffer (`ld` floats per row): reads columns
+    /// `[in_off, in_off + n_in)` and writes columns `[out_off, out_off + n_out)` of each of the
+    /// first `rows` rows. The two column ranges must not overlap.
+    pub fn forward_columns(
+        &self,
+        prec: Precision,
+        buf: &mut [f32],
+        ld: usize,
+        rows: usize,
+        in_off: usize,
+        out_off: usize,
+        epi: Epilogue,
+    ) {
+        if rows == 0 {
+            return;
+        }
+        assert!(
+            in_off + self.n_in <= out_off || out_off + self.n_out <= in_off,
+            "Dense::forward_columns: overlapping column ranges"
+        );
+        assert!(in_off + self.n_in <= ld && out_off + self.n_out <= ld, "Dense strides");
+        assert!(buf.len() >= rows * ld, "Dense buffer too short");
+        let base = buf.as_mut_ptr();
+        // SAFETY: both pointers derive from `buf`; reads and writes touch disjoint columns of
+        // rows inside the checked length.
+        unsafe {
+            self.forward_ptr(
+                Backend::detect(),
+                prec,
+                base.add(in_off),
+                ld,
+                rows,
+                base.add(out_off),
+                ld,
+                epi,
+            )
+        }
+    }
+
+    /// # Safety
+    /// `x` must be readable for `rows` rows of `n_in` values at stride `ldx`, `y` readable and
+    /// writable for `rows` rows of `n_out` values at stride `ldy`, and the written elements
+    /// must not overlap the read ones.
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn forward_ptr(
+        &self,
+        backend: Backend,
+        prec: Precision,
+        x: *const f32,
+        ldx: usize,
+        rows: usize,
+        y: *mut f32,
+        ldy: usize,
+        epi: Epilogue,
+    ) {
         if prec == Precision::Bf16
             && let Some(w) = self.amx_weights()
         {
             // SAFETY: amx_weights() is Some only when AMX is usable in this process; the
-            // slice bounds were checked above.
+            // caller guarantees the pointer ranges.
             unsafe { super::amx::forward(w, &self.bias, x, ldx, rows, y, ldy, epi) };
             return;
         }
         match backend {
             #[cfg(target_arch = "x86_64")]
             Backend::Avx512 if self.n_in <= KMAX && has_avx512() => {
-                // SAFETY: AVX-512F is present; bounds checked above.
+                // SAFETY: AVX-512F is present; the caller guarantees the pointer ranges.
                 unsafe { avx512::forward(self, x, ldx, rows, y, ldy, epi) }
             }
-            _ => portable_forward(self, x, ldx, rows, y, ldy, epi),
+            _ => unsafe { portable_forward(self, x, ldx, rows, y, ldy, epi) },
         }
     }
 
@@ -273,33 +332,37 @@ fn panel_width(remaining: usize) -> usize {
 }
 
 /// Reference-quality fallback: `gemm` crate for the product, scalar epilogue.
-fn portable_forward(
+///
+/// # Safety
+/// As [`Dense::forward_ptr`].
+unsafe fn portable_forward(
     d: &Dense,
-    x: &[f32],
+    x: *const f32,
     ldx: usize,
     rows: usize,
-    y: &mut [f32],
+    y: *mut f32,
     ldy: usize,
     epi: Epilogue,
 ) {
     let (k, n) = (d.n_in, d.n_out);
+    let row = |r: usize| unsafe { std::slice::from_raw_parts_mut(y.add(r * ldy), n) };
     if !epi.accumulate {
         for r in 0..rows {
-            y[r * ldy..r * ldy + n].fill(0.0);
+            row(r).fill(0.0);
         }
     }
-    // SAFETY: dst/lhs/rhs pointers with the given strides stay inside the checked slices:
+    // SAFETY: dst/lhs/rhs pointers with the given strides stay inside the caller's ranges:
     // dst (rows × n, stride ldy), lhs (rows × k, stride ldx), rhs = Wᵀ read from W (n × k).
     unsafe {
         gemm::gemm(
             rows,
             n,
             k,
-            y.as_mut_ptr(),
+            y,
             1,
             ldy as isize,
             true,
-            x.as_ptr(),
+            x,
             1,
             ldx as isize,
             d.weight.as_ptr(),
@@ -315,8 +378,7 @@ fn portable_forward(
     }
     if epi.bias || epi.relu {
         for r in 0..rows {
-            let row = &mut y[r * ldy..r * ldy + n];
-            for (j, v) in row.iter_mut().enumerate() {
+            for (j, v) in row(r).iter_mut().enumerate() {
                 if epi.bias {
                     *v += d.bias[j];
                 }
@@ -337,18 +399,16 @@ mod avx512 {
     #[target_feature(enable = "avx512f")]
     pub(super) unsafe fn forward(
         d: &Dense,
-        x: &[f32],
+        xp: *const f32,
         ldx: usize,
         rows: usize,
-        y: &mut [f32],
+        yp: *mut f32,
         ldy: usize,
         epi: Epilogue,
     ) {
         let k = d.n_in;
         let n = d.n_out;
         let mut apack = [0.0f32; MR * KMAX];
-        let xp = x.as_ptr();
-        let yp = y.as_mut_ptr();
         let mut r0 = 0;
         while r0 < rows {
             let mr = MR.min(rows - r0);

@@ -3,7 +3,10 @@
 
 pub mod amx;
 pub mod backbone;
+pub mod dense_knn;
 pub mod kernels;
+pub mod layers;
+pub mod score;
 pub mod weights;
 
 pub use backbone::GradientField;

@@ -1,0 +1,221 @@
+//! Exact brute-force k-nearest neighbours in any dimension (feature space or xyz).
+//!
+//! The Score backbone builds its EdgeConv graphs in a 24-d *feature* space (a k-d tree is the
+//! wrong tool there) and, at every denoising step, needs the 4 nearest *current* points of
+//! each original point of a ~1000-point patch. Both are small dense problems where a SIMD scan
+//! over all candidates is fastest and reproduces the reference semantics exactly: squared
+//! Euclidean distance summed over dimensions in order, results ascending, ties broken by the
+//! lower candidate index. (Spatial kNN over whole clouds stays with `geometry::knn`.)
+
+use crate::model::kernels::has_avx512;
+use rayon::prelude::*;
+
+/// Candidates transposed for the scan: `dim` rows of `n_pad` values (padding = +∞ distance).
+struct Soa {
+    dim: usize,
+    n: usize,
+    n_pad: usize,
+    data: Vec<f32>,
+}
+
+impl Soa {
+    fn new(points: &[f32], dim: usize) -> Soa {
+        let n = points.len() / dim;
+        let n_pad = n.div_ceil(16) * 16;
+        let mut data = vec![f32::INFINITY; dim * n_pad];
+        for i in 0..n {
+            for c in 0..dim {
+                data[c * n_pad + i] = points[i * dim + c];
+            }
+        }
+        Soa { dim, n, n_pad, data }
+    }
+}
+
+/// A sorted top-k list (ascending distance, then index).
+struct TopK<'a> {
+    d: &'a mut [f32],
+    i: &'a mut [u32],
+    len: usize,
+}
+
+impl TopK<'_> {
+    #[inline]
+    fn worst(&self) -> f32 {
+        if self.len < self.d.len() {
+            f32::INFINITY
+        } else {
+            self.d[self.len - 1]
+        }
+    }
+
+    /// Inserts a candidate scanned in increasing index order (so equal distances keep the
+    /// earlier index first). Only called when `dist < worst()`, or while not yet full.
+    #[inline]
+    fn push(&mut self, dist: f32, idx: u32) {
+        let k = self.d.len();
+        let mut pos = self.len.min(k - 1);
+        if self.len < k {
+            self.len += 1;
+        }
+        // Shift larger entries right (strictly larger: ties stay in front of the newcomer).
+        while pos > 0 && self.d[pos - 1] > dist {
+            self.d[pos] = self.d[pos - 1];
+            self.i[pos] = self.i[pos - 1];
+            pos -= 1;
+        }
+        self.d[pos] = dist;
+        self.i[pos] = idx;
+    }
+}
+
+/// For every query row (`dim` values each), the `k` nearest candidate rows by squared
+/// Euclidean distance, ascending (ties: lower index first).
+///
+/// Returns `queries.len() / dim` rows of `k` indices into `cands`. When `skip_first` is set,
+/// `k + 1` neighbours are found and the first dropped (the "self excluded" convention when
+/// queries and candidates are the same set). Rows with fewer than `k` candidates available
+/// repeat their last neighbour. Runs in parallel over queries.
+pub fn knn_brute(queries: &[f32], cands: &[f32], dim: usize, k: usize, skip_first: bool) -> Vec<u32> {
+    assert!(dim > 0 && queries.len() % dim == 0 && cands.len() % dim == 0);
+    let nq = queries.len() / dim;
+    let mut out = vec![0u32; nq * k];
+    let soa = Soa::new(cands, dim);
+    if k == 0 || soa.n == 0 {
+        return out;
+    }
+    let ask = k + usize::from(skip_first);
+    let use512 = has_avx512();
+    const CHUNK: usize = 32;
+    out.par_chunks_mut(CHUNK * k)
+        .enumerate()
+        .for_each(|(ci, rows)| {
+            let mut d = vec![0f32; ask];
+            let mut ix = vec![0u32; ask];
+            for (r, row) in rows.chunks_mut(k).enumerate() {
+                let qi = ci * CHUNK + r;
+                let q = &queries[qi * dim..(qi + 1) * dim];
+                let mut top = TopK {
+                    d: &mut d,
+                    i: &mut ix,
+                    len: 0,
+                };
+                #[cfg(target_arch = "x86_64")]
+                {
+                    if use512 {
+                        // SAFETY: AVX-512F detected at run time.
+                        unsafe { scan_avx512(&soa, q, &mut top) };
+                    } else {
+                        scan_scalar(&soa, q, &mut top);
+                    }
+                }
+                #[cfg(not(target_arch = "x86_64"))]
+                {
+                    let _ = use512;
+                    scan_scalar(&soa, q, &mut top);
+                }
+                let found = top.len;
+                let start = usize::from(skip_first).min(found.saturating_sub(1));
+                for (j, slot) in row.iter_mut().enumerate() {
+                    *slot = ix[(start + j).min(found - 1)];
+                }
+            }
+        });
+    out
+}
+
+fn scan_scalar(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
+    for j in 0..soa.n {
+        let mut s = 0.0f32;
+        for c in 0..soa.dim {
+            let diff = soa.data[c * soa.n_pad + j] - q[c];
+            s = diff.mul_add(diff, s);
+        }
+        if s < top.worst() {
+            top.push(s, j as u32);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn scan_avx512(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
+    use std::arch::x86_64::*;
+    let mut thr = top.worst();
+    let base = soa.data.as_ptr();
+    let mut b = 0;
+    while b < soa.n_pad {
+        let mut acc = _mm512_setzero_ps();
+        for c in 0..soa.dim {
+            // SAFETY: b + 16 ≤ n_pad and c < dim, inside the SoA buffer.
+            let v = unsafe { _mm512_loadu_ps(base.add(c * soa.n_pad + b)) };
+            let diff = _mm512_sub_ps(v, _mm512_set1_ps(q[c]));
+            acc = _mm512_fmadd_ps(diff, diff, acc);
+        }
+        let mut mask = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(acc, _mm512_set1_ps(thr));
+        if mask != 0 {
+            let mut lanes = [0f32; 16];
+            // SAFETY: 16 f32 of stack space.
+            unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
+            while mask != 0 {
+                let l = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                let j = b + l;
+                if j < soa.n && lanes[l] < thr {
+                    top.push(lanes[l], j as u32);
+                    thr = top.worst();
+                }
+            }
+        }
+        b += 16;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::Rng;
+
+    fn brute(q: &[f32], c: &[f32], dim: usize, k: usize, skip: bool) -> Vec<u32> {
+        let nq = q.len() / dim;
+        let nc = c.len() / dim;
+        let mut out = Vec::new();
+        for i in 0..nq {
+            let mut d: Vec<(f32, u32)> = (0..nc)
+                .map(|j| {
+                    let mut s = 0.0f32;
+                    for a in 0..dim {
+                        let diff = c[j * dim + a] - q[i * dim + a];
+                        s = diff.mul_add(diff, s);
+                    }
+                    (s, j as u32)
+                })
+                .collect();
+            d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            let s = usize::from(skip);
+            out.extend(d[s..s + k].iter().map(|x| x.1));
+        }
+        out
+    }
+
+    #[test]
+    fn matches_sorting_reference_in_3d_and_24d() {
+        let mut r = Rng::new(2);
+        for &(dim, nq, nc, k, skip) in &[(3, 100, 257, 4, false), (24, 130, 130, 16, true), (24, 40, 17, 16, false)] {
+            let c: Vec<f32> = (0..nc * dim).map(|_| r.range(-1.0, 1.0) as f32).collect();
+            let q: Vec<f32> = if skip { c.clone() } else { (0..nq * dim).map(|_| r.range(-1.0, 1.0) as f32).collect() };
+            let got = knn_brute(&q, &c, dim, k, skip);
+            assert_eq!(got, brute(&q, &c, dim, k, skip), "dim {dim} k {k}");
+        }
+    }
+
+    #[test]
+    fn ties_go_to_the_lower_index_and_short_rows_repeat() {
+        // Four equidistant candidates around the query.
+        let c = [1.0f32, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0];
+        let q = [0.0f32, 0.0, 0.0];
+        assert_eq!(knn_brute(&q, &c, 3, 2, false), vec![0, 1]);
+        assert_eq!(knn_brute(&q, &c, 3, 6, false), vec![0, 1, 2, 3, 3, 3]);
+        assert_eq!(knn_brute(&q, &[], 3, 2, false), vec![0, 0]);
+    }
+}
