@@ -84,3 +84,37 @@ fn features_and_scores_match_reference() {
     }
     eprintln!("scores {sc:?}");
 }
+
+fn radial_errors(p: &[Point3]) -> (f64, f64) {
+    let n = p.len() as f64;
+    let e: Vec<f64> = p
+        .iter()
+        .map(|q| ((q[0] as f64).powi(2) + (q[1] as f64).powi(2) + (q[2] as f64).powi(2)).sqrt() - 1.0)
+        .collect();
+    (e.iter().map(|x| x * x).sum::<f64>() / n, e.iter().map(|x| x.abs()).sum::<f64>() / n)
+}
+
+#[test]
+fn full_patch_pipeline_matches_reference_radial_errors() {
+    use gpcd::denoise::StepControl;
+    use gpcd::model::protocol::{PaperConfig, run_paper};
+    let Some(w) = shared_or_skip("models/score-denoise.safetensors", "full_patch_pipeline_matches_reference_radial_errors") else {
+        return;
+    };
+    let model = ScoreModel::load(&w, Precision::F32).unwrap();
+    let x = fib_sphere();
+    let (ms0, ma0) = radial_errors(&x);
+    assert!(rel_close(ms0, 1.996e-4, 5e-3) && rel_close(ma0, 0.01190, 5e-3), "noisy input {ms0} {ma0}");
+    let t = std::time::Instant::now();
+    let out = run_paper(&model, &x, &PaperConfig::score(), &StepControl::UNLIMITED).unwrap();
+    let (ms, ma) = radial_errors(&out.points);
+    eprintln!(
+        "Score pipeline: mean (|p|-1)^2 {ms0:.4e} -> {ms:.4e} (ref 4.02e-5); mean ||p|-1| {ma0:.5} -> {ma:.5} (ref 0.00502); {} patches, {:.2} s",
+        out.report.patches,
+        t.elapsed().as_secs_f64()
+    );
+    assert_eq!(out.points.len(), 2000);
+    assert_eq!(out.report.patches, 6);
+    assert!(rel_close(ms, 4.02e-5, 0.05), "mean squared radial error {ms}");
+    assert!(rel_close(ma, 0.00502, 0.05), "mean abs radial error {ma}");
+}

@@ -6,6 +6,8 @@ pub mod backbone;
 pub mod dense_knn;
 pub mod kernels;
 pub mod layers;
+pub mod protocol;
+pub mod psr;
 pub mod score;
 pub mod weights;
 

@@ -1,0 +1,304 @@
+//! The Point Set Resampling backbone (Chen et al., TPAMI 2022): a static-graph EdgeConv
+//! encoder of the fixed noisy context (168 channels per point) and a k-NN vector field with
+//! cosine-annealed feature fusion, run as 50 gradient-ascent steps on the query points.
+//!
+//! Frames: model frame (unit-sphere normalised cloud or patch); the fusion radius 0.2 is in
+//! that frame.
+//!
+//! ## Algebraic shortcuts (exact in real arithmetic)
+//! - **Lift fold.** Per neighbour the first layer sees `[R (p_j − q) + b_R, F_j]` (64-d lifted
+//!   offset, 168-d encoder feature). With `W = [W_l | W_h]` and `bn_1` folded in
+//!   (`diag(s) W`, `s ⊙ b + t`): `W_l (R d + b_R) + W_h F_j + b = (W_l R) d + G_j` with the
+//!   3-column matrix `W_l R` (128 × 3) and `G_j = W_h F_j + W_l b_R + b` — a fixed 128-vector
+//!   per *context point*, computed once in [`GradientField::prepare`]. Per neighbour only 3
+//!   multiply-adds per channel remain before the ReLU.
+//! - **BN folds.** Every Conv→BN pair is folded into the conv (`diag(s) W`, `s ⊙ b + t`).
+//! - **Fusion before the last affine layers.** The last pointwise layer (128→256, BN, no
+//!   ReLU) is affine: `y_j = A h_j + c`. The fused feature is `Σ_j w_j y_j = A z + W c` with
+//!   `z = Σ_j w_j h_j` and `W = Σ_j w_j`, and the first global layer (256→128, BN) is affine
+//!   too, so the two compose into one 128×128 matrix `M = W_g A` and a vector `m = W_g c`:
+//!   `g_1 = relu(M z + W m + b_g)`. Per query this costs one 128×128 product instead of 24
+//!   products 128→256 plus one 256→128.
+//! - **Zero weights skipped.** Neighbours with `w(d) = 0` (`d = 0` or `d > 0.2`) contribute
+//!   nothing to `z` or `W`, so their 128×128 product is never computed.
+
+use crate::error::{Error, Result};
+use crate::geometry::{KnnIndex, Point3};
+use crate::model::backbone::GradientField;
+use crate::model::kernels::{Dense, Epilogue, Precision, has_avx512};
+use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet, par_rows};
+use crate::model::score::resolve_weights;
+use crate::model::weights::WeightFile;
+use rayon::prelude::*;
+use std::path::Path;
+
+/// Encoder channels per context point.
+pub const FEAT: usize = 168;
+/// Width of the pointwise MLP.
+pub const WIDTH: usize = 128;
+/// Context neighbours per query.
+pub const KNN: usize = 24;
+/// Cosine fusion radius (model frame).
+pub const RADIUS: f32 = 0.2;
+
+/// The PSR backbone with its published weights.
+#[derive(Clone, Debug)]
+pub struct PsrModel {
+    encoder: EdgeConvNet,
+    /// `W_l R` with `bn_1` folded, stored `[axis][channel]`.
+    lift: Vec<f32>,
+    /// `F_j ↦ G_j` (168 → 128), bias `W_l b_R + b` (BN folded).
+    ctx_proj: Dense,
+    /// Second pointwise layer (128 → 128) with its BN folded; ReLU.
+    fc2: Dense,
+    /// `M = W_g1 A` (128 → 128) with bias `b_g1` (BN folded); ReLU after adding `W m`.
+    g1: Dense,
+    /// `m = W_g1 c`, added `Σ w` times.
+    g1_m: Vec<f32>,
+    /// 128 → 64 (BN folded), ReLU.
+    g2: Dense,
+    /// 64 → 3.
+    g3: Dense,
+    prec: Precision,
+    /// Step size at t = 0 (published 0.15).
+    pub step_size: f32,
+    /// Decay per step (published 0.98).
+    pub step_decay: f32,
+    /// Steps of the schedule (published 50).
+    pub steps: u32,
+}
+
+/// What [`PsrModel::prepare`] computes once: the fixed context and its projected features.
+pub struct PsrContext {
+    /// The noisy context (model frame).
+    pub noisy: Vec<Point3>,
+    index: KnnIndex,
+    /// `G_j` per context point (`n × 128`).
+    g: Vec<f32>,
+}
+
+/// `w(d) = ½(cos(π d / r) + 1)` for `0 < d ≤ r`, else 0 (`d` not squared).
+#[inline]
+pub fn cosine_weight(d: f32) -> f32 {
+    if d > 0.0 && d <= RADIUS {
+        0.5 * ((d * std::f32::consts::PI / RADIUS).cos() + 1.0)
+    } else {
+        0.0
+    }
+}
+
+fn matmul_f64(a: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+    // (m × k) · (k × n), row-major, accumulated in f64.
+    let mut out = vec![0f32; m * n];
+    for i in 0..m {
+        for j in 0..n {
+            let mut s = 0.0f64;
+            for t in 0..k {
+                s += a[i * k + t] as f64 * b[t * n + j] as f64;
+            }
+            out[i * n + j] = s as f32;
+        }
+    }
+    out
+}
+
+impl PsrModel {
+    /// Loads the published weights from `path` (a `psr-denoise.safetensors`).
+    pub fn load(path: &Path, prec: Precision) -> Result<PsrModel> {
+        let _s = tracing::info_span!("load_psr", path = %path.display()).entered();
+        let mut w = WeightFile::open(path)?;
+        let encoder = EdgeConvNet::load(&mut w, "encoder", EdgeConvConfig::PSR, prec)?;
+        let lift_ch = 64;
+        let raise = Affine::load(&mut w, "vecfield.raise_xyz", 3, lift_ch, 0)?;
+        let pw = "vecfield.pointwise_convmlp";
+        let l0 = Affine::load(&mut w, &format!("{pw}.0"), lift_ch + FEAT, WIDTH, 2)?
+            .then_bn(&BatchNorm::load(&mut w, &format!("{pw}.1"), WIDTH)?);
+        let l3 = Affine::load(&mut w, &format!("{pw}.3"), WIDTH, WIDTH, 2)?
+            .then_bn(&BatchNorm::load(&mut w, &format!("{pw}.4"), WIDTH)?);
+        let l6 = Affine::load(&mut w, &format!("{pw}.6"), WIDTH, 256, 2)?
+            .then_bn(&BatchNorm::load(&mut w, &format!("{pw}.7"), 256)?);
+        let gl = "vecfield.global_convmlp";
+        let g0 = Affine::load(&mut w, &format!("{gl}.0"), 256, WIDTH, 1)?
+            .then_bn(&BatchNorm::load(&mut w, &format!("{gl}.1"), WIDTH)?);
+        let g3 = Affine::load(&mut w, &format!("{gl}.3"), WIDTH, 64, 1)?
+            .then_bn(&BatchNorm::load(&mut w, &format!("{gl}.4"), 64)?);
+        let g6 = Affine::load(&mut w, &format!("{gl}.6"), 64, 3, 1)?;
+        w.finish()?;
+
+        // Lift fold: W_l R (128 × 3) and W_l b_R.
+        let wl = l0.columns(0, lift_ch);
+        let wh = l0.columns(lift_ch, lift_ch + FEAT);
+        let wlr = matmul_f64(&wl, &raise.weight, WIDTH, lift_ch, 3);
+        let mut lift = vec![0f32; 3 * WIDTH];
+        for c in 0..WIDTH {
+            for a in 0..3 {
+                lift[a * WIDTH + c] = wlr[c * 3 + a];
+            }
+        }
+        let wlb = matmul_f64(&wl, &raise.bias, WIDTH, lift_ch, 1);
+        let ctx_bias: Vec<f32> = (0..WIDTH).map(|c| (wlb[c] as f64 + l0.bias[c] as f64) as f32).collect();
+        // Fusion fold: M = W_g A, m = W_g c.
+        let m = matmul_f64(&g0.weight, &l6.weight, WIDTH, 256, WIDTH);
+        let g1_m = matmul_f64(&g0.weight, &l6.bias, WIDTH, 256, 1);
+        Ok(PsrModel {
+            encoder,
+            lift,
+            ctx_proj: Dense::new(FEAT, WIDTH, wh, Some(ctx_bias)),
+            fc2: l3.dense(),
+            g1: Dense::new(WIDTH, WIDTH, m, Some(g0.bias.clone())),
+            g1_m,
+            g2: g3.dense(),
+            g3: g6.dense(),
+            prec,
+            step_size: 0.15,
+            step_decay: 0.98,
+            steps: 50,
+        })
+    }
+
+    /// Loads `path`, or the shared published weights when `None`.
+    pub fn load_default(path: Option<&Path>, prec: Precision) -> Result<PsrModel> {
+        let p = resolve_weights(path, "models/psr-denoise.safetensors")?;
+        PsrModel::load(&p, prec)
+    }
+
+    /// Encoder features of a context (`n × 168`, row-major).
+    pub fn features(&self, points: &[Point3]) -> Vec<f32> {
+        self.encoder.forward(points, None)
+    }
+
+    /// The vector field at `queries` given a prepared context (one 3-vector per query).
+    pub fn field(&self, ctx: &PsrContext, queries: &[Point3]) -> Vec<Point3> {
+        let mut out = vec![[0f32; 3]; queries.len()];
+        const Q: usize = 16;
+        out.par_chunks_mut(Q).enumerate().for_each(|(ci, o)| {
+            let qs = &queries[ci * Q..ci * Q + o.len()];
+            #[cfg(target_arch = "x86_64")]
+            {
+                if has_avx512() {
+                    // SAFETY: AVX-512F detected at run time.
+                    unsafe { self.field_chunk_avx512(ctx, qs, o) };
+                    return;
+                }
+            }
+            self.field_chunk(ctx, qs, o);
+        });
+        out
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn field_chunk_avx512(&self, ctx: &PsrContext, qs: &[Point3], out: &mut [Point3]) {
+        self.field_chunk(ctx, qs, out)
+    }
+
+    #[inline(always)]
+    fn field_chunk(&self, ctx: &PsrContext, qs: &[Point3], out: &mut [Point3]) {
+        let h = WIDTH;
+        let nq = qs.len();
+        let mut h1 = Vec::with_capacity(nq * KNN * h);
+        let mut wts = Vec::with_capacity(nq * KNN);
+        let mut counts = Vec::with_capacity(nq);
+        let (l0, l1, l2) = (&self.lift[..h], &self.lift[h..2 * h], &self.lift[2 * h..]);
+        for q in qs {
+            let hits = ctx.index.knn(q, KNN);
+            let mut cnt = 0;
+            for (j, d2) in hits {
+                let w = cosine_weight(d2.sqrt());
+                if w == 0.0 {
+                    continue;
+                }
+                let p = ctx.noisy[j as usize];
+                let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+                let g = &ctx.g[j as usize * h..(j as usize + 1) * h];
+                let base = h1.len();
+                h1.resize(base + h, 0.0);
+                let row = &mut h1[base..];
+                for c in 0..h {
+                    row[c] = (g[c] + l0[c] * d[0] + l1[c] * d[1] + l2[c] * d[2]).max(0.0);
+                }
+                wts.push(w);
+                cnt += 1;
+            }
+            counts.push(cnt);
+        }
+        let rows = wts.len();
+        let mut h2 = vec![0f32; rows * h];
+        self.fc2.forward_prec(self.prec, &h1, h, rows, &mut h2, h, Epilogue::RELU);
+        // z = Σ w h2 per query; pre-fill g1's output with (Σ w) m.
+        let mut z = vec![0f32; nq * h];
+        let mut g1 = vec![0f32; nq * h];
+        let mut r = 0;
+        for qi in 0..nq {
+            let zq = &mut z[qi * h..(qi + 1) * h];
+            let mut wsum = 0.0f32;
+            for _ in 0..counts[qi] {
+                let w = wts[r];
+                wsum += w;
+                let hr = &h2[r * h..(r + 1) * h];
+                for c in 0..h {
+                    zq[c] += w * hr[c];
+                }
+                r += 1;
+            }
+            let gq = &mut g1[qi * h..(qi + 1) * h];
+            for c in 0..h {
+                gq[c] = wsum * self.g1_m[c];
+            }
+        }
+        self.g1.forward_prec(self.prec, &z, h, nq, &mut g1, h, Epilogue::ACCUMULATE_RELU);
+        let mut g2 = vec![0f32; nq * 64];
+        self.g2.forward_prec(self.prec, &g1, h, nq, &mut g2, 64, Epilogue::RELU);
+        let mut v = vec![0f32; nq * 3];
+        self.g3.forward_prec(self.prec, &g2, 64, nq, &mut v, 3, Epilogue::LINEAR);
+        for qi in 0..nq {
+            out[qi] = [v[3 * qi], v[3 * qi + 1], v[3 * qi + 2]];
+        }
+    }
+}
+
+impl GradientField for PsrModel {
+    type Context = PsrContext;
+
+    fn name(&self) -> &str {
+        "psr"
+    }
+
+    fn default_steps(&self) -> u32 {
+        self.steps
+    }
+
+    fn step_size(&self, t: u32) -> f32 {
+        (self.step_size as f64 * (self.step_decay as f64).powi(t as i32)) as f32
+    }
+
+    fn prepare(&self, noisy: &[Point3]) -> Result<PsrContext> {
+        let _s = tracing::debug_span!("psr_prepare", n = noisy.len()).entered();
+        crate::geometry::cloud::check_points(noisy, "patch")?;
+        let feat = self.features(noisy);
+        let n = noisy.len();
+        let mut g = vec![0f32; n * WIDTH];
+        par_rows(&feat, FEAT, &mut g, WIDTH, |xs, rows, ys| {
+            self.ctx_proj.forward_prec(self.prec, xs, FEAT, rows, ys, WIDTH, Epilogue::LINEAR)
+        });
+        Ok(PsrContext {
+            noisy: noisy.to_vec(),
+            index: KnnIndex::new(noisy),
+            g,
+        })
+    }
+
+    fn step(&self, ctx: &PsrContext, current: &mut [Point3], t: u32) -> Result<()> {
+        if current.iter().any(|p| !p.iter().all(|c| c.is_finite())) {
+            return Err(Error::Other("psr step: non-finite query point".into()));
+        }
+        let v = self.field(ctx, current);
+        let s = self.step_size(t);
+        for (p, g) in current.iter_mut().zip(&v) {
+            for a in 0..3 {
+                p[a] += s * g[a];
+            }
+        }
+        Ok(())
+    }
+}
