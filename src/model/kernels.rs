@@ -392,7 +392,7 @@ unsafe fn portable_forward(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{Dense, Epilogue, KMAX, MR, NR, panel_width};
+    use super::{Dense, Epilogue, MR, NR, panel_width};
     use std::arch::x86_64::*;
 
     /// Drives the micro-kernel over row blocks (outer) and column panels (inner).
@@ -408,36 +408,30 @@ mod avx512 {
     ) {
         let k = d.n_in;
         let n = d.n_out;
-        let mut apack = [0.0f32; MR * KMAX];
-        let mut r0 = 0;
-        while r0 < rows {
-            let mr = MR.min(rows - r0);
-            // Pack the A block k-major: apack[kk·MR + r] = x[(r0 + r)·ldx + kk].
-            for r in 0..mr {
-                let src = unsafe { xp.add((r0 + r) * ldx) };
-                for kk in 0..k {
-                    apack[kk * MR + r] = unsafe { *src.add(kk) };
-                }
-            }
-            let mut p0 = 0;
-            let mut off = 0;
-            while p0 < n {
-                let width = panel_width(n - p0);
-                let valid = (n - p0).min(width);
-                let b = unsafe { d.packed.as_ptr().add(off) };
-                let bias = unsafe { d.bias.as_ptr().add(p0) };
+        // Panels outer (a 32-column panel of B stays in L1), row blocks inner.
+        let mut p0 = 0;
+        let mut off = 0;
+        while p0 < n {
+            let width = panel_width(n - p0);
+            let valid = (n - p0).min(width);
+            let b = unsafe { d.packed.as_ptr().add(off) };
+            let bias = unsafe { d.bias.as_ptr().add(p0) };
+            let mut r0 = 0;
+            while r0 < rows {
+                let mr = MR.min(rows - r0);
+                let a = unsafe { xp.add(r0 * ldx) };
                 let c = unsafe { yp.add(r0 * ldy + p0) };
                 unsafe {
                     if width == NR {
-                        dispatch::<2>(mr, k, apack.as_ptr(), b, c, ldy, bias, valid, epi);
+                        dispatch::<2>(mr, k, a, ldx, b, c, ldy, bias, valid, epi);
                     } else {
-                        dispatch::<1>(mr, k, apack.as_ptr(), b, c, ldy, bias, valid, epi);
+                        dispatch::<1>(mr, k, a, ldx, b, c, ldy, bias, valid, epi);
                     }
                 }
-                off += width * k;
-                p0 += NR;
+                r0 += mr;
             }
-            r0 += mr;
+            off += width * k;
+            p0 += NR;
         }
     }
 
@@ -446,6 +440,7 @@ mod avx512 {
         mr: usize,
         k: usize,
         a: *const f32,
+        lda: usize,
         b: *const f32,
         c: *mut f32,
         ldc: usize,
@@ -456,7 +451,7 @@ mod avx512 {
         macro_rules! go {
             ($($m:literal)*) => {
                 match mr {
-                    $($m => unsafe { tile::<$m, NV>(k, a, b, c, ldc, bias, valid, epi) },)*
+                    $($m => unsafe { tile::<$m, NV>(k, a, lda, b, c, ldc, bias, valid, epi) },)*
                     _ => unreachable!(),
                 }
             };
@@ -464,11 +459,12 @@ mod avx512 {
         go!(1 2 3 4 5 6 7 8 9 10 11 12 13 14)
     }
 
-    /// One `M × (16·NV)` tile: `M` rows of packed A times one packed B panel.
+    /// One `M × (16·NV)` tile: `M` rows of A (row stride `lda`) times one packed B panel.
     #[target_feature(enable = "avx512f")]
     unsafe fn tile<const M: usize, const NV: usize>(
         k: usize,
         a: *const f32,
+        lda: usize,
         b: *const f32,
         c: *mut f32,
         ldc: usize,
@@ -477,20 +473,22 @@ mod avx512 {
         epi: Epilogue,
     ) {
         let mut acc = [[_mm512_setzero_ps(); NV]; M];
-        let mut ap = a;
+        let mut rowp = [a; M];
+        for (r, p) in rowp.iter_mut().enumerate() {
+            *p = unsafe { a.add(r * lda) };
+        }
         let mut bp = b;
-        for _ in 0..k {
+        for kk in 0..k {
             let mut bv = [_mm512_setzero_ps(); NV];
             for v in 0..NV {
                 bv[v] = unsafe { _mm512_loadu_ps(bp.add(16 * v)) };
             }
             for r in 0..M {
-                let av = _mm512_set1_ps(unsafe { *ap.add(r) });
+                let av = _mm512_set1_ps(unsafe { *rowp[r].add(kk) });
                 for v in 0..NV {
                     acc[r][v] = _mm512_fmadd_ps(av, bv[v], acc[r][v]);
                 }
             }
-            ap = unsafe { ap.add(MR) };
             bp = unsafe { bp.add(16 * NV) };
         }
         let mut masks = [0u16; NV];

@@ -9,6 +9,7 @@ pub mod layers;
 pub mod protocol;
 pub mod psr;
 pub mod score;
+pub mod simd;
 pub mod weights;
 
 pub use backbone::GradientField;

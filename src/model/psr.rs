@@ -25,7 +25,8 @@
 use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
 use crate::model::backbone::GradientField;
-use crate::model::kernels::{Dense, Epilogue, Precision, has_avx512};
+use crate::model::kernels::{Dense, Epilogue, Precision};
+use crate::model::simd::{axpy, lift_relu};
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet, par_rows};
 use crate::model::score::resolve_weights;
 use crate::model::weights::WeightFile;
@@ -173,33 +174,17 @@ impl PsrModel {
         const Q: usize = 16;
         out.par_chunks_mut(Q).enumerate().for_each(|(ci, o)| {
             let qs = &queries[ci * Q..ci * Q + o.len()];
-            #[cfg(target_arch = "x86_64")]
-            {
-                if has_avx512() {
-                    // SAFETY: AVX-512F detected at run time.
-                    unsafe { self.field_chunk_avx512(ctx, qs, o) };
-                    return;
-                }
-            }
             self.field_chunk(ctx, qs, o);
         });
         out
     }
 
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn field_chunk_avx512(&self, ctx: &PsrContext, qs: &[Point3], out: &mut [Point3]) {
-        self.field_chunk(ctx, qs, out)
-    }
-
-    #[inline(always)]
     fn field_chunk(&self, ctx: &PsrContext, qs: &[Point3], out: &mut [Point3]) {
         let h = WIDTH;
         let nq = qs.len();
         let mut h1 = Vec::with_capacity(nq * KNN * h);
         let mut wts = Vec::with_capacity(nq * KNN);
         let mut counts = Vec::with_capacity(nq);
-        let (l0, l1, l2) = (&self.lift[..h], &self.lift[h..2 * h], &self.lift[2 * h..]);
         for q in qs {
             let hits = ctx.index.knn(q, KNN);
             let mut cnt = 0;
@@ -213,10 +198,7 @@ impl PsrModel {
                 let g = &ctx.g[j as usize * h..(j as usize + 1) * h];
                 let base = h1.len();
                 h1.resize(base + h, 0.0);
-                let row = &mut h1[base..];
-                for c in 0..h {
-                    row[c] = (g[c] + l0[c] * d[0] + l1[c] * d[1] + l2[c] * d[2]).max(0.0);
-                }
+                lift_relu(&mut h1[base..], g, &self.lift, d);
                 wts.push(w);
                 cnt += 1;
             }
@@ -235,15 +217,11 @@ impl PsrModel {
             for _ in 0..counts[qi] {
                 let w = wts[r];
                 wsum += w;
-                let hr = &h2[r * h..(r + 1) * h];
-                for c in 0..h {
-                    zq[c] += w * hr[c];
-                }
+                axpy(zq, w, &h2[r * h..(r + 1) * h]);
                 r += 1;
             }
-            let gq = &mut g1[qi * h..(qi + 1) * h];
-            for c in 0..h {
-                gq[c] = wsum * self.g1_m[c];
+            for (gq, m) in g1[qi * h..(qi + 1) * h].iter_mut().zip(&self.g1_m) {
+                *gq = wsum * m;
             }
         }
         self.g1.forward_prec(self.prec, &z, h, nq, &mut g1, h, Epilogue::ACCUMULATE_RELU);

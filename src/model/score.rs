@@ -22,7 +22,8 @@ use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
 use crate::model::backbone::GradientField;
 use crate::model::dense_knn::knn_brute;
-use crate::model::kernels::{Dense, Epilogue, Precision, has_avx512};
+use crate::model::kernels::{Dense, Epilogue, Precision};
+use crate::model::simd::residual_bn_relu;
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet};
 use crate::model::weights::WeightFile;
 use rayon::prelude::*;
@@ -152,25 +153,6 @@ impl ScoreNet {
 
     /// Scores of `rows` relative positions; row `r` uses the code terms of point `owner[r]`.
     fn eval_rows(&self, rel: &[Point3], owner: &[u32], terms: &[f32], s: &mut Scratch, out: &mut [Point3]) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if has_avx512() {
-                // SAFETY: AVX-512F detected at run time.
-                unsafe { self.eval_rows_avx512(rel, owner, terms, s, out) };
-                return;
-            }
-        }
-        self.eval_rows_impl(rel, owner, terms, s, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx512f")]
-    unsafe fn eval_rows_avx512(&self, rel: &[Point3], owner: &[u32], terms: &[f32], s: &mut Scratch, out: &mut [Point3]) {
-        self.eval_rows_impl(rel, owner, terms, s, out)
-    }
-
-    #[inline(always)]
-    fn eval_rows_impl(&self, rel: &[Point3], owner: &[u32], terms: &[f32], s: &mut Scratch, out: &mut [Point3]) {
         let rows = rel.len();
         let h = HIDDEN;
         let term = |r: usize, t: usize| {
@@ -180,16 +162,8 @@ impl ScoreNet {
         // net = W_r r + (W_h h_i + b), then u = relu(bn_0(net)).
         let bn = &self.blocks[0].bn0;
         for r in 0..rows {
-            let p = term(r, 0);
-            let x = rel[r];
-            let net = &mut s.net[r * h..(r + 1) * h];
-            let u = &mut s.u[r * h..(r + 1) * h];
-            let (w0, w1, w2) = (&self.p_xyz[..h], &self.p_xyz[h..2 * h], &self.p_xyz[2 * h..]);
-            for c in 0..h {
-                let v = p[c] + w0[c] * x[0] + w1[c] * x[1] + w2[c] * x[2];
-                net[c] = v;
-                u[c] = (bn.scale[c] * v + bn.shift[c]).max(0.0);
-            }
+            let (net, u) = (&mut s.net[r * h..(r + 1) * h], &mut s.u[r * h..(r + 1) * h]);
+            residual_bn_relu(net, u, term(r, 0), &self.p_xyz, rel[r], &bn.scale, &bn.shift, false);
         }
         for (b, blk) in self.blocks.iter().enumerate() {
             // t = relu(bn_1(fc_0(u)));  net += fc_1(t).
@@ -212,18 +186,9 @@ impl ScoreNet {
                 Some(nb) => &nb.bn0,
                 None => &self.bn_out,
             };
-            let cx = &blk.c_xyz;
-            let (w0, w1, w2) = (&cx[..h], &cx[h..2 * h], &cx[2 * h..]);
             for r in 0..rows {
-                let ct = term(r, 1 + b);
-                let x = rel[r];
-                let net = &mut s.net[r * h..(r + 1) * h];
-                let u = &mut s.u[r * h..(r + 1) * h];
-                for c in 0..h {
-                    let v = net[c] + ct[c] + w0[c] * x[0] + w1[c] * x[1] + w2[c] * x[2];
-                    net[c] = v;
-                    u[c] = (next_bn.scale[c] * v + next_bn.shift[c]).max(0.0);
-                }
+                let (net, u) = (&mut s.net[r * h..(r + 1) * h], &mut s.u[r * h..(r + 1) * h]);
+                residual_bn_relu(net, u, term(r, 1 + b), &blk.c_xyz, rel[r], &next_bn.scale, &next_bn.shift, true);
             }
         }
         // out = conv_out(relu(bn_out(net))).
