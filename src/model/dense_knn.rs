@@ -11,7 +11,7 @@ use crate::model::kernels::has_avx512;
 use rayon::prelude::*;
 
 /// Candidates transposed for the scan: `dim` rows of `n_pad` values (padding = +∞ distance).
-struct Soa {
+pub struct Soa {
     dim: usize,
     n: usize,
     n_pad: usize,
@@ -19,7 +19,8 @@ struct Soa {
 }
 
 impl Soa {
-    fn new(points: &[f32], dim: usize) -> Soa {
+    /// Transposes `points` (rows of `dim` values) for scanning.
+    pub fn new(points: &[f32], dim: usize) -> Soa {
         let n = points.len() / dim;
         let n_pad = n.div_ceil(16) * 16;
         let mut data = vec![f32::INFINITY; dim * n_pad];
@@ -29,6 +30,48 @@ impl Soa {
             }
         }
         Soa { dim, n, n_pad, data }
+    }
+
+    /// Number of candidates.
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// True when there are no candidates.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// The `out.len()` nearest candidates of `q` (ascending, ties: lower index), written to
+    /// `out`; short results repeat the last neighbour. `scratch` must have `out.len()` slots.
+    pub fn knn_into(&self, q: &[f32], out: &mut [u32], scratch: &mut [f32]) {
+        let k = out.len();
+        if k == 0 || self.n == 0 {
+            out.fill(0);
+            return;
+        }
+        let mut top = TopK {
+            d: scratch,
+            i: out,
+            len: 0,
+        };
+        self.scan(q, &mut top);
+        let found = top.len;
+        for j in found..k {
+            out[j] = out[found - 1];
+        }
+    }
+
+    fn scan(&self, q: &[f32], top: &mut TopK<'_>) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if has_avx512() {
+                // SAFETY: AVX-512F detected at run time.
+                unsafe { scan_avx512(self, q, top) };
+                return;
+            }
+        }
+        scan_scalar(self, q, top);
     }
 }
 
@@ -85,7 +128,6 @@ pub fn knn_brute(queries: &[f32], cands: &[f32], dim: usize, k: usize, skip_firs
         return out;
     }
     let ask = k + usize::from(skip_first);
-    let use512 = has_avx512();
     const CHUNK: usize = 32;
     out.par_chunks_mut(CHUNK * k)
         .enumerate()
@@ -100,20 +142,7 @@ pub fn knn_brute(queries: &[f32], cands: &[f32], dim: usize, k: usize, skip_firs
                     i: &mut ix,
                     len: 0,
                 };
-                #[cfg(target_arch = "x86_64")]
-                {
-                    if use512 {
-                        // SAFETY: AVX-512F detected at run time.
-                        unsafe { scan_avx512(&soa, q, &mut top) };
-                    } else {
-                        scan_scalar(&soa, q, &mut top);
-                    }
-                }
-                #[cfg(not(target_arch = "x86_64"))]
-                {
-                    let _ = use512;
-                    scan_scalar(&soa, q, &mut top);
-                }
+                soa.scan(q, &mut top);
                 let found = top.len;
                 let start = usize::from(skip_first).min(found.saturating_sub(1));
                 for (j, slot) in row.iter_mut().enumerate() {

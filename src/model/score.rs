@@ -21,7 +21,7 @@
 use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
 use crate::model::backbone::GradientField;
-use crate::model::dense_knn::knn_brute;
+use crate::model::dense_knn::{Soa, knn_brute};
 use crate::model::kernels::{Dense, Epilogue, Precision};
 use crate::model::simd::residual_bn_relu;
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet};
@@ -213,12 +213,14 @@ pub struct ScoreModel {
 }
 
 /// What [`ScoreModel::prepare`] computes once per patch.
-#[derive(Clone, Debug)]
+#[derive(Debug)]
 pub struct ScoreContext {
     /// The noisy patch (model frame); frames are centred on these points.
     pub noisy: Vec<Point3>,
     /// Per-point code terms (`n × (1 + BLOCKS) × 128`).
     terms: Vec<f32>,
+    /// Frame-neighbour cache carried from step to step.
+    frames: std::sync::Mutex<FrameSearch>,
 }
 
 impl ScoreModel {
@@ -272,14 +274,107 @@ pub(crate) fn resolve_weights(path: Option<&Path>, rel: &str) -> Result<std::pat
     }
 }
 
-/// `k` nearest `cands` of each query point (exact; brute force for small sets).
-pub(crate) fn knn_points(queries: &[Point3], cands: &[Point3], k: usize) -> Vec<u32> {
-    if cands.len() <= BRUTE_MAX {
-        let q: Vec<f32> = queries.iter().flatten().copied().collect();
-        let c: Vec<f32> = cands.iter().flatten().copied().collect();
-        knn_brute(&q, &c, 3, k, false)
-    } else {
-        KnnIndex::new(cands).knn_batch(queries, k, false).idx
+/// Candidates kept per original point by the frame search (see [`FrameSearch`]).
+const CAND: usize = 16;
+
+/// Exact 4-NN of the fixed original points among the moving current points, step after step.
+///
+/// At a *refresh* the `CAND` nearest current points of every original point `x_i` are stored
+/// with `ρ_i`, the distance to the nearest point *not* kept, and the current positions are
+/// remembered as anchors. At a later step let `D = max_j |cur_j − anchor_j|`; every point not
+/// kept is at least `ρ_i − D` away from `x_i`, so when the 4th-nearest kept point is closer
+/// than that, the 4 kept ones are the exact answer. Queries that fail the test are answered by
+/// a full scan, and the lists are refreshed when `D` reaches a quarter of the median `ρ`.
+/// Ties are ordered by (distance, index) exactly as the full scan orders them.
+#[derive(Debug, Default)]
+pub(crate) struct FrameSearch {
+    anchor: Vec<Point3>,
+    cand: Vec<u32>,
+    rho: Vec<f32>,
+    rho_median: f32,
+    /// Statistics: full-scan fallbacks and refreshes so far.
+    pub fallbacks: usize,
+    pub refreshes: usize,
+}
+
+fn d2(a: Point3, b: Point3) -> f32 {
+    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+}
+
+impl FrameSearch {
+    /// The `FRAME_K` nearest `current` points of every `queries` point (`n × FRAME_K`).
+    pub(crate) fn knn(&mut self, queries: &[Point3], current: &[Point3]) -> Vec<u32> {
+        let n = current.len();
+        let k = FRAME_K;
+        let flat_c: Vec<f32> = current.iter().flatten().copied().collect();
+        let flat_q: Vec<f32> = queries.iter().flatten().copied().collect();
+        if n <= CAND + 1 {
+            return knn_brute(&flat_q, &flat_c, 3, k, false);
+        }
+        if n > BRUTE_MAX {
+            return KnnIndex::new(current).knn_batch(queries, k, false).idx;
+        }
+        let mut dmax = if self.anchor.len() == n && self.rho.len() == queries.len() {
+            self.anchor.iter().zip(current).map(|(a, c)| d2(*a, *c)).fold(0.0f32, f32::max).sqrt()
+        } else {
+            f32::INFINITY
+        };
+        if dmax > 0.25 * self.rho_median {
+            let all = knn_brute(&flat_q, &flat_c, 3, CAND + 1, false);
+            self.cand.clear();
+            self.rho.clear();
+            for (qi, row) in all.chunks_exact(CAND + 1).enumerate() {
+                self.cand.extend_from_slice(&row[..CAND]);
+                self.rho.push(d2(current[row[CAND] as usize], queries[qi]).sqrt());
+            }
+            let mut r = self.rho.clone();
+            let mid = r.len() / 2;
+            r.select_nth_unstable_by(mid, f32::total_cmp);
+            self.rho_median = r[mid];
+            self.anchor = current.to_vec();
+            self.refreshes += 1;
+            dmax = 0.0;
+        }
+        let soa = Soa::new(&flat_c, 3);
+        let mut out = vec![0u32; queries.len() * k];
+        const CHUNK: usize = 64;
+        let fallbacks: usize = out
+            .par_chunks_mut(CHUNK * k)
+            .enumerate()
+            .map(|(ci, rows)| {
+                let mut fb = 0;
+                let mut scratch = [0f32; FRAME_K];
+                for (r, row) in rows.chunks_exact_mut(k).enumerate() {
+                    let qi = ci * CHUNK + r;
+                    let q = queries[qi];
+                    let mut best = [(f32::INFINITY, u32::MAX); FRAME_K];
+                    for &j in &self.cand[qi * CAND..(qi + 1) * CAND] {
+                        let d = d2(current[j as usize], q);
+                        if d < best[k - 1].0 || (d == best[k - 1].0 && j < best[k - 1].1) {
+                            let mut pos = k - 1;
+                            while pos > 0 && (best[pos - 1].0 > d || (best[pos - 1].0 == d && best[pos - 1].1 > j)) {
+                                best[pos] = best[pos - 1];
+                                pos -= 1;
+                            }
+                            best[pos] = (d, j);
+                        }
+                    }
+                    let bound = self.rho[qi] - dmax;
+                    if bound > 0.0 && best[k - 1].0.sqrt() < bound * (1.0 - 1e-5) {
+                        for (slot, b) in row.iter_mut().zip(&best) {
+                            *slot = b.1;
+                        }
+                    } else {
+                        soa.knn_into(&flat_q[qi * 3..qi * 3 + 3], row, &mut scratch);
+                        fb += 1;
+                    }
+                }
+                fb
+            })
+            .sum();
+        self.fallbacks += fallbacks;
+        out
     }
 }
 
@@ -306,6 +401,7 @@ impl GradientField for ScoreModel {
         Ok(ScoreContext {
             noisy: noisy.to_vec(),
             terms,
+            frames: std::sync::Mutex::new(FrameSearch::default()),
         })
     }
 
@@ -317,7 +413,10 @@ impl GradientField for ScoreModel {
                 current.len()
             )));
         }
-        let nn = knn_points(&ctx.noisy, current, FRAME_K);
+        let nn = {
+            let mut fs = ctx.frames.lock().map_err(|_| Error::Other("score frame cache poisoned".into()))?;
+            fs.knn(&ctx.noisy, current)
+        };
         const PTS: usize = 32;
         let mut scores = vec![[0f32; 3]; n * FRAME_K];
         scores
@@ -353,5 +452,40 @@ impl GradientField for ScoreModel {
             }
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::Rng;
+
+    #[test]
+    fn frame_search_is_exact_while_points_move() {
+        let mut r = Rng::new(9);
+        let noisy: Vec<Point3> = (0..1500)
+            .map(|_| {
+                let u = r.unit_vector();
+                [u[0] as f32, u[1] as f32, (u[2] * 0.3) as f32]
+            })
+            .collect();
+        let mut cur = noisy.clone();
+        let mut fs = FrameSearch::default();
+        for step in 0..25 {
+            let got = fs.knn(&noisy, &cur);
+            let qf: Vec<f32> = noisy.iter().flatten().copied().collect();
+            let cf: Vec<f32> = cur.iter().flatten().copied().collect();
+            assert_eq!(got, knn_brute(&qf, &cf, 3, FRAME_K, false), "step {step}");
+            // Move every point a little, a few points a lot.
+            let scale = 0.02 * 0.9f64.powi(step);
+            for (i, p) in cur.iter_mut().enumerate() {
+                let big = if i % 97 == 0 { 5.0 } else { 1.0 };
+                for a in 0..3 {
+                    p[a] += (big * scale * r.normal()) as f32;
+                }
+            }
+        }
+        assert!(fs.refreshes >= 1);
+        assert!(fs.fallbacks < 25 * 1500 / 2, "fallbacks {}", fs.fallbacks);
     }
 }
