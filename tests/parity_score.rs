@@ -97,7 +97,7 @@ fn radial_errors(p: &[Point3]) -> (f64, f64) {
 #[test]
 fn full_patch_pipeline_matches_reference_radial_errors() {
     use gpcd::denoise::StepControl;
-    use gpcd::model::protocol::{PaperConfig, run_paper};
+    use gpcd::model::protocol::{PaperConfig, Progress, run_paper};
     let Some(w) = shared_or_skip("models/score-denoise.safetensors", "full_patch_pipeline_matches_reference_radial_errors") else {
         return;
     };
@@ -106,7 +106,7 @@ fn full_patch_pipeline_matches_reference_radial_errors() {
     let (ms0, ma0) = radial_errors(&x);
     assert!(rel_close(ms0, 1.996e-4, 5e-3) && rel_close(ma0, 0.01190, 5e-3), "noisy input {ms0} {ma0}");
     let t = std::time::Instant::now();
-    let out = run_paper(&model, &x, &PaperConfig::score(), &StepControl::UNLIMITED).unwrap();
+    let out = run_paper(&model, &x, &PaperConfig::score(), &StepControl::UNLIMITED, &Progress::default()).unwrap();
     let (ms, ma) = radial_errors(&out.points);
     eprintln!(
         "Score pipeline: mean (|p|-1)^2 {ms0:.4e} -> {ms:.4e} (ref 4.02e-5); mean ||p|-1| {ma0:.5} -> {ma:.5} (ref 0.00502); {} patches, {:.2} s",

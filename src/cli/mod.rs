@@ -3,6 +3,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod denoise;
 mod methods;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -29,6 +30,7 @@ pub struct Cli {
 pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    Denoise(denoise::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -43,6 +45,7 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::Methods(a) => methods::run(a),
+        Command::Denoise(a) => denoise::run(a),
     }
 }
 

@@ -4,6 +4,7 @@
 use crate::denoise::Denoiser;
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
+use crate::model::protocol::{CloudMethod, EngineMethod, Protocol};
 use std::path::PathBuf;
 
 /// A method request: its name plus optional weights and `key=value` parameters.
@@ -41,10 +42,20 @@ impl MethodSpec {
 }
 
 /// Every method name [`build`] knows, with a one-line description.
-pub const METHODS: &[(&str, &str)] = &[(
-    "laplacian",
-    "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
-)];
+pub const METHODS: &[(&str, &str)] = &[
+    (
+        "laplacian",
+        "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
+    ),
+    (
+        "score",
+        "Score-based gradient field (Luo & Hu 2021, published weights; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
+    ),
+    (
+        "psr",
+        "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
+    ),
+];
 
 /// Builds the denoiser named by `spec`.
 pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
@@ -54,6 +65,8 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
             lambda: spec.param("lambda", 0.5)?,
             iterations: spec.param("iterations", 3)?,
         })),
+        "score" | "psr" => crate::model::methods::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(
             "method",
             format!(
@@ -62,4 +75,21 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
             ),
         )),
     }
+}
+
+/// Builds `spec` as a whole-cloud method: with [`Protocol::Paper`] the published protocol of
+/// methods that have one (`score`, `psr`), otherwise the point-preserving [`Engine`] over
+/// [`build`] (classical methods run the same way under either protocol).
+///
+/// [`Engine`]: crate::denoise::Engine
+pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn CloudMethod>> {
+    if protocol == Protocol::Paper
+        && let Some(m) = crate::model::methods::build_paper(spec)?
+    {
+        return Ok(m);
+    }
+    Ok(Box::new(EngineMethod {
+        denoiser: build(spec)?,
+        cfg: crate::denoise::EngineConfig::default(),
+    }))
 }

@@ -6,6 +6,7 @@ pub mod backbone;
 pub mod dense_knn;
 pub mod kernels;
 pub mod layers;
+pub mod methods;
 pub mod protocol;
 pub mod psr;
 pub mod score;

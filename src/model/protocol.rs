@@ -43,8 +43,10 @@ pub fn run_steps<G: GradientField + ?Sized>(
 pub struct FieldDenoiser<G> {
     /// The backbone (shared, e.g. between the engine and a paper-protocol runner).
     pub field: Arc<G>,
-    /// Steps per patch.
+    /// Steps per patch and iteration.
     pub steps: u32,
+    /// Times the schedule runs, features recomputed from the previous output each time.
+    pub iterations: u32,
     /// Tiling the engine should use.
     pub tile: TileSpec,
 }
@@ -59,15 +61,20 @@ impl<G: GradientField> Denoiser for FieldDenoiser<G> {
     }
 
     fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
-        let planned = self.steps;
-        if !control.may_start(0) || control.planned(planned) == 0 {
-            return Ok(PatchReport {
-                steps_done: 0,
-                steps_planned: planned,
-            });
+        let planned = self.steps * self.iterations.max(1);
+        let mut done = 0;
+        for _ in 0..self.iterations.max(1) {
+            if done >= control.planned(planned) || !control.may_start(done) {
+                break;
+            }
+            let ctx = self.field.prepare(patch.points)?;
+            let mut t = 0;
+            while t < self.steps && done < control.planned(planned) && control.may_start(done) {
+                self.field.step(&ctx, patch.points, t)?;
+                t += 1;
+                done += 1;
+            }
         }
-        let ctx = self.field.prepare(patch.points)?;
-        let done = run_steps(&*self.field, &ctx, patch.points, planned, control)?;
         Ok(PatchReport {
             steps_done: done,
             steps_planned: planned,
@@ -184,14 +191,54 @@ pub struct CloudOutput {
     pub report: CloudReport,
 }
 
+/// Which whole-cloud protocol a learned method runs.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Protocol {
+    /// The published protocol (FPS patches + merge, whole cloud, …); resamples the output.
+    Paper,
+    /// Point-preserving engine tiles: same points, same order, attributes kept.
+    #[default]
+    Preserve,
+}
+
+impl std::str::FromStr for Protocol {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "paper" => Ok(Protocol::Paper),
+            "preserve" => Ok(Protocol::Preserve),
+            _ => Err(format!("unknown protocol {s:?} (paper, preserve)")),
+        }
+    }
+}
+
+/// Work counters a long run updates so a caller can draw a progress bar (patches done out
+/// of patches planned; `total` stays 0 when the method cannot tell).
+#[derive(Debug, Default)]
+pub struct Progress {
+    /// Units finished.
+    pub done: std::sync::atomic::AtomicU64,
+    /// Units planned (0 = unknown).
+    pub total: std::sync::atomic::AtomicU64,
+}
+
+impl Progress {
+    fn add_total(&self, n: u64) {
+        self.total.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+    }
+    fn tick(&self) {
+        self.done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
 /// A denoising method run on a whole cloud (any frame and unit).
 pub trait CloudMethod: Send + Sync {
     /// Method name (`score`, `psr`, `bilateral`, …).
     fn name(&self) -> &str;
     /// Protocol name (`paper`, `preserve`).
     fn protocol(&self) -> &str;
-    /// Denoises `points` under `control`.
-    fn run(&self, points: &[Point3], control: &StepControl) -> Result<CloudOutput>;
+    /// Denoises `points` under `control`, counting finished patches in `progress`.
+    fn run(&self, points: &[Point3], control: &StepControl, progress: &Progress) -> Result<CloudOutput>;
 }
 
 /// Any [`Denoiser`] through the point-preserving [`Engine`].
@@ -211,7 +258,7 @@ impl CloudMethod for EngineMethod {
         "preserve"
     }
 
-    fn run(&self, points: &[Point3], control: &StepControl) -> Result<CloudOutput> {
+    fn run(&self, points: &[Point3], control: &StepControl, _progress: &Progress) -> Result<CloudOutput> {
         let cfg = EngineConfig {
             control: *control,
             ..self.cfg
@@ -251,8 +298,8 @@ impl<G: GradientField> CloudMethod for PaperMethod<G> {
         "paper"
     }
 
-    fn run(&self, points: &[Point3], control: &StepControl) -> Result<CloudOutput> {
-        run_paper(&*self.field, points, &self.cfg, control)
+    fn run(&self, points: &[Point3], control: &StepControl, progress: &Progress) -> Result<CloudOutput> {
+        run_paper(&*self.field, points, &self.cfg, control, progress)
     }
 }
 
@@ -284,6 +331,7 @@ pub fn run_paper<G: GradientField + ?Sized>(
     points: &[Point3],
     cfg: &PaperConfig,
     control: &StepControl,
+    progress: &Progress,
 ) -> Result<CloudOutput> {
     let started = Instant::now();
     let _s = tracing::info_span!("paper", method = field.name(), n = points.len()).entered();
@@ -311,7 +359,7 @@ pub fn run_paper<G: GradientField + ?Sized>(
     let mut tally = Tally::default();
     for it in 0..cfg.iterations.max(1) {
         let _i = tracing::debug_span!("iteration", it).entered();
-        cur = run_layout(field, &cur, layout, cfg.steps, control, &mut tally)?;
+        cur = run_layout(field, &cur, layout, cfg.steps, control, &mut tally, progress)?;
     }
     norm.invert(&mut cur);
     let skipped = nonfinite.len();
@@ -353,12 +401,15 @@ fn run_layout<G: GradientField + ?Sized>(
     steps: u32,
     control: &StepControl,
     tally: &mut Tally,
+    progress: &Progress,
 ) -> Result<Vec<Point3>> {
     let n = pts.len();
     match layout {
         Layout::Whole => {
+            progress.add_total(1);
             let (out, done) = run_patch(field, pts, steps, control)?;
             tally.add(done, n);
+            progress.tick();
             Ok(out)
         }
         Layout::FpsPatches {
@@ -374,11 +425,14 @@ fn run_layout<G: GradientField + ?Sized>(
             let k = (*patch_size).min(n);
             let seed_pts: Vec<Point3> = seeds.iter().map(|&i| pts[i]).collect();
             let nb = index.knn_batch(&seed_pts, k, false);
+            progress.add_total(seeds.len() as u64);
             let results: Vec<(Vec<Point3>, u32)> = (0..seeds.len())
                 .into_par_iter()
                 .map(|s| {
                     let patch: Vec<Point3> = nb.row(s).iter().map(|&j| pts[j as usize]).collect();
-                    run_patch(field, &patch, steps, control)
+                    let r = run_patch(field, &patch, steps, control);
+                    progress.tick();
+                    r
                 })
                 .collect::<Result<_>>()?;
             let mut all = Vec::with_capacity(seeds.len() * k);
@@ -404,7 +458,7 @@ fn run_layout<G: GradientField + ?Sized>(
                     continue;
                 }
                 let cn = Normalization::unit_sphere(&part)?;
-                let mut res = run_layout(field, &cn.applied(&part), inner, steps, control, tally)?;
+                let mut res = run_layout(field, &cn.applied(&part), inner, steps, control, tally, progress)?;
                 cn.invert(&mut res);
                 out.extend(res);
             }
@@ -555,7 +609,7 @@ mod tests {
             Layout::Clusters { cluster_size: 1000, inner: Box::new(Layout::Whole), seed: 3 },
         ] {
             let cfg = PaperConfig { steps: 10, iterations: 2, layout: layout.clone(), large: None };
-            let out = run_paper(&Shrink, &pts, &cfg, &StepControl::UNLIMITED).unwrap();
+            let out = run_paper(&Shrink, &pts, &cfg, &StepControl::UNLIMITED, &Progress::default()).unwrap();
             assert_eq!(out.points.len(), pts.len(), "{layout:?}");
             assert_eq!(out.report.steps_min, 10);
             let after = radial_spread(&out.points, c);
@@ -567,7 +621,7 @@ mod tests {
         // A deadline in the past: nothing runs, the input comes back (as a set).
         let cfg = PaperConfig { steps: 10, iterations: 1, layout: Layout::Whole, large: None };
         let ctl = StepControl { deadline: Some(Instant::now()), max_steps: None };
-        let out = run_paper(&Shrink, &pts, &cfg, &ctl).unwrap();
+        let out = run_paper(&Shrink, &pts, &cfg, &ctl, &Progress::default()).unwrap();
         assert_eq!(out.report.steps_max, 0);
         for (a, b) in out.points.iter().zip(&pts) {
             for k in 0..3 {
@@ -581,11 +635,11 @@ mod tests {
         let mut pts = noisy_sphere(500, 2);
         pts[10] = [f32::NAN, 0.0, 0.0];
         let cfg = PaperConfig { steps: 3, iterations: 1, layout: Layout::Whole, large: None };
-        let out = run_paper(&Shrink, &pts, &cfg, &StepControl::UNLIMITED).unwrap();
+        let out = run_paper(&Shrink, &pts, &cfg, &StepControl::UNLIMITED, &Progress::default()).unwrap();
         assert_eq!(out.points.len(), 500);
         assert_eq!(out.report.skipped_nonfinite, 1);
         assert!(out.points[499][0].is_nan());
-        let e = run_paper(&Shrink, &[[f32::INFINITY; 3]], &cfg, &StepControl::UNLIMITED).unwrap_err();
+        let e = run_paper(&Shrink, &[[f32::INFINITY; 3]], &cfg, &StepControl::UNLIMITED, &Progress::default()).unwrap_err();
         assert!(matches!(e, Error::Empty { .. }));
     }
 
@@ -612,9 +666,9 @@ mod tests {
     fn field_denoiser_through_engine_preserves_points() {
         let pts = noisy_sphere(5000, 3);
         let c = Normalization::unit_sphere(&pts).unwrap().center;
-        let d = FieldDenoiser { field: Arc::new(Shrink), steps: 10, tile: TileSpec { max_owned: 1000, halo: 0.1, min_points: 4 } };
+        let d = FieldDenoiser { field: Arc::new(Shrink), steps: 10, iterations: 1, tile: TileSpec { max_owned: 1000, halo: 0.1, min_points: 4 } };
         let m = EngineMethod { denoiser: Box::new(d), cfg: EngineConfig::default() };
-        let out = m.run(&pts, &StepControl::UNLIMITED).unwrap();
+        let out = m.run(&pts, &StepControl::UNLIMITED, &Progress::default()).unwrap();
         assert!(out.preserves_order);
         assert_eq!(out.points.len(), pts.len());
         assert!(out.report.patches >= 5);
@@ -628,7 +682,7 @@ mod tests {
         }
         assert!(radial_spread(&out.points, c) < 0.01 * radial_spread(&pts, c));
         let ctl = StepControl { deadline: None, max_steps: Some(2) };
-        let out = m.run(&pts, &ctl).unwrap();
+        let out = m.run(&pts, &ctl, &Progress::default()).unwrap();
         assert_eq!(out.report.steps_max, 2);
     }
 }

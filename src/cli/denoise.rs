@@ -1,0 +1,188 @@
+//! `gpcd denoise`: denoise one point file with any registry method.
+
+use anyhow::{Context, bail};
+use gpcd::denoise::StepControl;
+use gpcd::denoise::registry::{self, MethodSpec};
+use gpcd::geometry::PointCloud;
+use gpcd::model::protocol::{CloudOutput, Progress, Protocol};
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+
+/// Denoise a point cloud (any supported point format) with a learned backbone or a classical
+/// method.
+///
+/// Coordinates are read in the file's own unit and frame and written back in the same ones.
+/// Object clouds are denoised in the unit-sphere frame of the whole cloud (bounding-box
+/// centre, max norm), which is the frame the published models were trained in.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Input cloud (.xyz/.txt, .ply, .pcd, .npy).
+    pub input: PathBuf,
+    /// Output cloud; the format comes from the extension.
+    #[arg(short, long)]
+    pub output: PathBuf,
+    /// Method name (see `gpcd methods`), e.g. score, psr, bilateral.
+    #[arg(long, default_value = "score")]
+    pub method: String,
+    /// Gradient-ascent steps per patch (default: the method's schedule, Score 30, PSR 50).
+    #[arg(long)]
+    pub steps: Option<u32>,
+    /// `paper`: the published protocol (Score: FPS seeds, 1000-point patches, FPS merge back
+    /// to N points, so points are resampled and attributes dropped; PSR: whole cloud).
+    /// `preserve`: point-preserving tiles; the output has the input's points in the input's
+    /// order, attributes kept. Classical methods run the same way under both.
+    #[arg(long, default_value = "preserve")]
+    pub protocol: Protocol,
+    /// Times the whole procedure runs, output fed back in (the Score paper uses 2 at 3 %
+    /// noise). Default 1.
+    #[arg(long)]
+    pub iterations: Option<u32>,
+    /// Weights file (default: ../shared/models/<method>-denoise.safetensors).
+    #[arg(long)]
+    pub weights: Option<PathBuf>,
+    /// MLP precision of the learned methods: f32 (default) or bf16 (AMX tiles where the CPU
+    /// has them, else f32).
+    #[arg(long)]
+    pub precision: Option<String>,
+    /// Extra method parameters as key=value (repeatable), e.g. -p tile=4000.
+    #[arg(short = 'p', long = "param")]
+    pub params: Vec<String>,
+    /// Stop starting new steps after this many milliseconds (anytime result).
+    #[arg(long)]
+    pub deadline_ms: Option<u64>,
+    /// Print one JSON summary line on stdout (method, protocol, points, seconds, steps).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Parses `key=value` strings.
+pub fn parse_params(items: &[String]) -> anyhow::Result<Vec<(String, String)>> {
+    items
+        .iter()
+        .map(|kv| match kv.split_once('=') {
+            Some((k, v)) if !k.is_empty() => Ok((k.trim().to_string(), v.trim().to_string())),
+            _ => bail!("--param {kv:?}: expected key=value"),
+        })
+        .collect()
+}
+
+/// Builds the method spec from the common flags.
+pub fn method_spec(
+    method: &str,
+    weights: Option<PathBuf>,
+    steps: Option<u32>,
+    iterations: Option<u32>,
+    precision: Option<&str>,
+    params: &[String],
+) -> anyhow::Result<MethodSpec> {
+    let mut spec = MethodSpec::named(method);
+    spec.weights = weights;
+    if let Some(s) = steps {
+        spec.params.push(("steps".into(), s.to_string()));
+    }
+    if let Some(i) = iterations {
+        spec.params.push(("iterations".into(), i.to_string()));
+    }
+    if let Some(p) = precision {
+        spec.params.push(("precision".into(), p.to_string()));
+    }
+    spec.params.extend(parse_params(params)?);
+    Ok(spec)
+}
+
+/// Runs `work` while drawing a progress bar from `progress` (patches) on stderr.
+pub fn with_progress<T: Send>(
+    what: &str,
+    progress: &Progress,
+    work: impl FnOnce() -> T + Send,
+) -> T {
+    let bar = gpcd::util::progress::bar(0, what);
+    let finished = std::sync::atomic::AtomicBool::new(false);
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            while !finished.load(Ordering::Relaxed) {
+                let total = progress.total.load(Ordering::Relaxed);
+                bar.set_length(total.max(1));
+                bar.set_position(progress.done.load(Ordering::Relaxed));
+                std::thread::sleep(Duration::from_millis(100));
+            }
+        });
+        let out = work();
+        finished.store(true, Ordering::Relaxed);
+        bar.finish_and_clear();
+        out
+    })
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let spec = method_spec(
+        &args.method,
+        args.weights.clone(),
+        args.steps,
+        args.iterations,
+        args.precision.as_deref(),
+        &args.params,
+    )?;
+    let cloud = gpcd::io::read_cloud(&args.input)
+        .with_context(|| format!("cannot read {}", args.input.display()))?;
+    cloud.check_finite_nonempty(&args.input.display().to_string())?;
+    let method = registry::build_cloud(&spec, args.protocol)?;
+    let control = StepControl {
+        deadline: args
+            .deadline_ms
+            .map(|ms| Instant::now() + Duration::from_millis(ms)),
+        max_steps: None,
+    };
+    let progress = Progress::default();
+    let started = Instant::now();
+    let out: CloudOutput = with_progress("patches", &progress, || {
+        method.run(&cloud.xyz, &control, &progress)
+    })?;
+    let seconds = started.elapsed().as_secs_f64();
+    let result = if out.preserves_order {
+        let mut c = cloud.clone();
+        c.xyz = out.points;
+        c
+    } else {
+        if !cloud.attributes.is_empty() {
+            eprintln!(
+                "warning: the {} protocol resamples points; {} attribute column(s) dropped (use --protocol preserve to keep them)",
+                method.protocol(),
+                cloud.attributes.len()
+            );
+        }
+        PointCloud::new(out.points)
+    };
+    gpcd::io::write_cloud(&args.output, &result)
+        .with_context(|| format!("cannot write {}", args.output.display()))?;
+    let r = &out.report;
+    if args.json {
+        let line = serde_json::json!({
+            "method": method.name(),
+            "protocol": method.protocol(),
+            "points": result.len(),
+            "seconds": seconds,
+            "steps": r.steps_max,
+            "steps_min": r.steps_min,
+            "steps_planned": r.steps_planned,
+            "patches": r.patches,
+            "points_processed": r.points_processed,
+            "threads": rayon::current_num_threads(),
+        });
+        println!("{line}");
+    } else {
+        eprintln!(
+            "{} ({}): {} points in {:.2} s, {} patches, steps {}..{} of {}",
+            method.name(),
+            method.protocol(),
+            result.len(),
+            seconds,
+            r.patches,
+            r.steps_min,
+            r.steps_max,
+            r.steps_planned
+        );
+    }
+    Ok(())
+}
