@@ -11,6 +11,7 @@
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
 //! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it.
 
+pub mod bench;
 pub mod denoise;
 pub mod error;
 pub mod geometry;

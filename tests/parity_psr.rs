@@ -263,21 +263,34 @@ fn fast_path_matches_literal_f64_implementation() {
     }
     eprintln!("PSR encoder: worst |fast - f64| / row max = {worst:.2e}");
     assert!(worst < 1e-4, "encoder mismatch {worst}");
-    // Field at the context points themselves (one zero-weight neighbour each) and off them.
+    // Field at the context points themselves (one zero-weight neighbour each) and off them:
+    // 40 queries take the k-d tree path, 300 (one per context point) the cached path, twice
+    // (the second call reuses or refreshes the per-query candidate lists).
     let ctx = model.prepare(&xn).unwrap();
-    let queries: Vec<Point3> = (0..40)
+    let few: Vec<Point3> = (0..40)
         .map(|i| {
             let p = xn[i * 7];
             if i % 2 == 0 { p } else { [p[0] * 1.02 + 0.003, p[1] * 0.99, p[2] - 0.004] }
         })
         .collect();
-    let v = model.field(&ctx, &queries);
+    let moved = |s: f32| -> Vec<Point3> {
+        xn.iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let f = (i as f32 * 0.37).sin() * s;
+                [p[0] + f, p[1] - 0.5 * f, p[2] + 0.25 * f]
+            })
+            .collect()
+    };
     let mut worst = 0.0f64;
-    for (q, got) in queries.iter().zip(&v) {
-        let want = naive.field(&xn, &slow, *q);
-        let scale = want.iter().map(|v| v.abs()).fold(0.0, f64::max).max(1e-4);
-        for a in 0..3 {
-            worst = worst.max((got[a] as f64 - want[a]).abs() / scale);
+    for queries in [few, moved(0.0), moved(0.01), moved(0.03)] {
+        let v = model.field(&ctx, &queries);
+        for (q, got) in queries.iter().zip(&v).step_by(if queries.len() > 40 { 6 } else { 1 }) {
+            let want = naive.field(&xn, &slow, *q);
+            let scale = want.iter().map(|v| v.abs()).fold(0.0, f64::max).max(1e-4);
+            for a in 0..3 {
+                worst = worst.max((got[a] as f64 - want[a]).abs() / scale);
+            }
         }
     }
     eprintln!("PSR field: worst |fast - f64| / max component = {worst:.2e}");

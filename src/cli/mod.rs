@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_quality;
+mod bench_speed;
 mod denoise;
 mod methods;
 
@@ -31,6 +33,8 @@ pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
     Denoise(denoise::Args),
+    BenchQuality(bench_quality::Args),
+    BenchSpeed(bench_speed::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -46,6 +50,8 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::Methods(a) => methods::run(a),
         Command::Denoise(a) => denoise::run(a),
+        Command::BenchQuality(a) => bench_quality::run(a),
+        Command::BenchSpeed(a) => bench_speed::run(a),
     }
 }
 

@@ -115,6 +115,24 @@ impl Epilogue {
     };
 }
 
+/// Process-wide counters of dense-layer work: FLOPs issued and nanoseconds spent inside
+/// [`Dense`] forward calls (summed over threads, so the time is CPU time). Benches read them.
+static STAT_FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+static STAT_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// `(flops, seconds)` of all dense-layer calls since the last [`reset_stats`].
+pub fn stats() -> (u64, f64) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (STAT_FLOPS.load(Relaxed), STAT_NANOS.load(Relaxed) as f64 * 1e-9)
+}
+
+/// Zeroes the counters of [`stats`].
+pub fn reset_stats() {
+    use std::sync::atomic::Ordering::Relaxed;
+    STAT_FLOPS.store(0, Relaxed);
+    STAT_NANOS.store(0, Relaxed);
+}
+
 /// Columns per packed panel (two zmm vectors of f32).
 const NR: usize = 32;
 /// Rows per micro-kernel tile.
@@ -289,6 +307,28 @@ impl Dense {
     /// must not overlap the read ones.
     #[allow(clippy::too_many_arguments)]
     unsafe fn forward_ptr(
+        &self,
+        backend: Backend,
+        prec: Precision,
+        x: *const f32,
+        ldx: usize,
+        rows: usize,
+        y: *mut f32,
+        ldy: usize,
+        epi: Epilogue,
+    ) {
+        use std::sync::atomic::Ordering::Relaxed;
+        let t0 = std::time::Instant::now();
+        // SAFETY: forwarded caller contract.
+        unsafe { self.forward_ptr_inner(backend, prec, x, ldx, rows, y, ldy, epi) };
+        STAT_NANOS.fetch_add(t0.elapsed().as_nanos() as u64, Relaxed);
+        STAT_FLOPS.fetch_add(self.flops(rows), Relaxed);
+    }
+
+    /// # Safety
+    /// As [`Dense::forward_ptr`].
+    #[allow(clippy::too_many_arguments)]
+    unsafe fn forward_ptr_inner(
         &self,
         backend: Backend,
         prec: Precision,

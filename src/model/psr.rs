@@ -70,12 +70,88 @@ pub struct PsrModel {
 }
 
 /// What [`PsrModel::prepare`] computes once: the fixed context and its projected features.
+///
+/// The context is stored in Morton (Z-curve) order so that queries processed in that order
+/// touch nearby rows of `G` (cache locality); `order[k]` is the original index of the `k`-th
+/// point.
 pub struct PsrContext {
-    /// The noisy context (model frame).
+    /// The noisy context (model frame, caller's order).
     pub noisy: Vec<Point3>,
+    /// Context points in Morton order.
+    sorted: Vec<Point3>,
+    /// `order[k]` = original index of `sorted[k]`.
+    order: Vec<u32>,
     index: KnnIndex,
-    /// `G_j` per context point (`n × 128`).
+    /// `G_j` per context point in Morton order (`n × 128`).
     g: Vec<f32>,
+    /// Per-query candidate lists, slot `k` = query `order[k]` (used when the queries are the
+    /// context's own points moving, the published setting).
+    cache: std::sync::Mutex<Vec<Slot>>,
+}
+
+/// Candidates kept per query by the neighbour cache.
+const CAND: usize = 48;
+
+/// The neighbour cache of one query: its `CAND` nearest context points as seen from `anchor`,
+/// and `rho`, the distance from `anchor` to the nearest context point not kept. For a query
+/// now at `q`, every point not kept is at least `rho − |q − anchor|` away, so when the 24th of
+/// the kept points is closer than that, the kept points contain the exact 24-NN of `q`.
+#[derive(Clone, Copy, Debug)]
+struct Slot {
+    anchor: Point3,
+    rho: f32,
+    valid: bool,
+    cand: [u32; CAND],
+}
+
+impl Default for Slot {
+    fn default() -> Self {
+        Slot {
+            anchor: [0.0; 3],
+            rho: 0.0,
+            valid: false,
+            cand: [0; CAND],
+        }
+    }
+}
+
+/// Indices of `points` sorted along a 30-bit Morton (Z-order) curve of their bounding box.
+pub(crate) fn morton_order(points: &[Point3]) -> Vec<u32> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let spread = |x: u32| -> u32 {
+        let mut x = x & 0x3ff;
+        x = (x | (x << 16)) & 0x030000ff;
+        x = (x | (x << 8)) & 0x0300f00f;
+        x = (x | (x << 4)) & 0x030c30c3;
+        (x | (x << 2)) & 0x09249249
+    };
+    let mut keyed: Vec<(u32, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut code = 0;
+            for a in 0..3 {
+                let ext = (hi[a] - lo[a]).max(1e-12);
+                let q = (((p[a] - lo[a]) / ext) * 1023.0).clamp(0.0, 1023.0) as u32;
+                code |= spread(q) << a;
+            }
+            (code, i as u32)
+        })
+        .collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
+fn d2_points(a: Point3, b: Point3) -> f32 {
+    let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+    d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
 }
 
 /// `w(d) = ½(cos(π d / r) + 1)` for `0 < d ≤ r`, else 0 (`d` not squared).
@@ -169,31 +245,97 @@ impl PsrModel {
     }
 
     /// The vector field at `queries` given a prepared context (one 3-vector per query).
+    ///
+    /// When the queries are as many as the context points (the published setting: the noisy
+    /// points themselves, moving), query `i` is assumed to start at context point `i`; it is
+    /// then processed in the context's Morton order and its neighbours are found through the
+    /// exact per-query cache. Any other query set uses a k-d tree search per query.
     pub fn field(&self, ctx: &PsrContext, queries: &[Point3]) -> Vec<Point3> {
-        let mut out = vec![[0f32; 3]; queries.len()];
+        let n = queries.len();
         const Q: usize = 16;
-        out.par_chunks_mut(Q).enumerate().for_each(|(ci, o)| {
-            let qs = &queries[ci * Q..ci * Q + o.len()];
-            self.field_chunk(ctx, qs, o);
-        });
-        out
+        let mut vals = vec![[0f32; 3]; n];
+        let same = n == ctx.noisy.len() && ctx.sorted.len() > CAND;
+        if same {
+            let mut guard = ctx.cache.lock().unwrap_or_else(|e| e.into_inner());
+            if guard.len() != n {
+                *guard = vec![Slot::default(); n];
+            }
+            let slots: &mut [Slot] = &mut guard;
+            vals.par_chunks_mut(Q)
+                .zip(slots.par_chunks_mut(Q))
+                .enumerate()
+                .for_each(|(ci, (o, sl))| {
+                    let qs: Vec<Point3> = (0..o.len())
+                        .map(|r| queries[ctx.order[ci * Q + r] as usize])
+                        .collect();
+                    self.field_chunk(ctx, &qs, Some(sl), o);
+                });
+            let mut out = vec![[0f32; 3]; n];
+            for (k, v) in vals.into_iter().enumerate() {
+                out[ctx.order[k] as usize] = v;
+            }
+            out
+        } else {
+            vals.par_chunks_mut(Q).enumerate().for_each(|(ci, o)| {
+                let qs = &queries[ci * Q..ci * Q + o.len()];
+                self.field_chunk(ctx, qs, None, o);
+            });
+            vals
+        }
     }
 
-    fn field_chunk(&self, ctx: &PsrContext, qs: &[Point3], out: &mut [Point3]) {
+    /// The 24 nearest context points of `q` (Morton-order indices and squared distances),
+    /// through `slot` when given.
+    fn neighbours(ctx: &PsrContext, q: Point3, slot: Option<&mut Slot>, out: &mut Vec<(u32, f32)>) {
+        out.clear();
+        let d2 = |j: u32| {
+            let p = ctx.sorted[j as usize];
+            let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
+            d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+        };
+        let Some(slot) = slot else {
+            out.extend(ctx.index.knn(&q, KNN));
+            return;
+        };
+        if slot.valid {
+            out.extend(slot.cand.iter().map(|&j| (j, d2(j))));
+            out.select_nth_unstable_by(KNN - 1, |a, b| a.1.total_cmp(&b.1).then(a.0.cmp(&b.0)));
+            out.truncate(KNN);
+            let d24 = out[KNN - 1].1.sqrt();
+            let moved = d2_points(q, slot.anchor).sqrt();
+            if d24 < (slot.rho - moved) * (1.0 - 1e-5) {
+                return;
+            }
+            out.clear();
+        }
+        // Refresh this query's candidates from the k-d tree.
+        let hits = ctx.index.knn(&q, CAND + 1);
+        for (m, &(j, _)) in hits.iter().take(CAND).enumerate() {
+            slot.cand[m] = j;
+        }
+        slot.rho = hits.get(CAND).map_or(f32::INFINITY, |h| h.1.sqrt());
+        slot.anchor = q;
+        slot.valid = hits.len() > CAND;
+        out.extend(hits.into_iter().take(KNN));
+    }
+
+    fn field_chunk(&self, ctx: &PsrContext, qs: &[Point3], mut slots: Option<&mut [Slot]>, out: &mut [Point3]) {
         let h = WIDTH;
         let nq = qs.len();
         let mut h1 = Vec::with_capacity(nq * KNN * h);
         let mut wts = Vec::with_capacity(nq * KNN);
         let mut counts = Vec::with_capacity(nq);
-        for q in qs {
-            let hits = ctx.index.knn(q, KNN);
+        let mut hits = Vec::with_capacity(CAND + 1);
+        for (qi, q) in qs.iter().enumerate() {
+            let slot = slots.as_mut().map(|s| &mut s[qi]);
+            Self::neighbours(ctx, *q, slot, &mut hits);
             let mut cnt = 0;
-            for (j, d2) in hits {
+            for &(j, d2) in &hits {
                 let w = cosine_weight(d2.sqrt());
                 if w == 0.0 {
                     continue;
                 }
-                let p = ctx.noisy[j as usize];
+                let p = ctx.sorted[j as usize];
                 let d = [p[0] - q[0], p[1] - q[1], p[2] - q[2]];
                 let g = &ctx.g[j as usize * h..(j as usize + 1) * h];
                 let base = h1.len();
@@ -253,7 +395,9 @@ impl GradientField for PsrModel {
     fn prepare(&self, noisy: &[Point3]) -> Result<PsrContext> {
         let _s = tracing::debug_span!("psr_prepare", n = noisy.len()).entered();
         crate::geometry::cloud::check_points(noisy, "patch")?;
-        let feat = self.features(noisy);
+        let order = morton_order(noisy);
+        let sorted: Vec<Point3> = order.iter().map(|&i| noisy[i as usize]).collect();
+        let feat = self.features(&sorted);
         let n = noisy.len();
         let mut g = vec![0f32; n * WIDTH];
         par_rows(&feat, FEAT, &mut g, WIDTH, |xs, rows, ys| {
@@ -261,8 +405,11 @@ impl GradientField for PsrModel {
         });
         Ok(PsrContext {
             noisy: noisy.to_vec(),
-            index: KnnIndex::new(noisy),
+            index: KnnIndex::new(&sorted),
+            sorted,
+            order,
             g,
+            cache: std::sync::Mutex::new(Vec::new()),
         })
     }
 

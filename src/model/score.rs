@@ -284,7 +284,8 @@ const CAND: usize = 16;
 /// remembered as anchors. At a later step let `D = max_j |cur_j − anchor_j|`; every point not
 /// kept is at least `ρ_i − D` away from `x_i`, so when the 4th-nearest kept point is closer
 /// than that, the 4 kept ones are the exact answer. Queries that fail the test are answered by
-/// a full scan, and the lists are refreshed when `D` reaches a quarter of the median `ρ`.
+/// a full scan; the lists are refreshed when `D` passes 0.6 × the median `ρ` or more than
+/// 2 % of the queries needed a full scan at the previous step.
 /// Ties are ordered by (distance, index) exactly as the full scan orders them.
 #[derive(Debug, Default)]
 pub(crate) struct FrameSearch {
@@ -292,6 +293,7 @@ pub(crate) struct FrameSearch {
     cand: Vec<u32>,
     rho: Vec<f32>,
     rho_median: f32,
+    last_fallbacks: usize,
     /// Statistics: full-scan fallbacks and refreshes so far.
     pub fallbacks: usize,
     pub refreshes: usize,
@@ -320,7 +322,9 @@ impl FrameSearch {
         } else {
             f32::INFINITY
         };
-        if dmax > 0.25 * self.rho_median {
+        // Refresh when the bound gets loose: large movement, or many full scans last time.
+        if dmax > 0.6 * self.rho_median || self.last_fallbacks * 50 > queries.len() {
+            tracing::trace!(dmax, rho_median = self.rho_median, last = self.last_fallbacks, "frame search refresh");
             let all = knn_brute(&flat_q, &flat_c, 3, CAND + 1, false);
             self.cand.clear();
             self.rho.clear();
@@ -374,6 +378,7 @@ impl FrameSearch {
             })
             .sum();
         self.fallbacks += fallbacks;
+        self.last_fallbacks = fallbacks;
         out
     }
 }

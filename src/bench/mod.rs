@@ -1,0 +1,4 @@
+//! Benchmark drivers behind the `gpcd bench-*` commands; the CLI prints their records.
+
+pub mod quality;
+pub mod speed;

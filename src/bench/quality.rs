@@ -1,0 +1,418 @@
+//! `gpcd bench-quality`: denoising quality on the PU-Net test set in the score-denoise layout,
+//! printed like the papers' tables (CD and P2M ×10⁴, uniformity ×10³, seconds per cloud).
+//!
+//! Layout under `--data DIR` (the public `PointCloudDenoise-data` repository):
+//! - noisy inputs `DIR/examples/PUNet_{res}_poisson_{noise}/{shape}.xyz`,
+//! - ground truth `DIR/PUNet/pointclouds/test/{res}_poisson/{shape}.xyz`,
+//! - meshes `DIR/PUNet/meshes/test/{shape}.off`.
+//!
+//! Every registry method works (learned ones with the paper or the point-preserving protocol,
+//! classical ones through the engine). Metrics come from [`crate::metrics::evaluate`] (the
+//! papers' convention: everything normalised with the GT's unit-sphere transform, P2M with
+//! the mesh's). Outputs can be saved (`out`) and reused (`resume`), which makes long sweeps
+//! resumable: a cloud whose output and timing sidecar exist is evaluated, not recomputed.
+
+use crate::denoise::StepControl;
+use crate::denoise::registry::{self, MethodSpec};
+use crate::error::{Error, Result};
+use crate::geometry::{Point3, PointCloud};
+use crate::metrics::{EvalReport, UniformityConfig};
+use crate::model::protocol::{Progress, Protocol};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// What to run.
+#[derive(Clone, Debug)]
+pub struct QualityConfig {
+    /// Root of the score-denoise data layout.
+    pub data: PathBuf,
+    /// Methods (name, weights, parameters).
+    pub methods: Vec<MethodSpec>,
+    /// Point counts (10000, 50000).
+    pub resolutions: Vec<u32>,
+    /// Noise levels as written in the folder names ("0.01", "0.02", "0.03").
+    pub noises: Vec<String>,
+    /// Restrict to these shapes (file stems); all when `None`.
+    pub shapes: Option<Vec<String>>,
+    /// Protocol for learned methods.
+    pub protocol: Protocol,
+    /// Whole-procedure iterations; `None` = the published choice (2 for Score-based methods
+    /// at σ ≥ 2.5 % under the paper protocol, else 1).
+    pub iterations: Option<u32>,
+    /// Save outputs (`{out}/{tag}_{res}_{noise}/{shape}.xyz` + `.json` timing sidecar).
+    pub out: Option<PathBuf>,
+    /// Reuse saved outputs instead of recomputing them.
+    pub resume: bool,
+}
+
+/// One evaluated cloud.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct CloudResult {
+    pub method: String,
+    pub tag: String,
+    pub resolution: u32,
+    pub noise: String,
+    pub shape: String,
+    /// Wall time of the denoising run (seconds).
+    pub seconds: f64,
+    /// Raw metrics (unscaled).
+    pub eval: EvalReport,
+}
+
+/// Mean over shapes of one (method, resolution, noise) cell.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct RowSummary {
+    pub method: String,
+    pub tag: String,
+    pub resolution: u32,
+    pub noise: String,
+    pub shapes: usize,
+    /// Mean CD ×10⁴.
+    pub cd_e4: f64,
+    /// Mean P2M ×10⁴.
+    pub p2m_e4: f64,
+    /// Mean uniformity ×10³.
+    pub uni_e3: f64,
+    /// Mean seconds per cloud.
+    pub seconds: f64,
+    /// The paper's CD ×10⁴ for this cell, when published.
+    pub paper_cd_e4: Option<f64>,
+}
+
+/// The published CD ×10⁴ (GPCD++ paper tables, PU-Net, Gaussian noise) of a method.
+pub fn paper_cd(method: &str, resolution: u32, noise: &str) -> Option<f64> {
+    let col = match noise {
+        "0.01" => 0,
+        "0.02" => 1,
+        "0.03" => 2,
+        _ => return None,
+    };
+    let row: [f64; 3] = match (method, resolution) {
+        ("bilateral", 10_000) => [3.646, 5.007, 6.998],
+        ("jet", 10_000) => [2.712, 4.155, 6.262],
+        ("score", 10_000) => [2.521, 3.686, 4.708],
+        ("psr", 10_000) => [2.353, 3.350, 4.075],
+        ("gpcd-score", 10_000) => [2.312, 3.215, 4.119],
+        ("gpcd-psr", 10_000) => [1.881, 2.728, 3.433],
+        ("score", 50_000) => [0.716, 1.288, 1.928],
+        ("psr", 50_000) => [0.649, 0.997, 1.344],
+        ("gpcd-score", 50_000) => [0.639, 1.124, 1.910],
+        ("gpcd-psr", 50_000) => [0.505, 0.852, 1.198],
+        _ => return None,
+    };
+    Some(row[col])
+}
+
+/// Whether `method` repeats the whole procedure at high noise in its published protocol.
+fn doubles_at_high_noise(method: &str) -> bool {
+    matches!(method, "score" | "gpcd-score")
+}
+
+/// The folder tag of a method run: `{name}_{protocol}` plus non-default parameters.
+pub fn tag(spec: &MethodSpec, protocol: Protocol) -> String {
+    let mut t = format!(
+        "{}_{}",
+        spec.name,
+        match protocol {
+            Protocol::Paper => "paper",
+            Protocol::Preserve => "preserve",
+        }
+    );
+    for (k, v) in &spec.params {
+        match k.as_str() {
+            "iterations" => {}
+            "precision" if v == "f32" => {}
+            "precision" => t.push_str(&format!("_{v}")),
+            _ => t.push_str(&format!("_{k}-{v}")),
+        }
+    }
+    t
+}
+
+fn io_err(p: &Path, e: std::io::Error) -> Error {
+    Error::io(p, e)
+}
+
+/// Shapes (file stems) of one noisy-input folder, sorted.
+pub fn list_shapes(dir: &Path) -> Result<Vec<String>> {
+    let mut v: Vec<String> = std::fs::read_dir(dir)
+        .map_err(|e| io_err(dir, e))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "xyz"))
+        .filter_map(|p| p.file_stem().and_then(|s| s.to_str()).map(str::to_string))
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+fn read_seconds(path: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(path).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    v.get("seconds")?.as_f64()
+}
+
+/// Runs the benchmark; `on_cloud` sees every result as it is produced (for live printing).
+pub fn run(cfg: &QualityConfig, mut on_cloud: impl FnMut(&CloudResult)) -> Result<Vec<CloudResult>> {
+    if !cfg.data.join("PUNet").is_dir() || !cfg.data.join("examples").is_dir() {
+        return Err(Error::invalid(
+            "--data",
+            format!(
+                "{} does not look like the score-denoise layout (PUNet/, examples/)",
+                cfg.data.display()
+            ),
+        ));
+    }
+    let uni = UniformityConfig::default();
+    let mut results = Vec::new();
+    for &res in &cfg.resolutions {
+        for noise in &cfg.noises {
+            let indir = cfg
+                .data
+                .join(format!("examples/PUNet_{res}_poisson_{noise}"));
+            let mut shapes = list_shapes(&indir)?;
+            if let Some(only) = &cfg.shapes {
+                shapes.retain(|s| only.contains(s));
+            }
+            for base in &cfg.methods {
+                let mut spec = base.clone();
+                let iters = cfg.iterations.unwrap_or(
+                    if cfg.protocol == Protocol::Paper
+                        && doubles_at_high_noise(&spec.name)
+                        && noise.parse::<f64>().unwrap_or(0.0) >= 0.025
+                    {
+                        2
+                    } else {
+                        1
+                    },
+                );
+                if doubles_at_high_noise(&spec.name) || cfg.iterations.is_some() {
+                    spec.params.push(("iterations".into(), iters.to_string()));
+                }
+                let tag = tag(&spec, cfg.protocol);
+                let save_dir = cfg.out.as_ref().map(|o| o.join(format!("{tag}_{res}_{noise}")));
+                if let Some(d) = &save_dir {
+                    std::fs::create_dir_all(d).map_err(|e| io_err(d, e))?;
+                }
+                let mut method = None;
+                for shape in &shapes {
+                    let _s = tracing::info_span!("cloud", method = %tag, res, noise = %noise, shape = %shape).entered();
+                    let gt_path = cfg
+                        .data
+                        .join(format!("PUNet/pointclouds/test/{res}_poisson/{shape}.xyz"));
+                    let mesh_path = cfg.data.join(format!("PUNet/meshes/test/{shape}.off"));
+                    let saved = save_dir.as_ref().map(|d| (d.join(format!("{shape}.xyz")), d.join(format!("{shape}.json"))));
+                    let reuse = cfg.resume
+                        && saved
+                            .as_ref()
+                            .is_some_and(|(x, j)| x.is_file() && read_seconds(j).is_some());
+                    let (pred, seconds): (Vec<Point3>, f64) = if reuse {
+                        let (x, j) = saved.as_ref().expect("checked above");
+                        (crate::io::read_cloud(x)?.xyz, read_seconds(j).unwrap_or(f64::NAN))
+                    } else {
+                        let noisy = crate::io::read_cloud(&indir.join(format!("{shape}.xyz")))?;
+                        noisy.check_finite_nonempty(shape)?;
+                        if method.is_none() {
+                            method = Some(registry::build_cloud(&spec, cfg.protocol)?);
+                        }
+                        let m = method.as_ref().expect("built above");
+                        let t = Instant::now();
+                        let out = m.run(&noisy.xyz, &StepControl::UNLIMITED, &Progress::default())?;
+                        let secs = t.elapsed().as_secs_f64();
+                        if let Some((x, j)) = &saved {
+                            crate::io::write_cloud(x, &PointCloud::new(out.points.clone()))?;
+                            let side = serde_json::json!({"seconds": secs, "points": out.points.len(), "iterations": iters});
+                            crate::io::atomic::write_atomic(j, |w| {
+                                use std::io::Write;
+                                writeln!(w, "{side}").map_err(|e| io_err(j, e))
+                            })?;
+                        }
+                        (out.points, secs)
+                    };
+                    let gt = crate::io::read_cloud(&gt_path)?;
+                    let mesh = crate::io::read_mesh(&mesh_path)?;
+                    let eval = crate::metrics::evaluate(&pred, &gt.xyz, Some(&mesh), &uni)?;
+                    let r = CloudResult {
+                        method: spec.name.clone(),
+                        tag: tag.clone(),
+                        resolution: res,
+                        noise: noise.clone(),
+                        shape: shape.clone(),
+                        seconds,
+                        eval,
+                    };
+                    on_cloud(&r);
+                    results.push(r);
+                }
+            }
+        }
+    }
+    Ok(results)
+}
+
+/// Means per (tag, resolution, noise), in first-seen order.
+pub fn summarize(results: &[CloudResult]) -> Vec<RowSummary> {
+    let mut rows: Vec<RowSummary> = Vec::new();
+    for r in results {
+        let idx = rows
+            .iter()
+            .position(|s| s.tag == r.tag && s.resolution == r.resolution && s.noise == r.noise);
+        let s = match idx {
+            Some(i) => &mut rows[i],
+            None => {
+                rows.push(RowSummary {
+                    method: r.method.clone(),
+                    tag: r.tag.clone(),
+                    resolution: r.resolution,
+                    noise: r.noise.clone(),
+                    shapes: 0,
+                    cd_e4: 0.0,
+                    p2m_e4: 0.0,
+                    uni_e3: 0.0,
+                    seconds: 0.0,
+                    paper_cd_e4: paper_cd(&r.method, r.resolution, &r.noise),
+                });
+                rows.last_mut().expect("just pushed")
+            }
+        };
+        s.shapes += 1;
+        s.cd_e4 += r.eval.cd * 1e4;
+        s.p2m_e4 += r.eval.p2m.unwrap_or(f64::NAN) * 1e4;
+        s.uni_e3 += r.eval.uni * 1e3;
+        s.seconds += r.seconds;
+    }
+    for s in &mut rows {
+        let n = s.shapes.max(1) as f64;
+        s.cd_e4 /= n;
+        s.p2m_e4 /= n;
+        s.uni_e3 /= n;
+        s.seconds /= n;
+    }
+    rows
+}
+
+/// The paper-style table: one line per method run, one column group per noise level.
+pub fn table(rows: &[RowSummary]) -> String {
+    let mut out = String::new();
+    let mut res: Vec<u32> = rows.iter().map(|r| r.resolution).collect();
+    res.dedup();
+    res.sort_unstable();
+    res.dedup();
+    for r in res {
+        let cells: Vec<&RowSummary> = rows.iter().filter(|x| x.resolution == r).collect();
+        let mut noises: Vec<String> = Vec::new();
+        let mut tags: Vec<String> = Vec::new();
+        for c in &cells {
+            if !noises.contains(&c.noise) {
+                noises.push(c.noise.clone());
+            }
+            if !tags.contains(&c.tag) {
+                tags.push(c.tag.clone());
+            }
+        }
+        out.push_str(&format!(
+            "PU-Net {r} points (CD, P2M x1e4; Uni x1e3; s = seconds per cloud; paper = published CD)\n"
+        ));
+        let mut head = format!("{:<24}", "method");
+        for nz in &noises {
+            let pct = nz.parse::<f64>().map(|v| format!("{}%", v * 100.0)).unwrap_or(nz.clone());
+            head.push_str(&format!(" | {:<37}", format!("{pct}: CD  P2M  Uni  s  (paper CD)")));
+        }
+        out.push_str(&head);
+        out.push('\n');
+        for t in &tags {
+            let mut line = format!("{t:<24}");
+            for nz in &noises {
+                match cells.iter().find(|c| &c.tag == t && &c.noise == nz) {
+                    Some(c) => {
+                        let paper = c
+                            .paper_cd_e4
+                            .map(|p| format!("({p:.3}, {:+.1}%)", (c.cd_e4 / p - 1.0) * 100.0))
+                            .unwrap_or_default();
+                        line.push_str(&format!(
+                            " | {:.3} {:.3} {:.3} {:5.1} {paper:<14}",
+                            c.cd_e4, c.p2m_e4, c.uni_e3, c.seconds
+                        ));
+                    }
+                    None => line.push_str(&format!(" | {:<37}", "-")),
+                }
+            }
+            out.push_str(&line);
+            out.push('\n');
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn result(tag: &str, noise: &str, cd: f64, secs: f64) -> CloudResult {
+        CloudResult {
+            method: "score".into(),
+            tag: tag.into(),
+            resolution: 10_000,
+            noise: noise.into(),
+            shape: "s".into(),
+            seconds: secs,
+            eval: EvalReport {
+                cd,
+                p2m: Some(cd / 2.0),
+                uni: cd * 10.0,
+                hausdorff: 0.0,
+                n_pred: 1,
+                n_gt: 1,
+                uni_skipped: 0,
+            },
+        }
+    }
+
+    #[test]
+    fn summary_means_and_table_layout() {
+        let rs = vec![
+            result("score_paper", "0.01", 2e-4, 1.0),
+            result("score_paper", "0.01", 4e-4, 3.0),
+            result("score_paper", "0.02", 5e-4, 2.0),
+        ];
+        let rows = summarize(&rs);
+        assert_eq!(rows.len(), 2);
+        assert_eq!(rows[0].shapes, 2);
+        assert!((rows[0].cd_e4 - 3.0).abs() < 1e-12);
+        assert!((rows[0].p2m_e4 - 1.5).abs() < 1e-12);
+        assert!((rows[0].uni_e3 - 3.0).abs() < 1e-12);
+        assert!((rows[0].seconds - 2.0).abs() < 1e-12);
+        assert_eq!(rows[0].paper_cd_e4, Some(2.521));
+        let t = table(&rows);
+        assert!(t.contains("score_paper"), "{t}");
+        assert!(t.contains("3.000 1.500 3.000"), "{t}");
+        assert!(t.contains("(2.521, +19.0%)"), "{t}");
+    }
+
+    #[test]
+    fn tags_name_non_default_parameters() {
+        let mut s = MethodSpec::named("psr");
+        assert_eq!(tag(&s, Protocol::Paper), "psr_paper");
+        s.params.push(("precision".into(), "bf16".into()));
+        s.params.push(("iterations".into(), "2".into()));
+        s.params.push(("tile".into(), "4000".into()));
+        assert_eq!(tag(&s, Protocol::Preserve), "psr_preserve_bf16_tile-4000");
+    }
+
+    #[test]
+    fn wrong_layout_is_a_clear_error() {
+        let cfg = QualityConfig {
+            data: std::env::temp_dir().join("gpcd-no-such-layout"),
+            methods: vec![MethodSpec::named("laplacian")],
+            resolutions: vec![10_000],
+            noises: vec!["0.01".into()],
+            shapes: None,
+            protocol: Protocol::Paper,
+            iterations: None,
+            out: None,
+            resume: false,
+        };
+        let e = run(&cfg, |_| {}).unwrap_err().to_string();
+        assert!(e.contains("score-denoise layout"), "{e}");
+    }
+}

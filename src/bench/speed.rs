@@ -1,0 +1,265 @@
+//! `gpcd bench-speed`: the backbones' speed, measured side by side in one run.
+//!
+//! 1. **Peak**: an FMA-throughput micro-benchmark (24 independent zmm accumulator chains of
+//!    `vfmadd` on each thread, 32 FLOPs per instruction) gives the machine's achievable fp32
+//!    peak per core and over all threads, measured now, under the same load as the rest.
+//! 2. **Kernels**: the [`Dense`] layer (128 → 128, the backbones' hot shape) on the f32
+//!    AVX-512 micro-kernel, the portable `gemm`-crate path and AMX bf16, single-threaded.
+//! 3. **Pipelines**: Score and PSR on one cloud with the paper and the point-preserving
+//!    protocol, f32 and bf16; wall time per cloud (best and median of `reps`), MLP FLOPs
+//!    counted inside the dense layers, and the kernels' achieved GFLOP/s per core (FLOPs over
+//!    the CPU time spent inside dense-layer calls).
+
+use crate::denoise::StepControl;
+use crate::denoise::registry::{self, MethodSpec};
+use crate::error::Result;
+use crate::geometry::Point3;
+use crate::model::kernels::{self, Backend, Dense, Epilogue, Precision};
+use crate::model::protocol::{Progress, Protocol};
+use crate::util::Rng;
+use std::time::Instant;
+
+/// Measured fp32 FMA throughput.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Peak {
+    /// GFLOP/s of one thread.
+    pub per_core: f64,
+    /// GFLOP/s of `threads` threads running at once.
+    pub all: f64,
+    pub threads: usize,
+    /// Instruction set used ("avx512f", or "scalar" without AVX-512).
+    pub isa: &'static str,
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_set1_ps(0.0); 24];
+    let a = _mm512_set1_ps(0.999_999);
+    let b = _mm512_set1_ps(1e-7);
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_fmadd_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for v in acc {
+        s = _mm512_add_ps(s, v);
+    }
+    _mm512_reduce_add_ps(s)
+}
+
+fn fma_gflops(iters: u64) -> f64 {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if kernels::has_avx512() {
+            let t = Instant::now();
+            // SAFETY: AVX-512F detected.
+            let r = unsafe { fma_chains(iters) };
+            std::hint::black_box(r);
+            return (iters * 24 * 32) as f64 / t.elapsed().as_secs_f64() / 1e9;
+        }
+    }
+    // Scalar fallback (mul_add chains the compiler keeps in registers).
+    let t = Instant::now();
+    let mut acc = [0.0f32; 8];
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = v.mul_add(0.999_999, 1e-7);
+        }
+    }
+    std::hint::black_box(acc);
+    (iters * 8 * 2) as f64 / t.elapsed().as_secs_f64() / 1e9
+}
+
+/// The FMA-throughput peak: best of many short runs (~15 ms each, so that some of them run
+/// undisturbed on a shared machine), on one thread and on `threads` at once.
+pub fn peak(threads: usize, reps: usize) -> Peak {
+    let iters = 600_000;
+    let mut per_core: f64 = 0.0;
+    let mut all: f64 = 0.0;
+    for _ in 0..(10 * reps).max(10) {
+        per_core = per_core.max(fma_gflops(iters));
+        let sum: f64 = std::thread::scope(|s| {
+            let hs: Vec<_> = (0..threads.max(1)).map(|_| s.spawn(|| fma_gflops(iters))).collect();
+            hs.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
+        });
+        all = all.max(sum);
+    }
+    Peak {
+        per_core,
+        all,
+        threads,
+        isa: if kernels::has_avx512() { "avx512f" } else { "scalar" },
+    }
+}
+
+/// One kernel measurement.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct KernelRecord {
+    pub name: String,
+    pub rows: usize,
+    pub n_in: usize,
+    pub n_out: usize,
+    /// Best time per call, seconds.
+    pub best_s: f64,
+    /// GFLOP/s at the best time (single thread).
+    pub gflops: f64,
+}
+
+/// Single-threaded `Dense` throughput on the 128 → 128 shape at a few batch sizes.
+pub fn kernel_bench(reps: usize) -> Vec<KernelRecord> {
+    let mut rng = Rng::new(1);
+    let (k, n) = (128usize, 128usize);
+    let w: Vec<f32> = (0..k * n).map(|_| rng.range(-0.1, 0.1) as f32).collect();
+    let d = Dense::new(k, n, w, Some(vec![0.01; n]));
+    let mut out = Vec::new();
+    for rows in [128usize, 512, 4096] {
+        let x: Vec<f32> = (0..rows * k).map(|_| rng.range(-1.0, 1.0) as f32).collect();
+        let mut y = vec![0f32; rows * n];
+        let mut variants = vec![("portable f32 (gemm crate)", Backend::Portable, Precision::F32)];
+        if kernels::has_avx512() {
+            variants.push(("avx512 f32", Backend::Avx512, Precision::F32));
+        }
+        if crate::model::amx::available() {
+            variants.push(("amx bf16", Backend::Avx512, Precision::Bf16));
+        }
+        for (name, b, p) in variants {
+            let calls = (20_000_000 / d.flops(rows)).max(2);
+            let mut best = f64::INFINITY;
+            for _ in 0..(10 * reps).max(10) {
+                let t = Instant::now();
+                for _ in 0..calls {
+                    d.forward_with(b, p, &x, k, rows, &mut y, n, Epilogue::RELU);
+                }
+                best = best.min(t.elapsed().as_secs_f64() / calls as f64);
+            }
+            out.push(KernelRecord {
+                name: name.into(),
+                rows,
+                n_in: k,
+                n_out: n,
+                best_s: best,
+                gflops: d.flops(rows) as f64 / best / 1e9,
+            });
+        }
+    }
+    out
+}
+
+/// One pipeline measurement.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct PipelineRecord {
+    pub method: String,
+    pub protocol: String,
+    pub precision: String,
+    pub points: usize,
+    pub threads: usize,
+    /// Best wall time per cloud, seconds.
+    pub best_s: f64,
+    /// Median wall time per cloud, seconds.
+    pub median_s: f64,
+    pub reps: usize,
+    /// MLP work per cloud (dense-layer FLOPs), GFLOP.
+    pub mlp_gflop: f64,
+    /// CPU seconds inside dense-layer calls per cloud (all threads).
+    pub kernel_cpu_s: f64,
+    /// Dense-layer GFLOP/s per core while inside the kernels.
+    pub kernel_gflops_per_core: f64,
+    /// Patches (paper) or tiles (preserve) processed.
+    pub patches: usize,
+}
+
+/// A deterministic noisy test cloud: `n` points on a torus (R = 1, r = 0.4) with 2 %
+/// Gaussian noise (of the bounding-sphere radius).
+pub fn test_cloud(n: usize, seed: u64) -> Vec<Point3> {
+    let mut r = Rng::new(seed);
+    (0..n)
+        .map(|_| {
+            // Area-uniform on the torus by rejection on the tube angle.
+            let (u, v) = loop {
+                let u = r.range(0.0, std::f64::consts::TAU);
+                let v = r.range(0.0, std::f64::consts::TAU);
+                if r.uniform() < (1.0 + 0.4 * v.cos()) / 1.4 {
+                    break (u, v);
+                }
+            };
+            let rad = 1.0 + 0.4 * v.cos();
+            let p = [rad * u.cos(), rad * u.sin(), 0.4 * v.sin()];
+            let s = 0.02 * 1.4;
+            [
+                (p[0] + s * r.normal()) as f32,
+                (p[1] + s * r.normal()) as f32,
+                (p[2] + s * r.normal()) as f32,
+            ]
+        })
+        .collect()
+}
+
+/// Runs each (method, protocol, precision) `reps` times on `cloud` (after one warm-up run).
+pub fn pipeline_bench(
+    cloud: &[Point3],
+    runs: &[(MethodSpec, Protocol)],
+    reps: usize,
+    mut on_record: impl FnMut(&PipelineRecord),
+) -> Result<Vec<PipelineRecord>> {
+    let mut out = Vec::new();
+    for (spec, protocol) in runs {
+        let method = registry::build_cloud(spec, *protocol)?;
+        let prec: String = spec.param("precision", "f32".to_string())?;
+        // Warm-up (page faults, AMX weight packing, thread pool).
+        let warm = method.run(cloud, &StepControl::UNLIMITED, &Progress::default())?;
+        let mut times = Vec::new();
+        let mut flops = 0u64;
+        let mut kern = 0.0;
+        for _ in 0..reps.max(1) {
+            kernels::reset_stats();
+            let t = Instant::now();
+            method.run(cloud, &StepControl::UNLIMITED, &Progress::default())?;
+            times.push(t.elapsed().as_secs_f64());
+            let (f, s) = kernels::stats();
+            flops = f;
+            kern = s;
+        }
+        times.sort_by(f64::total_cmp);
+        let rec = PipelineRecord {
+            method: method.name().to_string(),
+            protocol: method.protocol().to_string(),
+            precision: prec,
+            points: cloud.len(),
+            threads: rayon::current_num_threads(),
+            best_s: times[0],
+            median_s: times[times.len() / 2],
+            reps: times.len(),
+            mlp_gflop: flops as f64 / 1e9,
+            kernel_cpu_s: kern,
+            kernel_gflops_per_core: if kern > 0.0 { flops as f64 / kern / 1e9 } else { 0.0 },
+            patches: warm.report.patches,
+        };
+        on_record(&rec);
+        out.push(rec);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn test_cloud_is_deterministic_and_on_the_torus() {
+        let a = test_cloud(2000, 3);
+        assert_eq!(a, test_cloud(2000, 3));
+        // Distance to the tube centre circle ≈ 0.4 ± noise.
+        let mean: f64 = a
+            .iter()
+            .map(|p| {
+                let rho = ((p[0] * p[0] + p[1] * p[1]) as f64).sqrt();
+                ((rho - 1.0).powi(2) + (p[2] as f64).powi(2)).sqrt()
+            })
+            .sum::<f64>()
+            / a.len() as f64;
+        assert!((mean - 0.4).abs() < 0.01, "{mean}");
+    }
+}

@@ -1,0 +1,114 @@
+//! `gpcd bench-speed`: backbone speed, side by side in one run.
+
+use anyhow::Context;
+use gpcd::bench::speed;
+use gpcd::denoise::registry::MethodSpec;
+use gpcd::model::protocol::Protocol;
+use std::path::PathBuf;
+
+/// Measure, in one run: the fp32 FMA peak of this machine (micro-benchmark), the dense-layer
+/// kernels (f32 AVX-512, portable gemm crate, AMX bf16) and the Score/PSR pipelines per cloud
+/// (paper and point-preserving protocols, f32 and bf16) with their kernels' GFLOP/s per core.
+///
+/// The machine may be shared: every figure is the best of --reps runs; medians are printed
+/// too so the noise is visible.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    /// Cloud to denoise (any point format). Default: a generated 10,000-point noisy torus.
+    #[arg(long)]
+    pub input: Option<PathBuf>,
+    /// Points of the generated cloud.
+    #[arg(long, default_value_t = 10_000)]
+    pub points: usize,
+    /// Comma-separated methods.
+    #[arg(long, default_value = "score,psr", value_delimiter = ',')]
+    pub methods: Vec<String>,
+    /// Comma-separated protocols.
+    #[arg(long, default_value = "paper,preserve", value_delimiter = ',')]
+    pub protocols: Vec<Protocol>,
+    /// Comma-separated precisions.
+    #[arg(long, default_value = "f32,bf16", value_delimiter = ',')]
+    pub precisions: Vec<String>,
+    /// Timed repetitions per configuration (after one warm-up).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
+    /// Skip the pipelines (peak and kernels only).
+    #[arg(long)]
+    pub kernels_only: bool,
+    /// Print JSON lines instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let threads = rayon::current_num_threads();
+    let peak = speed::peak(threads, args.reps);
+    let kernels = speed::kernel_bench(args.reps);
+    if args.json {
+        println!("{}", serde_json::json!({"peak": peak}));
+        for k in &kernels {
+            println!("{}", serde_json::json!({"kernel": k}));
+        }
+    } else {
+        println!(
+            "fp32 FMA peak ({}; 24 chains x 16 lanes x 2 FLOP): {:.1} GFLOP/s on 1 thread, {:.1} GFLOP/s on {} threads",
+            peak.isa, peak.per_core, peak.all, peak.threads
+        );
+        println!("dense 128->128 + bias + ReLU, 1 thread:");
+        for k in &kernels {
+            println!(
+                "  {:<28} rows {:>5}: {:>7.1} GFLOP/s ({:.0} % of the 1-thread fp32 peak)",
+                k.name,
+                k.rows,
+                k.gflops,
+                100.0 * k.gflops / peak.per_core
+            );
+        }
+    }
+    if args.kernels_only {
+        return Ok(());
+    }
+    let cloud = match &args.input {
+        Some(p) => gpcd::io::read_cloud(p)
+            .with_context(|| format!("cannot read {}", p.display()))?
+            .xyz,
+        None => speed::test_cloud(args.points, 7),
+    };
+    let mut runs = Vec::new();
+    for m in &args.methods {
+        for &p in &args.protocols {
+            for prec in &args.precisions {
+                let mut s = MethodSpec::named(m.trim());
+                s.params.push(("precision".into(), prec.clone()));
+                runs.push((s, p));
+            }
+        }
+    }
+    if !args.json {
+        println!(
+            "pipelines on {} points, {threads} threads (best / median of {} runs):",
+            cloud.len(),
+            args.reps
+        );
+    }
+    speed::pipeline_bench(&cloud, &runs, args.reps, |r| {
+        if args.json {
+            println!("{}", serde_json::json!({"pipeline": r}));
+        } else {
+            println!(
+                "  {:<6} {:<8} {:<5} {:>6.2} s / {:>6.2} s per cloud, {} patches, MLP {:>6.1} GFLOP, kernels {:>6.1} GFLOP/s per core ({:.0} % of peak), kernel CPU {:.2} s",
+                r.method,
+                r.protocol,
+                r.precision,
+                r.best_s,
+                r.median_s,
+                r.patches,
+                r.mlp_gflop,
+                r.kernel_gflops_per_core,
+                100.0 * r.kernel_gflops_per_core / peak.per_core,
+                r.kernel_cpu_s
+            );
+        }
+    })?;
+    Ok(())
+}
