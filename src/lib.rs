@@ -9,9 +9,13 @@
 //! - [`io`]: point and mesh file formats;
 //! - [`noise`]: the paper's noise models;
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
-//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it.
+//! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
+//! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
+//! - [`render`]: software point renderer and small plots (PNG) for figures.
 
 pub mod bench;
+#[cfg(feature = "daemon")]
+pub mod daemon;
 pub mod denoise;
 pub mod error;
 pub mod geometry;
@@ -19,6 +23,8 @@ pub mod io;
 pub mod metrics;
 pub mod model;
 pub mod noise;
+pub mod render;
+pub mod train;
 pub mod util;
 
 pub use error::{Error, Result};

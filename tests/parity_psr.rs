@@ -39,7 +39,12 @@ impl Lin {
     fn apply(&self, x: &[f64]) -> Vec<f64> {
         assert_eq!(x.len(), self.n_in);
         (0..self.n_out)
-            .map(|o| self.b[o] + (0..self.n_in).map(|i| self.w[o * self.n_in + i] * x[i]).sum::<f64>())
+            .map(|o| {
+                self.b[o]
+                    + (0..self.n_in)
+                        .map(|i| self.w[o * self.n_in + i] * x[i])
+                        .sum::<f64>()
+            })
             .collect()
     }
 }
@@ -54,7 +59,11 @@ struct Bn {
 impl Bn {
     fn load(wf: &mut WeightFile, name: &str, n: usize) -> Bn {
         let t = |wf: &mut WeightFile, s: &str| -> Vec<f64> {
-            wf.take(&format!("{name}.{s}"), &[n]).unwrap().iter().map(|&v| v as f64).collect()
+            wf.take(&format!("{name}.{s}"), &[n])
+                .unwrap()
+                .iter()
+                .map(|&v| v as f64)
+                .collect()
         };
         Bn {
             g: t(wf, "weight"),
@@ -92,26 +101,65 @@ impl Naive {
         let mut convs = Vec::new();
         for u in 0..7 {
             let c_in = if u == 0 { 3 } else { 168 };
-            transforms.push(Lin::load(&mut wf, &format!("encoder.transforms.{u}.linear"), c_in, 48, 0));
+            transforms.push(Lin::load(
+                &mut wf,
+                &format!("encoder.transforms.{u}.linear"),
+                c_in,
+                48,
+                0,
+            ));
             let first_in = if u == 0 { 48 } else { 144 };
-            let mut layers = vec![Lin::load(&mut wf, &format!("encoder.convs.{u}.layer_first.linear"), first_in, 24, 0)];
+            let mut layers = vec![Lin::load(
+                &mut wf,
+                &format!("encoder.convs.{u}.layer_first.linear"),
+                first_in,
+                24,
+                0,
+            )];
             for l in 0..3 {
-                layers.push(Lin::load(&mut wf, &format!("encoder.convs.{u}.layers.{l}.linear"), 48 + (l + 1) * 24, 24, 0));
+                layers.push(Lin::load(
+                    &mut wf,
+                    &format!("encoder.convs.{u}.layers.{l}.linear"),
+                    48 + (l + 1) * 24,
+                    24,
+                    0,
+                ));
             }
-            layers.push(Lin::load(&mut wf, &format!("encoder.convs.{u}.layer_last.linear"), 144, 24, 0));
+            layers.push(Lin::load(
+                &mut wf,
+                &format!("encoder.convs.{u}.layer_last.linear"),
+                144,
+                24,
+                0,
+            ));
             convs.push(layers);
         }
         let raise = Lin::load(&mut wf, "vecfield.raise_xyz", 3, 64, 0);
         let p = "vecfield.pointwise_convmlp";
         let pw = vec![
-            (Lin::load(&mut wf, &format!("{p}.0"), 232, 128, 2), Bn::load(&mut wf, &format!("{p}.1"), 128)),
-            (Lin::load(&mut wf, &format!("{p}.3"), 128, 128, 2), Bn::load(&mut wf, &format!("{p}.4"), 128)),
-            (Lin::load(&mut wf, &format!("{p}.6"), 128, 256, 2), Bn::load(&mut wf, &format!("{p}.7"), 256)),
+            (
+                Lin::load(&mut wf, &format!("{p}.0"), 232, 128, 2),
+                Bn::load(&mut wf, &format!("{p}.1"), 128),
+            ),
+            (
+                Lin::load(&mut wf, &format!("{p}.3"), 128, 128, 2),
+                Bn::load(&mut wf, &format!("{p}.4"), 128),
+            ),
+            (
+                Lin::load(&mut wf, &format!("{p}.6"), 128, 256, 2),
+                Bn::load(&mut wf, &format!("{p}.7"), 256),
+            ),
         ];
         let g = "vecfield.global_convmlp";
         let gl = vec![
-            (Lin::load(&mut wf, &format!("{g}.0"), 256, 128, 1), Some(Bn::load(&mut wf, &format!("{g}.1"), 128))),
-            (Lin::load(&mut wf, &format!("{g}.3"), 128, 64, 1), Some(Bn::load(&mut wf, &format!("{g}.4"), 64))),
+            (
+                Lin::load(&mut wf, &format!("{g}.0"), 256, 128, 1),
+                Some(Bn::load(&mut wf, &format!("{g}.1"), 128)),
+            ),
+            (
+                Lin::load(&mut wf, &format!("{g}.3"), 128, 64, 1),
+                Some(Bn::load(&mut wf, &format!("{g}.4"), 64)),
+            ),
             (Lin::load(&mut wf, &format!("{g}.6"), 64, 3, 1), None),
         ];
         wf.finish().unwrap();
@@ -146,7 +194,10 @@ impl Naive {
                     .collect()
             })
             .collect();
-        let mut x: Vec<Vec<f64>> = pts.iter().map(|p| p.iter().map(|&v| v as f64).collect()).collect();
+        let mut x: Vec<Vec<f64>> = pts
+            .iter()
+            .map(|p| p.iter().map(|&v| v as f64).collect())
+            .collect();
         for u in 0..7 {
             let f: Vec<Vec<f64>> = x
                 .iter()
@@ -163,7 +214,11 @@ impl Naive {
                     let mut best = vec![f64::NEG_INFINITY; 168];
                     for &j in &graph[i] {
                         let rel: Vec<f64> = (0..48).map(|c| f[j][c] - f[i][c]).collect();
-                        let e = if u == 0 { rel } else { [f[i].clone(), f[j].clone(), rel].concat() };
+                        let e = if u == 0 {
+                            rel
+                        } else {
+                            [f[i].clone(), f[j].clone(), rel].concat()
+                        };
                         let mut a = self.convs[u][0].apply(&e);
                         relu(&mut a);
                         let mut y = [a, f[i].clone()].concat();
@@ -190,7 +245,11 @@ impl Naive {
         let mut fused = vec![0.0f64; 256];
         for (j, d2) in Self::knn(ctx, qd, 24) {
             let d = d2.sqrt();
-            let w = if d > 0.0 && d <= 0.2 { 0.5 * ((d * std::f64::consts::PI / 0.2).cos() + 1.0) } else { 0.0 };
+            let w = if d > 0.0 && d <= 0.2 {
+                0.5 * ((d * std::f64::consts::PI / 0.2).cos() + 1.0)
+            } else {
+                0.0
+            };
             let rel: Vec<f64> = (0..3).map(|a| ctx[j][a] as f64 - qd[a]).collect();
             let mut h = [self.raise.apply(&rel), feat[j].clone()].concat();
             for (l, (lin, bn)) in self.pw.iter().enumerate() {
@@ -236,15 +295,23 @@ fn fib_sphere(n: usize) -> Vec<Point3> {
 fn radial_errors(p: &[Point3]) -> (f64, f64) {
     let e: Vec<f64> = p
         .iter()
-        .map(|q| ((q[0] as f64).powi(2) + (q[1] as f64).powi(2) + (q[2] as f64).powi(2)).sqrt() - 1.0)
+        .map(|q| {
+            ((q[0] as f64).powi(2) + (q[1] as f64).powi(2) + (q[2] as f64).powi(2)).sqrt() - 1.0
+        })
         .collect();
     let n = e.len() as f64;
-    (e.iter().map(|x| x * x).sum::<f64>() / n, e.iter().map(|x| x.abs()).sum::<f64>() / n)
+    (
+        e.iter().map(|x| x * x).sum::<f64>() / n,
+        e.iter().map(|x| x.abs()).sum::<f64>() / n,
+    )
 }
 
 #[test]
 fn fast_path_matches_literal_f64_implementation() {
-    let Some(w) = shared_or_skip("models/psr-denoise.safetensors", "fast_path_matches_literal_f64_implementation") else {
+    let Some(w) = shared_or_skip(
+        "models/psr-denoise.safetensors",
+        "fast_path_matches_literal_f64_implementation",
+    ) else {
         return;
     };
     let model = PsrModel::load(&w, Precision::F32).unwrap();
@@ -256,7 +323,11 @@ fn fast_path_matches_literal_f64_implementation() {
     let slow = naive.encode(&xn);
     let mut worst = 0.0f64;
     for i in 0..xn.len() {
-        let scale = slow[i].iter().map(|v| v.abs()).fold(0.0, f64::max).max(1e-3);
+        let scale = slow[i]
+            .iter()
+            .map(|v| v.abs())
+            .fold(0.0, f64::max)
+            .max(1e-3);
         for c in 0..168 {
             worst = worst.max((fast[i * 168 + c] as f64 - slow[i][c]).abs() / scale);
         }
@@ -270,7 +341,11 @@ fn fast_path_matches_literal_f64_implementation() {
     let few: Vec<Point3> = (0..40)
         .map(|i| {
             let p = xn[i * 7];
-            if i % 2 == 0 { p } else { [p[0] * 1.02 + 0.003, p[1] * 0.99, p[2] - 0.004] }
+            if i % 2 == 0 {
+                p
+            } else {
+                [p[0] * 1.02 + 0.003, p[1] * 0.99, p[2] - 0.004]
+            }
         })
         .collect();
     let moved = |s: f32| -> Vec<Point3> {
@@ -285,7 +360,11 @@ fn fast_path_matches_literal_f64_implementation() {
     let mut worst = 0.0f64;
     for queries in [few, moved(0.0), moved(0.01), moved(0.03)] {
         let v = model.field(&ctx, &queries);
-        for (q, got) in queries.iter().zip(&v).step_by(if queries.len() > 40 { 6 } else { 1 }) {
+        for (q, got) in queries
+            .iter()
+            .zip(&v)
+            .step_by(if queries.len() > 40 { 6 } else { 1 })
+        {
             let want = naive.field(&xn, &slow, *q);
             let scale = want.iter().map(|v| v.abs()).fold(0.0, f64::max).max(1e-4);
             for a in 0..3 {
@@ -299,17 +378,31 @@ fn fast_path_matches_literal_f64_implementation() {
 
 #[test]
 fn sphere_self_consistency() {
-    let Some(w) = shared_or_skip("models/psr-denoise.safetensors", "sphere_self_consistency") else {
+    let Some(w) = shared_or_skip("models/psr-denoise.safetensors", "sphere_self_consistency")
+    else {
         return;
     };
     let model = Arc::new(PsrModel::load(&w, Precision::F32).unwrap());
     let x = fib_sphere(2000);
     let (ms0, ma0) = radial_errors(&x);
-    let whole = run_paper(&*model, &x, &PaperConfig::psr(), &StepControl::UNLIMITED, &Progress::default()).unwrap();
+    let whole = run_paper(
+        &*model,
+        &x,
+        &PaperConfig::psr(),
+        &StepControl::UNLIMITED,
+        &Progress::default(),
+    )
+    .unwrap();
     assert!(whole.preserves_order);
     let (ms, ma) = radial_errors(&whole.points);
-    eprintln!("PSR whole cloud: mean (|p|-1)^2 {ms0:.4e} -> {ms:.4e} ({:.1}x); mean ||p|-1| {ma0:.5} -> {ma:.5}", ms0 / ms);
-    assert!(ms < ms0 / 3.0, "PSR must cut the mean squared radial error at least 3x: {ms0} -> {ms}");
+    eprintln!(
+        "PSR whole cloud: mean (|p|-1)^2 {ms0:.4e} -> {ms:.4e} ({:.1}x); mean ||p|-1| {ma0:.5} -> {ma:.5}",
+        ms0 / ms
+    );
+    assert!(
+        ms < ms0 / 3.0,
+        "PSR must cut the mean squared radial error at least 3x: {ms0} -> {ms}"
+    );
     // Point-preserving tiles (4 tiles of ≤ 500 owned points + 25 % halo) vs the whole cloud.
     let d = FieldDenoiser {
         field: model.clone(),
@@ -327,16 +420,31 @@ fn sphere_self_consistency() {
     let mut diff = 0.0f64;
     let mut moved = 0.0f64;
     for i in 0..x.len() {
-        diff += (0..3).map(|a| (tiled.points[i][a] - whole.points[i][a]) as f64).map(|v| v * v).sum::<f64>().sqrt();
-        moved += (0..3).map(|a| (whole.points[i][a] - x[i][a]) as f64).map(|v| v * v).sum::<f64>().sqrt();
+        diff += (0..3)
+            .map(|a| (tiled.points[i][a] - whole.points[i][a]) as f64)
+            .map(|v| v * v)
+            .sum::<f64>()
+            .sqrt();
+        moved += (0..3)
+            .map(|a| (whole.points[i][a] - x[i][a]) as f64)
+            .map(|v| v * v)
+            .sum::<f64>()
+            .sqrt();
     }
     eprintln!(
         "PSR tiled ({} tiles): mean (|p|-1)^2 {mst:.4e}; mean |tiled - whole| / mean |whole - noisy| = {:.3}",
         tiled.report.tiles,
         diff / moved
     );
-    assert!(mst < ms * 1.1, "tiled result much worse than whole: {mst} vs {ms}");
+    assert!(
+        mst < ms * 1.1,
+        "tiled result much worse than whole: {mst} vs {ms}"
+    );
     // Measured 0.093: the 7-unit encoder sees 7 hops of 30-NN, so features near a halo edge
     // differ from the whole-cloud ones; the radial error is unchanged.
-    assert!(diff / moved < 0.15, "tiled and whole-cloud runs disagree: {}", diff / moved);
+    assert!(
+        diff / moved < 0.15,
+        "tiled and whole-cloud runs disagree: {}",
+        diff / moved
+    );
 }

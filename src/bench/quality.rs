@@ -153,7 +153,10 @@ fn read_seconds(path: &Path) -> Option<f64> {
 }
 
 /// Runs the benchmark; `on_cloud` sees every result as it is produced (for live printing).
-pub fn run(cfg: &QualityConfig, mut on_cloud: impl FnMut(&CloudResult)) -> Result<Vec<CloudResult>> {
+pub fn run(
+    cfg: &QualityConfig,
+    mut on_cloud: impl FnMut(&CloudResult),
+) -> Result<Vec<CloudResult>> {
     if !cfg.data.join("PUNet").is_dir() || !cfg.data.join("examples").is_dir() {
         return Err(Error::invalid(
             "--data",
@@ -190,7 +193,10 @@ pub fn run(cfg: &QualityConfig, mut on_cloud: impl FnMut(&CloudResult)) -> Resul
                     spec.params.push(("iterations".into(), iters.to_string()));
                 }
                 let tag = tag(&spec, cfg.protocol);
-                let save_dir = cfg.out.as_ref().map(|o| o.join(format!("{tag}_{res}_{noise}")));
+                let save_dir = cfg
+                    .out
+                    .as_ref()
+                    .map(|o| o.join(format!("{tag}_{res}_{noise}")));
                 if let Some(d) = &save_dir {
                     std::fs::create_dir_all(d).map_err(|e| io_err(d, e))?;
                 }
@@ -201,14 +207,22 @@ pub fn run(cfg: &QualityConfig, mut on_cloud: impl FnMut(&CloudResult)) -> Resul
                         .data
                         .join(format!("PUNet/pointclouds/test/{res}_poisson/{shape}.xyz"));
                     let mesh_path = cfg.data.join(format!("PUNet/meshes/test/{shape}.off"));
-                    let saved = save_dir.as_ref().map(|d| (d.join(format!("{shape}.xyz")), d.join(format!("{shape}.json"))));
+                    let saved = save_dir.as_ref().map(|d| {
+                        (
+                            d.join(format!("{shape}.xyz")),
+                            d.join(format!("{shape}.json")),
+                        )
+                    });
                     let reuse = cfg.resume
                         && saved
                             .as_ref()
                             .is_some_and(|(x, j)| x.is_file() && read_seconds(j).is_some());
                     let (pred, seconds): (Vec<Point3>, f64) = if reuse {
                         let (x, j) = saved.as_ref().expect("checked above");
-                        (crate::io::read_cloud(x)?.xyz, read_seconds(j).unwrap_or(f64::NAN))
+                        (
+                            crate::io::read_cloud(x)?.xyz,
+                            read_seconds(j).unwrap_or(f64::NAN),
+                        )
                     } else {
                         let noisy = crate::io::read_cloud(&indir.join(format!("{shape}.xyz")))?;
                         noisy.check_finite_nonempty(shape)?;
@@ -217,7 +231,8 @@ pub fn run(cfg: &QualityConfig, mut on_cloud: impl FnMut(&CloudResult)) -> Resul
                         }
                         let m = method.as_ref().expect("built above");
                         let t = Instant::now();
-                        let out = m.run(&noisy.xyz, &StepControl::UNLIMITED, &Progress::default())?;
+                        let out =
+                            m.run(&noisy.xyz, &StepControl::UNLIMITED, &Progress::default())?;
                         let secs = t.elapsed().as_secs_f64();
                         if let Some((x, j)) = &saved {
                             crate::io::write_cloud(x, &PointCloud::new(out.points.clone()))?;
@@ -315,8 +330,14 @@ pub fn table(rows: &[RowSummary]) -> String {
         ));
         let mut head = format!("{:<24}", "method");
         for nz in &noises {
-            let pct = nz.parse::<f64>().map(|v| format!("{}%", v * 100.0)).unwrap_or(nz.clone());
-            head.push_str(&format!(" | {:<37}", format!("{pct}: CD  P2M  Uni  s  (paper CD)")));
+            let pct = nz
+                .parse::<f64>()
+                .map(|v| format!("{}%", v * 100.0))
+                .unwrap_or(nz.clone());
+            head.push_str(&format!(
+                " | {:<37}",
+                format!("{pct}: CD  P2M  Uni  s  (paper CD)")
+            ));
         }
         out.push_str(&head);
         out.push('\n');

@@ -82,7 +82,9 @@ pub fn peak(threads: usize, reps: usize) -> Peak {
     for _ in 0..(10 * reps).max(10) {
         per_core = per_core.max(fma_gflops(iters));
         let sum: f64 = std::thread::scope(|s| {
-            let hs: Vec<_> = (0..threads.max(1)).map(|_| s.spawn(|| fma_gflops(iters))).collect();
+            let hs: Vec<_> = (0..threads.max(1))
+                .map(|_| s.spawn(|| fma_gflops(iters)))
+                .collect();
             hs.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
         });
         all = all.max(sum);
@@ -91,7 +93,11 @@ pub fn peak(threads: usize, reps: usize) -> Peak {
         per_core,
         all,
         threads,
-        isa: if kernels::has_avx512() { "avx512f" } else { "scalar" },
+        isa: if kernels::has_avx512() {
+            "avx512f"
+        } else {
+            "scalar"
+        },
     }
 }
 
@@ -118,7 +124,11 @@ pub fn kernel_bench(reps: usize) -> Vec<KernelRecord> {
     for rows in [128usize, 512, 4096] {
         let x: Vec<f32> = (0..rows * k).map(|_| rng.range(-1.0, 1.0) as f32).collect();
         let mut y = vec![0f32; rows * n];
-        let mut variants = vec![("portable f32 (gemm crate)", Backend::Portable, Precision::F32)];
+        let mut variants = vec![(
+            "portable f32 (gemm crate)",
+            Backend::Portable,
+            Precision::F32,
+        )];
         if kernels::has_avx512() {
             variants.push(("avx512 f32", Backend::Avx512, Precision::F32));
         }
@@ -234,7 +244,11 @@ pub fn pipeline_bench(
             reps: times.len(),
             mlp_gflop: flops as f64 / 1e9,
             kernel_cpu_s: kern,
-            kernel_gflops_per_core: if kern > 0.0 { flops as f64 / kern / 1e9 } else { 0.0 },
+            kernel_gflops_per_core: if kern > 0.0 {
+                flops as f64 / kern / 1e9
+            } else {
+                0.0
+            },
             patches: warm.report.patches,
         };
         on_record(&rec);

@@ -69,9 +69,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     let cloud = match &args.input {
-        Some(p) => gpcd::io::read_cloud(p)
-            .with_context(|| format!("cannot read {}", p.display()))?
-            .xyz,
+        Some(p) => {
+            gpcd::io::read_cloud(p)
+                .with_context(|| format!("cannot read {}", p.display()))?
+                .xyz
+        }
         None => speed::test_cloud(args.points, 7),
     };
     let mut runs = Vec::new();

@@ -240,8 +240,16 @@ mod imp {
                 while kk < kpad {
                     let l0 = n_in_real.saturating_sub(kk).min(16);
                     let l1 = n_in_real.saturating_sub(kk + 16).min(16);
-                    let m0 = if l0 == 16 { 0xffff } else { ((1u32 << l0) - 1) as u16 };
-                    let m1 = if l1 == 16 { 0xffff } else { ((1u32 << l1) - 1) as u16 };
+                    let m0 = if l0 == 16 {
+                        0xffff
+                    } else {
+                        ((1u32 << l0) - 1) as u16
+                    };
+                    let m1 = if l1 == 16 {
+                        0xffff
+                    } else {
+                        ((1u32 << l1) - 1) as u16
+                    };
                     unsafe {
                         // Masked-out lanes are never read (no fault past the row end).
                         let lo = _mm512_maskz_loadu_ps(m0, src.wrapping_add(kk));
@@ -312,7 +320,11 @@ mod imp {
                 let mut j = 0;
                 while j < w.n_out {
                     let lanes = (w.n_out - j).min(16);
-                    let m = if lanes == 16 { 0xffff } else { ((1u32 << lanes) - 1) as u16 };
+                    let m = if lanes == 16 {
+                        0xffff
+                    } else {
+                        ((1u32 << lanes) - 1) as u16
+                    };
                     unsafe {
                         let mut s = _mm512_loadu_ps(crow.as_ptr().add(j));
                         if epi.bias {

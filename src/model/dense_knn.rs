@@ -29,7 +29,12 @@ impl Soa {
                 data[c * n_pad + i] = points[i * dim + c];
             }
         }
-        Soa { dim, n, n_pad, data }
+        Soa {
+            dim,
+            n,
+            n_pad,
+            data,
+        }
     }
 
     /// Number of candidates.
@@ -119,7 +124,13 @@ impl TopK<'_> {
 /// `k + 1` neighbours are found and the first dropped (the "self excluded" convention when
 /// queries and candidates are the same set). Rows with fewer than `k` candidates available
 /// repeat their last neighbour. Runs in parallel over queries.
-pub fn knn_brute(queries: &[f32], cands: &[f32], dim: usize, k: usize, skip_first: bool) -> Vec<u32> {
+pub fn knn_brute(
+    queries: &[f32],
+    cands: &[f32],
+    dim: usize,
+    k: usize,
+    skip_first: bool,
+) -> Vec<u32> {
     assert!(dim > 0 && queries.len() % dim == 0 && cands.len() % dim == 0);
     let nq = queries.len() / dim;
     let mut out = vec![0u32; nq * k];
@@ -230,9 +241,17 @@ mod tests {
     #[test]
     fn matches_sorting_reference_in_3d_and_24d() {
         let mut r = Rng::new(2);
-        for &(dim, nq, nc, k, skip) in &[(3, 100, 257, 4, false), (24, 130, 130, 16, true), (24, 40, 17, 16, false)] {
+        for &(dim, nq, nc, k, skip) in &[
+            (3, 100, 257, 4, false),
+            (24, 130, 130, 16, true),
+            (24, 40, 17, 16, false),
+        ] {
             let c: Vec<f32> = (0..nc * dim).map(|_| r.range(-1.0, 1.0) as f32).collect();
-            let q: Vec<f32> = if skip { c.clone() } else { (0..nq * dim).map(|_| r.range(-1.0, 1.0) as f32).collect() };
+            let q: Vec<f32> = if skip {
+                c.clone()
+            } else {
+                (0..nq * dim).map(|_| r.range(-1.0, 1.0) as f32).collect()
+            };
             let got = knn_brute(&q, &c, dim, k, skip);
             assert_eq!(got, brute(&q, &c, dim, k, skip), "dim {dim} k {k}");
         }
@@ -241,7 +260,9 @@ mod tests {
     #[test]
     fn ties_go_to_the_lower_index_and_short_rows_repeat() {
         // Four equidistant candidates around the query.
-        let c = [1.0f32, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0];
+        let c = [
+            1.0f32, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, -1.0, 0.0,
+        ];
         let q = [0.0f32, 0.0, 0.0];
         assert_eq!(knn_brute(&q, &c, 3, 2, false), vec![0, 1]);
         assert_eq!(knn_brute(&q, &c, 3, 6, false), vec![0, 1, 2, 3, 3, 3]);

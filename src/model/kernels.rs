@@ -123,7 +123,10 @@ static STAT_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::
 /// `(flops, seconds)` of all dense-layer calls since the last [`reset_stats`].
 pub fn stats() -> (u64, f64) {
     use std::sync::atomic::Ordering::Relaxed;
-    (STAT_FLOPS.load(Relaxed), STAT_NANOS.load(Relaxed) as f64 * 1e-9)
+    (
+        STAT_FLOPS.load(Relaxed),
+        STAT_NANOS.load(Relaxed) as f64 * 1e-9,
+    )
 }
 
 /// Zeroes the counters of [`stats`].
@@ -259,7 +262,18 @@ impl Dense {
             "Dense output too short"
         );
         // SAFETY: bounds checked above; x and y are distinct borrows.
-        unsafe { self.forward_ptr(backend, prec, x.as_ptr(), ldx, rows, y.as_mut_ptr(), ldy, epi) }
+        unsafe {
+            self.forward_ptr(
+                backend,
+                prec,
+                x.as_ptr(),
+                ldx,
+                rows,
+                y.as_mut_ptr(),
+                ldy,
+                epi,
+            )
+        }
     }
 
     /// In-place variant over one row-major buffer (`ld` floats per row): reads columns
@@ -282,7 +296,10 @@ impl Dense {
             in_off + self.n_in <= out_off || out_off + self.n_out <= in_off,
             "Dense::forward_columns: overlapping column ranges"
         );
-        assert!(in_off + self.n_in <= ld && out_off + self.n_out <= ld, "Dense strides");
+        assert!(
+            in_off + self.n_in <= ld && out_off + self.n_out <= ld,
+            "Dense strides"
+        );
         assert!(buf.len() >= rows * ld, "Dense buffer too short");
         let base = buf.as_mut_ptr();
         // SAFETY: both pointers derive from `buf`; reads and writes touch disjoint columns of
@@ -567,7 +584,15 @@ mod tests {
     use super::*;
     use crate::util::Rng;
 
-    fn reference(d: &Dense, x: &[f32], ldx: usize, rows: usize, y: &mut [f32], ldy: usize, e: Epilogue) {
+    fn reference(
+        d: &Dense,
+        x: &[f32],
+        ldx: usize,
+        rows: usize,
+        y: &mut [f32],
+        ldy: usize,
+        e: Epilogue,
+    ) {
         for r in 0..rows {
             for j in 0..d.n_out {
                 let mut s = 0.0f64;
@@ -591,14 +616,29 @@ mod tests {
     #[test]
     fn backends_match_reference_on_odd_shapes() {
         let mut rng = Rng::new(11);
-        let mut rand = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect() };
-        for &(k, n, rows) in &[(3, 24, 5), (72, 12, 33), (128, 128, 29), (60, 24, 14), (128, 3, 17), (168, 48, 40), (5, 40, 1)] {
+        let mut rand =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect() };
+        for &(k, n, rows) in &[
+            (3, 24, 5),
+            (72, 12, 33),
+            (128, 128, 29),
+            (60, 24, 14),
+            (128, 3, 17),
+            (168, 48, 40),
+            (5, 40, 1),
+        ] {
             let d = Dense::new(k, n, rand(k * n), Some(rand(n)));
             let ldx = k + 3;
             let ldy = n + 5;
             let x = rand(rows * ldx);
             let y0 = rand(rows * ldy);
-            for e in [Epilogue::LINEAR, Epilogue::RELU, Epilogue::ACCUMULATE, Epilogue::ACCUMULATE_RELU, Epilogue::default()] {
+            for e in [
+                Epilogue::LINEAR,
+                Epilogue::RELU,
+                Epilogue::ACCUMULATE,
+                Epilogue::ACCUMULATE_RELU,
+                Epilogue::default(),
+            ] {
                 let mut want = y0.clone();
                 reference(&d, &x, ldx, rows, &mut want, ldy, e);
                 let mut backends = vec![Backend::Portable];
@@ -614,7 +654,10 @@ mod tests {
                             if j >= n {
                                 assert_eq!(g, y0[r * ldy + j], "padding column touched");
                             } else {
-                                assert!((g - w).abs() <= 1e-5 * (1.0 + w.abs()), "{b:?} {e:?} k{k} n{n} r{r} j{j}: {g} vs {w}");
+                                assert!(
+                                    (g - w).abs() <= 1e-5 * (1.0 + w.abs()),
+                                    "{b:?} {e:?} k{k} n{n} r{r} j{j}: {g} vs {w}"
+                                );
                             }
                         }
                     }
@@ -632,10 +675,22 @@ mod tests {
         use super::super::amx::{bf16_bits, bf16_to_f32};
         let r16 = |v: f32| bf16_to_f32(bf16_bits(v));
         let mut rng = Rng::new(12);
-        let mut rand = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect() };
-        for &(k, n, rows) in &[(128, 128, 29), (60, 128, 70), (168, 48, 33), (128, 64, 1), (232, 96, 64)] {
+        let mut rand =
+            |n: usize| -> Vec<f32> { (0..n).map(|_| rng.range(-1.0, 1.0) as f32).collect() };
+        for &(k, n, rows) in &[
+            (128, 128, 29),
+            (60, 128, 70),
+            (168, 48, 33),
+            (128, 64, 1),
+            (232, 96, 64),
+        ] {
             let d = Dense::new(k, n, rand(k * n), Some(rand(n)));
-            let dr = Dense::new(k, n, d.weight.iter().map(|&v| r16(v)).collect(), Some(d.bias().to_vec()));
+            let dr = Dense::new(
+                k,
+                n,
+                d.weight.iter().map(|&v| r16(v)).collect(),
+                Some(d.bias().to_vec()),
+            );
             let ldx = k + 1;
             let ldy = n + 2;
             let x = rand(rows * ldx);
@@ -652,7 +707,10 @@ mod tests {
                         if j >= n {
                             assert_eq!(g, y0[r * ldy + j]);
                         } else {
-                            assert!((g - w).abs() <= 1e-4 * (1.0 + w.abs()), "k{k} n{n} r{r} j{j}: {g} vs {w}");
+                            assert!(
+                                (g - w).abs() <= 1e-4 * (1.0 + w.abs()),
+                                "k{k} n{n} r{r} j{j}: {g} vs {w}"
+                            );
                         }
                     }
                 }

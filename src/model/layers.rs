@@ -62,7 +62,13 @@ pub struct Affine {
 impl Affine {
     /// Loads `{prefix}.weight` of shape `(out, in, 1, …)` (`trailing` ones appended: 0 for
     /// Linear, 1 for Conv1d, 2 for Conv2d) and `{prefix}.bias`.
-    pub fn load(w: &mut WeightFile, prefix: &str, n_in: usize, n_out: usize, trailing: usize) -> Result<Affine> {
+    pub fn load(
+        w: &mut WeightFile,
+        prefix: &str,
+        n_in: usize,
+        n_out: usize,
+        trailing: usize,
+    ) -> Result<Affine> {
         let mut shape = vec![n_out, n_in];
         shape.extend(std::iter::repeat_n(1, trailing));
         let weight = w.take(&format!("{prefix}.weight"), &shape)?;
@@ -105,7 +111,12 @@ impl Affine {
 
     /// As a kernel layer.
     pub fn dense(&self) -> Dense {
-        Dense::new(self.n_in, self.n_out, self.weight.clone(), Some(self.bias.clone()))
+        Dense::new(
+            self.n_in,
+            self.n_out,
+            self.weight.clone(),
+            Some(self.bias.clone()),
+        )
     }
 }
 
@@ -181,7 +192,12 @@ pub struct EdgeConvNet {
 impl EdgeConvNet {
     /// Loads `{prefix}.transforms.{u}.linear` and `{prefix}.convs.{u}.layer_first/layers.{l}/
     /// layer_last.linear` for every unit.
-    pub fn load(w: &mut WeightFile, prefix: &str, cfg: EdgeConvConfig, prec: Precision) -> Result<EdgeConvNet> {
+    pub fn load(
+        w: &mut WeightFile,
+        prefix: &str,
+        cfg: EdgeConvConfig,
+        prec: Precision,
+    ) -> Result<EdgeConvNet> {
         let (c, g, nl) = (cfg.channels, cfg.growth, cfg.layers);
         let mut units = Vec::with_capacity(cfg.units);
         let mut c_in = cfg.in_channels;
@@ -200,8 +216,16 @@ impl EdgeConvNet {
                 let wa = first.columns(0, c);
                 let wb = first.columns(c, 2 * c);
                 let wc = first.columns(2 * c, 3 * c);
-                let wp = wb.iter().zip(&wc).map(|(b, c)| (*b as f64 + *c as f64) as f32).collect();
-                let wq = wa.iter().zip(&wc).map(|(a, c)| (*a as f64 - *c as f64) as f32).collect();
+                let wp = wb
+                    .iter()
+                    .zip(&wc)
+                    .map(|(b, c)| (*b as f64 + *c as f64) as f32)
+                    .collect();
+                let wq = wa
+                    .iter()
+                    .zip(&wc)
+                    .map(|(a, c)| (*a as f64 - *c as f64) as f32)
+                    .collect();
                 (wp, wq)
             };
             let first_p = Dense::new(c, g, wp, None);
@@ -235,7 +259,8 @@ impl EdgeConvNet {
     /// frame). `graph` supplies the static xyz neighbours (k per point, self excluded) for a
     /// static encoder; it is ignored (and may be `None`) for a dynamic one.
     pub fn forward(&self, points: &[[f32; 3]], graph: Option<&Neighbours>) -> Vec<f32> {
-        let _s = tracing::debug_span!("edgeconv", n = points.len(), units = self.cfg.units).entered();
+        let _s =
+            tracing::debug_span!("edgeconv", n = points.len(), units = self.cfg.units).entered();
         let n = points.len();
         let cfg = self.cfg;
         let (c, g, nl, k) = (cfg.channels, cfg.growth, cfg.layers, cfg.k);
@@ -253,9 +278,14 @@ impl EdgeConvNet {
         };
         for unit in &self.units {
             let mut f = vec![0f32; n * c];
-            let epi = if unit.transform_relu { Epilogue::RELU } else { Epilogue::LINEAR };
+            let epi = if unit.transform_relu {
+                Epilogue::RELU
+            } else {
+                Epilogue::LINEAR
+            };
             par_rows(&x, c_in, &mut f, c, |xs, rows, ys| {
-                unit.transform.forward_prec(self.prec, xs, c_in, rows, ys, c, epi)
+                unit.transform
+                    .forward_prec(self.prec, xs, c_in, rows, ys, c, epi)
             });
             let nb_dyn;
             let nb: &[u32] = match &static_nb {
@@ -268,10 +298,12 @@ impl EdgeConvNet {
             let mut p = vec![0f32; n * g];
             let mut q = vec![0f32; n * g];
             par_rows(&f, c, &mut p, g, |xs, rows, ys| {
-                unit.first_p.forward_prec(self.prec, xs, c, rows, ys, g, Epilogue::default())
+                unit.first_p
+                    .forward_prec(self.prec, xs, c, rows, ys, g, Epilogue::default())
             });
             par_rows(&f, c, &mut q, g, |xs, rows, ys| {
-                unit.first_q.forward_prec(self.prec, xs, c, rows, ys, g, Epilogue::LINEAR)
+                unit.first_q
+                    .forward_prec(self.prec, xs, c, rows, ys, g, Epilogue::LINEAR)
             });
             let mut s: Vec<Vec<f32>> = Vec::with_capacity(nl - 1);
             for (_, point) in &unit.rest {
@@ -283,53 +315,63 @@ impl EdgeConvNet {
             }
             let mut out = vec![0f32; n * out_c];
             const PTS: usize = 32;
-            out.par_chunks_mut(PTS * out_c).enumerate().for_each(|(ci, orows)| {
-                let i0 = ci * PTS;
-                let np = orows.len() / out_c;
-                let rows = np * k;
-                let mut y = vec![0f32; rows * lg];
-                // Layer 0: a_ij = relu(P_j + Q_i), stored in the last g columns.
-                for ii in 0..np {
-                    let i = i0 + ii;
-                    for m in 0..k {
-                        let j = nb[i * k + m] as usize;
-                        let dst = &mut y[(ii * k + m) * lg + (nl - 1) * g..][..g];
-                        for t in 0..g {
-                            dst[t] = (p[j * g + t] + q[i * g + t]).max(0.0);
-                        }
-                    }
-                }
-                for (l, (edge, _)) in unit.rest.iter().enumerate() {
-                    let l = l + 1;
-                    let last = l == nl - 1;
-                    let dst_col = (nl - 1 - l) * g;
+            out.par_chunks_mut(PTS * out_c)
+                .enumerate()
+                .for_each(|(ci, orows)| {
+                    let i0 = ci * PTS;
+                    let np = orows.len() / out_c;
+                    let rows = np * k;
+                    let mut y = vec![0f32; rows * lg];
+                    // Layer 0: a_ij = relu(P_j + Q_i), stored in the last g columns.
                     for ii in 0..np {
-                        let si = &s[l - 1][(i0 + ii) * g..][..g];
+                        let i = i0 + ii;
                         for m in 0..k {
-                            y[(ii * k + m) * lg + dst_col..][..g].copy_from_slice(si);
+                            let j = nb[i * k + m] as usize;
+                            let dst = &mut y[(ii * k + m) * lg + (nl - 1) * g..][..g];
+                            for t in 0..g {
+                                dst[t] = (p[j * g + t] + q[i * g + t]).max(0.0);
+                            }
                         }
                     }
-                    let epi = Epilogue {
-                        bias: false,
-                        accumulate: true,
-                        relu: !last,
-                    };
-                    // Reads columns [(nl−l)·g, nl·g), writes [dst_col, dst_col + g).
-                    edge.forward_columns(self.prec, &mut y, lg, rows, dst_col + g, dst_col, epi);
-                }
-                // Max over neighbours; the centre's own feature goes last.
-                for ii in 0..np {
-                    let orow = &mut orows[ii * out_c..(ii + 1) * out_c];
-                    orow[..lg].copy_from_slice(&y[ii * k * lg..ii * k * lg + lg]);
-                    for m in 1..k {
-                        let yr = &y[(ii * k + m) * lg..][..lg];
-                        for t in 0..lg {
-                            orow[t] = orow[t].max(yr[t]);
+                    for (l, (edge, _)) in unit.rest.iter().enumerate() {
+                        let l = l + 1;
+                        let last = l == nl - 1;
+                        let dst_col = (nl - 1 - l) * g;
+                        for ii in 0..np {
+                            let si = &s[l - 1][(i0 + ii) * g..][..g];
+                            for m in 0..k {
+                                y[(ii * k + m) * lg + dst_col..][..g].copy_from_slice(si);
+                            }
                         }
+                        let epi = Epilogue {
+                            bias: false,
+                            accumulate: true,
+                            relu: !last,
+                        };
+                        // Reads columns [(nl−l)·g, nl·g), writes [dst_col, dst_col + g).
+                        edge.forward_columns(
+                            self.prec,
+                            &mut y,
+                            lg,
+                            rows,
+                            dst_col + g,
+                            dst_col,
+                            epi,
+                        );
                     }
-                    orow[lg..].copy_from_slice(&f[(i0 + ii) * c..(i0 + ii + 1) * c]);
-                }
-            });
+                    // Max over neighbours; the centre's own feature goes last.
+                    for ii in 0..np {
+                        let orow = &mut orows[ii * out_c..(ii + 1) * out_c];
+                        orow[..lg].copy_from_slice(&y[ii * k * lg..ii * k * lg + lg]);
+                        for m in 1..k {
+                            let yr = &y[(ii * k + m) * lg..][..lg];
+                            for t in 0..lg {
+                                orow[t] = orow[t].max(yr[t]);
+                            }
+                        }
+                        orow[lg..].copy_from_slice(&f[(i0 + ii) * c..(i0 + ii + 1) * c]);
+                    }
+                });
             x = out;
             c_in = out_c;
         }
@@ -344,9 +386,11 @@ where
     F: Fn(&[f32], usize, &mut [f32]) + Sync + Send,
 {
     const ROWS: usize = 256;
-    y.par_chunks_mut(ROWS * dy).enumerate().for_each(|(ci, ys)| {
-        let rows = ys.len() / dy;
-        let xs = &x[ci * ROWS * dx..(ci * ROWS + rows) * dx];
-        op(xs, rows, ys);
-    });
+    y.par_chunks_mut(ROWS * dy)
+        .enumerate()
+        .for_each(|(ci, ys)| {
+            let rows = ys.len() / dy;
+            let xs = &x[ci * ROWS * dx..(ci * ROWS + rows) * dx];
+            op(xs, rows, ys);
+        });
 }

@@ -39,7 +39,11 @@ pub fn default_tile(name: &str) -> TileSpec {
 }
 
 fn check_keys(spec: &MethodSpec) -> Result<()> {
-    match spec.params.iter().find(|(k, _)| !KEYS.contains(&k.as_str())) {
+    match spec
+        .params
+        .iter()
+        .find(|(k, _)| !KEYS.contains(&k.as_str()))
+    {
         None => Ok(()),
         Some((k, _)) => Err(Error::invalid(
             format!("{}.{k}", spec.name),
@@ -50,12 +54,16 @@ fn check_keys(spec: &MethodSpec) -> Result<()> {
 
 fn precision(spec: &MethodSpec) -> Result<Precision> {
     let p: String = spec.param("precision", "f32".to_string())?;
-    p.parse().map_err(|e: String| Error::invalid(format!("{}.precision", spec.name), e))
+    p.parse()
+        .map_err(|e: String| Error::invalid(format!("{}.precision", spec.name), e))
 }
 
 fn positive(spec: &MethodSpec, key: &str, v: u32) -> Result<u32> {
     if v == 0 {
-        return Err(Error::invalid(format!("{}.{key}", spec.name), "must be at least 1"));
+        return Err(Error::invalid(
+            format!("{}.{key}", spec.name),
+            "must be at least 1",
+        ));
     }
     Ok(v)
 }
@@ -69,7 +77,10 @@ fn denoiser<G: GradientField + 'static>(spec: &MethodSpec, field: G) -> Result<B
     if tile.max_owned < tile.min_points || !(0.0..=10.0).contains(&tile.halo) {
         return Err(Error::invalid(
             format!("{}.tile/halo", spec.name),
-            format!("need tile >= {} points and 0 <= halo <= 10", tile.min_points),
+            format!(
+                "need tile >= {} points and 0 <= halo <= 10",
+                tile.min_points
+            ),
         ));
     }
     Ok(Box::new(FieldDenoiser {
@@ -80,7 +91,11 @@ fn denoiser<G: GradientField + 'static>(spec: &MethodSpec, field: G) -> Result<B
     }))
 }
 
-fn paper<G: GradientField + 'static>(spec: &MethodSpec, field: G, base: PaperConfig) -> Result<Box<dyn CloudMethod>> {
+fn paper<G: GradientField + 'static>(
+    spec: &MethodSpec,
+    field: G,
+    base: PaperConfig,
+) -> Result<Box<dyn CloudMethod>> {
     let steps = positive(spec, "steps", spec.param("steps", field.default_steps())?)?;
     let iterations = positive(spec, "iterations", spec.param("iterations", 1)?)?;
     Ok(Box::new(PaperMethod {
@@ -99,11 +114,17 @@ pub fn build_denoiser(spec: &MethodSpec) -> Result<Option<Box<dyn Denoiser>>> {
     match spec.name.as_str() {
         "score" => {
             check_keys(spec)?;
-            Ok(Some(denoiser(spec, ScoreModel::load_default(w, precision(spec)?)?)?))
+            Ok(Some(denoiser(
+                spec,
+                ScoreModel::load_default(w, precision(spec)?)?,
+            )?))
         }
         "psr" => {
             check_keys(spec)?;
-            Ok(Some(denoiser(spec, PsrModel::load_default(w, precision(spec)?)?)?))
+            Ok(Some(denoiser(
+                spec,
+                PsrModel::load_default(w, precision(spec)?)?,
+            )?))
         }
         _ => Ok(None),
     }

@@ -14,3 +14,5 @@ pub mod simd;
 pub mod weights;
 
 pub use backbone::GradientField;
+pub mod gpcdpp;
+pub mod uninet;

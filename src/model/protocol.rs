@@ -224,7 +224,8 @@ pub struct Progress {
 
 impl Progress {
     fn add_total(&self, n: u64) {
-        self.total.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
+        self.total
+            .fetch_add(n, std::sync::atomic::Ordering::Relaxed);
     }
     fn tick(&self) {
         self.done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -238,7 +239,12 @@ pub trait CloudMethod: Send + Sync {
     /// Protocol name (`paper`, `preserve`).
     fn protocol(&self) -> &str;
     /// Denoises `points` under `control`, counting finished patches in `progress`.
-    fn run(&self, points: &[Point3], control: &StepControl, progress: &Progress) -> Result<CloudOutput>;
+    fn run(
+        &self,
+        points: &[Point3],
+        control: &StepControl,
+        progress: &Progress,
+    ) -> Result<CloudOutput>;
 }
 
 /// Any [`Denoiser`] through the point-preserving [`Engine`].
@@ -258,7 +264,12 @@ impl CloudMethod for EngineMethod {
         "preserve"
     }
 
-    fn run(&self, points: &[Point3], control: &StepControl, _progress: &Progress) -> Result<CloudOutput> {
+    fn run(
+        &self,
+        points: &[Point3],
+        control: &StepControl,
+        _progress: &Progress,
+    ) -> Result<CloudOutput> {
         let cfg = EngineConfig {
             control: *control,
             ..self.cfg
@@ -298,7 +309,12 @@ impl<G: GradientField> CloudMethod for PaperMethod<G> {
         "paper"
     }
 
-    fn run(&self, points: &[Point3], control: &StepControl, progress: &Progress) -> Result<CloudOutput> {
+    fn run(
+        &self,
+        points: &[Point3],
+        control: &StepControl,
+        progress: &Progress,
+    ) -> Result<CloudOutput> {
         run_paper(&*self.field, points, &self.cfg, control, progress)
     }
 }
@@ -359,7 +375,9 @@ pub fn run_paper<G: GradientField + ?Sized>(
     let mut tally = Tally::default();
     for it in 0..cfg.iterations.max(1) {
         let _i = tracing::debug_span!("iteration", it).entered();
-        cur = run_layout(field, &cur, layout, cfg.steps, control, &mut tally, progress)?;
+        cur = run_layout(
+            field, &cur, layout, cfg.steps, control, &mut tally, progress,
+        )?;
     }
     norm.invert(&mut cur);
     let skipped = nonfinite.len();
@@ -453,12 +471,23 @@ fn run_layout<G: GradientField + ?Sized>(
             let labels = kmeans(pts, k, *seed, 50);
             let mut out = Vec::with_capacity(n);
             for c in 0..k {
-                let part: Vec<Point3> = (0..n).filter(|&i| labels[i] == c as u32).map(|i| pts[i]).collect();
+                let part: Vec<Point3> = (0..n)
+                    .filter(|&i| labels[i] == c as u32)
+                    .map(|i| pts[i])
+                    .collect();
                 if part.is_empty() {
                     continue;
                 }
                 let cn = Normalization::unit_sphere(&part)?;
-                let mut res = run_layout(field, &cn.applied(&part), inner, steps, control, tally, progress)?;
+                let mut res = run_layout(
+                    field,
+                    &cn.applied(&part),
+                    inner,
+                    steps,
+                    control,
+                    tally,
+                    progress,
+                )?;
                 cn.invert(&mut res);
                 out.extend(res);
             }
@@ -583,7 +612,11 @@ mod tests {
             .map(|_| {
                 let u = r.unit_vector();
                 let rad = 3.0 * (1.0 + 0.05 * r.normal());
-                [(u[0] * rad + 7.0) as f32, (u[1] * rad) as f32, (u[2] * rad - 2.0) as f32]
+                [
+                    (u[0] * rad + 7.0) as f32,
+                    (u[1] * rad) as f32,
+                    (u[2] * rad - 2.0) as f32,
+                ]
             })
             .collect()
     }
@@ -592,7 +625,12 @@ mod tests {
     fn radial_spread(p: &[Point3], c: [f64; 3]) -> f64 {
         let rs: Vec<f64> = p
             .iter()
-            .map(|q| ((q[0] as f64 - c[0]).powi(2) + (q[1] as f64 - c[1]).powi(2) + (q[2] as f64 - c[2]).powi(2)).sqrt())
+            .map(|q| {
+                ((q[0] as f64 - c[0]).powi(2)
+                    + (q[1] as f64 - c[1]).powi(2)
+                    + (q[2] as f64 - c[2]).powi(2))
+                .sqrt()
+            })
             .collect();
         let m = rs.iter().sum::<f64>() / rs.len() as f64;
         (rs.iter().map(|r| (r - m).powi(2)).sum::<f64>() / rs.len() as f64).sqrt()
@@ -605,11 +643,30 @@ mod tests {
         let before = radial_spread(&pts, c);
         for layout in [
             Layout::Whole,
-            Layout::FpsPatches { seeds_per_point: 3.0 / 1000.0, patch_size: 1000 },
-            Layout::Clusters { cluster_size: 1000, inner: Box::new(Layout::Whole), seed: 3 },
+            Layout::FpsPatches {
+                seeds_per_point: 3.0 / 1000.0,
+                patch_size: 1000,
+            },
+            Layout::Clusters {
+                cluster_size: 1000,
+                inner: Box::new(Layout::Whole),
+                seed: 3,
+            },
         ] {
-            let cfg = PaperConfig { steps: 10, iterations: 2, layout: layout.clone(), large: None };
-            let out = run_paper(&Shrink, &pts, &cfg, &StepControl::UNLIMITED, &Progress::default()).unwrap();
+            let cfg = PaperConfig {
+                steps: 10,
+                iterations: 2,
+                layout: layout.clone(),
+                large: None,
+            };
+            let out = run_paper(
+                &Shrink,
+                &pts,
+                &cfg,
+                &StepControl::UNLIMITED,
+                &Progress::default(),
+            )
+            .unwrap();
             assert_eq!(out.points.len(), pts.len(), "{layout:?}");
             assert_eq!(out.report.steps_min, 10);
             let after = radial_spread(&out.points, c);
@@ -619,8 +676,16 @@ mod tests {
             }
         }
         // A deadline in the past: nothing runs, the input comes back (as a set).
-        let cfg = PaperConfig { steps: 10, iterations: 1, layout: Layout::Whole, large: None };
-        let ctl = StepControl { deadline: Some(Instant::now()), max_steps: None };
+        let cfg = PaperConfig {
+            steps: 10,
+            iterations: 1,
+            layout: Layout::Whole,
+            large: None,
+        };
+        let ctl = StepControl {
+            deadline: Some(Instant::now()),
+            max_steps: None,
+        };
         let out = run_paper(&Shrink, &pts, &cfg, &ctl, &Progress::default()).unwrap();
         assert_eq!(out.report.steps_max, 0);
         for (a, b) in out.points.iter().zip(&pts) {
@@ -634,12 +699,31 @@ mod tests {
     fn nonfinite_points_pass_through_and_empty_is_an_error() {
         let mut pts = noisy_sphere(500, 2);
         pts[10] = [f32::NAN, 0.0, 0.0];
-        let cfg = PaperConfig { steps: 3, iterations: 1, layout: Layout::Whole, large: None };
-        let out = run_paper(&Shrink, &pts, &cfg, &StepControl::UNLIMITED, &Progress::default()).unwrap();
+        let cfg = PaperConfig {
+            steps: 3,
+            iterations: 1,
+            layout: Layout::Whole,
+            large: None,
+        };
+        let out = run_paper(
+            &Shrink,
+            &pts,
+            &cfg,
+            &StepControl::UNLIMITED,
+            &Progress::default(),
+        )
+        .unwrap();
         assert_eq!(out.points.len(), 500);
         assert_eq!(out.report.skipped_nonfinite, 1);
         assert!(out.points[499][0].is_nan());
-        let e = run_paper(&Shrink, &[[f32::INFINITY; 3]], &cfg, &StepControl::UNLIMITED, &Progress::default()).unwrap_err();
+        let e = run_paper(
+            &Shrink,
+            &[[f32::INFINITY; 3]],
+            &cfg,
+            &StepControl::UNLIMITED,
+            &Progress::default(),
+        )
+        .unwrap_err();
         assert!(matches!(e, Error::Empty { .. }));
     }
 
@@ -649,7 +733,11 @@ mod tests {
         let mut pts = Vec::new();
         for c in [[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 10.0, 0.0]] {
             for _ in 0..200 {
-                pts.push([(c[0] + r.normal()) as f32, (c[1] + r.normal()) as f32, (c[2] + r.normal()) as f32]);
+                pts.push([
+                    (c[0] + r.normal()) as f32,
+                    (c[1] + r.normal()) as f32,
+                    (c[2] + r.normal()) as f32,
+                ]);
             }
         }
         let l = kmeans(&pts, 3, 1, 50);
@@ -666,9 +754,23 @@ mod tests {
     fn field_denoiser_through_engine_preserves_points() {
         let pts = noisy_sphere(5000, 3);
         let c = Normalization::unit_sphere(&pts).unwrap().center;
-        let d = FieldDenoiser { field: Arc::new(Shrink), steps: 10, iterations: 1, tile: TileSpec { max_owned: 1000, halo: 0.1, min_points: 4 } };
-        let m = EngineMethod { denoiser: Box::new(d), cfg: EngineConfig::default() };
-        let out = m.run(&pts, &StepControl::UNLIMITED, &Progress::default()).unwrap();
+        let d = FieldDenoiser {
+            field: Arc::new(Shrink),
+            steps: 10,
+            iterations: 1,
+            tile: TileSpec {
+                max_owned: 1000,
+                halo: 0.1,
+                min_points: 4,
+            },
+        };
+        let m = EngineMethod {
+            denoiser: Box::new(d),
+            cfg: EngineConfig::default(),
+        };
+        let out = m
+            .run(&pts, &StepControl::UNLIMITED, &Progress::default())
+            .unwrap();
         assert!(out.preserves_order);
         assert_eq!(out.points.len(), pts.len());
         assert!(out.report.patches >= 5);
@@ -676,12 +778,19 @@ mod tests {
         for (a, b) in out.points.iter().zip(&pts) {
             let da = [a[0] - c[0] as f32, a[1] - c[1] as f32, a[2] - c[2] as f32];
             let db = [b[0] - c[0] as f32, b[1] - c[1] as f32, b[2] - c[2] as f32];
-            let cross = [da[1] * db[2] - da[2] * db[1], da[2] * db[0] - da[0] * db[2], da[0] * db[1] - da[1] * db[0]];
+            let cross = [
+                da[1] * db[2] - da[2] * db[1],
+                da[2] * db[0] - da[0] * db[2],
+                da[0] * db[1] - da[1] * db[0],
+            ];
             let c = (cross[0].powi(2) + cross[1].powi(2) + cross[2].powi(2)).sqrt();
             assert!(c < 1e-3 * 9.0, "not radial: {a:?} {b:?}");
         }
         assert!(radial_spread(&out.points, c) < 0.01 * radial_spread(&pts, c));
-        let ctl = StepControl { deadline: None, max_steps: Some(2) };
+        let ctl = StepControl {
+            deadline: None,
+            max_steps: Some(2),
+        };
         let out = m.run(&pts, &ctl, &Progress::default()).unwrap();
         assert_eq!(out.report.steps_max, 2);
     }

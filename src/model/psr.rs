@@ -26,9 +26,9 @@ use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
 use crate::model::backbone::GradientField;
 use crate::model::kernels::{Dense, Epilogue, Precision};
-use crate::model::simd::{axpy, lift_relu};
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet, par_rows};
 use crate::model::score::resolve_weights;
+use crate::model::simd::{axpy, lift_relu};
 use crate::model::weights::WeightFile;
 use rayon::prelude::*;
 use std::path::Path;
@@ -197,8 +197,11 @@ impl PsrModel {
         let gl = "vecfield.global_convmlp";
         let g0 = Affine::load(&mut w, &format!("{gl}.0"), 256, WIDTH, 1)?
             .then_bn(&BatchNorm::load(&mut w, &format!("{gl}.1"), WIDTH)?);
-        let g3 = Affine::load(&mut w, &format!("{gl}.3"), WIDTH, 64, 1)?
-            .then_bn(&BatchNorm::load(&mut w, &format!("{gl}.4"), 64)?);
+        let g3 = Affine::load(&mut w, &format!("{gl}.3"), WIDTH, 64, 1)?.then_bn(&BatchNorm::load(
+            &mut w,
+            &format!("{gl}.4"),
+            64,
+        )?);
         let g6 = Affine::load(&mut w, &format!("{gl}.6"), 64, 3, 1)?;
         w.finish()?;
 
@@ -213,7 +216,9 @@ impl PsrModel {
             }
         }
         let wlb = matmul_f64(&wl, &raise.bias, WIDTH, lift_ch, 1);
-        let ctx_bias: Vec<f32> = (0..WIDTH).map(|c| (wlb[c] as f64 + l0.bias[c] as f64) as f32).collect();
+        let ctx_bias: Vec<f32> = (0..WIDTH)
+            .map(|c| (wlb[c] as f64 + l0.bias[c] as f64) as f32)
+            .collect();
         // Fusion fold: M = W_g A, m = W_g c.
         let m = matmul_f64(&g0.weight, &l6.weight, WIDTH, 256, WIDTH);
         let g1_m = matmul_f64(&g0.weight, &l6.bias, WIDTH, 256, 1);
@@ -319,7 +324,13 @@ impl PsrModel {
         out.extend(hits.into_iter().take(KNN));
     }
 
-    fn field_chunk(&self, ctx: &PsrContext, qs: &[Point3], mut slots: Option<&mut [Slot]>, out: &mut [Point3]) {
+    fn field_chunk(
+        &self,
+        ctx: &PsrContext,
+        qs: &[Point3],
+        mut slots: Option<&mut [Slot]>,
+        out: &mut [Point3],
+    ) {
         let h = WIDTH;
         let nq = qs.len();
         let mut h1 = Vec::with_capacity(nq * KNN * h);
@@ -348,7 +359,8 @@ impl PsrModel {
         }
         let rows = wts.len();
         let mut h2 = vec![0f32; rows * h];
-        self.fc2.forward_prec(self.prec, &h1, h, rows, &mut h2, h, Epilogue::RELU);
+        self.fc2
+            .forward_prec(self.prec, &h1, h, rows, &mut h2, h, Epilogue::RELU);
         // z = Σ w h2 per query; pre-fill g1's output with (Σ w) m.
         let mut z = vec![0f32; nq * h];
         let mut g1 = vec![0f32; nq * h];
@@ -366,11 +378,14 @@ impl PsrModel {
                 *gq = wsum * m;
             }
         }
-        self.g1.forward_prec(self.prec, &z, h, nq, &mut g1, h, Epilogue::ACCUMULATE_RELU);
+        self.g1
+            .forward_prec(self.prec, &z, h, nq, &mut g1, h, Epilogue::ACCUMULATE_RELU);
         let mut g2 = vec![0f32; nq * 64];
-        self.g2.forward_prec(self.prec, &g1, h, nq, &mut g2, 64, Epilogue::RELU);
+        self.g2
+            .forward_prec(self.prec, &g1, h, nq, &mut g2, 64, Epilogue::RELU);
         let mut v = vec![0f32; nq * 3];
-        self.g3.forward_prec(self.prec, &g2, 64, nq, &mut v, 3, Epilogue::LINEAR);
+        self.g3
+            .forward_prec(self.prec, &g2, 64, nq, &mut v, 3, Epilogue::LINEAR);
         for qi in 0..nq {
             out[qi] = [v[3 * qi], v[3 * qi + 1], v[3 * qi + 2]];
         }
@@ -401,7 +416,8 @@ impl GradientField for PsrModel {
         let n = noisy.len();
         let mut g = vec![0f32; n * WIDTH];
         par_rows(&feat, FEAT, &mut g, WIDTH, |xs, rows, ys| {
-            self.ctx_proj.forward_prec(self.prec, xs, FEAT, rows, ys, WIDTH, Epilogue::LINEAR)
+            self.ctx_proj
+                .forward_prec(self.prec, xs, FEAT, rows, ys, WIDTH, Epilogue::LINEAR)
         });
         Ok(PsrContext {
             noisy: noisy.to_vec(),

@@ -23,8 +23,8 @@ use crate::geometry::{KnnIndex, Point3};
 use crate::model::backbone::GradientField;
 use crate::model::dense_knn::{Soa, knn_brute};
 use crate::model::kernels::{Dense, Epilogue, Precision};
-use crate::model::simd::residual_bn_relu;
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet};
+use crate::model::simd::residual_bn_relu;
 use crate::model::weights::WeightFile;
 use rayon::prelude::*;
 use std::path::Path;
@@ -122,7 +122,12 @@ impl ScoreNet {
         let conv_out = Affine::load(w, "score_net.conv_out", HIDDEN, 3, 1)?;
         Ok(ScoreNet {
             p_xyz: xyz_columns(&conv_p),
-            p_code: Dense::new(CODE, HIDDEN, conv_p.columns(3, c_dim), Some(conv_p.bias.clone())),
+            p_code: Dense::new(
+                CODE,
+                HIDDEN,
+                conv_p.columns(3, c_dim),
+                Some(conv_p.bias.clone()),
+            ),
             blocks,
             bn_out,
             conv_out: conv_out.dense(),
@@ -142,17 +147,26 @@ impl ScoreNet {
                 let np = tt.len() / (TERMS * HIDDEN);
                 let hs = &h[ci * PTS * CODE..(ci * PTS + np) * CODE];
                 let ld = TERMS * HIDDEN;
-                self.p_code.forward_prec(self.prec, hs, CODE, np, tt, ld, Epilogue::LINEAR);
+                self.p_code
+                    .forward_prec(self.prec, hs, CODE, np, tt, ld, Epilogue::LINEAR);
                 for (b, blk) in self.blocks.iter().enumerate() {
                     let dst = &mut tt[(1 + b) * HIDDEN..];
-                    blk.c_code.forward_prec(self.prec, hs, CODE, np, dst, ld, Epilogue::LINEAR);
+                    blk.c_code
+                        .forward_prec(self.prec, hs, CODE, np, dst, ld, Epilogue::LINEAR);
                 }
             });
         terms
     }
 
     /// Scores of `rows` relative positions; row `r` uses the code terms of point `owner[r]`.
-    fn eval_rows(&self, rel: &[Point3], owner: &[u32], terms: &[f32], s: &mut Scratch, out: &mut [Point3]) {
+    fn eval_rows(
+        &self,
+        rel: &[Point3],
+        owner: &[u32],
+        terms: &[f32],
+        s: &mut Scratch,
+        out: &mut [Point3],
+    ) {
         let rows = rel.len();
         let h = HIDDEN;
         let term = |r: usize, t: usize| {
@@ -163,11 +177,21 @@ impl ScoreNet {
         let bn = &self.blocks[0].bn0;
         for r in 0..rows {
             let (net, u) = (&mut s.net[r * h..(r + 1) * h], &mut s.u[r * h..(r + 1) * h]);
-            residual_bn_relu(net, u, term(r, 0), &self.p_xyz, rel[r], &bn.scale, &bn.shift, false);
+            residual_bn_relu(
+                net,
+                u,
+                term(r, 0),
+                &self.p_xyz,
+                rel[r],
+                &bn.scale,
+                &bn.shift,
+                false,
+            );
         }
         for (b, blk) in self.blocks.iter().enumerate() {
             // t = relu(bn_1(fc_0(u)));  net += fc_1(t).
-            blk.fc0.forward_prec(self.prec, &s.u, h, rows, &mut s.t, h, Epilogue::RELU);
+            blk.fc0
+                .forward_prec(self.prec, &s.u, h, rows, &mut s.t, h, Epilogue::RELU);
             blk.fc1.forward_prec(
                 self.prec,
                 &s.t,
@@ -188,11 +212,21 @@ impl ScoreNet {
             };
             for r in 0..rows {
                 let (net, u) = (&mut s.net[r * h..(r + 1) * h], &mut s.u[r * h..(r + 1) * h]);
-                residual_bn_relu(net, u, term(r, 1 + b), &blk.c_xyz, rel[r], &next_bn.scale, &next_bn.shift, true);
+                residual_bn_relu(
+                    net,
+                    u,
+                    term(r, 1 + b),
+                    &blk.c_xyz,
+                    rel[r],
+                    &next_bn.scale,
+                    &next_bn.shift,
+                    true,
+                );
             }
         }
         // out = conv_out(relu(bn_out(net))).
-        self.conv_out.forward_prec(self.prec, &s.u, h, rows, &mut s.out, 3, Epilogue::LINEAR);
+        self.conv_out
+            .forward_prec(self.prec, &s.u, h, rows, &mut s.out, 3, Epilogue::LINEAR);
         for r in 0..rows {
             out[r] = [s.out[3 * r], s.out[3 * r + 1], s.out[3 * r + 2]];
         }
@@ -318,19 +352,30 @@ impl FrameSearch {
             return KnnIndex::new(current).knn_batch(queries, k, false).idx;
         }
         let mut dmax = if self.anchor.len() == n && self.rho.len() == queries.len() {
-            self.anchor.iter().zip(current).map(|(a, c)| d2(*a, *c)).fold(0.0f32, f32::max).sqrt()
+            self.anchor
+                .iter()
+                .zip(current)
+                .map(|(a, c)| d2(*a, *c))
+                .fold(0.0f32, f32::max)
+                .sqrt()
         } else {
             f32::INFINITY
         };
         // Refresh when the bound gets loose: large movement, or many full scans last time.
         if dmax > 0.6 * self.rho_median || self.last_fallbacks * 50 > queries.len() {
-            tracing::trace!(dmax, rho_median = self.rho_median, last = self.last_fallbacks, "frame search refresh");
+            tracing::trace!(
+                dmax,
+                rho_median = self.rho_median,
+                last = self.last_fallbacks,
+                "frame search refresh"
+            );
             let all = knn_brute(&flat_q, &flat_c, 3, CAND + 1, false);
             self.cand.clear();
             self.rho.clear();
             for (qi, row) in all.chunks_exact(CAND + 1).enumerate() {
                 self.cand.extend_from_slice(&row[..CAND]);
-                self.rho.push(d2(current[row[CAND] as usize], queries[qi]).sqrt());
+                self.rho
+                    .push(d2(current[row[CAND] as usize], queries[qi]).sqrt());
             }
             let mut r = self.rho.clone();
             let mid = r.len() / 2;
@@ -357,7 +402,10 @@ impl FrameSearch {
                         let d = d2(current[j as usize], q);
                         if d < best[k - 1].0 || (d == best[k - 1].0 && j < best[k - 1].1) {
                             let mut pos = k - 1;
-                            while pos > 0 && (best[pos - 1].0 > d || (best[pos - 1].0 == d && best[pos - 1].1 > j)) {
+                            while pos > 0
+                                && (best[pos - 1].0 > d
+                                    || (best[pos - 1].0 == d && best[pos - 1].1 > j))
+                            {
                                 best[pos] = best[pos - 1];
                                 pos -= 1;
                             }
@@ -419,7 +467,10 @@ impl GradientField for ScoreModel {
             )));
         }
         let nn = {
-            let mut fs = ctx.frames.lock().map_err(|_| Error::Other("score frame cache poisoned".into()))?;
+            let mut fs = ctx
+                .frames
+                .lock()
+                .map_err(|_| Error::Other("score frame cache poisoned".into()))?;
             fs.knn(&ctx.noisy, current)
         };
         const PTS: usize = 32;

@@ -18,7 +18,9 @@ pub fn residual_bn_relu(
     accumulate: bool,
 ) {
     let n = net.len();
-    assert!(u.len() == n && add.len() == n && w.len() == 3 * n && scale.len() == n && shift.len() == n);
+    assert!(
+        u.len() == n && add.len() == n && w.len() == 3 * n && scale.len() == n && shift.len() == n
+    );
     #[cfg(target_arch = "x86_64")]
     {
         if n % 16 == 0 && has_avx512() {
@@ -49,7 +51,11 @@ unsafe fn residual_avx512(
 ) {
     use std::arch::x86_64::*;
     let n = net.len();
-    let (x0, x1, x2) = (_mm512_set1_ps(x[0]), _mm512_set1_ps(x[1]), _mm512_set1_ps(x[2]));
+    let (x0, x1, x2) = (
+        _mm512_set1_ps(x[0]),
+        _mm512_set1_ps(x[1]),
+        _mm512_set1_ps(x[2]),
+    );
     let zero = _mm512_setzero_ps();
     let mut c = 0;
     // SAFETY (all loads/stores): c + 16 ≤ n and every slice has length n (w: 3n).
@@ -63,7 +69,11 @@ unsafe fn residual_avx512(
             v = _mm512_fmadd_ps(_mm512_loadu_ps(w.as_ptr().add(n + c)), x1, v);
             v = _mm512_fmadd_ps(_mm512_loadu_ps(w.as_ptr().add(2 * n + c)), x2, v);
             _mm512_storeu_ps(net.as_mut_ptr().add(c), v);
-            let y = _mm512_fmadd_ps(_mm512_loadu_ps(scale.as_ptr().add(c)), v, _mm512_loadu_ps(shift.as_ptr().add(c)));
+            let y = _mm512_fmadd_ps(
+                _mm512_loadu_ps(scale.as_ptr().add(c)),
+                v,
+                _mm512_loadu_ps(shift.as_ptr().add(c)),
+            );
             _mm512_storeu_ps(u.as_mut_ptr().add(c), _mm512_max_ps(y, zero));
         }
         c += 16;
@@ -93,7 +103,11 @@ pub fn lift_relu(dst: &mut [f32], g: &[f32], w: &[f32], d: [f32; 3]) {
 unsafe fn lift_relu_avx512(dst: &mut [f32], g: &[f32], w: &[f32], d: [f32; 3]) {
     use std::arch::x86_64::*;
     let n = dst.len();
-    let (d0, d1, d2) = (_mm512_set1_ps(d[0]), _mm512_set1_ps(d[1]), _mm512_set1_ps(d[2]));
+    let (d0, d1, d2) = (
+        _mm512_set1_ps(d[0]),
+        _mm512_set1_ps(d[1]),
+        _mm512_set1_ps(d[2]),
+    );
     let zero = _mm512_setzero_ps();
     let mut c = 0;
     while c < n {
@@ -144,7 +158,16 @@ mod tests {
             // Odd length takes the scalar path.
             let mut net2 = vec![0.5f32; 5];
             let mut u2 = vec![0f32; 5];
-            residual_bn_relu(&mut net2, &mut u2, &add[..5], &[&w[..5], &w[n..n + 5], &w[2 * n..2 * n + 5]].concat(), x, &sc[..5], &sh[..5], acc);
+            residual_bn_relu(
+                &mut net2,
+                &mut u2,
+                &add[..5],
+                &[&w[..5], &w[n..n + 5], &w[2 * n..2 * n + 5]].concat(),
+                x,
+                &sc[..5],
+                &sh[..5],
+                acc,
+            );
             assert!((net2[2] - net[2]).abs() < 1e-6);
         }
         let mut d = vec![0f32; n];

@@ -159,7 +159,12 @@ mod tests {
     #[test]
     fn take_checks_name_shape_dtype_and_leftovers() {
         let bytes = file(&[
-            ("a.weight", Dtype::F32, vec![2, 3], f32_bytes(&[1., 2., 3., 4., 5., 6.])),
+            (
+                "a.weight",
+                Dtype::F32,
+                vec![2, 3],
+                f32_bytes(&[1., 2., 3., 4., 5., 6.]),
+            ),
             ("a.bias", Dtype::F32, vec![2], f32_bytes(&[7., 8.])),
             ("b", Dtype::F16, vec![1], vec![0, 0]),
             ("nan", Dtype::F32, vec![1], f32_bytes(&[f32::NAN])),
