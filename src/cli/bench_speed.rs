@@ -1,6 +1,5 @@
 //! `gpcd bench-speed`: backbone speed, side by side in one run.
 
-use anyhow::Context;
 use gpcd::bench::speed;
 use gpcd::denoise::registry::MethodSpec;
 use gpcd::model::protocol::Protocol;
@@ -69,11 +68,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Ok(());
     }
     let cloud = match &args.input {
-        Some(p) => {
-            gpcd::io::read_cloud(p)
-                .with_context(|| format!("cannot read {}", p.display()))?
-                .xyz
-        }
+        Some(p) => crate::cli::common::load_cloud(p, "--input")?.xyz,
         None => speed::test_cloud(args.points, 7),
     };
     let mut runs = Vec::new();

@@ -1,6 +1,7 @@
 //! `gpcd denoise`: denoise one point file with any registry method.
 
-use anyhow::{Context, bail};
+use crate::cli::common::{check_cloud_output, load_cloud, save_cloud};
+use anyhow::bail;
 use gpcd::denoise::StepControl;
 use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::geometry::PointCloud;
@@ -124,9 +125,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.precision.as_deref(),
         &args.params,
     )?;
-    let cloud = gpcd::io::read_cloud(&args.input)
-        .with_context(|| format!("cannot read {}", args.input.display()))?;
-    cloud.check_finite_nonempty(&args.input.display().to_string())?;
+    check_cloud_output(&args.output)?;
+    let cloud = load_cloud(&args.input, "input")?;
     let method = registry::build_cloud(&spec, args.protocol)?;
     let control = StepControl {
         deadline: args
@@ -154,8 +154,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         PointCloud::new(out.points)
     };
-    gpcd::io::write_cloud(&args.output, &result)
-        .with_context(|| format!("cannot write {}", args.output.display()))?;
+    save_cloud(&args.output, &result)?;
     let r = &out.report;
     if args.json {
         let line = serde_json::json!({

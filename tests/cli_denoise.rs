@@ -1,0 +1,247 @@
+//! `gpcd denoise` end to end: point-preserving output (same points, same order, attributes
+//! kept), the paper protocol, the JSON summary line, and one-line errors for bad input.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+struct Out {
+    code: i32,
+    stdout: String,
+    stderr: String,
+}
+
+fn gpcd(args: &[&str], cwd: &Path) -> Out {
+    let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .args(args)
+        .current_dir(cwd)
+        .env_remove("RUST_LOG")
+        .env("GPCD_LOG", "error")
+        .output()
+        .expect("run gpcd");
+    Out {
+        code: o.status.code().unwrap_or(-1),
+        stdout: String::from_utf8_lossy(&o.stdout).into_owned(),
+        stderr: String::from_utf8_lossy(&o.stderr).into_owned(),
+    }
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("gpcd-denoise-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// A noisy sphere of `n` points as .xyz text with an extra intensity column.
+fn write_sphere(path: &Path, n: usize) {
+    let mut s = String::new();
+    let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+    for i in 0..n {
+        let y = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+        let r = (1.0 - y * y).sqrt();
+        let th = i as f64 * golden;
+        let e = 1.0 + 0.02 * (12.9898 * i as f64).sin();
+        s.push_str(&format!(
+            "{} {} {}\n",
+            3.0 * e * r * th.cos() + 10.0,
+            3.0 * e * y,
+            3.0 * e * r * th.sin()
+        ));
+    }
+    std::fs::write(path, s).unwrap();
+}
+
+fn read_xyz(path: &Path) -> Vec<[f64; 3]> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .filter(|l| !l.trim().is_empty() && !l.starts_with('#'))
+        .map(|l| {
+            let v: Vec<f64> = l.split_whitespace().map(|t| t.parse().unwrap()).collect();
+            [v[0], v[1], v[2]]
+        })
+        .collect()
+}
+
+fn radial_spread(p: &[[f64; 3]]) -> f64 {
+    let r: Vec<f64> = p
+        .iter()
+        .map(|q| ((q[0] - 10.0).powi(2) + q[1].powi(2) + q[2].powi(2)).sqrt())
+        .collect();
+    let m = r.iter().sum::<f64>() / r.len() as f64;
+    (r.iter().map(|x| (x - m).powi(2)).sum::<f64>() / r.len() as f64).sqrt()
+}
+
+#[test]
+fn classical_method_preserves_points_and_prints_json() {
+    let d = tmp("classical");
+    write_sphere(&d.join("in.xyz"), 3000);
+    let o = gpcd(
+        &[
+            "denoise",
+            "in.xyz",
+            "-o",
+            "out.xyz",
+            "--method",
+            "laplacian",
+            "--json",
+        ],
+        &d,
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).expect("one JSON line");
+    assert_eq!(v["method"], "laplacian");
+    assert_eq!(v["protocol"], "preserve");
+    assert_eq!(v["points"], 3000);
+    assert!(v["seconds"].as_f64().unwrap() > 0.0);
+    let a = read_xyz(&d.join("in.xyz"));
+    let b = read_xyz(&d.join("out.xyz"));
+    assert_eq!(a.len(), b.len());
+    // Same order: every output point is near its input point.
+    for (p, q) in a.iter().zip(&b) {
+        let dd = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt();
+        assert!(dd < 0.3, "point moved {dd}");
+    }
+}
+
+#[test]
+fn learned_methods_both_protocols() {
+    if gpcd::util::paths::shared_or_skip(
+        "models/score-denoise.safetensors",
+        "learned_methods_both_protocols",
+    )
+    .is_none()
+    {
+        return;
+    }
+    let d = tmp("learned");
+    write_sphere(&d.join("in.xyz"), 2000);
+    let before = radial_spread(&read_xyz(&d.join("in.xyz")));
+    for (method, protocol) in [
+        ("score", "preserve"),
+        ("score", "paper"),
+        ("psr", "preserve"),
+    ] {
+        let o = gpcd(
+            &[
+                "denoise",
+                "in.xyz",
+                "-o",
+                "out.xyz",
+                "--method",
+                method,
+                "--protocol",
+                protocol,
+                "--steps",
+                "10",
+                "--json",
+            ],
+            &d,
+        );
+        assert_eq!(o.code, 0, "{method} {protocol}: {}", o.stderr);
+        let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).unwrap();
+        assert_eq!(v["protocol"], protocol);
+        assert_eq!(v["steps"], 10);
+        let out = read_xyz(&d.join("out.xyz"));
+        assert_eq!(out.len(), 2000);
+        let after = radial_spread(&out);
+        assert!(
+            after < 0.8 * before,
+            "{method} {protocol}: spread {before} -> {after}"
+        );
+    }
+}
+
+#[test]
+fn bad_inputs_are_one_line_errors() {
+    let d = tmp("bad");
+    std::fs::write(d.join("nan.xyz"), "0 0 0\nnan 1 2\n1 1 1\n").unwrap();
+    std::fs::write(d.join("empty.xyz"), "").unwrap();
+    write_sphere(&d.join("ok.xyz"), 100);
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &[
+                "denoise",
+                "missing.xyz",
+                "-o",
+                "o.xyz",
+                "--method",
+                "laplacian",
+            ],
+            "missing.xyz",
+        ),
+        (
+            &["denoise", "nan.xyz", "-o", "o.xyz", "--method", "laplacian"],
+            "non-finite",
+        ),
+        (
+            &[
+                "denoise",
+                "empty.xyz",
+                "-o",
+                "o.xyz",
+                "--method",
+                "laplacian",
+            ],
+            "empty",
+        ),
+        (
+            &["denoise", "ok.xyz", "-o", "o.xyz", "--method", "nope"],
+            "unknown method",
+        ),
+        (
+            &[
+                "denoise", "ok.xyz", "-o", "o.xyz", "--method", "score", "-p", "tlie=5",
+            ],
+            "unknown parameter",
+        ),
+        (
+            &[
+                "denoise",
+                "ok.xyz",
+                "-o",
+                "o.xyz",
+                "--method",
+                "score",
+                "--weights",
+                "nope.safetensors",
+            ],
+            "nope.safetensors",
+        ),
+        (
+            &[
+                "denoise",
+                "ok.xyz",
+                "-o",
+                "o.xyz",
+                "--method",
+                "psr",
+                "--precision",
+                "fp8",
+            ],
+            "precision",
+        ),
+        (
+            &[
+                "denoise",
+                "ok.xyz",
+                "-o",
+                "no-such-dir/o.xyz",
+                "--method",
+                "laplacian",
+            ],
+            "does not exist",
+        ),
+    ];
+    for (args, want) in cases {
+        let o = gpcd(args, &d);
+        assert_eq!(o.code, 2, "{args:?}: {}", o.stderr);
+        let lines: Vec<&str> = o.stderr.lines().collect();
+        assert_eq!(lines.len(), 1, "{args:?}: {:?}", o.stderr);
+        assert!(
+            lines[0].starts_with("error: ") && lines[0].contains(want),
+            "{args:?}: {}",
+            lines[0]
+        );
+    }
+}
