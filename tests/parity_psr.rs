@@ -4,6 +4,7 @@
 //! 2. self-consistency on the noisy Fibonacci sphere of reference-numbers.md: the radial
 //!    error falls by a stated factor, and the point-preserving tiled run agrees with the
 //!    whole-cloud run.
+//!
 //! Skips when the published weights are absent.
 
 use gpcd::denoise::{Engine, EngineConfig, StepControl, TileSpec};

@@ -37,7 +37,7 @@ pub struct QualityConfig {
     /// Protocol for learned methods.
     pub protocol: Protocol,
     /// Whole-procedure iterations; `None` = the published choice (2 for Score-based methods
-    /// at σ ≥ 2.5 % under the paper protocol, else 1).
+    /// at σ ≥ 2.5 %, else 1; applied to both protocols).
     pub iterations: Option<u32>,
     /// Save outputs (`{out}/{tag}_{res}_{noise}/{shape}.xyz` + `.json` timing sidecar).
     pub out: Option<PathBuf>,
@@ -180,8 +180,7 @@ pub fn run(
             for base in &cfg.methods {
                 let mut spec = base.clone();
                 let iters = cfg.iterations.unwrap_or(
-                    if cfg.protocol == Protocol::Paper
-                        && doubles_at_high_noise(&spec.name)
+                    if doubles_at_high_noise(&spec.name)
                         && noise.parse::<f64>().unwrap_or(0.0) >= 0.025
                     {
                         2

@@ -36,7 +36,7 @@ pub struct Args {
     #[arg(long, default_value = "paper")]
     pub protocol: Protocol,
     /// Whole-procedure iterations. Default: the published choice (2 for Score-based methods
-    /// at 3 % noise under the paper protocol, else 1).
+    /// at 3 % noise, else 1; under either protocol).
     #[arg(long)]
     pub iterations: Option<u32>,
     /// MLP precision of the learned methods (f32 or bf16).

@@ -131,7 +131,7 @@ pub fn knn_brute(
     k: usize,
     skip_first: bool,
 ) -> Vec<u32> {
-    assert!(dim > 0 && queries.len() % dim == 0 && cands.len() % dim == 0);
+    assert!(dim > 0 && queries.len().is_multiple_of(dim) && cands.len().is_multiple_of(dim));
     let nq = queries.len() / dim;
     let mut out = vec![0u32; nq * k];
     let soa = Soa::new(cands, dim);

@@ -1,9 +1,27 @@
 //! Learned models: inference kernels, layers, the Score-based and PSR backbones, UniNet and the
-//! GPCD++ iteration that combines them. (Backbones and UniNet being written.)
+//! GPCD++ iteration that combines them.
+//!
+//! - [`weights`]: strict safetensors loading (every expected name/shape/dtype, nothing else).
+//! - [`kernels`]: the [`kernels::Dense`] layer on our AVX-512 f32 micro-kernel (runtime
+//!   detected; `gemm` crate fallback), [`amx`] bf16 tiles on request; fused epilogues.
+//! - [`layers`]: BatchNorm folding, 1×1 conv / linear loading, the densely connected EdgeConv
+//!   encoder (factorised first layer, split dense layers).
+//! - [`score`], [`psr`]: the two published backbones as [`GradientField`]s (features once per
+//!   patch, then steps); [`dense_knn`] is the exact brute-force kNN they use in feature space.
+//! - [`protocol`]: the papers' whole-cloud protocols and the point-preserving
+//!   [`protocol::FieldDenoiser`], both over [`GradientField`]; [`methods`] wires `score`/`psr`
+//!   into the registry.
+//! - [`uninet`], [`gpcdpp`]: the uniformity network and the GPCD++ iteration.
+//!
+//! Every algebraic shortcut is stated, with why it is exact, in the module that takes it
+//! ([`layers`], [`score`], [`psr`]); the parity tests (`tests/parity_score.rs`,
+//! `tests/parity_psr.rs`) check the fast paths against the published reference vectors and a
+//! literal f64 implementation.
 
 pub mod amx;
 pub mod backbone;
 pub mod dense_knn;
+pub mod gpcdpp;
 pub mod kernels;
 pub mod layers;
 pub mod methods;
@@ -11,8 +29,7 @@ pub mod protocol;
 pub mod psr;
 pub mod score;
 pub mod simd;
+pub mod uninet;
 pub mod weights;
 
 pub use backbone::GradientField;
-pub mod gpcdpp;
-pub mod uninet;

@@ -23,7 +23,7 @@ pub fn residual_bn_relu(
     );
     #[cfg(target_arch = "x86_64")]
     {
-        if n % 16 == 0 && has_avx512() {
+        if n.is_multiple_of(16) && has_avx512() {
             // SAFETY: AVX-512F present; all lengths checked above.
             unsafe { residual_avx512(net, u, add, w, x, scale, shift, accumulate) };
             return;
@@ -87,7 +87,7 @@ pub fn lift_relu(dst: &mut [f32], g: &[f32], w: &[f32], d: [f32; 3]) {
     assert!(g.len() == n && w.len() == 3 * n);
     #[cfg(target_arch = "x86_64")]
     {
-        if n % 16 == 0 && has_avx512() {
+        if n.is_multiple_of(16) && has_avx512() {
             // SAFETY: AVX-512F present; lengths checked above.
             unsafe { lift_relu_avx512(dst, g, w, d) };
             return;
