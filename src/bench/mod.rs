@@ -2,7 +2,9 @@
 //! driver returns plain timing records; the CLI prints them. Timings are wall clock.
 
 pub mod metrics;
+pub mod quality;
 pub mod scan;
+pub mod speed;
 
 use std::time::Instant;
 

@@ -4,10 +4,13 @@
 use clap::{Parser, Subcommand};
 
 mod bench_metrics;
+mod bench_quality;
+mod bench_speed;
 mod common;
 #[cfg(feature = "daemon")]
 mod daemon;
 mod demo;
+mod denoise;
 mod eval;
 mod import_weights;
 mod methods;
@@ -41,6 +44,9 @@ pub enum Command {
     ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    Denoise(denoise::Args),
+    BenchQuality(bench_quality::Args),
+    BenchSpeed(bench_speed::Args),
     /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
     #[cfg(feature = "daemon")]
     Daemon(daemon::Args),
@@ -67,6 +73,9 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        Command::Denoise(a) => denoise::run(a),
+        Command::BenchQuality(a) => bench_quality::run(a),
+        Command::BenchSpeed(a) => bench_speed::run(a),
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
         Command::Render(a) => render::run(a),

@@ -5,6 +5,7 @@ use crate::denoise::Denoiser;
 use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
+use crate::model::protocol::{CloudMethod, EngineMethod, Protocol};
 use std::path::PathBuf;
 
 /// A method request: its name plus optional weights and `key=value` parameters.
@@ -88,6 +89,14 @@ pub const METHODS: &[(&str, &str)] = &[
         "resample",
         "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=10, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
     ),
+    (
+        "score",
+        "Score-based gradient field (Luo & Hu 2021, published weights; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
+    ),
+    (
+        "psr",
+        "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
+    ),
 ];
 
 /// Builds the denoiser named by `spec`.
@@ -103,6 +112,8 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
         "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
         "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
+        "score" | "psr" => crate::model::methods::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(
             "method",
             format!(
@@ -111,4 +122,21 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
             ),
         )),
     }
+}
+
+/// Builds `spec` as a whole-cloud method: with [`Protocol::Paper`] the published protocol of
+/// methods that have one (`score`, `psr`), otherwise the point-preserving [`Engine`] over
+/// [`build`] (classical methods run the same way under either protocol).
+///
+/// [`Engine`]: crate::denoise::Engine
+pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn CloudMethod>> {
+    if protocol == Protocol::Paper
+        && let Some(m) = crate::model::methods::build_paper(spec)?
+    {
+        return Ok(m);
+    }
+    Ok(Box::new(EngineMethod {
+        denoiser: build(spec)?,
+        cfg: crate::denoise::EngineConfig::default(),
+    }))
 }
