@@ -1,6 +1,8 @@
 //! Benchmark drivers behind the `gpcd bench-*` commands, and their synthetic inputs. Each
 //! driver returns plain timing records; the CLI prints them. Timings are wall clock.
 
+#[cfg(feature = "daemon")]
+pub mod latency;
 pub mod metrics;
 pub mod scan;
 

@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "daemon")]
+mod bench_latency;
 mod bench_metrics;
 mod common;
 #[cfg(feature = "daemon")]
@@ -43,6 +45,9 @@ pub enum Command {
     /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
     #[cfg(feature = "daemon")]
     Daemon(daemon::Args),
+    /// Replay LiDAR-class frames at 10 Hz through the daemon over loopback zenoh: latency, drops, cuts.
+    #[cfg(feature = "daemon")]
+    BenchLatency(bench_latency::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
@@ -66,6 +71,8 @@ pub fn run() -> anyhow::Result<()> {
         Command::Methods(a) => methods::run(a),
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
+        #[cfg(feature = "daemon")]
+        Command::BenchLatency(a) => bench_latency::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),

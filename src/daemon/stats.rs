@@ -128,6 +128,11 @@ macro_rules! counters {
         }
 
         impl CounterSnapshot {
+            /// Counts since `earlier` (a snapshot of the same counters taken before).
+            pub fn since(&self, earlier: &CounterSnapshot) -> CounterSnapshot {
+                CounterSnapshot { $( $name: self.$name.saturating_sub(earlier.$name), )* }
+            }
+
             /// `(name, value)` of every counter, in declaration order.
             pub fn pairs(&self) -> Vec<(&'static str, u64)> {
                 vec![ $( (stringify!($name), self.$name), )* ]

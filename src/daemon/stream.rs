@@ -37,7 +37,6 @@ struct Processed {
     decode: Duration,
     engine: Duration,
     encode: Duration,
-    engine_end: Instant,
 }
 
 /// Why a frame produced no denoised output.
@@ -175,7 +174,6 @@ fn process(
         decode: t1 - t0,
         engine: engine_end - t1,
         encode: t3 - engine_end,
-        engine_end,
     })
 }
 
@@ -382,8 +380,11 @@ impl Worker {
                 }
                 stats.compute.record(p.decode + p.engine + p.encode);
                 let rep = &p.report;
-                let deadline_cut =
-                    rep.cut_tiles > 0 && (cap.is_none() || p.engine_end >= engine_deadline);
+                // Under a step cap every tile reports "cut" (it did fewer steps than planned);
+                // the deadline stopped one only if it got fewer steps than the cap allows.
+                // (Engine passthrough tiles below min_points report 0 of 0 steps; they only
+                // occur in clouds of a handful of points.)
+                let deadline_cut = rep.cut_tiles > 0 && cap.is_none_or(|c| rep.steps_min < c);
                 if rep.steps_max > 0 {
                     let step = rep.elapsed.as_secs_f64() / rep.steps_max as f64;
                     st.step_estimate = if st.step_estimate == 0.0 {
