@@ -6,9 +6,10 @@ use std::path::PathBuf;
 
 /// Run the streaming denoiser until SIGINT/SIGTERM (then drain in-flight frames and stop).
 ///
-/// With no --config, one native stream `lidar/front/raw` → `lidar/front/denoised` runs on an
-/// embedded zenoh peer listening on tcp/127.0.0.1:7448 (see config/daemon.toml for every
-/// key). Stats: `z_get -s gpcd/node/<name>/stats` (JSON) or --prometheus.
+/// With no --config, the shipped config/daemon.toml (compiled in) runs one native stream
+/// `lidar/front/raw` → `lidar/front/denoised` on an embedded zenoh peer listening on
+/// tcp/127.0.0.1:7448. Stats: `gpcd daemon --query-stats`, the zenoh queryable
+/// `gpcd/node/<name>/stats` (JSON), or --prometheus.
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// TOML config file (every key documented in config/daemon.toml).
@@ -47,15 +48,16 @@ pub struct Args {
     /// Validate the configuration, print it resolved (TOML) and exit.
     #[arg(long)]
     pub check: bool,
+
+    /// Do not run a daemon: connect to running ones (at --connect, default
+    /// tcp/127.0.0.1:7448), print their stats as JSON and exit.
+    #[arg(long, conflicts_with = "check")]
+    pub query_stats: bool,
 }
 
-/// The default configuration when no file is given: one native stream.
-const DEFAULT: &str = r#"
-[[stream]]
-name = "front"
-input = "lidar/front/raw"
-output = "lidar/front/denoised"
-"#;
+/// The configuration used when no file is given: the shipped, documented config/daemon.toml
+/// (one native stream `lidar/front/raw` → `lidar/front/denoised`), compiled in.
+const DEFAULT: &str = include_str!("../../config/daemon.toml");
 
 /// Resolves the file, the shorthand flags and `--set` overrides into one config.
 pub fn resolve(args: &Args) -> anyhow::Result<DaemonConfig> {
@@ -90,14 +92,57 @@ pub fn resolve(args: &Args) -> anyhow::Result<DaemonConfig> {
     sets.extend(args.set.iter().filter(|s| !s.trim().is_empty()).cloned());
     let cfg = DaemonConfig::from_toml(&text, &sets).with_context(|| match &args.config {
         Some(p) => format!("config {}", p.display()),
-        None => "built-in default config".into(),
+        None => "built-in default config (config/daemon.toml)".into(),
     })?;
     cfg.validate()?;
     Ok(cfg)
 }
 
+/// `--query-stats`: a short-lived peer that asks running nodes for their stats.
+fn query_stats(args: &Args, cfg: &DaemonConfig) -> anyhow::Result<()> {
+    let mut z = cfg.zenoh.clone();
+    z.mode = daemon::ZenohMode::Peer;
+    z.listen = Vec::new();
+    if args.connect.is_none() {
+        z.connect = vec!["tcp/127.0.0.1:7448".into()];
+    }
+    let zc = daemon::zenoh_config(&z)?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()?;
+    let stats = rt.block_on(async {
+        let s = zenoh::open(zc)
+            .await
+            .map_err(|e| anyhow::anyhow!("cannot open a zenoh session: {e}"))?;
+        // Give the connection a moment to come up before asking.
+        tokio::time::sleep(std::time::Duration::from_millis(300)).await;
+        let r = daemon::query_stats(
+            &s,
+            &cfg.node.admin_prefix,
+            std::time::Duration::from_secs(3),
+        )
+        .await;
+        let _ = s.close().await;
+        anyhow::Ok(r?)
+    })?;
+    anyhow::ensure!(
+        !stats.is_empty(),
+        "no gpcd node answered on {}/*/stats via {:?}",
+        cfg.node.admin_prefix,
+        z.connect
+    );
+    for s in stats {
+        println!("{}", serde_json::to_string_pretty(&s)?);
+    }
+    Ok(())
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let cfg = resolve(&args)?;
+    if args.query_stats {
+        return query_stats(&args, &cfg);
+    }
     if args.check {
         print!("{}", toml::to_string_pretty(&cfg)?);
         return Ok(());

@@ -436,6 +436,32 @@ impl Daemon {
     }
 }
 
+/// Asks every node matching `<admin_prefix>/*/stats` for its stats (JSON) over `session`,
+/// waiting at most `timeout`.
+pub async fn query_stats(
+    session: &zenoh::Session,
+    admin_prefix: &str,
+    timeout: Duration,
+) -> Result<Vec<serde_json::Value>> {
+    let replies = session
+        .get(format!("{admin_prefix}/*/stats"))
+        .timeout(timeout)
+        .await
+        .map_err(zerr("stats query"))?;
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        match r.result() {
+            Ok(sample) => {
+                let v = serde_json::from_slice(&sample.payload().to_bytes())
+                    .map_err(|e| Error::Other(format!("stats from {}: {e}", sample.key_expr())))?;
+                out.push(v);
+            }
+            Err(e) => tracing::warn!("stats query error reply: {e:?}"),
+        }
+    }
+    Ok(out)
+}
+
 /// Runs the daemon until SIGINT or SIGTERM, then drains and stops (blocking; builds the
 /// tokio runtime with `node.io_threads` workers).
 pub fn run(cfg: DaemonConfig) -> Result<StatsSnapshot> {
