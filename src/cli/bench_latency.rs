@@ -54,9 +54,9 @@ pub struct Args {
     /// Owned points per tile (default: the method's).
     #[arg(long)]
     pub max_owned: Option<usize>,
-    /// Halo fraction of the tile extent (default: the method's).
-    #[arg(long)]
-    pub halo: Option<f32>,
+    /// Halo fraction of the tile extent (config/daemon.toml's LiDAR value).
+    #[arg(long, default_value_t = 0.05)]
+    pub halo: f32,
     /// Range noise of the synthetic scans, metres.
     #[arg(long, default_value_t = 0.03)]
     pub noise: f64,
@@ -118,7 +118,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
         units_per_model_unit: args.units_per_model_unit,
         max_owned: args.max_owned,
-        halo: args.halo,
+        halo: Some(args.halo),
         ..StreamConfig::native("bench", "bench/raw", "bench/out")
     };
     if let Some(f) = &args.fallback {

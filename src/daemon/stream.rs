@@ -385,8 +385,13 @@ impl Worker {
                 // (Engine passthrough tiles below min_points report 0 of 0 steps; they only
                 // occur in clouds of a handful of points.)
                 let deadline_cut = rep.cut_tiles > 0 && cap.is_none_or(|c| rep.steps_min < c);
-                if rep.steps_max > 0 {
-                    let step = rep.elapsed.as_secs_f64() / rep.steps_max as f64;
+                if rep.steps_max > 0 && rep.tiles > 0 {
+                    // Wall time of one tile step: tiles run `lanes` at a time, so one lane
+                    // ran about tiles × mean steps / lanes tile-steps in `elapsed`.
+                    let lanes = self.pool.current_num_threads().clamp(1, rep.tiles) as f64;
+                    let mean_steps = (rep.steps_min + rep.steps_max) as f64 / 2.0;
+                    let tile_steps = (rep.tiles as f64 * mean_steps.max(1.0) / lanes).max(1.0);
+                    let step = rep.elapsed.as_secs_f64() / tile_steps;
                     st.step_estimate = if st.step_estimate == 0.0 {
                         step
                     } else {
@@ -436,5 +441,111 @@ impl Worker {
                 self.apply_transition(st, t);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::denoise::{Patch, PatchReport};
+    use crate::io::frame::Frame;
+    use std::sync::Mutex;
+
+    /// A method that ignores the deadline and takes `ms` per patch (a stuck model).
+    struct Stuck {
+        ms: u64,
+    }
+    impl Denoiser for Stuck {
+        fn name(&self) -> &str {
+            "stuck"
+        }
+        fn denoise_patch(&self, _: &mut Patch<'_>, _: &StepControl) -> crate::Result<PatchReport> {
+            std::thread::sleep(Duration::from_millis(self.ms));
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    fn frame(seq: u64) -> Frame {
+        let pts: Vec<[f32; 3]> = (0..64).map(|i| [i as f32, (i % 8) as f32, 0.0]).collect();
+        Frame::from_cloud(&crate::geometry::PointCloud::new(pts), seq, 0, "t").unwrap()
+    }
+
+    #[test]
+    fn a_stuck_method_never_blocks_the_stream() {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let mut zc = zenoh::Config::default();
+            zc.insert_json5("scouting/multicast/enabled", "false")
+                .unwrap();
+            zc.insert_json5("listen/endpoints", "[]").unwrap();
+            let z = zenoh::open(zc).await.unwrap();
+            let got: Arc<Mutex<Vec<(Instant, Vec<u8>)>>> = Arc::default();
+            let g = got.clone();
+            let _sub = z
+                .declare_subscriber("t/out")
+                .callback(move |s| {
+                    let b = s.payload().to_bytes().into_owned();
+                    g.lock().unwrap().push((Instant::now(), b));
+                })
+                .await
+                .unwrap();
+            let cfg = StreamConfig {
+                deadline_ms: 50.0,
+                overrun_factor: 1.0,
+                queue_depth: 8,
+                ..StreamConfig::native("s", "t/in", "t/out")
+            };
+            let stats = Arc::new(StreamStats::default());
+            let queue = Arc::new(LatestQueue::new(8));
+            let w = Worker {
+                cfg,
+                stats: stats.clone(),
+                queue: queue.clone(),
+                publisher: z.declare_publisher("t/out").await.unwrap(),
+                pool: Arc::new(
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(1)
+                        .build()
+                        .unwrap(),
+                ),
+                primary: Arc::new(Stuck { ms: 1500 }),
+                fallback: None,
+                gid: [0; 16],
+            };
+            let worker = tokio::spawn(w.run());
+            let mut sent = Vec::new();
+            for seq in 1..=4u64 {
+                let bytes = native::encode(&frame(seq));
+                sent.push((Instant::now(), bytes.clone()));
+                queue.push(Incoming {
+                    payload: ZBytes::from(bytes),
+                    attachment: None,
+                    key: "t/in".into(),
+                    arrived: Instant::now(),
+                });
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            queue.close();
+            worker.await.unwrap();
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let c = stats.c.snapshot();
+            // Frame 1 overran the 50 ms limit; frames 2–4 found the pool still busy. Each was
+            // passed through at once instead of waiting 1.5 s for the stuck computation.
+            assert_eq!((c.overrun, c.passthrough, c.published), (4, 4, 4), "{c:?}");
+            let got = got.lock().unwrap();
+            assert_eq!(got.len(), 4);
+            for ((t_out, out), (t_in, inp)) in got.iter().zip(&sent) {
+                assert_eq!(out, inp, "passthrough is the input, byte for byte");
+                assert!(*t_out - *t_in < Duration::from_millis(1000));
+            }
+            assert!(c.degraded >= 1, "an overrun steps the ladder down: {c:?}");
+        });
     }
 }
