@@ -3,6 +3,8 @@
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "daemon")]
+mod bench_latency;
 mod bench_metrics;
 mod bench_quality;
 mod bench_speed;
@@ -52,6 +54,9 @@ pub enum Command {
     Daemon(daemon::Args),
     /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
     Render(render::Args),
+    /// Replay LiDAR-class frames at 10 Hz through the daemon over loopback zenoh: latency, drops, cuts.
+    #[cfg(feature = "daemon")]
+    BenchLatency(bench_latency::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
@@ -79,6 +84,8 @@ pub fn run() -> anyhow::Result<()> {
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
         Command::Render(a) => render::run(a),
+        #[cfg(feature = "daemon")]
+        Command::BenchLatency(a) => bench_latency::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
