@@ -3,14 +3,14 @@
 
 use clap::{Parser, Subcommand};
 
-mod import_weights;
 mod bench_metrics;
 mod common;
 mod demo;
 mod eval;
+mod import_weights;
 mod methods;
-mod render;
 mod noise;
+mod render;
 mod sample;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet

@@ -86,7 +86,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "resample",
-        "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=10, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
+        "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=8, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
     ),
 ];
 

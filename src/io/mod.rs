@@ -19,7 +19,6 @@
 pub mod atomic;
 pub(crate) mod columns;
 pub mod frame;
-pub mod torch;
 pub(crate) mod lzf;
 pub mod npy;
 pub mod obj;
@@ -27,6 +26,7 @@ pub mod off;
 pub mod pcd;
 pub mod ply;
 pub(crate) mod text;
+pub mod torch;
 pub mod xyz;
 
 use crate::error::{Error, Result};

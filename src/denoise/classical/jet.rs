@@ -97,9 +97,17 @@ fn solve_spd(
 }
 
 impl Jet {
-    /// The jet projection of `pts[i]` given its neighbour row (self included).
-    fn project(&self, pts: &[Point3], i: usize, row: &[u32], d2: &[f32], r2max: f64) -> Point3 {
-        let p = pts[i];
+    /// Projects `p` onto the jet fitted to the points `pts[row[..]]` (whose squared
+    /// distances to `p` are `d2`; those above `r2max` are left out). `p` need not be one of
+    /// them. Returns `p` unchanged when no frame can be fitted.
+    pub fn project_onto_fit(
+        &self,
+        p: Point3,
+        pts: &[Point3],
+        row: &[u32],
+        d2: &[f32],
+        r2max: f64,
+    ) -> Point3 {
         let keep = |dd: f32| (dd as f64) <= r2max;
         let mut mom = Moments::new(p);
         let mut count = 0usize;
@@ -142,7 +150,10 @@ impl Jet {
         }
         let phi_p = basis(lp[0] * inv, lp[1] * inv);
         let terms_for = |deg: u8| if deg >= 2 { 6 } else { 3 };
-        let mut deg = self.degree.min(2);
+        // Outside the neighbourhood's tangential extent a polynomial extrapolates wildly:
+        // only the plane is trusted there (never the case when `p` is one of the points).
+        let inside = (lp[0] * lp[0] + lp[1] * lp[1]).sqrt() <= rho;
+        let mut deg = if inside { self.degree.min(2) } else { 0 };
         loop {
             let m = terms_for(deg);
             if deg == 0 || count < m {
@@ -154,7 +165,8 @@ impl Jet {
             }
             if let Some(c) = solve_spd(&ata, &atb, m) {
                 let h: f64 = (0..m).map(|t| c[t] * phi_p[t]).sum();
-                if h.is_finite() {
+                // A height beyond the neighbourhood's size is a failed fit, not a surface.
+                if h.is_finite() && h.abs() <= rho {
                     return frame.to_world([lp[0], lp[1], h]);
                 }
             }
@@ -216,7 +228,7 @@ impl Denoiser for Jet {
             let pts: &[Point3] = patch.points;
             let nb = knn_self(pts, k + 1, true);
             par_fill(&mut next, n, [0.0; 3], |i| {
-                self.project(pts, i, nb.row(i), nb.row_dist2(i), r2max)
+                self.project_onto_fit(pts[i], pts, nb.row(i), nb.row_dist2(i), r2max)
             });
             patch.points.copy_from_slice(&next);
             done += 1;

@@ -12,14 +12,14 @@
 //! ```
 //!
 //! (sums over the `k` nearest projected points; `w` is WLOP's density weight, which pushes
-//! harder out of crowded regions; `Π_Q` projects onto the plane fitted to the `k_proj`
+//! harder out of crowded regions; `Π_Q` projects onto the degree-2 jet fitted to the `k_proj`
 //! reference points nearest the moved point). Full WLOP also pulls `x` towards an L1 median of
 //! the input, but at one projected point per input point that data term mostly returns each
 //! point to its own noisy sample, so here the denoising is left to stage 1 and the projection
 //! `Π_Q` plays the data term's role.
 
 use crate::denoise::classical::local::{
-    Moments, median_spacing, model_length, par_fill, spec_at_least, spec_in_range, spec_length,
+    median_spacing, model_length, par_fill, spec_at_least, spec_in_range, spec_length,
 };
 use crate::denoise::classical::{Bilateral, Jet};
 use crate::denoise::registry::MethodSpec;
@@ -44,7 +44,8 @@ pub struct Resample {
     pub prefilter: Prefilter,
     /// Neighbours (self excluded) in the repulsion sums. Default 16.
     pub k: usize,
-    /// Reference points in each re-projection plane fit. Default 10.
+    /// Reference points in each re-projection fit (a degree-2 jet inside their extent, a
+    /// plane outside it). Default 8.
     pub k_proj: usize,
     /// Repulsion support radius h, cloud units. Default: 4 × the patch's median
     /// nearest-neighbour distance (θ is below 1e-3 past 0.65 h, i.e. ≈ 2.6 spacings, which
@@ -61,7 +62,7 @@ impl Default for Resample {
         Resample {
             prefilter: Prefilter::Jet(Jet::default()),
             k: 16,
-            k_proj: 10,
+            k_proj: 8,
             h: None,
             mu: 0.45,
             iterations: 10,
@@ -197,7 +198,8 @@ impl Denoiser for Resample {
     }
 }
 
-/// `out[i]` = `moved[i]` projected onto the PCA plane of its neighbour row in `reference`.
+/// `out[i]` = `moved[i]` projected onto the degree-2 jet fitted to its neighbour row in
+/// `reference` (a plane when the row is too small or degenerate for a quadric).
 fn reproject(
     out: &mut [Point3],
     moved: &[Point3],
@@ -205,21 +207,17 @@ fn reproject(
     near: &crate::geometry::Neighbours,
 ) {
     use rayon::prelude::*;
+    let jet = Jet::default();
     out.par_iter_mut()
         .enumerate()
         .with_min_len(crate::denoise::classical::local::PAR_MIN_LEN)
         .for_each(|(i, o)| {
-            let p = moved[i];
-            let mut m = Moments::new(p);
-            for &j in near.row(i) {
-                m.add(reference[j as usize], 1.0);
-            }
-            *o = match m.frame() {
-                Some(f) => {
-                    let l = f.to_local(p);
-                    f.to_world([l[0], l[1], 0.0])
-                }
-                None => p,
-            };
+            *o = jet.project_onto_fit(
+                moved[i],
+                reference,
+                near.row(i),
+                near.row_dist2(i),
+                f64::INFINITY,
+            );
         });
 }
