@@ -342,4 +342,35 @@ mod tests {
         assert!(e2 < 0.05 * e1, "degree 2 {e2} vs degree 1 {e1}");
         assert!(e2 < 1e-4, "{e2}");
     }
+
+    #[test]
+    fn projection_from_outside_the_neighbourhood_falls_back_to_the_plane() {
+        let mut r = Rng::new(7);
+        let pts: Vec<Point3> = (0..30)
+            .map(|_| {
+                let (x, y) = (r.range(-0.1, 0.1), r.range(-0.1, 0.1));
+                [x as f32, y as f32, (3.0 * x * x + 2.0 * y * y) as f32]
+            })
+            .collect();
+        let row: Vec<u32> = (0..30).collect();
+        let far = [5.0f32, 5.0, 0.0];
+        let d2: Vec<f32> = pts
+            .iter()
+            .map(|p| crate::geometry::dist2(*p, far))
+            .collect();
+        let q = Jet::default().project_onto_fit(far, &pts, &row, &d2, f64::INFINITY);
+        // The quadric would put it at z ≈ 125; the plane keeps it near z ≈ 0.
+        assert!(q.iter().all(|c| c.is_finite()) && q[2].abs() < 1.0, "{q:?}");
+        // Inside the extent the quadric is used: a point above the surface lands on it.
+        let inside = [0.05f32, 0.0, 0.5];
+        let d2: Vec<f32> = pts
+            .iter()
+            .map(|p| crate::geometry::dist2(*p, inside))
+            .collect();
+        let q = Jet::default().project_onto_fit(inside, &pts, &row, &d2, f64::INFINITY);
+        assert!(
+            (q[2] - 3.0 * q[0] * q[0] - 2.0 * q[1] * q[1]).abs() < 1e-3,
+            "{q:?}"
+        );
+    }
 }
