@@ -10,9 +10,12 @@
 //! - [`noise`]: the paper's noise models;
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
 //! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
+//! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
 //! - [`render`]: software point renderer and small plots (PNG) for figures.
 
 pub mod bench;
+#[cfg(feature = "daemon")]
+pub mod daemon;
 pub mod denoise;
 pub mod error;
 pub mod geometry;
@@ -21,6 +24,7 @@ pub mod metrics;
 pub mod model;
 pub mod noise;
 pub mod render;
+pub mod train;
 pub mod util;
 
 pub use error::{Error, Result};

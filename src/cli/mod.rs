@@ -5,6 +5,8 @@ use clap::{Parser, Subcommand};
 
 mod bench_metrics;
 mod common;
+#[cfg(feature = "daemon")]
+mod daemon;
 mod demo;
 mod eval;
 mod import_weights;
@@ -39,6 +41,9 @@ pub enum Command {
     ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
+    #[cfg(feature = "daemon")]
+    Daemon(daemon::Args),
     /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
     Render(render::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
@@ -62,6 +67,8 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        #[cfg(feature = "daemon")]
+        Command::Daemon(a) => daemon::run(a),
         Command::Render(a) => render::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
