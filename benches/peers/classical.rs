@@ -5,7 +5,7 @@
 //!
 //! ```text
 //! cargo bench --no-default-features --bench classical_peers -- \
-//!     --out DIR [--methods bilateral,jet,resample] [--gt-dir GT --figures FIGDIR] IN.xyz ...
+//!     --out DIR [--methods bilateral,jet,resample] [--gt-dir GT --figures FIGDIR [--panel PX]] IN.xyz ...
 //! ```
 //! A method may carry parameters: `jet:k=30,degree=2`. Seconds per cloud are the engine's
 //! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
@@ -39,6 +39,7 @@ fn main() -> anyhow::Result<()> {
     let mut methods = "bilateral,jet,resample".to_string();
     let mut gt_dir: Option<PathBuf> = None;
     let mut figures: Option<PathBuf> = None;
+    let mut panel: u32 = 320;
     let mut inputs: Vec<PathBuf> = Vec::new();
     let mut args = std::env::args().skip(1);
     while let Some(a) = args.next() {
@@ -52,6 +53,7 @@ fn main() -> anyhow::Result<()> {
             "--methods" => methods = value("--methods")?,
             "--gt-dir" => gt_dir = Some(value("--gt-dir")?.into()),
             "--figures" => figures = Some(value("--figures")?.into()),
+            "--panel" => panel = value("--panel")?.parse()?,
             _ if a.starts_with("--") => anyhow::bail!("unknown option {a}"),
             _ => inputs.push(a.into()),
         }
@@ -133,6 +135,8 @@ fn main() -> anyhow::Result<()> {
             }
             let opt = StripOptions {
                 caption: Some(name.trim_end_matches(".xyz").to_string()),
+                panel_width: panel,
+                panel_height: panel,
                 ..StripOptions::default()
             };
             let png = fig.join(format!("{}.png", name.trim_end_matches(".xyz")));

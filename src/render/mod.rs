@@ -319,17 +319,15 @@ fn scalars(cloud: &PointCloud, opt: &RenderOptions) -> Result<Option<(Vec<f32>, 
         }
         ColorBy::Attribute(name) => {
             let col = cloud.attribute(name).ok_or_else(|| {
+                let have: Vec<&str> = cloud.attributes.iter().map(|a| a.name.as_str()).collect();
+                let have = if have.is_empty() {
+                    "it has no attributes".to_string()
+                } else {
+                    format!("it has: {}", have.join(", "))
+                };
                 Error::invalid(
                     "color-by",
-                    format!(
-                        "the cloud has no {name:?} attribute (has: {})",
-                        cloud
-                            .attributes
-                            .iter()
-                            .map(|a| a.name.as_str())
-                            .collect::<Vec<_>>()
-                            .join(", ")
-                    ),
+                    format!("the cloud has no {name:?} attribute ({have})"),
                 )
             })?;
             let v = (0..cloud.len()).map(|i| col.get_f64(i) as f32).collect();
