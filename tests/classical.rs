@@ -407,3 +407,44 @@ fn degenerate_inputs_pass_through() {
         );
     }
 }
+
+#[test]
+fn a_passed_deadline_returns_the_input_unchanged() {
+    use gpcd::denoise::StepControl;
+    let pts = add_noise(&sphere(3000, 51), 0.01, 52);
+    let cfg = EngineConfig {
+        control: StepControl {
+            deadline: Some(std::time::Instant::now()),
+            max_steps: None,
+        },
+        ..EngineConfig::default()
+    };
+    for name in [
+        "bilateral",
+        "jet",
+        "outlier-stat",
+        "outlier-radius",
+        "resample",
+    ] {
+        let d = registry::build(&MethodSpec::named(name)).unwrap();
+        let out = Engine::run(d.as_ref(), &pts, &cfg).unwrap();
+        assert!(out.points == pts, "{name} moved points after its deadline");
+        assert!(
+            out.flags.iter().all(|f| !f),
+            "{name} flagged after its deadline"
+        );
+        assert_eq!(out.report.cut_tiles, out.report.tiles, "{name}");
+    }
+    // A step cap of 1 runs exactly one resampling-pipeline step: the jet prefilter.
+    let capped = EngineConfig {
+        control: StepControl {
+            deadline: None,
+            max_steps: Some(1),
+        },
+        ..EngineConfig::default()
+    };
+    let a = Engine::run(&Resample::default(), &pts, &capped).unwrap();
+    let b = Engine::run(&Jet::default(), &pts, &EngineConfig::default()).unwrap();
+    assert_eq!(a.points, b.points);
+    assert_eq!(a.report.cut_tiles, a.report.tiles);
+}
