@@ -15,6 +15,8 @@ pub mod denoise;
 pub mod error;
 pub mod geometry;
 pub mod io;
+#[cfg(feature = "las")]
+pub mod las;
 pub mod metrics;
 pub mod model;
 pub mod noise;

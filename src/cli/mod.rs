@@ -3,6 +3,10 @@
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "las")]
+mod bench_las;
+#[cfg(feature = "las")]
+mod clean;
 mod methods;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
@@ -29,6 +33,12 @@ pub struct Cli {
 pub enum Command {
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    /// Clean LAS/LAZ files out of core (only X/Y/Z change; every other byte is kept).
+    #[cfg(feature = "las")]
+    Clean(clean::Args),
+    /// Benchmark `clean` on a generated street scan (LAS and LAZ).
+    #[cfg(feature = "las")]
+    BenchLas(bench_las::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -43,6 +53,10 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::Methods(a) => methods::run(a),
+        #[cfg(feature = "las")]
+        Command::Clean(a) => clean::run(a),
+        #[cfg(feature = "las")]
+        Command::BenchLas(a) => bench_las::run(a),
     }
 }
 
