@@ -320,7 +320,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let next = AtomicUsize::new(0);
     let done: Mutex<Vec<(usize, Result<CleanSummary, String>)>> = Mutex::new(Vec::new());
-    let files_bar = (folder && jobs > 1).then(|| gpcd::util::progress::bar(pairs.len() as u64, "files"));
+    let files_bar =
+        (folder && jobs > 1).then(|| gpcd::util::progress::bar(pairs.len() as u64, "files"));
     std::thread::scope(|s| {
         for _ in 0..jobs {
             s.spawn(|| {

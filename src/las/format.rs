@@ -317,7 +317,8 @@ impl LasLayout {
             rd_f64(&header, off::OFFSET + 8),
             rd_f64(&header, off::OFFSET + 16),
         ];
-        if scale.iter().any(|s| !s.is_finite() || *s <= 0.0) || offset.iter().any(|o| !o.is_finite())
+        if scale.iter().any(|s| !s.is_finite() || *s <= 0.0)
+            || offset.iter().any(|o| !o.is_finite())
         {
             return Err(m(format!(
                 "coordinate scale {scale:?} / offset {offset:?} must be finite with positive scales"
@@ -395,7 +396,11 @@ impl LasLayout {
                 )),
             }
         } else {
-            if !self.vlrs.iter().any(|v| v.is(LASZIP_USER_ID, LASZIP_RECORD_ID)) {
+            if !self
+                .vlrs
+                .iter()
+                .any(|v| v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
+            {
                 return Err(malformed(
                     path,
                     "compressed point format bit set but no LASzip VLR",
@@ -590,22 +595,21 @@ impl OutputLayout {
             .collect();
         if displacement_field {
             if input.extra_bytes_vlr().is_none()
-                && input
-                    .evlrs
-                    .iter()
-                    .any(|e| e.record_id() == EXTRA_BYTES_RECORD_ID && e.user_id() == EXTRA_BYTES_USER_ID)
+                && input.evlrs.iter().any(|e| {
+                    e.record_id() == EXTRA_BYTES_RECORD_ID && e.user_id() == EXTRA_BYTES_USER_ID
+                })
             {
                 return Err(Error::invalid(
                     "--displacement-field",
                     "the input describes its extra bytes in an EVLR; adding a dimension there is not supported",
                 ));
             }
-            let desc = f32_descriptor(
-                DISPLACEMENT_NAME,
-                "gpcd denoise displacement length (m)",
-            );
+            let desc = f32_descriptor(DISPLACEMENT_NAME, "gpcd denoise displacement length (m)");
             let existing = input.extra_bytes_vlr().map(|i| input.vlrs[i].clone());
-            let mut data = existing.as_ref().map(|v| v.data().to_vec()).unwrap_or_default();
+            let mut data = existing
+                .as_ref()
+                .map(|v| v.data().to_vec())
+                .unwrap_or_default();
             data.truncate(data.len() / EXTRA_BYTES_DESCRIPTOR * EXTRA_BYTES_DESCRIPTOR);
             let described: usize = data
                 .chunks(EXTRA_BYTES_DESCRIPTOR)
@@ -622,7 +626,12 @@ impl OutputLayout {
                 .as_ref()
                 .map(|v| fixed_str(&v.bytes[22..54]))
                 .unwrap_or_else(|| "Extra Bytes".to_string());
-            let vlr = Vlr::new(EXTRA_BYTES_USER_ID, EXTRA_BYTES_RECORD_ID, &description, &data)?;
+            let vlr = Vlr::new(
+                EXTRA_BYTES_USER_ID,
+                EXTRA_BYTES_RECORD_ID,
+                &description,
+                &data,
+            )?;
             match vlrs
                 .iter()
                 .position(|v| v.is(EXTRA_BYTES_USER_ID, EXTRA_BYTES_RECORD_ID))
@@ -682,10 +691,21 @@ impl OutputLayout {
     ) -> Vec<u8> {
         let mut h = self.header.clone();
         let (lo, hi) = bounds.unwrap_or(([0.0; 3], [0.0; 3]));
+        // A bound that still encloses the points and is within one quantisation step of the
+        // input's (writers round bounds outward to the grid) keeps the input's bytes, so a
+        // run that moves nothing reproduces the header exactly.
+        let mut put = |o: usize, v: f64, outward: f64, step: f64| {
+            let old = rd_f64(&h, o);
+            let slack = (old - v) * outward;
+            let tol = 1e-9 * v.abs().max(1.0);
+            if !(slack >= -tol && slack <= step + tol) {
+                h[o..o + 8].copy_from_slice(&v.to_le_bytes());
+            }
+        };
         for a in 0..3 {
             let o = off::BOUNDS + 16 * a;
-            h[o..o + 8].copy_from_slice(&hi[a].to_le_bytes());
-            h[o + 8..o + 16].copy_from_slice(&lo[a].to_le_bytes());
+            put(o, hi[a], 1.0, input.scale[a]);
+            put(o + 8, lo[a], -1.0, input.scale[a]);
         }
         let mut new_pos = Vec::with_capacity(input.evlrs.len());
         let mut p = evlr_start;

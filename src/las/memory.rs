@@ -27,7 +27,9 @@ pub fn parse_size(s: &str) -> Result<u64> {
         other => {
             return Err(Error::invalid(
                 "size",
-                format!("unknown unit {other:?} in {s:?} (use B, KiB, MiB, GiB, TiB, KB, MB, GB, TB)"),
+                format!(
+                    "unknown unit {other:?} in {s:?} (use B, KiB, MiB, GiB, TiB, KB, MB, GB, TB)"
+                ),
             ));
         }
     };

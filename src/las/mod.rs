@@ -16,4 +16,6 @@ pub mod synth;
 pub mod tiling;
 
 pub use format::LasLayout;
-pub use pipeline::{CleanOptions, CleanSummary, ModelFrame, NOISE_CLASS, clean_file, estimate_spacing};
+pub use pipeline::{
+    CleanOptions, CleanSummary, ModelFrame, NOISE_CLASS, clean_file, estimate_spacing,
+};

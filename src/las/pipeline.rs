@@ -22,14 +22,16 @@
 //!
 //! Output order is the input order, so every point is written exactly once, where it was.
 
-use crate::denoise::{Denoiser, Engine, EngineConfig, FrameMode, Patch, PatchReport, StepControl, TileSpec};
+use crate::denoise::{
+    Denoiser, Engine, EngineConfig, FrameMode, Patch, PatchReport, StepControl, TileSpec,
+};
 use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
 use crate::io::atomic::write_atomic;
 use crate::las::format::{self, LasLayout, OutputLayout};
 use crate::las::memory;
 use crate::las::spill::{
-    PointResult, Rec, RecReader, RecWriter, ResultFile, Scratch, RES_NOISE, RES_WRITTEN,
+    PointResult, RES_NOISE, RES_WRITTEN, Rec, RecReader, RecWriter, ResultFile, Scratch,
 };
 use crate::las::tiling::{self, TilingParams, XyScale};
 use indicatif::ProgressBar;
@@ -250,7 +252,10 @@ fn guarded<T>(path: &Path, what: &str, f: impl FnOnce() -> Result<T>) -> Result<
                 .cloned()
                 .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "unknown panic".into());
-            Err(las_err(path, format!("corrupt {what}: decoder failed ({msg})")))
+            Err(las_err(
+                path,
+                format!("corrupt {what}: decoder failed ({msg})"),
+            ))
         }
     }
 }
@@ -286,7 +291,10 @@ fn for_each_chunk(
     if n != layout.n_points {
         return Err(las_err(
             path,
-            format!("the header's point counts disagree ({n} vs {})", layout.n_points),
+            format!(
+                "the header's point counts disagree ({n} vs {})",
+                layout.n_points
+            ),
         ));
     }
     let mut pd = las::PointDataBuilder::new()
@@ -539,7 +547,15 @@ pub fn clean_file(
     let t = Instant::now();
     {
         let _s = tracing::info_span!("write").entered();
-        write_output(&layout, &out_layout, output, &results, opts, plan.chunk, &mut summary)?;
+        write_output(
+            &layout,
+            &out_layout,
+            output,
+            &results,
+            opts,
+            plan.chunk,
+            &mut summary,
+        )?;
     }
     summary.times.write = t.elapsed().as_secs_f64();
     drop(results);
@@ -607,6 +623,14 @@ fn denoise_tile(
         ..EngineConfig::default()
     };
     let out = Engine::run(method, &local, &cfg)?;
+    tracing::debug!(
+        points = local.len(),
+        patches = out.report.tiles,
+        engine_halo = out.report.halo_points,
+        secs = out.report.elapsed.as_secs_f64(),
+        noise_scale,
+        "tile denoised"
+    );
     let mut res: Vec<PointResult> = Vec::with_capacity(recs.len());
     let mut flagged = 0u64;
     for (k, r) in recs.iter().enumerate() {

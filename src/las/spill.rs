@@ -126,9 +126,7 @@ impl RecReader {
         }
         let n = (self.buf.len() / REC_LEN).min(self.left as usize);
         let b = &mut self.buf[..n * REC_LEN];
-        self.r
-            .read_exact(b)
-            .map_err(|e| Error::io(&self.path, e))?;
+        self.r.read_exact(b).map_err(|e| Error::io(&self.path, e))?;
         out.extend(b.chunks_exact(REC_LEN).map(Rec::decode));
         self.left -= n as u64;
         Ok(true)
@@ -318,9 +316,21 @@ mod tests {
 
         let rf = ResultFile::create(&s.file("res"), 10).unwrap();
         let mut a = vec![
-            PointResult { idx: 7, xyz: [7, 7, 7], flags: RES_WRITTEN },
-            PointResult { idx: 2, xyz: [2, -2, 2], flags: RES_WRITTEN | RES_NOISE },
-            PointResult { idx: 3, xyz: [3, 3, 3], flags: RES_WRITTEN },
+            PointResult {
+                idx: 7,
+                xyz: [7, 7, 7],
+                flags: RES_WRITTEN,
+            },
+            PointResult {
+                idx: 2,
+                xyz: [2, -2, 2],
+                flags: RES_WRITTEN | RES_NOISE,
+            },
+            PointResult {
+                idx: 3,
+                xyz: [3, 3, 3],
+                flags: RES_WRITTEN,
+            },
         ];
         rf.write(&mut a).unwrap();
         let mut out = Vec::new();

@@ -10,7 +10,8 @@
 //! Coordinates are survey-like: a UTM-sized offset (512 000 E, 5 403 000 N, 250 m), scale
 //! 1 mm. Every other attribute the point format has (intensity, returns, flags, scanner
 //! channel, scan angle, user data, point source id, GPS time, RGB, NIR, waveform fields, extra
-//! bytes) is filled with varied values so that round-trip tests can compare bytes. The file is
+//! bytes) is filled with varied values so that round-trip tests can compare bytes; user data
+//! 255 marks the injected outliers (and only them). The file is
 //! written by the `las` crate's own writer (an implementation independent of the cleaner's).
 
 use crate::error::{Error, Result};
@@ -157,7 +158,8 @@ impl Scanner {
             let k = self.ray;
             self.ray += 1;
             let x = self.profile as f64 * self.spec.profile_step;
-            let theta = std::f64::consts::TAU * (k as f64 + 0.5) / self.spec.rays_per_profile as f64;
+            let theta =
+                std::f64::consts::TAU * (k as f64 + 0.5) / self.spec.rays_per_profile as f64;
             let Some((t, surface)) = cast(x, theta) else {
                 continue;
             };
@@ -183,7 +185,12 @@ impl Scanner {
     }
 }
 
-fn to_point(r: &Return, spec: &SynthSpec, rng: &mut Rng, fmt: &las::point::Format) -> Result<Point> {
+fn to_point(
+    r: &Return,
+    spec: &SynthSpec,
+    rng: &mut Rng,
+    fmt: &las::point::Format,
+) -> Result<Point> {
     let base_intensity = match r.surface {
         Surface::Road => 400.0,
         Surface::Facade => 1500.0,
@@ -200,7 +207,11 @@ fn to_point(r: &Return, spec: &SynthSpec, rng: &mut Rng, fmt: &las::point::Forma
         }
     };
     let extended = spec.format >= 6;
-    let nret = if extended { 1 + rng.below(7) as u8 } else { 1 + rng.below(5) as u8 };
+    let nret = if extended {
+        1 + rng.below(7) as u8
+    } else {
+        1 + rng.below(5) as u8
+    };
     let mut p = Point {
         x: r.p[0],
         y: r.p[1],
@@ -214,7 +225,8 @@ fn to_point(r: &Return, spec: &SynthSpec, rng: &mut Rng, fmt: &las::point::Forma
             las::point::ScanDirection::RightToLeft
         },
         is_edge_of_flight_line: rng.below(50) == 0,
-        classification: las::point::Classification::new(class).map_err(|e| Error::Other(e.to_string()))?,
+        classification: las::point::Classification::new(class)
+            .map_err(|e| Error::Other(e.to_string()))?,
         is_synthetic: rng.below(10) == 0,
         is_key_point: rng.below(10) == 0,
         is_withheld: rng.below(20) == 0,
@@ -222,7 +234,7 @@ fn to_point(r: &Return, spec: &SynthSpec, rng: &mut Rng, fmt: &las::point::Forma
         scanner_channel: if extended { rng.below(4) as u8 } else { 0 },
         scan_angle: ((r.theta.to_degrees() + 180.0).rem_euclid(360.0) - 180.0).clamp(-90.0, 90.0)
             as f32,
-        user_data: rng.below(256) as u8,
+        user_data: if r.outlier { 255 } else { rng.below(255) as u8 },
         point_source_id: 7 + rng.below(3) as u16,
         gps_time: fmt.has_gps_time.then_some(r.time),
         color: fmt.has_color.then(|| Color {
@@ -240,7 +252,9 @@ fn to_point(r: &Return, spec: &SynthSpec, rng: &mut Rng, fmt: &las::point::Forma
             z_t: rng.normal() as f32,
         }),
         nir: fmt.has_nir.then(|| rng.below(65536) as u16),
-        extra_bytes: (0..spec.extra_bytes).map(|_| rng.below(256) as u8).collect(),
+        extra_bytes: (0..spec.extra_bytes)
+            .map(|_| rng.below(256) as u8)
+            .collect(),
     };
     if spec.extra_bytes >= 4 {
         p.extra_bytes[..4].copy_from_slice(&(rng.normal() as f32).to_le_bytes());

@@ -198,6 +198,57 @@ pub fn auto_halo(cell_area: f64, counts: &[u64], engine_patch: (usize, f32)) -> 
     2.0 * engine_patch.1.max(0.0) as f64 * side
 }
 
+/// Splits `r` (more than one cell) in two: over both axes, every cut that leaves 30–70 % of
+/// the owned points on each side is scored by the points the two children will hold with
+/// their halos, and the cheapest wins (ties: closest to the median). A plain median cut
+/// tends to land on the densest line — a façade seen from above — and would then copy that
+/// whole line into the neighbour's halo.
+fn best_split(
+    r: Rect,
+    owned: &Prefix,
+    all: &Prefix,
+    hc: usize,
+    dims: [usize; 2],
+) -> Option<(Rect, Rect)> {
+    let total_owned = owned.rect(r);
+    let mut best: Option<(u64, u64, Rect, Rect)> = None;
+    for axis in 0..2 {
+        let (lo, hi) = if axis == 0 {
+            (r.i0, r.i1)
+        } else {
+            (r.j0, r.j1)
+        };
+        if hi - lo < 2 {
+            continue;
+        }
+        let cut = |k: usize| {
+            if axis == 0 {
+                (Rect { i1: k, ..r }, Rect { i0: k, ..r })
+            } else {
+                (Rect { j1: k, ..r }, Rect { j0: k, ..r })
+            }
+        };
+        let mut median: Option<(u64, u64, Rect, Rect)> = None;
+        for k in lo + 1..hi {
+            let (a, b) = cut(k);
+            let left = owned.rect(a);
+            let dev = (2 * left).abs_diff(total_owned);
+            let cost = all.rect(a.grown(hc, dims)) + all.rect(b.grown(hc, dims));
+            if median.is_none_or(|m| dev < m.1) {
+                median = Some((cost, dev, a, b));
+            }
+            // Within 30–70 %: |2·left − total| ≤ 0.4 · total.
+            if 5 * dev <= 2 * total_owned && best.is_none_or(|m| (cost, dev) < (m.0, m.1)) {
+                best = Some((cost, dev, a, b));
+            }
+        }
+        if best.is_none() {
+            best = median;
+        }
+    }
+    best.map(|(_, _, a, b)| (a, b))
+}
+
 /// Cuts tiles over the records of `source` (owned ones define ownership; all are context)
 /// whose owned points span `[lo, hi]` in X/Y, and writes one spill file per tile.
 pub fn partition(
@@ -210,12 +261,7 @@ pub fn partition(
     depth: u32,
 ) -> Result<Partition> {
     let _span = tracing::info_span!("partition", depth).entered();
-    let xy = |r: &Rec| {
-        [
-            r.xyz[0] as f64 * scale.0[0],
-            r.xyz[1] as f64 * scale.0[1],
-        ]
-    };
+    let xy = |r: &Rec| [r.xyz[0] as f64 * scale.0[0], r.xyz[1] as f64 * scale.0[1]];
     let mut grid = Grid::new(lo, hi, params.max_cells);
     // Histogram: owned counts decide ownership splits, all counts decide tile totals.
     let mut owned = vec![0u64; grid.n()];
@@ -265,25 +311,13 @@ pub fn partition(
             continue;
         }
         let total = p_all.rect(r.grown(hc, grid.dims));
-        let (wi, wj) = (r.i1 - r.i0, r.j1 - r.j0);
-        if total <= params.max_points || (wi == 1 && wj == 1) {
+        if total <= params.max_points || (r.i1 - r.i0 == 1 && r.j1 - r.j0 == 1) {
             leaves.push(r);
             continue;
         }
-        let along_i = wi >= wj && wi > 1 || wj == 1;
-        let half = p_owned.rect(r) / 2;
-        let (a, b) = if along_i {
-            let mut k = r.i0 + 1;
-            while k < r.i1 - 1 && p_owned.rect(Rect { i1: k, ..r }) < half {
-                k += 1;
-            }
-            (Rect { i1: k, ..r }, Rect { i0: k, ..r })
-        } else {
-            let mut k = r.j0 + 1;
-            while k < r.j1 - 1 && p_owned.rect(Rect { j1: k, ..r }) < half {
-                k += 1;
-            }
-            (Rect { j1: k, ..r }, Rect { j0: k, ..r })
+        let Some((a, b)) = best_split(r, &p_owned, &p_all, hc, grid.dims) else {
+            leaves.push(r);
+            continue;
         };
         // Push the second half first so tiles come out in a coherent sweep.
         stack.push(b);

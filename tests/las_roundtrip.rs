@@ -1,0 +1,258 @@
+//! Round trips through `gpcd::las::clean_file` on generated files (several point formats,
+//! extra bytes, VLRs, EVLRs, LAS and LAZ) and on the real samples in ../shared: every
+//! non-XYZ byte identical, VLRs/EVLRs kept, bounds right, noise classification right.
+
+mod las_support;
+
+use gpcd::denoise::laplacian::Laplacian;
+use gpcd::las::synth::{ORIGIN, SynthSpec, write_street_scan};
+use gpcd::las::{CleanOptions, clean_file};
+use gpcd::util::paths::shared_or_skip;
+use las_support::*;
+
+fn spec(format: u8, minor: u8, extra: u16, compress: bool, evlrs: usize) -> SynthSpec {
+    SynthSpec {
+        points: 20_000,
+        seed: format as u64 + 10 * minor as u64,
+        minor,
+        format,
+        extra_bytes: extra,
+        compress,
+        vlrs: true,
+        evlrs,
+        ..SynthSpec::default()
+    }
+}
+
+fn opts(budget_mib: u64) -> CleanOptions {
+    CleanOptions {
+        memory_budget: budget_mib << 20,
+        ..CleanOptions::default()
+    }
+}
+
+#[test]
+fn generated_formats_roundtrip_every_other_byte() {
+    let dir = scratch("las-rt");
+    // (format, minor, extra bytes, LAZ in, LAZ out, EVLRs, displacement field)
+    let cases = [
+        (1, 2, 0, false, false, 0, false),
+        (3, 2, 3, true, true, 0, false),
+        (0, 2, 0, false, true, 0, true),
+        (6, 4, 6, false, false, 2, false),
+        (7, 4, 4, true, true, 1, true),
+        (8, 4, 0, false, true, 2, false),
+        (8, 4, 5, true, false, 1, true),
+        (10, 4, 0, false, false, 1, false),
+    ];
+    for (fmt, minor, extra, laz_in, laz_out, evlrs, disp) in cases {
+        let ein = if laz_in { "laz" } else { "las" };
+        let eout = if laz_out { "laz" } else { "las" };
+        let input = dir.join(format!("in-{fmt}-{minor}-{extra}.{ein}"));
+        let output = dir.join(format!("out-{fmt}-{minor}-{extra}.{eout}"));
+        write_street_scan(&input, &spec(fmt, minor, extra, laz_in, evlrs)).unwrap();
+        let o = CleanOptions {
+            displacement_field: disp,
+            // Small budget: several tiles even for 20k points.
+            ..opts(24)
+        };
+        let s = clean_file(&input, &output, &Laplacian::default(), None, &o).unwrap();
+        assert_eq!(s.points_in, 20_000);
+        assert_eq!(s.points_out, 20_000);
+        let d = check_roundtrip(&input, &output, disp);
+        assert!(
+            d.moved > 15_000,
+            "format {fmt}: only {} points moved",
+            d.moved
+        );
+        assert_eq!(d.moved as u64, s.moved);
+        assert!((d.max_move - s.max_displacement).abs() < 1e-9);
+        assert_eq!(d.reclassified, 0);
+        let mut lo = std::fs::read_dir(&dir).unwrap().filter_map(|e| e.ok());
+        assert!(
+            !lo.any(|e| e.file_name().to_string_lossy().starts_with('.')),
+            "scratch left behind"
+        );
+    }
+}
+
+#[test]
+fn small_budget_tiles_match_one_big_tile_away_from_tile_borders() {
+    // The same file cleaned in one tile and in many tiles (with halos): points agree except
+    // for the few whose engine patches differ; the displacement statistics agree closely.
+    let dir = scratch("las-tiles");
+    let input = dir.join("in.las");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 60_000,
+            ..spec(1, 2, 0, false, 0)
+        },
+    )
+    .unwrap();
+    let big = clean_file(
+        &input,
+        &dir.join("big.las"),
+        &Laplacian::default(),
+        None,
+        &opts(1024),
+    )
+    .unwrap();
+    let small = clean_file(
+        &input,
+        &dir.join("small.las"),
+        &Laplacian::default(),
+        None,
+        &opts(20),
+    )
+    .unwrap();
+    assert_eq!(big.tiles, 1);
+    assert!(small.tiles >= 3, "{} tiles", small.tiles);
+    assert!(small.halo_points > 0);
+    let rel = (big.mean_displacement - small.mean_displacement).abs() / big.mean_displacement;
+    assert!(
+        rel < 0.05,
+        "mean displacement {} vs {}",
+        big.mean_displacement,
+        small.mean_displacement
+    );
+    check_roundtrip(&input, &dir.join("small.las"), false);
+}
+
+#[test]
+fn a_method_that_does_nothing_reproduces_the_file_exactly() {
+    let dir = scratch("las-keep");
+    for (fmt, minor, evlrs) in [(1u8, 2u8, 0usize), (6, 4, 2), (3, 3, 0)] {
+        let input = dir.join(format!("in{fmt}.las"));
+        let output = dir.join(format!("out{fmt}.las"));
+        write_street_scan(&input, &spec(fmt, minor, 2, false, evlrs)).unwrap();
+        let s = clean_file(&input, &output, &Keep, None, &opts(64)).unwrap();
+        assert_eq!(s.moved, 0);
+        let (a, b) = (
+            std::fs::read(&input).unwrap(),
+            std::fs::read(&output).unwrap(),
+        );
+        let first = a.iter().zip(&b).position(|(x, y)| x != y);
+        assert!(
+            a.len() == b.len() && first.is_none(),
+            "format {fmt}: LAS in, LAS out, nothing moved: the bytes must be identical \
+             (lengths {} / {}, first difference at byte {first:?})",
+            a.len(),
+            b.len()
+        );
+    }
+}
+
+#[test]
+fn denoising_reduces_noise_on_the_road() {
+    // Road points (class 2) lie on z = 0 in the scene; their spread must shrink.
+    let dir = scratch("las-road");
+    let input = dir.join("in.laz");
+    let output = dir.join("out.laz");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 50_000,
+            outlier_fraction: 0.0,
+            ..spec(7, 4, 0, true, 0)
+        },
+    )
+    .unwrap();
+    clean_file(&input, &output, &Laplacian::default(), None, &opts(64)).unwrap();
+    let rms = |p: &std::path::Path| {
+        let mut r = las::Reader::from_path(p).unwrap();
+        let pd = r.read_all().unwrap();
+        let (mut s, mut n) = (0.0, 0usize);
+        for ((z, y), c) in pd.z().zip(pd.y()).zip(pd.classification()) {
+            if c == 2 && (y - ORIGIN[1]).abs() < 3.0 {
+                s += (z - ORIGIN[2]).powi(2);
+                n += 1;
+            }
+        }
+        assert!(n > 1000);
+        (s / n as f64).sqrt()
+    };
+    let (before, after) = (rms(&input), rms(&output));
+    assert!(before > 0.01, "input noise {before}");
+    assert!(after < 0.6 * before, "road rms {before} -> {after}");
+}
+
+#[test]
+fn classify_noise_marks_outliers_as_class_7_and_keeps_them_in_place() {
+    let dir = scratch("las-noise");
+    for (fmt, minor) in [(1u8, 2u8), (3, 2), (6, 4), (8, 4)] {
+        let input = dir.join(format!("in{fmt}.las"));
+        let output = dir.join(format!("out{fmt}.laz"));
+        write_street_scan(
+            &input,
+            &SynthSpec {
+                points: 30_000,
+                outlier_fraction: 0.01,
+                ..spec(fmt, minor, 0, false, 0)
+            },
+        )
+        .unwrap();
+        let flagger = KnnOutlier { k: 8, factor: 6.0 };
+        let o = CleanOptions {
+            classify_noise: true,
+            ..opts(64)
+        };
+        let s = clean_file(&input, &output, &Keep, Some(&flagger), &o).unwrap();
+        let d = check_roundtrip(&input, &output, false);
+        assert_eq!(d.moved, 0, "a flag-only run moves nothing");
+        let changed: u64 = s.class_changes.iter().map(|c| c.2).sum();
+        assert_eq!(changed as usize, d.reclassified);
+        assert!(s.class_changes.iter().all(|c| c.1 == 7));
+        // Injected outliers carry user data 255 in the synthetic scans.
+        let ud = if fmt <= 5 { 17 } else { 17 };
+        let (mut tp, mut truth) = (0, 0);
+        for (a, b) in &d.pairs {
+            if a[ud] == 255 {
+                truth += 1;
+                tp += usize::from(gpcd::las::format::classification(fmt, b) == 7);
+            }
+        }
+        assert!(truth > 200);
+        let recall = tp as f64 / truth as f64;
+        let precision = tp as f64 / d.reclassified.max(1) as f64;
+        assert!(
+            recall > 0.8 && precision > 0.5,
+            "format {fmt}: recall {recall}, precision {precision}"
+        );
+    }
+}
+
+#[test]
+fn shared_samples_roundtrip() {
+    for name in ["autzen_trim.laz", "simple.las", "32-1-472-150-76.laz"] {
+        let Some(input) = shared_or_skip(
+            &format!("data/lidar-las/{name}"),
+            "shared_samples_roundtrip",
+        ) else {
+            return;
+        };
+        let dir = scratch("las-samples");
+        for (ext, disp) in [("las", false), ("laz", true)] {
+            let output = dir.join(format!("{name}.out.{ext}"));
+            let s = clean_file(
+                &input,
+                &output,
+                &Laplacian::default(),
+                None,
+                &CleanOptions {
+                    displacement_field: disp,
+                    ..opts(32)
+                },
+            )
+            .unwrap();
+            let d = check_roundtrip(&input, &output, disp);
+            assert_eq!(d.points as u64, s.points_in);
+            assert!(
+                d.moved * 2 > d.points,
+                "{name}: {} of {} moved",
+                d.moved,
+                d.points
+            );
+        }
+    }
+}
