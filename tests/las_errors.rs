@@ -1,0 +1,206 @@
+//! Bad inputs through the `gpcd clean` binary: one clear `error:` line, exit code 2, and no
+//! output (nor scratch) left behind — an existing output file stays as it was.
+
+mod las_support;
+
+use gpcd::las::synth::{SynthSpec, write_street_scan};
+use las_support::scratch;
+use std::path::Path;
+use std::process::Command;
+
+fn clean(input: &Path, output: &Path) -> (i32, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .arg("clean")
+        .arg(input)
+        .arg("-o")
+        .arg(output)
+        .args(["--max-memory", "256MiB"])
+        .output()
+        .unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stderr).into_owned(),
+    )
+}
+
+/// Runs a failing clean and checks the promises; returns stderr.
+fn fails(input: &Path, dir: &Path, expect: &str) -> String {
+    let output = dir.join("out.laz");
+    std::fs::write(&output, b"previous result").unwrap();
+    let (code, err) = clean(input, &output);
+    assert_eq!(code, 2, "exit code for {}: {err}", input.display());
+    let line = err
+        .lines()
+        .find(|l| l.starts_with("error: "))
+        .unwrap_or_else(|| panic!("no error line in {err:?}"));
+    assert!(line.contains(expect), "{line:?} should mention {expect:?}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert_eq!(
+        std::fs::read(&output).unwrap(),
+        b"previous result",
+        "output untouched"
+    );
+    let leftovers: Vec<String> = std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect();
+    assert!(
+        leftovers.is_empty(),
+        "scratch/temp files left: {leftovers:?}"
+    );
+    line.to_string()
+}
+
+fn good_file(dir: &Path, name: &str, compress: bool, format: u8, minor: u8) -> Vec<u8> {
+    let p = dir.join(name);
+    write_street_scan(
+        &p,
+        &SynthSpec {
+            points: 5000,
+            compress,
+            format,
+            minor,
+            evlrs: usize::from(minor == 4),
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    std::fs::read(&p).unwrap()
+}
+
+#[test]
+fn truncated_files_are_reported_and_leave_no_output() {
+    let dir = scratch("las-trunc");
+    let las = good_file(&dir, "good.las", false, 3, 2);
+    let laz = good_file(&dir, "good.laz", true, 7, 4);
+    let laz12 = good_file(&dir, "good12.laz", true, 3, 2);
+    std::fs::remove_file(dir.join("good12.laz")).unwrap();
+    std::fs::remove_file(dir.join("good.las")).unwrap();
+    std::fs::remove_file(dir.join("good.laz")).unwrap();
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        ("half.las", las[..las.len() / 2].to_vec(), "truncated"),
+        (
+            "one-byte-short.las",
+            las[..las.len() - 1].to_vec(),
+            "truncated",
+        ),
+        ("header-only.las", las[..200].to_vec(), "truncated header"),
+        ("empty.las", Vec::new(), "truncated header"),
+        ("half.laz", laz[..laz.len() / 2].to_vec(), "truncated"),
+        (
+            "no-points.laz",
+            laz[..laz.len() * 9 / 10].to_vec(),
+            "truncated",
+        ),
+        (
+            "chunks.laz",
+            laz12[..laz12.len() * 2 / 3].to_vec(),
+            "chunk table",
+        ),
+        ("vlrs-only.laz", laz12[..1000].to_vec(), "truncated"),
+    ];
+    for (name, bytes, expect) in cases {
+        let sub = dir.join(name.replace('.', "_"));
+        std::fs::create_dir_all(&sub).unwrap();
+        let input = sub.join(name);
+        std::fs::write(&input, bytes).unwrap();
+        let line = fails(&input, &sub, expect);
+        assert!(line.contains(name), "{line:?} names the file");
+    }
+}
+
+#[test]
+fn corrupted_headers_are_reported_and_leave_no_output() {
+    let dir = scratch("las-corrupt");
+    let good = good_file(&dir, "good.las", false, 1, 2);
+    std::fs::remove_file(dir.join("good.las")).unwrap();
+    let patch = |o: usize, v: &[u8]| {
+        let mut b = good.clone();
+        b[o..o + v.len()].copy_from_slice(v);
+        b
+    };
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        ("signature", patch(0, b"LASX"), "signature"),
+        ("version", patch(24, &[2, 0]), "unsupported LAS version 2.0"),
+        ("format", patch(104, &[42]), "unsupported point format 42"),
+        (
+            "record-length",
+            patch(105, &10u16.to_le_bytes()),
+            "shorter than point format 1",
+        ),
+        (
+            "header-size",
+            patch(94, &100u16.to_le_bytes()),
+            "header size",
+        ),
+        (
+            "offset",
+            patch(96, &u32::MAX.to_le_bytes()),
+            "offset to point data",
+        ),
+        ("vlr-count", patch(100, &1000u32.to_le_bytes()), "VLR"),
+        ("scale", patch(131, &0f64.to_le_bytes()), "scale"),
+        ("nan-offset", patch(155, &f64::NAN.to_le_bytes()), "offset"),
+        (
+            "point-count",
+            patch(107, &u32::MAX.to_le_bytes()),
+            "truncated",
+        ),
+    ];
+    for (name, bytes, expect) in cases {
+        let sub = dir.join(name);
+        std::fs::create_dir_all(&sub).unwrap();
+        let input = sub.join(format!("{name}.las"));
+        std::fs::write(&input, bytes).unwrap();
+        fails(&input, &sub, expect);
+    }
+}
+
+#[test]
+fn bad_arguments_exit_2() {
+    let dir = scratch("las-args");
+    good_file(&dir, "in.las", false, 6, 4);
+    let input = dir.join("in.las");
+    let (code, err) = clean(&input, &dir.join("out.xyz"));
+    assert_eq!(code, 2);
+    assert!(err.contains(".las or .laz"), "{err}");
+    let (code, err) = clean(&input, &input);
+    assert_eq!(code, 2);
+    assert!(err.contains("overwrite the input"), "{err}");
+    let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .args(["clean"])
+        .arg(&input)
+        .arg("-o")
+        .arg(dir.join("o.las"))
+        .args(["--max-memory", "1MiB"])
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("max-memory"));
+    assert!(!dir.join("o.las").exists());
+}
+
+#[test]
+fn a_file_without_points_is_cleaned_to_a_file_without_points() {
+    let dir = scratch("las-empty");
+    let input = dir.join("none.las");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 0,
+            evlrs: 1,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    for ext in ["las", "laz"] {
+        let output = dir.join(format!("out.{ext}"));
+        let (code, err) = clean(&input, &output);
+        assert_eq!(code, 0, "{err}");
+        let r = las::Reader::from_path(&output).unwrap();
+        assert_eq!(r.header().number_of_points(), 0);
+        las_support::check_roundtrip(&input, &output, false);
+    }
+}
