@@ -273,9 +273,14 @@ impl LasLayout {
             .map_err(|e| Error::io(path, e))?;
 
         let offset_to_points = rd_u32(&header, off::OFFSET_TO_POINTS) as u64;
-        if offset_to_points < header_size || offset_to_points > file_len {
+        if offset_to_points < header_size {
             return Err(m(format!(
-                "offset to point data {offset_to_points} lies outside [{header_size}, {file_len}]"
+                "offset to point data {offset_to_points} lies inside the {header_size}-byte header"
+            )));
+        }
+        if offset_to_points > file_len {
+            return Err(m(format!(
+                "truncated, or a corrupt offset to point data: the points should start at byte {offset_to_points} but the file ends at {file_len}"
             )));
         }
         let raw_format = header[off::FORMAT];
