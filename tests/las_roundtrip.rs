@@ -204,7 +204,7 @@ fn classify_noise_marks_outliers_as_class_7_and_keeps_them_in_place() {
         assert_eq!(changed as usize, d.reclassified);
         assert!(s.class_changes.iter().all(|c| c.1 == 7));
         // Injected outliers carry user data 255 in the synthetic scans.
-        let ud = if fmt <= 5 { 17 } else { 17 };
+        let ud = 17; // user data, formats 0–10
         let (mut tp, mut truth) = (0, 0);
         for (a, b) in &d.pairs {
             if a[ud] == 255 {

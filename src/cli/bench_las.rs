@@ -3,6 +3,7 @@
 
 use anyhow::Context;
 use gpcd::denoise::registry::{MethodSpec, build};
+use gpcd::denoise::{Denoiser, Patch, PatchReport, StepControl};
 use gpcd::las::memory::{mib, parse_size, peak_rss};
 use gpcd::las::synth::{SynthSpec, write_street_scan};
 use gpcd::las::{CleanOptions, clean_file};
@@ -20,7 +21,8 @@ pub struct Args {
     #[arg(long, default_value = "target/bench-las")]
     pub dir: PathBuf,
 
-    /// Method to run (see `gpcd methods`).
+    /// Method to run (see `gpcd methods`), or `io-only`: a method that moves nothing, to
+    /// measure the pipeline itself (scan, tiling, spills, write).
     #[arg(long, default_value = "laplacian")]
     pub method: String,
 
@@ -45,6 +47,18 @@ pub struct Args {
     pub generate_only: bool,
 }
 
+/// Moves nothing (reports no step run), so the engine hands every point back bit for bit.
+struct IoOnly;
+
+impl Denoiser for IoOnly {
+    fn name(&self) -> &str {
+        "io-only"
+    }
+    fn denoise_patch(&self, _p: &mut Patch<'_>, _c: &StepControl) -> gpcd::Result<PatchReport> {
+        Ok(PatchReport::default())
+    }
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
@@ -62,7 +76,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             })
             .collect::<anyhow::Result<_>>()?,
     };
-    let method = build(&spec)?;
+    let method: Box<dyn Denoiser> = if args.method == "io-only" {
+        Box::new(IoOnly)
+    } else {
+        build(&spec)?
+    };
     println!(
         "| input | points | MB | method | wall s | points/s | scan | partition | denoise | write | peak RSS |"
     );

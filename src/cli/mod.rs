@@ -35,7 +35,7 @@ pub enum Command {
     Methods(methods::Args),
     /// Clean LAS/LAZ files out of core (only X/Y/Z change; every other byte is kept).
     #[cfg(feature = "las")]
-    Clean(clean::Args),
+    Clean(Box<clean::Args>),
     /// Benchmark `clean` on a generated street scan (LAS and LAZ).
     #[cfg(feature = "las")]
     BenchLas(bench_las::Args),
@@ -54,7 +54,7 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::Methods(a) => methods::run(a),
         #[cfg(feature = "las")]
-        Command::Clean(a) => clean::run(a),
+        Command::Clean(a) => clean::run(*a),
         #[cfg(feature = "las")]
         Command::BenchLas(a) => bench_las::run(a),
     }
