@@ -12,7 +12,7 @@ use las_support::*;
 
 fn spec(format: u8, minor: u8, extra: u16, compress: bool, evlrs: usize) -> SynthSpec {
     SynthSpec {
-        points: 20_000,
+        points: 40_000,
         seed: format as u64 + 10 * minor as u64,
         minor,
         format,
@@ -53,12 +53,13 @@ fn generated_formats_roundtrip_every_other_byte() {
         write_street_scan(&input, &spec(fmt, minor, extra, laz_in, evlrs)).unwrap();
         let o = CleanOptions {
             displacement_field: disp,
-            // Small budget: several tiles even for 20k points.
-            ..opts(24)
+            // Small budget: several tiles.
+            ..opts(20)
         };
         let s = clean_file(&input, &output, &Laplacian::default(), None, &o).unwrap();
-        assert_eq!(s.points_in, 20_000);
-        assert_eq!(s.points_out, 20_000);
+        assert_eq!(s.points_in, 40_000);
+        assert_eq!(s.points_out, 40_000);
+        assert!(s.tiles > 1, "{} tiles", s.tiles);
         let d = check_roundtrip(&input, &output, disp);
         assert!(
             d.moved > 15_000,
@@ -255,4 +256,103 @@ fn shared_samples_roundtrip() {
             );
         }
     }
+}
+
+/// Moves every point by +`dx` model units along x and records the patch scale seen.
+struct ShiftX {
+    dx: f32,
+    scale_seen: std::sync::Mutex<Vec<f64>>,
+    max_abs: std::sync::Mutex<f32>,
+}
+
+impl gpcd::denoise::Denoiser for ShiftX {
+    fn name(&self) -> &str {
+        "shift-x"
+    }
+    fn denoise_patch(
+        &self,
+        p: &mut gpcd::denoise::Patch<'_>,
+        _c: &gpcd::denoise::StepControl,
+    ) -> gpcd::Result<gpcd::denoise::PatchReport> {
+        self.scale_seen.lock().unwrap().push(p.units_per_model_unit);
+        let mut m = self.max_abs.lock().unwrap();
+        for q in p.points.iter_mut() {
+            *m = m.max(q[0].abs()).max(q[1].abs()).max(q[2].abs());
+            q[0] += self.dx;
+        }
+        Ok(gpcd::denoise::PatchReport {
+            steps_done: 1,
+            steps_planned: 1,
+        })
+    }
+}
+
+#[test]
+fn model_frame_maps_the_noise_scale_and_restores_survey_coordinates_exactly() {
+    let dir = scratch("las-frame");
+    let input = dir.join("in.las");
+    write_street_scan(&input, &spec(6, 4, 0, false, 0)).unwrap();
+    // Given noise 0.03 m, model noise 0.015 → 2 m per model unit; +0.5 unit = +1 m = +1000 raw.
+    let shift = ShiftX {
+        dx: 0.5,
+        scale_seen: Default::default(),
+        max_abs: Default::default(),
+    };
+    let o = CleanOptions {
+        noise_scale: Some(0.03),
+        frame: gpcd::las::ModelFrame::Model {
+            noise_fraction: 0.015,
+        },
+        ..opts(20)
+    };
+    let output = dir.join("out.las");
+    let s = clean_file(&input, &output, &shift, None, &o).unwrap();
+    assert!(s.tiles > 1);
+    assert!(
+        shift
+            .scale_seen
+            .lock()
+            .unwrap()
+            .iter()
+            .all(|&u| (u - 2.0).abs() < 1e-12)
+    );
+    // Patches are centred: model coordinates stay small although the file sits at 512 km / 5403 km.
+    assert!(*shift.max_abs.lock().unwrap() < 20.0);
+    let d = check_roundtrip(&input, &output, false);
+    for (a, b) in &d.pairs {
+        let (xa, xb) = (gpcd::las::format::xyz_raw(a), gpcd::las::format::xyz_raw(b));
+        assert_eq!([xb[0] - xa[0], xb[1] - xa[1], xb[2] - xa[2]], [1000, 0, 0]);
+    }
+    assert!((s.mean_displacement - 1.0).abs() < 1e-12);
+
+    // Estimated noise scale: the median nearest-neighbour spacing, per tile.
+    let shift = ShiftX {
+        dx: 0.0,
+        scale_seen: Default::default(),
+        max_abs: Default::default(),
+    };
+    let o = CleanOptions {
+        noise_scale: None,
+        ..o
+    };
+    let s = clean_file(&input, &dir.join("out2.las"), &shift, None, &o).unwrap();
+    let ns = s.noise_scale.unwrap();
+    assert!(!s.noise_scale_given);
+    assert!(ns[0] > 0.002 && ns[2] < 0.2, "spacing estimates {ns:?}");
+    for &u in shift.scale_seen.lock().unwrap().iter() {
+        assert!(u >= ns[0] / 0.015 - 1e-9 && u <= ns[2] / 0.015 + 1e-9);
+    }
+    assert_eq!(s.moved, 0, "a zero shift moves nothing, bit for bit");
+}
+
+#[test]
+fn spacing_estimate_matches_a_regular_grid() {
+    // Grid with 5 cm spacing: the nearest other point is 5 cm away everywhere.
+    let pts: Vec<[f32; 3]> = (0..10_000)
+        .map(|i| [(i % 100) as f32 * 0.05, (i / 100) as f32 * 0.05, 0.0])
+        .collect();
+    let s = gpcd::las::estimate_spacing(&pts, 500).unwrap();
+    assert!((s - 0.05).abs() < 1e-6, "{s}");
+    assert_eq!(gpcd::las::estimate_spacing(&[[1.0, 2.0, 3.0]], 10), None);
+    assert_eq!(gpcd::las::estimate_spacing(&[[1.0, 2.0, 3.0]; 5], 10), None);
 }

@@ -139,13 +139,13 @@ fn print_summary(s: &CleanSummary) {
         "  method {}: moved {} points, mean displacement {:.4} m, max {:.4} m",
         s.method, s.moved, s.mean_displacement, s.max_displacement
     );
-    let ns = if s.noise_scale_given {
-        format!("{:.4} m (given)", s.noise_scale[0])
-    } else {
-        format!(
+    let ns = match s.noise_scale {
+        Some(n) if s.noise_scale_given => format!("{:.4} m (given)", n[0]),
+        Some(n) => format!(
             "{:.4} m median of per-tile estimates ({:.4}..{:.4})",
-            s.noise_scale[1], s.noise_scale[0], s.noise_scale[2]
-        )
+            n[1], n[0], n[2]
+        ),
+        None => "not used (metres frame)".to_string(),
     };
     println!(
         "  tiles {} (largest {} points, limit {}), halo {:.2} m ({} halo points), noise scale {ns}",

@@ -161,8 +161,9 @@ pub struct CleanSummary {
     pub halo_width: f64,
     /// Tiles that could not be split to the limit.
     pub oversize_tiles: usize,
-    /// Noise scale (file units): given, or the per-tile estimates' minimum / median / maximum.
-    pub noise_scale: [f64; 3],
+    /// Noise scale (file units): given, or the per-tile estimates' minimum / median / maximum;
+    /// `None` when neither given nor needed (the metres frame).
+    pub noise_scale: Option<[f64; 3]>,
     /// Whether `noise_scale` was given rather than estimated.
     pub noise_scale_given: bool,
     /// Frame used.
@@ -532,14 +533,14 @@ pub fn clean_file(
             summary.halo_points += tile.total - tile.owned;
             summary.flagged += r.flagged;
             summary.cut_patches += r.cut;
-            scales.push(r.noise_scale);
+            scales.extend(r.noise_scale);
             pb.inc(tile.owned);
         }
         pb.finish_and_clear();
     }
     scales.sort_by(|a, b| a.total_cmp(b));
     if let (Some(f), Some(l)) = (scales.first(), scales.last()) {
-        summary.noise_scale = [*f, scales[scales.len() / 2], *l];
+        summary.noise_scale = Some([*f, scales[scales.len() / 2], *l]);
     }
     summary.times.denoise = t.elapsed().as_secs_f64();
 
@@ -568,7 +569,7 @@ pub fn clean_file(
 struct TileOutcome {
     flagged: u64,
     cut: usize,
-    noise_scale: f64,
+    noise_scale: Option<f64>,
 }
 
 fn denoise_tile(
@@ -605,16 +606,20 @@ fn denoise_tile(
             ]
         })
         .collect();
-    let noise_scale = match opts.noise_scale {
-        Some(s) => s,
-        None => estimate_spacing(&local, 20_000).unwrap_or(layout.scale[0].max(1e-6)),
+    // The noise scale only matters to the model frame; classical methods work in metres.
+    let noise_scale = match (opts.noise_scale, opts.frame) {
+        (Some(s), _) => Some(s),
+        (None, ModelFrame::Model { .. }) => {
+            Some(estimate_spacing(&local, 20_000).unwrap_or(layout.scale[0].max(1e-6)))
+        }
+        (None, ModelFrame::Metres) => None,
     };
-    let frame = match opts.frame {
-        ModelFrame::Metres => FrameMode::Metric {
-            units_per_model_unit: 1.0,
+    let frame = match (opts.frame, noise_scale) {
+        (ModelFrame::Model { noise_fraction }, Some(s)) => FrameMode::Metric {
+            units_per_model_unit: s / noise_fraction,
         },
-        ModelFrame::Model { noise_fraction } => FrameMode::Metric {
-            units_per_model_unit: noise_scale / noise_fraction,
+        _ => FrameMode::Metric {
+            units_per_model_unit: 1.0,
         },
     };
     let cfg = EngineConfig {
