@@ -333,6 +333,28 @@ fn for_each_chunk(
     Ok(())
 }
 
+/// Streams the raw records spilled during the scan (LAZ input: decoded once, not twice).
+fn for_each_spilled_chunk(
+    path: &Path,
+    record_len: usize,
+    n: u64,
+    chunk: usize,
+    mut f: impl FnMut(u64, &[u8]) -> Result<()>,
+) -> Result<()> {
+    let mut r =
+        BufReader::with_capacity(1 << 20, File::open(path).map_err(|e| Error::io(path, e))?);
+    let mut buf = Vec::new();
+    let mut done = 0u64;
+    while done < n {
+        let m = (chunk as u64).min(n - done) as usize;
+        buf.resize(m * record_len, 0);
+        r.read_exact(&mut buf).map_err(|e| Error::io(path, e))?;
+        f(done, &buf)?;
+        done += m as u64;
+    }
+    Ok(())
+}
+
 fn bar(opts: &CleanOptions, n: u64, stage: &str) -> ProgressBar {
     let pb = if opts.progress {
         crate::util::progress::bar(n, "points")
@@ -458,10 +480,20 @@ pub fn clean_file(
     // 1. Scan.
     let t = Instant::now();
     let spill_path = scratch.file("spill");
+    // LAZ input: keep the decoded records so the write pass need not decode again (trades
+    // `record_len` bytes of scratch disk per point for one full decompression).
+    let raw_spill_path = layout.compressed.then(|| scratch.file("records"));
     let (lo, hi) = {
         let _s = tracing::info_span!("scan").entered();
         let pb = bar(opts, n, "scan");
         let mut w = RecWriter::create(&spill_path, 1 << 20)?;
+        let mut raw_spill = match &raw_spill_path {
+            Some(p) => Some(std::io::BufWriter::with_capacity(
+                1 << 20,
+                File::create(p).map_err(|e| Error::io(p, e))?,
+            )),
+            None => None,
+        };
         let mut lo = [i32::MAX; 3];
         let mut hi = [i32::MIN; 3];
         let rl = layout.record_len as usize;
@@ -478,10 +510,16 @@ pub fn clean_file(
                     xyz,
                 })?;
             }
+            if let (Some(rs), Some(p)) = (raw_spill.as_mut(), raw_spill_path.as_ref()) {
+                rs.write_all(raw).map_err(|e| Error::io(p, e))?;
+            }
             pb.inc((raw.len() / rl) as u64);
             Ok(())
         })?;
         w.finish()?;
+        if let (Some(mut rs), Some(p)) = (raw_spill, raw_spill_path.as_ref()) {
+            rs.flush().map_err(|e| Error::io(p, e))?;
+        }
         pb.finish_and_clear();
         (lo, hi)
     };
@@ -553,6 +591,7 @@ pub fn clean_file(
             &out_layout,
             output,
             &results,
+            raw_spill_path.as_deref(),
             opts,
             plan.chunk,
             &mut summary,
@@ -686,6 +725,7 @@ fn write_output(
     ol: &OutputLayout,
     output: &Path,
     results: &ResultFile,
+    raw_spill: Option<&Path>,
     opts: &CleanOptions,
     chunk: usize,
     summary: &mut CleanSummary,
@@ -719,7 +759,7 @@ fn write_output(
             ),
             None => Sink::Las(&mut *w),
         };
-        for_each_chunk(layout, chunk, |first, raw| {
+        let patch_chunk = |first: u64, raw: &[u8]| -> Result<()> {
             let m = raw.len() / rl;
             res_reader.read(m, &mut res)?;
             out.clear();
@@ -771,7 +811,11 @@ fn write_output(
             written += m as u64;
             pb.inc(m as u64);
             Ok(())
-        })?;
+        };
+        match raw_spill {
+            Some(p) => for_each_spilled_chunk(p, rl, n, chunk, patch_chunk)?,
+            None => for_each_chunk(layout, chunk, patch_chunk)?,
+        }
         if let Sink::Laz(mut c) = sink {
             c.done().map_err(|e| Error::invalid("LAZ", e.to_string()))?;
         }
