@@ -356,3 +356,35 @@ fn spacing_estimate_matches_a_regular_grid() {
     assert_eq!(gpcd::las::estimate_spacing(&[[1.0, 2.0, 3.0]], 10), None);
     assert_eq!(gpcd::las::estimate_spacing(&[[1.0, 2.0, 3.0]; 5], 10), None);
 }
+
+#[test]
+fn las13_waveform_packet_record_follows_its_evlr() {
+    // LAS 1.3, point format 4 (waveform fields) with an internal waveform data packet record:
+    // an EVLR after the points that the header's waveform pointer (byte 227) addresses.
+    let dir = scratch("las-wdp");
+    let input = dir.join("wave.las");
+    write_street_scan(&input, &SynthSpec { points: 6000, ..spec(4, 3, 0, false, 0) }).unwrap();
+    let mut bytes = std::fs::read(&input).unwrap();
+    let at = bytes.len() as u64;
+    let mut evlr = vec![0u8; 60];
+    evlr[2..11].copy_from_slice(b"LASF_Spec");
+    evlr[18..20].copy_from_slice(&65535u16.to_le_bytes());
+    let payload: Vec<u8> = (0..5000u32).map(|i| (i * 7 % 251) as u8).collect();
+    evlr[20..28].copy_from_slice(&(payload.len() as u64).to_le_bytes());
+    bytes.extend_from_slice(&evlr);
+    bytes.extend_from_slice(&payload);
+    bytes[227..235].copy_from_slice(&at.to_le_bytes());
+    bytes[6] |= 2; // global encoding: waveform data internal
+    std::fs::write(&input, &bytes).unwrap();
+
+    for ext in ["las", "laz"] {
+        let output = dir.join(format!("out.{ext}"));
+        clean_file(&input, &output, &Laplacian::default(), None, &opts(64)).unwrap();
+        check_roundtrip(&input, &output, false);
+        let out = std::fs::read(&output).unwrap();
+        let wp = u64::from_le_bytes(out[227..235].try_into().unwrap()) as usize;
+        assert_eq!(&out[wp..wp + 60], &evlr[..], "{ext}: waveform pointer addresses the EVLR");
+        assert_eq!(&out[wp + 60..], &payload[..]);
+        assert_eq!(out[6] & 2, 2, "global encoding kept");
+    }
+}
