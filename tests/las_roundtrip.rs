@@ -363,7 +363,14 @@ fn las13_waveform_packet_record_follows_its_evlr() {
     // an EVLR after the points that the header's waveform pointer (byte 227) addresses.
     let dir = scratch("las-wdp");
     let input = dir.join("wave.las");
-    write_street_scan(&input, &SynthSpec { points: 6000, ..spec(4, 3, 0, false, 0) }).unwrap();
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 6000,
+            ..spec(4, 3, 0, false, 0)
+        },
+    )
+    .unwrap();
     let mut bytes = std::fs::read(&input).unwrap();
     let at = bytes.len() as u64;
     let mut evlr = vec![0u8; 60];
@@ -383,7 +390,11 @@ fn las13_waveform_packet_record_follows_its_evlr() {
         check_roundtrip(&input, &output, false);
         let out = std::fs::read(&output).unwrap();
         let wp = u64::from_le_bytes(out[227..235].try_into().unwrap()) as usize;
-        assert_eq!(&out[wp..wp + 60], &evlr[..], "{ext}: waveform pointer addresses the EVLR");
+        assert_eq!(
+            &out[wp..wp + 60],
+            &evlr[..],
+            "{ext}: waveform pointer addresses the EVLR"
+        );
         assert_eq!(&out[wp + 60..], &payload[..]);
         assert_eq!(out[6] & 2, 2, "global encoding kept");
     }

@@ -5,9 +5,9 @@ use clap::{Parser, Subcommand};
 
 #[cfg(feature = "las")]
 mod bench_las;
+mod bench_metrics;
 #[cfg(feature = "las")]
 mod clean;
-mod bench_metrics;
 mod common;
 mod demo;
 mod eval;

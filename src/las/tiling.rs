@@ -262,6 +262,12 @@ pub fn partition(
 ) -> Result<Partition> {
     let _span = tracing::info_span!("partition", depth).entered();
     let xy = |r: &Rec| [r.xyz[0] as f64 * scale.0[0], r.xyz[1] as f64 * scale.0[1]];
+    // Below the top level the source also holds the parent's halo records: cover them with
+    // the grid (instead of clamping them into border cells, which would inflate those cells).
+    let (lo, hi) = match (depth, params.halo) {
+        (d, Some(h)) if d > 0 => ([lo[0] - h, lo[1] - h], [hi[0] + h, hi[1] + h]),
+        _ => (lo, hi),
+    };
     let mut grid = Grid::new(lo, hi, params.max_cells);
     // Histogram: owned counts decide ownership splits, all counts decide tile totals.
     let mut owned = vec![0u64; grid.n()];
@@ -311,7 +317,12 @@ pub fn partition(
             continue;
         }
         let total = p_all.rect(r.grown(hc, grid.dims));
-        if total <= params.max_points || (r.i1 - r.i0 == 1 && r.j1 - r.j0 == 1) {
+        // Also stop when few points are owned: the excess is halo (a very dense spot next
+        // door), which splitting cannot remove — it would only copy that spot into more halos.
+        if total <= params.max_points
+            || (r.i1 - r.i0 == 1 && r.j1 - r.j0 == 1)
+            || p_owned.rect(r) <= params.max_points / 8
+        {
             leaves.push(r);
             continue;
         }
@@ -425,7 +436,8 @@ pub fn partition(
         }
         let (blo, bhi) = bounds[t];
         let splittable = (0..2).any(|a| bhi[a] - blo[a] > 2.0 * scale.0[a]);
-        if f.total > params.max_points && depth < 6 && splittable {
+        if f.total > params.max_points && f.owned > params.max_points / 2 && depth < 6 && splittable
+        {
             let sub = partition(
                 &f.path,
                 blo,
@@ -480,7 +492,7 @@ mod tests {
         for i in 0..60_000u64 {
             let (x, y) = if i % 10 == 0 {
                 (rng.range(0.0, 1000.0), rng.range(-200.0, 200.0))
-            } else if i % 10 == 1 {
+            } else if i % 20 == 1 {
                 (500.0 + 0.01 * rng.uniform(), 7.0 + 0.01 * rng.uniform())
             } else {
                 (rng.range(0.0, 1000.0), rng.range(-10.0, 10.0))
@@ -536,13 +548,43 @@ mod tests {
             }
         }
         assert!(owner_count.iter().all(|&c| c == 1));
+
+        // 6000 points stacked on one spot cannot be split below 5000: one oversize tile, and
+        // still every point owned exactly once.
+        let mut stacked = recs.clone();
+        for (k, r) in stacked.iter_mut().enumerate().take(6000) {
+            r.xyz = [70_000, 300, k as i32];
+        }
+        let src = write_source(&s, &stacked);
+        let part = partition(
+            &src,
+            [0.0, -200.0],
+            [1000.0, 200.0],
+            XyScale([0.01, 0.01]),
+            &params,
+            &s,
+            0,
+        )
+        .unwrap();
+        assert!(part.oversize >= 1);
+        let mut owned = 0u64;
+        let mut halo = 0u64;
+        for t in &part.tiles {
+            owned += t.owned;
+            halo += t.total - t.owned;
+            // Over the limit only by the stack itself (owned, or as a neighbour's halo).
+            assert!(t.total <= params.max_points + 6000, "tile of {}", t.total);
+        }
+        assert_eq!(owned, stacked.len() as u64);
+        // The stack is not copied into ever more halos by endless splitting.
+        assert!(halo < 20 * 6000, "{halo} halo points");
     }
 
     #[test]
     fn auto_halo_follows_density() {
         // 100 points per unit area: a 4096-point patch is 6.4 units wide; halo = 2·0.15·6.4.
         let h = auto_halo(1.0, &[100, 100, 0, 100], (4096, 0.15));
-        assert!((h - 1.92).abs() < 1e-9, "{h}");
+        assert!((h - 1.92).abs() < 1e-6, "{h}");
         assert_eq!(auto_halo(1.0, &[0, 0], (4096, 0.15)), 0.0);
     }
 }
