@@ -166,6 +166,10 @@ fn bad_arguments_exit_2() {
     let (code, err) = clean(&input, &dir.join("out.xyz"));
     assert_eq!(code, 2);
     assert!(err.contains(".las or .laz"), "{err}");
+    let (code, err) = clean(&input, &dir.join("missing").join("o.las"));
+    assert_eq!(code, 2);
+    assert!(err.contains("does not exist"), "{err}");
+    assert!(!dir.join("missing").exists());
     let (code, err) = clean(&input, &input);
     assert_eq!(code, 2);
     assert!(err.contains("overwrite the input"), "{err}");

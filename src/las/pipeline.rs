@@ -435,6 +435,14 @@ pub fn clean_file(
             format!("{} would overwrite the input", output.display()),
         ));
     }
+    if let Some(parent) = output.parent().filter(|p| !p.as_os_str().is_empty())
+        && !parent.is_dir()
+    {
+        return Err(Error::invalid(
+            "output",
+            format!("folder {} does not exist", parent.display()),
+        ));
+    }
     let staged;
     let method: &dyn Denoiser = match flagger {
         Some(fl) => {

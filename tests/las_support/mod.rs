@@ -8,11 +8,23 @@ use gpcd::las::LasLayout;
 use gpcd::las::format;
 use std::path::{Path, PathBuf};
 
-/// A fresh folder under the target directory's tmp.
+/// A fresh folder under the target directory's tmp (folders of earlier runs of the same test
+/// are removed first).
 pub fn scratch(name: &str) -> PathBuf {
-    let d =
-        PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+    let root = PathBuf::from(env!("CARGO_TARGET_TMPDIR"));
+    if let Ok(rd) = std::fs::read_dir(&root) {
+        for e in rd.flatten() {
+            let n = e.file_name().to_string_lossy().into_owned();
+            let earlier = n
+                .strip_prefix(name)
+                .and_then(|r| r.strip_prefix('-'))
+                .is_some_and(|r| r.chars().all(|c| c.is_ascii_digit()));
+            if earlier {
+                let _ = std::fs::remove_dir_all(e.path());
+            }
+        }
+    }
+    let d = root.join(format!("{name}-{}", std::process::id()));
     std::fs::create_dir_all(&d).unwrap();
     d
 }
