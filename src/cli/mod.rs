@@ -8,6 +8,11 @@ mod bench_latency;
 mod bench_metrics;
 mod bench_quality;
 mod bench_speed;
+#[cfg(feature = "las")]
+mod bench_las;
+mod bench_metrics;
+#[cfg(feature = "las")]
+mod clean;
 mod common;
 #[cfg(feature = "daemon")]
 mod daemon;
@@ -57,6 +62,12 @@ pub enum Command {
     /// Replay LiDAR-class frames at 10 Hz through the daemon over loopback zenoh: latency, drops, cuts.
     #[cfg(feature = "daemon")]
     BenchLatency(bench_latency::Args),
+    /// Clean LAS/LAZ files out of core (only X/Y/Z change; every other byte is kept).
+    #[cfg(feature = "las")]
+    Clean(Box<clean::Args>),
+    /// Benchmark `clean` on a generated street scan (LAS and LAZ).
+    #[cfg(feature = "las")]
+    BenchLas(bench_las::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
@@ -86,6 +97,10 @@ pub fn run() -> anyhow::Result<()> {
         Command::Render(a) => render::run(a),
         #[cfg(feature = "daemon")]
         Command::BenchLatency(a) => bench_latency::run(a),
+        #[cfg(feature = "las")]
+        Command::Clean(a) => clean::run(*a),
+        #[cfg(feature = "las")]
+        Command::BenchLas(a) => bench_las::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
