@@ -10,7 +10,6 @@ mod bench_quality;
 mod bench_speed;
 #[cfg(feature = "las")]
 mod bench_las;
-mod bench_metrics;
 #[cfg(feature = "las")]
 mod clean;
 mod common;
