@@ -337,9 +337,10 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
         if n == 0 {
             return Ok(Validation::default());
         }
-        let per: Vec<(f64, Option<f64>, Option<f64>)> = (0..n)
+        type Row = (f64, Option<f64>, Option<f64>);
+        let per: Vec<Row> = (0..n)
             .into_par_iter()
-            .map(|i| -> Result<(f64, Option<f64>, Option<f64>)> {
+            .map(|i| -> Result<Row> {
                 let patch = self
                     .data
                     .patch(Split::Val, &self.cfg.patch, self.cfg.seed, i)?;
@@ -361,9 +362,8 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
             })
             .collect::<Result<_>>()?;
         let m = per.len() as f64;
-        let mean_opt = |f: &dyn Fn(&(f64, Option<f64>, Option<f64>)) -> Option<f64>| {
-            per.iter().map(f).sum::<Option<f64>>().map(|s| s / m)
-        };
+        let mean_opt =
+            |f: &dyn Fn(&Row) -> Option<f64>| per.iter().map(f).sum::<Option<f64>>().map(|s| s / m);
         Ok(Validation {
             emd: per.iter().map(|p| p.0).sum::<f64>() / m,
             cd: mean_opt(&|p| p.1),
@@ -475,20 +475,27 @@ pub fn run<B: GradientField>(
         }))?;
         progress(it, loss);
         let ve = trainer.cfg.log.val_every;
-        if ve > 0 && it % ve == 0 {
+        if ve > 0 && it.is_multiple_of(ve) {
             let v = trainer.validate(false)?;
             log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
             last_val = Some(v);
         }
         let ce = trainer.cfg.log.checkpoint_every;
-        if ce > 0 && it % ce == 0 {
+        if ce > 0 && it.is_multiple_of(ce) {
             save(trainer)?;
         }
     }
     trainer.state.wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
     save(trainer)?;
     let v = match last_val {
-        Some(v) if trainer.state.iteration % trainer.cfg.log.val_every.max(1) == 0 => v,
+        Some(v)
+            if trainer
+                .state
+                .iteration
+                .is_multiple_of(trainer.cfg.log.val_every.max(1)) =>
+        {
+            v
+        }
         _ => {
             let v = trainer.validate(false)?;
             log.write(&serde_json::json!({
