@@ -11,6 +11,7 @@ mod import_weights;
 mod methods;
 mod noise;
 mod sample;
+mod train;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -44,6 +45,8 @@ pub enum Command {
     Noise(noise::Args),
     Eval(eval::Args),
     Demo(demo::Args),
+    /// Train UniNet on a frozen backbone, or fine-tune / train a backbone.
+    Train(train::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -64,6 +67,7 @@ pub fn run() -> anyhow::Result<()> {
         Command::Noise(a) => noise::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Train(a) => train::run(a),
     }
 }
 

@@ -299,6 +299,125 @@ impl Dataset {
     }
 }
 
+/// Meshes of ../shared/data/cgal-meshes that are evaluation shapes and must never be
+/// trained on: the PU-Net test set (camel, cow, elephant, elk, eight, fandisk, Icosahedron,
+/// Octahedron, pig) and, by name, the PCNet test set's cylinder.
+pub const CGAL_TEST_SHAPES: &[&str] = &[
+    "camel",
+    "cow",
+    "elephant",
+    "elk",
+    "eight",
+    "fandisk",
+    "pig",
+    "icosahedron",
+    "octahedron",
+    "cylinder",
+];
+
+/// True when a CGAL mesh file stem is an evaluation shape ([`CGAL_TEST_SHAPES`], plus any
+/// `fandisk*` variant), compared case-insensitively.
+pub fn is_test_shape(stem: &str) -> bool {
+    let s = stem.to_ascii_lowercase();
+    s.starts_with("fandisk") || CGAL_TEST_SHAPES.contains(&s.as_str())
+}
+
+/// Where the clean clouds come from.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Procedural shapes (cycling through the families of [`crate::train::shapes`]).
+    pub procedural: usize,
+    /// Use the CGAL meshes of ../shared/data/cgal-meshes (test shapes excluded).
+    pub cgal: bool,
+    /// Further meshes (paths) to sample, e.g. the user's own data.
+    pub meshes: Vec<std::path::PathBuf>,
+    /// Poisson-disk sample size range per shape, drawn uniformly per shape.
+    pub points: [usize; 2],
+    /// Every `val_every`-th source (1-based positions val_every, 2·val_every, …) is held out
+    /// for validation; 0 = no validation split.
+    pub val_every: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            procedural: 56,
+            cgal: true,
+            meshes: Vec::new(),
+            points: [10_000, 50_000],
+            val_every: 5,
+        }
+    }
+}
+
+/// Lists the mesh sources of `cfg` (procedural shapes generated, meshes read) with their
+/// sample sizes and split, deterministically from `seed`.
+pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
+    if cfg.points[0] < 100 || cfg.points[0] > cfg.points[1] {
+        return Err(Error::invalid(
+            "data.points",
+            format!("bad range {:?} (at least 100 points)", cfg.points),
+        ));
+    }
+    let mut named: Vec<(String, TriMesh)> = Vec::new();
+    let procs = crate::train::shapes::procedural_set(cfg.procedural, seed);
+    let meshes: Vec<(String, TriMesh)> = procs
+        .par_iter()
+        .map(|(name, fam, s)| Ok((name.clone(), crate::train::shapes::generate(*fam, *s)?)))
+        .collect::<Result<_>>()?;
+    named.extend(meshes);
+    let mut files: Vec<(String, std::path::PathBuf)> = Vec::new();
+    if cfg.cgal {
+        let dir = crate::util::paths::shared_path("data/cgal-meshes").ok_or_else(|| {
+            Error::invalid(
+                "data.cgal",
+                "../shared/data/cgal-meshes not found (set GPCD_SHARED_DIR or cgal = false)",
+            )
+        })?;
+        let mut entries: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
+            .map_err(|e| Error::io(&dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "off"))
+            .collect();
+        entries.sort();
+        for p in entries {
+            let stem = p
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            if !is_test_shape(&stem) {
+                files.push((format!("cgal/{stem}"), p));
+            }
+        }
+    }
+    for p in &cfg.meshes {
+        let stem = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        files.push((format!("mesh/{stem}"), p.clone()));
+    }
+    for (name, path) in files {
+        named.push((name, crate::io::read_mesh(&path)?));
+    }
+    let mut rng = Rng::stream(seed, 0x5053_4f55_5243_4553);
+    Ok(named
+        .into_iter()
+        .enumerate()
+        .map(|(i, (name, mesh))| {
+            let points = cfg.points[0] + rng.below(cfg.points[1] - cfg.points[0] + 1);
+            let val = cfg.val_every > 0 && (i + 1) % cfg.val_every == 0;
+            MeshSource {
+                name,
+                mesh,
+                points,
+                val,
+            }
+        })
+        .collect())
+}
+
 /// One source mesh of the dataset and how many points to sample from it.
 pub struct MeshSource {
     /// Name (`proc/…` or `cgal/…`).
@@ -334,6 +453,26 @@ pub fn sample_sources(sources: &[MeshSource], seed: u64) -> Result<Dataset> {
             ds.train.push(c);
         }
     }
+    Ok(ds)
+}
+
+/// The dataset of `cfg`: read from `cache` when that file was built from the same config
+/// and seed, otherwise generated (shapes, meshes, Poisson-disk sampling) and written there.
+pub fn load_or_build(cfg: &DataConfig, seed: u64, cache: &Path) -> Result<Dataset> {
+    let key = serde_json::to_string(cfg).unwrap_or_default();
+    if cache.exists() {
+        let (ds, meta) = Dataset::load(cache)?;
+        if meta.get("data_config") == Some(&key) && meta.get("seed") == Some(&seed.to_string()) {
+            return Ok(ds);
+        }
+        tracing::info!(cache = %cache.display(), "dataset cache is for another config; rebuilding");
+    }
+    let sources = mesh_sources(cfg, seed)?;
+    let ds = sample_sources(&sources, seed)?;
+    let mut meta = BTreeMap::new();
+    meta.insert("data_config".to_string(), key);
+    meta.insert("seed".to_string(), seed.to_string());
+    ds.save(cache, &meta)?;
     Ok(ds)
 }
 

@@ -7,6 +7,7 @@ pub mod emd;
 pub mod graph;
 pub mod nets;
 pub mod params;
+pub mod shapes;
 pub mod tensor;
 pub mod trainer;
 pub mod uninet;

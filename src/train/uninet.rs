@@ -78,8 +78,7 @@ impl Default for LogConfig {
     }
 }
 
-/// Everything that determines a UniNet training run (the `[uninet]`-independent parts of
-/// config/train-uninet.toml; data sources are configured by the caller).
+/// Everything that determines a UniNet training run (config/train-uninet.toml).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UniNetTrainConfig {
@@ -87,6 +86,9 @@ pub struct UniNetTrainConfig {
     pub seed: u64,
     /// UniNet architecture.
     pub uninet: crate::model::uninet::UniNetConfig,
+    /// Clean clouds (used by the caller that builds the [`Dataset`]; part of the run's
+    /// identity for resuming).
+    pub data: crate::train::data::DataConfig,
     /// Patches.
     pub patch: PatchConfig,
     /// Optimiser.
@@ -102,6 +104,7 @@ impl Default for UniNetTrainConfig {
         UniNetTrainConfig {
             seed: 1,
             uninet: Default::default(),
+            data: Default::default(),
             patch: Default::default(),
             optim: Default::default(),
             schedule: Default::default(),

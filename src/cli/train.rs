@@ -1,0 +1,254 @@
+//! `gpcd train uninet` / `gpcd train backbone`: the Rust trainers.
+
+use anyhow::{Context, bail};
+use gpcd::model::backbone::GradientField;
+use gpcd::train::data::load_or_build;
+use gpcd::train::uninet::{RunFiles, UniNetTrainConfig, UniNetTrainer, run as run_uninet};
+use std::collections::BTreeMap;
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// Train UniNet or a backbone.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(subcommand)]
+    pub what: What,
+}
+
+#[derive(clap::Subcommand, Debug)]
+pub enum What {
+    /// Train UniNet on top of a frozen backbone (GPCD++).
+    Uninet(UninetArgs),
+}
+
+/// Which backbone.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackboneArg {
+    /// Score-based denoising (Luo & Hu): 30 steps, UniNet from step 20.
+    Score,
+    /// Point Set Resampling (Chen et al.): 50 steps, UniNet from step 0.
+    Psr,
+}
+
+impl BackboneArg {
+    fn name(self) -> &'static str {
+        match self {
+            BackboneArg::Score => "score",
+            BackboneArg::Psr => "psr",
+        }
+    }
+}
+
+/// Train UniNet (EMD loss, every activated step supervised with its input detached) on a
+/// frozen backbone, on procedural shapes and the non-test CGAL meshes.
+///
+/// The run lives in `--out`: `checkpoint.safetensors` (resume with `--resume`),
+/// `uninet.safetensors` (the weights `gpcd denoise --method gpcd-* --weights` takes),
+/// `log.jsonl` (one JSON object per step / validation) and `clean.safetensors` (the sampled
+/// clean clouds, reused when the data config is unchanged). Training is deterministic given
+/// the config's seed, and a resumed run continues bit-identically.
+#[derive(clap::Args, Debug)]
+pub struct UninetArgs {
+    /// Backbone the UniNet is trained on.
+    #[arg(long, value_enum)]
+    pub backbone: BackboneArg,
+    /// Backbone weights (safetensors). Default: the published weights in ../shared/models.
+    #[arg(long)]
+    pub backbone_weights: Option<PathBuf>,
+    /// Training configuration (TOML; every key optional, defaults as in
+    /// config/train-uninet.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run folder (created if missing). Default: runs/uninet-<backbone>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from this checkpoint (normally <out>/checkpoint.safetensors). The config must
+    /// be the one the run started with; only optim.epochs and [log] may change.
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Stop this sitting after this many minutes of wall time (a checkpoint is written);
+    /// resume later with --resume.
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Override optim.epochs from the config.
+    #[arg(long)]
+    pub epochs: Option<u32>,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    match args.what {
+        What::Uninet(a) => uninet(a),
+    }
+}
+
+fn read_config<T: serde::de::DeserializeOwned + Default>(path: Option<&Path>) -> anyhow::Result<T> {
+    match path {
+        None => Ok(T::default()),
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("bad config {}", p.display()))
+        }
+    }
+}
+
+fn uninet(args: UninetArgs) -> anyhow::Result<()> {
+    let mut cfg: UniNetTrainConfig = read_config(args.config.as_deref())?;
+    if let Some(e) = args.epochs {
+        cfg.optim.epochs = e;
+    }
+    cfg.optim.validate()?;
+    cfg.patch.validate()?;
+    if let Some(m) = args.minutes
+        && !(m.is_finite() && m > 0.0)
+    {
+        bail!("--minutes must be positive, got {m}");
+    }
+    if let Some(r) = &args.resume
+        && !r.is_file()
+    {
+        bail!("--resume {}: no such checkpoint", r.display());
+    }
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/uninet-{}", args.backbone.name())));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    let weights = backbone_weights(args.backbone, args.backbone_weights.as_deref())?;
+    match args.backbone {
+        BackboneArg::Score | BackboneArg::Psr => {
+            let backbone = load_backbone(args.backbone, &weights)?;
+            train_uninet_on(&*backbone, cfg, &args, &out, &weights)
+        }
+    }
+}
+
+/// The backbone weights file: the given one, or the published file in ../shared/models.
+fn backbone_weights(b: BackboneArg, given: Option<&Path>) -> anyhow::Result<PathBuf> {
+    if let Some(p) = given {
+        if !p.is_file() {
+            bail!("--backbone-weights {}: no such file", p.display());
+        }
+        return Ok(p.to_path_buf());
+    }
+    let rel = format!("models/{}-denoise.safetensors", b.name());
+    gpcd::util::paths::shared_path(&rel).ok_or_else(|| {
+        anyhow::anyhow!(
+            "published {} weights not found at ../shared/{rel}; pass --backbone-weights",
+            b.name()
+        )
+    })
+}
+
+fn load_backbone(b: BackboneArg, _weights: &Path) -> anyhow::Result<Box<NoBackbone>> {
+    bail!(
+        "the {} backbone port has not landed on this branch yet (merge main once it has)",
+        b.name()
+    )
+}
+
+/// Placeholder until the backbone port lands (never constructed).
+struct NoBackbone;
+
+impl GradientField for NoBackbone {
+    type Context = ();
+    fn name(&self) -> &str {
+        "none"
+    }
+    fn default_steps(&self) -> u32 {
+        1
+    }
+    fn step_size(&self, _t: u32) -> f32 {
+        0.0
+    }
+    fn prepare(&self, _noisy: &[[f32; 3]]) -> gpcd::Result<()> {
+        Ok(())
+    }
+    fn step(&self, _ctx: &(), _current: &mut [[f32; 3]], _t: u32) -> gpcd::Result<()> {
+        Ok(())
+    }
+}
+
+fn train_uninet_on<B: GradientField>(
+    backbone: &B,
+    cfg: UniNetTrainConfig,
+    args: &UninetArgs,
+    out: &Path,
+    weights: &Path,
+) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    eprintln!(
+        "preparing clean clouds ({} procedural shapes, cgal = {}) …",
+        cfg.data.procedural, cfg.data.cgal
+    );
+    let data = load_or_build(&cfg.data, cfg.seed, &out.join("clean.safetensors"))?;
+    eprintln!(
+        "{} training / {} validation clouds ready in {:.1} s",
+        data.train.len(),
+        data.val.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let mut trainer = UniNetTrainer::new(backbone, &data, cfg)?;
+    if let Some(r) = &args.resume {
+        trainer.resume(r)?;
+        eprintln!(
+            "resumed {} at iteration {}",
+            r.display(),
+            trainer.state.iteration
+        );
+    }
+    let files = RunFiles::in_dir(out);
+    let mut provenance = BTreeMap::new();
+    provenance.insert(
+        "backbone_weights".to_string(),
+        weights.display().to_string(),
+    );
+    provenance.insert(
+        "command".to_string(),
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    let total = trainer.total_iters();
+    let bar = gpcd::util::progress::bar(total, "steps");
+    bar.set_position(trainer.state.iteration);
+    let tty = std::io::stderr().is_terminal();
+    let start = Instant::now();
+    let mut ema: Option<f64> = None;
+    let deadline = args
+        .minutes
+        .map(|m| start + std::time::Duration::from_secs_f64(m * 60.0));
+    let v = run_uninet(
+        &mut trainer,
+        &files,
+        &provenance,
+        |it, loss| {
+            let e = ema.map_or(loss, |e| 0.95 * e + 0.05 * loss);
+            ema = Some(e);
+            bar.set_position(it);
+            bar.set_message(format!("loss {loss:.3e} (avg {e:.3e})"));
+            if !tty && it % 10 == 0 {
+                let rate = start.elapsed().as_secs_f64() / it.max(1) as f64;
+                println!("iter {it}/{total} loss {loss:.4e} avg {e:.4e} ({rate:.1} s/iter)");
+            }
+        },
+        &|| deadline.is_some_and(|d| Instant::now() >= d),
+    )?;
+    bar.finish_and_clear();
+    println!(
+        "stopped at iteration {}/{} after {:.1} min this sitting ({:.1} h in all)",
+        trainer.state.iteration,
+        total,
+        start.elapsed().as_secs_f64() / 60.0,
+        trainer.state.wall_s / 3600.0
+    );
+    println!(
+        "validation: EMD {:.4e}  CD {}  Uni {}  ({} patches)",
+        v.emd,
+        v.cd.map_or("-".into(), |c| format!("{c:.4e}")),
+        v.uni.map_or("-".into(), |u| format!("{u:.4e}")),
+        v.patches
+    );
+    println!("weights: {}", files.weights.display());
+    println!("resume:  --resume {}", files.checkpoint.display());
+    Ok(())
+}
