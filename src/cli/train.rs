@@ -2,6 +2,7 @@
 
 use anyhow::{Context, bail};
 use gpcd::model::backbone::GradientField;
+use gpcd::train::backbones::{Arch, TapeBackbone};
 use gpcd::train::data::load_or_build;
 use gpcd::train::uninet::{RunFiles, UniNetTrainConfig, UniNetTrainer, run as run_uninet};
 use std::collections::BTreeMap;
@@ -116,12 +117,9 @@ fn uninet(args: UninetArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| PathBuf::from(format!("runs/uninet-{}", args.backbone.name())));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let weights = backbone_weights(args.backbone, args.backbone_weights.as_deref())?;
-    match args.backbone {
-        BackboneArg::Score | BackboneArg::Psr => {
-            let backbone = load_backbone(args.backbone, &weights)?;
-            train_uninet_on(&*backbone, cfg, &args, &out, &weights)
-        }
-    }
+    let backbone = load_backbone(args.backbone, &weights)?;
+    tune_allocator();
+    train_uninet_on(&backbone, cfg, &args, &out, &weights)
 }
 
 /// The backbone weights file: the given one, or the published file in ../shared/models.
@@ -141,32 +139,35 @@ fn backbone_weights(b: BackboneArg, given: Option<&Path>) -> anyhow::Result<Path
     })
 }
 
-fn load_backbone(b: BackboneArg, _weights: &Path) -> anyhow::Result<Box<NoBackbone>> {
-    bail!(
-        "the {} backbone port has not landed on this branch yet (merge main once it has)",
-        b.name()
-    )
+fn load_backbone(b: BackboneArg, weights: &Path) -> anyhow::Result<TapeBackbone> {
+    let arch = match b {
+        BackboneArg::Score => Arch::Score,
+        BackboneArg::Psr => Arch::Psr,
+    };
+    TapeBackbone::load(arch, weights)
+        .with_context(|| format!("cannot load the {} backbone", b.name()))
 }
 
-/// Placeholder until the backbone port lands (never constructed).
-struct NoBackbone;
-
-impl GradientField for NoBackbone {
-    type Context = ();
-    fn name(&self) -> &str {
-        "none"
-    }
-    fn default_steps(&self) -> u32 {
-        1
-    }
-    fn step_size(&self, _t: u32) -> f32 {
-        0.0
-    }
-    fn prepare(&self, _noisy: &[[f32; 3]]) -> gpcd::Result<()> {
-        Ok(())
-    }
-    fn step(&self, _ctx: &(), _current: &mut [[f32; 3]], _t: u32) -> gpcd::Result<()> {
-        Ok(())
+/// Keeps freed buffers in the heap instead of returning them to the kernel: the trainer
+/// allocates and frees the same large activation buffers every step, and with glibc's
+/// defaults each one comes back as fresh zeroed pages (measured: system time 0.96 s → 0.38 s
+/// on a PSR test of 1.1 s user time).
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_TOP_PAD: i32 = -2;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        // SAFETY: mallopt only changes glibc allocator tunables; called before any training
+        // allocations, with documented parameter codes and positive values.
+        unsafe {
+            mallopt(M_MMAP_THRESHOLD, 1 << 30);
+            mallopt(M_TRIM_THRESHOLD, i32::MAX);
+            mallopt(M_TOP_PAD, 256 << 20);
+        }
     }
 }
 

@@ -342,7 +342,7 @@ pub struct DataConfig {
 impl Default for DataConfig {
     fn default() -> Self {
         DataConfig {
-            procedural: 56,
+            procedural: 35,
             cgal: true,
             meshes: Vec::new(),
             points: [10_000, 50_000],

@@ -53,6 +53,7 @@ enum Op {
     Sub(Var, Var),
     Scale(Var, f32),
     Concat(Vec<Var>),
+    ConcatRows(Vec<Var>),
     Gather {
         x: Var,
         idx: Vec<u32>,
@@ -293,6 +294,20 @@ impl Graph {
         }
         let ng = parts.iter().any(|&p| self.ng(p));
         self.push(y, Op::Concat(parts.to_vec()), ng)
+    }
+
+    /// Rows of `parts` stacked (all with the same columns), in the order given.
+    pub fn concat_rows(&mut self, parts: &[Var]) -> Var {
+        let cols = self.value(parts[0]).cols;
+        let mut data = Vec::new();
+        for &p in parts {
+            let pv = self.value(p);
+            assert_eq!(pv.cols, cols, "concat_rows: columns");
+            data.extend_from_slice(&pv.data);
+        }
+        let rows = data.len() / cols.max(1);
+        let ng = parts.iter().any(|&p| self.ng(p));
+        self.push(Mat { rows, cols, data }, Op::ConcatRows(parts.to_vec()), ng)
     }
 
     /// Row gather: `y[r] = x[idx[r]]` (kNN neighbourhoods, repeats of centre rows).
@@ -579,6 +594,18 @@ impl Graph {
                     off += pc;
                 }
             }
+            Op::ConcatRows(parts) => {
+                let mut off = 0;
+                for &p in parts {
+                    let len = self.value(p).data.len();
+                    if let Some(dp) = self.acc(grads, p) {
+                        for (d, g) in dp.data.iter_mut().zip(&dy.data[off..off + len]) {
+                            *d += g;
+                        }
+                    }
+                    off += len;
+                }
+            }
             Op::Gather { x, idx } => {
                 if let Some(dx) = self.acc(grads, *x) {
                     let c = dx.cols;
@@ -787,7 +814,13 @@ mod tests {
                 let s = g.sub(v[0], v[1]);
                 let t = g.add(s, v[0]);
                 let u = g.scale(t, -1.5);
-                g.concat(&[v[2], u, v[1]])
+                let c = g.concat(&[v[2], u, v[1]]);
+                let r = g.concat_rows(&[v[0], v[1]]);
+                let r = g.concat(&[r, r]);
+                let r = g.columns(r, 1, 5);
+                let c2 = g.concat_rows(&[c, c]);
+                let c2 = g.columns(c2, 2, 6);
+                g.add(r, c2)
             },
             1e-2,
             1e-3,

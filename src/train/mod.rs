@@ -2,6 +2,7 @@
 //! (auction + Hungarian), the training data pipeline, procedural shapes and the trainers
 //! (`gpcd train uninet`, `gpcd train backbone`).
 
+pub mod backbones;
 pub mod data;
 pub mod emd;
 pub mod graph;

@@ -40,8 +40,8 @@ impl Default for OptimConfig {
             decay_epochs: vec![30, 60, 90],
             gamma: 0.8,
             epochs: 120,
-            iters_per_epoch: 25,
-            batch: 4,
+            iters_per_epoch: 10,
+            batch: 2,
             clip_norm: 0.0,
         }
     }

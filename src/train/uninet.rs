@@ -48,7 +48,7 @@ impl Default for ScheduleConfig {
         ScheduleConfig {
             steps: 0,
             activation: -1,
-            supervised_steps: 0,
+            supervised_steps: 10,
         }
     }
 }
@@ -70,9 +70,9 @@ pub struct LogConfig {
 impl Default for LogConfig {
     fn default() -> Self {
         LogConfig {
-            val_every: 100,
-            val_patches: 16,
-            checkpoint_every: 25,
+            val_every: 50,
+            val_patches: 8,
+            checkpoint_every: 10,
             val_metrics: true,
         }
     }
