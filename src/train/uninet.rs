@@ -48,7 +48,7 @@ impl Default for ScheduleConfig {
         ScheduleConfig {
             steps: 0,
             activation: -1,
-            supervised_steps: 0,
+            supervised_steps: 10,
         }
     }
 }
@@ -70,16 +70,15 @@ pub struct LogConfig {
 impl Default for LogConfig {
     fn default() -> Self {
         LogConfig {
-            val_every: 100,
-            val_patches: 16,
-            checkpoint_every: 25,
+            val_every: 50,
+            val_patches: 8,
+            checkpoint_every: 10,
             val_metrics: true,
         }
     }
 }
 
-/// Everything that determines a UniNet training run (the `[uninet]`-independent parts of
-/// config/train-uninet.toml; data sources are configured by the caller).
+/// Everything that determines a UniNet training run (config/train-uninet.toml).
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct UniNetTrainConfig {
@@ -87,6 +86,9 @@ pub struct UniNetTrainConfig {
     pub seed: u64,
     /// UniNet architecture.
     pub uninet: crate::model::uninet::UniNetConfig,
+    /// Clean clouds (used by the caller that builds the [`Dataset`]; part of the run's
+    /// identity for resuming).
+    pub data: crate::train::data::DataConfig,
     /// Patches.
     pub patch: PatchConfig,
     /// Optimiser.
@@ -102,6 +104,7 @@ impl Default for UniNetTrainConfig {
         UniNetTrainConfig {
             seed: 1,
             uninet: Default::default(),
+            data: Default::default(),
             patch: Default::default(),
             optim: Default::default(),
             schedule: Default::default(),
@@ -337,9 +340,10 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
         if n == 0 {
             return Ok(Validation::default());
         }
-        let per: Vec<(f64, Option<f64>, Option<f64>)> = (0..n)
+        type Row = (f64, Option<f64>, Option<f64>);
+        let per: Vec<Row> = (0..n)
             .into_par_iter()
-            .map(|i| -> Result<(f64, Option<f64>, Option<f64>)> {
+            .map(|i| -> Result<Row> {
                 let patch = self
                     .data
                     .patch(Split::Val, &self.cfg.patch, self.cfg.seed, i)?;
@@ -361,9 +365,8 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
             })
             .collect::<Result<_>>()?;
         let m = per.len() as f64;
-        let mean_opt = |f: &dyn Fn(&(f64, Option<f64>, Option<f64>)) -> Option<f64>| {
-            per.iter().map(f).sum::<Option<f64>>().map(|s| s / m)
-        };
+        let mean_opt =
+            |f: &dyn Fn(&Row) -> Option<f64>| per.iter().map(f).sum::<Option<f64>>().map(|s| s / m);
         Ok(Validation {
             emd: per.iter().map(|p| p.0).sum::<f64>() / m,
             cd: mean_opt(&|p| p.1),
@@ -475,20 +478,27 @@ pub fn run<B: GradientField>(
         }))?;
         progress(it, loss);
         let ve = trainer.cfg.log.val_every;
-        if ve > 0 && it % ve == 0 {
+        if ve > 0 && it.is_multiple_of(ve) {
             let v = trainer.validate(false)?;
             log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
             last_val = Some(v);
         }
         let ce = trainer.cfg.log.checkpoint_every;
-        if ce > 0 && it % ce == 0 {
+        if ce > 0 && it.is_multiple_of(ce) {
             save(trainer)?;
         }
     }
     trainer.state.wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
     save(trainer)?;
     let v = match last_val {
-        Some(v) if trainer.state.iteration % trainer.cfg.log.val_every.max(1) == 0 => v,
+        Some(v)
+            if trainer
+                .state
+                .iteration
+                .is_multiple_of(trainer.cfg.log.val_every.max(1)) =>
+        {
+            v
+        }
         _ => {
             let v = trainer.validate(false)?;
             log.write(&serde_json::json!({
