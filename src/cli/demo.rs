@@ -86,7 +86,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.level
         );
     }
-    let denoiser = pick_method(args.method.as_deref())?;
     let (mesh, mesh_name): (TriMesh, String) = match &args.mesh {
         Some(p) => (load_mesh(p, "--mesh")?, p.display().to_string()),
         None => match gpcd::util::paths::shared_path(DEFAULT_SHARED_MESH) {
@@ -97,6 +96,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ),
         },
     };
+    // Inputs are checked before any method is built, so bad input gives one error line.
+    let denoiser = pick_method(args.method.as_deref())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
 
