@@ -234,7 +234,8 @@ pub struct StreamConfig {
     /// Per-frame deadline from arrival to publication, milliseconds.
     #[serde(default = "d_deadline")]
     pub deadline_ms: f64,
-    /// Part of the deadline kept for decoding, encoding and publishing, milliseconds.
+    /// Part of the deadline kept for delivery after publication, milliseconds (the time from
+    /// the engine deadline to publication is learned from recent frames on top of this).
     #[serde(default = "d_reserve")]
     pub reserve_ms: f64,
     /// A computation still running at `overrun_factor × deadline` is abandoned.

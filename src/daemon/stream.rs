@@ -180,8 +180,9 @@ fn process(
 /// Mutable per-stream state owned by the worker task.
 struct State {
     degrader: Degrader,
-    /// Exponential average of one engine step's wall time, seconds.
-    step_estimate: f64,
+    /// Time kept back before the deadline for what runs after the engine stops starting
+    /// steps (the last tile steps, encode, publish), seconds, learned from past frames.
+    tail_estimate: f64,
     /// A computation abandoned at the hard limit that may still occupy the pool.
     abandoned: Option<oneshot::Receiver<Result<Processed, JobError>>>,
     last_seq: Option<u64>,
@@ -198,7 +199,7 @@ impl Worker {
                 self.cfg.deadline(),
                 self.fallback.is_some(),
             ),
-            step_estimate: 0.0,
+            tail_estimate: 0.0,
             abandoned: None,
             last_seq: None,
             out_seq: 0,
@@ -307,7 +308,7 @@ impl Worker {
             _ => self.primary.clone(),
         };
         let cap = st.degrader.step_cap();
-        let reserve = Duration::from_secs_f64(self.cfg.reserve_ms / 1e3 + st.step_estimate);
+        let reserve = Duration::from_secs_f64(self.cfg.reserve_ms / 1e3 + st.tail_estimate);
         let engine_deadline = inc.arrived + deadline.saturating_sub(reserve);
         let engine = EngineConfig {
             frame: self.cfg.engine_frame(),
@@ -385,22 +386,23 @@ impl Worker {
                 // (Engine passthrough tiles below min_points report 0 of 0 steps; they only
                 // occur in clouds of a handful of points.)
                 let deadline_cut = rep.cut_tiles > 0 && cap.is_none_or(|c| rep.steps_min < c);
-                if rep.steps_max > 0 && rep.tiles > 0 {
-                    // Wall time of one tile step: tiles run `lanes` at a time, so one lane
-                    // ran about tiles × mean steps / lanes tile-steps in `elapsed`.
-                    let lanes = self.pool.current_num_threads().clamp(1, rep.tiles) as f64;
-                    let mean_steps = (rep.steps_min + rep.steps_max) as f64 / 2.0;
-                    let tile_steps = (rep.tiles as f64 * mean_steps.max(1.0) / lanes).max(1.0);
-                    let step = rep.elapsed.as_secs_f64() / tile_steps;
-                    st.step_estimate = if st.step_estimate == 0.0 {
-                        step
-                    } else {
-                        0.8 * st.step_estimate + 0.2 * step
-                    };
-                }
                 let t_pub = Instant::now();
                 let ok = self.publish(p.out, st).await;
-                let e2e = inc.arrived.elapsed();
+                let done = Instant::now();
+                let e2e = done - inc.arrived;
+                // Feedback for the next frame's engine deadline: how long after this frame's
+                // engine deadline it was published (the last tile steps, encode, publish).
+                // Fast attack when the deadline was binding or missed, slow decay otherwise.
+                let tail = done
+                    .saturating_duration_since(engine_deadline)
+                    .as_secs_f64()
+                    .min(deadline.as_secs_f64());
+                let late = e2e.as_secs_f64() * 1e3 > self.cfg.deadline_ms - self.cfg.reserve_ms;
+                st.tail_estimate = if deadline_cut || late {
+                    tail.max(0.8 * st.tail_estimate + 0.2 * tail)
+                } else {
+                    0.95 * st.tail_estimate
+                };
                 if ok {
                     stats.e2e.record(e2e);
                     c.points.fetch_add(p.points as u64, Ordering::Relaxed);
