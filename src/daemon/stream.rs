@@ -488,7 +488,8 @@ mod tests {
                 .unwrap();
             zc.insert_json5("listen/endpoints", "[]").unwrap();
             let z = zenoh::open(zc).await.unwrap();
-            let got: Arc<Mutex<Vec<(Instant, Vec<u8>)>>> = Arc::default();
+            type Outputs = Arc<Mutex<Vec<(Instant, Vec<u8>)>>>;
+            let got: Outputs = Arc::default();
             let g = got.clone();
             let _sub = z
                 .declare_subscriber("t/out")
