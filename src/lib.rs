@@ -11,6 +11,7 @@
 //! - [`metrics`]: CD, P2M, uniformity, Hausdorff;
 //! - [`denoise`]: the one [`denoise::Denoiser`] interface and the tiling engine that drives it;
 //! - `daemon` (feature `daemon`): the zenoh streaming denoiser.
+//! - [`render`]: software point renderer and small plots (PNG) for figures.
 
 pub mod bench;
 #[cfg(feature = "daemon")]
@@ -19,9 +20,12 @@ pub mod denoise;
 pub mod error;
 pub mod geometry;
 pub mod io;
+#[cfg(feature = "las")]
+pub mod las;
 pub mod metrics;
 pub mod model;
 pub mod noise;
+pub mod render;
 pub mod train;
 pub mod util;
 

@@ -6,15 +6,24 @@ use clap::{Parser, Subcommand};
 #[cfg(feature = "daemon")]
 mod bench_latency;
 mod bench_metrics;
+mod bench_quality;
+mod bench_speed;
+#[cfg(feature = "las")]
+mod bench_las;
+#[cfg(feature = "las")]
+mod clean;
 mod common;
 #[cfg(feature = "daemon")]
 mod daemon;
 mod demo;
+mod denoise;
 mod eval;
 mod import_weights;
 mod methods;
 mod noise;
+mod render;
 mod sample;
+mod train;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -42,18 +51,31 @@ pub enum Command {
     ImportWeights(import_weights::Args),
     /// List the denoising methods `--method` accepts.
     Methods(methods::Args),
+    Denoise(denoise::Args),
+    BenchQuality(bench_quality::Args),
+    BenchSpeed(bench_speed::Args),
     /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
     #[cfg(feature = "daemon")]
     Daemon(daemon::Args),
+    /// Render a point cloud to PNG (perspective splats, colour by error/height/intensity).
+    Render(render::Args),
     /// Replay LiDAR-class frames at 10 Hz through the daemon over loopback zenoh: latency, drops, cuts.
     #[cfg(feature = "daemon")]
     BenchLatency(bench_latency::Args),
+    /// Clean LAS/LAZ files out of core (only X/Y/Z change; every other byte is kept).
+    #[cfg(feature = "las")]
+    Clean(Box<clean::Args>),
+    /// Benchmark `clean` on a generated street scan (LAS and LAZ).
+    #[cfg(feature = "las")]
+    BenchLas(bench_las::Args),
     /// Time CD, P2M and uniformity at the papers' 50K-point scale.
     BenchMetrics(bench_metrics::Args),
     Sample(sample::Args),
     Noise(noise::Args),
     Eval(eval::Args),
     Demo(demo::Args),
+    /// Train UniNet on a frozen backbone, or fine-tune / train a backbone.
+    Train(train::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -69,15 +91,24 @@ pub fn run() -> anyhow::Result<()> {
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
         Command::Methods(a) => methods::run(a),
+        Command::Denoise(a) => denoise::run(a),
+        Command::BenchQuality(a) => bench_quality::run(a),
+        Command::BenchSpeed(a) => bench_speed::run(a),
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
+        Command::Render(a) => render::run(a),
         #[cfg(feature = "daemon")]
         Command::BenchLatency(a) => bench_latency::run(a),
+        #[cfg(feature = "las")]
+        Command::Clean(a) => clean::run(*a),
+        #[cfg(feature = "las")]
+        Command::BenchLas(a) => bench_las::run(a),
         Command::BenchMetrics(a) => bench_metrics::run(a),
         Command::Sample(a) => sample::run(a),
         Command::Noise(a) => noise::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Demo(a) => demo::run(a),
+        Command::Train(a) => train::run(a),
     }
 }
 

@@ -2,8 +2,10 @@
 //! build methods here, so adding a method is one entry in [`build`] and [`METHODS`].
 
 use crate::denoise::Denoiser;
+use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
+use crate::model::protocol::{CloudMethod, EngineMethod, Protocol};
 use std::path::PathBuf;
 
 /// A method request: its name plus optional weights and `key=value` parameters.
@@ -28,9 +30,14 @@ impl MethodSpec {
 
     /// Parameter `key` parsed as `T`, or `default` when absent.
     pub fn param<T: std::str::FromStr>(&self, key: &str, default: T) -> Result<T> {
+        Ok(self.param_opt(key)?.unwrap_or(default))
+    }
+
+    /// Parameter `key` parsed as `T`, or `None` when absent (the last occurrence wins).
+    pub fn param_opt<T: std::str::FromStr>(&self, key: &str) -> Result<Option<T>> {
         match self.params.iter().rev().find(|(k, _)| k == key) {
-            None => Ok(default),
-            Some((_, v)) => v.parse().map_err(|_| {
+            None => Ok(None),
+            Some((_, v)) => v.parse().map(Some).map_err(|_| {
                 Error::invalid(
                     format!("{}.{key}", self.name),
                     format!("cannot parse {v:?}"),
@@ -38,13 +45,59 @@ impl MethodSpec {
             }),
         }
     }
+
+    /// Fails when a parameter other than `allowed` was given (catches typos such as
+    /// `sigma=` for `sigma_d=`).
+    pub fn check_keys(&self, allowed: &[&str]) -> Result<()> {
+        match self
+            .params
+            .iter()
+            .find(|(k, _)| !allowed.contains(&k.as_str()))
+        {
+            None => Ok(()),
+            Some((k, _)) => Err(Error::invalid(
+                format!("{}.{k}", self.name),
+                format!("unknown parameter (known: {})", allowed.join(", ")),
+            )),
+        }
+    }
 }
 
 /// Every method name [`build`] knows, with a one-line description.
-pub const METHODS: &[(&str, &str)] = &[(
-    "laplacian",
-    "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
-)];
+pub const METHODS: &[(&str, &str)] = &[
+    (
+        "laplacian",
+        "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
+    ),
+    (
+        "bilateral",
+        "bilateral filter along PCA normals (k=20, sigma_d=, sigma_n= [cloud units; auto from spacing], iterations=3)",
+    ),
+    (
+        "jet",
+        "jet smoothing: project onto a fitted osculating jet (k=24, degree=2, max_radius= [cloud units], iterations=1)",
+    ),
+    (
+        "outlier-stat",
+        "flag points whose mean k-NN distance > mean + alpha*std (k=16, alpha=1); does not move points",
+    ),
+    (
+        "outlier-radius",
+        "flag points with fewer than min_neighbours within radius (radius= [cloud units; auto 5x NN spacing], min_neighbours=4)",
+    ),
+    (
+        "resample",
+        "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=8, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
+    ),
+    (
+        "score",
+        "Score-based gradient field (Luo & Hu 2021, published weights; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
+    ),
+    (
+        "psr",
+        "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
+    ),
+];
 
 /// Builds the denoiser named by `spec`.
 pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
@@ -54,6 +107,13 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
             lambda: spec.param("lambda", 0.5)?,
             iterations: spec.param("iterations", 3)?,
         })),
+        "bilateral" => Ok(Box::new(Bilateral::from_spec(spec)?)),
+        "jet" => Ok(Box::new(Jet::from_spec(spec)?)),
+        "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
+        "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
+        "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
+        "score" | "psr" => crate::model::methods::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(
             "method",
             format!(
@@ -62,4 +122,21 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
             ),
         )),
     }
+}
+
+/// Builds `spec` as a whole-cloud method: with [`Protocol::Paper`] the published protocol of
+/// methods that have one (`score`, `psr`), otherwise the point-preserving [`Engine`] over
+/// [`build`] (classical methods run the same way under either protocol).
+///
+/// [`Engine`]: crate::denoise::Engine
+pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn CloudMethod>> {
+    if protocol == Protocol::Paper
+        && let Some(m) = crate::model::methods::build_paper(spec)?
+    {
+        return Ok(m);
+    }
+    Ok(Box::new(EngineMethod {
+        denoiser: build(spec)?,
+        cfg: crate::denoise::EngineConfig::default(),
+    }))
 }

@@ -2,11 +2,13 @@
 //! (auction + Hungarian), the training data pipeline, procedural shapes and the trainers
 //! (`gpcd train uninet`, `gpcd train backbone`).
 
+pub mod backbones;
 pub mod data;
 pub mod emd;
 pub mod graph;
 pub mod nets;
 pub mod params;
+pub mod shapes;
 pub mod tensor;
 pub mod trainer;
 pub mod uninet;
