@@ -140,3 +140,61 @@ where
     }
     false
 }
+
+/// The replay-data-gen fixture frames (`tests/fixtures/replay/frame_*.gpcf`, in name order)
+/// with their ground truth (the `clean_x/y/z` fields).
+pub fn fixture_frames() -> Vec<(gpcd::io::frame::Frame, Vec<Point3>)> {
+    let dir = std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/replay"
+    ));
+    let mut files: Vec<_> = std::fs::read_dir(dir)
+        .expect("tests/fixtures/replay")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "gpcf"))
+        .collect();
+    files.sort();
+    assert!(!files.is_empty(), "no fixture frames in {}", dir.display());
+    files
+        .iter()
+        .map(|p| {
+            let f = gpcd::io::frame::native::decode(&std::fs::read(p).unwrap()).unwrap();
+            let c = f.to_cloud().unwrap();
+            let col = |n: &str| match c.attribute(n) {
+                Some(gpcd::geometry::AttributeData::F32(v)) => v.clone(),
+                other => panic!("fixture field {n}: {other:?}"),
+            };
+            let (x, y, z) = (col("clean_x"), col("clean_y"), col("clean_z"));
+            let gt = (0..x.len()).map(|i| [x[i], y[i], z[i]]).collect();
+            (f, gt)
+        })
+        .collect()
+}
+
+/// A Replayer on `session` publishing on `key` at `rate_hz`, restamping frames (seq from 1,
+/// stamp = publish time), once the daemon subscribes.
+pub async fn replayer(
+    session: &zenoh::Session,
+    key: &str,
+    rate_hz: f64,
+    encoding: replay_data_gen::replay::WireEncoding,
+) -> replay_data_gen::replay::Replayer {
+    let r = replay_data_gen::replay::Replayer::new(
+        session,
+        replay_data_gen::replay::ReplayConfig {
+            key: key.to_string(),
+            rate_hz,
+            encoding,
+            restamp: true,
+        },
+    )
+    .await
+    .expect("replayer");
+    assert!(
+        r.wait_for_subscriber(Duration::from_secs(20))
+            .await
+            .unwrap(),
+        "the daemon never subscribed to {key}"
+    );
+    r
+}
