@@ -23,11 +23,92 @@ use std::time::{Duration, Instant};
 use zenoh::bytes::ZBytes;
 use zenoh::qos::{CongestionControl, Priority};
 
+/// A set of frames replayed in a loop: recorded (a folder of native frames, e.g. written by
+/// `replay-data-gen scan --formats native`) or synthetic.
+#[derive(Clone, Debug)]
+pub struct FrameSet {
+    /// Sensor class label in the results (`vlp16`, `hdl64`, …).
+    pub label: String,
+    /// Where the frames came from (for the report).
+    pub source: String,
+    /// The frames, replayed in order with increasing sequence numbers.
+    pub frames: Vec<Frame>,
+}
+
+impl FrameSet {
+    /// `n` synthetic scans of `class` ([`synthetic_scan`]).
+    pub fn synthetic(class: SensorClass, n: usize, noise_m: f64, seed: u64) -> Result<FrameSet> {
+        Ok(FrameSet {
+            label: class.name().into(),
+            source: format!("synthetic ring scan, σ = {noise_m} m"),
+            frames: (0..n.max(1) as u64)
+                .map(|i| synthetic_scan(class, i, noise_m, seed).map(|(f, _)| f))
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    /// Every `*.gpcf` native frame in `dir`, in name order; the label is `sensor.name` from
+    /// the folder's `meta.json` when present, else the folder name.
+    pub fn from_dir(dir: &std::path::Path) -> Result<FrameSet> {
+        let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
+            .map_err(|e| Error::io(dir, e))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "gpcf"))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(Error::invalid(
+                "replay folder",
+                format!("{}: no *.gpcf frames", dir.display()),
+            ));
+        }
+        let frames = files
+            .iter()
+            .map(|p| {
+                let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
+                native::decode(&b)
+                    .map_err(|e| Error::malformed(p, "gpcd native frame", e.to_string()))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let meta: Option<serde_json::Value> = std::fs::read(dir.join("meta.json"))
+            .ok()
+            .and_then(|b| serde_json::from_slice(&b).ok());
+        let label = meta
+            .as_ref()
+            .and_then(|m| m["sensor"]["name"].as_str().map(str::to_string))
+            .or_else(|| dir.file_name().map(|n| n.to_string_lossy().into_owned()))
+            .unwrap_or_else(|| "recorded".into());
+        let scene = meta
+            .as_ref()
+            .and_then(|m| m["scene"].as_str().map(str::to_string))
+            .unwrap_or_default();
+        Ok(FrameSet {
+            label,
+            source: format!(
+                "{} ({} frames{})",
+                dir.display(),
+                frames.len(),
+                if scene.is_empty() {
+                    String::new()
+                } else {
+                    format!(", scene {scene}")
+                }
+            ),
+            frames,
+        })
+    }
+
+    /// Mean points per frame.
+    pub fn points(&self) -> usize {
+        self.frames.iter().map(Frame::len).sum::<usize>() / self.frames.len().max(1)
+    }
+}
+
 /// What to run.
 #[derive(Clone, Debug)]
 pub struct LatencyBenchConfig {
-    /// Sensor classes (frame sizes) to replay.
-    pub classes: Vec<SensorClass>,
+    /// Frame sets (sensor classes) to replay.
+    pub sets: Vec<FrameSet>,
     /// Methods to run (each with its parameters).
     pub methods: Vec<MethodSpec>,
     /// Measured seconds per configuration.
@@ -36,36 +117,27 @@ pub struct LatencyBenchConfig {
     pub warmup_s: f64,
     /// Frames per second.
     pub rate_hz: f64,
-    /// Range noise of the synthetic scans, metres.
-    pub noise_m: f64,
-    /// Distinct frames generated per class (cycled, with increasing sequence numbers).
-    pub distinct_frames: usize,
     /// Stream template: deadline, queue depth, tiling, degradation, fallback…
     /// (`name`, `input`, `output`, `method`, `params` are set per run).
     pub stream: StreamConfig,
     /// Compute threads of the daemon (0 = all cores).
     pub compute_threads: usize,
-    /// Seed of the synthetic scans.
-    pub seed: u64,
 }
 
 impl Default for LatencyBenchConfig {
     fn default() -> Self {
         LatencyBenchConfig {
-            classes: vec![SensorClass::Vlp16, SensorClass::Hdl32e, SensorClass::Hdl64e],
+            sets: Vec::new(),
             methods: vec![MethodSpec {
-                name: "laplacian".into(),
+                name: "bilateral".into(),
                 weights: None,
-                params: vec![("k".into(), "4".into()), ("iterations".into(), "3".into())],
+                params: vec![("k".into(), "20".into()), ("iterations".into(), "3".into())],
             }],
             seconds: 30.0,
             warmup_s: 3.0,
             rate_hz: 10.0,
-            noise_m: 0.03,
-            distinct_frames: 8,
             stream: StreamConfig::native("bench", "bench/raw", "bench/out"),
             compute_threads: 0,
-            seed: 1,
         }
     }
 }
@@ -77,7 +149,7 @@ pub struct LatencyRow {
     pub method: String,
     /// Sensor class name.
     pub class: String,
-    /// Points per frame.
+    /// Points per frame (mean).
     pub points: usize,
     /// Frames sent in the measured window.
     pub sent: u64,
@@ -179,16 +251,20 @@ async fn send(
 pub async fn run_one(
     cfg: &LatencyBenchConfig,
     method: &MethodSpec,
-    class: SensorClass,
+    set: &FrameSet,
 ) -> Result<LatencyRow> {
     let _span =
-        tracing::info_span!("bench_latency", method = method.name, class = class.name()).entered();
-    let frames: Vec<Frame> = (0..cfg.distinct_frames.max(1) as u64)
-        .map(|i| synthetic_scan(class, i, cfg.noise_m, cfg.seed).map(|(f, _)| f))
-        .collect::<Result<_>>()?;
+        tracing::info_span!("bench_latency", method = method.name, class = set.label).entered();
+    let frames = &set.frames;
+    if frames.is_empty() {
+        return Err(Error::invalid(
+            "bench",
+            format!("frame set {} is empty", set.label),
+        ));
+    }
     let port = free_port()?;
     let mut dc = DaemonConfig::default();
-    dc.node.name = format!("bench-{}", class.name());
+    dc.node.name = "bench".into();
     dc.node.compute_threads = cfg.compute_threads;
     dc.zenoh.listen = vec![format!("tcp/127.0.0.1:{port}")];
     dc.metrics.log_interval_s = 0;
@@ -263,7 +339,7 @@ pub async fn run_one(
     let mut sent_at: HashMap<u64, Instant> = HashMap::new();
     let mut seq = 0u64;
     let warm_n = (cfg.warmup_s * cfg.rate_hz).round() as u64;
-    send(&publ, &frames, period, warm_n, &mut seq, None).await?;
+    send(&publ, frames, period, warm_n, &mut seq, None).await?;
     // Drain the warm-up so its frames cannot land in the measured counters.
     let settle = |d: &Daemon, sent: u64| {
         let c = d.snapshot().streams[0].counters.clone();
@@ -278,7 +354,7 @@ pub async fn run_one(
     tokio::time::sleep(Duration::from_millis(300)).await;
     let before = daemon.snapshot().streams[0].counters.clone();
     let n = (cfg.seconds * cfg.rate_hz).round().max(1.0) as u64;
-    send(&publ, &frames, period, n, &mut seq, Some(&mut sent_at)).await?;
+    send(&publ, frames, period, n, &mut seq, Some(&mut sent_at)).await?;
     let t = Instant::now();
     while !settle(&daemon, warm_n + n) && t.elapsed() < Duration::from_secs(10) {
         tokio::time::sleep(Duration::from_millis(20)).await;
@@ -302,8 +378,8 @@ pub async fn run_one(
     let unplanned = n.saturating_sub(received + planned);
     Ok(LatencyRow {
         method: method_label(method),
-        class: class.name().into(),
-        points: class.points(),
+        class: set.label.clone(),
+        points: set.points(),
         sent: n,
         received,
         p50_ms: quantile(&lat, 0.5),
@@ -341,7 +417,7 @@ pub fn run(cfg: &LatencyBenchConfig, mut each: impl FnMut(&LatencyRow)) -> Resul
     if !(cfg.seconds > 0.0 && cfg.warmup_s >= 0.0) {
         return Err(Error::invalid("seconds", "must be positive"));
     }
-    if cfg.classes.is_empty() || cfg.methods.is_empty() {
+    if cfg.sets.is_empty() || cfg.methods.is_empty() {
         return Err(Error::invalid("bench", "no class or no method to run"));
     }
     // Fail on a bad method or stream template before spending minutes.
@@ -355,8 +431,8 @@ pub fn run(cfg: &LatencyBenchConfig, mut each: impl FnMut(&LatencyRow)) -> Resul
         .map_err(Error::IoPlain)?;
     let mut rows = Vec::new();
     for m in &cfg.methods {
-        for &c in &cfg.classes {
-            let row = rt.block_on(run_one(cfg, m, c))?;
+        for set in &cfg.sets {
+            let row = rt.block_on(run_one(cfg, m, set))?;
             each(&row);
             rows.push(row);
         }
@@ -417,11 +493,10 @@ mod tests {
     #[test]
     fn a_short_run_accounts_for_every_frame() {
         let cfg = LatencyBenchConfig {
-            classes: vec![SensorClass::Vlp16],
+            sets: vec![FrameSet::synthetic(SensorClass::Vlp16, 2, 0.03, 1).unwrap()],
             seconds: 1.0,
             warmup_s: 0.2,
             rate_hz: 10.0,
-            distinct_frames: 2,
             stream: StreamConfig {
                 deadline_ms: 5000.0,
                 ..StreamConfig::native("bench", "bench/raw", "bench/out")

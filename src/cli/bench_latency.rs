@@ -2,7 +2,7 @@
 //! pipeline over loopback zenoh and reports end-to-end latency, drops and deadline cuts.
 
 use anyhow::{Context, bail};
-use gpcd::bench::latency::{self, LatencyBenchConfig};
+use gpcd::bench::latency::{self, FrameSet, LatencyBenchConfig};
 use gpcd::bench::scan::SensorClass;
 use gpcd::daemon::config::{FrameModeName, StreamConfig};
 use gpcd::denoise::registry::MethodSpec;
@@ -12,11 +12,17 @@ use gpcd::denoise::registry::MethodSpec;
 /// end-to-end latency (publication → denoised frame received, ms), planned (stale) and
 /// unplanned drops, and deadline-cut frames, as a Markdown table.
 ///
-/// Frames are synthetic ring-structured scans (ground, wall, poles; range noise --noise m):
-/// vlp16 = 16 × 1800 = 28 800 points, hdl32e = 32 × 2170 = 69 440, hdl64e = 64 × 2048 = 131 072.
+/// Frames: --replay folders of native frames (e.g. simulated with
+/// `replay-data-gen scan --sensor hdl64 --formats native -o DIR`), one sensor class each;
+/// without --replay, synthetic ring-structured scans (ground, wall, poles; range noise
+/// --noise m): vlp16 = 16 × 1800 = 28 800 points, hdl32e = 32 × 2170 = 69 440,
+/// hdl64e = 64 × 2048 = 131 072.
 #[derive(clap::Args, Debug)]
 pub struct Args {
-    /// Sensor classes, comma-separated.
+    /// Folder of native frames (`*.gpcf`, label from its meta.json), repeatable.
+    #[arg(long)]
+    pub replay: Vec<std::path::PathBuf>,
+    /// Synthetic sensor classes when no --replay is given, comma-separated.
     #[arg(
         long,
         value_enum,
@@ -24,8 +30,9 @@ pub struct Args {
         default_value = "vlp16,hdl32e,hdl64e"
     )]
     pub classes: Vec<SensorClass>,
-    /// Method as `name[:key=value,...]` (repeatable), e.g. `laplacian:k=4,iterations=3`.
-    #[arg(long = "method", default_value = "laplacian:k=4,iterations=3")]
+    /// Method as `name[:key=value,...]` (repeatable), e.g. `laplacian:k=4,iterations=3`;
+    /// the default is the shipped config/daemon.toml method.
+    #[arg(long = "method", default_value = "bilateral:k=20,iterations=3")]
     pub methods: Vec<String>,
     /// Measured seconds per configuration (the issue asks for ≥ 30).
     #[arg(long, default_value_t = 30.0)]
@@ -139,19 +146,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..Default::default()
     };
     probe.validate().context("bench stream settings")?;
+    let sets = if args.replay.is_empty() {
+        args.classes
+            .iter()
+            .map(|&c| FrameSet::synthetic(c, args.frames.max(1), args.noise, args.seed))
+            .collect::<gpcd::Result<Vec<_>>>()?
+    } else {
+        args.replay
+            .iter()
+            .map(|d| FrameSet::from_dir(d))
+            .collect::<gpcd::Result<Vec<_>>>()?
+    };
+    for s in &sets {
+        eprintln!(
+            "frames {}: {} points/frame, {}",
+            s.label,
+            s.points(),
+            s.source
+        );
+    }
     let cfg = LatencyBenchConfig {
-        classes: args.classes.clone(),
+        sets,
         methods,
         seconds: args.seconds,
         warmup_s: args.warmup,
         rate_hz: args.rate,
-        noise_m: args.noise,
-        distinct_frames: args.frames.max(1),
         stream,
         compute_threads: args.compute_threads,
-        seed: args.seed,
     };
-    let total = cfg.methods.len() * cfg.classes.len();
+    let total = cfg.methods.len() * cfg.sets.len();
     eprintln!(
         "bench-latency: {total} configuration(s) × {:.0} s (+{:.0} s warm-up) at {} Hz",
         cfg.seconds, cfg.warmup_s, cfg.rate_hz

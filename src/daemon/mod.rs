@@ -189,9 +189,8 @@ impl Daemon {
                 None => None,
             };
             let encoding = match s.encoding {
-                WireEncoding::Native => {
-                    zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM.with_schema("gpcd-frame-v1")
-                }
+                WireEncoding::Native => zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM
+                    .with_schema("gpcd/native-frame-v1"),
                 WireEncoding::Ros2 => zenoh::bytes::Encoding::APPLICATION_CDR,
             };
             let publisher = session
