@@ -179,6 +179,28 @@ pub struct PipelineRecord {
     pub kernel_gflops_per_core: f64,
     /// Patches (paper) or tiles (preserve) processed.
     pub patches: usize,
+    /// Process CPU seconds per cloud (median run; all threads).
+    pub cpu_s: f64,
+    /// Seconds threads spent runnable but waiting for a core (median run): the shared-machine
+    /// noise.
+    pub wait_s: f64,
+    /// MLP GFLOP over process CPU seconds: everything included, per core.
+    pub overall_gflops_per_core: f64,
+}
+
+/// `(cpu_ns, runqueue_wait_ns)` summed over this process's live threads, from
+/// `/proc/self/task/*/schedstat` (Linux); `None` elsewhere.
+pub fn process_sched_ns() -> Option<(u64, u64)> {
+    let mut cpu = 0u64;
+    let mut wait = 0u64;
+    for e in std::fs::read_dir("/proc/self/task").ok()? {
+        let p = e.ok()?.path().join("schedstat");
+        let text = std::fs::read_to_string(p).ok()?;
+        let mut it = text.split_whitespace();
+        cpu += it.next()?.parse::<u64>().ok()?;
+        wait += it.next()?.parse::<u64>().ok()?;
+    }
+    Some((cpu, wait))
 }
 
 /// A deterministic noisy test cloud: `n` points on a torus (R = 1, r = 0.4) with 2 %
@@ -221,18 +243,27 @@ pub fn pipeline_bench(
         // Warm-up (page faults, AMX weight packing, thread pool).
         let warm = method.run(cloud, &StepControl::UNLIMITED, &Progress::default())?;
         let mut times = Vec::new();
-        let mut flops = 0u64;
-        let mut kern = 0.0;
+        let mut runs = Vec::new();
+        kernels::enable_stats(true);
         for _ in 0..reps.max(1) {
             kernels::reset_stats();
+            let s0 = process_sched_ns().unwrap_or((0, 0));
             let t = Instant::now();
-            method.run(cloud, &StepControl::UNLIMITED, &Progress::default())?;
-            times.push(t.elapsed().as_secs_f64());
-            let (f, s) = kernels::stats();
-            flops = f;
-            kern = s;
+            let r = method.run(cloud, &StepControl::UNLIMITED, &Progress::default());
+            let wall = t.elapsed().as_secs_f64();
+            let s1 = process_sched_ns().unwrap_or((0, 0));
+            let (f, k) = kernels::stats();
+            if let Err(e) = r {
+                kernels::enable_stats(false);
+                return Err(e);
+            }
+            times.push(wall);
+            runs.push((wall, f, k, (s1.0 - s0.0) as f64 * 1e-9, (s1.1 - s0.1) as f64 * 1e-9));
         }
+        kernels::enable_stats(false);
         times.sort_by(f64::total_cmp);
+        runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (_, flops, kern, cpu, wait) = runs[runs.len() / 2];
         let rec = PipelineRecord {
             method: method.name().to_string(),
             protocol: method.protocol().to_string(),
@@ -250,6 +281,9 @@ pub fn pipeline_bench(
                 0.0
             },
             patches: warm.report.patches,
+            cpu_s: cpu,
+            wait_s: wait,
+            overall_gflops_per_core: if cpu > 0.0 { flops as f64 / cpu / 1e9 } else { 0.0 },
         };
         on_record(&rec);
         out.push(rec);

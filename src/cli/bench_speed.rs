@@ -93,7 +93,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             println!("{}", serde_json::json!({"pipeline": r}));
         } else {
             println!(
-                "  {:<6} {:<8} {:<5} {:>6.2} s / {:>6.2} s per cloud, {} patches, MLP {:>6.1} GFLOP, kernels {:>6.1} GFLOP/s per core ({:.0} % of peak), kernel CPU {:.2} s",
+                "  {:<6} {:<8} {:<5} {:>6.2} s / {:>6.2} s per cloud, {:>3} patches, MLP {:>6.1} GFLOP; kernels {:>6.1} GFLOP/s per core ({:>3.0} % of peak) over {:.2} CPU-s; whole run {:.2} CPU-s ({:.1} GFLOP/s per core), {:.2} s waiting for a core",
                 r.method,
                 r.protocol,
                 r.precision,
@@ -103,7 +103,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.mlp_gflop,
                 r.kernel_gflops_per_core,
                 100.0 * r.kernel_gflops_per_core / peak.per_core,
-                r.kernel_cpu_s
+                r.kernel_cpu_s,
+                r.cpu_s,
+                r.overall_gflops_per_core,
+                r.wait_s
             );
         }
     })?;

@@ -115,12 +115,20 @@ impl Epilogue {
     };
 }
 
-/// Process-wide counters of dense-layer work: FLOPs issued and nanoseconds spent inside
-/// [`Dense`] forward calls (summed over threads, so the time is CPU time). Benches read them.
+/// Process-wide counters of dense-layer work, off unless a bench turns them on with
+/// [`enable_stats`]: FLOPs issued and the *thread CPU time* spent inside [`Dense`] forward
+/// calls, summed over threads (so time a thread waits for a core on a shared machine does
+/// not count).
+static STAT_ON: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 static STAT_FLOPS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 static STAT_NANOS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
 
-/// `(flops, seconds)` of all dense-layer calls since the last [`reset_stats`].
+/// Turns the dense-layer counters on or off (they cost two clock reads per call).
+pub fn enable_stats(on: bool) {
+    STAT_ON.store(on, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// `(flops, cpu_seconds)` of all dense-layer calls since the last [`reset_stats`].
 pub fn stats() -> (u64, f64) {
     use std::sync::atomic::Ordering::Relaxed;
     (
@@ -134,6 +142,33 @@ pub fn reset_stats() {
     use std::sync::atomic::Ordering::Relaxed;
     STAT_FLOPS.store(0, Relaxed);
     STAT_NANOS.store(0, Relaxed);
+}
+
+/// CPU time of the calling thread in nanoseconds (Linux x86-64: `clock_gettime(
+/// CLOCK_THREAD_CPUTIME_ID)`; elsewhere wall-clock time since a fixed instant).
+pub fn thread_cpu_ns() -> u64 {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    {
+        let mut ts = [0i64; 2];
+        let ret: i64;
+        // SAFETY: clock_gettime(CLOCK_THREAD_CPUTIME_ID = 3, &ts) writes 16 bytes into `ts`.
+        unsafe {
+            std::arch::asm!(
+                "syscall",
+                inlateout("rax") 228i64 => ret,
+                in("rdi") 3i64,
+                in("rsi") ts.as_mut_ptr(),
+                lateout("rcx") _,
+                lateout("r11") _,
+                options(nostack)
+            );
+        }
+        if ret == 0 {
+            return (ts[0] as u64) * 1_000_000_000 + ts[1] as u64;
+        }
+    }
+    static T0: OnceLock<std::time::Instant> = OnceLock::new();
+    T0.get_or_init(std::time::Instant::now).elapsed().as_nanos() as u64
 }
 
 /// Columns per packed panel (two zmm vectors of f32).
@@ -335,10 +370,15 @@ impl Dense {
         epi: Epilogue,
     ) {
         use std::sync::atomic::Ordering::Relaxed;
-        let t0 = std::time::Instant::now();
+        if !STAT_ON.load(Relaxed) {
+            // SAFETY: forwarded caller contract.
+            unsafe { self.forward_ptr_inner(backend, prec, x, ldx, rows, y, ldy, epi) };
+            return;
+        }
+        let t0 = thread_cpu_ns();
         // SAFETY: forwarded caller contract.
         unsafe { self.forward_ptr_inner(backend, prec, x, ldx, rows, y, ldy, epi) };
-        STAT_NANOS.fetch_add(t0.elapsed().as_nanos() as u64, Relaxed);
+        STAT_NANOS.fetch_add(thread_cpu_ns().saturating_sub(t0), Relaxed);
         STAT_FLOPS.fetch_add(self.flops(rows), Relaxed);
     }
 

@@ -257,7 +257,8 @@ impl PsrModel {
     /// exact per-query cache. Any other query set uses a k-d tree search per query.
     pub fn field(&self, ctx: &PsrContext, queries: &[Point3]) -> Vec<Point3> {
         let n = queries.len();
-        const Q: usize = 16;
+        // 28 queries: the per-query layers run on two full 14-row f32 tiles.
+        const Q: usize = 28;
         let mut vals = vec![[0f32; 3]; n];
         let same = n == ctx.noisy.len() && ctx.sorted.len() > CAND;
         if same {

@@ -473,7 +473,8 @@ impl GradientField for ScoreModel {
                 .map_err(|_| Error::Other("score frame cache poisoned".into()))?;
             fs.knn(&ctx.noisy, current)
         };
-        const PTS: usize = 32;
+        // 56 points = 224 rows: 16 full 14-row f32 tiles and 7 full 32-row AMX blocks.
+        const PTS: usize = 56;
         let mut scores = vec![[0f32; 3]; n * FRAME_K];
         scores
             .par_chunks_mut(PTS * FRAME_K)
