@@ -177,37 +177,48 @@ fn scan_scalar(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
     }
 }
 
+/// AVX-512 scan: distances of 4 × 16 candidates at a time (four independent FMA chains, each
+/// summing the dimensions in order, so the result is bit-identical to [`scan_scalar`]);
+/// candidates below the running k-th distance are inserted in index order.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn scan_avx512(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
     use std::arch::x86_64::*;
+    const B: usize = 4;
     let mut thr = top.worst();
     let base = soa.data.as_ptr();
+    let n_pad = soa.n_pad;
     let mut b = 0;
-    while b < soa.n_pad {
-        let mut acc = _mm512_setzero_ps();
+    while b < n_pad {
+        let blocks = ((n_pad - b) / 16).min(B);
+        let mut acc = [_mm512_setzero_ps(); B];
         for c in 0..soa.dim {
-            // SAFETY: b + 16 ≤ n_pad and c < dim, inside the SoA buffer.
-            let v = unsafe { _mm512_loadu_ps(base.add(c * soa.n_pad + b)) };
-            let diff = _mm512_sub_ps(v, _mm512_set1_ps(q[c]));
-            acc = _mm512_fmadd_ps(diff, diff, acc);
+            let qc = _mm512_set1_ps(q[c]);
+            let row = unsafe { base.add(c * n_pad + b) };
+            for (t, a) in acc.iter_mut().enumerate().take(blocks) {
+                // SAFETY: b + 16·blocks ≤ n_pad and c < dim, inside the SoA buffer.
+                let diff = _mm512_sub_ps(unsafe { _mm512_loadu_ps(row.add(16 * t)) }, qc);
+                *a = _mm512_fmadd_ps(diff, diff, *a);
+            }
         }
-        let mut mask = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(acc, _mm512_set1_ps(thr));
-        if mask != 0 {
-            let mut lanes = [0f32; 16];
-            // SAFETY: 16 f32 of stack space.
-            unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc) };
-            while mask != 0 {
-                let l = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                let j = b + l;
-                if j < soa.n && lanes[l] < thr {
-                    top.push(lanes[l], j as u32);
-                    thr = top.worst();
+        for (t, a) in acc.iter().enumerate().take(blocks) {
+            let mut mask = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(*a, _mm512_set1_ps(thr));
+            if mask != 0 {
+                let mut lanes = [0f32; 16];
+                // SAFETY: 16 f32 of stack space.
+                unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), *a) };
+                while mask != 0 {
+                    let l = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    let j = b + 16 * t + l;
+                    if j < soa.n && lanes[l] < thr {
+                        top.push(lanes[l], j as u32);
+                        thr = top.worst();
+                    }
                 }
             }
         }
-        b += 16;
+        b += 16 * blocks;
     }
 }
 
@@ -254,6 +265,17 @@ mod tests {
             };
             let got = knn_brute(&q, &c, dim, k, skip);
             assert_eq!(got, brute(&q, &c, dim, k, skip), "dim {dim} k {k}");
+        }
+    }
+
+    #[test]
+    fn many_ties_match_the_reference() {
+        // Coordinates on a coarse lattice: most distances tie; order must be (dist, index).
+        let mut r = Rng::new(4);
+        for &(dim, n, k) in &[(3, 700, 17), (24, 300, 17), (3, 500, 4)] {
+            let c: Vec<f32> = (0..n * dim).map(|_| (r.below(3) as f32) * 0.5).collect();
+            let got = knn_brute(&c, &c, dim, k, true);
+            assert_eq!(got, brute(&c, &c, dim, k, true), "dim {dim} k {k}");
         }
     }
 
