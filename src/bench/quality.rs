@@ -36,8 +36,10 @@ pub struct QualityConfig {
     pub shapes: Option<Vec<String>>,
     /// Protocol for learned methods.
     pub protocol: Protocol,
-    /// Whole-procedure iterations; `None` = the published choice (2 for Score-based methods
-    /// at σ ≥ 2.5 %, else 1; applied to both protocols).
+    /// Whole-procedure iterations; `None` = the published choice under the paper protocol (2
+    /// for Score-based methods at σ ≥ 2.5 %, else 1) and 1 under the point-preserving one
+    /// (there a second pass clumps points, which the paper's FPS merge would have thinned
+    /// out: camel at 3 %, CD 4.68 with two passes vs 4.39 with one).
     pub iterations: Option<u32>,
     /// Save outputs (`{out}/{tag}_{res}_{noise}/{shape}.xyz` + `.json` timing sidecar).
     pub out: Option<PathBuf>,
@@ -180,7 +182,8 @@ pub fn run(
             for base in &cfg.methods {
                 let mut spec = base.clone();
                 let iters = cfg.iterations.unwrap_or(
-                    if doubles_at_high_noise(&spec.name)
+                    if cfg.protocol == Protocol::Paper
+                        && doubles_at_high_noise(&spec.name)
                         && noise.parse::<f64>().unwrap_or(0.0) >= 0.025
                     {
                         2

@@ -35,8 +35,8 @@ pub struct Args {
     /// Protocol of the learned methods: paper (published) or preserve (point-preserving).
     #[arg(long, default_value = "paper")]
     pub protocol: Protocol,
-    /// Whole-procedure iterations. Default: the published choice (2 for Score-based methods
-    /// at 3 % noise, else 1; under either protocol).
+    /// Whole-procedure iterations. Default: the published choice under the paper protocol (2
+    /// for Score-based methods at 3 % noise, else 1); 1 under the preserve protocol.
     #[arg(long)]
     pub iterations: Option<u32>,
     /// MLP precision of the learned methods (f32 or bf16).
