@@ -50,6 +50,48 @@ unsafe fn fma_chains(iters: u64) -> f32 {
     _mm512_reduce_add_ps(s)
 }
 
+/// `vdpbf16ps` chains: 16 lanes × 2 products × 2 FLOP = 64 FLOP per instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn dpbf16_chains(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm512_set1_ps(0.0); 24];
+    let a = _mm512_cvtne2ps_pbh(_mm512_set1_ps(1.0), _mm512_set1_ps(1.0));
+    let b = _mm512_cvtne2ps_pbh(_mm512_set1_ps(1e-7), _mm512_set1_ps(1e-7));
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm512_dpbf16_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm512_setzero_ps();
+    for v in acc {
+        s = _mm512_add_ps(s, v);
+    }
+    _mm512_reduce_add_ps(s)
+}
+
+/// Single-thread throughput of AVX512_BF16 dot products (GFLOP/s, best of `reps` short
+/// runs), or `None` without the instruction.
+pub fn dpbf16_peak(reps: usize) -> Option<f64> {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512bf16") {
+            let iters = 300_000;
+            let mut best: f64 = 0.0;
+            for _ in 0..(10 * reps).max(10) {
+                let t = Instant::now();
+                // SAFETY: AVX512_BF16 detected.
+                let r = unsafe { dpbf16_chains(iters) };
+                std::hint::black_box(r);
+                best = best.max((iters * 24 * 64) as f64 / t.elapsed().as_secs_f64() / 1e9);
+            }
+            return Some(best);
+        }
+    }
+    let _ = reps;
+    None
+}
+
 fn fma_gflops(iters: u64) -> f64 {
     #[cfg(target_arch = "x86_64")]
     {

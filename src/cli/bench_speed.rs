@@ -53,6 +53,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "fp32 FMA peak ({}; 24 chains x 16 lanes x 2 FLOP): {:.1} GFLOP/s on 1 thread, {:.1} GFLOP/s on {} threads",
             peak.isa, peak.per_core, peak.all, peak.threads
         );
+        if let Some(bf) = speed::dpbf16_peak(args.reps) {
+            println!(
+                "AVX512_BF16 vdpbf16ps peak (64 FLOP/instr): {bf:.1} GFLOP/s on 1 thread ({:.2}x the fp32 FMA peak; AMX tiles are the bf16 path here)",
+                bf / peak.per_core
+            );
+        }
         println!("dense 128->128 + bias + ReLU, 1 thread:");
         for k in &kernels {
             println!(
