@@ -162,3 +162,15 @@ fn train_command_rejects_bad_inputs_with_one_line() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn shipped_backbone_configs_parse() {
+    use gpcd::train::fit_backbone::BackboneTrainConfig;
+    let text = std::fs::read_to_string(repo().join("config/train-backbone.toml")).unwrap();
+    let cfg: BackboneTrainConfig = toml::from_str(&text).unwrap();
+    assert_eq!(cfg, BackboneTrainConfig::default());
+    let text = std::fs::read_to_string(repo().join("config/train-backbone-psr.toml")).unwrap();
+    let psr: BackboneTrainConfig = toml::from_str(&text).unwrap();
+    assert_eq!(psr.patch.sigma, [0.005, 0.03]);
+    assert_eq!(psr.optim.batch, 2);
+}

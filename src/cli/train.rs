@@ -1,10 +1,11 @@
 //! `gpcd train uninet` / `gpcd train backbone`: the Rust trainers.
 
 use anyhow::{Context, bail};
-use gpcd::model::backbone::GradientField;
 use gpcd::train::backbones::{Arch, TapeBackbone};
 use gpcd::train::data::load_or_build;
-use gpcd::train::uninet::{RunFiles, UniNetTrainConfig, UniNetTrainer, run as run_uninet};
+use gpcd::train::fit_backbone::{BackboneTrainConfig, BackboneTrainer};
+use gpcd::train::trainer::{RunFiles, Trainable, run as run_training};
+use gpcd::train::uninet::{UniNetTrainConfig, UniNetTrainer};
 use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
@@ -21,6 +22,42 @@ pub struct Args {
 pub enum What {
     /// Train UniNet on top of a frozen backbone (GPCD++).
     Uninet(UninetArgs),
+    /// Train a Score or PSR backbone from scratch, or fine-tune existing weights.
+    Backbone(BackboneArgs),
+}
+
+/// Train a backbone with its paper's objective (shared/spec/backbones.md) on procedural
+/// shapes and the non-test CGAL meshes (or your meshes via `[data] meshes`).
+///
+/// `--from published` fine-tunes the published weights (../shared/models), `--from PATH`
+/// any weights file of the same architecture, `--from scratch` starts from PyTorch's default
+/// initialisation. The run folder holds `checkpoint.safetensors` (resume with --resume),
+/// `<arch>.safetensors` (the weights, loadable wherever the published ones are) and
+/// `log.jsonl`. Deterministic given the seed; resumed runs continue bit-identically.
+#[derive(clap::Args, Debug)]
+pub struct BackboneArgs {
+    /// Architecture.
+    #[arg(long, value_enum)]
+    pub arch: BackboneArg,
+    /// Starting weights: `published`, `scratch` or a safetensors path.
+    #[arg(long, default_value = "published")]
+    pub from: String,
+    /// Training configuration (TOML; every key optional, defaults as in
+    /// config/train-backbone.toml).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run folder (created if missing). Default: runs/backbone-<arch>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Continue from this checkpoint (same config and --from).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Stop this sitting after this many minutes (a checkpoint is written).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Override optim.epochs from the config.
+    #[arg(long)]
+    pub epochs: Option<u32>,
 }
 
 /// Which backbone.
@@ -80,6 +117,7 @@ pub struct UninetArgs {
 pub fn run(args: Args) -> anyhow::Result<()> {
     match args.what {
         What::Uninet(a) => uninet(a),
+        What::Backbone(a) => backbone(a),
     }
 }
 
@@ -94,6 +132,161 @@ fn read_config<T: serde::de::DeserializeOwned + Default>(path: Option<&Path>) ->
     }
 }
 
+fn check_common(minutes: Option<f64>, resume: Option<&Path>) -> anyhow::Result<()> {
+    if let Some(m) = minutes
+        && !(m.is_finite() && m > 0.0)
+    {
+        bail!("--minutes must be positive, got {m}");
+    }
+    if let Some(r) = resume
+        && !r.is_file()
+    {
+        bail!("--resume {}: no such checkpoint", r.display());
+    }
+    Ok(())
+}
+
+fn arch_of(b: BackboneArg) -> Arch {
+    match b {
+        BackboneArg::Score => Arch::Score,
+        BackboneArg::Psr => Arch::Psr,
+    }
+}
+
+fn backbone(args: BackboneArgs) -> anyhow::Result<()> {
+    let mut cfg: BackboneTrainConfig = read_config(args.config.as_deref())?;
+    if let Some(e) = args.epochs {
+        cfg.optim.epochs = e;
+    }
+    cfg.optim.validate()?;
+    cfg.patch.validate()?;
+    check_common(args.minutes, args.resume.as_deref())?;
+    let arch = arch_of(args.arch);
+    let (net, init) = match args.from.as_str() {
+        "scratch" => (
+            TapeBackbone::init(arch, TapeBackbone::published_encoder(arch), cfg.seed)?,
+            "scratch".to_string(),
+        ),
+        "published" => {
+            let w = backbone_weights(args.arch, None)?;
+            (load_backbone(args.arch, &w)?, "published".to_string())
+        }
+        path => {
+            let p = Path::new(path);
+            if !p.is_file() {
+                bail!("--from {path}: no such weights file (or use `published` / `scratch`)");
+            }
+            (load_backbone(args.arch, p)?, p.display().to_string())
+        }
+    };
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/backbone-{}", args.arch.name())));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    tune_allocator();
+    let data = prepare_data(&cfg.data, cfg.seed, &out)?;
+    let mut trainer = BackboneTrainer::new(&data, cfg, net, &init)?;
+    if let Some(r) = &args.resume {
+        trainer.resume(r)?;
+        eprintln!(
+            "resumed {} at iteration {}",
+            r.display(),
+            trainer.state.iteration
+        );
+    }
+    let files = RunFiles::in_dir(&out, &format!("{}.safetensors", args.arch.name()));
+    let v = drive(
+        &mut trainer,
+        &files,
+        args.minutes,
+        &[("init", init.clone())],
+    )?;
+    println!(
+        "validation: objective {:.4e}  CD {:.4e} (noisy {:.4e})  Uni {}  ({} patches)",
+        v.loss,
+        v.cd,
+        v.cd_noisy,
+        v.uni.map_or("-".into(), |u| format!("{u:.4e}")),
+        v.patches
+    );
+    println!("weights: {}", files.weights.display());
+    println!("resume:  --resume {}", files.checkpoint.display());
+    Ok(())
+}
+
+fn prepare_data(
+    cfg: &gpcd::train::data::DataConfig,
+    seed: u64,
+    out: &Path,
+) -> anyhow::Result<gpcd::train::data::Dataset> {
+    let t0 = Instant::now();
+    eprintln!(
+        "preparing clean clouds ({} procedural shapes, cgal = {}) …",
+        cfg.procedural, cfg.cgal
+    );
+    let data = load_or_build(cfg, seed, &out.join("clean.safetensors"))?;
+    eprintln!(
+        "{} training / {} validation clouds ready in {:.1} s",
+        data.train.len(),
+        data.val.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(data)
+}
+
+/// Runs the generic training loop with a progress bar (plain lines when stderr is not a
+/// terminal) and an optional wall-time budget for this sitting.
+fn drive<T: Trainable>(
+    trainer: &mut T,
+    files: &RunFiles,
+    minutes: Option<f64>,
+    extra: &[(&str, String)],
+) -> anyhow::Result<T::Val> {
+    let mut provenance = BTreeMap::new();
+    provenance.insert(
+        "command".to_string(),
+        std::env::args().collect::<Vec<_>>().join(" "),
+    );
+    for (k, v) in extra {
+        provenance.insert(k.to_string(), v.clone());
+    }
+    let total = trainer.optim().total_iters();
+    let bar = gpcd::util::progress::bar(total, "steps");
+    bar.set_position(trainer.state().iteration);
+    let tty = std::io::stderr().is_terminal();
+    let start = Instant::now();
+    let first = trainer.state().iteration;
+    let mut ema: Option<f64> = None;
+    let deadline = minutes.map(|m| start + std::time::Duration::from_secs_f64(m * 60.0));
+    let v = run_training(
+        trainer,
+        files,
+        &provenance,
+        |it, loss| {
+            let e = ema.map_or(loss, |e| 0.95 * e + 0.05 * loss);
+            ema = Some(e);
+            bar.set_position(it);
+            bar.set_message(format!("loss {loss:.3e} (avg {e:.3e})"));
+            if !tty && it % 10 == 0 {
+                let rate = start.elapsed().as_secs_f64() / (it - first).max(1) as f64;
+                println!("iter {it}/{total} loss {loss:.4e} avg {e:.4e} ({rate:.1} s/iter)");
+            }
+        },
+        &|| deadline.is_some_and(|d| Instant::now() >= d),
+    )?;
+    bar.finish_and_clear();
+    println!(
+        "stopped at iteration {}/{} after {:.1} min this sitting ({:.2} h in all, {} sittings)",
+        trainer.state().iteration,
+        total,
+        start.elapsed().as_secs_f64() / 60.0,
+        trainer.state().wall_s / 3600.0,
+        trainer.state().sittings
+    );
+    Ok(v)
+}
+
 fn uninet(args: UninetArgs) -> anyhow::Result<()> {
     let mut cfg: UniNetTrainConfig = read_config(args.config.as_deref())?;
     if let Some(e) = args.epochs {
@@ -101,16 +294,7 @@ fn uninet(args: UninetArgs) -> anyhow::Result<()> {
     }
     cfg.optim.validate()?;
     cfg.patch.validate()?;
-    if let Some(m) = args.minutes
-        && !(m.is_finite() && m > 0.0)
-    {
-        bail!("--minutes must be positive, got {m}");
-    }
-    if let Some(r) = &args.resume
-        && !r.is_file()
-    {
-        bail!("--resume {}: no such checkpoint", r.display());
-    }
+    check_common(args.minutes, args.resume.as_deref())?;
     let out = args
         .out
         .clone()
@@ -119,7 +303,33 @@ fn uninet(args: UninetArgs) -> anyhow::Result<()> {
     let weights = backbone_weights(args.backbone, args.backbone_weights.as_deref())?;
     let backbone = load_backbone(args.backbone, &weights)?;
     tune_allocator();
-    train_uninet_on(&backbone, cfg, &args, &out, &weights)
+    let data = prepare_data(&cfg.data, cfg.seed, &out)?;
+    let mut trainer = UniNetTrainer::new(&backbone, &data, cfg)?;
+    if let Some(r) = &args.resume {
+        trainer.resume(r)?;
+        eprintln!(
+            "resumed {} at iteration {}",
+            r.display(),
+            trainer.state.iteration
+        );
+    }
+    let files = RunFiles::in_dir(&out, "uninet.safetensors");
+    let v = drive(
+        &mut trainer,
+        &files,
+        args.minutes,
+        &[("backbone_weights", weights.display().to_string())],
+    )?;
+    println!(
+        "validation: EMD {:.4e}  CD {}  Uni {}  ({} patches)",
+        v.emd,
+        v.cd.map_or("-".into(), |c| format!("{c:.4e}")),
+        v.uni.map_or("-".into(), |u| format!("{u:.4e}")),
+        v.patches
+    );
+    println!("weights: {}", files.weights.display());
+    println!("resume:  --resume {}", files.checkpoint.display());
+    Ok(())
 }
 
 /// The backbone weights file: the given one, or the published file in ../shared/models.
@@ -140,11 +350,7 @@ fn backbone_weights(b: BackboneArg, given: Option<&Path>) -> anyhow::Result<Path
 }
 
 fn load_backbone(b: BackboneArg, weights: &Path) -> anyhow::Result<TapeBackbone> {
-    let arch = match b {
-        BackboneArg::Score => Arch::Score,
-        BackboneArg::Psr => Arch::Psr,
-    };
-    TapeBackbone::load(arch, weights)
+    TapeBackbone::load(arch_of(b), weights)
         .with_context(|| format!("cannot load the {} backbone", b.name()))
 }
 
@@ -169,87 +375,4 @@ fn tune_allocator() {
             mallopt(M_TOP_PAD, 256 << 20);
         }
     }
-}
-
-fn train_uninet_on<B: GradientField>(
-    backbone: &B,
-    cfg: UniNetTrainConfig,
-    args: &UninetArgs,
-    out: &Path,
-    weights: &Path,
-) -> anyhow::Result<()> {
-    let t0 = Instant::now();
-    eprintln!(
-        "preparing clean clouds ({} procedural shapes, cgal = {}) …",
-        cfg.data.procedural, cfg.data.cgal
-    );
-    let data = load_or_build(&cfg.data, cfg.seed, &out.join("clean.safetensors"))?;
-    eprintln!(
-        "{} training / {} validation clouds ready in {:.1} s",
-        data.train.len(),
-        data.val.len(),
-        t0.elapsed().as_secs_f64()
-    );
-    let mut trainer = UniNetTrainer::new(backbone, &data, cfg)?;
-    if let Some(r) = &args.resume {
-        trainer.resume(r)?;
-        eprintln!(
-            "resumed {} at iteration {}",
-            r.display(),
-            trainer.state.iteration
-        );
-    }
-    let files = RunFiles::in_dir(out);
-    let mut provenance = BTreeMap::new();
-    provenance.insert(
-        "backbone_weights".to_string(),
-        weights.display().to_string(),
-    );
-    provenance.insert(
-        "command".to_string(),
-        std::env::args().collect::<Vec<_>>().join(" "),
-    );
-    let total = trainer.total_iters();
-    let bar = gpcd::util::progress::bar(total, "steps");
-    bar.set_position(trainer.state.iteration);
-    let tty = std::io::stderr().is_terminal();
-    let start = Instant::now();
-    let mut ema: Option<f64> = None;
-    let deadline = args
-        .minutes
-        .map(|m| start + std::time::Duration::from_secs_f64(m * 60.0));
-    let v = run_uninet(
-        &mut trainer,
-        &files,
-        &provenance,
-        |it, loss| {
-            let e = ema.map_or(loss, |e| 0.95 * e + 0.05 * loss);
-            ema = Some(e);
-            bar.set_position(it);
-            bar.set_message(format!("loss {loss:.3e} (avg {e:.3e})"));
-            if !tty && it % 10 == 0 {
-                let rate = start.elapsed().as_secs_f64() / it.max(1) as f64;
-                println!("iter {it}/{total} loss {loss:.4e} avg {e:.4e} ({rate:.1} s/iter)");
-            }
-        },
-        &|| deadline.is_some_and(|d| Instant::now() >= d),
-    )?;
-    bar.finish_and_clear();
-    println!(
-        "stopped at iteration {}/{} after {:.1} min this sitting ({:.1} h in all)",
-        trainer.state.iteration,
-        total,
-        start.elapsed().as_secs_f64() / 60.0,
-        trainer.state.wall_s / 3600.0
-    );
-    println!(
-        "validation: EMD {:.4e}  CD {}  Uni {}  ({} patches)",
-        v.emd,
-        v.cd.map_or("-".into(), |c| format!("{c:.4e}")),
-        v.uni.map_or("-".into(), |u| format!("{u:.4e}")),
-        v.patches
-    );
-    println!("weights: {}", files.weights.display());
-    println!("resume:  --resume {}", files.checkpoint.display());
-    Ok(())
 }

@@ -17,6 +17,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Point3;
 use crate::geometry::knn::KnnIndex;
 use crate::model::backbone::GradientField;
+use crate::train::data::TrainPatch;
 use crate::train::graph::{BnMode as TapeBn, Graph, Var};
 use crate::train::params::{ParamSet, TensorFile};
 use crate::train::tensor::Mat;
@@ -523,7 +524,7 @@ impl TapeBackbone {
         stats: &mut Vec<BnStat>,
     ) -> Result<Var> {
         let nq = queries.len();
-        if nq == 0 || idx.len() % nq != 0 {
+        if nq == 0 || !idx.len().is_multiple_of(nq) {
             return Err(Error::Mismatch("PSR field: neighbour rows".into()));
         }
         let k = idx.len() / nq;
@@ -756,15 +757,6 @@ fn target(index: &KnnIndex, pts: &[Point3], q: Point3, m: usize) -> Point3 {
     [c[0] / n - q[0], c[1] / n - q[1], c[2] / n - q[2]]
 }
 
-/// One training patch for a backbone objective: the noisy patch and a clean context patch in
-/// the same frame.
-pub struct BackbonePatch {
-    /// Noisy patch (the network's input and, for PSR, its queries).
-    pub noisy: Vec<Point3>,
-    /// Clean points around the same seed (targets are computed against these).
-    pub clean: Vec<Point3>,
-}
-
 /// Settings of the backbone objectives.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -777,8 +769,11 @@ pub struct ObjectiveConfig {
     pub score_dsm_sigma: f32,
     /// Clean neighbours averaged for the target (4).
     pub target_knn: usize,
-    /// BatchNorm while training.
-    pub bn: BnMode,
+    /// BatchNorm while training; absent = frozen when fine-tuning, train from scratch.
+    /// (Batch statistics of a few centred patches differ strongly from the published running
+    /// statistics: with 2 patches the Score objective of the published weights is 0.20 in
+    /// train mode against 0.003 with running statistics, so fine-tuning freezes them.)
+    pub bn: Option<BnMode>,
 }
 
 impl Default for ObjectiveConfig {
@@ -788,7 +783,7 @@ impl Default for ObjectiveConfig {
             score_frame: 32,
             score_dsm_sigma: 0.01,
             target_knn: 4,
-            bn: BnMode::Train,
+            bn: None,
         }
     }
 }
@@ -806,10 +801,11 @@ impl TapeBackbone {
     /// batch); with [`BnMode::Train`] the running statistics are updated.
     pub fn train_batch(
         &mut self,
-        batch: &[BackbonePatch],
+        batch: &[TrainPatch],
         cfg: &ObjectiveConfig,
         seed: u64,
     ) -> Result<BatchLoss> {
+        let bn = cfg.bn.unwrap_or(BnMode::Train);
         let mut g = Graph::new();
         let mut stats = Vec::new();
         let mut targets: Vec<f32> = Vec::new();
@@ -830,14 +826,14 @@ impl TapeBackbone {
                     let fi = g.gather(f, centres.iter().map(|&c| c as u32).collect());
                     feats.push(fi);
                     let idx = KnnIndex::new(&p.noisy);
-                    let clean_idx = KnnIndex::new(&p.clean);
+                    let clean_idx = KnnIndex::new(&p.context);
                     for (ci, &c) in centres.iter().enumerate() {
                         let x = p.noisy[c];
                         for (j, _) in idx.knn(&x, cfg.score_frame) {
                             let q = p.noisy[j as usize];
                             rel_rows.extend_from_slice(&[q[0] - x[0], q[1] - x[1], q[2] - x[2]]);
                             owner.push(base_row + ci as u32);
-                            targets.extend(target(&clean_idx, &p.clean, q, cfg.target_knn));
+                            targets.extend(target(&clean_idx, &p.context, q, cfg.target_knn));
                         }
                     }
                     base_row += m as u32;
@@ -845,22 +841,22 @@ impl TapeBackbone {
                 let codes = g.concat_rows(&feats);
                 let rows = owner.len();
                 let rel = Mat::from_vec(rows, 3, rel_rows)?;
-                self.score_forward(&mut g, codes, owner, rel, cfg.bn, &mut stats)?
+                self.score_forward(&mut g, codes, owner, rel, bn, &mut stats)?
             }
             Arch::Psr => {
                 let mut outs = Vec::new();
                 for p in batch {
                     let f = self.encoder_forward(&mut g, &p.noisy)?;
                     let idx = KnnIndex::new(&p.noisy);
-                    let clean_idx = KnnIndex::new(&p.clean);
+                    let clean_idx = KnnIndex::new(&p.context);
                     outs.push((f, idx));
                     for q in &p.noisy {
-                        targets.extend(target(&clean_idx, &p.clean, *q, cfg.target_knn));
+                        targets.extend(target(&clean_idx, &p.context, *q, cfg.target_knn));
                     }
                 }
                 // The field on every patch; BN over all patches' rows needs one forward, so
                 // queries of all patches are stacked with their own contexts.
-                self.psr_field_batch(&mut g, &outs, batch, cfg.bn, &mut stats)?
+                self.psr_field_batch(&mut g, &outs, batch, bn, &mut stats)?
             }
         };
         let ov = g.value(out);
@@ -889,7 +885,7 @@ impl TapeBackbone {
         let grads = g.backward(out, Mat::from_vec(rows, 3, seed_grad)?);
         let mut buf = crate::train::params::GradBuf::zeros(&self.params);
         buf.add(&grads);
-        if cfg.bn == BnMode::Train {
+        if bn == BnMode::Train {
             self.update_running_stats(&g, &stats)?;
         }
         Ok(BatchLoss {
@@ -902,7 +898,7 @@ impl TapeBackbone {
         &self,
         g: &mut Graph,
         enc: &[(Var, KnnIndex)],
-        batch: &[BackbonePatch],
+        batch: &[TrainPatch],
         bn: BnMode,
         stats: &mut Vec<BnStat>,
     ) -> Result<Var> {

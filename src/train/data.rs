@@ -102,6 +102,9 @@ pub struct TrainPatch {
     pub noisy: Vec<Point3>,
     /// Noise-free positions of the same points, same order and frame.
     pub clean: Vec<Point3>,
+    /// Clean surface around the patch: the `1.2 · patch_size` clean points nearest the seed,
+    /// same frame (the backbone objectives' target set).
+    pub context: Vec<Point3>,
     /// Noise σ used, in the patch frame (σ times the random scale).
     pub sigma: f32,
     /// Index of the source cloud.
@@ -206,9 +209,16 @@ pub fn make_patch(cloud: &CleanCloud, cfg: &PatchConfig, seed: u64, index: u64) 
         .iter()
         .map(|&o| frame(cloud.points[cand[o] as usize]))
         .collect();
+    let context = cloud
+        .index
+        .knn(&cloud.points[centre], (size + size / 5).min(n))
+        .into_iter()
+        .map(|(i, _)| frame(cloud.points[i as usize]))
+        .collect();
     TrainPatch {
         noisy,
         clean,
+        context,
         sigma: sigma * scale,
         cloud: 0,
     }

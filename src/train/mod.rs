@@ -5,6 +5,7 @@
 pub mod backbones;
 pub mod data;
 pub mod emd;
+pub mod fit_backbone;
 pub mod graph;
 pub mod nets;
 pub mod params;

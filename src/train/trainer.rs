@@ -173,6 +173,115 @@ impl JsonLog {
     }
 }
 
+/// Files of a run folder.
+pub struct RunFiles {
+    /// Latest checkpoint (resume from here).
+    pub checkpoint: PathBuf,
+    /// Latest weights alone (what inference loads).
+    pub weights: PathBuf,
+    /// JSON-lines log.
+    pub log: PathBuf,
+}
+
+impl RunFiles {
+    /// `checkpoint.safetensors`, `weights_name` and `log.jsonl` inside `dir`.
+    pub fn in_dir(dir: &Path, weights_name: &str) -> Self {
+        RunFiles {
+            checkpoint: dir.join("checkpoint.safetensors"),
+            weights: dir.join(weights_name),
+            log: dir.join("log.jsonl"),
+        }
+    }
+}
+
+/// A trainer the generic loop [`run`] can drive.
+pub trait Trainable {
+    /// What a validation pass reports.
+    type Val: serde::Serialize + Clone;
+    /// Progress.
+    fn state(&self) -> &RunState;
+    /// Progress, mutable.
+    fn state_mut(&mut self) -> &mut RunState;
+    /// The optimiser schedule.
+    fn optim(&self) -> &OptimConfig;
+    /// `(validate every, checkpoint every)` iterations (0 = never / only at the end).
+    fn cadence(&self) -> (u64, u64);
+    /// One optimiser step; returns the batch loss.
+    fn step(&mut self) -> Result<f64>;
+    /// Validation of the current weights.
+    fn validate(&self) -> Result<Self::Val>;
+    /// Validation of the reference point (before any training: e.g. the backbone alone).
+    fn baseline(&self) -> Result<Option<Self::Val>>;
+    /// Facts logged when a sitting starts.
+    fn start_info(&self) -> serde_json::Value;
+    /// Writes the checkpoint and the weights file.
+    fn save_files(&self, files: &RunFiles, provenance: &BTreeMap<String, String>) -> Result<()>;
+}
+
+/// Runs (or continues) training until the configured epochs are done or `stop` says so,
+/// validating and checkpointing per the cadence, logging to `files.log`; `progress(it,
+/// loss)` is called after every step. Returns the final validation.
+pub fn run<T: Trainable>(
+    trainer: &mut T,
+    files: &RunFiles,
+    provenance: &BTreeMap<String, String>,
+    mut progress: impl FnMut(u64, f64),
+    stop: &dyn Fn() -> bool,
+) -> Result<T::Val> {
+    let mut log = JsonLog::open(&files.log)?;
+    let total = trainer.optim().total_iters();
+    let sitting_start = std::time::Instant::now();
+    let wall_before = trainer.state().wall_s;
+    let (val_every, ck_every) = trainer.cadence();
+    log.write(&serde_json::json!({
+        "event": "start", "iteration": trainer.state().iteration, "total": total,
+        "sitting": trainer.state().sittings, "info": trainer.start_info(),
+    }))?;
+    if trainer.state().iteration == 0
+        && let Some(base) = trainer.baseline()?
+    {
+        log.write(&serde_json::json!({"event": "val_baseline", "iteration": 0, "val": base}))?;
+    }
+    let mut last_val = None;
+    while trainer.state().iteration < total && !stop() {
+        let t0 = std::time::Instant::now();
+        let loss = trainer.step()?;
+        let it = trainer.state().iteration;
+        trainer.state_mut().wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
+        log.write(&serde_json::json!({
+            "event": "step", "iteration": it, "loss": loss,
+            "lr": trainer.optim().lr_at(it - 1), "step_s": t0.elapsed().as_secs_f64(),
+            "wall_s": trainer.state().wall_s,
+        }))?;
+        progress(it, loss);
+        last_val = None;
+        if val_every > 0 && it.is_multiple_of(val_every) {
+            let v = trainer.validate()?;
+            log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
+            last_val = Some(v);
+        }
+        if ck_every > 0 && it.is_multiple_of(ck_every) {
+            trainer.save_files(files, provenance)?;
+        }
+    }
+    trainer.state_mut().wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
+    trainer.save_files(files, provenance)?;
+    let v = match last_val {
+        Some(v) => v,
+        None => {
+            let v = trainer.validate()?;
+            log.write(&serde_json::json!({
+                "event": "val", "iteration": trainer.state().iteration, "val": v
+            }))?;
+            v
+        }
+    };
+    log.write(&serde_json::json!({
+        "event": "end", "iteration": trainer.state().iteration, "wall_s": trainer.state().wall_s
+    }))?;
+    Ok(v)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

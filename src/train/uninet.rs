@@ -24,12 +24,13 @@ use crate::train::graph::Graph;
 use crate::train::nets::uninet_forward;
 use crate::train::params::{Adam, GradBuf};
 use crate::train::tensor::Mat;
-use crate::train::trainer::{JsonLog, OptimConfig, RunState, load_checkpoint, save_checkpoint};
+use crate::train::trainer::{
+    OptimConfig, RunFiles, RunState, Trainable, load_checkpoint, save_checkpoint,
+};
 use crate::util::Rng;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
-use std::time::Instant;
+use std::path::Path;
 
 /// The GPCD++ schedule during training.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -411,106 +412,56 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
     }
 }
 
-/// Files of a run directory.
-pub struct RunFiles {
-    /// Latest checkpoint (resume from here).
-    pub checkpoint: PathBuf,
-    /// Latest UniNet weights alone (what `gpcd denoise` loads).
-    pub weights: PathBuf,
-    /// JSON-lines log.
-    pub log: PathBuf,
-}
+impl<B: GradientField> Trainable for UniNetTrainer<'_, B> {
+    type Val = Validation;
 
-impl RunFiles {
-    /// The files inside `dir`.
-    pub fn in_dir(dir: &Path) -> Self {
-        RunFiles {
-            checkpoint: dir.join("checkpoint.safetensors"),
-            weights: dir.join("uninet.safetensors"),
-            log: dir.join("log.jsonl"),
+    fn state(&self) -> &RunState {
+        &self.state
+    }
+
+    fn state_mut(&mut self) -> &mut RunState {
+        &mut self.state
+    }
+
+    fn optim(&self) -> &OptimConfig {
+        &self.cfg.optim
+    }
+
+    fn cadence(&self) -> (u64, u64) {
+        (self.cfg.log.val_every, self.cfg.log.checkpoint_every)
+    }
+
+    fn step(&mut self) -> Result<f64> {
+        UniNetTrainer::step(self)
+    }
+
+    fn validate(&self) -> Result<Validation> {
+        UniNetTrainer::validate(self, false)
+    }
+
+    fn baseline(&self) -> Result<Option<Validation>> {
+        if self.cfg.log.val_patches == 0 {
+            return Ok(None);
         }
+        UniNetTrainer::validate(self, true).map(Some)
     }
-}
 
-/// Runs (or continues) training until the configured epochs are done or `stop` says so,
-/// checkpointing and validating per the config, logging to `files.log`; `progress(it, loss)`
-/// is called after every step. Returns the final validation.
-pub fn run<B: GradientField>(
-    trainer: &mut UniNetTrainer<'_, B>,
-    files: &RunFiles,
-    provenance: &BTreeMap<String, String>,
-    mut progress: impl FnMut(u64, f64),
-    stop: &dyn Fn() -> bool,
-) -> Result<Validation> {
-    let mut log = JsonLog::open(&files.log)?;
-    let total = trainer.total_iters();
-    let sitting_start = Instant::now();
-    let wall_before = trainer.state.wall_s;
-    let (steps, activation) = trainer.schedule();
-    log.write(&serde_json::json!({
-        "event": "start", "iteration": trainer.state.iteration, "total": total,
-        "sitting": trainer.state.sittings, "steps": steps, "activation": activation,
-        "backbone": trainer.backbone.name(), "params": trainer.net.parameter_count(),
-        "config": &trainer.cfg,
-    }))?;
-    if trainer.state.iteration == 0 && trainer.cfg.log.val_patches > 0 {
-        let base = trainer.validate(true)?;
-        log.write(&serde_json::json!({"event": "val_backbone", "iteration": 0, "val": base}))?;
+    fn start_info(&self) -> serde_json::Value {
+        serde_json::json!({
+            "steps": self.steps, "activation": self.activation,
+            "backbone": self.backbone.name(), "params": self.net.parameter_count(),
+            "config": &self.cfg,
+        })
     }
-    let save = |t: &UniNetTrainer<'_, B>| -> Result<()> {
-        t.save(&files.checkpoint, provenance)?;
+
+    fn save_files(&self, files: &RunFiles, provenance: &BTreeMap<String, String>) -> Result<()> {
+        self.save(&files.checkpoint, provenance)?;
         let mut meta = provenance.clone();
-        meta.insert("backbone".into(), t.backbone.name().to_string());
-        meta.insert("iteration".into(), t.state.iteration.to_string());
-        meta.insert("wall_s".into(), format!("{:.1}", t.state.wall_s));
-        t.net.save(&files.weights, &meta)
-    };
-    let mut last_val = None;
-    while trainer.state.iteration < total && !stop() {
-        let t0 = Instant::now();
-        let loss = trainer.step()?;
-        let it = trainer.state.iteration;
-        trainer.state.wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
-        log.write(&serde_json::json!({
-            "event": "step", "iteration": it, "loss": loss,
-            "lr": trainer.cfg.optim.lr_at(it - 1), "step_s": t0.elapsed().as_secs_f64(),
-            "wall_s": trainer.state.wall_s,
-        }))?;
-        progress(it, loss);
-        let ve = trainer.cfg.log.val_every;
-        if ve > 0 && it.is_multiple_of(ve) {
-            let v = trainer.validate(false)?;
-            log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
-            last_val = Some(v);
-        }
-        let ce = trainer.cfg.log.checkpoint_every;
-        if ce > 0 && it.is_multiple_of(ce) {
-            save(trainer)?;
-        }
+        meta.insert("backbone".into(), self.backbone.name().to_string());
+        meta.insert("iteration".into(), self.state.iteration.to_string());
+        meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
+        self.net.save(&files.weights, &meta)
     }
-    trainer.state.wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
-    save(trainer)?;
-    let v = match last_val {
-        Some(v)
-            if trainer
-                .state
-                .iteration
-                .is_multiple_of(trainer.cfg.log.val_every.max(1)) =>
-        {
-            v
-        }
-        _ => {
-            let v = trainer.validate(false)?;
-            log.write(&serde_json::json!({
-                "event": "val", "iteration": trainer.state.iteration, "val": v
-            }))?;
-            v
-        }
-    };
-    log.write(&serde_json::json!({
-        "event": "end", "iteration": trainer.state.iteration, "wall_s": trainer.state.wall_s
-    }))?;
-    Ok(v)
 }
 
 #[cfg(test)]
@@ -634,23 +585,24 @@ mod tests {
         let field = LaplacianField;
         let dir = std::env::temp_dir().join(format!("gpcd-run-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let files = RunFiles::in_dir(&dir);
+        let files = RunFiles::in_dir(&dir, "uninet.safetensors");
         let mut cfg = tiny_cfg();
         cfg.optim.epochs = 1;
         cfg.optim.iters_per_epoch = 3;
         let mut t = UniNetTrainer::new(&field, &data, cfg).unwrap();
         let mut seen = 0;
-        let v = run(&mut t, &files, &BTreeMap::new(), |_, _| seen += 1, &|| {
-            false
-        })
-        .unwrap();
+        let v =
+            crate::train::trainer::run(&mut t, &files, &BTreeMap::new(), |_, _| seen += 1, &|| {
+                false
+            })
+            .unwrap();
         assert_eq!(seen, 3);
         assert_eq!(v.patches, 4);
         let net = UniNet::load(&files.weights).unwrap();
         assert_eq!(net.params, t.net.params);
         let log = std::fs::read_to_string(&files.log).unwrap();
         assert_eq!(log.lines().filter(|l| l.contains("\"step\"")).count(), 3);
-        assert!(log.contains("val_backbone"));
+        assert!(log.contains("val_baseline"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

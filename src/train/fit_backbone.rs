@@ -1,0 +1,400 @@
+//! Training a backbone (Score or PSR) with the objectives of shared/spec/backbones.md, from
+//! scratch or fine-tuning existing weights (the published ones or a user's file).
+//!
+//! One step: `batch` fresh random patches from the training clouds, the objective of
+//! [`TapeBackbone::train_batch`] on all of them in one graph (BatchNorm sees the batch),
+//! Adam. Validation on fixed held-out patches: the objective (running BN statistics), and the
+//! denoised patch (the backbone's full schedule through its [`GradientField`]) against the
+//! noise-free positions of the same points (CD, optional uniformity).
+
+use crate::error::{Error, Result};
+use crate::model::backbone::GradientField;
+use crate::train::backbones::{Arch, BnMode, ObjectiveConfig, TapeBackbone};
+use crate::train::data::{DataConfig, Dataset, PatchConfig, Split, TrainPatch};
+use crate::train::params::{Adam, GradBuf};
+use crate::train::trainer::{
+    OptimConfig, RunFiles, RunState, Trainable, load_checkpoint, save_checkpoint,
+};
+use crate::train::uninet::LogConfig;
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// Everything that determines a backbone training run (config/train-backbone.toml).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BackboneTrainConfig {
+    /// Master seed.
+    pub seed: u64,
+    /// Clean clouds.
+    pub data: DataConfig,
+    /// Patches (σ range: Score [0.005, 0.02], PSR [0.005, 0.03] in the papers).
+    pub patch: PatchConfig,
+    /// Optimiser (papers: Score Adam 1e-4, batch 32; PSR Adam 5e-4, batch 4).
+    pub optim: OptimConfig,
+    /// Objective details.
+    pub objective: ObjectiveConfig,
+    /// Cadence (`val_metrics` adds uniformity).
+    pub log: LogConfig,
+}
+
+impl Default for BackboneTrainConfig {
+    fn default() -> Self {
+        BackboneTrainConfig {
+            seed: 1,
+            data: DataConfig::default(),
+            patch: PatchConfig::default(),
+            optim: OptimConfig {
+                lr: 2e-5,
+                decay_epochs: vec![],
+                gamma: 1.0,
+                epochs: 30,
+                iters_per_epoch: 10,
+                batch: 4,
+                clip_norm: 0.0,
+            },
+            objective: ObjectiveConfig::default(),
+            log: LogConfig {
+                val_every: 50,
+                val_patches: 8,
+                checkpoint_every: 10,
+                val_metrics: true,
+            },
+        }
+    }
+}
+
+/// Validation of a backbone.
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize)]
+pub struct BackboneValidation {
+    /// Mean objective on the validation patches (running BN statistics).
+    pub loss: f64,
+    /// Mean CD of the denoised patches to the noise-free positions of the same points.
+    pub cd: f64,
+    /// Mean CD of the noisy input (reference).
+    pub cd_noisy: f64,
+    /// Mean uniformity of the denoised patches (when computed).
+    pub uni: Option<f64>,
+    /// Patches evaluated.
+    pub patches: usize,
+}
+
+/// A backbone trainer.
+pub struct BackboneTrainer<'a> {
+    /// Clean clouds.
+    pub data: &'a Dataset,
+    /// Run configuration.
+    pub cfg: BackboneTrainConfig,
+    /// The network being trained.
+    pub net: TapeBackbone,
+    /// Optimiser state.
+    pub opt: Adam,
+    /// Progress.
+    pub state: RunState,
+    /// Where the starting weights came from (`published`, `scratch`, a path).
+    pub init: String,
+}
+
+impl<'a> BackboneTrainer<'a> {
+    /// A run starting from `net` (fresh or loaded weights).
+    pub fn new(
+        data: &'a Dataset,
+        mut cfg: BackboneTrainConfig,
+        net: TapeBackbone,
+        init: &str,
+    ) -> Result<Self> {
+        if cfg.objective.bn.is_none() {
+            cfg.objective.bn = Some(if init == "scratch" {
+                BnMode::Train
+            } else {
+                BnMode::Frozen
+            });
+        }
+        cfg.optim.validate()?;
+        cfg.patch.validate()?;
+        let opt = Adam::new(&net.params);
+        Ok(BackboneTrainer {
+            data,
+            cfg,
+            net,
+            opt,
+            state: RunState {
+                iteration: 0,
+                wall_s: 0.0,
+                sittings: 1,
+            },
+            init: init.to_string(),
+        })
+    }
+
+    fn identity_json(cfg: &BackboneTrainConfig, arch: Arch, init: &str) -> String {
+        let mut c = cfg.clone();
+        c.optim.epochs = 0;
+        c.log = LogConfig::default();
+        format!(
+            "{}|{init}|{}",
+            arch.name(),
+            serde_json::to_string(&c).unwrap_or_default()
+        )
+    }
+
+    /// Continues from a checkpoint of the same config, architecture and starting point.
+    pub fn resume(&mut self, path: &Path) -> Result<()> {
+        let (state, cfg_json) = load_checkpoint(path, &mut self.net.params, &mut self.opt)?;
+        if cfg_json != Self::identity_json(&self.cfg, self.net.arch, &self.init) {
+            return Err(Error::Mismatch(format!(
+                "{} was trained with a different configuration, architecture or starting \
+                 point; resume needs the same (only optim.epochs and [log] may change)",
+                path.display()
+            )));
+        }
+        self.state = state;
+        Ok(())
+    }
+
+    fn patches(&self, split: Split, first: u64, count: u64) -> Result<Vec<TrainPatch>> {
+        (first..first + count)
+            .into_par_iter()
+            .map(|i| self.data.patch(split, &self.cfg.patch, self.cfg.seed, i))
+            .collect()
+    }
+
+    /// One optimiser step; returns the batch objective.
+    pub fn train_step(&mut self) -> Result<f64> {
+        let it = self.state.iteration;
+        let b = self.cfg.optim.batch as u64;
+        let batch = self.patches(Split::Train, it * b, b)?;
+        let seed = crate::util::Rng::stream(self.cfg.seed ^ 0x4f42_4a45_4354, it).next_u64();
+        let mut out = self.net.train_batch(&batch, &self.cfg.objective, seed)?;
+        if !out.loss.is_finite() || out.grads.g.iter().any(|m| !m.all_finite()) {
+            return Err(Error::Other(format!(
+                "non-finite loss or gradient at iteration {it}"
+            )));
+        }
+        clip(&mut out.grads, self.cfg.optim.clip_norm);
+        let lr = self.cfg.optim.lr_at(it);
+        self.opt.step(&mut self.net.params, &out.grads, lr);
+        self.state.iteration += 1;
+        Ok(out.loss)
+    }
+
+    /// Objective and denoising quality on the fixed validation patches.
+    pub fn validation(&self) -> Result<BackboneValidation> {
+        let n = self.cfg.log.val_patches;
+        if n == 0 {
+            return Ok(BackboneValidation::default());
+        }
+        let patches = self.patches(Split::Val, 0, n)?;
+        // Objective with running statistics, no update (a frozen copy).
+        let mut frozen = self.net.clone();
+        let obj = ObjectiveConfig {
+            bn: Some(BnMode::Frozen),
+            ..self.cfg.objective.clone()
+        };
+        let loss = frozen.train_batch(&patches, &obj, 0)?.loss;
+        type Row = (f64, f64, Option<f64>);
+        let rows: Vec<Row> = patches
+            .par_iter()
+            .map(|p| -> Result<Row> {
+                let ctx = self.net.prepare(&p.noisy)?;
+                let mut x = p.noisy.clone();
+                for t in 0..self.net.default_steps() {
+                    self.net.step(&ctx, &mut x, t)?;
+                }
+                let cd = crate::metrics::chamfer(&x, &p.clean)?;
+                let cd0 = crate::metrics::chamfer(&p.noisy, &p.clean)?;
+                let uni = if self.cfg.log.val_metrics {
+                    Some(
+                        crate::metrics::uniformity(
+                            &x,
+                            &p.clean,
+                            &crate::metrics::UniformityConfig::default(),
+                        )?
+                        .uni,
+                    )
+                } else {
+                    None
+                };
+                Ok((cd, cd0, uni))
+            })
+            .collect::<Result<_>>()?;
+        let m = rows.len() as f64;
+        Ok(BackboneValidation {
+            loss,
+            cd: rows.iter().map(|r| r.0).sum::<f64>() / m,
+            cd_noisy: rows.iter().map(|r| r.1).sum::<f64>() / m,
+            uni: rows.iter().map(|r| r.2).sum::<Option<f64>>().map(|s| s / m),
+            patches: rows.len(),
+        })
+    }
+}
+
+fn clip(g: &mut GradBuf, max: f32) {
+    if max > 0.0 {
+        let norm = g.norm() as f32;
+        if norm > max {
+            g.scale(max / norm);
+        }
+    }
+}
+
+impl Trainable for BackboneTrainer<'_> {
+    type Val = BackboneValidation;
+
+    fn state(&self) -> &RunState {
+        &self.state
+    }
+
+    fn state_mut(&mut self) -> &mut RunState {
+        &mut self.state
+    }
+
+    fn optim(&self) -> &OptimConfig {
+        &self.cfg.optim
+    }
+
+    fn cadence(&self) -> (u64, u64) {
+        (self.cfg.log.val_every, self.cfg.log.checkpoint_every)
+    }
+
+    fn step(&mut self) -> Result<f64> {
+        self.train_step()
+    }
+
+    fn validate(&self) -> Result<BackboneValidation> {
+        self.validation()
+    }
+
+    fn baseline(&self) -> Result<Option<BackboneValidation>> {
+        if self.cfg.log.val_patches == 0 {
+            return Ok(None);
+        }
+        self.validation().map(Some)
+    }
+
+    fn start_info(&self) -> serde_json::Value {
+        serde_json::json!({
+            "arch": self.net.arch.name(), "init": &self.init,
+            "params": self.net.params.trainable_count(), "config": &self.cfg,
+        })
+    }
+
+    fn save_files(&self, files: &RunFiles, provenance: &BTreeMap<String, String>) -> Result<()> {
+        let mut meta = provenance.clone();
+        meta.insert("arch".into(), self.net.arch.name().into());
+        meta.insert("init".into(), self.init.clone());
+        meta.insert("iteration".into(), self.state.iteration.to_string());
+        meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
+        save_checkpoint(
+            &files.checkpoint,
+            &self.net.params,
+            &self.opt,
+            &self.state,
+            &Self::identity_json(&self.cfg, self.net.arch, &self.init),
+            &meta,
+        )?;
+        self.net.save(&files.weights, &meta)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::backbones::EncoderArch;
+    use crate::train::data::CleanCloud;
+
+    fn fib_sphere(n: usize) -> Vec<crate::geometry::Point3> {
+        (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let r = (1.0 - y * y).sqrt();
+                let th = i as f64 * std::f64::consts::PI * (3.0 - 5f64.sqrt());
+                [(r * th.cos()) as f32, y as f32, (r * th.sin()) as f32]
+            })
+            .collect()
+    }
+
+    fn tiny(arch: Arch) -> (Dataset, BackboneTrainConfig, TapeBackbone) {
+        let data = Dataset {
+            train: vec![CleanCloud::new("a", fib_sphere(4000)).unwrap()],
+            val: vec![CleanCloud::new("b", fib_sphere(3000)).unwrap()],
+        };
+        let cfg = BackboneTrainConfig {
+            seed: 2,
+            patch: PatchConfig {
+                patch_size: 120,
+                sigma: [0.01, 0.02],
+                ..PatchConfig::default()
+            },
+            optim: OptimConfig {
+                lr: 2e-3,
+                epochs: 1,
+                iters_per_epoch: 12,
+                batch: 2,
+                ..BackboneTrainConfig::default().optim
+            },
+            objective: ObjectiveConfig {
+                score_centres: 16,
+                score_frame: 8,
+                ..ObjectiveConfig::default()
+            },
+            log: LogConfig {
+                val_every: 0,
+                val_patches: 2,
+                checkpoint_every: 0,
+                val_metrics: false,
+            },
+            ..BackboneTrainConfig::default()
+        };
+        // A narrow encoder keeps the test fast; the heads are the published ones.
+        let enc = EncoderArch {
+            units: 2,
+            k: 8,
+            ..TapeBackbone::published_encoder(arch)
+        };
+        let net = TapeBackbone::init(arch, enc, 3).unwrap();
+        (data, cfg, net)
+    }
+
+    #[test]
+    fn both_objectives_fall_from_scratch_on_a_sphere() {
+        for arch in [Arch::Score, Arch::Psr] {
+            let (data, cfg, net) = tiny(arch);
+            let mut t = BackboneTrainer::new(&data, cfg, net, "scratch").unwrap();
+            let losses: Vec<f64> = (0..12).map(|_| t.train_step().unwrap()).collect();
+            let first = losses[..3].iter().sum::<f64>();
+            let last = losses[9..].iter().sum::<f64>();
+            assert!(last < 0.8 * first, "{arch:?}: {losses:?}");
+        }
+    }
+
+    #[test]
+    fn backbone_resume_is_bit_identical_and_checks_the_config() {
+        let (data, cfg, net) = tiny(Arch::Psr);
+        let dir = std::env::temp_dir().join(format!("gpcd-bbresume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let files = RunFiles::in_dir(&dir, "psr.safetensors");
+        let mut a = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        for _ in 0..4 {
+            a.train_step().unwrap();
+        }
+        let mut b = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        for _ in 0..2 {
+            b.train_step().unwrap();
+        }
+        b.save_files(&files, &BTreeMap::new()).unwrap();
+        let mut c = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        c.resume(&files.checkpoint).unwrap();
+        for _ in 0..2 {
+            c.train_step().unwrap();
+        }
+        assert_eq!(a.net.params, c.net.params, "running statistics included");
+        assert_eq!(a.opt, c.opt);
+        let mut d = BackboneTrainer::new(&data, cfg, net, "published").unwrap();
+        assert!(d.resume(&files.checkpoint).is_err());
+        // The weights file holds exactly the network's tensors.
+        let back = TapeBackbone::load(Arch::Psr, &files.weights).unwrap();
+        assert_eq!(back.params, b.net.params);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+}
