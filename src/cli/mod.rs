@@ -3,13 +3,13 @@
 
 use clap::{Parser, Subcommand};
 
+#[cfg(feature = "las")]
+mod bench_las;
 #[cfg(feature = "daemon")]
 mod bench_latency;
 mod bench_metrics;
 mod bench_quality;
 mod bench_speed;
-#[cfg(feature = "las")]
-mod bench_las;
 #[cfg(feature = "las")]
 mod clean;
 mod common;

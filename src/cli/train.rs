@@ -1,6 +1,10 @@
 //! `gpcd train uninet` / `gpcd train backbone`: the Rust trainers.
 
 use anyhow::{Context, bail};
+use gpcd::model::backbone::GradientField;
+use gpcd::model::kernels::Precision;
+use gpcd::model::psr::PsrModel;
+use gpcd::model::score::ScoreModel;
 use gpcd::train::backbones::{Arch, TapeBackbone};
 use gpcd::train::data::load_or_build;
 use gpcd::train::fit_backbone::{BackboneTrainConfig, BackboneTrainer};
@@ -301,10 +305,33 @@ fn uninet(args: UninetArgs) -> anyhow::Result<()> {
         .unwrap_or_else(|| PathBuf::from(format!("runs/uninet-{}", args.backbone.name())));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
     let weights = backbone_weights(args.backbone, args.backbone_weights.as_deref())?;
-    let backbone = load_backbone(args.backbone, &weights)?;
     tune_allocator();
-    let data = prepare_data(&cfg.data, cfg.seed, &out)?;
-    let mut trainer = UniNetTrainer::new(&backbone, &data, cfg)?;
+    // The frozen backbone runs on the inference port (bit-for-bit the method `gpcd denoise`
+    // uses; 19x faster than the tape form on PSR, 6x on Score — tests/train_parity.rs ties
+    // the two).
+    match args.backbone {
+        BackboneArg::Score => {
+            let b = ScoreModel::load(&weights, Precision::F32)
+                .with_context(|| format!("cannot load Score weights {}", weights.display()))?;
+            uninet_on(&b, cfg, &args, &out, &weights)
+        }
+        BackboneArg::Psr => {
+            let b = PsrModel::load(&weights, Precision::F32)
+                .with_context(|| format!("cannot load PSR weights {}", weights.display()))?;
+            uninet_on(&b, cfg, &args, &out, &weights)
+        }
+    }
+}
+
+fn uninet_on<B: GradientField>(
+    backbone: &B,
+    cfg: UniNetTrainConfig,
+    args: &UninetArgs,
+    out: &Path,
+    weights: &Path,
+) -> anyhow::Result<()> {
+    let data = prepare_data(&cfg.data, cfg.seed, out)?;
+    let mut trainer = UniNetTrainer::new(backbone, &data, cfg)?;
     if let Some(r) = &args.resume {
         trainer.resume(r)?;
         eprintln!(
@@ -313,7 +340,7 @@ fn uninet(args: UninetArgs) -> anyhow::Result<()> {
             trainer.state.iteration
         );
     }
-    let files = RunFiles::in_dir(&out, "uninet.safetensors");
+    let files = RunFiles::in_dir(out, "uninet.safetensors");
     let v = drive(
         &mut trainer,
         &files,

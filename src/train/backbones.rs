@@ -400,7 +400,10 @@ impl TapeBackbone {
             let x = if u == 0 { t } else { g.relu(t) };
             let idx = match &static_idx {
                 Some(i) => i.clone(),
-                None => feature_knn(g.value(x), e.k),
+                None => {
+                    let xv = g.value(x);
+                    crate::model::dense_knn::knn_brute(&xv.data, &xv.data, xv.cols, e.k, true)
+                }
             };
             let conv = format!("{prefix}.convs.{u}");
             // layer_first on e = x_j − x_i (unit 0) or [x_i, x_j, x_j − x_i], factorised:
@@ -605,44 +608,6 @@ pub struct BnStat {
     pub node: Var,
     /// Rows normalised (for the unbiased variance).
     pub rows: usize,
-}
-
-/// Brute-force kNN (self excluded: the k nearest after the first) of every row of `x` among
-/// its rows, squared Euclidean distance, ties by index — the Score network's feature-space
-/// graph. Returns `n·k` indices.
-pub fn feature_knn(x: &Mat, k: usize) -> Vec<u32> {
-    use rayon::prelude::*;
-    let n = x.rows;
-    let c = x.cols;
-    let norms: Vec<f32> = (0..n)
-        .map(|i| x.row(i).iter().map(|v| v * v).sum())
-        .collect();
-    // Gram matrix by gemm, then per-row selection.
-    let mut gram = vec![0f32; n * n];
-    crate::train::tensor::matmul(&mut gram, &x.data, false, &x.data, true, n, c, n, false);
-    let mut out = vec![0u32; n * k];
-    out.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
-        let mut d: Vec<(f32, u32)> = (0..n)
-            .map(|j| {
-                (
-                    (norms[i] + norms[j] - 2.0 * gram[i * n + j]).max(0.0),
-                    j as u32,
-                )
-            })
-            .collect();
-        let take = (k + 1).min(n);
-        d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        let mut top = d[..take].to_vec();
-        top.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        // Drop the first (self, or a duplicate standing in for it).
-        for (slot, v) in row
-            .iter_mut()
-            .zip(top.iter().skip(1).chain(std::iter::repeat(&top[take - 1])))
-        {
-            *slot = v.1;
-        }
-    });
-    out
 }
 
 /// What [`TapeBackbone`] precomputes per patch for inference steps.
