@@ -97,6 +97,14 @@ pub const METHODS: &[(&str, &str)] = &[
         "psr",
         "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
     ),
+    (
+        "gpcd-psr",
+        "GPCD++(PSR): PSR steps + UniNet from step 0 (--weights = UniNet, default models/uninet-psr.safetensors; backbone_weights=, activation=0, steps=50, iterations, precision, tile, halo)",
+    ),
+    (
+        "gpcd-score",
+        "GPCD++(Score): Score steps + UniNet from step 20 (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=20, steps=30, iterations, precision, tile, halo)",
+    ),
 ];
 
 /// Builds the denoiser named by `spec`.
@@ -114,6 +122,8 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
         "score" | "psr" => crate::model::methods::build_denoiser(spec)?
             .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
+        "gpcd-score" | "gpcd-psr" => crate::model::gpcdpp::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(
             "method",
             format!(
@@ -130,10 +140,13 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
 ///
 /// [`Engine`]: crate::denoise::Engine
 pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn CloudMethod>> {
-    if protocol == Protocol::Paper
-        && let Some(m) = crate::model::methods::build_paper(spec)?
-    {
-        return Ok(m);
+    if protocol == Protocol::Paper {
+        if let Some(m) = crate::model::methods::build_paper(spec)? {
+            return Ok(m);
+        }
+        if let Some(m) = crate::model::gpcdpp::build_paper(spec)? {
+            return Ok(m);
+        }
     }
     Ok(Box::new(EngineMethod {
         denoiser: build(spec)?,

@@ -6,27 +6,61 @@
 //! ```
 //!
 //! Before the activation step `X(t+1) = X'(t)`. Activation: 20 of 30 for GPCD++(Score), 0 for
-//! GPCD++(PSR) (paper). [`iterate`] is the one implementation of this schedule: inference
-//! ([`GpcdPlusPlus`]) passes a UniNet refinement, the trainer passes a refinement that also
-//! records the step on the reverse-mode tape and accumulates the EMD loss.
+//! GPCD++(PSR) (paper). [`gpcd_step`] is the one implementation of this rule: inference
+//! ([`GpcdPlusPlus`], itself a [`GradientField`], so every protocol of
+//! [`crate::model::protocol`] — the papers' whole-cloud ones and the point-preserving engine
+//! tiles — runs GPCD++ unchanged) passes a UniNet refinement; the trainer passes one that
+//! also records the step on the reverse-mode tape and accumulates the EMD loss.
+//!
+//! Registry methods `gpcd-score` and `gpcd-psr` ([`build_denoiser`], [`build_paper`]): the
+//! UniNet weights come from `--weights` or the shipped `models/uninet-<backbone>.safetensors`;
+//! the backbone weights from the `backbone_weights=PATH` parameter, else the file the UniNet
+//! was trained with (its `backbone_file` metadata, looked up in `models/`), else the published
+//! weights in ../shared/models.
 
-use crate::denoise::{Denoiser, Patch, PatchReport, StepControl, TileSpec};
+use crate::denoise::registry::MethodSpec;
+use crate::denoise::{Denoiser, StepControl};
 use crate::error::{Error, Result};
-use crate::geometry::knn::KnnIndex;
-use crate::geometry::{Normalization, Point3, farthest_point_sampling};
+use crate::geometry::Point3;
 use crate::model::backbone::GradientField;
+use crate::model::kernels::Precision;
+use crate::model::methods::default_tile;
+use crate::model::protocol::{CloudMethod, FieldDenoiser, PaperConfig, PaperMethod};
+use crate::model::psr::PsrModel;
+use crate::model::score::ScoreModel;
 use crate::model::uninet::UniNet;
-use rayon::prelude::*;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 /// The published activation step of GPCD++ for a backbone name (`score` 20, otherwise 0).
 pub fn default_activation(backbone: &str) -> u32 {
     if backbone == "score" { 20 } else { 0 }
 }
 
-/// Runs `steps` GPCD++ iterations on `points` (model frame) in place, from a context the
-/// backbone prepared on the noisy patch. After the backbone step of every `t ≥ activation`,
-/// `refine(t, points, s_t)` is called with `points = X'(t)` and must leave `X(t+1)` there.
-/// Stops early when `control` forbids the next step. Returns the steps completed.
+/// One GPCD++ step `t` in place: the backbone step, then — from `activation` on —
+/// `refine(t, X'(t), s_t)`, which must leave `X(t+1)` in `points`.
+pub fn gpcd_step<B, F>(
+    backbone: &B,
+    ctx: &B::Context,
+    points: &mut [Point3],
+    t: u32,
+    activation: u32,
+    refine: &mut F,
+) -> Result<()>
+where
+    B: GradientField + ?Sized,
+    F: FnMut(u32, &mut [Point3], f32) -> Result<()>,
+{
+    backbone.step(ctx, points, t)?;
+    if t >= activation {
+        refine(t, points, backbone.step_size(t))?;
+    }
+    Ok(())
+}
+
+/// Runs `steps` GPCD++ steps ([`gpcd_step`]) on `points` (model frame) from a context the
+/// backbone prepared on the noisy patch, stopping early when `control` forbids the next
+/// step. Returns the steps completed.
 pub fn iterate<B, F>(
     backbone: &B,
     ctx: &B::Context,
@@ -42,11 +76,7 @@ where
 {
     let mut done = 0;
     while done < steps && control.may_start(done) {
-        let t = done;
-        backbone.step(ctx, points, t)?;
-        if t >= activation {
-            refine(t, points, backbone.step_size(t))?;
-        }
+        gpcd_step(backbone, ctx, points, done, activation, &mut refine)?;
         done += 1;
     }
     Ok(done)
@@ -63,30 +93,26 @@ pub fn apply_uninet(uninet: &UniNet, points: &mut [Point3], s: f32) -> Result<()
     Ok(())
 }
 
-/// GPCD++ with a backbone `B` and a UniNet.
+/// GPCD++ with a backbone `B` and a UniNet, as a step-wise field.
 pub struct GpcdPlusPlus<B: GradientField> {
     /// The frozen gradient-field backbone.
     pub backbone: B,
     /// The refinement network.
     pub uninet: UniNet,
-    /// First step after which UniNet runs (0-based).
+    /// First step at which UniNet runs (0-based).
     pub activation: u32,
-    /// Steps per patch (default: the backbone's published schedule).
-    pub steps: u32,
     name: String,
 }
 
 impl<B: GradientField> GpcdPlusPlus<B> {
-    /// GPCD++ with the published activation step and the backbone's step count.
+    /// GPCD++ with the published activation step; named `gpcd-<backbone>`.
     pub fn new(backbone: B, uninet: UniNet) -> Self {
         let activation = default_activation(backbone.name());
-        let steps = backbone.default_steps();
         let name = format!("gpcd-{}", backbone.name());
         GpcdPlusPlus {
             backbone,
             uninet,
             activation,
-            steps,
             name,
         }
     }
@@ -96,154 +122,256 @@ impl<B: GradientField> GpcdPlusPlus<B> {
         self.activation = activation;
         self
     }
-
-    /// Overrides the number of steps.
-    pub fn with_steps(mut self, steps: u32) -> Self {
-        self.steps = steps;
-        self
-    }
-
-    /// Denoises one patch (model frame) in place; the patch is also the backbone's context.
-    pub fn run_patch(&self, points: &mut [Point3], control: &StepControl) -> Result<u32> {
-        let _span =
-            tracing::debug_span!("gpcd_patch", method = %self.name, n = points.len()).entered();
-        let ctx = self.backbone.prepare(points)?;
-        iterate(
-            &self.backbone,
-            &ctx,
-            points,
-            control.planned(self.steps),
-            self.activation,
-            control,
-            |_, x, s| apply_uninet(&self.uninet, x, s),
-        )
-    }
-
-    /// The paper's whole-cloud protocol (see [`Protocol`]): normalise the cloud to the unit
-    /// sphere, denoise per `protocol`, undo the normalisation. Output has the input's length.
-    pub fn denoise_paper(&self, cloud: &[Point3], protocol: &Protocol) -> Result<Vec<Point3>> {
-        paper_protocol(cloud, protocol, |patch| {
-            self.run_patch(patch, &StepControl::UNLIMITED).map(|_| ())
-        })
-    }
 }
 
-impl<B: GradientField> Denoiser for GpcdPlusPlus<B> {
+impl<B: GradientField> GradientField for GpcdPlusPlus<B> {
+    type Context = B::Context;
+
     fn name(&self) -> &str {
         &self.name
     }
 
-    fn tile_spec(&self) -> TileSpec {
-        TileSpec {
-            min_points: 64.max(self.uninet.cfg.k + 1),
-            ..TileSpec::default()
-        }
+    fn default_steps(&self) -> u32 {
+        self.backbone.default_steps()
     }
 
-    fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
-        let done = self.run_patch(patch.points, control)?;
-        Ok(PatchReport {
-            steps_done: done,
-            steps_planned: self.steps,
+    fn step_size(&self, t: u32) -> f32 {
+        self.backbone.step_size(t)
+    }
+
+    fn prepare(&self, noisy: &[Point3]) -> Result<B::Context> {
+        self.backbone.prepare(noisy)
+    }
+
+    fn step(&self, ctx: &B::Context, current: &mut [Point3], t: u32) -> Result<()> {
+        gpcd_step(
+            &self.backbone,
+            ctx,
+            current,
+            t,
+            self.activation,
+            &mut |_, x, s| apply_uninet(&self.uninet, x, s),
+        )
+    }
+}
+
+/// Parameter keys `gpcd-score` / `gpcd-psr` accept: the backbone's plus `activation`
+/// (first UniNet step) and `backbone_weights` (a backbone safetensors file).
+pub const KEYS: &[&str] = &[
+    "steps",
+    "iterations",
+    "precision",
+    "tile",
+    "halo",
+    "activation",
+    "backbone_weights",
+];
+
+/// The folder of the project's own shipped weights: `$GPCD_MODELS_DIR`, else `./models`, else
+/// `models/` of the source tree this binary was built from.
+pub fn models_dir() -> Option<PathBuf> {
+    if let Some(d) = std::env::var_os("GPCD_MODELS_DIR") {
+        let d = PathBuf::from(d);
+        return d.is_dir().then_some(d);
+    }
+    [
+        PathBuf::from("models"),
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/models")),
+    ]
+    .into_iter()
+    .find(|d| d.join("README.md").is_file())
+}
+
+/// The shipped UniNet of a backbone: `models/uninet-<backbone>.safetensors`.
+pub fn shipped_uninet(backbone: &str) -> Result<PathBuf> {
+    let name = format!("uninet-{backbone}.safetensors");
+    models_dir()
+        .map(|d| d.join(&name))
+        .filter(|p| p.is_file())
+        .ok_or_else(|| Error::Weights {
+            path: PathBuf::from(format!("models/{name}")),
+            reason: "not found; pass --weights (a UniNet from `gpcd train uninet`) or set \
+                     GPCD_MODELS_DIR"
+                .into(),
+        })
+}
+
+/// The backbone file for a UniNet: explicit, else its `backbone_file` metadata (in
+/// `models/`), else `None` (the published weights).
+fn backbone_file(spec: &MethodSpec, uninet_path: &Path) -> Result<Option<PathBuf>> {
+    if let Some(p) = spec.param_opt::<String>("backbone_weights")? {
+        return Ok(Some(PathBuf::from(p)));
+    }
+    let file = crate::train::params::TensorFile::read(uninet_path)?;
+    if let Some(f) = file.metadata.get("backbone_file") {
+        let dir = uninet_path
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
+        let local = dir.join(f);
+        if local.is_file() {
+            return Ok(Some(local));
+        }
+        return Err(Error::Weights {
+            path: uninet_path.to_path_buf(),
+            reason: format!("its backbone file {f} is not next to it; pass backbone_weights="),
+        });
+    }
+    Ok(None)
+}
+
+fn check(spec: &MethodSpec) -> Result<()> {
+    spec.check_keys(KEYS)
+}
+
+fn positive(spec: &MethodSpec, key: &str, default: u32) -> Result<u32> {
+    let v = spec.param(key, default)?;
+    if v == 0 {
+        return Err(Error::invalid(
+            format!("{}.{key}", spec.name),
+            "must be at least 1",
+        ));
+    }
+    Ok(v)
+}
+
+/// The backbone name of a `gpcd-*` method.
+fn backbone_of(spec: &MethodSpec) -> Option<&'static str> {
+    match spec.name.as_str() {
+        "gpcd-score" => Some("score"),
+        "gpcd-psr" => Some("psr"),
+        _ => None,
+    }
+}
+
+/// Loads the UniNet and the backbone of `spec` and hands the assembled GPCD++ to `f`.
+fn with_gpcd<T>(
+    spec: &MethodSpec,
+    backbone: &str,
+    f: &dyn Fn(&MethodSpec, Arc<dyn AnyGpcd>) -> Result<T>,
+) -> Result<T> {
+    check(spec)?;
+    let uni_path = match &spec.weights {
+        Some(p) => p.clone(),
+        None => shipped_uninet(backbone)?,
+    };
+    let uninet = UniNet::load(&uni_path)?;
+    let bfile = backbone_file(spec, &uni_path)?;
+    let prec: Precision = spec
+        .param("precision", "f32".to_string())?
+        .parse()
+        .map_err(|e: String| Error::invalid(format!("{}.precision", spec.name), e))?;
+    let activation = spec.param_opt::<u32>("activation")?;
+    match backbone {
+        "score" => {
+            let b = ScoreModel::load_default(bfile.as_deref(), prec)?;
+            let mut g = GpcdPlusPlus::new(b, uninet);
+            if let Some(a) = activation {
+                g = g.with_activation(a);
+            }
+            f(spec, Arc::new(g))
+        }
+        _ => {
+            let b = PsrModel::load_default(bfile.as_deref(), prec)?;
+            let mut g = GpcdPlusPlus::new(b, uninet);
+            if let Some(a) = activation {
+                g = g.with_activation(a);
+            }
+            f(spec, Arc::new(g))
+        }
+    }
+}
+
+/// Object-safe view of a GPCD++ over any backbone, so one builder serves both.
+trait AnyGpcd: Send + Sync {
+    fn denoiser(
+        self: Arc<Self>,
+        steps: u32,
+        iterations: u32,
+        tile: crate::denoise::TileSpec,
+    ) -> Box<dyn Denoiser>;
+    fn paper(self: Arc<Self>, cfg: PaperConfig) -> Box<dyn CloudMethod>;
+    fn steps(&self) -> u32;
+}
+
+impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
+    fn denoiser(
+        self: Arc<Self>,
+        steps: u32,
+        iterations: u32,
+        tile: crate::denoise::TileSpec,
+    ) -> Box<dyn Denoiser> {
+        Box::new(FieldDenoiser {
+            field: self,
+            steps,
+            iterations,
+            tile,
         })
     }
-}
 
-/// How a whole cloud is split for a backbone in the papers' evaluation protocol.
-#[derive(Clone, Debug, PartialEq)]
-pub enum Protocol {
-    /// The whole normalised cloud is one patch (PSR, up to ≈50K points).
-    WholeCloud,
-    /// Score-based: `⌊seeds_per_1000 · N / 1000⌋` FPS seeds (from index 0), a patch of the
-    /// `patch_size` nearest points around each, each patch centred on its seed and denoised
-    /// alone; outputs concatenated and reduced back to N points by FPS. `passes` > 1 feeds
-    /// the output back in (the published setting at σ = 3 % is 2).
-    Patches {
-        /// Points per patch (1000).
-        patch_size: usize,
-        /// Seeds per 1000 points (3).
-        seeds_per_1000: usize,
-        /// Whole-procedure repetitions (1, or 2 at 3 % noise).
-        passes: u32,
-    },
-}
+    fn paper(self: Arc<Self>, cfg: PaperConfig) -> Box<dyn CloudMethod> {
+        Box::new(PaperMethod { field: self, cfg })
+    }
 
-impl Protocol {
-    /// The published protocol of a backbone name.
-    pub fn published(backbone: &str) -> Protocol {
-        match backbone {
-            "score" => Protocol::Patches {
-                patch_size: 1000,
-                seeds_per_1000: 3,
-                passes: 1,
-            },
-            _ => Protocol::WholeCloud,
-        }
+    fn steps(&self) -> u32 {
+        self.default_steps()
     }
 }
 
-/// Runs `per_patch` (points in the model frame, moved in place) over `cloud` as `protocol`
-/// prescribes; the result has `cloud.len()` points in the input's frame.
-pub fn paper_protocol<F>(cloud: &[Point3], protocol: &Protocol, per_patch: F) -> Result<Vec<Point3>>
-where
-    F: Fn(&mut [Point3]) -> Result<()> + Sync,
-{
-    let norm = Normalization::unit_sphere(cloud)?;
-    let mut x = norm.applied(cloud);
-    match protocol {
-        Protocol::WholeCloud => per_patch(&mut x)?,
-        Protocol::Patches {
-            patch_size,
-            seeds_per_1000,
-            passes,
-        } => {
-            if *patch_size == 0 || *seeds_per_1000 == 0 {
-                return Err(Error::invalid(
-                    "protocol",
-                    "patch_size and seeds_per_1000 must be positive",
-                ));
-            }
-            for _ in 0..(*passes).max(1) {
-                let n = x.len();
-                let n_seeds = (seeds_per_1000 * n / 1000).max(1);
-                let seeds = farthest_point_sampling(&x, n_seeds);
-                let index = KnnIndex::new(&x);
-                let patches: Vec<Vec<Point3>> = seeds
-                    .par_iter()
-                    .map(|&s| -> Result<Vec<Point3>> {
-                        let c = x[s];
-                        let mut patch: Vec<Point3> = index
-                            .knn(&c, *patch_size)
-                            .into_iter()
-                            .map(|(j, _)| {
-                                let p = x[j as usize];
-                                [p[0] - c[0], p[1] - c[1], p[2] - c[2]]
-                            })
-                            .collect();
-                        per_patch(&mut patch)?;
-                        for p in &mut patch {
-                            for a in 0..3 {
-                                p[a] += c[a];
-                            }
-                        }
-                        Ok(patch)
-                    })
-                    .collect::<Result<_>>()?;
-                let all: Vec<Point3> = patches.into_iter().flatten().collect();
-                x = farthest_point_sampling(&all, n)
-                    .into_iter()
-                    .map(|i| all[i])
-                    .collect();
-            }
+/// The point-preserving denoiser for `gpcd-score` / `gpcd-psr` (engine tiles), or `None`
+/// for other names.
+pub fn build_denoiser(spec: &MethodSpec) -> Result<Option<Box<dyn Denoiser>>> {
+    let Some(b) = backbone_of(spec) else {
+        return Ok(None);
+    };
+    with_gpcd(spec, b, &|spec, g| {
+        let steps = positive(spec, "steps", g.steps())?;
+        let iterations = positive(spec, "iterations", 1)?;
+        let mut tile = default_tile(b);
+        tile.max_owned = spec.param("tile", tile.max_owned)?;
+        tile.halo = spec.param("halo", tile.halo)?;
+        if tile.max_owned < tile.min_points || !(0.0..=10.0).contains(&tile.halo) {
+            return Err(Error::invalid(
+                format!("{}.tile/halo", spec.name),
+                format!(
+                    "need tile >= {} points and 0 <= halo <= 10",
+                    tile.min_points
+                ),
+            ));
         }
-    }
-    norm.invert(&mut x);
-    Ok(x)
+        Ok(g.denoiser(steps, iterations, tile))
+    })
+    .map(Some)
+}
+
+/// The backbone's published whole-cloud protocol with GPCD++ steps, or `None` for other
+/// names.
+pub fn build_paper(spec: &MethodSpec) -> Result<Option<Box<dyn CloudMethod>>> {
+    let Some(b) = backbone_of(spec) else {
+        return Ok(None);
+    };
+    with_gpcd(spec, b, &|spec, g| {
+        let base = if b == "score" {
+            PaperConfig::score()
+        } else {
+            PaperConfig::psr()
+        };
+        let steps = positive(spec, "steps", g.steps())?;
+        let iterations = positive(spec, "iterations", 1)?;
+        Ok(g.paper(PaperConfig {
+            steps,
+            iterations,
+            ..base
+        }))
+    })
+    .map(Some)
 }
 
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::denoise::Patch;
+    use crate::model::protocol::{Progress, run_paper};
     use crate::model::uninet::UniNetConfig;
 
     /// Stand-in backbone: the gradient of −½(‖x‖ − 1)², pulling points onto the unit sphere,
@@ -329,14 +457,27 @@ pub(crate) mod tests {
             .collect()
     }
 
+    fn random_uninet() -> UniNet {
+        let mut net = UniNet::init(UniNetConfig::default(), 1).unwrap();
+        let mut r = crate::util::Rng::new(2);
+        let last = net.ids.mlp_out[1].0;
+        for v in &mut net.params.get_mut(last).data {
+            *v = r.range(-0.3, 0.3) as f32;
+        }
+        net
+    }
+
     #[test]
     fn untrained_gpcd_equals_its_backbone_and_honours_step_caps() {
         let net = UniNet::init(UniNetConfig::default(), 1).unwrap();
         let g = GpcdPlusPlus::new(SphereField, net).with_activation(0);
         assert_eq!(g.name(), "gpcd-score");
+        assert_eq!(g.default_steps(), 30);
         let noisy = noisy_sphere(400, 0.05, 2);
         let mut a = noisy.clone();
-        assert_eq!(g.run_patch(&mut a, &StepControl::UNLIMITED).unwrap(), 30);
+        for t in 0..30 {
+            g.step(&(), &mut a, t).unwrap();
+        }
         let mut b = noisy.clone();
         for t in 0..30 {
             SphereField.step(&(), &mut b, t).unwrap();
@@ -345,6 +486,8 @@ pub(crate) mod tests {
             a, b,
             "identity UniNet must leave the backbone trajectory unchanged"
         );
+        // Through the engine's denoiser: the step cap is honoured.
+        let d = Arc::new(g).denoiser(30, 1, crate::denoise::TileSpec::default());
         let cap = StepControl {
             deadline: None,
             max_steps: Some(7),
@@ -357,9 +500,8 @@ pub(crate) mod tests {
             units_per_model_unit: 1.0,
             flags: &mut flags,
         };
-        let rep = g.denoise_patch(&mut patch, &cap).unwrap();
+        let rep = d.denoise_patch(&mut patch, &cap).unwrap();
         assert_eq!((rep.steps_done, rep.steps_planned), (7, 30));
-        assert!(rep.was_cut());
     }
 
     #[test]
@@ -386,45 +528,36 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn patch_protocol_keeps_count_and_frame() {
-        let net = UniNet::init(UniNetConfig::default(), 1).unwrap();
-        let g = GpcdPlusPlus::new(SphereField, net);
-        // A sphere of radius 5 centred at (10, 0, 0): the protocol normalises, the stand-in
-        // field pulls onto the unit sphere of the normalised frame, the output comes back.
+    fn gpcd_steps_add_the_scaled_uninet_displacement() {
+        let net = random_uninet();
+        let g = GpcdPlusPlus::new(SphereField, net.clone()).with_activation(0);
+        let x = noisy_sphere(300, 0.03, 5);
+        let mut a = x.clone();
+        g.step(&(), &mut a, 3).unwrap();
+        let mut b = x.clone();
+        SphereField.step(&(), &mut b, 3).unwrap();
+        let d = net.forward(&b).unwrap();
+        let s = SphereField.step_size(3);
+        for i in 0..x.len() {
+            for k in 0..3 {
+                assert!((a[i][k] - (b[i][k] + s * d[i][k])).abs() < 1e-6);
+            }
+        }
+        assert!(a != b);
+    }
+
+    #[test]
+    fn gpcd_runs_under_the_paper_protocols() {
+        let g = GpcdPlusPlus::new(SphereField, random_uninet());
         let noisy: Vec<Point3> = noisy_sphere(3000, 0.02, 4)
             .into_iter()
             .map(|p| [10.0 + 5.0 * p[0], 5.0 * p[1], 5.0 * p[2]])
             .collect();
-        let out = g.denoise_paper(&noisy, &Protocol::WholeCloud).unwrap();
-        assert_eq!(out.len(), noisy.len());
-        // The stand-in field's fixed set is the unit sphere of the normalised frame.
-        let norm = Normalization::unit_sphere(&noisy).unwrap();
-        let err = |pts: &[Point3]| -> f64 {
-            pts.iter()
-                .map(|&p| {
-                    let q = norm.forward(p);
-                    ((q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt() as f64 - 1.0).abs()
-                })
-                .sum::<f64>()
-                / pts.len() as f64
-        };
-        let (e_in, e_out) = (err(&noisy), err(&out));
-        assert!(e_out < 0.5 * e_in, "{e_out} vs {e_in}");
-        // Patches with an identity per-patch step: centring and un-centring cancel, and the
-        // FPS merge returns N of the input points (in the input frame).
-        let out = paper_protocol(&noisy, &Protocol::published("score"), |_| Ok(())).unwrap();
-        assert_eq!(out.len(), noisy.len());
-        let index = KnnIndex::new(&noisy);
-        for p in &out {
-            let (_, d2) = index.nearest(p).unwrap();
-            assert!(d2 < 1e-8, "output point {p:?} is not an input point ({d2})");
+        let progress = Progress::default();
+        for cfg in [PaperConfig::psr(), PaperConfig::score()] {
+            let out = run_paper(&g, &noisy, &cfg, &StepControl::UNLIMITED, &progress).unwrap();
+            assert_eq!(out.points.len(), noisy.len());
+            assert!(out.points.iter().flatten().all(|v| v.is_finite()));
         }
-        let zero = Protocol::Patches {
-            patch_size: 0,
-            seeds_per_1000: 3,
-            passes: 1,
-        };
-        assert!(paper_protocol(&noisy, &zero, |_| Ok(())).is_err());
-        assert!(paper_protocol(&[], &Protocol::WholeCloud, |_| Ok(())).is_err());
     }
 }

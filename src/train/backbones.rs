@@ -1038,18 +1038,18 @@ mod parity {
         };
         let before = radial_sq(&x);
         assert!((before - 1.996e-4).abs() < 2e-6, "noisy {before}");
-        let protocol = crate::model::gpcdpp::Protocol::published("score");
-        let out = crate::model::gpcdpp::paper_protocol(&x, &protocol, |patch| {
-            let ctx = net.prepare(patch)?;
-            for t in 0..net.default_steps() {
-                net.step(&ctx, patch, t)?;
-            }
-            Ok(())
-        })
-        .unwrap();
+        let out = crate::model::protocol::run_paper(
+            &net,
+            &x,
+            &crate::model::protocol::PaperConfig::score(),
+            &crate::denoise::StepControl::UNLIMITED,
+            &crate::model::protocol::Progress::default(),
+        )
+        .unwrap()
+        .points;
         let after = radial_sq(&out);
-        // Reference 4.02e-5; FPS/kNN ties may perturb the merge slightly.
-        assert!((after / 4.02e-5 - 1.0).abs() < 0.05, "denoised {after}");
+        // Reference 4.02e-5 (printed to 3 digits); FPS/kNN ties may perturb the merge slightly.
+        assert!((after / 4.02e-5 - 1.0).abs() < 0.02, "denoised {after}");
     }
 
     #[test]
