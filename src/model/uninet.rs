@@ -115,10 +115,13 @@ impl UniNetConfig {
                 format!("all widths and k must be positive: {self:?}"),
             ));
         }
-        if ![4, 8, 16, 32].contains(&self.growth) {
+        if ![4, 8, 16, 32].contains(&self.growth) || self.growth * self.dense_layers > 128 {
             return Err(Error::invalid(
                 "uninet config",
-                format!("growth must be 4, 8, 16 or 32, got {}", self.growth),
+                format!(
+                    "growth must be 4, 8, 16 or 32 with growth × dense_layers ≤ 128, got {} × {}",
+                    self.growth, self.dense_layers
+                ),
             ));
         }
         Ok(())
@@ -334,8 +337,18 @@ impl UniNet {
                 .or_else(|e| if points.is_empty() { Ok(()) } else { Err(e) })?;
             return Ok(vec![[0.0; 3]; points.len()]);
         }
-        let geo = UniGeometry::new(points, self.cfg.k)?;
-        Ok(self.forward_geometry(&geo))
+        crate::geometry::cloud::check_points(points, "UniNet input")?;
+        // Work in Morton (Z-curve) order so neighbours sit close in memory (≈25 % less time
+        // at 10K points in random order); the result is mapped back to the input order.
+        let order = morton_order(points);
+        let sorted: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+        let geo = UniGeometry::new(&sorted, self.cfg.k)?;
+        let d = self.forward_geometry(&geo);
+        let mut out = vec![[0f32; 3]; points.len()];
+        for (s, &i) in order.iter().enumerate() {
+            out[i as usize] = d[s];
+        }
+        Ok(out)
     }
 
     /// [`UniNet::forward`] on precomputed geometry.
@@ -406,6 +419,45 @@ impl UniNet {
     }
 }
 
+/// Indices of `points` sorted along a Z-order curve of their bounding box (10 bits per axis).
+fn morton_order(points: &[Point3]) -> Vec<u32> {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let spread = |v: u32| -> u64 {
+        // Insert two zero bits between the 10 bits of v.
+        let mut x = v as u64 & 0x3ff;
+        x = (x | (x << 16)) & 0x0300_00ff;
+        x = (x | (x << 8)) & 0x0300_f00f;
+        x = (x | (x << 4)) & 0x030c_30c3;
+        (x | (x << 2)) & 0x0924_9249
+    };
+    let mut keyed: Vec<(u64, u32)> = points
+        .iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let mut code = 0u64;
+            for a in 0..3 {
+                let ext = hi[a] - lo[a];
+                let q = if ext > 0.0 {
+                    (((p[a] - lo[a]) / ext) * 1023.0) as u32
+                } else {
+                    0
+                };
+                code |= spread(q.min(1023)) << a;
+            }
+            (code, i as u32)
+        })
+        .collect();
+    keyed.sort_unstable();
+    keyed.into_iter().map(|(_, i)| i).collect()
+}
+
 /// One dense layer of an EdgeConv in factorised form.
 struct Parts {
     /// `(W_a − W_b)·F_i + b` per point (`n × g`).
@@ -423,57 +475,99 @@ struct Parts {
 /// by the point's own features. `G` is the growth (compile-time so the per-edge products
 /// are fixed-width vector operations).
 fn edge_layer<const G: usize>(geo: &UniGeometry, parts: &[Parts], feat: &Mat, next: &mut Mat) {
-    let nd = parts.len();
-    let out_new = nd * G;
     let width = next.cols;
-    let k = geo.k;
+    let avx512 = crate::model::kernels::has_avx512();
     next.data
         .par_chunks_mut(width)
         .enumerate()
         .for_each(|(i, out)| {
-            let (maxes, centre) = out.split_at_mut(out_new);
-            maxes.fill(f32::NEG_INFINITY);
-            // `new` = [c, b, a] newest first for the current edge.
-            let mut new = vec![0f32; out_new];
-            for jj in 0..k {
-                let e = i * k + jj;
-                let j = geo.idx[e] as usize;
-                let rel = geo.rel.row(e);
-                for (d, pt) in parts.iter().enumerate() {
-                    let mut s = [0f32; G];
-                    let q = &pt.q.data[i * G..(i + 1) * G];
-                    let pj = &pt.pj.data[j * G..(j + 1) * G];
-                    for o in 0..G {
-                        s[o] = q[o] + pj[o];
-                    }
-                    let (wrel, wprev) = pt.wt.split_at(3 * G);
-                    for (a, w) in wrel.chunks_exact(G).enumerate() {
-                        let x = rel[a];
-                        for o in 0..G {
-                            s[o] += w[o] * x;
-                        }
-                    }
-                    let prev = &new[out_new - pt.n_new..];
-                    for (w, &x) in wprev.chunks_exact(G).zip(prev) {
-                        for o in 0..G {
-                            s[o] += w[o] * x;
-                        }
-                    }
-                    let dst = &mut new[out_new - pt.n_new - G..out_new - pt.n_new];
-                    if d + 1 < nd {
-                        for o in 0..G {
-                            dst[o] = s[o].max(0.0);
-                        }
-                    } else {
-                        dst.copy_from_slice(&s);
-                    }
-                }
-                for (m, v) in maxes.iter_mut().zip(&new) {
-                    *m = m.max(*v);
+            #[cfg(target_arch = "x86_64")]
+            if avx512 {
+                // SAFETY: the CPU supports AVX-512F (checked at run time just above).
+                unsafe { edge_point_avx512::<G>(i, geo, parts, feat, out) };
+                return;
+            }
+            let _ = avx512;
+            edge_point::<G>(i, geo, parts, feat, out);
+        });
+}
+
+/// [`edge_point`] compiled with AVX-512 enabled (G = 16 is one vector register).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+unsafe fn edge_point_avx512<const G: usize>(
+    i: usize,
+    geo: &UniGeometry,
+    parts: &[Parts],
+    feat: &Mat,
+    out: &mut [f32],
+) {
+    edge_point::<G>(i, geo, parts, feat, out)
+}
+
+/// The EdgeConv output row of point `i`: per edge the dense layers (newest first), max over
+/// the K edges, then the point's own features.
+#[inline(always)]
+fn edge_point<const G: usize>(
+    i: usize,
+    geo: &UniGeometry,
+    parts: &[Parts],
+    feat: &Mat,
+    out: &mut [f32],
+) {
+    let nd = parts.len();
+    let out_new = nd * G;
+    let (maxes, centre) = out.split_at_mut(out_new);
+    maxes.fill(f32::NEG_INFINITY);
+    // `new` = [c, b, a] newest first for the current edge (nd·G ≤ 4·32 by validation).
+    let mut buf = [0f32; 128];
+    let new = &mut buf[..out_new];
+    let q_rows: Vec<&[f32; G]> = parts
+        .iter()
+        .map(|pt| as_arr::<G>(&pt.q.data[i * G..(i + 1) * G]))
+        .collect();
+    for jj in 0..geo.k {
+        let e = i * geo.k + jj;
+        let j = geo.idx[e] as usize;
+        let rel = geo.rel.row(e);
+        let (r0, r1, r2) = (rel[0], rel[1], rel[2]);
+        for (d, pt) in parts.iter().enumerate() {
+            let q = q_rows[d];
+            let pj = as_arr::<G>(&pt.pj.data[j * G..(j + 1) * G]);
+            let w0 = as_arr::<G>(&pt.wt[..G]);
+            let w1 = as_arr::<G>(&pt.wt[G..2 * G]);
+            let w2 = as_arr::<G>(&pt.wt[2 * G..3 * G]);
+            let mut s = [0f32; G];
+            for o in 0..G {
+                s[o] = q[o] + pj[o] + w0[o] * r0 + w1[o] * r1 + w2[o] * r2;
+            }
+            let (front, prev) = new.split_at_mut(out_new - pt.n_new);
+            for (m, &x) in prev.iter().enumerate() {
+                let w = as_arr::<G>(&pt.wt[(3 + m) * G..(4 + m) * G]);
+                for o in 0..G {
+                    s[o] += w[o] * x;
                 }
             }
-            centre.copy_from_slice(feat.row(i));
-        });
+            let dst = &mut front[out_new - pt.n_new - G..];
+            if d + 1 < nd {
+                for o in 0..G {
+                    dst[o] = s[o].max(0.0);
+                }
+            } else {
+                dst.copy_from_slice(&s);
+            }
+        }
+        for (m, v) in maxes.iter_mut().zip(new.iter()) {
+            *m = m.max(*v);
+        }
+    }
+    centre.copy_from_slice(feat.row(i));
+}
+
+#[inline(always)]
+fn as_arr<const G: usize>(s: &[f32]) -> &[f32; G] {
+    // Callers slice exactly G values; a mismatch is a bug in this module.
+    s.try_into().expect("slice of G values")
 }
 
 /// `x·wᵀ + b` for row-major `x` (n × in), `w` (out × in), `b` (out values).
@@ -545,47 +639,19 @@ mod tests {
 #[cfg(test)]
 mod tmp_timing {
     use super::*;
-    fn cpu_ns() -> u64 {
-        let mut t = 0;
-        for e in std::fs::read_dir("/proc/self/task").unwrap() {
-            let p = e.unwrap().path().join("schedstat");
-            if let Ok(s) = std::fs::read_to_string(p) {
-                t += s.split_whitespace().next().unwrap().parse::<u64>().unwrap();
-            }
-        }
-        t
-    }
     #[test]
-    fn tmp_time_uninet() {
-        let net = UniNet::init(UniNetConfig::default(), 3).unwrap();
+    fn tmp_prof_uninet() {
+        let mut net = UniNet::init(UniNetConfig::default(), 3).unwrap();
+        let last = net.ids.mlp_out[1].0;
+        for v in &mut net.params.get_mut(last).data { *v = 0.01; }
         let mut r = Rng::new(5);
-        for n in [1000usize, 10000] {
-            let pts: Vec<Point3> = (0..n)
-                .map(|_| {
-                    let v = r.unit_vector();
-                    [v[0] as f32, v[1] as f32, v[2] as f32]
-                })
-                .collect();
-            let t = cpu_ns();
-            let geo = UniGeometry::new(&pts, 8).unwrap();
-            let tg = cpu_ns() - t;
-            let t = cpu_ns();
-            for _ in 0..5 {
-                let _ = net.forward_geometry(&geo);
-            }
-            eprintln!(
-                "n {n}: geometry {} ms cpu, forward {} ms cpu",
-                tg as f64 / 1e6,
-                (cpu_ns() - t) as f64 / 5e6
-            );
-            let t = cpu_ns();
-            for _ in 0..3 {
-                let mut g = crate::train::Graph::new();
-                let out = crate::train::nets::uninet_forward(&mut g, &net, &geo);
-                let seed = g.value(out).clone();
-                let _ = g.backward(out, seed);
-            }
-            eprintln!("n {n}: tape fwd+bwd {} ms cpu", (cpu_ns() - t) as f64 / 3e6);
-        }
+        let mut pts: Vec<Point3> = (0..10000).map(|_| { let v = r.unit_vector(); [v[0] as f32, v[1] as f32, v[2] as f32] }).collect();
+        if std::env::var("SORTED").is_ok() { pts.sort_by(|a, b| (a[0] * 8.0).floor().total_cmp(&(b[0] * 8.0).floor()).then((a[1] * 8.0).floor().total_cmp(&(b[1] * 8.0).floor())).then(a[2].total_cmp(&b[2]))); }
+        let t = std::time::Instant::now();
+        let geo = UniGeometry::new(&pts, 8).unwrap();
+        let tg = t.elapsed();
+        let t = std::time::Instant::now();
+        for _ in 0..20 { let _ = net.forward(&pts); }
+        eprintln!("geometry {tg:?} forward {:?}", t.elapsed() / 20);
     }
 }
