@@ -17,6 +17,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Point3;
 use crate::geometry::knn::KnnIndex;
 use crate::model::backbone::GradientField;
+use crate::train::data::TrainPatch;
 use crate::train::graph::{BnMode as TapeBn, Graph, Var};
 use crate::train::params::{ParamSet, TensorFile};
 use crate::train::tensor::Mat;
@@ -399,7 +400,10 @@ impl TapeBackbone {
             let x = if u == 0 { t } else { g.relu(t) };
             let idx = match &static_idx {
                 Some(i) => i.clone(),
-                None => feature_knn(g.value(x), e.k),
+                None => {
+                    let xv = g.value(x);
+                    crate::model::dense_knn::knn_brute(&xv.data, &xv.data, xv.cols, e.k, true)
+                }
             };
             let conv = format!("{prefix}.convs.{u}");
             // layer_first on e = x_j − x_i (unit 0) or [x_i, x_j, x_j − x_i], factorised:
@@ -523,7 +527,7 @@ impl TapeBackbone {
         stats: &mut Vec<BnStat>,
     ) -> Result<Var> {
         let nq = queries.len();
-        if nq == 0 || idx.len() % nq != 0 {
+        if nq == 0 || !idx.len().is_multiple_of(nq) {
             return Err(Error::Mismatch("PSR field: neighbour rows".into()));
         }
         let k = idx.len() / nq;
@@ -604,44 +608,6 @@ pub struct BnStat {
     pub node: Var,
     /// Rows normalised (for the unbiased variance).
     pub rows: usize,
-}
-
-/// Brute-force kNN (self excluded: the k nearest after the first) of every row of `x` among
-/// its rows, squared Euclidean distance, ties by index — the Score network's feature-space
-/// graph. Returns `n·k` indices.
-pub fn feature_knn(x: &Mat, k: usize) -> Vec<u32> {
-    use rayon::prelude::*;
-    let n = x.rows;
-    let c = x.cols;
-    let norms: Vec<f32> = (0..n)
-        .map(|i| x.row(i).iter().map(|v| v * v).sum())
-        .collect();
-    // Gram matrix by gemm, then per-row selection.
-    let mut gram = vec![0f32; n * n];
-    crate::train::tensor::matmul(&mut gram, &x.data, false, &x.data, true, n, c, n, false);
-    let mut out = vec![0u32; n * k];
-    out.par_chunks_mut(k).enumerate().for_each(|(i, row)| {
-        let mut d: Vec<(f32, u32)> = (0..n)
-            .map(|j| {
-                (
-                    (norms[i] + norms[j] - 2.0 * gram[i * n + j]).max(0.0),
-                    j as u32,
-                )
-            })
-            .collect();
-        let take = (k + 1).min(n);
-        d.select_nth_unstable_by(take - 1, |a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        let mut top = d[..take].to_vec();
-        top.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-        // Drop the first (self, or a duplicate standing in for it).
-        for (slot, v) in row
-            .iter_mut()
-            .zip(top.iter().skip(1).chain(std::iter::repeat(&top[take - 1])))
-        {
-            *slot = v.1;
-        }
-    });
-    out
 }
 
 /// What [`TapeBackbone`] precomputes per patch for inference steps.
@@ -756,15 +722,6 @@ fn target(index: &KnnIndex, pts: &[Point3], q: Point3, m: usize) -> Point3 {
     [c[0] / n - q[0], c[1] / n - q[1], c[2] / n - q[2]]
 }
 
-/// One training patch for a backbone objective: the noisy patch and a clean context patch in
-/// the same frame.
-pub struct BackbonePatch {
-    /// Noisy patch (the network's input and, for PSR, its queries).
-    pub noisy: Vec<Point3>,
-    /// Clean points around the same seed (targets are computed against these).
-    pub clean: Vec<Point3>,
-}
-
 /// Settings of the backbone objectives.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -777,8 +734,11 @@ pub struct ObjectiveConfig {
     pub score_dsm_sigma: f32,
     /// Clean neighbours averaged for the target (4).
     pub target_knn: usize,
-    /// BatchNorm while training.
-    pub bn: BnMode,
+    /// BatchNorm while training; absent = frozen when fine-tuning, train from scratch.
+    /// (Batch statistics of a few centred patches differ strongly from the published running
+    /// statistics: with 2 patches the Score objective of the published weights is 0.20 in
+    /// train mode against 0.003 with running statistics, so fine-tuning freezes them.)
+    pub bn: Option<BnMode>,
 }
 
 impl Default for ObjectiveConfig {
@@ -788,7 +748,7 @@ impl Default for ObjectiveConfig {
             score_frame: 32,
             score_dsm_sigma: 0.01,
             target_knn: 4,
-            bn: BnMode::Train,
+            bn: None,
         }
     }
 }
@@ -806,10 +766,11 @@ impl TapeBackbone {
     /// batch); with [`BnMode::Train`] the running statistics are updated.
     pub fn train_batch(
         &mut self,
-        batch: &[BackbonePatch],
+        batch: &[TrainPatch],
         cfg: &ObjectiveConfig,
         seed: u64,
     ) -> Result<BatchLoss> {
+        let bn = cfg.bn.unwrap_or(BnMode::Train);
         let mut g = Graph::new();
         let mut stats = Vec::new();
         let mut targets: Vec<f32> = Vec::new();
@@ -830,14 +791,14 @@ impl TapeBackbone {
                     let fi = g.gather(f, centres.iter().map(|&c| c as u32).collect());
                     feats.push(fi);
                     let idx = KnnIndex::new(&p.noisy);
-                    let clean_idx = KnnIndex::new(&p.clean);
+                    let clean_idx = KnnIndex::new(&p.context);
                     for (ci, &c) in centres.iter().enumerate() {
                         let x = p.noisy[c];
                         for (j, _) in idx.knn(&x, cfg.score_frame) {
                             let q = p.noisy[j as usize];
                             rel_rows.extend_from_slice(&[q[0] - x[0], q[1] - x[1], q[2] - x[2]]);
                             owner.push(base_row + ci as u32);
-                            targets.extend(target(&clean_idx, &p.clean, q, cfg.target_knn));
+                            targets.extend(target(&clean_idx, &p.context, q, cfg.target_knn));
                         }
                     }
                     base_row += m as u32;
@@ -845,22 +806,22 @@ impl TapeBackbone {
                 let codes = g.concat_rows(&feats);
                 let rows = owner.len();
                 let rel = Mat::from_vec(rows, 3, rel_rows)?;
-                self.score_forward(&mut g, codes, owner, rel, cfg.bn, &mut stats)?
+                self.score_forward(&mut g, codes, owner, rel, bn, &mut stats)?
             }
             Arch::Psr => {
                 let mut outs = Vec::new();
                 for p in batch {
                     let f = self.encoder_forward(&mut g, &p.noisy)?;
                     let idx = KnnIndex::new(&p.noisy);
-                    let clean_idx = KnnIndex::new(&p.clean);
+                    let clean_idx = KnnIndex::new(&p.context);
                     outs.push((f, idx));
                     for q in &p.noisy {
-                        targets.extend(target(&clean_idx, &p.clean, *q, cfg.target_knn));
+                        targets.extend(target(&clean_idx, &p.context, *q, cfg.target_knn));
                     }
                 }
                 // The field on every patch; BN over all patches' rows needs one forward, so
                 // queries of all patches are stacked with their own contexts.
-                self.psr_field_batch(&mut g, &outs, batch, cfg.bn, &mut stats)?
+                self.psr_field_batch(&mut g, &outs, batch, bn, &mut stats)?
             }
         };
         let ov = g.value(out);
@@ -889,7 +850,7 @@ impl TapeBackbone {
         let grads = g.backward(out, Mat::from_vec(rows, 3, seed_grad)?);
         let mut buf = crate::train::params::GradBuf::zeros(&self.params);
         buf.add(&grads);
-        if cfg.bn == BnMode::Train {
+        if bn == BnMode::Train {
             self.update_running_stats(&g, &stats)?;
         }
         Ok(BatchLoss {
@@ -902,7 +863,7 @@ impl TapeBackbone {
         &self,
         g: &mut Graph,
         enc: &[(Var, KnnIndex)],
-        batch: &[BackbonePatch],
+        batch: &[TrainPatch],
         bn: BnMode,
         stats: &mut Vec<BnStat>,
     ) -> Result<Var> {
@@ -1077,18 +1038,18 @@ mod parity {
         };
         let before = radial_sq(&x);
         assert!((before - 1.996e-4).abs() < 2e-6, "noisy {before}");
-        let protocol = crate::model::gpcdpp::Protocol::published("score");
-        let out = crate::model::gpcdpp::paper_protocol(&x, &protocol, |patch| {
-            let ctx = net.prepare(patch)?;
-            for t in 0..net.default_steps() {
-                net.step(&ctx, patch, t)?;
-            }
-            Ok(())
-        })
-        .unwrap();
+        let out = crate::model::protocol::run_paper(
+            &net,
+            &x,
+            &crate::model::protocol::PaperConfig::score(),
+            &crate::denoise::StepControl::UNLIMITED,
+            &crate::model::protocol::Progress::default(),
+        )
+        .unwrap()
+        .points;
         let after = radial_sq(&out);
-        // Reference 4.02e-5; FPS/kNN ties may perturb the merge slightly.
-        assert!((after / 4.02e-5 - 1.0).abs() < 0.05, "denoised {after}");
+        // Reference 4.02e-5 (printed to 3 digits); FPS/kNN ties may perturb the merge slightly.
+        assert!((after / 4.02e-5 - 1.0).abs() < 0.02, "denoised {after}");
     }
 
     #[test]
