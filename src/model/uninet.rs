@@ -636,22 +636,3 @@ mod tests {
         assert_eq!(net.forward(&[[1.0; 3]; 20]).unwrap(), vec![[0.0; 3]; 20]);
     }
 }
-#[cfg(test)]
-mod tmp_timing {
-    use super::*;
-    #[test]
-    fn tmp_prof_uninet() {
-        let mut net = UniNet::init(UniNetConfig::default(), 3).unwrap();
-        let last = net.ids.mlp_out[1].0;
-        for v in &mut net.params.get_mut(last).data { *v = 0.01; }
-        let mut r = Rng::new(5);
-        let mut pts: Vec<Point3> = (0..10000).map(|_| { let v = r.unit_vector(); [v[0] as f32, v[1] as f32, v[2] as f32] }).collect();
-        if std::env::var("SORTED").is_ok() { pts.sort_by(|a, b| (a[0] * 8.0).floor().total_cmp(&(b[0] * 8.0).floor()).then((a[1] * 8.0).floor().total_cmp(&(b[1] * 8.0).floor())).then(a[2].total_cmp(&b[2]))); }
-        let t = std::time::Instant::now();
-        let geo = UniGeometry::new(&pts, 8).unwrap();
-        let tg = t.elapsed();
-        let t = std::time::Instant::now();
-        for _ in 0..20 { let _ = net.forward(&pts); }
-        eprintln!("geometry {tg:?} forward {:?}", t.elapsed() / 20);
-    }
-}
