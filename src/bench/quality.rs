@@ -18,6 +18,7 @@ use crate::error::{Error, Result};
 use crate::geometry::{Point3, PointCloud};
 use crate::metrics::{EvalReport, UniformityConfig};
 use crate::model::protocol::{Progress, Protocol};
+use crate::noise::NoiseKind;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -45,6 +46,11 @@ pub struct QualityConfig {
     pub out: Option<PathBuf>,
     /// Reuse saved outputs instead of recomputing them.
     pub resume: bool,
+    /// `None`: the published noisy inputs (`examples/`, Gaussian). `Some(kind)`: inputs made
+    /// here from the GT clouds with [`crate::noise`] (level = fraction of the GT's unit-sphere
+    /// radius, seed fixed per shape and level, so every method sees the same inputs); the
+    /// noise column is then labelled `{kind}-{level}`.
+    pub synthesize: Option<NoiseKind>,
 }
 
 /// One evaluated cloud.
@@ -83,6 +89,9 @@ pub struct RowSummary {
 
 /// The published CD ×10⁴ (GPCD++ paper tables, PU-Net, Gaussian noise) of a method.
 pub fn paper_cd(method: &str, resolution: u32, noise: &str) -> Option<f64> {
+    if let Some((kind, level)) = noise.split_once('-') {
+        return paper_cd_other_noise(method, resolution, kind, level);
+    }
     let col = match noise {
         "0.01" => 0,
         "0.02" => 1,
@@ -105,6 +114,56 @@ pub fn paper_cd(method: &str, resolution: u32, noise: &str) -> Option<f64> {
     Some(row[col])
 }
 
+/// The published CD ×10⁴ of PSR and GPCD++(PSR) under the other noise models (10K points).
+fn paper_cd_other_noise(method: &str, resolution: u32, kind: &str, level: &str) -> Option<f64> {
+    let col = match level {
+        "0.01" => 0,
+        "0.02" => 1,
+        "0.03" => 2,
+        _ => return None,
+    };
+    if resolution != 10_000 {
+        return None;
+    }
+    let row: [f64; 3] = match (method, kind) {
+        ("gpcd-psr", "laplace") => [2.218, 3.152, 4.514],
+        ("psr", "laplace") => [2.663, 3.790, 5.110],
+        ("gpcd-psr", "discrete") => [0.765, 1.645, 2.081],
+        ("psr", "discrete") => [1.021, 1.921, 2.274],
+        ("gpcd-psr", "anisotropic") => [1.846, 2.711, 3.524],
+        ("psr", "anisotropic") => [2.305, 3.345, 4.152],
+        ("gpcd-psr", "unidirectional") => [1.019, 1.855, 2.451],
+        ("psr", "unidirectional") => [1.256, 2.196, 2.862],
+        ("gpcd-psr", "uniform") => [0.762, 1.800, 2.302],
+        ("psr", "uniform") => [1.056, 2.348, 2.916],
+        _ => return None,
+    };
+    Some(row[col])
+}
+
+/// A noisy input made from a GT cloud: `kind` noise of `level` × the GT's unit-sphere radius,
+/// seeded by the shape name, the kind and the level.
+fn synthesize_input(
+    gt: &[Point3],
+    shape: &str,
+    kind: NoiseKind,
+    level: &str,
+) -> Result<Vec<Point3>> {
+    let frac: f32 = level
+        .parse()
+        .map_err(|_| Error::invalid("--noise", format!("{level:?} is not a number")))?;
+    crate::noise::check_level(frac)?;
+    let norm = crate::geometry::Normalization::unit_sphere(gt)?;
+    // FNV-1a over the label: stable across runs and platforms.
+    let label = format!("{shape}/{}/{level}", kind.name());
+    let seed = label.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ b as u64).wrapping_mul(0x100_0000_01b3)
+    });
+    let mut pts = gt.to_vec();
+    crate::noise::add_noise(&mut pts, kind, (frac as f64 * norm.scale) as f32, seed);
+    Ok(pts)
+}
+
 /// Whether `method` repeats the whole procedure at high noise in its published protocol.
 fn doubles_at_high_noise(method: &str) -> bool {
     matches!(method, "score" | "gpcd-score")
@@ -120,6 +179,9 @@ pub fn tag(spec: &MethodSpec, protocol: Protocol) -> String {
             Protocol::Preserve => "preserve",
         }
     );
+    if let Some(stem) = spec.weights.as_ref().and_then(|w| w.file_stem()) {
+        t.push_str(&format!("_w-{}", stem.to_string_lossy()));
+    }
     for (k, v) in &spec.params {
         match k.as_str() {
             "iterations" => {}
@@ -168,6 +230,11 @@ pub fn run(
             ),
         ));
     }
+    // Fail before the sweep, not hours into it, on an unknown method, a bad parameter or a
+    // missing weights file.
+    for spec in &cfg.methods {
+        registry::build_cloud(spec, cfg.protocol)?;
+    }
     let uni = UniformityConfig::default();
     let mut results = Vec::new();
     for &res in &cfg.resolutions {
@@ -175,7 +242,18 @@ pub fn run(
             let indir = cfg
                 .data
                 .join(format!("examples/PUNet_{res}_poisson_{noise}"));
-            let mut shapes = list_shapes(&indir)?;
+            let gt_dir = cfg
+                .data
+                .join(format!("PUNet/pointclouds/test/{res}_poisson"));
+            let label = match cfg.synthesize {
+                None => noise.clone(),
+                Some(kind) => format!("{}-{noise}", kind.name()),
+            };
+            let mut shapes = list_shapes(if cfg.synthesize.is_some() {
+                &gt_dir
+            } else {
+                &indir
+            })?;
             if let Some(only) = &cfg.shapes {
                 shapes.retain(|s| only.contains(s));
             }
@@ -184,6 +262,7 @@ pub fn run(
                 let iters = cfg.iterations.unwrap_or(
                     if cfg.protocol == Protocol::Paper
                         && doubles_at_high_noise(&spec.name)
+                        && cfg.synthesize.is_none()
                         && noise.parse::<f64>().unwrap_or(0.0) >= 0.025
                     {
                         2
@@ -198,16 +277,14 @@ pub fn run(
                 let save_dir = cfg
                     .out
                     .as_ref()
-                    .map(|o| o.join(format!("{tag}_{res}_{noise}")));
+                    .map(|o| o.join(format!("{tag}_{res}_{label}")));
                 if let Some(d) = &save_dir {
                     std::fs::create_dir_all(d).map_err(|e| io_err(d, e))?;
                 }
                 let mut method = None;
                 for shape in &shapes {
                     let _s = tracing::info_span!("cloud", method = %tag, res, noise = %noise, shape = %shape).entered();
-                    let gt_path = cfg
-                        .data
-                        .join(format!("PUNet/pointclouds/test/{res}_poisson/{shape}.xyz"));
+                    let gt_path = gt_dir.join(format!("{shape}.xyz"));
                     let mesh_path = cfg.data.join(format!("PUNet/meshes/test/{shape}.off"));
                     let saved = save_dir.as_ref().map(|d| {
                         (
@@ -226,7 +303,13 @@ pub fn run(
                             read_seconds(j).unwrap_or(f64::NAN),
                         )
                     } else {
-                        let noisy = crate::io::read_cloud(&indir.join(format!("{shape}.xyz")))?;
+                        let noisy = match cfg.synthesize {
+                            None => crate::io::read_cloud(&indir.join(format!("{shape}.xyz")))?,
+                            Some(kind) => {
+                                let gt = crate::io::read_cloud(&gt_path)?;
+                                PointCloud::new(synthesize_input(&gt.xyz, shape, kind, noise)?)
+                            }
+                        };
                         noisy.check_finite_nonempty(shape)?;
                         if method.is_none() {
                             method = Some(registry::build_cloud(&spec, cfg.protocol)?);
@@ -253,7 +336,7 @@ pub fn run(
                         method: spec.name.clone(),
                         tag: tag.clone(),
                         resolution: res,
-                        noise: noise.clone(),
+                        noise: label.clone(),
                         shape: shape.clone(),
                         seconds,
                         eval,
@@ -434,8 +517,44 @@ mod tests {
             iterations: None,
             out: None,
             resume: false,
+            synthesize: None,
         };
         let e = run(&cfg, |_| {}).unwrap_err().to_string();
         assert!(e.contains("score-denoise layout"), "{e}");
+    }
+
+    #[test]
+    fn synthesized_inputs_are_seeded_per_shape_and_scaled_to_the_gt() {
+        let gt: Vec<Point3> = (0..2000)
+            .map(|i| {
+                let t = i as f32 * 0.01;
+                [10.0 * t.cos(), 10.0 * t.sin(), 0.5 * (3.0 * t).sin()]
+            })
+            .collect();
+        let a = synthesize_input(&gt, "camel", NoiseKind::Gaussian, "0.02").unwrap();
+        let b = synthesize_input(&gt, "camel", NoiseKind::Gaussian, "0.02").unwrap();
+        let c = synthesize_input(&gt, "duck", NoiseKind::Gaussian, "0.02").unwrap();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        // Radius ≈ 10, so σ ≈ 0.2 per coordinate.
+        let n = (gt.len() * 3) as f64;
+        let var: f64 = a
+            .iter()
+            .zip(&gt)
+            .flat_map(|(p, q)| (0..3).map(move |k| ((p[k] - q[k]) as f64).powi(2)))
+            .sum::<f64>()
+            / n;
+        let scale = crate::geometry::Normalization::unit_sphere(&gt)
+            .unwrap()
+            .scale;
+        let sigma = 0.02 * scale;
+        assert!(
+            (var.sqrt() / sigma - 1.0).abs() < 0.05,
+            "{} vs {sigma}",
+            var.sqrt()
+        );
+        assert!(synthesize_input(&gt, "camel", NoiseKind::Laplace, "x").is_err());
+        assert_eq!(paper_cd("psr", 10_000, "laplace-0.02"), Some(3.790));
+        assert_eq!(paper_cd("psr", 10_000, "0.02"), Some(3.350));
     }
 }

@@ -300,7 +300,13 @@ pub fn pipeline_bench(
                 return Err(e);
             }
             times.push(wall);
-            runs.push((wall, f, k, (s1.0 - s0.0) as f64 * 1e-9, (s1.1 - s0.1) as f64 * 1e-9));
+            runs.push((
+                wall,
+                f,
+                k,
+                (s1.0 - s0.0) as f64 * 1e-9,
+                (s1.1 - s0.1) as f64 * 1e-9,
+            ));
         }
         kernels::enable_stats(false);
         times.sort_by(f64::total_cmp);
@@ -325,7 +331,11 @@ pub fn pipeline_bench(
             patches: warm.report.patches,
             cpu_s: cpu,
             wait_s: wait,
-            overall_gflops_per_core: if cpu > 0.0 { flops as f64 / cpu / 1e9 } else { 0.0 },
+            overall_gflops_per_core: if cpu > 0.0 {
+                flops as f64 / cpu / 1e9
+            } else {
+                0.0
+            },
         };
         on_record(&rec);
         out.push(rec);

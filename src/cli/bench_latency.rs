@@ -1,7 +1,7 @@
 //! `gpcd bench-latency`: replays LiDAR-class frames at a fixed rate through the real daemon
 //! pipeline over loopback zenoh and reports end-to-end latency, drops and deadline cuts.
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use gpcd::bench::latency::{self, FrameSet, LatencyBenchConfig};
 use gpcd::bench::scan::SensorClass;
 use gpcd::daemon::config::{FrameModeName, StreamConfig};
@@ -89,32 +89,12 @@ pub enum FrameModeArg {
     Metric,
 }
 
-/// Parses `name[:key=value,...]`.
-fn method_spec(s: &str) -> anyhow::Result<MethodSpec> {
-    let (name, rest) = s.split_once(':').unwrap_or((s, ""));
-    if name.is_empty() {
-        bail!("method {s:?} has no name");
-    }
-    let mut params = Vec::new();
-    for kv in rest.split(',').filter(|x| !x.is_empty()) {
-        let Some((k, v)) = kv.split_once('=') else {
-            bail!("method parameter {kv:?} in {s:?} is not key=value");
-        };
-        params.push((k.trim().to_string(), v.trim().to_string()));
-    }
-    Ok(MethodSpec {
-        name: name.to_string(),
-        weights: None,
-        params,
-    })
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
     let methods = args
         .methods
         .iter()
-        .map(|m| method_spec(m))
-        .collect::<anyhow::Result<Vec<_>>>()?;
+        .map(|m| MethodSpec::parse(m))
+        .collect::<gpcd::Result<Vec<_>>>()?;
     let mut stream = StreamConfig {
         deadline_ms: args.deadline_ms,
         queue_depth: args.queue_depth,
@@ -129,7 +109,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..StreamConfig::native("bench", "bench/raw", "bench/out")
     };
     if let Some(f) = &args.fallback {
-        let f = method_spec(f)?;
+        let f = MethodSpec::parse(f)?;
         stream.fallback_method = Some(f.name);
         stream.fallback_params = f
             .params

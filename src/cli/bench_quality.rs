@@ -20,9 +20,10 @@ pub struct Args {
     /// Root of the score-denoise data layout (e.g. /work/data/PointCloudDenoise-data).
     #[arg(long)]
     pub data: PathBuf,
-    /// Comma-separated registry methods (see `gpcd methods`).
-    #[arg(long, default_value = "score,psr", value_delimiter = ',')]
-    pub methods: Vec<String>,
+    /// Comma-separated registry methods (see `gpcd methods`), each `name[:key=value,...]`;
+    /// `weights=PATH` names a weights file, e.g. `psr,gpcd-psr:weights=u.safetensors`.
+    #[arg(long, default_value = "score,psr")]
+    pub methods: String,
     /// Comma-separated point counts.
     #[arg(long, default_value = "10000", value_delimiter = ',')]
     pub resolutions: Vec<u32>,
@@ -51,21 +52,24 @@ pub struct Args {
     /// Reuse outputs already saved under --out (makes long sweeps resumable).
     #[arg(long, requires = "out")]
     pub resume: bool,
+    /// Instead of the published (Gaussian) inputs, make inputs from the GT clouds with this
+    /// noise model at each --noise level (fraction of the GT's unit-sphere radius; seeded
+    /// per shape and level, identical for every method).
+    #[arg(long, value_enum)]
+    pub synthesize: Option<gpcd::noise::NoiseKind>,
     /// Print one JSON line per table cell instead of the table.
     #[arg(long)]
     pub json: bool,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    if args.methods.is_empty() || args.resolutions.is_empty() || args.noise.is_empty() {
+    if args.methods.trim().is_empty() || args.resolutions.is_empty() || args.noise.is_empty() {
         bail!("--methods, --resolutions and --noise must not be empty");
     }
     let extra = parse_params(&args.params)?;
-    let methods: Vec<MethodSpec> = args
-        .methods
-        .iter()
-        .map(|m| {
-            let mut s = MethodSpec::named(m.trim());
+    let methods: Vec<MethodSpec> = MethodSpec::parse_list(&args.methods)?
+        .into_iter()
+        .map(|mut s| {
             if let Some(p) = &args.precision
                 && matches!(s.name.as_str(), "score" | "psr" | "gpcd-score" | "gpcd-psr")
             {
@@ -85,6 +89,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         iterations: args.iterations,
         out: args.out,
         resume: args.resume,
+        synthesize: args.synthesize,
     };
     let bar = gpcd::util::progress::bar(0, "clouds");
     let results = quality::run(&cfg, |r| {

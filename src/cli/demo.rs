@@ -139,7 +139,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     println!(
         "noise:   {}, level {} of the radius (s = {s:.4}), seed {}",
-        kind_name(args.kind),
+        args.kind.name(),
         args.level,
         args.seed.wrapping_add(1)
     );
@@ -163,14 +163,6 @@ gpcd eval --pred {0}/denoised.xyz --gt {0}/gt.xyz --mesh {0}/mesh.off",
         args.out.display()
     );
     Ok(())
-}
-
-/// The command-line spelling of a noise kind (`gaussian`, `laplace`, …).
-pub fn kind_name(kind: NoiseKind) -> String {
-    use clap::ValueEnum;
-    kind.to_possible_value()
-        .map(|v| v.get_name().to_string())
-        .unwrap_or_else(|| format!("{kind:?}"))
 }
 
 fn row(name: &str, r: &EvalReport) -> String {

@@ -58,7 +58,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     eprintln!(
         "wrote {} points with {} noise, s = {s:.6} ({how}) to {}",
         cloud.len(),
-        crate::cli::demo::kind_name(args.kind),
+        args.kind.name(),
         args.output.display()
     );
     Ok(())

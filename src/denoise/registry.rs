@@ -28,6 +28,51 @@ impl MethodSpec {
         }
     }
 
+    /// Parses `name[:key=value,...]` (the command-line and bench form, e.g.
+    /// `laplacian:k=4,iterations=3`); the key `weights` sets [`MethodSpec::weights`].
+    pub fn parse(text: &str) -> Result<Self> {
+        let (name, rest) = text.split_once(':').unwrap_or((text, ""));
+        let name = name.trim();
+        if name.is_empty() || name.contains('=') {
+            return Err(Error::invalid(
+                "method",
+                format!("{text:?} is not name[:key=value,...]"),
+            ));
+        }
+        let mut spec = MethodSpec::named(name);
+        for kv in rest.split(',').filter(|x| !x.trim().is_empty()) {
+            let Some((k, v)) = kv.split_once('=') else {
+                return Err(Error::invalid(
+                    "method",
+                    format!("parameter {kv:?} in {text:?} is not key=value"),
+                ));
+            };
+            let (k, v) = (k.trim(), v.trim());
+            if k == "weights" {
+                spec.weights = Some(PathBuf::from(v));
+            } else {
+                spec.params.push((k.to_string(), v.to_string()));
+            }
+        }
+        Ok(spec)
+    }
+
+    /// Parses a comma-separated list of [`MethodSpec::parse`] forms, where a `key=value`
+    /// item continues the method before it: `psr,gpcd-psr:weights=u.safetensors,steps=40`.
+    pub fn parse_list(text: &str) -> Result<Vec<Self>> {
+        let mut items: Vec<String> = Vec::new();
+        for part in text.split(',') {
+            match items.last_mut() {
+                Some(last) if part.contains('=') && !part.contains(':') => {
+                    last.push(',');
+                    last.push_str(part);
+                }
+                _ => items.push(part.to_string()),
+            }
+        }
+        items.iter().map(|t| MethodSpec::parse(t)).collect()
+    }
+
     /// Parameter `key` parsed as `T`, or `default` when absent.
     pub fn param<T: std::str::FromStr>(&self, key: &str, default: T) -> Result<T> {
         Ok(self.param_opt(key)?.unwrap_or(default))
@@ -152,4 +197,31 @@ pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn Clou
         denoiser: build(spec)?,
         cfg: crate::denoise::EngineConfig::default(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn method_specs_parse_with_parameters_and_weights() {
+        let s = MethodSpec::parse("laplacian:k=4, iterations=3").unwrap();
+        assert_eq!(s.name, "laplacian");
+        assert_eq!(
+            s.params,
+            vec![("k".into(), "4".into()), ("iterations".into(), "3".into())]
+        );
+        let l =
+            MethodSpec::parse_list("psr,gpcd-psr:weights=/tmp/u.safetensors,steps=40,jet").unwrap();
+        assert_eq!(l.len(), 3);
+        assert_eq!(
+            l[1].weights.as_deref(),
+            Some(std::path::Path::new("/tmp/u.safetensors"))
+        );
+        assert_eq!(l[1].params, vec![("steps".into(), "40".into())]);
+        assert_eq!(l[2].name, "jet");
+        assert!(MethodSpec::parse("k=3").is_err());
+        assert!(MethodSpec::parse("jet:k").is_err());
+        assert!(MethodSpec::parse("").is_err());
+    }
 }

@@ -33,6 +33,20 @@ pub enum NoiseKind {
     Uniform,
 }
 
+impl NoiseKind {
+    /// The command-line and file-name spelling (`gaussian`, `laplace`, …).
+    pub fn name(self) -> &'static str {
+        match self {
+            NoiseKind::Gaussian => "gaussian",
+            NoiseKind::Laplace => "laplace",
+            NoiseKind::Discrete => "discrete",
+            NoiseKind::Anisotropic => "anisotropic",
+            NoiseKind::Unidirectional => "unidirectional",
+            NoiseKind::Uniform => "uniform",
+        }
+    }
+}
+
 /// The anisotropic model's covariance for s = 1 (shared/spec/noise.md).
 pub const ANISOTROPIC_COVARIANCE: [[f64; 3]; 3] =
     [[1.0, -0.5, -0.25], [-0.5, 1.0, -0.25], [-0.25, -0.25, 1.0]];
