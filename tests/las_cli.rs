@@ -38,7 +38,14 @@ fn folder_mode_cleans_every_file_in_parallel_and_reports_failures() {
             .arg(&input)
             .arg("-o")
             .arg(&output)
-            .args(["--jobs", "2", "--max-memory", "200MiB"])
+            .args([
+                "--jobs",
+                "2",
+                "--max-memory",
+                "200MiB",
+                "--method",
+                "laplacian",
+            ])
             .args(extra)
             .output()
             .unwrap()
@@ -61,6 +68,7 @@ fn folder_mode_cleans_every_file_in_parallel_and_reports_failures() {
         .arg("-o")
         .arg(&out2)
         .args(["--jobs", "3", "--max-memory", "300MiB", "--format", "laz"])
+        .args(["--method", "laplacian"])
         .output()
         .unwrap();
     let stderr = String::from_utf8_lossy(&o.stderr);

@@ -14,7 +14,7 @@ fn clean(input: &Path, output: &Path) -> (i32, String) {
         .arg(input)
         .arg("-o")
         .arg(output)
-        .args(["--max-memory", "256MiB"])
+        .args(["--max-memory", "256MiB", "--method", "laplacian"])
         .output()
         .unwrap();
     (
@@ -178,7 +178,7 @@ fn bad_arguments_exit_2() {
         .arg(&input)
         .arg("-o")
         .arg(dir.join("o.las"))
-        .args(["--max-memory", "1MiB"])
+        .args(["--max-memory", "1MiB", "--method", "laplacian"])
         .output()
         .unwrap();
     assert_eq!(o.status.code(), Some(2));

@@ -24,7 +24,8 @@ pub struct Args {
     #[arg(short, long)]
     pub output: PathBuf,
 
-    /// Denoising method (see `gpcd methods`). `auto` = gpcd-psr when available, else laplacian.
+    /// Denoising method (see `gpcd methods`). `auto` = gpcd-psr when its weights are found
+    /// (models/ and ../shared/models), else laplacian.
     #[arg(long, default_value = "auto")]
     pub method: String,
 
@@ -187,11 +188,19 @@ fn print_summary(s: &CleanSummary) {
 
 pub fn run(args: Args) -> anyhow::Result<()> {
     let method_name = if args.method == "auto" {
-        ["gpcd-psr", "laplacian"]
-            .into_iter()
-            .find(|m| known(m))
-            .unwrap_or("laplacian")
-            .to_string()
+        // gpcd-psr when its weights (shipped UniNet + backbone) can be found, else laplacian.
+        let learned = MethodSpec {
+            name: "gpcd-psr".into(),
+            weights: args.weights.clone(),
+            params: Vec::new(),
+        };
+        match build(&learned) {
+            Ok(_) => "gpcd-psr".to_string(),
+            Err(e) => {
+                eprintln!("note: --method auto uses laplacian ({e})");
+                "laplacian".to_string()
+            }
+        }
     } else {
         args.method.clone()
     };
