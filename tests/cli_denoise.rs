@@ -121,6 +121,8 @@ fn learned_methods_both_protocols() {
         ("score", "preserve"),
         ("score", "paper"),
         ("psr", "preserve"),
+        ("gpcd-psr", "preserve"),
+        ("gpcd-score", "paper"),
     ] {
         let o = gpcd(
             &[
@@ -150,6 +152,28 @@ fn learned_methods_both_protocols() {
             "{method} {protocol}: spread {before} -> {after}"
         );
     }
+}
+
+#[test]
+fn the_default_method_is_gpcd_psr_with_the_shipped_uninet() {
+    if gpcd::util::paths::shared_or_skip(
+        "models/psr-denoise.safetensors",
+        "the_default_method_is_gpcd_psr_with_the_shipped_uninet",
+    )
+    .is_none()
+    {
+        return;
+    }
+    let d = tmp("default");
+    write_sphere(&d.join("in.xyz"), 1500);
+    let o = gpcd(
+        &["denoise", "in.xyz", "-o", "out.xyz", "--steps", "5", "--json"],
+        &d,
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).unwrap();
+    assert_eq!(v["method"], "gpcd-psr", "{v}");
+    assert_eq!(read_xyz(&d.join("out.xyz")).len(), 1500);
 }
 
 #[test]

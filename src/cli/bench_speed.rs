@@ -19,9 +19,10 @@ pub struct Args {
     /// Points of the generated cloud.
     #[arg(long, default_value_t = 10_000)]
     pub points: usize,
-    /// Comma-separated methods.
-    #[arg(long, default_value = "score,psr", value_delimiter = ',')]
-    pub methods: Vec<String>,
+    /// Comma-separated registry methods, each `name[:key=value,...]` (e.g.
+    /// `psr,gpcd-psr:weights=u.safetensors`).
+    #[arg(long, default_value = "score,psr")]
+    pub methods: String,
     /// Comma-separated protocols.
     #[arg(long, default_value = "paper,preserve", value_delimiter = ',')]
     pub protocols: Vec<Protocol>,
@@ -78,10 +79,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => speed::test_cloud(args.points, 7),
     };
     let mut runs = Vec::new();
-    for m in &args.methods {
+    for m in MethodSpec::parse_list(&args.methods)? {
         for &p in &args.protocols {
             for prec in &args.precisions {
-                let mut s = MethodSpec::named(m.trim());
+                let mut s = m.clone();
                 s.params.push(("precision".into(), prec.clone()));
                 runs.push((s, p));
             }

@@ -23,8 +23,9 @@ pub struct Args {
     /// Output cloud; the format comes from the extension.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Method name (see `gpcd methods`), e.g. score, psr, bilateral.
-    #[arg(long, default_value = "score")]
+    /// Method name (see `gpcd methods`): gpcd-psr (GPCD++ on PSR with the UniNet shipped in
+    /// models/), gpcd-score, score, psr, bilateral, jet, laplacian, …
+    #[arg(long, default_value = "gpcd-psr")]
     pub method: String,
     /// Gradient-ascent steps per patch (default: the method's schedule, Score 30, PSR 50).
     #[arg(long)]
