@@ -5,7 +5,11 @@
 //!
 //! ```text
 //! cargo bench --no-default-features --bench classical_peers -- \
-//!     --out DIR [--methods bilateral,jet,resample] [--gt-dir GT --figures FIGDIR [--panel PX]] IN.xyz ...
+//!     --out DIR [--methods bilateral,jet,resample] [--figures FIGDIR [--gt-dir GT] [--panel PX]] IN.xyz ...
+//! ```
+//! `--figures` writes `seconds-per-cloud.png` (a time histogram per method) and, with
+//! `--gt-dir`, one comparison strip per input whose GT (same file name) exists.
+//! ```text
 //! ```
 //! A method may carry parameters: `jet:k=30,degree=2`. Seconds per cloud are the engine's
 //! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
@@ -14,6 +18,7 @@ use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::denoise::{Engine, EngineConfig};
 use gpcd::geometry::PointCloud;
 use gpcd::render::figure::{Panel, StripOptions, comparison_strip};
+use gpcd::render::plot::{HistogramOptions, histogram};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -87,15 +92,18 @@ fn main() -> anyhow::Result<()> {
         })
         .collect::<anyhow::Result<_>>()?;
     let mut outputs: Vec<Vec<PointCloud>> = Vec::new();
+    let mut seconds: Vec<Vec<f64>> = Vec::new();
     for (label, spec) in &methods {
         let d = registry::build(spec)?;
         let dir = out.join(label);
         std::fs::create_dir_all(&dir)?;
         let mut tsv = String::from("file\tseconds\tn_in\tn_out\tnote\n");
         let mut outs = Vec::new();
+        let mut secs_all = Vec::new();
         for (name, cloud) in &clouds {
             let res = Engine::run(d.as_ref(), &cloud.xyz, &EngineConfig::default())?;
             let secs = res.report.elapsed.as_secs_f64();
+            secs_all.push(secs * 1e3);
             let o = PointCloud::new(res.points);
             gpcd::io::write_cloud(&dir.join(name), &o)?;
             tsv.push_str(&format!(
@@ -108,9 +116,31 @@ fn main() -> anyhow::Result<()> {
         }
         std::fs::File::create(dir.join("timings.tsv"))?.write_all(tsv.as_bytes())?;
         outputs.push(outs);
+        seconds.push(secs_all);
+    }
+    if let Some(fig) = &figures {
+        // Per-method time-per-cloud histograms, stacked in one PNG.
+        std::fs::create_dir_all(fig)?;
+        let plots = methods
+            .iter()
+            .zip(&seconds)
+            .map(|((label, _), v)| {
+                let opt = HistogramOptions {
+                    width: 480,
+                    height: 200,
+                    bins: 20,
+                    title: format!("{label}: time per cloud"),
+                    x_label: "ms".into(),
+                    mark_percentiles: true,
+                };
+                histogram(v, &opt)
+            })
+            .collect::<gpcd::Result<Vec<_>>>()?;
+        let png = fig.join("seconds-per-cloud.png");
+        gpcd::render::Image::vstack(&plots, 6, [255, 255, 255])?.write_png(&png)?;
+        println!("figure {}", png.display());
     }
     if let (Some(fig), Some(gt_dir)) = (figures, gt_dir) {
-        std::fs::create_dir_all(&fig)?;
         for (ci, (name, noisy)) in clouds.iter().enumerate() {
             let gt_path = gt_dir.join(name);
             if !Path::new(&gt_path).exists() {
