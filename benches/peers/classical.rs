@@ -9,8 +9,6 @@
 //! ```
 //! `--figures` writes `seconds-per-cloud.png` (a time histogram per method) and, with
 //! `--gt-dir`, one comparison strip per input whose GT (same file name) exists.
-//! ```text
-//! ```
 //! A method may carry parameters: `jet:k=30,degree=2`. Seconds per cloud are the engine's
 //! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
 
