@@ -9,7 +9,8 @@
 //! ```
 //! `--figures` writes `seconds-per-cloud.png` (a time histogram per method) and, with
 //! `--gt-dir`, one comparison strip per input whose GT (same file name) exists.
-//! A method may carry parameters: `jet:k=30,degree=2`. Seconds per cloud are the engine's
+//! A method may carry parameters: `jet:k=30,degree=2` (separate methods with `;` when any
+//! has parameters: `jet:k=30;bilateral`). Seconds per cloud are the engine's
 //! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
 
 use gpcd::denoise::registry::{self, MethodSpec};
