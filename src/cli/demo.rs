@@ -86,7 +86,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.level
         );
     }
-    let denoiser = pick_method(args.method.as_deref())?;
     let (mesh, mesh_name): (TriMesh, String) = match &args.mesh {
         Some(p) => (load_mesh(p, "--mesh")?, p.display().to_string()),
         None => match gpcd::util::paths::shared_path(DEFAULT_SHARED_MESH) {
@@ -97,6 +96,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ),
         },
     };
+    // Inputs are checked before any method is built, so bad input gives one error line.
+    let denoiser = pick_method(args.method.as_deref())?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
 
@@ -138,7 +139,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     println!(
         "noise:   {}, level {} of the radius (s = {s:.4}), seed {}",
-        kind_name(args.kind),
+        args.kind.name(),
         args.level,
         args.seed.wrapping_add(1)
     );
@@ -162,14 +163,6 @@ gpcd eval --pred {0}/denoised.xyz --gt {0}/gt.xyz --mesh {0}/mesh.off",
         args.out.display()
     );
     Ok(())
-}
-
-/// The command-line spelling of a noise kind (`gaussian`, `laplace`, …).
-pub fn kind_name(kind: NoiseKind) -> String {
-    use clap::ValueEnum;
-    kind.to_possible_value()
-        .map(|v| v.get_name().to_string())
-        .unwrap_or_else(|| format!("{kind:?}"))
 }
 
 fn row(name: &str, r: &EvalReport) -> String {

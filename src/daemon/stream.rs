@@ -37,7 +37,6 @@ struct Processed {
     decode: Duration,
     engine: Duration,
     encode: Duration,
-    engine_end: Instant,
 }
 
 /// Why a frame produced no denoised output.
@@ -175,15 +174,15 @@ fn process(
         decode: t1 - t0,
         engine: engine_end - t1,
         encode: t3 - engine_end,
-        engine_end,
     })
 }
 
 /// Mutable per-stream state owned by the worker task.
 struct State {
     degrader: Degrader,
-    /// Exponential average of one engine step's wall time, seconds.
-    step_estimate: f64,
+    /// Time kept back before the deadline for what runs after the engine stops starting
+    /// steps (the last tile steps, encode, publish), seconds, learned from past frames.
+    tail_estimate: f64,
     /// A computation abandoned at the hard limit that may still occupy the pool.
     abandoned: Option<oneshot::Receiver<Result<Processed, JobError>>>,
     last_seq: Option<u64>,
@@ -200,7 +199,7 @@ impl Worker {
                 self.cfg.deadline(),
                 self.fallback.is_some(),
             ),
-            step_estimate: 0.0,
+            tail_estimate: 0.0,
             abandoned: None,
             last_seq: None,
             out_seq: 0,
@@ -309,7 +308,7 @@ impl Worker {
             _ => self.primary.clone(),
         };
         let cap = st.degrader.step_cap();
-        let reserve = Duration::from_secs_f64(self.cfg.reserve_ms / 1e3 + st.step_estimate);
+        let reserve = Duration::from_secs_f64(self.cfg.reserve_ms / 1e3 + st.tail_estimate);
         let engine_deadline = inc.arrived + deadline.saturating_sub(reserve);
         let engine = EngineConfig {
             frame: self.cfg.engine_frame(),
@@ -382,19 +381,28 @@ impl Worker {
                 }
                 stats.compute.record(p.decode + p.engine + p.encode);
                 let rep = &p.report;
-                let deadline_cut =
-                    rep.cut_tiles > 0 && (cap.is_none() || p.engine_end >= engine_deadline);
-                if rep.steps_max > 0 {
-                    let step = rep.elapsed.as_secs_f64() / rep.steps_max as f64;
-                    st.step_estimate = if st.step_estimate == 0.0 {
-                        step
-                    } else {
-                        0.8 * st.step_estimate + 0.2 * step
-                    };
-                }
+                // Under a step cap every tile reports "cut" (it did fewer steps than planned);
+                // the deadline stopped one only if it got fewer steps than the cap allows.
+                // (Engine passthrough tiles below min_points report 0 of 0 steps; they only
+                // occur in clouds of a handful of points.)
+                let deadline_cut = rep.cut_tiles > 0 && cap.is_none_or(|c| rep.steps_min < c);
                 let t_pub = Instant::now();
                 let ok = self.publish(p.out, st).await;
-                let e2e = inc.arrived.elapsed();
+                let done = Instant::now();
+                let e2e = done - inc.arrived;
+                // Feedback for the next frame's engine deadline: how long after this frame's
+                // engine deadline it was published (the last tile steps, encode, publish).
+                // Fast attack when the deadline was binding or missed, slow decay otherwise.
+                let tail = done
+                    .saturating_duration_since(engine_deadline)
+                    .as_secs_f64()
+                    .min(deadline.as_secs_f64());
+                let late = e2e.as_secs_f64() * 1e3 > self.cfg.deadline_ms - self.cfg.reserve_ms;
+                st.tail_estimate = if deadline_cut || late {
+                    tail.max(0.8 * st.tail_estimate + 0.2 * tail)
+                } else {
+                    0.95 * st.tail_estimate
+                };
                 if ok {
                     stats.e2e.record(e2e);
                     c.points.fetch_add(p.points as u64, Ordering::Relaxed);
@@ -435,5 +443,112 @@ impl Worker {
                 self.apply_transition(st, t);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::denoise::{Patch, PatchReport};
+    use crate::io::frame::Frame;
+    use std::sync::Mutex;
+
+    /// A method that ignores the deadline and takes `ms` per patch (a stuck model).
+    struct Stuck {
+        ms: u64,
+    }
+    impl Denoiser for Stuck {
+        fn name(&self) -> &str {
+            "stuck"
+        }
+        fn denoise_patch(&self, _: &mut Patch<'_>, _: &StepControl) -> crate::Result<PatchReport> {
+            std::thread::sleep(Duration::from_millis(self.ms));
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    fn frame(seq: u64) -> Frame {
+        let pts: Vec<[f32; 3]> = (0..64).map(|i| [i as f32, (i % 8) as f32, 0.0]).collect();
+        Frame::from_cloud(&crate::geometry::PointCloud::new(pts), seq, 0, "t").unwrap()
+    }
+
+    #[test]
+    fn a_stuck_method_never_blocks_the_stream() {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        rt.block_on(async {
+            let mut zc = zenoh::Config::default();
+            zc.insert_json5("scouting/multicast/enabled", "false")
+                .unwrap();
+            zc.insert_json5("listen/endpoints", "[]").unwrap();
+            let z = zenoh::open(zc).await.unwrap();
+            type Outputs = Arc<Mutex<Vec<(Instant, Vec<u8>)>>>;
+            let got: Outputs = Arc::default();
+            let g = got.clone();
+            let _sub = z
+                .declare_subscriber("t/out")
+                .callback(move |s| {
+                    let b = s.payload().to_bytes().into_owned();
+                    g.lock().unwrap().push((Instant::now(), b));
+                })
+                .await
+                .unwrap();
+            let cfg = StreamConfig {
+                deadline_ms: 50.0,
+                overrun_factor: 1.0,
+                queue_depth: 8,
+                ..StreamConfig::native("s", "t/in", "t/out")
+            };
+            let stats = Arc::new(StreamStats::default());
+            let queue = Arc::new(LatestQueue::new(8));
+            let w = Worker {
+                cfg,
+                stats: stats.clone(),
+                queue: queue.clone(),
+                publisher: z.declare_publisher("t/out").await.unwrap(),
+                pool: Arc::new(
+                    rayon::ThreadPoolBuilder::new()
+                        .num_threads(1)
+                        .build()
+                        .unwrap(),
+                ),
+                primary: Arc::new(Stuck { ms: 1500 }),
+                fallback: None,
+                gid: [0; 16],
+            };
+            let worker = tokio::spawn(w.run());
+            let mut sent = Vec::new();
+            for seq in 1..=4u64 {
+                let bytes = native::encode(&frame(seq));
+                sent.push((Instant::now(), bytes.clone()));
+                queue.push(Incoming {
+                    payload: ZBytes::from(bytes),
+                    attachment: None,
+                    key: "t/in".into(),
+                    arrived: Instant::now(),
+                });
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            queue.close();
+            worker.await.unwrap();
+            tokio::time::sleep(Duration::from_millis(200)).await;
+            let c = stats.c.snapshot();
+            // Frame 1 overran the 50 ms limit; frames 2–4 found the pool still busy. Each was
+            // passed through at once instead of waiting 1.5 s for the stuck computation.
+            assert_eq!((c.overrun, c.passthrough, c.published), (4, 4, 4), "{c:?}");
+            let got = got.lock().unwrap();
+            assert_eq!(got.len(), 4);
+            for ((t_out, out), (t_in, inp)) in got.iter().zip(&sent) {
+                assert_eq!(out, inp, "passthrough is the input, byte for byte");
+                assert!(*t_out - *t_in < Duration::from_millis(1000));
+            }
+            assert!(c.degraded >= 1, "an overrun steps the ladder down: {c:?}");
+        });
     }
 }

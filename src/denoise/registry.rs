@@ -5,6 +5,7 @@ use crate::denoise::Denoiser;
 use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
+use crate::model::protocol::{CloudMethod, EngineMethod, Protocol};
 use std::path::PathBuf;
 
 /// A method request: its name plus optional weights and `key=value` parameters.
@@ -25,6 +26,51 @@ impl MethodSpec {
             name: name.to_string(),
             ..MethodSpec::default()
         }
+    }
+
+    /// Parses `name[:key=value,...]` (the command-line and bench form, e.g.
+    /// `laplacian:k=4,iterations=3`); the key `weights` sets [`MethodSpec::weights`].
+    pub fn parse(text: &str) -> Result<Self> {
+        let (name, rest) = text.split_once(':').unwrap_or((text, ""));
+        let name = name.trim();
+        if name.is_empty() || name.contains('=') {
+            return Err(Error::invalid(
+                "method",
+                format!("{text:?} is not name[:key=value,...]"),
+            ));
+        }
+        let mut spec = MethodSpec::named(name);
+        for kv in rest.split(',').filter(|x| !x.trim().is_empty()) {
+            let Some((k, v)) = kv.split_once('=') else {
+                return Err(Error::invalid(
+                    "method",
+                    format!("parameter {kv:?} in {text:?} is not key=value"),
+                ));
+            };
+            let (k, v) = (k.trim(), v.trim());
+            if k == "weights" {
+                spec.weights = Some(PathBuf::from(v));
+            } else {
+                spec.params.push((k.to_string(), v.to_string()));
+            }
+        }
+        Ok(spec)
+    }
+
+    /// Parses a comma-separated list of [`MethodSpec::parse`] forms, where a `key=value`
+    /// item continues the method before it: `psr,gpcd-psr:weights=u.safetensors,steps=40`.
+    pub fn parse_list(text: &str) -> Result<Vec<Self>> {
+        let mut items: Vec<String> = Vec::new();
+        for part in text.split(',') {
+            match items.last_mut() {
+                Some(last) if part.contains('=') && !part.contains(':') => {
+                    last.push(',');
+                    last.push_str(part);
+                }
+                _ => items.push(part.to_string()),
+            }
+        }
+        items.iter().map(|t| MethodSpec::parse(t)).collect()
     }
 
     /// Parameter `key` parsed as `T`, or `default` when absent.
@@ -88,6 +134,22 @@ pub const METHODS: &[(&str, &str)] = &[
         "resample",
         "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=8, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
     ),
+    (
+        "score",
+        "Score-based gradient field (Luo & Hu 2021, published weights; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
+    ),
+    (
+        "psr",
+        "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
+    ),
+    (
+        "gpcd-psr",
+        "GPCD++(PSR): PSR steps + UniNet from step 0 (--weights = UniNet, default models/uninet-psr.safetensors; backbone_weights=, activation=0, steps=50, iterations, precision, tile, halo)",
+    ),
+    (
+        "gpcd-score",
+        "GPCD++(Score): Score steps + UniNet from step 20 (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=20, steps=30, iterations, precision, tile, halo)",
+    ),
 ];
 
 /// Builds the denoiser named by `spec`.
@@ -103,6 +165,10 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
         "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
         "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
+        "score" | "psr" => crate::model::methods::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
+        "gpcd-score" | "gpcd-psr" => crate::model::gpcdpp::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(
             "method",
             format!(
@@ -110,5 +176,52 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
                 METHODS.iter().map(|m| m.0).collect::<Vec<_>>().join(", ")
             ),
         )),
+    }
+}
+
+/// Builds `spec` as a whole-cloud method: with [`Protocol::Paper`] the published protocol of
+/// methods that have one (`score`, `psr`), otherwise the point-preserving [`Engine`] over
+/// [`build`] (classical methods run the same way under either protocol).
+///
+/// [`Engine`]: crate::denoise::Engine
+pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn CloudMethod>> {
+    if protocol == Protocol::Paper {
+        if let Some(m) = crate::model::methods::build_paper(spec)? {
+            return Ok(m);
+        }
+        if let Some(m) = crate::model::gpcdpp::build_paper(spec)? {
+            return Ok(m);
+        }
+    }
+    Ok(Box::new(EngineMethod {
+        denoiser: build(spec)?,
+        cfg: crate::denoise::EngineConfig::default(),
+    }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn method_specs_parse_with_parameters_and_weights() {
+        let s = MethodSpec::parse("laplacian:k=4, iterations=3").unwrap();
+        assert_eq!(s.name, "laplacian");
+        assert_eq!(
+            s.params,
+            vec![("k".into(), "4".into()), ("iterations".into(), "3".into())]
+        );
+        let l =
+            MethodSpec::parse_list("psr,gpcd-psr:weights=/tmp/u.safetensors,steps=40,jet").unwrap();
+        assert_eq!(l.len(), 3);
+        assert_eq!(
+            l[1].weights.as_deref(),
+            Some(std::path::Path::new("/tmp/u.safetensors"))
+        );
+        assert_eq!(l[1].params, vec![("steps".into(), "40".into())]);
+        assert_eq!(l[2].name, "jet");
+        assert!(MethodSpec::parse("k=3").is_err());
+        assert!(MethodSpec::parse("jet:k").is_err());
+        assert!(MethodSpec::parse("").is_err());
     }
 }
