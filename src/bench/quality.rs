@@ -51,6 +51,18 @@ pub struct QualityConfig {
     /// radius, seed fixed per shape and level, so every method sees the same inputs); the
     /// noise column is then labelled `{kind}-{level}`.
     pub synthesize: Option<NoiseKind>,
+    /// Write comparison figures (PNG) there: one strip per shape and level, one histogram of
+    /// seconds per cloud per method. See [`write_strip`], [`write_seconds_histogram`].
+    pub figures: Option<FigureOptions>,
+}
+
+/// Where and how big the `--figures` PNGs are.
+#[derive(Clone, Debug)]
+pub struct FigureOptions {
+    /// Output folder (created).
+    pub dir: PathBuf,
+    /// Width and height of each strip panel in pixels.
+    pub panel: u32,
 }
 
 /// One evaluated cloud.
@@ -216,6 +228,39 @@ fn read_seconds(path: &Path) -> Option<f64> {
     v.get("seconds")?.as_f64()
 }
 
+/// The noisy input of one shape: the published file, or made from the GT (`synthesize`).
+fn noisy_input(
+    cfg: &QualityConfig,
+    indir: &Path,
+    gt_path: &Path,
+    shape: &str,
+    noise: &str,
+) -> Result<PointCloud> {
+    let noisy = match cfg.synthesize {
+        None => crate::io::read_cloud(&indir.join(format!("{shape}.xyz")))?,
+        Some(kind) => {
+            let gt = crate::io::read_cloud(gt_path)?;
+            PointCloud::new(synthesize_input(&gt.xyz, shape, kind, noise)?)
+        }
+    };
+    noisy.check_finite_nonempty(shape)?;
+    Ok(noisy)
+}
+
+/// Panel titles of the methods: their names, or their tags where two share a name.
+fn panel_titles(cfg: &QualityConfig) -> Vec<String> {
+    cfg.methods
+        .iter()
+        .map(|m| {
+            if cfg.methods.iter().filter(|o| o.name == m.name).count() > 1 {
+                tag(m, cfg.protocol)
+            } else {
+                m.name.clone()
+            }
+        })
+        .collect()
+}
+
 /// Runs the benchmark; `on_cloud` sees every result as it is produced (for live printing).
 pub fn run(
     cfg: &QualityConfig,
@@ -236,6 +281,7 @@ pub fn run(
         registry::build_cloud(spec, cfg.protocol)?;
     }
     let uni = UniformityConfig::default();
+    let titles = panel_titles(cfg);
     let mut results = Vec::new();
     for &res in &cfg.resolutions {
         for noise in &cfg.noises {
@@ -257,7 +303,9 @@ pub fn run(
             if let Some(only) = &cfg.shapes {
                 shapes.retain(|s| only.contains(s));
             }
-            for base in &cfg.methods {
+            // Outputs kept for the figures: per shape, (panel title, points) per method.
+            let mut kept: Vec<Vec<(String, Vec<Point3>)>> = vec![Vec::new(); shapes.len()];
+            for (mi, base) in cfg.methods.iter().enumerate() {
                 let mut spec = base.clone();
                 let iters = cfg.iterations.unwrap_or(
                     if cfg.protocol == Protocol::Paper
@@ -282,7 +330,7 @@ pub fn run(
                     std::fs::create_dir_all(d).map_err(|e| io_err(d, e))?;
                 }
                 let mut method = None;
-                for shape in &shapes {
+                for (si, shape) in shapes.iter().enumerate() {
                     let _s = tracing::info_span!("cloud", method = %tag, res, noise = %noise, shape = %shape).entered();
                     let gt_path = gt_dir.join(format!("{shape}.xyz"));
                     let mesh_path = cfg.data.join(format!("PUNet/meshes/test/{shape}.off"));
@@ -303,14 +351,7 @@ pub fn run(
                             read_seconds(j).unwrap_or(f64::NAN),
                         )
                     } else {
-                        let noisy = match cfg.synthesize {
-                            None => crate::io::read_cloud(&indir.join(format!("{shape}.xyz")))?,
-                            Some(kind) => {
-                                let gt = crate::io::read_cloud(&gt_path)?;
-                                PointCloud::new(synthesize_input(&gt.xyz, shape, kind, noise)?)
-                            }
-                        };
-                        noisy.check_finite_nonempty(shape)?;
+                        let noisy = noisy_input(cfg, &indir, &gt_path, shape, noise)?;
                         if method.is_none() {
                             method = Some(registry::build_cloud(&spec, cfg.protocol)?);
                         }
@@ -343,11 +384,92 @@ pub fn run(
                     };
                     on_cloud(&r);
                     results.push(r);
+                    if cfg.figures.is_some() {
+                        kept[si].push((titles[mi].clone(), pred));
+                    }
+                }
+            }
+            if let Some(fig) = &cfg.figures {
+                for (shape, outputs) in shapes.iter().zip(&kept) {
+                    let gt_path = gt_dir.join(format!("{shape}.xyz"));
+                    let noisy = noisy_input(cfg, &indir, &gt_path, shape, noise)?;
+                    let gt = crate::io::read_cloud(&gt_path)?;
+                    let name = format!("{shape}_{res}_{label}");
+                    let caption = format!("{shape}, {res} points, noise {label}");
+                    write_strip(fig, &name, &caption, &noisy.xyz, &gt.xyz, outputs)?;
                 }
             }
         }
     }
+    if let Some(fig) = &cfg.figures {
+        write_seconds_histogram(fig, &results)?;
+    }
     Ok(results)
+}
+
+/// Writes `{dir}/{name}.png`: a comparison strip noisy / GT / each method's output (in the
+/// order given), framed on the GT and coloured by the distance to the nearest GT point on
+/// the noisy input's scale (0 to its 99th percentile, cloud units), with `caption` above.
+/// Each panel is `opt.panel` pixels square. Returns the path.
+pub fn write_strip(
+    opt: &FigureOptions,
+    name: &str,
+    caption: &str,
+    noisy: &[Point3],
+    gt: &[Point3],
+    outputs: &[(String, Vec<Point3>)],
+) -> Result<PathBuf> {
+    use crate::render::figure::{Panel, StripOptions, comparison_strip};
+    let _s = tracing::info_span!("figure", name).entered();
+    let mut panels = vec![
+        Panel {
+            title: "noisy".into(),
+            points: noisy,
+        },
+        Panel {
+            title: "GT".into(),
+            points: gt,
+        },
+    ];
+    panels.extend(outputs.iter().map(|(t, p)| Panel {
+        title: t.clone(),
+        points: p,
+    }));
+    let so = StripOptions {
+        panel_width: opt.panel,
+        panel_height: opt.panel,
+        caption: Some(caption.to_string()),
+        ..StripOptions::default()
+    };
+    std::fs::create_dir_all(&opt.dir).map_err(|e| io_err(&opt.dir, e))?;
+    let png = opt.dir.join(format!("{name}.png"));
+    comparison_strip(gt, &panels, &so)?.write_png(&png)?;
+    Ok(png)
+}
+
+/// Writes `{dir}/seconds-per-cloud.png`: one histogram of seconds per cloud per method run
+/// (tag), over every resolution and level in `results`, in first-seen order. Returns the path.
+pub fn write_seconds_histogram(opt: &FigureOptions, results: &[CloudResult]) -> Result<PathBuf> {
+    use crate::render::plot::{HistogramOptions, histogram_stack};
+    let mut series: Vec<(String, Vec<f64>)> = Vec::new();
+    for r in results {
+        match series.iter_mut().find(|(t, _)| *t == r.tag) {
+            Some((_, v)) => v.push(r.seconds),
+            None => series.push((r.tag.clone(), vec![r.seconds])),
+        }
+    }
+    let ho = HistogramOptions {
+        width: 480,
+        height: 200,
+        bins: 20,
+        title: "seconds per cloud".into(),
+        x_label: "s".into(),
+        mark_percentiles: true,
+    };
+    std::fs::create_dir_all(&opt.dir).map_err(|e| io_err(&opt.dir, e))?;
+    let png = opt.dir.join("seconds-per-cloud.png");
+    histogram_stack(&series, &ho)?.write_png(&png)?;
+    Ok(png)
 }
 
 /// Means per (tag, resolution, noise), in first-seen order.
@@ -518,6 +640,7 @@ mod tests {
             out: None,
             resume: false,
             synthesize: None,
+            figures: None,
         };
         let e = run(&cfg, |_| {}).unwrap_err().to_string();
         assert!(e.contains("score-denoise layout"), "{e}");

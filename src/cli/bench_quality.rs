@@ -57,6 +57,14 @@ pub struct Args {
     /// per shape and level, identical for every method).
     #[arg(long, value_enum)]
     pub synthesize: Option<gpcd::noise::NoiseKind>,
+    /// Write PNG figures into this folder: per shape and level `{shape}_{res}_{level}.png`, a
+    /// strip noisy / GT / each method's output coloured by the distance to the GT (on the
+    /// noisy input's scale), and `seconds-per-cloud.png`, a histogram per method.
+    #[arg(long)]
+    pub figures: Option<PathBuf>,
+    /// Panel size of the figure strips in pixels (square).
+    #[arg(long, default_value_t = 256, requires = "figures")]
+    pub panel: u32,
     /// Print one JSON line per table cell instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -90,6 +98,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         out: args.out,
         resume: args.resume,
         synthesize: args.synthesize,
+        figures: args.figures.map(|dir| quality::FigureOptions {
+            dir,
+            panel: args.panel,
+        }),
     };
     let bar = gpcd::util::progress::bar(0, "clouds");
     let results = quality::run(&cfg, |r| {

@@ -152,6 +152,32 @@ pub fn histogram(values: &[f64], opt: &HistogramOptions) -> Result<Image> {
     Ok(im)
 }
 
+/// One [`histogram`] per named series (e.g. seconds per cloud of each method), stacked
+/// top to bottom in one image with a 6-pixel gap; each is titled `"{name}: {title}"` and
+/// drawn with `opt` otherwise. Every series needs at least one finite value.
+pub fn histogram_stack(series: &[(String, Vec<f64>)], opt: &HistogramOptions) -> Result<Image> {
+    if series.is_empty() {
+        return Err(Error::Empty {
+            what: "histogram stack (no series)".into(),
+        });
+    }
+    let plots = series
+        .iter()
+        .map(|(name, v)| {
+            let o = HistogramOptions {
+                title: if opt.title.is_empty() {
+                    name.clone()
+                } else {
+                    format!("{name}: {}", opt.title)
+                },
+                ..opt.clone()
+            };
+            histogram(v, &o)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Image::vstack(&plots, 6, [255, 255, 255])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -192,5 +218,24 @@ mod tests {
             ..opt
         };
         assert!(histogram(&v, &tiny).is_err());
+    }
+
+    #[test]
+    fn stack_has_one_plot_per_series() {
+        let opt = HistogramOptions {
+            width: 300,
+            height: 120,
+            bins: 5,
+            title: "time per cloud".into(),
+            ..HistogramOptions::default()
+        };
+        let s = vec![
+            ("a".to_string(), vec![1.0, 2.0, 3.0]),
+            ("b".to_string(), vec![0.5]),
+        ];
+        let im = histogram_stack(&s, &opt).unwrap();
+        assert_eq!((im.width, im.height), (300, 2 * 120 + 6));
+        assert!(histogram_stack(&[], &opt).is_err());
+        assert!(histogram_stack(&[("c".into(), vec![f64::NAN])], &opt).is_err());
     }
 }
