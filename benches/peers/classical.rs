@@ -17,7 +17,7 @@ use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::denoise::{Engine, EngineConfig};
 use gpcd::geometry::PointCloud;
 use gpcd::render::figure::{Panel, StripOptions, comparison_strip};
-use gpcd::render::plot::{HistogramOptions, histogram};
+use gpcd::render::plot::{HistogramOptions, histogram_stack};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -120,23 +120,21 @@ fn main() -> anyhow::Result<()> {
     if let Some(fig) = &figures {
         // Per-method time-per-cloud histograms, stacked in one PNG.
         std::fs::create_dir_all(fig)?;
-        let plots = methods
+        let series: Vec<(String, Vec<f64>)> = methods
             .iter()
             .zip(&seconds)
-            .map(|((label, _), v)| {
-                let opt = HistogramOptions {
-                    width: 480,
-                    height: 200,
-                    bins: 20,
-                    title: format!("{label}: time per cloud"),
-                    x_label: "ms".into(),
-                    mark_percentiles: true,
-                };
-                histogram(v, &opt)
-            })
-            .collect::<gpcd::Result<Vec<_>>>()?;
+            .map(|((label, _), v)| (label.clone(), v.clone()))
+            .collect();
+        let opt = HistogramOptions {
+            width: 480,
+            height: 200,
+            bins: 20,
+            title: "time per cloud".into(),
+            x_label: "ms".into(),
+            mark_percentiles: true,
+        };
         let png = fig.join("seconds-per-cloud.png");
-        gpcd::render::Image::vstack(&plots, 6, [255, 255, 255])?.write_png(&png)?;
+        histogram_stack(&series, &opt)?.write_png(&png)?;
         println!("figure {}", png.display());
     }
     if let (Some(fig), Some(gt_dir)) = (figures, gt_dir) {

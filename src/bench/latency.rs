@@ -186,14 +186,14 @@ pub struct LatencyRow {
     /// Daemon-side compute time (decode + engine + encode) quantiles, ms (histogram).
     pub compute_p50_ms: f64,
     pub compute_p99_ms: f64,
+    /// Every received frame's end-to-end latency, ms, ascending (for histograms).
+    #[serde(skip)]
+    pub latencies_ms: Vec<f64>,
 }
 
-fn quantile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let r = ((q * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len());
-    sorted[r - 1]
+/// Nearest-rank quantile, NaN when empty (the one definition the figures use too).
+fn quantile(values: &[f64], q: f64) -> f64 {
+    crate::render::plot::quantile(values, q).unwrap_or(f64::NAN)
 }
 
 /// The sequence number of a native frame (bytes 8..16 after magic, version and flags; see
@@ -405,6 +405,7 @@ pub async fn run_one(
         final_step_cap: snap.step_cap,
         compute_p50_ms: snap.compute.p50_ms,
         compute_p99_ms: snap.compute.p99_ms,
+        latencies_ms: lat,
     })
 }
 

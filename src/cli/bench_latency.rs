@@ -76,6 +76,10 @@ pub struct Args {
     /// Seed of the synthetic scans.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Write `latency.png` into this folder: a histogram of end-to-end latency (ms) per
+    /// method and sensor class, with P50/P99 marked.
+    #[arg(long)]
+    pub figures: Option<std::path::PathBuf>,
     /// Print the rows as JSON lines instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -176,6 +180,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             );
         }
     })?;
+    if let Some(dir) = &args.figures {
+        let series: Vec<(String, Vec<f64>)> = rows
+            .iter()
+            .map(|r| (format!("{} {}", r.method, r.class), r.latencies_ms.clone()))
+            .collect();
+        let opt = gpcd::render::plot::HistogramOptions {
+            height: 200,
+            title: "end-to-end latency".into(),
+            x_label: "ms".into(),
+            ..Default::default()
+        };
+        std::fs::create_dir_all(dir)?;
+        let png = dir.join("latency.png");
+        gpcd::render::plot::histogram_stack(&series, &opt)?.write_png(&png)?;
+        eprintln!("figure {}", png.display());
+    }
     if !args.json {
         let cmd: Vec<String> = std::env::args().collect();
         println!("{}", latency::markdown(&rows));

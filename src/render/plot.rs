@@ -45,15 +45,16 @@ pub fn bin_counts(values: &[f64], lo: f64, hi: f64, bins: usize) -> Vec<usize> {
     counts
 }
 
-/// The `q`-quantile (0..1) of the finite values by nearest rank, `None` when there are none.
+/// The `q`-quantile (0..1) of the finite values by nearest rank (the ⌈q·n⌉-th smallest, at
+/// least the first), `None` when there are none. Same definition as the latency tables.
 pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
     let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
     if v.is_empty() {
         return None;
     }
     v.sort_by(f64::total_cmp);
-    let i = ((v.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
-    Some(v[i])
+    let r = ((q.clamp(0.0, 1.0) * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    Some(v[r - 1])
 }
 
 /// Draws a histogram of `values` with axes, tick labels, title and percentile markers.
@@ -122,9 +123,11 @@ pub fn histogram(values: &[f64], opt: &HistogramOptions) -> Result<Image> {
     im.draw_text(left - 10, bottom - th, "0", 1, ink);
     for v in [lo, (lo + hi) / 2.0, hi] {
         let s = format_value(v);
-        let x = x_of(v) - Image::text_width(&s, 1) as i64 / 2;
+        let tw = Image::text_width(&s, 1) as i64;
+        // Centred under the tick, kept inside the image.
+        let x = (x_of(v) - tw / 2).min(opt.width as i64 - 1 - tw).max(0);
         im.draw_line(x_of(v), bottom, x_of(v), bottom + 3, ink);
-        im.draw_text(x.max(0), bottom + 6, &s, 1, ink);
+        im.draw_text(x, bottom + 6, &s, 1, ink);
     }
     let xl = format!("{} (n = {})", opt.x_label, finite.len());
     im.draw_text(
@@ -187,7 +190,10 @@ mod tests {
         let v = [0.0, 0.1, 0.2, 0.5, 0.9, 1.0, f64::NAN];
         assert_eq!(bin_counts(&v, 0.0, 1.0, 2), vec![3, 3]);
         assert_eq!(bin_counts(&v, 0.0, 1.0, 4), vec![3, 0, 1, 2]);
-        assert_eq!(quantile(&v, 0.5), Some(0.5));
+        // Six finite values: the median is the 3rd smallest, q = 0 the smallest.
+        assert_eq!(quantile(&v, 0.5), Some(0.2));
+        assert_eq!(quantile(&v, 0.51), Some(0.5));
+        assert_eq!(quantile(&v, 0.0), Some(0.0));
         assert_eq!(quantile(&v, 1.0), Some(1.0));
         assert_eq!(quantile(&[f64::NAN], 0.5), None);
     }
