@@ -45,15 +45,16 @@ pub fn bin_counts(values: &[f64], lo: f64, hi: f64, bins: usize) -> Vec<usize> {
     counts
 }
 
-/// The `q`-quantile (0..1) of the finite values by nearest rank, `None` when there are none.
+/// The `q`-quantile (0..1) of the finite values by nearest rank (the ⌈q·n⌉-th smallest, at
+/// least the first), `None` when there are none. Same definition as the latency tables.
 pub fn quantile(values: &[f64], q: f64) -> Option<f64> {
     let mut v: Vec<f64> = values.iter().copied().filter(|x| x.is_finite()).collect();
     if v.is_empty() {
         return None;
     }
     v.sort_by(f64::total_cmp);
-    let i = ((v.len() - 1) as f64 * q.clamp(0.0, 1.0)).round() as usize;
-    Some(v[i])
+    let r = ((q.clamp(0.0, 1.0) * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    Some(v[r - 1])
 }
 
 /// Draws a histogram of `values` with axes, tick labels, title and percentile markers.
@@ -122,9 +123,11 @@ pub fn histogram(values: &[f64], opt: &HistogramOptions) -> Result<Image> {
     im.draw_text(left - 10, bottom - th, "0", 1, ink);
     for v in [lo, (lo + hi) / 2.0, hi] {
         let s = format_value(v);
-        let x = x_of(v) - Image::text_width(&s, 1) as i64 / 2;
+        let tw = Image::text_width(&s, 1) as i64;
+        // Centred under the tick, kept inside the image.
+        let x = (x_of(v) - tw / 2).min(opt.width as i64 - 1 - tw).max(0);
         im.draw_line(x_of(v), bottom, x_of(v), bottom + 3, ink);
-        im.draw_text(x.max(0), bottom + 6, &s, 1, ink);
+        im.draw_text(x, bottom + 6, &s, 1, ink);
     }
     let xl = format!("{} (n = {})", opt.x_label, finite.len());
     im.draw_text(
@@ -152,6 +155,32 @@ pub fn histogram(values: &[f64], opt: &HistogramOptions) -> Result<Image> {
     Ok(im)
 }
 
+/// One [`histogram`] per named series (e.g. seconds per cloud of each method), stacked
+/// top to bottom in one image with a 6-pixel gap; each is titled `"{name}: {title}"` and
+/// drawn with `opt` otherwise. Every series needs at least one finite value.
+pub fn histogram_stack(series: &[(String, Vec<f64>)], opt: &HistogramOptions) -> Result<Image> {
+    if series.is_empty() {
+        return Err(Error::Empty {
+            what: "histogram stack (no series)".into(),
+        });
+    }
+    let plots = series
+        .iter()
+        .map(|(name, v)| {
+            let o = HistogramOptions {
+                title: if opt.title.is_empty() {
+                    name.clone()
+                } else {
+                    format!("{name}: {}", opt.title)
+                },
+                ..opt.clone()
+            };
+            histogram(v, &o)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Image::vstack(&plots, 6, [255, 255, 255])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -161,7 +190,10 @@ mod tests {
         let v = [0.0, 0.1, 0.2, 0.5, 0.9, 1.0, f64::NAN];
         assert_eq!(bin_counts(&v, 0.0, 1.0, 2), vec![3, 3]);
         assert_eq!(bin_counts(&v, 0.0, 1.0, 4), vec![3, 0, 1, 2]);
-        assert_eq!(quantile(&v, 0.5), Some(0.5));
+        // Six finite values: the median is the 3rd smallest, q = 0 the smallest.
+        assert_eq!(quantile(&v, 0.5), Some(0.2));
+        assert_eq!(quantile(&v, 0.51), Some(0.5));
+        assert_eq!(quantile(&v, 0.0), Some(0.0));
         assert_eq!(quantile(&v, 1.0), Some(1.0));
         assert_eq!(quantile(&[f64::NAN], 0.5), None);
     }
@@ -192,5 +224,24 @@ mod tests {
             ..opt
         };
         assert!(histogram(&v, &tiny).is_err());
+    }
+
+    #[test]
+    fn stack_has_one_plot_per_series() {
+        let opt = HistogramOptions {
+            width: 300,
+            height: 120,
+            bins: 5,
+            title: "time per cloud".into(),
+            ..HistogramOptions::default()
+        };
+        let s = vec![
+            ("a".to_string(), vec![1.0, 2.0, 3.0]),
+            ("b".to_string(), vec![0.5]),
+        ];
+        let im = histogram_stack(&s, &opt).unwrap();
+        assert_eq!((im.width, im.height), (300, 2 * 120 + 6));
+        assert!(histogram_stack(&[], &opt).is_err());
+        assert!(histogram_stack(&[("c".into(), vec![f64::NAN])], &opt).is_err());
     }
 }
