@@ -604,6 +604,151 @@ fn relu(v: &mut [f32]) {
 mod tests {
     use super::*;
 
+    /// A UniNet with random weights everywhere (the last layer too, so outputs are non-zero).
+    fn random_net(cfg: UniNetConfig, seed: u64) -> UniNet {
+        let mut net = UniNet::init(cfg, seed).unwrap();
+        let mut r = Rng::new(seed + 1);
+        for &id in &[net.ids.mlp_out[1].0, net.ids.mlp_out[1].1] {
+            for v in &mut net.params.get_mut(id).data {
+                *v = r.range(-0.3, 0.3) as f32;
+            }
+        }
+        net
+    }
+
+    /// The paper's definition evaluated literally in f64: brute-force kNN in input order, the
+    /// full edge feature `[F_i, F_j − F_i, rel]` per edge, the dense layers on the
+    /// concatenations, max over neighbours — no factorisation, no reordering.
+    fn reference_forward(net: &UniNet, pts: &[Point3]) -> Vec<[f64; 3]> {
+        let (n, k) = (pts.len(), net.cfg.k);
+        let w = |id: usize| {
+            let m = net.params.get(id);
+            (m.rows, m.cols, m.data.iter().map(|&v| v as f64).collect::<Vec<f64>>())
+        };
+        let dense = |(wid, bid): (usize, usize), x: &[f64]| -> Vec<f64> {
+            let (rows, cols, wd) = w(wid);
+            let (_, _, bd) = w(bid);
+            assert_eq!(cols, x.len());
+            (0..rows)
+                .map(|o| bd[o] + (0..cols).map(|c| wd[o * cols + c] * x[c]).sum::<f64>())
+                .collect()
+        };
+        let relu = |v: Vec<f64>| v.into_iter().map(|x| x.max(0.0)).collect::<Vec<f64>>();
+        let p64 = |i: usize| pts[i].map(|v| v as f64);
+        let mut nbrs = Vec::with_capacity(n);
+        let mut dsum = 0f64;
+        for i in 0..n {
+            let mut d: Vec<(f64, usize)> = (0..n)
+                .filter(|&j| j != i)
+                .map(|j| {
+                    let (a, b) = (p64(i), p64(j));
+                    ((0..3).map(|x| (a[x] - b[x]).powi(2)).sum::<f64>(), j)
+                })
+                .collect();
+            d.sort_by(|a, b| a.0.total_cmp(&b.0));
+            d.truncate(k);
+            dsum += d.iter().map(|x| x.0.sqrt()).sum::<f64>();
+            nbrs.push(d.into_iter().map(|x| x.1).collect::<Vec<usize>>());
+        }
+        let h = dsum / (n * k) as f64;
+        let rel = |i: usize, j: usize| -> [f64; 3] {
+            let (a, b) = (p64(i), p64(j));
+            [(b[0] - a[0]) / h, (b[1] - a[1]) / h, (b[2] - a[2]) / h]
+        };
+        let mut feat: Vec<Vec<f64>> = (0..n)
+            .map(|i| {
+                let mut off = [0f64; 3];
+                for &j in &nbrs[i] {
+                    let r = rel(i, j);
+                    for a in 0..3 {
+                        off[a] -= r[a] / k as f64;
+                    }
+                }
+                relu(dense(net.ids.mlp_in, &off))
+            })
+            .collect();
+        for layer in &net.ids.edge {
+            let next: Vec<Vec<f64>> = (0..n)
+                .map(|i| {
+                    let mut best: Vec<f64> = Vec::new();
+                    for &j in &nbrs[i] {
+                        let mut e: Vec<f64> = feat[i].clone();
+                        e.extend(feat[j].iter().zip(&feat[i]).map(|(a, b)| a - b));
+                        e.extend(rel(i, j));
+                        let mut new: Vec<f64> = Vec::new();
+                        for (d, &ids) in layer.iter().enumerate() {
+                            let mut x = new.clone();
+                            x.extend(&e);
+                            let y = dense(ids, &x);
+                            let y = if d + 1 < layer.len() { relu(y) } else { y };
+                            let mut nn = y;
+                            nn.extend(new);
+                            new = nn;
+                        }
+                        if best.is_empty() {
+                            best = new;
+                        } else {
+                            for (b, v) in best.iter_mut().zip(new) {
+                                *b = b.max(v);
+                            }
+                        }
+                    }
+                    best.extend(&feat[i]);
+                    best
+                })
+                .collect();
+            feat = next;
+        }
+        feat.iter()
+            .map(|f| {
+                let o = dense(net.ids.mlp_out[1], &relu(dense(net.ids.mlp_out[0], f)));
+                [o[0] * h, o[1] * h, o[2] * h]
+            })
+            .collect()
+    }
+
+    fn check_against_reference(cfg: UniNetConfig, n: usize, seed: u64) {
+        let net = random_net(cfg, seed);
+        let mut r = Rng::new(seed + 10);
+        // A noisy sphere in random order, so the Morton reordering is exercised.
+        let pts: Vec<Point3> = (0..n)
+            .map(|_| {
+                let v = r.unit_vector();
+                let s = 2.0 + 0.05 * r.normal();
+                [(s * v[0]) as f32, (s * v[1]) as f32, (s * v[2] + 1.0) as f32]
+            })
+            .collect();
+        let fast = net.forward(&pts).unwrap();
+        let reference = reference_forward(&net, &pts);
+        let scale = reference.iter().flatten().fold(0f64, |m, v| m.max(v.abs()));
+        let diff = fast
+            .iter()
+            .zip(&reference)
+            .flat_map(|(a, b)| (0..3).map(move |x| (a[x] as f64 - b[x]).abs()))
+            .fold(0f64, f64::max);
+        assert!(scale > 1e-3, "outputs are trivially small: {scale}");
+        assert!(diff <= 1e-5 * scale, "max |fast − reference| = {diff:e}, scale {scale:e}");
+    }
+
+    #[test]
+    fn forward_matches_the_literal_definition_on_random_weights() {
+        check_against_reference(UniNetConfig::default(), 700, 21);
+    }
+
+    #[test]
+    fn forward_matches_the_literal_definition_for_other_widths() {
+        // Growth 8 and 4 dense layers: the portable per-edge path and a deeper dense block.
+        let cfg = UniNetConfig {
+            k: 6,
+            in_width: 20,
+            growth: 8,
+            dense_layers: 4,
+            edge_layers: 3,
+            out_hidden: 24,
+        };
+        check_against_reference(cfg, 300, 5);
+    }
+
     #[test]
     fn default_architecture_has_21251_parameters_in_the_paper_budget() {
         let net = UniNet::init(UniNetConfig::default(), 1).unwrap();
