@@ -363,43 +363,8 @@ impl UniNet {
         let mut feat = dense_rows(&geo.offset, p(self.ids.mlp_in.0), p(self.ids.mlp_in.1));
         relu(&mut feat.data);
         for layer in &self.ids.edge {
-            let c = feat.cols;
-            let nd = layer.len();
-            let out_new = nd * g;
-            // Per dense layer: Q = (W_a − W_b)·F + b and P = W_b·F per point (the factorised
-            // F_i / F_j − F_i parts), and the per-edge weights transposed to (in × g) so the
-            // per-edge products are axpys over the g outputs.
-            let parts: Vec<Parts> = layer
-                .iter()
-                .map(|&(w, b)| {
-                    let wm = p(w);
-                    // Dense input order: [new (newest first) …, F_i, F_j − F_i, rel].
-                    let n_new = wm.cols - 2 * c - 3;
-                    let mut wa_minus_wb = Mat::zeros(g, c);
-                    let mut wb = Mat::zeros(g, c);
-                    let mut wt = vec![0f32; (3 + n_new) * g];
-                    for o in 0..g {
-                        let row = wm.row(o);
-                        for ch in 0..c {
-                            wa_minus_wb.data[o * c + ch] = row[n_new + ch] - row[n_new + c + ch];
-                            wb.data[o * c + ch] = row[n_new + c + ch];
-                        }
-                        for a in 0..3 {
-                            wt[a * g + o] = row[n_new + 2 * c + a];
-                        }
-                        for m in 0..n_new {
-                            wt[(3 + m) * g + o] = row[m];
-                        }
-                    }
-                    Parts {
-                        q: dense_rows(&feat, &wa_minus_wb, p(b)),
-                        pj: dense_rows(&feat, &wb, &Mat::zeros(1, g)),
-                        wt,
-                        n_new,
-                    }
-                })
-                .collect();
-            let mut next = Mat::zeros(n, out_new + c);
+            let parts = EdgeParts::new(layer, &feat, g, |id| p(id));
+            let mut next = Mat::zeros(n, layer.len() * g + feat.cols);
             match g {
                 4 => edge_layer::<4>(geo, &parts, &feat, &mut next),
                 8 => edge_layer::<8>(geo, &parts, &feat, &mut next),
@@ -458,97 +423,245 @@ fn morton_order(points: &[Point3]) -> Vec<u32> {
     keyed.into_iter().map(|(_, i)| i).collect()
 }
 
-/// One dense layer of an EdgeConv in factorised form.
-struct Parts {
-    /// `(W_a − W_b)·F_i + b` per point (`n × g`).
-    q: Mat,
-    /// `W_b·F_j` per point (`n × g`).
-    pj: Mat,
-    /// Per-edge weights transposed, `(3 + n_new) × g`: the 3 rel channels, then the previous
-    /// layers' outputs (newest first).
-    wt: Vec<f32>,
-    /// Previous layers' output channels this layer reads.
-    n_new: usize,
+/// One EdgeConv's dense layers in factorised form. Dense layer `d` reads
+/// `[new_d, F_i, F_j − F_i, rel]` (`new_d`: the previous layers' outputs of the same edge,
+/// newest first, `d·g` values); its `F_i` / `F_j − F_i` parts are computed once per point:
+/// `W_a·F_i + W_b·(F_j − F_i) = (W_a − W_b)·F_i + W_b·F_j`.
+struct EdgeParts {
+    /// Per point, per dense layer `d`: `[(W_a − W_b)·F_i + b_d, W_b·F_i]` (`g` values each),
+    /// row-major `n × 2·nd·g` — all layers from one matrix product.
+    qp: Mat,
+    /// Per dense layer `d`: its per-edge weights transposed, `(3 + d·g) × g`: the 3 rel
+    /// channels, then the previous layers' outputs (newest first).
+    wt: Vec<Vec<f32>>,
+}
+
+impl EdgeParts {
+    fn new<'a>(
+        layer: &[(usize, usize)],
+        feat: &Mat,
+        g: usize,
+        p: impl Fn(usize) -> &'a Mat,
+    ) -> EdgeParts {
+        let c = feat.cols;
+        let nd = layer.len();
+        let w2 = 2 * nd * g;
+        let mut stacked = Mat::zeros(w2, c);
+        let mut bias = Mat::zeros(1, w2);
+        let mut wt = Vec::with_capacity(nd);
+        for (d, &(w, b)) in layer.iter().enumerate() {
+            let wm = p(w);
+            // Dense input order: [new (newest first) …, F_i, F_j − F_i, rel].
+            let n_new = d * g;
+            debug_assert_eq!(wm.cols, n_new + 2 * c + 3);
+            let mut t = vec![0f32; (3 + n_new) * g];
+            for o in 0..g {
+                let row = wm.row(o);
+                let (qo, po) = (d * 2 * g + o, d * 2 * g + g + o);
+                for ch in 0..c {
+                    stacked.data[qo * c + ch] = row[n_new + ch] - row[n_new + c + ch];
+                    stacked.data[po * c + ch] = row[n_new + c + ch];
+                }
+                bias.data[qo] = p(b).data[o];
+                for a in 0..3 {
+                    t[a * g + o] = row[n_new + 2 * c + a];
+                }
+                for m in 0..n_new {
+                    t[(3 + m) * g + o] = row[m];
+                }
+            }
+            wt.push(t);
+        }
+        EdgeParts {
+            qp: dense_rows(feat, &stacked, &bias),
+            wt,
+        }
+    }
 }
 
 /// One EdgeConv: per point, the dense layers on each of its K edges, max-pooled, followed
 /// by the point's own features. `G` is the growth (compile-time so the per-edge products
 /// are fixed-width vector operations).
-fn edge_layer<const G: usize>(geo: &UniGeometry, parts: &[Parts], feat: &Mat, next: &mut Mat) {
+fn edge_layer<const G: usize>(geo: &UniGeometry, parts: &EdgeParts, feat: &Mat, next: &mut Mat) {
     let width = next.cols;
-    let avx512 = crate::model::kernels::has_avx512();
+    let nd = parts.wt.len();
+    assert!(
+        parts.qp.rows == geo.n
+            && parts.qp.cols == 2 * nd * G
+            && feat.rows == geo.n
+            && width == nd * G + feat.cols
+            && nd * G <= MAX_NEW
+            && geo.idx.len() == geo.n * geo.k
+            && geo.rel.data.len() == geo.n * geo.k * 3
+            && parts
+                .wt
+                .iter()
+                .enumerate()
+                .all(|(d, w)| w.len() == (3 + d * G) * G),
+        "edge layer shapes"
+    );
+    #[cfg(target_arch = "x86_64")]
+    let fast = G == 16 && crate::model::kernels::has_avx512();
+    #[cfg(not(target_arch = "x86_64"))]
+    let fast = false;
     next.data
         .par_chunks_mut(width)
+        .with_min_len(64)
         .enumerate()
         .for_each(|(i, out)| {
             #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                // SAFETY: the CPU supports AVX-512F (checked at run time just above).
-                unsafe { edge_point_avx512::<G>(i, geo, parts, feat, out) };
+            if fast {
+                // SAFETY: the CPU supports AVX-512F (checked at run time above), G = 16 and
+                // every shape the kernel relies on is asserted above.
+                unsafe { edge_point_avx512(i, geo, parts, feat, out) };
                 return;
             }
-            let _ = avx512;
+            let _ = fast;
             edge_point::<G>(i, geo, parts, feat, out);
         });
 }
 
-/// [`edge_point`] compiled with AVX-512 enabled (G = 16 is one vector register).
+/// Most dense outputs an EdgeConv concatenates (`growth × dense_layers ≤ 128`, validated).
+const MAX_NEW: usize = 128;
+
+/// Edges an AVX-512 block evaluates together (independent FMA chains that hide latency).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-unsafe fn edge_point_avx512<const G: usize>(
+const EDGE_BLOCK: usize = 8;
+
+/// [`edge_point`] for G = 16 with AVX-512: the point's edges in blocks of [`EDGE_BLOCK`]
+/// (a short last block repeats its last edge, which the max-pool ignores), one 16-lane
+/// vector per dense layer and edge, the previous layers' outputs broadcast from a per-edge
+/// buffer. Same sums as [`edge_point`] up to FMA contraction and summation order.
+///
+/// # Safety
+/// AVX-512F must be available and the shapes asserted in [`edge_layer`] must hold.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn edge_point_avx512(
     i: usize,
     geo: &UniGeometry,
-    parts: &[Parts],
+    parts: &EdgeParts,
     feat: &Mat,
     out: &mut [f32],
 ) {
-    edge_point::<G>(i, geo, parts, feat, out)
+    use std::arch::x86_64::*;
+    // SAFETY: every pointer offset below stays inside its row: q/p rows hold 2·nd·G values,
+    // wt[d] holds (3 + d·G)·G, buf rows MAX_NEW ≥ nd·G, maxes nd·G (asserted in edge_layer).
+    unsafe {
+        const G: usize = 16;
+        let nd = parts.wt.len();
+        let out_new = nd * G;
+        let w2 = 2 * nd * G;
+        let k = geo.k;
+        let qrow = &parts.qp.data[i * w2..(i + 1) * w2];
+        let zero = _mm512_setzero_ps();
+        let mut maxv = [_mm512_set1_ps(f32::NEG_INFINITY); MAX_NEW / G];
+        // Per edge of the block: its dense outputs, newest first (layer d at out_new − (d+1)·G).
+        let mut buf = [[0f32; MAX_NEW]; EDGE_BLOCK];
+        let mut start = 0;
+        while start < k {
+            let mut prow = [qrow.as_ptr(); EDGE_BLOCK];
+            let mut rel = [[zero; 3]; EDGE_BLOCK];
+            for t in 0..EDGE_BLOCK {
+                let e = i * k + (start + t).min(k - 1);
+                let j = geo.idx[e] as usize;
+                prow[t] = parts.qp.data[j * w2..(j + 1) * w2].as_ptr();
+                let r = &geo.rel.data[e * 3..e * 3 + 3];
+                rel[t] = [
+                    _mm512_set1_ps(r[0]),
+                    _mm512_set1_ps(r[1]),
+                    _mm512_set1_ps(r[2]),
+                ];
+            }
+            for d in 0..nd {
+                let wt = parts.wt[d].as_ptr();
+                let n_new = d * G;
+                let q = _mm512_loadu_ps(qrow.as_ptr().add(d * 2 * G));
+                let (w0, w1, w2r) = (
+                    _mm512_loadu_ps(wt),
+                    _mm512_loadu_ps(wt.add(G)),
+                    _mm512_loadu_ps(wt.add(2 * G)),
+                );
+                let mut s = [zero; EDGE_BLOCK];
+                for t in 0..EDGE_BLOCK {
+                    let pj = _mm512_loadu_ps(prow[t].add(d * 2 * G + G));
+                    let mut v = _mm512_add_ps(q, pj);
+                    v = _mm512_fmadd_ps(w0, rel[t][0], v);
+                    v = _mm512_fmadd_ps(w1, rel[t][1], v);
+                    s[t] = _mm512_fmadd_ps(w2r, rel[t][2], v);
+                }
+                let prev = out_new - n_new;
+                for m in 0..n_new {
+                    let w = _mm512_loadu_ps(wt.add((3 + m) * G));
+                    for t in 0..EDGE_BLOCK {
+                        let x = _mm512_set1_ps(*buf[t].get_unchecked(prev + m));
+                        s[t] = _mm512_fmadd_ps(w, x, s[t]);
+                    }
+                }
+                let dst = prev - G;
+                for t in 0..EDGE_BLOCK {
+                    let v = if d + 1 < nd {
+                        _mm512_max_ps(s[t], zero)
+                    } else {
+                        s[t]
+                    };
+                    _mm512_storeu_ps(buf[t].as_mut_ptr().add(dst), v);
+                    maxv[d] = _mm512_max_ps(maxv[d], v);
+                }
+            }
+            start += EDGE_BLOCK;
+        }
+        for d in 0..nd {
+            _mm512_storeu_ps(out.as_mut_ptr().add(out_new - (d + 1) * G), maxv[d]);
+        }
+    }
+    out[parts.wt.len() * 16..].copy_from_slice(feat.row(i));
 }
 
 /// The EdgeConv output row of point `i`: per edge the dense layers (newest first), max over
-/// the K edges, then the point's own features.
+/// the K edges, then the point's own features (portable path).
 #[inline(always)]
 fn edge_point<const G: usize>(
     i: usize,
     geo: &UniGeometry,
-    parts: &[Parts],
+    parts: &EdgeParts,
     feat: &Mat,
     out: &mut [f32],
 ) {
-    let nd = parts.len();
+    let nd = parts.wt.len();
     let out_new = nd * G;
+    let w2 = 2 * nd * G;
     let (maxes, centre) = out.split_at_mut(out_new);
     maxes.fill(f32::NEG_INFINITY);
-    // `new` = [c, b, a] newest first for the current edge (nd·G ≤ 4·32 by validation).
-    let mut buf = [0f32; 128];
+    // `new` = [c, b, a] newest first for the current edge.
+    let mut buf = [0f32; MAX_NEW];
     let new = &mut buf[..out_new];
-    let q_rows: Vec<&[f32; G]> = parts
-        .iter()
-        .map(|pt| as_arr::<G>(&pt.q.data[i * G..(i + 1) * G]))
-        .collect();
+    let qrow = &parts.qp.data[i * w2..(i + 1) * w2];
     for jj in 0..geo.k {
         let e = i * geo.k + jj;
         let j = geo.idx[e] as usize;
+        let prow = &parts.qp.data[j * w2..(j + 1) * w2];
         let rel = geo.rel.row(e);
         let (r0, r1, r2) = (rel[0], rel[1], rel[2]);
-        for (d, pt) in parts.iter().enumerate() {
-            let q = q_rows[d];
-            let pj = as_arr::<G>(&pt.pj.data[j * G..(j + 1) * G]);
-            let w0 = as_arr::<G>(&pt.wt[..G]);
-            let w1 = as_arr::<G>(&pt.wt[G..2 * G]);
-            let w2 = as_arr::<G>(&pt.wt[2 * G..3 * G]);
+        for (d, wt) in parts.wt.iter().enumerate() {
+            let n_new = d * G;
+            let q = as_arr::<G>(&qrow[d * 2 * G..d * 2 * G + G]);
+            let pj = as_arr::<G>(&prow[d * 2 * G + G..(d + 1) * 2 * G]);
+            let w0 = as_arr::<G>(&wt[..G]);
+            let w1 = as_arr::<G>(&wt[G..2 * G]);
+            let w2 = as_arr::<G>(&wt[2 * G..3 * G]);
             let mut s = [0f32; G];
             for o in 0..G {
                 s[o] = q[o] + pj[o] + w0[o] * r0 + w1[o] * r1 + w2[o] * r2;
             }
-            let (front, prev) = new.split_at_mut(out_new - pt.n_new);
+            let (front, prev) = new.split_at_mut(out_new - n_new);
             for (m, &x) in prev.iter().enumerate() {
-                let w = as_arr::<G>(&pt.wt[(3 + m) * G..(4 + m) * G]);
+                let w = as_arr::<G>(&wt[(3 + m) * G..(4 + m) * G]);
                 for o in 0..G {
                     s[o] += w[o] * x;
                 }
             }
-            let dst = &mut front[out_new - pt.n_new - G..];
+            let dst = &mut front[out_new - n_new - G..];
             if d + 1 < nd {
                 for o in 0..G {
                     dst[o] = s[o].max(0.0);
