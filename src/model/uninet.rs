@@ -360,11 +360,15 @@ impl UniNet {
         let p = |id: usize| self.params.get(id);
         let (n, g) = (geo.n, self.cfg.growth);
         // Input MLP on the offsets.
-        let mut feat = dense_rows(&geo.offset, p(self.ids.mlp_in.0), p(self.ids.mlp_in.1));
-        relu(&mut feat.data);
+        let mut feat = dense_rows(
+            &geo.offset,
+            p(self.ids.mlp_in.0),
+            p(self.ids.mlp_in.1),
+            true,
+        );
         for layer in &self.ids.edge {
             let parts = EdgeParts::new(layer, &feat, g, |id| p(id));
-            let mut next = Mat::zeros(n, layer.len() * g + feat.cols);
+            let mut next = scratch::mat(n, layer.len() * g + feat.cols);
             match g {
                 4 => edge_layer::<4>(geo, &parts, &feat, &mut next),
                 8 => edge_layer::<8>(geo, &parts, &feat, &mut next),
@@ -372,15 +376,22 @@ impl UniNet {
                 32 => edge_layer::<32>(geo, &parts, &feat, &mut next),
                 _ => unreachable!("growth validated to 4, 8, 16 or 32"),
             }
-            feat = next;
+            scratch::give(parts.qp.data);
+            scratch::give(std::mem::replace(&mut feat, next).data);
         }
-        let mut hid = dense_rows(&feat, p(self.ids.mlp_out[0].0), p(self.ids.mlp_out[0].1));
-        relu(&mut hid.data);
-        let out = dense_rows(&hid, p(self.ids.mlp_out[1].0), p(self.ids.mlp_out[1].1));
-        out.data
+        let (l0, l1) = (self.ids.mlp_out[0], self.ids.mlp_out[1]);
+        let hid = dense_rows(&feat, p(l0.0), p(l0.1), true);
+        let out = dense_rows(&hid, p(l1.0), p(l1.1), false);
+        let h = geo.h;
+        let d = out
+            .data
             .chunks_exact(3)
-            .map(|d| [d[0] * geo.h, d[1] * geo.h, d[2] * geo.h])
-            .collect()
+            .map(|d| [d[0] * h, d[1] * h, d[2] * h])
+            .collect();
+        for m in [feat, hid, out] {
+            scratch::give(m.data);
+        }
+        d
     }
 }
 
@@ -473,7 +484,7 @@ impl EdgeParts {
             wt.push(t);
         }
         EdgeParts {
-            qp: dense_rows(feat, &stacked, &bias),
+            qp: dense_rows(feat, &stacked, &bias, false),
             wt,
         }
     }
@@ -683,33 +694,79 @@ fn as_arr<const G: usize>(s: &[f32]) -> &[f32; G] {
     s.try_into().expect("slice of G values")
 }
 
-/// `x·wᵀ + b` for row-major `x` (n × in), `w` (out × in), `b` (out values).
-fn dense_rows(x: &Mat, w: &Mat, b: &Mat) -> Mat {
+/// `x·wᵀ + b`, then ReLU when `relu`, for row-major `x` (n × in), `w` (out × in), `b`
+/// (out values); the result lives in a [`scratch`] buffer.
+fn dense_rows(x: &Mat, w: &Mat, b: &Mat, relu: bool) -> Mat {
     let (n, cin, cout) = (x.rows, x.cols, w.rows);
     debug_assert_eq!(w.cols, cin);
-    let mut y = Mat::zeros(n, cout);
-    matmul(
-        &mut y.data,
-        &x.data,
-        false,
-        &w.data,
-        true,
-        n,
-        cin,
-        cout,
-        false,
-    );
-    for r in y.data.chunks_mut(cout) {
-        for (a, c) in r.iter_mut().zip(&b.data) {
-            *a += c;
-        }
+    debug_assert_eq!(b.data.len(), cout);
+    let mut y = scratch::mat(n, cout);
+    // Start from the bias and accumulate the product onto it.
+    y.data
+        .par_chunks_mut(cout * 256)
+        .for_each(|rows| {
+            for r in rows.chunks_exact_mut(cout) {
+                r.copy_from_slice(&b.data);
+            }
+        });
+    matmul(&mut y.data, &x.data, false, &w.data, true, n, cin, cout, true);
+    if relu {
+        y.data.par_chunks_mut(1 << 14).for_each(|c| {
+            for v in c {
+                *v = v.max(0.0);
+            }
+        });
     }
     y
 }
 
-fn relu(v: &mut [f32]) {
-    for x in v {
-        *x = x.max(0.0);
+/// Per-thread reusable buffers for the inference forward. It needs the same few large
+/// arrays (≈ 500 floats per point) on every call; freshly allocated, each comes back from
+/// the kernel as new zero pages, and the page faults were ≈ 20 % of a 10K-point forward.
+mod scratch {
+    use crate::train::tensor::Mat;
+    use std::cell::RefCell;
+
+    /// Most floats a thread keeps between calls (128 MiB: a 50K-point forward's buffers).
+    const MAX_RETAINED: usize = 32 << 20;
+    /// Most buffers a thread keeps.
+    const MAX_BUFFERS: usize = 8;
+
+    thread_local! {
+        static POOL: RefCell<Vec<Vec<f32>>> = const { RefCell::new(Vec::new()) };
+    }
+
+    /// A `rows × cols` matrix whose values are unspecified (stale values of an earlier
+    /// use): the caller overwrites every entry.
+    pub(super) fn mat(rows: usize, cols: usize) -> Mat {
+        let len = rows * cols;
+        let reused = POOL.with(|p| {
+            let mut p = p.borrow_mut();
+            // The smallest buffer that fits, else the largest one (grown below).
+            let fit = (0..p.len())
+                .filter(|&i| p[i].capacity() >= len)
+                .min_by_key(|&i| p[i].capacity());
+            let pick = fit.or_else(|| (0..p.len()).max_by_key(|&i| p[i].capacity()));
+            pick.map(|i| p.swap_remove(i))
+        });
+        let mut data = reused.unwrap_or_default();
+        if data.len() >= len {
+            data.truncate(len);
+        } else {
+            data.resize(len, 0.0);
+        }
+        Mat { rows, cols, data }
+    }
+
+    /// Returns a buffer for later [`mat`] calls (dropped when the pool is full).
+    pub(super) fn give(v: Vec<f32>) {
+        POOL.with(|p| {
+            let mut p = p.borrow_mut();
+            let held: usize = p.iter().map(|v| v.capacity()).sum();
+            if p.len() < MAX_BUFFERS && held + v.capacity() <= MAX_RETAINED {
+                p.push(v);
+            }
+        });
     }
 }
 
