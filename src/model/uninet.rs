@@ -191,23 +191,27 @@ impl UniGeometry {
         let inv = if h > 0.0 { 1.0 / h } else { 0.0 };
         let mut rel = Mat::zeros(n * k, 3);
         let mut offset = Mat::zeros(n, 3);
-        let mut centre = Vec::with_capacity(n * k);
-        for i in 0..n {
-            let p = points[i];
-            let mut mean = [0f32; 3];
-            for (jj, &j) in nb.row(i).iter().enumerate() {
-                let q = points[j as usize];
-                for a in 0..3 {
-                    let r = (q[a] - p[a]) * inv;
-                    rel.data[(i * k + jj) * 3 + a] = r;
-                    mean[a] += r;
+        rel.data
+            .par_chunks_mut(3 * k)
+            .zip(offset.data.par_chunks_mut(3))
+            .enumerate()
+            .with_min_len(256)
+            .for_each(|(i, (rel, off))| {
+                let p = points[i];
+                let mut mean = [0f32; 3];
+                for (jj, &j) in nb.row(i).iter().enumerate() {
+                    let q = points[j as usize];
+                    for a in 0..3 {
+                        let r = (q[a] - p[a]) * inv;
+                        rel[jj * 3 + a] = r;
+                        mean[a] += r;
+                    }
                 }
-                centre.push(i as u32);
-            }
-            for a in 0..3 {
-                offset.data[i * 3 + a] = -mean[a] / k as f32;
-            }
-        }
+                for a in 0..3 {
+                    off[a] = -mean[a] / k as f32;
+                }
+            });
+        let centre = (0..n * k).map(|e| (e / k) as u32).collect();
         Ok(UniGeometry {
             n,
             k,
@@ -430,7 +434,8 @@ fn morton_order(points: &[Point3]) -> Vec<u32> {
             (code, i as u32)
         })
         .collect();
-    keyed.sort_unstable();
+    // Keys are unique (the index breaks ties), so the parallel sort is deterministic.
+    keyed.par_sort_unstable();
     keyed.into_iter().map(|(_, i)| i).collect()
 }
 
@@ -519,24 +524,26 @@ fn edge_layer<const G: usize>(geo: &UniGeometry, parts: &EdgeParts, feat: &Mat, 
         .par_chunks_mut(width)
         .with_min_len(64)
         .enumerate()
-        .for_each(|(i, out)| {
-            #[cfg(target_arch = "x86_64")]
-            if fast {
-                // SAFETY: the CPU supports AVX-512F (checked at run time above), G = 16 and
-                // every shape the kernel relies on is asserted above.
-                unsafe { edge_point_avx512(i, geo, parts, feat, out) };
-                return;
-            }
-            let _ = fast;
-            edge_point::<G>(i, geo, parts, feat, out);
-        });
+        .for_each_init(
+            || vec![0f32; EDGE_BLOCK * MAX_NEW],
+            |buf, (i, out)| {
+                #[cfg(target_arch = "x86_64")]
+                if fast {
+                    // SAFETY: the CPU supports AVX-512F (checked at run time above), G = 16
+                    // and every shape the kernel relies on is asserted above.
+                    unsafe { edge_point_avx512(i, geo, parts, feat, out, buf) };
+                    return;
+                }
+                let _ = fast;
+                edge_point::<G>(i, geo, parts, feat, out, &mut buf[..MAX_NEW]);
+            },
+        );
 }
 
 /// Most dense outputs an EdgeConv concatenates (`growth × dense_layers ≤ 128`, validated).
 const MAX_NEW: usize = 128;
 
 /// Edges an AVX-512 block evaluates together (independent FMA chains that hide latency).
-#[cfg(target_arch = "x86_64")]
 const EDGE_BLOCK: usize = 8;
 
 /// [`edge_point`] for G = 16 with AVX-512: the point's edges in blocks of [`EDGE_BLOCK`]
@@ -554,6 +561,7 @@ unsafe fn edge_point_avx512(
     parts: &EdgeParts,
     feat: &Mat,
     out: &mut [f32],
+    buf: &mut [f32],
 ) {
     use std::arch::x86_64::*;
     // SAFETY: every pointer offset below stays inside its row: q/p rows hold 2·nd·G values,
@@ -567,8 +575,10 @@ unsafe fn edge_point_avx512(
         let qrow = &parts.qp.data[i * w2..(i + 1) * w2];
         let zero = _mm512_setzero_ps();
         let mut maxv = [_mm512_set1_ps(f32::NEG_INFINITY); MAX_NEW / G];
-        // Per edge of the block: its dense outputs, newest first (layer d at out_new − (d+1)·G).
-        let mut buf = [[0f32; MAX_NEW]; EDGE_BLOCK];
+        // `buf` row t (MAX_NEW values): edge t's dense outputs, newest first (layer d at
+        // out_new − (d+1)·G); only values written for the same edge are read back.
+        assert!(buf.len() >= EDGE_BLOCK * MAX_NEW);
+        let buf = buf.as_mut_ptr();
         let mut start = 0;
         while start < k {
             let mut prow = [qrow.as_ptr(); EDGE_BLOCK];
@@ -605,7 +615,7 @@ unsafe fn edge_point_avx512(
                 for m in 0..n_new {
                     let w = _mm512_loadu_ps(wt.add((3 + m) * G));
                     for t in 0..EDGE_BLOCK {
-                        let x = _mm512_set1_ps(*buf[t].get_unchecked(prev + m));
+                        let x = _mm512_set1_ps(*buf.add(t * MAX_NEW + prev + m));
                         s[t] = _mm512_fmadd_ps(w, x, s[t]);
                     }
                 }
@@ -616,7 +626,7 @@ unsafe fn edge_point_avx512(
                     } else {
                         s[t]
                     };
-                    _mm512_storeu_ps(buf[t].as_mut_ptr().add(dst), v);
+                    _mm512_storeu_ps(buf.add(t * MAX_NEW + dst), v);
                     maxv[d] = _mm512_max_ps(maxv[d], v);
                 }
             }
@@ -638,6 +648,7 @@ fn edge_point<const G: usize>(
     parts: &EdgeParts,
     feat: &Mat,
     out: &mut [f32],
+    buf: &mut [f32],
 ) {
     let nd = parts.wt.len();
     let out_new = nd * G;
@@ -645,7 +656,6 @@ fn edge_point<const G: usize>(
     let (maxes, centre) = out.split_at_mut(out_new);
     maxes.fill(f32::NEG_INFINITY);
     // `new` = [c, b, a] newest first for the current edge.
-    let mut buf = [0f32; MAX_NEW];
     let new = &mut buf[..out_new];
     let qrow = &parts.qp.data[i * w2..(i + 1) * w2];
     for jj in 0..geo.k {
@@ -701,22 +711,15 @@ fn dense_rows(x: &Mat, w: &Mat, b: &Mat, relu: bool) -> Mat {
     debug_assert_eq!(w.cols, cin);
     debug_assert_eq!(b.data.len(), cout);
     let mut y = scratch::mat(n, cout);
-    // Start from the bias and accumulate the product onto it.
-    y.data
-        .par_chunks_mut(cout * 256)
-        .for_each(|rows| {
-            for r in rows.chunks_exact_mut(cout) {
-                r.copy_from_slice(&b.data);
+    matmul(&mut y.data, &x.data, false, &w.data, true, n, cin, cout, false);
+    y.data.par_chunks_mut(cout * 256).for_each(|rows| {
+        for r in rows.chunks_exact_mut(cout) {
+            for (a, c) in r.iter_mut().zip(&b.data) {
+                let v = *a + c;
+                *a = if relu { v.max(0.0) } else { v };
             }
-        });
-    matmul(&mut y.data, &x.data, false, &w.data, true, n, cin, cout, true);
-    if relu {
-        y.data.par_chunks_mut(1 << 14).for_each(|c| {
-            for v in c {
-                *v = v.max(0.0);
-            }
-        });
-    }
+        }
+    });
     y
 }
 
