@@ -711,7 +711,17 @@ fn dense_rows(x: &Mat, w: &Mat, b: &Mat, relu: bool) -> Mat {
     debug_assert_eq!(w.cols, cin);
     debug_assert_eq!(b.data.len(), cout);
     let mut y = scratch::mat(n, cout);
-    matmul(&mut y.data, &x.data, false, &w.data, true, n, cin, cout, false);
+    matmul(
+        &mut y.data,
+        &x.data,
+        false,
+        &w.data,
+        true,
+        n,
+        cin,
+        cout,
+        false,
+    );
     y.data.par_chunks_mut(cout * 256).for_each(|rows| {
         for r in rows.chunks_exact_mut(cout) {
             for (a, c) in r.iter_mut().zip(&b.data) {
@@ -796,7 +806,11 @@ mod tests {
         let (n, k) = (pts.len(), net.cfg.k);
         let w = |id: usize| {
             let m = net.params.get(id);
-            (m.rows, m.cols, m.data.iter().map(|&v| v as f64).collect::<Vec<f64>>())
+            (
+                m.rows,
+                m.cols,
+                m.data.iter().map(|&v| v as f64).collect::<Vec<f64>>(),
+            )
         };
         let dense = |(wid, bid): (usize, usize), x: &[f64]| -> Vec<f64> {
             let (rows, cols, wd) = w(wid);
@@ -888,7 +902,11 @@ mod tests {
             .map(|_| {
                 let v = r.unit_vector();
                 let s = 2.0 + 0.05 * r.normal();
-                [(s * v[0]) as f32, (s * v[1]) as f32, (s * v[2] + 1.0) as f32]
+                [
+                    (s * v[0]) as f32,
+                    (s * v[1]) as f32,
+                    (s * v[2] + 1.0) as f32,
+                ]
             })
             .collect();
         let fast = net.forward(&pts).unwrap();
@@ -900,7 +918,10 @@ mod tests {
             .flat_map(|(a, b)| (0..3).map(move |x| (a[x] as f64 - b[x]).abs()))
             .fold(0f64, f64::max);
         assert!(scale > 1e-3, "outputs are trivially small: {scale}");
-        assert!(diff <= 1e-5 * scale, "max |fast − reference| = {diff:e}, scale {scale:e}");
+        assert!(
+            diff <= 1e-5 * scale,
+            "max |fast − reference| = {diff:e}, scale {scale:e}"
+        );
     }
 
     #[test]
