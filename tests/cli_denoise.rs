@@ -167,7 +167,9 @@ fn the_default_method_is_gpcd_psr_with_the_shipped_uninet() {
     let d = tmp("default");
     write_sphere(&d.join("in.xyz"), 1500);
     let o = gpcd(
-        &["denoise", "in.xyz", "-o", "out.xyz", "--steps", "5", "--json"],
+        &[
+            "denoise", "in.xyz", "-o", "out.xyz", "--steps", "5", "--json",
+        ],
         &d,
     );
     assert_eq!(o.code, 0, "{}", o.stderr);
