@@ -66,15 +66,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let spec = MethodSpec {
         name: args.method.clone(),
         weights: None,
-        params: args
-            .params
-            .iter()
-            .map(|s| {
-                s.split_once('=')
-                    .map(|(k, v)| (k.to_string(), v.to_string()))
-                    .with_context(|| format!("{s:?} is not key=value"))
-            })
-            .collect::<anyhow::Result<_>>()?,
+        params: crate::cli::denoise::parse_params(&args.params)?,
     };
     let method: Box<dyn Denoiser> = if args.method == "io-only" {
         Box::new(IoOnly)

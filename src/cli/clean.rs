@@ -100,17 +100,6 @@ pub struct Args {
     pub json: Option<PathBuf>,
 }
 
-fn parse_kv(items: &[String]) -> anyhow::Result<Vec<(String, String)>> {
-    items
-        .iter()
-        .map(|s| {
-            s.split_once('=')
-                .map(|(k, v)| (k.trim().to_string(), v.trim().to_string()))
-                .with_context(|| format!("parameter {s:?} is not key=value"))
-        })
-        .collect()
-}
-
 fn known(name: &str) -> bool {
     METHODS.iter().any(|m| m.0 == name)
 }
@@ -207,7 +196,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let spec = MethodSpec {
         name: method_name.clone(),
         weights: args.weights.clone(),
-        params: parse_kv(&args.params)?,
+        params: crate::cli::denoise::parse_params(&args.params)?,
     };
     let method: Box<dyn Denoiser> = build(&spec)?;
     let flagger: Option<Box<dyn Denoiser>> = if args.classify_noise {
@@ -230,7 +219,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(n) => Some(build(&MethodSpec {
                 name: n,
                 weights: None,
-                params: parse_kv(&args.noise_params)?,
+                params: crate::cli::denoise::parse_params(&args.noise_params)?,
             })?),
             None => None,
         }
