@@ -131,6 +131,10 @@ pub struct UninetArgs {
     /// Override optim.epochs from the config.
     #[arg(long)]
     pub epochs: Option<u32>,
+    /// Start from these UniNet weights (e.g. models/uninet-psr.safetensors, trained on
+    /// another backbone) instead of the identity; the architecture must match the config.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -348,6 +352,11 @@ fn uninet_on<B: GradientField>(
 ) -> anyhow::Result<()> {
     let data = prepare_data(&cfg.data, cfg.seed, out)?;
     let mut trainer = UniNetTrainer::new(backbone, &data, cfg)?;
+    if let Some(w) = &args.init {
+        trainer
+            .start_from(w)
+            .with_context(|| format!("--init {}", w.display()))?;
+    }
     if let Some(r) = &args.resume {
         trainer.resume(r)?;
         eprintln!(
@@ -361,7 +370,15 @@ fn uninet_on<B: GradientField>(
         &mut trainer,
         &files,
         args.minutes,
-        &[("backbone_weights", weights.display().to_string())],
+        &[
+            ("backbone_weights", weights.display().to_string()),
+            (
+                "init",
+                args.init
+                    .as_ref()
+                    .map_or("identity".into(), |p| p.display().to_string()),
+            ),
+        ],
     )?;
     println!(
         "validation: EMD {:.4e}  CD {}  Uni {}  ({} patches)",

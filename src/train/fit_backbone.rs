@@ -12,9 +12,7 @@ use crate::model::backbone::GradientField;
 use crate::train::backbones::{Arch, BnMode, ObjectiveConfig, TapeBackbone};
 use crate::train::data::{DataConfig, Dataset, PatchConfig, Split, TrainPatch};
 use crate::train::params::{Adam, GradBuf};
-use crate::train::trainer::{
-    OptimConfig, RunFiles, RunState, Trainable, load_checkpoint, save_checkpoint,
-};
+use crate::train::trainer::{OptimConfig, RunState, Trainable, load_checkpoint, save_checkpoint};
 use crate::train::uninet::LogConfig;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -118,11 +116,7 @@ impl<'a> BackboneTrainer<'a> {
             cfg,
             net,
             opt,
-            state: RunState {
-                iteration: 0,
-                wall_s: 0.0,
-                sittings: 1,
-            },
+            state: RunState::fresh(),
             init: init.to_string(),
         })
     }
@@ -238,6 +232,17 @@ fn clip(g: &mut GradBuf, max: f32) {
     }
 }
 
+impl BackboneTrainer<'_> {
+    fn metadata(&self, provenance: &BTreeMap<String, String>) -> BTreeMap<String, String> {
+        let mut meta = provenance.clone();
+        meta.insert("arch".into(), self.net.arch.name().into());
+        meta.insert("init".into(), self.init.clone());
+        meta.insert("iteration".into(), self.state.iteration.to_string());
+        meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
+        meta
+    }
+}
+
 impl Trainable for BackboneTrainer<'_> {
     type Val = BackboneValidation;
 
@@ -279,21 +284,28 @@ impl Trainable for BackboneTrainer<'_> {
         })
     }
 
-    fn save_files(&self, files: &RunFiles, provenance: &BTreeMap<String, String>) -> Result<()> {
-        let mut meta = provenance.clone();
-        meta.insert("arch".into(), self.net.arch.name().into());
-        meta.insert("init".into(), self.init.clone());
-        meta.insert("iteration".into(), self.state.iteration.to_string());
-        meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
+    /// CD of the denoised validation patches when computed, else the objective.
+    fn val_score(v: &BackboneValidation) -> f64 {
+        if v.cd.is_finite() && v.cd > 0.0 {
+            v.cd
+        } else {
+            v.loss
+        }
+    }
+
+    fn save_checkpoint(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()> {
         save_checkpoint(
-            &files.checkpoint,
+            path,
             &self.net.params,
             &self.opt,
             &self.state,
             &Self::identity_json(&self.cfg, self.net.arch, &self.init),
-            &meta,
-        )?;
-        self.net.save(&files.weights, &meta)
+            &self.metadata(provenance),
+        )
+    }
+
+    fn save_weights(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()> {
+        self.net.save(path, &self.metadata(provenance))
     }
 }
 
@@ -302,6 +314,7 @@ mod tests {
     use super::*;
     use crate::train::backbones::EncoderArch;
     use crate::train::data::CleanCloud;
+    use crate::train::trainer::RunFiles;
 
     fn fib_sphere(n: usize) -> Vec<crate::geometry::Point3> {
         (0..n)
@@ -382,7 +395,9 @@ mod tests {
         for _ in 0..2 {
             b.train_step().unwrap();
         }
-        b.save_files(&files, &BTreeMap::new()).unwrap();
+        b.save_checkpoint(&files.checkpoint, &BTreeMap::new())
+            .unwrap();
+        b.save_weights(&files.weights, &BTreeMap::new()).unwrap();
         let mut c = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
         c.resume(&files.checkpoint).unwrap();
         for _ in 0..2 {

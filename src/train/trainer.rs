@@ -90,6 +90,21 @@ pub struct RunState {
     pub wall_s: f64,
     /// Sittings (process runs) so far, this one included.
     pub sittings: u32,
+    /// Best validation so far: `(iteration, score)`, lower score is better (see
+    /// [`Trainable::val_score`]); its weights are in [`RunFiles::best`].
+    pub best: Option<(u64, f64)>,
+}
+
+impl RunState {
+    /// A run that has not started.
+    pub fn fresh() -> Self {
+        RunState {
+            iteration: 0,
+            wall_s: 0.0,
+            sittings: 1,
+            best: None,
+        }
+    }
 }
 
 /// Writes a checkpoint: parameters, Adam moments, run state and `config` (JSON) plus `extra`
@@ -108,6 +123,10 @@ pub fn save_checkpoint(
     meta.insert("adam_t".into(), opt.t.to_string());
     meta.insert("wall_s".into(), format!("{:.1}", state.wall_s));
     meta.insert("sittings".into(), state.sittings.to_string());
+    if let Some((it, score)) = state.best {
+        meta.insert("best_iteration".into(), it.to_string());
+        meta.insert("best_score".into(), format!("{score:e}"));
+    }
     meta.insert("config".into(), config_json.to_string());
     let bytes = params.to_bytes(&opt.as_tensors(params), &meta)?;
     crate::io::atomic::write_atomic(path, |w| {
@@ -141,6 +160,13 @@ pub fn load_checkpoint(
         iteration: num("iteration")? as u64,
         wall_s: num("wall_s")?,
         sittings: num("sittings")? as u32 + 1,
+        best: match (
+            meta.contains_key("best_iteration"),
+            meta.contains_key("best_score"),
+        ) {
+            (true, true) => Some((num("best_iteration")? as u64, num("best_score")?)),
+            _ => None,
+        },
     };
     opt.restore(params, &file, num("adam_t")? as u64)?;
     Ok((state, get("config")?.clone()))
@@ -179,16 +205,23 @@ pub struct RunFiles {
     pub checkpoint: PathBuf,
     /// Latest weights alone (what inference loads).
     pub weights: PathBuf,
+    /// Weights of the best validation so far (`<weights stem>.best.safetensors`).
+    pub best: PathBuf,
     /// JSON-lines log.
     pub log: PathBuf,
 }
 
 impl RunFiles {
-    /// `checkpoint.safetensors`, `weights_name` and `log.jsonl` inside `dir`.
+    /// `checkpoint.safetensors`, `weights_name`, its `.best` sibling and `log.jsonl` inside
+    /// `dir`.
     pub fn in_dir(dir: &Path, weights_name: &str) -> Self {
+        let stem = weights_name
+            .strip_suffix(".safetensors")
+            .unwrap_or(weights_name);
         RunFiles {
             checkpoint: dir.join("checkpoint.safetensors"),
             weights: dir.join(weights_name),
+            best: dir.join(format!("{stem}.best.safetensors")),
             log: dir.join("log.jsonl"),
         }
     }
@@ -210,12 +243,50 @@ pub trait Trainable {
     fn step(&mut self) -> Result<f64>;
     /// Validation of the current weights.
     fn validate(&self) -> Result<Self::Val>;
+    /// The number that ranks validations (lower is better; NaN never counts as best).
+    fn val_score(val: &Self::Val) -> f64;
     /// Validation of the reference point (before any training: e.g. the backbone alone).
     fn baseline(&self) -> Result<Option<Self::Val>>;
     /// Facts logged when a sitting starts.
     fn start_info(&self) -> serde_json::Value;
-    /// Writes the checkpoint and the weights file.
-    fn save_files(&self, files: &RunFiles, provenance: &BTreeMap<String, String>) -> Result<()>;
+    /// Writes the checkpoint (parameters, optimiser, state, config) to `path`.
+    fn save_checkpoint(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()>;
+    /// Writes the current weights alone (what inference loads) to `path`.
+    fn save_weights(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()>;
+}
+
+/// Checkpoint and latest weights.
+fn save_files<T: Trainable>(
+    trainer: &T,
+    files: &RunFiles,
+    provenance: &BTreeMap<String, String>,
+) -> Result<()> {
+    trainer.save_checkpoint(&files.checkpoint, provenance)?;
+    trainer.save_weights(&files.weights, provenance)
+}
+
+/// Logs a validation and, when it beats the best so far, records it and writes its weights
+/// to `files.best`.
+fn record_validation<T: Trainable>(
+    trainer: &mut T,
+    log: &mut JsonLog,
+    files: &RunFiles,
+    provenance: &BTreeMap<String, String>,
+    v: &T::Val,
+) -> Result<()> {
+    let it = trainer.state().iteration;
+    log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
+    let score = T::val_score(v);
+    let better = score.is_finite() && trainer.state().best.is_none_or(|(_, b)| score < b);
+    if better {
+        trainer.state_mut().best = Some((it, score));
+        let mut meta = provenance.clone();
+        meta.insert("best_iteration".into(), it.to_string());
+        meta.insert("best_score".into(), format!("{score:e}"));
+        trainer.save_weights(&files.best, &meta)?;
+        log.write(&serde_json::json!({"event": "best", "iteration": it, "score": score}))?;
+    }
+    Ok(())
 }
 
 /// Runs (or continues) training until the configured epochs are done or `stop` says so,
@@ -257,25 +328,24 @@ pub fn run<T: Trainable>(
         last_val = None;
         if val_every > 0 && it.is_multiple_of(val_every) {
             let v = trainer.validate()?;
-            log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
+            record_validation(trainer, &mut log, files, provenance, &v)?;
             last_val = Some(v);
         }
         if ck_every > 0 && it.is_multiple_of(ck_every) {
-            trainer.save_files(files, provenance)?;
+            save_files(trainer, files, provenance)?;
         }
     }
     trainer.state_mut().wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
-    trainer.save_files(files, provenance)?;
     let v = match last_val {
         Some(v) => v,
         None => {
             let v = trainer.validate()?;
-            log.write(&serde_json::json!({
-                "event": "val", "iteration": trainer.state().iteration, "val": v
-            }))?;
+            record_validation(trainer, &mut log, files, provenance, &v)?;
             v
         }
     };
+    // After the validation so that the checkpoint knows the best so far.
+    save_files(trainer, files, provenance)?;
     log.write(&serde_json::json!({
         "event": "end", "iteration": trainer.state().iteration, "wall_s": trainer.state().wall_s
     }))?;
@@ -306,5 +376,123 @@ mod tests {
             .is_err()
         );
         assert!(OptimConfig { batch: 0, ..c }.validate().is_err());
+    }
+
+    /// Minimises (w − 3)² by gradient steps; validation reports a scripted score sequence so
+    /// the best is known in advance.
+    struct Toy {
+        params: ParamSet,
+        opt: Adam,
+        state: RunState,
+        optim: OptimConfig,
+        script: Vec<f64>,
+    }
+
+    impl Toy {
+        fn new(script: Vec<f64>) -> Self {
+            let mut params = ParamSet::new();
+            params.add("w", &[1], vec![0.0], true).unwrap();
+            let opt = Adam::new(&params);
+            Toy {
+                params,
+                opt,
+                state: RunState::fresh(),
+                optim: OptimConfig {
+                    lr: 0.1,
+                    decay_epochs: vec![],
+                    epochs: 8,
+                    iters_per_epoch: 1,
+                    ..OptimConfig::default()
+                },
+                script,
+            }
+        }
+        fn w(&self) -> f32 {
+            self.params.get(0).data[0]
+        }
+    }
+
+    impl Trainable for Toy {
+        type Val = f64;
+        fn state(&self) -> &RunState {
+            &self.state
+        }
+        fn state_mut(&mut self) -> &mut RunState {
+            &mut self.state
+        }
+        fn optim(&self) -> &OptimConfig {
+            &self.optim
+        }
+        fn cadence(&self) -> (u64, u64) {
+            (2, 2)
+        }
+        fn step(&mut self) -> Result<f64> {
+            let w = self.w();
+            let mut g = crate::train::params::GradBuf::zeros(&self.params);
+            g.g[0].data[0] = 2.0 * (w - 3.0);
+            let lr = self.optim.lr_at(self.state.iteration);
+            self.opt.step(&mut self.params, &g, lr);
+            self.state.iteration += 1;
+            Ok(((w - 3.0) * (w - 3.0)) as f64)
+        }
+        fn validate(&self) -> Result<f64> {
+            Ok(self.script[(self.state.iteration / 2) as usize])
+        }
+        fn val_score(v: &f64) -> f64 {
+            *v
+        }
+        fn baseline(&self) -> Result<Option<f64>> {
+            Ok(None)
+        }
+        fn start_info(&self) -> serde_json::Value {
+            serde_json::Value::Null
+        }
+        fn save_checkpoint(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+            save_checkpoint(path, &self.params, &self.opt, &self.state, "{}", extra)
+        }
+        fn save_weights(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
+            self.params.save(path, extra)
+        }
+    }
+
+    #[test]
+    fn best_validation_weights_are_kept_across_sittings() {
+        let dir = std::env::temp_dir().join(format!("gpcd-best-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let files = RunFiles::in_dir(&dir, "toy.safetensors");
+        assert_eq!(files.best, dir.join("toy.best.safetensors"));
+        // Validations at iterations 2, 4, 6, 8 score 5, 2, NaN, 4: the best is iteration 4.
+        let script = vec![9.0, 5.0, 2.0, f64::NAN, 4.0];
+        let mut a = Toy::new(script.clone());
+        let stop_after_4 = std::cell::Cell::new(false);
+        run(
+            &mut a,
+            &files,
+            &BTreeMap::new(),
+            |it, _| stop_after_4.set(it >= 4),
+            &|| stop_after_4.get(),
+        )
+        .unwrap();
+        assert_eq!(a.state.best, Some((4, 2.0)));
+        let w4 = a.w();
+        // Second sitting: the best survives the checkpoint and NaN / worse scores do not
+        // replace it.
+        let mut b = Toy::new(script);
+        let (state, _) = load_checkpoint(&files.checkpoint, &mut b.params, &mut b.opt).unwrap();
+        assert_eq!(state.best, Some((4, 2.0)));
+        b.state = state;
+        run(&mut b, &files, &BTreeMap::new(), |_, _| {}, &|| false).unwrap();
+        assert_eq!(b.state.iteration, 8);
+        assert_eq!(b.state.best, Some((4, 2.0)));
+        let mut best = ParamSet::new();
+        best.add("w", &[1], vec![0.0], true).unwrap();
+        let meta = best.load_from(&files.best, true).unwrap();
+        assert_eq!(best.get(0).data[0], w4);
+        assert_ne!(b.w(), w4, "the latest weights moved on");
+        assert_eq!(meta.get("best_iteration").map(String::as_str), Some("4"));
+        let log = std::fs::read_to_string(&files.log).unwrap();
+        assert_eq!(log.matches(r#""event":"best""#).count(), 2, "{log}");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

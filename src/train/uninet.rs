@@ -24,9 +24,7 @@ use crate::train::graph::Graph;
 use crate::train::nets::uninet_forward;
 use crate::train::params::{Adam, GradBuf};
 use crate::train::tensor::Mat;
-use crate::train::trainer::{
-    OptimConfig, RunFiles, RunState, Trainable, load_checkpoint, save_checkpoint,
-};
+use crate::train::trainer::{OptimConfig, RunState, Trainable, load_checkpoint, save_checkpoint};
 use crate::util::Rng;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -193,11 +191,7 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
             cfg,
             net,
             opt,
-            state: RunState {
-                iteration: 0,
-                wall_s: 0.0,
-                sittings: 1,
-            },
+            state: RunState::fresh(),
             steps,
             activation,
             auction: AuctionConfig::default(),
@@ -396,6 +390,24 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
         Ok(x)
     }
 
+    /// Starts from trained UniNet weights (e.g. ones trained on another backbone) instead of
+    /// the identity initialisation; the architecture must match the config's. Call before
+    /// the first step (a later `resume` overrides it with the checkpoint's parameters).
+    pub fn start_from(&mut self, weights: &Path) -> Result<()> {
+        let net = UniNet::load(weights)?;
+        if net.cfg != self.cfg.uninet {
+            return Err(Error::Mismatch(format!(
+                "{}: UniNet architecture {:?} differs from the config's {:?}",
+                weights.display(),
+                net.cfg,
+                self.cfg.uninet
+            )));
+        }
+        self.net = net;
+        self.opt = Adam::new(&self.net.params);
+        Ok(())
+    }
+
     /// Writes the checkpoint (weights + optimiser + state + config) to `path`.
     pub fn save(&self, path: &Path, extra: &BTreeMap<String, String>) -> Result<()> {
         let mut meta = self.net.metadata();
@@ -454,13 +466,20 @@ impl<B: GradientField> Trainable for UniNetTrainer<'_, B> {
         })
     }
 
-    fn save_files(&self, files: &RunFiles, provenance: &BTreeMap<String, String>) -> Result<()> {
-        self.save(&files.checkpoint, provenance)?;
+    fn val_score(v: &Validation) -> f64 {
+        v.emd
+    }
+
+    fn save_checkpoint(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()> {
+        self.save(path, provenance)
+    }
+
+    fn save_weights(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()> {
         let mut meta = provenance.clone();
         meta.insert("backbone".into(), self.backbone.name().to_string());
         meta.insert("iteration".into(), self.state.iteration.to_string());
         meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
-        self.net.save(&files.weights, &meta)
+        self.net.save(path, &meta)
     }
 }
 
@@ -469,6 +488,7 @@ mod tests {
     use super::*;
     use crate::model::gpcdpp::tests::LaplacianField;
     use crate::train::data::CleanCloud;
+    use crate::train::trainer::RunFiles;
 
     fn fib_sphere(n: usize) -> Vec<Point3> {
         (0..n)
@@ -603,6 +623,22 @@ mod tests {
         let log = std::fs::read_to_string(&files.log).unwrap();
         assert_eq!(log.lines().filter(|l| l.contains("\"step\"")).count(), 3);
         assert!(log.contains("val_baseline"));
+        // The end-of-run validation is the best so far: its weights are the .best file.
+        assert_eq!(t.state.best.map(|b| b.0), Some(3));
+        assert_eq!(UniNet::load(&files.best).unwrap().params, t.net.params);
+        // Starting a new run from these weights (fine-tuning on another backbone).
+        let mut u = UniNetTrainer::new(&field, &data, tiny_cfg()).unwrap();
+        assert_ne!(u.net.params, t.net.params);
+        u.start_from(&files.weights).unwrap();
+        assert_eq!(u.net.params, t.net.params);
+        assert_eq!(u.opt, Adam::new(&u.net.params), "fresh optimiser state");
+        let mut wider = tiny_cfg();
+        wider.uninet.out_hidden += 8;
+        let mut w = UniNetTrainer::new(&field, &data, wider).unwrap();
+        assert!(
+            w.start_from(&files.weights).is_err(),
+            "architecture mismatch"
+        );
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
