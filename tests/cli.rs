@@ -3,36 +3,17 @@
 
 use gpcd::geometry::{PointCloud, primitives};
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-struct Out {
-    code: i32,
-    stdout: String,
-    stderr: String,
-}
+mod cli_support;
+use cli_support::{Out, Shared, run_gpcd, scratch_dir};
 
 fn gpcd(args: &[&str], cwd: &Path) -> Out {
-    let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
-        .args(args)
-        .current_dir(cwd)
-        .env_remove("RUST_LOG")
-        .env("GPCD_LOG", "error")
-        // The procedural fallback, whatever this machine has in ../shared.
-        .env("GPCD_SHARED_DIR", cwd.join("no-shared-here"))
-        .output()
-        .expect("run gpcd");
-    Out {
-        code: o.status.code().unwrap_or(-1),
-        stdout: String::from_utf8_lossy(&o.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&o.stderr).into_owned(),
-    }
+    // The procedural fallback, whatever this machine has in ../shared.
+    run_gpcd(args, cwd, Shared::Hidden)
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gpcd-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch_dir("cli", name)
 }
 
 /// Exit code 2, exactly one stderr line `error: …` containing `want`, no panic.

@@ -2,34 +2,16 @@
 //! kept), the paper protocol, the JSON summary line, and one-line errors for bad input.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
-struct Out {
-    code: i32,
-    stdout: String,
-    stderr: String,
-}
+mod cli_support;
+use cli_support::{Out, Shared, run_gpcd, scratch_dir};
 
 fn gpcd(args: &[&str], cwd: &Path) -> Out {
-    let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
-        .args(args)
-        .current_dir(cwd)
-        .env_remove("RUST_LOG")
-        .env("GPCD_LOG", "error")
-        .output()
-        .expect("run gpcd");
-    Out {
-        code: o.status.code().unwrap_or(-1),
-        stdout: String::from_utf8_lossy(&o.stdout).into_owned(),
-        stderr: String::from_utf8_lossy(&o.stderr).into_owned(),
-    }
+    run_gpcd(args, cwd, Shared::AsFound)
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gpcd-denoise-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    scratch_dir("denoise", name)
 }
 
 /// A noisy sphere of `n` points as .xyz text with an extra intensity column.

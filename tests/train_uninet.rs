@@ -8,13 +8,11 @@ use gpcd::train::uninet::UniNetTrainConfig;
 use gpcd::util::Rng;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::process::Command;
+
+mod cli_support;
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("gpcd-train-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+    cli_support::scratch_dir("train", name)
 }
 
 fn repo() -> PathBuf {
@@ -120,16 +118,8 @@ fn test_shapes_are_never_training_sources() {
 }
 
 fn gpcd(args: &[&str], cwd: &Path) -> (i32, String) {
-    let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
-        .args(args)
-        .current_dir(cwd)
-        .env("GPCD_LOG", "error")
-        .output()
-        .unwrap();
-    (
-        o.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&o.stderr).into_owned(),
-    )
+    let o = cli_support::run_gpcd(args, cwd, cli_support::Shared::AsFound);
+    (o.code, o.stderr)
 }
 
 #[test]
@@ -143,6 +133,10 @@ fn train_command_rejects_bad_inputs_with_one_line() {
         (vec!["--config", "missing.toml"], "missing.toml"),
         (vec!["--resume", "nope.safetensors"], "nope.safetensors"),
         (vec!["--minutes=-3"], "minutes"),
+        (
+            vec!["--init", "none-uninet.safetensors"],
+            "none-uninet.safetensors",
+        ),
         (
             vec!["--backbone-weights", "none.safetensors"],
             "none.safetensors",

@@ -319,6 +319,11 @@ fn uninet(args: UninetArgs) -> anyhow::Result<()> {
     cfg.optim.validate()?;
     cfg.patch.validate()?;
     check_common(args.minutes, args.resume.as_deref())?;
+    if let Some(w) = &args.init
+        && !w.is_file()
+    {
+        bail!("--init {}: no such UniNet weights file", w.display());
+    }
     let out = args
         .out
         .clone()
