@@ -9,8 +9,8 @@
 //! ```
 //! `--figures` writes `seconds-per-cloud.png` (a time histogram per method) and, with
 //! `--gt-dir`, one comparison strip per input whose GT (same file name) exists.
-//! A method may carry parameters: `jet:k=30,degree=2` (separate methods with `;` when any
-//! has parameters: `jet:k=30;bilateral`). Seconds per cloud are the engine's
+//! A method may carry parameters: `jet:k=30,degree=2,bilateral` (the registry's
+//! `name[:key=value,...]` list syntax; `;` also separates methods). Seconds per cloud are the engine's
 //! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
 
 use gpcd::denoise::registry::{self, MethodSpec};
@@ -21,21 +21,16 @@ use gpcd::render::plot::{HistogramOptions, histogram_stack};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-fn parse_method(s: &str) -> anyhow::Result<(String, MethodSpec)> {
-    let (name, params) = s.split_once(':').unwrap_or((s, ""));
-    let mut spec = MethodSpec::named(name);
-    for kv in params.split(',').filter(|p| !p.is_empty()) {
-        let (k, v) = kv
-            .split_once('=')
-            .ok_or_else(|| anyhow::anyhow!("method parameter {kv:?} is not key=value"))?;
-        spec.params.push((k.to_string(), v.to_string()));
+/// The output folder name of a method: its name plus `_key-value` per parameter.
+fn label(spec: &MethodSpec) -> String {
+    let mut l = spec.name.clone();
+    if let Some(stem) = spec.weights.as_ref().and_then(|w| w.file_stem()) {
+        l.push_str(&format!("_w-{}", stem.to_string_lossy()));
     }
-    let label = if params.is_empty() {
-        name.to_string()
-    } else {
-        format!("{name}_{}", params.replace(['=', ','], "-"))
-    };
-    Ok((label, spec))
+    for (k, v) in &spec.params {
+        l.push_str(&format!("_{}", MethodSpec::param_label(k, v)));
+    }
+    l
 }
 
 fn main() -> anyhow::Result<()> {
@@ -66,19 +61,16 @@ fn main() -> anyhow::Result<()> {
     if inputs.is_empty() {
         anyhow::bail!("no input .xyz files given");
     }
-    // Method names like "jet:k=30" split on ';' so parameters can use ','.
+    // `;` separates methods as well as `,` (kept for older command lines).
     let methods: Vec<(String, MethodSpec)> = methods
         .split(';')
-        .flat_map(|group| {
-            if group.contains(':') {
-                vec![group.to_string()]
-            } else {
-                group.split(',').map(str::to_string).collect()
-            }
-        })
-        .filter(|m| !m.is_empty())
-        .map(|m| parse_method(&m))
-        .collect::<anyhow::Result<_>>()?;
+        .filter(|g| !g.trim().is_empty())
+        .map(MethodSpec::parse_list)
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .flatten()
+        .map(|spec| (label(&spec), spec))
+        .collect();
     let clouds: Vec<(String, PointCloud)> = inputs
         .iter()
         .map(|p| -> anyhow::Result<_> {

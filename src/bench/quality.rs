@@ -199,7 +199,7 @@ pub fn tag(spec: &MethodSpec, protocol: Protocol) -> String {
             "iterations" => {}
             "precision" if v == "f32" => {}
             "precision" => t.push_str(&format!("_{v}")),
-            _ => t.push_str(&format!("_{k}-{v}")),
+            _ => t.push_str(&format!("_{}", MethodSpec::param_label(k, v))),
         }
     }
     t

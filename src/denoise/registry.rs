@@ -6,7 +6,7 @@ use crate::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, Statis
 use crate::denoise::laplacian::Laplacian;
 use crate::error::{Error, Result};
 use crate::model::protocol::{CloudMethod, EngineMethod, Protocol};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// A method request: its name plus optional weights and `key=value` parameters.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -20,6 +20,19 @@ pub struct MethodSpec {
 }
 
 impl MethodSpec {
+    /// `key-value` for folder names and labels; a value that names a file (contains a path
+    /// separator or ends in `.safetensors`) contributes its file stem only.
+    pub fn param_label(key: &str, value: &str) -> String {
+        let path = Path::new(value);
+        let v = if value.contains(['/', '\\']) || value.ends_with(".safetensors") {
+            path.file_stem()
+                .map_or(value.into(), |s| s.to_string_lossy().into_owned())
+        } else {
+            value.to_string()
+        };
+        format!("{key}-{v}")
+    }
+
     /// A spec with just a name.
     pub fn named(name: &str) -> Self {
         MethodSpec {
@@ -202,6 +215,17 @@ pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn Clou
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn parameter_labels_keep_file_stems_only() {
+        assert_eq!(MethodSpec::param_label("k", "30"), "k-30");
+        assert_eq!(
+            MethodSpec::param_label("backbone_weights", "/a/b/psr-scratch.safetensors"),
+            "backbone_weights-psr-scratch"
+        );
+        assert_eq!(MethodSpec::param_label("w", "x.safetensors"), "w-x");
+        assert_eq!(MethodSpec::param_label("sigma", "0.5"), "sigma-0.5");
+    }
 
     #[test]
     fn method_specs_parse_with_parameters_and_weights() {
