@@ -377,6 +377,8 @@ fn uninet_on<B: GradientField>(
         args.minutes,
         &[
             ("backbone_weights", weights.display().to_string()),
+            // Where `gpcd-*` finds this backbone when the UniNet is shipped next to it.
+            ("backbone_file", backbone_file_name(args)),
             (
                 "init",
                 args.init
@@ -395,6 +397,18 @@ fn uninet_on<B: GradientField>(
     println!("weights: {}", files.weights.display());
     println!("resume:  --resume {}", files.checkpoint.display());
     Ok(())
+}
+
+/// The `backbone_file` metadata of a UniNet: the file name of `--backbone-weights` when that
+/// is not the published file (empty = the published weights).
+fn backbone_file_name(args: &UninetArgs) -> String {
+    let published = format!("{}-denoise.safetensors", args.backbone.name());
+    args.backbone_weights
+        .as_deref()
+        .and_then(Path::file_name)
+        .map(|n| n.to_string_lossy().into_owned())
+        .filter(|n| *n != published)
+        .unwrap_or_default()
 }
 
 /// The backbone weights file: the given one, or the published file in ../shared/models.

@@ -203,7 +203,7 @@ fn backbone_file(spec: &MethodSpec, uninet_path: &Path) -> Result<Option<PathBuf
         return Ok(Some(PathBuf::from(p)));
     }
     let file = crate::train::params::TensorFile::read(uninet_path)?;
-    if let Some(f) = file.metadata.get("backbone_file") {
+    if let Some(f) = file.metadata.get("backbone_file").filter(|f| !f.is_empty()) {
         let dir = uninet_path
             .parent()
             .map(Path::to_path_buf)
@@ -559,5 +559,32 @@ pub(crate) mod tests {
             assert_eq!(out.points.len(), noisy.len());
             assert!(out.points.iter().flatten().all(|v| v.is_finite()));
         }
+    }
+
+    #[test]
+    fn a_uninet_finds_its_backbone_file_next_to_it() {
+        use crate::train::backbones::{Arch, TapeBackbone};
+        let dir = std::env::temp_dir().join(format!("gpcd-bbfile-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let uni = dir.join("uninet-x.safetensors");
+        let mut meta = std::collections::BTreeMap::new();
+        meta.insert("backbone_file".to_string(), "psr-x.safetensors".to_string());
+        random_uninet().save(&uni, &meta).unwrap();
+        let mut spec = MethodSpec::named("gpcd-psr");
+        spec.weights = Some(uni.clone());
+        // Named but absent: a clear error naming the file.
+        let err = build_denoiser(&spec).err().expect("missing backbone file");
+        assert!(err.to_string().contains("psr-x.safetensors"), "{err}");
+        // Present: loads (random PSR-architecture weights written by the trainer's form).
+        let bb =
+            TapeBackbone::init(Arch::Psr, TapeBackbone::published_encoder(Arch::Psr), 1).unwrap();
+        bb.save(&dir.join("psr-x.safetensors"), &Default::default())
+            .unwrap();
+        let d = build_denoiser(&spec)
+            .unwrap()
+            .expect("gpcd-psr is a GPCD++ method");
+        assert_eq!(d.name(), "gpcd-psr");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
