@@ -7,7 +7,7 @@
 //! graph alone (Morton-sorted and random order) and the network on precomputed geometry.
 
 use gpcd::geometry::Point3;
-use gpcd::geometry::knn::knn_self;
+use gpcd::geometry::knn::{knn_self, knn_self_tree};
 use gpcd::model::kernels::thread_cpu_ns;
 use gpcd::model::uninet::{UniGeometry, UniNet};
 use std::path::PathBuf;
@@ -37,9 +37,10 @@ fn run() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let n: usize = args.first().map_or(10_000, |s| s.parse().expect("N"));
     let reps: usize = args.get(1).map_or(30, |s| s.parse().expect("REPS"));
-    let weights = args
-        .get(2)
-        .map_or(PathBuf::from("models/uninet-psr.safetensors"), PathBuf::from);
+    let weights = args.get(2).map_or(
+        PathBuf::from("models/uninet-psr.safetensors"),
+        PathBuf::from,
+    );
     let net = UniNet::load(&weights).unwrap_or_else(|e| panic!("{e}"));
     let cloud = gpcd::bench::speed::test_cloud(n, 7);
     println!(
@@ -52,6 +53,12 @@ fn run() {
         let q = |v: f32| ((v + 2.0) * 64.0) as u32;
         (q(p[2]), q(p[1]), q(p[0]))
     });
+    if std::env::var("UNINET_SPEED_KNN_ONLY").is_ok() {
+        time("knn_self k=8 (random order)", reps, || {
+            std::hint::black_box(knn_self(&cloud, net.cfg.k, false));
+        });
+        return;
+    }
     time("uninet forward (input order)", reps, || {
         std::hint::black_box(net.forward(&cloud).unwrap());
     });
@@ -61,6 +68,14 @@ fn run() {
     time("knn_self k=8 (sorted)", reps, || {
         std::hint::black_box(knn_self(&sorted, net.cfg.k, false));
     });
+    for k in [1, 8, 16, 32] {
+        time(&format!("knn_self_tree k={k} (random order)"), reps, || {
+            std::hint::black_box(knn_self_tree(&cloud, k, false));
+        });
+        time(&format!("knn_self k={k} (random order)"), reps, || {
+            std::hint::black_box(knn_self(&cloud, k, false));
+        });
+    }
     time("UniGeometry::new (sorted)", reps, || {
         std::hint::black_box(UniGeometry::new(&sorted, net.cfg.k).unwrap());
     });

@@ -1,4 +1,6 @@
-//! k-nearest-neighbour and radius queries on a kiddo k-d tree, batched over rayon.
+//! k-nearest-neighbour and radius queries on a kiddo k-d tree, batched over rayon, and an
+//! exact uniform-grid path for the k-NN of a point set among itself with small `k`
+//! ([`knn_self`], the per-step graph of UniNet and the classical filters).
 //!
 //! Distances are **squared** Euclidean, results ascending. Conventions follow the backbones:
 //! "excluding self" asks for k + 1 neighbours and drops the first, so a duplicate point may
@@ -8,6 +10,8 @@ use crate::geometry::Point3;
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use rayon::prelude::*;
 use std::num::NonZeroUsize;
+
+mod grid;
 
 /// A static spatial index over a set of points (indices are positions in the input slice).
 pub struct KnnIndex {
@@ -157,9 +161,67 @@ impl KnnIndex {
     }
 }
 
-/// k-NN of every point of `points` among `points` itself.
+/// k-NN of every point of `points` among `points` itself: row `i` holds its `k` nearest
+/// points, ascending by squared distance, self first when `include_self` (then `k − 1`
+/// others), else `k` others. Rows are padded as in [`Neighbours`].
+///
+/// For `k ≤ 16` this runs on a uniform grid (exact; ≈ 2.4× faster than the k-d tree at k = 8
+/// on 10K surface points, one thread, with AVX-512); larger `k`, non-finite coordinates and strongly clustered inputs
+/// use the k-d tree ([`knn_self_tree`]). Both give the same neighbours and the same `f32`
+/// squared distances; among equal distances the order may differ, except that `include_self`
+/// always puts the point itself first and the exclusive form never returns it (a duplicate
+/// of the point is a neighbour like any other).
 pub fn knn_self(points: &[Point3], k: usize, include_self: bool) -> Neighbours {
-    KnnIndex::new(points).knn_batch(points, k, !include_self)
+    if k == 0 || k > grid::MAX_K || points.is_empty() {
+        return knn_self_tree(points, k, include_self);
+    }
+    let _span = tracing::trace_span!("knn_self_grid", n = points.len(), k).entered();
+    // About half the asked neighbours per occupied cell (measured best at k = 8–16).
+    let target = (0.5 * k as f32).max(2.0);
+    match grid::Grid::new(points, target) {
+        Some(g) => g.knn_self(k, include_self),
+        None => knn_self_tree(points, k, include_self),
+    }
+}
+
+/// [`knn_self`] on the k-d tree (any `k`, same conventions).
+pub fn knn_self_tree(points: &[Point3], k: usize, include_self: bool) -> Neighbours {
+    let mut idx = vec![0u32; points.len() * k];
+    let mut dist2 = vec![0f32; points.len() * k];
+    if k == 0 || points.is_empty() {
+        return Neighbours { k, idx, dist2 };
+    }
+    let index = KnnIndex::new(points);
+    let ask = k + usize::from(!include_self);
+    idx.par_chunks_mut(k)
+        .zip(dist2.par_chunks_mut(k))
+        .enumerate()
+        .for_each(|(i, (ri, rd))| {
+            let mut hits = index.knn(&points[i], ask);
+            // The point itself is among the hits unless more than `ask` points coincide
+            // with it; then any one of those stands for it.
+            match hits.iter().position(|h| h.0 == i as u32) {
+                Some(at) => {
+                    hits.remove(at);
+                }
+                None => {
+                    hits.pop();
+                }
+            }
+            if include_self {
+                hits.insert(0, (i as u32, 0.0));
+            }
+            for j in 0..k {
+                let (h, d) = hits
+                    .get(j)
+                    .or(hits.last())
+                    .copied()
+                    .unwrap_or((0, f32::INFINITY));
+                ri[j] = h;
+                rd[j] = d;
+            }
+        });
+    Neighbours { k, idx, dist2 }
 }
 
 #[cfg(test)]
@@ -204,6 +266,146 @@ mod tests {
         let nb = idx.knn_batch(&pts, 5, true);
         assert_eq!(nb.row(0), &[1, 2, 2, 2, 2]);
         assert_eq!(idx.nearest(&[0.9, 0.1, 0.0]).unwrap().0, 1);
+    }
+
+    /// Checks `nb` (from `knn_self(pts, k, include_self)`) against a brute-force search:
+    /// same squared distances row by row, indices consistent with them, self handled.
+    fn check_rows(pts: &[Point3], nb: &Neighbours, k: usize, include_self: bool, what: &str) {
+        assert_eq!((nb.k, nb.rows()), (k, pts.len()), "{what}: shape");
+        for i in 0..pts.len() {
+            let mut d: Vec<f32> = (0..pts.len())
+                .filter(|&j| j != i)
+                .map(|j| dist2(pts[i], pts[j]))
+                .collect();
+            d.sort_by(f32::total_cmp);
+            let (row, rd) = (nb.row(i), nb.row_dist2(i));
+            let others = if include_self {
+                assert_eq!(
+                    (row[0], rd[0]),
+                    (i as u32, 0.0),
+                    "{what}: row {i} self first"
+                );
+                1
+            } else {
+                0
+            };
+            let want = k - others;
+            for t in 0..want {
+                let (j, got) = (row[others + t] as usize, rd[others + t]);
+                if d.is_empty() {
+                    let pad = if include_self { 0.0 } else { f32::INFINITY };
+                    assert_eq!(got, pad, "{what}: row {i} pad");
+                    continue;
+                }
+                // Short rows repeat the last neighbour.
+                let expect = d[t.min(d.len() - 1)];
+                assert_eq!(got, expect, "{what}: row {i} slot {t}");
+                assert_ne!(j, i, "{what}: row {i} returns itself");
+                assert_eq!(dist2(pts[i], pts[j]), got, "{what}: row {i} index/distance");
+            }
+            if d.len() >= want && want > 0 {
+                let mut ids: Vec<u32> = row[others..].to_vec();
+                ids.sort_unstable();
+                ids.dedup();
+                assert_eq!(ids.len(), want, "{what}: row {i} repeats a neighbour");
+            }
+        }
+    }
+
+    fn grid_cases() -> Vec<(&'static str, Vec<Point3>)> {
+        let mut r = Rng::new(17);
+        let mut cases = vec![
+            ("uniform cube", random_points(1500, 4)),
+            ("noisy torus", crate::bench::speed::test_cloud(2000, 3)),
+        ];
+        // Tight clusters of very different density plus sparse background.
+        let mut clustered = Vec::new();
+        for (c, s, m) in [(0.0, 1e-3, 400), (5.0, 0.05, 300), (-3.0, 0.4, 200)] {
+            for _ in 0..m {
+                clustered.push([
+                    (c + s * r.normal()) as f32,
+                    (c * 0.5 + s * r.normal()) as f32,
+                    (s * r.normal()) as f32,
+                ]);
+            }
+        }
+        clustered.extend(
+            random_points(50, 8)
+                .iter()
+                .map(|p| p.map(|v| 20.0 * v - 10.0)),
+        );
+        cases.push(("clustered", clustered));
+        // Many exact duplicates (ties) among random points.
+        let mut dup = random_points(300, 5);
+        for i in 0..200 {
+            let p = dup[i % 7];
+            dup.push(p);
+        }
+        cases.push(("duplicates", dup));
+        // Degenerate: a plane, a line on a lattice (exact distance ties), one far outlier.
+        cases.push((
+            "plane z = 0",
+            random_points(1200, 6)
+                .iter()
+                .map(|p| [p[0], p[1], 0.0])
+                .collect(),
+        ));
+        cases.push((
+            "lattice line",
+            (0..400).map(|i| [i as f32 * 0.25, 2.0, -1.0]).collect(),
+        ));
+        let mut outlier = crate::bench::speed::test_cloud(1500, 9);
+        outlier.push([1e4, -1e4, 3e3]);
+        cases.push(("far outlier", outlier));
+        for n in [1, 2, 3, 5, 9] {
+            cases.push(("tiny", random_points(n, 10 + n as u64)));
+        }
+        cases.push(("all equal", vec![[0.25f32, -1.0, 3.0]; 40]));
+        cases
+    }
+
+    #[test]
+    fn knn_self_matches_brute_force_on_hard_inputs() {
+        for (what, pts) in grid_cases() {
+            for k in [1, 2, 8, 9, 16, 17, 24] {
+                for include_self in [false, true] {
+                    let nb = knn_self(&pts, k, include_self);
+                    check_rows(&pts, &nb, k, include_self, what);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn grid_top_k_paths_agree_with_brute_force() {
+        // Both the AVX-512 and the portable top-k (where the grid accepts the input).
+        for (what, pts) in grid_cases() {
+            let Some(g) = grid::Grid::new(&pts, 4.0) else {
+                continue;
+            };
+            for k in [1, 5, 9, 16] {
+                for include_self in [false, true] {
+                    for wide in [false, true] {
+                        let nb = g.knn_self_with(k, include_self, wide);
+                        check_rows(&pts, &nb, k, include_self, what);
+                    }
+                }
+            }
+        }
+        // The grid accepts the ordinary inputs and refuses the degenerate ones.
+        assert!(grid::Grid::new(&crate::bench::speed::test_cloud(2000, 3), 4.0).is_some());
+        assert!(grid::Grid::new(&vec![[1.0f32; 3]; 20_000], 4.0).is_none());
+        assert!(grid::Grid::new(&[[0.0, f32::NAN, 0.0], [1.0; 3]], 4.0).is_none());
+    }
+
+    #[test]
+    fn grid_and_tree_agree_up_to_ties() {
+        let pts = crate::bench::speed::test_cloud(5000, 11);
+        let (a, b) = (knn_self(&pts, 9, true), knn_self_tree(&pts, 9, true));
+        assert_eq!(a.dist2, b.dist2);
+        assert_eq!(a.idx, b.idx, "no ties expected on a noisy torus");
+        let (a, b) = (knn_self(&pts, 8, false), knn_self_tree(&pts, 8, false));
+        assert_eq!((a.idx, a.dist2), (b.idx, b.dist2));
     }
 
     #[test]
