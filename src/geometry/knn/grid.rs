@@ -34,8 +34,6 @@ pub(super) struct Grid {
     pts: Vec<Point3>,
     /// Input index of every entry of `pts`.
     ids: Vec<u32>,
-    /// Position in `pts` of every input point.
-    pos: Vec<u32>,
     /// Slack (model units) subtracted from the distance to the unscanned region, covering
     /// rounding in the cell assignment.
     margin: f32,
@@ -81,8 +79,11 @@ impl Grid {
         for round in 0..3 {
             dims = Self::dims_for(&ext, &mut cell, max_cells);
             let inv = 1.0 / cell;
+            let cells = dims[0] * dims[1] * dims[2];
             counts.clear();
-            counts.resize(dims[0] * dims[1] * dims[2], 0);
+            // One spare slot: `counts` becomes `start` (cells + 1 values) in place below.
+            counts.reserve_exact(cells + 1);
+            counts.resize(cells, 0);
             for (key, p) in keys.iter_mut().zip(points) {
                 *key = Self::key(p, &lo, inv, &dims) as u32;
                 counts[*key as usize] += 1;
@@ -103,24 +104,26 @@ impl Grid {
         if load > 16 * target as u64 * n as u64 + 4096 {
             return None;
         }
-        let mut start = Vec::with_capacity(counts.len() + 1);
+        // Counts → exclusive prefix sums (each cell's write cursor) → after the scatter each
+        // cell's end; a leading 0 then makes them the cell starts. One cell array in all
+        // (cells can be up to 8n: the memory that matters for big tiles).
+        let mut start = counts;
         let mut acc = 0u32;
-        start.push(0);
-        for c in &counts {
-            acc += c;
-            start.push(acc);
+        for c in start.iter_mut() {
+            let count = *c;
+            *c = acc;
+            acc += count;
         }
-        let mut fill = start[..counts.len()].to_vec();
         let mut pts = vec![[0f32; 3]; n];
         let mut ids = vec![0u32; n];
-        let mut pos = vec![0u32; n];
         for (i, (p, &key)) in points.iter().zip(&keys).enumerate() {
-            let s = fill[key as usize];
-            fill[key as usize] += 1;
+            let s = start[key as usize];
+            start[key as usize] += 1;
             pts[s as usize] = *p;
             ids[s as usize] = i as u32;
-            pos[i] = s;
         }
+        drop(keys);
+        start.insert(0, 0);
         Some(Grid {
             origin: lo,
             inv: 1.0 / cell,
@@ -129,7 +132,6 @@ impl Grid {
             start,
             pts,
             ids,
-            pos,
             margin: 4e-6 * (mag + big) + f32::MIN_POSITIVE,
         })
     }
@@ -368,42 +370,61 @@ impl Grid {
     ) -> super::Neighbours {
         let n = self.pts.len();
         let m = k - usize::from(include_self);
-        let mut sidx = vec![0u32; n * k];
-        let mut sd2 = vec![0f32; n * k];
+        // Rows are computed in cell order (neighbouring queries share their candidate block)
+        // and written straight to their input-order slots: `ids` is a permutation of 0..n, so
+        // every output row has exactly one writer and no second n × k buffer is needed.
+        let mut idx = vec![0u32; n * k];
+        let mut dist2 = vec![0f32; n * k];
+        let out_i = RowsPtr(idx.as_mut_ptr());
+        let out_d = RowsPtr(dist2.as_mut_ptr());
         #[cfg(target_arch = "x86_64")]
         let wide = allow_wide && m <= 16 && crate::model::kernels::has_avx512();
         #[cfg(not(target_arch = "x86_64"))]
         let wide = false && allow_wide;
-        sidx.par_chunks_mut(k)
-            .zip(sd2.par_chunks_mut(k))
-            .enumerate()
-            .with_min_len(256)
-            .for_each_init(
-                || (Best::new(m), Block::new()),
-                |(best, block), (q, (ri, rd))| {
-                    #[cfg(target_arch = "x86_64")]
-                    if wide {
-                        // SAFETY: AVX-512F is present (checked above) and m ≤ 16.
-                        unsafe { self.row_avx512(q, m, block, include_self, ri, rd) };
-                        return;
-                    }
-                    let _ = wide;
-                    self.row(q, block, best, include_self, ri, rd);
-                },
-            );
-        // Back to input order.
-        let mut idx = vec![0u32; n * k];
-        let mut dist2 = vec![0f32; n * k];
-        idx.par_chunks_mut(k)
-            .zip(dist2.par_chunks_mut(k))
-            .zip(self.pos.par_iter())
-            .with_min_len(1024)
-            .for_each(|((ri, rd), &s)| {
-                let s = s as usize;
-                ri.copy_from_slice(&sidx[s * k..(s + 1) * k]);
-                rd.copy_from_slice(&sd2[s * k..(s + 1) * k]);
-            });
+        (0..n).into_par_iter().with_min_len(256).for_each_init(
+            || (Best::new(m), Block::new()),
+            |(best, block), q| {
+                let row = self.ids[q] as usize;
+                debug_assert!(row < n);
+                // SAFETY: `row < n` (ids holds input indices) and `ids` is a permutation, so
+                // the k-slices [row·k, row·k + k) of the two buffers are in bounds and
+                // written by this task alone; both buffers outlive the parallel loop.
+                let (ri, rd) = unsafe {
+                    (
+                        std::slice::from_raw_parts_mut(out_i.at(row * k), k),
+                        std::slice::from_raw_parts_mut(out_d.at(row * k), k),
+                    )
+                };
+                #[cfg(target_arch = "x86_64")]
+                if wide {
+                    // SAFETY: AVX-512F is present (checked above) and m ≤ 16.
+                    unsafe { self.row_avx512(q, m, block, include_self, ri, rd) };
+                    return;
+                }
+                let _ = wide;
+                self.row(q, block, best, include_self, ri, rd);
+            },
+        );
         super::Neighbours { k, idx, dist2 }
+    }
+}
+
+/// A raw output pointer shared by the parallel row writers of [`Grid::knn_self_with`].
+#[derive(Clone, Copy)]
+struct RowsPtr<T>(*mut T);
+
+// SAFETY: the writers touch disjoint rows (see the use site).
+unsafe impl<T: Send> Send for RowsPtr<T> {}
+unsafe impl<T: Send> Sync for RowsPtr<T> {}
+
+impl<T> RowsPtr<T> {
+    /// `self + offset`.
+    ///
+    /// # Safety
+    /// `offset` must lie within the allocation the pointer came from.
+    unsafe fn at(self, offset: usize) -> *mut T {
+        // SAFETY: guaranteed by the caller.
+        unsafe { self.0.add(offset) }
     }
 }
 
