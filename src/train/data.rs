@@ -6,7 +6,7 @@
 //! (unit-sphere units); keep the `patch_size` noisy points nearest the noisy seed (the same as
 //! taking the seed's kNN in a fully noised cloud, without noising the whole cloud); apply a
 //! random scale U(s_min, s_max) and a uniformly random rotation; centre on the noisy seed
-//! (the Score protocol's patch frame). Every random choice comes from
+//! (the Score protocol's patch frame) unless `centre = false` (PSR, which sees whole clouds). Every random choice comes from
 //! `Rng::stream(seed, index)`, so patch `index` is the same in every run and on any number
 //! of threads — which is what makes training deterministic and resumable.
 //!
@@ -59,6 +59,16 @@ pub struct PatchConfig {
     pub scale: [f32; 2],
     /// Uniformly random rotation (true).
     pub rotate: bool,
+    /// Centre the patch on its noisy seed (true: the Score protocol, which denoises centred
+    /// patches). False keeps the cloud's unit-sphere frame (scaled and rotated about the
+    /// origin): what PSR needs, since it runs on whole clouds and its encoder sees absolute
+    /// coordinates. Absent from the serialised config when true, so older runs still resume.
+    #[serde(skip_serializing_if = "is_true")]
+    pub centre: bool,
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 impl Default for PatchConfig {
@@ -68,6 +78,7 @@ impl Default for PatchConfig {
             sigma: [0.005, 0.02],
             scale: [0.8, 1.2],
             rotate: true,
+            centre: true,
         }
     }
 }
@@ -189,6 +200,7 @@ pub fn make_patch(cloud: &CleanCloud, cfg: &PatchConfig, seed: u64, index: u64) 
         .collect();
     // The seed is the first candidate (distance 0); keep the nearest noisy points to it.
     let s = noisy_all[0];
+    let origin = if cfg.centre { s } else { [0.0; 3] };
     let mut order: Vec<usize> = (0..cand.len()).collect();
     order.sort_by(|&a, &b| {
         dist2(noisy_all[a], s)
@@ -198,9 +210,9 @@ pub fn make_patch(cloud: &CleanCloud, cfg: &PatchConfig, seed: u64, index: u64) 
     order.truncate(size);
     let frame = |p: Point3| -> Point3 {
         let q = [
-            (p[0] - s[0]) * scale,
-            (p[1] - s[1]) * scale,
-            (p[2] - s[2]) * scale,
+            (p[0] - origin[0]) * scale,
+            (p[1] - origin[1]) * scale,
+            (p[2] - origin[2]) * scale,
         ];
         rotate(&rot, q)
     };
@@ -552,6 +564,42 @@ mod tests {
         assert!(a.sigma >= 0.005 && a.sigma <= 0.02);
         // Centred on the noisy seed: the first point of the patch.
         assert!(a.noisy.iter().any(|p| p == &[0.0, 0.0, 0.0]));
+        // Uncentred: the same points in the cloud's own frame (here, on the unit sphere), the
+        // rest of the random stream unchanged.
+        let u = make_patch(
+            &cloud,
+            &PatchConfig {
+                centre: false,
+                ..cfg.clone()
+            },
+            5,
+            17,
+        );
+        assert_eq!(u.sigma, a.sigma);
+        let shift: Vec<f32> = (0..3).map(|k| u.noisy[0][k] - a.noisy[0][k]).collect();
+        for (pu, pa) in u.noisy.iter().zip(&a.noisy) {
+            for k in 0..3 {
+                assert!((pu[k] - pa[k] - shift[k]).abs() < 1e-5);
+            }
+        }
+        for c in &u.clean {
+            let r = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
+            assert!(
+                (r - 1.0).abs() < 1e-3,
+                "clean point off the unit sphere: {r}"
+            );
+        }
+        // The default serialises as before (old checkpoints' configs still match).
+        let json = serde_json::to_string(&PatchConfig::default()).unwrap();
+        assert!(!json.contains("centre"), "{json}");
+        assert!(
+            serde_json::to_string(&PatchConfig {
+                centre: false,
+                ..PatchConfig::default()
+            })
+            .unwrap()
+            .contains("\"centre\":false")
+        );
     }
 
     #[test]
