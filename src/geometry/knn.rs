@@ -146,18 +146,23 @@ impl KnnIndex {
                 } else {
                     &hits[..]
                 };
-                for j in 0..k {
-                    // Pad short rows with the last neighbour (or the query's own first hit).
-                    let (i, d) = hits
-                        .get(j)
-                        .or(hits.last())
-                        .copied()
-                        .unwrap_or((0, f32::INFINITY));
-                    ri[j] = i;
-                    rd[j] = d;
-                }
+                fill_row(hits, ri, rd);
             });
         Neighbours { k, idx, dist2 }
+    }
+}
+
+/// Writes one k-NN row from `hits` (nearest first), padding a short row with its last hit
+/// (an empty one with index 0 at infinite distance).
+fn fill_row(hits: &[(u32, f32)], ri: &mut [u32], rd: &mut [f32]) {
+    for (j, (slot_i, slot_d)) in ri.iter_mut().zip(rd.iter_mut()).enumerate() {
+        let (h, d) = hits
+            .get(j)
+            .or(hits.last())
+            .copied()
+            .unwrap_or((0, f32::INFINITY));
+        *slot_i = h;
+        *slot_d = d;
     }
 }
 
@@ -211,15 +216,7 @@ pub fn knn_self_tree(points: &[Point3], k: usize, include_self: bool) -> Neighbo
             if include_self {
                 hits.insert(0, (i as u32, 0.0));
             }
-            for j in 0..k {
-                let (h, d) = hits
-                    .get(j)
-                    .or(hits.last())
-                    .copied()
-                    .unwrap_or((0, f32::INFINITY));
-                ri[j] = h;
-                rd[j] = d;
-            }
+            fill_row(&hits, ri, rd);
         });
     Neighbours { k, idx, dist2 }
 }
