@@ -4,7 +4,6 @@
 use gpcd::bench::quality::{self, FigureOptions, QualityConfig};
 use gpcd::denoise::registry::MethodSpec;
 use gpcd::geometry::{PointCloud, primitives, sampling};
-use gpcd::model::protocol::Protocol;
 use gpcd::render::Image;
 use gpcd::render::figure::colorbar_panel;
 use std::path::{Path, PathBuf};
@@ -34,20 +33,16 @@ fn layout(root: &Path) -> PathBuf {
 
 fn config(data: PathBuf, fig: PathBuf) -> QualityConfig {
     QualityConfig {
-        data,
-        methods: MethodSpec::parse_list("laplacian:k=8,bilateral").unwrap(),
         resolutions: vec![N as u32],
         noises: vec!["0.02".into()],
-        shapes: None,
-        protocol: Protocol::Paper,
-        iterations: None,
-        out: None,
-        resume: false,
-        synthesize: None,
         figures: Some(FigureOptions {
             dir: fig,
             panel: PANEL,
         }),
+        ..QualityConfig::new(
+            data,
+            MethodSpec::parse_list("laplacian:k=8,bilateral").unwrap(),
+        )
     }
 }
 

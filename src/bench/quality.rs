@@ -56,6 +56,26 @@ pub struct QualityConfig {
     pub figures: Option<FigureOptions>,
 }
 
+impl QualityConfig {
+    /// The papers' table on `data` for `methods`: 10K points, 1/2/3 % Gaussian, all shapes,
+    /// the paper protocol with its published iterations; nothing saved, no figures.
+    pub fn new(data: PathBuf, methods: Vec<MethodSpec>) -> Self {
+        QualityConfig {
+            data,
+            methods,
+            resolutions: vec![10_000],
+            noises: ["0.01", "0.02", "0.03"].map(String::from).to_vec(),
+            shapes: None,
+            protocol: Protocol::Paper,
+            iterations: None,
+            out: None,
+            resume: false,
+            synthesize: None,
+            figures: None,
+        }
+    }
+}
+
 /// Where and how big the `--figures` PNGs are.
 #[derive(Clone, Debug)]
 pub struct FigureOptions {
@@ -629,19 +649,10 @@ mod tests {
 
     #[test]
     fn wrong_layout_is_a_clear_error() {
-        let cfg = QualityConfig {
-            data: std::env::temp_dir().join("gpcd-no-such-layout"),
-            methods: vec![MethodSpec::named("laplacian")],
-            resolutions: vec![10_000],
-            noises: vec!["0.01".into()],
-            shapes: None,
-            protocol: Protocol::Paper,
-            iterations: None,
-            out: None,
-            resume: false,
-            synthesize: None,
-            figures: None,
-        };
+        let cfg = QualityConfig::new(
+            std::env::temp_dir().join("gpcd-no-such-layout"),
+            vec![MethodSpec::named("laplacian")],
+        );
         let e = run(&cfg, |_| {}).unwrap_err().to_string();
         assert!(e.contains("score-denoise layout"), "{e}");
     }
