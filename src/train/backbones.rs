@@ -770,6 +770,47 @@ impl TapeBackbone {
         cfg: &ObjectiveConfig,
         seed: u64,
     ) -> Result<BatchLoss> {
+        self.objective_batch(batch, cfg, seed, 0)
+    }
+
+    /// The objective of [`BnMode::Frozen`] (running statistics) over `patches`, evaluated
+    /// `chunk` patches per graph so memory stays that of a training batch. Patch `i` draws
+    /// its Score frame centres from the same random stream as in one graph of all patches,
+    /// and every patch has the same number of rows, so the value equals that graph's (up to
+    /// summation order). Parameters and statistics are not changed.
+    pub fn frozen_objective(
+        &self,
+        patches: &[TrainPatch],
+        cfg: &ObjectiveConfig,
+        seed: u64,
+        chunk: usize,
+    ) -> Result<f64> {
+        if patches.is_empty() {
+            return Ok(0.0);
+        }
+        let obj = ObjectiveConfig {
+            bn: Some(BnMode::Frozen),
+            ..cfg.clone()
+        };
+        // Frozen BN leaves `self` untouched; the clone only satisfies `&mut self`.
+        let mut net = self.clone();
+        let mut sum = 0.0;
+        for (c, part) in patches.chunks(chunk.max(1)).enumerate() {
+            let first = (c * chunk.max(1)) as u64;
+            sum += net.objective_batch(part, &obj, seed, first)?.loss * part.len() as f64;
+        }
+        Ok(sum / patches.len() as f64)
+    }
+
+    /// [`Self::train_batch`] with patch `b` of `batch` drawing from random stream
+    /// `first_stream + b`.
+    fn objective_batch(
+        &mut self,
+        batch: &[TrainPatch],
+        cfg: &ObjectiveConfig,
+        seed: u64,
+        first_stream: u64,
+    ) -> Result<BatchLoss> {
         let bn = cfg.bn.unwrap_or(BnMode::Train);
         let mut g = Graph::new();
         let mut stats = Vec::new();
@@ -782,7 +823,7 @@ impl TapeBackbone {
                 let mut base_row = 0u32;
                 for (b, p) in batch.iter().enumerate() {
                     let f = self.encoder_forward(&mut g, &p.noisy)?;
-                    let mut rng = Rng::stream(seed, b as u64);
+                    let mut rng = Rng::stream(seed, first_stream + b as u64);
                     let n = p.noisy.len();
                     let m = cfg.score_centres.min(n);
                     let mut order: Vec<usize> = (0..n).collect();

@@ -179,13 +179,12 @@ impl<'a> BackboneTrainer<'a> {
             return Ok(BackboneValidation::default());
         }
         let patches = self.patches(Split::Val, 0, n)?;
-        // Objective with running statistics, no update (a frozen copy).
-        let mut frozen = self.net.clone();
-        let obj = ObjectiveConfig {
-            bn: Some(BnMode::Frozen),
-            ..self.cfg.objective.clone()
-        };
-        let loss = frozen.train_batch(&patches, &obj, 0)?.loss;
+        // Objective with running statistics, no update, a training batch per graph (the
+        // reverse-mode tape of all validation patches at once peaked at ≈ 15 GB for 16 PSR
+        // patches).
+        let loss =
+            self.net
+                .frozen_objective(&patches, &self.cfg.objective, 0, self.cfg.optim.batch)?;
         type Row = (f64, f64, Option<f64>);
         let rows: Vec<Row> = patches
             .par_iter()
@@ -378,6 +377,43 @@ mod tests {
             let first = losses[..3].iter().sum::<f64>();
             let last = losses[9..].iter().sum::<f64>();
             assert!(last < 0.8 * first, "{arch:?}: {losses:?}");
+        }
+    }
+
+    #[test]
+    fn chunked_validation_objective_equals_one_graph() {
+        for arch in [Arch::Score, Arch::Psr] {
+            let (data, cfg, net) = tiny(arch);
+            let t = BackboneTrainer::new(&data, cfg.clone(), net, "scratch").unwrap();
+            let patches = t.patches(Split::Val, 0, 5).unwrap();
+            let frozen = ObjectiveConfig {
+                bn: Some(BnMode::Frozen),
+                ..cfg.objective.clone()
+            };
+            let whole = t
+                .net
+                .clone()
+                .train_batch(&patches, &frozen, 7)
+                .unwrap()
+                .loss;
+            for chunk in [1, 2, 5] {
+                let parts = t
+                    .net
+                    .frozen_objective(&patches, &cfg.objective, 7, chunk)
+                    .unwrap();
+                assert!(
+                    (parts - whole).abs() <= 1e-9 * whole.abs().max(1e-30) + 1e-12,
+                    "{arch:?} chunk {chunk}: {parts} vs {whole}"
+                );
+            }
+            // A different stream draws different frames (Score) — the check can fail.
+            if arch == Arch::Score {
+                let other = t
+                    .net
+                    .frozen_objective(&patches, &cfg.objective, 8, 2)
+                    .unwrap();
+                assert_ne!(other, whole);
+            }
         }
     }
 
