@@ -10,7 +10,8 @@
 //! classical ones through the engine). Metrics come from [`crate::metrics::evaluate`] (the
 //! papers' convention: everything normalised with the GT's unit-sphere transform, P2M with
 //! the mesh's). Outputs can be saved (`out`) and reused (`resume`), which makes long sweeps
-//! resumable: a cloud whose output and timing sidecar exist is evaluated, not recomputed.
+//! resumable: a cloud whose output and timing sidecar exist is evaluated, not recomputed —
+//! unless the sidecar records a digest of other weights ([`inputs_digest`]).
 
 use crate::denoise::StepControl;
 use crate::denoise::registry::{self, MethodSpec};
@@ -242,9 +243,41 @@ pub fn list_shapes(dir: &Path) -> Result<Vec<String>> {
     Ok(v)
 }
 
-fn read_seconds(path: &Path) -> Option<f64> {
+/// Digest (FNV-1a 64, hex) of the files a method spec names — its weights and any
+/// path-valued parameter such as `backbone_weights` — or `None` when it names none. Saved
+/// outputs are keyed by folder tags that only carry file *stems*, so `resume` compares this
+/// digest with the one in the timing sidecar and recomputes when the weights changed under
+/// the same file name.
+pub fn inputs_digest(spec: &MethodSpec) -> Result<Option<String>> {
+    let mut files: Vec<&Path> = spec.weights.iter().map(PathBuf::as_path).collect();
+    for (_, v) in &spec.params {
+        let p = Path::new(v);
+        if (v.contains(['/', '\\']) || v.ends_with(".safetensors")) && p.is_file() {
+            files.push(p);
+        }
+    }
+    if files.is_empty() {
+        return Ok(None);
+    }
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for f in files {
+        for b in std::fs::read(f).map_err(|e| io_err(f, e))? {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    Ok(Some(format!("{h:016x}")))
+}
+
+/// Seconds recorded in a timing sidecar if its output may be reused for inputs of `digest`:
+/// the sidecar names the same digest, or (written before digests were recorded) none.
+fn reusable_seconds(path: &Path, digest: Option<&str>) -> Option<f64> {
     let text = std::fs::read_to_string(path).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let recorded = v.get("inputs").and_then(|d| d.as_str());
+    if recorded.is_some_and(|r| Some(r) != digest) {
+        tracing::warn!(sidecar = %path.display(), "weights changed since this output was saved; recomputing");
+        return None;
+    }
     v.get("seconds")?.as_f64()
 }
 
@@ -349,6 +382,11 @@ pub fn run(
                 if let Some(d) = &save_dir {
                     std::fs::create_dir_all(d).map_err(|e| io_err(d, e))?;
                 }
+                let digest = if cfg.out.is_some() {
+                    inputs_digest(&spec)?
+                } else {
+                    None
+                };
                 let mut method = None;
                 for (si, shape) in shapes.iter().enumerate() {
                     let _s = tracing::info_span!("cloud", method = %tag, res, noise = %noise, shape = %shape).entered();
@@ -360,16 +398,14 @@ pub fn run(
                             d.join(format!("{shape}.json")),
                         )
                     });
-                    let reuse = cfg.resume
-                        && saved
-                            .as_ref()
-                            .is_some_and(|(x, j)| x.is_file() && read_seconds(j).is_some());
-                    let (pred, seconds): (Vec<Point3>, f64) = if reuse {
-                        let (x, j) = saved.as_ref().expect("checked above");
-                        (
-                            crate::io::read_cloud(x)?.xyz,
-                            read_seconds(j).unwrap_or(f64::NAN),
-                        )
+                    let reused = saved
+                        .as_ref()
+                        .filter(|(x, _)| cfg.resume && x.is_file())
+                        .and_then(|(x, j)| {
+                            reusable_seconds(j, digest.as_deref()).map(|secs| (x, secs))
+                        });
+                    let (pred, seconds): (Vec<Point3>, f64) = if let Some((x, secs)) = reused {
+                        (crate::io::read_cloud(x)?.xyz, secs)
                     } else {
                         let noisy = noisy_input(cfg, &indir, &gt_path, shape, noise)?;
                         if method.is_none() {
@@ -382,7 +418,10 @@ pub fn run(
                         let secs = t.elapsed().as_secs_f64();
                         if let Some((x, j)) = &saved {
                             crate::io::write_cloud(x, &PointCloud::new(out.points.clone()))?;
-                            let side = serde_json::json!({"seconds": secs, "points": out.points.len(), "iterations": iters});
+                            let side = serde_json::json!({
+                                "seconds": secs, "points": out.points.len(),
+                                "iterations": iters, "inputs": digest,
+                            });
                             crate::io::atomic::write_atomic(j, |w| {
                                 use std::io::Write;
                                 writeln!(w, "{side}").map_err(|e| io_err(j, e))
@@ -645,6 +684,41 @@ mod tests {
         s.params.push(("iterations".into(), "2".into()));
         s.params.push(("tile".into(), "4000".into()));
         assert_eq!(tag(&s, Protocol::Preserve), "psr_preserve_bf16_tile-4000");
+    }
+
+    #[test]
+    fn resume_reuses_outputs_only_for_the_same_weights() {
+        let dir = std::env::temp_dir().join(format!("gpcd-digest-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let w = dir.join("psr-x.safetensors");
+        let side = dir.join("shape.json");
+        std::fs::write(&w, b"first weights").unwrap();
+        let spec = MethodSpec::parse(&format!("psr:weights={}", w.display())).unwrap();
+        let first = inputs_digest(&spec).unwrap().unwrap();
+        std::fs::write(&side, format!(r#"{{"seconds": 2.5, "inputs": "{first}"}}"#)).unwrap();
+        assert_eq!(reusable_seconds(&side, Some(&first)), Some(2.5));
+        // Same file name, new contents (a retrained model): a new digest, no reuse.
+        std::fs::write(&w, b"retrained weights").unwrap();
+        let second = inputs_digest(&spec).unwrap().unwrap();
+        assert_ne!(first, second);
+        assert_eq!(reusable_seconds(&side, Some(&second)), None);
+        // A path-valued parameter counts too.
+        let b = dir.join("backbone.safetensors");
+        std::fs::write(&b, b"backbone").unwrap();
+        let mut with_b = spec.clone();
+        with_b
+            .params
+            .push(("backbone_weights".into(), b.display().to_string()));
+        assert_ne!(inputs_digest(&with_b).unwrap().unwrap(), second);
+        // Sidecars from before digests were recorded stay reusable; methods without files
+        // have no digest.
+        std::fs::write(&side, r#"{"seconds": 1.0, "points": 10}"#).unwrap();
+        assert_eq!(reusable_seconds(&side, Some(&second)), Some(1.0));
+        assert_eq!(
+            inputs_digest(&MethodSpec::named("bilateral")).unwrap(),
+            None
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
