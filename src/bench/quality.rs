@@ -250,12 +250,12 @@ pub fn list_shapes(dir: &Path) -> Result<Vec<String>> {
 /// the same file name.
 pub fn inputs_digest(spec: &MethodSpec) -> Result<Option<String>> {
     let mut files: Vec<&Path> = spec.weights.iter().map(PathBuf::as_path).collect();
-    for (_, v) in &spec.params {
-        let p = Path::new(v);
-        if (v.contains(['/', '\\']) || v.ends_with(".safetensors")) && p.is_file() {
-            files.push(p);
-        }
-    }
+    files.extend(
+        spec.params
+            .iter()
+            .filter_map(|(_, v)| MethodSpec::path_param(v))
+            .filter(|p| p.is_file()),
+    );
     if files.is_empty() {
         return Ok(None);
     }

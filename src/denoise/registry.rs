@@ -20,16 +20,18 @@ pub struct MethodSpec {
 }
 
 impl MethodSpec {
-    /// `key-value` for folder names and labels; a value that names a file (contains a path
-    /// separator or ends in `.safetensors`) contributes its file stem only.
+    /// The file a parameter value names, if it names one: it contains a path separator or
+    /// ends in `.safetensors` (e.g. `backbone_weights=models/psr-scratch.safetensors`).
+    pub fn path_param(value: &str) -> Option<&Path> {
+        (value.contains(['/', '\\']) || value.ends_with(".safetensors")).then(|| Path::new(value))
+    }
+
+    /// `key-value` for folder names and labels; a value that names a file
+    /// ([`Self::path_param`]) contributes its file stem only.
     pub fn param_label(key: &str, value: &str) -> String {
-        let path = Path::new(value);
-        let v = if value.contains(['/', '\\']) || value.ends_with(".safetensors") {
-            path.file_stem()
-                .map_or(value.into(), |s| s.to_string_lossy().into_owned())
-        } else {
-            value.to_string()
-        };
+        let v = Self::path_param(value)
+            .and_then(Path::file_stem)
+            .map_or(value.into(), |s| s.to_string_lossy().into_owned());
         format!("{key}-{v}")
     }
 

@@ -6,9 +6,10 @@
 //! (unit-sphere units); keep the `patch_size` noisy points nearest the noisy seed (the same as
 //! taking the seed's kNN in a fully noised cloud, without noising the whole cloud); apply a
 //! random scale U(s_min, s_max) and a uniformly random rotation; centre on the noisy seed
-//! (the Score protocol's patch frame) unless `centre = false` (PSR, which sees whole clouds). Every random choice comes from
-//! `Rng::stream(seed, index)`, so patch `index` is the same in every run and on any number
-//! of threads — which is what makes training deterministic and resumable.
+//! (the Score protocol's patch frame) unless `centre = false` (PSR, which sees whole
+//! clouds). Every random choice comes from `Rng::stream(seed, index)`, so patch `index` is
+//! the same in every run and on any number of threads — which is what makes training
+//! deterministic and resumable.
 //!
 //! Clean clouds are Poisson-disk samples (10K–50K points) of meshes: the procedural shapes
 //! of [`crate::train::shapes`] and the CGAL meshes that are not PU-Net test shapes. They are
