@@ -176,7 +176,7 @@ fn paper_cd_other_noise(method: &str, resolution: u32, kind: &str, level: &str) 
 
 /// A noisy input made from a GT cloud: `kind` noise of `level` × the GT's unit-sphere radius,
 /// seeded by the shape name, the kind and the level.
-fn synthesize_input(
+pub fn synthesize_input(
     gt: &[Point3],
     shape: &str,
     kind: NoiseKind,

@@ -31,6 +31,43 @@ pub enum What {
     /// Time the trainer's pieces side by side: EMD (auction vs Hungarian), UniNet forward /
     /// training step, backbone steps (inference port vs the trainer's tape form).
     Bench(BenchArgs),
+    /// Write the held-out validation shapes of a training config in the score-denoise layout,
+    /// so `gpcd bench-quality --data DIR` can compare methods on whole clouds no trainer saw
+    /// (tune on these, never on the PU-Net test set).
+    ValSet(ValSetArgs),
+}
+
+/// Validation benchmark data: for every source the trainers hold out (`data.val_every`), the
+/// mesh (unit sphere), a Poisson-disk ground truth per resolution and Gaussian-noise inputs
+/// per level, under `DIR/PUNet/...` and `DIR/examples/...` like the PU-Net test set.
+#[derive(clap::Args, Debug)]
+pub struct ValSetArgs {
+    /// Training configuration whose `seed` and `[data]` pick the sources (either trainer's
+    /// TOML; other sections are ignored). Default: the built-in data config, seed 1.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Output folder (created; existing files are replaced).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Points per ground-truth cloud (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "10000")]
+    pub resolutions: Vec<usize>,
+    /// Gaussian noise levels, fractions of the unit-sphere radius (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03")]
+    pub noise: Vec<String>,
+}
+
+/// The part of a training config that chooses the data.
+#[derive(serde::Deserialize, Default)]
+struct DataSection {
+    #[serde(default = "default_seed")]
+    seed: u64,
+    #[serde(default)]
+    data: gpcd::train::data::DataConfig,
+}
+
+fn default_seed() -> u64 {
+    1
 }
 
 /// Timings of the training pieces (best and median of --reps, wall and process CPU seconds;
@@ -142,7 +179,52 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         What::Uninet(a) => uninet(a),
         What::Backbone(a) => backbone(a),
         What::Bench(a) => bench(a),
+        What::ValSet(a) => val_set(a),
     }
+}
+
+fn val_set(a: ValSetArgs) -> anyhow::Result<()> {
+    if a.resolutions.iter().any(|&r| r < 100) {
+        bail!("--resolutions: each needs at least 100 points");
+    }
+    for n in &a.noise {
+        let v: f32 = n
+            .parse()
+            .map_err(|_| anyhow::anyhow!("--noise: {n:?} is not a number"))?;
+        gpcd::noise::check_level(v)?;
+    }
+    let cfg: DataSection = match &a.config {
+        None => DataSection {
+            seed: default_seed(),
+            data: Default::default(),
+        },
+        Some(p) => {
+            let text = std::fs::read_to_string(p)
+                .with_context(|| format!("cannot read config {}", p.display()))?;
+            toml::from_str(&text).with_context(|| format!("bad config {}", p.display()))?
+        }
+    };
+    let t0 = Instant::now();
+    let sources = gpcd::train::data::mesh_sources(&cfg.data, cfg.seed)?;
+    let stems = gpcd::train::valset::write_val_layout(
+        &sources,
+        &a.out,
+        &a.resolutions,
+        &a.noise,
+        cfg.seed,
+    )?;
+    println!(
+        "{} held-out shapes ({}) written to {} in {:.1} s",
+        stems.len(),
+        stems.join(", "),
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    println!(
+        "compare: gpcd bench-quality --data {} --methods ...",
+        a.out.display()
+    );
+    Ok(())
 }
 
 fn read_config<T: serde::de::DeserializeOwned + Default>(path: Option<&Path>) -> anyhow::Result<T> {

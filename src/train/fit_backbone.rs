@@ -284,7 +284,7 @@ impl Trainable for BackboneTrainer<'_> {
     }
 
     /// CD of the denoised validation patches when computed, else the objective.
-    fn val_score(v: &BackboneValidation) -> f64 {
+    fn val_score(&self, v: &BackboneValidation) -> f64 {
         if v.cd.is_finite() && v.cd > 0.0 {
             v.cd
         } else {

@@ -3,6 +3,7 @@
 //! (`gpcd train uninet`, `gpcd train backbone`).
 
 pub mod backbones;
+pub mod chamfer;
 pub mod data;
 pub mod emd;
 pub mod fit_backbone;
@@ -13,6 +14,7 @@ pub mod shapes;
 pub mod tensor;
 pub mod trainer;
 pub mod uninet;
+pub mod valset;
 
 pub use graph::{Graph, Var};
 pub use params::{Adam, GradBuf, ParamSet};

@@ -244,7 +244,7 @@ pub trait Trainable {
     /// Validation of the current weights.
     fn validate(&self) -> Result<Self::Val>;
     /// The number that ranks validations (lower is better; NaN never counts as best).
-    fn val_score(val: &Self::Val) -> f64;
+    fn val_score(&self, val: &Self::Val) -> f64;
     /// Validation of the reference point (before any training: e.g. the backbone alone).
     fn baseline(&self) -> Result<Option<Self::Val>>;
     /// Facts logged when a sitting starts.
@@ -276,7 +276,7 @@ fn record_validation<T: Trainable>(
 ) -> Result<()> {
     let it = trainer.state().iteration;
     log.write(&serde_json::json!({"event": "val", "iteration": it, "val": v}))?;
-    let score = T::val_score(v);
+    let score = trainer.val_score(v);
     let better = score.is_finite() && trainer.state().best.is_none_or(|(_, b)| score < b);
     if better {
         trainer.state_mut().best = Some((it, score));
@@ -438,7 +438,7 @@ mod tests {
         fn validate(&self) -> Result<f64> {
             Ok(self.script[(self.state.iteration / 2) as usize])
         }
-        fn val_score(v: &f64) -> f64 {
+        fn val_score(&self, v: &f64) -> f64 {
             *v
         }
         fn baseline(&self) -> Result<Option<f64>> {

@@ -66,6 +66,38 @@ pub struct LogConfig {
     pub val_metrics: bool,
 }
 
+/// The validation number that picks the best weights.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Selection {
+    /// EMD to the clean patch (the training loss).
+    #[default]
+    Emd,
+    /// Chamfer distance to the clean patch (what the benchmarks report).
+    Cd,
+}
+
+impl Selection {
+    fn is_emd(&self) -> bool {
+        *self == Selection::Emd
+    }
+}
+
+/// The per-step training loss beyond the paper's EMD (shared/spec/gpcdpp.md: EMD alone).
+#[derive(Clone, Debug, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    /// Weight λ of a Chamfer term: loss = EMD + λ·CD(X(t+1), clean patch), nearest
+    /// neighbours held fixed for the gradient. 0 = the paper's EMD alone.
+    pub cd_weight: f32,
+}
+
+impl LossConfig {
+    fn is_paper(&self) -> bool {
+        self.cd_weight == 0.0
+    }
+}
+
 impl Default for LogConfig {
     fn default() -> Self {
         LogConfig {
@@ -94,8 +126,16 @@ pub struct UniNetTrainConfig {
     pub optim: OptimConfig,
     /// GPCD++ schedule.
     pub schedule: ScheduleConfig,
+    /// Loss terms beyond EMD. Absent from the serialised config when it is the paper's, so
+    /// older runs still resume.
+    #[serde(skip_serializing_if = "LossConfig::is_paper")]
+    pub loss: LossConfig,
     /// Cadence.
     pub log: LogConfig,
+    /// What ranks validations for `uninet.best.safetensors`: `emd` (the paper's loss) or
+    /// `cd` (needs `log.val_metrics`). May change between sittings.
+    #[serde(skip_serializing_if = "Selection::is_emd")]
+    pub select: Selection,
 }
 
 impl Default for UniNetTrainConfig {
@@ -107,7 +147,9 @@ impl Default for UniNetTrainConfig {
             patch: Default::default(),
             optim: Default::default(),
             schedule: Default::default(),
+            loss: Default::default(),
             log: Default::default(),
+            select: Selection::Emd,
         }
     }
 }
@@ -119,6 +161,7 @@ impl UniNetTrainConfig {
         let mut c = self.clone();
         c.optim.epochs = 0;
         c.log = LogConfig::default();
+        c.select = Selection::Emd;
         serde_json::to_string(&c).unwrap_or_default()
     }
 }
@@ -269,9 +312,19 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
                         p[a] += s * dv.data[i * 3 + a];
                     }
                 }
-                let (l, grad, _) = emd_loss(xp, &patch.clean, &self.auction)?;
+                let (mut l, mut grad, _) = emd_loss(xp, &patch.clean, &self.auction)?;
+                let lambda = self.cfg.loss.cd_weight;
+                if lambda != 0.0 {
+                    let (cd, cd_grad) = crate::train::chamfer::chamfer_loss(xp, &patch.clean)?;
+                    l += lambda as f64 * cd;
+                    for (g, c) in grad.iter_mut().zip(&cd_grad) {
+                        for a in 0..3 {
+                            g[a] += lambda * c[a];
+                        }
+                    }
+                }
                 if !l.is_finite() {
-                    return Err(Error::Other(format!("non-finite EMD loss at step {t}")));
+                    return Err(Error::Other(format!("non-finite loss at step {t}")));
                 }
                 let seed: Vec<f32> = grad.iter().flatten().map(|v| v * s).collect();
                 let back = g.backward(d, Mat::from_vec(xp.len(), 3, seed)?);
@@ -466,8 +519,11 @@ impl<B: GradientField> Trainable for UniNetTrainer<'_, B> {
         })
     }
 
-    fn val_score(v: &Validation) -> f64 {
-        v.emd
+    fn val_score(&self, v: &Validation) -> f64 {
+        match self.cfg.select {
+            Selection::Emd => v.emd,
+            Selection::Cd => v.cd.unwrap_or(f64::NAN),
+        }
     }
 
     fn save_checkpoint(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()> {
@@ -562,6 +618,38 @@ mod tests {
             base.emd,
             after.emd
         );
+    }
+
+    #[test]
+    fn chamfer_term_trains_and_cd_selection_ranks_by_cd() {
+        let data = sphere_data();
+        let field = LaplacianField;
+        let mut cfg = tiny_cfg();
+        cfg.log.val_metrics = true;
+        cfg.select = Selection::Cd;
+        // The paper's loss keeps the config's serialised form (old checkpoints resume).
+        assert!(!serde_json::to_string(&cfg).unwrap().contains("cd_weight"));
+        let paper = UniNetTrainer::new(&field, &data, cfg.clone()).unwrap();
+        cfg.loss.cd_weight = 1.0;
+        assert!(serde_json::to_string(&cfg).unwrap().contains("cd_weight"));
+        let mut t = UniNetTrainer::new(&field, &data, cfg).unwrap();
+        let base = t.validate(false).unwrap();
+        let mut p = paper;
+        let (l_paper, l_mixed) = (p.step().unwrap(), t.step().unwrap());
+        // Same patches, same initial weights: the extra term adds λ·CD > 0 to the loss.
+        assert!(l_mixed > l_paper, "{l_mixed} vs {l_paper}");
+        for _ in 0..19 {
+            t.step().unwrap();
+        }
+        let after = t.validate(false).unwrap();
+        let (cd0, cd1) = (base.cd.unwrap(), after.cd.unwrap());
+        assert!(cd1 < cd0, "validation CD {cd0} → {cd1}");
+        assert_eq!(t.val_score(&after), cd1);
+        assert_eq!(p.val_score(&after), cd1);
+        let mut emd_cfg = tiny_cfg();
+        emd_cfg.select = Selection::Emd;
+        let e = UniNetTrainer::new(&field, &data, emd_cfg).unwrap();
+        assert_eq!(e.val_score(&after), after.emd);
     }
 
     #[test]

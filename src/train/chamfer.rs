@@ -1,0 +1,89 @@
+//! The Chamfer loss and its gradient, for training terms beyond the EMD.
+
+use crate::error::{Error, Result};
+use crate::geometry::{KnnIndex, Point3};
+
+/// Chamfer distance `mean_i min_j ‖x_i − y_j‖² + mean_j min_i ‖x_i − y_j‖²` (the metric of
+/// [`crate::metrics::chamfer`]) and its gradient with respect to `x` with the nearest
+/// neighbours held fixed: `2(x_i − y_nn(i))/N + Σ_{j: nn(j) = i} 2(x_i − y_j)/M`, shape
+/// `N × 3` like `x`. Both sets in the same frame; neither may be empty.
+pub fn chamfer_loss(x: &[Point3], y: &[Point3]) -> Result<(f64, Vec<Point3>)> {
+    if x.is_empty() || y.is_empty() {
+        return Err(Error::Empty {
+            what: "Chamfer loss point set".into(),
+        });
+    }
+    let (xi, yi) = rayon::join(|| KnnIndex::new(x), || KnnIndex::new(y));
+    let (n, m) = (x.len() as f32, y.len() as f32);
+    let mut grad = vec![[0.0f32; 3]; x.len()];
+    let mut loss = 0.0f64;
+    for (i, p) in x.iter().enumerate() {
+        let (j, d) = yi
+            .nearest(p)
+            .ok_or_else(|| Error::Other("empty index".into()))?;
+        let q = y[j as usize];
+        loss += d as f64 / n as f64;
+        for a in 0..3 {
+            grad[i][a] += 2.0 * (p[a] - q[a]) / n;
+        }
+    }
+    for q in y {
+        let (i, d) = xi
+            .nearest(q)
+            .ok_or_else(|| Error::Other("empty index".into()))?;
+        let p = x[i as usize];
+        loss += d as f64 / m as f64;
+        for a in 0..3 {
+            grad[i as usize][a] += 2.0 * (p[a] - q[a]) / m;
+        }
+    }
+    Ok((loss, grad))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::Rng;
+
+    fn cloud(n: usize, r: &mut Rng) -> Vec<Point3> {
+        (0..n)
+            .map(|_| {
+                [
+                    r.range(-1.0, 1.0) as f32,
+                    r.range(-1.0, 1.0) as f32,
+                    r.range(-1.0, 1.0) as f32,
+                ]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn value_matches_the_metric_and_gradient_matches_finite_differences() {
+        let mut r = Rng::new(5);
+        let x = cloud(60, &mut r);
+        let y = cloud(45, &mut r);
+        let (l, g) = chamfer_loss(&x, &y).unwrap();
+        let metric = crate::metrics::chamfer(&x, &y).unwrap();
+        assert!(
+            (l - metric).abs() < 1e-6 * metric.max(1.0),
+            "{l} vs {metric}"
+        );
+        // Small steps keep every nearest neighbour unchanged, where the loss is smooth.
+        let h = 1e-3f32;
+        for &(i, a) in &[(0usize, 0usize), (7, 1), (33, 2), (59, 0)] {
+            let mut xp = x.clone();
+            xp[i][a] += h;
+            let mut xm = x.clone();
+            xm[i][a] -= h;
+            let fd = (crate::metrics::chamfer(&xp, &y).unwrap()
+                - crate::metrics::chamfer(&xm, &y).unwrap())
+                / (2.0 * h as f64);
+            assert!(
+                (fd - g[i][a] as f64).abs() < 1e-3 * fd.abs().max(1e-2),
+                "point {i} axis {a}: fd {fd} vs {}",
+                g[i][a]
+            );
+        }
+        assert!(chamfer_loss(&[], &y).is_err());
+    }
+}
