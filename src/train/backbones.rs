@@ -1093,6 +1093,58 @@ mod parity {
         assert!((after / 4.02e-5 - 1.0).abs() < 0.02, "denoised {after}");
     }
 
+    /// Max |a − b| over the displacements from `x`, relative to the largest displacement.
+    fn relative_gap(x: &[Point3], a: &[Point3], b: &[Point3]) -> f64 {
+        let mut gap = 0.0f64;
+        let mut big = 0.0f64;
+        for ((p, q), r) in x.iter().zip(a).zip(b) {
+            for k in 0..3 {
+                gap = gap.max((q[k] as f64 - r[k] as f64).abs());
+                big = big.max((q[k] as f64 - p[k] as f64).abs());
+            }
+        }
+        gap / big
+    }
+
+    /// The trainer's PSR form (reverse-mode tape) and the inference port
+    /// ([`crate::model::psr::PsrModel`]) read the same safetensors file and step the same
+    /// cloud identically. Uses the project's own shipped PSR weights, so it runs without
+    /// ../shared.
+    #[test]
+    fn psr_training_form_matches_the_inference_port() {
+        let w =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/psr-scratch.safetensors");
+        let tape = TapeBackbone::load(Arch::Psr, &w).unwrap();
+        let port =
+            crate::model::psr::PsrModel::load(&w, crate::model::kernels::Precision::F32).unwrap();
+        let x: Vec<Point3> = fib_noisy().into_iter().step_by(2).collect();
+        let (ct, cp) = (tape.prepare(&x).unwrap(), port.prepare(&x).unwrap());
+        let (mut a, mut b) = (x.clone(), x.clone());
+        for t in 0..3 {
+            tape.step(&ct, &mut a, t).unwrap();
+            port.step(&cp, &mut b, t).unwrap();
+        }
+        let gap = relative_gap(&x, &a, &b);
+        assert!(
+            gap < 1e-3,
+            "training form vs inference port: relative gap {gap:e}"
+        );
+        // The check can fail: a perturbed weight file moves the port's output.
+        let mut c = x.clone();
+        let other =
+            crate::model::psr::PsrModel::load_default(None, crate::model::kernels::Precision::F32);
+        if let Ok(other) = other {
+            let co = other.prepare(&x).unwrap();
+            for t in 0..3 {
+                other.step(&co, &mut c, t).unwrap();
+            }
+            assert!(
+                relative_gap(&x, &a, &c) > 1e-2,
+                "different weights gave the same steps"
+            );
+        }
+    }
+
     #[test]
     fn psr_training_form_as_a_field_pulls_a_noisy_sphere_onto_it() {
         let Some(w) = crate::util::paths::shared_or_skip(
