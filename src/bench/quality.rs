@@ -572,8 +572,18 @@ pub fn summarize(results: &[CloudResult]) -> Vec<RowSummary> {
     rows
 }
 
+/// The file `gpcd train val-set` leaves at the root of a validation layout.
+pub const VALSET_MARKER: &str = "gpcd-valset.json";
+
+/// Whether `data` is a validation layout of held-out training shapes (`gpcd train val-set`)
+/// rather than the PU-Net test set: the paper's numbers do not apply to it.
+pub fn is_validation_set(data: &Path) -> bool {
+    data.join(VALSET_MARKER).is_file()
+}
+
 /// The paper-style table: one line per method run, one column group per noise level.
-pub fn table(rows: &[RowSummary]) -> String {
+/// `dataset` names the data in each heading (`PU-Net`, `validation shapes`).
+pub fn table(rows: &[RowSummary], dataset: &str) -> String {
     let mut out = String::new();
     let mut res: Vec<u32> = rows.iter().map(|r| r.resolution).collect();
     res.dedup();
@@ -592,7 +602,7 @@ pub fn table(rows: &[RowSummary]) -> String {
             }
         }
         out.push_str(&format!(
-            "PU-Net {r} points (CD, P2M x1e4; Uni x1e3; s = seconds per cloud; paper = published CD)\n"
+            "{dataset} {r} points (CD, P2M x1e4; Uni x1e3; s = seconds per cloud; paper = published CD)\n"
         ));
         let mut head = format!("{:<24}", "method");
         for nz in &noises {
@@ -670,7 +680,7 @@ mod tests {
         assert!((rows[0].uni_e3 - 3.0).abs() < 1e-12);
         assert!((rows[0].seconds - 2.0).abs() < 1e-12);
         assert_eq!(rows[0].paper_cd_e4, Some(2.521));
-        let t = table(&rows);
+        let t = table(&rows, "PU-Net");
         assert!(t.contains("score_paper"), "{t}");
         assert!(t.contains("3.000 1.500 3.000"), "{t}");
         assert!(t.contains("(2.521, +19.0%)"), "{t}");

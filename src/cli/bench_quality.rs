@@ -116,13 +116,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ));
     })?;
     bar.finish_and_clear();
-    let rows = quality::summarize(&results);
+    let mut rows = quality::summarize(&results);
+    let dataset = if quality::is_validation_set(&cfg.data) {
+        // Held-out training shapes: the paper's PU-Net numbers do not apply.
+        for r in &mut rows {
+            r.paper_cd_e4 = None;
+        }
+        "validation shapes"
+    } else {
+        "PU-Net"
+    };
     if args.json {
         for r in &rows {
             println!("{}", serde_json::to_string(r)?);
         }
     } else {
-        print!("{}", quality::table(&rows));
+        print!("{}", quality::table(&rows, dataset));
     }
     Ok(())
 }

@@ -18,6 +18,7 @@ use crate::noise::NoiseKind;
 use crate::train::data::MeshSource;
 use crate::util::Rng;
 use rayon::prelude::*;
+use std::io::Write;
 use std::path::Path;
 
 /// The file stem of a source (`proc/blob-3` → `proc-blob-3`).
@@ -47,7 +48,8 @@ pub fn write_val_layout(
             mkdir(&out.join(format!("examples/PUNet_{res}_poisson_{noise}")))?;
         }
     }
-    val.par_iter()
+    let stems: Vec<String> = val
+        .par_iter()
         .map(|&(i, s)| -> Result<String> {
             let stem = shape_stem(&s.name);
             let norm = s.mesh.unit_sphere()?;
@@ -76,7 +78,17 @@ pub fn write_val_layout(
             }
             Ok(stem)
         })
-        .collect()
+        .collect::<Result<_>>()?;
+    let marker = out.join(crate::bench::quality::VALSET_MARKER);
+    let about = serde_json::json!({
+        "what": "held-out training shapes (gpcd train val-set), not the PU-Net test set",
+        "shapes": &stems, "resolutions": resolutions, "noises": noises, "seed": seed,
+    });
+    crate::io::atomic::write_atomic(&marker, |w| {
+        w.write_all(about.to_string().as_bytes())
+            .map_err(|e| crate::error::Error::io(&marker, e))
+    })?;
+    Ok(stems)
 }
 
 fn mkdir(d: &Path) -> Result<()> {
@@ -102,6 +114,7 @@ mod tests {
         let noises = vec!["0.02".to_string()];
         let stems = write_val_layout(&sources, &dir, &[400], &noises, 7).unwrap();
         assert_eq!(stems, vec!["proc-b".to_string()]);
+        assert!(crate::bench::quality::is_validation_set(&dir));
         assert!(!dir.join("PUNet/meshes/test/proc-a.off").exists());
         let gt = crate::io::read_cloud(&dir.join("PUNet/pointclouds/test/400_poisson/proc-b.xyz"))
             .unwrap();
