@@ -29,6 +29,7 @@ use crate::model::protocol::{CloudMethod, FieldDenoiser, PaperConfig, PaperMetho
 use crate::model::psr::PsrModel;
 use crate::model::score::ScoreModel;
 use crate::model::uninet::UniNet;
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -198,12 +199,15 @@ pub fn shipped_uninet(backbone: &str) -> Result<PathBuf> {
 
 /// The backbone file for a UniNet: explicit, else its `backbone_file` metadata (in
 /// `models/`), else `None` (the published weights).
-fn backbone_file(spec: &MethodSpec, uninet_path: &Path) -> Result<Option<PathBuf>> {
+fn backbone_file(
+    spec: &MethodSpec,
+    uninet_path: &Path,
+    meta: &BTreeMap<String, String>,
+) -> Result<Option<PathBuf>> {
     if let Some(p) = spec.param_opt::<String>("backbone_weights")? {
         return Ok(Some(PathBuf::from(p)));
     }
-    let file = crate::train::params::TensorFile::read(uninet_path)?;
-    if let Some(f) = file.metadata.get("backbone_file").filter(|f| !f.is_empty()) {
+    if let Some(f) = meta.get("backbone_file").filter(|f| !f.is_empty()) {
         let dir = uninet_path
             .parent()
             .map(Path::to_path_buf)
@@ -218,6 +222,19 @@ fn backbone_file(spec: &MethodSpec, uninet_path: &Path) -> Result<Option<PathBuf
         });
     }
     Ok(None)
+}
+
+/// The activation step a UniNet file was trained with (`activation` metadata, written by
+/// `gpcd train uninet`); `None` for files without it.
+fn trained_activation(meta: &BTreeMap<String, String>, path: &Path) -> Result<Option<u32>> {
+    meta.get("activation")
+        .map(|a| {
+            a.parse::<u32>().map_err(|_| Error::Weights {
+                path: path.to_path_buf(),
+                reason: format!("bad activation metadata {a:?}"),
+            })
+        })
+        .transpose()
 }
 
 fn check(spec: &MethodSpec) -> Result<()> {
@@ -256,12 +273,18 @@ fn with_gpcd<T>(
         None => shipped_uninet(backbone)?,
     };
     let uninet = UniNet::load(&uni_path)?;
-    let bfile = backbone_file(spec, &uni_path)?;
+    let meta = crate::train::params::TensorFile::read(&uni_path)?.metadata;
+    let bfile = backbone_file(spec, &uni_path, &meta)?;
     let prec: Precision = spec
         .param("precision", "f32".to_string())?
         .parse()
         .map_err(|e: String| Error::invalid(format!("{}.precision", spec.name), e))?;
-    let activation = spec.param_opt::<u32>("activation")?;
+    // The `activation` parameter, else the step the UniNet was trained from (its
+    // `activation` metadata), else the paper's for the backbone.
+    let activation = match spec.param_opt::<u32>("activation")? {
+        Some(a) => Some(a),
+        None => trained_activation(&meta, &uni_path)?,
+    };
     match backbone {
         "score" => {
             let b = ScoreModel::load_default(bfile.as_deref(), prec)?;
@@ -292,6 +315,7 @@ trait AnyGpcd: Send + Sync {
     ) -> Box<dyn Denoiser>;
     fn paper(self: Arc<Self>, cfg: PaperConfig) -> Box<dyn CloudMethod>;
     fn steps(&self) -> u32;
+    fn activation(&self) -> u32;
 }
 
 impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
@@ -315,6 +339,10 @@ impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
 
     fn steps(&self) -> u32 {
         self.default_steps()
+    }
+
+    fn activation(&self) -> u32 {
+        self.activation
     }
 }
 
@@ -585,6 +613,19 @@ pub(crate) mod tests {
             .unwrap()
             .expect("gpcd-psr is a GPCD++ method");
         assert_eq!(d.name(), "gpcd-psr");
+        // Activation: the paper's (PSR 0) without metadata, the trained one from the file's
+        // `activation` metadata, an explicit parameter above both.
+        let act = |spec: &MethodSpec| with_gpcd(spec, "psr", &|_, g| Ok(g.activation())).unwrap();
+        assert_eq!(act(&spec), 0);
+        meta.insert("activation".to_string(), "5".to_string());
+        random_uninet().save(&uni, &meta).unwrap();
+        assert_eq!(act(&spec), 5);
+        let mut explicit = spec.clone();
+        explicit.params.push(("activation".into(), "7".into()));
+        assert_eq!(act(&explicit), 7);
+        meta.insert("activation".to_string(), "soon".to_string());
+        random_uninet().save(&uni, &meta).unwrap();
+        assert!(with_gpcd(&spec, "psr", &|_, g| Ok(g.activation())).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }

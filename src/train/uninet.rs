@@ -535,6 +535,8 @@ impl<B: GradientField> Trainable for UniNetTrainer<'_, B> {
         meta.insert("backbone".into(), self.backbone.name().to_string());
         meta.insert("iteration".into(), self.state.iteration.to_string());
         meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
+        // Inference starts UniNet at the step it was trained from (gpcd-* read this).
+        meta.insert("activation".into(), self.activation.to_string());
         self.net.save(path, &meta)
     }
 }
