@@ -315,6 +315,7 @@ trait AnyGpcd: Send + Sync {
     ) -> Box<dyn Denoiser>;
     fn paper(self: Arc<Self>, cfg: PaperConfig) -> Box<dyn CloudMethod>;
     fn steps(&self) -> u32;
+    #[cfg(test)]
     fn activation(&self) -> u32;
 }
 
@@ -341,6 +342,7 @@ impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
         self.default_steps()
     }
 
+    #[cfg(test)]
     fn activation(&self) -> u32 {
         self.activation
     }
