@@ -6,7 +6,8 @@
 //! ```
 //!
 //! Before the activation step `X(t+1) = X'(t)`. Activation: 20 of 30 for GPCD++(Score), 0 for
-//! GPCD++(PSR) (paper). [`gpcd_step`] is the one implementation of this rule: inference
+//! GPCD++(PSR) (paper); a UniNet file that records the step it was trained from
+//! (`activation` metadata) runs from that step instead (the shipped Score UniNet: 0). [`gpcd_step`] is the one implementation of this rule: inference
 //! ([`GpcdPlusPlus`], itself a [`GradientField`], so every protocol of
 //! [`crate::model::protocol`] — the papers' whole-cloud ones and the point-preserving engine
 //! tiles — runs GPCD++ unchanged) passes a UniNet refinement; the trainer passes one that
