@@ -14,28 +14,29 @@ pub fn chamfer_loss(x: &[Point3], y: &[Point3]) -> Result<(f64, Vec<Point3>)> {
         });
     }
     let (xi, yi) = rayon::join(|| KnnIndex::new(x), || KnnIndex::new(y));
-    let (n, m) = (x.len() as f32, y.len() as f32);
+    let nearest = |index: &KnnIndex, q: &Point3| {
+        index
+            .nearest(q)
+            .map(|(k, d)| (k as usize, d))
+            .ok_or_else(|| Error::Other("empty index".into()))
+    };
     let mut grad = vec![[0.0f32; 3]; x.len()];
     let mut loss = 0.0f64;
+    // A nearest-neighbour pair (x_i, y_j) of one direction, weighted by w = 1/|direction's
+    // set|, adds w·‖x_i − y_j‖² to the loss and 2w(x_i − y_j) to the gradient at x_i.
+    let mut add = |i: usize, j: usize, d: f32, w: f32| {
+        loss += d as f64 * w as f64;
+        for a in 0..3 {
+            grad[i][a] += 2.0 * w * (x[i][a] - y[j][a]);
+        }
+    };
     for (i, p) in x.iter().enumerate() {
-        let (j, d) = yi
-            .nearest(p)
-            .ok_or_else(|| Error::Other("empty index".into()))?;
-        let q = y[j as usize];
-        loss += d as f64 / n as f64;
-        for a in 0..3 {
-            grad[i][a] += 2.0 * (p[a] - q[a]) / n;
-        }
+        let (j, d) = nearest(&yi, p)?;
+        add(i, j, d, 1.0 / x.len() as f32);
     }
-    for q in y {
-        let (i, d) = xi
-            .nearest(q)
-            .ok_or_else(|| Error::Other("empty index".into()))?;
-        let p = x[i as usize];
-        loss += d as f64 / m as f64;
-        for a in 0..3 {
-            grad[i as usize][a] += 2.0 * (p[a] - q[a]) / m;
-        }
+    for (j, q) in y.iter().enumerate() {
+        let (i, d) = nearest(&xi, q)?;
+        add(i, j, d, 1.0 / y.len() as f32);
     }
     Ok((loss, grad))
 }
