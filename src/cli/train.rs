@@ -57,8 +57,8 @@ pub struct ValSetArgs {
     pub noise: Vec<String>,
 }
 
-/// The part of a training config that chooses the data.
-#[derive(serde::Deserialize, Default)]
+/// The part of a training config that chooses the data (both trainers default to seed 1).
+#[derive(serde::Deserialize)]
 struct DataSection {
     #[serde(default = "default_seed")]
     seed: u64,
@@ -67,7 +67,16 @@ struct DataSection {
 }
 
 fn default_seed() -> u64 {
-    1
+    gpcd::train::uninet::UniNetTrainConfig::default().seed
+}
+
+impl Default for DataSection {
+    fn default() -> Self {
+        DataSection {
+            seed: default_seed(),
+            data: Default::default(),
+        }
+    }
 }
 
 /// Timings of the training pieces (best and median of --reps, wall and process CPU seconds;
@@ -193,17 +202,7 @@ fn val_set(a: ValSetArgs) -> anyhow::Result<()> {
             .map_err(|_| anyhow::anyhow!("--noise: {n:?} is not a number"))?;
         gpcd::noise::check_level(v)?;
     }
-    let cfg: DataSection = match &a.config {
-        None => DataSection {
-            seed: default_seed(),
-            data: Default::default(),
-        },
-        Some(p) => {
-            let text = std::fs::read_to_string(p)
-                .with_context(|| format!("cannot read config {}", p.display()))?;
-            toml::from_str(&text).with_context(|| format!("bad config {}", p.display()))?
-        }
-    };
+    let cfg: DataSection = read_config(a.config.as_deref())?;
     let t0 = Instant::now();
     let sources = gpcd::train::data::mesh_sources(&cfg.data, cfg.seed)?;
     let stems = gpcd::train::valset::write_val_layout(

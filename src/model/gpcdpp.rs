@@ -7,7 +7,8 @@
 //!
 //! Before the activation step `X(t+1) = X'(t)`. Activation: 20 of 30 for GPCD++(Score), 0 for
 //! GPCD++(PSR) (paper); a UniNet file that records the step it was trained from
-//! (`activation` metadata) runs from that step instead (the shipped Score UniNet: 0). [`gpcd_step`] is the one implementation of this rule: inference
+//! (`activation` metadata) runs from that step instead (the shipped Score UniNet: 0).
+//! [`gpcd_step`] is the one implementation of this rule: inference
 //! ([`GpcdPlusPlus`], itself a [`GradientField`], so every protocol of
 //! [`crate::model::protocol`] — the papers' whole-cloud ones and the point-preserving engine
 //! tiles — runs GPCD++ unchanged) passes a UniNet refinement; the trainer passes one that
@@ -273,8 +274,9 @@ fn with_gpcd<T>(
         Some(p) => p.clone(),
         None => shipped_uninet(backbone)?,
     };
-    let uninet = UniNet::load(&uni_path)?;
-    let meta = crate::train::params::TensorFile::read(&uni_path)?.metadata;
+    let file = crate::train::params::TensorFile::read(&uni_path)?;
+    let uninet = UniNet::from_file(&file, &uni_path)?;
+    let meta = file.metadata;
     let bfile = backbone_file(spec, &uni_path, &meta)?;
     let prec: Precision = spec
         .param("precision", "f32".to_string())?

@@ -302,7 +302,11 @@ impl UniNet {
     /// architecture comes from the file's metadata (defaults when absent), every tensor must be
     /// present with its shape.
     pub fn load(path: &Path) -> Result<Self> {
-        let file = crate::train::params::TensorFile::read(path)?;
+        Self::from_file(&crate::train::params::TensorFile::read(path)?, path)
+    }
+
+    /// [`UniNet::load`] from an already parsed file (`path` only names it in errors).
+    pub fn from_file(file: &crate::train::params::TensorFile, path: &Path) -> Result<Self> {
         let cfg: UniNetConfig = match file.metadata.get("uninet_config") {
             Some(s) => serde_json::from_str(s).map_err(|e| Error::Weights {
                 path: path.to_path_buf(),

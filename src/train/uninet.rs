@@ -210,6 +210,12 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
     pub fn new(backbone: &'a B, data: &'a Dataset, cfg: UniNetTrainConfig) -> Result<Self> {
         cfg.optim.validate()?;
         cfg.patch.validate()?;
+        if cfg.select == Selection::Cd && !(cfg.log.val_metrics && cfg.log.val_patches > 0) {
+            return Err(Error::invalid(
+                "select",
+                "\"cd\" ranks by validation CD: needs log.val_metrics = true and val_patches > 0",
+            ));
+        }
         let net = UniNet::init(cfg.uninet.clone(), cfg.seed)?;
         let opt = Adam::new(&net.params);
         let steps = if cfg.schedule.steps == 0 {
@@ -650,8 +656,11 @@ mod tests {
         assert_eq!(p.val_score(&after), cd1);
         let mut emd_cfg = tiny_cfg();
         emd_cfg.select = Selection::Emd;
-        let e = UniNetTrainer::new(&field, &data, emd_cfg).unwrap();
+        let e = UniNetTrainer::new(&field, &data, emd_cfg.clone()).unwrap();
         assert_eq!(e.val_score(&after), after.emd);
+        // CD selection without CD in validation is refused, not silently never "best".
+        emd_cfg.select = Selection::Cd;
+        assert!(UniNetTrainer::new(&field, &data, emd_cfg).is_err());
     }
 
     #[test]
