@@ -112,6 +112,18 @@ fn displacement(kind: NoiseKind, s: f64, chol: &[[f64; 3]; 3], rng: &mut Rng) ->
     }
 }
 
+/// One displacement of model `kind` at level `s` (f64, the cloud's units) drawn from `rng`:
+/// what [`add_noise`] adds to each point, for callers that draw point by point (the
+/// trainers' patch sampler).
+pub fn sample_displacement(kind: NoiseKind, s: f64, rng: &mut Rng) -> [f64; 3] {
+    let chol = if kind == NoiseKind::Anisotropic {
+        cholesky3(&ANISOTROPIC_COVARIANCE).unwrap_or([[0.0; 3]; 3])
+    } else {
+        [[0.0; 3]; 3]
+    };
+    displacement(kind, s, &chol, rng)
+}
+
 /// Adds noise of `kind` and level `level` to every point, reproducibly from `seed`
 /// (independent of the thread count).
 ///

@@ -19,7 +19,9 @@
 use crate::error::{Error, Result};
 use crate::geometry::knn::KnnIndex;
 use crate::geometry::{Normalization, Point3, TriMesh, dist2};
+use crate::noise::NoiseKind;
 use crate::train::params::{ParamSet, TensorFile};
+use crate::train::shapes::Family;
 use crate::util::Rng;
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -54,8 +56,13 @@ impl CleanCloud {
 pub struct PatchConfig {
     /// Points per patch (1000).
     pub patch_size: usize,
-    /// Gaussian noise σ range in unit-sphere units ([0.005, 0.02]).
+    /// Noise level range in unit-sphere units ([0.005, 0.02]): the Gaussian σ, or the
+    /// level s of the other models of [`crate::noise::NoiseKind`].
     pub sigma: [f32; 2],
+    /// Noise models, one drawn uniformly per patch (`["gaussian"]`, the paper's training
+    /// noise). Absent from the serialised config when the default, so older runs resume.
+    #[serde(skip_serializing_if = "is_gaussian_only")]
+    pub noise: Vec<NoiseKind>,
     /// Random scale range ([0.8, 1.2]).
     pub scale: [f32; 2],
     /// Uniformly random rotation (true).
@@ -72,11 +79,16 @@ fn is_true(b: &bool) -> bool {
     *b
 }
 
+fn is_gaussian_only(k: &[NoiseKind]) -> bool {
+    k == [NoiseKind::Gaussian]
+}
+
 impl Default for PatchConfig {
     fn default() -> Self {
         PatchConfig {
             patch_size: 1000,
             sigma: [0.005, 0.02],
+            noise: vec![NoiseKind::Gaussian],
             scale: [0.8, 1.2],
             rotate: true,
             centre: true,
@@ -96,6 +108,9 @@ impl PatchConfig {
                 "sigma",
                 format!("bad range {:?}", self.sigma),
             ));
+        }
+        if self.noise.is_empty() {
+            return Err(Error::invalid("noise", "needs at least one noise model"));
         }
         if !ok_range(self.scale) || self.scale[0] <= 0.0 {
             return Err(Error::invalid(
@@ -177,6 +192,12 @@ pub fn make_patch(cloud: &CleanCloud, cfg: &PatchConfig, seed: u64, index: u64) 
     } else {
         [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]
     };
+    // Drawn only from a mix, so one-model (Gaussian) configs keep their old streams.
+    let kind = match cfg.noise.as_slice() {
+        [] => NoiseKind::Gaussian,
+        [one] => *one,
+        many => many[rng.below(many.len())],
+    };
     let ask = (size + size / 2).min(n);
     let cand: Vec<u32> = cloud
         .index
@@ -184,12 +205,10 @@ pub fn make_patch(cloud: &CleanCloud, cfg: &PatchConfig, seed: u64, index: u64) 
         .into_iter()
         .map(|(i, _)| i)
         .collect();
+    // Displacements in the cloud's unit-sphere frame, before the patch's rotation (as the
+    // axis-aligned models act on whole clouds).
     let noise = |rng: &mut Rng| -> Point3 {
-        [
-            (rng.normal() * sigma as f64) as f32,
-            (rng.normal() * sigma as f64) as f32,
-            (rng.normal() * sigma as f64) as f32,
-        ]
+        crate::noise::sample_displacement(kind, sigma as f64, rng).map(|d| d as f32)
     };
     let noisy_all: Vec<Point3> = cand
         .iter()
@@ -349,8 +368,13 @@ pub fn is_test_shape(stem: &str) -> bool {
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
-    /// Procedural shapes (cycling through the families of [`crate::train::shapes`]).
+    /// Procedural shapes (cycling through `families`).
     pub procedural: usize,
+    /// The procedural families to cycle through (lower-case names, e.g. `["frame"]`).
+    /// Default: the first seven ([`Family::DEFAULT_SET`]; `frame` is opt-in). Absent from
+    /// the serialised config when the default, so older runs and dataset caches still match.
+    #[serde(skip_serializing_if = "is_default_families")]
+    pub families: Vec<Family>,
     /// Use the CGAL meshes of ../shared/data/cgal-meshes (test shapes excluded).
     pub cgal: bool,
     /// Further meshes (paths) to sample, e.g. the user's own data.
@@ -362,10 +386,15 @@ pub struct DataConfig {
     pub val_every: usize,
 }
 
+fn is_default_families(f: &[Family]) -> bool {
+    f == Family::DEFAULT_SET
+}
+
 impl Default for DataConfig {
     fn default() -> Self {
         DataConfig {
             procedural: 35,
+            families: Family::DEFAULT_SET.to_vec(),
             cgal: true,
             meshes: Vec::new(),
             points: [10_000, 50_000],
@@ -383,8 +412,17 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
             format!("bad range {:?} (at least 100 points)", cfg.points),
         ));
     }
+    if cfg.procedural > 0 && cfg.families.is_empty() {
+        return Err(Error::invalid(
+            "data.families",
+            format!(
+                "empty, but data.procedural = {} shapes asked for",
+                cfg.procedural
+            ),
+        ));
+    }
     let mut named: Vec<(String, TriMesh)> = Vec::new();
-    let procs = crate::train::shapes::procedural_set(cfg.procedural, seed);
+    let procs = crate::train::shapes::procedural_set(cfg.procedural, &cfg.families, seed);
     let meshes: Vec<(String, TriMesh)> = procs
         .par_iter()
         .map(|(name, fam, s)| Ok((name.clone(), crate::train::shapes::generate(*fam, *s)?)))
@@ -590,9 +628,18 @@ mod tests {
                 "clean point off the unit sphere: {r}"
             );
         }
-        // The default serialises as before (old checkpoints' configs still match).
+        // The defaults serialise as before (old checkpoints' configs still match).
         let json = serde_json::to_string(&PatchConfig::default()).unwrap();
         assert!(!json.contains("centre"), "{json}");
+        let mixed: PatchConfig = toml::from_str("noise = [\"gaussian\", \"discrete\"]").unwrap();
+        assert_eq!(mixed.noise, vec![NoiseKind::Gaussian, NoiseKind::Discrete]);
+        assert!(serde_json::to_string(&mixed).unwrap().contains("discrete"));
+        let data = serde_json::to_string(&DataConfig::default()).unwrap();
+        assert!(!data.contains("families"), "{data}");
+        let frames: DataConfig = toml::from_str("families = [\"frame\", \"tube\"]").unwrap();
+        assert_eq!(frames.families, vec![Family::Frame, Family::Tube]);
+        assert!(serde_json::to_string(&frames).unwrap().contains("families"));
+        assert!(toml::from_str::<DataConfig>("families = [\"chair\"]").is_err());
         assert!(
             serde_json::to_string(&PatchConfig {
                 centre: false,
@@ -600,6 +647,69 @@ mod tests {
             })
             .unwrap()
             .contains("\"centre\":false")
+        );
+    }
+
+    #[test]
+    fn patches_draw_each_configured_noise_model() {
+        let cloud = sphere_cloud(5_000);
+        let cfg = PatchConfig {
+            sigma: [0.02, 0.02],
+            scale: [1.0, 1.0],
+            rotate: false,
+            noise: vec![NoiseKind::Discrete],
+            ..PatchConfig::default()
+        };
+        let p = make_patch(&cloud, &cfg, 4, 0);
+        let moves: Vec<f32> = p
+            .noisy
+            .iter()
+            .zip(&p.clean)
+            .map(|(a, b)| dist2(*a, *b).sqrt())
+            .collect();
+        // Discrete noise: no move (probability 0.4) or exactly s along one axis.
+        assert!(
+            moves.iter().all(|&m| m < 1e-5 || (m - 0.02).abs() < 1e-5),
+            "{moves:?}"
+        );
+        let still = moves.iter().filter(|&&m| m < 1e-5).count() as f64 / moves.len() as f64;
+        assert!((0.3..0.5).contains(&still), "{still}");
+        // Unidirectional: moves along x only (no rotation).
+        let ux = PatchConfig {
+            noise: vec![NoiseKind::Unidirectional],
+            ..cfg.clone()
+        };
+        let p = make_patch(&cloud, &ux, 4, 1);
+        for (a, b) in p.noisy.iter().zip(&p.clean) {
+            assert!((a[1] - b[1]).abs() < 1e-6 && (a[2] - b[2]).abs() < 1e-6);
+        }
+        // A mix draws both models across patches, each patch from one.
+        let mix = PatchConfig {
+            noise: vec![NoiseKind::Discrete, NoiseKind::Uniform],
+            ..cfg.clone()
+        };
+        let mut kinds = [0usize; 2];
+        for i in 0..24 {
+            let p = make_patch(&cloud, &mix, 4, i);
+            let d: Vec<f32> = p
+                .noisy
+                .iter()
+                .zip(&p.clean)
+                .map(|(a, b)| dist2(*a, *b).sqrt())
+                .collect();
+            let discrete = d.iter().all(|&m| m < 1e-5 || (m - 0.02).abs() < 1e-5);
+            // Uniform in the ball of radius s: inside it, with moves of every length.
+            assert!(discrete || d.iter().all(|&m| m <= 0.02 + 1e-6));
+            kinds[usize::from(!discrete)] += 1;
+        }
+        assert!(kinds[0] > 0 && kinds[1] > 0, "{kinds:?}");
+        assert!(
+            PatchConfig {
+                noise: vec![],
+                ..cfg
+            }
+            .validate()
+            .is_err()
         );
     }
 

@@ -19,7 +19,8 @@ use rayon::prelude::*;
 use std::collections::HashMap;
 
 /// The shape families.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
 pub enum Family {
     /// Smooth metaballs.
     Blob,
@@ -35,11 +36,28 @@ pub enum Family {
     Genus,
     /// Superquadrics.
     Superquadric,
+    /// Furniture-like frames: plates on thin rod legs with rungs and back rails, ladders,
+    /// boxes with rod handles (parts 1.5–4.5 % of the shape's size across).
+    Frame,
 }
 
 impl Family {
-    /// Every family, in generation order.
-    pub const ALL: [Family; 7] = [
+    /// Every family.
+    pub const ALL: [Family; 8] = [
+        Family::Blob,
+        Family::Csg,
+        Family::Prism,
+        Family::Thin,
+        Family::Tube,
+        Family::Genus,
+        Family::Superquadric,
+        Family::Frame,
+    ];
+
+    /// The families a data config cycles through by default, in generation order (the
+    /// first seven; [`Family::Frame`] came later and is opt-in, so the default training
+    /// sets — and the shipped weights' commands — are unchanged).
+    pub const DEFAULT_SET: [Family; 7] = [
         Family::Blob,
         Family::Csg,
         Family::Prism,
@@ -59,6 +77,7 @@ impl Family {
             Family::Tube => "tube",
             Family::Genus => "genus",
             Family::Superquadric => "superquadric",
+            Family::Frame => "frame",
         }
     }
 }
@@ -401,6 +420,118 @@ fn implicit(family: Family, seed: u64) -> (Sdf, usize) {
                 }
             }
         }
+        Family::Frame => {
+            let rot = rand_rot(&mut rng);
+            let r = rand_in(&mut rng, 0.015, 0.045);
+            let mut rods: Vec<(Point3, Point3)> = Vec::new();
+            let mut plates: Vec<(Point3, Point3)> = Vec::new();
+            match rng.below(3) {
+                0 | 1 => {
+                    // A table / stool (variant 0) or a chair (1): a top plate on 3–4 legs,
+                    // rungs between the legs, a chair's back of two uprights and rails.
+                    let chair = rng.below(2) == 1;
+                    let (a, b) = (rand_in(&mut rng, 0.25, 0.5), rand_in(&mut rng, 0.2, 0.45));
+                    let t = rand_in(&mut rng, 0.015, 0.04);
+                    let top = rand_in(&mut rng, -0.1, 0.25);
+                    let foot = -0.55;
+                    plates.push(([0.0, 0.0, top], [a, b, t]));
+                    let inset = rand_in(&mut rng, 0.0, 0.5) * r + r;
+                    let splay = rand_in(&mut rng, 0.0, 0.08);
+                    let legs: Vec<[f32; 2]> = if !chair && rng.below(3) == 0 {
+                        (0..3)
+                            .map(|i| {
+                                let ang = i as f32 * std::f32::consts::TAU / 3.0;
+                                [0.9 * a.min(b) * ang.cos(), 0.9 * a.min(b) * ang.sin()]
+                            })
+                            .collect()
+                    } else {
+                        vec![[-a, -b], [a, -b], [a, b], [-a, b]]
+                            .into_iter()
+                            .map(|[x, y]| [x - x.signum() * inset, y - y.signum() * inset])
+                            .collect()
+                    };
+                    let foot_of = |l: [f32; 2]| {
+                        [l[0] * (1.0 + splay * 4.0), l[1] * (1.0 + splay * 4.0), foot]
+                    };
+                    for &l in &legs {
+                        rods.push(([l[0], l[1], top], foot_of(l)));
+                    }
+                    let rung_z = rand_in(&mut rng, 0.3, 0.7);
+                    if rng.below(3) > 0 {
+                        for i in 0..legs.len() {
+                            let (p, q) = (legs[i], legs[(i + 1) % legs.len()]);
+                            let at = |l: [f32; 2]| {
+                                let f = foot_of(l);
+                                let w = rung_z;
+                                [
+                                    l[0] * (1.0 - w) + f[0] * w,
+                                    l[1] * (1.0 - w) + f[1] * w,
+                                    top * (1.0 - w) + foot * w,
+                                ]
+                            };
+                            rods.push((at(p), at(q)));
+                        }
+                    }
+                    if chair {
+                        let high = top + rand_in(&mut rng, 0.3, 0.5);
+                        let (bl, br) = (legs[3], legs[2]);
+                        rods.push(([bl[0], bl[1], top], [bl[0], bl[1], high]));
+                        rods.push(([br[0], br[1], top], [br[0], br[1], high]));
+                        let rails = 1 + rng.below(3);
+                        for k in 0..rails {
+                            let z = high - k as f32 * (high - top) / (rails + 1) as f32;
+                            rods.push(([bl[0], bl[1], z], [br[0], br[1], z]));
+                        }
+                    }
+                }
+                _ => {
+                    if rng.below(2) == 0 {
+                        // A ladder: two rails and rungs.
+                        let w = rand_in(&mut rng, 0.15, 0.3);
+                        let rungs = 3 + rng.below(4);
+                        rods.push(([-w, 0.0, -0.6], [-w, 0.0, 0.6]));
+                        rods.push(([w, 0.0, -0.6], [w, 0.0, 0.6]));
+                        for k in 0..rungs {
+                            let z = -0.5 + k as f32 * 1.0 / (rungs - 1) as f32;
+                            rods.push(([-w, 0.0, z], [w, 0.0, z]));
+                        }
+                    } else {
+                        // A box with one or two bent rod handles.
+                        let h = [
+                            rand_in(&mut rng, 0.2, 0.45),
+                            rand_in(&mut rng, 0.15, 0.35),
+                            rand_in(&mut rng, 0.1, 0.3),
+                        ];
+                        plates.push(([0.0; 3], h));
+                        let lift = rand_in(&mut rng, 0.08, 0.2);
+                        for side in 0..1 + rng.below(2) {
+                            let sx = if side == 0 { 1.0 } else { -1.0 };
+                            let x = sx * h[0];
+                            let (y0, y1) = (-0.6 * h[1], 0.6 * h[1]);
+                            let out = x + sx * lift;
+                            rods.push(([x, y0, 0.0], [out, y0, 0.0]));
+                            rods.push(([out, y0, 0.0], [out, y1, 0.0]));
+                            rods.push(([out, y1, 0.0], [x, y1, 0.0]));
+                        }
+                    }
+                }
+            }
+            (
+                Box::new(move |p| {
+                    let q = apply(&rot, p);
+                    let mut d = f32::INFINITY;
+                    for &(c, h) in &plates {
+                        d = d.min(sd_box(sub(q, c), h));
+                    }
+                    for &(a, b) in &rods {
+                        d = d.min(sd_segment(q, a, b) - r);
+                    }
+                    d
+                }),
+                // Rods down to r = 0.015 need cells of ≈ r/2 across ([−1, 1]³ / 256 ≈ 0.008).
+                256,
+            )
+        }
         Family::Superquadric => {
             let (e1, e2) = (rand_in(&mut rng, 0.25, 1.6), rand_in(&mut rng, 0.25, 1.6));
             let ax = [
@@ -595,14 +726,18 @@ pub fn generate(family: Family, seed: u64) -> Result<TriMesh> {
     polygonize(&clipped, 1.0, res)
 }
 
-/// `count` procedural shapes cycling through the families, named `proc/<family>-<i>`.
-pub fn procedural_set(count: usize, seed: u64) -> Vec<(String, Family, u64)> {
+/// `count` procedural shapes cycling through `families`, named `proc/<family>-<i>`.
+/// Empty `families` gives no shapes.
+pub fn procedural_set(count: usize, families: &[Family], seed: u64) -> Vec<(String, Family, u64)> {
+    if families.is_empty() {
+        return Vec::new();
+    }
     (0..count)
         .map(|i| {
-            let fam = Family::ALL[i % Family::ALL.len()];
+            let fam = families[i % families.len()];
             let s = Rng::stream(seed, i as u64).next_u64();
             (
-                format!("proc/{}-{}", fam.name(), i / Family::ALL.len()),
+                format!("proc/{}-{}", fam.name(), i / families.len()),
                 fam,
                 s,
             )
@@ -680,8 +815,13 @@ mod tests {
         assert!(polygonize(&|p: Point3| len(p) - 0.5, 1.0, 1).is_err());
         assert!(polygonize(&|_p: Point3| 1.0, 1.0, 8).is_err());
         assert!(polygonize(&|_p: Point3| f32::NAN, 1.0, 8).is_err());
-        let set = procedural_set(9, 1);
+        let set = procedural_set(9, &Family::DEFAULT_SET, 1);
         assert_eq!(set.len(), 9);
         assert_eq!(set[7].0, "proc/blob-1");
+        let frames = procedural_set(3, &[Family::Frame], 1);
+        assert_eq!(frames[2].0, "proc/frame-2");
+        // The same index and seed draw the same shape seed whatever the family list.
+        assert_eq!(frames[2].2, set[2].2);
+        assert!(procedural_set(3, &[], 1).is_empty());
     }
 }
