@@ -27,7 +27,9 @@ use crate::geometry::Point3;
 use crate::model::backbone::GradientField;
 use crate::model::kernels::Precision;
 use crate::model::methods::default_tile;
-use crate::model::protocol::{CloudMethod, FieldDenoiser, PaperConfig, PaperMethod};
+use crate::model::protocol::{
+    CloudMethod, CloudOutput, FieldDenoiser, PaperConfig, Progress, run_paper,
+};
 use crate::model::psr::PsrModel;
 use crate::model::score::ScoreModel;
 use crate::model::uninet::UniNet;
@@ -38,6 +40,28 @@ use std::sync::Arc;
 /// The published activation step of GPCD++ for a backbone name (`score` 20, otherwise 0).
 pub fn default_activation(backbone: &str) -> u32 {
     if backbone == "score" { 20 } else { 0 }
+}
+
+/// A later activation step for dense clouds under the published protocols (ours; the paper
+/// has one step per backbone): a cloud of more than `above` finite points runs UniNet from
+/// `activation` (or the usual step, if that is later).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DenseActivation {
+    /// Finite points above which the rule applies.
+    pub above: usize,
+    /// First UniNet step (0-based) for such clouds.
+    pub activation: u32,
+}
+
+/// GPCD++(Score)'s dense-cloud rule: above 20,000 points, UniNet from the paper's step 20.
+/// Chosen on held-out shapes (BENCHMARKS.md, "Dense clouds"): the shipped Score UniNet runs
+/// from step 0, which is better at 10K points but worse than Score on uniformity at 50K,
+/// where starting at step 20 is better. `None` for other backbones.
+pub fn default_dense_activation(backbone: &str) -> Option<DenseActivation> {
+    (backbone == "score").then_some(DenseActivation {
+        above: 20_000,
+        activation: 20,
+    })
 }
 
 /// One GPCD++ step `t` in place: the backbone step, then — from `activation` on —
@@ -104,6 +128,8 @@ pub struct GpcdPlusPlus<B: GradientField> {
     pub uninet: UniNet,
     /// First step at which UniNet runs (0-based).
     pub activation: u32,
+    /// Under the published protocols, a later first step for dense clouds.
+    pub dense: Option<DenseActivation>,
     name: String,
 }
 
@@ -116,6 +142,7 @@ impl<B: GradientField> GpcdPlusPlus<B> {
             backbone,
             uninet,
             activation,
+            dense: None,
             name,
         }
     }
@@ -124,6 +151,29 @@ impl<B: GradientField> GpcdPlusPlus<B> {
     pub fn with_activation(mut self, activation: u32) -> Self {
         self.activation = activation;
         self
+    }
+
+    /// Sets (or, with `None`, removes) the dense-cloud activation rule.
+    pub fn with_dense(mut self, dense: Option<DenseActivation>) -> Self {
+        self.dense = dense;
+        self
+    }
+
+    /// The activation step for a whole cloud of `n` finite points: `activation`, or for a
+    /// cloud above the dense rule's size the later of it and the rule's step.
+    pub fn activation_for(&self, n: usize) -> u32 {
+        match self.dense {
+            Some(d) if n > d.above => self.activation.max(d.activation),
+            _ => self.activation,
+        }
+    }
+
+    /// This GPCD++ with the activation step `activation`.
+    pub fn activated(&self, activation: u32) -> Activated<'_, B> {
+        Activated {
+            gpcd: self,
+            activation,
+        }
     }
 }
 
@@ -147,19 +197,92 @@ impl<B: GradientField> GradientField for GpcdPlusPlus<B> {
     }
 
     fn step(&self, ctx: &B::Context, current: &mut [Point3], t: u32) -> Result<()> {
+        self.activated(self.activation).step(ctx, current, t)
+    }
+}
+
+/// A GPCD++ run with its activation step fixed (borrowing the networks): what
+/// [`GpcdPaperMethod`] runs once it has chosen the step for a cloud.
+pub struct Activated<'a, B: GradientField> {
+    gpcd: &'a GpcdPlusPlus<B>,
+    activation: u32,
+}
+
+impl<B: GradientField> GradientField for Activated<'_, B> {
+    type Context = B::Context;
+
+    fn name(&self) -> &str {
+        &self.gpcd.name
+    }
+
+    fn default_steps(&self) -> u32 {
+        self.gpcd.backbone.default_steps()
+    }
+
+    fn step_size(&self, t: u32) -> f32 {
+        self.gpcd.backbone.step_size(t)
+    }
+
+    fn prepare(&self, noisy: &[Point3]) -> Result<B::Context> {
+        self.gpcd.backbone.prepare(noisy)
+    }
+
+    fn step(&self, ctx: &B::Context, current: &mut [Point3], t: u32) -> Result<()> {
         gpcd_step(
-            &self.backbone,
+            &self.gpcd.backbone,
             ctx,
             current,
             t,
             self.activation,
-            &mut |_, x, s| apply_uninet(&self.uninet, x, s),
+            &mut |_, x, s| apply_uninet(&self.gpcd.uninet, x, s),
+        )
+    }
+}
+
+/// GPCD++ under a published whole-cloud protocol ([`run_paper`]), the activation step chosen
+/// per cloud by [`GpcdPlusPlus::activation_for`] (its finite point count).
+pub struct GpcdPaperMethod<B: GradientField> {
+    /// The networks.
+    pub field: Arc<GpcdPlusPlus<B>>,
+    /// The protocol.
+    pub cfg: PaperConfig,
+}
+
+impl<B: GradientField> CloudMethod for GpcdPaperMethod<B> {
+    fn name(&self) -> &str {
+        self.field.name()
+    }
+
+    fn protocol(&self) -> &str {
+        "paper"
+    }
+
+    fn run(
+        &self,
+        points: &[Point3],
+        control: &StepControl,
+        progress: &Progress,
+    ) -> Result<CloudOutput> {
+        let n = points
+            .iter()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .count();
+        let activation = self.field.activation_for(n);
+        tracing::debug!(n, activation, "gpcd activation step");
+        run_paper(
+            &self.field.activated(activation),
+            points,
+            &self.cfg,
+            control,
+            progress,
         )
     }
 }
 
 /// Parameter keys `gpcd-score` / `gpcd-psr` accept: the backbone's plus `activation`
-/// (first UniNet step) and `backbone_weights` (a backbone safetensors file).
+/// (first UniNet step), `dense_above` / `dense_activation` (the dense-cloud rule of the
+/// published protocols, [`DenseActivation`]; `dense_above=0` turns it off) and
+/// `backbone_weights` (a backbone safetensors file).
 pub const KEYS: &[&str] = &[
     "steps",
     "iterations",
@@ -167,6 +290,8 @@ pub const KEYS: &[&str] = &[
     "tile",
     "halo",
     "activation",
+    "dense_above",
+    "dense_activation",
     "backbone_weights",
 ];
 
@@ -239,6 +364,30 @@ fn trained_activation(meta: &BTreeMap<String, String>, path: &Path) -> Result<Op
         .transpose()
 }
 
+/// The dense-cloud rule of `spec`: the backbone's default unless an explicit `activation`
+/// was given (then none), overridden by `dense_above` (0 = none) and `dense_activation`.
+fn dense_rule(
+    spec: &MethodSpec,
+    backbone: &str,
+    explicit_activation: bool,
+) -> Result<Option<DenseActivation>> {
+    let default = default_dense_activation(backbone).unwrap_or(DenseActivation {
+        above: 20_000,
+        activation: default_activation(backbone),
+    });
+    let above = spec.param_opt::<usize>("dense_above")?;
+    let step = spec.param_opt::<u32>("dense_activation")?;
+    Ok(match (above, step) {
+        (Some(0), _) => None,
+        (None, None) if explicit_activation => None,
+        (None, None) => default_dense_activation(backbone),
+        (above, step) => Some(DenseActivation {
+            above: above.unwrap_or(default.above),
+            activation: step.unwrap_or(default.activation),
+        }),
+    })
+}
+
 fn check(spec: &MethodSpec) -> Result<()> {
     spec.check_keys(KEYS)
 }
@@ -284,14 +433,16 @@ fn with_gpcd<T>(
         .map_err(|e: String| Error::invalid(format!("{}.precision", spec.name), e))?;
     // The `activation` parameter, else the step the UniNet was trained from (its
     // `activation` metadata), else the paper's for the backbone.
-    let activation = match spec.param_opt::<u32>("activation")? {
+    let explicit = spec.param_opt::<u32>("activation")?;
+    let activation = match explicit {
         Some(a) => Some(a),
         None => trained_activation(&meta, &uni_path)?,
     };
+    let dense = dense_rule(spec, backbone, explicit.is_some())?;
     match backbone {
         "score" => {
             let b = ScoreModel::load_default(bfile.as_deref(), prec)?;
-            let mut g = GpcdPlusPlus::new(b, uninet);
+            let mut g = GpcdPlusPlus::new(b, uninet).with_dense(dense);
             if let Some(a) = activation {
                 g = g.with_activation(a);
             }
@@ -299,7 +450,7 @@ fn with_gpcd<T>(
         }
         _ => {
             let b = PsrModel::load_default(bfile.as_deref(), prec)?;
-            let mut g = GpcdPlusPlus::new(b, uninet);
+            let mut g = GpcdPlusPlus::new(b, uninet).with_dense(dense);
             if let Some(a) = activation {
                 g = g.with_activation(a);
             }
@@ -320,6 +471,8 @@ trait AnyGpcd: Send + Sync {
     fn steps(&self) -> u32;
     #[cfg(test)]
     fn activation(&self) -> u32;
+    #[cfg(test)]
+    fn dense(&self) -> Option<DenseActivation>;
 }
 
 impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
@@ -338,7 +491,7 @@ impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
     }
 
     fn paper(self: Arc<Self>, cfg: PaperConfig) -> Box<dyn CloudMethod> {
-        Box::new(PaperMethod { field: self, cfg })
+        Box::new(GpcdPaperMethod { field: self, cfg })
     }
 
     fn steps(&self) -> u32 {
@@ -348,6 +501,11 @@ impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
     #[cfg(test)]
     fn activation(&self) -> u32 {
         self.activation
+    }
+
+    #[cfg(test)]
+    fn dense(&self) -> Option<DenseActivation> {
+        self.dense
     }
 }
 
@@ -595,6 +753,84 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn dense_clouds_start_uninet_later_under_the_paper_protocols() {
+        let rule = Some(DenseActivation {
+            above: 2000,
+            activation: 20,
+        });
+        let g = GpcdPlusPlus::new(SphereField, random_uninet())
+            .with_activation(0)
+            .with_dense(rule);
+        assert_eq!((g.activation_for(2000), g.activation_for(2001)), (0, 20));
+        let late = GpcdPlusPlus::new(SphereField, random_uninet())
+            .with_activation(25)
+            .with_dense(rule);
+        assert_eq!(late.activation_for(5000), 25);
+        let method = GpcdPaperMethod {
+            field: Arc::new(g),
+            cfg: PaperConfig::psr(),
+        };
+        let progress = Progress::default();
+        let run = |f: &dyn Fn(&[Point3]) -> Vec<Point3>, n: usize| f(&noisy_sphere(n, 0.03, 9));
+        for (n, expected) in [(1500, 0), (3000, 20)] {
+            let got = run(
+                &|x| {
+                    method
+                        .run(x, &StepControl::UNLIMITED, &progress)
+                        .unwrap()
+                        .points
+                },
+                n,
+            );
+            let with = |a: u32| {
+                run(
+                    &|x| {
+                        run_paper(
+                            &method.field.activated(a),
+                            x,
+                            &method.cfg,
+                            &StepControl::UNLIMITED,
+                            &progress,
+                        )
+                        .unwrap()
+                        .points
+                    },
+                    n,
+                )
+            };
+            assert_eq!(got, with(expected), "{n} points");
+            assert_ne!(got, with(20 - expected), "{n} points");
+        }
+    }
+
+    #[test]
+    fn the_dense_rule_comes_from_the_backbone_and_the_parameters() {
+        let spec = |params: &[(&str, &str)]| {
+            let mut s = MethodSpec::named("gpcd-score");
+            for (k, v) in params {
+                s.params.push((k.to_string(), v.to_string()));
+            }
+            s
+        };
+        let rule = |above, activation| Some(DenseActivation { above, activation });
+        assert_eq!(
+            dense_rule(&spec(&[]), "score", false).unwrap(),
+            rule(20_000, 20)
+        );
+        // An explicit activation step applies to every cloud ...
+        assert_eq!(dense_rule(&spec(&[]), "score", true).unwrap(), None);
+        // ... unless a dense parameter is given too.
+        let both = spec(&[("dense_activation", "10")]);
+        assert_eq!(dense_rule(&both, "score", true).unwrap(), rule(20_000, 10));
+        let off = spec(&[("dense_above", "0")]);
+        assert_eq!(dense_rule(&off, "score", false).unwrap(), None);
+        assert_eq!(dense_rule(&spec(&[]), "psr", false).unwrap(), None);
+        let psr = spec(&[("dense_above", "5000")]);
+        assert_eq!(dense_rule(&psr, "psr", false).unwrap(), rule(5000, 0));
+        assert!(dense_rule(&spec(&[("dense_above", "many")]), "score", false).is_err());
+    }
+
+    #[test]
     fn a_uninet_finds_its_backbone_file_next_to_it() {
         use crate::train::backbones::{Arch, TapeBackbone};
         let dir = std::env::temp_dir().join(format!("gpcd-bbfile-{}", std::process::id()));
@@ -628,6 +864,16 @@ pub(crate) mod tests {
         let mut explicit = spec.clone();
         explicit.params.push(("activation".into(), "7".into()));
         assert_eq!(act(&explicit), 7);
+        // The dense-cloud rule: none for PSR unless asked for.
+        let dense = |spec: &MethodSpec| with_gpcd(spec, "psr", &|_, g| Ok(g.dense())).unwrap();
+        assert_eq!(dense(&spec), None);
+        let mut asked = spec.clone();
+        asked.params.push(("dense_above".into(), "3000".into()));
+        let rule = DenseActivation {
+            above: 3000,
+            activation: 0,
+        };
+        assert_eq!(dense(&asked), Some(rule));
         meta.insert("activation".to_string(), "soon".to_string());
         random_uninet().save(&uni, &meta).unwrap();
         assert!(with_gpcd(&spec, "psr", &|_, g| Ok(g.activation())).is_err());
