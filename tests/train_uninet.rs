@@ -168,3 +168,38 @@ fn shipped_backbone_configs_parse() {
     assert_eq!(psr.patch.sigma, [0.005, 0.03]);
     assert_eq!(psr.optim.batch, 2);
 }
+
+#[test]
+fn the_thin_part_validation_config_holds_out_eight_frames() {
+    #[derive(serde::Deserialize)]
+    struct ValConfig {
+        seed: u64,
+        data: DataConfig,
+    }
+    let text = std::fs::read_to_string(repo().join("config/val-frames.toml")).unwrap();
+    let cfg: ValConfig = toml::from_str(&text).unwrap();
+    let sources = mesh_sources(&cfg.data, cfg.seed).unwrap();
+    let names: Vec<&str> = sources.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(names.len(), 8, "{names:?}");
+    for (i, s) in sources.iter().enumerate() {
+        assert_eq!(s.name, format!("proc/frame-{i}"));
+        assert!(s.val, "{} is not held out", s.name);
+        assert!(
+            s.mesh.faces.len() > 1000,
+            "{}: {} faces",
+            s.name,
+            s.mesh.faces.len()
+        );
+    }
+    // No training config draws these: the default set has no frames at all.
+    let default = mesh_sources(
+        &DataConfig {
+            procedural: 14,
+            cgal: false,
+            ..DataConfig::default()
+        },
+        1,
+    )
+    .unwrap();
+    assert!(default.iter().all(|s| !s.name.contains("frame")));
+}
