@@ -163,7 +163,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-score",
-        "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20) (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
+        "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20); under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
     ),
 ];
 
