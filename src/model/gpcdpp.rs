@@ -28,7 +28,7 @@ use crate::model::backbone::GradientField;
 use crate::model::kernels::Precision;
 use crate::model::methods::default_tile;
 use crate::model::protocol::{
-    CloudMethod, CloudOutput, FieldDenoiser, PaperConfig, Progress, run_paper,
+    CloudMethod, CloudOutput, FieldDenoiser, PaperConfig, PaperMethod, Progress, run_paper,
 };
 use crate::model::psr::PsrModel;
 use crate::model::score::ScoreModel;
@@ -241,20 +241,15 @@ impl<B: GradientField> GradientField for Activated<'_, B> {
 
 /// GPCD++ under a published whole-cloud protocol ([`run_paper`]), the activation step chosen
 /// per cloud by [`GpcdPlusPlus::activation_for`] (its finite point count).
-pub struct GpcdPaperMethod<B: GradientField> {
-    /// The networks.
-    pub field: Arc<GpcdPlusPlus<B>>,
-    /// The protocol.
-    pub cfg: PaperConfig,
-}
+pub struct GpcdPaperMethod<B: GradientField>(pub PaperMethod<GpcdPlusPlus<B>>);
 
 impl<B: GradientField> CloudMethod for GpcdPaperMethod<B> {
     fn name(&self) -> &str {
-        self.field.name()
+        self.0.name()
     }
 
     fn protocol(&self) -> &str {
-        "paper"
+        self.0.protocol()
     }
 
     fn run(
@@ -267,15 +262,10 @@ impl<B: GradientField> CloudMethod for GpcdPaperMethod<B> {
             .iter()
             .filter(|p| p.iter().all(|c| c.is_finite()))
             .count();
-        let activation = self.field.activation_for(n);
+        let activation = self.0.field.activation_for(n);
         tracing::debug!(n, activation, "gpcd activation step");
-        run_paper(
-            &self.field.activated(activation),
-            points,
-            &self.cfg,
-            control,
-            progress,
-        )
+        let field = self.0.field.activated(activation);
+        run_paper(&field, points, &self.0.cfg, control, progress)
     }
 }
 
@@ -491,7 +481,7 @@ impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
     }
 
     fn paper(self: Arc<Self>, cfg: PaperConfig) -> Box<dyn CloudMethod> {
-        Box::new(GpcdPaperMethod { field: self, cfg })
+        Box::new(GpcdPaperMethod(PaperMethod { field: self, cfg }))
     }
 
     fn steps(&self) -> u32 {
@@ -766,10 +756,10 @@ pub(crate) mod tests {
             .with_activation(25)
             .with_dense(rule);
         assert_eq!(late.activation_for(5000), 25);
-        let method = GpcdPaperMethod {
+        let method = GpcdPaperMethod(PaperMethod {
             field: Arc::new(g),
             cfg: PaperConfig::psr(),
-        };
+        });
         let progress = Progress::default();
         let run = |f: &dyn Fn(&[Point3]) -> Vec<Point3>, n: usize| f(&noisy_sphere(n, 0.03, 9));
         for (n, expected) in [(1500, 0), (3000, 20)] {
@@ -786,9 +776,9 @@ pub(crate) mod tests {
                 run(
                     &|x| {
                         run_paper(
-                            &method.field.activated(a),
+                            &method.0.field.activated(a),
                             x,
-                            &method.cfg,
+                            &method.0.cfg,
                             &StepControl::UNLIMITED,
                             &progress,
                         )

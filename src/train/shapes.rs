@@ -42,17 +42,16 @@ pub enum Family {
 }
 
 impl Family {
-    /// Every family.
-    pub const ALL: [Family; 8] = [
-        Family::Blob,
-        Family::Csg,
-        Family::Prism,
-        Family::Thin,
-        Family::Tube,
-        Family::Genus,
-        Family::Superquadric,
-        Family::Frame,
-    ];
+    /// Every family: [`Family::DEFAULT_SET`], then [`Family::Frame`].
+    pub const ALL: [Family; 8] = {
+        let mut all = [Family::Frame; 8];
+        let mut i = 0;
+        while i < Self::DEFAULT_SET.len() {
+            all[i] = Self::DEFAULT_SET[i];
+            i += 1;
+        }
+        all
+    };
 
     /// The families a data config cycles through by default, in generation order (the
     /// first seven; [`Family::Frame`] came later and is opt-in, so the default training
