@@ -53,13 +53,17 @@ pub struct DenseActivation {
     pub activation: u32,
 }
 
+/// Points above which a cloud counts as dense (GPCD++(Score)'s rule, and the default
+/// `dense_above` when a rule is asked for by parameter).
+pub const DENSE_ABOVE: usize = 20_000;
+
 /// GPCD++(Score)'s dense-cloud rule: above 20,000 points, UniNet from the paper's step 20.
 /// Chosen on held-out shapes (BENCHMARKS.md, "Dense clouds"): the shipped Score UniNet runs
 /// from step 0, which is better at 10K points but worse than Score on uniformity at 50K,
 /// where starting at step 20 is better. `None` for other backbones.
 pub fn default_dense_activation(backbone: &str) -> Option<DenseActivation> {
     (backbone == "score").then_some(DenseActivation {
-        above: 20_000,
+        above: DENSE_ABOVE,
         activation: 20,
     })
 }
@@ -362,7 +366,7 @@ fn dense_rule(
     explicit_activation: bool,
 ) -> Result<Option<DenseActivation>> {
     let default = default_dense_activation(backbone).unwrap_or(DenseActivation {
-        above: 20_000,
+        above: DENSE_ABOVE,
         activation: default_activation(backbone),
     });
     let above = spec.param_opt::<usize>("dense_above")?;
