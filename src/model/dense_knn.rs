@@ -75,6 +75,11 @@ impl Soa {
                 unsafe { scan_avx512(self, q, top) };
                 return;
             }
+            if has_avx2_fma() {
+                // SAFETY: AVX2 and FMA detected at run time.
+                unsafe { scan_avx2(self, q, top) };
+                return;
+            }
         }
         scan_scalar(self, q, top);
     }
@@ -177,6 +182,57 @@ fn scan_scalar(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
     }
 }
 
+/// AVX2 + FMA detected at run time (x86-64 without AVX-512, e.g. AMD Zen 2/3).
+#[cfg(target_arch = "x86_64")]
+fn has_avx2_fma() -> bool {
+    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+}
+
+/// AVX2 scan: [`scan_avx512`] with 8 lanes (bit-identical to [`scan_scalar`] as well). Without
+/// it, `f32::mul_add` on a CPU lacking AVX-512 compiles to a libm call per term.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn scan_avx2(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
+    use std::arch::x86_64::*;
+    const B: usize = 4;
+    let mut thr = top.worst();
+    let base = soa.data.as_ptr();
+    let n_pad = soa.n_pad;
+    let mut b = 0;
+    while b < n_pad {
+        let blocks = ((n_pad - b) / 8).min(B);
+        let mut acc = [_mm256_setzero_ps(); B];
+        for c in 0..soa.dim {
+            let qc = _mm256_set1_ps(q[c]);
+            let row = unsafe { base.add(c * n_pad + b) };
+            for (t, a) in acc.iter_mut().enumerate().take(blocks) {
+                // SAFETY: b + 8·blocks ≤ n_pad (a multiple of 16) and c < dim.
+                let diff = _mm256_sub_ps(unsafe { _mm256_loadu_ps(row.add(8 * t)) }, qc);
+                *a = _mm256_fmadd_ps(diff, diff, *a);
+            }
+        }
+        for (t, a) in acc.iter().enumerate().take(blocks) {
+            let below = _mm256_cmp_ps::<_CMP_LT_OQ>(*a, _mm256_set1_ps(thr));
+            let mut mask = _mm256_movemask_ps(below) as u32;
+            if mask != 0 {
+                let mut lanes = [0f32; 8];
+                // SAFETY: 8 f32 of stack space.
+                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), *a) };
+                while mask != 0 {
+                    let l = mask.trailing_zeros() as usize;
+                    mask &= mask - 1;
+                    let j = b + 8 * t + l;
+                    if j < soa.n && lanes[l] < thr {
+                        top.push(lanes[l], j as u32);
+                        thr = top.worst();
+                    }
+                }
+            }
+        }
+        b += 8 * blocks;
+    }
+}
+
 /// AVX-512 scan: distances of 4 × 16 candidates at a time (four independent FMA chains, each
 /// summing the dimensions in order, so the result is bit-identical to [`scan_scalar`]);
 /// candidates below the running k-th distance are inserted in index order.
@@ -265,6 +321,44 @@ mod tests {
             };
             let got = knn_brute(&q, &c, dim, k, skip);
             assert_eq!(got, brute(&q, &c, dim, k, skip), "dim {dim} k {k}");
+        }
+    }
+
+    #[test]
+    fn every_simd_scan_this_cpu_has_matches_the_scalar_one_bit_for_bit() {
+        let mut r = Rng::new(9);
+        for &(dim, n, k) in &[(3, 1000, 4), (24, 333, 17), (3, 7, 4), (24, 40, 40)] {
+            let c: Vec<f32> = (0..n * dim).map(|_| r.range(-1.0, 1.0) as f32).collect();
+            let soa = Soa::new(&c, dim);
+            let run = |scan: &dyn Fn(&Soa, &[f32], &mut TopK<'_>)| {
+                let mut all = Vec::new();
+                for qi in 0..n.min(50) {
+                    let (mut d, mut i) = (vec![0f32; k], vec![0u32; k]);
+                    let mut top = TopK {
+                        d: &mut d,
+                        i: &mut i,
+                        len: 0,
+                    };
+                    scan(&soa, &c[qi * dim..(qi + 1) * dim], &mut top);
+                    let len = top.len;
+                    all.push((d[..len].iter().map(|v| v.to_bits()).collect::<Vec<_>>(), i));
+                }
+                all
+            };
+            let reference = run(&|s, q, t| scan_scalar(s, q, t));
+            #[cfg(target_arch = "x86_64")]
+            {
+                if has_avx2_fma() {
+                    // SAFETY: detected above.
+                    let got = run(&|s, q, t| unsafe { scan_avx2(s, q, t) });
+                    assert_eq!(got, reference, "avx2, dim {dim}");
+                }
+                if has_avx512() {
+                    // SAFETY: detected above.
+                    let got = run(&|s, q, t| unsafe { scan_avx512(s, q, t) });
+                    assert_eq!(got, reference, "avx512, dim {dim}");
+                }
+            }
         }
     }
 
