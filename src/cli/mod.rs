@@ -24,6 +24,7 @@ mod noise;
 mod render;
 mod sample;
 mod train;
+mod weights;
 
 /// GPCD++ point-cloud denoising: gradient-field backbones (Score, PSR) with UniNet
 /// uniformity refinement, classical baselines, metrics, LAS batch cleaning and a zenoh daemon.
@@ -76,6 +77,8 @@ pub enum Command {
     Demo(demo::Args),
     /// Train UniNet on a frozen backbone, or fine-tune / train a backbone.
     Train(train::Args),
+    /// Show a weights file's tensors and metadata, or edit its metadata.
+    Weights(weights::Args),
 }
 
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
@@ -90,6 +93,7 @@ pub fn run() -> anyhow::Result<()> {
     }
     match cli.command {
         Command::ImportWeights(a) => import_weights::run(a),
+        Command::Weights(a) => weights::run(a),
         Command::Methods(a) => methods::run(a),
         Command::Denoise(a) => denoise::run(a),
         Command::BenchQuality(a) => bench_quality::run(a),

@@ -159,11 +159,11 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-psr",
-        "GPCD++(PSR): PSR steps + UniNet from step 0 (--weights = UniNet, default models/uninet-psr.safetensors; backbone_weights=, activation=0, steps=50, iterations, precision, tile, halo)",
+        "GPCD++(PSR): PSR steps + UniNet from step 0; under --protocol paper, a dense-cloud rule only if the UniNet file carries one or dense_above= / dense_activation= are given (--weights = UniNet, default models/uninet-psr.safetensors; backbone_weights=, activation=0, steps=50, iterations, precision, tile, halo)",
     ),
     (
         "gpcd-score",
-        "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20); under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
+        "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20); under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 unless the UniNet file carries its own rule (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
     ),
 ];
 

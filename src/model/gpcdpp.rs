@@ -275,7 +275,8 @@ impl<B: GradientField> CloudMethod for GpcdPaperMethod<B> {
 
 /// Parameter keys `gpcd-score` / `gpcd-psr` accept: the backbone's plus `activation`
 /// (first UniNet step), `dense_above` / `dense_activation` (the dense-cloud rule of the
-/// published protocols, [`DenseActivation`]; `dense_above=0` turns it off) and
+/// published protocols, [`DenseActivation`]; `dense_above=0` turns it off; a UniNet file's
+/// metadata of the same names sets its default) and
 /// `backbone_weights` (a backbone safetensors file).
 pub const KEYS: &[&str] = &[
     "steps",
@@ -345,39 +346,74 @@ fn backbone_file(
     Ok(None)
 }
 
-/// The activation step a UniNet file was trained with (`activation` metadata, written by
-/// `gpcd train uninet`); `None` for files without it.
-fn trained_activation(meta: &BTreeMap<String, String>, path: &Path) -> Result<Option<u32>> {
-    meta.get("activation")
+/// A number in a UniNet file's metadata (`activation`, written by `gpcd train uninet`;
+/// `dense_above` / `dense_activation`, set with `gpcd weights --set`); `None` when absent.
+fn meta_number<T: std::str::FromStr>(
+    meta: &BTreeMap<String, String>,
+    key: &str,
+    path: &Path,
+) -> Result<Option<T>> {
+    meta.get(key)
         .map(|a| {
-            a.parse::<u32>().map_err(|_| Error::Weights {
+            a.parse::<T>().map_err(|_| Error::Weights {
                 path: path.to_path_buf(),
-                reason: format!("bad activation metadata {a:?}"),
+                reason: format!("bad {key} metadata {a:?}"),
             })
         })
         .transpose()
 }
 
-/// The dense-cloud rule of `spec`: the backbone's default unless an explicit `activation`
-/// was given (then none), overridden by `dense_above` (0 = none) and `dense_activation`.
+/// The dense-cloud rule a UniNet file carries (`dense_above`, `dense_activation` metadata;
+/// `dense_above = 0` means none): `None` when the file names neither, so the backbone's
+/// default applies.
+fn file_dense_rule(
+    meta: &BTreeMap<String, String>,
+    path: &Path,
+    backbone: &str,
+) -> Result<Option<Option<DenseActivation>>> {
+    let above = meta_number::<usize>(meta, "dense_above", path)?;
+    let step = meta_number::<u32>(meta, "dense_activation", path)?;
+    Ok(match (above, step) {
+        (None, None) => None,
+        (Some(0), _) => Some(None),
+        (above, step) => {
+            let default = fallback_dense(backbone);
+            Some(Some(DenseActivation {
+                above: above.unwrap_or(default.above),
+                activation: step.unwrap_or(default.activation),
+            }))
+        }
+    })
+}
+
+/// The backbone's dense rule, or (for backbones without one) the values a partly given rule
+/// is completed with: [`DENSE_ABOVE`] points and the backbone's activation step.
+fn fallback_dense(backbone: &str) -> DenseActivation {
+    default_dense_activation(backbone).unwrap_or(DenseActivation {
+        above: DENSE_ABOVE,
+        activation: default_activation(backbone),
+    })
+}
+
+/// The dense-cloud rule of `spec`: `dense_above` (0 = none) and `dense_activation` when
+/// given, completed from `base`; else none when an explicit `activation` was given; else
+/// `base` — the UniNet file's rule, or the backbone's default when the file has none.
 fn dense_rule(
     spec: &MethodSpec,
+    base: Option<DenseActivation>,
     backbone: &str,
     explicit_activation: bool,
 ) -> Result<Option<DenseActivation>> {
-    let default = default_dense_activation(backbone).unwrap_or(DenseActivation {
-        above: DENSE_ABOVE,
-        activation: default_activation(backbone),
-    });
+    let fill = base.unwrap_or_else(|| fallback_dense(backbone));
     let above = spec.param_opt::<usize>("dense_above")?;
     let step = spec.param_opt::<u32>("dense_activation")?;
     Ok(match (above, step) {
         (Some(0), _) => None,
         (None, None) if explicit_activation => None,
-        (None, None) => default_dense_activation(backbone),
+        (None, None) => base,
         (above, step) => Some(DenseActivation {
-            above: above.unwrap_or(default.above),
-            activation: step.unwrap_or(default.activation),
+            above: above.unwrap_or(fill.above),
+            activation: step.unwrap_or(fill.activation),
         }),
     })
 }
@@ -430,9 +466,14 @@ fn with_gpcd<T>(
     let explicit = spec.param_opt::<u32>("activation")?;
     let activation = match explicit {
         Some(a) => Some(a),
-        None => trained_activation(&meta, &uni_path)?,
+        None => meta_number::<u32>(&meta, "activation", &uni_path)?,
     };
-    let dense = dense_rule(spec, backbone, explicit.is_some())?;
+    // The dense-cloud rule: the file's (its metadata), else the backbone's default.
+    let base = match file_dense_rule(&meta, &uni_path, backbone)? {
+        Some(rule) => rule,
+        None => default_dense_activation(backbone),
+    };
+    let dense = dense_rule(spec, base, backbone, explicit.is_some())?;
     match backbone {
         "score" => {
             let b = ScoreModel::load_default(bfile.as_deref(), prec)?;
@@ -798,7 +839,7 @@ pub(crate) mod tests {
     }
 
     #[test]
-    fn the_dense_rule_comes_from_the_backbone_and_the_parameters() {
+    fn the_dense_rule_comes_from_the_file_the_backbone_and_the_parameters() {
         let spec = |params: &[(&str, &str)]| {
             let mut s = MethodSpec::named("gpcd-score");
             for (k, v) in params {
@@ -807,21 +848,58 @@ pub(crate) mod tests {
             s
         };
         let rule = |above, activation| Some(DenseActivation { above, activation });
+        let score = default_dense_activation("score");
+        assert_eq!(score, rule(20_000, 20));
+        assert_eq!(default_dense_activation("psr"), None);
         assert_eq!(
-            dense_rule(&spec(&[]), "score", false).unwrap(),
-            rule(20_000, 20)
+            dense_rule(&spec(&[]), score, "score", false).unwrap(),
+            score
         );
         // An explicit activation step applies to every cloud ...
-        assert_eq!(dense_rule(&spec(&[]), "score", true).unwrap(), None);
+        assert_eq!(dense_rule(&spec(&[]), score, "score", true).unwrap(), None);
         // ... unless a dense parameter is given too.
         let both = spec(&[("dense_activation", "10")]);
-        assert_eq!(dense_rule(&both, "score", true).unwrap(), rule(20_000, 10));
+        assert_eq!(
+            dense_rule(&both, score, "score", true).unwrap(),
+            rule(20_000, 10)
+        );
         let off = spec(&[("dense_above", "0")]);
-        assert_eq!(dense_rule(&off, "score", false).unwrap(), None);
-        assert_eq!(dense_rule(&spec(&[]), "psr", false).unwrap(), None);
+        assert_eq!(dense_rule(&off, score, "score", false).unwrap(), None);
+        assert_eq!(dense_rule(&spec(&[]), None, "psr", false).unwrap(), None);
         let psr = spec(&[("dense_above", "5000")]);
-        assert_eq!(dense_rule(&psr, "psr", false).unwrap(), rule(5000, 0));
-        assert!(dense_rule(&spec(&[("dense_above", "many")]), "score", false).is_err());
+        assert_eq!(dense_rule(&psr, None, "psr", false).unwrap(), rule(5000, 0));
+        // A file's rule is the base that parameters complete or override.
+        let file = rule(30_000, 25);
+        assert_eq!(dense_rule(&spec(&[]), file, "psr", false).unwrap(), file);
+        let step = spec(&[("dense_activation", "5")]);
+        assert_eq!(
+            dense_rule(&step, file, "psr", false).unwrap(),
+            rule(30_000, 5)
+        );
+        assert_eq!(dense_rule(&off, file, "psr", false).unwrap(), None);
+        assert!(dense_rule(&spec(&[("dense_above", "many")]), score, "score", false).is_err());
+        // What a file's metadata says.
+        let p = Path::new("u.safetensors");
+        let meta = |kv: &[(&str, &str)]| -> BTreeMap<String, String> {
+            kv.iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .collect()
+        };
+        assert_eq!(file_dense_rule(&meta(&[]), p, "psr").unwrap(), None);
+        assert_eq!(
+            file_dense_rule(&meta(&[("dense_activation", "25")]), p, "psr").unwrap(),
+            Some(rule(DENSE_ABOVE, 25))
+        );
+        assert_eq!(
+            file_dense_rule(&meta(&[("dense_above", "0")]), p, "score").unwrap(),
+            Some(None)
+        );
+        assert_eq!(
+            file_dense_rule(&meta(&[("dense_above", "9000")]), p, "score").unwrap(),
+            Some(rule(9000, 20))
+        );
+        let e = file_dense_rule(&meta(&[("dense_above", "lots")]), p, "psr").unwrap_err();
+        assert!(e.to_string().contains("dense_above"), "{e}");
     }
 
     #[test]
@@ -868,6 +946,16 @@ pub(crate) mod tests {
             activation: 0,
         };
         assert_eq!(dense(&asked), Some(rule));
+        // A file that carries a rule uses it; an explicit activation still turns it off.
+        meta.insert("dense_activation".to_string(), "25".to_string());
+        random_uninet().save(&uni, &meta).unwrap();
+        let from_file = DenseActivation {
+            above: DENSE_ABOVE,
+            activation: 25,
+        };
+        assert_eq!(dense(&spec), Some(from_file));
+        assert_eq!(dense(&explicit), None);
+        meta.remove("dense_activation");
         meta.insert("activation".to_string(), "soon".to_string());
         random_uninet().save(&uni, &meta).unwrap();
         assert!(with_gpcd(&spec, "psr", &|_, g| Ok(g.activation())).is_err());

@@ -88,6 +88,15 @@ impl WeightFile {
         &self.metadata
     }
 
+    /// The number of f32 values in the tensors not yet taken (non-f32 tensors count 0).
+    pub fn value_count(&self) -> usize {
+        self.tensors
+            .values()
+            .filter_map(|t| t.as_ref().ok())
+            .map(|t| t.data.len())
+            .sum()
+    }
+
     /// Names not yet taken.
     pub fn remaining(&self) -> Vec<&str> {
         self.tensors.keys().map(String::as_str).collect()
@@ -137,6 +146,56 @@ impl WeightFile {
             names.join("`, `")
         )))
     }
+}
+
+/// Returns `bytes` (a safetensors file) with its `__metadata__` edited: each `(key, Some(v))`
+/// of `edits` sets `key`, each `(key, None)` removes it. Only the JSON header is rewritten;
+/// the tensor bytes are copied unchanged, so every tensor keeps its exact value.
+pub fn with_metadata(
+    path: &Path,
+    bytes: &[u8],
+    edits: &[(String, Option<String>)],
+) -> Result<Vec<u8>> {
+    let err = |reason: String| Error::Weights {
+        path: path.to_path_buf(),
+        reason,
+    };
+    SafeTensors::deserialize(bytes)
+        .map_err(|e| err(format!("not a valid safetensors file: {e}")))?;
+    // Validated above: 8-byte little-endian header length, then the JSON header, then data.
+    let n = u64::from_le_bytes(
+        bytes[..8]
+            .try_into()
+            .map_err(|_| err("short file".into()))?,
+    ) as usize;
+    let (header, data) = bytes[8..].split_at(n);
+    let mut header: serde_json::Map<String, serde_json::Value> =
+        serde_json::from_slice(header).map_err(|e| err(format!("header: {e}")))?;
+    let mut meta = match header.remove("__metadata__") {
+        Some(serde_json::Value::Object(m)) => m,
+        None => serde_json::Map::new(),
+        Some(other) => return Err(err(format!("__metadata__ is not a map: {other}"))),
+    };
+    for (key, value) in edits {
+        match value {
+            Some(v) => meta.insert(key.clone(), serde_json::Value::String(v.clone())),
+            None => meta.remove(key),
+        };
+    }
+    if !meta.is_empty() {
+        header.insert("__metadata__".into(), serde_json::Value::Object(meta));
+    }
+    let mut json = serde_json::to_vec(&header).map_err(|e| err(format!("header: {e}")))?;
+    // Keep the data section 8-byte aligned, as safetensors writers do.
+    while json.len() % 8 != 0 {
+        json.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + json.len() + data.len());
+    out.extend_from_slice(&(json.len() as u64).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(data);
+    SafeTensors::deserialize(&out).map_err(|e| err(format!("edited header is invalid: {e}")))?;
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -194,5 +253,45 @@ mod tests {
         assert!(e.starts_with("weights x: not a valid safetensors"), "{e}");
         let e = WeightFile::from_bytes(Path::new("x"), &[]).unwrap_err();
         assert!(matches!(e, Error::Weights { .. }));
+    }
+
+    #[test]
+    fn metadata_edits_keep_every_tensor_byte() {
+        let values = f32_bytes(&[1.5, -2.0, 3.25]);
+        let views = vec![(
+            "w".to_string(),
+            TensorView::new(Dtype::F32, vec![3], &values).unwrap(),
+        )];
+        let mut meta = std::collections::HashMap::new();
+        meta.insert("keep".to_string(), "1".to_string());
+        meta.insert("drop".to_string(), "2".to_string());
+        let bytes = safetensors::serialize(views, Some(meta)).unwrap();
+        let p = Path::new("m.safetensors");
+        let edits = [
+            ("drop".to_string(), None),
+            ("new".to_string(), Some("x y".to_string())),
+        ];
+        let out = with_metadata(p, &bytes, &edits).unwrap();
+        let mut w = WeightFile::from_bytes(p, &out).unwrap();
+        let m: Vec<(&str, &str)> = w
+            .metadata()
+            .iter()
+            .map(|(k, v)| (k.as_str(), v.as_str()))
+            .collect();
+        assert_eq!(m, [("keep", "1"), ("new", "x y")]);
+        assert_eq!(w.take("w", &[3]).unwrap(), [1.5, -2.0, 3.25]);
+        assert!(
+            out.ends_with(&values),
+            "tensor bytes must be copied unchanged"
+        );
+        // Removing every key leaves a file without metadata; garbage is an error.
+        let bare = with_metadata(p, &out, &[("keep".into(), None), ("new".into(), None)]).unwrap();
+        assert!(
+            WeightFile::from_bytes(p, &bare)
+                .unwrap()
+                .metadata()
+                .is_empty()
+        );
+        assert!(with_metadata(p, b"not a file", &edits).is_err());
     }
 }
