@@ -1,7 +1,8 @@
 //! `gpcd bench-speed`: the backbones' speed, measured side by side in one run.
 //!
 //! 1. **Peak**: an FMA-throughput micro-benchmark (24 independent zmm accumulator chains of
-//!    `vfmadd` on each thread, 32 FLOPs per instruction) gives the machine's achievable fp32
+//!    `vfmadd` on each thread, 32 FLOPs per instruction; 12 ymm chains, 16 FLOPs, on CPUs
+//!    with AVX2 but no AVX-512) gives the machine's achievable fp32
 //!    peak per core and over all threads, measured now, under the same load as the rest.
 //! 2. **Kernels**: the [`Dense`] layer (128 → 128, the backbones' hot shape) on the f32
 //!    AVX-512 micro-kernel, the portable `gemm`-crate path and AMX bf16, single-threaded.
@@ -27,8 +28,20 @@ pub struct Peak {
     /// GFLOP/s of `threads` threads running at once.
     pub all: f64,
     pub threads: usize,
-    /// Instruction set used ("avx512f", or "scalar" without AVX-512).
+    /// Instruction set used ("avx512f", "avx2+fma", or "scalar" without either).
     pub isa: &'static str,
+}
+
+impl Peak {
+    /// What the measurement ran, e.g. "avx512f; 24 chains x 16 lanes x 2 FLOP".
+    pub fn chains(&self) -> String {
+        let shape = match self.isa {
+            "avx512f" => "24 chains x 16 lanes x 2 FLOP",
+            "avx2+fma" => "12 chains x 8 lanes x 2 FLOP",
+            _ => "8 chains x mul_add",
+        };
+        format!("{}; {shape}", self.isa)
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -48,6 +61,44 @@ unsafe fn fma_chains(iters: u64) -> f32 {
         s = _mm512_add_ps(s, v);
     }
     _mm512_reduce_add_ps(s)
+}
+
+/// AVX2 `vfmadd` chains: 12 ymm accumulators (16 registers in all), 16 FLOP per instruction.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn fma_chains_avx2(iters: u64) -> f32 {
+    use std::arch::x86_64::*;
+    let mut acc = [_mm256_set1_ps(0.0); 12];
+    let a = _mm256_set1_ps(0.999_999);
+    let b = _mm256_set1_ps(1e-7);
+    for _ in 0..iters {
+        for v in acc.iter_mut() {
+            *v = _mm256_fmadd_ps(*v, a, b);
+        }
+    }
+    let mut s = _mm256_setzero_ps();
+    for v in acc {
+        s = _mm256_add_ps(s, v);
+    }
+    let mut lanes = [0f32; 8];
+    // SAFETY: 8 f32 of stack space.
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), s) };
+    lanes.iter().sum()
+}
+
+/// The widest FMA instruction set the peak measurement can use on this CPU.
+fn fma_isa() -> &'static str {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if kernels::has_avx512() {
+            return "avx512f";
+        }
+        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+        {
+            return "avx2+fma";
+        }
+    }
+    "scalar"
 }
 
 /// `vdpbf16ps` chains: 16 lanes × 2 products × 2 FLOP = 64 FLOP per instruction.
@@ -95,12 +146,22 @@ pub fn dpbf16_peak(reps: usize) -> Option<f64> {
 fn fma_gflops(iters: u64) -> f64 {
     #[cfg(target_arch = "x86_64")]
     {
-        if kernels::has_avx512() {
-            let t = Instant::now();
-            // SAFETY: AVX-512F detected.
-            let r = unsafe { fma_chains(iters) };
-            std::hint::black_box(r);
-            return (iters * 24 * 32) as f64 / t.elapsed().as_secs_f64() / 1e9;
+        let t = Instant::now();
+        let flops = match fma_isa() {
+            "avx512f" => {
+                // SAFETY: AVX-512F detected.
+                std::hint::black_box(unsafe { fma_chains(iters) });
+                iters * 24 * 32
+            }
+            "avx2+fma" => {
+                // SAFETY: AVX2 and FMA detected.
+                std::hint::black_box(unsafe { fma_chains_avx2(iters) });
+                iters * 12 * 16
+            }
+            _ => 0,
+        };
+        if flops > 0 {
+            return flops as f64 / t.elapsed().as_secs_f64() / 1e9;
         }
     }
     // Scalar fallback (mul_add chains the compiler keeps in registers).
@@ -135,11 +196,7 @@ pub fn peak(threads: usize, reps: usize) -> Peak {
         per_core,
         all,
         threads,
-        isa: if kernels::has_avx512() {
-            "avx512f"
-        } else {
-            "scalar"
-        },
+        isa: fma_isa(),
     }
 }
 

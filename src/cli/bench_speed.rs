@@ -51,8 +51,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     } else {
         println!(
-            "fp32 FMA peak ({}; 24 chains x 16 lanes x 2 FLOP): {:.1} GFLOP/s on 1 thread, {:.1} GFLOP/s on {} threads",
-            peak.isa, peak.per_core, peak.all, peak.threads
+            "fp32 FMA peak ({}): {:.1} GFLOP/s on 1 thread, {:.1} GFLOP/s on {} threads",
+            peak.chains(),
+            peak.per_core,
+            peak.all,
+            peak.threads
         );
         if let Some(bf) = speed::dpbf16_peak(args.reps) {
             println!(
