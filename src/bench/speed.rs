@@ -93,8 +93,7 @@ fn fma_isa() -> &'static str {
         if kernels::has_avx512() {
             return "avx512f";
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        if kernels::has_avx2_fma() {
             return "avx2+fma";
         }
     }

@@ -7,7 +7,7 @@
 //! Euclidean distance summed over dimensions in order, results ascending, ties broken by the
 //! lower candidate index. (Spatial kNN over whole clouds stays with `geometry::knn`.)
 
-use crate::model::kernels::has_avx512;
+use crate::model::kernels::{has_avx2_fma, has_avx512};
 use rayon::prelude::*;
 
 /// Candidates transposed for the scan: `dim` rows of `n_pad` values (padding = +∞ distance).
@@ -180,12 +180,6 @@ fn scan_scalar(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
             top.push(s, j as u32);
         }
     }
-}
-
-/// AVX2 + FMA detected at run time (x86-64 without AVX-512, e.g. AMD Zen 2/3).
-#[cfg(target_arch = "x86_64")]
-fn has_avx2_fma() -> bool {
-    std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
 }
 
 /// AVX2 scan: [`scan_avx512`] with 8 lanes (bit-identical to [`scan_scalar`] as well). Without

@@ -55,6 +55,19 @@ pub fn has_avx512() -> bool {
     }
 }
 
+/// True when the CPU has AVX2 and FMA (checked at run time); the fallback SIMD level of
+/// x86-64 CPUs without AVX-512 (e.g. AMD Zen 2/3).
+pub fn has_avx2_fma() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// Arithmetic precision of the MLP layers.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum Precision {
