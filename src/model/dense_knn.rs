@@ -182,85 +182,139 @@ fn scan_scalar(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
     }
 }
 
-/// AVX2 scan: [`scan_avx512`] with 8 lanes (bit-identical to [`scan_scalar`] as well). Without
-/// it, `f32::mul_add` on a CPU lacking AVX-512 compiles to a libm call per term.
+/// One SIMD register width for [`scan_lanes`]: the few operations the scan needs. Every
+/// method is `#[inline(always)]`, so inside a `#[target_feature]` caller the intrinsics inline
+/// into one loop (the methods themselves carry no target feature).
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn scan_avx2(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
-    use std::arch::x86_64::*;
-    const B: usize = 4;
-    let mut thr = top.worst();
-    let base = soa.data.as_ptr();
-    let n_pad = soa.n_pad;
-    let mut b = 0;
-    while b < n_pad {
-        let blocks = ((n_pad - b) / 8).min(B);
-        let mut acc = [_mm256_setzero_ps(); B];
-        for c in 0..soa.dim {
-            let qc = _mm256_set1_ps(q[c]);
-            let row = unsafe { base.add(c * n_pad + b) };
-            for (t, a) in acc.iter_mut().enumerate().take(blocks) {
-                // SAFETY: b + 8·blocks ≤ n_pad (a multiple of 16) and c < dim.
-                let diff = _mm256_sub_ps(unsafe { _mm256_loadu_ps(row.add(8 * t)) }, qc);
-                *a = _mm256_fmadd_ps(diff, diff, *a);
-            }
+trait Lanes {
+    /// f32 lanes per register.
+    const W: usize;
+    /// The register.
+    type V: Copy;
+    /// All lanes 0.
+    unsafe fn zero() -> Self::V;
+    /// All lanes `x`.
+    unsafe fn splat(x: f32) -> Self::V;
+    /// `W` values from `p` (unaligned).
+    unsafe fn load(p: *const f32) -> Self::V;
+    /// `acc + (x − q)²` per lane, fused (one rounding, as `f32::mul_add`).
+    unsafe fn add_sq_diff(acc: Self::V, x: Self::V, q: Self::V) -> Self::V;
+    /// Bit `l` set where lane `l` of `a` is below lane `l` of `t` (ordered, NaN = false).
+    unsafe fn below(a: Self::V, t: Self::V) -> u32;
+    /// The lanes into the first `W` slots of `out`.
+    unsafe fn store(a: Self::V, out: &mut [f32; 16]);
+}
+
+#[cfg(target_arch = "x86_64")]
+struct Avx2;
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx2 {
+    const W: usize = 8;
+    type V = std::arch::x86_64::__m256;
+    #[inline(always)]
+    unsafe fn zero() -> Self::V {
+        unsafe { std::arch::x86_64::_mm256_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self::V {
+        unsafe { std::arch::x86_64::_mm256_set1_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self::V {
+        unsafe { std::arch::x86_64::_mm256_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn add_sq_diff(acc: Self::V, x: Self::V, q: Self::V) -> Self::V {
+        use std::arch::x86_64::*;
+        unsafe {
+            let d = _mm256_sub_ps(x, q);
+            _mm256_fmadd_ps(d, d, acc)
         }
-        for (t, a) in acc.iter().enumerate().take(blocks) {
-            let below = _mm256_cmp_ps::<_CMP_LT_OQ>(*a, _mm256_set1_ps(thr));
-            let mut mask = _mm256_movemask_ps(below) as u32;
-            if mask != 0 {
-                let mut lanes = [0f32; 8];
-                // SAFETY: 8 f32 of stack space.
-                unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), *a) };
-                while mask != 0 {
-                    let l = mask.trailing_zeros() as usize;
-                    mask &= mask - 1;
-                    let j = b + 8 * t + l;
-                    if j < soa.n && lanes[l] < thr {
-                        top.push(lanes[l], j as u32);
-                        thr = top.worst();
-                    }
-                }
-            }
-        }
-        b += 8 * blocks;
+    }
+    #[inline(always)]
+    unsafe fn below(a: Self::V, t: Self::V) -> u32 {
+        use std::arch::x86_64::*;
+        unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(a, t)) as u32 }
+    }
+    #[inline(always)]
+    unsafe fn store(a: Self::V, out: &mut [f32; 16]) {
+        unsafe { std::arch::x86_64::_mm256_storeu_ps(out.as_mut_ptr(), a) }
     }
 }
 
-/// AVX-512 scan: distances of 4 × 16 candidates at a time (four independent FMA chains, each
-/// summing the dimensions in order, so the result is bit-identical to [`scan_scalar`]);
-/// candidates below the running k-th distance are inserted in index order.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn scan_avx512(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
-    use std::arch::x86_64::*;
+struct Avx512;
+
+#[cfg(target_arch = "x86_64")]
+impl Lanes for Avx512 {
+    const W: usize = 16;
+    type V = std::arch::x86_64::__m512;
+    #[inline(always)]
+    unsafe fn zero() -> Self::V {
+        unsafe { std::arch::x86_64::_mm512_setzero_ps() }
+    }
+    #[inline(always)]
+    unsafe fn splat(x: f32) -> Self::V {
+        unsafe { std::arch::x86_64::_mm512_set1_ps(x) }
+    }
+    #[inline(always)]
+    unsafe fn load(p: *const f32) -> Self::V {
+        unsafe { std::arch::x86_64::_mm512_loadu_ps(p) }
+    }
+    #[inline(always)]
+    unsafe fn add_sq_diff(acc: Self::V, x: Self::V, q: Self::V) -> Self::V {
+        use std::arch::x86_64::*;
+        unsafe {
+            let d = _mm512_sub_ps(x, q);
+            _mm512_fmadd_ps(d, d, acc)
+        }
+    }
+    #[inline(always)]
+    unsafe fn below(a: Self::V, t: Self::V) -> u32 {
+        use std::arch::x86_64::*;
+        unsafe { u32::from(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, t)) }
+    }
+    #[inline(always)]
+    unsafe fn store(a: Self::V, out: &mut [f32; 16]) {
+        unsafe { std::arch::x86_64::_mm512_storeu_ps(out.as_mut_ptr(), a) }
+    }
+}
+
+/// The SIMD scan for any [`Lanes`] width: distances of 4 × `W` candidates at a time (four
+/// independent FMA chains, each summing the dimensions in order, so the result is
+/// bit-identical to [`scan_scalar`]); candidates below the running k-th distance are
+/// inserted in index order. Callers enable the width's target features.
+#[cfg(target_arch = "x86_64")]
+#[inline(always)]
+unsafe fn scan_lanes<L: Lanes>(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
     const B: usize = 4;
     let mut thr = top.worst();
     let base = soa.data.as_ptr();
     let n_pad = soa.n_pad;
+    let mut lanes = [0f32; 16];
     let mut b = 0;
     while b < n_pad {
-        let blocks = ((n_pad - b) / 16).min(B);
-        let mut acc = [_mm512_setzero_ps(); B];
+        let blocks = ((n_pad - b) / L::W).min(B);
+        // SAFETY (all intrinsics below): the caller enabled L's target features.
+        let mut acc = [unsafe { L::zero() }; B];
         for c in 0..soa.dim {
-            let qc = _mm512_set1_ps(q[c]);
-            let row = unsafe { base.add(c * n_pad + b) };
+            let qc = unsafe { L::splat(q[c]) };
             for (t, a) in acc.iter_mut().enumerate().take(blocks) {
-                // SAFETY: b + 16·blocks ≤ n_pad and c < dim, inside the SoA buffer.
-                let diff = _mm512_sub_ps(unsafe { _mm512_loadu_ps(row.add(16 * t)) }, qc);
-                *a = _mm512_fmadd_ps(diff, diff, *a);
+                // SAFETY: b + W·blocks ≤ n_pad (a multiple of 16 ≥ W) and c < dim, so the
+                // W values read lie inside row c of the SoA buffer.
+                let x = unsafe { L::load(base.add(c * n_pad + b + L::W * t)) };
+                *a = unsafe { L::add_sq_diff(*a, x, qc) };
             }
         }
         for (t, a) in acc.iter().enumerate().take(blocks) {
-            let mut mask = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(*a, _mm512_set1_ps(thr));
+            let mut mask = unsafe { L::below(*a, L::splat(thr)) };
             if mask != 0 {
-                let mut lanes = [0f32; 16];
-                // SAFETY: 16 f32 of stack space.
-                unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), *a) };
+                unsafe { L::store(*a, &mut lanes) };
                 while mask != 0 {
                     let l = mask.trailing_zeros() as usize;
                     mask &= mask - 1;
-                    let j = b + 16 * t + l;
+                    let j = b + L::W * t + l;
                     if j < soa.n && lanes[l] < thr {
                         top.push(lanes[l], j as u32);
                         thr = top.worst();
@@ -268,8 +322,25 @@ unsafe fn scan_avx512(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
                 }
             }
         }
-        b += 16 * blocks;
+        b += L::W * blocks;
     }
+}
+
+/// [`scan_lanes`] with 8 lanes. Without it, `f32::mul_add` on a CPU lacking AVX-512 compiles
+/// to a libm call per term.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn scan_avx2(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
+    // SAFETY: AVX2 and FMA are enabled here.
+    unsafe { scan_lanes::<Avx2>(soa, q, top) }
+}
+
+/// [`scan_lanes`] with 16 lanes.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn scan_avx512(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
+    // SAFETY: AVX-512F is enabled here.
+    unsafe { scan_lanes::<Avx512>(soa, q, top) }
 }
 
 #[cfg(test)]
