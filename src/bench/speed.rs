@@ -16,6 +16,8 @@ use crate::denoise::registry::{self, MethodSpec};
 use crate::error::Result;
 use crate::geometry::Point3;
 use crate::model::kernels::{self, Backend, Dense, Epilogue, Precision};
+#[cfg(target_arch = "x86_64")]
+use crate::model::lanes::{Avx2, Avx512, Lanes};
 use crate::model::protocol::{Progress, Protocol};
 use crate::util::Rng;
 use std::time::Instant;
@@ -44,46 +46,43 @@ impl Peak {
     }
 }
 
+/// `C` independent FMA chains of width `L` (`C` + 2 registers in all), `2·W` FLOP per
+/// instruction; the caller enables `L`'s target features.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn fma_chains(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let mut acc = [_mm512_set1_ps(0.0); 24];
-    let a = _mm512_set1_ps(0.999_999);
-    let b = _mm512_set1_ps(1e-7);
+#[inline(always)]
+unsafe fn fma_chains<L: Lanes, const C: usize>(iters: u64) -> f32 {
+    // SAFETY (every call below): the caller enabled L's target features.
+    let mut acc = [unsafe { L::zero() }; C];
+    let a = unsafe { L::splat(0.999_999) };
+    let b = unsafe { L::splat(1e-7) };
     for _ in 0..iters {
         for v in acc.iter_mut() {
-            *v = _mm512_fmadd_ps(*v, a, b);
+            *v = unsafe { L::fmadd(*v, a, b) };
         }
     }
-    let mut s = _mm512_setzero_ps();
+    let mut s = unsafe { L::zero() };
     for v in acc {
-        s = _mm512_add_ps(s, v);
+        s = unsafe { L::add(s, v) };
     }
-    _mm512_reduce_add_ps(s)
+    let mut lanes = [0f32; 16];
+    unsafe { L::store(s, &mut lanes) };
+    lanes[..L::W].iter().sum()
 }
 
-/// AVX2 `vfmadd` chains: 12 ymm accumulators (16 registers in all), 16 FLOP per instruction.
+/// 24 zmm chains (26 of the 32 registers).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn fma_chains_avx512(iters: u64) -> f32 {
+    // SAFETY: AVX-512F is enabled here.
+    unsafe { fma_chains::<Avx512, 24>(iters) }
+}
+
+/// 12 ymm chains (14 of the 16 registers).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn fma_chains_avx2(iters: u64) -> f32 {
-    use std::arch::x86_64::*;
-    let mut acc = [_mm256_set1_ps(0.0); 12];
-    let a = _mm256_set1_ps(0.999_999);
-    let b = _mm256_set1_ps(1e-7);
-    for _ in 0..iters {
-        for v in acc.iter_mut() {
-            *v = _mm256_fmadd_ps(*v, a, b);
-        }
-    }
-    let mut s = _mm256_setzero_ps();
-    for v in acc {
-        s = _mm256_add_ps(s, v);
-    }
-    let mut lanes = [0f32; 8];
-    // SAFETY: 8 f32 of stack space.
-    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), s) };
-    lanes.iter().sum()
+    // SAFETY: AVX2 and FMA are enabled here.
+    unsafe { fma_chains::<Avx2, 12>(iters) }
 }
 
 /// The widest FMA instruction set the peak measurement can use on this CPU.
@@ -149,7 +148,7 @@ fn fma_gflops(iters: u64) -> f64 {
         let flops = match fma_isa() {
             "avx512f" => {
                 // SAFETY: AVX-512F detected.
-                std::hint::black_box(unsafe { fma_chains(iters) });
+                std::hint::black_box(unsafe { fma_chains_avx512(iters) });
                 iters * 24 * 32
             }
             "avx2+fma" => {

@@ -8,6 +8,8 @@
 //! lower candidate index. (Spatial kNN over whole clouds stays with `geometry::knn`.)
 
 use crate::model::kernels::{has_avx2_fma, has_avx512};
+#[cfg(target_arch = "x86_64")]
+use crate::model::lanes::{Avx2, Avx512, Lanes};
 use rayon::prelude::*;
 
 /// Candidates transposed for the scan: `dim` rows of `n_pad` values (padding = +∞ distance).
@@ -182,105 +184,6 @@ fn scan_scalar(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
     }
 }
 
-/// One SIMD register width for [`scan_lanes`]: the few operations the scan needs. Every
-/// method is `#[inline(always)]`, so inside a `#[target_feature]` caller the intrinsics inline
-/// into one loop (the methods themselves carry no target feature).
-#[cfg(target_arch = "x86_64")]
-trait Lanes {
-    /// f32 lanes per register.
-    const W: usize;
-    /// The register.
-    type V: Copy;
-    /// All lanes 0.
-    unsafe fn zero() -> Self::V;
-    /// All lanes `x`.
-    unsafe fn splat(x: f32) -> Self::V;
-    /// `W` values from `p` (unaligned).
-    unsafe fn load(p: *const f32) -> Self::V;
-    /// `acc + (x − q)²` per lane, fused (one rounding, as `f32::mul_add`).
-    unsafe fn add_sq_diff(acc: Self::V, x: Self::V, q: Self::V) -> Self::V;
-    /// Bit `l` set where lane `l` of `a` is below lane `l` of `t` (ordered, NaN = false).
-    unsafe fn below(a: Self::V, t: Self::V) -> u32;
-    /// The lanes into the first `W` slots of `out`.
-    unsafe fn store(a: Self::V, out: &mut [f32; 16]);
-}
-
-#[cfg(target_arch = "x86_64")]
-struct Avx2;
-
-#[cfg(target_arch = "x86_64")]
-impl Lanes for Avx2 {
-    const W: usize = 8;
-    type V = std::arch::x86_64::__m256;
-    #[inline(always)]
-    unsafe fn zero() -> Self::V {
-        unsafe { std::arch::x86_64::_mm256_setzero_ps() }
-    }
-    #[inline(always)]
-    unsafe fn splat(x: f32) -> Self::V {
-        unsafe { std::arch::x86_64::_mm256_set1_ps(x) }
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self::V {
-        unsafe { std::arch::x86_64::_mm256_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn add_sq_diff(acc: Self::V, x: Self::V, q: Self::V) -> Self::V {
-        use std::arch::x86_64::*;
-        unsafe {
-            let d = _mm256_sub_ps(x, q);
-            _mm256_fmadd_ps(d, d, acc)
-        }
-    }
-    #[inline(always)]
-    unsafe fn below(a: Self::V, t: Self::V) -> u32 {
-        use std::arch::x86_64::*;
-        unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(a, t)) as u32 }
-    }
-    #[inline(always)]
-    unsafe fn store(a: Self::V, out: &mut [f32; 16]) {
-        unsafe { std::arch::x86_64::_mm256_storeu_ps(out.as_mut_ptr(), a) }
-    }
-}
-
-#[cfg(target_arch = "x86_64")]
-struct Avx512;
-
-#[cfg(target_arch = "x86_64")]
-impl Lanes for Avx512 {
-    const W: usize = 16;
-    type V = std::arch::x86_64::__m512;
-    #[inline(always)]
-    unsafe fn zero() -> Self::V {
-        unsafe { std::arch::x86_64::_mm512_setzero_ps() }
-    }
-    #[inline(always)]
-    unsafe fn splat(x: f32) -> Self::V {
-        unsafe { std::arch::x86_64::_mm512_set1_ps(x) }
-    }
-    #[inline(always)]
-    unsafe fn load(p: *const f32) -> Self::V {
-        unsafe { std::arch::x86_64::_mm512_loadu_ps(p) }
-    }
-    #[inline(always)]
-    unsafe fn add_sq_diff(acc: Self::V, x: Self::V, q: Self::V) -> Self::V {
-        use std::arch::x86_64::*;
-        unsafe {
-            let d = _mm512_sub_ps(x, q);
-            _mm512_fmadd_ps(d, d, acc)
-        }
-    }
-    #[inline(always)]
-    unsafe fn below(a: Self::V, t: Self::V) -> u32 {
-        use std::arch::x86_64::*;
-        unsafe { u32::from(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, t)) }
-    }
-    #[inline(always)]
-    unsafe fn store(a: Self::V, out: &mut [f32; 16]) {
-        unsafe { std::arch::x86_64::_mm512_storeu_ps(out.as_mut_ptr(), a) }
-    }
-}
-
 /// The SIMD scan for any [`Lanes`] width: distances of 4 × `W` candidates at a time (four
 /// independent FMA chains, each summing the dimensions in order, so the result is
 /// bit-identical to [`scan_scalar`]); candidates below the running k-th distance are
@@ -304,7 +207,8 @@ unsafe fn scan_lanes<L: Lanes>(soa: &Soa, q: &[f32], top: &mut TopK<'_>) {
                 // SAFETY: b + W·blocks ≤ n_pad (a multiple of 16 ≥ W) and c < dim, so the
                 // W values read lie inside row c of the SoA buffer.
                 let x = unsafe { L::load(base.add(c * n_pad + b + L::W * t)) };
-                *a = unsafe { L::add_sq_diff(*a, x, qc) };
+                let d = unsafe { L::sub(x, qc) };
+                *a = unsafe { L::fmadd(d, d, *a) };
             }
         }
         for (t, a) in acc.iter().enumerate().take(blocks) {

@@ -2,6 +2,7 @@
 //! GPCD++ iteration that combines them.
 //!
 //! - [`weights`]: strict safetensors loading (every expected name/shape/dtype, nothing else).
+//! - `lanes` (crate-internal): one SIMD width as a type (AVX2, AVX-512) for kernels written once.
 //! - [`kernels`]: the [`kernels::Dense`] layer on our AVX-512 f32 micro-kernel (runtime
 //!   detected; `gemm` crate fallback), [`amx`] bf16 tiles on request; fused epilogues.
 //! - [`layers`]: BatchNorm folding, 1×1 conv / linear loading, the densely connected EdgeConv
@@ -23,6 +24,8 @@ pub mod backbone;
 pub mod dense_knn;
 pub mod gpcdpp;
 pub mod kernels;
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod lanes;
 pub mod layers;
 pub mod methods;
 pub mod protocol;
