@@ -299,6 +299,8 @@ fn backbone(args: BackboneArgs) -> anyhow::Result<()> {
             r.display(),
             trainer.state.iteration
         );
+    } else {
+        trainer.calibrate_bn()?;
     }
     let files = RunFiles::in_dir(&out, &format!("{}.safetensors", args.arch.name()));
     let v = drive(

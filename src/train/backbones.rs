@@ -570,9 +570,15 @@ impl TapeBackbone {
         self.linear(g, h, &format!("{gl}.6"))
     }
 
-    /// Folds the batch statistics of a training-mode forward into the running statistics
-    /// (PyTorch: `r ← (1 − 0.1) r + 0.1 · batch`, unbiased batch variance).
-    pub fn update_running_stats(&mut self, g: &Graph, stats: &[BnStat]) -> Result<()> {
+    /// Folds the batch statistics of a training-mode forward into the running statistics:
+    /// `r ← (1 − momentum) r + momentum · batch`, unbiased batch variance (PyTorch's
+    /// training update is momentum 0.1; 1 / (b + 1) for batch `b` = 0, 1, … averages them).
+    pub fn update_running_stats(
+        &mut self,
+        g: &Graph,
+        stats: &[BnStat],
+        momentum: f32,
+    ) -> Result<()> {
         for s in stats {
             let Some((mean, var)) = g.batch_stats(s.node) else {
                 continue;
@@ -584,11 +590,11 @@ impl TapeBackbone {
             };
             let mid = self.params.id(&format!("{}.running_mean", s.name))?;
             for (r, m) in self.params.get_mut(mid).data.iter_mut().zip(mean) {
-                *r = 0.9 * *r + 0.1 * m;
+                *r = (1.0 - momentum) * *r + momentum * m;
             }
             let vid = self.params.id(&format!("{}.running_var", s.name))?;
             for (r, v) in self.params.get_mut(vid).data.iter_mut().zip(var) {
-                *r = 0.9 * *r + 0.1 * v * unbias;
+                *r = (1.0 - momentum) * *r + momentum * v * unbias;
             }
         }
         Ok(())
@@ -722,6 +728,9 @@ fn target(index: &KnnIndex, pts: &[Point3], q: Point3, m: usize) -> Point3 {
     [c[0] / n - q[0], c[1] / n - q[1], c[2] / n - q[2]]
 }
 
+/// PyTorch's BatchNorm momentum: the weight of a training batch in the running statistics.
+const BN_MOMENTUM: f32 = 0.1;
+
 /// Settings of the backbone objectives.
 #[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -739,6 +748,16 @@ pub struct ObjectiveConfig {
     /// statistics: with 2 patches the Score objective of the published weights is 0.20 in
     /// train mode against 0.003 with running statistics, so fine-tuning freezes them.)
     pub bn: Option<BnMode>,
+    /// Training batches whose mean BatchNorm statistics replace the initial running
+    /// statistics before a fresh run's first step (0 = keep them). Meant for `bn = "frozen"`
+    /// from scratch, whose layers would otherwise start as identities on unnormalised
+    /// features. Not written when 0, so configs and checkpoints from before it still match.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub bn_calibrate: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 impl Default for ObjectiveConfig {
@@ -749,6 +768,7 @@ impl Default for ObjectiveConfig {
             score_dsm_sigma: 0.01,
             target_knn: 4,
             bn: None,
+            bn_calibrate: 0,
         }
     }
 }
@@ -770,7 +790,29 @@ impl TapeBackbone {
         cfg: &ObjectiveConfig,
         seed: u64,
     ) -> Result<BatchLoss> {
-        self.objective_batch(batch, cfg, seed, 0)
+        self.objective_batch(batch, cfg, seed, 0, BN_MOMENTUM)
+    }
+
+    /// Sets every BatchNorm layer's running statistics to the mean of the batch statistics
+    /// of `batches` (each a training-mode forward of one batch; the objective's frames drawn
+    /// from `seed`). Weights are not changed. Starting a from-scratch run with frozen
+    /// BatchNorm this way makes the layers normalise at the start, as batch statistics do,
+    /// while training and inference still compute the same function.
+    pub fn calibrate_bn(
+        &mut self,
+        batches: &[Vec<TrainPatch>],
+        cfg: &ObjectiveConfig,
+        seed: u64,
+    ) -> Result<()> {
+        let obj = ObjectiveConfig {
+            bn: Some(BnMode::Train),
+            ..cfg.clone()
+        };
+        for (b, batch) in batches.iter().enumerate() {
+            let momentum = 1.0 / (b + 1) as f32;
+            self.objective_batch(batch, &obj, seed, (b * batch.len()) as u64, momentum)?;
+        }
+        Ok(())
     }
 
     /// The objective of [`BnMode::Frozen`] (running statistics) over `patches`, evaluated
@@ -797,19 +839,24 @@ impl TapeBackbone {
         let mut sum = 0.0;
         for (c, part) in patches.chunks(chunk.max(1)).enumerate() {
             let first = (c * chunk.max(1)) as u64;
-            sum += net.objective_batch(part, &obj, seed, first)?.loss * part.len() as f64;
+            sum += net
+                .objective_batch(part, &obj, seed, first, BN_MOMENTUM)?
+                .loss
+                * part.len() as f64;
         }
         Ok(sum / patches.len() as f64)
     }
 
     /// [`Self::train_batch`] with patch `b` of `batch` drawing from random stream
-    /// `first_stream + b`.
+    /// `first_stream + b`; in [`BnMode::Train`] the batch statistics enter the running ones
+    /// with weight `momentum`.
     fn objective_batch(
         &mut self,
         batch: &[TrainPatch],
         cfg: &ObjectiveConfig,
         seed: u64,
         first_stream: u64,
+        momentum: f32,
     ) -> Result<BatchLoss> {
         let bn = cfg.bn.unwrap_or(BnMode::Train);
         let mut g = Graph::new();
@@ -892,7 +939,7 @@ impl TapeBackbone {
         let mut buf = crate::train::params::GradBuf::zeros(&self.params);
         buf.add(&grads);
         if bn == BnMode::Train {
-            self.update_running_stats(&g, &stats)?;
+            self.update_running_stats(&g, &stats, momentum)?;
         }
         Ok(BatchLoss {
             loss: total * loss,

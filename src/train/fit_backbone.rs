@@ -132,6 +132,27 @@ impl<'a> BackboneTrainer<'a> {
         )
     }
 
+    /// Before a fresh run's first step: when `objective.bn_calibrate` > 0, sets the
+    /// BatchNorm running statistics to the mean batch statistics of that many training
+    /// batches (patches drawn apart from the training stream; see
+    /// [`TapeBackbone::calibrate_bn`]). Deterministic; a no-op once training has begun, so a
+    /// resumed run keeps its checkpoint's statistics.
+    pub fn calibrate_bn(&mut self) -> Result<()> {
+        let n = self.cfg.objective.bn_calibrate as u64;
+        if n == 0 || self.state.iteration > 0 {
+            return Ok(());
+        }
+        let b = self.cfg.optim.batch as u64;
+        // Patch indices far beyond any training stream position.
+        const APART: u64 = 1 << 40;
+        let batches: Vec<Vec<TrainPatch>> = (0..n)
+            .map(|i| self.patches(Split::Train, APART + i * b, b))
+            .collect::<Result<_>>()?;
+        let seed = crate::util::Rng::stream(self.cfg.seed ^ 0x424e_4341_4c49, 0).next_u64();
+        let _span = tracing::info_span!("calibrate_bn", batches = n).entered();
+        self.net.calibrate_bn(&batches, &self.cfg.objective, seed)
+    }
+
     /// Continues from a checkpoint of the same config, architecture and starting point.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
         let (state, cfg_json) = load_checkpoint(path, &mut self.net.params, &mut self.opt)?;
@@ -378,6 +399,45 @@ mod tests {
             let last = losses[9..].iter().sum::<f64>();
             assert!(last < 0.8 * first, "{arch:?}: {losses:?}");
         }
+    }
+
+    #[test]
+    fn bn_calibration_sets_running_statistics_to_the_batch_means_and_only_at_the_start() {
+        let (data, mut cfg, net) = tiny(Arch::Score);
+        cfg.objective.bn = Some(BnMode::Frozen);
+        cfg.objective.bn_calibrate = 3;
+        let mut t = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        let var_name = "score_net.blocks.0.bn_0.running_var";
+        let before = t
+            .net
+            .params
+            .get(t.net.params.id(var_name).unwrap())
+            .data
+            .clone();
+        assert!(before.iter().all(|&v| v == 1.0));
+        t.calibrate_bn().unwrap();
+        let after = t
+            .net
+            .params
+            .get(t.net.params.id(var_name).unwrap())
+            .data
+            .clone();
+        // Relative xyz of a unit-sphere patch: variances far below the initial 1.
+        assert!(after.iter().all(|&v| v > 0.0 && v < 0.5), "{after:?}");
+        // Weights untouched.
+        for (id, e) in t.net.params.entries().iter().enumerate() {
+            if !e.name.contains("running_") {
+                assert_eq!(e.value.data, net.params.get(id).data, "{}", e.name);
+            }
+        }
+        // Deterministic, and a no-op after the first step.
+        let mut u = BackboneTrainer::new(&data, cfg, net, "scratch").unwrap();
+        u.calibrate_bn().unwrap();
+        assert_eq!(u.net.params, t.net.params);
+        u.train_step().unwrap();
+        let stepped = u.net.params.clone();
+        u.calibrate_bn().unwrap();
+        assert_eq!(u.net.params, stepped);
     }
 
     #[test]
