@@ -250,7 +250,10 @@ impl TapeBackbone {
     }
 
     /// A freshly initialised network (PyTorch default init: weights and biases
-    /// `U(±1/√fan_in)`, BN γ = 1, β = 0, running mean 0, variance 1).
+    /// `U(±1/√fan_in)`, BN γ = 1, β = 0, running mean 0, variance 1), except that the Score
+    /// decoder's residual blocks start with `fc_1.weight` = 0, as the reference
+    /// `ResnetBlockConv1d` (Occupancy Networks' block, which Score reuses) initialises it: each
+    /// block then starts as its shortcut plus the conditioning term.
     pub fn init(arch: Arch, enc: EncoderArch, seed: u64) -> Result<Self> {
         let mut params = ParamSet::new();
         let mut rng = Rng::new(seed);
@@ -264,7 +267,12 @@ impl TapeBackbone {
                     .find(|(nm, _, _)| nm == &format!("{}.weight", base(name)));
                 w.is_some_and(|(_, s, _)| s.len() == 1)
             };
-            let data = if name.ends_with("running_var") || (is_bn && name.ends_with(".weight")) {
+            let zero_residual = arch == Arch::Score
+                && name.starts_with("score_net.blocks.")
+                && name.ends_with(".fc_1.weight");
+            let data = if zero_residual {
+                vec![0.0; n]
+            } else if name.ends_with("running_var") || (is_bn && name.ends_with(".weight")) {
                 vec![1.0; n]
             } else if name.ends_with("running_mean") || (is_bn && name.ends_with(".bias")) {
                 vec![0.0; n]
@@ -986,6 +994,22 @@ mod tests {
         assert_eq!(s.params.trainable_count(), 187_291);
         let p = TapeBackbone::init(Arch::Psr, EncoderArch::PSR, 1).unwrap();
         assert_eq!(p.params.trainable_count(), 266_539);
+    }
+
+    #[test]
+    fn score_residual_blocks_start_with_zero_fc_1_and_the_rest_random() {
+        let s = TapeBackbone::init(Arch::Score, EncoderArch::SCORE, 1).unwrap();
+        let mut zeroed = 0;
+        for e in s.params.entries() {
+            let all_zero = e.value.data.iter().all(|&v| v == 0.0);
+            if e.name.starts_with("score_net.blocks.") && e.name.ends_with(".fc_1.weight") {
+                assert!(all_zero, "{}", e.name);
+                zeroed += 1;
+            } else if e.name.ends_with(".weight") && !e.name.contains(".bn_") {
+                assert!(!all_zero, "{}", e.name);
+            }
+        }
+        assert_eq!(zeroed, SCORE_BLOCKS);
     }
 }
 
