@@ -764,7 +764,8 @@ pub struct ObjectiveConfig {
     pub bn_calibrate: usize,
 }
 
-fn is_zero(n: &usize) -> bool {
+/// serde's `skip_serializing_if` for counts whose 0 means "off".
+pub(crate) fn is_zero(n: &usize) -> bool {
     *n == 0
 }
 
@@ -785,7 +786,7 @@ impl Default for ObjectiveConfig {
 pub struct BatchLoss {
     /// Mean loss.
     pub loss: f64,
-    /// Gradients (aligned with the parameter set).
+    /// Gradients (aligned with the parameter set); zeros where only the loss was asked for.
     pub grads: crate::train::params::GradBuf,
 }
 
@@ -798,7 +799,7 @@ impl TapeBackbone {
         cfg: &ObjectiveConfig,
         seed: u64,
     ) -> Result<BatchLoss> {
-        self.objective_batch(batch, cfg, seed, 0, BN_MOMENTUM)
+        self.objective_batch(batch, cfg, seed, 0, BN_MOMENTUM, true)
     }
 
     /// Sets every BatchNorm layer's running statistics to the mean of the batch statistics
@@ -818,7 +819,8 @@ impl TapeBackbone {
         };
         for (b, batch) in batches.iter().enumerate() {
             let momentum = 1.0 / (b + 1) as f32;
-            self.objective_batch(batch, &obj, seed, (b * batch.len()) as u64, momentum)?;
+            let first = (b * batch.len()) as u64;
+            self.objective_batch(batch, &obj, seed, first, momentum, false)?;
         }
         Ok(())
     }
@@ -848,7 +850,7 @@ impl TapeBackbone {
         for (c, part) in patches.chunks(chunk.max(1)).enumerate() {
             let first = (c * chunk.max(1)) as u64;
             sum += net
-                .objective_batch(part, &obj, seed, first, BN_MOMENTUM)?
+                .objective_batch(part, &obj, seed, first, BN_MOMENTUM, false)?
                 .loss
                 * part.len() as f64;
         }
@@ -857,7 +859,8 @@ impl TapeBackbone {
 
     /// [`Self::train_batch`] with patch `b` of `batch` drawing from random stream
     /// `first_stream + b`; in [`BnMode::Train`] the batch statistics enter the running ones
-    /// with weight `momentum`.
+    /// with weight `momentum`; the backward pass only when `backward` (else the gradients are
+    /// zeros).
     fn objective_batch(
         &mut self,
         batch: &[TrainPatch],
@@ -865,6 +868,7 @@ impl TapeBackbone {
         seed: u64,
         first_stream: u64,
         momentum: f32,
+        backward: bool,
     ) -> Result<BatchLoss> {
         let bn = cfg.bn.unwrap_or(BnMode::Train);
         let mut g = Graph::new();
@@ -943,9 +947,10 @@ impl TapeBackbone {
             total += (d as f64) * (d as f64);
             seed_grad[i] = 2.0 * scale * d;
         }
-        let grads = g.backward(out, Mat::from_vec(rows, 3, seed_grad)?);
         let mut buf = crate::train::params::GradBuf::zeros(&self.params);
-        buf.add(&grads);
+        if backward {
+            buf.add(&g.backward(out, Mat::from_vec(rows, 3, seed_grad)?));
+        }
         if bn == BnMode::Train {
             self.update_running_stats(&g, &stats, momentum)?;
         }

@@ -34,6 +34,14 @@ pub struct BackboneTrainConfig {
     pub objective: ObjectiveConfig,
     /// Cadence (`val_metrics` adds uniformity).
     pub log: LogConfig,
+    /// "Precise BatchNorm" for what is validated and saved: with `bn = "train"`, the weights
+    /// are evaluated and written with running statistics recomputed as the mean batch
+    /// statistics of this many fixed training batches, instead of the moving averages the
+    /// steps keep (0 = the moving averages). While the weights still change quickly the
+    /// moving averages lag them, and validation then measures the lag rather than the
+    /// network. Checkpoints keep the moving averages, so this may change between sittings.
+    #[serde(skip_serializing_if = "crate::train::backbones::is_zero")]
+    pub precise_bn: usize,
 }
 
 impl Default for BackboneTrainConfig {
@@ -58,6 +66,7 @@ impl Default for BackboneTrainConfig {
                 checkpoint_every: 10,
                 val_metrics: true,
             },
+            precise_bn: 0,
         }
     }
 }
@@ -91,6 +100,9 @@ pub struct BackboneTrainer<'a> {
     pub state: RunState,
     /// Where the starting weights came from (`published`, `scratch`, a path).
     pub init: String,
+    /// [`Self::inference_net`] of the iteration it was computed at (validation, best and
+    /// latest weights at the same iteration share it).
+    precise: std::sync::Mutex<Option<(u64, TapeBackbone)>>,
 }
 
 impl<'a> BackboneTrainer<'a> {
@@ -118,6 +130,7 @@ impl<'a> BackboneTrainer<'a> {
             opt,
             state: RunState::fresh(),
             init: init.to_string(),
+            precise: Default::default(),
         })
     }
 
@@ -125,6 +138,7 @@ impl<'a> BackboneTrainer<'a> {
         let mut c = cfg.clone();
         c.optim.epochs = 0;
         c.log = LogConfig::default();
+        c.precise_bn = 0;
         format!(
             "{}|{init}|{}",
             arch.name(),
@@ -153,6 +167,38 @@ impl<'a> BackboneTrainer<'a> {
         self.net.calibrate_bn(&batches, &self.cfg.objective, seed)
     }
 
+    /// The network as validated and saved: `self.net`, or with `precise_bn` > 0 and
+    /// BatchNorm in training mode, a copy whose running statistics are the mean batch
+    /// statistics of `precise_bn` fixed training batches (the same batches at every call,
+    /// drawn apart from the training stream and from [`Self::calibrate_bn`]'s).
+    pub fn inference_net(&self) -> Result<std::borrow::Cow<'_, TapeBackbone>> {
+        let n = self.cfg.precise_bn as u64;
+        if n == 0 || self.cfg.objective.bn != Some(BnMode::Train) {
+            return Ok(std::borrow::Cow::Borrowed(&self.net));
+        }
+        let it = self.state.iteration;
+        let cached = |c: &Option<(u64, TapeBackbone)>| match c {
+            Some((at, net)) if *at == it => Some(net.clone()),
+            _ => None,
+        };
+        if let Some(net) = self.precise.lock().ok().and_then(|c| cached(&c)) {
+            return Ok(std::borrow::Cow::Owned(net));
+        }
+        let b = self.cfg.optim.batch as u64;
+        const APART: u64 = 3 << 40;
+        let batches: Vec<Vec<TrainPatch>> = (0..n)
+            .map(|i| self.patches(Split::Train, APART + i * b, b))
+            .collect::<Result<_>>()?;
+        let seed = crate::util::Rng::stream(self.cfg.seed ^ 0x5052_4543_4953, 0).next_u64();
+        let _span = tracing::info_span!("precise_bn", batches = n).entered();
+        let mut net = self.net.clone();
+        net.calibrate_bn(&batches, &self.cfg.objective, seed)?;
+        if let Ok(mut c) = self.precise.lock() {
+            *c = Some((it, net.clone()));
+        }
+        Ok(std::borrow::Cow::Owned(net))
+    }
+
     /// Continues from a checkpoint of the same config, architecture and starting point.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
         let (state, cfg_json) = load_checkpoint(path, &mut self.net.params, &mut self.opt)?;
@@ -164,6 +210,9 @@ impl<'a> BackboneTrainer<'a> {
             )));
         }
         self.state = state;
+        if let Ok(mut c) = self.precise.lock() {
+            *c = None;
+        }
         Ok(())
     }
 
@@ -200,20 +249,19 @@ impl<'a> BackboneTrainer<'a> {
             return Ok(BackboneValidation::default());
         }
         let patches = self.patches(Split::Val, 0, n)?;
+        let net = self.inference_net()?;
         // Objective with running statistics, no update, a training batch per graph (the
         // reverse-mode tape of all validation patches at once peaked at ≈ 15 GB for 16 PSR
         // patches).
-        let loss =
-            self.net
-                .frozen_objective(&patches, &self.cfg.objective, 0, self.cfg.optim.batch)?;
+        let loss = net.frozen_objective(&patches, &self.cfg.objective, 0, self.cfg.optim.batch)?;
         type Row = (f64, f64, Option<f64>);
         let rows: Vec<Row> = patches
             .par_iter()
             .map(|p| -> Result<Row> {
-                let ctx = self.net.prepare(&p.noisy)?;
+                let ctx = net.prepare(&p.noisy)?;
                 let mut x = p.noisy.clone();
-                for t in 0..self.net.default_steps() {
-                    self.net.step(&ctx, &mut x, t)?;
+                for t in 0..net.default_steps() {
+                    net.step(&ctx, &mut x, t)?;
                 }
                 let cd = crate::metrics::chamfer(&x, &p.clean)?;
                 let cd0 = crate::metrics::chamfer(&p.noisy, &p.clean)?;
@@ -325,7 +373,11 @@ impl Trainable for BackboneTrainer<'_> {
     }
 
     fn save_weights(&self, path: &Path, provenance: &BTreeMap<String, String>) -> Result<()> {
-        self.net.save(path, &self.metadata(provenance))
+        let mut meta = self.metadata(provenance);
+        if self.cfg.precise_bn > 0 {
+            meta.insert("precise_bn".into(), self.cfg.precise_bn.to_string());
+        }
+        self.inference_net()?.save(path, &meta)
     }
 }
 
@@ -438,6 +490,54 @@ mod tests {
         let stepped = u.net.params.clone();
         u.calibrate_bn().unwrap();
         assert_eq!(u.net.params, stepped);
+    }
+
+    #[test]
+    fn precise_bn_changes_only_what_is_validated_and_saved() {
+        let (data, mut cfg, net) = tiny(Arch::Score);
+        cfg.objective.bn = Some(BnMode::Train);
+        let mut plain = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        cfg.precise_bn = 3;
+        let mut precise = BackboneTrainer::new(&data, cfg, net, "scratch").unwrap();
+        for _ in 0..3 {
+            plain.train_step().unwrap();
+            precise.train_step().unwrap();
+        }
+        // Training itself (weights and moving averages) is unaffected.
+        assert_eq!(plain.net.params, precise.net.params);
+        let var = "score_net.blocks.0.bn_0.running_var";
+        let id = precise.net.params.id(var).unwrap();
+        let inf = precise.inference_net().unwrap();
+        assert_ne!(inf.params.get(id).data, precise.net.params.get(id).data);
+        // Only statistics differ.
+        for (i, e) in inf.params.entries().iter().enumerate() {
+            if !e.name.contains("running_") {
+                assert_eq!(e.value.data, precise.net.params.get(i).data, "{}", e.name);
+            }
+        }
+        let (vp, vq) = (plain.validation().unwrap(), precise.validation().unwrap());
+        assert_ne!(vp.loss, vq.loss);
+        // What is saved is what was validated; the checkpoint identity ignores precise_bn.
+        let dir = std::env::temp_dir().join(format!("gpcd-precisebn-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let files = RunFiles::in_dir(&dir, "score.safetensors");
+        precise
+            .save_weights(&files.weights, &BTreeMap::new())
+            .unwrap();
+        let back = TapeBackbone::load(Arch::Score, &files.weights).unwrap();
+        assert_eq!(back.params, inf.params);
+        precise
+            .save_checkpoint(&files.checkpoint, &BTreeMap::new())
+            .unwrap();
+        plain.resume(&files.checkpoint).unwrap();
+        assert_eq!(plain.net.params, precise.net.params);
+        // Deterministic: a resumed copy recomputes the same statistics.
+        let mut again =
+            BackboneTrainer::new(&data, precise.cfg.clone(), plain.net.clone(), "scratch");
+        let again = again.as_mut().unwrap();
+        again.resume(&files.checkpoint).unwrap();
+        assert_eq!(again.inference_net().unwrap().params, inf.params);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
