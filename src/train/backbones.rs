@@ -1182,43 +1182,57 @@ mod parity {
         gap / big
     }
 
-    /// The trainer's PSR form (reverse-mode tape) and the inference port
-    /// ([`crate::model::psr::PsrModel`]) read the same safetensors file and step the same
-    /// cloud identically. Uses the project's own shipped PSR weights, so it runs without
-    /// ../shared.
-    #[test]
-    fn psr_training_form_matches_the_inference_port() {
-        let w =
-            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/psr-scratch.safetensors");
-        let tape = TapeBackbone::load(Arch::Psr, &w).unwrap();
-        let port =
-            crate::model::psr::PsrModel::load(&w, crate::model::kernels::Precision::F32).unwrap();
-        let x: Vec<Point3> = fib_noisy().into_iter().step_by(2).collect();
-        let (ct, cp) = (tape.prepare(&x).unwrap(), port.prepare(&x).unwrap());
-        let (mut a, mut b) = (x.clone(), x.clone());
+    /// The trainer's form (reverse-mode tape) and the inference port read the same
+    /// safetensors file (`models/<file>`, the project's own shipped weights, so it runs
+    /// without ../shared) and step the same cloud identically; `other` (the published weights
+    /// where ../shared has them) must step it differently, so the check can fail.
+    fn three_steps<G: GradientField>(field: &G, x: &[Point3]) -> Vec<Point3> {
+        let ctx = field.prepare(x).unwrap();
+        let mut y = x.to_vec();
         for t in 0..3 {
-            tape.step(&ct, &mut a, t).unwrap();
-            port.step(&cp, &mut b, t).unwrap();
+            field.step(&ctx, &mut y, t).unwrap();
         }
+        y
+    }
+
+    fn training_form_matches_the_inference_port<F: GradientField>(
+        arch: Arch,
+        file: &str,
+        load: impl Fn(Option<&std::path::Path>) -> Result<F>,
+    ) {
+        let w = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models")
+            .join(file);
+        let tape = TapeBackbone::load(arch, &w).unwrap();
+        let port = load(Some(&w)).unwrap();
+        let x: Vec<Point3> = fib_noisy().into_iter().step_by(2).collect();
+        let (a, b) = (three_steps(&tape, &x), three_steps(&port, &x));
         let gap = relative_gap(&x, &a, &b);
         assert!(
             gap < 1e-3,
-            "training form vs inference port: relative gap {gap:e}"
+            "{arch:?} training form vs inference port: relative gap {gap:e}"
         );
-        // The check can fail: a perturbed weight file moves the port's output.
-        let mut c = x.clone();
-        let other =
-            crate::model::psr::PsrModel::load_default(None, crate::model::kernels::Precision::F32);
-        if let Ok(other) = other {
-            let co = other.prepare(&x).unwrap();
-            for t in 0..3 {
-                other.step(&co, &mut c, t).unwrap();
-            }
+        if let Ok(other) = load(None) {
+            let c = three_steps(&other, &x);
             assert!(
                 relative_gap(&x, &a, &c) > 1e-2,
-                "different weights gave the same steps"
+                "{arch:?}: different weights gave the same steps"
             );
         }
+    }
+
+    #[test]
+    fn psr_training_form_matches_the_inference_port() {
+        training_form_matches_the_inference_port(Arch::Psr, "psr-scratch.safetensors", |p| {
+            crate::model::psr::PsrModel::load_default(p, crate::model::kernels::Precision::F32)
+        });
+    }
+
+    #[test]
+    fn score_training_form_matches_the_inference_port() {
+        training_form_matches_the_inference_port(Arch::Score, "score-scratch.safetensors", |p| {
+            crate::model::score::ScoreModel::load_default(p, crate::model::kernels::Precision::F32)
+        });
     }
 
     #[test]
