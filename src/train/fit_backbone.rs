@@ -156,15 +156,29 @@ impl<'a> BackboneTrainer<'a> {
         if n == 0 || self.state.iteration > 0 {
             return Ok(());
         }
-        let b = self.cfg.optim.batch as u64;
-        // Patch indices far beyond any training stream position.
-        const APART: u64 = 1 << 40;
-        let batches: Vec<Vec<TrainPatch>> = (0..n)
-            .map(|i| self.patches(Split::Train, APART + i * b, b))
-            .collect::<Result<_>>()?;
-        let seed = crate::util::Rng::stream(self.cfg.seed ^ 0x424e_4341_4c49, 0).next_u64();
         let _span = tracing::info_span!("calibrate_bn", batches = n).entered();
-        self.net.calibrate_bn(&batches, &self.cfg.objective, seed)
+        let mut net = self.net.clone();
+        self.set_bn_statistics(&mut net, n, 1 << 40, 0x424e_4341_4c49)?;
+        self.net = net;
+        Ok(())
+    }
+
+    /// Sets `net`'s BatchNorm running statistics to the mean batch statistics of `n`
+    /// training batches starting at patch index `first` (far beyond any training stream
+    /// position), their Score frames drawn from a stream keyed by `salt`.
+    fn set_bn_statistics(
+        &self,
+        net: &mut TapeBackbone,
+        n: u64,
+        first: u64,
+        salt: u64,
+    ) -> Result<()> {
+        let b = self.cfg.optim.batch as u64;
+        let batches: Vec<Vec<TrainPatch>> = (0..n)
+            .map(|i| self.patches(Split::Train, first + i * b, b))
+            .collect::<Result<_>>()?;
+        let seed = crate::util::Rng::stream(self.cfg.seed ^ salt, 0).next_u64();
+        net.calibrate_bn(&batches, &self.cfg.objective, seed)
     }
 
     /// The network as validated and saved: `self.net`, or with `precise_bn` > 0 and
@@ -184,15 +198,9 @@ impl<'a> BackboneTrainer<'a> {
         if let Some(net) = self.precise.lock().ok().and_then(|c| cached(&c)) {
             return Ok(std::borrow::Cow::Owned(net));
         }
-        let b = self.cfg.optim.batch as u64;
-        const APART: u64 = 3 << 40;
-        let batches: Vec<Vec<TrainPatch>> = (0..n)
-            .map(|i| self.patches(Split::Train, APART + i * b, b))
-            .collect::<Result<_>>()?;
-        let seed = crate::util::Rng::stream(self.cfg.seed ^ 0x5052_4543_4953, 0).next_u64();
         let _span = tracing::info_span!("precise_bn", batches = n).entered();
         let mut net = self.net.clone();
-        net.calibrate_bn(&batches, &self.cfg.objective, seed)?;
+        self.set_bn_statistics(&mut net, n, 3 << 40, 0x5052_4543_4953)?;
         if let Ok(mut c) = self.precise.lock() {
             *c = Some((it, net.clone()));
         }
