@@ -160,7 +160,16 @@ impl<'a> BackboneTrainer<'a> {
         let mut net = self.net.clone();
         self.set_bn_statistics(&mut net, n, 1 << 40, 0x424e_4341_4c49)?;
         self.net = net;
+        self.forget_inference_net();
         Ok(())
+    }
+
+    /// Drops the cached [`Self::inference_net`]: for changes to the weights that do not
+    /// advance the iteration (calibration, resume).
+    fn forget_inference_net(&self) {
+        if let Ok(mut c) = self.precise.lock() {
+            *c = None;
+        }
     }
 
     /// Sets `net`'s BatchNorm running statistics to the mean batch statistics of `n`
@@ -218,9 +227,7 @@ impl<'a> BackboneTrainer<'a> {
             )));
         }
         self.state = state;
-        if let Ok(mut c) = self.precise.lock() {
-            *c = None;
-        }
+        self.forget_inference_net();
         Ok(())
     }
 
