@@ -193,6 +193,27 @@ pub struct Normalization {
     pub scale: f64,
 }
 
+/// Centre of the axis-aligned bounding box of `points` (same frame and units as the points);
+/// the origin for an empty slice.
+pub fn bbox_centre(points: &[Point3]) -> [f64; 3] {
+    if points.is_empty() {
+        return [0.0; 3];
+    }
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for p in points {
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a] as f64);
+            hi[a] = hi[a].max(p[a] as f64);
+        }
+    }
+    [
+        (hi[0] + lo[0]) / 2.0,
+        (hi[1] + lo[1]) / 2.0,
+        (hi[2] + lo[2]) / 2.0,
+    ]
+}
+
 impl Normalization {
     /// The identity transform.
     pub const IDENTITY: Normalization = Normalization {
@@ -205,19 +226,7 @@ impl Normalization {
     /// A single point (or all points equal) gets scale 1 so the transform stays invertible.
     pub fn unit_sphere(reference: &[Point3]) -> Result<Self> {
         check_points(reference, "reference cloud")?;
-        let mut lo = [f64::INFINITY; 3];
-        let mut hi = [f64::NEG_INFINITY; 3];
-        for p in reference {
-            for a in 0..3 {
-                lo[a] = lo[a].min(p[a] as f64);
-                hi[a] = hi[a].max(p[a] as f64);
-            }
-        }
-        let center = [
-            (hi[0] + lo[0]) / 2.0,
-            (hi[1] + lo[1]) / 2.0,
-            (hi[2] + lo[2]) / 2.0,
-        ];
+        let center = bbox_centre(reference);
         let scale = reference
             .iter()
             .map(|p| {

@@ -13,7 +13,7 @@ pub mod sampling;
 pub mod triangle;
 
 pub use bvh::{Bvh, ClosestHit, RayHit};
-pub use cloud::{Attribute, AttributeData, Normalization, PointCloud};
+pub use cloud::{Attribute, AttributeData, Normalization, PointCloud, bbox_centre};
 pub use fps::farthest_point_sampling;
 pub use knn::{KnnIndex, Neighbours};
 pub use mesh::TriMesh;

@@ -200,6 +200,10 @@ impl<B: GradientField> GradientField for GpcdPlusPlus<B> {
         self.backbone.prepare(noisy)
     }
 
+    fn patch_frame(&self) -> crate::model::PatchFrame {
+        self.backbone.patch_frame()
+    }
+
     fn step(&self, ctx: &B::Context, current: &mut [Point3], t: u32) -> Result<()> {
         self.activated(self.activation).step(ctx, current, t)
     }
@@ -229,6 +233,10 @@ impl<B: GradientField> GradientField for Activated<'_, B> {
 
     fn prepare(&self, noisy: &[Point3]) -> Result<B::Context> {
         self.gpcd.backbone.prepare(noisy)
+    }
+
+    fn patch_frame(&self) -> crate::model::PatchFrame {
+        self.gpcd.backbone.patch_frame()
     }
 
     fn step(&self, ctx: &B::Context, current: &mut [Point3], t: u32) -> Result<()> {

@@ -35,4 +35,4 @@ pub mod simd;
 pub mod uninet;
 pub mod weights;
 
-pub use backbone::GradientField;
+pub use backbone::{GradientField, PatchFrame};

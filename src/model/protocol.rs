@@ -14,8 +14,8 @@
 
 use crate::denoise::{Denoiser, Engine, EngineConfig, Patch, PatchReport, StepControl, TileSpec};
 use crate::error::{Error, Result};
-use crate::geometry::{KnnIndex, Normalization, Point3, farthest_point_sampling};
-use crate::model::backbone::GradientField;
+use crate::geometry::{KnnIndex, Normalization, Point3, bbox_centre, farthest_point_sampling};
+use crate::model::backbone::{GradientField, PatchFrame};
 use crate::util::Rng;
 use rayon::prelude::*;
 use std::sync::Arc;
@@ -63,18 +63,24 @@ impl<G: GradientField> Denoiser for FieldDenoiser<G> {
     fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
         let planned = self.steps * self.iterations.max(1);
         let mut done = 0;
-        for _ in 0..self.iterations.max(1) {
-            if done >= control.planned(planned) || !control.may_start(done) {
-                break;
+        // A tile's centre: the bounding-box centre of the points it owns.
+        let c = bbox_centre(&patch.points[..patch.n_owned]);
+        let origin = [c[0] as f32, c[1] as f32, c[2] as f32];
+        in_patch_frame(&*self.field, patch.points, origin, |points| {
+            for _ in 0..self.iterations.max(1) {
+                if done >= control.planned(planned) || !control.may_start(done) {
+                    break;
+                }
+                let ctx = self.field.prepare(points)?;
+                let mut t = 0;
+                while t < self.steps && done < control.planned(planned) && control.may_start(done) {
+                    self.field.step(&ctx, points, t)?;
+                    t += 1;
+                    done += 1;
+                }
             }
-            let ctx = self.field.prepare(patch.points)?;
-            let mut t = 0;
-            while t < self.steps && done < control.planned(planned) && control.may_start(done) {
-                self.field.step(&ctx, patch.points, t)?;
-                t += 1;
-                done += 1;
-            }
-        }
+            Ok(())
+        })?;
         Ok(PatchReport {
             steps_done: done,
             steps_planned: planned,
@@ -397,9 +403,11 @@ pub fn run_paper<G: GradientField + ?Sized>(
     })
 }
 
+/// Denoises one patch; `origin` is its centre (see [`in_patch_frame`]).
 fn run_patch<G: GradientField + ?Sized>(
     field: &G,
     noisy: &[Point3],
+    origin: Point3,
     steps: u32,
     control: &StepControl,
 ) -> Result<(Vec<Point3>, u32)> {
@@ -407,9 +415,35 @@ fn run_patch<G: GradientField + ?Sized>(
     if !control.may_start(0) {
         return Ok((cur, 0));
     }
-    let ctx = field.prepare(noisy)?;
-    let done = run_steps(field, &ctx, &mut cur, steps, control)?;
+    let done = in_patch_frame(field, &mut cur, origin, |cur| {
+        let ctx = field.prepare(cur)?;
+        run_steps(field, &ctx, cur, steps, control)
+    })?;
     Ok((cur, done))
+}
+
+/// Runs `f` on `points` in the field's [`PatchFrame`]: translated by `−origin` (the patch's
+/// centre) for a seed-frame field and back afterwards; as given for a cloud-frame one.
+pub fn in_patch_frame<G: GradientField + ?Sized, T>(
+    field: &G,
+    points: &mut [Point3],
+    origin: Point3,
+    f: impl FnOnce(&mut [Point3]) -> Result<T>,
+) -> Result<T> {
+    if field.patch_frame() == PatchFrame::Cloud {
+        return f(points);
+    }
+    let shift = |points: &mut [Point3], sign: f32| {
+        for p in points.iter_mut() {
+            for a in 0..3 {
+                p[a] += sign * origin[a];
+            }
+        }
+    };
+    shift(points, -1.0);
+    let out = f(points);
+    shift(points, 1.0);
+    out
 }
 
 fn run_layout<G: GradientField + ?Sized>(
@@ -425,7 +459,8 @@ fn run_layout<G: GradientField + ?Sized>(
     match layout {
         Layout::Whole => {
             progress.add_total(1);
-            let (out, done) = run_patch(field, pts, steps, control)?;
+            // The cloud is in its unit-sphere frame: its centre is the origin already.
+            let (out, done) = run_patch(field, pts, [0.0; 3], steps, control)?;
             tally.add(done, n);
             progress.tick();
             Ok(out)
@@ -448,7 +483,8 @@ fn run_layout<G: GradientField + ?Sized>(
                 .into_par_iter()
                 .map(|s| {
                     let patch: Vec<Point3> = nb.row(s).iter().map(|&j| pts[j as usize]).collect();
-                    let r = run_patch(field, &patch, steps, control);
+                    // A seed's nearest neighbour is itself: the seed-centred frame of training.
+                    let r = run_patch(field, &patch, seed_pts[s], steps, control);
                     progress.tick();
                     r
                 })
@@ -748,6 +784,95 @@ mod tests {
         let mut uniq = vec![l[0], l[200], l[400]];
         uniq.dedup();
         assert_eq!(uniq.len(), 3);
+    }
+
+    /// [`Shrink`] declared as trained on seed-centred patches: it pulls each patch towards
+    /// the sphere of radius 0.5 about the patch's centre instead of the frame's origin.
+    struct SeedShrink;
+    impl GradientField for SeedShrink {
+        type Context = ();
+        fn name(&self) -> &str {
+            "seed-shrink"
+        }
+        fn default_steps(&self) -> u32 {
+            Shrink.default_steps()
+        }
+        fn step_size(&self, t: u32) -> f32 {
+            Shrink.step_size(t)
+        }
+        fn prepare(&self, noisy: &[Point3]) -> Result<()> {
+            Shrink.prepare(noisy)
+        }
+        fn step(&self, ctx: &(), cur: &mut [Point3], t: u32) -> Result<()> {
+            Shrink.step(ctx, cur, t)
+        }
+        fn patch_frame(&self) -> PatchFrame {
+            PatchFrame::Seed
+        }
+    }
+
+    /// Shrink's steps on `pts` translated by −`origin`, translated back.
+    fn shrunk_about(pts: &[Point3], origin: Point3, steps: u32) -> Vec<Point3> {
+        let mut x: Vec<Point3> = pts
+            .iter()
+            .map(|p| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]])
+            .collect();
+        for t in 0..steps {
+            Shrink.step(&(), &mut x, t).unwrap();
+        }
+        x.iter()
+            .map(|p| [p[0] + origin[0], p[1] + origin[1], p[2] + origin[2]])
+            .collect()
+    }
+
+    fn max_gap(a: &[Point3], b: &[Point3]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .flat_map(|(p, q)| (0..3).map(move |k| (p[k] - q[k]).abs()))
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn seed_frame_fields_get_patches_centred_on_their_seed() {
+        let patch: Vec<Point3> = noisy_sphere(300, 5)
+            .iter()
+            .map(|p| [p[0] * 0.1, p[1] * 0.1, p[2] * 0.1])
+            .collect();
+        let seed = patch[0];
+        let want = shrunk_about(&patch, seed, 10);
+        let (got, done) =
+            run_patch(&SeedShrink, &patch, seed, 10, &StepControl::UNLIMITED).unwrap();
+        assert_eq!(done, 10);
+        assert!(max_gap(&got, &want) < 1e-5, "{}", max_gap(&got, &want));
+        // A cloud-frame field ignores the centre: the same steps about the frame's origin.
+        let (cloud, _) = run_patch(&Shrink, &patch, seed, 10, &StepControl::UNLIMITED).unwrap();
+        assert!(max_gap(&cloud, &shrunk_about(&patch, [0.0; 3], 10)) < 1e-6);
+        assert!(max_gap(&cloud, &want) > 0.1);
+        // The engine's tiles are centred on the bounding box of the points they own.
+        let d = FieldDenoiser {
+            field: Arc::new(SeedShrink),
+            steps: 10,
+            iterations: 1,
+            tile: TileSpec::default(),
+        };
+        let owned = 200;
+        let c = bbox_centre(&patch[..owned]);
+        let want = shrunk_about(&patch, [c[0] as f32, c[1] as f32, c[2] as f32], 10);
+        let mut points = patch.clone();
+        let mut flags = vec![false; points.len()];
+        let mut tile = Patch {
+            points: &mut points,
+            n_owned: owned,
+            units_per_model_unit: 1.0,
+            flags: &mut flags,
+        };
+        d.denoise_patch(&mut tile, &StepControl::UNLIMITED).unwrap();
+        assert!(
+            max_gap(&points, &want) < 1e-5,
+            "{}",
+            max_gap(&points, &want)
+        );
     }
 
     #[test]

@@ -24,7 +24,7 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
-use crate::model::backbone::GradientField;
+use crate::model::backbone::{GradientField, PatchFrame};
 use crate::model::kernels::{Dense, Epilogue, Precision};
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet, par_rows};
 use crate::model::score::resolve_weights;
@@ -67,6 +67,8 @@ pub struct PsrModel {
     pub step_decay: f32,
     /// Steps of the schedule (published 50).
     pub steps: u32,
+    /// Frame of the patches it was trained on (weights metadata; published: as cut).
+    pub patch_frame: PatchFrame,
 }
 
 /// What [`PsrModel::prepare`] computes once: the fixed context and its projected features.
@@ -184,6 +186,7 @@ impl PsrModel {
     pub fn load(path: &Path, prec: Precision) -> Result<PsrModel> {
         let _s = tracing::info_span!("load_psr", path = %path.display()).entered();
         let mut w = WeightFile::open(path)?;
+        let patch_frame = PatchFrame::from_metadata(w.metadata(), path)?;
         let encoder = EdgeConvNet::load(&mut w, "encoder", EdgeConvConfig::PSR, prec)?;
         let lift_ch = 64;
         let raise = Affine::load(&mut w, "vecfield.raise_xyz", 3, lift_ch, 0)?;
@@ -235,6 +238,7 @@ impl PsrModel {
             step_size: 0.15,
             step_decay: 0.98,
             steps: 50,
+            patch_frame,
         })
     }
 
@@ -406,6 +410,10 @@ impl GradientField for PsrModel {
 
     fn step_size(&self, t: u32) -> f32 {
         (self.step_size as f64 * (self.step_decay as f64).powi(t as i32)) as f32
+    }
+
+    fn patch_frame(&self) -> PatchFrame {
+        self.patch_frame
     }
 
     fn prepare(&self, noisy: &[Point3]) -> Result<PsrContext> {

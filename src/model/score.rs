@@ -20,7 +20,7 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::{KnnIndex, Point3};
-use crate::model::backbone::GradientField;
+use crate::model::backbone::{GradientField, PatchFrame};
 use crate::model::dense_knn::{Soa, knn_brute};
 use crate::model::kernels::{Dense, Epilogue, Precision};
 use crate::model::layers::{Affine, BatchNorm, EdgeConvConfig, EdgeConvNet};
@@ -244,6 +244,8 @@ pub struct ScoreModel {
     pub step_decay: f32,
     /// Steps of the schedule (published 30).
     pub steps: u32,
+    /// Frame of the patches it was trained on (weights metadata; published: as cut).
+    pub patch_frame: PatchFrame,
 }
 
 /// What [`ScoreModel::prepare`] computes once per patch.
@@ -262,6 +264,7 @@ impl ScoreModel {
     pub fn load(path: &Path, prec: Precision) -> Result<ScoreModel> {
         let _s = tracing::info_span!("load_score", path = %path.display()).entered();
         let mut w = WeightFile::open(path)?;
+        let patch_frame = PatchFrame::from_metadata(w.metadata(), path)?;
         let features = EdgeConvNet::load(&mut w, "feature_net", EdgeConvConfig::SCORE, prec)?;
         let net = ScoreNet::load(&mut w, prec)?;
         w.finish()?;
@@ -271,6 +274,7 @@ impl ScoreModel {
             step_size: 0.2,
             step_decay: 0.95,
             steps: 30,
+            patch_frame,
         })
     }
 
@@ -444,6 +448,10 @@ impl GradientField for ScoreModel {
 
     fn step_size(&self, t: u32) -> f32 {
         (self.step_size as f64 * (self.step_decay as f64).powi(t as i32)) as f32
+    }
+
+    fn patch_frame(&self) -> PatchFrame {
+        self.patch_frame
     }
 
     fn prepare(&self, noisy: &[Point3]) -> Result<ScoreContext> {

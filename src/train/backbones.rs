@@ -1199,12 +1199,15 @@ mod parity {
         arch: Arch,
         file: &str,
         load: impl Fn(Option<&std::path::Path>) -> Result<F>,
+        frame: crate::model::PatchFrame,
     ) {
         let w = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
             .join("models")
             .join(file);
         let tape = TapeBackbone::load(arch, &w).unwrap();
         let port = load(Some(&w)).unwrap();
+        // The frame the file was trained in, which the protocols cut its patches in.
+        assert_eq!(port.patch_frame(), frame, "{file}");
         let x: Vec<Point3> = fib_noisy().into_iter().step_by(2).collect();
         let (a, b) = (three_steps(&tape, &x), three_steps(&port, &x));
         let gap = relative_gap(&x, &a, &b);
@@ -1223,16 +1226,27 @@ mod parity {
 
     #[test]
     fn psr_training_form_matches_the_inference_port() {
-        training_form_matches_the_inference_port(Arch::Psr, "psr-scratch.safetensors", |p| {
-            crate::model::psr::PsrModel::load_default(p, crate::model::kernels::Precision::F32)
-        });
+        training_form_matches_the_inference_port(
+            Arch::Psr,
+            "psr-scratch.safetensors",
+            |p| crate::model::psr::PsrModel::load_default(p, crate::model::kernels::Precision::F32),
+            crate::model::PatchFrame::Cloud,
+        );
     }
 
     #[test]
     fn score_training_form_matches_the_inference_port() {
-        training_form_matches_the_inference_port(Arch::Score, "score-scratch.safetensors", |p| {
-            crate::model::score::ScoreModel::load_default(p, crate::model::kernels::Precision::F32)
-        });
+        training_form_matches_the_inference_port(
+            Arch::Score,
+            "score-scratch.safetensors",
+            |p| {
+                crate::model::score::ScoreModel::load_default(
+                    p,
+                    crate::model::kernels::Precision::F32,
+                )
+            },
+            crate::model::PatchFrame::Seed,
+        );
     }
 
     #[test]

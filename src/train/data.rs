@@ -6,8 +6,10 @@
 //! (unit-sphere units); keep the `patch_size` noisy points nearest the noisy seed (the same as
 //! taking the seed's kNN in a fully noised cloud, without noising the whole cloud); apply a
 //! random scale U(s_min, s_max) and a uniformly random rotation; centre on the noisy seed
-//! (the Score protocol's patch frame) unless `centre = false` (PSR, which sees whole
-//! clouds). Every random choice comes from `Rng::stream(seed, index)`, so patch `index` is
+//! unless `centre = false` (the cloud frame, which the published weights were trained in).
+//! The backbone trainer records the choice in its weights (`patch_frame`), and the
+//! protocols centre the patches of such weights at inference
+//! ([`crate::model::PatchFrame`]). Every random choice comes from `Rng::stream(seed, index)`, so patch `index` is
 //! the same in every run and on any number of threads — which is what makes training
 //! deterministic and resumable.
 //!
@@ -67,10 +69,12 @@ pub struct PatchConfig {
     pub scale: [f32; 2],
     /// Uniformly random rotation (true).
     pub rotate: bool,
-    /// Centre the patch on its noisy seed (true: the Score protocol, which denoises centred
-    /// patches). False keeps the cloud's unit-sphere frame (scaled and rotated about the
-    /// origin): what PSR needs, since it runs on whole clouds and its encoder sees absolute
-    /// coordinates. Absent from the serialised config when true, so older runs still resume.
+    /// Centre the patch on its noisy seed (true). False keeps the cloud's unit-sphere frame
+    /// (scaled and rotated about the origin), the frame the published Score and PSR weights
+    /// were trained and are run in; PSR runs on whole clouds and its encoder sees absolute
+    /// coordinates. A backbone trained on centred patches is run on centred patches (its
+    /// weights record `patch_frame = seed`). Absent from the serialised config when true, so
+    /// older runs still resume.
     #[serde(skip_serializing_if = "is_true")]
     pub centre: bool,
 }

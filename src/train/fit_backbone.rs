@@ -8,7 +8,7 @@
 //! noise-free positions of the same points (CD, optional uniformity).
 
 use crate::error::{Error, Result};
-use crate::model::backbone::GradientField;
+use crate::model::backbone::{GradientField, PatchFrame};
 use crate::train::backbones::{Arch, BnMode, ObjectiveConfig, TapeBackbone};
 use crate::train::data::{DataConfig, Dataset, PatchConfig, Split, TrainPatch};
 use crate::train::params::{Adam, GradBuf};
@@ -322,6 +322,13 @@ impl BackboneTrainer<'_> {
         meta.insert("init".into(), self.init.clone());
         meta.insert("iteration".into(), self.state.iteration.to_string());
         meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
+        // What the inference port needs to cut patches the way this run trained on them.
+        let frame = if self.cfg.patch.centre {
+            PatchFrame::Seed
+        } else {
+            PatchFrame::Cloud
+        };
+        meta.insert(PatchFrame::METADATA_KEY.into(), frame.name().into());
         meta
     }
 }
@@ -552,6 +559,26 @@ mod tests {
         let again = again.as_mut().unwrap();
         again.resume(&files.checkpoint).unwrap();
         assert_eq!(again.inference_net().unwrap().params, inf.params);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn saved_weights_and_checkpoints_record_the_patch_frame() {
+        let dir = std::env::temp_dir().join(format!("gpcd-patchframe-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for (centre, frame) in [(true, PatchFrame::Seed), (false, PatchFrame::Cloud)] {
+            let (data, mut cfg, net) = tiny(Arch::Psr);
+            cfg.patch.centre = centre;
+            let t = BackboneTrainer::new(&data, cfg, net, "scratch").unwrap();
+            let files = RunFiles::in_dir(&dir, "psr.safetensors");
+            t.save_weights(&files.weights, &BTreeMap::new()).unwrap();
+            t.save_checkpoint(&files.checkpoint, &BTreeMap::new())
+                .unwrap();
+            for f in [&files.weights, &files.checkpoint] {
+                let w = crate::model::weights::WeightFile::open(f).unwrap();
+                assert_eq!(PatchFrame::from_metadata(w.metadata(), f).unwrap(), frame);
+            }
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

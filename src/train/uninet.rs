@@ -15,7 +15,7 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::Point3;
-use crate::model::backbone::GradientField;
+use crate::model::backbone::{GradientField, PatchFrame};
 use crate::model::gpcdpp::{apply_uninet, default_activation, iterate};
 use crate::model::uninet::{UniGeometry, UniNet};
 use crate::train::data::{Dataset, PatchConfig, Split, TrainPatch};
@@ -214,6 +214,12 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
             return Err(Error::invalid(
                 "select",
                 "\"cd\" ranks by validation CD: needs log.val_metrics = true and val_patches > 0",
+            ));
+        }
+        if backbone.patch_frame() == PatchFrame::Seed && !cfg.patch.centre {
+            return Err(Error::invalid(
+                "patch.centre",
+                "the backbone was trained on seed-centred patches (its weights' patch_frame = \"seed\") and sees them so at inference: set patch.centre = true",
             ));
         }
         let net = UniNet::init(cfg.uninet.clone(), cfg.seed)?;
