@@ -516,6 +516,8 @@ trait AnyGpcd: Send + Sync {
     fn activation(&self) -> u32;
     #[cfg(test)]
     fn dense(&self) -> Option<DenseActivation>;
+    #[cfg(test)]
+    fn patch_frame(&self) -> crate::model::PatchFrame;
 }
 
 impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
@@ -549,6 +551,11 @@ impl<B: GradientField + 'static> AnyGpcd for GpcdPlusPlus<B> {
     #[cfg(test)]
     fn dense(&self) -> Option<DenseActivation> {
         self.dense
+    }
+
+    #[cfg(test)]
+    fn patch_frame(&self) -> crate::model::PatchFrame {
+        GradientField::patch_frame(self)
     }
 }
 
@@ -967,6 +974,37 @@ pub(crate) mod tests {
         meta.insert("activation".to_string(), "soon".to_string());
         random_uninet().save(&uni, &meta).unwrap();
         assert!(with_gpcd(&spec, "psr", &|_, g| Ok(g.activation())).is_err());
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn our_score_pair_runs_in_its_backbones_seed_frame() {
+        // models/uninet-score-scratch names score-scratch (trained on seed-centred patches)
+        // as its backbone file: the whole GPCD++ step must see centred patches.
+        let uni = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models")
+            .join("uninet-score-scratch.safetensors");
+        let mut spec = MethodSpec::named("gpcd-score");
+        spec.weights = Some(uni);
+        let frame = with_gpcd(&spec, "score", &|_, g| Ok(g.patch_frame())).unwrap();
+        assert_eq!(frame, crate::model::PatchFrame::Seed);
+        // A trainer-written backbone without the key (older files) runs as cut.
+        let dir = std::env::temp_dir().join(format!("gpcd-pframe-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let uni = dir.join("uninet-y.safetensors");
+        let meta = std::collections::BTreeMap::from([(
+            "backbone_file".to_string(),
+            "score-y.safetensors".to_string(),
+        )]);
+        random_uninet().save(&uni, &meta).unwrap();
+        use crate::train::backbones::{Arch, TapeBackbone};
+        let bb = TapeBackbone::init(Arch::Score, TapeBackbone::published_encoder(Arch::Score), 1)
+            .unwrap();
+        bb.save(&dir.join("score-y.safetensors"), &Default::default())
+            .unwrap();
+        spec.weights = Some(uni);
+        let frame = with_gpcd(&spec, "score", &|_, g| Ok(g.patch_frame())).unwrap();
+        assert_eq!(frame, crate::model::PatchFrame::Cloud);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
