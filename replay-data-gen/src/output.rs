@@ -132,7 +132,7 @@ pub fn run_to_dir(
     let t = Instant::now();
     write_scene_ply(&dir.join("scene.ply"), scene)?;
     let mut write_s = t.elapsed().as_secs_f64();
-    let centre = scene_centre(scene);
+    let centre = gpcd::geometry::bbox_centre(&scene.mesh.vertices);
     let mut las: Vec<LasOutput> = Vec::new();
     if formats.las {
         las.push(LasOutput::create(&dir.join("scan.las"), centre)?);
@@ -243,21 +243,6 @@ fn datatype_name(dt: gpcd::io::frame::Datatype) -> &'static str {
         F32 => "float32",
         F64 => "float64",
     }
-}
-
-fn scene_centre(scene: &Scene) -> [f64; 3] {
-    let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
-    for p in &scene.mesh.vertices {
-        for a in 0..3 {
-            lo[a] = lo[a].min(p[a] as f64);
-            hi[a] = hi[a].max(p[a] as f64);
-        }
-    }
-    [
-        (lo[0] + hi[0]) / 2.0,
-        (lo[1] + hi[1]) / 2.0,
-        (lo[2] + hi[2]) / 2.0,
-    ]
 }
 
 /// The native frame files of a run folder, sorted by name.
