@@ -1007,4 +1007,21 @@ pub(crate) mod tests {
         assert_eq!(frame, crate::model::PatchFrame::Cloud);
         std::fs::remove_dir_all(&dir).unwrap();
     }
+
+    #[test]
+    fn our_psr_pair_starts_uninet_at_step_25_on_dense_clouds() {
+        // models/uninet-psr-scratch carries `dense_activation = 25` (chosen on the held-out
+        // sets, BENCHMARKS.md "Our own pair at 50K"): step 0 below 20,000 points, 25 above.
+        let uni = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models")
+            .join("uninet-psr-scratch.safetensors");
+        let mut spec = MethodSpec::named("gpcd-psr");
+        spec.weights = Some(uni);
+        let rule = with_gpcd(&spec, "psr", &|_, g| Ok((g.activation(), g.dense()))).unwrap();
+        let dense = DenseActivation {
+            above: DENSE_ABOVE,
+            activation: 25,
+        };
+        assert_eq!(rule, (0, Some(dense)));
+    }
 }
