@@ -58,6 +58,10 @@ pub struct ReplayConfig {
     pub encoding: WireEncoding,
     /// Give every published frame the next sequence number and the publish time as its stamp.
     pub restamp: bool,
+    /// Wait for room in zenoh's transmit queue instead of dropping the frame when it is full
+    /// (`CongestionControl::Block`): for recorded data and tests, where every frame must
+    /// arrive. False (drop) behaves like a live sensor, which never waits for a slow reader.
+    pub lossless: bool,
 }
 
 /// Counters of a replay.
@@ -135,7 +139,11 @@ impl Replayer {
         let publisher = session
             .declare_publisher(key)
             .encoding(encoding)
-            .congestion_control(CongestionControl::Drop)
+            .congestion_control(if cfg.lossless {
+                CongestionControl::Block
+            } else {
+                CongestionControl::Drop
+            })
             .priority(Priority::RealTime)
             .express(true)
             .await

@@ -33,6 +33,7 @@ async fn replay_delivers_every_frame_once_in_order() {
             rate_hz: 40.0,
             encoding: WireEncoding::Native,
             restamp: true,
+            lossless: true,
         },
     )
     .await
@@ -102,6 +103,7 @@ async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
             rate_hz: 50.0,
             encoding: WireEncoding::Ros2,
             restamp: true,
+            lossless: true,
         },
     )
     .await
@@ -141,6 +143,7 @@ async fn replay_refuses_bad_settings() {
         rate_hz: rate,
         encoding: WireEncoding::Native,
         restamp: true,
+        lossless: false,
     };
     assert!(Replayer::new(&s, cfg(0.0, "a/b")).await.is_err());
     assert!(Replayer::new(&s, cfg(f64::NAN, "a/b")).await.is_err());

@@ -186,6 +186,8 @@ pub async fn replayer(
             rate_hz,
             encoding,
             restamp: true,
+            // Tests count every frame: wait rather than drop when the CPU is busy.
+            lossless: true,
         },
     )
     .await

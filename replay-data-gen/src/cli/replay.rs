@@ -30,6 +30,10 @@ pub struct Args {
     /// the publish time.
     #[arg(long)]
     keep_stamps: bool,
+    /// Never drop a frame: wait when zenoh's transmit queue is full (by default a frame that
+    /// finds the queue full is dropped, as a live sensor's would be).
+    #[arg(long)]
+    lossless: bool,
     /// Endpoints the embedded peer listens on (repeatable).
     #[arg(long, default_values_t = ["tcp/127.0.0.1:7447".to_string()])]
     listen: Vec<String>,
@@ -66,6 +70,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 rate_hz: a.rate,
                 encoding,
                 restamp: !a.keep_stamps,
+                lossless: a.lossless,
             },
         )
         .await?;
