@@ -977,15 +977,22 @@ pub(crate) mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
+    /// `method` with the UniNet file `models/<file>` of this repository.
+    fn shipped(method: &str, file: &str) -> MethodSpec {
+        let mut spec = MethodSpec::named(method);
+        spec.weights = Some(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("models")
+                .join(file),
+        );
+        spec
+    }
+
     #[test]
     fn our_score_pair_runs_in_its_backbones_seed_frame() {
         // models/uninet-score-scratch names score-scratch (trained on seed-centred patches)
         // as its backbone file: the whole GPCD++ step must see centred patches.
-        let uni = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("models")
-            .join("uninet-score-scratch.safetensors");
-        let mut spec = MethodSpec::named("gpcd-score");
-        spec.weights = Some(uni);
+        let mut spec = shipped("gpcd-score", "uninet-score-scratch.safetensors");
         let frame = with_gpcd(&spec, "score", &|_, g| Ok(g.patch_frame())).unwrap();
         assert_eq!(frame, crate::model::PatchFrame::Seed);
         // A trainer-written backbone without the key (older files) runs as cut.
@@ -1012,11 +1019,7 @@ pub(crate) mod tests {
     fn our_psr_pair_starts_uninet_at_step_25_on_dense_clouds() {
         // models/uninet-psr-scratch carries `dense_activation = 25` (chosen on the held-out
         // sets, BENCHMARKS.md "Our own pair at 50K"): step 0 below 20,000 points, 25 above.
-        let uni = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("models")
-            .join("uninet-psr-scratch.safetensors");
-        let mut spec = MethodSpec::named("gpcd-psr");
-        spec.weights = Some(uni);
+        let spec = shipped("gpcd-psr", "uninet-psr-scratch.safetensors");
         let rule = with_gpcd(&spec, "psr", &|_, g| Ok((g.activation(), g.dense()))).unwrap();
         let dense = DenseActivation {
             above: DENSE_ABOVE,
