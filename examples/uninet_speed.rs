@@ -42,7 +42,7 @@ fn run() {
         PathBuf::from,
     );
     let net = UniNet::load(&weights).unwrap_or_else(|e| panic!("{e}"));
-    let cloud = gpcd::bench::speed::test_cloud(n, 7);
+    let cloud = gpcd::geometry::primitives::noisy_torus(n, 7);
     println!(
         "{n} points, {} rayon threads, {reps} reps",
         rayon::current_num_threads()

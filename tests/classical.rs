@@ -6,9 +6,9 @@
 
 use gpcd::denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
 use gpcd::denoise::laplacian::Laplacian;
-use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::denoise::{Denoiser, Engine, EngineConfig};
 use gpcd::geometry::Point3;
+use gpcd::model::registry::{self, MethodSpec};
 use gpcd::util::Rng;
 
 /// Chamfer distance (squared, both directions, no ½) in the given frame.

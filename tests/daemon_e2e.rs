@@ -5,11 +5,11 @@
 mod daemon_support;
 
 use daemon_support::*;
-use gpcd::bench::scan::{SensorClass, synthetic_scan};
 use gpcd::daemon::{Daemon, StreamConfig};
 use gpcd::geometry::Point3;
 use gpcd::io::frame::ros2::{self, Attachment, HUMBLE_TYPE_HASH, TopicKey};
 use gpcd::io::frame::{Frame, native};
+use replay_data_gen::analytic::{SensorClass, synthetic_scan};
 use replay_data_gen::replay::WireEncoding;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;

@@ -2,7 +2,7 @@
 //! score-denoise layout (a torus: mesh, Poisson-disk GT, Gaussian-noisy input).
 
 use gpcd::bench::quality::{self, FigureOptions, QualityConfig};
-use gpcd::denoise::registry::MethodSpec;
+use gpcd::denoise::MethodSpec;
 use gpcd::geometry::{PointCloud, primitives, sampling};
 use gpcd::render::Image;
 use gpcd::render::figure::colorbar_panel;

@@ -13,9 +13,9 @@
 //! `name[:key=value,...]` list syntax; `;` also separates methods). Seconds per cloud are the engine's
 //! wall time (file I/O excluded), on the current rayon pool (`RAYON_NUM_THREADS`).
 
-use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::denoise::{Engine, EngineConfig};
 use gpcd::geometry::PointCloud;
+use gpcd::model::registry::{self, MethodSpec};
 use gpcd::render::figure::{Panel, StripOptions, comparison_strip};
 use gpcd::render::plot::{HistogramOptions, histogram_stack};
 use std::io::Write;

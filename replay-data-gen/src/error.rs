@@ -10,7 +10,7 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 pub enum Error {
     /// An error from the gpcd core (I/O, frames, meshes, arguments).
     #[error(transparent)]
-    Core(#[from] gpcd::Error),
+    Core(#[from] gpcd_core::Error),
     /// A sensor preset, scene or trajectory description that cannot be used.
     #[error("{what}: {reason}")]
     Config { what: String, reason: String },
@@ -36,6 +36,6 @@ impl Error {
 
     /// An I/O error with its path (wrapped as a core error).
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Core(gpcd::Error::io(path, source))
+        Error::Core(gpcd_core::Error::io(path, source))
     }
 }

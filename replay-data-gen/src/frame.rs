@@ -20,8 +20,8 @@
 
 use crate::error::{Error, Result};
 use crate::sim::Scan;
-use gpcd::geometry::AttributeData;
-use gpcd::io::frame::{Datatype, Frame, PointField};
+use gpcd_core::geometry::AttributeData;
+use gpcd_core::io::frame::{Datatype, Frame, PointField};
 
 /// Bytes per point record.
 pub const POINT_STEP: u32 = 48;
@@ -103,7 +103,7 @@ pub fn frame_to_scan(f: &Frame) -> Result<Scan> {
     let cloud = f.to_cloud()?;
     let col = |name: &str| {
         cloud.attribute(name).ok_or_else(|| {
-            Error::Core(gpcd::Error::Frame(format!(
+            Error::Core(gpcd_core::Error::Frame(format!(
                 "frame {} has no {name:?} field (not a replay-data-gen frame)",
                 f.seq
             )))

@@ -16,6 +16,7 @@
 //! assert_eq!(frames[0].seq, 1);
 //! ```
 
+pub mod analytic;
 pub mod error;
 pub mod frame;
 pub mod material;
@@ -46,7 +47,7 @@ pub fn simulate(
     sensor: &str,
     frames: usize,
     seed: u64,
-) -> Result<Vec<gpcd::io::frame::Frame>> {
+) -> Result<Vec<gpcd_core::io::frame::Frame>> {
     let (_, scans) = simulate_scans(scene, sensor, frames, seed)?;
     Ok(scans.iter().map(frame::scan_to_frame).collect())
 }

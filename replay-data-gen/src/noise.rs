@@ -13,7 +13,7 @@
 //!    intensity from incidence angle (`reflectivity·|cos θ|` instead of `reflectivity`).
 
 use crate::error::{Error, Result};
-use gpcd::util::Rng;
+use gpcd_core::util::Rng;
 use serde::{Deserialize, Serialize};
 
 /// Per-laser range bias.

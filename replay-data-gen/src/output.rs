@@ -132,7 +132,7 @@ pub fn run_to_dir(
     let t = Instant::now();
     write_scene_ply(&dir.join("scene.ply"), scene)?;
     let mut write_s = t.elapsed().as_secs_f64();
-    let centre = gpcd::geometry::bbox_centre(&scene.mesh.vertices);
+    let centre = gpcd_core::geometry::bbox_centre(&scene.mesh.vertices);
     let mut las: Vec<LasOutput> = Vec::new();
     if formats.las {
         las.push(LasOutput::create(&dir.join("scan.las"), centre)?);
@@ -220,8 +220,8 @@ pub fn run_to_dir(
     let json =
         serde_json::to_vec_pretty(&meta).map_err(|e| Error::config("meta.json", e.to_string()))?;
     let mp = dir.join("meta.json");
-    gpcd::io::atomic::write_atomic(&mp, |w| {
-        std::io::Write::write_all(w, &json).map_err(|e| gpcd::Error::io(&mp, e))
+    gpcd_core::io::atomic::write_atomic(&mp, |w| {
+        std::io::Write::write_all(w, &json).map_err(|e| gpcd_core::Error::io(&mp, e))
     })?;
     write_s += t.elapsed().as_secs_f64();
     Ok(RunSummary {
@@ -231,8 +231,8 @@ pub fn run_to_dir(
     })
 }
 
-fn datatype_name(dt: gpcd::io::frame::Datatype) -> &'static str {
-    use gpcd::io::frame::Datatype::*;
+fn datatype_name(dt: gpcd_core::io::frame::Datatype) -> &'static str {
+    use gpcd_core::io::frame::Datatype::*;
     match dt {
         I8 => "int8",
         U8 => "uint8",
@@ -261,7 +261,7 @@ pub fn frame_files(dir: &Path) -> Result<Vec<PathBuf>> {
 
 /// Reads every native frame of a run folder (sorted by file name). Fails on an empty folder
 /// or a malformed frame, naming the file.
-pub fn load_frames(dir: &Path) -> Result<Vec<gpcd::io::frame::Frame>> {
+pub fn load_frames(dir: &Path) -> Result<Vec<gpcd_core::io::frame::Frame>> {
     let files = frame_files(dir)?;
     if files.is_empty() {
         return Err(Error::config(
@@ -273,8 +273,13 @@ pub fn load_frames(dir: &Path) -> Result<Vec<gpcd::io::frame::Frame>> {
         .iter()
         .map(|p| {
             let b = std::fs::read(p).map_err(|e| Error::io(p, e))?;
-            gpcd::io::frame::native::decode(&b)
-                .map_err(|e| Error::Core(gpcd::Error::malformed(p, "native frame", e.to_string())))
+            gpcd_core::io::frame::native::decode(&b).map_err(|e| {
+                Error::Core(gpcd_core::Error::malformed(
+                    p,
+                    "native frame",
+                    e.to_string(),
+                ))
+            })
         })
         .collect()
 }

@@ -3,7 +3,7 @@
 //! The sensor body frame follows ROS REP-103: x forward, y left, z up. A pose maps body
 //! coordinates to world coordinates: `p_world = R · p_body + t`.
 
-use gpcd::geometry::Point3;
+use gpcd_core::geometry::Point3;
 use serde::Serialize;
 
 /// A rotation (row-major 3×3, f64) and a translation in metres.

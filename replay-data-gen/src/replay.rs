@@ -7,36 +7,14 @@
 //! number (1-based, continuing across loops) and the wall-clock publish time as its stamp.
 
 use crate::error::{Error, Result};
-use gpcd::io::frame::ros2::{Attachment, TopicKey};
-use gpcd::io::frame::{Frame, native, ros2};
+use gpcd_core::io::frame::Frame;
+use gpcd_core::io::frame::ros2::{Attachment, TopicKey};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use zenoh::Wait;
 use zenoh::bytes::{Encoding, ZBytes};
 use zenoh::qos::{CongestionControl, Priority};
 
-/// Payload encoding on the wire.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum WireEncoding {
-    /// gpcd's native frame encoding (`gpcd::io::frame::native`).
-    Native,
-    /// ROS 2 `sensor_msgs/PointCloud2` as CDR (`gpcd::io::frame::ros2`) with the rmw_zenoh
-    /// attachment (seq, source timestamp, GID).
-    Ros2,
-}
-
-impl std::str::FromStr for WireEncoding {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "native" => Ok(WireEncoding::Native),
-            "ros2" => Ok(WireEncoding::Ros2),
-            o => Err(Error::config(
-                "encoding",
-                format!("{o:?} is not native or ros2"),
-            )),
-        }
-    }
-}
+pub use gpcd_core::io::frame::WireEncoding;
 
 /// The rmw_zenoh key expression of a ROS 2 PointCloud2 topic (`/points_raw` on `domain`),
 /// with the RIHS01 type hash (Jazzy and later).
@@ -192,17 +170,16 @@ impl Replayer {
             g.stamp_ns = now_ns();
         }
         let seq = f.seq;
-        Ok(match self.cfg.encoding {
-            WireEncoding::Native => (native::encode(&f), None, seq),
-            WireEncoding::Ros2 => {
-                let att = Attachment {
-                    seq: seq.min(i64::MAX as u64) as i64,
-                    source_timestamp_ns: f.stamp_ns,
-                    gid: self.gid,
-                };
-                (ros2::encode(&f)?, Some(att.encode().to_vec()), seq)
+        let attachment = (self.cfg.encoding == WireEncoding::Ros2).then(|| {
+            Attachment {
+                seq: seq.min(i64::MAX as u64) as i64,
+                source_timestamp_ns: f.stamp_ns,
+                gid: self.gid,
             }
-        })
+            .encode()
+            .to_vec()
+        });
+        Ok((self.cfg.encoding.encode(&f)?, attachment, seq))
     }
 
     async fn put(&mut self, payload: Vec<u8>, attachment: Option<Vec<u8>>) -> Result<()> {

@@ -11,8 +11,8 @@ use crate::pose::{Pose, axpy3, dot3, normalize3, to32, to64};
 use crate::scene::Scene;
 use crate::sensor::{CameraSpec, RayPattern, SensorKind, SensorSpec, StructuredLightSpec};
 use crate::trajectory::Trajectory;
-use gpcd::geometry::Point3;
-use gpcd::util::Rng;
+use gpcd_core::geometry::Point3;
+use gpcd_core::util::Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 

@@ -7,8 +7,8 @@ use crate::material::MaterialTable;
 use crate::pose::Pose;
 use crate::scene::Scene;
 use crate::sim::{RETURN_NORMAL, Scan};
-use gpcd::io::atomic::{temp_path_for, write_atomic};
-use gpcd::io::frame::native;
+use gpcd_core::io::atomic::{temp_path_for, write_atomic};
+use gpcd_core::io::frame::native;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -17,17 +17,18 @@ pub fn native_name(k: usize) -> String {
     format!("frame_{k:05}.gpcf")
 }
 
-/// Writes a scan as one native gpcd frame file (`gpcd::io::frame::native` encoding).
+/// Writes a scan as one native gpcd frame file (`gpcd_core::io::frame::native` encoding).
 pub fn write_native(path: &Path, scan: &Scan) -> Result<()> {
     let bytes = native::encode(&scan_to_frame(scan));
     write_atomic(path, |w| {
-        w.write_all(&bytes).map_err(|e| gpcd::Error::io(path, e))
+        w.write_all(&bytes)
+            .map_err(|e| gpcd_core::Error::io(path, e))
     })?;
     Ok(())
 }
 
-fn io_err(path: &Path) -> impl Fn(std::io::Error) -> gpcd::Error + '_ {
-    move |e| gpcd::Error::io(path, e)
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> gpcd_core::Error + '_ {
+    move |e| gpcd_core::Error::io(path, e)
 }
 
 /// A PCD `rgb` value: 0x00RRGGBB reinterpreted as f32 (the PCL convention).

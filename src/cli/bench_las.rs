@@ -2,11 +2,11 @@
 //! PDAL's `filters.outlier` when a `pdal` binary is installed.
 
 use anyhow::Context;
-use gpcd::denoise::registry::{MethodSpec, build};
 use gpcd::denoise::{Denoiser, Patch, PatchReport, StepControl};
 use gpcd::las::memory::{mib, parse_size, peak_rss};
 use gpcd::las::synth::{SynthSpec, write_street_scan};
 use gpcd::las::{CleanOptions, clean_file};
+use gpcd::model::registry::{MethodSpec, build};
 use std::path::PathBuf;
 use std::time::Instant;
 

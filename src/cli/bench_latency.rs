@@ -3,9 +3,9 @@
 
 use anyhow::Context;
 use gpcd::bench::latency::{self, FrameSet, LatencyBenchConfig};
-use gpcd::bench::scan::SensorClass;
 use gpcd::daemon::config::{FrameModeName, StreamConfig};
-use gpcd::denoise::registry::MethodSpec;
+use gpcd::denoise::MethodSpec;
+use replay_data_gen::analytic::SensorClass;
 
 /// Replay frames at --rate Hz for --seconds per (method, sensor class) through an in-process
 /// daemon (embedded zenoh peers on 127.0.0.1, multicast off) and print p50/p90/p99/max
@@ -25,7 +25,7 @@ pub struct Args {
     /// Synthetic sensor classes when no --replay is given, comma-separated.
     #[arg(
         long,
-        value_enum,
+        value_parser = super::common::named::<SensorClass>(),
         value_delimiter = ',',
         default_value = "vlp16,hdl32e,hdl64e"
     )]

@@ -3,7 +3,7 @@
 use crate::cli::denoise::parse_params;
 use anyhow::bail;
 use gpcd::bench::quality::{self, QualityConfig};
-use gpcd::denoise::registry::MethodSpec;
+use gpcd::denoise::MethodSpec;
 use gpcd::model::protocol::Protocol;
 use std::path::PathBuf;
 
@@ -55,7 +55,7 @@ pub struct Args {
     /// Instead of the published (Gaussian) inputs, make inputs from the GT clouds with this
     /// noise model at each --noise level (fraction of the GT's unit-sphere radius; seeded
     /// per shape and level, identical for every method).
-    #[arg(long, value_enum)]
+    #[arg(long, value_parser = super::common::named::<gpcd::noise::NoiseKind>())]
     pub synthesize: Option<gpcd::noise::NoiseKind>,
     /// Write PNG figures into this folder: per shape and level `{shape}_{res}_{level}.png`, a
     /// strip noisy / GT / each method's output coloured by the distance to the GT (on the
@@ -117,7 +117,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     bar.finish_and_clear();
     let mut rows = quality::summarize(&results);
-    let dataset = if quality::is_validation_set(&cfg.data) {
+    let dataset = if gpcd::io::dataset::is_validation_set(&cfg.data) {
         // Held-out training shapes: the paper's PU-Net numbers do not apply.
         for r in &mut rows {
             r.paper_cd_e4 = None;

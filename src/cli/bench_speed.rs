@@ -1,7 +1,7 @@
 //! `gpcd bench-speed`: backbone speed, side by side in one run.
 
 use gpcd::bench::speed;
-use gpcd::denoise::registry::MethodSpec;
+use gpcd::denoise::MethodSpec;
 use gpcd::model::protocol::Protocol;
 use std::path::PathBuf;
 
@@ -79,7 +79,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let cloud = match &args.input {
         Some(p) => crate::cli::common::load_cloud(p, "--input")?.xyz,
-        None => speed::test_cloud(args.points, 7),
+        None => gpcd::geometry::primitives::noisy_torus(args.points, 7),
     };
     let mut runs = Vec::new();
     for m in MethodSpec::parse_list(&args.methods)? {

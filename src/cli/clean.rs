@@ -1,13 +1,12 @@
 //! `gpcd clean`: out-of-core LAS/LAZ cleaning, one file or a whole folder.
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use gpcd::denoise::Denoiser;
-use gpcd::denoise::registry::{METHODS, MethodSpec, build};
+use gpcd::las::batch::{Batch, OutputFormat};
 use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
-use gpcd::las::{CleanOptions, CleanSummary, ModelFrame, clean_file};
-use std::path::{Path, PathBuf};
-use std::sync::Mutex;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use gpcd::las::{CleanOptions, CleanSummary, ModelFrame};
+use gpcd::model::registry::{METHODS, MethodSpec, build};
+use std::path::PathBuf;
 
 /// Clean LAS/LAZ survey files (or every .las/.laz in a folder) out of core.
 ///
@@ -108,12 +107,6 @@ fn is_learned(name: &str) -> bool {
     matches!(name, "score" | "psr") || name.starts_with("gpcd")
 }
 
-fn is_las(p: &Path) -> bool {
-    p.extension()
-        .and_then(|e| e.to_str())
-        .is_some_and(|e| e.eq_ignore_ascii_case("las") || e.eq_ignore_ascii_case("laz"))
-}
-
 fn print_summary(s: &CleanSummary) {
     println!(
         "{} -> {}: {} points in, {} out (point format {}, {} -> {} B/record)",
@@ -175,60 +168,68 @@ fn print_summary(s: &CleanSummary) {
     );
 }
 
-pub fn run(args: Args) -> anyhow::Result<()> {
-    let method_name = if args.method == "auto" {
-        // gpcd-psr when its weights (shipped UniNet + backbone) can be found, else laplacian.
-        let learned = MethodSpec {
-            name: "gpcd-psr".into(),
-            weights: args.weights.clone(),
-            params: Vec::new(),
-        };
-        match build(&learned) {
-            Ok(_) => "gpcd-psr".to_string(),
-            Err(e) => {
-                eprintln!("note: --method auto uses laplacian ({e})");
-                "laplacian".to_string()
-            }
-        }
-    } else {
-        args.method.clone()
-    };
-    let spec = MethodSpec {
-        name: method_name.clone(),
+/// The main method: `--method auto` is gpcd-psr when its weights (shipped UniNet + backbone)
+/// load, else laplacian.
+fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
+    let params = crate::cli::denoise::parse_params(&args.params)?;
+    let spec = |name: &str| MethodSpec {
+        name: name.into(),
         weights: args.weights.clone(),
-        params: crate::cli::denoise::parse_params(&args.params)?,
+        params: params.clone(),
     };
-    let method: Box<dyn Denoiser> = build(&spec)?;
-    let flagger: Option<Box<dyn Denoiser>> = if args.classify_noise {
-        let name = match args.noise_method.as_deref() {
-            Some("none") => None,
-            Some(n) => Some(n.to_string()),
-            None if known("outlier-stat") && method_name != "outlier-stat" => {
-                Some("outlier-stat".to_string())
-            }
-            None => {
-                if !method_name.starts_with("outlier") {
-                    eprintln!(
-                        "warning: no outlier method is available; only flags set by {method_name} become class 7"
-                    );
-                }
-                None
-            }
-        };
-        match name {
-            Some(n) => Some(build(&MethodSpec {
-                name: n,
-                weights: None,
-                params: crate::cli::denoise::parse_params(&args.noise_params)?,
-            })?),
-            None => None,
+    if args.method != "auto" {
+        return Ok((args.method.clone(), build(&spec(&args.method))?));
+    }
+    let learned = MethodSpec {
+        params: Vec::new(),
+        ..spec("gpcd-psr")
+    };
+    match build(&learned) {
+        Ok(_) if !params.is_empty() => Ok(("gpcd-psr".into(), build(&spec("gpcd-psr"))?)),
+        Ok(m) => Ok(("gpcd-psr".into(), m)),
+        Err(e) => {
+            eprintln!("note: --method auto uses laplacian ({e})");
+            Ok(("laplacian".into(), build(&spec("laplacian"))?))
         }
-    } else {
+    }
+}
+
+/// The outlier flagger run before the main method under --classify-noise.
+fn noise_flagger(args: &Args, method_name: &str) -> anyhow::Result<Option<Box<dyn Denoiser>>> {
+    if !args.classify_noise {
         if args.noise_method.is_some() {
             bail!("--noise-method needs --classify-noise");
         }
-        None
+        return Ok(None);
+    }
+    let name = match args.noise_method.as_deref() {
+        Some("none") => None,
+        Some(n) => Some(n.to_string()),
+        None if known("outlier-stat") && method_name != "outlier-stat" => {
+            Some("outlier-stat".to_string())
+        }
+        None => {
+            if !method_name.starts_with("outlier") {
+                eprintln!(
+                    "warning: no outlier method is available; only flags set by {method_name} become class 7"
+                );
+            }
+            None
+        }
     };
+    name.map(|n| {
+        Ok(build(&MethodSpec {
+            name: n,
+            weights: None,
+            params: crate::cli::denoise::parse_params(&args.noise_params)?,
+        })?)
+    })
+    .transpose()
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let (method_name, method) = main_method(&args)?;
+    let flagger = noise_flagger(&args, &method_name)?;
     let frame = match args.frame.as_str() {
         "metres" | "meters" => ModelFrame::Metres,
         "model" => ModelFrame::Model {
@@ -255,56 +256,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let limit = parse_size(&args.max_memory)?;
     let baseline = current_rss().unwrap_or(16 << 20);
-    let jobs = args.jobs.max(1);
-
-    let folder = args.input.is_dir();
-    let pairs: Vec<(PathBuf, PathBuf)> = if folder {
-        let mut inputs: Vec<PathBuf> = std::fs::read_dir(&args.input)
-            .with_context(|| format!("reading {}", args.input.display()))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file() && is_las(p))
-            .collect();
-        inputs.sort();
-        if inputs.is_empty() {
-            bail!("{}: no .las/.laz files inside", args.input.display());
-        }
-        std::fs::create_dir_all(&args.output)
-            .with_context(|| format!("creating {}", args.output.display()))?;
-        inputs
-            .into_iter()
-            .map(|i| {
-                let mut o = args.output.join(i.file_name().unwrap_or_default());
-                match args.format.as_str() {
-                    "same" => {}
-                    "las" | "laz" => {
-                        o.set_extension(&args.format);
-                    }
-                    other => bail!("--format {other:?}: expected same, las or laz"),
-                }
-                Ok((i, o))
-            })
-            .collect::<anyhow::Result<_>>()?
-    } else {
-        if !is_las(&args.output) {
-            bail!(
-                "{}: the output must end in .las or .laz",
-                args.output.display()
-            );
-        }
-        vec![(args.input.clone(), args.output.clone())]
-    };
-
-    let jobs = jobs.min(pairs.len());
-    let share = limit.saturating_sub(baseline) / jobs as u64;
-    if share == 0 {
-        bail!(
-            "--max-memory {} is below the process baseline ({})",
-            mib(limit),
-            mib(baseline)
-        );
-    }
+    let format: OutputFormat = args.format.parse()?;
+    let batch = Batch::plan(&args.input, &args.output, format)?;
+    let jobs = batch.jobs(args.jobs);
     let opts = CleanOptions {
-        memory_budget: share,
+        memory_budget: Batch::memory_share(limit, baseline, jobs)?,
         classify_noise: args.classify_noise,
         noise_scale: args.noise_scale,
         frame,
@@ -315,55 +271,28 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         progress: jobs == 1,
         ..CleanOptions::default()
     };
-
-    let next = AtomicUsize::new(0);
-    let done: Mutex<Vec<(usize, Result<CleanSummary, String>)>> = Mutex::new(Vec::new());
-    let files_bar =
-        (folder && jobs > 1).then(|| gpcd::util::progress::bar(pairs.len() as u64, "files"));
-    std::thread::scope(|s| {
-        for _ in 0..jobs {
-            s.spawn(|| {
-                loop {
-                    let k = next.fetch_add(1, Ordering::Relaxed);
-                    let Some((i, o)) = pairs.get(k) else { break };
-                    let r = clean_file(i, o, method.as_ref(), flagger.as_deref(), &opts)
-                        .map_err(|e| e.to_string());
-                    if let Some(b) = &files_bar {
-                        b.inc(1);
-                    }
-                    if let Ok(mut d) = done.lock() {
-                        d.push((k, r));
-                    }
-                }
-            });
-        }
-    });
-    if let Some(b) = files_bar {
-        b.finish_and_clear();
-    }
-    let mut done = done.into_inner().unwrap_or_default();
-    done.sort_by_key(|d| d.0);
+    let results = batch.run(jobs, method.as_ref(), flagger.as_deref(), &opts);
     let mut failed = Vec::new();
     let mut ok = Vec::new();
-    for (k, r) in done {
+    for (r, (input, _)) in results.into_iter().zip(&batch.pairs) {
         match r {
             Ok(s) => {
                 print_summary(&s);
                 ok.push(s);
             }
-            Err(e) if !folder => bail!("{e}"),
+            Err(e) if !batch.folder => bail!("{e}"),
             Err(e) => {
                 eprintln!("error: {e}");
-                failed.push(pairs[k].0.display().to_string());
+                failed.push(input.display().to_string());
             }
         }
     }
-    if folder {
+    if batch.folder {
         let pts: u64 = ok.iter().map(|s| s.points_in).sum();
         println!(
             "{} of {} files cleaned, {} points; peak RSS {} (limit {})",
             ok.len(),
-            pairs.len(),
+            batch.pairs.len(),
             pts,
             peak_rss().map(mib).unwrap_or_else(|| "n/a".into()),
             mib(limit)
@@ -376,7 +305,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             w.write_all(text.as_bytes()).map_err(gpcd::Error::IoPlain)
         })?;
     }
-    match (failed.len(), pairs.len()) {
+    match (failed.len(), batch.pairs.len()) {
         (0, _) => Ok(()),
         (f, n) => bail!("{f} of {n} files failed: {}", failed.join(", ")),
     }

@@ -58,3 +58,42 @@ fn check_folder(path: &Path) -> anyhow::Result<()> {
 pub fn save_cloud(path: &Path, cloud: &PointCloud) -> anyhow::Result<()> {
     gpcd::io::write_cloud(path, cloud).with_context(|| format!("cannot write {}", path.display()))
 }
+
+/// A library enum the command line offers by name. The libraries carry no clap derives: each
+/// enum lists its values (`ALL`) and spells them (`name`), and [`named`] turns that into a
+/// clap parser with the possible values shown in `--help`.
+pub trait Named: Copy + Send + Sync + 'static {
+    /// Every value, in the order `--help` lists them.
+    fn all() -> &'static [Self];
+    /// The command-line spelling.
+    fn name(self) -> &'static str;
+}
+
+impl Named for gpcd::noise::NoiseKind {
+    fn all() -> &'static [Self] {
+        &Self::ALL
+    }
+    fn name(self) -> &'static str {
+        self.name()
+    }
+}
+
+impl Named for replay_data_gen::analytic::SensorClass {
+    fn all() -> &'static [Self] {
+        &Self::ALL
+    }
+    fn name(self) -> &'static str {
+        self.name()
+    }
+}
+
+/// The clap value parser of a [`Named`] enum: `#[arg(value_parser = named::<NoiseKind>())]`.
+pub fn named<T: Named>() -> impl clap::builder::TypedValueParser<Value = T> {
+    use clap::builder::TypedValueParser;
+    clap::builder::PossibleValuesParser::new(T::all().iter().map(|v| v.name())).map(|s| {
+        *T::all()
+            .iter()
+            .find(|v| v.name() == s)
+            .expect("PossibleValuesParser only passes listed names")
+    })
+}

@@ -3,10 +3,10 @@
 
 use crate::cli::common::{load_mesh, save_cloud};
 use anyhow::{Context, bail};
-use gpcd::denoise::registry::{self, METHODS, MethodSpec};
 use gpcd::denoise::{Engine, EngineConfig};
 use gpcd::geometry::{Normalization, PointCloud, TriMesh, primitives};
 use gpcd::metrics::{EvalReport, UniformityConfig};
+use gpcd::model::registry::{self, METHODS, MethodSpec};
 use gpcd::noise::NoiseKind;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -44,7 +44,7 @@ pub struct Args {
     #[arg(long, default_value_t = 10_000)]
     pub points: usize,
     /// Noise model.
-    #[arg(long, value_enum, default_value_t = NoiseKind::Gaussian)]
+    #[arg(long, value_parser = super::common::named::<NoiseKind>(), default_value = "gaussian")]
     pub kind: NoiseKind,
     /// Noise level as a fraction of the bounding-sphere radius (0.02 = 2 %).
     #[arg(long, default_value_t = 0.02)]

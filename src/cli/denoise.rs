@@ -3,9 +3,9 @@
 use crate::cli::common::{check_cloud_output, load_cloud, save_cloud};
 use anyhow::bail;
 use gpcd::denoise::StepControl;
-use gpcd::denoise::registry::{self, MethodSpec};
 use gpcd::geometry::PointCloud;
 use gpcd::model::protocol::{CloudOutput, Progress, Protocol};
+use gpcd::model::registry::{self, MethodSpec};
 use std::path::PathBuf;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};

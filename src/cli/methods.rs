@@ -1,6 +1,6 @@
 //! `gpcd methods`: lists the denoising methods `--method` accepts.
 
-use gpcd::denoise::registry::METHODS;
+use gpcd::model::registry::METHODS;
 
 /// List the denoising methods and their parameters.
 #[derive(clap::Args, Debug)]

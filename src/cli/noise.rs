@@ -17,7 +17,7 @@ pub struct Args {
     /// Input cloud: .xyz/.txt, .ply, .pcd or .npy. NaN/inf coordinates are rejected.
     pub input: PathBuf,
     /// Noise model (s = noise scale, see --level).
-    #[arg(long, value_enum, default_value_t = NoiseKind::Gaussian)]
+    #[arg(long, value_parser = super::common::named::<NoiseKind>(), default_value = "gaussian")]
     pub kind: NoiseKind,
     /// Noise level as a fraction of the bounding-sphere radius (0.02 = 2 %).
     #[arg(long, default_value_t = 0.02)]

@@ -63,7 +63,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         trajectory: spec.default_trajectory(),
     };
     let sim = Simulator::new(&scene, sensor, opts)?;
-    let bar = gpcd::util::progress::bar(a.frames as u64, "frames");
+    let bar = gpcd_core::util::progress::bar(a.frames as u64, "frames");
     let summary = run_to_dir(
         &sim,
         &scene,

@@ -11,7 +11,7 @@ pub mod street;
 
 use crate::error::{Error, Result};
 use crate::material::MaterialTable;
-use gpcd::geometry::{Bvh, TriMesh};
+use gpcd_core::geometry::{Bvh, TriMesh};
 use serde::Serialize;
 
 pub use spec::SceneSpec;

@@ -2,7 +2,7 @@
 //! transformed copies of gpcd's procedural primitives. World frame: Z up, metres.
 
 use crate::pose::Pose;
-use gpcd::geometry::{Point3, TriMesh};
+use gpcd_core::geometry::{Point3, TriMesh};
 
 /// A mesh under construction (vertices and faces appended in place).
 #[derive(Default)]
@@ -127,7 +127,7 @@ pub fn aabb(lo: Point3, hi: Point3) -> TriMesh {
         (hi[1] + lo[1]) as f64 / 2.0,
         (hi[2] + lo[2]) as f64 / 2.0,
     ];
-    let b = gpcd::geometry::primitives::cuboid(h);
+    let b = gpcd_core::geometry::primitives::cuboid(h);
     transformed(&b, [1.0; 3], &Pose::from_ypr(0.0, 0.0, 0.0, c))
 }
 

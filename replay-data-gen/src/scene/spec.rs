@@ -33,8 +33,8 @@ use crate::error::{Error, Result};
 use crate::material::Material;
 use crate::pose::Pose;
 use crate::trajectory::Trajectory;
-use gpcd::geometry::TriMesh;
-use gpcd::geometry::primitives;
+use gpcd_core::geometry::TriMesh;
+use gpcd_core::geometry::primitives;
 use serde::Deserialize;
 use std::path::{Path, PathBuf};
 
@@ -301,7 +301,7 @@ impl SceneSpec {
 
     fn resolve(&self, path: &str) -> Result<PathBuf> {
         if let Some(rel) = path.strip_prefix("shared:") {
-            return gpcd::util::paths::shared_path(rel).ok_or_else(|| {
+            return gpcd_core::util::paths::shared_path(rel).ok_or_else(|| {
                 Error::config(
                     format!("mesh {path:?}"),
                     "not found under the shared folder (set GPCD_SHARED_DIR)",
@@ -365,7 +365,7 @@ impl SceneSpec {
                     format!("{} is not a file", path.display()),
                 ));
             }
-            let mesh = gpcd::io::read_mesh(&path)?;
+            let mesh = gpcd_core::io::read_mesh(&path)?;
             let placed = place_mesh(&mesh, m)
                 .map_err(|reason| Error::config(format!("mesh {}", path.display()), reason))?;
             let mat = b.material(&m.material)?;

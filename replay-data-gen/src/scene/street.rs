@@ -9,8 +9,8 @@ use super::{ObjectClass, SceneBuilder};
 use crate::error::Result;
 use crate::material::Material;
 use crate::pose::Pose;
-use gpcd::geometry::primitives::icosphere;
-use gpcd::util::Rng;
+use gpcd_core::geometry::primitives::icosphere;
+use gpcd_core::util::Rng;
 use serde::{Deserialize, Serialize};
 
 /// Parameters of the procedural street. Lengths in metres; densities per 100 m of street.
@@ -390,7 +390,10 @@ struct Facade {
 }
 
 /// The walls (facade with window holes and reveals, side and back walls) and the glass panes.
-fn building(f: &Facade, p: &StreetParams) -> (gpcd::geometry::TriMesh, gpcd::geometry::TriMesh) {
+fn building(
+    f: &Facade,
+    p: &StreetParams,
+) -> (gpcd_core::geometry::TriMesh, gpcd_core::geometry::TriMesh) {
     let mut wall = MeshBuf::default();
     let mut win = MeshBuf::default();
     let s = f.side; // +1: building at y > 0, its facade faces −y.
@@ -511,9 +514,9 @@ fn building(f: &Facade, p: &StreetParams) -> (gpcd::geometry::TriMesh, gpcd::geo
 /// A car in its own frame (x forward, length 4.4 m, on z = 0): painted body, glass cabin,
 /// four wheels.
 fn car() -> (
-    gpcd::geometry::TriMesh,
-    gpcd::geometry::TriMesh,
-    gpcd::geometry::TriMesh,
+    gpcd_core::geometry::TriMesh,
+    gpcd_core::geometry::TriMesh,
+    gpcd_core::geometry::TriMesh,
 ) {
     let body = aabb([-2.2, -0.88, 0.3], [2.2, 0.88, 0.95]);
     let cabin = tapered_box([-1.3, -0.8, 0.95], [1.0, 0.8, 1.45], 0.18);

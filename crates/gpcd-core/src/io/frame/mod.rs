@@ -1,0 +1,582 @@
+//! Point-cloud *frames*: the unit a sensor stream carries. Layout follows ROS 2
+//! `sensor_msgs/PointCloud2` (named fields at byte offsets inside fixed-size point records),
+//! so every field of the input (intensity, ring, time, …) travels with its point untouched and
+//! only x/y/z are rewritten. Codecs: [`native`] (ours) and [`ros2`] (CDR as rmw_zenoh carries it).
+
+pub mod native;
+pub mod ros2;
+mod wire;
+
+pub use wire::WireEncoding;
+
+use crate::error::{Error, Result};
+use crate::geometry::{Attribute, AttributeData, Point3, PointCloud};
+
+/// Upper bound on points per frame accepted by decoders (a 128-beam LiDAR turn is ~0.3 M).
+pub const MAX_POINTS: u64 = 16 << 20;
+/// Upper bound on a frame's point data in bytes.
+pub const MAX_DATA_BYTES: u64 = 1 << 30;
+
+/// Scalar type of a field (PointCloud2 datatype codes).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum Datatype {
+    I8 = 1,
+    U8 = 2,
+    I16 = 3,
+    U16 = 4,
+    I32 = 5,
+    U32 = 6,
+    F32 = 7,
+    F64 = 8,
+}
+
+impl Datatype {
+    /// From the PointCloud2 code.
+    pub fn from_code(code: u8) -> Result<Self> {
+        Ok(match code {
+            1 => Datatype::I8,
+            2 => Datatype::U8,
+            3 => Datatype::I16,
+            4 => Datatype::U16,
+            5 => Datatype::I32,
+            6 => Datatype::U32,
+            7 => Datatype::F32,
+            8 => Datatype::F64,
+            c => return Err(Error::Frame(format!("unknown field datatype code {c}"))),
+        })
+    }
+
+    /// Bytes per scalar.
+    pub fn size(self) -> usize {
+        match self {
+            Datatype::I8 | Datatype::U8 => 1,
+            Datatype::I16 | Datatype::U16 => 2,
+            Datatype::I32 | Datatype::U32 | Datatype::F32 => 4,
+            Datatype::F64 => 8,
+        }
+    }
+}
+
+/// One named field inside each point record.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct PointField {
+    /// Field name (`x`, `y`, `z`, `intensity`, `ring`, `t`, …).
+    pub name: String,
+    /// Byte offset inside the point record.
+    pub offset: u32,
+    /// Scalar type.
+    pub datatype: Datatype,
+    /// Number of scalars (1 for ordinary fields).
+    pub count: u32,
+}
+
+/// A frame of points in PointCloud2 layout.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    /// Sequence number from the source (1-based in rmw_zenoh).
+    pub seq: u64,
+    /// Acquisition time, nanoseconds since the Unix epoch.
+    pub stamp_ns: i64,
+    /// Coordinate frame name (ROS `header.frame_id`).
+    pub frame_id: String,
+    /// Rows (1 for unorganised clouds).
+    pub height: u32,
+    /// Points per row.
+    pub width: u32,
+    /// Field layout of each point record.
+    pub fields: Vec<PointField>,
+    /// Multi-byte scalars are big-endian.
+    pub is_bigendian: bool,
+    /// Bytes per point record.
+    pub point_step: u32,
+    /// Bytes per row (≥ width × point_step).
+    pub row_step: u32,
+    /// The point records, `height × row_step` bytes.
+    pub data: Vec<u8>,
+    /// True when no point is invalid (NaN).
+    pub is_dense: bool,
+}
+
+/// Where x, y and z live in a record.
+#[derive(Clone, Copy, Debug)]
+struct XyzLayout {
+    offsets: [usize; 3],
+    datatype: Datatype,
+}
+
+impl Frame {
+    /// Number of points (`width × height`).
+    pub fn len(&self) -> usize {
+        self.width as usize * self.height as usize
+    }
+
+    /// True when the frame has no points.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The field called `name`.
+    pub fn field(&self, name: &str) -> Option<&PointField> {
+        self.fields.iter().find(|f| f.name == name)
+    }
+
+    /// Checks sizes and layout: data length, record bounds of every field, x/y/z present as
+    /// F32 or F64 with one scalar each, and the global limits.
+    pub fn validate(&self) -> Result<()> {
+        let n = self.width as u64 * self.height as u64;
+        if n > MAX_POINTS {
+            return Err(Error::Frame(format!(
+                "{n} points exceeds the limit of {MAX_POINTS}"
+            )));
+        }
+        if (self.row_step as u64) < self.width as u64 * self.point_step as u64 {
+            return Err(Error::Frame(format!(
+                "row_step {} < width {} × point_step {}",
+                self.row_step, self.width, self.point_step
+            )));
+        }
+        let need = self.row_step as u64 * self.height as u64;
+        if self.data.len() as u64 != need {
+            return Err(Error::Frame(format!(
+                "data has {} bytes, layout needs {need} (height {} × row_step {})",
+                self.data.len(),
+                self.height,
+                self.row_step
+            )));
+        }
+        for f in &self.fields {
+            let end = f.offset as u64 + f.datatype.size() as u64 * f.count as u64;
+            if end > self.point_step as u64 {
+                return Err(Error::Frame(format!(
+                    "field {:?} ends at byte {end}, beyond point_step {}",
+                    f.name, self.point_step
+                )));
+            }
+        }
+        self.xyz_layout().map(|_| ())
+    }
+
+    fn xyz_layout(&self) -> Result<XyzLayout> {
+        let mut offsets = [0usize; 3];
+        let mut dt = None;
+        for (a, name) in ["x", "y", "z"].iter().enumerate() {
+            let f = self
+                .field(name)
+                .ok_or_else(|| Error::Frame(format!("no {name:?} field")))?;
+            if !matches!(f.datatype, Datatype::F32 | Datatype::F64) || f.count != 1 {
+                return Err(Error::Frame(format!(
+                    "field {name:?} must be one FLOAT32 or FLOAT64, found {:?}×{}",
+                    f.datatype, f.count
+                )));
+            }
+            if dt.is_some_and(|d| d != f.datatype) {
+                return Err(Error::Frame("x, y, z have different datatypes".into()));
+            }
+            dt = Some(f.datatype);
+            offsets[a] = f.offset as usize;
+        }
+        Ok(XyzLayout {
+            offsets,
+            datatype: dt.unwrap_or(Datatype::F32),
+        })
+    }
+
+    /// Byte offset of point `i` (row-major) in `data`.
+    #[inline]
+    fn record(&self, i: usize) -> usize {
+        let w = self.width as usize;
+        (i / w) * self.row_step as usize + (i % w) * self.point_step as usize
+    }
+
+    /// Positions of all points (NaN stays NaN). Validates first.
+    pub fn xyz(&self) -> Result<Vec<Point3>> {
+        self.validate()?;
+        let l = self.xyz_layout()?;
+        let mut out = Vec::with_capacity(self.len());
+        for i in 0..self.len() {
+            let r = self.record(i);
+            let mut p = [0f32; 3];
+            for a in 0..3 {
+                p[a] = read_float(
+                    &self.data[r + l.offsets[a]..],
+                    l.datatype,
+                    self.is_bigendian,
+                );
+            }
+            out.push(p);
+        }
+        Ok(out)
+    }
+
+    /// Overwrites x/y/z of every point with `points` (same count, same order), in the fields'
+    /// own datatype and byte order; every other byte of the records is left untouched.
+    pub fn set_xyz(&mut self, points: &[Point3]) -> Result<()> {
+        self.validate()?;
+        if points.len() != self.len() {
+            return Err(Error::Mismatch(format!(
+                "{} positions for a frame of {} points",
+                points.len(),
+                self.len()
+            )));
+        }
+        let l = self.xyz_layout()?;
+        for (i, p) in points.iter().enumerate() {
+            let r = self.record(i);
+            for a in 0..3 {
+                write_float(
+                    &mut self.data[r + l.offsets[a]..],
+                    l.datatype,
+                    self.is_bigendian,
+                    p[a],
+                );
+            }
+        }
+        Ok(())
+    }
+
+    /// Packs a cloud into an unorganised frame: x, y, z as FLOAT32, then each attribute as
+    /// one scalar field of its own type, little-endian, no padding.
+    pub fn from_cloud(
+        cloud: &PointCloud,
+        seq: u64,
+        stamp_ns: i64,
+        frame_id: &str,
+    ) -> Result<Frame> {
+        cloud.validate_attributes()?;
+        let mut fields = Vec::new();
+        let mut offset = 0u32;
+        for name in ["x", "y", "z"] {
+            fields.push(PointField {
+                name: name.into(),
+                offset,
+                datatype: Datatype::F32,
+                count: 1,
+            });
+            offset += 4;
+        }
+        for a in &cloud.attributes {
+            let dt = attribute_datatype(&a.data);
+            fields.push(PointField {
+                name: a.name.clone(),
+                offset,
+                datatype: dt,
+                count: 1,
+            });
+            offset += dt.size() as u32;
+        }
+        let step = offset as usize;
+        let n = cloud.len();
+        let mut data = vec![0u8; n * step];
+        for (i, p) in cloud.xyz.iter().enumerate() {
+            let r = &mut data[i * step..(i + 1) * step];
+            for a in 0..3 {
+                r[4 * a..4 * a + 4].copy_from_slice(&p[a].to_le_bytes());
+            }
+        }
+        for (a, f) in cloud.attributes.iter().zip(&fields[3..]) {
+            for i in 0..n {
+                let at = i * step + f.offset as usize;
+                write_attribute(&mut data[at..], &a.data, i);
+            }
+        }
+        Ok(Frame {
+            seq,
+            stamp_ns,
+            frame_id: frame_id.to_string(),
+            height: 1,
+            width: n as u32,
+            fields,
+            is_bigendian: false,
+            point_step: step as u32,
+            row_step: (n * step) as u32,
+            data,
+            is_dense: cloud.xyz.iter().all(|p| p.iter().all(|c| c.is_finite())),
+        })
+    }
+
+    /// Unpacks every point into a cloud: positions plus one attribute per non-xyz field
+    /// (fields with count > 1 become `name_0`, `name_1`, …).
+    pub fn to_cloud(&self) -> Result<PointCloud> {
+        let xyz = self.xyz()?;
+        let n = self.len();
+        let mut attributes = Vec::new();
+        for f in self
+            .fields
+            .iter()
+            .filter(|f| !matches!(f.name.as_str(), "x" | "y" | "z"))
+        {
+            for c in 0..f.count as usize {
+                let name = if f.count == 1 {
+                    f.name.clone()
+                } else {
+                    format!("{}_{c}", f.name)
+                };
+                let off = f.offset as usize + c * f.datatype.size();
+                let data = read_column(self, n, off, f.datatype);
+                attributes.push(Attribute { name, data });
+            }
+        }
+        Ok(PointCloud { xyz, attributes })
+    }
+}
+
+fn attribute_datatype(d: &AttributeData) -> Datatype {
+    match d {
+        AttributeData::U8(_) => Datatype::U8,
+        AttributeData::I8(_) => Datatype::I8,
+        AttributeData::U16(_) => Datatype::U16,
+        AttributeData::I16(_) => Datatype::I16,
+        AttributeData::U32(_) => Datatype::U32,
+        AttributeData::I32(_) => Datatype::I32,
+        AttributeData::F32(_) => Datatype::F32,
+        AttributeData::F64(_) => Datatype::F64,
+    }
+}
+
+fn write_attribute(out: &mut [u8], d: &AttributeData, i: usize) {
+    match d {
+        AttributeData::U8(v) => out[0] = v[i],
+        AttributeData::I8(v) => out[..1].copy_from_slice(&v[i].to_le_bytes()),
+        AttributeData::U16(v) => out[..2].copy_from_slice(&v[i].to_le_bytes()),
+        AttributeData::I16(v) => out[..2].copy_from_slice(&v[i].to_le_bytes()),
+        AttributeData::U32(v) => out[..4].copy_from_slice(&v[i].to_le_bytes()),
+        AttributeData::I32(v) => out[..4].copy_from_slice(&v[i].to_le_bytes()),
+        AttributeData::F32(v) => out[..4].copy_from_slice(&v[i].to_le_bytes()),
+        AttributeData::F64(v) => out[..8].copy_from_slice(&v[i].to_le_bytes()),
+    }
+}
+
+fn bytes<const N: usize>(b: &[u8], big: bool) -> [u8; N] {
+    let mut a = [0u8; N];
+    a.copy_from_slice(&b[..N]);
+    if big {
+        a.reverse();
+    }
+    a
+}
+
+fn read_column(f: &Frame, n: usize, off: usize, dt: Datatype) -> AttributeData {
+    let big = f.is_bigendian;
+    let at = |i: usize| &f.data[f.record(i) + off..];
+    match dt {
+        Datatype::U8 => AttributeData::U8((0..n).map(|i| at(i)[0]).collect()),
+        Datatype::I8 => AttributeData::I8((0..n).map(|i| at(i)[0] as i8).collect()),
+        Datatype::U16 => AttributeData::U16(
+            (0..n)
+                .map(|i| u16::from_le_bytes(bytes(at(i), big)))
+                .collect(),
+        ),
+        Datatype::I16 => AttributeData::I16(
+            (0..n)
+                .map(|i| i16::from_le_bytes(bytes(at(i), big)))
+                .collect(),
+        ),
+        Datatype::U32 => AttributeData::U32(
+            (0..n)
+                .map(|i| u32::from_le_bytes(bytes(at(i), big)))
+                .collect(),
+        ),
+        Datatype::I32 => AttributeData::I32(
+            (0..n)
+                .map(|i| i32::from_le_bytes(bytes(at(i), big)))
+                .collect(),
+        ),
+        Datatype::F32 => AttributeData::F32(
+            (0..n)
+                .map(|i| f32::from_le_bytes(bytes(at(i), big)))
+                .collect(),
+        ),
+        Datatype::F64 => AttributeData::F64(
+            (0..n)
+                .map(|i| f64::from_le_bytes(bytes(at(i), big)))
+                .collect(),
+        ),
+    }
+}
+
+#[inline]
+fn read_float(b: &[u8], dt: Datatype, big: bool) -> f32 {
+    match dt {
+        Datatype::F64 => f64::from_le_bytes(bytes(b, big)) as f32,
+        _ => f32::from_le_bytes(bytes(b, big)),
+    }
+}
+
+#[inline]
+fn write_float(b: &mut [u8], dt: Datatype, big: bool, v: f32) {
+    match dt {
+        Datatype::F64 => {
+            let mut a = (v as f64).to_le_bytes();
+            if big {
+                a.reverse();
+            }
+            b[..8].copy_from_slice(&a);
+        }
+        _ => {
+            let mut a = v.to_le_bytes();
+            if big {
+                a.reverse();
+            }
+            b[..4].copy_from_slice(&a);
+        }
+    }
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A Velodyne-like frame: x y z intensity ring time, organised 2 × n/2, with padding.
+    pub fn velodyne_like(n: u32) -> Frame {
+        let fields = vec![
+            PointField {
+                name: "x".into(),
+                offset: 0,
+                datatype: Datatype::F32,
+                count: 1,
+            },
+            PointField {
+                name: "y".into(),
+                offset: 4,
+                datatype: Datatype::F32,
+                count: 1,
+            },
+            PointField {
+                name: "z".into(),
+                offset: 8,
+                datatype: Datatype::F32,
+                count: 1,
+            },
+            PointField {
+                name: "intensity".into(),
+                offset: 16,
+                datatype: Datatype::F32,
+                count: 1,
+            },
+            PointField {
+                name: "ring".into(),
+                offset: 20,
+                datatype: Datatype::U16,
+                count: 1,
+            },
+            PointField {
+                name: "time".into(),
+                offset: 24,
+                datatype: Datatype::F32,
+                count: 1,
+            },
+        ];
+        let point_step = 32u32;
+        let (height, width) = (2u32, n / 2);
+        let row_step = width * point_step + 8;
+        let mut data = vec![0u8; (row_step * height) as usize];
+        for r in 0..height {
+            for c in 0..width {
+                let i = r * width + c;
+                let at = (r * row_step + c * point_step) as usize;
+                let p = [i as f32 * 0.1, 1.0 + i as f32, -(i as f32)];
+                for a in 0..3 {
+                    data[at + 4 * a..at + 4 * a + 4].copy_from_slice(&p[a].to_le_bytes());
+                }
+                data[at + 16..at + 20].copy_from_slice(&(i as f32 * 2.0).to_le_bytes());
+                data[at + 20..at + 22].copy_from_slice(&((i % 16) as u16).to_le_bytes());
+                data[at + 24..at + 28].copy_from_slice(&(i as f32 * 1e-5).to_le_bytes());
+                data[at + 28] = 0xAB; // padding byte that must survive
+            }
+        }
+        Frame {
+            seq: 7,
+            stamp_ns: 1_700_000_000_123_456_789,
+            frame_id: "velodyne".into(),
+            height,
+            width,
+            fields,
+            is_bigendian: false,
+            point_step,
+            row_step,
+            data,
+            is_dense: true,
+        }
+    }
+
+    #[test]
+    fn xyz_roundtrip_keeps_every_other_byte() {
+        let f = velodyne_like(10);
+        let pts = f.xyz().unwrap();
+        assert_eq!(pts[3], [0.3, 4.0, -3.0]);
+        let mut g = f.clone();
+        let moved: Vec<Point3> = pts.iter().map(|p| [p[0] + 1.0, p[1], p[2] - 1.0]).collect();
+        g.set_xyz(&moved).unwrap();
+        assert_eq!(g.xyz().unwrap(), moved);
+        for i in 0..f.len() {
+            let r = f.record(i);
+            assert_eq!(f.data[r + 12..r + 32], g.data[r + 12..r + 32]);
+        }
+        assert_eq!(f.data[f.data.len() - 8..], g.data[g.data.len() - 8..]);
+    }
+
+    #[test]
+    fn cloud_roundtrip_and_validation_errors() {
+        let c = PointCloud::new(vec![[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
+            .with_attribute("ring", AttributeData::U16(vec![3, 9]))
+            .unwrap()
+            .with_attribute("t", AttributeData::F64(vec![0.5, 0.25]))
+            .unwrap();
+        let f = Frame::from_cloud(&c, 1, 2, "lidar").unwrap();
+        assert_eq!(f.point_step, 12 + 2 + 8);
+        assert_eq!(f.to_cloud().unwrap(), c);
+        let mut bad = f.clone();
+        bad.data.pop();
+        assert!(matches!(bad.validate(), Err(Error::Frame(_))));
+        let mut bad = f.clone();
+        bad.fields.retain(|x| x.name != "z");
+        assert!(bad.xyz().is_err());
+        let mut bad = f;
+        bad.point_step = 4;
+        assert!(bad.validate().is_err());
+    }
+
+    #[test]
+    fn big_endian_and_f64_positions() {
+        let mut f = velodyne_like(4);
+        f.is_bigendian = true;
+        for i in 0..f.len() {
+            let r = f.record(i);
+            for k in 0..3 {
+                f.data[r + 4 * k..r + 4 * k + 4].reverse();
+            }
+        }
+        assert_eq!(f.xyz().unwrap()[1], [0.1, 2.0, -1.0]);
+        let c = PointCloud::new(vec![[1.5, -2.0, 3.25]]);
+        let mut g = Frame::from_cloud(&c, 0, 0, "").unwrap();
+        // Re-describe as F64 xyz.
+        g.fields = vec![
+            PointField {
+                name: "x".into(),
+                offset: 0,
+                datatype: Datatype::F64,
+                count: 1,
+            },
+            PointField {
+                name: "y".into(),
+                offset: 8,
+                datatype: Datatype::F64,
+                count: 1,
+            },
+            PointField {
+                name: "z".into(),
+                offset: 16,
+                datatype: Datatype::F64,
+                count: 1,
+            },
+        ];
+        g.point_step = 24;
+        g.row_step = 24;
+        g.data = [1.5f64, -2.0, 3.25]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect();
+        assert_eq!(g.xyz().unwrap(), vec![[1.5, -2.0, 3.25]]);
+    }
+}

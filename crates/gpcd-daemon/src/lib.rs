@@ -1,0 +1,496 @@
+//! The streaming denoiser: zenoh in, the tiling engine under a per-frame deadline, zenoh out.
+//!
+//! I/O runs on tokio (the zenoh session, one worker task per stream, the stats queryable,
+//! the optional Prometheus endpoint); compute runs on a dedicated rayon pool shared by all
+//! streams. Each stream ([`config::StreamConfig`]) has its own latest-wins input queue,
+//! deadline, method (from [`gpcd_model::registry`], so every registered method works),
+//! degradation ladder ([`degrade`]) and stats ([`stats`]).
+//!
+//! Admin keys (prefix `node.admin_prefix`, default `gpcd/node`): a liveliness token
+//! `<prefix>/<name>` while the node runs, and the queryable `<prefix>/<name>/stats` answering
+//! a JSON [`stats::StatsSnapshot`].
+
+pub mod config;
+pub mod degrade;
+mod http;
+pub mod queue;
+pub mod stats;
+mod stream;
+
+pub use config::{DaemonConfig, StreamConfig, WireEncoding, ZenohConfig, ZenohMode};
+pub use stats::{StatsSnapshot, StreamSnapshot};
+
+use gpcd_core::error::{Error, Result};
+use gpcd_model::registry;
+use queue::{LatestQueue, Pushed};
+use stats::StreamStats;
+use std::hash::{Hash, Hasher};
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::Ordering;
+use std::time::{Duration, Instant};
+use stream::{Incoming, Worker};
+use zenoh::Wait;
+use zenoh::qos::{CongestionControl, Priority};
+
+fn zerr(what: &str) -> impl FnOnce(zenoh::Error) -> Error + '_ {
+    move |e| Error::Zenoh(format!("{what}: {e}"))
+}
+
+/// Builds the zenoh session config from `[zenoh]`.
+pub fn zenoh_config(z: &ZenohConfig) -> Result<zenoh::Config> {
+    let mut c = match &z.config_file {
+        Some(p) => zenoh::Config::from_file(p)
+            .map_err(|e| Error::invalid("zenoh.config_file", format!("{}: {e}", p.display())))?,
+        None => zenoh::Config::default(),
+    };
+    let json = |v: &[String]| serde_json::to_string(v).unwrap_or_else(|_| "[]".into());
+    let mode = match z.mode {
+        ZenohMode::Peer => "\"peer\"",
+        ZenohMode::Client => "\"client\"",
+    };
+    let mut set = |k: &str, v: String| {
+        c.insert_json5(k, &v)
+            .map_err(|e| Error::invalid(format!("zenoh {k}"), format!("{v}: {e}")))
+    };
+    set("mode", mode.into())?;
+    set(
+        "scouting/multicast/enabled",
+        z.multicast_scouting.to_string(),
+    )?;
+    if z.mode == ZenohMode::Peer {
+        set("listen/endpoints", json(&z.listen))?;
+    }
+    set("connect/endpoints", json(&z.connect))?;
+    set(
+        "transport/shared_memory/enabled",
+        z.shared_memory.to_string(),
+    )?;
+    set(
+        "transport/link/rx/max_message_size",
+        z.max_message_bytes.to_string(),
+    )?;
+    set(
+        "transport/link/tx/queue/size/real_time",
+        z.tx_queue_batches.to_string(),
+    )?;
+    set(
+        "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
+        z.drop_wait_us.to_string(),
+    )?;
+    set(
+        "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments",
+        z.drop_wait_fragments_us.to_string(),
+    )?;
+    Ok(c)
+}
+
+/// Stream identity and shared state, as the stats queryable sees it.
+struct StreamEntry {
+    cfg: StreamConfig,
+    keys: (String, String),
+    stats: Arc<StreamStats>,
+    queue: Arc<LatestQueue<Incoming>>,
+}
+
+struct Shared {
+    node: String,
+    zid: String,
+    started: Instant,
+    streams: Vec<StreamEntry>,
+}
+
+impl Shared {
+    fn snapshot(&self) -> StatsSnapshot {
+        StatsSnapshot {
+            node: self.node.clone(),
+            zid: self.zid.clone(),
+            uptime_s: self.started.elapsed().as_secs_f64(),
+            streams: self
+                .streams
+                .iter()
+                .map(|s| {
+                    s.stats.snapshot(
+                        &s.cfg.name,
+                        &s.keys.0,
+                        &s.keys.1,
+                        &s.cfg.method,
+                        s.cfg.deadline_ms,
+                    )
+                })
+                .collect(),
+        }
+    }
+}
+
+/// A running daemon. Dropping it without [`Daemon::shutdown`] stops intake abruptly.
+pub struct Daemon {
+    session: zenoh::Session,
+    owns_session: bool,
+    shared: Arc<Shared>,
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    workers: Vec<tokio::task::JoinHandle<()>>,
+    queryable: Option<zenoh::query::Queryable<()>>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    background: Vec<tokio::task::JoinHandle<()>>,
+    prometheus: Option<SocketAddr>,
+    drain_timeout: Duration,
+}
+
+/// A 16-byte id for a stream's publisher (rmw_zenoh attachment GID), stable per session.
+fn stream_gid(zid: &str, stream: &str) -> [u8; 16] {
+    let mut gid = [0u8; 16];
+    for (half, salt) in [(0usize, 0u8), (8, 1)] {
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        (zid, stream, salt).hash(&mut h);
+        gid[half..half + 8].copy_from_slice(&h.finish().to_le_bytes());
+    }
+    gid
+}
+
+impl Daemon {
+    /// Validates `cfg`, opens the zenoh session it describes and starts every stream.
+    pub async fn start(cfg: DaemonConfig) -> Result<Daemon> {
+        cfg.validate()?;
+        let session = zenoh::open(zenoh_config(&cfg.zenoh)?)
+            .await
+            .map_err(zerr("cannot open the zenoh session"))?;
+        let mut d = Self::start_with_session(cfg, session).await?;
+        d.owns_session = true;
+        Ok(d)
+    }
+
+    /// Starts every stream on an existing session (which the caller keeps owning).
+    pub async fn start_with_session(cfg: DaemonConfig, session: zenoh::Session) -> Result<Daemon> {
+        cfg.validate()?;
+        let _span = tracing::info_span!("daemon_start", node = cfg.node.name).entered();
+        let zid = session.zid().to_string();
+        let threads = cfg.node.compute_threads;
+        let pool = Arc::new(
+            rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .thread_name(|i| format!("gpcd-compute-{i}"))
+                .build()
+                .map_err(|e| {
+                    Error::Other(format!("cannot start {threads} compute threads: {e}"))
+                })?,
+        );
+        let mut entries = Vec::new();
+        let mut subscribers = Vec::new();
+        let mut workers = Vec::new();
+        for s in &cfg.streams {
+            let keys = s.zenoh_keys()?;
+            let stats = Arc::new(StreamStats::default());
+            let queue = Arc::new(LatestQueue::new(s.queue_depth));
+            let primary: Arc<dyn gpcd_denoise::Denoiser> =
+                Arc::from(registry::build(&s.method_spec())?);
+            let fallback = match s.fallback_spec() {
+                Some(f) => Some(Arc::from(registry::build(&f)?)),
+                None => None,
+            };
+            let encoding = match s.encoding {
+                WireEncoding::Native => zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM
+                    .with_schema("gpcd/native-frame-v1"),
+                WireEncoding::Ros2 => zenoh::bytes::Encoding::APPLICATION_CDR,
+            };
+            let publisher = session
+                .declare_publisher(keys.1.clone())
+                .encoding(encoding)
+                .congestion_control(match s.congestion_control {
+                    config::Congestion::Drop => CongestionControl::Drop,
+                    config::Congestion::Block => CongestionControl::Block,
+                })
+                .priority(Priority::RealTime)
+                .express(true)
+                .await
+                .map_err(zerr("cannot declare publisher"))?;
+            {
+                let st = stats.clone();
+                publisher
+                    .matching_listener()
+                    .callback(move |m| st.output_matched.store(m.matching(), Ordering::Relaxed))
+                    .background()
+                    .await
+                    .map_err(zerr("cannot declare a matching listener"))?;
+            }
+            let sub = {
+                let (q, st) = (queue.clone(), stats.clone());
+                let name = s.name.clone();
+                session
+                    .declare_subscriber(keys.0.clone())
+                    .callback(move |sample: zenoh::sample::Sample| {
+                        if sample.kind() != zenoh::sample::SampleKind::Put {
+                            return;
+                        }
+                        st.c.received.fetch_add(1, Ordering::Relaxed);
+                        let inc = Incoming {
+                            payload: sample.payload().clone(),
+                            attachment: sample.attachment().cloned(),
+                            key: sample.key_expr().as_str().to_string(),
+                            arrived: Instant::now(),
+                        };
+                        match q.push(inc) {
+                            Pushed::Queued => {}
+                            Pushed::Evicted(_) => {
+                                st.c.dropped_stale.fetch_add(1, Ordering::Relaxed);
+                                tracing::debug!(stream = name, "stale frame dropped");
+                            }
+                            Pushed::Closed(_) => {
+                                st.c.dropped_shutdown.fetch_add(1, Ordering::Relaxed);
+                            }
+                        }
+                    })
+                    .await
+                    .map_err(zerr("cannot declare subscriber"))?
+            };
+            subscribers.push(sub);
+            let worker = Worker {
+                cfg: s.clone(),
+                stats: stats.clone(),
+                queue: queue.clone(),
+                publisher,
+                pool: pool.clone(),
+                primary,
+                fallback,
+                gid: stream_gid(&zid, &s.name),
+            };
+            workers.push(tokio::spawn(worker.run()));
+            tracing::info!(
+                stream = s.name,
+                input = keys.0,
+                output = keys.1,
+                method = s.method,
+                deadline_ms = s.deadline_ms,
+                "stream started"
+            );
+            entries.push(StreamEntry {
+                cfg: s.clone(),
+                keys,
+                stats,
+                queue,
+            });
+        }
+        let shared = Arc::new(Shared {
+            node: cfg.node.name.clone(),
+            zid: zid.clone(),
+            started: Instant::now(),
+            streams: entries,
+        });
+        let admin = format!("{}/{}", cfg.node.admin_prefix, cfg.node.name);
+        let queryable = if cfg.metrics.stats_queryable {
+            let sh = shared.clone();
+            let key = format!("{admin}/stats");
+            Some(
+                session
+                    .declare_queryable(key.clone())
+                    .callback(move |q: zenoh::query::Query| {
+                        let json = serde_json::to_string(&sh.snapshot())
+                            .unwrap_or_else(|e| format!("{{\"error\":\"{e}\"}}"));
+                        if let Err(e) = q
+                            .reply(q.key_expr().clone(), json)
+                            .encoding(zenoh::bytes::Encoding::APPLICATION_JSON)
+                            .wait()
+                        {
+                            tracing::warn!("stats reply failed: {e}");
+                        }
+                    })
+                    .await
+                    .map_err(zerr("cannot declare the stats queryable"))?,
+            )
+        } else {
+            None
+        };
+        let token = Some(
+            session
+                .liveliness()
+                .declare_token(admin.clone())
+                .await
+                .map_err(zerr("cannot declare the liveliness token"))?,
+        );
+        let mut background = Vec::new();
+        let mut prometheus = None;
+        if !cfg.metrics.prometheus_listen.is_empty() {
+            let (addr, task) =
+                http::serve_metrics(&cfg.metrics.prometheus_listen, shared.clone()).await?;
+            prometheus = Some(addr);
+            background.push(task);
+            tracing::info!(%addr, "prometheus metrics on http://{addr}/metrics");
+        }
+        if cfg.metrics.log_interval_s > 0 {
+            let sh = shared.clone();
+            let every = Duration::from_secs(cfg.metrics.log_interval_s);
+            background.push(tokio::spawn(async move {
+                let mut tick = tokio::time::interval(every);
+                tick.tick().await;
+                loop {
+                    tick.tick().await;
+                    for s in sh.snapshot().streams {
+                        let c = &s.counters;
+                        tracing::info!(
+                            stream = s.name,
+                            received = c.received,
+                            published = c.published,
+                            dropped = c.dropped_stale + c.dropped_overrun,
+                            malformed = c.malformed,
+                            deadline_cut = c.deadline_cut,
+                            level = s.level,
+                            p50_ms = s.e2e.p50_ms,
+                            p99_ms = s.e2e.p99_ms,
+                            "stream stats"
+                        );
+                    }
+                }
+            }));
+        }
+        tracing::info!(node = cfg.node.name, %zid, streams = cfg.streams.len(), liveliness = admin, "daemon running");
+        Ok(Daemon {
+            session,
+            owns_session: false,
+            shared,
+            subscribers,
+            workers,
+            queryable,
+            token,
+            background,
+            prometheus,
+            drain_timeout: Duration::from_millis(cfg.node.drain_timeout_ms),
+        })
+    }
+
+    /// Current stats of every stream.
+    pub fn snapshot(&self) -> StatsSnapshot {
+        self.shared.snapshot()
+    }
+
+    /// The zenoh session id.
+    pub fn zid(&self) -> String {
+        self.shared.zid.clone()
+    }
+
+    /// The bound address of the Prometheus endpoint, if enabled.
+    pub fn prometheus_addr(&self) -> Option<SocketAddr> {
+        self.prometheus
+    }
+
+    /// The session the daemon runs on.
+    pub fn session(&self) -> &zenoh::Session {
+        &self.session
+    }
+
+    /// Stops intake, lets every stream finish its queued and in-flight frames (up to
+    /// `node.drain_timeout_ms`), withdraws the admin keys and closes an owned session.
+    /// Returns the final stats.
+    pub async fn shutdown(mut self) -> Result<StatsSnapshot> {
+        let _span = tracing::info_span!("daemon_shutdown").entered();
+        for s in self.subscribers.drain(..) {
+            if let Err(e) = s.undeclare().await {
+                tracing::warn!("undeclaring a subscriber failed: {e}");
+            }
+        }
+        for e in &self.shared.streams {
+            e.queue.close();
+        }
+        let drain = async {
+            for w in self.workers.drain(..) {
+                let _ = w.await;
+            }
+        };
+        if tokio::time::timeout(self.drain_timeout, drain)
+            .await
+            .is_err()
+        {
+            for e in &self.shared.streams {
+                let left = e.queue.len() as u64;
+                e.stats
+                    .c
+                    .dropped_shutdown
+                    .fetch_add(left, Ordering::Relaxed);
+            }
+            tracing::warn!(
+                timeout_ms = self.drain_timeout.as_millis() as u64,
+                "drain timed out; queued frames dropped"
+            );
+        }
+        for w in self.workers.drain(..) {
+            w.abort();
+        }
+        for b in self.background.drain(..) {
+            b.abort();
+        }
+        if let Some(q) = self.queryable.take() {
+            let _ = q.undeclare().await;
+        }
+        if let Some(t) = self.token.take() {
+            let _ = t.undeclare().await;
+        }
+        let snap = self.shared.snapshot();
+        if self.owns_session {
+            self.session
+                .close()
+                .await
+                .map_err(zerr("closing the zenoh session"))?;
+        }
+        tracing::info!("daemon stopped");
+        Ok(snap)
+    }
+}
+
+/// Asks every node matching `<admin_prefix>/*/stats` for its stats (JSON) over `session`,
+/// waiting at most `timeout`.
+pub async fn query_stats(
+    session: &zenoh::Session,
+    admin_prefix: &str,
+    timeout: Duration,
+) -> Result<Vec<serde_json::Value>> {
+    let replies = session
+        .get(format!("{admin_prefix}/*/stats"))
+        .timeout(timeout)
+        .await
+        .map_err(zerr("stats query"))?;
+    let mut out = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        match r.result() {
+            Ok(sample) => {
+                let v = serde_json::from_slice(&sample.payload().to_bytes())
+                    .map_err(|e| Error::Other(format!("stats from {}: {e}", sample.key_expr())))?;
+                out.push(v);
+            }
+            Err(e) => tracing::warn!("stats query error reply: {e:?}"),
+        }
+    }
+    Ok(out)
+}
+
+/// Runs the daemon until SIGINT or SIGTERM, then drains and stops (blocking; builds the
+/// tokio runtime with `node.io_threads` workers).
+pub fn run(cfg: DaemonConfig) -> Result<StatsSnapshot> {
+    cfg.validate()?;
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(cfg.node.io_threads)
+        .thread_name("gpcd-io")
+        .enable_all()
+        .build()
+        .map_err(Error::IoPlain)?;
+    rt.block_on(async move {
+        let d = Daemon::start(cfg).await?;
+        wait_for_signal().await?;
+        tracing::info!("signal received: draining");
+        d.shutdown().await
+    })
+}
+
+async fn wait_for_signal() -> Result<()> {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = signal(SignalKind::terminate()).map_err(Error::IoPlain)?;
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => r.map_err(Error::IoPlain),
+            _ = term.recv() => Ok(()),
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        tokio::signal::ctrl_c().await.map_err(Error::IoPlain)
+    }
+}

@@ -1,0 +1,446 @@
+//! The tiling and scheduling engine: runs any [`Denoiser`] over a whole cloud.
+//!
+//! Point-preserving by construction: the finite points are split by recursive median cuts
+//! (largest box extent first) into tiles of at most `max_owned` points; **each point is owned
+//! by exactly one tile**. A tile's patch is its owned points followed by a halo — every
+//! other point inside the tile's box grown by `halo × largest extent` — so methods see
+//! context across tile borders. Only owned points are written back, to their original
+//! index, so the output has the input's points in the input's order, and attributes (kept
+//! by the caller alongside) stay attached. Non-finite points are passed through untouched.
+//!
+//! Tiles run in parallel on the current rayon pool. A [`StepControl`] deadline is shared by
+//! all tiles: iterative methods stop starting new steps when it passes and the best result so
+//! far is returned (anytime behaviour); the report counts how many tiles were cut.
+
+use crate::{Denoiser, Patch, PatchReport, StepControl};
+use gpcd_core::error::Result;
+use gpcd_core::geometry::{Normalization, Point3};
+use rayon::prelude::*;
+use std::time::{Duration, Instant};
+
+/// Which frame a patch is mapped into before the denoiser sees it.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum FrameMode {
+    /// The whole cloud normalised to the unit sphere once (bounding-box centre, max norm);
+    /// tiles are subsets of that frame. Right for object scans (the backbones' training frame).
+    CloudUnitSphere,
+    /// Each patch (owned + halo) normalised to its own unit sphere.
+    TileUnitSphere,
+    /// Each patch centred on its tile box and divided by a fixed scale (cloud units per model
+    /// unit), e.g. chosen so the sensor's noise lands at the noise level a model was trained on.
+    Metric { units_per_model_unit: f64 },
+}
+
+/// How the engine runs a denoiser.
+#[derive(Clone, Copy, Debug)]
+pub struct EngineConfig {
+    /// Patch frame.
+    pub frame: FrameMode,
+    /// Overrides the method's preferred owned points per tile.
+    pub max_owned: Option<usize>,
+    /// Overrides the method's halo fraction.
+    pub halo: Option<f32>,
+    /// Deadline and step cap shared by all tiles.
+    pub control: StepControl,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        EngineConfig {
+            frame: FrameMode::CloudUnitSphere,
+            max_owned: None,
+            halo: None,
+            control: StepControl::UNLIMITED,
+        }
+    }
+}
+
+/// Summary of one engine run.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct RunReport {
+    /// Tiles processed.
+    pub tiles: usize,
+    /// Points owned by tiles (the finite input points).
+    pub points: usize,
+    /// Halo points handed to methods in total (context overhead).
+    pub halo_points: usize,
+    /// Non-finite input points passed through unchanged.
+    pub skipped_nonfinite: usize,
+    /// Tiles that stopped before their full schedule (deadline or step cap).
+    pub cut_tiles: usize,
+    /// Fewest steps any tile completed.
+    pub steps_min: u32,
+    /// Most steps any tile completed.
+    pub steps_max: u32,
+    /// Wall time of the run.
+    pub elapsed: Duration,
+}
+
+/// The engine's result: positions in input order, flags, and the report.
+#[derive(Clone, Debug, Default)]
+pub struct EngineOutput {
+    /// New position of every input point (same length and order as the input).
+    pub points: Vec<Point3>,
+    /// Outlier flags set by the method (same length as `points`).
+    pub flags: Vec<bool>,
+    /// What happened.
+    pub report: RunReport,
+}
+
+/// A spatial split node over a range of `order`.
+struct SplitNode {
+    lo: Point3,
+    hi: Point3,
+    start: usize,
+    end: usize,
+    /// Children node indices, or `None` for a leaf (a tile).
+    children: Option<(usize, usize)>,
+}
+
+fn bounds(points: &[Point3], idx: &[u32]) -> (Point3, Point3) {
+    let mut lo = [f32::INFINITY; 3];
+    let mut hi = [f32::NEG_INFINITY; 3];
+    for &i in idx {
+        let p = points[i as usize];
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    (lo, hi)
+}
+
+fn build_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<SplitNode> {
+    let mut nodes = Vec::new();
+    let (lo, hi) = bounds(points, order);
+    nodes.push(SplitNode {
+        lo,
+        hi,
+        start: 0,
+        end: order.len(),
+        children: None,
+    });
+    let mut stack = vec![0usize];
+    while let Some(ni) = stack.pop() {
+        let (start, end, lo, hi) = {
+            let n = &nodes[ni];
+            (n.start, n.end, n.lo, n.hi)
+        };
+        if end - start <= max_owned {
+            continue;
+        }
+        let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+        let axis = (0..3)
+            .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
+            .unwrap_or(0);
+        let mid = (end - start) / 2;
+        order[start..end].select_nth_unstable_by(mid, |&a, &b| {
+            points[a as usize][axis].total_cmp(&points[b as usize][axis])
+        });
+        let split = start + mid;
+        let child = |s: usize, e: usize, nodes: &mut Vec<SplitNode>| {
+            let (lo, hi) = bounds(points, &order[s..e]);
+            nodes.push(SplitNode {
+                lo,
+                hi,
+                start: s,
+                end: e,
+                children: None,
+            });
+            nodes.len() - 1
+        };
+        let l = child(start, split, &mut nodes);
+        let r = child(split, end, &mut nodes);
+        nodes[ni].children = Some((l, r));
+        stack.push(l);
+        stack.push(r);
+    }
+    nodes
+}
+
+/// Collects the points of leaves other than `own` that fall inside the box `[lo, hi]`.
+fn collect_halo(
+    nodes: &[SplitNode],
+    order: &[u32],
+    points: &[Point3],
+    own: usize,
+    lo: Point3,
+    hi: Point3,
+    out: &mut Vec<u32>,
+) {
+    let inside = |p: Point3| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+    let mut stack = vec![0usize];
+    while let Some(ni) = stack.pop() {
+        let n = &nodes[ni];
+        if ni == own || (0..3).any(|a| n.hi[a] < lo[a] || n.lo[a] > hi[a]) {
+            continue;
+        }
+        match n.children {
+            Some((l, r)) => {
+                stack.push(l);
+                stack.push(r);
+            }
+            None => out.extend(
+                order[n.start..n.end]
+                    .iter()
+                    .copied()
+                    .filter(|&i| inside(points[i as usize])),
+            ),
+        }
+    }
+}
+
+/// Drives denoisers over clouds.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Engine;
+
+struct TileResult {
+    owned: Vec<u32>,
+    positions: Vec<Point3>,
+    flags: Vec<bool>,
+    halo: usize,
+    report: PatchReport,
+}
+
+impl Engine {
+    /// Runs `denoiser` over `points` (any frame and unit) with `cfg`.
+    pub fn run(
+        denoiser: &dyn Denoiser,
+        points: &[Point3],
+        cfg: &EngineConfig,
+    ) -> Result<EngineOutput> {
+        let started = Instant::now();
+        let span = tracing::info_span!("engine", method = denoiser.name(), points = points.len());
+        let _enter = span.enter();
+        let spec = denoiser.tile_spec();
+        let max_owned = cfg.max_owned.unwrap_or(spec.max_owned).max(1);
+        let halo = cfg.halo.unwrap_or(spec.halo).max(0.0);
+
+        let mut order: Vec<u32> = (0..points.len() as u32)
+            .filter(|&i| points[i as usize].iter().all(|c| c.is_finite()))
+            .collect();
+        let skipped = points.len() - order.len();
+        let mut out = EngineOutput {
+            points: points.to_vec(),
+            flags: vec![false; points.len()],
+            report: RunReport {
+                skipped_nonfinite: skipped,
+                points: order.len(),
+                ..RunReport::default()
+            },
+        };
+        if order.is_empty() {
+            out.report.elapsed = started.elapsed();
+            return Ok(out);
+        }
+        let cloud_norm = match cfg.frame {
+            FrameMode::CloudUnitSphere => {
+                let finite: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+                Some(Normalization::unit_sphere(&finite)?)
+            }
+            _ => None,
+        };
+
+        let nodes = {
+            let _s = tracing::debug_span!("tiling").entered();
+            build_splits(points, &mut order, max_owned)
+        };
+        let leaves: Vec<usize> = (0..nodes.len())
+            .filter(|&i| nodes[i].children.is_none())
+            .collect();
+        tracing::debug!(tiles = leaves.len(), max_owned, halo, "tiled");
+
+        let results: Vec<TileResult> = leaves
+            .par_iter()
+            .map(|&li| -> Result<TileResult> {
+                let leaf = &nodes[li];
+                let owned: Vec<u32> = order[leaf.start..leaf.end].to_vec();
+                let ext = (0..3)
+                    .map(|a| leaf.hi[a] - leaf.lo[a])
+                    .fold(0.0f32, f32::max);
+                let m = halo * ext;
+                let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
+                let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
+                let mut members = owned.clone();
+                if m > 0.0 {
+                    collect_halo(&nodes, &order, points, li, lo, hi, &mut members);
+                }
+                let raw: Vec<Point3> = members.iter().map(|&i| points[i as usize]).collect();
+                let norm = match cfg.frame {
+                    FrameMode::CloudUnitSphere => cloud_norm.unwrap_or(Normalization::IDENTITY),
+                    FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
+                    FrameMode::Metric {
+                        units_per_model_unit,
+                    } => Normalization {
+                        center: [
+                            (leaf.lo[0] as f64 + leaf.hi[0] as f64) / 2.0,
+                            (leaf.lo[1] as f64 + leaf.hi[1] as f64) / 2.0,
+                            (leaf.lo[2] as f64 + leaf.hi[2] as f64) / 2.0,
+                        ],
+                        scale: units_per_model_unit,
+                    },
+                };
+                let mut patch_pts = norm.applied(&raw);
+                let mut flags = vec![false; patch_pts.len()];
+                let n_owned = owned.len();
+                let report = if patch_pts.len() >= spec.min_points {
+                    let mut patch = Patch {
+                        points: &mut patch_pts,
+                        n_owned,
+                        units_per_model_unit: norm.scale,
+                        flags: &mut flags,
+                    };
+                    denoiser.denoise_patch(&mut patch, &cfg.control)?
+                } else {
+                    PatchReport::default()
+                };
+                patch_pts.truncate(n_owned);
+                flags.truncate(n_owned);
+                if report.steps_done == 0 {
+                    // Nothing ran: return the input bit for bit (no f32 round trip).
+                    patch_pts.copy_from_slice(&raw[..n_owned]);
+                } else {
+                    norm.invert(&mut patch_pts);
+                }
+                Ok(TileResult {
+                    halo: members.len() - n_owned,
+                    owned,
+                    positions: patch_pts,
+                    flags,
+                    report,
+                })
+            })
+            .collect::<Result<_>>()?;
+
+        let rep = &mut out.report;
+        rep.tiles = results.len();
+        rep.steps_min = u32::MAX;
+        for t in &results {
+            for (k, &i) in t.owned.iter().enumerate() {
+                out.points[i as usize] = t.positions[k];
+                out.flags[i as usize] = t.flags[k];
+            }
+            rep.halo_points += t.halo;
+            rep.cut_tiles += usize::from(t.report.was_cut());
+            rep.steps_min = rep.steps_min.min(t.report.steps_done);
+            rep.steps_max = rep.steps_max.max(t.report.steps_done);
+        }
+        rep.elapsed = started.elapsed();
+        tracing::debug!(
+            elapsed_ms = rep.elapsed.as_secs_f64() * 1e3,
+            tiles = rep.tiles,
+            cut = rep.cut_tiles,
+            "engine done"
+        );
+        Ok(out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::TileSpec;
+    use gpcd_core::util::Rng;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    /// Shifts owned points by +1 in x (model frame) and counts owned points seen.
+    struct Shift {
+        seen: AtomicUsize,
+    }
+    impl Denoiser for Shift {
+        fn name(&self) -> &str {
+            "shift"
+        }
+        fn tile_spec(&self) -> TileSpec {
+            TileSpec {
+                max_owned: 100,
+                halo: 0.2,
+                min_points: 1,
+            }
+        }
+        fn denoise_patch(&self, p: &mut Patch<'_>, _c: &StepControl) -> Result<PatchReport> {
+            self.seen.fetch_add(p.n_owned, Ordering::Relaxed);
+            for q in p.points.iter_mut() {
+                q[0] += 1.0;
+            }
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    #[test]
+    fn every_point_owned_once_order_kept_nonfinite_passed_through() {
+        let mut r = Rng::new(3);
+        let mut pts: Vec<Point3> = (0..2345)
+            .map(|_| {
+                [
+                    r.range(0.0, 10.0) as f32,
+                    r.range(0.0, 5.0) as f32,
+                    r.range(0.0, 1.0) as f32,
+                ]
+            })
+            .collect();
+        pts[17] = [f32::NAN, 0.0, 0.0];
+        let d = Shift {
+            seen: AtomicUsize::new(0),
+        };
+        let cfg = EngineConfig {
+            frame: FrameMode::Metric {
+                units_per_model_unit: 2.0,
+            },
+            ..EngineConfig::default()
+        };
+        let out = Engine::run(&d, &pts, &cfg).unwrap();
+        assert_eq!(d.seen.load(Ordering::Relaxed), 2344);
+        assert_eq!(out.report.skipped_nonfinite, 1);
+        assert!(out.report.tiles >= 24);
+        assert!(out.report.halo_points > 0);
+        for (i, (a, b)) in pts.iter().zip(&out.points).enumerate() {
+            if i == 17 {
+                assert!(b[0].is_nan());
+                continue;
+            }
+            // +1 model unit = +2 cloud units in x, nothing else changes.
+            assert!((b[0] - a[0] - 2.0).abs() < 1e-4, "point {i}");
+            assert!(
+                (a[1] - b[1]).abs() < 1e-5 && (a[2] - b[2]).abs() < 1e-5,
+                "point {i}"
+            );
+        }
+    }
+
+    #[test]
+    fn deadline_in_the_past_cuts_iterative_methods() {
+        use crate::laplacian::Laplacian;
+        let mut r = Rng::new(4);
+        let pts: Vec<Point3> = (0..3000)
+            .map(|_| {
+                [
+                    r.uniform() as f32,
+                    r.uniform() as f32,
+                    0.01 * r.normal() as f32,
+                ]
+            })
+            .collect();
+        let cfg = EngineConfig {
+            control: StepControl {
+                deadline: Some(Instant::now()),
+                max_steps: None,
+            },
+            ..EngineConfig::default()
+        };
+        let out = Engine::run(&Laplacian::default(), &pts, &cfg).unwrap();
+        assert_eq!(out.report.cut_tiles, out.report.tiles);
+        assert!(
+            out.points == pts,
+            "a cut-before-start run must return the input unchanged"
+        );
+        // Without a deadline the same method moves points and reduces the noise (z spread).
+        let out = Engine::run(&Laplacian::default(), &pts, &EngineConfig::default()).unwrap();
+        assert_eq!(out.report.cut_tiles, 0);
+        let spread = |p: &[Point3]| p.iter().map(|q| (q[2] * q[2]) as f64).sum::<f64>();
+        assert!(spread(&out.points) < 0.5 * spread(&pts));
+    }
+}

@@ -1,0 +1,120 @@
+//! # gpcd-denoise — the one denoiser interface and the engine that drives any denoiser
+//!
+//! Holds the [`Denoiser`] trait with its [`Patch`] / [`StepControl`] / [`TileSpec`], the
+//! tiling [`Engine`], [`MethodSpec`] (a method asked for by name), and the classical methods
+//! ([`laplacian`], [`classical`]). Learned methods implement the same trait one layer up, in
+//! `gpcd-model`, whose registry maps method names to denoisers.
+//!
+//!
+//! A [`Denoiser`] only ever sees one *patch*: a tile's owned points followed by halo
+//! context, already mapped into the model frame. The [`engine`] decides tiles, frames,
+//! parallelism and deadlines, so every entry point (CLI files, LAS batches, the zenoh daemon)
+//! runs the same pipeline and every method (learned or classical) plugs in the same way.
+
+pub mod classical;
+pub mod engine;
+pub mod laplacian;
+pub mod spec;
+
+pub use engine::{Engine, EngineConfig, EngineOutput, FrameMode, RunReport};
+pub use spec::MethodSpec;
+
+use gpcd_core::error::Result;
+use gpcd_core::geometry::Point3;
+use std::time::Instant;
+
+/// One tile handed to a denoiser.
+pub struct Patch<'a> {
+    /// Positions in the model frame: the owned points first (`..n_owned`), then halo
+    /// context. The denoiser moves them in place; only the owned ones are kept.
+    pub points: &'a mut [Point3],
+    /// How many of `points` (from the front) belong to this tile.
+    pub n_owned: usize,
+    /// Cloud units per model unit (e.g. metres per unit-sphere radius), for methods whose
+    /// parameters are given in the cloud's own units.
+    pub units_per_model_unit: f64,
+    /// Per-point outlier flags (same length as `points`); methods that classify set them.
+    pub flags: &'a mut [bool],
+}
+
+/// When to stop iterating: a wall-clock deadline and/or a step cap (anytime schedules).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct StepControl {
+    /// Stop starting new steps at this instant.
+    pub deadline: Option<Instant>,
+    /// Never run more than this many steps (degraded mode).
+    pub max_steps: Option<u32>,
+}
+
+impl StepControl {
+    /// No deadline, no cap.
+    pub const UNLIMITED: StepControl = StepControl {
+        deadline: None,
+        max_steps: None,
+    };
+
+    /// Whether step number `done` (0-based count of finished steps) may start now.
+    #[inline]
+    pub fn may_start(&self, done: u32) -> bool {
+        if self.max_steps.is_some_and(|m| done >= m) {
+            return false;
+        }
+        self.deadline.is_none_or(|d| Instant::now() < d)
+    }
+
+    /// Steps a method will run out of `planned`, before the deadline is considered.
+    pub fn planned(&self, planned: u32) -> u32 {
+        self.max_steps.map_or(planned, |m| m.min(planned))
+    }
+}
+
+/// What a denoiser did to one patch.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PatchReport {
+    /// Iterations completed (1 for single-pass methods).
+    pub steps_done: u32,
+    /// Iterations the method would have run without a deadline or cap.
+    pub steps_planned: u32,
+}
+
+impl PatchReport {
+    /// True when the patch stopped before its full schedule.
+    pub fn was_cut(&self) -> bool {
+        self.steps_done < self.steps_planned
+    }
+}
+
+/// Preferred tiling of a method; the engine may override it from configuration.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TileSpec {
+    /// Most owned points per tile.
+    pub max_owned: usize,
+    /// Halo width as a fraction of the tile's largest box extent.
+    pub halo: f32,
+    /// Fewest points (owned + halo) the method can work with; smaller patches pass through.
+    pub min_points: usize,
+}
+
+impl Default for TileSpec {
+    fn default() -> Self {
+        TileSpec {
+            max_owned: 4096,
+            halo: 0.15,
+            min_points: 8,
+        }
+    }
+}
+
+/// A point-cloud denoising method (score, psr, gpcd-*, bilateral, jet, …).
+pub trait Denoiser: Send + Sync {
+    /// Short method name as used on the command line.
+    fn name(&self) -> &str;
+
+    /// Preferred tiling.
+    fn tile_spec(&self) -> TileSpec {
+        TileSpec::default()
+    }
+
+    /// Denoises one patch in place, honouring `control` between iterations.
+    fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport>;
+}

@@ -1,0 +1,785 @@
+//! The LAS container at the byte level: header fields by offset, VLRs and EVLRs as raw blobs,
+//! point-record layouts, and the LAS 1.4 Extra Bytes descriptor.
+//!
+//! Cleaning never decodes a record into fields it would have to re-encode: the header is
+//! copied and patched in place (bounds, offsets, counts of records), VLRs are copied as their
+//! exact bytes, EVLRs are streamed from the input, and records are edited only at the bytes
+//! that hold X/Y/Z (and the classification byte for `--classify-noise`). "Byte-identical"
+//! for everything else is therefore by construction.
+
+use gpcd_core::error::{Error, Result};
+use std::fs::File;
+use std::io::{Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+/// Record length (bytes) of each standard point format 0–10, without extra bytes.
+pub const FORMAT_LEN: [u16; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
+
+/// Byte offset of the classification inside a record: the low 5 bits of byte 15 for point
+/// formats 0–5 (bits 5–7 are the synthetic/key-point/withheld flags), the whole byte 16 for
+/// formats 6–10.
+pub fn class_offset(format: u8) -> usize {
+    if format <= 5 { 15 } else { 16 }
+}
+
+/// The classification of one record.
+pub fn classification(format: u8, record: &[u8]) -> u8 {
+    let b = record[class_offset(format)];
+    if format <= 5 { b & 0x1F } else { b }
+}
+
+/// Sets the classification of one record, keeping the flag bits of formats 0–5.
+pub fn set_classification(format: u8, record: &mut [u8], class: u8) {
+    let o = class_offset(format);
+    if format <= 5 {
+        record[o] = (record[o] & 0xE0) | (class & 0x1F);
+    } else {
+        record[o] = class;
+    }
+}
+
+/// The raw X/Y/Z integers of a record (bytes 0..12, little endian, every format).
+#[inline]
+pub fn xyz_raw(record: &[u8]) -> [i32; 3] {
+    let r = |o: usize| i32::from_le_bytes([record[o], record[o + 1], record[o + 2], record[o + 3]]);
+    [r(0), r(4), r(8)]
+}
+
+/// Overwrites the raw X/Y/Z integers of a record.
+#[inline]
+pub fn set_xyz_raw(record: &mut [u8], xyz: [i32; 3]) {
+    for a in 0..3 {
+        record[4 * a..4 * a + 4].copy_from_slice(&xyz[a].to_le_bytes());
+    }
+}
+
+/// Header byte offsets (ASPRS LAS 1.0–1.4).
+pub mod off {
+    pub const VERSION_MAJOR: usize = 24;
+    pub const VERSION_MINOR: usize = 25;
+    pub const HEADER_SIZE: usize = 94;
+    pub const OFFSET_TO_POINTS: usize = 96;
+    pub const NUM_VLRS: usize = 100;
+    pub const FORMAT: usize = 104;
+    pub const RECORD_LEN: usize = 105;
+    pub const LEGACY_COUNT: usize = 107;
+    pub const SCALE: usize = 131;
+    pub const OFFSET: usize = 155;
+    /// max x, min x, max y, min y, max z, min z (f64 each).
+    pub const BOUNDS: usize = 179;
+    pub const WAVEFORM_START: usize = 227;
+    pub const EVLR_START: usize = 235;
+    pub const NUM_EVLRS: usize = 243;
+    pub const COUNT_64: usize = 247;
+}
+
+/// VLR header length (bytes).
+pub const VLR_HEADER: usize = 54;
+/// EVLR header length (bytes).
+pub const EVLR_HEADER: usize = 60;
+/// LASzip VLR identity.
+pub const LASZIP_USER_ID: &str = "laszip encoded";
+/// LASzip VLR record id.
+pub const LASZIP_RECORD_ID: u16 = 22204;
+/// Extra Bytes VLR identity (LAS 1.4 R15 §2.5.3).
+pub const EXTRA_BYTES_USER_ID: &str = "LASF_Spec";
+/// Extra Bytes VLR record id.
+pub const EXTRA_BYTES_RECORD_ID: u16 = 4;
+/// Size of one Extra Bytes descriptor.
+pub const EXTRA_BYTES_DESCRIPTOR: usize = 192;
+
+fn rd_u16(b: &[u8], o: usize) -> u16 {
+    u16::from_le_bytes([b[o], b[o + 1]])
+}
+fn rd_u32(b: &[u8], o: usize) -> u32 {
+    u32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]])
+}
+fn rd_u64(b: &[u8], o: usize) -> u64 {
+    let mut a = [0u8; 8];
+    a.copy_from_slice(&b[o..o + 8]);
+    u64::from_le_bytes(a)
+}
+fn rd_f64(b: &[u8], o: usize) -> f64 {
+    f64::from_bits(rd_u64(b, o))
+}
+
+/// A fixed-width, NUL-padded ASCII field as a string (up to the first NUL).
+fn fixed_str(b: &[u8]) -> String {
+    let end = b.iter().position(|&c| c == 0).unwrap_or(b.len());
+    String::from_utf8_lossy(&b[..end]).into_owned()
+}
+
+/// One VLR as its exact bytes (54-byte header + payload).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Vlr {
+    /// Header and payload, exactly as in the file.
+    pub bytes: Vec<u8>,
+}
+
+impl Vlr {
+    /// Builds a VLR from its parts (reserved = 0).
+    pub fn new(user_id: &str, record_id: u16, description: &str, data: &[u8]) -> Result<Self> {
+        let len = u16::try_from(data.len())
+            .map_err(|_| Error::invalid("VLR", format!("payload of {} bytes", data.len())))?;
+        let mut bytes = vec![0u8; VLR_HEADER];
+        put_fixed(&mut bytes[2..18], user_id);
+        bytes[18..20].copy_from_slice(&record_id.to_le_bytes());
+        bytes[20..22].copy_from_slice(&len.to_le_bytes());
+        put_fixed(&mut bytes[22..54], description);
+        bytes.extend_from_slice(data);
+        Ok(Vlr { bytes })
+    }
+
+    /// The user id (up to the first NUL).
+    pub fn user_id(&self) -> String {
+        fixed_str(&self.bytes[2..18])
+    }
+
+    /// The record id.
+    pub fn record_id(&self) -> u16 {
+        rd_u16(&self.bytes, 18)
+    }
+
+    /// The payload.
+    pub fn data(&self) -> &[u8] {
+        &self.bytes[VLR_HEADER..]
+    }
+
+    fn is(&self, user: &str, record: u16) -> bool {
+        self.record_id() == record && self.user_id() == user
+    }
+}
+
+fn put_fixed(dst: &mut [u8], s: &str) {
+    let b = s.as_bytes();
+    let n = b.len().min(dst.len());
+    dst[..n].copy_from_slice(&b[..n]);
+}
+
+/// One EVLR: its 60-byte header and where its payload sits in the input (payloads can be
+/// large, e.g. waveform data, so they are streamed at write time, never held in memory).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Evlr {
+    /// Offset of the EVLR header in the input file.
+    pub file_offset: u64,
+    /// The header bytes, exactly as in the file.
+    pub header: [u8; EVLR_HEADER],
+    /// Payload length (bytes).
+    pub data_len: u64,
+}
+
+impl Evlr {
+    /// The user id.
+    pub fn user_id(&self) -> String {
+        fixed_str(&self.header[2..18])
+    }
+    /// The record id.
+    pub fn record_id(&self) -> u16 {
+        rd_u16(&self.header, 18)
+    }
+    /// Total bytes (header + payload).
+    pub fn len(&self) -> u64 {
+        EVLR_HEADER as u64 + self.data_len
+    }
+    /// Whether the record is header-only.
+    pub fn is_empty(&self) -> bool {
+        self.data_len == 0
+    }
+}
+
+/// Everything about an input LAS/LAZ file except its point records, read and validated.
+#[derive(Clone, Debug)]
+pub struct LasLayout {
+    /// The file.
+    pub path: PathBuf,
+    /// Its size in bytes.
+    pub file_len: u64,
+    /// The public header block, `header_size` bytes as in the file (incl. any user padding).
+    pub header: Vec<u8>,
+    /// (major, minor).
+    pub version: (u8, u8),
+    /// Base point format 0–10 (compression bits removed).
+    pub format: u8,
+    /// Whether the points are LASzip-compressed.
+    pub compressed: bool,
+    /// Bytes per record (format length + extra bytes).
+    pub record_len: u16,
+    /// Number of point records.
+    pub n_points: u64,
+    /// Coordinate scale per axis (metres per integer step for survey data).
+    pub scale: [f64; 3],
+    /// Coordinate offset per axis.
+    pub offset: [f64; 3],
+    /// Offset of the first point record (or of the LAZ chunk-table pointer).
+    pub offset_to_points: u64,
+    /// The VLRs in file order (the LASzip VLR included, for compressed input).
+    pub vlrs: Vec<Vlr>,
+    /// Bytes between the last VLR and the point data (kept verbatim; e.g. LAS 1.0's 0xDDCC).
+    pub vlr_padding: Vec<u8>,
+    /// The EVLRs (LAS 1.4 list, or LAS 1.3's waveform data packet record).
+    pub evlrs: Vec<Evlr>,
+}
+
+fn malformed(path: &Path, reason: impl Into<String>) -> Error {
+    Error::malformed(path, "LAS", reason)
+}
+
+impl LasLayout {
+    /// Reads and validates the header, VLRs and EVLR directory of `path`.
+    ///
+    /// Errors (one line each): not a LAS file, unsupported version or point format, header
+    /// fields that contradict each other or the file size, and truncated files (an
+    /// uncompressed file shorter than its point records, a LAZ file whose chunk table lies
+    /// past the end).
+    pub fn open(path: &Path) -> Result<Self> {
+        let mut f = File::open(path).map_err(|e| Error::io(path, e))?;
+        let file_len = f.metadata().map_err(|e| Error::io(path, e))?.len();
+        let m = |r: String| malformed(path, r);
+        if file_len < 227 {
+            return Err(m(format!(
+                "truncated header: the file has {file_len} bytes, a LAS header needs at least 227"
+            )));
+        }
+        let mut head = vec![0u8; 227];
+        f.read_exact(&mut head).map_err(|e| Error::io(path, e))?;
+        if &head[0..4] != b"LASF" {
+            return Err(m(format!(
+                "bad file signature {:?} (expected \"LASF\")",
+                String::from_utf8_lossy(&head[0..4])
+            )));
+        }
+        let version = (head[off::VERSION_MAJOR], head[off::VERSION_MINOR]);
+        if version.0 != 1 || version.1 > 4 {
+            return Err(m(format!(
+                "unsupported LAS version {}.{} (supported: 1.0–1.4)",
+                version.0, version.1
+            )));
+        }
+        let min_header = match version.1 {
+            0..=2 => 227,
+            3 => 235,
+            _ => 375,
+        };
+        let header_size = rd_u16(&head, off::HEADER_SIZE) as u64;
+        if header_size < min_header || header_size > file_len {
+            return Err(m(format!(
+                "header size {header_size} is invalid for LAS {}.{} (needs ≥ {min_header}, file has {file_len} bytes)",
+                version.0, version.1
+            )));
+        }
+        let mut header = head;
+        header.resize(header_size as usize, 0);
+        f.read_exact(&mut header[227..])
+            .map_err(|e| Error::io(path, e))?;
+
+        let offset_to_points = rd_u32(&header, off::OFFSET_TO_POINTS) as u64;
+        if offset_to_points < header_size {
+            return Err(m(format!(
+                "offset to point data {offset_to_points} lies inside the {header_size}-byte header"
+            )));
+        }
+        if offset_to_points > file_len {
+            return Err(m(format!(
+                "truncated, or a corrupt offset to point data: the points should start at byte {offset_to_points} but the file ends at {file_len}"
+            )));
+        }
+        let raw_format = header[off::FORMAT];
+        let compressed = raw_format & 0x80 != 0;
+        let format = raw_format & 0x3F;
+        if format > 10 {
+            return Err(m(format!(
+                "unsupported point format {format} (supported: 0–10)"
+            )));
+        }
+        if format >= 6 && version.1 < 4 {
+            tracing::warn!(
+                "{}: point format {format} in a LAS 1.{} file (needs 1.4); reading anyway",
+                path.display(),
+                version.1
+            );
+        }
+        let record_len = rd_u16(&header, off::RECORD_LEN);
+        if record_len < FORMAT_LEN[format as usize] {
+            return Err(m(format!(
+                "point record length {record_len} is shorter than point format {format}'s {} bytes",
+                FORMAT_LEN[format as usize]
+            )));
+        }
+        let legacy = rd_u32(&header, off::LEGACY_COUNT) as u64;
+        let n_points = if version.1 >= 4 {
+            let n64 = rd_u64(&header, off::COUNT_64);
+            if n64 == 0 { legacy } else { n64 }
+        } else {
+            legacy
+        };
+        let scale = [
+            rd_f64(&header, off::SCALE),
+            rd_f64(&header, off::SCALE + 8),
+            rd_f64(&header, off::SCALE + 16),
+        ];
+        let offset = [
+            rd_f64(&header, off::OFFSET),
+            rd_f64(&header, off::OFFSET + 8),
+            rd_f64(&header, off::OFFSET + 16),
+        ];
+        if scale.iter().any(|s| !s.is_finite() || *s <= 0.0)
+            || offset.iter().any(|o| !o.is_finite())
+        {
+            return Err(m(format!(
+                "coordinate scale {scale:?} / offset {offset:?} must be finite with positive scales"
+            )));
+        }
+
+        // VLRs: between the header and the point data.
+        let n_vlrs = rd_u32(&header, off::NUM_VLRS) as u64;
+        let mut vlrs = Vec::new();
+        let mut pos = header_size;
+        for k in 0..n_vlrs {
+            if pos + VLR_HEADER as u64 > offset_to_points {
+                return Err(m(format!(
+                    "VLR {k} of {n_vlrs} starts at byte {pos}, past the start of point data ({offset_to_points})"
+                )));
+            }
+            let mut bytes = vec![0u8; VLR_HEADER];
+            f.read_exact(&mut bytes).map_err(|e| Error::io(path, e))?;
+            let len = rd_u16(&bytes, 20) as u64;
+            if pos + VLR_HEADER as u64 + len > offset_to_points {
+                return Err(m(format!(
+                    "VLR {k} ({} {}) of {len} bytes runs past the start of point data ({offset_to_points})",
+                    fixed_str(&bytes[2..18]),
+                    rd_u16(&bytes, 18)
+                )));
+            }
+            bytes.resize(VLR_HEADER + len as usize, 0);
+            f.read_exact(&mut bytes[VLR_HEADER..])
+                .map_err(|e| Error::io(path, e))?;
+            pos += VLR_HEADER as u64 + len;
+            vlrs.push(Vlr { bytes });
+        }
+        let mut vlr_padding = vec![0u8; (offset_to_points - pos) as usize];
+        f.read_exact(&mut vlr_padding)
+            .map_err(|e| Error::io(path, e))?;
+
+        let mut layout = LasLayout {
+            path: path.to_path_buf(),
+            file_len,
+            header,
+            version,
+            format,
+            compressed,
+            record_len,
+            n_points,
+            scale,
+            offset,
+            offset_to_points,
+            vlrs,
+            vlr_padding,
+            evlrs: Vec::new(),
+        };
+        layout.check_point_data(&mut f)?;
+        layout.evlrs = layout.read_evlrs(&mut f)?;
+        Ok(layout)
+    }
+
+    /// End of the uncompressed point records (LAS only).
+    fn end_of_points(&self) -> u64 {
+        self.offset_to_points + self.n_points * self.record_len as u64
+    }
+
+    fn check_point_data(&self, f: &mut File) -> Result<()> {
+        let path = &self.path;
+        if !self.compressed {
+            let need = self.n_points.checked_mul(self.record_len as u64);
+            match need {
+                Some(need) if self.offset_to_points + need <= self.file_len => Ok(()),
+                _ => Err(malformed(
+                    path,
+                    format!(
+                        "truncated: the header announces {} points of {} bytes after byte {}, but the file ends at {}",
+                        self.n_points, self.record_len, self.offset_to_points, self.file_len
+                    ),
+                )),
+            }
+        } else {
+            if !self
+                .vlrs
+                .iter()
+                .any(|v| v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
+            {
+                return Err(malformed(
+                    path,
+                    "compressed point format bit set but no LASzip VLR",
+                ));
+            }
+            if self.n_points == 0 {
+                return Ok(());
+            }
+            if self.offset_to_points + 8 > self.file_len {
+                return Err(malformed(
+                    path,
+                    "truncated: no compressed point data after the VLRs",
+                ));
+            }
+            f.seek(SeekFrom::Start(self.offset_to_points))
+                .map_err(|e| Error::io(path, e))?;
+            let mut b = [0u8; 8];
+            f.read_exact(&mut b).map_err(|e| Error::io(path, e))?;
+            let table = i64::from_le_bytes(b);
+            // -1 (or 0) means "no chunk table written"; readers then scan the chunks.
+            if table > 0 && table as u64 + 8 > self.file_len {
+                return Err(malformed(
+                    path,
+                    format!(
+                        "truncated LAZ: the chunk table should be at byte {table} but the file ends at {}",
+                        self.file_len
+                    ),
+                ));
+            }
+            Ok(())
+        }
+    }
+
+    fn read_evlrs(&self, f: &mut File) -> Result<Vec<Evlr>> {
+        let path = &self.path;
+        let (start, count) = if self.version.1 >= 4 {
+            (
+                rd_u64(&self.header, off::EVLR_START),
+                rd_u32(&self.header, off::NUM_EVLRS) as u64,
+            )
+        } else if self.version.1 == 3 {
+            let w = rd_u64(&self.header, off::WAVEFORM_START);
+            (w, u64::from(w != 0))
+        } else {
+            (0, 0)
+        };
+        if count == 0 {
+            return Ok(Vec::new());
+        }
+        if !self.compressed && start < self.end_of_points() {
+            return Err(malformed(
+                path,
+                format!(
+                    "first EVLR at byte {start} overlaps the point records (they end at {})",
+                    self.end_of_points()
+                ),
+            ));
+        }
+        let mut out = Vec::new();
+        let mut pos = start;
+        for k in 0..count {
+            if pos + EVLR_HEADER as u64 > self.file_len {
+                return Err(malformed(
+                    path,
+                    format!(
+                        "truncated: EVLR {k} of {count} should start at byte {pos} but the file ends at {}",
+                        self.file_len
+                    ),
+                ));
+            }
+            f.seek(SeekFrom::Start(pos))
+                .map_err(|e| Error::io(path, e))?;
+            let mut header = [0u8; EVLR_HEADER];
+            f.read_exact(&mut header).map_err(|e| Error::io(path, e))?;
+            let data_len = rd_u64(&header, 20);
+            let end = pos
+                .checked_add(EVLR_HEADER as u64)
+                .and_then(|p| p.checked_add(data_len));
+            match end {
+                Some(end) if end <= self.file_len => {}
+                _ => {
+                    return Err(malformed(
+                        path,
+                        format!(
+                            "truncated: EVLR {k} ({} {}) of {data_len} bytes at byte {pos} runs past the end ({})",
+                            fixed_str(&header[2..18]),
+                            rd_u16(&header, 18),
+                            self.file_len
+                        ),
+                    ));
+                }
+            }
+            out.push(Evlr {
+                file_offset: pos,
+                header,
+                data_len,
+            });
+            pos += EVLR_HEADER as u64 + data_len;
+        }
+        Ok(out)
+    }
+
+    /// Extra bytes per record beyond the standard format.
+    pub fn extra_bytes(&self) -> u16 {
+        self.record_len - FORMAT_LEN[self.format as usize]
+    }
+
+    /// Raw integer → file coordinate relative to the offset (metres for survey data).
+    #[inline]
+    pub fn rel(&self, raw: [i32; 3]) -> [f64; 3] {
+        [
+            raw[0] as f64 * self.scale[0],
+            raw[1] as f64 * self.scale[1],
+            raw[2] as f64 * self.scale[2],
+        ]
+    }
+
+    /// The Extra Bytes VLR (or EVLR index) if present.
+    fn extra_bytes_vlr(&self) -> Option<usize> {
+        self.vlrs
+            .iter()
+            .position(|v| v.is(EXTRA_BYTES_USER_ID, EXTRA_BYTES_RECORD_ID))
+    }
+}
+
+/// What the output file looks like next to its input.
+#[derive(Clone, Debug)]
+pub struct OutputLayout {
+    /// Header bytes with the layout fields patched; bounds and EVLR offsets are filled by
+    /// [`OutputLayout::finish_header`].
+    pub header: Vec<u8>,
+    /// VLRs in output order (LASzip VLR last when compressed).
+    pub vlrs: Vec<Vlr>,
+    /// Bytes kept between the VLRs and the point data.
+    pub vlr_padding: Vec<u8>,
+    /// Output record length.
+    pub record_len: u16,
+    /// Whether the output is LAZ.
+    pub compressed: bool,
+    /// The LASzip VLR used for compression.
+    pub laz_vlr: Option<laz::LazVlr>,
+}
+
+/// Name of the added displacement dimension (Extra Bytes descriptor).
+pub const DISPLACEMENT_NAME: &str = "gpcd_displacement";
+
+/// A 192-byte Extra Bytes descriptor for one f32 value (data type 9) named `name`.
+pub fn f32_descriptor(name: &str, description: &str) -> [u8; EXTRA_BYTES_DESCRIPTOR] {
+    let mut d = [0u8; EXTRA_BYTES_DESCRIPTOR];
+    d[2] = 9; // data_type: float
+    d[3] = 0; // options: no no_data/min/max/scale/offset
+    put_fixed(&mut d[4..36], name);
+    put_fixed(&mut d[160..192], description);
+    d
+}
+
+/// A descriptor for `n` undocumented bytes (data type 0, options = byte count), used to
+/// describe extra bytes the input carried without a descriptor, so offsets stay right.
+fn undocumented_descriptor(n: u8) -> [u8; EXTRA_BYTES_DESCRIPTOR] {
+    let mut d = [0u8; EXTRA_BYTES_DESCRIPTOR];
+    d[2] = 0;
+    d[3] = n;
+    put_fixed(&mut d[4..36], "undocumented");
+    d
+}
+
+/// Bytes per value of Extra Bytes data types 1–10 (and their deprecated 2/3-vectors 11–30).
+fn descriptor_size(d: &[u8]) -> usize {
+    const SIZES: [usize; 11] = [0, 1, 1, 2, 2, 4, 4, 8, 8, 4, 8];
+    match d[2] {
+        0 => d[3] as usize,
+        t @ 1..=10 => SIZES[t as usize],
+        t @ 11..=20 => 2 * SIZES[(t - 10) as usize],
+        t @ 21..=30 => 3 * SIZES[(t - 20) as usize],
+        _ => 0,
+    }
+}
+
+impl OutputLayout {
+    /// Plans the output: compression on or off, an optional f32 displacement dimension.
+    pub fn plan(input: &LasLayout, compressed: bool, displacement_field: bool) -> Result<Self> {
+        let add = if displacement_field { 4u16 } else { 0 };
+        let record_len = input
+            .record_len
+            .checked_add(add)
+            .ok_or_else(|| Error::invalid("record length", "too long to add a dimension"))?;
+        let mut vlrs: Vec<Vlr> = input
+            .vlrs
+            .iter()
+            .filter(|v| !v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
+            .cloned()
+            .collect();
+        if displacement_field {
+            if input.extra_bytes_vlr().is_none()
+                && input.evlrs.iter().any(|e| {
+                    e.record_id() == EXTRA_BYTES_RECORD_ID && e.user_id() == EXTRA_BYTES_USER_ID
+                })
+            {
+                return Err(Error::invalid(
+                    "--displacement-field",
+                    "the input describes its extra bytes in an EVLR; adding a dimension there is not supported",
+                ));
+            }
+            let desc = f32_descriptor(DISPLACEMENT_NAME, "gpcd denoise displacement length (m)");
+            let existing = input.extra_bytes_vlr().map(|i| input.vlrs[i].clone());
+            let mut data = existing
+                .as_ref()
+                .map(|v| v.data().to_vec())
+                .unwrap_or_default();
+            data.truncate(data.len() / EXTRA_BYTES_DESCRIPTOR * EXTRA_BYTES_DESCRIPTOR);
+            let described: usize = data
+                .chunks(EXTRA_BYTES_DESCRIPTOR)
+                .map(descriptor_size)
+                .sum();
+            let mut gap = (input.extra_bytes() as usize).saturating_sub(described);
+            while gap > 0 {
+                let n = gap.min(255);
+                data.extend_from_slice(&undocumented_descriptor(n as u8));
+                gap -= n;
+            }
+            data.extend_from_slice(&desc);
+            let description = existing
+                .as_ref()
+                .map(|v| fixed_str(&v.bytes[22..54]))
+                .unwrap_or_else(|| "Extra Bytes".to_string());
+            let vlr = Vlr::new(
+                EXTRA_BYTES_USER_ID,
+                EXTRA_BYTES_RECORD_ID,
+                &description,
+                &data,
+            )?;
+            match vlrs
+                .iter()
+                .position(|v| v.is(EXTRA_BYTES_USER_ID, EXTRA_BYTES_RECORD_ID))
+            {
+                Some(i) => vlrs[i] = vlr,
+                None => vlrs.push(vlr),
+            }
+        }
+        let laz_vlr = if compressed {
+            let extra = record_len - FORMAT_LEN[input.format as usize];
+            let v = laz::LazVlrBuilder::default()
+                .with_point_format(input.format, extra)
+                .map_err(|e| Error::invalid("LAZ point format", e.to_string()))?
+                .build();
+            let mut data = Vec::new();
+            v.write_to(&mut data).map_err(Error::IoPlain)?;
+            vlrs.push(Vlr::new(
+                LASZIP_USER_ID,
+                LASZIP_RECORD_ID,
+                "https://laszip.org",
+                &data,
+            )?);
+            Some(v)
+        } else {
+            None
+        };
+        let mut header = input.header.clone();
+        let vlr_bytes: usize = vlrs.iter().map(|v| v.bytes.len()).sum();
+        let offset_to_points = header.len() + vlr_bytes + input.vlr_padding.len();
+        let offset_to_points = u32::try_from(offset_to_points)
+            .map_err(|_| Error::invalid("VLRs", "offset to point data exceeds 4 GiB"))?;
+        header[off::OFFSET_TO_POINTS..off::OFFSET_TO_POINTS + 4]
+            .copy_from_slice(&offset_to_points.to_le_bytes());
+        header[off::NUM_VLRS..off::NUM_VLRS + 4]
+            .copy_from_slice(&(vlrs.len() as u32).to_le_bytes());
+        header[off::FORMAT] = input.format | if compressed { 0x80 } else { 0 };
+        header[off::RECORD_LEN..off::RECORD_LEN + 2].copy_from_slice(&record_len.to_le_bytes());
+        Ok(OutputLayout {
+            header,
+            vlrs,
+            vlr_padding: input.vlr_padding.clone(),
+            record_len,
+            compressed,
+            laz_vlr,
+        })
+    }
+
+    /// The header with final bounds (file coordinates, offset included) and EVLR positions.
+    ///
+    /// `evlr_start` is where the first EVLR was written; the LAS 1.3/1.4 waveform-data pointer
+    /// is moved with its EVLR when it pointed at one, and kept otherwise (external `.wdp`).
+    pub fn finish_header(
+        &self,
+        input: &LasLayout,
+        bounds: Option<([f64; 3], [f64; 3])>,
+        evlr_start: u64,
+    ) -> Vec<u8> {
+        let mut h = self.header.clone();
+        let (lo, hi) = bounds.unwrap_or(([0.0; 3], [0.0; 3]));
+        // A bound that still encloses the points and is within one quantisation step of the
+        // input's (writers round bounds outward to the grid) keeps the input's bytes, so a
+        // run that moves nothing reproduces the header exactly.
+        let mut put = |o: usize, v: f64, outward: f64, step: f64| {
+            let old = rd_f64(&h, o);
+            let slack = (old - v) * outward;
+            let tol = 1e-9 * v.abs().max(1.0);
+            if !(slack >= -tol && slack <= step + tol) {
+                h[o..o + 8].copy_from_slice(&v.to_le_bytes());
+            }
+        };
+        for a in 0..3 {
+            let o = off::BOUNDS + 16 * a;
+            put(o, hi[a], 1.0, input.scale[a]);
+            put(o + 8, lo[a], -1.0, input.scale[a]);
+        }
+        let mut new_pos = Vec::with_capacity(input.evlrs.len());
+        let mut p = evlr_start;
+        for e in &input.evlrs {
+            new_pos.push(p);
+            p += e.len();
+        }
+        if input.version.1 >= 3 {
+            let w = rd_u64(&h, off::WAVEFORM_START);
+            if let Some(k) = input.evlrs.iter().position(|e| e.file_offset == w) {
+                h[off::WAVEFORM_START..off::WAVEFORM_START + 8]
+                    .copy_from_slice(&new_pos[k].to_le_bytes());
+            }
+        }
+        if input.version.1 >= 4 {
+            let s = if input.evlrs.is_empty() {
+                0
+            } else {
+                evlr_start
+            };
+            if !input.evlrs.is_empty() || rd_u64(&h, off::EVLR_START) != 0 {
+                h[off::EVLR_START..off::EVLR_START + 8].copy_from_slice(&s.to_le_bytes());
+            }
+        }
+        h
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn classification_bits_per_format_family() {
+        // Format 1: byte 15 = flags (bits 5-7) | class (bits 0-4).
+        let mut r = vec![0u8; 28];
+        r[15] = 0b1010_0010; // withheld + synthetic flags, class 2
+        assert_eq!(classification(1, &r), 2);
+        set_classification(1, &mut r, 7);
+        assert_eq!(r[15], 0b1010_0111);
+        assert_eq!(classification(1, &r), 7);
+        // Format 6: byte 16 is the class, byte 15 holds flags/channel and is untouched.
+        let mut r = vec![0u8; 30];
+        r[15] = 0xAB;
+        r[16] = 200;
+        assert_eq!(classification(6, &r), 200);
+        set_classification(6, &mut r, 7);
+        assert_eq!((r[15], r[16]), (0xAB, 7));
+    }
+
+    #[test]
+    fn descriptor_layout_and_sizes() {
+        let d = f32_descriptor("abc", "desc");
+        assert_eq!(d.len(), 192);
+        assert_eq!(d[2], 9);
+        assert_eq!(&d[4..7], b"abc");
+        assert_eq!(d[7], 0);
+        assert_eq!(&d[160..164], b"desc");
+        assert_eq!(descriptor_size(&d), 4);
+        assert_eq!(descriptor_size(&undocumented_descriptor(7)), 7);
+        let mut v3 = [0u8; 192];
+        v3[2] = 30; // deprecated 3 x double
+        assert_eq!(descriptor_size(&v3), 24);
+    }
+
+    #[test]
+    fn xyz_roundtrip() {
+        let mut r = vec![0u8; 20];
+        set_xyz_raw(&mut r, [-5, i32::MAX, 123_456]);
+        assert_eq!(xyz_raw(&r), [-5, i32::MAX, 123_456]);
+    }
+}

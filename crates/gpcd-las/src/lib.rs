@@ -1,0 +1,22 @@
+//! Out-of-core LAS/LAZ batch cleaning (feature `las`): `gpcd clean`.
+//!
+//! Survey files (tens to hundreds of millions of points) are cleaned in a bounded amount of
+//! memory: a streaming scan, spatial tiles with halos spilled to scratch files, the
+//! [`Engine`](gpcd_denoise::Engine) run per tile, and a second streaming pass that rewrites
+//! the records in input order. Only X/Y/Z (and, with `--classify-noise`, the classification
+//! of flagged points) change; every other byte of every record, all VLRs and EVLRs, the point
+//! format and the version are kept. See [`pipeline`] for the passes and [`format`] for the
+//! byte-level handling.
+
+pub mod batch;
+pub mod format;
+pub mod memory;
+pub mod pipeline;
+pub mod spill;
+pub mod synth;
+pub mod tiling;
+
+pub use format::LasLayout;
+pub use pipeline::{
+    CleanOptions, CleanSummary, ModelFrame, NOISE_CLASS, clean_file, estimate_spacing,
+};

@@ -1,0 +1,875 @@
+//! The cleaning pipeline for one file: scan → partition → denoise tile by tile → write.
+//!
+//! 1. **Scan** (one streaming pass over the input, `fill_points` chunks of raw records): exact
+//!    X/Y/Z bounds and a compact spill of every point (`index, X, Y, Z`, 20 B) in input order.
+//! 2. **Partition** ([`tiling`](crate::tiling)): a grid histogram over the spill, tiles cut so
+//!    that owned + halo points fit the budget, and one pass that writes every point into its owner
+//!    tile's spill file and into the spill files of the tiles whose halo ring covers it. (Reading
+//!    the 20-byte spill is much cheaper than decoding LAZ again, and a spill per tile is read
+//!    exactly once; re-reading the input per tile would cost `tiles × decode`.)
+//! 3. **Denoise**, one tile at a time (the [`Engine`] parallelises inside a tile): positions relative
+//!    to the tile centre are formed in f64 and only then narrowed to f32, the engine runs in
+//!    [`FrameMode::Metric`] (metres for classical methods, `noise / model_noise` metres per unit
+//!    for learned ones), and each owned point's displacement is re-quantised onto the file's
+//!    integer grid: `X' = X + round(dx / scale_x)`. A point the method did not move keeps its
+//!    integers exactly. Results go into a per-point file at `index × 13` bytes.
+//! 4. **Write** (a second pass over the input, in input order): each raw record is copied with
+//!    only bytes 0..12 (X/Y/Z) replaced — or, with `classify_noise`, the classification set to 7
+//!    and X/Y/Z kept for flagged points — plus an optional f32 displacement extra-bytes field.
+//!    The header is the input's with bounds, offsets and record length patched; VLRs are copied
+//!    byte for byte (the LASzip VLR is regenerated for LAZ output) and EVLRs are streamed after
+//!    the points. The output is written to a temporary file and renamed.
+//!
+//! Output order is the input order, so every point is written exactly once, where it was.
+
+use crate::format::{self, LasLayout, OutputLayout};
+use crate::memory;
+use crate::spill::{
+    PointResult, RES_NOISE, RES_WRITTEN, Rec, RecReader, RecWriter, ResultFile, Scratch,
+};
+use crate::tiling::{self, TilingParams, XyScale};
+use gpcd_core::error::{Error, Result};
+use gpcd_core::geometry::{KnnIndex, Point3};
+use gpcd_core::io::atomic::write_atomic;
+use gpcd_denoise::{
+    Denoiser, Engine, EngineConfig, FrameMode, Patch, PatchReport, StepControl, TileSpec,
+};
+use indicatif::ProgressBar;
+use std::fs::File;
+use std::io::{BufReader, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+/// ASPRS class 7: low point (noise), the PDAL/LAStools convention for flagged outliers.
+pub const NOISE_CLASS: u8 = 7;
+
+/// Working memory per point of a tile (owned or halo), bytes: the spilled record, f32
+/// position, engine copies and per-patch results, the result record. Measured with VmHWM
+/// on the laplacian method (see BENCHMARKS.md) and rounded up.
+pub const BYTES_PER_TILE_POINT: u64 = 192;
+/// Memory allowed per worker thread for a method's per-patch scratch (kNN trees, activations).
+pub const BYTES_PER_THREAD: u64 = 8 << 20;
+
+/// The frame methods see.
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+pub enum ModelFrame {
+    /// File units (metres): classical methods, whose parameters are in metres.
+    Metres,
+    /// Scaled so that the noise scale becomes `noise_fraction` model units: learned backbones,
+    /// trained on unit-sphere patches with noise of about 1–2 % of the radius.
+    Model {
+        /// Noise in model units (default 0.015).
+        noise_fraction: f64,
+    },
+}
+
+/// How to clean.
+#[derive(Clone, Debug)]
+pub struct CleanOptions {
+    /// Memory for this file's working set, bytes (the process baseline not included).
+    pub memory_budget: u64,
+    /// Mark points the method flags as class 7 (keeping their coordinates) instead of
+    /// ignoring the flags.
+    pub classify_noise: bool,
+    /// Noise standard deviation in file units (metres); `None` = per-tile estimate, the
+    /// median nearest-neighbour distance (see [`estimate_spacing`]).
+    pub noise_scale: Option<f64>,
+    /// The frame the method works in.
+    pub frame: ModelFrame,
+    /// Add an f32 extra-bytes dimension `gpcd_displacement` with each point's displacement (m).
+    pub displacement_field: bool,
+    /// Halo ring width (file units); `None` = automatic from the point density.
+    pub halo: Option<f64>,
+    /// Where scratch files go; `None` = the output's folder.
+    pub temp_dir: Option<PathBuf>,
+    /// Output compressed (LAZ); `None` = from the output extension (`.laz`).
+    pub compress: Option<bool>,
+    /// Show progress bars (hidden anyway when stderr is not a terminal).
+    pub progress: bool,
+    /// Deadline / step cap handed to the engine.
+    pub control: StepControl,
+}
+
+impl Default for CleanOptions {
+    fn default() -> Self {
+        CleanOptions {
+            memory_budget: 2 << 30,
+            classify_noise: false,
+            noise_scale: None,
+            frame: ModelFrame::Metres,
+            displacement_field: false,
+            halo: None,
+            temp_dir: None,
+            compress: None,
+            progress: false,
+            control: StepControl::UNLIMITED,
+        }
+    }
+}
+
+/// Seconds per stage.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct StageTimes {
+    /// Scan pass (decode + bounds + spill).
+    pub scan: f64,
+    /// Partition (histogram + tile spill files).
+    pub partition: f64,
+    /// Denoising all tiles (incl. reading tile files, noise estimates).
+    pub denoise: f64,
+    /// Write pass (decode + patch + encode).
+    pub write: f64,
+}
+
+/// What cleaning one file did.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct CleanSummary {
+    /// Input file.
+    pub input: PathBuf,
+    /// Output file.
+    pub output: PathBuf,
+    /// Method name.
+    pub method: String,
+    /// Point format (0–10) and record lengths in → out.
+    pub point_format: u8,
+    /// Input record length.
+    pub record_len_in: u16,
+    /// Output record length.
+    pub record_len_out: u16,
+    /// Points read.
+    pub points_in: u64,
+    /// Points written (always equal to `points_in`).
+    pub points_out: u64,
+    /// Points whose X/Y/Z integers changed.
+    pub moved: u64,
+    /// Mean displacement over all points (file units, metres), after re-quantisation.
+    pub mean_displacement: f64,
+    /// Largest displacement.
+    pub max_displacement: f64,
+    /// Points the method flagged as outliers.
+    pub flagged: u64,
+    /// `(from_class, to_class, count)` for every classification that changed.
+    pub class_changes: Vec<(u8, u8, u64)>,
+    /// Tiles processed.
+    pub tiles: usize,
+    /// Largest tile (owned + halo points).
+    pub largest_tile: u64,
+    /// Tile point limit from the budget.
+    pub max_tile_points: u64,
+    /// Halo points processed in total (context overhead).
+    pub halo_points: u64,
+    /// Halo width (file units).
+    pub halo_width: f64,
+    /// Tiles that could not be split to the limit.
+    pub oversize_tiles: usize,
+    /// Noise scale (file units): given, or the per-tile estimates' minimum / median / maximum;
+    /// `None` when neither given nor needed (the metres frame).
+    pub noise_scale: Option<[f64; 3]>,
+    /// Whether `noise_scale` was given rather than estimated.
+    pub noise_scale_given: bool,
+    /// Frame used.
+    pub frame: Option<ModelFrame>,
+    /// Engine patches cut by the deadline / step cap.
+    pub cut_patches: usize,
+    /// Stage times (s).
+    pub times: StageTimes,
+    /// Wall time (s).
+    pub wall: f64,
+    /// Memory budget (bytes).
+    pub memory_budget: u64,
+    /// Process peak RSS (VmHWM) at the end, bytes.
+    pub peak_rss: Option<u64>,
+}
+
+/// A point-preserving denoiser run after an outlier flagger on the same patch: the flagger
+/// sets `patch.flags`, then the method moves points.
+pub struct Staged<'a> {
+    /// Sets flags first.
+    pub flagger: &'a dyn Denoiser,
+    /// Moves points.
+    pub method: &'a dyn Denoiser,
+}
+
+impl Denoiser for Staged<'_> {
+    fn name(&self) -> &str {
+        self.method.name()
+    }
+    fn tile_spec(&self) -> TileSpec {
+        let (a, b) = (self.flagger.tile_spec(), self.method.tile_spec());
+        TileSpec {
+            min_points: a.min_points.max(b.min_points),
+            halo: a.halo.max(b.halo),
+            ..b
+        }
+    }
+    fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
+        let a = self.flagger.denoise_patch(patch, control)?;
+        let b = self.method.denoise_patch(patch, control)?;
+        Ok(PatchReport {
+            steps_done: a.steps_done + b.steps_done,
+            steps_planned: a.steps_planned + b.steps_planned,
+        })
+    }
+}
+
+/// Median distance from up to `sample` points (evenly strided) to their nearest other point,
+/// ignoring exact duplicates; `None` with fewer than two distinct points. For scanned
+/// surfaces this is the local point spacing; the pipeline uses it as the noise scale when none
+/// is given (learned backbones were trained with noise of the order of the spacing).
+pub fn estimate_spacing(points: &[Point3], sample: usize) -> Option<f64> {
+    if points.len() < 2 {
+        return None;
+    }
+    let index = KnnIndex::new(points);
+    let step = (points.len() / sample.max(1)).max(1);
+    let mut d: Vec<f32> = (0..points.len())
+        .step_by(step)
+        .filter_map(|i| {
+            index
+                .knn(&points[i], 8)
+                .into_iter()
+                .map(|(_, d2)| d2)
+                .find(|&d2| d2 > 0.0)
+        })
+        .collect();
+    if d.is_empty() {
+        return None;
+    }
+    let mid = d.len() / 2;
+    let (_, m, _) = d.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    Some((*m as f64).sqrt())
+}
+
+fn las_err(path: &Path, e: impl std::fmt::Display) -> Error {
+    Error::malformed(path, "LAS", e.to_string())
+}
+
+/// Runs `f` and turns a panic inside a third-party decoder into an error.
+fn guarded<T>(path: &Path, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
+    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
+        Ok(r) => r,
+        Err(p) => {
+            let msg = p
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown panic".into());
+            Err(las_err(
+                path,
+                format!("corrupt {what}: decoder failed ({msg})"),
+            ))
+        }
+    }
+}
+
+/// Streams the raw records of `layout` in chunks of at most `chunk` points:
+/// `f(first_index, records)`.
+fn for_each_chunk(
+    layout: &LasLayout,
+    chunk: usize,
+    mut f: impl FnMut(u64, &[u8]) -> Result<()>,
+) -> Result<()> {
+    let path = &layout.path;
+    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let parallel = layout.compressed && {
+        // Parallel LAZ decoding needs the chunk table; without one, decode sequentially.
+        let mut f2 = File::open(path).map_err(|e| Error::io(path, e))?;
+        let mut b = [0u8; 8];
+        f2.seek(SeekFrom::Start(layout.offset_to_points))
+            .and_then(|_| f2.read_exact(&mut b))
+            .map(|_| i64::from_le_bytes(b) > 0)
+            .unwrap_or(false)
+    };
+    let opts = las::ReaderOptions::default().with_laz_parallelism(if parallel {
+        las::LazParallelism::Yes
+    } else {
+        las::LazParallelism::No
+    });
+    let mut reader = guarded(path, "header", || {
+        las::Reader::with_options(BufReader::with_capacity(1 << 20, file), opts)
+            .map_err(|e| las_err(path, e))
+    })?;
+    let n = reader.header().number_of_points();
+    if n != layout.n_points {
+        return Err(las_err(
+            path,
+            format!(
+                "the header's point counts disagree ({n} vs {})",
+                layout.n_points
+            ),
+        ));
+    }
+    let mut pd = las::PointDataBuilder::new()
+        .for_header(reader.header())
+        .build();
+    if pd.record_len() != layout.record_len as usize {
+        return Err(las_err(
+            path,
+            format!(
+                "record length {} does not match point format {}",
+                layout.record_len, layout.format
+            ),
+        ));
+    }
+    let mut done = 0u64;
+    while done < n {
+        let want = (chunk as u64).min(n - done);
+        let got = guarded(path, "point data", || {
+            reader.fill_points(want, &mut pd).map_err(|e| {
+                las_err(
+                    path,
+                    format!("truncated or corrupt point data after {done} of {n} points: {e}"),
+                )
+            })
+        })?;
+        if got == 0 {
+            return Err(las_err(
+                path,
+                format!("truncated: only {done} of {n} points could be read"),
+            ));
+        }
+        f(done, pd.raw_bytes())?;
+        done += got;
+    }
+    Ok(())
+}
+
+/// Streams the raw records spilled during the scan (LAZ input: decoded once, not twice).
+fn for_each_spilled_chunk(
+    path: &Path,
+    record_len: usize,
+    n: u64,
+    chunk: usize,
+    mut f: impl FnMut(u64, &[u8]) -> Result<()>,
+) -> Result<()> {
+    let mut r =
+        BufReader::with_capacity(1 << 20, File::open(path).map_err(|e| Error::io(path, e))?);
+    let mut buf = Vec::new();
+    let mut done = 0u64;
+    while done < n {
+        let m = (chunk as u64).min(n - done) as usize;
+        buf.resize(m * record_len, 0);
+        r.read_exact(&mut buf).map_err(|e| Error::io(path, e))?;
+        f(done, &buf)?;
+        done += m as u64;
+    }
+    Ok(())
+}
+
+fn bar(opts: &CleanOptions, n: u64, stage: &str) -> ProgressBar {
+    let pb = if opts.progress {
+        gpcd_core::util::progress::bar(n, "points")
+    } else {
+        ProgressBar::hidden()
+    };
+    pb.set_message(stage.to_string());
+    pb
+}
+
+/// Memory plan derived from the budget.
+#[derive(Clone, Copy, Debug)]
+struct Plan {
+    chunk: usize,
+    max_tile_points: u64,
+    max_cells: usize,
+    write_buffers: usize,
+}
+
+fn plan(budget: u64, record_len_in: u16, record_len_out: u16) -> Result<Plan> {
+    let threads = rayon::current_num_threads() as u64;
+    let per_thread = BYTES_PER_THREAD * threads;
+    // Write pass: input slab, output slab, results, compressed chunks in flight (≤ slab).
+    let per_chunk_point = 2 * record_len_in as u64 + record_len_out as u64 + 16;
+    let chunk = (budget / 4 / per_chunk_point).clamp(1 << 14, 1 << 21) as usize;
+    let usable = budget.saturating_sub(per_thread);
+    let max_tile_points = usable / BYTES_PER_TILE_POINT;
+    const MIN_TILE: u64 = 20_000;
+    if max_tile_points < MIN_TILE {
+        let need = MIN_TILE * BYTES_PER_TILE_POINT + per_thread;
+        return Err(Error::invalid(
+            "--max-memory",
+            format!(
+                "{} is too small for {threads} threads; at least {} (plus the process baseline) is needed",
+                memory::mib(budget),
+                memory::mib(need)
+            ),
+        ));
+    }
+    let max_cells = (budget / 128).clamp(4096, 1 << 20) as usize;
+    let write_buffers = (budget / 8).min(64 << 20) as usize;
+    Ok(Plan {
+        chunk,
+        max_tile_points,
+        max_cells,
+        write_buffers,
+    })
+}
+
+/// Whether the output path asks for LAZ.
+pub fn wants_laz(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| e.eq_ignore_ascii_case("laz"))
+}
+
+/// Cleans one LAS/LAZ file with `method` (optionally after `flagger`), out of core.
+///
+/// Every point of `input` is written once to `output`, in input order, with every byte other
+/// than X/Y/Z (and, for flagged points under `classify_noise`, the classification) unchanged;
+/// all VLRs and EVLRs, the point format and the version are kept. The output appears
+/// atomically (temporary file + rename) or not at all.
+pub fn clean_file(
+    input: &Path,
+    output: &Path,
+    method: &dyn Denoiser,
+    flagger: Option<&dyn Denoiser>,
+    opts: &CleanOptions,
+) -> Result<CleanSummary> {
+    let started = Instant::now();
+    let _span = tracing::info_span!("clean", input = %input.display()).entered();
+    let layout = LasLayout::open(input)?;
+    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize())
+        && a == b
+    {
+        return Err(Error::invalid(
+            "output",
+            format!("{} would overwrite the input", output.display()),
+        ));
+    }
+    if let Some(parent) = output.parent().filter(|p| !p.as_os_str().is_empty())
+        && !parent.is_dir()
+    {
+        return Err(Error::invalid(
+            "output",
+            format!("folder {} does not exist", parent.display()),
+        ));
+    }
+    let staged;
+    let method: &dyn Denoiser = match flagger {
+        Some(fl) => {
+            staged = Staged {
+                flagger: fl,
+                method,
+            };
+            &staged
+        }
+        None => method,
+    };
+    let compressed = opts.compress.unwrap_or_else(|| wants_laz(output));
+    let out_layout = OutputLayout::plan(&layout, compressed, opts.displacement_field)?;
+    let plan = plan(opts.memory_budget, layout.record_len, out_layout.record_len)?;
+    let scratch_parent = opts
+        .temp_dir
+        .clone()
+        .or_else(|| {
+            output
+                .parent()
+                .filter(|p| !p.as_os_str().is_empty())
+                .map(Path::to_path_buf)
+        })
+        .unwrap_or_else(|| PathBuf::from("."));
+    let scratch = Scratch::new(&scratch_parent)?;
+    let mut summary = CleanSummary {
+        input: input.to_path_buf(),
+        output: output.to_path_buf(),
+        method: method.name().to_string(),
+        point_format: layout.format,
+        record_len_in: layout.record_len,
+        record_len_out: out_layout.record_len,
+        points_in: layout.n_points,
+        max_tile_points: plan.max_tile_points,
+        memory_budget: opts.memory_budget,
+        noise_scale_given: opts.noise_scale.is_some(),
+        frame: Some(opts.frame),
+        ..CleanSummary::default()
+    };
+    let n = layout.n_points;
+    let results = ResultFile::create(&scratch.file("results"), n)?;
+
+    // 1. Scan.
+    let t = Instant::now();
+    let spill_path = scratch.file("spill");
+    // LAZ input: keep the decoded records so the write pass need not decode again (trades
+    // `record_len` bytes of scratch disk per point for one full decompression).
+    let raw_spill_path = layout.compressed.then(|| scratch.file("records"));
+    let (lo, hi) = {
+        let _s = tracing::info_span!("scan").entered();
+        let pb = bar(opts, n, "scan");
+        let mut w = RecWriter::create(&spill_path, 1 << 20)?;
+        let mut raw_spill = match &raw_spill_path {
+            Some(p) => Some(std::io::BufWriter::with_capacity(
+                1 << 20,
+                File::create(p).map_err(|e| Error::io(p, e))?,
+            )),
+            None => None,
+        };
+        let mut lo = [i32::MAX; 3];
+        let mut hi = [i32::MIN; 3];
+        let rl = layout.record_len as usize;
+        for_each_chunk(&layout, plan.chunk, |first, raw| {
+            for (k, rec) in raw.chunks_exact(rl).enumerate() {
+                let xyz = format::xyz_raw(rec);
+                for a in 0..3 {
+                    lo[a] = lo[a].min(xyz[a]);
+                    hi[a] = hi[a].max(xyz[a]);
+                }
+                w.push(&Rec {
+                    idx: first + k as u64,
+                    owned: true,
+                    xyz,
+                })?;
+            }
+            if let (Some(rs), Some(p)) = (raw_spill.as_mut(), raw_spill_path.as_ref()) {
+                rs.write_all(raw).map_err(|e| Error::io(p, e))?;
+            }
+            pb.inc((raw.len() / rl) as u64);
+            Ok(())
+        })?;
+        w.finish()?;
+        if let (Some(mut rs), Some(p)) = (raw_spill, raw_spill_path.as_ref()) {
+            rs.flush().map_err(|e| Error::io(p, e))?;
+        }
+        pb.finish_and_clear();
+        (lo, hi)
+    };
+    summary.times.scan = t.elapsed().as_secs_f64();
+
+    // 2. Partition.
+    let t = Instant::now();
+    let spec = method.tile_spec();
+    let part = if n > 0 {
+        let s = [layout.scale[0], layout.scale[1]];
+        let params = TilingParams {
+            max_points: plan.max_tile_points,
+            halo: opts.halo,
+            engine_patch: (spec.max_owned, spec.halo),
+            max_cells: plan.max_cells,
+            block: 1 << 14,
+            write_buffers: plan.write_buffers,
+            max_open: 512,
+        };
+        let p = tiling::partition(
+            &spill_path,
+            [lo[0] as f64 * s[0], lo[1] as f64 * s[1]],
+            [hi[0] as f64 * s[0], hi[1] as f64 * s[1]],
+            XyScale(s),
+            &params,
+            &scratch,
+            0,
+        )?;
+        Some(p)
+    } else {
+        None
+    };
+    let _ = std::fs::remove_file(&spill_path);
+    summary.times.partition = t.elapsed().as_secs_f64();
+
+    // 3. Denoise tile by tile.
+    let t = Instant::now();
+    let mut scales = Vec::new();
+    if let Some(part) = &part {
+        let _s = tracing::info_span!("denoise", tiles = part.tiles.len()).entered();
+        summary.tiles = part.tiles.len();
+        summary.halo_width = part.halo;
+        summary.oversize_tiles = part.oversize;
+        let pb = bar(opts, n, "denoise");
+        for tile in &part.tiles {
+            let r = denoise_tile(&layout, &tile.path, method, opts, &results)?;
+            let _ = std::fs::remove_file(&tile.path);
+            summary.largest_tile = summary.largest_tile.max(tile.total);
+            summary.halo_points += tile.total - tile.owned;
+            summary.flagged += r.flagged;
+            summary.cut_patches += r.cut;
+            scales.extend(r.noise_scale);
+            pb.inc(tile.owned);
+        }
+        pb.finish_and_clear();
+    }
+    scales.sort_by(|a, b| a.total_cmp(b));
+    if let (Some(f), Some(l)) = (scales.first(), scales.last()) {
+        summary.noise_scale = Some([*f, scales[scales.len() / 2], *l]);
+    }
+    summary.times.denoise = t.elapsed().as_secs_f64();
+
+    // 4. Write.
+    let t = Instant::now();
+    {
+        let _s = tracing::info_span!("write").entered();
+        write_output(
+            &layout,
+            &out_layout,
+            output,
+            &results,
+            raw_spill_path.as_deref(),
+            opts,
+            plan.chunk,
+            &mut summary,
+        )?;
+    }
+    summary.times.write = t.elapsed().as_secs_f64();
+    drop(results);
+    drop(scratch);
+    summary.wall = started.elapsed().as_secs_f64();
+    summary.peak_rss = memory::peak_rss();
+    Ok(summary)
+}
+
+struct TileOutcome {
+    flagged: u64,
+    cut: usize,
+    noise_scale: Option<f64>,
+}
+
+fn denoise_tile(
+    layout: &LasLayout,
+    path: &Path,
+    method: &dyn Denoiser,
+    opts: &CleanOptions,
+    results: &ResultFile,
+) -> Result<TileOutcome> {
+    let recs = RecReader::open(path, 1 << 14)?.read_all()?;
+    // Tile centre (f64, file units relative to the offset), then f32 local positions.
+    let mut lo = [f64::INFINITY; 3];
+    let mut hi = [f64::NEG_INFINITY; 3];
+    for r in &recs {
+        let p = layout.rel(r.xyz);
+        for a in 0..3 {
+            lo[a] = lo[a].min(p[a]);
+            hi[a] = hi[a].max(p[a]);
+        }
+    }
+    let c = [
+        (lo[0] + hi[0]) / 2.0,
+        (lo[1] + hi[1]) / 2.0,
+        (lo[2] + hi[2]) / 2.0,
+    ];
+    let local: Vec<Point3> = recs
+        .iter()
+        .map(|r| {
+            let p = layout.rel(r.xyz);
+            [
+                (p[0] - c[0]) as f32,
+                (p[1] - c[1]) as f32,
+                (p[2] - c[2]) as f32,
+            ]
+        })
+        .collect();
+    // The noise scale only matters to the model frame; classical methods work in metres.
+    let noise_scale = match (opts.noise_scale, opts.frame) {
+        (Some(s), _) => Some(s),
+        (None, ModelFrame::Model { .. }) => {
+            Some(estimate_spacing(&local, 20_000).unwrap_or(layout.scale[0].max(1e-6)))
+        }
+        (None, ModelFrame::Metres) => None,
+    };
+    let frame = match (opts.frame, noise_scale) {
+        (ModelFrame::Model { noise_fraction }, Some(s)) => FrameMode::Metric {
+            units_per_model_unit: s / noise_fraction,
+        },
+        _ => FrameMode::Metric {
+            units_per_model_unit: 1.0,
+        },
+    };
+    let cfg = EngineConfig {
+        frame,
+        control: opts.control,
+        ..EngineConfig::default()
+    };
+    let out = Engine::run(method, &local, &cfg)?;
+    tracing::debug!(
+        points = local.len(),
+        patches = out.report.tiles,
+        engine_halo = out.report.halo_points,
+        secs = out.report.elapsed.as_secs_f64(),
+        noise_scale,
+        "tile denoised"
+    );
+    let mut res: Vec<PointResult> = Vec::with_capacity(recs.len());
+    let mut flagged = 0u64;
+    for (k, r) in recs.iter().enumerate() {
+        if !r.owned {
+            continue;
+        }
+        let mut xyz = r.xyz;
+        for a in 0..3 {
+            let d = out.points[k][a] as f64 - local[k][a] as f64;
+            if d != 0.0 {
+                let v = r.xyz[a] as f64 + (d / layout.scale[a]).round();
+                if !(v >= i32::MIN as f64 && v <= i32::MAX as f64) {
+                    return Err(Error::invalid(
+                        "displacement",
+                        format!(
+                            "point {} moved outside the file's coordinate range (scale/offset); \
+                             the method diverged or --noise-scale is wrong",
+                            r.idx
+                        ),
+                    ));
+                }
+                xyz[a] = v as i32;
+            }
+        }
+        let noise = out.flags[k];
+        flagged += u64::from(noise);
+        res.push(PointResult {
+            idx: r.idx,
+            xyz,
+            flags: RES_WRITTEN | if noise { RES_NOISE } else { 0 },
+        });
+    }
+    results.write(&mut res)?;
+    Ok(TileOutcome {
+        flagged,
+        cut: out.report.cut_tiles,
+        noise_scale,
+    })
+}
+
+enum Sink<'w, W: Write + Seek + Send + Sync> {
+    Las(&'w mut W),
+    Laz(laz::ParLasZipCompressor<&'w mut W>),
+}
+
+fn write_output(
+    layout: &LasLayout,
+    ol: &OutputLayout,
+    output: &Path,
+    results: &ResultFile,
+    raw_spill: Option<&Path>,
+    opts: &CleanOptions,
+    chunk: usize,
+    summary: &mut CleanSummary,
+) -> Result<()> {
+    let n = layout.n_points;
+    let pb = bar(opts, n, "write");
+    let rl = layout.record_len as usize;
+    let orl = ol.record_len as usize;
+    let fmt = layout.format;
+    let mut res_reader = results.reader()?;
+    let mut res = Vec::new();
+    let mut out = Vec::new();
+    let mut lo = [i32::MAX; 3];
+    let mut hi = [i32::MIN; 3];
+    let mut moved = 0u64;
+    let mut sum_disp = 0f64;
+    let mut max_disp = 0f64;
+    let mut changes = vec![0u64; 256];
+    let mut written = 0u64;
+    write_atomic(output, |w| {
+        let io = |e| Error::io(output, e);
+        w.write_all(&ol.header).map_err(io)?;
+        for v in &ol.vlrs {
+            w.write_all(&v.bytes).map_err(io)?;
+        }
+        w.write_all(&ol.vlr_padding).map_err(io)?;
+        let mut sink = match &ol.laz_vlr {
+            Some(v) => Sink::Laz(
+                laz::ParLasZipCompressor::new(&mut *w, v.clone())
+                    .map_err(|e| Error::invalid("LAZ", e.to_string()))?,
+            ),
+            None => Sink::Las(&mut *w),
+        };
+        let patch_chunk = |first: u64, raw: &[u8]| -> Result<()> {
+            let m = raw.len() / rl;
+            res_reader.read(m, &mut res)?;
+            out.clear();
+            out.reserve(m * orl);
+            for (k, rec) in raw.chunks_exact(rl).enumerate() {
+                let (new, flags) = res[k];
+                if flags & RES_WRITTEN == 0 {
+                    return Err(Error::Other(format!(
+                        "internal error: point {} was not processed by any tile",
+                        first + k as u64
+                    )));
+                }
+                let start = out.len();
+                out.extend_from_slice(rec);
+                let o = &mut out[start..start + rl];
+                let old = format::xyz_raw(rec);
+                let mut disp = 0.0f64;
+                if opts.classify_noise && flags & RES_NOISE != 0 {
+                    let from = format::classification(fmt, rec);
+                    if from != NOISE_CLASS {
+                        changes[from as usize] += 1;
+                        format::set_classification(fmt, o, NOISE_CLASS);
+                    }
+                } else if new != old {
+                    format::set_xyz_raw(o, new);
+                    let mut d2 = 0.0;
+                    for a in 0..3 {
+                        let d = (new[a] as f64 - old[a] as f64) * layout.scale[a];
+                        d2 += d * d;
+                    }
+                    disp = d2.sqrt();
+                    moved += 1;
+                    sum_disp += disp;
+                    max_disp = max_disp.max(disp);
+                }
+                let fin = format::xyz_raw(o);
+                for a in 0..3 {
+                    lo[a] = lo[a].min(fin[a]);
+                    hi[a] = hi[a].max(fin[a]);
+                }
+                if orl > rl {
+                    out.extend_from_slice(&(disp as f32).to_le_bytes());
+                }
+            }
+            match &mut sink {
+                Sink::Las(w) => w.write_all(&out).map_err(io)?,
+                Sink::Laz(c) => c.compress_many(&out).map_err(io)?,
+            }
+            written += m as u64;
+            pb.inc(m as u64);
+            Ok(())
+        };
+        match raw_spill {
+            Some(p) => for_each_spilled_chunk(p, rl, n, chunk, patch_chunk)?,
+            None => for_each_chunk(layout, chunk, patch_chunk)?,
+        }
+        if let Sink::Laz(mut c) = sink {
+            c.done().map_err(|e| Error::invalid("LAZ", e.to_string()))?;
+        }
+        // EVLRs, streamed from the input.
+        let evlr_start = w.stream_position().map_err(io)?;
+        if !layout.evlrs.is_empty() {
+            let mut f = File::open(&layout.path).map_err(|e| Error::io(&layout.path, e))?;
+            for e in &layout.evlrs {
+                f.seek(SeekFrom::Start(e.file_offset))
+                    .map_err(|e| Error::io(&layout.path, e))?;
+                let copied = std::io::copy(&mut (&mut f).take(e.len()), w).map_err(io)?;
+                if copied != e.len() {
+                    return Err(las_err(&layout.path, "truncated EVLR"));
+                }
+            }
+        }
+        let bounds = (written > 0).then(|| {
+            let to_file = |v: [i32; 3]| {
+                [
+                    v[0] as f64 * layout.scale[0] + layout.offset[0],
+                    v[1] as f64 * layout.scale[1] + layout.offset[1],
+                    v[2] as f64 * layout.scale[2] + layout.offset[2],
+                ]
+            };
+            (to_file(lo), to_file(hi))
+        });
+        let header = ol.finish_header(layout, bounds, evlr_start);
+        w.seek(SeekFrom::Start(0)).map_err(io)?;
+        w.write_all(&header).map_err(io)?;
+        w.seek(SeekFrom::End(0)).map_err(io)?;
+        Ok(())
+    })?;
+    pb.finish_and_clear();
+    summary.points_out = written;
+    summary.moved = moved;
+    summary.mean_displacement = if written > 0 {
+        sum_disp / written as f64
+    } else {
+        0.0
+    };
+    summary.max_displacement = max_disp;
+    summary.class_changes = changes
+        .iter()
+        .enumerate()
+        .filter(|(_, c)| **c > 0)
+        .map(|(from, c)| (from as u8, NOISE_CLASS, *c))
+        .collect();
+    Ok(())
+}

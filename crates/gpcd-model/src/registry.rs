@@ -1,0 +1,100 @@
+//! Method names → denoisers. The CLI (`--method`), the daemon config and the benches all
+//! build methods here, so adding a method is one entry in [`build`] and [`METHODS`].
+
+use crate::protocol::{CloudMethod, EngineMethod, Protocol};
+use gpcd_core::error::{Error, Result};
+use gpcd_denoise::Denoiser;
+pub use gpcd_denoise::MethodSpec;
+use gpcd_denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
+use gpcd_denoise::laplacian::Laplacian;
+
+/// Every method name [`build`] knows, with a one-line description.
+pub const METHODS: &[(&str, &str)] = &[
+    (
+        "laplacian",
+        "Laplacian smoothing towards the k-NN centroid (k=10, lambda=0.5, iterations=3)",
+    ),
+    (
+        "bilateral",
+        "bilateral filter along PCA normals (k=20, sigma_d=, sigma_n= [cloud units; auto from spacing], iterations=3)",
+    ),
+    (
+        "jet",
+        "jet smoothing: project onto a fitted osculating jet (k=24, degree=2, max_radius= [cloud units], iterations=1)",
+    ),
+    (
+        "outlier-stat",
+        "flag points whose mean k-NN distance > mean + alpha*std (k=16, alpha=1); does not move points",
+    ),
+    (
+        "outlier-radius",
+        "flag points with fewer than min_neighbours within radius (radius= [cloud units; auto 5x NN spacing], min_neighbours=4)",
+    ),
+    (
+        "resample",
+        "denoise (denoise=jet|bilateral|none) then spread points over the result with WLOP repulsion, keeping the count (k=16, k_proj=8, h= [cloud units; auto 4x spacing], mu=0.45, iterations=10)",
+    ),
+    (
+        "score",
+        "Score-based gradient field (Luo & Hu 2021, published weights; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
+    ),
+    (
+        "psr",
+        "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
+    ),
+    (
+        "gpcd-psr",
+        "GPCD++(PSR): PSR steps + UniNet from step 0; under --protocol paper, a dense-cloud rule only if the UniNet file carries one or dense_above= / dense_activation= are given (--weights = UniNet, default models/uninet-psr.safetensors; backbone_weights=, activation=0, steps=50, iterations, precision, tile, halo)",
+    ),
+    (
+        "gpcd-score",
+        "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20); under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 unless the UniNet file carries its own rule (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
+    ),
+];
+
+/// Builds the denoiser named by `spec`.
+pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
+    match spec.name.as_str() {
+        "laplacian" => Ok(Box::new(Laplacian {
+            k: spec.param("k", 10)?,
+            lambda: spec.param("lambda", 0.5)?,
+            iterations: spec.param("iterations", 3)?,
+        })),
+        "bilateral" => Ok(Box::new(Bilateral::from_spec(spec)?)),
+        "jet" => Ok(Box::new(Jet::from_spec(spec)?)),
+        "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
+        "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
+        "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
+        "score" | "psr" => crate::methods::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
+        "gpcd-score" | "gpcd-psr" => crate::gpcdpp::build_denoiser(spec)?
+            .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
+        other => Err(Error::invalid(
+            "method",
+            format!(
+                "unknown method {other:?} (known: {})",
+                METHODS.iter().map(|m| m.0).collect::<Vec<_>>().join(", ")
+            ),
+        )),
+    }
+}
+
+/// Builds `spec` as a whole-cloud method: with [`Protocol::Paper`] the published protocol of
+/// methods that have one (`score`, `psr`), otherwise the point-preserving [`Engine`] over
+/// [`build`] (classical methods run the same way under either protocol).
+///
+/// [`Engine`]: gpcd_denoise::Engine
+pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn CloudMethod>> {
+    if protocol == Protocol::Paper {
+        if let Some(m) = crate::methods::build_paper(spec)? {
+            return Ok(m);
+        }
+        if let Some(m) = crate::gpcdpp::build_paper(spec)? {
+            return Ok(m);
+        }
+    }
+    Ok(Box::new(EngineMethod {
+        denoiser: build(spec)?,
+        cfg: gpcd_denoise::EngineConfig::default(),
+    }))
+}

@@ -1,0 +1,19 @@
+//! Training: a compact reverse-mode tape for our layers, parameter sets and Adam, the EMD
+//! (auction + Hungarian), the training data pipeline, procedural shapes and the trainers
+//! (`gpcd train uninet`, `gpcd train backbone`).
+
+pub mod backbones;
+pub mod chamfer;
+pub mod data;
+pub mod emd;
+pub mod fit_backbone;
+pub mod graph;
+pub mod nets;
+pub mod optim;
+pub mod shapes;
+pub mod trainer;
+pub mod uninet;
+pub mod valset;
+
+pub use graph::{Graph, Var};
+pub use optim::{Adam, GradBuf};

@@ -1,8 +1,0 @@
-//! Small shared utilities: a reproducible RNG, timing spans, progress bars.
-
-pub mod heap;
-pub mod paths;
-pub mod progress;
-pub mod rng;
-
-pub use rng::Rng;
