@@ -247,16 +247,7 @@ fn datatype_name(dt: gpcd_core::io::frame::Datatype) -> &'static str {
 
 /// The native frame files of a run folder, sorted by name.
 pub fn frame_files(dir: &Path) -> Result<Vec<PathBuf>> {
-    let rd = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-    let mut files = Vec::new();
-    for e in rd {
-        let p = e.map_err(|e| Error::io(dir, e))?.path();
-        if p.extension().is_some_and(|x| x == "gpcf") && p.is_file() {
-            files.push(p);
-        }
-    }
-    files.sort();
-    Ok(files)
+    Ok(gpcd_core::io::files_with_extension(dir, &["gpcf"])?)
 }
 
 /// Reads every native frame of a run folder (sorted by file name). Fails on an empty folder

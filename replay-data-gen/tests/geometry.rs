@@ -2,7 +2,7 @@
 
 mod common;
 use common::*;
-use gpcd::geometry::primitives::{cuboid, icosphere, plane};
+use gpcd_core::geometry::primitives::{cuboid, icosphere, plane};
 use replay_data_gen::SensorSpec;
 use replay_data_gen::sim::Simulator;
 

@@ -3,7 +3,7 @@
 
 mod common;
 use common::*;
-use gpcd::geometry::primitives::{cuboid, icosphere};
+use gpcd_core::geometry::primitives::{cuboid, icosphere};
 use replay_data_gen::noise::{BiasSpec, MixedPixels, NoiseSpec, ReflectivityRule};
 use replay_data_gen::sensor::{SensorKind, SensorSpec, StructuredLightSpec};
 use replay_data_gen::sim::{RETURN_GHOST, RETURN_MIXED, Simulator};

@@ -2,7 +2,7 @@
 //! ones off it; frame layout round trip; PCD, LAS/LAZ, scene PLY and meta.json writers;
 //! bad inputs give errors.
 
-use gpcd::io::frame::native;
+use gpcd_core::io::frame::native;
 use replay_data_gen::frame::{frame_to_scan, scan_to_frame};
 use replay_data_gen::output::{Formats, run_to_dir};
 use replay_data_gen::sim::{DEFAULT_START_NS, OutputFrame, SimOptions, Simulator};
@@ -189,7 +189,7 @@ fn run_folder_has_every_format_and_reads_back() {
     let head = String::from_utf8_lossy(&ply[..400]);
     assert!(head.contains(&format!("element face {}", scene.triangles())));
     // gpcd's own mesh reader takes it (per-face tags are extra properties).
-    let back = gpcd::io::read_mesh(&dir.join("scene.ply")).unwrap();
+    let back = gpcd_core::io::read_mesh(&dir.join("scene.ply")).unwrap();
     assert_eq!(back, scene.mesh);
     let meta: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
@@ -201,7 +201,7 @@ fn run_folder_has_every_format_and_reads_back() {
 
 #[test]
 fn shared_meshes_can_be_placed_and_scanned() {
-    let Some(_) = gpcd::util::paths::shared_or_skip(
+    let Some(_) = gpcd_core::util::paths::shared_or_skip(
         "data/cgal-meshes/bunny00.off",
         "shared_meshes_can_be_placed_and_scanned",
     ) else {

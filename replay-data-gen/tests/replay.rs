@@ -1,7 +1,7 @@
 //! Replay over an in-process zenoh peer pair on loopback: every frame arrives once, in order.
 #![cfg(feature = "zenoh")]
 
-use gpcd::io::frame::native;
+use gpcd_core::io::frame::native;
 use replay_data_gen::replay::{ReplayConfig, Replayer, WireEncoding, peer_config};
 use std::time::Duration;
 
@@ -76,7 +76,7 @@ async fn replay_delivers_every_frame_once_in_order() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
-    use gpcd::io::frame::ros2::{Attachment, TopicKey};
+    use gpcd_core::io::frame::ros2::{Attachment, TopicKey};
     let frames = replay_data_gen::simulate("street-small", "hokuyo", 2, 3).unwrap();
     let ep = format!("tcp/127.0.0.1:{}", free_port());
     let a = zenoh::open(peer_config(std::slice::from_ref(&ep), &[]).unwrap())
@@ -119,7 +119,7 @@ async fn ros2_encoding_carries_pointcloud2_cdr_and_the_rmw_attachment() {
             .await
             .unwrap()
             .unwrap();
-        let msg = gpcd::io::frame::ros2::decode(&s.payload().to_bytes()).unwrap();
+        let msg = gpcd_core::io::frame::ros2::decode(&s.payload().to_bytes()).unwrap();
         let att = Attachment::decode(&s.attachment().unwrap().to_bytes()).unwrap();
         assert_eq!(att.seq, i as i64 + 1);
         assert_eq!(att.source_timestamp_ns, msg.stamp_ns);

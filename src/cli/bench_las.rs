@@ -2,7 +2,7 @@
 //! PDAL's `filters.outlier` when a `pdal` binary is installed.
 
 use anyhow::Context;
-use gpcd::denoise::{Denoiser, Patch, PatchReport, StepControl};
+use gpcd::denoise::Denoiser;
 use gpcd::las::memory::{mib, parse_size, peak_rss};
 use gpcd::las::synth::{SynthSpec, write_street_scan};
 use gpcd::las::{CleanOptions, clean_file};
@@ -47,18 +47,6 @@ pub struct Args {
     pub generate_only: bool,
 }
 
-/// Moves nothing (reports no step run), so the engine hands every point back bit for bit.
-struct IoOnly;
-
-impl Denoiser for IoOnly {
-    fn name(&self) -> &str {
-        "io-only"
-    }
-    fn denoise_patch(&self, _p: &mut Patch<'_>, _c: &StepControl) -> gpcd::Result<PatchReport> {
-        Ok(PatchReport::default())
-    }
-}
-
 pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
@@ -69,7 +57,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         params: crate::cli::denoise::parse_params(&args.params)?,
     };
     let method: Box<dyn Denoiser> = if args.method == "io-only" {
-        Box::new(IoOnly)
+        Box::new(gpcd::denoise::Identity)
     } else {
         build(&spec)?
     };

@@ -91,8 +91,8 @@ pub struct Args {
     pub temp_dir: Option<PathBuf>,
 
     /// Output format in folder mode: `las`, `laz`, or `same` as each input.
-    #[arg(long, default_value = "same")]
-    pub format: String,
+    #[arg(long, value_parser = super::common::named::<OutputFormat>(), default_value = "same")]
+    pub format: OutputFormat,
 
     /// Also write the summary (all files) as JSON here.
     #[arg(long)]
@@ -256,8 +256,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let limit = parse_size(&args.max_memory)?;
     let baseline = current_rss().unwrap_or(16 << 20);
-    let format: OutputFormat = args.format.parse()?;
-    let batch = Batch::plan(&args.input, &args.output, format)?;
+    let batch = Batch::plan(&args.input, &args.output, args.format)?;
     let jobs = batch.jobs(args.jobs);
     let opts = CleanOptions {
         memory_budget: Batch::memory_share(limit, baseline, jobs)?,

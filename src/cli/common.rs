@@ -69,23 +69,26 @@ pub trait Named: Copy + Send + Sync + 'static {
     fn name(self) -> &'static str;
 }
 
-impl Named for gpcd::noise::NoiseKind {
-    fn all() -> &'static [Self] {
-        &Self::ALL
-    }
-    fn name(self) -> &'static str {
-        self.name()
-    }
+/// `Named` for library enums that have `ALL` and `name()`.
+macro_rules! named_enums {
+    ($($t:ty),*) => {$(
+        impl Named for $t {
+            fn all() -> &'static [Self] {
+                &<$t>::ALL
+            }
+            fn name(self) -> &'static str {
+                <$t>::name(self)
+            }
+        }
+    )*};
 }
 
-impl Named for replay_data_gen::analytic::SensorClass {
-    fn all() -> &'static [Self] {
-        &Self::ALL
-    }
-    fn name(self) -> &'static str {
-        self.name()
-    }
-}
+named_enums!(
+    gpcd::noise::NoiseKind,
+    replay_data_gen::analytic::SensorClass
+);
+#[cfg(feature = "las")]
+named_enums!(gpcd::las::batch::OutputFormat);
 
 /// The clap value parser of a [`Named`] enum: `#[arg(value_parser = named::<NoiseKind>())]`.
 pub fn named<T: Named>() -> impl clap::builder::TypedValueParser<Value = T> {

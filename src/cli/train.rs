@@ -540,158 +540,26 @@ fn tune_allocator() {
 }
 
 fn bench(args: BenchArgs) -> anyhow::Result<()> {
-    use gpcd::bench::{Timing, time_best_of};
-    use gpcd::geometry::Point3;
-    use gpcd::model::uninet::{UniGeometry, UniNet, UniNetConfig};
-    use gpcd::train::emd::{AuctionConfig, auction, hungarian};
-    if args.points < 16 || args.points > 20_000 {
-        bail!("--points must be in 16..=20000, got {}", args.points);
-    }
-    let mut rng = gpcd::util::Rng::new(7);
-    // A 1K patch-like pair: y on a wavy sheet of radius 0.3, x = y + 1 % noise, shuffled.
-    let n = args.points;
-    let y: Vec<Point3> = (0..n)
-        .map(|_| {
-            let (u, v) = (rng.range(-0.3, 0.3), rng.range(-0.3, 0.3));
-            [u as f32, v as f32, (0.05 * (8.0 * u).sin()) as f32]
-        })
-        .collect();
-    let mut x: Vec<Point3> = y
-        .iter()
-        .map(|p| {
-            [
-                p[0] + 0.01 * rng.normal() as f32,
-                p[1] + 0.01 * rng.normal() as f32,
-                p[2] + 0.01 * rng.normal() as f32,
-            ]
-        })
-        .collect();
-    rng.shuffle(&mut x);
-    let mut rows: Vec<Timing> = Vec::new();
-    let (t, a) = time_best_of(&format!("emd auction n={n}"), args.reps, || {
-        auction(&x, &y, &AuctionConfig::default())
-    });
-    rows.push(t);
-    let (t, h) = time_best_of(&format!("emd hungarian n={n}"), args.reps.min(3), || {
-        hungarian(&x, &y)
-    });
-    rows.push(t);
-    let (a, h) = (a?, h?);
-    let net = {
-        let mut net = UniNet::init(UniNetConfig::default(), 1)?;
-        let last = net.ids.mlp_out[1].0;
-        for v in &mut net.params.get_mut(last).data {
-            *v = rng.range(-0.1, 0.1) as f32;
-        }
-        net
-    };
-    let sphere = |m: usize, rng: &mut gpcd::util::Rng| -> Vec<Point3> {
-        (0..m)
-            .map(|_| {
-                let v = rng.unit_vector();
-                [v[0] as f32, v[1] as f32, v[2] as f32]
-            })
-            .collect()
-    };
-    for m in [n, 10_000, 50_000] {
-        let pts = sphere(m, &mut rng);
-        let (t, _) = time_best_of(
-            &format!("uninet forward n={m} (incl. kNN)"),
-            args.reps,
-            || net.forward(&pts),
-        );
-        rows.push(t);
-    }
-    let pts = sphere(n, &mut rng);
-    let geo = UniGeometry::new(&pts, 8)?;
-    let (t, _) = time_best_of(&format!("uninet tape fwd+bwd n={n}"), args.reps, || {
-        let mut g = gpcd::train::Graph::new();
-        let out = gpcd::train::nets::uninet_forward(&mut g, &net, &geo);
-        let seed = g.value(out).clone();
-        g.backward(out, seed)
-            .params()
-            .map(|(_, m)| m.data.len())
-            .sum::<usize>()
-    });
-    rows.push(t);
-    for b in [BackboneArg::Psr, BackboneArg::Score] {
-        let Some(w) =
-            gpcd::util::paths::shared_path(&format!("models/{}-denoise.safetensors", b.name()))
-        else {
-            eprintln!("skipping {} steps: published weights not found", b.name());
-            continue;
-        };
-        let noisy: Vec<Point3> = sphere(n, &mut rng)
-            .into_iter()
-            .map(|p| {
-                [
-                    p[0] + 0.01 * rng.normal() as f32,
-                    p[1] + 0.01 * rng.normal() as f32,
-                    p[2] + 0.01 * rng.normal() as f32,
-                ]
-            })
-            .collect();
-        let tape = load_backbone(b, &w)?;
-        let name = b.name();
-        fn steps<G: GradientField>(g: &G, noisy: &[Point3]) -> gpcd::Result<Vec<Point3>> {
-            let ctx = g.prepare(noisy)?;
-            let mut x = noisy.to_vec();
-            for t in 0..5 {
-                g.step(&ctx, &mut x, t)?;
-            }
-            Ok(x)
-        }
-        match b {
-            BackboneArg::Psr => {
-                let fast = PsrModel::load(&w, Precision::F32)?;
-                rows.push(
-                    time_best_of(
-                        &format!("{name} port prepare+5 steps n={n}"),
-                        args.reps,
-                        || steps(&fast, &noisy),
-                    )
-                    .0,
-                );
-            }
-            BackboneArg::Score => {
-                let fast = ScoreModel::load(&w, Precision::F32)?;
-                rows.push(
-                    time_best_of(
-                        &format!("{name} port prepare+5 steps n={n}"),
-                        args.reps,
-                        || steps(&fast, &noisy),
-                    )
-                    .0,
-                );
-            }
-        }
-        rows.push(
-            time_best_of(
-                &format!("{name} tape prepare+5 steps n={n}"),
-                args.reps.min(3),
-                || steps(&tape, &noisy),
-            )
-            .0,
-        );
+    let r = gpcd::train::bench::run(args.points, args.reps)?;
+    for name in &r.skipped {
+        eprintln!("skipping {name} steps: published weights not found");
     }
     println!(
         "{:<44} {:>10} {:>10} {:>10}",
         "item", "best s", "median s", "cpu s"
     );
-    for r in &rows {
+    for row in &r.rows {
         println!(
             "{:<44} {:>10.4} {:>10.4} {:>10}",
-            r.name,
-            r.best_s,
-            r.median_s,
-            r.cpu_s.map_or("-".into(), |c| format!("{c:.4}"))
+            row.name,
+            row.best_s,
+            row.median_s,
+            row.cpu_s.map_or("-".into(), |c| format!("{c:.4}"))
         );
     }
     println!(
         "auction cost {:.6e} vs optimal {:.6e} (bound n*eps = {:.2e})",
-        a.cost,
-        h.cost,
-        n as f64 * a.eps
+        r.auction_cost, r.optimal_cost, r.auction_bound
     );
     Ok(())
 }

@@ -50,12 +50,7 @@ impl FrameSet {
     /// Every `*.gpcf` native frame in `dir`, in name order; the label is `sensor.name` from
     /// the folder's `meta.json` when present, else the folder name.
     pub fn from_dir(dir: &std::path::Path) -> Result<FrameSet> {
-        let mut files: Vec<std::path::PathBuf> = std::fs::read_dir(dir)
-            .map_err(|e| Error::io(dir, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "gpcf"))
-            .collect();
-        files.sort();
+        let files = gpcd_core::io::files_with_extension(dir, &["gpcf"])?;
         if files.is_empty() {
             return Err(Error::invalid(
                 "replay folder",

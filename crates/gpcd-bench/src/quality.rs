@@ -210,11 +210,8 @@ fn io_err(p: &Path, e: std::io::Error) -> Error {
 
 /// Shapes (file stems) of one noisy-input folder, sorted.
 pub fn list_shapes(dir: &Path) -> Result<Vec<String>> {
-    let mut v: Vec<String> = std::fs::read_dir(dir)
-        .map_err(|e| io_err(dir, e))?
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
-        .filter(|p| p.extension().is_some_and(|x| x == "xyz"))
+    let mut v: Vec<String> = gpcd_core::io::files_with_extension(dir, &["xyz"])?
+        .iter()
         .filter_map(|p| p.file_stem().and_then(|s| s.to_str()).map(str::to_string))
         .collect();
     v.sort();

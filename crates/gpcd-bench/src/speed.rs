@@ -125,7 +125,7 @@ unsafe fn dpbf16_chains(iters: u64) -> f32 {
 pub fn dpbf16_peak(reps: usize) -> Option<f64> {
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512bf16") {
+        if cpu::has_avx512_bf16() {
             let iters = 300_000;
             let mut best: f64 = 0.0;
             for _ in 0..(10 * reps).max(10) {
@@ -371,25 +371,4 @@ pub fn pipeline_bench(
         out.push(rec);
     }
     Ok(out)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn test_cloud_is_deterministic_and_on_the_torus() {
-        let a = gpcd_core::geometry::primitives::noisy_torus(2000, 3);
-        assert_eq!(a, gpcd_core::geometry::primitives::noisy_torus(2000, 3));
-        // Distance to the tube centre circle ≈ 0.4 ± noise.
-        let mean: f64 = a
-            .iter()
-            .map(|p| {
-                let rho = ((p[0] * p[0] + p[1] * p[1]) as f64).sqrt();
-                ((rho - 1.0).powi(2) + (p[2] as f64).powi(2)).sqrt()
-            })
-            .sum::<f64>()
-            / a.len() as f64;
-        assert!((mean - 0.4).abs() < 0.01, "{mean}");
-    }
 }

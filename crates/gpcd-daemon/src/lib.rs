@@ -1,4 +1,9 @@
-//! The streaming denoiser: zenoh in, the tiling engine under a per-frame deadline, zenoh out.
+//! # gpcd-daemon — the streaming denoiser (`gpcd daemon`)
+//!
+//! zenoh in, the tiling engine under a per-frame deadline, zenoh out. Depends on
+//! `gpcd-core` (frames, [`WireEncoding`](gpcd_core::io::frame::WireEncoding)), `gpcd-denoise`
+//! and `gpcd-model` (the method registry).
+//!
 //!
 //! I/O runs on tokio (the zenoh session, one worker task per stream, the stats queryable,
 //! the optional Prometheus endpoint); compute runs on a dedicated rayon pool shared by all

@@ -523,7 +523,7 @@ mod tests {
             let worker = tokio::spawn(w.run());
             let mut sent = Vec::new();
             for seq in 1..=4u64 {
-                let bytes = native::encode(&frame(seq));
+                let bytes = gpcd_core::io::frame::native::encode(&frame(seq));
                 sent.push((Instant::now(), bytes.clone()));
                 queue.push(Incoming {
                     payload: ZBytes::from(bytes),

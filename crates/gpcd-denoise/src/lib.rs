@@ -118,3 +118,17 @@ pub trait Denoiser: Send + Sync {
     /// Denoises one patch in place, honouring `control` between iterations.
     fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport>;
 }
+
+/// The method that moves nothing (and reports no step run), so the engine hands every point
+/// back bit for bit: the I/O-only baseline of throughput benches, and a control in tests.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Identity;
+
+impl Denoiser for Identity {
+    fn name(&self) -> &str {
+        "io-only"
+    }
+    fn denoise_patch(&self, _patch: &mut Patch<'_>, _control: &StepControl) -> Result<PatchReport> {
+        Ok(PatchReport::default())
+    }
+}

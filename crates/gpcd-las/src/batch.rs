@@ -28,17 +28,16 @@ pub enum OutputFormat {
     Laz,
 }
 
-impl std::str::FromStr for OutputFormat {
-    type Err = Error;
-    fn from_str(s: &str) -> Result<Self> {
-        match s {
-            "same" => Ok(OutputFormat::Same),
-            "las" => Ok(OutputFormat::Las),
-            "laz" => Ok(OutputFormat::Laz),
-            other => Err(Error::invalid(
-                "--format",
-                format!("{other:?}: expected same, las or laz"),
-            )),
+impl OutputFormat {
+    /// Every format, in the order `--help` lists them.
+    pub const ALL: [OutputFormat; 3] = [OutputFormat::Same, OutputFormat::Las, OutputFormat::Laz];
+
+    /// `same`, `las` or `laz`.
+    pub fn name(self) -> &'static str {
+        match self {
+            OutputFormat::Same => "same",
+            OutputFormat::Las => "las",
+            OutputFormat::Laz => "laz",
         }
     }
 }
@@ -68,12 +67,7 @@ impl Batch {
                 folder: false,
             });
         }
-        let mut inputs: Vec<PathBuf> = std::fs::read_dir(input)
-            .map_err(|e| Error::io(input, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.is_file() && is_las(p))
-            .collect();
-        inputs.sort();
+        let inputs = gpcd_core::io::files_with_extension(input, &["las", "laz"])?;
         if inputs.is_empty() {
             return Err(Error::invalid(
                 "input",
@@ -85,14 +79,8 @@ impl Batch {
             .into_iter()
             .map(|i| {
                 let mut o = output.join(i.file_name().unwrap_or_default());
-                match format {
-                    OutputFormat::Same => {}
-                    OutputFormat::Las => {
-                        o.set_extension("las");
-                    }
-                    OutputFormat::Laz => {
-                        o.set_extension("laz");
-                    }
+                if format != OutputFormat::Same {
+                    o.set_extension(format.name());
                 }
                 (i, o)
             })
@@ -172,14 +160,22 @@ impl Batch {
 mod tests {
     use super::*;
 
+    /// A fresh folder holding one-byte files of these names.
+    fn folder_of(files: &[&str]) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("gpcd-batch-{}", std::process::id()));
+        if dir.exists() {
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
+        std::fs::create_dir_all(&dir).unwrap();
+        files
+            .iter()
+            .for_each(|f| std::fs::write(dir.join(f), b"x").unwrap());
+        dir
+    }
+
     #[test]
     fn a_folder_maps_every_las_file_to_the_output_folder_in_name_order() {
-        let dir = std::env::temp_dir().join(format!("gpcd-batch-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        for f in ["b.LAZ", "a.las", "notes.txt"] {
-            std::fs::write(dir.join(f), b"x").unwrap();
-        }
+        let dir = folder_of(&["b.LAZ", "a.las", "notes.txt"]);
         let out = dir.join("out");
         let b = Batch::plan(&dir, &out, OutputFormat::Laz).unwrap();
         assert!(b.folder && out.is_dir());
@@ -199,7 +195,6 @@ mod tests {
         let empty = dir.join("out-empty");
         std::fs::create_dir_all(&empty).unwrap();
         assert!(Batch::plan(&empty, &out, OutputFormat::Same).is_err());
-        assert!("zip".parse::<OutputFormat>().is_err());
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

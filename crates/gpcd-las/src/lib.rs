@@ -1,4 +1,9 @@
-//! Out-of-core LAS/LAZ batch cleaning (feature `las`): `gpcd clean`.
+//! # gpcd-las — out-of-core LAS/LAZ batch cleaning (`gpcd clean`)
+//!
+//! Depends on `gpcd-core` and `gpcd-denoise` only: it runs whatever [`Denoiser`](gpcd_denoise::Denoiser)
+//! it is handed (the binary builds it from the method registry). [`batch`] turns a file or
+//! folder argument into jobs and runs them under one memory limit.
+//!
 //!
 //! Survey files (tens to hundreds of millions of points) are cleaned in a bounded amount of
 //! memory: a streaming scan, spatial tiles with halos spilled to scratch files, the

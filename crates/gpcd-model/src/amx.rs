@@ -107,16 +107,7 @@ pub fn available() -> bool {
 
 #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
 fn detect() -> bool {
-    use std::arch::x86_64::__cpuid_count;
-    if !(std::arch::is_x86_feature_detected!("avx512f")
-        && std::arch::is_x86_feature_detected!("avx512bf16")
-        && std::arch::is_x86_feature_detected!("avx512bw"))
-    {
-        return false;
-    }
-    // CPUID.(EAX=7, ECX=0):EDX bit 22 = AMX-BF16, bit 24 = AMX-TILE.
-    let leaf7 = __cpuid_count(7, 0);
-    if leaf7.edx & (1 << 22) == 0 || leaf7.edx & (1 << 24) == 0 {
+    if !gpcd_core::util::cpu::has_amx_bf16() {
         return false;
     }
     // Ask Linux for the tile-data state: arch_prctl(ARCH_REQ_XCOMP_PERM = 0x1023,

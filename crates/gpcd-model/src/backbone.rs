@@ -83,6 +83,100 @@ pub trait GradientField: Send + Sync {
     }
 }
 
+/// A translation- and rotation-invariant stand-in backbone for tests of what is built on a
+/// [`GradientField`] (GPCD++, UniNet training): each point
+/// moves towards the centroid of its 8 nearest neighbours among the current points
+/// (Laplacian smoothing as a "gradient field"), 10 steps of 0.5·0.9^t.
+pub struct LaplacianField;
+
+impl GradientField for LaplacianField {
+    type Context = ();
+    fn name(&self) -> &str {
+        "laplacian"
+    }
+    fn default_steps(&self) -> u32 {
+        10
+    }
+    fn step_size(&self, t: u32) -> f32 {
+        0.5 * 0.9f32.powi(t as i32)
+    }
+    fn prepare(&self, _noisy: &[Point3]) -> Result<()> {
+        Ok(())
+    }
+    fn step(&self, _ctx: &(), current: &mut [Point3], t: u32) -> Result<()> {
+        let s = self.step_size(t);
+        let nb = gpcd_core::geometry::knn::knn_self(current, 8, false);
+        let old = current.to_vec();
+        for (i, p) in current.iter_mut().enumerate() {
+            let mut c = [0f32; 3];
+            for &j in nb.row(i) {
+                for a in 0..3 {
+                    c[a] += old[j as usize][a] / 8.0;
+                }
+            }
+            for a in 0..3 {
+                p[a] += s * (c[a] - old[i][a]);
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A stand-in backbone for tests of what is built on a [`GradientField`]: the gradient of
+/// −½(‖x‖ − radius)², pulling every point onto the sphere of `radius` about the origin, with
+/// step sizes `step0 · decay^t` over `steps` steps.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SphereField {
+    /// What [`GradientField::name`] reports (methods key some defaults on it).
+    pub name: &'static str,
+    /// Radius of the attracting sphere, model units.
+    pub radius: f32,
+    /// Default step count.
+    pub steps: u32,
+    /// First step size.
+    pub step0: f32,
+    /// Step-size decay per step.
+    pub decay: f32,
+}
+
+impl SphereField {
+    /// The unit sphere with the Score schedule (30 steps, 0.2 · 0.95^t), named `score`.
+    pub const UNIT_SCORE: SphereField = SphereField {
+        name: "score",
+        radius: 1.0,
+        steps: 30,
+        step0: 0.2,
+        decay: 0.95,
+    };
+}
+
+impl GradientField for SphereField {
+    type Context = ();
+    fn name(&self) -> &str {
+        self.name
+    }
+    fn default_steps(&self) -> u32 {
+        self.steps
+    }
+    fn step_size(&self, t: u32) -> f32 {
+        self.step0 * self.decay.powi(t as i32)
+    }
+    fn prepare(&self, _noisy: &[Point3]) -> Result<()> {
+        Ok(())
+    }
+    fn step(&self, _ctx: &(), current: &mut [Point3], t: u32) -> Result<()> {
+        let s = self.step_size(t);
+        for p in current {
+            let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-12);
+            let g = (self.radius - r) / r;
+            for a in 0..3 {
+                p[a] += s * g * p[a];
+            }
+        }
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

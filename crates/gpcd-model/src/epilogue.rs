@@ -12,28 +12,20 @@ pub struct Epilogue {
 }
 
 impl Epilogue {
+    const fn new(bias: bool, accumulate: bool, relu: bool) -> Epilogue {
+        Epilogue {
+            bias,
+            accumulate,
+            relu,
+        }
+    }
+
     /// `y = x·Wᵀ + b`.
-    pub const LINEAR: Epilogue = Epilogue {
-        bias: true,
-        accumulate: false,
-        relu: false,
-    };
+    pub const LINEAR: Epilogue = Epilogue::new(true, false, false);
     /// `y = relu(x·Wᵀ + b)`.
-    pub const RELU: Epilogue = Epilogue {
-        bias: true,
-        accumulate: false,
-        relu: true,
-    };
+    pub const RELU: Epilogue = Epilogue::new(true, false, true);
     /// `y += x·Wᵀ + b`.
-    pub const ACCUMULATE: Epilogue = Epilogue {
-        bias: true,
-        accumulate: true,
-        relu: false,
-    };
+    pub const ACCUMULATE: Epilogue = Epilogue::new(true, true, false);
     /// `y = relu(y + x·Wᵀ + b)`.
-    pub const ACCUMULATE_RELU: Epilogue = Epilogue {
-        bias: true,
-        accumulate: true,
-        relu: true,
-    };
+    pub const ACCUMULATE_RELU: Epilogue = Epilogue::new(true, true, true);
 }

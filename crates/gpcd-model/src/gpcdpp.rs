@@ -22,7 +22,7 @@
 
 use crate::backbone::GradientField;
 use crate::kernels::Precision;
-use crate::methods::default_tile;
+use crate::methods::{positive, tile_spec};
 use crate::protocol::{
     CloudMethod, CloudOutput, FieldDenoiser, PaperConfig, PaperMethod, Progress, run_paper,
 };
@@ -430,17 +430,6 @@ fn check(spec: &MethodSpec) -> Result<()> {
     spec.check_keys(KEYS)
 }
 
-fn positive(spec: &MethodSpec, key: &str, default: u32) -> Result<u32> {
-    let v = spec.param(key, default)?;
-    if v == 0 {
-        return Err(Error::invalid(
-            format!("{}.{key}", spec.name),
-            "must be at least 1",
-        ));
-    }
-    Ok(v)
-}
-
 /// The backbone name of a `gpcd-*` method.
 fn backbone_of(spec: &MethodSpec) -> Option<&'static str> {
     match spec.name.as_str() {
@@ -568,18 +557,7 @@ pub fn build_denoiser(spec: &MethodSpec) -> Result<Option<Box<dyn Denoiser>>> {
     with_gpcd(spec, b, &|spec, g| {
         let steps = positive(spec, "steps", g.steps())?;
         let iterations = positive(spec, "iterations", 1)?;
-        let mut tile = default_tile(b);
-        tile.max_owned = spec.param("tile", tile.max_owned)?;
-        tile.halo = spec.param("halo", tile.halo)?;
-        if tile.max_owned < tile.min_points || !(0.0..=10.0).contains(&tile.halo) {
-            return Err(Error::invalid(
-                format!("{}.tile/halo", spec.name),
-                format!(
-                    "need tile >= {} points and 0 <= halo <= 10",
-                    tile.min_points
-                ),
-            ));
-        }
+        let tile = tile_spec(spec, b)?;
         Ok(g.denoiser(steps, iterations, tile))
     })
     .map(Some)
@@ -611,78 +589,13 @@ pub fn build_paper(spec: &MethodSpec) -> Result<Option<Box<dyn CloudMethod>>> {
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::backbone::SphereField;
     use crate::protocol::{Progress, run_paper};
     use crate::uninet::UniNetConfig;
     use gpcd_denoise::Patch;
 
-    /// Stand-in backbone: the gradient of −½(‖x‖ − 1)², pulling points onto the unit sphere,
-    /// with the Score schedule (30 steps, 0.2·0.95^t).
-    pub struct SphereField;
-
-    impl GradientField for SphereField {
-        type Context = ();
-        fn name(&self) -> &str {
-            "score"
-        }
-        fn default_steps(&self) -> u32 {
-            30
-        }
-        fn step_size(&self, t: u32) -> f32 {
-            0.2 * 0.95f32.powi(t as i32)
-        }
-        fn prepare(&self, _noisy: &[Point3]) -> Result<()> {
-            Ok(())
-        }
-        fn step(&self, _ctx: &(), current: &mut [Point3], t: u32) -> Result<()> {
-            let s = self.step_size(t);
-            for p in current {
-                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-12);
-                let g = (1.0 - r) / r;
-                for a in 0..3 {
-                    p[a] += s * g * p[a];
-                }
-            }
-            Ok(())
-        }
-    }
-
-    /// Translation- and rotation-invariant stand-in backbone for training tests: each point
-    /// moves towards the centroid of its 8 nearest neighbours among the current points
-    /// (Laplacian smoothing as a "gradient field"), 10 steps of 0.5·0.9^t.
-    pub struct LaplacianField;
-
-    impl GradientField for LaplacianField {
-        type Context = ();
-        fn name(&self) -> &str {
-            "laplacian"
-        }
-        fn default_steps(&self) -> u32 {
-            10
-        }
-        fn step_size(&self, t: u32) -> f32 {
-            0.5 * 0.9f32.powi(t as i32)
-        }
-        fn prepare(&self, _noisy: &[Point3]) -> Result<()> {
-            Ok(())
-        }
-        fn step(&self, _ctx: &(), current: &mut [Point3], t: u32) -> Result<()> {
-            let s = self.step_size(t);
-            let nb = gpcd_core::geometry::knn::knn_self(current, 8, false);
-            let old = current.to_vec();
-            for (i, p) in current.iter_mut().enumerate() {
-                let mut c = [0f32; 3];
-                for &j in nb.row(i) {
-                    for a in 0..3 {
-                        c[a] += old[j as usize][a] / 8.0;
-                    }
-                }
-                for a in 0..3 {
-                    p[a] += s * (c[a] - old[i][a]);
-                }
-            }
-            Ok(())
-        }
-    }
+    /// Stand-in backbone: the unit sphere with the Score schedule.
+    pub const SPHERE: SphereField = SphereField::UNIT_SCORE;
 
     fn noisy_sphere(n: usize, sigma: f64, seed: u64) -> Vec<Point3> {
         let mut r = gpcd_core::util::Rng::new(seed);
@@ -711,7 +624,7 @@ pub(crate) mod tests {
     #[test]
     fn untrained_gpcd_equals_its_backbone_and_honours_step_caps() {
         let net = UniNet::init(UniNetConfig::default(), 1).unwrap();
-        let g = GpcdPlusPlus::new(SphereField, net).with_activation(0);
+        let g = GpcdPlusPlus::new(SPHERE, net).with_activation(0);
         assert_eq!(g.name(), "gpcd-score");
         assert_eq!(g.default_steps(), 30);
         let noisy = noisy_sphere(400, 0.05, 2);
@@ -721,7 +634,7 @@ pub(crate) mod tests {
         }
         let mut b = noisy.clone();
         for t in 0..30 {
-            SphereField.step(&(), &mut b, t).unwrap();
+            SPHERE.step(&(), &mut b, t).unwrap();
         }
         assert_eq!(
             a, b,
@@ -750,7 +663,7 @@ pub(crate) mod tests {
         let mut seen = Vec::new();
         let mut pts = noisy_sphere(50, 0.01, 3);
         let done = iterate(
-            &SphereField,
+            &SPHERE,
             &(),
             &mut pts,
             30,
@@ -771,14 +684,14 @@ pub(crate) mod tests {
     #[test]
     fn gpcd_steps_add_the_scaled_uninet_displacement() {
         let net = random_uninet();
-        let g = GpcdPlusPlus::new(SphereField, net.clone()).with_activation(0);
+        let g = GpcdPlusPlus::new(SPHERE, net.clone()).with_activation(0);
         let x = noisy_sphere(300, 0.03, 5);
         let mut a = x.clone();
         g.step(&(), &mut a, 3).unwrap();
         let mut b = x.clone();
-        SphereField.step(&(), &mut b, 3).unwrap();
+        SPHERE.step(&(), &mut b, 3).unwrap();
         let d = net.forward(&b).unwrap();
-        let s = SphereField.step_size(3);
+        let s = SPHERE.step_size(3);
         for i in 0..x.len() {
             for k in 0..3 {
                 assert!((a[i][k] - (b[i][k] + s * d[i][k])).abs() < 1e-6);
@@ -789,7 +702,7 @@ pub(crate) mod tests {
 
     #[test]
     fn gpcd_runs_under_the_paper_protocols() {
-        let g = GpcdPlusPlus::new(SphereField, random_uninet());
+        let g = GpcdPlusPlus::new(SPHERE, random_uninet());
         let noisy: Vec<Point3> = noisy_sphere(3000, 0.02, 4)
             .into_iter()
             .map(|p| [10.0 + 5.0 * p[0], 5.0 * p[1], 5.0 * p[2]])
@@ -808,11 +721,11 @@ pub(crate) mod tests {
             above: 2000,
             activation: 20,
         });
-        let g = GpcdPlusPlus::new(SphereField, random_uninet())
+        let g = GpcdPlusPlus::new(SPHERE, random_uninet())
             .with_activation(0)
             .with_dense(rule);
         assert_eq!((g.activation_for(2000), g.activation_for(2001)), (0, 20));
-        let late = GpcdPlusPlus::new(SphereField, random_uninet())
+        let late = GpcdPlusPlus::new(SPHERE, random_uninet())
             .with_activation(25)
             .with_dense(rule);
         assert_eq!(late.activation_for(5000), 25);

@@ -14,7 +14,9 @@ use std::arch::x86_64::*;
 ///
 /// # Safety
 /// Callers must run on a CPU with the implementing width's target features (see each type)
-/// and call from code compiled with them enabled.
+/// and call from code compiled with them enabled. That is the safety contract of every
+/// method below as well.
+#[allow(clippy::missing_safety_doc)]
 pub unsafe trait Lanes {
     /// f32 lanes per register.
     const W: usize;

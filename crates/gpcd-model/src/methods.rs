@@ -17,6 +17,7 @@ use crate::score::ScoreModel;
 use gpcd_core::error::{Error, Result};
 use gpcd_denoise::MethodSpec;
 use gpcd_denoise::{Denoiser, TileSpec};
+use std::path::Path;
 use std::sync::Arc;
 
 /// Parameter keys the backbones accept.
@@ -38,27 +39,15 @@ pub fn default_tile(name: &str) -> TileSpec {
     }
 }
 
-fn check_keys(spec: &MethodSpec) -> Result<()> {
-    match spec
-        .params
-        .iter()
-        .find(|(k, _)| !KEYS.contains(&k.as_str()))
-    {
-        None => Ok(()),
-        Some((k, _)) => Err(Error::invalid(
-            format!("{}.{k}", spec.name),
-            format!("unknown parameter (known: {})", KEYS.join(", ")),
-        )),
-    }
-}
-
 fn precision(spec: &MethodSpec) -> Result<Precision> {
     let p: String = spec.param("precision", "f32".to_string())?;
     p.parse()
         .map_err(|e: String| Error::invalid(format!("{}.precision", spec.name), e))
 }
 
-fn positive(spec: &MethodSpec, key: &str, v: u32) -> Result<u32> {
+/// Parameter `key` (default `default`) of `spec`, which must be at least 1.
+pub(crate) fn positive(spec: &MethodSpec, key: &str, default: u32) -> Result<u32> {
+    let v = spec.param(key, default)?;
     if v == 0 {
         return Err(Error::invalid(
             format!("{}.{key}", spec.name),
@@ -68,10 +57,9 @@ fn positive(spec: &MethodSpec, key: &str, v: u32) -> Result<u32> {
     Ok(v)
 }
 
-fn denoiser<G: GradientField + 'static>(spec: &MethodSpec, field: G) -> Result<Box<dyn Denoiser>> {
-    let steps = positive(spec, "steps", spec.param("steps", field.default_steps())?)?;
-    let iterations = positive(spec, "iterations", spec.param("iterations", 1)?)?;
-    let mut tile = default_tile(&spec.name);
+/// The engine tiles of `backbone`'s methods with `spec`'s `tile` / `halo` parameters.
+pub(crate) fn tile_spec(spec: &MethodSpec, backbone: &str) -> Result<TileSpec> {
+    let mut tile = default_tile(backbone);
     tile.max_owned = spec.param("tile", tile.max_owned)?;
     tile.halo = spec.param("halo", tile.halo)?;
     if tile.max_owned < tile.min_points || !(0.0..=10.0).contains(&tile.halo) {
@@ -83,6 +71,13 @@ fn denoiser<G: GradientField + 'static>(spec: &MethodSpec, field: G) -> Result<B
             ),
         ));
     }
+    Ok(tile)
+}
+
+fn denoiser<G: GradientField + 'static>(spec: &MethodSpec, field: G) -> Result<Box<dyn Denoiser>> {
+    let steps = positive(spec, "steps", field.default_steps())?;
+    let iterations = positive(spec, "iterations", 1)?;
+    let tile = tile_spec(spec, &spec.name)?;
     Ok(Box::new(FieldDenoiser {
         field: Arc::new(field),
         steps,
@@ -96,8 +91,8 @@ fn paper<G: GradientField + 'static>(
     field: G,
     base: PaperConfig,
 ) -> Result<Box<dyn CloudMethod>> {
-    let steps = positive(spec, "steps", spec.param("steps", field.default_steps())?)?;
-    let iterations = positive(spec, "iterations", spec.param("iterations", 1)?)?;
+    let steps = positive(spec, "steps", field.default_steps())?;
+    let iterations = positive(spec, "iterations", 1)?;
     Ok(Box::new(PaperMethod {
         field: Arc::new(field),
         cfg: PaperConfig {
@@ -110,41 +105,33 @@ fn paper<G: GradientField + 'static>(
 
 /// The point-preserving denoiser for `score` / `psr`, or `None` for other names.
 pub fn build_denoiser(spec: &MethodSpec) -> Result<Option<Box<dyn Denoiser>>> {
-    let w = spec.weights.as_deref();
-    match spec.name.as_str() {
-        "score" => {
-            check_keys(spec)?;
-            Ok(Some(denoiser(
-                spec,
-                ScoreModel::load_default(w, precision(spec)?)?,
-            )?))
-        }
-        "psr" => {
-            check_keys(spec)?;
-            Ok(Some(denoiser(
-                spec,
-                PsrModel::load_default(w, precision(spec)?)?,
-            )?))
-        }
-        _ => Ok(None),
-    }
+    let Some((w, p)) = weights_and_precision(spec)? else {
+        return Ok(None);
+    };
+    Ok(Some(match spec.name.as_str() {
+        "score" => denoiser(spec, ScoreModel::load_default(w, p)?)?,
+        _ => denoiser(spec, PsrModel::load_default(w, p)?)?,
+    }))
 }
 
 /// The published whole-cloud protocol for `score` / `psr`, or `None` for methods that have
 /// none (they run through the engine).
 pub fn build_paper(spec: &MethodSpec) -> Result<Option<Box<dyn CloudMethod>>> {
-    let w = spec.weights.as_deref();
-    match spec.name.as_str() {
-        "score" => {
-            check_keys(spec)?;
-            let m = ScoreModel::load_default(w, precision(spec)?)?;
-            Ok(Some(paper(spec, m, PaperConfig::score())?))
-        }
-        "psr" => {
-            check_keys(spec)?;
-            let m = PsrModel::load_default(w, precision(spec)?)?;
-            Ok(Some(paper(spec, m, PaperConfig::psr())?))
-        }
-        _ => Ok(None),
+    let Some((w, p)) = weights_and_precision(spec)? else {
+        return Ok(None);
+    };
+    Ok(Some(match spec.name.as_str() {
+        "score" => paper(spec, ScoreModel::load_default(w, p)?, PaperConfig::score())?,
+        _ => paper(spec, PsrModel::load_default(w, p)?, PaperConfig::psr())?,
+    }))
+}
+
+/// For `score` / `psr` (after checking the parameter names): the weights file asked for and
+/// the precision; `None` for other methods.
+fn weights_and_precision(spec: &MethodSpec) -> Result<Option<(Option<&Path>, Precision)>> {
+    if !matches!(spec.name.as_str(), "score" | "psr") {
+        return Ok(None);
     }
+    spec.check_keys(KEYS)?;
+    Ok(Some((spec.weights.as_deref(), precision(spec)?)))
 }

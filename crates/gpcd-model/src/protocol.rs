@@ -612,35 +612,16 @@ pub fn kmeans(points: &[Point3], k: usize, seed: u64, iterations: usize) -> Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::backbone::SphereField;
 
-    /// A toy field: pulls points towards the unit sphere (radius 0.5 in the model frame).
-    struct Shrink;
-    impl GradientField for Shrink {
-        type Context = ();
-        fn name(&self) -> &str {
-            "shrink"
-        }
-        fn default_steps(&self) -> u32 {
-            10
-        }
-        fn step_size(&self, _t: u32) -> f32 {
-            0.5
-        }
-        fn prepare(&self, _noisy: &[Point3]) -> Result<()> {
-            Ok(())
-        }
-        fn step(&self, _ctx: &(), cur: &mut [Point3], t: u32) -> Result<()> {
-            let s = self.step_size(t);
-            for p in cur.iter_mut() {
-                let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt().max(1e-6);
-                let f = s * (0.5 - r) / r;
-                for a in 0..3 {
-                    p[a] += f * p[a];
-                }
-            }
-            Ok(())
-        }
-    }
+    /// A toy field: pulls points towards the sphere of radius 0.5 about the model-frame origin.
+    const SHRINK: SphereField = SphereField {
+        name: "shrink",
+        radius: 0.5,
+        steps: 10,
+        step0: 0.5,
+        decay: 1.0,
+    };
 
     fn noisy_sphere(n: usize, seed: u64) -> Vec<Point3> {
         let mut r = Rng::new(seed);
@@ -696,7 +677,7 @@ mod tests {
                 large: None,
             };
             let out = run_paper(
-                &Shrink,
+                &SHRINK,
                 &pts,
                 &cfg,
                 &StepControl::UNLIMITED,
@@ -722,7 +703,7 @@ mod tests {
             deadline: Some(Instant::now()),
             max_steps: None,
         };
-        let out = run_paper(&Shrink, &pts, &cfg, &ctl, &Progress::default()).unwrap();
+        let out = run_paper(&SHRINK, &pts, &cfg, &ctl, &Progress::default()).unwrap();
         assert_eq!(out.report.steps_max, 0);
         for (a, b) in out.points.iter().zip(&pts) {
             for k in 0..3 {
@@ -742,7 +723,7 @@ mod tests {
             large: None,
         };
         let out = run_paper(
-            &Shrink,
+            &SHRINK,
             &pts,
             &cfg,
             &StepControl::UNLIMITED,
@@ -753,7 +734,7 @@ mod tests {
         assert_eq!(out.report.skipped_nonfinite, 1);
         assert!(out.points[499][0].is_nan());
         let e = run_paper(
-            &Shrink,
+            &SHRINK,
             &[[f32::INFINITY; 3]],
             &cfg,
             &StepControl::UNLIMITED,
@@ -786,7 +767,7 @@ mod tests {
         assert_eq!(uniq.len(), 3);
     }
 
-    /// [`Shrink`] declared as trained on seed-centred patches: it pulls each patch towards
+    /// [`SHRINK`] declared as trained on seed-centred patches: it pulls each patch towards
     /// the sphere of radius 0.5 about the patch's centre instead of the frame's origin.
     struct SeedShrink;
     impl GradientField for SeedShrink {
@@ -795,30 +776,30 @@ mod tests {
             "seed-shrink"
         }
         fn default_steps(&self) -> u32 {
-            Shrink.default_steps()
+            SHRINK.default_steps()
         }
         fn step_size(&self, t: u32) -> f32 {
-            Shrink.step_size(t)
+            SHRINK.step_size(t)
         }
         fn prepare(&self, noisy: &[Point3]) -> Result<()> {
-            Shrink.prepare(noisy)
+            SHRINK.prepare(noisy)
         }
         fn step(&self, ctx: &(), cur: &mut [Point3], t: u32) -> Result<()> {
-            Shrink.step(ctx, cur, t)
+            SHRINK.step(ctx, cur, t)
         }
         fn patch_frame(&self) -> PatchFrame {
             PatchFrame::Seed
         }
     }
 
-    /// Shrink's steps on `pts` translated by −`origin`, translated back.
+    /// SHRINK's steps on `pts` translated by −`origin`, translated back.
     fn shrunk_about(pts: &[Point3], origin: Point3, steps: u32) -> Vec<Point3> {
         let mut x: Vec<Point3> = pts
             .iter()
             .map(|p| [p[0] - origin[0], p[1] - origin[1], p[2] - origin[2]])
             .collect();
         for t in 0..steps {
-            Shrink.step(&(), &mut x, t).unwrap();
+            SHRINK.step(&(), &mut x, t).unwrap();
         }
         x.iter()
             .map(|p| [p[0] + origin[0], p[1] + origin[1], p[2] + origin[2]])
@@ -846,7 +827,7 @@ mod tests {
         assert_eq!(done, 10);
         assert!(max_gap(&got, &want) < 1e-5, "{}", max_gap(&got, &want));
         // A cloud-frame field ignores the centre: the same steps about the frame's origin.
-        let (cloud, _) = run_patch(&Shrink, &patch, seed, 10, &StepControl::UNLIMITED).unwrap();
+        let (cloud, _) = run_patch(&SHRINK, &patch, seed, 10, &StepControl::UNLIMITED).unwrap();
         assert!(max_gap(&cloud, &shrunk_about(&patch, [0.0; 3], 10)) < 1e-6);
         assert!(max_gap(&cloud, &want) > 0.1);
         // The engine's tiles are centred on the bounding box of the points they own.
@@ -880,7 +861,7 @@ mod tests {
         let pts = noisy_sphere(5000, 3);
         let c = Normalization::unit_sphere(&pts).unwrap().center;
         let d = FieldDenoiser {
-            field: Arc::new(Shrink),
+            field: Arc::new(SHRINK),
             steps: 10,
             iterations: 1,
             tile: TileSpec {

@@ -410,12 +410,7 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
                 "../shared/data/cgal-meshes not found (set GPCD_SHARED_DIR or cgal = false)",
             )
         })?;
-        let mut entries: Vec<std::path::PathBuf> = std::fs::read_dir(&dir)
-            .map_err(|e| Error::io(&dir, e))?
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "off"))
-            .collect();
-        entries.sort();
+        let entries = gpcd_core::io::files_with_extension(&dir, &["off"])?;
         for p in entries {
             let stem = p
                 .file_stem()

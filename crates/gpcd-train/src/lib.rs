@@ -1,8 +1,12 @@
-//! Training: a compact reverse-mode tape for our layers, parameter sets and Adam, the EMD
+//! # gpcd-train — training, above the inference layer
+//!
+//! Depends on `gpcd-model` (the inference forms it checks against and the weight files it
+//! writes), never the reverse. A compact reverse-mode tape for our layers, Adam, the EMD
 //! (auction + Hungarian), the training data pipeline, procedural shapes and the trainers
 //! (`gpcd train uninet`, `gpcd train backbone`).
 
 pub mod backbones;
+pub mod bench;
 pub mod chamfer;
 pub mod data;
 pub mod emd;

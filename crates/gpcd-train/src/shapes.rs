@@ -193,368 +193,389 @@ fn intersection(a: Sdf, b: Sdf) -> Sdf {
 /// The implicit function of shape `seed` of `family`, and the grid resolution it needs.
 fn implicit(family: Family, seed: u64) -> (Sdf, usize) {
     let mut rng = Rng::stream(seed, family as u64);
+    let rng = &mut rng;
     match family {
-        Family::Blob => {
-            let n = 3 + rng.below(6);
-            let balls: Vec<(Point3, f32, f32)> = (0..n)
-                .map(|_| {
-                    (
-                        rand_point(&mut rng, 0.45),
-                        rand_in(&mut rng, 0.2, 0.45),
-                        rand_in(&mut rng, 0.6, 1.2),
-                    )
-                })
-                .collect();
-            let thr = rand_in(&mut rng, 0.35, 0.6);
+        Family::Blob => blob(rng),
+        Family::Csg => csg(rng),
+        Family::Prism => prism(rng),
+        Family::Thin => thin(rng),
+        Family::Tube => tube(rng),
+        Family::Genus => genus(rng),
+        Family::Frame => frame(rng),
+        Family::Superquadric => superquadric(rng),
+    }
+}
+
+/// The blob family's signed distance and grid resolution.
+fn blob(rng: &mut Rng) -> (Sdf, usize) {
+    let n = 3 + rng.below(6);
+    let balls: Vec<(Point3, f32, f32)> = (0..n)
+        .map(|_| {
             (
-                Box::new(move |p| {
-                    let s: f32 = balls
-                        .iter()
-                        .map(|(c, r, w)| {
-                            let d = sub(p, *c);
-                            w * (-(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) / (r * r)).exp()
-                        })
-                        .sum();
-                    thr - s
-                }),
-                96,
+                rand_point(rng, 0.45),
+                rand_in(rng, 0.2, 0.45),
+                rand_in(rng, 0.6, 1.2),
             )
-        }
-        Family::Csg => {
-            let mut f = rand_primitive(&mut rng, 0.55, 0.15);
-            for _ in 0..2 + rng.below(3) {
-                let g = rand_primitive(&mut rng, 0.4, 0.4);
-                f = match rng.below(5) {
-                    0 | 1 => union(f, g),
-                    2 | 3 => difference(f, g),
-                    _ => intersection(f, union(g, rand_primitive(&mut rng, 0.6, 0.1))),
-                };
-            }
-            (f, 128)
-        }
-        Family::Prism => {
-            // Star polygon in xy, extruded along z, then rotated.
-            let k = 3 + rng.below(6);
-            let (r_out, r_in) = (rand_in(&mut rng, 0.6, 0.8), rand_in(&mut rng, 0.25, 0.55));
-            let phase = rand_in(&mut rng, 0.0, 6.3);
-            let poly: Vec<[f32; 2]> = (0..2 * k)
-                .map(|i| {
-                    let a = phase + i as f32 * std::f32::consts::PI / k as f32;
-                    let r = if i % 2 == 0 { r_out } else { r_in };
-                    [r * a.cos(), r * a.sin()]
+        })
+        .collect();
+    let thr = rand_in(rng, 0.35, 0.6);
+    (
+        Box::new(move |p| {
+            let s: f32 = balls
+                .iter()
+                .map(|(c, r, w)| {
+                    let d = sub(p, *c);
+                    w * (-(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) / (r * r)).exp()
                 })
-                .collect();
-            let h = rand_in(&mut rng, 0.1, 0.4);
-            let rot = rand_rot(&mut rng);
+                .sum();
+            thr - s
+        }),
+        96,
+    )
+}
+
+/// The csg family's signed distance and grid resolution.
+fn csg(rng: &mut Rng) -> (Sdf, usize) {
+    let mut f = rand_primitive(rng, 0.55, 0.15);
+    for _ in 0..2 + rng.below(3) {
+        let g = rand_primitive(rng, 0.4, 0.4);
+        f = match rng.below(5) {
+            0 | 1 => union(f, g),
+            2 | 3 => difference(f, g),
+            _ => intersection(f, union(g, rand_primitive(rng, 0.6, 0.1))),
+        };
+    }
+    (f, 128)
+}
+
+/// The prism family's signed distance and grid resolution.
+fn prism(rng: &mut Rng) -> (Sdf, usize) {
+    // Star polygon in xy, extruded along z, then rotated.
+    let k = 3 + rng.below(6);
+    let (r_out, r_in) = (rand_in(rng, 0.6, 0.8), rand_in(rng, 0.25, 0.55));
+    let phase = rand_in(rng, 0.0, 6.3);
+    let poly: Vec<[f32; 2]> = (0..2 * k)
+        .map(|i| {
+            let a = phase + i as f32 * std::f32::consts::PI / k as f32;
+            let r = if i % 2 == 0 { r_out } else { r_in };
+            [r * a.cos(), r * a.sin()]
+        })
+        .collect();
+    let h = rand_in(rng, 0.1, 0.4);
+    let rot = rand_rot(rng);
+    (
+        Box::new(move |p| {
+            let q = apply(&rot, p);
+            let d2 = sd_polygon(&poly, [q[0], q[1]]);
+            let dz = q[2].abs() - h;
+            len([d2.max(0.0), dz.max(0.0), 0.0]) + d2.max(dz).min(0.0)
+        }),
+        128,
+    )
+}
+
+/// The thin family's signed distance and grid resolution.
+fn thin(rng: &mut Rng) -> (Sdf, usize) {
+    let rot = rand_rot(rng);
+    let t = rand_in(rng, 0.025, 0.05);
+    match rng.below(3) {
+        0 => {
+            let (a, b) = (rand_in(rng, 0.5, 0.8), rand_in(rng, 0.3, 0.8));
+            (Box::new(move |p| sd_box(apply(&rot, p), [a, b, t])), 160)
+        }
+        1 => {
+            // Spherical cap shell.
+            let big = rand_in(rng, 0.6, 1.2);
+            let cut = rand_in(rng, -0.3, 0.4);
             (
                 Box::new(move |p| {
                     let q = apply(&rot, p);
-                    let d2 = sd_polygon(&poly, [q[0], q[1]]);
-                    let dz = q[2].abs() - h;
-                    len([d2.max(0.0), dz.max(0.0), 0.0]) + d2.max(dz).min(0.0)
+                    let c = [0.0, 0.0, -big + 0.6];
+                    let shell = (len(sub(q, c)) - big).abs() - t;
+                    shell.max(cut - q[2]).max(len(q) - 0.95)
+                }),
+                160,
+            )
+        }
+        _ => {
+            // Bent plate: a sector of a cylindrical shell.
+            let big = rand_in(rng, 0.5, 0.9);
+            let half = rand_in(rng, 0.3, 0.7);
+            let open = rand_in(rng, 0.3, 0.9);
+            (
+                Box::new(move |p| {
+                    let q = apply(&rot, p);
+                    let c = [q[0], q[1] + big - 0.3, q[2]];
+                    let shell = ((c[0] * c[0] + c[1] * c[1]).sqrt() - big).abs() - t;
+                    let ang = c[0].atan2(c[1]).abs() - open * big / big.max(1e-3);
+                    shell.max(q[2].abs() - half).max(ang * big)
+                }),
+                160,
+            )
+        }
+    }
+}
+
+/// The tube family's signed distance and grid resolution.
+fn tube(rng: &mut Rng) -> (Sdf, usize) {
+    let r = rand_in(rng, 0.05, 0.12);
+    let kind = rng.below(3);
+    let (p, q) = (2 + rng.below(2), 3 + rng.below(3));
+    let coef: Vec<f32> = (0..9).map(|_| rand_in(rng, -0.3, 0.3)).collect();
+    let n = 240;
+    let curve: Vec<Point3> = (0..n)
+        .map(|i| {
+            let s = i as f32 / n as f32 * std::f32::consts::TAU;
+            match kind {
+                0 => {
+                    // (p, q) torus knot.
+                    let rr = 0.45 + 0.2 * (q as f32 * s).cos();
+                    [
+                        rr * (p as f32 * s).cos(),
+                        rr * (p as f32 * s).sin(),
+                        0.25 * (q as f32 * s).sin(),
+                    ]
+                }
+                1 => [
+                    0.7 * (s).sin(),
+                    0.6 * (2.0 * s + coef[0]).sin(),
+                    0.5 * (3.0 * s + coef[1]).sin(),
+                ],
+                _ => {
+                    let mut v = [0.55 * s.cos(), 0.55 * s.sin(), 0.0];
+                    for h in 0..3 {
+                        let f = (h + 2) as f32 * s;
+                        v[h] += coef[3 * h] * f.cos() + coef[3 * h + 1] * f.sin();
+                    }
+                    v
+                }
+            }
+        })
+        .collect();
+    (
+        Box::new(move |x| {
+            let mut d = f32::INFINITY;
+            for i in 0..curve.len() {
+                let a = curve[i];
+                let b = curve[(i + 1) % curve.len()];
+                // Cheap reject: the segment is short, so its endpoint bounds it.
+                let da = len(sub(x, a));
+                if da - 0.05 > d {
+                    continue;
+                }
+                d = d.min(sd_segment(x, a, b));
+            }
+            d - r
+        }),
+        112,
+    )
+}
+
+/// The genus family's signed distance and grid resolution.
+fn genus(rng: &mut Rng) -> (Sdf, usize) {
+    let rot = rand_rot(rng);
+    match rng.below(3) {
+        0 => {
+            // Perforated plate: a × b holes.
+            let (a, b) = (2 + rng.below(3), 2 + rng.below(3));
+            let t = rand_in(rng, 0.08, 0.15);
+            let hole = rand_in(rng, 0.35, 0.7);
+            (
+                Box::new(move |p| {
+                    let q = apply(&rot, p);
+                    let plate = sd_box(q, [0.8, 0.8, t]);
+                    let (sx, sy) = (1.6 / a as f32, 1.6 / b as f32);
+                    let cx = ((q[0] + 0.8) / sx).floor().clamp(0.0, a as f32 - 1.0);
+                    let cy = ((q[1] + 0.8) / sy).floor().clamp(0.0, b as f32 - 1.0);
+                    let centre = [-0.8 + (cx + 0.5) * sx, -0.8 + (cy + 0.5) * sy];
+                    let rh = 0.5 * hole * sx.min(sy);
+                    let dh = ((q[0] - centre[0]).powi(2) + (q[1] - centre[1]).powi(2)).sqrt() - rh;
+                    plate.max(-dh)
                 }),
                 128,
             )
         }
-        Family::Thin => {
-            let rot = rand_rot(&mut rng);
-            let t = rand_in(&mut rng, 0.025, 0.05);
-            match rng.below(3) {
-                0 => {
-                    let (a, b) = (rand_in(&mut rng, 0.5, 0.8), rand_in(&mut rng, 0.3, 0.8));
-                    (Box::new(move |p| sd_box(apply(&rot, p), [a, b, t])), 160)
-                }
-                1 => {
-                    // Spherical cap shell.
-                    let big = rand_in(&mut rng, 0.6, 1.2);
-                    let cut = rand_in(&mut rng, -0.3, 0.4);
-                    (
-                        Box::new(move |p| {
-                            let q = apply(&rot, p);
-                            let c = [0.0, 0.0, -big + 0.6];
-                            let shell = (len(sub(q, c)) - big).abs() - t;
-                            shell.max(cut - q[2]).max(len(q) - 0.95)
-                        }),
-                        160,
-                    )
-                }
-                _ => {
-                    // Bent plate: a sector of a cylindrical shell.
-                    let big = rand_in(&mut rng, 0.5, 0.9);
-                    let half = rand_in(&mut rng, 0.3, 0.7);
-                    let open = rand_in(&mut rng, 0.3, 0.9);
-                    (
-                        Box::new(move |p| {
-                            let q = apply(&rot, p);
-                            let c = [q[0], q[1] + big - 0.3, q[2]];
-                            let shell = ((c[0] * c[0] + c[1] * c[1]).sqrt() - big).abs() - t;
-                            let ang = c[0].atan2(c[1]).abs() - open * big / big.max(1e-3);
-                            shell.max(q[2].abs() - half).max(ang * big)
-                        }),
-                        160,
-                    )
-                }
-            }
-        }
-        Family::Tube => {
-            let r = rand_in(&mut rng, 0.05, 0.12);
-            let kind = rng.below(3);
-            let (p, q) = (2 + rng.below(2), 3 + rng.below(3));
-            let coef: Vec<f32> = (0..9).map(|_| rand_in(&mut rng, -0.3, 0.3)).collect();
-            let n = 240;
-            let curve: Vec<Point3> = (0..n)
-                .map(|i| {
-                    let s = i as f32 / n as f32 * std::f32::consts::TAU;
-                    match kind {
-                        0 => {
-                            // (p, q) torus knot.
-                            let rr = 0.45 + 0.2 * (q as f32 * s).cos();
-                            [
-                                rr * (p as f32 * s).cos(),
-                                rr * (p as f32 * s).sin(),
-                                0.25 * (q as f32 * s).sin(),
-                            ]
-                        }
-                        1 => [
-                            0.7 * (s).sin(),
-                            0.6 * (2.0 * s + coef[0]).sin(),
-                            0.5 * (3.0 * s + coef[1]).sin(),
-                        ],
-                        _ => {
-                            let mut v = [0.55 * s.cos(), 0.55 * s.sin(), 0.0];
-                            for h in 0..3 {
-                                let f = (h + 2) as f32 * s;
-                                v[h] += coef[3 * h] * f.cos() + coef[3 * h + 1] * f.sin();
-                            }
-                            v
-                        }
-                    }
-                })
-                .collect();
+        1 => {
+            // Rod lattice in a cube (genus grows with the grid).
+            let m = 2 + rng.below(2);
+            let rad = rand_in(rng, 0.05, 0.09);
             (
-                Box::new(move |x| {
-                    let mut d = f32::INFINITY;
-                    for i in 0..curve.len() {
-                        let a = curve[i];
-                        let b = curve[(i + 1) % curve.len()];
-                        // Cheap reject: the segment is short, so its endpoint bounds it.
-                        let da = len(sub(x, a));
-                        if da - 0.05 > d {
-                            continue;
-                        }
-                        d = d.min(sd_segment(x, a, b));
-                    }
-                    d - r
+                Box::new(move |p| {
+                    let q = apply(&rot, p);
+                    let s = 1.2 / m as f32;
+                    let snap = |v: f32| {
+                        let c = ((v + 0.6) / s).round().clamp(0.0, m as f32);
+                        -0.6 + c * s
+                    };
+                    let (gx, gy, gz) = (snap(q[0]), snap(q[1]), snap(q[2]));
+                    let dx = ((q[1] - gy).powi(2) + (q[2] - gz).powi(2)).sqrt();
+                    let dy = ((q[0] - gx).powi(2) + (q[2] - gz).powi(2)).sqrt();
+                    let dz = ((q[0] - gx).powi(2) + (q[1] - gy).powi(2)).sqrt();
+                    let rods = dx.min(dy).min(dz) - rad;
+                    rods.max(sd_box(q, [0.6 + rad, 0.6 + rad, 0.6 + rad]))
                 }),
-                112,
+                128,
             )
         }
-        Family::Genus => {
-            let rot = rand_rot(&mut rng);
-            match rng.below(3) {
-                0 => {
-                    // Perforated plate: a × b holes.
-                    let (a, b) = (2 + rng.below(3), 2 + rng.below(3));
-                    let t = rand_in(&mut rng, 0.08, 0.15);
-                    let hole = rand_in(&mut rng, 0.35, 0.7);
-                    (
-                        Box::new(move |p| {
-                            let q = apply(&rot, p);
-                            let plate = sd_box(q, [0.8, 0.8, t]);
-                            let (sx, sy) = (1.6 / a as f32, 1.6 / b as f32);
-                            let cx = ((q[0] + 0.8) / sx).floor().clamp(0.0, a as f32 - 1.0);
-                            let cy = ((q[1] + 0.8) / sy).floor().clamp(0.0, b as f32 - 1.0);
-                            let centre = [-0.8 + (cx + 0.5) * sx, -0.8 + (cy + 0.5) * sy];
-                            let rh = 0.5 * hole * sx.min(sy);
-                            let dh = ((q[0] - centre[0]).powi(2) + (q[1] - centre[1]).powi(2))
-                                .sqrt()
-                                - rh;
-                            plate.max(-dh)
-                        }),
-                        128,
-                    )
-                }
-                1 => {
-                    // Rod lattice in a cube (genus grows with the grid).
-                    let m = 2 + rng.below(2);
-                    let rad = rand_in(&mut rng, 0.05, 0.09);
-                    (
-                        Box::new(move |p| {
-                            let q = apply(&rot, p);
-                            let s = 1.2 / m as f32;
-                            let snap = |v: f32| {
-                                let c = ((v + 0.6) / s).round().clamp(0.0, m as f32);
-                                -0.6 + c * s
-                            };
-                            let (gx, gy, gz) = (snap(q[0]), snap(q[1]), snap(q[2]));
-                            let dx = ((q[1] - gy).powi(2) + (q[2] - gz).powi(2)).sqrt();
-                            let dy = ((q[0] - gx).powi(2) + (q[2] - gz).powi(2)).sqrt();
-                            let dz = ((q[0] - gx).powi(2) + (q[1] - gy).powi(2)).sqrt();
-                            let rods = dx.min(dy).min(dz) - rad;
-                            rods.max(sd_box(q, [0.6 + rad, 0.6 + rad, 0.6 + rad]))
-                        }),
-                        128,
-                    )
-                }
-                _ => {
-                    // A chain of linked tori.
-                    let n = 3 + rng.below(3);
-                    let big = 0.9 / n as f32 + 0.08;
-                    let small = rand_in(&mut rng, 0.04, 0.07);
-                    (
-                        Box::new(move |p| {
-                            let q = apply(&rot, p);
-                            let mut d = f32::INFINITY;
-                            for i in 0..n {
-                                let x0 =
-                                    -0.85 + big + i as f32 * (1.7 - 2.0 * big) / (n - 1) as f32;
-                                let l = [q[0] - x0, q[1], q[2]];
-                                let l = if i % 2 == 0 { l } else { [l[0], l[2], l[1]] };
-                                d = d.min(sd_torus_z(l, big, small));
-                            }
-                            d
-                        }),
-                        128,
-                    )
-                }
-            }
-        }
-        Family::Frame => {
-            let rot = rand_rot(&mut rng);
-            let r = rand_in(&mut rng, 0.015, 0.045);
-            let mut rods: Vec<(Point3, Point3)> = Vec::new();
-            let mut plates: Vec<(Point3, Point3)> = Vec::new();
-            match rng.below(3) {
-                0 | 1 => {
-                    // A table / stool (variant 0) or a chair (1): a top plate on 3–4 legs,
-                    // rungs between the legs, a chair's back of two uprights and rails.
-                    let chair = rng.below(2) == 1;
-                    let (a, b) = (rand_in(&mut rng, 0.25, 0.5), rand_in(&mut rng, 0.2, 0.45));
-                    let t = rand_in(&mut rng, 0.015, 0.04);
-                    let top = rand_in(&mut rng, -0.1, 0.25);
-                    let foot = -0.55;
-                    plates.push(([0.0, 0.0, top], [a, b, t]));
-                    let inset = rand_in(&mut rng, 0.0, 0.5) * r + r;
-                    let splay = rand_in(&mut rng, 0.0, 0.08);
-                    let legs: Vec<[f32; 2]> = if !chair && rng.below(3) == 0 {
-                        (0..3)
-                            .map(|i| {
-                                let ang = i as f32 * std::f32::consts::TAU / 3.0;
-                                [0.9 * a.min(b) * ang.cos(), 0.9 * a.min(b) * ang.sin()]
-                            })
-                            .collect()
-                    } else {
-                        vec![[-a, -b], [a, -b], [a, b], [-a, b]]
-                            .into_iter()
-                            .map(|[x, y]| [x - x.signum() * inset, y - y.signum() * inset])
-                            .collect()
-                    };
-                    let foot_of = |l: [f32; 2]| {
-                        [l[0] * (1.0 + splay * 4.0), l[1] * (1.0 + splay * 4.0), foot]
-                    };
-                    for &l in &legs {
-                        rods.push(([l[0], l[1], top], foot_of(l)));
-                    }
-                    let rung_z = rand_in(&mut rng, 0.3, 0.7);
-                    if rng.below(3) > 0 {
-                        for i in 0..legs.len() {
-                            let (p, q) = (legs[i], legs[(i + 1) % legs.len()]);
-                            let at = |l: [f32; 2]| {
-                                let f = foot_of(l);
-                                let w = rung_z;
-                                [
-                                    l[0] * (1.0 - w) + f[0] * w,
-                                    l[1] * (1.0 - w) + f[1] * w,
-                                    top * (1.0 - w) + foot * w,
-                                ]
-                            };
-                            rods.push((at(p), at(q)));
-                        }
-                    }
-                    if chair {
-                        let high = top + rand_in(&mut rng, 0.3, 0.5);
-                        let (bl, br) = (legs[3], legs[2]);
-                        rods.push(([bl[0], bl[1], top], [bl[0], bl[1], high]));
-                        rods.push(([br[0], br[1], top], [br[0], br[1], high]));
-                        let rails = 1 + rng.below(3);
-                        for k in 0..rails {
-                            let z = high - k as f32 * (high - top) / (rails + 1) as f32;
-                            rods.push(([bl[0], bl[1], z], [br[0], br[1], z]));
-                        }
-                    }
-                }
-                _ => {
-                    if rng.below(2) == 0 {
-                        // A ladder: two rails and rungs.
-                        let w = rand_in(&mut rng, 0.15, 0.3);
-                        let rungs = 3 + rng.below(4);
-                        rods.push(([-w, 0.0, -0.6], [-w, 0.0, 0.6]));
-                        rods.push(([w, 0.0, -0.6], [w, 0.0, 0.6]));
-                        for k in 0..rungs {
-                            let z = -0.5 + k as f32 * 1.0 / (rungs - 1) as f32;
-                            rods.push(([-w, 0.0, z], [w, 0.0, z]));
-                        }
-                    } else {
-                        // A box with one or two bent rod handles.
-                        let h = [
-                            rand_in(&mut rng, 0.2, 0.45),
-                            rand_in(&mut rng, 0.15, 0.35),
-                            rand_in(&mut rng, 0.1, 0.3),
-                        ];
-                        plates.push(([0.0; 3], h));
-                        let lift = rand_in(&mut rng, 0.08, 0.2);
-                        for side in 0..1 + rng.below(2) {
-                            let sx = if side == 0 { 1.0 } else { -1.0 };
-                            let x = sx * h[0];
-                            let (y0, y1) = (-0.6 * h[1], 0.6 * h[1]);
-                            let out = x + sx * lift;
-                            rods.push(([x, y0, 0.0], [out, y0, 0.0]));
-                            rods.push(([out, y0, 0.0], [out, y1, 0.0]));
-                            rods.push(([out, y1, 0.0], [x, y1, 0.0]));
-                        }
-                    }
-                }
-            }
+        _ => {
+            // A chain of linked tori.
+            let n = 3 + rng.below(3);
+            let big = 0.9 / n as f32 + 0.08;
+            let small = rand_in(rng, 0.04, 0.07);
             (
                 Box::new(move |p| {
                     let q = apply(&rot, p);
                     let mut d = f32::INFINITY;
-                    for &(c, h) in &plates {
-                        d = d.min(sd_box(sub(q, c), h));
-                    }
-                    for &(a, b) in &rods {
-                        d = d.min(sd_segment(q, a, b) - r);
+                    for i in 0..n {
+                        let x0 = -0.85 + big + i as f32 * (1.7 - 2.0 * big) / (n - 1) as f32;
+                        let l = [q[0] - x0, q[1], q[2]];
+                        let l = if i % 2 == 0 { l } else { [l[0], l[2], l[1]] };
+                        d = d.min(sd_torus_z(l, big, small));
                     }
                     d
                 }),
-                // Rods down to r = 0.015 need cells of ≈ r/2 across ([−1, 1]³ / 256 ≈ 0.008).
-                256,
-            )
-        }
-        Family::Superquadric => {
-            let (e1, e2) = (rand_in(&mut rng, 0.25, 1.6), rand_in(&mut rng, 0.25, 1.6));
-            let ax = [
-                rand_in(&mut rng, 0.4, 0.85),
-                rand_in(&mut rng, 0.4, 0.85),
-                rand_in(&mut rng, 0.4, 0.85),
-            ];
-            let rot = rand_rot(&mut rng);
-            (
-                Box::new(move |p| {
-                    let q = apply(&rot, p);
-                    let (x, y, z) = (
-                        (q[0] / ax[0]).abs(),
-                        (q[1] / ax[1]).abs(),
-                        (q[2] / ax[2]).abs(),
-                    );
-                    let xy = (x.powf(2.0 / e2) + y.powf(2.0 / e2)).powf(e2 / e1);
-                    // Raise the inside-outside function to e1/2 so it grows like a distance.
-                    (xy + z.powf(2.0 / e1)).powf(e1 / 2.0) - 1.0
-                }),
-                112,
+                128,
             )
         }
     }
+}
+
+/// The frame family's signed distance and grid resolution.
+fn frame(rng: &mut Rng) -> (Sdf, usize) {
+    let rot = rand_rot(rng);
+    let r = rand_in(rng, 0.015, 0.045);
+    let mut rods: Vec<(Point3, Point3)> = Vec::new();
+    let mut plates: Vec<(Point3, Point3)> = Vec::new();
+    match rng.below(3) {
+        0 | 1 => {
+            // A table / stool (variant 0) or a chair (1): a top plate on 3–4 legs,
+            // rungs between the legs, a chair's back of two uprights and rails.
+            let chair = rng.below(2) == 1;
+            let (a, b) = (rand_in(rng, 0.25, 0.5), rand_in(rng, 0.2, 0.45));
+            let t = rand_in(rng, 0.015, 0.04);
+            let top = rand_in(rng, -0.1, 0.25);
+            let foot = -0.55;
+            plates.push(([0.0, 0.0, top], [a, b, t]));
+            let inset = rand_in(rng, 0.0, 0.5) * r + r;
+            let splay = rand_in(rng, 0.0, 0.08);
+            let legs: Vec<[f32; 2]> = if !chair && rng.below(3) == 0 {
+                (0..3)
+                    .map(|i| {
+                        let ang = i as f32 * std::f32::consts::TAU / 3.0;
+                        [0.9 * a.min(b) * ang.cos(), 0.9 * a.min(b) * ang.sin()]
+                    })
+                    .collect()
+            } else {
+                vec![[-a, -b], [a, -b], [a, b], [-a, b]]
+                    .into_iter()
+                    .map(|[x, y]| [x - x.signum() * inset, y - y.signum() * inset])
+                    .collect()
+            };
+            let foot_of =
+                |l: [f32; 2]| [l[0] * (1.0 + splay * 4.0), l[1] * (1.0 + splay * 4.0), foot];
+            for &l in &legs {
+                rods.push(([l[0], l[1], top], foot_of(l)));
+            }
+            let rung_z = rand_in(rng, 0.3, 0.7);
+            if rng.below(3) > 0 {
+                for i in 0..legs.len() {
+                    let (p, q) = (legs[i], legs[(i + 1) % legs.len()]);
+                    let at = |l: [f32; 2]| {
+                        let f = foot_of(l);
+                        let w = rung_z;
+                        [
+                            l[0] * (1.0 - w) + f[0] * w,
+                            l[1] * (1.0 - w) + f[1] * w,
+                            top * (1.0 - w) + foot * w,
+                        ]
+                    };
+                    rods.push((at(p), at(q)));
+                }
+            }
+            if chair {
+                let high = top + rand_in(rng, 0.3, 0.5);
+                let (bl, br) = (legs[3], legs[2]);
+                rods.push(([bl[0], bl[1], top], [bl[0], bl[1], high]));
+                rods.push(([br[0], br[1], top], [br[0], br[1], high]));
+                let rails = 1 + rng.below(3);
+                for k in 0..rails {
+                    let z = high - k as f32 * (high - top) / (rails + 1) as f32;
+                    rods.push(([bl[0], bl[1], z], [br[0], br[1], z]));
+                }
+            }
+        }
+        _ => {
+            if rng.below(2) == 0 {
+                // A ladder: two rails and rungs.
+                let w = rand_in(rng, 0.15, 0.3);
+                let rungs = 3 + rng.below(4);
+                rods.push(([-w, 0.0, -0.6], [-w, 0.0, 0.6]));
+                rods.push(([w, 0.0, -0.6], [w, 0.0, 0.6]));
+                for k in 0..rungs {
+                    let z = -0.5 + k as f32 * 1.0 / (rungs - 1) as f32;
+                    rods.push(([-w, 0.0, z], [w, 0.0, z]));
+                }
+            } else {
+                // A box with one or two bent rod handles.
+                let h = [
+                    rand_in(rng, 0.2, 0.45),
+                    rand_in(rng, 0.15, 0.35),
+                    rand_in(rng, 0.1, 0.3),
+                ];
+                plates.push(([0.0; 3], h));
+                let lift = rand_in(rng, 0.08, 0.2);
+                for side in 0..1 + rng.below(2) {
+                    let sx = if side == 0 { 1.0 } else { -1.0 };
+                    let x = sx * h[0];
+                    let (y0, y1) = (-0.6 * h[1], 0.6 * h[1]);
+                    let out = x + sx * lift;
+                    rods.push(([x, y0, 0.0], [out, y0, 0.0]));
+                    rods.push(([out, y0, 0.0], [out, y1, 0.0]));
+                    rods.push(([out, y1, 0.0], [x, y1, 0.0]));
+                }
+            }
+        }
+    }
+    (
+        Box::new(move |p| {
+            let q = apply(&rot, p);
+            let mut d = f32::INFINITY;
+            for &(c, h) in &plates {
+                d = d.min(sd_box(sub(q, c), h));
+            }
+            for &(a, b) in &rods {
+                d = d.min(sd_segment(q, a, b) - r);
+            }
+            d
+        }),
+        // Rods down to r = 0.015 need cells of ≈ r/2 across ([−1, 1]³ / 256 ≈ 0.008).
+        256,
+    )
+}
+
+/// The superquadric family's signed distance and grid resolution.
+fn superquadric(rng: &mut Rng) -> (Sdf, usize) {
+    let (e1, e2) = (rand_in(rng, 0.25, 1.6), rand_in(rng, 0.25, 1.6));
+    let ax = [
+        rand_in(rng, 0.4, 0.85),
+        rand_in(rng, 0.4, 0.85),
+        rand_in(rng, 0.4, 0.85),
+    ];
+    let rot = rand_rot(rng);
+    (
+        Box::new(move |p| {
+            let q = apply(&rot, p);
+            let (x, y, z) = (
+                (q[0] / ax[0]).abs(),
+                (q[1] / ax[1]).abs(),
+                (q[2] / ax[2]).abs(),
+            );
+            let xy = (x.powf(2.0 / e2) + y.powf(2.0 / e2)).powf(e2 / e1);
+            // Raise the inside-outside function to e1/2 so it grows like a distance.
+            (xy + z.powf(2.0 / e1)).powf(e1 / 2.0) - 1.0
+        }),
+        112,
+    )
 }
 
 /// Signed distance to a simple polygon in the plane (negative inside).

@@ -558,7 +558,7 @@ mod tests {
     use super::*;
     use crate::data::CleanCloud;
     use crate::trainer::RunFiles;
-    use gpcd_model::gpcdpp::tests::LaplacianField;
+    use gpcd_model::backbone::LaplacianField;
 
     fn fib_sphere(n: usize) -> Vec<Point3> {
         (0..n)

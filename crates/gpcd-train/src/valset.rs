@@ -94,7 +94,9 @@ fn mkdir(d: &Path) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gpcd_core::geometry::dist2;
     use gpcd_core::geometry::primitives;
+    use gpcd_core::io::read_cloud;
 
     #[test]
     fn writes_only_held_out_shapes_in_the_bench_layout() {
@@ -112,26 +114,23 @@ mod tests {
         assert_eq!(stems, vec!["proc-b".to_string()]);
         assert!(gpcd_core::io::dataset::is_validation_set(&dir));
         assert!(!dir.join("PUNet/meshes/test/proc-a.off").exists());
-        let gt =
-            gpcd_core::io::read_cloud(&dir.join("PUNet/pointclouds/test/400_poisson/proc-b.xyz"))
-                .unwrap();
+        let read = |rel: &str| read_cloud(&dir.join(rel)).unwrap();
+        let gt = read("PUNet/pointclouds/test/400_poisson/proc-b.xyz");
         assert_eq!(gt.len(), 400);
         // Unit-sphere frame of the mesh: the radius-3 sphere is scaled down to radius ≈ 1.
         let rmax = gt
             .xyz
             .iter()
-            .map(|p| gpcd_core::geometry::dist2(*p, [0.0; 3]).sqrt())
+            .map(|p| dist2(*p, [0.0; 3]).sqrt())
             .fold(0.0f32, f32::max);
         assert!((0.9..=1.001).contains(&rmax), "{rmax}");
-        let noisy =
-            gpcd_core::io::read_cloud(&dir.join("examples/PUNet_400_poisson_0.02/proc-b.xyz"))
-                .unwrap();
+        let noisy = read("examples/PUNet_400_poisson_0.02/proc-b.xyz");
         assert_eq!(noisy.len(), 400);
         let moved = gt
             .xyz
             .iter()
             .zip(&noisy.xyz)
-            .map(|(a, b)| gpcd_core::geometry::dist2(*a, *b).sqrt() as f64)
+            .map(|(a, b)| dist2(*a, *b).sqrt() as f64)
             .sum::<f64>()
             / 400.0;
         // Mean displacement of 3-D Gaussian noise with σ = 0.02: 0.02·√(8/π) ≈ 0.032.

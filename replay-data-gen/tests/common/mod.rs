@@ -2,7 +2,7 @@
 //! without noise.
 #![allow(dead_code)]
 
-use gpcd::geometry::TriMesh;
+use gpcd_core::geometry::TriMesh;
 use replay_data_gen::material::Material;
 use replay_data_gen::noise::NoiseSpec;
 use replay_data_gen::scene::shapes::transformed;

@@ -195,6 +195,22 @@ pub fn noisy_torus(n: usize, seed: u64) -> Vec<Point3> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn noisy_torus_is_deterministic_and_on_the_torus() {
+        let a = noisy_torus(2000, 3);
+        assert_eq!(a, noisy_torus(2000, 3));
+        // Distance to the tube centre circle ≈ 0.4 ± noise.
+        let mean: f64 = a
+            .iter()
+            .map(|p| {
+                let rho = ((p[0] * p[0] + p[1] * p[1]) as f64).sqrt();
+                ((rho - 1.0).powi(2) + (p[2] as f64).powi(2)).sqrt()
+            })
+            .sum::<f64>()
+            / a.len() as f64;
+        assert!((mean - 0.4).abs() < 0.01, "{mean}");
+    }
+
     use super::*;
 
     #[test]

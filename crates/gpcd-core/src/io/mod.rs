@@ -32,7 +32,7 @@ pub mod xyz;
 
 use crate::error::{Error, Result};
 use crate::geometry::{PointCloud, TriMesh};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 /// Point-cloud formats by extension, as listed in errors.
 pub const CLOUD_EXTENSIONS: &str = ".xyz, .txt, .ply, .pcd, .npy";
@@ -178,6 +178,23 @@ pub fn write_mesh(path: &Path, mesh: &TriMesh) -> Result<()> {
         }
         .map_err(|e| Error::io(path, e))
     })
+}
+
+/// The plain files directly inside `dir` whose extension is one of `extensions` (compared
+/// without regard to case), sorted by path. Entries that cannot be read are skipped.
+pub fn files_with_extension(dir: &Path, extensions: &[&str]) -> Result<Vec<PathBuf>> {
+    let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| {
+            p.extension()
+                .and_then(|e| e.to_str())
+                .is_some_and(|e| extensions.iter().any(|x| e.eq_ignore_ascii_case(x)))
+                && p.is_file()
+        })
+        .collect();
+    files.sort();
+    Ok(files)
 }
 
 #[cfg(test)]

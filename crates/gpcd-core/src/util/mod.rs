@@ -5,5 +5,6 @@ pub mod heap;
 pub mod paths;
 pub mod progress;
 pub mod rng;
+pub mod timing;
 
 pub use rng::Rng;
