@@ -46,6 +46,15 @@ impl SensorClass {
         (b * a) as usize
     }
 
+    /// One line on the class (for `--help`).
+    pub fn describe(self) -> &'static str {
+        match self {
+            SensorClass::Vlp16 => "Velodyne VLP-16: 16 beams over −15°…+15°, 28 800 points",
+            SensorClass::Hdl32e => "Velodyne HDL-32E: 32 beams over −30.67°…+10.67°, 69 440 points",
+            SensorClass::Hdl64e => "Velodyne HDL-64E: 64 beams over −24.9°…+2°, 131 072 points",
+        }
+    }
+
     /// Short name (`vlp16`, `hdl32e`, `hdl64e`).
     pub fn name(self) -> &'static str {
         match self {

@@ -67,6 +67,8 @@ pub trait Named: Copy + Send + Sync + 'static {
     fn all() -> &'static [Self];
     /// The command-line spelling.
     fn name(self) -> &'static str;
+    /// One line for `--help`.
+    fn describe(self) -> &'static str;
 }
 
 /// `Named` for library enums that have `ALL` and `name()`.
@@ -78,6 +80,9 @@ macro_rules! named_enums {
             }
             fn name(self) -> &'static str {
                 <$t>::name(self)
+            }
+            fn describe(self) -> &'static str {
+                <$t>::describe(self)
             }
         }
     )*};
@@ -93,7 +98,10 @@ named_enums!(gpcd::las::batch::OutputFormat);
 /// The clap value parser of a [`Named`] enum: `#[arg(value_parser = named::<NoiseKind>())]`.
 pub fn named<T: Named>() -> impl clap::builder::TypedValueParser<Value = T> {
     use clap::builder::TypedValueParser;
-    clap::builder::PossibleValuesParser::new(T::all().iter().map(|v| v.name())).map(|s| {
+    let values = T::all()
+        .iter()
+        .map(|v| clap::builder::PossibleValue::new(v.name()).help(v.describe()));
+    clap::builder::PossibleValuesParser::new(values).map(|s| {
         *T::all()
             .iter()
             .find(|v| v.name() == s)

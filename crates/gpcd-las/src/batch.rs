@@ -32,6 +32,15 @@ impl OutputFormat {
     /// Every format, in the order `--help` lists them.
     pub const ALL: [OutputFormat; 3] = [OutputFormat::Same, OutputFormat::Las, OutputFormat::Laz];
 
+    /// One line on the format (for `--help`).
+    pub fn describe(self) -> &'static str {
+        match self {
+            OutputFormat::Same => "each output as its input",
+            OutputFormat::Las => "every output uncompressed",
+            OutputFormat::Laz => "every output compressed",
+        }
+    }
+
     /// `same`, `las` or `laz`.
     pub fn name(self) -> &'static str {
         match self {

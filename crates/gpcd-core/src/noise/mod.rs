@@ -42,6 +42,20 @@ impl NoiseKind {
         NoiseKind::Uniform,
     ];
 
+    /// One line on what the kind does (for `--help`).
+    pub fn describe(self) -> &'static str {
+        match self {
+            NoiseKind::Gaussian => "each coordinate ~ N(0, s²)",
+            NoiseKind::Laplace => "each coordinate ~ Laplace(0, s)",
+            NoiseKind::Discrete => {
+                "±s along one axis with probability 0.1 each (six moves), no move with probability 0.4"
+            }
+            NoiseKind::Anisotropic => "N(0, Σ), Σ = s²·[[1, −½, −¼], [−½, 1, −¼], [−¼, −¼, 1]]",
+            NoiseKind::Unidirectional => "N(0, s²) along x only",
+            NoiseKind::Uniform => "uniform in the ball of radius s",
+        }
+    }
+
     /// The command-line and file-name spelling (`gaussian`, `laplace`, …).
     pub fn name(self) -> &'static str {
         match self {
