@@ -3,7 +3,9 @@
 
 1. Crates: each workspace crate may depend only on crates below it in LAYERS (its
    Cargo.toml [dependencies] and every `gpcd_*::` / `replay_data_gen::` path in its sources).
-2. Files: no import circle between the files of a crate. An edge A -> B is a path in A
+2. Binary-only crates: clap and anyhow appear in no library source (the `gpcd` binary's
+   src/main.rs and src/cli/, and replay-data-gen's, are the only places).
+3. Files: no import circle between the files of a crate. An edge A -> B is a path in A
    (`crate::…`, `super::…`, `self::…`, or a `use` of a sibling module) that names an item
    of file B; `mod` declarations and a parent's `pub use child::…` re-exports do not count
    (the parent owns the child; a re-export names it, it does not use it).
@@ -37,7 +39,9 @@ def files_of(crate):
                 continue
             p = os.path.join(dp, f)
             rel = os.path.relpath(p, base)[:-3].split(os.sep)
-            if rel[-1] in ("mod", "lib", "main"):
+            if rel == ["main"]:
+                rel = ["<main>"]  # the binary target: its own root beside lib.rs
+            elif rel[-1] in ("mod", "lib"):
                 rel = rel[:-1]
             out[tuple(rel)] = p
     return out
@@ -65,6 +69,15 @@ for crate in LAYERS:
             dep = m.group(1).replace('_', '-')
             if dep in RANK and dep != crate and (RANK[dep] >= RANK[crate] or any({crate, dep} <= s for s in SIBLINGS)):
                 errors.append(f"{os.path.relpath(path, ROOT)} uses {dep} (not below {crate})")
+
+# binary-only crates stay out of library code
+for crate in LAYERS:
+    for mod, path in files_of(crate).items():
+        if crate in ("gpcd", "replay-data-gen") and mod[:1] in (("<main>",), ("cli",)):
+            continue
+        for m in re.finditer(r'\b(clap|anyhow)::', strip_comments(open(path).read())):
+            errors.append(f"{os.path.relpath(path, ROOT)} uses {m.group(1)} (binaries only)")
+            break
 
 # 2. file-level cycles inside each crate
 def resolve(mods, segs):
@@ -104,7 +117,8 @@ for crate in LAYERS:
                 paths.append(s.strip())
         paths += re.findall(r'\b(?:crate|super|self)(?:::\w+)+', body)
         for p in paths:
-            segs = [x for x in re.split(r'::', p) if x]
+            p = re.sub(r'\s+as\s+\w+\s*$', '', p.strip())
+            segs = [x.strip() for x in re.split(r'::', p) if x.strip()]
             if not segs:
                 continue
             if segs[0] == 'crate':
