@@ -28,6 +28,7 @@ pub mod replay;
 pub mod scene;
 pub mod sensor;
 pub mod sim;
+pub mod split;
 pub mod trajectory;
 pub mod writers;
 
@@ -48,6 +49,18 @@ pub fn simulate(
     frames: usize,
     seed: u64,
 ) -> Result<Vec<gpcd_core::io::frame::Frame>> {
-    let (_, scans) = simulate_scans(scene, sensor, frames, seed)?;
+    simulate_in(scene, sensor, frames, seed, sim::OutputFrame::World)
+}
+
+/// [`simulate`] with the points in `output_frame` ([`sim::OutputFrame::Sensor`]: each
+/// frame in its sensor's body frame, as a driver publishes it).
+pub fn simulate_in(
+    scene: &str,
+    sensor: &str,
+    frames: usize,
+    seed: u64,
+    output_frame: sim::OutputFrame,
+) -> Result<Vec<gpcd_core::io::frame::Frame>> {
+    let (_, scans) = sim::simulate_scans_in(scene, sensor, frames, seed, output_frame)?;
     Ok(scans.iter().map(frame::scan_to_frame).collect())
 }

@@ -225,6 +225,25 @@ impl SensorSpec {
         SensorSpec::parse(&text, p)
     }
 
+    /// This preset with its range noise set to about `sigma_m` metres (1σ along the ray):
+    /// the per-ray Gaussian of LiDAR and ToF presets (an error table is dropped), or for a
+    /// structured-light camera the disparity noise that gives `sigma_m` at 2 m
+    /// (σ_range ≈ range² · σ_disparity / (focal · baseline)). Bias and the other effects stay.
+    pub fn with_range_sigma(mut self, sigma_m: f64) -> SensorSpec {
+        match (&mut self.structured_light, &self.camera) {
+            (Some(sl), Some(cam)) => {
+                let (fx, _) = SensorSpec::focal_px(cam);
+                let per_px = 2.0f64 * 2.0 / (fx * sl.baseline);
+                sl.disparity_sigma_px = sigma_m / per_px;
+            }
+            _ => {
+                self.noise.sigma = sigma_m;
+                self.noise.error_table.clear();
+            }
+        }
+        self
+    }
+
     /// Checks that the section for `kind` exists and every parameter is in range.
     pub fn validate(&self) -> Result<()> {
         let what = format!("sensor {:?}", self.name);

@@ -548,13 +548,24 @@ pub fn simulate_scans(
     frames: usize,
     seed: u64,
 ) -> Result<(Scene, Vec<Scan>)> {
+    simulate_scans_in(scene, sensor, frames, seed, OutputFrame::World)
+}
+
+/// [`simulate_scans`] with the points in `output_frame`.
+pub fn simulate_scans_in(
+    scene: &str,
+    sensor: &str,
+    frames: usize,
+    seed: u64,
+    output_frame: OutputFrame,
+) -> Result<(Scene, Vec<Scan>)> {
     let spec = crate::scene::SceneSpec::load(scene)?;
     let built = spec.build(seed)?;
     let sensor = SensorSpec::load(sensor)?;
     let opts = SimOptions {
         seed,
         start_ns: DEFAULT_START_NS,
-        output_frame: OutputFrame::World,
+        output_frame,
         trajectory: spec.default_trajectory(),
     };
     let scans = {

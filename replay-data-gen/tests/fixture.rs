@@ -7,7 +7,14 @@ fn committed_fixture_matches_a_fresh_simulation() {
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/fixtures/replay");
     let stored = replay_data_gen::load_frames(&dir).unwrap();
     assert_eq!(stored.len(), 3);
-    let fresh = replay_data_gen::simulate("street-small", "vlp16", 3, 7).unwrap();
+    let fresh = replay_data_gen::simulate_in(
+        "street-small",
+        "vlp16",
+        3,
+        7,
+        replay_data_gen::sim::OutputFrame::Sensor,
+    )
+    .unwrap();
     for (i, (a, b)) in stored.iter().zip(&fresh).enumerate() {
         assert_eq!(a.seq, i as u64 + 1);
         assert_eq!(

@@ -14,6 +14,41 @@ pub fn load_cloud(path: &Path, role: &str) -> anyhow::Result<PointCloud> {
     Ok(cloud)
 }
 
+/// Reads a cloud that may hold non-finite points (NaN/inf: organised clouds' missing
+/// returns), rejecting an empty one and one with no finite point.
+pub fn load_cloud_with_gaps(path: &Path, role: &str) -> anyhow::Result<PointCloud> {
+    let cloud = gpcd::io::read_cloud(path)?;
+    let what = format!("{} ({role})", path.display());
+    if cloud.is_empty() {
+        bail!("{what} has no points");
+    }
+    if !cloud.xyz.iter().any(|p| p.iter().all(|c| c.is_finite())) {
+        bail!("{what}: none of its {} points is finite", cloud.len());
+    }
+    Ok(cloud)
+}
+
+/// The range-image grid a cloud declares: organised (PCD `HEIGHT > 1`), else a `ring`
+/// attribute; sensor at the origin.
+pub fn cloud_grid(cloud: &PointCloud) -> Option<gpcd::geometry::GridLayout> {
+    use gpcd::geometry::GridLayout;
+    if let Some((h, w)) = cloud.organised {
+        return GridLayout::for_frame(&cloud.xyz, h, w, None, [0.0; 3]);
+    }
+    let ring = cloud.attribute("ring")?;
+    let rings: Vec<u32> = (0..ring.len())
+        .map(|i| {
+            let v = ring.get_f64(i);
+            if v.is_finite() && v >= 0.0 && v < u32::MAX as f64 {
+                v as u32
+            } else {
+                u32::MAX
+            }
+        })
+        .collect();
+    GridLayout::from_rings(&cloud.xyz, &rings, [0.0; 3])
+}
+
 /// Reads a mesh and rejects one without faces, with NaN/inf vertices or with zero area.
 pub fn load_mesh(path: &Path, role: &str) -> anyhow::Result<TriMesh> {
     let mesh = gpcd::io::read_mesh(path)?;

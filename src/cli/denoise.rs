@@ -1,6 +1,6 @@
 //! `gpcd denoise`: denoise one point file with any registry method.
 
-use crate::cli::common::{check_cloud_output, load_cloud, save_cloud};
+use crate::cli::common::{check_cloud_output, cloud_grid, load_cloud_with_gaps, save_cloud};
 use anyhow::bail;
 use gpcd::denoise::StepControl;
 use gpcd::geometry::PointCloud;
@@ -127,7 +127,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &args.params,
     )?;
     check_cloud_output(&args.output)?;
-    let cloud = load_cloud(&args.input, "input")?;
+    // Non-finite points (organised clouds' "no return" entries) pass through untouched.
+    let cloud = load_cloud_with_gaps(&args.input, "input")?;
+    let grid = cloud_grid(&cloud);
     let method = registry::build_cloud(&spec, args.protocol)?;
     let control = StepControl {
         deadline: args
@@ -138,7 +140,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let progress = Progress::default();
     let started = Instant::now();
     let out: CloudOutput = with_progress("patches", &progress, || {
-        method.run(&cloud.xyz, &control, &progress)
+        method.run_grid(
+            &cloud.xyz,
+            grid.as_ref().map(|g| &g.pos[..]),
+            &control,
+            &progress,
+        )
     })?;
     let seconds = started.elapsed().as_secs_f64();
     let result = if out.preserves_order {

@@ -9,6 +9,7 @@ mod bench_las;
 mod bench_latency;
 mod bench_metrics;
 mod bench_quality;
+mod bench_scan;
 mod bench_speed;
 #[cfg(feature = "las")]
 mod clean;
@@ -55,6 +56,8 @@ pub enum Command {
     Denoise(denoise::Args),
     BenchQuality(bench_quality::Args),
     BenchSpeed(bench_speed::Args),
+    /// Denoising quality on held-out simulated LiDAR/depth frames (error to the true surface).
+    BenchScan(bench_scan::Args),
     /// Run the streaming denoiser on zenoh (native frames or ROS 2 PointCloud2).
     #[cfg(feature = "daemon")]
     Daemon(daemon::Args),
@@ -98,6 +101,7 @@ pub fn run() -> anyhow::Result<()> {
         Command::Denoise(a) => denoise::run(a),
         Command::BenchQuality(a) => bench_quality::run(a),
         Command::BenchSpeed(a) => bench_speed::run(a),
+        Command::BenchScan(a) => bench_scan::run(a),
         #[cfg(feature = "daemon")]
         Command::Daemon(a) => daemon::run(a),
         Command::Render(a) => render::run(a),
@@ -123,8 +127,15 @@ fn init_logging(filter: &str) {
         .and_then(|f| EnvFilter::try_new(f).ok())
         .or_else(|| EnvFilter::try_new(filter).ok())
         .unwrap_or_else(|| EnvFilter::new("warn"));
+    // GPCD_LOG_SPANS=1 also logs every span's busy/idle time when it closes (stage timings).
+    let spans = if std::env::var_os("GPCD_LOG_SPANS").is_some_and(|v| v != "0") {
+        tracing_subscriber::fmt::format::FmtSpan::CLOSE
+    } else {
+        tracing_subscriber::fmt::format::FmtSpan::NONE
+    };
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_span_events(spans)
         .with_writer(std::io::stderr)
         .try_init();
 }

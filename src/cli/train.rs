@@ -28,6 +28,9 @@ pub enum What {
     Uninet(UninetArgs),
     /// Train a Score or PSR backbone from scratch, or fine-tune existing weights.
     Backbone(BackboneArgs),
+    /// Train the scan model (`gpcd-scan`): range-image gradient steps on simulated LiDAR and
+    /// depth frames (replay-data-gen's training split) with per-point ground truth.
+    Scan(ScanArgs),
     /// Time the trainer's pieces side by side: EMD (auction vs Hungarian), UniNet forward /
     /// training step, backbone steps (inference port vs the trainer's tape form).
     Bench(BenchArgs),
@@ -55,6 +58,26 @@ pub struct ValSetArgs {
     /// Gaussian noise levels, fractions of the unit-sphere radius (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "0.01,0.02,0.03")]
     pub noise: Vec<String>,
+}
+
+/// Trains `gpcd-scan` from scratch (a few minutes on 2 cores with the default config).
+///
+/// Example: `gpcd train scan --out models/gpcd-scan.safetensors --minutes 20`
+#[derive(clap::Args, Debug)]
+pub struct ScanArgs {
+    /// Training configuration (TOML; every key optional, defaults as in
+    /// crates/gpcd-train/src/scan.rs: sources, validation, steps, hidden, epochs, lr, …).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where to write the weights (safetensors; replaced atomically at the end).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Wall-clock budget for the whole run, minutes (epochs are cut evenly when short).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// JSON-lines log (default: next to --out as <stem>.log.jsonl).
+    #[arg(long)]
+    pub log_file: Option<PathBuf>,
 }
 
 /// The part of a training config that chooses the data (both trainers default to seed 1).
@@ -187,6 +210,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     match args.what {
         What::Uninet(a) => uninet(a),
         What::Backbone(a) => backbone(a),
+        What::Scan(a) => scan(a),
         What::Bench(a) => bench(a),
         What::ValSet(a) => val_set(a),
     }
@@ -223,6 +247,49 @@ fn val_set(a: ValSetArgs) -> anyhow::Result<()> {
         "compare: gpcd bench-quality --data {} --methods ...",
         a.out.display()
     );
+    Ok(())
+}
+
+fn scan(a: ScanArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+    let cfg: gpcd::train::scan::ScanTrainConfig = read_config(a.config.as_deref())?;
+    if let Some(m) = a.minutes
+        && !(m.is_finite() && m > 0.0)
+    {
+        bail!("--minutes must be a positive number");
+    }
+    let log_path = a
+        .log_file
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("log.jsonl"));
+    let mut log = std::fs::File::create(&log_path)
+        .with_context(|| format!("cannot create {}", log_path.display()))?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    writeln!(
+        log,
+        "{}",
+        serde_json::json!({"event": "start", "command": command, "config": &cfg})
+    )?;
+    let (reports, _) = gpcd::train::scan::train(&cfg, &a.out, a.minutes, |v| {
+        let _ = writeln!(log, "{v}");
+        if v["event"] == "step" || v["event"] == "data" {
+            eprintln!("{v}");
+        }
+    })?;
+    for r in &reports {
+        eprintln!(
+            "step {}: {} samples, {} epochs, val RMS {:.2} -> {:.2} mm, train RMS {:.2} -> {:.2} mm ({:.0} s)",
+            r.step,
+            r.samples,
+            r.epochs,
+            r.val_rms_mm.0,
+            r.val_rms_mm.1,
+            r.train_rms_mm.0,
+            r.train_rms_mm.1,
+            r.seconds
+        );
+    }
+    eprintln!("wrote {} (log {})", a.out.display(), log_path.display());
     Ok(())
 }
 

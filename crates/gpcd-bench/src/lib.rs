@@ -10,6 +10,7 @@
 pub mod latency;
 pub mod metrics;
 pub mod quality;
+pub mod scan;
 pub mod speed;
 
 pub use gpcd_core::util::timing::{Timing, process_cpu_seconds, time_best_of};

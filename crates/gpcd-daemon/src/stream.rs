@@ -147,8 +147,15 @@ fn process(
             "none of the {n} points is finite"
         )));
     }
+    let grid = if denoiser.uses_grid() {
+        let _s = tracing::debug_span!("grid").entered();
+        frame.scan_grid(&xyz).map_err(malformed)?
+    } else {
+        None
+    };
     let t1 = Instant::now();
-    let out = Engine::run(denoiser, &xyz, engine).map_err(|e| JobError::Method(e.to_string()))?;
+    let out = Engine::run_grid(denoiser, &xyz, grid.as_ref().map(|g| &g.pos[..]), engine)
+        .map_err(|e| JobError::Method(e.to_string()))?;
     let engine_end = Instant::now();
     frame
         .set_xyz(&out.points)

@@ -14,7 +14,7 @@
 
 use crate::{Denoiser, Patch, PatchReport, StepControl};
 use gpcd_core::error::Result;
-use gpcd_core::geometry::{Normalization, Point3};
+use gpcd_core::geometry::{GridPos, Normalization, Point3};
 use rayon::prelude::*;
 use std::time::{Duration, Instant};
 
@@ -29,6 +29,9 @@ pub enum FrameMode {
     /// Each patch centred on its tile box and divided by a fixed scale (cloud units per model
     /// unit), e.g. chosen so the sensor's noise lands at the noise level a model was trained on.
     Metric { units_per_model_unit: f64 },
+    /// Points handed over as they came (no centring, no scaling), so a sensor-frame cloud
+    /// keeps its sensor at the origin: for methods that move points along their beams.
+    Sensor,
 }
 
 /// How the engine runs a denoiser.
@@ -209,6 +212,20 @@ impl Engine {
         points: &[Point3],
         cfg: &EngineConfig,
     ) -> Result<EngineOutput> {
+        Self::run_grid(denoiser, points, None, cfg)
+    }
+
+    /// [`Engine::run`] with each point's range-image cell (`grid`, one per point), which
+    /// patches carry to methods that use scan structure. A `grid` of the wrong length is
+    /// ignored.
+    pub fn run_grid(
+        denoiser: &dyn Denoiser,
+        points: &[Point3],
+        grid: Option<&[GridPos]>,
+        cfg: &EngineConfig,
+    ) -> Result<EngineOutput> {
+        let grid = grid.filter(|g| g.len() == points.len());
+        let frame_mode = denoiser.frame_mode().unwrap_or(cfg.frame);
         let started = Instant::now();
         let span = tracing::info_span!("engine", method = denoiser.name(), points = points.len());
         let _enter = span.enter();
@@ -233,7 +250,7 @@ impl Engine {
             out.report.elapsed = started.elapsed();
             return Ok(out);
         }
-        let cloud_norm = match cfg.frame {
+        let cloud_norm = match frame_mode {
             FrameMode::CloudUnitSphere => {
                 let finite: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
                 Some(Normalization::unit_sphere(&finite)?)
@@ -266,7 +283,7 @@ impl Engine {
                     collect_halo(&nodes, &order, points, li, lo, hi, &mut members);
                 }
                 let raw: Vec<Point3> = members.iter().map(|&i| points[i as usize]).collect();
-                let norm = match cfg.frame {
+                let norm = match frame_mode {
                     FrameMode::CloudUnitSphere => cloud_norm.unwrap_or(Normalization::IDENTITY),
                     FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
                     FrameMode::Metric {
@@ -279,7 +296,10 @@ impl Engine {
                         ],
                         scale: units_per_model_unit,
                     },
+                    FrameMode::Sensor => Normalization::IDENTITY,
                 };
+                let patch_grid: Option<Vec<GridPos>> =
+                    grid.map(|g| members.iter().map(|&i| g[i as usize]).collect());
                 let mut patch_pts = norm.applied(&raw);
                 let mut flags = vec![false; patch_pts.len()];
                 let n_owned = owned.len();
@@ -289,6 +309,7 @@ impl Engine {
                         n_owned,
                         units_per_model_unit: norm.scale,
                         flags: &mut flags,
+                        grid: patch_grid.as_deref(),
                     };
                     denoiser.denoise_patch(&mut patch, &cfg.control)?
                 } else {

@@ -17,10 +17,11 @@ pub mod laplacian;
 pub mod spec;
 
 pub use engine::{Engine, EngineConfig, EngineOutput, FrameMode, RunReport};
+pub use gpcd_core::geometry::range_image;
 pub use spec::MethodSpec;
 
 use gpcd_core::error::Result;
-use gpcd_core::geometry::Point3;
+use gpcd_core::geometry::{GridPos, Point3};
 use std::time::Instant;
 
 /// One tile handed to a denoiser.
@@ -35,6 +36,9 @@ pub struct Patch<'a> {
     pub units_per_model_unit: f64,
     /// Per-point outlier flags (same length as `points`); methods that classify set them.
     pub flags: &'a mut [bool],
+    /// Each point's cell in the frame's range image (same length as `points`), when the
+    /// caller knows the frame's grid (organised clouds, ring fields); `None` otherwise.
+    pub grid: Option<&'a [GridPos]>,
 }
 
 /// When to stop iterating: a wall-clock deadline and/or a step cap (anytime schedules).
@@ -113,6 +117,17 @@ pub trait Denoiser: Send + Sync {
     /// Preferred tiling.
     fn tile_spec(&self) -> TileSpec {
         TileSpec::default()
+    }
+
+    /// The patch frame this method needs whatever the caller configured, e.g.
+    /// [`FrameMode::Sensor`] for methods that use the beam geometry; `None` = the caller's.
+    fn frame_mode(&self) -> Option<FrameMode> {
+        None
+    }
+
+    /// Whether the method uses [`Patch::grid`] (callers then compute the frame's grid).
+    fn uses_grid(&self) -> bool {
+        false
     }
 
     /// Denoises one patch in place, honouring `control` between iterations.

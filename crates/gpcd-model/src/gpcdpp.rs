@@ -653,6 +653,7 @@ pub(crate) mod tests {
             n_owned: 400,
             units_per_model_unit: 1.0,
             flags: &mut flags,
+            grid: None,
         };
         let rep = d.denoise_patch(&mut patch, &cap).unwrap();
         assert_eq!((rep.steps_done, rep.steps_planned), (7, 30));

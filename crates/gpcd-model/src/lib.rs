@@ -39,6 +39,7 @@ pub mod params;
 pub mod protocol;
 pub mod psr;
 pub mod registry;
+pub mod scan;
 pub mod score;
 pub mod simd;
 pub mod tensor;

@@ -251,6 +251,19 @@ pub trait CloudMethod: Send + Sync {
         control: &StepControl,
         progress: &Progress,
     ) -> Result<CloudOutput>;
+
+    /// [`CloudMethod::run`] with the cloud's range-image grid (one cell per point), for
+    /// methods that use scan structure; others ignore it.
+    fn run_grid(
+        &self,
+        points: &[Point3],
+        grid: Option<&[gpcd_core::geometry::GridPos]>,
+        control: &StepControl,
+        progress: &Progress,
+    ) -> Result<CloudOutput> {
+        let _ = grid;
+        self.run(points, control, progress)
+    }
 }
 
 /// Any [`Denoiser`] through the point-preserving [`Engine`].
@@ -274,13 +287,23 @@ impl CloudMethod for EngineMethod {
         &self,
         points: &[Point3],
         control: &StepControl,
+        progress: &Progress,
+    ) -> Result<CloudOutput> {
+        self.run_grid(points, None, control, progress)
+    }
+
+    fn run_grid(
+        &self,
+        points: &[Point3],
+        grid: Option<&[gpcd_core::geometry::GridPos]>,
+        control: &StepControl,
         _progress: &Progress,
     ) -> Result<CloudOutput> {
         let cfg = EngineConfig {
             control: *control,
             ..self.cfg
         };
-        let out = Engine::run(&*self.denoiser, points, &cfg)?;
+        let out = Engine::run_grid(&*self.denoiser, points, grid, &cfg)?;
         let r = &out.report;
         Ok(CloudOutput {
             preserves_order: true,
@@ -847,6 +870,7 @@ mod tests {
             n_owned: owned,
             units_per_model_unit: 1.0,
             flags: &mut flags,
+            grid: None,
         };
         d.denoise_patch(&mut tile, &StepControl::UNLIMITED).unwrap();
         assert!(

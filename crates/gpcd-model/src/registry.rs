@@ -50,6 +50,10 @@ pub const METHODS: &[(&str, &str)] = &[
         "gpcd-score",
         "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20); under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 unless the UniNet file carries its own rule (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
     ),
+    (
+        "gpcd-scan",
+        "learned range-image gradient field for LiDAR/depth frames in the sensor frame: moves points only along their beams, at most bound x the estimated range noise (--weights, default: embedded models/gpcd-scan.safetensors; steps, sigma= [metres; auto from the frame], bound=3 [sigma], max_move= [metres], origin=0,0,0, half_rows=1, half_cols=3, k=16, edge_sigmas=6, edge_fraction=0.02, precision)",
+    ),
 ];
 
 /// Builds the denoiser named by `spec`.
@@ -67,6 +71,7 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
         "score" | "psr" => crate::methods::build_denoiser(spec)?
             .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
+        "gpcd-scan" => Ok(Box::new(crate::scan::ScanDenoiser::from_spec(spec)?)),
         "gpcd-score" | "gpcd-psr" => crate::gpcdpp::build_denoiser(spec)?
             .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(

@@ -14,6 +14,7 @@ pub mod fit_backbone;
 pub mod graph;
 pub mod nets;
 pub mod optim;
+pub mod scan;
 pub mod shapes;
 pub mod trainer;
 pub mod uninet;

@@ -85,6 +85,10 @@ pub struct PointCloud {
     pub xyz: Vec<Point3>,
     /// Extra per-point columns, in file order.
     pub attributes: Vec<Attribute>,
+    /// `(rows, columns)` of an organised cloud (a depth image or an organised LiDAR frame,
+    /// row-major, `rows × columns == len()`, NaN where there is no return); `None` for an
+    /// unorganised one. Writers that can keep it (PCD) do.
+    pub organised: Option<(u32, u32)>,
 }
 
 impl PointCloud {
@@ -93,6 +97,7 @@ impl PointCloud {
         PointCloud {
             xyz,
             attributes: Vec::new(),
+            organised: None,
         }
     }
 
@@ -161,6 +166,7 @@ impl PointCloud {
                     data: a.data.select(indices),
                 })
                 .collect(),
+            organised: None,
         }
     }
 }

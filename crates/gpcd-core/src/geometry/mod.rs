@@ -9,6 +9,7 @@ pub mod fps;
 pub mod knn;
 pub mod mesh;
 pub mod primitives;
+pub mod range_image;
 pub mod sampling;
 pub mod triangle;
 
@@ -17,6 +18,7 @@ pub use cloud::{Attribute, AttributeData, Normalization, PointCloud, bbox_centre
 pub use fps::farthest_point_sampling;
 pub use knn::{KnnIndex, Neighbours};
 pub use mesh::TriMesh;
+pub use range_image::{GridLayout, GridPos, RangeImage};
 
 /// A 3-vector of f32 (a point or a direction).
 pub type Point3 = [f32; 3];

@@ -267,7 +267,11 @@ pub(crate) fn assemble(columns: Vec<(String, AttributeData)>) -> Result<PointClo
         .filter(|(i, _)| ![ix, iy, iz].contains(i))
         .map(|(_, (name, data))| Attribute { name, data })
         .collect();
-    Ok(PointCloud { xyz, attributes })
+    Ok(PointCloud {
+        xyz,
+        attributes,
+        organised: None,
+    })
 }
 
 /// Attributes read from headerless flat files are named by column index: `c3`, `c4`, ….

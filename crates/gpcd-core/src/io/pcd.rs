@@ -315,7 +315,15 @@ pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
                 .collect();
         }
     }
-    assemble(columns).map_err(bad)
+    let mut cloud = assemble(columns).map_err(bad)?;
+    if let (Some(w), Some(h)) = (width, height)
+        && h > 1
+        && w.checked_mul(h) == Some(cloud.len())
+        && let (Ok(w), Ok(h)) = (u32::try_from(w), u32::try_from(h))
+    {
+        cloud.organised = Some((h, w));
+    }
+    Ok(cloud)
 }
 
 /// A field name safe for a PCD header (no whitespace).
@@ -342,9 +350,13 @@ pub fn write_cloud_to(
     }
     let join = |v: Vec<String>| v.join(" ");
     let n = cloud.len();
+    let (height, width) = match cloud.organised {
+        Some((h, w)) if h as usize * w as usize == n => (h as usize, w as usize),
+        _ => (1, n),
+    };
     let header = format!(
         "# .PCD v0.7 - Point Cloud Data file format (written by gpcd)\nVERSION 0.7\nFIELDS {}\n\
-SIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {}\n",
+SIZE {}\nTYPE {}\nCOUNT {}\nWIDTH {width}\nHEIGHT {height}\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {}\n",
         names.join(" "),
         join(dts.iter().map(|d| d.size().to_string()).collect()),
         join(dts.iter().map(|d| type_letter(*d).to_string()).collect()),

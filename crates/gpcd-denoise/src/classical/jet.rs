@@ -283,6 +283,7 @@ mod tests {
             n_owned: pts.len(),
             units_per_model_unit: 1.0,
             flags: &mut flags,
+            grid: None,
         };
         jet.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();

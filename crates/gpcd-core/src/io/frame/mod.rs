@@ -10,6 +10,7 @@ mod wire;
 pub use wire::WireEncoding;
 
 use crate::error::{Error, Result};
+use crate::geometry::GridLayout;
 use crate::geometry::{Attribute, AttributeData, Point3, PointCloud};
 
 /// Upper bound on points per frame accepted by decoders (a 128-beam LiDAR turn is ~0.3 M).
@@ -209,6 +210,55 @@ impl Frame {
         Ok(out)
     }
 
+    /// The values of the scalar field `name` as non-negative integers (ring, row, column
+    /// fields of any datatype; negative or non-finite values become `u32::MAX`), or `None`
+    /// when there is no such field. Validates first.
+    pub fn field_u32(&self, name: &str) -> Result<Option<Vec<u32>>> {
+        self.validate()?;
+        let Some(f) = self.field(name) else {
+            return Ok(None);
+        };
+        let (off, dt, big) = (f.offset as usize, f.datatype, self.is_bigendian);
+        let mut out = Vec::with_capacity(self.len());
+        for i in 0..self.len() {
+            let b = &self.data[self.record(i) + off..];
+            let v: f64 = match dt {
+                Datatype::I8 => b[0] as i8 as f64,
+                Datatype::U8 => b[0] as f64,
+                Datatype::I16 => i16::from_le_bytes(bytes(b, big)) as f64,
+                Datatype::U16 => u16::from_le_bytes(bytes(b, big)) as f64,
+                Datatype::I32 => i32::from_le_bytes(bytes(b, big)) as f64,
+                Datatype::U32 => u32::from_le_bytes(bytes(b, big)) as f64,
+                Datatype::F32 => f32::from_le_bytes(bytes(b, big)) as f64,
+                Datatype::F64 => f64::from_le_bytes(bytes(b, big)),
+            };
+            out.push(if v.is_finite() && v >= 0.0 && v < u32::MAX as f64 {
+                v as u32
+            } else {
+                u32::MAX
+            });
+        }
+        Ok(Some(out))
+    }
+
+    /// The range-image grid this frame declares for its `points` (see
+    /// [`GridLayout::for_frame`]): organised when `height > 1`, else from a `ring` field.
+    /// The sensor is assumed at the frame's origin.
+    pub fn scan_grid(&self, points: &[Point3]) -> Result<Option<GridLayout>> {
+        let rings = if self.height > 1 {
+            None
+        } else {
+            self.field_u32("ring")?
+        };
+        Ok(GridLayout::for_frame(
+            points,
+            self.height,
+            self.width,
+            rings.as_deref(),
+            [0.0; 3],
+        ))
+    }
+
     /// Overwrites x/y/z of every point with `points` (same count, same order), in the fields'
     /// own datatype and byte order; every other byte of the records is left untouched.
     pub fn set_xyz(&mut self, points: &[Point3]) -> Result<()> {
@@ -317,7 +367,11 @@ impl Frame {
                 attributes.push(Attribute { name, data });
             }
         }
-        Ok(PointCloud { xyz, attributes })
+        Ok(PointCloud {
+            xyz,
+            attributes,
+            organised: (self.height > 1).then_some((self.height, self.width)),
+        })
     }
 }
 

@@ -1,0 +1,1060 @@
+//! The per-point inputs of the scan network: range fits over range-image (or k-NN)
+//! neighbourhoods, in units of the frame's range noise.
+//!
+//! Every point moves only along its beam, so a frame is described by fixed beam directions
+//! (unit vectors from the sensor origin, taken once from the input) and one range per point
+//! that the steps update. Neighbourhoods are built once per frame ([`Neighbourhoods`]) and
+//! shared by the noise estimate and every step. A neighbour whose range differs from the
+//! point's by more than the depth-edge threshold is not used (no averaging across a
+//! foreground/background jump) and is counted as rejected.
+//!
+//! Feature order (all clipped to ±[`CLIP`]; σ is the frame's range noise at the point's range):
+//!
+//! | # | feature |
+//! |---|---|
+//! | 0 | (range at which the beam meets the plane of all neighbours ([`beam_plane_fit`]) − r) / σ |
+//! | 1 | (same, same-row neighbours only, `r ≈ a + c·Δcol`) / σ |
+//! | 2 | (same, other-row neighbours only) / σ — sees a per-laser range bias |
+//! | 3 | RMS residual of the fit of 0, / σ |
+//! | 4 | ln(1 + tan(incidence)) from the plane of 0 |
+//! | 5 | used neighbours / window size |
+//! | 6 | rejected (depth-edge) neighbours / window size |
+//! | 7 | the point's row: median of feature 2 over the row (a laser's bias, frame-wide) |
+//! | 8 | ln(range) / 4 |
+//! | 9 | 1 on a range image, 0 on k-NN neighbourhoods |
+//! | 10 | (mean range of the used neighbours − r) / σ (k-NN: median) |
+//! | 11 | (range predicted by a quadratic along the row − r) / σ |
+//! | 12 | 1 when feature 1 had ≥ 2 neighbours |
+//! | 13 | 1 when feature 2 had ≥ 3 neighbours |
+//! | 14 | (linear fit along the row over ±1 columns − r) / σ |
+//! | 15 | (linear fit along the row over ±`half_cols_row` columns − r) / σ |
+//! | 16 | (quadratic fit along the row over ±`half_cols_row` − r) / σ |
+//! | 17 | RMS residual of 16, / σ |
+//! | 18, 19 | (range of the left / right neighbour in the row − r) / σ |
+//!
+//! Same-row neighbours reach ±`half_cols_row` columns; the plane fits (0, 2, 3, 4) use
+//! ±`half_cols` in every row.
+//!
+//! On k-NN neighbourhoods (unorganised depth clouds) features 0, 1, 11, 14, 15 and 16 are the
+//! range at which the beam meets the PCA plane of the neighbours, 3 and 17 its RMS, 4 the
+//! beam's incidence |cos| on that plane, 2, 7, 9, 13, 18 and 19 are 0.
+
+use gpcd_core::geometry::knn::knn_self;
+use gpcd_core::geometry::range_image::EMPTY;
+use gpcd_core::geometry::{GridPos, Point3, RangeImage};
+use gpcd_denoise::classical::local::sym3_eigen;
+use rayon::prelude::*;
+
+/// Rounds of per-row bias calibration (inference default and training).
+pub const BIAS_ROUNDS: usize = 3;
+/// Largest per-row bias correction, metres (inference default and training).
+pub const BIAS_BOUND_M: f32 = 0.3;
+
+/// Number of features per point.
+pub const N_FEATURES: usize = 20;
+/// Features are clipped to ±CLIP.
+pub const CLIP: f32 = 8.0;
+
+/// How neighbourhoods are formed and which neighbours count.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NeighbourhoodConfig {
+    /// Range-image window: ±rows.
+    pub half_rows: u32,
+    /// Range-image window: ±columns in the other rows (and for the plane fits).
+    pub half_cols: u32,
+    /// Range-image window: ±columns in the point's own row (the row fits).
+    pub half_cols_row: u32,
+    /// Neighbours per point on k-NN neighbourhoods.
+    pub k: usize,
+    /// A neighbour is across a depth edge when its range differs by more than
+    /// `max(edge_sigmas · σ, edge_fraction · range)`.
+    pub edge_sigmas: f32,
+    /// See `edge_sigmas` (fraction of the point's range).
+    pub edge_fraction: f32,
+}
+
+impl Default for NeighbourhoodConfig {
+    fn default() -> Self {
+        NeighbourhoodConfig {
+            half_rows: 1,
+            half_cols: 3,
+            half_cols_row: 8,
+            k: 16,
+            edge_sigmas: 6.0,
+            edge_fraction: 0.02,
+        }
+    }
+}
+
+/// Most neighbours one point can have (a full range-image window at the largest settings).
+pub const MAX_NEIGHBOURS: usize = 2 * 16 + 1 + 2 * 3 * (2 * 8 + 1);
+
+/// A per-point neighbour buffer (on the stack): (neighbour, Δrow, Δcol).
+pub type NeighbourBuf = [(u32, i8, i8); MAX_NEIGHBOURS];
+
+/// An empty [`NeighbourBuf`].
+pub const fn neighbour_buf() -> NeighbourBuf {
+    [(0, 0, 0); MAX_NEIGHBOURS]
+}
+
+/// Fixed per-frame neighbourhoods: a range image walked on the fly (each point's window is
+/// read from the occupied cells, no lists stored), or k-NN lists (CSR) for clouds without a
+/// grid. Built once per frame and shared by the noise estimate, the bias calibration and
+/// every step.
+#[derive(Clone, Debug)]
+pub struct Neighbourhoods {
+    /// Cells in a full window (the denominator of features 5 and 6).
+    pub window: usize,
+    /// Range-image neighbourhoods (true) or k-NN (false).
+    pub grid: bool,
+    /// Row of each point (range image; `u32::MAX` otherwise), for the per-row bias.
+    pub rows: Vec<u32>,
+    inner: Inner,
+}
+
+#[derive(Clone, Debug)]
+enum Inner {
+    Image {
+        pos: Vec<GridPos>,
+        /// Point index per cell (`EMPTY` when none), `n_rows × cols` row-major.
+        cells: Vec<u32>,
+        n_rows: i32,
+        cols: i32,
+        hr: i32,
+        hc: i32,
+        hcr: i32,
+    },
+    Knn {
+        offsets: Vec<u32>,
+        entries: Vec<u32>,
+    },
+}
+
+impl Neighbourhoods {
+    /// Range-image neighbourhoods from each point's cell (`pos`, one per point): the own row
+    /// ±`half_cols_row` columns, the other rows within ±`half_rows` at ±`half_cols`. Columns do
+    /// not wrap round a 360° sweep (the seam loses half a window).
+    pub fn from_grid(pos: &[GridPos], cfg: &NeighbourhoodConfig) -> Neighbourhoods {
+        let rows = pos.iter().filter(|p| p.is_some()).map(|p| p.row + 1).max();
+        let cols = pos.iter().filter(|p| p.is_some()).map(|p| p.col + 1).max();
+        let (rows, cols) = (rows.unwrap_or(0), cols.unwrap_or(0));
+        let img = RangeImage::build(pos, rows, cols, false);
+        let hr = cfg.half_rows.min(3);
+        let hc = cfg.half_cols.min(8);
+        let hcr = cfg.half_cols_row.clamp(hc, 16);
+        Neighbourhoods {
+            window: (2 * hcr + 2 * hr * (2 * hc + 1)) as usize,
+            grid: true,
+            rows: pos
+                .iter()
+                .map(|p| if p.is_some() { p.row } else { u32::MAX })
+                .collect(),
+            inner: Inner::Image {
+                pos: pos.to_vec(),
+                cells: img.cells().to_vec(),
+                n_rows: img.rows() as i32,
+                cols: img.cols() as i32,
+                hr: hr as i32,
+                hc: hc as i32,
+                hcr: hcr as i32,
+            },
+        }
+    }
+
+    /// k-NN neighbourhoods (3-D, on the input positions) for clouds without a grid.
+    pub fn from_knn(points: &[Point3], cfg: &NeighbourhoodConfig) -> Neighbourhoods {
+        let k = cfg.k.clamp(3, 64).min(points.len().saturating_sub(1));
+        let nb = knn_self(points, k, false);
+        let mut offsets = Vec::with_capacity(points.len() + 1);
+        let mut entries = Vec::with_capacity(points.len() * k);
+        offsets.push(0u32);
+        for i in 0..points.len() {
+            if k > 0 {
+                let start = entries.len();
+                for &j in nb.row(i) {
+                    // Rows are padded by repeating the last neighbour: keep each once.
+                    if !entries[start..].contains(&j) {
+                        entries.push(j);
+                    }
+                }
+            }
+            offsets.push(entries.len() as u32);
+        }
+        Neighbourhoods {
+            window: k.max(1),
+            grid: false,
+            rows: vec![u32::MAX; points.len()],
+            inner: Inner::Knn { offsets, entries },
+        }
+    }
+
+    /// Writes the neighbours of point `i` into `buf` and returns them.
+    #[inline]
+    pub fn gather<'b>(&self, i: usize, buf: &'b mut NeighbourBuf) -> &'b [(u32, i8, i8)] {
+        let mut n = 0usize;
+        match &self.inner {
+            Inner::Image {
+                pos,
+                cells,
+                n_rows,
+                cols,
+                hr,
+                hc,
+                hcr,
+            } => {
+                let p = pos[i];
+                if !p.is_some() {
+                    return &buf[..0];
+                }
+                let (row, col) = (p.row as i32, p.col as i32);
+                for dr in -hr..=*hr {
+                    let r = row + dr;
+                    if r < 0 || r >= *n_rows {
+                        continue;
+                    }
+                    let half = if dr == 0 { *hcr } else { *hc };
+                    let (c0, c1) = ((col - half).max(0), (col + half).min(cols - 1));
+                    let base = r as usize * *cols as usize;
+                    for c in c0..=c1 {
+                        let j = cells[base + c as usize];
+                        if j != EMPTY && j as usize != i && n < MAX_NEIGHBOURS {
+                            buf[n] = (j, dr as i8, (c - col) as i8);
+                            n += 1;
+                        }
+                    }
+                }
+            }
+            Inner::Knn { offsets, entries } => {
+                for &j in &entries[offsets[i] as usize..offsets[i + 1] as usize] {
+                    if n < MAX_NEIGHBOURS {
+                        buf[n] = (j, 0, 0);
+                        n += 1;
+                    }
+                }
+            }
+        }
+        &buf[..n]
+    }
+}
+
+/// A frame seen from its sensor: unit beam directions (fixed) and ranges (updated by steps).
+#[derive(Clone, Debug)]
+pub struct Beams {
+    /// Sensor position in the points' frame.
+    pub origin: Point3,
+    /// Unit direction of each point's beam.
+    pub dirs: Vec<[f32; 3]>,
+    /// Range of each point along its beam (same unit as the points).
+    pub ranges: Vec<f32>,
+}
+
+impl Beams {
+    /// Beams of `points` (all finite, none at the origin) seen from `origin`.
+    pub fn new(points: &[Point3], origin: Point3) -> Beams {
+        let mut dirs = Vec::with_capacity(points.len());
+        let mut ranges = Vec::with_capacity(points.len());
+        for p in points {
+            let d = [
+                (p[0] - origin[0]) as f64,
+                (p[1] - origin[1]) as f64,
+                (p[2] - origin[2]) as f64,
+            ];
+            let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+            let inv = if r > 0.0 { 1.0 / r } else { 0.0 };
+            dirs.push([
+                (d[0] * inv) as f32,
+                (d[1] * inv) as f32,
+                (d[2] * inv) as f32,
+            ]);
+            ranges.push(r as f32);
+        }
+        Beams {
+            origin,
+            dirs,
+            ranges,
+        }
+    }
+
+    /// The point at range `r` on beam `i`.
+    #[inline]
+    pub fn point(&self, i: usize, r: f32) -> Point3 {
+        let (o, d) = (self.origin, self.dirs[i]);
+        [o[0] + r * d[0], o[1] + r * d[1], o[2] + r * d[2]]
+    }
+}
+
+/// Range noise as a function of range: piecewise linear through per-bin robust estimates.
+#[derive(Clone, Debug, PartialEq)]
+pub struct NoiseProfile {
+    /// (range, σ) knots, range ascending.
+    pub knots: Vec<(f32, f32)>,
+}
+
+impl NoiseProfile {
+    /// One σ at every range.
+    pub fn constant(sigma: f32) -> NoiseProfile {
+        NoiseProfile {
+            knots: vec![(0.0, sigma)],
+        }
+    }
+
+    /// σ at range `r`.
+    pub fn at(&self, r: f32) -> f32 {
+        let k = &self.knots;
+        if k.len() == 1 || r <= k[0].0 {
+            return k[0].1;
+        }
+        for w in k.windows(2) {
+            if r <= w[1].0 {
+                let f = (r - w[0].0) / (w[1].0 - w[0].0).max(f32::MIN_POSITIVE);
+                return w[0].1 + f * (w[1].1 - w[0].1);
+            }
+        }
+        k[k.len() - 1].1
+    }
+
+    /// Estimates σ(range) from the frame: the residual of each point against a fit of its
+    /// neighbours (same row on a range image), scaled robustly (1.4826 · median |e|) in up
+    /// to 8 range bins (equal count, each at least 25 % wide in range). Falls back to a tiny σ (1e-5 of the median range)
+    /// when too few points have fits.
+    pub fn estimate(beams: &Beams, nb: &Neighbourhoods, cfg: &NeighbourhoodConfig) -> Self {
+        let n = beams.ranges.len();
+        // Tens of thousands of residuals are plenty: large frames are thinned.
+        let stride = (n / 40_000).max(1);
+        let mut samples: Vec<(f32, f32)> = (0..n)
+            .into_par_iter()
+            .step_by(stride)
+            .map_init(neighbour_buf, |buf, i| {
+                let r = beams.ranges[i];
+                let nbrs = nb.gather(i, buf);
+                let (pred, used) = if nb.grid {
+                    let mut row = RowSums::default();
+                    for &(j, dr, dc) in nbrs {
+                        if dr == 0 && dc.abs() <= 3 {
+                            row.add(dc as f32, beams.ranges[j as usize] - r);
+                        }
+                    }
+                    (row.linear().map(|a| r + a as f32), row.used())
+                } else {
+                    let p = plane_fit_knn(beams, nbrs, i, r, f32::INFINITY);
+                    (p.map(|p| p.0), nbrs.len())
+                };
+                let need = if nb.grid { 4 } else { 6 };
+                match pred {
+                    Some(a) if used >= need && (a - r).abs() < cfg.edge_fraction * r => {
+                        // Var(e) = σ²(1 + 1/used) for an intercept from `used` samples.
+                        Some((r, (a - r).abs() / (1.0 + 1.0 / used as f32).sqrt()))
+                    }
+                    _ => None,
+                }
+            })
+            .flatten()
+            .collect();
+        let median_range = {
+            let mut r: Vec<f32> = beams.ranges.clone();
+            if r.is_empty() {
+                return NoiseProfile::constant(1e-6);
+            }
+            let m = r.len() / 2;
+            *r.select_nth_unstable_by(m, f32::total_cmp).1
+        };
+        let floor = (1e-5 * median_range).max(f32::MIN_POSITIVE);
+        if samples.len() < 32 {
+            return NoiseProfile::constant(floor);
+        }
+        samples.sort_by(|a, b| a.0.total_cmp(&b.0));
+        // Up to 8 bins of equal count, each spanning at least 25 % in range: the residual of
+        // a point correlates with its own measured range, so narrow bins (a surface at one
+        // range) would sort noise into the outer bins.
+        let per = (samples.len() / 8).max(256);
+        let mut knots = Vec::new();
+        let mut a = 0usize;
+        while a < samples.len() {
+            let mut b = (a + per).min(samples.len());
+            while b < samples.len() && samples[b].0 < 1.25 * samples[a].0 {
+                b += 1;
+            }
+            if samples.len() - b < per / 2 {
+                b = samples.len();
+            }
+            let chunk = &samples[a..b];
+            let mut e: Vec<f32> = chunk.iter().map(|s| s.1).collect();
+            let m = e.len() / 2;
+            let med = *e.select_nth_unstable_by(m, f32::total_cmp).1;
+            let r_mid = chunk[chunk.len() / 2].0;
+            knots.push((r_mid, (1.4826 * med).max(floor)));
+            a = b;
+        }
+        NoiseProfile { knots }
+    }
+}
+
+/// Running sums of a least-squares fit `y ≈ a + c·x (+ d·x²)` along a row (x = Δcol), in
+/// f32 (residuals are centimetres, x a few columns); solved in f64.
+#[derive(Clone, Copy, Default)]
+struct RowSums {
+    /// Σ xᵏ for k = 0..4.
+    s: [f32; 5],
+    /// Σ xᵏ·y for k = 0..2.
+    t: [f32; 3],
+    /// Σ y².
+    yy: f32,
+}
+
+impl RowSums {
+    #[inline(always)]
+    fn add(&mut self, x: f32, y: f32) {
+        let x2 = x * x;
+        self.s[0] += 1.0;
+        self.s[1] += x;
+        self.s[2] += x2;
+        self.s[3] += x2 * x;
+        self.s[4] += x2 * x2;
+        self.t[0] += y;
+        self.t[1] += x * y;
+        self.t[2] += x2 * y;
+        self.yy += y * y;
+    }
+
+    fn used(&self) -> usize {
+        self.s[0] as usize
+    }
+
+    /// Intercept of the linear fit (the mean for a single sample).
+    fn linear(&self) -> Option<f64> {
+        let s = self.s.map(f64::from);
+        let t = self.t.map(f64::from);
+        match self.used() {
+            0 => None,
+            1 => Some(t[0]),
+            _ => {
+                let det = s[0] * s[2] - s[1] * s[1];
+                if det.abs() > 1e-9 {
+                    Some((t[0] * s[2] - s[1] * t[1]) / det)
+                } else {
+                    Some(t[0] / s[0])
+                }
+            }
+        }
+    }
+
+    /// Intercept and RMS residual of the quadratic fit (≥ 4 samples).
+    fn quadratic(&self) -> Option<(f64, f64)> {
+        if self.used() < 4 {
+            return None;
+        }
+        let s = self.s.map(f64::from);
+        let t = self.t.map(f64::from);
+        let c = solve3(
+            [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]],
+            t,
+        )?;
+        let rss = (self.yy as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
+        Some((c[0], (rss / s[0]).sqrt()))
+    }
+}
+
+/// Running sums of a beam-frame plane fit `s ≈ a + b·x + c·y` (see [`beam_plane_fit`]), in
+/// f32; solved in f64.
+#[derive(Clone, Copy, Default)]
+struct PlaneSums {
+    /// n, Σx, Σy, Σx², Σxy, Σy².
+    m: [f32; 6],
+    /// Σs, Σxs, Σys.
+    t: [f32; 3],
+    ss: f32,
+}
+
+impl PlaneSums {
+    #[inline(always)]
+    fn add(&mut self, x: f32, y: f32, s: f32) {
+        self.m[0] += 1.0;
+        self.m[1] += x;
+        self.m[2] += y;
+        self.m[3] += x * x;
+        self.m[4] += x * y;
+        self.m[5] += y * y;
+        self.t[0] += s;
+        self.t[1] += x * s;
+        self.t[2] += y * s;
+        self.ss += s * s;
+    }
+
+    /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
+    fn solve(&self) -> Option<(f64, f64, f64)> {
+        let n = self.m[0] as f64;
+        if n < 3.0 {
+            return None;
+        }
+        let m = self.m.map(f64::from);
+        let t = self.t.map(f64::from);
+        let c = solve3(
+            [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]],
+            t,
+        )?;
+        let rss = (self.ss as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
+        Some((c[0], (rss / n).sqrt(), c[1].hypot(c[2])))
+    }
+}
+
+/// A plane fit in the beam's own frame: each neighbour within `edge` of `r` (rows `!= 0`
+/// only when `cross`) is split into depth `s` along beam `i` and transverse `(x, y)`, and
+/// `s ≈ a + b·x + c·y` is fitted; `a` is the range at which beam `i` meets the plane (exact
+/// for planar surfaces whatever the beam spacing). Returns (range, RMS residual, used,
+/// |∇s| = tan of the incidence angle).
+pub fn beam_plane_fit(
+    beams: &Beams,
+    nbrs: &[(u32, i8, i8)],
+    i: usize,
+    r: f32,
+    edge: f32,
+    cross: bool,
+) -> Option<(f32, f32, usize, f32)> {
+    let u = beams.dirs[i];
+    let (e1, e2) = transverse_axes(u);
+    let mut m = [[0f64; 3]; 3];
+    let mut t = [0f64; 3];
+    let mut used = 0usize;
+    let mut pts: [(f64, f64, f64); 64] = [(0.0, 0.0, 0.0); 64];
+    for &(j, dr, _) in nbrs {
+        if cross && dr == 0 {
+            continue;
+        }
+        let rj = beams.ranges[j as usize];
+        if (rj - r).abs() > edge || used == pts.len() {
+            continue;
+        }
+        let d = beams.dirs[j as usize];
+        let q = [d[0] * rj, d[1] * rj, d[2] * rj];
+        let s = (q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r) as f64;
+        let x = (q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2]) as f64;
+        let y = (q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2]) as f64;
+        let v = [1.0, x, y];
+        for a in 0..3 {
+            for b in 0..3 {
+                m[a][b] += v[a] * v[b];
+            }
+            t[a] += v[a] * s;
+        }
+        pts[used] = (x, y, s);
+        used += 1;
+    }
+    if used < 3 {
+        return None;
+    }
+    let c = solve3(m, t)?;
+    let ss: f64 = pts[..used]
+        .iter()
+        .map(|&(x, y, s)| (s - c[0] - c[1] * x - c[2] * y).powi(2))
+        .sum();
+    Some((
+        r + c[0] as f32,
+        (ss / used as f64).sqrt() as f32,
+        used,
+        c[1].hypot(c[2]) as f32,
+    ))
+}
+
+/// Two unit vectors spanning the plane normal to `u`.
+fn transverse_axes(u: [f32; 3]) -> ([f32; 3], [f32; 3]) {
+    let up = if u[2].abs() < 0.9 {
+        [0.0, 0.0, 1.0]
+    } else {
+        [1.0, 0.0, 0.0]
+    };
+    let c = [
+        u[1] * up[2] - u[2] * up[1],
+        u[2] * up[0] - u[0] * up[2],
+        u[0] * up[1] - u[1] * up[0],
+    ];
+    let n = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2])
+        .sqrt()
+        .max(f32::MIN_POSITIVE);
+    let e1 = [c[0] / n, c[1] / n, c[2] / n];
+    let e2 = [
+        u[1] * e1[2] - u[2] * e1[1],
+        u[2] * e1[0] - u[0] * e1[2],
+        u[0] * e1[1] - u[1] * e1[0],
+    ];
+    (e1, e2)
+}
+
+/// Per-laser range bias: a constant offset per range-image row (Velodyne-class sensors'
+/// per-laser calibration error), estimated frame-wide. Each round takes, for every point,
+/// the range at which its beam meets the plane of its other-row neighbours (rows above and
+/// below, fitted robustly), and shifts each row by the median difference (rows with fewer
+/// than 32 fits, like the first and last, are left alone);
+/// the total shift of a row is bounded by `max_shift`. Returns the shift per row.
+pub fn calibrate_row_bias(
+    beams: &mut Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+    rounds: usize,
+    max_shift: f32,
+) -> Vec<f32> {
+    let n_rows = nb
+        .rows
+        .iter()
+        .filter(|&&r| r != u32::MAX)
+        .map(|&r| r as usize + 1)
+        .max()
+        .unwrap_or(0);
+    let mut shift = vec![0f32; n_rows];
+    if !nb.grid || n_rows < 2 {
+        return shift;
+    }
+    const MIN_SAMPLES: usize = 32;
+    // A row's median needs a few hundred fits, not every point: large frames are thinned.
+    let stride = (beams.ranges.len() / 40_000).max(1);
+    for _ in 0..rounds {
+        let e: Vec<Option<f32>> = (0..beams.ranges.len())
+            .into_par_iter()
+            .with_min_len(1024)
+            .map_init(neighbour_buf, |buf, i| {
+                if i % stride != 0 {
+                    return None;
+                }
+                if nb.rows[i] == u32::MAX {
+                    return None;
+                }
+                let r = beams.ranges[i];
+                let sigma = noise.at(r);
+                let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+                robust_cross_fit(beams, nb.gather(i, buf), i, r, tight).map(|a| a - r)
+            })
+            .collect();
+        let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
+        for (i, v) in e.iter().enumerate() {
+            if let Some(v) = v {
+                by_row[nb.rows[i] as usize].push(*v);
+            }
+        }
+        let mut med: Vec<Option<f32>> = vec![None; n_rows];
+        for (row, v) in by_row.iter_mut().enumerate() {
+            if v.len() >= MIN_SAMPLES {
+                let m = v.len() / 2;
+                med[row] = Some(*v.select_nth_unstable_by(m, f32::total_cmp).1);
+            }
+        }
+        // A residual common to all rows, or varying smoothly with the row, is the surface's
+        // curvature (a plane fit through the rows above and below cuts inside a convex
+        // surface), not a bias: remove the rows' mean and linear trend and keep only what
+        // differs from laser to laser.
+        let pts: Vec<(f64, f64)> = med
+            .iter()
+            .enumerate()
+            .filter_map(|(r, m)| m.map(|m| (r as f64, m as f64)))
+            .collect();
+        if pts.len() < 3 {
+            break;
+        }
+        let k = pts.len() as f64;
+        let (mx, my) = (
+            pts.iter().map(|p| p.0).sum::<f64>() / k,
+            pts.iter().map(|p| p.1).sum::<f64>() / k,
+        );
+        let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
+        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
+        let slope = if sxx > 0.0 { sxy / sxx } else { 0.0 };
+        let mut delta = vec![0f32; n_rows];
+        for (row, m) in med.iter().enumerate() {
+            if let Some(m) = m {
+                let d = (*m as f64 - my - slope * (row as f64 - mx)) as f32;
+                let new = (shift[row] + d).clamp(-max_shift, max_shift);
+                delta[row] = new - shift[row];
+                shift[row] = new;
+            }
+        }
+        for (i, r) in beams.ranges.iter_mut().enumerate() {
+            if let Some(&d) = nb.rows.get(i).and_then(|&row| delta.get(row as usize)) {
+                *r += d;
+            }
+        }
+    }
+    shift
+}
+
+/// Range-jump allowance between rows for the bias fit: adjacent rings on the ground at
+/// low elevation differ in range by several percent without any depth edge.
+const CROSS_EDGE_FRACTION: f32 = 0.05;
+
+/// The range at which beam `i` meets the plane of its other-row neighbours, fitted twice:
+/// over every other-row neighbour within 15 % of `r`, then over those within `tight` of that
+/// plane. `None` unless the inliers include rows both above and below (a one-sided fit
+/// extrapolates; the first and last rows, which only have one side, anchor the otherwise
+/// free offset) and number at least 4.
+fn robust_cross_fit(
+    beams: &Beams,
+    nbrs: &[(u32, i8, i8)],
+    i: usize,
+    r: f32,
+    tight: f32,
+) -> Option<f32> {
+    let u = beams.dirs[i];
+    let (e1, e2) = transverse_axes(u);
+    let loose = tight.max(CROSS_EDGE_FRACTION * r);
+    let mut pts = [(0f32, 0f32, 0f32, 0i8); MAX_NEIGHBOURS];
+    let mut n = 0;
+    let mut first = PlaneSums::default();
+    for &(j, dr, _) in nbrs {
+        let rj = beams.ranges[j as usize];
+        if dr == 0 || (rj - r).abs() > loose {
+            continue;
+        }
+        let d = beams.dirs[j as usize];
+        let q = [d[0] * rj, d[1] * rj, d[2] * rj];
+        let sd = q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r;
+        let xt = q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2];
+        let yt = q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2];
+        first.add(xt, yt, sd);
+        pts[n] = (xt, yt, sd, dr);
+        n += 1;
+    }
+    let m = first.m.map(f64::from);
+    let c = solve3(
+        [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]],
+        first.t.map(f64::from),
+    )?;
+    let mut second = PlaneSums::default();
+    let (mut below, mut above) = (false, false);
+    for &(x, y, sd, dr) in &pts[..n] {
+        let res = sd as f64 - c[0] - c[1] * x as f64 - c[2] * y as f64;
+        if res.abs() <= tight as f64 {
+            second.add(x, y, sd);
+            below |= dr < 0;
+            above |= dr > 0;
+        }
+    }
+    if !(below && above) || second.m[0] < 4.0 {
+        return None;
+    }
+    second.solve().map(|(a, _, _)| r + a as f32)
+}
+
+/// Solves a 3×3 system by Cramer's rule; `None` when (nearly) singular.
+fn solve3(m: [[f64; 3]; 3], t: [f64; 3]) -> Option<[f64; 3]> {
+    let det3 = |m: [[f64; 3]; 3]| {
+        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
+    };
+    let d = det3(m);
+    let scale = m[0][0].abs().max(1.0).powi(3);
+    if d.is_nan() || d.abs() <= 1e-9 * scale {
+        return None;
+    }
+    let mut out = [0.0; 3];
+    for (c, o) in out.iter_mut().enumerate() {
+        let mut mc = m;
+        for r in 0..3 {
+            mc[r][c] = t[r];
+        }
+        *o = det3(mc) / d;
+    }
+    Some(out)
+}
+
+/// The range at which beam `i` meets the PCA plane of its neighbours within `edge` of `r`:
+/// (range, RMS distance to the plane, |cos incidence|).
+fn plane_fit_knn(
+    beams: &Beams,
+    nbrs: &[(u32, i8, i8)],
+    i: usize,
+    r: f32,
+    edge: f32,
+) -> Option<(f32, f32, f32)> {
+    let mut pts = Vec::with_capacity(nbrs.len());
+    for &(j, _, _) in nbrs {
+        let rj = beams.ranges[j as usize];
+        if (rj - r).abs() <= edge {
+            let p = beams.point(j as usize, rj);
+            pts.push([p[0] as f64, p[1] as f64, p[2] as f64]);
+        }
+    }
+    if pts.len() < 3 {
+        return None;
+    }
+    let n = pts.len() as f64;
+    let mut c = [0f64; 3];
+    for p in &pts {
+        for a in 0..3 {
+            c[a] += p[a] / n;
+        }
+    }
+    let mut cov = [[0f64; 3]; 3];
+    for p in &pts {
+        let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
+        for a in 0..3 {
+            for b in 0..3 {
+                cov[a][b] += d[a] * d[b] / n;
+            }
+        }
+    }
+    let (vals, vecs) = sym3_eigen(cov);
+    let nrm = vecs[0];
+    let o = beams.origin;
+    let u = beams.dirs[i];
+    let cos = nrm[0] * u[0] as f64 + nrm[1] * u[1] as f64 + nrm[2] * u[2] as f64;
+    if cos.abs() < 0.1 {
+        return None;
+    }
+    let num = nrm[0] * (c[0] - o[0] as f64)
+        + nrm[1] * (c[1] - o[1] as f64)
+        + nrm[2] * (c[2] - o[2] as f64);
+    Some((
+        (num / cos) as f32,
+        vals[0].max(0.0).sqrt() as f32,
+        cos.abs() as f32,
+    ))
+}
+
+#[inline]
+fn clip(x: f32) -> f32 {
+    if x.is_finite() {
+        x.clamp(-CLIP, CLIP)
+    } else {
+        0.0
+    }
+}
+
+/// Computes the feature matrix (`n × N_FEATURES`, row-major) of every beam at the current
+/// ranges.
+pub fn features(
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+) -> Vec<f32> {
+    let n = beams.ranges.len();
+    let mut out = vec![0f32; n * N_FEATURES];
+    out.par_chunks_mut(N_FEATURES)
+        .enumerate()
+        .with_min_len(512)
+        .for_each_init(neighbour_buf, |buf, (i, f)| {
+            if nb.grid {
+                grid_features(beams, nb, noise, cfg, i, f, buf);
+            } else {
+                knn_features(beams, nb, noise, cfg, i, f, buf);
+            }
+        });
+    if nb.grid {
+        row_bias(&mut out, &nb.rows);
+    }
+    out
+}
+
+/// Largest neighbour list the per-point loops keep on the stack.
+const MAX_NEAR: usize = 96;
+
+fn grid_features(
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+    i: usize,
+    f: &mut [f32],
+    buf: &mut NeighbourBuf,
+) {
+    let r = beams.ranges[i];
+    let sigma = noise.at(r).max(f32::MIN_POSITIVE);
+    let inv = 1.0 / sigma as f64;
+    let edge = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+    let u = beams.dirs[i];
+    let (e1, e2) = transverse_axes(u);
+    let (mut row1, mut row3, mut row8) =
+        (RowSums::default(), RowSums::default(), RowSums::default());
+    let (mut all, mut cross) = (PlaneSums::default(), PlaneSums::default());
+    let mut near_sum = 0f32;
+    let (mut used, mut rejected) = (0usize, 0usize);
+    let (mut left, mut right) = (None, None);
+    let hc = cfg.half_cols as i32;
+    for &(j, dr, dc) in nb.gather(i, buf) {
+        let rj = beams.ranges[j as usize];
+        let y = rj - r;
+        if y.abs() > edge {
+            rejected += 1;
+            continue;
+        }
+        near_sum += y;
+        used += 1;
+        let (x, yd) = (dc as f32, y);
+        if dr == 0 {
+            let adc = dc.unsigned_abs();
+            if adc <= 1 {
+                row1.add(x, yd);
+            }
+            if adc <= 3 {
+                row3.add(x, yd);
+            }
+            row8.add(x, yd);
+            match dc {
+                -1 => left = Some(y),
+                1 => right = Some(y),
+                _ => {}
+            }
+            if dc as i32 > hc || (dc as i32) < -hc {
+                continue;
+            }
+        }
+        let d = beams.dirs[j as usize];
+        let q = [d[0] * rj, d[1] * rj, d[2] * rj];
+        let sd = q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r;
+        let xt = q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2];
+        let yt = q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2];
+        all.add(xt, yt, sd);
+        if dr != 0 {
+            cross.add(xt, yt, sd);
+        }
+    }
+    let window = nb.window.max(1) as f32;
+    let scaled = |v: f64| clip((v * inv) as f32);
+    f[5] = used as f32 / window;
+    f[6] = rejected as f32 / window;
+    f[8] = r.max(1e-6).ln() / 4.0;
+    f[9] = 1.0;
+    if used > 0 {
+        f[10] = clip(near_sum / used as f32 / sigma);
+    }
+    if let Some((a, rms, grad)) = all.solve() {
+        f[0] = scaled(a);
+        f[3] = scaled(rms);
+        f[4] = clip((grad as f32).ln_1p());
+    }
+    if row3.used() >= 2
+        && let Some(a) = row3.linear()
+    {
+        f[1] = scaled(a);
+        f[12] = 1.0;
+    }
+    if let Some((a, _)) = row3.quadratic() {
+        f[11] = scaled(a);
+    }
+    if let Some((a, _, _)) = cross.solve() {
+        f[2] = scaled(a);
+        f[13] = 1.0;
+    }
+    if let Some(a) = row1.linear() {
+        f[14] = scaled(a);
+    }
+    if row8.used() >= 2
+        && let Some(a) = row8.linear()
+    {
+        f[15] = scaled(a);
+    }
+    if let Some((a, rms)) = row8.quadratic() {
+        f[16] = scaled(a);
+        f[17] = scaled(rms);
+    }
+    f[18] = left.map_or(0.0, |y| clip(y / sigma));
+    f[19] = right.map_or(0.0, |y| clip(y / sigma));
+}
+
+fn knn_features(
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+    i: usize,
+    f: &mut [f32],
+    buf: &mut NeighbourBuf,
+) {
+    let r = beams.ranges[i];
+    let sigma = noise.at(r).max(f32::MIN_POSITIVE);
+    let edge = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+    let nbrs = nb.gather(i, buf);
+    let mut near = [0f32; MAX_NEAR];
+    let mut used = 0usize;
+    for &(j, _, _) in nbrs {
+        let y = beams.ranges[j as usize] - r;
+        if y.abs() <= edge {
+            if used < MAX_NEAR {
+                near[used] = y;
+            }
+            used += 1;
+        }
+    }
+    let window = nb.window.max(1) as f32;
+    f[5] = used as f32 / window;
+    f[6] = (nbrs.len() - used) as f32 / window;
+    f[8] = r.max(1e-6).ln() / 4.0;
+    if used > 0 {
+        let k = used.min(MAX_NEAR);
+        let near = &mut near[..k];
+        let med = *near.select_nth_unstable_by(k / 2, f32::total_cmp).1;
+        f[10] = clip(med / sigma);
+    }
+    if let Some((t, rms, cos)) = plane_fit_knn(beams, nbrs, i, r, edge) {
+        let v = clip((t - r) / sigma);
+        for k in [0, 1, 11, 14, 15, 16] {
+            f[k] = v;
+        }
+        f[3] = clip(rms / sigma);
+        f[17] = f[3];
+        f[4] = cos;
+        f[12] = 1.0;
+    }
+}
+
+/// Feature 7: the median of feature 2 over each row (where feature 2 exists).
+fn row_bias(f: &mut [f32], rows: &[u32]) {
+    let n_rows = rows
+        .iter()
+        .filter(|&&r| r != u32::MAX)
+        .map(|&r| r as usize + 1)
+        .max()
+        .unwrap_or(0);
+    let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
+    for (i, &row) in rows.iter().enumerate() {
+        if row != u32::MAX && f[i * N_FEATURES + 13] > 0.0 {
+            by_row[row as usize].push(f[i * N_FEATURES + 2]);
+        }
+    }
+    let med: Vec<f32> = by_row
+        .into_iter()
+        .map(|mut v| {
+            if v.is_empty() {
+                return 0.0;
+            }
+            let m = v.len() / 2;
+            *v.select_nth_unstable_by(m, f32::total_cmp).1
+        })
+        .collect();
+    for (i, &row) in rows.iter().enumerate() {
+        f[i * N_FEATURES + 7] = med.get(row as usize).copied().unwrap_or(0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn solve3_solves_and_refuses_singular() {
+        let x = solve3(
+            [[2.0, 0.0, 0.0], [0.0, 3.0, 0.0], [0.0, 0.0, 4.0]],
+            [2.0, 6.0, 12.0],
+        )
+        .unwrap();
+        assert!(
+            (x[0] - 1.0).abs() < 1e-12 && (x[1] - 2.0).abs() < 1e-12 && (x[2] - 3.0).abs() < 1e-12
+        );
+        assert!(
+            solve3(
+                [[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+                [1.0, 1.0, 1.0]
+            )
+            .is_none()
+        );
+    }
+
+    #[test]
+    fn noise_profile_interpolates() {
+        let p = NoiseProfile {
+            knots: vec![(1.0, 0.01), (3.0, 0.03)],
+        };
+        assert_eq!(p.at(0.5), 0.01);
+        assert!((p.at(2.0) - 0.02).abs() < 1e-7);
+        assert_eq!(p.at(10.0), 0.03);
+    }
+}

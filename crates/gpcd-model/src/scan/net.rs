@@ -1,0 +1,103 @@
+//! [`ScanNet`]: the scan model's gradient steps, one small MLP per step.
+//!
+//! Step `s` maps the [`N_FEATURES`](super::features::N_FEATURES) features of a beam to its
+//! range update in units of σ: `fc1 (F→H) → ReLU → fc2 (H→H) → ReLU → fc3 (H→1)`. Weight
+//! names in the safetensors file: `step.{s}.fc{1,2,3}.{weight,bias}` (PyTorch layout,
+//! weight `(out, in)`); metadata `format = "gpcd-scan/1"`, `steps`, `hidden`, `features`.
+
+use super::features::N_FEATURES;
+use crate::epilogue::Epilogue;
+use crate::kernels::{Dense, Precision};
+use crate::weights::WeightFile;
+use gpcd_core::error::{Error, Result};
+use rayon::prelude::*;
+
+/// Value of the `format` metadata key.
+pub const FORMAT: &str = "gpcd-scan/1";
+
+/// One step's MLP.
+#[derive(Clone, Debug)]
+pub struct StepNet {
+    pub fc1: Dense,
+    pub fc2: Dense,
+    pub fc3: Dense,
+}
+
+/// The steps of a scan model.
+#[derive(Clone, Debug)]
+pub struct ScanNet {
+    pub steps: Vec<StepNet>,
+    pub hidden: usize,
+    /// The file's metadata (training command, seed, data, metrics).
+    pub metadata: std::collections::BTreeMap<String, String>,
+}
+
+/// Rows per block of the batched forward pass.
+const BLOCK: usize = 1024;
+
+impl ScanNet {
+    /// Loads a scan model from a parsed weight file.
+    pub fn load(mut w: WeightFile) -> Result<ScanNet> {
+        let meta = w.metadata().clone();
+        let bad = |m: String| Error::invalid("scan weights", m);
+        if meta.get("format").map(String::as_str) != Some(FORMAT) {
+            return Err(bad(format!(
+                "{}: not a gpcd-scan model (metadata format = {:?}, expected {FORMAT:?})",
+                w.path().display(),
+                meta.get("format")
+            )));
+        }
+        let num = |k: &str| -> Result<usize> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| bad(format!("metadata {k:?} missing or not a number")))
+        };
+        let (steps, hidden, features) = (num("steps")?, num("hidden")?, num("features")?);
+        if features != N_FEATURES || !(1..=8).contains(&steps) || !(1..=512).contains(&hidden) {
+            return Err(bad(format!(
+                "unsupported shape: steps {steps}, hidden {hidden}, features {features} (this build reads {N_FEATURES} features, 1–8 steps)"
+            )));
+        }
+        let mut layer = |name: String, n_in: usize, n_out: usize| -> Result<Dense> {
+            let weight = w.take(&format!("{name}.weight"), &[n_out, n_in])?;
+            let bias = w.take(&format!("{name}.bias"), &[n_out])?;
+            Ok(Dense::new(n_in, n_out, weight, Some(bias)))
+        };
+        let mut out = Vec::with_capacity(steps);
+        for s in 0..steps {
+            out.push(StepNet {
+                fc1: layer(format!("step.{s}.fc1"), N_FEATURES, hidden)?,
+                fc2: layer(format!("step.{s}.fc2"), hidden, hidden)?,
+                fc3: layer(format!("step.{s}.fc3"), hidden, 1)?,
+            });
+        }
+        w.finish()?;
+        Ok(ScanNet {
+            steps: out,
+            hidden,
+            metadata: meta,
+        })
+    }
+
+    /// Runs step `s` on `features` (`n × N_FEATURES`): one output (range update / σ) per row.
+    pub fn forward(&self, s: usize, features: &[f32], prec: Precision) -> Vec<f32> {
+        let net = &self.steps[s];
+        let n = features.len() / N_FEATURES;
+        let h = self.hidden;
+        let mut out = vec![0f32; n];
+        out.par_chunks_mut(BLOCK)
+            .zip(features.par_chunks(BLOCK * N_FEATURES))
+            .for_each(|(y, x)| {
+                let rows = y.len();
+                let mut h1 = vec![0f32; rows * h];
+                let mut h2 = vec![0f32; rows * h];
+                net.fc1
+                    .forward_prec(prec, x, N_FEATURES, rows, &mut h1, h, Epilogue::RELU);
+                net.fc2
+                    .forward_prec(prec, &h1, h, rows, &mut h2, h, Epilogue::RELU);
+                net.fc3
+                    .forward_prec(prec, &h2, h, rows, y, 1, Epilogue::LINEAR);
+            });
+        out
+    }
+}

@@ -1,0 +1,267 @@
+//! gpcd-scan on sensor frames: beats bilateral on a held-out simulated frame, keeps depth
+//! edges, bounds every displacement on adversarial frames, keeps count, order, beams, NaN
+//! entries and every non-xyz byte.
+
+use gpcd::denoise::{Engine, EngineConfig, MethodSpec, StepControl};
+use gpcd::geometry::{GridLayout, Point3};
+use gpcd::model::registry;
+use gpcd::model::scan::ScanDenoiser;
+use gpcd::util::rng::Rng;
+
+fn scan_method(params: &[(&str, &str)]) -> ScanDenoiser {
+    let mut spec = MethodSpec::named("gpcd-scan");
+    for (k, v) in params {
+        spec.params.push((k.to_string(), v.to_string()));
+    }
+    ScanDenoiser::from_spec(&spec).expect("the embedded gpcd-scan model loads")
+}
+
+/// A 16-ring, 900-column sweep seen from the origin, with the true range of each beam from
+/// `surface(elevation, azimuth)` and Gaussian range noise σ.
+fn ring_sweep(
+    sigma: f64,
+    seed: u64,
+    surface: impl Fn(f64, f64) -> f64,
+) -> (Vec<Point3>, Vec<f64>, Vec<u32>) {
+    let mut rng = Rng::new(seed);
+    let (mut pts, mut truth, mut rings) = (Vec::new(), Vec::new(), Vec::new());
+    for r in 0..16u32 {
+        let el = (-15.0 + 2.0 * r as f64).to_radians();
+        for c in 0..900u32 {
+            let az = -std::f64::consts::PI + (c as f64 + 0.5) * std::f64::consts::TAU / 900.0;
+            let t = surface(el, az);
+            let m = t + sigma * rng.normal();
+            let d = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
+            pts.push([(m * d[0]) as f32, (m * d[1]) as f32, (m * d[2]) as f32]);
+            truth.push(t);
+            rings.push(r);
+        }
+    }
+    (pts, truth, rings)
+}
+
+fn range(p: Point3) -> f64 {
+    ((p[0] as f64).powi(2) + (p[1] as f64).powi(2) + (p[2] as f64).powi(2)).sqrt()
+}
+
+#[test]
+fn the_scan_model_beats_bilateral_on_a_held_out_frame() {
+    // Held-out seed (< 1000): never trained on. An HDL-32E street frame, σ = 3 cm plus the
+    // preset's per-laser bias; a Kinect frame of the objects scene (organised, NaN holes). (VLP-16 frames improve
+    // less, see BENCHMARKS.md.)
+    let cases = [
+        gpcd::bench::scan::ScanCase {
+            scene: "street".into(),
+            sensor: "hdl32".into(),
+            sigma_m: 0.03,
+            seed: 11,
+            frame: 0,
+        },
+        gpcd::bench::scan::ScanCase {
+            scene: "objects".into(),
+            sensor: "kinect".into(),
+            sigma_m: 0.01,
+            seed: 11,
+            frame: 0,
+        },
+    ];
+    let methods = [
+        MethodSpec::named("bilateral"),
+        MethodSpec::named("gpcd-scan"),
+    ];
+    let rows = gpcd::bench::scan::run(&cases, &methods, |_| {}).unwrap();
+    for case in cases {
+        let get = |m: &str| {
+            rows.iter()
+                .find(|r| r.case == case.label() && r.method == m)
+                .unwrap()
+                .rms_surface_mm
+        };
+        let (noisy, bilateral, scan) = (get("noisy"), get("bilateral"), get("gpcd-scan"));
+        println!(
+            "{}: noisy {noisy:.2} mm, bilateral {bilateral:.2} mm, gpcd-scan {scan:.2} mm",
+            case.label()
+        );
+        assert!(
+            scan < 0.75 * bilateral,
+            "{}: gpcd-scan {scan} vs bilateral {bilateral}",
+            case.label()
+        );
+        assert!(
+            scan < 0.7 * noisy,
+            "{}: gpcd-scan {scan} vs noisy {noisy}",
+            case.label()
+        );
+    }
+}
+
+#[test]
+fn a_step_keeps_its_step() {
+    // Two surfaces 3 m apart in range, meeting at azimuth 0 and ±π: no output point may end
+    // up between them (averaging across the edge would pull edge points by metres).
+    let sigma = 0.01;
+    let (pts, truth, rings) = ring_sweep(sigma, 5, |_, az| if az < 0.0 { 5.0 } else { 8.0 });
+    let grid = GridLayout::from_rings(&pts, &rings, [0.0; 3]).unwrap();
+    let m = scan_method(&[]);
+    let out = Engine::run_grid(&m, &pts, Some(&grid.pos), &EngineConfig::default()).unwrap();
+    let (mut in_ss, mut out_ss, mut worst) = (0.0, 0.0, 0.0f64);
+    for i in 0..pts.len() {
+        let e_in = range(pts[i]) - truth[i];
+        let e_out = range(out.points[i]) - truth[i];
+        in_ss += e_in * e_in;
+        out_ss += e_out * e_out;
+        worst = worst.max(e_out.abs());
+    }
+    let n = pts.len() as f64;
+    println!(
+        "step: RMS {:.4} -> {:.4} m, worst {worst:.4} m",
+        (in_ss / n).sqrt(),
+        (out_ss / n).sqrt()
+    );
+    assert!(
+        worst < 6.0 * sigma,
+        "a point left its surface: {worst} m from it"
+    );
+    assert!(out_ss < 0.6 * in_ss, "noise not reduced on the two planes");
+}
+
+/// Checks the invariants of a run: count and order, NaN bits, zero-range points, moves only
+/// along the beam and within `bias_bound + bound·σ_max`.
+fn check_bounded(name: &str, m: &ScanDenoiser, input: &[Point3], grid: Option<&GridLayout>) {
+    let mut out: Vec<Point3> = input.iter().copied().filter(|p| p[0].is_finite()).collect();
+    let finite_in = out.clone();
+    let g: Option<Vec<_>> = grid.map(|g| {
+        (0..input.len())
+            .filter(|&i| input[i][0].is_finite())
+            .map(|i| g.pos[i])
+            .collect()
+    });
+    let rep = m
+        .denoise_frame(&mut out, g.as_deref(), &StepControl::UNLIMITED)
+        .unwrap();
+    let sigma_max = rep
+        .noise
+        .as_ref()
+        .map(|n| n.knots.iter().map(|k| k.1).fold(0.0f32, f32::max))
+        .unwrap_or(0.0) as f64;
+    let limit = m.bias_bound as f64 + m.bound as f64 * sigma_max + 1e-4;
+    assert_eq!(out.len(), finite_in.len());
+    for (a, b) in finite_in.iter().zip(&out) {
+        let d = range(*a) - range(*b);
+        let moved = ((a[0] - b[0]) as f64)
+            .hypot((a[1] - b[1]) as f64)
+            .hypot((a[2] - b[2]) as f64);
+        assert!(moved <= limit, "{name}: moved {moved} > bound {limit}");
+        if range(*a) == 0.0 {
+            assert_eq!(a, b, "{name}: a zero-range return moved");
+            continue;
+        }
+        // Along the beam: the move equals the range change.
+        assert!(
+            (moved - d.abs()).abs() < 1e-4 * range(*a).max(1.0),
+            "{name}: moved off the beam"
+        );
+    }
+    // Through the engine: NaN entries keep their bits, count and order stay.
+    let e = Engine::run_grid(m, input, grid.map(|g| &g.pos[..]), &EngineConfig::default()).unwrap();
+    assert_eq!(e.points.len(), input.len());
+    for (a, b) in input.iter().zip(&e.points) {
+        if !a[0].is_finite() {
+            assert_eq!(
+                a.map(f32::to_bits),
+                b.map(f32::to_bits),
+                "{name}: a NaN entry changed"
+            );
+        }
+    }
+}
+
+#[test]
+fn displacement_bound_holds_on_adversarial_frames() {
+    let m = scan_method(&[]);
+    let mut rng = Rng::new(9);
+    // Spikes: every 7th return 5 m off its surface.
+    let (mut spiky, _, rings) = ring_sweep(0.02, 1, |_, az| 10.0 + 2.0 * az.sin());
+    for (i, p) in spiky.iter_mut().enumerate() {
+        if i % 7 == 0 {
+            let r = range(*p);
+            let s = ((r + if i % 14 == 0 { 5.0 } else { -5.0 }) / r) as f32;
+            *p = [p[0] * s, p[1] * s, p[2] * s];
+        }
+    }
+    let g = GridLayout::from_rings(&spiky, &rings, [0.0; 3]).unwrap();
+    check_bounded("spikes", &m, &spiky, Some(&g));
+    // A lying ring field (every point claims ring 0) and zero-range returns.
+    let (mut lying, _, _) = ring_sweep(0.02, 2, |el, _| 3.0 + el);
+    for p in lying.iter_mut().step_by(11) {
+        *p = [0.0; 3];
+    }
+    let zeros = vec![0u32; lying.len()];
+    let g = GridLayout::from_rings(&lying, &zeros, [0.0; 3]).unwrap();
+    check_bounded("lying rings + zero range", &m, &lying, Some(&g));
+    // Uniform random points (no surface, k-NN neighbourhoods), duplicates included.
+    let mut blob: Vec<Point3> = (0..4000)
+        .map(|_| {
+            [
+                rng.range(-5.0, 5.0) as f32,
+                rng.range(-5.0, 5.0) as f32,
+                rng.range(-5.0, 5.0) as f32,
+            ]
+        })
+        .collect();
+    let dup = blob[..500].to_vec();
+    blob.extend(dup);
+    check_bounded("random blob", &m, &blob, None);
+    // An organised depth image with NaN holes and a depth edge.
+    let (w, h) = (64u32, 48u32);
+    let mut img = Vec::new();
+    for y in 0..h {
+        for x in 0..w {
+            if (x * 7 + y * 3) % 13 == 0 {
+                img.push([f32::NAN; 3]);
+                continue;
+            }
+            let z = if x < 32 { 1.5 } else { 3.0 } + 0.005 * rng.normal();
+            let (u, v) = ((x as f64 - 32.0) / 60.0, (y as f64 - 24.0) / 60.0);
+            img.push([z as f32, (u * z) as f32, (v * z) as f32]);
+        }
+    }
+    let g = GridLayout::organised(&img, w);
+    check_bounded("organised image with NaN", &m, &img, Some(&g));
+}
+
+#[test]
+fn simulator_frames_keep_every_non_xyz_byte_and_the_default_model_needs_no_shared_folder() {
+    // The registry builds gpcd-scan from the embedded weights (no file, no ../shared).
+    let d = registry::build(&MethodSpec::named("gpcd-scan")).unwrap();
+    assert!(d.uses_grid());
+    let case = gpcd::bench::scan::simulate_case(&gpcd::bench::scan::ScanCase {
+        scene: "street".into(),
+        sensor: "vlp16".into(),
+        sigma_m: 0.01,
+        seed: 21,
+        frame: 0,
+    })
+    .unwrap();
+    let mut f = replay_data_gen::frame::scan_to_frame(&case.scan);
+    let xyz = f.xyz().unwrap();
+    let grid = f.scan_grid(&xyz).unwrap().expect("a ring field");
+    let out = Engine::run_grid(&*d, &xyz, Some(&grid.pos), &EngineConfig::default()).unwrap();
+    let before = f.clone();
+    f.set_xyz(&out.points).unwrap();
+    let moved = out.points.iter().zip(&xyz).filter(|(a, b)| a != b).count();
+    assert!(
+        moved > xyz.len() / 2,
+        "only {moved} of {} points moved",
+        xyz.len()
+    );
+    let step = f.point_step as usize;
+    for i in 0..f.len() {
+        // x, y, z are bytes 0..12 of the simulator's 48-byte record; the rest is untouched.
+        assert_eq!(
+            before.data[i * step + 12..(i + 1) * step],
+            f.data[i * step + 12..(i + 1) * step],
+            "record {i}"
+        );
+    }
+}
