@@ -32,7 +32,7 @@ pub struct Args {
     pub classes: Vec<SensorClass>,
     /// Method as `name[:key=value,...]` (repeatable), e.g. `laplacian:k=4,iterations=3`;
     /// the default is the shipped config/daemon.toml method.
-    #[arg(long = "method", default_value = "bilateral:k=20,iterations=3")]
+    #[arg(long = "method", default_value = "gpcd-scan:steps=1")]
     pub methods: Vec<String>,
     /// Measured seconds per configuration (the issue asks for ≥ 30).
     #[arg(long, default_value_t = 30.0)]

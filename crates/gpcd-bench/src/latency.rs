@@ -123,10 +123,11 @@ impl Default for LatencyBenchConfig {
     fn default() -> Self {
         LatencyBenchConfig {
             sets: Vec::new(),
+            // The shipped daemon config's method.
             methods: vec![MethodSpec {
-                name: "bilateral".into(),
+                name: "gpcd-scan".into(),
                 weights: None,
-                params: vec![("k".into(), "20".into()), ("iterations".into(), "3".into())],
+                params: vec![("steps".into(), "1".into())],
             }],
             seconds: 30.0,
             warmup_s: 3.0,

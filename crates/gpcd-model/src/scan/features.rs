@@ -188,6 +188,38 @@ impl Neighbourhoods {
         }
     }
 
+    /// On a range image, the neighbours of point `i` in its own row within ±`half` columns;
+    /// on k-NN neighbourhoods, all of them ([`Neighbourhoods::gather`]).
+    #[inline]
+    pub fn gather_row<'b>(
+        &self,
+        i: usize,
+        half: i32,
+        buf: &'b mut NeighbourBuf,
+    ) -> &'b [(u32, i8, i8)] {
+        let Inner::Image {
+            pos, cells, cols, ..
+        } = &self.inner
+        else {
+            return self.gather(i, buf);
+        };
+        let p = pos[i];
+        if !p.is_some() {
+            return &buf[..0];
+        }
+        let col = p.col as i32;
+        let base = p.row as usize * *cols as usize;
+        let mut n = 0;
+        for c in (col - half).max(0)..=(col + half).min(cols - 1) {
+            let j = cells[base + c as usize];
+            if j != EMPTY && j as usize != i && n < MAX_NEIGHBOURS {
+                buf[n] = (j, 0, (c - col) as i8);
+                n += 1;
+            }
+        }
+        &buf[..n]
+    }
+
     /// Writes the neighbours of point `i` into `buf` and returns them.
     #[inline]
     pub fn gather<'b>(&self, i: usize, buf: &'b mut NeighbourBuf) -> &'b [(u32, i8, i8)] {
@@ -320,13 +352,13 @@ impl NoiseProfile {
     pub fn estimate(beams: &Beams, nb: &Neighbourhoods, cfg: &NeighbourhoodConfig) -> Self {
         let n = beams.ranges.len();
         // Tens of thousands of residuals are plenty: large frames are thinned.
-        let stride = (n / 40_000).max(1);
+        let stride = (n / 8_000).max(1);
         let mut samples: Vec<(f32, f32)> = (0..n)
             .into_par_iter()
-            .step_by(stride)
+            .filter(|&i| sampled(i, stride))
             .map_init(neighbour_buf, |buf, i| {
                 let r = beams.ranges[i];
-                let nbrs = nb.gather(i, buf);
+                let nbrs = nb.gather_row(i, 3, buf);
                 let (pred, used) = if nb.grid {
                     let mut row = RowSums::default();
                     for &(j, dr, dc) in nbrs {
@@ -580,7 +612,7 @@ fn transverse_axes(u: [f32; 3]) -> ([f32; 3], [f32; 3]) {
 }
 
 /// Per-laser range bias: a constant offset per range-image row (Velodyne-class sensors'
-/// per-laser calibration error), estimated frame-wide. Each round takes, for every point,
+/// per-laser calibration error), estimated frame-wide. Each round takes, for about 300 points per row (12K at most),
 /// the range at which its beam meets the plane of its other-row neighbours (rows above and
 /// below, fitted robustly), and shifts each row by the median difference (rows with fewer
 /// than 32 fits, like the first and last, are left alone);
@@ -605,14 +637,15 @@ pub fn calibrate_row_bias(
         return shift;
     }
     const MIN_SAMPLES: usize = 32;
-    // A row's median needs a few hundred fits, not every point: large frames are thinned.
-    let stride = (beams.ranges.len() / 40_000).max(1);
+    // A row's median needs a few hundred fits, not every point: frames are thinned to about
+    // 300 fits per row per round, 12K in all at most.
+    let stride = (beams.ranges.len() / (300 * n_rows).clamp(1, 12_000)).max(1);
     for _ in 0..rounds {
         let e: Vec<Option<f32>> = (0..beams.ranges.len())
             .into_par_iter()
             .with_min_len(1024)
             .map_init(neighbour_buf, |buf, i| {
-                if i % stride != 0 {
+                if !sampled(i, stride) {
                     return None;
                 }
                 if nb.rows[i] == u32::MAX {
@@ -673,6 +706,13 @@ pub fn calibrate_row_bias(
         }
     }
     shift
+}
+
+/// Whether point `i` is in a 1-in-`stride` sample. Hashed, not `i % stride`: sensors emit
+/// points laser by laser, so a plain stride would keep only some lasers.
+#[inline]
+fn sampled(i: usize, stride: usize) -> bool {
+    stride <= 1 || ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) % stride as u64 == 0
 }
 
 /// Range-jump allowance between rows for the bias fit: adjacent rings on the ground at
