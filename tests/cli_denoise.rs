@@ -161,9 +161,52 @@ fn the_default_method_is_gpcd_psr_with_the_shipped_uninet() {
 }
 
 #[test]
+fn nan_entries_pass_through_untouched() {
+    // Organised clouds mark missing returns with NaN: they keep their place, the rest is
+    // denoised.
+    let d = tmp("nan-entries");
+    let mut text = String::new();
+    for i in 0..200 {
+        if i % 10 == 3 {
+            text.push_str("nan nan nan\n");
+        } else {
+            let t = i as f64 * 0.1;
+            text.push_str(&format!(
+                "{} {} {}\n",
+                t.cos(),
+                t.sin(),
+                0.01 * (i % 7) as f64
+            ));
+        }
+    }
+    std::fs::write(d.join("in.xyz"), text).unwrap();
+    let o = gpcd(
+        &[
+            "denoise",
+            "in.xyz",
+            "-o",
+            "out.xyz",
+            "--method",
+            "laplacian",
+        ],
+        &d,
+    );
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    let out = std::fs::read_to_string(d.join("out.xyz")).unwrap();
+    let rows: Vec<&str> = out.lines().filter(|l| !l.trim().is_empty()).collect();
+    assert_eq!(rows.len(), 200);
+    for (i, r) in rows.iter().enumerate() {
+        let is_nan = r
+            .split_whitespace()
+            .all(|v| v.parse::<f64>().is_ok_and(f64::is_nan));
+        assert_eq!(is_nan, i % 10 == 3, "row {i}: {r}");
+    }
+}
+
+#[test]
 fn bad_inputs_are_one_line_errors() {
     let d = tmp("bad");
-    std::fs::write(d.join("nan.xyz"), "0 0 0\nnan 1 2\n1 1 1\n").unwrap();
+    std::fs::write(d.join("nan.xyz"), "nan 0 0\nnan 1 2\n1 inf 1\n").unwrap();
     std::fs::write(d.join("empty.xyz"), "").unwrap();
     write_sphere(&d.join("ok.xyz"), 100);
     let cases: &[(&[&str], &str)] = &[
@@ -180,7 +223,7 @@ fn bad_inputs_are_one_line_errors() {
         ),
         (
             &["denoise", "nan.xyz", "-o", "o.xyz", "--method", "laplacian"],
-            "non-finite",
+            "none of its 3 points is finite",
         ),
         (
             &[

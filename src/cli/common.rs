@@ -20,10 +20,13 @@ pub fn load_cloud_with_gaps(path: &Path, role: &str) -> anyhow::Result<PointClou
     let cloud = gpcd::io::read_cloud(path)?;
     let what = format!("{} ({role})", path.display());
     if cloud.is_empty() {
-        bail!("{what} has no points");
+        bail!("{what} is empty (no points)");
     }
     if !cloud.xyz.iter().any(|p| p.iter().all(|c| c.is_finite())) {
-        bail!("{what}: none of its {} points is finite", cloud.len());
+        bail!(
+            "{what}: none of its {} points is finite (all NaN/inf)",
+            cloud.len()
+        );
     }
     Ok(cloud)
 }
