@@ -163,19 +163,43 @@ impl GridLayout {
         origin: Point3,
     ) -> Option<GridLayout> {
         // The azimuth step: a low quantile of the gaps between sorted azimuths within a ring
-        // (most neighbours are one step apart; dropouts only make larger gaps).
-        let mut per_ring: Vec<Vec<f64>> = vec![Vec::new(); n_rows.min(4096) as usize];
-        if per_ring.len() as u64 != n_rows {
+        // (most neighbours are one step apart; dropouts only make larger gaps), from up to 8
+        // rings spread over the frame and up to 4096 points each (every laser shares the step).
+        if n_rows > 4096 {
             return None;
         }
+        let mut count = vec![0u32; n_rows as usize];
         let mut lo = f64::INFINITY;
         let mut hi = f64::NEG_INFINITY;
-        for (p, &r) in points.iter().zip(rings) {
-            if finite(*p) && r != u32::MAX {
-                let a = azimuth(*p, origin);
-                lo = lo.min(a);
-                hi = hi.max(a);
-                per_ring[r as usize].push(a);
+        let az: Vec<f64> = points
+            .iter()
+            .zip(rings)
+            .map(|(p, &r)| {
+                if finite(*p) && r != u32::MAX {
+                    let a = azimuth(*p, origin);
+                    lo = lo.min(a);
+                    hi = hi.max(a);
+                    count[r as usize] += 1;
+                    a
+                } else {
+                    f64::NAN
+                }
+            })
+            .collect();
+        let busy: Vec<usize> = (0..n_rows as usize).filter(|&r| count[r] >= 16).collect();
+        let pick = busy.len().div_ceil(8).max(1);
+        let mut sample: Vec<Option<usize>> = vec![None; n_rows as usize];
+        let mut per_ring: Vec<Vec<f64>> = Vec::new();
+        for &r in busy.iter().step_by(pick) {
+            sample[r] = Some(per_ring.len());
+            per_ring.push(Vec::with_capacity((count[r] as usize).min(4096)));
+        }
+        for (&a, &r) in az.iter().zip(rings) {
+            if a.is_finite()
+                && let Some(k) = sample[r as usize]
+                && per_ring[k].len() < 4096
+            {
+                per_ring[k].push(a);
             }
         }
         let mut gaps = Vec::new();
@@ -208,14 +232,14 @@ impl GridLayout {
         } else {
             step
         };
-        let pos = points
+        let pos = az
             .iter()
             .zip(rings)
-            .map(|(&p, &r)| {
-                if !finite(p) || r == u32::MAX {
+            .map(|(&a, &r)| {
+                if !a.is_finite() {
                     return GridPos::NONE;
                 }
-                let c = ((azimuth(p, origin) - start) / width + 0.5).floor() as i64;
+                let c = ((a - start) / width + 0.5).floor() as i64;
                 let c = if wrap {
                     c.rem_euclid(cols as i64)
                 } else {
