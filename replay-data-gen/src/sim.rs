@@ -100,6 +100,19 @@ impl Scan {
     pub fn returns(&self) -> usize {
         self.noisy.iter().filter(|p| p[0].is_finite()).count()
     }
+
+    /// The range-image grid of the measured points (organised cameras by pixel, LiDAR by
+    /// ring and azimuth about the origin: meaningful for sensor-frame scans).
+    pub fn grid(&self) -> Option<gpcd_core::geometry::GridLayout> {
+        let rings: Vec<u32> = self.ring.iter().map(|&r| r as u32).collect();
+        gpcd_core::geometry::GridLayout::for_frame(
+            &self.noisy,
+            self.height,
+            self.width,
+            Some(&rings),
+            [0.0; 3],
+        )
+    }
 }
 
 /// One return of one ray.
@@ -549,6 +562,29 @@ pub fn simulate_scans(
     seed: u64,
 ) -> Result<(Scene, Vec<Scan>)> {
     simulate_scans_in(scene, sensor, frames, seed, OutputFrame::World)
+}
+
+/// Frame `frame` of `sensor` with its range noise set to `sigma_m` (see
+/// [`SensorSpec::with_range_sigma`]) over `scene` built from `seed`, along the scene's default
+/// trajectory, in the sensor frame: the scene (for surface distances) and the scan.
+pub fn simulate_sensor_frame(
+    scene: &str,
+    sensor: &str,
+    sigma_m: f64,
+    seed: u64,
+    frame: usize,
+) -> Result<(Scene, Scan)> {
+    let spec = crate::scene::SceneSpec::load(scene)?;
+    let built = spec.build(seed)?;
+    let sensor = SensorSpec::load(sensor)?.with_range_sigma(sigma_m);
+    let opts = SimOptions {
+        seed,
+        start_ns: DEFAULT_START_NS,
+        output_frame: OutputFrame::Sensor,
+        trajectory: spec.default_trajectory(),
+    };
+    let scan = Simulator::new(&built, sensor, opts)?.scan(frame)?;
+    Ok((built, scan))
 }
 
 /// [`simulate_scans`] with the points in `output_frame`.

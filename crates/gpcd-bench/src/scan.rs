@@ -12,7 +12,7 @@ use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{GridLayout, Point3};
 use gpcd_denoise::{Engine, EngineConfig, MethodSpec};
 use rayon::prelude::*;
-use replay_data_gen::sim::{DEFAULT_START_NS, OutputFrame, RETURN_GHOST, SimOptions, Simulator};
+use replay_data_gen::sim::RETURN_GHOST;
 use std::time::Instant;
 
 /// One held-out frame.
@@ -76,23 +76,11 @@ fn sim_err(e: replay_data_gen::Error) -> Error {
 /// Simulates a case (held-out seeds < 1000 for reported numbers; seeds ≥ 2000 are the
 /// trainer's validation frames, for tuning).
 pub fn simulate_case(c: &ScanCase) -> Result<CaseFrame> {
-    let spec = replay_data_gen::SceneSpec::load(&c.scene).map_err(sim_err)?;
-    let scene = spec.build(c.seed).map_err(sim_err)?;
-    let sensor = replay_data_gen::SensorSpec::load(&c.sensor)
-        .map_err(sim_err)?
-        .with_range_sigma(c.sigma_m);
-    let opts = SimOptions {
-        seed: c.seed,
-        start_ns: DEFAULT_START_NS,
-        output_frame: OutputFrame::Sensor,
-        trajectory: spec.default_trajectory(),
-    };
-    let scan = Simulator::new(&scene, sensor, opts)
-        .map_err(sim_err)?
-        .scan(c.frame)
-        .map_err(sim_err)?;
-    let rings: Vec<u32> = scan.ring.iter().map(|&r| r as u32).collect();
-    let grid = GridLayout::for_frame(&scan.noisy, scan.height, scan.width, Some(&rings), [0.0; 3]);
+    let (scene, scan) = replay_data_gen::sim::simulate_sensor_frame(
+        &c.scene, &c.sensor, c.sigma_m, c.seed, c.frame,
+    )
+    .map_err(sim_err)?;
+    let grid = scan.grid();
     Ok(CaseFrame { scan, scene, grid })
 }
 

@@ -12,7 +12,7 @@
 //! config (seeded draws; gradients are summed in a fixed chunk order).
 
 use gpcd_core::error::{Error, Result};
-use gpcd_core::geometry::{GridLayout, GridPos, Point3};
+use gpcd_core::geometry::{GridPos, Point3};
 use gpcd_core::util::rng::Rng;
 use gpcd_model::kernels::Precision;
 use gpcd_model::params::ParamSet;
@@ -167,9 +167,7 @@ pub fn prepare_scan(
     cfg: &NeighbourhoodConfig,
     label: String,
 ) -> Result<TrainFrame> {
-    let rings: Vec<u32> = scan.ring.iter().map(|&r| r as u32).collect();
-    let layout =
-        GridLayout::for_frame(&scan.noisy, scan.height, scan.width, Some(&rings), [0.0; 3]);
+    let layout = scan.grid();
     let keep: Vec<u32> = (0..scan.len() as u32)
         .filter(|&i| scan.noisy[i as usize].iter().all(|c| c.is_finite()))
         .collect();
@@ -222,22 +220,16 @@ pub fn prepare_scan(
 
 /// Simulates and prepares one source (refusing held-out scenes and seeds).
 pub fn load_source(src: &Source, cfg: &NeighbourhoodConfig) -> Result<TrainFrame> {
-    use replay_data_gen::sim::{DEFAULT_START_NS, OutputFrame, SimOptions, Simulator};
     let sim_err = |e: replay_data_gen::Error| Error::Other(e.to_string());
     replay_data_gen::split::check_training(&src.scene, src.seed).map_err(sim_err)?;
-    let spec = replay_data_gen::SceneSpec::load(&src.scene).map_err(sim_err)?;
-    let scene = spec.build(src.seed).map_err(sim_err)?;
-    let sensor = replay_data_gen::SensorSpec::load(&src.sensor)
-        .map_err(sim_err)?
-        .with_range_sigma(src.sigma_m);
-    let opts = SimOptions {
-        seed: src.seed,
-        start_ns: DEFAULT_START_NS,
-        output_frame: OutputFrame::Sensor,
-        trajectory: spec.default_trajectory(),
-    };
-    let sim = Simulator::new(&scene, sensor, opts).map_err(sim_err)?;
-    let scan = sim.scan(src.frame).map_err(sim_err)?;
+    let (_, scan) = replay_data_gen::sim::simulate_sensor_frame(
+        &src.scene,
+        &src.sensor,
+        src.sigma_m,
+        src.seed,
+        src.frame,
+    )
+    .map_err(sim_err)?;
     let label = format!(
         "{}/{}/σ{:.0}mm/seed{}/f{}{}",
         src.scene,

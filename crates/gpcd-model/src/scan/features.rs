@@ -12,7 +12,7 @@
 //!
 //! | # | feature |
 //! |---|---|
-//! | 0 | (range at which the beam meets the plane of all neighbours ([`beam_plane_fit`]) − r) / σ |
+//! | 0 | (range at which the beam meets the plane of all neighbours ([`beam_coords`]) − r) / σ |
 //! | 1 | (same, same-row neighbours only, `r ≈ a + c·Δcol`) / σ |
 //! | 2 | (same, other-row neighbours only) / σ — sees a per-laser range bias |
 //! | 3 | RMS residual of the fit of 0, / σ |
@@ -486,7 +486,7 @@ impl RowSums {
     }
 }
 
-/// Running sums of a beam-frame plane fit `s ≈ a + b·x + c·y` (see [`beam_plane_fit`]), in
+/// Running sums of a beam-frame plane fit `s ≈ a + b·x + c·y` (see [`beam_coords`]), in
 /// f32; solved in f64.
 #[derive(Clone, Copy, Default)]
 struct PlaneSums {
@@ -512,79 +512,46 @@ impl PlaneSums {
         self.ss += s * s;
     }
 
-    /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
-    fn solve(&self) -> Option<(f64, f64, f64)> {
-        let n = self.m[0] as f64;
-        if n < 3.0 {
+    /// The fitted `[a, b, c]` with ≥ 3 samples.
+    fn coefficients(&self) -> Option<[f64; 3]> {
+        if self.m[0] < 3.0 {
             return None;
         }
         let m = self.m.map(f64::from);
-        let t = self.t.map(f64::from);
-        let c = solve3(
+        solve3(
             [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]],
-            t,
-        )?;
+            self.t.map(f64::from),
+        )
+    }
+
+    /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
+    fn solve(&self) -> Option<(f64, f64, f64)> {
+        let c = self.coefficients()?;
+        let t = self.t.map(f64::from);
         let rss = (self.ss as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
-        Some((c[0], (rss / n).sqrt(), c[1].hypot(c[2])))
+        Some((c[0], (rss / self.m[0] as f64).sqrt(), c[1].hypot(c[2])))
     }
 }
 
-/// A plane fit in the beam's own frame: each neighbour within `edge` of `r` (rows `!= 0`
-/// only when `cross`) is split into depth `s` along beam `i` and transverse `(x, y)`, and
-/// `s ≈ a + b·x + c·y` is fitted; `a` is the range at which beam `i` meets the plane (exact
-/// for planar surfaces whatever the beam spacing). Returns (range, RMS residual, used,
-/// |∇s| = tan of the incidence angle).
-pub fn beam_plane_fit(
-    beams: &Beams,
-    nbrs: &[(u32, i8, i8)],
-    i: usize,
+/// A neighbour at range `rj` on beam direction `d`, in the frame of a beam `u` at range `r`:
+/// (transverse x, transverse y, depth along `u` minus `r`). A plane fit `s ≈ a + b·x + c·y`
+/// over these gives in `a` the range offset at which beam `u` meets the plane (exact for
+/// planar surfaces whatever the beam spacing); |∇s| is the tangent of the incidence angle.
+#[inline(always)]
+fn beam_coords(
+    u: [f32; 3],
+    axes: ([f32; 3], [f32; 3]),
+    d: [f32; 3],
+    rj: f32,
     r: f32,
-    edge: f32,
-    cross: bool,
-) -> Option<(f32, f32, usize, f32)> {
-    let u = beams.dirs[i];
-    let (e1, e2) = transverse_axes(u);
-    let mut m = [[0f64; 3]; 3];
-    let mut t = [0f64; 3];
-    let mut used = 0usize;
-    let mut pts: [(f64, f64, f64); 64] = [(0.0, 0.0, 0.0); 64];
-    for &(j, dr, _) in nbrs {
-        if cross && dr == 0 {
-            continue;
-        }
-        let rj = beams.ranges[j as usize];
-        if (rj - r).abs() > edge || used == pts.len() {
-            continue;
-        }
-        let d = beams.dirs[j as usize];
-        let q = [d[0] * rj, d[1] * rj, d[2] * rj];
-        let s = (q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r) as f64;
-        let x = (q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2]) as f64;
-        let y = (q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2]) as f64;
-        let v = [1.0, x, y];
-        for a in 0..3 {
-            for b in 0..3 {
-                m[a][b] += v[a] * v[b];
-            }
-            t[a] += v[a] * s;
-        }
-        pts[used] = (x, y, s);
-        used += 1;
-    }
-    if used < 3 {
-        return None;
-    }
-    let c = solve3(m, t)?;
-    let ss: f64 = pts[..used]
-        .iter()
-        .map(|&(x, y, s)| (s - c[0] - c[1] * x - c[2] * y).powi(2))
-        .sum();
-    Some((
-        r + c[0] as f32,
-        (ss / used as f64).sqrt() as f32,
-        used,
-        c[1].hypot(c[2]) as f32,
-    ))
+) -> (f32, f32, f32) {
+    let (e1, e2) = axes;
+    let q = [d[0] * rj, d[1] * rj, d[2] * rj];
+    (
+        q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2],
+        q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2],
+        q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r,
+    )
 }
 
 /// Two unit vectors spanning the plane normal to `u`.
@@ -732,7 +699,7 @@ fn robust_cross_fit(
     tight: f32,
 ) -> Option<f32> {
     let u = beams.dirs[i];
-    let (e1, e2) = transverse_axes(u);
+    let axes = transverse_axes(u);
     let loose = tight.max(CROSS_EDGE_FRACTION * r);
     let mut pts = [(0f32, 0f32, 0f32, 0i8); MAX_NEIGHBOURS];
     let mut n = 0;
@@ -742,20 +709,12 @@ fn robust_cross_fit(
         if dr == 0 || (rj - r).abs() > loose {
             continue;
         }
-        let d = beams.dirs[j as usize];
-        let q = [d[0] * rj, d[1] * rj, d[2] * rj];
-        let sd = q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r;
-        let xt = q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2];
-        let yt = q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2];
+        let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
         first.add(xt, yt, sd);
         pts[n] = (xt, yt, sd, dr);
         n += 1;
     }
-    let m = first.m.map(f64::from);
-    let c = solve3(
-        [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]],
-        first.t.map(f64::from),
-    )?;
+    let c = first.coefficients()?;
     let mut second = PlaneSums::default();
     let (mut below, mut above) = (false, false);
     for &(x, y, sd, dr) in &pts[..n] {
@@ -804,26 +763,29 @@ fn plane_fit_knn(
     r: f32,
     edge: f32,
 ) -> Option<(f32, f32, f32)> {
-    let mut pts = Vec::with_capacity(nbrs.len());
+    let mut buf = [[0f64; 3]; MAX_NEIGHBOURS];
+    let mut used = 0;
     for &(j, _, _) in nbrs {
         let rj = beams.ranges[j as usize];
-        if (rj - r).abs() <= edge {
+        if (rj - r).abs() <= edge && used < MAX_NEIGHBOURS {
             let p = beams.point(j as usize, rj);
-            pts.push([p[0] as f64, p[1] as f64, p[2] as f64]);
+            buf[used] = [p[0] as f64, p[1] as f64, p[2] as f64];
+            used += 1;
         }
     }
-    if pts.len() < 3 {
+    if used < 3 {
         return None;
     }
+    let pts = &buf[..used];
     let n = pts.len() as f64;
     let mut c = [0f64; 3];
-    for p in &pts {
+    for p in pts {
         for a in 0..3 {
             c[a] += p[a] / n;
         }
     }
     let mut cov = [[0f64; 3]; 3];
-    for p in &pts {
+    for p in pts {
         let d = [p[0] - c[0], p[1] - c[1], p[2] - c[2]];
         for a in 0..3 {
             for b in 0..3 {
@@ -901,7 +863,7 @@ fn grid_features(
     let inv = 1.0 / sigma as f64;
     let edge = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
     let u = beams.dirs[i];
-    let (e1, e2) = transverse_axes(u);
+    let axes = transverse_axes(u);
     let (mut row1, mut row3, mut row8) =
         (RowSums::default(), RowSums::default(), RowSums::default());
     let (mut all, mut cross) = (PlaneSums::default(), PlaneSums::default());
@@ -937,11 +899,7 @@ fn grid_features(
                 continue;
             }
         }
-        let d = beams.dirs[j as usize];
-        let q = [d[0] * rj, d[1] * rj, d[2] * rj];
-        let sd = q[0] * u[0] + q[1] * u[1] + q[2] * u[2] - r;
-        let xt = q[0] * e1[0] + q[1] * e1[1] + q[2] * e1[2];
-        let yt = q[0] * e2[0] + q[1] * e2[1] + q[2] * e2[2];
+        let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
         all.add(xt, yt, sd);
         if dr != 0 {
             cross.add(xt, yt, sd);
