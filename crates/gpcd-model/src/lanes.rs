@@ -38,6 +38,10 @@ pub unsafe trait Lanes {
     unsafe fn fmadd(a: Self::V, b: Self::V, c: Self::V) -> Self::V;
     /// Bit `l` set where lane `l` of `a` is below lane `l` of `b` (ordered: NaN gives 0).
     unsafe fn below(a: Self::V, b: Self::V) -> u32;
+    /// The lanes to `p..p + W` (unaligned).
+    unsafe fn store_to(a: Self::V, p: *mut f32);
+    /// Per-lane maximum (`b` where either is NaN, as `maxps`).
+    unsafe fn max(a: Self::V, b: Self::V) -> Self::V;
 }
 
 /// AVX2 + FMA: 8 lanes (`__m256`).
@@ -80,6 +84,14 @@ unsafe impl Lanes for Avx2 {
     unsafe fn below(a: __m256, b: __m256) -> u32 {
         unsafe { _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(a, b)) as u32 }
     }
+    #[inline(always)]
+    unsafe fn store_to(a: __m256, p: *mut f32) {
+        unsafe { _mm256_storeu_ps(p, a) }
+    }
+    #[inline(always)]
+    unsafe fn max(a: __m256, b: __m256) -> __m256 {
+        unsafe { _mm256_max_ps(a, b) }
+    }
 }
 
 /// AVX-512F: 16 lanes (`__m512`).
@@ -121,5 +133,13 @@ unsafe impl Lanes for Avx512 {
     #[inline(always)]
     unsafe fn below(a: __m512, b: __m512) -> u32 {
         unsafe { u32::from(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(a, b)) }
+    }
+    #[inline(always)]
+    unsafe fn store_to(a: __m512, p: *mut f32) {
+        unsafe { _mm512_storeu_ps(p, a) }
+    }
+    #[inline(always)]
+    unsafe fn max(a: __m512, b: __m512) -> __m512 {
+        unsafe { _mm512_max_ps(a, b) }
     }
 }

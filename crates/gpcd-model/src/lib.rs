@@ -19,6 +19,7 @@
 //!   [`protocol::FieldDenoiser`], both over [`GradientField`]; [`methods`] wires `score`/`psr`
 //!   into the registry.
 //! - [`uninet`], [`gpcdpp`]: the uniformity network and the GPCD++ iteration.
+//! - [`scan`]: the sensor-frame scan model; [`head_mlp`] is its fused per-point MLP kernel.
 //!
 //! Every algebraic shortcut is stated, with why it is exact, in the module that takes it
 //! ([`layers`], [`score`], [`psr`]); the parity tests (`tests/parity_score.rs`,
@@ -30,6 +31,7 @@ pub mod backbone;
 pub mod dense_knn;
 pub mod epilogue;
 pub mod gpcdpp;
+pub mod head_mlp;
 pub mod kernels;
 #[cfg(target_arch = "x86_64")]
 pub mod lanes;

@@ -403,7 +403,7 @@ pub fn apply_step(
 ) {
     for f in frames.iter_mut() {
         let x = features::features(&f.beams, &f.nb, &f.noise, cfg);
-        let y = net.forward(s, &x, Precision::F32);
+        let (y, _) = net.forward(s, &x, Precision::F32);
         for i in 0..f.r0.len() {
             let sigma = f.noise.at(f.r0[i]);
             let lim = bound * sigma;

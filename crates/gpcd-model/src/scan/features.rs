@@ -47,6 +47,11 @@ use rayon::prelude::*;
 
 /// Rounds of per-row bias calibration (inference default and training).
 pub const BIAS_ROUNDS: usize = 3;
+/// Fits per range-image row and bias round (a row's median needs a few hundred, not every
+/// point), and at most this many times 40 per round in all.
+pub const BIAS_FITS_PER_ROW: usize = 300;
+/// Residuals the noise profile is estimated from (frames are thinned to about this many).
+pub const NOISE_SAMPLES: usize = 8_000;
 /// Largest per-row bias correction, metres (inference default and training).
 pub const BIAS_BOUND_M: f32 = 0.3;
 
@@ -224,48 +229,64 @@ impl Neighbourhoods {
     #[inline]
     pub fn gather<'b>(&self, i: usize, buf: &'b mut NeighbourBuf) -> &'b [(u32, i8, i8)] {
         let mut n = 0usize;
-        match &self.inner {
-            Inner::Image {
-                pos,
-                cells,
-                n_rows,
-                cols,
-                hr,
-                hc,
-                hcr,
-            } => {
-                let p = pos[i];
-                if !p.is_some() {
-                    return &buf[..0];
-                }
-                let (row, col) = (p.row as i32, p.col as i32);
-                for dr in -hr..=*hr {
-                    let r = row + dr;
-                    if r < 0 || r >= *n_rows {
-                        continue;
-                    }
-                    let half = if dr == 0 { *hcr } else { *hc };
-                    let (c0, c1) = ((col - half).max(0), (col + half).min(cols - 1));
-                    let base = r as usize * *cols as usize;
-                    for c in c0..=c1 {
-                        let j = cells[base + c as usize];
-                        if j != EMPTY && j as usize != i && n < MAX_NEIGHBOURS {
-                            buf[n] = (j, dr as i8, (c - col) as i8);
-                            n += 1;
-                        }
-                    }
-                }
+        let mut push = |j, dr, dc| {
+            if n < MAX_NEIGHBOURS {
+                buf[n] = (j, dr, dc);
+                n += 1;
             }
+        };
+        match &self.inner {
+            Inner::Image { .. } => self.visit_image(i, true, &mut push),
             Inner::Knn { offsets, entries } => {
                 for &j in &entries[offsets[i] as usize..offsets[i + 1] as usize] {
-                    if n < MAX_NEIGHBOURS {
-                        buf[n] = (j, 0, 0);
-                        n += 1;
-                    }
+                    push(j, 0, 0);
                 }
             }
         }
         &buf[..n]
+    }
+
+    /// On a range image, calls `f(j, Δrow, Δcol)` for each neighbour `j` of point `i` (rows
+    /// `-half_rows..=half_rows` in order, the own row only with `own_row`, columns left to
+    /// right); nothing on k-NN
+    /// neighbourhoods. Inlined into the per-point loops (one call site of `f`, so the
+    /// compiler folds `f` in too): no neighbour list is written.
+    #[inline(always)]
+    pub fn visit_image(&self, i: usize, own_row: bool, mut f: impl FnMut(u32, i8, i8)) {
+        let Inner::Image {
+            pos,
+            cells,
+            n_rows,
+            cols,
+            hr,
+            hc,
+            hcr,
+        } = &self.inner
+        else {
+            return;
+        };
+        let p = pos[i];
+        if !p.is_some() {
+            return;
+        }
+        let (row, col) = (p.row as i32, p.col as i32);
+        for dr in (-*hr).max(-row)..=(*hr).min(*n_rows - 1 - row) {
+            if dr == 0 && !own_row {
+                continue;
+            }
+            let r = row + dr;
+            let half = if dr == 0 { *hcr } else { *hc };
+            let (c0, c1) = ((col - half).max(0), (col + half).min(cols - 1));
+            let base = r as usize * *cols as usize;
+            let Some(line) = cells.get(base + c0 as usize..=base + c1 as usize) else {
+                continue;
+            };
+            for (c, &j) in (c0..=c1).zip(line) {
+                if j != EMPTY && j as usize != i {
+                    f(j, dr as i8, (c - col) as i8);
+                }
+            }
+        }
     }
 }
 
@@ -352,7 +373,7 @@ impl NoiseProfile {
     pub fn estimate(beams: &Beams, nb: &Neighbourhoods, cfg: &NeighbourhoodConfig) -> Self {
         let n = beams.ranges.len();
         // Tens of thousands of residuals are plenty: large frames are thinned.
-        let stride = (n / 8_000).max(1);
+        let stride = (n / NOISE_SAMPLES).max(1);
         let mut samples: Vec<(f32, f32)> = (0..n)
             .into_par_iter()
             .filter(|&i| sampled(i, stride))
@@ -529,7 +550,11 @@ impl PlaneSums {
         let c = self.coefficients()?;
         let t = self.t.map(f64::from);
         let rss = (self.ss as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
-        Some((c[0], (rss / self.m[0] as f64).sqrt(), c[1].hypot(c[2])))
+        Some((
+            c[0],
+            (rss / self.m[0] as f64).sqrt(),
+            (c[1] * c[1] + c[2] * c[2]).sqrt(),
+        ))
     }
 }
 
@@ -606,12 +631,13 @@ pub fn calibrate_row_bias(
     const MIN_SAMPLES: usize = 32;
     // A row's median needs a few hundred fits, not every point: frames are thinned to about
     // 300 fits per row per round, 12K in all at most.
-    let stride = (beams.ranges.len() / (300 * n_rows).clamp(1, 12_000)).max(1);
+    let per_row = BIAS_FITS_PER_ROW;
+    let stride = (beams.ranges.len() / (per_row * n_rows).clamp(1, 40 * per_row)).max(1);
     for _ in 0..rounds {
         let e: Vec<Option<f32>> = (0..beams.ranges.len())
             .into_par_iter()
             .with_min_len(1024)
-            .map_init(neighbour_buf, |buf, i| {
+            .map(|i| {
                 if !sampled(i, stride) {
                     return None;
                 }
@@ -621,7 +647,7 @@ pub fn calibrate_row_bias(
                 let r = beams.ranges[i];
                 let sigma = noise.at(r);
                 let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-                robust_cross_fit(beams, nb.gather(i, buf), i, r, tight).map(|a| a - r)
+                robust_cross_fit(beams, nb, i, r, tight).map(|a| a - r)
             })
             .collect();
         let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
@@ -693,7 +719,7 @@ const CROSS_EDGE_FRACTION: f32 = 0.05;
 /// free offset) and number at least 4.
 fn robust_cross_fit(
     beams: &Beams,
-    nbrs: &[(u32, i8, i8)],
+    nb: &Neighbourhoods,
     i: usize,
     r: f32,
     tight: f32,
@@ -704,16 +730,16 @@ fn robust_cross_fit(
     let mut pts = [(0f32, 0f32, 0f32, 0i8); MAX_NEIGHBOURS];
     let mut n = 0;
     let mut first = PlaneSums::default();
-    for &(j, dr, _) in nbrs {
+    nb.visit_image(i, false, |j, dr, _| {
         let rj = beams.ranges[j as usize];
-        if dr == 0 || (rj - r).abs() > loose {
-            continue;
+        if dr == 0 || (rj - r).abs() > loose || n == MAX_NEIGHBOURS {
+            return;
         }
         let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
         first.add(xt, yt, sd);
         pts[n] = (xt, yt, sd, dr);
         n += 1;
-    }
+    });
     let c = first.coefficients()?;
     let mut second = PlaneSums::default();
     let (mut below, mut above) = (false, false);
@@ -835,7 +861,7 @@ pub fn features(
         .with_min_len(512)
         .for_each_init(neighbour_buf, |buf, (i, f)| {
             if nb.grid {
-                grid_features(beams, nb, noise, cfg, i, f, buf);
+                grid_features(beams, nb, noise, cfg, i, f);
             } else {
                 knn_features(beams, nb, noise, cfg, i, f, buf);
             }
@@ -856,7 +882,6 @@ fn grid_features(
     cfg: &NeighbourhoodConfig,
     i: usize,
     f: &mut [f32],
-    buf: &mut NeighbourBuf,
 ) {
     let r = beams.ranges[i];
     let sigma = noise.at(r).max(f32::MIN_POSITIVE);
@@ -871,12 +896,12 @@ fn grid_features(
     let (mut used, mut rejected) = (0usize, 0usize);
     let (mut left, mut right) = (None, None);
     let hc = cfg.half_cols as i32;
-    for &(j, dr, dc) in nb.gather(i, buf) {
+    nb.visit_image(i, true, |j, dr, dc| {
         let rj = beams.ranges[j as usize];
         let y = rj - r;
         if y.abs() > edge {
             rejected += 1;
-            continue;
+            return;
         }
         near_sum += y;
         used += 1;
@@ -896,7 +921,7 @@ fn grid_features(
                 _ => {}
             }
             if dc as i32 > hc || (dc as i32) < -hc {
-                continue;
+                return;
             }
         }
         let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
@@ -904,7 +929,7 @@ fn grid_features(
         if dr != 0 {
             cross.add(xt, yt, sd);
         }
-    }
+    });
     let window = nb.window.max(1) as f32;
     let scaled = |v: f64| clip((v * inv) as f32);
     f[5] = used as f32 / window;

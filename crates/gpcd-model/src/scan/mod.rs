@@ -258,7 +258,9 @@ impl ScanDenoiser {
             };
             let y = {
                 let _s = tracing::debug_span!("scan_mlp").entered();
-                self.net.forward(done as usize, &f, self.precision)
+                let (y, path) = self.net.forward(done as usize, &f, self.precision);
+                tracing::debug!(path, "scan step network");
+                y
             };
             for i in 0..n {
                 let r = beams.ranges[i];

@@ -7,6 +7,7 @@
 
 use super::features::N_FEATURES;
 use crate::epilogue::Epilogue;
+use crate::head_mlp::HeadMlp;
 use crate::kernels::{Dense, Precision};
 use crate::weights::WeightFile;
 use gpcd_core::error::{Error, Result};
@@ -15,12 +16,14 @@ use rayon::prelude::*;
 /// Value of the `format` metadata key.
 pub const FORMAT: &str = "gpcd-scan/1";
 
-/// One step's MLP.
+/// One step's MLP: the layers (for the bf16 path through [`Dense`]) and the same weights as
+/// one fused [`HeadMlp`] (the f32 path).
 #[derive(Clone, Debug)]
 pub struct StepNet {
     pub fc1: Dense,
     pub fc2: Dense,
     pub fc3: Dense,
+    pub head: HeadMlp,
 }
 
 /// The steps of a scan model.
@@ -65,10 +68,21 @@ impl ScanNet {
         };
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
+            let fc1 = layer(format!("step.{s}.fc1"), N_FEATURES, hidden)?;
+            let fc2 = layer(format!("step.{s}.fc2"), hidden, hidden)?;
+            let fc3 = layer(format!("step.{s}.fc3"), hidden, 1)?;
+            let head = HeadMlp::new(
+                N_FEATURES,
+                hidden,
+                (&fc1.weight, fc1.bias()),
+                (&fc2.weight, fc2.bias()),
+                (&fc3.weight, fc3.bias()),
+            )?;
             out.push(StepNet {
-                fc1: layer(format!("step.{s}.fc1"), N_FEATURES, hidden)?,
-                fc2: layer(format!("step.{s}.fc2"), hidden, hidden)?,
-                fc3: layer(format!("step.{s}.fc3"), hidden, 1)?,
+                fc1,
+                fc2,
+                fc3,
+                head,
             });
         }
         w.finish()?;
@@ -79,12 +93,21 @@ impl ScanNet {
         })
     }
 
-    /// Runs step `s` on `features` (`n × N_FEATURES`): one output (range update / σ) per row.
-    pub fn forward(&self, s: usize, features: &[f32], prec: Precision) -> Vec<f32> {
+    /// Runs step `s` on `features` (`n × N_FEATURES`): one output (range update / σ) per row,
+    /// and the instruction path that ran (`f32`: the fused head on AVX-512, AVX2 or scalar
+    /// code; `bf16`: the layers' bf16 path where the CPU has one).
+    pub fn forward(&self, s: usize, features: &[f32], prec: Precision) -> (Vec<f32>, &'static str) {
         let net = &self.steps[s];
         let n = features.len() / N_FEATURES;
         let h = self.hidden;
         let mut out = vec![0f32; n];
+        if prec == Precision::F32 {
+            let path = crate::head_mlp::HeadPath::detect();
+            out.par_chunks_mut(BLOCK)
+                .zip(features.par_chunks(BLOCK * N_FEATURES))
+                .for_each(|(y, x)| net.head.forward_on(path, x, y));
+            return (out, path.name());
+        }
         out.par_chunks_mut(BLOCK)
             .zip(features.par_chunks(BLOCK * N_FEATURES))
             .for_each(|(y, x)| {
@@ -98,6 +121,6 @@ impl ScanNet {
                 net.fc3
                     .forward_prec(prec, &h2, h, rows, y, 1, Epilogue::LINEAR);
             });
-        out
+        (out, "dense-bf16")
     }
 }
