@@ -70,6 +70,10 @@ pub struct Args {
     /// Distinct frames generated per class (cycled).
     #[arg(long, default_value_t = 8)]
     pub frames: usize,
+    /// Stream setting `warm_ahead_ms`: compute threads spin this long before each frame is
+    /// due (0 = off; the default is the shipped config/daemon.toml value).
+    #[arg(long, default_value_t = 10.0)]
+    pub warm_ahead_ms: f64,
     /// Compute threads of the daemon (0 = all cores; the global --threads does not apply).
     #[arg(long, default_value_t = 0)]
     pub compute_threads: usize,
@@ -110,6 +114,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         units_per_model_unit: args.units_per_model_unit,
         max_owned: args.max_owned,
         halo: Some(args.halo),
+        warm_ahead_ms: args.warm_ahead_ms,
         ..StreamConfig::native("bench", "bench/raw", "bench/out")
     };
     if let Some(f) = &args.fallback {

@@ -229,6 +229,11 @@ pub struct StreamConfig {
     /// the engine deadline to publication is learned from recent frames on top of this).
     #[serde(default = "d_reserve")]
     pub reserve_ms: f64,
+    /// Milliseconds before the next frame is due (period learned from arrivals) at which the
+    /// compute threads start spinning, so the frame starts on awake cores; 0 = off. Costs up
+    /// to `2 × warm_ahead_ms` of CPU per frame period and compute thread.
+    #[serde(default)]
+    pub warm_ahead_ms: f64,
     /// A computation still running at `overrun_factor × deadline` is abandoned.
     #[serde(default = "d_overrun_factor")]
     pub overrun_factor: f64,
@@ -312,6 +317,7 @@ impl StreamConfig {
             fallback_params: BTreeMap::new(),
             deadline_ms: d_deadline(),
             reserve_ms: d_reserve(),
+            warm_ahead_ms: 0.0,
             overrun_factor: d_overrun_factor(),
             on_overrun: d_overrun(),
             queue_depth: d_depth(),
@@ -557,6 +563,9 @@ impl DaemonConfig {
             }
             if !(s.reserve_ms.is_finite() && s.reserve_ms >= 0.0 && s.reserve_ms < s.deadline_ms) {
                 return Err(bad(at("reserve_ms"), "must be in [0, deadline_ms)"));
+            }
+            if !(s.warm_ahead_ms.is_finite() && (0.0..=1000.0).contains(&s.warm_ahead_ms)) {
+                return Err(bad(at("warm_ahead_ms"), "must be in [0, 1000]"));
             }
             if !(s.overrun_factor.is_finite() && s.overrun_factor >= 1.0) {
                 return Err(bad(at("overrun_factor"), "must be at least 1"));

@@ -21,6 +21,7 @@ mod http;
 pub mod queue;
 pub mod stats;
 mod stream;
+pub mod warm;
 
 pub use config::{DaemonConfig, StreamConfig, WireEncoding, ZenohConfig, ZenohMode};
 pub use stats::{StatsSnapshot, StreamSnapshot};
@@ -180,6 +181,7 @@ impl Daemon {
                     Error::Other(format!("cannot start {threads} compute threads: {e}"))
                 })?,
         );
+        let warmer = Arc::new(warm::Warmer::default());
         let mut entries = Vec::new();
         let mut subscribers = Vec::new();
         let mut workers = Vec::new();
@@ -255,6 +257,7 @@ impl Daemon {
                 queue: queue.clone(),
                 publisher,
                 pool: pool.clone(),
+                warmer: warmer.clone(),
                 primary,
                 fallback,
                 gid: stream_gid(&zid, &s.name),

@@ -53,6 +53,9 @@ pub(crate) struct Worker {
     pub queue: Arc<LatestQueue<Incoming>>,
     pub publisher: zenoh::pubsub::Publisher<'static>,
     pub pool: Arc<rayon::ThreadPool>,
+    /// Spins the pool's threads before a frame is due (`warm_ahead_ms`); shared by the
+    /// streams of the pool.
+    pub warmer: Arc<crate::warm::Warmer>,
     pub primary: Arc<dyn Denoiser>,
     pub fallback: Option<Arc<dyn Denoiser>>,
     pub gid: [u8; 16],
@@ -189,6 +192,7 @@ struct State {
     last_seq: Option<u64>,
     out_seq: i64,
     warn: WarnLimiter,
+    cadence: crate::warm::Cadence,
 }
 
 impl Worker {
@@ -208,8 +212,24 @@ impl Worker {
                 last: None,
                 suppressed: 0,
             },
+            cadence: crate::warm::Cadence::default(),
         };
-        while let Some(inc) = self.queue.pop().await {
+        let ahead = Duration::from_secs_f64(self.cfg.warm_ahead_ms.max(0.0) / 1e3);
+        loop {
+            let next = match st.cadence.warm_at(ahead, Instant::now()) {
+                // Pop is cancel-safe: an item leaves the queue only when returned.
+                Some(at) => tokio::select! {
+                    biased;
+                    inc = self.queue.pop() => inc,
+                    _ = tokio::time::sleep_until(at.into()) => {
+                        self.warmer.start(&self.pool, ahead * 2);
+                        self.queue.pop().await
+                    }
+                },
+                None => self.queue.pop().await,
+            };
+            let Some(inc) = next else { break };
+            st.cadence.arrived(inc.arrived);
             self.handle(inc, &mut st).await;
         }
         tracing::debug!(stream = self.cfg.name, "worker drained");
@@ -325,12 +345,14 @@ impl Worker {
         let (tx, mut rx) = oneshot::channel();
         let inc = Arc::new(inc);
         {
+            let guard = self.warmer.frame();
             let inc = inc.clone();
             let (enc, max_points) = (self.cfg.encoding, self.cfg.max_points);
             let span = span.clone();
             self.pool.spawn(move || {
                 let r =
                     span.in_scope(|| process(&inc, enc, max_points, denoiser.as_ref(), &engine));
+                drop(guard);
                 let _ = tx.send(r);
             });
         }
@@ -523,6 +545,7 @@ mod tests {
                         .build()
                         .unwrap(),
                 ),
+                warmer: Default::default(),
                 primary: Arc::new(Stuck { ms: 1500 }),
                 fallback: None,
                 gid: [0; 16],
