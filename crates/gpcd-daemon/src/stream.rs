@@ -193,6 +193,8 @@ struct State {
     out_seq: i64,
     warn: WarnLimiter,
     cadence: crate::warm::Cadence,
+    /// Payload size of the last frame, bytes.
+    last_bytes: usize,
 }
 
 impl Worker {
@@ -213,6 +215,7 @@ impl Worker {
                 suppressed: 0,
             },
             cadence: crate::warm::Cadence::default(),
+            last_bytes: 0,
         };
         let ahead = Duration::from_secs_f64(self.cfg.warm_ahead_ms.max(0.0) / 1e3);
         loop {
@@ -222,7 +225,8 @@ impl Worker {
                     biased;
                     inc = self.queue.pop() => inc,
                     _ = tokio::time::sleep_until(at.into()) => {
-                        self.warmer.start(&self.pool, ahead * 2);
+                        let free = usize::from(st.last_bytes > crate::warm::LARGE_FRAME_BYTES);
+                        self.warmer.start(&self.pool, ahead * 2, free);
                         self.queue.pop().await
                     }
                 },
@@ -230,6 +234,7 @@ impl Worker {
             };
             let Some(inc) = next else { break };
             st.cadence.arrived(inc.arrived);
+            st.last_bytes = inc.payload.len();
             self.handle(inc, &mut st).await;
         }
         tracing::debug!(stream = self.cfg.name, "worker drained");

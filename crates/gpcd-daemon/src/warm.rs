@@ -5,7 +5,10 @@
 //! that arrives after 75 ms of idle took about 1.3× as long as one that follows another
 //! directly. A stream with `warm_ahead_ms > 0` learns its frame period from arrivals and,
 //! that long before the next frame is due, has every compute thread spin until the frame
-//! arrives (at most twice `warm_ahead_ms`). It trades CPU time (`2 × warm_ahead_ms` per
+//! arrives (at most twice `warm_ahead_ms`), yielding so that other threads still run; after
+//! frames over [`LARGE_FRAME_BYTES`] one compute thread stays idle, leaving its core to the
+//! I/O threads that receive the next one (on 2 cores, spinning both slowed HDL-64E frames'
+//! delivery: p99 109 ms against 90 ms unwarmed). It trades CPU time (`2 × warm_ahead_ms` per
 //! period and compute thread at most) for latency; off by default in code.
 
 use std::sync::Arc;
@@ -27,21 +30,29 @@ struct WarmState {
 }
 
 impl Warmer {
-    /// Has every thread of `pool` spin until a frame starts, [`Warmer::stop`], or `longest`
-    /// has passed. Does nothing while a frame is in flight.
-    pub fn start(&self, pool: &rayon::ThreadPool, longest: Duration) {
+    /// Has the threads of `pool` (all but `keep_free` of them, at least one) spin until a
+    /// frame starts, [`Warmer::stop`], or `longest` has passed. Does nothing while a frame
+    /// is in flight.
+    pub fn start(&self, pool: &rayon::ThreadPool, longest: Duration, keep_free: usize) {
         if self.state.in_flight.load(Ordering::Acquire) > 0 {
             return;
         }
         self.state.spinning.store(true, Ordering::Release);
         let state = self.state.clone();
-        pool.spawn_broadcast(move |_| {
+        pool.spawn_broadcast(move |ctx| {
+            // Threads kept free leave their cores to the I/O threads delivering the frame.
+            if ctx.index() < keep_free.min(ctx.num_threads() - 1) {
+                return;
+            }
             let t = Instant::now();
             while state.spinning.load(Ordering::Acquire)
                 && state.in_flight.load(Ordering::Acquire) == 0
                 && t.elapsed() < longest
             {
-                std::hint::spin_loop();
+                // Yield rather than only spin: the core stays awake, yet the I/O threads
+                // that deliver the very frame being waited for still get it (on 2 cores a
+                // pure spin delayed HDL-64E frames' arrival).
+                std::thread::yield_now();
             }
         });
     }
@@ -77,6 +88,10 @@ impl Drop for FrameGuard {
         self.state.in_flight.fetch_sub(1, Ordering::AcqRel);
     }
 }
+
+/// Frames whose payload is larger than this (bytes) take a core to deliver: the warm-up
+/// keeps one compute thread free after them.
+pub const LARGE_FRAME_BYTES: usize = 4 << 20;
 
 /// A stream's frame period, learned from arrivals (exponential average of the gaps).
 #[derive(Clone, Debug, Default)]
@@ -153,7 +168,7 @@ mod tests {
             .build()
             .unwrap();
         let w = Warmer::default();
-        w.start(&pool, Duration::from_secs(10));
+        w.start(&pool, Duration::from_secs(10), 0);
         assert!(w.is_spinning());
         std::thread::sleep(Duration::from_millis(20));
         // Both threads are busy spinning: a job queued now waits until stop().
@@ -164,13 +179,13 @@ mod tests {
         assert!(rx.recv_timeout(Duration::from_secs(5)).is_ok());
         assert!(!w.is_spinning());
         // A frame in flight stops spinners and keeps new ones from starting.
-        w.start(&pool, Duration::from_secs(10));
+        w.start(&pool, Duration::from_secs(10), 0);
         std::thread::sleep(Duration::from_millis(20));
         let guard = w.frame();
         let (tx, rx) = std::sync::mpsc::channel();
         pool.spawn(move || tx.send(()).unwrap());
         assert!(rx.recv_timeout(Duration::from_secs(5)).is_ok());
-        w.start(&pool, Duration::from_secs(10));
+        w.start(&pool, Duration::from_secs(10), 0);
         assert!(!w.is_spinning(), "no spinning while a frame is in flight");
         let (tx, rx) = std::sync::mpsc::channel();
         pool.spawn(move || tx.send(()).unwrap());
