@@ -403,8 +403,12 @@ impl NoiseProfile {
             })
             .flatten()
             .collect();
+        // The median range sets only the floor: the 1-in-`stride` sample's median will do.
         let median_range = {
-            let mut r: Vec<f32> = beams.ranges.clone();
+            let mut r: Vec<f32> = (0..n)
+                .filter(|&i| sampled(i, stride))
+                .map(|i| beams.ranges[i])
+                .collect();
             if r.is_empty() {
                 return NoiseProfile::constant(1e-6);
             }
@@ -633,17 +637,17 @@ pub fn calibrate_row_bias(
     // 300 fits per row per round, 12K in all at most.
     let per_row = BIAS_FITS_PER_ROW;
     let stride = (beams.ranges.len() / (per_row * n_rows).clamp(1, 40 * per_row)).max(1);
+    // The same sample every round: points with a row, 1 in `stride`.
+    let picked: Vec<u32> = (0..beams.ranges.len())
+        .filter(|&i| sampled(i, stride) && nb.rows[i] != u32::MAX)
+        .map(|i| i as u32)
+        .collect();
     for _ in 0..rounds {
-        let e: Vec<Option<f32>> = (0..beams.ranges.len())
-            .into_par_iter()
-            .with_min_len(1024)
-            .map(|i| {
-                if !sampled(i, stride) {
-                    return None;
-                }
-                if nb.rows[i] == u32::MAX {
-                    return None;
-                }
+        let e: Vec<Option<f32>> = picked
+            .par_iter()
+            .with_min_len(256)
+            .map(|&i| {
+                let i = i as usize;
                 let r = beams.ranges[i];
                 let sigma = noise.at(r);
                 let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
@@ -651,9 +655,9 @@ pub fn calibrate_row_bias(
             })
             .collect();
         let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
-        for (i, v) in e.iter().enumerate() {
+        for (&i, v) in picked.iter().zip(&e) {
             if let Some(v) = v {
-                by_row[nb.rows[i] as usize].push(*v);
+                by_row[nb.rows[i as usize] as usize].push(*v);
             }
         }
         let mut med: Vec<Option<f32>> = vec![None; n_rows];
