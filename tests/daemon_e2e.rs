@@ -639,3 +639,52 @@ async fn the_binary_validates_config_and_stops_cleanly_on_sigterm() {
     })
     .await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn warm_up_between_frames_runs_and_loses_nothing() {
+    bounded(120, async {
+        // The shipped method and warm-up; fixture frames at 10 Hz (each ~20 ms to compute),
+        // so the compute threads spin before most frames.
+        let s = StreamConfig {
+            method: "gpcd-scan".into(),
+            queue_depth: 4,
+            deadline_ms: 10_000.0,
+            warm_ahead_ms: 30.0,
+            ..StreamConfig::native("front", "test/w/raw", "test/w/out")
+        };
+        let (cfg, port) = daemon_config("e2e-warm", vec![s]);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "test/w/out").await;
+        let frames: Vec<Frame> = fixture_frames().into_iter().map(|(f, _)| f).collect();
+        let mut r = replayer(&z, "test/w/raw", 10.0, WireEncoding::Native).await;
+        outputs_matched(&d).await;
+        let loops = 3u64;
+        let stats = r.run(&frames, Some(loops)).await.unwrap();
+        let n = frames.len() as u64 * loops;
+        assert_eq!(stats.published, n);
+        assert!(
+            wait_until(Duration::from_secs(60), || got.lock().unwrap().len() as u64
+                == n)
+            .await,
+            "got {} of {n} outputs",
+            got.lock().unwrap().len()
+        );
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!((c.received, c.published, c.malformed), (n, n, 0), "{c:?}");
+        assert_eq!(
+            c.dropped_stale + c.dropped_overrun + c.passthrough,
+            0,
+            "{c:?}"
+        );
+        // Each output is its input frame denoised: same length and sequence, points moved.
+        for (bytes, _) in got.lock().unwrap().iter() {
+            let out = native::decode(bytes).unwrap();
+            let inp = &frames[(out.seq as usize - 1) % frames.len()];
+            assert_eq!(out.len(), inp.len());
+            assert_ne!(out.xyz().unwrap(), inp.xyz().unwrap(), "frame {}", out.seq);
+        }
+    })
+    .await
+}

@@ -751,6 +751,9 @@ output = "lidar/front/denoised"
         };
         check("deadline_ms = 0\n", "deadline_ms");
         check("queue_depth = 0\n", "queue_depth");
+        check("warm_ahead_ms = -1\n", "warm_ahead_ms");
+        check("warm_ahead_ms = nan\n", "warm_ahead_ms");
+        check("warm_ahead_ms = 5000\n", "warm_ahead_ms");
         check("method = \"nope\"\n", "unknown method");
         check("params = { k = \"x\" }\n", "laplacian.k");
         check("frame_mode = \"metric\"\n", "units_per_model_unit");

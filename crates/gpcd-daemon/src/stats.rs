@@ -179,6 +179,8 @@ counters! {
     nonfinite_points,
     /// Points in published frames, in total.
     points,
+    /// Times the compute threads were set spinning before a frame was due (`warm_ahead_ms`).
+    warm_ups,
 }
 
 /// Everything the daemon tracks for one stream.

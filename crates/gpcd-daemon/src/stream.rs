@@ -226,7 +226,9 @@ impl Worker {
                     inc = self.queue.pop() => inc,
                     _ = tokio::time::sleep_until(at.into()) => {
                         let free = usize::from(st.last_bytes > crate::warm::LARGE_FRAME_BYTES);
-                        self.warmer.start(&self.pool, ahead * 2, free);
+                        if self.warmer.start(&self.pool, ahead * 2, free) {
+                            self.stats.c.warm_ups.fetch_add(1, Ordering::Relaxed);
+                        }
                         self.queue.pop().await
                     }
                 },

@@ -32,10 +32,10 @@ struct WarmState {
 impl Warmer {
     /// Has the threads of `pool` (all but `keep_free` of them, at least one) spin until a
     /// frame starts, [`Warmer::stop`], or `longest` has passed. Does nothing while a frame
-    /// is in flight.
-    pub fn start(&self, pool: &rayon::ThreadPool, longest: Duration, keep_free: usize) {
+    /// is in flight (returns whether it started).
+    pub fn start(&self, pool: &rayon::ThreadPool, longest: Duration, keep_free: usize) -> bool {
         if self.state.in_flight.load(Ordering::Acquire) > 0 {
-            return;
+            return false;
         }
         self.state.spinning.store(true, Ordering::Release);
         let state = self.state.clone();
@@ -55,6 +55,7 @@ impl Warmer {
                 std::thread::yield_now();
             }
         });
+        true
     }
 
     /// Stops the spinning threads (each notices within nanoseconds).
@@ -168,7 +169,7 @@ mod tests {
             .build()
             .unwrap();
         let w = Warmer::default();
-        w.start(&pool, Duration::from_secs(10), 0);
+        assert!(w.start(&pool, Duration::from_secs(10), 0));
         assert!(w.is_spinning());
         std::thread::sleep(Duration::from_millis(20));
         // Both threads are busy spinning: a job queued now waits until stop().
@@ -185,7 +186,7 @@ mod tests {
         let (tx, rx) = std::sync::mpsc::channel();
         pool.spawn(move || tx.send(()).unwrap());
         assert!(rx.recv_timeout(Duration::from_secs(5)).is_ok());
-        w.start(&pool, Duration::from_secs(10), 0);
+        assert!(!w.start(&pool, Duration::from_secs(10), 0));
         assert!(!w.is_spinning(), "no spinning while a frame is in flight");
         let (tx, rx) = std::sync::mpsc::channel();
         pool.spawn(move || tx.send(()).unwrap());
