@@ -33,6 +33,45 @@ async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()
     (sub, got)
 }
 
+/// Starts a daemon with stream `s` (native input `raw`, output `out`), replays the fixture
+/// frames `loops` times at 10 Hz, waits for every output and shuts down; asserts that every
+/// frame was received and published denoised (none malformed, dropped or passed through).
+/// Returns the stream's final counters, the outputs and the number of frames sent.
+async fn replay_fixtures(
+    name: &str,
+    s: StreamConfig,
+    loops: u64,
+) -> (gpcd::daemon::stats::CounterSnapshot, Received, u64) {
+    let (raw, out) = (s.input.clone(), s.output.clone());
+    let (cfg, port) = daemon_config(name, vec![s]);
+    let d = Daemon::start(cfg).await.unwrap();
+    let z = client_session(port).await;
+    let (_sub, got) = collect(&z, &out).await;
+    let frames: Vec<Frame> = fixture_frames().into_iter().map(|(f, _)| f).collect();
+    let mut r = replayer(&z, &raw, 10.0, WireEncoding::Native).await;
+    outputs_matched(&d).await;
+    let stats = r.run(&frames, Some(loops)).await.unwrap();
+    let n = frames.len() as u64 * loops;
+    assert_eq!(stats.published, n);
+    assert!(
+        wait_until(Duration::from_secs(60), || got.lock().unwrap().len() as u64
+            == n)
+        .await,
+        "got {} of {n} outputs; stats {:?}",
+        got.lock().unwrap().len(),
+        d.snapshot().streams[0].counters
+    );
+    let snap = d.shutdown().await.unwrap();
+    let c = snap.streams[0].counters.clone();
+    assert_eq!((c.received, c.published, c.malformed), (n, n, 0), "{c:?}");
+    assert_eq!(
+        c.dropped_stale + c.dropped_overrun + c.passthrough,
+        0,
+        "{c:?}"
+    );
+    (c, got, n)
+}
+
 /// Every byte of every record except x, y, z (offsets 0..12) and the row padding.
 fn non_xyz_bytes(f: &Frame) -> Vec<u8> {
     let mut out = Vec::new();
@@ -61,34 +100,8 @@ async fn replayed_fixture_frames_come_back_denoised_with_every_other_byte_and_lo
             deadline_ms: 10_000.0,
             ..StreamConfig::native("front", "test/a/raw", "test/a/denoised")
         };
-        let (cfg, port) = daemon_config("e2e-native", vec![s]);
-        let d = Daemon::start(cfg).await.unwrap();
-        let z = client_session(port).await;
-        let (_sub, got) = collect(&z, "test/a/denoised").await;
+        let (c, got, n) = replay_fixtures("e2e-native", s, 2).await;
         let fixtures = fixture_frames();
-        let frames: Vec<Frame> = fixtures.iter().map(|(f, _)| f.clone()).collect();
-        let mut r = replayer(&z, "test/a/raw", 10.0, WireEncoding::Native).await;
-        outputs_matched(&d).await;
-        let loops = 2u64;
-        let stats = r.run(&frames, Some(loops)).await.unwrap();
-        let n = frames.len() as u64 * loops;
-        assert_eq!(stats.published, n);
-        assert!(
-            wait_until(Duration::from_secs(60), || got.lock().unwrap().len() as u64
-                == n)
-            .await,
-            "got {} of {n} outputs; stats {:?}",
-            got.lock().unwrap().len(),
-            d.snapshot().streams[0].counters
-        );
-        let snap = d.shutdown().await.unwrap();
-        let c = &snap.streams[0].counters;
-        assert_eq!((c.received, c.published, c.malformed), (n, n, 0), "{c:?}");
-        assert_eq!(
-            c.dropped_stale + c.dropped_overrun + c.passthrough,
-            0,
-            "{c:?}"
-        );
         assert_eq!(c.seq_gaps, 0);
         let mut seqs = Vec::new();
         for (bytes, _) in got.lock().unwrap().iter() {
@@ -652,36 +665,13 @@ async fn warm_up_between_frames_runs_and_loses_nothing() {
             warm_ahead_ms: 30.0,
             ..StreamConfig::native("front", "test/w/raw", "test/w/out")
         };
-        let (cfg, port) = daemon_config("e2e-warm", vec![s]);
-        let d = Daemon::start(cfg).await.unwrap();
-        let z = client_session(port).await;
-        let (_sub, got) = collect(&z, "test/w/out").await;
-        let frames: Vec<Frame> = fixture_frames().into_iter().map(|(f, _)| f).collect();
-        let mut r = replayer(&z, "test/w/raw", 10.0, WireEncoding::Native).await;
-        outputs_matched(&d).await;
-        let loops = 3u64;
-        let stats = r.run(&frames, Some(loops)).await.unwrap();
-        let n = frames.len() as u64 * loops;
-        assert_eq!(stats.published, n);
-        assert!(
-            wait_until(Duration::from_secs(60), || got.lock().unwrap().len() as u64
-                == n)
-            .await,
-            "got {} of {n} outputs",
-            got.lock().unwrap().len()
-        );
-        let snap = d.shutdown().await.unwrap();
-        let c = &snap.streams[0].counters;
-        assert_eq!((c.received, c.published, c.malformed), (n, n, 0), "{c:?}");
-        assert_eq!(
-            c.dropped_stale + c.dropped_overrun + c.passthrough,
-            0,
-            "{c:?}"
-        );
+        let (c, got, _) = replay_fixtures("e2e-warm", s, 3).await;
+        let frames = fixture_frames();
+        assert!(c.warm_ups > 0, "the warm-up never ran: {c:?}");
         // Each output is its input frame denoised: same length and sequence, points moved.
         for (bytes, _) in got.lock().unwrap().iter() {
             let out = native::decode(bytes).unwrap();
-            let inp = &frames[(out.seq as usize - 1) % frames.len()];
+            let (inp, _) = &frames[(out.seq as usize - 1) % frames.len()];
             assert_eq!(out.len(), inp.len());
             assert_ne!(out.xyz().unwrap(), inp.xyz().unwrap(), "frame {}", out.seq);
         }
