@@ -7,8 +7,8 @@
 //! number (1-based, continuing across loops) and the wall-clock publish time as its stamp.
 
 use crate::error::{Error, Result};
-use gpcd_core::io::frame::Frame;
-use gpcd_core::io::frame::ros2::{Attachment, TopicKey};
+use gpcd_core::io::frame::ros2::TopicKey;
+use gpcd_core::io::frame::{Frame, Outgoing};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 use zenoh::Wait;
 use zenoh::bytes::{Encoding, ZBytes};
@@ -21,9 +21,6 @@ pub use gpcd_core::io::frame::WireEncoding;
 pub fn ros2_topic_key(domain: u32, topic: &str) -> Result<String> {
     Ok(TopicKey::pointcloud2(domain, topic)?.key_expr())
 }
-
-/// The zenoh encoding tag of native frames.
-pub const NATIVE_ENCODING_SCHEMA: &str = "gpcd/native-frame-v1";
 
 /// What to publish and how fast.
 #[derive(Clone, Debug)]
@@ -108,12 +105,7 @@ impl Replayer {
         }
         let key = zenoh::key_expr::KeyExpr::try_from(cfg.key.clone())
             .map_err(|e| Error::config(format!("key {:?}", cfg.key), e.to_string()))?;
-        let encoding = match cfg.encoding {
-            WireEncoding::Native => {
-                Encoding::APPLICATION_OCTET_STREAM.with_schema(NATIVE_ENCODING_SCHEMA)
-            }
-            WireEncoding::Ros2 => Encoding::APPLICATION_CDR,
-        };
+        let encoding = Encoding::from(cfg.encoding.content_type());
         let publisher = session
             .declare_publisher(key)
             .encoding(encoding)
@@ -170,16 +162,13 @@ impl Replayer {
             g.stamp_ns = now_ns();
         }
         let seq = f.seq;
-        let attachment = (self.cfg.encoding == WireEncoding::Ros2).then(|| {
-            Attachment {
-                seq: seq.min(i64::MAX as u64) as i64,
-                source_timestamp_ns: f.stamp_ns,
-                gid: self.gid,
-            }
-            .encode()
-            .to_vec()
+        let codec = self.cfg.encoding.codec();
+        let attachment = codec.attachment(&Outgoing {
+            seq: seq.min(i64::MAX as u64) as i64,
+            stamp_ns: f.stamp_ns,
+            gid: self.gid,
         });
-        Ok((self.cfg.encoding.encode(&f)?, attachment, seq))
+        Ok((codec.encode(&f)?, attachment, seq))
     }
 
     async fn put(&mut self, payload: Vec<u8>, attachment: Option<Vec<u8>>) -> Result<()> {

@@ -1,9 +1,9 @@
 //! # gpcd-daemon — the streaming denoiser (`gpcd daemon`)
 //!
-//! zenoh in, the tiling engine under a per-frame deadline, zenoh out. Depends on
-//! `gpcd-core` (frames, [`WireEncoding`](gpcd_core::io::frame::WireEncoding)), `gpcd-denoise`
-//! and `gpcd-model` (the method registry).
-//!
+//! zenoh in, the frame path ([`gpcd_denoise::pipeline::FramePath`]) under a per-frame
+//! deadline, zenoh out. Depends on `gpcd-core` (frames and their codecs,
+//! [`FrameCodec`](gpcd_core::io::frame::FrameCodec), chosen once per stream from its
+//! [`WireEncoding`]), `gpcd-denoise` and `gpcd-model` (the method registry).
 //!
 //! I/O runs on tokio (the zenoh session, one worker task per stream, the stats queryable,
 //! the optional Prometheus endpoint); compute runs on a dedicated rayon pool shared by all
@@ -195,11 +195,8 @@ impl Daemon {
                 Some(f) => Some(Arc::from(registry::build(&f)?)),
                 None => None,
             };
-            let encoding = match s.encoding {
-                WireEncoding::Native => zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM
-                    .with_schema("gpcd/native-frame-v1"),
-                WireEncoding::Ros2 => zenoh::bytes::Encoding::APPLICATION_CDR,
-            };
+            let codec = s.encoding.codec();
+            let encoding = zenoh::bytes::Encoding::from(s.encoding.content_type());
             let publisher = session
                 .declare_publisher(keys.1.clone())
                 .encoding(encoding)
@@ -258,6 +255,7 @@ impl Daemon {
                 publisher,
                 pool: pool.clone(),
                 warmer: warmer.clone(),
+                codec,
                 primary,
                 fallback,
                 gid: stream_gid(&zid, &s.name),

@@ -3,13 +3,15 @@
 //! published (denoised or passthrough), malformed, dropped_stale, dropped_overrun,
 //! dropped_shutdown or publish_errors.
 
-use super::config::{OverrunPolicy, StreamConfig, WireEncoding};
+use super::config::{OverrunPolicy, StreamConfig};
 use super::degrade::{Degrader, Level, Outcome};
 use super::queue::LatestQueue;
 use super::stats::StreamStats;
-use gpcd_core::error::Error;
-use gpcd_core::io::frame::ros2::{Attachment, POINTCLOUD2_TYPE, TopicKey};
-use gpcd_denoise::{Denoiser, Engine, EngineConfig, RunReport, StepControl};
+use gpcd_core::geometry::{GridPos, Point3};
+use gpcd_core::io::frame::{Frame, FrameCodec, Outgoing, Received};
+use gpcd_denoise::{
+    Denoiser, EngineConfig, FrameError, FramePath, RunReport, SourceFrame, StepControl,
+};
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
@@ -38,14 +40,6 @@ struct Processed {
     encode: Duration,
 }
 
-/// Why a frame produced no denoised output.
-enum JobError {
-    /// The input is not a usable frame: counted as malformed, nothing published.
-    Malformed(String),
-    /// The frame is fine but the method failed: the input is published unchanged.
-    Method(String),
-}
-
 /// Everything a stream worker owns.
 pub(crate) struct Worker {
     pub cfg: StreamConfig,
@@ -56,6 +50,8 @@ pub(crate) struct Worker {
     /// Spins the pool's threads before a frame is due (`warm_ahead_ms`); shared by the
     /// streams of the pool.
     pub warmer: Arc<crate::warm::Warmer>,
+    /// The stream's wire codec, chosen once from its `encoding`.
+    pub codec: &'static dyn FrameCodec,
     pub primary: Arc<dyn Denoiser>,
     pub fallback: Option<Arc<dyn Denoiser>>,
     pub gid: [u8; 16],
@@ -93,91 +89,67 @@ fn wall_ns() -> i64 {
         .map_or(0, |d| d.as_nanos() as i64)
 }
 
-/// Decodes, checks, denoises and re-encodes one frame. Runs on the compute pool.
+/// A decoded wire frame with its positions, as the frame path takes it.
+struct Decoded {
+    frame: Frame,
+    xyz: Vec<Point3>,
+}
+
+impl SourceFrame for Decoded {
+    fn positions(&self) -> &[Point3] {
+        &self.xyz
+    }
+    fn scan_grid(&self) -> gpcd_core::error::Result<Option<Vec<GridPos>>> {
+        Ok(self.frame.scan_grid(&self.xyz)?.map(|g| g.pos))
+    }
+    fn declared_dense(&self) -> bool {
+        self.frame.is_dense
+    }
+}
+
+/// Decodes (the stream's codec), runs the frame path, re-encodes one frame. Runs on the
+/// compute pool.
 fn process(
     inc: &Incoming,
-    enc: WireEncoding,
-    max_points: u64,
-    denoiser: &dyn Denoiser,
-    engine: &EngineConfig,
-) -> Result<Processed, JobError> {
+    codec: &dyn FrameCodec,
+    path: &FramePath<'_>,
+) -> Result<Processed, FrameError> {
     let t0 = Instant::now();
-    let bytes = inc.payload.to_bytes();
-    let malformed = |e: Error| JobError::Malformed(e.to_string());
-    let mut frame = {
-        let _s = tracing::debug_span!("decode", bytes = bytes.len()).entered();
-        if enc == WireEncoding::Ros2 {
-            let key = TopicKey::parse(&inc.key).map_err(malformed)?;
-            if key.type_name != POINTCLOUD2_TYPE {
-                return Err(JobError::Malformed(format!(
-                    "type {:?} on {:?} is not PointCloud2",
-                    key.type_name, inc.key
-                )));
-            }
-        }
-        let mut f = enc.decode(&bytes).map_err(malformed)?;
-        if enc == WireEncoding::Ros2
-            && let Some(a) = &inc.attachment
-            // rmw_zenoh's attachment carries the sequence number; a missing or foreign
-            // attachment does not make the cloud itself unusable.
-            && let Ok(a) = Attachment::decode(&a.to_bytes())
-        {
-            f.seq = a.seq.max(0) as u64;
-        }
-        f
+    let payload = inc.payload.to_bytes();
+    let attachment = inc.attachment.as_ref().map(|a| a.to_bytes());
+    let decoded = {
+        let _s = tracing::debug_span!("decode", bytes = payload.len()).entered();
+        let frame = codec
+            .decode(&Received {
+                key: &inc.key,
+                payload: &payload,
+                attachment: attachment.as_deref(),
+            })
+            .map_err(FrameError::Malformed)?;
+        let xyz = frame.xyz().map_err(FrameError::Malformed)?;
+        Decoded { frame, xyz }
     };
-    let n = frame.len();
-    if n == 0 {
-        return Err(JobError::Malformed("frame has zero points".into()));
-    }
-    if n as u64 > max_points {
-        return Err(JobError::Malformed(format!(
-            "{n} points exceeds the stream's max_points {max_points}"
-        )));
-    }
-    let xyz = frame.xyz().map_err(malformed)?;
-    let nonfinite = xyz
-        .iter()
-        .filter(|p| !p.iter().all(|c| c.is_finite()))
-        .count();
-    if frame.is_dense && nonfinite > 0 {
-        return Err(JobError::Malformed(format!(
-            "declared dense but {nonfinite} of {n} points are NaN/inf"
-        )));
-    }
-    if nonfinite == n {
-        return Err(JobError::Malformed(format!(
-            "none of the {n} points is finite"
-        )));
-    }
-    let grid = if denoiser.uses_grid() {
-        let _s = tracing::debug_span!("grid").entered();
-        frame.scan_grid(&xyz).map_err(malformed)?
-    } else {
-        None
-    };
-    let t1 = Instant::now();
-    let out = Engine::run_grid(denoiser, &xyz, grid.as_ref().map(|g| &g.pos[..]), engine)
-        .map_err(|e| JobError::Method(e.to_string()))?;
-    let engine_end = Instant::now();
+    let decode = t0.elapsed();
+    let d = path.denoise(&decoded)?;
+    let t_enc = Instant::now();
+    let mut frame = decoded.frame;
     frame
-        .set_xyz(&out.points)
-        .map_err(|e| JobError::Method(e.to_string()))?;
+        .set_xyz(&d.output.points)
+        .map_err(FrameError::Method)?;
     let bytes = {
         let _s = tracing::debug_span!("encode").entered();
-        enc.encode(&frame).map_err(malformed)?
+        codec.encode(&frame).map_err(FrameError::Malformed)?
     };
-    let t3 = Instant::now();
     Ok(Processed {
         out: bytes,
-        report: out.report,
-        points: n,
-        nonfinite,
+        report: d.output.report,
+        points: decoded.xyz.len(),
+        nonfinite: d.nonfinite,
         seq: frame.seq,
         stamp_ns: frame.stamp_ns,
-        decode: t1 - t0,
-        engine: engine_end - t1,
-        encode: t3 - engine_end,
+        decode: decode + d.prepare,
+        engine: d.engine,
+        encode: t_enc.elapsed(),
     })
 }
 
@@ -188,7 +160,7 @@ struct State {
     /// steps (the last tile steps, encode, publish), seconds, learned from past frames.
     tail_estimate: f64,
     /// A computation abandoned at the hard limit that may still occupy the pool.
-    abandoned: Option<oneshot::Receiver<Result<Processed, JobError>>>,
+    abandoned: Option<oneshot::Receiver<Result<Processed, FrameError>>>,
     last_seq: Option<u64>,
     out_seq: i64,
     warn: WarnLimiter,
@@ -244,14 +216,13 @@ impl Worker {
 
     async fn publish(&self, bytes: Vec<u8>, st: &mut State) -> bool {
         let mut put = self.publisher.put(ZBytes::from(bytes));
-        if self.cfg.encoding == WireEncoding::Ros2 {
-            st.out_seq += 1;
-            let a = Attachment {
-                seq: st.out_seq,
-                source_timestamp_ns: wall_ns(),
-                gid: self.gid,
-            };
-            put = put.attachment(ZBytes::from(a.encode().to_vec()));
+        st.out_seq += 1;
+        if let Some(a) = self.codec.attachment(&Outgoing {
+            seq: st.out_seq,
+            stamp_ns: wall_ns(),
+            gid: self.gid,
+        }) {
+            put = put.attachment(ZBytes::from(a));
         }
         match put.await {
             Ok(()) => {
@@ -267,7 +238,7 @@ impl Worker {
         }
     }
 
-    /// Publishes the input unchanged (or drops it) after an overrun.
+    /// Publishes the input unchanged (or drops it) after an overrun, and tells the degrader.
     async fn overrun(&self, inc: &Incoming, st: &mut State, why: &str) {
         let c = &self.stats.c;
         c.overrun.fetch_add(1, Ordering::Relaxed);
@@ -283,6 +254,11 @@ impl Worker {
                 }
             }
         }
+        let t = st.degrader.observe(&Outcome {
+            overrun: true,
+            ..Outcome::default()
+        });
+        self.apply_transition(st, t);
     }
 
     fn apply_transition(&self, st: &State, t: Option<super::degrade::Transition>) {
@@ -316,11 +292,6 @@ impl Worker {
                 Err(oneshot::error::TryRecvError::Empty) => {
                     self.overrun(&inc, st, "compute pool still busy with an abandoned frame")
                         .await;
-                    let t = st.degrader.observe(&Outcome {
-                        overrun: true,
-                        ..Outcome::default()
-                    });
-                    self.apply_transition(st, t);
                     return;
                 }
                 _ => st.abandoned = None,
@@ -354,11 +325,15 @@ impl Worker {
         {
             let guard = self.warmer.frame();
             let inc = inc.clone();
-            let (enc, max_points) = (self.cfg.encoding, self.cfg.max_points);
+            let (codec, max_points) = (self.codec, self.cfg.max_points);
             let span = span.clone();
             self.pool.spawn(move || {
-                let r =
-                    span.in_scope(|| process(&inc, enc, max_points, denoiser.as_ref(), &engine));
+                let path = FramePath {
+                    denoiser: denoiser.as_ref(),
+                    engine,
+                    max_points,
+                };
+                let r = span.in_scope(|| process(&inc, codec, &path));
                 drop(guard);
                 let _ = tx.send(r);
             });
@@ -376,24 +351,23 @@ impl Worker {
                     ),
                 )
                 .await;
-                let t = st.degrader.observe(&Outcome {
-                    overrun: true,
-                    ..Outcome::default()
-                });
-                self.apply_transition(st, t);
                 return;
             }
-            Ok(Err(_)) => Err(JobError::Method("compute job vanished".into())),
+            Ok(Err(_)) => Err(FrameError::Method(gpcd_core::error::Error::Other(
+                "compute job vanished".into(),
+            ))),
             Ok(Ok(r)) => r,
         };
         match r {
-            Err(JobError::Malformed(m)) => {
+            Err(FrameError::Malformed(m)) => {
                 c.malformed.fetch_add(1, Ordering::Relaxed);
-                st.warn.warn(&self.cfg.name, "malformed frame", &m);
+                st.warn
+                    .warn(&self.cfg.name, "malformed frame", &m.to_string());
             }
-            Err(JobError::Method(m)) => {
+            Err(FrameError::Method(m)) => {
                 c.method_errors.fetch_add(1, Ordering::Relaxed);
-                st.warn.warn(&self.cfg.name, "method failed", &m);
+                st.warn
+                    .warn(&self.cfg.name, "method failed", &m.to_string());
                 if self.publish(inc.payload.to_bytes().into_owned(), st).await {
                     c.passthrough.fetch_add(1, Ordering::Relaxed);
                     stats.e2e.record(inc.arrived.elapsed());
@@ -553,6 +527,7 @@ mod tests {
                         .unwrap(),
                 ),
                 warmer: Default::default(),
+                codec: crate::WireEncoding::Native.codec(),
                 primary: Arc::new(Stuck { ms: 1500 }),
                 fallback: None,
                 gid: [0; 16],
@@ -585,5 +560,17 @@ mod tests {
             }
             assert!(c.degraded >= 1, "an overrun steps the ladder down: {c:?}");
         });
+    }
+
+    #[test]
+    fn codec_content_types_are_the_zenoh_encodings_peers_expect() {
+        use zenoh::bytes::Encoding;
+        let native = Encoding::from(crate::WireEncoding::Native.content_type());
+        assert_eq!(
+            native,
+            Encoding::APPLICATION_OCTET_STREAM.with_schema("gpcd/native-frame-v1")
+        );
+        let ros2 = Encoding::from(crate::WireEncoding::Ros2.content_type());
+        assert_eq!(ros2, Encoding::APPLICATION_CDR);
     }
 }

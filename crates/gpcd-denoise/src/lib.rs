@@ -1,10 +1,11 @@
 //! # gpcd-denoise — the one denoiser interface and the engine that drives any denoiser
 //!
 //! Holds the [`Denoiser`] trait with its [`Patch`] / [`StepControl`] / [`TileSpec`], the
-//! tiling [`Engine`], [`MethodSpec`] (a method asked for by name), and the classical methods
+//! tiling [`Engine`], the frame path ([`pipeline`]: [`FrameSource`] → [`FramePath`] →
+//! [`FrameSink`], the one checks → range image → engine sequence every frame-by-frame entry
+//! point runs), [`MethodSpec`] (a method asked for by name), and the classical methods
 //! ([`laplacian`], [`classical`]). Learned methods implement the same trait one layer up, in
 //! `gpcd-model`, whose registry maps method names to denoisers.
-//!
 //!
 //! A [`Denoiser`] only ever sees one *patch*: a tile's owned points followed by halo
 //! context, already mapped into the model frame. The [`engine`] decides tiles, frames,
@@ -14,10 +15,12 @@
 pub mod classical;
 pub mod engine;
 pub mod laplacian;
+pub mod pipeline;
 pub mod spec;
 
 pub use engine::{Engine, EngineConfig, EngineOutput, FrameMode, RunReport};
 pub use gpcd_core::geometry::range_image;
+pub use pipeline::{Denoised, FrameError, FramePath, FrameSink, FrameSource, SourceFrame};
 pub use spec::MethodSpec;
 
 use gpcd_core::error::Result;

@@ -4,10 +4,10 @@
 //! it is handed (the binary builds it from the method registry). [`batch`] turns a file or
 //! folder argument into jobs and runs them under one memory limit.
 //!
-//!
 //! Survey files (tens to hundreds of millions of points) are cleaned in a bounded amount of
 //! memory: a streaming scan, spatial tiles with halos spilled to scratch files, the
-//! [`Engine`](gpcd_denoise::Engine) run per tile, and a second streaming pass that rewrites
+//! tiles run through the frame path ([`FramePath`](gpcd_denoise::FramePath): the tile files
+//! are its source, the result file its sink), and a second streaming pass that rewrites
 //! the records in input order. Only X/Y/Z (and, with `--classify-noise`, the classification
 //! of flagged points) change; every other byte of every record, all VLRs and EVLRs, the point
 //! format and the version are kept. See [`pipeline`] for the passes and [`format`] for the

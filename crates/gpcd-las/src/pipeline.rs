@@ -7,7 +7,9 @@
 //!    tile's spill file and into the spill files of the tiles whose halo ring covers it. (Reading
 //!    the 20-byte spill is much cheaper than decoding LAZ again, and a spill per tile is read
 //!    exactly once; re-reading the input per tile would cost `tiles × decode`.)
-//! 3. **Denoise**, one tile at a time (the [`Engine`] parallelises inside a tile): positions relative
+//! 3. **Denoise**, one tile at a time through the frame path ([`gpcd_denoise::pipeline`]: the
+//!    tile files are a [`FrameSource`], the result file a [`FrameSink`]; the engine
+//!    parallelises inside a tile): positions relative
 //!    to the tile centre are formed in f64 and only then narrowed to f32, the engine runs in
 //!    [`FrameMode::Metric`] (metres for classical methods, `noise / model_noise` metres per unit
 //!    for learned ones), and each owned point's displacement is re-quantised onto the file's
@@ -32,7 +34,8 @@ use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{KnnIndex, Point3};
 use gpcd_core::io::atomic::write_atomic;
 use gpcd_denoise::{
-    Denoiser, Engine, EngineConfig, FrameMode, Patch, PatchReport, StepControl, TileSpec,
+    Denoised, Denoiser, EngineConfig, FrameMode, FramePath, FrameSink, FrameSource, Patch,
+    PatchReport, SourceFrame, StepControl, TileSpec,
 };
 use indicatif::ProgressBar;
 use std::fs::File;
@@ -572,15 +575,29 @@ pub fn clean_file(
         summary.halo_width = part.halo;
         summary.oversize_tiles = part.oversize;
         let pb = bar(opts, n, "denoise");
+        let mut source = TileSource {
+            layout: &layout,
+            tiles: part.tiles.iter(),
+            opts,
+        };
+        let mut sink = ResultSink {
+            layout: &layout,
+            results: &results,
+            progress: &pb,
+            flagged: 0,
+            cut: 0,
+            scales: &mut scales,
+        };
+        let engine = EngineConfig {
+            control: opts.control,
+            ..EngineConfig::default()
+        };
+        FramePath::new(method, engine).drive(&mut source, &mut sink)?;
+        summary.flagged += sink.flagged;
+        summary.cut_patches += sink.cut;
         for tile in &part.tiles {
-            let r = denoise_tile(&layout, &tile.path, method, opts, &results)?;
-            let _ = std::fs::remove_file(&tile.path);
             summary.largest_tile = summary.largest_tile.max(tile.total);
             summary.halo_points += tile.total - tile.owned;
-            summary.flagged += r.flagged;
-            summary.cut_patches += r.cut;
-            scales.extend(r.noise_scale);
-            pb.inc(tile.owned);
         }
         pb.finish_and_clear();
     }
@@ -613,21 +630,48 @@ pub fn clean_file(
     Ok(summary)
 }
 
-struct TileOutcome {
-    flagged: u64,
-    cut: usize,
+/// One spatial tile as a frame: its spilled records (owned and halo) and their positions
+/// relative to the tile centre, f32, file units.
+struct TileFrame {
+    recs: Vec<Rec>,
+    local: Vec<Point3>,
+    mode: FrameMode,
     noise_scale: Option<f64>,
 }
 
-fn denoise_tile(
-    layout: &LasLayout,
-    path: &Path,
-    method: &dyn Denoiser,
-    opts: &CleanOptions,
-    results: &ResultFile,
-) -> Result<TileOutcome> {
-    let recs = RecReader::open(path, 1 << 14)?.read_all()?;
-    // Tile centre (f64, file units relative to the offset), then f32 local positions.
+impl SourceFrame for TileFrame {
+    fn positions(&self) -> &[Point3] {
+        &self.local
+    }
+    fn frame_mode(&self) -> Option<FrameMode> {
+        Some(self.mode)
+    }
+}
+
+/// The partition's tiles, read back from their spill files one at a time (each file is
+/// removed once read).
+struct TileSource<'a> {
+    layout: &'a LasLayout,
+    tiles: std::slice::Iter<'a, tiling::TileFile>,
+    opts: &'a CleanOptions,
+}
+
+impl FrameSource for TileSource<'_> {
+    type Frame = TileFrame;
+
+    fn next_frame(&mut self) -> Result<Option<TileFrame>> {
+        let Some(tile) = self.tiles.next() else {
+            return Ok(None);
+        };
+        let recs = RecReader::open(&tile.path, 1 << 14)?.read_all()?;
+        let _ = std::fs::remove_file(&tile.path);
+        Ok(Some(tile_frame(self.layout, recs, self.opts)))
+    }
+}
+
+/// Centres a tile (f64, file units relative to the offset, then narrowed to f32) and picks
+/// its patch frame.
+fn tile_frame(layout: &LasLayout, recs: Vec<Rec>, opts: &CleanOptions) -> TileFrame {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for r in &recs {
@@ -661,7 +705,7 @@ fn denoise_tile(
         }
         (None, ModelFrame::Metres) => None,
     };
-    let frame = match (opts.frame, noise_scale) {
+    let mode = match (opts.frame, noise_scale) {
         (ModelFrame::Model { noise_fraction }, Some(s)) => FrameMode::Metric {
             units_per_model_unit: s / noise_fraction,
         },
@@ -669,58 +713,75 @@ fn denoise_tile(
             units_per_model_unit: 1.0,
         },
     };
-    let cfg = EngineConfig {
-        frame,
-        control: opts.control,
-        ..EngineConfig::default()
-    };
-    let out = Engine::run(method, &local, &cfg)?;
-    tracing::debug!(
-        points = local.len(),
-        patches = out.report.tiles,
-        engine_halo = out.report.halo_points,
-        secs = out.report.elapsed.as_secs_f64(),
+    TileFrame {
+        recs,
+        local,
+        mode,
         noise_scale,
-        "tile denoised"
-    );
-    let mut res: Vec<PointResult> = Vec::with_capacity(recs.len());
-    let mut flagged = 0u64;
-    for (k, r) in recs.iter().enumerate() {
-        if !r.owned {
-            continue;
-        }
-        let mut xyz = r.xyz;
-        for a in 0..3 {
-            let d = out.points[k][a] as f64 - local[k][a] as f64;
-            if d != 0.0 {
-                let v = r.xyz[a] as f64 + (d / layout.scale[a]).round();
-                if !(v >= i32::MIN as f64 && v <= i32::MAX as f64) {
-                    return Err(Error::invalid(
-                        "displacement",
-                        format!(
-                            "point {} moved outside the file's coordinate range (scale/offset); \
-                             the method diverged or --noise-scale is wrong",
-                            r.idx
-                        ),
-                    ));
-                }
-                xyz[a] = v as i32;
-            }
-        }
-        let noise = out.flags[k];
-        flagged += u64::from(noise);
-        res.push(PointResult {
-            idx: r.idx,
-            xyz,
-            flags: RES_WRITTEN | if noise { RES_NOISE } else { 0 },
-        });
     }
-    results.write(&mut res)?;
-    Ok(TileOutcome {
-        flagged,
-        cut: out.report.cut_tiles,
-        noise_scale,
-    })
+}
+
+/// Writes each owned point's result: its displacement re-quantised onto the file's integer
+/// grid (`X' = X + round(dx / scale_x)`; a point the method did not move keeps its integers
+/// exactly) and its noise flag.
+struct ResultSink<'a> {
+    layout: &'a LasLayout,
+    results: &'a ResultFile,
+    progress: &'a ProgressBar,
+    flagged: u64,
+    cut: usize,
+    scales: &'a mut Vec<f64>,
+}
+
+impl FrameSink<TileFrame> for ResultSink<'_> {
+    fn put(&mut self, tile: TileFrame, d: Denoised) -> Result<()> {
+        let out = &d.output;
+        tracing::debug!(
+            points = tile.local.len(),
+            patches = out.report.tiles,
+            engine_halo = out.report.halo_points,
+            secs = out.report.elapsed.as_secs_f64(),
+            noise_scale = tile.noise_scale,
+            "tile denoised"
+        );
+        let scale = self.layout.scale;
+        let mut res: Vec<PointResult> = Vec::with_capacity(tile.recs.len());
+        for (k, r) in tile.recs.iter().enumerate() {
+            if !r.owned {
+                continue;
+            }
+            let mut xyz = r.xyz;
+            for a in 0..3 {
+                let dx = out.points[k][a] as f64 - tile.local[k][a] as f64;
+                if dx != 0.0 {
+                    let v = r.xyz[a] as f64 + (dx / scale[a]).round();
+                    if !(v >= i32::MIN as f64 && v <= i32::MAX as f64) {
+                        return Err(Error::invalid(
+                            "displacement",
+                            format!(
+                                "point {} moved outside the file's coordinate range (scale/offset); \
+                                 the method diverged or --noise-scale is wrong",
+                                r.idx
+                            ),
+                        ));
+                    }
+                    xyz[a] = v as i32;
+                }
+            }
+            let noise = out.flags[k];
+            self.flagged += u64::from(noise);
+            res.push(PointResult {
+                idx: r.idx,
+                xyz,
+                flags: RES_WRITTEN | if noise { RES_NOISE } else { 0 },
+            });
+        }
+        self.progress.inc(res.len() as u64);
+        self.results.write(&mut res)?;
+        self.cut += out.report.cut_tiles;
+        self.scales.extend(tile.noise_scale);
+        Ok(())
+    }
 }
 
 enum Sink<'w, W: Write + Seek + Send + Sync> {

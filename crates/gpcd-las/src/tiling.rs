@@ -503,7 +503,6 @@ mod tests {
                 xyz: [(x * 100.0) as i32, (y * 100.0) as i32, 0],
             });
         }
-        let src = write_source(&s, &recs);
         let params = TilingParams {
             max_points: 5000,
             halo: Some(3.0),
@@ -513,16 +512,21 @@ mod tests {
             write_buffers: 1 << 20,
             max_open: 7,
         };
-        let part = partition(
-            &src,
-            [0.0, -200.0],
-            [1000.0, 200.0],
-            XyScale([0.01, 0.01]),
-            &params,
-            &s,
-            0,
-        )
-        .unwrap();
+        let cut = |recs: &[Rec]| {
+            let src = write_source(&s, recs);
+            let bounds = ([0.0, -200.0], [1000.0, 200.0]);
+            partition(
+                &src,
+                bounds.0,
+                bounds.1,
+                XyScale([0.01, 0.01]),
+                &params,
+                &s,
+                0,
+            )
+            .unwrap()
+        };
+        let part = cut(&recs);
         assert!(part.tiles.len() >= 12, "{} tiles", part.tiles.len());
         assert_eq!(part.oversize, 0);
         let mut owner_count = vec![0u32; recs.len()];
@@ -555,17 +559,7 @@ mod tests {
         for (k, r) in stacked.iter_mut().enumerate().take(6000) {
             r.xyz = [70_000, 300, k as i32];
         }
-        let src = write_source(&s, &stacked);
-        let part = partition(
-            &src,
-            [0.0, -200.0],
-            [1000.0, 200.0],
-            XyScale([0.01, 0.01]),
-            &params,
-            &s,
-            0,
-        )
-        .unwrap();
+        let part = cut(&stacked);
         assert!(part.oversize >= 1);
         let mut owned = 0u64;
         let mut halo = 0u64;

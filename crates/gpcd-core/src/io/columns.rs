@@ -21,19 +21,34 @@ pub(crate) trait Scalar: Copy + std::str::FromStr {
     fn parse_text(tok: &str) -> Option<Self>;
 }
 
+/// The byte-level half of [`Scalar`], the same for every primitive type.
+macro_rules! binary_scalar {
+    ($t:ty) => {
+        const SIZE: usize = std::mem::size_of::<$t>();
+        #[inline]
+        fn from_bytes(b: &[u8], big: bool) -> Self {
+            let mut a = [0u8; std::mem::size_of::<$t>()];
+            a.copy_from_slice(&b[..Self::SIZE]);
+            if big {
+                <$t>::from_be_bytes(a)
+            } else {
+                <$t>::from_le_bytes(a)
+            }
+        }
+        fn write_bin(self, w: &mut dyn Write, big: bool) -> std::io::Result<()> {
+            w.write_all(&if big {
+                self.to_be_bytes()
+            } else {
+                self.to_le_bytes()
+            })
+        }
+    };
+}
+
 macro_rules! int_scalar {
     ($($t:ty),*) => {$(
         impl Scalar for $t {
-            const SIZE: usize = std::mem::size_of::<$t>();
-            #[inline]
-            fn from_bytes(b: &[u8], big: bool) -> Self {
-                let mut a = [0u8; std::mem::size_of::<$t>()];
-                a.copy_from_slice(&b[..Self::SIZE]);
-                if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }
-            }
-            fn write_bin(self, w: &mut dyn Write, big: bool) -> std::io::Result<()> {
-                w.write_all(&if big { self.to_be_bytes() } else { self.to_le_bytes() })
-            }
+            binary_scalar!($t);
             fn write_text(self, out: &mut String) {
                 let _ = write!(out, "{self}");
             }
@@ -52,16 +67,7 @@ int_scalar!(u8, i8, u16, i16, u32, i32);
 macro_rules! float_scalar {
     ($($t:ty),*) => {$(
         impl Scalar for $t {
-            const SIZE: usize = std::mem::size_of::<$t>();
-            #[inline]
-            fn from_bytes(b: &[u8], big: bool) -> Self {
-                let mut a = [0u8; std::mem::size_of::<$t>()];
-                a.copy_from_slice(&b[..Self::SIZE]);
-                if big { <$t>::from_be_bytes(a) } else { <$t>::from_le_bytes(a) }
-            }
-            fn write_bin(self, w: &mut dyn Write, big: bool) -> std::io::Result<()> {
-                w.write_all(&if big { self.to_be_bytes() } else { self.to_le_bytes() })
-            }
+            binary_scalar!($t);
             fn write_text(self, out: &mut String) {
                 // Rust's `{}` and `{:e}` both print the shortest digits that round-trip;
                 // exponent form keeps very small / large magnitudes short.

@@ -7,7 +7,7 @@ pub mod native;
 pub mod ros2;
 mod wire;
 
-pub use wire::WireEncoding;
+pub use wire::{FrameCodec, NativeCodec, Outgoing, Received, Ros2Codec, WireEncoding};
 
 use crate::error::{Error, Result};
 use crate::geometry::GridLayout;
