@@ -99,29 +99,38 @@ fn learned_methods_both_protocols() {
     let d = tmp("learned");
     write_sphere(&d.join("in.xyz"), 2000);
     let before = radial_spread(&read_xyz(&d.join("in.xyz")));
-    for (method, protocol) in [
-        ("score", "preserve"),
-        ("score", "paper"),
-        ("psr", "preserve"),
-        ("gpcd-psr", "preserve"),
-        ("gpcd-score", "paper"),
+    // The published backbones, with our UniNets trained on them (an explicit --weights choice:
+    // the defaults are our own weights).
+    let uninet = |b: &str| {
+        format!(
+            "{}/models/uninet-{b}.safetensors",
+            env!("CARGO_MANIFEST_DIR")
+        )
+    };
+    for (method, protocol, weights) in [
+        ("score", "preserve", None),
+        ("score", "paper", None),
+        ("psr", "preserve", None),
+        ("gpcd-psr", "preserve", Some(uninet("psr"))),
+        ("gpcd-score", "paper", Some(uninet("score"))),
     ] {
-        let o = gpcd(
-            &[
-                "denoise",
-                "in.xyz",
-                "-o",
-                "out.xyz",
-                "--method",
-                method,
-                "--protocol",
-                protocol,
-                "--steps",
-                "10",
-                "--json",
-            ],
-            &d,
-        );
+        let mut args = vec![
+            "denoise",
+            "in.xyz",
+            "-o",
+            "out.xyz",
+            "--method",
+            method,
+            "--protocol",
+            protocol,
+            "--steps",
+            "10",
+            "--json",
+        ];
+        if let Some(w) = &weights {
+            args.extend(["--weights", w.as_str()]);
+        }
+        let o = gpcd(&args, &d);
         assert_eq!(o.code, 0, "{method} {protocol}: {}", o.stderr);
         let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).unwrap();
         assert_eq!(v["protocol"], protocol);
@@ -136,28 +145,76 @@ fn learned_methods_both_protocols() {
     }
 }
 
+/// A fresh clone (no ../shared, run from a folder without models/): the default runs (auto:
+/// bilateral, saying why), and GPCD++ made only of our embedded weights runs with no files.
+/// With ../shared present the default is GPCD++(PSR) on the published backbone.
 #[test]
-fn the_default_method_is_gpcd_psr_with_the_shipped_uninet() {
-    if gpcd::util::paths::shared_or_skip(
-        "models/psr-denoise.safetensors",
-        "the_default_method_is_gpcd_psr_with_the_shipped_uninet",
-    )
-    .is_none()
-    {
-        return;
-    }
+fn the_default_method_runs_without_files() {
     let d = tmp("default");
     write_sphere(&d.join("in.xyz"), 1500);
-    let o = gpcd(
-        &[
-            "denoise", "in.xyz", "-o", "out.xyz", "--steps", "5", "--json",
-        ],
-        &d,
+    let json = |o: &Out| -> serde_json::Value {
+        assert_eq!(o.code, 0, "{}", o.stderr);
+        serde_json::from_str(o.stdout.trim()).unwrap()
+    };
+    let args = ["denoise", "in.xyz", "-o", "out.xyz", "--json"];
+    let o = run_gpcd(&args, &d, Shared::Hidden);
+    assert_eq!(json(&o)["method"], "bilateral");
+    assert!(
+        o.stderr.contains("auto uses bilateral") && o.stderr.contains("gpcd-psr unavailable"),
+        "{}",
+        o.stderr
     );
-    assert_eq!(o.code, 0, "{}", o.stderr);
-    let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).unwrap();
-    assert_eq!(v["method"], "gpcd-psr", "{v}");
     assert_eq!(read_xyz(&d.join("out.xyz")).len(), 1500);
+
+    // Our own GPCD++(PSR), embedded: it moves the points, each by less than a sixth of the
+    // radius (3), in input order. (How well it denoises is in BENCHMARKS.md: on this sparse
+    // sphere it does not reduce the radial spread; the published weights do.)
+    let own = [
+        "--method",
+        "gpcd-psr",
+        "--weights",
+        "embedded:uninet-psr-scratch.safetensors",
+    ];
+    let o = run_gpcd(&[&args[..], &own[..]].concat(), &d, Shared::Hidden);
+    assert_eq!(json(&o)["method"], "gpcd-psr");
+    let input = read_xyz(&d.join("in.xyz"));
+    let out = read_xyz(&d.join("out.xyz"));
+    assert_eq!(out.len(), input.len());
+    let moved: Vec<f64> = input
+        .iter()
+        .zip(&out)
+        .map(|(a, b)| {
+            ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+        })
+        .collect();
+    assert!(
+        moved.iter().filter(|&&m| m > 0.0).count() > 1400,
+        "points left in place"
+    );
+    let max = moved.iter().cloned().fold(0.0, f64::max);
+    assert!(max < 0.5, "a point moved by {max}");
+
+    // The published backbones alone say what to use instead when ../shared is absent.
+    let o = run_gpcd(
+        &["denoise", "in.xyz", "-o", "psr.xyz", "--method", "psr"],
+        &d,
+        Shared::Hidden,
+    );
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("embedded:psr-scratch"), "{}", o.stderr);
+
+    if gpcd::util::paths::shared_or_skip(
+        "models/psr-denoise.safetensors",
+        "the_default_method_runs_without_files (published part)",
+    )
+    .is_some()
+    {
+        let o = run_gpcd(&args, &d, Shared::AsFound);
+        assert_eq!(json(&o)["method"], "gpcd-psr");
+        let after = radial_spread(&read_xyz(&d.join("out.xyz")));
+        let before = radial_spread(&input);
+        assert!(after < 0.8 * before, "spread {before} -> {after}");
+    }
 }
 
 #[test]

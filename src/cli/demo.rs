@@ -6,22 +6,10 @@ use anyhow::{Context, bail};
 use gpcd::denoise::{Engine, EngineConfig};
 use gpcd::geometry::{Normalization, PointCloud, TriMesh, primitives};
 use gpcd::metrics::{EvalReport, UniformityConfig};
-use gpcd::model::registry::{self, METHODS, MethodSpec};
+use gpcd::model::registry::{self, MethodSpec};
 use gpcd::noise::NoiseKind;
 use std::path::PathBuf;
 use std::time::Instant;
-
-/// Methods tried in order when `--method` is not given; the first one that the registry
-/// knows and can build (weights present) is used.
-const PREFERRED: &[&str] = &[
-    "gpcd-psr",
-    "gpcd-score",
-    "psr",
-    "score",
-    "bilateral",
-    "jet",
-    "laplacian",
-];
 
 /// The shared mesh used when `--mesh` is not given (a PU-Net test shape).
 const DEFAULT_SHARED_MESH: &str = "data/cgal-meshes/camel.off";
@@ -64,16 +52,12 @@ fn pick_method(requested: Option<&str>) -> anyhow::Result<Box<dyn gpcd::denoise:
     if let Some(name) = requested {
         return Ok(registry::build(&MethodSpec::named(name))?);
     }
-    for name in PREFERRED {
-        if !METHODS.iter().any(|(m, _)| m == name) {
-            continue;
-        }
-        match registry::build(&MethodSpec::named(name)) {
-            Ok(d) => return Ok(d),
-            Err(e) => eprintln!("note: {name} unavailable ({e}); trying the next method"),
-        }
+    // Without --method: the first of registry::AUTO that builds here.
+    let (name, passed) = registry::auto()?;
+    for p in passed {
+        eprintln!("note: {p}; trying the next method");
     }
-    bail!("no denoising method could be built")
+    Ok(registry::build(&MethodSpec::named(&name))?)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {

@@ -23,9 +23,11 @@ pub struct Args {
     /// Output cloud; the format comes from the extension.
     #[arg(short, long)]
     pub output: PathBuf,
-    /// Method name (see `gpcd methods`): gpcd-psr (GPCD++ on PSR with the UniNet shipped in
-    /// models/), gpcd-score, score, psr, bilateral, jet, laplacian, …
-    #[arg(long, default_value = "gpcd-psr")]
+    /// Method name (see `gpcd methods`): gpcd-psr (GPCD++ on PSR), gpcd-score, score, psr,
+    /// bilateral, jet, laplacian, …. `auto` = gpcd-psr on the published PSR weights when
+    /// ../shared/models has them, else bilateral (better than GPCD++ on our own weights so far);
+    /// stderr says which ran. With --weights, `auto` is gpcd-psr.
+    #[arg(long, default_value = "auto")]
     pub method: String,
     /// Gradient-ascent steps per patch (default: the method's schedule, Score 30, PSR 50).
     #[arg(long)]
@@ -40,7 +42,9 @@ pub struct Args {
     /// noise). Default 1.
     #[arg(long)]
     pub iterations: Option<u32>,
-    /// Weights file (default: ../shared/models/<method>-denoise.safetensors).
+    /// Weights file: for score/psr the backbone (default: ../shared/models/<method>-denoise
+    /// .safetensors), for gpcd-* the UniNet (default: the embedded uninet-<backbone>); also
+    /// `embedded:<name>` for a file built into the binary (`gpcd methods` lists them).
     #[arg(long)]
     pub weights: Option<PathBuf>,
     /// MLP precision of the learned methods: f32 (default) or bf16 (AMX tiles where the CPU
@@ -117,9 +121,28 @@ pub fn with_progress<T: Send>(
     })
 }
 
+/// The method `--method` names, resolving `auto` ([`registry::auto`]).
+fn chosen_method(args: &Args) -> anyhow::Result<String> {
+    if args.method != "auto" {
+        return Ok(args.method.clone());
+    }
+    if args.weights.is_some() {
+        return Ok("gpcd-psr".into());
+    }
+    let (name, passed) = registry::auto()?;
+    if !passed.is_empty() {
+        eprintln!(
+            "note: --method auto uses {name}; {} (pass --method to choose)",
+            passed.join("; ")
+        );
+    }
+    Ok(name)
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
+    let method = chosen_method(&args)?;
     let spec = method_spec(
-        &args.method,
+        &method,
         args.weights.clone(),
         args.steps,
         args.iterations,

@@ -17,8 +17,8 @@ pub struct Out {
 pub enum Shared {
     /// Whatever this machine has (the published weights when ../shared is present).
     AsFound,
-    /// None: `GPCD_SHARED_DIR` points at a folder that does not exist, so the run takes the
-    /// paths a fresh clone without ../shared takes.
+    /// None: `GPCD_SHARED_DIR` points at a folder that does not exist (and `GPCD_MODELS_DIR`
+    /// is unset), so the run takes the paths a fresh clone without ../shared takes.
     Hidden,
 }
 
@@ -30,7 +30,8 @@ pub fn run_gpcd(args: &[&str], cwd: &Path, shared: Shared) -> Out {
         .env_remove("RUST_LOG")
         .env("GPCD_LOG", "error");
     if let Shared::Hidden = shared {
-        cmd.env("GPCD_SHARED_DIR", cwd.join("no-shared-here"));
+        cmd.env("GPCD_SHARED_DIR", cwd.join("no-shared-here"))
+            .env_remove("GPCD_MODELS_DIR");
     }
     let o = cmd.output().expect("run gpcd");
     Out {

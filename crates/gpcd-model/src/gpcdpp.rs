@@ -298,37 +298,17 @@ pub const KEYS: &[&str] = &[
     "backbone_weights",
 ];
 
-/// The folder of the project's own shipped weights: `$GPCD_MODELS_DIR`, else `./models`, else
-/// `models/` of the source tree this binary was built from.
-pub fn models_dir() -> Option<PathBuf> {
-    if let Some(d) = std::env::var_os("GPCD_MODELS_DIR") {
-        let d = PathBuf::from(d);
-        return d.is_dir().then_some(d);
-    }
-    [
-        PathBuf::from("models"),
-        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../models")),
-    ]
-    .into_iter()
-    .find(|d| d.join("README.md").is_file())
-}
-
-/// The shipped UniNet of a backbone: `models/uninet-<backbone>.safetensors`.
+/// The default UniNet of a backbone: `uninet-<backbone>.safetensors`, ours, trained on the
+/// published backbone (whose weights come from `../shared/models`), embedded in the binary
+/// unless `$GPCD_MODELS_DIR` is set ([`crate::shipped::default_file`]). The all-our-own pairs
+/// (`uninet-<backbone>-scratch` on `<backbone>-scratch`) are an explicit choice:
+/// `--weights embedded:uninet-psr-scratch.safetensors`.
 pub fn shipped_uninet(backbone: &str) -> Result<PathBuf> {
-    let name = format!("uninet-{backbone}.safetensors");
-    models_dir()
-        .map(|d| d.join(&name))
-        .filter(|p| p.is_file())
-        .ok_or_else(|| Error::Weights {
-            path: PathBuf::from(format!("models/{name}")),
-            reason: "not found; pass --weights (a UniNet from `gpcd train uninet`) or set \
-                     GPCD_MODELS_DIR"
-                .into(),
-        })
+    crate::shipped::default_file(&format!("uninet-{backbone}.safetensors"))
 }
 
-/// The backbone file for a UniNet: explicit, else its `backbone_file` metadata (in
-/// `models/`), else `None` (the published weights).
+/// The backbone file for a UniNet: explicit, else its `backbone_file` metadata (next to the
+/// UniNet file, or embedded when the UniNet is), else `None` (the published weights).
 fn backbone_file(
     spec: &MethodSpec,
     uninet_path: &Path,
@@ -338,12 +318,8 @@ fn backbone_file(
         return Ok(Some(PathBuf::from(p)));
     }
     if let Some(f) = meta.get("backbone_file").filter(|f| !f.is_empty()) {
-        let dir = uninet_path
-            .parent()
-            .map(Path::to_path_buf)
-            .unwrap_or_default();
-        let local = dir.join(f);
-        if local.is_file() {
+        let local = crate::shipped::sibling(uninet_path, f);
+        if local.is_file() || crate::shipped::lookup(&local).is_some_and(|r| r.is_ok()) {
             return Ok(Some(local));
         }
         return Err(Error::Weights {

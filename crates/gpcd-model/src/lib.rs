@@ -43,6 +43,7 @@ pub mod psr;
 pub mod registry;
 pub mod scan;
 pub mod score;
+pub mod shipped;
 pub mod simd;
 pub mod tensor;
 pub mod uninet;

@@ -36,25 +36,47 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "score",
-        "Score-based gradient field (Luo & Hu 2021, published weights; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
+        "Score-based gradient field (Luo & Hu 2021; --weights, default: the published weights in ../shared/models, or ours with --weights embedded:score-scratch.safetensors; steps=30, iterations=1, precision=f32|bf16, tile=2000, halo=0.1)",
     ),
     (
         "psr",
-        "PSR gradient field (Chen et al. 2022, published weights; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
+        "PSR gradient field (Chen et al. 2022; --weights, default: the published weights in ../shared/models, or ours with --weights embedded:psr-scratch.safetensors; steps=50, iterations=1, precision=f32|bf16, tile=10000, halo=0.1)",
     ),
     (
         "gpcd-psr",
-        "GPCD++(PSR): PSR steps + UniNet from step 0; under --protocol paper, a dense-cloud rule only if the UniNet file carries one or dense_above= / dense_activation= are given (--weights = UniNet, default models/uninet-psr.safetensors; backbone_weights=, activation=0, steps=50, iterations, precision, tile, halo)",
+        "GPCD++(PSR): PSR steps + UniNet (--weights = UniNet, default: embedded uninet-psr.safetensors on the published PSR of ../shared; --weights embedded:uninet-psr-scratch.safetensors = all our own weights, no files needed, UniNet from step 25 above 20,000 points; under --protocol paper, a dense-cloud rule only if the UniNet file carries one or dense_above= / dense_activation= are given; backbone_weights=, activation=, steps=50, iterations, precision, tile, halo)",
     ),
     (
         "gpcd-score",
-        "GPCD++(Score): Score steps + UniNet from the step it was trained from (shipped: 0; paper: 20); under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 unless the UniNet file carries its own rule (--weights = UniNet, default models/uninet-score.safetensors; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
+        "GPCD++(Score): Score steps + UniNet from the step it was trained from (--weights = UniNet, default: embedded uninet-score.safetensors on the published Score of ../shared; --weights embedded:uninet-score-scratch.safetensors = all our own weights; under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 unless the UniNet file carries its own rule; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
     ),
     (
         "gpcd-scan",
-        "learned range-image gradient field for LiDAR/depth frames in the sensor frame: moves points only along their beams, at most bias_bound + bound x the estimated range noise (--weights, default: embedded models/gpcd-scan.safetensors; steps=1 (of 2), sigma= [metres; auto from the frame], bound=3 [sigma], max_move= [metres], bias_rounds=3, bias_bound=0.3 [metres], origin=0,0,0, half_rows=1, half_cols=3, half_cols_row=8, k=16 [k-NN without a grid], edge_sigmas=6, edge_fraction=0.02, precision)",
+        "learned range-image gradient field for LiDAR/depth frames in the sensor frame: moves points only along their beams, at most bias_bound + bound x the estimated range noise (--weights, default: embedded gpcd-scan.safetensors, trained by us; steps=1 (of 2), sigma= [metres; auto from the frame], bound=3 [sigma], max_move= [metres], bias_rounds=3, bias_bound=0.3 [metres], origin=0,0,0, half_rows=1, half_cols=3, half_cols_row=8, k=16 [k-NN without a grid], edge_sigmas=6, edge_fraction=0.02, precision)",
     ),
 ];
+
+/// What `--method auto` tries, best first (measured: BENCHMARKS.md, "Defaults without
+/// ../shared"): GPCD++ and the backbones on the published weights when `../shared/models` has
+/// them, else bilateral, which beats GPCD++ on our own from-scratch weights on every noise level
+/// measured and is ~50× faster.
+pub const AUTO: &[&str] = &["gpcd-psr", "gpcd-score", "psr", "score", "bilateral"];
+
+/// The first method of [`AUTO`] that builds here (its weights found), and a line for each one
+/// passed over saying why.
+pub fn auto() -> Result<(String, Vec<String>)> {
+    let mut passed = Vec::new();
+    for name in AUTO {
+        match build(&MethodSpec::named(name)) {
+            Ok(_) => return Ok((name.to_string(), passed)),
+            Err(e) => passed.push(format!("{name} unavailable ({e})")),
+        }
+    }
+    Err(Error::Other(format!(
+        "no method of {AUTO:?} could be built: {}",
+        passed.join("; ")
+    )))
+}
 
 /// Builds the denoiser named by `spec`.
 pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {

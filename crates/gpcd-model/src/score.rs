@@ -307,7 +307,10 @@ pub(crate) fn resolve_weights(path: Option<&Path>, rel: &str) -> Result<std::pat
         Some(p) => Ok(p.to_path_buf()),
         None => gpcd_core::util::paths::shared_path(rel).ok_or_else(|| Error::Weights {
             path: std::path::PathBuf::from(format!("../shared/{rel}")),
-            reason: "not found; pass a weights file or set GPCD_SHARED_DIR".into(),
+            reason: "not found (the published weights are not shipped); set GPCD_SHARED_DIR, \
+                     pass a weights file, or use our own: --weights embedded:psr-scratch.safetensors \
+                     / embedded:score-scratch.safetensors (`gpcd methods` lists them)"
+                .into(),
         }),
     }
 }

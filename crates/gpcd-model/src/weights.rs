@@ -29,8 +29,12 @@ pub struct WeightFile {
 }
 
 impl WeightFile {
-    /// Reads and parses `path`.
+    /// Reads and parses `path`; `embedded:<name>` opens a weights file built into the binary
+    /// ([`crate::shipped`]).
     pub fn open(path: &Path) -> Result<Self> {
+        if let Some(bytes) = crate::shipped::lookup(path) {
+            return Self::from_bytes(path, bytes?);
+        }
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         Self::from_bytes(path, &bytes)
     }
@@ -219,6 +223,17 @@ pub fn with_metadata(
 mod tests {
     use super::*;
     use safetensors::tensor::TensorView;
+
+    #[test]
+    fn every_embedded_file_opens_by_its_embedded_path() {
+        for f in crate::shipped::FILES {
+            let p = crate::shipped::path(f.name);
+            let w = WeightFile::open(&p).unwrap_or_else(|e| panic!("{}: {e}", f.name));
+            assert!(!w.tensors.is_empty(), "{}", f.name);
+        }
+        let e = WeightFile::open(Path::new("embedded:missing.safetensors")).unwrap_err();
+        assert!(e.to_string().contains("no embedded weights"), "{e}");
+    }
 
     fn file(entries: &[(&str, Dtype, Vec<usize>, Vec<u8>)]) -> Vec<u8> {
         let views: Vec<(String, TensorView<'_>)> = entries

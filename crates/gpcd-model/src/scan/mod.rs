@@ -34,10 +34,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 /// The shipped scan model, embedded at build time.
-pub const EMBEDDED: &[u8] = include_bytes!(concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../models/gpcd-scan.safetensors"
-));
+pub const EMBEDDED: &[u8] = crate::shipped::GPCD_SCAN.bytes;
 
 /// Where the embedded weights came from (for `gpcd methods`).
 pub const EMBEDDED_NAME: &str = "models/gpcd-scan.safetensors (embedded)";
