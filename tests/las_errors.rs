@@ -158,6 +158,40 @@ fn corrupted_headers_are_reported_and_leave_no_output() {
     }
 }
 
+/// A LAZ chunk table whose chunk count the file cannot hold (the decoder would allocate an
+/// entry per claimed chunk: 0xFFFFFFFF is 64 GiB) is refused before decoding, with no output
+/// or scratch left behind.
+#[test]
+fn lying_chunk_tables_are_refused() {
+    let dir = scratch("las-chunks");
+    let good = good_file(&dir, "good.laz", true, 3, 2);
+    std::fs::remove_file(dir.join("good.laz")).unwrap();
+    let offset_to_points = u32::from_le_bytes(good[96..100].try_into().unwrap()) as usize;
+    let table = i64::from_le_bytes(
+        good[offset_to_points..offset_to_points + 8]
+            .try_into()
+            .unwrap(),
+    );
+    assert!(table > 0, "the writer wrote a chunk table");
+    let count_at = table as usize + 4;
+    let real = u32::from_le_bytes(good[count_at..count_at + 4].try_into().unwrap());
+    assert!(real >= 1);
+    for (name, count) in [
+        ("huge", u32::MAX),
+        ("zero", 0),
+        ("one-per-byte-plus", 200_000),
+    ] {
+        let mut b = good.clone();
+        b[count_at..count_at + 4].copy_from_slice(&count.to_le_bytes());
+        let sub = dir.join(name);
+        std::fs::create_dir_all(&sub).unwrap();
+        let input = sub.join(format!("{name}.laz"));
+        std::fs::write(&input, b).unwrap();
+        let line = fails(&input, &sub, "chunk table");
+        assert!(line.contains(&format!("claims {count} chunks")), "{line}");
+    }
+}
+
 #[test]
 fn bad_arguments_exit_2() {
     let dir = scratch("las-args");

@@ -144,6 +144,47 @@ fn a_method_that_does_nothing_reproduces_the_file_exactly() {
     }
 }
 
+/// A file that claims to be COPC is written back re-chunked in input order, so its COPC
+/// records (info VLR, hierarchy EVLR) are left out and counted; everything else is kept, the
+/// header's VLR/EVLR counts and offsets match what was written, and readers open it.
+#[test]
+fn copc_records_are_dropped_not_left_stale() {
+    let dir = scratch("las-copc");
+    for compress in [false, true] {
+        let ext = if compress { "laz" } else { "las" };
+        let input = dir.join(format!("copc-in.{ext}"));
+        let output = dir.join(format!("copc-out.{ext}"));
+        write_street_scan(
+            &input,
+            &SynthSpec {
+                copc: true,
+                ..spec(6, 4, 0, compress, 2)
+            },
+        )
+        .unwrap();
+        let before = gpcd::las::format::LasLayout::open(&input).unwrap();
+        let is_copc = |u: String| u == gpcd::las::format::COPC_USER_ID;
+        assert!(before.vlrs.iter().any(|v| is_copc(v.user_id())));
+        assert!(before.evlrs.iter().any(|e| is_copc(e.user_id())));
+        let s = clean_file(&input, &output, &Laplacian::default(), None, &opts(64)).unwrap();
+        assert_eq!(s.dropped_copc, 2, "{ext}");
+        let after = gpcd::las::format::LasLayout::open(&output).unwrap();
+        assert!(!after.vlrs.iter().any(|v| is_copc(v.user_id())), "{ext}");
+        assert!(!after.evlrs.iter().any(|e| is_copc(e.user_id())), "{ext}");
+        // The other EVLRs survive byte for byte, in order.
+        let kept: Vec<Vec<u8>> = evlr_bytes(&before)
+            .into_iter()
+            .zip(&before.evlrs)
+            .filter(|(_, e)| !is_copc(e.user_id()))
+            .map(|(b, _)| b)
+            .collect();
+        assert_eq!(evlr_bytes(&after), kept, "{ext}");
+        assert_eq!(after.n_points, before.n_points);
+        let (h, _) = records(&output);
+        assert_eq!(h.number_of_points(), before.n_points);
+    }
+}
+
 #[test]
 fn denoising_reduces_noise_on_the_road() {
     // Road points (class 2) lie on z = 0 in the scene; their spread must shrink.

@@ -122,6 +122,20 @@ fn print_summary(s: &CleanSummary) {
         "  method {}: moved {} points, mean displacement {:.4} m, max {:.4} m",
         s.method, s.moved, s.mean_displacement, s.max_displacement
     );
+    if s.dropped_copc > 0 {
+        println!(
+            "  COPC: {} COPC record(s) left out; the output is plain {} in input order (not COPC)",
+            s.dropped_copc,
+            if s.output
+                .extension()
+                .is_some_and(|e| e.eq_ignore_ascii_case("laz"))
+            {
+                "LAZ"
+            } else {
+                "LAS"
+            }
+        );
+    }
     let ns = match s.noise_scale {
         Some(n) if s.noise_scale_given => format!("{:.4} m (given)", n[0]),
         Some(n) => format!(

@@ -79,6 +79,8 @@ pub const VLR_HEADER: usize = 54;
 pub const EVLR_HEADER: usize = 60;
 /// LASzip VLR identity.
 pub const LASZIP_USER_ID: &str = "laszip encoded";
+/// User id of COPC's records (info VLR 1, hierarchy EVLR 1000).
+pub const COPC_USER_ID: &str = "copc";
 /// LASzip VLR record id.
 pub const LASZIP_RECORD_ID: u16 = 22204;
 /// Extra Bytes VLR identity (LAS 1.4 R15 §2.5.3).
@@ -401,16 +403,16 @@ impl LasLayout {
                 )),
             }
         } else {
-            if !self
+            let Some(laszip) = self
                 .vlrs
                 .iter()
-                .any(|v| v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
-            {
+                .find(|v| v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
+            else {
                 return Err(malformed(
                     path,
                     "compressed point format bit set but no LASzip VLR",
                 ));
-            }
+            };
             if self.n_points == 0 {
                 return Ok(());
             }
@@ -435,8 +437,42 @@ impl LasLayout {
                     ),
                 ));
             }
+            if table > 0 {
+                self.check_chunk_count(f, table as u64, laszip.data())?;
+            }
             Ok(())
         }
+    }
+
+    /// The chunk table's chunk count must be one the file can hold: at most one chunk per
+    /// point, per byte of compressed data, and (fixed-size chunks, the LASzip VLR's
+    /// `chunk_size`) one more than the points need. The decoder allocates an entry per chunk
+    /// before reading them, so a lying count (0xFFFFFFFF: 64 GiB) would otherwise abort.
+    fn check_chunk_count(&self, f: &mut File, table: u64, laszip: &[u8]) -> Result<()> {
+        let path = &self.path;
+        f.seek(SeekFrom::Start(table))
+            .map_err(|e| Error::io(path, e))?;
+        let mut b = [0u8; 8];
+        f.read_exact(&mut b).map_err(|e| Error::io(path, e))?;
+        let count = u64::from(u32::from_le_bytes([b[4], b[5], b[6], b[7]]));
+        let data_bytes = table.saturating_sub(self.offset_to_points + 8);
+        let mut most = self.n_points.min(data_bytes);
+        if laszip.len() >= 16 {
+            let chunk_size = u32::from_le_bytes([laszip[12], laszip[13], laszip[14], laszip[15]]);
+            if chunk_size != u32::MAX && chunk_size > 0 {
+                most = most.min(self.n_points.div_ceil(u64::from(chunk_size)) + 1);
+            }
+        }
+        if count == 0 || count > most {
+            return Err(malformed(
+                path,
+                format!(
+                    "corrupt LAZ chunk table: it claims {count} chunks for {} points in {data_bytes} bytes of point data (at most {most} possible)",
+                    self.n_points
+                ),
+            ));
+        }
+        Ok(())
     }
 
     fn read_evlrs(&self, f: &mut File) -> Result<Vec<Evlr>> {
@@ -547,6 +583,11 @@ pub struct OutputLayout {
     pub compressed: bool,
     /// The LASzip VLR used for compression.
     pub laz_vlr: Option<laz::LazVlr>,
+    /// The input's EVLRs that are written after the points, in order.
+    pub evlrs: Vec<Evlr>,
+    /// COPC records (VLRs and EVLRs of user `copc`) left out: the output is re-chunked in
+    /// input order, so its COPC hierarchy would point at stale offsets; it is plain LAS/LAZ.
+    pub dropped_copc: usize,
 }
 
 /// Name of the added displacement dimension (Extra Bytes descriptor).
@@ -592,12 +633,21 @@ impl OutputLayout {
             .record_len
             .checked_add(add)
             .ok_or_else(|| Error::invalid("record length", "too long to add a dimension"))?;
+        let copc = |user: String| user == COPC_USER_ID;
         let mut vlrs: Vec<Vlr> = input
             .vlrs
             .iter()
-            .filter(|v| !v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
+            .filter(|v| !v.is(LASZIP_USER_ID, LASZIP_RECORD_ID) && !copc(v.user_id()))
             .cloned()
             .collect();
+        let evlrs: Vec<Evlr> = input
+            .evlrs
+            .iter()
+            .filter(|e| !copc(e.user_id()))
+            .cloned()
+            .collect();
+        let dropped_copc = input.vlrs.iter().filter(|v| copc(v.user_id())).count()
+            + (input.evlrs.len() - evlrs.len());
         if displacement_field {
             if input.extra_bytes_vlr().is_none()
                 && input.evlrs.iter().any(|e| {
@@ -681,6 +731,8 @@ impl OutputLayout {
             record_len,
             compressed,
             laz_vlr,
+            evlrs,
+            dropped_copc,
         })
     }
 
@@ -712,28 +764,26 @@ impl OutputLayout {
             put(o, hi[a], 1.0, input.scale[a]);
             put(o + 8, lo[a], -1.0, input.scale[a]);
         }
-        let mut new_pos = Vec::with_capacity(input.evlrs.len());
+        let mut new_pos = Vec::with_capacity(self.evlrs.len());
         let mut p = evlr_start;
-        for e in &input.evlrs {
+        for e in &self.evlrs {
             new_pos.push(p);
             p += e.len();
         }
         if input.version.1 >= 3 {
             let w = rd_u64(&h, off::WAVEFORM_START);
-            if let Some(k) = input.evlrs.iter().position(|e| e.file_offset == w) {
+            if let Some(k) = self.evlrs.iter().position(|e| e.file_offset == w) {
                 h[off::WAVEFORM_START..off::WAVEFORM_START + 8]
                     .copy_from_slice(&new_pos[k].to_le_bytes());
             }
         }
         if input.version.1 >= 4 {
-            let s = if input.evlrs.is_empty() {
-                0
-            } else {
-                evlr_start
-            };
-            if !input.evlrs.is_empty() || rd_u64(&h, off::EVLR_START) != 0 {
+            let s = if self.evlrs.is_empty() { 0 } else { evlr_start };
+            if !self.evlrs.is_empty() || rd_u64(&h, off::EVLR_START) != 0 {
                 h[off::EVLR_START..off::EVLR_START + 8].copy_from_slice(&s.to_le_bytes());
             }
+            h[off::NUM_EVLRS..off::NUM_EVLRS + 4]
+                .copy_from_slice(&(self.evlrs.len() as u32).to_le_bytes());
         }
         h
     }

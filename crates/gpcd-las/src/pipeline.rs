@@ -173,6 +173,9 @@ pub struct CleanSummary {
     pub frame: Option<ModelFrame>,
     /// Engine patches cut by the deadline / step cap.
     pub cut_patches: usize,
+    /// COPC records of the input left out of the output (it is re-chunked in input order, so
+    /// a COPC hierarchy would be stale): the output is plain LAS/LAZ.
+    pub dropped_copc: usize,
     /// Stage times (s).
     pub times: StageTimes,
     /// Wall time (s).
@@ -459,6 +462,14 @@ pub fn clean_file(
     };
     let compressed = opts.compress.unwrap_or_else(|| wants_laz(output));
     let out_layout = OutputLayout::plan(&layout, compressed, opts.displacement_field)?;
+    if out_layout.dropped_copc > 0 {
+        tracing::warn!(
+            input = %input.display(),
+            records = out_layout.dropped_copc,
+            "COPC input: the output is written in input order, not COPC's octree chunks, so \
+             its COPC records are left out (the output is plain LAZ/LAS)"
+        );
+    }
     let plan = plan(opts.memory_budget, layout.record_len, out_layout.record_len)?;
     let scratch_parent = opts
         .temp_dir
@@ -483,6 +494,7 @@ pub fn clean_file(
         memory_budget: opts.memory_budget,
         noise_scale_given: opts.noise_scale.is_some(),
         frame: Some(opts.frame),
+        dropped_copc: out_layout.dropped_copc,
         ..CleanSummary::default()
     };
     let n = layout.n_points;
@@ -890,9 +902,9 @@ fn write_output(
         }
         // EVLRs, streamed from the input.
         let evlr_start = w.stream_position().map_err(io)?;
-        if !layout.evlrs.is_empty() {
+        if !ol.evlrs.is_empty() {
             let mut f = File::open(&layout.path).map_err(|e| Error::io(&layout.path, e))?;
-            for e in &layout.evlrs {
+            for e in &ol.evlrs {
                 f.seek(SeekFrom::Start(e.file_offset))
                     .map_err(|e| Error::io(&layout.path, e))?;
                 let copied = std::io::copy(&mut (&mut f).take(e.len()), w).map_err(io)?;

@@ -43,6 +43,9 @@ pub struct SynthSpec {
     pub vlrs: bool,
     /// EVLRs to add (LAS 1.4 only): small ones plus one of 100 kB.
     pub evlrs: usize,
+    /// Add the records a COPC file carries (the `copc` info VLR first, the `copc` hierarchy
+    /// EVLR; LAS 1.4 only), with placeholder payloads: a file that claims to be COPC.
+    pub copc: bool,
     /// Range noise σ (m).
     pub noise_sigma: f64,
     /// Fraction of returns turned into isolated outliers.
@@ -64,6 +67,7 @@ impl Default for SynthSpec {
             compress: false,
             vlrs: true,
             evlrs: 0,
+            copc: false,
             noise_sigma: 0.015,
             outlier_fraction: 0.002,
             profile_step: 0.05,
@@ -287,6 +291,20 @@ pub fn write_street_scan(path: &Path, spec: &SynthSpec) -> Result<()> {
         z: t(ORIGIN[2]),
     };
     let mut rng = Rng::stream(spec.seed, 99);
+    if spec.copc {
+        b.vlrs.push(Vlr {
+            user_id: crate::format::COPC_USER_ID.into(),
+            record_id: 1,
+            description: "COPC info (test placeholder)".into(),
+            data: vec![0; 160],
+        });
+        b.evlrs.push(Vlr {
+            user_id: crate::format::COPC_USER_ID.into(),
+            record_id: 1000,
+            description: "EPT hierarchy (test placeholder)".into(),
+            data: vec![0; 32],
+        });
+    }
     if spec.vlrs {
         b.vlrs.push(Vlr {
             user_id: "gpcd-test".into(),

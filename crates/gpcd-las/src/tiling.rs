@@ -78,16 +78,19 @@ impl Grid {
         if cell <= 0.0 || !cell.is_finite() {
             cell = 1.0;
         }
-        let dims = |e: f64| (((e / cell).floor() as usize) + 1).max(1);
+        // A long thin extent (a 3 km strip 1 cm wide) has a square-cell size far below
+        // length / max_cells: start there, so the loop below has little to do.
+        cell = cell.max(ext[0].max(ext[1]) / max_cells);
+        let dims = |e: f64, cell: f64| (((e / cell).floor() as usize) + 1).max(1);
         let mut g = Grid {
             lo,
             cell,
-            dims: [dims(ext[0]), dims(ext[1])],
+            dims: [dims(ext[0], cell), dims(ext[1], cell)],
         };
         // floor + 1 can overshoot the cap slightly; grow the cell until it fits.
         while (g.dims[0] * g.dims[1]) as f64 > max_cells * 1.1 && g.dims[0] * g.dims[1] > 1 {
             g.cell *= 1.05;
-            g.dims = [dims(ext[0]), dims(ext[1])];
+            g.dims = [dims(ext[0], g.cell), dims(ext[1], g.cell)];
         }
         g
     }
@@ -479,6 +482,35 @@ mod tests {
             w.push(r).unwrap();
         }
         w.finish().unwrap()
+    }
+
+    /// Any extent gives a grid within the cell cap, in few growth steps: square, a long thin
+    /// strip either way round, a point, a line (this looped forever on thin strips once).
+    #[test]
+    fn grids_fit_the_cell_cap_for_any_extent() {
+        for (lo, hi) in [
+            ([0.0, 0.0], [1000.0, 1000.0]),
+            ([0.0, 0.0], [3400.0, 0.01]),
+            ([0.0, 0.0], [0.01, 3400.0]),
+            ([5.0, 5.0], [5.0, 5.0]),
+            ([0.0, 0.0], [0.0, 1.0e6]),
+            ([-1.0e7, 2.0], [1.0e7, 2.0 + 1e-9]),
+        ] {
+            for max_cells in [1, 7, 4096, 1 << 20] {
+                let g = Grid::new(lo, hi, max_cells);
+                let n = g.dims[0] * g.dims[1];
+                assert!(
+                    n as f64 <= max_cells as f64 * 1.1 || n == 1,
+                    "{lo:?}..{hi:?} cap {max_cells}: {:?} cells",
+                    g.dims
+                );
+                assert!(g.cell > 0.0 && g.cell.is_finite());
+                // Every corner maps into the grid.
+                for p in [lo, hi] {
+                    assert!(g.cell_of(p) < n);
+                }
+            }
+        }
     }
 
     /// Every point owned by exactly one tile, tiles within the limit, and every point within
