@@ -185,6 +185,63 @@ fn copc_records_are_dropped_not_left_stale() {
     }
 }
 
+/// The same file with its GeoKeys saying metres, feet or degrees: lengths given in metres
+/// (`--halo`) are converted to the file's unit, displacements are reported in metres, and a
+/// metric length for a file in degrees is refused.
+#[test]
+fn metric_options_follow_the_files_units() {
+    let dir = scratch("las-units");
+    let metres = dir.join("metres.las");
+    write_street_scan(&metres, &spec(1, 2, 0, false, 0)).unwrap();
+    let bytes = std::fs::read(&metres).unwrap();
+    let key = |code: u16| -> Vec<u8> {
+        [3076u16, 0, 1, code]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect()
+    };
+    let at = bytes
+        .windows(8)
+        .position(|w| w == key(9001).as_slice())
+        .expect("synthetic files carry ProjLinearUnitsGeoKey = metre");
+    let relabel = |name: &str, patch: &[u8], off: usize| {
+        let mut b = bytes.clone();
+        b[off..off + patch.len()].copy_from_slice(patch);
+        let p = dir.join(name);
+        std::fs::write(&p, b).unwrap();
+        p
+    };
+    let feet = relabel("feet.las", &key(9002), at);
+    // GTModelTypeGeoKey (1024) = 2: geographic.
+    let model_at = bytes
+        .windows(8)
+        .position(|w| w == [0u8, 4, 0, 0, 1, 0, 1, 0])
+        .unwrap();
+    let degrees = relabel("degrees.las", &[0, 4, 0, 0, 1, 0, 2, 0], model_at);
+    let o = CleanOptions {
+        halo: Some(3.0),
+        ..opts(64)
+    };
+    let lap = Laplacian::default();
+    let m = clean_file(&metres, &dir.join("m-out.las"), &lap, None, &o).unwrap();
+    let f = clean_file(&feet, &dir.join("f-out.las"), &lap, None, &o).unwrap();
+    assert_eq!(m.units.as_ref().unwrap().name, "metre");
+    assert_eq!(f.units.as_ref().unwrap().name, "foot");
+    assert!((m.halo_width - 3.0).abs() < 1e-9 && (f.halo_width - 3.0).abs() < 1e-9);
+    // Laplacian smoothing is scale-free: the same integers move, reported in metres.
+    let ratio = f.max_displacement / m.max_displacement;
+    assert!(
+        (ratio - 0.3048).abs() < 1e-3,
+        "max {} ft-file vs {} m-file",
+        f.max_displacement,
+        m.max_displacement
+    );
+    let e = clean_file(&degrees, &dir.join("d-out.las"), &lap, None, &o).unwrap_err();
+    assert!(e.to_string().contains("degrees"), "{e}");
+    let d = clean_file(&degrees, &dir.join("d-out.las"), &lap, None, &opts(64)).unwrap();
+    assert!(d.units.unwrap().geographic);
+}
+
 #[test]
 fn denoising_reduces_noise_on_the_road() {
     // Road points (class 2) lie on z = 0 in the scene; their spread must shrink.

@@ -56,12 +56,15 @@ pub struct Args {
     #[arg(long, default_value = "2GiB")]
     pub max_memory: String,
 
-    /// Noise standard deviation in metres. Default: estimated per tile as the median
+    /// Noise standard deviation in metres, converted to the file's units (feet, US survey
+    /// feet: from its WKT or GeoTIFF CRS record; files without one are taken as metres;
+    /// refused for files in degrees). Default: estimated per tile as the median
     /// nearest-neighbour distance (the local point spacing).
     #[arg(long, value_name = "METRES")]
     pub noise_scale: Option<f64>,
 
-    /// Frame the method works in: `metres` (classical methods), `model` (learned backbones:
+    /// Frame the method works in: `metres` (classical methods; their lengths are metres
+    /// whatever the file's unit), `model` (learned backbones:
     /// scaled so the noise scale is --model-noise units), or `auto` (model for score, psr,
     /// gpcd-*; metres otherwise).
     #[arg(long, default_value = "auto")]
@@ -77,8 +80,8 @@ pub struct Args {
     #[arg(long)]
     pub displacement_field: bool,
 
-    /// Halo ring width around each tile, in metres. Default: from the point density (twice the
-    /// engine's halo around a typical patch).
+    /// Halo ring width around each tile, in metres (converted like --noise-scale). Default:
+    /// from the point density (twice the engine's halo around a typical patch).
     #[arg(long, value_name = "METRES")]
     pub halo: Option<f64>,
 
@@ -122,6 +125,9 @@ fn print_summary(s: &CleanSummary) {
         "  method {}: moved {} points, mean displacement {:.4} m, max {:.4} m",
         s.method, s.moved, s.mean_displacement, s.max_displacement
     );
+    if let Some(u) = &s.units {
+        println!("  units: {}", u.describe());
+    }
     if s.dropped_copc > 0 {
         println!(
             "  COPC: {} COPC record(s) left out; the output is plain {} in input order (not COPC)",

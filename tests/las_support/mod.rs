@@ -116,6 +116,12 @@ pub struct Diff {
 /// points' bounds, and an appended displacement field equal to the distance moved.
 pub fn check_roundtrip(input: &Path, output: &Path, displacement: bool) -> Diff {
     let li = LasLayout::open(input).unwrap();
+    let units = gpcd::las::crs::Units::of(&li);
+    let metres = if units.geographic {
+        [1.0; 3]
+    } else {
+        [units.horizontal, units.horizontal, units.vertical]
+    };
     let lo = LasLayout::open(output).unwrap();
     assert_eq!(li.version, lo.version, "version kept");
     assert_eq!(li.format, lo.format, "point format kept");
@@ -197,12 +203,14 @@ pub fn check_roundtrip(input: &Path, output: &Path, displacement: bool) -> Diff 
             }
         }
         let mut d2 = 0.0;
+        let mut d2_metres = 0.0;
         for k in 0..3 {
             let s = li.scale[k];
             let v = xb[k] as f64 * s + li.offset[k];
             lo_b[k] = lo_b[k].min(v);
             hi_b[k] = hi_b[k].max(v);
             d2 += ((xb[k] - xa[k]) as f64 * s).powi(2);
+            d2_metres += ((xb[k] - xa[k]) as f64 * s * metres[k]).powi(2);
         }
         if xa != xb {
             diff.moved += 1;
@@ -210,10 +218,11 @@ pub fn check_roundtrip(input: &Path, output: &Path, displacement: bool) -> Diff 
         diff.max_move = diff.max_move.max(d2.sqrt());
         if displacement {
             let v = f32::from_le_bytes([b[rl], b[rl + 1], b[rl + 2], b[rl + 3]]);
+            // The field is in metres (the file's CRS units converted).
+            let want = d2_metres.sqrt();
             assert!(
-                (v as f64 - d2.sqrt()).abs() < 1e-6 + 1e-6 * d2.sqrt(),
-                "field {v} vs {}",
-                d2.sqrt()
+                (v as f64 - want).abs() < 1e-6 + 1e-6 * want,
+                "field {v} vs {want}"
             );
         }
         diff.pairs.push((a.to_vec(), b.to_vec()));

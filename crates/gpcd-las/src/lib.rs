@@ -14,6 +14,8 @@
 //! byte-level handling.
 
 pub mod batch;
+/// Coordinate units from the file's CRS records (metres, feet, US survey feet, degrees).
+pub mod crs;
 pub mod format;
 pub mod memory;
 pub mod pipeline;

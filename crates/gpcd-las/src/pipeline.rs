@@ -74,14 +74,16 @@ pub struct CleanOptions {
     /// Mark points the method flags as class 7 (keeping their coordinates) instead of
     /// ignoring the flags.
     pub classify_noise: bool,
-    /// Noise standard deviation in file units (metres); `None` = per-tile estimate, the
-    /// median nearest-neighbour distance (see [`estimate_spacing`]).
+    /// Noise standard deviation in metres (converted to the file's units, see [`crate::crs`]);
+    /// `None` = per-tile estimate, the median nearest-neighbour distance (see
+    /// [`estimate_spacing`]).
     pub noise_scale: Option<f64>,
     /// The frame the method works in.
     pub frame: ModelFrame,
     /// Add an f32 extra-bytes dimension `gpcd_displacement` with each point's displacement (m).
     pub displacement_field: bool,
-    /// Halo ring width (file units); `None` = automatic from the point density.
+    /// Halo ring width in metres (converted to the file's units); `None` = automatic from the
+    /// point density.
     pub halo: Option<f64>,
     /// Where scratch files go; `None` = the output's folder.
     pub temp_dir: Option<PathBuf>,
@@ -144,7 +146,8 @@ pub struct CleanSummary {
     pub points_out: u64,
     /// Points whose X/Y/Z integers changed.
     pub moved: u64,
-    /// Mean displacement over all points (file units, metres), after re-quantisation.
+    /// Mean displacement over all points (metres, from the file's units), after
+    /// re-quantisation.
     pub mean_displacement: f64,
     /// Largest displacement.
     pub max_displacement: f64,
@@ -176,6 +179,8 @@ pub struct CleanSummary {
     /// COPC records of the input left out of the output (it is re-chunked in input order, so
     /// a COPC hierarchy would be stale): the output is plain LAS/LAZ.
     pub dropped_copc: usize,
+    /// The file's coordinate units (from its CRS records).
+    pub units: Option<crate::crs::Units>,
     /// Stage times (s).
     pub times: StageTimes,
     /// Wall time (s).
@@ -433,6 +438,8 @@ pub fn clean_file(
     let started = Instant::now();
     let _span = tracing::info_span!("clean", input = %input.display()).entered();
     let layout = LasLayout::open(input)?;
+    let units = crate::crs::Units::of(&layout);
+    let scale = FileScale::new(&units, opts, input)?;
     if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize())
         && a == b
     {
@@ -495,6 +502,7 @@ pub fn clean_file(
         noise_scale_given: opts.noise_scale.is_some(),
         frame: Some(opts.frame),
         dropped_copc: out_layout.dropped_copc,
+        units: Some(units.clone()),
         ..CleanSummary::default()
     };
     let n = layout.n_points;
@@ -555,7 +563,7 @@ pub fn clean_file(
         let s = [layout.scale[0], layout.scale[1]];
         let params = TilingParams {
             max_points: plan.max_tile_points,
-            halo: opts.halo,
+            halo: scale.halo,
             engine_patch: (spec.max_owned, spec.halo),
             max_cells: plan.max_cells,
             block: 1 << 14,
@@ -584,16 +592,18 @@ pub fn clean_file(
     if let Some(part) = &part {
         let _s = tracing::info_span!("denoise", tiles = part.tiles.len()).entered();
         summary.tiles = part.tiles.len();
-        summary.halo_width = part.halo;
+        summary.halo_width = part.halo * scale.metres[0];
         summary.oversize_tiles = part.oversize;
         let pb = bar(opts, n, "denoise");
         let mut source = TileSource {
             layout: &layout,
             tiles: part.tiles.iter(),
             opts,
+            scale: &scale,
         };
         let mut sink = ResultSink {
             layout: &layout,
+            z_factor: scale.z_factor,
             results: &results,
             progress: &pb,
             flagged: 0,
@@ -615,7 +625,8 @@ pub fn clean_file(
     }
     scales.sort_by(|a, b| a.total_cmp(b));
     if let (Some(f), Some(l)) = (scales.first(), scales.last()) {
-        summary.noise_scale = Some([*f, scales[scales.len() / 2], *l]);
+        let m = scale.metres[0];
+        summary.noise_scale = Some([f * m, scales[scales.len() / 2] * m, l * m]);
     }
     summary.times.denoise = t.elapsed().as_secs_f64();
 
@@ -631,6 +642,7 @@ pub fn clean_file(
             raw_spill_path.as_deref(),
             opts,
             plan.chunk,
+            scale.metres,
             &mut summary,
         )?;
     }
@@ -640,6 +652,59 @@ pub fn clean_file(
     summary.wall = started.elapsed().as_secs_f64();
     summary.peak_rss = memory::peak_rss();
     Ok(summary)
+}
+
+/// The file's units as the pipeline needs them: metric options converted, Z's unit relative
+/// to X/Y's, metres per unit for reports.
+struct FileScale {
+    /// `--noise-scale` in file (horizontal) units.
+    noise_scale: Option<f64>,
+    /// `--halo` in file units.
+    halo: Option<f64>,
+    /// Horizontal units per vertical unit: Z is multiplied by it before denoising so the
+    /// cloud is isotropic, and displacements divided by it after.
+    z_factor: f64,
+    /// File units per metre (the metres frame's `units_per_model_unit`).
+    units_per_metre: f64,
+    /// Metres per unit of X, Y, Z (1 where unknown, e.g. degrees), for reported displacements.
+    metres: [f64; 3],
+}
+
+impl FileScale {
+    fn new(units: &crate::crs::Units, opts: &CleanOptions, input: &Path) -> Result<FileScale> {
+        if units.geographic {
+            if opts.noise_scale.is_some() || opts.halo.is_some() {
+                return Err(Error::invalid(
+                    "--noise-scale/--halo",
+                    format!(
+                        "{}: coordinates are longitude/latitude in degrees, so a length in metres \
+                         has no fixed size in them; reproject to a projected CRS first",
+                        input.display()
+                    ),
+                ));
+            }
+            tracing::warn!(
+                input = %input.display(),
+                "coordinates are in degrees (geographic CRS): neighbourhoods mix degrees and \
+                 metres; results are only meaningful after reprojection"
+            );
+            return Ok(FileScale {
+                noise_scale: None,
+                halo: None,
+                z_factor: 1.0,
+                units_per_metre: 1.0,
+                metres: [1.0; 3],
+            });
+        }
+        let (h, v) = (units.horizontal, units.vertical);
+        Ok(FileScale {
+            noise_scale: opts.noise_scale.map(|m| m / h),
+            halo: opts.halo.map(|m| m / h),
+            z_factor: v / h,
+            units_per_metre: 1.0 / h,
+            metres: [h, h, v],
+        })
+    }
 }
 
 /// One spatial tile as a frame: its spilled records (owned and halo) and their positions
@@ -666,6 +731,7 @@ struct TileSource<'a> {
     layout: &'a LasLayout,
     tiles: std::slice::Iter<'a, tiling::TileFile>,
     opts: &'a CleanOptions,
+    scale: &'a FileScale,
 }
 
 impl FrameSource for TileSource<'_> {
@@ -677,13 +743,18 @@ impl FrameSource for TileSource<'_> {
         };
         let recs = RecReader::open(&tile.path, 1 << 14)?.read_all()?;
         let _ = std::fs::remove_file(&tile.path);
-        Ok(Some(tile_frame(self.layout, recs, self.opts)))
+        Ok(Some(tile_frame(self.layout, recs, self.opts, self.scale)))
     }
 }
 
-/// Centres a tile (f64, file units relative to the offset, then narrowed to f32) and picks
-/// its patch frame.
-fn tile_frame(layout: &LasLayout, recs: Vec<Rec>, opts: &CleanOptions) -> TileFrame {
+/// Centres a tile (f64, file units relative to the offset, then narrowed to f32; Z in
+/// horizontal units) and picks its patch frame.
+fn tile_frame(
+    layout: &LasLayout,
+    recs: Vec<Rec>,
+    opts: &CleanOptions,
+    scale: &FileScale,
+) -> TileFrame {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for r in &recs {
@@ -705,12 +776,12 @@ fn tile_frame(layout: &LasLayout, recs: Vec<Rec>, opts: &CleanOptions) -> TileFr
             [
                 (p[0] - c[0]) as f32,
                 (p[1] - c[1]) as f32,
-                (p[2] - c[2]) as f32,
+                ((p[2] - c[2]) * scale.z_factor) as f32,
             ]
         })
         .collect();
     // The noise scale only matters to the model frame; classical methods work in metres.
-    let noise_scale = match (opts.noise_scale, opts.frame) {
+    let noise_scale = match (scale.noise_scale, opts.frame) {
         (Some(s), _) => Some(s),
         (None, ModelFrame::Model { .. }) => {
             Some(estimate_spacing(&local, 20_000).unwrap_or(layout.scale[0].max(1e-6)))
@@ -722,7 +793,7 @@ fn tile_frame(layout: &LasLayout, recs: Vec<Rec>, opts: &CleanOptions) -> TileFr
             units_per_model_unit: s / noise_fraction,
         },
         _ => FrameMode::Metric {
-            units_per_model_unit: 1.0,
+            units_per_model_unit: scale.units_per_metre,
         },
     };
     TileFrame {
@@ -738,6 +809,8 @@ fn tile_frame(layout: &LasLayout, recs: Vec<Rec>, opts: &CleanOptions) -> TileFr
 /// exactly) and its noise flag.
 struct ResultSink<'a> {
     layout: &'a LasLayout,
+    /// Horizontal units per vertical unit (the tile's Z was multiplied by it).
+    z_factor: f64,
     results: &'a ResultFile,
     progress: &'a ProgressBar,
     flagged: u64,
@@ -764,7 +837,10 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
             }
             let mut xyz = r.xyz;
             for a in 0..3 {
-                let dx = out.points[k][a] as f64 - tile.local[k][a] as f64;
+                let mut dx = out.points[k][a] as f64 - tile.local[k][a] as f64;
+                if a == 2 {
+                    dx /= self.z_factor;
+                }
                 if dx != 0.0 {
                     let v = r.xyz[a] as f64 + (dx / scale[a]).round();
                     if !(v >= i32::MIN as f64 && v <= i32::MAX as f64) {
@@ -809,6 +885,7 @@ fn write_output(
     raw_spill: Option<&Path>,
     opts: &CleanOptions,
     chunk: usize,
+    metres: [f64; 3],
     summary: &mut CleanSummary,
 ) -> Result<()> {
     let n = layout.n_points;
@@ -868,7 +945,7 @@ fn write_output(
                     format::set_xyz_raw(o, new);
                     let mut d2 = 0.0;
                     for a in 0..3 {
-                        let d = (new[a] as f64 - old[a] as f64) * layout.scale[a];
+                        let d = (new[a] as f64 - old[a] as f64) * layout.scale[a] * metres[a];
                         d2 += d * d;
                     }
                     disp = d2.sqrt();

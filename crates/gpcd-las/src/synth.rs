@@ -316,7 +316,13 @@ pub fn write_street_scan(path: &Path, spec: &SynthSpec) -> Result<()> {
             user_id: "LASF_Projection".into(),
             record_id: 34735,
             description: "GeoKeyDirectoryTag (test)".into(),
-            data: vec![1, 0, 1, 0, 0, 0, 1, 0, 0, 4, 0, 0, 1, 0, 2, 0],
+            // Projected (1024 = 1), UTM 10N (3072 = 32610), metres (3076 = 9001).
+            data: [
+                1u16, 1, 0, 3, 1024, 0, 1, 1, 3072, 0, 1, 32610, 3076, 0, 1, 9001,
+            ]
+            .iter()
+            .flat_map(|v| v.to_le_bytes())
+            .collect(),
         });
         b.vlrs.push(Vlr {
             user_id: "gpcd-test".into(),
