@@ -85,3 +85,87 @@ fn folder_mode_cleans_every_file_in_parallel_and_reports_failures() {
     }
     assert!(!out2.join("broken.laz").exists());
 }
+
+/// The default (`--method auto`) never moves a point: it classifies the injected outliers of a
+/// synthetic street scan as noise (precision and recall ≥ 0.9), marked as the user chooses
+/// (class 7, class 18, or the withheld flag), and every other byte stays as it was.
+#[test]
+fn the_default_classifies_noise_and_moves_nothing() {
+    let dir = las_support::scratch("las-default");
+    let input = dir.join("street.las");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 120_000,
+            seed: 5,
+            format: 6,
+            minor: 4,
+            outlier_fraction: 0.005,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let run = |out: &str, extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+            .arg("clean")
+            .arg(&input)
+            .arg("-o")
+            .arg(dir.join(out))
+            .args(extra)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{stdout}{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(stdout.contains("moved 0 points"), "{stdout}");
+        las_support::records(&dir.join(out)).1
+    };
+    let (_, before) = las_support::records(&input);
+    let rl = before.len() / 120_000;
+    let class_of = |r: &[u8]| r[16];
+    let withheld = |r: &[u8]| r[15] & 0x04 != 0;
+    for (out, extra, marked) in [
+        (
+            "low.las",
+            &[][..],
+            &(|r: &[u8]| class_of(r) == 7) as &dyn Fn(&[u8]) -> bool,
+        ),
+        ("high.las", &["--noise-class", "high"][..], &|r: &[u8]| {
+            class_of(r) == 18
+        }),
+        (
+            "withheld.las",
+            &["--noise-class", "withheld"][..],
+            &|r: &[u8]| withheld(r),
+        ),
+    ] {
+        let after = run(out, extra);
+        assert_eq!(after.len(), before.len());
+        // Recall counts injected outliers marked in the output (some synthetic points are
+        // withheld already); precision counts the newly marked points that were injected.
+        let (mut truth, mut flagged, mut hit, mut found) = (0usize, 0usize, 0usize, 0usize);
+        for (a, b) in before.chunks_exact(rl).zip(after.chunks_exact(rl)) {
+            assert_eq!(a[..12], b[..12], "{out}: coordinates changed");
+            let changed: Vec<usize> = (0..rl).filter(|&i| a[i] != b[i]).collect();
+            assert!(
+                changed.iter().all(|&i| i == 15 || i == 16),
+                "{out}: bytes {changed:?} changed"
+            );
+            let m = marked(b) && !marked(a);
+            let injected = a[17] == 255; // the synthetic scans' outlier marker (user data)
+            truth += usize::from(injected);
+            flagged += usize::from(m);
+            hit += usize::from(injected && m);
+            found += usize::from(injected && marked(b));
+        }
+        let (p, r) = (hit as f64 / flagged as f64, found as f64 / truth as f64);
+        assert!(truth > 400, "{truth}");
+        assert!(
+            p >= 0.9 && r >= 0.9,
+            "{out}: precision {p:.3}, recall {r:.3}"
+        );
+    }
+}

@@ -4,7 +4,7 @@ use anyhow::bail;
 use gpcd::denoise::Denoiser;
 use gpcd::las::batch::{Batch, OutputFormat};
 use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
-use gpcd::las::{CleanOptions, CleanSummary, ModelFrame};
+use gpcd::las::{CleanOptions, CleanSummary, ModelFrame, NoiseMark};
 use gpcd::model::registry::{METHODS, MethodSpec, build};
 use std::path::PathBuf;
 
@@ -23,8 +23,9 @@ pub struct Args {
     #[arg(short, long)]
     pub output: PathBuf,
 
-    /// Denoising method (see `gpcd methods`). `auto` = gpcd-psr when its weights are found
-    /// (models/ and ../shared/models), else laplacian.
+    /// Method (see `gpcd methods`). `auto` (default) classifies outliers and moves no point,
+    /// as survey tools do: `outlier-stat` flags, --noise-class marks. Name a method to smooth
+    /// (moves points): laplacian, bilateral, jet, gpcd-psr, …
     #[arg(long, default_value = "auto")]
     pub method: String,
 
@@ -37,11 +38,17 @@ pub struct Args {
     #[arg(long)]
     pub weights: Option<PathBuf>,
 
-    /// Mark outliers as ASPRS class 7 (low point / noise; PDAL/LAStools convention) and leave
-    /// their coordinates alone, instead of ignoring outlier flags. The flags come from
-    /// --noise-method (run first on each patch) and from the method itself.
+    /// With a smoothing method: also mark outliers (--noise-class) and leave their coordinates
+    /// alone, instead of ignoring outlier flags. The flags come from --noise-method (run first
+    /// on each patch) and from the method itself. Always on with `--method auto`.
     #[arg(long)]
     pub classify_noise: bool,
+
+    /// How outliers are marked: `low` = ASPRS class 7 (low point / noise; the PDAL/LAStools
+    /// convention), `high` = class 18 (high noise, LAS 1.4), `withheld` = the withheld flag
+    /// (classification kept).
+    #[arg(long, default_value = "low", value_parser = ["low", "high", "withheld"])]
+    pub noise_class: String,
 
     /// Outlier flagging method used with --classify-noise: a method name, or `none` to use only
     /// flags the main method sets. Default: `outlier-stat` when that method is available.
@@ -122,8 +129,8 @@ fn print_summary(s: &CleanSummary) {
         s.record_len_out
     );
     println!(
-        "  method {}: moved {} points, mean displacement {:.4} m, max {:.4} m",
-        s.method, s.moved, s.mean_displacement, s.max_displacement
+        "  method {}: moved {} points, mean displacement {:.4} m, p99 {:.4} m, max {:.4} m",
+        s.method, s.moved, s.mean_displacement, s.p99_displacement, s.max_displacement
     );
     if let Some(u) = &s.units {
         println!("  units: {}", u.describe());
@@ -154,7 +161,12 @@ fn print_summary(s: &CleanSummary) {
         "  tiles {} (largest {} points, limit {}), halo {:.2} m ({} halo points), noise scale {ns}",
         s.tiles, s.largest_tile, s.max_tile_points, s.halo_width, s.halo_points
     );
-    if s.flagged > 0 || !s.class_changes.is_empty() {
+    if s.withheld > 0 {
+        println!(
+            "  flagged {} outliers; {} newly withheld",
+            s.flagged, s.withheld
+        );
+    } else if s.flagged > 0 || !s.class_changes.is_empty() {
         let changes: Vec<String> = s
             .class_changes
             .iter()
@@ -188,8 +200,7 @@ fn print_summary(s: &CleanSummary) {
     );
 }
 
-/// The main method: `--method auto` is gpcd-psr when its weights (shipped UniNet + backbone)
-/// load, else laplacian.
+/// The main method: `--method auto` is the outlier classifier (nothing moves).
 fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
     let params = crate::cli::denoise::parse_params(&args.params)?;
     let spec = |name: &str| MethodSpec {
@@ -200,22 +211,34 @@ fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
     if args.method != "auto" {
         return Ok((args.method.clone(), build(&spec(&args.method))?));
     }
-    let learned = MethodSpec {
-        params: Vec::new(),
-        ..spec("gpcd-psr")
-    };
-    match build(&learned) {
-        Ok(_) if !params.is_empty() => Ok(("gpcd-psr".into(), build(&spec("gpcd-psr"))?)),
-        Ok(m) => Ok(("gpcd-psr".into(), m)),
-        Err(e) => {
-            eprintln!("note: --method auto uses laplacian ({e})");
-            Ok(("laplacian".into(), build(&spec("laplacian"))?))
-        }
-    }
+    let (name, defaults) = CLASSIFY_ONLY;
+    let mut s = spec(name);
+    // The defaults first: a --param of the same name comes later and wins.
+    s.params = defaults
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .chain(params.iter().cloned())
+        .collect();
+    Ok((name.to_string(), build(&s)?))
 }
+
+/// What `--method auto` runs: outlier flags only, no point moved. k = 8, alpha = 4: on
+/// synthetic street scans with 0.5 % injected outliers, precision 0.93–0.97 and recall
+/// 0.95 on the tuning seeds (2001, 2002), 0.92–0.97 / 0.93–0.95 on held-out seeds 7, 8; the
+/// method's own default (k = 16, alpha = 1) flags ten times too many (precision 0.09–0.10).
+/// `cargo run --release --example las_noise_pr` reproduces the table (BENCHMARKS.md).
+const CLASSIFY_ONLY: (&str, &[(&str, &str)]) = ("outlier-stat", &[("k", "8"), ("alpha", "4")]);
 
 /// The outlier flagger run before the main method under --classify-noise.
 fn noise_flagger(args: &Args, method_name: &str) -> anyhow::Result<Option<Box<dyn Denoiser>>> {
+    if args.method == "auto" {
+        if args.noise_method.is_some() {
+            bail!(
+                "--noise-method chooses the flagger for a smoothing --method; with auto, pass --method outlier-radius (or another flagger) instead"
+            );
+        }
+        return Ok(None);
+    }
     if !args.classify_noise {
         if args.noise_method.is_some() {
             bail!("--noise-method needs --classify-noise");
@@ -280,7 +303,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let jobs = batch.jobs(args.jobs);
     let opts = CleanOptions {
         memory_budget: Batch::memory_share(limit, baseline, jobs)?,
-        classify_noise: args.classify_noise,
+        classify_noise: args.classify_noise || args.method == "auto",
+        noise_mark: NoiseMark::ALL
+            .iter()
+            .find(|(n, _)| *n == args.noise_class)
+            .map(|(_, m)| *m)
+            .unwrap_or(NoiseMark::Class(gpcd::las::NOISE_CLASS)),
         noise_scale: args.noise_scale,
         frame,
         displacement_field: args.displacement_field,

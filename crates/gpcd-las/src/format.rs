@@ -38,6 +38,24 @@ pub fn set_classification(format: u8, record: &mut [u8], class: u8) {
     }
 }
 
+/// Byte and bit of the withheld flag: bit 7 of byte 15 for formats 0–5 (beside the
+/// classification), bit 2 of the classification-flags byte 15 for formats 6–10.
+fn withheld_bit(format: u8) -> (usize, u8) {
+    if format <= 5 { (15, 0x80) } else { (15, 0x04) }
+}
+
+/// Whether a record's withheld flag is set.
+pub fn withheld(format: u8, record: &[u8]) -> bool {
+    let (o, b) = withheld_bit(format);
+    record[o] & b != 0
+}
+
+/// Sets a record's withheld flag (nothing else changes).
+pub fn set_withheld(format: u8, record: &mut [u8]) {
+    let (o, b) = withheld_bit(format);
+    record[o] |= b;
+}
+
 /// The raw X/Y/Z integers of a record (bytes 0..12, little endian, every format).
 #[inline]
 pub fn xyz_raw(record: &[u8]) -> [i32; 3] {
@@ -792,6 +810,22 @@ impl OutputLayout {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn withheld_flag_per_format_family() {
+        let mut r = vec![0u8; 28];
+        r[15] = 0b0010_0010; // synthetic flag, class 2
+        assert!(!withheld(1, &r));
+        set_withheld(1, &mut r);
+        assert_eq!(r[15], 0b1010_0010);
+        assert!(withheld(1, &r) && classification(1, &r) == 2);
+        let mut r = vec![0u8; 30];
+        r[15] = 0b0001_0001; // channel 1, synthetic
+        r[16] = 6;
+        set_withheld(6, &mut r);
+        assert_eq!((r[15], r[16]), (0b0001_0101, 6));
+        assert!(withheld(6, &r));
+    }
 
     #[test]
     fn classification_bits_per_format_family() {

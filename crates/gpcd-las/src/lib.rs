@@ -25,5 +25,6 @@ pub mod tiling;
 
 pub use format::LasLayout;
 pub use pipeline::{
-    CleanOptions, CleanSummary, ModelFrame, NOISE_CLASS, clean_file, estimate_spacing,
+    CleanOptions, CleanSummary, HIGH_NOISE_CLASS, ModelFrame, NOISE_CLASS, NoiseMark, clean_file,
+    estimate_spacing,
 };

@@ -45,6 +45,72 @@ use std::time::Instant;
 
 /// ASPRS class 7: low point (noise), the PDAL/LAStools convention for flagged outliers.
 pub const NOISE_CLASS: u8 = 7;
+/// ASPRS class 18: high noise (LAS 1.4).
+pub const HIGH_NOISE_CLASS: u8 = 18;
+
+/// How a point flagged as noise is marked (its coordinates are never changed).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize)]
+pub enum NoiseMark {
+    /// Set the classification to this class (7 low noise, 18 high noise).
+    Class(u8),
+    /// Set the withheld flag, keeping the classification.
+    Withheld,
+}
+
+impl NoiseMark {
+    /// Every choice, by its command-line name.
+    pub const ALL: [(&'static str, NoiseMark); 3] = [
+        ("low", NoiseMark::Class(NOISE_CLASS)),
+        ("high", NoiseMark::Class(HIGH_NOISE_CLASS)),
+        ("withheld", NoiseMark::Withheld),
+    ];
+}
+
+/// Displacements of the moved points (metres): a log-spaced histogram from 1 µm to 10 km,
+/// enough for a p99 within 1 % without keeping every value.
+struct DisplacementHistogram {
+    bins: Vec<u64>,
+    count: u64,
+}
+
+impl DisplacementHistogram {
+    const LO: f64 = 1e-6;
+    const PER_DECADE: f64 = 230.0; // bin width ≈ 1 %
+    const DECADES: f64 = 10.0;
+
+    fn new() -> Self {
+        DisplacementHistogram {
+            bins: vec![0; (Self::PER_DECADE * Self::DECADES) as usize + 2],
+            count: 0,
+        }
+    }
+
+    fn add(&mut self, d: f64) {
+        let b = if d <= Self::LO {
+            0
+        } else {
+            (((d / Self::LO).log10() * Self::PER_DECADE) as usize + 1).min(self.bins.len() - 1)
+        };
+        self.bins[b] += 1;
+        self.count += 1;
+    }
+
+    /// The `q` quantile (upper bin edge), 0 when empty.
+    fn quantile(&self, q: f64) -> f64 {
+        if self.count == 0 {
+            return 0.0;
+        }
+        let want = (q * self.count as f64).ceil().max(1.0) as u64;
+        let mut seen = 0;
+        for (b, &c) in self.bins.iter().enumerate() {
+            seen += c;
+            if seen >= want {
+                return Self::LO * 10f64.powf(b as f64 / Self::PER_DECADE);
+            }
+        }
+        Self::LO * 10f64.powf(Self::DECADES)
+    }
+}
 
 /// Working memory per point of a tile (owned or halo), bytes: the spilled record, f32
 /// position, engine copies and per-patch results, the result record. Measured with VmHWM
@@ -71,9 +137,11 @@ pub enum ModelFrame {
 pub struct CleanOptions {
     /// Memory for this file's working set, bytes (the process baseline not included).
     pub memory_budget: u64,
-    /// Mark points the method flags as class 7 (keeping their coordinates) instead of
-    /// ignoring the flags.
+    /// Mark points the method flags as noise ([`CleanOptions::noise_mark`], keeping their
+    /// coordinates) instead of ignoring the flags.
     pub classify_noise: bool,
+    /// How flagged points are marked.
+    pub noise_mark: NoiseMark,
     /// Noise standard deviation in metres (converted to the file's units, see [`crate::crs`]);
     /// `None` = per-tile estimate, the median nearest-neighbour distance (see
     /// [`estimate_spacing`]).
@@ -100,6 +168,7 @@ impl Default for CleanOptions {
         CleanOptions {
             memory_budget: 2 << 30,
             classify_noise: false,
+            noise_mark: NoiseMark::Class(NOISE_CLASS),
             noise_scale: None,
             frame: ModelFrame::Metres,
             displacement_field: false,
@@ -149,8 +218,12 @@ pub struct CleanSummary {
     /// Mean displacement over all points (metres, from the file's units), after
     /// re-quantisation.
     pub mean_displacement: f64,
-    /// Largest displacement.
+    /// Largest displacement (metres).
     pub max_displacement: f64,
+    /// 99th percentile of the moved points' displacements (metres, within 1 %).
+    pub p99_displacement: f64,
+    /// Points marked as withheld (with [`NoiseMark::Withheld`]).
+    pub withheld: u64,
     /// Points the method flagged as outliers.
     pub flagged: u64,
     /// `(from_class, to_class, count)` for every classification that changed.
@@ -901,6 +974,8 @@ fn write_output(
     let mut moved = 0u64;
     let mut sum_disp = 0f64;
     let mut max_disp = 0f64;
+    let mut hist = DisplacementHistogram::new();
+    let mut withheld = 0u64;
     let mut changes = vec![0u64; 256];
     let mut written = 0u64;
     write_atomic(output, |w| {
@@ -936,10 +1011,20 @@ fn write_output(
                 let old = format::xyz_raw(rec);
                 let mut disp = 0.0f64;
                 if opts.classify_noise && flags & RES_NOISE != 0 {
-                    let from = format::classification(fmt, rec);
-                    if from != NOISE_CLASS {
-                        changes[from as usize] += 1;
-                        format::set_classification(fmt, o, NOISE_CLASS);
+                    match opts.noise_mark {
+                        NoiseMark::Class(class) => {
+                            let from = format::classification(fmt, rec);
+                            if from != class {
+                                changes[from as usize] += 1;
+                                format::set_classification(fmt, o, class);
+                            }
+                        }
+                        NoiseMark::Withheld => {
+                            if !format::withheld(fmt, rec) {
+                                withheld += 1;
+                                format::set_withheld(fmt, o);
+                            }
+                        }
                     }
                 } else if new != old {
                     format::set_xyz_raw(o, new);
@@ -952,6 +1037,7 @@ fn write_output(
                     moved += 1;
                     sum_disp += disp;
                     max_disp = max_disp.max(disp);
+                    hist.add(disp);
                 }
                 let fin = format::xyz_raw(o);
                 for a in 0..3 {
@@ -1015,11 +1101,41 @@ fn write_output(
         0.0
     };
     summary.max_displacement = max_disp;
+    summary.p99_displacement = hist.quantile(0.99).min(max_disp);
+    summary.withheld = withheld;
+    let to = match opts.noise_mark {
+        NoiseMark::Class(c) => c,
+        NoiseMark::Withheld => 0,
+    };
     summary.class_changes = changes
         .iter()
         .enumerate()
         .filter(|(_, c)| **c > 0)
-        .map(|(from, c)| (from as u8, NOISE_CLASS, *c))
+        .map(|(from, c)| (from as u8, to, *c))
         .collect();
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn displacement_p99_is_within_a_bin_of_the_exact_one() {
+        let mut h = DisplacementHistogram::new();
+        assert_eq!(h.quantile(0.99), 0.0);
+        let mut v: Vec<f64> = (1..=10_000).map(|i| 1e-4 * i as f64).collect();
+        v.push(50.0); // one far outlier does not move the p99
+        for &d in &v {
+            h.add(d);
+        }
+        v.sort_by(f64::total_cmp);
+        let exact = v[(0.99 * v.len() as f64).ceil() as usize - 1];
+        let got = h.quantile(0.99);
+        assert!(got >= exact && got <= exact * 1.011, "{got} vs {exact}");
+        // Zero and huge values land in the end bins.
+        h.add(0.0);
+        h.add(1e9);
+        assert!(h.quantile(1.0) >= 1e4);
+    }
 }
