@@ -242,6 +242,43 @@ fn metric_options_follow_the_files_units() {
     assert!(d.units.unwrap().geographic);
 }
 
+/// Smoothing never moves a point by more than `max_move_sigmas` × the tile's estimated noise:
+/// Laplacian smoothing, which shrinks surfaces by far more than the noise, is cut to the bound
+/// (and only with the bound lifted moves points further).
+#[test]
+fn displacements_are_bounded_by_the_local_noise() {
+    let dir = scratch("las-bound");
+    let input = dir.join("in.las");
+    write_street_scan(&input, &spec(1, 2, 0, false, 0)).unwrap();
+    let lap = Laplacian::default();
+    let bounded = clean_file(&input, &dir.join("b.las"), &lap, None, &opts(64)).unwrap();
+    let sigma = bounded
+        .noise_sigma
+        .expect("a tile moved, so its noise was estimated");
+    // The synthetic scans have 1.5 cm range noise; a plane fit sees about that.
+    assert!(sigma[1] > 0.005 && sigma[1] < 0.05, "{sigma:?}");
+    // Quantisation (1 mm steps on each axis) may add up to √3 / 2 mm.
+    let limit = gpcd::las::MAX_MOVE_SIGMAS * sigma[2] + 0.0009;
+    assert!(
+        bounded.max_displacement <= limit,
+        "{} > {limit}",
+        bounded.max_displacement
+    );
+    assert!(bounded.bounded > 0);
+    let free = CleanOptions {
+        max_move_sigmas: None,
+        ..opts(64)
+    };
+    let unbounded = clean_file(&input, &dir.join("u.las"), &lap, None, &free).unwrap();
+    assert!(
+        unbounded.max_displacement > 2.0 * limit,
+        "{}",
+        unbounded.max_displacement
+    );
+    assert_eq!(unbounded.bounded, 0);
+    assert!(unbounded.noise_sigma.is_none());
+}
+
 #[test]
 fn denoising_reduces_noise_on_the_road() {
     // Road points (class 2) lie on z = 0 in the scene; their spread must shrink.
@@ -401,6 +438,8 @@ fn model_frame_maps_the_noise_scale_and_restores_survey_coordinates_exactly() {
         frame: gpcd::las::ModelFrame::Model {
             noise_fraction: 0.015,
         },
+        // The 1 m shift is the point of this test: no displacement bound.
+        max_move_sigmas: None,
         ..opts(20)
     };
     let output = dir.join("out.las");

@@ -87,6 +87,11 @@ pub struct Args {
     #[arg(long)]
     pub displacement_field: bool,
 
+    /// Largest displacement of a point, in standard deviations of the noise estimated per tile
+    /// (local plane fits): a smoothing method never moves a point further. `inf` = no bound.
+    #[arg(long, value_name = "SIGMAS", default_value_t = gpcd::las::MAX_MOVE_SIGMAS)]
+    pub max_move_sigmas: f64,
+
     /// Halo ring width around each tile, in metres (converted like --noise-scale). Default:
     /// from the point density (twice the engine's halo around a typical patch).
     #[arg(long, value_name = "METRES")]
@@ -132,6 +137,12 @@ fn print_summary(s: &CleanSummary) {
         "  method {}: moved {} points, mean displacement {:.4} m, p99 {:.4} m, max {:.4} m",
         s.method, s.moved, s.mean_displacement, s.p99_displacement, s.max_displacement
     );
+    if let Some(n) = s.noise_sigma {
+        println!(
+            "  noise σ {:.4} m (median of tiles; {:.4}..{:.4}); {} points' moves cut to the bound",
+            n[1], n[0], n[2], s.bounded
+        );
+    }
     if let Some(u) = &s.units {
         println!("  units: {}", u.describe());
     }
@@ -297,6 +308,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     {
         bail!("--halo must be a non-negative number of metres");
     }
+    if args.max_move_sigmas.is_nan() || args.max_move_sigmas <= 0.0 {
+        bail!("--max-move-sigmas must be a positive number (or inf for no bound)");
+    }
     let limit = parse_size(&args.max_memory)?;
     let baseline = current_rss().unwrap_or(16 << 20);
     let batch = Batch::plan(&args.input, &args.output, args.format)?;
@@ -316,6 +330,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         temp_dir: args.temp_dir.clone(),
         compress: None,
         progress: jobs == 1,
+        max_move_sigmas: args
+            .max_move_sigmas
+            .is_finite()
+            .then_some(args.max_move_sigmas),
         ..CleanOptions::default()
     };
     let results = batch.run(jobs, method.as_ref(), flagger.as_deref(), &opts);

@@ -161,7 +161,14 @@ pub struct CleanOptions {
     pub progress: bool,
     /// Deadline / step cap handed to the engine.
     pub control: StepControl,
+    /// Bound on each point's displacement, in multiples of the tile's estimated noise σ
+    /// ([`estimate_noise`]); `None` = unbounded.
+    pub max_move_sigmas: Option<f64>,
 }
+
+/// The default [`CleanOptions::max_move_sigmas`]: a point is never moved by more than three
+/// standard deviations of the locally estimated noise.
+pub const MAX_MOVE_SIGMAS: f64 = 3.0;
 
 impl Default for CleanOptions {
     fn default() -> Self {
@@ -177,6 +184,7 @@ impl Default for CleanOptions {
             compress: None,
             progress: false,
             control: StepControl::UNLIMITED,
+            max_move_sigmas: Some(MAX_MOVE_SIGMAS),
         }
     }
 }
@@ -222,6 +230,10 @@ pub struct CleanSummary {
     pub max_displacement: f64,
     /// 99th percentile of the moved points' displacements (metres, within 1 %).
     pub p99_displacement: f64,
+    /// Points whose displacement was cut to the bound (`max_move_sigmas` × the noise σ).
+    pub bounded: u64,
+    /// Estimated noise σ of the tiles whose points moved: (min, median, max), metres.
+    pub noise_sigma: Option<[f64; 3]>,
     /// Points marked as withheld (with [`NoiseMark::Withheld`]).
     pub withheld: u64,
     /// Points the method flagged as outliers.
@@ -295,6 +307,59 @@ impl Denoiser for Staged<'_> {
     }
 }
 
+/// The median of `f(index, i)` over up to `sample` points `i` (evenly strided), `None` when
+/// `f` gives nothing.
+fn sampled_median(
+    points: &[Point3],
+    sample: usize,
+    f: impl Fn(&KnnIndex, usize) -> Option<f64>,
+) -> Option<f64> {
+    let index = KnnIndex::new(points);
+    let step = (points.len() / sample.max(1)).max(1);
+    let mut v: Vec<f64> = (0..points.len())
+        .step_by(step)
+        .filter_map(|i| f(&index, i))
+        .collect();
+    if v.is_empty() {
+        return None;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
+    Some(*m)
+}
+
+/// The noise σ of a surface sample (file units): the median over sampled points of the
+/// standard deviation of their `k` nearest neighbours along the least-variance direction
+/// (local plane fit). Curvature and edges inflate it, so as a displacement bound it errs on the
+/// generous side; `None` with fewer than `k + 1` points.
+pub fn estimate_noise(points: &[Point3], sample: usize, k: usize) -> Option<f64> {
+    if points.len() <= k {
+        return None;
+    }
+    sampled_median(points, sample, |index, i| {
+        let nb = index.knn(&points[i], k + 1);
+        let m = nb.len() as f64;
+        let mut mean = [0f64; 3];
+        for &(j, _) in &nb {
+            for (a, v) in mean.iter_mut().enumerate() {
+                *v += points[j as usize][a] as f64 / m;
+            }
+        }
+        let mut c = [[0f64; 3]; 3];
+        for &(j, _) in &nb {
+            let p = points[j as usize];
+            let d = [0, 1, 2].map(|a| p[a] as f64 - mean[a]);
+            for r in 0..3 {
+                for q in 0..3 {
+                    c[r][q] += d[r] * d[q] / m;
+                }
+            }
+        }
+        let (values, _) = gpcd_denoise::classical::local::sym3_eigen(c);
+        Some(values[0].max(0.0).sqrt())
+    })
+}
+
 /// Median distance from up to `sample` points (evenly strided) to their nearest other point,
 /// ignoring exact duplicates; `None` with fewer than two distinct points. For scanned
 /// surfaces this is the local point spacing; the pipeline uses it as the noise scale when none
@@ -303,24 +368,14 @@ pub fn estimate_spacing(points: &[Point3], sample: usize) -> Option<f64> {
     if points.len() < 2 {
         return None;
     }
-    let index = KnnIndex::new(points);
-    let step = (points.len() / sample.max(1)).max(1);
-    let mut d: Vec<f32> = (0..points.len())
-        .step_by(step)
-        .filter_map(|i| {
-            index
-                .knn(&points[i], 8)
-                .into_iter()
-                .map(|(_, d2)| d2)
-                .find(|&d2| d2 > 0.0)
-        })
-        .collect();
-    if d.is_empty() {
-        return None;
-    }
-    let mid = d.len() / 2;
-    let (_, m, _) = d.select_nth_unstable_by(mid, |a, b| a.total_cmp(b));
-    Some((*m as f64).sqrt())
+    sampled_median(points, sample, |index, i| {
+        index
+            .knn(&points[i], 8)
+            .into_iter()
+            .map(|(_, d2)| d2)
+            .find(|&d2| d2 > 0.0)
+            .map(|d2| (d2 as f64).sqrt())
+    })
 }
 
 fn las_err(path: &Path, e: impl std::fmt::Display) -> Error {
@@ -682,6 +737,9 @@ pub fn clean_file(
             flagged: 0,
             cut: 0,
             scales: &mut scales,
+            max_move_sigmas: opts.max_move_sigmas,
+            bounded: 0,
+            sigmas: Vec::new(),
         };
         let engine = EngineConfig {
             control: opts.control,
@@ -690,6 +748,13 @@ pub fn clean_file(
         FramePath::new(method, engine).drive(&mut source, &mut sink)?;
         summary.flagged += sink.flagged;
         summary.cut_patches += sink.cut;
+        summary.bounded = sink.bounded;
+        let mut sig = std::mem::take(&mut sink.sigmas);
+        sig.sort_by(f64::total_cmp);
+        if let (Some(f), Some(l)) = (sig.first(), sig.last()) {
+            let m = scale.metres[0];
+            summary.noise_sigma = Some([f * m, sig[sig.len() / 2] * m, l * m]);
+        }
         for tile in &part.tiles {
             summary.largest_tile = summary.largest_tile.max(tile.total);
             summary.halo_points += tile.total - tile.owned;
@@ -889,6 +954,12 @@ struct ResultSink<'a> {
     flagged: u64,
     cut: usize,
     scales: &'a mut Vec<f64>,
+    /// Displacement bound in noise σ (None = unbounded).
+    max_move_sigmas: Option<f64>,
+    /// Points cut to the bound.
+    bounded: u64,
+    /// Noise σ of each tile whose points moved (file units).
+    sigmas: Vec<f64>,
 }
 
 impl FrameSink<TileFrame> for ResultSink<'_> {
@@ -903,14 +974,36 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
             "tile denoised"
         );
         let scale = self.layout.scale;
+        let moves = out.points.iter().zip(&tile.local).any(|(a, b)| a != b);
+        // The bound in the tile's local units; computed only for tiles that moved.
+        let bound = match (self.max_move_sigmas, moves) {
+            (Some(f), true) => {
+                let sigma = estimate_noise(&tile.local, 4000, 16).unwrap_or(0.0);
+                self.sigmas.push(sigma);
+                Some(f * sigma)
+            }
+            _ => None,
+        };
         let mut res: Vec<PointResult> = Vec::with_capacity(tile.recs.len());
         for (k, r) in tile.recs.iter().enumerate() {
             if !r.owned {
                 continue;
             }
             let mut xyz = r.xyz;
+            let mut d = [0f64; 3];
+            for (a, da) in d.iter_mut().enumerate() {
+                *da = out.points[k][a] as f64 - tile.local[k][a] as f64;
+            }
+            if let Some(b) = bound {
+                let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                if len > b {
+                    let f = if len.is_finite() { b / len } else { 0.0 };
+                    d.iter_mut().for_each(|v| *v *= f);
+                    self.bounded += 1;
+                }
+            }
             for a in 0..3 {
-                let mut dx = out.points[k][a] as f64 - tile.local[k][a] as f64;
+                let mut dx = d[a];
                 if a == 2 {
                     dx /= self.z_factor;
                 }
@@ -1119,6 +1212,25 @@ fn write_output(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn noise_estimate_recovers_the_noise_of_a_noisy_plane() {
+        let mut rng = gpcd_core::util::Rng::new(3);
+        for sigma in [0.002, 0.01, 0.03] {
+            let pts: Vec<Point3> = (0..40_000)
+                .map(|i| {
+                    let (x, y) = ((i % 200) as f64 * 0.05, (i / 200) as f64 * 0.05);
+                    [x as f32, y as f32, (sigma * rng.normal()) as f32]
+                })
+                .collect();
+            let got = estimate_noise(&pts, 2000, 16).unwrap();
+            assert!(
+                got > 0.6 * sigma && got < 1.2 * sigma,
+                "σ {sigma}: estimated {got}"
+            );
+        }
+        assert!(estimate_noise(&[[0.0; 3]; 5], 10, 16).is_none());
+    }
 
     #[test]
     fn displacement_p99_is_within_a_bin_of_the_exact_one() {
