@@ -234,10 +234,10 @@ fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
 }
 
 /// What `--method auto` runs: outlier flags only, no point moved. k = 8, alpha = 4: on
-/// synthetic street scans with 0.5 % injected outliers, precision 0.93–0.97 and recall
-/// 0.95 on the tuning seeds (2001, 2002), 0.92–0.97 / 0.93–0.95 on held-out seeds 7, 8; the
-/// method's own default (k = 16, alpha = 1) flags ten times too many (precision 0.09–0.10).
-/// `cargo run --release --example las_noise_pr` reproduces the table (BENCHMARKS.md).
+/// synthetic street scans with 0.5 % injected outliers, precision 0.970 / 0.977 and recall
+/// 0.943 / 0.949 on the tuning seeds (2001, 2002), 0.975 / 0.984 and 0.922 / 0.944 on held-out
+/// seeds 7, 8; the method's own default (k = 16, alpha = 1) flags ten times too many (precision
+/// 0.09). `cargo run --release --example las_noise_pr` reproduces the table (BENCHMARKS.md).
 const CLASSIFY_ONLY: (&str, &[(&str, &str)]) = ("outlier-stat", &[("k", "8"), ("alpha", "4")]);
 
 /// The outlier flagger run before the main method under --classify-noise.

@@ -94,10 +94,14 @@ impl Denoiser for StatisticalOutliers {
         "outlier-stat"
     }
 
+    /// Larger patches than the engine default with a smaller halo: the statistics see more
+    /// context and fewer halo points are searched (measured in BENCHMARKS.md, "Noise
+    /// classification").
     fn tile_spec(&self) -> TileSpec {
         TileSpec {
+            max_owned: 16_384,
+            halo: 0.1,
             min_points: self.k + 2,
-            ..TileSpec::default()
         }
     }
 
