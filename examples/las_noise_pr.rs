@@ -8,7 +8,7 @@
 
 use gpcd::las::format::{LasLayout, classification};
 use gpcd::las::synth::{SynthSpec, write_street_scan};
-use gpcd::las::{CleanOptions, clean_file};
+use gpcd::las::{CleanOptions, Ignore, clean_file};
 use gpcd::model::registry::{MethodSpec, build};
 use std::io::Read;
 
@@ -57,8 +57,10 @@ fn main() -> anyhow::Result<()> {
             };
             let method = build(&spec)?;
             let output = dir.join("out.las");
+            // Every point takes part (the synthetic scans set the withheld flag at random).
             let opts = CleanOptions {
                 classify_noise: true,
+                ignore: Ignore::NONE,
                 ..CleanOptions::default()
             };
             clean_file(&input, &output, method.as_ref(), None, &opts)?;

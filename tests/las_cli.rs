@@ -144,8 +144,8 @@ fn the_default_classifies_noise_and_moves_nothing() {
     ] {
         let after = run(out, extra);
         assert_eq!(after.len(), before.len());
-        // Recall counts injected outliers marked in the output (some synthetic points are
-        // withheld already); precision counts the newly marked points that were injected.
+        // Recall counts the injected outliers marked in the output; precision counts the newly
+        // marked points that were injected.
         let (mut truth, mut flagged, mut hit, mut found) = (0usize, 0usize, 0usize, 0usize);
         for (a, b) in before.chunks_exact(rl).zip(after.chunks_exact(rl)) {
             assert_eq!(a[..12], b[..12], "{out}: coordinates changed");
@@ -155,7 +155,9 @@ fn the_default_classifies_noise_and_moves_nothing() {
                 "{out}: bytes {changed:?} changed"
             );
             let m = marked(b) && !marked(a);
-            let injected = a[17] == 255; // the synthetic scans' outlier marker (user data)
+            // The synthetic scans' outlier marker (user data). Withheld points are left out
+            // by default (--ignore-class), so only the others can be found.
+            let injected = a[17] == 255 && !withheld(a);
             truth += usize::from(injected);
             flagged += usize::from(m);
             hit += usize::from(injected && m);

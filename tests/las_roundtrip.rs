@@ -279,6 +279,102 @@ fn displacements_are_bounded_by_the_local_noise() {
     assert!(unbounded.noise_sigma.is_none());
 }
 
+/// Points already classified as noise (and withheld ones) are left out by default: the
+/// method never sees them (so they are nobody's neighbours), they are written back byte for
+/// byte, and a file made only of them passes through untouched.
+#[test]
+fn points_already_classified_as_noise_are_left_out() {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    struct Count(AtomicUsize, Laplacian);
+    impl gpcd::denoise::Denoiser for Count {
+        fn name(&self) -> &str {
+            "count"
+        }
+        fn denoise_patch(
+            &self,
+            p: &mut gpcd::denoise::Patch<'_>,
+            c: &gpcd::denoise::StepControl,
+        ) -> gpcd::Result<gpcd::denoise::PatchReport> {
+            self.0.fetch_add(p.n_owned, Ordering::Relaxed);
+            self.1.denoise_patch(p, c)
+        }
+    }
+    let dir = scratch("las-ignore");
+    let input = dir.join("in.las");
+    write_street_scan(&input, &spec(1, 2, 0, false, 0)).unwrap();
+    // Mark every 10th point as class 7 and every 25th as class 18 (format 1: byte 15, low bits).
+    let mut bytes = std::fs::read(&input).unwrap();
+    let l = gpcd::las::format::LasLayout::open(&input).unwrap();
+    let (start, rl) = (l.offset_to_points as usize, l.record_len as usize);
+    let mut marked = 0;
+    for i in 0..l.n_points as usize {
+        let class = if i % 10 == 0 {
+            7
+        } else if i % 25 == 0 {
+            18
+        } else {
+            continue;
+        };
+        let b = &mut bytes[start + i * rl + 15];
+        *b = (*b & 0xE0) | class;
+        marked += 1;
+    }
+    // Withheld points (bit 7) in the synthetic data count as ignored too.
+    let withheld = (0..l.n_points as usize)
+        .filter(|i| bytes[start + i * rl + 15] & 0x80 != 0 && i % 10 != 0 && i % 25 != 0)
+        .count();
+    let marked_input = dir.join("marked.las");
+    std::fs::write(&marked_input, &bytes).unwrap();
+    let m = Count(AtomicUsize::new(0), Laplacian::default());
+    let out = dir.join("out.las");
+    let s = clean_file(&marked_input, &out, &m, None, &opts(64)).unwrap();
+    assert_eq!(s.ignored as usize, marked + withheld);
+    assert_eq!(
+        m.0.load(Ordering::Relaxed),
+        l.n_points as usize - marked - withheld,
+        "the method saw an ignored point"
+    );
+    let after = std::fs::read(&out).unwrap();
+    let (mut same, mut moved) = (0, 0);
+    for i in 0..l.n_points as usize {
+        let (a, b) = (
+            &bytes[start + i * rl..start + (i + 1) * rl],
+            &after[start + i * rl..start + (i + 1) * rl],
+        );
+        let ignored = i % 10 == 0 || i % 25 == 0 || a[15] & 0x80 != 0;
+        if ignored {
+            assert_eq!(a, b, "ignored record {i} changed");
+            same += 1;
+        } else {
+            moved += usize::from(a[..12] != b[..12]);
+        }
+    }
+    assert_eq!(same, marked + withheld);
+    assert!(moved > 1000, "{moved}");
+    // Only ignored points: nothing to denoise, the file comes back identical.
+    for i in 0..l.n_points as usize {
+        let b = &mut bytes[start + i * rl + 15];
+        *b = (*b & 0xE0) | 7;
+    }
+    std::fs::write(&marked_input, &bytes).unwrap();
+    let m = Count(AtomicUsize::new(0), Laplacian::default());
+    let s = clean_file(&marked_input, &out, &m, None, &opts(24)).unwrap();
+    assert_eq!(s.ignored, l.n_points);
+    assert_eq!(m.0.load(Ordering::Relaxed), 0);
+    assert_eq!(std::fs::read(&out).unwrap(), bytes);
+    // --ignore-class none: every point takes part.
+    let all = CleanOptions {
+        ignore: gpcd::las::Ignore::NONE,
+        ..opts(64)
+    };
+    let m = Count(AtomicUsize::new(0), Laplacian::default());
+    let s = clean_file(&marked_input, &out, &m, None, &all).unwrap();
+    assert_eq!(
+        (s.ignored, m.0.load(Ordering::Relaxed)),
+        (0, l.n_points as usize)
+    );
+}
+
 #[test]
 fn denoising_reduces_noise_on_the_road() {
     // Road points (class 2) lie on z = 0 in the scene; their spread must shrink.
@@ -438,8 +534,10 @@ fn model_frame_maps_the_noise_scale_and_restores_survey_coordinates_exactly() {
         frame: gpcd::las::ModelFrame::Model {
             noise_fraction: 0.015,
         },
-        // The 1 m shift is the point of this test: no displacement bound.
+        // The 1 m shift of every point is the point of this test: no displacement bound, and
+        // the synthetic withheld points take part too.
         max_move_sigmas: None,
+        ignore: gpcd::las::Ignore::NONE,
         ..opts(20)
     };
     let output = dir.join("out.las");

@@ -107,6 +107,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let opts = CleanOptions {
             memory_budget: budget.saturating_sub(gpcd::las::memory::current_rss().unwrap_or(0)),
             progress: true,
+            // As `gpcd clean` runs them: flag-only methods move nothing, so no noise estimate
+            // for a displacement bound.
+            max_move_sigmas: if args.method.starts_with("outlier") || args.method == "io-only" {
+                None
+            } else {
+                CleanOptions::default().max_move_sigmas
+            },
             ..CleanOptions::default()
         };
         let s = clean_file(&input, &output, method.as_ref(), None, &opts)?;

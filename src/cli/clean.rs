@@ -4,7 +4,7 @@ use anyhow::bail;
 use gpcd::denoise::Denoiser;
 use gpcd::las::batch::{Batch, OutputFormat};
 use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
-use gpcd::las::{CleanOptions, CleanSummary, ModelFrame, NoiseMark};
+use gpcd::las::{CleanOptions, CleanSummary, Ignore, ModelFrame, NoiseMark};
 use gpcd::model::registry::{METHODS, MethodSpec, build};
 use std::path::PathBuf;
 
@@ -49,6 +49,12 @@ pub struct Args {
     /// (classification kept).
     #[arg(long, default_value = "low", value_parser = ["low", "high", "withheld"])]
     pub noise_class: String,
+
+    /// Points left out of denoising — never neighbours, never moved, never re-flagged,
+    /// written back as they were: a comma-separated list of ASPRS classes and `withheld`, or
+    /// `none`. Default: points already classified as noise (7, 18) and withheld points.
+    #[arg(long, value_name = "LIST", default_value = "7,18,withheld")]
+    pub ignore_class: String,
 
     /// Outlier flagging method used with --classify-noise: a method name, or `none` to use only
     /// flags the main method sets. Default: `outlier-stat` when that method is available.
@@ -141,6 +147,12 @@ fn print_summary(s: &CleanSummary) {
         println!(
             "  noise σ {:.4} m (median of tiles; {:.4}..{:.4}); {} points' moves cut to the bound",
             n[1], n[0], n[2], s.bounded
+        );
+    }
+    if s.ignored > 0 {
+        println!(
+            "  {} points left out (--ignore-class): kept as they were",
+            s.ignored
         );
     }
     if let Some(u) = &s.units {
@@ -281,6 +293,27 @@ fn noise_flagger(args: &Args, method_name: &str) -> anyhow::Result<Option<Box<dy
     .transpose()
 }
 
+/// Parses `--ignore-class`.
+fn ignore_set(list: &str) -> anyhow::Result<Ignore> {
+    let mut ig = Ignore::NONE;
+    if list.trim() == "none" {
+        return Ok(ig);
+    }
+    for item in list.split(',').map(str::trim).filter(|t| !t.is_empty()) {
+        if item == "withheld" {
+            ig.withheld = true;
+            continue;
+        }
+        match item.parse::<u8>() {
+            Ok(c) => ig.classes[c as usize] = true,
+            Err(_) => bail!(
+                "--ignore-class {item:?}: expected ASPRS class numbers (0-255), `withheld`, or `none`"
+            ),
+        }
+    }
+    Ok(ig)
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (method_name, method) = main_method(&args)?;
     let flagger = noise_flagger(&args, &method_name)?;
@@ -318,6 +351,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let opts = CleanOptions {
         memory_budget: Batch::memory_share(limit, baseline, jobs)?,
         classify_noise: args.classify_noise || args.method == "auto",
+        ignore: ignore_set(&args.ignore_class)?,
         noise_mark: NoiseMark::ALL
             .iter()
             .find(|(n, _)| *n == args.noise_class)
@@ -330,9 +364,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         temp_dir: args.temp_dir.clone(),
         compress: None,
         progress: jobs == 1,
-        max_move_sigmas: args
-            .max_move_sigmas
-            .is_finite()
+        // Classification alone moves nothing: no noise estimate needed.
+        max_move_sigmas: (args.method != "auto" && args.max_move_sigmas.is_finite())
             .then_some(args.max_move_sigmas),
         ..CleanOptions::default()
     };

@@ -25,6 +25,6 @@ pub mod tiling;
 
 pub use format::LasLayout;
 pub use pipeline::{
-    CleanOptions, CleanSummary, HIGH_NOISE_CLASS, MAX_MOVE_SIGMAS, ModelFrame, NOISE_CLASS,
+    CleanOptions, CleanSummary, HIGH_NOISE_CLASS, Ignore, MAX_MOVE_SIGMAS, ModelFrame, NOISE_CLASS,
     NoiseMark, clean_file, estimate_noise, estimate_spacing,
 };

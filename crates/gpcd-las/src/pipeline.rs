@@ -1,7 +1,9 @@
 //! The cleaning pipeline for one file: scan → partition → denoise tile by tile → write.
 //!
 //! 1. **Scan** (one streaming pass over the input, `fill_points` chunks of raw records): exact
-//!    X/Y/Z bounds and a compact spill of every point (`index, X, Y, Z`, 20 B) in input order.
+//!    X/Y/Z bounds and a compact spill of every point (`index, X, Y, Z`, 20 B) in input order;
+//!    points of an ignored class or withheld ([`Ignore`]) are marked in the spill and later
+//!    left out of every tile's frame (never neighbours, written back unchanged).
 //! 2. **Partition** ([`tiling`](crate::tiling)): a grid histogram over the spill, tiles cut so
 //!    that owned + halo points fit the budget, and one pass that writes every point into its owner
 //!    tile's spill file and into the spill files of the tiles whose halo ring covers it. (Reading
@@ -66,6 +68,42 @@ impl NoiseMark {
     ];
 }
 
+/// Points left out of denoising: neither neighbours nor moved nor re-flagged, written back
+/// as they were.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ignore {
+    /// Classes to leave out (index = class).
+    pub classes: [bool; 256],
+    /// Leave out points with the withheld flag.
+    pub withheld: bool,
+}
+
+impl Ignore {
+    /// Nothing left out.
+    pub const NONE: Ignore = Ignore {
+        classes: [false; 256],
+        withheld: false,
+    };
+
+    /// The survey default: points already classified as noise (7 low, 18 high) and withheld
+    /// points.
+    pub fn noise() -> Ignore {
+        let mut classes = [false; 256];
+        classes[NOISE_CLASS as usize] = true;
+        classes[HIGH_NOISE_CLASS as usize] = true;
+        Ignore {
+            classes,
+            withheld: true,
+        }
+    }
+
+    /// Whether a raw record of point format `format` is left out.
+    pub fn skips(&self, format: u8, record: &[u8]) -> bool {
+        self.classes[format::classification(format, record) as usize]
+            || (self.withheld && format::withheld(format, record))
+    }
+}
+
 /// Displacements of the moved points (metres): a log-spaced histogram from 1 µm to 10 km,
 /// enough for a p99 within 1 % without keeping every value.
 struct DisplacementHistogram {
@@ -114,7 +152,8 @@ impl DisplacementHistogram {
 
 /// Working memory per point of a tile (owned or halo), bytes: the spilled record, f32
 /// position, engine copies and per-patch results, the result record. Measured with VmHWM
-/// on the laplacian method (see BENCHMARKS.md) and rounded up.
+/// on the laplacian method (see BENCHMARKS.md) and rounded up. (The noise estimate's k-d
+/// tree is built and dropped before the engine runs, so it does not add to the peak.)
 pub const BYTES_PER_TILE_POINT: u64 = 192;
 /// Memory allowed per worker thread for a method's per-patch scratch (kNN trees, activations).
 pub const BYTES_PER_THREAD: u64 = 8 << 20;
@@ -142,6 +181,8 @@ pub struct CleanOptions {
     pub classify_noise: bool,
     /// How flagged points are marked.
     pub noise_mark: NoiseMark,
+    /// Points left out of denoising ([`Ignore::noise`] by default).
+    pub ignore: Ignore,
     /// Noise standard deviation in metres (converted to the file's units, see [`crate::crs`]);
     /// `None` = per-tile estimate, the median nearest-neighbour distance (see
     /// [`estimate_spacing`]).
@@ -176,6 +217,7 @@ impl Default for CleanOptions {
             memory_budget: 2 << 30,
             classify_noise: false,
             noise_mark: NoiseMark::Class(NOISE_CLASS),
+            ignore: Ignore::noise(),
             noise_scale: None,
             frame: ModelFrame::Metres,
             displacement_field: false,
@@ -236,6 +278,8 @@ pub struct CleanSummary {
     pub noise_sigma: Option<[f64; 3]>,
     /// Points marked as withheld (with [`NoiseMark::Withheld`]).
     pub withheld: u64,
+    /// Points left out of denoising by [`CleanOptions::ignore`] (kept as they were).
+    pub ignored: u64,
     /// Points the method flagged as outliers.
     pub flagged: u64,
     /// `(from_class, to_class, count)` for every classification that changed.
@@ -642,6 +686,7 @@ pub fn clean_file(
     // LAZ input: keep the decoded records so the write pass need not decode again (trades
     // `record_len` bytes of scratch disk per point for one full decompression).
     let raw_spill_path = layout.compressed.then(|| scratch.file("records"));
+    let mut ignored_points = 0u64;
     let (lo, hi) = {
         let _s = tracing::info_span!("scan").entered();
         let pb = bar(opts, n, "scan");
@@ -656,6 +701,7 @@ pub fn clean_file(
         let mut lo = [i32::MAX; 3];
         let mut hi = [i32::MIN; 3];
         let rl = layout.record_len as usize;
+        let fmt = layout.format;
         for_each_chunk(&layout, plan.chunk, |first, raw| {
             for (k, rec) in raw.chunks_exact(rl).enumerate() {
                 let xyz = format::xyz_raw(rec);
@@ -663,9 +709,12 @@ pub fn clean_file(
                     lo[a] = lo[a].min(xyz[a]);
                     hi[a] = hi[a].max(xyz[a]);
                 }
+                let ignored = opts.ignore.skips(fmt, rec);
+                ignored_points += u64::from(ignored);
                 w.push(&Rec {
                     idx: first + k as u64,
                     owned: true,
+                    ignored,
                     xyz,
                 })?;
             }
@@ -683,6 +732,7 @@ pub fn clean_file(
         (lo, hi)
     };
     summary.times.scan = t.elapsed().as_secs_f64();
+    summary.ignored = ignored_points;
 
     // 2. Partition.
     let t = Instant::now();
@@ -728,6 +778,8 @@ pub fn clean_file(
             tiles: part.tiles.iter(),
             opts,
             scale: &scale,
+            results: &results,
+            progress: &pb,
         };
         let mut sink = ResultSink {
             layout: &layout,
@@ -849,9 +901,14 @@ impl FileScale {
 /// relative to the tile centre, f32, file units.
 struct TileFrame {
     recs: Vec<Rec>,
+    /// Positions of the records that take part (not ignored), in record order.
     local: Vec<Point3>,
+    /// For each entry of `local`, its record in `recs`.
+    of: Vec<u32>,
     mode: FrameMode,
     noise_scale: Option<f64>,
+    /// The tile's noise σ (local units), when displacements are bounded.
+    noise_sigma: Option<f64>,
 }
 
 impl SourceFrame for TileFrame {
@@ -870,18 +927,28 @@ struct TileSource<'a> {
     tiles: std::slice::Iter<'a, tiling::TileFile>,
     opts: &'a CleanOptions,
     scale: &'a FileScale,
+    /// Tiles whose points are all ignored have nothing to denoise: their results are written
+    /// here directly.
+    results: &'a ResultFile,
+    progress: &'a ProgressBar,
 }
 
 impl FrameSource for TileSource<'_> {
     type Frame = TileFrame;
 
     fn next_frame(&mut self) -> Result<Option<TileFrame>> {
-        let Some(tile) = self.tiles.next() else {
-            return Ok(None);
-        };
-        let recs = RecReader::open(&tile.path, 1 << 14)?.read_all()?;
-        let _ = std::fs::remove_file(&tile.path);
-        Ok(Some(tile_frame(self.layout, recs, self.opts, self.scale)))
+        for tile in self.tiles.by_ref() {
+            let recs = RecReader::open(&tile.path, 1 << 14)?.read_all()?;
+            let _ = std::fs::remove_file(&tile.path);
+            if recs.iter().all(|r| r.ignored) {
+                let mut res = kept_results(&recs);
+                self.progress.inc(res.len() as u64);
+                self.results.write(&mut res)?;
+                continue;
+            }
+            return Ok(Some(tile_frame(self.layout, recs, self.opts, self.scale)));
+        }
+        Ok(None)
     }
 }
 
@@ -895,7 +962,7 @@ fn tile_frame(
 ) -> TileFrame {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
-    for r in &recs {
+    for r in recs.iter().filter(|r| !r.ignored) {
         let p = layout.rel(r.xyz);
         for a in 0..3 {
             lo[a] = lo[a].min(p[a]);
@@ -907,9 +974,13 @@ fn tile_frame(
         (lo[1] + hi[1]) / 2.0,
         (lo[2] + hi[2]) / 2.0,
     ];
-    let local: Vec<Point3> = recs
+    let of: Vec<u32> = (0..recs.len() as u32)
+        .filter(|&k| !recs[k as usize].ignored)
+        .collect();
+    let local: Vec<Point3> = of
         .iter()
-        .map(|r| {
+        .map(|&k| {
+            let r = &recs[k as usize];
             let p = layout.rel(r.xyz);
             [
                 (p[0] - c[0]) as f32,
@@ -934,11 +1005,17 @@ fn tile_frame(
             units_per_model_unit: scale.units_per_metre,
         },
     };
+    // Estimated before the engine runs (its k-d tree is gone by then), only when bounding.
+    let noise_sigma = opts
+        .max_move_sigmas
+        .map(|_| estimate_noise(&local, 4000, 16).unwrap_or(0.0));
     TileFrame {
         recs,
         local,
+        of,
         mode,
         noise_scale,
+        noise_sigma,
     }
 }
 
@@ -962,6 +1039,18 @@ struct ResultSink<'a> {
     sigmas: Vec<f64>,
 }
 
+/// The results of a tile's owned, ignored records: written back as they were.
+fn kept_results(recs: &[Rec]) -> Vec<PointResult> {
+    recs.iter()
+        .filter(|r| r.owned && r.ignored)
+        .map(|r| PointResult {
+            idx: r.idx,
+            xyz: r.xyz,
+            flags: RES_WRITTEN,
+        })
+        .collect()
+}
+
 impl FrameSink<TileFrame> for ResultSink<'_> {
     fn put(&mut self, tile: TileFrame, d: Denoised) -> Result<()> {
         let out = &d.output;
@@ -975,24 +1064,24 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
         );
         let scale = self.layout.scale;
         let moves = out.points.iter().zip(&tile.local).any(|(a, b)| a != b);
-        // The bound in the tile's local units; computed only for tiles that moved.
-        let bound = match (self.max_move_sigmas, moves) {
-            (Some(f), true) => {
-                let sigma = estimate_noise(&tile.local, 4000, 16).unwrap_or(0.0);
+        // The bound in the tile's local units, for tiles that moved.
+        let bound = match (self.max_move_sigmas, tile.noise_sigma, moves) {
+            (Some(f), Some(sigma), true) => {
                 self.sigmas.push(sigma);
                 Some(f * sigma)
             }
             _ => None,
         };
-        let mut res: Vec<PointResult> = Vec::with_capacity(tile.recs.len());
-        for (k, r) in tile.recs.iter().enumerate() {
+        let mut res = kept_results(&tile.recs);
+        for (j, &k) in tile.of.iter().enumerate() {
+            let r = &tile.recs[k as usize];
             if !r.owned {
                 continue;
             }
             let mut xyz = r.xyz;
             let mut d = [0f64; 3];
             for (a, da) in d.iter_mut().enumerate() {
-                *da = out.points[k][a] as f64 - tile.local[k][a] as f64;
+                *da = out.points[j][a] as f64 - tile.local[j][a] as f64;
             }
             if let Some(b) = bound {
                 let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
@@ -1022,7 +1111,7 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
                     xyz[a] = v as i32;
                 }
             }
-            let noise = out.flags[k];
+            let noise = out.flags[j];
             self.flagged += u64::from(noise);
             res.push(PointResult {
                 idx: r.idx,

@@ -17,6 +17,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 /// Bytes per spilled record.
 pub const REC_LEN: usize = 20;
 const OWNED_BIT: u64 = 1 << 63;
+const IGNORED_BIT: u64 = 1 << 62;
 
 /// One point as it travels through the tiling passes.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -25,6 +26,8 @@ pub struct Rec {
     pub idx: u64,
     /// Whether the tile this record was read from owns it.
     pub owned: bool,
+    /// Left out of denoising (an ignored class or withheld): never a neighbour, never moved.
+    pub ignored: bool,
     /// Raw X/Y/Z integers.
     pub xyz: [i32; 3],
 }
@@ -32,7 +35,9 @@ pub struct Rec {
 impl Rec {
     #[inline]
     fn encode(&self, out: &mut [u8]) {
-        let i = self.idx | if self.owned { OWNED_BIT } else { 0 };
+        let i = self.idx
+            | if self.owned { OWNED_BIT } else { 0 }
+            | if self.ignored { IGNORED_BIT } else { 0 };
         out[0..8].copy_from_slice(&i.to_le_bytes());
         for a in 0..3 {
             out[8 + 4 * a..12 + 4 * a].copy_from_slice(&self.xyz[a].to_le_bytes());
@@ -46,8 +51,9 @@ impl Rec {
         let i = u64::from_le_bytes(i);
         let r = |o: usize| i32::from_le_bytes([b[o], b[o + 1], b[o + 2], b[o + 3]]);
         Rec {
-            idx: i & !OWNED_BIT,
+            idx: i & !(OWNED_BIT | IGNORED_BIT),
             owned: i & OWNED_BIT != 0,
+            ignored: i & IGNORED_BIT != 0,
             xyz: [r(8), r(12), r(16)],
         }
     }
@@ -296,6 +302,7 @@ mod tests {
             .map(|i| Rec {
                 idx: i * 3 + (1 << 40),
                 owned: i % 3 == 0,
+                ignored: i % 5 == 0,
                 xyz: [i as i32, -(i as i32), i32::MIN + i as i32],
             })
             .collect();

@@ -532,6 +532,7 @@ mod tests {
             recs.push(Rec {
                 idx: i,
                 owned: true,
+                ignored: false,
                 xyz: [(x * 100.0) as i32, (y * 100.0) as i32, 0],
             });
         }
