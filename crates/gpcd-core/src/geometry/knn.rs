@@ -171,7 +171,9 @@ fn fill_row(hits: &[(u32, f32)], ri: &mut [u32], rd: &mut [f32]) {
 /// others), else `k` others. Rows are padded as in [`Neighbours`].
 ///
 /// For `k ≤ 16` this runs on a uniform grid (exact; ≈ 2.4× faster than the k-d tree at k = 8
-/// on 10K surface points, one thread, with AVX-512); larger `k`, non-finite coordinates and strongly clustered inputs
+/// on 10K surface points, one thread, with AVX-512; the top-k list is AVX-512 for up to 16
+/// neighbours, AVX2 for up to 8, portable otherwise — trace log `knn grid top_k=…`); larger
+/// `k`, non-finite coordinates and strongly clustered inputs
 /// use the k-d tree ([`knn_self_tree`]). Both give the same neighbours and the same `f32`
 /// squared distances; among equal distances the order may differ, except that `include_self`
 /// always puts the point itself first and the exclusive form never returns it (a duplicate
@@ -378,12 +380,13 @@ mod tests {
 
     #[test]
     fn grid_top_k_paths_agree_with_brute_force() {
-        // Both the AVX-512 and the portable top-k (where the grid accepts the input).
+        // The wide top-k this CPU has (AVX-512 for up to 16, else AVX2 for up to 8
+        // neighbours) and the portable one (where the grid accepts the input).
         for (what, pts) in grid_cases() {
             let Some(g) = grid::Grid::new(&pts, 4.0) else {
                 continue;
             };
-            for k in [1, 5, 9, 16] {
+            for k in [1, 5, 8, 9, 16] {
                 for include_self in [false, true] {
                     for wide in [false, true] {
                         let nb = g.knn_self_with(k, include_self, wide);

@@ -356,6 +356,25 @@ impl Grid {
         self.row(q, block, &mut best, include_self, ri, rd);
     }
 
+    /// [`Grid::row`] with the AVX2 top-k (at most 8 neighbours besides self).
+    ///
+    /// # Safety
+    /// AVX2 must be available and `m ≤ 8`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn row_avx2(
+        &self,
+        q: usize,
+        m: usize,
+        block: &mut Block,
+        include_self: bool,
+        ri: &mut [u32],
+        rd: &mut [f32],
+    ) {
+        let mut best = wide::Best8::new(m);
+        self.row(q, block, &mut best, include_self, ri, rd);
+    }
+
     /// k-NN rows (input order) of every point; see [`super::knn_self`] for the conventions.
     pub(super) fn knn_self(&self, k: usize, include_self: bool) -> super::Neighbours {
         self.knn_self_with(k, include_self, true)
@@ -381,6 +400,20 @@ impl Grid {
         let wide = allow_wide && m <= 16 && crate::util::cpu::has_avx512();
         #[cfg(not(target_arch = "x86_64"))]
         let wide = false && allow_wide;
+        #[cfg(target_arch = "x86_64")]
+        let narrow = allow_wide && !wide && m <= 8 && crate::util::cpu::has_avx2_fma();
+        #[cfg(not(target_arch = "x86_64"))]
+        let narrow = false;
+        tracing::trace!(
+            top_k = if wide {
+                "avx512"
+            } else if narrow {
+                "avx2"
+            } else {
+                "portable"
+            },
+            "knn grid"
+        );
         (0..n).into_par_iter().with_min_len(256).for_each_init(
             || (Best::new(m), Block::new()),
             |(best, block), q| {
@@ -401,7 +434,13 @@ impl Grid {
                     unsafe { self.row_avx512(q, m, block, include_self, ri, rd) };
                     return;
                 }
-                let _ = wide;
+                #[cfg(target_arch = "x86_64")]
+                if narrow {
+                    // SAFETY: AVX2 is present (checked above) and m ≤ 8.
+                    unsafe { self.row_avx2(q, m, block, include_self, ri, rd) };
+                    return;
+                }
+                let _ = (wide, narrow);
                 self.row(q, block, best, include_self, ri, rd);
             },
         );
@@ -529,8 +568,9 @@ impl TopK for Best {
     }
 }
 
-/// The AVX-512 top-k: the list lives in one 16-lane register pair and a candidate is merged
-/// branch-free (each slot becomes the median of its left neighbour, itself and the new value).
+/// The wide top-k lists: AVX-512 (`Best16`, one 16-lane register pair) and AVX2 (`Best8`,
+/// one 8-lane pair); a candidate is merged branch-free (each slot becomes the median of its
+/// left neighbour, itself and the new value).
 #[cfg(target_arch = "x86_64")]
 mod wide {
     use super::TopK;
@@ -559,6 +599,118 @@ mod wide {
                     out_id: [0; 16],
                 }
             }
+        }
+    }
+
+    /// The AVX2 top-k for `m ≤ 8`: the same branch-free median merge as [`Best16`] on one
+    /// 8-lane register pair.
+    pub(super) struct Best8 {
+        d: __m256,
+        id: __m256i,
+        last: __m256i,
+        out_d: [f32; 8],
+        out_id: [u32; 8],
+    }
+
+    impl Best8 {
+        /// Keeps `m ≤ 8` candidates. Callers run with AVX2 enabled.
+        #[inline(always)]
+        pub(super) fn new(m: usize) -> Best8 {
+            debug_assert!((1..=8).contains(&m));
+            // SAFETY: only called from `Grid::row_avx2` (AVX2 enabled).
+            unsafe {
+                Best8 {
+                    d: _mm256_set1_ps(f32::INFINITY),
+                    id: _mm256_setzero_si256(),
+                    last: _mm256_set1_epi32(m as i32 - 1),
+                    out_d: [f32::INFINITY; 8],
+                    out_id: [0; 8],
+                }
+            }
+        }
+    }
+
+    impl TopK for Best8 {
+        const BRANCH_FREE: bool = true;
+        #[inline(always)]
+        fn clear(&mut self) {
+            // SAFETY: AVX2 enabled in every caller (see `new`).
+            unsafe { self.d = _mm256_set1_ps(f32::INFINITY) };
+        }
+
+        #[inline(always)]
+        fn worst(&self) -> f32 {
+            // SAFETY: as above.
+            unsafe { _mm256_cvtss_f32(_mm256_permutevar8x32_ps(self.d, self.last)) }
+        }
+
+        #[inline(always)]
+        fn offer(&mut self, d2: f32, id: u32) {
+            // SAFETY: as above.
+            unsafe {
+                let x = _mm256_set1_ps(d2);
+                let xi = _mm256_set1_epi32(id as i32);
+                // Lane j of `prev` holds slot j − 1 (−∞ / 0 for slot 0).
+                let up = _mm256_setr_epi32(0, 0, 1, 2, 3, 4, 5, 6);
+                let prev = _mm256_blend_ps::<1>(
+                    _mm256_permutevar8x32_ps(self.d, up),
+                    _mm256_set1_ps(f32::NEG_INFINITY),
+                );
+                let prev_id = _mm256_blend_epi32::<1>(
+                    _mm256_permutevar8x32_epi32(self.id, up),
+                    _mm256_setzero_si256(),
+                );
+                let take_prev = _mm256_cmp_ps::<_CMP_LT_OQ>(x, prev);
+                let take_x = _mm256_cmp_ps::<_CMP_LT_OQ>(x, self.d);
+                let d = _mm256_blendv_ps(self.d, x, take_x);
+                let i = _mm256_castps_si256(_mm256_blendv_ps(
+                    _mm256_castsi256_ps(self.id),
+                    _mm256_castsi256_ps(xi),
+                    take_x,
+                ));
+                self.d = _mm256_blendv_ps(d, prev, take_prev);
+                self.id = _mm256_castps_si256(_mm256_blendv_ps(
+                    _mm256_castsi256_ps(i),
+                    _mm256_castsi256_ps(prev_id),
+                    take_prev,
+                ));
+            }
+        }
+
+        #[inline(always)]
+        fn offer_slice(&mut self, d2: &[f32], id: &[u32]) {
+            let n = d2.len().min(id.len());
+            let mut t = 0;
+            while t + 8 <= n {
+                // SAFETY: AVX2 enabled in every caller; reads d2[t..t + 8], in bounds.
+                let mut hits = unsafe {
+                    let v = _mm256_loadu_ps(d2.as_ptr().add(t));
+                    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(v, _mm256_set1_ps(self.worst())))
+                        as u32
+                };
+                // Only candidates under the (chunk-start) k-th distance reach the merge.
+                while hits != 0 {
+                    let u = t + hits.trailing_zeros() as usize;
+                    self.offer(d2[u], id[u]);
+                    hits &= hits - 1;
+                }
+                t += 8;
+            }
+            for u in t..n {
+                if d2[u] < self.worst() {
+                    self.offer(d2[u], id[u]);
+                }
+            }
+        }
+
+        #[inline(always)]
+        fn results(&mut self) -> (&[f32], &[u32]) {
+            // SAFETY: as above; the arrays hold 8 values each.
+            unsafe {
+                _mm256_storeu_ps(self.out_d.as_mut_ptr(), self.d);
+                _mm256_storeu_si256(self.out_id.as_mut_ptr().cast(), self.id);
+            }
+            (&self.out_d, &self.out_id)
         }
     }
 
