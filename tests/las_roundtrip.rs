@@ -54,7 +54,7 @@ fn generated_formats_roundtrip_every_other_byte() {
         let o = CleanOptions {
             displacement_field: disp,
             // Small budget: several tiles.
-            ..opts(20)
+            ..opts(24)
         };
         let s = clean_file(&input, &output, &Laplacian::default(), None, &o).unwrap();
         assert_eq!(s.points_in, 40_000);
@@ -104,7 +104,7 @@ fn small_budget_tiles_match_one_big_tile_away_from_tile_borders() {
         &dir.join("small.las"),
         &Laplacian::default(),
         None,
-        &opts(20),
+        &opts(24),
     )
     .unwrap();
     assert_eq!(big.tiles, 1);
@@ -538,7 +538,7 @@ fn model_frame_maps_the_noise_scale_and_restores_survey_coordinates_exactly() {
         // the synthetic withheld points take part too.
         max_move_sigmas: None,
         ignore: gpcd::las::Ignore::NONE,
-        ..opts(20)
+        ..opts(24)
     };
     let output = dir.join("out.las");
     let s = clean_file(&input, &output, &shift, None, &o).unwrap();

@@ -151,10 +151,12 @@ impl DisplacementHistogram {
 }
 
 /// Working memory per point of a tile (owned or halo), bytes: the spilled record, f32
-/// position, engine copies and per-patch results, the result record. Measured with VmHWM
-/// on the laplacian method (see BENCHMARKS.md) and rounded up. (The noise estimate's k-d
-/// tree is built and dropped before the engine runs, so it does not add to the peak.)
-pub const BYTES_PER_TILE_POINT: u64 = 192;
+/// position, engine copies and per-patch results, the result record (192 B, measured with
+/// VmHWM on the laplacian method, see BENCHMARKS.md, and rounded up), plus 32 B for the k-d
+/// tree of the tile's noise estimate: it is dropped before the engine runs, but the allocator
+/// does not always hand that memory to the engine's allocations (tests/las_memory.rs went
+/// over its limit under load without it).
+pub const BYTES_PER_TILE_POINT: u64 = 224;
 /// Memory allowed per worker thread for a method's per-patch scratch (kNN trees, activations).
 pub const BYTES_PER_THREAD: u64 = 8 << 20;
 
@@ -353,17 +355,9 @@ impl Denoiser for Staged<'_> {
 
 /// The median of `f(index, i)` over up to `sample` points `i` (evenly strided), `None` when
 /// `f` gives nothing.
-fn sampled_median(
-    points: &[Point3],
-    sample: usize,
-    f: impl Fn(&KnnIndex, usize) -> Option<f64>,
-) -> Option<f64> {
-    let index = KnnIndex::new(points);
-    let step = (points.len() / sample.max(1)).max(1);
-    let mut v: Vec<f64> = (0..points.len())
-        .step_by(step)
-        .filter_map(|i| f(&index, i))
-        .collect();
+fn sampled_median(n: usize, sample: usize, f: impl Fn(usize) -> Option<f64>) -> Option<f64> {
+    let step = (n / sample.max(1)).max(1);
+    let mut v: Vec<f64> = (0..n).step_by(step).filter_map(f).collect();
     if v.is_empty() {
         return None;
     }
@@ -377,10 +371,15 @@ fn sampled_median(
 /// (local plane fit). Curvature and edges inflate it, so as a displacement bound it errs on the
 /// generous side; `None` with fewer than `k + 1` points.
 pub fn estimate_noise(points: &[Point3], sample: usize, k: usize) -> Option<f64> {
+    noise_in(&KnnIndex::new(points), points, sample, k)
+}
+
+/// [`estimate_noise`] with the k-d tree of `points` already built.
+fn noise_in(index: &KnnIndex, points: &[Point3], sample: usize, k: usize) -> Option<f64> {
     if points.len() <= k {
         return None;
     }
-    sampled_median(points, sample, |index, i| {
+    sampled_median(points.len(), sample, |i| {
         let nb = index.knn(&points[i], k + 1);
         let m = nb.len() as f64;
         let mut mean = [0f64; 3];
@@ -409,10 +408,15 @@ pub fn estimate_noise(points: &[Point3], sample: usize, k: usize) -> Option<f64>
 /// surfaces this is the local point spacing; the pipeline uses it as the noise scale when none
 /// is given (learned backbones were trained with noise of the order of the spacing).
 pub fn estimate_spacing(points: &[Point3], sample: usize) -> Option<f64> {
+    spacing_in(&KnnIndex::new(points), points, sample)
+}
+
+/// [`estimate_spacing`] with the k-d tree of `points` already built.
+fn spacing_in(index: &KnnIndex, points: &[Point3], sample: usize) -> Option<f64> {
     if points.len() < 2 {
         return None;
     }
-    sampled_median(points, sample, |index, i| {
+    sampled_median(points.len(), sample, |i| {
         index
             .knn(&points[i], 8)
             .into_iter()
@@ -990,12 +994,17 @@ fn tile_frame(
         })
         .collect();
     // The noise scale only matters to the model frame; classical methods work in metres.
-    let noise_scale = match (scale.noise_scale, opts.frame) {
+    let wants_spacing =
+        scale.noise_scale.is_none() && matches!(opts.frame, ModelFrame::Model { .. });
+    // One k-d tree for both estimates, built only if one is needed and dropped before the
+    // engine runs.
+    let index = (wants_spacing || opts.max_move_sigmas.is_some()).then(|| KnnIndex::new(&local));
+    let noise_scale = match (scale.noise_scale, &index) {
         (Some(s), _) => Some(s),
-        (None, ModelFrame::Model { .. }) => {
-            Some(estimate_spacing(&local, 20_000).unwrap_or(layout.scale[0].max(1e-6)))
+        (None, Some(ix)) if wants_spacing => {
+            Some(spacing_in(ix, &local, 20_000).unwrap_or(layout.scale[0].max(1e-6)))
         }
-        (None, ModelFrame::Metres) => None,
+        _ => None,
     };
     let mode = match (opts.frame, noise_scale) {
         (ModelFrame::Model { noise_fraction }, Some(s)) => FrameMode::Metric {
@@ -1005,10 +1014,12 @@ fn tile_frame(
             units_per_model_unit: scale.units_per_metre,
         },
     };
-    // Estimated before the engine runs (its k-d tree is gone by then), only when bounding.
-    let noise_sigma = opts
-        .max_move_sigmas
-        .map(|_| estimate_noise(&local, 4000, 16).unwrap_or(0.0));
+    // Estimated before the engine runs, only when bounding.
+    let noise_sigma = match (opts.max_move_sigmas, &index) {
+        (Some(_), Some(ix)) => Some(noise_in(ix, &local, 4000, 16).unwrap_or(0.0)),
+        _ => None,
+    };
+    drop(index);
     TileFrame {
         recs,
         local,

@@ -518,6 +518,16 @@ trait TopK {
             self.offer(d, i);
         }
     }
+    /// Offers the candidates `t + b` for each set bit `b` of `hits` (a SIMD pre-filter's mask
+    /// of the chunk starting at `t`: only those under the chunk-start k-th distance).
+    #[inline(always)]
+    fn offer_hits(&mut self, t: usize, mut hits: u32, d2: &[f32], id: &[u32]) {
+        while hits != 0 {
+            let u = t + hits.trailing_zeros() as usize;
+            self.offer(d2[u], id[u]);
+            hits &= hits - 1;
+        }
+    }
     /// The `m` slots ascending (`+∞` where empty): squared distances and ids.
     fn results(&mut self) -> (&[f32], &[u32]);
 }
@@ -683,17 +693,12 @@ mod wide {
             let mut t = 0;
             while t + 8 <= n {
                 // SAFETY: AVX2 enabled in every caller; reads d2[t..t + 8], in bounds.
-                let mut hits = unsafe {
+                let hits = unsafe {
                     let v = _mm256_loadu_ps(d2.as_ptr().add(t));
                     _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(v, _mm256_set1_ps(self.worst())))
                         as u32
                 };
-                // Only candidates under the (chunk-start) k-th distance reach the merge.
-                while hits != 0 {
-                    let u = t + hits.trailing_zeros() as usize;
-                    self.offer(d2[u], id[u]);
-                    hits &= hits - 1;
-                }
+                self.offer_hits(t, hits, d2, id);
                 t += 8;
             }
             for u in t..n {
@@ -763,20 +768,18 @@ mod wide {
                 };
                 // SAFETY: AVX-512F enabled in every caller; the masked load reads only the
                 // `left.min(16)` values from `t` on.
-                let mut hits = unsafe {
+                let hits = unsafe {
                     let v = _mm512_mask_loadu_ps(
                         _mm512_set1_ps(f32::INFINITY),
                         lanes,
                         d2.as_ptr().add(t),
                     );
-                    _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, _mm512_set1_ps(self.worst()))
+                    u32::from(_mm512_cmp_ps_mask::<_CMP_LT_OQ>(
+                        v,
+                        _mm512_set1_ps(self.worst()),
+                    ))
                 };
-                // Only candidates under the (chunk-start) k-th distance reach the merge.
-                while hits != 0 {
-                    let u = t + hits.trailing_zeros() as usize;
-                    self.offer(d2[u], id[u]);
-                    hits &= hits - 1;
-                }
+                self.offer_hits(t, hits, d2, id);
                 t += 16;
             }
         }
