@@ -340,7 +340,23 @@ fn bad_inputs_are_one_line_errors() {
             ],
             "does not exist",
         ),
+        (
+            &["denoise", "ok.xyz", "-o", "ok.xyz", "--method", "laplacian"],
+            "is the input file",
+        ),
+        (
+            &[
+                "denoise",
+                "ok.xyz",
+                "-o",
+                "./ok.xyz",
+                "--method",
+                "laplacian",
+            ],
+            "is the input file",
+        ),
     ];
+    let before = std::fs::read(d.join("ok.xyz")).unwrap();
     for (args, want) in cases {
         let o = gpcd(args, &d);
         assert_eq!(o.code, 2, "{args:?}: {}", o.stderr);
@@ -352,4 +368,5 @@ fn bad_inputs_are_one_line_errors() {
             lines[0]
         );
     }
+    assert_eq!(std::fs::read(d.join("ok.xyz")).unwrap(), before);
 }

@@ -194,11 +194,20 @@ async fn ros2_pointcloud2_roundtrips_byte_for_byte_and_keeps_attributes_when_den
             f.is_dense = false;
         }
         // Jazzy-style (RIHS01 hash, through the Replayer) and Humble-style publishers are
-        // both accepted by the `*/*` subscription.
+        // both accepted by the `<type>/*` subscription.
         let jazzy = TopicKey::pointcloud2(0, "/robot/points_raw").unwrap();
         let mut r = replayer(&z, &jazzy.key_expr(), 10.0, WireEncoding::Ros2).await;
         let ph = matched_publisher(&z, jazzy.clone().with_hash(HUMBLE_TYPE_HASH).key_expr()).await;
         outputs_matched(&d).await;
+        // Another type on the same topic (a String publisher): the subscription names the
+        // PointCloud2 type, so these never reach the streams' queues.
+        let foreign = z
+            .declare_publisher("0/robot/points_raw/std_msgs::msg::dds_::String_/RIHS01_00")
+            .await
+            .unwrap();
+        for _ in 0..5 {
+            foreign.put(ZBytes::from(b"junk".to_vec())).await.unwrap();
+        }
         r.run(&inputs, Some(1)).await.unwrap();
         let humble_bytes = ros2::encode(&inputs[0]).unwrap();
         let att = Attachment {
@@ -265,6 +274,15 @@ async fn ros2_pointcloud2_roundtrips_byte_for_byte_and_keeps_attributes_when_den
         let c = &snap.stream("clean").unwrap().counters;
         assert_eq!((c.received, c.published), (n as u64, n as u64));
         assert_eq!(c.nonfinite_points, n as u64);
+        for s in &snap.streams {
+            let c = &s.counters;
+            assert_eq!(
+                (c.received, c.malformed),
+                (n as u64, 0),
+                "{}: {c:?}",
+                s.name
+            );
+        }
     })
     .await
 }

@@ -190,6 +190,58 @@ fn lying_chunk_tables_are_refused() {
         let line = fails(&input, &sub, "chunk table");
         assert!(line.contains(&format!("claims {count} chunks")), "{line}");
     }
+    // A writer that could not seek back leaves -1 and puts the table's offset in the last 8
+    // bytes of the file, where the decoder then looks (found by tests/fuzz_decoders.rs: a
+    // 62 GB chunk-table allocation).
+    let mut b = good.clone();
+    b[offset_to_points..offset_to_points + 8].copy_from_slice(&(-1i64).to_le_bytes());
+    b[count_at..count_at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    b.extend_from_slice(&table.to_le_bytes());
+    let sub = dir.join("at-the-end");
+    std::fs::create_dir_all(&sub).unwrap();
+    let input = sub.join("end.laz");
+    std::fs::write(&input, b).unwrap();
+    let line = fails(&input, &sub, "chunk table");
+    assert!(
+        line.contains(&format!("claims {} chunks", u32::MAX)),
+        "{line}"
+    );
+    // A LAS 1.2 header announcing no points: the decoder still reads the chunk table.
+    let mut b = good.clone();
+    b[107..111].copy_from_slice(&0u32.to_le_bytes());
+    b[count_at..count_at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    let sub = dir.join("no-points");
+    std::fs::create_dir_all(&sub).unwrap();
+    let input = sub.join("empty.laz");
+    std::fs::write(&input, b).unwrap();
+    let line = fails(&input, &sub, "chunk table");
+    assert!(line.contains("for 0 points"), "{line}");
+}
+
+#[test]
+fn lying_layer_sizes_are_refused_before_the_decoder_allocates() {
+    // Point format 6 (layered LAZ): chunk 0 is the first point raw (30 bytes), its point
+    // count and 9 layer sizes; the first layer size set to ~4 GiB made laz allocate that much
+    // and abort (found by tests/fuzz_decoders.rs).
+    let dir = scratch("las-layers");
+    let good = good_file(&dir, "good.laz", true, 6, 4);
+    std::fs::remove_file(dir.join("good.laz")).unwrap();
+    let offset_to_points = u32::from_le_bytes(good[96..100].try_into().unwrap()) as usize;
+    let sizes_at = offset_to_points + 8 + 30 + 4;
+    for (name, at, size) in [
+        ("first-layer", sizes_at, 0xFFFF_FF00u32),
+        ("last-layer", sizes_at + 8 * 4, 0x7FFF_FFFF),
+        ("no-points", sizes_at - 4, 0),
+    ] {
+        let mut b = good.clone();
+        b[at..at + 4].copy_from_slice(&size.to_le_bytes());
+        let sub = dir.join(name);
+        std::fs::create_dir_all(&sub).unwrap();
+        let input = sub.join(format!("{name}.laz"));
+        std::fs::write(&input, b).unwrap();
+        let line = fails(&input, &sub, "corrupt LAZ chunk");
+        assert!(line.contains("chunk 0"), "{line}");
+    }
 }
 
 #[test]
@@ -206,7 +258,7 @@ fn bad_arguments_exit_2() {
     assert!(!dir.join("missing").exists());
     let (code, err) = clean(&input, &input);
     assert_eq!(code, 2);
-    assert!(err.contains("overwrite the input"), "{err}");
+    assert!(err.contains("is the input file"), "{err}");
     let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
         .args(["clean"])
         .arg(&input)
@@ -241,4 +293,132 @@ fn a_file_without_points_is_cleaned_to_a_file_without_points() {
         assert_eq!(r.header().number_of_points(), 0);
         las_support::check_roundtrip(&input, &output, false);
     }
+}
+
+/// Hidden entries (scratch folders, temporary outputs) in `dir`.
+fn hidden(dir: &Path) -> Vec<String> {
+    std::fs::read_dir(dir)
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with('.'))
+        .collect()
+}
+
+/// Starts `gpcd clean input -o output` (bilateral, so it runs for seconds) and returns once
+/// its scratch folder exists.
+#[cfg(unix)]
+fn start_clean(input: &Path, output: &Path, dir: &Path) -> std::process::Child {
+    let child = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .arg("clean")
+        .arg(input)
+        .arg("-o")
+        .arg(output)
+        .args(["--method", "bilateral", "--max-memory", "64MiB"])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    while !hidden(dir).iter().any(|n| n.starts_with(".gpcd-clean-")) {
+        assert!(
+            t0.elapsed() < std::time::Duration::from_secs(60),
+            "no scratch folder appeared"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    child
+}
+
+#[cfg(unix)]
+#[test]
+fn interrupted_cleans_leave_nothing_and_a_killed_one_reruns() {
+    let dir = scratch("las-signals");
+    let input_dir = dir.join("in");
+    std::fs::create_dir_all(&input_dir).unwrap();
+    let input = input_dir.join("big.las");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 400_000,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let out_dir = dir.join("out");
+    std::fs::create_dir_all(&out_dir).unwrap();
+    let output = out_dir.join("clean.las");
+
+    // SIGTERM (and SIGINT) mid-run: scratch and temporary output removed, exit 128 + signal.
+    for (sig, code) in [("-TERM", 143), ("-INT", 130)] {
+        let child = start_clean(&input, &output, &out_dir);
+        let pid = child.id().to_string();
+        assert!(
+            Command::new("kill")
+                .args([sig, &pid])
+                .status()
+                .unwrap()
+                .success()
+        );
+        let out = child.wait_with_output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(code), "{sig}: {err}");
+        assert!(err.contains("interrupted"), "{err}");
+        assert!(!output.exists(), "{sig}: a partial output appeared");
+        assert!(
+            hidden(&out_dir).is_empty(),
+            "{sig}: left {:?}",
+            hidden(&out_dir)
+        );
+    }
+
+    // SIGKILL cannot be caught: scratch may stay, but no output is ever visible, and a
+    // re-run completes.
+    let mut child = start_clean(&input, &output, &out_dir);
+    child.kill().unwrap();
+    child.wait().unwrap();
+    assert!(!output.exists(), "a killed clean left a visible output");
+    let (code, err) = clean(&input, &output);
+    assert_eq!(code, 0, "{err}");
+    let n = |p: &Path| {
+        las::Reader::from_path(p)
+            .unwrap()
+            .header()
+            .number_of_points()
+    };
+    assert_eq!(n(&output), n(&input));
+}
+
+#[test]
+fn a_huge_laszip_chunk_size_is_decoded_sequentially() {
+    // The chunk-parallel decoder buffers chunk_size × record_len bytes for a file's last
+    // chunk: a chunk size of 8.4 M points in a 5 KB file made it take 285 MB (found by
+    // tests/fuzz_decoders.rs). Such files now go through the sequential decoder.
+    let dir = scratch("las-chunk-size");
+    let good = good_file(&dir, "good.laz", true, 3, 2);
+    let at = good
+        .windows(14)
+        .position(|w| w == b"laszip encoded")
+        .expect("a LASzip VLR")
+        + 16
+        + 2
+        + 2
+        + 32
+        + 12;
+    let mut b = good.clone();
+    b[at..at + 4].copy_from_slice(&8_373_072u32.to_le_bytes());
+    let input = dir.join("big-chunks.laz");
+    std::fs::write(&input, &b).unwrap();
+    let layout = |p: &Path| gpcd::las::LasLayout::open(p).unwrap();
+    assert!(layout(&dir.join("good.laz")).laz_parallel);
+    assert!(!layout(&input).laz_parallel);
+    let out = dir.join("out.laz");
+    let (code, err) = clean(&input, &out);
+    assert_eq!(code, 0, "{err}");
+    let n = |p: &Path| {
+        las::Reader::from_path(p)
+            .unwrap()
+            .header()
+            .number_of_points()
+    };
+    assert_eq!(n(&out), 5000);
 }

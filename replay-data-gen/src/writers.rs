@@ -7,7 +7,7 @@ use crate::material::MaterialTable;
 use crate::pose::Pose;
 use crate::scene::Scene;
 use crate::sim::{RETURN_NORMAL, Scan};
-use gpcd_core::io::atomic::{temp_path_for, write_atomic};
+use gpcd_core::io::atomic::{create_temp_beside, write_atomic};
 use gpcd_core::io::frame::native;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -285,8 +285,7 @@ impl LasOutput {
         };
         b.vlrs.push(extra_bytes_vlr());
         let header = b.into_header().map_err(las_err)?;
-        let tmp = temp_path_for(path);
-        let file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, e))?;
+        let (tmp, file) = create_temp_beside(path)?;
         let writer = las::Writer::new(std::io::BufWriter::new(file), header).map_err(las_err)?;
         Ok(LasOutput {
             writer: Some(writer),

@@ -150,6 +150,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         &args.params,
     )?;
     check_cloud_output(&args.output)?;
+    gpcd::io::atomic::refuse_input_as_output(&args.input, &args.output)?;
     // Non-finite points (organised clouds' "no return" entries) pass through untouched.
     let cloud = load_cloud_with_gaps(&args.input, "input")?;
     let grid = cloud_grid(&cloud);

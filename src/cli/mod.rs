@@ -24,6 +24,7 @@ mod methods;
 mod noise;
 mod render;
 mod sample;
+mod signals;
 mod train;
 mod weights;
 
@@ -84,10 +85,26 @@ pub enum Command {
     Weights(weights::Args),
 }
 
+impl Command {
+    /// Whether the command drains on SIGINT/SIGTERM itself (the daemon, through tokio).
+    fn handles_signals(&self) -> bool {
+        #[cfg(feature = "daemon")]
+        if matches!(self, Command::Daemon(_) | Command::BenchLatency(_)) {
+            return true;
+        }
+        false
+    }
+}
+
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
 pub fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     init_logging(&cli.log);
+    // Before the first thread: batch commands remove their scratch and temporary files on
+    // SIGINT/SIGTERM; the daemon and its bench handle those signals themselves.
+    if !cli.command.handles_signals() {
+        signals::clean_up_on_signal();
+    }
     if let Some(n) = cli.threads {
         rayon::ThreadPoolBuilder::new()
             .num_threads(n)

@@ -783,7 +783,7 @@ output = "lidar/front/denoised"
     fn ros2_streams_build_rmw_zenoh_keys() {
         let mut s = StreamConfig::ros2("r", "/points_raw", "/points_denoised");
         let (i, o) = s.zenoh_keys().unwrap();
-        assert_eq!(i, "0/points_raw/*/*");
+        assert_eq!(i, "0/points_raw/sensor_msgs::msg::dds_::PointCloud2_/*");
         assert!(o.starts_with("0/points_denoised/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_"));
         s.ros_type_hash = "humble".into();
         s.ros_domain = 3;

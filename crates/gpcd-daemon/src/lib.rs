@@ -176,6 +176,13 @@ impl Daemon {
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .thread_name(|i| format!("gpcd-compute-{i}"))
+                // Frame jobs catch their own panics; anything else must not abort the daemon.
+                .panic_handler(|p| {
+                    tracing::error!(
+                        "compute job panicked: {}",
+                        gpcd_core::util::guard::message(p.as_ref())
+                    )
+                })
                 .build()
                 .map_err(|e| {
                     Error::Other(format!("cannot start {threads} compute threads: {e}"))
@@ -259,8 +266,9 @@ impl Daemon {
                 primary,
                 fallback,
                 gid: stream_gid(&zid, &s.name),
+                in_hand: Default::default(),
             };
-            workers.push(tokio::spawn(worker.run()));
+            workers.push(tokio::spawn(stream::supervise_worker(Arc::new(worker))));
             tracing::info!(
                 stream = s.name,
                 input = keys.0,

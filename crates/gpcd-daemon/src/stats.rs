@@ -159,8 +159,13 @@ counters! {
     passthrough,
     /// Computations abandoned past `overrun_factor × deadline`.
     overrun,
-    /// Method failures on well-formed frames (published as passthrough).
+    /// Method failures on well-formed frames (published as passthrough), panics included.
     method_errors,
+    /// Panics caught in a frame's decode, method or encode (also counted in method_errors).
+    panics,
+    /// Stream workers restarted after a panic outside the frame's work; a frame in hand
+    /// then is counted in method_errors (and not published).
+    worker_restarts,
     /// zenoh put failures.
     publish_errors,
     /// Published frames where at least one tile stopped at the deadline.

@@ -55,6 +55,8 @@ pub(crate) struct Worker {
     pub primary: Arc<dyn Denoiser>,
     pub fallback: Option<Arc<dyn Denoiser>>,
     pub gid: [u8; 16],
+    /// A frame was taken from the queue and is not yet accounted for (set by `run`).
+    pub in_hand: std::sync::atomic::AtomicBool,
 }
 
 /// Logs at most one warning per second per stream, counting the ones it swallowed.
@@ -119,6 +121,18 @@ fn process(
     let attachment = inc.attachment.as_ref().map(|a| a.to_bytes());
     let decoded = {
         let _s = tracing::debug_span!("decode", bytes = payload.len()).entered();
+        // The size cap from the header, before decoding copies the point data.
+        let declared = codec
+            .declared_points(&payload)
+            .map_err(FrameError::Malformed)?;
+        if declared > path.max_points {
+            return Err(FrameError::Malformed(gpcd_core::error::Error::Frame(
+                format!(
+                    "frame declares {declared} points, over the stream's max_points {}",
+                    path.max_points
+                ),
+            )));
+        }
         let frame = codec
             .decode(&Received {
                 key: &inc.key,
@@ -171,7 +185,7 @@ struct State {
 
 impl Worker {
     /// Runs until the queue is closed and drained.
-    pub async fn run(self) {
+    pub async fn run(self: Arc<Self>) {
         let mut st = State {
             degrader: Degrader::new(
                 self.cfg.degrade.clone(),
@@ -209,7 +223,9 @@ impl Worker {
             let Some(inc) = next else { break };
             st.cadence.arrived(inc.arrived);
             st.last_bytes = inc.payload.len();
+            self.in_hand.store(true, Ordering::SeqCst);
             self.handle(inc, &mut st).await;
+            self.in_hand.store(false, Ordering::SeqCst);
         }
         tracing::debug!(stream = self.cfg.name, "worker drained");
     }
@@ -327,13 +343,24 @@ impl Worker {
             let inc = inc.clone();
             let (codec, max_points) = (self.codec, self.cfg.max_points);
             let span = span.clone();
+            let stats = self.stats.clone();
             self.pool.spawn(move || {
                 let path = FramePath {
                     denoiser: denoiser.as_ref(),
                     engine,
                     max_points,
                 };
-                let r = span.in_scope(|| process(&inc, codec, &path));
+                // A panic in decode, method or encode fails this frame only.
+                let r = span.in_scope(|| {
+                    gpcd_core::util::guard::catch(|| process(&inc, codec, &path)).unwrap_or_else(
+                        |msg| {
+                            stats.c.panics.fetch_add(1, Ordering::Relaxed);
+                            Err(FrameError::Method(gpcd_core::error::Error::Other(format!(
+                                "panicked: {msg}"
+                            ))))
+                        },
+                    )
+                });
                 drop(guard);
                 let _ = tx.send(r);
             });
@@ -450,6 +477,56 @@ impl Worker {
     }
 }
 
+/// Aborts the task when dropped (a supervisor that is itself aborted takes its task along).
+struct AbortOnDrop(tokio::task::JoinHandle<()>);
+
+impl Drop for AbortOnDrop {
+    fn drop(&mut self) {
+        self.0.abort();
+    }
+}
+
+/// Runs `start()` as a task until it returns, starting it again each time it panics;
+/// `restarted(message)` is called for every panic. Aborting the supervisor aborts the task.
+pub(crate) async fn supervise<F, Fut>(start: F, restarted: impl Fn(String))
+where
+    F: Fn() -> Fut,
+    Fut: std::future::Future<Output = ()> + Send + 'static,
+{
+    loop {
+        let mut task = AbortOnDrop(tokio::spawn(start()));
+        match (&mut task.0).await {
+            Ok(()) => return,
+            Err(e) if e.is_panic() => {
+                restarted(gpcd_core::util::guard::message(e.into_panic().as_ref()))
+            }
+            Err(_) => return,
+        }
+    }
+}
+
+/// [`supervise`] for a stream worker: a panic outside the frame's compute job (which has its
+/// own catch) restarts the worker with fresh state; a frame in hand then counts as a method
+/// error.
+pub(crate) async fn supervise_worker(worker: Arc<Worker>) {
+    let w = worker.clone();
+    supervise(
+        move || w.clone().run(),
+        |msg| {
+            let c = &worker.stats.c;
+            c.worker_restarts.fetch_add(1, Ordering::Relaxed);
+            if worker.in_hand.swap(false, Ordering::SeqCst) {
+                c.method_errors.fetch_add(1, Ordering::Relaxed);
+            }
+            tracing::error!(
+                stream = worker.cfg.name,
+                "stream worker panicked ({msg}); restarted"
+            );
+        },
+    )
+    .await
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -483,8 +560,36 @@ mod tests {
         Frame::from_cloud(&gpcd_core::geometry::PointCloud::new(pts), seq, 0, "t").unwrap()
     }
 
-    #[test]
-    fn a_stuck_method_never_blocks_the_stream() {
+    /// A method that panics on every patch (a bug in a model).
+    struct Panicking;
+    impl Denoiser for Panicking {
+        fn name(&self) -> &str {
+            "panicking"
+        }
+        fn denoise_patch(
+            &self,
+            _: &mut Patch<'_>,
+            _: &StepControl,
+        ) -> gpcd_core::Result<PatchReport> {
+            panic!("model bug")
+        }
+    }
+
+    type Outputs = Arc<Mutex<Vec<(Instant, Vec<u8>)>>>;
+
+    /// Runs a native stream "t/in" → "t/out" with `method` on one compute thread inside a
+    /// fresh runtime and loopback-less zenoh session: pushes `frames` 100 ms apart, closes
+    /// the queue, waits for the worker (supervised, as the daemon runs it) and returns the
+    /// counters, what was sent (time, bytes) and what came out.
+    fn run_stream(
+        cfg: StreamConfig,
+        method: Arc<dyn Denoiser>,
+        frames: u64,
+    ) -> (
+        crate::stats::CounterSnapshot,
+        Vec<(Instant, Vec<u8>)>,
+        Vec<(Instant, Vec<u8>)>,
+    ) {
         let rt = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(2)
             .enable_all()
@@ -496,7 +601,6 @@ mod tests {
                 .unwrap();
             zc.insert_json5("listen/endpoints", "[]").unwrap();
             let z = zenoh::open(zc).await.unwrap();
-            type Outputs = Arc<Mutex<Vec<(Instant, Vec<u8>)>>>;
             let got: Outputs = Arc::default();
             let g = got.clone();
             let _sub = z
@@ -507,12 +611,6 @@ mod tests {
                 })
                 .await
                 .unwrap();
-            let cfg = StreamConfig {
-                deadline_ms: 50.0,
-                overrun_factor: 1.0,
-                queue_depth: 8,
-                ..StreamConfig::native("s", "t/in", "t/out")
-            };
             let stats = Arc::new(StreamStats::default());
             let queue = Arc::new(LatestQueue::new(8));
             let w = Worker {
@@ -528,13 +626,14 @@ mod tests {
                 ),
                 warmer: Default::default(),
                 codec: crate::WireEncoding::Native.codec(),
-                primary: Arc::new(Stuck { ms: 1500 }),
+                primary: method,
                 fallback: None,
                 gid: [0; 16],
+                in_hand: Default::default(),
             };
-            let worker = tokio::spawn(w.run());
+            let worker = tokio::spawn(supervise_worker(Arc::new(w)));
             let mut sent = Vec::new();
-            for seq in 1..=4u64 {
+            for seq in 1..=frames {
                 let bytes = gpcd_core::io::frame::native::encode(&frame(seq));
                 sent.push((Instant::now(), bytes.clone()));
                 queue.push(Incoming {
@@ -548,18 +647,74 @@ mod tests {
             queue.close();
             worker.await.unwrap();
             tokio::time::sleep(Duration::from_millis(200)).await;
-            let c = stats.c.snapshot();
-            // Frame 1 overran the 50 ms limit; frames 2–4 found the pool still busy. Each was
-            // passed through at once instead of waiting 1.5 s for the stuck computation.
-            assert_eq!((c.overrun, c.passthrough, c.published), (4, 4, 4), "{c:?}");
-            let got = got.lock().unwrap();
-            assert_eq!(got.len(), 4);
-            for ((t_out, out), (t_in, inp)) in got.iter().zip(&sent) {
-                assert_eq!(out, inp, "passthrough is the input, byte for byte");
-                assert!(*t_out - *t_in < Duration::from_millis(1000));
-            }
-            assert!(c.degraded >= 1, "an overrun steps the ladder down: {c:?}");
-        });
+            let got = got.lock().unwrap().clone();
+            (stats.c.snapshot(), sent, got)
+        })
+    }
+
+    #[test]
+    fn a_stuck_method_never_blocks_the_stream() {
+        let cfg = StreamConfig {
+            deadline_ms: 50.0,
+            overrun_factor: 1.0,
+            queue_depth: 8,
+            ..StreamConfig::native("s", "t/in", "t/out")
+        };
+        let (c, sent, got) = run_stream(cfg, Arc::new(Stuck { ms: 1500 }), 4);
+        // Frame 1 overran the 50 ms limit; frames 2–4 found the pool still busy. Each was
+        // passed through at once instead of waiting 1.5 s for the stuck computation.
+        assert_eq!((c.overrun, c.passthrough, c.published), (4, 4, 4), "{c:?}");
+        assert_eq!(got.len(), 4);
+        for ((t_out, out), (t_in, inp)) in got.iter().zip(&sent) {
+            assert_eq!(out, inp, "passthrough is the input, byte for byte");
+            assert!(*t_out - *t_in < Duration::from_millis(1000));
+        }
+        assert!(c.degraded >= 1, "an overrun steps the ladder down: {c:?}");
+    }
+
+    #[test]
+    fn a_panicking_method_fails_its_frames_and_the_stream_goes_on() {
+        let cfg = StreamConfig {
+            deadline_ms: 2000.0,
+            queue_depth: 8,
+            ..StreamConfig::native("s", "t/in", "t/out")
+        };
+        // Without the catch the first panic would abort the whole process (rayon's default).
+        let (c, sent, got) = run_stream(cfg, Arc::new(Panicking), 3);
+        assert_eq!(
+            (c.method_errors, c.panics, c.passthrough, c.published),
+            (3, 3, 3, 3),
+            "{c:?}"
+        );
+        assert_eq!(c.worker_restarts, 0);
+        let outs: Vec<&Vec<u8>> = got.iter().map(|(_, b)| b).collect();
+        let ins: Vec<&Vec<u8>> = sent.iter().map(|(_, b)| b).collect();
+        assert_eq!(outs, ins, "each failed frame is published unchanged");
+    }
+
+    #[test]
+    fn a_panicking_task_is_restarted_until_it_finishes() {
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .enable_all()
+            .build()
+            .unwrap();
+        let runs = Arc::new(std::sync::atomic::AtomicU32::new(0));
+        let seen = Arc::new(Mutex::new(Vec::new()));
+        let (r, s) = (runs.clone(), seen.clone());
+        rt.block_on(supervise(
+            move || {
+                let r = r.clone();
+                async move {
+                    if r.fetch_add(1, Ordering::SeqCst) < 2 {
+                        panic!("attempt failed");
+                    }
+                }
+            },
+            move |m| s.lock().unwrap().push(m),
+        ));
+        assert_eq!(runs.load(Ordering::SeqCst), 3);
+        assert_eq!(*seen.lock().unwrap(), vec!["attempt failed"; 2]);
     }
 
     #[test]

@@ -238,7 +238,17 @@ pub struct LasLayout {
     pub vlr_padding: Vec<u8>,
     /// The EVLRs (LAS 1.4 list, or LAS 1.3's waveform data packet record).
     pub evlrs: Vec<Evlr>,
+    /// LAZ: whether the chunk-parallel decoder may read this file. It needs a chunk table,
+    /// and it sizes buffers from that table and from the LASzip VLR's chunk size, so it is
+    /// used only when those are bounded by the file (otherwise the sequential decoder runs,
+    /// which sizes nothing from them).
+    pub laz_parallel: bool,
 }
+
+/// The most bytes one decoded LAZ chunk may take for the chunk-parallel decoder (it buffers
+/// `chunk_size × record_len` for a file's last fixed-size chunk): 64 MiB, i.e. 1M points of
+/// 67 bytes, 20× the usual 50,000-point chunks.
+const MAX_PARALLEL_CHUNK_BYTES: u64 = 64 << 20;
 
 fn malformed(path: &Path, reason: impl Into<String>) -> Error {
     Error::malformed(path, "LAS", reason)
@@ -395,8 +405,9 @@ impl LasLayout {
             vlrs,
             vlr_padding,
             evlrs: Vec::new(),
+            laz_parallel: false,
         };
-        layout.check_point_data(&mut f)?;
+        layout.laz_parallel = layout.check_point_data(&mut f)?;
         layout.evlrs = layout.read_evlrs(&mut f)?;
         Ok(layout)
     }
@@ -406,12 +417,14 @@ impl LasLayout {
         self.offset_to_points + self.n_points * self.record_len as u64
     }
 
-    fn check_point_data(&self, f: &mut File) -> Result<()> {
+    /// Checks that the point data fits the file; for LAZ, returns whether the chunk-parallel
+    /// decoder may read it ([`LasLayout::laz_parallel`]).
+    fn check_point_data(&self, f: &mut File) -> Result<bool> {
         let path = &self.path;
         if !self.compressed {
             let need = self.n_points.checked_mul(self.record_len as u64);
             match need {
-                Some(need) if self.offset_to_points + need <= self.file_len => Ok(()),
+                Some(need) if self.offset_to_points + need <= self.file_len => Ok(false),
                 _ => Err(malformed(
                     path,
                     format!(
@@ -431,8 +444,10 @@ impl LasLayout {
                     "compressed point format bit set but no LASzip VLR",
                 ));
             };
-            if self.n_points == 0 {
-                return Ok(());
+            // An empty file may stop after the VLRs; if it has a chunk table, the decoder
+            // still reads it (a 1.2 header whose legacy count is 0 included), so check it.
+            if self.n_points == 0 && self.offset_to_points + 8 > self.file_len {
+                return Ok(false);
             }
             if self.offset_to_points + 8 > self.file_len {
                 return Err(malformed(
@@ -444,8 +459,20 @@ impl LasLayout {
                 .map_err(|e| Error::io(path, e))?;
             let mut b = [0u8; 8];
             f.read_exact(&mut b).map_err(|e| Error::io(path, e))?;
-            let table = i64::from_le_bytes(b);
-            // -1 (or 0) means "no chunk table written"; readers then scan the chunks.
+            // Where the decoder will look for the chunk table (laz's rule): this offset if it
+            // points past itself; otherwise (-1: the writer could not seek back) the last 8
+            // bytes of the file; otherwise there is none and the chunks are scanned.
+            let start = self.offset_to_points as i64;
+            let mut table = i64::from_le_bytes(b);
+            if table <= start {
+                f.seek(SeekFrom::End(-8))
+                    .and_then(|_| f.read_exact(&mut b))
+                    .map_err(|e| Error::io(path, e))?;
+                table = i64::from_le_bytes(b);
+                if table <= start {
+                    table = 0;
+                }
+            }
             if table > 0 && table as u64 + 8 > self.file_len {
                 return Err(malformed(
                     path,
@@ -455,11 +482,121 @@ impl LasLayout {
                     ),
                 ));
             }
-            if table > 0 {
+            let vlr = laz::LazVlr::from_buffer(laszip.data())
+                .map_err(|e| malformed(path, format!("bad LASzip VLR: {e}")))?;
+            let parallel = if table > 0 {
                 self.check_chunk_count(f, table as u64, laszip.data())?;
-            }
-            Ok(())
+                self.check_chunk_table(f, table as u64, &vlr)?
+            } else {
+                false
+            };
+            let end = if table > 0 {
+                table as u64
+            } else {
+                self.file_len
+            };
+            self.check_layer_sizes(f, &vlr, end)?;
+            Ok(parallel)
         }
+    }
+
+    /// The chunk table's entries (its count already checked): byte counts within the point
+    /// data, variable point counts within the file's points. Returns whether the parallel
+    /// decoder's buffers stay bounded ([`MAX_PARALLEL_CHUNK_BYTES`]).
+    fn check_chunk_table(&self, f: &mut File, table: u64, vlr: &laz::LazVlr) -> Result<bool> {
+        let path = &self.path;
+        let bad = |r: String| malformed(path, format!("corrupt LAZ chunk table: {r}"));
+        f.seek(SeekFrom::Start(self.offset_to_points))
+            .map_err(|e| Error::io(path, e))?;
+        let entries = laz::laszip::ChunkTable::read_from(&mut *f, vlr)
+            .map_err(|e| bad(format!("unreadable ({e})")))?;
+        let entries = entries.as_ref();
+        let data_bytes = table - (self.offset_to_points + 8);
+        let bytes: u64 = entries
+            .iter()
+            .map(|e| e.byte_count)
+            .fold(0, u64::saturating_add);
+        if bytes > data_bytes {
+            return Err(bad(format!(
+                "its chunks add up to {bytes} bytes, but the point data has {data_bytes}"
+            )));
+        }
+        let record = u64::from(self.record_len);
+        if vlr.uses_variable_size_chunks() {
+            let points: u64 = entries
+                .iter()
+                .map(|e| e.point_count)
+                .fold(0, u64::saturating_add);
+            if points > self.n_points {
+                return Err(bad(format!(
+                    "its chunks add up to {points} points, but the header has {}",
+                    self.n_points
+                )));
+            }
+            Ok(true)
+        } else {
+            Ok(u64::from(vlr.chunk_size()) * record <= MAX_PARALLEL_CHUNK_BYTES)
+        }
+    }
+
+    /// Layered LAZ (point formats 6–10, item versions 3 and 4): every chunk starts with its
+    /// first point raw, the chunk's point count and one byte size per layer, and the decoder
+    /// sizes a buffer from each layer size before reading it. So walk the chunks (each one's
+    /// header says where the next begins) and refuse layer sizes that run past `end` (the
+    /// chunk table, or the end of the file): a 5 KB file claiming a 4 GiB layer would abort
+    /// the process inside the decoder.
+    fn check_layer_sizes(&self, f: &mut File, vlr: &laz::LazVlr, end: u64) -> Result<()> {
+        let path = &self.path;
+        let bad = |r: String| malformed(path, format!("corrupt LAZ chunk: {r}"));
+        let mut raw = 0u64;
+        let mut layers = 0u64;
+        // The bytes the decoder reads raw for each item's first point and its layer count,
+        // by item type (the VLR's own item sizes are not what the decoder goes by).
+        for item in vlr.items() {
+            use laz::LazItemType as T;
+            let (bytes, n) = match item.item_type() {
+                T::Point14 => (30, 9),
+                T::RGB14 => (6, 1),
+                T::RGBNIR14 => (8, 2),
+                T::WavePacket14 => (29, 1),
+                T::Byte14(n) => (u64::from(n), u64::from(n)),
+                // Items of LAS ≤ 1.3 are not layered: nothing is sized from the data.
+                _ => return Ok(()),
+            };
+            raw += bytes;
+            layers += n;
+        }
+        let mut at = self.offset_to_points + 8;
+        let mut points = 0u64;
+        let mut sizes = vec![0u8; 4 + 4 * layers as usize];
+        let mut chunk = 0u64;
+        while points < self.n_points {
+            let head_end = at + raw + sizes.len() as u64;
+            if head_end > end {
+                return Err(bad(format!(
+                    "chunk {chunk}'s header (bytes {at}..{head_end}) runs past byte {end}"
+                )));
+            }
+            f.seek(SeekFrom::Start(at + raw))
+                .and_then(|_| f.read_exact(&mut sizes))
+                .map_err(|e| Error::io(path, e))?;
+            let count = u32::from_le_bytes([sizes[0], sizes[1], sizes[2], sizes[3]]);
+            let body: u64 = sizes[4..]
+                .chunks_exact(4)
+                .map(|b| u64::from(u32::from_le_bytes([b[0], b[1], b[2], b[3]])))
+                .sum();
+            if count == 0 || head_end + body > end {
+                return Err(bad(format!(
+                    "chunk {chunk} at byte {at} claims {count} points in {body} bytes of layers, \
+                     but only {} bytes are left",
+                    end - head_end
+                )));
+            }
+            points += u64::from(count);
+            at = head_end + body;
+            chunk += 1;
+        }
+        Ok(())
     }
 
     /// The chunk table's chunk count must be one the file can hold: at most one chunk per
@@ -481,7 +618,13 @@ impl LasLayout {
                 most = most.min(self.n_points.div_ceil(u64::from(chunk_size)) + 1);
             }
         }
-        if count == 0 || count > most {
+        // No points: an empty table, or one empty chunk.
+        let (least, most) = if self.n_points == 0 {
+            (0, 1)
+        } else {
+            (1, most)
+        };
+        if count < least || count > most {
             return Err(malformed(
                 path,
                 format!(

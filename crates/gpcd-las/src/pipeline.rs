@@ -430,22 +430,15 @@ fn las_err(path: &Path, e: impl std::fmt::Display) -> Error {
     Error::malformed(path, "LAS", e.to_string())
 }
 
-/// Runs `f` and turns a panic inside a third-party decoder into an error.
+/// Runs `f` and turns a panic inside a third-party decoder into an error (without the
+/// default "panicked at" print: [`gpcd_core::util::guard::catch`]).
 fn guarded<T>(path: &Path, what: &str, f: impl FnOnce() -> Result<T>) -> Result<T> {
-    match std::panic::catch_unwind(std::panic::AssertUnwindSafe(f)) {
-        Ok(r) => r,
-        Err(p) => {
-            let msg = p
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| p.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown panic".into());
-            Err(las_err(
-                path,
-                format!("corrupt {what}: decoder failed ({msg})"),
-            ))
-        }
-    }
+    gpcd_core::util::guard::catch(f).unwrap_or_else(|msg| {
+        Err(las_err(
+            path,
+            format!("corrupt {what}: decoder failed ({msg})"),
+        ))
+    })
 }
 
 /// Streams the raw records of `layout` in chunks of at most `chunk` points:
@@ -457,15 +450,9 @@ fn for_each_chunk(
 ) -> Result<()> {
     let path = &layout.path;
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
-    let parallel = layout.compressed && {
-        // Parallel LAZ decoding needs the chunk table; without one, decode sequentially.
-        let mut f2 = File::open(path).map_err(|e| Error::io(path, e))?;
-        let mut b = [0u8; 8];
-        f2.seek(SeekFrom::Start(layout.offset_to_points))
-            .and_then(|_| f2.read_exact(&mut b))
-            .map(|_| i64::from_le_bytes(b) > 0)
-            .unwrap_or(false)
-    };
+    // Parallel LAZ decoding needs a chunk table whose sizes the file bounds (checked when
+    // the layout was read); otherwise decode sequentially.
+    let parallel = layout.compressed && layout.laz_parallel;
     let opts = las::ReaderOptions::default().with_laz_parallelism(if parallel {
         las::LazParallelism::Yes
     } else {
@@ -616,14 +603,7 @@ pub fn clean_file(
     let layout = LasLayout::open(input)?;
     let units = crate::crs::Units::of(&layout);
     let scale = FileScale::new(&units, opts, input)?;
-    if let (Ok(a), Ok(b)) = (input.canonicalize(), output.canonicalize())
-        && a == b
-    {
-        return Err(Error::invalid(
-            "output",
-            format!("{} would overwrite the input", output.display()),
-        ));
-    }
+    gpcd_core::io::atomic::refuse_input_as_output(input, output)?;
     if let Some(parent) = output.parent().filter(|p| !p.as_os_str().is_empty())
         && !parent.is_dir()
     {

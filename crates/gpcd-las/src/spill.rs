@@ -8,6 +8,7 @@
 //! ([`RES_WRITTEN`], [`RES_NOISE`]).
 
 use gpcd_core::error::{Error, Result};
+use gpcd_core::util::unique::random_suffix;
 use std::fs::{File, OpenOptions};
 use std::io::{BufReader, BufWriter, Read, Write};
 use std::os::unix::fs::FileExt;
@@ -256,16 +257,32 @@ impl ResultReader {
 pub struct Scratch {
     dir: PathBuf,
     next: AtomicU64,
+    /// Removed by the binary's signal handler if the process is interrupted.
+    _registered: gpcd_core::util::cleanup::Registered,
 }
 
 impl Scratch {
-    /// Creates a fresh hidden folder under `parent`.
+    /// Creates a fresh hidden folder under `parent` (created if missing): a random name,
+    /// made with `create_dir` so an existing folder or symlink of that name is never
+    /// reused, and private to the user on unix (mode 0700).
     pub fn new(parent: &Path) -> Result<Self> {
-        static SEQ: AtomicU64 = AtomicU64::new(0);
-        let n = SEQ.fetch_add(1, Ordering::Relaxed);
-        let dir = parent.join(format!(".gpcd-clean-{}-{n}", std::process::id()));
-        std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, e))?;
+        std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
+        let mut attempt = 0;
+        let dir = loop {
+            let dir = parent.join(format!(".gpcd-clean-{}", random_suffix()));
+            let mut b = std::fs::DirBuilder::new();
+            #[cfg(unix)]
+            std::os::unix::fs::DirBuilderExt::mode(&mut b, 0o700);
+            match b.create(&dir) {
+                Ok(()) => break dir,
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && attempt < 8 => {
+                    attempt += 1;
+                }
+                Err(e) => return Err(Error::io(&dir, e)),
+            }
+        };
         Ok(Scratch {
+            _registered: gpcd_core::util::cleanup::register(&dir),
             dir,
             next: AtomicU64::new(0),
         })

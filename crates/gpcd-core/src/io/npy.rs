@@ -110,6 +110,9 @@ fn parse_header(data: &[u8]) -> std::result::Result<Header, String> {
     })
 }
 
+/// The most columns (x, y, z and attributes) a cloud file may have.
+const MAX_COLUMNS: usize = 4096;
+
 /// Parses a `.npy` file's bytes; `path` is only used in error messages.
 pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
     let bad = |reason: String| Error::malformed(path, FORMAT, reason);
@@ -123,6 +126,12 @@ pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
             )));
         }
     };
+    // Each column becomes an attribute; `(0, C)` needs no bytes, so C is bounded on its own.
+    if c > MAX_COLUMNS {
+        return Err(bad(format!(
+            "shape ({n}, {c}): more than {MAX_COLUMNS} columns is not a point cloud"
+        )));
+    }
     let size = h.dt.size();
     let need = n.checked_mul(c).and_then(|v| v.checked_mul(size));
     let avail = data.len() - h.data_start;
@@ -312,6 +321,12 @@ mod tests {
                 "only 24 present",
             ),
             (npy(1, "<f4", false, "[2, 3]", &body), "not a tuple"),
+            // No rows, so no bytes needed, but each column would be an attribute.
+            (npy(1, "<f4", false, "(0, 600000000)", &[]), "columns"),
+            (
+                npy(1, "<f4", false, "(0, 4611686018427387904)", &[]),
+                "columns",
+            ),
         ] {
             let e = parse(&f, p()).unwrap_err().to_string();
             assert!(e.contains(want), "{e} (wanted {want})");

@@ -423,7 +423,10 @@ fn parse(data: &[u8], path: &Path, want_faces: bool) -> Result<Parsed> {
             .collect();
         let mut tris: Vec<[u32; 3]> = Vec::with_capacity(if is_face { el.count } else { 0 });
         let mut poly: Vec<i64> = Vec::new();
-        for r in 0..el.count {
+        // An element without properties has empty records: nothing to read, however many
+        // the header declares (looping over them would take forever for a count near 2^64).
+        let records = if el.props.is_empty() { 0 } else { el.count };
+        for r in 0..records {
             let ctx =
                 |src: &Body, e: String| bad(format!("{}: {} {r}: {e}", src.position(), el.name));
             src.begin_record().map_err(|e| ctx(&src, e))?;
@@ -803,5 +806,31 @@ property float y\nproperty float z\nelement face 1\nproperty list uint int verte
         f.extend_from_slice(&u32::MAX.to_le_bytes());
         let e = parse_mesh(&f, p()).unwrap_err().to_string();
         assert!(e.contains("ends early"), "{e}");
+    }
+
+    #[test]
+    fn elements_without_properties_take_no_time() {
+        // 2^64 − 1 empty records before the vertices: no bytes to read, so no loop either.
+        for fmt in ["binary_little_endian", "binary_big_endian", "ascii"] {
+            let mut f = format!(
+                "ply\nformat {fmt} 1.0\nelement junk 18446744073709551615\nelement vertex 1\n\
+property float x\nproperty float y\nproperty float z\nend_header\n"
+            )
+            .into_bytes();
+            if fmt == "ascii" {
+                f.extend_from_slice(b"1 2 3\n");
+            } else {
+                let big = fmt == "binary_big_endian";
+                for v in [1.0f32, 2.0, 3.0] {
+                    f.extend(if big {
+                        v.to_be_bytes()
+                    } else {
+                        v.to_le_bytes()
+                    });
+                }
+            }
+            let c = parse_cloud(&f, p()).unwrap();
+            assert_eq!(c.xyz, vec![[1.0, 2.0, 3.0]], "{fmt}");
+        }
     }
 }

@@ -131,10 +131,16 @@ struct NestedNn {
 impl NestedNn {
     /// Calls `visit(k, nn)` for every prefix size `ends[k]` (ascending), with `nn[i]` the
     /// squared NN distance of point i among the first `ends[k]` points (∞ for a lone point).
-    fn run(&mut self, pts: &[Point3], ends: &[usize], mut visit: impl FnMut(usize, &[f32])) {
+    fn run(&mut self, pts: &[Point3], ends: &[usize], visit: &mut dyn FnMut(usize, &[f32])) {
         let Some(&n) = ends.last() else { return };
         debug_assert!(ends.windows(2).all(|w| w[0] <= w[1]) && n <= pts.len());
         if n > BRUTE_FORCE_MAX {
+            // Exact duplicates pile up in one k-d tree leaf, which every query then scans
+            // (a ball of 2,500 copies cost 6 M distances per prefix): give each copy its
+            // NN of 0 directly and search among the distinct positions only.
+            if let Some(d) = Duplicates::find(&pts[..n]) {
+                return d.run(pts, ends, visit);
+            }
             for (k, &e) in ends.iter().enumerate() {
                 let nb = knn_self(&pts[..e], 1, false);
                 visit(k, &nb.dist2);
@@ -196,6 +202,65 @@ impl NestedNn {
     }
 }
 
+/// The exact duplicates among a list of points (same coordinates, bit for bit).
+struct Duplicates {
+    /// Indices of the first copy of every distinct position, ascending.
+    distinct: Vec<usize>,
+    /// Per point, the smallest index of another copy of it (`usize::MAX` when unique).
+    partner: Vec<usize>,
+}
+
+impl Duplicates {
+    /// `None` when every point is distinct.
+    fn find(pts: &[Point3]) -> Option<Duplicates> {
+        let key = |i: usize| pts[i].map(f32::to_bits);
+        let mut order: Vec<usize> = (0..pts.len()).collect();
+        order.sort_unstable_by_key(|&i| (key(i), i));
+        let mut partner = vec![usize::MAX; pts.len()];
+        let mut any = false;
+        for group in order.chunk_by(|&a, &b| key(a) == key(b)) {
+            if let [first, second, ..] = *group {
+                any = true;
+                partner[first] = second;
+                for &i in &group[1..] {
+                    partner[i] = first;
+                }
+            }
+        }
+        any.then(|| Duplicates {
+            distinct: (0..pts.len()).filter(|&i| partner[i] > i).collect(),
+            partner,
+        })
+    }
+
+    /// [`NestedNn::run`] over `pts` through the distinct positions: a point with another copy
+    /// inside the prefix has NN 0; the others take their NN among the prefix's distinct points.
+    fn run(&self, pts: &[Point3], ends: &[usize], visit: &mut dyn FnMut(usize, &[f32])) {
+        let distinct_pts: Vec<Point3> = self.distinct.iter().map(|&i| pts[i]).collect();
+        let distinct_ends: Vec<usize> = ends
+            .iter()
+            .map(|&e| self.distinct.partition_point(|&i| i < e))
+            .collect();
+        let mut rank = vec![usize::MAX; self.partner.len()];
+        for (r, &i) in self.distinct.iter().enumerate() {
+            rank[i] = r;
+        }
+        let mut full = Vec::new();
+        NestedNn::default().run(&distinct_pts, &distinct_ends, &mut |k, nn| {
+            let e = ends[k];
+            full.clear();
+            full.extend((0..e).map(|i| {
+                if self.partner[i] < e {
+                    0.0
+                } else {
+                    nn[rank[i]]
+                }
+            }));
+            visit(k, &full);
+        });
+    }
+}
+
 /// The cells of one seed's row: ball k has `ng[k]` GT and `npr[k]` predicted points.
 /// `order` lists the ball indices by ascending p (hence ascending sizes).
 fn seed_row(
@@ -230,12 +295,12 @@ fn seed_row(
     s.clutter.resize(row.len(), 0.0);
     let ends: Vec<usize> = live.iter().map(|&k| ng[k]).collect();
     let d_hat = &mut s.d_hat;
-    s.nn.run(&s.gt, &ends, |li, nn| {
+    s.nn.run(&s.gt, &ends, &mut |li, nn| {
         d_hat[live[li]] = nn.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / nn.len() as f64;
     });
     let ends: Vec<usize> = live.iter().map(|&k| npr[k]).collect();
     let (d_hat, clutter) = (&s.d_hat, &mut s.clutter);
-    s.nn.run(&s.pred, &ends, |li, nn| {
+    s.nn.run(&s.pred, &ends, &mut |li, nn| {
         let dh = d_hat[live[li]];
         clutter[live[li]] = nn
             .iter()
@@ -469,6 +534,36 @@ mod tests {
         assert_eq!(got.skipped, skipped);
         assert_eq!(got.balls, 100 * 4);
         assert_eq!(got.degenerate, 0);
+    }
+
+    #[test]
+    fn exact_duplicates_match_the_reference_and_stay_fast() {
+        // GT and prediction piled on a few positions near GT point 0 (more copies in one ball
+        // than the brute-force limit), plus copies spread over the sphere: the duplicate path.
+        let mesh = icosphere(1.0, 2);
+        let gt = poisson_disk(&mesh, 400, 1).unwrap();
+        let piles = [gt[0], gt[1], [gt[0][0] + 0.01, gt[0][1], gt[0][2]]];
+        let mut pred: Vec<Point3> = (0..3 * BRUTE_FORCE_MAX / 2).map(|i| piles[i % 3]).collect();
+        pred.extend(gt.iter().flat_map(|&p| [p, p]));
+        let mut gt_dup = gt.clone();
+        gt_dup.extend((0..BRUTE_FORCE_MAX + 10).map(|i| piles[i % 2]));
+        let cfg = UniformityConfig::default();
+        for (pred, gt) in [(&pred, &gt), (&pred, &gt_dup), (&gt_dup, &gt_dup)] {
+            let got = uniformity(pred, gt, &cfg).unwrap();
+            let (uni, skipped) = reference(pred, gt, &cfg);
+            assert!(
+                (got.uni - uni).abs() < 1e-9 * uni.abs().max(1.0)
+                    || (got.uni.is_nan() && uni.is_nan()),
+                "{} vs {uni}",
+                got.uni
+            );
+            assert_eq!(got.skipped, skipped);
+        }
+        // Two positions, 5,000 copies (the case: 25 s before). Not a timing
+        // assertion; a return at all is the check, under the test harness's time.
+        let two: Vec<Point3> = (0..5000).map(|i| piles[i % 2]).collect();
+        let r = uniformity(&two, &two, &cfg).unwrap();
+        assert_eq!(r.balls, cfg.seeds_for(5000) * 4);
     }
 
     #[test]

@@ -53,6 +53,43 @@ pub fn encode(f: &Frame) -> Vec<u8> {
     out
 }
 
+/// The fixed start of a native frame, up to its size.
+struct Head {
+    flags: u16,
+    seq: u64,
+    stamp_ns: i64,
+    height: u32,
+    width: u32,
+}
+
+impl Head {
+    fn read(c: &mut Cursor<'_>) -> Result<Head> {
+        if c.take(4, "magic")? != MAGIC {
+            return Err(Error::Frame("not a native gpcd frame (bad magic)".into()));
+        }
+        let version = c.u16("version")?;
+        if version != VERSION {
+            return Err(Error::Frame(format!(
+                "unsupported native frame version {version}"
+            )));
+        }
+        Ok(Head {
+            flags: c.u16("flags")?,
+            seq: c.u64("seq")?,
+            stamp_ns: c.u64("stamp")? as i64,
+            height: c.u32("height")?,
+            width: c.u32("width")?,
+        })
+    }
+}
+
+/// The number of points (height × width) a native frame declares, read from its first 32
+/// bytes without decoding (or copying) the rest: for size caps applied before the copy.
+pub fn declared_points(bytes: &[u8]) -> Result<u64> {
+    let h = Head::read(&mut Cursor { b: bytes, at: 0 })?;
+    Ok(h.height as u64 * h.width as u64)
+}
+
 struct Cursor<'a> {
     b: &'a [u8],
     at: usize,
@@ -104,20 +141,13 @@ impl<'a> Cursor<'a> {
 /// Decodes and validates a native frame.
 pub fn decode(bytes: &[u8]) -> Result<Frame> {
     let mut c = Cursor { b: bytes, at: 0 };
-    if c.take(4, "magic")? != MAGIC {
-        return Err(Error::Frame("not a native gpcd frame (bad magic)".into()));
-    }
-    let version = c.u16("version")?;
-    if version != VERSION {
-        return Err(Error::Frame(format!(
-            "unsupported native frame version {version}"
-        )));
-    }
-    let flags = c.u16("flags")?;
-    let seq = c.u64("seq")?;
-    let stamp_ns = c.u64("stamp")? as i64;
-    let height = c.u32("height")?;
-    let width = c.u32("width")?;
+    let Head {
+        flags,
+        seq,
+        stamp_ns,
+        height,
+        width,
+    } = Head::read(&mut c)?;
     let point_step = c.u32("point_step")?;
     let row_step = c.u32("row_step")?;
     let id_len = c.u16("frame_id length")? as usize;

@@ -90,41 +90,74 @@ pub fn encode(frame: &Frame) -> Result<Vec<u8>> {
     Ok(w.out)
 }
 
+/// A PointCloud2 message up to its size: header, height and width.
+struct Head {
+    sec: i32,
+    nanosec: u32,
+    frame_id: String,
+    height: u32,
+    width: u32,
+}
+
+impl Head {
+    /// Reads the encapsulation and the message up to `width`; returns the reader there.
+    fn read(bytes: &[u8]) -> Result<(Reader<'_>, Head)> {
+        if bytes.len() < 4 {
+            return Err(Error::Frame(format!(
+                "CDR payload of {} bytes has no encapsulation header",
+                bytes.len()
+            )));
+        }
+        let big = match (bytes[0], bytes[1]) {
+            (0, 1) => false,
+            (0, 0) => true,
+            (a, b) => {
+                return Err(Error::Frame(format!(
+                    "unsupported CDR encapsulation {a:02x} {b:02x} (want 00 01 or 00 00)"
+                )));
+            }
+        };
+        let mut r = Reader {
+            b: &bytes[4..],
+            at: 0,
+            big,
+        };
+        let sec = r.u32("header.stamp.sec")? as i32;
+        let nanosec = r.u32("header.stamp.nanosec")?;
+        if nanosec >= 1_000_000_000 {
+            return Err(Error::Frame(format!(
+                "header.stamp.nanosec {nanosec} is not below 1e9"
+            )));
+        }
+        let frame_id = r.string("header.frame_id")?;
+        let height = r.u32("height")?;
+        let width = r.u32("width")?;
+        Ok((
+            r,
+            Head {
+                sec,
+                nanosec,
+                frame_id,
+                height,
+                width,
+            },
+        ))
+    }
+}
+
+/// The number of points (height × width) a PointCloud2 CDR payload declares, read from its
+/// header without decoding (or copying) the point data: for size caps applied before the copy.
+pub fn declared_points(bytes: &[u8]) -> Result<u64> {
+    let (_, h) = Head::read(bytes)?;
+    Ok(h.height as u64 * h.width as u64)
+}
+
 /// Deserialises a PointCloud2 CDR payload (either byte order) into a validated [`Frame`]
 /// (`seq` = 0: the sequence number travels in the [`Attachment`]). The point data is copied
 /// once. Up to 3 trailing bytes (end-of-message alignment padding some writers add) are
 /// accepted; anything longer is an error.
 pub fn decode(bytes: &[u8]) -> Result<Frame> {
-    if bytes.len() < 4 {
-        return Err(Error::Frame(format!(
-            "CDR payload of {} bytes has no encapsulation header",
-            bytes.len()
-        )));
-    }
-    let big = match (bytes[0], bytes[1]) {
-        (0, 1) => false,
-        (0, 0) => true,
-        (a, b) => {
-            return Err(Error::Frame(format!(
-                "unsupported CDR encapsulation {a:02x} {b:02x} (want 00 01 or 00 00)"
-            )));
-        }
-    };
-    let mut r = Reader {
-        b: &bytes[4..],
-        at: 0,
-        big,
-    };
-    let sec = r.u32("header.stamp.sec")? as i32;
-    let nanosec = r.u32("header.stamp.nanosec")?;
-    if nanosec >= 1_000_000_000 {
-        return Err(Error::Frame(format!(
-            "header.stamp.nanosec {nanosec} is not below 1e9"
-        )));
-    }
-    let frame_id = r.string("header.frame_id")?;
-    let height = r.u32("height")?;
-    let width = r.u32("width")?;
+    let (mut r, head) = Head::read(bytes)?;
     let nf = r.u32("fields length")?;
     if nf > MAX_FIELDS || nf as usize > r.left() / MIN_FIELD_BYTES {
         return Err(Error::Frame(format!(
@@ -164,10 +197,10 @@ pub fn decode(bytes: &[u8]) -> Result<Frame> {
     }
     let f = Frame {
         seq: 0,
-        stamp_ns: sec as i64 * 1_000_000_000 + nanosec as i64,
-        frame_id,
-        height,
-        width,
+        stamp_ns: head.sec as i64 * 1_000_000_000 + head.nanosec as i64,
+        frame_id: head.frame_id,
+        height: head.height,
+        width: head.width,
         fields,
         is_bigendian,
         point_step,
@@ -344,10 +377,12 @@ impl TopicKey {
         )
     }
 
-    /// The key expression to subscribe with: any type and hash (`<domain>/<topic>/*/*`),
-    /// so Humble and Jazzy publishers are both accepted.
+    /// The key expression to subscribe with: this key's type exactly, any hash
+    /// (`<domain>/<topic>/<type>/*`), so Humble and Jazzy publishers of the type are both
+    /// accepted and samples of any other type on the same topic never reach the subscriber
+    /// (where they could evict good frames from a latest-wins queue).
     pub fn subscribe_expr(&self) -> String {
-        format!("{}/{}/*/*", self.domain, self.topic)
+        format!("{}/{}/{}/*", self.domain, self.topic, self.type_name)
     }
 
     /// Parses a concrete key expression (no wildcards) into its parts.
@@ -666,7 +701,10 @@ mod tests {
             "0/points_raw/sensor_msgs::msg::dds_::PointCloud2_/\
              RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5"
         );
-        assert_eq!(k.subscribe_expr(), "0/points_raw/*/*");
+        assert_eq!(
+            k.subscribe_expr(),
+            "0/points_raw/sensor_msgs::msg::dds_::PointCloud2_/*"
+        );
         assert_eq!(TopicKey::parse(&k.key_expr()).unwrap(), k);
         let h = TopicKey::pointcloud2(42, "/robot1/lidar/points/")
             .unwrap()

@@ -85,6 +85,10 @@ pub trait FrameCodec: Send + Sync {
     /// (the rmw_zenoh sequence number) refines the frame's.
     fn decode(&self, msg: &Received<'_>) -> Result<Frame>;
 
+    /// The points (height × width) a payload declares, read from its header only: lets a
+    /// receiver refuse an oversized frame before decoding copies its data.
+    fn declared_points(&self, payload: &[u8]) -> Result<u64>;
+
     /// Encodes one frame.
     fn encode(&self, frame: &Frame) -> Result<Vec<u8>>;
 
@@ -100,6 +104,9 @@ pub struct NativeCodec;
 impl FrameCodec for NativeCodec {
     fn decode(&self, msg: &Received<'_>) -> Result<Frame> {
         native::decode(msg.payload)
+    }
+    fn declared_points(&self, payload: &[u8]) -> Result<u64> {
+        native::declared_points(payload)
     }
     fn encode(&self, frame: &Frame) -> Result<Vec<u8>> {
         Ok(native::encode(frame))
@@ -131,6 +138,9 @@ impl FrameCodec for Ros2Codec {
             f.seq = a.seq.max(0) as u64;
         }
         Ok(f)
+    }
+    fn declared_points(&self, payload: &[u8]) -> Result<u64> {
+        ros2::declared_points(payload)
     }
     fn encode(&self, frame: &Frame) -> Result<Vec<u8>> {
         ros2::encode(frame)
@@ -169,6 +179,11 @@ mod tests {
             assert_eq!(back.xyz().unwrap(), frame.xyz().unwrap(), "{enc:?}");
             assert_eq!(back.data, frame.data, "{enc:?}");
             assert_eq!(enc.name().parse::<WireEncoding>().unwrap(), enc);
+            // The size from the header alone, also when the point data is cut off.
+            let n = frame.height as u64 * frame.width as u64;
+            assert_eq!(c.declared_points(&payload).unwrap(), n, "{enc:?}");
+            assert_eq!(c.declared_points(&payload[..60]).unwrap(), n, "{enc:?}");
+            assert!(c.declared_points(&payload[..10]).is_err(), "{enc:?}");
         }
         assert!("cdr".parse::<WireEncoding>().is_err());
     }
