@@ -175,7 +175,7 @@ pub fn prepare_scan(
     let nb = match (&layout, knn) {
         (Some(l), false) => {
             let pos: Vec<GridPos> = l.select(&keep);
-            Neighbourhoods::from_grid(&pos, cfg)
+            Neighbourhoods::from_grid(&pos, l.wrap_cols, cfg)
         }
         _ => Neighbourhoods::from_knn(&pts, cfg),
     };

@@ -76,6 +76,9 @@ pub struct NeighbourhoodConfig {
     pub edge_sigmas: f32,
     /// See `edge_sigmas` (fraction of the point's range).
     pub edge_fraction: f32,
+    /// Range-image windows continue across the seam of a full 360° sweep (`false`: they
+    /// stop at the first and last columns, as when the shipped model was trained).
+    pub wrap: bool,
 }
 
 impl Default for NeighbourhoodConfig {
@@ -87,6 +90,7 @@ impl Default for NeighbourhoodConfig {
             k: 16,
             edge_sigmas: 6.0,
             edge_fraction: 0.02,
+            wrap: true,
         }
     }
 }
@@ -125,6 +129,8 @@ enum Inner {
         cells: Vec<u32>,
         n_rows: i32,
         cols: i32,
+        /// Column `cols − 1` neighbours column 0 (a full 360° sweep).
+        wrap: bool,
         hr: i32,
         hc: i32,
         hcr: i32,
@@ -137,16 +143,24 @@ enum Inner {
 
 impl Neighbourhoods {
     /// Range-image neighbourhoods from each point's cell (`pos`, one per point): the own row
-    /// ±`half_cols_row` columns, the other rows within ±`half_rows` at ±`half_cols`. Columns do
-    /// not wrap round a 360° sweep (the seam loses half a window).
-    pub fn from_grid(pos: &[GridPos], cfg: &NeighbourhoodConfig) -> Neighbourhoods {
+    /// ±`half_cols_row` columns, the other rows within ±`half_rows` at ±`half_cols`. With
+    /// `wrap` (a full 360° sweep, [`sweeps_full_circle`]) the windows continue across the
+    /// seam between the last column and the first; column offsets stay signed distances.
+    pub fn from_grid(pos: &[GridPos], wrap: bool, cfg: &NeighbourhoodConfig) -> Neighbourhoods {
+        let wrap = wrap && cfg.wrap;
         let rows = pos.iter().filter(|p| p.is_some()).map(|p| p.row + 1).max();
         let cols = pos.iter().filter(|p| p.is_some()).map(|p| p.col + 1).max();
         let (rows, cols) = (rows.unwrap_or(0), cols.unwrap_or(0));
         let img = RangeImage::build(pos, rows, cols, false);
+        // A window never reaches round to meet itself.
+        let widest = if wrap {
+            (cols.saturating_sub(1) / 2).max(1)
+        } else {
+            u32::MAX
+        };
         let hr = cfg.half_rows.min(3);
-        let hc = cfg.half_cols.min(8);
-        let hcr = cfg.half_cols_row.clamp(hc, 16);
+        let hc = cfg.half_cols.min(8).min(widest);
+        let hcr = cfg.half_cols_row.clamp(hc, 16).min(widest);
         Neighbourhoods {
             window: (2 * hcr + 2 * hr * (2 * hc + 1)) as usize,
             grid: true,
@@ -159,6 +173,7 @@ impl Neighbourhoods {
                 cells: img.cells().to_vec(),
                 n_rows: img.rows() as i32,
                 cols: img.cols() as i32,
+                wrap,
                 hr: hr as i32,
                 hc: hc as i32,
                 hcr: hcr as i32,
@@ -203,7 +218,12 @@ impl Neighbourhoods {
         buf: &'b mut NeighbourBuf,
     ) -> &'b [(u32, i8, i8)] {
         let Inner::Image {
-            pos, cells, cols, ..
+            pos,
+            cells,
+            cols,
+            wrap,
+            hcr,
+            ..
         } = &self.inner
         else {
             return self.gather(i, buf);
@@ -212,16 +232,16 @@ impl Neighbourhoods {
         if !p.is_some() {
             return &buf[..0];
         }
-        let col = p.col as i32;
+        let half = if *wrap { half.min(*hcr) } else { half };
         let base = p.row as usize * *cols as usize;
         let mut n = 0;
-        for c in (col - half).max(0)..=(col + half).min(cols - 1) {
-            let j = cells[base + c as usize];
+        for_columns(p.col as i32, half, *cols, *wrap, |c, dc| {
+            let j = cells[base + c];
             if j != EMPTY && j as usize != i && n < MAX_NEIGHBOURS {
-                buf[n] = (j, 0, (c - col) as i8);
+                buf[n] = (j, 0, dc as i8);
                 n += 1;
             }
-        }
+        });
         &buf[..n]
     }
 
@@ -258,6 +278,7 @@ impl Neighbourhoods {
             cells,
             n_rows,
             cols,
+            wrap,
             hr,
             hc,
             hcr,
@@ -276,18 +297,86 @@ impl Neighbourhoods {
             }
             let r = row + dr;
             let half = if dr == 0 { *hcr } else { *hc };
-            let (c0, c1) = ((col - half).max(0), (col + half).min(cols - 1));
             let base = r as usize * *cols as usize;
-            let Some(line) = cells.get(base + c0 as usize..=base + c1 as usize) else {
-                continue;
-            };
-            for (c, &j) in (c0..=c1).zip(line) {
-                if j != EMPTY && j as usize != i {
-                    f(j, dr as i8, (c - col) as i8);
+            if col - half >= 0 && col + half < *cols {
+                // Inside the image (nearly every point): one slice, no index arithmetic.
+                let line = &cells[base + (col - half) as usize..=base + (col + half) as usize];
+                for (dc, &j) in (-half..=half).zip(line) {
+                    if j != EMPTY && j as usize != i {
+                        f(j, dr as i8, dc as i8);
+                    }
                 }
+            } else {
+                for_columns(col, half, *cols, *wrap, |c, dc| {
+                    let j = cells[base + c];
+                    if j != EMPTY && j as usize != i {
+                        f(j, dr as i8, dc as i8);
+                    }
+                });
             }
         }
     }
+}
+
+/// Calls `f(column, Δcol)` for the columns within ±`half` of `col` in a row of `cols`,
+/// left to right: clipped at the image's edges, or continued round them with `wrap`
+/// (`half` < `cols` / 2 there, so no column comes twice).
+#[inline(always)]
+fn for_columns(col: i32, half: i32, cols: i32, wrap: bool, mut f: impl FnMut(usize, i32)) {
+    if wrap {
+        for dc in -half..=half {
+            f((col + dc).rem_euclid(cols) as usize, dc);
+        }
+    } else {
+        for c in (col - half).max(0)..=(col + half).min(cols - 1) {
+            f(c as usize, c - col);
+        }
+    }
+}
+
+/// Whether a grid's columns go once round the sensor (a spinning LiDAR's full sweep), so
+/// that the last column neighbours the first: the points' azimuths about `origin` span more
+/// than 1.7π and the first and last columns' mean azimuths lie within three column widths
+/// of each other across ±π. A camera's image (a sector), a tile of a sweep, or a grid whose
+/// columns are not azimuth-ordered gives `false`.
+pub fn sweeps_full_circle(points: &[Point3], pos: &[GridPos], origin: Point3) -> bool {
+    let Some(last) = pos.iter().filter(|p| p.is_some()).map(|p| p.col).max() else {
+        return false;
+    };
+    if last < 8 {
+        return false;
+    }
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    // Unit-vector sums of the first and last columns' azimuths.
+    let (mut first, mut end) = ([0.0f64; 2], [0.0f64; 2]);
+    let azimuth = |p: &Point3| ((p[1] - origin[1]) as f64).atan2((p[0] - origin[0]) as f64);
+    for (i, (p, g)) in points.iter().zip(pos).enumerate() {
+        if !g.is_some() {
+            continue;
+        }
+        // The span from every 8th point (an atan2 per point costs ~3 ms on an HDL-64E frame).
+        if i % 8 == 0 {
+            let a = azimuth(p);
+            lo = lo.min(a);
+            hi = hi.max(a);
+        }
+        let acc = if g.col == 0 {
+            &mut first
+        } else if g.col == last {
+            &mut end
+        } else {
+            continue;
+        };
+        let a = azimuth(p);
+        acc[0] += a.cos();
+        acc[1] += a.sin();
+    }
+    if hi - lo < 1.7 * std::f64::consts::PI || first == [0.0; 2] || end == [0.0; 2] {
+        return false;
+    }
+    let gap = (first[1].atan2(first[0]) - end[1].atan2(end[0])).abs();
+    let gap = gap.min(std::f64::consts::TAU - gap);
+    gap < 3.0 * std::f64::consts::TAU / (last + 1) as f64
 }
 
 /// A frame seen from its sensor: unit beam directions (fixed) and ranges (updated by steps).
@@ -1055,6 +1144,93 @@ fn row_bias(f: &mut [f32], rows: &[u32]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A sweep of `rows` rings × `cols` columns over `span` radians of azimuth (from −π),
+    /// about a third of the cells empty, on a 10 m cylinder.
+    fn sweep(rows: u32, cols: u32, span: f64) -> (Vec<Point3>, Vec<GridPos>) {
+        let (mut pts, mut pos) = (Vec::new(), Vec::new());
+        for r in 0..rows {
+            for c in 0..cols {
+                if (r * 7 + c * 13) % 3 == 0 {
+                    continue;
+                }
+                let a = -std::f64::consts::PI + (c as f64 + 0.5) * span / cols as f64;
+                pts.push([
+                    (10.0 * a.cos()) as f32,
+                    (10.0 * a.sin()) as f32,
+                    r as f32 * 0.3 - 1.0,
+                ]);
+                pos.push(GridPos { row: r, col: c });
+            }
+        }
+        (pts, pos)
+    }
+
+    #[test]
+    fn range_image_neighbours_equal_brute_force_with_and_without_the_seam() {
+        let cfg = NeighbourhoodConfig::default();
+        let (hr, hc, hcr) = (
+            cfg.half_rows as i32,
+            cfg.half_cols as i32,
+            cfg.half_cols_row as i32,
+        );
+        for wrap in [false, true] {
+            let (pts, pos) = sweep(6, 64, std::f64::consts::TAU);
+            assert!(sweeps_full_circle(&pts, &pos, [0.0; 3]));
+            let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+            let cols = 64;
+            let mut buf = neighbour_buf();
+            let mut row_buf = neighbour_buf();
+            for i in 0..pos.len() {
+                let (ri, ci) = (pos[i].row as i32, pos[i].col as i32);
+                let mut want: Vec<(u32, i8, i8)> = (0..pos.len())
+                    .filter(|&j| j != i)
+                    .filter_map(|j| {
+                        let dr = pos[j].row as i32 - ri;
+                        let mut dc = pos[j].col as i32 - ci;
+                        if wrap && dc > cols / 2 {
+                            dc -= cols;
+                        } else if wrap && dc < -cols / 2 {
+                            dc += cols;
+                        }
+                        let half = if dr == 0 { hcr } else { hc };
+                        (dr.abs() <= hr && dc.abs() <= half)
+                            .then_some((j as u32, dr as i8, dc as i8))
+                    })
+                    .collect();
+                let mut got = nb.gather(i, &mut buf).to_vec();
+                want.sort_unstable();
+                got.sort_unstable();
+                assert_eq!(got, want, "point {i} at {:?}, wrap {wrap}", pos[i]);
+                let mut row: Vec<_> = nb.gather_row(i, 3, &mut row_buf).to_vec();
+                let mut want_row: Vec<_> = want
+                    .iter()
+                    .copied()
+                    .filter(|&(_, dr, dc)| dr == 0 && dc.abs() <= 3)
+                    .collect();
+                row.sort_unstable();
+                want_row.sort_unstable();
+                assert_eq!(row, want_row, "row of point {i}, wrap {wrap}");
+            }
+        }
+    }
+
+    #[test]
+    fn only_full_sweeps_wrap() {
+        let (pts, pos) = sweep(4, 360, std::f64::consts::TAU);
+        assert!(sweeps_full_circle(&pts, &pos, [0.0; 3]));
+        // A depth camera's 60° image, and half a sweep (a tile).
+        for span in [std::f64::consts::FRAC_PI_3, std::f64::consts::PI] {
+            let (pts, pos) = sweep(4, 360, span);
+            assert!(!sweeps_full_circle(&pts, &pos, [0.0; 3]), "span {span}");
+        }
+        // Columns in an order unrelated to azimuth.
+        let (pts, mut pos) = sweep(4, 360, std::f64::consts::TAU);
+        for p in &mut pos {
+            p.col = (p.col * 7) % 360;
+        }
+        assert!(!sweeps_full_circle(&pts, &pos, [0.0; 3]));
+    }
 
     #[test]
     fn solve3_solves_and_refuses_singular() {

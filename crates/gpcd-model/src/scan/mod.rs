@@ -52,6 +52,7 @@ pub const PARAMS: &[&str] = &[
     "k",
     "edge_sigmas",
     "edge_fraction",
+    "wrap",
     "precision",
     "bias_rounds",
     "bias_bound",
@@ -154,6 +155,7 @@ impl ScanDenoiser {
                 "edge_fraction",
                 spec.param("edge_fraction", d.edge_fraction)?,
             )?,
+            wrap: spec.param("wrap", d.wrap)?,
         };
         let precision = match spec.param("precision", "f32".to_string())?.as_str() {
             "f32" => Precision::F32,
@@ -190,10 +192,14 @@ impl ScanDenoiser {
         grid: Option<&[gpcd_core::geometry::GridPos]>,
     ) -> Neighbourhoods {
         if let Some(g) = grid.filter(|g| g.len() == points.len() && g.iter().any(|p| p.is_some())) {
-            return Neighbourhoods::from_grid(g, &self.neighbourhood);
+            let wrap =
+                self.neighbourhood.wrap && features::sweeps_full_circle(points, g, self.origin);
+            return Neighbourhoods::from_grid(g, wrap, &self.neighbourhood);
         }
         match GridLayout::estimate(points, self.origin) {
-            Some(layout) => Neighbourhoods::from_grid(&layout.pos, &self.neighbourhood),
+            Some(layout) => {
+                Neighbourhoods::from_grid(&layout.pos, layout.wrap_cols, &self.neighbourhood)
+            }
             None => Neighbourhoods::from_knn(points, &self.neighbourhood),
         }
     }
