@@ -696,3 +696,106 @@ async fn warm_up_between_frames_runs_and_loses_nothing() {
     })
     .await
 }
+
+/// A client session authenticating as `user` (no credentials with `None`) to the daemon.
+async fn client_as(port: u16, user: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .unwrap();
+    if let Some((u, p)) = user {
+        c.insert_json5("transport/auth/usrpwd/user", &format!("\"{u}\""))
+            .unwrap();
+        c.insert_json5("transport/auth/usrpwd/password", &format!("\"{p}\""))
+            .unwrap();
+    }
+    zenoh::open(c).await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn access_control_keeps_unauthorised_peers_out() {
+    bounded(120, async {
+        // zenoh's own user/password authentication and ACL, from the daemon's
+        // zenoh.config_file (config/zenoh-acl.json5 is the documented example).
+        let dir =
+            std::env::temp_dir().join(format!("gpcd-acl-{}", gpcd::util::unique::random_suffix()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let users = dir.join("users.txt");
+        std::fs::write(
+            &users,
+            "robot:robot-pw\nviewer:viewer-pw\nintruder:intruder-pw\n",
+        )
+        .unwrap();
+        let example = std::fs::read_to_string(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/config/zenoh-acl.json5"
+        ))
+        .unwrap();
+        let acl = dir.join("zenoh.json5");
+        std::fs::write(
+            &acl,
+            example
+                .replace("/etc/gpcd/users.txt", &users.display().to_string())
+                .replace("lidar/front/raw", "test/acl/raw")
+                .replace("lidar/front/denoised", "test/acl/out"),
+        )
+        .unwrap();
+        let s = StreamConfig {
+            params: lidar_params(),
+            queue_depth: 16,
+            deadline_ms: 5000.0,
+            ..StreamConfig::native("acl", "test/acl/raw", "test/acl/out")
+        };
+        let (mut cfg, port) = daemon_config("e2e-acl", vec![s]);
+        cfg.zenoh.config_file = Some(acl);
+        let d = Daemon::start(cfg).await.unwrap();
+
+        // No credentials: the daemon refuses the session.
+        let anon = client_as(port, None).await;
+        assert!(anon.is_err(), "an unauthenticated client connected");
+        let robot = client_as(port, Some(("robot", "robot-pw"))).await.unwrap();
+        let viewer = client_as(port, Some(("viewer", "viewer-pw")))
+            .await
+            .unwrap();
+        let intruder = client_as(port, Some(("intruder", "intruder-pw")))
+            .await
+            .unwrap();
+        let (_sv, seen) = collect(&viewer, "test/acl/out").await;
+        let (_si, stolen) = collect(&intruder, "test/acl/out").await;
+        outputs_matched(&d).await;
+        let good = fixture_frames().swap_remove(0).0;
+        let forged = intruder.declare_publisher("test/acl/raw").await.unwrap();
+        let p = matched_publisher(&robot, "test/acl/raw".into()).await;
+        let n = 3u64;
+        for seq in 1..=n {
+            let mut g = good.clone();
+            g.seq = seq;
+            forged.put(ZBytes::from(native::encode(&g))).await.unwrap();
+            p.put(ZBytes::from(native::encode(&g))).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
+        let ok = wait_until(Duration::from_secs(30), || {
+            seen.lock().unwrap().len() as u64 == n
+        })
+        .await;
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert!(
+            ok,
+            "the viewer got {} of {n}: {c:?}",
+            seen.lock().unwrap().len()
+        );
+        // Only the robot's frames came in; the intruder's puts were dropped at the daemon,
+        // and it never saw an output although it subscribed.
+        assert_eq!((c.received, c.published), (n, n), "{c:?}");
+        assert!(
+            stolen.lock().unwrap().is_empty(),
+            "the intruder read the output"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    })
+    .await
+}

@@ -86,10 +86,16 @@ pub enum Command {
 }
 
 impl Command {
-    /// Whether the command drains on SIGINT/SIGTERM itself (the daemon, through tokio).
+    /// Whether the command handles SIGINT/SIGTERM itself (the daemon drains through tokio)
+    /// or must leave them to its children (`bench-las` runs PDAL, which would inherit the
+    /// blocked signals and outlive an interrupted bench).
     fn handles_signals(&self) -> bool {
         #[cfg(feature = "daemon")]
         if matches!(self, Command::Daemon(_) | Command::BenchLatency(_)) {
+            return true;
+        }
+        #[cfg(feature = "las")]
+        if matches!(self, Command::BenchLas(_)) {
             return true;
         }
         false
