@@ -17,6 +17,63 @@ use zenoh::bytes::ZBytes;
 
 type Received = Arc<Mutex<Vec<(Vec<u8>, Option<Vec<u8>>)>>>;
 
+/// The sequence numbers of the native frames collected so far, in arrival order.
+fn output_seqs(got: &Received) -> Vec<u64> {
+    got.lock()
+        .unwrap()
+        .iter()
+        .map(|(b, _)| native::decode(b).unwrap().seq)
+        .collect()
+}
+
+/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
+async fn exits_cleanly(child: std::process::Child) -> String {
+    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{:?}: {err}", out.status);
+    err
+}
+
+/// Starts a daemon with the one stream `s` and a loopback client collecting its output.
+async fn one_stream(
+    name: &str,
+    s: StreamConfig,
+) -> (
+    Daemon,
+    u16,
+    zenoh::Session,
+    zenoh::pubsub::Subscriber<()>,
+    Received,
+) {
+    let out = s.output.clone();
+    let (cfg, port) = daemon_config(name, vec![s]);
+    let d = Daemon::start(cfg).await.unwrap();
+    let z = client_session(port).await;
+    let (sub, got) = collect(&z, &out).await;
+    (d, port, z, sub, got)
+}
+
+/// `gpcd daemon` (the shipped config) as a child process on a free loopback port, named
+/// `node`, with stderr captured.
+fn daemon_binary(node: &str) -> (std::process::Child, u16) {
+    let port = free_port();
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .args([
+            "daemon",
+            "--listen",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--set",
+            &format!("node.name={node}"),
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    (child, port)
+}
+
 async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
     let got: Received = Arc::default();
     let g = got.clone();
@@ -296,10 +353,7 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
             max_points: 50_000,
             ..StreamConfig::native("m", "test/m/raw", "test/m/out")
         };
-        let (cfg, port) = daemon_config("e2e-malformed", vec![s]);
-        let d = Daemon::start(cfg).await.unwrap();
-        let z = client_session(port).await;
-        let (_sub, got) = collect(&z, "test/m/out").await;
+        let (d, _, z, _sub, got) = one_stream("e2e-malformed", s).await;
         let p = matched_publisher(&z, "test/m/raw".into()).await;
         outputs_matched(&d).await;
         let good = fixture_frames().swap_remove(0).0;
@@ -357,13 +411,7 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
             (n_bad, n_good, 0),
             "{c:?}"
         );
-        let seqs: Vec<u64> = got
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(b, _)| native::decode(b).unwrap().seq)
-            .collect();
-        assert_eq!(seqs, (1..=n_good).collect::<Vec<_>>());
+        assert_eq!(output_seqs(&got), (1..=n_good).collect::<Vec<_>>());
     })
     .await
 }
@@ -633,18 +681,7 @@ async fn the_binary_validates_config_and_stops_cleanly_on_sigterm() {
         );
         assert_eq!(err.trim_end().lines().count(), 1, "{err}");
 
-        let port = free_port();
-        let child = std::process::Command::new(exe)
-            .args([
-                "daemon",
-                "--listen",
-                &format!("tcp/127.0.0.1:{port}"),
-                "--set",
-                "node.name=sig",
-            ])
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
+        let (child, port) = daemon_binary("sig");
         let z = client_session(port).await;
         let up = wait_until_async(Duration::from_secs(30), || async {
             match z.liveliness().get("gpcd/node/sig").await {
@@ -660,12 +697,7 @@ async fn the_binary_validates_config_and_stops_cleanly_on_sigterm() {
             .status()
             .unwrap();
         assert!(kill.success());
-        let out = tokio::task::spawn_blocking(move || child.wait_with_output())
-            .await
-            .unwrap()
-            .unwrap();
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(out.status.success(), "{:?}: {err}", out.status);
+        let err = exits_cleanly(child).await;
         assert!(err.contains("front: received 0 published 0"), "{err}");
     })
     .await
@@ -796,6 +828,106 @@ async fn access_control_keeps_unauthorised_peers_out() {
             "the intruder read the output"
         );
         std::fs::remove_dir_all(&dir).unwrap();
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_publisher_that_dies_and_comes_back_is_served_again() {
+    bounded(120, async {
+        let s = StreamConfig {
+            params: lidar_params(),
+            queue_depth: 16,
+            deadline_ms: 5000.0,
+            ..StreamConfig::native("restart", "test/restart/raw", "test/restart/out")
+        };
+        let (d, port, _z, _sub, got) = one_stream("e2e-restart", s).await;
+        outputs_matched(&d).await;
+        let good = fixture_frames().swap_remove(0).0;
+        let mut seq = 0u64;
+        // Two publisher lives: the first session closes (a crashed driver), a new one with
+        // a new zenoh id connects and goes on.
+        for life in 0..2 {
+            let driver = client_session(port).await;
+            let p = matched_publisher(&driver, "test/restart/raw".into()).await;
+            for _ in 0..3 {
+                seq += 1;
+                let mut g = good.clone();
+                g.seq = seq;
+                p.put(ZBytes::from(native::encode(&g))).await.unwrap();
+                tokio::time::sleep(Duration::from_millis(30)).await;
+            }
+            let want = 3 * (life + 1);
+            assert!(
+                wait_until(Duration::from_secs(30), || got.lock().unwrap().len()
+                    == want)
+                .await,
+                "life {life}: {} of {want} outputs",
+                got.lock().unwrap().len()
+            );
+            drop(p);
+            driver.close().await.unwrap();
+        }
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!((c.received, c.published, c.malformed), (6, 6, 0), "{c:?}");
+        assert_eq!(output_seqs(&got), (1..=6).collect::<Vec<_>>());
+    })
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sigterm_under_load_drains_and_accounts_for_every_frame() {
+    bounded(120, async {
+        // The shipped config (gpcd-scan, latest-wins queue) fed faster than 10 Hz.
+        let (child, port) = daemon_binary("load");
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, "lidar/front/denoised").await;
+        let p = matched_publisher(&z, "lidar/front/raw".into()).await;
+        let frames: Vec<Frame> = fixture_frames().into_iter().map(|(f, _)| f).collect();
+        let pid = child.id().to_string();
+        let mut sent = 0u64;
+        for i in 0..40 {
+            let mut f = frames[i % frames.len()].clone();
+            f.seq = i as u64 + 1;
+            p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+            sent += 1;
+            if i == 25 {
+                // Mid-stream, with frames queued and in flight.
+                assert!(
+                    std::process::Command::new("kill")
+                        .args(["-TERM", &pid])
+                        .status()
+                        .unwrap()
+                        .success()
+                );
+            }
+            tokio::time::sleep(Duration::from_millis(15)).await;
+        }
+        let err = exits_cleanly(child).await;
+        let line = err
+            .lines()
+            .find(|l| l.starts_with("front: received"))
+            .unwrap_or_else(|| panic!("no summary in {err}"));
+        let num = |key: &str| -> u64 {
+            let rest = &line[line.find(key).unwrap() + key.len()..];
+            rest.split_whitespace().next().unwrap().parse().unwrap()
+        };
+        let (received, published, dropped, malformed) = (
+            num("received "),
+            num("published "),
+            num("dropped "),
+            num("malformed "),
+        );
+        // Every frame that arrived before intake stopped was published or counted as a
+        // planned (latest-wins) drop; none vanished, none was malformed.
+        assert!(received >= 20 && received <= sent, "{line}");
+        assert_eq!(received, published + dropped, "{line}");
+        assert_eq!(malformed, 0, "{line}");
+        assert!(
+            published > 0 && got.lock().unwrap().len() as u64 <= published,
+            "{line}"
+        );
     })
     .await
 }

@@ -422,3 +422,60 @@ fn a_huge_laszip_chunk_size_is_decoded_sequentially() {
     };
     assert_eq!(n(&out), 5000);
 }
+
+#[cfg(unix)]
+#[test]
+fn a_full_disk_during_the_write_gives_an_error_and_no_output() {
+    // RLIMIT_FSIZE stands in for a full disk: with SIGXFSZ ignored, every write past the
+    // limit fails (EFBIG) the way one on a full file system does (ENOSPC). The limit grows
+    // until the clean succeeds, so the runs before fail in the scratch files and then in
+    // the output itself (the displacement field makes the output the largest file).
+    let dir = scratch("las-disk-full");
+    good_file(&dir, "in.las", false, 6, 4);
+    let input = dir.join("in.las");
+    let before = std::fs::read(&input).unwrap();
+    let out_dir = dir.join("out");
+    std::fs::create_dir_all(&out_dir).unwrap();
+    let output = out_dir.join("clean.las");
+    let mut failed_in_output = false;
+    for kib in (32..=2048).step_by(32) {
+        std::fs::write(&output, b"previous result").unwrap();
+        let script = format!(
+            "trap '' XFSZ; ulimit -f {kib}; exec '{}' clean '{}' -o '{}' --method laplacian \
+             --max-memory 256MiB --displacement-field",
+            env!("CARGO_BIN_EXE_gpcd"),
+            input.display(),
+            output.display()
+        );
+        let o = Command::new("sh").args(["-c", &script]).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(std::fs::read(&input).unwrap(), before, "input untouched");
+        if o.status.success() {
+            assert!(failed_in_output, "no limit made the output write fail");
+            let n = las::Reader::from_path(&output)
+                .unwrap()
+                .header()
+                .number_of_points();
+            assert_eq!(n, 5000);
+            return;
+        }
+        assert_eq!(o.status.code(), Some(2), "{kib} KiB: {err}");
+        let line = err
+            .lines()
+            .find(|l| l.starts_with("error: "))
+            .unwrap_or_default();
+        assert!(line.contains("File too large"), "{kib} KiB: {err}");
+        failed_in_output |= line.contains(&output.display().to_string());
+        assert_eq!(
+            std::fs::read(&output).unwrap(),
+            b"previous result",
+            "{kib} KiB"
+        );
+        assert!(
+            hidden(&out_dir).is_empty(),
+            "{kib} KiB: left {:?}",
+            hidden(&out_dir)
+        );
+    }
+    panic!("the clean never succeeded under 2 MiB");
+}
