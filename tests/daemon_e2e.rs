@@ -931,3 +931,123 @@ async fn sigterm_under_load_drains_and_accounts_for_every_frame() {
     })
     .await
 }
+
+/// A TCP forwarder on a free loopback port to `target` that can be cut (every connection
+/// closed, new ones refused) and healed: a network partition between a peer and the daemon.
+struct Partition {
+    port: u16,
+    cut: Arc<std::sync::atomic::AtomicBool>,
+    live: Arc<Mutex<Vec<std::net::TcpStream>>>,
+}
+
+impl Partition {
+    fn new(target: u16) -> Partition {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let cut = Arc::new(AtomicBool::new(false));
+        let live: Arc<Mutex<Vec<std::net::TcpStream>>> = Arc::default();
+        let (c, l) = (cut.clone(), live.clone());
+        std::thread::spawn(move || {
+            for inbound in listener.incoming() {
+                let Ok(inbound) = inbound else { continue };
+                if c.load(Ordering::SeqCst) {
+                    drop(inbound);
+                    continue;
+                }
+                let Ok(outbound) = std::net::TcpStream::connect(("127.0.0.1", target)) else {
+                    continue;
+                };
+                for s in [&inbound, &outbound] {
+                    l.lock().unwrap().push(s.try_clone().unwrap());
+                }
+                for (mut from, mut to) in [
+                    (inbound.try_clone().unwrap(), outbound.try_clone().unwrap()),
+                    (outbound, inbound),
+                ] {
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut from, &mut to);
+                        let _ = to.shutdown(std::net::Shutdown::Both);
+                    });
+                }
+            }
+        });
+        Partition { port, cut, live }
+    }
+
+    /// Closes every forwarded connection and refuses new ones.
+    fn cut(&self) {
+        self.cut.store(true, std::sync::atomic::Ordering::SeqCst);
+        for s in self.live.lock().unwrap().drain(..) {
+            let _ = s.shutdown(std::net::Shutdown::Both);
+        }
+    }
+
+    /// Accepts connections again.
+    fn heal(&self) {
+        self.cut.store(false, std::sync::atomic::Ordering::SeqCst);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_partitioned_peer_reconnects_and_is_served_again() {
+    bounded(120, async {
+        let s = StreamConfig {
+            params: lidar_params(),
+            queue_depth: 16,
+            deadline_ms: 5000.0,
+            ..StreamConfig::native("part", "test/part/raw", "test/part/out")
+        };
+        let (d, port, _viewer, _sub, got) = one_stream("e2e-partition", s).await;
+        outputs_matched(&d).await;
+        // The driver reaches the daemon only through the forwarder.
+        let net = Partition::new(port);
+        let driver = client_as(net.port, None).await.unwrap();
+        let p = matched_publisher(&driver, "test/part/raw".into()).await;
+        let good = fixture_frames().swap_remove(0).0;
+        let put = |seq: u64| {
+            let mut g = good.clone();
+            g.seq = seq;
+            p.put(ZBytes::from(native::encode(&g)))
+        };
+        for seq in 1..=3 {
+            put(seq).await.unwrap();
+        }
+        assert!(wait_until(Duration::from_secs(30), || got.lock().unwrap().len() == 3).await);
+        net.cut();
+        let lost = wait_until_async(Duration::from_secs(20), || async {
+            !p.matching_status()
+                .await
+                .map(|m| m.matching())
+                .unwrap_or(true)
+        })
+        .await;
+        assert!(lost, "the driver never noticed the partition");
+        for seq in 4..=6 {
+            // Sent into the partition: never delivered, never counted by the daemon.
+            let _ = put(seq).await;
+        }
+        net.heal();
+        let back = wait_until_async(Duration::from_secs(60), || async {
+            p.matching_status()
+                .await
+                .map(|m| m.matching())
+                .unwrap_or(false)
+        })
+        .await;
+        assert!(back, "the driver never reconnected");
+        for seq in 7..=9 {
+            put(seq).await.unwrap();
+        }
+        assert!(
+            wait_until(Duration::from_secs(30), || got.lock().unwrap().len() == 6).await,
+            "{} outputs",
+            got.lock().unwrap().len()
+        );
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!((c.received, c.published, c.malformed), (6, 6, 0), "{c:?}");
+        assert_eq!(output_seqs(&got), vec![1, 2, 3, 7, 8, 9]);
+    })
+    .await
+}
