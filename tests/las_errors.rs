@@ -53,6 +53,16 @@ fn fails(input: &Path, dir: &Path, expect: &str) -> String {
     line.to_string()
 }
 
+/// Writes `bytes` as `dir/<sub>/<file>` and runs [`fails`] on it there (each case gets a
+/// folder of its own, so leftovers are checked per case).
+fn fails_with(dir: &Path, sub: &str, file: &str, bytes: &[u8], expect: &str) -> String {
+    let sub = dir.join(sub);
+    std::fs::create_dir_all(&sub).unwrap();
+    let input = sub.join(file);
+    std::fs::write(&input, bytes).unwrap();
+    fails(&input, &sub, expect)
+}
+
 fn good_file(dir: &Path, name: &str, compress: bool, format: u8, minor: u8) -> Vec<u8> {
     let p = dir.join(name);
     write_street_scan(
@@ -102,11 +112,7 @@ fn truncated_files_are_reported_and_leave_no_output() {
         ("vlrs-only.laz", laz12[..1000].to_vec(), "truncated"),
     ];
     for (name, bytes, expect) in cases {
-        let sub = dir.join(name.replace('.', "_"));
-        std::fs::create_dir_all(&sub).unwrap();
-        let input = sub.join(name);
-        std::fs::write(&input, bytes).unwrap();
-        let line = fails(&input, &sub, expect);
+        let line = fails_with(&dir, &name.replace('.', "_"), name, &bytes, expect);
         assert!(line.contains(name), "{line:?} names the file");
     }
 }
@@ -150,11 +156,7 @@ fn corrupted_headers_are_reported_and_leave_no_output() {
         ),
     ];
     for (name, bytes, expect) in cases {
-        let sub = dir.join(name);
-        std::fs::create_dir_all(&sub).unwrap();
-        let input = sub.join(format!("{name}.las"));
-        std::fs::write(&input, bytes).unwrap();
-        fails(&input, &sub, expect);
+        fails_with(&dir, name, &format!("{name}.las"), &bytes, expect);
     }
 }
 
@@ -183,11 +185,7 @@ fn lying_chunk_tables_are_refused() {
     ] {
         let mut b = good.clone();
         b[count_at..count_at + 4].copy_from_slice(&count.to_le_bytes());
-        let sub = dir.join(name);
-        std::fs::create_dir_all(&sub).unwrap();
-        let input = sub.join(format!("{name}.laz"));
-        std::fs::write(&input, b).unwrap();
-        let line = fails(&input, &sub, "chunk table");
+        let line = fails_with(&dir, name, &format!("{name}.laz"), &b, "chunk table");
         assert!(line.contains(&format!("claims {count} chunks")), "{line}");
     }
     // A writer that could not seek back leaves -1 and puts the table's offset in the last 8
@@ -197,11 +195,7 @@ fn lying_chunk_tables_are_refused() {
     b[offset_to_points..offset_to_points + 8].copy_from_slice(&(-1i64).to_le_bytes());
     b[count_at..count_at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
     b.extend_from_slice(&table.to_le_bytes());
-    let sub = dir.join("at-the-end");
-    std::fs::create_dir_all(&sub).unwrap();
-    let input = sub.join("end.laz");
-    std::fs::write(&input, b).unwrap();
-    let line = fails(&input, &sub, "chunk table");
+    let line = fails_with(&dir, "at-the-end", "end.laz", &b, "chunk table");
     assert!(
         line.contains(&format!("claims {} chunks", u32::MAX)),
         "{line}"
@@ -210,11 +204,7 @@ fn lying_chunk_tables_are_refused() {
     let mut b = good.clone();
     b[107..111].copy_from_slice(&0u32.to_le_bytes());
     b[count_at..count_at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
-    let sub = dir.join("no-points");
-    std::fs::create_dir_all(&sub).unwrap();
-    let input = sub.join("empty.laz");
-    std::fs::write(&input, b).unwrap();
-    let line = fails(&input, &sub, "chunk table");
+    let line = fails_with(&dir, "no-points", "empty.laz", &b, "chunk table");
     assert!(line.contains("for 0 points"), "{line}");
 }
 
@@ -235,11 +225,7 @@ fn lying_layer_sizes_are_refused_before_the_decoder_allocates() {
     ] {
         let mut b = good.clone();
         b[at..at + 4].copy_from_slice(&size.to_le_bytes());
-        let sub = dir.join(name);
-        std::fs::create_dir_all(&sub).unwrap();
-        let input = sub.join(format!("{name}.laz"));
-        std::fs::write(&input, b).unwrap();
-        let line = fails(&input, &sub, "corrupt LAZ chunk");
+        let line = fails_with(&dir, name, &format!("{name}.laz"), &b, "corrupt LAZ chunk");
         assert!(line.contains("chunk 0"), "{line}");
     }
 }
