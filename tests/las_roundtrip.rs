@@ -634,3 +634,101 @@ fn las13_waveform_packet_record_follows_its_evlr() {
         assert_eq!(out[6] & 2, 2, "global encoding kept");
     }
 }
+
+/// Raw point records of a LAS/LAZ file (decoded by the `las` crate), and its header.
+fn raw_records(path: &std::path::Path) -> (las::Header, Vec<Vec<u8>>) {
+    let mut r = las::Reader::from_path(path).unwrap();
+    let pd = r.read_all().unwrap();
+    let recs = pd
+        .raw_bytes()
+        .chunks_exact(pd.record_len())
+        .map(<[u8]>::to_vec)
+        .collect();
+    (r.header().clone(), recs)
+}
+
+#[test]
+fn remove_noise_leaves_out_noise_points_and_fixes_the_header_counts() {
+    let dir = scratch("las-remove-noise");
+    for (fmt, minor, laz) in [(1u8, 2u8, false), (6, 4, true)] {
+        let input = dir.join(format!("in{fmt}.las"));
+        write_street_scan(
+            &input,
+            &SynthSpec {
+                points: 20_000,
+                outlier_fraction: 0.01,
+                ..spec(fmt, minor, 0, false, 0)
+            },
+        )
+        .unwrap();
+        let flagger = KnnOutlier { k: 8, factor: 6.0 };
+        // Pass 1 marks outliers as class 7; pass 2 only removes what is class 7 now.
+        let marked = dir.join(format!("marked{fmt}.las"));
+        let classify = CleanOptions {
+            classify_noise: true,
+            ..opts(64)
+        };
+        let s1 = clean_file(&input, &marked, &Keep, Some(&flagger), &classify).unwrap();
+        let ext = if laz { "laz" } else { "las" };
+        let out = dir.join(format!("removed{fmt}.{ext}"));
+        let remove = CleanOptions {
+            remove_noise: true,
+            ..opts(64)
+        };
+        let s2 = clean_file(&marked, &out, &Keep, None, &remove).unwrap();
+        let (_, before) = raw_records(&marked);
+        let (header, after) = raw_records(&out);
+        let is_noise = |r: &Vec<u8>| matches!(gpcd::las::format::classification(fmt, r), 7 | 18);
+        let kept: Vec<&Vec<u8>> = before.iter().filter(|r| !is_noise(r)).collect();
+        assert!(s1.flagged > 100, "{} flagged", s1.flagged);
+        assert_eq!(s2.removed as usize, before.len() - kept.len());
+        assert!(s2.removed >= s1.flagged);
+        assert_eq!(s2.points_out as usize, kept.len());
+        // Every other point, byte for byte and in order; the header's counts follow.
+        assert!(after.iter().eq(kept.iter().copied()), "format {fmt}");
+        assert_eq!(header.number_of_points(), kept.len() as u64);
+        let mut by_return = [0u64; 15];
+        for r in &kept {
+            let rn = gpcd::las::format::return_number(fmt, r) as usize;
+            if (1..=15).contains(&rn) {
+                by_return[rn - 1] += 1;
+            }
+        }
+        assert!(
+            by_return[5] > 0 || fmt < 6,
+            "returns 6+ exist in format {fmt}"
+        );
+        // The raw header fields: the legacy ones (returns 1–5; the input fills them) and, in
+        // LAS 1.4, the 64-bit ones (returns 1–15).
+        let h = std::fs::read(&out).unwrap();
+        let u32_at = |o: usize| u32::from_le_bytes(h[o..o + 4].try_into().unwrap()) as u64;
+        let u64_at = |o: usize| u64::from_le_bytes(h[o..o + 8].try_into().unwrap());
+        assert_eq!(u32_at(107), kept.len() as u64);
+        for (k, &n) in by_return.iter().enumerate() {
+            if k < 5 {
+                assert_eq!(
+                    u32_at(111 + 4 * k),
+                    n,
+                    "format {fmt}, legacy return {}",
+                    k + 1
+                );
+            }
+            if minor >= 4 {
+                assert_eq!(u64_at(255 + 8 * k), n, "format {fmt}, return {}", k + 1);
+            }
+        }
+        if minor >= 4 {
+            assert_eq!(u64_at(247), kept.len() as u64);
+        }
+        // In one pass: flagged outliers go, nothing else.
+        let once = dir.join(format!("once{fmt}.las"));
+        let both = CleanOptions {
+            classify_noise: true,
+            remove_noise: true,
+            ..opts(64)
+        };
+        let s3 = clean_file(&input, &once, &Keep, Some(&flagger), &both).unwrap();
+        assert_eq!(s3.removed, s1.flagged);
+        assert_eq!(raw_records(&once).1.len() as u64, 20_000 - s1.flagged);
+    }
+}

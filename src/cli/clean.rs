@@ -2,8 +2,9 @@
 
 use anyhow::bail;
 use gpcd::denoise::Denoiser;
-use gpcd::las::batch::{Batch, OutputFormat};
+use gpcd::las::batch::{Batch, OutputFormat, Shard};
 use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
+use gpcd::las::neighbours::FolderHalos;
 use gpcd::las::{CleanOptions, CleanSummary, Ignore, ModelFrame, NoiseMark};
 use gpcd::model::registry::{METHODS, MethodSpec, build};
 use std::path::PathBuf;
@@ -49,6 +50,13 @@ pub struct Args {
     /// (classification kept).
     #[arg(long, default_value = "low", value_parser = ["low", "high", "withheld"])]
     pub noise_class: String,
+
+    /// Leave noise out of the output instead of marking it: the outliers this run finds
+    /// (implies --classify-noise) and the points already classified as noise (7, 18). The
+    /// header's point counts (total and by return) follow. Off by default: surveys keep every
+    /// point.
+    #[arg(long)]
+    pub remove_noise: bool,
 
     /// Points left out of denoising — never neighbours, never moved, never re-flagged,
     /// written back as they were: a comma-separated list of ASPRS classes and `withheld`, or
@@ -107,6 +115,24 @@ pub struct Args {
     #[arg(long, default_value_t = 1)]
     pub jobs: usize,
 
+    /// Folder mode: clean only shard I of N (0 <= I < N), for array jobs on a cluster
+    /// scheduler, e.g. `--shard $SLURM_ARRAY_TASK_ID/$SLURM_ARRAY_TASK_COUNT` or
+    /// `--shard $JOB_COMPLETION_INDEX/N` (Kubernetes Indexed Job). A file's shard follows from
+    /// its name alone; the N shards together produce exactly the files of one run.
+    #[arg(long, value_name = "I/N")]
+    pub shard: Option<Shard>,
+
+    /// Folder mode: leave out files whose output already exists (outputs appear atomically,
+    /// so a re-run after an interruption resumes with the files not yet done).
+    #[arg(long)]
+    pub skip_existing: bool,
+
+    /// Folder mode: clean each file on its own, without the border points of its neighbours
+    /// as halos (by default the files whose boxes lie within the halo width of each other are
+    /// cleaned as one surface, so no seam shows at tile edges).
+    #[arg(long)]
+    pub no_folder_halos: bool,
+
     /// Folder for scratch files (default: the output's folder). Needs about 50 bytes per point.
     #[arg(long)]
     pub temp_dir: Option<PathBuf>,
@@ -149,6 +175,12 @@ fn print_summary(s: &CleanSummary) {
             n[1], n[0], n[2], s.bounded
         );
     }
+    if s.removed > 0 {
+        println!(
+            "  {} noise points left out of the output (--remove-noise)",
+            s.removed
+        );
+    }
     if s.ignored > 0 {
         println!(
             "  {} points left out (--ignore-class): kept as they were",
@@ -180,8 +212,13 @@ fn print_summary(s: &CleanSummary) {
         ),
         None => "not used (metres frame)".to_string(),
     };
+    let from_files = if s.context_points > 0 {
+        format!(", {} border points of neighbouring files", s.context_points)
+    } else {
+        String::new()
+    };
     println!(
-        "  tiles {} (largest {} points, limit {}), halo {:.2} m ({} halo points), noise scale {ns}",
+        "  tiles {} (largest {} points, limit {}), halo {:.2} m ({} halo points{from_files}), noise scale {ns}",
         s.tiles, s.largest_tile, s.max_tile_points, s.halo_width, s.halo_points
     );
     if s.withheld > 0 {
@@ -262,9 +299,9 @@ fn noise_flagger(args: &Args, method_name: &str) -> anyhow::Result<Option<Box<dy
         }
         return Ok(None);
     }
-    if !args.classify_noise {
+    if !(args.classify_noise || args.remove_noise) {
         if args.noise_method.is_some() {
-            bail!("--noise-method needs --classify-noise");
+            bail!("--noise-method needs --classify-noise or --remove-noise");
         }
         return Ok(None);
     }
@@ -346,11 +383,31 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let limit = parse_size(&args.max_memory)?;
     let baseline = current_rss().unwrap_or(16 << 20);
-    let batch = Batch::plan(&args.input, &args.output, args.format)?;
+    let mut batch = Batch::plan(&args.input, &args.output, args.format)?;
+    if let Some(shard) = args.shard {
+        if !batch.folder {
+            bail!("--shard splits a folder: give a folder as the input");
+        }
+        batch.shard(shard);
+    }
+    if args.skip_existing {
+        let done = batch.skip_existing();
+        if !done.is_empty() {
+            println!(
+                "{} file(s) left out: their outputs exist (--skip-existing)",
+                done.len()
+            );
+        }
+    }
+    if batch.pairs.is_empty() {
+        println!("nothing to clean: no file of this shard is left to do");
+        return Ok(());
+    }
     let jobs = batch.jobs(args.jobs);
     let opts = CleanOptions {
         memory_budget: Batch::memory_share(limit, baseline, jobs)?,
-        classify_noise: args.classify_noise || args.method == "auto",
+        classify_noise: args.classify_noise || args.remove_noise || args.method == "auto",
+        remove_noise: args.remove_noise,
         ignore: ignore_set(&args.ignore_class)?,
         noise_mark: NoiseMark::ALL
             .iter()
@@ -369,7 +426,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .then_some(args.max_move_sigmas),
         ..CleanOptions::default()
     };
-    let results = batch.run(jobs, method.as_ref(), flagger.as_deref(), &opts);
+    let halos = if batch.folder && !args.no_folder_halos && batch.all_inputs.len() > 1 {
+        let mut spec = method.tile_spec();
+        if let Some(f) = &flagger {
+            spec.halo = spec.halo.max(f.tile_spec().halo);
+        }
+        let parent = args.temp_dir.clone().unwrap_or_else(|| args.output.clone());
+        let h = FolderHalos::prepare(
+            &batch.all_inputs,
+            &batch.inputs(),
+            args.halo,
+            (spec.max_owned, spec.halo),
+            &opts.ignore,
+            &parent,
+        )?;
+        println!(
+            "halos across files: {} border points within {:.2} file units of the tiles' edges",
+            h.ring_points, h.width
+        );
+        Some(h)
+    } else {
+        None
+    };
+    let results = batch.run(
+        jobs,
+        method.as_ref(),
+        flagger.as_deref(),
+        &opts,
+        halos.as_ref(),
+    );
     let mut failed = Vec::new();
     let mut ok = Vec::new();
     for (r, (input, _)) in results.into_iter().zip(&batch.pairs) {

@@ -2,7 +2,8 @@
 //! is shared between parallel jobs, and the job pool that cleans them with [`clean_file`].
 
 use crate::memory::mib;
-use crate::pipeline::{CleanOptions, CleanSummary, clean_file};
+use crate::neighbours::FolderHalos;
+use crate::pipeline::{CleanOptions, CleanSummary, clean_file_in};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::util::progress;
 use gpcd_denoise::Denoiser;
@@ -51,6 +52,48 @@ impl OutputFormat {
     }
 }
 
+/// One of `count` disjoint parts of a folder (`--shard I/N`), for array jobs on a cluster
+/// scheduler: a file belongs to shard `fnv1a(file name) mod count`. The name alone decides,
+/// so every process of an array agrees without talking to the others, and a file added to the
+/// folder later does not move the others to other shards.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Shard {
+    /// This shard, `0..count`.
+    pub index: u64,
+    /// Shards in all (at least 1).
+    pub count: u64,
+}
+
+impl std::str::FromStr for Shard {
+    type Err = String;
+
+    /// `I/N` with `0 <= I < N`.
+    fn from_str(s: &str) -> std::result::Result<Shard, String> {
+        let bad = || format!("{s:?}: expected I/N with 0 <= I < N (e.g. 0/4)");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, count) = (
+            i.trim().parse::<u64>().map_err(|_| bad())?,
+            n.trim().parse::<u64>().map_err(|_| bad())?,
+        );
+        if count == 0 || index >= count {
+            return Err(bad());
+        }
+        Ok(Shard { index, count })
+    }
+}
+
+impl Shard {
+    /// Whether the file at `path` (by its name) belongs to this shard.
+    pub fn owns(&self, path: &Path) -> bool {
+        let name = path.file_name().unwrap_or_default().as_encoded_bytes();
+        // FNV-1a, 64 bit: stable across platforms and Rust versions (std's hasher is not).
+        let h = name.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+            (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3)
+        });
+        h % self.count == self.index
+    }
+}
+
 /// The (input, output) pairs of one command.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Batch {
@@ -58,6 +101,9 @@ pub struct Batch {
     pub pairs: Vec<(PathBuf, PathBuf)>,
     /// Whether the input was a folder (then one failed file does not stop the others).
     pub folder: bool,
+    /// Every input of the folder, in name order, whatever [`Batch::shard`] and
+    /// [`Batch::skip_existing`] keep: the files that give halos to their neighbours.
+    pub all_inputs: Vec<PathBuf>,
 }
 
 impl Batch {
@@ -74,6 +120,7 @@ impl Batch {
             return Ok(Batch {
                 pairs: vec![(input.to_path_buf(), output.to_path_buf())],
                 folder: false,
+                all_inputs: vec![input.to_path_buf()],
             });
         }
         let inputs = gpcd_core::io::files_with_extension(input, &["las", "laz"])?;
@@ -85,7 +132,8 @@ impl Batch {
         }
         std::fs::create_dir_all(output).map_err(|e| Error::io(output, e))?;
         let pairs = inputs
-            .into_iter()
+            .iter()
+            .cloned()
             .map(|i| {
                 let mut o = output.join(i.file_name().unwrap_or_default());
                 if format != OutputFormat::Same {
@@ -97,7 +145,29 @@ impl Batch {
         Ok(Batch {
             pairs,
             folder: true,
+            all_inputs: inputs,
         })
+    }
+
+    /// Keeps the files of one shard only.
+    pub fn shard(&mut self, shard: Shard) {
+        self.pairs.retain(|(i, _)| shard.owns(i));
+    }
+
+    /// Leaves out the files whose output exists (outputs appear atomically, so an existing
+    /// output is a complete one: a re-run resumes where an interrupted one stopped); returns
+    /// the inputs left out.
+    pub fn skip_existing(&mut self) -> Vec<PathBuf> {
+        let (done, todo): (Vec<_>, Vec<_>) = std::mem::take(&mut self.pairs)
+            .into_iter()
+            .partition(|(_, o)| o.exists());
+        self.pairs = todo;
+        done.into_iter().map(|(i, _)| i).collect()
+    }
+
+    /// The inputs to clean, in order.
+    pub fn inputs(&self) -> Vec<PathBuf> {
+        self.pairs.iter().map(|p| p.0.clone()).collect()
     }
 
     /// Files cleaned at once: `jobs` (at least 1), at most one per file.
@@ -123,13 +193,15 @@ impl Batch {
 
     /// Cleans every pair with `jobs` threads (each takes the next file); the results are in
     /// the order of [`Batch::pairs`], errors as their one-line messages. With more than one
-    /// job in folder mode a progress bar counts files.
+    /// job in folder mode a progress bar counts files. `halos`, prepared for
+    /// [`Batch::inputs`], gives each file its neighbours' border points.
     pub fn run(
         &self,
         jobs: usize,
         method: &dyn Denoiser,
         flagger: Option<&dyn Denoiser>,
         opts: &CleanOptions,
+        halos: Option<&FolderHalos>,
     ) -> Vec<std::result::Result<CleanSummary, String>> {
         let jobs = self.jobs(jobs);
         let next = AtomicUsize::new(0);
@@ -145,7 +217,9 @@ impl Batch {
                         let Some((i, o)) = self.pairs.get(k) else {
                             break;
                         };
-                        let r = clean_file(i, o, method, flagger, opts).map_err(|e| e.to_string());
+                        let ctx = halos.and_then(|h| h.context(k));
+                        let r = clean_file_in(i, o, ctx.as_ref(), method, flagger, opts)
+                            .map_err(|e| e.to_string());
                         if let Some(b) = &files_bar {
                             b.inc(1);
                         }
@@ -205,6 +279,31 @@ mod tests {
         std::fs::create_dir_all(&empty).unwrap();
         assert!(Batch::plan(&empty, &out, OutputFormat::Same).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn shards_split_a_folder_into_disjoint_parts_that_cover_it() {
+        let names: Vec<PathBuf> = (0..200)
+            .map(|i| PathBuf::from(format!("/survey/tile_{i:04}.laz")))
+            .collect();
+        let shards: Vec<Shard> = (0..3).map(|i| format!("{i}/3").parse().unwrap()).collect();
+        let mut sizes = [0usize; 3];
+        for n in &names {
+            let owners: Vec<usize> = (0..3).filter(|&s| shards[s].owns(n)).collect();
+            assert_eq!(owners.len(), 1, "{} owned by {owners:?}", n.display());
+            sizes[owners[0]] += 1;
+        }
+        // 200 names hashed into 3 shards: each gets a fair part.
+        assert!(sizes.iter().all(|&s| (45..=90).contains(&s)), "{sizes:?}");
+        // The folder does not matter, only the name.
+        assert_eq!(
+            shards[1].owns(Path::new("/a/x.las")),
+            shards[1].owns(Path::new("/b/x.las"))
+        );
+        for bad in ["3/3", "1", "a/2", "0/0", "-1/2"] {
+            assert!(bad.parse::<Shard>().is_err(), "{bad}");
+        }
+        assert_eq!(" 2 / 5".parse::<Shard>(), Ok(Shard { index: 2, count: 5 }));
     }
 
     #[test]

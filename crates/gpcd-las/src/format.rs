@@ -56,6 +56,36 @@ pub fn set_withheld(format: u8, record: &mut [u8]) {
     record[o] |= b;
 }
 
+/// A record's return number (1–5 in formats 0–5, 1–15 in 6–10; 0 in broken files).
+pub fn return_number(format: u8, record: &[u8]) -> u8 {
+    if format <= 5 {
+        record[14] & 0x07
+    } else {
+        record[14] & 0x0F
+    }
+}
+
+/// Point counts of a file whose points were filtered: the total and by return number
+/// (index 0 = return 1), for the header.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct PointCounts {
+    /// Points written.
+    pub total: u64,
+    /// Points written with return number 1..=15.
+    pub by_return: [u64; 15],
+}
+
+impl PointCounts {
+    /// Counts one record.
+    #[inline]
+    pub fn add(&mut self, format: u8, record: &[u8]) {
+        self.total += 1;
+        if let r @ 1..=15 = return_number(format, record) {
+            self.by_return[r as usize - 1] += 1;
+        }
+    }
+}
+
 /// The raw X/Y/Z integers of a record (bytes 0..12, little endian, every format).
 #[inline]
 pub fn xyz_raw(record: &[u8]) -> [i32; 3] {
@@ -81,6 +111,8 @@ pub mod off {
     pub const FORMAT: usize = 104;
     pub const RECORD_LEN: usize = 105;
     pub const LEGACY_COUNT: usize = 107;
+    /// Legacy points by return 1–5 (u32 each).
+    pub const LEGACY_BY_RETURN: usize = 111;
     pub const SCALE: usize = 131;
     pub const OFFSET: usize = 155;
     /// max x, min x, max y, min y, max z, min z (f64 each).
@@ -89,6 +121,8 @@ pub mod off {
     pub const EVLR_START: usize = 235;
     pub const NUM_EVLRS: usize = 243;
     pub const COUNT_64: usize = 247;
+    /// LAS 1.4 points by return 1–15 (u64 each).
+    pub const BY_RETURN_64: usize = 255;
 }
 
 /// VLR header length (bytes).
@@ -720,6 +754,37 @@ impl LasLayout {
         ]
     }
 
+    /// Raw integer → absolute file coordinate (`raw × scale + offset`).
+    #[inline]
+    pub fn absolute(&self, raw: [i32; 3]) -> [f64; 3] {
+        let r = self.rel(raw);
+        [
+            r[0] + self.offset[0],
+            r[1] + self.offset[1],
+            r[2] + self.offset[2],
+        ]
+    }
+
+    /// Absolute file coordinate → the nearest raw integer, `None` outside the i32 range.
+    #[inline]
+    pub fn raw_of(&self, p: [f64; 3]) -> Option<[i32; 3]> {
+        let mut raw = [0i32; 3];
+        for a in 0..3 {
+            let v = ((p[a] - self.offset[a]) / self.scale[a]).round();
+            if !(v >= i32::MIN as f64 && v <= i32::MAX as f64) {
+                return None;
+            }
+            raw[a] = v as i32;
+        }
+        Some(raw)
+    }
+
+    /// The header's bounds (absolute file coordinates), `(min, max)`; as the file claims them.
+    pub fn header_bounds(&self) -> ([f64; 3], [f64; 3]) {
+        let b = |k: usize| rd_f64(&self.header, off::BOUNDS + 8 * k);
+        ([b(1), b(3), b(5)], [b(0), b(2), b(4)])
+    }
+
     /// The Extra Bytes VLR (or EVLR index) if present.
     fn extra_bytes_vlr(&self) -> Option<usize> {
         self.vlrs
@@ -897,17 +962,37 @@ impl OutputLayout {
         })
     }
 
-    /// The header with final bounds (file coordinates, offset included) and EVLR positions.
+    /// The header with final bounds (file coordinates, offset included), EVLR positions and,
+    /// when points were left out, their counts (`counts`; `None` keeps the input's).
     ///
     /// `evlr_start` is where the first EVLR was written; the LAS 1.3/1.4 waveform-data pointer
     /// is moved with its EVLR when it pointed at one, and kept otherwise (external `.wdp`).
+    /// Legacy (32-bit) counts stay 0 where the input left them 0 (LAS 1.4 point formats 6–10).
     pub fn finish_header(
         &self,
         input: &LasLayout,
         bounds: Option<([f64; 3], [f64; 3])>,
         evlr_start: u64,
+        counts: Option<&PointCounts>,
     ) -> Vec<u8> {
         let mut h = self.header.clone();
+        if let Some(c) = counts {
+            let legacy = rd_u32(&h, off::LEGACY_COUNT) != 0 && c.total <= u32::MAX as u64;
+            let put32 = |h: &mut Vec<u8>, o: usize, v: u64| {
+                h[o..o + 4].copy_from_slice(&(if legacy { v as u32 } else { 0 }).to_le_bytes());
+            };
+            put32(&mut h, off::LEGACY_COUNT, c.total);
+            for r in 0..5 {
+                put32(&mut h, off::LEGACY_BY_RETURN + 4 * r, c.by_return[r]);
+            }
+            if input.version.1 >= 4 && h.len() >= off::BY_RETURN_64 + 15 * 8 {
+                h[off::COUNT_64..off::COUNT_64 + 8].copy_from_slice(&c.total.to_le_bytes());
+                for r in 0..15 {
+                    let o = off::BY_RETURN_64 + 8 * r;
+                    h[o..o + 8].copy_from_slice(&c.by_return[r].to_le_bytes());
+                }
+            }
+        }
         let (lo, hi) = bounds.unwrap_or(([0.0; 3], [0.0; 3]));
         // A bound that still encloses the points and is within one quantisation step of the
         // input's (writers round bounds outward to the grid) keeps the input's bytes, so a

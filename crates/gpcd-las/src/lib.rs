@@ -18,6 +18,7 @@ pub mod batch;
 pub mod crs;
 pub mod format;
 pub mod memory;
+pub mod neighbours;
 pub mod pipeline;
 pub mod spill;
 pub mod synth;
@@ -26,5 +27,5 @@ pub mod tiling;
 pub use format::LasLayout;
 pub use pipeline::{
     CleanOptions, CleanSummary, HIGH_NOISE_CLASS, Ignore, MAX_MOVE_SIGMAS, ModelFrame, NOISE_CLASS,
-    NoiseMark, clean_file, estimate_noise, estimate_spacing,
+    NoiseMark, clean_file, clean_file_in, estimate_noise, estimate_spacing,
 };

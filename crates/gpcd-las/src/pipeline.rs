@@ -207,6 +207,10 @@ pub struct CleanOptions {
     /// Bound on each point's displacement, in multiples of the tile's estimated noise σ
     /// ([`estimate_noise`]); `None` = unbounded.
     pub max_move_sigmas: Option<f64>,
+    /// Leave noise out of the output instead of marking it: points this run flags (with
+    /// `classify_noise`) and points already of class 7 or 18. The header's point counts
+    /// follow.
+    pub remove_noise: bool,
 }
 
 /// The default [`CleanOptions::max_move_sigmas`]: a point is never moved by more than three
@@ -229,6 +233,7 @@ impl Default for CleanOptions {
             progress: false,
             control: StepControl::UNLIMITED,
             max_move_sigmas: Some(MAX_MOVE_SIGMAS),
+            remove_noise: false,
         }
     }
 }
@@ -263,8 +268,10 @@ pub struct CleanSummary {
     pub record_len_out: u16,
     /// Points read.
     pub points_in: u64,
-    /// Points written (always equal to `points_in`).
+    /// Points written (equal to `points_in` unless `remove_noise`).
     pub points_out: u64,
+    /// Noise points left out of the output (`remove_noise`).
+    pub removed: u64,
     /// Points whose X/Y/Z integers changed.
     pub moved: u64,
     /// Mean displacement over all points (metres, from the file's units), after
@@ -296,6 +303,8 @@ pub struct CleanSummary {
     pub halo_points: u64,
     /// Halo width (file units).
     pub halo_width: f64,
+    /// Border points of neighbouring files added as halo context (folder mode).
+    pub context_points: u64,
     /// Tiles that could not be split to the limit.
     pub oversize_tiles: usize,
     /// Noise scale (file units): given, or the per-tile estimates' minimum / median / maximum;
@@ -443,7 +452,7 @@ fn guarded<T>(path: &Path, what: &str, f: impl FnOnce() -> Result<T>) -> Result<
 
 /// Streams the raw records of `layout` in chunks of at most `chunk` points:
 /// `f(first_index, records)`.
-fn for_each_chunk(
+pub(crate) fn for_each_chunk(
     layout: &LasLayout,
     chunk: usize,
     mut f: impl FnMut(u64, &[u8]) -> Result<()>,
@@ -598,6 +607,20 @@ pub fn clean_file(
     flagger: Option<&dyn Denoiser>,
     opts: &CleanOptions,
 ) -> Result<CleanSummary> {
+    clean_file_in(input, output, None, method, flagger, opts)
+}
+
+/// [`clean_file`] with the halo context of neighbouring files (folder mode,
+/// [`crate::neighbours`]): their border points within the context's width of this file's
+/// X/Y box join the tiles as halo points (neighbours, never written).
+pub fn clean_file_in(
+    input: &Path,
+    output: &Path,
+    context: Option<&crate::neighbours::Context<'_>>,
+    method: &dyn Denoiser,
+    flagger: Option<&dyn Denoiser>,
+    opts: &CleanOptions,
+) -> Result<CleanSummary> {
     let started = Instant::now();
     let _span = tracing::info_span!("clean", input = %input.display()).entered();
     let layout = LasLayout::open(input)?;
@@ -686,6 +709,7 @@ pub fn clean_file(
         let mut hi = [i32::MIN; 3];
         let rl = layout.record_len as usize;
         let fmt = layout.format;
+        let mut context_points = 0u64;
         for_each_chunk(&layout, plan.chunk, |first, raw| {
             for (k, rec) in raw.chunks_exact(rl).enumerate() {
                 let xyz = format::xyz_raw(rec);
@@ -708,11 +732,34 @@ pub fn clean_file(
             pb.inc((raw.len() / rl) as u64);
             Ok(())
         })?;
+        // Neighbouring files' border points: halo context only (not owned, so never
+        // written); the tiler's grid covers them.
+        if let Some(ctx) = context.filter(|_| n > 0) {
+            let a = |raw: [i32; 3]| layout.absolute(raw);
+            let (l, h) = (a(lo), a(hi));
+            crate::neighbours::for_each_context_point(ctx, [l[0], l[1]], [h[0], h[1]], |p| {
+                let Some(xyz) = layout.raw_of(p) else {
+                    return Ok(());
+                };
+                for a in 0..3 {
+                    lo[a] = lo[a].min(xyz[a]);
+                    hi[a] = hi[a].max(xyz[a]);
+                }
+                context_points += 1;
+                w.push(&Rec {
+                    idx: 0,
+                    owned: false,
+                    ignored: false,
+                    xyz,
+                })
+            })?;
+        }
         w.finish()?;
         if let (Some(mut rs), Some(p)) = (raw_spill, raw_spill_path.as_ref()) {
             rs.flush().map_err(|e| Error::io(p, e))?;
         }
         pb.finish_and_clear();
+        summary.context_points = context_points;
         (lo, hi)
     };
     summary.times.scan = t.elapsed().as_secs_f64();
@@ -1151,6 +1198,8 @@ fn write_output(
     let mut withheld = 0u64;
     let mut changes = vec![0u64; 256];
     let mut written = 0u64;
+    let mut counts = format::PointCounts::default();
+    let mut removed = 0u64;
     write_atomic(output, |w| {
         let io = |e| Error::io(output, e);
         w.write_all(&ol.header).map_err(io)?;
@@ -1177,6 +1226,17 @@ fn write_output(
                         "internal error: point {} was not processed by any tile",
                         first + k as u64
                     )));
+                }
+                if opts.remove_noise {
+                    let class = format::classification(fmt, rec);
+                    let noise = (opts.classify_noise && flags & RES_NOISE != 0)
+                        || class == NOISE_CLASS
+                        || class == HIGH_NOISE_CLASS;
+                    if noise {
+                        removed += 1;
+                        continue;
+                    }
+                    counts.add(fmt, rec);
                 }
                 let start = out.len();
                 out.extend_from_slice(rec);
@@ -1225,7 +1285,7 @@ fn write_output(
                 Sink::Las(w) => w.write_all(&out).map_err(io)?,
                 Sink::Laz(c) => c.compress_many(&out).map_err(io)?,
             }
-            written += m as u64;
+            written += (out.len() / orl) as u64;
             pb.inc(m as u64);
             Ok(())
         };
@@ -1259,7 +1319,12 @@ fn write_output(
             };
             (to_file(lo), to_file(hi))
         });
-        let header = ol.finish_header(layout, bounds, evlr_start);
+        let header = ol.finish_header(
+            layout,
+            bounds,
+            evlr_start,
+            opts.remove_noise.then_some(&counts),
+        );
         w.seek(SeekFrom::Start(0)).map_err(io)?;
         w.write_all(&header).map_err(io)?;
         w.seek(SeekFrom::End(0)).map_err(io)?;
@@ -1267,6 +1332,7 @@ fn write_output(
     })?;
     pb.finish_and_clear();
     summary.points_out = written;
+    summary.removed = removed;
     summary.moved = moved;
     summary.mean_displacement = if written > 0 {
         sum_disp / written as f64

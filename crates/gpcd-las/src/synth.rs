@@ -379,6 +379,56 @@ pub fn write_street_scan(path: &Path, spec: &SynthSpec) -> Result<()> {
     Ok(())
 }
 
+/// The X values that cut the points of `path` into `parts` equal parts (reads every point:
+/// for test-sized files).
+pub fn x_quantile_cuts(path: &Path, parts: usize) -> Result<Vec<f64>> {
+    let las_err = |e: las::Error| Error::Other(format!("{}: {e}", path.display()));
+    let mut r = las::Reader::from_path(path).map_err(las_err)?;
+    let mut xs: Vec<f64> = r
+        .read_all()
+        .map_err(las_err)?
+        .x_raw()
+        .map(f64::from)
+        .collect();
+    xs.sort_by(f64::total_cmp);
+    let t = r.header().transforms().x;
+    Ok((1..parts.max(1))
+        .map(|q| xs[q * xs.len() / parts] * t.scale + t.offset)
+        .collect())
+}
+
+/// Writes the points of `input` into `cuts.len() + 1` files `tile_K.las` in `dir`, cut across
+/// X at `cuts` (file units, ascending; a point at a cut goes to the tile after it), with the
+/// input's header otherwise: the tiles of a survey, for folder-mode tests. Reads every point
+/// into memory.
+pub fn split_along_x(input: &Path, cuts: &[f64], dir: &Path) -> Result<Vec<std::path::PathBuf>> {
+    let las_err = |e: las::Error| Error::Other(format!("{}: {e}", input.display()));
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let mut r = las::Reader::from_path(input).map_err(las_err)?;
+    let header = r.header().clone();
+    let points = r.read_all().map_err(las_err)?;
+    let paths: Vec<_> = (0..=cuts.len())
+        .map(|k| dir.join(format!("tile_{k}.las")))
+        .collect();
+    let mut writers = paths
+        .iter()
+        .map(|p| {
+            let h = Builder::from(header.clone()).into_header()?;
+            Writer::from_path(p, h)
+        })
+        .collect::<std::result::Result<Vec<_>, las::Error>>()
+        .map_err(las_err)?;
+    for p in points.points() {
+        let p = p.map_err(las_err)?;
+        let k = cuts.iter().filter(|&&c| p.x >= c).count();
+        writers[k].write_point(p).map_err(las_err)?;
+    }
+    for mut w in writers {
+        w.close().map_err(las_err)?;
+    }
+    Ok(paths)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
