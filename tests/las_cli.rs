@@ -171,3 +171,75 @@ fn the_default_classifies_noise_and_moves_nothing() {
         );
     }
 }
+
+#[test]
+fn stdin_and_stdout_carry_a_whole_file_through_a_pipeline() {
+    use std::io::Write;
+    use std::process::Stdio;
+    let dir = las_support::scratch("las-pipe");
+    let input = dir.join("in.laz");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 20_000,
+            compress: true,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let by_file = dir.join("by-file.las");
+    let status = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .args(["clean", "--format", "las"])
+        .arg(&input)
+        .arg("-o")
+        .arg(&by_file)
+        .output()
+        .unwrap();
+    assert!(status.status.success());
+    // cat in.laz | gpcd clean - -o - --format las > piped.las
+    let mut child = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .args(["clean", "-", "-o", "-", "--format", "las", "--temp-dir"])
+        .arg(&dir)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let bytes = std::fs::read(&input).unwrap();
+    let mut stdin = child.stdin.take().unwrap();
+    let feeder = std::thread::spawn(move || stdin.write_all(&bytes));
+    let out = child.wait_with_output().unwrap();
+    feeder.join().unwrap().unwrap();
+    let report = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{report}");
+    assert!(
+        report.contains("20000 points in"),
+        "the report goes to stderr: {report}"
+    );
+    assert_eq!(
+        out.stdout,
+        std::fs::read(&by_file).unwrap(),
+        "stdout carries exactly the file a file output gets"
+    );
+    // Nothing left in the scratch folder; empty stdin and folders are clear errors.
+    let hidden: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .filter(|e| e.file_name().to_string_lossy().starts_with('.'))
+        .collect();
+    assert!(hidden.is_empty(), "{hidden:?}");
+    let empty = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .args(["clean", "-", "-o", "-"])
+        .stdin(Stdio::null())
+        .output()
+        .unwrap();
+    assert_eq!(empty.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&empty.stderr).contains("no data"));
+    let folder = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .arg("clean")
+        .arg(&dir)
+        .args(["-o", "-"])
+        .output()
+        .unwrap();
+    assert_eq!(folder.status.code(), Some(2));
+}

@@ -7,7 +7,23 @@ use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
 use gpcd::las::neighbours::FolderHalos;
 use gpcd::las::{CleanOptions, CleanSummary, Ignore, ModelFrame, NoiseMark};
 use gpcd::model::registry::{METHODS, MethodSpec, build};
-use std::path::PathBuf;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Whether report lines go to stderr: when the cleaned file itself is written to stdout.
+static REPORT_TO_STDERR: AtomicBool = AtomicBool::new(false);
+
+/// `println!` for the command's report (stderr while stdout carries the output file).
+macro_rules! report {
+    ($($t:tt)*) => {
+        if REPORT_TO_STDERR.load(Ordering::Relaxed) {
+            eprintln!($($t)*)
+        } else {
+            println!($($t)*)
+        }
+    };
+}
 
 /// Clean LAS/LAZ survey files (or every .las/.laz in a folder) out of core.
 ///
@@ -18,9 +34,13 @@ use std::path::PathBuf;
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// Input .las/.laz file, or a folder: every .las/.laz directly inside it is cleaned.
+    /// `-` reads a LAS or LAZ file from stdin (spooled to the scratch folder first: cleaning
+    /// reads the points twice).
     pub input: PathBuf,
 
     /// Output file (.las or .laz), or the output folder in folder mode (created if missing).
+    /// `-` writes the cleaned file to stdout (LAS, or LAZ with `--format laz`; the report
+    /// goes to stderr), for pipelines such as `pdal pipeline --stdin` or `curl … | gpcd clean`.
     #[arg(short, long)]
     pub output: PathBuf,
 
@@ -137,7 +157,7 @@ pub struct Args {
     #[arg(long)]
     pub temp_dir: Option<PathBuf>,
 
-    /// Output format in folder mode: `las`, `laz`, or `same` as each input.
+    /// Output format in folder mode and for `-o -`: `las`, `laz`, or `same` as each input.
     #[arg(long, value_parser = super::common::named::<OutputFormat>(), default_value = "same")]
     pub format: OutputFormat,
 
@@ -155,7 +175,7 @@ fn is_learned(name: &str) -> bool {
 }
 
 fn print_summary(s: &CleanSummary) {
-    println!(
+    report!(
         "{} -> {}: {} points in, {} out (point format {}, {} -> {} B/record)",
         s.input.display(),
         s.output.display(),
@@ -165,33 +185,40 @@ fn print_summary(s: &CleanSummary) {
         s.record_len_in,
         s.record_len_out
     );
-    println!(
+    report!(
         "  method {}: moved {} points, mean displacement {:.4} m, p99 {:.4} m, max {:.4} m",
-        s.method, s.moved, s.mean_displacement, s.p99_displacement, s.max_displacement
+        s.method,
+        s.moved,
+        s.mean_displacement,
+        s.p99_displacement,
+        s.max_displacement
     );
     if let Some(n) = s.noise_sigma {
-        println!(
+        report!(
             "  noise σ {:.4} m (median of tiles; {:.4}..{:.4}); {} points' moves cut to the bound",
-            n[1], n[0], n[2], s.bounded
+            n[1],
+            n[0],
+            n[2],
+            s.bounded
         );
     }
     if s.removed > 0 {
-        println!(
+        report!(
             "  {} noise points left out of the output (--remove-noise)",
             s.removed
         );
     }
     if s.ignored > 0 {
-        println!(
+        report!(
             "  {} points left out (--ignore-class): kept as they were",
             s.ignored
         );
     }
     if let Some(u) = &s.units {
-        println!("  units: {}", u.describe());
+        report!("  units: {}", u.describe());
     }
     if s.dropped_copc > 0 {
-        println!(
+        report!(
             "  COPC: {} COPC record(s) left out; the output is plain {} in input order (not COPC)",
             s.dropped_copc,
             if s.output
@@ -217,14 +244,19 @@ fn print_summary(s: &CleanSummary) {
     } else {
         String::new()
     };
-    println!(
+    report!(
         "  tiles {} (largest {} points, limit {}), halo {:.2} m ({} halo points{from_files}), noise scale {ns}",
-        s.tiles, s.largest_tile, s.max_tile_points, s.halo_width, s.halo_points
+        s.tiles,
+        s.largest_tile,
+        s.max_tile_points,
+        s.halo_width,
+        s.halo_points
     );
     if s.withheld > 0 {
-        println!(
+        report!(
             "  flagged {} outliers; {} newly withheld",
-            s.flagged, s.withheld
+            s.flagged,
+            s.withheld
         );
     } else if s.flagged > 0 || !s.class_changes.is_empty() {
         let changes: Vec<String> = s
@@ -232,7 +264,7 @@ fn print_summary(s: &CleanSummary) {
             .iter()
             .map(|(f, t, n)| format!("{f}->{t}: {n}"))
             .collect();
-        println!(
+        report!(
             "  flagged {} outliers; class changes: {}",
             s.flagged,
             if changes.is_empty() {
@@ -247,7 +279,7 @@ fn print_summary(s: &CleanSummary) {
     } else {
         0.0
     };
-    println!(
+    report!(
         "  wall {:.2} s ({:.0} points/s; scan {:.2}, partition {:.2}, denoise {:.2}, write {:.2}); peak RSS {} (budget {})",
         s.wall,
         pps,
@@ -383,7 +415,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let limit = parse_size(&args.max_memory)?;
     let baseline = current_rss().unwrap_or(16 << 20);
-    let mut batch = Batch::plan(&args.input, &args.output, args.format)?;
+    let piped = Piped::open(&args)?;
+    let mut batch = match &piped {
+        Some(p) => Batch::plan(&p.input, &p.output, OutputFormat::Same)?,
+        None => Batch::plan(&args.input, &args.output, args.format)?,
+    };
     if let Some(shard) = args.shard {
         if !batch.folder {
             bail!("--shard splits a folder: give a folder as the input");
@@ -393,14 +429,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.skip_existing {
         let done = batch.skip_existing();
         if !done.is_empty() {
-            println!(
+            report!(
                 "{} file(s) left out: their outputs exist (--skip-existing)",
                 done.len()
             );
         }
     }
     if batch.pairs.is_empty() {
-        println!("nothing to clean: no file of this shard is left to do");
+        report!("nothing to clean: no file of this shard is left to do");
         return Ok(());
     }
     let jobs = batch.jobs(args.jobs);
@@ -440,9 +476,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &opts.ignore,
             &parent,
         )?;
-        println!(
+        report!(
             "halos across files: {} border points within {:.2} file units of the tiles' edges",
-            h.ring_points, h.width
+            h.ring_points,
+            h.width
         );
         Some(h)
     } else {
@@ -472,7 +509,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     if batch.folder {
         let pts: u64 = ok.iter().map(|s| s.points_in).sum();
-        println!(
+        report!(
             "{} of {} files cleaned, {} points; peak RSS {} (limit {})",
             ok.len(),
             batch.pairs.len(),
@@ -488,8 +525,92 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             w.write_all(text.as_bytes()).map_err(gpcd::Error::IoPlain)
         })?;
     }
+    if let Some(p) = &piped {
+        p.send_output()?;
+    }
     match (failed.len(), batch.pairs.len()) {
         (0, _) => Ok(()),
         (f, n) => bail!("{f} of {n} files failed: {}", failed.join(", ")),
+    }
+}
+
+/// `-` as input or output: stdin spooled to a scratch file, stdout fed from one.
+struct Piped {
+    input: PathBuf,
+    output: PathBuf,
+    to_stdout: bool,
+    /// Holds the spooled input and the output until they are sent; removed on drop.
+    _scratch: gpcd::las::spill::Scratch,
+}
+
+impl Piped {
+    /// `None` unless the input or the output is `-`.
+    fn open(args: &Args) -> anyhow::Result<Option<Piped>> {
+        let dash = |p: &Path| p.as_os_str() == "-";
+        let (from_stdin, to_stdout) = (dash(&args.input), dash(&args.output));
+        if !from_stdin && !to_stdout {
+            return Ok(None);
+        }
+        if args.input.is_dir() {
+            bail!("-o - writes one file to stdout: the input must be a file, not a folder");
+        }
+        if args.shard.is_some() {
+            bail!("--shard splits a folder: give a folder as the input");
+        }
+        let parent = args.temp_dir.clone().unwrap_or_else(|| {
+            if to_stdout {
+                std::env::temp_dir()
+            } else {
+                args.output
+                    .parent()
+                    .filter(|p| !p.as_os_str().is_empty())
+                    .map(Path::to_path_buf)
+                    .unwrap_or_else(|| PathBuf::from("."))
+            }
+        });
+        let scratch = gpcd::las::spill::Scratch::new(&parent)?;
+        let input = if from_stdin {
+            let p = scratch.path().join("stdin.las");
+            let mut f = std::fs::File::create(&p)?;
+            let n = std::io::copy(&mut std::io::stdin().lock(), &mut f)?;
+            f.flush()?;
+            if n == 0 {
+                bail!("stdin: no data (expected a LAS or LAZ file)");
+            }
+            p
+        } else {
+            args.input.clone()
+        };
+        let output = if to_stdout {
+            let laz = match args.format {
+                OutputFormat::Laz => true,
+                OutputFormat::Las => false,
+                OutputFormat::Same => gpcd::las::LasLayout::open(&input)?.compressed,
+            };
+            REPORT_TO_STDERR.store(true, Ordering::Relaxed);
+            scratch
+                .path()
+                .join(if laz { "stdout.laz" } else { "stdout.las" })
+        } else {
+            args.output.clone()
+        };
+        Ok(Some(Piped {
+            input,
+            output,
+            to_stdout,
+            _scratch: scratch,
+        }))
+    }
+
+    /// Copies the finished output to stdout (nothing when the output was a file).
+    fn send_output(&self) -> anyhow::Result<()> {
+        if !self.to_stdout || !self.output.exists() {
+            return Ok(());
+        }
+        let mut f = std::fs::File::open(&self.output)?;
+        let mut out = std::io::stdout().lock();
+        std::io::copy(&mut f, &mut out)?;
+        out.flush()?;
+        Ok(())
     }
 }
