@@ -12,6 +12,7 @@
 //!   see the truth.
 //!
 //! Held-out seeds (< 1000) only: this measures, nothing is tuned on it.
+//! `GPCD_MAX_MOVE_SIGMAS` (a number or `inf`) overrides the displacement bound.
 //!
 //! ```sh
 //! cargo run --release --example las_street_quality -- [FRAMES] [SEED...]
@@ -93,6 +94,12 @@ fn main() -> anyhow::Result<()> {
         seeds.iter().all(|&s| s < 1000),
         "evaluation seeds are the held-out ones (< 1000)"
     );
+    // GPCD_MAX_MOVE_SIGMAS=inf lifts the displacement bound (default: gpcd clean's, 3 σ).
+    let max_move = match std::env::var("GPCD_MAX_MOVE_SIGMAS") {
+        Ok(v) if v == "inf" => None,
+        Ok(v) => Some(v.parse::<f64>()?),
+        Err(_) => Some(gpcd::las::MAX_MOVE_SIGMAS),
+    };
     let root = std::env::temp_dir().join(format!("gpcd-street-quality-{}", std::process::id()));
     let cases: [(&str, Option<f64>); 4] = [
         ("vlp16", Some(0.01)),
@@ -136,10 +143,8 @@ fn main() -> anyhow::Result<()> {
             run_to_dir(&sim, &scene, frames, seed, OutputFrame::World, formats, &dir, |_| {})?;
             let input = dir.join("scan.las");
             let truth_records = Records::read(&input)?;
-            let noise_truth: Vec<bool> = truth_records
-                .iter()
-                .map(|r| r[RETURN_TYPE] != 0)
-                .collect();
+            let return_type: Vec<u8> = truth_records.iter().map(|r| r[RETURN_TYPE]).collect();
+            let noise_truth: Vec<bool> = return_type.iter().map(|&t| t != 0).collect();
             let classes: Vec<u8> = truth_records.iter().map(|r| classification(7, r)).collect();
             drop(truth_records);
             hide_noise_truth(&input)?;
@@ -165,7 +170,11 @@ fn main() -> anyhow::Result<()> {
                         .collect(),
                 })?;
                 let out = dir.join(format!("{name}.las"));
-                let s = clean_file(&input, &out, method.as_ref(), None, &CleanOptions::default())?;
+                let opts = CleanOptions {
+                    max_move_sigmas: max_move,
+                    ..CleanOptions::default()
+                };
+                let s = clean_file(&input, &out, method.as_ref(), None, &opts)?;
                 let d2 = point_to_mesh_dist2(&Records::read(&out)?.positions(), &bvh);
                 let r = rms(&d2, normal);
                 println!(
@@ -198,8 +207,16 @@ fn main() -> anyhow::Result<()> {
             let tp = (0..n).filter(|&i| flagged[i] && noise_truth[i]).count();
             let truth = noise_truth.iter().filter(|&&t| t).count();
             let fl = flagged.iter().filter(|&&f| f).count();
+            // Recall per kind: 1 mixed pixels, 2 mirror ghosts.
+            let recall_of = |kind: u8| {
+                let of: Vec<usize> = (0..n).filter(|&i| return_type[i] == kind).collect();
+                let hit = of.iter().filter(|&&i| flagged[i]).count();
+                format!("{} ({:.3})", of.len(), hit as f64 / of.len().max(1) as f64)
+            };
             pr_rows.push(format!(
-                "| {seed} | {sensor_name} | {sig} | {truth} | {fl} | {:.3} | {:.3} |",
+                "| {seed} | {sensor_name} | {sig} | {truth} | {} | {} | {fl} | {:.3} | {:.3} |",
+                recall_of(1),
+                recall_of(2),
                 tp as f64 / fl.max(1) as f64,
                 tp as f64 / truth.max(1) as f64
             ));
@@ -207,8 +224,10 @@ fn main() -> anyhow::Result<()> {
         }
     }
     println!();
-    println!("| seed | sensor | σ | noise returns | flagged | precision | recall |");
-    println!("|---|---|---|---|---|---|---|");
+    println!(
+        "| seed | sensor | σ | noise returns | mixed pixels (recall) | mirror ghosts (recall) | flagged | precision | recall |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|");
     for r in pr_rows {
         println!("{r}");
     }
