@@ -371,8 +371,10 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
         f.data.clear(); // zero points
         bad.push(native::encode(&f));
         let mut f = good.clone();
-        f.data[4..8].copy_from_slice(&f32::INFINITY.to_le_bytes()); // inf in a "dense" frame
-        f.is_dense = true;
+        for r in 0..f.len() {
+            let at = r * f.point_step as usize;
+            f.data[at..at + 12].fill(0); // every point a zero-range "no return"
+        }
         bad.push(native::encode(&f));
         let mut f = good.clone();
         f.width = u32::MAX; // absurd size
@@ -1048,6 +1050,280 @@ async fn a_partitioned_peer_reconnects_and_is_served_again() {
         let c = &snap.streams[0].counters;
         assert_eq!((c.received, c.published, c.malformed), (6, 6, 0), "{c:?}");
         assert_eq!(output_seqs(&got), vec![1, 2, 3, 7, 8, 9]);
+    })
+    .await
+}
+
+/// The key of PointCloud2 topic `topic` on domain 0 (Jazzy type hash).
+fn pc2_key(topic: &str) -> String {
+    TopicKey::pointcloud2(0, topic).unwrap().key_expr()
+}
+
+/// Publishes `frames` as PointCloud2 on `topic`, one at a time, each once the outputs
+/// collected in `got` number one more (so outputs come back in the order sent).
+async fn publish_ros2_in_turn(
+    z: &zenoh::Session,
+    topic: &str,
+    frames: &[Frame],
+    got: &[&Received],
+) {
+    let p = matched_publisher(z, pc2_key(topic)).await;
+    for (k, f) in frames.iter().enumerate() {
+        p.put(ZBytes::from(ros2::encode(f).unwrap())).await.unwrap();
+        let ok = wait_until(Duration::from_secs(60), || {
+            got.iter().all(|g| g.lock().unwrap().len() > k)
+        })
+        .await;
+        assert!(ok, "no output for frame {k} on {topic}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ros2_frames_whose_dense_flag_lies_are_processed_counted_and_published_not_dense() {
+    bounded(120, async {
+        let s = StreamConfig {
+            params: lidar_params(),
+            deadline_ms: 10_000.0,
+            queue_depth: 4,
+            ..StreamConfig::ros2("lie", "/lie/points_raw", "/lie/points_clean")
+        };
+        let (cfg, port) = daemon_config("e2e-dense-lie", vec![s]);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sub, got) = collect(&z, &pc2_key("/lie/points_clean")).await;
+        outputs_matched(&d).await;
+        // Gazebo-style: a NaN return in a frame that says it is dense, and a driver's
+        // (0, 0, 0) no-return; then an honest dense frame.
+        let honest = fixture_frames().swap_remove(0).0;
+        assert!(honest.is_dense);
+        let mut liar = honest.clone();
+        let step = liar.point_step as usize;
+        liar.data[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        liar.data[step..step + 12].fill(0);
+        publish_ros2_in_turn(
+            &z,
+            "/lie/points_raw",
+            &[liar.clone(), honest.clone()],
+            &[&got],
+        )
+        .await;
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!(
+            (c.received, c.published, c.malformed, c.passthrough),
+            (2, 2, 0, 0),
+            "{c:?}"
+        );
+        assert_eq!(
+            (c.dense_flag_lies, c.nonfinite_points, c.no_return_points),
+            (1, 1, 1),
+            "{c:?}"
+        );
+        // The counter is in the stats JSON and the Prometheus text.
+        let json = serde_json::to_value(&snap).unwrap();
+        assert_eq!(json["streams"][0]["counters"]["dense_flag_lies"], 1);
+        assert!(
+            snap.prometheus()
+                .contains("gpcd_dense_flag_lies_total{stream=\"lie\"} 1")
+        );
+
+        let got = got.lock().unwrap();
+        let (lied, kept) = (
+            ros2::decode(&got[0].0).unwrap(),
+            ros2::decode(&got[1].0).unwrap(),
+        );
+        // Published as not dense; the NaN and the no-return records come back byte for
+        // byte; everything else was denoised, every non-xyz byte kept.
+        assert!(!lied.is_dense && kept.is_dense);
+        assert_eq!(lied.data[..2 * step], liar.data[..2 * step]);
+        assert_eq!(non_xyz_bytes(&lied), non_xyz_bytes(&liar));
+        let (xi, xo) = (liar.xyz().unwrap(), lied.xyz().unwrap());
+        let moved = xi.iter().zip(&xo).filter(|(a, b)| a != b).count();
+        assert!(
+            moved * 10 > 9 * xi.len(),
+            "only {moved} of {} moved",
+            xi.len()
+        );
+        assert_ne!(kept.xyz().unwrap(), honest.xyz().unwrap());
+    })
+    .await
+}
+
+/// An unorganised PointCloud2 of FLOAT64 x y z (offsets 0, 8, 16) and FLOAT32 intensity (24),
+/// 32-byte records with 4 bytes of 0xA5 padding.
+fn float64_frame(points: &[[f64; 3]], stamp_ns: i64) -> Frame {
+    use gpcd::io::frame::{Datatype, PointField};
+    let field = |name: &str, offset, datatype| PointField {
+        name: name.into(),
+        offset,
+        datatype,
+        count: 1,
+    };
+    let mut data = Vec::with_capacity(32 * points.len());
+    for (i, p) in points.iter().enumerate() {
+        for c in p {
+            data.extend_from_slice(&c.to_le_bytes());
+        }
+        data.extend_from_slice(&(i as f32 * 0.5).to_le_bytes());
+        data.extend_from_slice(&[0xA5; 4]);
+    }
+    Frame {
+        seq: 0,
+        stamp_ns,
+        frame_id: "utm".into(),
+        height: 1,
+        width: points.len() as u32,
+        fields: vec![
+            field("x", 0, Datatype::F64),
+            field("y", 8, Datatype::F64),
+            field("z", 16, Datatype::F64),
+            field("intensity", 24, Datatype::F32),
+        ],
+        is_bigendian: false,
+        point_step: 32,
+        row_step: 32 * points.len() as u32,
+        data,
+        is_dense: false,
+    }
+}
+
+/// x, y, z of every point of a FLOAT64 frame made by [`float64_frame`], exactly.
+fn stored_f64(f: &Frame) -> Vec<[f64; 3]> {
+    f.data
+        .chunks_exact(32)
+        .map(|r| [0, 8, 16].map(|o| f64::from_le_bytes(r[o..o + 8].try_into().unwrap())))
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_methods_displacements()
+{
+    bounded(180, async {
+        let stream = |name: &str, input: &str, output: &str, iterations| StreamConfig {
+            params: [
+                ("k".to_string(), toml::Value::Integer(4)),
+                ("lambda".to_string(), toml::Value::Float(0.5)),
+                ("iterations".to_string(), toml::Value::Integer(iterations)),
+            ]
+            .into(),
+            deadline_ms: 10_000.0,
+            queue_depth: 4,
+            ..StreamConfig::ros2(name, input, output)
+        };
+        let (cfg, port) = daemon_config(
+            "e2e-utm",
+            vec![
+                stream("same64", "/utm/points64", "/utm/same64", 0),
+                stream("clean64", "/utm/points64", "/utm/clean64", 3),
+                stream("clean32", "/utm/points32", "/utm/clean32", 3),
+            ],
+        );
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_s1, same64) = collect(&z, &pc2_key("/utm/same64")).await;
+        let (_s2, clean64) = collect(&z, &pc2_key("/utm/clean64")).await;
+        let (_s3, clean32) = collect(&z, &pc2_key("/utm/clean32")).await;
+        outputs_matched(&d).await;
+
+        // A street sweep placed at UTM coordinates (zone-32-like easting/northing), in f64
+        // with digits below f32's 0.5 m step there; one NaN and one (0, 0, 0) no-return.
+        let sweep = fixture_frames().swap_remove(0).0.xyz().unwrap();
+        let mut utm: Vec<[f64; 3]> = sweep
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let fine = 1e-7 * (i % 1000) as f64;
+                [
+                    512_345.678_9 + p[0] as f64 + fine,
+                    5_432_109.876_5 + p[1] as f64 - fine,
+                    241.5 + p[2] as f64,
+                ]
+            })
+            .collect();
+        utm[0] = [f64::NAN, 0.0, 0.0];
+        utm[1] = [0.0; 3];
+        let f64_in = float64_frame(&utm, 1_700_000_000_000_000_000);
+        // The same sweep as the method sees it (f32, relative to the frame centre), sent as
+        // an ordinary FLOAT32 frame through an identical stream: its displacements are what
+        // the method computed.
+        let pos = f64_in.positions().unwrap();
+        assert!(
+            pos.origin[1] > 5e6,
+            "a UTM frame is centred: {:?}",
+            pos.origin
+        );
+        let mut rel = pos.xyz.clone();
+        rel[1] = [0.0; 3];
+        let f32_in = Frame::from_cloud(&gpcd::geometry::PointCloud::new(rel), 0, 0, "rel").unwrap();
+        let f32_xyz = f32_in.xyz().unwrap();
+
+        publish_ros2_in_turn(&z, "/utm/points64", &[f64_in.clone()], &[&same64, &clean64]).await;
+        publish_ros2_in_turn(&z, "/utm/points32", &[f32_in.clone()], &[&clean32]).await;
+        let snap = d.shutdown().await.unwrap();
+        for s in &snap.streams {
+            let c = &s.counters;
+            assert_eq!(
+                (c.published, c.malformed, c.passthrough),
+                (1, 0, 0),
+                "{}: {c:?}",
+                s.name
+            );
+            assert_eq!(
+                (c.nonfinite_points, c.no_return_points),
+                (1, 1),
+                "{}: {c:?}",
+                s.name
+            );
+        }
+
+        // A method that moved nothing: the FLOAT64 message comes back byte for byte (in f32
+        // every coordinate would have moved by up to a quarter metre).
+        assert_eq!(same64.lock().unwrap()[0].0, ros2::encode(&f64_in).unwrap());
+
+        let out64 = ros2::decode(&clean64.lock().unwrap()[0].0).unwrap();
+        let out32 = ros2::decode(&clean32.lock().unwrap()[0].0)
+            .unwrap()
+            .xyz()
+            .unwrap();
+        assert_eq!(out64.fields, f64_in.fields);
+        let got = stored_f64(&out64);
+        let (mut moved, mut worst) = (0, 0f64);
+        for i in 0..utm.len() {
+            let rec = i * 32..(i + 1) * 32;
+            assert_eq!(
+                out64.data[i * 32 + 24..(i + 1) * 32],
+                f64_in.data[i * 32 + 24..(i + 1) * 32]
+            );
+            if out32[i].map(f32::to_bits) == f32_xyz[i].map(f32::to_bits) {
+                // Not moved by the method (the NaN, the no-return): bit-identical.
+                assert_eq!(
+                    out64.data[rec.clone()],
+                    f64_in.data[rec],
+                    "unmoved point {i}"
+                );
+                continue;
+            }
+            moved += 1;
+            for a in 0..3 {
+                let want = out32[i][a] as f64 - f32_xyz[i][a] as f64;
+                let have = got[i][a] - utm[i][a];
+                worst = worst.max((have - want).abs());
+            }
+        }
+        assert!(
+            moved * 10 > 9 * utm.len(),
+            "only {moved} of {} moved",
+            utm.len()
+        );
+        assert!(
+            out64.data[..64] == f64_in.data[..64],
+            "NaN and no-return records kept"
+        );
+        eprintln!("FLOAT64 at UTM scale: {moved} points moved, displacement error ≤ {worst:.3e} m");
+        assert!(
+            worst < 1e-6,
+            "displacements differ from the method's by {worst} m"
+        );
     })
     .await
 }

@@ -144,8 +144,8 @@ macro_rules! counters {
 counters! {
     /// Samples received on the input key.
     received,
-    /// Frames refused: undecodable, inconsistent layout, zero points, too many points,
-    /// non-finite points in a frame declared dense.
+    /// Frames refused: undecodable, inconsistent layout, zero points, too many points, no
+    /// return at all (every point NaN/inf or at zero range).
     malformed,
     /// Frames evicted from the full latest-wins queue by a newer one.
     dropped_stale,
@@ -182,6 +182,12 @@ counters! {
     seq_gaps,
     /// Non-finite points passed through untouched, in total.
     nonfinite_points,
+    /// Zero-range points (a driver's (0, 0, 0) "no return") masked and passed through
+    /// untouched, in total.
+    no_return_points,
+    /// Frames declared dense (`is_dense`) that carried NaN/inf points: processed as not
+    /// dense and published with `is_dense = false`.
+    dense_flag_lies,
     /// Points in published frames, in total.
     points,
     /// Times the compute threads were set spinning before a frame was due (`warm_ahead_ms`).
@@ -368,6 +374,8 @@ mod tests {
         let text = snap.prometheus();
         assert!(text.contains("gpcd_received_total{stream=\"front\"} 3"));
         assert!(text.contains("gpcd_malformed_total{stream=\"front\"} 0"));
+        assert!(text.contains("gpcd_dense_flag_lies_total{stream=\"front\"} 0"));
+        assert!(text.contains("gpcd_no_return_points_total{stream=\"front\"} 0"));
         assert!(text.contains("gpcd_latency_seconds_count{stream=\"front\",stage=\"e2e\"} 1"));
         for line in text.lines().filter(|l| !l.starts_with('#')) {
             let v = line.rsplit(' ').next().unwrap();

@@ -8,7 +8,7 @@ use super::degrade::{Degrader, Level, Outcome};
 use super::queue::LatestQueue;
 use super::stats::StreamStats;
 use gpcd_core::geometry::{GridPos, Point3};
-use gpcd_core::io::frame::{Frame, FrameCodec, Outgoing, Received};
+use gpcd_core::io::frame::{Frame, FrameCodec, Outgoing, Positions, Received};
 use gpcd_denoise::{
     Denoiser, EngineConfig, FrameError, FramePath, RunReport, SourceFrame, StepControl,
 };
@@ -33,6 +33,9 @@ struct Processed {
     report: RunReport,
     points: usize,
     nonfinite: usize,
+    no_returns: usize,
+    /// Declared dense but carried NaN/inf (published with `is_dense = false`).
+    dense_flag_lie: bool,
     seq: u64,
     stamp_ns: i64,
     decode: Duration,
@@ -66,7 +69,15 @@ struct WarnLimiter {
 }
 
 impl WarnLimiter {
-    fn warn(&mut self, stream: &str, what: &str, msg: &str) {
+    fn new() -> WarnLimiter {
+        WarnLimiter {
+            last: None,
+            suppressed: 0,
+        }
+    }
+
+    /// Logs `what: msg (then)` unless a warning went out less than a second ago.
+    fn log(&mut self, stream: &str, what: &str, msg: &str, then: &str) {
         let now = Instant::now();
         if self
             .last
@@ -75,13 +86,17 @@ impl WarnLimiter {
             tracing::warn!(
                 stream,
                 suppressed = self.suppressed,
-                "{what}: {msg} (frame skipped)"
+                "{what}: {msg} ({then})"
             );
             self.last = Some(now);
             self.suppressed = 0;
         } else {
             self.suppressed += 1;
         }
+    }
+
+    fn warn(&mut self, stream: &str, what: &str, msg: &str) {
+        self.log(stream, what, msg, "frame skipped")
     }
 }
 
@@ -91,18 +106,22 @@ fn wall_ns() -> i64 {
         .map_or(0, |d| d.as_nanos() as i64)
 }
 
-/// A decoded wire frame with its positions, as the frame path takes it.
+/// A decoded wire frame with its positions (FLOAT64 frames far from the origin relative to
+/// their centre, zero-range no-returns listed), as the frame path takes it.
 struct Decoded {
     frame: Frame,
-    xyz: Vec<Point3>,
+    pos: Positions,
 }
 
 impl SourceFrame for Decoded {
     fn positions(&self) -> &[Point3] {
-        &self.xyz
+        &self.pos.xyz
     }
-    fn scan_grid(&self) -> gpcd_core::error::Result<Option<Vec<GridPos>>> {
-        Ok(self.frame.scan_grid(&self.xyz)?.map(|g| g.pos))
+    fn scan_grid(&self, positions: &[Point3]) -> gpcd_core::error::Result<Option<Vec<GridPos>>> {
+        Ok(self.frame.scan_grid(positions)?.map(|g| g.pos))
+    }
+    fn no_returns(&self) -> &[u32] {
+        &self.pos.no_return
     }
     fn declared_dense(&self) -> bool {
         self.frame.is_dense
@@ -140,16 +159,22 @@ fn process(
                 attachment: attachment.as_deref(),
             })
             .map_err(FrameError::Malformed)?;
-        let xyz = frame.xyz().map_err(FrameError::Malformed)?;
-        Decoded { frame, xyz }
+        let pos = frame.positions().map_err(FrameError::Malformed)?;
+        Decoded { frame, pos }
     };
     let decode = t0.elapsed();
     let d = path.denoise(&decoded)?;
     let t_enc = Instant::now();
     let mut frame = decoded.frame;
+    // Unmoved points (NaN, no-returns, points the method left) keep their bytes; FLOAT64
+    // points get the method's displacement added in f64.
     frame
-        .set_xyz(&d.output.points)
+        .write_moved(&decoded.pos, &d.output.points)
         .map_err(FrameError::Method)?;
+    if d.dense_flag_lie {
+        // The output carries the same NaN entries: tell consumers the truth.
+        frame.is_dense = false;
+    }
     let bytes = {
         let _s = tracing::debug_span!("encode").entered();
         codec.encode(&frame).map_err(FrameError::Malformed)?
@@ -157,8 +182,10 @@ fn process(
     Ok(Processed {
         out: bytes,
         report: d.output.report,
-        points: decoded.xyz.len(),
+        points: decoded.pos.xyz.len(),
         nonfinite: d.nonfinite,
+        no_returns: d.no_returns,
+        dense_flag_lie: d.dense_flag_lie,
         seq: frame.seq,
         stamp_ns: frame.stamp_ns,
         decode: decode + d.prepare,
@@ -178,6 +205,8 @@ struct State {
     last_seq: Option<u64>,
     out_seq: i64,
     warn: WarnLimiter,
+    /// Warnings about dense flags that lie (the frames are processed, so apart from `warn`).
+    lie_warn: WarnLimiter,
     cadence: crate::warm::Cadence,
     /// Payload size of the last frame, bytes.
     last_bytes: usize,
@@ -196,10 +225,8 @@ impl Worker {
             abandoned: None,
             last_seq: None,
             out_seq: 0,
-            warn: WarnLimiter {
-                last: None,
-                suppressed: 0,
-            },
+            warn: WarnLimiter::new(),
+            lie_warn: WarnLimiter::new(),
             cadence: crate::warm::Cadence::default(),
             last_bytes: 0,
         };
@@ -402,6 +429,15 @@ impl Worker {
             }
             Ok(p) => {
                 span.record("seq", p.seq);
+                if p.dense_flag_lie {
+                    c.dense_flag_lies.fetch_add(1, Ordering::Relaxed);
+                    st.lie_warn.log(
+                        &self.cfg.name,
+                        "frame declared dense",
+                        &format!("{} of {} points are NaN/inf", p.nonfinite, p.points),
+                        "processed as not dense",
+                    );
+                }
                 if let Some(last) = st.last_seq
                     && p.seq > last + 1
                 {
@@ -439,6 +475,8 @@ impl Worker {
                     c.points.fetch_add(p.points as u64, Ordering::Relaxed);
                     c.nonfinite_points
                         .fetch_add(p.nonfinite as u64, Ordering::Relaxed);
+                    c.no_return_points
+                        .fetch_add(p.no_returns as u64, Ordering::Relaxed);
                     if deadline_cut {
                         c.deadline_cut.fetch_add(1, Ordering::Relaxed);
                         c.cut_tiles

@@ -303,6 +303,7 @@ impl Engine {
                 let mut patch_pts = norm.applied(&raw);
                 let mut flags = vec![false; patch_pts.len()];
                 let n_owned = owned.len();
+                let handed: Vec<Point3> = patch_pts[..n_owned].to_vec();
                 let report = if patch_pts.len() >= spec.min_points {
                     let mut patch = Patch {
                         points: &mut patch_pts,
@@ -317,11 +318,13 @@ impl Engine {
                 };
                 patch_pts.truncate(n_owned);
                 flags.truncate(n_owned);
-                if report.steps_done == 0 {
-                    // Nothing ran: return the input bit for bit (no f32 round trip).
-                    patch_pts.copy_from_slice(&raw[..n_owned]);
-                } else {
-                    norm.invert(&mut patch_pts);
+                // A point the method left where it was handed over gets its input back bit
+                // for bit (no f32 round trip through the patch frame), so sinks can tell
+                // unmoved points from moved ones exactly.
+                let ran = report.steps_done > 0;
+                for (k, p) in patch_pts.iter_mut().enumerate() {
+                    let moved = ran && (0..3).any(|a| p[a].to_bits() != handed[k][a].to_bits());
+                    *p = if moved { norm.inverse(*p) } else { raw[k] };
                 }
                 Ok(TileResult {
                     halo: members.len() - n_owned,
@@ -429,6 +432,75 @@ mod tests {
                 (a[1] - b[1]).abs() < 1e-5 && (a[2] - b[2]).abs() < 1e-5,
                 "point {i}"
             );
+        }
+    }
+
+    /// Moves the owned points with a positive model-frame x by +0.01 in z, leaves the rest.
+    struct MoveSome;
+    impl Denoiser for MoveSome {
+        fn name(&self) -> &str {
+            "move-some"
+        }
+        fn tile_spec(&self) -> TileSpec {
+            TileSpec {
+                max_owned: 300,
+                halo: 0.1,
+                min_points: 1,
+            }
+        }
+        fn denoise_patch(&self, p: &mut Patch<'_>, _c: &StepControl) -> Result<PatchReport> {
+            for q in p.points[..p.n_owned].iter_mut().filter(|q| q[0] > 0.0) {
+                q[2] += 0.01;
+            }
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    #[test]
+    fn points_a_method_does_not_move_come_back_bit_for_bit_in_every_frame() {
+        let mut r = Rng::new(5);
+        let pts: Vec<Point3> = (0..2000)
+            .map(|_| {
+                [
+                    r.range(-37.3, 41.9) as f32,
+                    r.range(3.1, 17.7) as f32,
+                    r.range(-0.3, 0.7) as f32,
+                ]
+            })
+            .collect();
+        for frame in [
+            FrameMode::CloudUnitSphere,
+            FrameMode::TileUnitSphere,
+            FrameMode::Metric {
+                units_per_model_unit: 0.37,
+            },
+        ] {
+            let cfg = EngineConfig {
+                frame,
+                ..EngineConfig::default()
+            };
+            let out = Engine::run(&MoveSome, &pts, &cfg).unwrap();
+            let (mut kept, mut moved) = (0, 0);
+            for (a, b) in pts.iter().zip(&out.points) {
+                if a.map(f32::to_bits) == b.map(f32::to_bits) {
+                    kept += 1;
+                } else {
+                    moved += 1;
+                    assert!(
+                        (a[0] - b[0]).abs() < 1e-4 && (b[2] - a[2]) > 1e-3,
+                        "{frame:?}"
+                    );
+                }
+            }
+            // Roughly half on either side of each tile's centre; none in between.
+            assert!(
+                kept > 600 && moved > 600,
+                "{frame:?}: kept {kept}, moved {moved}"
+            );
+            assert_eq!(kept + moved, pts.len());
         }
     }
 

@@ -1,10 +1,14 @@
 //! Frame sources → the one frame path → frame sinks.
 //!
 //! Every entry point that denoises frames one after another hands each frame to
-//! [`FramePath::denoise`]: the input checks (no points, more than the caller allows, NaN/inf in
-//! a frame that declared none, nothing finite), the frame's range image when the method uses
-//! one, and the [`Engine`] under the frame's [`StepControl`](crate::StepControl). Entry points differ only in
-//! where frames come from and where the results go:
+//! [`FramePath::denoise`]: the input checks (no points, more than the caller allows, nothing
+//! finite), the masks (NaN/inf entries and the source's no-returns: never handed to the method,
+//! so never anyone's neighbour, and passed through with their input bits), the frame's range
+//! image when the method uses one, and the [`Engine`] under the frame's
+//! [`StepControl`](crate::StepControl). A frame that declared itself dense but carries NaN/inf
+//! (Gazebo, older Ouster drivers) is processed as not dense and reported
+//! ([`Denoised::dense_flag_lie`]). Entry points differ only in where frames come from and where
+//! the results go:
 //!
 //! | entry point | source | sink |
 //! |---|---|---|
@@ -21,6 +25,7 @@
 use crate::{Denoiser, Engine, EngineConfig, EngineOutput, FrameMode};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{GridPos, Point3};
+use std::borrow::Cow;
 use std::time::{Duration, Instant};
 
 /// A frame as a source hands it over: positions and what the source knows about them.
@@ -30,9 +35,18 @@ pub trait SourceFrame {
     fn positions(&self) -> &[Point3];
 
     /// Each point's range-image cell, when the frame has sensor structure (organised rows,
-    /// ring fields). Asked only for methods that use a grid ([`Denoiser::uses_grid`]).
-    fn scan_grid(&self) -> Result<Option<Vec<GridPos>>> {
+    /// ring fields), for `positions`: this frame's [`positions`](SourceFrame::positions) with
+    /// its [`no_returns`](SourceFrame::no_returns) set to NaN, so masked points get no cell.
+    /// Asked only for methods that use a grid ([`Denoiser::uses_grid`]).
+    fn scan_grid(&self, _positions: &[Point3]) -> Result<Option<Vec<GridPos>>> {
         Ok(None)
+    }
+
+    /// Points that are no-returns although their positions are finite (a LiDAR driver's
+    /// zero-range entries), as the source found them in its own coordinates: indices into
+    /// [`positions`](SourceFrame::positions). The path masks them like NaN entries.
+    fn no_returns(&self) -> &[u32] {
+        &[]
     }
 
     /// The patch frame for this frame, when it differs from the path's
@@ -41,8 +55,8 @@ pub trait SourceFrame {
         None
     }
 
-    /// Whether the source promised no NaN/inf (PointCloud2 `is_dense`): a frame that breaks
-    /// the promise is malformed.
+    /// Whether the source promised no NaN/inf (PointCloud2 `is_dense`). A frame that breaks
+    /// the promise is processed as not dense, and [`Denoised::dense_flag_lie`] says so.
     fn declared_dense(&self) -> bool {
         false
     }
@@ -95,6 +109,10 @@ pub struct Denoised {
     pub output: EngineOutput,
     /// Points whose input position was NaN/inf (passed through).
     pub nonfinite: usize,
+    /// The source's no-returns that were masked (passed through).
+    pub no_returns: usize,
+    /// The frame declared itself dense but has NaN/inf points (processed as not dense).
+    pub dense_flag_lie: bool,
     /// Time spent on checks and the range image, before the engine started.
     pub prepare: Duration,
     /// Time spent in the engine.
@@ -132,11 +150,12 @@ impl<'d> FramePath<'d> {
         }
     }
 
-    /// Checks and denoises one frame.
+    /// Checks, masks and denoises one frame. Masked points (NaN/inf, no-returns) come back
+    /// with their input bits and are never handed to the method.
     pub fn denoise(&self, frame: &impl SourceFrame) -> std::result::Result<Denoised, FrameError> {
         let t0 = Instant::now();
-        let xyz = frame.positions();
-        let n = xyz.len();
+        let raw = frame.positions();
+        let n = raw.len();
         let malformed = |m: String| FrameError::Malformed(Error::invalid("frame", m));
         if n == 0 {
             return Err(malformed("frame has zero points".into()));
@@ -147,21 +166,40 @@ impl<'d> FramePath<'d> {
                 self.max_points
             )));
         }
-        let nonfinite = xyz
-            .iter()
-            .filter(|p| !p.iter().all(|c| c.is_finite()))
-            .count();
-        if frame.declared_dense() && nonfinite > 0 {
-            return Err(malformed(format!(
-                "declared dense but {nonfinite} of {n} points are NaN/inf"
-            )));
+        let finite = |p: &Point3| p.iter().all(|c| c.is_finite());
+        let nonfinite = raw.iter().filter(|p| !finite(p)).count();
+        let dense_flag_lie = frame.declared_dense() && nonfinite > 0;
+        if dense_flag_lie {
+            tracing::debug!(nonfinite, n, "declared dense but has NaN/inf points");
         }
+        // No-returns become NaN for the method (and the grid), their input bits come back.
+        let masked: Vec<usize> = frame
+            .no_returns()
+            .iter()
+            .map(|&i| i as usize)
+            .filter(|&i| i < n && finite(&raw[i]))
+            .collect();
+        let xyz: Cow<[Point3]> = if masked.is_empty() {
+            Cow::Borrowed(raw)
+        } else {
+            let mut v = raw.to_vec();
+            for &i in &masked {
+                v[i] = [f32::NAN; 3];
+            }
+            Cow::Owned(v)
+        };
         if nonfinite == n {
             return Err(malformed(format!("none of the {n} points is finite")));
         }
+        if nonfinite + masked.len() >= n {
+            return Err(malformed(format!(
+                "none of the {n} points is a return ({nonfinite} NaN/inf, {} at zero range)",
+                masked.len()
+            )));
+        }
         let grid = if self.denoiser.uses_grid() {
             let _s = tracing::debug_span!("grid").entered();
-            frame.scan_grid().map_err(FrameError::Malformed)?
+            frame.scan_grid(&xyz).map_err(FrameError::Malformed)?
         } else {
             None
         };
@@ -170,18 +208,24 @@ impl<'d> FramePath<'d> {
             cfg.frame = mode;
         }
         let t1 = Instant::now();
-        let output = Engine::run_grid(self.denoiser, xyz, grid.as_deref(), &cfg)
+        let mut output = Engine::run_grid(self.denoiser, &xyz, grid.as_deref(), &cfg)
             .map_err(FrameError::Method)?;
+        for &i in &masked {
+            output.points[i] = raw[i];
+        }
         Ok(Denoised {
             output,
             nonfinite,
+            no_returns: masked.len(),
+            dense_flag_lie,
             prepare: t1 - t0,
             engine: t1.elapsed(),
         })
     }
 
     /// Runs every frame of `source` through the path into `sink`; the first error of any
-    /// stage ends the run (batch jobs fail whole rather than leave a partial result).
+    /// stage ends the run (batch jobs fail whole rather than leave a partial result). A frame
+    /// whose dense flag lies is processed and logged as a warning.
     pub fn drive<S, K>(&self, source: &mut S, sink: &mut K) -> Result<DriveReport>
     where
         S: FrameSource,
@@ -190,6 +234,13 @@ impl<'d> FramePath<'d> {
         let mut report = DriveReport::default();
         while let Some(frame) = source.next_frame()? {
             let denoised = self.denoise(&frame).map_err(FrameError::into_error)?;
+            if denoised.dense_flag_lie {
+                tracing::warn!(
+                    frame = report.frames,
+                    nonfinite = denoised.nonfinite,
+                    "frame declared dense but has NaN/inf points; processed as not dense"
+                );
+            }
             report.frames += 1;
             report.points += frame.positions().len() as u64;
             sink.put(frame, denoised)?;
@@ -290,11 +341,24 @@ mod tests {
         is_malformed(path.denoise(&vec![[f32::NAN; 3]; 4]), "none of the 4");
         let mut holed = plane(10, 1);
         holed[3] = [f32::INFINITY, 0.0, 0.0];
-        is_malformed(path.denoise(&Dense(holed.clone())), "declared dense");
         // Not declared dense: the hole passes through, counted.
         let d = path.denoise(&holed).unwrap();
-        assert_eq!(d.nonfinite, 1);
+        assert_eq!((d.nonfinite, d.dense_flag_lie), (1, false));
         assert!(d.output.points[3][0].is_infinite());
+        // Declared dense all the same (Gazebo, older Ouster drivers): processed as not dense,
+        // the lie reported; an honest dense frame is not flagged.
+        let d = path.denoise(&Dense(holed.clone())).unwrap();
+        assert_eq!((d.nonfinite, d.dense_flag_lie), (1, true));
+        assert!(d.output.points[3][0].is_infinite());
+        assert!(!path.denoise(&Dense(plane(10, 1))).unwrap().dense_flag_lie);
+        let mut sink = Collect::default();
+        let r = path
+            .drive(
+                &mut DenseFrames(vec![Dense(holed.clone())].into_iter()),
+                &mut sink,
+            )
+            .unwrap();
+        assert_eq!(r.frames, 1, "a lying frame does not end a drive");
         // A drive stops at the first bad frame and reports it.
         let mut sink = Collect::default();
         let e = path
@@ -305,6 +369,134 @@ mod tests {
             .unwrap_err();
         assert!(e.to_string().contains("max_points"), "{e}");
         assert_eq!(sink.0.len(), 1);
+    }
+
+    struct DenseFrames(std::vec::IntoIter<Dense>);
+    impl FrameSource for DenseFrames {
+        type Frame = Dense;
+        fn next_frame(&mut self) -> Result<Option<Dense>> {
+            Ok(self.0.next())
+        }
+    }
+    impl FrameSink<Dense> for Collect {
+        fn put(&mut self, frame: Dense, d: Denoised) -> Result<()> {
+            self.0.push((frame.0, d.output.points));
+            Ok(())
+        }
+    }
+
+    /// An organised frame (`width` points per row) whose driver wrote no-returns as (0, 0, 0).
+    struct Organised {
+        xyz: Vec<Point3>,
+        width: u32,
+        zeros: Vec<u32>,
+    }
+    impl SourceFrame for Organised {
+        fn positions(&self) -> &[Point3] {
+            &self.xyz
+        }
+        fn scan_grid(&self, positions: &[Point3]) -> Result<Option<Vec<GridPos>>> {
+            Ok(Some(
+                gpcd_core::geometry::GridLayout::organised(positions, self.width).pos,
+            ))
+        }
+        fn no_returns(&self) -> &[u32] {
+            &self.zeros
+        }
+    }
+
+    /// Records every point and cell it is handed (owned and halo) and lifts owned points by
+    /// 0.5 in z.
+    #[derive(Default)]
+    struct Recorder(std::sync::Mutex<Vec<(Point3, GridPos)>>);
+    impl Denoiser for Recorder {
+        fn name(&self) -> &str {
+            "recorder"
+        }
+        fn tile_spec(&self) -> crate::TileSpec {
+            crate::TileSpec {
+                max_owned: 40,
+                halo: 0.5,
+                min_points: 1,
+            }
+        }
+        fn uses_grid(&self) -> bool {
+            true
+        }
+        fn denoise_patch(
+            &self,
+            p: &mut crate::Patch<'_>,
+            _: &StepControl,
+        ) -> Result<crate::PatchReport> {
+            let grid = p.grid.expect("the organised grid reaches the method");
+            self.0
+                .lock()
+                .unwrap()
+                .extend(p.points.iter().copied().zip(grid.iter().copied()));
+            for q in &mut p.points[..p.n_owned] {
+                q[2] += 0.5;
+            }
+            Ok(crate::PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    #[test]
+    fn zero_range_returns_are_masked_like_nan_never_neighbours_and_come_back_unchanged() {
+        // 8 rows × 25 columns; cells 7 and 130 are the driver's (0, 0, 0), 64 is NaN.
+        let width = 25u32;
+        let mut xyz: Vec<Point3> = (0..200)
+            .map(|i| [1.0 + (i % 25) as f32 * 0.1, (i / 25) as f32 * 0.1, 0.2])
+            .collect();
+        xyz[7] = [0.0; 3];
+        xyz[130] = [-0.0, 0.0, -0.0];
+        xyz[64] = [f32::NAN; 3];
+        let frame = Organised {
+            xyz: xyz.clone(),
+            width,
+            zeros: vec![7, 130],
+        };
+        let rec = Recorder::default();
+        let sensor = EngineConfig {
+            frame: FrameMode::Sensor,
+            ..EngineConfig::default()
+        };
+        let d = FramePath::new(&rec, sensor).denoise(&frame).unwrap();
+        assert_eq!((d.nonfinite, d.no_returns), (1, 2));
+        let seen = rec.0.lock().unwrap();
+        // Neither the zeros nor the NaN were handed over, as owned points or as context, and
+        // every other point came with its organised cell.
+        assert!(seen.iter().all(|(p, _)| p.iter().all(|c| c.is_finite())));
+        assert!(
+            !seen.iter().any(|(p, _)| *p == [0.0; 3]),
+            "a zero-range point was handed over"
+        );
+        let cells: std::collections::BTreeSet<(u32, u32)> =
+            seen.iter().map(|(_, g)| (g.row, g.col)).collect();
+        let want: std::collections::BTreeSet<(u32, u32)> = (0..200u32)
+            .filter(|i| ![7, 64, 130].contains(i))
+            .map(|i| (i / width, i % width))
+            .collect();
+        assert_eq!(cells, want);
+        for (i, (a, b)) in xyz.iter().zip(&d.output.points).enumerate() {
+            if [7, 64, 130].contains(&i) {
+                assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "masked point {i}");
+            } else {
+                assert_eq!(b[2], a[2] + 0.5, "point {i}");
+            }
+        }
+        // A frame of nothing but no-returns is malformed.
+        let empty = Organised {
+            xyz: vec![[0.0; 3], [f32::NAN; 3]],
+            width: 2,
+            zeros: vec![0],
+        };
+        match FramePath::new(&rec, sensor).denoise(&empty) {
+            Err(FrameError::Malformed(e)) => assert!(e.to_string().contains("zero range"), "{e}"),
+            other => panic!("want malformed, got {other:?}"),
+        }
     }
 
     #[test]

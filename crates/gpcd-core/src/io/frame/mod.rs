@@ -18,6 +18,34 @@ pub const MAX_POINTS: u64 = 16 << 20;
 /// Upper bound on a frame's point data in bytes.
 pub const MAX_DATA_BYTES: u64 = 1 << 30;
 
+/// A finite point closer than this to its frame's origin (frame units: 1 µm in metres) is a
+/// no-return: LiDAR drivers (Ouster, organised Velodyne/Hesai clouds) write the cells of
+/// missing returns as (0, 0, 0) instead of NaN.
+pub const NO_RETURN_RANGE: f64 = 1e-6;
+
+/// FLOAT64 frames whose returns all lie within this distance of the origin on every axis
+/// (frame units) are handed to methods as they are: f32 resolves them to 61 µm or better, and
+/// a sensor-frame cloud keeps its sensor at the origin for the methods that need it there.
+/// Farther frames (map or UTM coordinates, where f32 steps are up to 0.5 m) are handed over
+/// relative to the bounding-box centre of their returns.
+pub const F64_IN_PLACE: f64 = 1024.0;
+
+/// A frame's positions as methods take them ([`Frame::positions`]), and what the write-back
+/// ([`Frame::write_moved`]) needs to know about them.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Positions {
+    /// One per point, row-major: the point minus `origin`, as f32; NaN/inf kept as read.
+    pub xyz: Vec<Point3>,
+    /// What was subtracted, frame units: zero for FLOAT32 frames and for FLOAT64 frames
+    /// within [`F64_IN_PLACE`], else the bounding-box centre of the returns.
+    pub origin: [f64; 3],
+    /// Indices (ascending) of the finite points within [`NO_RETURN_RANGE`] of the frame's
+    /// origin: no-returns by driver convention.
+    pub no_return: Vec<u32>,
+    /// Points with a NaN/inf coordinate.
+    pub nonfinite: usize,
+}
+
 /// Scalar type of a field (PointCloud2 datatype codes).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 #[repr(u8)]
@@ -190,22 +218,77 @@ impl Frame {
         (i / w) * self.row_step as usize + (i % w) * self.point_step as usize
     }
 
-    /// Positions of all points (NaN stays NaN). Validates first.
+    /// x, y, z of point `i` as stored (f64 holds FLOAT32 and FLOAT64 exactly).
+    #[inline]
+    fn point_f64(&self, i: usize, l: &XyzLayout) -> [f64; 3] {
+        let r = self.record(i);
+        let mut p = [0f64; 3];
+        for a in 0..3 {
+            p[a] = read_float(
+                &self.data[r + l.offsets[a]..],
+                l.datatype,
+                self.is_bigendian,
+            );
+        }
+        p
+    }
+
+    /// Positions of all points in the frame's own coordinates, as f32 (FLOAT64 rounded;
+    /// NaN stays NaN). Validates first. Methods take [`Frame::positions`] instead.
     pub fn xyz(&self) -> Result<Vec<Point3>> {
         self.validate()?;
         let l = self.xyz_layout()?;
-        let mut out = Vec::with_capacity(self.len());
-        for i in 0..self.len() {
-            let r = self.record(i);
-            let mut p = [0f32; 3];
-            for a in 0..3 {
-                p[a] = read_float(
-                    &self.data[r + l.offsets[a]..],
-                    l.datatype,
-                    self.is_bigendian,
-                );
+        Ok((0..self.len())
+            .map(|i| {
+                let p = self.point_f64(i, &l);
+                [p[0] as f32, p[1] as f32, p[2] as f32]
+            })
+            .collect())
+    }
+
+    /// The positions to hand to a method: f32 relative to [`Positions::origin`] (see
+    /// [`F64_IN_PLACE`]), with the NaN/inf count and the zero-range no-returns found in the
+    /// frame's own coordinates. Validates first.
+    pub fn positions(&self) -> Result<Positions> {
+        self.validate()?;
+        let l = self.xyz_layout()?;
+        let n = self.len();
+        let near0 = |p: [f64; 3]| p[0] * p[0] + p[1] * p[1] + p[2] * p[2] < NO_RETURN_RANGE.powi(2);
+        let origin = match l.datatype {
+            Datatype::F64 => {
+                let (mut lo, mut hi) = ([f64::INFINITY; 3], [f64::NEG_INFINITY; 3]);
+                for i in 0..n {
+                    let p = self.point_f64(i, &l);
+                    if p.iter().all(|c| c.is_finite()) && !near0(p) {
+                        for a in 0..3 {
+                            lo[a] = lo[a].min(p[a]);
+                            hi[a] = hi[a].max(p[a]);
+                        }
+                    }
+                }
+                let far = (0..3).any(|a| lo[a] < -F64_IN_PLACE || hi[a] > F64_IN_PLACE);
+                if far {
+                    [0, 1, 2].map(|a| lo[a] + (hi[a] - lo[a]) / 2.0)
+                } else {
+                    [0.0; 3]
+                }
             }
-            out.push(p);
+            _ => [0.0; 3],
+        };
+        let mut out = Positions {
+            xyz: Vec::with_capacity(n),
+            origin,
+            no_return: Vec::new(),
+            nonfinite: 0,
+        };
+        for i in 0..n {
+            let p = self.point_f64(i, &l);
+            if !p.iter().all(|c| c.is_finite()) {
+                out.nonfinite += 1;
+            } else if near0(p) {
+                out.no_return.push(i as u32);
+            }
+            out.xyz.push([0, 1, 2].map(|a| (p[a] - origin[a]) as f32));
         }
         Ok(out)
     }
@@ -278,11 +361,53 @@ impl Frame {
                     &mut self.data[r + l.offsets[a]..],
                     l.datatype,
                     self.is_bigendian,
-                    p[a],
+                    p[a] as f64,
                 );
             }
         }
         Ok(())
+    }
+
+    /// Writes back what a method made of `before` (this frame's [`Frame::positions`]):
+    /// `after` holds one position per point in the same coordinates. A point whose `after`
+    /// has the bits of its `before` keeps its record byte for byte (no-returns, NaN entries,
+    /// points the method did not move); a moved FLOAT64 point becomes its stored value plus
+    /// the displacement `after − before`, added in f64, so neither the frame's offset nor the
+    /// digits f32 cannot hold are lost; a moved FLOAT32 point becomes `origin + after`.
+    /// Returns the number of points rewritten.
+    pub fn write_moved(&mut self, before: &Positions, after: &[Point3]) -> Result<usize> {
+        self.validate()?;
+        if before.xyz.len() != self.len() || after.len() != self.len() {
+            return Err(Error::Mismatch(format!(
+                "{} positions before and {} after for a frame of {} points",
+                before.xyz.len(),
+                after.len(),
+                self.len()
+            )));
+        }
+        let l = self.xyz_layout()?;
+        let mut moved = 0;
+        for (i, (b, a)) in before.xyz.iter().zip(after).enumerate() {
+            if (0..3).all(|k| b[k].to_bits() == a[k].to_bits()) {
+                continue;
+            }
+            moved += 1;
+            let stored = self.point_f64(i, &l);
+            let r = self.record(i);
+            for k in 0..3 {
+                let v = match l.datatype {
+                    Datatype::F64 => stored[k] + (a[k] as f64 - b[k] as f64),
+                    _ => before.origin[k] + a[k] as f64,
+                };
+                write_float(
+                    &mut self.data[r + l.offsets[k]..],
+                    l.datatype,
+                    self.is_bigendian,
+                    v,
+                );
+            }
+        }
+        Ok(moved)
     }
 
     /// Packs a cloud into an unorganised frame: x, y, z as FLOAT32, then each attribute as
@@ -449,26 +574,28 @@ fn read_column(f: &Frame, n: usize, off: usize, dt: Datatype) -> AttributeData {
     }
 }
 
+/// An x/y/z scalar (FLOAT32 or FLOAT64) as f64, exactly.
 #[inline]
-fn read_float(b: &[u8], dt: Datatype, big: bool) -> f32 {
+fn read_float(b: &[u8], dt: Datatype, big: bool) -> f64 {
     match dt {
-        Datatype::F64 => f64::from_le_bytes(bytes(b, big)) as f32,
-        _ => f32::from_le_bytes(bytes(b, big)),
+        Datatype::F64 => f64::from_le_bytes(bytes(b, big)),
+        _ => f32::from_le_bytes(bytes(b, big)) as f64,
     }
 }
 
+/// Writes an x/y/z scalar in the field's datatype (FLOAT32 rounds to nearest).
 #[inline]
-fn write_float(b: &mut [u8], dt: Datatype, big: bool, v: f32) {
+fn write_float(b: &mut [u8], dt: Datatype, big: bool, v: f64) {
     match dt {
         Datatype::F64 => {
-            let mut a = (v as f64).to_le_bytes();
+            let mut a = v.to_le_bytes();
             if big {
                 a.reverse();
             }
             b[..8].copy_from_slice(&a);
         }
         _ => {
-            let mut a = v.to_le_bytes();
+            let mut a = (v as f32).to_le_bytes();
             if big {
                 a.reverse();
             }
@@ -589,6 +716,153 @@ pub(crate) mod tests {
         let mut bad = f;
         bad.point_step = 4;
         assert!(bad.validate().is_err());
+    }
+
+    /// An unorganised frame of FLOAT64 x y z (offsets 0, 8, 16) and FLOAT32 intensity (24),
+    /// point_step 32 with 4 padding bytes 0xCD.
+    pub fn float64_frame(points: &[[f64; 3]]) -> Frame {
+        let f64_field = |name: &str, offset| PointField {
+            name: name.into(),
+            offset,
+            datatype: Datatype::F64,
+            count: 1,
+        };
+        let mut data = Vec::new();
+        for (i, p) in points.iter().enumerate() {
+            for c in p {
+                data.extend_from_slice(&c.to_le_bytes());
+            }
+            data.extend_from_slice(&(i as f32).to_le_bytes());
+            data.extend_from_slice(&[0xCD; 4]);
+        }
+        Frame {
+            seq: 1,
+            stamp_ns: 0,
+            frame_id: "utm".into(),
+            height: 1,
+            width: points.len() as u32,
+            fields: vec![
+                f64_field("x", 0),
+                f64_field("y", 8),
+                f64_field("z", 16),
+                PointField {
+                    name: "intensity".into(),
+                    offset: 24,
+                    datatype: Datatype::F32,
+                    count: 1,
+                },
+            ],
+            is_bigendian: false,
+            point_step: 32,
+            row_step: 32 * points.len() as u32,
+            data,
+            is_dense: false,
+        }
+    }
+
+    #[test]
+    fn float64_at_utm_scale_is_centred_and_moved_points_get_the_f64_displacement() {
+        // A 60 m patch of ground at UTM coordinates, with digits f32 cannot hold there.
+        let mut pts: Vec<[f64; 3]> = (0..200)
+            .map(|i| {
+                let (u, v) = ((i % 20) as f64 * 3.0, (i / 20) as f64 * 6.0);
+                [
+                    500_123.456_789 + u + 1e-4 * i as f64,
+                    5_000_987.654_321 + v,
+                    231.012_345 + 0.01 * (i % 7) as f64,
+                ]
+            })
+            .collect();
+        pts[5] = [f64::NAN, 0.0, 0.0];
+        pts[6] = [0.0; 3]; // a zero-range no-return
+        let f = float64_frame(&pts);
+        // Rounding to f32 in place loses up to a quarter metre here.
+        let rounded = f.xyz().unwrap();
+        let lost = (rounded[0][1] as f64 - pts[0][1]).abs();
+        assert!(
+            lost > 0.01,
+            "f32 at y≈5e6 should lose centimetres, lost {lost}"
+        );
+
+        let pos = f.positions().unwrap();
+        assert_eq!((pos.nonfinite, &pos.no_return[..]), (1, &[6u32][..]));
+        // Centred on the bounding box of the returns (the NaN and the zero excluded).
+        assert!((pos.origin[0] - (500_123.456_789 + 28.5 + 0.00995)).abs() < 1e-6);
+        assert!((pos.origin[1] - (5_000_987.654_321 + 27.0)).abs() < 1e-6);
+        for (i, (p, q)) in pts.iter().zip(&pos.xyz).enumerate() {
+            if i == 5 || i == 6 {
+                continue;
+            }
+            for a in 0..3 {
+                let back = pos.origin[a] + q[a] as f64;
+                assert!(
+                    (back - p[a]).abs() < 1e-5,
+                    "point {i} axis {a}: {back} vs {}",
+                    p[a]
+                );
+            }
+        }
+
+        // A method moved every third point by a few centimetres (in f32, relative).
+        let delta = [0.0123f32, -0.0456, 0.0789];
+        let mut after = pos.xyz.clone();
+        for (i, q) in after.iter_mut().enumerate() {
+            if i % 3 == 0 && i != 6 {
+                for a in 0..3 {
+                    q[a] += delta[a];
+                }
+            }
+        }
+        let mut g = f.clone();
+        let moved = g.write_moved(&pos, &after).unwrap();
+        assert_eq!(moved, (0..200).filter(|i| i % 3 == 0 && *i != 6).count());
+        let l = g.xyz_layout().unwrap();
+        let stored: Vec<[f64; 3]> = (0..g.len()).map(|i| g.point_f64(i, &l)).collect();
+        for i in 0..f.len() {
+            let (r0, r1) = (i * 32, (i + 1) * 32);
+            // Every non-xyz byte survives; unmoved points are bit-identical.
+            assert_eq!(g.data[r0 + 24..r1], f.data[r0 + 24..r1], "point {i}");
+            if i % 3 != 0 || i == 6 {
+                assert_eq!(g.data[r0..r1], f.data[r0..r1], "unmoved point {i}");
+                continue;
+            }
+            for a in 0..3 {
+                // The displacement the method computed, to well under a millimetre.
+                let want = after[i][a] as f64 - pos.xyz[i][a] as f64;
+                let got = stored[i][a] - pts[i][a];
+                assert!(
+                    (got - want).abs() < 1e-6,
+                    "point {i} axis {a}: {got} vs {want}"
+                );
+                assert!((got - delta[a] as f64).abs() < 1e-5, "point {i} axis {a}");
+            }
+        }
+        // Mismatched lengths are refused.
+        assert!(g.write_moved(&pos, &after[1..]).is_err());
+    }
+
+    #[test]
+    fn float32_and_nearby_float64_frames_are_not_shifted() {
+        let mut f = velodyne_like(8);
+        f.data[0..12].fill(0); // point 0 at the origin: a no-return
+        let pos = f.positions().unwrap();
+        assert_eq!(pos.origin, [0.0; 3]);
+        assert_eq!(pos.xyz, f.xyz().unwrap());
+        assert_eq!((pos.nonfinite, &pos.no_return[..]), (0, &[0u32][..]));
+        // A method result equal to the input rewrites nothing; a moved point is written as is.
+        let mut g = f.clone();
+        assert_eq!(g.write_moved(&pos, &pos.xyz).unwrap(), 0);
+        assert_eq!(g.data, f.data);
+        let mut after = pos.xyz.clone();
+        after[3] = [9.5, -1.25, 0.5];
+        assert_eq!(g.write_moved(&pos, &after).unwrap(), 1);
+        assert_eq!(g.xyz().unwrap(), after);
+
+        // A sensor-frame FLOAT64 cloud stays in place (its sensor at the origin).
+        let near = float64_frame(&[[1000.0, -3.5, 0.25], [-2.0, 1023.9, 7.0]]);
+        let pos = near.positions().unwrap();
+        assert_eq!(pos.origin, [0.0; 3]);
+        assert_eq!(pos.xyz, vec![[1000.0, -3.5, 0.25], [-2.0, 1023.9, 7.0]]);
     }
 
     #[test]
