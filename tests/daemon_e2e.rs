@@ -37,7 +37,8 @@ async fn exits_cleanly(child: std::process::Child) -> String {
     err
 }
 
-/// Starts a daemon with the one stream `s` and a loopback client collecting its output.
+/// Starts a daemon with the one stream `s` and a loopback client collecting its output (a
+/// ros2 stream's output topic under any type and hash).
 async fn one_stream(
     name: &str,
     s: StreamConfig,
@@ -48,7 +49,10 @@ async fn one_stream(
     zenoh::pubsub::Subscriber<()>,
     Received,
 ) {
-    let out = s.output.clone();
+    let out = match s.encoding {
+        WireEncoding::Native => s.output.clone(),
+        WireEncoding::Ros2 => format!("{}/{}/*/*", s.ros_domain, s.output.trim_matches('/')),
+    };
     let (cfg, port) = daemon_config(name, vec![s]);
     let d = Daemon::start(cfg).await.unwrap();
     let z = client_session(port).await;
@@ -1087,10 +1091,7 @@ async fn ros2_frames_whose_dense_flag_lies_are_processed_counted_and_published_n
             queue_depth: 4,
             ..StreamConfig::ros2("lie", "/lie/points_raw", "/lie/points_clean")
         };
-        let (cfg, port) = daemon_config("e2e-dense-lie", vec![s]);
-        let d = Daemon::start(cfg).await.unwrap();
-        let z = client_session(port).await;
-        let (_sub, got) = collect(&z, &pc2_key("/lie/points_clean")).await;
+        let (d, _, z, _sub, got) = one_stream("e2e-dense-lie", s).await;
         outputs_matched(&d).await;
         // Gazebo-style: a NaN return in a frame that says it is dense, and a driver's
         // (0, 0, 0) no-return; then an honest dense frame.
@@ -1149,50 +1150,46 @@ async fn ros2_frames_whose_dense_flag_lies_are_processed_counted_and_published_n
     .await
 }
 
-/// An unorganised PointCloud2 of FLOAT64 x y z (offsets 0, 8, 16) and FLOAT32 intensity (24),
-/// 32-byte records with 4 bytes of 0xA5 padding.
+/// An unorganised PointCloud2 of FLOAT64 x y z and FLOAT32 intensity (`Frame::from_cloud`'s
+/// packing: its FLOAT32 x y z become 12 bytes of padding in front of each record).
 fn float64_frame(points: &[[f64; 3]], stamp_ns: i64) -> Frame {
-    use gpcd::io::frame::{Datatype, PointField};
-    let field = |name: &str, offset, datatype| PointField {
-        name: name.into(),
-        offset,
-        datatype,
-        count: 1,
-    };
-    let mut data = Vec::with_capacity(32 * points.len());
-    for (i, p) in points.iter().enumerate() {
-        for c in p {
-            data.extend_from_slice(&c.to_le_bytes());
+    use gpcd::geometry::{AttributeData, PointCloud};
+    let column = |a: usize| AttributeData::F64(points.iter().map(|p| p[a]).collect());
+    let cloud = PointCloud::new(vec![[0.0; 3]; points.len()])
+        .with_attribute("x64", column(0))
+        .and_then(|c| c.with_attribute("y64", column(1)))
+        .and_then(|c| c.with_attribute("z64", column(2)))
+        .and_then(|c| {
+            let intensity = (0..points.len()).map(|i| i as f32 * 0.5).collect();
+            c.with_attribute("intensity", AttributeData::F32(intensity))
+        })
+        .unwrap();
+    let mut f = Frame::from_cloud(&cloud, 0, stamp_ns, "utm").unwrap();
+    f.fields
+        .retain(|fl| !["x", "y", "z"].contains(&fl.name.as_str()));
+    for fl in &mut f.fields {
+        if let Some(axis) = fl.name.strip_suffix("64") {
+            fl.name = axis.to_string();
         }
-        data.extend_from_slice(&(i as f32 * 0.5).to_le_bytes());
-        data.extend_from_slice(&[0xA5; 4]);
     }
-    Frame {
-        seq: 0,
-        stamp_ns,
-        frame_id: "utm".into(),
-        height: 1,
-        width: points.len() as u32,
-        fields: vec![
-            field("x", 0, Datatype::F64),
-            field("y", 8, Datatype::F64),
-            field("z", 16, Datatype::F64),
-            field("intensity", 24, Datatype::F32),
-        ],
-        is_bigendian: false,
-        point_step: 32,
-        row_step: 32 * points.len() as u32,
-        data,
-        is_dense: false,
-    }
+    f.is_dense = false;
+    f
 }
 
-/// x, y, z of every point of a FLOAT64 frame made by [`float64_frame`], exactly.
-fn stored_f64(f: &Frame) -> Vec<[f64; 3]> {
-    f.data
-        .chunks_exact(32)
-        .map(|r| [0, 8, 16].map(|o| f64::from_le_bytes(r[o..o + 8].try_into().unwrap())))
-        .collect()
+/// x, y, z of every point of a FLOAT64 frame, exactly, and its records with the x/y/z bytes
+/// zeroed (everything that must survive denoising).
+fn f64_xyz_and_rest(f: &Frame) -> (Vec<[f64; 3]>, Vec<u8>) {
+    let at = ["x", "y", "z"].map(|n| f.field(n).unwrap().offset as usize);
+    let step = f.point_step as usize;
+    let mut rest = f.data.clone();
+    let mut xyz = Vec::new();
+    for (r, blank) in f.data.chunks_exact(step).zip(rest.chunks_exact_mut(step)) {
+        xyz.push(at.map(|o| f64::from_le_bytes(r[o..o + 8].try_into().unwrap())));
+        for o in at {
+            blank[o..o + 8].fill(0);
+        }
+    }
+    (xyz, rest)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -1286,14 +1283,16 @@ async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_met
             .xyz()
             .unwrap();
         assert_eq!(out64.fields, f64_in.fields);
-        let got = stored_f64(&out64);
+        let (got, rest) = f64_xyz_and_rest(&out64);
+        assert_eq!(
+            rest,
+            f64_xyz_and_rest(&f64_in).1,
+            "every non-xyz byte survives"
+        );
+        let step = out64.point_step as usize;
         let (mut moved, mut worst) = (0, 0f64);
         for i in 0..utm.len() {
-            let rec = i * 32..(i + 1) * 32;
-            assert_eq!(
-                out64.data[i * 32 + 24..(i + 1) * 32],
-                f64_in.data[i * 32 + 24..(i + 1) * 32]
-            );
+            let rec = i * step..(i + 1) * step;
             if out32[i].map(f32::to_bits) == f32_xyz[i].map(f32::to_bits) {
                 // Not moved by the method (the NaN, the no-return): bit-identical.
                 assert_eq!(
@@ -1316,7 +1315,7 @@ async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_met
             utm.len()
         );
         assert!(
-            out64.data[..64] == f64_in.data[..64],
+            out64.data[..2 * step] == f64_in.data[..2 * step],
             "NaN and no-return records kept"
         );
         eprintln!("FLOAT64 at UTM scale: {moved} points moved, displacement error ≤ {worst:.3e} m");
