@@ -1254,8 +1254,20 @@ async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_met
         let f32_in = Frame::from_cloud(&gpcd::geometry::PointCloud::new(rel), 0, 0, "rel").unwrap();
         let f32_xyz = f32_in.xyz().unwrap();
 
-        publish_ros2_in_turn(&z, "/utm/points64", &[f64_in.clone()], &[&same64, &clean64]).await;
-        publish_ros2_in_turn(&z, "/utm/points32", &[f32_in.clone()], &[&clean32]).await;
+        publish_ros2_in_turn(
+            &z,
+            "/utm/points64",
+            std::slice::from_ref(&f64_in),
+            &[&same64, &clean64],
+        )
+        .await;
+        publish_ros2_in_turn(
+            &z,
+            "/utm/points32",
+            std::slice::from_ref(&f32_in),
+            &[&clean32],
+        )
+        .await;
         let snap = d.shutdown().await.unwrap();
         for s in &snap.streams {
             let c = &s.counters;
