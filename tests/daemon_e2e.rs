@@ -37,7 +37,8 @@ async fn exits_cleanly(child: std::process::Child) -> String {
     err
 }
 
-/// Starts a daemon with the one stream `s` and a loopback client collecting its output.
+/// Starts a daemon with the one stream `s` and a loopback client collecting its output (a
+/// ros2 stream's output topic under any type and hash).
 async fn one_stream(
     name: &str,
     s: StreamConfig,
@@ -48,7 +49,10 @@ async fn one_stream(
     zenoh::pubsub::Subscriber<()>,
     Received,
 ) {
-    let out = s.output.clone();
+    let out = match s.encoding {
+        WireEncoding::Native => s.output.clone(),
+        WireEncoding::Ros2 => format!("{}/{}/*/*", s.ros_domain, s.output.trim_matches('/')),
+    };
     let (cfg, port) = daemon_config(name, vec![s]);
     let d = Daemon::start(cfg).await.unwrap();
     let z = client_session(port).await;
@@ -371,8 +375,10 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
         f.data.clear(); // zero points
         bad.push(native::encode(&f));
         let mut f = good.clone();
-        f.data[4..8].copy_from_slice(&f32::INFINITY.to_le_bytes()); // inf in a "dense" frame
-        f.is_dense = true;
+        for r in 0..f.len() {
+            let at = r * f.point_step as usize;
+            f.data[at..at + 12].fill(0); // every point a zero-range "no return"
+        }
         bad.push(native::encode(&f));
         let mut f = good.clone();
         f.width = u32::MAX; // absurd size
@@ -1048,6 +1054,287 @@ async fn a_partitioned_peer_reconnects_and_is_served_again() {
         let c = &snap.streams[0].counters;
         assert_eq!((c.received, c.published, c.malformed), (6, 6, 0), "{c:?}");
         assert_eq!(output_seqs(&got), vec![1, 2, 3, 7, 8, 9]);
+    })
+    .await
+}
+
+/// The key of PointCloud2 topic `topic` on domain 0 (Jazzy type hash).
+fn pc2_key(topic: &str) -> String {
+    TopicKey::pointcloud2(0, topic).unwrap().key_expr()
+}
+
+/// Publishes `frames` as PointCloud2 on `topic`, one at a time, each once the outputs
+/// collected in `got` number one more (so outputs come back in the order sent).
+async fn publish_ros2_in_turn(
+    z: &zenoh::Session,
+    topic: &str,
+    frames: &[Frame],
+    got: &[&Received],
+) {
+    let p = matched_publisher(z, pc2_key(topic)).await;
+    for (k, f) in frames.iter().enumerate() {
+        p.put(ZBytes::from(ros2::encode(f).unwrap())).await.unwrap();
+        let ok = wait_until(Duration::from_secs(60), || {
+            got.iter().all(|g| g.lock().unwrap().len() > k)
+        })
+        .await;
+        assert!(ok, "no output for frame {k} on {topic}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ros2_frames_whose_dense_flag_lies_are_processed_counted_and_published_not_dense() {
+    bounded(120, async {
+        let s = StreamConfig {
+            params: lidar_params(),
+            deadline_ms: 10_000.0,
+            queue_depth: 4,
+            ..StreamConfig::ros2("lie", "/lie/points_raw", "/lie/points_clean")
+        };
+        let (d, _, z, _sub, got) = one_stream("e2e-dense-lie", s).await;
+        outputs_matched(&d).await;
+        // Gazebo-style: a NaN return in a frame that says it is dense, and a driver's
+        // (0, 0, 0) no-return; then an honest dense frame.
+        let honest = fixture_frames().swap_remove(0).0;
+        assert!(honest.is_dense);
+        let mut liar = honest.clone();
+        let step = liar.point_step as usize;
+        liar.data[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
+        liar.data[step..step + 12].fill(0);
+        publish_ros2_in_turn(
+            &z,
+            "/lie/points_raw",
+            &[liar.clone(), honest.clone()],
+            &[&got],
+        )
+        .await;
+        let snap = d.shutdown().await.unwrap();
+        let c = &snap.streams[0].counters;
+        assert_eq!(
+            (c.received, c.published, c.malformed, c.passthrough),
+            (2, 2, 0, 0),
+            "{c:?}"
+        );
+        assert_eq!(
+            (c.dense_flag_lies, c.nonfinite_points, c.no_return_points),
+            (1, 1, 1),
+            "{c:?}"
+        );
+        // The counter is in the stats JSON and the Prometheus text.
+        let json = serde_json::to_value(&snap).unwrap();
+        assert_eq!(json["streams"][0]["counters"]["dense_flag_lies"], 1);
+        assert!(
+            snap.prometheus()
+                .contains("gpcd_dense_flag_lies_total{stream=\"lie\"} 1")
+        );
+
+        let got = got.lock().unwrap();
+        let (lied, kept) = (
+            ros2::decode(&got[0].0).unwrap(),
+            ros2::decode(&got[1].0).unwrap(),
+        );
+        // Published as not dense; the NaN and the no-return records come back byte for
+        // byte; everything else was denoised, every non-xyz byte kept.
+        assert!(!lied.is_dense && kept.is_dense);
+        assert_eq!(lied.data[..2 * step], liar.data[..2 * step]);
+        assert_eq!(non_xyz_bytes(&lied), non_xyz_bytes(&liar));
+        let (xi, xo) = (liar.xyz().unwrap(), lied.xyz().unwrap());
+        let moved = xi.iter().zip(&xo).filter(|(a, b)| a != b).count();
+        assert!(
+            moved * 10 > 9 * xi.len(),
+            "only {moved} of {} moved",
+            xi.len()
+        );
+        assert_ne!(kept.xyz().unwrap(), honest.xyz().unwrap());
+    })
+    .await
+}
+
+/// An unorganised PointCloud2 of FLOAT64 x y z and FLOAT32 intensity (`Frame::from_cloud`'s
+/// packing: its FLOAT32 x y z become 12 bytes of padding in front of each record).
+fn float64_frame(points: &[[f64; 3]], stamp_ns: i64) -> Frame {
+    use gpcd::geometry::{AttributeData, PointCloud};
+    let column = |a: usize| AttributeData::F64(points.iter().map(|p| p[a]).collect());
+    let cloud = PointCloud::new(vec![[0.0; 3]; points.len()])
+        .with_attribute("x64", column(0))
+        .and_then(|c| c.with_attribute("y64", column(1)))
+        .and_then(|c| c.with_attribute("z64", column(2)))
+        .and_then(|c| {
+            let intensity = (0..points.len()).map(|i| i as f32 * 0.5).collect();
+            c.with_attribute("intensity", AttributeData::F32(intensity))
+        })
+        .unwrap();
+    let mut f = Frame::from_cloud(&cloud, 0, stamp_ns, "utm").unwrap();
+    f.fields
+        .retain(|fl| !["x", "y", "z"].contains(&fl.name.as_str()));
+    for fl in &mut f.fields {
+        if let Some(axis) = fl.name.strip_suffix("64") {
+            fl.name = axis.to_string();
+        }
+    }
+    f.is_dense = false;
+    f
+}
+
+/// x, y, z of every point of a FLOAT64 frame, exactly, and its records with the x/y/z bytes
+/// zeroed (everything that must survive denoising).
+fn f64_xyz_and_rest(f: &Frame) -> (Vec<[f64; 3]>, Vec<u8>) {
+    let at = ["x", "y", "z"].map(|n| f.field(n).unwrap().offset as usize);
+    let step = f.point_step as usize;
+    let mut rest = f.data.clone();
+    let mut xyz = Vec::new();
+    for (r, blank) in f.data.chunks_exact(step).zip(rest.chunks_exact_mut(step)) {
+        xyz.push(at.map(|o| f64::from_le_bytes(r[o..o + 8].try_into().unwrap())));
+        for o in at {
+            blank[o..o + 8].fill(0);
+        }
+    }
+    (xyz, rest)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_methods_displacements()
+{
+    bounded(180, async {
+        let stream = |name: &str, input: &str, output: &str, iterations| StreamConfig {
+            params: [
+                ("k".to_string(), toml::Value::Integer(4)),
+                ("lambda".to_string(), toml::Value::Float(0.5)),
+                ("iterations".to_string(), toml::Value::Integer(iterations)),
+            ]
+            .into(),
+            deadline_ms: 10_000.0,
+            queue_depth: 4,
+            ..StreamConfig::ros2(name, input, output)
+        };
+        let (cfg, port) = daemon_config(
+            "e2e-utm",
+            vec![
+                stream("same64", "/utm/points64", "/utm/same64", 0),
+                stream("clean64", "/utm/points64", "/utm/clean64", 3),
+                stream("clean32", "/utm/points32", "/utm/clean32", 3),
+            ],
+        );
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_s1, same64) = collect(&z, &pc2_key("/utm/same64")).await;
+        let (_s2, clean64) = collect(&z, &pc2_key("/utm/clean64")).await;
+        let (_s3, clean32) = collect(&z, &pc2_key("/utm/clean32")).await;
+        outputs_matched(&d).await;
+
+        // A street sweep placed at UTM coordinates (zone-32-like easting/northing), in f64
+        // with digits below f32's 0.5 m step there; one NaN and one (0, 0, 0) no-return.
+        let sweep = fixture_frames().swap_remove(0).0.xyz().unwrap();
+        let mut utm: Vec<[f64; 3]> = sweep
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let fine = 1e-7 * (i % 1000) as f64;
+                [
+                    512_345.678_9 + p[0] as f64 + fine,
+                    5_432_109.876_5 + p[1] as f64 - fine,
+                    241.5 + p[2] as f64,
+                ]
+            })
+            .collect();
+        utm[0] = [f64::NAN, 0.0, 0.0];
+        utm[1] = [0.0; 3];
+        let f64_in = float64_frame(&utm, 1_700_000_000_000_000_000);
+        // The same sweep as the method sees it (f32, relative to the frame centre), sent as
+        // an ordinary FLOAT32 frame through an identical stream: its displacements are what
+        // the method computed.
+        let pos = f64_in.positions().unwrap();
+        assert!(
+            pos.origin[1] > 5e6,
+            "a UTM frame is centred: {:?}",
+            pos.origin
+        );
+        let mut rel = pos.xyz.clone();
+        rel[1] = [0.0; 3];
+        let f32_in = Frame::from_cloud(&gpcd::geometry::PointCloud::new(rel), 0, 0, "rel").unwrap();
+        let f32_xyz = f32_in.xyz().unwrap();
+
+        publish_ros2_in_turn(
+            &z,
+            "/utm/points64",
+            std::slice::from_ref(&f64_in),
+            &[&same64, &clean64],
+        )
+        .await;
+        publish_ros2_in_turn(
+            &z,
+            "/utm/points32",
+            std::slice::from_ref(&f32_in),
+            &[&clean32],
+        )
+        .await;
+        let snap = d.shutdown().await.unwrap();
+        for s in &snap.streams {
+            let c = &s.counters;
+            assert_eq!(
+                (c.published, c.malformed, c.passthrough),
+                (1, 0, 0),
+                "{}: {c:?}",
+                s.name
+            );
+            assert_eq!(
+                (c.nonfinite_points, c.no_return_points),
+                (1, 1),
+                "{}: {c:?}",
+                s.name
+            );
+        }
+
+        // A method that moved nothing: the FLOAT64 message comes back byte for byte (in f32
+        // every coordinate would have moved by up to a quarter metre).
+        assert_eq!(same64.lock().unwrap()[0].0, ros2::encode(&f64_in).unwrap());
+
+        let out64 = ros2::decode(&clean64.lock().unwrap()[0].0).unwrap();
+        let out32 = ros2::decode(&clean32.lock().unwrap()[0].0)
+            .unwrap()
+            .xyz()
+            .unwrap();
+        assert_eq!(out64.fields, f64_in.fields);
+        let (got, rest) = f64_xyz_and_rest(&out64);
+        assert_eq!(
+            rest,
+            f64_xyz_and_rest(&f64_in).1,
+            "every non-xyz byte survives"
+        );
+        let step = out64.point_step as usize;
+        let (mut moved, mut worst) = (0, 0f64);
+        for i in 0..utm.len() {
+            let rec = i * step..(i + 1) * step;
+            if out32[i].map(f32::to_bits) == f32_xyz[i].map(f32::to_bits) {
+                // Not moved by the method (the NaN, the no-return): bit-identical.
+                assert_eq!(
+                    out64.data[rec.clone()],
+                    f64_in.data[rec],
+                    "unmoved point {i}"
+                );
+                continue;
+            }
+            moved += 1;
+            for a in 0..3 {
+                let want = out32[i][a] as f64 - f32_xyz[i][a] as f64;
+                let have = got[i][a] - utm[i][a];
+                worst = worst.max((have - want).abs());
+            }
+        }
+        assert!(
+            moved * 10 > 9 * utm.len(),
+            "only {moved} of {} moved",
+            utm.len()
+        );
+        assert!(
+            out64.data[..2 * step] == f64_in.data[..2 * step],
+            "NaN and no-return records kept"
+        );
+        eprintln!("FLOAT64 at UTM scale: {moved} points moved, displacement error ≤ {worst:.3e} m");
+        assert!(
+            worst < 1e-6,
+            "displacements differ from the method's by {worst} m"
+        );
     })
     .await
 }
