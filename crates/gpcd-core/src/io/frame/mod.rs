@@ -1,10 +1,12 @@
 //! Point-cloud *frames*: the unit a sensor stream carries. Layout follows ROS 2
 //! `sensor_msgs/PointCloud2` (named fields at byte offsets inside fixed-size point records),
 //! so every field of the input (intensity, ring, time, …) travels with its point untouched and
-//! only x/y/z are rewritten. Codecs: [`native`] (ours) and [`ros2`] (CDR as rmw_zenoh carries it).
+//! only x/y/z are rewritten. Codecs: [`native`] (ours) and [`ros2`] (CDR as rmw_zenoh carries it); [`ros2_graph`]: the
+//! rmw_zenoh liveliness tokens that make a ROS 2 topic's endpoints visible.
 
 pub mod native;
 pub mod ros2;
+pub mod ros2_graph;
 mod wire;
 
 pub use wire::{FrameCodec, NativeCodec, Outgoing, Received, Ros2Codec, WireEncoding};
