@@ -15,8 +15,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::bytes::ZBytes;
 
-type Received = Arc<Mutex<Vec<(Vec<u8>, Option<Vec<u8>>)>>>;
-
 /// The sequence numbers of the native frames collected so far, in arrival order.
 fn output_seqs(got: &Received) -> Vec<u64> {
     got.lock()
@@ -24,17 +22,6 @@ fn output_seqs(got: &Received) -> Vec<u64> {
         .iter()
         .map(|(b, _)| native::decode(b).unwrap().seq)
         .collect()
-}
-
-/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
-async fn exits_cleanly(child: std::process::Child) -> String {
-    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
-        .await
-        .unwrap()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "{:?}: {err}", out.status);
-    err
 }
 
 /// Starts a daemon with the one stream `s` and a loopback client collecting its output.
@@ -72,22 +59,6 @@ fn daemon_binary(node: &str) -> (std::process::Child, u16) {
         .spawn()
         .unwrap();
     (child, port)
-}
-
-async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
-    let got: Received = Arc::default();
-    let g = got.clone();
-    let sub = s
-        .declare_subscriber(key.to_string())
-        .callback(move |sample| {
-            let att = sample.attachment().map(|a| a.to_bytes().into_owned());
-            g.lock()
-                .unwrap()
-                .push((sample.payload().to_bytes().into_owned(), att));
-        })
-        .await
-        .unwrap();
-    (sub, got)
 }
 
 /// Starts a daemon with stream `s` (native input `raw`, output `out`), replays the fixture

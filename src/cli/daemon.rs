@@ -9,7 +9,9 @@ use std::path::PathBuf;
 /// With no --config, the shipped config/daemon.toml (compiled in) runs one native stream
 /// `lidar/front/raw` → `lidar/front/denoised` on an embedded zenoh peer listening on
 /// tcp/127.0.0.1:7448. Stats: `gpcd daemon --query-stats`, the zenoh queryable
-/// `gpcd/node/<name>/stats` (JSON), or --prometheus.
+/// `gpcd/node/<name>/stats` (JSON), or --prometheus. Read like rmw_zenoh does:
+/// ROS_DOMAIN_ID (ros2 streams without ros_domain), ZENOH_SESSION_CONFIG_URI (zenoh config
+/// file when zenoh.config_file is unset), ZENOH_CONFIG_OVERRIDE (`k=v;k=v`, applied last).
 #[derive(clap::Args, Debug)]
 pub struct Args {
     /// TOML config file (every key documented in config/daemon.toml).
@@ -90,10 +92,12 @@ pub fn resolve(args: &Args) -> anyhow::Result<DaemonConfig> {
         sets.push(format!("metrics.prometheus_listen={}", q(p)));
     }
     sets.extend(args.set.iter().filter(|s| !s.trim().is_empty()).cloned());
-    let cfg = DaemonConfig::from_toml(&text, &sets).with_context(|| match &args.config {
+    let mut cfg = DaemonConfig::from_toml(&text, &sets).with_context(|| match &args.config {
         Some(p) => format!("config {}", p.display()),
         None => "built-in default config (config/daemon.toml)".into(),
     })?;
+    // ROS_DOMAIN_ID, ZENOH_SESSION_CONFIG_URI, ZENOH_CONFIG_OVERRIDE, as rmw_zenoh reads them.
+    cfg.apply_environment(&|k| std::env::var(k).ok())?;
     cfg.validate()?;
     Ok(cfg)
 }

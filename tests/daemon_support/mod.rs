@@ -5,7 +5,67 @@
 use gpcd::daemon::{DaemonConfig, StreamConfig};
 use gpcd::geometry::Point3;
 use std::future::Future;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+/// Samples collected by [`collect`]: payload and attachment, in arrival order.
+pub type Received = Arc<Mutex<Vec<(Vec<u8>, Option<Vec<u8>>)>>>;
+
+/// A subscriber on `key` collecting every sample's payload and attachment.
+pub async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
+    let got: Received = Arc::default();
+    let g = got.clone();
+    let sub = s
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let att = sample.attachment().map(|a| a.to_bytes().into_owned());
+            g.lock()
+                .unwrap()
+                .push((sample.payload().to_bytes().into_owned(), att));
+        })
+        .await
+        .unwrap();
+    (sub, got)
+}
+
+/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
+pub async fn exits_cleanly(child: std::process::Child) -> String {
+    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{:?}: {err}", out.status);
+    err
+}
+
+/// Sends SIGTERM to a child process.
+pub fn terminate(child: &std::process::Child) {
+    let ok = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -TERM {} failed", child.id());
+}
+
+/// The keys of every liveliness token alive under `key_expr`, sorted.
+pub async fn alive_tokens(s: &zenoh::Session, key_expr: &str) -> Vec<String> {
+    let replies = s
+        .liveliness()
+        .get(key_expr.to_string())
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap();
+    let mut keys = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(sample) = r.result() {
+            keys.push(sample.key_expr().as_str().to_string());
+        }
+    }
+    keys.sort();
+    keys
+}
 
 /// A TCP port that was free a moment ago on 127.0.0.1.
 pub fn free_port() -> u16 {

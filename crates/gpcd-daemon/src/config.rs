@@ -5,6 +5,7 @@
 use gpcd_core::error::{Error, Result};
 pub use gpcd_core::io::frame::WireEncoding;
 use gpcd_core::io::frame::ros2::{HUMBLE_TYPE_HASH, POINTCLOUD2_TYPE_HASH, TopicKey};
+use gpcd_core::io::frame::ros2_graph::{self, Qos, Reliability};
 use gpcd_denoise::FrameMode;
 use gpcd_model::registry::{self, MethodSpec};
 use serde::{Deserialize, Serialize};
@@ -22,6 +23,8 @@ pub struct DaemonConfig {
     pub zenoh: ZenohConfig,
     /// Stats queryable and Prometheus endpoint.
     pub metrics: MetricsConfig,
+    /// How `ros2` streams appear in the ROS 2 graph.
+    pub ros: RosConfig,
     /// The streams (one per sensor), TOML `[[stream]]`.
     #[serde(rename = "stream")]
     pub streams: Vec<StreamConfig>,
@@ -88,8 +91,12 @@ pub struct ZenohConfig {
     pub drop_wait_us: u64,
     /// How long a `drop` publication of a fragmented (large) message may wait in total, µs.
     pub drop_wait_fragments_us: u64,
-    /// Optional zenoh JSON5 config file, loaded first; the keys above override it.
+    /// Optional zenoh JSON5 config file, loaded first; the keys above override it
+    /// (`ZENOH_SESSION_CONFIG_URI` when unset).
     pub config_file: Option<PathBuf>,
+    /// `key=value` pairs (JSON5 values) applied last, e.g. `scouting/multicast/enabled=true`;
+    /// `ZENOH_CONFIG_OVERRIDE` (`k=v;k=v`) adds to them.
+    pub overrides: Vec<String>,
 }
 
 impl Default for ZenohConfig {
@@ -105,6 +112,7 @@ impl Default for ZenohConfig {
             drop_wait_us: 1000,
             drop_wait_fragments_us: 50_000,
             config_file: None,
+            overrides: Vec::new(),
         }
     }
 }
@@ -127,6 +135,50 @@ impl Default for MetricsConfig {
             stats_queryable: true,
             prometheus_listen: String::new(),
             log_interval_s: 10,
+        }
+    }
+}
+
+/// `[ros]`: the node `ros2` streams belong to in the ROS 2 graph (rmw_zenoh liveliness
+/// tokens, [`ros2_graph`]).
+#[derive(Clone, Debug, Serialize, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields, default)]
+pub struct RosConfig {
+    /// Declare the node, subscription and publisher tokens (`ros2 node/topic list`, rviz2,
+    /// rosbag2; Rolling/Lyrical publishers of PointCloud2 send only to subscriptions they see).
+    pub graph: bool,
+    /// ROS node name; empty = `node.name` with characters other than letters, digits and `_`
+    /// replaced by `_`.
+    pub node_name: String,
+    /// ROS namespace of the node (`/` or `/a/b`); topics are absolute either way.
+    pub namespace: String,
+    /// Security enclave written in the tokens (rcl's default `/`).
+    pub enclave: String,
+    /// Rolling/Lyrical buffer endpoints: announce each subscription as buffer-aware taking
+    /// CPU memory (`backends:cpu:`) and also subscribe to `<data key>/_buf_cpu`, where such
+    /// publishers send to it. Older distros ignore the extra token part.
+    pub buffer_endpoints: bool,
+}
+
+impl Default for RosConfig {
+    fn default() -> Self {
+        RosConfig {
+            graph: true,
+            node_name: String::new(),
+            namespace: "/".into(),
+            enclave: "/".into(),
+            buffer_endpoints: true,
+        }
+    }
+}
+
+impl RosConfig {
+    /// The ROS node name: `node_name`, or one made from the daemon's `node.name`.
+    pub fn resolved_node_name(&self, daemon_node: &str) -> String {
+        if self.node_name.is_empty() {
+            ros2_graph::node_name_from(daemon_node)
+        } else {
+            self.node_name.clone()
         }
     }
 }
@@ -201,12 +253,19 @@ pub struct StreamConfig {
     /// `native` or `ros2`.
     #[serde(default = "d_encoding")]
     pub encoding: WireEncoding,
-    /// ROS domain id (ros2 only).
+    /// ROS domain id (ros2 only); unset = `ROS_DOMAIN_ID`, else 0.
     #[serde(default)]
-    pub ros_domain: u32,
+    pub ros_domain: Option<u32>,
     /// Type hash published in the output key (ros2 only): a `RIHS01_…` value, or `humble`.
     #[serde(default = "d_hash")]
     pub ros_type_hash: String,
+    /// QoS reliability announced for the stream's subscription and publisher (ros2 only):
+    /// `best_effort` (sensor data, the default) or `reliable`.
+    #[serde(default = "d_reliability")]
+    pub ros_reliability: Reliability,
+    /// Keep-last history depth announced with it (sensor data: 5).
+    #[serde(default = "d_ros_depth")]
+    pub ros_depth: u32,
     /// Method name (see `gpcd methods`).
     #[serde(default = "d_method")]
     pub method: String,
@@ -272,6 +331,12 @@ fn d_encoding() -> WireEncoding {
 fn d_hash() -> String {
     POINTCLOUD2_TYPE_HASH.into()
 }
+fn d_reliability() -> Reliability {
+    Qos::SENSOR_DATA.reliability
+}
+fn d_ros_depth() -> u32 {
+    Qos::SENSOR_DATA.depth
+}
 fn d_method() -> String {
     "laplacian".into()
 }
@@ -308,8 +373,10 @@ impl StreamConfig {
             input: input.into(),
             output: output.into(),
             encoding: d_encoding(),
-            ros_domain: 0,
+            ros_domain: None,
             ros_type_hash: d_hash(),
+            ros_reliability: d_reliability(),
+            ros_depth: d_ros_depth(),
             method: d_method(),
             params: BTreeMap::new(),
             weights: None,
@@ -376,14 +443,35 @@ impl StreamConfig {
         }
     }
 
+    /// The ROS domain id (`ros_domain`, else 0; [`DaemonConfig::apply_environment`] fills
+    /// it from `ROS_DOMAIN_ID`).
+    pub fn domain(&self) -> u32 {
+        self.ros_domain.unwrap_or(0)
+    }
+
+    /// The QoS the stream's graph tokens announce: volatile, keep last `ros_depth`.
+    pub fn qos(&self) -> Qos {
+        Qos {
+            reliability: self.ros_reliability,
+            depth: self.ros_depth,
+            ..Qos::SENSOR_DATA
+        }
+    }
+
+    /// The input and output topic keys of a ros2 stream (the output with its type hash).
+    pub fn topic_keys(&self) -> Result<(TopicKey, TopicKey)> {
+        Ok((
+            TopicKey::pointcloud2(self.domain(), &self.input)?,
+            TopicKey::pointcloud2(self.domain(), &self.output)?.with_hash(self.type_hash()),
+        ))
+    }
+
     /// `(subscribe key, publish key)` on the zenoh side.
     pub fn zenoh_keys(&self) -> Result<(String, String)> {
         match self.encoding {
             WireEncoding::Native => Ok((self.input.clone(), self.output.clone())),
             WireEncoding::Ros2 => {
-                let i = TopicKey::pointcloud2(self.ros_domain, &self.input)?;
-                let o = TopicKey::pointcloud2(self.ros_domain, &self.output)?
-                    .with_hash(self.type_hash());
+                let (i, o) = self.topic_keys()?;
                 Ok((i.subscribe_expr(), o.key_expr()))
             }
         }
@@ -459,6 +547,49 @@ impl DaemonConfig {
             .map_err(|e: toml::de::Error| bad("config", e.to_string().trim().to_string()))
     }
 
+    /// Takes what the ROS 2 / rmw_zenoh environment says where the config is silent, read
+    /// through `var` (the binary passes `std::env::var`):
+    /// - `ROS_DOMAIN_ID`: the domain of every ros2 stream without `ros_domain`;
+    /// - `ZENOH_SESSION_CONFIG_URI`: the zenoh config file when `zenoh.config_file` is unset;
+    /// - `ZENOH_CONFIG_OVERRIDE`: `key=value` pairs separated by `;`, appended to
+    ///   `zenoh.overrides` (so they apply last, as in rmw_zenoh).
+    ///
+    /// Empty variables count as unset.
+    pub fn apply_environment(&mut self, var: &dyn Fn(&str) -> Option<String>) -> Result<()> {
+        let get = |k: &str| {
+            var(k)
+                .map(|v| v.trim().to_string())
+                .filter(|v| !v.is_empty())
+        };
+        if let Some(d) = get("ROS_DOMAIN_ID") {
+            let domain: u32 = d.parse().map_err(|_| {
+                bad(
+                    "ROS_DOMAIN_ID",
+                    format!("{d:?} is not a domain id (0, 1, 2, …)"),
+                )
+            })?;
+            for s in &mut self.streams {
+                if s.encoding == WireEncoding::Ros2 && s.ros_domain.is_none() {
+                    s.ros_domain = Some(domain);
+                }
+            }
+        }
+        if self.zenoh.config_file.is_none()
+            && let Some(uri) = get("ZENOH_SESSION_CONFIG_URI")
+        {
+            self.zenoh.config_file = Some(PathBuf::from(uri));
+        }
+        if let Some(o) = get("ZENOH_CONFIG_OVERRIDE") {
+            self.zenoh.overrides.extend(
+                o.split(';')
+                    .map(str::trim)
+                    .filter(|p| !p.is_empty())
+                    .map(String::from),
+            );
+        }
+        Ok(())
+    }
+
     /// Checks every value and builds every method once, so a bad config fails at start.
     pub fn validate(&self) -> Result<()> {
         let n = &self.node;
@@ -501,6 +632,19 @@ impl DaemonConfig {
         if z.max_message_bytes < 1024 {
             return Err(bad("zenoh.max_message_bytes", "must be at least 1024"));
         }
+        for o in &z.overrides {
+            if !o.split_once('=').is_some_and(|(k, _)| !k.trim().is_empty()) {
+                return Err(bad(
+                    "zenoh.overrides",
+                    format!("{o:?} is not key=value, e.g. scouting/multicast/enabled=true"),
+                ));
+            }
+        }
+        let r = &self.ros;
+        ros2_graph::check_absolute_name("ros.namespace", &r.namespace)?;
+        ros2_graph::check_absolute_name("ros.enclave", &r.enclave)?;
+        ros2_graph::check_node_name(&r.resolved_node_name(&n.name))
+            .map_err(|e| bad("ros.node_name", e.to_string()))?;
         if !self.metrics.prometheus_listen.is_empty() {
             self.metrics
                 .prometheus_listen
@@ -549,6 +693,9 @@ impl DaemonConfig {
                             at("ros_type_hash"),
                             format!("{:?}: want RIHS01_<sha256> or \"humble\"", s.ros_type_hash),
                         ));
+                    }
+                    if !(1..=100_000).contains(&s.ros_depth) {
+                        return Err(bad(at("ros_depth"), "must be in 1..=100000"));
                     }
                     s.zenoh_keys()
                         .map_err(|e| bad(at("input/output"), e.to_string()))?
@@ -786,11 +933,98 @@ output = "lidar/front/denoised"
         assert_eq!(i, "0/points_raw/sensor_msgs::msg::dds_::PointCloud2_/*");
         assert!(o.starts_with("0/points_denoised/sensor_msgs::msg::dds_::PointCloud2_/RIHS01_"));
         s.ros_type_hash = "humble".into();
-        s.ros_domain = 3;
+        s.ros_domain = Some(3);
         assert_eq!(
             s.zenoh_keys().unwrap().1,
             "3/points_denoised/sensor_msgs::msg::dds_::PointCloud2_/TypeHashNotSupported"
         );
+    }
+
+    #[test]
+    fn the_ros_environment_fills_what_the_config_leaves_unset() {
+        let two = format!(
+            "{MIN}[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\n\
+             [[stream]]\nname = \"s\"\ninput = \"/c\"\noutput = \"/d\"\nencoding = \"ros2\"\n\
+             ros_domain = 7\n"
+        );
+        let env = |vars: &'static [(&'static str, &'static str)]| {
+            move |k: &str| {
+                vars.iter()
+                    .find(|(n, _)| *n == k)
+                    .map(|(_, v)| v.to_string())
+            }
+        };
+        let mut c = DaemonConfig::from_toml(&two, &[]).unwrap();
+        c.apply_environment(&env(&[
+            ("ROS_DOMAIN_ID", " 42 "),
+            ("ZENOH_SESSION_CONFIG_URI", "/etc/zenoh/session.json5"),
+            (
+                "ZENOH_CONFIG_OVERRIDE",
+                "scouting/multicast/enabled=true; connect/endpoints=[\"tcp/10.0.0.1:7447\"];",
+            ),
+        ]))
+        .unwrap();
+        c.validate().unwrap();
+        // The native stream has no domain; the explicit ros_domain wins over the variable.
+        let domains: Vec<Option<u32>> = c.streams.iter().map(|s| s.ros_domain).collect();
+        assert_eq!(domains, vec![None, Some(42), Some(7)]);
+        assert!(c.streams[1].zenoh_keys().unwrap().0.starts_with("42/a/"));
+        assert_eq!(
+            c.zenoh.config_file.as_deref(),
+            Some(Path::new("/etc/zenoh/session.json5"))
+        );
+        assert_eq!(
+            c.zenoh.overrides,
+            vec![
+                "scouting/multicast/enabled=true".to_string(),
+                "connect/endpoints=[\"tcp/10.0.0.1:7447\"]".to_string()
+            ]
+        );
+        // A config file named in the config wins; unset and empty variables change nothing.
+        let mut d =
+            DaemonConfig::from_toml(&two, &["zenoh.config_file=\"z.json5\"".into()]).unwrap();
+        d.apply_environment(&env(&[
+            ("ZENOH_SESSION_CONFIG_URI", "/x"),
+            ("ROS_DOMAIN_ID", ""),
+        ]))
+        .unwrap();
+        assert_eq!(d.zenoh.config_file.as_deref(), Some(Path::new("z.json5")));
+        assert_eq!(d.streams[1].domain(), 0);
+        let mut e = DaemonConfig::from_toml(&two, &[]).unwrap();
+        let err = e
+            .apply_environment(&env(&[("ROS_DOMAIN_ID", "robot")]))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("ROS_DOMAIN_ID"), "{err}");
+    }
+
+    #[test]
+    fn ros_graph_settings_are_checked() {
+        let check = |extra: &str, needle: &str| {
+            let err = DaemonConfig::from_toml(&format!("{MIN}{extra}"), &[])
+                .and_then(|c| c.validate())
+                .expect_err(extra)
+                .to_string();
+            assert!(err.contains(needle), "{extra:?} → {err}");
+        };
+        check("[ros]\nnamespace = \"robot\"\n", "ros.namespace");
+        check("[ros]\nenclave = \"/a/\"\n", "ros.enclave");
+        check("[ros]\nnode_name = \"box-1\"\n", "ros.node_name");
+        check("[zenoh]\noverrides = [\"nonsense\"]\n", "zenoh.overrides");
+        check(
+            "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_depth = 0\n",
+            "ros_depth",
+        );
+        check(
+            "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_reliability = \"sometimes\"\n",
+            "unknown variant",
+        );
+        // The default ROS node name comes from node.name.
+        let c = DaemonConfig::from_toml(MIN, &["node.name=box-a.1".into()]).unwrap();
+        c.validate().unwrap();
+        assert_eq!(c.ros.resolved_node_name(&c.node.name), "box_a_1");
+        let r = StreamConfig::ros2("r", "/a", "/b");
+        assert_eq!(r.qos(), Qos::SENSOR_DATA);
     }
 
     #[test]
@@ -813,6 +1047,7 @@ output = "lidar/front/denoised"
                 units_per_model_unit: Some(1.0),
                 max_owned: Some(1),
                 halo: Some(0.1),
+                ros_domain: Some(0),
                 ..StreamConfig::native("a", "b", "c")
             }],
             ..DaemonConfig::default()
@@ -833,10 +1068,9 @@ output = "lidar/front/denoised"
         }
         let mut all = Vec::new();
         keys(&defaults, &mut all);
-        for k in all
-            .iter()
-            .filter(|k| !["stream", "node", "zenoh", "metrics", "degrade"].contains(&k.as_str()))
-        {
+        for k in all.iter().filter(|k| {
+            !["stream", "node", "zenoh", "metrics", "ros", "degrade"].contains(&k.as_str())
+        }) {
             assert!(documented(k), "config/daemon.toml does not document {k:?}");
         }
     }

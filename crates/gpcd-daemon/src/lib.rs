@@ -12,25 +12,31 @@
 //! degradation ladder ([`degrade`]) and stats ([`stats`]).
 //!
 //! Admin keys (prefix `node.admin_prefix`, default `gpcd/node`): a liveliness token
-//! `<prefix>/<name>` while the node runs, and the queryable `<prefix>/<name>/stats` answering
-//! a JSON [`stats::StatsSnapshot`].
+//! `<prefix>/<name>` while the node runs, one `<prefix>/<name>/serves/<output key>` per
+//! stream (a daemon refuses to start on an output another node serves), and the queryable
+//! `<prefix>/<name>/stats` answering a JSON [`stats::StatsSnapshot`].
+//!
+//! `ros2` streams also join the ROS 2 graph ([`graph`], `[ros]`): rmw_zenoh liveliness tokens
+//! for the node, each stream's subscription and publisher, publisher GIDs as rmw_zenoh derives
+//! them, and on Rolling/Lyrical the CPU buffer channel `<data key>/_buf_cpu` as a second
+//! input.
 
 pub mod config;
 pub mod degrade;
+mod graph;
 mod http;
 pub mod queue;
 pub mod stats;
 mod stream;
 pub mod warm;
 
-pub use config::{DaemonConfig, StreamConfig, WireEncoding, ZenohConfig, ZenohMode};
+pub use config::{DaemonConfig, RosConfig, StreamConfig, WireEncoding, ZenohConfig, ZenohMode};
 pub use stats::{StatsSnapshot, StreamSnapshot};
 
 use gpcd_core::error::{Error, Result};
 use gpcd_model::registry;
 use queue::{LatestQueue, Pushed};
 use stats::StreamStats;
-use std::hash::{Hash, Hasher};
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -88,6 +94,12 @@ pub fn zenoh_config(z: &ZenohConfig) -> Result<zenoh::Config> {
         "transport/link/tx/queue/congestion_control/drop/max_wait_before_drop_fragments",
         z.drop_wait_fragments_us.to_string(),
     )?;
+    // Last, as rmw_zenoh applies ZENOH_CONFIG_OVERRIDE (validate() checked the form).
+    for o in &z.overrides {
+        if let Some((k, v)) = o.split_once('=') {
+            set(k.trim(), v.trim().to_string())?;
+        }
+    }
     Ok(c)
 }
 
@@ -137,21 +149,51 @@ pub struct Daemon {
     subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
     workers: Vec<tokio::task::JoinHandle<()>>,
     queryable: Option<zenoh::query::Queryable<()>>,
-    token: Option<zenoh::liveliness::LivelinessToken>,
+    /// ROS subscription tokens: withdrawn with the subscribers when intake stops.
+    intake_tokens: Vec<zenoh::liveliness::LivelinessToken>,
+    /// The admin, serves, ROS node and ROS publisher tokens: withdrawn last.
+    tokens: Vec<zenoh::liveliness::LivelinessToken>,
     background: Vec<tokio::task::JoinHandle<()>>,
     prometheus: Option<SocketAddr>,
     drain_timeout: Duration,
 }
 
-/// A 16-byte id for a stream's publisher (rmw_zenoh attachment GID), stable per session.
-fn stream_gid(zid: &str, stream: &str) -> [u8; 16] {
-    let mut gid = [0u8; 16];
-    for (half, salt) in [(0usize, 0u8), (8, 1)] {
-        let mut h = std::collections::hash_map::DefaultHasher::new();
-        (zid, stream, salt).hash(&mut h);
-        gid[half..half + 8].copy_from_slice(&h.finish().to_le_bytes());
+/// The callback of a stream's input subscriber: counts the sample and queues it (latest
+/// wins). Samples of a CPU buffer channel (`buffer_channel`) are queued under their data key.
+fn intake(
+    q: Arc<LatestQueue<Incoming>>,
+    st: Arc<StreamStats>,
+    name: String,
+    buffer_channel: bool,
+) -> impl Fn(zenoh::sample::Sample) + Send + Sync + 'static {
+    move |sample: zenoh::sample::Sample| {
+        if sample.kind() != zenoh::sample::SampleKind::Put {
+            return;
+        }
+        st.c.received.fetch_add(1, Ordering::Relaxed);
+        let key = sample.key_expr().as_str();
+        let key = if buffer_channel {
+            gpcd_core::io::frame::ros2_graph::data_key_of(key)
+        } else {
+            key
+        };
+        let inc = Incoming {
+            payload: sample.payload().clone(),
+            attachment: sample.attachment().cloned(),
+            key: key.to_string(),
+            arrived: Instant::now(),
+        };
+        match q.push(inc) {
+            Pushed::Queued => {}
+            Pushed::Evicted(_) => {
+                st.c.dropped_stale.fetch_add(1, Ordering::Relaxed);
+                tracing::debug!(stream = name, "stale frame dropped");
+            }
+            Pushed::Closed(_) => {
+                st.c.dropped_shutdown.fetch_add(1, Ordering::Relaxed);
+            }
+        }
     }
-    gid
 }
 
 impl Daemon {
@@ -171,6 +213,14 @@ impl Daemon {
         cfg.validate()?;
         let _span = tracing::info_span!("daemon_start", node = cfg.node.name).entered();
         let zid = session.zid().to_string();
+        let plan = graph::plan(&cfg, &zid)?;
+        let outputs = cfg
+            .streams
+            .iter()
+            .map(|s| s.zenoh_keys().map(|k| k.1))
+            .collect::<Result<Vec<_>>>()?;
+        graph::check_outputs_free(&session, &cfg.node.admin_prefix, &cfg.node.name, &outputs)
+            .await?;
         let threads = cfg.node.compute_threads;
         let pool = Arc::new(
             rayon::ThreadPoolBuilder::new()
@@ -192,7 +242,7 @@ impl Daemon {
         let mut entries = Vec::new();
         let mut subscribers = Vec::new();
         let mut workers = Vec::new();
-        for s in &cfg.streams {
+        for (s, sg) in cfg.streams.iter().zip(&plan.streams) {
             let keys = s.zenoh_keys()?;
             let stats = Arc::new(StreamStats::default());
             let queue = Arc::new(LatestQueue::new(s.queue_depth));
@@ -224,37 +274,18 @@ impl Daemon {
                     .await
                     .map_err(zerr("cannot declare a matching listener"))?;
             }
-            let sub = {
-                let (q, st) = (queue.clone(), stats.clone());
-                let name = s.name.clone();
-                session
-                    .declare_subscriber(keys.0.clone())
-                    .callback(move |sample: zenoh::sample::Sample| {
-                        if sample.kind() != zenoh::sample::SampleKind::Put {
-                            return;
-                        }
-                        st.c.received.fetch_add(1, Ordering::Relaxed);
-                        let inc = Incoming {
-                            payload: sample.payload().clone(),
-                            attachment: sample.attachment().cloned(),
-                            key: sample.key_expr().as_str().to_string(),
-                            arrived: Instant::now(),
-                        };
-                        match q.push(inc) {
-                            Pushed::Queued => {}
-                            Pushed::Evicted(_) => {
-                                st.c.dropped_stale.fetch_add(1, Ordering::Relaxed);
-                                tracing::debug!(stream = name, "stale frame dropped");
-                            }
-                            Pushed::Closed(_) => {
-                                st.c.dropped_shutdown.fetch_add(1, Ordering::Relaxed);
-                            }
-                        }
-                    })
-                    .await
-                    .map_err(zerr("cannot declare subscriber"))?
-            };
-            subscribers.push(sub);
+            let inputs = std::iter::once((keys.0.clone(), false))
+                .chain(sg.buffer_input.clone().map(|k| (k, true)));
+            for (key, buffer_channel) in inputs {
+                let cb = intake(queue.clone(), stats.clone(), s.name.clone(), buffer_channel);
+                subscribers.push(
+                    session
+                        .declare_subscriber(key)
+                        .callback(cb)
+                        .await
+                        .map_err(zerr("cannot declare subscriber"))?,
+                );
+            }
             let worker = Worker {
                 cfg: s.clone(),
                 stats: stats.clone(),
@@ -265,7 +296,7 @@ impl Daemon {
                 codec,
                 primary,
                 fallback,
-                gid: stream_gid(&zid, &s.name),
+                gid: sg.gid,
                 in_hand: Default::default(),
             };
             workers.push(tokio::spawn(stream::supervise_worker(Arc::new(worker))));
@@ -314,13 +345,33 @@ impl Daemon {
         } else {
             None
         };
-        let token = Some(
-            session
-                .liveliness()
-                .declare_token(admin.clone())
-                .await
-                .map_err(zerr("cannot declare the liveliness token"))?,
-        );
+        let declare = |key: String| {
+            let session = session.clone();
+            async move {
+                session
+                    .liveliness()
+                    .declare_token(key)
+                    .await
+                    .map_err(zerr("cannot declare a liveliness token"))
+            }
+        };
+        let mut tokens = Vec::new();
+        let mut intake_tokens = Vec::new();
+        let streams_tokens = outputs.iter().map(|o| graph::serves_token(&admin, o));
+        let ros_tokens = plan
+            .node_tokens
+            .iter()
+            .cloned()
+            .chain(plan.streams.iter().filter_map(|sg| sg.pub_token.clone()));
+        for key in std::iter::once(admin.clone())
+            .chain(streams_tokens)
+            .chain(ros_tokens)
+        {
+            tokens.push(declare(key).await?);
+        }
+        for key in plan.streams.iter().filter_map(|sg| sg.sub_token.clone()) {
+            intake_tokens.push(declare(key).await?);
+        }
         let mut background = Vec::new();
         let mut prometheus = None;
         if !cfg.metrics.prometheus_listen.is_empty() {
@@ -356,7 +407,14 @@ impl Daemon {
                 }
             }));
         }
-        tracing::info!(node = cfg.node.name, %zid, streams = cfg.streams.len(), liveliness = admin, "daemon running");
+        tracing::info!(
+            node = cfg.node.name,
+            %zid,
+            streams = cfg.streams.len(),
+            liveliness = admin,
+            ros_tokens = plan.node_tokens.len() + 2 * intake_tokens.len(),
+            "daemon running"
+        );
         Ok(Daemon {
             session,
             owns_session: false,
@@ -364,7 +422,8 @@ impl Daemon {
             subscribers,
             workers,
             queryable,
-            token,
+            intake_tokens,
+            tokens,
             background,
             prometheus,
             drain_timeout: Duration::from_millis(cfg.node.drain_timeout_ms),
@@ -401,6 +460,9 @@ impl Daemon {
                 tracing::warn!("undeclaring a subscriber failed: {e}");
             }
         }
+        for t in self.intake_tokens.drain(..) {
+            let _ = t.undeclare().await;
+        }
         for e in &self.shared.streams {
             e.queue.close();
         }
@@ -434,7 +496,7 @@ impl Daemon {
         if let Some(q) = self.queryable.take() {
             let _ = q.undeclare().await;
         }
-        if let Some(t) = self.token.take() {
+        for t in self.tokens.drain(..) {
             let _ = t.undeclare().await;
         }
         let snap = self.shared.snapshot();
