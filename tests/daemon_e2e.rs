@@ -15,15 +15,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::bytes::ZBytes;
 
-/// The sequence numbers of the native frames collected so far, in arrival order.
-fn output_seqs(got: &Received) -> Vec<u64> {
-    got.lock()
-        .unwrap()
-        .iter()
-        .map(|(b, _)| native::decode(b).unwrap().seq)
-        .collect()
-}
-
 /// Starts a daemon with the one stream `s` and a loopback client collecting its output.
 async fn one_stream(
     name: &str,
@@ -698,23 +689,6 @@ async fn warm_up_between_frames_runs_and_loses_nothing() {
         }
     })
     .await
-}
-
-/// A client session authenticating as `user` (no credentials with `None`) to the daemon.
-async fn client_as(port: u16, user: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
-        .unwrap();
-    if let Some((u, p)) = user {
-        c.insert_json5("transport/auth/usrpwd/user", &format!("\"{u}\""))
-            .unwrap();
-        c.insert_json5("transport/auth/usrpwd/password", &format!("\"{p}\""))
-            .unwrap();
-    }
-    zenoh::open(c).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -23,17 +23,6 @@ async fn router() -> (zenoh::Session, u16) {
     (zenoh::open(c).await.expect("router session"), port)
 }
 
-/// A client of the router (what a driver or viewer on any box is).
-async fn router_client(port: u16) -> zenoh::Session {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
-        .unwrap();
-    zenoh::open(c).await.expect("client session")
-}
-
 /// Writes the config of one compute box: node `name`, a client of the router, one native
 /// stream `vehicle/lidar/<lidar>/raw` → `…/denoised`.
 fn box_config(dir: &Path, name: &str, router: u16, lidar: &str) -> PathBuf {
@@ -63,15 +52,6 @@ fn spawn_box(config: &Path) -> std::process::Child {
         .unwrap()
 }
 
-/// The sequence numbers collected so far, in arrival order.
-fn seqs(got: &Received) -> Vec<u64> {
-    got.lock()
-        .unwrap()
-        .iter()
-        .map(|(b, _)| native::decode(b).unwrap().seq)
-        .collect()
-}
-
 /// The counter after `key` in a daemon's exit summary line for `stream`.
 fn summary(stderr: &str, stream: &str, key: &str) -> u64 {
     let line = stderr
@@ -85,26 +65,23 @@ fn summary(stderr: &str, stream: &str, key: &str) -> u64 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_daemons_behind_a_router_each_clean_their_own_stream_once() {
     bounded(180, async {
-        let dir = std::env::temp_dir().join(format!(
-            "gpcd-multihost-{}",
-            gpcd::util::unique::random_suffix()
-        ));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = scratch_dir("gpcd-multihost");
         let (_router, port) = router().await;
         let a = spawn_box(&box_config(&dir, "box-a", port, "front"));
         let b = spawn_box(&box_config(&dir, "box-b", port, "rear"));
-        let z = router_client(port).await;
+        let z = client_as(port, None).await.unwrap();
 
         // Liveliness says which daemon serves what.
         let serving = vec![
             "gpcd/node/box-a/serves/vehicle/lidar/front/denoised".to_string(),
             "gpcd/node/box-b/serves/vehicle/lidar/rear/denoised".to_string(),
         ];
-        let want = serving.clone();
-        let up = wait_until_async(Duration::from_secs(60), || {
-            let (z, want) = (z.clone(), want.clone());
-            async move { alive_tokens(&z, "gpcd/node/*/serves/**").await == want }
-        })
+        let up = tokens_become(
+            &z,
+            "gpcd/node/*/serves/**",
+            &serving,
+            Duration::from_secs(60),
+        )
         .await;
         assert!(up, "{:?}", alive_tokens(&z, "gpcd/node/*/serves/**").await);
 
@@ -141,11 +118,19 @@ async fn two_daemons_behind_a_router_each_clean_their_own_stream_once() {
             front.lock().unwrap().len() as u64 >= n && rear.lock().unwrap().len() as u64 >= n
         })
         .await;
-        assert!(both, "front {:?} rear {:?}", seqs(&front), seqs(&rear));
+        assert!(
+            both,
+            "front {:?} rear {:?}",
+            output_seqs(&front),
+            output_seqs(&rear)
+        );
         tokio::time::sleep(Duration::from_millis(300)).await;
         // Every frame of both streams cleaned exactly once.
         let all: Vec<u64> = (1..=n).collect();
-        assert_eq!((seqs(&front), seqs(&rear)), (all.clone(), all));
+        assert_eq!(
+            (output_seqs(&front), output_seqs(&rear)),
+            (all.clone(), all)
+        );
         for got in [&front, &rear] {
             for (bytes, _) in got.lock().unwrap().iter() {
                 let out = native::decode(bytes).unwrap();
@@ -159,11 +144,12 @@ async fn two_daemons_behind_a_router_each_clean_their_own_stream_once() {
         terminate(&a);
         let err_a = exits_cleanly(a).await;
         assert_eq!(summary(&err_a, "front", "published "), n, "{err_a}");
-        let only_b = vec![serving[1].clone()];
-        let down = wait_until_async(Duration::from_secs(30), || {
-            let (z, want) = (z.clone(), only_b.clone());
-            async move { alive_tokens(&z, "gpcd/node/*/serves/**").await == want }
-        })
+        let down = tokens_become(
+            &z,
+            "gpcd/node/*/serves/**",
+            &serving[1..],
+            Duration::from_secs(30),
+        )
         .await;
         assert!(
             down,
@@ -182,10 +168,10 @@ async fn two_daemons_behind_a_router_each_clean_their_own_stream_once() {
                 == n + m)
             .await,
             "rear {:?}",
-            seqs(&rear)
+            output_seqs(&rear)
         );
         tokio::time::sleep(Duration::from_millis(300)).await;
-        assert_eq!(seqs(&rear), (1..=n + m).collect::<Vec<_>>());
+        assert_eq!(output_seqs(&rear), (1..=n + m).collect::<Vec<_>>());
         assert_eq!(front.lock().unwrap().len() as u64, n);
         terminate(&b);
         let err_b = exits_cleanly(b).await;

@@ -69,13 +69,7 @@ async fn graph_tokens_are_rmw_zenohs_and_a_rolling_publisher_is_served_on_buf_cp
         let mp = format!(
             "{head}/2/MP/%/%robot/gpcd_graph/%robot%points_denoised/{PC2}/{HASH}/2::,5:,:,:,,"
         );
-        let mut want = vec![nn.clone(), ms.clone(), mp.clone()];
-        want.sort();
-        let ok = wait_until_async(Duration::from_secs(10), || {
-            let (z, want) = (z.clone(), want.clone());
-            async move { alive_tokens(&z, "@ros2_lv/**").await == want }
-        })
-        .await;
+        let ok = tokens_become(&z, "@ros2_lv/**", &[nn, ms, mp.clone()], Duration::from_secs(10)).await;
         assert!(ok, "tokens {:?}", alive_tokens(&z, "@ros2_lv/**").await);
         // Which daemon serves what: one serves token per output.
         let out_key = format!("0/robot/points_denoised/{PC2}/{HASH}");
@@ -144,15 +138,9 @@ async fn graph_tokens_are_rmw_zenohs_and_a_rolling_publisher_is_served_on_buf_cp
             assert_eq!((a.seq, a.gid), (k as i64 + 1, mp_gid));
         }
         // The tokens go with the daemon.
-        let gone = wait_until_async(Duration::from_secs(10), || {
-            let z = z.clone();
-            async move {
-                alive_tokens(&z, "@ros2_lv/**").await.is_empty()
-                    && alive_tokens(&z, "gpcd/node/**").await.is_empty()
-            }
-        })
-        .await;
-        assert!(gone, "{:?}", alive_tokens(&z, "@ros2_lv/**").await);
+        let gone = tokens_become(&z, "@ros2_lv/**", &[], Duration::from_secs(10)).await
+            && tokens_become(&z, "gpcd/node/**", &[], Duration::from_secs(10)).await;
+        assert!(gone, "{:?}", alive_tokens(&z, "**").await);
     })
     .await
 }
@@ -160,11 +148,7 @@ async fn graph_tokens_are_rmw_zenohs_and_a_rolling_publisher_is_served_on_buf_cp
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn the_binary_takes_domain_and_zenoh_config_from_the_rmw_zenoh_environment() {
     bounded(120, async {
-        let dir = std::env::temp_dir().join(format!(
-            "gpcd-graph-env-{}",
-            gpcd::util::unique::random_suffix()
-        ));
-        std::fs::create_dir_all(&dir).unwrap();
+        let dir = scratch_dir("gpcd-graph-env");
         let (configured, overridden) = (free_port(), free_port());
         let cfg = dir.join("daemon.toml");
         std::fs::write(
@@ -197,19 +181,14 @@ async fn the_binary_takes_domain_and_zenoh_config_from_the_rmw_zenoh_environment
             .unwrap();
         let z = client_session(overridden).await;
         let zid = "a1b2c3d4e5f60718";
-        let mut want = vec![
+        let want = [
             format!("@ros2_lv/7/{zid}/0/0/NN/%/%/env_node"),
             format!(
                 "@ros2_lv/7/{zid}/0/1/MS/%/%/env_node/%env%raw/{PC2}/{HASH}/::,10:,:,:,,/backends:cpu:"
             ),
             format!("@ros2_lv/7/{zid}/0/2/MP/%/%/env_node/%env%out/{PC2}/{HASH}/::,10:,:,:,,"),
         ];
-        want.sort();
-        let ok = wait_until_async(Duration::from_secs(30), || {
-            let (z, want) = (z.clone(), want.clone());
-            async move { alive_tokens(&z, "@ros2_lv/**").await == want }
-        })
-        .await;
+        let ok = tokens_become(&z, "@ros2_lv/**", &want, Duration::from_secs(30)).await;
         assert!(ok, "tokens {:?}", alive_tokens(&z, "@ros2_lv/**").await);
         terminate(&child);
         let err = exits_cleanly(child).await;

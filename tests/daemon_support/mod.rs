@@ -28,6 +28,22 @@ pub async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscribe
     (sub, got)
 }
 
+/// The sequence numbers of the native frames collected so far, in arrival order.
+pub fn output_seqs(got: &Received) -> Vec<u64> {
+    got.lock()
+        .unwrap()
+        .iter()
+        .map(|(b, _)| gpcd::io::frame::native::decode(b).unwrap().seq)
+        .collect()
+}
+
+/// A fresh, empty scratch folder under the system's temporary folder, named `<tag>-<random>`.
+pub fn scratch_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("{tag}-{}", gpcd::util::unique::random_suffix()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 /// Waits for a daemon child process; asserts it exited with success; returns its stderr.
 pub async fn exits_cleanly(child: std::process::Child) -> String {
     let out = tokio::task::spawn_blocking(move || child.wait_with_output())
@@ -108,6 +124,24 @@ pub async fn client_session(port: u16) -> zenoh::Session {
     c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
         .unwrap();
     zenoh::open(c).await.expect("open test session")
+}
+
+/// A client session authenticating as `user` (no credentials with `None`) to the daemon (or
+/// router) at `port`.
+pub async fn client_as(port: u16, user: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .unwrap();
+    if let Some((u, p)) = user {
+        c.insert_json5("transport/auth/usrpwd/user", &format!("\"{u}\""))
+            .unwrap();
+        c.insert_json5("transport/auth/usrpwd/password", &format!("\"{p}\""))
+            .unwrap();
+    }
+    zenoh::open(c).await
 }
 
 /// Polls `cond` every 20 ms until it holds or `limit` passes; returns whether it held.
@@ -259,4 +293,26 @@ pub async fn replayer(
         "the daemon never subscribed to {key}"
     );
     r
+}
+
+/// Waits until the liveliness tokens alive under `key_expr` are exactly `want` (any order);
+/// returns whether they became so within `limit`.
+pub async fn tokens_become(
+    s: &zenoh::Session,
+    key_expr: &str,
+    want: &[String],
+    limit: Duration,
+) -> bool {
+    let mut want = want.to_vec();
+    want.sort();
+    let t0 = Instant::now();
+    loop {
+        if alive_tokens(s, key_expr).await == want {
+            return true;
+        }
+        if t0.elapsed() > limit {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }

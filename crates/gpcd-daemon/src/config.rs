@@ -633,7 +633,7 @@ impl DaemonConfig {
             return Err(bad("zenoh.max_message_bytes", "must be at least 1024"));
         }
         for o in &z.overrides {
-            if !o.split_once('=').is_some_and(|(k, _)| !k.trim().is_empty()) {
+            if o.split_once('=').is_none_or(|(k, _)| k.trim().is_empty()) {
                 return Err(bad(
                     "zenoh.overrides",
                     format!("{o:?} is not key=value, e.g. scouting/multicast/enabled=true"),
@@ -919,6 +919,18 @@ output = "lidar/front/denoised"
             "wildcards",
         );
         check("[zenoh]\nmode = \"client\"\n", "router endpoint");
+        check("[ros]\nnamespace = \"robot\"\n", "ros.namespace");
+        check("[ros]\nenclave = \"/a/\"\n", "ros.enclave");
+        check("[ros]\nnode_name = \"box-1\"\n", "ros.node_name");
+        check("[zenoh]\noverrides = [\"nonsense\"]\n", "zenoh.overrides");
+        check(
+            "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_depth = 0\n",
+            "ros_depth",
+        );
+        check(
+            "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_reliability = \"sometimes\"\n",
+            "unknown variant",
+        );
         check(
             "[metrics]\nprometheus_listen = \"nowhere\"\n",
             "prometheus_listen",
@@ -999,26 +1011,7 @@ output = "lidar/front/denoised"
     }
 
     #[test]
-    fn ros_graph_settings_are_checked() {
-        let check = |extra: &str, needle: &str| {
-            let err = DaemonConfig::from_toml(&format!("{MIN}{extra}"), &[])
-                .and_then(|c| c.validate())
-                .expect_err(extra)
-                .to_string();
-            assert!(err.contains(needle), "{extra:?} → {err}");
-        };
-        check("[ros]\nnamespace = \"robot\"\n", "ros.namespace");
-        check("[ros]\nenclave = \"/a/\"\n", "ros.enclave");
-        check("[ros]\nnode_name = \"box-1\"\n", "ros.node_name");
-        check("[zenoh]\noverrides = [\"nonsense\"]\n", "zenoh.overrides");
-        check(
-            "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_depth = 0\n",
-            "ros_depth",
-        );
-        check(
-            "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_reliability = \"sometimes\"\n",
-            "unknown variant",
-        );
+    fn ros_graph_defaults() {
         // The default ROS node name comes from node.name.
         let c = DaemonConfig::from_toml(MIN, &["node.name=box-a.1".into()]).unwrap();
         c.validate().unwrap();
