@@ -40,6 +40,9 @@ pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
 /// DDS type name of `sensor_msgs/msg/PointCloud2` as it appears in rmw_zenoh key expressions.
 pub const POINTCLOUD2_TYPE: &str = "sensor_msgs::msg::dds_::PointCloud2_";
 /// RIHS01 type hash of `sensor_msgs/msg/PointCloud2` (ROS 2 ≥ Iron; check `ros2 topic info -v`).
+/// Source: ros2/rcl `rcl/test/rcl/test_type_hash.cpp` (at 36b76680f64a), whose
+/// `sensor_msgs__msg__PointCloud2__TYPE_HASH__copy` is "copied directly from generated code":
+/// version 1, bytes `91 98 ca bf … 24 ba e2 b5`.
 pub const POINTCLOUD2_TYPE_HASH: &str =
     "RIHS01_9198cabf7da3796ae6fe19c4cb3bdd3525492988c70522628af5daa124bae2b5";
 /// What Humble's rmw_zenoh puts in the type-hash slot.

@@ -38,8 +38,9 @@
 //!
 //! ## Sources
 //! Read from ros2/rmw_zenoh (our own code; nothing copied):
-//! - branch `rolling` at `bfc065f8c80cc3bc4d1963dc44ac5a472460903a` (2024-10-16; the token
-//!   layout Jazzy and Kilted use): `rmw_zenoh_cpp/src/detail/liveliness_utils.cpp` (layout,
+//! - branch `rolling` at `bfc065f8c80cc3bc4d1963dc44ac5a472460903a` (2024-10-16; the layout
+//!   taken for Jazzy and Kilted, whose branches were not read):
+//!   `rmw_zenoh_cpp/src/detail/liveliness_utils.cpp` (layout,
 //!   mangling, `qos_to_keyexpr`, GID), `qos.cpp` (the defaults left out of the QoS string),
 //!   `simplified_xxhash3.cpp` (reference XXH3-128) and `docs/design.md`;
 //! - the buffer endpoints of ros2/rmw_zenoh#930 (merged 2026; rmw_zenoh_cpp ≥ 0.10.5 on
