@@ -86,7 +86,10 @@ fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let frames: usize = args.first().map_or(Ok(10), |a| a.parse())?;
     let seeds: Vec<u64> = if args.len() > 1 {
-        args[1..].iter().map(|s| s.parse()).collect::<Result<_, _>>()?
+        args[1..]
+            .iter()
+            .map(|s| s.parse())
+            .collect::<Result<_, _>>()?
     } else {
         vec![1, 2]
     };
@@ -140,7 +143,16 @@ fn main() -> anyhow::Result<()> {
                 las: true,
                 laz: false,
             };
-            run_to_dir(&sim, &scene, frames, seed, OutputFrame::World, formats, &dir, |_| {})?;
+            run_to_dir(
+                &sim,
+                &scene,
+                frames,
+                seed,
+                OutputFrame::World,
+                formats,
+                &dir,
+                |_| {},
+            )?;
             let input = dir.join("scan.las");
             let truth_records = Records::read(&input)?;
             let return_type: Vec<u8> = truth_records.iter().map(|r| r[RETURN_TYPE]).collect();

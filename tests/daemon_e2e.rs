@@ -15,28 +15,6 @@ use std::sync::{Arc, Mutex};
 use std::time::Duration;
 use zenoh::bytes::ZBytes;
 
-type Received = Arc<Mutex<Vec<(Vec<u8>, Option<Vec<u8>>)>>>;
-
-/// The sequence numbers of the native frames collected so far, in arrival order.
-fn output_seqs(got: &Received) -> Vec<u64> {
-    got.lock()
-        .unwrap()
-        .iter()
-        .map(|(b, _)| native::decode(b).unwrap().seq)
-        .collect()
-}
-
-/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
-async fn exits_cleanly(child: std::process::Child) -> String {
-    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
-        .await
-        .unwrap()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "{:?}: {err}", out.status);
-    err
-}
-
 /// Starts a daemon with the one stream `s` and a loopback client collecting its output (a
 /// ros2 stream's output topic under any type and hash).
 async fn one_stream(
@@ -51,7 +29,7 @@ async fn one_stream(
 ) {
     let out = match s.encoding {
         WireEncoding::Native => s.output.clone(),
-        WireEncoding::Ros2 => format!("{}/{}/*/*", s.ros_domain, s.output.trim_matches('/')),
+        WireEncoding::Ros2 => format!("{}/{}/*/*", s.domain(), s.output.trim_matches('/')),
     };
     let (cfg, port) = daemon_config(name, vec![s]);
     let d = Daemon::start(cfg).await.unwrap();
@@ -76,22 +54,6 @@ fn daemon_binary(node: &str) -> (std::process::Child, u16) {
         .spawn()
         .unwrap();
     (child, port)
-}
-
-async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
-    let got: Received = Arc::default();
-    let g = got.clone();
-    let sub = s
-        .declare_subscriber(key.to_string())
-        .callback(move |sample| {
-            let att = sample.attachment().map(|a| a.to_bytes().into_owned());
-            g.lock()
-                .unwrap()
-                .push((sample.payload().to_bytes().into_owned(), att));
-        })
-        .await
-        .unwrap();
-    (sub, got)
 }
 
 /// Starts a daemon with stream `s` (native input `raw`, output `out`), replays the fixture
@@ -733,23 +695,6 @@ async fn warm_up_between_frames_runs_and_loses_nothing() {
         }
     })
     .await
-}
-
-/// A client session authenticating as `user` (no credentials with `None`) to the daemon.
-async fn client_as(port: u16, user: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
-    let mut c = zenoh::Config::default();
-    c.insert_json5("mode", "\"client\"").unwrap();
-    c.insert_json5("scouting/multicast/enabled", "false")
-        .unwrap();
-    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
-        .unwrap();
-    if let Some((u, p)) = user {
-        c.insert_json5("transport/auth/usrpwd/user", &format!("\"{u}\""))
-            .unwrap();
-        c.insert_json5("transport/auth/usrpwd/password", &format!("\"{p}\""))
-            .unwrap();
-    }
-    zenoh::open(c).await
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -5,7 +5,83 @@
 use gpcd::daemon::{DaemonConfig, StreamConfig};
 use gpcd::geometry::Point3;
 use std::future::Future;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
+
+/// Samples collected by [`collect`]: payload and attachment, in arrival order.
+pub type Received = Arc<Mutex<Vec<(Vec<u8>, Option<Vec<u8>>)>>>;
+
+/// A subscriber on `key` collecting every sample's payload and attachment.
+pub async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
+    let got: Received = Arc::default();
+    let g = got.clone();
+    let sub = s
+        .declare_subscriber(key.to_string())
+        .callback(move |sample| {
+            let att = sample.attachment().map(|a| a.to_bytes().into_owned());
+            g.lock()
+                .unwrap()
+                .push((sample.payload().to_bytes().into_owned(), att));
+        })
+        .await
+        .unwrap();
+    (sub, got)
+}
+
+/// The sequence numbers of the native frames collected so far, in arrival order.
+pub fn output_seqs(got: &Received) -> Vec<u64> {
+    got.lock()
+        .unwrap()
+        .iter()
+        .map(|(b, _)| gpcd::io::frame::native::decode(b).unwrap().seq)
+        .collect()
+}
+
+/// A fresh, empty scratch folder under the system's temporary folder, named `<tag>-<random>`.
+pub fn scratch_dir(tag: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("{tag}-{}", gpcd::util::unique::random_suffix()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
+pub async fn exits_cleanly(child: std::process::Child) -> String {
+    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{:?}: {err}", out.status);
+    err
+}
+
+/// Sends SIGTERM to a child process.
+pub fn terminate(child: &std::process::Child) {
+    let ok = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap()
+        .success();
+    assert!(ok, "kill -TERM {} failed", child.id());
+}
+
+/// The keys of every liveliness token alive under `key_expr`, sorted.
+pub async fn alive_tokens(s: &zenoh::Session, key_expr: &str) -> Vec<String> {
+    let replies = s
+        .liveliness()
+        .get(key_expr.to_string())
+        .timeout(Duration::from_secs(2))
+        .await
+        .unwrap();
+    let mut keys = Vec::new();
+    while let Ok(r) = replies.recv_async().await {
+        if let Ok(sample) = r.result() {
+            keys.push(sample.key_expr().as_str().to_string());
+        }
+    }
+    keys.sort();
+    keys
+}
 
 /// A TCP port that was free a moment ago on 127.0.0.1.
 pub fn free_port() -> u16 {
@@ -48,6 +124,24 @@ pub async fn client_session(port: u16) -> zenoh::Session {
     c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
         .unwrap();
     zenoh::open(c).await.expect("open test session")
+}
+
+/// A client session authenticating as `user` (no credentials with `None`) to the daemon (or
+/// router) at `port`.
+pub async fn client_as(port: u16, user: Option<(&str, &str)>) -> zenoh::Result<zenoh::Session> {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").unwrap();
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .unwrap();
+    c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+        .unwrap();
+    if let Some((u, p)) = user {
+        c.insert_json5("transport/auth/usrpwd/user", &format!("\"{u}\""))
+            .unwrap();
+        c.insert_json5("transport/auth/usrpwd/password", &format!("\"{p}\""))
+            .unwrap();
+    }
+    zenoh::open(c).await
 }
 
 /// Polls `cond` every 20 ms until it holds or `limit` passes; returns whether it held.
@@ -199,4 +293,26 @@ pub async fn replayer(
         "the daemon never subscribed to {key}"
     );
     r
+}
+
+/// Waits until the liveliness tokens alive under `key_expr` are exactly `want` (any order);
+/// returns whether they became so within `limit`.
+pub async fn tokens_become(
+    s: &zenoh::Session,
+    key_expr: &str,
+    want: &[String],
+    limit: Duration,
+) -> bool {
+    let mut want = want.to_vec();
+    want.sort();
+    let t0 = Instant::now();
+    loop {
+        if alive_tokens(s, key_expr).await == want {
+            return true;
+        }
+        if t0.elapsed() > limit {
+            return false;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
 }
