@@ -13,11 +13,16 @@
 //!
 //! Admin keys (prefix `node.admin_prefix`, default `gpcd/node`): a liveliness token
 //! `<prefix>/<name>` while the node runs, and the queryable `<prefix>/<name>/stats` answering
-//! a JSON [`stats::StatsSnapshot`].
+//! a JSON [`stats::StatsSnapshot`]. With `metrics.prometheus_listen`, one HTTP listener serves
+//! `/metrics`, `/healthz` and `/readyz`; under systemd [`run`] reports readiness and feeds the
+//! watchdog ([`notify`]).
 
 pub mod config;
 pub mod degrade;
+mod health;
 mod http;
+#[cfg(unix)]
+pub mod notify;
 pub mod queue;
 pub mod stats;
 mod stream;
@@ -33,7 +38,7 @@ use stats::StreamStats;
 use std::hash::{Hash, Hasher};
 use std::net::SocketAddr;
 use std::sync::Arc;
-use std::sync::atomic::Ordering;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use stream::{Incoming, Worker};
 use zenoh::Wait;
@@ -97,21 +102,40 @@ struct StreamEntry {
     keys: (String, String),
     stats: Arc<StreamStats>,
     queue: Arc<LatestQueue<Incoming>>,
+    /// The worker's liveness ([`health`]) and how long it may hold one frame.
+    live: Arc<health::Liveness>,
+    stall: Duration,
 }
 
 struct Shared {
     node: String,
     zid: String,
     started: Instant,
+    /// Set once every stream, the queryable and the token are up; cleared when shutdown begins.
+    serving: AtomicBool,
     streams: Vec<StreamEntry>,
 }
 
 impl Shared {
+    /// Why the daemon is not ready (`/readyz` 503, no watchdog ping), or `None` when it is.
+    fn not_ready(&self) -> Option<String> {
+        if !self.serving.load(Ordering::SeqCst) {
+            return Some("not serving: starting or shutting down".into());
+        }
+        self.streams.iter().find_map(|s| {
+            s.live
+                .problem(s.stall)
+                .map(|p| format!("stream {}: {p}", s.cfg.name))
+        })
+    }
+
     fn snapshot(&self) -> StatsSnapshot {
         StatsSnapshot {
             node: self.node.clone(),
             zid: self.zid.clone(),
             uptime_s: self.started.elapsed().as_secs_f64(),
+            ready: self.not_ready().is_none(),
+            build: stats::BuildInfo::current(),
             streams: self
                 .streams
                 .iter()
@@ -139,7 +163,7 @@ pub struct Daemon {
     queryable: Option<zenoh::query::Queryable<()>>,
     token: Option<zenoh::liveliness::LivelinessToken>,
     background: Vec<tokio::task::JoinHandle<()>>,
-    prometheus: Option<SocketAddr>,
+    http: Option<http::Endpoint>,
     drain_timeout: Duration,
 }
 
@@ -158,10 +182,12 @@ impl Daemon {
     /// Validates `cfg`, opens the zenoh session it describes and starts every stream.
     pub async fn start(cfg: DaemonConfig) -> Result<Daemon> {
         cfg.validate()?;
+        // The HTTP endpoint first: probes get 503 (not a refused connection) while starting.
+        let http = Self::bind_http(&cfg).await?;
         let session = zenoh::open(zenoh_config(&cfg.zenoh)?)
             .await
             .map_err(zerr("cannot open the zenoh session"))?;
-        let mut d = Self::start_with_session(cfg, session).await?;
+        let mut d = Self::start_on(cfg, session, http).await?;
         d.owns_session = true;
         Ok(d)
     }
@@ -169,6 +195,27 @@ impl Daemon {
     /// Starts every stream on an existing session (which the caller keeps owning).
     pub async fn start_with_session(cfg: DaemonConfig, session: zenoh::Session) -> Result<Daemon> {
         cfg.validate()?;
+        let http = Self::bind_http(&cfg).await?;
+        Self::start_on(cfg, session, http).await
+    }
+
+    /// The `/metrics`, `/healthz`, `/readyz` endpoint, if `metrics.prometheus_listen` is set.
+    async fn bind_http(cfg: &DaemonConfig) -> Result<Option<http::Endpoint>> {
+        let addr = &cfg.metrics.prometheus_listen;
+        if addr.is_empty() {
+            return Ok(None);
+        }
+        let e = http::Endpoint::bind(addr).await?;
+        let a = e.addr();
+        tracing::info!(%a, "http://{a}/metrics, /healthz and /readyz");
+        Ok(Some(e))
+    }
+
+    async fn start_on(
+        cfg: DaemonConfig,
+        session: zenoh::Session,
+        http: Option<http::Endpoint>,
+    ) -> Result<Daemon> {
         let _span = tracing::info_span!("daemon_start", node = cfg.node.name).entered();
         let zid = session.zid().to_string();
         let threads = cfg.node.compute_threads;
@@ -195,6 +242,7 @@ impl Daemon {
         for s in &cfg.streams {
             let keys = s.zenoh_keys()?;
             let stats = Arc::new(StreamStats::default());
+            let live = Arc::new(health::Liveness::default());
             let queue = Arc::new(LatestQueue::new(s.queue_depth));
             let primary: Arc<dyn gpcd_denoise::Denoiser> =
                 Arc::from(registry::build(&s.method_spec())?);
@@ -266,7 +314,7 @@ impl Daemon {
                 primary,
                 fallback,
                 gid: stream_gid(&zid, &s.name),
-                in_hand: Default::default(),
+                live: live.clone(),
             };
             workers.push(tokio::spawn(stream::supervise_worker(Arc::new(worker))));
             tracing::info!(
@@ -282,12 +330,15 @@ impl Daemon {
                 keys,
                 stats,
                 queue,
+                live,
+                stall: health::stall_limit(s),
             });
         }
         let shared = Arc::new(Shared {
             node: cfg.node.name.clone(),
             zid: zid.clone(),
             started: Instant::now(),
+            serving: AtomicBool::new(false),
             streams: entries,
         });
         let admin = format!("{}/{}", cfg.node.admin_prefix, cfg.node.name);
@@ -322,13 +373,8 @@ impl Daemon {
                 .map_err(zerr("cannot declare the liveliness token"))?,
         );
         let mut background = Vec::new();
-        let mut prometheus = None;
-        if !cfg.metrics.prometheus_listen.is_empty() {
-            let (addr, task) =
-                http::serve_metrics(&cfg.metrics.prometheus_listen, shared.clone()).await?;
-            prometheus = Some(addr);
-            background.push(task);
-            tracing::info!(%addr, "prometheus metrics on http://{addr}/metrics");
+        if let Some(h) = &http {
+            h.attach(shared.clone());
         }
         if cfg.metrics.log_interval_s > 0 {
             let sh = shared.clone();
@@ -356,6 +402,7 @@ impl Daemon {
                 }
             }));
         }
+        shared.serving.store(true, Ordering::SeqCst);
         tracing::info!(node = cfg.node.name, %zid, streams = cfg.streams.len(), liveliness = admin, "daemon running");
         Ok(Daemon {
             session,
@@ -366,7 +413,7 @@ impl Daemon {
             queryable,
             token,
             background,
-            prometheus,
+            http,
             drain_timeout: Duration::from_millis(cfg.node.drain_timeout_ms),
         })
     }
@@ -381,9 +428,15 @@ impl Daemon {
         self.shared.zid.clone()
     }
 
-    /// The bound address of the Prometheus endpoint, if enabled.
+    /// The bound address of the HTTP endpoint (`/metrics`, `/healthz`, `/readyz`), if enabled.
     pub fn prometheus_addr(&self) -> Option<SocketAddr> {
-        self.prometheus
+        self.http.as_ref().map(|h| h.addr())
+    }
+
+    /// Why the daemon is not ready (what `/readyz` answers with 503), or `None` when it is:
+    /// serving, and every stream's worker alive.
+    pub fn not_ready(&self) -> Option<String> {
+        self.shared.not_ready()
     }
 
     /// The session the daemon runs on.
@@ -396,6 +449,7 @@ impl Daemon {
     /// Returns the final stats.
     pub async fn shutdown(mut self) -> Result<StatsSnapshot> {
         let _span = tracing::info_span!("daemon_shutdown").entered();
+        self.shared.serving.store(false, Ordering::SeqCst);
         for s in self.subscribers.drain(..) {
             if let Err(e) = s.undeclare().await {
                 tracing::warn!("undeclaring a subscriber failed: {e}");
@@ -438,6 +492,7 @@ impl Daemon {
             let _ = t.undeclare().await;
         }
         let snap = self.shared.snapshot();
+        self.http.take();
         if self.owns_session {
             self.session
                 .close()
@@ -486,11 +541,64 @@ pub fn run(cfg: DaemonConfig) -> Result<StatsSnapshot> {
         .build()
         .map_err(Error::IoPlain)?;
     rt.block_on(async move {
+        #[cfg(unix)]
+        let notifier = notify::Notifier::from_env()?.map(Arc::new);
         let d = Daemon::start(cfg).await?;
+        #[cfg(unix)]
+        let watchdog = notifier.as_ref().and_then(|n| {
+            let streams = d.shared.streams.len();
+            n.send_or_warn(&format!("READY=1\nSTATUS=serving {streams} stream(s)"));
+            let every = n.watchdog_interval()?;
+            tracing::info!(
+                every_ms = every.as_millis() as u64,
+                "feeding the systemd watchdog"
+            );
+            Some(stream::AbortOnDrop(tokio::spawn(feed_watchdog(
+                n.clone(),
+                every,
+                d.shared.clone(),
+            ))))
+        });
         wait_for_signal().await?;
         tracing::info!("signal received: draining");
+        #[cfg(unix)]
+        {
+            drop(watchdog);
+            if let Some(n) = &notifier {
+                n.send_or_warn("STOPPING=1\nSTATUS=draining");
+            }
+        }
         d.shutdown().await
     })
+}
+
+/// Sends `WATCHDOG=1` every `every` while the daemon is ready ([`Shared::not_ready`]): a
+/// stalled or stopped worker stops the pings, so systemd restarts the service after
+/// `WatchdogSec`.
+#[cfg(unix)]
+async fn feed_watchdog(n: Arc<notify::Notifier>, every: Duration, shared: Arc<Shared>) {
+    let mut tick = tokio::time::interval(every);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let mut starving = false;
+    loop {
+        tick.tick().await;
+        match shared.not_ready() {
+            None => {
+                n.send_or_warn("WATCHDOG=1");
+                if starving {
+                    tracing::warn!("ready again: feeding the systemd watchdog");
+                    n.send_or_warn("STATUS=ready again");
+                    starving = false;
+                }
+            }
+            Some(why) if !starving => {
+                tracing::error!(%why, "not ready: no longer feeding the systemd watchdog");
+                n.send_or_warn(&format!("STATUS=not ready: {why}"));
+                starving = true;
+            }
+            Some(_) => {}
+        }
+    }
 }
 
 async fn wait_for_signal() -> Result<()> {

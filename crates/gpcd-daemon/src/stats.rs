@@ -2,7 +2,8 @@
 //! queryable) and the Prometheus text exposition.
 //!
 //! Histograms are lock-free log-bucketed (16 buckets per octave, ≤ 4.4 % relative error on
-//! quantiles) from 1 µs to ~134 s; recording is one atomic add per field.
+//! quantiles) from 1 µs to ~134 s, for the JSON quantiles; alongside, each keeps exact counts
+//! for the fixed Prometheus buckets [`PROM_BOUNDS_NS`]. Recording is one atomic add per field.
 
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -12,9 +13,38 @@ use std::time::Duration;
 const SUB: f64 = 16.0;
 const BUCKETS: usize = 16 * 27 + 1;
 
+/// Upper bounds (`le`) of the Prometheus latency buckets, ns: 0.5 ms to 2.5 s, dense around
+/// the 10–100 ms of frame deadlines. A last `+Inf` bucket takes everything above.
+pub const PROM_BOUNDS_NS: [u64; 18] = [
+    500_000,
+    1_000_000,
+    2_500_000,
+    5_000_000,
+    7_500_000,
+    10_000_000,
+    15_000_000,
+    20_000_000,
+    30_000_000,
+    50_000_000,
+    75_000_000,
+    100_000_000,
+    150_000_000,
+    200_000_000,
+    300_000_000,
+    500_000_000,
+    1_000_000_000,
+    2_500_000_000,
+];
+
+/// Prometheus buckets, `+Inf` included.
+const PROM_BUCKETS: usize = PROM_BOUNDS_NS.len() + 1;
+
 /// A latency histogram.
 pub struct Histogram {
     buckets: Box<[AtomicU64]>,
+    /// Samples per Prometheus bucket (not cumulative): `prom[i]` counts samples in
+    /// `(PROM_BOUNDS_NS[i-1], PROM_BOUNDS_NS[i]]`, the last one those above every bound.
+    prom: [AtomicU64; PROM_BUCKETS],
     count: AtomicU64,
     sum_ns: AtomicU64,
     max_ns: AtomicU64,
@@ -24,6 +54,7 @@ impl Default for Histogram {
     fn default() -> Self {
         Histogram {
             buckets: (0..BUCKETS).map(|_| AtomicU64::new(0)).collect(),
+            prom: std::array::from_fn(|_| AtomicU64::new(0)),
             count: AtomicU64::new(0),
             sum_ns: AtomicU64::new(0),
             max_ns: AtomicU64::new(0),
@@ -59,6 +90,13 @@ pub struct LatencySummary {
     pub p99_ms: f64,
     /// Largest sample (exact).
     pub max_ms: f64,
+    /// Samples per Prometheus bucket of [`PROM_BOUNDS_NS`] (not cumulative; the last is
+    /// `+Inf`). Only for the Prometheus exposition, not in the JSON.
+    #[serde(skip)]
+    pub prom_buckets: [u64; PROM_BUCKETS],
+    /// Sum of all samples, seconds (Prometheus `_sum`; not in the JSON).
+    #[serde(skip)]
+    pub sum_s: f64,
 }
 
 impl Histogram {
@@ -66,6 +104,7 @@ impl Histogram {
     pub fn record(&self, d: Duration) {
         let ns = d.as_nanos().min(u64::MAX as u128) as u64;
         self.buckets[bucket(ns)].fetch_add(1, Ordering::Relaxed);
+        self.prom[PROM_BOUNDS_NS.partition_point(|&b| b < ns)].fetch_add(1, Ordering::Relaxed);
         self.count.fetch_add(1, Ordering::Relaxed);
         self.sum_ns.fetch_add(ns, Ordering::Relaxed);
         self.max_ns.fetch_max(ns, Ordering::Relaxed);
@@ -101,6 +140,8 @@ impl Histogram {
             p90_ms: self.quantile_ms(0.9),
             p99_ms: self.quantile_ms(0.99),
             max_ms: self.max_ns.load(Ordering::Relaxed) as f64 / 1e6,
+            prom_buckets: std::array::from_fn(|i| self.prom[i].load(Ordering::Relaxed)),
+            sum_s: self.sum_s(),
         }
     }
 
@@ -188,6 +229,28 @@ counters! {
     warm_ups,
 }
 
+impl CounterSnapshot {
+    /// Received frames that were not published, as `(reason, count)`: the `reason` label of
+    /// `gpcd_frames_dropped_total`. Each cause is one counter: `stale` ([`dropped_stale`]),
+    /// `overrun` ([`dropped_overrun`]), `shutdown` ([`dropped_shutdown`]), `malformed`
+    /// ([`malformed`]) and `publish_error` ([`publish_errors`]).
+    ///
+    /// [`dropped_stale`]: CounterSnapshot::dropped_stale
+    /// [`dropped_overrun`]: CounterSnapshot::dropped_overrun
+    /// [`dropped_shutdown`]: CounterSnapshot::dropped_shutdown
+    /// [`malformed`]: CounterSnapshot::malformed
+    /// [`publish_errors`]: CounterSnapshot::publish_errors
+    pub fn drops(&self) -> [(&'static str, u64); 5] {
+        [
+            ("stale", self.dropped_stale),
+            ("overrun", self.dropped_overrun),
+            ("shutdown", self.dropped_shutdown),
+            ("malformed", self.malformed),
+            ("publish_error", self.publish_errors),
+        ]
+    }
+}
+
 /// Everything the daemon tracks for one stream.
 #[derive(Default)]
 pub struct StreamStats {
@@ -230,13 +293,47 @@ pub struct StreamSnapshot {
     pub source_age: LatencySummary,
 }
 
+/// What was built and which CPU path runs (`gpcd_build_info`, and `build` in the JSON).
+#[derive(Clone, Debug, Serialize, PartialEq, Eq)]
+pub struct BuildInfo {
+    /// The crate version (`CARGO_PKG_VERSION`).
+    pub version: &'static str,
+    /// `GPCD_GIT_SHA` at build time (the Dockerfile passes it), else `unknown`.
+    pub git_sha: &'static str,
+    /// The SIMD level the kernels run at on this CPU
+    /// ([`gpcd_core::util::cpu::simd_level`]: `avx512`, `avx2+fma` or `portable`).
+    pub cpu_path: &'static str,
+}
+
+impl BuildInfo {
+    /// This binary on this CPU.
+    pub fn current() -> BuildInfo {
+        BuildInfo {
+            version: env!("CARGO_PKG_VERSION"),
+            git_sha: option_env!("GPCD_GIT_SHA").unwrap_or("unknown"),
+            cpu_path: gpcd_core::util::cpu::simd_level(),
+        }
+    }
+}
+
 /// The daemon's stats (the JSON the stats queryable returns).
 #[derive(Clone, Debug, Serialize)]
 pub struct StatsSnapshot {
     pub node: String,
     pub zid: String,
     pub uptime_s: f64,
+    /// Whether the daemon is ready (`/readyz` answers 200): every stream subscribed and its
+    /// worker alive, not shutting down.
+    pub ready: bool,
+    pub build: BuildInfo,
     pub streams: Vec<StreamSnapshot>,
+}
+
+/// A Prometheus label value with `\`, `"` and line breaks escaped.
+fn label(v: &str) -> String {
+    v.replace('\\', "\\\\")
+        .replace('"', "\\\"")
+        .replace('\n', "\\n")
 }
 
 impl StreamStats {
@@ -273,15 +370,35 @@ impl StatsSnapshot {
         self.streams.iter().find(|s| s.name == name)
     }
 
-    /// Prometheus text exposition (version 0.0.4): counters as `gpcd_<name>_total`,
-    /// latencies as summaries `gpcd_latency_seconds{stage=…}`.
+    /// Prometheus text exposition (version 0.0.4): counters as `gpcd_<name>_total`, drops
+    /// as `gpcd_frames_dropped_total{reason=…}` ([`CounterSnapshot::drops`]), latencies as
+    /// histograms `gpcd_latency_seconds{stage=…}` (cumulative `_bucket{le=…}` over
+    /// [`PROM_BOUNDS_NS`], `_sum`, `_count`; since start, so `rate()` gives windows), and
+    /// `gpcd_build_info{version, git_sha, cpu_path} 1`.
     pub fn prometheus(&self) -> String {
         let mut out = String::new();
+        let node = label(&self.node);
+        let b = &self.build;
+        let _ = writeln!(
+            out,
+            "# HELP gpcd_build_info Build and CPU path of this daemon (always 1).\n\
+             # TYPE gpcd_build_info gauge\n\
+             gpcd_build_info{{node=\"{node}\",version=\"{}\",git_sha=\"{}\",cpu_path=\"{}\"}} 1",
+            label(b.version),
+            label(b.git_sha),
+            label(b.cpu_path)
+        );
         let _ = writeln!(
             out,
             "# HELP gpcd_uptime_seconds Seconds since the daemon started.\n\
-             # TYPE gpcd_uptime_seconds gauge\ngpcd_uptime_seconds{{node=\"{}\"}} {}",
-            self.node, self.uptime_s
+             # TYPE gpcd_uptime_seconds gauge\ngpcd_uptime_seconds{{node=\"{node}\"}} {}",
+            self.uptime_s
+        );
+        let _ = writeln!(
+            out,
+            "# HELP gpcd_ready 1 while every stream is subscribed and its worker alive.\n\
+             # TYPE gpcd_ready gauge\ngpcd_ready{{node=\"{node}\"}} {}",
+            u8::from(self.ready)
         );
         if let Some(first) = self.streams.first() {
             for (i, (name, _)) in first.counters.pairs().iter().enumerate() {
@@ -292,6 +409,20 @@ impl StatsSnapshot {
                 }
             }
         }
+        let _ = writeln!(
+            out,
+            "# HELP gpcd_frames_dropped_total Received frames not published, by reason.\n\
+             # TYPE gpcd_frames_dropped_total counter"
+        );
+        for s in &self.streams {
+            for (reason, v) in s.counters.drops() {
+                let _ = writeln!(
+                    out,
+                    "gpcd_frames_dropped_total{{stream=\"{}\",reason=\"{reason}\"}} {v}",
+                    s.name
+                );
+            }
+        }
         let _ = writeln!(out, "# TYPE gpcd_degradation_level gauge");
         for s in &self.streams {
             let _ = writeln!(
@@ -300,7 +431,12 @@ impl StatsSnapshot {
                 s.name, s.level
             );
         }
-        let _ = writeln!(out, "# TYPE gpcd_latency_seconds summary");
+        let _ = writeln!(
+            out,
+            "# HELP gpcd_latency_seconds Frame latency by stage: e2e (arrival to publication), \
+             queue, compute, source_age (source stamp to publication).\n\
+             # TYPE gpcd_latency_seconds histogram"
+        );
         for s in &self.streams {
             for (stage, l) in [
                 ("e2e", &s.e2e),
@@ -309,19 +445,21 @@ impl StatsSnapshot {
                 ("source_age", &s.source_age),
             ] {
                 let lab = format!("stream=\"{}\",stage=\"{stage}\"", s.name);
-                for (q, v) in [("0.5", l.p50_ms), ("0.9", l.p90_ms), ("0.99", l.p99_ms)] {
+                let mut cumulative = 0;
+                for (i, n) in l.prom_buckets.iter().enumerate() {
+                    cumulative += n;
+                    let le = match PROM_BOUNDS_NS.get(i) {
+                        Some(&ns) => format!("{}", ns as f64 / 1e9),
+                        None => "+Inf".into(),
+                    };
                     let _ = writeln!(
                         out,
-                        "gpcd_latency_seconds{{{lab},quantile=\"{q}\"}} {}",
-                        v / 1e3
+                        "gpcd_latency_seconds_bucket{{{lab},le=\"{le}\"}} {cumulative}"
                     );
                 }
-                let _ = writeln!(
-                    out,
-                    "gpcd_latency_seconds_sum{{{lab}}} {}",
-                    l.mean_ms * l.count as f64 / 1e3
-                );
-                let _ = writeln!(out, "gpcd_latency_seconds_count{{{lab}}} {}", l.count);
+                let _ = writeln!(out, "gpcd_latency_seconds_sum{{{lab}}} {}", l.sum_s);
+                // The +Inf bucket, so that _count matches the buckets even while recording.
+                let _ = writeln!(out, "gpcd_latency_seconds_count{{{lab}}} {cumulative}");
             }
         }
         out
@@ -354,24 +492,107 @@ mod tests {
         assert_eq!(h.quantile_ms(0.0), upper_ms(0).min(100_000_000.0));
     }
 
+    fn one_stream(s: &StreamStats) -> StatsSnapshot {
+        StatsSnapshot {
+            node: "n".into(),
+            zid: "z".into(),
+            uptime_s: 1.0,
+            ready: true,
+            build: BuildInfo::current(),
+            streams: vec![s.snapshot("front", "i", "o", "laplacian", 100.0)],
+        }
+    }
+
     #[test]
     fn prometheus_text_has_every_counter_per_stream() {
         let s = StreamStats::default();
         s.c.received.fetch_add(3, Ordering::Relaxed);
+        s.c.dropped_stale.fetch_add(2, Ordering::Relaxed);
+        s.c.publish_errors.fetch_add(1, Ordering::Relaxed);
         s.e2e.record(Duration::from_millis(10));
-        let snap = StatsSnapshot {
-            node: "n".into(),
-            zid: "z".into(),
-            uptime_s: 1.0,
-            streams: vec![s.snapshot("front", "i", "o", "laplacian", 100.0)],
-        };
-        let text = snap.prometheus();
+        let text = one_stream(&s).prometheus();
         assert!(text.contains("gpcd_received_total{stream=\"front\"} 3"));
         assert!(text.contains("gpcd_malformed_total{stream=\"front\"} 0"));
         assert!(text.contains("gpcd_latency_seconds_count{stream=\"front\",stage=\"e2e\"} 1"));
+        assert!(
+            text.contains("# TYPE gpcd_latency_seconds histogram"),
+            "{text}"
+        );
+        assert!(!text.contains("quantile="), "{text}");
+        for (reason, n) in [
+            ("stale", 2),
+            ("overrun", 0),
+            ("malformed", 0),
+            ("publish_error", 1),
+        ] {
+            let line =
+                format!("gpcd_frames_dropped_total{{stream=\"front\",reason=\"{reason}\"}} {n}");
+            assert!(text.contains(&line), "{line} missing in {text}");
+        }
+        let info = format!(
+            "gpcd_build_info{{node=\"n\",version=\"{}\",git_sha=\"{}\",cpu_path=\"{}\"}} 1",
+            env!("CARGO_PKG_VERSION"),
+            option_env!("GPCD_GIT_SHA").unwrap_or("unknown"),
+            gpcd_core::util::cpu::simd_level()
+        );
+        assert!(text.contains(&info), "{info} missing in {text}");
+        assert!(text.contains("gpcd_ready{node=\"n\"} 1"));
         for line in text.lines().filter(|l| !l.starts_with('#')) {
             let v = line.rsplit(' ').next().unwrap();
             assert!(v.parse::<f64>().is_ok(), "bad sample line {line:?}");
         }
+    }
+
+    #[test]
+    fn prometheus_buckets_are_cumulative_with_inclusive_bounds() {
+        let s = StreamStats::default();
+        // 0.2 ms, exactly 1 ms (le is inclusive), 12 ms, 100 ms, 3 s (above every bound).
+        for us in [200, 1_000, 12_000, 100_000, 3_000_000] {
+            s.compute.record(Duration::from_micros(us));
+        }
+        let text = one_stream(&s).prometheus();
+        let bucket = |le: &str| -> u64 {
+            let key = format!(
+                "gpcd_latency_seconds_bucket{{stream=\"front\",stage=\"compute\",le=\"{le}\"}} "
+            );
+            let line = text
+                .lines()
+                .find(|l| l.starts_with(&key))
+                .unwrap_or_else(|| panic!("no {key} in {text}"));
+            line[key.len()..].parse().unwrap()
+        };
+        let want = [
+            ("0.0005", 1),
+            ("0.001", 2),
+            ("0.01", 2),
+            ("0.015", 3),
+            ("0.075", 3),
+            ("0.1", 4),
+            ("2.5", 4),
+            ("+Inf", 5),
+        ];
+        for (le, n) in want {
+            assert_eq!(bucket(le), n, "le={le}");
+        }
+        assert!(text.contains("gpcd_latency_seconds_count{stream=\"front\",stage=\"compute\"} 5"));
+        let sum = text
+            .lines()
+            .find_map(|l| {
+                l.strip_prefix("gpcd_latency_seconds_sum{stream=\"front\",stage=\"compute\"} ")
+            })
+            .unwrap();
+        assert!((sum.parse::<f64>().unwrap() - 3.1132).abs() < 1e-9, "{sum}");
+        // An empty stage still lists every bucket, all zero.
+        assert!(
+            text.contains(
+                "gpcd_latency_seconds_bucket{stream=\"front\",stage=\"e2e\",le=\"+Inf\"} 0"
+            )
+        );
+        assert_eq!(text.matches("stage=\"queue\",le=").count(), PROM_BUCKETS);
+    }
+
+    #[test]
+    fn label_values_are_escaped() {
+        assert_eq!(label("a\"b\\c\nd"), "a\\\"b\\\\c\\nd");
     }
 }

@@ -55,8 +55,9 @@ pub(crate) struct Worker {
     pub primary: Arc<dyn Denoiser>,
     pub fallback: Option<Arc<dyn Denoiser>>,
     pub gid: [u8; 16],
-    /// A frame was taken from the queue and is not yet accounted for (set by `run`).
-    pub in_hand: std::sync::atomic::AtomicBool,
+    /// Whether a frame taken from the queue is not yet accounted for (set by `run`), and
+    /// whether the supervisor still runs.
+    pub live: Arc<crate::health::Liveness>,
 }
 
 /// Logs at most one warning per second per stream, counting the ones it swallowed.
@@ -223,9 +224,9 @@ impl Worker {
             let Some(inc) = next else { break };
             st.cadence.arrived(inc.arrived);
             st.last_bytes = inc.payload.len();
-            self.in_hand.store(true, Ordering::SeqCst);
+            self.live.take_frame();
             self.handle(inc, &mut st).await;
-            self.in_hand.store(false, Ordering::SeqCst);
+            self.live.release_frame();
         }
         tracing::debug!(stream = self.cfg.name, "worker drained");
     }
@@ -478,7 +479,7 @@ impl Worker {
 }
 
 /// Aborts the task when dropped (a supervisor that is itself aborted takes its task along).
-struct AbortOnDrop(tokio::task::JoinHandle<()>);
+pub(crate) struct AbortOnDrop(pub tokio::task::JoinHandle<()>);
 
 impl Drop for AbortOnDrop {
     fn drop(&mut self) {
@@ -509,13 +510,14 @@ where
 /// own catch) restarts the worker with fresh state; a frame in hand then counts as a method
 /// error.
 pub(crate) async fn supervise_worker(worker: Arc<Worker>) {
+    let _exit = crate::health::ExitMark(worker.live.clone());
     let w = worker.clone();
     supervise(
         move || w.clone().run(),
         |msg| {
             let c = &worker.stats.c;
             c.worker_restarts.fetch_add(1, Ordering::Relaxed);
-            if worker.in_hand.swap(false, Ordering::SeqCst) {
+            if worker.live.release_frame() {
                 c.method_errors.fetch_add(1, Ordering::Relaxed);
             }
             tracing::error!(
@@ -629,7 +631,7 @@ mod tests {
                 primary: method,
                 fallback: None,
                 gid: [0; 16],
-                in_hand: Default::default(),
+                live: Default::default(),
             };
             let worker = tokio::spawn(supervise_worker(Arc::new(w)));
             let mut sent = Vec::new();
