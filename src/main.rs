@@ -9,7 +9,12 @@ fn main() -> ExitCode {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             // One clear line (with its causes), exit code 2, never a panic for bad input.
-            eprintln!("error: {}", one_line(&err));
+            if cli::json_logs() {
+                let line = cli::json_line("ERROR", &one_line(&err), serde_json::Value::Null);
+                eprintln!("{line}");
+            } else {
+                eprintln!("error: {}", one_line(&err));
+            }
             ExitCode::from(2)
         }
     }

@@ -26,17 +26,6 @@ fn output_seqs(got: &Received) -> Vec<u64> {
         .collect()
 }
 
-/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
-async fn exits_cleanly(child: std::process::Child) -> String {
-    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
-        .await
-        .unwrap()
-        .unwrap();
-    let err = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "{:?}: {err}", out.status);
-    err
-}
-
 /// Starts a daemon with the one stream `s` and a loopback client collecting its output.
 async fn one_stream(
     name: &str,
@@ -54,24 +43,6 @@ async fn one_stream(
     let z = client_session(port).await;
     let (sub, got) = collect(&z, &out).await;
     (d, port, z, sub, got)
-}
-
-/// `gpcd daemon` (the shipped config) as a child process on a free loopback port, named
-/// `node`, with stderr captured.
-fn daemon_binary(node: &str) -> (std::process::Child, u16) {
-    let port = free_port();
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_gpcd"))
-        .args([
-            "daemon",
-            "--listen",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--set",
-            &format!("node.name={node}"),
-        ])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    (child, port)
 }
 
 async fn collect(s: &zenoh::Session, key: &str) -> (zenoh::pubsub::Subscriber<()>, Received) {
@@ -419,17 +390,7 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stats_queryable_liveliness_and_prometheus_report_the_node() {
     bounded(120, async {
-        let (mut cfg, port) = daemon_config(
-            "obs",
-            vec![StreamConfig {
-                params: lidar_params(),
-                deadline_ms: 5000.0,
-                queue_depth: 4,
-                ..StreamConfig::native("front", "test/o/raw", "test/o/out")
-            }],
-        );
-        cfg.metrics.prometheus_listen = "127.0.0.1:0".into();
-        let d = Daemon::start(cfg).await.unwrap();
+        let (d, port) = observed_daemon("obs", "test/o").await;
         let z = client_session(port).await;
         let (_sub, got) = collect(&z, "test/o/out").await;
         let p = matched_publisher(&z, "test/o/raw".into()).await;
@@ -479,17 +440,10 @@ async fn stats_queryable_liveliness_and_prometheus_report_the_node() {
 
         // Prometheus text over HTTP.
         let addr = d.prometheus_addr().unwrap();
-        let text = tokio::task::spawn_blocking(move || {
-            use std::io::{Read, Write};
-            let mut c = std::net::TcpStream::connect(addr).unwrap();
-            c.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-                .unwrap();
-            let mut s = String::new();
-            c.read_to_string(&mut s).unwrap();
-            s
-        })
-        .await
-        .unwrap();
+        let text = tokio::task::spawn_blocking(move || http_get(addr, "/metrics"))
+            .await
+            .unwrap()
+            .unwrap();
         assert!(text.starts_with("HTTP/1.1 200 OK"), "{text}");
         assert!(
             text.contains("gpcd_received_total{stream=\"front\"} 2"),

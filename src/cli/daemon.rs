@@ -150,12 +150,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let snap = daemon::run(cfg)?;
     for s in &snap.streams {
         let c = &s.counters;
+        let dropped = c.dropped_stale + c.dropped_overrun + c.dropped_shutdown;
+        if super::json_logs() {
+            let fields = serde_json::json!({
+                "stream": s.name,
+                "received": c.received,
+                "published": c.published,
+                "dropped": dropped,
+                "malformed": c.malformed,
+                "deadline_cut": c.deadline_cut,
+                "p50_ms": s.e2e.p50_ms,
+                "p99_ms": s.e2e.p99_ms,
+            });
+            eprintln!("{}", super::json_line("INFO", "stream summary", fields));
+            continue;
+        }
         eprintln!(
-            "{}: received {} published {} dropped {} malformed {} deadline-cut {} p50 {:.1} ms p99 {:.1} ms",
+            "{}: received {} published {} dropped {dropped} malformed {} deadline-cut {} p50 {:.1} ms p99 {:.1} ms",
             s.name,
             c.received,
             c.published,
-            c.dropped_stale + c.dropped_overrun + c.dropped_shutdown,
             c.malformed,
             c.deadline_cut,
             s.e2e.p50_ms,

@@ -40,12 +40,44 @@ pub struct Cli {
     #[arg(long, global = true, env = "GPCD_LOG", default_value = "warn")]
     pub log: String,
 
+    /// Log line format on stderr: `text` (human-readable) or `json` (one JSON object per
+    /// line: timestamp, level, target, fields, span; for log collectors).
+    #[arg(long, global = true, env = "GPCD_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+
     /// Worker threads for compute (rayon). Default: all cores.
     #[arg(long, global = true, env = "GPCD_THREADS")]
     pub threads: Option<usize>,
 
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// `--log-format`.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+/// The log format chosen at start (text until [`run`] parsed the arguments).
+static LOG_FORMAT: std::sync::OnceLock<LogFormat> = std::sync::OnceLock::new();
+
+/// Whether stderr carries JSON lines (`--log-format json`): lines the binary writes there
+/// itself (the final error, the daemon's summary) are then JSON objects too.
+pub fn json_logs() -> bool {
+    LOG_FORMAT.get() == Some(&LogFormat::Json)
+}
+
+/// One JSON log line shaped like the subscriber's (`level`, `target`, `fields`), for what
+/// the binary writes to stderr itself under `--log-format json`.
+pub fn json_line(level: &str, message: &str, fields: serde_json::Value) -> String {
+    let mut f = match fields {
+        serde_json::Value::Object(m) => m,
+        _ => serde_json::Map::new(),
+    };
+    f.insert("message".into(), message.into());
+    serde_json::json!({ "level": level, "target": "gpcd", "fields": f }).to_string()
 }
 
 #[derive(Subcommand, Debug)]
@@ -105,7 +137,8 @@ impl Command {
 /// Parses arguments, sets up logging and the thread pool, and runs the subcommand.
 pub fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
-    init_logging(&cli.log);
+    let _ = LOG_FORMAT.set(cli.log_format);
+    init_logging(&cli.log, cli.log_format);
     // Before the first thread: batch commands remove their scratch and temporary files on
     // SIGINT/SIGTERM; the daemon and its bench handle those signals themselves.
     if !cli.command.handles_signals() {
@@ -143,7 +176,8 @@ pub fn run() -> anyhow::Result<()> {
     }
 }
 
-fn init_logging(filter: &str) {
+fn init_logging(filter: &str, format: LogFormat) {
+    use std::io::IsTerminal;
     use tracing_subscriber::EnvFilter;
     let filter = std::env::var("RUST_LOG")
         .ok()
@@ -156,9 +190,13 @@ fn init_logging(filter: &str) {
     } else {
         tracing_subscriber::fmt::format::FmtSpan::NONE
     };
-    let _ = tracing_subscriber::fmt()
+    let fmt = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_span_events(spans)
-        .with_writer(std::io::stderr)
-        .try_init();
+        .with_writer(std::io::stderr);
+    let _ = match format {
+        // Colours only on a terminal: journald and `docker logs` get plain text.
+        LogFormat::Text => fmt.with_ansi(std::io::stderr().is_terminal()).try_init(),
+        LogFormat::Json => fmt.json().try_init(),
+    };
 }

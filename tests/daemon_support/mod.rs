@@ -38,6 +38,67 @@ pub fn daemon_config(name: &str, mut streams: Vec<StreamConfig>) -> (DaemonConfi
     (c, port)
 }
 
+/// `gpcd daemon` (the shipped config) as a child process on a free loopback port, named
+/// `node`, with stderr captured.
+pub fn daemon_binary(node: &str) -> (std::process::Child, u16) {
+    let (mut c, port) = daemon_command(node);
+    (c.spawn().unwrap(), port)
+}
+
+/// The command [`daemon_binary`] runs, to add arguments or environment before spawning it.
+pub fn daemon_command(node: &str) -> (std::process::Command, u16) {
+    let port = free_port();
+    let mut c = std::process::Command::new(env!("CARGO_BIN_EXE_gpcd"));
+    c.args([
+        "daemon",
+        "--listen",
+        &format!("tcp/127.0.0.1:{port}"),
+        "--set",
+        &format!("node.name={node}"),
+    ])
+    .stderr(std::process::Stdio::piped());
+    (c, port)
+}
+
+/// Waits for a daemon child process; asserts it exited with success; returns its stderr.
+pub async fn exits_cleanly(child: std::process::Child) -> String {
+    let out = tokio::task::spawn_blocking(move || child.wait_with_output())
+        .await
+        .unwrap()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{:?}: {err}", out.status);
+    err
+}
+
+/// `GET path` over HTTP/1.1 from `addr` (blocking): the whole response, head included.
+pub fn http_get(addr: std::net::SocketAddr, path: &str) -> std::io::Result<String> {
+    use std::io::{Read, Write};
+    let mut c = std::net::TcpStream::connect(addr)?;
+    c.set_read_timeout(Some(Duration::from_secs(10)))?;
+    c.write_all(format!("GET {path} HTTP/1.1\r\nHost: x\r\n\r\n").as_bytes())?;
+    let mut s = String::new();
+    c.read_to_string(&mut s)?;
+    Ok(s)
+}
+
+/// A daemon named `name` with one native stream `front` (`<prefix>/raw` → `<prefix>/out`,
+/// the LiDAR Laplacian of [`lidar_params`], 5 s deadline, queue of 8) and its HTTP endpoint
+/// (`/metrics`, `/healthz`, `/readyz`) on a free loopback port; with its zenoh port.
+pub async fn observed_daemon(name: &str, prefix: &str) -> (gpcd::daemon::Daemon, u16) {
+    let (mut cfg, port) = daemon_config(
+        name,
+        vec![StreamConfig {
+            params: lidar_params(),
+            deadline_ms: 5000.0,
+            queue_depth: 8,
+            ..StreamConfig::native("front", &format!("{prefix}/raw"), &format!("{prefix}/out"))
+        }],
+    );
+    cfg.metrics.prometheus_listen = "127.0.0.1:0".into();
+    (gpcd::daemon::Daemon::start(cfg).await.unwrap(), port)
+}
+
 /// A peer session that connects to the daemon at `port` (no listening, no multicast).
 pub async fn client_session(port: u16) -> zenoh::Session {
     let mut c = zenoh::Config::default();
@@ -199,4 +260,62 @@ pub async fn replayer(
         "the daemon never subscribed to {key}"
     );
     r
+}
+
+/// One sample line of a Prometheus text exposition.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PromSample {
+    pub name: String,
+    pub labels: std::collections::BTreeMap<String, String>,
+    pub value: f64,
+}
+
+/// Parses the sample lines of a Prometheus text exposition (comments skipped); panics on a
+/// line that is not `name{label="value",…} number`.
+pub fn prom_samples(text: &str) -> Vec<PromSample> {
+    let mut out = Vec::new();
+    for line in text
+        .lines()
+        .filter(|l| !l.is_empty() && !l.starts_with('#'))
+    {
+        let (series, value) = line.rsplit_once(' ').expect("a sample line");
+        let value: f64 = match value {
+            "+Inf" => f64::INFINITY,
+            v => v
+                .parse()
+                .unwrap_or_else(|_| panic!("bad value in {line:?}")),
+        };
+        let (name, rest) = series.split_once('{').unwrap_or((series, "}"));
+        let body = rest
+            .strip_suffix('}')
+            .unwrap_or_else(|| panic!("bad labels in {line:?}"));
+        let mut labels = std::collections::BTreeMap::new();
+        let mut chars = body.chars().peekable();
+        while chars.peek().is_some() {
+            let key: String = chars.by_ref().take_while(|&c| c != '=').collect();
+            assert_eq!(chars.next(), Some('"'), "unquoted label in {line:?}");
+            let mut val = String::new();
+            while let Some(c) = chars.next() {
+                match c {
+                    '\\' => val.push(match chars.next() {
+                        Some('n') => '\n',
+                        Some(e) => e,
+                        None => '\\',
+                    }),
+                    '"' => break,
+                    c => val.push(c),
+                }
+            }
+            labels.insert(key.trim_start_matches(',').to_string(), val);
+            if chars.peek() == Some(&',') {
+                chars.next();
+            }
+        }
+        out.push(PromSample {
+            name: name.to_string(),
+            labels,
+            value,
+        });
+    }
+    out
 }

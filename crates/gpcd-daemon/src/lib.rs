@@ -207,7 +207,7 @@ impl Daemon {
         }
         let e = http::Endpoint::bind(addr).await?;
         let a = e.addr();
-        tracing::info!(%a, "http://{a}/metrics, /healthz and /readyz");
+        tracing::info!(addr = %a, "http://{a}/metrics, /healthz and /readyz");
         Ok(Some(e))
     }
 
