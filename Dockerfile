@@ -23,20 +23,21 @@ COPY . .
 # Shown by gpcd_build_info and in the JSON stats (`unknown` when not given).
 ARG GPCD_GIT_SHA=unknown
 ENV GPCD_GIT_SHA=${GPCD_GIT_SHA}
-# The dependencies' source comes from Cargo.lock as committed (--locked).
-RUN cargo build --release --locked --bin gpcd \
+# The dependencies' source comes from Cargo.lock as committed (--locked). Debug line tables
+# (the release profile keeps them for backtraces) are left out: 141 MB -> 32 MB.
+RUN CARGO_PROFILE_RELEASE_STRIP=debuginfo cargo build --release --locked --bin gpcd \
     && install -D -m 755 target/release/gpcd /out/gpcd \
     && rm -rf target
 
 FROM debian:${DEBIAN}-slim
-RUN useradd --system --uid 10001 --user-group --no-create-home --home-dir /nonexistent \
+RUN groupadd --system --gid 10001 gpcd \
+    && useradd --system --uid 10001 --gid gpcd --no-create-home --home-dir /nonexistent \
         --shell /usr/sbin/nologin gpcd
 COPY --from=build /out/gpcd /usr/local/bin/gpcd
 COPY config/daemon.toml /etc/gpcd/daemon.toml
 ENV GPCD_DAEMON_CONFIG=/etc/gpcd/daemon.toml \
     GPCD_ZENOH_LISTEN=tcp/0.0.0.0:7448 \
-    GPCD_PROMETHEUS=0.0.0.0:9464 \
-    GPCD_LOG=info
+    GPCD_PROMETHEUS=0.0.0.0:9464
 USER gpcd:gpcd
 WORKDIR /tmp
 # zenoh (TCP), then /metrics, /healthz, /readyz (HTTP).
@@ -47,4 +48,6 @@ HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
     CMD ["bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/9464 && printf 'GET /readyz HTTP/1.0\\r\\n\\r\\n' >&3 && head -n 1 <&3 | grep -q ' 200 '"]
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["/usr/local/bin/gpcd"]
-CMD ["daemon"]
+# Info logs for the daemon only (`docker exec … gpcd daemon --query-stats` stays quiet);
+# add "--log-format", "json" for a log collector.
+CMD ["--log", "info", "daemon"]
