@@ -221,6 +221,24 @@ async fn under_systemd_the_daemon_notifies_ready_feeds_the_watchdog_and_logs_jso
             .unwrap_or_else(|| panic!("no summary in {err}"));
         assert_eq!(summary["fields"]["stream"], "front");
         assert_eq!(summary["fields"]["received"], 0);
+        // The one error line of a refused config is a JSON object too (exit code 2).
+        let bad = std::process::Command::new(env!("CARGO_BIN_EXE_gpcd"))
+            .args([
+                "--log-format",
+                "json",
+                "daemon",
+                "--set",
+                "stream.0.deadline_ms=-1",
+            ])
+            .output()
+            .unwrap();
+        assert_eq!(bad.status.code(), Some(2));
+        let err = String::from_utf8_lossy(&bad.stderr);
+        assert_eq!(err.trim_end().lines().count(), 1, "{err}");
+        let line: serde_json::Value = serde_json::from_str(err.trim_end()).unwrap();
+        assert_eq!(line["level"], "ERROR", "{line}");
+        let msg = line["fields"]["message"].as_str().unwrap();
+        assert!(msg.contains("deadline_ms"), "{line}");
         std::fs::remove_dir_all(&dir).unwrap();
     })
     .await
