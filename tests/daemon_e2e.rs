@@ -38,24 +38,6 @@ async fn one_stream(
     (d, port, z, sub, got)
 }
 
-/// `gpcd daemon` (the shipped config) as a child process on a free loopback port, named
-/// `node`, with stderr captured.
-fn daemon_binary(node: &str) -> (std::process::Child, u16) {
-    let port = free_port();
-    let child = std::process::Command::new(env!("CARGO_BIN_EXE_gpcd"))
-        .args([
-            "daemon",
-            "--listen",
-            &format!("tcp/127.0.0.1:{port}"),
-            "--set",
-            &format!("node.name={node}"),
-        ])
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    (child, port)
-}
-
 /// Starts a daemon with stream `s` (native input `raw`, output `out`), replays the fixture
 /// frames `loops` times at 10 Hz, waits for every output and shuts down; asserts that every
 /// frame was received and published denoised (none malformed, dropped or passed through).
@@ -387,17 +369,7 @@ async fn malformed_frames_are_counted_while_good_frames_keep_flowing() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn stats_queryable_liveliness_and_prometheus_report_the_node() {
     bounded(120, async {
-        let (mut cfg, port) = daemon_config(
-            "obs",
-            vec![StreamConfig {
-                params: lidar_params(),
-                deadline_ms: 5000.0,
-                queue_depth: 4,
-                ..StreamConfig::native("front", "test/o/raw", "test/o/out")
-            }],
-        );
-        cfg.metrics.prometheus_listen = "127.0.0.1:0".into();
-        let d = Daemon::start(cfg).await.unwrap();
+        let (d, port) = observed_daemon("obs", "test/o").await;
         let z = client_session(port).await;
         let (_sub, got) = collect(&z, "test/o/out").await;
         let p = matched_publisher(&z, "test/o/raw".into()).await;
@@ -447,17 +419,10 @@ async fn stats_queryable_liveliness_and_prometheus_report_the_node() {
 
         // Prometheus text over HTTP.
         let addr = d.prometheus_addr().unwrap();
-        let text = tokio::task::spawn_blocking(move || {
-            use std::io::{Read, Write};
-            let mut c = std::net::TcpStream::connect(addr).unwrap();
-            c.write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-                .unwrap();
-            let mut s = String::new();
-            c.read_to_string(&mut s).unwrap();
-            s
-        })
-        .await
-        .unwrap();
+        let text = tokio::task::spawn_blocking(move || http_get(addr, "/metrics"))
+            .await
+            .unwrap()
+            .unwrap();
         assert!(text.starts_with("HTTP/1.1 200 OK"), "{text}");
         assert!(
             text.contains("gpcd_received_total{stream=\"front\"} 2"),
