@@ -167,12 +167,14 @@ async fn replayed_fixture_frames_come_back_denoised_with_every_other_byte_and_lo
 async fn ros2_pointcloud2_roundtrips_byte_for_byte_and_keeps_attributes_when_denoised() {
     bounded(120, async {
         let identity = StreamConfig {
+            method: "laplacian".into(),
             params: [("iterations".to_string(), toml::Value::Integer(0))].into(),
             queue_depth: 16,
             deadline_ms: 5000.0,
             ..StreamConfig::ros2("ident", "/robot/points_raw", "/robot/points_same")
         };
         let denoise = StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             queue_depth: 16,
             deadline_ms: 5000.0,
@@ -445,6 +447,7 @@ async fn a_flood_drops_stale_frames_and_every_frame_is_accounted_for() {
         let (mut cfg, port) = daemon_config(
             "flood",
             vec![StreamConfig {
+                method: "laplacian".into(),
                 params: lidar_params(),
                 deadline_ms: 5000.0,
                 queue_depth: 1,
@@ -503,6 +506,7 @@ async fn a_flood_drops_stale_frames_and_every_frame_is_accounted_for() {
 async fn missed_deadlines_are_cut_counted_and_degrade_to_the_fallback() {
     bounded(120, async {
         let mut s = StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             // Far below what an HDL-64E-class frame needs: every tile is cut.
             deadline_ms: 2.0,
@@ -562,6 +566,7 @@ async fn shutdown_drains_queued_and_in_flight_frames() {
         let (cfg, port) = daemon_config(
             "drain",
             vec![StreamConfig {
+                method: "laplacian".into(),
                 params: lidar_params(),
                 deadline_ms: 10_000.0,
                 queue_depth: 8,
@@ -691,6 +696,7 @@ async fn access_control_keeps_unauthorised_peers_out() {
         )
         .unwrap();
         let s = StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             queue_depth: 16,
             deadline_ms: 5000.0,
@@ -752,6 +758,7 @@ async fn access_control_keeps_unauthorised_peers_out() {
 async fn a_publisher_that_dies_and_comes_back_is_served_again() {
     bounded(120, async {
         let s = StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             queue_depth: 16,
             deadline_ms: 5000.0,
@@ -909,6 +916,7 @@ impl Partition {
 async fn a_partitioned_peer_reconnects_and_is_served_again() {
     bounded(120, async {
         let s = StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             queue_depth: 16,
             deadline_ms: 5000.0,
@@ -996,6 +1004,7 @@ async fn publish_ros2_in_turn(
 async fn ros2_frames_whose_dense_flag_lies_are_processed_counted_and_published_not_dense() {
     bounded(120, async {
         let s = StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             deadline_ms: 10_000.0,
             queue_depth: 4,
@@ -1107,6 +1116,7 @@ async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_met
 {
     bounded(180, async {
         let stream = |name: &str, input: &str, output: &str, iterations| StreamConfig {
+            method: "laplacian".into(),
             params: [
                 ("k".to_string(), toml::Value::Integer(4)),
                 ("lambda".to_string(), toml::Value::Float(0.5)),

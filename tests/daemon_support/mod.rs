@@ -154,6 +154,7 @@ pub async fn observed_daemon(name: &str, prefix: &str) -> (gpcd::daemon::Daemon,
     let (mut cfg, port) = daemon_config(
         name,
         vec![StreamConfig {
+            method: "laplacian".into(),
             params: lidar_params(),
             deadline_ms: 5000.0,
             queue_depth: 8,
@@ -259,7 +260,8 @@ pub fn chamfer(a: &[Point3], b: &[Point3]) -> f64 {
     gpcd::metrics::chamfer(&fin(a), &fin(b)).expect("chamfer of two non-empty clouds")
 }
 
-/// Laplacian parameters for ring-structured LiDAR frames: k = 4, λ = 0.5, 3 iterations.
+/// Laplacian parameters for ring-structured LiDAR frames: k = 4, λ = 0.5, 3 iterations (with
+/// `method: "laplacian"`; a stream's default method is gpcd-scan).
 pub fn lidar_params() -> std::collections::BTreeMap<String, toml::Value> {
     [
         ("k".to_string(), toml::Value::Integer(4)),

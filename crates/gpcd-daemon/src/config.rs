@@ -266,7 +266,8 @@ pub struct StreamConfig {
     /// Keep-last history depth announced with it (sensor data: 5).
     #[serde(default = "d_ros_depth")]
     pub ros_depth: u32,
-    /// Method name (see `gpcd methods`).
+    /// Method name (see `gpcd methods`); default `gpcd-scan`, the shipped learned scan model
+    /// (its weights are embedded in the binary).
     #[serde(default = "d_method")]
     pub method: String,
     /// Method parameters (`k = 10`, …), passed to the method as `key=value`.
@@ -338,7 +339,7 @@ fn d_ros_depth() -> u32 {
     Qos::SENSOR_DATA.depth
 }
 fn d_method() -> String {
-    "laplacian".into()
+    "gpcd-scan".into()
 }
 fn d_deadline() -> f64 {
     100.0
@@ -902,7 +903,10 @@ output = "lidar/front/denoised"
         check("warm_ahead_ms = nan\n", "warm_ahead_ms");
         check("warm_ahead_ms = 5000\n", "warm_ahead_ms");
         check("method = \"nope\"\n", "unknown method");
-        check("params = { k = \"x\" }\n", "laplacian.k");
+        check(
+            "method = \"laplacian\"\nparams = { k = \"x\" }\n",
+            "laplacian.k",
+        );
         check("frame_mode = \"metric\"\n", "units_per_model_unit");
         check("deadlin_ms = 5\n", "unknown field");
         check("encoding = \"xml\"\n", "unknown variant");
