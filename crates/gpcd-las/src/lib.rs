@@ -20,6 +20,7 @@ pub mod format;
 pub mod memory;
 pub mod neighbours;
 pub mod pipeline;
+pub mod records;
 pub mod spill;
 pub mod synth;
 pub mod tiling;

@@ -15,7 +15,7 @@
 
 use crate::crs::Units;
 use crate::format::LasLayout;
-use crate::pipeline::{Ignore, for_each_chunk};
+use crate::records::{Ignore, for_each_chunk};
 use crate::spill::Scratch;
 use gpcd_core::error::{Error, Result};
 use rayon::prelude::*;
