@@ -10,7 +10,6 @@
 
 use gpcd::las::batch::{Batch, OutputFormat};
 use gpcd::las::format::{LasLayout, classification, xyz_raw};
-use gpcd::las::neighbours::FolderHalos;
 use gpcd::las::synth::{SynthSpec, split_along_x, write_street_scan, x_quantile_cuts};
 use gpcd::las::{CleanOptions, Ignore, clean_file};
 use gpcd::model::registry::{MethodSpec, build};
@@ -75,19 +74,10 @@ fn main() -> anyhow::Result<()> {
     println!("{points} points in {tiles} tiles cut across the street");
     println!("| method | run | wall (s) | at the seams vs one file |");
     println!("|---|---|---|---|");
-    let methods: [(&str, &[(&str, &str)]); 2] = [
-        ("outlier-stat", &[("k", "8"), ("alpha", "4")]),
-        ("laplacian", &[]),
-    ];
-    for (name, params) in methods {
-        let method = build(&MethodSpec {
-            name: name.into(),
-            weights: None,
-            params: params
-                .iter()
-                .map(|(k, v)| (k.to_string(), v.to_string()))
-                .collect(),
-        })?;
+    for text in ["outlier-stat:k=8,alpha=4", "laplacian"] {
+        let spec = MethodSpec::parse(text)?;
+        let name = spec.name.as_str();
+        let method = build(&spec)?;
         let opts = CleanOptions {
             classify_noise: name == "outlier-stat",
             max_move_sigmas: (name != "outlier-stat").then_some(gpcd::las::MAX_MOVE_SIGMAS),
@@ -103,18 +93,8 @@ fn main() -> anyhow::Result<()> {
             let out = dir.join(format!("{name}-{halos}"));
             let t = Instant::now();
             let batch = Batch::plan(&dir.join("tiles"), &out, OutputFormat::Same)?;
-            let spec = method.tile_spec();
             let h = halos
-                .then(|| {
-                    FolderHalos::prepare(
-                        &batch.all_inputs,
-                        &batch.inputs(),
-                        None,
-                        (spec.max_owned, spec.halo),
-                        &Ignore::noise(),
-                        &dir,
-                    )
-                })
+                .then(|| batch.folder_halos(None, method.tile_spec(), &Ignore::noise(), &dir))
                 .transpose()?;
             for r in batch.run(1, method.as_ref(), None, &opts, h.as_ref()) {
                 r.map_err(anyhow::Error::msg)?;

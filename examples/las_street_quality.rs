@@ -110,8 +110,7 @@ fn main() -> anyhow::Result<()> {
         ("hdl32", Some(0.03)),
         ("hdl64-extras", None),
     ];
-    let smoothers: [(&str, &[(&str, &str)]); 3] =
-        [("bilateral", &[]), ("jet", &[]), ("laplacian", &[])];
+    let smoothers = ["bilateral", "jet", "laplacian"];
     println!(
         "| seed | sensor | σ | points | method | RMS to surface (mm) | × input | façades × | objects × | moved p99 / max (mm) |"
     );
@@ -172,15 +171,8 @@ fn main() -> anyhow::Result<()> {
                 "| {seed} | {sensor_name} | {sig} | {n} | input | {:.1} | 1 | 1 | 1 | — |",
                 rms_in * 1000.0
             );
-            for (name, params) in smoothers {
-                let method = build(&MethodSpec {
-                    name: name.into(),
-                    weights: None,
-                    params: params
-                        .iter()
-                        .map(|(k, v)| (k.to_string(), v.to_string()))
-                        .collect(),
-                })?;
+            for name in smoothers {
+                let method = build(&MethodSpec::named(name))?;
                 let out = dir.join(format!("{name}.las"));
                 let opts = CleanOptions {
                     max_move_sigmas: max_move,
@@ -200,11 +192,7 @@ fn main() -> anyhow::Result<()> {
                 );
             }
             // The default classifier, as `gpcd clean` runs it.
-            let method = build(&MethodSpec {
-                name: "outlier-stat".into(),
-                weights: None,
-                params: vec![("k".into(), "8".into()), ("alpha".into(), "4".into())],
-            })?;
+            let method = build(&MethodSpec::parse("outlier-stat:k=8,alpha=4")?)?;
             let out = dir.join("auto.las");
             let opts = CleanOptions {
                 classify_noise: true,

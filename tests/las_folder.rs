@@ -6,7 +6,6 @@ mod las_support;
 use gpcd::denoise::Denoiser;
 use gpcd::denoise::laplacian::Laplacian;
 use gpcd::las::batch::{Batch, OutputFormat};
-use gpcd::las::neighbours::FolderHalos;
 use gpcd::las::synth::{SynthSpec, split_along_x, write_street_scan, x_quantile_cuts};
 use gpcd::las::{CleanOptions, Ignore, clean_file};
 use std::collections::HashMap;
@@ -67,17 +66,10 @@ fn halos_across_files_make_a_tiled_survey_match_the_whole_file_at_the_seams() {
 
     let folder = |out: &str, halos: bool| {
         let batch = Batch::plan(&tiles_dir, &dir.join(out), OutputFormat::Same).unwrap();
-        let spec = method.tile_spec();
         let h = halos.then(|| {
-            FolderHalos::prepare(
-                &batch.all_inputs,
-                &batch.inputs(),
-                None,
-                (spec.max_owned, spec.halo),
-                &Ignore::noise(),
-                &dir,
-            )
-            .unwrap()
+            batch
+                .folder_halos(None, method.tile_spec(), &Ignore::noise(), &dir)
+                .unwrap()
         });
         let results = batch.run(1, &method, None, &opts, h.as_ref());
         for r in &results {

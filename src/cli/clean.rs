@@ -4,7 +4,6 @@ use anyhow::bail;
 use gpcd::denoise::Denoiser;
 use gpcd::las::batch::{Batch, OutputFormat, Shard};
 use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
-use gpcd::las::neighbours::FolderHalos;
 use gpcd::las::{CleanOptions, CleanSummary, Ignore, ModelFrame, NoiseMark};
 use gpcd::model::registry::{METHODS, MethodSpec, build};
 use std::io::Write;
@@ -468,14 +467,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             spec.halo = spec.halo.max(f.tile_spec().halo);
         }
         let parent = args.temp_dir.clone().unwrap_or_else(|| args.output.clone());
-        let h = FolderHalos::prepare(
-            &batch.all_inputs,
-            &batch.inputs(),
-            args.halo,
-            (spec.max_owned, spec.halo),
-            &opts.ignore,
-            &parent,
-        )?;
+        let h = batch.folder_halos(args.halo, spec, &opts.ignore, &parent)?;
         report!(
             "halos across files: {} border points within {:.2} file units of the tiles' edges",
             h.ring_points,

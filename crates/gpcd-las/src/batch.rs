@@ -4,9 +4,10 @@
 use crate::memory::mib;
 use crate::neighbours::FolderHalos;
 use crate::pipeline::{CleanOptions, CleanSummary, clean_file_in};
+use crate::records::Ignore;
 use gpcd_core::error::{Error, Result};
 use gpcd_core::util::progress;
-use gpcd_denoise::Denoiser;
+use gpcd_denoise::{Denoiser, TileSpec};
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -168,6 +169,27 @@ impl Batch {
     /// The inputs to clean, in order.
     pub fn inputs(&self) -> Vec<PathBuf> {
         self.pairs.iter().map(|p| p.0.clone()).collect()
+    }
+
+    /// The border rings the files to clean need from their neighbours among
+    /// [`Batch::all_inputs`] ([`FolderHalos::prepare`]), for a method with tile spec `spec`;
+    /// `width_m` = the halo width in metres (`None`: automatic), ring files under
+    /// `scratch_parent`.
+    pub fn folder_halos(
+        &self,
+        width_m: Option<f64>,
+        spec: TileSpec,
+        ignore: &Ignore,
+        scratch_parent: &Path,
+    ) -> Result<FolderHalos> {
+        FolderHalos::prepare(
+            &self.all_inputs,
+            &self.inputs(),
+            width_m,
+            (spec.max_owned, spec.halo),
+            ignore,
+            scratch_parent,
+        )
     }
 
     /// Files cleaned at once: `jobs` (at least 1), at most one per file.
