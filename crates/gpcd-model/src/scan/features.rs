@@ -39,6 +39,7 @@
 //! range at which the beam meets the PCA plane of the neighbours, 3 and 17 its RMS, 4 the
 //! beam's incidence |cos| on that plane, 2, 7, 9, 13, 18 and 19 are 0.
 
+use super::image_features;
 use gpcd_core::geometry::knn::knn_self;
 use gpcd_core::geometry::range_image::EMPTY;
 use gpcd_core::geometry::{GridPos, Point3, RangeImage};
@@ -298,22 +299,83 @@ impl Neighbourhoods {
             let r = row + dr;
             let half = if dr == 0 { *hcr } else { *hc };
             let base = r as usize * *cols as usize;
-            if col - half >= 0 && col + half < *cols {
-                // Inside the image (nearly every point): one slice, no index arithmetic.
-                let line = &cells[base + (col - half) as usize..=base + (col + half) as usize];
-                for (dc, &j) in (-half..=half).zip(line) {
-                    if j != EMPTY && j as usize != i {
-                        f(j, dr as i8, dc as i8);
-                    }
-                }
+            // Clipped at the image's edges, or continued round them with `wrap` (`half` <
+            // `cols` / 2 there, so one step round suffices and no column comes twice). One
+            // call site of `f`, so it is inlined.
+            let (lo, hi) = if *wrap {
+                (-half, half)
             } else {
-                for_columns(col, half, *cols, *wrap, |c, dc| {
-                    let j = cells[base + c];
-                    if j != EMPTY && j as usize != i {
-                        f(j, dr as i8, dc as i8);
-                    }
-                });
+                ((-half).max(-col), half.min(*cols - 1 - col))
+            };
+            for dc in lo..=hi {
+                let mut c = col + dc;
+                if c < 0 {
+                    c += *cols;
+                } else if c >= *cols {
+                    c -= *cols;
+                }
+                let j = cells[base + c as usize];
+                if j != EMPTY && j as usize != i {
+                    f(j, dr as i8, dc as i8);
+                }
             }
+        }
+    }
+}
+
+/// A range image's cells and window sizes, for the cell-order feature pass
+/// ([`super::image_features`]).
+pub(super) struct ImageView<'a> {
+    /// Point index per cell (`EMPTY` when none), `n_rows × cols` row-major.
+    pub cells: &'a [u32],
+    /// Each point's cell.
+    pub pos: &'a [GridPos],
+    pub n_rows: usize,
+    pub cols: usize,
+    /// Column `cols − 1` neighbours column 0.
+    pub wrap: bool,
+    /// ±rows, ±columns in the other rows, ±columns in the own row.
+    pub hr: i32,
+    pub hc: i32,
+    pub hcr: i32,
+}
+
+impl ImageView<'_> {
+    /// Whether point `i` is the one its cell holds.
+    #[inline]
+    pub fn owns_cell(&self, i: usize) -> bool {
+        let p = self.pos[i];
+        p.is_some()
+            && (p.row as usize) < self.n_rows
+            && (p.col as usize) < self.cols
+            && self.cells.get(p.row as usize * self.cols + p.col as usize) == Some(&(i as u32))
+    }
+}
+
+impl Neighbourhoods {
+    /// The range image behind these neighbourhoods (`None` on k-NN).
+    pub(super) fn image(&self) -> Option<ImageView<'_>> {
+        match &self.inner {
+            Inner::Image {
+                pos,
+                cells,
+                n_rows,
+                cols,
+                wrap,
+                hr,
+                hc,
+                hcr,
+            } => Some(ImageView {
+                cells,
+                pos,
+                n_rows: *n_rows as usize,
+                cols: *cols as usize,
+                wrap: *wrap,
+                hr: *hr,
+                hc: *hc,
+                hcr: *hcr,
+            }),
+            Inner::Knn { .. } => None,
         }
     }
 }
@@ -538,13 +600,13 @@ impl NoiseProfile {
 /// Running sums of a least-squares fit `y ≈ a + c·x (+ d·x²)` along a row (x = Δcol), in
 /// f32 (residuals are centimetres, x a few columns); solved in f64.
 #[derive(Clone, Copy, Default)]
-struct RowSums {
+pub(super) struct RowSums {
     /// Σ xᵏ for k = 0..4.
-    s: [f32; 5],
+    pub s: [f32; 5],
     /// Σ xᵏ·y for k = 0..2.
-    t: [f32; 3],
+    pub t: [f32; 3],
     /// Σ y².
-    yy: f32,
+    pub yy: f32,
 }
 
 impl RowSums {
@@ -564,6 +626,18 @@ impl RowSums {
 
     fn used(&self) -> usize {
         self.s[0] as usize
+    }
+
+    fn merged(&self, o: &RowSums) -> RowSums {
+        let mut m = *self;
+        for k in 0..5 {
+            m.s[k] += o.s[k];
+        }
+        for k in 0..3 {
+            m.t[k] += o.t[k];
+        }
+        m.yy += o.yy;
+        m
     }
 
     /// Intercept of the linear fit (the mean for a single sample).
@@ -601,19 +675,19 @@ impl RowSums {
 }
 
 /// Running sums of a beam-frame plane fit `s ≈ a + b·x + c·y` (see [`beam_coords`]), in
-/// f32; solved in f64.
+/// f32; solved in f64 on the centred sums.
 #[derive(Clone, Copy, Default)]
-struct PlaneSums {
+pub(super) struct PlaneSums {
     /// n, Σx, Σy, Σx², Σxy, Σy².
-    m: [f32; 6],
+    pub m: [f32; 6],
     /// Σs, Σxs, Σys.
-    t: [f32; 3],
-    ss: f32,
+    pub t: [f32; 3],
+    pub ss: f32,
 }
 
 impl PlaneSums {
     #[inline(always)]
-    fn add(&mut self, x: f32, y: f32, s: f32) {
+    pub(super) fn add(&mut self, x: f32, y: f32, s: f32) {
         self.m[0] += 1.0;
         self.m[1] += x;
         self.m[2] += y;
@@ -626,29 +700,71 @@ impl PlaneSums {
         self.ss += s * s;
     }
 
-    /// The fitted `[a, b, c]` with ≥ 3 samples.
-    fn coefficients(&self) -> Option<[f64; 3]> {
+    fn merged(&self, o: &PlaneSums) -> PlaneSums {
+        let mut p = *self;
+        for k in 0..6 {
+            p.m[k] += o.m[k];
+        }
+        for k in 0..3 {
+            p.t[k] += o.t[k];
+        }
+        p.ss += o.ss;
+        p
+    }
+
+    /// `[a, b, c]` and the mean squared residual, with ≥ 3 samples. `None` when the
+    /// transverse spread is (nearly) degenerate: det of the centred 2 × 2 covariance ≤ 1e-9
+    /// (the uncentred 3 × 3 system's determinant is n³ × this one).
+    #[inline]
+    fn fit(&self) -> Option<([f64; 3], f64)> {
         if self.m[0] < 3.0 {
             return None;
         }
-        let m = self.m.map(f64::from);
-        solve3(
-            [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]],
-            self.t.map(f64::from),
-        )
+        let n = self.m[0] as f64;
+        let (mx, my, ms) = (
+            self.m[1] as f64 / n,
+            self.m[2] as f64 / n,
+            self.t[0] as f64 / n,
+        );
+        let cxx = self.m[3] as f64 / n - mx * mx;
+        let cxy = self.m[4] as f64 / n - mx * my;
+        let cyy = self.m[5] as f64 / n - my * my;
+        let cxs = self.t[1] as f64 / n - mx * ms;
+        let cys = self.t[2] as f64 / n - my * ms;
+        let css = self.ss as f64 / n - ms * ms;
+        let det = cxx * cyy - cxy * cxy;
+        if det.is_nan() || det.abs() <= 1e-9 {
+            return None;
+        }
+        let b = (cxs * cyy - cys * cxy) / det;
+        let c = (cys * cxx - cxs * cxy) / det;
+        let a = ms - b * mx - c * my;
+        Some(([a, b, c], (css - b * cxs - c * cys).max(0.0)))
+    }
+
+    /// The fitted `[a, b, c]` with ≥ 3 samples.
+    fn coefficients(&self) -> Option<[f64; 3]> {
+        self.fit().map(|f| f.0)
     }
 
     /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
+    #[inline]
     fn solve(&self) -> Option<(f64, f64, f64)> {
-        let c = self.coefficients()?;
-        let t = self.t.map(f64::from);
-        let rss = (self.ss as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
-        Some((
-            c[0],
-            (rss / self.m[0] as f64).sqrt(),
-            (c[1] * c[1] + c[2] * c[2]).sqrt(),
-        ))
+        let ([a, b, c], mse) = self.fit()?;
+        Some((a, mse.sqrt(), (b * b + c * c).sqrt()))
     }
+}
+
+/// The beam-frame coordinates (transverse x, y and depth s along `u`; see [`beam_coords`])
+/// of an offset `w` from the point on beam `u` (`axes`: [`transverse_axes`] of `u`).
+#[inline(always)]
+pub(super) fn beam_offset(u: [f32; 3], axes: ([f32; 3], [f32; 3]), w: [f32; 3]) -> [f32; 3] {
+    let (e1, e2) = axes;
+    [
+        w[0] * e1[0] + w[1] * e1[1] + w[2] * e1[2],
+        w[0] * e2[0] + w[1] * e2[1] + w[2] * e2[2],
+        w[0] * u[0] + w[1] * u[1] + w[2] * u[2],
+    ]
 }
 
 /// A neighbour at range `rj` on beam direction `d`, in the frame of a beam `u` at range `r`:
@@ -673,7 +789,7 @@ fn beam_coords(
 }
 
 /// Two unit vectors spanning the plane normal to `u`.
-fn transverse_axes(u: [f32; 3]) -> ([f32; 3], [f32; 3]) {
+pub(super) fn transverse_axes(u: [f32; 3]) -> ([f32; 3], [f32; 3]) {
     let up = if u[2].abs() < 0.9 {
         [0.0, 0.0, 1.0]
     } else {
@@ -931,7 +1047,7 @@ fn plane_fit_knn(
 }
 
 #[inline]
-fn clip(x: f32) -> f32 {
+pub(super) fn clip(x: f32) -> f32 {
     if x.is_finite() {
         x.clamp(-CLIP, CLIP)
     } else {
@@ -947,18 +1063,47 @@ pub fn features(
     noise: &NoiseProfile,
     cfg: &NeighbourhoodConfig,
 ) -> Vec<f32> {
+    features_on(image_features::FeaturePath::detect(), beams, nb, noise, cfg)
+}
+
+/// [`features`] on a chosen range-image path (falls back to the portable one where `path`
+/// does not run on this CPU); identical output on every path.
+pub fn features_on(
+    path: image_features::FeaturePath,
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+) -> Vec<f32> {
     let n = beams.ranges.len();
     let mut out = vec![0f32; n * N_FEATURES];
-    out.par_chunks_mut(N_FEATURES)
-        .enumerate()
-        .with_min_len(512)
-        .for_each_init(neighbour_buf, |buf, (i, f)| {
-            if nb.grid {
-                grid_features(beams, nb, noise, cfg, i, f);
-            } else {
-                knn_features(beams, nb, noise, cfg, i, f, buf);
-            }
-        });
+    match nb.image() {
+        Some(img) => {
+            let q = sensor_offsets(beams);
+            let done = image_features::image_features(
+                path, beams, &q, &img, noise, cfg, nb.window, &mut out,
+            );
+            tracing::debug!(
+                path = if done { path.name() } else { "portable" },
+                "scan features"
+            );
+            // The points the cell-order pass left (all of them on the portable path; else
+            // those that do not own their cell: none, or a second point in it) one by one.
+            out.par_chunks_mut(N_FEATURES)
+                .enumerate()
+                .with_min_len(if done { 4096 } else { 512 })
+                .filter(|(i, _)| !done || !img.owns_cell(*i))
+                .for_each(|(i, f)| grid_features(beams, &q, nb, noise, cfg, i, f));
+        }
+        None => {
+            out.par_chunks_mut(N_FEATURES)
+                .enumerate()
+                .with_min_len(512)
+                .for_each_init(neighbour_buf, |buf, (i, f)| {
+                    knn_features(beams, nb, noise, cfg, i, f, buf);
+                });
+        }
+    }
     if nb.grid {
         row_bias(&mut out, &nb.rows);
     }
@@ -968,8 +1113,42 @@ pub fn features(
 /// Largest neighbour list the per-point loops keep on the stack.
 const MAX_NEAR: usize = 96;
 
+/// Every beam's point relative to the sensor (`d·r`, metres), at the current ranges.
+pub(super) fn sensor_offsets(beams: &Beams) -> Vec<[f32; 3]> {
+    beams
+        .dirs
+        .par_iter()
+        .zip(beams.ranges.par_iter())
+        .with_min_len(4096)
+        .map(|(d, &r)| [d[0] * r, d[1] * r, d[2] * r])
+        .collect()
+}
+
+/// What the feature pass gathers from one point's range-image window before its fits.
+#[derive(Clone, Copy, Default)]
+pub(super) struct WindowSums {
+    /// Row fits over |Δcol| ≤ 1, 2–3 and 4–`half_cols_row` (bands, summed into ±1, ±3, ±8).
+    pub band: [RowSums; 3],
+    /// Plane fit samples: own-row neighbours within ±`half_cols`.
+    pub own: PlaneSums,
+    /// Plane fit samples: the other rows.
+    pub cross: PlaneSums,
+    /// Σ (range − r) of the used neighbours.
+    pub near_sum: f32,
+    /// Neighbours used / rejected at a depth edge.
+    pub used: f32,
+    pub rejected: f32,
+    /// Range − r of the left / right neighbour in the row (NaN when absent or rejected).
+    pub left: f32,
+    pub right: f32,
+}
+
+/// The features of point `i` on a range image (`q`: [`sensor_offsets`]), one neighbour at
+/// a time: for points outside the cell-order pass ([`super::image_features`]), which
+/// gives the same sums in the same order.
 fn grid_features(
     beams: &Beams,
+    q: &[[f32; 3]],
     nb: &Neighbourhoods,
     noise: &NoiseProfile,
     cfg: &NeighbourhoodConfig,
@@ -978,61 +1157,72 @@ fn grid_features(
 ) {
     let r = beams.ranges[i];
     let sigma = noise.at(r).max(f32::MIN_POSITIVE);
-    let inv = 1.0 / sigma as f64;
     let edge = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+    let qi = q[i];
     let u = beams.dirs[i];
     let axes = transverse_axes(u);
-    let (mut row1, mut row3, mut row8) =
-        (RowSums::default(), RowSums::default(), RowSums::default());
-    let (mut all, mut cross) = (PlaneSums::default(), PlaneSums::default());
-    let mut near_sum = 0f32;
-    let (mut used, mut rejected) = (0usize, 0usize);
-    let (mut left, mut right) = (None, None);
-    let hc = cfg.half_cols as i32;
+    let mut acc = WindowSums {
+        left: f32::NAN,
+        right: f32::NAN,
+        ..WindowSums::default()
+    };
+    let hc = cfg.half_cols.min(127) as u8;
     nb.visit_image(i, true, |j, dr, dc| {
-        let rj = beams.ranges[j as usize];
-        let y = rj - r;
+        let j = j as usize;
+        let y = beams.ranges[j] - r;
         if y.abs() > edge {
-            rejected += 1;
+            acc.rejected += 1.0;
             return;
         }
-        near_sum += y;
-        used += 1;
-        let (x, yd) = (dc as f32, y);
+        acc.near_sum += y;
+        acc.used += 1.0;
+        let qj = q[j];
+        let [x, yt, sd] = beam_offset(u, axes, [qj[0] - qi[0], qj[1] - qi[1], qj[2] - qi[2]]);
         if dr == 0 {
             let adc = dc.unsigned_abs();
-            if adc <= 1 {
-                row1.add(x, yd);
-            }
-            if adc <= 3 {
-                row3.add(x, yd);
-            }
-            row8.add(x, yd);
+            let band = match adc {
+                0..=1 => 0,
+                2..=3 => 1,
+                _ => 2,
+            };
+            acc.band[band].add(dc as f32, y);
             match dc {
-                -1 => left = Some(y),
-                1 => right = Some(y),
+                -1 => acc.left = y,
+                1 => acc.right = y,
                 _ => {}
             }
-            if dc as i32 > hc || (dc as i32) < -hc {
-                return;
+            if adc <= hc {
+                acc.own.add(x, yt, sd);
             }
-        }
-        let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
-        all.add(xt, yt, sd);
-        if dr != 0 {
-            cross.add(xt, yt, sd);
+        } else {
+            acc.cross.add(x, yt, sd);
         }
     });
-    let window = nb.window.max(1) as f32;
+    finish_grid_features(&acc, r, sigma, nb.window, f);
+}
+
+/// The range-image features (all but 7) of a point at range `r` from its window's sums.
+pub(super) fn finish_grid_features(
+    acc: &WindowSums,
+    r: f32,
+    sigma: f32,
+    window: usize,
+    f: &mut [f32],
+) {
+    let inv = 1.0 / sigma as f64;
+    let row1 = acc.band[0];
+    let row3 = row1.merged(&acc.band[1]);
+    let row8 = row3.merged(&acc.band[2]);
+    let window = window.max(1) as f32;
     let scaled = |v: f64| clip((v * inv) as f32);
-    f[5] = used as f32 / window;
-    f[6] = rejected as f32 / window;
+    f[5] = acc.used / window;
+    f[6] = acc.rejected / window;
     f[8] = r.max(1e-6).ln() / 4.0;
     f[9] = 1.0;
-    if used > 0 {
-        f[10] = clip(near_sum / used as f32 / sigma);
+    if acc.used > 0.0 {
+        f[10] = clip(acc.near_sum / acc.used / sigma);
     }
-    if let Some((a, rms, grad)) = all.solve() {
+    if let Some((a, rms, grad)) = acc.own.merged(&acc.cross).solve() {
         f[0] = scaled(a);
         f[3] = scaled(rms);
         f[4] = clip((grad as f32).ln_1p());
@@ -1046,7 +1236,7 @@ fn grid_features(
     if let Some((a, _)) = row3.quadratic() {
         f[11] = scaled(a);
     }
-    if let Some((a, _, _)) = cross.solve() {
+    if let Some((a, _, _)) = acc.cross.solve() {
         f[2] = scaled(a);
         f[13] = 1.0;
     }
@@ -1062,8 +1252,9 @@ fn grid_features(
         f[16] = scaled(a);
         f[17] = scaled(rms);
     }
-    f[18] = left.map_or(0.0, |y| clip(y / sigma));
-    f[19] = right.map_or(0.0, |y| clip(y / sigma));
+    let side = |y: f32| if y.is_nan() { 0.0 } else { clip(y / sigma) };
+    f[18] = side(acc.left);
+    f[19] = side(acc.right);
 }
 
 fn knn_features(
@@ -1145,6 +1336,128 @@ fn row_bias(f: &mut [f32], rows: &[u32]) {
 mod tests {
     use super::*;
 
+    impl PlaneSums {
+        /// The plane solve as first written: Cramer's rule on the uncentred 3 × 3 system.
+        fn solve_uncentred(&self) -> Option<(f64, f64, f64)> {
+            if self.m[0] < 3.0 {
+                return None;
+            }
+            let m = self.m.map(f64::from);
+            let t = self.t.map(f64::from);
+            let c = solve3(
+                [[m[0], m[1], m[2]], [m[1], m[3], m[4]], [m[2], m[4], m[5]]],
+                t,
+            )?;
+            let rss = (self.ss as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
+            Some((
+                c[0],
+                (rss / m[0]).sqrt(),
+                (c[1] * c[1] + c[2] * c[2]).sqrt(),
+            ))
+        }
+    }
+
+    /// The feature pass as first written (beam coordinates and their products per
+    /// neighbour, every row fit summed separately): the reference the moment-based
+    /// [`grid_features`] is checked against.
+    fn grid_features_reference(
+        beams: &Beams,
+        nb: &Neighbourhoods,
+        noise: &NoiseProfile,
+        cfg: &NeighbourhoodConfig,
+        i: usize,
+        f: &mut [f32],
+    ) {
+        let r = beams.ranges[i];
+        let sigma = noise.at(r).max(f32::MIN_POSITIVE);
+        let inv = 1.0 / sigma as f64;
+        let edge = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+        let u = beams.dirs[i];
+        let axes = transverse_axes(u);
+        let (mut row1, mut row3, mut row8) =
+            (RowSums::default(), RowSums::default(), RowSums::default());
+        let (mut all, mut cross) = (PlaneSums::default(), PlaneSums::default());
+        let mut near_sum = 0f32;
+        let (mut used, mut rejected) = (0usize, 0usize);
+        let (mut left, mut right) = (None, None);
+        let hc = cfg.half_cols as i32;
+        nb.visit_image(i, true, |j, dr, dc| {
+            let rj = beams.ranges[j as usize];
+            let y = rj - r;
+            if y.abs() > edge {
+                rejected += 1;
+                return;
+            }
+            near_sum += y;
+            used += 1;
+            let (x, yd) = (dc as f32, y);
+            if dr == 0 {
+                let adc = dc.unsigned_abs();
+                if adc <= 1 {
+                    row1.add(x, yd);
+                }
+                if adc <= 3 {
+                    row3.add(x, yd);
+                }
+                row8.add(x, yd);
+                match dc {
+                    -1 => left = Some(y),
+                    1 => right = Some(y),
+                    _ => {}
+                }
+                if dc as i32 > hc || (dc as i32) < -hc {
+                    return;
+                }
+            }
+            let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
+            all.add(xt, yt, sd);
+            if dr != 0 {
+                cross.add(xt, yt, sd);
+            }
+        });
+        let window = nb.window.max(1) as f32;
+        let scaled = |v: f64| clip((v * inv) as f32);
+        f[5] = used as f32 / window;
+        f[6] = rejected as f32 / window;
+        f[8] = r.max(1e-6).ln() / 4.0;
+        f[9] = 1.0;
+        if used > 0 {
+            f[10] = clip(near_sum / used as f32 / sigma);
+        }
+        if let Some((a, rms, grad)) = all.solve_uncentred() {
+            f[0] = scaled(a);
+            f[3] = scaled(rms);
+            f[4] = clip((grad as f32).ln_1p());
+        }
+        if row3.used() >= 2
+            && let Some(a) = row3.linear()
+        {
+            f[1] = scaled(a);
+            f[12] = 1.0;
+        }
+        if let Some((a, _)) = row3.quadratic() {
+            f[11] = scaled(a);
+        }
+        if let Some((a, _, _)) = cross.solve_uncentred() {
+            f[2] = scaled(a);
+            f[13] = 1.0;
+        }
+        if let Some(a) = row1.linear() {
+            f[14] = scaled(a);
+        }
+        if row8.used() >= 2
+            && let Some(a) = row8.linear()
+        {
+            f[15] = scaled(a);
+        }
+        if let Some((a, rms)) = row8.quadratic() {
+            f[16] = scaled(a);
+            f[17] = scaled(rms);
+        }
+        f[18] = left.map_or(0.0, |y| clip(y / sigma));
+        f[19] = right.map_or(0.0, |y| clip(y / sigma));
+    }
+
     /// A sweep of `rows` rings × `cols` columns over `span` radians of azimuth (from −π),
     /// about a third of the cells empty, on a 10 m cylinder.
     fn sweep(rows: u32, cols: u32, span: f64) -> (Vec<Point3>, Vec<GridPos>) {
@@ -1213,6 +1526,263 @@ mod tests {
                 assert_eq!(row, want_row, "row of point {i}, wrap {wrap}");
             }
         }
+    }
+
+    #[test]
+    fn moment_features_equal_the_reference_pass() {
+        // A 16-ring sweep with range noise, a foreground object (a depth edge) and empty
+        // cells; wrapped and clipped windows.
+        let (mut pts, pos) = sweep(16, 360, std::f64::consts::TAU);
+        for (k, (p, g)) in pts.iter_mut().zip(&pos).enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            let scale = if (100..140).contains(&g.col) {
+                0.6
+            } else {
+                1.0
+            };
+            let grow = 1.0 + (h - 0.5) * 0.004 + 0.01 * (g.col as f32 * 0.05).sin();
+            for c in p.iter_mut() {
+                *c *= scale * grow;
+            }
+        }
+        for wrap in [false, true] {
+            let cfg = NeighbourhoodConfig {
+                wrap,
+                ..NeighbourhoodConfig::default()
+            };
+            let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+            let beams = Beams::new(&pts, [0.0; 3]);
+            let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+            let all = features(&beams, &nb, &noise, &cfg);
+            let (mut worst, mut fits, mut flipped) = (0f32, 0usize, 0usize);
+            for i in 0..pts.len() {
+                let mut got: [f32; N_FEATURES] = all[i * N_FEATURES..(i + 1) * N_FEATURES]
+                    .try_into()
+                    .unwrap();
+                got[7] = 0.0; // the row median, computed after the per-point pass
+                let mut want = [0f32; N_FEATURES];
+                grid_features_reference(&beams, &nb, &noise, &cfg, i, &mut want);
+                for k in [5, 6, 8, 9, 12] {
+                    assert_eq!(got[k], want[k], "point {i} feature {k}");
+                }
+                // A fit over one other row only (the first and last rings) is nearly
+                // degenerate; at the singularity threshold the centred and uncentred
+                // solves may disagree on whether it exists.
+                if got[13] != want[13] {
+                    flipped += 1;
+                    continue;
+                }
+                for k in 0..N_FEATURES {
+                    worst = worst.max((got[k] - want[k]).abs());
+                }
+                fits += (want[13] > 0.0) as usize;
+            }
+            // Features are in units of σ: rounding differs, values do not.
+            assert!(worst < 2e-3, "largest difference {worst} σ (wrap {wrap})");
+            assert!(fits > pts.len() / 2, "only {fits} cross fits");
+            assert!(
+                flipped * 200 < pts.len(),
+                "{flipped} cross fits flipped (wrap {wrap})"
+            );
+        }
+    }
+
+    #[test]
+    fn every_cell_order_path_equals_the_point_by_point_pass() {
+        let (mut pts, mut pos) = sweep(16, 360, std::f64::consts::TAU);
+        for (k, p) in pts.iter_mut().enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            let grow = 1.0 + (h - 0.5) * 0.004 + if k % 97 < 9 { -0.4 } else { 0.0 };
+            for c in p.iter_mut() {
+                *c *= grow;
+            }
+        }
+        // A second point in an occupied cell, and a point without a cell.
+        pts.push(pts[40]);
+        pos.push(pos[40]);
+        pts.push([3.0, 4.0, 0.5]);
+        pos.push(GridPos::NONE);
+        for wrap in [false, true] {
+            let cfg = NeighbourhoodConfig {
+                wrap,
+                ..NeighbourhoodConfig::default()
+            };
+            let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+            let beams = Beams::new(&pts, [0.0; 3]);
+            let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+            let q = sensor_offsets(&beams);
+            let img = nb.image().unwrap();
+            let mut want = vec![0f32; pts.len() * N_FEATURES];
+            for (i, f) in want.chunks_mut(N_FEATURES).enumerate() {
+                grid_features(&beams, &q, &nb, &noise, &cfg, i, f);
+            }
+            let owners = (0..pts.len()).filter(|&i| img.owns_cell(i)).count();
+            assert_eq!(owners, pts.len() - 2);
+            use image_features::FeaturePath;
+            let mut portable = vec![0f32; pts.len() * N_FEATURES];
+            assert!(!image_features::image_features(
+                FeaturePath::Portable,
+                &beams,
+                &q,
+                &img,
+                &noise,
+                &cfg,
+                nb.window,
+                &mut portable
+            ));
+            assert!(portable.iter().all(|&v| v == 0.0));
+            if FeaturePath::Avx2.available() {
+                let mut got = vec![0f32; pts.len() * N_FEATURES];
+                assert!(image_features::image_features(
+                    FeaturePath::Avx2,
+                    &beams,
+                    &q,
+                    &img,
+                    &noise,
+                    &cfg,
+                    nb.window,
+                    &mut got,
+                ));
+                for i in 0..pts.len() {
+                    let (g, w) = (
+                        &got[i * N_FEATURES..(i + 1) * N_FEATURES],
+                        &want[i * N_FEATURES..(i + 1) * N_FEATURES],
+                    );
+                    if img.owns_cell(i) {
+                        let same = g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "avx2 path, point {i}, wrap {wrap}: {g:?} vs {w:?}");
+                    } else {
+                        assert!(g.iter().all(|&v| v == 0.0), "non-owner {i} written");
+                    }
+                }
+            } else {
+                eprintln!("skipping the avx2 path: not on this CPU");
+            }
+            // Every path's full pass (with feature 7) gives the same bits.
+            let full = features_on(FeaturePath::Portable, &beams, &nb, &noise, &cfg);
+            let detected = features(&beams, &nb, &noise, &cfg);
+            assert!(
+                full.iter()
+                    .zip(&detected)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            // The full pass (cell order + the two other points) equals point by point.
+            let all = features(&beams, &nb, &noise, &cfg);
+            for (i, (g, w)) in all
+                .chunks(N_FEATURES)
+                .zip(want.chunks(N_FEATURES))
+                .enumerate()
+            {
+                for k in (0..N_FEATURES).filter(|&k| k != 7) {
+                    assert_eq!(g[k].to_bits(), w[k].to_bits(), "point {i} feature {k}");
+                }
+            }
+        }
+    }
+
+    /// Timing aid, not a check: `cargo test --release -p gpcd-model --lib
+    /// feature_pass_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn feature_pass_timing() {
+        let (mut pts, pos) = sweep(64, 2048, std::f64::consts::TAU);
+        for (k, p) in pts.iter_mut().enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            for c in p.iter_mut() {
+                *c *= 1.0 + (h - 0.5) * 0.004;
+            }
+        }
+        let cfg = NeighbourhoodConfig::default();
+        let nb = Neighbourhoods::from_grid(&pos, true, &cfg);
+        let beams = Beams::new(&pts, [0.0; 3]);
+        let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+        let q = sensor_offsets(&beams);
+        let img = nb.image().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let mut out = vec![0f32; pts.len() * N_FEATURES];
+        // CPU time of this thread (ns on CPU, from the scheduler), so other load on the
+        // machine does not count.
+        let on_cpu = || -> f64 {
+            let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
+            s.split_whitespace()
+                .next()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0.0)
+        };
+        let time = |f: &mut dyn FnMut(&mut [f32])| {
+            let mut best = f64::INFINITY;
+            for _ in 0..7 {
+                let mut o = vec![0f32; pts.len() * N_FEATURES];
+                let t = on_cpu();
+                f(&mut o);
+                best = best.min(on_cpu() - t);
+            }
+            best * 1e-6
+        };
+        pool.install(|| {
+            let reference = time(&mut |o| {
+                for (i, f) in o.chunks_mut(N_FEATURES).enumerate() {
+                    grid_features_reference(&beams, &nb, &noise, &cfg, i, f);
+                }
+            });
+            let point = time(&mut |o| {
+                for (i, f) in o.chunks_mut(N_FEATURES).enumerate() {
+                    grid_features(&beams, &q, &nb, &noise, &cfg, i, f);
+                }
+            });
+            let mut paths = String::new();
+            if image_features::FeaturePath::Avx2.available() {
+                let t = time(&mut |o| {
+                    image_features::image_features(
+                        image_features::FeaturePath::Avx2,
+                        &beams,
+                        &q,
+                        &img,
+                        &noise,
+                        &cfg,
+                        nb.window,
+                        o,
+                    );
+                });
+                paths += &format!(" avx2 cell order {t:.1} ms");
+            }
+            // The fits alone: one point's window sums, finished n times.
+            let mut acc = WindowSums::default();
+            let (r0, u0) = (beams.ranges[5000], beams.dirs[5000]);
+            nb.visit_image(5000, true, |j, dr, dc| {
+                let y = beams.ranges[j as usize] - r0;
+                let w = [
+                    q[j as usize][0] - q[5000][0],
+                    q[j as usize][1] - q[5000][1],
+                    q[j as usize][2] - q[5000][2],
+                ];
+                let [x, yt, sd] = beam_offset(u0, transverse_axes(u0), w);
+                if dr == 0 {
+                    acc.band[(dc.unsigned_abs() as usize / 2).min(2)].add(dc as f32, y);
+                    acc.own.add(x, yt, sd);
+                } else {
+                    acc.cross.add(x, yt, sd);
+                }
+                acc.used += 1.0;
+            });
+            let fin = time(&mut |o| {
+                for f in o.chunks_mut(N_FEATURES) {
+                    finish_grid_features(std::hint::black_box(&acc), r0, 0.01, nb.window, f);
+                }
+            });
+            paths += &format!(" finish only {fin:.1} ms");
+            out[0] = 1.0;
+            eprintln!(
+                "{} points, 1 thread, CPU time, best of 7: reference {reference:.1} ms, point by point {point:.1} ms,{paths}",
+                pts.len()
+            );
+        });
     }
 
     #[test]

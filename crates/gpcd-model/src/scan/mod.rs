@@ -21,6 +21,7 @@
 //! are embedded in the binary and were made by `gpcd train scan` on replay-data-gen frames.
 
 pub mod features;
+pub mod image_features;
 pub mod net;
 
 use crate::kernels::Precision;
