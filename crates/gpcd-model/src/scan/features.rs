@@ -665,13 +665,35 @@ impl RowSums {
         }
         let s = self.s.map(f64::from);
         let t = self.t.map(f64::from);
-        let c = solve3(
-            [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]],
-            t,
-        )?;
+        let c = solve_hankel3(s, t)?;
         let rss = (self.yy as f64 - c[0] * t[0] - c[1] * t[1] - c[2] * t[2]).max(0.0);
         Some((c[0], (rss / s[0]).sqrt()))
     }
+}
+
+/// Solves `[[s0, s1, s2], [s1, s2, s3], [s2, s3, s4]] · c = t` (the normal equations of a
+/// quadratic fit) by its adjugate, one division; `None` when (nearly) singular, on the
+/// same test as Cramer's rule had (|det| ≤ 1e-9 · max(|s0|, 1)³).
+#[inline]
+fn solve_hankel3(s: [f64; 5], t: [f64; 3]) -> Option<[f64; 3]> {
+    // Cofactors of the symmetric matrix.
+    let c00 = s[2] * s[4] - s[3] * s[3];
+    let c01 = s[2] * s[3] - s[1] * s[4];
+    let c02 = s[1] * s[3] - s[2] * s[2];
+    let c11 = s[0] * s[4] - s[2] * s[2];
+    let c12 = s[1] * s[2] - s[0] * s[3];
+    let c22 = s[0] * s[2] - s[1] * s[1];
+    let det = s[0] * c00 + s[1] * c01 + s[2] * c02;
+    let scale = s[0].abs().max(1.0).powi(3);
+    if det.is_nan() || det.abs() <= 1e-9 * scale {
+        return None;
+    }
+    let inv = 1.0 / det;
+    Some([
+        (c00 * t[0] + c01 * t[1] + c02 * t[2]) * inv,
+        (c01 * t[0] + c11 * t[1] + c12 * t[2]) * inv,
+        (c02 * t[0] + c12 * t[1] + c22 * t[2]) * inv,
+    ])
 }
 
 /// Running sums of a beam-frame plane fit `s ≈ a + b·x + c·y` (see [`beam_coords`]), in
@@ -720,24 +742,25 @@ impl PlaneSums {
         if self.m[0] < 3.0 {
             return None;
         }
-        let n = self.m[0] as f64;
+        let inv_n = 1.0 / self.m[0] as f64;
         let (mx, my, ms) = (
-            self.m[1] as f64 / n,
-            self.m[2] as f64 / n,
-            self.t[0] as f64 / n,
+            self.m[1] as f64 * inv_n,
+            self.m[2] as f64 * inv_n,
+            self.t[0] as f64 * inv_n,
         );
-        let cxx = self.m[3] as f64 / n - mx * mx;
-        let cxy = self.m[4] as f64 / n - mx * my;
-        let cyy = self.m[5] as f64 / n - my * my;
-        let cxs = self.t[1] as f64 / n - mx * ms;
-        let cys = self.t[2] as f64 / n - my * ms;
-        let css = self.ss as f64 / n - ms * ms;
+        let cxx = self.m[3] as f64 * inv_n - mx * mx;
+        let cxy = self.m[4] as f64 * inv_n - mx * my;
+        let cyy = self.m[5] as f64 * inv_n - my * my;
+        let cxs = self.t[1] as f64 * inv_n - mx * ms;
+        let cys = self.t[2] as f64 * inv_n - my * ms;
+        let css = self.ss as f64 * inv_n - ms * ms;
         let det = cxx * cyy - cxy * cxy;
         if det.is_nan() || det.abs() <= 1e-9 {
             return None;
         }
-        let b = (cxs * cyy - cys * cxy) / det;
-        let c = (cys * cxx - cxs * cxy) / det;
+        let inv_det = 1.0 / det;
+        let b = (cxs * cyy - cys * cxy) * inv_det;
+        let c = (cys * cxx - cxs * cxy) * inv_det;
         let a = ms - b * mx - c * my;
         Some(([a, b, c], (css - b * cxs - c * cys).max(0.0)))
     }
@@ -966,7 +989,9 @@ fn robust_cross_fit(
     second.solve().map(|(a, _, _)| r + a as f32)
 }
 
-/// Solves a 3×3 system by Cramer's rule; `None` when (nearly) singular.
+/// Solves a 3×3 system by Cramer's rule; `None` when (nearly) singular (the reference the
+/// fits are tested against).
+#[cfg(test)]
 fn solve3(m: [[f64; 3]; 3], t: [f64; 3]) -> Option<[f64; 3]> {
     let det3 = |m: [[f64; 3]; 3]| {
         m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
@@ -1225,7 +1250,8 @@ pub(super) fn finish_grid_features(
     if let Some((a, rms, grad)) = acc.own.merged(&acc.cross).solve() {
         f[0] = scaled(a);
         f[3] = scaled(rms);
-        f[4] = clip((grad as f32).ln_1p());
+        // ln(1 + tan incidence), in f64 (glibc's f32 log1p costs several times its log).
+        f[4] = clip((1.0 + grad).ln() as f32);
     }
     if row3.used() >= 2
         && let Some(a) = row3.linear()
@@ -1427,7 +1453,8 @@ mod tests {
         if let Some((a, rms, grad)) = all.solve_uncentred() {
             f[0] = scaled(a);
             f[3] = scaled(rms);
-            f[4] = clip((grad as f32).ln_1p());
+            // ln(1 + tan incidence), in f64 (glibc's f32 log1p costs several times its log).
+            f[4] = clip((1.0 + grad).ln() as f32);
         }
         if row3.used() >= 2
             && let Some(a) = row3.linear()
@@ -1800,6 +1827,50 @@ mod tests {
             p.col = (p.col * 7) % 360;
         }
         assert!(!sweeps_full_circle(&pts, &pos, [0.0; 3]));
+    }
+
+    #[test]
+    fn the_quadratic_fit_solve_equals_cramers_rule() {
+        let mut state = 7u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let mut solved = 0;
+        for _ in 0..2000 {
+            let mut rs = RowSums::default();
+            let n = 4 + (next().abs() * 20.0) as usize;
+            for _ in 0..n {
+                let x = (next() * 16.0).round() as f32;
+                rs.add(x, (next() * 0.1) as f32);
+            }
+            let s = rs.s.map(f64::from);
+            let t = rs.t.map(f64::from);
+            let want = solve3(
+                [[s[0], s[1], s[2]], [s[1], s[2], s[3]], [s[2], s[3], s[4]]],
+                t,
+            );
+            let got = solve_hankel3(s, t);
+            assert_eq!(want.is_some(), got.is_some(), "{s:?}");
+            if let (Some(w), Some(g)) = (want, got) {
+                for k in 0..3 {
+                    assert!(
+                        (w[k] - g[k]).abs() <= 1e-9 * (1.0 + w[k].abs()),
+                        "{w:?} vs {g:?}"
+                    );
+                }
+                solved += 1;
+            }
+        }
+        assert!(solved > 1500, "{solved}");
+        // Singular: every sample at one column.
+        let mut rs = RowSums::default();
+        for _ in 0..5 {
+            rs.add(2.0, 0.1);
+        }
+        assert!(solve_hankel3(rs.s.map(f64::from), rs.t.map(f64::from)).is_none());
     }
 
     #[test]
