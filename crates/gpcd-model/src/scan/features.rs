@@ -525,9 +525,10 @@ impl NoiseProfile {
         let n = beams.ranges.len();
         // Tens of thousands of residuals are plenty: large frames are thinned.
         let stride = (n / NOISE_SAMPLES).max(1);
-        let mut samples: Vec<(f32, f32)> = (0..n)
+        let picked: Vec<usize> = (0..n).filter(|&i| sampled(i, stride)).collect();
+        let mut samples: Vec<(f32, f32)> = picked
             .into_par_iter()
-            .filter(|&i| sampled(i, stride))
+            .with_min_len(512)
             .map_init(neighbour_buf, |buf, i| {
                 let r = beams.ranges[i];
                 let nbrs = nb.gather_row(i, 3, buf);
@@ -874,12 +875,12 @@ pub fn calibrate_row_bias(
         let e: Vec<Option<f32>> = picked
             .par_iter()
             .with_min_len(256)
-            .map(|&i| {
+            .map_init(Vec::new, |pts, &i| {
                 let i = i as usize;
                 let r = beams.ranges[i];
                 let sigma = noise.at(r);
                 let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-                robust_cross_fit(beams, nb, i, r, tight).map(|a| a - r)
+                robust_cross_fit(beams, nb, i, r, tight, pts).map(|a| a - r)
             })
             .collect();
         let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
@@ -948,34 +949,33 @@ const CROSS_EDGE_FRACTION: f32 = 0.05;
 /// over every other-row neighbour within 15 % of `r`, then over those within `tight` of that
 /// plane. `None` unless the inliers include rows both above and below (a one-sided fit
 /// extrapolates; the first and last rows, which only have one side, anchor the otherwise
-/// free offset) and number at least 4.
+/// free offset) and number at least 4. `pts`: scratch, reused between calls.
 fn robust_cross_fit(
     beams: &Beams,
     nb: &Neighbourhoods,
     i: usize,
     r: f32,
     tight: f32,
+    pts: &mut Vec<(f32, f32, f32, i8)>,
 ) -> Option<f32> {
     let u = beams.dirs[i];
     let axes = transverse_axes(u);
     let loose = tight.max(CROSS_EDGE_FRACTION * r);
-    let mut pts = [(0f32, 0f32, 0f32, 0i8); MAX_NEIGHBOURS];
-    let mut n = 0;
+    pts.clear();
     let mut first = PlaneSums::default();
     nb.visit_image(i, false, |j, dr, _| {
         let rj = beams.ranges[j as usize];
-        if dr == 0 || (rj - r).abs() > loose || n == MAX_NEIGHBOURS {
+        if dr == 0 || (rj - r).abs() > loose || pts.len() == MAX_NEIGHBOURS {
             return;
         }
         let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
         first.add(xt, yt, sd);
-        pts[n] = (xt, yt, sd, dr);
-        n += 1;
+        pts.push((xt, yt, sd, dr));
     });
     let c = first.coefficients()?;
     let mut second = PlaneSums::default();
     let (mut below, mut above) = (false, false);
-    for &(x, y, sd, dr) in &pts[..n] {
+    for &(x, y, sd, dr) in pts.iter() {
         let res = sd as f64 - c[0] - c[1] * x as f64 - c[2] * y as f64;
         if res.abs() <= tight as f64 {
             second.add(x, y, sd);
