@@ -1,7 +1,10 @@
 //! Repeats the shipped scan method on one simulated frame, for profilers (`perf record`).
 //!
 //! `cargo run --release -p gpcd-bench --example scan_profile -- [sensor] [repeats] [method]`
-//! (defaults: hdl64, 50, gpcd-scan); prints the mean and minimum seconds per frame.
+//! (defaults: hdl64, 50, gpcd-scan); prints the mean and minimum seconds per frame, and the
+//! CPU time per frame of all the process's threads (Linux: from the scheduler's per-thread
+//! counters, so other load on the machine does not count; A/B comparisons on a busy
+//! machine use this one).
 use gpcd_bench::scan::{ScanCase, simulate_case};
 use gpcd_denoise::engine::{Engine, EngineConfig};
 
@@ -27,6 +30,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .and_then(|s| s.parse().ok())
         .unwrap_or(0);
     let mut times = Vec::with_capacity(repeats);
+    let mut cpu_ns = 0.0;
     for _ in 0..repeats {
         if std::env::var_os("GPCD_PROFILE_SPIN").is_some() {
             let t = std::time::Instant::now();
@@ -48,18 +52,33 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 }
             });
         }
+        let c = process_cpu_ns();
         let t = std::time::Instant::now();
         let out = Engine::run_grid(&*d, &frame.scan.noisy, grid, &EngineConfig::default())?;
         times.push(t.elapsed().as_secs_f64());
+        cpu_ns += process_cpu_ns() - c;
         std::hint::black_box(out);
     }
     let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
     let min = times.iter().copied().fold(f64::INFINITY, f64::min);
     eprintln!(
-        "{sensor} {method}: {} points, mean {:.2} ms, min {:.2} ms over {repeats}",
+        "{sensor} {method}: {} points, mean {:.2} ms, min {:.2} ms, CPU {:.2} ms per frame over {repeats}",
         frame.scan.noisy.len(),
         mean * 1e3,
-        min * 1e3
+        min * 1e3,
+        cpu_ns / 1e6 / repeats.max(1) as f64
     );
     Ok(())
+}
+
+/// Nanoseconds on CPU of every thread of this process (0 where /proc is not there).
+fn process_cpu_ns() -> f64 {
+    let Ok(tasks) = std::fs::read_dir("/proc/self/task") else {
+        return 0.0;
+    };
+    tasks
+        .flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next()?.parse::<f64>().ok())
+        .sum()
 }
