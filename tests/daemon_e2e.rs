@@ -446,13 +446,11 @@ async fn a_flood_drops_stale_frames_and_every_frame_is_accounted_for() {
     bounded(120, async {
         let (mut cfg, port) = daemon_config(
             "flood",
-            vec![StreamConfig {
-                method: "laplacian".into(),
-                params: lidar_params(),
-                deadline_ms: 5000.0,
-                queue_depth: 1,
-                ..StreamConfig::native("front", "test/f/raw", "test/f/out")
-            }],
+            vec![laplacian_stream(
+                StreamConfig::native("front", "test/f/raw", "test/f/out"),
+                5000.0,
+                1,
+            )],
         );
         // The shipped default: zenoh may shed an output on a congested link.
         cfg.streams[0].congestion_control = gpcd::daemon::config::Congestion::Drop;
@@ -565,13 +563,11 @@ async fn shutdown_drains_queued_and_in_flight_frames() {
     bounded(120, async {
         let (cfg, port) = daemon_config(
             "drain",
-            vec![StreamConfig {
-                method: "laplacian".into(),
-                params: lidar_params(),
-                deadline_ms: 10_000.0,
-                queue_depth: 8,
-                ..StreamConfig::native("front", "test/s/raw", "test/s/out")
-            }],
+            vec![laplacian_stream(
+                StreamConfig::native("front", "test/s/raw", "test/s/out"),
+                10_000.0,
+                8,
+            )],
         );
         let d = Daemon::start(cfg).await.unwrap();
         let z = client_session(port).await;
@@ -695,13 +691,11 @@ async fn access_control_keeps_unauthorised_peers_out() {
                 .replace("lidar/front/denoised", "test/acl/out"),
         )
         .unwrap();
-        let s = StreamConfig {
-            method: "laplacian".into(),
-            params: lidar_params(),
-            queue_depth: 16,
-            deadline_ms: 5000.0,
-            ..StreamConfig::native("acl", "test/acl/raw", "test/acl/out")
-        };
+        let s = laplacian_stream(
+            StreamConfig::native("acl", "test/acl/raw", "test/acl/out"),
+            5000.0,
+            16,
+        );
         let (mut cfg, port) = daemon_config("e2e-acl", vec![s]);
         cfg.zenoh.config_file = Some(acl);
         let d = Daemon::start(cfg).await.unwrap();
@@ -757,13 +751,11 @@ async fn access_control_keeps_unauthorised_peers_out() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_publisher_that_dies_and_comes_back_is_served_again() {
     bounded(120, async {
-        let s = StreamConfig {
-            method: "laplacian".into(),
-            params: lidar_params(),
-            queue_depth: 16,
-            deadline_ms: 5000.0,
-            ..StreamConfig::native("restart", "test/restart/raw", "test/restart/out")
-        };
+        let s = laplacian_stream(
+            StreamConfig::native("restart", "test/restart/raw", "test/restart/out"),
+            5000.0,
+            16,
+        );
         let (d, port, _z, _sub, got) = one_stream("e2e-restart", s).await;
         outputs_matched(&d).await;
         let good = fixture_frames().swap_remove(0).0;
@@ -915,13 +907,11 @@ impl Partition {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_partitioned_peer_reconnects_and_is_served_again() {
     bounded(120, async {
-        let s = StreamConfig {
-            method: "laplacian".into(),
-            params: lidar_params(),
-            queue_depth: 16,
-            deadline_ms: 5000.0,
-            ..StreamConfig::native("part", "test/part/raw", "test/part/out")
-        };
+        let s = laplacian_stream(
+            StreamConfig::native("part", "test/part/raw", "test/part/out"),
+            5000.0,
+            16,
+        );
         let (d, port, _viewer, _sub, got) = one_stream("e2e-partition", s).await;
         outputs_matched(&d).await;
         // The driver reaches the daemon only through the forwarder.
@@ -1003,13 +993,11 @@ async fn publish_ros2_in_turn(
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn ros2_frames_whose_dense_flag_lies_are_processed_counted_and_published_not_dense() {
     bounded(120, async {
-        let s = StreamConfig {
-            method: "laplacian".into(),
-            params: lidar_params(),
-            deadline_ms: 10_000.0,
-            queue_depth: 4,
-            ..StreamConfig::ros2("lie", "/lie/points_raw", "/lie/points_clean")
-        };
+        let s = laplacian_stream(
+            StreamConfig::ros2("lie", "/lie/points_raw", "/lie/points_clean"),
+            10_000.0,
+            4,
+        );
         let (d, _, z, _sub, got) = one_stream("e2e-dense-lie", s).await;
         outputs_matched(&d).await;
         // Gazebo-style: a NaN return in a frame that says it is dense, and a driver's

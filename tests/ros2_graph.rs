@@ -40,13 +40,7 @@ async fn discover_cpu_subscription(z: &zenoh::Session, mangled_topic: &str) -> S
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn graph_tokens_are_rmw_zenohs_and_a_rolling_publisher_is_served_on_buf_cpu() {
     bounded(120, async {
-        let ros = StreamConfig {
-            method: "laplacian".into(),
-            params: lidar_params(),
-            queue_depth: 16,
-            deadline_ms: 5000.0,
-            ..StreamConfig::ros2("front", "/robot/points_raw", "/robot/points_denoised")
-        };
+        let ros = laplacian_stream(StreamConfig::ros2("front", "/robot/points_raw", "/robot/points_denoised"), 5000.0, 16);
         let native = StreamConfig {
             method: "laplacian".into(),
             params: lidar_params(),

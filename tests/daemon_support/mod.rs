@@ -147,19 +147,29 @@ pub fn http_get(addr: std::net::SocketAddr, path: &str) -> std::io::Result<Strin
     Ok(s)
 }
 
+/// `base` running the LiDAR Laplacian of [`lidar_params`] under `deadline_ms` with a
+/// latest-wins queue of `queue_depth` frames.
+pub fn laplacian_stream(base: StreamConfig, deadline_ms: f64, queue_depth: usize) -> StreamConfig {
+    StreamConfig {
+        method: "laplacian".into(),
+        params: lidar_params(),
+        deadline_ms,
+        queue_depth,
+        ..base
+    }
+}
+
 /// A daemon named `name` with one native stream `front` (`<prefix>/raw` → `<prefix>/out`,
 /// the LiDAR Laplacian of [`lidar_params`], 5 s deadline, queue of 8) and its HTTP endpoint
 /// (`/metrics`, `/healthz`, `/readyz`) on a free loopback port; with its zenoh port.
 pub async fn observed_daemon(name: &str, prefix: &str) -> (gpcd::daemon::Daemon, u16) {
     let (mut cfg, port) = daemon_config(
         name,
-        vec![StreamConfig {
-            method: "laplacian".into(),
-            params: lidar_params(),
-            deadline_ms: 5000.0,
-            queue_depth: 8,
-            ..StreamConfig::native("front", &format!("{prefix}/raw"), &format!("{prefix}/out"))
-        }],
+        vec![laplacian_stream(
+            StreamConfig::native("front", &format!("{prefix}/raw"), &format!("{prefix}/out")),
+            5000.0,
+            8,
+        )],
     );
     cfg.metrics.prometheus_listen = "127.0.0.1:0".into();
     (gpcd::daemon::Daemon::start(cfg).await.unwrap(), port)
