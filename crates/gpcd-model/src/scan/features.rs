@@ -1168,6 +1168,38 @@ pub(super) struct WindowSums {
     pub right: f32,
 }
 
+/// The sums one point's fits start from: the row fits' samples over ±1, ±3 and
+/// ±`half_cols_row` columns, the plane fits' over the whole window and over the other rows.
+#[derive(Clone, Copy, Default)]
+pub(super) struct FitInputs {
+    pub rows: [RowSums; 3],
+    pub all: PlaneSums,
+    pub cross: PlaneSums,
+    pub near_sum: f32,
+    pub used: f32,
+    pub rejected: f32,
+    pub left: f32,
+    pub right: f32,
+}
+
+impl WindowSums {
+    /// Bands summed into rows, and the own row's plane samples added to the other rows'
+    /// (the cell-order pass does the same additions, lane by lane).
+    pub(super) fn fit_inputs(&self) -> FitInputs {
+        let row3 = self.band[0].merged(&self.band[1]);
+        FitInputs {
+            rows: [self.band[0], row3, row3.merged(&self.band[2])],
+            all: self.own.merged(&self.cross),
+            cross: self.cross,
+            near_sum: self.near_sum,
+            used: self.used,
+            rejected: self.rejected,
+            left: self.left,
+            right: self.right,
+        }
+    }
+}
+
 /// The features of point `i` on a range image (`q`: [`sensor_offsets`]), one neighbour at
 /// a time: for points outside the cell-order pass ([`super::image_features`]), which
 /// gives the same sums in the same order.
@@ -1223,21 +1255,19 @@ fn grid_features(
             acc.cross.add(x, yt, sd);
         }
     });
-    finish_grid_features(&acc, r, sigma, nb.window, f);
+    finish_grid_features(&acc.fit_inputs(), r, sigma, nb.window, f);
 }
 
 /// The range-image features (all but 7) of a point at range `r` from its window's sums.
 pub(super) fn finish_grid_features(
-    acc: &WindowSums,
+    acc: &FitInputs,
     r: f32,
     sigma: f32,
     window: usize,
     f: &mut [f32],
 ) {
     let inv = 1.0 / sigma as f64;
-    let row1 = acc.band[0];
-    let row3 = row1.merged(&acc.band[1]);
-    let row8 = row3.merged(&acc.band[2]);
+    let [row1, row3, row8] = acc.rows;
     let window = window.max(1) as f32;
     let scaled = |v: f64| clip((v * inv) as f32);
     f[5] = acc.used / window;
@@ -1247,7 +1277,7 @@ pub(super) fn finish_grid_features(
     if acc.used > 0.0 {
         f[10] = clip(acc.near_sum / acc.used / sigma);
     }
-    if let Some((a, rms, grad)) = acc.own.merged(&acc.cross).solve() {
+    if let Some((a, rms, grad)) = acc.all.solve() {
         f[0] = scaled(a);
         f[3] = scaled(rms);
         // ln(1 + tan incidence), in f64 (glibc's f32 log1p costs several times its log).
@@ -1800,7 +1830,7 @@ mod tests {
             });
             let fin = time(&mut |o| {
                 for f in o.chunks_mut(N_FEATURES) {
-                    finish_grid_features(std::hint::black_box(&acc), r0, 0.01, nb.window, f);
+                    finish_grid_features(std::hint::black_box(&acc.fit_inputs()), r0, 0.01, nb.window, f);
                 }
             });
             paths += &format!(" finish only {fin:.1} ms");

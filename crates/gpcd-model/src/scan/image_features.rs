@@ -11,8 +11,8 @@
 //! features.
 
 use super::features::{
-    Beams, ImageView, N_FEATURES, NeighbourhoodConfig, NoiseProfile, PlaneSums, RowSums,
-    WindowSums, finish_grid_features, transverse_axes,
+    Beams, FitInputs, ImageView, N_FEATURES, NeighbourhoodConfig, NoiseProfile, PlaneSums, RowSums,
+    finish_grid_features, transverse_axes,
 };
 use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
@@ -391,15 +391,26 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
         }
         acc
     };
-    let (mut own, mut cross) = ([[0f32; N]; 10], [[0f32; N]; 10]);
+    // Bands into rows (±1, ±3, ±8) and own-row plane samples onto the other rows', as
+    // `WindowSums::fit_inputs` adds them.
+    let mut rows = sums.band;
+    let mut all = sums.own;
+    for e in 0..9 {
+        rows[1][e] = _mm256_add_ps(rows[0][e], rows[1][e]);
+        rows[2][e] = _mm256_add_ps(rows[1][e], rows[2][e]);
+    }
     for e in 0..10 {
-        own[e] = to_array(sums.own[e]);
+        all[e] = _mm256_add_ps(all[e], sums.cross[e]);
+    }
+    let (mut all_a, mut cross) = ([[0f32; N]; 10], [[0f32; N]; 10]);
+    for e in 0..10 {
+        all_a[e] = to_array(all[e]);
         cross[e] = to_array(sums.cross[e]);
     }
     let mut band = [[[0f32; N]; 9]; 3];
     for b in 0..3 {
         for e in 0..9 {
-            band[b][e] = to_array(sums.band[b][e]);
+            band[b][e] = to_array(rows[b][e]);
         }
     }
     let (used, rejected, near) = (
@@ -417,14 +428,14 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
             t: [m[6][k], m[7][k], m[8][k]],
             ss: m[9][k],
         };
-        let rows = |b: &[[f32; N]; 9]| RowSums {
+        let row = |b: &[[f32; N]; 9]| RowSums {
             s: [b[0][k], b[1][k], b[2][k], b[3][k], b[4][k]],
             t: [b[5][k], b[6][k], b[7][k]],
             yy: b[8][k],
         };
-        let window_sums = WindowSums {
-            band: [rows(&band[0]), rows(&band[1]), rows(&band[2])],
-            own: plane(&own),
+        let inputs = FitInputs {
+            rows: [row(&band[0]), row(&band[1]), row(&band[2])],
+            all: plane(&all_a),
             cross: plane(&cross),
             near_sum: near[k],
             used: used[k],
@@ -434,7 +445,7 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
         };
         let i = point[k] as usize;
         let mut f = [0f32; N_FEATURES];
-        finish_grid_features(&window_sums, ri[k], sigma[k], ctx.window, &mut f);
+        finish_grid_features(&inputs, ri[k], sigma[k], ctx.window, &mut f);
         // SAFETY: point `i` owns cell (row, c0 + k), which only this block visits, so no
         // other thread writes row `i`; `i < n` since cells hold point indices.
         unsafe {
