@@ -205,6 +205,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let cmd: Vec<String> = std::env::args().collect();
         println!("{}", latency::markdown(&rows));
         println!("Command: `{}`", cmd.join(" "));
+        println!("gpcd-scan CPU paths: {}", gpcd::model::scan::cpu_paths());
     }
     Ok(())
 }

@@ -74,5 +74,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         })?;
     }
     println!("{}", scan::markdown(&rows, &a.reference));
+    println!("gpcd-scan CPU paths: {}", gpcd::model::scan::cpu_paths());
     Ok(())
 }

@@ -34,6 +34,16 @@ use net::ScanNet;
 use std::path::Path;
 use std::sync::Arc;
 
+/// The CPU paths the scan model runs on this machine (for bench output): the range-image
+/// feature pass and the step network.
+pub fn cpu_paths() -> String {
+    format!(
+        "range-image features {}, step network {}",
+        image_features::FeaturePath::detect().name(),
+        crate::head_mlp::HeadPath::detect().name()
+    )
+}
+
 /// The shipped scan model, embedded at build time.
 pub const EMBEDDED: &[u8] = crate::shipped::GPCD_SCAN.bytes;
 
