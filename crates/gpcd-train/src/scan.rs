@@ -20,6 +20,7 @@ use gpcd_model::scan::features::{
     self, Beams, N_FEATURES, NeighbourhoodConfig, Neighbourhoods, NoiseProfile,
 };
 use gpcd_model::scan::net::{FORMAT, ScanNet};
+use gpcd_model::scan::{FrameClass, IMAGE_META_KEYS, grid_neighbourhoods};
 use gpcd_model::weights::WeightFile;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -69,10 +70,48 @@ pub struct ScanTrainConfig {
     pub bound: f32,
     /// Huber δ (σ units).
     pub huber: f32,
+    /// Windows and bias rounds of depth cameras' images (`FrameClass::Image`; recorded in
+    /// the model's metadata so inference uses the same).
+    pub image: ImageWindows,
     /// Frames of the training set.
     pub sources: Vec<Source>,
     /// Frames used to report validation error (training split, never trained on).
     pub validation: Vec<Source>,
+}
+
+/// Range-image windows of the image class (see `NeighbourhoodConfig`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImageWindows {
+    pub half_rows: u32,
+    pub half_cols: u32,
+    pub half_cols_row: u32,
+    /// Rounds of per-row bias calibration (0 = off).
+    pub bias_rounds: usize,
+}
+
+impl Default for ImageWindows {
+    fn default() -> Self {
+        let d = NeighbourhoodConfig::default();
+        ImageWindows {
+            half_rows: d.half_rows,
+            half_cols: d.half_cols,
+            half_cols_row: d.half_cols_row,
+            bias_rounds: gpcd_model::scan::IMAGE_BIAS_ROUNDS,
+        }
+    }
+}
+
+impl ImageWindows {
+    /// The image class's neighbourhood settings (the sweep's otherwise).
+    pub fn config(&self) -> NeighbourhoodConfig {
+        NeighbourhoodConfig {
+            half_rows: self.half_rows,
+            half_cols: self.half_cols,
+            half_cols_row: self.half_cols_row,
+            ..NeighbourhoodConfig::default()
+        }
+    }
 }
 
 fn lidar_sources(seeds: &[u64], sensors: &[&str], sigmas: &[f64]) -> Vec<Source> {
@@ -140,6 +179,7 @@ impl Default for ScanTrainConfig {
             target_clip: 4.0,
             bound: 3.0,
             huber: 1.0,
+            image: ImageWindows::default(),
             sources,
             validation,
         }
@@ -158,35 +198,44 @@ pub struct TrainFrame {
     pub r_clean: Vec<f32>,
     /// Sample weight (0 for mirror ghosts).
     pub weight: Vec<f32>,
+    /// The neighbourhood settings of the frame's class (as inference chooses them).
+    pub cfg: NeighbourhoodConfig,
 }
 
-/// The finite points of a scan with their grid cells, true ranges and weights.
+/// The finite points of a scan with their grid cells, true ranges and weights; the frame's
+/// class (`FrameClass`) picks `image` or the default settings, as at inference.
 pub fn prepare_scan(
     scan: &replay_data_gen::Scan,
     knn: bool,
-    cfg: &NeighbourhoodConfig,
+    image: &ImageWindows,
     label: String,
 ) -> Result<TrainFrame> {
+    let sweep = NeighbourhoodConfig::default();
+    let image_cfg = image.config();
     let layout = scan.grid();
     let keep: Vec<u32> = (0..scan.len() as u32)
         .filter(|&i| scan.noisy[i as usize].iter().all(|c| c.is_finite()))
         .collect();
     let pts: Vec<Point3> = keep.iter().map(|&i| scan.noisy[i as usize]).collect();
-    let nb = match (&layout, knn) {
+    let (nb, class) = match (&layout, knn) {
         (Some(l), false) => {
             let pos: Vec<GridPos> = l.select(&keep);
-            Neighbourhoods::from_grid(&pos, l.wrap_cols, cfg)
+            grid_neighbourhoods(&pos, l.wrap_cols, &sweep, &image_cfg)
         }
-        _ => Neighbourhoods::from_knn(&pts, cfg),
+        _ => (Neighbourhoods::from_knn(&pts, &sweep), FrameClass::Cloud),
+    };
+    let (cfg, rounds) = match class {
+        FrameClass::Image => (image_cfg, image.bias_rounds),
+        FrameClass::Sweep | FrameClass::Cloud => (sweep, features::BIAS_ROUNDS),
     };
     let mut beams = Beams::new(&pts, [0.0; 3]);
-    let noise = NoiseProfile::estimate(&beams, &nb, cfg);
+    let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
     features::calibrate_row_bias(
         &mut beams,
         &nb,
         &noise,
-        cfg,
-        features::BIAS_ROUNDS,
+        &cfg,
+        rounds,
         features::BIAS_BOUND_M,
     );
     let r_clean = keep
@@ -215,11 +264,12 @@ pub fn prepare_scan(
         noise,
         r_clean,
         weight,
+        cfg,
     })
 }
 
 /// Simulates and prepares one source (refusing held-out scenes and seeds).
-pub fn load_source(src: &Source, cfg: &NeighbourhoodConfig) -> Result<TrainFrame> {
+pub fn load_source(src: &Source, image: &ImageWindows) -> Result<TrainFrame> {
     let sim_err = |e: replay_data_gen::Error| Error::Other(e.to_string());
     replay_data_gen::split::check_training(&src.scene, src.seed).map_err(sim_err)?;
     let (_, scan) = replay_data_gen::sim::simulate_sensor_frame(
@@ -239,7 +289,7 @@ pub fn load_source(src: &Source, cfg: &NeighbourhoodConfig) -> Result<TrainFrame
         src.frame,
         if src.knn { "/knn" } else { "" }
     );
-    prepare_scan(&scan, src.knn, cfg, label)
+    prepare_scan(&scan, src.knn, image, label)
 }
 
 /// The MLP of one step as trainable parameters (ids into `params`).
@@ -399,10 +449,9 @@ pub fn apply_step(
     s: usize,
     frames: &mut [TrainFrame],
     bound: f32,
-    cfg: &NeighbourhoodConfig,
 ) {
     for f in frames.iter_mut() {
-        let x = features::features(&f.beams, &f.nb, &f.noise, cfg);
+        let x = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
         let (y, _) = net.forward(s, &x, Precision::F32);
         for i in 0..f.r0.len() {
             let sigma = f.noise.at(f.r0[i]);
@@ -423,9 +472,8 @@ pub fn train(
     mut log: impl FnMut(serde_json::Value),
 ) -> Result<(Vec<StepReport>, BTreeMap<String, String>)> {
     let started = Instant::now();
-    let nbc = NeighbourhoodConfig::default();
     let load = |srcs: &[Source]| -> Result<Vec<TrainFrame>> {
-        srcs.iter().map(|s| load_source(s, &nbc)).collect()
+        srcs.iter().map(|s| load_source(s, &cfg.image)).collect()
     };
     let mut frames = load(&cfg.sources)?;
     let mut val = load(&cfg.validation)?;
@@ -446,7 +494,7 @@ pub fn train(
         let mut t = Vec::new();
         let mut w = Vec::new();
         for f in &frames {
-            let feats = features::features(&f.beams, &f.nb, &f.noise, &nbc);
+            let feats = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
             let n = f.r0.len();
             let take = cfg.points_per_frame.min(n);
             let mut idx: Vec<usize> = (0..n).collect();
@@ -548,8 +596,8 @@ pub fn train(
         let meta = metadata(cfg, s + 1);
         let net = net_from_params(&params, &meta)?;
         let before = (rms_error(&frames), rms_error(&val));
-        apply_step(&net, s, &mut frames, cfg.bound, &nbc);
-        apply_step(&net, s, &mut val, cfg.bound, &nbc);
+        apply_step(&net, s, &mut frames, cfg.bound);
+        apply_step(&net, s, &mut val, cfg.bound);
         let after = (rms_error(&frames), rms_error(&val));
         let rep = StepReport {
             step: s,
@@ -588,6 +636,15 @@ fn metadata(cfg: &ScanTrainConfig, steps: usize) -> BTreeMap<String, String> {
     m.insert("features".into(), N_FEATURES.to_string());
     m.insert("seed".into(), cfg.seed.to_string());
     m.insert("trainer".into(), "gpcd train scan".into());
+    let im = &cfg.image;
+    for (k, v) in IMAGE_META_KEYS.iter().zip([
+        im.half_rows as usize,
+        im.half_cols as usize,
+        im.half_cols_row as usize,
+        im.bias_rounds,
+    ]) {
+        m.insert(k.to_string(), v.to_string());
+    }
     m.insert(
         "data".into(),
         format!(

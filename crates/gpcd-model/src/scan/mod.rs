@@ -27,7 +27,7 @@ use crate::kernels::Precision;
 use crate::weights::WeightFile;
 use features::{Beams, NeighbourhoodConfig, Neighbourhoods, NoiseProfile};
 use gpcd_core::error::{Error, Result};
-use gpcd_core::geometry::{GridLayout, Point3};
+use gpcd_core::geometry::{GridLayout, GridPos, Point3};
 use gpcd_denoise::{Denoiser, FrameMode, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
 use net::ScanNet;
 use std::path::Path;
@@ -56,7 +56,122 @@ pub const PARAMS: &[&str] = &[
     "precision",
     "bias_rounds",
     "bias_bound",
+    "image_steps",
+    "image_half_rows",
+    "image_half_cols",
+    "image_half_cols_row",
+    "image_bias_rounds",
 ];
+
+/// Steps run on depth cameras' images by default (at most the model's).
+pub const IMAGE_STEPS: usize = 1;
+
+/// Per-row bias rounds on depth cameras' images by default (where the model's metadata does
+/// not say): none. A camera has no per-laser range offsets, and on validation frames (ToF,
+/// seeds 2001/2003) calibrating its image rows raised the error (models/gpcd-scan.md).
+pub const IMAGE_BIAS_ROUNDS: usize = 0;
+
+/// Rows from which a range image that is not a full 360° sweep counts as a depth camera's
+/// image ([`FrameClass::Image`]): spinning LiDARs have at most 128 rings, depth cameras
+/// 120 (ToF) to 480 (Kinect class) rows or more.
+pub const IMAGE_MIN_ROWS: u32 = 100;
+
+/// What kind of frame a run sees, chosen from its structure; each class has its own
+/// [`ClassSettings`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FrameClass {
+    /// A LiDAR sweep (rings), or any range image with fewer than [`IMAGE_MIN_ROWS`] rows
+    /// or going once round the sensor.
+    #[default]
+    Sweep,
+    /// A dense range image that is not a full sweep: a depth camera's.
+    Image,
+    /// No grid: 3-D k-NN neighbourhoods (unorganised depth clouds). Uses the sweep's
+    /// settings (`k` and the edge thresholds; no row bias without rows).
+    Cloud,
+}
+
+impl FrameClass {
+    /// The class of a range image from its cells (`pos`, one per point) and whether it
+    /// goes once round the sensor.
+    pub fn of_grid(pos: &[GridPos], full_sweep: bool) -> FrameClass {
+        let rows = pos
+            .iter()
+            .filter(|p| p.is_some())
+            .map(|p| p.row + 1)
+            .max()
+            .unwrap_or(0);
+        if !full_sweep && rows >= IMAGE_MIN_ROWS {
+            FrameClass::Image
+        } else {
+            FrameClass::Sweep
+        }
+    }
+
+    /// Lower-case name (`sweep`, `image`, `cloud`).
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameClass::Sweep => "sweep",
+            FrameClass::Image => "image",
+            FrameClass::Cloud => "cloud",
+        }
+    }
+}
+
+/// How one [`FrameClass`] is processed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClassSettings {
+    pub neighbourhood: NeighbourhoodConfig,
+    /// Learned steps to run (at most the model's).
+    pub steps: usize,
+    /// Rounds of per-row (per-laser) bias calibration; 0 = off.
+    pub bias_rounds: usize,
+}
+
+/// Metadata keys of a scan model that set the image class's windows (absent: the sweep's,
+/// as models made before per-class windows were trained) and bias rounds (absent:
+/// [`IMAGE_BIAS_ROUNDS`]).
+pub const IMAGE_META_KEYS: [&str; 4] = [
+    "image.half_rows",
+    "image.half_cols",
+    "image.half_cols_row",
+    "image.bias_rounds",
+];
+
+/// The image-class windows and bias rounds a model was trained with, from its metadata
+/// ([`IMAGE_META_KEYS`]); `sweep` where a key is absent or unreadable.
+pub fn image_settings_of(
+    meta: &std::collections::BTreeMap<String, String>,
+    sweep: &NeighbourhoodConfig,
+) -> (NeighbourhoodConfig, usize) {
+    let get = |k: &str, d: u32| meta.get(k).and_then(|v| v.parse().ok()).unwrap_or(d);
+    let cfg = NeighbourhoodConfig {
+        half_rows: get(IMAGE_META_KEYS[0], sweep.half_rows),
+        half_cols: get(IMAGE_META_KEYS[1], sweep.half_cols),
+        half_cols_row: get(IMAGE_META_KEYS[2], sweep.half_cols_row),
+        ..*sweep
+    };
+    let rounds = get(IMAGE_META_KEYS[3], IMAGE_BIAS_ROUNDS as u32) as usize;
+    (cfg, rounds)
+}
+
+/// Range-image neighbourhoods of a grid and its class: `image` settings for a depth
+/// camera's image, `sweep` otherwise ([`FrameClass::of_grid`]). `full_sweep`: the columns
+/// go once round the sensor (windows continue across the seam where `wrap` allows).
+pub fn grid_neighbourhoods(
+    pos: &[GridPos],
+    full_sweep: bool,
+    sweep: &NeighbourhoodConfig,
+    image: &NeighbourhoodConfig,
+) -> (Neighbourhoods, FrameClass) {
+    let class = FrameClass::of_grid(pos, full_sweep);
+    let cfg = if class == FrameClass::Image {
+        image
+    } else {
+        sweep
+    };
+    (Neighbourhoods::from_grid(pos, full_sweep, cfg), class)
+}
 
 /// The scan denoiser.
 #[derive(Clone, Debug)]
@@ -76,6 +191,9 @@ pub struct ScanDenoiser {
     pub precision: Precision,
     /// Rounds of per-row (per-laser) bias calibration; 0 = off.
     pub bias_rounds: usize,
+    /// Settings for depth cameras' images ([`FrameClass::Image`]); `steps`,
+    /// `neighbourhood` and `bias_rounds` above serve sweeps and k-NN clouds.
+    pub image: ClassSettings,
     /// Largest per-row bias correction, cloud units (metres).
     pub bias_bound: f32,
     /// Where the weights came from.
@@ -88,6 +206,10 @@ pub struct ScanReport {
     pub steps: u32,
     /// Range-image neighbourhoods (true) or k-NN (false).
     pub grid: bool,
+    /// The class the frame was run as.
+    pub class: FrameClass,
+    /// Steps the class planned (before any deadline cut).
+    pub planned: u32,
     pub noise: Option<NoiseProfile>,
 }
 
@@ -163,6 +285,28 @@ impl ScanDenoiser {
             p => return Err(Error::invalid("precision", format!("{p:?}: f32 or bf16"))),
         };
         let bias_rounds = spec.param("bias_rounds", features::BIAS_ROUNDS)?.min(10);
+        // Depth cameras' images: the windows the model was trained with for them (its
+        // metadata), then any `image_*` parameter.
+        let (image_nb, image_rounds) = image_settings_of(&net.metadata, &neighbourhood);
+        let image_steps: usize = spec.param("image_steps", IMAGE_STEPS.min(net.steps.len()))?;
+        if image_steps == 0 || image_steps > net.steps.len() {
+            return Err(Error::invalid(
+                "image_steps",
+                format!("{image_steps}: this model has 1..={} steps", net.steps.len()),
+            ));
+        }
+        let image = ClassSettings {
+            neighbourhood: NeighbourhoodConfig {
+                half_rows: spec.param("image_half_rows", image_nb.half_rows)?.min(3),
+                half_cols: spec.param("image_half_cols", image_nb.half_cols)?.min(8),
+                half_cols_row: spec
+                    .param("image_half_cols_row", image_nb.half_cols_row)?
+                    .min(16),
+                ..image_nb
+            },
+            steps: image_steps,
+            bias_rounds: spec.param("image_bias_rounds", image_rounds)?.min(10),
+        };
         let bias_bound = spec.param("bias_bound", features::BIAS_BOUND_M)?;
         if !(bias_bound.is_finite() && bias_bound >= 0.0) {
             return Err(Error::invalid(
@@ -173,6 +317,7 @@ impl ScanDenoiser {
         Ok(ScanDenoiser {
             net: Arc::new(net),
             bias_rounds,
+            image,
             bias_bound,
             steps,
             sigma,
@@ -185,22 +330,30 @@ impl ScanDenoiser {
         })
     }
 
-    /// Neighbourhoods of a frame: the given grid, else estimated rings, else k-NN.
+    /// The sweep (and k-NN cloud) class's settings.
+    pub fn sweep_settings(&self) -> ClassSettings {
+        ClassSettings {
+            neighbourhood: self.neighbourhood,
+            steps: self.steps,
+            bias_rounds: self.bias_rounds,
+        }
+    }
+
+    /// Neighbourhoods of a frame and its class: the given grid, else estimated rings, else
+    /// k-NN.
     pub fn neighbourhoods(
         &self,
         points: &[Point3],
-        grid: Option<&[gpcd_core::geometry::GridPos]>,
-    ) -> Neighbourhoods {
+        grid: Option<&[GridPos]>,
+    ) -> (Neighbourhoods, FrameClass) {
+        let (sweep, image) = (&self.neighbourhood, &self.image.neighbourhood);
         if let Some(g) = grid.filter(|g| g.len() == points.len() && g.iter().any(|p| p.is_some())) {
-            let wrap =
-                self.neighbourhood.wrap && features::sweeps_full_circle(points, g, self.origin);
-            return Neighbourhoods::from_grid(g, wrap, &self.neighbourhood);
+            let full = features::sweeps_full_circle(points, g, self.origin);
+            return grid_neighbourhoods(g, full, sweep, image);
         }
         match GridLayout::estimate(points, self.origin) {
-            Some(layout) => {
-                Neighbourhoods::from_grid(&layout.pos, layout.wrap_cols, &self.neighbourhood)
-            }
-            None => Neighbourhoods::from_knn(points, &self.neighbourhood),
+            Some(layout) => grid_neighbourhoods(&layout.pos, layout.wrap_cols, sweep, image),
+            None => (Neighbourhoods::from_knn(points, sweep), FrameClass::Cloud),
         }
     }
 
@@ -208,37 +361,46 @@ impl ScanDenoiser {
     pub fn denoise_frame(
         &self,
         points: &mut [Point3],
-        grid: Option<&[gpcd_core::geometry::GridPos]>,
+        grid: Option<&[GridPos]>,
         control: &StepControl,
     ) -> Result<ScanReport> {
         let n = points.len();
-        let mut report = ScanReport::default();
+        let mut report = ScanReport {
+            planned: control.planned(self.steps as u32),
+            ..ScanReport::default()
+        };
         if n == 0 {
             return Ok(report);
         }
-        let nb = {
+        let (nb, class) = {
             let _s = tracing::debug_span!("scan_neighbourhoods", n).entered();
             self.neighbourhoods(points, grid)
         };
+        let set = match class {
+            FrameClass::Image => self.image,
+            FrameClass::Sweep | FrameClass::Cloud => self.sweep_settings(),
+        };
+        let cfg = &set.neighbourhood;
         report.grid = nb.grid;
+        report.class = class;
         let mut beams = Beams::new(points, self.origin);
         let noise = match self.sigma {
             Some(s) => NoiseProfile::constant(s),
             None => {
                 let _s = tracing::debug_span!("scan_noise").entered();
-                NoiseProfile::estimate(&beams, &nb, &self.neighbourhood)
+                NoiseProfile::estimate(&beams, &nb, cfg)
             }
         };
         tracing::debug!(knots = ?noise.knots, grid = nb.grid, "scan noise profile");
         let r_in = beams.ranges.clone();
-        if self.bias_rounds > 0 {
+        if set.bias_rounds > 0 {
             let _s = tracing::debug_span!("scan_bias").entered();
             let shift = features::calibrate_row_bias(
                 &mut beams,
                 &nb,
                 &noise,
-                &self.neighbourhood,
-                self.bias_rounds,
+                cfg,
+                set.bias_rounds,
                 self.bias_bound,
             );
             tracing::debug!(?shift, "per-row bias");
@@ -251,13 +413,14 @@ impl ScanDenoiser {
                 self.max_move.map_or(b, |m| b.min(m))
             })
             .collect();
-        let planned = control.planned(self.steps as u32);
+        let planned = control.planned(set.steps as u32);
+        report.planned = planned;
         let mut done = 0u32;
         while done < planned && control.may_start(done) {
             let _s = tracing::debug_span!("scan_step", step = done).entered();
             let f = {
                 let _s = tracing::debug_span!("scan_features").entered();
-                features::features(&beams, &nb, &noise, &self.neighbourhood)
+                features::features(&beams, &nb, &noise, cfg)
             };
             let y = {
                 let _s = tracing::debug_span!("scan_mlp").entered();
@@ -315,7 +478,7 @@ impl Denoiser for ScanDenoiser {
         let rep = self.denoise_frame(&mut patch.points[..n], grid, control)?;
         Ok(PatchReport {
             steps_done: rep.steps,
-            steps_planned: control.planned(self.steps as u32),
+            steps_planned: rep.planned,
         })
     }
 }
