@@ -96,6 +96,47 @@ fn the_scan_model_beats_bilateral_on_a_held_out_frame() {
 }
 
 #[test]
+fn depth_cameras_run_as_images_without_the_row_bias_and_sweeps_as_sweeps() {
+    use gpcd::model::scan::FrameClass;
+    // Held-out seed 11: a ToF image of the objects scene and a VLP-16 sweep.
+    let run = |scene: &str, sensor: &str, params: &[(&str, &str)]| {
+        let case = gpcd::bench::scan::ScanCase {
+            scene: scene.into(),
+            sensor: sensor.into(),
+            sigma_m: 0.01,
+            seed: 11,
+            frame: 0,
+        };
+        let f = gpcd::bench::scan::simulate_case(&case).unwrap();
+        let grid = f.grid.as_ref().unwrap();
+        let keep: Vec<usize> = (0..f.scan.len())
+            .filter(|&i| f.scan.noisy[i][0].is_finite() && f.scan.clean[i][0].is_finite())
+            .collect();
+        let mut pts: Vec<Point3> = keep.iter().map(|&i| f.scan.noisy[i]).collect();
+        let pos: Vec<_> = keep.iter().map(|&i| grid.pos[i]).collect();
+        let m = scan_method(params);
+        let rep = m
+            .denoise_frame(&mut pts, Some(&pos), &StepControl::UNLIMITED)
+            .unwrap();
+        let ss: f64 = keep
+            .iter()
+            .zip(&pts)
+            .map(|(&i, p)| (range(*p) - range(f.scan.clean[i])).powi(2))
+            .sum();
+        (rep, (ss / keep.len() as f64).sqrt())
+    };
+    let (sweep, _) = run("street", "vlp16", &[]);
+    assert_eq!(sweep.class, FrameClass::Sweep);
+    let (image, plain) = run("objects", "tof", &[]);
+    assert_eq!(image.class, FrameClass::Image);
+    assert_eq!(image.steps as usize, gpcd::model::scan::IMAGE_STEPS);
+    // Calibrating a camera's rows as if they were lasers adds error (no per-row offsets).
+    let (_, rowed) = run("objects", "tof", &[("image_bias_rounds", "3")]);
+    println!("ToF RMS range error: default {plain:.5} m, with the row bias {rowed:.5} m");
+    assert!(plain < 0.95 * rowed, "no row bias {plain} vs row bias {rowed}");
+}
+
+#[test]
 fn a_step_keeps_its_step() {
     // Two surfaces 3 m apart in range, meeting at azimuth 0 and ±π: no output point may end
     // up between them (averaging across the edge would pull edge points by metres).

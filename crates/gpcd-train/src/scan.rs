@@ -20,7 +20,7 @@ use gpcd_model::scan::features::{
     self, Beams, N_FEATURES, NeighbourhoodConfig, Neighbourhoods, NoiseProfile,
 };
 use gpcd_model::scan::net::{FORMAT, ScanNet};
-use gpcd_model::scan::{FrameClass, IMAGE_META_KEYS, grid_neighbourhoods};
+use gpcd_model::scan::{BIAS_CROSS_META_KEY, FrameClass, IMAGE_META_KEYS, grid_neighbourhoods};
 use gpcd_model::weights::WeightFile;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -73,6 +73,9 @@ pub struct ScanTrainConfig {
     /// Windows and bias rounds of depth cameras' images (`FrameClass::Image`; recorded in
     /// the model's metadata so inference uses the same).
     pub image: ImageWindows,
+    /// Sweeps' per-row bias calibration: the range fraction of its loose plane fit
+    /// (`NeighbourhoodConfig::bias_cross_fraction`; recorded in the model's metadata).
+    pub bias_cross_fraction: f32,
     /// Frames of the training set.
     pub sources: Vec<Source>,
     /// Frames used to report validation error (training split, never trained on).
@@ -103,13 +106,13 @@ impl Default for ImageWindows {
 }
 
 impl ImageWindows {
-    /// The image class's neighbourhood settings (the sweep's otherwise).
-    pub fn config(&self) -> NeighbourhoodConfig {
+    /// The image class's neighbourhood settings (`sweep`'s otherwise).
+    pub fn config(&self, sweep: &NeighbourhoodConfig) -> NeighbourhoodConfig {
         NeighbourhoodConfig {
             half_rows: self.half_rows,
             half_cols: self.half_cols,
             half_cols_row: self.half_cols_row,
-            ..NeighbourhoodConfig::default()
+            ..*sweep
         }
     }
 }
@@ -180,6 +183,7 @@ impl Default for ScanTrainConfig {
             bound: 3.0,
             huber: 1.0,
             image: ImageWindows::default(),
+            bias_cross_fraction: features::CROSS_EDGE_FRACTION,
             sources,
             validation,
         }
@@ -207,11 +211,12 @@ pub struct TrainFrame {
 pub fn prepare_scan(
     scan: &replay_data_gen::Scan,
     knn: bool,
+    sweep: &NeighbourhoodConfig,
     image: &ImageWindows,
     label: String,
 ) -> Result<TrainFrame> {
-    let sweep = NeighbourhoodConfig::default();
-    let image_cfg = image.config();
+    let sweep = *sweep;
+    let image_cfg = image.config(&sweep);
     let layout = scan.grid();
     let keep: Vec<u32> = (0..scan.len() as u32)
         .filter(|&i| scan.noisy[i as usize].iter().all(|c| c.is_finite()))
@@ -269,7 +274,11 @@ pub fn prepare_scan(
 }
 
 /// Simulates and prepares one source (refusing held-out scenes and seeds).
-pub fn load_source(src: &Source, image: &ImageWindows) -> Result<TrainFrame> {
+pub fn load_source(
+    src: &Source,
+    sweep: &NeighbourhoodConfig,
+    image: &ImageWindows,
+) -> Result<TrainFrame> {
     let sim_err = |e: replay_data_gen::Error| Error::Other(e.to_string());
     replay_data_gen::split::check_training(&src.scene, src.seed).map_err(sim_err)?;
     let (_, scan) = replay_data_gen::sim::simulate_sensor_frame(
@@ -289,7 +298,7 @@ pub fn load_source(src: &Source, image: &ImageWindows) -> Result<TrainFrame> {
         src.frame,
         if src.knn { "/knn" } else { "" }
     );
-    prepare_scan(&scan, src.knn, image, label)
+    prepare_scan(&scan, src.knn, sweep, image, label)
 }
 
 /// The MLP of one step as trainable parameters (ids into `params`).
@@ -472,8 +481,14 @@ pub fn train(
     mut log: impl FnMut(serde_json::Value),
 ) -> Result<(Vec<StepReport>, BTreeMap<String, String>)> {
     let started = Instant::now();
+    let sweep = NeighbourhoodConfig {
+        bias_cross_fraction: cfg.bias_cross_fraction,
+        ..NeighbourhoodConfig::default()
+    };
     let load = |srcs: &[Source]| -> Result<Vec<TrainFrame>> {
-        srcs.iter().map(|s| load_source(s, &cfg.image)).collect()
+        srcs.iter()
+            .map(|s| load_source(s, &sweep, &cfg.image))
+            .collect()
     };
     let mut frames = load(&cfg.sources)?;
     let mut val = load(&cfg.validation)?;
@@ -645,6 +660,10 @@ fn metadata(cfg: &ScanTrainConfig, steps: usize) -> BTreeMap<String, String> {
     ]) {
         m.insert(k.to_string(), v.to_string());
     }
+    m.insert(
+        BIAS_CROSS_META_KEY.into(),
+        cfg.bias_cross_fraction.to_string(),
+    );
     m.insert(
         "data".into(),
         format!(

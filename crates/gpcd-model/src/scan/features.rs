@@ -79,6 +79,9 @@ pub struct NeighbourhoodConfig {
     /// Range-image windows continue across the seam of a full 360° sweep (`false`: they
     /// stop at the first and last columns, as when the shipped model was trained).
     pub wrap: bool,
+    /// Per-row bias calibration: other-row neighbours within this fraction of a point's
+    /// range enter its first (loose) plane fit ([`calibrate_row_bias`]).
+    pub bias_cross_fraction: f32,
 }
 
 impl Default for NeighbourhoodConfig {
@@ -91,6 +94,7 @@ impl Default for NeighbourhoodConfig {
             edge_sigmas: 6.0,
             edge_fraction: 0.02,
             wrap: true,
+            bias_cross_fraction: CROSS_EDGE_FRACTION,
         }
     }
 }
@@ -740,7 +744,8 @@ pub fn calibrate_row_bias(
                 let r = beams.ranges[i];
                 let sigma = noise.at(r);
                 let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-                robust_cross_fit(beams, nb, i, r, tight).map(|a| a - r)
+                let loose = tight.max(cfg.bias_cross_fraction * r);
+                robust_cross_fit(beams, nb, i, r, tight, loose).map(|a| a - r)
             })
             .collect();
         let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
@@ -801,13 +806,14 @@ fn sampled(i: usize, stride: usize) -> bool {
     stride <= 1 || ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) % stride as u64 == 0
 }
 
-/// Range-jump allowance between rows for the bias fit: adjacent rings on the ground at
-/// low elevation differ in range by several percent without any depth edge.
-const CROSS_EDGE_FRACTION: f32 = 0.05;
+/// Range-jump allowance between rows for the bias fit (default of
+/// [`NeighbourhoodConfig::bias_cross_fraction`]): adjacent rings on the ground at low
+/// elevation differ in range by several percent without any depth edge.
+pub const CROSS_EDGE_FRACTION: f32 = 0.05;
 
 /// The range at which beam `i` meets the plane of its other-row neighbours, fitted twice:
-/// over every other-row neighbour within 15 % of `r`, then over those within `tight` of that
-/// plane. `None` unless the inliers include rows both above and below (a one-sided fit
+/// over every other-row neighbour within `loose` of `r`, then over those within `tight` of
+/// that plane. `None` unless the inliers include rows both above and below (a one-sided fit
 /// extrapolates; the first and last rows, which only have one side, anchor the otherwise
 /// free offset) and number at least 4.
 fn robust_cross_fit(
@@ -816,10 +822,10 @@ fn robust_cross_fit(
     i: usize,
     r: f32,
     tight: f32,
+    loose: f32,
 ) -> Option<f32> {
     let u = beams.dirs[i];
     let axes = transverse_axes(u);
-    let loose = tight.max(CROSS_EDGE_FRACTION * r);
     let mut pts = [(0f32, 0f32, 0f32, 0i8); MAX_NEIGHBOURS];
     let mut n = 0;
     let mut first = PlaneSums::default();

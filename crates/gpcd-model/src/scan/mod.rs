@@ -61,10 +61,11 @@ pub const PARAMS: &[&str] = &[
     "image_half_cols",
     "image_half_cols_row",
     "image_bias_rounds",
+    "bias_cross_fraction",
 ];
 
 /// Steps run on depth cameras' images by default (at most the model's).
-pub const IMAGE_STEPS: usize = 1;
+pub const IMAGE_STEPS: usize = 2;
 
 /// Per-row bias rounds on depth cameras' images by default (where the model's metadata does
 /// not say): none. A camera has no per-laser range offsets, and on validation frames (ToF,
@@ -72,9 +73,9 @@ pub const IMAGE_STEPS: usize = 1;
 pub const IMAGE_BIAS_ROUNDS: usize = 0;
 
 /// Rows from which a range image that is not a full 360° sweep counts as a depth camera's
-/// image ([`FrameClass::Image`]): spinning LiDARs have at most 128 rings, depth cameras
-/// 120 (ToF) to 480 (Kinect class) rows or more.
-pub const IMAGE_MIN_ROWS: u32 = 100;
+/// image ([`FrameClass::Image`]): more than any LiDAR has lasers (128); depth cameras have
+/// 144 (SR4000-class ToF) to 480 (Kinect class) rows or more.
+pub const IMAGE_MIN_ROWS: u32 = 129;
 
 /// What kind of frame a run sees, chosen from its structure; each class has its own
 /// [`ClassSettings`].
@@ -137,6 +138,10 @@ pub const IMAGE_META_KEYS: [&str; 4] = [
     "image.half_cols_row",
     "image.bias_rounds",
 ];
+
+/// Metadata key of a scan model that records the sweeps' bias-fit range fraction it was
+/// trained with ([`NeighbourhoodConfig::bias_cross_fraction`]; absent: the default).
+pub const BIAS_CROSS_META_KEY: &str = "bias_cross_fraction";
 
 /// The image-class windows and bias rounds a model was trained with, from its metadata
 /// ([`IMAGE_META_KEYS`]); `sweep` where a key is absent or unreadable.
@@ -278,6 +283,16 @@ impl ScanDenoiser {
                 spec.param("edge_fraction", d.edge_fraction)?,
             )?,
             wrap: spec.param("wrap", d.wrap)?,
+            bias_cross_fraction: positive(
+                "bias_cross_fraction",
+                spec.param(
+                    "bias_cross_fraction",
+                    net.metadata
+                        .get(BIAS_CROSS_META_KEY)
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(d.bias_cross_fraction),
+                )?,
+            )?,
         };
         let precision = match spec.param("precision", "f32".to_string())?.as_str() {
             "f32" => Precision::F32,
@@ -480,5 +495,52 @@ impl Denoiser for ScanDenoiser {
             steps_done: rep.steps,
             steps_planned: rep.planned,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cells(rows: u32, cols: u32) -> Vec<GridPos> {
+        (0..rows)
+            .flat_map(|row| (0..cols).map(move |col| GridPos { row, col }))
+            .collect()
+    }
+
+    #[test]
+    fn frame_classes_follow_the_grid() {
+        // A 64-laser sweep, a 128-row LiDAR sector, a ToF and a Kinect-class image.
+        assert_eq!(FrameClass::of_grid(&cells(64, 900), true), FrameClass::Sweep);
+        assert_eq!(FrameClass::of_grid(&cells(128, 300), false), FrameClass::Sweep);
+        assert_eq!(FrameClass::of_grid(&cells(144, 176), false), FrameClass::Image);
+        assert_eq!(FrameClass::of_grid(&cells(480, 640), false), FrameClass::Image);
+        // Rows enough, but once round the sensor: a sweep.
+        assert_eq!(FrameClass::of_grid(&cells(200, 900), true), FrameClass::Sweep);
+        // Empty cells do not count as rows.
+        let mut pos = cells(144, 4);
+        for p in &mut pos[4 * 100..] {
+            *p = GridPos::NONE;
+        }
+        assert_eq!(FrameClass::of_grid(&pos, false), FrameClass::Sweep);
+    }
+
+    #[test]
+    fn image_settings_come_from_the_metadata_else_the_sweeps() {
+        let sweep = NeighbourhoodConfig::default();
+        let none = std::collections::BTreeMap::new();
+        let (cfg, rounds) = image_settings_of(&none, &sweep);
+        assert_eq!((cfg, rounds), (sweep, IMAGE_BIAS_ROUNDS));
+        let meta: std::collections::BTreeMap<String, String> = IMAGE_META_KEYS
+            .iter()
+            .zip(["2", "4", "9", "1"])
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        let (cfg, rounds) = image_settings_of(&meta, &sweep);
+        assert_eq!(
+            (cfg.half_rows, cfg.half_cols, cfg.half_cols_row, rounds),
+            (2, 4, 9, 1)
+        );
+        assert_eq!(cfg.edge_sigmas, sweep.edge_sigmas);
     }
 }
