@@ -698,3 +698,58 @@ fn net_from_params(params: &ParamSet, meta: &BTreeMap<String, String>) -> Result
     let bytes = params.to_bytes(&[], meta)?;
     ScanNet::load(WeightFile::from_bytes(Path::new("(training)"), &bytes)?)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_get_their_class_windows_and_the_model_records_them() {
+        let image = ImageWindows {
+            half_rows: 2,
+            half_cols: 4,
+            half_cols_row: 6,
+            bias_rounds: 0,
+        };
+        let sweep = NeighbourhoodConfig::default();
+        let src = |scene: &str, sensor: &str, knn| Source {
+            scene: scene.into(),
+            sensor: sensor.into(),
+            sigma_m: 0.01,
+            seed: 1003,
+            frame: 0,
+            knn,
+        };
+        let tof = load_source(&src("objects", "tof", false), &sweep, &image).unwrap();
+        assert_eq!(tof.cfg, image.config(&sweep));
+        // No row bias on a camera image: the calibrated ranges are the measured ones.
+        let (_, scan) =
+            replay_data_gen::sim::simulate_sensor_frame("objects", "tof", 0.01, 1003, 0).unwrap();
+        let finite: Vec<Point3> = scan
+            .noisy
+            .iter()
+            .copied()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .collect();
+        assert_eq!(tof.r0, Beams::new(&finite, [0.0; 3]).ranges);
+        let knn = load_source(&src("objects", "tof", true), &sweep, &image).unwrap();
+        assert!(!knn.nb.grid);
+        assert_eq!(knn.cfg, sweep);
+        let lidar = load_source(&src("street", "vlp16", false), &sweep, &image).unwrap();
+        assert!(lidar.nb.grid);
+        assert_eq!(lidar.cfg, sweep);
+        let cfg = ScanTrainConfig {
+            image,
+            ..ScanTrainConfig::default()
+        };
+        let meta = metadata(&cfg, 1);
+        let (got, rounds) = gpcd_model::scan::image_settings_of(&meta, &sweep);
+        assert_eq!((got, rounds), (image.config(&sweep), 0));
+        // Held-out seeds are refused.
+        let held_out = Source {
+            seed: 3,
+            ..src("objects", "tof", false)
+        };
+        assert!(load_source(&held_out, &sweep, &image).is_err());
+    }
+}
