@@ -133,7 +133,10 @@ fn depth_cameras_run_as_images_without_the_row_bias_and_sweeps_as_sweeps() {
     // Calibrating a camera's rows as if they were lasers adds error (no per-row offsets).
     let (_, rowed) = run("objects", "tof", &[("image_bias_rounds", "3")]);
     println!("ToF RMS range error: default {plain:.5} m, with the row bias {rowed:.5} m");
-    assert!(plain < 0.95 * rowed, "no row bias {plain} vs row bias {rowed}");
+    assert!(
+        plain < 0.95 * rowed,
+        "no row bias {plain} vs row bias {rowed}"
+    );
 }
 
 #[test]

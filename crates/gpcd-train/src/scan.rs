@@ -453,12 +453,7 @@ pub fn rms_error(frames: &[TrainFrame]) -> f64 {
 }
 
 /// Applies step `s` of `net` to every frame (as inference does, with the same clamps).
-pub fn apply_step(
-    net: &ScanNet,
-    s: usize,
-    frames: &mut [TrainFrame],
-    bound: f32,
-) {
+pub fn apply_step(net: &ScanNet, s: usize, frames: &mut [TrainFrame], bound: f32) {
     for f in frames.iter_mut() {
         let x = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
         let (y, _) = net.forward(s, &x, Precision::F32);

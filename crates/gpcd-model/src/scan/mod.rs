@@ -307,7 +307,10 @@ impl ScanDenoiser {
         if image_steps == 0 || image_steps > net.steps.len() {
             return Err(Error::invalid(
                 "image_steps",
-                format!("{image_steps}: this model has 1..={} steps", net.steps.len()),
+                format!(
+                    "{image_steps}: this model has 1..={} steps",
+                    net.steps.len()
+                ),
             ));
         }
         let image = ClassSettings {
@@ -511,12 +514,27 @@ mod tests {
     #[test]
     fn frame_classes_follow_the_grid() {
         // A 64-laser sweep, a 128-row LiDAR sector, a ToF and a Kinect-class image.
-        assert_eq!(FrameClass::of_grid(&cells(64, 900), true), FrameClass::Sweep);
-        assert_eq!(FrameClass::of_grid(&cells(128, 300), false), FrameClass::Sweep);
-        assert_eq!(FrameClass::of_grid(&cells(144, 176), false), FrameClass::Image);
-        assert_eq!(FrameClass::of_grid(&cells(480, 640), false), FrameClass::Image);
+        assert_eq!(
+            FrameClass::of_grid(&cells(64, 900), true),
+            FrameClass::Sweep
+        );
+        assert_eq!(
+            FrameClass::of_grid(&cells(128, 300), false),
+            FrameClass::Sweep
+        );
+        assert_eq!(
+            FrameClass::of_grid(&cells(144, 176), false),
+            FrameClass::Image
+        );
+        assert_eq!(
+            FrameClass::of_grid(&cells(480, 640), false),
+            FrameClass::Image
+        );
         // Rows enough, but once round the sensor: a sweep.
-        assert_eq!(FrameClass::of_grid(&cells(200, 900), true), FrameClass::Sweep);
+        assert_eq!(
+            FrameClass::of_grid(&cells(200, 900), true),
+            FrameClass::Sweep
+        );
         // Empty cells do not count as rows.
         let mut pos = cells(144, 4);
         for p in &mut pos[4 * 100..] {
