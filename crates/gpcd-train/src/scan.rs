@@ -68,7 +68,8 @@ pub struct ScanTrainConfig {
     pub target_clip: f32,
     /// Update bound at inference (σ units): training applies the same clamp between steps.
     pub bound: f32,
-    /// Huber δ (σ units).
+    /// Huber δ (σ units). 0.25 (nearly L1: the conditional median) gave lower validation
+    /// error than 0.5, 1 and 3 (and than 0.1 on ToF) in models/gpcd-scan.md's search.
     pub huber: f32,
     /// Windows and bias rounds of depth cameras' images (`FrameClass::Image`; recorded in
     /// the model's metadata so inference uses the same).
@@ -181,7 +182,7 @@ impl Default for ScanTrainConfig {
             points_per_frame: 12_000,
             target_clip: 4.0,
             bound: 3.0,
-            huber: 1.0,
+            huber: 0.25,
             image: ImageWindows::default(),
             bias_cross_fraction: features::CROSS_EDGE_FRACTION,
             sources,
