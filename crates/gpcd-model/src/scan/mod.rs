@@ -513,28 +513,22 @@ mod tests {
 
     #[test]
     fn frame_classes_follow_the_grid() {
-        // A 64-laser sweep, a 128-row LiDAR sector, a ToF and a Kinect-class image.
-        assert_eq!(
-            FrameClass::of_grid(&cells(64, 900), true),
-            FrameClass::Sweep
-        );
-        assert_eq!(
-            FrameClass::of_grid(&cells(128, 300), false),
-            FrameClass::Sweep
-        );
-        assert_eq!(
-            FrameClass::of_grid(&cells(144, 176), false),
-            FrameClass::Image
-        );
-        assert_eq!(
-            FrameClass::of_grid(&cells(480, 640), false),
-            FrameClass::Image
-        );
-        // Rows enough, but once round the sensor: a sweep.
-        assert_eq!(
-            FrameClass::of_grid(&cells(200, 900), true),
-            FrameClass::Sweep
-        );
+        // (rows, cols, full sweep, class): a 64-laser sweep, a 128-row LiDAR sector, a ToF
+        // and a Kinect-class image, and many rows but once round the sensor.
+        let cases = [
+            (64, 900, true, FrameClass::Sweep),
+            (128, 300, false, FrameClass::Sweep),
+            (144, 176, false, FrameClass::Image),
+            (480, 640, false, FrameClass::Image),
+            (200, 900, true, FrameClass::Sweep),
+        ];
+        for (rows, cols, full, want) in cases {
+            assert_eq!(
+                FrameClass::of_grid(&cells(rows, cols), full),
+                want,
+                "{rows}×{cols}"
+            );
+        }
         // Empty cells do not count as rows.
         let mut pos = cells(144, 4);
         for p in &mut pos[4 * 100..] {
