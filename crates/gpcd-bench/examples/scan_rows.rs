@@ -4,7 +4,9 @@
 //! (e.g. `street:vlp16 0.03 2001,2003 gpcd-scan`; use training-split seeds ≥ 2000 for
 //! tuning). Prints, per method, the RMS range error to the same beam's true point, the RMS
 //! of the per-row mean errors (what a per-laser bias leaves), the RMS after removing each
-//! row's mean, and the share of the squared error from points off by more than 3 σ.
+//! row's mean, the share of the squared error from points off by more than 3 σ, and the RMS
+//! range error of the mixed pixels alone (returns averaged across a depth edge; sensors with
+//! `mixed_pixels`, e.g. `hdl64-extras`) with their count.
 use gpcd_bench::scan::{ScanCase, simulate_case};
 use gpcd_denoise::engine::{Engine, EngineConfig};
 
@@ -23,12 +25,15 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .split(',')
         .map(str::parse)
         .collect::<Result<_, _>>()?;
-    println!("| method | RMS range err mm | row-mean RMS mm | within-row RMS mm | share > 3σ |");
-    println!("|---|---:|---:|---:|---:|");
+    println!(
+        "| method | RMS range err mm | row-mean RMS mm | within-row RMS mm | share > 3σ | mixed pixels: RMS mm (count) |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|");
     let mut methods = vec!["noisy".to_string()];
     methods.extend(args[3..].iter().cloned());
     for m in &methods {
         let (mut ss, mut n, mut between, mut within, mut tail) = (0.0, 0usize, 0.0, 0.0, 0.0);
+        let (mut mixed_ss, mut mixed_n) = (0.0, 0usize);
         for &seed in &seeds {
             let case = ScanCase {
                 scene: scene.into(),
@@ -69,6 +74,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 if e.abs() > 3.0 * sigma {
                     tail += e * e;
                 }
+                if f.scan.return_type[i] == replay_data_gen::sim::RETURN_MIXED {
+                    mixed_ss += e * e;
+                    mixed_n += 1;
+                }
             }
             if std::env::var_os("SCAN_ROWS_VERBOSE").is_some() {
                 let line: Vec<String> = per_row
@@ -87,11 +96,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let r = |v: f64| 1e3 * (v / n.max(1) as f64).sqrt();
         println!(
-            "| {m} | {:.2} | {:.2} | {:.2} | {:.3} |",
+            "| {m} | {:.2} | {:.2} | {:.2} | {:.3} | {:.1} ({mixed_n}) |",
             r(ss),
             r(between),
             r(within),
-            tail / ss.max(1e-30)
+            tail / ss.max(1e-30),
+            1e3 * (mixed_ss / mixed_n.max(1) as f64).sqrt(),
         );
     }
     Ok(())
