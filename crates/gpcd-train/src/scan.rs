@@ -20,6 +20,7 @@ use gpcd_model::scan::features::{
     self, Beams, N_FEATURES, NeighbourhoodConfig, Neighbourhoods, NoiseProfile,
 };
 use gpcd_model::scan::net::{FORMAT, ScanNet};
+use gpcd_model::scan::{BIAS_CROSS_META_KEY, FrameClass, IMAGE_META_KEYS, grid_neighbourhoods};
 use gpcd_model::weights::WeightFile;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -67,12 +68,54 @@ pub struct ScanTrainConfig {
     pub target_clip: f32,
     /// Update bound at inference (σ units): training applies the same clamp between steps.
     pub bound: f32,
-    /// Huber δ (σ units).
+    /// Huber δ (σ units). 0.25 (nearly L1: the conditional median) gave lower validation
+    /// error than 0.5, 1 and 3 (and than 0.1 on ToF) in models/gpcd-scan.md's search.
     pub huber: f32,
+    /// Windows and bias rounds of depth cameras' images (`FrameClass::Image`; recorded in
+    /// the model's metadata so inference uses the same).
+    pub image: ImageWindows,
+    /// Sweeps' per-row bias calibration: the range fraction of its loose plane fit
+    /// (`NeighbourhoodConfig::bias_cross_fraction`; recorded in the model's metadata).
+    pub bias_cross_fraction: f32,
     /// Frames of the training set.
     pub sources: Vec<Source>,
     /// Frames used to report validation error (training split, never trained on).
     pub validation: Vec<Source>,
+}
+
+/// Range-image windows of the image class (see `NeighbourhoodConfig`).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct ImageWindows {
+    pub half_rows: u32,
+    pub half_cols: u32,
+    pub half_cols_row: u32,
+    /// Rounds of per-row bias calibration (0 = off).
+    pub bias_rounds: usize,
+}
+
+impl Default for ImageWindows {
+    fn default() -> Self {
+        let d = NeighbourhoodConfig::default();
+        ImageWindows {
+            half_rows: d.half_rows,
+            half_cols: d.half_cols,
+            half_cols_row: d.half_cols_row,
+            bias_rounds: gpcd_model::scan::IMAGE_BIAS_ROUNDS,
+        }
+    }
+}
+
+impl ImageWindows {
+    /// The image class's neighbourhood settings (`sweep`'s otherwise).
+    pub fn config(&self, sweep: &NeighbourhoodConfig) -> NeighbourhoodConfig {
+        NeighbourhoodConfig {
+            half_rows: self.half_rows,
+            half_cols: self.half_cols,
+            half_cols_row: self.half_cols_row,
+            ..*sweep
+        }
+    }
 }
 
 fn lidar_sources(seeds: &[u64], sensors: &[&str], sigmas: &[f64]) -> Vec<Source> {
@@ -139,7 +182,9 @@ impl Default for ScanTrainConfig {
             points_per_frame: 12_000,
             target_clip: 4.0,
             bound: 3.0,
-            huber: 1.0,
+            huber: 0.25,
+            image: ImageWindows::default(),
+            bias_cross_fraction: features::CROSS_EDGE_FRACTION,
             sources,
             validation,
         }
@@ -158,35 +203,45 @@ pub struct TrainFrame {
     pub r_clean: Vec<f32>,
     /// Sample weight (0 for mirror ghosts).
     pub weight: Vec<f32>,
+    /// The neighbourhood settings of the frame's class (as inference chooses them).
+    pub cfg: NeighbourhoodConfig,
 }
 
-/// The finite points of a scan with their grid cells, true ranges and weights.
+/// The finite points of a scan with their grid cells, true ranges and weights; the frame's
+/// class (`FrameClass`) picks `image` or the default settings, as at inference.
 pub fn prepare_scan(
     scan: &replay_data_gen::Scan,
     knn: bool,
-    cfg: &NeighbourhoodConfig,
+    sweep: &NeighbourhoodConfig,
+    image: &ImageWindows,
     label: String,
 ) -> Result<TrainFrame> {
+    let sweep = *sweep;
+    let image_cfg = image.config(&sweep);
     let layout = scan.grid();
     let keep: Vec<u32> = (0..scan.len() as u32)
         .filter(|&i| scan.noisy[i as usize].iter().all(|c| c.is_finite()))
         .collect();
     let pts: Vec<Point3> = keep.iter().map(|&i| scan.noisy[i as usize]).collect();
-    let nb = match (&layout, knn) {
+    let (nb, class) = match (&layout, knn) {
         (Some(l), false) => {
             let pos: Vec<GridPos> = l.select(&keep);
-            Neighbourhoods::from_grid(&pos, l.wrap_cols, cfg)
+            grid_neighbourhoods(&pos, l.wrap_cols, &sweep, &image_cfg)
         }
-        _ => Neighbourhoods::from_knn(&pts, cfg),
+        _ => (Neighbourhoods::from_knn(&pts, &sweep), FrameClass::Cloud),
+    };
+    let (cfg, rounds) = match class {
+        FrameClass::Image => (image_cfg, image.bias_rounds),
+        FrameClass::Sweep | FrameClass::Cloud => (sweep, features::BIAS_ROUNDS),
     };
     let mut beams = Beams::new(&pts, [0.0; 3]);
-    let noise = NoiseProfile::estimate(&beams, &nb, cfg);
+    let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
     features::calibrate_row_bias(
         &mut beams,
         &nb,
         &noise,
-        cfg,
-        features::BIAS_ROUNDS,
+        &cfg,
+        rounds,
         features::BIAS_BOUND_M,
     );
     let r_clean = keep
@@ -215,11 +270,16 @@ pub fn prepare_scan(
         noise,
         r_clean,
         weight,
+        cfg,
     })
 }
 
 /// Simulates and prepares one source (refusing held-out scenes and seeds).
-pub fn load_source(src: &Source, cfg: &NeighbourhoodConfig) -> Result<TrainFrame> {
+pub fn load_source(
+    src: &Source,
+    sweep: &NeighbourhoodConfig,
+    image: &ImageWindows,
+) -> Result<TrainFrame> {
     let sim_err = |e: replay_data_gen::Error| Error::Other(e.to_string());
     replay_data_gen::split::check_training(&src.scene, src.seed).map_err(sim_err)?;
     let (_, scan) = replay_data_gen::sim::simulate_sensor_frame(
@@ -239,7 +299,7 @@ pub fn load_source(src: &Source, cfg: &NeighbourhoodConfig) -> Result<TrainFrame
         src.frame,
         if src.knn { "/knn" } else { "" }
     );
-    prepare_scan(&scan, src.knn, cfg, label)
+    prepare_scan(&scan, src.knn, sweep, image, label)
 }
 
 /// The MLP of one step as trainable parameters (ids into `params`).
@@ -394,15 +454,9 @@ pub fn rms_error(frames: &[TrainFrame]) -> f64 {
 }
 
 /// Applies step `s` of `net` to every frame (as inference does, with the same clamps).
-pub fn apply_step(
-    net: &ScanNet,
-    s: usize,
-    frames: &mut [TrainFrame],
-    bound: f32,
-    cfg: &NeighbourhoodConfig,
-) {
+pub fn apply_step(net: &ScanNet, s: usize, frames: &mut [TrainFrame], bound: f32) {
     for f in frames.iter_mut() {
-        let x = features::features(&f.beams, &f.nb, &f.noise, cfg);
+        let x = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
         let (y, _) = net.forward(s, &x, Precision::F32);
         for i in 0..f.r0.len() {
             let sigma = f.noise.at(f.r0[i]);
@@ -423,9 +477,14 @@ pub fn train(
     mut log: impl FnMut(serde_json::Value),
 ) -> Result<(Vec<StepReport>, BTreeMap<String, String>)> {
     let started = Instant::now();
-    let nbc = NeighbourhoodConfig::default();
+    let sweep = NeighbourhoodConfig {
+        bias_cross_fraction: cfg.bias_cross_fraction,
+        ..NeighbourhoodConfig::default()
+    };
     let load = |srcs: &[Source]| -> Result<Vec<TrainFrame>> {
-        srcs.iter().map(|s| load_source(s, &nbc)).collect()
+        srcs.iter()
+            .map(|s| load_source(s, &sweep, &cfg.image))
+            .collect()
     };
     let mut frames = load(&cfg.sources)?;
     let mut val = load(&cfg.validation)?;
@@ -446,7 +505,7 @@ pub fn train(
         let mut t = Vec::new();
         let mut w = Vec::new();
         for f in &frames {
-            let feats = features::features(&f.beams, &f.nb, &f.noise, &nbc);
+            let feats = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
             let n = f.r0.len();
             let take = cfg.points_per_frame.min(n);
             let mut idx: Vec<usize> = (0..n).collect();
@@ -548,8 +607,8 @@ pub fn train(
         let meta = metadata(cfg, s + 1);
         let net = net_from_params(&params, &meta)?;
         let before = (rms_error(&frames), rms_error(&val));
-        apply_step(&net, s, &mut frames, cfg.bound, &nbc);
-        apply_step(&net, s, &mut val, cfg.bound, &nbc);
+        apply_step(&net, s, &mut frames, cfg.bound);
+        apply_step(&net, s, &mut val, cfg.bound);
         let after = (rms_error(&frames), rms_error(&val));
         let rep = StepReport {
             step: s,
@@ -588,6 +647,19 @@ fn metadata(cfg: &ScanTrainConfig, steps: usize) -> BTreeMap<String, String> {
     m.insert("features".into(), N_FEATURES.to_string());
     m.insert("seed".into(), cfg.seed.to_string());
     m.insert("trainer".into(), "gpcd train scan".into());
+    let im = &cfg.image;
+    for (k, v) in IMAGE_META_KEYS.iter().zip([
+        im.half_rows as usize,
+        im.half_cols as usize,
+        im.half_cols_row as usize,
+        im.bias_rounds,
+    ]) {
+        m.insert(k.to_string(), v.to_string());
+    }
+    m.insert(
+        BIAS_CROSS_META_KEY.into(),
+        cfg.bias_cross_fraction.to_string(),
+    );
     m.insert(
         "data".into(),
         format!(
@@ -621,4 +693,59 @@ fn summarize_sources(s: &[Source]) -> String {
 fn net_from_params(params: &ParamSet, meta: &BTreeMap<String, String>) -> Result<ScanNet> {
     let bytes = params.to_bytes(&[], meta)?;
     ScanNet::load(WeightFile::from_bytes(Path::new("(training)"), &bytes)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn frames_get_their_class_windows_and_the_model_records_them() {
+        let image = ImageWindows {
+            half_rows: 2,
+            half_cols: 4,
+            half_cols_row: 6,
+            bias_rounds: 0,
+        };
+        let sweep = NeighbourhoodConfig::default();
+        let src = |scene: &str, sensor: &str, knn| Source {
+            scene: scene.into(),
+            sensor: sensor.into(),
+            sigma_m: 0.01,
+            seed: 1003,
+            frame: 0,
+            knn,
+        };
+        let tof = load_source(&src("objects", "tof", false), &sweep, &image).unwrap();
+        assert_eq!(tof.cfg, image.config(&sweep));
+        // No row bias on a camera image: the calibrated ranges are the measured ones.
+        let (_, scan) =
+            replay_data_gen::sim::simulate_sensor_frame("objects", "tof", 0.01, 1003, 0).unwrap();
+        let finite: Vec<Point3> = scan
+            .noisy
+            .iter()
+            .copied()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .collect();
+        assert_eq!(tof.r0, Beams::new(&finite, [0.0; 3]).ranges);
+        let knn = load_source(&src("objects", "tof", true), &sweep, &image).unwrap();
+        assert!(!knn.nb.grid);
+        assert_eq!(knn.cfg, sweep);
+        let lidar = load_source(&src("street", "vlp16", false), &sweep, &image).unwrap();
+        assert!(lidar.nb.grid);
+        assert_eq!(lidar.cfg, sweep);
+        let cfg = ScanTrainConfig {
+            image,
+            ..ScanTrainConfig::default()
+        };
+        let meta = metadata(&cfg, 1);
+        let (got, rounds) = gpcd_model::scan::image_settings_of(&meta, &sweep);
+        assert_eq!((got, rounds), (image.config(&sweep), 0));
+        // Held-out seeds are refused.
+        let held_out = Source {
+            seed: 3,
+            ..src("objects", "tof", false)
+        };
+        assert!(load_source(&held_out, &sweep, &image).is_err());
+    }
 }

@@ -80,6 +80,9 @@ pub struct NeighbourhoodConfig {
     /// Range-image windows continue across the seam of a full 360° sweep (`false`: they
     /// stop at the first and last columns, as when the shipped model was trained).
     pub wrap: bool,
+    /// Per-row bias calibration: other-row neighbours within this fraction of a point's
+    /// range enter its first (loose) plane fit ([`calibrate_row_bias`]).
+    pub bias_cross_fraction: f32,
 }
 
 impl Default for NeighbourhoodConfig {
@@ -92,6 +95,7 @@ impl Default for NeighbourhoodConfig {
             edge_sigmas: 6.0,
             edge_fraction: 0.02,
             wrap: true,
+            bias_cross_fraction: CROSS_EDGE_FRACTION,
         }
     }
 }
@@ -880,7 +884,8 @@ pub fn calibrate_row_bias(
                 let r = beams.ranges[i];
                 let sigma = noise.at(r);
                 let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-                robust_cross_fit(beams, nb, i, r, tight, pts).map(|a| a - r)
+                let loose = tight.max(cfg.bias_cross_fraction * r);
+                robust_cross_fit(beams, nb, i, r, tight, loose, pts).map(|a| a - r)
             })
             .collect();
         let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
@@ -941,13 +946,14 @@ fn sampled(i: usize, stride: usize) -> bool {
     stride <= 1 || ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) % stride as u64 == 0
 }
 
-/// Range-jump allowance between rows for the bias fit: adjacent rings on the ground at
-/// low elevation differ in range by several percent without any depth edge.
-const CROSS_EDGE_FRACTION: f32 = 0.05;
+/// Range-jump allowance between rows for the bias fit (default of
+/// [`NeighbourhoodConfig::bias_cross_fraction`]): adjacent rings on the ground at low
+/// elevation differ in range by several percent without any depth edge.
+pub const CROSS_EDGE_FRACTION: f32 = 0.05;
 
 /// The range at which beam `i` meets the plane of its other-row neighbours, fitted twice:
-/// over every other-row neighbour within 15 % of `r`, then over those within `tight` of that
-/// plane. `None` unless the inliers include rows both above and below (a one-sided fit
+/// over every other-row neighbour within `loose` of `r`, then over those within `tight` of
+/// that plane. `None` unless the inliers include rows both above and below (a one-sided fit
 /// extrapolates; the first and last rows, which only have one side, anchor the otherwise
 /// free offset) and number at least 4. `pts`: scratch, reused between calls.
 fn robust_cross_fit(
@@ -956,11 +962,11 @@ fn robust_cross_fit(
     i: usize,
     r: f32,
     tight: f32,
+    loose: f32,
     pts: &mut Vec<(f32, f32, f32, i8)>,
 ) -> Option<f32> {
     let u = beams.dirs[i];
     let axes = transverse_axes(u);
-    let loose = tight.max(CROSS_EDGE_FRACTION * r);
     pts.clear();
     let mut first = PlaneSums::default();
     nb.visit_image(i, false, |j, dr, _| {
@@ -1661,11 +1667,25 @@ mod tests {
         pos.push(pos[40]);
         pts.push([3.0, 4.0, 0.5]);
         pos.push(GridPos::NONE);
-        for wrap in [false, true] {
-            let cfg = NeighbourhoodConfig {
-                wrap,
-                ..NeighbourhoodConfig::default()
-            };
+        // The sweep default, wrapped and clipped, and a camera-like wider window.
+        let camera = NeighbourhoodConfig {
+            half_rows: 2,
+            half_cols: 4,
+            half_cols_row: 6,
+            wrap: false,
+            ..NeighbourhoodConfig::default()
+        };
+        for (wrap, cfg) in [
+            (
+                false,
+                NeighbourhoodConfig {
+                    wrap: false,
+                    ..NeighbourhoodConfig::default()
+                },
+            ),
+            (true, NeighbourhoodConfig::default()),
+            (false, camera),
+        ] {
             let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
             let beams = Beams::new(&pts, [0.0; 3]);
             let noise = NoiseProfile::estimate(&beams, &nb, &cfg);

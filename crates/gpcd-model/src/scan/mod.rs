@@ -28,7 +28,7 @@ use crate::kernels::Precision;
 use crate::weights::WeightFile;
 use features::{Beams, NeighbourhoodConfig, Neighbourhoods, NoiseProfile};
 use gpcd_core::error::{Error, Result};
-use gpcd_core::geometry::{GridLayout, Point3};
+use gpcd_core::geometry::{GridLayout, GridPos, Point3};
 use gpcd_denoise::{Denoiser, FrameMode, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
 use net::ScanNet;
 use std::path::Path;
@@ -67,7 +67,127 @@ pub const PARAMS: &[&str] = &[
     "precision",
     "bias_rounds",
     "bias_bound",
+    "image_steps",
+    "image_half_rows",
+    "image_half_cols",
+    "image_half_cols_row",
+    "image_bias_rounds",
+    "bias_cross_fraction",
 ];
+
+/// Steps run on depth cameras' images by default (at most the model's).
+pub const IMAGE_STEPS: usize = 2;
+
+/// Per-row bias rounds on depth cameras' images by default (where the model's metadata does
+/// not say): none. A camera has no per-laser range offsets, and on validation frames (ToF,
+/// seeds 2001/2003) calibrating its image rows raised the error (models/gpcd-scan.md).
+pub const IMAGE_BIAS_ROUNDS: usize = 0;
+
+/// Rows from which a range image that is not a full 360° sweep counts as a depth camera's
+/// image ([`FrameClass::Image`]): more than any LiDAR has lasers (128); depth cameras have
+/// 144 (SR4000-class ToF) to 480 (Kinect class) rows or more.
+pub const IMAGE_MIN_ROWS: u32 = 129;
+
+/// What kind of frame a run sees, chosen from its structure; each class has its own
+/// [`ClassSettings`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FrameClass {
+    /// A LiDAR sweep (rings), or any range image with fewer than [`IMAGE_MIN_ROWS`] rows
+    /// or going once round the sensor.
+    #[default]
+    Sweep,
+    /// A dense range image that is not a full sweep: a depth camera's.
+    Image,
+    /// No grid: 3-D k-NN neighbourhoods (unorganised depth clouds). Uses the sweep's
+    /// settings (`k` and the edge thresholds; no row bias without rows).
+    Cloud,
+}
+
+impl FrameClass {
+    /// The class of a range image from its cells (`pos`, one per point) and whether it
+    /// goes once round the sensor.
+    pub fn of_grid(pos: &[GridPos], full_sweep: bool) -> FrameClass {
+        let rows = pos
+            .iter()
+            .filter(|p| p.is_some())
+            .map(|p| p.row + 1)
+            .max()
+            .unwrap_or(0);
+        if !full_sweep && rows >= IMAGE_MIN_ROWS {
+            FrameClass::Image
+        } else {
+            FrameClass::Sweep
+        }
+    }
+
+    /// Lower-case name (`sweep`, `image`, `cloud`).
+    pub fn name(self) -> &'static str {
+        match self {
+            FrameClass::Sweep => "sweep",
+            FrameClass::Image => "image",
+            FrameClass::Cloud => "cloud",
+        }
+    }
+}
+
+/// How one [`FrameClass`] is processed.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClassSettings {
+    pub neighbourhood: NeighbourhoodConfig,
+    /// Learned steps to run (at most the model's).
+    pub steps: usize,
+    /// Rounds of per-row (per-laser) bias calibration; 0 = off.
+    pub bias_rounds: usize,
+}
+
+/// Metadata keys of a scan model that set the image class's windows (absent: the sweep's,
+/// as models made before per-class windows were trained) and bias rounds (absent:
+/// [`IMAGE_BIAS_ROUNDS`]).
+pub const IMAGE_META_KEYS: [&str; 4] = [
+    "image.half_rows",
+    "image.half_cols",
+    "image.half_cols_row",
+    "image.bias_rounds",
+];
+
+/// Metadata key of a scan model that records the sweeps' bias-fit range fraction it was
+/// trained with ([`NeighbourhoodConfig::bias_cross_fraction`]; absent: the default).
+pub const BIAS_CROSS_META_KEY: &str = "bias_cross_fraction";
+
+/// The image-class windows and bias rounds a model was trained with, from its metadata
+/// ([`IMAGE_META_KEYS`]); `sweep` where a key is absent or unreadable.
+pub fn image_settings_of(
+    meta: &std::collections::BTreeMap<String, String>,
+    sweep: &NeighbourhoodConfig,
+) -> (NeighbourhoodConfig, usize) {
+    let get = |k: &str, d: u32| meta.get(k).and_then(|v| v.parse().ok()).unwrap_or(d);
+    let cfg = NeighbourhoodConfig {
+        half_rows: get(IMAGE_META_KEYS[0], sweep.half_rows),
+        half_cols: get(IMAGE_META_KEYS[1], sweep.half_cols),
+        half_cols_row: get(IMAGE_META_KEYS[2], sweep.half_cols_row),
+        ..*sweep
+    };
+    let rounds = get(IMAGE_META_KEYS[3], IMAGE_BIAS_ROUNDS as u32) as usize;
+    (cfg, rounds)
+}
+
+/// Range-image neighbourhoods of a grid and its class: `image` settings for a depth
+/// camera's image, `sweep` otherwise ([`FrameClass::of_grid`]). `full_sweep`: the columns
+/// go once round the sensor (windows continue across the seam where `wrap` allows).
+pub fn grid_neighbourhoods(
+    pos: &[GridPos],
+    full_sweep: bool,
+    sweep: &NeighbourhoodConfig,
+    image: &NeighbourhoodConfig,
+) -> (Neighbourhoods, FrameClass) {
+    let class = FrameClass::of_grid(pos, full_sweep);
+    let cfg = if class == FrameClass::Image {
+        image
+    } else {
+        sweep
+    };
+    (Neighbourhoods::from_grid(pos, full_sweep, cfg), class)
+}
 
 /// The scan denoiser.
 #[derive(Clone, Debug)]
@@ -87,6 +207,9 @@ pub struct ScanDenoiser {
     pub precision: Precision,
     /// Rounds of per-row (per-laser) bias calibration; 0 = off.
     pub bias_rounds: usize,
+    /// Settings for depth cameras' images ([`FrameClass::Image`]); `steps`,
+    /// `neighbourhood` and `bias_rounds` above serve sweeps and k-NN clouds.
+    pub image: ClassSettings,
     /// Largest per-row bias correction, cloud units (metres).
     pub bias_bound: f32,
     /// Where the weights came from.
@@ -99,6 +222,10 @@ pub struct ScanReport {
     pub steps: u32,
     /// Range-image neighbourhoods (true) or k-NN (false).
     pub grid: bool,
+    /// The class the frame was run as.
+    pub class: FrameClass,
+    /// Steps the class planned (before any deadline cut).
+    pub planned: u32,
     pub noise: Option<NoiseProfile>,
 }
 
@@ -167,6 +294,16 @@ impl ScanDenoiser {
                 spec.param("edge_fraction", d.edge_fraction)?,
             )?,
             wrap: spec.param("wrap", d.wrap)?,
+            bias_cross_fraction: positive(
+                "bias_cross_fraction",
+                spec.param(
+                    "bias_cross_fraction",
+                    net.metadata
+                        .get(BIAS_CROSS_META_KEY)
+                        .and_then(|v| v.parse().ok())
+                        .unwrap_or(d.bias_cross_fraction),
+                )?,
+            )?,
         };
         let precision = match spec.param("precision", "f32".to_string())?.as_str() {
             "f32" => Precision::F32,
@@ -174,6 +311,31 @@ impl ScanDenoiser {
             p => return Err(Error::invalid("precision", format!("{p:?}: f32 or bf16"))),
         };
         let bias_rounds = spec.param("bias_rounds", features::BIAS_ROUNDS)?.min(10);
+        // Depth cameras' images: the windows the model was trained with for them (its
+        // metadata), then any `image_*` parameter.
+        let (image_nb, image_rounds) = image_settings_of(&net.metadata, &neighbourhood);
+        let image_steps: usize = spec.param("image_steps", IMAGE_STEPS.min(net.steps.len()))?;
+        if image_steps == 0 || image_steps > net.steps.len() {
+            return Err(Error::invalid(
+                "image_steps",
+                format!(
+                    "{image_steps}: this model has 1..={} steps",
+                    net.steps.len()
+                ),
+            ));
+        }
+        let image = ClassSettings {
+            neighbourhood: NeighbourhoodConfig {
+                half_rows: spec.param("image_half_rows", image_nb.half_rows)?.min(3),
+                half_cols: spec.param("image_half_cols", image_nb.half_cols)?.min(8),
+                half_cols_row: spec
+                    .param("image_half_cols_row", image_nb.half_cols_row)?
+                    .min(16),
+                ..image_nb
+            },
+            steps: image_steps,
+            bias_rounds: spec.param("image_bias_rounds", image_rounds)?.min(10),
+        };
         let bias_bound = spec.param("bias_bound", features::BIAS_BOUND_M)?;
         if !(bias_bound.is_finite() && bias_bound >= 0.0) {
             return Err(Error::invalid(
@@ -184,6 +346,7 @@ impl ScanDenoiser {
         Ok(ScanDenoiser {
             net: Arc::new(net),
             bias_rounds,
+            image,
             bias_bound,
             steps,
             sigma,
@@ -196,22 +359,30 @@ impl ScanDenoiser {
         })
     }
 
-    /// Neighbourhoods of a frame: the given grid, else estimated rings, else k-NN.
+    /// The sweep (and k-NN cloud) class's settings.
+    pub fn sweep_settings(&self) -> ClassSettings {
+        ClassSettings {
+            neighbourhood: self.neighbourhood,
+            steps: self.steps,
+            bias_rounds: self.bias_rounds,
+        }
+    }
+
+    /// Neighbourhoods of a frame and its class: the given grid, else estimated rings, else
+    /// k-NN.
     pub fn neighbourhoods(
         &self,
         points: &[Point3],
-        grid: Option<&[gpcd_core::geometry::GridPos]>,
-    ) -> Neighbourhoods {
+        grid: Option<&[GridPos]>,
+    ) -> (Neighbourhoods, FrameClass) {
+        let (sweep, image) = (&self.neighbourhood, &self.image.neighbourhood);
         if let Some(g) = grid.filter(|g| g.len() == points.len() && g.iter().any(|p| p.is_some())) {
-            let wrap =
-                self.neighbourhood.wrap && features::sweeps_full_circle(points, g, self.origin);
-            return Neighbourhoods::from_grid(g, wrap, &self.neighbourhood);
+            let full = features::sweeps_full_circle(points, g, self.origin);
+            return grid_neighbourhoods(g, full, sweep, image);
         }
         match GridLayout::estimate(points, self.origin) {
-            Some(layout) => {
-                Neighbourhoods::from_grid(&layout.pos, layout.wrap_cols, &self.neighbourhood)
-            }
-            None => Neighbourhoods::from_knn(points, &self.neighbourhood),
+            Some(layout) => grid_neighbourhoods(&layout.pos, layout.wrap_cols, sweep, image),
+            None => (Neighbourhoods::from_knn(points, sweep), FrameClass::Cloud),
         }
     }
 
@@ -219,37 +390,46 @@ impl ScanDenoiser {
     pub fn denoise_frame(
         &self,
         points: &mut [Point3],
-        grid: Option<&[gpcd_core::geometry::GridPos]>,
+        grid: Option<&[GridPos]>,
         control: &StepControl,
     ) -> Result<ScanReport> {
         let n = points.len();
-        let mut report = ScanReport::default();
+        let mut report = ScanReport {
+            planned: control.planned(self.steps as u32),
+            ..ScanReport::default()
+        };
         if n == 0 {
             return Ok(report);
         }
-        let nb = {
+        let (nb, class) = {
             let _s = tracing::debug_span!("scan_neighbourhoods", n).entered();
             self.neighbourhoods(points, grid)
         };
+        let set = match class {
+            FrameClass::Image => self.image,
+            FrameClass::Sweep | FrameClass::Cloud => self.sweep_settings(),
+        };
+        let cfg = &set.neighbourhood;
         report.grid = nb.grid;
+        report.class = class;
         let mut beams = Beams::new(points, self.origin);
         let noise = match self.sigma {
             Some(s) => NoiseProfile::constant(s),
             None => {
                 let _s = tracing::debug_span!("scan_noise").entered();
-                NoiseProfile::estimate(&beams, &nb, &self.neighbourhood)
+                NoiseProfile::estimate(&beams, &nb, cfg)
             }
         };
         tracing::debug!(knots = ?noise.knots, grid = nb.grid, "scan noise profile");
         let r_in = beams.ranges.clone();
-        if self.bias_rounds > 0 {
+        if set.bias_rounds > 0 {
             let _s = tracing::debug_span!("scan_bias").entered();
             let shift = features::calibrate_row_bias(
                 &mut beams,
                 &nb,
                 &noise,
-                &self.neighbourhood,
-                self.bias_rounds,
+                cfg,
+                set.bias_rounds,
                 self.bias_bound,
             );
             tracing::debug!(?shift, "per-row bias");
@@ -262,13 +442,14 @@ impl ScanDenoiser {
                 self.max_move.map_or(b, |m| b.min(m))
             })
             .collect();
-        let planned = control.planned(self.steps as u32);
+        let planned = control.planned(set.steps as u32);
+        report.planned = planned;
         let mut done = 0u32;
         while done < planned && control.may_start(done) {
             let _s = tracing::debug_span!("scan_step", step = done).entered();
             let f = {
                 let _s = tracing::debug_span!("scan_features").entered();
-                features::features(&beams, &nb, &noise, &self.neighbourhood)
+                features::features(&beams, &nb, &noise, cfg)
             };
             let y = {
                 let _s = tracing::debug_span!("scan_mlp").entered();
@@ -326,7 +507,63 @@ impl Denoiser for ScanDenoiser {
         let rep = self.denoise_frame(&mut patch.points[..n], grid, control)?;
         Ok(PatchReport {
             steps_done: rep.steps,
-            steps_planned: control.planned(self.steps as u32),
+            steps_planned: rep.planned,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cells(rows: u32, cols: u32) -> Vec<GridPos> {
+        (0..rows)
+            .flat_map(|row| (0..cols).map(move |col| GridPos { row, col }))
+            .collect()
+    }
+
+    #[test]
+    fn frame_classes_follow_the_grid() {
+        // (rows, cols, full sweep, class): a 64-laser sweep, a 128-row LiDAR sector, a ToF
+        // and a Kinect-class image, and many rows but once round the sensor.
+        let cases = [
+            (64, 900, true, FrameClass::Sweep),
+            (128, 300, false, FrameClass::Sweep),
+            (144, 176, false, FrameClass::Image),
+            (480, 640, false, FrameClass::Image),
+            (200, 900, true, FrameClass::Sweep),
+        ];
+        for (rows, cols, full, want) in cases {
+            assert_eq!(
+                FrameClass::of_grid(&cells(rows, cols), full),
+                want,
+                "{rows}×{cols}"
+            );
+        }
+        // Empty cells do not count as rows.
+        let mut pos = cells(144, 4);
+        for p in &mut pos[4 * 100..] {
+            *p = GridPos::NONE;
+        }
+        assert_eq!(FrameClass::of_grid(&pos, false), FrameClass::Sweep);
+    }
+
+    #[test]
+    fn image_settings_come_from_the_metadata_else_the_sweeps() {
+        let sweep = NeighbourhoodConfig::default();
+        let none = std::collections::BTreeMap::new();
+        let (cfg, rounds) = image_settings_of(&none, &sweep);
+        assert_eq!((cfg, rounds), (sweep, IMAGE_BIAS_ROUNDS));
+        let meta: std::collections::BTreeMap<String, String> = IMAGE_META_KEYS
+            .iter()
+            .zip(["2", "4", "9", "1"])
+            .map(|(k, v)| (k.to_string(), v.to_string()))
+            .collect();
+        let (cfg, rounds) = image_settings_of(&meta, &sweep);
+        assert_eq!(
+            (cfg.half_rows, cfg.half_cols, cfg.half_cols_row, rounds),
+            (2, 4, 9, 1)
+        );
+        assert_eq!(cfg.edge_sigmas, sweep.edge_sigmas);
     }
 }
