@@ -620,6 +620,13 @@ impl DaemonConfig {
                     format!("{e:?} is not <proto>/<address>, e.g. tcp/127.0.0.1:7448"),
                 ));
             }
+            // zenoh would only say "unsupported protocol" at session open.
+            if !cfg!(feature = "tls") && e.starts_with("tls/") {
+                return Err(bad(
+                    "zenoh endpoint",
+                    format!("{e:?}: TLS needs gpcd built with `--features tls`"),
+                ));
+            }
         }
         if z.mode == ZenohMode::Client && z.connect.is_empty() {
             return Err(bad(
@@ -927,6 +934,12 @@ output = "lidar/front/denoised"
         check("[ros]\nenclave = \"/a/\"\n", "ros.enclave");
         check("[ros]\nnode_name = \"box-1\"\n", "ros.node_name");
         check("[zenoh]\noverrides = [\"nonsense\"]\n", "zenoh.overrides");
+        if !cfg!(feature = "tls") {
+            check(
+                "[zenoh]\nlisten = [\"tls/0.0.0.0:7447\"]\n",
+                "--features tls",
+            );
+        }
         check(
             "[[stream]]\nname = \"r\"\ninput = \"/a\"\noutput = \"/b\"\nencoding = \"ros2\"\nros_depth = 0\n",
             "ros_depth",

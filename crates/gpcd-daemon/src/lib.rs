@@ -105,6 +105,14 @@ pub fn zenoh_config(z: &ZenohConfig) -> Result<zenoh::Config> {
             set(k.trim(), v.trim().to_string())?;
         }
     }
+    // Client certificates guard tls/ endpoints only; say so rather than let a tcp/ one
+    // beside them quietly admit anyone.
+    let mtls = c.get_json("transport/link/tls/enable_mtls");
+    if z.mode == ZenohMode::Peer && mtls.is_ok_and(|v| v == "true") {
+        for e in z.listen.iter().filter(|e| !e.starts_with("tls/")) {
+            tracing::warn!(endpoint = %e, "mTLS is on, but this listen endpoint is not tls/: peers reach it without a certificate");
+        }
+    }
     Ok(c)
 }
 
