@@ -231,6 +231,45 @@ fn lying_layer_sizes_are_refused_before_the_decoder_allocates() {
 }
 
 #[test]
+fn an_item_list_declaring_gigabytes_of_layer_sizes_is_refused_before_allocating() {
+    // 10,000 extra-byte items of 65,535 bytes each (60 KB of LASzip VLR) declare 655 million
+    // layers: chunk 0's layer sizes alone would take 2.6 GB (they were allocated, then found
+    // not to fit).
+    let dir = scratch("las-items");
+    let good = good_file(&dir, "good.laz", true, 6, 4);
+    std::fs::remove_file(dir.join("good.laz")).unwrap();
+    let u16_at = |b: &[u8], i: usize| u16::from_le_bytes([b[i], b[i + 1]]) as usize;
+    let mut vlr = u16_at(&good, 94);
+    while &good[vlr + 2..vlr + 16] != b"laszip encoded" {
+        vlr += 54 + u16_at(&good, vlr + 20);
+    }
+    let (len, items) = (u16_at(&good, vlr + 20), u16_at(&good, vlr + 54 + 32));
+    let add = 10_000usize;
+    let end = vlr + 54 + len;
+    let mut b = good[..end].to_vec();
+    for _ in 0..add {
+        b.extend_from_slice(&[14, 0, 0xff, 0xff, 3, 0]); // Byte14, 65,535 bytes, version 3
+    }
+    b.extend_from_slice(&good[end..]);
+    let shift = 6 * add;
+    b[vlr + 20..vlr + 22].copy_from_slice(&((len + shift) as u16).to_le_bytes());
+    b[vlr + 54 + 32..vlr + 54 + 34].copy_from_slice(&((items + add) as u16).to_le_bytes());
+    // Absolute offsets after the VLR move with it: point data, chunk table, EVLRs.
+    let mut bump = |at: usize, w: usize| {
+        let mut v = [0u8; 8];
+        v[..w].copy_from_slice(&b[at..at + w]);
+        let moved = u64::from_le_bytes(v) + shift as u64;
+        b[at..at + w].copy_from_slice(&moved.to_le_bytes()[..w]);
+    };
+    bump(96, 4);
+    bump(235, 8);
+    let points = u32::from_le_bytes(b[96..100].try_into().unwrap()) as usize;
+    bump(points, 8);
+    let line = fails_with(&dir, "items", "items.laz", &b, "corrupt LAZ chunk");
+    assert!(line.contains("655350009 layer sizes"), "{line}");
+}
+
+#[test]
 fn bad_arguments_exit_2() {
     let dir = scratch("las-args");
     good_file(&dir, "in.las", false, 6, 4);

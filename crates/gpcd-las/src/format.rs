@@ -8,6 +8,7 @@
 //! for everything else is therefore by construction.
 
 use gpcd_core::error::{Error, Result};
+use gpcd_core::io::alloc::zeroed;
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -420,7 +421,8 @@ impl LasLayout {
             pos += VLR_HEADER as u64 + len;
             vlrs.push(Vlr { bytes });
         }
-        let mut vlr_padding = vec![0u8; (offset_to_points - pos) as usize];
+        let mut vlr_padding =
+            zeroed((offset_to_points - pos) as usize, "VLR padding").map_err(m)?;
         f.read_exact(&mut vlr_padding)
             .map_err(|e| Error::io(path, e))?;
 
@@ -601,8 +603,19 @@ impl LasLayout {
             layers += n;
         }
         let mut at = self.offset_to_points + 8;
+        if self.n_points == 0 {
+            return Ok(());
+        }
+        // The item list alone (up to 65,535 bytes of VLR) can declare ~7·10⁸ layers: check
+        // that chunk 0's header fits before sizing a buffer from it.
+        let head = layers.saturating_mul(4).saturating_add(4);
+        if at.saturating_add(raw).saturating_add(head) > end {
+            return Err(bad(format!(
+                "chunk 0's header needs {raw} raw bytes and {layers} layer sizes from byte {at}, past byte {end}"
+            )));
+        }
         let mut points = 0u64;
-        let mut sizes = vec![0u8; 4 + 4 * layers as usize];
+        let mut sizes = zeroed(head as usize, "LAZ layer sizes").map_err(bad)?;
         let mut chunk = 0u64;
         while points < self.n_points {
             let head_end = at + raw + sizes.len() as u64;

@@ -3,6 +3,7 @@
 //! named columns. One implementation serves PLY, PCD, NPY and XYZ.
 
 use crate::geometry::{Attribute, AttributeData, Point3, PointCloud};
+use crate::io::alloc::vec_for;
 use crate::io::frame::Datatype;
 use std::fmt::Write as _;
 use std::io::Write;
@@ -107,18 +108,20 @@ macro_rules! with_vec {
     };
 }
 
-/// An empty column of type `dt` with room for `cap` values.
-pub(crate) fn new_column(dt: Datatype, cap: usize) -> AttributeData {
-    match dt {
-        Datatype::U8 => AttributeData::U8(Vec::with_capacity(cap)),
-        Datatype::I8 => AttributeData::I8(Vec::with_capacity(cap)),
-        Datatype::U16 => AttributeData::U16(Vec::with_capacity(cap)),
-        Datatype::I16 => AttributeData::I16(Vec::with_capacity(cap)),
-        Datatype::U32 => AttributeData::U32(Vec::with_capacity(cap)),
-        Datatype::I32 => AttributeData::I32(Vec::with_capacity(cap)),
-        Datatype::F32 => AttributeData::F32(Vec::with_capacity(cap)),
-        Datatype::F64 => AttributeData::F64(Vec::with_capacity(cap)),
-    }
+/// An empty column of type `dt` with room for `cap` values (`cap` from a header, already
+/// bounded by the input's size; [`vec_for`] turns a refused allocation into an error).
+pub(crate) fn new_column(dt: Datatype, cap: usize) -> Result<AttributeData, String> {
+    let what = "column";
+    Ok(match dt {
+        Datatype::U8 => AttributeData::U8(vec_for(cap, what)?),
+        Datatype::I8 => AttributeData::I8(vec_for(cap, what)?),
+        Datatype::U16 => AttributeData::U16(vec_for(cap, what)?),
+        Datatype::I16 => AttributeData::I16(vec_for(cap, what)?),
+        Datatype::U32 => AttributeData::U32(vec_for(cap, what)?),
+        Datatype::I32 => AttributeData::I32(vec_for(cap, what)?),
+        Datatype::F32 => AttributeData::F32(vec_for(cap, what)?),
+        Datatype::F64 => AttributeData::F64(vec_for(cap, what)?),
+    })
 }
 
 /// The scalar type of a column.
@@ -210,7 +213,7 @@ pub(crate) fn write_f32(x: f32, out: &mut String) {
 }
 
 /// Decodes `n` values of type `dt` at `data[base + i * stride]`. The caller has checked
-/// that the last value lies inside `data`.
+/// that the last value lies inside `data`; an allocation refused for `n` values is an error.
 pub(crate) fn decode_strided(
     data: &[u8],
     n: usize,
@@ -218,8 +221,8 @@ pub(crate) fn decode_strided(
     base: usize,
     stride: usize,
     big: bool,
-) -> AttributeData {
-    let mut col = new_column(dt, n);
+) -> Result<AttributeData, String> {
+    let mut col = new_column(dt, n)?;
     fn fill<T: Scalar>(
         v: &mut Vec<T>,
         data: &[u8],
@@ -234,7 +237,7 @@ pub(crate) fn decode_strided(
         }));
     }
     with_vec!(&mut col, v => fill(v, data, n, base, stride, big));
-    col
+    Ok(col)
 }
 
 /// A column widened to f32 positions (f64 and integers are converted).
@@ -336,9 +339,9 @@ mod tests {
         data.extend_from_slice(&2.0f32.to_le_bytes());
         data.push(9);
         data.extend_from_slice(&(-1.0f32).to_le_bytes());
-        let c = decode_strided(&data, 2, Datatype::F32, 1, 5, false);
+        let c = decode_strided(&data, 2, Datatype::F32, 1, 5, false).unwrap();
         assert_eq!(c, AttributeData::F32(vec![2.0, -1.0]));
-        let c = decode_strided(&data, 2, Datatype::U8, 0, 5, false);
+        let c = decode_strided(&data, 2, Datatype::U8, 0, 5, false).unwrap();
         assert_eq!(c, AttributeData::U8(vec![7, 9]));
     }
 

@@ -16,6 +16,7 @@
 //! ([`PointCloud::check_finite_nonempty`]). Every writer goes through
 //! [`atomic::write_atomic`], so a failed write never leaves a partial file.
 
+pub mod alloc;
 pub mod atomic;
 pub(crate) mod columns;
 pub mod dataset;

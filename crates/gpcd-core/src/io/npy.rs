@@ -160,9 +160,11 @@ pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
                 2 => "z".to_string(),
                 j => flat_attribute_name(j),
             };
-            (name, decode_strided(body, n, h.dt, base, stride, h.big))
+            decode_strided(body, n, h.dt, base, stride, h.big)
+                .map(|col| (name, col))
+                .map_err(|e| bad(format!("shape ({n}, {c}): {e}")))
         })
-        .collect();
+        .collect::<Result<Vec<_>>>()?;
     assemble(columns).map_err(bad)
 }
 

@@ -12,6 +12,7 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::TriMesh;
+use crate::io::alloc::vec_for;
 use crate::io::columns::write_f32;
 use crate::io::text::{Lines, max_records, show};
 use std::io::Write;
@@ -75,7 +76,7 @@ fn parse_inner(data: &[u8]) -> std::result::Result<TriMesh, String> {
     // "0 0 0\n", a face line "0\n"), so an absurd header cannot allocate absurdly; a short
     // file then fails below with the count it reached.
     let left = lines.remaining();
-    let mut vertices = Vec::with_capacity(nv.min(max_records(left, 6)));
+    let mut vertices = vec_for(nv.min(max_records(left, 6)), "vertices")?;
     for i in 0..nv {
         let (no, s) = content(&mut lines)
             .ok_or_else(|| format!("file ends after {i} of {nv} vertices"))??;
@@ -91,7 +92,7 @@ fn parse_inner(data: &[u8]) -> std::result::Result<TriMesh, String> {
         }
         vertices.push(p);
     }
-    let mut faces = Vec::with_capacity(nf.min(max_records(left, 2)));
+    let mut faces = vec_for(nf.min(max_records(left, 2)), "faces")?;
     let mut dropped = 0usize;
     let mut poly: Vec<u32> = Vec::new();
     for i in 0..nf {

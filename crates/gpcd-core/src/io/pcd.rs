@@ -14,6 +14,7 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::{AttributeData, PointCloud};
+use crate::io::alloc::vec_for;
 use crate::io::columns::{
     assemble, datatype, decode_strided, new_column, push_text, write_bin, write_f32, write_f32_bin,
     write_text,
@@ -166,6 +167,14 @@ pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
             count,
         });
     }
+    // Each output column costs memory even with no points: at most one per byte of input.
+    let columns: u128 = fields.iter().map(|f| f.count as u128).sum();
+    if columns > data.len() as u128 {
+        return Err(bad(format!(
+            "COUNT values declare {columns} columns, more than the file's {} bytes",
+            data.len()
+        )));
+    }
     let wh = match (width, height) {
         (Some(w), Some(h)) => Some(
             w.checked_mul(h)
@@ -254,7 +263,8 @@ pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
                         (block + c * f.dt.size(), fsize)
                     };
                     if f.name != "_" {
-                        let col = decode_strided(&buf, n, f.dt, base, stride, false);
+                        let col = decode_strided(&buf, n, f.dt, base, stride, false)
+                            .map_err(|e| bad(format!("POINTS {n}: {e}")))?;
                         columns.push((col_name(f, c), col));
                     }
                 }
@@ -270,10 +280,12 @@ pub fn parse(data: &[u8], path: &Path) -> Result<PointCloud> {
                     rest.len()
                 )));
             }
-            let mut cols: Vec<(String, AttributeData, bool)> = Vec::with_capacity(total);
+            let mut cols: Vec<(String, AttributeData, bool)> =
+                vec_for(total, "COUNT").map_err(bad)?;
             for f in &fields {
                 for c in 0..f.count {
-                    cols.push((col_name(f, c), new_column(f.dt, n), f.name != "_"));
+                    let col = new_column(f.dt, n).map_err(|e| bad(format!("POINTS {n}: {e}")))?;
+                    cols.push((col_name(f, c), col, f.name != "_"));
                 }
             }
             let mut body = Lines::new(rest);
@@ -591,6 +603,14 @@ TYPE F F F F U\nCOUNT 1 1 1 3 1\nWIDTH 2\nHEIGHT 2\nVIEWPOINT 0 0 0 1 0 0 0\nPOI
         ] {
             let e = parse(src.as_bytes(), p()).unwrap_err().to_string();
             assert!(e.contains(want), "{e} (wanted {want})");
+        }
+        // No points, but a COUNT that would make 4·10⁹ empty columns (an abort, before).
+        let src = "VERSION 0.7\nFIELDS x y z n\nSIZE 4 4 4 4\nTYPE F F F F\nCOUNT 1 1 1 4000000000\nWIDTH 0\nHEIGHT 1\nPOINTS 0\n";
+        for data in ["ascii", "binary"] {
+            let e = parse(format!("{src}DATA {data}\n").as_bytes(), p())
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("declare 4000000003 columns"), "{e}");
         }
         // Compressed: a declared output far beyond what LZF can produce from the input.
         let mut f = head("100000000", "binary_compressed").into_bytes();

@@ -21,6 +21,7 @@
 
 use crate::error::{Error, Result};
 use crate::geometry::{AttributeData, PointCloud, TriMesh};
+use crate::io::alloc::vec_for;
 use crate::io::columns::{
     assemble, datatype, int_from_bytes, int_from_text, new_column, push_bytes, push_text,
     write_bin, write_f32, write_f32_bin, write_text,
@@ -413,15 +414,18 @@ fn parse(data: &[u8], path: &Path, want_faces: bool) -> Result<Parsed> {
         } else {
             None
         };
+        let room = |e: String| bad(format!("element {} {}: {e}", el.name, el.count));
         let mut cols: Vec<Option<AttributeData>> = el
             .props
             .iter()
             .map(|p| match p.kind {
-                PropKind::Scalar(dt) if is_vertex => Some(new_column(dt, el.count)),
-                _ => None,
+                PropKind::Scalar(dt) if is_vertex => new_column(dt, el.count).map(Some),
+                _ => Ok(None),
             })
-            .collect();
-        let mut tris: Vec<[u32; 3]> = Vec::with_capacity(if is_face { el.count } else { 0 });
+            .collect::<std::result::Result<_, _>>()
+            .map_err(room)?;
+        let mut tris: Vec<[u32; 3]> =
+            vec_for(if is_face { el.count } else { 0 }, "faces").map_err(room)?;
         let mut poly: Vec<i64> = Vec::new();
         // An element without properties has empty records: nothing to read, however many
         // the header declares (looping over them would take forever for a count near 2^64).

@@ -278,7 +278,7 @@ impl Frame {
             _ => [0.0; 3],
         };
         let mut out = Positions {
-            xyz: Vec::with_capacity(n),
+            xyz: crate::io::alloc::vec_for(n, "points").map_err(Error::Frame)?,
             origin,
             no_return: Vec::new(),
             nonfinite: 0,

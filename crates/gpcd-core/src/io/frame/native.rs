@@ -18,6 +18,7 @@
 
 use super::{Datatype, Frame, MAX_DATA_BYTES, PointField};
 use crate::error::{Error, Result};
+use crate::io::alloc;
 
 /// Magic bytes at the start of every native frame.
 pub const MAGIC: &[u8; 4] = b"GPCF";
@@ -173,7 +174,8 @@ pub fn decode(bytes: &[u8]) -> Result<Frame> {
             "data length {dlen} exceeds the limit {MAX_DATA_BYTES}"
         )));
     }
-    let data = c.take(dlen as usize, "point data")?.to_vec();
+    let data =
+        alloc::copy(c.take(dlen as usize, "point data")?, "point data").map_err(Error::Frame)?;
     if c.at != bytes.len() {
         return Err(Error::Frame(format!(
             "{} trailing bytes after the frame",
@@ -226,7 +228,12 @@ mod tests {
         let mut huge = b.clone();
         let dl = b.len() - velodyne_like(6).data.len() - 8;
         huge[dl..dl + 8].copy_from_slice(&u64::MAX.to_le_bytes());
-        assert!(decode(&huge).is_err());
+        let e = decode(&huge).unwrap_err().to_string();
+        assert!(e.contains("exceeds the limit"), "{e}");
+        // Under the limit but past the end: refused by the bytes present, before the copy.
+        huge[dl..dl + 8].copy_from_slice(&(MAX_DATA_BYTES - 1).to_le_bytes());
+        let e = decode(&huge).unwrap_err().to_string();
+        assert!(e.contains("reading point data"), "{e}");
         // Flip every byte once: must never panic.
         for i in 0..b.len() {
             let mut x = b.clone();

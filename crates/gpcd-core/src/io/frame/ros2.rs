@@ -34,6 +34,7 @@
 
 use super::{Datatype, Frame, MAX_DATA_BYTES, PointField};
 use crate::error::{Error, Result};
+use crate::io::alloc;
 
 /// Encapsulation header of little-endian CDR (what this module writes).
 pub const CDR_LE_HEADER: [u8; 4] = [0x00, 0x01, 0x00, 0x00];
@@ -168,7 +169,7 @@ pub fn decode(bytes: &[u8]) -> Result<Frame> {
             r.left()
         )));
     }
-    let mut fields = Vec::with_capacity(nf as usize);
+    let mut fields = alloc::vec_for(nf as usize, "fields").map_err(Error::Frame)?;
     for _ in 0..nf {
         let name = r.string("field name")?;
         let offset = r.u32("field offset")?;
@@ -190,7 +191,7 @@ pub fn decode(bytes: &[u8]) -> Result<Frame> {
             "data length {dlen} exceeds the limit {MAX_DATA_BYTES}"
         )));
     }
-    let data = r.take(dlen as usize, "data")?.to_vec();
+    let data = alloc::copy(r.take(dlen as usize, "data")?, "data").map_err(Error::Frame)?;
     let is_dense = r.bool("is_dense")?;
     if r.left() > 3 {
         return Err(Error::Frame(format!(
@@ -661,7 +662,11 @@ mod tests {
         for at in [8usize, 28, 32, 128] {
             let mut x = g.clone();
             x[4 + at..4 + at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
-            assert!(decode(&x).is_err(), "absurd length at {at}");
+            let e = decode(&x).unwrap_err().to_string();
+            assert!(
+                e.contains("truncated") || e.contains("absurd") || e.contains("exceeds the limit"),
+                "absurd length at {at}: {e}"
+            );
         }
         // Bad encapsulation, non-bool flags, unknown datatype, bad nanosec.
         let corrupt = |at: usize, v: u8| {
