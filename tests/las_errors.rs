@@ -255,16 +255,16 @@ fn an_item_list_declaring_gigabytes_of_layer_sizes_is_refused_before_allocating(
     b[vlr + 20..vlr + 22].copy_from_slice(&((len + shift) as u16).to_le_bytes());
     b[vlr + 54 + 32..vlr + 54 + 34].copy_from_slice(&((items + add) as u16).to_le_bytes());
     // Absolute offsets after the VLR move with it: point data, chunk table, EVLRs.
-    let mut bump = |at: usize, w: usize| {
+    let bump = |b: &mut Vec<u8>, at: usize, w: usize| {
         let mut v = [0u8; 8];
         v[..w].copy_from_slice(&b[at..at + w]);
         let moved = u64::from_le_bytes(v) + shift as u64;
         b[at..at + w].copy_from_slice(&moved.to_le_bytes()[..w]);
     };
-    bump(96, 4);
-    bump(235, 8);
+    bump(&mut b, 96, 4);
+    bump(&mut b, 235, 8);
     let points = u32::from_le_bytes(b[96..100].try_into().unwrap()) as usize;
-    bump(points, 8);
+    bump(&mut b, points, 8);
     let line = fails_with(&dir, "items", "items.laz", &b, "corrupt LAZ chunk");
     assert!(line.contains("655350009 layer sizes"), "{line}");
 }
