@@ -183,8 +183,17 @@ impl Checkpoint {
             return Err(Error::Other("tensor size and stride differ in rank".into()));
         }
         let shape: Vec<usize> = t.shape.iter().map(|&s| s as usize).collect();
-        let numel: usize = shape.iter().product();
-        let mut data = Vec::with_capacity(numel);
+        // The size comes from the pickle: bound it by the elements the storage holds before
+        // allocating (a view that repeats elements through zero strides is refused too).
+        let numel = shape.iter().try_fold(1usize, |n, &s| n.checked_mul(s));
+        let held = raw.len() / es;
+        let numel = numel.filter(|&n| n <= held).ok_or_else(|| {
+            Error::Other(format!(
+                "tensor of shape {:?} needs more than the {held} elements of storage {}",
+                t.shape, t.storage.key
+            ))
+        })?;
+        let mut data = crate::io::alloc::vec_for(numel, "tensor").map_err(Error::Other)?;
         let mut idx = vec![0usize; shape.len()];
         for _ in 0..numel {
             let off = t.offset
@@ -303,5 +312,30 @@ mod tests {
         assert_eq!(f16_to_f32(0xc000), -2.0);
         assert_eq!(f16_to_f32(0x0001), 5.960_464_5e-8);
         assert!(f16_to_f32(0x7c00).is_infinite());
+    }
+
+    #[test]
+    fn a_shape_larger_than_its_storage_is_refused_before_allocating() {
+        let c = Checkpoint {
+            root: Value::None,
+            storages: HashMap::from([("0".to_string(), vec![0u8; 16])]),
+        };
+        let t = |shape: Vec<u64>| TensorRef {
+            storage: StorageRef {
+                kind: "FloatStorage".into(),
+                key: "0".into(),
+                numel: 4,
+            },
+            offset: 0,
+            stride: vec![1; shape.len()],
+            shape,
+        };
+        // 2^60 elements (an allocation abort before) and a product that overflows (it wrapped).
+        for shape in [vec![1 << 20, 1 << 20, 1 << 20], vec![u64::MAX, 2]] {
+            let e = c.tensor(&t(shape)).unwrap_err().to_string();
+            assert!(e.contains("more than the 4 elements of storage 0"), "{e}");
+        }
+        let ok = c.tensor(&t(vec![2, 2])).unwrap().unwrap();
+        assert_eq!(ok.data, vec![0.0; 4]);
     }
 }
