@@ -720,23 +720,10 @@ async fn access_control_keeps_unauthorised_peers_out() {
         let (_si, stolen) = collect(&intruder, "test/acl/out").await;
         outputs_matched(&d).await;
         let good = fixture_frames().swap_remove(0).0;
-        let forged = intruder.declare_publisher("test/acl/raw").await.unwrap();
+        let forged = [intruder.declare_publisher("test/acl/raw").await.unwrap()];
         let p = matched_publisher(&robot, "test/acl/raw".into()).await;
         let n = 3u64;
-        for seq in 1..=n {
-            let mut g = good.clone();
-            g.seq = seq;
-            forged.put(ZBytes::from(native::encode(&g))).await.unwrap();
-            p.put(ZBytes::from(native::encode(&g))).await.unwrap();
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        let ok = wait_until(Duration::from_secs(30), || {
-            seen.lock().unwrap().len() as u64 == n
-        })
-        .await;
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let snap = d.shutdown().await.unwrap();
-        let c = &snap.streams[0].counters;
+        let (ok, c) = send_good_and_forged(d, &p, &forged, &good, n, &seen).await;
         assert!(
             ok,
             "the viewer got {} of {n}: {c:?}",

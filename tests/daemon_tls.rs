@@ -8,9 +8,6 @@ mod daemon_support;
 
 use daemon_support::*;
 use gpcd::daemon::{Daemon, StreamConfig};
-use gpcd::io::frame::native;
-use std::time::Duration;
-use zenoh::bytes::ZBytes;
 
 const CERTS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/tls");
 
@@ -92,23 +89,7 @@ async fn mutual_tls_admits_only_peers_with_a_certificate_from_the_ca() {
         ];
         let p = matched_publisher(&client, "test/tls/raw".into()).await;
         let n = 3u64;
-        for seq in 1..=n {
-            let mut g = good.clone();
-            g.seq = seq;
-            let bytes = native::encode(&g);
-            for f in &forged {
-                f.put(ZBytes::from(bytes.clone())).await.unwrap();
-            }
-            p.put(ZBytes::from(bytes)).await.unwrap();
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
-        let ok = wait_until(Duration::from_secs(30), || {
-            seen.lock().unwrap().len() as u64 == n
-        })
-        .await;
-        tokio::time::sleep(Duration::from_millis(300)).await;
-        let snap = d.shutdown().await.unwrap();
-        let c = &snap.streams[0].counters;
+        let (ok, c) = send_good_and_forged(d, &p, &forged, &good, n, &seen).await;
         assert!(ok, "the client got {:?}: {c:?}", output_seqs(&seen));
         // Only the certified client's frames came in, each cleaned and published once; the
         // other two never reached the daemon, so they neither injected nor read anything.

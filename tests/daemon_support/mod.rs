@@ -249,6 +249,36 @@ pub async fn matched_publisher(
     p
 }
 
+/// Puts `n` copies of `frame` (seq 1..=n), 50 ms apart, through `good` and through each of
+/// `forged` (peers the daemon must not hear), waits up to 30 s for `n` outputs in `seen`,
+/// then shuts `d` down. Returns whether all `n` arrived and the first stream's counters.
+pub async fn send_good_and_forged(
+    d: gpcd::daemon::Daemon,
+    good: &zenoh::pubsub::Publisher<'_>,
+    forged: &[zenoh::pubsub::Publisher<'_>],
+    frame: &gpcd::io::frame::Frame,
+    n: u64,
+    seen: &Received,
+) -> (bool, gpcd::daemon::stats::CounterSnapshot) {
+    for seq in 1..=n {
+        let mut g = frame.clone();
+        g.seq = seq;
+        let bytes = gpcd::io::frame::native::encode(&g);
+        for f in forged {
+            f.put(bytes.clone()).await.unwrap();
+        }
+        good.put(bytes).await.unwrap();
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let ok = wait_until(Duration::from_secs(30), || {
+        seen.lock().unwrap().len() as u64 == n
+    })
+    .await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let snap = d.shutdown().await.unwrap();
+    (ok, snap.streams[0].counters.clone())
+}
+
 /// Chamfer distance ([`gpcd::metrics::chamfer`]) over the finite points of both clouds.
 pub fn chamfer(a: &[Point3], b: &[Point3]) -> f64 {
     let fin = |p: &[Point3]| -> Vec<Point3> {
