@@ -179,23 +179,38 @@ fn fill_row(hits: &[(u32, f32)], ri: &mut [u32], rd: &mut [f32]) {
 /// always puts the point itself first and the exclusive form never returns it (a duplicate
 /// of the point is a neighbour like any other).
 pub fn knn_self(points: &[Point3], k: usize, include_self: bool) -> Neighbours {
-    if k == 0 || k > grid::MAX_K || points.is_empty() {
-        return knn_self_tree(points, k, include_self);
+    knn_self_rows(points, points.len(), k, include_self)
+}
+
+/// [`knn_self`] for the first `rows` points only: row `i < rows` holds the neighbours of
+/// point `i` among **all** of `points` (same conventions, same neighbours and distances as
+/// row `i` of [`knn_self`]); the points from `rows` on are candidates, never queried. For a
+/// patch whose owned points come first and whose halo is only context (flag-only methods),
+/// this skips the halo's queries. `rows` is clamped to `points.len()`.
+pub fn knn_self_rows(points: &[Point3], rows: usize, k: usize, include_self: bool) -> Neighbours {
+    let rows = rows.min(points.len());
+    if k == 0 || k > grid::MAX_K || rows == 0 {
+        return knn_tree_rows(points, rows, k, include_self);
     }
-    let _span = tracing::trace_span!("knn_self_grid", n = points.len(), k).entered();
+    let _span = tracing::trace_span!("knn_self_grid", n = points.len(), rows, k).entered();
     // About half the asked neighbours per occupied cell (measured best at k = 8–16).
     let target = (0.5 * k as f32).max(2.0);
     match grid::Grid::new(points, target) {
-        Some(g) => g.knn_self(k, include_self),
-        None => knn_self_tree(points, k, include_self),
+        Some(g) => g.knn_rows(rows, k, include_self),
+        None => knn_tree_rows(points, rows, k, include_self),
     }
 }
 
 /// [`knn_self`] on the k-d tree (any `k`, same conventions).
 pub fn knn_self_tree(points: &[Point3], k: usize, include_self: bool) -> Neighbours {
-    let mut idx = vec![0u32; points.len() * k];
-    let mut dist2 = vec![0f32; points.len() * k];
-    if k == 0 || points.is_empty() {
+    knn_tree_rows(points, points.len(), k, include_self)
+}
+
+/// [`knn_self_rows`] on the k-d tree (`rows ≤ points.len()`).
+fn knn_tree_rows(points: &[Point3], rows: usize, k: usize, include_self: bool) -> Neighbours {
+    let mut idx = vec![0u32; rows * k];
+    let mut dist2 = vec![0f32; rows * k];
+    if k == 0 || rows == 0 {
         return Neighbours { k, idx, dist2 };
     }
     let index = KnnIndex::new(points);
@@ -270,8 +285,21 @@ mod tests {
     /// Checks `nb` (from `knn_self(pts, k, include_self)`) against a brute-force search:
     /// same squared distances row by row, indices consistent with them, self handled.
     fn check_rows(pts: &[Point3], nb: &Neighbours, k: usize, include_self: bool, what: &str) {
-        assert_eq!((nb.k, nb.rows()), (k, pts.len()), "{what}: shape");
-        for i in 0..pts.len() {
+        check_first_rows(pts, pts.len(), nb, k, include_self, what);
+    }
+
+    /// [`check_rows`] for `knn_self_rows(pts, rows, k, include_self)`: `rows` rows, each
+    /// against all of `pts`.
+    fn check_first_rows(
+        pts: &[Point3],
+        rows: usize,
+        nb: &Neighbours,
+        k: usize,
+        include_self: bool,
+        what: &str,
+    ) {
+        assert_eq!((nb.k, nb.rows()), (k, rows), "{what}: shape");
+        for i in 0..rows {
             let mut d: Vec<f32> = (0..pts.len())
                 .filter(|&j| j != i)
                 .map(|j| dist2(pts[i], pts[j]))
@@ -379,6 +407,26 @@ mod tests {
     }
 
     #[test]
+    fn first_rows_match_brute_force_against_all_points() {
+        for (what, pts) in grid_cases() {
+            let n = pts.len();
+            for rows in [0, 1, n / 3, n.saturating_sub(1), n, n + 5] {
+                for k in [1, 8, 9, 24] {
+                    for include_self in [false, true] {
+                        let nb = knn_self_rows(&pts, rows, k, include_self);
+                        check_first_rows(&pts, rows.min(n), &nb, k, include_self, what);
+                    }
+                }
+            }
+        }
+        // Same rows as the full query, bit for bit (no ties on a noisy torus).
+        let pts = crate::geometry::primitives::noisy_torus(3000, 12);
+        let (all, first) = (knn_self(&pts, 8, false), knn_self_rows(&pts, 1234, 8, false));
+        assert_eq!(&all.idx[..1234 * 8], &first.idx[..]);
+        assert_eq!(&all.dist2[..1234 * 8], &first.dist2[..]);
+    }
+
+    #[test]
     fn grid_top_k_paths_agree_with_brute_force() {
         // The wide top-k this CPU has (AVX-512 for up to 16, else AVX2 for up to 8
         // neighbours) and the portable one (where the grid accepts the input).
@@ -389,7 +437,7 @@ mod tests {
             for k in [1, 5, 8, 9, 16] {
                 for include_self in [false, true] {
                     for wide in [false, true] {
-                        let nb = g.knn_self_with(k, include_self, wide);
+                        let nb = g.knn_rows_with(pts.len(), k, include_self, wide);
                         check_rows(&pts, &nb, k, include_self, what);
                     }
                 }

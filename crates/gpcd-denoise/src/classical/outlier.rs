@@ -12,12 +12,14 @@ use crate::classical::local::{
 };
 use crate::{Denoiser, Patch, PatchReport, StepControl, TileSpec};
 use gpcd_core::error::Result;
-use gpcd_core::geometry::knn::knn_self;
+use gpcd_core::geometry::Neighbours;
+use gpcd_core::geometry::knn::{knn_self, knn_self_rows};
 
 /// Statistical outlier flagging: point `i` is an outlier when its mean distance to its `k`
 /// nearest neighbours `d_i` exceeds `μ + α·σ`, with μ and σ the mean and standard deviation
-/// of `d` over the patch (owned points and halo, so statistics are local to a region of
-/// `max_owned` points rather than global).
+/// of `d` over the patch's owned points (statistics local to a region of `max_owned` points
+/// rather than global). Neighbours are searched among owned and halo points, so a point at a
+/// tile border has its full neighbourhood; halo points are not queried.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StatisticalOutliers {
     /// Neighbours per point (self excluded). Default 16.
@@ -77,6 +79,28 @@ impl RadiusOutliers {
     }
 }
 
+/// Mean neighbour distance of every row of `nb` (its `k` squared distances, square-rooted
+/// and averaged in f64).
+fn mean_distances(nb: &Neighbours) -> Vec<f64> {
+    let k = nb.k as f64;
+    nb.dist2
+        .chunks_exact(nb.k)
+        .map(|row| row.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / k)
+        .collect()
+}
+
+/// Sets `flags[i]` when `mean_d[i] > μ + α·σ` (μ, σ: mean and population standard deviation
+/// of `mean_d`).
+fn flag_above(mean_d: &[f64], alpha: f64, flags: &mut [bool]) {
+    let n = mean_d.len().max(1) as f64;
+    let mu = mean_d.iter().sum::<f64>() / n;
+    let var = mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n;
+    let thr = mu + alpha * var.sqrt();
+    for (f, d) in flags.iter_mut().zip(mean_d) {
+        *f = *d > thr;
+    }
+}
+
 fn not_run() -> PatchReport {
     PatchReport {
         steps_done: 0,
@@ -115,23 +139,12 @@ impl Denoiser for StatisticalOutliers {
         if k == 0 {
             return Ok(FLAGGED);
         }
-        let nb = knn_self(patch.points, k, false);
-        // Mean neighbour distance per point, reusing one buffer.
-        let mean_d: Vec<f64> = (0..n)
-            .map(|i| {
-                nb.row_dist2(i)
-                    .iter()
-                    .map(|&d| (d as f64).sqrt())
-                    .sum::<f64>()
-                    / k as f64
-            })
-            .collect();
-        let mu = mean_d.iter().sum::<f64>() / n as f64;
-        let var = mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n as f64;
-        let thr = mu + self.alpha * var.sqrt();
-        for (f, d) in patch.flags.iter_mut().zip(&mean_d) {
-            *f = *d > thr;
-        }
+        // Only the owned points are queried (the halo is searched as their neighbours; its
+        // flags would be dropped by the engine).
+        let owned = patch.n_owned.min(n);
+        let nb = knn_self_rows(patch.points, owned, k, false);
+        let mean_d = mean_distances(&nb);
+        flag_above(&mean_d, self.alpha, &mut patch.flags[..owned]);
         Ok(FLAGGED)
     }
 }
@@ -161,7 +174,9 @@ impl Denoiser for RadiusOutliers {
         // "At least m neighbours within r" ⇔ "the m-th nearest other point is within r":
         // one fixed-size k-NN query instead of an unbounded ball query.
         let k = m.max(1);
-        let nb = knn_self(patch.points, k, false);
+        // Flags depend on each point's own row: only the owned points are queried.
+        let owned = patch.n_owned.min(n);
+        let nb = knn_self_rows(patch.points, owned, k, false);
         let r = match self.radius {
             Some(_) => model_length(self.radius, patch.units_per_model_unit, 0.0),
             None => {
@@ -170,7 +185,7 @@ impl Denoiser for RadiusOutliers {
             }
         };
         let r2 = (r * r) as f32;
-        for (i, f) in patch.flags.iter_mut().enumerate() {
+        for (i, f) in patch.flags[..owned].iter_mut().enumerate() {
             // Rows of patches with fewer than m + 1 points are padded with ∞ or repeats;
             // a repeat of an in-radius point still means fewer than m distinct ones, so
             // count the distinct indices that are within r.
@@ -182,5 +197,100 @@ impl Denoiser for RadiusOutliers {
             *f = distinct_within < m;
         }
         Ok(FLAGGED)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gpcd_core::geometry::{Point3, dist2};
+    use gpcd_core::util::Rng;
+
+    /// A noisy plane of `owned + halo` points with a few points lifted off it (some owned,
+    /// some in the halo); the owned points come first.
+    fn patch_points(owned: usize, halo: usize, seed: u64) -> Vec<Point3> {
+        let mut r = Rng::new(seed);
+        (0..owned + halo)
+            .map(|i| {
+                let lift = if i % 97 == 5 { 0.3 } else { 0.0 };
+                [
+                    r.uniform() as f32,
+                    r.uniform() as f32,
+                    (0.002 * r.normal() + lift) as f32,
+                ]
+            })
+            .collect()
+    }
+
+    /// The straightforward reference: brute-force k nearest among all patch points for each
+    /// owned point, statistics over the owned points.
+    fn reference_stat(pts: &[Point3], owned: usize, k: usize, alpha: f64) -> Vec<bool> {
+        let mean_d: Vec<f64> = (0..owned)
+            .map(|i| {
+                let mut d: Vec<f32> = (0..pts.len())
+                    .filter(|&j| j != i)
+                    .map(|j| dist2(pts[i], pts[j]))
+                    .collect();
+                d.sort_by(f32::total_cmp);
+                d[..k].iter().map(|&x| (x as f64).sqrt()).sum::<f64>() / k as f64
+            })
+            .collect();
+        let n = owned as f64;
+        let mu = mean_d.iter().sum::<f64>() / n;
+        let sd = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
+        mean_d.iter().map(|&d| d > mu + alpha * sd).collect()
+    }
+
+    fn run(d: &dyn Denoiser, pts: &[Point3], owned: usize) -> Vec<bool> {
+        let mut points = pts.to_vec();
+        let mut flags = vec![false; pts.len()];
+        let mut patch = Patch {
+            points: &mut points,
+            n_owned: owned,
+            units_per_model_unit: 1.0,
+            flags: &mut flags,
+            grid: None,
+        };
+        d.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
+        assert_eq!(points, pts, "flaggers move nothing");
+        assert!(flags[owned..].iter().all(|&f| !f), "halo flags stay unset");
+        flags.truncate(owned);
+        flags
+    }
+
+    #[test]
+    fn statistical_flags_match_a_brute_force_reference() {
+        for (owned, halo, k, alpha) in [(1500, 600, 8, 4.0), (900, 0, 8, 2.0), (700, 300, 17, 1.0)]
+        {
+            let pts = patch_points(owned, halo, owned as u64);
+            let got = run(&StatisticalOutliers { k, alpha }, &pts, owned);
+            let want = reference_stat(&pts, owned, k, alpha);
+            assert_eq!(got, want, "owned {owned}, halo {halo}, k {k}, alpha {alpha}");
+            let flagged = want.iter().filter(|&&f| f).count();
+            assert!(flagged >= 5, "the lifted points are found ({flagged})");
+        }
+    }
+
+    #[test]
+    fn radius_flags_match_a_brute_force_reference() {
+        let (owned, halo) = (1200, 500);
+        let pts = patch_points(owned, halo, 3);
+        let (radius, m) = (0.03, 4);
+        let d = RadiusOutliers {
+            radius: Some(radius),
+            min_neighbours: m,
+        };
+        let got = run(&d, &pts, owned);
+        let r2 = (radius * radius) as f32;
+        let want: Vec<bool> = (0..owned)
+            .map(|i| {
+                let within = (0..pts.len())
+                    .filter(|&j| j != i && dist2(pts[i], pts[j]) <= r2)
+                    .count();
+                within < m
+            })
+            .collect();
+        assert_eq!(got, want);
+        assert!(want.iter().any(|&f| f) && want.iter().any(|&f| !f));
     }
 }

@@ -375,25 +375,29 @@ impl Grid {
         self.row(q, block, &mut best, include_self, ri, rd);
     }
 
-    /// k-NN rows (input order) of every point; see [`super::knn_self`] for the conventions.
-    pub(super) fn knn_self(&self, k: usize, include_self: bool) -> super::Neighbours {
-        self.knn_self_with(k, include_self, true)
+    /// k-NN rows (input order) of the first `rows` input points (`rows ≤ n`) among all the
+    /// points; see [`super::knn_self_rows`] for the conventions.
+    pub(super) fn knn_rows(&self, rows: usize, k: usize, include_self: bool) -> super::Neighbours {
+        self.knn_rows_with(rows, k, include_self, true)
     }
 
-    /// [`Grid::knn_self`]; `allow_wide = false` forces the portable top-k (tests).
-    pub(super) fn knn_self_with(
+    /// [`Grid::knn_rows`]; `allow_wide = false` forces the portable top-k (tests).
+    pub(super) fn knn_rows_with(
         &self,
+        rows: usize,
         k: usize,
         include_self: bool,
         allow_wide: bool,
     ) -> super::Neighbours {
         let n = self.pts.len();
+        let rows = rows.min(n);
         let m = k - usize::from(include_self);
         // Rows are computed in cell order (neighbouring queries share their candidate block)
         // and written straight to their input-order slots: `ids` is a permutation of 0..n, so
         // every output row has exactly one writer and no second n × k buffer is needed.
-        let mut idx = vec![0u32; n * k];
-        let mut dist2 = vec![0f32; n * k];
+        // Points with an input index ≥ `rows` are skipped (candidates only).
+        let mut idx = vec![0u32; rows * k];
+        let mut dist2 = vec![0f32; rows * k];
         let out_i = RowsPtr(idx.as_mut_ptr());
         let out_d = RowsPtr(dist2.as_mut_ptr());
         #[cfg(target_arch = "x86_64")]
@@ -418,9 +422,11 @@ impl Grid {
             || (Best::new(m), Block::new()),
             |(best, block), q| {
                 let row = self.ids[q] as usize;
-                debug_assert!(row < n);
-                // SAFETY: `row < n` (ids holds input indices) and `ids` is a permutation, so
-                // the k-slices [row·k, row·k + k) of the two buffers are in bounds and
+                if row >= rows {
+                    return;
+                }
+                // SAFETY: `row < rows` and `ids` is a permutation, so the k-slices
+                // [row·k, row·k + k) of the two buffers (rows × k each) are in bounds and
                 // written by this task alone; both buffers outlive the parallel loop.
                 let (ri, rd) = unsafe {
                     (
@@ -448,7 +454,7 @@ impl Grid {
     }
 }
 
-/// A raw output pointer shared by the parallel row writers of [`Grid::knn_self_with`].
+/// A raw output pointer shared by the parallel row writers of [`Grid::knn_rows_with`].
 #[derive(Clone, Copy)]
 struct RowsPtr<T>(*mut T);
 
