@@ -12,7 +12,7 @@
 //! all tiles: iterative methods stop starting new steps when it passes and the best result so
 //! far is returned (anytime behaviour); the report counts how many tiles were cut.
 
-use crate::{Denoiser, Patch, PatchReport, StepControl};
+use crate::{Denoiser, Patch, PatchReport, ScoredFlagger, StepControl};
 use gpcd_core::error::Result;
 use gpcd_core::geometry::{GridPos, Normalization, Point3};
 use rayon::prelude::*;
@@ -193,6 +193,160 @@ fn collect_halo(
     }
 }
 
+/// The tiling of one run: split tree, owned order, and how patches are framed.
+struct Layout<'a> {
+    nodes: &'a [SplitNode],
+    order: &'a [u32],
+    points: &'a [Point3],
+    halo: f32,
+    frame_mode: FrameMode,
+    cloud_norm: Option<Normalization>,
+}
+
+/// A leaf's patch before framing: owned indices, all members (owned first, then halo), their
+/// input positions, and the frame.
+struct PatchInput {
+    owned: Vec<u32>,
+    members: Vec<u32>,
+    raw: Vec<Point3>,
+    norm: Normalization,
+}
+
+impl Layout<'_> {
+    /// The patch of leaf `li`: its owned points plus every other point inside its box grown
+    /// by `halo × largest extent`, and the patch frame.
+    fn patch(&self, li: usize) -> Result<PatchInput> {
+        let leaf = &self.nodes[li];
+        let owned: Vec<u32> = self.order[leaf.start..leaf.end].to_vec();
+        let ext = (0..3)
+            .map(|a| leaf.hi[a] - leaf.lo[a])
+            .fold(0.0f32, f32::max);
+        let m = self.halo * ext;
+        let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
+        let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
+        let mut members = owned.clone();
+        if m > 0.0 {
+            collect_halo(self.nodes, self.order, self.points, li, lo, hi, &mut members);
+        }
+        let raw: Vec<Point3> = members.iter().map(|&i| self.points[i as usize]).collect();
+        let norm = match self.frame_mode {
+            FrameMode::CloudUnitSphere => self.cloud_norm.unwrap_or(Normalization::IDENTITY),
+            FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
+            FrameMode::Metric {
+                units_per_model_unit,
+            } => Normalization {
+                center: [
+                    (leaf.lo[0] as f64 + leaf.hi[0] as f64) / 2.0,
+                    (leaf.lo[1] as f64 + leaf.hi[1] as f64) / 2.0,
+                    (leaf.lo[2] as f64 + leaf.hi[2] as f64) / 2.0,
+                ],
+                scale: units_per_model_unit,
+            },
+            FrameMode::Sensor => Normalization::IDENTITY,
+        };
+        Ok(PatchInput {
+            owned,
+            members,
+            raw,
+            norm,
+        })
+    }
+}
+
+/// Runs a [`ScoredFlagger`] in its two passes: every leaf's owned points are scored in their
+/// own patch (frame and halo as for any method), then each leaf's flags come from the scores
+/// of all its patch members. Positions are not touched (`out.points` stays the input).
+fn run_scored(
+    scored: &dyn ScoredFlagger,
+    layout: &Layout<'_>,
+    leaves: &[usize],
+    min_points: usize,
+    cfg: &EngineConfig,
+    out: &mut EngineOutput,
+) -> Result<()> {
+    struct Scored {
+        owned: Vec<u32>,
+        /// Halo members (input indices), for the second pass.
+        halo: Vec<u32>,
+        /// Scores of the owned points; `None`: below `min_points` or cut (no flags).
+        scores: Option<Vec<f64>>,
+        cut: bool,
+    }
+    let first: Vec<Scored> = leaves
+        .par_iter()
+        .map(|&li| -> Result<Scored> {
+            let PatchInput {
+                owned,
+                mut members,
+                raw,
+                norm,
+            } = layout.patch(li)?;
+            let n_owned = owned.len();
+            let (scores, cut) = if raw.len() >= min_points {
+                let mut pts = norm.applied(&raw);
+                let mut flags = Vec::new();
+                let patch = Patch {
+                    points: &mut pts,
+                    n_owned,
+                    units_per_model_unit: norm.scale,
+                    flags: &mut flags,
+                    grid: None,
+                };
+                let s = scored.owned_scores(&patch, &cfg.control)?;
+                let cut = s.is_none();
+                (s, cut)
+            } else {
+                (None, false)
+            };
+            let halo = members.split_off(n_owned);
+            Ok(Scored {
+                owned,
+                halo,
+                scores,
+                cut,
+            })
+        })
+        .collect::<Result<_>>()?;
+    // Every point's score, by input index (NaN: none).
+    let mut score = vec![f64::NAN; layout.points.len()];
+    for t in &first {
+        if let Some(s) = &t.scores {
+            for (&i, &v) in t.owned.iter().zip(s) {
+                score[i as usize] = v;
+            }
+        }
+    }
+    let flags: Vec<Vec<bool>> = first
+        .par_iter()
+        .map(|t| {
+            let mut f = vec![false; t.owned.len()];
+            if t.scores.is_some() {
+                let member_scores: Vec<f64> = t
+                    .owned
+                    .iter()
+                    .chain(&t.halo)
+                    .map(|&i| score[i as usize])
+                    .collect();
+                scored.flags_from(&member_scores, &mut f);
+            }
+            f
+        })
+        .collect();
+    let rep = &mut out.report;
+    rep.tiles = first.len();
+    for (t, f) in first.iter().zip(&flags) {
+        for (&i, &v) in t.owned.iter().zip(f) {
+            out.flags[i as usize] = v;
+        }
+        rep.halo_points += t.halo.len();
+        rep.cut_tiles += usize::from(t.cut);
+    }
+    // No movement step runs in a flag-only method.
+    rep.steps_min = 0;
+    rep.steps_max = 0;
+    Ok(())
+}
+
 /// Drives denoisers over clouds.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Engine;
@@ -267,37 +421,28 @@ impl Engine {
             .collect();
         tracing::debug!(tiles = leaves.len(), max_owned, halo, "tiled");
 
+        let layout = Layout {
+            nodes: &nodes,
+            order: &order,
+            points,
+            halo,
+            frame_mode,
+            cloud_norm,
+        };
+        if let Some(scored) = denoiser.scored() {
+            run_scored(scored, &layout, &leaves, spec.min_points, cfg, &mut out)?;
+            out.report.elapsed = started.elapsed();
+            return Ok(out);
+        }
         let results: Vec<TileResult> = leaves
             .par_iter()
             .map(|&li| -> Result<TileResult> {
-                let leaf = &nodes[li];
-                let owned: Vec<u32> = order[leaf.start..leaf.end].to_vec();
-                let ext = (0..3)
-                    .map(|a| leaf.hi[a] - leaf.lo[a])
-                    .fold(0.0f32, f32::max);
-                let m = halo * ext;
-                let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
-                let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
-                let mut members = owned.clone();
-                if m > 0.0 {
-                    collect_halo(&nodes, &order, points, li, lo, hi, &mut members);
-                }
-                let raw: Vec<Point3> = members.iter().map(|&i| points[i as usize]).collect();
-                let norm = match frame_mode {
-                    FrameMode::CloudUnitSphere => cloud_norm.unwrap_or(Normalization::IDENTITY),
-                    FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
-                    FrameMode::Metric {
-                        units_per_model_unit,
-                    } => Normalization {
-                        center: [
-                            (leaf.lo[0] as f64 + leaf.hi[0] as f64) / 2.0,
-                            (leaf.lo[1] as f64 + leaf.hi[1] as f64) / 2.0,
-                            (leaf.lo[2] as f64 + leaf.hi[2] as f64) / 2.0,
-                        ],
-                        scale: units_per_model_unit,
-                    },
-                    FrameMode::Sensor => Normalization::IDENTITY,
-                };
+                let PatchInput {
+                    owned,
+                    members,
+                    raw,
+                    norm,
+                } = layout.patch(li)?;
                 let patch_grid: Option<Vec<GridPos>> =
                     grid.map(|g| members.iter().map(|&i| g[i as usize]).collect());
                 let mut patch_pts = norm.applied(&raw);
@@ -535,5 +680,66 @@ mod tests {
         assert_eq!(out.report.cut_tiles, 0);
         let spread = |p: &[Point3]| p.iter().map(|q| (q[2] * q[2]) as f64).sum::<f64>();
         assert!(spread(&out.points) < 0.5 * spread(&pts));
+    }
+
+    #[test]
+    fn scored_flaggers_match_a_whole_cloud_reference_and_leave_points_alone() {
+        use crate::classical::StatisticalOutliers;
+        use gpcd_core::geometry::dist2;
+        // A noisy plane with every 53rd point lifted off it.
+        let mut r = Rng::new(8);
+        let pts: Vec<Point3> = (0..1800)
+            .map(|i| {
+                let lift = if i % 53 == 7 { 0.2 } else { 0.0 };
+                [
+                    r.uniform() as f32,
+                    r.uniform() as f32,
+                    (0.003 * r.normal() + lift) as f32,
+                ]
+            })
+            .collect();
+        let (k, alpha) = (8, 3.0);
+        // Halos wide enough that every patch holds the whole cloud: each point's score is
+        // its mean distance to its k nearest points of the cloud, and every patch's
+        // statistics are over all points, whatever the number of leaves.
+        let mean_d: Vec<f64> = (0..pts.len())
+            .map(|i| {
+                let mut d: Vec<f32> = (0..pts.len())
+                    .filter(|&j| j != i)
+                    .map(|j| dist2(pts[i], pts[j]))
+                    .collect();
+                d.sort_by(f32::total_cmp);
+                d[..k].iter().map(|&x| (x as f64).sqrt()).sum::<f64>() / k as f64
+            })
+            .collect();
+        let n = mean_d.len() as f64;
+        let mu = mean_d.iter().sum::<f64>() / n;
+        let sd = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
+        let want: Vec<bool> = mean_d.iter().map(|&d| d > mu + alpha * sd).collect();
+        assert!(want.iter().filter(|&&f| f).count() >= 20);
+        let method = StatisticalOutliers { k, alpha };
+        assert!(method.scored().is_some());
+        let cfg = EngineConfig {
+            frame: FrameMode::Sensor,
+            max_owned: Some(250),
+            halo: Some(2.0),
+            ..EngineConfig::default()
+        };
+        let out = Engine::run(&method, &pts, &cfg).unwrap();
+        assert!(out.report.tiles >= 8);
+        assert_eq!(out.report.halo_points, out.report.tiles * pts.len() - pts.len());
+        assert_eq!(out.flags, want);
+        assert!(out.points == pts, "flag-only: points come back bit for bit");
+        // A deadline in the past cuts every patch and flags nothing.
+        let cut = EngineConfig {
+            control: StepControl {
+                deadline: Some(Instant::now()),
+                max_steps: None,
+            },
+            ..cfg
+        };
+        let out = Engine::run(&method, &pts, &cut).unwrap();
+        assert_eq!(out.report.cut_tiles, out.report.tiles);
+        assert!(out.flags.iter().all(|&f| !f));
     }
 }

@@ -135,6 +135,28 @@ pub trait Denoiser: Send + Sync {
 
     /// Denoises one patch in place, honouring `control` between iterations.
     fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport>;
+
+    /// The two-pass form of a flag-only method, when it has one: the engine then runs
+    /// [`ScoredFlagger`] instead of [`Denoiser::denoise_patch`] (see [`crate::engine`]).
+    fn scored(&self) -> Option<&dyn ScoredFlagger> {
+        None
+    }
+}
+
+/// A flag-only method whose decision for a point is a statistic of per-point scores over a
+/// patch (e.g. mean k-NN distance against the patch's mean and spread). The engine computes
+/// each point's score once, in the patch that owns it (neighbours searched among owned and
+/// halo points, halo points not queried), then decides each patch's flags from the scores of
+/// all its members (owned and halo), so no halo point is searched twice and none gets the
+/// cut-off neighbourhood of a patch border. Points are never moved.
+pub trait ScoredFlagger: Send + Sync {
+    /// One score per owned point (`patch.points[..patch.n_owned]`), NaN for "no score";
+    /// `None` when `control` says not to start (the patch counts as cut, no flags).
+    fn owned_scores(&self, patch: &Patch<'_>, control: &StepControl) -> Result<Option<Vec<f64>>>;
+
+    /// Flags of the owned points (`flags`, one per owned point) from the finite scores of all
+    /// members of their patch (`scores`: owned first, then halo; NaN entries left out).
+    fn flags_from(&self, scores: &[f64], flags: &mut [bool]);
 }
 
 /// The method that moves nothing (and reports no step run), so the engine hands every point

@@ -10,16 +10,18 @@ use crate::MethodSpec;
 use crate::classical::local::{
     median_spacing, model_length, spec_at_least, spec_in_range, spec_length,
 };
-use crate::{Denoiser, Patch, PatchReport, StepControl, TileSpec};
+use crate::{Denoiser, Patch, PatchReport, ScoredFlagger, StepControl, TileSpec};
 use gpcd_core::error::Result;
 use gpcd_core::geometry::Neighbours;
 use gpcd_core::geometry::knn::{knn_self, knn_self_rows};
 
 /// Statistical outlier flagging: point `i` is an outlier when its mean distance to its `k`
 /// nearest neighbours `d_i` exceeds `μ + α·σ`, with μ and σ the mean and standard deviation
-/// of `d` over the patch's owned points (statistics local to a region of `max_owned` points
-/// rather than global). Neighbours are searched among owned and halo points, so a point at a
-/// tile border has its full neighbourhood; halo points are not queried.
+/// of `d` over the patch, owned points and halo (statistics local to a region of `max_owned`
+/// points rather than global). Under the [`crate::Engine`] (the two-pass
+/// [`ScoredFlagger`] form) each point's `d` is computed once, in the patch that owns it, with
+/// neighbours among that patch's owned and halo points; a patch handed to
+/// [`Denoiser::denoise_patch`] directly scores every one of its points.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StatisticalOutliers {
     /// Neighbours per point (self excluded). Default 16.
@@ -89,14 +91,19 @@ fn mean_distances(nb: &Neighbours) -> Vec<f64> {
         .collect()
 }
 
-/// Sets `flags[i]` when `mean_d[i] > μ + α·σ` (μ, σ: mean and population standard deviation
-/// of `mean_d`).
-fn flag_above(mean_d: &[f64], alpha: f64, flags: &mut [bool]) {
-    let n = mean_d.len().max(1) as f64;
-    let mu = mean_d.iter().sum::<f64>() / n;
-    let var = mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n;
+/// Sets `flags[i]` when `scores[i] > μ + α·σ`, μ and σ the mean and population standard
+/// deviation of the finite `scores` (`flags` may be shorter: the first scores' flags only;
+/// a NaN score is never flagged). Nothing is set when no score is finite.
+fn flag_above(scores: &[f64], alpha: f64, flags: &mut [bool]) {
+    let finite = || scores.iter().filter(|d| d.is_finite());
+    let m = finite().count();
+    if m == 0 {
+        return;
+    }
+    let mu = finite().sum::<f64>() / m as f64;
+    let var = finite().map(|d| (d - mu).powi(2)).sum::<f64>() / m as f64;
     let thr = mu + alpha * var.sqrt();
-    for (f, d) in flags.iter_mut().zip(mean_d) {
+    for (f, d) in flags.iter_mut().zip(scores) {
         *f = *d > thr;
     }
 }
@@ -139,13 +146,36 @@ impl Denoiser for StatisticalOutliers {
         if k == 0 {
             return Ok(FLAGGED);
         }
-        // Only the owned points are queried (the halo is searched as their neighbours; its
-        // flags would be dropped by the engine).
-        let owned = patch.n_owned.min(n);
-        let nb = knn_self_rows(patch.points, owned, k, false);
-        let mean_d = mean_distances(&nb);
-        flag_above(&mean_d, self.alpha, &mut patch.flags[..owned]);
+        // One patch on its own: every point is scored (the halo's scores enter the
+        // statistics). The engine runs the two-pass form instead ([`Denoiser::scored`]).
+        let mean_d = mean_distances(&knn_self(patch.points, k, false));
+        flag_above(&mean_d, self.alpha, patch.flags);
         Ok(FLAGGED)
+    }
+
+    fn scored(&self) -> Option<&dyn ScoredFlagger> {
+        Some(self)
+    }
+}
+
+impl ScoredFlagger for StatisticalOutliers {
+    /// The mean distance of each owned point to its `k` nearest other patch points.
+    fn owned_scores(&self, patch: &Patch<'_>, control: &StepControl) -> Result<Option<Vec<f64>>> {
+        if !control.may_start(0) {
+            return Ok(None);
+        }
+        let n = patch.points.len();
+        let owned = patch.n_owned.min(n);
+        let k = self.k.min(n.saturating_sub(1));
+        let _span = tracing::debug_span!("outlier_stat_scores", points = n, owned, k).entered();
+        if k == 0 {
+            return Ok(Some(vec![f64::NAN; owned]));
+        }
+        Ok(Some(mean_distances(&knn_self_rows(patch.points, owned, k, false))))
+    }
+
+    fn flags_from(&self, scores: &[f64], flags: &mut [bool]) {
+        flag_above(scores, self.alpha, flags);
     }
 }
 
@@ -222,25 +252,25 @@ mod tests {
             .collect()
     }
 
-    /// The straightforward reference: brute-force k nearest among all patch points for each
-    /// owned point, statistics over the owned points.
-    fn reference_stat(pts: &[Point3], owned: usize, k: usize, alpha: f64) -> Vec<bool> {
-        let mean_d: Vec<f64> = (0..owned)
-            .map(|i| {
-                let mut d: Vec<f32> = (0..pts.len())
-                    .filter(|&j| j != i)
-                    .map(|j| dist2(pts[i], pts[j]))
-                    .collect();
-                d.sort_by(f32::total_cmp);
-                d[..k].iter().map(|&x| (x as f64).sqrt()).sum::<f64>() / k as f64
-            })
+    /// Brute-force mean distance of point `i` to its `k` nearest other points of `pts`.
+    fn brute_mean_d(pts: &[Point3], i: usize, k: usize) -> f64 {
+        let mut d: Vec<f32> = (0..pts.len())
+            .filter(|&j| j != i)
+            .map(|j| dist2(pts[i], pts[j]))
             .collect();
-        let n = owned as f64;
-        let mu = mean_d.iter().sum::<f64>() / n;
-        let sd = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
-        mean_d.iter().map(|&d| d > mu + alpha * sd).collect()
+        d.sort_by(f32::total_cmp);
+        d[..k].iter().map(|&x| (x as f64).sqrt()).sum::<f64>() / k as f64
     }
 
+    /// The straightforward reference: `scores[i] > mean + alpha * sd` over all of `scores`.
+    fn reference_flags(scores: &[f64], alpha: f64) -> Vec<bool> {
+        let n = scores.len() as f64;
+        let mu = scores.iter().sum::<f64>() / n;
+        let sd = (scores.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
+        scores.iter().map(|&d| d > mu + alpha * sd).collect()
+    }
+
+    /// Runs `d` on one patch; returns the flags of every patch point.
     fn run(d: &dyn Denoiser, pts: &[Point3], owned: usize) -> Vec<bool> {
         let mut points = pts.to_vec();
         let mut flags = vec![false; pts.len()];
@@ -253,8 +283,6 @@ mod tests {
         };
         d.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
         assert_eq!(points, pts, "flaggers move nothing");
-        assert!(flags[owned..].iter().all(|&f| !f), "halo flags stay unset");
-        flags.truncate(owned);
         flags
     }
 
@@ -263,11 +291,33 @@ mod tests {
         for (owned, halo, k, alpha) in [(1500, 600, 8, 4.0), (900, 0, 8, 2.0), (700, 300, 17, 1.0)]
         {
             let pts = patch_points(owned, halo, owned as u64);
-            let got = run(&StatisticalOutliers { k, alpha }, &pts, owned);
-            let want = reference_stat(&pts, owned, k, alpha);
+            let d = StatisticalOutliers { k, alpha };
+            let scores: Vec<f64> = (0..pts.len()).map(|i| brute_mean_d(&pts, i, k)).collect();
+            // One patch handed over directly: every point scored and flagged.
+            let want = reference_flags(&scores, alpha);
+            let got = run(&d, &pts, owned);
             assert_eq!(got, want, "owned {owned}, halo {halo}, k {k}, alpha {alpha}");
             let flagged = want.iter().filter(|&&f| f).count();
             assert!(flagged >= 5, "the lifted points are found ({flagged})");
+            // The engine's two passes: owned scores only, flags from given scores.
+            let mut points = pts.clone();
+            let mut flags = vec![false; pts.len()];
+            let patch = Patch {
+                points: &mut points,
+                n_owned: owned,
+                units_per_model_unit: 1.0,
+                flags: &mut flags,
+                grid: None,
+            };
+            let sc = d.scored().unwrap();
+            let owned_scores = sc
+                .owned_scores(&patch, &StepControl::UNLIMITED)
+                .unwrap()
+                .unwrap();
+            assert_eq!(owned_scores, scores[..owned]);
+            let mut owned_flags = vec![false; owned];
+            sc.flags_from(&scores, &mut owned_flags);
+            assert_eq!(owned_flags, want[..owned]);
         }
     }
 
@@ -280,7 +330,9 @@ mod tests {
             radius: Some(radius),
             min_neighbours: m,
         };
-        let got = run(&d, &pts, owned);
+        let mut got = run(&d, &pts, owned);
+        assert!(got[owned..].iter().all(|&f| !f), "halo points are not queried");
+        got.truncate(owned);
         let r2 = (radius * radius) as f32;
         let want: Vec<bool> = (0..owned)
             .map(|i| {
