@@ -210,6 +210,9 @@ struct PatchInput {
     members: Vec<u32>,
     raw: Vec<Point3>,
     norm: Normalization,
+    /// The grown box: every finite point inside it is a member.
+    lo: Point3,
+    hi: Point3,
 }
 
 impl Layout<'_> {
@@ -226,7 +229,15 @@ impl Layout<'_> {
         let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
         let mut members = owned.clone();
         if m > 0.0 {
-            collect_halo(self.nodes, self.order, self.points, li, lo, hi, &mut members);
+            collect_halo(
+                self.nodes,
+                self.order,
+                self.points,
+                li,
+                lo,
+                hi,
+                &mut members,
+            );
         }
         let raw: Vec<Point3> = members.iter().map(|&i| self.points[i as usize]).collect();
         let norm = match self.frame_mode {
@@ -249,13 +260,31 @@ impl Layout<'_> {
             members,
             raw,
             norm,
+            lo,
+            hi,
         })
     }
 }
 
-/// Runs a [`ScoredFlagger`] in its two passes: every leaf's owned points are scored in their
-/// own patch (frame and halo as for any method), then each leaf's flags come from the scores
-/// of all its patch members. Positions are not touched (`out.points` stays the input).
+/// Whether the ball of radius `reach` around `p` lies inside the box `[lo, hi]` with room
+/// for f32 rounding: the patch frames' rounding (≤ a few ulps of the box's extent), the
+/// comparison's (of `p`'s magnitude) and the reach's own (relative).
+fn ball_inside(p: Point3, reach: f32, lo: Point3, hi: Point3) -> bool {
+    if !reach.is_finite() {
+        return false;
+    }
+    let ext = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
+    let mag = p.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    let r = reach * (1.0 + 1e-4) + 1e-5 * ext + 2e-6 * mag;
+    (0..3).all(|a| p[a] - r >= lo[a] && p[a] + r <= hi[a])
+}
+
+/// Runs a [`ScoredFlagger`]: every leaf's owned points are scored in their own patch (frame
+/// and halo as for any method); then each leaf's flags come from the scores of all its patch
+/// members, where a halo point's score is the one from its own patch when that patch and this
+/// one both hold its whole reach, and is computed again in this patch otherwise (points near
+/// the outer border, points of skipped patches). Positions are not touched (`out.points`
+/// stays the input).
 fn run_scored(
     scored: &dyn ScoredFlagger,
     layout: &Layout<'_>,
@@ -268,10 +297,15 @@ fn run_scored(
         owned: Vec<u32>,
         /// Halo members (input indices), for the second pass.
         halo: Vec<u32>,
-        /// Scores of the owned points; `None`: below `min_points` or cut (no flags).
-        scores: Option<Vec<f64>>,
+        norm: Normalization,
+        lo: Point3,
+        hi: Point3,
+        /// Scores of the owned points, and their reach in cloud units where the own patch
+        /// held it (∞ elsewhere); `None`: below `min_points` or cut (no flags).
+        scores: Option<(Vec<f64>, Vec<f32>)>,
         cut: bool,
     }
+    let points = layout.points;
     let first: Vec<Scored> = leaves
         .par_iter()
         .map(|&li| -> Result<Scored> {
@@ -280,67 +314,102 @@ fn run_scored(
                 mut members,
                 raw,
                 norm,
+                lo,
+                hi,
             } = layout.patch(li)?;
             let n_owned = owned.len();
-            let (scores, cut) = if raw.len() >= min_points {
-                let mut pts = norm.applied(&raw);
-                let mut flags = Vec::new();
-                let patch = Patch {
-                    points: &mut pts,
-                    n_owned,
-                    units_per_model_unit: norm.scale,
-                    flags: &mut flags,
-                    grid: None,
-                };
-                let s = scored.owned_scores(&patch, &cfg.control)?;
-                let cut = s.is_none();
-                (s, cut)
-            } else {
-                (None, false)
-            };
+            let runs = raw.len() >= min_points;
+            let cut = runs && !cfg.control.may_start(0);
+            let scores = (runs && !cut).then(|| {
+                let (s, mut reach) = scored.scores(&norm.applied(&raw), n_owned);
+                for (r, &i) in reach.iter_mut().zip(&owned) {
+                    let cloud = (*r as f64 * norm.scale) as f32;
+                    let held = ball_inside(points[i as usize], cloud, lo, hi);
+                    *r = if held { cloud } else { f32::INFINITY };
+                }
+                (s, reach)
+            });
             let halo = members.split_off(n_owned);
             Ok(Scored {
                 owned,
                 halo,
+                norm,
+                lo,
+                hi,
                 scores,
                 cut,
             })
         })
         .collect::<Result<_>>()?;
-    // Every point's score, by input index (NaN: none).
-    let mut score = vec![f64::NAN; layout.points.len()];
+    // Every point's score and reach by input index (NaN / ∞: none).
+    let mut score = vec![f64::NAN; points.len()];
+    let mut reach = vec![f32::INFINITY; points.len()];
     for t in &first {
-        if let Some(s) = &t.scores {
-            for (&i, &v) in t.owned.iter().zip(s) {
-                score[i as usize] = v;
+        if let Some((s, r)) = &t.scores {
+            for (k, &i) in t.owned.iter().enumerate() {
+                score[i as usize] = s[k];
+                reach[i as usize] = r[k];
             }
         }
     }
-    let flags: Vec<Vec<bool>> = first
+    let flags: Vec<(Vec<bool>, usize)> = first
         .par_iter()
         .map(|t| {
             let mut f = vec![false; t.owned.len()];
-            if t.scores.is_some() {
-                let member_scores: Vec<f64> = t
-                    .owned
-                    .iter()
-                    .chain(&t.halo)
-                    .map(|&i| score[i as usize])
+            let Some((own, _)) = &t.scores else {
+                return (f, 0);
+            };
+            // Halo points whose score this patch must compute itself.
+            let again: Vec<bool> = t
+                .halo
+                .iter()
+                .map(|&i| !ball_inside(points[i as usize], reach[i as usize], t.lo, t.hi))
+                .collect();
+            let n_again = again.iter().filter(|&&a| a).count();
+            let mut member_scores: Vec<f64> = own.clone();
+            member_scores.extend(t.halo.iter().map(|&i| score[i as usize]));
+            if n_again > 0 {
+                // The patch with the points to score first (a score does not depend on the
+                // order of the other points).
+                let pick = |want: bool| {
+                    t.halo
+                        .iter()
+                        .zip(&again)
+                        .filter(move |(_, a)| **a == want)
+                        .map(|(&i, _)| i)
+                };
+                let order: Vec<u32> = pick(true)
+                    .chain(t.owned.iter().copied())
+                    .chain(pick(false))
                     .collect();
-                scored.flags_from(&member_scores, &mut f);
+                let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+                let (s, _) = scored.scores(&t.norm.applied(&raw), n_again);
+                let halo_scores = member_scores[t.owned.len()..].iter_mut();
+                let slots = halo_scores.zip(&again).filter(|(_, a)| **a);
+                for ((slot, _), v) in slots.zip(s) {
+                    *slot = v;
+                }
             }
-            f
+            scored.flags_from(&member_scores, &mut f);
+            (f, n_again)
         })
         .collect();
     let rep = &mut out.report;
     rep.tiles = first.len();
-    for (t, f) in first.iter().zip(&flags) {
+    let mut rescored = 0usize;
+    for (t, (f, again)) in first.iter().zip(&flags) {
         for (&i, &v) in t.owned.iter().zip(f) {
             out.flags[i as usize] = v;
         }
         rep.halo_points += t.halo.len();
         rep.cut_tiles += usize::from(t.cut);
+        rescored += again;
     }
+    tracing::debug!(
+        halo = rep.halo_points,
+        rescored,
+        "scored flagger: halo points scored again in a patch other than their own"
+    );
     // No movement step runs in a flag-only method.
     rep.steps_min = 0;
     rep.steps_max = 0;
@@ -442,6 +511,7 @@ impl Engine {
                     members,
                     raw,
                     norm,
+                    ..
                 } = layout.patch(li)?;
                 let patch_grid: Option<Vec<GridPos>> =
                     grid.map(|g| members.iter().map(|&i| g[i as usize]).collect());
@@ -727,7 +797,10 @@ mod tests {
         };
         let out = Engine::run(&method, &pts, &cfg).unwrap();
         assert!(out.report.tiles >= 8);
-        assert_eq!(out.report.halo_points, out.report.tiles * pts.len() - pts.len());
+        assert_eq!(
+            out.report.halo_points,
+            out.report.tiles * pts.len() - pts.len()
+        );
         assert_eq!(out.flags, want);
         assert!(out.points == pts, "flag-only: points come back bit for bit");
         // A deadline in the past cuts every patch and flags nothing.
@@ -741,5 +814,69 @@ mod tests {
         let out = Engine::run(&method, &pts, &cut).unwrap();
         assert_eq!(out.report.cut_tiles, out.report.tiles);
         assert!(out.flags.iter().all(|&f| !f));
+    }
+
+    /// `inner` with its scored form hidden: the engine runs `denoise_patch` on every patch,
+    /// scoring every member of every patch (the straightforward reference).
+    struct PerPatch<'a>(&'a dyn Denoiser);
+    impl Denoiser for PerPatch<'_> {
+        fn name(&self) -> &str {
+            "per-patch"
+        }
+        fn tile_spec(&self) -> TileSpec {
+            self.0.tile_spec()
+        }
+        fn denoise_patch(&self, p: &mut Patch<'_>, c: &StepControl) -> Result<PatchReport> {
+            self.0.denoise_patch(p, c)
+        }
+    }
+
+    #[test]
+    fn scored_flaggers_give_the_per_patch_flags() {
+        use crate::classical::StatisticalOutliers;
+        // A noisy ground plane and a wall with isolated points above them, many patches.
+        let mut r = Rng::new(21);
+        let mut pts: Vec<Point3> = Vec::new();
+        for i in 0..6000 {
+            let (u, v) = (r.range(0.0, 20.0) as f32, r.range(0.0, 6.0) as f32);
+            let e = 0.01 * r.normal() as f32;
+            pts.push(if i % 3 == 0 {
+                [u, 6.0 + e, v]
+            } else {
+                [u, v, e]
+            });
+        }
+        for _ in 0..60 {
+            let z = r.range(0.5, 5.0) as f32;
+            pts.push([r.range(0.0, 20.0) as f32, r.range(0.0, 6.0) as f32, z]);
+        }
+        for (k, alpha, max_owned, halo) in
+            [(8, 4.0, 700, 0.1), (8, 2.0, 400, 0.05), (5, 3.0, 1000, 0.2)]
+        {
+            let method = StatisticalOutliers { k, alpha };
+            for frame in [
+                FrameMode::Metric {
+                    units_per_model_unit: 1.0,
+                },
+                FrameMode::CloudUnitSphere,
+            ] {
+                let cfg = EngineConfig {
+                    frame,
+                    max_owned: Some(max_owned),
+                    halo: Some(halo),
+                    ..EngineConfig::default()
+                };
+                let fast = Engine::run(&method, &pts, &cfg).unwrap();
+                let slow = Engine::run(&PerPatch(&method), &pts, &cfg).unwrap();
+                let what =
+                    format!("k {k}, alpha {alpha}, {max_owned} owned, halo {halo}, {frame:?}");
+                assert!(fast.report.tiles >= 6, "{what}");
+                assert_eq!(fast.report.tiles, slow.report.tiles, "{what}");
+                assert_eq!(fast.report.halo_points, slow.report.halo_points, "{what}");
+                assert!(slow.flags.iter().filter(|&&f| f).count() >= 20, "{what}");
+                assert_eq!(fast.flags, slow.flags, "{what}");
+                assert!(fast.points == pts, "{what}: flag-only");
+            }
+        }
     }
 }

@@ -144,17 +144,23 @@ pub trait Denoiser: Send + Sync {
 }
 
 /// A flag-only method whose decision for a point is a statistic of per-point scores over a
-/// patch (e.g. mean k-NN distance against the patch's mean and spread). The engine computes
-/// each point's score once, in the patch that owns it (neighbours searched among owned and
-/// halo points, halo points not queried), then decides each patch's flags from the scores of
-/// all its members (owned and halo), so no halo point is searched twice and none gets the
-/// cut-off neighbourhood of a patch border. Points are never moved.
+/// patch (e.g. mean k-NN distance against the patch's mean and spread), where a point's score
+/// depends only on the points within a known distance of it (its **reach**).
+///
+/// The engine ([`crate::engine`]) then computes each point's score once, in the patch that
+/// owns it (halo points are candidates there, not queries), and reuses it in every other
+/// patch whose box holds the point's whole reach; only the halo points near a patch's outer
+/// border (whose neighbourhood the patch cuts off) are scored again in that patch. The flags
+/// are those of scoring every point of every patch in its own patch, without the repeated
+/// searches. Points are never moved.
 pub trait ScoredFlagger: Send + Sync {
-    /// One score per owned point (`patch.points[..patch.n_owned]`), NaN for "no score";
-    /// `None` when `control` says not to start (the patch counts as cut, no flags).
-    fn owned_scores(&self, patch: &Patch<'_>, control: &StepControl) -> Result<Option<Vec<f64>>>;
+    /// Scores of the first `rows` of `points` (one patch in its frame), each against all of
+    /// `points`, and each score's reach (same units as `points`): any point set that holds
+    /// every point within `reach[i]` of point `i` gives it the same score (up to f32
+    /// rounding). A NaN score is no score (never flagged, left out of statistics).
+    fn scores(&self, points: &[Point3], rows: usize) -> (Vec<f64>, Vec<f32>);
 
-    /// Flags of the owned points (`flags`, one per owned point) from the finite scores of all
+    /// Flags of the owned points (`flags`, one per owned point) from the scores of all
     /// members of their patch (`scores`: owned first, then halo; NaN entries left out).
     fn flags_from(&self, scores: &[f64], flags: &mut [bool]);
 }

@@ -421,7 +421,10 @@ mod tests {
         }
         // Same rows as the full query, bit for bit (no ties on a noisy torus).
         let pts = crate::geometry::primitives::noisy_torus(3000, 12);
-        let (all, first) = (knn_self(&pts, 8, false), knn_self_rows(&pts, 1234, 8, false));
+        let (all, first) = (
+            knn_self(&pts, 8, false),
+            knn_self_rows(&pts, 1234, 8, false),
+        );
         assert_eq!(&all.idx[..1234 * 8], &first.idx[..]);
         assert_eq!(&all.dist2[..1234 * 8], &first.dist2[..]);
     }

@@ -12,16 +12,14 @@ use crate::classical::local::{
 };
 use crate::{Denoiser, Patch, PatchReport, ScoredFlagger, StepControl, TileSpec};
 use gpcd_core::error::Result;
-use gpcd_core::geometry::Neighbours;
 use gpcd_core::geometry::knn::{knn_self, knn_self_rows};
+use gpcd_core::geometry::{Neighbours, Point3};
 
 /// Statistical outlier flagging: point `i` is an outlier when its mean distance to its `k`
 /// nearest neighbours `d_i` exceeds `μ + α·σ`, with μ and σ the mean and standard deviation
 /// of `d` over the patch, owned points and halo (statistics local to a region of `max_owned`
-/// points rather than global). Under the [`crate::Engine`] (the two-pass
-/// [`ScoredFlagger`] form) each point's `d` is computed once, in the patch that owns it, with
-/// neighbours among that patch's owned and halo points; a patch handed to
-/// [`Denoiser::denoise_patch`] directly scores every one of its points.
+/// points rather than global). Under the [`crate::Engine`] it runs as a [`ScoredFlagger`]
+/// (same flags, each point searched about once instead of once per patch holding it).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StatisticalOutliers {
     /// Neighbours per point (self excluded). Default 16.
@@ -159,19 +157,19 @@ impl Denoiser for StatisticalOutliers {
 }
 
 impl ScoredFlagger for StatisticalOutliers {
-    /// The mean distance of each owned point to its `k` nearest other patch points.
-    fn owned_scores(&self, patch: &Patch<'_>, control: &StepControl) -> Result<Option<Vec<f64>>> {
-        if !control.may_start(0) {
-            return Ok(None);
-        }
-        let n = patch.points.len();
-        let owned = patch.n_owned.min(n);
+    /// The mean distance of each queried point to its `k` nearest other points; the reach
+    /// is the k-th distance.
+    fn scores(&self, points: &[Point3], rows: usize) -> (Vec<f64>, Vec<f32>) {
+        let n = points.len();
+        let rows = rows.min(n);
         let k = self.k.min(n.saturating_sub(1));
-        let _span = tracing::debug_span!("outlier_stat_scores", points = n, owned, k).entered();
+        let _span = tracing::debug_span!("outlier_stat_scores", points = n, rows, k).entered();
         if k == 0 {
-            return Ok(Some(vec![f64::NAN; owned]));
+            return (vec![f64::NAN; rows], vec![0.0; rows]);
         }
-        Ok(Some(mean_distances(&knn_self_rows(patch.points, owned, k, false))))
+        let nb = knn_self_rows(points, rows, k, false);
+        let reach = nb.dist2.chunks_exact(k).map(|r| r[k - 1].sqrt()).collect();
+        (mean_distances(&nb), reach)
     }
 
     fn flags_from(&self, scores: &[f64], flags: &mut [bool]) {
@@ -281,7 +279,8 @@ mod tests {
             flags: &mut flags,
             grid: None,
         };
-        d.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
+        d.denoise_patch(&mut patch, &StepControl::UNLIMITED)
+            .unwrap();
         assert_eq!(points, pts, "flaggers move nothing");
         flags
     }
@@ -296,25 +295,17 @@ mod tests {
             // One patch handed over directly: every point scored and flagged.
             let want = reference_flags(&scores, alpha);
             let got = run(&d, &pts, owned);
-            assert_eq!(got, want, "owned {owned}, halo {halo}, k {k}, alpha {alpha}");
+            assert_eq!(
+                got, want,
+                "owned {owned}, halo {halo}, k {k}, alpha {alpha}"
+            );
             let flagged = want.iter().filter(|&&f| f).count();
             assert!(flagged >= 5, "the lifted points are found ({flagged})");
-            // The engine's two passes: owned scores only, flags from given scores.
-            let mut points = pts.clone();
-            let mut flags = vec![false; pts.len()];
-            let patch = Patch {
-                points: &mut points,
-                n_owned: owned,
-                units_per_model_unit: 1.0,
-                flags: &mut flags,
-                grid: None,
-            };
+            // The scored form: the owned points' scores against all points.
             let sc = d.scored().unwrap();
-            let owned_scores = sc
-                .owned_scores(&patch, &StepControl::UNLIMITED)
-                .unwrap()
-                .unwrap();
+            let (owned_scores, reach) = sc.scores(&pts, owned);
             assert_eq!(owned_scores, scores[..owned]);
+            assert_eq!(reach.len(), owned);
             let mut owned_flags = vec![false; owned];
             sc.flags_from(&scores, &mut owned_flags);
             assert_eq!(owned_flags, want[..owned]);
@@ -331,7 +322,10 @@ mod tests {
             min_neighbours: m,
         };
         let mut got = run(&d, &pts, owned);
-        assert!(got[owned..].iter().all(|&f| !f), "halo points are not queried");
+        assert!(
+            got[owned..].iter().all(|&f| !f),
+            "halo points are not queried"
+        );
         got.truncate(owned);
         let r2 = (radius * radius) as f32;
         let want: Vec<bool> = (0..owned)
