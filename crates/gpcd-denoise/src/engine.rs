@@ -266,17 +266,119 @@ impl Layout<'_> {
     }
 }
 
-/// Whether the ball of radius `reach` around `p` lies inside the box `[lo, hi]` with room
-/// for f32 rounding: the patch frames' rounding (≤ a few ulps of the box's extent), the
-/// comparison's (of `p`'s magnitude) and the reach's own (relative).
-fn ball_inside(p: Point3, reach: f32, lo: Point3, hi: Point3) -> bool {
-    if !reach.is_finite() {
-        return false;
-    }
+/// Distance from `p` to the nearest face of the box `[lo, hi]` (0 outside it).
+fn depth_in(p: Point3, lo: Point3, hi: Point3) -> f32 {
+    (0..3)
+        .map(|a| (p[a] - lo[a]).min(hi[a] - p[a]))
+        .fold(f32::INFINITY, f32::min)
+        .max(0.0)
+}
+
+/// `reach` grown for f32 rounding: the patch frames' rounding (≤ a few ulps of the box's
+/// extent), the comparisons' (of `p`'s magnitude) and the reach's own (relative).
+fn with_slack(reach: f32, p: Point3, lo: Point3, hi: Point3) -> f32 {
     let ext = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
     let mag = p.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    let r = reach * (1.0 + 1e-4) + 1e-5 * ext + 2e-6 * mag;
-    (0..3).all(|a| p[a] - r >= lo[a] && p[a] + r <= hi[a])
+    reach * (1.0 + 1e-4) + 1e-5 * ext + 2e-6 * mag
+}
+
+/// Whether the ball of radius `reach` around `p` lies inside the box `[lo, hi]`, with room
+/// for rounding ([`with_slack`]).
+fn ball_inside(p: Point3, reach: f32, lo: Point3, hi: Point3) -> bool {
+    reach.is_finite() && depth_in(p, lo, hi) >= with_slack(reach, p, lo, hi)
+}
+
+/// A patch's frame and box, and its owned points' reach (cloud units, ∞ where not held),
+/// for [`rescore`].
+struct Shell<'a> {
+    norm: &'a Normalization,
+    lo: Point3,
+    hi: Point3,
+    own_reach: &'a [f32],
+}
+
+/// Scores the halo points `halo[again[..]]` of one patch (all members: `members`) in that
+/// patch, writing `halo_scores[again[..]]`. Points near the box's faces (the usual case: the
+/// patch cuts their neighbourhood off) are scored among the members in a shell along the
+/// faces, accepted where their whole reach lies within the shell (else treated as the
+/// rest); the rest, few (isolated points whose reach crosses the border), by exhaustive
+/// search over all members. Same scores as scoring them among all members.
+fn rescore<'m>(
+    scored: &dyn ScoredFlagger,
+    points: &[Point3],
+    members: impl Iterator<Item = &'m u32> + Clone,
+    halo: &[u32],
+    again: &[usize],
+    shell: Shell<'_>,
+    halo_scores: &mut [f64],
+) {
+    let Shell {
+        norm,
+        lo,
+        hi,
+        own_reach,
+    } = shell;
+    let depth = |i: u32| depth_in(points[i as usize], lo, hi);
+    let mut typical: Vec<f32> = own_reach
+        .iter()
+        .copied()
+        .filter(|r| r.is_finite())
+        .collect();
+    let typical = if typical.is_empty() {
+        f32::INFINITY
+    } else {
+        let mid = typical.len() / 2;
+        *typical.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    let (mut near, mut rest): (Vec<usize>, Vec<usize>) = again
+        .iter()
+        .partition(|&&h| typical.is_finite() && depth(halo[h]) <= 2.0 * typical);
+    if !near.is_empty() {
+        let width = 6.0 * typical;
+        let is_near: std::collections::HashSet<u32> = near.iter().map(|&h| halo[h]).collect();
+        let order: Vec<u32> = near
+            .iter()
+            .map(|&h| halo[h])
+            .chain(
+                members
+                    .clone()
+                    .copied()
+                    .filter(|&i| depth(i) <= width && !is_near.contains(&i)),
+            )
+            .collect();
+        let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+        let (s, r) = scored.scores(&norm.applied(&raw), near.len());
+        for ((&h, v), r) in near.iter().zip(s).zip(r) {
+            let p = points[halo[h] as usize];
+            let reach = with_slack((r as f64 * norm.scale) as f32, p, lo, hi);
+            if r.is_finite() && depth(halo[h]) + reach <= width {
+                halo_scores[h] = v;
+            } else {
+                rest.push(h);
+            }
+        }
+        near.clear();
+    }
+    if rest.is_empty() {
+        return;
+    }
+    let is_rest: std::collections::HashSet<u32> = rest.iter().map(|&h| halo[h]).collect();
+    let order: Vec<u32> = rest
+        .iter()
+        .map(|&h| halo[h])
+        .chain(members.copied().filter(|i| !is_rest.contains(i)))
+        .collect();
+    let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+    let pts = norm.applied(&raw);
+    // Exhaustive search costs rows × points: a grid pays off beyond a few rows.
+    let s = if rest.len() <= 64 {
+        scored.scores_exhaustive(&pts, rest.len())
+    } else {
+        scored.scores(&pts, rest.len()).0
+    };
+    for (&h, v) in rest.iter().zip(s) {
+        halo_scores[h] = v;
+    }
 }
 
 /// Runs a [`ScoredFlagger`]: every leaf's owned points are scored in their own patch (frame
@@ -360,38 +462,36 @@ fn run_scored(
                 return (f, 0);
             };
             // Halo points whose score this patch must compute itself.
-            let again: Vec<bool> = t
-                .halo
-                .iter()
-                .map(|&i| !ball_inside(points[i as usize], reach[i as usize], t.lo, t.hi))
+            let again: Vec<usize> = (0..t.halo.len())
+                .filter(|&h| {
+                    let i = t.halo[h] as usize;
+                    !ball_inside(points[i], reach[i], t.lo, t.hi)
+                })
                 .collect();
-            let n_again = again.iter().filter(|&&a| a).count();
             let mut member_scores: Vec<f64> = own.clone();
             member_scores.extend(t.halo.iter().map(|&i| score[i as usize]));
-            if n_again > 0 {
-                // The patch with the points to score first (a score does not depend on the
-                // order of the other points).
-                let pick = |want: bool| {
-                    t.halo
-                        .iter()
-                        .zip(&again)
-                        .filter(move |(_, a)| **a == want)
-                        .map(|(&i, _)| i)
-                };
-                let order: Vec<u32> = pick(true)
-                    .chain(t.owned.iter().copied())
-                    .chain(pick(false))
-                    .collect();
-                let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
-                let (s, _) = scored.scores(&t.norm.applied(&raw), n_again);
-                let halo_scores = member_scores[t.owned.len()..].iter_mut();
-                let slots = halo_scores.zip(&again).filter(|(_, a)| **a);
-                for ((slot, _), v) in slots.zip(s) {
-                    *slot = v;
-                }
+            if !again.is_empty() {
+                let halo_scores = &mut member_scores[t.owned.len()..];
+                rescore(
+                    scored,
+                    points,
+                    t.owned.iter().chain(&t.halo),
+                    &t.halo,
+                    &again,
+                    {
+                        let (_, r) = t.scores.as_ref().expect("scored patch");
+                        Shell {
+                            norm: &t.norm,
+                            lo: t.lo,
+                            hi: t.hi,
+                            own_reach: r,
+                        }
+                    },
+                    halo_scores,
+                );
             }
             scored.flags_from(&member_scores, &mut f);
-            (f, n_again)
+            (f, again.len())
         })
         .collect();
     let rep = &mut out.report;

@@ -160,6 +160,12 @@ pub trait ScoredFlagger: Send + Sync {
     /// rounding). A NaN score is no score (never flagged, left out of statistics).
     fn scores(&self, points: &[Point3], rows: usize) -> (Vec<f64>, Vec<f32>);
 
+    /// The scores of [`ScoredFlagger::scores`] (the same values) by a search that suits a
+    /// few rows among many points (no index built). Default: [`ScoredFlagger::scores`].
+    fn scores_exhaustive(&self, points: &[Point3], rows: usize) -> Vec<f64> {
+        self.scores(points, rows).0
+    }
+
     /// Flags of the owned points (`flags`, one per owned point) from the scores of all
     /// members of their patch (`scores`: owned first, then halo; NaN entries left out).
     fn flags_from(&self, scores: &[f64], flags: &mut [bool]);

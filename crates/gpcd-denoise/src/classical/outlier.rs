@@ -172,6 +172,37 @@ impl ScoredFlagger for StatisticalOutliers {
         (mean_distances(&nb), reach)
     }
 
+    /// Every distance from each row, the `k` smallest ascending: the grid's values and
+    /// summation order, so the same scores bit for bit.
+    fn scores_exhaustive(&self, points: &[Point3], rows: usize) -> Vec<f64> {
+        let n = points.len();
+        let k = self.k.min(n.saturating_sub(1));
+        if k == 0 {
+            return vec![f64::NAN; rows.min(n)];
+        }
+        let mut d2 = Vec::with_capacity(n);
+        (0..rows.min(n))
+            .map(|q| {
+                let p = points[q];
+                d2.clear();
+                d2.extend(
+                    points
+                        .iter()
+                        .enumerate()
+                        .filter(|&(j, _)| j != q)
+                        .map(|(_, r)| {
+                            let (dx, dy, dz) = (r[0] - p[0], r[1] - p[1], r[2] - p[2]);
+                            dx * dx + dy * dy + dz * dz
+                        }),
+                );
+                d2.select_nth_unstable_by(k - 1, f32::total_cmp);
+                let nearest = &mut d2[..k];
+                nearest.sort_unstable_by(f32::total_cmp);
+                nearest.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / k as f64
+            })
+            .collect()
+    }
+
     fn flags_from(&self, scores: &[f64], flags: &mut [bool]) {
         flag_above(scores, self.alpha, flags);
     }
@@ -306,6 +337,7 @@ mod tests {
             let (owned_scores, reach) = sc.scores(&pts, owned);
             assert_eq!(owned_scores, scores[..owned]);
             assert_eq!(reach.len(), owned);
+            assert_eq!(sc.scores_exhaustive(&pts, owned), scores[..owned]);
             let mut owned_flags = vec![false; owned];
             sc.flags_from(&scores, &mut owned_flags);
             assert_eq!(owned_flags, want[..owned]);
