@@ -31,9 +31,6 @@ fn main() -> anyhow::Result<()> {
         ("outlier-stat", &[("k", "8"), ("alpha", "3")]),
         ("outlier-stat", &[("k", "16"), ("alpha", "3")]),
         ("outlier-stat", &[("k", "8"), ("alpha", "4")]),
-        ("outlier-stat", &[("k", "8"), ("alpha", "4.5")]),
-        ("outlier-stat", &[("k", "8"), ("alpha", "5")]),
-        ("outlier-stat", &[("k", "8"), ("alpha", "6")]),
         ("outlier-radius", &[]),
     ];
     println!("| flagger | seed | outliers | flagged | precision | recall |");
