@@ -330,21 +330,26 @@ fn rescore<'m>(
         let mid = typical.len() / 2;
         *typical.select_nth_unstable_by(mid, f32::total_cmp).1
     };
-    let (mut near, mut rest): (Vec<usize>, Vec<usize>) = again
+    let (near, mut rest): (Vec<usize>, Vec<usize>) = again
         .iter()
         .partition(|&&h| typical.is_finite() && depth(halo[h]) <= 2.0 * typical);
+    // Members by position (owned, then halo), without the ones listed first.
+    let others = |first: &[usize]| {
+        let mut skip = vec![false; halo.len()];
+        first.iter().for_each(|&h| skip[h] = true);
+        let n_owned = members.clone().count() - halo.len();
+        members
+            .clone()
+            .enumerate()
+            .filter(move |&(m, _)| m < n_owned || !skip[m - n_owned])
+            .map(|(_, &i)| i)
+    };
     if !near.is_empty() {
         let width = 6.0 * typical;
-        let is_near: std::collections::HashSet<u32> = near.iter().map(|&h| halo[h]).collect();
         let order: Vec<u32> = near
             .iter()
             .map(|&h| halo[h])
-            .chain(
-                members
-                    .clone()
-                    .copied()
-                    .filter(|&i| depth(i) <= width && !is_near.contains(&i)),
-            )
+            .chain(others(&near).filter(|&i| depth(i) <= width))
             .collect();
         let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
         let (s, r) = scored.scores(&norm.applied(&raw), near.len());
@@ -357,17 +362,11 @@ fn rescore<'m>(
                 rest.push(h);
             }
         }
-        near.clear();
     }
     if rest.is_empty() {
         return;
     }
-    let is_rest: std::collections::HashSet<u32> = rest.iter().map(|&h| halo[h]).collect();
-    let order: Vec<u32> = rest
-        .iter()
-        .map(|&h| halo[h])
-        .chain(members.copied().filter(|i| !is_rest.contains(i)))
-        .collect();
+    let order: Vec<u32> = rest.iter().map(|&h| halo[h]).chain(others(&rest)).collect();
     let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
     let pts = norm.applied(&raw);
     // Exhaustive search costs rows × points: a grid pays off beyond a few rows.

@@ -888,18 +888,20 @@ fn tile_frame(
     let of: Vec<u32> = (0..recs.len() as u32)
         .filter(|&k| !recs[k as usize].ignored)
         .collect();
-    let local: Vec<Point3> = of
-        .iter()
-        .map(|&k| {
-            let r = &recs[k as usize];
-            let p = layout.rel(r.xyz);
-            [
-                (p[0] - c[0]) as f32,
-                (p[1] - c[1]) as f32,
-                ((p[2] - c[2]) * scale.z_factor) as f32,
-            ]
-        })
-        .collect();
+    let local: Vec<Point3> = {
+        use rayon::prelude::*;
+        of.par_iter()
+            .map(|&k| {
+                let r = &recs[k as usize];
+                let p = layout.rel(r.xyz);
+                [
+                    (p[0] - c[0]) as f32,
+                    (p[1] - c[1]) as f32,
+                    ((p[2] - c[2]) * scale.z_factor) as f32,
+                ]
+            })
+            .collect()
+    };
     // The noise scale only matters to the model frame; classical methods work in metres.
     let wants_spacing =
         scale.noise_scale.is_none() && matches!(opts.frame, ModelFrame::Model { .. });
@@ -991,7 +993,27 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
             _ => None,
         };
         let mut res = kept_results(&tile.recs);
-        for (j, &k) in tile.of.iter().enumerate() {
+        if !moves {
+            // Flag-only (nothing moved): every owned point keeps its integers; in parallel.
+            use rayon::prelude::*;
+            let flagged: Vec<PointResult> = tile
+                .of
+                .par_iter()
+                .zip(out.flags.par_iter())
+                .filter(|(k, _)| tile.recs[**k as usize].owned)
+                .map(|(&k, &noise)| {
+                    let r = &tile.recs[k as usize];
+                    PointResult {
+                        idx: r.idx,
+                        xyz: r.xyz,
+                        flags: RES_WRITTEN | if noise { RES_NOISE } else { 0 },
+                    }
+                })
+                .collect();
+            self.flagged += flagged.iter().filter(|p| p.flags & RES_NOISE != 0).count() as u64;
+            res.extend(flagged);
+        }
+        for (j, &k) in tile.of.iter().enumerate().filter(|_| moves) {
             let r = &tile.recs[k as usize];
             if !r.owned {
                 continue;
