@@ -854,7 +854,7 @@ mod tests {
     #[test]
     fn scored_flaggers_match_a_whole_cloud_reference_and_leave_points_alone() {
         use crate::classical::StatisticalOutliers;
-        use gpcd_core::geometry::dist2;
+        use crate::classical::outlier::tests::{brute_mean_d, reference_flags};
         // A noisy plane with every 53rd point lifted off it.
         let mut r = Rng::new(8);
         let pts: Vec<Point3> = (0..1800)
@@ -871,20 +871,8 @@ mod tests {
         // Halos wide enough that every patch holds the whole cloud: each point's score is
         // its mean distance to its k nearest points of the cloud, and every patch's
         // statistics are over all points, whatever the number of leaves.
-        let mean_d: Vec<f64> = (0..pts.len())
-            .map(|i| {
-                let mut d: Vec<f32> = (0..pts.len())
-                    .filter(|&j| j != i)
-                    .map(|j| dist2(pts[i], pts[j]))
-                    .collect();
-                d.sort_by(f32::total_cmp);
-                d[..k].iter().map(|&x| (x as f64).sqrt()).sum::<f64>() / k as f64
-            })
-            .collect();
-        let n = mean_d.len() as f64;
-        let mu = mean_d.iter().sum::<f64>() / n;
-        let sd = (mean_d.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
-        let want: Vec<bool> = mean_d.iter().map(|&d| d > mu + alpha * sd).collect();
+        let mean_d: Vec<f64> = (0..pts.len()).map(|i| brute_mean_d(&pts, i, k)).collect();
+        let want = reference_flags(&mean_d, alpha);
         assert!(want.iter().filter(|&&f| f).count() >= 20);
         let method = StatisticalOutliers { k, alpha };
         assert!(method.scored().is_some());

@@ -260,7 +260,7 @@ impl Denoiser for RadiusOutliers {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use gpcd_core::geometry::{Point3, dist2};
     use gpcd_core::util::Rng;
@@ -282,7 +282,7 @@ mod tests {
     }
 
     /// Brute-force mean distance of point `i` to its `k` nearest other points of `pts`.
-    fn brute_mean_d(pts: &[Point3], i: usize, k: usize) -> f64 {
+    pub(crate) fn brute_mean_d(pts: &[Point3], i: usize, k: usize) -> f64 {
         let mut d: Vec<f32> = (0..pts.len())
             .filter(|&j| j != i)
             .map(|j| dist2(pts[i], pts[j]))
@@ -292,7 +292,7 @@ mod tests {
     }
 
     /// The straightforward reference: `scores[i] > mean + alpha * sd` over all of `scores`.
-    fn reference_flags(scores: &[f64], alpha: f64) -> Vec<bool> {
+    pub(crate) fn reference_flags(scores: &[f64], alpha: f64) -> Vec<bool> {
         let n = scores.len() as f64;
         let mu = scores.iter().sum::<f64>() / n;
         let sd = (scores.iter().map(|d| (d - mu).powi(2)).sum::<f64>() / n).sqrt();
