@@ -11,6 +11,12 @@
 //! Tiles run in parallel on the current rayon pool. A [`StepControl`] deadline is shared by
 //! all tiles: iterative methods stop starting new steps when it passes and the best result so
 //! far is returned (anytime behaviour); the report counts how many tiles were cut.
+//!
+//! Flag-only methods with a [`ScoredFlagger`] form ([`Denoiser::scored`]) run in two passes
+//! over the same patches: per-point scores of the owned points, then each patch's flags from
+//! its members' scores, a halo point's score reused from its own patch where both patches
+//! hold its whole neighbourhood (`run_scored`): the flags of running every patch on its own,
+//! with each point searched about once instead of once per patch that holds it.
 
 use crate::{Denoiser, Patch, PatchReport, ScoredFlagger, StepControl};
 use gpcd_core::error::Result;
