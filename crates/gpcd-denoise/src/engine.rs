@@ -11,8 +11,14 @@
 //! Tiles run in parallel on the current rayon pool. A [`StepControl`] deadline is shared by
 //! all tiles: iterative methods stop starting new steps when it passes and the best result so
 //! far is returned (anytime behaviour); the report counts how many tiles were cut.
+//!
+//! Flag-only methods with a [`ScoredFlagger`] form ([`Denoiser::scored`]) run in two passes
+//! over the same patches: per-point scores of the owned points, then each patch's flags from
+//! its members' scores, a halo point's score reused from its own patch where both patches
+//! hold its whole neighbourhood (`run_scored`): the flags of running every patch on its own,
+//! with each point searched about once instead of once per patch that holds it.
 
-use crate::{Denoiser, Patch, PatchReport, StepControl};
+use crate::{Denoiser, Patch, PatchReport, ScoredFlagger, StepControl};
 use gpcd_core::error::Result;
 use gpcd_core::geometry::{GridPos, Normalization, Point3};
 use rayon::prelude::*;
@@ -193,6 +199,328 @@ fn collect_halo(
     }
 }
 
+/// The tiling of one run: split tree, owned order, and how patches are framed.
+struct Layout<'a> {
+    nodes: &'a [SplitNode],
+    order: &'a [u32],
+    points: &'a [Point3],
+    halo: f32,
+    frame_mode: FrameMode,
+    cloud_norm: Option<Normalization>,
+}
+
+/// A leaf's patch before framing: owned indices, all members (owned first, then halo), their
+/// input positions, and the frame.
+struct PatchInput {
+    owned: Vec<u32>,
+    members: Vec<u32>,
+    raw: Vec<Point3>,
+    norm: Normalization,
+    /// The grown box: every finite point inside it is a member.
+    lo: Point3,
+    hi: Point3,
+}
+
+impl Layout<'_> {
+    /// The patch of leaf `li`: its owned points plus every other point inside its box grown
+    /// by `halo × largest extent`, and the patch frame.
+    fn patch(&self, li: usize) -> Result<PatchInput> {
+        let leaf = &self.nodes[li];
+        let owned: Vec<u32> = self.order[leaf.start..leaf.end].to_vec();
+        let ext = (0..3)
+            .map(|a| leaf.hi[a] - leaf.lo[a])
+            .fold(0.0f32, f32::max);
+        let m = self.halo * ext;
+        let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
+        let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
+        let mut members = owned.clone();
+        if m > 0.0 {
+            collect_halo(
+                self.nodes,
+                self.order,
+                self.points,
+                li,
+                lo,
+                hi,
+                &mut members,
+            );
+        }
+        let raw: Vec<Point3> = members.iter().map(|&i| self.points[i as usize]).collect();
+        let norm = match self.frame_mode {
+            FrameMode::CloudUnitSphere => self.cloud_norm.unwrap_or(Normalization::IDENTITY),
+            FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
+            FrameMode::Metric {
+                units_per_model_unit,
+            } => Normalization {
+                center: [
+                    (leaf.lo[0] as f64 + leaf.hi[0] as f64) / 2.0,
+                    (leaf.lo[1] as f64 + leaf.hi[1] as f64) / 2.0,
+                    (leaf.lo[2] as f64 + leaf.hi[2] as f64) / 2.0,
+                ],
+                scale: units_per_model_unit,
+            },
+            FrameMode::Sensor => Normalization::IDENTITY,
+        };
+        Ok(PatchInput {
+            owned,
+            members,
+            raw,
+            norm,
+            lo,
+            hi,
+        })
+    }
+}
+
+/// Distance from `p` to the nearest face of the box `[lo, hi]` (0 outside it).
+fn depth_in(p: Point3, lo: Point3, hi: Point3) -> f32 {
+    (0..3)
+        .map(|a| (p[a] - lo[a]).min(hi[a] - p[a]))
+        .fold(f32::INFINITY, f32::min)
+        .max(0.0)
+}
+
+/// `reach` grown for f32 rounding: the patch frames' rounding (≤ a few ulps of the box's
+/// extent), the comparisons' (of `p`'s magnitude) and the reach's own (relative).
+fn with_slack(reach: f32, p: Point3, lo: Point3, hi: Point3) -> f32 {
+    let ext = (0..3).map(|a| hi[a] - lo[a]).fold(0.0f32, f32::max);
+    let mag = p.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    reach * (1.0 + 1e-4) + 1e-5 * ext + 2e-6 * mag
+}
+
+/// Whether the ball of radius `reach` around `p` lies inside the box `[lo, hi]`, with room
+/// for rounding ([`with_slack`]).
+fn ball_inside(p: Point3, reach: f32, lo: Point3, hi: Point3) -> bool {
+    reach.is_finite() && depth_in(p, lo, hi) >= with_slack(reach, p, lo, hi)
+}
+
+/// A patch's frame and box, and its owned points' reach (cloud units, ∞ where not held),
+/// for [`rescore`].
+struct Shell<'a> {
+    norm: &'a Normalization,
+    lo: Point3,
+    hi: Point3,
+    own_reach: &'a [f32],
+}
+
+/// Scores the halo points `halo[again[..]]` of one patch (all members: `members`) in that
+/// patch, writing `halo_scores[again[..]]`. Points near the box's faces (the usual case: the
+/// patch cuts their neighbourhood off) are scored among the members in a shell along the
+/// faces, accepted where their whole reach lies within the shell (else treated as the
+/// rest); the rest, few (isolated points whose reach crosses the border), by exhaustive
+/// search over all members. Same scores as scoring them among all members.
+fn rescore<'m>(
+    scored: &dyn ScoredFlagger,
+    points: &[Point3],
+    members: impl Iterator<Item = &'m u32> + Clone,
+    halo: &[u32],
+    again: &[usize],
+    shell: Shell<'_>,
+    halo_scores: &mut [f64],
+) {
+    let Shell {
+        norm,
+        lo,
+        hi,
+        own_reach,
+    } = shell;
+    let depth = |i: u32| depth_in(points[i as usize], lo, hi);
+    let mut typical: Vec<f32> = own_reach
+        .iter()
+        .copied()
+        .filter(|r| r.is_finite())
+        .collect();
+    let typical = if typical.is_empty() {
+        f32::INFINITY
+    } else {
+        let mid = typical.len() / 2;
+        *typical.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    let (near, mut rest): (Vec<usize>, Vec<usize>) = again
+        .iter()
+        .partition(|&&h| typical.is_finite() && depth(halo[h]) <= 2.0 * typical);
+    // Members by position (owned, then halo), without the ones listed first.
+    let others = |first: &[usize]| {
+        let mut skip = vec![false; halo.len()];
+        first.iter().for_each(|&h| skip[h] = true);
+        let n_owned = members.clone().count() - halo.len();
+        members
+            .clone()
+            .enumerate()
+            .filter(move |&(m, _)| m < n_owned || !skip[m - n_owned])
+            .map(|(_, &i)| i)
+    };
+    if !near.is_empty() {
+        let width = 6.0 * typical;
+        let order: Vec<u32> = near
+            .iter()
+            .map(|&h| halo[h])
+            .chain(others(&near).filter(|&i| depth(i) <= width))
+            .collect();
+        let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+        let (s, r) = scored.scores(&norm.applied(&raw), near.len());
+        for ((&h, v), r) in near.iter().zip(s).zip(r) {
+            let p = points[halo[h] as usize];
+            let reach = with_slack((r as f64 * norm.scale) as f32, p, lo, hi);
+            if r.is_finite() && depth(halo[h]) + reach <= width {
+                halo_scores[h] = v;
+            } else {
+                rest.push(h);
+            }
+        }
+    }
+    if rest.is_empty() {
+        return;
+    }
+    let order: Vec<u32> = rest.iter().map(|&h| halo[h]).chain(others(&rest)).collect();
+    let raw: Vec<Point3> = order.iter().map(|&i| points[i as usize]).collect();
+    let pts = norm.applied(&raw);
+    // Exhaustive search costs rows × points: a grid pays off beyond a few rows.
+    let s = if rest.len() <= 64 {
+        scored.scores_exhaustive(&pts, rest.len())
+    } else {
+        scored.scores(&pts, rest.len()).0
+    };
+    for (&h, v) in rest.iter().zip(s) {
+        halo_scores[h] = v;
+    }
+}
+
+/// Runs a [`ScoredFlagger`]: every leaf's owned points are scored in their own patch (frame
+/// and halo as for any method); then each leaf's flags come from the scores of all its patch
+/// members, where a halo point's score is the one from its own patch when that patch and this
+/// one both hold its whole reach, and is computed again in this patch otherwise (points near
+/// the outer border, points of skipped patches). Positions are not touched (`out.points`
+/// stays the input).
+fn run_scored(
+    scored: &dyn ScoredFlagger,
+    layout: &Layout<'_>,
+    leaves: &[usize],
+    min_points: usize,
+    cfg: &EngineConfig,
+    out: &mut EngineOutput,
+) -> Result<()> {
+    struct Scored {
+        owned: Vec<u32>,
+        /// Halo members (input indices), for the second pass.
+        halo: Vec<u32>,
+        norm: Normalization,
+        lo: Point3,
+        hi: Point3,
+        /// Scores of the owned points, and their reach in cloud units where the own patch
+        /// held it (∞ elsewhere); `None`: below `min_points` or cut (no flags).
+        scores: Option<(Vec<f64>, Vec<f32>)>,
+        cut: bool,
+    }
+    let points = layout.points;
+    let first: Vec<Scored> = leaves
+        .par_iter()
+        .map(|&li| -> Result<Scored> {
+            let PatchInput {
+                owned,
+                mut members,
+                raw,
+                norm,
+                lo,
+                hi,
+            } = layout.patch(li)?;
+            let n_owned = owned.len();
+            let runs = raw.len() >= min_points;
+            let cut = runs && !cfg.control.may_start(0);
+            let scores = (runs && !cut).then(|| {
+                let (s, mut reach) = scored.scores(&norm.applied(&raw), n_owned);
+                for (r, &i) in reach.iter_mut().zip(&owned) {
+                    let cloud = (*r as f64 * norm.scale) as f32;
+                    let held = ball_inside(points[i as usize], cloud, lo, hi);
+                    *r = if held { cloud } else { f32::INFINITY };
+                }
+                (s, reach)
+            });
+            let halo = members.split_off(n_owned);
+            Ok(Scored {
+                owned,
+                halo,
+                norm,
+                lo,
+                hi,
+                scores,
+                cut,
+            })
+        })
+        .collect::<Result<_>>()?;
+    // Every point's score and reach by input index (NaN / ∞: none).
+    let mut score = vec![f64::NAN; points.len()];
+    let mut reach = vec![f32::INFINITY; points.len()];
+    for t in &first {
+        if let Some((s, r)) = &t.scores {
+            for (k, &i) in t.owned.iter().enumerate() {
+                score[i as usize] = s[k];
+                reach[i as usize] = r[k];
+            }
+        }
+    }
+    let flags: Vec<(Vec<bool>, usize)> = first
+        .par_iter()
+        .map(|t| {
+            let mut f = vec![false; t.owned.len()];
+            let Some((own, _)) = &t.scores else {
+                return (f, 0);
+            };
+            // Halo points whose score this patch must compute itself.
+            let again: Vec<usize> = (0..t.halo.len())
+                .filter(|&h| {
+                    let i = t.halo[h] as usize;
+                    !ball_inside(points[i], reach[i], t.lo, t.hi)
+                })
+                .collect();
+            let mut member_scores: Vec<f64> = own.clone();
+            member_scores.extend(t.halo.iter().map(|&i| score[i as usize]));
+            if !again.is_empty() {
+                let halo_scores = &mut member_scores[t.owned.len()..];
+                rescore(
+                    scored,
+                    points,
+                    t.owned.iter().chain(&t.halo),
+                    &t.halo,
+                    &again,
+                    {
+                        let (_, r) = t.scores.as_ref().expect("scored patch");
+                        Shell {
+                            norm: &t.norm,
+                            lo: t.lo,
+                            hi: t.hi,
+                            own_reach: r,
+                        }
+                    },
+                    halo_scores,
+                );
+            }
+            scored.flags_from(&member_scores, &mut f);
+            (f, again.len())
+        })
+        .collect();
+    let rep = &mut out.report;
+    rep.tiles = first.len();
+    let mut rescored = 0usize;
+    for (t, (f, again)) in first.iter().zip(&flags) {
+        for (&i, &v) in t.owned.iter().zip(f) {
+            out.flags[i as usize] = v;
+        }
+        rep.halo_points += t.halo.len();
+        rep.cut_tiles += usize::from(t.cut);
+        rescored += again;
+    }
+    tracing::debug!(
+        halo = rep.halo_points,
+        rescored,
+        "scored flagger: halo points scored again in a patch other than their own"
+    );
+    // No movement step runs in a flag-only method.
+    rep.steps_min = 0;
+    rep.steps_max = 0;
+    Ok(())
+}
+
 /// Drives denoisers over clouds.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Engine;
@@ -267,37 +595,29 @@ impl Engine {
             .collect();
         tracing::debug!(tiles = leaves.len(), max_owned, halo, "tiled");
 
+        let layout = Layout {
+            nodes: &nodes,
+            order: &order,
+            points,
+            halo,
+            frame_mode,
+            cloud_norm,
+        };
+        if let Some(scored) = denoiser.scored() {
+            run_scored(scored, &layout, &leaves, spec.min_points, cfg, &mut out)?;
+            out.report.elapsed = started.elapsed();
+            return Ok(out);
+        }
         let results: Vec<TileResult> = leaves
             .par_iter()
             .map(|&li| -> Result<TileResult> {
-                let leaf = &nodes[li];
-                let owned: Vec<u32> = order[leaf.start..leaf.end].to_vec();
-                let ext = (0..3)
-                    .map(|a| leaf.hi[a] - leaf.lo[a])
-                    .fold(0.0f32, f32::max);
-                let m = halo * ext;
-                let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
-                let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
-                let mut members = owned.clone();
-                if m > 0.0 {
-                    collect_halo(&nodes, &order, points, li, lo, hi, &mut members);
-                }
-                let raw: Vec<Point3> = members.iter().map(|&i| points[i as usize]).collect();
-                let norm = match frame_mode {
-                    FrameMode::CloudUnitSphere => cloud_norm.unwrap_or(Normalization::IDENTITY),
-                    FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
-                    FrameMode::Metric {
-                        units_per_model_unit,
-                    } => Normalization {
-                        center: [
-                            (leaf.lo[0] as f64 + leaf.hi[0] as f64) / 2.0,
-                            (leaf.lo[1] as f64 + leaf.hi[1] as f64) / 2.0,
-                            (leaf.lo[2] as f64 + leaf.hi[2] as f64) / 2.0,
-                        ],
-                        scale: units_per_model_unit,
-                    },
-                    FrameMode::Sensor => Normalization::IDENTITY,
-                };
+                let PatchInput {
+                    owned,
+                    members,
+                    raw,
+                    norm,
+                    ..
+                } = layout.patch(li)?;
                 let patch_grid: Option<Vec<GridPos>> =
                     grid.map(|g| members.iter().map(|&i| g[i as usize]).collect());
                 let mut patch_pts = norm.applied(&raw);
@@ -535,5 +855,121 @@ mod tests {
         assert_eq!(out.report.cut_tiles, 0);
         let spread = |p: &[Point3]| p.iter().map(|q| (q[2] * q[2]) as f64).sum::<f64>();
         assert!(spread(&out.points) < 0.5 * spread(&pts));
+    }
+
+    #[test]
+    fn scored_flaggers_match_a_whole_cloud_reference_and_leave_points_alone() {
+        use crate::classical::StatisticalOutliers;
+        use crate::classical::outlier::tests::{brute_mean_d, reference_flags};
+        // A noisy plane with every 53rd point lifted off it.
+        let mut r = Rng::new(8);
+        let pts: Vec<Point3> = (0..1800)
+            .map(|i| {
+                let lift = if i % 53 == 7 { 0.2 } else { 0.0 };
+                [
+                    r.uniform() as f32,
+                    r.uniform() as f32,
+                    (0.003 * r.normal() + lift) as f32,
+                ]
+            })
+            .collect();
+        let (k, alpha) = (8, 3.0);
+        // Halos wide enough that every patch holds the whole cloud: each point's score is
+        // its mean distance to its k nearest points of the cloud, and every patch's
+        // statistics are over all points, whatever the number of leaves.
+        let mean_d: Vec<f64> = (0..pts.len()).map(|i| brute_mean_d(&pts, i, k)).collect();
+        let want = reference_flags(&mean_d, alpha);
+        assert!(want.iter().filter(|&&f| f).count() >= 20);
+        let method = StatisticalOutliers { k, alpha };
+        assert!(method.scored().is_some());
+        let cfg = EngineConfig {
+            frame: FrameMode::Sensor,
+            max_owned: Some(250),
+            halo: Some(2.0),
+            ..EngineConfig::default()
+        };
+        let out = Engine::run(&method, &pts, &cfg).unwrap();
+        assert!(out.report.tiles >= 8);
+        assert_eq!(
+            out.report.halo_points,
+            out.report.tiles * pts.len() - pts.len()
+        );
+        assert_eq!(out.flags, want);
+        assert!(out.points == pts, "flag-only: points come back bit for bit");
+        // A deadline in the past cuts every patch and flags nothing.
+        let cut = EngineConfig {
+            control: StepControl {
+                deadline: Some(Instant::now()),
+                max_steps: None,
+            },
+            ..cfg
+        };
+        let out = Engine::run(&method, &pts, &cut).unwrap();
+        assert_eq!(out.report.cut_tiles, out.report.tiles);
+        assert!(out.flags.iter().all(|&f| !f));
+    }
+
+    /// `inner` with its scored form hidden: the engine runs `denoise_patch` on every patch,
+    /// scoring every member of every patch (the straightforward reference).
+    struct PerPatch<'a>(&'a dyn Denoiser);
+    impl Denoiser for PerPatch<'_> {
+        fn name(&self) -> &str {
+            "per-patch"
+        }
+        fn tile_spec(&self) -> TileSpec {
+            self.0.tile_spec()
+        }
+        fn denoise_patch(&self, p: &mut Patch<'_>, c: &StepControl) -> Result<PatchReport> {
+            self.0.denoise_patch(p, c)
+        }
+    }
+
+    #[test]
+    fn scored_flaggers_give_the_per_patch_flags() {
+        use crate::classical::StatisticalOutliers;
+        // A noisy ground plane and a wall with isolated points above them, many patches.
+        let mut r = Rng::new(21);
+        let mut pts: Vec<Point3> = Vec::new();
+        for i in 0..6000 {
+            let (u, v) = (r.range(0.0, 20.0) as f32, r.range(0.0, 6.0) as f32);
+            let e = 0.01 * r.normal() as f32;
+            pts.push(if i % 3 == 0 {
+                [u, 6.0 + e, v]
+            } else {
+                [u, v, e]
+            });
+        }
+        for _ in 0..60 {
+            let z = r.range(0.5, 5.0) as f32;
+            pts.push([r.range(0.0, 20.0) as f32, r.range(0.0, 6.0) as f32, z]);
+        }
+        for (k, alpha, max_owned, halo) in
+            [(8, 4.0, 700, 0.1), (8, 2.0, 400, 0.05), (5, 3.0, 1000, 0.2)]
+        {
+            let method = StatisticalOutliers { k, alpha };
+            for frame in [
+                FrameMode::Metric {
+                    units_per_model_unit: 1.0,
+                },
+                FrameMode::CloudUnitSphere,
+            ] {
+                let cfg = EngineConfig {
+                    frame,
+                    max_owned: Some(max_owned),
+                    halo: Some(halo),
+                    ..EngineConfig::default()
+                };
+                let fast = Engine::run(&method, &pts, &cfg).unwrap();
+                let slow = Engine::run(&PerPatch(&method), &pts, &cfg).unwrap();
+                let what =
+                    format!("k {k}, alpha {alpha}, {max_owned} owned, halo {halo}, {frame:?}");
+                assert!(fast.report.tiles >= 6, "{what}");
+                assert_eq!(fast.report.tiles, slow.report.tiles, "{what}");
+                assert_eq!(fast.report.halo_points, slow.report.halo_points, "{what}");
+                assert!(slow.flags.iter().filter(|&&f| f).count() >= 20, "{what}");
+                assert_eq!(fast.flags, slow.flags, "{what}");
+                assert!(fast.points == pts, "{what}: flag-only");
+            }
+        }
     }
 }

@@ -135,6 +135,40 @@ pub trait Denoiser: Send + Sync {
 
     /// Denoises one patch in place, honouring `control` between iterations.
     fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport>;
+
+    /// The two-pass form of a flag-only method, when it has one: the engine then runs
+    /// [`ScoredFlagger`] instead of [`Denoiser::denoise_patch`] (see [`crate::engine`]).
+    fn scored(&self) -> Option<&dyn ScoredFlagger> {
+        None
+    }
+}
+
+/// A flag-only method whose decision for a point is a statistic of per-point scores over a
+/// patch (e.g. mean k-NN distance against the patch's mean and spread), where a point's score
+/// depends only on the points within a known distance of it (its **reach**).
+///
+/// The engine ([`crate::engine`]) then computes each point's score once, in the patch that
+/// owns it (halo points are candidates there, not queries), and reuses it in every other
+/// patch whose box holds the point's whole reach; only the halo points near a patch's outer
+/// border (whose neighbourhood the patch cuts off) are scored again in that patch. The flags
+/// are those of scoring every point of every patch in its own patch, without the repeated
+/// searches. Points are never moved.
+pub trait ScoredFlagger: Send + Sync {
+    /// Scores of the first `rows` of `points` (one patch in its frame), each against all of
+    /// `points`, and each score's reach (same units as `points`): any point set that holds
+    /// every point within `reach[i]` of point `i` gives it the same score (up to f32
+    /// rounding). A NaN score is no score (never flagged, left out of statistics).
+    fn scores(&self, points: &[Point3], rows: usize) -> (Vec<f64>, Vec<f32>);
+
+    /// The scores of [`ScoredFlagger::scores`] (the same values) by a search that suits a
+    /// few rows among many points (no index built). Default: [`ScoredFlagger::scores`].
+    fn scores_exhaustive(&self, points: &[Point3], rows: usize) -> Vec<f64> {
+        self.scores(points, rows).0
+    }
+
+    /// Flags of the owned points (`flags`, one per owned point) from the scores of all
+    /// members of their patch (`scores`: owned first, then halo; NaN entries left out).
+    fn flags_from(&self, scores: &[f64], flags: &mut [bool]);
 }
 
 /// The method that moves nothing (and reports no step run), so the engine hands every point
