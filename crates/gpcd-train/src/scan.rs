@@ -456,7 +456,7 @@ pub fn rms_error(frames: &[TrainFrame]) -> f64 {
 /// Applies step `s` of `net` to every frame (as inference does, with the same clamps).
 pub fn apply_step(net: &ScanNet, s: usize, frames: &mut [TrainFrame], bound: f32) {
     for f in frames.iter_mut() {
-        let x = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
+        let x = gpcd_model::scan::pass::features(&f.beams, &f.nb, &f.noise, &f.cfg);
         let (y, _) = net.forward(s, &x, Precision::F32);
         for i in 0..f.r0.len() {
             let sigma = f.noise.at(f.r0[i]);
@@ -505,7 +505,7 @@ pub fn train(
         let mut t = Vec::new();
         let mut w = Vec::new();
         for f in &frames {
-            let feats = features::features(&f.beams, &f.nb, &f.noise, &f.cfg);
+            let feats = gpcd_model::scan::pass::features(&f.beams, &f.nb, &f.noise, &f.cfg);
             let n = f.r0.len();
             let take = cfg.points_per_frame.min(n);
             let mut idx: Vec<usize> = (0..n).collect();

@@ -21,8 +21,8 @@
 //! are embedded in the binary and were made by `gpcd train scan` on replay-data-gen frames.
 
 pub mod features;
-pub mod image_features;
 pub mod net;
+pub mod pass;
 
 use crate::kernels::Precision;
 use crate::weights::WeightFile;
@@ -39,7 +39,7 @@ use std::sync::Arc;
 pub fn cpu_paths() -> String {
     format!(
         "range-image features {}, step network {}",
-        image_features::FeaturePath::detect().name(),
+        pass::FeaturePath::detect().name(),
         crate::head_mlp::HeadPath::detect().name()
     )
 }
@@ -449,7 +449,7 @@ impl ScanDenoiser {
             let _s = tracing::debug_span!("scan_step", step = done).entered();
             let f = {
                 let _s = tracing::debug_span!("scan_features").entered();
-                features::features(&beams, &nb, &noise, cfg)
+                pass::features(&beams, &nb, &noise, cfg)
             };
             let y = {
                 let _s = tracing::debug_span!("scan_mlp").entered();

@@ -1,5 +1,7 @@
-//! The range-image feature pass in cell order: 8 neighbouring cells of one row at a time,
-//! one AVX2 lane per cell.
+//! The feature pass: every point's features ([`features`]) at the current ranges, once per
+//! step. On range images the cells run in order, 8 neighbouring cells of one row at a time,
+//! one AVX2 lane per cell; k-NN clouds, CPUs without AVX2 and points that do not own a cell
+//! go point by point (`features::grid_features`, `features::knn_features`).
 //!
 //! Ranges and sensor offsets are copied once per pass into a padded, cell-ordered image
 //! ([`Padded`]: NaN range for an empty cell, the seam's columns repeated on both sides of a
@@ -11,8 +13,9 @@
 //! features.
 
 use super::features::{
-    Beams, FitInputs, ImageView, N_FEATURES, NeighbourhoodConfig, NoiseProfile, PlaneSums, RowSums,
-    finish_grid_features, transverse_axes,
+    Beams, FitInputs, ImageView, N_FEATURES, NeighbourhoodConfig, Neighbourhoods, NoiseProfile,
+    PlaneSums, RowSums, finish_grid_features, grid_features, knn_features, neighbour_buf, row_bias,
+    sensor_offsets, transverse_axes,
 };
 use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
@@ -64,6 +67,59 @@ impl FeaturePath {
             FeaturePath::Portable => "portable",
         }
     }
+}
+
+/// Computes the feature matrix (`n × N_FEATURES`, row-major) of every beam at the current
+/// ranges.
+pub fn features(
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+) -> Vec<f32> {
+    features_on(FeaturePath::detect(), beams, nb, noise, cfg)
+}
+
+/// [`features`] on a chosen range-image path (falls back to the portable one where `path`
+/// does not run on this CPU); identical output on every path.
+pub fn features_on(
+    path: FeaturePath,
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+) -> Vec<f32> {
+    let n = beams.ranges.len();
+    let mut out = vec![0f32; n * N_FEATURES];
+    match nb.image() {
+        Some(img) => {
+            let q = sensor_offsets(beams);
+            let done = image_features(path, beams, &q, &img, noise, cfg, nb.window, &mut out);
+            tracing::debug!(
+                path = if done { path.name() } else { "portable" },
+                "scan features"
+            );
+            // The points the cell-order pass left (all of them on the portable path; else
+            // those that do not own their cell: none, or a second point in it) one by one.
+            out.par_chunks_mut(N_FEATURES)
+                .enumerate()
+                .with_min_len(if done { 4096 } else { 512 })
+                .filter(|(i, _)| !done || !img.owns_cell(*i))
+                .for_each(|(i, f)| grid_features(beams, &q, nb, noise, cfg, i, f));
+        }
+        None => {
+            out.par_chunks_mut(N_FEATURES)
+                .enumerate()
+                .with_min_len(512)
+                .for_each_init(neighbour_buf, |buf, (i, f)| {
+                    knn_features(beams, nb, noise, cfg, i, f, buf);
+                });
+        }
+    }
+    if nb.grid {
+        row_bias(&mut out, &nb.rows);
+    }
+    out
 }
 
 /// The frame's ranges and sensor offsets in cell order, each row padded by `pad` columns
@@ -451,5 +507,284 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
         unsafe {
             std::ptr::copy_nonoverlapping(f.as_ptr(), ctx.out.0.add(i * N_FEATURES), N_FEATURES);
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::features::tests::{grid_features_reference, sweep};
+    use super::super::features::{WindowSums, beam_offset};
+    use super::*;
+    use gpcd_core::geometry::GridPos;
+
+    #[test]
+    fn moment_features_equal_the_reference_pass() {
+        // A 16-ring sweep with range noise, a foreground object (a depth edge) and empty
+        // cells; wrapped and clipped windows.
+        let (mut pts, pos) = sweep(16, 360, std::f64::consts::TAU);
+        for (k, (p, g)) in pts.iter_mut().zip(&pos).enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            let scale = if (100..140).contains(&g.col) {
+                0.6
+            } else {
+                1.0
+            };
+            let grow = 1.0 + (h - 0.5) * 0.004 + 0.01 * (g.col as f32 * 0.05).sin();
+            for c in p.iter_mut() {
+                *c *= scale * grow;
+            }
+        }
+        for wrap in [false, true] {
+            let cfg = NeighbourhoodConfig {
+                wrap,
+                ..NeighbourhoodConfig::default()
+            };
+            let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+            let beams = Beams::new(&pts, [0.0; 3]);
+            let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+            let all = features(&beams, &nb, &noise, &cfg);
+            let (mut worst, mut fits, mut flipped) = (0f32, 0usize, 0usize);
+            for i in 0..pts.len() {
+                let mut got: [f32; N_FEATURES] = all[i * N_FEATURES..(i + 1) * N_FEATURES]
+                    .try_into()
+                    .unwrap();
+                got[7] = 0.0; // the row median, computed after the per-point pass
+                let mut want = [0f32; N_FEATURES];
+                grid_features_reference(&beams, &nb, &noise, &cfg, i, &mut want);
+                for k in [5, 6, 8, 9, 12] {
+                    assert_eq!(got[k], want[k], "point {i} feature {k}");
+                }
+                // A fit over one other row only (the first and last rings) is nearly
+                // degenerate; at the singularity threshold the centred and uncentred
+                // solves may disagree on whether it exists.
+                if got[13] != want[13] {
+                    flipped += 1;
+                    continue;
+                }
+                for k in 0..N_FEATURES {
+                    worst = worst.max((got[k] - want[k]).abs());
+                }
+                fits += (want[13] > 0.0) as usize;
+            }
+            // Features are in units of σ: rounding differs, values do not.
+            assert!(worst < 2e-3, "largest difference {worst} σ (wrap {wrap})");
+            assert!(fits > pts.len() / 2, "only {fits} cross fits");
+            assert!(
+                flipped * 200 < pts.len(),
+                "{flipped} cross fits flipped (wrap {wrap})"
+            );
+        }
+    }
+
+    #[test]
+    fn every_cell_order_path_equals_the_point_by_point_pass() {
+        let (mut pts, mut pos) = sweep(16, 360, std::f64::consts::TAU);
+        for (k, p) in pts.iter_mut().enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            let grow = 1.0 + (h - 0.5) * 0.004 + if k % 97 < 9 { -0.4 } else { 0.0 };
+            for c in p.iter_mut() {
+                *c *= grow;
+            }
+        }
+        // A second point in an occupied cell, and a point without a cell.
+        pts.push(pts[40]);
+        pos.push(pos[40]);
+        pts.push([3.0, 4.0, 0.5]);
+        pos.push(GridPos::NONE);
+        // The sweep default, wrapped and clipped, and a camera-like wider window.
+        let camera = NeighbourhoodConfig {
+            half_rows: 2,
+            half_cols: 4,
+            half_cols_row: 6,
+            wrap: false,
+            ..NeighbourhoodConfig::default()
+        };
+        for (wrap, cfg) in [
+            (
+                false,
+                NeighbourhoodConfig {
+                    wrap: false,
+                    ..NeighbourhoodConfig::default()
+                },
+            ),
+            (true, NeighbourhoodConfig::default()),
+            (false, camera),
+        ] {
+            let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+            let beams = Beams::new(&pts, [0.0; 3]);
+            let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+            let q = sensor_offsets(&beams);
+            let img = nb.image().unwrap();
+            let mut want = vec![0f32; pts.len() * N_FEATURES];
+            for (i, f) in want.chunks_mut(N_FEATURES).enumerate() {
+                grid_features(&beams, &q, &nb, &noise, &cfg, i, f);
+            }
+            let owners = (0..pts.len()).filter(|&i| img.owns_cell(i)).count();
+            assert_eq!(owners, pts.len() - 2);
+            use FeaturePath;
+            let mut portable = vec![0f32; pts.len() * N_FEATURES];
+            assert!(!image_features(
+                FeaturePath::Portable,
+                &beams,
+                &q,
+                &img,
+                &noise,
+                &cfg,
+                nb.window,
+                &mut portable
+            ));
+            assert!(portable.iter().all(|&v| v == 0.0));
+            if FeaturePath::Avx2.available() {
+                let mut got = vec![0f32; pts.len() * N_FEATURES];
+                assert!(image_features(
+                    FeaturePath::Avx2,
+                    &beams,
+                    &q,
+                    &img,
+                    &noise,
+                    &cfg,
+                    nb.window,
+                    &mut got,
+                ));
+                for i in 0..pts.len() {
+                    let (g, w) = (
+                        &got[i * N_FEATURES..(i + 1) * N_FEATURES],
+                        &want[i * N_FEATURES..(i + 1) * N_FEATURES],
+                    );
+                    if img.owns_cell(i) {
+                        let same = g.iter().zip(w).all(|(a, b)| a.to_bits() == b.to_bits());
+                        assert!(same, "avx2 path, point {i}, wrap {wrap}: {g:?} vs {w:?}");
+                    } else {
+                        assert!(g.iter().all(|&v| v == 0.0), "non-owner {i} written");
+                    }
+                }
+            } else {
+                eprintln!("skipping the avx2 path: not on this CPU");
+            }
+            // Every path's full pass (with feature 7) gives the same bits.
+            let full = features_on(FeaturePath::Portable, &beams, &nb, &noise, &cfg);
+            let detected = features(&beams, &nb, &noise, &cfg);
+            assert!(
+                full.iter()
+                    .zip(&detected)
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+            );
+            // The full pass (cell order + the two other points) equals point by point.
+            let all = features(&beams, &nb, &noise, &cfg);
+            for (i, (g, w)) in all
+                .chunks(N_FEATURES)
+                .zip(want.chunks(N_FEATURES))
+                .enumerate()
+            {
+                for k in (0..N_FEATURES).filter(|&k| k != 7) {
+                    assert_eq!(g[k].to_bits(), w[k].to_bits(), "point {i} feature {k}");
+                }
+            }
+        }
+    }
+
+    /// Timing aid, not a check: `cargo test --release -p gpcd-model --lib
+    /// feature_pass_timing -- --ignored --nocapture`.
+    #[test]
+    #[ignore]
+    fn feature_pass_timing() {
+        let (mut pts, pos) = sweep(64, 2048, std::f64::consts::TAU);
+        for (k, p) in pts.iter_mut().enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            for c in p.iter_mut() {
+                *c *= 1.0 + (h - 0.5) * 0.004;
+            }
+        }
+        let cfg = NeighbourhoodConfig::default();
+        let nb = Neighbourhoods::from_grid(&pos, true, &cfg);
+        let beams = Beams::new(&pts, [0.0; 3]);
+        let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+        let q = sensor_offsets(&beams);
+        let img = nb.image().unwrap();
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(1)
+            .build()
+            .unwrap();
+        let mut out = vec![0f32; pts.len() * N_FEATURES];
+        // CPU time of this thread (ns on CPU, from the scheduler), so other load on the
+        // machine does not count.
+        let on_cpu = || -> f64 {
+            let s = std::fs::read_to_string("/proc/thread-self/schedstat").unwrap_or_default();
+            s.split_whitespace()
+                .next()
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(0.0)
+        };
+        let time = |f: &mut dyn FnMut(&mut [f32])| {
+            let mut best = f64::INFINITY;
+            for _ in 0..7 {
+                let mut o = vec![0f32; pts.len() * N_FEATURES];
+                let t = on_cpu();
+                f(&mut o);
+                best = best.min(on_cpu() - t);
+            }
+            best * 1e-6
+        };
+        pool.install(|| {
+            let reference = time(&mut |o| {
+                for (i, f) in o.chunks_mut(N_FEATURES).enumerate() {
+                    grid_features_reference(&beams, &nb, &noise, &cfg, i, f);
+                }
+            });
+            let point = time(&mut |o| {
+                for (i, f) in o.chunks_mut(N_FEATURES).enumerate() {
+                    grid_features(&beams, &q, &nb, &noise, &cfg, i, f);
+                }
+            });
+            let mut paths = String::new();
+            if FeaturePath::Avx2.available() {
+                let t = time(&mut |o| {
+                    image_features(
+                        FeaturePath::Avx2,
+                        &beams,
+                        &q,
+                        &img,
+                        &noise,
+                        &cfg,
+                        nb.window,
+                        o,
+                    );
+                });
+                paths += &format!(" avx2 cell order {t:.1} ms");
+            }
+            // The fits alone: one point's window sums, finished n times.
+            let mut acc = WindowSums::default();
+            let (r0, u0) = (beams.ranges[5000], beams.dirs[5000]);
+            nb.visit_image(5000, true, |j, dr, dc| {
+                let y = beams.ranges[j as usize] - r0;
+                let w = [
+                    q[j as usize][0] - q[5000][0],
+                    q[j as usize][1] - q[5000][1],
+                    q[j as usize][2] - q[5000][2],
+                ];
+                let [x, yt, sd] = beam_offset(u0, transverse_axes(u0), w);
+                if dr == 0 {
+                    acc.band[(dc.unsigned_abs() as usize / 2).min(2)].add(dc as f32, y);
+                    acc.own.add(x, yt, sd);
+                } else {
+                    acc.cross.add(x, yt, sd);
+                }
+                acc.used += 1.0;
+            });
+            let fin = time(&mut |o| {
+                for f in o.chunks_mut(N_FEATURES) {
+                    finish_grid_features(std::hint::black_box(&acc.fit_inputs()), r0, 0.01, nb.window, f);
+                }
+            });
+            paths += &format!(" finish only {fin:.1} ms");
+            out[0] = 1.0;
+            eprintln!(
+                "{} points, 1 thread, CPU time, best of 7: reference {reference:.1} ms, point by point {point:.1} ms,{paths}",
+                pts.len()
+            );
+        });
     }
 }
