@@ -173,7 +173,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             println!("{}", serde_json::to_string(r).unwrap_or_default());
         } else {
             eprintln!(
-                "  {} {}: p50 {:.1} ms p99 {:.1} ms, {} sent, {} stale, {} unplanned, {} cut",
+                "  {} {}: p50 {:.1} ms p99 {:.1} ms, {} sent, {} stale, {} unplanned \
+                 ({} never reached the daemon, {} published but not received), {} cut",
                 r.method,
                 r.class,
                 r.p50_ms,
@@ -181,6 +182,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.sent,
                 r.dropped_stale,
                 r.unplanned_drops,
+                r.lost_before_daemon,
+                r.lost_after_daemon,
                 r.deadline_cut
             );
         }

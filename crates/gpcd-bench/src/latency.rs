@@ -164,6 +164,10 @@ pub struct LatencyRow {
     pub dropped_overrun: u64,
     /// Sent frames with neither an output nor a counted drop.
     pub unplanned_drops: u64,
+    /// Of those: sent frames the daemon never received (lost between the publisher and the
+    /// daemon), and frames the daemon published that never reached the subscriber.
+    pub lost_before_daemon: u64,
+    pub lost_after_daemon: u64,
     /// Frames the daemon refused (should be 0).
     pub malformed: u64,
     /// Published frames with at least one tile stopped at the deadline.
@@ -386,6 +390,8 @@ pub async fn run_one(
         dropped_stale: d.dropped_stale,
         dropped_overrun: d.dropped_overrun,
         unplanned_drops: unplanned,
+        lost_before_daemon: n.saturating_sub(d.received),
+        lost_after_daemon: d.published.saturating_sub(received),
         malformed: d.malformed,
         deadline_cut: d.deadline_cut,
         cut_ratio: if d.published > 0 {

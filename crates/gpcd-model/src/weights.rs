@@ -7,6 +7,7 @@
 //! different architecture, fails with one clear line instead of loading garbage.
 
 use gpcd_core::error::{Error, Result};
+use gpcd_core::io::alloc;
 use safetensors::{Dtype, SafeTensors};
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -35,6 +36,15 @@ impl WeightFile {
         if let Some(bytes) = crate::shipped::lookup(path) {
             return Self::from_bytes(path, bytes?);
         }
+        // A weights file is read whole: refuse devices and pipes (`/dev/zero` would never
+        // end), so what is read is bounded by a size the file system states.
+        let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+        if !meta.is_file() {
+            return Err(Error::Weights {
+                path: path.to_path_buf(),
+                reason: "not a regular file".into(),
+            });
+        }
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
         Self::from_bytes(path, &bytes)
     }
@@ -58,11 +68,17 @@ impl WeightFile {
         for (name, view) in st.iter() {
             // Keep non-f32 tensors as an error to report only if the model asks for them.
             let entry = if view.dtype() == Dtype::F32 {
-                let data = view
-                    .data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect();
+                // The tensor's bytes are in `bytes` (safetensors checks the offsets), so this
+                // is bounded by the file's size; a host short of memory gets an error, not an
+                // abort.
+                let bytes = view.data();
+                let mut data = alloc::vec_for::<f32>(bytes.len() / 4, &format!("tensor `{name}`"))
+                    .map_err(err)?;
+                data.extend(
+                    bytes
+                        .chunks_exact(4)
+                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+                );
                 Ok(Tensor {
                     shape: view.shape().to_vec(),
                     data,
@@ -275,6 +291,18 @@ mod tests {
         w.take("a.weight", &[2, 3]).unwrap();
         let e = w.finish().unwrap_err().to_string();
         assert!(e.contains("3 unexpected"), "{e}");
+    }
+
+    #[test]
+    fn devices_and_folders_are_refused_before_reading() {
+        for p in ["/dev/zero", "/"] {
+            let path = Path::new(p);
+            if !path.exists() {
+                continue;
+            }
+            let e = WeightFile::open(path).err().expect("refused").to_string();
+            assert!(e.contains("not a regular file"), "{p}: {e}");
+        }
     }
 
     #[test]
