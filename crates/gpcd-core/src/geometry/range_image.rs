@@ -12,6 +12,7 @@
 //! (range) noise never moves a point to another cell.
 
 use super::Point3;
+use rayon::prelude::*;
 
 /// A point's cell: `row` (ring or image row), `col` (azimuth step or image column).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -168,24 +169,29 @@ impl GridLayout {
         if n_rows > 4096 {
             return None;
         }
-        let mut count = vec![0u32; n_rows as usize];
-        let mut lo = f64::INFINITY;
-        let mut hi = f64::NEG_INFINITY;
+        // One atan2 per point (~5 ms for an HDL-64E frame on one core): in parallel.
         let az: Vec<f64> = points
-            .iter()
+            .par_iter()
             .zip(rings)
+            .with_min_len(4096)
             .map(|(p, &r)| {
                 if finite(*p) && r != u32::MAX {
-                    let a = azimuth(*p, origin);
-                    lo = lo.min(a);
-                    hi = hi.max(a);
-                    count[r as usize] += 1;
-                    a
+                    azimuth(*p, origin)
                 } else {
                     f64::NAN
                 }
             })
             .collect();
+        let mut count = vec![0u32; n_rows as usize];
+        let mut lo = f64::INFINITY;
+        let mut hi = f64::NEG_INFINITY;
+        for (&a, &r) in az.iter().zip(rings) {
+            if a.is_finite() {
+                lo = lo.min(a);
+                hi = hi.max(a);
+                count[r as usize] += 1;
+            }
+        }
         let busy: Vec<usize> = (0..n_rows as usize).filter(|&r| count[r] >= 16).collect();
         let pick = busy.len().div_ceil(8).max(1);
         let mut sample: Vec<Option<usize>> = vec![None; n_rows as usize];

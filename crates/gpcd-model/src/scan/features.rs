@@ -411,19 +411,29 @@ pub fn sweeps_full_circle(points: &[Point3], pos: &[GridPos], origin: Point3) ->
     if last < 8 {
         return false;
     }
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    let azimuth = |p: &Point3| ((p[1] - origin[1]) as f64).atan2((p[0] - origin[0]) as f64);
+    // The span from every 8th point (an atan2 per point costs ~3 ms on an HDL-64E frame), in
+    // parallel (min and max do not depend on the order).
+    let (lo, hi) = points
+        .par_iter()
+        .zip(pos)
+        .enumerate()
+        .with_min_len(4096)
+        .filter(|(i, (_, g))| i % 8 == 0 && g.is_some())
+        .map(|(_, (p, _))| azimuth(p))
+        .fold(
+            || (f64::INFINITY, f64::NEG_INFINITY),
+            |(lo, hi), a| (lo.min(a), hi.max(a)),
+        )
+        .reduce(
+            || (f64::INFINITY, f64::NEG_INFINITY),
+            |a, b| (a.0.min(b.0), a.1.max(b.1)),
+        );
     // Unit-vector sums of the first and last columns' azimuths.
     let (mut first, mut end) = ([0.0f64; 2], [0.0f64; 2]);
-    let azimuth = |p: &Point3| ((p[1] - origin[1]) as f64).atan2((p[0] - origin[0]) as f64);
-    for (i, (p, g)) in points.iter().zip(pos).enumerate() {
+    for (p, g) in points.iter().zip(pos) {
         if !g.is_some() {
             continue;
-        }
-        // The span from every 8th point (an atan2 per point costs ~3 ms on an HDL-64E frame).
-        if i % 8 == 0 {
-            let a = azimuth(p);
-            lo = lo.min(a);
-            hi = hi.max(a);
         }
         let acc = if g.col == 0 {
             &mut first
@@ -458,23 +468,25 @@ pub struct Beams {
 impl Beams {
     /// Beams of `points` (all finite, none at the origin) seen from `origin`.
     pub fn new(points: &[Point3], origin: Point3) -> Beams {
-        let mut dirs = Vec::with_capacity(points.len());
-        let mut ranges = Vec::with_capacity(points.len());
-        for p in points {
-            let d = [
-                (p[0] - origin[0]) as f64,
-                (p[1] - origin[1]) as f64,
-                (p[2] - origin[2]) as f64,
-            ];
-            let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
-            let inv = if r > 0.0 { 1.0 / r } else { 0.0 };
-            dirs.push([
-                (d[0] * inv) as f32,
-                (d[1] * inv) as f32,
-                (d[2] * inv) as f32,
-            ]);
-            ranges.push(r as f32);
-        }
+        let (dirs, ranges): (Vec<[f32; 3]>, Vec<f32>) = points
+            .par_iter()
+            .with_min_len(4096)
+            .map(|p| {
+                let d = [
+                    (p[0] - origin[0]) as f64,
+                    (p[1] - origin[1]) as f64,
+                    (p[2] - origin[2]) as f64,
+                ];
+                let r = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+                let inv = if r > 0.0 { 1.0 / r } else { 0.0 };
+                let dir = [
+                    (d[0] * inv) as f32,
+                    (d[1] * inv) as f32,
+                    (d[2] * inv) as f32,
+                ];
+                (dir, r as f32)
+            })
+            .unzip();
         Beams {
             origin,
             dirs,
