@@ -459,12 +459,16 @@ async fn a_flood_drops_stale_frames_and_every_frame_is_accounted_for() {
         let (_sub, got) = collect(&z, "test/f/out").await;
         let p = matched_publisher(&z, "test/f/raw".into()).await;
         outputs_matched(&d).await;
-        let n = 40u64;
+        // 40 sequence numbers; every 10th is never sent (lost upstream, as a sensor's
+        // best-effort link loses frames): the daemon counts those 4 as sequence gaps, and
+        // the stale frames it evicts itself as planned drops, not as gaps.
         let frames = fixture_frames();
-        for seq in 1..=n {
+        let mut n = 0u64;
+        for seq in (1..=40u64).filter(|s| s % 10 != 0) {
             let mut f = frames[seq as usize % frames.len()].0.clone();
             f.seq = seq;
             p.put(ZBytes::from(native::encode(&f))).await.unwrap();
+            n += 1;
         }
         let settled = wait_until(Duration::from_secs(60), || {
             let c = d.snapshot().streams[0].counters.clone();
@@ -477,6 +481,10 @@ async fn a_flood_drops_stale_frames_and_every_frame_is_accounted_for() {
         assert!(
             c.dropped_stale > 0,
             "a flood must evict stale frames: {c:?}"
+        );
+        assert_eq!(
+            c.seq_gaps, 3,
+            "seqs 10, 20, 30 never sent (40 is last): {c:?}"
         );
         assert_eq!(
             c.malformed + c.dropped_overrun + c.publish_errors,

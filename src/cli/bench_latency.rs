@@ -77,6 +77,11 @@ pub struct Args {
     /// Compute threads of the daemon (0 = all cores; the global --threads does not apply).
     #[arg(long, default_value_t = 0)]
     pub compute_threads: usize,
+    /// Stream setting `congestion_control` of the daemon's output: `drop` (the shipped
+    /// default: shed a frame when the link is congested) or `block` (wait: no loss after the
+    /// daemon, a slow subscriber delays the stream).
+    #[arg(long, value_enum, default_value_t = CongestionArg::Drop)]
+    pub congestion: CongestionArg,
     /// Seed of the synthetic scans.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -87,6 +92,13 @@ pub struct Args {
     /// Print the rows as JSON lines instead of the table.
     #[arg(long)]
     pub json: bool,
+}
+
+/// Output congestion control (clap mirror of the config's `congestion_control`).
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum CongestionArg {
+    Drop,
+    Block,
 }
 
 /// Tile frame names (clap mirror of the config's `frame_mode`).
@@ -115,6 +127,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         max_owned: args.max_owned,
         halo: Some(args.halo),
         warm_ahead_ms: args.warm_ahead_ms,
+        congestion_control: match args.congestion {
+            CongestionArg::Drop => gpcd::daemon::config::Congestion::Drop,
+            CongestionArg::Block => gpcd::daemon::config::Congestion::Block,
+        },
         ..StreamConfig::native("bench", "bench/raw", "bench/out")
     };
     if let Some(f) = &args.fallback {
@@ -174,7 +190,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         } else {
             eprintln!(
                 "  {} {}: p50 {:.1} ms p99 {:.1} ms, {} sent, {} stale, {} unplanned \
-                 ({} never reached the daemon, {} published but not received), {} cut",
+                 ({} never reached the daemon, of which it counted {} as sequence gaps; \
+                 {} published but not received), {} cut",
                 r.method,
                 r.class,
                 r.p50_ms,
@@ -183,6 +200,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 r.dropped_stale,
                 r.unplanned_drops,
                 r.lost_before_daemon,
+                r.seq_gaps,
                 r.lost_after_daemon,
                 r.deadline_cut
             );

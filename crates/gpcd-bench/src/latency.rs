@@ -168,6 +168,8 @@ pub struct LatencyRow {
     /// daemon), and frames the daemon published that never reached the subscriber.
     pub lost_before_daemon: u64,
     pub lost_after_daemon: u64,
+    /// Input sequence gaps the daemon counted (frames it knows it missed).
+    pub seq_gaps: u64,
     /// Frames the daemon refused (should be 0).
     pub malformed: u64,
     /// Published frames with at least one tile stopped at the deadline.
@@ -392,6 +394,7 @@ pub async fn run_one(
         unplanned_drops: unplanned,
         lost_before_daemon: n.saturating_sub(d.received),
         lost_after_daemon: d.published.saturating_sub(received),
+        seq_gaps: d.seq_gaps,
         malformed: d.malformed,
         deadline_cut: d.deadline_cut,
         cut_ratio: if d.published > 0 {

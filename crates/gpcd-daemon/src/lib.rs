@@ -197,12 +197,33 @@ fn intake(
     st: Arc<StreamStats>,
     name: String,
     buffer_channel: bool,
+    codec: &'static dyn gpcd_core::io::frame::FrameCodec,
 ) -> impl Fn(zenoh::sample::Sample) + Send + Sync + 'static {
+    let gaps = stats::SeqGaps::default();
     move |sample: zenoh::sample::Sample| {
         if sample.kind() != zenoh::sample::SampleKind::Put {
             return;
         }
         st.c.received.fetch_add(1, Ordering::Relaxed);
+        // Frames the publisher numbered but that never arrived (counted here, before the
+        // latest-wins queue evicts any).
+        let mut head = [0u8; 16];
+        let mut filled = 0;
+        for s in sample.payload().slices() {
+            let take = (head.len() - filled).min(s.len());
+            head[filled..filled + take].copy_from_slice(&s[..take]);
+            filled += take;
+            if filled == head.len() {
+                break;
+            }
+        }
+        let attachment = sample.attachment().map(|a| a.to_bytes());
+        if let Some(s) = codec.source_seq(&head[..filled], attachment.as_deref()) {
+            let lost = gaps.observe(s);
+            if lost > 0 {
+                st.c.seq_gaps.fetch_add(lost, Ordering::Relaxed);
+            }
+        }
         let key = sample.key_expr().as_str();
         let key = if buffer_channel {
             gpcd_core::io::frame::ros2_graph::data_key_of(key)
@@ -333,7 +354,13 @@ impl Daemon {
             let inputs = std::iter::once((keys.0.clone(), false))
                 .chain(sg.buffer_input.clone().map(|k| (k, true)));
             for (key, buffer_channel) in inputs {
-                let cb = intake(queue.clone(), stats.clone(), s.name.clone(), buffer_channel);
+                let cb = intake(
+                    queue.clone(),
+                    stats.clone(),
+                    s.name.clone(),
+                    buffer_channel,
+                    codec,
+                );
                 subscribers.push(
                     session
                         .declare_subscriber(key)

@@ -5,8 +5,11 @@
 //! quantiles) from 1 µs to ~134 s, for the JSON quantiles; alongside, each keeps exact counts
 //! for the fixed Prometheus buckets [`PROM_BOUNDS_NS`]. Recording is one atomic add per field.
 
+use gpcd_core::io::frame::SourceSeq;
 use serde::Serialize;
+use std::collections::HashMap;
 use std::fmt::Write as _;
+use std::sync::Mutex;
 use std::sync::atomic::{AtomicBool, AtomicU32, AtomicU64, Ordering};
 use std::time::Duration;
 
@@ -219,7 +222,8 @@ counters! {
     recovered,
     /// Frames processed by the fallback method.
     fallback_frames,
-    /// Frames missing upstream, from gaps in the source sequence numbers.
+    /// Frames lost before the daemon: gaps in each publisher's sequence numbers, counted
+    /// at arrival (native frames' seq, rmw_zenoh attachments' per-GID seq).
     seq_gaps,
     /// Non-finite points passed through untouched, in total.
     nonfinite_points,
@@ -472,9 +476,60 @@ impl StatsSnapshot {
     }
 }
 
+/// Counts the frames lost before the daemon from each publisher's sequence numbers, as
+/// samples arrive (before the latest-wins queue, so planned drops are not gaps).
+#[derive(Debug, Default)]
+pub struct SeqGaps {
+    last: Mutex<HashMap<u128, u64>>,
+}
+
+impl SeqGaps {
+    /// Publishers followed at most (bounded memory; frames of further ones are not
+    /// followed).
+    pub const MAX_SOURCES: usize = 64;
+
+    /// Records one arrival; returns how many of its publisher's sequence numbers were
+    /// skipped since the previous arrival (0 for a publisher's first frame, a repeat, or a
+    /// lower number: a restarted publisher starts again from 1).
+    pub fn observe(&self, s: SourceSeq) -> u64 {
+        let mut last = self.last.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(prev) = last.get_mut(&s.source) {
+            let gap = s.seq.saturating_sub(prev.saturating_add(1));
+            *prev = s.seq;
+            gap
+        } else {
+            if last.len() < Self::MAX_SOURCES {
+                last.insert(s.source, s.seq);
+            }
+            0
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sequence_gaps_are_counted_per_publisher() {
+        let g = SeqGaps::default();
+        let at = |source, seq| g.observe(SourceSeq { source, seq });
+        assert_eq!(at(1, 5), 0); // first frame of publisher 1
+        assert_eq!(at(1, 6), 0);
+        assert_eq!(at(1, 9), 2); // 7 and 8 lost
+        assert_eq!(at(2, 1), 0); // another publisher has its own numbers
+        assert_eq!(at(2, 4), 2);
+        assert_eq!(at(1, 10), 0);
+        assert_eq!(at(1, 1), 0); // publisher 1 restarted
+        assert_eq!(at(1, 3), 1);
+        assert_eq!(at(1, 3), 0); // a repeat
+        for s in 3..(SeqGaps::MAX_SOURCES as u128 + 10) {
+            at(s, 1);
+        }
+        assert!(g.last.lock().unwrap().len() <= SeqGaps::MAX_SOURCES);
+        assert_eq!(at(10_000, 7), 0);
+        assert_eq!(at(10_000, 9), 0, "publishers past the cap are not followed");
+    }
 
     #[test]
     fn quantiles_are_within_bucket_resolution() {

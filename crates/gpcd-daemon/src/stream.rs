@@ -203,7 +203,6 @@ struct State {
     tail_estimate: f64,
     /// A computation abandoned at the hard limit that may still occupy the pool.
     abandoned: Option<oneshot::Receiver<Result<Processed, FrameError>>>,
-    last_seq: Option<u64>,
     out_seq: i64,
     warn: WarnLimiter,
     /// Warnings about dense flags that lie (the frames are processed, so apart from `warn`).
@@ -224,7 +223,6 @@ impl Worker {
             ),
             tail_estimate: 0.0,
             abandoned: None,
-            last_seq: None,
             out_seq: 0,
             warn: WarnLimiter::new(),
             lie_warn: WarnLimiter::new(),
@@ -438,14 +436,6 @@ impl Worker {
                         &format!("{} of {} points are NaN/inf", p.nonfinite, p.points),
                         "processed as not dense",
                     );
-                }
-                if let Some(last) = st.last_seq
-                    && p.seq > last + 1
-                {
-                    c.seq_gaps.fetch_add(p.seq - last - 1, Ordering::Relaxed);
-                }
-                if p.seq > 0 {
-                    st.last_seq = Some(p.seq);
                 }
                 stats.compute.record(p.decode + p.engine + p.encode);
                 let rep = &p.report;

@@ -9,7 +9,7 @@ pub mod ros2;
 pub mod ros2_graph;
 mod wire;
 
-pub use wire::{FrameCodec, NativeCodec, Outgoing, Received, Ros2Codec, WireEncoding};
+pub use wire::{FrameCodec, NativeCodec, Outgoing, Received, Ros2Codec, SourceSeq, WireEncoding};
 
 use crate::error::{Error, Result};
 use crate::geometry::GridLayout;

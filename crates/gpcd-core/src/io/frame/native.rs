@@ -25,6 +25,13 @@ pub const MAGIC: &[u8; 4] = b"GPCF";
 /// The version this code writes and reads.
 pub const VERSION: u16 = 1;
 
+/// The sequence number of a native frame from its first 16 bytes (magic, version, flags,
+/// seq), without decoding the rest; `None` when `head` is shorter or not a native frame.
+pub fn peek_seq(head: &[u8]) -> Option<u64> {
+    let seq: [u8; 8] = head.get(8..16)?.try_into().ok()?;
+    (head.get(..4)? == MAGIC).then(|| u64::from_le_bytes(seq))
+}
+
 /// Encodes a frame (the frame is not validated; decode does that).
 pub fn encode(f: &Frame) -> Vec<u8> {
     let mut out = Vec::with_capacity(64 + f.frame_id.len() + 16 * f.fields.len() + f.data.len());

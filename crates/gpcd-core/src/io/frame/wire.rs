@@ -96,6 +96,21 @@ pub trait FrameCodec: Send + Sync {
     fn attachment(&self, _out: &Outgoing) -> Option<Vec<u8>> {
         None
     }
+
+    /// The source and sequence number of a payload from its first bytes (`head`, at least
+    /// the first 16 when the payload has them) and its attachment, without decoding it;
+    /// `None` when the format or this payload carries none (sequence 0 counts as none). Lets
+    /// a receiver count the frames lost before it, at arrival.
+    fn source_seq(&self, head: &[u8], attachment: Option<&[u8]>) -> Option<SourceSeq>;
+}
+
+/// A payload's place in its publisher's sequence ([`FrameCodec::source_seq`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SourceSeq {
+    /// The publisher (rmw_zenoh: its GID; native frames carry none: 0).
+    pub source: u128,
+    /// Its sequence number (from 1).
+    pub seq: u64,
 }
 
 /// [`WireEncoding::Native`]: any zenoh key, no attachment.
@@ -110,6 +125,10 @@ impl FrameCodec for NativeCodec {
     }
     fn encode(&self, frame: &Frame) -> Result<Vec<u8>> {
         Ok(native::encode(frame))
+    }
+    fn source_seq(&self, head: &[u8], _attachment: Option<&[u8]>) -> Option<SourceSeq> {
+        let seq = native::peek_seq(head).filter(|&s| s > 0)?;
+        Some(SourceSeq { source: 0, seq })
     }
 }
 
@@ -145,6 +164,13 @@ impl FrameCodec for Ros2Codec {
     fn encode(&self, frame: &Frame) -> Result<Vec<u8>> {
         ros2::encode(frame)
     }
+    fn source_seq(&self, _head: &[u8], attachment: Option<&[u8]>) -> Option<SourceSeq> {
+        let a = Attachment::decode(attachment?).ok()?;
+        (a.seq > 0).then(|| SourceSeq {
+            source: u128::from_le_bytes(a.gid),
+            seq: a.seq as u64,
+        })
+    }
     fn attachment(&self, out: &Outgoing) -> Option<Vec<u8>> {
         Some(
             Attachment {
@@ -161,6 +187,38 @@ impl FrameCodec for Ros2Codec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn source_sequence_numbers_come_from_the_header_or_the_attachment() {
+        let mut frame = super::super::tests::velodyne_like(8);
+        frame.seq = 42;
+        let bytes = native::encode(&frame);
+        let native = WireEncoding::Native.codec();
+        assert_eq!(
+            native.source_seq(&bytes[..16], None),
+            Some(SourceSeq { source: 0, seq: 42 })
+        );
+        assert_eq!(native.source_seq(&bytes[..15], None), None, "too short");
+        assert_eq!(native.source_seq(b"NOTAFRAME_______", None), None);
+        frame.seq = 0;
+        assert_eq!(native.source_seq(&native::encode(&frame)[..16], None), None);
+        let ros = WireEncoding::Ros2.codec();
+        let att = Attachment {
+            seq: 7,
+            source_timestamp_ns: 1,
+            gid: [3; 16],
+        }
+        .encode();
+        assert_eq!(
+            ros.source_seq(&[], Some(&att)),
+            Some(SourceSeq {
+                source: u128::from_le_bytes([3; 16]),
+                seq: 7
+            })
+        );
+        assert_eq!(ros.source_seq(&bytes[..16], None), None);
+        assert_eq!(ros.source_seq(&[], Some(&att[..20])), None, "malformed");
+    }
 
     #[test]
     fn each_codec_round_trips_a_frame_and_parses_its_name() {
