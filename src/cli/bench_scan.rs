@@ -34,6 +34,14 @@ pub struct Args {
     /// The method the `× ref` column compares against.
     #[arg(long, default_value = "bilateral")]
     pub reference: String,
+    /// Present every frame as an unorganised cloud: non-finite points (camera pixels without
+    /// a return) removed, no grid declared (gpcd-scan runs its k-NN class).
+    #[arg(long)]
+    pub unorganised: bool,
+    /// Also measure uniformity (GPCD++'s metric, the clean frame's median spacing scaled to
+    /// 0.02) and Chamfer distance to the clean frame (slower).
+    #[arg(long)]
+    pub shape: bool,
     /// Also write every row as JSON lines here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -57,10 +65,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let methods = MethodSpec::parse_list(&a.methods)?;
     let cases = scan::cases(&pairs, &a.sigmas, &a.seeds);
     let mut lines = Vec::new();
-    let rows: Vec<ScanRow> = scan::run(&cases, &methods, |r| {
+    let opt = scan::RunOptions {
+        unorganised: a.unorganised,
+        shape: a.shape,
+    };
+    let rows: Vec<ScanRow> = scan::run_with(&cases, &methods, opt, |r| {
         eprintln!(
-            "{:<32} {:<12} RMS surface {:7.2} mm, true {:7.2} mm, max move {:7.1} mm, {:.3} s",
-            r.case, r.method, r.rms_surface_mm, r.rms_true_mm, r.max_move_mm, r.seconds
+            "{:<32} {:<12} RMS surface {:7.2} mm, true {:7.2} mm, max move {:7.1} mm, {:.3} s, Uni×10³ {:.3}, CD {:.2} mm²",
+            r.case,
+            r.method,
+            r.rms_surface_mm,
+            r.rms_true_mm,
+            r.max_move_mm,
+            r.seconds,
+            r.uniformity * 1e3,
+            r.chamfer_mm2
         );
         lines.push(serde_json::to_string(r).unwrap_or_default());
     })?;

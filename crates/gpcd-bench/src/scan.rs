@@ -59,7 +59,29 @@ pub struct ScanRow {
     pub max_move_mm: f64,
     pub p99_move_mm: f64,
     pub seconds: f64,
+    /// GPCD++'s uniformity against the clean frame (raw, not ×10³), on the scale of
+    /// [`UNIFORMITY_SPACING`]; NaN unless [`RunOptions::shape`].
+    pub uniformity: f64,
+    /// Chamfer distance to the clean frame's points, mm² (squared distances, both ways);
+    /// NaN unless [`RunOptions::shape`].
+    pub chamfer_mm2: f64,
 }
+
+/// How [`run_with`] presents frames and what it measures beyond the surface distances.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct RunOptions {
+    /// Frames as unorganised clouds: points without a finite position (camera pixels with
+    /// no return) removed and no grid declared, so the scan model runs its k-NN class.
+    pub unorganised: bool,
+    /// Also uniformity and Chamfer to the clean frame ([`shape_metrics`]).
+    pub shape: bool,
+}
+
+/// The clean frame's median nearest-neighbour spacing is scaled to this before the
+/// uniformity metric runs with its default ball fractions (radii √p = 0.063–0.1, i.e.
+/// 3.2–5 spacings): about the spacing of a 10K-point object in its unit sphere, the scale
+/// the metric was made for. A frame in metres has no unit sphere; its spacing does.
+pub const UNIFORMITY_SPACING: f64 = 0.02;
 
 /// A simulated held-out frame: measured points (NaN where a camera pixel has no return),
 /// truth, the declared grid and what is needed to measure surface distance.
@@ -84,16 +106,50 @@ pub fn simulate_case(c: &ScanCase) -> Result<CaseFrame> {
     Ok(CaseFrame { scan, scene, grid })
 }
 
-/// Error statistics of `out` (same order as the scan's points).
-pub fn measure(f: &CaseFrame, out: &[Point3]) -> (usize, f64, f64, f64, f64, f64) {
-    let s = &f.scan;
-    let idx: Vec<usize> = (0..s.len())
+/// Indices of the points that have a measurement and a truth (no ghosts).
+fn measured(s: &replay_data_gen::Scan) -> Vec<usize> {
+    (0..s.len())
         .filter(|&i| {
             s.noisy[i].iter().all(|c| c.is_finite())
                 && s.clean[i].iter().all(|c| c.is_finite())
                 && s.return_type[i] != RETURN_GHOST
         })
-        .collect();
+        .collect()
+}
+
+/// Uniformity (GPCD++'s metric, frame scaled per [`UNIFORMITY_SPACING`]) and Chamfer
+/// distance (mm²) of `out` against the clean frame, over the measured points (same order
+/// as the scan's points).
+pub fn shape_metrics(f: &CaseFrame, out: &[Point3]) -> Result<(f64, f64)> {
+    let idx = measured(&f.scan);
+    let pred: Vec<Point3> = idx.iter().map(|&i| out[i]).collect();
+    let gt: Vec<Point3> = idx.iter().map(|&i| f.scan.clean[i]).collect();
+    let cd = gpcd_core::metrics::chamfer::chamfer(&pred, &gt)? * 1e6;
+    let nn = gpcd_core::geometry::knn::knn_self(&gt, 1, false);
+    let mut d: Vec<f32> = nn.dist2.iter().map(|d| d.sqrt()).collect();
+    let mid = d.len() / 2;
+    let spacing = *d.select_nth_unstable_by(mid, f32::total_cmp).1;
+    if !(spacing > 0.0) {
+        return Ok((f64::NAN, cd));
+    }
+    let scale = (UNIFORMITY_SPACING / spacing as f64) as f32;
+    let scaled = |v: &[Point3]| -> Vec<Point3> {
+        v.iter()
+            .map(|p| [p[0] * scale, p[1] * scale, p[2] * scale])
+            .collect()
+    };
+    let u = gpcd_core::metrics::uniformity::uniformity(
+        &scaled(&pred),
+        &scaled(&gt),
+        &gpcd_core::metrics::uniformity::UniformityConfig::default(),
+    )?;
+    Ok((u.uni, cd))
+}
+
+/// Error statistics of `out` (same order as the scan's points).
+pub fn measure(f: &CaseFrame, out: &[Point3]) -> (usize, f64, f64, f64, f64, f64) {
+    let s = &f.scan;
+    let idx = measured(s);
     let per: Vec<(f64, f64, f64)> = idx
         .par_iter()
         .map(|&i| {
@@ -151,6 +207,16 @@ pub fn label(m: &MethodSpec) -> String {
 pub fn run(
     cases: &[ScanCase],
     methods: &[MethodSpec],
+    each: impl FnMut(&ScanRow),
+) -> Result<Vec<ScanRow>> {
+    run_with(cases, methods, RunOptions::default(), each)
+}
+
+/// [`run`] with frames presented and measured per `opt`.
+pub fn run_with(
+    cases: &[ScanCase],
+    methods: &[MethodSpec],
+    opt: RunOptions,
     mut each: impl FnMut(&ScanRow),
 ) -> Result<Vec<ScanRow>> {
     let built = methods
@@ -160,9 +226,27 @@ pub fn run(
     let mut rows = Vec::new();
     for c in cases {
         let f = simulate_case(c)?;
-        let grid = f.grid.as_ref().map(|g| g.pos.as_slice());
+        let grid = f
+            .grid
+            .as_ref()
+            .map(|g| g.pos.as_slice())
+            .filter(|_| !opt.unorganised);
+        // Unorganised: only the finite points go in; the rest keep their place in `out`.
+        let keep: Vec<usize> = (0..f.scan.len())
+            .filter(|&i| !opt.unorganised || f.scan.noisy[i].iter().all(|c| c.is_finite()))
+            .collect();
+        let input: Vec<Point3> = keep.iter().map(|&i| f.scan.noisy[i]).collect();
+        let mut rows_err = None;
         let mut push = |method: &str, out: &[Point3], seconds: f64| {
             let (points, rs, rt, mt, mx, p99) = measure(&f, out);
+            let (uniformity, chamfer_mm2) = if opt.shape {
+                shape_metrics(&f, out).unwrap_or_else(|e| {
+                    rows_err.get_or_insert(e);
+                    (f64::NAN, f64::NAN)
+                })
+            } else {
+                (f64::NAN, f64::NAN)
+            };
             let row = ScanRow {
                 case: c.label(),
                 sensor: c.sensor.clone(),
@@ -175,6 +259,8 @@ pub fn run(
                 max_move_mm: mx,
                 p99_move_mm: p99,
                 seconds,
+                uniformity,
+                chamfer_mm2,
             };
             each(&row);
             rows.push(row);
@@ -182,8 +268,16 @@ pub fn run(
         push("noisy", &f.scan.noisy, 0.0);
         for (name, d) in &built {
             let t = Instant::now();
-            let out = Engine::run_grid(&**d, &f.scan.noisy, grid, &EngineConfig::default())?;
-            push(name, &out.points, t.elapsed().as_secs_f64());
+            let out = Engine::run_grid(&**d, &input, grid, &EngineConfig::default())?;
+            let secs = t.elapsed().as_secs_f64();
+            let mut full = f.scan.noisy.clone();
+            for (&i, p) in keep.iter().zip(&out.points) {
+                full[i] = *p;
+            }
+            push(name, &full, secs);
+        }
+        if let Some(e) = rows_err {
+            return Err(e);
         }
     }
     Ok(rows)
@@ -236,15 +330,22 @@ pub fn markdown(rows: &[ScanRow], reference: &str) -> String {
             v.iter().sum::<f64>() / v.len() as f64
         }
     };
+    // Uniformity and Chamfer columns only where they were measured (RunOptions::shape).
+    let shape = rows.iter().any(|r| r.uniformity.is_finite());
+    let (extra_head, extra_rule) = if shape {
+        (" Uni ×10³ | CD mm² |", "---:|---:|")
+    } else {
+        ("", "")
+    };
     let mut s = format!(
-        "| sensor | σ mm | method | RMS to surface mm | × noisy | × {reference} | RMS to true point mm | mean mm | max move mm | p99 move mm | s/frame |\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+        "| sensor | σ mm | method | RMS to surface mm | × noisy | × {reference} | RMS to true point mm | mean mm | max move mm | p99 move mm | s/frame |{extra_head}\n|---|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|{extra_rule}\n"
     );
     for (sensor, sig, method) in &keys {
         let rs = avg(sensor, *sig, method, &|r| r.rms_surface_mm);
         let noisy = avg(sensor, *sig, "noisy", &|r| r.rms_surface_mm);
         let refv = avg(sensor, *sig, reference, &|r| r.rms_surface_mm);
         s += &format!(
-            "| {} | {:.1} | {} | {:.2} | {:.3} | {:.3} | {:.2} | {:.2} | {:.1} | {:.1} | {:.3} |\n",
+            "| {} | {:.1} | {} | {:.2} | {:.3} | {:.3} | {:.2} | {:.2} | {:.1} | {:.1} | {:.3} |",
             sensor,
             *sig as f64 / 1000.0,
             method,
@@ -257,6 +358,14 @@ pub fn markdown(rows: &[ScanRow], reference: &str) -> String {
             avg(sensor, *sig, method, &|r| r.p99_move_mm),
             avg(sensor, *sig, method, &|r| r.seconds),
         );
+        if shape {
+            s += &format!(
+                " {:.3} | {:.2} |",
+                avg(sensor, *sig, method, &|r| r.uniformity * 1e3),
+                avg(sensor, *sig, method, &|r| r.chamfer_mm2),
+            );
+        }
+        s.push('\n');
     }
     s
 }

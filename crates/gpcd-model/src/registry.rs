@@ -52,7 +52,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-scan",
-        "learned range-image gradient field for LiDAR/depth frames in the sensor frame: moves points only along their beams, at most bias_bound + bound x the estimated range noise (--weights, default: embedded gpcd-scan.safetensors, trained by us; steps=1 (of 2), sigma= [metres; auto from the frame], bound=3 [sigma], max_move= [metres], bias_rounds=3, bias_bound=0.3 [metres], origin=0,0,0, half_rows=1, half_cols=3, half_cols_row=8, k=16 [k-NN without a grid], edge_sigmas=6, edge_fraction=0.02, wrap=true [windows across the seam of a full 360° sweep], precision)",
+        "learned range-image gradient field for LiDAR/depth frames in the sensor frame: moves points only along their beams, at most bias_bound + bound x the estimated range noise (--weights, default: embedded gpcd-scan.safetensors, trained by us; steps=1 (of 2), sigma= [metres; auto from the frame], bound=3 [sigma], max_move= [metres], bias_rounds=3, bias_bound=0.3 [metres], origin=0,0,0, half_rows=1, half_cols=3, half_cols_row=8, k=16 [k-NN without a grid], edge_sigmas=6, edge_fraction=0.02, wrap=true [windows across the seam of a full 360° sweep], precision, uninet=off [cloud|image|cloud+image: a tangential UniNet pass after the steps, never on sweeps; uninet_weights=embedded:uninet-psr.safetensors, uninet_step=1, uninet_passes=1, uninet_bound=0.5 x the local spacing])",
     ),
 ];
 

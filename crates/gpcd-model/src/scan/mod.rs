@@ -23,6 +23,7 @@
 pub mod features;
 pub mod net;
 pub mod pass;
+pub mod uniform;
 
 use crate::kernels::Precision;
 use crate::weights::WeightFile;
@@ -33,6 +34,7 @@ use gpcd_denoise::{Denoiser, FrameMode, MethodSpec, Patch, PatchReport, StepCont
 use net::ScanNet;
 use std::path::Path;
 use std::sync::Arc;
+use uniform::TangentialUniNet;
 
 /// The CPU paths the scan model runs on this machine (for bench output): the range-image
 /// feature pass and the step network.
@@ -73,7 +75,61 @@ pub const PARAMS: &[&str] = &[
     "image_half_cols_row",
     "image_bias_rounds",
     "bias_cross_fraction",
+    "uninet",
+    "uninet_weights",
+    "uninet_step",
+    "uninet_passes",
+    "uninet_bound",
 ];
+
+/// The UniNet file the scan UniNet pass uses unless `uninet_weights` names another.
+pub const UNINET_WEIGHTS: &str = "embedded:uninet-psr.safetensors";
+
+/// Which frame classes get the tangential UniNet pass ([`uniform`]) after the range
+/// steps. LiDAR sweeps never do: their points must stay on their beams (rings, azimuths).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum UniNetClasses {
+    /// No class (the default).
+    #[default]
+    Off,
+    /// Unorganised k-NN clouds ([`FrameClass::Cloud`]).
+    Cloud,
+    /// Depth cameras' organised images ([`FrameClass::Image`]): points leave their pixels'
+    /// rays, which breaks the organisation; only on request.
+    Image,
+    /// Both.
+    CloudImage,
+}
+
+impl UniNetClasses {
+    /// `off`, `cloud`, `image` or `cloud+image`.
+    pub fn parse(s: &str) -> Result<UniNetClasses> {
+        match s {
+            "off" => Ok(UniNetClasses::Off),
+            "cloud" => Ok(UniNetClasses::Cloud),
+            "image" => Ok(UniNetClasses::Image),
+            "cloud+image" | "image+cloud" => Ok(UniNetClasses::CloudImage),
+            _ => Err(Error::invalid(
+                "uninet",
+                format!("{s:?}: off, cloud, image or cloud+image (never sweeps)"),
+            )),
+        }
+    }
+
+    /// Whether frames of `class` get the pass (never [`FrameClass::Sweep`]).
+    pub fn applies(self, class: FrameClass) -> bool {
+        matches!(
+            (self, class),
+            (
+                UniNetClasses::Cloud | UniNetClasses::CloudImage,
+                FrameClass::Cloud
+            ) | (
+                UniNetClasses::Image | UniNetClasses::CloudImage,
+                FrameClass::Image
+            )
+        )
+    }
+}
 
 /// Steps run on depth cameras' images by default (at most the model's).
 pub const IMAGE_STEPS: usize = 2;
@@ -214,6 +270,9 @@ pub struct ScanDenoiser {
     pub bias_bound: f32,
     /// Where the weights came from.
     pub source: String,
+    /// Classes that get the tangential UniNet pass, and the pass (loaded unless `Off`).
+    pub uninet_classes: UniNetClasses,
+    pub uninet: Option<TangentialUniNet>,
 }
 
 /// What one frame's run found (for tests and benches).
@@ -227,6 +286,8 @@ pub struct ScanReport {
     /// Steps the class planned (before any deadline cut).
     pub planned: u32,
     pub noise: Option<NoiseProfile>,
+    /// Tangential UniNet passes run ([`uniform`]); 0 where the class has none.
+    pub uninet_passes: u32,
 }
 
 fn parse_origin(s: &str) -> Result<Point3> {
@@ -343,7 +404,23 @@ impl ScanDenoiser {
                 format!("{bias_bound}: must be ≥ 0"),
             ));
         }
+        let uninet_classes = UniNetClasses::parse(&spec.param("uninet", "off".to_string())?)?;
+        let uninet = if uninet_classes == UniNetClasses::Off {
+            None
+        } else {
+            let p =
+                std::path::PathBuf::from(spec.param("uninet_weights", UNINET_WEIGHTS.to_string())?);
+            let file = crate::params::TensorFile::read(&p)?;
+            Some(TangentialUniNet::new(
+                Arc::new(crate::uninet::UniNet::from_file(&file, &p)?),
+                spec.param("uninet_step", uniform::STEP)?,
+                spec.param("uninet_passes", uniform::PASSES)?,
+                spec.param("uninet_bound", uniform::BOUND)?,
+            )?)
+        };
         Ok(ScanDenoiser {
+            uninet_classes,
+            uninet,
             net: Arc::new(net),
             bias_rounds,
             image,
@@ -472,6 +549,15 @@ impl ScanDenoiser {
             if r_in[i] > 0.0 && beams.ranges[i] != r_in[i] {
                 points[i] = beams.point(i, beams.ranges[i]);
             }
+        }
+        if let Some(u) = self
+            .uninet
+            .as_ref()
+            .filter(|_| self.uninet_classes.applies(class))
+        {
+            // Zero-range returns ("no return") neither move nor count as neighbours.
+            let movable: Vec<bool> = r_in.iter().map(|&r| r > 0.0).collect();
+            report.uninet_passes = u.apply(points, Some(&movable), control)?.passes;
         }
         report.steps = done;
         report.noise = Some(noise);
