@@ -309,3 +309,40 @@ fn simulator_frames_keep_every_non_xyz_byte_and_the_default_model_needs_no_share
         );
     }
 }
+
+#[test]
+fn bench_scan_measures_unorganised_depth_clouds_with_and_without_the_uninet_pass() {
+    // A held-out ToF frame as an unorganised cloud (NaN pixels removed, no grid): gpcd-scan
+    // runs its k-NN class, where `uninet=cloud` adds the tangential pass.
+    let case = gpcd::bench::scan::ScanCase {
+        scene: "objects".into(),
+        sensor: "tof".into(),
+        sigma_m: 0.01,
+        seed: 11,
+        frame: 0,
+    };
+    let methods = MethodSpec::parse_list("gpcd-scan,gpcd-scan:uninet=cloud").unwrap();
+    let opt = gpcd::bench::scan::RunOptions {
+        unorganised: true,
+        shape: true,
+    };
+    let rows =
+        gpcd::bench::scan::run_with(std::slice::from_ref(&case), &methods, opt, |_| {}).unwrap();
+    assert_eq!(rows.len(), 3);
+    for r in &rows {
+        assert!(
+            r.uniformity.is_finite() && r.uniformity > 0.0 && r.chamfer_mm2 > 0.0,
+            "{r:?}"
+        );
+    }
+    let (noisy, scan, uni) = (&rows[0], &rows[1], &rows[2]);
+    assert!(scan.rms_surface_mm < 0.6 * noisy.rms_surface_mm, "{scan:?}");
+    // The pass moves points along the surface: their distance to it stays (within 3 %),
+    // their distance to their own beam's true point grows.
+    assert!(
+        (uni.rms_surface_mm - scan.rms_surface_mm).abs() < 0.03 * scan.rms_surface_mm,
+        "{uni:?} vs {scan:?}"
+    );
+    assert!(uni.rms_true_mm > scan.rms_true_mm, "{uni:?} vs {scan:?}");
+    assert_eq!(uni.points, scan.points);
+}

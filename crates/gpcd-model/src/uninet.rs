@@ -189,6 +189,42 @@ impl UniGeometry {
         }
         let h = (sum / nb.dist2.len() as f64) as f32;
         let inv = if h > 0.0 { 1.0 / h } else { 0.0 };
+        Ok(Self::scaled(points, nb.idx, k, |_| inv, h))
+    }
+
+    /// The geometry of `points` on a given neighbour graph (`idx`, row-major `n × k`, self
+    /// excluded) with **each point's own scale**: point `i`'s edges and offset are divided
+    /// by `scale[i]` (a non-positive or non-finite scale gives zeros), and `h` is 1, so
+    /// [`UniNet::forward_geometry`] returns moves in units of each point's scale. For clouds
+    /// without one spacing (a depth frame in metres: density falls with range²).
+    pub fn with_scales(points: &[Point3], idx: Vec<u32>, k: usize, scale: &[f32]) -> Self {
+        assert!(
+            k > 0 && idx.len() == points.len() * k && scale.len() == points.len(),
+            "UniGeometry::with_scales: {} points, {} indices, k = {k}, {} scales",
+            points.len(),
+            idx.len(),
+            scale.len()
+        );
+        let inv = |i: usize| {
+            let s = scale[i];
+            if s > 0.0 && s.is_finite() {
+                1.0 / s
+            } else {
+                0.0
+            }
+        };
+        Self::scaled(points, idx, k, inv, 1.0)
+    }
+
+    /// Edges and offsets of point `i` multiplied by `inv(i)`.
+    fn scaled(
+        points: &[Point3],
+        idx: Vec<u32>,
+        k: usize,
+        inv: impl Fn(usize) -> f32 + Sync,
+        h: f32,
+    ) -> Self {
+        let n = points.len();
         let mut rel = Mat::zeros(n * k, 3);
         let mut offset = Mat::zeros(n, 3);
         rel.data
@@ -198,8 +234,9 @@ impl UniGeometry {
             .with_min_len(256)
             .for_each(|(i, (rel, off))| {
                 let p = points[i];
+                let inv = inv(i);
                 let mut mean = [0f32; 3];
-                for (jj, &j) in nb.row(i).iter().enumerate() {
+                for (jj, &j) in idx[i * k..(i + 1) * k].iter().enumerate() {
                     let q = points[j as usize];
                     for a in 0..3 {
                         let r = (q[a] - p[a]) * inv;
@@ -212,15 +249,15 @@ impl UniGeometry {
                 }
             });
         let centre = (0..n * k).map(|e| (e / k) as u32).collect();
-        Ok(UniGeometry {
+        UniGeometry {
             n,
             k,
-            idx: nb.idx,
+            idx,
             centre,
             rel,
             offset,
             h,
-        })
+        }
     }
 }
 

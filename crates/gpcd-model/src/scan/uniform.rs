@@ -16,7 +16,6 @@
 //! Points leave their beams: this is for clouds whose beam structure carries no meaning
 //! (unorganised depth clouds, accumulated maps), never for LiDAR sweeps.
 
-use crate::tensor::Mat;
 use crate::uninet::{UniGeometry, UniNet};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
@@ -174,43 +173,9 @@ impl TangentialUniNet {
         let nb = knn_self(pts, kk, false);
         let row = |i: usize| &nb.idx[i * kk..(i + 1) * kk];
         let h = spacing_of(&nb, k);
-        let mut rel = Mat::zeros(n * k, 3);
-        let mut offset = Mat::zeros(n, 3);
-        rel.data
-            .par_chunks_mut(3 * k)
-            .zip(offset.data.par_chunks_mut(3))
-            .enumerate()
-            .for_each(|(i, (rel, off))| {
-                let inv = if h[i] > 0.0 && h[i].is_finite() {
-                    1.0 / h[i]
-                } else {
-                    0.0
-                };
-                let p = pts[i];
-                let mut mean = [0f32; 3];
-                for (jj, &j) in row(i)[..k].iter().enumerate() {
-                    let q = pts[j as usize];
-                    for a in 0..3 {
-                        let r = (q[a] - p[a]) * inv;
-                        rel[jj * 3 + a] = r;
-                        mean[a] += r;
-                    }
-                }
-                for a in 0..3 {
-                    off[a] = -mean[a] / k as f32;
-                }
-            });
         let idx: Vec<u32> = (0..n).flat_map(|i| row(i)[..k].to_vec()).collect();
-        let geo = UniGeometry {
-            n,
-            k,
-            idx,
-            centre: (0..n * k).map(|e| (e / k) as u32).collect(),
-            rel,
-            offset,
-            // Inputs are already in each point's own spacing units.
-            h: 1.0,
-        };
+        // Each neighbourhood in its own point's spacing units.
+        let geo = UniGeometry::with_scales(pts, idx, k, &h);
         let d = self.net.forward_geometry(&geo);
         let moves = (0..n)
             .into_par_iter()
