@@ -129,7 +129,7 @@ pub fn shape_metrics(f: &CaseFrame, out: &[Point3]) -> Result<(f64, f64)> {
     let mut d: Vec<f32> = nn.dist2.iter().map(|d| d.sqrt()).collect();
     let mid = d.len() / 2;
     let spacing = *d.select_nth_unstable_by(mid, f32::total_cmp).1;
-    if !(spacing > 0.0) {
+    if spacing <= 0.0 || !spacing.is_finite() {
         return Ok((f64::NAN, cd));
     }
     let scale = (UNIFORMITY_SPACING / spacing as f64) as f32;

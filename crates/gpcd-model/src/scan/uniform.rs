@@ -180,7 +180,7 @@ impl TangentialUniNet {
         let moves = (0..n)
             .into_par_iter()
             .map(|i| {
-                if !(h[i] > 0.0 && h[i].is_finite()) || !d[i].iter().all(|v| v.is_finite()) {
+                if !(h[i] > 0.0 && h[i].is_finite() && d[i].iter().all(|v| v.is_finite())) {
                     return [0.0; 3];
                 }
                 let s = self.step * h[i];
