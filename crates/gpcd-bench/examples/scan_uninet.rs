@@ -29,14 +29,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!("|---|---|---:|---:|---:|---:|");
     for seed in args[2].split(',').map(str::parse::<u64>) {
         let seed = seed?;
-        let case = ScanCase {
-            scene: scene.into(),
-            sensor: sensor.into(),
-            sigma_m: sigma,
-            seed,
-            frame: 0,
-        };
-        let f = simulate_case(&case)?;
+        let f = simulate_case(&ScanCase::first_frame(scene, sensor, sigma, seed))?;
         let grid = f.grid.as_ref().map(|g| g.pos.as_slice());
         let out = Engine::run_grid(&*scan, &f.scan.noisy, grid, &EngineConfig::default())?.points;
         let mut moved = out.clone();

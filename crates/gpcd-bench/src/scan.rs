@@ -27,6 +27,17 @@ pub struct ScanCase {
 }
 
 impl ScanCase {
+    /// Frame 0 of `scene:sensor` at range noise `sigma_m` (metres) from `seed`.
+    pub fn first_frame(scene: &str, sensor: &str, sigma_m: f64, seed: u64) -> ScanCase {
+        ScanCase {
+            scene: scene.into(),
+            sensor: sensor.into(),
+            sigma_m,
+            seed,
+            frame: 0,
+        }
+    }
+
     /// `scene/sensor/σ/seed/frame`.
     pub fn label(&self) -> String {
         let split = if replay_data_gen::split::is_held_out(&self.scene, self.seed) {
