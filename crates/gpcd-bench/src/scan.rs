@@ -118,7 +118,7 @@ pub fn simulate_case(c: &ScanCase) -> Result<CaseFrame> {
 }
 
 /// Indices of the points that have a measurement and a truth (no ghosts).
-fn measured(s: &replay_data_gen::Scan) -> Vec<usize> {
+pub fn measured(s: &replay_data_gen::Scan) -> Vec<usize> {
     (0..s.len())
         .filter(|&i| {
             s.noisy[i].iter().all(|c| c.is_finite())
@@ -135,8 +135,13 @@ pub fn shape_metrics(f: &CaseFrame, out: &[Point3]) -> Result<(f64, f64)> {
     let idx = measured(&f.scan);
     let pred: Vec<Point3> = idx.iter().map(|&i| out[i]).collect();
     let gt: Vec<Point3> = idx.iter().map(|&i| f.scan.clean[i]).collect();
-    let cd = gpcd_core::metrics::chamfer::chamfer(&pred, &gt)? * 1e6;
-    let nn = gpcd_core::geometry::knn::knn_self(&gt, 1, false);
+    uniformity_and_chamfer(&pred, &gt)
+}
+
+/// [`shape_metrics`] of any finite cloud `pred` (metres) against its clean points `gt`.
+pub fn uniformity_and_chamfer(pred: &[Point3], gt: &[Point3]) -> Result<(f64, f64)> {
+    let cd = gpcd_core::metrics::chamfer::chamfer(pred, gt)? * 1e6;
+    let nn = gpcd_core::geometry::knn::knn_self(gt, 1, false);
     let mut d: Vec<f32> = nn.dist2.iter().map(|d| d.sqrt()).collect();
     let mid = d.len() / 2;
     let spacing = *d.select_nth_unstable_by(mid, f32::total_cmp).1;
@@ -150,8 +155,8 @@ pub fn shape_metrics(f: &CaseFrame, out: &[Point3]) -> Result<(f64, f64)> {
             .collect()
     };
     let u = gpcd_core::metrics::uniformity::uniformity(
-        &scaled(&pred),
-        &scaled(&gt),
+        &scaled(pred),
+        &scaled(gt),
         &gpcd_core::metrics::uniformity::UniformityConfig::default(),
     )?;
     Ok((u.uni, cd))
