@@ -300,7 +300,10 @@ mod tests {
             if !path.exists() {
                 continue;
             }
-            let e = WeightFile::open(path).err().expect("refused").to_string();
+            let Err(e) = WeightFile::open(path) else {
+                panic!("{p}: opened as weights");
+            };
+            let e = e.to_string();
             assert!(e.contains("not a regular file"), "{p}: {e}");
         }
     }
