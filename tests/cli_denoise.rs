@@ -370,3 +370,70 @@ fn bad_inputs_are_one_line_errors() {
     }
     assert_eq!(std::fs::read(d.join("ok.xyz")).unwrap(), before);
 }
+
+#[test]
+fn flagged_points_become_nan_or_stay_as_asked() {
+    // A ToF camera frame with mixed pixels (an organised 176 × 144 PCD with NaN holes;
+    // validation seed) through gpcd-scan: `--flagged nan` (the default) sets the flagged
+    // pixels' x, y, z to NaN, `--flagged keep` leaves them; count, order and the other
+    // fields stay either way.
+    let d = tmp("flagged");
+    let (_, scan) =
+        replay_data_gen::sim::simulate_sensor_frame("objects", "tof+mixed", 0.004, 2003, 0)
+            .unwrap();
+    replay_data_gen::writers::write_pcd(
+        &d.join("in.pcd"),
+        &scan,
+        false,
+        None,
+        &replay_data_gen::pose::Pose::IDENTITY,
+    )
+    .unwrap();
+    let input = gpcd::io::read_cloud(&d.join("in.pcd")).unwrap();
+    let mut counts = Vec::new();
+    for mode in [None, Some("nan"), Some("keep")] {
+        let out_name = format!("out-{}.pcd", mode.unwrap_or("default"));
+        let mut args = vec![
+            "denoise",
+            "in.pcd",
+            "-o",
+            &out_name,
+            "--method",
+            "gpcd-scan",
+            "--json",
+        ];
+        if let Some(m) = mode {
+            args.extend(["--flagged", m]);
+        }
+        let o = gpcd(&args, &d);
+        assert_eq!(o.code, 0, "{}", o.stderr);
+        let v: serde_json::Value = serde_json::from_str(o.stdout.trim()).unwrap();
+        let flagged = v["flagged"].as_u64().unwrap() as usize;
+        assert_eq!(v["flagged_as"], mode.unwrap_or("nan"));
+        let out = gpcd::io::read_cloud(&d.join(&out_name)).unwrap();
+        assert_eq!(out.len(), input.len());
+        assert_eq!(out.organised, input.organised);
+        assert_eq!(out.attributes, input.attributes, "{out_name}: attributes changed");
+        let turned: Vec<usize> = (0..input.len())
+            .filter(|&i| input.xyz[i][0].is_finite() && !out.xyz[i][0].is_finite())
+            .collect();
+        if mode == Some("keep") {
+            assert!(turned.is_empty(), "keep: {} points became NaN", turned.len());
+        } else {
+            assert_eq!(turned.len(), flagged, "{out_name}");
+            let hits = turned
+                .iter()
+                .filter(|&&i| scan.return_type[i] == replay_data_gen::sim::RETURN_MIXED)
+                .count();
+            assert!(hits * 10 >= flagged * 8, "{hits} of {flagged} flags on mixed pixels");
+        }
+        counts.push(flagged);
+    }
+    assert!(counts[0] > 10, "only {} pixels flagged", counts[0]);
+    assert!(counts.iter().all(|&c| c == counts[0]), "{counts:?}");
+    let bad = gpcd(
+        &["denoise", "in.pcd", "-o", "x.pcd", "--flagged", "drop"],
+        &d,
+    );
+    assert_ne!(bad.code, 0);
+}

@@ -1233,3 +1233,89 @@ async fn ros2_float64_frames_at_utm_coordinates_keep_every_digit_and_get_the_met
     })
     .await
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
+    bounded(180, async {
+        // A VLP-16 street frame with mixed pixels (validation seed), in the sensor frame,
+        // through two gpcd-scan streams: `flagged = "nan"` (the default) and `"keep"`.
+        let (_, scan) = replay_data_gen::sim::simulate_sensor_frame(
+            "street",
+            "vlp16+mixed",
+            0.01,
+            2004,
+            0,
+        )
+        .unwrap();
+        let input = replay_data_gen::frame::scan_to_frame(&scan);
+        let streams: Vec<StreamConfig> = ["nan", "keep"]
+            .iter()
+            .map(|m| StreamConfig {
+                method: "gpcd-scan".into(),
+                deadline_ms: 10_000.0,
+                queue_depth: 4,
+                flagged: m.parse().unwrap(),
+                ..StreamConfig::native(m, &format!("test/mixed/{m}/raw"), &format!("test/mixed/{m}/out"))
+            })
+            .collect();
+        assert_eq!(StreamConfig::native("x", "a", "b").flagged.name(), "nan");
+        let (cfg, port) = daemon_config("e2e-mixed", streams);
+        let d = Daemon::start(cfg).await.unwrap();
+        let z = client_session(port).await;
+        let (_sn, got_nan) = collect(&z, "test/mixed/nan/out").await;
+        let (_sk, got_keep) = collect(&z, "test/mixed/keep/out").await;
+        outputs_matched(&d).await;
+        let bytes = native::encode(&input).unwrap();
+        for m in ["nan", "keep"] {
+            let p = matched_publisher(&z, format!("test/mixed/{m}/raw")).await;
+            p.put(ZBytes::from(bytes.clone())).await.unwrap();
+        }
+        let both = wait_until(Duration::from_secs(90), || {
+            !got_nan.lock().unwrap().is_empty() && !got_keep.lock().unwrap().is_empty()
+        })
+        .await;
+        assert!(both, "no output on one of the streams");
+        let snap = d.shutdown().await.unwrap();
+        let flagged: Vec<u64> = snap
+            .streams
+            .iter()
+            .map(|s| s.counters.flagged_points)
+            .collect();
+        // The same frame through the same method: the same flags, whatever becomes of them.
+        assert_eq!(flagged[0], flagged[1], "{flagged:?}");
+        assert!(flagged[0] > 20, "only {} points flagged", flagged[0]);
+        assert!(
+            snap.prometheus()
+                .contains(&format!("gpcd_flagged_points_total{{stream=\"nan\"}} {}", flagged[0]))
+        );
+        let (nan, keep) = (
+            native::decode(&got_nan.lock().unwrap()[0].0).unwrap(),
+            native::decode(&got_keep.lock().unwrap()[0].0).unwrap(),
+        );
+        let xi = input.xyz().unwrap();
+        for out in [&nan, &keep] {
+            assert_eq!(out.len(), input.len());
+            assert_eq!(non_xyz_bytes(out), non_xyz_bytes(&input));
+        }
+        // nan: the flagged points' x, y, z are NaN, mostly the simulator's mixed returns;
+        // the frame is no longer dense.
+        let xn = nan.xyz().unwrap();
+        let gone: Vec<usize> = (0..xi.len())
+            .filter(|&i| xi[i][0].is_finite() && !xn[i][0].is_finite())
+            .collect();
+        assert_eq!(gone.len() as u64, flagged[0]);
+        let hits = gone
+            .iter()
+            .filter(|&&i| scan.return_type[i] == replay_data_gen::sim::RETURN_MIXED)
+            .count();
+        assert!(hits * 10 >= gone.len() * 8, "{hits} of {} NaN points were mixed", gone.len());
+        assert!(!nan.is_dense);
+        // keep: no point turned NaN; the flagged ones kept their input bytes.
+        let xk = keep.xyz().unwrap();
+        assert!((0..xi.len()).all(|i| !xi[i][0].is_finite() || xk[i][0].is_finite()));
+        for &i in &gone {
+            assert_eq!(xk[i].map(f32::to_bits), xi[i].map(f32::to_bits), "point {i}");
+        }
+    })
+    .await
+}

@@ -309,3 +309,90 @@ fn simulator_frames_keep_every_non_xyz_byte_and_the_default_model_needs_no_share
         );
     }
 }
+
+#[test]
+fn mixed_returns_in_a_step_are_flagged_and_left_where_they_are() {
+    // The step of `a_step_keeps_its_step` (5 m for azimuth < 0, 8 m from 0 to π), with the
+    // first column past each edge a mixed return: the range averaged over a footprint
+    // four fifths on its own surface and one fifth on the other, as the simulator makes
+    // them (7.4 m at azimuth 0, 5.6 m at −π).
+    let sigma = 0.01;
+    let (mut pts, truth, rings) =
+        ring_sweep(sigma, 6, |_, az| if az < 0.0 { 5.0 } else { 8.0 });
+    let mut injected = Vec::new();
+    for i in 0..pts.len() {
+        let col = i % 900;
+        let mixed = match col {
+            450 => 0.8 * 8.0 + 0.2 * 5.0,
+            0 => 0.8 * 5.0 + 0.2 * 8.0,
+            _ => continue,
+        };
+        let s = (mixed / range(pts[i])) as f32;
+        pts[i] = pts[i].map(|c| c * s);
+        injected.push(i);
+    }
+    let grid = GridLayout::from_rings(&pts, &rings, [0.0; 3]).unwrap();
+    let out = Engine::run_grid(
+        &scan_method(&[]),
+        &pts,
+        Some(&grid.pos),
+        &EngineConfig::default(),
+    )
+    .unwrap();
+    let flagged: Vec<usize> = (0..pts.len()).filter(|&i| out.flags[i]).collect();
+    assert_eq!(flagged, injected, "flags are not the mixed returns");
+    for &i in &injected {
+        assert_eq!(
+            out.points[i].map(f32::to_bits),
+            pts[i].map(f32::to_bits),
+            "flagged point {i} moved"
+        );
+    }
+    // Every other point stays on its own surface: nothing crosses the edge or joins the
+    // mixed returns in the gap.
+    let worst = (0..pts.len())
+        .filter(|i| !out.flags[*i])
+        .map(|i| (range(out.points[i]) - truth[i]).abs())
+        .fold(0.0f64, f64::max);
+    assert!(worst < 6.0 * sigma, "a surface point is {worst} m off its surface");
+    // Switched off: no flags, and the mixed returns move like any point (within the bound).
+    let off = Engine::run_grid(
+        &scan_method(&[("mixed_sigmas", "0")]),
+        &pts,
+        Some(&grid.pos),
+        &EngineConfig::default(),
+    )
+    .unwrap();
+    assert!(!off.flags.contains(&true));
+    assert!(injected.iter().any(|&i| off.points[i] != pts[i]));
+}
+
+#[test]
+fn a_simulated_frame_without_mixed_pixels_gets_almost_no_flags() {
+    // Held-out frames (seed 21) of presets without mixed pixels: false flags only.
+    for sensor in ["vlp16", "hdl64"] {
+        let case = gpcd::bench::scan::simulate_case(&gpcd::bench::scan::ScanCase {
+            scene: "street".into(),
+            sensor: sensor.into(),
+            sigma_m: 0.01,
+            seed: 21,
+            frame: 0,
+        })
+        .unwrap();
+        let grid = case.scan.grid().expect("a ring grid");
+        let out = Engine::run_grid(
+            &scan_method(&[]),
+            &case.scan.noisy,
+            Some(&grid.pos),
+            &EngineConfig::default(),
+        )
+        .unwrap();
+        let n = out.flags.iter().filter(|&&f| f).count();
+        println!("{sensor}: {n} of {} flagged", out.flags.len());
+        assert!(
+            n * 2000 < out.flags.len(),
+            "{sensor}: {n} of {} points flagged without mixed pixels",
+            out.flags.len()
+        );
+    }
+}

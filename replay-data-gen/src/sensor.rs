@@ -191,6 +191,16 @@ fn wrap_pi(a: f64) -> f64 {
     }
 }
 
+/// Suffix of a sensor name that switches mixed pixels on ([`SensorSpec::load`]).
+pub const MIXED_SUFFIX: &str = "+mixed";
+
+/// The mixed-pixel model of the `hdl64-extras` preset: a 2 mrad beam footprint, mixed where
+/// one of its samples is more than 0.3 m off the centre's range.
+pub const MIXED_PIXELS_DEFAULT: crate::noise::MixedPixels = crate::noise::MixedPixels {
+    divergence_mrad: 2.0,
+    edge_threshold: 0.3,
+};
+
 impl SensorSpec {
     /// Parses preset TOML (`origin` names it in errors) and validates it.
     pub fn parse(text: &str, origin: &Path) -> Result<SensorSpec> {
@@ -202,8 +212,23 @@ impl SensorSpec {
         Ok(s)
     }
 
-    /// A built-in preset by name, or a preset file by path.
+    /// A built-in preset by name, or a preset file by path. A name ending in
+    /// [`MIXED_SUFFIX`] (`vlp16+mixed`, `tof+mixed`) is that preset with mixed pixels
+    /// switched on as `hdl64-extras` has them ([`MIXED_PIXELS_DEFAULT`]); radial sensors
+    /// only (LiDAR, ToF), since a structured-light camera's returns are not beam averages.
     pub fn load(name_or_path: &str) -> Result<SensorSpec> {
+        if let Some(base) = name_or_path.strip_suffix(MIXED_SUFFIX) {
+            let mut s = SensorSpec::load(base)?;
+            if s.structured_light.is_some() {
+                return Err(Error::config(
+                    format!("sensor {name_or_path:?}"),
+                    "mixed pixels need a radial sensor (LiDAR or ToF), not structured light",
+                ));
+            }
+            s.noise.mixed_pixels = Some(MIXED_PIXELS_DEFAULT);
+            s.name = format!("{}{MIXED_SUFFIX}", s.name);
+            return Ok(s);
+        }
         if let Some((_, text)) = BUILTIN_SENSORS.iter().find(|(n, _)| *n == name_or_path) {
             return SensorSpec::parse(
                 text,

@@ -128,7 +128,8 @@ macro_rules! named_enums {
 
 named_enums!(
     gpcd::noise::NoiseKind,
-    replay_data_gen::analytic::SensorClass
+    replay_data_gen::analytic::SensorClass,
+    gpcd::denoise::FlaggedPoints
 );
 #[cfg(feature = "las")]
 named_enums!(gpcd::las::batch::OutputFormat);

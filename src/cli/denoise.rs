@@ -57,7 +57,13 @@ pub struct Args {
     /// Stop starting new steps after this many milliseconds (anytime result).
     #[arg(long)]
     pub deadline_ms: Option<u64>,
-    /// Print one JSON summary line on stdout (method, protocol, points, seconds, steps).
+    /// What a point the method flagged (gpcd-scan's mixed pixels, an outlier method's
+    /// outliers) becomes: `nan` (x, y, z NaN, PCL's invalid-point convention; count, order
+    /// and attributes kept) or `keep` (as the method left it).
+    #[arg(long, value_parser = super::common::named::<gpcd::denoise::FlaggedPoints>(), default_value = "nan")]
+    pub flagged: gpcd::denoise::FlaggedPoints,
+    /// Print one JSON summary line on stdout (method, protocol, points, seconds, steps,
+    /// flagged).
     #[arg(long)]
     pub json: bool,
 }
@@ -163,7 +169,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let progress = Progress::default();
     let started = Instant::now();
-    let out: CloudOutput = with_progress("patches", &progress, || {
+    let mut out: CloudOutput = with_progress("patches", &progress, || {
         method.run_grid(
             &cloud.xyz,
             grid.as_ref().map(|g| &g.pos[..]),
@@ -172,6 +178,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         )
     })?;
     let seconds = started.elapsed().as_secs_f64();
+    let flagged = args.flagged.apply(&mut out.points, &out.flags);
     let result = if out.preserves_order {
         let mut c = cloud.clone();
         c.xyz = out.points;
@@ -199,12 +206,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "steps_planned": r.steps_planned,
             "patches": r.patches,
             "points_processed": r.points_processed,
+            "flagged": flagged,
+            "flagged_as": args.flagged.name(),
             "threads": rayon::current_num_threads(),
         });
         println!("{line}");
     } else {
         eprintln!(
-            "{} ({}): {} points in {:.2} s, {} patches, steps {}..{} of {}",
+            "{} ({}): {} points in {:.2} s, {} patches, steps {}..{} of {}, {flagged} flagged ({})",
             method.name(),
             method.protocol(),
             result.len(),
@@ -212,7 +221,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.patches,
             r.steps_min,
             r.steps_max,
-            r.steps_planned
+            r.steps_planned,
+            args.flagged.name()
         );
     }
     Ok(())

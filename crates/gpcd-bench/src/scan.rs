@@ -84,12 +84,14 @@ pub fn simulate_case(c: &ScanCase) -> Result<CaseFrame> {
     Ok(CaseFrame { scan, scene, grid })
 }
 
-/// Error statistics of `out` (same order as the scan's points).
+/// Error statistics of `out` (same order as the scan's points); points `out` has as NaN
+/// (e.g. flagged points under `flagged = "nan"`) are left out like those without truth.
 pub fn measure(f: &CaseFrame, out: &[Point3]) -> (usize, f64, f64, f64, f64, f64) {
     let s = &f.scan;
     let idx: Vec<usize> = (0..s.len())
         .filter(|&i| {
             s.noisy[i].iter().all(|c| c.is_finite())
+                && out[i].iter().all(|c| c.is_finite())
                 && s.clean[i].iter().all(|c| c.is_finite())
                 && s.return_type[i] != RETURN_GHOST
         })

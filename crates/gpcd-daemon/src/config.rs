@@ -6,7 +6,7 @@ use gpcd_core::error::{Error, Result};
 pub use gpcd_core::io::frame::WireEncoding;
 use gpcd_core::io::frame::ros2::{HUMBLE_TYPE_HASH, POINTCLOUD2_TYPE_HASH, TopicKey};
 use gpcd_core::io::frame::ros2_graph::{self, Qos, Reliability};
-use gpcd_denoise::FrameMode;
+use gpcd_denoise::{FlaggedPoints, FrameMode};
 use gpcd_model::registry::{self, MethodSpec};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
@@ -324,6 +324,25 @@ pub struct StreamConfig {
     /// Degradation ladder.
     #[serde(default)]
     pub degrade: DegradeConfig,
+    /// What a point the method flagged (gpcd-scan's mixed pixels, an outlier method's
+    /// outliers) becomes in the published frame: `nan` (default; x, y, z NaN, the
+    /// PCL/ROS invalid-point convention: count, order and other fields kept, `is_dense`
+    /// false) or `keep` (as the method left it: a mixed pixel at its input position).
+    #[serde(
+        default,
+        deserialize_with = "de_flagged",
+        serialize_with = "ser_flagged"
+    )]
+    pub flagged: FlaggedPoints,
+}
+
+fn de_flagged<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<FlaggedPoints, D::Error> {
+    let s = String::deserialize(d)?;
+    s.parse().map_err(serde::de::Error::custom)
+}
+
+fn ser_flagged<S: serde::Serializer>(f: &FlaggedPoints, s: S) -> std::result::Result<S::Ok, S::Error> {
+    s.serialize_str(f.name())
 }
 
 fn d_encoding() -> WireEncoding {
@@ -396,6 +415,7 @@ impl StreamConfig {
             max_points: d_max_points(),
             congestion_control: d_congestion(),
             degrade: DegradeConfig::default(),
+            flagged: FlaggedPoints::default(),
         }
     }
 

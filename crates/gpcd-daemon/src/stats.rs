@@ -231,6 +231,9 @@ counters! {
     dense_flag_lies,
     /// Points in published frames, in total.
     points,
+    /// Points their method flagged (mixed pixels, outliers) in published frames, in total;
+    /// published as the stream's `flagged` setting says (`nan` or `keep`).
+    flagged_points,
     /// Times the compute threads were set spinning before a frame was due (`warm_ahead_ms`).
     warm_ups,
 }

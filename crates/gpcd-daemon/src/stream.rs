@@ -10,7 +10,8 @@ use super::stats::StreamStats;
 use gpcd_core::geometry::{GridPos, Point3};
 use gpcd_core::io::frame::{Frame, FrameCodec, Outgoing, Positions, Received};
 use gpcd_denoise::{
-    Denoiser, EngineConfig, FrameError, FramePath, RunReport, SourceFrame, StepControl,
+    Denoiser, EngineConfig, FlaggedPoints, FrameError, FramePath, RunReport, SourceFrame,
+    StepControl,
 };
 use std::sync::Arc;
 use std::sync::atomic::Ordering;
@@ -34,6 +35,8 @@ struct Processed {
     points: usize,
     nonfinite: usize,
     no_returns: usize,
+    /// Points the method flagged (published as the stream's `flagged` says).
+    flagged: usize,
     /// Declared dense but carried NaN/inf (published with `is_dense = false`).
     dense_flag_lie: bool,
     seq: u64,
@@ -135,6 +138,7 @@ fn process(
     inc: &Incoming,
     codec: &dyn FrameCodec,
     path: &FramePath<'_>,
+    flagged: FlaggedPoints,
 ) -> Result<Processed, FrameError> {
     let t0 = Instant::now();
     let payload = inc.payload.to_bytes();
@@ -164,16 +168,17 @@ fn process(
         Decoded { frame, pos }
     };
     let decode = t0.elapsed();
-    let d = path.denoise(&decoded)?;
+    let mut d = path.denoise(&decoded)?;
     let t_enc = Instant::now();
+    let n_flagged = flagged.apply(&mut d.output.points, &d.output.flags);
     let mut frame = decoded.frame;
     // Unmoved points (NaN, no-returns, points the method left) keep their bytes; FLOAT64
     // points get the method's displacement added in f64.
     frame
         .write_moved(&decoded.pos, &d.output.points)
         .map_err(FrameError::Method)?;
-    if d.dense_flag_lie {
-        // The output carries the same NaN entries: tell consumers the truth.
+    if d.dense_flag_lie || (n_flagged > 0 && flagged == FlaggedPoints::Nan) {
+        // The output carries NaN entries (the input's, or flagged points): tell consumers.
         frame.is_dense = false;
     }
     let bytes = {
@@ -186,6 +191,7 @@ fn process(
         points: decoded.pos.xyz.len(),
         nonfinite: d.nonfinite,
         no_returns: d.no_returns,
+        flagged: n_flagged,
         dense_flag_lie: d.dense_flag_lie,
         seq: frame.seq,
         stamp_ns: frame.stamp_ns,
@@ -369,7 +375,8 @@ impl Worker {
         {
             let guard = self.warmer.frame();
             let inc = inc.clone();
-            let (codec, max_points) = (self.codec, self.cfg.max_points);
+            let (codec, max_points, flagged) =
+                (self.codec, self.cfg.max_points, self.cfg.flagged);
             let span = span.clone();
             let stats = self.stats.clone();
             self.pool.spawn(move || {
@@ -380,7 +387,7 @@ impl Worker {
                 };
                 // A panic in decode, method or encode fails this frame only.
                 let r = span.in_scope(|| {
-                    gpcd_core::util::guard::catch(|| process(&inc, codec, &path)).unwrap_or_else(
+                    gpcd_core::util::guard::catch(|| process(&inc, codec, &path, flagged)).unwrap_or_else(
                         |msg| {
                             stats.c.panics.fetch_add(1, Ordering::Relaxed);
                             Err(FrameError::Method(gpcd_core::error::Error::Other(format!(
@@ -478,6 +485,8 @@ impl Worker {
                         .fetch_add(p.nonfinite as u64, Ordering::Relaxed);
                     c.no_return_points
                         .fetch_add(p.no_returns as u64, Ordering::Relaxed);
+                    c.flagged_points
+                        .fetch_add(p.flagged as u64, Ordering::Relaxed);
                     if deadline_cut {
                         c.deadline_cut.fetch_add(1, Ordering::Relaxed);
                         c.cut_tiles
@@ -491,6 +500,7 @@ impl Worker {
                 let _e = span.enter();
                 tracing::debug!(
                     points = p.points,
+                    flagged = p.flagged,
                     tiles = rep.tiles,
                     cut_tiles = rep.cut_tiles,
                     steps_min = rep.steps_min,

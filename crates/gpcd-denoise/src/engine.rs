@@ -96,6 +96,69 @@ pub struct EngineOutput {
     pub report: RunReport,
 }
 
+/// What a point its method flagged (outlier, mixed pixel) becomes in a frame-by-frame output
+/// (`gpcd denoise`, the daemon; the LAS cleaner classifies instead).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FlaggedPoints {
+    /// Published as the method left it (a mixed pixel: its input position).
+    Keep,
+    /// x, y, z set to NaN: the PCL / ROS convention for an invalid point of an organised
+    /// cloud; count, order and every non-xyz byte stay.
+    #[default]
+    Nan,
+}
+
+impl FlaggedPoints {
+    /// Every policy.
+    pub const ALL: [FlaggedPoints; 2] = [FlaggedPoints::Nan, FlaggedPoints::Keep];
+
+    /// `keep` or `nan`.
+    pub fn name(self) -> &'static str {
+        match self {
+            FlaggedPoints::Keep => "keep",
+            FlaggedPoints::Nan => "nan",
+        }
+    }
+
+    /// One line for help texts.
+    pub fn describe(self) -> &'static str {
+        match self {
+            FlaggedPoints::Keep => "flagged points as the method left them",
+            FlaggedPoints::Nan => "flagged points' x, y, z set to NaN (count, order, other fields kept)",
+        }
+    }
+}
+
+impl std::str::FromStr for FlaggedPoints {
+    type Err = gpcd_core::error::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        FlaggedPoints::ALL
+            .into_iter()
+            .find(|f| f.name() == s)
+            .ok_or_else(|| {
+                gpcd_core::error::Error::invalid(
+                    "flagged",
+                    format!("{s:?}: expected \"nan\" or \"keep\""),
+                )
+            })
+    }
+}
+
+impl FlaggedPoints {
+    /// Applies the policy to the positions of the points flagged in `flags` (one per point;
+    /// a shorter list leaves the rest alone); returns how many are flagged.
+    pub fn apply(self, points: &mut [Point3], flags: &[bool]) -> usize {
+        let mut flagged = 0;
+        for (p, _) in points.iter_mut().zip(flags).filter(|(_, f)| **f) {
+            flagged += 1;
+            if self == FlaggedPoints::Nan {
+                *p = [f32::NAN; 3];
+            }
+        }
+        flagged
+    }
+}
+
 /// A spatial split node over a range of `order`.
 struct SplitNode {
     lo: Point3,

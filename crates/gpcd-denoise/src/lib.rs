@@ -18,7 +18,7 @@ pub mod laplacian;
 pub mod pipeline;
 pub mod spec;
 
-pub use engine::{Engine, EngineConfig, EngineOutput, FrameMode, RunReport};
+pub use engine::{Engine, EngineConfig, EngineOutput, FlaggedPoints, FrameMode, RunReport};
 pub use gpcd_core::geometry::range_image;
 pub use pipeline::{Denoised, FrameError, FramePath, FrameSink, FrameSource, SourceFrame};
 pub use spec::MethodSpec;

@@ -193,6 +193,9 @@ pub struct CloudOutput {
     /// True when `points[i]` is the moved input point `i` (attributes stay valid); false for
     /// protocols that resample (FPS merge).
     pub preserves_order: bool,
+    /// Points the method flagged (outliers, mixed pixels), one per output point; empty for
+    /// methods and protocols that flag nothing.
+    pub flags: Vec<bool>,
     /// What happened.
     pub report: CloudReport,
 }
@@ -317,6 +320,7 @@ impl CloudMethod for EngineMethod {
                 elapsed: r.elapsed,
             },
             points: out.points,
+            flags: out.flags,
         })
     }
 }
@@ -413,6 +417,7 @@ pub fn run_paper<G: GradientField + ?Sized>(
     cur.extend(nonfinite);
     Ok(CloudOutput {
         points: cur,
+        flags: Vec::new(),
         preserves_order: matches!(layout, Layout::Whole),
         report: CloudReport {
             patches: tally.patches,

@@ -326,6 +326,31 @@ impl Neighbourhoods {
     }
 }
 
+impl Neighbourhoods {
+    /// These neighbourhoods with the points where `drop[i]` is true taken out: they own no
+    /// cell, are no one's neighbour and have no row (their own features are then those of a
+    /// point without neighbours). k-NN neighbourhoods come back unchanged.
+    pub fn without(&self, drop: &[bool]) -> Neighbourhoods {
+        let mut out = self.clone();
+        if let Inner::Image { pos, cells, cols, .. } = &mut out.inner {
+            for (i, _) in drop.iter().enumerate().filter(|(_, d)| **d) {
+                let Some(p) = pos.get_mut(i) else {
+                    break;
+                };
+                if p.is_some() {
+                    let c = p.row as usize * *cols as usize + p.col as usize;
+                    if cells.get(c) == Some(&(i as u32)) {
+                        cells[c] = EMPTY;
+                    }
+                    *p = GridPos::NONE;
+                    out.rows[i] = u32::MAX;
+                }
+            }
+        }
+        out
+    }
+}
+
 /// A range image's cells and window sizes, for the cell-order feature pass
 /// ([`super::pass`]).
 pub(super) struct ImageView<'a> {

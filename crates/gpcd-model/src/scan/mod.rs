@@ -14,13 +14,17 @@
 //!    metres per row;
 //! 5. every point's displacement by the steps is bounded by `bound` σ (and `max_move`,
 //!    metres) around its calibrated range, so a point moves at most `bias_bound + bound·σ`
-//!    and never by metres.
+//!    and never by metres;
+//! 6. on range images, mixed pixels (returns floating in the gap of a depth edge, [`mixed`])
+//!    are found after the bias calibration, flagged ([`Patch::flags`]), kept out of every
+//!    other point's neighbourhood and not moved: they keep their input bits.
 //!
 //! Points keep their order, count, beam (azimuth/elevation) and every non-xyz byte; points
 //! that do not move keep their exact input bits. The shipped weights (models/gpcd-scan.*)
 //! are embedded in the binary and were made by `gpcd train scan` on replay-data-gen frames.
 
 pub mod features;
+pub mod mixed;
 pub mod net;
 pub mod pass;
 
@@ -30,6 +34,7 @@ use features::{Beams, NeighbourhoodConfig, Neighbourhoods, NoiseProfile};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{GridLayout, GridPos, Point3};
 use gpcd_denoise::{Denoiser, FrameMode, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
+use mixed::MixedConfig;
 use net::ScanNet;
 use std::path::Path;
 use std::sync::Arc;
@@ -73,6 +78,8 @@ pub const PARAMS: &[&str] = &[
     "image_half_cols_row",
     "image_bias_rounds",
     "bias_cross_fraction",
+    "mixed_sigmas",
+    "mixed_columns",
 ];
 
 /// Steps run on depth cameras' images by default (at most the model's).
@@ -212,6 +219,8 @@ pub struct ScanDenoiser {
     pub image: ClassSettings,
     /// Largest per-row bias correction, cloud units (metres).
     pub bias_bound: f32,
+    /// The mixed-pixel detector (range images of every class).
+    pub mixed: MixedConfig,
     /// Where the weights came from.
     pub source: String,
 }
@@ -227,6 +236,8 @@ pub struct ScanReport {
     /// Steps the class planned (before any deadline cut).
     pub planned: u32,
     pub noise: Option<NoiseProfile>,
+    /// Indices of the points flagged as mixed pixels (ascending; not moved).
+    pub mixed: Vec<u32>,
 }
 
 fn parse_origin(s: &str) -> Result<Point3> {
@@ -343,8 +354,20 @@ impl ScanDenoiser {
                 format!("{bias_bound}: must be ≥ 0"),
             ));
         }
+        let dm = MixedConfig::default();
+        let mixed = MixedConfig {
+            sigmas: spec.param("mixed_sigmas", dm.sigmas)?,
+            columns: spec.param("mixed_columns", dm.columns)?,
+        };
+        if !(mixed.sigmas.is_finite() && mixed.sigmas >= 0.0) {
+            return Err(Error::invalid(
+                "mixed_sigmas",
+                format!("{}: must be ≥ 0 (0 = no mixed-pixel flags)", mixed.sigmas),
+            ));
+        }
         Ok(ScanDenoiser {
             net: Arc::new(net),
+            mixed,
             bias_rounds,
             image,
             bias_bound,
@@ -434,6 +457,19 @@ impl ScanDenoiser {
             );
             tracing::debug!(?shift, "per-row bias");
         }
+        // Mixed pixels at the calibrated ranges: flagged, left where they are, and nobody's
+        // neighbour in the steps.
+        let flagged = {
+            let _s = tracing::debug_span!("scan_mixed").entered();
+            mixed::detect(&beams, &nb, &noise, cfg, &self.mixed)
+        };
+        report.mixed = (0..n as u32).filter(|&i| flagged[i as usize]).collect();
+        let nb = if report.mixed.is_empty() {
+            nb
+        } else {
+            nb.without(&flagged)
+        };
+        tracing::debug!(mixed = report.mixed.len(), "mixed pixels");
         let r0 = beams.ranges.clone();
         let limit: Vec<f32> = r0
             .iter()
@@ -460,7 +496,7 @@ impl ScanDenoiser {
             for i in 0..n {
                 let r = beams.ranges[i];
                 // Zero-range returns (drivers' "no return") stay where they are.
-                if r_in[i] <= 0.0 || !y[i].is_finite() {
+                if r_in[i] <= 0.0 || !y[i].is_finite() || flagged[i] {
                     continue;
                 }
                 let step = y[i].clamp(-self.bound, self.bound) * noise.at(r0[i]);
@@ -469,7 +505,7 @@ impl ScanDenoiser {
             done += 1;
         }
         for i in 0..n {
-            if r_in[i] > 0.0 && beams.ranges[i] != r_in[i] {
+            if r_in[i] > 0.0 && !flagged[i] && beams.ranges[i] != r_in[i] {
                 points[i] = beams.point(i, beams.ranges[i]);
             }
         }
@@ -505,6 +541,11 @@ impl Denoiser for ScanDenoiser {
         let n = patch.n_owned;
         let grid = patch.grid.map(|g| &g[..n.min(g.len())]);
         let rep = self.denoise_frame(&mut patch.points[..n], grid, control)?;
+        for &i in &rep.mixed {
+            if let Some(f) = patch.flags.get_mut(i as usize) {
+                *f = true;
+            }
+        }
         Ok(PatchReport {
             steps_done: rep.steps,
             steps_planned: rep.planned,
