@@ -10,7 +10,7 @@
 //! `mixed_pixels`, e.g. `hdl64-extras`, or any radial preset named `PRESET+mixed`) with
 //! their count. Then, per method, its flags against the simulator's `return_type == 1`
 //! (mixed): flagged points, precision, recall, recall of the *floating* mixed returns (range
-//! more than 3 σ off the truth: the ones that are wrong, not merely labelled), the RMS range
+//! more than 10 σ off the truth: the ones floating in a gap, not merely labelled), the RMS range
 //! error and RMS distance to the true surface of the unflagged points (what a consumer that
 //! drops flagged points, `flagged = "nan"`, sees), and the largest displacement of an
 //! unflagged point (mm) and of a flagged one (0: flagged points keep their input).
@@ -78,7 +78,7 @@ impl Acc {
                 self.mixed_ss += e * e;
                 self.mixed_n += 1;
                 let input_err = norm(&s.noisy[i]) - norm(t);
-                if input_err.abs() > 3.0 * sigma {
+                if input_err.abs() > 10.0 * sigma {
                     self.floating += 1;
                     self.floating_hits += usize::from(flags[i]);
                 }

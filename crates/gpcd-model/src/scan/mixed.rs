@@ -27,11 +27,26 @@ use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
 
 /// Default threshold of the test, in σ of the range noise (`mixed_sigmas`; 0 turns the
-/// detector off).
+/// detector off), on depth cameras' images: on validation frames (ToF, objects scene, seeds
+/// 2001–2003) 6 σ gave precision 0.94 / 0.98 and recall of the floating mixed returns 1.00
+/// / 1.00 at σ 1 / 3 cm, 10 σ 1.00 / 1.00 and 0.99 / 0.95.
 pub const MIXED_SIGMAS: f32 = 6.0;
-/// Returns per side along a row (columns 1..=3 away).
-pub const SIDE_CELLS: usize = 3;
-/// Returns per side along a column (rows 1..=2 away).
+/// The same on LiDAR sweeps: 6 / 10 / 15 σ gave precision 0.79 / 0.84 / 0.89 (VLP-16, σ
+/// 1 cm) and 0.85 / 0.86 / 0.88 (HDL-64E) at recall of the floating ones 0.50 / 0.47 / 0.43
+/// and 0.41 / 0.41 / 0.40 (validation seeds 2001–2003, `scan_rows`).
+pub const SWEEP_MIXED_SIGMAS: f32 = 10.0;
+/// Sweeps' column-test floor, a fraction of the range ([`MixedConfig::column_floor`]): on
+/// validation frames (hdl64-extras, seed 2001, σ 1 cm) 0.01 / 0.02 / 0.04 gave precision
+/// 0.65 / 0.74 / 0.83 at recall 0.28 / 0.28 / 0.27.
+pub const SWEEP_COLUMN_FLOOR: f32 = 0.04;
+/// A mixed return lies off each of the two surfaces by at least this fraction of the gap
+/// between them (the simulator's five-sample footprint puts one fifth or more of it on the
+/// other surface).
+pub const GAP_FRACTION: f32 = 0.1;
+/// Cells looked at per side along a row (columns 1..=4 away; a side's surface is its first
+/// run of two or more returns there).
+pub const SIDE_CELLS: usize = 4;
+/// Cells looked at per side along a column (rows 1..=2 away).
 pub const SIDE_ROWS: usize = 2;
 
 /// How the detector runs.
@@ -41,13 +56,18 @@ pub struct MixedConfig {
     pub sigmas: f32,
     /// Also test along columns (rows above and below), for edges that run along a row.
     pub columns: bool,
+    /// Along columns the threshold is at least this fraction of the range (sweeps: rows are
+    /// lasers, whose range offsets the calibration leaves by a few cm).
+    pub column_floor: f32,
 }
 
 impl Default for MixedConfig {
+    /// The image class's default (rows and columns); sweeps test rows only.
     fn default() -> Self {
         MixedConfig {
             sigmas: MIXED_SIGMAS,
             columns: true,
+            column_floor: 0.0,
         }
     }
 }
@@ -56,6 +76,8 @@ impl Default for MixedConfig {
 /// point's beam minus its range), nearest first.
 struct Side {
     n: usize,
+    /// Largest range step between two consecutive returns of the side (metres).
+    step: f32,
     t: [f32; SIDE_CELLS],
     s: [f32; SIDE_CELLS],
 }
@@ -123,7 +145,8 @@ fn is_mixed(
     if r.is_nan() || r <= 0.0 {
         return false;
     }
-    let t = mixed.sigmas * noise.at(r);
+    let sigma = noise.at(r);
+    let t = mixed.sigmas * sigma;
     let p = img.pos[i];
     let (row, col) = (p.row as isize, p.col as isize);
     let along_row = |step: isize| -> Option<u32> {
@@ -144,8 +167,21 @@ fn is_mixed(
         let j = img.cells[rr as usize * img.cols + col as usize];
         (j != EMPTY).then_some(j)
     };
-    in_gap(beams, i, r, t, cfg, SIDE_CELLS, &along_row)
-        || (mixed.columns && in_gap(beams, i, r, t, cfg, SIDE_ROWS, &along_col))
+    let at = Gap { r, sigma, t };
+    let at_col = Gap {
+        t: t.max(mixed.column_floor * r),
+        ..at
+    };
+    in_gap(beams, i, at, cfg, SIDE_CELLS, &along_row)
+        || (mixed.columns && in_gap(beams, i, at_col, cfg, SIDE_ROWS, &along_col))
+}
+
+/// The point under test: its range, the range noise there and the threshold (metres).
+#[derive(Clone, Copy)]
+struct Gap {
+    r: f32,
+    sigma: f32,
+    t: f32,
 }
 
 /// The test along one direction: `cell(±k)` is the point `k` cells away on either side
@@ -153,33 +189,47 @@ fn is_mixed(
 fn in_gap(
     beams: &Beams,
     i: usize,
-    r: f32,
-    t: f32,
+    at: Gap,
     cfg: &NeighbourhoodConfig,
     cells: usize,
     cell: &dyn Fn(isize) -> Option<u32>,
 ) -> bool {
-    // Gate: the nearest returns on the two sides lie on opposite sides of the point by more
-    // than t / 2 (most points stop here).
-    let nearest = |dir: isize| (1..=cells as isize).find_map(|k| cell(dir * k));
-    let (Some(a), Some(b)) = (nearest(-1), nearest(1)) else {
+    let Gap { r, sigma, t } = at;
+    // Gate: some return on one side lies more than t / 2 in front of the point and one on
+    // the other side more than t / 2 behind it (most points stop here).
+    let spread = |dir: isize| {
+        (1..=cells as isize)
+            .filter_map(|k| cell(dir * k))
+            .map(|j| beams.ranges[j as usize] - r)
+            .fold((0f32, 0f32), |(lo, hi), d| (lo.min(d), hi.max(d)))
+    };
+    let ((lo_min, lo_max), (hi_min, hi_max)) = (spread(-1), spread(1));
+    let half = 0.5 * t;
+    if !((lo_max > half && hi_min < -half) || (lo_min < -half && hi_max > half)) {
+        return false;
+    }
+    // Each side's surface meets the beam beyond t, and beyond the side's own range step
+    // between its returns (the ground between rings, where every row steps, is no gap).
+    let side = |dir: isize| {
+        let s = side_of(beams, i, r, cfg, cells, dir, cell);
+        s.intercept().filter(|a| a.abs() > t.max(s.step))
+    };
+    let (Some(lo), Some(hi)) = (side(-1), side(1)) else {
         return false;
     };
-    let (da, db) = (
-        beams.ranges[a as usize] - r,
-        beams.ranges[b as usize] - r,
-    );
-    if !(da * db < 0.0 && da.abs() > 0.5 * t && db.abs() > 0.5 * t) {
-        return false;
-    }
-    let side = |dir: isize| side_of(beams, i, r, cfg, cells, dir, cell).intercept();
-    match (side(-1), side(1)) {
-        (Some(lo), Some(hi)) => (lo > t && hi < -t) || (lo < -t && hi > t),
-        _ => false,
-    }
+    // On opposite sides of the point, with a depth edge between them (the feature pass's
+    // threshold: no gap smaller than the jumps its fits already accept).
+    let edge = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+    // And off each surface by at least GAP_FRACTION of the gap: a return that close to one
+    // surface (a curved silhouette, a blend almost all of one surface) is left to the steps.
+    let gap = (hi - lo).abs();
+    lo * hi < 0.0 && gap > edge && lo.abs().min(hi.abs()) > GAP_FRACTION * gap
 }
 
-/// The returns of one side (`dir` = ±1) that continue one surface from the nearest one.
+/// The returns of one side (`dir` = ±1) that continue one surface: the first run of at
+/// least two consecutive returns (each within the bias fit's range fraction of the one
+/// before) among the nearest `cells`, so that up to `cells − 2` nearer returns that fit
+/// nothing (another mixed return beside this one) are passed over. `n = 0` without a run.
 fn side_of(
     beams: &Beams,
     i: usize,
@@ -192,22 +242,34 @@ fn side_of(
     let u = beams.dirs[i];
     let mut side = Side {
         n: 0,
+        step: 0.0,
         t: [0.0; SIDE_CELLS],
         s: [0.0; SIDE_CELLS],
     };
-    let mut last: Option<f32> = None;
+    let mut ranges = [0f32; SIDE_CELLS];
+    let mut idx = [0u32; SIDE_CELLS];
+    let mut m = 0;
     for k in 1..=cells.min(SIDE_CELLS) as isize {
-        let Some(j) = cell(dir * k) else {
-            continue;
-        };
-        let rj = beams.ranges[j as usize];
-        if let Some(prev) = last
-            && (rj - prev).abs() > cfg.bias_cross_fraction * prev
-        {
-            break;
+        if let Some(j) = cell(dir * k) {
+            ranges[m] = beams.ranges[j as usize];
+            idx[m] = j;
+            m += 1;
         }
-        last = Some(rj);
-        let d = beams.dirs[j as usize];
+    }
+    let joins = |a: usize| (ranges[a + 1] - ranges[a]).abs() <= cfg.bias_cross_fraction * ranges[a];
+    let Some(first) = (0..m.saturating_sub(1)).find(|&a| joins(a)) else {
+        return side;
+    };
+    let mut last = first + 1;
+    while last + 1 < m && joins(last) {
+        last += 1;
+    }
+    for a in first..=last {
+        let (j, rj) = (idx[a] as usize, ranges[a]);
+        if a > first {
+            side.step = side.step.max((rj - ranges[a - 1]).abs());
+        }
+        let d = beams.dirs[j];
         // The neighbour relative to the point on its beam at range r: w = d·rj − u·r.
         let w = [d[0] * rj - u[0] * r, d[1] * rj - u[1] * r, d[2] * rj - u[2] * r];
         let s = w[0] * u[0] + w[1] * u[1] + w[2] * u[2];

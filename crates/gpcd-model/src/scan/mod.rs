@@ -80,6 +80,7 @@ pub const PARAMS: &[&str] = &[
     "bias_cross_fraction",
     "mixed_sigmas",
     "mixed_columns",
+    "mixed_column_floor",
 ];
 
 /// Steps run on depth cameras' images by default (at most the model's).
@@ -145,6 +146,8 @@ pub struct ClassSettings {
     pub steps: usize,
     /// Rounds of per-row (per-laser) bias calibration; 0 = off.
     pub bias_rounds: usize,
+    /// The mixed-pixel detector.
+    pub mixed: MixedConfig,
 }
 
 /// Metadata keys of a scan model that set the image class's windows (absent: the sweep's,
@@ -219,7 +222,7 @@ pub struct ScanDenoiser {
     pub image: ClassSettings,
     /// Largest per-row bias correction, cloud units (metres).
     pub bias_bound: f32,
-    /// The mixed-pixel detector (range images of every class).
+    /// The mixed-pixel detector of sweeps (the image class has its own in `image`).
     pub mixed: MixedConfig,
     /// Where the weights came from.
     pub source: String,
@@ -346,6 +349,7 @@ impl ScanDenoiser {
             },
             steps: image_steps,
             bias_rounds: spec.param("image_bias_rounds", image_rounds)?.min(10),
+            mixed: MixedConfig::default(),
         };
         let bias_bound = spec.param("bias_bound", features::BIAS_BOUND_M)?;
         if !(bias_bound.is_finite() && bias_bound >= 0.0) {
@@ -354,17 +358,33 @@ impl ScanDenoiser {
                 format!("{bias_bound}: must be ≥ 0"),
             ));
         }
-        let dm = MixedConfig::default();
-        let mixed = MixedConfig {
-            sigmas: spec.param("mixed_sigmas", dm.sigmas)?,
-            columns: spec.param("mixed_columns", dm.columns)?,
-        };
-        if !(mixed.sigmas.is_finite() && mixed.sigmas >= 0.0) {
+        // Mixed pixels: sweeps test along rows only by default (rows are lasers, whose
+        // residual range offsets make a row look like a gap: the column test cost VLP-16
+        // and HDL-64E validation frames precision, models/gpcd-scan.md); with
+        // `mixed_columns=true` its threshold there is at least `mixed_column_floor` × range.
+        let given: Option<f32> = spec.param_opt("mixed_sigmas")?;
+        if let Some(s) = given
+            && !(s.is_finite() && s >= 0.0)
+        {
             return Err(Error::invalid(
                 "mixed_sigmas",
-                format!("{}: must be ≥ 0 (0 = no mixed-pixel flags)", mixed.sigmas),
+                format!("{s}: must be ≥ 0 (0 = no mixed-pixel flags)"),
             ));
         }
+        let columns: Option<bool> = spec.param_opt("mixed_columns")?;
+        let mixed = MixedConfig {
+            sigmas: given.unwrap_or(mixed::SWEEP_MIXED_SIGMAS),
+            columns: columns.unwrap_or(false),
+            column_floor: spec.param("mixed_column_floor", mixed::SWEEP_COLUMN_FLOOR)?,
+        };
+        let image = ClassSettings {
+            mixed: MixedConfig {
+                sigmas: given.unwrap_or(mixed::MIXED_SIGMAS),
+                columns: columns.unwrap_or(true),
+                column_floor: 0.0,
+            },
+            ..image
+        };
         Ok(ScanDenoiser {
             net: Arc::new(net),
             mixed,
@@ -388,6 +408,7 @@ impl ScanDenoiser {
             neighbourhood: self.neighbourhood,
             steps: self.steps,
             bias_rounds: self.bias_rounds,
+            mixed: self.mixed,
         }
     }
 
@@ -461,7 +482,7 @@ impl ScanDenoiser {
         // neighbour in the steps.
         let flagged = {
             let _s = tracing::debug_span!("scan_mixed").entered();
-            mixed::detect(&beams, &nb, &noise, cfg, &self.mixed)
+            mixed::detect(&beams, &nb, &noise, cfg, &set.mixed)
         };
         report.mixed = (0..n as u32).filter(|&i| flagged[i as usize]).collect();
         let nb = if report.mixed.is_empty() {
