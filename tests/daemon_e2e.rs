@@ -1265,7 +1265,7 @@ async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
         let (_sn, got_nan) = collect(&z, "test/mixed/nan/out").await;
         let (_sk, got_keep) = collect(&z, "test/mixed/keep/out").await;
         outputs_matched(&d).await;
-        let bytes = native::encode(&input).unwrap();
+        let bytes = native::encode(&input);
         for m in ["nan", "keep"] {
             let p = matched_publisher(&z, format!("test/mixed/{m}/raw")).await;
             p.put(ZBytes::from(bytes.clone())).await.unwrap();
