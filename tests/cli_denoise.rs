@@ -413,19 +413,29 @@ fn flagged_points_become_nan_or_stay_as_asked() {
         let out = gpcd::io::read_cloud(&d.join(&out_name)).unwrap();
         assert_eq!(out.len(), input.len());
         assert_eq!(out.organised, input.organised);
-        assert_eq!(out.attributes, input.attributes, "{out_name}: attributes changed");
+        assert_eq!(
+            out.attributes, input.attributes,
+            "{out_name}: attributes changed"
+        );
         let turned: Vec<usize> = (0..input.len())
             .filter(|&i| input.xyz[i][0].is_finite() && !out.xyz[i][0].is_finite())
             .collect();
         if mode == Some("keep") {
-            assert!(turned.is_empty(), "keep: {} points became NaN", turned.len());
+            assert!(
+                turned.is_empty(),
+                "keep: {} points became NaN",
+                turned.len()
+            );
         } else {
             assert_eq!(turned.len(), flagged, "{out_name}");
             let hits = turned
                 .iter()
                 .filter(|&&i| scan.return_type[i] == replay_data_gen::sim::RETURN_MIXED)
                 .count();
-            assert!(hits * 10 >= flagged * 8, "{hits} of {flagged} flags on mixed pixels");
+            assert!(
+                hits * 10 >= flagged * 8,
+                "{hits} of {flagged} flags on mixed pixels"
+            );
         }
         counts.push(flagged);
     }

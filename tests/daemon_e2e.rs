@@ -1239,14 +1239,9 @@ async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
     bounded(180, async {
         // A VLP-16 street frame with mixed pixels (validation seed), in the sensor frame,
         // through two gpcd-scan streams: `flagged = "nan"` (the default) and `"keep"`.
-        let (_, scan) = replay_data_gen::sim::simulate_sensor_frame(
-            "street",
-            "vlp16+mixed",
-            0.01,
-            2004,
-            0,
-        )
-        .unwrap();
+        let (_, scan) =
+            replay_data_gen::sim::simulate_sensor_frame("street", "vlp16+mixed", 0.01, 2004, 0)
+                .unwrap();
         let input = replay_data_gen::frame::scan_to_frame(&scan);
         let streams: Vec<StreamConfig> = ["nan", "keep"]
             .iter()
@@ -1255,7 +1250,11 @@ async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
                 deadline_ms: 10_000.0,
                 queue_depth: 4,
                 flagged: m.parse().unwrap(),
-                ..StreamConfig::native(m, &format!("test/mixed/{m}/raw"), &format!("test/mixed/{m}/out"))
+                ..StreamConfig::native(
+                    m,
+                    &format!("test/mixed/{m}/raw"),
+                    &format!("test/mixed/{m}/out"),
+                )
             })
             .collect();
         assert_eq!(StreamConfig::native("x", "a", "b").flagged.name(), "nan");
@@ -1284,10 +1283,10 @@ async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
         // The same frame through the same method: the same flags, whatever becomes of them.
         assert_eq!(flagged[0], flagged[1], "{flagged:?}");
         assert!(flagged[0] > 20, "only {} points flagged", flagged[0]);
-        assert!(
-            snap.prometheus()
-                .contains(&format!("gpcd_flagged_points_total{{stream=\"nan\"}} {}", flagged[0]))
-        );
+        assert!(snap.prometheus().contains(&format!(
+            "gpcd_flagged_points_total{{stream=\"nan\"}} {}",
+            flagged[0]
+        )));
         let (nan, keep) = (
             native::decode(&got_nan.lock().unwrap()[0].0).unwrap(),
             native::decode(&got_keep.lock().unwrap()[0].0).unwrap(),
@@ -1308,13 +1307,21 @@ async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
             .iter()
             .filter(|&&i| scan.return_type[i] == replay_data_gen::sim::RETURN_MIXED)
             .count();
-        assert!(hits * 10 >= gone.len() * 8, "{hits} of {} NaN points were mixed", gone.len());
+        assert!(
+            hits * 10 >= gone.len() * 8,
+            "{hits} of {} NaN points were mixed",
+            gone.len()
+        );
         assert!(!nan.is_dense);
         // keep: no point turned NaN; the flagged ones kept their input bytes.
         let xk = keep.xyz().unwrap();
         assert!((0..xi.len()).all(|i| !xi[i][0].is_finite() || xk[i][0].is_finite()));
         for &i in &gone {
-            assert_eq!(xk[i].map(f32::to_bits), xi[i].map(f32::to_bits), "point {i}");
+            assert_eq!(
+                xk[i].map(f32::to_bits),
+                xi[i].map(f32::to_bits),
+                "point {i}"
+            );
         }
     })
     .await

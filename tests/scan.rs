@@ -317,8 +317,7 @@ fn mixed_returns_in_a_step_are_flagged_and_left_where_they_are() {
     // four fifths on its own surface and one fifth on the other, as the simulator makes
     // them (7.4 m at azimuth 0, 5.6 m at −π).
     let sigma = 0.01;
-    let (mut pts, truth, rings) =
-        ring_sweep(sigma, 6, |_, az| if az < 0.0 { 5.0 } else { 8.0 });
+    let (mut pts, truth, rings) = ring_sweep(sigma, 6, |_, az| if az < 0.0 { 5.0 } else { 8.0 });
     let mut injected = Vec::new();
     for i in 0..pts.len() {
         let col = i % 900;
@@ -365,7 +364,10 @@ fn mixed_returns_in_a_step_are_flagged_and_left_where_they_are() {
         .filter(|i| !out.flags[*i])
         .map(|i| (range(out.points[i]) - truth[i]).abs())
         .fold(0.0f64, f64::max);
-    assert!(worst < 6.0 * sigma, "a surface point is {worst} m off its surface");
+    assert!(
+        worst < 6.0 * sigma,
+        "a surface point is {worst} m off its surface"
+    );
     // Switched off: no flags, and the mixed returns move like any point (within the bound).
     let off = Engine::run_grid(
         &scan_method(&[("mixed_sigmas", "0")]),

@@ -53,7 +53,14 @@ struct Acc {
 
 impl Acc {
     /// Adds one frame's output (`out`, `flags`) of a method.
-    fn add(&mut self, f: &CaseFrame, out: &[[f32; 3]], flags: &[bool], sigma: f64, verbose: Option<&str>) {
+    fn add(
+        &mut self,
+        f: &CaseFrame,
+        out: &[[f32; 3]],
+        flags: &[bool],
+        sigma: f64,
+        verbose: Option<&str>,
+    ) {
         let grid = f.grid.as_ref();
         let rows = grid.map_or(1, |g| g.rows as usize);
         let mut per_row = vec![(0.0f64, 0.0f64, 0usize); rows];

@@ -336,12 +336,17 @@ pub struct StreamConfig {
     pub flagged: FlaggedPoints,
 }
 
-fn de_flagged<'de, D: serde::Deserializer<'de>>(d: D) -> std::result::Result<FlaggedPoints, D::Error> {
+fn de_flagged<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<FlaggedPoints, D::Error> {
     let s = String::deserialize(d)?;
     s.parse().map_err(serde::de::Error::custom)
 }
 
-fn ser_flagged<S: serde::Serializer>(f: &FlaggedPoints, s: S) -> std::result::Result<S::Ok, S::Error> {
+fn ser_flagged<S: serde::Serializer>(
+    f: &FlaggedPoints,
+    s: S,
+) -> std::result::Result<S::Ok, S::Error> {
     s.serialize_str(f.name())
 }
 

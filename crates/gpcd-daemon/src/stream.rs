@@ -375,8 +375,7 @@ impl Worker {
         {
             let guard = self.warmer.frame();
             let inc = inc.clone();
-            let (codec, max_points, flagged) =
-                (self.codec, self.cfg.max_points, self.cfg.flagged);
+            let (codec, max_points, flagged) = (self.codec, self.cfg.max_points, self.cfg.flagged);
             let span = span.clone();
             let stats = self.stats.clone();
             self.pool.spawn(move || {
@@ -387,14 +386,13 @@ impl Worker {
                 };
                 // A panic in decode, method or encode fails this frame only.
                 let r = span.in_scope(|| {
-                    gpcd_core::util::guard::catch(|| process(&inc, codec, &path, flagged)).unwrap_or_else(
-                        |msg| {
+                    gpcd_core::util::guard::catch(|| process(&inc, codec, &path, flagged))
+                        .unwrap_or_else(|msg| {
                             stats.c.panics.fetch_add(1, Ordering::Relaxed);
                             Err(FrameError::Method(gpcd_core::error::Error::Other(format!(
                                 "panicked: {msg}"
                             ))))
-                        },
-                    )
+                        })
                 });
                 drop(guard);
                 let _ = tx.send(r);

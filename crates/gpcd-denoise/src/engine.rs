@@ -124,7 +124,9 @@ impl FlaggedPoints {
     pub fn describe(self) -> &'static str {
         match self {
             FlaggedPoints::Keep => "flagged points as the method left them",
-            FlaggedPoints::Nan => "flagged points' x, y, z set to NaN (count, order, other fields kept)",
+            FlaggedPoints::Nan => {
+                "flagged points' x, y, z set to NaN (count, order, other fields kept)"
+            }
         }
     }
 }
@@ -749,6 +751,31 @@ mod tests {
     use crate::TileSpec;
     use gpcd_core::util::Rng;
     use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn flagged_points_become_nan_or_stay_and_nothing_else_changes() {
+        let points: Vec<Point3> = (0..6).map(|i| [i as f32, 1.0, -2.0]).collect();
+        let flags = [false, true, false, false, true, false];
+        for policy in FlaggedPoints::ALL {
+            assert_eq!(policy.name().parse::<FlaggedPoints>().unwrap(), policy);
+            let mut p = points.clone();
+            assert_eq!(policy.apply(&mut p, &flags), 2);
+            assert_eq!(p.len(), points.len());
+            for (i, (a, b)) in p.iter().zip(&points).enumerate() {
+                if flags[i] && policy == FlaggedPoints::Nan {
+                    assert!(a.iter().all(|c| c.is_nan()), "point {i}: {a:?}");
+                } else {
+                    assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "point {i}");
+                }
+            }
+        }
+        // A shorter flag list leaves the rest alone; unknown names are refused.
+        let mut p = points.clone();
+        assert_eq!(FlaggedPoints::Nan.apply(&mut p, &[true]), 1);
+        assert!(p[0][0].is_nan() && p[1..] == points[1..]);
+        assert!("drop".parse::<FlaggedPoints>().is_err());
+        assert_eq!(FlaggedPoints::default(), FlaggedPoints::Nan);
+    }
 
     /// Shifts owned points by +1 in x (model frame) and counts owned points seen.
     struct Shift {

@@ -332,7 +332,10 @@ impl Neighbourhoods {
     /// point without neighbours). k-NN neighbourhoods come back unchanged.
     pub fn without(&self, drop: &[bool]) -> Neighbourhoods {
         let mut out = self.clone();
-        if let Inner::Image { pos, cells, cols, .. } = &mut out.inner {
+        if let Inner::Image {
+            pos, cells, cols, ..
+        } = &mut out.inner
+        {
             for (i, _) in drop.iter().enumerate().filter(|(_, d)| **d) {
                 let Some(p) = pos.get_mut(i) else {
                     break;

@@ -271,7 +271,11 @@ fn side_of(
         }
         let d = beams.dirs[j];
         // The neighbour relative to the point on its beam at range r: w = d·rj − u·r.
-        let w = [d[0] * rj - u[0] * r, d[1] * rj - u[1] * r, d[2] * rj - u[2] * r];
+        let w = [
+            d[0] * rj - u[0] * r,
+            d[1] * rj - u[1] * r,
+            d[2] * rj - u[2] * r,
+        ];
         let s = w[0] * u[0] + w[1] * u[1] + w[2] * u[2];
         let tr = [w[0] - s * u[0], w[1] - s * u[1], w[2] - s * u[2]];
         side.t[side.n] = (tr[0] * tr[0] + tr[1] * tr[1] + tr[2] * tr[2]).sqrt();
@@ -361,7 +365,10 @@ mod tests {
             assert!(injected.is_empty());
             let flags = flags_of(&pts, &pos, &MixedConfig::default());
             let n = flags.iter().filter(|&&f| f).count();
-            assert_eq!(n, 0, "seed {seed}: {n} flags on a frame without mixed returns");
+            assert_eq!(
+                n, 0,
+                "seed {seed}: {n} flags on a frame without mixed returns"
+            );
         }
     }
 
@@ -379,7 +386,11 @@ mod tests {
                 let d = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
                 // Ground z = −1.8, or the wall y = 3 where the beam meets it first.
                 let t_ground = 1.8 / -d[2];
-                let t_wall = if d[1] > 1e-6 { 3.0 / d[1] } else { f64::INFINITY };
+                let t_wall = if d[1] > 1e-6 {
+                    3.0 / d[1]
+                } else {
+                    f64::INFINITY
+                };
                 let t = t_ground.min(t_wall) + 0.01 * rng.normal();
                 pts.push([(t * d[0]) as f32, (t * d[1]) as f32, (t * d[2]) as f32]);
                 pos.push(GridPos { row, col });
@@ -388,7 +399,13 @@ mod tests {
         let cfg = NeighbourhoodConfig::default();
         let nb = Neighbourhoods::from_grid(&pos, false, &cfg);
         let beams = Beams::new(&pts, [0.0; 3]);
-        let flags = detect(&beams, &nb, &NoiseProfile::constant(0.01), &cfg, &MixedConfig::default());
+        let flags = detect(
+            &beams,
+            &nb,
+            &NoiseProfile::constant(0.01),
+            &cfg,
+            &MixedConfig::default(),
+        );
         let n = flags.iter().filter(|&&f| f).count();
         // The ground–wall corner is a crease, not a gap: at most a handful of its cells.
         assert!(n * 1000 < pts.len(), "{n} of {} flagged", pts.len());
