@@ -519,6 +519,26 @@ mod tests {
     }
 
     #[test]
+    fn a_mixed_suffix_switches_mixed_pixels_on_for_radial_sensors_only() {
+        for name in ["vlp16", "tof", "hdl64"] {
+            let plain = SensorSpec::load(name).unwrap();
+            assert!(plain.noise.mixed_pixels.is_none(), "{name}");
+            let s = SensorSpec::load(&format!("{name}{MIXED_SUFFIX}")).unwrap();
+            assert_eq!(s.noise.mixed_pixels, Some(MIXED_PIXELS_DEFAULT), "{name}");
+            assert_eq!(s.name, format!("{name}+mixed"));
+            // Nothing else changes.
+            assert_eq!(s.noise.sigma, plain.noise.sigma);
+            assert_eq!(s.kind, plain.kind);
+        }
+        // The extras preset's own model is the one the suffix uses.
+        let extras = SensorSpec::load("hdl64-extras").unwrap();
+        assert_eq!(extras.noise.mixed_pixels, Some(MIXED_PIXELS_DEFAULT));
+        let e = SensorSpec::load("kinect+mixed").unwrap_err().to_string();
+        assert!(e.contains("radial"), "{e}");
+        assert!(SensorSpec::load("nosuch+mixed").is_err());
+    }
+
+    #[test]
     fn bad_presets_are_refused_with_a_reason() {
         let base = include_str!("../../config/sensors/vlp16.toml");
         let p = Path::new("x.toml");
