@@ -191,6 +191,16 @@ fn wrap_pi(a: f64) -> f64 {
     }
 }
 
+/// Suffix of a sensor name that switches mixed pixels on ([`SensorSpec::load`]).
+pub const MIXED_SUFFIX: &str = "+mixed";
+
+/// The mixed-pixel model of the `hdl64-extras` preset: a 2 mrad beam footprint, mixed where
+/// one of its samples is more than 0.3 m off the centre's range.
+pub const MIXED_PIXELS_DEFAULT: crate::noise::MixedPixels = crate::noise::MixedPixels {
+    divergence_mrad: 2.0,
+    edge_threshold: 0.3,
+};
+
 impl SensorSpec {
     /// Parses preset TOML (`origin` names it in errors) and validates it.
     pub fn parse(text: &str, origin: &Path) -> Result<SensorSpec> {
@@ -202,8 +212,23 @@ impl SensorSpec {
         Ok(s)
     }
 
-    /// A built-in preset by name, or a preset file by path.
+    /// A built-in preset by name, or a preset file by path. A name ending in
+    /// [`MIXED_SUFFIX`] (`vlp16+mixed`, `tof+mixed`) is that preset with mixed pixels
+    /// switched on as `hdl64-extras` has them ([`MIXED_PIXELS_DEFAULT`]); radial sensors
+    /// only (LiDAR, ToF), since a structured-light camera's returns are not beam averages.
     pub fn load(name_or_path: &str) -> Result<SensorSpec> {
+        if let Some(base) = name_or_path.strip_suffix(MIXED_SUFFIX) {
+            let mut s = SensorSpec::load(base)?;
+            if s.structured_light.is_some() {
+                return Err(Error::config(
+                    format!("sensor {name_or_path:?}"),
+                    "mixed pixels need a radial sensor (LiDAR or ToF), not structured light",
+                ));
+            }
+            s.noise.mixed_pixels = Some(MIXED_PIXELS_DEFAULT);
+            s.name = format!("{}{MIXED_SUFFIX}", s.name);
+            return Ok(s);
+        }
         if let Some((_, text)) = BUILTIN_SENSORS.iter().find(|(n, _)| *n == name_or_path) {
             return SensorSpec::parse(
                 text,
@@ -491,6 +516,26 @@ mod tests {
         assert_eq!(SensorSpec::load("hokuyo").unwrap().ray_count(), 1081);
         assert_eq!(SensorSpec::load("tof").unwrap().ray_count(), 176 * 144);
         assert_eq!(SensorSpec::load("kinect").unwrap().ray_count(), 640 * 480);
+    }
+
+    #[test]
+    fn a_mixed_suffix_switches_mixed_pixels_on_for_radial_sensors_only() {
+        for name in ["vlp16", "tof", "hdl64"] {
+            let plain = SensorSpec::load(name).unwrap();
+            assert!(plain.noise.mixed_pixels.is_none(), "{name}");
+            let s = SensorSpec::load(&format!("{name}{MIXED_SUFFIX}")).unwrap();
+            assert_eq!(s.noise.mixed_pixels, Some(MIXED_PIXELS_DEFAULT), "{name}");
+            assert_eq!(s.name, format!("{name}+mixed"));
+            // Nothing else changes.
+            assert_eq!(s.noise.sigma, plain.noise.sigma);
+            assert_eq!(s.kind, plain.kind);
+        }
+        // The extras preset's own model is the one the suffix uses.
+        let extras = SensorSpec::load("hdl64-extras").unwrap();
+        assert_eq!(extras.noise.mixed_pixels, Some(MIXED_PIXELS_DEFAULT));
+        let e = SensorSpec::load("kinect+mixed").unwrap_err().to_string();
+        assert!(e.contains("radial"), "{e}");
+        assert!(SensorSpec::load("nosuch+mixed").is_err());
     }
 
     #[test]

@@ -63,7 +63,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     q
                 }
             };
-            for i in measured(&f.scan) {
+            for i in measured(&f.scan, &o.points) {
                 out.push(to(o.points[i]));
                 clean.push(to(f.scan.clean[i]));
             }

@@ -117,11 +117,14 @@ pub fn simulate_case(c: &ScanCase) -> Result<CaseFrame> {
     Ok(CaseFrame { scan, scene, grid })
 }
 
-/// Indices of the points that have a measurement and a truth (no ghosts).
-pub fn measured(s: &replay_data_gen::Scan) -> Vec<usize> {
+/// Indices of the points that have a measurement and a truth (no ghosts) and a finite
+/// position in `out` (same order as the scan's points): points `out` has as NaN (flagged
+/// points under `flagged = "nan"`) are left out like those without truth.
+pub fn measured(s: &replay_data_gen::Scan, out: &[Point3]) -> Vec<usize> {
     (0..s.len())
         .filter(|&i| {
             s.noisy[i].iter().all(|c| c.is_finite())
+                && out[i].iter().all(|c| c.is_finite())
                 && s.clean[i].iter().all(|c| c.is_finite())
                 && s.return_type[i] != RETURN_GHOST
         })
@@ -132,7 +135,7 @@ pub fn measured(s: &replay_data_gen::Scan) -> Vec<usize> {
 /// distance (mm²) of `out` against the clean frame, over the measured points (same order
 /// as the scan's points).
 pub fn shape_metrics(f: &CaseFrame, out: &[Point3]) -> Result<(f64, f64)> {
-    let idx = measured(&f.scan);
+    let idx = measured(&f.scan, out);
     let pred: Vec<Point3> = idx.iter().map(|&i| out[i]).collect();
     let gt: Vec<Point3> = idx.iter().map(|&i| f.scan.clean[i]).collect();
     uniformity_and_chamfer(&pred, &gt)
@@ -162,10 +165,11 @@ pub fn uniformity_and_chamfer(pred: &[Point3], gt: &[Point3]) -> Result<(f64, f6
     Ok((u.uni, cd))
 }
 
-/// Error statistics of `out` (same order as the scan's points).
+/// Error statistics of `out` (same order as the scan's points; NaN points left out, see
+/// [`measured`]).
 pub fn measure(f: &CaseFrame, out: &[Point3]) -> (usize, f64, f64, f64, f64, f64) {
     let s = &f.scan;
-    let idx = measured(s);
+    let idx = measured(s, out);
     let per: Vec<(f64, f64, f64)> = idx
         .par_iter()
         .map(|&i| {

@@ -96,6 +96,71 @@ pub struct EngineOutput {
     pub report: RunReport,
 }
 
+/// What a point its method flagged (outlier, mixed pixel) becomes in a frame-by-frame output
+/// (`gpcd denoise`, the daemon; the LAS cleaner classifies instead).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum FlaggedPoints {
+    /// Published as the method left it (a mixed pixel: its input position).
+    Keep,
+    /// x, y, z set to NaN: the PCL / ROS convention for an invalid point of an organised
+    /// cloud; count, order and every non-xyz byte stay.
+    #[default]
+    Nan,
+}
+
+impl FlaggedPoints {
+    /// Every policy.
+    pub const ALL: [FlaggedPoints; 2] = [FlaggedPoints::Nan, FlaggedPoints::Keep];
+
+    /// `keep` or `nan`.
+    pub fn name(self) -> &'static str {
+        match self {
+            FlaggedPoints::Keep => "keep",
+            FlaggedPoints::Nan => "nan",
+        }
+    }
+
+    /// One line for help texts.
+    pub fn describe(self) -> &'static str {
+        match self {
+            FlaggedPoints::Keep => "flagged points as the method left them",
+            FlaggedPoints::Nan => {
+                "flagged points' x, y, z set to NaN (count, order, other fields kept)"
+            }
+        }
+    }
+}
+
+impl std::str::FromStr for FlaggedPoints {
+    type Err = gpcd_core::error::Error;
+    fn from_str(s: &str) -> Result<Self> {
+        FlaggedPoints::ALL
+            .into_iter()
+            .find(|f| f.name() == s)
+            .ok_or_else(|| {
+                gpcd_core::error::Error::invalid(
+                    "flagged",
+                    format!("{s:?}: expected \"nan\" or \"keep\""),
+                )
+            })
+    }
+}
+
+impl FlaggedPoints {
+    /// Applies the policy to the positions of the points flagged in `flags` (one per point;
+    /// a shorter list leaves the rest alone); returns how many are flagged.
+    pub fn apply(self, points: &mut [Point3], flags: &[bool]) -> usize {
+        let mut flagged = 0;
+        for (p, _) in points.iter_mut().zip(flags).filter(|(_, f)| **f) {
+            flagged += 1;
+            if self == FlaggedPoints::Nan {
+                *p = [f32::NAN; 3];
+            }
+        }
+        flagged
+    }
+}
+
 /// A spatial split node over a range of `order`.
 struct SplitNode {
     lo: Point3,
@@ -686,6 +751,31 @@ mod tests {
     use crate::TileSpec;
     use gpcd_core::util::Rng;
     use std::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn flagged_points_become_nan_or_stay_and_nothing_else_changes() {
+        let points: Vec<Point3> = (0..6).map(|i| [i as f32, 1.0, -2.0]).collect();
+        let flags = [false, true, false, false, true, false];
+        for policy in FlaggedPoints::ALL {
+            assert_eq!(policy.name().parse::<FlaggedPoints>().unwrap(), policy);
+            let mut p = points.clone();
+            assert_eq!(policy.apply(&mut p, &flags), 2);
+            assert_eq!(p.len(), points.len());
+            for (i, (a, b)) in p.iter().zip(&points).enumerate() {
+                if flags[i] && policy == FlaggedPoints::Nan {
+                    assert!(a.iter().all(|c| c.is_nan()), "point {i}: {a:?}");
+                } else {
+                    assert_eq!(a.map(f32::to_bits), b.map(f32::to_bits), "point {i}");
+                }
+            }
+        }
+        // A shorter flag list leaves the rest alone; unknown names are refused.
+        let mut p = points.clone();
+        assert_eq!(FlaggedPoints::Nan.apply(&mut p, &[true]), 1);
+        assert!(p[0][0].is_nan() && p[1..] == points[1..]);
+        assert!("drop".parse::<FlaggedPoints>().is_err());
+        assert_eq!(FlaggedPoints::default(), FlaggedPoints::Nan);
+    }
 
     /// Shifts owned points by +1 in x (model frame) and counts owned points seen.
     struct Shift {

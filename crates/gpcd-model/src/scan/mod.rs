@@ -14,13 +14,17 @@
 //!    metres per row;
 //! 5. every point's displacement by the steps is bounded by `bound` σ (and `max_move`,
 //!    metres) around its calibrated range, so a point moves at most `bias_bound + bound·σ`
-//!    and never by metres.
+//!    and never by metres;
+//! 6. on range images, mixed pixels (returns floating in the gap of a depth edge, [`mixed`])
+//!    are found after the bias calibration, flagged ([`Patch::flags`]), kept out of every
+//!    other point's neighbourhood and not moved: they keep their input bits.
 //!
 //! Points keep their order, count, beam (azimuth/elevation) and every non-xyz byte; points
 //! that do not move keep their exact input bits. The shipped weights (models/gpcd-scan.*)
 //! are embedded in the binary and were made by `gpcd train scan` on replay-data-gen frames.
 
 pub mod features;
+pub mod mixed;
 pub mod net;
 pub mod pass;
 pub mod uniform;
@@ -31,6 +35,7 @@ use features::{Beams, NeighbourhoodConfig, Neighbourhoods, NoiseProfile};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{GridLayout, GridPos, Point3};
 use gpcd_denoise::{Denoiser, FrameMode, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
+use mixed::MixedConfig;
 use net::ScanNet;
 use std::path::Path;
 use std::sync::Arc;
@@ -80,6 +85,9 @@ pub const PARAMS: &[&str] = &[
     "uninet_step",
     "uninet_passes",
     "uninet_bound",
+    "mixed_sigmas",
+    "mixed_columns",
+    "mixed_column_floor",
 ];
 
 /// The UniNet file the scan UniNet pass uses unless `uninet_weights` names another.
@@ -194,6 +202,8 @@ pub struct ClassSettings {
     pub steps: usize,
     /// Rounds of per-row (per-laser) bias calibration; 0 = off.
     pub bias_rounds: usize,
+    /// The mixed-pixel detector.
+    pub mixed: MixedConfig,
 }
 
 /// Metadata keys of a scan model that set the image class's windows (absent: the sweep's,
@@ -268,6 +278,8 @@ pub struct ScanDenoiser {
     pub image: ClassSettings,
     /// Largest per-row bias correction, cloud units (metres).
     pub bias_bound: f32,
+    /// The mixed-pixel detector of sweeps (the image class has its own in `image`).
+    pub mixed: MixedConfig,
     /// Where the weights came from.
     pub source: String,
     /// Classes that get the tangential UniNet pass, and the pass (loaded unless `Off`).
@@ -288,6 +300,8 @@ pub struct ScanReport {
     pub noise: Option<NoiseProfile>,
     /// Tangential UniNet passes run ([`uniform`]); 0 where the class has none.
     pub uninet_passes: u32,
+    /// Indices of the points flagged as mixed pixels (ascending; not moved).
+    pub mixed: Vec<u32>,
 }
 
 fn parse_origin(s: &str) -> Result<Point3> {
@@ -396,6 +410,7 @@ impl ScanDenoiser {
             },
             steps: image_steps,
             bias_rounds: spec.param("image_bias_rounds", image_rounds)?.min(10),
+            mixed: MixedConfig::default(),
         };
         let bias_bound = spec.param("bias_bound", features::BIAS_BOUND_M)?;
         if !(bias_bound.is_finite() && bias_bound >= 0.0) {
@@ -418,10 +433,38 @@ impl ScanDenoiser {
                 spec.param("uninet_bound", uniform::BOUND)?,
             )?)
         };
+        // Mixed pixels: sweeps test along rows only by default (rows are lasers, whose
+        // residual range offsets make a row look like a gap: the column test cost VLP-16
+        // and HDL-64E validation frames precision, models/gpcd-scan.md); with
+        // `mixed_columns=true` its threshold there is at least `mixed_column_floor` × range.
+        let given: Option<f32> = spec.param_opt("mixed_sigmas")?;
+        if let Some(s) = given
+            && !(s.is_finite() && s >= 0.0)
+        {
+            return Err(Error::invalid(
+                "mixed_sigmas",
+                format!("{s}: must be ≥ 0 (0 = no mixed-pixel flags)"),
+            ));
+        }
+        let columns: Option<bool> = spec.param_opt("mixed_columns")?;
+        let mixed = MixedConfig {
+            sigmas: given.unwrap_or(mixed::SWEEP_MIXED_SIGMAS),
+            columns: columns.unwrap_or(false),
+            column_floor: spec.param("mixed_column_floor", mixed::SWEEP_COLUMN_FLOOR)?,
+        };
+        let image = ClassSettings {
+            mixed: MixedConfig {
+                sigmas: given.unwrap_or(mixed::MIXED_SIGMAS),
+                columns: columns.unwrap_or(true),
+                column_floor: 0.0,
+            },
+            ..image
+        };
         Ok(ScanDenoiser {
             uninet_classes,
             uninet,
             net: Arc::new(net),
+            mixed,
             bias_rounds,
             image,
             bias_bound,
@@ -442,6 +485,7 @@ impl ScanDenoiser {
             neighbourhood: self.neighbourhood,
             steps: self.steps,
             bias_rounds: self.bias_rounds,
+            mixed: self.mixed,
         }
     }
 
@@ -511,6 +555,19 @@ impl ScanDenoiser {
             );
             tracing::debug!(?shift, "per-row bias");
         }
+        // Mixed pixels at the calibrated ranges: flagged, left where they are, and nobody's
+        // neighbour in the steps.
+        let flagged = {
+            let _s = tracing::debug_span!("scan_mixed").entered();
+            mixed::detect(&beams, &nb, &noise, cfg, &set.mixed)
+        };
+        report.mixed = (0..n as u32).filter(|&i| flagged[i as usize]).collect();
+        let nb = if report.mixed.is_empty() {
+            nb
+        } else {
+            nb.without(&flagged)
+        };
+        tracing::debug!(mixed = report.mixed.len(), "mixed pixels");
         let r0 = beams.ranges.clone();
         let limit: Vec<f32> = r0
             .iter()
@@ -537,7 +594,7 @@ impl ScanDenoiser {
             for i in 0..n {
                 let r = beams.ranges[i];
                 // Zero-range returns (drivers' "no return") stay where they are.
-                if r_in[i] <= 0.0 || !y[i].is_finite() {
+                if r_in[i] <= 0.0 || !y[i].is_finite() || flagged[i] {
                     continue;
                 }
                 let step = y[i].clamp(-self.bound, self.bound) * noise.at(r0[i]);
@@ -546,7 +603,7 @@ impl ScanDenoiser {
             done += 1;
         }
         for i in 0..n {
-            if r_in[i] > 0.0 && beams.ranges[i] != r_in[i] {
+            if r_in[i] > 0.0 && !flagged[i] && beams.ranges[i] != r_in[i] {
                 points[i] = beams.point(i, beams.ranges[i]);
             }
         }
@@ -555,8 +612,13 @@ impl ScanDenoiser {
             .as_ref()
             .filter(|_| self.uninet_classes.applies(class))
         {
-            // Zero-range returns ("no return") neither move nor count as neighbours.
-            let movable: Vec<bool> = r_in.iter().map(|&r| r > 0.0).collect();
+            // Zero-range returns ("no return") and flagged mixed pixels neither move nor
+            // count as neighbours.
+            let movable: Vec<bool> = r_in
+                .iter()
+                .zip(&flagged)
+                .map(|(&r, &f)| r > 0.0 && !f)
+                .collect();
             report.uninet_passes = u.apply(points, Some(&movable), control)?.passes;
         }
         report.steps = done;
@@ -591,6 +653,11 @@ impl Denoiser for ScanDenoiser {
         let n = patch.n_owned;
         let grid = patch.grid.map(|g| &g[..n.min(g.len())]);
         let rep = self.denoise_frame(&mut patch.points[..n], grid, control)?;
+        for &i in &rep.mixed {
+            if let Some(f) = patch.flags.get_mut(i as usize) {
+                *f = true;
+            }
+        }
         Ok(PatchReport {
             steps_done: rep.steps,
             steps_planned: rep.planned,
