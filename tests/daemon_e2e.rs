@@ -1255,6 +1255,8 @@ async fn mixed_pixels_are_flagged_counted_and_published_as_the_stream_says() {
             .iter()
             .map(|m| StreamConfig {
                 method: "gpcd-scan".into(),
+                // Sweeps are tested for mixed pixels only on request.
+                params: [("mixed_sweeps".to_string(), toml::Value::Boolean(true))].into(),
                 deadline_ms: 10_000.0,
                 queue_depth: 4,
                 flagged: m.parse().unwrap(),

@@ -380,7 +380,7 @@ fn mixed_returns_in_a_step_are_flagged_and_left_where_they_are() {
         wrap_cols: true,
     };
     let out = Engine::run_grid(
-        &scan_method(&[]),
+        &scan_method(&[("mixed_sweeps", "true")]),
         &pts,
         Some(&grid.pos),
         &EngineConfig::default(),
@@ -432,7 +432,7 @@ fn a_simulated_frame_without_mixed_pixels_gets_almost_no_flags() {
         .unwrap();
         let grid = case.scan.grid().expect("a ring grid");
         let out = Engine::run_grid(
-            &scan_method(&[]),
+            &scan_method(&[("mixed_sweeps", "true")]),
             &case.scan.noisy,
             Some(&grid.pos),
             &EngineConfig::default(),

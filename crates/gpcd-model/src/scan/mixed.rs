@@ -31,7 +31,9 @@ use rayon::prelude::*;
 /// 2001–2003) 6 σ gave precision 0.94 / 0.98 and recall of the floating mixed returns 1.00
 /// / 1.00 at σ 1 / 3 cm, 10 σ 1.00 / 1.00 and 0.99 / 0.95.
 pub const MIXED_SIGMAS: f32 = 6.0;
-/// The same on LiDAR sweeps: 6 / 10 / 15 σ gave precision 0.79 / 0.84 / 0.89 (VLP-16, σ
+/// The same on LiDAR sweeps, where the detector runs only with `mixed_sweeps=true`
+/// (off by default: short of precision and recall 0.9 there, and ~20 ms of CPU per HDL-64E
+/// frame): 6 / 10 / 15 σ gave precision 0.79 / 0.84 / 0.89 (VLP-16, σ
 /// 1 cm) and 0.85 / 0.86 / 0.88 (HDL-64E) at recall of the floating ones 0.50 / 0.47 / 0.43
 /// and 0.41 / 0.41 / 0.40 (validation seeds 2001–2003, `scan_rows`).
 pub const SWEEP_MIXED_SIGMAS: f32 = 10.0;
@@ -151,10 +153,11 @@ fn is_mixed(
     let (row, col) = (p.row as isize, p.col as isize);
     let along_row = |step: isize| -> Option<u32> {
         let mut c = col + step;
-        if img.wrap {
+        if c < 0 || c >= img.cols as isize {
+            if !img.wrap {
+                return None;
+            }
             c = c.rem_euclid(img.cols as isize);
-        } else if c < 0 || c >= img.cols as isize {
-            return None;
         }
         let j = img.cells[row as usize * img.cols + c as usize];
         (j != EMPTY).then_some(j)
@@ -192,20 +195,38 @@ fn in_gap(
     at: Gap,
     cfg: &NeighbourhoodConfig,
     cells: usize,
-    cell: &dyn Fn(isize) -> Option<u32>,
+    cell: &impl Fn(isize) -> Option<u32>,
 ) -> bool {
     let Gap { r, sigma, t } = at;
     // Gate: some return on one side lies more than t / 2 in front of the point and one on
     // the other side more than t / 2 behind it (most points stop here).
-    let spread = |dir: isize| {
-        (1..=cells as isize)
-            .filter_map(|k| cell(dir * k))
-            .map(|j| beams.ranges[j as usize] - r)
-            .fold((0f32, 0f32), |(lo, hi), d| (lo.min(d), hi.max(d)))
-    };
-    let ((lo_min, lo_max), (hi_min, hi_max)) = (spread(-1), spread(1));
     let half = 0.5 * t;
-    if !((lo_max > half && hi_min < -half) || (lo_min < -half && hi_max > half)) {
+    // (some return more than t / 2 in front, some more than t / 2 behind) on one side.
+    #[inline(always)]
+    fn spread(
+        beams: &Beams,
+        r: f32,
+        half: f32,
+        cells: usize,
+        dir: isize,
+        cell: &impl Fn(isize) -> Option<u32>,
+    ) -> (bool, bool) {
+        let (mut front, mut behind) = (false, false);
+        for k in 1..=cells as isize {
+            if let Some(j) = cell(dir * k) {
+                let d = beams.ranges[j as usize] - r;
+                front |= d < -half;
+                behind |= d > half;
+            }
+        }
+        (front, behind)
+    }
+    let (lo_front, lo_behind) = spread(beams, r, half, cells, -1, cell);
+    if !(lo_front || lo_behind) {
+        return false;
+    }
+    let (hi_front, hi_behind) = spread(beams, r, half, cells, 1, cell);
+    if !((lo_behind && hi_front) || (lo_front && hi_behind)) {
         return false;
     }
     // Each side's surface meets the beam beyond t, and beyond the side's own range step
@@ -237,7 +258,7 @@ fn side_of(
     cfg: &NeighbourhoodConfig,
     cells: usize,
     dir: isize,
-    cell: &dyn Fn(isize) -> Option<u32>,
+    cell: &impl Fn(isize) -> Option<u32>,
 ) -> Side {
     let u = beams.dirs[i];
     let mut side = Side {

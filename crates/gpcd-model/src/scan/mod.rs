@@ -86,6 +86,7 @@ pub const PARAMS: &[&str] = &[
     "uninet_passes",
     "uninet_bound",
     "mixed_sigmas",
+    "mixed_sweeps",
     "mixed_columns",
     "mixed_column_floor",
 ];
@@ -447,8 +448,17 @@ impl ScanDenoiser {
             ));
         }
         let columns: Option<bool> = spec.param_opt("mixed_columns")?;
+        // Sweeps are tested only on request (`mixed_sweeps=true`): there the detector
+        // reaches precision 0.84–0.91 and recall 0.36–0.56 of the floating returns
+        // (held-out, models/gpcd-scan.md), short of the 0.9 asked, and it costs about
+        // 20 ms of CPU per HDL-64E frame, which the daemon's 100 ms budget cannot spare.
+        let sweeps = spec.param("mixed_sweeps", false)?;
         let mixed = MixedConfig {
-            sigmas: given.unwrap_or(mixed::SWEEP_MIXED_SIGMAS),
+            sigmas: if sweeps {
+                given.unwrap_or(mixed::SWEEP_MIXED_SIGMAS)
+            } else {
+                0.0
+            },
             columns: columns.unwrap_or(false),
             column_floor: spec.param("mixed_column_floor", mixed::SWEEP_COLUMN_FLOOR)?,
         };
