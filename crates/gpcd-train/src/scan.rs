@@ -236,7 +236,7 @@ pub fn prepare_scan(
     };
     let mut beams = Beams::new(&pts, [0.0; 3]);
     let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
-    features::calibrate_row_bias(
+    gpcd_model::scan::row_bias::calibrate_row_bias(
         &mut beams,
         &nb,
         &noise,

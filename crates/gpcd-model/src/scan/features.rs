@@ -80,7 +80,7 @@ pub struct NeighbourhoodConfig {
     /// stop at the first and last columns, as when the shipped model was trained).
     pub wrap: bool,
     /// Per-row bias calibration: other-row neighbours within this fraction of a point's
-    /// range enter its first (loose) plane fit ([`calibrate_row_bias`]).
+    /// range enter its plane fits ([`super::row_bias::calibrate_row_bias`]).
     pub bias_cross_fraction: f32,
 }
 
@@ -770,13 +770,14 @@ impl PlaneSums {
     }
 
     /// The fitted `[a, b, c]` with ≥ 3 samples.
-    fn coefficients(&self) -> Option<[f64; 3]> {
+    #[cfg(test)]
+    pub(super) fn coefficients(&self) -> Option<[f64; 3]> {
         self.fit().map(|f| f.0)
     }
 
     /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
     #[inline]
-    fn solve(&self) -> Option<(f64, f64, f64)> {
+    pub(super) fn solve(&self) -> Option<(f64, f64, f64)> {
         let ([a, b, c], mse) = self.fit()?;
         Some((a, mse.sqrt(), (b * b + c * c).sqrt()))
     }
@@ -799,7 +800,7 @@ pub(super) fn beam_offset(u: [f32; 3], axes: ([f32; 3], [f32; 3]), w: [f32; 3]) 
 /// over these gives in `a` the range offset at which beam `u` meets the plane (exact for
 /// planar surfaces whatever the beam spacing); |∇s| is the tangent of the incidence angle.
 #[inline(always)]
-fn beam_coords(
+pub(super) fn beam_coords(
     u: [f32; 3],
     axes: ([f32; 3], [f32; 3]),
     d: [f32; 3],
@@ -839,109 +840,10 @@ pub(super) fn transverse_axes(u: [f32; 3]) -> ([f32; 3], [f32; 3]) {
     (e1, e2)
 }
 
-/// Per-laser range bias: a constant offset per range-image row (Velodyne-class sensors'
-/// per-laser calibration error), estimated frame-wide. Each round takes, for about 300 points per row (12K at most),
-/// the range at which its beam meets the plane of its other-row neighbours (rows above and
-/// below, fitted robustly), and shifts each row by the median difference (rows with fewer
-/// than 32 fits, like the first and last, are left alone);
-/// the total shift of a row is bounded by `max_shift`. Returns the shift per row.
-pub fn calibrate_row_bias(
-    beams: &mut Beams,
-    nb: &Neighbourhoods,
-    noise: &NoiseProfile,
-    cfg: &NeighbourhoodConfig,
-    rounds: usize,
-    max_shift: f32,
-) -> Vec<f32> {
-    let n_rows = nb
-        .rows
-        .iter()
-        .filter(|&&r| r != u32::MAX)
-        .map(|&r| r as usize + 1)
-        .max()
-        .unwrap_or(0);
-    let mut shift = vec![0f32; n_rows];
-    if !nb.grid || n_rows < 2 {
-        return shift;
-    }
-    const MIN_SAMPLES: usize = 32;
-    // A row's median needs a few hundred fits, not every point: frames are thinned to about
-    // 300 fits per row per round, 12K in all at most.
-    let per_row = BIAS_FITS_PER_ROW;
-    let stride = (beams.ranges.len() / (per_row * n_rows).clamp(1, 40 * per_row)).max(1);
-    // The same sample every round: points with a row, 1 in `stride`.
-    let picked: Vec<u32> = (0..beams.ranges.len())
-        .filter(|&i| sampled(i, stride) && nb.rows[i] != u32::MAX)
-        .map(|i| i as u32)
-        .collect();
-    for _ in 0..rounds {
-        let e: Vec<Option<f32>> = picked
-            .par_iter()
-            .with_min_len(256)
-            .map_init(Vec::new, |pts, &i| {
-                let i = i as usize;
-                let r = beams.ranges[i];
-                let sigma = noise.at(r);
-                let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-                let loose = tight.max(cfg.bias_cross_fraction * r);
-                robust_cross_fit(beams, nb, i, r, tight, loose, pts).map(|a| a - r)
-            })
-            .collect();
-        let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
-        for (&i, v) in picked.iter().zip(&e) {
-            if let Some(v) = v {
-                by_row[nb.rows[i as usize] as usize].push(*v);
-            }
-        }
-        let mut med: Vec<Option<f32>> = vec![None; n_rows];
-        for (row, v) in by_row.iter_mut().enumerate() {
-            if v.len() >= MIN_SAMPLES {
-                let m = v.len() / 2;
-                med[row] = Some(*v.select_nth_unstable_by(m, f32::total_cmp).1);
-            }
-        }
-        // A residual common to all rows, or varying smoothly with the row, is the surface's
-        // curvature (a plane fit through the rows above and below cuts inside a convex
-        // surface), not a bias: remove the rows' mean and linear trend and keep only what
-        // differs from laser to laser.
-        let pts: Vec<(f64, f64)> = med
-            .iter()
-            .enumerate()
-            .filter_map(|(r, m)| m.map(|m| (r as f64, m as f64)))
-            .collect();
-        if pts.len() < 3 {
-            break;
-        }
-        let k = pts.len() as f64;
-        let (mx, my) = (
-            pts.iter().map(|p| p.0).sum::<f64>() / k,
-            pts.iter().map(|p| p.1).sum::<f64>() / k,
-        );
-        let sxx: f64 = pts.iter().map(|p| (p.0 - mx).powi(2)).sum();
-        let sxy: f64 = pts.iter().map(|p| (p.0 - mx) * (p.1 - my)).sum();
-        let slope = if sxx > 0.0 { sxy / sxx } else { 0.0 };
-        let mut delta = vec![0f32; n_rows];
-        for (row, m) in med.iter().enumerate() {
-            if let Some(m) = m {
-                let d = (*m as f64 - my - slope * (row as f64 - mx)) as f32;
-                let new = (shift[row] + d).clamp(-max_shift, max_shift);
-                delta[row] = new - shift[row];
-                shift[row] = new;
-            }
-        }
-        for (i, r) in beams.ranges.iter_mut().enumerate() {
-            if let Some(&d) = nb.rows.get(i).and_then(|&row| delta.get(row as usize)) {
-                *r += d;
-            }
-        }
-    }
-    shift
-}
-
 /// Whether point `i` is in a 1-in-`stride` sample. Hashed, not `i % stride`: sensors emit
 /// points laser by laser, so a plain stride would keep only some lasers.
 #[inline]
-fn sampled(i: usize, stride: usize) -> bool {
+pub(super) fn sampled(i: usize, stride: usize) -> bool {
     stride <= 1 || ((i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) % stride as u64 == 0
 }
 
@@ -949,50 +851,6 @@ fn sampled(i: usize, stride: usize) -> bool {
 /// [`NeighbourhoodConfig::bias_cross_fraction`]): adjacent rings on the ground at low
 /// elevation differ in range by several percent without any depth edge.
 pub const CROSS_EDGE_FRACTION: f32 = 0.05;
-
-/// The range at which beam `i` meets the plane of its other-row neighbours, fitted twice:
-/// over every other-row neighbour within `loose` of `r`, then over those within `tight` of
-/// that plane. `None` unless the inliers include rows both above and below (a one-sided fit
-/// extrapolates; the first and last rows, which only have one side, anchor the otherwise
-/// free offset) and number at least 4. `pts`: scratch, reused between calls.
-fn robust_cross_fit(
-    beams: &Beams,
-    nb: &Neighbourhoods,
-    i: usize,
-    r: f32,
-    tight: f32,
-    loose: f32,
-    pts: &mut Vec<(f32, f32, f32, i8)>,
-) -> Option<f32> {
-    let u = beams.dirs[i];
-    let axes = transverse_axes(u);
-    pts.clear();
-    let mut first = PlaneSums::default();
-    nb.visit_image(i, false, |j, dr, _| {
-        let rj = beams.ranges[j as usize];
-        if dr == 0 || (rj - r).abs() > loose || pts.len() == MAX_NEIGHBOURS {
-            return;
-        }
-        let (xt, yt, sd) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
-        first.add(xt, yt, sd);
-        pts.push((xt, yt, sd, dr));
-    });
-    let c = first.coefficients()?;
-    let mut second = PlaneSums::default();
-    let (mut below, mut above) = (false, false);
-    for &(x, y, sd, dr) in pts.iter() {
-        let res = sd as f64 - c[0] - c[1] * x as f64 - c[2] * y as f64;
-        if res.abs() <= tight as f64 {
-            second.add(x, y, sd);
-            below |= dr < 0;
-            above |= dr > 0;
-        }
-    }
-    if !(below && above) || second.m[0] < 4.0 {
-        return None;
-    }
-    second.solve().map(|(a, _, _)| r + a as f32)
-}
 
 /// Solves a 3×3 system by Cramer's rule; `None` when (nearly) singular (the reference the
 /// fits are tested against).

@@ -23,6 +23,7 @@
 pub mod features;
 pub mod net;
 pub mod pass;
+pub mod row_bias;
 
 use crate::kernels::Precision;
 use crate::weights::WeightFile;
@@ -424,7 +425,7 @@ impl ScanDenoiser {
         let r_in = beams.ranges.clone();
         if set.bias_rounds > 0 {
             let _s = tracing::debug_span!("scan_bias").entered();
-            let shift = features::calibrate_row_bias(
+            let shift = row_bias::calibrate_row_bias(
                 &mut beams,
                 &nb,
                 &noise,
