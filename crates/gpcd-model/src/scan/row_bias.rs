@@ -67,8 +67,8 @@ const TUKEY_ITERS: usize = 2;
 
 /// Fits per range-image row and round (at most 40 × this in all): half the old estimate's
 /// [`super::features::BIAS_FITS_PER_ROW`], since each fit here reaches twice the rows and costs about
-/// three times as much; 300 gave 1–5 % lower VLP-16 / HDL-64E errors on validation
-/// frames at ~30 ms more CPU per HDL-64E frame.
+/// three times as much; 300 gave 4 % / 1 % lower VLP-16 / HDL-64E and 2 % higher HDL-32E
+/// range errors on validation frames (σ 3 cm) at ~30 ms more CPU per HDL-64E frame.
 pub const JOINT_FITS_PER_ROW: usize = 150;
 
 /// One point's equation: `e ≈ Σ_d w[d] · b[row + d − MAX_HALF_ROWS] + c` (`w[MAX_HALF_ROWS]`
@@ -103,24 +103,11 @@ pub fn calibrate_row_bias(
     rounds: usize,
     max_shift: f32,
 ) -> Vec<f32> {
-    let n_rows = nb
-        .rows
-        .iter()
-        .filter(|&&r| r != u32::MAX)
-        .map(|&r| r as usize + 1)
-        .max()
-        .unwrap_or(0);
+    let (n_rows, picked) = row_sample(nb, beams.ranges.len(), JOINT_FITS_PER_ROW);
     let mut shift = vec![0f32; n_rows];
     if !nb.grid || n_rows < 2 {
         return shift;
     }
-    let per_row = JOINT_FITS_PER_ROW;
-    let stride = (beams.ranges.len() / (per_row * n_rows).clamp(1, 40 * per_row)).max(1);
-    // The same sample every round: points with a row, 1 in `stride`.
-    let picked: Vec<u32> = (0..beams.ranges.len())
-        .filter(|&i| sampled(i, stride) && nb.rows[i] != u32::MAX)
-        .map(|i| i as u32)
-        .collect();
     for _ in 0..rounds {
         let mut eqs: Vec<Equation> = picked
             .par_iter()
@@ -157,6 +144,24 @@ pub fn calibrate_row_bias(
         }
     }
     shift
+}
+
+/// The number of rows (1 + the largest row) and the points fitted each round: those with a
+/// row, 1 in a stride that leaves about `per_row` per row (40 × `per_row` at most).
+fn row_sample(nb: &Neighbourhoods, n_points: usize, per_row: usize) -> (usize, Vec<u32>) {
+    let n_rows = nb
+        .rows
+        .iter()
+        .filter(|&&r| r != u32::MAX)
+        .map(|&r| r as usize + 1)
+        .max()
+        .unwrap_or(0);
+    let stride = (n_points / (per_row * n_rows).clamp(1, 40 * per_row)).max(1);
+    let picked = (0..n_points)
+        .filter(|&i| sampled(i, stride) && nb.rows.get(i).is_some_and(|&r| r != u32::MAX))
+        .map(|i| i as u32)
+        .collect();
+    (n_rows, picked)
 }
 
 /// The equation of sampled point `i` (see the module docs), or `None` when its other-row
@@ -556,27 +561,13 @@ mod tests {
         rounds: usize,
         max_shift: f32,
     ) -> Vec<f32> {
-        let n_rows = nb
-            .rows
-            .iter()
-            .filter(|&&r| r != u32::MAX)
-            .map(|&r| r as usize + 1)
-            .max()
-            .unwrap_or(0);
+        // About 300 fits per row per round, 12K in all at most; the same sample every round.
+        let (n_rows, picked) = row_sample(nb, beams.ranges.len(), BIAS_FITS_PER_ROW);
         let mut shift = vec![0f32; n_rows];
         if !nb.grid || n_rows < 2 {
             return shift;
         }
         const MIN_SAMPLES: usize = 32;
-        // A row's median needs a few hundred fits, not every point: frames are thinned to about
-        // 300 fits per row per round, 12K in all at most.
-        let per_row = BIAS_FITS_PER_ROW;
-        let stride = (beams.ranges.len() / (per_row * n_rows).clamp(1, 40 * per_row)).max(1);
-        // The same sample every round: points with a row, 1 in `stride`.
-        let picked: Vec<u32> = (0..beams.ranges.len())
-            .filter(|&i| sampled(i, stride) && nb.rows[i] != u32::MAX)
-            .map(|i| i as u32)
-            .collect();
         for _ in 0..rounds {
             let e: Vec<Option<f32>> = picked
                 .par_iter()
