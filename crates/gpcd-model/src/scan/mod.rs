@@ -141,6 +141,14 @@ impl UniNetClasses {
     }
 }
 
+/// Rounds of the joint per-laser bias solve at inference (`bias_rounds`; the trainer uses
+/// [`features::BIAS_ROUNDS`], 3). Two: on validation frames (seeds 2001/2003, σ 1 / 3 cm)
+/// the third round lowered the RMS to the surface by 3–8 % (HDL-64E 14.08 / 13.14 →
+/// 13.03 / 12.09 mm at 3 cm), but cost ~15 ms per HDL-64E frame, which took the daemon's
+/// p99 from 90.6 to 119.9 ms with 18 of 600 frames deadline-cut (`bench-latency --replay
+/// hdl64 --seconds 60`, idle 2-core VM; BENCHMARKS.md).
+pub const BIAS_ROUNDS: usize = 2;
+
 /// Steps run on depth cameras' images by default (at most the model's).
 pub const IMAGE_STEPS: usize = 2;
 
@@ -387,7 +395,7 @@ impl ScanDenoiser {
             "bf16" => Precision::Bf16,
             p => return Err(Error::invalid("precision", format!("{p:?}: f32 or bf16"))),
         };
-        let bias_rounds = spec.param("bias_rounds", features::BIAS_ROUNDS)?.min(10);
+        let bias_rounds = spec.param("bias_rounds", BIAS_ROUNDS)?.min(10);
         // Depth cameras' images: the windows the model was trained with for them (its
         // metadata), then any `image_*` parameter.
         let (image_nb, image_rounds) = image_settings_of(&net.metadata, &neighbourhood);
