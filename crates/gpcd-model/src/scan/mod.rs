@@ -143,7 +143,7 @@ impl UniNetClasses {
 
 /// Rounds of the joint per-laser bias solve at inference (`bias_rounds`; the trainer uses
 /// [`features::BIAS_ROUNDS`], 3). Two: on validation frames (seeds 2001/2003, σ 1 / 3 cm)
-/// the third round lowered the RMS to the surface by 3–8 % (HDL-64E 14.08 / 13.14 →
+/// the third round lowered the RMS to the surface by up to 8 % (HDL-64E 14.08 / 13.14 →
 /// 13.03 / 12.09 mm at 3 cm), but cost ~15 ms per HDL-64E frame, which took the daemon's
 /// p99 from 90.6 to 119.9 ms with 18 of 600 frames deadline-cut (`bench-latency --replay
 /// hdl64 --seconds 60`, idle 2-core VM; BENCHMARKS.md).
