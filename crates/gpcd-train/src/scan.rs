@@ -77,6 +77,9 @@ pub struct ScanTrainConfig {
     /// Sweeps' per-row bias calibration: the range fraction of its loose plane fit
     /// (`NeighbourhoodConfig::bias_cross_fraction`; recorded in the model's metadata).
     pub bias_cross_fraction: f32,
+    /// Rounds of the joint per-laser bias solve on sweeps and k-NN clouds
+    /// (`scan::row_bias::calibrate_row_bias`; inference runs `scan::BIAS_ROUNDS`).
+    pub bias_rounds: usize,
     /// Frames of the training set.
     pub sources: Vec<Source>,
     /// Frames used to report validation error (training split, never trained on).
@@ -185,6 +188,7 @@ impl Default for ScanTrainConfig {
             huber: 0.25,
             image: ImageWindows::default(),
             bias_cross_fraction: features::CROSS_EDGE_FRACTION,
+            bias_rounds: features::BIAS_ROUNDS,
             sources,
             validation,
         }
@@ -208,11 +212,13 @@ pub struct TrainFrame {
 }
 
 /// The finite points of a scan with their grid cells, true ranges and weights; the frame's
-/// class (`FrameClass`) picks `image` or the default settings, as at inference.
+/// class (`FrameClass`) picks `image` or the default settings, as at inference; sweeps and
+/// k-NN clouds get `sweep_bias_rounds` rounds of the per-laser bias solve.
 pub fn prepare_scan(
     scan: &replay_data_gen::Scan,
     knn: bool,
     sweep: &NeighbourhoodConfig,
+    sweep_bias_rounds: usize,
     image: &ImageWindows,
     label: String,
 ) -> Result<TrainFrame> {
@@ -232,7 +238,7 @@ pub fn prepare_scan(
     };
     let (cfg, rounds) = match class {
         FrameClass::Image => (image_cfg, image.bias_rounds),
-        FrameClass::Sweep | FrameClass::Cloud => (sweep, features::BIAS_ROUNDS),
+        FrameClass::Sweep | FrameClass::Cloud => (sweep, sweep_bias_rounds),
     };
     let mut beams = Beams::new(&pts, [0.0; 3]);
     let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
@@ -278,6 +284,7 @@ pub fn prepare_scan(
 pub fn load_source(
     src: &Source,
     sweep: &NeighbourhoodConfig,
+    sweep_bias_rounds: usize,
     image: &ImageWindows,
 ) -> Result<TrainFrame> {
     let sim_err = |e: replay_data_gen::Error| Error::Other(e.to_string());
@@ -299,7 +306,7 @@ pub fn load_source(
         src.frame,
         if src.knn { "/knn" } else { "" }
     );
-    prepare_scan(&scan, src.knn, sweep, image, label)
+    prepare_scan(&scan, src.knn, sweep, sweep_bias_rounds, image, label)
 }
 
 /// The MLP of one step as trainable parameters (ids into `params`).
@@ -483,7 +490,7 @@ pub fn train(
     };
     let load = |srcs: &[Source]| -> Result<Vec<TrainFrame>> {
         srcs.iter()
-            .map(|s| load_source(s, &sweep, &cfg.image))
+            .map(|s| load_source(s, &sweep, cfg.bias_rounds, &cfg.image))
             .collect()
     };
     let mut frames = load(&cfg.sources)?;
@@ -660,6 +667,7 @@ fn metadata(cfg: &ScanTrainConfig, steps: usize) -> BTreeMap<String, String> {
         BIAS_CROSS_META_KEY.into(),
         cfg.bias_cross_fraction.to_string(),
     );
+    m.insert("train_bias_rounds".into(), cfg.bias_rounds.to_string());
     m.insert(
         "data".into(),
         format!(
@@ -716,7 +724,13 @@ mod tests {
             frame: 0,
             knn,
         };
-        let tof = load_source(&src("objects", "tof", false), &sweep, &image).unwrap();
+        let tof = load_source(
+            &src("objects", "tof", false),
+            &sweep,
+            features::BIAS_ROUNDS,
+            &image,
+        )
+        .unwrap();
         assert_eq!(tof.cfg, image.config(&sweep));
         // No row bias on a camera image: the calibrated ranges are the measured ones.
         let (_, scan) =
@@ -728,10 +742,22 @@ mod tests {
             .filter(|p| p.iter().all(|c| c.is_finite()))
             .collect();
         assert_eq!(tof.r0, Beams::new(&finite, [0.0; 3]).ranges);
-        let knn = load_source(&src("objects", "tof", true), &sweep, &image).unwrap();
+        let knn = load_source(
+            &src("objects", "tof", true),
+            &sweep,
+            features::BIAS_ROUNDS,
+            &image,
+        )
+        .unwrap();
         assert!(!knn.nb.grid);
         assert_eq!(knn.cfg, sweep);
-        let lidar = load_source(&src("street", "vlp16", false), &sweep, &image).unwrap();
+        let lidar = load_source(
+            &src("street", "vlp16", false),
+            &sweep,
+            features::BIAS_ROUNDS,
+            &image,
+        )
+        .unwrap();
         assert!(lidar.nb.grid);
         assert_eq!(lidar.cfg, sweep);
         let cfg = ScanTrainConfig {
@@ -746,6 +772,6 @@ mod tests {
             seed: 3,
             ..src("objects", "tof", false)
         };
-        assert!(load_source(&held_out, &sweep, &image).is_err());
+        assert!(load_source(&held_out, &sweep, features::BIAS_ROUNDS, &image).is_err());
     }
 }
