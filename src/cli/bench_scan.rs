@@ -28,6 +28,9 @@ pub struct Args {
     /// Held-out seeds (comma-separated, each < 1000).
     #[arg(long, value_delimiter = ',', default_value = "1,2")]
     pub seeds: Vec<u64>,
+    /// Frames of each seed's trajectory (comma-separated indices; the tables use 0).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub frames: Vec<usize>,
     /// Methods as name or name:key=value:… (comma-separated; `gpcd methods` lists them).
     #[arg(long, default_value = "bilateral,gpcd-scan")]
     pub methods: String,
@@ -63,7 +66,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "--sigmas: each in [0, 1) metres"
     );
     let methods = MethodSpec::parse_list(&a.methods)?;
-    let cases = scan::cases(&pairs, &a.sigmas, &a.seeds);
+    let cases = scan::cases(&pairs, &a.sigmas, &a.seeds, &a.frames);
     let mut lines = Vec::new();
     let opt = scan::RunOptions {
         unorganised: a.unorganised,

@@ -303,19 +303,27 @@ pub fn run_with(
     Ok(rows)
 }
 
-/// The held-out cases of the tables: each sensor at each σ, seeds as given, frame 0.
-pub fn cases(scenes: &[(&str, &str)], sigmas: &[f64], seeds: &[u64]) -> Vec<ScanCase> {
+/// The held-out cases of the tables: each sensor at each σ, seeds and frames (indices along
+/// each seed's trajectory; the tables use frame 0) as given.
+pub fn cases(
+    scenes: &[(&str, &str)],
+    sigmas: &[f64],
+    seeds: &[u64],
+    frames: &[usize],
+) -> Vec<ScanCase> {
     let mut v = Vec::new();
     for &(scene, sensor) in scenes {
         for &sigma_m in sigmas {
             for &seed in seeds {
-                v.push(ScanCase {
-                    scene: scene.into(),
-                    sensor: sensor.into(),
-                    sigma_m,
-                    seed,
-                    frame: 0,
-                });
+                for &frame in frames {
+                    v.push(ScanCase {
+                        scene: scene.into(),
+                        sensor: sensor.into(),
+                        sigma_m,
+                        seed,
+                        frame,
+                    });
+                }
             }
         }
     }

@@ -78,7 +78,7 @@ pub struct ScanTrainConfig {
     /// (`NeighbourhoodConfig::bias_cross_fraction`; recorded in the model's metadata).
     pub bias_cross_fraction: f32,
     /// Rounds of the joint per-laser bias solve on sweeps and k-NN clouds
-    /// (`scan::row_bias::calibrate_row_bias`; inference runs `scan::BIAS_ROUNDS`).
+    /// (`scan::row_bias::calibrate_row_bias`); default as at inference (`scan::BIAS_ROUNDS`).
     pub bias_rounds: usize,
     /// Frames of the training set.
     pub sources: Vec<Source>,
@@ -173,6 +173,14 @@ impl Default for ScanTrainConfig {
             &["objects", "street"],
             &[0.005, 0.01, 0.02],
         ));
+        // Frame 0 of seeds 1006–1008 (added 2026-12-23): VLP-16 validation error at σ 1 / 3 cm
+        // 0.556 / 0.552 → 0.487 / 0.498 × noisy (models/gpcd-scan.md, "How this model was
+        // chosen"; frames 2 / 5 / 8 of the same seeds gave 0.609 / 0.583).
+        sources.extend(
+            lidar_sources(&[1006, 1007, 1008], &lidars, &sigmas)
+                .into_iter()
+                .map(|s| Source { frame: 0, ..s }),
+        );
         let mut validation = lidar_sources(&[2001], &lidars, &[0.01, 0.03]);
         validation.extend(camera_sources(&[2002], &["objects"], &[0.01]));
         ScanTrainConfig {
@@ -188,7 +196,7 @@ impl Default for ScanTrainConfig {
             huber: 0.25,
             image: ImageWindows::default(),
             bias_cross_fraction: features::CROSS_EDGE_FRACTION,
-            bias_rounds: features::BIAS_ROUNDS,
+            bias_rounds: gpcd_model::scan::BIAS_ROUNDS,
             sources,
             validation,
         }
