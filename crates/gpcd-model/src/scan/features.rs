@@ -702,6 +702,16 @@ impl RowSums {
         }
     }
 
+    /// Intercept of the quadratic fit (≥ 4 samples): [`RowSums::quadratic`]'s, without
+    /// its RMS.
+    #[inline]
+    fn quadratic_intercept(&self) -> Option<f64> {
+        if self.used() < 4 {
+            return None;
+        }
+        solve_hankel3(self.s.map(f64::from), self.t.map(f64::from)).map(|c| c[0])
+    }
+
     /// Intercept and RMS residual of the quadratic fit (≥ 4 samples).
     fn quadratic(&self) -> Option<(f64, f64)> {
         if self.used() < 4 {
@@ -813,6 +823,12 @@ impl PlaneSums {
     #[cfg(test)]
     pub(super) fn coefficients(&self) -> Option<[f64; 3]> {
         self.fit().map(|f| f.0)
+    }
+
+    /// The intercept `a` with ≥ 3 samples ([`PlaneSums::solve`]'s, without the rest).
+    #[inline]
+    pub(super) fn intercept(&self) -> Option<f64> {
+        self.fit().map(|f| f.0[0])
     }
 
     /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
@@ -1137,10 +1153,10 @@ pub(super) fn finish_grid_features(
         f[1] = scaled(a);
         f[12] = 1.0;
     }
-    if let Some((a, _)) = row3.quadratic() {
+    if let Some(a) = row3.quadratic_intercept() {
         f[11] = scaled(a);
     }
-    if let Some((a, _, _)) = acc.cross.solve() {
+    if let Some(a) = acc.cross.intercept() {
         f[2] = scaled(a);
         f[13] = 1.0;
     }
@@ -1215,15 +1231,29 @@ pub(super) fn row_bias(f: &mut [f32], rows: &[u32]) {
         .map(|&r| r as usize + 1)
         .max()
         .unwrap_or(0);
-    let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
+    // Feature 2 of each row's points with a cross fit, rows one after the other in one
+    // buffer (`start[row]..start[row + 1]`); a median does not depend on the order.
+    let has = |i: usize, row: u32| row != u32::MAX && f[i * N_FEATURES + 13] > 0.0;
+    let mut start = vec![0usize; n_rows + 1];
     for (i, &row) in rows.iter().enumerate() {
-        if row != u32::MAX && f[i * N_FEATURES + 13] > 0.0 {
-            by_row[row as usize].push(f[i * N_FEATURES + 2]);
+        if has(i, row) {
+            start[row as usize + 1] += 1;
         }
     }
-    let med: Vec<f32> = by_row
-        .into_iter()
-        .map(|mut v| {
+    for k in 0..n_rows {
+        start[k + 1] += start[k];
+    }
+    let mut vals = vec![0f32; start[n_rows]];
+    let mut fill = start.clone();
+    for (i, &row) in rows.iter().enumerate() {
+        if has(i, row) {
+            vals[fill[row as usize]] = f[i * N_FEATURES + 2];
+            fill[row as usize] += 1;
+        }
+    }
+    let med: Vec<f32> = (0..n_rows)
+        .map(|k| {
+            let v = &mut vals[start[k]..start[k + 1]];
             if v.is_empty() {
                 return 0.0;
             }

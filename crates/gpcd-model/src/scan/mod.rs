@@ -38,6 +38,7 @@ use gpcd_core::geometry::{GridLayout, GridPos, Point3};
 use gpcd_denoise::{Denoiser, FrameMode, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
 use mixed::MixedConfig;
 use net::ScanNet;
+use rayon::prelude::*;
 use std::path::Path;
 use std::sync::Arc;
 use uniform::TangentialUniNet;
@@ -588,13 +589,16 @@ impl ScanDenoiser {
         };
         tracing::debug!(mixed = report.mixed.len(), "mixed pixels");
         let r0 = beams.ranges.clone();
-        let limit: Vec<f32> = r0
-            .iter()
+        // σ at each point's calibrated range (a step's unit) and its displacement bound.
+        let (sigma0, limit): (Vec<f32>, Vec<f32>) = r0
+            .par_iter()
+            .with_min_len(4096)
             .map(|&r| {
-                let b = self.bound * noise.at(r);
-                self.max_move.map_or(b, |m| b.min(m))
+                let s = noise.at(r);
+                let b = self.bound * s;
+                (s, self.max_move.map_or(b, |m| b.min(m)))
             })
-            .collect();
+            .unzip();
         let planned = control.planned(set.steps as u32);
         report.planned = planned;
         let mut done = 0u32;
@@ -616,7 +620,7 @@ impl ScanDenoiser {
                 if r_in[i] <= 0.0 || !y[i].is_finite() || flagged[i] {
                     continue;
                 }
-                let step = y[i].clamp(-self.bound, self.bound) * noise.at(r0[i]);
+                let step = y[i].clamp(-self.bound, self.bound) * sigma0[i];
                 beams.ranges[i] = (r + step).clamp(r0[i] - limit[i], r0[i] + limit[i]);
             }
             done += 1;

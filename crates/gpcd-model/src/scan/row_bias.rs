@@ -103,20 +103,44 @@ pub fn calibrate_row_bias(
     rounds: usize,
     max_shift: f32,
 ) -> Vec<f32> {
+    calibrate_with(beams, nb, noise, cfg, rounds, max_shift, cross_equation)
+}
+
+/// The sampled points' equations (the signature of [`cross_equation`]).
+type EquationFn = fn(
+    &Beams,
+    &Neighbourhoods,
+    &NoiseProfile,
+    &NeighbourhoodConfig,
+    usize,
+    &mut Vec<CrossPoint>,
+) -> Option<Equation>;
+
+/// [`calibrate_row_bias`] with the equations from `equation`.
+fn calibrate_with(
+    beams: &mut Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+    rounds: usize,
+    max_shift: f32,
+    equation: EquationFn,
+) -> Vec<f32> {
     let (n_rows, picked) = row_sample(nb, beams.ranges.len(), JOINT_FITS_PER_ROW);
     let mut shift = vec![0f32; n_rows];
     if !nb.grid || n_rows < 2 {
         return shift;
     }
     for _ in 0..rounds {
-        let mut eqs: Vec<Equation> = picked
+        // An indexed collect, then the equations in the sample's order.
+        let found: Vec<Option<Equation>> = picked
             .par_iter()
             .with_min_len(256)
             .map_init(Vec::new, |pts, &i| {
-                cross_equation(beams, nb, noise, cfg, i as usize, pts)
+                equation(beams, nb, noise, cfg, i as usize, pts)
             })
-            .flatten()
             .collect();
+        let mut eqs: Vec<Equation> = found.into_iter().flatten().collect();
         // Fits over surfaces that are not planar across the rows.
         let mut rms: Vec<f32> = eqs
             .iter()
@@ -188,20 +212,28 @@ fn cross_equation(
     let hr = FIT_HALF_ROWS.min(MAX_HALF_ROWS) as i32;
     let hc = view.hc.max(1);
     let (row0, col0, cols) = (p.row as i32, p.col as i32, view.cols as i32);
+    // Each other row's neighbours, left to right, and then at once the row's consistency
+    // gate: the points of one row are one run of `pts` (rows in ascending Δrow).
+    let (lo, hi) = if view.wrap {
+        (-hc, hc)
+    } else {
+        ((-hc).max(-col0), hc.min(cols - 1 - col0))
+    };
+    // `gathered`: every neighbour taken, before the gates (at most MAX_NEIGHBOURS).
+    let (mut kept, mut gathered) = (0, 0);
     for dr in (-hr).max(-row0)..=hr.min(view.n_rows as i32 - 1 - row0) {
         if dr == 0 {
             continue;
         }
-        let base = (row0 + dr) as usize * view.cols;
-        for dc in -hc..=hc {
+        let cells = &view.cells[(row0 + dr) as usize * view.cols..][..view.cols];
+        let start = pts.len();
+        for dc in lo..=hi {
             let mut c = col0 + dc;
-            if view.wrap {
+            if !(0..cols).contains(&c) {
                 c = c.rem_euclid(cols);
-            } else if c < 0 || c >= cols {
-                continue;
             }
-            let j = view.cells[base + c as usize];
-            if j == EMPTY || pts.len() == MAX_NEIGHBOURS {
+            let j = cells[c as usize];
+            if j == EMPTY || gathered == MAX_NEIGHBOURS {
                 continue;
             }
             let rj = beams.ranges[j as usize];
@@ -211,14 +243,120 @@ fn cross_equation(
             }
             let (x, y, s) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
             pts.push((x, y, s, dr as i8, rj));
+            gathered += 1;
+        }
+        kept = keep_consistent_run(pts, kept, start, |rm| {
+            let sm = noise.at(rm);
+            (cfg.edge_sigmas * sm)
+                .max(cfg.edge_fraction * rm)
+                .max(cfg.bias_cross_fraction * rm)
+        });
+    }
+    pts.truncate(kept);
+    equation_of(pts, r, row, sigma, tight, loose)
+}
+
+/// Of the run `pts[start..]` (one other row's neighbours), keeps those within `gate(median
+/// range)` of the run's median range (the surface most of the row's window sees), moved
+/// down to `pts[kept..]` in order; returns the new count of kept points.
+fn keep_consistent_run(
+    pts: &mut [CrossPoint],
+    kept: usize,
+    start: usize,
+    gate: impl Fn(f32) -> f32,
+) -> usize {
+    let n = pts.len() - start;
+    if n == 0 {
+        return kept;
+    }
+    // The median (the value at sorted position n / 2 by `total_cmp`, as
+    // `select_nth_unstable_by` finds it): a full run of 7 (the default ±3 columns) by a
+    // sorting network, others by insertion sort (a run holds at most 2 · 8 + 1 values).
+    let m = if n == 7 {
+        let mut k = [0i32; 7];
+        for (k, p) in k.iter_mut().zip(&pts[start..]) {
+            *k = total_key(p.4);
+        }
+        sort7(&mut k);
+        from_total_key(k[3])
+    } else {
+        let mut buf = [0f32; MAX_NEIGHBOURS];
+        for (k, p) in pts[start..].iter().enumerate() {
+            let v = p.4;
+            let mut at = k;
+            while at > 0 && buf[at - 1].total_cmp(&v).is_gt() {
+                buf[at] = buf[at - 1];
+                at -= 1;
+            }
+            buf[at] = v;
+        }
+        buf[n / 2]
+    };
+    let g = gate(m);
+    let mut w = kept;
+    for k in start..pts.len() {
+        if (pts[k].4 - m).abs() <= g {
+            pts[w] = pts[k];
+            w += 1;
         }
     }
-    keep_row_consistent(pts, |rm| {
-        let sm = noise.at(rm);
-        (cfg.edge_sigmas * sm)
-            .max(cfg.edge_fraction * rm)
-            .max(cfg.bias_cross_fraction * rm)
-    });
+    w
+}
+
+/// `v` as an integer that orders as `f32::total_cmp` orders the floats.
+#[inline(always)]
+fn total_key(v: f32) -> i32 {
+    let k = v.to_bits() as i32;
+    k ^ ((((k >> 31) as u32) >> 1) as i32)
+}
+
+/// The float of a [`total_key`] (the map is its own inverse).
+#[inline(always)]
+fn from_total_key(k: i32) -> f32 {
+    f32::from_bits((k ^ ((((k >> 31) as u32) >> 1) as i32)) as u32)
+}
+
+/// Sorts 7 keys by a network of 16 comparators, branch-free (every input sorted: the
+/// 0-1 principle, checked in the tests).
+#[inline(always)]
+fn sort7(k: &mut [i32; 7]) {
+    const PAIRS: [(usize, usize); 16] = [
+        (0, 6),
+        (2, 3),
+        (4, 5),
+        (0, 2),
+        (1, 4),
+        (3, 6),
+        (0, 1),
+        (2, 5),
+        (3, 4),
+        (1, 2),
+        (4, 6),
+        (2, 3),
+        (4, 5),
+        (1, 2),
+        (3, 4),
+        (5, 6),
+    ];
+    for (a, b) in PAIRS {
+        let (x, y) = (k[a], k[b]);
+        k[a] = x.min(y);
+        k[b] = x.max(y);
+    }
+}
+
+/// The equation of a point at range `r` in `row` with noise `sigma` from its other-row
+/// neighbours `pts` (row-consistent, in Δrow order): the two plane fits (the second over
+/// the points within `tight` of the first), the rows on both sides, the fit's RMS and the
+/// `loose` gate on the intercept (see [`cross_equation`]). Leaves the inliers in `pts`.
+fn equation_of(
+    pts: &mut Vec<CrossPoint>,
+    r: f32,
+    row: u32,
+    sigma: f32,
+    tight: f32,
+    loose: f32,
+) -> Option<Equation> {
     // A least-squares plane, then again over the points within `tight` of it.
     let first = PlaneFit::of(pts.iter().map(|p| (p.0, p.1, p.2)))?;
     pts.retain(|p| first.residual(p.0, p.1, p.2).abs() <= tight as f64);
@@ -258,28 +396,6 @@ fn cross_equation(
         rms: rms as f32,
         w,
     })
-}
-
-/// Keeps, of each other row, the points within `gate(median range)` of that row's median
-/// range (the surface most of the row's window sees).
-fn keep_row_consistent(pts: &mut Vec<CrossPoint>, gate: impl Fn(f32) -> f32) {
-    let mut med = [f32::NAN; 2 * MAX_HALF_ROWS + 1];
-    let mut buf = [0f32; MAX_NEIGHBOURS];
-    for (k, m) in med.iter_mut().enumerate() {
-        let dr = k as i32 - MAX_HALF_ROWS as i32;
-        let mut n = 0;
-        for p in pts.iter().filter(|p| p.3 as i32 == dr) {
-            buf[n] = p.4;
-            n += 1;
-        }
-        if n > 0 {
-            *m = *buf[..n].select_nth_unstable_by(n / 2, f32::total_cmp).1;
-        }
-    }
-    pts.retain(|p| {
-        let m = med[(p.3 as i32 + MAX_HALF_ROWS as i32) as usize];
-        (p.4 - m).abs() <= gate(m)
-    });
 }
 
 /// A least-squares plane `s = a + b·x + c·y` in f64 with what its hat weights need.
@@ -679,6 +795,80 @@ mod tests {
     use gpcd_core::geometry::{GridPos, Point3};
     use gpcd_core::util::Rng;
 
+    /// [`cross_equation`] as first written (the reference the restructured gather is
+    /// checked against): every other row's neighbours gathered first, then each row's
+    /// median by `select_nth_unstable_by` and its gate per point.
+    fn cross_equation_reference(
+        beams: &Beams,
+        nb: &Neighbourhoods,
+        noise: &NoiseProfile,
+        cfg: &NeighbourhoodConfig,
+        i: usize,
+        pts: &mut Vec<CrossPoint>,
+    ) -> Option<Equation> {
+        let r = beams.ranges[i];
+        let row = *nb.rows.get(i)?;
+        let sigma = noise.at(r).max(f32::MIN_POSITIVE);
+        let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+        let loose = tight.max(cfg.bias_cross_fraction * r);
+        let u = beams.dirs[i];
+        let axes = transverse_axes(u);
+        pts.clear();
+        let view = nb.image()?;
+        let p = view.pos[i];
+        let hr = FIT_HALF_ROWS.min(MAX_HALF_ROWS) as i32;
+        let hc = view.hc.max(1);
+        let (row0, col0, cols) = (p.row as i32, p.col as i32, view.cols as i32);
+        for dr in (-hr).max(-row0)..=hr.min(view.n_rows as i32 - 1 - row0) {
+            if dr == 0 {
+                continue;
+            }
+            let base = (row0 + dr) as usize * view.cols;
+            for dc in -hc..=hc {
+                let mut c = col0 + dc;
+                if view.wrap {
+                    c = c.rem_euclid(cols);
+                } else if c < 0 || c >= cols {
+                    continue;
+                }
+                let j = view.cells[base + c as usize];
+                if j == EMPTY || pts.len() == MAX_NEIGHBOURS {
+                    continue;
+                }
+                let rj = beams.ranges[j as usize];
+                if !(0.5 * r..=2.0 * r).contains(&rj) {
+                    continue;
+                }
+                let (x, y, s) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
+                pts.push((x, y, s, dr as i8, rj));
+            }
+        }
+        let gate = |rm: f32| {
+            let sm = noise.at(rm);
+            (cfg.edge_sigmas * sm)
+                .max(cfg.edge_fraction * rm)
+                .max(cfg.bias_cross_fraction * rm)
+        };
+        let mut med = [f32::NAN; 2 * MAX_HALF_ROWS + 1];
+        let mut buf = [0f32; MAX_NEIGHBOURS];
+        for (k, m) in med.iter_mut().enumerate() {
+            let dr = k as i32 - MAX_HALF_ROWS as i32;
+            let mut n = 0;
+            for p in pts.iter().filter(|p| p.3 as i32 == dr) {
+                buf[n] = p.4;
+                n += 1;
+            }
+            if n > 0 {
+                *m = *buf[..n].select_nth_unstable_by(n / 2, f32::total_cmp).1;
+            }
+        }
+        pts.retain(|p| {
+            let m = med[(p.3 as i32 + MAX_HALF_ROWS as i32) as usize];
+            (p.4 - m).abs() <= gate(m)
+        });
+        equation_of(pts, r, row, sigma, tight, loose)
+    }
+
     /// A VLP-16-like sweep (16 rings from −15° to +15° in 2° steps, 0.2° azimuth steps) of a
     /// planar scene: the ground 1.8 m below the sensor and, unless `ground_only`, the walls of
     /// an 80 m × 60 m box around it; returns beyond 100 m are dropped. Each ring's ranges carry
@@ -872,6 +1062,101 @@ mod tests {
         let mut b = Beams::new(&pts[..500], [0.0; 3]);
         let s = calibrate_row_bias(&mut b, &knn, &noise, &cfg, 3, bound);
         assert!(s.is_empty());
+    }
+
+    /// An equation's bits (NaN RMS compared by its bits too).
+    fn bits(q: &Option<Equation>) -> Option<(u32, u32, u32, u32, Vec<u32>)> {
+        q.map(|q| {
+            let w = q.w.iter().map(|v| v.to_bits()).collect();
+            (q.row, q.e.to_bits(), q.sigma.to_bits(), q.rms.to_bits(), w)
+        })
+    }
+
+    #[test]
+    fn the_run_by_run_gather_gives_the_reference_equations_and_shifts() {
+        let mut rng = Rng::new(17);
+        let bias: Vec<f64> = (0..16).map(|_| 0.03 * rng.normal()).collect();
+        let (mut pts, mut pos) = planar_sweep(&bias, 0.01, false, 9);
+        // A foreground box (depth edges within the windows), a few far outliers, and empty
+        // cells.
+        for (p, g) in pts.iter_mut().zip(&pos) {
+            let h = rng.uniform();
+            let scale = if (300..340).contains(&g.col) && g.row >= 6 {
+                0.35
+            } else if h < 0.01 {
+                1.0 + 3.0 * rng.uniform() as f32
+            } else {
+                1.0
+            };
+            p.iter_mut().for_each(|c| *c *= scale);
+        }
+        let keep: Vec<bool> = (0..pts.len()).map(|_| rng.uniform() > 0.1).collect();
+        let mut k = 0;
+        pts.retain(|_| {
+            k += 1;
+            keep[k - 1]
+        });
+        let mut k = 0;
+        pos.retain(|_| {
+            k += 1;
+            keep[k - 1]
+        });
+        let wide = NeighbourhoodConfig {
+            half_cols: 8,
+            ..NeighbourhoodConfig::default()
+        };
+        let narrow = NeighbourhoodConfig {
+            half_cols: 0,
+            wrap: false,
+            ..NeighbourhoodConfig::default()
+        };
+        let mut compared = 0;
+        for (wrap, cfg) in [
+            (true, NeighbourhoodConfig::default()),
+            (false, NeighbourhoodConfig::default()),
+            (true, wide),
+            (false, narrow),
+        ] {
+            let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+            let beams = Beams::new(&pts, [0.0; 3]);
+            let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+            assert!(noise.knots.len() > 1, "{:?}", noise.knots);
+            let (mut a, mut b) = (Vec::new(), Vec::new());
+            let mut found = 0;
+            for i in 0..pts.len() {
+                let got = cross_equation(&beams, &nb, &noise, &cfg, i, &mut a);
+                let want = cross_equation_reference(&beams, &nb, &noise, &cfg, i, &mut b);
+                assert_eq!(bits(&got), bits(&want), "point {i} (wrap {wrap}, {cfg:?})");
+                found += got.is_some() as usize;
+            }
+            assert!(found > pts.len() / 2, "only {found} equations");
+            compared += found;
+            let (mut b1, mut b2) = (beams.clone(), beams.clone());
+            let s1 = calibrate_row_bias(&mut b1, &nb, &noise, &cfg, 2, 0.3);
+            let s2 = calibrate_with(&mut b2, &nb, &noise, &cfg, 2, 0.3, cross_equation_reference);
+            assert!(s1.iter().any(|&v| v != 0.0), "{s1:?}");
+            let same = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
+            assert!(same(&s1, &s2), "{s1:?} vs {s2:?}");
+            assert!(same(&b1.ranges, &b2.ranges));
+        }
+        assert!(compared > 0);
+    }
+
+    #[test]
+    fn the_seven_value_network_sorts_and_keys_order_as_total_cmp() {
+        // 0-1 principle: a comparator network that sorts every 0/1 input sorts every input.
+        for bits in 0u32..128 {
+            let mut k: [i32; 7] = std::array::from_fn(|i| ((bits >> i) & 1) as i32);
+            sort7(&mut k);
+            assert!(k.windows(2).all(|w| w[0] <= w[1]), "{bits:07b}: {k:?}");
+        }
+        let vals = [-2.5f32, -0.0, 0.0, 1e-30, 3.0, 7.5, f32::MAX, -f32::MAX];
+        for &a in &vals {
+            assert_eq!(from_total_key(total_key(a)).to_bits(), a.to_bits());
+            for &b in &vals {
+                assert_eq!(total_key(a).cmp(&total_key(b)), a.total_cmp(&b), "{a} {b}");
+            }
+        }
     }
 
     #[test]
