@@ -1077,12 +1077,14 @@ mod tests {
         let mut rng = Rng::new(17);
         let bias: Vec<f64> = (0..16).map(|_| 0.03 * rng.normal()).collect();
         let (mut pts, mut pos) = planar_sweep(&bias, 0.01, false, 9);
-        // A foreground box (depth edges within the windows), a few far outliers, and empty
-        // cells.
+        // Foreground boxes within the runs' half-to-twice range window (so each row's gate
+        // picks a side), a few far outliers, and empty cells.
         for (p, g) in pts.iter_mut().zip(&pos) {
             let h = rng.uniform();
             let scale = if (300..340).contains(&g.col) && g.row >= 6 {
-                0.35
+                0.7
+            } else if (900..905).contains(&g.col) && g.row % 3 != 0 {
+                0.85
             } else if h < 0.01 {
                 1.0 + 3.0 * rng.uniform() as f32
             } else {
