@@ -1122,6 +1122,56 @@ pub(super) fn grid_features(
     finish_grid_features(&acc.fit_inputs(), r, sigma, nb.window, f);
 }
 
+/// A point's fits, each fitted value `v` as `(v / σ)` rounded to f32 (before clipping),
+/// `None` where the fit does not exist: what [`finish_with_fits`] turns into features 0–4,
+/// 11–17. [`Fitted::of`] fits one point; the cell-order pass fits 4 lanes at once with the
+/// same operations in the same order ([`super::pass`]), so the same bits.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(super) struct Fitted {
+    /// The plane of the whole window: intercept and RMS residual (/ σ), |gradient|.
+    pub all: Option<(f32, f32, f64)>,
+    /// Linear row fit over ±3 columns (with ≥ 2 samples).
+    pub row3_linear: Option<f32>,
+    /// Quadratic row fit over ±3 columns: intercept.
+    pub row3_quadratic: Option<f32>,
+    /// The plane of the other rows: intercept.
+    pub cross: Option<f32>,
+    /// Linear row fit over ±1 columns.
+    pub row1_linear: Option<f32>,
+    /// Linear row fit over ±`half_cols_row` (with ≥ 2 samples).
+    pub row8_linear: Option<f32>,
+    /// Quadratic row fit over ±`half_cols_row`: intercept and RMS residual.
+    pub row8_quadratic: Option<(f32, f32)>,
+}
+
+impl Fitted {
+    /// The fits of one point's sums, `sigma` its range noise.
+    #[inline]
+    pub(super) fn of(acc: &FitInputs, sigma: f32) -> Fitted {
+        let inv = 1.0 / sigma as f64;
+        let scaled = |v: f64| (v * inv) as f32;
+        let [row1, row3, row8] = acc.rows;
+        Fitted {
+            all: acc
+                .all
+                .solve()
+                .map(|(a, rms, grad)| (scaled(a), scaled(rms), grad)),
+            row3_linear: (row3.used() >= 2)
+                .then(|| row3.linear())
+                .flatten()
+                .map(scaled),
+            row3_quadratic: row3.quadratic_intercept().map(scaled),
+            cross: acc.cross.intercept().map(scaled),
+            row1_linear: row1.linear().map(scaled),
+            row8_linear: (row8.used() >= 2)
+                .then(|| row8.linear())
+                .flatten()
+                .map(scaled),
+            row8_quadratic: row8.quadratic().map(|(a, rms)| (scaled(a), scaled(rms))),
+        }
+    }
+}
+
 /// The range-image features (all but 7) of a point at range `r` from its window's sums.
 pub(super) fn finish_grid_features(
     acc: &FitInputs,
@@ -1130,10 +1180,22 @@ pub(super) fn finish_grid_features(
     window: usize,
     f: &mut [f32],
 ) {
-    let inv = 1.0 / sigma as f64;
-    let [row1, row3, row8] = acc.rows;
+    finish_with_fits(&Fitted::of(acc, sigma), acc, r, sigma, window, f);
+}
+
+/// The range-image features (all but 7) of a point at range `r` from its fits and the
+/// counts of its window's sums (`acc`: its `used`, `rejected`, `near_sum`, `left` and
+/// `right`; the fits' sums are not read).
+#[inline]
+pub(super) fn finish_with_fits(
+    fit: &Fitted,
+    acc: &FitInputs,
+    r: f32,
+    sigma: f32,
+    window: usize,
+    f: &mut [f32],
+) {
     let window = window.max(1) as f32;
-    let scaled = |v: f64| clip((v * inv) as f32);
     f[5] = acc.used / window;
     f[6] = acc.rejected / window;
     f[8] = r.max(1e-6).ln() / 4.0;
@@ -1141,36 +1203,32 @@ pub(super) fn finish_grid_features(
     if acc.used > 0.0 {
         f[10] = clip(acc.near_sum / acc.used / sigma);
     }
-    if let Some((a, rms, grad)) = acc.all.solve() {
-        f[0] = scaled(a);
-        f[3] = scaled(rms);
+    if let Some((a, rms, grad)) = fit.all {
+        f[0] = clip(a);
+        f[3] = clip(rms);
         // ln(1 + tan incidence), in f64 (glibc's f32 log1p costs several times its log).
         f[4] = clip((1.0 + grad).ln() as f32);
     }
-    if row3.used() >= 2
-        && let Some(a) = row3.linear()
-    {
-        f[1] = scaled(a);
+    if let Some(a) = fit.row3_linear {
+        f[1] = clip(a);
         f[12] = 1.0;
     }
-    if let Some(a) = row3.quadratic_intercept() {
-        f[11] = scaled(a);
+    if let Some(a) = fit.row3_quadratic {
+        f[11] = clip(a);
     }
-    if let Some(a) = acc.cross.intercept() {
-        f[2] = scaled(a);
+    if let Some(a) = fit.cross {
+        f[2] = clip(a);
         f[13] = 1.0;
     }
-    if let Some(a) = row1.linear() {
-        f[14] = scaled(a);
+    if let Some(a) = fit.row1_linear {
+        f[14] = clip(a);
     }
-    if row8.used() >= 2
-        && let Some(a) = row8.linear()
-    {
-        f[15] = scaled(a);
+    if let Some(a) = fit.row8_linear {
+        f[15] = clip(a);
     }
-    if let Some((a, rms)) = row8.quadratic() {
-        f[16] = scaled(a);
-        f[17] = scaled(rms);
+    if let Some((a, rms)) = fit.row8_quadratic {
+        f[16] = clip(a);
+        f[17] = clip(rms);
     }
     let side = |y: f32| if y.is_nan() { 0.0 } else { clip(y / sigma) };
     f[18] = side(acc.left);

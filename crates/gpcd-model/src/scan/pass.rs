@@ -13,9 +13,9 @@
 //! features.
 
 use super::features::{
-    Beams, FitInputs, ImageView, N_FEATURES, NeighbourhoodConfig, Neighbourhoods, NoiseProfile,
-    PlaneSums, RowSums, finish_grid_features, grid_features, knn_features, neighbour_buf, row_bias,
-    sensor_offsets, transverse_axes,
+    Beams, FitInputs, Fitted, ImageView, N_FEATURES, NeighbourhoodConfig, Neighbourhoods,
+    NoiseProfile, PlaneSums, RowSums, finish_with_fits, grid_features, knn_features, neighbour_buf,
+    row_bias, sensor_offsets, transverse_axes,
 };
 use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
@@ -475,6 +475,11 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
         to_array(sums.near),
     );
     let (left, right) = (to_array(sums.left), to_array(sums.right));
+    // The fits of all 8 lanes, 4 at a time in f64 registers.
+    let mut fits = [Fitted::default(); N];
+    let sigma_v = ld(&sigma);
+    fits[..4].copy_from_slice(&fits4::<0>(&rows, &all, &sums.cross, sigma_v));
+    fits[4..].copy_from_slice(&fits4::<1>(&rows, &all, &sums.cross, sigma_v));
     for k in 0..N {
         if point[k] == u32::MAX {
             continue;
@@ -501,7 +506,7 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
         };
         let i = point[k] as usize;
         let mut f = [0f32; N_FEATURES];
-        finish_grid_features(&inputs, ri[k], sigma[k], ctx.window, &mut f);
+        finish_with_fits(&fits[k], &inputs, ri[k], sigma[k], ctx.window, &mut f);
         // SAFETY: point `i` owns cell (row, c0 + k), which only this block visits, so no
         // other thread writes row `i`; `i < n` since cells hold point indices.
         unsafe {
@@ -510,10 +515,156 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
     }
 }
 
+/// Lanes `4·H..4·H + 4` of `v` in f64.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+fn half<const H: i32>(v: __m256) -> __m256d {
+    _mm256_cvtps_pd(_mm256_extractf128_ps::<H>(v))
+}
+
+/// The 4 lanes of `v`.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+fn lanes(v: __m256d) -> [f64; 4] {
+    let mut out = [0f64; 4];
+    // SAFETY: `out` holds 4 values.
+    unsafe { _mm256_storeu_pd(out.as_mut_ptr(), v) };
+    out
+}
+
+/// `v.max(0.0)` lane by lane, as the one-point fits take it (scalar `f64::max`, so the
+/// same result for NaN and signed zeros).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx2")]
+fn max0(v: __m256d) -> __m256d {
+    let l = lanes(v).map(|x| x.max(0.0));
+    // SAFETY: `l` holds 4 values.
+    unsafe { _mm256_loadu_pd(l.as_ptr()) }
+}
+
+/// The fits of lanes `4·H..4·H + 4` of a block ([`Fitted::of`]: the same f64 operations
+/// in the same order on each lane, no FMA, so the same bits), from the lanes' row sums
+/// (±1, ±3, ±`half_cols_row`; [`RowSums`]' order), plane sums of the whole window and of
+/// the other rows ([`PlaneSums`]' order) and range noise.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn fits4<const H: i32>(
+    rows: &[[__m256; 9]; 3],
+    all: &[__m256; 10],
+    cross: &[__m256; 10],
+    sigma: __m256,
+) -> [Fitted; 4] {
+    let one = _mm256_set1_pd(1.0);
+    let sign = _mm256_set1_pd(-0.0);
+    let (add, sub, mul, div) = (
+        |a, b| _mm256_add_pd(a, b),
+        |a, b| _mm256_sub_pd(a, b),
+        |a, b| _mm256_mul_pd(a, b),
+        |a, b| _mm256_div_pd(a, b),
+    );
+    let abs = |a| _mm256_andnot_pd(sign, a);
+    let gt = |a, b: f64| _mm256_cmp_pd::<_CMP_GT_OQ>(a, _mm256_set1_pd(b));
+    let ge = |a, b: f64| _mm256_cmp_pd::<_CMP_GE_OQ>(a, _mm256_set1_pd(b));
+    let inv = div(one, half::<H>(sigma));
+    // (v / σ) as f32, lane by lane.
+    let scaled = |v| {
+        let mut out = [0f32; 4];
+        // SAFETY: `out` holds 4 values.
+        unsafe { _mm_storeu_ps(out.as_mut_ptr(), _mm256_cvtpd_ps(mul(v, inv))) };
+        out
+    };
+    let mask = |m: __m256d| lanes(m).map(|v| v.to_bits() != 0);
+    // Plane fits (`PlaneSums::fit`): intercept, slopes, mean squared residual, and
+    // whether the fit exists.
+    let plane = |m: &[__m256; 10]| {
+        let m = m.map(|v| half::<H>(v));
+        let inv_n = div(one, m[0]);
+        let (mx, my, ms) = (mul(m[1], inv_n), mul(m[2], inv_n), mul(m[6], inv_n));
+        let cxx = sub(mul(m[3], inv_n), mul(mx, mx));
+        let cxy = sub(mul(m[4], inv_n), mul(mx, my));
+        let cyy = sub(mul(m[5], inv_n), mul(my, my));
+        let cxs = sub(mul(m[7], inv_n), mul(mx, ms));
+        let cys = sub(mul(m[8], inv_n), mul(my, ms));
+        let css = sub(mul(m[9], inv_n), mul(ms, ms));
+        let det = sub(mul(cxx, cyy), mul(cxy, cxy));
+        let ok = _mm256_and_pd(ge(m[0], 3.0), gt(abs(det), 1e-9));
+        let inv_det = div(one, det);
+        let b = mul(sub(mul(cxs, cyy), mul(cys, cxy)), inv_det);
+        let c = mul(sub(mul(cys, cxx), mul(cxs, cxy)), inv_det);
+        let a = sub(sub(ms, mul(b, mx)), mul(c, my));
+        let mse = sub(sub(css, mul(b, cxs)), mul(c, cys));
+        (mask(ok), a, b, c, mse)
+    };
+    // Linear row fits (`RowSums::linear`): the intercept of lanes with ≥ 1 sample.
+    let linear = |r: &[__m256d; 9]| {
+        let [s0, s1, s2, t0, t1] = [r[0], r[1], r[2], r[5], r[6]];
+        let det = sub(mul(s0, s2), mul(s1, s1));
+        let fit = div(sub(mul(t0, s2), mul(s1, t1)), det);
+        let v = _mm256_blendv_pd(div(t0, s0), fit, gt(abs(det), 1e-9));
+        _mm256_blendv_pd(v, t0, _mm256_cmp_pd::<_CMP_EQ_OQ>(s0, one))
+    };
+    // Quadratic row fits (`RowSums::quadratic`, `solve_hankel3`): the coefficients and
+    // whether they exist.
+    let quadratic = |r: &[__m256d; 9]| {
+        let [s0, s1, s2, s3, s4, t0, t1, t2] = [r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]];
+        let c00 = sub(mul(s2, s4), mul(s3, s3));
+        let c01 = sub(mul(s2, s3), mul(s1, s4));
+        let c02 = sub(mul(s1, s3), mul(s2, s2));
+        let c11 = sub(mul(s0, s4), mul(s2, s2));
+        let c12 = sub(mul(s1, s2), mul(s0, s3));
+        let c22 = sub(mul(s0, s2), mul(s1, s1));
+        let det = add(add(mul(s0, c00), mul(s1, c01)), mul(s2, c02));
+        let big = _mm256_max_pd(abs(s0), one);
+        let scale = mul(mul(big, big), big);
+        let ok = _mm256_and_pd(
+            ge(s0, 4.0),
+            _mm256_cmp_pd::<_CMP_GT_OQ>(abs(det), mul(_mm256_set1_pd(1e-9), scale)),
+        );
+        let inv = div(one, det);
+        let coef = |a, b, c| mul(add(add(mul(a, t0), mul(b, t1)), mul(c, t2)), inv);
+        let c = [coef(c00, c01, c02), coef(c01, c11, c12), coef(c02, c12, c22)];
+        (mask(ok), c)
+    };
+    let row = |b: &[__m256; 9]| b.map(|v| half::<H>(v));
+    let (row1, row3, row8) = (row(&rows[0]), row(&rows[1]), row(&rows[2]));
+    let (all_ok, a, b, c, mse) = plane(all);
+    let rms = _mm256_sqrt_pd(max0(mse));
+    let grad = lanes(_mm256_sqrt_pd(add(mul(b, b), mul(c, c))));
+    let (all_a, all_rms) = (scaled(a), scaled(rms));
+    let (cross_ok, cross_a, _, _, _) = plane(cross);
+    let cross_a = scaled(cross_a);
+    let used = |r: &[__m256d; 9], k: f64| mask(ge(r[0], k));
+    let (r1_ok, r3_ok, r8_ok) = (used(&row1, 1.0), used(&row3, 2.0), used(&row8, 2.0));
+    let (r1, r3, r8) = (
+        scaled(linear(&row1)),
+        scaled(linear(&row3)),
+        scaled(linear(&row8)),
+    );
+    let (q3_ok, q3) = quadratic(&row3);
+    let q3 = scaled(q3[0]);
+    let (q8_ok, q8) = quadratic(&row8);
+    let t = [row8[5], row8[6], row8[7]];
+    let rss = max0(sub(sub(sub(row8[8], mul(q8[0], t[0])), mul(q8[1], t[1])), mul(q8[2], t[2])));
+    let q8_rms = scaled(_mm256_sqrt_pd(div(rss, row8[0])));
+    let q8 = scaled(q8[0]);
+    std::array::from_fn(|k| Fitted {
+        all: all_ok[k].then_some((all_a[k], all_rms[k], grad[k])),
+        row3_linear: r3_ok[k].then_some(r3[k]),
+        row3_quadratic: q3_ok[k].then_some(q3[k]),
+        cross: cross_ok[k].then_some(cross_a[k]),
+        row1_linear: r1_ok[k].then_some(r1[k]),
+        row8_linear: r8_ok[k].then_some(r8[k]),
+        row8_quadratic: q8_ok[k].then_some((q8[k], q8_rms[k])),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::super::features::tests::{grid_features_reference, sweep};
-    use super::super::features::{WindowSums, beam_offset};
+    use super::super::features::{WindowSums, beam_offset, finish_grid_features};
     use super::*;
     use gpcd_core::geometry::GridPos;
 
