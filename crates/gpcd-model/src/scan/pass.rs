@@ -836,6 +836,87 @@ mod tests {
         }
     }
 
+    #[test]
+    fn the_four_lane_fits_equal_the_one_point_fits() {
+        if !FeaturePath::Avx2.available() {
+            eprintln!("skipping the avx2 fits: not on this CPU");
+            return;
+        }
+        let mut state = 5u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut compared, mut fitted) = (0, 0);
+        for trial in 0..400 {
+            let mut inputs = [FitInputs::default(); N];
+            let mut sigma = [0f32; N];
+            for (lane, acc) in inputs.iter_mut().enumerate() {
+                sigma[lane] = (0.005 + 0.05 * next()) as f32;
+                // 0–9 samples per fit (none, one, too few, enough); a fit's samples all at
+                // one column or on one line now and then (degenerate).
+                let count = |u: f64| (u * 10.0) as usize;
+                let degenerate = (trial + lane) % 5 == 0;
+                for b in 0..3 {
+                    for _ in 0..count(next()) {
+                        let x = if degenerate { 2.0 } else { (next() * 16.0 - 8.0).round() };
+                        acc.rows[b].add(x as f32, ((next() - 0.5) * 0.1) as f32);
+                    }
+                }
+                for plane in [&mut acc.all, &mut acc.cross] {
+                    for _ in 0..count(next()) {
+                        let x = (next() - 0.5) * 0.4;
+                        let y = if degenerate { 2.0 * x } else { (next() - 0.5) * 0.4 };
+                        let s = 0.3 * x - 0.2 * y + (next() - 0.5) * 0.05;
+                        plane.add(x as f32, y as f32, s as f32);
+                    }
+                }
+            }
+            let v = |f: &dyn Fn(usize) -> f32| {
+                let a: [f32; N] = std::array::from_fn(f);
+                // SAFETY: AVX2 is available (checked above).
+                unsafe { ld(&a) }
+            };
+            let rows: [[__m256; 9]; 3] = std::array::from_fn(|b| {
+                std::array::from_fn(|e| {
+                    v(&|k| {
+                        let r = &inputs[k].rows[b];
+                        [r.s[0], r.s[1], r.s[2], r.s[3], r.s[4], r.t[0], r.t[1], r.t[2], r.yy][e]
+                    })
+                })
+            });
+            let plane = |p: &dyn Fn(usize) -> PlaneSums| -> [__m256; 10] {
+                std::array::from_fn(|e| {
+                    v(&|k| {
+                        let q = p(k);
+                        [q.m[0], q.m[1], q.m[2], q.m[3], q.m[4], q.m[5], q.t[0], q.t[1], q.t[2], q.ss][e]
+                    })
+                })
+            };
+            let all = plane(&|k| inputs[k].all);
+            let cross = plane(&|k| inputs[k].cross);
+            let sv = v(&|k| sigma[k]);
+            // SAFETY: AVX2 is available (checked above).
+            let got = unsafe {
+                let (lo, hi) = (
+                    fits4::<0>(&rows, &all, &cross, sv),
+                    fits4::<1>(&rows, &all, &cross, sv),
+                );
+                [lo, hi].concat()
+            };
+            for k in 0..N {
+                let want = Fitted::of(&inputs[k], sigma[k]);
+                // Debug output tells every value apart (signed zeros too).
+                assert_eq!(format!("{:?}", got[k]), format!("{want:?}"), "trial {trial} lane {k}");
+                compared += 1;
+                fitted += want.all.is_some() as usize + want.row8_quadratic.is_some() as usize;
+            }
+        }
+        assert!(fitted > compared / 2, "{fitted} fits in {compared} lanes");
+    }
+
     /// Timing aid, not a check: `cargo test --release -p gpcd-model --lib
     /// feature_pass_timing -- --ignored --nocapture`.
     #[test]
