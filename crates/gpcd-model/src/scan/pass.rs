@@ -650,15 +650,19 @@ fn fits4<const H: i32>(
     let rss = max0(sub(sub(sub(row8[8], mul(q8[0], t[0])), mul(q8[1], t[1])), mul(q8[2], t[2])));
     let q8_rms = scaled(_mm256_sqrt_pd(div(rss, row8[0])));
     let q8 = scaled(q8[0]);
-    std::array::from_fn(|k| Fitted {
-        all: all_ok[k].then_some((all_a[k], all_rms[k], grad[k])),
-        row3_linear: r3_ok[k].then_some(r3[k]),
-        row3_quadratic: q3_ok[k].then_some(q3[k]),
-        cross: cross_ok[k].then_some(cross_a[k]),
-        row1_linear: r1_ok[k].then_some(r1[k]),
-        row8_linear: r8_ok[k].then_some(r8[k]),
-        row8_quadratic: q8_ok[k].then_some((q8[k], q8_rms[k])),
-    })
+    let mut out = [Fitted::default(); 4];
+    for (k, o) in out.iter_mut().enumerate() {
+        *o = Fitted {
+            all: all_ok[k].then_some((all_a[k], all_rms[k], grad[k])),
+            row3_linear: r3_ok[k].then_some(r3[k]),
+            row3_quadratic: q3_ok[k].then_some(q3[k]),
+            cross: cross_ok[k].then_some(cross_a[k]),
+            row1_linear: r1_ok[k].then_some(r1[k]),
+            row8_linear: r8_ok[k].then_some(r8[k]),
+            row8_quadratic: q8_ok[k].then_some((q8[k], q8_rms[k])),
+        };
+    }
+    out
 }
 
 #[cfg(test)]
