@@ -329,9 +329,10 @@ impl Neighbourhoods {
 impl Neighbourhoods {
     /// These neighbourhoods with the points where `drop[i]` is true taken out: they own no
     /// cell, are no one's neighbour and have no row (their own features are then those of a
-    /// point without neighbours). k-NN neighbourhoods come back unchanged.
-    pub fn without(&self, drop: &[bool]) -> Neighbourhoods {
-        let mut out = self.clone();
+    /// point without neighbours). k-NN neighbourhoods come back unchanged. Takes `self`
+    /// (no copy of the image: a depth camera's is several MB).
+    pub fn without(self, drop: &[bool]) -> Neighbourhoods {
+        let mut out = self;
         if let Inner::Image {
             pos, cells, cols, ..
         } = &mut out.inner
