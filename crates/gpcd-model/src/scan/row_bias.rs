@@ -32,8 +32,8 @@
 //! trees, give systematic residuals).
 
 use super::features::{
-    Beams, MAX_NEIGHBOURS, NeighbourhoodConfig, Neighbourhoods, NoiseProfile, beam_coords, sampled,
-    transverse_axes,
+    Beams, ImageView, MAX_NEIGHBOURS, NeighbourhoodConfig, Neighbourhoods, NoiseProfile,
+    beam_coords, sampled, transverse_axes,
 };
 use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
@@ -188,6 +188,82 @@ fn row_sample(nb: &Neighbourhoods, n_points: usize, per_row: usize) -> (usize, V
     (n_rows, picked)
 }
 
+/// One sampled point's fit: its range `r` (metres), row, range noise `sigma` and gates
+/// (`tight`: the plane's inliers; `loose`: the equation), beam frame and cell.
+struct FitPoint<'a> {
+    r: f32,
+    row: u32,
+    sigma: f32,
+    tight: f32,
+    loose: f32,
+    u: [f32; 3],
+    axes: ([f32; 3], [f32; 3]),
+    view: ImageView<'a>,
+    /// The Δrows the fit reaches (0 among them, not a neighbour row).
+    rows: std::ops::RangeInclusive<i32>,
+    /// ±columns in the other rows, the point's row and column, the image's columns.
+    hc: i32,
+    row0: i32,
+    col0: i32,
+    cols: i32,
+}
+
+impl<'a> FitPoint<'a> {
+    /// Point `i`'s fit; `None` on k-NN neighbourhoods or without a row.
+    fn new(
+        beams: &Beams,
+        nb: &'a Neighbourhoods,
+        noise: &NoiseProfile,
+        cfg: &NeighbourhoodConfig,
+        i: usize,
+    ) -> Option<FitPoint<'a>> {
+        let r = beams.ranges[i];
+        let row = *nb.rows.get(i)?;
+        let sigma = noise.at(r).max(f32::MIN_POSITIVE);
+        let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
+        let view = nb.image()?;
+        let p = view.pos[i];
+        let hr = FIT_HALF_ROWS.min(MAX_HALF_ROWS) as i32;
+        let (row0, col0) = (p.row as i32, p.col as i32);
+        Some(FitPoint {
+            r,
+            row,
+            sigma,
+            tight,
+            loose: tight.max(cfg.bias_cross_fraction * r),
+            u: beams.dirs[i],
+            axes: transverse_axes(beams.dirs[i]),
+            rows: (-hr).max(-row0)..=hr.min(view.n_rows as i32 - 1 - row0),
+            hc: view.hc.max(1),
+            cols: view.cols as i32,
+            view,
+            row0,
+            col0,
+        })
+    }
+
+    /// Neighbour `j` (`dr` rows away) in this point's beam frame, when its range is within
+    /// half to twice the point's (the ground's rings, not the sky behind a pole).
+    #[inline(always)]
+    fn cross_point(&self, beams: &Beams, j: u32, dr: i32) -> Option<CrossPoint> {
+        let rj = beams.ranges[j as usize];
+        if !(0.5 * self.r..=2.0 * self.r).contains(&rj) {
+            return None;
+        }
+        let (x, y, s) = beam_coords(self.u, self.axes, beams.dirs[j as usize], rj, self.r);
+        Some((x, y, s, dr as i8, rj))
+    }
+}
+
+/// How far (metres) an other-row neighbour's range may lie from its row's median range `rm`.
+#[inline]
+fn row_gate(noise: &NoiseProfile, cfg: &NeighbourhoodConfig, rm: f32) -> f32 {
+    let sm = noise.at(rm);
+    (cfg.edge_sigmas * sm)
+        .max(cfg.edge_fraction * rm)
+        .max(cfg.bias_cross_fraction * rm)
+}
+
 /// The equation of sampled point `i` (see the module docs), or `None` when its other-row
 /// neighbours give no plane with rows both above and below, or the point lies off it by more
 /// than `bias_cross_fraction` of its range. `pts`: scratch, reused between calls.
@@ -199,33 +275,24 @@ fn cross_equation(
     i: usize,
     pts: &mut Vec<CrossPoint>,
 ) -> Option<Equation> {
-    let r = beams.ranges[i];
-    let row = *nb.rows.get(i)?;
-    let sigma = noise.at(r).max(f32::MIN_POSITIVE);
-    let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-    let loose = tight.max(cfg.bias_cross_fraction * r);
-    let u = beams.dirs[i];
-    let axes = transverse_axes(u);
     pts.clear();
-    let view = nb.image()?;
-    let p = view.pos[i];
-    let hr = FIT_HALF_ROWS.min(MAX_HALF_ROWS) as i32;
-    let hc = view.hc.max(1);
-    let (row0, col0, cols) = (p.row as i32, p.col as i32, view.cols as i32);
+    let fp = FitPoint::new(beams, nb, noise, cfg, i)?;
+    let (hc, col0, cols) = (fp.hc, fp.col0, fp.cols);
     // Each other row's neighbours, left to right, and then at once the row's consistency
     // gate: the points of one row are one run of `pts` (rows in ascending Δrow).
-    let (lo, hi) = if view.wrap {
+    let (lo, hi) = if fp.view.wrap {
         (-hc, hc)
     } else {
         ((-hc).max(-col0), hc.min(cols - 1 - col0))
     };
     // `gathered`: every neighbour taken, before the gates (at most MAX_NEIGHBOURS).
     let (mut kept, mut gathered) = (0, 0);
-    for dr in (-hr).max(-row0)..=hr.min(view.n_rows as i32 - 1 - row0) {
+    for dr in fp.rows.clone() {
         if dr == 0 {
             continue;
         }
-        let cells = &view.cells[(row0 + dr) as usize * view.cols..][..view.cols];
+        let width = fp.view.cols;
+        let cells = &fp.view.cells[(fp.row0 + dr) as usize * width..][..width];
         let start = pts.len();
         for dc in lo..=hi {
             let mut c = col0 + dc;
@@ -236,24 +303,15 @@ fn cross_equation(
             if j == EMPTY || gathered == MAX_NEIGHBOURS {
                 continue;
             }
-            let rj = beams.ranges[j as usize];
-            // Half to twice the point's range: the ground's rings, not the sky behind a pole.
-            if !(0.5 * r..=2.0 * r).contains(&rj) {
-                continue;
+            if let Some(p) = fp.cross_point(beams, j, dr) {
+                pts.push(p);
+                gathered += 1;
             }
-            let (x, y, s) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
-            pts.push((x, y, s, dr as i8, rj));
-            gathered += 1;
         }
-        kept = keep_consistent_run(pts, kept, start, |rm| {
-            let sm = noise.at(rm);
-            (cfg.edge_sigmas * sm)
-                .max(cfg.edge_fraction * rm)
-                .max(cfg.bias_cross_fraction * rm)
-        });
+        kept = keep_consistent_run(pts, kept, start, |rm| row_gate(noise, cfg, rm));
     }
     pts.truncate(kept);
-    equation_of(pts, r, row, sigma, tight, loose)
+    equation_of(pts, &fp)
 }
 
 /// Of the run `pts[start..]` (one other row's neighbours), keeps those within `gate(median
@@ -345,18 +403,12 @@ fn sort7(k: &mut [i32; 7]) {
     }
 }
 
-/// The equation of a point at range `r` in `row` with noise `sigma` from its other-row
-/// neighbours `pts` (row-consistent, in Δrow order): the two plane fits (the second over
-/// the points within `tight` of the first), the rows on both sides, the fit's RMS and the
-/// `loose` gate on the intercept (see [`cross_equation`]). Leaves the inliers in `pts`.
-fn equation_of(
-    pts: &mut Vec<CrossPoint>,
-    r: f32,
-    row: u32,
-    sigma: f32,
-    tight: f32,
-    loose: f32,
-) -> Option<Equation> {
+/// The equation of point `fp` from its other-row neighbours `pts` (row-consistent, in Δrow
+/// order): the two plane fits (the second over the points within `tight` of the first),
+/// the rows on both sides, the fit's RMS and the `loose` gate on the intercept (see
+/// [`cross_equation`]). Leaves the inliers in `pts`.
+fn equation_of(pts: &mut Vec<CrossPoint>, fp: &FitPoint<'_>) -> Option<Equation> {
+    let (r, row, sigma, tight, loose) = (fp.r, fp.row, fp.sigma, fp.tight, fp.loose);
     // A least-squares plane, then again over the points within `tight` of it.
     let first = PlaneFit::of(pts.iter().map(|p| (p.0, p.1, p.2)))?;
     pts.retain(|p| first.residual(p.0, p.1, p.2).abs() <= tight as f64);
@@ -806,49 +858,24 @@ mod tests {
         i: usize,
         pts: &mut Vec<CrossPoint>,
     ) -> Option<Equation> {
-        let r = beams.ranges[i];
-        let row = *nb.rows.get(i)?;
-        let sigma = noise.at(r).max(f32::MIN_POSITIVE);
-        let tight = (cfg.edge_sigmas * sigma).max(cfg.edge_fraction * r);
-        let loose = tight.max(cfg.bias_cross_fraction * r);
-        let u = beams.dirs[i];
-        let axes = transverse_axes(u);
         pts.clear();
-        let view = nb.image()?;
-        let p = view.pos[i];
-        let hr = FIT_HALF_ROWS.min(MAX_HALF_ROWS) as i32;
-        let hc = view.hc.max(1);
-        let (row0, col0, cols) = (p.row as i32, p.col as i32, view.cols as i32);
-        for dr in (-hr).max(-row0)..=hr.min(view.n_rows as i32 - 1 - row0) {
-            if dr == 0 {
-                continue;
-            }
-            let base = (row0 + dr) as usize * view.cols;
-            for dc in -hc..=hc {
-                let mut c = col0 + dc;
-                if view.wrap {
-                    c = c.rem_euclid(cols);
-                } else if c < 0 || c >= cols {
+        let fp = FitPoint::new(beams, nb, noise, cfg, i)?;
+        for dr in fp.rows.clone().filter(|&dr| dr != 0) {
+            let base = (fp.row0 + dr) as usize * fp.view.cols;
+            for dc in -fp.hc..=fp.hc {
+                let mut c = fp.col0 + dc;
+                if fp.view.wrap {
+                    c = c.rem_euclid(fp.cols);
+                } else if c < 0 || c >= fp.cols {
                     continue;
                 }
-                let j = view.cells[base + c as usize];
+                let j = fp.view.cells[base + c as usize];
                 if j == EMPTY || pts.len() == MAX_NEIGHBOURS {
                     continue;
                 }
-                let rj = beams.ranges[j as usize];
-                if !(0.5 * r..=2.0 * r).contains(&rj) {
-                    continue;
-                }
-                let (x, y, s) = beam_coords(u, axes, beams.dirs[j as usize], rj, r);
-                pts.push((x, y, s, dr as i8, rj));
+                pts.extend(fp.cross_point(beams, j, dr));
             }
         }
-        let gate = |rm: f32| {
-            let sm = noise.at(rm);
-            (cfg.edge_sigmas * sm)
-                .max(cfg.edge_fraction * rm)
-                .max(cfg.bias_cross_fraction * rm)
-        };
         let mut med = [f32::NAN; 2 * MAX_HALF_ROWS + 1];
         let mut buf = [0f32; MAX_NEIGHBOURS];
         for (k, m) in med.iter_mut().enumerate() {
@@ -864,9 +891,9 @@ mod tests {
         }
         pts.retain(|p| {
             let m = med[(p.3 as i32 + MAX_HALF_ROWS as i32) as usize];
-            (p.4 - m).abs() <= gate(m)
+            (p.4 - m).abs() <= row_gate(noise, cfg, m)
         });
-        equation_of(pts, r, row, sigma, tight, loose)
+        equation_of(pts, &fp)
     }
 
     /// A VLP-16-like sweep (16 rings from −15° to +15° in 2° steps, 0.2° azimuth steps) of a
