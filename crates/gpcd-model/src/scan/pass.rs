@@ -9,8 +9,9 @@
 //! contiguous values: no gathers and no per-neighbour branches. Each lane adds the same
 //! terms in the same order as the one-point-at-a-time pass (`features::grid_features`, the
 //! portable path), a masked-out neighbour adding exact zeros (no fused multiply-adds, no
-//! reassociation), and both finish with the same fits, so the two give bit-identical
-//! features.
+//! reassociation); the block's fits then run 4 lanes at a time in f64 registers with the
+//! same operations in the same order as the one-point fits (`features::Fitted::of`), so the
+//! two give bit-identical features.
 
 use super::features::{
     Beams, FitInputs, Fitted, ImageView, N_FEATURES, NeighbourhoodConfig, Neighbourhoods,
@@ -25,8 +26,8 @@ use std::arch::x86_64::*;
 /// Which instantiation of the cell-order kernel runs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum FeaturePath {
-    /// 8 lanes in AVX2 registers (also what AVX-512 CPUs run: the pass is bound by its
-    /// per-point fits, not by the lane count).
+    /// 8 lanes in AVX2 registers, the fits 4 lanes of f64 at a time (also what AVX-512
+    /// CPUs run).
     Avx2,
     /// 8 lanes as arrays, lane by lane (any CPU).
     Portable,
@@ -625,7 +626,11 @@ fn fits4<const H: i32>(
         );
         let inv = div(one, det);
         let coef = |a, b, c| mul(add(add(mul(a, t0), mul(b, t1)), mul(c, t2)), inv);
-        let c = [coef(c00, c01, c02), coef(c01, c11, c12), coef(c02, c12, c22)];
+        let c = [
+            coef(c00, c01, c02),
+            coef(c01, c11, c12),
+            coef(c02, c12, c22),
+        ];
         (mask(ok), c)
     };
     let row = |b: &[__m256; 9]| b.map(|v| half::<H>(v));
@@ -647,7 +652,10 @@ fn fits4<const H: i32>(
     let q3 = scaled(q3[0]);
     let (q8_ok, q8) = quadratic(&row8);
     let t = [row8[5], row8[6], row8[7]];
-    let rss = max0(sub(sub(sub(row8[8], mul(q8[0], t[0])), mul(q8[1], t[1])), mul(q8[2], t[2])));
+    let rss = max0(sub(
+        sub(sub(row8[8], mul(q8[0], t[0])), mul(q8[1], t[1])),
+        mul(q8[2], t[2]),
+    ));
     let q8_rms = scaled(_mm256_sqrt_pd(div(rss, row8[0])));
     let q8 = scaled(q8[0]);
     let mut out = [Fitted::default(); 4];
@@ -865,14 +873,22 @@ mod tests {
                 let degenerate = (trial + lane) % 5 == 0;
                 for b in 0..3 {
                     for _ in 0..count(next()) {
-                        let x = if degenerate { 2.0 } else { (next() * 16.0 - 8.0).round() };
+                        let x = if degenerate {
+                            2.0
+                        } else {
+                            (next() * 16.0 - 8.0).round()
+                        };
                         acc.rows[b].add(x as f32, ((next() - 0.5) * 0.1) as f32);
                     }
                 }
                 for plane in [&mut acc.all, &mut acc.cross] {
                     for _ in 0..count(next()) {
                         let x = (next() - 0.5) * 0.4;
-                        let y = if degenerate { 2.0 * x } else { (next() - 0.5) * 0.4 };
+                        let y = if degenerate {
+                            2.0 * x
+                        } else {
+                            (next() - 0.5) * 0.4
+                        };
                         let s = 0.3 * x - 0.2 * y + (next() - 0.5) * 0.05;
                         plane.add(x as f32, y as f32, s as f32);
                     }
@@ -887,7 +903,9 @@ mod tests {
                 std::array::from_fn(|e| {
                     v(&|k| {
                         let r = &inputs[k].rows[b];
-                        [r.s[0], r.s[1], r.s[2], r.s[3], r.s[4], r.t[0], r.t[1], r.t[2], r.yy][e]
+                        [
+                            r.s[0], r.s[1], r.s[2], r.s[3], r.s[4], r.t[0], r.t[1], r.t[2], r.yy,
+                        ][e]
                     })
                 })
             });
@@ -895,7 +913,10 @@ mod tests {
                 std::array::from_fn(|e| {
                     v(&|k| {
                         let q = p(k);
-                        [q.m[0], q.m[1], q.m[2], q.m[3], q.m[4], q.m[5], q.t[0], q.t[1], q.t[2], q.ss][e]
+                        [
+                            q.m[0], q.m[1], q.m[2], q.m[3], q.m[4], q.m[5], q.t[0], q.t[1], q.t[2],
+                            q.ss,
+                        ][e]
                     })
                 })
             };
@@ -913,7 +934,11 @@ mod tests {
             for k in 0..N {
                 let want = Fitted::of(&inputs[k], sigma[k]);
                 // Debug output tells every value apart (signed zeros too).
-                assert_eq!(format!("{:?}", got[k]), format!("{want:?}"), "trial {trial} lane {k}");
+                assert_eq!(
+                    format!("{:?}", got[k]),
+                    format!("{want:?}"),
+                    "trial {trial} lane {k}"
+                );
                 compared += 1;
                 fitted += want.all.is_some() as usize + want.row8_quadratic.is_some() as usize;
             }

@@ -1164,7 +1164,8 @@ mod tests {
             let s1 = calibrate_row_bias(&mut b1, &nb, &noise, &cfg, 2, 0.3);
             let s2 = calibrate_with(&mut b2, &nb, &noise, &cfg, 2, 0.3, cross_equation_reference);
             assert!(s1.iter().any(|&v| v != 0.0), "{s1:?}");
-            let same = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
+            let same =
+                |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| p.to_bits() == q.to_bits());
             assert!(same(&s1, &s2), "{s1:?} vs {s2:?}");
             assert!(same(&b1.ranges, &b2.ranges));
         }
