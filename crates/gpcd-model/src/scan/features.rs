@@ -329,9 +329,10 @@ impl Neighbourhoods {
 impl Neighbourhoods {
     /// These neighbourhoods with the points where `drop[i]` is true taken out: they own no
     /// cell, are no one's neighbour and have no row (their own features are then those of a
-    /// point without neighbours). k-NN neighbourhoods come back unchanged.
-    pub fn without(&self, drop: &[bool]) -> Neighbourhoods {
-        let mut out = self.clone();
+    /// point without neighbours). k-NN neighbourhoods come back unchanged. Takes `self`
+    /// (no copy of the image: a depth camera's is several MB).
+    pub fn without(self, drop: &[bool]) -> Neighbourhoods {
+        let mut out = self;
         if let Inner::Image {
             pos, cells, cols, ..
         } = &mut out.inner
@@ -702,6 +703,16 @@ impl RowSums {
         }
     }
 
+    /// Intercept of the quadratic fit (≥ 4 samples): [`RowSums::quadratic`]'s, without
+    /// its RMS.
+    #[inline]
+    fn quadratic_intercept(&self) -> Option<f64> {
+        if self.used() < 4 {
+            return None;
+        }
+        solve_hankel3(self.s.map(f64::from), self.t.map(f64::from)).map(|c| c[0])
+    }
+
     /// Intercept and RMS residual of the quadratic fit (≥ 4 samples).
     fn quadratic(&self) -> Option<(f64, f64)> {
         if self.used() < 4 {
@@ -813,6 +824,12 @@ impl PlaneSums {
     #[cfg(test)]
     pub(super) fn coefficients(&self) -> Option<[f64; 3]> {
         self.fit().map(|f| f.0)
+    }
+
+    /// The intercept `a` with ≥ 3 samples ([`PlaneSums::solve`]'s, without the rest).
+    #[inline]
+    pub(super) fn intercept(&self) -> Option<f64> {
+        self.fit().map(|f| f.0[0])
     }
 
     /// (intercept, RMS residual, |gradient|) with ≥ 3 samples.
@@ -1106,6 +1123,56 @@ pub(super) fn grid_features(
     finish_grid_features(&acc.fit_inputs(), r, sigma, nb.window, f);
 }
 
+/// A point's fits, each fitted value `v` as `(v / σ)` rounded to f32 (before clipping),
+/// `None` where the fit does not exist: what [`finish_with_fits`] turns into features 0–4,
+/// 11–17. [`Fitted::of`] fits one point; the cell-order pass fits 4 lanes at once with the
+/// same operations in the same order ([`super::pass`]), so the same bits.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub(super) struct Fitted {
+    /// The plane of the whole window: intercept and RMS residual (/ σ), |gradient|.
+    pub all: Option<(f32, f32, f64)>,
+    /// Linear row fit over ±3 columns (with ≥ 2 samples).
+    pub row3_linear: Option<f32>,
+    /// Quadratic row fit over ±3 columns: intercept.
+    pub row3_quadratic: Option<f32>,
+    /// The plane of the other rows: intercept.
+    pub cross: Option<f32>,
+    /// Linear row fit over ±1 columns.
+    pub row1_linear: Option<f32>,
+    /// Linear row fit over ±`half_cols_row` (with ≥ 2 samples).
+    pub row8_linear: Option<f32>,
+    /// Quadratic row fit over ±`half_cols_row`: intercept and RMS residual.
+    pub row8_quadratic: Option<(f32, f32)>,
+}
+
+impl Fitted {
+    /// The fits of one point's sums, `sigma` its range noise.
+    #[inline]
+    pub(super) fn of(acc: &FitInputs, sigma: f32) -> Fitted {
+        let inv = 1.0 / sigma as f64;
+        let scaled = |v: f64| (v * inv) as f32;
+        let [row1, row3, row8] = acc.rows;
+        Fitted {
+            all: acc
+                .all
+                .solve()
+                .map(|(a, rms, grad)| (scaled(a), scaled(rms), grad)),
+            row3_linear: (row3.used() >= 2)
+                .then(|| row3.linear())
+                .flatten()
+                .map(scaled),
+            row3_quadratic: row3.quadratic_intercept().map(scaled),
+            cross: acc.cross.intercept().map(scaled),
+            row1_linear: row1.linear().map(scaled),
+            row8_linear: (row8.used() >= 2)
+                .then(|| row8.linear())
+                .flatten()
+                .map(scaled),
+            row8_quadratic: row8.quadratic().map(|(a, rms)| (scaled(a), scaled(rms))),
+        }
+    }
+}
+
 /// The range-image features (all but 7) of a point at range `r` from its window's sums.
 pub(super) fn finish_grid_features(
     acc: &FitInputs,
@@ -1114,10 +1181,22 @@ pub(super) fn finish_grid_features(
     window: usize,
     f: &mut [f32],
 ) {
-    let inv = 1.0 / sigma as f64;
-    let [row1, row3, row8] = acc.rows;
+    finish_with_fits(&Fitted::of(acc, sigma), acc, r, sigma, window, f);
+}
+
+/// The range-image features (all but 7) of a point at range `r` from its fits and the
+/// counts of its window's sums (`acc`: its `used`, `rejected`, `near_sum`, `left` and
+/// `right`; the fits' sums are not read).
+#[inline]
+pub(super) fn finish_with_fits(
+    fit: &Fitted,
+    acc: &FitInputs,
+    r: f32,
+    sigma: f32,
+    window: usize,
+    f: &mut [f32],
+) {
     let window = window.max(1) as f32;
-    let scaled = |v: f64| clip((v * inv) as f32);
     f[5] = acc.used / window;
     f[6] = acc.rejected / window;
     f[8] = r.max(1e-6).ln() / 4.0;
@@ -1125,36 +1204,32 @@ pub(super) fn finish_grid_features(
     if acc.used > 0.0 {
         f[10] = clip(acc.near_sum / acc.used / sigma);
     }
-    if let Some((a, rms, grad)) = acc.all.solve() {
-        f[0] = scaled(a);
-        f[3] = scaled(rms);
+    if let Some((a, rms, grad)) = fit.all {
+        f[0] = clip(a);
+        f[3] = clip(rms);
         // ln(1 + tan incidence), in f64 (glibc's f32 log1p costs several times its log).
         f[4] = clip((1.0 + grad).ln() as f32);
     }
-    if row3.used() >= 2
-        && let Some(a) = row3.linear()
-    {
-        f[1] = scaled(a);
+    if let Some(a) = fit.row3_linear {
+        f[1] = clip(a);
         f[12] = 1.0;
     }
-    if let Some((a, _)) = row3.quadratic() {
-        f[11] = scaled(a);
+    if let Some(a) = fit.row3_quadratic {
+        f[11] = clip(a);
     }
-    if let Some((a, _, _)) = acc.cross.solve() {
-        f[2] = scaled(a);
+    if let Some(a) = fit.cross {
+        f[2] = clip(a);
         f[13] = 1.0;
     }
-    if let Some(a) = row1.linear() {
-        f[14] = scaled(a);
+    if let Some(a) = fit.row1_linear {
+        f[14] = clip(a);
     }
-    if row8.used() >= 2
-        && let Some(a) = row8.linear()
-    {
-        f[15] = scaled(a);
+    if let Some(a) = fit.row8_linear {
+        f[15] = clip(a);
     }
-    if let Some((a, rms)) = row8.quadratic() {
-        f[16] = scaled(a);
-        f[17] = scaled(rms);
+    if let Some((a, rms)) = fit.row8_quadratic {
+        f[16] = clip(a);
+        f[17] = clip(rms);
     }
     let side = |y: f32| if y.is_nan() { 0.0 } else { clip(y / sigma) };
     f[18] = side(acc.left);
@@ -1215,15 +1290,29 @@ pub(super) fn row_bias(f: &mut [f32], rows: &[u32]) {
         .map(|&r| r as usize + 1)
         .max()
         .unwrap_or(0);
-    let mut by_row: Vec<Vec<f32>> = vec![Vec::new(); n_rows];
+    // Feature 2 of each row's points with a cross fit, rows one after the other in one
+    // buffer (`start[row]..start[row + 1]`); a median does not depend on the order.
+    let has = |i: usize, row: u32| row != u32::MAX && f[i * N_FEATURES + 13] > 0.0;
+    let mut start = vec![0usize; n_rows + 1];
     for (i, &row) in rows.iter().enumerate() {
-        if row != u32::MAX && f[i * N_FEATURES + 13] > 0.0 {
-            by_row[row as usize].push(f[i * N_FEATURES + 2]);
+        if has(i, row) {
+            start[row as usize + 1] += 1;
         }
     }
-    let med: Vec<f32> = by_row
-        .into_iter()
-        .map(|mut v| {
+    for k in 0..n_rows {
+        start[k + 1] += start[k];
+    }
+    let mut vals = vec![0f32; start[n_rows]];
+    let mut fill = start.clone();
+    for (i, &row) in rows.iter().enumerate() {
+        if has(i, row) {
+            vals[fill[row as usize]] = f[i * N_FEATURES + 2];
+            fill[row as usize] += 1;
+        }
+    }
+    let med: Vec<f32> = (0..n_rows)
+        .map(|k| {
+            let v = &mut vals[start[k]..start[k + 1]];
             if v.is_empty() {
                 return 0.0;
             }
