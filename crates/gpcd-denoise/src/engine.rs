@@ -184,65 +184,115 @@ fn bounds(points: &[Point3], idx: &[u32]) -> (Point3, Point3) {
     (lo, hi)
 }
 
-fn build_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<SplitNode> {
-    let mut nodes = Vec::new();
-    let (lo, hi) = bounds(points, order);
-    nodes.push(SplitNode {
+/// A subtree of the split, built recursively (both halves in parallel) before it is
+/// numbered into [`SplitNode`]s.
+struct SubTree {
+    lo: Point3,
+    hi: Point3,
+    start: usize,
+    end: usize,
+    children: Option<Box<(SubTree, SubTree)>>,
+}
+
+/// Below this many points a subtree is split on the calling thread only (rayon's join costs
+/// more than the work).
+const PARALLEL_SPLIT_MIN: usize = 1 << 16;
+
+/// Splits `order` (the points of the subtree starting at `start`, box `[lo, hi]`) by
+/// recursive median cuts, largest extent first, until at most `max_owned` remain.
+fn split_subtree(
+    points: &[Point3],
+    order: &mut [u32],
+    start: usize,
+    (lo, hi): (Point3, Point3),
+    max_owned: usize,
+) -> SubTree {
+    let len = order.len();
+    let mut node = SubTree {
         lo,
         hi,
-        start: 0,
-        end: order.len(),
+        start,
+        end: start + len,
         children: None,
+    };
+    if len <= max_owned {
+        return node;
+    }
+    let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let axis = (0..3)
+        .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
+        .unwrap_or(0);
+    let mid = len / 2;
+    order.select_nth_unstable_by(mid, |&a, &b| {
+        points[a as usize][axis].total_cmp(&points[b as usize][axis])
     });
-    let mut stack = vec![0usize];
-    while let Some(ni) = stack.pop() {
-        let (start, end, lo, hi) = {
-            let n = &nodes[ni];
-            (n.start, n.end, n.lo, n.hi)
-        };
-        if end - start <= max_owned {
+    let (left, right) = order.split_at_mut(mid);
+    let children = if len >= PARALLEL_SPLIT_MIN {
+        rayon::join(
+            || {
+                let b = bounds(points, left);
+                split_subtree(points, left, start, b, max_owned)
+            },
+            || {
+                let b = bounds(points, right);
+                split_subtree(points, right, start + mid, b, max_owned)
+            },
+        )
+    } else {
+        let (bl, br) = (bounds(points, left), bounds(points, right));
+        (
+            split_subtree(points, left, start, bl, max_owned),
+            split_subtree(points, right, start + mid, br, max_owned),
+        )
+    };
+    node.children = Some(Box::new(children));
+    node
+}
+
+/// The split tree of the finite points `order`: median cuts (largest box extent first) until
+/// every leaf holds at most `max_owned` points. `order` is permuted so that each node's
+/// points are `order[start..end]`. Node 0 is the root; the numbering (children appended in
+/// pairs, right subtree expanded first) is that of a depth-first stack, which the halo
+/// collection's traversal order, hence each patch's member order, follows.
+fn build_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<SplitNode> {
+    let root_box = bounds(points, order);
+    let root = split_subtree(points, order, 0, root_box, max_owned);
+    let node_of = |t: &SubTree| SplitNode {
+        lo: t.lo,
+        hi: t.hi,
+        start: t.start,
+        end: t.end,
+        children: None,
+    };
+    let mut nodes = vec![node_of(&root)];
+    let mut stack = vec![(0usize, &root)];
+    while let Some((ni, t)) = stack.pop() {
+        let Some(c) = t.children.as_deref() else {
             continue;
-        }
-        let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-        let axis = (0..3)
-            .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
-            .unwrap_or(0);
-        let mid = (end - start) / 2;
-        order[start..end].select_nth_unstable_by(mid, |&a, &b| {
-            points[a as usize][axis].total_cmp(&points[b as usize][axis])
-        });
-        let split = start + mid;
-        let child = |s: usize, e: usize, nodes: &mut Vec<SplitNode>| {
-            let (lo, hi) = bounds(points, &order[s..e]);
-            nodes.push(SplitNode {
-                lo,
-                hi,
-                start: s,
-                end: e,
-                children: None,
-            });
-            nodes.len() - 1
         };
-        let l = child(start, split, &mut nodes);
-        let r = child(split, end, &mut nodes);
-        nodes[ni].children = Some((l, r));
-        stack.push(l);
-        stack.push(r);
+        let l = nodes.len();
+        nodes.push(node_of(&c.0));
+        nodes.push(node_of(&c.1));
+        nodes[ni].children = Some((l, l + 1));
+        stack.push((l, &c.0));
+        stack.push((l + 1, &c.1));
     }
     nodes
 }
 
-/// Collects the points of leaves other than `own` that fall inside the box `[lo, hi]`.
+/// Collects the points of leaves other than `own` that fall inside the box `[lo, hi]`: their
+/// input indices into `out` and their positions into `out_pts` (`sorted` holds the position of
+/// `order[j]` at `j`, so the scan reads memory in order).
 fn collect_halo(
     nodes: &[SplitNode],
     order: &[u32],
-    points: &[Point3],
+    sorted: &[Point3],
     own: usize,
-    lo: Point3,
-    hi: Point3,
+    (lo, hi): (Point3, Point3),
     out: &mut Vec<u32>,
+    out_pts: &mut Vec<Point3>,
 ) {
-    let inside = |p: Point3| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+    let inside = |p: &Point3| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
     let mut stack = vec![0usize];
     while let Some(ni) = stack.pop() {
         let n = &nodes[ni];
@@ -254,12 +304,21 @@ fn collect_halo(
                 stack.push(l);
                 stack.push(r);
             }
-            None => out.extend(
-                order[n.start..n.end]
-                    .iter()
-                    .copied()
-                    .filter(|&i| inside(points[i as usize])),
-            ),
+            None => {
+                let (ids, pts) = (&order[n.start..n.end], &sorted[n.start..n.end]);
+                if (0..3).all(|a| n.lo[a] >= lo[a] && n.hi[a] <= hi[a]) {
+                    // The whole leaf lies inside.
+                    out.extend_from_slice(ids);
+                    out_pts.extend_from_slice(pts);
+                    continue;
+                }
+                for (&i, p) in ids.iter().zip(pts) {
+                    if inside(p) {
+                        out.push(i);
+                        out_pts.push(*p);
+                    }
+                }
+            }
         }
     }
 }
@@ -269,6 +328,8 @@ struct Layout<'a> {
     nodes: &'a [SplitNode],
     order: &'a [u32],
     points: &'a [Point3],
+    /// `points[order[j]]` at `j`: each leaf's positions contiguous.
+    sorted: &'a [Point3],
     halo: f32,
     frame_mode: FrameMode,
     cloud_norm: Option<Normalization>,
@@ -299,18 +360,18 @@ impl Layout<'_> {
         let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
         let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
         let mut members = owned.clone();
+        let mut raw: Vec<Point3> = self.sorted[leaf.start..leaf.end].to_vec();
         if m > 0.0 {
             collect_halo(
                 self.nodes,
                 self.order,
-                self.points,
+                self.sorted,
                 li,
-                lo,
-                hi,
+                (lo, hi),
                 &mut members,
+                &mut raw,
             );
         }
-        let raw: Vec<Point3> = members.iter().map(|&i| self.points[i as usize]).collect();
         let norm = match self.frame_mode {
             FrameMode::CloudUnitSphere => self.cloud_norm.unwrap_or(Normalization::IDENTITY),
             FrameMode::TileUnitSphere => Normalization::unit_sphere(&raw)?,
@@ -660,10 +721,12 @@ impl Engine {
             .collect();
         tracing::debug!(tiles = leaves.len(), max_owned, halo, "tiled");
 
+        let sorted: Vec<Point3> = order.par_iter().map(|&i| points[i as usize]).collect();
         let layout = Layout {
             nodes: &nodes,
             order: &order,
             points,
+            sorted: &sorted,
             halo,
             frame_mode,
             cloud_norm,

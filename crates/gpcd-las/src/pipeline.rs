@@ -1090,7 +1090,6 @@ fn write_output(
     let fmt = layout.format;
     let mut res_reader = results.reader()?;
     let mut res = Vec::new();
-    let mut out = Vec::new();
     let mut lo = [i32::MAX; 3];
     let mut hi = [i32::MIN; 3];
     let mut moved = 0u64;
@@ -1109,92 +1108,119 @@ fn write_output(
             w.write_all(&v.bytes).map_err(io)?;
         }
         w.write_all(&ol.vlr_padding).map_err(io)?;
-        let mut sink = match &ol.laz_vlr {
+        let sink = match &ol.laz_vlr {
             Some(v) => Sink::Laz(
                 laz::ParLasZipCompressor::new(&mut *w, v.clone())
                     .map_err(|e| Error::invalid("LAZ", e.to_string()))?,
             ),
             None => Sink::Las(&mut *w),
         };
-        let patch_chunk = |first: u64, raw: &[u8]| -> Result<()> {
-            let m = raw.len() / rl;
-            res_reader.read(m, &mut res)?;
-            out.clear();
-            out.reserve(m * orl);
-            for (k, rec) in raw.chunks_exact(rl).enumerate() {
-                let (new, flags) = res[k];
-                if flags & RES_WRITTEN == 0 {
-                    return Err(Error::Other(format!(
-                        "internal error: point {} was not processed by any tile",
-                        first + k as u64
-                    )));
-                }
-                if opts.remove_noise {
-                    let class = format::classification(fmt, rec);
-                    let noise = (opts.classify_noise && flags & RES_NOISE != 0)
-                        || class == NOISE_CLASS
-                        || class == HIGH_NOISE_CLASS;
-                    if noise {
-                        removed += 1;
-                        continue;
+        // Records are read and patched on this thread while the previous chunk is written
+        // (or compressed) on another: at most two output chunks exist at a time.
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(0);
+        let (back_tx, back_rx) = std::sync::mpsc::channel::<Vec<u8>>();
+        let sink = std::thread::scope(|scope| -> Result<_> {
+            let writer = scope.spawn(move || -> Result<_> {
+                let io = |e| Error::io(output, e);
+                let mut sink = sink;
+                for buf in rx {
+                    match &mut sink {
+                        Sink::Las(w) => w.write_all(&buf).map_err(io)?,
+                        Sink::Laz(c) => c.compress_many(&buf).map_err(io)?,
                     }
-                    counts.add(fmt, rec);
+                    // The reader may have finished and gone: nothing to recycle then.
+                    let _ = back_tx.send(buf);
                 }
-                let start = out.len();
-                out.extend_from_slice(rec);
-                let o = &mut out[start..start + rl];
-                let old = format::xyz_raw(rec);
-                let mut disp = 0.0f64;
-                if opts.classify_noise && flags & RES_NOISE != 0 {
-                    match opts.noise_mark {
-                        NoiseMark::Class(class) => {
-                            let from = format::classification(fmt, rec);
-                            if from != class {
-                                changes[from as usize] += 1;
-                                format::set_classification(fmt, o, class);
+                Ok(sink)
+            });
+            let patch_chunk = |first: u64, raw: &[u8]| -> Result<()> {
+                let m = raw.len() / rl;
+                res_reader.read(m, &mut res)?;
+                // A buffer the writer is done with, or a new one.
+                let mut out = back_rx.try_recv().unwrap_or_default();
+                out.clear();
+                out.reserve(m * orl);
+                for (k, rec) in raw.chunks_exact(rl).enumerate() {
+                    let (new, flags) = res[k];
+                    if flags & RES_WRITTEN == 0 {
+                        return Err(Error::Other(format!(
+                            "internal error: point {} was not processed by any tile",
+                            first + k as u64
+                        )));
+                    }
+                    if opts.remove_noise {
+                        let class = format::classification(fmt, rec);
+                        let noise = (opts.classify_noise && flags & RES_NOISE != 0)
+                            || class == NOISE_CLASS
+                            || class == HIGH_NOISE_CLASS;
+                        if noise {
+                            removed += 1;
+                            continue;
+                        }
+                        counts.add(fmt, rec);
+                    }
+                    let start = out.len();
+                    out.extend_from_slice(rec);
+                    let o = &mut out[start..start + rl];
+                    let old = format::xyz_raw(rec);
+                    let mut disp = 0.0f64;
+                    if opts.classify_noise && flags & RES_NOISE != 0 {
+                        match opts.noise_mark {
+                            NoiseMark::Class(class) => {
+                                let from = format::classification(fmt, rec);
+                                if from != class {
+                                    changes[from as usize] += 1;
+                                    format::set_classification(fmt, o, class);
+                                }
+                            }
+                            NoiseMark::Withheld => {
+                                if !format::withheld(fmt, rec) {
+                                    withheld += 1;
+                                    format::set_withheld(fmt, o);
+                                }
                             }
                         }
-                        NoiseMark::Withheld => {
-                            if !format::withheld(fmt, rec) {
-                                withheld += 1;
-                                format::set_withheld(fmt, o);
-                            }
+                    } else if new != old {
+                        format::set_xyz_raw(o, new);
+                        let mut d2 = 0.0;
+                        for a in 0..3 {
+                            let d = (new[a] as f64 - old[a] as f64) * layout.scale[a] * metres[a];
+                            d2 += d * d;
                         }
+                        disp = d2.sqrt();
+                        moved += 1;
+                        sum_disp += disp;
+                        max_disp = max_disp.max(disp);
+                        hist.add(disp);
                     }
-                } else if new != old {
-                    format::set_xyz_raw(o, new);
-                    let mut d2 = 0.0;
+                    let fin = format::xyz_raw(o);
                     for a in 0..3 {
-                        let d = (new[a] as f64 - old[a] as f64) * layout.scale[a] * metres[a];
-                        d2 += d * d;
+                        lo[a] = lo[a].min(fin[a]);
+                        hi[a] = hi[a].max(fin[a]);
                     }
-                    disp = d2.sqrt();
-                    moved += 1;
-                    sum_disp += disp;
-                    max_disp = max_disp.max(disp);
-                    hist.add(disp);
+                    if orl > rl {
+                        out.extend_from_slice(&(disp as f32).to_le_bytes());
+                    }
                 }
-                let fin = format::xyz_raw(o);
-                for a in 0..3 {
-                    lo[a] = lo[a].min(fin[a]);
-                    hi[a] = hi[a].max(fin[a]);
-                }
-                if orl > rl {
-                    out.extend_from_slice(&(disp as f32).to_le_bytes());
-                }
-            }
-            match &mut sink {
-                Sink::Las(w) => w.write_all(&out).map_err(io)?,
-                Sink::Laz(c) => c.compress_many(&out).map_err(io)?,
-            }
-            written += (out.len() / orl) as u64;
-            pb.inc(m as u64);
-            Ok(())
-        };
-        match raw_spill {
-            Some(p) => for_each_spilled_chunk(p, rl, n, chunk, patch_chunk)?,
-            None => for_each_chunk(layout, chunk, patch_chunk)?,
-        }
+                written += (out.len() / orl) as u64;
+                pb.inc(m as u64);
+                // A send fails only when the writer stopped on an error (reported below).
+                tx.send(out)
+                    .map_err(|_| Error::Other("output writer stopped".into()))
+            };
+            let read = match raw_spill {
+                Some(p) => for_each_spilled_chunk(p, rl, n, chunk, patch_chunk),
+                None => for_each_chunk(layout, chunk, patch_chunk),
+            };
+            drop(tx);
+            let wrote = writer
+                .join()
+                .map_err(|_| Error::Other("output writer panicked".into()))?;
+            // The writer's own error explains a failed send better than the send does.
+            let sink = wrote?;
+            read?;
+            Ok(sink)
+        })?;
         if let Sink::Laz(mut c) = sink {
             c.done().map_err(|e| Error::invalid("LAZ", e.to_string()))?;
         }

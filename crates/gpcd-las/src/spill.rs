@@ -194,7 +194,9 @@ impl ResultFile {
 
     /// Writes results (sorted by index here), coalescing consecutive indices into one write.
     pub fn write(&self, results: &mut [PointResult]) -> Result<()> {
-        results.sort_unstable_by_key(|r| r.idx);
+        // A tile's results come as a few runs already in index order (kept, then flagged
+        // records, each in input order): the stable sort merges runs in linear time.
+        results.sort_by_key(|r| r.idx);
         let mut buf: Vec<u8> = Vec::with_capacity(1 << 16);
         let mut start = 0u64;
         let mut next = 0u64;

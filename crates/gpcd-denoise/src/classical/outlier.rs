@@ -89,6 +89,23 @@ fn mean_distances(nb: &Neighbours) -> Vec<f64> {
         .collect()
 }
 
+/// The `best.len()` smallest values of `d2` (`best.len() ≤ d2.len()`, no NaN), ascending,
+/// into `best`: the values a full sort's first `best.len()` entries would have.
+fn k_smallest(d2: &[f32], best: &mut [f32]) {
+    best.fill(f32::INFINITY);
+    let last = best.len() - 1;
+    for &d in d2 {
+        if d < best[last] {
+            let mut j = last;
+            while j > 0 && best[j - 1] > d {
+                best[j] = best[j - 1];
+                j -= 1;
+            }
+            best[j] = d;
+        }
+    }
+}
+
 /// Sets `flags[i]` when `scores[i] > μ + α·σ`, μ and σ the mean and population standard
 /// deviation of the finite `scores` (`flags` may be shorter: the first scores' flags only;
 /// a NaN score is never flagged). Nothing is set when no score is finite.
@@ -180,25 +197,20 @@ impl ScoredFlagger for StatisticalOutliers {
         if k == 0 {
             return vec![f64::NAN; rows.min(n)];
         }
-        let mut d2 = Vec::with_capacity(n);
+        let mut d2 = vec![0f32; n];
+        let mut best = vec![f32::INFINITY; k];
         (0..rows.min(n))
             .map(|q| {
                 let p = points[q];
-                d2.clear();
-                d2.extend(
-                    points
-                        .iter()
-                        .enumerate()
-                        .filter(|&(j, _)| j != q)
-                        .map(|(_, r)| {
-                            let (dx, dy, dz) = (r[0] - p[0], r[1] - p[1], r[2] - p[2]);
-                            dx * dx + dy * dy + dz * dz
-                        }),
-                );
-                d2.select_nth_unstable_by(k - 1, f32::total_cmp);
-                let nearest = &mut d2[..k];
-                nearest.sort_unstable_by(f32::total_cmp);
-                nearest.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / k as f64
+                for (d, r) in d2.iter_mut().zip(points) {
+                    let (dx, dy, dz) = (r[0] - p[0], r[1] - p[1], r[2] - p[2]);
+                    *d = dx * dx + dy * dy + dz * dz;
+                }
+                // Not its own neighbour: with k ≤ n − 1 others, an ∞ here never displaces
+                // a value the result needs (another ∞ has the same value).
+                d2[q] = f32::INFINITY;
+                k_smallest(&d2, &mut best);
+                best.iter().map(|&d| (d as f64).sqrt()).sum::<f64>() / k as f64
             })
             .collect()
     }
