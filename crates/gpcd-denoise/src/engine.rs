@@ -840,6 +840,116 @@ mod tests {
         assert_eq!(FlaggedPoints::default(), FlaggedPoints::Nan);
     }
 
+    /// The split tree as first written: one stack, each node split on the calling thread.
+    fn sequential_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<SplitNode> {
+        let (lo, hi) = bounds(points, order);
+        let mut nodes = vec![SplitNode {
+            lo,
+            hi,
+            start: 0,
+            end: order.len(),
+            children: None,
+        }];
+        let mut stack = vec![0usize];
+        while let Some(ni) = stack.pop() {
+            let (start, end, lo, hi) = {
+                let n = &nodes[ni];
+                (n.start, n.end, n.lo, n.hi)
+            };
+            if end - start <= max_owned {
+                continue;
+            }
+            let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+            let axis = (0..3)
+                .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
+                .unwrap_or(0);
+            let mid = (end - start) / 2;
+            order[start..end].select_nth_unstable_by(mid, |&a, &b| {
+                points[a as usize][axis].total_cmp(&points[b as usize][axis])
+            });
+            let mut child = |s: usize, e: usize| {
+                let (lo, hi) = bounds(points, &order[s..e]);
+                nodes.push(SplitNode {
+                    lo,
+                    hi,
+                    start: s,
+                    end: e,
+                    children: None,
+                });
+                nodes.len() - 1
+            };
+            let l = child(start, start + mid);
+            let r = child(start + mid, end);
+            nodes[ni].children = Some((l, r));
+            stack.push(l);
+            stack.push(r);
+        }
+        nodes
+    }
+
+    #[test]
+    fn parallel_split_tree_and_halo_scan_equal_the_sequential_ones() {
+        let mut r = Rng::new(31);
+        // A long street-like strip (big enough for the parallel split) with coarse
+        // coordinates, so many points share a coordinate (median ties).
+        let pts: Vec<Point3> = (0..150_000)
+            .map(|_| {
+                [
+                    (r.range(0.0, 400.0) * 8.0).round() as f32 / 8.0,
+                    r.range(0.0, 12.0) as f32,
+                    (r.range(0.0, 3.0) * 4.0).round() as f32 / 4.0,
+                ]
+            })
+            .collect();
+        for max_owned in [1000, 4096, 70_000, 200_000] {
+            let finite: Vec<u32> = (0..pts.len() as u32).collect();
+            let (mut a, mut b) = (finite.clone(), finite);
+            let fast = build_splits(&pts, &mut a, max_owned);
+            let slow = sequential_splits(&pts, &mut b, max_owned);
+            assert_eq!(a, b, "max_owned {max_owned}: order");
+            assert_eq!(fast.len(), slow.len(), "max_owned {max_owned}: nodes");
+            for (x, y) in fast.iter().zip(&slow) {
+                assert_eq!(
+                    (x.lo, x.hi, x.start, x.end, x.children),
+                    (y.lo, y.hi, y.start, y.end, y.children),
+                    "max_owned {max_owned}"
+                );
+            }
+            // Halo members: those of a scan over the input positions, in the same order.
+            let sorted: Vec<Point3> = a.iter().map(|&i| pts[i as usize]).collect();
+            let leaves: Vec<usize> = (0..fast.len())
+                .filter(|&i| fast[i].children.is_none())
+                .collect();
+            for &li in leaves.iter().step_by(7) {
+                let leaf = &fast[li];
+                let m = 0.1 * (0..3).map(|x| leaf.hi[x] - leaf.lo[x]).fold(0.0, f32::max);
+                let lo = leaf.lo.map(|v| v - m);
+                let hi = leaf.hi.map(|v| v + m);
+                let (mut ids, mut got) = (Vec::new(), Vec::new());
+                collect_halo(&fast, &a, &sorted, li, (lo, hi), &mut ids, &mut got);
+                let mut want = Vec::new();
+                let mut stack = vec![0usize];
+                while let Some(ni) = stack.pop() {
+                    match fast[ni].children {
+                        Some((l, r)) => stack.extend([l, r]),
+                        None if ni != li => {
+                            want.extend(a[fast[ni].start..fast[ni].end].iter().copied().filter(
+                                |&i| {
+                                    let p = pts[i as usize];
+                                    (0..3).all(|x| p[x] >= lo[x] && p[x] <= hi[x])
+                                },
+                            ))
+                        }
+                        None => {}
+                    }
+                }
+                assert_eq!(ids, want, "max_owned {max_owned}, leaf {li}");
+                let want_pts: Vec<Point3> = want.iter().map(|&i| pts[i as usize]).collect();
+                assert_eq!(got, want_pts, "max_owned {max_owned}, leaf {li}");
+            }
+        }
+    }
+
     /// Shifts owned points by +1 in x (model frame) and counts owned points seen.
     struct Shift {
         seen: AtomicUsize,

@@ -440,8 +440,9 @@ struct Plan {
 fn plan(budget: u64, record_len_in: u16, record_len_out: u16) -> Result<Plan> {
     let threads = rayon::current_num_threads() as u64;
     let per_thread = BYTES_PER_THREAD * threads;
-    // Write pass: input slab, output slab, results, compressed chunks in flight (≤ slab).
-    let per_chunk_point = 2 * record_len_in as u64 + record_len_out as u64 + 16;
+    // Write pass: input slab, two output slabs (one being written while the next is
+    // patched), results, compressed chunks in flight (≤ slab).
+    let per_chunk_point = 2 * record_len_in as u64 + 2 * record_len_out as u64 + 16;
     let chunk = (budget / 4 / per_chunk_point).clamp(1 << 14, 1 << 21) as usize;
     let usable = budget.saturating_sub(per_thread);
     let max_tile_points = usable / BYTES_PER_TILE_POINT;

@@ -357,6 +357,25 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn k_smallest_equals_the_sorted_prefix() {
+        let mut r = Rng::new(12);
+        for (n, k) in [(1, 1), (9, 8), (50, 8), (300, 1), (300, 16), (1000, 40)] {
+            // Coarse values: many ties.
+            let d2: Vec<f32> = (0..n)
+                .map(|_| (r.uniform() * 30.0).round() as f32)
+                .collect();
+            let mut best = vec![0f32; k];
+            k_smallest(&d2, &mut best);
+            let mut want = d2.clone();
+            want.sort_by(f32::total_cmp);
+            assert_eq!(best, want[..k], "n {n}, k {k}");
+        }
+        let mut best = [0f32; 3];
+        k_smallest(&[2.0, f32::INFINITY, 1.0, f32::INFINITY], &mut best);
+        assert_eq!(best, [1.0, 2.0, f32::INFINITY]);
+    }
+
+    #[test]
     fn radius_flags_match_a_brute_force_reference() {
         let (owned, halo) = (1200, 500);
         let pts = patch_points(owned, halo, 3);
