@@ -105,7 +105,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         let output = args.dir.join(format!("cleaned-{}.{ext}", args.points));
         let opts = CleanOptions {
-            memory_budget: budget.saturating_sub(gpcd::las::memory::current_rss().unwrap_or(0)),
+            memory_budget: budget.saturating_sub(gpcd::las::memory::planning_baseline()),
             progress: true,
             // As `gpcd clean` runs them: flag-only methods move nothing, so no noise estimate
             // for a displacement bound.

@@ -3,7 +3,7 @@
 use anyhow::bail;
 use gpcd::denoise::Denoiser;
 use gpcd::las::batch::{Batch, OutputFormat, Shard};
-use gpcd::las::memory::{current_rss, mib, parse_size, peak_rss};
+use gpcd::las::memory::{mib, parse_size, peak_rss, planning_baseline};
 use gpcd::las::{CleanOptions, CleanSummary, Ignore, ModelFrame, NoiseMark};
 use gpcd::model::registry::{METHODS, MethodSpec, build};
 use std::io::Write;
@@ -413,7 +413,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         bail!("--max-move-sigmas must be a positive number (or inf for no bound)");
     }
     let limit = parse_size(&args.max_memory)?;
-    let baseline = current_rss().unwrap_or(16 << 20);
+    let baseline = planning_baseline();
     let piped = Piped::open(&args)?;
     let mut batch = match &piped {
         Some(p) => Batch::plan(&p.input, &p.output, OutputFormat::Same)?,

@@ -63,6 +63,41 @@ pub fn current_rss() -> Option<u64> {
     status_kib("VmRSS:").map(|k| k * 1024)
 }
 
+/// Hands the heap's free pages back to the system (glibc's `malloc_trim`; a no-op
+/// elsewhere). Returns the time it took.
+///
+/// glibc raises its mmap threshold each time a large block is freed, after which
+/// tile-sized buffers come from its arenas and stay resident once freed, in each arena a
+/// rayon worker or the writer thread used. Left alone that kept up to ~10 MiB more resident
+/// than was live: a 40 MiB `--max-memory` clean peaked anywhere from 32 to 41 MiB. The
+/// pipeline calls this between tiles and before the write pass, so resident memory follows
+/// the live working set the plan counts.
+pub fn release_freed_heap() -> std::time::Duration {
+    let t = std::time::Instant::now();
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only returns free pages of the allocator's own arenas to the
+    // system; it takes each arena's lock, so other threads may be allocating meanwhile.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+    t.elapsed()
+}
+
+/// Memory set aside for the process itself (code, libraries, allocator, thread stacks) when
+/// a `--max-memory` limit is split into working budgets, bytes. `gpcd clean` starts at
+/// about 7.5 MiB resident on Linux.
+pub const RESERVED_BASELINE: u64 = 12 << 20;
+
+/// The process baseline a memory limit is planned against, bytes: [`RESERVED_BASELINE`], or
+/// the resident memory now where that is more.
+///
+/// A fixed floor rather than the measured figure keeps the plan (and so the tiling and the
+/// output) the same from run to run: the measured resident size varies by a few hundred KiB
+/// between identical runs.
+pub fn planning_baseline() -> u64 {
+    current_rss().unwrap_or(0).max(RESERVED_BASELINE)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -84,6 +119,15 @@ mod tests {
     fn rss_is_readable_and_peak_bounds_current() {
         if let (Some(cur), Some(peak)) = (current_rss(), peak_rss()) {
             assert!(cur > 0 && peak >= cur);
+        }
+    }
+
+    #[test]
+    fn planning_baseline_is_the_floor_or_more() {
+        let b = planning_baseline();
+        assert!(b >= RESERVED_BASELINE);
+        if let Some(cur) = current_rss() {
+            assert!(b >= cur);
         }
     }
 }

@@ -736,6 +736,7 @@ pub fn clean_file_in(
     let t = Instant::now();
     {
         let _s = tracing::info_span!("write").entered();
+        memory::release_freed_heap();
         write_output(
             &layout,
             &out_layout,
@@ -849,6 +850,9 @@ impl FrameSource for TileSource<'_> {
     type Frame = TileFrame;
 
     fn next_frame(&mut self) -> Result<Option<TileFrame>> {
+        // The previous tile's buffers are freed by now.
+        let trim = memory::release_freed_heap();
+        tracing::trace!(secs = trim.as_secs_f64(), "heap trimmed");
         for tile in self.tiles.by_ref() {
             let recs = RecReader::open(&tile.path, 1 << 14)?.read_all()?;
             let _ = std::fs::remove_file(&tile.path);
