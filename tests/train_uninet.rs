@@ -1,5 +1,5 @@
 //! UniNet weights, the shipped training config, the data pipeline's test-shape exclusion and
-//! the `gpcd train uninet` command's input checks.
+//! the `gpcd train uninet` / `gpcd train backbone` commands' input checks.
 
 use gpcd::geometry::Point3;
 use gpcd::model::uninet::{UniNet, UniNetConfig};
@@ -142,10 +142,18 @@ fn train_command_rejects_bad_inputs_with_one_line() {
             "none.safetensors",
         ),
     ];
+    let base = ["train", "uninet", "--backbone", "psr", "--out", "run"];
+    assert_each_refused_with_one_line(&base, &cases, &dir);
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// Runs `gpcd BASE EXTRA…` in `dir` for every case: exit code 2 and one `error:` line that
+/// contains the case's text.
+fn assert_each_refused_with_one_line(base: &[&str], cases: &[(Vec<&str>, &str)], dir: &Path) {
     for (extra, want) in cases {
-        let mut args = vec!["train", "uninet", "--backbone", "psr", "--out", "run"];
+        let mut args = base.to_vec();
         args.extend(extra.iter().copied());
-        let (code, stderr) = gpcd(&args, &dir);
+        let (code, stderr) = gpcd(&args, dir);
         assert_eq!(code, 2, "{extra:?}: {stderr}");
         let lines: Vec<&str> = stderr.lines().filter(|l| !l.trim().is_empty()).collect();
         assert_eq!(lines.len(), 1, "{extra:?}: {stderr}");
@@ -154,6 +162,36 @@ fn train_command_rejects_bad_inputs_with_one_line() {
             "{stderr}"
         );
     }
+}
+
+#[test]
+fn train_backbone_refuses_a_missing_teacher_with_one_line() {
+    let dir = tmp("teacher");
+    std::fs::write(
+        dir.join("t.toml"),
+        "[teacher]\nweights = \"gone.safetensors\"\nweight = 0.5\n",
+    )
+    .unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["--teacher", "absent.safetensors"],
+            "absent.safetensors",
+        ),
+        (vec!["--config", "t.toml"], "gone.safetensors"),
+        (vec!["--teacher-weight", "0.5"], "needs a teacher"),
+        (
+            vec!["--config", "t.toml", "--teacher-weight", "2"],
+            "teacher.weight",
+        ),
+    ];
+    let base = [
+        "train", "backbone", "--arch", "psr", "--from", "scratch", "--out", "run",
+    ];
+    assert_each_refused_with_one_line(&base, &cases, &dir);
+    assert!(
+        !dir.join("run").exists(),
+        "refused before creating the run folder"
+    );
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

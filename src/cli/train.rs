@@ -146,6 +146,13 @@ pub struct BackboneArgs {
     /// Override optim.epochs from the config.
     #[arg(long)]
     pub epochs: Option<u32>,
+    /// Distil from this frozen teacher (PSR only): a PSR weights file, or `published` for
+    /// ../shared/models/psr-denoise.safetensors. Overrides `[teacher] weights`.
+    #[arg(long)]
+    pub teacher: Option<String>,
+    /// The teacher's share of the target, 0..1 (overrides `[teacher] weight`; default 1).
+    #[arg(long)]
+    pub teacher_weight: Option<f32>,
 }
 
 /// Which backbone.
@@ -330,6 +337,7 @@ fn backbone(args: BackboneArgs) -> anyhow::Result<()> {
     if let Some(e) = args.epochs {
         cfg.optim.epochs = e;
     }
+    apply_teacher_args(&mut cfg, &args)?;
     cfg.optim.validate()?;
     cfg.patch.validate()?;
     check_common(args.minutes, args.resume.as_deref())?;
@@ -359,6 +367,14 @@ fn backbone(args: BackboneArgs) -> anyhow::Result<()> {
     tune_allocator();
     let data = prepare_data(&cfg.data, cfg.seed, &out)?;
     let mut trainer = BackboneTrainer::new(&data, cfg, net, &init)?;
+    if let Some(t) = &trainer.teacher {
+        eprintln!(
+            "teacher {} (xxh3 {}), weight {}",
+            t.path.display(),
+            t.xxh3,
+            t.weight
+        );
+    }
     if let Some(r) = &args.resume {
         trainer.resume(r)?;
         eprintln!(
@@ -386,6 +402,41 @@ fn backbone(args: BackboneArgs) -> anyhow::Result<()> {
     );
     println!("weights: {}", files.weights.display());
     println!("resume:  --resume {}", files.checkpoint.display());
+    Ok(())
+}
+
+/// `--teacher` / `--teacher-weight` onto the config's `[teacher]`.
+fn apply_teacher_args(cfg: &mut BackboneTrainConfig, args: &BackboneArgs) -> anyhow::Result<()> {
+    if let Some(t) = &args.teacher {
+        let weights = if t == "published" {
+            gpcd::train::distill::published_psr().ok_or_else(|| {
+                anyhow::anyhow!(
+                    "--teacher published: ../shared/models/psr-denoise.safetensors not found; \
+                     pass the teacher's path"
+                )
+            })?
+        } else {
+            PathBuf::from(t)
+        };
+        let weight = cfg.teacher.as_ref().map_or(1.0, |c| c.weight);
+        cfg.teacher = Some(gpcd::train::distill::TeacherConfig { weights, weight });
+    }
+    if let Some(w) = args.teacher_weight {
+        match &mut cfg.teacher {
+            Some(c) => c.weight = w,
+            None => bail!("--teacher-weight needs a teacher (--teacher or [teacher] weights)"),
+        }
+    }
+    if let Some(c) = &cfg.teacher {
+        c.validate()?;
+        if !c.weights.is_file() {
+            bail!(
+                "teacher weights {}: no such file (the published PSR weights are \
+                 ../shared/models/psr-denoise.safetensors)",
+                c.weights.display()
+            );
+        }
+    }
     Ok(())
 }
 

@@ -734,6 +734,16 @@ fn target(index: &KnnIndex, pts: &[Point3], q: Point3, m: usize) -> Point3 {
     [c[0] / n - q[0], c[1] / n - q[1], c[2] / n - q[2]]
 }
 
+/// The PSR objective's ground-truth target at every noisy point `q` of `p`: the mean of
+/// the `m` nearest points of the clean context minus `q` (patch frame, one per noisy point).
+pub fn psr_ground_targets(p: &TrainPatch, m: usize) -> Vec<Point3> {
+    let clean_idx = KnnIndex::new(&p.context);
+    p.noisy
+        .iter()
+        .map(|q| target(&clean_idx, &p.context, *q, m))
+        .collect()
+}
+
 /// PyTorch's BatchNorm momentum: the weight of a training batch in the running statistics.
 const BN_MOMENTUM: f32 = 0.1;
 
@@ -797,7 +807,36 @@ impl TapeBackbone {
         cfg: &ObjectiveConfig,
         seed: u64,
     ) -> Result<BatchLoss> {
-        self.objective_batch(batch, cfg, seed, 0, BN_MOMENTUM, true)
+        self.objective_batch(batch, cfg, seed, 0, BN_MOMENTUM, true, None)
+    }
+
+    /// [`Self::train_batch`] with the targets given instead of the ground truth (PSR only):
+    /// `targets[b][i]` is the target displacement at noisy point `i` of patch `b` (patch
+    /// frame), e.g. a teacher's field mixed with [`psr_ground_targets`].
+    pub fn train_batch_with_targets(
+        &mut self,
+        batch: &[TrainPatch],
+        cfg: &ObjectiveConfig,
+        seed: u64,
+        targets: &[Vec<Point3>],
+    ) -> Result<BatchLoss> {
+        if self.arch != Arch::Psr {
+            return Err(Error::invalid(
+                "targets",
+                "given targets (a teacher) are implemented for the PSR objective only",
+            ));
+        }
+        if targets.len() != batch.len()
+            || targets
+                .iter()
+                .zip(batch)
+                .any(|(t, p)| t.len() != p.noisy.len())
+        {
+            return Err(Error::Mismatch(
+                "given targets: one per noisy point of every patch".into(),
+            ));
+        }
+        self.objective_batch(batch, cfg, seed, 0, BN_MOMENTUM, true, Some(targets))
     }
 
     /// Sets every BatchNorm layer's running statistics to the mean of the batch statistics
@@ -818,7 +857,7 @@ impl TapeBackbone {
         for (b, batch) in batches.iter().enumerate() {
             let momentum = 1.0 / (b + 1) as f32;
             let first = (b * batch.len()) as u64;
-            self.objective_batch(batch, &obj, seed, first, momentum, false)?;
+            self.objective_batch(batch, &obj, seed, first, momentum, false, None)?;
         }
         Ok(())
     }
@@ -848,7 +887,7 @@ impl TapeBackbone {
         for (c, part) in patches.chunks(chunk.max(1)).enumerate() {
             let first = (c * chunk.max(1)) as u64;
             sum += net
-                .objective_batch(part, &obj, seed, first, BN_MOMENTUM, false)?
+                .objective_batch(part, &obj, seed, first, BN_MOMENTUM, false, None)?
                 .loss
                 * part.len() as f64;
         }
@@ -858,7 +897,9 @@ impl TapeBackbone {
     /// [`Self::train_batch`] with patch `b` of `batch` drawing from random stream
     /// `first_stream + b`; in [`BnMode::Train`] the batch statistics enter the running ones
     /// with weight `momentum`; the backward pass only when `backward` (else the gradients are
-    /// zeros).
+    /// zeros); PSR targets from `given` when set (one per noisy point of every patch), else
+    /// the ground truth.
+    #[allow(clippy::too_many_arguments)]
     fn objective_batch(
         &mut self,
         batch: &[TrainPatch],
@@ -867,6 +908,7 @@ impl TapeBackbone {
         first_stream: u64,
         momentum: f32,
         backward: bool,
+        given: Option<&[Vec<Point3>]>,
     ) -> Result<BatchLoss> {
         let bn = cfg.bn.unwrap_or(BnMode::Train);
         let mut g = Graph::new();
@@ -908,13 +950,15 @@ impl TapeBackbone {
             }
             Arch::Psr => {
                 let mut outs = Vec::new();
-                for p in batch {
+                for (b, p) in batch.iter().enumerate() {
                     let f = self.encoder_forward(&mut g, &p.noisy)?;
                     let idx = KnnIndex::new(&p.noisy);
-                    let clean_idx = KnnIndex::new(&p.context);
                     outs.push((f, idx));
-                    for q in &p.noisy {
-                        targets.extend(target(&clean_idx, &p.context, *q, cfg.target_knn));
+                    match given.and_then(|t| t.get(b)) {
+                        Some(t) => targets.extend(t.iter().flatten()),
+                        None => {
+                            targets.extend(psr_ground_targets(p, cfg.target_knn).iter().flatten())
+                        }
                     }
                 }
                 // The field on every patch; BN over all patches' rows needs one forward, so

@@ -7,12 +7,14 @@
 //! denoised patch (the backbone's full schedule through its [`GradientField`]) against the
 //! noise-free positions of the same points (CD, optional uniformity).
 
-use crate::backbones::{Arch, BnMode, ObjectiveConfig, TapeBackbone};
+use crate::backbones::{Arch, BnMode, ObjectiveConfig, TapeBackbone, psr_ground_targets};
 use crate::data::{DataConfig, Dataset, PatchConfig, Split, TrainPatch};
+use crate::distill::{Teacher, TeacherConfig};
 use crate::optim::{Adam, GradBuf};
 use crate::trainer::{OptimConfig, RunState, Trainable, load_checkpoint, save_checkpoint};
 use crate::uninet::LogConfig;
 use gpcd_core::error::{Error, Result};
+use gpcd_core::geometry::Point3;
 use gpcd_model::backbone::{GradientField, PatchFrame};
 use rayon::prelude::*;
 use std::collections::BTreeMap;
@@ -42,6 +44,11 @@ pub struct BackboneTrainConfig {
     /// network. Checkpoints keep the moving averages, so this may change between sittings.
     #[serde(skip_serializing_if = "crate::backbones::is_zero")]
     pub precise_bn: usize,
+    /// Distillation (PSR only): the training target mixes the ground truth with a frozen
+    /// teacher's field ([`crate::distill`]). Absent = the ground-truth objective; not
+    /// written when absent, so configs and checkpoints from before it still match.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<TeacherConfig>,
 }
 
 impl Default for BackboneTrainConfig {
@@ -67,6 +74,7 @@ impl Default for BackboneTrainConfig {
                 val_metrics: true,
             },
             precise_bn: 0,
+            teacher: None,
         }
     }
 }
@@ -84,6 +92,10 @@ pub struct BackboneValidation {
     pub uni: Option<f64>,
     /// Patches evaluated.
     pub patches: usize,
+    /// The teacher's objective on the same patches (its field against the ground-truth
+    /// target; only in the baseline of a run with a teacher).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub teacher_loss: Option<f64>,
 }
 
 /// A backbone trainer.
@@ -100,6 +112,8 @@ pub struct BackboneTrainer<'a> {
     pub state: RunState,
     /// Where the starting weights came from (`published`, `scratch`, a path).
     pub init: String,
+    /// The frozen teacher of `cfg.teacher`, loaded.
+    pub teacher: Option<Teacher>,
     /// [`Self::inference_net`] of the iteration it was computed at (validation, best and
     /// latest weights at the same iteration share it).
     precise: std::sync::Mutex<Option<(u64, TapeBackbone)>>,
@@ -122,6 +136,16 @@ impl<'a> BackboneTrainer<'a> {
         }
         cfg.optim.validate()?;
         cfg.patch.validate()?;
+        let teacher = match &cfg.teacher {
+            None => None,
+            Some(_) if net.arch != Arch::Psr => {
+                return Err(Error::invalid(
+                    "teacher",
+                    "distillation is implemented for the PSR backbone only",
+                ));
+            }
+            Some(t) => Some(Teacher::load(t, patch_frame(&cfg.patch))?),
+        };
         let opt = Adam::new(&net.params);
         Ok(BackboneTrainer {
             data,
@@ -130,20 +154,31 @@ impl<'a> BackboneTrainer<'a> {
             opt,
             state: RunState::fresh(),
             init: init.to_string(),
+            teacher,
             precise: Default::default(),
         })
     }
 
-    fn identity_json(cfg: &BackboneTrainConfig, arch: Arch, init: &str) -> String {
-        let mut c = cfg.clone();
+    /// What a checkpoint must match to be resumed: architecture, starting point and config
+    /// except `optim.epochs`, `[log]` and `precise_bn`; a teacher by weight and file hash
+    /// (not path). Without a teacher, the string of the trainer before distillation existed.
+    fn identity_json(&self) -> String {
+        let mut c = self.cfg.clone();
         c.optim.epochs = 0;
         c.log = LogConfig::default();
         c.precise_bn = 0;
-        format!(
-            "{}|{init}|{}",
-            arch.name(),
+        c.teacher = None;
+        let mut id = format!(
+            "{}|{}|{}",
+            self.net.arch.name(),
+            self.init,
             serde_json::to_string(&c).unwrap_or_default()
-        )
+        );
+        if let Some(t) = &self.teacher {
+            id.push('|');
+            id.push_str(&t.identity());
+        }
+        id
     }
 
     /// Before a fresh run's first step: when `objective.bn_calibrate` > 0, sets the
@@ -219,10 +254,11 @@ impl<'a> BackboneTrainer<'a> {
     /// Continues from a checkpoint of the same config, architecture and starting point.
     pub fn resume(&mut self, path: &Path) -> Result<()> {
         let (state, cfg_json) = load_checkpoint(path, &mut self.net.params, &mut self.opt)?;
-        if cfg_json != Self::identity_json(&self.cfg, self.net.arch, &self.init) {
+        if cfg_json != self.identity_json() {
             return Err(Error::Mismatch(format!(
-                "{} was trained with a different configuration, architecture or starting \
-                 point; resume needs the same (only optim.epochs and [log] may change)",
+                "{} was trained with a different configuration, architecture, starting \
+                 point or teacher; resume needs the same (only optim.epochs and [log] may \
+                 change)",
                 path.display()
             )));
         }
@@ -238,13 +274,34 @@ impl<'a> BackboneTrainer<'a> {
             .collect()
     }
 
-    /// One optimiser step; returns the batch objective.
+    /// The training targets of `batch` (PSR): per patch, one displacement per noisy point,
+    /// the ground truth mixed with the teacher's field by the teacher's weight; `None`
+    /// without a teacher or at weight 0 (the ground-truth objective, teacher not run).
+    pub fn targets(&self, batch: &[TrainPatch]) -> Result<Option<Vec<Vec<Point3>>>> {
+        let Some(t) = self.teacher.as_ref().filter(|t| t.weight > 0.0) else {
+            return Ok(None);
+        };
+        let knn = self.cfg.objective.target_knn;
+        batch
+            .par_iter()
+            .map(|p| t.target(p, &psr_ground_targets(p, knn)))
+            .collect::<Result<Vec<_>>>()
+            .map(Some)
+    }
+
+    /// One optimiser step; returns the batch objective (against the mixed target when a
+    /// teacher is set).
     pub fn train_step(&mut self) -> Result<f64> {
         let it = self.state.iteration;
         let b = self.cfg.optim.batch as u64;
         let batch = self.patches(Split::Train, it * b, b)?;
         let seed = gpcd_core::util::Rng::stream(self.cfg.seed ^ 0x4f42_4a45_4354, it).next_u64();
-        let mut out = self.net.train_batch(&batch, &self.cfg.objective, seed)?;
+        let mut out = match self.targets(&batch)? {
+            Some(t) => self
+                .net
+                .train_batch_with_targets(&batch, &self.cfg.objective, seed, &t)?,
+            None => self.net.train_batch(&batch, &self.cfg.objective, seed)?,
+        };
         if !out.loss.is_finite() || out.grads.g.iter().any(|m| !m.all_finite()) {
             return Err(Error::Other(format!(
                 "non-finite loss or gradient at iteration {it}"
@@ -302,7 +359,42 @@ impl<'a> BackboneTrainer<'a> {
             cd_noisy: rows.iter().map(|r| r.1).sum::<f64>() / m,
             uni: rows.iter().map(|r| r.2).sum::<Option<f64>>().map(|s| s / m),
             patches: rows.len(),
+            teacher_loss: None,
         })
+    }
+
+    /// The teacher's objective on the validation patches: mean over points and axes of
+    /// (teacher field − ground-truth target)², the PSR objective's scale.
+    pub fn teacher_validation(&self) -> Result<Option<f64>> {
+        let Some(t) = &self.teacher else {
+            return Ok(None);
+        };
+        let patches = self.patches(Split::Val, 0, self.cfg.log.val_patches)?;
+        let knn = self.cfg.objective.target_knn;
+        let sums: Vec<(f64, usize)> = patches
+            .par_iter()
+            .map(|p| -> Result<(f64, usize)> {
+                let f = t.field(p)?;
+                let g = psr_ground_targets(p, knn);
+                let s = f
+                    .iter()
+                    .zip(&g)
+                    .flat_map(|(a, b)| (0..3).map(move |k| (a[k] as f64 - b[k] as f64).powi(2)))
+                    .sum::<f64>();
+                Ok((s, 3 * g.len()))
+            })
+            .collect::<Result<_>>()?;
+        let n: usize = sums.iter().map(|s| s.1).sum();
+        Ok((n > 0).then(|| sums.iter().map(|s| s.0).sum::<f64>() / n as f64))
+    }
+}
+
+/// The frame training patches are cut in (`patch.centre`).
+fn patch_frame(p: &PatchConfig) -> PatchFrame {
+    if p.centre {
+        PatchFrame::Seed
+    } else {
+        PatchFrame::Cloud
     }
 }
 
@@ -323,12 +415,11 @@ impl BackboneTrainer<'_> {
         meta.insert("iteration".into(), self.state.iteration.to_string());
         meta.insert("wall_s".into(), format!("{:.1}", self.state.wall_s));
         // What the inference port needs to cut patches the way this run trained on them.
-        let frame = if self.cfg.patch.centre {
-            PatchFrame::Seed
-        } else {
-            PatchFrame::Cloud
-        };
+        let frame = patch_frame(&self.cfg.patch);
         meta.insert(PatchFrame::METADATA_KEY.into(), frame.name().into());
+        if let Some(t) = &self.teacher {
+            meta.extend(t.metadata());
+        }
         meta
     }
 }
@@ -364,13 +455,20 @@ impl Trainable for BackboneTrainer<'_> {
         if self.cfg.log.val_patches == 0 {
             return Ok(None);
         }
-        self.validation().map(Some)
+        let mut v = self.validation()?;
+        v.teacher_loss = self.teacher_validation()?;
+        Ok(Some(v))
     }
 
     fn start_info(&self) -> serde_json::Value {
+        let teacher = self.teacher.as_ref().map(|t| {
+            serde_json::json!({"path": t.path.display().to_string(), "xxh3": &t.xxh3,
+                "weight": t.weight})
+        });
         serde_json::json!({
             "arch": self.net.arch.name(), "init": &self.init,
             "params": self.net.params.trainable_count(), "config": &self.cfg,
+            "teacher": teacher,
         })
     }
 
@@ -389,7 +487,7 @@ impl Trainable for BackboneTrainer<'_> {
             &self.net.params,
             &self.opt,
             &self.state,
-            &Self::identity_json(&self.cfg, self.net.arch, &self.init),
+            &self.identity_json(),
             &self.metadata(provenance),
         )
     }
@@ -617,6 +715,242 @@ mod tests {
                 assert_ne!(other, whole);
             }
         }
+    }
+
+    /// The project's own PSR weights (in the repository, so these tests need no ../shared;
+    /// trained on uncentred patches).
+    fn own_psr() -> std::path::PathBuf {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../models/psr-scratch.safetensors")
+    }
+
+    /// [`tiny`] PSR in the cloud frame with a teacher of `weight` (`None` = no teacher).
+    fn tiny_distil(
+        teacher: Option<&std::path::Path>,
+        weight: f32,
+    ) -> (Dataset, BackboneTrainConfig, TapeBackbone) {
+        let (data, mut cfg, net) = tiny(Arch::Psr);
+        cfg.patch.centre = false;
+        cfg.teacher = teacher.map(|p| TeacherConfig {
+            weights: p.to_path_buf(),
+            weight,
+        });
+        (data, cfg, net)
+    }
+
+    /// The inference port's field of `file` on `p` (context = queries = the noisy patch).
+    fn port_field(file: &std::path::Path, p: &TrainPatch) -> Vec<Point3> {
+        let m = gpcd_model::psr::PsrModel::load(file, gpcd_model::kernels::Precision::F32).unwrap();
+        let ctx = m.prepare(&p.noisy).unwrap();
+        m.field(&ctx, &p.noisy)
+    }
+
+    fn check_targets_follow_the_teacher(file: &std::path::Path) {
+        let (data, cfg, net) = tiny_distil(Some(file), 1.0);
+        let t = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        let batch = t.patches(Split::Train, 0, 2).unwrap();
+        let got = t.targets(&batch).unwrap().expect("weight 1 has targets");
+        let knn = cfg.objective.target_knn;
+        for (p, g) in batch.iter().zip(&got) {
+            let want = port_field(file, p);
+            assert_eq!(g, &want, "weight 1: the target is the teacher's field");
+            let ground = psr_ground_targets(p, knn);
+            let gap = ground
+                .iter()
+                .zip(&want)
+                .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).abs()).fold(0f32, f32::max))
+                .fold(0f32, f32::max);
+            assert!(
+                gap > 1e-4,
+                "teacher field equals the ground truth: the check could not fail"
+            );
+        }
+        // Half and half; at weight 0 the teacher is not run.
+        let mut cfg_half = cfg.clone();
+        cfg_half.teacher.as_mut().unwrap().weight = 0.5;
+        let half = BackboneTrainer::new(&data, cfg_half, net.clone(), "scratch").unwrap();
+        let got = half.targets(&batch).unwrap().unwrap();
+        for (p, g) in batch.iter().zip(&got) {
+            let (f, gt) = (port_field(file, p), psr_ground_targets(p, knn));
+            for i in 0..g.len() {
+                for k in 0..3 {
+                    assert_eq!(g[i][k], 0.5 * gt[i][k] + 0.5 * f[i][k]);
+                }
+            }
+        }
+        let mut cfg0 = cfg;
+        cfg0.teacher.as_mut().unwrap().weight = 0.0;
+        let zero = BackboneTrainer::new(&data, cfg0, net, "scratch").unwrap();
+        assert!(zero.targets(&batch).unwrap().is_none());
+    }
+
+    #[test]
+    fn teacher_targets_are_the_inference_ports_field_at_the_query_points() {
+        check_targets_follow_the_teacher(&own_psr());
+    }
+
+    #[test]
+    fn published_teacher_targets_are_the_inference_ports_field() {
+        let Some(w) = crate::distill::published_psr() else {
+            eprintln!(
+                "SKIP published_teacher_targets_are_the_inference_ports_field: \
+                 ../shared/models/psr-denoise.safetensors not found"
+            );
+            return;
+        };
+        check_targets_follow_the_teacher(&w);
+    }
+
+    /// A student that is its own teacher (same file, running BN statistics) has almost no
+    /// distillation loss, far below its ground-truth loss: the loss is taken against the
+    /// teacher's targets.
+    #[test]
+    fn a_student_equal_to_its_teacher_has_almost_no_distillation_loss() {
+        let file = own_psr();
+        let (data, mut cfg, _) = tiny_distil(Some(&file), 1.0);
+        cfg.objective.bn = Some(BnMode::Frozen);
+        let student = TapeBackbone::load(Arch::Psr, &file).unwrap();
+        let t = BackboneTrainer::new(&data, cfg.clone(), student.clone(), "x").unwrap();
+        let batch = t.patches(Split::Train, 0, 2).unwrap();
+        let targets = t.targets(&batch).unwrap().unwrap();
+        let distil = student
+            .clone()
+            .train_batch_with_targets(&batch, &t.cfg.objective, 0, &targets)
+            .unwrap()
+            .loss;
+        let ground = student
+            .clone()
+            .train_batch(&batch, &t.cfg.objective, 0)
+            .unwrap()
+            .loss;
+        assert!(
+            ground > 0.0 && distil < 1e-4 * ground,
+            "{distil:e} vs {ground:e}"
+        );
+        // And one optimiser step of the trainer uses them.
+        let mut t = t;
+        let step = t.train_step().unwrap();
+        assert!(
+            (step - distil).abs() <= 1e-9 * ground,
+            "{step:e} vs {distil:e}"
+        );
+    }
+
+    #[test]
+    fn teacher_weight_zero_trains_bit_identically_to_no_teacher() {
+        let file = own_psr();
+        let run = |teacher: Option<&std::path::Path>, w: f32| {
+            let (data, cfg, net) = tiny_distil(teacher, w);
+            let mut t = BackboneTrainer::new(&data, cfg, net, "scratch").unwrap();
+            let losses: Vec<f64> = (0..3).map(|_| t.train_step().unwrap()).collect();
+            (losses, t.net.params.clone(), t.opt.clone())
+        };
+        let plain = run(None, 0.0);
+        let zero = run(Some(&file), 0.0);
+        assert_eq!(plain.0, zero.0);
+        assert_eq!(plain.1, zero.1, "parameters and running statistics");
+        assert_eq!(plain.2, zero.2);
+        // A teacher with weight changes training, so the comparison can fail.
+        let half = run(Some(&file), 0.5);
+        assert_ne!(plain.1, half.1);
+    }
+
+    fn refusal(r: Result<BackboneTrainer<'_>>) -> String {
+        match r {
+            Ok(_) => panic!("accepted"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn a_missing_or_unsuitable_teacher_is_refused_clearly() {
+        let missing = std::env::temp_dir().join("gpcd-no-such-teacher.safetensors");
+        let (data, cfg, net) = tiny_distil(Some(&missing), 1.0);
+        let e = refusal(BackboneTrainer::new(&data, cfg, net, "scratch"));
+        assert!(
+            e.contains("teacher weights not found") && e.contains("gpcd-no-such-teacher"),
+            "{e}"
+        );
+        // Patches centred on their seed, a teacher trained in the cloud frame.
+        let (data, mut cfg, net) = tiny_distil(Some(&own_psr()), 1.0);
+        cfg.patch.centre = true;
+        let e = refusal(BackboneTrainer::new(&data, cfg, net, "scratch"));
+        assert!(e.contains("frame"), "{e}");
+        // Score has no teacher objective.
+        let (data, mut cfg, net) = tiny(Arch::Score);
+        cfg.teacher = Some(TeacherConfig {
+            weights: own_psr(),
+            weight: 1.0,
+        });
+        let e = refusal(BackboneTrainer::new(&data, cfg, net, "scratch"));
+        assert!(e.contains("PSR"), "{e}");
+        // Not a PSR file.
+        let score = own_psr().with_file_name("score-scratch.safetensors");
+        let (data, cfg, net) = tiny_distil(Some(&score), 1.0);
+        assert!(BackboneTrainer::new(&data, cfg, net, "scratch").is_err());
+    }
+
+    /// The generic loop stopped after 2 steps (as `--minutes` stops it) and resumed from its
+    /// checkpoint ends where an uninterrupted run with the teacher ends; the checkpoint
+    /// refuses another teacher weight or none, and files and log name the teacher.
+    #[test]
+    fn resume_with_a_teacher_is_bit_identical_and_checks_the_teacher() {
+        let file = own_psr();
+        let hash = crate::distill::xxh3_hex(&std::fs::read(&file).unwrap());
+        let (data, cfg, net) = tiny_distil(Some(&file), 0.5);
+        let base = std::env::temp_dir().join(format!("gpcd-distil-resume-{}", std::process::id()));
+        let (whole, parts) = (base.join("whole"), base.join("parts"));
+        for d in [&whole, &parts] {
+            std::fs::create_dir_all(d).unwrap();
+        }
+        let meta = BTreeMap::new();
+        let mut a = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        let fa = RunFiles::in_dir(&whole, "psr.safetensors");
+        crate::trainer::run(&mut a, &fa, &meta, |_, _| {}, &|| false).unwrap();
+        let fb = RunFiles::in_dir(&parts, "psr.safetensors");
+        let mut b = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        let stop = std::cell::Cell::new(false);
+        crate::trainer::run(&mut b, &fb, &meta, |it, _| stop.set(it >= 2), &|| {
+            stop.get()
+        })
+        .unwrap();
+        assert_eq!(b.state.iteration, 2);
+        let mut c = BackboneTrainer::new(&data, cfg.clone(), net.clone(), "scratch").unwrap();
+        c.resume(&fb.checkpoint).unwrap();
+        crate::trainer::run(&mut c, &fb, &meta, |_, _| {}, &|| false).unwrap();
+        assert_eq!(c.state.iteration, a.state.iteration);
+        assert_eq!(a.net.params, c.net.params);
+        assert_eq!(a.opt, c.opt);
+        // Another weight, or no teacher, is another run.
+        for other in [Some(1.0f32), None] {
+            let (_, mut cfg2, _) = tiny_distil(Some(&file), 0.5);
+            match other {
+                Some(w) => cfg2.teacher.as_mut().unwrap().weight = w,
+                None => cfg2.teacher = None,
+            }
+            let mut d = BackboneTrainer::new(&data, cfg2, net.clone(), "scratch").unwrap();
+            assert!(d.resume(&fb.checkpoint).is_err(), "{other:?}");
+        }
+        for f in [&fb.checkpoint, &fb.weights] {
+            let w = gpcd_model::weights::WeightFile::open(f).unwrap();
+            assert_eq!(
+                w.metadata().get("teacher_xxh3"),
+                Some(&hash),
+                "{}",
+                f.display()
+            );
+            assert_eq!(
+                w.metadata().get("teacher_weight").map(String::as_str),
+                Some("0.5")
+            );
+        }
+        let log = std::fs::read_to_string(&fb.log).unwrap();
+        assert!(log.contains(&hash) && log.contains("\"cpu_s\""), "{log}");
+        assert!(
+            log.contains("\"teacher_loss\""),
+            "baseline has the teacher's objective"
+        );
+        std::fs::remove_dir_all(&base).unwrap();
     }
 
     #[test]

@@ -9,6 +9,7 @@ pub mod backbones;
 pub mod bench;
 pub mod chamfer;
 pub mod data;
+pub mod distill;
 pub mod emd;
 pub mod fit_backbone;
 pub mod graph;

@@ -317,13 +317,17 @@ pub fn run<T: Trainable>(
     let mut last_val = None;
     while trainer.state().iteration < total && !stop() {
         let t0 = std::time::Instant::now();
+        let c0 = gpcd_core::util::timing::process_cpu_seconds();
         let loss = trainer.step()?;
+        // CPU seconds of the step over all threads (Linux; absent elsewhere): on a shared
+        // machine the cost of a step, where step_s also counts waiting for a core.
+        let cpu_s = c0.zip(gpcd_core::util::timing::process_cpu_seconds());
         let it = trainer.state().iteration;
         trainer.state_mut().wall_s = wall_before + sitting_start.elapsed().as_secs_f64();
         log.write(&serde_json::json!({
             "event": "step", "iteration": it, "loss": loss,
             "lr": trainer.optim().lr_at(it - 1), "step_s": t0.elapsed().as_secs_f64(),
-            "wall_s": trainer.state().wall_s,
+            "cpu_s": cpu_s.map(|(a, b)| b - a), "wall_s": trainer.state().wall_s,
         }))?;
         progress(it, loss);
         last_val = None;
