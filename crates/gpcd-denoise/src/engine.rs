@@ -651,6 +651,16 @@ fn run_scored(
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Engine;
 
+/// What a caller knows about each point of a cloud besides its position (each `None`, or one
+/// entry per point, in the cloud's frame and units).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct PerPoint<'a> {
+    /// Range-image cells ([`Patch::grid`]).
+    pub grid: Option<&'a [GridPos]>,
+    /// Beam origins ([`Patch::origins`]; NaN = unknown).
+    pub origins: Option<&'a [Point3]>,
+}
+
 struct TileResult {
     owned: Vec<u32>,
     positions: Vec<Point3>,
@@ -678,7 +688,22 @@ impl Engine {
         grid: Option<&[GridPos]>,
         cfg: &EngineConfig,
     ) -> Result<EngineOutput> {
-        let grid = grid.filter(|g| g.len() == points.len());
+        Self::run_with(denoiser, points, PerPoint { grid, origins: None }, cfg)
+    }
+
+    /// [`Engine::run`] with what the caller knows about each point ([`PerPoint`]: range-image
+    /// cells, beam origins), which patches carry to the methods that use it. An entry of the
+    /// wrong length is ignored.
+    pub fn run_with(
+        denoiser: &dyn Denoiser,
+        points: &[Point3],
+        per_point: PerPoint<'_>,
+        cfg: &EngineConfig,
+    ) -> Result<EngineOutput> {
+        let grid = per_point.grid.filter(|g| g.len() == points.len());
+        let origins = per_point
+            .origins
+            .filter(|o| o.len() == points.len() && denoiser.uses_origins());
         let frame_mode = denoiser.frame_mode().unwrap_or(cfg.frame);
         let started = Instant::now();
         let span = tracing::info_span!("engine", method = denoiser.name(), points = points.len());
@@ -748,6 +773,13 @@ impl Engine {
                 } = layout.patch(li)?;
                 let patch_grid: Option<Vec<GridPos>> =
                     grid.map(|g| members.iter().map(|&i| g[i as usize]).collect());
+                // Origins go through the patch's frame like the points (NaN stays NaN).
+                let patch_origins: Option<Vec<Point3>> = origins.map(|o| {
+                    members
+                        .iter()
+                        .map(|&i| norm.forward(o[i as usize]))
+                        .collect()
+                });
                 let mut patch_pts = norm.applied(&raw);
                 let mut flags = vec![false; patch_pts.len()];
                 let n_owned = owned.len();
@@ -759,6 +791,7 @@ impl Engine {
                         units_per_model_unit: norm.scale,
                         flags: &mut flags,
                         grid: patch_grid.as_deref(),
+                        origins: patch_origins.as_deref(),
                     };
                     denoiser.denoise_patch(&mut patch, &cfg.control)?
                 } else {

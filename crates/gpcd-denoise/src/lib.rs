@@ -18,7 +18,9 @@ pub mod laplacian;
 pub mod pipeline;
 pub mod spec;
 
-pub use engine::{Engine, EngineConfig, EngineOutput, FlaggedPoints, FrameMode, RunReport};
+pub use engine::{
+    Engine, EngineConfig, EngineOutput, FlaggedPoints, FrameMode, PerPoint, RunReport,
+};
 pub use gpcd_core::geometry::range_image;
 pub use pipeline::{Denoised, FrameError, FramePath, FrameSink, FrameSource, SourceFrame};
 pub use spec::MethodSpec;
@@ -42,6 +44,11 @@ pub struct Patch<'a> {
     /// Each point's cell in the frame's range image (same length as `points`), when the
     /// caller knows the frame's grid (organised clouds, ring fields); `None` otherwise.
     pub grid: Option<&'a [GridPos]>,
+    /// Each point's beam origin (where the sensor was when it measured the point), in the
+    /// same frame and units as `points` (same length), when the caller knows it (a survey's
+    /// trajectory, a sensor-frame sweep); NaN entries = unknown. Handed over only to methods
+    /// that ask for it ([`Denoiser::uses_origins`]); `None` otherwise.
+    pub origins: Option<&'a [Point3]>,
 }
 
 /// When to stop iterating: a wall-clock deadline and/or a step cap (anytime schedules).
@@ -130,6 +137,12 @@ pub trait Denoiser: Send + Sync {
 
     /// Whether the method uses [`Patch::grid`] (callers then compute the frame's grid).
     fn uses_grid(&self) -> bool {
+        false
+    }
+
+    /// Whether the method uses [`Patch::origins`] (callers then hand each point's beam
+    /// origin over, and refuse to run it without them).
+    fn uses_origins(&self) -> bool {
         false
     }
 

@@ -42,6 +42,13 @@ pub trait SourceFrame {
         Ok(None)
     }
 
+    /// Each point's beam origin, for `positions` (same frame, units and length; NaN =
+    /// unknown), when the source knows where the sensor was (a survey's trajectory). Asked
+    /// only for methods that use origins ([`Denoiser::uses_origins`]).
+    fn origins(&self) -> Option<&[Point3]> {
+        None
+    }
+
     /// Points that are no-returns although their positions are finite (a LiDAR driver's
     /// zero-range entries), as the source found them in its own coordinates: indices into
     /// [`positions`](SourceFrame::positions). The path masks them like NaN entries.
@@ -197,6 +204,29 @@ impl<'d> FramePath<'d> {
                 masked.len()
             )));
         }
+        let origins = if self.denoiser.uses_origins() {
+            match frame.origins() {
+                Some(o) if o.len() == n => Some(o),
+                Some(o) => {
+                    return Err(malformed(format!(
+                        "{} beam origins for {n} points",
+                        o.len()
+                    )));
+                }
+                None => {
+                    return Err(FrameError::Method(Error::invalid(
+                        "method",
+                        format!(
+                            "{} moves points along their beams and needs each point's beam \
+                             origin (a trajectory), which this input does not carry",
+                            self.denoiser.name()
+                        ),
+                    )));
+                }
+            }
+        } else {
+            None
+        };
         let grid = if self.denoiser.uses_grid() {
             let _s = tracing::debug_span!("grid").entered();
             frame.scan_grid(&xyz).map_err(FrameError::Malformed)?
@@ -208,8 +238,12 @@ impl<'d> FramePath<'d> {
             cfg.frame = mode;
         }
         let t1 = Instant::now();
-        let mut output = Engine::run_grid(self.denoiser, &xyz, grid.as_deref(), &cfg)
-            .map_err(FrameError::Method)?;
+        let per_point = crate::PerPoint {
+            grid: grid.as_deref(),
+            origins,
+        };
+        let mut output =
+            Engine::run_with(self.denoiser, &xyz, per_point, &cfg).map_err(FrameError::Method)?;
         for &i in &masked {
             output.points[i] = raw[i];
         }

@@ -630,6 +630,7 @@ pub(crate) mod tests {
             units_per_model_unit: 1.0,
             flags: &mut flags,
             grid: None,
+            origins: None,
         };
         let rep = d.denoise_patch(&mut patch, &cap).unwrap();
         assert_eq!((rep.steps_done, rep.steps_planned), (7, 30));

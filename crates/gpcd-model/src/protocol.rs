@@ -876,6 +876,7 @@ mod tests {
             units_per_model_unit: 1.0,
             flags: &mut flags,
             grid: None,
+            origins: None,
         };
         d.denoise_patch(&mut tile, &StepControl::UNLIMITED).unwrap();
         assert!(

@@ -5,7 +5,7 @@ use crate::protocol::{CloudMethod, EngineMethod, Protocol};
 use gpcd_core::error::{Error, Result};
 use gpcd_denoise::Denoiser;
 pub use gpcd_denoise::MethodSpec;
-use gpcd_denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
+use gpcd_denoise::classical::{BeamSmooth, Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
 use gpcd_denoise::laplacian::Laplacian;
 
 /// Every method name [`build`] knows, with a one-line description.
@@ -17,6 +17,10 @@ pub const METHODS: &[(&str, &str)] = &[
     (
         "bilateral",
         "bilateral filter along PCA normals (k=20, sigma_d=, sigma_n= [cloud units; auto from spacing], iterations=3)",
+    ),
+    (
+        "beam",
+        "beam-aware smoothing for surveys with a trajectory (gpcd clean --trajectory): each point moves only along its own beam onto a robust plane fit of its k-NN; points off every neighbouring surface are left and flagged as mixed pixels (k=16, rounds=3, tukey=3, edge_sigmas=3, min_cos=0.1, iterations=1, flag_mixed=true)",
     ),
     (
         "jet",
@@ -88,6 +92,7 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         })),
         "bilateral" => Ok(Box::new(Bilateral::from_spec(spec)?)),
         "jet" => Ok(Box::new(Jet::from_spec(spec)?)),
+        "beam" => Ok(Box::new(BeamSmooth::from_spec(spec)?)),
         "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
         "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
         "resample" => Ok(Box::new(Resample::from_spec(spec)?)),

@@ -284,6 +284,7 @@ mod tests {
             units_per_model_unit: 1.0,
             flags: &mut flags,
             grid: None,
+            origins: None,
         };
         jet.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();

@@ -5,6 +5,7 @@
 //! | method | moves points | module |
 //! |---|---|---|
 //! | `bilateral` (Digne & de Franchis 2017) | along the PCA normal | [`bilateral`] |
+//! | `beam` (robust plane fit of the k-NN, each point moved along its own beam; needs beam origins) | along its beam | [`beam`] |
 //! | `jet` (Cazals & Pouget 2003, order-2 osculating jets) | onto the fitted jet | [`jet`] |
 //! | `outlier-stat` (mean k-NN distance > μ + α·σ) | no, sets flags | [`outlier`] |
 //! | `outlier-radius` (fewer than m neighbours within r) | no, sets flags | [`outlier`] |
@@ -16,12 +17,14 @@
 //! tiles in parallel) and writes into buffers reused across iterations: the inner loops do
 //! not allocate.
 
+pub mod beam;
 pub mod bilateral;
 pub mod jet;
 pub mod local;
 pub mod outlier;
 pub mod resample;
 
+pub use beam::BeamSmooth;
 pub use bilateral::Bilateral;
 pub use jet::Jet;
 pub use outlier::{RadiusOutliers, StatisticalOutliers};

@@ -321,6 +321,7 @@ pub(crate) mod tests {
             units_per_model_unit: 1.0,
             flags: &mut flags,
             grid: None,
+            origins: None,
         };
         d.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();

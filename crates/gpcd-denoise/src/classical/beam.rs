@@ -1,0 +1,494 @@
+//! Beam-aware smoothing: each point moves only along its own beam, onto a robust local
+//! surface fitted to its neighbours.
+//!
+//! LiDAR range noise acts along the beam (origin → point), so the right correction of a
+//! return is a change of its range, not a move along a normal or towards a centroid. With
+//! each point's beam origin known ([`Patch::origins`]: a survey's trajectory interpolated at
+//! the point's GPS time, or the sensor of a sweep), per point `p` with origin `o`:
+//!
+//! 0. the patch's range-noise σ `σ_r`: the median over (a sample of) its points of the
+//!    residual spread of a plain plane fit to their neighbours divided by the cosine between
+//!    the beam and that plane's normal (range noise `σ_r` shows as `σ_r·|cos|` along the
+//!    normal); the noise expected along the normal at `p` is then `s = σ_r·|cos_p|`;
+//! 1. its `k` nearest neighbours (itself left out), weighted by Tukey's biweight of their
+//!    offset from `p`'s own depth along the plain fit's normal (cut-off `seed_sigmas × s`):
+//!    at a depth edge (a pole in front of a façade, a kerb) the fit follows `p`'s surface,
+//!    not the majority and not an average of both. Less than 3 neighbours' worth of weight
+//!    at `p`'s depth: `p` is on no surface (a return between two surfaces);
+//! 2. `rounds` of reweighted PCA (Tukey cut-off `tukey × s` on the residuals of the current
+//!    plane); if `p` ends farther than `edge_sigmas × s` from the plane it is not on it;
+//!    off-surface points are left where they are and, with `flag_mixed`, flagged (mixed-pixel
+//!    candidates: `gpcd clean --classify-noise` marks them class 7);
+//! 3. otherwise its range becomes that of the beam's intersection with the plane,
+//!    `t = n·(c − o) / n·d` (`d` the unit beam direction, `c` the weighted centroid), so the
+//!    point moves along `d` only; beams within `asin(min_cos)` of grazing the plane are left
+//!    alone (the intersection is ill-conditioned there).
+//!
+//! Points without a finite origin are never moved. `iterations` repeats the whole pass on
+//! the moved points. Lengths are in the patch frame; the method has no length parameter.
+
+use crate::MethodSpec;
+use crate::classical::local::{LocalFrame, Moments, median_spacing, par_fill, spec_at_least};
+use crate::{Denoiser, Patch, PatchReport, StepControl, TileSpec};
+use gpcd_core::error::{Error, Result};
+use gpcd_core::geometry::Point3;
+use gpcd_core::geometry::knn::{Neighbours, knn_self_rows};
+
+/// Most neighbours per point (fixed-size scratch per point).
+pub const MAX_K: usize = 64;
+
+/// Beam-aware smoothing parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BeamSmooth {
+    /// Neighbours per point in the surface fit (itself excluded). Default 24.
+    pub k: usize,
+    /// Reweighting rounds of the robust plane fit (1 = plain PCA). Default 3.
+    pub rounds: u32,
+    /// Tukey biweight cut-off of the reweighted fit, in σ of the expected normal noise
+    /// (range σ × the beam's cosine). Default 3.
+    pub tukey: f64,
+    /// Cut-off of the seed weights around the point's own depth (same units): surfaces
+    /// farther apart than this are told apart. Default 6.
+    pub seed_sigmas: f64,
+    /// A point farther than this many robust σ from the fitted surface is not on it: left
+    /// unmoved (and flagged with `flag_mixed`). Default 5.
+    pub edge_sigmas: f64,
+    /// Smallest |cos| between beam and surface normal for a move. Default 0.1.
+    pub min_cos: f64,
+    /// Passes over the patch. Default 1.
+    pub iterations: u32,
+    /// Flag points that are on none of their neighbours' surfaces (mixed-pixel candidates).
+    /// Default true (flags matter only to callers that mark them).
+    pub flag_mixed: bool,
+}
+
+impl Default for BeamSmooth {
+    fn default() -> Self {
+        BeamSmooth {
+            k: 24,
+            rounds: 3,
+            tukey: 3.0,
+            seed_sigmas: 6.0,
+            edge_sigmas: 5.0,
+            min_cos: 0.1,
+            iterations: 1,
+            flag_mixed: true,
+        }
+    }
+}
+
+/// What the fit made of one point.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum BeamMove {
+    /// The new position (on its own beam).
+    Moved(Point3),
+    /// Left where it was: no origin, no fit, or a grazing beam.
+    Kept,
+    /// Farther than `edge_sigmas` robust σ from its neighbours' surface: left where it was.
+    OffSurface,
+}
+
+#[inline]
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Median of `v` (reordered), 0 when empty.
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let mid = v.len() / 2;
+    let (_, m, _) = v.select_nth_unstable_by(mid, f64::total_cmp);
+    *m
+}
+
+/// A plain plane fit of one point's neighbours (itself left out): the frame, the robust
+/// scale of the residuals (1.4826 × median |h|), the neighbours used.
+struct PlainFit {
+    frame: LocalFrame,
+    mad: f64,
+    idx: [u32; MAX_K],
+    m: usize,
+}
+
+fn plain_fit(p: Point3, pts: &[Point3], row: &[u32], me: u32) -> Option<PlainFit> {
+    let mut idx = [0u32; MAX_K];
+    let mut m = 0;
+    for &j in row.iter().filter(|&&j| j != me).take(MAX_K) {
+        idx[m] = j;
+        m += 1;
+    }
+    if m < 3 {
+        return None;
+    }
+    let mut mom = Moments::new(p);
+    for &j in &idx[..m] {
+        mom.add(pts[j as usize], 1.0);
+    }
+    let frame = mom.frame()?;
+    let mut abs = [0.0f64; MAX_K];
+    for (t, &j) in idx[..m].iter().enumerate() {
+        abs[t] = frame.to_local(pts[j as usize])[2].abs();
+    }
+    let mad = 1.4826 * median(&mut abs[..m]);
+    Some(PlainFit {
+        frame,
+        mad,
+        idx,
+        m,
+    })
+}
+
+/// Unit beam direction origin → `p` and the range, `None` without a finite origin or at zero
+/// range.
+fn beam_of(p: Point3, o: Point3) -> Option<([f64; 3], f64)> {
+    if !o.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    let ray = [0, 1, 2].map(|a| p[a] as f64 - o[a] as f64);
+    let r = dot(ray, ray).sqrt();
+    (r > 0.0 && r.is_finite()).then(|| (ray.map(|v| v / r), r))
+}
+
+#[inline]
+fn tukey(u: f64) -> f64 {
+    if u.abs() < 1.0 {
+        (1.0 - u * u).powi(2)
+    } else {
+        0.0
+    }
+}
+
+impl BeamSmooth {
+    /// The range-noise σ of a patch (patch units): the median over its points with an origin
+    /// and a beam within 72° of their plain plane fit's normal of `mad / |cos|` (the
+    /// residual spread along the normal is the range noise times the cosine); `None` when no
+    /// point qualifies.
+    pub fn range_sigma(&self, pts: &[Point3], origins: &[Point3], nb: &Neighbours) -> Option<f64> {
+        let rows = nb.rows();
+        let step = (rows / 4000).max(1);
+        let mut v: Vec<f64> = (0..rows)
+            .step_by(step)
+            .filter_map(|i| {
+                let (d, _) = beam_of(pts[i], origins[i])?;
+                let f = plain_fit(pts[i], pts, nb.row(i), i as u32)?;
+                let cos = dot(f.frame.n, d).abs();
+                (cos >= 0.3).then(|| f.mad / cos)
+            })
+            .collect();
+        (!v.is_empty()).then(|| median(&mut v))
+    }
+
+    /// Where point `p` (origin `o`) goes given its neighbours `pts[row[..]]` (entries equal
+    /// to `me` are left out of the fit), the patch's range-noise σ `sigma_r` and the smallest
+    /// scale `floor` (patch units).
+    ///
+    /// The fit is seeded at `p`'s own depth (neighbours within `tukey` σ of it along the
+    /// plain fit's normal), so at a depth edge it follows `p`'s surface, not the majority;
+    /// a point with fewer than 3 neighbours' worth of support at its depth is on no surface
+    /// ([`BeamMove::OffSurface`]).
+    pub fn fit_one(
+        &self,
+        p: Point3,
+        o: Point3,
+        pts: &[Point3],
+        row: &[u32],
+        me: u32,
+        sigma_r: f64,
+        floor: f64,
+    ) -> BeamMove {
+        let Some((d, _)) = beam_of(p, o) else {
+            return BeamMove::Kept;
+        };
+        let Some(f0) = plain_fit(p, pts, row, me) else {
+            return BeamMove::Kept;
+        };
+        let (idx, m) = (&f0.idx[..f0.m], f0.m);
+        // The normal noise expected at p: the range noise times its beam's cosine.
+        let scale = (sigma_r * dot(f0.frame.n, d).abs().max(self.min_cos)).max(floor);
+        let c = self.tukey * scale;
+        let c_seed = self.seed_sigmas * scale;
+        let mut w = [0.0f64; MAX_K];
+        let mut support = 0.0;
+        for (t, &j) in idx.iter().enumerate() {
+            let e = dot(
+                f0.frame.n,
+                [0, 1, 2].map(|a| pts[j as usize][a] as f64 - p[a] as f64),
+            );
+            w[t] = tukey(e / c_seed);
+            support += w[t];
+        }
+        if support < 3.0 {
+            return BeamMove::OffSurface;
+        }
+        let mut frame = f0.frame;
+        for _ in 0..self.rounds.max(1) {
+            let mut mom = Moments::new(p);
+            for (t, &j) in idx.iter().enumerate() {
+                mom.add(pts[j as usize], w[t]);
+            }
+            let Some(f) = mom.frame() else {
+                return BeamMove::Kept;
+            };
+            frame = f;
+            for (t, &j) in idx.iter().enumerate().take(m) {
+                w[t] = tukey(frame.to_local(pts[j as usize])[2] / c);
+            }
+        }
+        let hp = frame.to_local(p)[2];
+        if hp.abs() > self.edge_sigmas * scale {
+            return BeamMove::OffSurface;
+        }
+        let cos = dot(frame.n, d);
+        if cos.abs() < self.min_cos {
+            return BeamMove::Kept;
+        }
+        let o64 = o.map(f64::from);
+        let t = dot(frame.n, [0, 1, 2].map(|a| frame.origin[a] - o64[a])) / cos;
+        if !(t.is_finite() && t > 0.0) {
+            return BeamMove::Kept;
+        }
+        BeamMove::Moved([0, 1, 2].map(|a| (o64[a] + t * d[a]) as f32))
+    }
+
+    /// Parameters from `key=value` pairs: `k`, `rounds`, `tukey`, `seed_sigmas`, `edge_sigmas`,
+    /// `min_cos`,
+    /// `iterations`, `flag_mixed` (true/false).
+    pub fn from_spec(spec: &MethodSpec) -> Result<Self> {
+        spec.check_keys(&[
+            "k",
+            "rounds",
+            "tukey",
+            "seed_sigmas",
+            "edge_sigmas",
+            "min_cos",
+            "iterations",
+            "flag_mixed",
+        ])?;
+        let d = BeamSmooth::default();
+        let k: usize = spec_at_least(spec, "k", d.k, 3)?;
+        if k > MAX_K {
+            return Err(Error::invalid(
+                "beam.k",
+                format!("at most {MAX_K}, got {k}"),
+            ));
+        }
+        let positive = |key: &str, v: f64| -> Result<f64> {
+            if v.is_finite() && v > 0.0 {
+                Ok(v)
+            } else {
+                Err(Error::invalid(
+                    format!("beam.{key}"),
+                    format!("must be a positive number, got {v}"),
+                ))
+            }
+        };
+        let min_cos: f64 = spec.param("min_cos", d.min_cos)?;
+        if !(0.0..1.0).contains(&min_cos) {
+            return Err(Error::invalid(
+                "beam.min_cos",
+                format!("must be in [0, 1), got {min_cos}"),
+            ));
+        }
+        Ok(BeamSmooth {
+            k,
+            rounds: spec_at_least(spec, "rounds", d.rounds, 1)?,
+            tukey: positive("tukey", spec.param("tukey", d.tukey)?)?,
+            seed_sigmas: positive("seed_sigmas", spec.param("seed_sigmas", d.seed_sigmas)?)?,
+            edge_sigmas: positive("edge_sigmas", spec.param("edge_sigmas", d.edge_sigmas)?)?,
+            min_cos,
+            iterations: spec.param("iterations", d.iterations)?,
+            flag_mixed: spec.param("flag_mixed", d.flag_mixed)?,
+        })
+    }
+}
+
+impl Denoiser for BeamSmooth {
+    fn name(&self) -> &str {
+        "beam"
+    }
+
+    fn tile_spec(&self) -> TileSpec {
+        TileSpec {
+            min_points: self.k + 1,
+            ..TileSpec::default()
+        }
+    }
+
+    fn uses_origins(&self) -> bool {
+        true
+    }
+
+    fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
+        let n = patch.points.len();
+        let rows = patch.n_owned.min(n);
+        let k = self.k.min(n.saturating_sub(1));
+        let Some(origins) = patch.origins.filter(|o| o.len() == n) else {
+            return Err(Error::invalid(
+                "beam",
+                "moves points along their beams and needs each point's beam origin \
+                 (gpcd clean --trajectory)",
+            ));
+        };
+        let planned = control.planned(self.iterations);
+        let _span = tracing::debug_span!("beam", points = n, rows, k).entered();
+        let mut done = 0;
+        if k < 3 || rows == 0 {
+            return Ok(PatchReport {
+                steps_done: 0,
+                steps_planned: self.iterations,
+            });
+        }
+        let mut next: Vec<BeamMove> = Vec::with_capacity(rows);
+        while done < planned && control.may_start(done) {
+            let pts: &[Point3] = patch.points;
+            let nb = knn_self_rows(pts, rows, k + 1, true);
+            let floor = 1e-3 * median_spacing(&nb).max(f64::MIN_POSITIVE);
+            let Some(sigma_r) = self.range_sigma(pts, origins, &nb) else {
+                break;
+            };
+            par_fill(&mut next, rows, BeamMove::Kept, |i| {
+                self.fit_one(pts[i], origins[i], pts, nb.row(i), i as u32, sigma_r, floor)
+            });
+            for (i, m) in next.iter().enumerate() {
+                match *m {
+                    BeamMove::Moved(q) => patch.points[i] = q,
+                    BeamMove::OffSurface if self.flag_mixed => patch.flags[i] = true,
+                    _ => {}
+                }
+            }
+            done += 1;
+        }
+        Ok(PatchReport {
+            steps_done: done,
+            steps_planned: self.iterations,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gpcd_core::util::Rng;
+
+    /// A plane z = 0.2 x + 5 seen from origins moving along x at height 1.5, range-only
+    /// Gaussian noise `sigma`: (noisy, clean, origins).
+    fn plane_scan(sigma: f64, seed: u64) -> (Vec<Point3>, Vec<Point3>, Vec<Point3>) {
+        let mut r = Rng::new(seed);
+        let (mut noisy, mut clean, mut origins) = (vec![], vec![], vec![]);
+        for i in 0..3000 {
+            let o = [(i / 300) as f64 * 0.5, 0.0, 9.0];
+            let (x, y) = (r.range(-4.0, 8.0), r.range(-4.0, 4.0));
+            let q = [x, y, 0.1 * x + 5.0];
+            let ray = [0, 1, 2].map(|a| q[a] - o[a]);
+            let len = dot(ray, ray).sqrt();
+            let e = sigma * r.normal();
+            noisy.push([0, 1, 2].map(|a| (q[a] + e * ray[a] / len) as f32));
+            clean.push(q.map(|v| v as f32));
+            origins.push(o.map(|v| v as f32));
+        }
+        (noisy, clean, origins)
+    }
+
+    fn run(m: &BeamSmooth, pts: &mut [Point3], origins: &[Point3]) -> Vec<bool> {
+        let mut flags = vec![false; pts.len()];
+        let mut patch = Patch {
+            n_owned: pts.len(),
+            points: pts,
+            units_per_model_unit: 1.0,
+            flags: &mut flags,
+            grid: None,
+            origins: Some(origins),
+        };
+        m.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
+        flags
+    }
+
+    #[test]
+    fn points_move_only_along_their_beams_and_the_error_drops() {
+        let (noisy, clean, origins) = plane_scan(0.03, 4);
+        let mut out = noisy.clone();
+        run(&BeamSmooth::default(), &mut out, &origins);
+        let mut e_in = 0.0;
+        let mut e_out = 0.0;
+        for i in 0..out.len() {
+            let a = [0, 1, 2].map(|k| noisy[i][k] as f64 - origins[i][k] as f64);
+            let b = [0, 1, 2].map(|k| out[i][k] as f64 - origins[i][k] as f64);
+            // Parallel beams: the cross product vanishes (relative to the lengths).
+            let c = [
+                a[1] * b[2] - a[2] * b[1],
+                a[2] * b[0] - a[0] * b[2],
+                a[0] * b[1] - a[1] * b[0],
+            ];
+            let sin = dot(c, c).sqrt() / (dot(a, a).sqrt() * dot(b, b).sqrt());
+            assert!(sin < 1e-5, "point {i} left its beam: sin {sin}");
+            assert!(dot(a, b) > 0.0);
+            e_in += gpcd_core::geometry::dist2(noisy[i], clean[i]) as f64;
+            e_out += gpcd_core::geometry::dist2(out[i], clean[i]) as f64;
+        }
+        let ratio = (e_out / e_in).sqrt();
+        assert!(ratio < 0.45, "RMS ratio {ratio}");
+    }
+
+    #[test]
+    fn points_without_an_origin_stay_and_a_missing_origin_list_is_an_error() {
+        let (noisy, _, mut origins) = plane_scan(0.03, 5);
+        for o in origins.iter_mut().step_by(2) {
+            *o = [f32::NAN; 3];
+        }
+        let mut out = noisy.clone();
+        run(&BeamSmooth::default(), &mut out, &origins);
+        for i in (0..out.len()).step_by(2) {
+            assert_eq!(out[i], noisy[i]);
+        }
+        assert!((1..out.len()).step_by(2).any(|i| out[i] != noisy[i]));
+        let mut pts = noisy.clone();
+        let mut flags = vec![false; pts.len()];
+        let mut patch = Patch {
+            n_owned: pts.len(),
+            points: &mut pts,
+            units_per_model_unit: 1.0,
+            flags: &mut flags,
+            grid: None,
+            origins: None,
+        };
+        let e = BeamSmooth::default()
+            .denoise_patch(&mut patch, &StepControl::UNLIMITED)
+            .unwrap_err();
+        assert!(e.to_string().contains("origin"), "{e}");
+    }
+
+    #[test]
+    fn a_step_keeps_its_step_and_a_return_between_two_surfaces_is_flagged() {
+        // Two parallel walls 1 m apart (x = 10 for y < 0, x = 11 for y ≥ 0), seen from the
+        // origin, range noise 1 cm; one return half-way between them at the step.
+        let mut r = Rng::new(9);
+        let mut pts = Vec::new();
+        for _ in 0..4000 {
+            let y = r.range(-2.0, 2.0);
+            let z = r.range(-1.0, 1.0);
+            let x = if y < 0.0 { 10.0 } else { 11.0 };
+            let len = (x * x + y * y + z * z).sqrt();
+            let e = 0.01 * r.normal();
+            pts.push([(x + e * x / len) as f32, (y + e * y / len) as f32, (z + e * z / len) as f32]);
+        }
+        pts.push([10.5, 0.0, 0.0]);
+        let origins = vec![[0.0f32; 3]; pts.len()];
+        let mut out = pts.clone();
+        let flags = run(&BeamSmooth::default(), &mut out, &origins);
+        for (i, p) in out.iter().enumerate().take(4000) {
+            let wall = if pts[i][1] < 0.0 { 10.0 } else { 11.0 };
+            assert!(
+                (p[0] as f64 - wall).abs() < 0.05,
+                "point {i} at y {} left its wall: x {}",
+                p[1],
+                p[0]
+            );
+        }
+        assert_eq!(out[4000], pts[4000], "the mixed return is not moved");
+        assert!(flags[4000], "the mixed return is flagged");
+        let flagged = flags[..4000].iter().filter(|&&f| f).count();
+        assert!(flagged < 40, "{flagged} wall points flagged");
+    }
+}
