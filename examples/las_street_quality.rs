@@ -11,8 +11,20 @@
 //!   those as class 7 itself; they are set to class 1 before cleaning so the cleaner cannot
 //!   see the truth.
 //!
-//! Held-out seeds (< 1000) only: this measures, nothing is tuned on it.
-//! `GPCD_MAX_MOVE_SIGMAS` (a number or `inf`) overrides the displacement bound.
+//! - With the trajectory (`gpcd clean --method beam --trajectory`): the survey's trajectory
+//!   is written beside the LAS file (`trajectory.txt`, `time x y z`). The simulator holds the
+//!   sensor pose fixed during a sweep (Blensor's model) and moves it between sweeps, so the
+//!   trajectory has two samples per sweep, at the GPS times of its first and last return,
+//!   both at that sweep's pose: interpolated at a point's GPS time it gives the exact beam
+//!   origin. The `beam` rows move points along their beams; the classifier table adds the
+//!   `beam` method's mixed-pixel flags, alone and with the default classifier's.
+//!
+//! Seeds: held-out (< 1000) to report, validation (≥ 2000) to tune on; the training seeds
+//! (1000–1999) are refused. `GPCD_MAX_MOVE_SIGMAS` (a number or `inf`) overrides the
+//! displacement bound; `GPCD_SMOOTHERS` (comma list, default `bilateral,jet,laplacian`)
+//! chooses the smoothers without a trajectory (`none`: only the beam method); `GPCD_BEAM` the beam method and its
+//! parameters (default `beam`, e.g. `beam:k=32`); `GPCD_CASES` a subset of the cases
+//! (`vlp16-0.01,vlp16-0.03,hdl32-0.03,hdl64-extras-0`).
 //!
 //! ```sh
 //! cargo run --release --example las_street_quality -- [FRAMES] [SEED...]
@@ -21,12 +33,14 @@
 use gpcd::geometry::Point3;
 use gpcd::geometry::bvh::Bvh;
 use gpcd::las::format::{LasLayout, classification, set_classification, xyz_raw};
-use gpcd::las::{CleanOptions, clean_file};
+use gpcd::denoise::Denoiser;
+use gpcd::las::{CleanOptions, Trajectory, clean_file};
 use gpcd::metrics::p2m::point_to_mesh_dist2;
 use gpcd::model::registry::{MethodSpec, build};
 use replay_data_gen::output::{Formats, run_to_dir};
 use replay_data_gen::{OutputFrame, SceneSpec, SensorSpec, SimOptions, Simulator};
 use std::path::Path;
+use std::sync::Arc;
 
 /// Byte offsets in replay-data-gen's records (point format 7 = 36 bytes, then the extra
 /// bytes: clean x/y/z f64, range f32, object id u32, ring u16, return type u8, azimuth f32).
@@ -73,6 +87,39 @@ fn hide_noise_truth(path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Writes the survey's trajectory for `las` (the simulated run of `frames` sweeps): two
+/// samples per sweep, at the GPS times of its first and last return, both at the sweep's
+/// pose (the simulator does not move the sensor within a sweep). Returns it parsed.
+fn write_trajectory(
+    las: &Path,
+    sim: &Simulator,
+    frames: usize,
+    out: &Path,
+) -> anyhow::Result<Arc<Trajectory>> {
+    let r = Records::read(las)?;
+    let off = gpcd::las::trajectory::gps_time_offset(r.layout.format)
+        .ok_or_else(|| anyhow::anyhow!("the simulated LAS has no GPS time"))?;
+    // point_source_id (bytes 20..22 in formats 6-10) is the sweep's sequence number k + 1.
+    let mut span = vec![(f64::INFINITY, f64::NEG_INFINITY); frames];
+    for rec in r.iter() {
+        let seq = u16::from_le_bytes([rec[20], rec[21]]) as usize;
+        let t = gpcd::las::trajectory::gps_time(rec, off);
+        if let Some(s) = seq.checked_sub(1).and_then(|k| span.get_mut(k)) {
+            *s = (s.0.min(t), s.1.max(t));
+        }
+    }
+    let mut text = String::from("# time x y z (replay-data-gen sweeps: pose held during each sweep)\n");
+    for (k, &(lo, hi)) in span.iter().enumerate().filter(|(_, s)| s.0 <= s.1) {
+        let p = sim.pose(k).translation;
+        text.push_str(&format!("{lo:.6} {:.4} {:.4} {:.4}\n", p[0], p[1], p[2]));
+        if hi > lo {
+            text.push_str(&format!("{hi:.6} {:.4} {:.4} {:.4}\n", p[0], p[1], p[2]));
+        }
+    }
+    std::fs::write(out, &text)?;
+    Ok(Arc::new(Trajectory::load(out)?))
+}
+
 fn rms(d2: &[f64], keep: impl Fn(usize) -> bool) -> f64 {
     let (s, n) = d2
         .iter()
@@ -94,9 +141,17 @@ fn main() -> anyhow::Result<()> {
         vec![1, 2]
     };
     anyhow::ensure!(
-        seeds.iter().all(|&s| s < 1000),
-        "evaluation seeds are the held-out ones (< 1000)"
+        seeds.iter().all(|&s| s < 1000 || s >= 2000),
+        "seeds are held-out (< 1000) or validation (>= 2000); 1000-1999 are training seeds"
     );
+    let smoothers: Vec<String> = std::env::var("GPCD_SMOOTHERS")
+        .unwrap_or_else(|_| "bilateral,jet,laplacian".into())
+        .split(',')
+        .map(str::trim)
+        .filter(|m| !m.is_empty() && *m != "none")
+        .map(String::from)
+        .collect();
+    let beam_spec = MethodSpec::parse(&std::env::var("GPCD_BEAM").unwrap_or_else(|_| "beam".into()))?;
     // GPCD_MAX_MOVE_SIGMAS=inf lifts the displacement bound (default: gpcd clean's, 3 σ).
     let max_move = match std::env::var("GPCD_MAX_MOVE_SIGMAS") {
         Ok(v) if v == "inf" => None,
@@ -110,7 +165,6 @@ fn main() -> anyhow::Result<()> {
         ("hdl32", Some(0.03)),
         ("hdl64-extras", None),
     ];
-    let smoothers = ["bilateral", "jet", "laplacian"];
     println!(
         "| seed | sensor | σ | points | method | RMS to surface (mm) | × input | façades × | objects × | moved p99 / max (mm) |"
     );
@@ -120,7 +174,12 @@ fn main() -> anyhow::Result<()> {
         let spec = SceneSpec::load("street")?;
         let scene = spec.build(seed)?;
         let bvh = Bvh::new(&scene.mesh);
-        for (sensor_name, sigma) in cases {
+        let only = std::env::var("GPCD_CASES").ok();
+        for (sensor_name, sigma) in cases.into_iter().filter(|(n, s)| {
+            only.as_deref().is_none_or(|o| {
+                o.split(',').any(|c| c == format!("{n}-{}", s.unwrap_or(0.0)))
+            })
+        }) {
             let mut sensor = SensorSpec::load(sensor_name)?;
             if let Some(s) = sigma {
                 sensor = sensor.with_range_sigma(s);
@@ -153,6 +212,7 @@ fn main() -> anyhow::Result<()> {
                 |_| {},
             )?;
             let input = dir.join("scan.las");
+            let trajectory = write_trajectory(&input, &sim, frames, &dir.join("trajectory.txt"))?;
             let truth_records = Records::read(&input)?;
             let return_type: Vec<u8> = truth_records.iter().map(|r| r[RETURN_TYPE]).collect();
             let noise_truth: Vec<bool> = return_type.iter().map(|&t| t != 0).collect();
@@ -171,11 +231,20 @@ fn main() -> anyhow::Result<()> {
                 "| {seed} | {sensor_name} | {sig} | {n} | input | {:.1} | 1 | 1 | 1 | — |",
                 rms_in * 1000.0
             );
-            for name in smoothers {
-                let method = build(&MethodSpec::named(name))?;
-                let out = dir.join(format!("{name}.las"));
+            let runs = smoothers
+                .iter()
+                .map(|m| (m.clone(), MethodSpec::named(m), None))
+                .chain([(
+                    format!("{} (trajectory)", beam_spec.name),
+                    beam_spec.clone(),
+                    Some(trajectory.clone()),
+                )]);
+            for (name, spec, traj) in runs {
+                let method = build(&spec)?;
+                let out = dir.join("smoothed.las");
                 let opts = CleanOptions {
                     max_move_sigmas: max_move,
+                    trajectory: traj,
                     ..CleanOptions::default()
                 };
                 let s = clean_file(&input, &out, method.as_ref(), None, &opts)?;
@@ -191,15 +260,24 @@ fn main() -> anyhow::Result<()> {
                     s.max_displacement * 1000.0
                 );
             }
-            // The default classifier, as `gpcd clean` runs it.
-            let method = build(&MethodSpec::parse("outlier-stat:k=8,alpha=4")?)?;
-            let out = dir.join("auto.las");
+            // The default classifier, as `gpcd clean` runs it; the beam method's flags (mixed
+            // pixels) with the trajectory, alone and after the default classifier.
+            let classifier = build(&MethodSpec::parse("outlier-stat:k=8,alpha=4")?)?;
+            let beam = build(&beam_spec)?;
+            let flaggers: [(&str, &dyn Denoiser, Option<&dyn Denoiser>, bool); 3] = [
+                ("auto", classifier.as_ref(), None, false),
+                ("beam", beam.as_ref(), None, true),
+                ("auto + beam", beam.as_ref(), Some(classifier.as_ref()), true),
+            ];
+            for (label, method, flagger, with_traj) in flaggers {
+            let out = dir.join("classified.las");
             let opts = CleanOptions {
                 classify_noise: true,
-                max_move_sigmas: None,
+                max_move_sigmas: max_move,
+                trajectory: with_traj.then(|| trajectory.clone()),
                 ..CleanOptions::default()
             };
-            clean_file(&input, &out, method.as_ref(), None, &opts)?;
+            clean_file(&input, &out, method, flagger, &opts)?;
             let flagged: Vec<bool> = Records::read(&out)?
                 .iter()
                 .map(|r| classification(7, r) == 7)
@@ -213,21 +291,25 @@ fn main() -> anyhow::Result<()> {
                 let hit = of.iter().filter(|&&i| flagged[i]).count();
                 format!("{} ({:.3})", of.len(), hit as f64 / of.len().max(1) as f64)
             };
+            // Precision of the flags against the mixed pixels alone (what the beam test finds).
+            let mixed_tp = (0..n).filter(|&i| flagged[i] && return_type[i] == 1).count();
             pr_rows.push(format!(
-                "| {seed} | {sensor_name} | {sig} | {truth} | {} | {} | {fl} | {:.3} | {:.3} |",
+                "| {seed} | {sensor_name} | {sig} | {label} | {truth} | {} | {} | {fl} | {:.3} | {:.3} | {:.3} |",
                 recall_of(1),
                 recall_of(2),
                 tp as f64 / fl.max(1) as f64,
-                tp as f64 / truth.max(1) as f64
+                tp as f64 / truth.max(1) as f64,
+                mixed_tp as f64 / fl.max(1) as f64
             ));
+            }
             std::fs::remove_dir_all(&dir)?;
         }
     }
     println!();
     println!(
-        "| seed | sensor | σ | noise returns | mixed pixels (recall) | mirror ghosts (recall) | flagged | precision | recall |"
+        "| seed | sensor | σ | flags | noise returns | mixed pixels (recall) | mirror ghosts (recall) | flagged | precision | recall | mixed-pixel precision |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
     for r in pr_rows {
         println!("{r}");
     }

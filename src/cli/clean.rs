@@ -160,6 +160,16 @@ pub struct Args {
     #[arg(long, value_parser = super::common::named::<OutputFormat>(), default_value = "same")]
     pub format: OutputFormat,
 
+    /// The survey's trajectory, for `--method beam` (points moved only along their own
+    /// beams): a text file of `time x y z` lines (optionally `time x y z roll pitch
+    /// heading`; whitespace or commas; `#` comments; one header line allowed), time in the
+    /// LAS files' GPS time base, positions of the scanner's optical centre in their CRS and
+    /// units, times strictly increasing. Each point's beam origin is the position
+    /// interpolated at its GPS time; points outside the trajectory's span are counted and
+    /// left unmoved. Needs a point format with GPS time (1, 3-10).
+    #[arg(long, value_name = "FILE")]
+    pub trajectory: Option<PathBuf>,
+
     /// Also write the summary (all files) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -205,6 +215,12 @@ fn print_summary(s: &CleanSummary) {
         report!(
             "  {} noise points left out of the output (--remove-noise)",
             s.removed
+        );
+    }
+    if s.outside_trajectory > 0 {
+        report!(
+            "  {} points' GPS time lies outside the trajectory: no beam origin, left unmoved",
+            s.outside_trajectory
         );
     }
     if s.ignored > 0 {
@@ -412,6 +428,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.max_move_sigmas.is_nan() || args.max_move_sigmas <= 0.0 {
         bail!("--max-move-sigmas must be a positive number (or inf for no bound)");
     }
+    let trajectory = match &args.trajectory {
+        Some(p) => Some(std::sync::Arc::new(gpcd::las::Trajectory::load(p)?)),
+        None => None,
+    };
     let limit = parse_size(&args.max_memory)?;
     let baseline = planning_baseline();
     let piped = Piped::open(&args)?;
@@ -459,6 +479,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // Classification alone moves nothing: no noise estimate needed.
         max_move_sigmas: (args.method != "auto" && args.max_move_sigmas.is_finite())
             .then_some(args.max_move_sigmas),
+        trajectory,
         ..CleanOptions::default()
     };
     let halos = if batch.folder && !args.no_folder_halos && batch.all_inputs.len() > 1 {

@@ -24,8 +24,10 @@ pub mod records;
 pub mod spill;
 pub mod synth;
 pub mod tiling;
+pub mod trajectory;
 
 pub use format::LasLayout;
+pub use trajectory::Trajectory;
 pub use pipeline::{
     CleanOptions, CleanSummary, HIGH_NOISE_CLASS, Ignore, MAX_MOVE_SIGMAS, ModelFrame, NOISE_CLASS,
     NoiseMark, clean_file, clean_file_in, estimate_noise, estimate_spacing,

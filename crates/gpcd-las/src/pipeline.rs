@@ -34,6 +34,7 @@ use crate::spill::{
     PointResult, RES_NOISE, RES_WRITTEN, Rec, RecReader, RecWriter, ResultFile, Scratch,
 };
 use crate::tiling::{self, TilingParams, XyScale};
+use crate::trajectory::{TimeFile, Trajectory, gps_time};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{KnnIndex, Point3};
 use gpcd_core::io::atomic::write_atomic;
@@ -166,12 +167,18 @@ pub struct CleanOptions {
     /// Deadline / step cap handed to the engine.
     pub control: StepControl,
     /// Bound on each point's displacement, in multiples of the tile's estimated noise σ
-    /// ([`estimate_noise`]); `None` = unbounded.
+    /// ([`estimate_noise`]; with a [`trajectory`](CleanOptions::trajectory), the noise along
+    /// the beams, [`range_noise`](gpcd_denoise::classical::beam::range_noise), since points
+    /// then move along them); `None` = unbounded.
     pub max_move_sigmas: Option<f64>,
     /// Leave noise out of the output instead of marking it: points this run flags (with
     /// `classify_noise`) and points already of class 7 or 18. The header's point counts
     /// follow.
     pub remove_noise: bool,
+    /// The survey's trajectory (`--trajectory`): each point's beam origin is the position
+    /// at its GPS time, handed to methods that move points along their beams
+    /// ([`Denoiser::uses_origins`]). Needs a point format with GPS time.
+    pub trajectory: Option<std::sync::Arc<crate::trajectory::Trajectory>>,
 }
 
 /// The default [`CleanOptions::max_move_sigmas`]: a point is never moved by more than three
@@ -195,6 +202,7 @@ impl Default for CleanOptions {
             control: StepControl::UNLIMITED,
             max_move_sigmas: Some(MAX_MOVE_SIGMAS),
             remove_noise: false,
+            trajectory: None,
         }
     }
 }
@@ -252,6 +260,9 @@ pub struct CleanSummary {
     pub ignored: u64,
     /// Points the method flagged as outliers.
     pub flagged: u64,
+    /// With a trajectory: points taking part whose GPS time lies outside its span (no beam
+    /// origin, so never moved).
+    pub outside_trajectory: u64,
     /// `(from_class, to_class, count)` for every classification that changed.
     pub class_changes: Vec<(u8, u8, u64)>,
     /// Tiles processed.
@@ -312,6 +323,9 @@ impl Denoiser for Staged<'_> {
             halo: a.halo.max(b.halo),
             ..b
         }
+    }
+    fn uses_origins(&self) -> bool {
+        self.flagger.uses_origins() || self.method.uses_origins()
     }
     fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
         let a = self.flagger.denoise_patch(patch, control)?;
@@ -527,6 +541,7 @@ pub fn clean_file_in(
         }
         None => method,
     };
+    let time_offset = check_trajectory(&layout, method, opts, input)?;
     let compressed = opts.compress.unwrap_or_else(|| wants_laz(output));
     let out_layout = OutputLayout::plan(&layout, compressed, opts.displacement_field)?;
     if out_layout.dropped_copc > 0 {
@@ -575,6 +590,12 @@ pub fn clean_file_in(
     // `record_len` bytes of scratch disk per point for one full decompression).
     let raw_spill_path = layout.compressed.then(|| scratch.file("records"));
     let mut ignored_points = 0u64;
+    // With a trajectory: every record's GPS time, by index.
+    let mut times = match (&opts.trajectory, time_offset) {
+        (Some(t), Some(off)) => Some((TimeFile::create(&scratch.file("times"))?, t, off)),
+        _ => None,
+    };
+    let mut outside = 0u64;
     let (lo, hi) = {
         let _s = tracing::info_span!("scan").entered();
         let pb = bar(opts, n, "scan");
@@ -600,6 +621,12 @@ pub fn clean_file_in(
                 }
                 let ignored = opts.ignore.skips(fmt, rec);
                 ignored_points += u64::from(ignored);
+                if let Some((tf, traj, off)) = times.as_mut() {
+                    let t = gps_time(rec, *off);
+                    let (lo, hi) = traj.span();
+                    outside += u64::from(!ignored && !(t >= lo && t <= hi));
+                    tf.push(t)?;
+                }
                 w.push(&Rec {
                     idx: first + k as u64,
                     owned: true,
@@ -645,6 +672,17 @@ pub fn clean_file_in(
     };
     summary.times.scan = t.elapsed().as_secs_f64();
     summary.ignored = ignored_points;
+    summary.outside_trajectory = outside;
+    if outside > 0 {
+        tracing::warn!(
+            input = %input.display(),
+            points = outside,
+            "points whose GPS time lies outside the trajectory's span: no beam origin, left unmoved"
+        );
+    }
+    if let Some((tf, _, _)) = times.as_mut() {
+        tf.finish()?;
+    }
 
     // 2. Partition.
     let t = Instant::now();
@@ -692,6 +730,9 @@ pub fn clean_file_in(
             scale: &scale,
             results: &results,
             progress: &pb,
+            beams: times
+                .as_ref()
+                .map(|(tf, traj, _)| (tf, traj.as_ref())),
         };
         let mut sink = ResultSink {
             layout: &layout,
@@ -822,6 +863,12 @@ struct TileFrame {
     noise_scale: Option<f64>,
     /// The tile's noise σ (local units), when displacements are bounded.
     noise_sigma: Option<f64>,
+    /// The tile centre subtracted from the positions (file units relative to the offset; Z
+    /// before the `z_factor`).
+    centre: [f64; 3],
+    /// Beam origins of `local` (same frame; NaN for halo points and points outside the
+    /// trajectory), with a trajectory.
+    origins: Option<Vec<Point3>>,
 }
 
 impl SourceFrame for TileFrame {
@@ -830,6 +877,79 @@ impl SourceFrame for TileFrame {
     }
     fn frame_mode(&self) -> Option<FrameMode> {
         Some(self.mode)
+    }
+    fn origins(&self) -> Option<&[Point3]> {
+        self.origins.as_deref()
+    }
+}
+
+/// The beam origins of a tile's points: the trajectory at each owned point's GPS time, in
+/// the tile's local frame. Halo points get none (NaN): a method moves only owned points, and
+/// a neighbouring file's border points have no time here.
+fn tile_origins(
+    layout: &LasLayout,
+    frame: &TileFrame,
+    times: &TimeFile,
+    traj: &Trajectory,
+    scale: &FileScale,
+) -> Result<Vec<Point3>> {
+    let owned: Vec<usize> = (0..frame.of.len())
+        .filter(|&j| frame.recs[frame.of[j] as usize].owned)
+        .collect();
+    let idx: Vec<u64> = owned
+        .iter()
+        .map(|&j| frame.recs[frame.of[j] as usize].idx)
+        .collect();
+    let t = times.read(&idx)?;
+    let local = crate::trajectory::local_origins(traj, &t, layout.offset, frame.centre, scale.z_factor);
+    let mut out = vec![[f32::NAN; 3]; frame.of.len()];
+    for (&j, o) in owned.iter().zip(local) {
+        out[j] = o;
+    }
+    Ok(out)
+}
+
+/// With a trajectory: the record offset of the GPS time, after checking that the file has
+/// one and that the method uses beam origins; without one, that the method does not need
+/// them.
+fn check_trajectory(
+    layout: &LasLayout,
+    method: &dyn Denoiser,
+    opts: &CleanOptions,
+    input: &Path,
+) -> Result<Option<usize>> {
+    match (&opts.trajectory, method.uses_origins()) {
+        (None, false) => Ok(None),
+        (None, true) => Err(Error::invalid(
+            "--trajectory",
+            format!(
+                "{} moves points along their beams and needs the survey's trajectory \
+                 (--trajectory FILE) for {}",
+                method.name(),
+                input.display()
+            ),
+        )),
+        (Some(t), false) => Err(Error::invalid(
+            "--trajectory",
+            format!(
+                "{}: method {} does not use beam origins; use --method beam",
+                t.source().display(),
+                method.name()
+            ),
+        )),
+        (Some(_), true) => crate::trajectory::gps_time_offset(layout.format)
+            .map(Some)
+            .ok_or_else(|| {
+                Error::invalid(
+                    "--trajectory",
+                    format!(
+                        "{}: point format {} has no GPS time, so the points cannot be placed \
+                         on the trajectory (formats 1, 3-10 carry it)",
+                        input.display(),
+                        layout.format
+                    ),
+                )
+            }),
     }
 }
 
@@ -844,6 +964,8 @@ struct TileSource<'a> {
     /// here directly.
     results: &'a ResultFile,
     progress: &'a ProgressBar,
+    /// With a trajectory: the records' GPS times and the trajectory (beam origins).
+    beams: Option<(&'a TimeFile, &'a Trajectory)>,
 }
 
 impl FrameSource for TileSource<'_> {
@@ -862,7 +984,19 @@ impl FrameSource for TileSource<'_> {
                 self.results.write(&mut res)?;
                 continue;
             }
-            return Ok(Some(tile_frame(self.layout, recs, self.opts, self.scale)));
+            let mut frame = tile_frame(self.layout, recs, self.opts, self.scale);
+            if let Some((tf, traj)) = self.beams {
+                let origins = tile_origins(self.layout, &frame, tf, traj, self.scale)?;
+                // Points move along their beams: the bound is in σ of the noise along them.
+                if frame.noise_sigma.is_some() {
+                    frame.noise_sigma = Some(
+                        gpcd_denoise::classical::beam::range_noise(&frame.local, &origins, 4000, 16)
+                            .unwrap_or(0.0),
+                    );
+                }
+                frame.origins = Some(origins);
+            }
+            return Ok(Some(frame));
         }
         Ok(None)
     }
@@ -941,6 +1075,8 @@ fn tile_frame(
         mode,
         noise_scale,
         noise_sigma,
+        centre: c,
+        origins: None,
     }
 }
 

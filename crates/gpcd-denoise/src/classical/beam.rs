@@ -21,8 +21,11 @@
 //!    candidates: `gpcd clean --classify-noise` marks them class 7);
 //! 3. otherwise its range becomes that of the beam's intersection with the plane,
 //!    `t = n·(c − o) / n·d` (`d` the unit beam direction, `c` the weighted centroid), so the
-//!    point moves along `d` only; beams within `asin(min_cos)` of grazing the plane are left
-//!    alone (the intersection is ill-conditioned there).
+//!    point moves along `d` only. Neighbours that span no plane (middle variance below
+//!    `plane_ratio` × the smallest: one scan line of a ring scanner, whose "plane" holds the
+//!    beam) or a beam within `asin(min_cos)` of grazing the plane: the range of the beam's
+//!    closest approach to the line through the neighbours (their largest spread) instead;
+//!    a beam within `asin(min_cos)` of that line is left alone.
 //!
 //! Points without a finite origin are never moved. `iterations` repeats the whole pass on
 //! the moved points. Lengths are in the patch frame; the method has no length parameter.
@@ -53,8 +56,12 @@ pub struct BeamSmooth {
     /// A point farther than this many robust σ from the fitted surface is not on it: left
     /// unmoved (and flagged with `flag_mixed`). Default 5.
     pub edge_sigmas: f64,
-    /// Smallest |cos| between beam and surface normal for a move. Default 0.1.
+    /// Smallest |cos| between beam and surface normal for a move onto the plane (and
+    /// smallest |sin| between beam and line for a move onto the line). Default 0.1.
     pub min_cos: f64,
+    /// The neighbours span a plane when their middle variance exceeds this many times the
+    /// range noise variance σ_r²; else they are a line (one scan line). Default 4.
+    pub plane_ratio: f64,
     /// Passes over the patch. Default 1.
     pub iterations: u32,
     /// Flag points that are on none of their neighbours' surfaces (mixed-pixel candidates).
@@ -71,6 +78,7 @@ impl Default for BeamSmooth {
             seed_sigmas: 6.0,
             edge_sigmas: 5.0,
             min_cos: 0.1,
+            plane_ratio: 4.0,
             iterations: 1,
             flag_mixed: true,
         }
@@ -151,6 +159,43 @@ fn beam_of(p: Point3, o: Point3) -> Option<([f64; 3], f64)> {
     (r > 0.0 && r.is_finite()).then(|| (ray.map(|v| v / r), r))
 }
 
+/// The range-noise σ from points `i` with neighbours `row` (indices into `pts`): the median
+/// over those with an origin and a beam within 72° of their plain plane fit's normal of the
+/// fit's residual spread / |cos| (range noise `σ_r` shows as `σ_r·|cos|` along the normal);
+/// `None` when no point qualifies.
+pub fn range_noise_of<'r>(
+    samples: impl Iterator<Item = (usize, &'r [u32])>,
+    pts: &[Point3],
+    origins: &[Point3],
+) -> Option<f64> {
+    let mut v: Vec<f64> = samples
+        .filter_map(|(i, row)| {
+            let (d, _) = beam_of(pts[i], origins[i])?;
+            let f = plain_fit(pts[i], pts, row, i as u32)?;
+            let cos = dot(f.frame.n, d).abs();
+            (cos >= 0.3).then(|| f.mad / cos)
+        })
+        .collect();
+    (!v.is_empty()).then(|| median(&mut v))
+}
+
+/// [`range_noise_of`] over up to `sample` points of `pts` (evenly strided) with their `k`
+/// nearest neighbours: the noise along the beams, for bounding moves along them (same units
+/// as `pts`).
+pub fn range_noise(pts: &[Point3], origins: &[Point3], sample: usize, k: usize) -> Option<f64> {
+    if origins.len() != pts.len() || pts.len() <= k {
+        return None;
+    }
+    let index = gpcd_core::geometry::KnnIndex::new(pts);
+    let step = (pts.len() / sample.max(1)).max(1);
+    let rows: Vec<(usize, Vec<u32>)> = (0..pts.len())
+        .step_by(step)
+        .filter(|&i| origins[i].iter().all(|v| v.is_finite()))
+        .map(|i| (i, index.knn(&pts[i], k + 1).into_iter().map(|(j, _)| j).collect()))
+        .collect();
+    range_noise_of(rows.iter().map(|(i, r)| (*i, &r[..])), pts, origins)
+}
+
 #[inline]
 fn tukey(u: f64) -> f64 {
     if u.abs() < 1.0 {
@@ -161,33 +206,25 @@ fn tukey(u: f64) -> f64 {
 }
 
 impl BeamSmooth {
-    /// The range-noise σ of a patch (patch units): the median over its points with an origin
-    /// and a beam within 72° of their plain plane fit's normal of `mad / |cos|` (the
-    /// residual spread along the normal is the range noise times the cosine); `None` when no
-    /// point qualifies.
+    /// The range-noise σ of a patch (patch units): [`range_noise_of`] over a sample of its
+    /// owned points, with their neighbours from `nb`.
     pub fn range_sigma(&self, pts: &[Point3], origins: &[Point3], nb: &Neighbours) -> Option<f64> {
         let rows = nb.rows();
         let step = (rows / 4000).max(1);
-        let mut v: Vec<f64> = (0..rows)
-            .step_by(step)
-            .filter_map(|i| {
-                let (d, _) = beam_of(pts[i], origins[i])?;
-                let f = plain_fit(pts[i], pts, nb.row(i), i as u32)?;
-                let cos = dot(f.frame.n, d).abs();
-                (cos >= 0.3).then(|| f.mad / cos)
-            })
-            .collect();
-        (!v.is_empty()).then(|| median(&mut v))
+        range_noise_of((0..rows).step_by(step).map(|i| (i, nb.row(i))), pts, origins)
     }
 
     /// Where point `p` (origin `o`) goes given its neighbours `pts[row[..]]` (entries equal
     /// to `me` are left out of the fit), the patch's range-noise σ `sigma_r` and the smallest
     /// scale `floor` (patch units).
     ///
-    /// The fit is seeded at `p`'s own depth (neighbours within `tukey` σ of it along the
-    /// plain fit's normal), so at a depth edge it follows `p`'s surface, not the majority;
-    /// a point with fewer than 3 neighbours' worth of support at its depth is on no surface
-    /// ([`BeamMove::OffSurface`]).
+    /// The neighbours are a plane when their middle spread exceeds `plane_ratio` × σ_r²,
+    /// else a line (one scan line of a ring scanner). The fit is seeded at `p`'s own depth
+    /// (neighbours within `seed_sigmas` σ of it across the plane, or across the line within
+    /// the beam's plane), so at a depth edge it follows `p`'s surface, not the majority; a
+    /// point with fewer than 3 neighbours' worth of support at its depth is on no surface
+    /// ([`BeamMove::OffSurface`]). A move of more than `edge_sigmas` σ_r is not made.
+    #[allow(clippy::too_many_arguments)]
     pub fn fit_one(
         &self,
         p: Point3,
@@ -198,25 +235,40 @@ impl BeamSmooth {
         sigma_r: f64,
         floor: f64,
     ) -> BeamMove {
-        let Some((d, _)) = beam_of(p, o) else {
+        let Some((d, r)) = beam_of(p, o) else {
             return BeamMove::Kept;
         };
         let Some(f0) = plain_fit(p, pts, row, me) else {
             return BeamMove::Kept;
         };
-        let (idx, m) = (&f0.idx[..f0.m], f0.m);
-        // The normal noise expected at p: the range noise times its beam's cosine.
-        let scale = (sigma_r * dot(f0.frame.n, d).abs().max(self.min_cos)).max(floor);
+        let idx = &f0.idx[..f0.m];
+        let plane = f0.frame.lambda[1] > self.plane_ratio * sigma_r * sigma_r;
+        // The depth direction: the plane's normal, or across the line within the beam's
+        // plane; `None` when the beam runs along the line.
+        let depth_dir = |f: &LocalFrame| -> Option<[f64; 3]> {
+            if plane {
+                return Some(f.n);
+            }
+            let du = dot(d, f.v);
+            let g = [0, 1, 2].map(|a| d[a] - du * f.v[a]);
+            let len = dot(g, g).sqrt();
+            (len >= self.min_cos).then(|| g.map(|v| v / len))
+        };
+        let Some(mut g) = depth_dir(&f0.frame) else {
+            return BeamMove::Kept;
+        };
+        // The noise expected along g at p: the range noise times the beam's cosine with g.
+        let scale = (sigma_r * dot(g, d).abs().max(self.min_cos)).max(floor);
         let c = self.tukey * scale;
         let c_seed = self.seed_sigmas * scale;
+        let off = |q: Point3, at: [f64; 3], g: [f64; 3]| {
+            dot(g, [0, 1, 2].map(|a| q[a] as f64 - at[a]))
+        };
+        let p64 = p.map(f64::from);
         let mut w = [0.0f64; MAX_K];
         let mut support = 0.0;
         for (t, &j) in idx.iter().enumerate() {
-            let e = dot(
-                f0.frame.n,
-                [0, 1, 2].map(|a| pts[j as usize][a] as f64 - p[a] as f64),
-            );
-            w[t] = tukey(e / c_seed);
+            w[t] = tukey(off(pts[j as usize], p64, g) / c_seed);
             support += w[t];
         }
         if support < 3.0 {
@@ -231,22 +283,32 @@ impl BeamSmooth {
             let Some(f) = mom.frame() else {
                 return BeamMove::Kept;
             };
+            let Some(gf) = depth_dir(&f) else {
+                return BeamMove::Kept;
+            };
             frame = f;
-            for (t, &j) in idx.iter().enumerate().take(m) {
-                w[t] = tukey(frame.to_local(pts[j as usize])[2] / c);
+            g = gf;
+            for (t, &j) in idx.iter().enumerate() {
+                w[t] = tukey(off(pts[j as usize], frame.origin, g) / c);
             }
         }
-        let hp = frame.to_local(p)[2];
-        if hp.abs() > self.edge_sigmas * scale {
+        if off(p, frame.origin, g).abs() > self.edge_sigmas * scale {
             return BeamMove::OffSurface;
         }
-        let cos = dot(frame.n, d);
-        if cos.abs() < self.min_cos {
-            return BeamMove::Kept;
-        }
         let o64 = o.map(f64::from);
-        let t = dot(frame.n, [0, 1, 2].map(|a| frame.origin[a] - o64[a])) / cos;
-        if !(t.is_finite() && t > 0.0) {
+        let wv = [0, 1, 2].map(|a| frame.origin[a] - o64[a]);
+        let t = if plane {
+            let cos = dot(frame.n, d);
+            if cos.abs() < self.min_cos {
+                return BeamMove::Kept;
+            }
+            dot(frame.n, wv) / cos
+        } else {
+            // Closest approach of the beam to the line through the centroid along v.
+            let du = dot(d, frame.v);
+            (dot(d, wv) - du * dot(frame.v, wv)) / (1.0 - du * du)
+        };
+        if !(t.is_finite() && t > 0.0) || (t - r).abs() > self.edge_sigmas * sigma_r {
             return BeamMove::Kept;
         }
         BeamMove::Moved([0, 1, 2].map(|a| (o64[a] + t * d[a]) as f32))
@@ -263,6 +325,7 @@ impl BeamSmooth {
             "seed_sigmas",
             "edge_sigmas",
             "min_cos",
+            "plane_ratio",
             "iterations",
             "flag_mixed",
         ])?;
@@ -298,6 +361,7 @@ impl BeamSmooth {
             seed_sigmas: positive("seed_sigmas", spec.param("seed_sigmas", d.seed_sigmas)?)?,
             edge_sigmas: positive("edge_sigmas", spec.param("edge_sigmas", d.edge_sigmas)?)?,
             min_cos,
+            plane_ratio: positive("plane_ratio", spec.param("plane_ratio", d.plane_ratio)?)?,
             iterations: spec.param("iterations", d.iterations)?,
             flag_mixed: spec.param("flag_mixed", d.flag_mixed)?,
         })
