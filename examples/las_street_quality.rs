@@ -30,10 +30,10 @@
 //! cargo run --release --example las_street_quality -- [FRAMES] [SEED...]
 //! ```
 
+use gpcd::denoise::Denoiser;
 use gpcd::geometry::Point3;
 use gpcd::geometry::bvh::Bvh;
 use gpcd::las::format::{LasLayout, classification, set_classification, xyz_raw};
-use gpcd::denoise::Denoiser;
 use gpcd::las::{CleanOptions, Trajectory, clean_file};
 use gpcd::metrics::p2m::point_to_mesh_dist2;
 use gpcd::model::registry::{MethodSpec, build};
@@ -108,7 +108,8 @@ fn write_trajectory(
             *s = (s.0.min(t), s.1.max(t));
         }
     }
-    let mut text = String::from("# time x y z (replay-data-gen sweeps: pose held during each sweep)\n");
+    let mut text =
+        String::from("# time x y z (replay-data-gen sweeps: pose held during each sweep)\n");
     for (k, &(lo, hi)) in span.iter().enumerate().filter(|(_, s)| s.0 <= s.1) {
         let p = sim.pose(k).translation;
         text.push_str(&format!("{lo:.6} {:.4} {:.4} {:.4}\n", p[0], p[1], p[2]));
@@ -141,7 +142,7 @@ fn main() -> anyhow::Result<()> {
         vec![1, 2]
     };
     anyhow::ensure!(
-        seeds.iter().all(|&s| s < 1000 || s >= 2000),
+        seeds.iter().all(|&s| !(1000..2000).contains(&s)),
         "seeds are held-out (< 1000) or validation (>= 2000); 1000-1999 are training seeds"
     );
     let smoothers: Vec<String> = std::env::var("GPCD_SMOOTHERS")
@@ -151,7 +152,8 @@ fn main() -> anyhow::Result<()> {
         .filter(|m| !m.is_empty() && *m != "none")
         .map(String::from)
         .collect();
-    let beam_spec = MethodSpec::parse(&std::env::var("GPCD_BEAM").unwrap_or_else(|_| "beam".into()))?;
+    let beam_spec =
+        MethodSpec::parse(&std::env::var("GPCD_BEAM").unwrap_or_else(|_| "beam".into()))?;
     // GPCD_MAX_MOVE_SIGMAS=inf lifts the displacement bound (default: gpcd clean's, 3 σ).
     let max_move = match std::env::var("GPCD_MAX_MOVE_SIGMAS") {
         Ok(v) if v == "inf" => None,
@@ -177,7 +179,8 @@ fn main() -> anyhow::Result<()> {
         let only = std::env::var("GPCD_CASES").ok();
         for (sensor_name, sigma) in cases.into_iter().filter(|(n, s)| {
             only.as_deref().is_none_or(|o| {
-                o.split(',').any(|c| c == format!("{n}-{}", s.unwrap_or(0.0)))
+                o.split(',')
+                    .any(|c| c == format!("{n}-{}", s.unwrap_or(0.0)))
             })
         }) {
             let mut sensor = SensorSpec::load(sensor_name)?;
@@ -267,33 +270,40 @@ fn main() -> anyhow::Result<()> {
             let flaggers: [(&str, &dyn Denoiser, Option<&dyn Denoiser>, bool); 3] = [
                 ("auto", classifier.as_ref(), None, false),
                 ("beam", beam.as_ref(), None, true),
-                ("auto + beam", beam.as_ref(), Some(classifier.as_ref()), true),
+                (
+                    "auto + beam",
+                    beam.as_ref(),
+                    Some(classifier.as_ref()),
+                    true,
+                ),
             ];
             for (label, method, flagger, with_traj) in flaggers {
-            let out = dir.join("classified.las");
-            let opts = CleanOptions {
-                classify_noise: true,
-                max_move_sigmas: max_move,
-                trajectory: with_traj.then(|| trajectory.clone()),
-                ..CleanOptions::default()
-            };
-            clean_file(&input, &out, method, flagger, &opts)?;
-            let flagged: Vec<bool> = Records::read(&out)?
-                .iter()
-                .map(|r| classification(7, r) == 7)
-                .collect();
-            let tp = (0..n).filter(|&i| flagged[i] && noise_truth[i]).count();
-            let truth = noise_truth.iter().filter(|&&t| t).count();
-            let fl = flagged.iter().filter(|&&f| f).count();
-            // Recall per kind: 1 mixed pixels, 2 mirror ghosts.
-            let recall_of = |kind: u8| {
-                let of: Vec<usize> = (0..n).filter(|&i| return_type[i] == kind).collect();
-                let hit = of.iter().filter(|&&i| flagged[i]).count();
-                format!("{} ({:.3})", of.len(), hit as f64 / of.len().max(1) as f64)
-            };
-            // Precision of the flags against the mixed pixels alone (what the beam test finds).
-            let mixed_tp = (0..n).filter(|&i| flagged[i] && return_type[i] == 1).count();
-            pr_rows.push(format!(
+                let out = dir.join("classified.las");
+                let opts = CleanOptions {
+                    classify_noise: true,
+                    max_move_sigmas: max_move,
+                    trajectory: with_traj.then(|| trajectory.clone()),
+                    ..CleanOptions::default()
+                };
+                clean_file(&input, &out, method, flagger, &opts)?;
+                let flagged: Vec<bool> = Records::read(&out)?
+                    .iter()
+                    .map(|r| classification(7, r) == 7)
+                    .collect();
+                let tp = (0..n).filter(|&i| flagged[i] && noise_truth[i]).count();
+                let truth = noise_truth.iter().filter(|&&t| t).count();
+                let fl = flagged.iter().filter(|&&f| f).count();
+                // Recall per kind: 1 mixed pixels, 2 mirror ghosts.
+                let recall_of = |kind: u8| {
+                    let of: Vec<usize> = (0..n).filter(|&i| return_type[i] == kind).collect();
+                    let hit = of.iter().filter(|&&i| flagged[i]).count();
+                    format!("{} ({:.3})", of.len(), hit as f64 / of.len().max(1) as f64)
+                };
+                // Precision of the flags against the mixed pixels alone (what the beam test finds).
+                let mixed_tp = (0..n)
+                    .filter(|&i| flagged[i] && return_type[i] == 1)
+                    .count();
+                pr_rows.push(format!(
                 "| {seed} | {sensor_name} | {sig} | {label} | {truth} | {} | {} | {fl} | {:.3} | {:.3} | {:.3} |",
                 recall_of(1),
                 recall_of(2),

@@ -200,7 +200,12 @@ fn trajectory_errors_are_clear() {
     let bad = dir.join("bad.txt");
     std::fs::write(&bad, "1 0 0 0\n2 1 1 1\n1.5 2 2 2\n").unwrap();
     let cases: [(&Path, &[&str], Option<&Path>, &str); 5] = [
-        (&no_time, &["--method", "beam"], Some(&traj), "has no GPS time"),
+        (
+            &no_time,
+            &["--method", "beam"],
+            Some(&traj),
+            "has no GPS time",
+        ),
         (&with_time, &["--method", "beam"], Some(&bad), "line 3"),
         (
             &with_time,

@@ -688,7 +688,15 @@ impl Engine {
         grid: Option<&[GridPos]>,
         cfg: &EngineConfig,
     ) -> Result<EngineOutput> {
-        Self::run_with(denoiser, points, PerPoint { grid, origins: None }, cfg)
+        Self::run_with(
+            denoiser,
+            points,
+            PerPoint {
+                grid,
+                origins: None,
+            },
+            cfg,
+        )
     }
 
     /// [`Engine::run`] with what the caller knows about each point ([`PerPoint`]: range-image

@@ -27,8 +27,8 @@ pub mod tiling;
 pub mod trajectory;
 
 pub use format::LasLayout;
-pub use trajectory::Trajectory;
 pub use pipeline::{
     CleanOptions, CleanSummary, HIGH_NOISE_CLASS, Ignore, MAX_MOVE_SIGMAS, ModelFrame, NOISE_CLASS,
     NoiseMark, clean_file, clean_file_in, estimate_noise, estimate_spacing,
 };
+pub use trajectory::Trajectory;

@@ -624,7 +624,8 @@ pub fn clean_file_in(
                 if let Some((tf, traj, off)) = times.as_mut() {
                     let t = gps_time(rec, *off);
                     let (lo, hi) = traj.span();
-                    outside += u64::from(!ignored && !(t >= lo && t <= hi));
+                    let inside = (lo..=hi).contains(&t);
+                    outside += u64::from(!ignored && !inside);
                     tf.push(t)?;
                 }
                 w.push(&Rec {
@@ -730,9 +731,7 @@ pub fn clean_file_in(
             scale: &scale,
             results: &results,
             progress: &pb,
-            beams: times
-                .as_ref()
-                .map(|(tf, traj, _)| (tf, traj.as_ref())),
+            beams: times.as_ref().map(|(tf, traj, _)| (tf, traj.as_ref())),
         };
         let mut sink = ResultSink {
             layout: &layout,
@@ -901,7 +900,8 @@ fn tile_origins(
         .map(|&j| frame.recs[frame.of[j] as usize].idx)
         .collect();
     let t = times.read(&idx)?;
-    let local = crate::trajectory::local_origins(traj, &t, layout.offset, frame.centre, scale.z_factor);
+    let local =
+        crate::trajectory::local_origins(traj, &t, layout.offset, frame.centre, scale.z_factor);
     let mut out = vec![[f32::NAN; 3]; frame.of.len()];
     for (&j, o) in owned.iter().zip(local) {
         out[j] = o;
@@ -990,8 +990,13 @@ impl FrameSource for TileSource<'_> {
                 // Points move along their beams: the bound is in σ of the noise along them.
                 if frame.noise_sigma.is_some() {
                     frame.noise_sigma = Some(
-                        gpcd_denoise::classical::beam::range_noise(&frame.local, &origins, 4000, 16)
-                            .unwrap_or(0.0),
+                        gpcd_denoise::classical::beam::range_noise(
+                            &frame.local,
+                            &origins,
+                            4000,
+                            16,
+                        )
+                        .unwrap_or(0.0),
                     );
                 }
                 frame.origins = Some(origins);

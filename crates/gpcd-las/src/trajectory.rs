@@ -48,7 +48,11 @@ impl Trajectory {
     pub fn from_samples(t: Vec<f64>, xyz: Vec<[f64; 3]>, source: &Path) -> Result<Trajectory> {
         let bad = |m: String| Error::malformed(source, "trajectory", m);
         if t.len() != xyz.len() {
-            return Err(bad(format!("{} times for {} positions", t.len(), xyz.len())));
+            return Err(bad(format!(
+                "{} times for {} positions",
+                t.len(),
+                xyz.len()
+            )));
         }
         if t.len() < 2 {
             return Err(bad(format!(
@@ -133,7 +137,10 @@ impl Trajectory {
             {
                 return Err(bad(
                     line,
-                    format!("time {} does not follow {prev}: times must increase strictly", v[0]),
+                    format!(
+                        "time {} does not follow {prev}: times must increase strictly",
+                        v[0]
+                    ),
                 ));
             }
             t.push(v[0]);
@@ -331,7 +338,12 @@ mod tests {
             assert!(e.contains(want), "{text:?}: {e}");
             assert!(e.contains("t.txt"), "{e}");
         }
-        assert!(parse("1 0 0 0\n2 1 1 x\n").unwrap_err().to_string().contains("line 2"));
+        assert!(
+            parse("1 0 0 0\n2 1 1 x\n")
+                .unwrap_err()
+                .to_string()
+                .contains("line 2")
+        );
     }
 
     #[test]
@@ -361,7 +373,10 @@ mod tests {
             let got = traj.position_at(t).unwrap();
             let want = pos(t);
             for a in 0..3 {
-                assert!((got[a] - want[a]).abs() < 1e-9, "t {t}: {got:?} vs {want:?}");
+                assert!(
+                    (got[a] - want[a]).abs() < 1e-9,
+                    "t {t}: {got:?} vs {want:?}"
+                );
             }
         }
         assert_eq!(traj.position_at(99.999), None);
@@ -386,7 +401,13 @@ mod tests {
             Path::new("x"),
         )
         .unwrap();
-        let o = local_origins(&traj, &[5.0, 11.0], [100.0, 0.0, 0.0], [1.0, 190.0, 2.0], 2.0);
+        let o = local_origins(
+            &traj,
+            &[5.0, 11.0],
+            [100.0, 0.0, 0.0],
+            [1.0, 190.0, 2.0],
+            2.0,
+        );
         assert_eq!(o[0], [4.0, 10.0, 16.0]);
         assert!(o[1][0].is_nan());
         std::fs::remove_dir_all(&dir).unwrap();

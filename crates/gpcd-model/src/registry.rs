@@ -5,7 +5,9 @@ use crate::protocol::{CloudMethod, EngineMethod, Protocol};
 use gpcd_core::error::{Error, Result};
 use gpcd_denoise::Denoiser;
 pub use gpcd_denoise::MethodSpec;
-use gpcd_denoise::classical::{BeamSmooth, Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
+use gpcd_denoise::classical::{
+    BeamSmooth, Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers,
+};
 use gpcd_denoise::laplacian::Laplacian;
 
 /// Every method name [`build`] knows, with a one-line description.
@@ -20,7 +22,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "beam",
-        "beam-aware smoothing for surveys with a trajectory (gpcd clean --trajectory): each point moves only along its own beam onto a robust plane fit of its k-NN; points off every neighbouring surface are left and flagged as mixed pixels (k=16, rounds=3, tukey=3, edge_sigmas=3, min_cos=0.1, iterations=1, flag_mixed=true)",
+        "beam-aware smoothing for surveys with a trajectory (gpcd clean --trajectory): each point moves only along its own beam onto a robust, depth-seeded plane fit of its k-NN (the scan line where they span no plane); points on no neighbouring surface are left and flagged as mixed pixels (k=24, rounds=3, tukey=3, seed_sigmas=6, edge_sigmas=5, min_cos=0.1, plane_ratio=4, iterations=2, flag_mixed=true)",
     ),
     (
         "jet",

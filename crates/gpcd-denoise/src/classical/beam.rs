@@ -62,7 +62,10 @@ pub struct BeamSmooth {
     /// The neighbours span a plane when their middle variance exceeds this many times the
     /// range noise variance σ_r²; else they are a line (one scan line). Default 4.
     pub plane_ratio: f64,
-    /// Passes over the patch. Default 1.
+    /// Passes over the patch (each refits on the previous pass's points). Default 2: on the
+    /// validation street scans (seeds 2001, 2002) a second pass lowered the RMS on 5 of the 7
+    /// cases compared (HDL-32 0.786 → 0.750 and 0.827 → 0.794 × the input) and raised it
+    /// on VLP-16 at σ 1 cm (0.806 → 0.825, 0.848 → 0.862).
     pub iterations: u32,
     /// Flag points that are on none of their neighbours' surfaces (mixed-pixel candidates).
     /// Default true (flags matter only to callers that mark them).
@@ -79,7 +82,7 @@ impl Default for BeamSmooth {
             edge_sigmas: 5.0,
             min_cos: 0.1,
             plane_ratio: 4.0,
-            iterations: 1,
+            iterations: 2,
             flag_mixed: true,
         }
     }
@@ -140,12 +143,7 @@ fn plain_fit(p: Point3, pts: &[Point3], row: &[u32], me: u32) -> Option<PlainFit
         abs[t] = frame.to_local(pts[j as usize])[2].abs();
     }
     let mad = 1.4826 * median(&mut abs[..m]);
-    Some(PlainFit {
-        frame,
-        mad,
-        idx,
-        m,
-    })
+    Some(PlainFit { frame, mad, idx, m })
 }
 
 /// Unit beam direction origin → `p` and the range, `None` without a finite origin or at zero
@@ -191,7 +189,16 @@ pub fn range_noise(pts: &[Point3], origins: &[Point3], sample: usize, k: usize) 
     let rows: Vec<(usize, Vec<u32>)> = (0..pts.len())
         .step_by(step)
         .filter(|&i| origins[i].iter().all(|v| v.is_finite()))
-        .map(|i| (i, index.knn(&pts[i], k + 1).into_iter().map(|(j, _)| j).collect()))
+        .map(|i| {
+            (
+                i,
+                index
+                    .knn(&pts[i], k + 1)
+                    .into_iter()
+                    .map(|(j, _)| j)
+                    .collect(),
+            )
+        })
         .collect();
     range_noise_of(rows.iter().map(|(i, r)| (*i, &r[..])), pts, origins)
 }
@@ -211,7 +218,11 @@ impl BeamSmooth {
     pub fn range_sigma(&self, pts: &[Point3], origins: &[Point3], nb: &Neighbours) -> Option<f64> {
         let rows = nb.rows();
         let step = (rows / 4000).max(1);
-        range_noise_of((0..rows).step_by(step).map(|i| (i, nb.row(i))), pts, origins)
+        range_noise_of(
+            (0..rows).step_by(step).map(|i| (i, nb.row(i))),
+            pts,
+            origins,
+        )
     }
 
     /// Where point `p` (origin `o`) goes given its neighbours `pts[row[..]]` (entries equal
@@ -261,9 +272,8 @@ impl BeamSmooth {
         let scale = (sigma_r * dot(g, d).abs().max(self.min_cos)).max(floor);
         let c = self.tukey * scale;
         let c_seed = self.seed_sigmas * scale;
-        let off = |q: Point3, at: [f64; 3], g: [f64; 3]| {
-            dot(g, [0, 1, 2].map(|a| q[a] as f64 - at[a]))
-        };
+        let off =
+            |q: Point3, at: [f64; 3], g: [f64; 3]| dot(g, [0, 1, 2].map(|a| q[a] as f64 - at[a]));
         let p64 = p.map(f64::from);
         let mut w = [0.0f64; MAX_K];
         let mut support = 0.0;
@@ -465,7 +475,8 @@ mod tests {
             grid: None,
             origins: Some(origins),
         };
-        m.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
+        m.denoise_patch(&mut patch, &StepControl::UNLIMITED)
+            .unwrap();
         flags
     }
 
@@ -535,7 +546,11 @@ mod tests {
             let x = if y < 0.0 { 10.0 } else { 11.0 };
             let len = (x * x + y * y + z * z).sqrt();
             let e = 0.01 * r.normal();
-            pts.push([(x + e * x / len) as f32, (y + e * y / len) as f32, (z + e * z / len) as f32]);
+            pts.push([
+                (x + e * x / len) as f32,
+                (y + e * y / len) as f32,
+                (z + e * z / len) as f32,
+            ]);
         }
         pts.push([10.5, 0.0, 0.0]);
         let origins = vec![[0.0f32; 3]; pts.len()];
