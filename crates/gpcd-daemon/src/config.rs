@@ -789,9 +789,27 @@ impl DaemonConfig {
             if !(d.slack_fraction > 0.0 && d.slack_fraction < 1.0) {
                 return Err(bad(at("degrade.slack_fraction"), "must be in (0, 1)"));
             }
-            registry::build(&s.method_spec()).map_err(|e| bad(at("method"), e.to_string()))?;
+            let no_origins = |key: &str, d: &dyn gpcd_denoise::Denoiser| {
+                if d.uses_origins() {
+                    Err(bad(
+                        at(key),
+                        format!(
+                            "{} moves points along their beams from a survey trajectory \
+                             (gpcd clean --trajectory); streamed frames carry no beam origins",
+                            d.name()
+                        ),
+                    ))
+                } else {
+                    Ok(())
+                }
+            };
+            let m =
+                registry::build(&s.method_spec()).map_err(|e| bad(at("method"), e.to_string()))?;
+            no_origins("method", m.as_ref())?;
             if let Some(f) = s.fallback_spec() {
-                registry::build(&f).map_err(|e| bad(at("fallback_method"), e.to_string()))?;
+                let m =
+                    registry::build(&f).map_err(|e| bad(at("fallback_method"), e.to_string()))?;
+                no_origins("fallback_method", m.as_ref())?;
             }
         }
         for (i, ik) in &inputs {
@@ -935,6 +953,7 @@ output = "lidar/front/denoised"
         check("warm_ahead_ms = nan\n", "warm_ahead_ms");
         check("warm_ahead_ms = 5000\n", "warm_ahead_ms");
         check("method = \"nope\"\n", "unknown method");
+        check("method = \"beam\"\n", "no beam origins");
         check(
             "method = \"laplacian\"\nparams = { k = \"x\" }\n",
             "laplacian.k",
