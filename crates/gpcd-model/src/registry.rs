@@ -5,7 +5,9 @@ use crate::protocol::{CloudMethod, EngineMethod, Protocol};
 use gpcd_core::error::{Error, Result};
 use gpcd_denoise::Denoiser;
 pub use gpcd_denoise::MethodSpec;
-use gpcd_denoise::classical::{Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers};
+use gpcd_denoise::classical::{
+    BeamSmooth, Bilateral, Jet, RadiusOutliers, Resample, StatisticalOutliers,
+};
 use gpcd_denoise::laplacian::Laplacian;
 
 /// Every method name [`build`] knows, with a one-line description.
@@ -17,6 +19,10 @@ pub const METHODS: &[(&str, &str)] = &[
     (
         "bilateral",
         "bilateral filter along PCA normals (k=20, sigma_d=, sigma_n= [cloud units; auto from spacing], iterations=3)",
+    ),
+    (
+        "beam",
+        "beam-aware smoothing for surveys with a trajectory (gpcd clean --trajectory): each point moves only along its own beam onto a robust, depth-seeded plane fit of its k-NN (the scan line where they span no plane); points on no neighbouring surface are left and flagged as mixed pixels (k=24, rounds=3, tukey=3, seed_sigmas=6, edge_sigmas=5, min_cos=0.1, plane_ratio=4, iterations=2, flag_mixed=true)",
     ),
     (
         "jet",
@@ -88,6 +94,7 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         })),
         "bilateral" => Ok(Box::new(Bilateral::from_spec(spec)?)),
         "jet" => Ok(Box::new(Jet::from_spec(spec)?)),
+        "beam" => Ok(Box::new(BeamSmooth::from_spec(spec)?)),
         "outlier-stat" => Ok(Box::new(StatisticalOutliers::from_spec(spec)?)),
         "outlier-radius" => Ok(Box::new(RadiusOutliers::from_spec(spec)?)),
         "resample" => Ok(Box::new(Resample::from_spec(spec)?)),
