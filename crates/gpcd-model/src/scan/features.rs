@@ -1004,14 +1004,23 @@ pub(super) fn clip(x: f32) -> f32 {
 const MAX_NEAR: usize = 96;
 
 /// Every beam's point relative to the sensor (`d·r`, metres), at the current ranges.
+#[cfg(test)]
 pub(super) fn sensor_offsets(beams: &Beams) -> Vec<[f32; 3]> {
+    let mut q = Vec::new();
+    sensor_offsets_into(beams, &mut q);
+    q
+}
+
+/// Every beam's point relative to the sensor (`d·r`, metres), at the current ranges, into
+/// `q` (its old contents replaced, its allocation reused).
+pub(super) fn sensor_offsets_into(beams: &Beams, q: &mut Vec<[f32; 3]>) {
     beams
         .dirs
         .par_iter()
         .zip(beams.ranges.par_iter())
         .with_min_len(4096)
         .map(|(d, &r)| [d[0] * r, d[1] * r, d[2] * r])
-        .collect()
+        .collect_into_vec(q);
 }
 
 /// What the feature pass gathers from one point's range-image window before its fits.
@@ -1285,34 +1294,44 @@ pub(super) fn knn_features(
 /// Feature 7: the median of feature 2 over each row (where feature 2 exists).
 pub(super) fn row_bias(f: &mut [f32], rows: &[u32]) {
     let n_rows = rows
-        .iter()
+        .par_iter()
+        .with_min_len(ROW_BIAS_CHUNK)
         .filter(|&&r| r != u32::MAX)
         .map(|&r| r as usize + 1)
         .max()
         .unwrap_or(0);
-    // Feature 2 of each row's points with a cross fit, rows one after the other in one
-    // buffer (`start[row]..start[row + 1]`); a median does not depend on the order.
-    let has = |i: usize, row: u32| row != u32::MAX && f[i * N_FEATURES + 13] > 0.0;
-    let mut start = vec![0usize; n_rows + 1];
-    for (i, &row) in rows.iter().enumerate() {
-        if has(i, row) {
-            start[row as usize + 1] += 1;
-        }
-    }
-    for k in 0..n_rows {
-        start[k + 1] += start[k];
-    }
-    let mut vals = vec![0f32; start[n_rows]];
-    let mut fill = start.clone();
-    for (i, &row) in rows.iter().enumerate() {
-        if has(i, row) {
-            vals[fill[row as usize]] = f[i * N_FEATURES + 2];
-            fill[row as usize] += 1;
-        }
-    }
-    let med: Vec<f32> = (0..n_rows)
-        .map(|k| {
-            let v = &mut vals[start[k]..start[k + 1]];
+    // Feature 2 of each row's points with a cross fit, gathered per chunk of points and
+    // joined row by row; a median (the value at one sorted position by `total_cmp`, which
+    // orders every bit pattern) does not depend on the order.
+    let by_row = f
+        .par_chunks(N_FEATURES)
+        .zip(rows.par_iter())
+        .with_min_len(ROW_BIAS_CHUNK)
+        .fold(
+            || vec![Vec::new(); n_rows],
+            |mut acc: Vec<Vec<f32>>, (fi, &row)| {
+                if row != u32::MAX && fi[13] > 0.0 {
+                    acc[row as usize].push(fi[2]);
+                }
+                acc
+            },
+        )
+        .reduce(
+            || vec![Vec::new(); n_rows],
+            |mut a, b| {
+                for (x, y) in a.iter_mut().zip(b) {
+                    if x.is_empty() {
+                        *x = y;
+                    } else {
+                        x.extend_from_slice(&y);
+                    }
+                }
+                a
+            },
+        );
+    let med: Vec<f32> = by_row
+        .into_par_iter()
+        .map(|mut v| {
             if v.is_empty() {
                 return 0.0;
             }
@@ -1320,14 +1339,101 @@ pub(super) fn row_bias(f: &mut [f32], rows: &[u32]) {
             *v.select_nth_unstable_by(m, f32::total_cmp).1
         })
         .collect();
-    for (i, &row) in rows.iter().enumerate() {
-        f[i * N_FEATURES + 7] = med.get(row as usize).copied().unwrap_or(0.0);
-    }
+    f.par_chunks_mut(N_FEATURES)
+        .zip(rows.par_iter())
+        .with_min_len(ROW_BIAS_CHUNK)
+        .for_each(|(fi, &row)| fi[7] = med.get(row as usize).copied().unwrap_or(0.0));
 }
+
+/// Points per task of [`row_bias`]'s parallel passes.
+const ROW_BIAS_CHUNK: usize = 8192;
 
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;
+
+    /// Feature 7 as first written: one thread, each row's values in point order.
+    fn row_bias_reference(f: &mut [f32], rows: &[u32]) {
+        let n_rows = rows
+            .iter()
+            .filter(|&&r| r != u32::MAX)
+            .map(|&r| r as usize + 1)
+            .max()
+            .unwrap_or(0);
+        let mut vals = vec![Vec::new(); n_rows];
+        for (i, &row) in rows.iter().enumerate() {
+            if row != u32::MAX && f[i * N_FEATURES + 13] > 0.0 {
+                vals[row as usize].push(f[i * N_FEATURES + 2]);
+            }
+        }
+        let med: Vec<f32> = vals
+            .iter_mut()
+            .map(|v| {
+                if v.is_empty() {
+                    return 0.0;
+                }
+                let m = v.len() / 2;
+                *v.select_nth_unstable_by(m, f32::total_cmp).1
+            })
+            .collect();
+        for (i, &row) in rows.iter().enumerate() {
+            f[i * N_FEATURES + 7] = med.get(row as usize).copied().unwrap_or(0.0);
+        }
+    }
+
+    #[test]
+    fn parallel_row_medians_equal_the_serial_ones() {
+        let mut state = 3u64;
+        let mut next = || {
+            state = state
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for (n, n_rows) in [(50_000usize, 64u32), (70_000, 3), (40, 5), (0, 1)] {
+            let mut f: Vec<f32> = (0..n * N_FEATURES)
+                .map(|_| ((next() - 0.5) * 8.0) as f32)
+                .collect();
+            let rows: Vec<u32> = (0..n)
+                .map(|_| {
+                    let u = next();
+                    if u < 0.05 {
+                        u32::MAX
+                    } else {
+                        // Row 1 of 3+ rows empty: its points get median 0.
+                        let r = (next() * n_rows as f64) as u32;
+                        if n_rows > 2 && r == 1 { 0 } else { r }
+                    }
+                })
+                .collect();
+            // Ties, signed zeros and a NaN now and then; many points without a cross fit.
+            for (i, row) in f.chunks_mut(N_FEATURES).enumerate() {
+                row[13] = if i % 3 == 0 { 0.0 } else { 1.0 };
+                match i % 101 {
+                    0 => row[2] = -0.0,
+                    1 => row[2] = 0.0,
+                    2 => row[2] = f32::NAN,
+                    3..=9 => row[2] = 0.25,
+                    _ => {}
+                }
+            }
+            let mut want = f.clone();
+            row_bias_reference(&mut want, &rows);
+            row_bias(&mut f, &rows);
+            assert!(
+                f.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()),
+                "{n} points, {n_rows} rows"
+            );
+            if n > 1000 {
+                let distinct: std::collections::BTreeSet<u32> = f
+                    .chunks(N_FEATURES)
+                    .map(|r| r[7].to_bits())
+                    .collect();
+                // Several different medians (the empty row 0.0, the others near the ties).
+                assert!(distinct.len() >= 3, "{distinct:?}");
+            }
+        }
+    }
 
     impl PlaneSums {
         /// The plane solve as first written: Cramer's rule on the uncentred 3 × 3 system.

@@ -296,6 +296,36 @@ pub struct ScanDenoiser {
     /// Classes that get the tangential UniNet pass, and the pass (loaded unless `Off`).
     pub uninet_classes: UniNetClasses,
     pub uninet: Option<TangentialUniNet>,
+    /// Feature-pass buffers kept from frame to frame (shared by clones).
+    scratch: Arc<ScratchPool>,
+}
+
+/// Feature-pass buffers ([`pass::FeatureScratch`]) kept between frames: one set per frame
+/// in flight (a daemon stream has one), at most [`ScratchPool::KEEP`] sets kept.
+#[derive(Debug, Default)]
+struct ScratchPool(std::sync::Mutex<Vec<pass::FeatureScratch>>);
+
+impl ScratchPool {
+    /// Sets kept at most (more frames at once allocate and drop their own).
+    const KEEP: usize = 2;
+
+    /// A kept set, or a new empty one.
+    fn take(&self) -> pass::FeatureScratch {
+        self.0
+            .lock()
+            .ok()
+            .and_then(|mut v| v.pop())
+            .unwrap_or_default()
+    }
+
+    /// Keeps `s` for a later frame (drops it when [`ScratchPool::KEEP`] are kept).
+    fn put(&self, s: pass::FeatureScratch) {
+        if let Ok(mut v) = self.0.lock()
+            && v.len() < Self::KEEP
+        {
+            v.push(s);
+        }
+    }
 }
 
 /// What one frame's run found (for tests and benches).
@@ -496,6 +526,7 @@ impl ScanDenoiser {
             neighbourhood,
             precision,
             source,
+            scratch: Arc::default(),
         })
     }
 
@@ -602,34 +633,45 @@ impl ScanDenoiser {
         let planned = control.planned(set.steps as u32);
         report.planned = planned;
         let mut done = 0u32;
+        let mut scratch = self.scratch.take();
         while done < planned && control.may_start(done) {
             let _s = tracing::debug_span!("scan_step", step = done).entered();
-            let f = {
+            {
                 let _s = tracing::debug_span!("scan_features").entered();
-                pass::features(&beams, &nb, &noise, cfg)
-            };
+                let path = pass::FeaturePath::detect();
+                pass::features_into(path, &beams, &nb, &noise, cfg, &mut scratch);
+            }
             let y = {
                 let _s = tracing::debug_span!("scan_mlp").entered();
-                let (y, path) = self.net.forward(done as usize, &f, self.precision);
+                let (y, path) = self.net.forward(done as usize, &scratch.out, self.precision);
                 tracing::debug!(path, "scan step network");
                 y
             };
-            for i in 0..n {
-                let r = beams.ranges[i];
-                // Zero-range returns (drivers' "no return") stay where they are.
-                if r_in[i] <= 0.0 || !y[i].is_finite() || flagged[i] {
-                    continue;
-                }
-                let step = y[i].clamp(-self.bound, self.bound) * sigma0[i];
-                beams.ranges[i] = (r + step).clamp(r0[i] - limit[i], r0[i] + limit[i]);
-            }
+            beams
+                .ranges
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(8192)
+                .for_each(|(i, r)| {
+                    // Zero-range returns (drivers' "no return") stay where they are.
+                    if r_in[i] <= 0.0 || !y[i].is_finite() || flagged[i] {
+                        return;
+                    }
+                    let step = y[i].clamp(-self.bound, self.bound) * sigma0[i];
+                    *r = (*r + step).clamp(r0[i] - limit[i], r0[i] + limit[i]);
+                });
             done += 1;
         }
-        for i in 0..n {
-            if r_in[i] > 0.0 && !flagged[i] && beams.ranges[i] != r_in[i] {
-                points[i] = beams.point(i, beams.ranges[i]);
-            }
-        }
+        self.scratch.put(scratch);
+        points
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(8192)
+            .for_each(|(i, p)| {
+                if r_in[i] > 0.0 && !flagged[i] && beams.ranges[i] != r_in[i] {
+                    *p = beams.point(i, beams.ranges[i]);
+                }
+            });
         if let Some(u) = self
             .uninet
             .as_ref()
@@ -696,6 +738,41 @@ mod tests {
         (0..rows)
             .flat_map(|row| (0..cols).map(move |col| GridPos { row, col }))
             .collect()
+    }
+
+    #[test]
+    fn frames_after_a_larger_one_get_the_bits_of_a_fresh_denoiser() {
+        // The kept feature buffers hold a larger frame's values when the next one runs.
+        let noisy = |rows, cols, seed: u64| {
+            let (mut pts, pos) = features::tests::sweep(rows, cols, std::f64::consts::TAU);
+            for (k, p) in pts.iter_mut().enumerate() {
+                let h = ((k as u64 ^ seed).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32
+                    / (1u64 << 24) as f32;
+                p.iter_mut().for_each(|c| *c *= 1.0 + (h - 0.5) * 0.01);
+            }
+            (pts, pos)
+        };
+        let spec = MethodSpec::parse("gpcd-scan").unwrap();
+        let kept = ScanDenoiser::from_spec(&spec).unwrap();
+        let (mut big, big_pos) = noisy(32, 600, 1);
+        kept.denoise_frame(&mut big, Some(&big_pos), &StepControl::UNLIMITED)
+            .unwrap();
+        for seed in [2, 3] {
+            let (pts, pos) = noisy(16, 360, seed);
+            let (mut a, mut b) = (pts.clone(), pts.clone());
+            let fresh = ScanDenoiser::from_spec(&spec).unwrap();
+            let ra = kept
+                .denoise_frame(&mut a, Some(&pos), &StepControl::UNLIMITED)
+                .unwrap();
+            let rb = fresh
+                .denoise_frame(&mut b, Some(&pos), &StepControl::UNLIMITED)
+                .unwrap();
+            assert_eq!(ra, rb);
+            let moved = a.iter().zip(&pts).filter(|(p, q)| p != q).count();
+            assert!(moved > pts.len() / 2, "only {moved} points moved");
+            let bits = |v: &[Point3]| v.iter().flatten().map(|c| c.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b), "seed {seed}");
+        }
     }
 
     #[test]

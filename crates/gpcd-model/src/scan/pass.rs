@@ -16,8 +16,10 @@
 use super::features::{
     Beams, FitInputs, Fitted, ImageView, N_FEATURES, NeighbourhoodConfig, Neighbourhoods,
     NoiseProfile, PlaneSums, RowSums, finish_with_fits, grid_features, knn_features, neighbour_buf,
-    row_bias, sensor_offsets, transverse_axes,
+    row_bias, sensor_offsets_into, transverse_axes,
 };
+#[cfg(test)]
+use super::features::sensor_offsets;
 use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
@@ -90,12 +92,65 @@ pub fn features_on(
     noise: &NoiseProfile,
     cfg: &NeighbourhoodConfig,
 ) -> Vec<f32> {
+    let mut scratch = FeatureScratch::default();
+    features_into(path, beams, nb, noise, cfg, &mut scratch);
+    scratch.out
+}
+
+/// Buffers of the feature pass, kept from frame to frame by a caller that runs many
+/// frames ([`features_into`]): an HDL-64E frame's feature matrix alone is 10.5 MB, and
+/// fresh pages cost a page fault each on first touch (~5 ms of CPU per such frame on the
+/// 2-vCPU VM, `perf`). Contents between calls mean nothing.
+#[derive(Default)]
+pub struct FeatureScratch {
+    /// The feature matrix of the last call (`n × N_FEATURES`, row-major).
+    pub out: Vec<f32>,
+    /// Every point's sensor offset ([`sensor_offsets`]).
+    q: Vec<[f32; 3]>,
+    /// The padded image's ranges and sensor offsets ([`Padded`]).
+    padded: [Vec<f32>; 4],
+}
+
+impl std::fmt::Debug for FeatureScratch {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FeatureScratch")
+            .field("points", &(self.out.len() / N_FEATURES))
+            .finish_non_exhaustive()
+    }
+}
+
+/// [`features_on`] into `scratch.out` (`n × N_FEATURES`), reusing the scratch's buffers:
+/// the same bits as [`features_on`] whatever the buffers held. Rows are not zeroed first:
+/// the cell-order pass writes each owner's whole row, and every other row is zeroed just
+/// before its point-by-point features.
+pub fn features_into(
+    path: FeaturePath,
+    beams: &Beams,
+    nb: &Neighbourhoods,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+    scratch: &mut FeatureScratch,
+) {
     let n = beams.ranges.len();
-    let mut out = vec![0f32; n * N_FEATURES];
+    let out = &mut scratch.out;
+    // Only a grown tail is written here (no pass over the whole matrix).
+    out.truncate(n * N_FEATURES);
+    out.resize(n * N_FEATURES, 0.0);
     match nb.image() {
         Some(img) => {
-            let q = sensor_offsets(beams);
-            let done = image_features(path, beams, &q, &img, noise, cfg, nb.window, &mut out);
+            sensor_offsets_into(beams, &mut scratch.q);
+            let q = &scratch.q;
+            let done = image_features_with(
+                path,
+                beams,
+                q,
+                &img,
+                noise,
+                cfg,
+                nb.window,
+                out,
+                &mut scratch.padded,
+            );
             tracing::debug!(
                 path = if done { path.name() } else { "portable" },
                 "scan features"
@@ -106,21 +161,24 @@ pub fn features_on(
                 .enumerate()
                 .with_min_len(if done { 4096 } else { 512 })
                 .filter(|(i, _)| !done || !img.owns_cell(*i))
-                .for_each(|(i, f)| grid_features(beams, &q, nb, noise, cfg, i, f));
+                .for_each(|(i, f)| {
+                    f.fill(0.0);
+                    grid_features(beams, q, nb, noise, cfg, i, f)
+                });
         }
         None => {
             out.par_chunks_mut(N_FEATURES)
                 .enumerate()
                 .with_min_len(512)
                 .for_each_init(neighbour_buf, |buf, (i, f)| {
+                    f.fill(0.0);
                     knn_features(beams, nb, noise, cfg, i, f, buf);
                 });
         }
     }
     if nb.grid {
-        row_bias(&mut out, &nb.rows);
+        row_bias(out, &nb.rows);
     }
-    out
 }
 
 /// The frame's ranges and sensor offsets in cell order, each row padded by `pad` columns
@@ -138,13 +196,24 @@ struct Padded {
 }
 
 impl Padded {
-    fn new(beams: &Beams, q: &[[f32; 3]], img: &ImageView<'_>, lanes: usize) -> Padded {
+    /// The padded image in the buffers `bufs` (range, then x, y, z offsets; every value
+    /// written, whatever they held; [`Padded::into_buffers`] gives them back).
+    fn new(
+        beams: &Beams,
+        q: &[[f32; 3]],
+        img: &ImageView<'_>,
+        lanes: usize,
+        bufs: [Vec<f32>; 4],
+    ) -> Padded {
         let pad = img.hcr.max(img.hc).max(0) as usize;
         let stride = img.cols + 2 * pad + lanes;
         let len = img.n_rows * stride;
-        let mut r = vec![f32::NAN; len];
-        let mut qs = [vec![0f32; len], vec![0f32; len], vec![0f32; len]];
-        let [qx, qy, qz] = &mut qs;
+        let [mut r, mut qx, mut qy, mut qz] = bufs;
+        for v in [&mut r, &mut qx, &mut qy, &mut qz] {
+            // Only a grown tail is written here; the rows below write every value.
+            v.truncate(len);
+            v.resize(len, 0.0);
+        }
         r.par_chunks_mut(stride)
             .zip(qx.par_chunks_mut(stride))
             .zip(qy.par_chunks_mut(stride))
@@ -155,17 +224,23 @@ impl Padded {
                 for p in 0..stride {
                     let c = p as isize - pad as isize;
                     let c = if (0..img.cols as isize).contains(&c) {
-                        c as usize
+                        Some(c as usize)
                     } else if img.wrap && c >= -(pad as isize) && c < (img.cols + pad) as isize {
-                        c.rem_euclid(img.cols as isize) as usize
+                        Some(c.rem_euclid(img.cols as isize) as usize)
                     } else {
-                        continue;
+                        None
                     };
-                    let j = cells[c];
-                    if j != EMPTY {
-                        let j = j as usize;
-                        r[p] = beams.ranges[j];
-                        [qx[p], qy[p], qz[p]] = q[j];
+                    // NaN range and zero offsets where no point is (padding, empty cells).
+                    match c.map(|c| cells[c]).filter(|&j| j != EMPTY) {
+                        Some(j) => {
+                            let j = j as usize;
+                            r[p] = beams.ranges[j];
+                            [qx[p], qy[p], qz[p]] = q[j];
+                        }
+                        None => {
+                            r[p] = f32::NAN;
+                            [qx[p], qy[p], qz[p]] = [0.0; 3];
+                        }
                     }
                 }
             });
@@ -173,8 +248,14 @@ impl Padded {
             stride,
             pad,
             r,
-            q: qs,
+            q: [qx, qy, qz],
         }
+    }
+
+    /// The buffers back, for the next frame.
+    fn into_buffers(self) -> [Vec<f32>; 4] {
+        let [qx, qy, qz] = self.q;
+        [self.r, qx, qy, qz]
     }
 }
 
@@ -183,6 +264,7 @@ impl Padded {
 /// point's sensor offset (`features::sensor_offsets`); `window`: the full window's size.
 /// Returns `false`, writing nothing, where `path` does not run on this CPU or is
 /// [`FeaturePath::Portable`] (the caller's point-by-point pass is that path).
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 pub(super) fn image_features(
     path: FeaturePath,
@@ -194,6 +276,24 @@ pub(super) fn image_features(
     window: usize,
     out: &mut [f32],
 ) -> bool {
+    let mut bufs = Default::default();
+    image_features_with(path, beams, q, img, noise, cfg, window, out, &mut bufs)
+}
+
+/// `image_features` (the test entry) with the padded image in `bufs` (reused from call to
+/// call; every value rewritten).
+#[allow(clippy::too_many_arguments)]
+fn image_features_with(
+    path: FeaturePath,
+    beams: &Beams,
+    q: &[[f32; 3]],
+    img: &ImageView<'_>,
+    noise: &NoiseProfile,
+    cfg: &NeighbourhoodConfig,
+    window: usize,
+    out: &mut [f32],
+    bufs: &mut [Vec<f32>; 4],
+) -> bool {
     assert_eq!(out.len(), beams.ranges.len() * N_FEATURES);
     if path == FeaturePath::Portable
         || !path.available()
@@ -203,7 +303,7 @@ pub(super) fn image_features(
     {
         return false;
     }
-    let pd = Padded::new(beams, q, img, N);
+    let pd = Padded::new(beams, q, img, N, std::mem::take(bufs));
     let ctx = Ctx {
         pd: &pd,
         img,
@@ -226,6 +326,7 @@ pub(super) fn image_features(
                 _ => unreachable!("the portable path runs point by point"),
             }
         });
+    *bufs = pd.into_buffers();
     true
 }
 
@@ -846,6 +947,78 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn reused_scratch_gives_the_bits_of_a_fresh_pass() {
+        // A larger frame first (so the scratch holds stale rows, offsets and padding), then
+        // a smaller one with a second point in a cell and a point without one; k-NN too.
+        let (big, big_pos) = sweep(16, 400, std::f64::consts::TAU);
+        let (mut pts, mut pos) = sweep(12, 300, std::f64::consts::TAU);
+        for (k, p) in pts.iter_mut().enumerate() {
+            let h =
+                ((k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40) as f32 / (1u64 << 24) as f32;
+            let grow = 1.0 + (h - 0.5) * 0.004 + if k % 89 < 7 { -0.4 } else { 0.0 };
+            p.iter_mut().for_each(|c| *c *= grow);
+        }
+        pts.push(pts[33]);
+        pos.push(pos[33]);
+        pts.push([3.0, 4.0, 0.5]);
+        pos.push(GridPos::NONE);
+        // Every element of one point's row must come back (the last 20 values).
+        let same = |a: &[f32], b: &[f32]| {
+            a.len() == b.len() && a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits())
+        };
+        let mut compared = 0;
+        for path in [FeaturePath::Avx2, FeaturePath::Portable] {
+            if !path.available() {
+                eprintln!("skipping {}: not on this CPU", path.name());
+                continue;
+            }
+            for wrap in [true, false] {
+                let cfg = NeighbourhoodConfig {
+                    wrap,
+                    ..NeighbourhoodConfig::default()
+                };
+                let mut scratch = FeatureScratch::default();
+                let nb_big = Neighbourhoods::from_grid(&big_pos, wrap, &cfg);
+                let beams_big = Beams::new(&big, [0.0; 3]);
+                let noise_big = NoiseProfile::estimate(&beams_big, &nb_big, &cfg);
+                features_into(path, &beams_big, &nb_big, &noise_big, &cfg, &mut scratch);
+                assert!(same(
+                    &scratch.out,
+                    &features_on(path, &beams_big, &nb_big, &noise_big, &cfg)
+                ));
+                // Garbage where stale values were.
+                scratch.out.iter_mut().for_each(|v| *v = f32::NAN);
+                for b in &mut scratch.padded {
+                    b.iter_mut().for_each(|v| *v = 7.5);
+                }
+                let nb = Neighbourhoods::from_grid(&pos, wrap, &cfg);
+                let beams = Beams::new(&pts, [0.0; 3]);
+                let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+                features_into(path, &beams, &nb, &noise, &cfg, &mut scratch);
+                let fresh = features_on(path, &beams, &nb, &noise, &cfg);
+                assert!(fresh.iter().any(|&v| v != 0.0));
+                assert!(same(&scratch.out, &fresh), "{} wrap {wrap}", path.name());
+                compared += 1;
+            }
+        }
+        // k-NN neighbourhoods after a range image.
+        let cfg = NeighbourhoodConfig::default();
+        let mut scratch = FeatureScratch::default();
+        let nb = Neighbourhoods::from_grid(&big_pos, true, &cfg);
+        let beams = Beams::new(&big, [0.0; 3]);
+        let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+        features_into(FeaturePath::detect(), &beams, &nb, &noise, &cfg, &mut scratch);
+        let knn_pts = &pts[..2000];
+        let nb = Neighbourhoods::from_knn(knn_pts, &cfg);
+        let beams = Beams::new(knn_pts, [0.0; 3]);
+        let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
+        features_into(FeaturePath::detect(), &beams, &nb, &noise, &cfg, &mut scratch);
+        let fresh = features_on(FeaturePath::detect(), &beams, &nb, &noise, &cfg);
+        assert!(same(&scratch.out, &fresh), "k-NN");
+        assert!(compared >= 2, "{compared} paths compared");
     }
 
     #[test]
