@@ -140,6 +140,32 @@ pub fn features_into(
         Some(img) => {
             sensor_offsets_into(beams, &mut scratch.q);
             let q = &scratch.q;
+            // The points that do not own their cell (none, or a second point in it) one by
+            // one first, so that their feature 2 joins their rows' medians in the cell-order
+            // pass.
+            let others: Vec<u32> = (0..n as u32)
+                .into_par_iter()
+                .with_min_len(4096)
+                .filter(|&i| !img.owns_cell(i as usize))
+                .collect();
+            let mut other_f: Vec<[f32; N_FEATURES]> = others
+                .par_iter()
+                .with_min_len(64)
+                .map(|&i| {
+                    let mut f = [0f32; N_FEATURES];
+                    grid_features(beams, q, nb, noise, cfg, i as usize, &mut f);
+                    f
+                })
+                .collect();
+            let mut extra = vec![Vec::new(); img.n_rows];
+            for (&i, f) in others.iter().zip(&other_f) {
+                let row = nb.rows[i as usize];
+                if let Some(v) = extra.get_mut(row as usize)
+                    && f[13] > 0.0
+                {
+                    v.push(f[2]);
+                }
+            }
             let done = image_features_with(
                 path,
                 beams,
@@ -150,21 +176,32 @@ pub fn features_into(
                 nb.window,
                 out,
                 &mut scratch.padded,
+                Some(&extra),
             );
             tracing::debug!(
-                path = if done { path.name() } else { "portable" },
+                path = if done.is_some() { path.name() } else { "portable" },
                 "scan features"
             );
-            // The points the cell-order pass left (all of them on the portable path; else
-            // those that do not own their cell: none, or a second point in it) one by one.
-            out.par_chunks_mut(N_FEATURES)
-                .enumerate()
-                .with_min_len(if done { 4096 } else { 512 })
-                .filter(|(i, _)| !done || !img.owns_cell(*i))
-                .for_each(|(i, f)| {
-                    f.fill(0.0);
-                    grid_features(beams, q, nb, noise, cfg, i, f)
-                });
+            match done {
+                Some(med) => {
+                    for (&i, f) in others.iter().zip(&mut other_f) {
+                        let row = nb.rows[i as usize] as usize;
+                        f[7] = med.get(row).copied().unwrap_or(0.0);
+                        out[i as usize * N_FEATURES..][..N_FEATURES].copy_from_slice(f);
+                    }
+                }
+                None => {
+                    // The portable path: every point one by one, then feature 7.
+                    out.par_chunks_mut(N_FEATURES)
+                        .enumerate()
+                        .with_min_len(512)
+                        .for_each(|(i, f)| {
+                            f.fill(0.0);
+                            grid_features(beams, q, nb, noise, cfg, i, f)
+                        });
+                    row_bias(out, &nb.rows);
+                }
+            }
         }
         None => {
             out.par_chunks_mut(N_FEATURES)
@@ -174,10 +211,10 @@ pub fn features_into(
                     f.fill(0.0);
                     knn_features(beams, nb, noise, cfg, i, f, buf);
                 });
+            if nb.grid {
+                row_bias(out, &nb.rows);
+            }
         }
-    }
-    if nb.grid {
-        row_bias(out, &nb.rows);
     }
 }
 
@@ -277,11 +314,15 @@ pub(super) fn image_features(
     out: &mut [f32],
 ) -> bool {
     let mut bufs = Default::default();
-    image_features_with(path, beams, q, img, noise, cfg, window, out, &mut bufs)
+    image_features_with(path, beams, q, img, noise, cfg, window, out, &mut bufs, None).is_some()
 }
 
 /// `image_features` (the test entry) with the padded image in `bufs` (reused from call to
-/// call; every value rewritten).
+/// call; every value rewritten), one image row per task. With `extra` (per image row, the
+/// feature 2 of the row's points outside the pass that have a cross fit), also feature 7
+/// of the pass's points: the median of feature 2 over each row's points with a cross fit
+/// (as `features::row_bias`), taken while the row is in cache; returns the medians per
+/// row (empty without `extra`), `None` where the pass did not run.
 #[allow(clippy::too_many_arguments)]
 fn image_features_with(
     path: FeaturePath,
@@ -293,7 +334,8 @@ fn image_features_with(
     window: usize,
     out: &mut [f32],
     bufs: &mut [Vec<f32>; 4],
-) -> bool {
+    extra: Option<&[Vec<f32>]>,
+) -> Option<Vec<f32>> {
     assert_eq!(out.len(), beams.ranges.len() * N_FEATURES);
     if path == FeaturePath::Portable
         || !path.available()
@@ -301,7 +343,7 @@ fn image_features_with(
         || img.cols == 0
         || img.cells.len() < img.n_rows * img.cols
     {
-        return false;
+        return None;
     }
     let pd = Padded::new(beams, q, img, N, std::mem::take(bufs));
     let ctx = Ctx {
@@ -313,25 +355,48 @@ fn image_features_with(
         window,
         out: OutRows(out.as_mut_ptr()),
     };
-    let blocks_per_row = img.cols.div_ceil(N);
-    (0..img.n_rows * blocks_per_row)
+    let med: Vec<f32> = (0..img.n_rows)
         .into_par_iter()
-        .with_min_len(32)
-        .for_each(|b| {
-            let (row, c0) = (b / blocks_per_row, (b % blocks_per_row) * N);
-            match path {
-                #[cfg(target_arch = "x86_64")]
-                // SAFETY: `path.available()` checked the CPU features above.
-                FeaturePath::Avx2 => unsafe { block_avx2(&ctx, row, c0) },
-                _ => unreachable!("the portable path runs point by point"),
+        .map_init(Vec::new, |vals: &mut Vec<f32>, row| {
+            vals.clear();
+            for c0 in (0..img.cols).step_by(N) {
+                match path {
+                    #[cfg(target_arch = "x86_64")]
+                    // SAFETY: `path.available()` checked the CPU features above.
+                    FeaturePath::Avx2 => unsafe { block_avx2(&ctx, row, c0, vals) },
+                    _ => unreachable!("the portable path runs point by point"),
+                }
             }
-        });
+            let extra = extra?;
+            vals.extend_from_slice(extra.get(row).map_or(&[][..], |v| &v[..]));
+            // The value at sorted position len / 2 by `total_cmp` (which orders every bit
+            // pattern), whatever the order the values came in.
+            let m = if vals.is_empty() {
+                0.0
+            } else {
+                let m = vals.len() / 2;
+                *vals.select_nth_unstable_by(m, f32::total_cmp).1
+            };
+            for &j in &img.cells[row * img.cols..(row + 1) * img.cols] {
+                if j != EMPTY {
+                    // SAFETY: `j` owns this cell of this row, which only this task
+                    // visits (see `OutRows`); `j < n`.
+                    unsafe { *ctx.out.0.add(j as usize * N_FEATURES + 7) = m };
+                }
+            }
+            Some(m)
+        })
+        .collect::<Vec<Option<f32>>>()
+        .into_iter()
+        .flatten()
+        .collect();
     *bufs = pd.into_buffers();
-    true
+    Some(med)
 }
 
 /// The output rows, written from several threads: each point that owns a cell is written
-/// by the one block holding that cell, and no other point is written.
+/// by the one task holding that cell's image row (its block, then its feature 7), and no
+/// other point is written.
 #[derive(Clone, Copy)]
 struct OutRows(*mut f32);
 // SAFETY: writes through the pointer go to disjoint rows (see `OutRows`), and the slice it
@@ -393,7 +458,7 @@ fn to_array(v: __m256) -> [f32; N] {
 /// (IEEE add, sub, mul; bitwise masks; no FMA), in the order of `features::grid_features`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
-fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
+fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize, cross2: &mut Vec<f32>) {
     let (img, pd, beams) = (ctx.img, ctx.pd, ctx.beams);
     let mut point = [u32::MAX; N];
     let mut ri = [f32::NAN; N];
@@ -609,6 +674,9 @@ fn block_avx2(ctx: &Ctx<'_>, row: usize, c0: usize) {
         let i = point[k] as usize;
         let mut f = [0f32; N_FEATURES];
         finish_with_fits(&fits[k], &inputs, ri[k], sigma[k], ctx.window, &mut f);
+        if f[13] > 0.0 {
+            cross2.push(f[2]);
+        }
         // SAFETY: point `i` owns cell (row, c0 + k), which only this block visits, so no
         // other thread writes row `i`; `i < n` since cells hold point indices.
         unsafe {
