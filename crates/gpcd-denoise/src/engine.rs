@@ -398,6 +398,9 @@ impl Layout<'_> {
     }
 }
 
+/// Points per task of the engine's parallel per-point loops.
+const PER_POINT_CHUNK: usize = 8192;
+
 /// Distance from `p` to the nearest face of the box `[lo, hi]` (0 outside it).
 fn depth_in(p: Point3, lo: Point3, hi: Point3) -> f32 {
     (0..3)
@@ -687,7 +690,11 @@ impl Engine {
         let max_owned = cfg.max_owned.unwrap_or(spec.max_owned).max(1);
         let halo = cfg.halo.unwrap_or(spec.halo).max(0.0);
 
+        // The per-point loops of a frame run in parallel (a one-tile method's frame spends
+        // them on one core otherwise); each gives the values of the sequential loop.
         let mut order: Vec<u32> = (0..points.len() as u32)
+            .into_par_iter()
+            .with_min_len(PER_POINT_CHUNK)
             .filter(|&i| points[i as usize].iter().all(|c| c.is_finite()))
             .collect();
         let skipped = points.len() - order.len();
@@ -746,9 +753,18 @@ impl Engine {
                     norm,
                     ..
                 } = layout.patch(li)?;
-                let patch_grid: Option<Vec<GridPos>> =
-                    grid.map(|g| members.iter().map(|&i| g[i as usize]).collect());
-                let mut patch_pts = norm.applied(&raw);
+                let patch_grid: Option<Vec<GridPos>> = grid.map(|g| {
+                    members
+                        .par_iter()
+                        .with_min_len(PER_POINT_CHUNK)
+                        .map(|&i| g[i as usize])
+                        .collect()
+                });
+                let mut patch_pts: Vec<Point3> = raw
+                    .par_iter()
+                    .with_min_len(PER_POINT_CHUNK)
+                    .map(|&p| norm.forward(p))
+                    .collect();
                 let mut flags = vec![false; patch_pts.len()];
                 let n_owned = owned.len();
                 let handed: Vec<Point3> = patch_pts[..n_owned].to_vec();
@@ -770,10 +786,14 @@ impl Engine {
                 // for bit (no f32 round trip through the patch frame), so sinks can tell
                 // unmoved points from moved ones exactly.
                 let ran = report.steps_done > 0;
-                for (k, p) in patch_pts.iter_mut().enumerate() {
-                    let moved = ran && (0..3).any(|a| p[a].to_bits() != handed[k][a].to_bits());
-                    *p = if moved { norm.inverse(*p) } else { raw[k] };
-                }
+                patch_pts
+                    .par_iter_mut()
+                    .zip(handed.par_iter().zip(&raw))
+                    .with_min_len(PER_POINT_CHUNK)
+                    .for_each(|(p, (h, r))| {
+                        let moved = ran && (0..3).any(|a| p[a].to_bits() != h[a].to_bits());
+                        *p = if moved { norm.inverse(*p) } else { *r };
+                    });
                 Ok(TileResult {
                     halo: members.len() - n_owned,
                     owned,
@@ -788,9 +808,22 @@ impl Engine {
         rep.tiles = results.len();
         rep.steps_min = u32::MAX;
         for t in &results {
-            for (k, &i) in t.owned.iter().enumerate() {
-                out.points[i as usize] = t.positions[k];
-                out.flags[i as usize] = t.flags[k];
+            if t.owned.len() == out.points.len()
+                && t.owned
+                    .par_iter()
+                    .enumerate()
+                    .with_min_len(PER_POINT_CHUNK)
+                    .all(|(k, &i)| i as usize == k)
+            {
+                // One tile owning every point in input order (a frame-wide method): a
+                // straight copy.
+                out.points.copy_from_slice(&t.positions);
+                out.flags.copy_from_slice(&t.flags);
+            } else {
+                for (k, &i) in t.owned.iter().enumerate() {
+                    out.points[i as usize] = t.positions[k];
+                    out.flags[i as usize] = t.flags[k];
+                }
             }
             rep.halo_points += t.halo;
             rep.cut_tiles += usize::from(t.report.was_cut());
@@ -1084,6 +1117,98 @@ mod tests {
                 "{frame:?}: kept {kept}, moved {moved}"
             );
             assert_eq!(kept + moved, pts.len());
+        }
+    }
+
+    /// One tile per frame: moves owned point `k` of the patch by `k`-dependent z and flags
+    /// every 7th (in the patch's order, which is the input order of the finite points).
+    struct FrameWide;
+    impl Denoiser for FrameWide {
+        fn name(&self) -> &str {
+            "frame-wide"
+        }
+        fn tile_spec(&self) -> TileSpec {
+            TileSpec {
+                max_owned: usize::MAX / 2,
+                halo: 0.0,
+                min_points: 1,
+            }
+        }
+        fn denoise_patch(&self, p: &mut Patch<'_>, _c: &StepControl) -> Result<PatchReport> {
+            for (k, q) in p.points[..p.n_owned].iter_mut().enumerate() {
+                if k % 3 != 0 {
+                    q[2] += 0.001 * (k % 11) as f32 + 0.5;
+                }
+                p.flags[k] = k % 7 == 0;
+            }
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    #[test]
+    fn a_frame_wide_tile_gets_each_point_back_in_place_with_and_without_nonfinite_points() {
+        let mut r = Rng::new(9);
+        let pts: Vec<Point3> = (0..3 * PER_POINT_CHUNK + 123)
+            .map(|_| {
+                [
+                    r.range(-30.0, 30.0) as f32,
+                    r.range(-30.0, 30.0) as f32,
+                    r.range(-2.0, 3.0) as f32,
+                ]
+            })
+            .collect();
+        for holes in [false, true] {
+            let mut input = pts.clone();
+            if holes {
+                for k in (5..input.len()).step_by(977) {
+                    input[k] = [f32::NAN, 1.0, 1.0];
+                }
+            }
+            for frame in [
+                FrameMode::Sensor,
+                FrameMode::Metric {
+                    units_per_model_unit: 1.0,
+                },
+            ] {
+                let cfg = EngineConfig {
+                    frame,
+                    ..EngineConfig::default()
+                };
+                let out = Engine::run(&FrameWide, &input, &cfg).unwrap();
+                assert_eq!(out.report.tiles, 1);
+                let mut k = 0;
+                for (i, (a, b)) in input.iter().zip(&out.points).enumerate() {
+                    if !a[0].is_finite() {
+                        assert!(b[0].is_nan() && !out.flags[i], "point {i}");
+                        continue;
+                    }
+                    let want_z = if k % 3 != 0 {
+                        a[2] + (0.001 * (k % 11) as f32 + 0.5)
+                    } else {
+                        a[2]
+                    };
+                    // The metric frame's round trip may round moved points' x and y.
+                    let exact = frame == FrameMode::Sensor || k % 3 == 0;
+                    for c in 0..2 {
+                        let ok = if exact {
+                            b[c].to_bits() == a[c].to_bits()
+                        } else {
+                            (b[c] - a[c]).abs() < 1e-5
+                        };
+                        assert!(ok, "point {i} axis {c}, holes {holes}: {b:?} vs {a:?}");
+                    }
+                    assert!((b[2] - want_z).abs() < 1e-5, "point {i}: {} vs {want_z}", b[2]);
+                    if k % 3 == 0 {
+                        assert_eq!(b[2].to_bits(), a[2].to_bits(), "point {i} unmoved");
+                    }
+                    assert_eq!(out.flags[i], k % 7 == 0, "point {i}, holes {holes}");
+                    k += 1;
+                }
+                assert!(k > 3 * PER_POINT_CHUNK);
+            }
         }
     }
 
