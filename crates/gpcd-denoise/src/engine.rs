@@ -398,8 +398,9 @@ impl Layout<'_> {
     }
 }
 
-/// Points per task of the engine's parallel per-point loops.
-const PER_POINT_CHUNK: usize = 8192;
+/// Points per task of the engine's parallel per-point loops: small frames (a VLP-16's
+/// ~27K points) stay on one thread, where splitting cost more CPU than it saved.
+const PER_POINT_CHUNK: usize = 32_768;
 
 /// Distance from `p` to the nearest face of the box `[lo, hi]` (0 outside it).
 fn depth_in(p: Point3, lo: Point3, hi: Point3) -> f32 {
@@ -698,8 +699,9 @@ impl Engine {
             .filter(|&i| points[i as usize].iter().all(|c| c.is_finite()))
             .collect();
         let skipped = points.len() - order.len();
+        // `points` is set below: the input's copy, or a frame-wide tile's result moved in.
         let mut out = EngineOutput {
-            points: points.to_vec(),
+            points: Vec::new(),
             flags: vec![false; points.len()],
             report: RunReport {
                 skipped_nonfinite: skipped,
@@ -708,6 +710,7 @@ impl Engine {
             },
         };
         if order.is_empty() {
+            out.points = points.to_vec();
             out.report.elapsed = started.elapsed();
             return Ok(out);
         }
@@ -739,11 +742,12 @@ impl Engine {
             cloud_norm,
         };
         if let Some(scored) = denoiser.scored() {
+            out.points = points.to_vec();
             run_scored(scored, &layout, &leaves, spec.min_points, cfg, &mut out)?;
             out.report.elapsed = started.elapsed();
             return Ok(out);
         }
-        let results: Vec<TileResult> = leaves
+        let mut results: Vec<TileResult> = leaves
             .par_iter()
             .map(|&li| -> Result<TileResult> {
                 let PatchInput {
@@ -804,21 +808,26 @@ impl Engine {
             })
             .collect::<Result<_>>()?;
 
+        // One tile owning every point in input order (a frame-wide method on a finite
+        // frame): its positions and flags are the output as they are.
+        let frame_wide = results.len() == 1
+            && results[0].owned.len() == points.len()
+            && results[0]
+                .owned
+                .par_iter()
+                .enumerate()
+                .with_min_len(PER_POINT_CHUNK)
+                .all(|(k, &i)| i as usize == k);
+        if !frame_wide {
+            out.points = points.to_vec();
+        }
         let rep = &mut out.report;
         rep.tiles = results.len();
         rep.steps_min = u32::MAX;
-        for t in &results {
-            if t.owned.len() == out.points.len()
-                && t.owned
-                    .par_iter()
-                    .enumerate()
-                    .with_min_len(PER_POINT_CHUNK)
-                    .all(|(k, &i)| i as usize == k)
-            {
-                // One tile owning every point in input order (a frame-wide method): a
-                // straight copy.
-                out.points.copy_from_slice(&t.positions);
-                out.flags.copy_from_slice(&t.flags);
+        for t in &mut results {
+            if frame_wide {
+                out.points = std::mem::take(&mut t.positions);
+                out.flags = std::mem::take(&mut t.flags);
             } else {
                 for (k, &i) in t.owned.iter().enumerate() {
                     out.points[i as usize] = t.positions[k];

@@ -1383,13 +1383,8 @@ pub(super) mod tests {
 
     #[test]
     fn parallel_row_medians_equal_the_serial_ones() {
-        let mut state = 3u64;
-        let mut next = || {
-            state = state
-                .wrapping_mul(6364136223846793005)
-                .wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut rng = gpcd_core::util::Rng::new(3);
+        let mut next = || rng.uniform();
         for (n, n_rows) in [(50_000usize, 64u32), (70_000, 3), (40, 5), (0, 1)] {
             let mut f: Vec<f32> = (0..n * N_FEATURES)
                 .map(|_| ((next() - 0.5) * 8.0) as f32)

@@ -150,6 +150,11 @@ impl UniNetClasses {
 /// hdl64 --seconds 60`, idle 2-core VM; BENCHMARKS.md).
 pub const BIAS_ROUNDS: usize = 2;
 
+/// Points per task of a frame's cheap per-point loops (step updates, output positions, bias
+/// shifts): a VLP-16 frame (~27K points) runs them on one thread, where splitting cost more
+/// CPU than it saved; an HDL-64E frame (~131K) on 4 tasks.
+pub const PER_POINT_CHUNK: usize = 32_768;
+
 /// Steps run on depth cameras' images by default (at most the model's).
 pub const IMAGE_STEPS: usize = 2;
 
@@ -651,7 +656,7 @@ impl ScanDenoiser {
                 .ranges
                 .par_iter_mut()
                 .enumerate()
-                .with_min_len(8192)
+                .with_min_len(PER_POINT_CHUNK)
                 .for_each(|(i, r)| {
                     // Zero-range returns (drivers' "no return") stay where they are.
                     if r_in[i] <= 0.0 || !y[i].is_finite() || flagged[i] {
@@ -666,7 +671,7 @@ impl ScanDenoiser {
         points
             .par_iter_mut()
             .enumerate()
-            .with_min_len(8192)
+            .with_min_len(PER_POINT_CHUNK)
             .for_each(|(i, p)| {
                 if r_in[i] > 0.0 && !flagged[i] && beams.ranges[i] != r_in[i] {
                     *p = beams.point(i, beams.ranges[i]);

@@ -165,7 +165,7 @@ fn calibrate_with(
             .ranges
             .par_iter_mut()
             .zip(&nb.rows)
-            .with_min_len(8192)
+            .with_min_len(super::PER_POINT_CHUNK)
             .for_each(|(r, &row)| {
                 if let Some(&d) = delta.get(row as usize) {
                     *r += d;
@@ -546,10 +546,9 @@ fn solve_offsets(eqs: &[Equation], n_rows: usize, prior_m: f64) -> Option<Vec<f6
     let mut z = vec![0f64; used.len()];
     let mut scale = 1.0;
     for it in 0..HUBER_ITERS + TUKEY_ITERS {
-        z.par_iter_mut()
-            .zip(&used)
-            .with_min_len(1024)
-            .for_each(|(zk, q)| *zk = (residual(q, &b, h) - c0) / q.sigma as f64);
+        for (zk, q) in z.iter_mut().zip(&used) {
+            *zk = (residual(q, &b, h) - c0) / q.sigma as f64;
+        }
         if it == 0 || it == HUBER_ITERS {
             // A robust scale of the standardised residuals (1.4826 · median |z|).
             let mut a: Vec<f64> = z.iter().map(|v| v.abs()).collect();
