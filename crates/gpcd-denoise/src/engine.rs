@@ -1209,7 +1209,11 @@ mod tests {
                         };
                         assert!(ok, "point {i} axis {c}, holes {holes}: {b:?} vs {a:?}");
                     }
-                    assert!((b[2] - want_z).abs() < 1e-5, "point {i}: {} vs {want_z}", b[2]);
+                    assert!(
+                        (b[2] - want_z).abs() < 1e-5,
+                        "point {i}: {} vs {want_z}",
+                        b[2]
+                    );
                     if k % 3 == 0 {
                         assert_eq!(b[2].to_bits(), a[2].to_bits(), "point {i} unmoved");
                     }

@@ -1420,10 +1420,8 @@ pub(super) mod tests {
                 "{n} points, {n_rows} rows"
             );
             if n > 1000 {
-                let distinct: std::collections::BTreeSet<u32> = f
-                    .chunks(N_FEATURES)
-                    .map(|r| r[7].to_bits())
-                    .collect();
+                let distinct: std::collections::BTreeSet<u32> =
+                    f.chunks(N_FEATURES).map(|r| r[7].to_bits()).collect();
                 // Several different medians (the empty row 0.0, the others near the ties).
                 assert!(distinct.len() >= 3, "{distinct:?}");
             }

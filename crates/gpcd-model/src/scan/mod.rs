@@ -648,7 +648,9 @@ impl ScanDenoiser {
             }
             let y = {
                 let _s = tracing::debug_span!("scan_mlp").entered();
-                let (y, path) = self.net.forward(done as usize, &scratch.out, self.precision);
+                let (y, path) = self
+                    .net
+                    .forward(done as usize, &scratch.out, self.precision);
                 tracing::debug!(path, "scan step network");
                 y
             };

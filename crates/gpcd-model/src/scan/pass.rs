@@ -13,13 +13,13 @@
 //! same operations in the same order as the one-point fits (`features::Fitted::of`), so the
 //! two give bit-identical features.
 
+#[cfg(test)]
+use super::features::sensor_offsets;
 use super::features::{
     Beams, FitInputs, Fitted, ImageView, N_FEATURES, NeighbourhoodConfig, Neighbourhoods,
     NoiseProfile, PlaneSums, RowSums, finish_with_fits, grid_features, knn_features, neighbour_buf,
     row_bias, sensor_offsets_into, transverse_axes,
 };
-#[cfg(test)]
-use super::features::sensor_offsets;
 use gpcd_core::geometry::range_image::EMPTY;
 use rayon::prelude::*;
 #[cfg(target_arch = "x86_64")]
@@ -179,7 +179,11 @@ pub fn features_into(
                 Some(&extra),
             );
             tracing::debug!(
-                path = if done.is_some() { path.name() } else { "portable" },
+                path = if done.is_some() {
+                    path.name()
+                } else {
+                    "portable"
+                },
                 "scan features"
             );
             match done {
@@ -314,7 +318,10 @@ pub(super) fn image_features(
     out: &mut [f32],
 ) -> bool {
     let mut bufs = Default::default();
-    image_features_with(path, beams, q, img, noise, cfg, window, out, &mut bufs, None).is_some()
+    image_features_with(
+        path, beams, q, img, noise, cfg, window, out, &mut bufs, None,
+    )
+    .is_some()
 }
 
 /// `image_features` (the test entry) with the padded image in `bufs` (reused from call to
@@ -1078,12 +1085,26 @@ mod tests {
         let nb = Neighbourhoods::from_grid(&big_pos, true, &cfg);
         let beams = Beams::new(&big, [0.0; 3]);
         let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
-        features_into(FeaturePath::detect(), &beams, &nb, &noise, &cfg, &mut scratch);
+        features_into(
+            FeaturePath::detect(),
+            &beams,
+            &nb,
+            &noise,
+            &cfg,
+            &mut scratch,
+        );
         let knn_pts = &pts[..2000];
         let nb = Neighbourhoods::from_knn(knn_pts, &cfg);
         let beams = Beams::new(knn_pts, [0.0; 3]);
         let noise = NoiseProfile::estimate(&beams, &nb, &cfg);
-        features_into(FeaturePath::detect(), &beams, &nb, &noise, &cfg, &mut scratch);
+        features_into(
+            FeaturePath::detect(),
+            &beams,
+            &nb,
+            &noise,
+            &cfg,
+            &mut scratch,
+        );
         let fresh = features_on(FeaturePath::detect(), &beams, &nb, &noise, &cfg);
         assert!(same(&scratch.out, &fresh), "k-NN");
         assert!(compared >= 2, "{compared} paths compared");
