@@ -161,11 +161,16 @@ fn calibrate_with(
             delta[row] = new - shift[row];
             shift[row] = new;
         }
-        for (r, &row) in beams.ranges.iter_mut().zip(&nb.rows) {
-            if let Some(&d) = delta.get(row as usize) {
-                *r += d;
-            }
-        }
+        beams
+            .ranges
+            .par_iter_mut()
+            .zip(&nb.rows)
+            .with_min_len(super::PER_POINT_CHUNK)
+            .for_each(|(r, &row)| {
+                if let Some(&d) = delta.get(row as usize) {
+                    *r += d;
+                }
+            });
     }
     shift
 }
