@@ -396,8 +396,9 @@ fn sample_noise_eval_end_to_end() {
     std::fs::remove_dir_all(&d).unwrap();
 }
 
-/// The demo runs on the procedural fallback, writes its files, and denoising brings the
-/// cloud closer to the surface (P2M of the denoised cloud below that of the noisy one).
+/// The demo runs on the procedural fallback with the learned default of our own weights
+/// (`gpcd-fit`, no ../shared), writes its files, and denoising brings the cloud closer to
+/// the surface (CD and P2M of the denoised cloud below those of the noisy one).
 #[test]
 fn demo_runs_and_improves_p2m() {
     let d = tmp("demo");
@@ -407,6 +408,7 @@ fn demo_runs_and_improves_p2m() {
     );
     assert_eq!(o.code, 0, "{}", o.stderr);
     assert!(o.stdout.contains("procedural torus"), "{}", o.stdout);
+    assert!(o.stdout.contains("method:  gpcd-fit"), "{}", o.stdout);
     for f in ["mesh.off", "gt.xyz", "noisy.xyz", "denoised.xyz"] {
         assert!(d.join("out").join(f).exists(), "{f}");
     }
@@ -434,6 +436,11 @@ fn demo_runs_and_improves_p2m() {
     );
     let (a, b) = (noisy["p2m"].as_f64().unwrap(), den["p2m"].as_f64().unwrap());
     assert!(b < a, "denoised P2M {b} should be below noisy {a}");
+    let (a, b) = (noisy["cd"].as_f64().unwrap(), den["cd"].as_f64().unwrap());
+    assert!(
+        b < 0.8 * a,
+        "denoised CD {b} should be well below noisy {a}"
+    );
     assert_eq!(den["n_pred"], noisy["n_pred"]);
     std::fs::remove_dir_all(&d).unwrap();
 }

@@ -145,11 +145,13 @@ fn learned_methods_both_protocols() {
     }
 }
 
-/// A fresh clone (no ../shared, run from a folder without models/): the default runs (auto:
-/// bilateral, saying why), and GPCD++ made only of our embedded weights runs with no files.
-/// With ../shared present the default is GPCD++(PSR) on the published backbone.
+/// A fresh clone (no ../shared, run from a folder without models/): the default is learned —
+/// `gpcd-fit`, our own embedded weights — says why the published pairs were passed over, and
+/// denoises (the sphere's radial spread falls); GPCD++ made only of our embedded weights runs
+/// with no files too. With ../shared present the default is GPCD++(PSR) on the published
+/// backbone.
 #[test]
-fn the_default_method_runs_without_files() {
+fn the_default_method_is_learned_and_runs_without_files() {
     let d = tmp("default");
     write_sphere(&d.join("in.xyz"), 1500);
     let json = |o: &Out| -> serde_json::Value {
@@ -158,13 +160,25 @@ fn the_default_method_runs_without_files() {
     };
     let args = ["denoise", "in.xyz", "-o", "out.xyz", "--json"];
     let o = run_gpcd(&args, &d, Shared::Hidden);
-    assert_eq!(json(&o)["method"], "bilateral");
+    let summary = json(&o);
+    assert_eq!(summary["method"], "gpcd-fit");
     assert!(
-        o.stderr.contains("auto uses bilateral") && o.stderr.contains("gpcd-psr unavailable"),
+        o.stderr.contains("auto uses gpcd-fit") && o.stderr.contains("gpcd-psr unavailable"),
         "{}",
         o.stderr
     );
-    assert_eq!(read_xyz(&d.join("out.xyz")).len(), 1500);
+    let input = read_xyz(&d.join("in.xyz"));
+    let fitted = read_xyz(&d.join("out.xyz"));
+    assert_eq!(fitted.len(), 1500);
+    let (before, after) = (radial_spread(&input), radial_spread(&fitted));
+    assert!(after < 0.7 * before, "gpcd-fit: spread {before} -> {after}");
+    // `gpcd methods` names the embedded weights the default uses.
+    let m = run_gpcd(&["methods"], &d, Shared::Hidden);
+    assert!(
+        m.stdout.contains("embedded:gpcd-fit.safetensors") && m.stdout.contains("gpcd-fit"),
+        "{}",
+        m.stdout
+    );
 
     // Our own GPCD++(PSR), embedded: it moves the points, each by less than a sixth of the
     // radius (3), in input order. (How well it denoises is in BENCHMARKS.md: on this sparse
@@ -177,7 +191,6 @@ fn the_default_method_runs_without_files() {
     ];
     let o = run_gpcd(&[&args[..], &own[..]].concat(), &d, Shared::Hidden);
     assert_eq!(json(&o)["method"], "gpcd-psr");
-    let input = read_xyz(&d.join("in.xyz"));
     let out = read_xyz(&d.join("out.xyz"));
     assert_eq!(out.len(), input.len());
     let moved: Vec<f64> = input

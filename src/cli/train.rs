@@ -31,6 +31,9 @@ pub enum What {
     /// Train the scan model (`gpcd-scan`): range-image gradient steps on simulated LiDAR and
     /// depth frames (replay-data-gen's training split) with per-point ground truth.
     Scan(ScanArgs),
+    /// Train the surface-fit field (`gpcd-fit`): per-step MLPs mixing multi-scale jet moves,
+    /// on noisy copies of the procedural shapes and the non-test CGAL meshes.
+    Fit(FitArgs),
     /// Time the trainer's pieces side by side: EMD (auction vs Hungarian), UniNet forward /
     /// training step, backbone steps (inference port vs the trainer's tape form).
     Bench(BenchArgs),
@@ -72,6 +75,30 @@ pub struct ScanArgs {
     /// Where to write the weights (safetensors; replaced atomically at the end).
     #[arg(long)]
     pub out: PathBuf,
+    /// Wall-clock budget for the whole run, minutes (epochs are cut evenly when short).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// JSON-lines log (default: next to --out as <stem>.log.jsonl).
+    #[arg(long)]
+    pub log_file: Option<PathBuf>,
+}
+
+/// Trains `gpcd-fit` from scratch (minutes on 2 cores with the default config).
+///
+/// Example: `gpcd train fit --out models/gpcd-fit.safetensors --cache runs/fit-data.safetensors`
+#[derive(clap::Args, Debug)]
+pub struct FitArgs {
+    /// Training configuration (TOML; every key optional, defaults as in
+    /// crates/gpcd-train/src/fit_field.rs: seed, [data], steps, hidden, draws, sigma, …).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Where to write the weights (safetensors; replaced atomically at the end).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Keep the sampled clean clouds in this file and reuse them when the data config and
+    /// seed match (Poisson-disk sampling of every mesh takes a while).
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
     /// Wall-clock budget for the whole run, minutes (epochs are cut evenly when short).
     #[arg(long)]
     pub minutes: Option<f64>,
@@ -218,6 +245,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         What::Uninet(a) => uninet(a),
         What::Backbone(a) => backbone(a),
         What::Scan(a) => scan(a),
+        What::Fit(a) => fit(a),
         What::Bench(a) => bench(a),
         What::ValSet(a) => val_set(a),
     }
@@ -253,6 +281,48 @@ fn val_set(a: ValSetArgs) -> anyhow::Result<()> {
     println!(
         "compare: gpcd bench-quality --data {} --methods ...",
         a.out.display()
+    );
+    Ok(())
+}
+
+fn fit(a: FitArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+    let cfg: gpcd::train::fit_field::FitTrainConfig = read_config(a.config.as_deref())?;
+    if let Some(m) = a.minutes
+        && !(m.is_finite() && m > 0.0)
+    {
+        bail!("--minutes must be a positive number");
+    }
+    let log_path = a
+        .log_file
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("log.jsonl"));
+    let mut log = std::fs::File::create(&log_path)
+        .with_context(|| format!("cannot create {}", log_path.display()))?;
+    let command = std::env::args().collect::<Vec<_>>().join(" ");
+    writeln!(
+        log,
+        "{}",
+        serde_json::json!({"event": "start", "command": command, "config": &cfg})
+    )?;
+    let (reports, meta) =
+        gpcd::train::fit_field::train(&cfg, &a.out, a.cache.as_deref(), a.minutes, |v| {
+            let _ = writeln!(log, "{v}");
+            if v["event"] != "epoch" {
+                eprintln!("{v}");
+            }
+        })?;
+    for r in &reports {
+        eprintln!(
+            "step {}: {} samples, {} epochs, loss {:.4}, validation CD x1e4 {:?} ({:.0} s)",
+            r.step, r.samples, r.epochs, r.final_loss, r.val_cd, r.seconds
+        );
+    }
+    eprintln!(
+        "wrote {} (default_steps {}, log {})",
+        a.out.display(),
+        meta.get("default_steps").map_or("?", String::as_str),
+        log_path.display()
     );
     Ok(())
 }

@@ -19,6 +19,7 @@
 //!   [`protocol::FieldDenoiser`], both over [`GradientField`]; [`methods`] wires `score`/`psr`
 //!   into the registry.
 //! - [`uninet`], [`gpcdpp`]: the uniformity network and the GPCD++ iteration.
+//! - [`fit`]: `gpcd-fit`, our few-step field of learned mixes of multi-scale jet fits.
 //! - [`scan`]: the sensor-frame scan model; [`head_mlp`] is its fused per-point MLP kernel.
 //!
 //! Every algebraic shortcut is stated, with why it is exact, in the module that takes it
@@ -30,6 +31,7 @@ pub mod amx;
 pub mod backbone;
 pub mod dense_knn;
 pub mod epilogue;
+pub mod fit;
 pub mod gpcdpp;
 pub mod head_mlp;
 pub mod kernels;

@@ -57,6 +57,10 @@ pub const METHODS: &[(&str, &str)] = &[
         "GPCD++(Score): Score steps + UniNet from the step it was trained from (--weights = UniNet, default: embedded uninet-score.safetensors on the published Score of ../shared; --weights embedded:uninet-score-scratch.safetensors = all our own weights; under --protocol paper, clouds above dense_above=20000 points from dense_activation=20 unless the UniNet file carries its own rule; backbone_weights=, activation=, steps=30, iterations, precision, tile, halo)",
     ),
     (
+        "gpcd-fit",
+        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: the model's], bound=2 [x the RMS distance to 16 neighbours], precision, tile=20000, halo=0.1, uninet=on|off [a tangential UniNet pass after the steps, on by default; uninet_weights=embedded:uninet-psr.safetensors, uninet_step=1, uninet_passes=1, uninet_bound=0.5 x the local spacing])",
+    ),
+    (
         "gpcd-scan",
         "learned range-image gradient field for LiDAR/depth frames in the sensor frame: moves points only along their beams, at most bias_bound + bound x the estimated range noise (--weights, default: embedded gpcd-scan.safetensors, trained by us; steps=1 (of 2), sigma= [metres; auto from the frame], bound=3 [sigma], max_move= [metres], bias_rounds=3, bias_bound=0.3 [metres], origin=0,0,0, half_rows=1, half_cols=3, half_cols_row=8, k=16 [k-NN without a grid], edge_sigmas=6, edge_fraction=0.02, wrap=true [windows across the seam of a full 360° sweep], precision, uninet=off [cloud|image|cloud+image: a tangential UniNet pass after the steps, never on sweeps; uninet_weights=embedded:uninet-psr.safetensors, uninet_step=1, uninet_passes=1, uninet_bound=0.5 x the local spacing])",
     ),
@@ -64,9 +68,17 @@ pub const METHODS: &[(&str, &str)] = &[
 
 /// What `--method auto` tries, best first (measured: BENCHMARKS.md, "Defaults without
 /// ../shared"): GPCD++ and the backbones on the published weights when `../shared/models` has
-/// them, else bilateral, which beats GPCD++ on our own from-scratch weights on every noise level
-/// measured and is ~50× faster.
-pub const AUTO: &[&str] = &["gpcd-psr", "gpcd-score", "psr", "score", "bilateral"];
+/// them, else `gpcd-fit`, our own learned field (embedded, so it always builds; it beats
+/// bilateral on every noise level of our held-out shapes and of PU-Net). Bilateral stays last
+/// as the fallback of a build without the embedded model.
+pub const AUTO: &[&str] = &[
+    "gpcd-psr",
+    "gpcd-score",
+    "psr",
+    "score",
+    "gpcd-fit",
+    "bilateral",
+];
 
 /// The first method of [`AUTO`] that builds here (its weights found), and a line for each one
 /// passed over saying why.
@@ -101,6 +113,7 @@ pub fn build(spec: &MethodSpec) -> Result<Box<dyn Denoiser>> {
         "score" | "psr" => crate::methods::build_denoiser(spec)?
             .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         "gpcd-scan" => Ok(Box::new(crate::scan::ScanDenoiser::from_spec(spec)?)),
+        "gpcd-fit" => Ok(Box::new(crate::fit::FitDenoiser::from_spec(spec)?)),
         "gpcd-score" | "gpcd-psr" => crate::gpcdpp::build_denoiser(spec)?
             .ok_or_else(|| Error::Other(format!("{} not built", spec.name))),
         other => Err(Error::invalid(

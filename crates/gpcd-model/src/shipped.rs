@@ -36,9 +36,16 @@ pub const GPCD_SCAN: Shipped = shipped!(
     "range-image gradient field for LiDAR/depth frames"
 );
 
+/// The surface-fit field (`gpcd-fit`), the default learned method where ../shared is absent.
+pub const GPCD_FIT: Shipped = shipped!(
+    "gpcd-fit.safetensors",
+    "few-step field of learned mixes of multi-scale jet moves, for clouds in any unit (gpcd-fit)"
+);
+
 /// Every embedded file.
 pub const FILES: &[Shipped] = &[
     GPCD_SCAN,
+    GPCD_FIT,
     shipped!(
         "uninet-psr.safetensors",
         "UniNet on the published PSR backbone (gpcd-psr's default; the backbone from ../shared)"

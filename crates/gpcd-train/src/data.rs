@@ -51,6 +51,11 @@ impl CleanCloud {
             index,
         })
     }
+
+    /// The spatial index over [`CleanCloud::points`].
+    pub fn index(&self) -> &KnnIndex {
+        &self.index
+    }
 }
 
 /// How patches are cut and perturbed.

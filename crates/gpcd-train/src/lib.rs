@@ -12,6 +12,7 @@ pub mod data;
 pub mod distill;
 pub mod emd;
 pub mod fit_backbone;
+pub mod fit_field;
 pub mod graph;
 pub mod nets;
 pub mod optim;

@@ -10,7 +10,9 @@
 //! or collinear neighbours) the degree drops, down to projecting onto the PCA plane.
 
 use crate::MethodSpec;
-use crate::classical::local::{Moments, model_length, par_fill, spec_at_least, spec_length};
+use crate::classical::local::{
+    Moments, model_length, par_fill, solve_spd, spec_at_least, spec_length,
+};
 use crate::{Denoiser, Patch, PatchReport, StepControl, TileSpec};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
@@ -47,51 +49,6 @@ const MAX_TERMS: usize = 6;
 #[inline]
 fn basis(u: f64, v: f64) -> [f64; MAX_TERMS] {
     [1.0, u, v, u * u, u * v, v * v]
-}
-
-/// Solves the `m × m` leading block of `a x = b` for symmetric positive-definite `a` by
-/// Cholesky; `None` when it is (numerically) not positive definite.
-fn solve_spd(
-    a: &[[f64; MAX_TERMS]; MAX_TERMS],
-    b: &[f64; MAX_TERMS],
-    m: usize,
-) -> Option<[f64; MAX_TERMS]> {
-    let mut l = [[0.0f64; MAX_TERMS]; MAX_TERMS];
-    let tr: f64 = (0..m).map(|i| a[i][i]).sum();
-    let eps = 1e-12 * tr.max(f64::MIN_POSITIVE);
-    for i in 0..m {
-        for j in 0..=i {
-            let mut s = a[i][j];
-            for t in 0..j {
-                s -= l[i][t] * l[j][t];
-            }
-            if i == j {
-                if s <= eps {
-                    return None;
-                }
-                l[i][i] = s.sqrt();
-            } else {
-                l[i][j] = s / l[j][j];
-            }
-        }
-    }
-    let mut y = [0.0f64; MAX_TERMS];
-    for i in 0..m {
-        let mut s = b[i];
-        for t in 0..i {
-            s -= l[i][t] * y[t];
-        }
-        y[i] = s / l[i][i];
-    }
-    let mut x = [0.0f64; MAX_TERMS];
-    for i in (0..m).rev() {
-        let mut s = y[i];
-        for t in i + 1..m {
-            s -= l[t][i] * x[t];
-        }
-        x[i] = s / l[i][i];
-    }
-    Some(x)
 }
 
 impl Jet {

@@ -108,6 +108,47 @@ pub struct Moments {
     ss: [[f64; 3]; 3],
 }
 
+/// Solves the `m × m` leading block (`m ≤ 6`) of `a x = b` for symmetric positive-definite
+/// `a` by Cholesky (the jets' normal equations); `None` when it is (numerically) not positive definite.
+pub fn solve_spd(a: &[[f64; 6]; 6], b: &[f64; 6], m: usize) -> Option<[f64; 6]> {
+    let mut l = [[0.0f64; 6]; 6];
+    let tr: f64 = (0..m).map(|i| a[i][i]).sum();
+    let eps = 1e-12 * tr.max(f64::MIN_POSITIVE);
+    for i in 0..m {
+        for j in 0..=i {
+            let mut s = a[i][j];
+            for t in 0..j {
+                s -= l[i][t] * l[j][t];
+            }
+            if i == j {
+                if s <= eps {
+                    return None;
+                }
+                l[i][i] = s.sqrt();
+            } else {
+                l[i][j] = s / l[j][j];
+            }
+        }
+    }
+    let mut y = [0.0f64; 6];
+    for i in 0..m {
+        let mut s = b[i];
+        for t in 0..i {
+            s -= l[i][t] * y[t];
+        }
+        y[i] = s / l[i][i];
+    }
+    let mut x = [0.0f64; 6];
+    for i in (0..m).rev() {
+        let mut s = y[i];
+        for t in i + 1..m {
+            s -= l[t][i] * x[t];
+        }
+        x[i] = s / l[i][i];
+    }
+    Some(x)
+}
+
 /// An orthonormal local frame from PCA: `n` is the direction of least spread (the normal
 /// estimate, unoriented), `u`, `v` span the tangent plane; `lambda` are the weighted
 /// variances along `n`, `u`, `v` (ascending).

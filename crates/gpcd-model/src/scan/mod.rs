@@ -94,7 +94,7 @@ pub const PARAMS: &[&str] = &[
 ];
 
 /// The UniNet file the scan UniNet pass uses unless `uninet_weights` names another.
-pub const UNINET_WEIGHTS: &str = "embedded:uninet-psr.safetensors";
+pub const UNINET_WEIGHTS: &str = uniform::WEIGHTS;
 
 /// Which frame classes get the tangential UniNet pass ([`uniform`]) after the range
 /// steps. LiDAR sweeps never do: their points must stay on their beams (rings, azimuths).
@@ -469,15 +469,7 @@ impl ScanDenoiser {
         let uninet = if uninet_classes == UniNetClasses::Off {
             None
         } else {
-            let p =
-                std::path::PathBuf::from(spec.param("uninet_weights", UNINET_WEIGHTS.to_string())?);
-            let file = crate::params::TensorFile::read(&p)?;
-            Some(TangentialUniNet::new(
-                Arc::new(crate::uninet::UniNet::from_file(&file, &p)?),
-                spec.param("uninet_step", uniform::STEP)?,
-                spec.param("uninet_passes", uniform::PASSES)?,
-                spec.param("uninet_bound", uniform::BOUND)?,
-            )?)
+            Some(TangentialUniNet::from_spec(spec)?)
         };
         // Mixed pixels: sweeps test along rows only by default (rows are lasers, whose
         // residual range offsets make a row look like a gap: the column test cost VLP-16

@@ -25,6 +25,9 @@ use gpcd_denoise::classical::local::sym3_eigen;
 use rayon::prelude::*;
 use std::sync::Arc;
 
+/// The UniNet file a pass uses unless `uninet_weights` names another.
+pub const WEIGHTS: &str = "embedded:uninet-psr.safetensors";
+
 /// Neighbours of the PCA plane fit that gives each point's normal.
 pub const NORMAL_K: usize = 16;
 
@@ -89,6 +92,19 @@ impl TangentialUniNet {
             passes,
             bound,
         })
+    }
+
+    /// The pass a method's `uninet_weights` (default [`WEIGHTS`]), `uninet_step`,
+    /// `uninet_passes` and `uninet_bound` parameters describe.
+    pub fn from_spec(spec: &gpcd_denoise::MethodSpec) -> Result<Self> {
+        let p = std::path::PathBuf::from(spec.param("uninet_weights", WEIGHTS.to_string())?);
+        let file = crate::params::TensorFile::read(&p)?;
+        TangentialUniNet::new(
+            Arc::new(UniNet::from_file(&file, &p)?),
+            spec.param("uninet_step", STEP)?,
+            spec.param("uninet_passes", PASSES)?,
+            spec.param("uninet_bound", BOUND)?,
+        )
     }
 
     /// Moves the points with `movable[i]` (all when `None`) along the surface, in place;

@@ -1,0 +1,530 @@
+//! Per-point inputs of the surface-fit field: invariant features of the point's
+//! neighbourhood at three scales, and the candidate moves the network mixes.
+//!
+//! For each scale `k` of [`SCALES`] (the `k` nearest current points, the point itself
+//! included) we fit a PCA frame and a quadric height function `h(u, v)` over the frame's
+//! tangent plane (the osculating jet of degree 2, as in `jet` smoothing) and derive:
+//!
+//! - four **candidate moves** (vectors, the cloud's own units): onto the jet along the
+//!   normal, onto the PCA plane along the normal, towards the neighbourhood centroid
+//!   within the tangent plane, and along the normal onto the nearer of the two residual
+//!   modes (a 1-D 2-means split of the jet residuals: the point's own sheet where two
+//!   sheets of a thin part fall into one neighbourhood);
+//! - [`PER_SCALE`] **features**, all dimensionless (lengths divided by the scale's RMS
+//!   neighbour distance `r_k`), so the field is invariant to rotation, translation and the
+//!   cloud's unit: signed jet and plane offsets, the tangential pull, the normal's
+//!   eigenvalue share, the tangent anisotropy, the jet's residual (the local noise estimate),
+//!   the signed mean curvature, `r_k / r_64`, the normal's agreement with the largest scale,
+//!   the residuals' kurtosis (two close sheets read near 1, one noisy sheet near 3) and the
+//!   mean residual of the 8 nearest points (which side of the fit the point's own sheet is),
+//!   and the two-mode split's separation, variance share, balance and the point's offset to
+//!   its nearer mode.
+//!
+//! Signed quantities are taken along a normal oriented from the point towards the largest
+//! scale's jet, so they do not depend on the PCA's arbitrary sign. Two global features
+//! say how far the point has already moved from its noisy input (along and across that
+//! normal); two more candidates move it back there and to the centroid of its 8 nearest
+//! points.
+//!
+//! Layout: `features` is `n × N_FEATURES` row-major; `candidates` is `n × N_CANDIDATES × 3`.
+
+use gpcd_core::geometry::Point3;
+use gpcd_core::geometry::knn::Neighbours;
+use gpcd_denoise::classical::local::{Moments, solve_spd};
+use rayon::prelude::*;
+
+/// Neighbourhood sizes (points, the point itself included), smallest first.
+pub const SCALES: [usize; 3] = [16, 32, 64];
+/// Neighbours the k-NN query must return per point (the largest scale).
+pub const K_MAX: usize = 64;
+/// Features per scale.
+pub const PER_SCALE: usize = 15;
+/// Features per point.
+pub const N_FEATURES: usize = SCALES.len() * PER_SCALE + 2;
+/// Candidate moves per point.
+pub const N_CANDIDATES: usize = SCALES.len() * CAND_PER_SCALE + 2;
+/// Candidate moves per scale.
+pub const CAND_PER_SCALE: usize = 4;
+/// Nearest points (the point itself included) of the local-mean candidate and of the
+/// near-side feature.
+pub const NEAR: usize = 8;
+/// Features are clipped to `±FEATURE_CLIP` (a lone outlier's offsets can be huge).
+pub const FEATURE_CLIP: f32 = 8.0;
+
+/// Monomials of degree ≤ 2 in (u, v).
+#[inline]
+fn basis(u: f64, v: f64) -> [f64; 6] {
+    [1.0, u, v, u * u, u * v, v * v]
+}
+
+/// One scale's fit around a point.
+#[derive(Clone, Copy, Debug, Default)]
+struct ScaleFit {
+    /// RMS distance of the neighbours to the point (cloud units); 0 when degenerate.
+    r: f64,
+    /// Unit normal (PCA least-spread direction, unoriented).
+    n: [f64; 3],
+    /// Signed height of the jet above the point along `n` (cloud units).
+    jet: f64,
+    /// Signed height of the PCA plane above the point along `n`.
+    plane: f64,
+    /// Centroid pull within the tangent plane (cloud units).
+    tangent: [f64; 3],
+    /// Eigenvalue share of the normal direction, λ_n / Σλ.
+    normal_share: f64,
+    /// Anisotropy of the tangent spread, λ_u / λ_v ∈ [0, 1].
+    anisotropy: f64,
+    /// RMS residual of the jet over the neighbours, cloud units.
+    residual: f64,
+    /// Mean curvature proxy along `n`: (h_uu + h_vv) · r / 2 (dimensionless).
+    curvature: f64,
+    /// Kurtosis of the jet residuals, E[e⁴] / E[e²]² (3 for Gaussian noise about one
+    /// sheet, near 1 for two parallel sheets).
+    kurtosis: f64,
+    /// Mean jet residual of the [`NEAR`] nearest points along `n` (cloud units): which side
+    /// of the fit the point's immediate neighbourhood lies on.
+    near_side: f64,
+    /// The best split of the jet residuals into two groups (1-D 2-means): the groups'
+    /// mean residuals (lower, upper; cloud units), the between-group share of the
+    /// residuals' variance (2/π ≈ 0.64 for one Gaussian sheet, near 1 for two separated
+    /// sheets) and the smaller group's share of the points.
+    modes: [f64; 2],
+    mode_share: f64,
+    mode_balance: f64,
+}
+
+fn fit_scale(p: Point3, pts: &[Point3], row: &[u32], d2: &[f32]) -> ScaleFit {
+    let k = row.len();
+    let r = (d2.iter().map(|&d| d as f64).sum::<f64>() / k as f64).sqrt();
+    if !(r.is_finite() && r > 0.0) {
+        return ScaleFit::default();
+    }
+    let mut mom = Moments::new(p);
+    for &j in row {
+        mom.add(pts[j as usize], 1.0);
+    }
+    let Some(frame) = mom.frame() else {
+        return ScaleFit::default();
+    };
+    let lp = frame.to_local(p);
+    let inv = 1.0 / r;
+    let mut ata = [[0.0f64; 6]; 6];
+    let mut atb = [0.0f64; 6];
+    let mut local = [[0.0f64; 3]; super::features::K_MAX];
+    for (slot, &j) in local.iter_mut().zip(row) {
+        let l = frame.to_local(pts[j as usize]);
+        *slot = l;
+        let phi = basis(l[0] * inv, l[1] * inv);
+        for a in 0..6 {
+            atb[a] += phi[a] * l[2];
+            for b in a..6 {
+                ata[a][b] += phi[a] * phi[b];
+            }
+        }
+    }
+    for a in 0..6 {
+        for b in 0..a {
+            ata[a][b] = ata[b][a];
+        }
+    }
+    let phi_p = basis(lp[0] * inv, lp[1] * inv);
+    // The jet, falling back to the plane through the centroid (degree 1, then 0).
+    let mut coef = [0.0f64; 6];
+    for m in [6usize, 3] {
+        if k >= m
+            && let Some(c) = solve_spd(&ata, &atb, m)
+        {
+            let h: f64 = (0..m).map(|t| c[t] * phi_p[t]).sum();
+            if h.is_finite() && h.abs() <= 2.0 * r {
+                coef = c;
+                if m == 3 {
+                    coef[3..].iter_mut().for_each(|v| *v = 0.0);
+                }
+                break;
+            }
+        }
+    }
+    let h_jet: f64 = (0..6).map(|t| coef[t] * phi_p[t]).sum();
+    let (mut ss, mut s4, mut near) = (0.0, 0.0, 0.0);
+    let mut res = [0.0f64; K_MAX];
+    for (j, l) in local[..k].iter().enumerate() {
+        let phi = basis(l[0] * inv, l[1] * inv);
+        let e = l[2] - (0..6).map(|t| coef[t] * phi[t]).sum::<f64>();
+        res[j] = e;
+        ss += e * e;
+        s4 += e * e * e * e;
+        if j < NEAR {
+            near += e;
+        }
+    }
+    let m2 = ss / k as f64;
+    let (modes, mode_share, mode_balance) = two_modes(&mut res[..k]);
+    let tangent = {
+        let mut t = [0.0; 3];
+        for a in 0..3 {
+            t[a] = -(lp[0] * frame.u[a] + lp[1] * frame.v[a]);
+        }
+        t
+    };
+    let lsum = (frame.lambda[0] + frame.lambda[1] + frame.lambda[2]).max(f64::MIN_POSITIVE);
+    ScaleFit {
+        r,
+        n: frame.n,
+        jet: h_jet - lp[2],
+        plane: -lp[2],
+        tangent,
+        normal_share: frame.lambda[0].max(0.0) / lsum,
+        anisotropy: if frame.lambda[2] > 0.0 {
+            (frame.lambda[1] / frame.lambda[2]).clamp(0.0, 1.0)
+        } else {
+            0.0
+        },
+        residual: m2.sqrt(),
+        kurtosis: if m2 > 0.0 {
+            s4 / k as f64 / (m2 * m2)
+        } else {
+            0.0
+        },
+        near_side: near / NEAR.min(k) as f64,
+        // h = c3 (u/r)² + c4 (u/r)(v/r) + c5 (v/r)²: h_uu + h_vv = 2 (c3 + c5) / r².
+        curvature: (coef[3] + coef[5]) * inv,
+        modes,
+        mode_share,
+        mode_balance,
+    }
+}
+
+/// The best 1-D 2-means split of `v` (sorted in place): the two groups' means (ascending),
+/// the between-group share of the total sum of squares, and the smaller group's share of
+/// the values. All zero for fewer than 2 values; both means the mean for no spread.
+fn two_modes(v: &mut [f64]) -> ([f64; 2], f64, f64) {
+    let k = v.len();
+    if k < 2 {
+        return ([0.0; 2], 0.0, 0.0);
+    }
+    v.sort_unstable_by(f64::total_cmp);
+    let total: f64 = v.iter().sum();
+    let mean = total / k as f64;
+    let tss: f64 = v.iter().map(|x| (x - mean) * (x - mean)).sum();
+    if !(tss > 0.0) {
+        return ([mean; 2], 0.0, 0.0);
+    }
+    let (mut best, mut best_i, mut left) = (-1.0f64, 1usize, 0.0f64);
+    for i in 1..k {
+        left += v[i - 1];
+        let (n1, n2) = (i as f64, (k - i) as f64);
+        let d = left / n1 - (total - left) / n2;
+        let between = n1 * n2 / k as f64 * d * d;
+        if between > best {
+            best = between;
+            best_i = i;
+        }
+    }
+    let s1: f64 = v[..best_i].iter().sum();
+    let m1 = s1 / best_i as f64;
+    let m2 = (total - s1) / (k - best_i) as f64;
+    (
+        [m1, m2],
+        (best / tss).clamp(0.0, 1.0),
+        best_i.min(k - best_i) as f64 / k as f64,
+    )
+}
+
+#[inline]
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+/// Features and candidates of point `i` (its rows of the outputs).
+fn point_inputs(
+    i: usize,
+    points: &[Point3],
+    noisy: &[Point3],
+    nb: &Neighbours,
+    feat: &mut [f32],
+    cand: &mut [f32],
+) {
+    let p = points[i];
+    let row = nb.row(i);
+    let d2 = nb.row_dist2(i);
+    let fits: [ScaleFit; SCALES.len()] =
+        std::array::from_fn(|s| fit_scale(p, points, &row[..SCALES[s]], &d2[..SCALES[s]]));
+    let big = fits[SCALES.len() - 1];
+    // Orient the reference normal from the point towards the largest scale's jet.
+    let sign = if big.jet < 0.0 { -1.0 } else { 1.0 };
+    let n_ref = [big.n[0] * sign, big.n[1] * sign, big.n[2] * sign];
+    let clip = |v: f64| -> f32 {
+        if v.is_finite() {
+            (v as f32).clamp(-FEATURE_CLIP, FEATURE_CLIP)
+        } else {
+            0.0
+        }
+    };
+    for (s, f) in fits.iter().enumerate() {
+        let o = &mut feat[s * PER_SCALE..(s + 1) * PER_SCALE];
+        let c = &mut cand[s * 3 * CAND_PER_SCALE..(s + 1) * 3 * CAND_PER_SCALE];
+        if f.r <= 0.0 {
+            o.iter_mut().for_each(|v| *v = 0.0);
+            c.iter_mut().for_each(|v| *v = 0.0);
+            continue;
+        }
+        let inv = 1.0 / f.r;
+        // The point's own residual is −jet: the height of its nearer residual mode above it.
+        let e_p = -f.jet;
+        let to_mode = if (e_p - f.modes[0]).abs() <= (e_p - f.modes[1]).abs() {
+            f.modes[0] - e_p
+        } else {
+            f.modes[1] - e_p
+        };
+        let agree = dot(f.n, n_ref);
+        let s_or = if agree < 0.0 { -1.0 } else { 1.0 };
+        o[0] = clip(f.jet * s_or * inv);
+        o[1] = clip(f.plane * s_or * inv);
+        o[2] = clip((dot(f.tangent, f.tangent)).sqrt() * inv);
+        o[3] = clip(f.normal_share * 3.0);
+        o[4] = clip(f.anisotropy);
+        o[5] = clip(f.residual * inv * 4.0);
+        o[6] = clip(f.curvature * s_or);
+        o[7] = clip(if big.r > 0.0 { f.r / big.r } else { 0.0 });
+        o[8] = clip(agree.abs());
+        o[9] = clip(f.kurtosis);
+        o[10] = clip(f.near_side * s_or * inv);
+        o[11] = clip((f.modes[1] - f.modes[0]) * inv);
+        o[12] = clip(f.mode_share);
+        o[13] = clip(f.mode_balance * 2.0);
+        o[14] = clip(to_mode * s_or * inv);
+        for a in 0..3 {
+            c[a] = (f.jet * f.n[a]) as f32;
+            c[3 + a] = (f.plane * f.n[a]) as f32;
+            c[6 + a] = f.tangent[a] as f32;
+            c[9 + a] = (to_mode * f.n[a]) as f32;
+        }
+    }
+    // How far the point already is from its noisy input, in the smallest scale's r.
+    let r0 = fits[0].r;
+    let back = [
+        (noisy[i][0] - p[0]) as f64,
+        (noisy[i][1] - p[1]) as f64,
+        (noisy[i][2] - p[2]) as f64,
+    ];
+    let g = SCALES.len() * PER_SCALE;
+    if r0 > 0.0 {
+        let along = dot(back, n_ref);
+        let across = (dot(back, back) - along * along).max(0.0).sqrt();
+        feat[g] = clip(along / r0);
+        feat[g + 1] = clip(across / r0);
+    } else {
+        feat[g] = 0.0;
+        feat[g + 1] = 0.0;
+    }
+    let c = SCALES.len() * 3 * CAND_PER_SCALE;
+    let mut near = [0.0f64; 3];
+    let m = NEAR.min(row.len());
+    for &j in &row[..m] {
+        for a in 0..3 {
+            near[a] += (points[j as usize][a] - p[a]) as f64 / m as f64;
+        }
+    }
+    for a in 0..3 {
+        cand[c + a] = back[a] as f32;
+        cand[c + 3 + a] = near[a] as f32;
+    }
+}
+
+/// The RMS neighbour distance of the smallest scale per point (the length unit of the
+/// field's bound and of its training loss), from a k-NN table with at least
+/// `SCALES[0]` neighbours per row.
+pub fn unit_lengths(nb: &Neighbours) -> Vec<f32> {
+    let k = SCALES[0].min(nb.k);
+    (0..nb.rows())
+        .map(|i| {
+            let d = &nb.row_dist2(i)[..k];
+            (d.iter().map(|&v| v as f64).sum::<f64>() / k.max(1) as f64).sqrt() as f32
+        })
+        .collect()
+}
+
+/// Features (`n × N_FEATURES`) and candidate moves (`n × N_CANDIDATES × 3`) of every point
+/// of `points`, given its [`K_MAX`]-NN table among `points` (self included, nearest first)
+/// and the noisy input it started from (same length). Buffers are resized as needed.
+pub fn inputs(
+    points: &[Point3],
+    noisy: &[Point3],
+    nb: &Neighbours,
+    features: &mut Vec<f32>,
+    candidates: &mut Vec<f32>,
+) {
+    let n = points.len();
+    assert_eq!(nb.k, K_MAX, "fit features need {K_MAX}-NN rows");
+    assert_eq!(nb.rows(), n, "one k-NN row per point");
+    assert_eq!(noisy.len(), n, "one noisy position per point");
+    features.resize(n * N_FEATURES, 0.0);
+    candidates.resize(n * N_CANDIDATES * 3, 0.0);
+    features
+        .par_chunks_mut(N_FEATURES)
+        .zip(candidates.par_chunks_mut(N_CANDIDATES * 3))
+        .enumerate()
+        .with_min_len(256)
+        .for_each(|(i, (f, c))| point_inputs(i, points, noisy, nb, f, c));
+}
+
+/// The move `Σ_c α_c · candidate_c` of one point, limited to `bound` (cloud units).
+#[inline]
+pub fn mix(alpha: &[f32], candidates: &[f32], bound: f32) -> [f32; 3] {
+    let mut d = [0f32; 3];
+    for (c, &a) in alpha.iter().enumerate() {
+        for (x, v) in d.iter_mut().zip(&candidates[c * 3..c * 3 + 3]) {
+            *x += a * v;
+        }
+    }
+    let len = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+    if len > bound && len > 0.0 {
+        let s = bound / len;
+        d.iter_mut().for_each(|x| *x *= s);
+    }
+    if d.iter().all(|x| x.is_finite()) {
+        d
+    } else {
+        [0.0; 3]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gpcd_core::geometry::knn::knn_self_tree;
+    use gpcd_core::util::Rng;
+
+    fn noisy_plane(n: usize, sigma: f64, seed: u64) -> Vec<Point3> {
+        let mut r = Rng::new(seed);
+        (0..n)
+            .map(|_| {
+                [
+                    r.range(-1.0, 1.0) as f32,
+                    r.range(-1.0, 1.0) as f32,
+                    (sigma * r.normal()) as f32,
+                ]
+            })
+            .collect()
+    }
+
+    fn rotate(p: Point3) -> Point3 {
+        // 30° about x then 50° about z, plus a shift.
+        let (s1, c1) = (0.5f32, 0.75f32.sqrt());
+        let (s2, c2) = (50f32.to_radians().sin(), 50f32.to_radians().cos());
+        let q = [p[0], c1 * p[1] - s1 * p[2], s1 * p[1] + c1 * p[2]];
+        [
+            c2 * q[0] - s2 * q[1] + 3.0,
+            s2 * q[0] + c2 * q[1] - 1.0,
+            q[2] + 2.0,
+        ]
+    }
+
+    fn all_inputs(pts: &[Point3]) -> (Vec<f32>, Vec<f32>) {
+        let nb = knn_self_tree(pts, K_MAX, true);
+        let (mut f, mut c) = (Vec::new(), Vec::new());
+        inputs(pts, pts, &nb, &mut f, &mut c);
+        (f, c)
+    }
+
+    #[test]
+    fn jet_candidate_on_a_noisy_plane_points_back_to_the_plane() {
+        let pts = noisy_plane(4000, 0.01, 3);
+        let (f, c) = all_inputs(&pts);
+        assert!(f.iter().all(|v| v.is_finite() && v.abs() <= FEATURE_CLIP));
+        // Moving by the largest scale's jet candidate must shrink |z| a lot.
+        let (mut before, mut after) = (0f64, 0f64);
+        for (i, p) in pts.iter().enumerate() {
+            let cand = &c[i * N_CANDIDATES * 3 + 2 * 3 * CAND_PER_SCALE..];
+            before += (p[2] as f64).powi(2);
+            after += ((p[2] + cand[2]) as f64).powi(2);
+        }
+        assert!(after < 0.2 * before, "rms {before} -> {after}");
+        // The noise estimate (residual feature) is near σ / r in every scale.
+        let mean_res: f32 =
+            (0..pts.len()).map(|i| f[i * N_FEATURES + 5]).sum::<f32>() / pts.len() as f32;
+        assert!(mean_res > 0.05, "{mean_res}");
+    }
+
+    #[test]
+    fn features_are_invariant_and_candidates_equivariant_under_rigid_motion_and_scale() {
+        let pts = noisy_plane(1500, 0.02, 5);
+        let moved: Vec<Point3> = pts
+            .iter()
+            .map(|&p| {
+                let q = rotate(p);
+                [q[0] * 7.0, q[1] * 7.0, q[2] * 7.0]
+            })
+            .collect();
+        let (f0, c0) = all_inputs(&pts);
+        let (f1, c1) = all_inputs(&moved);
+        let mut worst = 0f32;
+        for (a, b) in f0.iter().zip(&f1) {
+            worst = worst.max((a - b).abs());
+        }
+        // Neighbour ties can differ after rounding; nearly all features agree closely.
+        let close = f0
+            .iter()
+            .zip(&f1)
+            .filter(|(a, b)| (*a - *b).abs() < 1e-2)
+            .count();
+        assert!(
+            close as f64 > 0.99 * f0.len() as f64,
+            "{close} of {} (worst {worst})",
+            f0.len()
+        );
+        // Candidates rotate with the cloud and scale by 7.
+        let mut ok = 0;
+        for i in 0..pts.len() {
+            let a = &c0[i * N_CANDIDATES * 3..i * N_CANDIDATES * 3 + 3];
+            let b = &c1[i * N_CANDIDATES * 3..i * N_CANDIDATES * 3 + 3];
+            let ra = rotate([a[0], a[1], a[2]]);
+            let ra = [
+                (ra[0] - 3.0) * 7.0,
+                (ra[1] + 1.0) * 7.0,
+                (ra[2] - 2.0) * 7.0,
+            ];
+            let err = (0..3).map(|k| (ra[k] - b[k]).abs()).fold(0f32, f32::max);
+            if err < 1e-3 * 7.0 {
+                ok += 1;
+            }
+        }
+        assert!(ok as f64 > 0.99 * pts.len() as f64, "{ok}");
+    }
+
+    #[test]
+    fn two_modes_separates_two_sheets_and_not_one_gaussian() {
+        let mut r = Rng::new(9);
+        let mut two: Vec<f64> = (0..64)
+            .map(|i| if i % 3 == 0 { 1.0 } else { -1.0 } + 0.05 * r.normal())
+            .collect();
+        let (m, share, balance) = two_modes(&mut two);
+        assert!(
+            (m[0] + 1.0).abs() < 0.05 && (m[1] - 1.0).abs() < 0.05,
+            "{m:?}"
+        );
+        assert!(share > 0.95, "{share}");
+        assert!((balance - 22.0 / 64.0).abs() < 0.02, "{balance}");
+        let mut one: Vec<f64> = (0..4000).map(|_| r.normal()).collect();
+        let (_, share, _) = two_modes(&mut one);
+        assert!((share - 2.0 / std::f64::consts::PI).abs() < 0.03, "{share}");
+        assert_eq!(two_modes(&mut [0.5; 8]), ([0.5; 2], 0.0, 0.0));
+        assert_eq!(two_modes(&mut []), ([0.0; 2], 0.0, 0.0));
+    }
+
+    #[test]
+    fn mix_bounds_the_move_and_drops_non_finite_ones() {
+        let cand = [1.0, 0.0, 0.0, 0.0, 2.0, 0.0];
+        assert_eq!(mix(&[0.5, 0.0], &cand, 10.0), [0.5, 0.0, 0.0]);
+        let d = mix(&[3.0, 3.0], &cand, 1.0);
+        assert!(((d[0] * d[0] + d[1] * d[1]).sqrt() - 1.0).abs() < 1e-6);
+        assert_eq!(mix(&[f32::NAN, 0.0], &cand, 1.0), [0.0; 3]);
+    }
+
+    #[test]
+    fn duplicate_points_give_zero_features_not_nan() {
+        let pts = vec![[0.5f32, 0.5, 0.5]; 100];
+        let (f, c) = all_inputs(&pts);
+        assert!(f.iter().chain(&c).all(|v| *v == 0.0));
+    }
+}

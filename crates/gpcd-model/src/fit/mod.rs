@@ -1,0 +1,233 @@
+//! `gpcd-fit`: a learned few-step gradient field of our own design for object clouds and
+//! surface scans in any unit.
+//!
+//! Each step moves every point by a learned mix of classical surface-fit moves: per point,
+//! [`features`] fits jets (quadric height functions over PCA frames) to its 16, 32 and 64
+//! nearest current points, and one small MLP per step ([`net::FitNet`]) maps the fits'
+//! dimensionless, rotation-invariant features to weights `α` of eleven candidate moves
+//! (onto each jet, onto each PCA plane, towards each centroid within the tangent plane, back
+//! towards the noisy input, towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
+//! point's RMS distance to its 16 nearest neighbours.
+//!
+//! Because every input is a ratio of lengths and every output a combination of vectors
+//! measured on the cloud, the field is equivariant to rotation, translation and uniform
+//! scaling: the same weights run on unit-sphere objects and on scans in metres or feet.
+//! The trainer is `gpcd train fit` (crates/gpcd-train/src/fit.rs); the shipped weights are
+//! models/gpcd-fit.safetensors (model card beside them).
+
+pub mod features;
+pub mod net;
+
+use crate::kernels::Precision;
+use crate::weights::WeightFile;
+use features::{K_MAX, N_CANDIDATES, N_FEATURES};
+use gpcd_core::error::{Error, Result};
+use gpcd_core::geometry::Point3;
+use gpcd_core::geometry::knn::knn_self_tree;
+use gpcd_denoise::{Denoiser, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
+use net::FitNet;
+use rayon::prelude::*;
+
+/// Parameter keys of `gpcd-fit`.
+pub const PARAMS: &[&str] = &[
+    "steps",
+    "bound",
+    "precision",
+    "tile",
+    "halo",
+    "uninet",
+    "uninet_weights",
+    "uninet_step",
+    "uninet_passes",
+    "uninet_bound",
+];
+
+/// The surface-fit field as a [`Denoiser`].
+pub struct FitDenoiser {
+    pub net: FitNet,
+    /// Steps run (≤ the model's).
+    pub steps: usize,
+    /// Largest move per step, in units of the point's RMS distance to its 16 nearest
+    /// neighbours.
+    pub bound: f32,
+    pub precision: Precision,
+    /// Most owned points per engine tile.
+    pub tile: usize,
+    /// Halo width as a fraction of the tile's largest extent.
+    pub halo: f32,
+    /// Where the weights came from (for `gpcd methods` and logs).
+    pub source: String,
+    /// The tangential UniNet pass after the steps (`uninet=on`, the default; measured
+    /// better in CD, P2M and uniformity on held-out shapes, models/gpcd-fit.md): GPCD++'s
+    /// uniformity step on this field, points slide along the surface towards even spacing.
+    pub uniform: Option<crate::scan::uniform::TangentialUniNet>,
+}
+
+impl FitDenoiser {
+    /// Builds from `spec` (`--weights`: the model file; default: the embedded
+    /// models/gpcd-fit.safetensors, or `$GPCD_MODELS_DIR/gpcd-fit.safetensors` when set).
+    pub fn from_spec(spec: &MethodSpec) -> Result<FitDenoiser> {
+        spec.check_keys(PARAMS)?;
+        let (file, source) = match &spec.weights {
+            Some(p) => (WeightFile::open(p)?, p.display().to_string()),
+            None => {
+                let path = crate::shipped::default_file(crate::shipped::GPCD_FIT.name)?;
+                (WeightFile::open(&path)?, path.display().to_string())
+            }
+        };
+        Self::from_file(file, source, spec)
+    }
+
+    /// Builds from an opened weight file with the parameters of `spec`.
+    pub fn from_file(file: WeightFile, source: String, spec: &MethodSpec) -> Result<FitDenoiser> {
+        let net = FitNet::load(file)?;
+        let default_steps = net
+            .metadata
+            .get("default_steps")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(net.steps.len())
+            .min(net.steps.len());
+        let steps: usize = spec.param("steps", default_steps)?;
+        if steps == 0 || steps > net.steps.len() {
+            return Err(Error::invalid(
+                "steps",
+                format!("{steps}: this model has 1..={} steps", net.steps.len()),
+            ));
+        }
+        let bound: f32 = spec.param("bound", 2.0f32)?;
+        if !(bound.is_finite() && bound > 0.0) {
+            return Err(Error::invalid(
+                "bound",
+                format!("{bound}: must be a positive number"),
+            ));
+        }
+        let precision = match spec.param("precision", "f32".to_string())?.as_str() {
+            "f32" => Precision::F32,
+            "bf16" => Precision::Bf16,
+            p => return Err(Error::invalid("precision", format!("{p:?}: f32 or bf16"))),
+        };
+        let tile: usize = spec.param("tile", 20_000usize)?;
+        let halo: f32 = spec.param("halo", 0.1f32)?;
+        if tile < 100 || !(halo.is_finite() && (0.0..=1.0).contains(&halo)) {
+            return Err(Error::invalid(
+                "tile/halo",
+                format!("tile {tile} (≥ 100), halo {halo} (0–1)"),
+            ));
+        }
+        let uniform = match spec.param("uninet", "on".to_string())?.as_str() {
+            "off" => None,
+            "on" => Some(crate::scan::uniform::TangentialUniNet::from_spec(spec)?),
+            other => {
+                return Err(Error::invalid("uninet", format!("{other:?}: on or off")));
+            }
+        };
+        Ok(FitDenoiser {
+            uniform,
+            net,
+            steps,
+            bound,
+            precision,
+            tile,
+            halo,
+            source,
+        })
+    }
+
+    /// Runs step `s` on `points` in place (all of them: owned and halo), given the noisy
+    /// positions they started from. Returns the mean move relative to the local spacing.
+    pub fn step(
+        &self,
+        s: usize,
+        points: &mut [Point3],
+        noisy: &[Point3],
+        buf: &mut StepBuffers,
+    ) -> f64 {
+        let n = points.len();
+        let nb = knn_self_tree(points, K_MAX, true);
+        features::inputs(points, noisy, &nb, &mut buf.features, &mut buf.candidates);
+        self.net
+            .forward(s, &buf.features, self.precision, &mut buf.alpha);
+        let unit = features::unit_lengths(&nb);
+        let bound = self.bound;
+        let (alpha, cand) = (&buf.alpha, &buf.candidates);
+        let moved: f64 = points
+            .par_iter_mut()
+            .enumerate()
+            .with_min_len(1024)
+            .map(|(i, p)| {
+                let d = features::mix(
+                    &alpha[i * N_CANDIDATES..(i + 1) * N_CANDIDATES],
+                    &cand[i * N_CANDIDATES * 3..(i + 1) * N_CANDIDATES * 3],
+                    bound * unit[i],
+                );
+                for a in 0..3 {
+                    p[a] += d[a];
+                }
+                if unit[i] > 0.0 {
+                    ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() / unit[i]) as f64
+                } else {
+                    0.0
+                }
+            })
+            .sum();
+        debug_assert_eq!(buf.features.len(), n * N_FEATURES);
+        moved / n.max(1) as f64
+    }
+}
+
+/// Buffers reused between steps.
+#[derive(Default)]
+pub struct StepBuffers {
+    pub features: Vec<f32>,
+    pub candidates: Vec<f32>,
+    pub alpha: Vec<f32>,
+}
+
+impl Denoiser for FitDenoiser {
+    fn name(&self) -> &str {
+        "gpcd-fit"
+    }
+
+    fn tile_spec(&self) -> TileSpec {
+        TileSpec {
+            max_owned: self.tile,
+            halo: self.halo,
+            min_points: K_MAX,
+        }
+    }
+
+    fn denoise_patch(&self, patch: &mut Patch<'_>, control: &StepControl) -> Result<PatchReport> {
+        let planned = control.planned(self.steps as u32);
+        let n = patch.points.len();
+        let _span = tracing::debug_span!("gpcd_fit", points = n, steps = planned).entered();
+        let mut done = 0u32;
+        if n < K_MAX {
+            return Ok(PatchReport {
+                steps_done: 0,
+                steps_planned: self.steps as u32,
+            });
+        }
+        let noisy = patch.points.to_vec();
+        let mut buf = StepBuffers::default();
+        while done < planned && control.may_start(done) {
+            let t = std::time::Instant::now();
+            let moved = self.step(done as usize, patch.points, &noisy, &mut buf);
+            tracing::debug!(
+                step = done,
+                mean_move_per_spacing = moved,
+                ms = t.elapsed().as_secs_f64() * 1e3,
+                "gpcd-fit step"
+            );
+            done += 1;
+        }
+        if let Some(u) = &self.uniform
+            && done > 0
+        {
+            u.apply(patch.points, None, control)?;
+        }
+        Ok(PatchReport {
+            steps_done: done,
+            steps_planned: self.steps as u32,
+        })
+    }
+}

@@ -1,0 +1,111 @@
+//! [`FitNet`]: the surface-fit field's steps, one small MLP per step.
+//!
+//! Step `s` maps a point's [`N_FEATURES`] features to the [`N_CANDIDATES`] weights of its
+//! candidate moves: `fc1 (F→H) → ReLU → fc2 (H→H) → ReLU → fc3 (H→C)`. Weight names in the
+//! safetensors file: `step.{s}.fc{1,2,3}.{weight,bias}` (PyTorch layout, weight
+//! `(out, in)`); metadata `format = "gpcd-fit/1"`, `steps`, `hidden`, `features`,
+//! `candidates`.
+
+use super::features::{N_CANDIDATES, N_FEATURES};
+use crate::epilogue::Epilogue;
+use crate::kernels::{Dense, Precision};
+use crate::weights::WeightFile;
+use gpcd_core::error::{Error, Result};
+use rayon::prelude::*;
+use std::collections::BTreeMap;
+
+/// Value of the `format` metadata key.
+pub const FORMAT: &str = "gpcd-fit/1";
+
+/// One step's layers.
+#[derive(Clone, Debug)]
+pub struct FitStep {
+    pub fc1: Dense,
+    pub fc2: Dense,
+    pub fc3: Dense,
+}
+
+/// The steps of a surface-fit model.
+#[derive(Clone, Debug)]
+pub struct FitNet {
+    pub steps: Vec<FitStep>,
+    pub hidden: usize,
+    /// The file's metadata (training command, seed, data, metrics).
+    pub metadata: BTreeMap<String, String>,
+}
+
+/// Rows per block of the batched forward pass.
+const BLOCK: usize = 512;
+
+impl FitNet {
+    /// Loads a model from a parsed weight file (checks the format and every tensor shape).
+    pub fn load(mut w: WeightFile) -> Result<FitNet> {
+        let meta = w.metadata().clone();
+        let bad = |m: String| Error::invalid("fit weights", m);
+        if meta.get("format").map(String::as_str) != Some(FORMAT) {
+            return Err(bad(format!(
+                "{}: not a gpcd-fit model (metadata format = {:?}, expected {FORMAT:?})",
+                w.path().display(),
+                meta.get("format")
+            )));
+        }
+        let num = |k: &str| -> Result<usize> {
+            meta.get(k)
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| bad(format!("metadata {k:?} missing or not a number")))
+        };
+        let (steps, hidden) = (num("steps")?, num("hidden")?);
+        let (features, candidates) = (num("features")?, num("candidates")?);
+        if features != N_FEATURES
+            || candidates != N_CANDIDATES
+            || !(1..=16).contains(&steps)
+            || !(1..=512).contains(&hidden)
+        {
+            return Err(bad(format!(
+                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, candidates {candidates} (this build reads {N_FEATURES} features, {N_CANDIDATES} candidates, 1–16 steps)"
+            )));
+        }
+        let mut layer = |name: String, n_in: usize, n_out: usize| -> Result<Dense> {
+            let weight = w.take(&format!("{name}.weight"), &[n_out, n_in])?;
+            let bias = w.take(&format!("{name}.bias"), &[n_out])?;
+            Ok(Dense::new(n_in, n_out, weight, Some(bias)))
+        };
+        let mut out = Vec::with_capacity(steps);
+        for s in 0..steps {
+            out.push(FitStep {
+                fc1: layer(format!("step.{s}.fc1"), N_FEATURES, hidden)?,
+                fc2: layer(format!("step.{s}.fc2"), hidden, hidden)?,
+                fc3: layer(format!("step.{s}.fc3"), hidden, N_CANDIDATES)?,
+            });
+        }
+        w.finish()?;
+        Ok(FitNet {
+            steps: out,
+            hidden,
+            metadata: meta,
+        })
+    }
+
+    /// Runs step `s` on `features` (`n × N_FEATURES`) into `alpha` (`n × N_CANDIDATES`,
+    /// resized): the weights of each point's candidate moves.
+    pub fn forward(&self, s: usize, features: &[f32], prec: Precision, alpha: &mut Vec<f32>) {
+        let net = &self.steps[s];
+        let n = features.len() / N_FEATURES;
+        let h = self.hidden;
+        alpha.resize(n * N_CANDIDATES, 0.0);
+        alpha
+            .par_chunks_mut(BLOCK * N_CANDIDATES)
+            .zip(features.par_chunks(BLOCK * N_FEATURES))
+            .for_each(|(y, x)| {
+                let rows = x.len() / N_FEATURES;
+                let mut h1 = vec![0f32; rows * h];
+                let mut h2 = vec![0f32; rows * h];
+                net.fc1
+                    .forward_prec(prec, x, N_FEATURES, rows, &mut h1, h, Epilogue::RELU);
+                net.fc2
+                    .forward_prec(prec, &h1, h, rows, &mut h2, h, Epilogue::RELU);
+                net.fc3
+                    .forward_prec(prec, &h2, h, rows, y, N_CANDIDATES, Epilogue::LINEAR);
+            });
+    }
+}

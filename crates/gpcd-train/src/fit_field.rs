@@ -1,0 +1,622 @@
+//! Trainer of `gpcd-fit` (crates/gpcd-model/src/fit): one MLP per step, trained greedily.
+//!
+//! Data: the clean clouds of [`crate::data`] (procedural shapes and the non-test CGAL meshes,
+//! unit sphere, 10K–50K Poisson-disk points; never a PU-Net or PCNet test shape), each
+//! perturbed `draws` times with isotropic Gaussian noise of σ drawn log-uniformly from
+//! `sigma` (unit-sphere units). Step `s` is trained on the positions steps `0..s` produce
+//! (unrolled, with the inference code and clamps), so later steps learn to refine.
+//!
+//! Target of a point: the mean of its 4 nearest clean points minus its current position
+//! (shared/spec/backbones.md's target), divided by the point's unit length (RMS distance
+//! to its 16 nearest current points); prediction: the mixed candidate moves in the same
+//! unit. Loss: Huber on the length of the error vector.
+//!
+//! Validation: the held-out clouds of the data split at fixed σ (`val_sigmas`), Chamfer
+//! distance to the clean cloud before and after every step; the shipped `default_steps` is
+//! the step count with the lowest mean validation CD.
+
+use crate::data::{CleanCloud, DataConfig, Dataset};
+use crate::optim::{Adam, GradBuf};
+use gpcd_core::error::{Error, Result};
+use gpcd_core::geometry::Point3;
+use gpcd_core::geometry::knn::knn_self_tree;
+use gpcd_core::noise::{NoiseKind, add_noise};
+use gpcd_core::util::Rng;
+use gpcd_model::fit::FitDenoiser;
+use gpcd_model::fit::features::{self, K_MAX, N_CANDIDATES, N_FEATURES};
+use gpcd_model::fit::net::FORMAT;
+use gpcd_model::params::ParamSet;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+/// Training configuration (TOML; every key optional).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FitTrainConfig {
+    pub seed: u64,
+    /// Clean clouds (procedural shapes, CGAL meshes, split).
+    pub data: DataConfig,
+    /// Steps trained (one MLP each).
+    pub steps: usize,
+    /// Hidden width of each MLP.
+    pub hidden: usize,
+    /// Noisy copies of every training cloud.
+    pub draws: usize,
+    /// Noise σ range (unit-sphere units), drawn log-uniformly per copy.
+    pub sigma: [f32; 2],
+    /// Training samples per noisy copy per step.
+    pub points_per_cloud: usize,
+    pub epochs: usize,
+    pub batch: usize,
+    /// Adam learning rate (cosine to 5 % of it over each step).
+    pub lr: f32,
+    /// Huber δ, in unit lengths.
+    pub huber: f32,
+    /// Move bound per step, in unit lengths (as at inference).
+    pub bound: f32,
+    /// Validation σ (unit-sphere units).
+    pub val_sigmas: Vec<f32>,
+}
+
+impl Default for FitTrainConfig {
+    fn default() -> Self {
+        FitTrainConfig {
+            seed: 1,
+            data: DataConfig::default(),
+            steps: 4,
+            hidden: 48,
+            draws: 3,
+            sigma: [0.003, 0.035],
+            points_per_cloud: 4000,
+            epochs: 8,
+            batch: 1024,
+            lr: 2e-3,
+            huber: 0.5,
+            bound: 2.0,
+            val_sigmas: vec![0.01, 0.02, 0.03],
+        }
+    }
+}
+
+/// One noisy copy of a clean cloud, moving through the steps.
+struct Instance {
+    cloud: usize,
+    sigma: f32,
+    noisy: Vec<Point3>,
+    current: Vec<Point3>,
+}
+
+fn make_instances(clouds: &[CleanCloud], sigmas: &[(usize, f32)], seed: u64) -> Vec<Instance> {
+    sigmas
+        .par_iter()
+        .enumerate()
+        .map(|(i, &(c, sigma))| {
+            let mut noisy = clouds[c].points.clone();
+            add_noise(
+                &mut noisy,
+                NoiseKind::Gaussian,
+                sigma,
+                Rng::stream(seed, i as u64).next_u64(),
+            );
+            Instance {
+                cloud: c,
+                sigma,
+                current: noisy.clone(),
+                noisy,
+            }
+        })
+        .collect()
+}
+
+/// The MLP of one step as trainable parameters (ids into a [`ParamSet`]).
+struct Mlp {
+    hidden: usize,
+    w: [usize; 3],
+    b: [usize; 3],
+}
+
+impl Mlp {
+    fn add(params: &mut ParamSet, step: usize, hidden: usize, rng: &mut Rng) -> Result<Mlp> {
+        let dims = [
+            (N_FEATURES, hidden),
+            (hidden, hidden),
+            (hidden, N_CANDIDATES),
+        ];
+        let mut w = [0; 3];
+        let mut b = [0; 3];
+        for (l, &(n_in, n_out)) in dims.iter().enumerate() {
+            let std = if l == 2 {
+                0.01
+            } else {
+                (2.0 / n_in as f64).sqrt()
+            };
+            let vals = (0..n_in * n_out)
+                .map(|_| (rng.normal() * std) as f32)
+                .collect();
+            w[l] = params.add(
+                &format!("step.{step}.fc{}.weight", l + 1),
+                &[n_out, n_in],
+                vals,
+                true,
+            )?;
+            b[l] = params.add(
+                &format!("step.{step}.fc{}.bias", l + 1),
+                &[n_out],
+                vec![0.0; n_out],
+                true,
+            )?;
+        }
+        Ok(Mlp { hidden, w, b })
+    }
+
+    /// Huber loss sum over the rows and its gradients added into `g` (aligned with the
+    /// parameters). `x`: rows × F features; `v`: rows × C × 3 candidates and `t`: rows × 3
+    /// targets, both in unit lengths.
+    fn loss_grad(
+        &self,
+        params: &ParamSet,
+        x: &[f32],
+        v: &[f32],
+        t: &[f32],
+        huber: f32,
+        g: &mut [Vec<f32>],
+    ) -> f64 {
+        let (h, f, c) = (self.hidden, N_FEATURES, N_CANDIDATES);
+        let w1 = &params.get(self.w[0]).data;
+        let w2 = &params.get(self.w[1]).data;
+        let w3 = &params.get(self.w[2]).data;
+        let b1 = &params.get(self.b[0]).data;
+        let b2 = &params.get(self.b[1]).data;
+        let b3 = &params.get(self.b[2]).data;
+        let (mut z1, mut z2, mut d1, mut d2) =
+            (vec![0f32; h], vec![0f32; h], vec![0f32; h], vec![0f32; h]);
+        let mut y = vec![0f32; c];
+        let mut dy = vec![0f32; c];
+        let mut loss = 0f64;
+        for r in 0..t.len() / 3 {
+            let xr = &x[r * f..(r + 1) * f];
+            for j in 0..h {
+                let row = &w1[j * f..(j + 1) * f];
+                z1[j] = (b1[j] + row.iter().zip(xr).map(|(a, b)| a * b).sum::<f32>()).max(0.0);
+            }
+            for j in 0..h {
+                let row = &w2[j * h..(j + 1) * h];
+                z2[j] = (b2[j] + row.iter().zip(&z1).map(|(a, b)| a * b).sum::<f32>()).max(0.0);
+            }
+            for j in 0..c {
+                let row = &w3[j * h..(j + 1) * h];
+                y[j] = b3[j] + row.iter().zip(&z2).map(|(a, b)| a * b).sum::<f32>();
+            }
+            let vr = &v[r * c * 3..(r + 1) * c * 3];
+            let mut e = [-t[r * 3], -t[r * 3 + 1], -t[r * 3 + 2]];
+            for j in 0..c {
+                for a in 0..3 {
+                    e[a] += y[j] * vr[j * 3 + a];
+                }
+            }
+            let len = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+            let (l, ge) = if len <= huber {
+                (0.5 * len * len, e)
+            } else {
+                let s = huber / len;
+                (huber * (len - 0.5 * huber), [e[0] * s, e[1] * s, e[2] * s])
+            };
+            loss += l as f64;
+            for j in 0..c {
+                dy[j] = ge[0] * vr[j * 3] + ge[1] * vr[j * 3 + 1] + ge[2] * vr[j * 3 + 2];
+            }
+            // fc3
+            d2.iter_mut().for_each(|x| *x = 0.0);
+            for j in 0..c {
+                let row = &w3[j * h..(j + 1) * h];
+                let grow = &mut g[self.w[2]][j * h..(j + 1) * h];
+                for k in 0..h {
+                    grow[k] += dy[j] * z2[k];
+                    d2[k] += dy[j] * row[k];
+                }
+                g[self.b[2]][j] += dy[j];
+            }
+            // fc2
+            d1.iter_mut().for_each(|x| *x = 0.0);
+            for j in 0..h {
+                if z2[j] <= 0.0 {
+                    continue;
+                }
+                let dj = d2[j];
+                let row = &w2[j * h..(j + 1) * h];
+                let grow = &mut g[self.w[1]][j * h..(j + 1) * h];
+                for k in 0..h {
+                    grow[k] += dj * z1[k];
+                    d1[k] += dj * row[k];
+                }
+                g[self.b[1]][j] += dj;
+            }
+            // fc1
+            for j in 0..h {
+                if z1[j] <= 0.0 {
+                    continue;
+                }
+                let dj = d1[j];
+                let grow = &mut g[self.w[0]][j * f..(j + 1) * f];
+                for k in 0..f {
+                    grow[k] += dj * xr[k];
+                }
+                g[self.b[0]][j] += dj;
+            }
+        }
+        loss
+    }
+}
+
+/// Per-step summary of a training run.
+#[derive(Clone, Debug, Serialize)]
+pub struct StepReport {
+    pub step: usize,
+    pub samples: usize,
+    pub epochs: usize,
+    pub final_loss: f64,
+    /// Mean validation Chamfer distance (×1e4) per validation σ after this step.
+    pub val_cd: Vec<f64>,
+    pub seconds: f64,
+}
+
+/// Mean of the 4 nearest clean points of `q`.
+fn target_of(cloud: &CleanCloud, q: Point3) -> Point3 {
+    let hits = cloud.index().knn(&q, 4);
+    let mut m = [0f32; 3];
+    for &(j, _) in &hits {
+        let p = cloud.points[j as usize];
+        for a in 0..3 {
+            m[a] += p[a] / hits.len().max(1) as f32;
+        }
+    }
+    m
+}
+
+fn chamfer_e4(pred: &[Point3], gt: &[Point3]) -> f64 {
+    gpcd_core::metrics::chamfer::chamfer(pred, gt).unwrap_or(f64::NAN) * 1e4
+}
+
+/// Mean validation CD per σ (in `val_sigmas` order).
+fn val_cd(val: &[Instance], clouds: &[CleanCloud], sigmas: &[f32]) -> Vec<f64> {
+    sigmas
+        .iter()
+        .map(|&s| {
+            let v: Vec<f64> = val
+                .iter()
+                .filter(|i| i.sigma == s)
+                .map(|i| chamfer_e4(&i.current, &clouds[i.cloud].points))
+                .collect();
+            v.iter().sum::<f64>() / v.len().max(1) as f64
+        })
+        .collect()
+}
+
+/// Trains every step; `minutes` bounds the whole run (epochs are cut evenly when short).
+/// Writes the weights to `out`; `cache` (optional) keeps the sampled clean clouds between
+/// runs. `log` sees one JSON line per event.
+pub fn train(
+    cfg: &FitTrainConfig,
+    out: &Path,
+    cache: Option<&Path>,
+    minutes: Option<f64>,
+    mut log: impl FnMut(serde_json::Value),
+) -> Result<(Vec<StepReport>, BTreeMap<String, String>)> {
+    let started = Instant::now();
+    if cfg.steps == 0 || cfg.hidden == 0 || cfg.draws == 0 || cfg.batch == 0 {
+        return Err(Error::invalid(
+            "fit config",
+            "steps, hidden, draws and batch must be ≥ 1",
+        ));
+    }
+    if !(cfg.sigma[0] > 0.0 && cfg.sigma[0] <= cfg.sigma[1]) {
+        return Err(Error::invalid(
+            "sigma",
+            format!("{:?}: need 0 < lo ≤ hi", cfg.sigma),
+        ));
+    }
+    let ds: Dataset = match cache {
+        Some(p) => crate::data::load_or_build(&cfg.data, cfg.seed, p)?,
+        None => {
+            crate::data::sample_sources(&crate::data::mesh_sources(&cfg.data, cfg.seed)?, cfg.seed)?
+        }
+    };
+    if ds.train.is_empty() {
+        return Err(Error::Empty {
+            what: "training clouds".into(),
+        });
+    }
+    let mut rng = Rng::new(cfg.seed);
+    let (lo, hi) = (cfg.sigma[0].ln(), cfg.sigma[1].ln());
+    let train_sig: Vec<(usize, f32)> = (0..ds.train.len())
+        .flat_map(|c| (0..cfg.draws).map(move |d| (c, d)))
+        .map(|(c, _)| (c, (lo + (hi - lo) * rng.uniform() as f32).exp()))
+        .collect();
+    let val_sig: Vec<(usize, f32)> = (0..ds.val.len())
+        .flat_map(|c| cfg.val_sigmas.iter().map(move |&s| (c, s)))
+        .collect();
+    let mut train = make_instances(&ds.train, &train_sig, cfg.seed ^ 0x7472);
+    let mut val = make_instances(&ds.val, &val_sig, cfg.seed ^ 0x7661);
+    let noisy_cd = val_cd(&val, &ds.val, &cfg.val_sigmas);
+    log(serde_json::json!({
+        "event": "data", "train_clouds": ds.train.len(), "val_clouds": ds.val.len(),
+        "train_instances": train.len(), "train_points": train.iter().map(|i| i.noisy.len()).sum::<usize>(),
+        "val_cd_noisy": noisy_cd, "seconds": started.elapsed().as_secs_f64(),
+    }));
+    let mut params = ParamSet::new();
+    let mut reports: Vec<StepReport> = Vec::new();
+    let budget_s = minutes.map(|m| m * 60.0);
+    let mut bufs = gpcd_model::fit::StepBuffers::default();
+    for s in 0..cfg.steps {
+        let t_step = Instant::now();
+        let mlp = Mlp::add(&mut params, s, cfg.hidden, &mut rng)?;
+        // Samples at the current positions.
+        let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
+        for inst in &train {
+            let nb = knn_self_tree(&inst.current, K_MAX, true);
+            features::inputs(
+                &inst.current,
+                &inst.noisy,
+                &nb,
+                &mut bufs.features,
+                &mut bufs.candidates,
+            );
+            let unit = features::unit_lengths(&nb);
+            let n = inst.current.len();
+            let take = cfg.points_per_cloud.min(n);
+            let mut idx: Vec<usize> = (0..n).collect();
+            for k in 0..take {
+                let j = k + rng.below(n - k);
+                idx.swap(k, j);
+            }
+            let cloud = &ds.train[inst.cloud];
+            for &i in &idx[..take] {
+                let u = unit[i];
+                if !(u > 0.0) {
+                    continue;
+                }
+                x.extend_from_slice(&bufs.features[i * N_FEATURES..(i + 1) * N_FEATURES]);
+                v.extend(
+                    bufs.candidates[i * N_CANDIDATES * 3..(i + 1) * N_CANDIDATES * 3]
+                        .iter()
+                        .map(|c| c / u),
+                );
+                let p = inst.current[i];
+                let tg = target_of(cloud, p);
+                for a in 0..3 {
+                    t.push(((tg[a] - p[a]) / u).clamp(-4.0, 4.0));
+                }
+            }
+        }
+        let n = t.len() / 3;
+        log(
+            serde_json::json!({"event": "samples", "step": s, "samples": n, "seconds": t_step.elapsed().as_secs_f64()}),
+        );
+        let mut adam = Adam::new(&params);
+        let mut epochs = cfg.epochs.max(1);
+        let total_iters = (epochs * n.div_ceil(cfg.batch).max(1)) as f64;
+        let mut order: Vec<usize> = (0..n).collect();
+        let (mut it, mut epoch, mut last_loss) = (0usize, 0usize, f64::NAN);
+        while epoch < epochs {
+            let t_epoch = Instant::now();
+            for k in (1..n).rev() {
+                order.swap(k, rng.below(k + 1));
+            }
+            let mut epoch_loss = 0f64;
+            for b in order.chunks(cfg.batch) {
+                let lr = cfg.lr
+                    * (0.05
+                        + 0.95
+                            * 0.5
+                            * (1.0 + (std::f64::consts::PI * it as f64 / total_iters).cos()))
+                        as f32;
+                let chunk = 128;
+                let parts: Vec<(f64, Vec<Vec<f32>>)> = b
+                    .par_chunks(chunk)
+                    .map(|rows| {
+                        let mut g: Vec<Vec<f32>> = params
+                            .entries()
+                            .iter()
+                            .map(|e| vec![0.0; e.value.data.len()])
+                            .collect();
+                        let xb: Vec<f32> = rows
+                            .iter()
+                            .flat_map(|&i| x[i * N_FEATURES..(i + 1) * N_FEATURES].iter().copied())
+                            .collect();
+                        let vb: Vec<f32> = rows
+                            .iter()
+                            .flat_map(|&i| {
+                                v[i * N_CANDIDATES * 3..(i + 1) * N_CANDIDATES * 3]
+                                    .iter()
+                                    .copied()
+                            })
+                            .collect();
+                        let tb: Vec<f32> = rows
+                            .iter()
+                            .flat_map(|&i| t[i * 3..i * 3 + 3].iter().copied())
+                            .collect();
+                        let l = mlp.loss_grad(&params, &xb, &vb, &tb, cfg.huber, &mut g);
+                        (l, g)
+                    })
+                    .collect();
+                let mut grads = GradBuf::zeros(&params);
+                let mut loss = 0f64;
+                let inv = 1.0 / b.len() as f32;
+                for (l, g) in parts {
+                    loss += l;
+                    for (id, gv) in g.into_iter().enumerate() {
+                        for (a, val) in grads.g[id].data.iter_mut().zip(gv) {
+                            *a += val * inv;
+                        }
+                    }
+                }
+                adam.step(&mut params, &grads, lr);
+                epoch_loss += loss;
+                last_loss = loss / b.len() as f64;
+                it += 1;
+            }
+            epoch += 1;
+            log(serde_json::json!({
+                "event": "epoch", "step": s, "epoch": epoch, "loss": epoch_loss / n.max(1) as f64,
+                "seconds": t_epoch.elapsed().as_secs_f64(),
+            }));
+            if let Some(bud) = budget_s {
+                let left = bud - started.elapsed().as_secs_f64();
+                let per = t_epoch.elapsed().as_secs_f64();
+                let steps_left = (cfg.steps - s) as f64;
+                let allowed =
+                    epoch + ((left / steps_left - per) / per.max(1e-3)).floor().max(0.0) as usize;
+                epochs = epochs.min(allowed.max(epoch));
+            }
+        }
+        // Apply the step as inference will (the saved-and-loaded model, same code).
+        let meta = metadata(cfg, s + 1, None);
+        let bytes = params.to_bytes(&[], &meta)?;
+        let file = gpcd_model::weights::WeightFile::from_bytes(Path::new("in-training"), &bytes)?;
+        let spec = gpcd_model::registry::MethodSpec {
+            params: vec![("bound".into(), cfg.bound.to_string())],
+            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
+        };
+        let model = FitDenoiser::from_file(file, "in-training".into(), &spec)?;
+        for inst in train.iter_mut().chain(val.iter_mut()) {
+            model.step(s, &mut inst.current, &inst.noisy, &mut bufs);
+        }
+        let rep = StepReport {
+            step: s,
+            samples: n,
+            epochs: epoch,
+            final_loss: last_loss,
+            val_cd: val_cd(&val, &ds.val, &cfg.val_sigmas),
+            seconds: t_step.elapsed().as_secs_f64(),
+        };
+        log(serde_json::json!({"event": "step", "report": &rep}));
+        reports.push(rep);
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let best = reports
+        .iter()
+        .min_by(|a, b| mean(&a.val_cd).total_cmp(&mean(&b.val_cd)))
+        .map_or(cfg.steps, |r| r.step + 1);
+    let mut meta = metadata(cfg, cfg.steps, Some(best));
+    meta.insert("val_cd_noisy".into(), format!("{noisy_cd:.4?}"));
+    meta.insert(
+        "val_cd".into(),
+        reports
+            .iter()
+            .map(|r| format!("{:.4?}", r.val_cd))
+            .collect::<Vec<_>>()
+            .join(","),
+    );
+    meta.insert(
+        "train_seconds".into(),
+        format!("{:.1}", started.elapsed().as_secs_f64()),
+    );
+    params.save(out, &meta)?;
+    Ok((reports, meta))
+}
+
+fn metadata(
+    cfg: &FitTrainConfig,
+    steps: usize,
+    default_steps: Option<usize>,
+) -> BTreeMap<String, String> {
+    let mut m = BTreeMap::new();
+    m.insert("format".into(), FORMAT.into());
+    m.insert("steps".into(), steps.to_string());
+    m.insert("hidden".into(), cfg.hidden.to_string());
+    m.insert("features".into(), N_FEATURES.to_string());
+    m.insert("candidates".into(), N_CANDIDATES.to_string());
+    if let Some(d) = default_steps {
+        m.insert("default_steps".into(), d.to_string());
+    }
+    m.insert(
+        "train_config".into(),
+        serde_json::to_string(cfg).unwrap_or_default(),
+    );
+    m.insert("trainer".into(), "gpcd train fit".into());
+    m
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gpcd_denoise::Denoiser;
+
+    /// A small run on procedural shapes only (no ../shared, ~10 s): its first step lowers the
+    /// validation CD at every σ (clearly at 2 and 3 %), `default_steps` is the step count
+    /// with the lowest mean validation CD, and the file it writes runs as `gpcd-fit`.
+    #[test]
+    fn a_short_run_denoises_held_out_shapes_and_writes_a_loadable_model() {
+        let cfg = FitTrainConfig {
+            data: DataConfig {
+                procedural: 9,
+                cgal: false,
+                points: [4000, 6000],
+                val_every: 3,
+                ..DataConfig::default()
+            },
+            steps: 2,
+            hidden: 32,
+            draws: 2,
+            points_per_cloud: 2000,
+            epochs: 6,
+            ..FitTrainConfig::default()
+        };
+        let dir = std::env::temp_dir().join(format!("gpcd-fit-train-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("fit.safetensors");
+        let mut events = Vec::new();
+        let (reports, meta) = train(&cfg, &out, None, None, |v| events.push(v)).unwrap();
+        assert_eq!(reports.len(), 2);
+        let noisy: Vec<f64> = events
+            .iter()
+            .find(|e| e["event"] == "data")
+            .and_then(|e| serde_json::from_value(e["val_cd_noisy"].clone()).ok())
+            .unwrap();
+        for (s, (after, before)) in reports[0].val_cd.iter().zip(&noisy).enumerate() {
+            let limit = if s == 0 { 0.98 } else { 0.85 };
+            assert!(*after < limit * before, "σ #{s}: CD {before} -> {after}");
+        }
+        assert_eq!(meta["format"], FORMAT);
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len() as f64;
+        let best = if mean(&reports[1].val_cd) < mean(&reports[0].val_cd) {
+            2
+        } else {
+            1
+        };
+        assert_eq!(meta["default_steps"], best.to_string());
+        let spec = gpcd_model::registry::MethodSpec {
+            weights: Some(out.clone()),
+            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
+        };
+        let model = FitDenoiser::from_spec(&spec).unwrap();
+        assert_eq!(model.steps, best);
+        assert_eq!(model.name(), "gpcd-fit");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn bad_configs_are_refused() {
+        let dir = std::env::temp_dir();
+        for cfg in [
+            FitTrainConfig {
+                steps: 0,
+                ..FitTrainConfig::default()
+            },
+            FitTrainConfig {
+                sigma: [0.02, 0.01],
+                ..FitTrainConfig::default()
+            },
+            FitTrainConfig {
+                sigma: [0.0, 0.01],
+                ..FitTrainConfig::default()
+            },
+        ] {
+            let e = train(&cfg, &dir.join("never.safetensors"), None, None, |_| {});
+            assert!(e.is_err());
+        }
+    }
+}
