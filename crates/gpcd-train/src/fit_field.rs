@@ -375,7 +375,7 @@ pub fn train(
             let cloud = &ds.train[inst.cloud];
             for &i in &idx[..take] {
                 let u = unit[i];
-                if !(u > 0.0) {
+                if u.is_nan() || u <= 0.0 {
                     continue;
                 }
                 x.extend_from_slice(&bufs.features[i * N_FEATURES..(i + 1) * N_FEATURES]);

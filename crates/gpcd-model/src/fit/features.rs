@@ -206,7 +206,7 @@ fn two_modes(v: &mut [f64]) -> ([f64; 2], f64, f64) {
     let total: f64 = v.iter().sum();
     let mean = total / k as f64;
     let tss: f64 = v.iter().map(|x| (x - mean) * (x - mean)).sum();
-    if !(tss > 0.0) {
+    if tss.is_nan() || tss <= 0.0 {
         return ([mean; 2], 0.0, 0.0);
     }
     let (mut best, mut best_i, mut left) = (-1.0f64, 1usize, 0.0f64);

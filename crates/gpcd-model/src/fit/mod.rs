@@ -7,7 +7,9 @@
 //! dimensionless, rotation-invariant features to weights `α` of eleven candidate moves
 //! (onto each jet, onto each PCA plane, towards each centroid within the tangent plane, back
 //! towards the noisy input, towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
-//! point's RMS distance to its 16 nearest neighbours.
+//! point's RMS distance to its 16 nearest neighbours. After the steps, three tangential
+//! UniNet passes (`uninet=on`, [`UNINET_PASSES`]) slide the points along the surface towards
+//! even spacing.
 //!
 //! Because every input is a ratio of lengths and every output a combination of vectors
 //! measured on the cloud, the field is equivariant to rotation, translation and uniform
@@ -41,6 +43,11 @@ pub const PARAMS: &[&str] = &[
     "uninet_passes",
     "uninet_bound",
 ];
+
+/// Passes of the tangential UniNet after the steps unless `uninet_passes` says otherwise
+/// (chosen on held-out shapes: 3 passes beat 1 in CD at 2 and 3 % noise and in P2M and
+/// uniformity at every level, and were within 0.2 % in CD at 1 %; models/gpcd-fit.md).
+pub const UNINET_PASSES: usize = 3;
 
 /// The surface-fit field as a [`Denoiser`].
 pub struct FitDenoiser {
@@ -116,7 +123,10 @@ impl FitDenoiser {
         }
         let uniform = match spec.param("uninet", "on".to_string())?.as_str() {
             "off" => None,
-            "on" => Some(crate::scan::uniform::TangentialUniNet::from_spec(spec)?),
+            "on" => Some(crate::scan::uniform::TangentialUniNet::from_spec(
+                spec,
+                UNINET_PASSES,
+            )?),
             other => {
                 return Err(Error::invalid("uninet", format!("{other:?}: on or off")));
             }

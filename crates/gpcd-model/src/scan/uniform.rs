@@ -95,14 +95,14 @@ impl TangentialUniNet {
     }
 
     /// The pass a method's `uninet_weights` (default [`WEIGHTS`]), `uninet_step`,
-    /// `uninet_passes` and `uninet_bound` parameters describe.
-    pub fn from_spec(spec: &gpcd_denoise::MethodSpec) -> Result<Self> {
+    /// `uninet_passes` (default `passes`) and `uninet_bound` parameters describe.
+    pub fn from_spec(spec: &gpcd_denoise::MethodSpec, passes: usize) -> Result<Self> {
         let p = std::path::PathBuf::from(spec.param("uninet_weights", WEIGHTS.to_string())?);
         let file = crate::params::TensorFile::read(&p)?;
         TangentialUniNet::new(
             Arc::new(UniNet::from_file(&file, &p)?),
             spec.param("uninet_step", STEP)?,
-            spec.param("uninet_passes", PASSES)?,
+            spec.param("uninet_passes", passes)?,
             spec.param("uninet_bound", BOUND)?,
         )
     }
