@@ -285,26 +285,36 @@ fn val_set(a: ValSetArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn fit(a: FitArgs) -> anyhow::Result<()> {
+/// Checks `--minutes`, creates the JSON-lines log of a one-file trainer (`log_file`, default
+/// `<out stem>.log.jsonl`) and writes its first line: the command and the full config.
+fn start_run_log(
+    out: &Path,
+    log_file: Option<&Path>,
+    minutes: Option<f64>,
+    cfg: &impl serde::Serialize,
+) -> anyhow::Result<(std::fs::File, PathBuf)> {
     use std::io::Write;
-    let cfg: gpcd::train::fit_field::FitTrainConfig = read_config(a.config.as_deref())?;
-    if let Some(m) = a.minutes
+    if let Some(m) = minutes
         && !(m.is_finite() && m > 0.0)
     {
         bail!("--minutes must be a positive number");
     }
-    let log_path = a
-        .log_file
-        .clone()
-        .unwrap_or_else(|| a.out.with_extension("log.jsonl"));
+    let log_path = log_file.map_or_else(|| out.with_extension("log.jsonl"), Path::to_path_buf);
     let mut log = std::fs::File::create(&log_path)
         .with_context(|| format!("cannot create {}", log_path.display()))?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     writeln!(
         log,
         "{}",
-        serde_json::json!({"event": "start", "command": command, "config": &cfg})
+        serde_json::json!({"event": "start", "command": command, "config": cfg})
     )?;
+    Ok((log, log_path))
+}
+
+fn fit(a: FitArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+    let cfg: gpcd::train::fit_field::FitTrainConfig = read_config(a.config.as_deref())?;
+    let (mut log, log_path) = start_run_log(&a.out, a.log_file.as_deref(), a.minutes, &cfg)?;
     let (reports, meta) =
         gpcd::train::fit_field::train(&cfg, &a.out, a.cache.as_deref(), a.minutes, |v| {
             let _ = writeln!(log, "{v}");
@@ -330,23 +340,7 @@ fn fit(a: FitArgs) -> anyhow::Result<()> {
 fn scan(a: ScanArgs) -> anyhow::Result<()> {
     use std::io::Write;
     let cfg: gpcd::train::scan::ScanTrainConfig = read_config(a.config.as_deref())?;
-    if let Some(m) = a.minutes
-        && !(m.is_finite() && m > 0.0)
-    {
-        bail!("--minutes must be a positive number");
-    }
-    let log_path = a
-        .log_file
-        .clone()
-        .unwrap_or_else(|| a.out.with_extension("log.jsonl"));
-    let mut log = std::fs::File::create(&log_path)
-        .with_context(|| format!("cannot create {}", log_path.display()))?;
-    let command = std::env::args().collect::<Vec<_>>().join(" ");
-    writeln!(
-        log,
-        "{}",
-        serde_json::json!({"event": "start", "command": command, "config": &cfg})
-    )?;
+    let (mut log, log_path) = start_run_log(&a.out, a.log_file.as_deref(), a.minutes, &cfg)?;
     let (reports, _) = gpcd::train::scan::train(&cfg, &a.out, a.minutes, |v| {
         let _ = writeln!(log, "{v}");
         if v["event"] == "step" || v["event"] == "data" {

@@ -108,6 +108,32 @@ impl WeightFile {
         &self.metadata
     }
 
+    /// Checks that the metadata's `format` is `expected` (a model file of another kind, or an
+    /// unlabelled one, is refused with both formats named); `what` names the kind in errors.
+    pub fn require_format(&self, expected: &str, what: &str) -> Result<()> {
+        if self.metadata.get("format").map(String::as_str) == Some(expected) {
+            return Ok(());
+        }
+        Err(Error::invalid(
+            what,
+            format!(
+                "{}: not a {expected} model (metadata format = {:?})",
+                self.path.display(),
+                self.metadata.get("format")
+            ),
+        ))
+    }
+
+    /// The metadata value `key` as a number (`what` names the model kind in errors).
+    pub fn metadata_number(&self, key: &str, what: &str) -> Result<usize> {
+        self.metadata
+            .get(key)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| {
+                Error::invalid(what, format!("metadata {key:?} missing or not a number"))
+            })
+    }
+
     /// The number of f32 values in the tensors not yet taken (non-f32 tensors count 0).
     pub fn value_count(&self) -> usize {
         self.tensors

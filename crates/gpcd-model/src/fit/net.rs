@@ -40,20 +40,11 @@ const BLOCK: usize = 512;
 impl FitNet {
     /// Loads a model from a parsed weight file (checks the format and every tensor shape).
     pub fn load(mut w: WeightFile) -> Result<FitNet> {
+        let what = "fit weights";
+        w.require_format(FORMAT, what)?;
         let meta = w.metadata().clone();
-        let bad = |m: String| Error::invalid("fit weights", m);
-        if meta.get("format").map(String::as_str) != Some(FORMAT) {
-            return Err(bad(format!(
-                "{}: not a gpcd-fit model (metadata format = {:?}, expected {FORMAT:?})",
-                w.path().display(),
-                meta.get("format")
-            )));
-        }
-        let num = |k: &str| -> Result<usize> {
-            meta.get(k)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| bad(format!("metadata {k:?} missing or not a number")))
-        };
+        let bad = |m: String| Error::invalid(what, m);
+        let num = |k: &str| w.metadata_number(k, what);
         let (steps, hidden) = (num("steps")?, num("hidden")?);
         let (features, candidates) = (num("features")?, num("candidates")?);
         if features != N_FEATURES

@@ -41,20 +41,11 @@ const BLOCK: usize = 1024;
 impl ScanNet {
     /// Loads a scan model from a parsed weight file.
     pub fn load(mut w: WeightFile) -> Result<ScanNet> {
+        let what = "scan weights";
+        w.require_format(FORMAT, what)?;
         let meta = w.metadata().clone();
-        let bad = |m: String| Error::invalid("scan weights", m);
-        if meta.get("format").map(String::as_str) != Some(FORMAT) {
-            return Err(bad(format!(
-                "{}: not a gpcd-scan model (metadata format = {:?}, expected {FORMAT:?})",
-                w.path().display(),
-                meta.get("format")
-            )));
-        }
-        let num = |k: &str| -> Result<usize> {
-            meta.get(k)
-                .and_then(|v| v.parse().ok())
-                .ok_or_else(|| bad(format!("metadata {k:?} missing or not a number")))
-        };
+        let bad = |m: String| Error::invalid(what, m);
+        let num = |k: &str| w.metadata_number(k, what);
         let (steps, hidden, features) = (num("steps")?, num("hidden")?, num("features")?);
         if features != N_FEATURES || !(1..=8).contains(&steps) || !(1..=512).contains(&hidden) {
             return Err(bad(format!(
