@@ -17,6 +17,7 @@
 
 use crate::data::{CleanCloud, DataConfig, Dataset};
 use crate::optim::{Adam, GradBuf};
+use crate::step_mlp::StepMlp;
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
 use gpcd_core::geometry::knn::knn_self_tree;
@@ -111,144 +112,46 @@ fn make_instances(clouds: &[CleanCloud], sigmas: &[(usize, f32)], seed: u64) -> 
         .collect()
 }
 
-/// The MLP of one step as trainable parameters (ids into a [`ParamSet`]).
-struct Mlp {
-    hidden: usize,
-    w: [usize; 3],
-    b: [usize; 3],
-}
-
-impl Mlp {
-    fn add(params: &mut ParamSet, step: usize, hidden: usize, rng: &mut Rng) -> Result<Mlp> {
-        let dims = [
-            (N_FEATURES, hidden),
-            (hidden, hidden),
-            (hidden, N_CANDIDATES),
-        ];
-        let mut w = [0; 3];
-        let mut b = [0; 3];
-        for (l, &(n_in, n_out)) in dims.iter().enumerate() {
-            let std = if l == 2 {
-                0.01
-            } else {
-                (2.0 / n_in as f64).sqrt()
-            };
-            let vals = (0..n_in * n_out)
-                .map(|_| (rng.normal() * std) as f32)
-                .collect();
-            w[l] = params.add(
-                &format!("step.{step}.fc{}.weight", l + 1),
-                &[n_out, n_in],
-                vals,
-                true,
-            )?;
-            b[l] = params.add(
-                &format!("step.{step}.fc{}.bias", l + 1),
-                &[n_out],
-                vec![0.0; n_out],
-                true,
-            )?;
-        }
-        Ok(Mlp { hidden, w, b })
-    }
-
-    /// Huber loss sum over the rows and its gradients added into `g` (aligned with the
-    /// parameters). `x`: rows × F features; `v`: rows × C × 3 candidates and `t`: rows × 3
-    /// targets, both in unit lengths.
-    fn loss_grad(
-        &self,
-        params: &ParamSet,
-        x: &[f32],
-        v: &[f32],
-        t: &[f32],
-        huber: f32,
-        g: &mut [Vec<f32>],
-    ) -> f64 {
-        let (h, f, c) = (self.hidden, N_FEATURES, N_CANDIDATES);
-        let w1 = &params.get(self.w[0]).data;
-        let w2 = &params.get(self.w[1]).data;
-        let w3 = &params.get(self.w[2]).data;
-        let b1 = &params.get(self.b[0]).data;
-        let b2 = &params.get(self.b[1]).data;
-        let b3 = &params.get(self.b[2]).data;
-        let (mut z1, mut z2, mut d1, mut d2) =
-            (vec![0f32; h], vec![0f32; h], vec![0f32; h], vec![0f32; h]);
-        let mut y = vec![0f32; c];
-        let mut dy = vec![0f32; c];
-        let mut loss = 0f64;
-        for r in 0..t.len() / 3 {
-            let xr = &x[r * f..(r + 1) * f];
-            for j in 0..h {
-                let row = &w1[j * f..(j + 1) * f];
-                z1[j] = (b1[j] + row.iter().zip(xr).map(|(a, b)| a * b).sum::<f32>()).max(0.0);
-            }
-            for j in 0..h {
-                let row = &w2[j * h..(j + 1) * h];
-                z2[j] = (b2[j] + row.iter().zip(&z1).map(|(a, b)| a * b).sum::<f32>()).max(0.0);
-            }
-            for j in 0..c {
-                let row = &w3[j * h..(j + 1) * h];
-                y[j] = b3[j] + row.iter().zip(&z2).map(|(a, b)| a * b).sum::<f32>();
-            }
-            let vr = &v[r * c * 3..(r + 1) * c * 3];
-            let mut e = [-t[r * 3], -t[r * 3 + 1], -t[r * 3 + 2]];
-            for j in 0..c {
-                for a in 0..3 {
-                    e[a] += y[j] * vr[j * 3 + a];
-                }
-            }
-            let len = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
-            let (l, ge) = if len <= huber {
-                (0.5 * len * len, e)
-            } else {
-                let s = huber / len;
-                (huber * (len - 0.5 * huber), [e[0] * s, e[1] * s, e[2] * s])
-            };
-            loss += l as f64;
-            for j in 0..c {
-                dy[j] = ge[0] * vr[j * 3] + ge[1] * vr[j * 3 + 1] + ge[2] * vr[j * 3 + 2];
-            }
-            // fc3
-            d2.iter_mut().for_each(|x| *x = 0.0);
-            for j in 0..c {
-                let row = &w3[j * h..(j + 1) * h];
-                let grow = &mut g[self.w[2]][j * h..(j + 1) * h];
-                for k in 0..h {
-                    grow[k] += dy[j] * z2[k];
-                    d2[k] += dy[j] * row[k];
-                }
-                g[self.b[2]][j] += dy[j];
-            }
-            // fc2
-            d1.iter_mut().for_each(|x| *x = 0.0);
-            for j in 0..h {
-                if z2[j] <= 0.0 {
-                    continue;
-                }
-                let dj = d2[j];
-                let row = &w2[j * h..(j + 1) * h];
-                let grow = &mut g[self.w[1]][j * h..(j + 1) * h];
-                for k in 0..h {
-                    grow[k] += dj * z1[k];
-                    d1[k] += dj * row[k];
-                }
-                g[self.b[1]][j] += dj;
-            }
-            // fc1
-            for j in 0..h {
-                if z1[j] <= 0.0 {
-                    continue;
-                }
-                let dj = d1[j];
-                let grow = &mut g[self.w[0]][j * f..(j + 1) * f];
-                for k in 0..f {
-                    grow[k] += dj * xr[k];
-                }
-                g[self.b[0]][j] += dj;
+/// Huber loss (on the error vector's length) summed over the rows, and its gradients added
+/// into `g` (aligned with the parameters). `x`: rows × F features; `v`: rows × C × 3
+/// candidates and `t`: rows × 3 targets, both in unit lengths.
+fn mix_loss_grad(
+    mlp: &StepMlp,
+    params: &ParamSet,
+    x: &[f32],
+    v: &[f32],
+    t: &[f32],
+    huber: f32,
+    g: &mut [Vec<f32>],
+) -> f64 {
+    let (f, c) = (N_FEATURES, N_CANDIDATES);
+    let mut s = mlp.scratch();
+    let mut dy = vec![0f32; c];
+    let mut loss = 0f64;
+    for r in 0..t.len() / 3 {
+        let xr = &x[r * f..(r + 1) * f];
+        mlp.forward_row(params, xr, &mut s);
+        let vr = &v[r * c * 3..(r + 1) * c * 3];
+        let mut e = [-t[r * 3], -t[r * 3 + 1], -t[r * 3 + 2]];
+        for j in 0..c {
+            for a in 0..3 {
+                e[a] += s.y[j] * vr[j * 3 + a];
             }
         }
-        loss
+        let len = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+        let (l, ge) = if len <= huber {
+            (0.5 * len * len, e)
+        } else {
+            let k = huber / len;
+            (huber * (len - 0.5 * huber), [e[0] * k, e[1] * k, e[2] * k])
+        };
+        loss += l as f64;
+        for j in 0..c {
+            dy[j] = ge[0] * vr[j * 3] + ge[1] * vr[j * 3 + 1] + ge[2] * vr[j * 3 + 2];
+        }
+        mlp.backward_row(params, xr, &dy, &mut s, g);
     }
+    loss
 }
 
 /// Per-step summary of a training run.
@@ -352,7 +255,14 @@ pub fn train(
     let mut bufs = gpcd_model::fit::StepBuffers::default();
     for s in 0..cfg.steps {
         let t_step = Instant::now();
-        let mlp = Mlp::add(&mut params, s, cfg.hidden, &mut rng)?;
+        let mlp = StepMlp::add(
+            &mut params,
+            s,
+            N_FEATURES,
+            cfg.hidden,
+            N_CANDIDATES,
+            &mut rng,
+        )?;
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
         for inst in &train {
@@ -438,7 +348,7 @@ pub fn train(
                             .iter()
                             .flat_map(|&i| t[i * 3..i * 3 + 3].iter().copied())
                             .collect();
-                        let l = mlp.loss_grad(&params, &xb, &vb, &tb, cfg.huber, &mut g);
+                        let l = mix_loss_grad(&mlp, &params, &xb, &vb, &tb, cfg.huber, &mut g);
                         (l, g)
                     })
                     .collect();

@@ -18,6 +18,7 @@ pub mod nets;
 pub mod optim;
 pub mod scan;
 pub mod shapes;
+pub mod step_mlp;
 pub mod trainer;
 pub mod uninet;
 pub mod valset;

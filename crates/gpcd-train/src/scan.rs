@@ -11,6 +11,7 @@
 //! Mirror ghosts carry no usable truth and get no weight. Training is deterministic given the
 //! config (seeded draws; gradients are summed in a fixed chunk order).
 
+use crate::step_mlp::StepMlp;
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::{GridPos, Point3};
 use gpcd_core::util::rng::Rng;
@@ -317,126 +318,35 @@ pub fn load_source(
     prepare_scan(&scan, src.knn, sweep, sweep_bias_rounds, image, label)
 }
 
-/// The MLP of one step as trainable parameters (ids into `params`).
-struct Mlp {
-    hidden: usize,
-    w: [usize; 3],
-    b: [usize; 3],
-}
-
-impl Mlp {
-    fn add(params: &mut ParamSet, step: usize, hidden: usize, rng: &mut Rng) -> Result<Mlp> {
-        let dims = [(N_FEATURES, hidden), (hidden, hidden), (hidden, 1)];
-        let mut w = [0; 3];
-        let mut b = [0; 3];
-        for (l, &(n_in, n_out)) in dims.iter().enumerate() {
-            let std = if l == 2 {
-                0.01
-            } else {
-                (2.0 / n_in as f64).sqrt()
-            };
-            let vals = (0..n_in * n_out)
-                .map(|_| (rng.normal() * std) as f32)
-                .collect();
-            w[l] = params.add(
-                &format!("step.{step}.fc{}.weight", l + 1),
-                &[n_out, n_in],
-                vals,
-                true,
-            )?;
-            b[l] = params.add(
-                &format!("step.{step}.fc{}.bias", l + 1),
-                &[n_out],
-                vec![0.0; n_out],
-                true,
-            )?;
+/// Huber loss sum over `rows` of `x` (features) against `t` (targets) with weights `wt`,
+/// and its gradients added into `g` (aligned with `params`).
+fn huber_loss_grad(
+    mlp: &StepMlp,
+    params: &ParamSet,
+    x: &[f32],
+    t: &[f32],
+    wt: &[f32],
+    huber: f32,
+    g: &mut [Vec<f32>],
+) -> f64 {
+    let mut s = mlp.scratch();
+    let mut loss = 0f64;
+    for (r, (&target, &weight)) in t.iter().zip(wt).enumerate() {
+        if weight == 0.0 {
+            continue;
         }
-        Ok(Mlp { hidden, w, b })
+        let xr = &x[r * N_FEATURES..(r + 1) * N_FEATURES];
+        mlp.forward_row(params, xr, &mut s);
+        let e = s.y[0] - target;
+        let (l, dy) = if e.abs() <= huber {
+            (0.5 * e * e, e)
+        } else {
+            (huber * (e.abs() - 0.5 * huber), huber * e.signum())
+        };
+        loss += (weight * l) as f64;
+        mlp.backward_row(params, xr, &[weight * dy], &mut s, g);
     }
-
-    /// Huber loss sum over `rows` and its gradients added into `g` (aligned with params).
-    fn loss_grad(
-        &self,
-        params: &ParamSet,
-        x: &[f32],
-        t: &[f32],
-        wt: &[f32],
-        huber: f32,
-        g: &mut [Vec<f32>],
-    ) -> f64 {
-        let h = self.hidden;
-        let (w1, w2, w3) = (
-            &params.get(self.w[0]).data,
-            &params.get(self.w[1]).data,
-            &params.get(self.w[2]).data,
-        );
-        let (b1, b2, b3) = (
-            &params.get(self.b[0]).data,
-            &params.get(self.b[1]).data,
-            &params.get(self.b[2]).data,
-        );
-        let mut z1 = vec![0f32; h];
-        let mut z2 = vec![0f32; h];
-        let mut d2 = vec![0f32; h];
-        let mut d1 = vec![0f32; h];
-        let mut loss = 0f64;
-        for (r, (&target, &weight)) in t.iter().zip(wt).enumerate() {
-            if weight == 0.0 {
-                continue;
-            }
-            let xr = &x[r * N_FEATURES..(r + 1) * N_FEATURES];
-            for j in 0..h {
-                let row = &w1[j * N_FEATURES..(j + 1) * N_FEATURES];
-                z1[j] = (b1[j] + row.iter().zip(xr).map(|(a, b)| a * b).sum::<f32>()).max(0.0);
-            }
-            for j in 0..h {
-                let row = &w2[j * h..(j + 1) * h];
-                z2[j] = (b2[j] + row.iter().zip(&z1).map(|(a, b)| a * b).sum::<f32>()).max(0.0);
-            }
-            let y = b3[0] + w3.iter().zip(&z2).map(|(a, b)| a * b).sum::<f32>();
-            let e = y - target;
-            let (l, dy) = if e.abs() <= huber {
-                (0.5 * e * e, e)
-            } else {
-                (huber * (e.abs() - 0.5 * huber), huber * e.signum())
-            };
-            loss += (weight * l) as f64;
-            let dy = weight * dy;
-            // fc3
-            for j in 0..h {
-                g[self.w[2]][j] += dy * z2[j];
-                d2[j] = if z2[j] > 0.0 { dy * w3[j] } else { 0.0 };
-            }
-            g[self.b[2]][0] += dy;
-            // fc2
-            d1.iter_mut().for_each(|v| *v = 0.0);
-            for j in 0..h {
-                if d2[j] == 0.0 {
-                    continue;
-                }
-                let row = &w2[j * h..(j + 1) * h];
-                let grow = &mut g[self.w[1]][j * h..(j + 1) * h];
-                for k in 0..h {
-                    grow[k] += d2[j] * z1[k];
-                    d1[k] += d2[j] * row[k];
-                }
-                g[self.b[1]][j] += d2[j];
-            }
-            // fc1
-            for j in 0..h {
-                let dj = if z1[j] > 0.0 { d1[j] } else { 0.0 };
-                if dj == 0.0 {
-                    continue;
-                }
-                let grow = &mut g[self.w[0]][j * N_FEATURES..(j + 1) * N_FEATURES];
-                for k in 0..N_FEATURES {
-                    grow[k] += dj * xr[k];
-                }
-                g[self.b[0]][j] += dj;
-            }
-        }
-        loss
-    }
+    loss
 }
 
 /// Per-step summary of a training run.
@@ -514,7 +424,7 @@ pub fn train(
     let budget_s = minutes.map(|m| m * 60.0);
     for s in 0..cfg.steps {
         let t_step = Instant::now();
-        let mlp = Mlp::add(&mut params, s, cfg.hidden, &mut rng)?;
+        let mlp = StepMlp::add(&mut params, s, N_FEATURES, cfg.hidden, 1, &mut rng)?;
         // Samples of this step: features at the current ranges.
         let mut x = Vec::new();
         let mut t = Vec::new();
@@ -577,7 +487,8 @@ pub fn train(
                             .iter()
                             .map(|e| vec![0.0; e.value.data.len()])
                             .collect();
-                        let l = mlp.loss_grad(
+                        let l = huber_loss_grad(
+                            &mlp,
                             &params,
                             &xb[r.start * N_FEATURES..r.end * N_FEATURES],
                             &tb[r.clone()],
