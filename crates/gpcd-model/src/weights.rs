@@ -134,6 +134,19 @@ impl WeightFile {
             })
     }
 
+    /// Removes the linear layer `{name}.weight` `(n_out, n_in)` and `{name}.bias` `(n_out)`
+    /// (PyTorch layout) as a [`Dense`](crate::kernels::Dense).
+    pub fn take_linear(
+        &mut self,
+        name: &str,
+        n_in: usize,
+        n_out: usize,
+    ) -> Result<crate::kernels::Dense> {
+        let weight = self.take(&format!("{name}.weight"), &[n_out, n_in])?;
+        let bias = self.take(&format!("{name}.bias"), &[n_out])?;
+        Ok(crate::kernels::Dense::new(n_in, n_out, weight, Some(bias)))
+    }
+
     /// The number of f32 values in the tensors not yet taken (non-f32 tensors count 0).
     pub fn value_count(&self) -> usize {
         self.tensors

@@ -56,11 +56,7 @@ impl FitNet {
                 "unsupported shape: steps {steps}, hidden {hidden}, features {features}, candidates {candidates} (this build reads {N_FEATURES} features, {N_CANDIDATES} candidates, 1–16 steps)"
             )));
         }
-        let mut layer = |name: String, n_in: usize, n_out: usize| -> Result<Dense> {
-            let weight = w.take(&format!("{name}.weight"), &[n_out, n_in])?;
-            let bias = w.take(&format!("{name}.bias"), &[n_out])?;
-            Ok(Dense::new(n_in, n_out, weight, Some(bias)))
-        };
+        let mut layer = |name: String, n_in: usize, n_out: usize| w.take_linear(&name, n_in, n_out);
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             out.push(FitStep {

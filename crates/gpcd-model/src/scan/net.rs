@@ -52,11 +52,7 @@ impl ScanNet {
                 "unsupported shape: steps {steps}, hidden {hidden}, features {features} (this build reads {N_FEATURES} features, 1–8 steps)"
             )));
         }
-        let mut layer = |name: String, n_in: usize, n_out: usize| -> Result<Dense> {
-            let weight = w.take(&format!("{name}.weight"), &[n_out, n_in])?;
-            let bias = w.take(&format!("{name}.bias"), &[n_out])?;
-            Ok(Dense::new(n_in, n_out, weight, Some(bias)))
-        };
+        let mut layer = |name: String, n_in: usize, n_out: usize| w.take_linear(&name, n_in, n_out);
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             let fc1 = layer(format!("step.{s}.fc1"), N_FEATURES, hidden)?;
