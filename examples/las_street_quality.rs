@@ -18,9 +18,13 @@
 //!   both at that sweep's pose: interpolated at a point's GPS time it gives the exact beam
 //!   origin. The `beam` rows move points along their beams; the classifier table adds the
 //!   `beam` method's mixed-pixel flags, alone and with the default classifier's.
+//! - With the trajectory and each point's laser (`--laser-field ring`, the simulator's extra
+//!   dimension): the `beam (trajectory, lasers)` rows also remove each laser's range offset
+//!   per sweep (the presets' per-laser biases) before smoothing.
 //!
 //! Seeds: held-out (< 1000) to report, validation (≥ 2000) to tune on; the training seeds
-//! (1000–1999) are refused. `GPCD_MAX_MOVE_SIGMAS` (a number or `inf`) overrides the
+//! (1000–1999) are refused. `GPCD_LASER_FIELD` (default `ring`; `none` leaves out the laser
+//! rows) names the laser field. `GPCD_MAX_MOVE_SIGMAS` (a number or `inf`) overrides the
 //! displacement bound; `GPCD_SMOOTHERS` (comma list, default `bilateral,jet,laplacian`)
 //! chooses the smoothers without a trajectory (`none`: only the beam method); `GPCD_BEAM` the beam method and its
 //! parameters (default `beam`, e.g. `beam:k=32`); `GPCD_CASES` a subset of the cases
@@ -145,15 +149,31 @@ fn main() -> anyhow::Result<()> {
         seeds.iter().all(|&s| !(1000..2000).contains(&s)),
         "seeds are held-out (< 1000) or validation (>= 2000); 1000-1999 are training seeds"
     );
-    let smoothers: Vec<String> = std::env::var("GPCD_SMOOTHERS")
-        .unwrap_or_else(|_| "bilateral,jet,laplacian".into())
-        .split(',')
-        .map(str::trim)
-        .filter(|m| !m.is_empty() && *m != "none")
-        .map(String::from)
-        .collect();
+    let smoothers: Vec<(String, MethodSpec)> = match std::env::var("GPCD_SMOOTHERS") {
+        Ok(v) if v.trim() == "none" => Vec::new(),
+        Ok(v) => MethodSpec::parse_list(&v)?,
+        Err(_) => MethodSpec::parse_list("bilateral,jet,laplacian")?,
+    }
+    .into_iter()
+    .map(|m| {
+        let params: Vec<String> = m.params.iter().map(|(k, v)| format!("{k}={v}")).collect();
+        let label = if params.is_empty() {
+            m.name.clone()
+        } else {
+            format!("{}:{}", m.name, params.join(","))
+        };
+        (label, m)
+    })
+    .collect();
     let beam_spec =
         MethodSpec::parse(&std::env::var("GPCD_BEAM").unwrap_or_else(|_| "beam".into()))?;
+    // The beam method again with each laser's range offset removed (the simulator's `ring`
+    // extra dimension; `GPCD_LASER_FIELD=none` leaves the row out).
+    let laser_field = match std::env::var("GPCD_LASER_FIELD") {
+        Ok(v) if v == "none" => None,
+        Ok(v) => Some(v),
+        Err(_) => Some("ring".to_string()),
+    };
     // GPCD_MAX_MOVE_SIGMAS=inf lifts the displacement bound (default: gpcd clean's, 3 σ).
     let max_move = match std::env::var("GPCD_MAX_MOVE_SIGMAS") {
         Ok(v) if v == "inf" => None,
@@ -236,18 +256,28 @@ fn main() -> anyhow::Result<()> {
             );
             let runs = smoothers
                 .iter()
-                .map(|m| (m.clone(), MethodSpec::named(m), None))
+                .map(|(name, spec)| (name.clone(), spec.clone(), None, None))
                 .chain([(
                     format!("{} (trajectory)", beam_spec.name),
                     beam_spec.clone(),
                     Some(trajectory.clone()),
-                )]);
-            for (name, spec, traj) in runs {
+                    None,
+                )])
+                .chain(laser_field.iter().map(|f| {
+                    (
+                        format!("{} (trajectory, lasers)", beam_spec.name),
+                        beam_spec.clone(),
+                        Some(trajectory.clone()),
+                        Some(f.clone()),
+                    )
+                }));
+            for (name, spec, traj, lasers) in runs {
                 let method = build(&spec)?;
                 let out = dir.join("smoothed.las");
                 let opts = CleanOptions {
                     max_move_sigmas: max_move,
                     trajectory: traj,
+                    laser_field: lasers,
                     ..CleanOptions::default()
                 };
                 let s = clean_file(&input, &out, method.as_ref(), None, &opts)?;

@@ -31,7 +31,15 @@ struct Survey {
 }
 
 /// Writes the survey (LAS 1.4, `format`: 6 has GPS time, 0 has none) and its trajectory.
-fn write_survey(las_path: &Path, traj_path: &Path, format: u8) -> Survey {
+/// With `laser_offsets`, the returns at heights `[0.5 l, 0.5 (l + 1))` m are laser `l`'s (its
+/// id in user data; the wall in bands, as a ring scanner's lasers lie on it), whose ranges
+/// read `laser_offsets[l]` metres long.
+fn write_survey(
+    las_path: &Path,
+    traj_path: &Path,
+    format: u8,
+    laser_offsets: Option<&[f64]>,
+) -> Survey {
     let mut rng = gpcd::util::Rng::new(21);
     let mut b = las::Builder::from((1, 4));
     b.point_format = las::point::Format::new(format).unwrap();
@@ -61,7 +69,8 @@ fn write_survey(las_path: &Path, traj_path: &Path, format: u8) -> Survey {
         let q = [x, wall_y(x), z];
         let ray = [0, 1, 2].map(|a| q[a] - o[a]);
         let len = (ray[0] * ray[0] + ray[1] * ray[1] + ray[2] * ray[2]).sqrt();
-        let e = SIGMA * rng.normal();
+        let laser = laser_offsets.map_or(0, |l| ((z / 0.5) as usize).min(l.len() - 1));
+        let e = SIGMA * rng.normal() + laser_offsets.map_or(0.0, |l| l[laser]);
         let p = [0, 1, 2].map(|a| q[a] + e * ray[a] / len);
         w.write_point(las::Point {
             x: p[0],
@@ -69,6 +78,7 @@ fn write_survey(las_path: &Path, traj_path: &Path, format: u8) -> Survey {
             z: p[2],
             gps_time: (format != 0).then_some(t),
             classification: las::point::Classification::Building,
+            user_data: laser as u8,
             ..Default::default()
         })
         .unwrap();
@@ -112,7 +122,7 @@ fn beam_moves_points_only_along_their_beams_keeps_the_step_and_leaves_untimed_po
         dir.join("out.las"),
         dir.join("summary.json"),
     );
-    let survey = write_survey(&input, &traj, 6);
+    let survey = write_survey(&input, &traj, 6, None);
     let o = gpcd_clean(&[
         input.as_os_str(),
         "-o".as_ref(),
@@ -193,13 +203,25 @@ fn beam_moves_points_only_along_their_beams_keeps_the_step_and_leaves_untimed_po
 fn trajectory_errors_are_clear() {
     let dir = las_support::scratch("las-trajectory-errors");
     let (with_time, traj) = (dir.join("wall6.las"), dir.join("traj.csv"));
-    write_survey(&with_time, &traj, 6);
+    write_survey(&with_time, &traj, 6, None);
     let no_time = dir.join("wall0.las");
-    write_survey(&no_time, &dir.join("unused.csv"), 0);
+    write_survey(&no_time, &dir.join("unused.csv"), 0, None);
     let out = dir.join("out.las");
     let bad = dir.join("bad.txt");
     std::fs::write(&bad, "1 0 0 0\n2 1 1 1\n1.5 2 2 2\n").unwrap();
-    let cases: [(&Path, &[&str], Option<&Path>, &str); 5] = [
+    let cases: [(&Path, &[&str], Option<&Path>, &str); 7] = [
+        (
+            &with_time,
+            &["--method", "beam", "--laser-field", "ring"],
+            Some(&traj),
+            "no field \"ring\"; it has user_data, point_source_id, scanner_channel and no extra dimensions",
+        ),
+        (
+            &with_time,
+            &["--method", "beam", "--laser-field", "user_data"],
+            None,
+            "--trajectory",
+        ),
         (
             &no_time,
             &["--method", "beam"],
@@ -233,4 +255,70 @@ fn trajectory_errors_are_clear() {
         assert!(text(&o).contains(want), "{method:?} {tr:?}: {}", text(&o));
         assert!(!out.exists(), "no output on error");
     }
+}
+
+/// The range error of every output point along its true beam (m), for points inside the
+/// trajectory.
+fn range_errors(survey: &Survey, out: &Path, input: &Path) -> Vec<f64> {
+    let diff = las_support::check_roundtrip(input, out, false);
+    let layout = gpcd::las::LasLayout::open(out).unwrap();
+    diff.pairs
+        .iter()
+        .enumerate()
+        .filter(|(k, _)| survey.truth[*k].0 >= TRAJ_START)
+        .map(|(k, (_, b))| {
+            let (_, q, o) = survey.truth[k];
+            let p = layout.absolute(format::xyz_raw(b));
+            let r = |v: [f64; 3]| {
+                ((v[0] - o[0]).powi(2) + (v[1] - o[1]).powi(2) + (v[2] - o[2]).powi(2)).sqrt()
+            };
+            r(p) - r(q)
+        })
+        .collect()
+}
+
+#[test]
+fn a_laser_field_removes_each_lasers_range_offset() {
+    let dir = las_support::scratch("las-trajectory-lasers");
+    let (input, traj) = (dir.join("wall.las"), dir.join("traj.csv"));
+    // Eight lasers, several centimetres off each (zero mean: a common offset is not
+    // observable), against 2 cm of noise.
+    let offsets = [0.08, -0.06, 0.03, -0.09, 0.05, 0.0, -0.04, 0.03];
+    let survey = write_survey(&input, &traj, 6, Some(&offsets));
+    let rms = |v: &[f64]| (v.iter().map(|e| e * e).sum::<f64>() / v.len() as f64).sqrt();
+    let mut runs = Vec::new();
+    for lasers in [false, true] {
+        let out = dir.join(format!("out-{lasers}.las"));
+        let mut args: Vec<&std::ffi::OsStr> = vec![
+            input.as_os_str(),
+            "-o".as_ref(),
+            out.as_os_str(),
+            "--method".as_ref(),
+            "beam".as_ref(),
+            "--trajectory".as_ref(),
+            traj.as_os_str(),
+        ];
+        if lasers {
+            args.extend([std::ffi::OsStr::new("--laser-field"), "user_data".as_ref()]);
+        }
+        let o = gpcd_clean(&args);
+        assert!(o.status.success(), "{}", text(&o));
+        runs.push(rms(&range_errors(&survey, &out, &input)));
+    }
+    let noisy = (SIGMA * SIGMA + offsets.iter().map(|b| b * b).sum::<f64>() / 8.0).sqrt();
+    // Without the field most of the offsets stay (a point's neighbours are mostly its own
+    // laser's). With it a good part goes: the bands form a chain, each laser seen only by its
+    // two neighbours at the band edges, which per-laser medians correct in part (measured
+    // 0.050 → 0.034 m here).
+    assert!(
+        runs[0] > 0.6 * noisy,
+        "without lasers: {} m of {noisy}",
+        runs[0]
+    );
+    assert!(
+        runs[1] < 0.75 * runs[0],
+        "range RMS without lasers {} m, with {} m (input {noisy})",
+        runs[0],
+        runs[1]
+    );
 }

@@ -170,6 +170,14 @@ pub struct Args {
     #[arg(long, value_name = "FILE")]
     pub trajectory: Option<PathBuf>,
 
+    /// With --trajectory: the field saying which laser of a multi-beam scanner measured
+    /// each point, e.g. an extra dimension `ring` (as Velodyne/Ouster exports write it),
+    /// `user_data` or `scanner_channel`. `--method beam` then also estimates and removes each
+    /// laser's range offset (its calibration error, a few cm) per point source ID (sweep or
+    /// pass), before smoothing; moves stay within --max-move-sigmas.
+    #[arg(long, value_name = "NAME", requires = "trajectory")]
+    pub laser_field: Option<String>,
+
     /// Also write the summary (all files) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -480,6 +488,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         max_move_sigmas: (args.method != "auto" && args.max_move_sigmas.is_finite())
             .then_some(args.max_move_sigmas),
         trajectory,
+        laser_field: args.laser_field.clone(),
         ..CleanOptions::default()
     };
     let halos = if batch.folder && !args.no_folder_halos && batch.all_inputs.len() > 1 {

@@ -663,6 +663,8 @@ pub struct PerPoint<'a> {
     pub grid: Option<&'a [GridPos]>,
     /// Beam origins ([`Patch::origins`]; NaN = unknown).
     pub origins: Option<&'a [Point3]>,
+    /// Calibration groups ([`Patch::lasers`]), taken only with the origins.
+    pub lasers: Option<&'a [u32]>,
 }
 
 struct TileResult {
@@ -697,7 +699,7 @@ impl Engine {
             points,
             PerPoint {
                 grid,
-                origins: None,
+                ..PerPoint::default()
             },
             cfg,
         )
@@ -716,6 +718,9 @@ impl Engine {
         let origins = per_point
             .origins
             .filter(|o| o.len() == points.len() && denoiser.uses_origins());
+        let lasers = per_point
+            .lasers
+            .filter(|l| l.len() == points.len() && origins.is_some());
         let frame_mode = denoiser.frame_mode().unwrap_or(cfg.frame);
         let started = Instant::now();
         let span = tracing::info_span!("engine", method = denoiser.name(), points = points.len());
@@ -805,6 +810,13 @@ impl Engine {
                         .map(|&i| norm.forward(o[i as usize]))
                         .collect()
                 });
+                let patch_lasers: Option<Vec<u32>> = lasers.map(|l| {
+                    members
+                        .par_iter()
+                        .with_min_len(PER_POINT_CHUNK)
+                        .map(|&i| l[i as usize])
+                        .collect()
+                });
                 let mut patch_pts: Vec<Point3> = raw
                     .par_iter()
                     .with_min_len(PER_POINT_CHUNK)
@@ -821,6 +833,7 @@ impl Engine {
                         flags: &mut flags,
                         grid: patch_grid.as_deref(),
                         origins: patch_origins.as_deref(),
+                        lasers: patch_lasers.as_deref(),
                     };
                     denoiser.denoise_patch(&mut patch, &cfg.control)?
                 } else {

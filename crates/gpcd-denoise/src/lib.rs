@@ -49,7 +49,15 @@ pub struct Patch<'a> {
     /// trajectory, a sensor-frame sweep); NaN entries = unknown. Handed over only to methods
     /// that ask for it ([`Denoiser::uses_origins`]); `None` otherwise.
     pub origins: Option<&'a [Point3]>,
+    /// Each point's calibration group (same length as `points`), when the caller knows it:
+    /// the laser of a multi-beam scanner, per point source (a survey's sweep or pass), whose
+    /// range offset is one unknown shared by the group. [`LASER_UNKNOWN`] = not known (halo
+    /// points from another file). Handed over with the origins, to methods that use them.
+    pub lasers: Option<&'a [u32]>,
 }
+
+/// A [`Patch::lasers`] entry for a point whose calibration group is not known.
+pub const LASER_UNKNOWN: u32 = u32::MAX;
 
 /// When to stop iterating: a wall-clock deadline and/or a step cap (anytime schedules).
 #[derive(Clone, Copy, Debug, Default)]

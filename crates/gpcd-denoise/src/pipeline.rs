@@ -49,6 +49,12 @@ pub trait SourceFrame {
         None
     }
 
+    /// Each point's calibration group ([`crate::Patch::lasers`]; same length as
+    /// `positions`), when the source knows which laser measured it. Asked with the origins.
+    fn lasers(&self) -> Option<&[u32]> {
+        None
+    }
+
     /// Points that are no-returns although their positions are finite (a LiDAR driver's
     /// zero-range entries), as the source found them in its own coordinates: indices into
     /// [`positions`](SourceFrame::positions). The path masks them like NaN entries.
@@ -238,9 +244,17 @@ impl<'d> FramePath<'d> {
             cfg.frame = mode;
         }
         let t1 = Instant::now();
+        let lasers = match (origins, frame.lasers()) {
+            (Some(_), Some(l)) if l.len() == n => Some(l),
+            (Some(_), Some(l)) => {
+                return Err(malformed(format!("{} laser ids for {n} points", l.len())));
+            }
+            _ => None,
+        };
         let per_point = crate::PerPoint {
             grid: grid.as_deref(),
             origins,
+            lasers,
         };
         let mut output =
             Engine::run_with(self.denoiser, &xyz, per_point, &cfg).map_err(FrameError::Method)?;

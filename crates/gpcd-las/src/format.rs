@@ -829,6 +829,139 @@ pub struct OutputLayout {
     pub dropped_copc: usize,
 }
 
+/// A per-record integer attribute read from raw records: a standard field or an Extra Bytes
+/// dimension (its raw stored value; a descriptor's scale and offset are not applied).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct RecordField {
+    /// Byte offset in the record.
+    pub offset: usize,
+    /// Stored type: Extra Bytes data types 1–10 (1 u8 … 10 f64).
+    pub data_type: u8,
+    /// Bits kept after shifting right by `shift` (a bit field), all bits when 0.
+    pub mask: u8,
+    pub shift: u8,
+}
+
+impl RecordField {
+    /// The value of one record (floats rounded to the nearest integer; saturating).
+    #[inline]
+    pub fn read(&self, rec: &[u8]) -> i64 {
+        let b = &rec[self.offset..];
+        let le = |n: usize| {
+            let mut a = [0u8; 8];
+            a[..n].copy_from_slice(&b[..n]);
+            u64::from_le_bytes(a)
+        };
+        match self.data_type {
+            1 if self.mask != 0 => ((b[0] >> self.shift) & self.mask) as i64,
+            1 => b[0] as i64,
+            2 => b[0] as i8 as i64,
+            3 => le(2) as u16 as i64,
+            4 => le(2) as u16 as i16 as i64,
+            5 => le(4) as u32 as i64,
+            6 => le(4) as u32 as i32 as i64,
+            7 => le(8).min(i64::MAX as u64) as i64,
+            8 => le(8) as i64,
+            9 => f32::from_bits(le(4) as u32).round() as i64,
+            _ => f64::from_bits(le(8)).round() as i64,
+        }
+    }
+}
+
+/// Byte offset of the point source ID (formats 0–5: 18, formats 6–10: 20).
+pub fn point_source_offset(format: u8) -> usize {
+    if format <= 5 { 18 } else { 20 }
+}
+
+/// A record's point source ID (the flight line, pass or sweep it came from).
+pub fn point_source_id(format: u8, record: &[u8]) -> u16 {
+    let o = point_source_offset(format);
+    u16::from_le_bytes([record[o], record[o + 1]])
+}
+
+impl LasLayout {
+    /// The per-record field `name`: `user_data`, `point_source_id`, `scanner_channel`
+    /// (formats 6–10), or an Extra Bytes dimension of that name (case-insensitive; integer
+    /// or float types, single values). A clear error names the dimensions the file has.
+    pub fn record_field(&self, name: &str) -> Result<RecordField> {
+        let std = |offset, data_type| RecordField {
+            offset,
+            data_type,
+            mask: 0,
+            shift: 0,
+        };
+        match name {
+            "user_data" => return Ok(std(17, 1)),
+            "point_source_id" => return Ok(std(point_source_offset(self.format), 3)),
+            "scanner_channel" if self.format >= 6 => {
+                return Ok(RecordField {
+                    offset: 15,
+                    data_type: 1,
+                    mask: 0x3,
+                    shift: 4,
+                });
+            }
+            "scanner_channel" => {
+                return Err(Error::invalid(
+                    "--laser-field",
+                    format!(
+                        "{}: point format {} has no scanner channel (formats 6-10 do)",
+                        self.path.display(),
+                        self.format
+                    ),
+                ));
+            }
+            _ => {}
+        }
+        let mut names = Vec::new();
+        if let Some(v) = self.extra_bytes_vlr() {
+            let mut offset = FORMAT_LEN[self.format as usize] as usize;
+            for d in self.vlrs[v].data().chunks_exact(EXTRA_BYTES_DESCRIPTOR) {
+                let here = fixed_str(&d[4..36]);
+                let size = descriptor_size(d);
+                if here.eq_ignore_ascii_case(name) {
+                    if !(1..=10).contains(&d[2]) {
+                        return Err(Error::invalid(
+                            "--laser-field",
+                            format!(
+                                "{}: extra dimension {here:?} has data type {}, not a single number",
+                                self.path.display(),
+                                d[2]
+                            ),
+                        ));
+                    }
+                    if offset + size > self.record_len as usize {
+                        return Err(malformed(
+                            &self.path,
+                            format!("extra dimension {here:?} lies past the record's end"),
+                        ));
+                    }
+                    return Ok(std(offset, d[2]));
+                }
+                names.push(here);
+                offset += size;
+            }
+        }
+        Err(Error::invalid(
+            "--laser-field",
+            format!(
+                "{}: no field {name:?}; it has user_data, point_source_id{}{}",
+                self.path.display(),
+                if self.format >= 6 {
+                    ", scanner_channel"
+                } else {
+                    ""
+                },
+                if names.is_empty() {
+                    " and no extra dimensions".to_string()
+                } else {
+                    format!(" and the extra dimensions {}", names.join(", "))
+                }
+            ),
+        ))
+    }
+}
+
 /// Name of the added displacement dimension (Extra Bytes descriptor).
 pub const DISPLACEMENT_NAME: &str = "gpcd_displacement";
 

@@ -179,6 +179,12 @@ pub struct CleanOptions {
     /// at its GPS time, handed to methods that move points along their beams
     /// ([`Denoiser::uses_origins`]). Needs a point format with GPS time.
     pub trajectory: Option<std::sync::Arc<crate::trajectory::Trajectory>>,
+    /// The field saying which laser measured each point (`--laser-field`: an Extra Bytes
+    /// dimension such as `ring`, or `user_data`, `scanner_channel`;
+    /// [`LasLayout::record_field`]). With a trajectory, methods that move points along their
+    /// beams also estimate and remove each laser's range offset, per point source ID (a
+    /// sweep or pass): [`Patch::lasers`](gpcd_denoise::Patch::lasers).
+    pub laser_field: Option<String>,
 }
 
 /// The default [`CleanOptions::max_move_sigmas`]: a point is never moved by more than three
@@ -203,6 +209,7 @@ impl Default for CleanOptions {
             max_move_sigmas: Some(MAX_MOVE_SIGMAS),
             remove_noise: false,
             trajectory: None,
+            laser_field: None,
         }
     }
 }
@@ -542,6 +549,19 @@ pub fn clean_file_in(
         None => method,
     };
     let time_offset = check_trajectory(&layout, method, opts, input)?;
+    let laser_field = match (&opts.laser_field, &opts.trajectory) {
+        (None, _) => None,
+        (Some(name), Some(_)) => Some(layout.record_field(name)?),
+        (Some(name), None) => {
+            return Err(Error::invalid(
+                "--laser-field",
+                format!(
+                    "{name}: per-laser range offsets are corrected along the beams and need                      the survey's trajectory (--trajectory FILE) for {}",
+                    input.display()
+                ),
+            ));
+        }
+    };
     let compressed = opts.compress.unwrap_or_else(|| wants_laz(output));
     let out_layout = OutputLayout::plan(&layout, compressed, opts.displacement_field)?;
     if out_layout.dropped_copc > 0 {
@@ -595,6 +615,11 @@ pub fn clean_file_in(
         (Some(t), Some(off)) => Some((TimeFile::create(&scratch.file("times"))?, t, off)),
         _ => None,
     };
+    // With a laser field: every record's calibration group ((point source ID << 16) | laser).
+    let mut groups = match laser_field {
+        Some(f) => Some((TimeFile::create(&scratch.file("lasers"))?, f)),
+        None => None,
+    };
     let mut outside = 0u64;
     let (lo, hi) = {
         let _s = tracing::info_span!("scan").entered();
@@ -627,6 +652,9 @@ pub fn clean_file_in(
                     let inside = (lo..=hi).contains(&t);
                     outside += u64::from(!ignored && !inside);
                     tf.push(t)?;
+                }
+                if let Some((gf, field)) = groups.as_mut() {
+                    gf.push(laser_group(fmt, rec, field) as f64)?;
                 }
                 w.push(&Rec {
                     idx: first + k as u64,
@@ -684,6 +712,9 @@ pub fn clean_file_in(
     if let Some((tf, _, _)) = times.as_mut() {
         tf.finish()?;
     }
+    if let Some((gf, _)) = groups.as_mut() {
+        gf.finish()?;
+    }
 
     // 2. Partition.
     let t = Instant::now();
@@ -732,6 +763,7 @@ pub fn clean_file_in(
             results: &results,
             progress: &pb,
             beams: times.as_ref().map(|(tf, traj, _)| (tf, traj.as_ref())),
+            lasers: groups.as_ref().map(|(gf, _)| gf),
         };
         let mut sink = ResultSink {
             layout: &layout,
@@ -868,6 +900,8 @@ struct TileFrame {
     /// Beam origins of `local` (same frame; NaN for halo points and points outside the
     /// trajectory), with a trajectory.
     origins: Option<Vec<Point3>>,
+    /// Calibration groups of `local` (`LASER_UNKNOWN` for halo points), with a laser field.
+    lasers: Option<Vec<u32>>,
 }
 
 impl SourceFrame for TileFrame {
@@ -880,6 +914,39 @@ impl SourceFrame for TileFrame {
     fn origins(&self) -> Option<&[Point3]> {
         self.origins.as_deref()
     }
+    fn lasers(&self) -> Option<&[u32]> {
+        self.lasers.as_deref()
+    }
+}
+
+/// A record's calibration group: its point source ID (sweep, pass) in the high 16 bits and
+/// its laser (`field`'s value, its low 16 bits) in the low ones.
+fn laser_group(format: u8, rec: &[u8], field: &format::RecordField) -> u32 {
+    (u32::from(format::point_source_id(format, rec)) << 16) | (field.read(rec) as u32 & 0xFFFF)
+}
+
+/// The calibration groups of a tile's points: owned points' from the side file, halo
+/// points' unknown (as their beam origins are).
+fn tile_lasers(frame: &TileFrame, groups: &TimeFile) -> Result<Vec<u32>> {
+    let (owned, idx) = owned_records(frame);
+    let g = groups.read(&idx)?;
+    let mut out = vec![gpcd_denoise::LASER_UNKNOWN; frame.of.len()];
+    for (&j, v) in owned.iter().zip(g) {
+        out[j] = v as u32;
+    }
+    Ok(out)
+}
+
+/// The owned entries of a tile's `local` and their record indices in the input file.
+fn owned_records(frame: &TileFrame) -> (Vec<usize>, Vec<u64>) {
+    let owned: Vec<usize> = (0..frame.of.len())
+        .filter(|&j| frame.recs[frame.of[j] as usize].owned)
+        .collect();
+    let idx = owned
+        .iter()
+        .map(|&j| frame.recs[frame.of[j] as usize].idx)
+        .collect();
+    (owned, idx)
 }
 
 /// The beam origins of a tile's points: the trajectory at each owned point's GPS time, in
@@ -892,13 +959,7 @@ fn tile_origins(
     traj: &Trajectory,
     scale: &FileScale,
 ) -> Result<Vec<Point3>> {
-    let owned: Vec<usize> = (0..frame.of.len())
-        .filter(|&j| frame.recs[frame.of[j] as usize].owned)
-        .collect();
-    let idx: Vec<u64> = owned
-        .iter()
-        .map(|&j| frame.recs[frame.of[j] as usize].idx)
-        .collect();
+    let (owned, idx) = owned_records(frame);
     let t = times.read(&idx)?;
     let local =
         crate::trajectory::local_origins(traj, &t, layout.offset, frame.centre, scale.z_factor);
@@ -966,6 +1027,8 @@ struct TileSource<'a> {
     progress: &'a ProgressBar,
     /// With a trajectory: the records' GPS times and the trajectory (beam origins).
     beams: Option<(&'a TimeFile, &'a Trajectory)>,
+    /// With a laser field: the records' calibration groups (as f64).
+    lasers: Option<&'a TimeFile>,
 }
 
 impl FrameSource for TileSource<'_> {
@@ -998,6 +1061,22 @@ impl FrameSource for TileSource<'_> {
                         )
                         .unwrap_or(0.0),
                     );
+                }
+                if let Some(gf) = self.lasers {
+                    let lasers = tile_lasers(&frame, gf)?;
+                    // Moves that also remove each laser's range offset are bounded by the
+                    // noise and the offsets together.
+                    if let Some(s) = frame.noise_sigma {
+                        let across = gpcd_denoise::classical::beam::range_noise_across_lasers(
+                            &frame.local,
+                            &origins,
+                            &lasers,
+                            4000,
+                            48,
+                        );
+                        frame.noise_sigma = Some(across.map_or(s, |a| a.max(s)));
+                    }
+                    frame.lasers = Some(lasers);
                 }
                 frame.origins = Some(origins);
             }
@@ -1082,6 +1161,7 @@ fn tile_frame(
         noise_sigma,
         centre: c,
         origins: None,
+        lasers: None,
     }
 }
 

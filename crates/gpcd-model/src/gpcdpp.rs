@@ -631,6 +631,7 @@ pub(crate) mod tests {
             flags: &mut flags,
             grid: None,
             origins: None,
+            lasers: None,
         };
         let rep = d.denoise_patch(&mut patch, &cap).unwrap();
         assert_eq!((rep.steps_done, rep.steps_planned), (7, 30));

@@ -877,6 +877,7 @@ mod tests {
             flags: &mut flags,
             grid: None,
             origins: None,
+            lasers: None,
         };
         d.denoise_patch(&mut tile, &StepControl::UNLIMITED).unwrap();
         assert!(

@@ -29,13 +29,26 @@
 //!
 //! Points without a finite origin are never moved. `iterations` repeats the whole pass on
 //! the moved points. Lengths are in the patch frame; the method has no length parameter.
+//!
+//! **Per-laser range offsets.** A multi-beam scanner's lasers each read ranges off by their
+//! own few centimetres (its calibration; Blensor's per-laser bias). No fit to a point's
+//! nearest neighbours sees that: on a ring scanner they are mostly the same laser's returns.
+//! When the caller says which laser measured each point ([`Patch::lasers`]: the laser per
+//! point source, `gpcd clean --laser-field`), before the passes above, `offset_rounds` times:
+//! every owned point's range excess over the plane of its `offset_k` nearest points *of other
+//! groups* (the beam's intersection with that plane; planes only, beams within 72° of the
+//! normal), per group the median excess when at least `offset_min` points give one, and every
+//! point of the group moved by minus that along its beam. What stays is the offset the groups
+//! share (a common range error of the scanner, which nothing inside the survey can tell from
+//! the geometry).
 
 use crate::MethodSpec;
 use crate::classical::local::{LocalFrame, Moments, median_spacing, par_fill, spec_at_least};
-use crate::{Denoiser, Patch, PatchReport, StepControl, TileSpec};
+use crate::{Denoiser, LASER_UNKNOWN, Patch, PatchReport, StepControl, TileSpec};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
 use gpcd_core::geometry::knn::{Neighbours, knn_self_rows};
+use std::collections::HashMap;
 
 /// Most neighbours per point (fixed-size scratch per point).
 pub const MAX_K: usize = 64;
@@ -70,6 +83,19 @@ pub struct BeamSmooth {
     /// Flag points that are on none of their neighbours' surfaces (mixed-pixel candidates).
     /// Default true (flags matter only to callers that mark them).
     pub flag_mixed: bool,
+    /// Rounds of per-laser range offset estimation, when the patch has laser groups
+    /// ([`Patch::lasers`]); 0 turns it off. Default 2.
+    pub offset_rounds: u32,
+    /// Nearest points searched for other groups' returns per point (at most [`MAX_K`]).
+    /// Default 48.
+    pub offset_k: usize,
+    /// Fewest range excesses a group needs for an offset. Default 30.
+    pub offset_min: usize,
+    /// Most owned points per patch (the engine's tiles). Default 65,536, so that each laser
+    /// has enough points in a patch for its offset: on a 64-laser scanner's 5 accumulated
+    /// sweeps the engine's usual 4,096-point patch gives each (laser, sweep) about 13 points,
+    /// this about 200.
+    pub tile: usize,
 }
 
 impl Default for BeamSmooth {
@@ -84,6 +110,10 @@ impl Default for BeamSmooth {
             plane_ratio: 4.0,
             iterations: 2,
             flag_mixed: true,
+            offset_rounds: 2,
+            offset_k: 48,
+            offset_min: 30,
+            tile: 65_536,
         }
     }
 }
@@ -181,26 +211,112 @@ pub fn range_noise_of<'r>(
 /// nearest neighbours: the noise along the beams, for bounding moves along them (same units
 /// as `pts`).
 pub fn range_noise(pts: &[Point3], origins: &[Point3], sample: usize, k: usize) -> Option<f64> {
+    let rows = sampled_rows(pts, origins, sample, k)?;
+    range_noise_of(rows.iter().map(|(i, r)| (*i, &r[..])), pts, origins)
+}
+
+/// Up to `sample` points of `pts` with a finite origin (evenly strided) and their `k`
+/// nearest neighbours (the point itself among them); `None` when the lengths differ or
+/// there are no more than `k` points.
+fn sampled_rows(
+    pts: &[Point3],
+    origins: &[Point3],
+    sample: usize,
+    k: usize,
+) -> Option<Vec<(usize, Vec<u32>)>> {
     if origins.len() != pts.len() || pts.len() <= k {
         return None;
     }
     let index = gpcd_core::geometry::KnnIndex::new(pts);
     let step = (pts.len() / sample.max(1)).max(1);
-    let rows: Vec<(usize, Vec<u32>)> = (0..pts.len())
-        .step_by(step)
-        .filter(|&i| origins[i].iter().all(|v| v.is_finite()))
-        .map(|i| {
-            (
-                i,
-                index
-                    .knn(&pts[i], k + 1)
-                    .into_iter()
-                    .map(|(j, _)| j)
-                    .collect(),
-            )
-        })
+    Some(
+        (0..pts.len())
+            .step_by(step)
+            .filter(|&i| origins[i].iter().all(|v| v.is_finite()))
+            .map(|i| {
+                (
+                    i,
+                    index
+                        .knn(&pts[i], k + 1)
+                        .into_iter()
+                        .map(|(j, _)| j)
+                        .collect(),
+                )
+            })
+            .collect(),
+    )
+}
+
+/// The noise along the beams *including* the lasers' range offsets, with each point's
+/// calibration group known ([`Patch::lasers`]): 1.4826 × the median absolute range excess
+/// of up to `sample` points over the plane of their nearest points of other groups (among
+/// their `k` nearest), which spreads by the range noise and the offsets between lasers
+/// together — what a move that also removes the offsets is bounded by. `None` when no point
+/// qualifies.
+pub fn range_noise_across_lasers(
+    pts: &[Point3],
+    origins: &[Point3],
+    lasers: &[u32],
+    sample: usize,
+    k: usize,
+) -> Option<f64> {
+    if lasers.len() != pts.len() {
+        return None;
+    }
+    let rows = sampled_rows(pts, origins, sample, k)?;
+    let sigma_r = range_noise_of(rows.iter().map(|(i, r)| (*i, &r[..])), pts, origins)?;
+    let plane_var = BeamSmooth::default().plane_ratio * sigma_r * sigma_r;
+    let mut abs: Vec<f64> = rows
+        .iter()
+        .filter(|(i, _)| lasers[*i] != LASER_UNKNOWN)
+        .filter_map(|(i, row)| range_excess(*i, pts, origins, lasers, row, plane_var))
         .collect();
-    range_noise_of(rows.iter().map(|(i, r)| (*i, &r[..])), pts, origins)
+    let centre = median(&mut abs.clone());
+    abs.iter_mut().for_each(|e| *e = (*e - centre).abs());
+    (!abs.is_empty()).then(|| 1.4826 * median(&mut abs))
+}
+
+/// The range excess of owned point `i` (metres for surveys) over the plane of its nearest
+/// points of other calibration groups among `row` (module docs): its range minus the range
+/// at which its beam meets that plane. `None` where it is not measurable: no origin, fewer
+/// than 6 other-group neighbours, neighbours that span no plane (variance across below
+/// `plane_var`), a beam beyond 72° of the normal.
+fn range_excess(
+    i: usize,
+    pts: &[Point3],
+    origins: &[Point3],
+    lasers: &[u32],
+    row: &[u32],
+    plane_var: f64,
+) -> Option<f64> {
+    let g = lasers[i];
+    let (d, r) = beam_of(pts[i], origins[i])?;
+    let mut mom = Moments::new(pts[i]);
+    let mut m = 0usize;
+    for &j in row {
+        let lj = lasers[j as usize];
+        if lj == g || lj == LASER_UNKNOWN {
+            continue;
+        }
+        mom.add(pts[j as usize], 1.0);
+        m += 1;
+    }
+    if m < 6 {
+        return None;
+    }
+    let f = mom.frame()?;
+    // One other ring's scan line spans no plane: its "normal" is arbitrary about the line.
+    if f.lambda[1] <= plane_var {
+        return None;
+    }
+    let cos = dot(f.n, d);
+    if cos.abs() < 0.3 {
+        return None;
+    }
+    let o = origins[i];
+    let w = [0, 1, 2].map(|a| f.origin[a] - o[a] as f64);
+    let e = r - dot(f.n, w) / cos;
+    e.is_finite().then_some(e)
 }
 
 #[inline]
@@ -213,6 +329,68 @@ fn tukey(u: f64) -> f64 {
 }
 
 impl BeamSmooth {
+    /// Estimates and removes per-group range offsets in place (module docs), `offset_rounds`
+    /// times; returns the number of groups corrected in the last round.
+    pub fn remove_laser_offsets(
+        &self,
+        points: &mut [Point3],
+        rows: usize,
+        origins: &[Point3],
+        lasers: &[u32],
+    ) -> usize {
+        let n = points.len();
+        let k = self.offset_k.min(MAX_K).min(n.saturating_sub(1));
+        let mut corrected = 0;
+        if k < 6 || rows == 0 || lasers.len() != n || origins.len() != n {
+            return 0;
+        }
+        let _span = tracing::debug_span!("beam_laser_offsets", points = n, rows).entered();
+        let mut excess: Vec<Option<f64>> = Vec::with_capacity(rows);
+        for _ in 0..self.offset_rounds {
+            let pts: &[Point3] = points;
+            let nb = knn_self_rows(pts, rows, k + 1, true);
+            // The plane test's scale: the plain fits' range noise (offsets included, so it
+            // only over-states it: a conservative plane test).
+            let Some(sigma_r) = self.range_sigma(pts, origins, &nb) else {
+                break;
+            };
+            let plane_var = self.plane_ratio * sigma_r * sigma_r;
+            par_fill(&mut excess, rows, None, |i| {
+                if lasers[i] == LASER_UNKNOWN {
+                    return None;
+                }
+                range_excess(i, pts, origins, lasers, nb.row(i), plane_var)
+            });
+            let mut by_group: HashMap<u32, Vec<f64>> = HashMap::new();
+            for (i, e) in excess.iter().enumerate() {
+                if let Some(e) = e {
+                    by_group.entry(lasers[i]).or_default().push(*e);
+                }
+            }
+            let offsets: HashMap<u32, f64> = by_group
+                .into_iter()
+                .filter(|(_, v)| v.len() >= self.offset_min.max(1))
+                .map(|(g, mut v)| (g, median(&mut v)))
+                .collect();
+            corrected = offsets.len();
+            tracing::debug!(groups = corrected, sigma_r, "laser offsets");
+            if offsets.is_empty() {
+                break;
+            }
+            for (i, p) in points.iter_mut().enumerate() {
+                let Some(&off) = offsets.get(&lasers[i]) else {
+                    continue;
+                };
+                if let Some((d, _)) = beam_of(*p, origins[i]) {
+                    for a in 0..3 {
+                        p[a] = (p[a] as f64 - off * d[a]) as f32;
+                    }
+                }
+            }
+        }
+        corrected
+    }
+
     /// The range-noise σ of a patch (patch units): [`range_noise_of`] over a sample of its
     /// owned points, with their neighbours from `nb`.
     pub fn range_sigma(&self, pts: &[Point3], origins: &[Point3], nb: &Neighbours) -> Option<f64> {
@@ -338,6 +516,10 @@ impl BeamSmooth {
             "plane_ratio",
             "iterations",
             "flag_mixed",
+            "offset_rounds",
+            "offset_k",
+            "offset_min",
+            "tile",
         ])?;
         let d = BeamSmooth::default();
         let k: usize = spec_at_least(spec, "k", d.k, 3)?;
@@ -374,6 +556,19 @@ impl BeamSmooth {
             plane_ratio: positive("plane_ratio", spec.param("plane_ratio", d.plane_ratio)?)?,
             iterations: spec.param("iterations", d.iterations)?,
             flag_mixed: spec.param("flag_mixed", d.flag_mixed)?,
+            offset_rounds: spec.param("offset_rounds", d.offset_rounds)?,
+            offset_k: {
+                let k: usize = spec_at_least(spec, "offset_k", d.offset_k, 6)?;
+                if k > MAX_K {
+                    return Err(Error::invalid(
+                        "beam.offset_k",
+                        format!("at most {MAX_K}, got {k}"),
+                    ));
+                }
+                k
+            },
+            offset_min: spec_at_least(spec, "offset_min", d.offset_min, 1)?,
+            tile: spec_at_least(spec, "tile", d.tile, 64)?,
         })
     }
 }
@@ -386,6 +581,7 @@ impl Denoiser for BeamSmooth {
     fn tile_spec(&self) -> TileSpec {
         TileSpec {
             min_points: self.k + 1,
+            max_owned: self.tile,
             ..TileSpec::default()
         }
     }
@@ -413,6 +609,11 @@ impl Denoiser for BeamSmooth {
                 steps_done: 0,
                 steps_planned: self.iterations,
             });
+        }
+        if let Some(lasers) = patch.lasers.filter(|l| l.len() == n)
+            && self.offset_rounds > 0
+        {
+            self.remove_laser_offsets(patch.points, rows, origins, lasers);
         }
         let mut next: Vec<BeamMove> = Vec::with_capacity(rows);
         while done < planned && control.may_start(done) {
@@ -474,6 +675,7 @@ mod tests {
             flags: &mut flags,
             grid: None,
             origins: Some(origins),
+            lasers: None,
         };
         m.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();
@@ -527,6 +729,7 @@ mod tests {
             flags: &mut flags,
             grid: None,
             origins: None,
+            lasers: None,
         };
         let e = BeamSmooth::default()
             .denoise_patch(&mut patch, &StepControl::UNLIMITED)
@@ -569,5 +772,115 @@ mod tests {
         assert!(flags[4000], "the mixed return is flagged");
         let flagged = flags[..4000].iter().filter(|&&f| f).count();
         assert!(flagged < 40, "{flagged} wall points flagged");
+    }
+}
+
+#[cfg(test)]
+mod laser_tests {
+    use super::*;
+    use gpcd_core::util::Rng;
+
+    /// A ground plane z = 0 and a wall x = 8 scanned by `n_l` lasers fanned in elevation
+    /// (−15° to +15°) from 3 origins along y (sweeps), laser `l` of sweep `s` reading its
+    /// ranges `offsets[s * n_l + l]` too long, with Gaussian range noise `sigma`:
+    /// (noisy, clean, origins, groups).
+    fn offset_scan(
+        offsets: &[f64],
+        n_l: usize,
+        sigma: f64,
+        seed: u64,
+    ) -> (Vec<Point3>, Vec<Point3>, Vec<Point3>, Vec<u32>) {
+        let mut r = Rng::new(seed);
+        let (mut noisy, mut clean, mut origins, mut lasers) = (vec![], vec![], vec![], vec![]);
+        for s in 0..3 {
+            let o = [0.0, s as f64 * 1.5, 2.0];
+            for l in 0..n_l {
+                // Elevations from −15° to +15° (2° apart for 16 lasers): mostly the wall.
+                let el = (-15.0 + 30.0 * l as f64 / (n_l - 1) as f64).to_radians();
+                for a in 0..600 {
+                    let az = (-50.0 + 100.0 * a as f64 / 600.0).to_radians();
+                    let d = [el.cos() * az.cos(), el.cos() * az.sin(), el.sin()];
+                    // First hit of the ground (z = 0) or the wall (x = 12).
+                    let t_ground = if d[2] < 0.0 {
+                        -o[2] / d[2]
+                    } else {
+                        f64::INFINITY
+                    };
+                    let t_wall = (8.0 - o[0]) / d[0];
+                    let t = t_ground.min(t_wall);
+                    if !(t.is_finite() && t < 60.0) {
+                        continue;
+                    }
+                    let q = [0, 1, 2].map(|k| o[k] + t * d[k]);
+                    let m = t + offsets[s * n_l + l] + sigma * r.normal();
+                    noisy.push([0, 1, 2].map(|k| (o[k] + m * d[k]) as f32));
+                    clean.push(q.map(|v| v as f32));
+                    origins.push(o.map(|v| v as f32));
+                    lasers.push(((s as u32) << 16) | l as u32);
+                }
+            }
+        }
+        (noisy, clean, origins, lasers)
+    }
+
+    fn rms_range_error(pts: &[Point3], clean: &[Point3], origins: &[Point3]) -> f64 {
+        let s: f64 = pts
+            .iter()
+            .zip(clean)
+            .zip(origins)
+            .map(|((p, c), o)| {
+                let (_, rp) = beam_of(*p, *o).unwrap();
+                let (_, rc) = beam_of(*c, *o).unwrap();
+                (rp - rc) * (rp - rc)
+            })
+            .sum();
+        (s / pts.len() as f64).sqrt()
+    }
+
+    #[test]
+    fn laser_offsets_are_mostly_removed_and_moves_stay_on_the_beams() {
+        // Per-sweep offsets, as a sensor whose calibration drifts between sweeps (Blensor
+        // redraws them every frame): σ 5 cm against 5 mm of noise.
+        let n_l = 16;
+        let mut r = Rng::new(11);
+        let offsets: Vec<f64> = (0..3 * n_l).map(|_| 0.05 * r.normal()).collect();
+        let (mut pts, clean, origins, lasers) = offset_scan(&offsets, n_l, 0.005, 3);
+        let noisy = pts.clone();
+        let before = rms_range_error(&pts, &clean, &origins);
+        let m = BeamSmooth::default();
+        let n = pts.len();
+        let groups = m.remove_laser_offsets(&mut pts, n, &origins, &lasers);
+        assert!(groups >= 40, "{groups} of 16 lasers × 3 sweeps corrected");
+        let after = rms_range_error(&pts, &clean, &origins);
+        assert!(before > 0.04, "{before}");
+        assert!(after < 0.5 * before, "range RMS {before} -> {after}");
+        // Every move is along the point's own beam.
+        for ((p, q), o) in pts.iter().zip(&noisy).zip(&origins) {
+            let (d0, _) = beam_of(*q, *o).unwrap();
+            let (d1, _) = beam_of(*p, *o).unwrap();
+            assert!(dot(d0, d1) > 1.0 - 1e-9, "moved off its beam");
+        }
+    }
+
+    #[test]
+    fn without_offset_rounds_or_groups_nothing_moves() {
+        let offsets = vec![0.05; 3 * 16];
+        let (pts, _, origins, lasers) = offset_scan(&offsets, 16, 0.005, 4);
+        let n = pts.len();
+        let off = BeamSmooth {
+            offset_rounds: 0,
+            ..BeamSmooth::default()
+        };
+        let mut a = pts.clone();
+        assert_eq!(off.remove_laser_offsets(&mut a, n, &origins, &lasers), 0);
+        assert_eq!(a, pts);
+        // All points of one group: no other group to compare with.
+        let mut b = pts.clone();
+        let one = vec![7u32; n];
+        assert_eq!(
+            BeamSmooth::default().remove_laser_offsets(&mut b, n, &origins, &one),
+            0
+        );
+        assert_eq!(b, pts);
     }
 }

@@ -242,6 +242,7 @@ mod tests {
             flags: &mut flags,
             grid: None,
             origins: None,
+            lasers: None,
         };
         jet.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();

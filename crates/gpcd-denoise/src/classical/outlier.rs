@@ -322,6 +322,7 @@ pub(crate) mod tests {
             flags: &mut flags,
             grid: None,
             origins: None,
+            lasers: None,
         };
         d.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();
