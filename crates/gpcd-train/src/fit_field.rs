@@ -20,11 +20,10 @@ use crate::optim::{Adam, GradBuf};
 use crate::step_mlp::StepMlp;
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
-use gpcd_core::geometry::knn::knn_self_tree;
 use gpcd_core::noise::{NoiseKind, add_noise};
 use gpcd_core::util::Rng;
 use gpcd_model::fit::FitDenoiser;
-use gpcd_model::fit::features::{self, K_MAX, N_CANDIDATES, N_FEATURES};
+use gpcd_model::fit::features::{self, N_CANDIDATES, N_FEATURES};
 use gpcd_model::fit::net::FORMAT;
 use gpcd_model::params::ParamSet;
 use rayon::prelude::*;
@@ -266,7 +265,7 @@ pub fn train(
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
         for inst in &train {
-            let nb = knn_self_tree(&inst.current, K_MAX, true);
+            let nb = features::neighbourhoods(&inst.current);
             features::inputs(
                 &inst.current,
                 &inst.noisy,
@@ -274,7 +273,7 @@ pub fn train(
                 &mut bufs.features,
                 &mut bufs.candidates,
             );
-            let unit = features::unit_lengths(&nb);
+            let unit = features::unit_lengths(&nb.fine);
             let n = inst.current.len();
             let take = cfg.points_per_cloud.min(n);
             let mut idx: Vec<usize> = (0..n).collect();

@@ -1,8 +1,9 @@
 //! Per-point inputs of the surface-fit field: invariant features of the point's
-//! neighbourhood at three scales, and the candidate moves the network mixes.
+//! neighbourhood at four scales, and the candidate moves the network mixes.
 //!
-//! For each scale `k` of [`SCALES`] (the `k` nearest current points, the point itself
-//! included) we fit a PCA frame and a quadric height function `h(u, v)` over the frame's
+//! For each scale — the `k` nearest current points for each `k` of [`SCALES`] (the point
+//! itself included), and the [`K_MAX`] nearest points of a fixed 1-in-[`COARSE_STRIDE`]
+//! subsample (the coarse scale: about 8 × the area of the largest) — we fit a PCA frame and a quadric height function `h(u, v)` over the frame's
 //! tangent plane (the osculating jet of degree 2, as in `jet` smoothing) and derive:
 //!
 //! - four **candidate moves** (vectors, the cloud's own units): onto the jet along the
@@ -29,7 +30,7 @@
 //! Layout: `features` is `n × N_FEATURES` row-major; `candidates` is `n × N_CANDIDATES × 3`.
 
 use gpcd_core::geometry::Point3;
-use gpcd_core::geometry::knn::Neighbours;
+use gpcd_core::geometry::knn::{KnnIndex, Neighbours, knn_self_tree};
 use gpcd_denoise::classical::local::{Moments, solve_spd};
 use rayon::prelude::*;
 
@@ -37,12 +38,21 @@ use rayon::prelude::*;
 pub const SCALES: [usize; 3] = [16, 32, 64];
 /// Neighbours the k-NN query must return per point (the largest scale).
 pub const K_MAX: usize = 64;
+/// The coarse scale: the [`K_MAX`] nearest points of a fixed subsample holding one point
+/// in `COARSE_STRIDE`, so its neighbourhood covers about `COARSE_STRIDE × K_MAX` points'
+/// area. Where the noise is thick against the spacing (dense clouds at high noise) even
+/// 64 points span little more than the noise itself and their PCA normal is a guess.
+pub const COARSE_STRIDE: u64 = 8;
+/// Scales fitted per point: [`SCALES`], then the coarse one.
+pub const N_SCALES: usize = SCALES.len() + 1;
+/// Index of the scale whose jet orients every normal (the 64-NN one).
+const REF_SCALE: usize = SCALES.len() - 1;
 /// Features per scale.
 pub const PER_SCALE: usize = 15;
 /// Features per point.
-pub const N_FEATURES: usize = SCALES.len() * PER_SCALE + 2;
+pub const N_FEATURES: usize = N_SCALES * PER_SCALE + 2;
 /// Candidate moves per point.
-pub const N_CANDIDATES: usize = SCALES.len() * CAND_PER_SCALE + 2;
+pub const N_CANDIDATES: usize = N_SCALES * CAND_PER_SCALE + 2;
 /// Candidate moves per scale.
 pub const CAND_PER_SCALE: usize = 4;
 /// Nearest points (the point itself included) of the local-mean candidate and of the
@@ -240,16 +250,23 @@ fn point_inputs(
     i: usize,
     points: &[Point3],
     noisy: &[Point3],
-    nb: &Neighbours,
+    nb: &Neighbourhoods,
     feat: &mut [f32],
     cand: &mut [f32],
 ) {
     let p = points[i];
-    let row = nb.row(i);
-    let d2 = nb.row_dist2(i);
-    let fits: [ScaleFit; SCALES.len()] =
-        std::array::from_fn(|s| fit_scale(p, points, &row[..SCALES[s]], &d2[..SCALES[s]]));
-    let big = fits[SCALES.len() - 1];
+    let row = nb.fine.row(i);
+    let d2 = nb.fine.row_dist2(i);
+    let fits: [ScaleFit; N_SCALES] = std::array::from_fn(|s| match SCALES.get(s) {
+        Some(&k) => fit_scale(p, points, &row[..k], &d2[..k]),
+        None => fit_scale(
+            p,
+            &nb.coarse_points,
+            nb.coarse.row(i),
+            nb.coarse.row_dist2(i),
+        ),
+    });
+    let big = fits[REF_SCALE];
     // Orient the reference normal from the point towards the largest scale's jet.
     let sign = if big.jet < 0.0 { -1.0 } else { 1.0 };
     let n_ref = [big.n[0] * sign, big.n[1] * sign, big.n[2] * sign];
@@ -307,7 +324,7 @@ fn point_inputs(
         (noisy[i][1] - p[1]) as f64,
         (noisy[i][2] - p[2]) as f64,
     ];
-    let g = SCALES.len() * PER_SCALE;
+    let g = N_SCALES * PER_SCALE;
     if r0 > 0.0 {
         let along = dot(back, n_ref);
         let across = (dot(back, back) - along * along).max(0.0).sqrt();
@@ -317,7 +334,7 @@ fn point_inputs(
         feat[g] = 0.0;
         feat[g + 1] = 0.0;
     }
-    let c = SCALES.len() * 3 * CAND_PER_SCALE;
+    let c = N_SCALES * 3 * CAND_PER_SCALE;
     let mut near = [0.0f64; 3];
     let m = NEAR.min(row.len());
     for &j in &row[..m] {
@@ -328,6 +345,49 @@ fn point_inputs(
     for a in 0..3 {
         cand[c + a] = back[a] as f32;
         cand[c + 3 + a] = near[a] as f32;
+    }
+}
+
+/// The k-NN tables the features read: every point's [`K_MAX`] nearest points (self
+/// first) and its [`K_MAX`] nearest points of the coarse subsample.
+pub struct Neighbourhoods {
+    /// `n × K_MAX`, indices into the points, self first.
+    pub fine: Neighbours,
+    /// The coarse subsample (every point whose index hashes into one bucket of
+    /// [`COARSE_STRIDE`]; all points when that leaves fewer than [`K_MAX`]).
+    pub coarse_points: Vec<Point3>,
+    /// `n × K_MAX`, indices into `coarse_points`.
+    pub coarse: Neighbours,
+}
+
+/// Whether point `i` belongs to the coarse subsample (a fixed hash of the index, so the
+/// choice does not follow the input's storage order).
+#[inline]
+fn in_coarse(i: usize) -> bool {
+    (i as u64)
+        .wrapping_add(1)
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        >> 32
+        < (1u64 << 32) / COARSE_STRIDE
+}
+
+/// Both k-NN tables of `points` (see [`Neighbourhoods`]).
+pub fn neighbourhoods(points: &[Point3]) -> Neighbourhoods {
+    let fine = knn_self_tree(points, K_MAX, true);
+    let mut coarse_points: Vec<Point3> = points
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| in_coarse(i))
+        .map(|(_, p)| *p)
+        .collect();
+    if coarse_points.len() < K_MAX {
+        coarse_points = points.to_vec();
+    }
+    let coarse = KnnIndex::new(&coarse_points).knn_batch(points, K_MAX, false);
+    Neighbourhoods {
+        fine,
+        coarse_points,
+        coarse,
     }
 }
 
@@ -345,18 +405,24 @@ pub fn unit_lengths(nb: &Neighbours) -> Vec<f32> {
 }
 
 /// Features (`n × N_FEATURES`) and candidate moves (`n × N_CANDIDATES × 3`) of every point
-/// of `points`, given its [`K_MAX`]-NN table among `points` (self included, nearest first)
-/// and the noisy input it started from (same length). Buffers are resized as needed.
+/// of `points`, given its [`neighbourhoods`] and the noisy input it started from (same
+/// length). Buffers are resized as needed.
 pub fn inputs(
     points: &[Point3],
     noisy: &[Point3],
-    nb: &Neighbours,
+    nb: &Neighbourhoods,
     features: &mut Vec<f32>,
     candidates: &mut Vec<f32>,
 ) {
     let n = points.len();
-    assert_eq!(nb.k, K_MAX, "fit features need {K_MAX}-NN rows");
-    assert_eq!(nb.rows(), n, "one k-NN row per point");
+    assert!(
+        nb.fine.k == K_MAX && nb.coarse.k == K_MAX,
+        "fit features need {K_MAX}-NN rows"
+    );
+    assert!(
+        nb.fine.rows() == n && nb.coarse.rows() == n,
+        "one k-NN row per point"
+    );
     assert_eq!(noisy.len(), n, "one noisy position per point");
     features.resize(n * N_FEATURES, 0.0);
     candidates.resize(n * N_CANDIDATES * 3, 0.0);
@@ -392,7 +458,6 @@ pub fn mix(alpha: &[f32], candidates: &[f32], bound: f32) -> [f32; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use gpcd_core::geometry::knn::knn_self_tree;
     use gpcd_core::util::Rng;
 
     fn noisy_plane(n: usize, sigma: f64, seed: u64) -> Vec<Point3> {
@@ -421,10 +486,38 @@ mod tests {
     }
 
     fn all_inputs(pts: &[Point3]) -> (Vec<f32>, Vec<f32>) {
-        let nb = knn_self_tree(pts, K_MAX, true);
+        let nb = neighbourhoods(pts);
         let (mut f, mut c) = (Vec::new(), Vec::new());
         inputs(pts, pts, &nb, &mut f, &mut c);
         (f, c)
+    }
+
+    #[test]
+    fn the_coarse_scale_finds_the_normal_where_noise_is_thick_against_the_spacing() {
+        // 40,000 points on a 2 × 2 plane (spacing 0.01) with σ 0.02: the 64 nearest points
+        // span a ball barely wider than the noise, the coarse scale's eight times the area.
+        let pts = noisy_plane(40_000, 0.02, 7);
+        let nb = neighbourhoods(&pts);
+        let share = nb.coarse_points.len() as f64 / pts.len() as f64;
+        assert!((0.11..0.14).contains(&share), "coarse share {share}");
+        let tilt = |n: [f64; 3]| n[2].abs().clamp(0.0, 1.0).acos().to_degrees();
+        let (mut fine, mut coarse) = (0.0, 0.0);
+        let probe: Vec<usize> = (0..pts.len()).step_by(97).collect();
+        for &i in &probe {
+            let f = fit_scale(pts[i], &pts, nb.fine.row(i), nb.fine.row_dist2(i));
+            let c = fit_scale(
+                pts[i],
+                &nb.coarse_points,
+                nb.coarse.row(i),
+                nb.coarse.row_dist2(i),
+            );
+            fine += tilt(f.n) / probe.len() as f64;
+            coarse += tilt(c.n) / probe.len() as f64;
+        }
+        assert!(
+            coarse < 0.5 * fine,
+            "mean normal error: 64-NN {fine:.1}°, coarse {coarse:.1}°"
+        );
     }
 
     #[test]

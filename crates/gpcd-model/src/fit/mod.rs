@@ -3,10 +3,12 @@
 //!
 //! Each step moves every point by a learned mix of classical surface-fit moves: per point,
 //! [`features`] fits jets (quadric height functions over PCA frames) to its 16, 32 and 64
-//! nearest current points, and one small MLP per step ([`net::FitNet`]) maps the fits'
-//! dimensionless, rotation-invariant features to weights `α` of eleven candidate moves
-//! (onto each jet, onto each PCA plane, towards each centroid within the tangent plane, back
-//! towards the noisy input, towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
+//! nearest current points and to its 64 nearest points of a 1-in-8 subsample (the coarse
+//! scale, which sees past noise that is thick against the spacing), and one small MLP per
+//! step ([`net::FitNet`]) maps the fits' dimensionless, rotation-invariant features to
+//! weights `α` of eighteen candidate moves (per scale onto the jet, onto the PCA plane,
+//! towards the centroid within the tangent plane and onto the nearer residual mode; back
+//! towards the noisy input; towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
 //! point's RMS distance to its 16 nearest neighbours. After the steps, three tangential
 //! UniNet passes (`uninet=on`, [`UNINET_PASSES`]) slide the points along the surface towards
 //! even spacing.
@@ -25,7 +27,6 @@ use crate::weights::WeightFile;
 use features::{K_MAX, N_CANDIDATES, N_FEATURES};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
-use gpcd_core::geometry::knn::knn_self_tree;
 use gpcd_denoise::{Denoiser, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
 use net::FitNet;
 use rayon::prelude::*;
@@ -153,11 +154,11 @@ impl FitDenoiser {
         buf: &mut StepBuffers,
     ) -> f64 {
         let n = points.len();
-        let nb = knn_self_tree(points, K_MAX, true);
+        let nb = features::neighbourhoods(points);
         features::inputs(points, noisy, &nb, &mut buf.features, &mut buf.candidates);
         self.net
             .forward(s, &buf.features, self.precision, &mut buf.alpha);
-        let unit = features::unit_lengths(&nb);
+        let unit = features::unit_lengths(&nb.fine);
         let bound = self.bound;
         let (alpha, cand) = (&buf.alpha, &buf.candidates);
         let moved: f64 = points
