@@ -105,6 +105,26 @@ fn gpcd_clean(args: &[&std::ffi::OsStr]) -> std::process::Output {
         .unwrap()
 }
 
+/// `gpcd clean INPUT -o OUT --method beam --trajectory TRAJ` and `extra`.
+fn beam_clean(
+    input: &Path,
+    out: &Path,
+    traj: &Path,
+    extra: &[&std::ffi::OsStr],
+) -> std::process::Output {
+    let mut args: Vec<&std::ffi::OsStr> = vec![
+        input.as_os_str(),
+        "-o".as_ref(),
+        out.as_os_str(),
+        "--method".as_ref(),
+        "beam".as_ref(),
+        "--trajectory".as_ref(),
+        traj.as_os_str(),
+    ];
+    args.extend_from_slice(extra);
+    gpcd_clean(&args)
+}
+
 fn text(o: &std::process::Output) -> String {
     format!(
         "{}{}",
@@ -123,17 +143,7 @@ fn beam_moves_points_only_along_their_beams_keeps_the_step_and_leaves_untimed_po
         dir.join("summary.json"),
     );
     let survey = write_survey(&input, &traj, 6, None);
-    let o = gpcd_clean(&[
-        input.as_os_str(),
-        "-o".as_ref(),
-        out.as_os_str(),
-        "--method".as_ref(),
-        "beam".as_ref(),
-        "--trajectory".as_ref(),
-        traj.as_os_str(),
-        "--json".as_ref(),
-        json.as_os_str(),
-    ]);
+    let o = beam_clean(&input, &out, &traj, &["--json".as_ref(), json.as_os_str()]);
     assert!(o.status.success(), "{}", text(&o));
     let outside = survey.truth.iter().filter(|s| s.0 < TRAJ_START).count();
     assert!(
@@ -289,19 +299,12 @@ fn a_laser_field_removes_each_lasers_range_offset() {
     let mut runs = Vec::new();
     for lasers in [false, true] {
         let out = dir.join(format!("out-{lasers}.las"));
-        let mut args: Vec<&std::ffi::OsStr> = vec![
-            input.as_os_str(),
-            "-o".as_ref(),
-            out.as_os_str(),
-            "--method".as_ref(),
-            "beam".as_ref(),
-            "--trajectory".as_ref(),
-            traj.as_os_str(),
-        ];
-        if lasers {
-            args.extend([std::ffi::OsStr::new("--laser-field"), "user_data".as_ref()]);
-        }
-        let o = gpcd_clean(&args);
+        let field: &[&std::ffi::OsStr] = if lasers {
+            &["--laser-field".as_ref(), "user_data".as_ref()]
+        } else {
+            &[]
+        };
+        let o = beam_clean(&input, &out, &traj, field);
         assert!(o.status.success(), "{}", text(&o));
         runs.push(rms(&range_errors(&survey, &out, &input)));
     }

@@ -354,30 +354,51 @@ pub struct Neighbourhoods {
     /// `n × K_MAX`, indices into the points, self first.
     pub fine: Neighbours,
     /// The coarse subsample (every point whose index hashes into one bucket of
-    /// [`COARSE_STRIDE`]; all points when that leaves fewer than [`K_MAX`]).
+    /// [`COARSE_STRIDE`], at least [`COARSE_MIN`] of them; all points when that leaves fewer
+    /// than [`K_MAX`]).
     pub coarse_points: Vec<Point3>,
     /// `n × K_MAX`, indices into `coarse_points`.
     pub coarse: Neighbours,
 }
 
-/// Whether point `i` belongs to the coarse subsample (a fixed hash of the index, so the
-/// choice does not follow the input's storage order).
+/// Fewest points the coarse subsample keeps (all of a smaller cloud): one in
+/// [`COARSE_STRIDE`] of the training clouds' 10,000 to 50,000. In a small cloud one in eight
+/// would make the coarse neighbourhood a large part of the whole object (a third of a
+/// 1,500-point sphere), unlike anything in training, where it covers about 5 % of a
+/// 10,000-point object at most; keeping this many, it covers the same share as there.
+pub const COARSE_MIN: usize = 1250;
+
+/// The hash threshold of the coarse subsample of an `n`-point cloud (see [`in_coarse`]):
+/// one point in [`COARSE_STRIDE`], at least [`COARSE_MIN`].
+fn coarse_threshold(n: usize) -> u64 {
+    if n >= COARSE_MIN * COARSE_STRIDE as usize {
+        (1u64 << 32) / COARSE_STRIDE
+    } else {
+        ((1u64 << 32) as f64 * (COARSE_MIN as f64 / n.max(1) as f64).min(1.0)) as u64
+    }
+}
+
+/// Whether point `i` belongs to the coarse subsample of threshold `threshold`: a fixed hash
+/// of the index (SplitMix64's finaliser), so the choice does not follow the input's storage
+/// order. A multiplicative (Fibonacci) hash is not enough: on a golden-spiral sphere, whose
+/// point `i` sits at `i` × the golden angle, it picks a wedge of the sphere, and the field
+/// then pushed the points off it (radial spread ×4 at 6,000 points).
 #[inline]
-fn in_coarse(i: usize) -> bool {
-    (i as u64)
-        .wrapping_add(1)
-        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
-        >> 32
-        < (1u64 << 32) / COARSE_STRIDE
+fn in_coarse(i: usize, threshold: u64) -> bool {
+    let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    (z ^ (z >> 31)) >> 32 < threshold
 }
 
 /// Both k-NN tables of `points` (see [`Neighbourhoods`]).
 pub fn neighbourhoods(points: &[Point3]) -> Neighbourhoods {
     let fine = knn_self_tree(points, K_MAX, true);
+    let threshold = coarse_threshold(points.len());
     let mut coarse_points: Vec<Point3> = points
         .iter()
         .enumerate()
-        .filter(|&(i, _)| in_coarse(i))
+        .filter(|&(i, _)| in_coarse(i, threshold))
         .map(|(_, p)| *p)
         .collect();
     if coarse_points.len() < K_MAX {
@@ -490,6 +511,49 @@ mod tests {
         let (mut f, mut c) = (Vec::new(), Vec::new());
         inputs(pts, pts, &nb, &mut f, &mut c);
         (f, c)
+    }
+
+    #[test]
+    fn the_coarse_subsample_keeps_one_in_eight_but_at_least_its_minimum() {
+        assert_eq!(coarse_threshold(10_000), (1u64 << 32) / COARSE_STRIDE);
+        assert_eq!(coarse_threshold(80_000), (1u64 << 32) / COARSE_STRIDE);
+        assert_eq!(coarse_threshold(1_000), 1u64 << 32);
+        for n in [1_500usize, 4_000, 9_000] {
+            let t = coarse_threshold(n);
+            let kept = (0..n).filter(|&i| in_coarse(i, t)).count() as f64;
+            assert!(
+                (kept / COARSE_MIN as f64 - 1.0).abs() < 0.1,
+                "{n} points: {kept} kept"
+            );
+        }
+    }
+
+    #[test]
+    fn the_coarse_subsample_of_a_golden_spiral_covers_the_whole_sphere() {
+        // Point i at i × the golden angle: a multiplicative hash of i picks a wedge.
+        let n = 6000;
+        let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
+        let pts: Vec<Point3> = (0..n)
+            .map(|i| {
+                let y = 1.0 - 2.0 * (i as f64 + 0.5) / n as f64;
+                let r = (1.0 - y * y).sqrt();
+                let th = i as f64 * golden;
+                [(r * th.cos()) as f32, y as f32, (r * th.sin()) as f32]
+            })
+            .collect();
+        let nb = neighbourhoods(&pts);
+        let m = nb.coarse_points.len() as f64;
+        let c = [0, 1, 2].map(|a| nb.coarse_points.iter().map(|p| p[a] as f64).sum::<f64>() / m);
+        let off = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
+        assert!(
+            off < 0.05,
+            "coarse subsample's centroid {off} from the centre"
+        );
+        // Every point's coarse neighbourhood lies around it, not on one side of the sphere.
+        for i in (0..n).step_by(61) {
+            let far = nb.coarse.row_dist2(i)[K_MAX - 1].sqrt();
+            assert!(far < 0.6, "point {i}: 64th coarse neighbour at {far}");
+        }
     }
 
     #[test]
