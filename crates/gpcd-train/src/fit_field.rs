@@ -471,7 +471,7 @@ mod tests {
             hidden: 32,
             draws: 2,
             points_per_cloud: 2000,
-            epochs: 6,
+            epochs: 12,
             ..FitTrainConfig::default()
         };
         let dir = std::env::temp_dir().join(format!("gpcd-fit-train-{}", std::process::id()));
