@@ -169,7 +169,10 @@ pub struct CleanOptions {
     /// Bound on each point's displacement, in multiples of the tile's estimated noise σ
     /// ([`estimate_noise`]; with a [`trajectory`](CleanOptions::trajectory), the noise along
     /// the beams, [`range_noise`](gpcd_denoise::classical::beam::range_noise), since points
-    /// then move along them); `None` = unbounded.
+    /// then move along them; with a [`laser_field`](CleanOptions::laser_field) too, the
+    /// larger of that and the noise across lasers,
+    /// [`range_noise_across_lasers`](gpcd_denoise::classical::beam::range_noise_across_lasers),
+    /// since the moves then also remove the lasers' offsets); `None` = unbounded.
     pub max_move_sigmas: Option<f64>,
     /// Leave noise out of the output instead of marking it: points this run flags (with
     /// `classify_noise`) and points already of class 7 or 18. The header's point counts
