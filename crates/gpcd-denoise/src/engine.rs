@@ -402,6 +402,15 @@ impl Layout<'_> {
 /// ~27K points) stay on one thread, where splitting cost more CPU than it saved.
 const PER_POINT_CHUNK: usize = 32_768;
 
+/// One value per member of a patch (`f` of its index in the cloud), in parallel chunks.
+fn gather<T: Send>(members: &[u32], f: impl Fn(u32) -> T + Sync + Send) -> Vec<T> {
+    members
+        .par_iter()
+        .with_min_len(PER_POINT_CHUNK)
+        .map(|&i| f(i))
+        .collect()
+}
+
 /// Distance from `p` to the nearest face of the box `[lo, hi]` (0 outside it).
 fn depth_in(p: Point3, lo: Point3, hi: Point3) -> f32 {
     (0..3)
@@ -795,28 +804,13 @@ impl Engine {
                     norm,
                     ..
                 } = layout.patch(li)?;
-                let patch_grid: Option<Vec<GridPos>> = grid.map(|g| {
-                    members
-                        .par_iter()
-                        .with_min_len(PER_POINT_CHUNK)
-                        .map(|&i| g[i as usize])
-                        .collect()
-                });
+                let patch_grid: Option<Vec<GridPos>> =
+                    grid.map(|g| gather(&members, |i| g[i as usize]));
                 // Origins go through the patch's frame like the points (NaN stays NaN).
-                let patch_origins: Option<Vec<Point3>> = origins.map(|o| {
-                    members
-                        .par_iter()
-                        .with_min_len(PER_POINT_CHUNK)
-                        .map(|&i| norm.forward(o[i as usize]))
-                        .collect()
-                });
-                let patch_lasers: Option<Vec<u32>> = lasers.map(|l| {
-                    members
-                        .par_iter()
-                        .with_min_len(PER_POINT_CHUNK)
-                        .map(|&i| l[i as usize])
-                        .collect()
-                });
+                let patch_origins: Option<Vec<Point3>> =
+                    origins.map(|o| gather(&members, |i| norm.forward(o[i as usize])));
+                let patch_lasers: Option<Vec<u32>> =
+                    lasers.map(|l| gather(&members, |i| l[i as usize]));
                 let mut patch_pts: Vec<Point3> = raw
                     .par_iter()
                     .with_min_len(PER_POINT_CHUNK)
