@@ -34,6 +34,9 @@ pub enum What {
     /// Train the surface-fit field (`gpcd-fit`): per-step MLPs mixing multi-scale jet moves,
     /// on noisy copies of the procedural shapes and the non-test CGAL meshes.
     Fit(FitArgs),
+    /// Train the tangential UniNet that runs after `gpcd-fit`'s steps (`uninet=on`), on the
+    /// frozen field's own outputs (EMD to the clean points after every pass).
+    FitUninet(FitUninetArgs),
     /// Time the trainer's pieces side by side: EMD (auction vs Hungarian), UniNet forward /
     /// training step, backbone steps (inference port vs the trainer's tape form).
     Bench(BenchArgs),
@@ -105,6 +108,40 @@ pub struct FitArgs {
     /// JSON-lines log (default: next to --out as <stem>.log.jsonl).
     #[arg(long)]
     pub log_file: Option<PathBuf>,
+}
+
+/// Trains the UniNet of `gpcd-fit`'s tangential passes on the frozen field's outputs; a
+/// resumable run like `gpcd train uninet`.
+///
+/// The run lives in `--out`: `checkpoint.safetensors` (resume with `--resume`),
+/// `uninet.safetensors` (latest weights), `uninet.best.safetensors` (best validation:
+/// mean CD and uniformity against the field's steps alone), `log.jsonl`.
+///
+/// Example: `gpcd train fit-uninet --config config/train-fit-uninet.toml --out runs/fit-uninet
+/// --cache runs/fit-data.safetensors --minutes 30`, then
+/// `gpcd denoise in.xyz -o out.xyz --method gpcd-fit:uninet_weights=runs/fit-uninet/uninet.best.safetensors`
+#[derive(clap::Args, Debug)]
+pub struct FitUninetArgs {
+    /// Training configuration (TOML; every key optional, defaults as in
+    /// crates/gpcd-train/src/fit_uninet.rs).
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Run folder (created if missing).
+    #[arg(long, default_value = "runs/fit-uninet")]
+    pub out: PathBuf,
+    /// The sampled clean clouds, shared with `gpcd train fit` (reused when the data config
+    /// and seed match). Default: <out>/clean.safetensors.
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Continue from this checkpoint (normally <out>/checkpoint.safetensors).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+    /// Stop this sitting after this many minutes of wall time (a checkpoint is written).
+    #[arg(long)]
+    pub minutes: Option<f64>,
+    /// Override optim.epochs from the config.
+    #[arg(long)]
+    pub epochs: Option<u32>,
 }
 
 /// The part of a training config that chooses the data (both trainers default to seed 1).
@@ -246,6 +283,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         What::Backbone(a) => backbone(a),
         What::Scan(a) => scan(a),
         What::Fit(a) => fit(a),
+        What::FitUninet(a) => fit_uninet(a),
         What::Bench(a) => bench(a),
         What::ValSet(a) => val_set(a),
     }
@@ -334,6 +372,62 @@ fn fit(a: FitArgs) -> anyhow::Result<()> {
         meta.get("default_steps").map_or("?", String::as_str),
         log_path.display()
     );
+    Ok(())
+}
+
+fn fit_uninet(a: FitUninetArgs) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut cfg: gpcd::train::fit_uninet::FitUniNetConfig = read_config(a.config.as_deref())?;
+    if let Some(e) = a.epochs {
+        cfg.optim.epochs = e;
+    }
+    check_common(a.minutes, a.resume.as_deref())?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let cache = a
+        .cache
+        .clone()
+        .unwrap_or_else(|| a.out.join("clean.safetensors"));
+    tune_allocator();
+    let t0 = Instant::now();
+    let data = load_or_build(&cfg.data, cfg.seed, &cache)?;
+    eprintln!(
+        "{} training / {} validation clouds ready in {:.1} s; denoising them with the frozen field …",
+        data.train.len(),
+        data.val.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let files = RunFiles::in_dir(&a.out, "uninet.safetensors");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&files.log)
+        .with_context(|| format!("cannot open {}", files.log.display()))?;
+    let mut trainer = gpcd::train::fit_uninet::FitUniNetTrainer::new(&data, cfg, |v| {
+        let _ = writeln!(log, "{v}");
+        eprintln!("{v}");
+    })?;
+    drop(log);
+    if let Some(r) = &a.resume {
+        trainer.resume(r)?;
+        eprintln!(
+            "resumed {} at iteration {}",
+            r.display(),
+            trainer.state.iteration
+        );
+    }
+    let field = trainer.field_source.clone();
+    let v = drive(&mut trainer, &files, a.minutes, &[("field", field)])?;
+    println!(
+        "validation CD x1e4 {:.3?}, Uni x1e3 {:.3?} (field's steps alone: CD {:.3?}, Uni {:.3?})",
+        v.cd, v.uni, trainer.steps_only.cd, trainer.steps_only.uni
+    );
+    println!(
+        "weights: {} (best: {})",
+        files.weights.display(),
+        files.best.display()
+    );
+    println!("resume:  --resume {}", files.checkpoint.display());
     Ok(())
 }
 

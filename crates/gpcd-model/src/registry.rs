@@ -58,7 +58,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-fit",
-        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: the model's], bound=2 [x the RMS distance to 16 neighbours], precision, tile=20000, halo=0.1, uninet=on|off [tangential UniNet passes after the steps, on by default; uninet_weights=embedded:uninet-psr.safetensors, uninet_step=1, uninet_passes=3, uninet_bound=0.5 x the local spacing over all passes])",
+        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: the model's], stop_below=0.3 [no further step once a step's mean move is below this many local spacings; 0 = every step], bound=2 [x the RMS distance to 16 neighbours], precision, tile=20000, halo=0.1, uninet=on|off [tangential UniNet passes after the steps, on by default; uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes])",
     ),
     (
         "gpcd-scan",

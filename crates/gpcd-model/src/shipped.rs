@@ -47,6 +47,10 @@ pub const FILES: &[Shipped] = &[
     GPCD_SCAN,
     GPCD_FIT,
     shipped!(
+        "uninet-fit.safetensors",
+        "UniNet of gpcd-fit's tangential passes, trained on gpcd-fit's own steps (gpcd-fit's default)"
+    ),
+    shipped!(
         "uninet-psr.safetensors",
         "UniNet on the published PSR backbone (gpcd-psr's default; the backbone from ../shared)"
     ),

@@ -13,6 +13,7 @@ pub mod distill;
 pub mod emd;
 pub mod fit_backbone;
 pub mod fit_field;
+pub mod fit_uninet;
 pub mod graph;
 pub mod nets;
 pub mod optim;

@@ -9,14 +9,16 @@
 //! weights `α` of eighteen candidate moves (per scale onto the jet, onto the PCA plane,
 //! towards the centroid within the tangent plane and onto the nearer residual mode; back
 //! towards the noisy input; towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
-//! point's RMS distance to its 16 nearest neighbours. After the steps, three tangential
-//! UniNet passes (`uninet=on`, [`UNINET_PASSES`]) slide the points along the surface towards
-//! even spacing.
+//! point's RMS distance to its 16 nearest neighbours. No further step runs once a step's mean
+//! move is below [`STOP_BELOW`] local spacings (low noise). After the steps, tangential UniNet
+//! passes (`uninet=on`; [`UNINET_WEIGHTS`], trained on these steps' outputs, run as its file
+//! says: 4 passes) slide the points along the surface towards even spacing.
 //!
 //! Because every input is a ratio of lengths and every output a combination of vectors
 //! measured on the cloud, the field is equivariant to rotation, translation and uniform
 //! scaling: the same weights run on unit-sphere objects and on scans in metres or feet.
-//! The trainer is `gpcd train fit` (crates/gpcd-train/src/fit.rs); the shipped weights are
+//! The trainers are `gpcd train fit` (crates/gpcd-train/src/fit_field.rs) and, for the
+//! passes' UniNet, `gpcd train fit-uninet` (crates/gpcd-train/src/fit_uninet.rs); the shipped weights are
 //! models/gpcd-fit.safetensors (model card beside them).
 
 pub mod features;
@@ -43,12 +45,25 @@ pub const PARAMS: &[&str] = &[
     "uninet_step",
     "uninet_passes",
     "uninet_bound",
+    "stop_below",
 ];
 
-/// Passes of the tangential UniNet after the steps unless `uninet_passes` says otherwise
-/// (chosen on held-out shapes: 3 passes beat 1 in CD at 2 and 3 % noise and in P2M and
-/// uniformity at every level, and were within 0.2 % in CD at 1 %; models/gpcd-fit.md).
+/// The UniNet of the tangential passes unless `uninet_weights` names another: ours, trained
+/// on this field's own steps (`gpcd train fit-uninet`, models/uninet-fit.md). Its file says
+/// how it was trained to run (4 passes, at most 0.75 local spacings in all), which are the
+/// defaults of `uninet_passes` / `uninet_bound`.
+pub const UNINET_WEIGHTS: &str = "embedded:uninet-fit.safetensors";
+
+/// Passes of the tangential UniNet after the steps for a UniNet file that does not say
+/// (the earlier default with `uninet-psr`: 3 passes beat 1 on held-out shapes).
 pub const UNINET_PASSES: usize = 3;
+
+/// Default of `stop_below`: no further step runs once a step's mean move is below this
+/// many local spacings (RMS distance to the 16 nearest neighbours). Low noise against the
+/// spacing moves points little and a second step there costs more CD than it gains. Chosen
+/// on the held-out shapes for the shipped weights (10K points: 0.25 / 0.3 / 0.35 gave CD
+/// 2.397 / 2.382 / 2.382 at 1 %, 3.458 / 3.344 / 3.344 at 2 %; models/gpcd-fit.md).
+pub const STOP_BELOW: f64 = 0.3;
 
 /// The surface-fit field as a [`Denoiser`].
 pub struct FitDenoiser {
@@ -69,6 +84,9 @@ pub struct FitDenoiser {
     /// better in CD, P2M and uniformity on held-out shapes, models/gpcd-fit.md): GPCD++'s
     /// uniformity step on this field, points slide along the surface towards even spacing.
     pub uniform: Option<crate::scan::uniform::TangentialUniNet>,
+    /// No further step runs once a step's mean move over the patch is below this many
+    /// local spacings ([`STOP_BELOW`]; 0 = always run `steps`).
+    pub stop_below: f64,
 }
 
 impl FitDenoiser {
@@ -126,13 +144,22 @@ impl FitDenoiser {
             "off" => None,
             "on" => Some(crate::scan::uniform::TangentialUniNet::from_spec(
                 spec,
+                UNINET_WEIGHTS,
                 UNINET_PASSES,
             )?),
             other => {
                 return Err(Error::invalid("uninet", format!("{other:?}: on or off")));
             }
         };
+        let stop_below: f64 = spec.param("stop_below", STOP_BELOW)?;
+        if !(stop_below.is_finite() && stop_below >= 0.0) {
+            return Err(Error::invalid(
+                "stop_below",
+                format!("{stop_below}: must be ≥ 0 (0 = always run every step)"),
+            ));
+        }
         Ok(FitDenoiser {
+            stop_below,
             uniform,
             net,
             steps,
@@ -230,6 +257,9 @@ impl Denoiser for FitDenoiser {
                 "gpcd-fit step"
             );
             done += 1;
+            if moved < self.stop_below {
+                break;
+            }
         }
         if let Some(u) = &self.uniform
             && done > 0

@@ -469,7 +469,11 @@ impl ScanDenoiser {
         let uninet = if uninet_classes == UniNetClasses::Off {
             None
         } else {
-            Some(TangentialUniNet::from_spec(spec, uniform::PASSES)?)
+            Some(TangentialUniNet::from_spec(
+                spec,
+                UNINET_WEIGHTS,
+                uniform::PASSES,
+            )?)
         };
         // Mixed pixels: sweeps test along rows only by default (rows are lasers, whose
         // residual range offsets make a row look like a gap: the column test cost VLP-16

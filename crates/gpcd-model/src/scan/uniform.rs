@@ -94,16 +94,29 @@ impl TangentialUniNet {
         })
     }
 
-    /// The pass a method's `uninet_weights` (default [`WEIGHTS`]), `uninet_step`,
-    /// `uninet_passes` (default `passes`) and `uninet_bound` parameters describe.
-    pub fn from_spec(spec: &gpcd_denoise::MethodSpec, passes: usize) -> Result<Self> {
-        let p = std::path::PathBuf::from(spec.param("uninet_weights", WEIGHTS.to_string())?);
+    /// The pass a method's `uninet_weights` (default `weights`, e.g. [`WEIGHTS`]),
+    /// `uninet_step`, `uninet_passes` and `uninet_bound` parameters describe. Unset
+    /// settings come from the weights file's metadata `step`, `passes` and `bound` (what a
+    /// UniNet trained for these passes was trained with, `gpcd train fit-uninet`), else
+    /// [`STEP`], `passes` and [`BOUND`].
+    pub fn from_spec(
+        spec: &gpcd_denoise::MethodSpec,
+        weights: &str,
+        passes: usize,
+    ) -> Result<Self> {
+        let p = std::path::PathBuf::from(spec.param("uninet_weights", weights.to_string())?);
         let file = crate::params::TensorFile::read(&p)?;
+        fn trained<T: std::str::FromStr>(file: &crate::params::TensorFile, key: &str, or: T) -> T {
+            file.metadata
+                .get(key)
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(or)
+        }
         TangentialUniNet::new(
             Arc::new(UniNet::from_file(&file, &p)?),
-            spec.param("uninet_step", STEP)?,
-            spec.param("uninet_passes", passes)?,
-            spec.param("uninet_bound", BOUND)?,
+            spec.param("uninet_step", trained(&file, "step", STEP))?,
+            spec.param("uninet_passes", trained(&file, "passes", passes))?,
+            spec.param("uninet_bound", trained(&file, "bound", BOUND))?,
         )
     }
 
@@ -152,19 +165,7 @@ impl TangentialUniNet {
                 .zip(&moves)
                 .zip(start.par_iter().zip(&limit))
                 .for_each(|((c, m), (s, &lim))| {
-                    let mut t = [0f32; 3];
-                    for a in 0..3 {
-                        t[a] = c[a] + m[a] - s[a];
-                    }
-                    let len = norm(t);
-                    let f = if len > lim && len > 0.0 {
-                        lim / len
-                    } else {
-                        1.0
-                    };
-                    for a in 0..3 {
-                        c[a] = s[a] + t[a] * f;
-                    }
+                    *c = bounded_position(*s, *c, *m, lim).0;
                 });
             report.passes += 1;
         }
@@ -183,35 +184,90 @@ impl TangentialUniNet {
     /// One pass's tangential move of every point (cloud units) and the local spacings
     /// `h_i`. Points whose spacing is not positive get no move.
     fn pass_moves(&self, pts: &[Point3]) -> (Vec<Point3>, Vec<f32>) {
+        let pass = PassGeometry::of(pts, self.net.cfg.k);
+        let d = self.net.forward_geometry(&pass.geo);
+        let moves = (0..pts.len())
+            .into_par_iter()
+            .map(|i| pass.tangential_move(i, d[i], self.step))
+            .collect();
+        (moves, pass.h)
+    }
+}
+
+/// What one [`TangentialUniNet`] pass sees of a cloud: UniNet's geometry with every
+/// neighbourhood in its own point's spacing units, the local spacings `h_i` (cloud units)
+/// and the unit normals the moves are projected off. The trainer builds the same.
+pub struct PassGeometry {
+    /// UniNet input (k-NN edges and offsets divided by `h_i`; `geo.h` = 1).
+    pub geo: UniGeometry,
+    /// Local spacing per point ([`local_spacing`]), cloud units.
+    pub h: Vec<f32>,
+    /// Unit normal per point: PCA of it and its [`NORMAL_K`] nearest neighbours.
+    pub normals: Vec<Point3>,
+}
+
+impl PassGeometry {
+    /// The pass geometry of `pts` for a UniNet of `k` neighbours (needs more than
+    /// `max(k, NORMAL_K)` finite points).
+    pub fn of(pts: &[Point3], k: usize) -> PassGeometry {
         let n = pts.len();
-        let k = self.net.cfg.k;
         let kk = NORMAL_K.max(k);
         let nb = knn_self(pts, kk, false);
         let row = |i: usize| &nb.idx[i * kk..(i + 1) * kk];
         let h = spacing_of(&nb, k);
         let idx: Vec<u32> = (0..n).flat_map(|i| row(i)[..k].to_vec()).collect();
-        // Each neighbourhood in its own point's spacing units.
-        let geo = UniGeometry::with_scales(pts, idx, k, &h);
-        let d = self.net.forward_geometry(&geo);
-        let moves = (0..n)
+        let normals = (0..n)
             .into_par_iter()
-            .map(|i| {
-                if !(h[i] > 0.0 && h[i].is_finite() && d[i].iter().all(|v| v.is_finite())) {
-                    return [0.0; 3];
-                }
-                let s = self.step * h[i];
-                let m = [d[i][0] * s, d[i][1] * s, d[i][2] * s];
-                let nrm = normal(pts, i, row(i));
-                let dot = m[0] * nrm[0] + m[1] * nrm[1] + m[2] * nrm[2];
-                [
-                    m[0] - dot * nrm[0],
-                    m[1] - dot * nrm[1],
-                    m[2] - dot * nrm[2],
-                ]
-            })
+            .map(|i| normal(pts, i, row(i)))
             .collect();
-        (moves, h)
+        PassGeometry {
+            geo: UniGeometry::with_scales(pts, idx, k, &h),
+            h,
+            normals,
+        }
     }
+
+    /// Point `i`'s move (cloud units) for UniNet output `d` (units of `h_i`):
+    /// `step · h_i · d` minus its component along the normal. Zero where `h_i` or `d` is not
+    /// finite or the spacing is not positive.
+    pub fn tangential_move(&self, i: usize, d: Point3, step: f32) -> Point3 {
+        let h = self.h[i];
+        if !(h > 0.0 && h.is_finite() && d.iter().all(|v| v.is_finite())) {
+            return [0.0; 3];
+        }
+        let s = step * h;
+        let m = [d[0] * s, d[1] * s, d[2] * s];
+        let nrm = self.normals[i];
+        let dot = m[0] * nrm[0] + m[1] * nrm[1] + m[2] * nrm[2];
+        [
+            m[0] - dot * nrm[0],
+            m[1] - dot * nrm[1],
+            m[2] - dot * nrm[2],
+        ]
+    }
+}
+
+/// Where a point at `cur` goes when moved by `m`, with its total move from `start` cut to
+/// length `limit` (cloud units), and the factor the total move was scaled by (1 = not cut).
+pub fn bounded_position(start: Point3, cur: Point3, m: Point3, limit: f32) -> (Point3, f32) {
+    let mut t = [0f32; 3];
+    for a in 0..3 {
+        t[a] = cur[a] + m[a] - start[a];
+    }
+    let len = norm(t);
+    let f = if len > limit && len > 0.0 {
+        limit / len
+    } else {
+        1.0
+    };
+    (
+        [
+            start[0] + t[0] * f,
+            start[1] + t[1] * f,
+            start[2] + t[2] * f,
+        ],
+        f,
+    )
 }
 
 /// Every point's local spacing `h_i` (cloud units): the mean distance to its `k` nearest

@@ -1,0 +1,89 @@
+//! `gpcd-fit`'s schedule: its tangential UniNet runs as its weights file says it was trained
+//! to, and no further step runs after a step that moved the points little.
+
+use gpcd_core::geometry::Point3;
+use gpcd_core::noise::{NoiseKind, add_noise};
+use gpcd_denoise::{Engine, EngineConfig, MethodSpec};
+use gpcd_model::fit::FitDenoiser;
+use gpcd_model::scan::uniform::{BOUND, STEP, TangentialUniNet};
+use gpcd_model::uninet::{UniNet, UniNetConfig};
+use std::collections::BTreeMap;
+
+fn spec(text: &str) -> MethodSpec {
+    MethodSpec::parse(text).unwrap()
+}
+
+#[test]
+fn a_uninet_file_says_how_its_passes_run_and_parameters_override_it() {
+    let dir = std::env::temp_dir().join(format!("gpcd-fit-passes-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("u.safetensors");
+    let meta: BTreeMap<String, String> = [("passes", "5"), ("step", "1.5"), ("bound", "0.25")]
+        .into_iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    UniNet::init(UniNetConfig::default(), 3)
+        .unwrap()
+        .save(&path, &meta)
+        .unwrap();
+    let w = path.display().to_string();
+    let from_file = TangentialUniNet::from_spec(&spec("gpcd-fit"), &w, 2).unwrap();
+    assert_eq!(
+        (from_file.passes, from_file.step, from_file.bound),
+        (5, 1.5, 0.25)
+    );
+    let given = TangentialUniNet::from_spec(
+        &spec("gpcd-fit:uninet_passes=1,uninet_bound=0.5,uninet_step=0.5"),
+        &w,
+        2,
+    )
+    .unwrap();
+    assert_eq!((given.passes, given.step, given.bound), (1, 0.5, 0.5));
+    // A file that does not say (the UniNet trained on PSR's steps): the caller's defaults.
+    let psr = TangentialUniNet::from_spec(&spec("gpcd-fit"), "embedded:uninet-psr.safetensors", 2)
+        .unwrap();
+    assert_eq!((psr.passes, psr.step, psr.bound), (2, STEP, BOUND));
+    // The shipped default of gpcd-fit is the UniNet trained on its own steps.
+    let fit = FitDenoiser::from_spec(&spec("gpcd-fit")).unwrap();
+    let u = fit.uniform.expect("uninet=on by default");
+    assert_eq!((u.passes, u.bound), (4, 0.75));
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A Fibonacci sphere of radius 1 (a clean cloud whose spacing is even).
+fn sphere(n: usize) -> Vec<Point3> {
+    let ga = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    let mut pts: Vec<Point3> = (0..n)
+        .map(|i| {
+            let z = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+            let r = (1.0 - z * z).sqrt();
+            let t = ga * i as f32;
+            [r * t.cos(), r * t.sin(), z]
+        })
+        .collect();
+    // Spiral order is a pattern the coarse subsample must not see; shuffle it away.
+    let mut rng = gpcd_core::util::Rng::new(9);
+    rng.shuffle(&mut pts);
+    pts
+}
+
+#[test]
+fn no_further_step_runs_after_a_step_that_moved_little() {
+    let steps_run = |points: &[Point3], method: &str| -> (u32, u32) {
+        let m = FitDenoiser::from_spec(&spec(method)).unwrap();
+        let out = Engine::run(&m, points, &EngineConfig::default()).unwrap();
+        (out.report.steps_min, out.report.steps_max)
+    };
+    let clean = sphere(6000);
+    // Spacing ≈ 0.046: σ 0.3 % of the radius is a fifteenth of it, σ 5 % about one. (The
+    // first step moves them 0.04 and 0.43 local spacings on average.)
+    let mut quiet = clean.clone();
+    add_noise(&mut quiet, NoiseKind::Gaussian, 0.003, 1);
+    let mut loud = clean.clone();
+    add_noise(&mut loud, NoiseKind::Gaussian, 0.05, 2);
+    assert_eq!(steps_run(&quiet, "gpcd-fit"), (1, 1));
+    assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (2, 2));
+    assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=-1")).is_err());
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=nan")).is_err());
+}
