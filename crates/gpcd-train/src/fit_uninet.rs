@@ -435,21 +435,14 @@ impl<'a> FitUniNetTrainer<'a> {
             total.add_buf(g);
             loss += l;
         }
-        total.scale(1.0 / b as f32);
-        let clip = self.cfg.optim.clip_norm;
-        if clip > 0.0 {
-            let norm = total.norm() as f32;
-            if norm > clip {
-                total.scale(clip / norm);
-            }
-        }
-        if total.g.iter().any(|m| !m.all_finite()) {
-            return Err(Error::Other(format!(
-                "non-finite gradient at iteration {it}"
-            )));
-        }
-        let lr = self.cfg.optim.lr_at(it);
-        self.opt.step(&mut self.net.params, &total, lr);
+        crate::trainer::descend(
+            &mut self.opt,
+            &mut self.net.params,
+            total,
+            b,
+            &self.cfg.optim,
+            it,
+        )?;
         self.state.iteration += 1;
         Ok(loss / b as f64)
     }

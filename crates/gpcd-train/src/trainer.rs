@@ -82,6 +82,34 @@ impl OptimConfig {
     }
 }
 
+/// One optimiser step on the mean of `batch` per-patch gradients summed in `total`: the mean
+/// is clipped to `optim.clip_norm` (when positive), refused when not finite, and applied at
+/// the learning rate of iteration `it`.
+pub fn descend(
+    opt: &mut Adam,
+    params: &mut ParamSet,
+    mut total: crate::optim::GradBuf,
+    batch: usize,
+    optim: &OptimConfig,
+    it: u64,
+) -> Result<()> {
+    total.scale(1.0 / batch.max(1) as f32);
+    let clip = optim.clip_norm;
+    if clip > 0.0 {
+        let norm = total.norm() as f32;
+        if norm > clip {
+            total.scale(clip / norm);
+        }
+    }
+    if total.g.iter().any(|m| !m.all_finite()) {
+        return Err(Error::Other(format!(
+            "non-finite gradient at iteration {it}"
+        )));
+    }
+    opt.step(params, &total, optim.lr_at(it));
+    Ok(())
+}
+
 /// Trainer state that is not parameters: where the run is.
 #[derive(Clone, Debug, PartialEq)]
 pub struct RunState {
