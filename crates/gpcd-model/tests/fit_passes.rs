@@ -82,7 +82,9 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     let mut loud = clean.clone();
     add_noise(&mut loud, NoiseKind::Gaussian, 0.05, 2);
     assert_eq!(steps_run(&quiet, "gpcd-fit"), (1, 1));
+    // Without the rule: the trainer's `default_steps` (2), whatever the noise.
     assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (2, 2));
+    // With it the loud sphere runs until a step moves less than 0.3 spacings (its second).
     assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=-1")).is_err());
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=nan")).is_err());

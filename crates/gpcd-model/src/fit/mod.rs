@@ -9,8 +9,8 @@
 //! weights `α` of eighteen candidate moves (per scale onto the jet, onto the PCA plane,
 //! towards the centroid within the tangent plane and onto the nearer residual mode; back
 //! towards the noisy input; towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
-//! point's RMS distance to its 16 nearest neighbours. No further step runs once a step's mean
-//! move is below [`STOP_BELOW`] local spacings (low noise). After the steps, tangential UniNet
+//! point's RMS distance to its 16 nearest neighbours. Steps run until one's mean move is below
+//! [`STOP_BELOW`] local spacings (one step at low noise, up to all at thick noise). After the steps, tangential UniNet
 //! passes (`uninet=on`; [`UNINET_WEIGHTS`], trained on these steps' outputs, run as its file
 //! says: 4 passes) slide the points along the surface towards even spacing.
 //!
@@ -59,10 +59,13 @@ pub const UNINET_WEIGHTS: &str = "embedded:uninet-fit.safetensors";
 pub const UNINET_PASSES: usize = 3;
 
 /// Default of `stop_below`: no further step runs once a step's mean move is below this
-/// many local spacings (RMS distance to the 16 nearest neighbours). Low noise against the
-/// spacing moves points little and a second step there costs more CD than it gains. Chosen
-/// on the held-out shapes for the shipped weights (10K points: 0.25 / 0.3 / 0.35 gave CD
-/// 2.397 / 2.382 / 2.382 at 1 %, 3.458 / 3.344 / 3.344 at 2 %; models/gpcd-fit.md).
+/// many local spacings (RMS distance to the 16 nearest neighbours), and with it every
+/// trained step may run (4 for the shipped weights). Low noise against the spacing moves
+/// points little and a further step there costs more CD than it gains; thick noise in a
+/// dense cloud (50K points, 3 %) still moves them 0.26–0.36 spacings in the second step and
+/// gains from a third. Chosen on the held-out shapes for the shipped weights (10K: 0.25 /
+/// 0.3 / 0.35 gave CD 2.397 / 2.382 / 2.382 at 1 %, 3.458 / 3.344 / 3.344 at 2 %; 50K at 3 %:
+/// up to 4 steps 1.522 against 1.622 for at most 2; BENCHMARKS.md).
 pub const STOP_BELOW: f64 = 0.3;
 
 /// The surface-fit field as a [`Denoiser`].
@@ -107,12 +110,24 @@ impl FitDenoiser {
     /// Builds from an opened weight file with the parameters of `spec`.
     pub fn from_file(file: WeightFile, source: String, spec: &MethodSpec) -> Result<FitDenoiser> {
         let net = FitNet::load(file)?;
-        let default_steps = net
-            .metadata
-            .get("default_steps")
-            .and_then(|v| v.parse().ok())
-            .unwrap_or(net.steps.len())
-            .min(net.steps.len());
+        let stop_below: f64 = spec.param("stop_below", STOP_BELOW)?;
+        if !(stop_below.is_finite() && stop_below >= 0.0) {
+            return Err(Error::invalid(
+                "stop_below",
+                format!("{stop_below}: must be ≥ 0 (0 = always run every step)"),
+            ));
+        }
+        // With the stop rule every trained step may run (the rule ends the run); without
+        // it, the trainer's choice (`default_steps`: the lowest mean validation CD).
+        let default_steps = if stop_below > 0.0 {
+            net.steps.len()
+        } else {
+            net.metadata
+                .get("default_steps")
+                .and_then(|v| v.parse().ok())
+                .unwrap_or(net.steps.len())
+                .min(net.steps.len())
+        };
         let steps: usize = spec.param("steps", default_steps)?;
         if steps == 0 || steps > net.steps.len() {
             return Err(Error::invalid(
@@ -151,13 +166,6 @@ impl FitDenoiser {
                 return Err(Error::invalid("uninet", format!("{other:?}: on or off")));
             }
         };
-        let stop_below: f64 = spec.param("stop_below", STOP_BELOW)?;
-        if !(stop_below.is_finite() && stop_below >= 0.0) {
-            return Err(Error::invalid(
-                "stop_below",
-                format!("{stop_below}: must be ≥ 0 (0 = always run every step)"),
-            ));
-        }
         Ok(FitDenoiser {
             stop_below,
             uniform,
