@@ -501,9 +501,16 @@ mod tests {
             weights: Some(out.clone()),
             ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
         };
+        // Under the stop rule (the default) every trained step may run; without it the
+        // trainer's choice does.
         let model = FitDenoiser::from_spec(&spec).unwrap();
-        assert_eq!(model.steps, best);
+        assert_eq!(model.steps, 2);
         assert_eq!(model.name(), "gpcd-fit");
+        let no_rule = gpcd_model::registry::MethodSpec {
+            params: vec![("stop_below".into(), "0".into())],
+            ..spec.clone()
+        };
+        assert_eq!(FitDenoiser::from_spec(&no_rule).unwrap().steps, best);
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
