@@ -46,6 +46,21 @@ use replay_data_gen::{OutputFrame, SceneSpec, SensorSpec, SimOptions, Simulator}
 use std::path::Path;
 use std::sync::Arc;
 
+/// Mixed returns farther than this many σ of the range noise from their true position are
+/// "floating" (the scan-frame tables' definition, `scan_rows`).
+const FLOAT_SIGMAS: f64 = 10.0;
+
+/// The true position of a return (replay-data-gen's first extra bytes: x, y, z as f64).
+fn clean_position(rec: &[u8]) -> [f64; 3] {
+    let f = |o: usize| f64::from_le_bytes(rec[36 + o..44 + o].try_into().expect("8 bytes"));
+    [f(0), f(8), f(16)]
+}
+
+/// The measured range of a return (the extra f32 after the true position), metres.
+fn rec_range(rec: &[u8]) -> f64 {
+    f32::from_le_bytes(rec[60..64].try_into().expect("4 bytes")) as f64
+}
+
 /// Byte offsets in replay-data-gen's records (point format 7 = 36 bytes, then the extra
 /// bytes: clean x/y/z f64, range f32, object id u32, ring u16, return type u8, azimuth f32).
 const RETURN_TYPE: usize = 36 + 24 + 4 + 4 + 2;
@@ -65,6 +80,12 @@ impl Records {
         let rl = self.layout.record_len as usize;
         let start = self.layout.offset_to_points as usize;
         self.bytes[start..start + rl * self.layout.n_points as usize].chunks_exact(rl)
+    }
+    /// Positions (absolute, metres).
+    fn positions_f64(&self) -> Vec<[f64; 3]> {
+        self.iter()
+            .map(|r| self.layout.absolute(xyz_raw(r)))
+            .collect()
     }
     /// Positions (absolute, metres) as f32.
     fn positions(&self) -> Vec<Point3> {
@@ -207,6 +228,7 @@ fn main() -> anyhow::Result<()> {
             if let Some(s) = sigma {
                 sensor = sensor.with_range_sigma(s);
             }
+            let noise_model = sensor.noise.clone();
             let sim = Simulator::new(
                 &scene,
                 sensor,
@@ -238,6 +260,22 @@ fn main() -> anyhow::Result<()> {
             let trajectory = write_trajectory(&input, &sim, frames, &dir.join("trajectory.txt"))?;
             let truth_records = Records::read(&input)?;
             let return_type: Vec<u8> = truth_records.iter().map(|r| r[RETURN_TYPE]).collect();
+            // Mixed returns more than FLOAT_SIGMAS σ of the range noise off their true
+            // position ("floating", as in the scan-frame tables): the ones a detector can tell
+            // from the surface; the rest lie within a few σ of it (grazing footprints).
+            let floating: Vec<bool> = truth_records
+                .iter()
+                .zip(truth_records.positions_f64())
+                .zip(&return_type)
+                .map(|((rec, p), &kind)| {
+                    let c = clean_position(rec);
+                    let off =
+                        ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2) + (p[2] - c[2]).powi(2))
+                            .sqrt();
+                    let range = rec_range(rec);
+                    kind == 1 && off > FLOAT_SIGMAS * noise_model.mu_sigma(range).1
+                })
+                .collect();
             let noise_truth: Vec<bool> = return_type.iter().map(|&t| t != 0).collect();
             let classes: Vec<u8> = truth_records.iter().map(|r| classification(7, r)).collect();
             drop(truth_records);
@@ -329,12 +367,17 @@ fn main() -> anyhow::Result<()> {
                     let hit = of.iter().filter(|&&i| flagged[i]).count();
                     format!("{} ({:.3})", of.len(), hit as f64 / of.len().max(1) as f64)
                 };
+                let floating_recall = {
+                    let of = floating.iter().filter(|&&f| f).count();
+                    let hit = (0..n).filter(|&i| floating[i] && flagged[i]).count();
+                    format!("{of} ({:.3})", hit as f64 / of.max(1) as f64)
+                };
                 // Precision of the flags against the mixed pixels alone (what the beam test finds).
                 let mixed_tp = (0..n)
                     .filter(|&i| flagged[i] && return_type[i] == 1)
                     .count();
                 pr_rows.push(format!(
-                "| {seed} | {sensor_name} | {sig} | {label} | {truth} | {} | {} | {fl} | {:.3} | {:.3} | {:.3} |",
+                "| {seed} | {sensor_name} | {sig} | {label} | {truth} | {} | {floating_recall} | {} | {fl} | {:.3} | {:.3} | {:.3} |",
                 recall_of(1),
                 recall_of(2),
                 tp as f64 / fl.max(1) as f64,
@@ -347,9 +390,9 @@ fn main() -> anyhow::Result<()> {
     }
     println!();
     println!(
-        "| seed | sensor | σ | flags | noise returns | mixed pixels (recall) | mirror ghosts (recall) | flagged | precision | recall | mixed-pixel precision |"
+        "| seed | sensor | σ | flags | noise returns | mixed pixels (recall) | floating mixed (recall) | mirror ghosts (recall) | flagged | precision | recall | mixed-pixel precision |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|");
     for r in pr_rows {
         println!("{r}");
     }

@@ -1,6 +1,7 @@
 //! k-nearest-neighbour and radius queries on a kiddo k-d tree, batched over rayon, and an
-//! exact uniform-grid path for the k-NN of a point set among itself with small `k`
-//! ([`knn_self`], the per-step graph of UniNet and the classical filters).
+//! exact uniform-grid path for `k ≤ 64`: the k-NN of a point set among itself ([`knn_self`],
+//! the per-step graph of UniNet, the classical filters, gpcd-fit's fine scales) and of other
+//! query points among it ([`knn_among`], gpcd-fit's coarse scale).
 //!
 //! Distances are **squared** Euclidean, results ascending. Conventions follow the backbones:
 //! "excluding self" asks for k + 1 neighbours and drops the first, so a duplicate point may
@@ -170,9 +171,10 @@ fn fill_row(hits: &[(u32, f32)], ri: &mut [u32], rd: &mut [f32]) {
 /// points, ascending by squared distance, self first when `include_self` (then `k − 1`
 /// others), else `k` others. Rows are padded as in [`Neighbours`].
 ///
-/// For `k ≤ 16` this runs on a uniform grid (exact; ≈ 2.4× faster than the k-d tree at k = 8
+/// For `k ≤ 64` this runs on a uniform grid (exact; ≈ 2.4× faster than the k-d tree at k = 8
 /// on 10K surface points, one thread, with AVX-512; the top-k list is AVX-512 for up to 16
-/// neighbours, AVX2 for up to 8, portable otherwise — trace log `knn grid top_k=…`); larger
+/// neighbours, AVX2 for up to 8, portable to 16, a selection over each query's candidate
+/// block above — trace log `knn grid top_k=…`); larger
 /// `k`, non-finite coordinates and strongly clustered inputs
 /// use the k-d tree ([`knn_self_tree`]). Both give the same neighbours and the same `f32`
 /// squared distances; among equal distances the order may differ, except that `include_self`
@@ -198,6 +200,30 @@ pub fn knn_self_rows(points: &[Point3], rows: usize, k: usize, include_self: boo
     match grid::Grid::new(points, target) {
         Some(g) => g.knn_rows(rows, k, include_self),
         None => knn_tree_rows(points, rows, k, include_self),
+    }
+}
+
+/// The `k` nearest of `points` to each of `queries` (row `i` for query `i`, ascending,
+/// nothing excluded; short rows padded as in [`Neighbours`]): what
+/// `KnnIndex::new(points).knn_batch(queries, k, false)` answers, with the same neighbours and
+/// `f32` squared distances (the order among equal distances may differ), on the uniform grid
+/// for `k ≤ 64` (queries in cell order) and on the k-d tree otherwise or where the grid
+/// refuses the points (see [`knn_self`]).
+pub fn knn_among(points: &[Point3], queries: &[Point3], k: usize) -> Neighbours {
+    if k == 0 || k > grid::MAX_K || points.is_empty() {
+        return KnnIndex::new(points).knn_batch(queries, k, false);
+    }
+    let _span = tracing::trace_span!(
+        "knn_among_grid",
+        n = points.len(),
+        queries = queries.len(),
+        k
+    )
+    .entered();
+    let target = (0.5 * k as f32).max(2.0);
+    match grid::Grid::new(points, target) {
+        Some(g) => g.knn_of(queries, k),
+        None => KnnIndex::new(points).knn_batch(queries, k, false),
     }
 }
 
@@ -397,7 +423,7 @@ mod tests {
     #[test]
     fn knn_self_matches_brute_force_on_hard_inputs() {
         for (what, pts) in grid_cases() {
-            for k in [1, 2, 8, 9, 16, 17, 24] {
+            for k in [1, 2, 8, 9, 16, 17, 24, 64, 65] {
                 for include_self in [false, true] {
                     let nb = knn_self(&pts, k, include_self);
                     check_rows(&pts, &nb, k, include_self, what);
@@ -411,7 +437,7 @@ mod tests {
         for (what, pts) in grid_cases() {
             let n = pts.len();
             for rows in [0, 1, n / 3, n.saturating_sub(1), n, n + 5] {
-                for k in [1, 8, 9, 24] {
+                for k in [1, 8, 9, 24, 64] {
                     for include_self in [false, true] {
                         let nb = knn_self_rows(&pts, rows, k, include_self);
                         check_first_rows(&pts, rows.min(n), &nb, k, include_self, what);
@@ -437,7 +463,7 @@ mod tests {
             let Some(g) = grid::Grid::new(&pts, 4.0) else {
                 continue;
             };
-            for k in [1, 5, 8, 9, 16] {
+            for k in [1, 5, 8, 9, 16, 17, 40, 64] {
                 for include_self in [false, true] {
                     for wide in [false, true] {
                         let nb = g.knn_rows_with(pts.len(), k, include_self, wide);
@@ -450,6 +476,44 @@ mod tests {
         assert!(grid::Grid::new(&crate::geometry::primitives::noisy_torus(2000, 3), 4.0).is_some());
         assert!(grid::Grid::new(&vec![[1.0f32; 3]; 20_000], 4.0).is_none());
         assert!(grid::Grid::new(&[[0.0, f32::NAN, 0.0], [1.0; 3]], 4.0).is_none());
+    }
+
+    #[test]
+    fn knn_among_matches_brute_force_and_the_tree() {
+        let mut r = Rng::new(23);
+        for (what, pts) in grid_cases() {
+            // Queries: every third point itself, points near them, and a few far outside.
+            let mut queries: Vec<Point3> = pts
+                .iter()
+                .step_by(3)
+                .map(|p| p.map(|v| v + 0.01 * r.normal() as f32))
+                .collect();
+            queries.extend(pts.iter().step_by(5).copied());
+            queries.push([50.0, -40.0, 30.0]);
+            queries.push([-1e3, 0.0, 0.0]);
+            for k in [1, 8, 17, 64, 65] {
+                let nb = knn_among(&pts, &queries, k);
+                assert_eq!(nb.rows(), queries.len(), "{what}");
+                for (i, q) in queries.iter().enumerate() {
+                    let mut d: Vec<f32> = pts.iter().map(|p| dist2(*p, *q)).collect();
+                    d.sort_by(f32::total_cmp);
+                    let want = k.min(pts.len());
+                    let got = nb.row_dist2(i);
+                    assert_eq!(&got[..want], &d[..want], "{what}: k {k} query {i}");
+                    for (&j, &g) in nb.row(i).iter().zip(got).take(want) {
+                        assert_eq!(dist2(pts[j as usize], *q), g, "{what}: index/distance");
+                    }
+                    // Short rows repeat the last neighbour, as the tree's batch does.
+                    assert!(got[want..].iter().all(|&g| g == got[want - 1]), "{what}");
+                }
+                let tree = KnnIndex::new(&pts).knn_batch(&queries, k, false);
+                assert_eq!(nb.dist2, tree.dist2, "{what}: k {k}");
+            }
+        }
+        // Nothing indexed (the tree's answer), or nothing asked.
+        let nb = knn_among(&[], &[[0.0; 3]], 4);
+        assert_eq!(nb, KnnIndex::new(&[]).knn_batch(&[[0.0; 3]], 4, false));
+        assert_eq!(knn_among(&random_points(10, 1), &[], 4).rows(), 0);
     }
 
     #[test]

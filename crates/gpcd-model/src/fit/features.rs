@@ -30,7 +30,7 @@
 //! Layout: `features` is `n × N_FEATURES` row-major; `candidates` is `n × N_CANDIDATES × 3`.
 
 use gpcd_core::geometry::Point3;
-use gpcd_core::geometry::knn::{KnnIndex, Neighbours, knn_self_tree};
+use gpcd_core::geometry::knn::{Neighbours, knn_among, knn_self};
 use gpcd_denoise::classical::local::{Moments, solve_spd};
 use rayon::prelude::*;
 
@@ -393,7 +393,7 @@ fn in_coarse(i: usize, threshold: u64) -> bool {
 
 /// Both k-NN tables of `points` (see [`Neighbourhoods`]).
 pub fn neighbourhoods(points: &[Point3]) -> Neighbourhoods {
-    let fine = knn_self_tree(points, K_MAX, true);
+    let fine = knn_self(points, K_MAX, true);
     let threshold = coarse_threshold(points.len());
     let mut coarse_points: Vec<Point3> = points
         .iter()
@@ -404,7 +404,7 @@ pub fn neighbourhoods(points: &[Point3]) -> Neighbourhoods {
     if coarse_points.len() < K_MAX {
         coarse_points = points.to_vec();
     }
-    let coarse = KnnIndex::new(&coarse_points).knn_batch(points, K_MAX, false);
+    let coarse = knn_among(&coarse_points, points, K_MAX);
     Neighbourhoods {
         fine,
         coarse_points,

@@ -1,10 +1,13 @@
-//! Exact k-NN of a point set among itself on a uniform grid (the small-`k` path of
-//! [`super::knn_self`]).
+//! Exact k-NN on a uniform grid, of a point set among itself or of other queries among it
+//! (the `k ≤ 64` path of [`super::knn_self`] and [`super::knn_among`]).
 //!
 //! The points are bucketed into cubic cells by a counting sort (O(n + cells)); each query
 //! scans the 3 × 3 × 3 block of cells around its own, then whole shells of cells further
 //! out, until its k-th squared distance is at most the squared distance to the unscanned
-//! region. The result is therefore exact: the same neighbours, with the same `f32` squared
+//! region (a query outside the grid's box keeps scanning shells until that holds). Up to 16
+//! neighbours the running list of the best is an insertion list; above, each query selects
+//! from its whole candidate block at once and inserts only the rare shell candidates.
+//! The result is therefore exact: the same neighbours, with the same `f32` squared
 //! distances, as a brute-force search (the order among equal distances may differ).
 //!
 //! The cell size is chosen from the data so that an occupied cell holds about `target`
@@ -16,9 +19,16 @@
 use crate::geometry::Point3;
 use rayon::prelude::*;
 
-/// Most neighbours a grid query keeps (larger `k` goes to the k-d tree, which is faster
-/// there).
-pub(super) const MAX_K: usize = 16;
+/// Most neighbours a grid query keeps (larger `k` goes to the k-d tree). Up to 16 the top-k
+/// is a running insertion list (AVX-512: one register; AVX2: one for up to 8, two for up to
+/// 16; portable otherwise); above, a selection over the
+/// candidate block ([`Select`]): 64-NN of a 35K-point street patch in 0.3× the k-d tree's
+/// time on 2 AVX2 cores (BENCHMARKS.md, "k-NN for gpcd-fit on the grid").
+pub(super) const MAX_K: usize = 64;
+
+/// Above this many neighbours a query selects from its candidate block ([`Select`]) instead
+/// of inserting candidates one by one ([`Best`]).
+const INSERT_MAX_K: usize = 16;
 
 /// The bucketed points.
 pub(super) struct Grid {
@@ -162,11 +172,20 @@ impl Grid {
 
     /// Scans the points of cells `x0..=x1` of row `(y, z)` into `best`.
     #[inline(always)]
-    fn scan_run<T: TopK>(&self, x0: usize, x1: usize, y: usize, z: usize, q: usize, best: &mut T) {
+    #[allow(clippy::too_many_arguments)]
+    fn scan_run<T: TopK>(
+        &self,
+        x0: usize,
+        x1: usize,
+        y: usize,
+        z: usize,
+        p: Point3,
+        q: usize,
+        best: &mut T,
+    ) {
         let row = self.dims[0] * (y + self.dims[1] * z);
         let a = self.start[row + x0] as usize;
         let b = self.start[row + x1 + 1] as usize;
-        let p = self.pts[q];
         // An upper bound of the k-th distance while scanning this run (it only shrinks).
         let worst = best.worst();
         for t in a..b {
@@ -236,8 +255,16 @@ impl Grid {
     /// caches the candidates of the last cell asked about.
     #[inline(always)]
     fn query<T: TopK>(&self, q: usize, block: &mut Block, best: &mut T) {
+        self.query_point(self.pts[q], q, block, best)
+    }
+
+    /// The `best.len()` nearest points to `p` other than the one at position `me` of `pts`
+    /// (`usize::MAX`: none, a query from outside the indexed set); `block` as in
+    /// [`Grid::query`].
+    #[inline(always)]
+    fn query_point<T: TopK>(&self, p: Point3, me: usize, block: &mut Block, best: &mut T) {
+        let q = me;
         best.clear();
-        let p = self.pts[q];
         let c = Self::coord(&p, &self.origin, self.inv, &self.dims);
         let own = c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2]);
         if block.cell != own {
@@ -251,7 +278,10 @@ impl Grid {
             d2[t] = dx * dx + dy * dy + dz * dz;
         }
         // The own cell comes first: find and drop the point itself.
-        if let Some(me) = block.pos.iter().position(|&t| t as usize == q) {
+        if let Some(me) = (q != usize::MAX)
+            .then(|| block.pos.iter().position(|&t| t as usize == q))
+            .flatten()
+        {
             d2[me] = f32::INFINITY;
         }
         best.offer_slice(&block.d2[..n], &block.id[..n]);
@@ -285,13 +315,13 @@ impl Grid {
                 for y in lo[1]..=hi[1] {
                     let face = z + r == c[2] || z == c[2] + r || y + r == c[1] || y == c[1] + r;
                     if face {
-                        self.scan_run(lo[0], hi[0], y, z, q, best);
+                        self.scan_run(lo[0], hi[0], y, z, p, q, best);
                     } else {
                         if c[0] >= r {
-                            self.scan_run(c[0] - r, c[0] - r, y, z, q, best);
+                            self.scan_run(c[0] - r, c[0] - r, y, z, p, q, best);
                         }
                         if c[0] + r < self.dims[0] {
-                            self.scan_run(c[0] + r, c[0] + r, y, z, q, best);
+                            self.scan_run(c[0] + r, c[0] + r, y, z, p, q, best);
                         }
                     }
                 }
@@ -375,6 +405,25 @@ impl Grid {
         self.row(q, block, &mut best, include_self, ri, rd);
     }
 
+    /// [`Grid::row`] with the two-register AVX2 top-k (9 to 16 neighbours besides self).
+    ///
+    /// # Safety
+    /// AVX2 must be available and `9 ≤ m ≤ 16`.
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn row_avx2x2(
+        &self,
+        q: usize,
+        m: usize,
+        block: &mut Block,
+        include_self: bool,
+        ri: &mut [u32],
+        rd: &mut [f32],
+    ) {
+        let mut best = wide::Best8x2::new(m);
+        self.row(q, block, &mut best, include_self, ri, rd);
+    }
+
     /// k-NN rows (input order) of the first `rows` input points (`rows ≤ n`) among all the
     /// points; see [`super::knn_self_rows`] for the conventions.
     pub(super) fn knn_rows(&self, rows: usize, k: usize, include_self: bool) -> super::Neighbours {
@@ -392,25 +441,21 @@ impl Grid {
         let n = self.pts.len();
         let rows = rows.min(n);
         let m = k - usize::from(include_self);
-        // Rows are computed in cell order (neighbouring queries share their candidate block)
-        // and written straight to their input-order slots: `ids` is a permutation of 0..n, so
-        // every output row has exactly one writer and no second n × k buffer is needed.
-        // Points with an input index ≥ `rows` are skipped (candidates only).
-        let mut idx = vec![0u32; rows * k];
-        let mut dist2 = vec![0f32; rows * k];
-        let out_i = RowsPtr(idx.as_mut_ptr());
-        let out_d = RowsPtr(dist2.as_mut_ptr());
         #[cfg(target_arch = "x86_64")]
         let wide = allow_wide && m <= 16 && crate::util::cpu::has_avx512();
         #[cfg(not(target_arch = "x86_64"))]
         let wide = false && allow_wide;
         #[cfg(target_arch = "x86_64")]
-        let narrow = allow_wide && !wide && m <= 8 && crate::util::cpu::has_avx2_fma();
+        let narrow = allow_wide && !wide && m <= 16 && crate::util::cpu::has_avx2_fma();
         #[cfg(not(target_arch = "x86_64"))]
         let narrow = false;
         tracing::trace!(
-            top_k = if wide {
+            top_k = if m > INSERT_MAX_K {
+                "select"
+            } else if wide {
                 "avx512"
+            } else if narrow && m > 8 {
+                "avx2x2"
             } else if narrow {
                 "avx2"
             } else {
@@ -418,26 +463,37 @@ impl Grid {
             },
             "knn grid"
         );
-        (0..n).into_par_iter().with_min_len(256).for_each_init(
-            || (Best::new(m), Block::new()),
-            |(best, block), q| {
-                let row = self.ids[q] as usize;
-                if row >= rows {
-                    return;
-                }
-                // SAFETY: `row < rows` and `ids` is a permutation, so the k-slices
-                // [row·k, row·k + k) of the two buffers (rows × k each) are in bounds and
-                // written by this task alone; both buffers outlive the parallel loop.
-                let (ri, rd) = unsafe {
-                    (
-                        std::slice::from_raw_parts_mut(out_i.at(row * k), k),
-                        std::slice::from_raw_parts_mut(out_d.at(row * k), k),
-                    )
-                };
+        // Rows are computed in cell order (neighbouring queries share their candidate block)
+        // and written straight to their input-order slots (`ids` is a permutation of 0..n).
+        // Points with an input index ≥ `rows` are skipped (candidates only).
+        let slots = |q: usize| Some(self.ids[q] as usize).filter(|&row| row < rows);
+        if m > INSERT_MAX_K {
+            return write_rows(
+                n,
+                rows,
+                k,
+                slots,
+                || Select::new(m),
+                |q, block, best, ri, rd| self.row(q, block, best, include_self, ri, rd),
+            );
+        }
+        write_rows(
+            n,
+            rows,
+            k,
+            slots,
+            || Best::new(m),
+            |q, block, best, ri, rd| {
                 #[cfg(target_arch = "x86_64")]
                 if wide {
                     // SAFETY: AVX-512F is present (checked above) and m ≤ 16.
                     unsafe { self.row_avx512(q, m, block, include_self, ri, rd) };
+                    return;
+                }
+                #[cfg(target_arch = "x86_64")]
+                if narrow && m > 8 {
+                    // SAFETY: AVX2 is present (checked above) and 8 < m ≤ 16.
+                    unsafe { self.row_avx2x2(q, m, block, include_self, ri, rd) };
                     return;
                 }
                 #[cfg(target_arch = "x86_64")]
@@ -449,12 +505,128 @@ impl Grid {
                 let _ = (wide, narrow);
                 self.row(q, block, best, include_self, ri, rd);
             },
-        );
-        super::Neighbours { k, idx, dist2 }
+        )
+    }
+
+    /// k-NN rows (query order) of `queries` among the bucketed points (none of them is
+    /// excluded; a query equal to a bucketed point finds it at distance 0). Short rows are
+    /// padded with their last neighbour (index 0 at `+∞` when there is none; non-finite
+    /// queries get that too). Queries are answered in cell order so that neighbouring ones
+    /// share their candidate block; queries outside the bucketed box are exact too (they scan
+    /// further shells).
+    pub(super) fn knn_of(&self, queries: &[Point3], k: usize) -> super::Neighbours {
+        let mut order: Vec<(u32, u32)> = queries
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let key = if p.iter().all(|v| v.is_finite()) {
+                    Self::key(p, &self.origin, self.inv, &self.dims) as u32
+                } else {
+                    u32::MAX
+                };
+                (key, i as u32)
+            })
+            .collect();
+        order.sort_unstable();
+        let slots = |t: usize| Some(order[t].1 as usize);
+        let n = queries.len();
+        if k > INSERT_MAX_K {
+            write_rows(
+                n,
+                n,
+                k,
+                slots,
+                || Select::new(k),
+                |t, block, best, ri, rd| {
+                    self.row_of(queries[order[t].1 as usize], block, best, ri, rd)
+                },
+            )
+        } else {
+            write_rows(
+                n,
+                n,
+                k,
+                slots,
+                || Best::new(k.max(1)),
+                |t, block, best, ri, rd| {
+                    self.row_of(queries[order[t].1 as usize], block, best, ri, rd)
+                },
+            )
+        }
+    }
+
+    /// One row of [`Grid::knn_of`]: the `ri.len()` nearest bucketed points to `p`.
+    fn row_of<T: TopK>(
+        &self,
+        p: Point3,
+        block: &mut Block,
+        best: &mut T,
+        ri: &mut [u32],
+        rd: &mut [f32],
+    ) {
+        if !p.iter().all(|v| v.is_finite()) {
+            ri.fill(0);
+            rd.fill(f32::INFINITY);
+            return;
+        }
+        self.query_point(p, usize::MAX, block, best);
+        let (bd, bi) = best.results();
+        let m = ri.len();
+        let found = bd[..m].iter().take_while(|d| d.is_finite()).count();
+        for t in 0..m {
+            let (i, d) = if found > 0 {
+                let u = t.min(found - 1);
+                (bi[u], bd[u])
+            } else {
+                (0, f32::INFINITY)
+            };
+            ri[t] = i;
+            rd[t] = d;
+        }
     }
 }
 
-/// A raw output pointer shared by the parallel row writers of [`Grid::knn_rows_with`].
+/// Runs `fill(t, block, best, row_idx, row_dist2)` for the tasks `t in 0..tasks` in parallel
+/// (per worker one `new_best()` and one candidate [`Block`]), task `t` writing output row
+/// `slot(t)` (none: skipped) of `rows` rows of `k`; `slot` must give every row to at most one
+/// task. Returns the rows.
+fn write_rows<T: Send>(
+    tasks: usize,
+    rows: usize,
+    k: usize,
+    slot: impl Fn(usize) -> Option<usize> + Sync,
+    new_best: impl Fn() -> T + Sync,
+    fill: impl Fn(usize, &mut Block, &mut T, &mut [u32], &mut [f32]) + Sync,
+) -> super::Neighbours {
+    let mut idx = vec![0u32; rows * k];
+    let mut dist2 = vec![0f32; rows * k];
+    if k == 0 {
+        return super::Neighbours { k, idx, dist2 };
+    }
+    let out_i = RowsPtr(idx.as_mut_ptr());
+    let out_d = RowsPtr(dist2.as_mut_ptr());
+    (0..tasks).into_par_iter().with_min_len(256).for_each_init(
+        || (new_best(), Block::new()),
+        |(best, block), t| {
+            let Some(row) = slot(t).filter(|&row| row < rows) else {
+                return;
+            };
+            // SAFETY: `row < rows` and no other task writes row `row` (the caller's
+            // contract), so the k-slices [row·k, row·k + k) of the two buffers (rows × k
+            // each) are in bounds and written by this task alone; both outlive the loop.
+            let (ri, rd) = unsafe {
+                (
+                    std::slice::from_raw_parts_mut(out_i.at(row * k), k),
+                    std::slice::from_raw_parts_mut(out_d.at(row * k), k),
+                )
+            };
+            fill(t, block, best, ri, rd);
+        },
+    );
+    super::Neighbours { k, idx, dist2 }
+}
+
+/// A raw output pointer shared by the parallel row writers of [`write_rows`].
 #[derive(Clone, Copy)]
 struct RowsPtr<T>(*mut T);
 
@@ -587,6 +759,95 @@ impl TopK for Best {
 /// The wide top-k lists: AVX-512 (`Best16`, one 16-lane register pair) and AVX2 (`Best8`,
 /// one 8-lane pair); a candidate is merged branch-free (each slot becomes the median of its
 /// left neighbour, itself and the new value).
+/// The `m` best candidates for larger `m` (above [`INSERT_MAX_K`]): a whole candidate block
+/// is offered at once and selected (the candidates under a threshold, sorted by distance
+/// then id, the first `m` kept) instead of inserted one by one; later single offers (the
+/// shells beyond the block, rare) insert as [`Best`] does. The threshold is the previous
+/// query's m-th distance × 1.5 (neighbouring queries, which share a block, have similar
+/// ones), widened until `m` candidates pass.
+struct Select {
+    best: Best,
+    /// Candidates under the threshold (scratch).
+    pool: Vec<(f32, u32)>,
+    /// The last query's m-th squared distance (`+∞`: none yet).
+    hint: f32,
+}
+
+impl Select {
+    fn new(m: usize) -> Select {
+        Select {
+            best: Best::new(m),
+            pool: Vec::new(),
+            hint: f32::INFINITY,
+        }
+    }
+}
+
+impl TopK for Select {
+    const BRANCH_FREE: bool = false;
+    fn clear(&mut self) {
+        self.best.clear();
+    }
+
+    #[inline(always)]
+    fn worst(&self) -> f32 {
+        self.best.worst()
+    }
+
+    #[inline(always)]
+    fn offer(&mut self, d2: f32, id: u32) {
+        self.best.offer(d2, id);
+    }
+
+    fn offer_slice(&mut self, d2: &[f32], id: &[u32]) {
+        let m = self.best.d2.len();
+        let kept = self.best.d2.iter().take_while(|d| d.is_finite()).count();
+        let mut tau = (self.hint * 1.5).min(self.worst());
+        loop {
+            self.pool.clear();
+            self.pool.extend(
+                self.best.d2[..kept]
+                    .iter()
+                    .copied()
+                    .zip(self.best.id[..kept].iter().copied())
+                    .filter(|&(d, _)| d < tau),
+            );
+            for (&d, &i) in d2.iter().zip(id) {
+                if d < tau {
+                    self.pool.push((d, i));
+                }
+            }
+            if self.pool.len() >= m || tau == f32::INFINITY || tau >= self.worst() {
+                break;
+            }
+            tau = if tau > 0.0 && tau < f32::MAX / 16.0 {
+                tau * 4.0
+            } else {
+                f32::INFINITY
+            };
+            tau = tau.min(self.worst());
+        }
+        let by_distance = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        if self.pool.len() > m {
+            self.pool.select_nth_unstable_by(m - 1, by_distance);
+            self.pool.truncate(m);
+        }
+        self.pool.sort_unstable_by(by_distance);
+        self.best.d2.fill(f32::INFINITY);
+        for (j, &(d, i)) in self.pool.iter().enumerate() {
+            self.best.d2[j] = d;
+            self.best.id[j] = i;
+        }
+        if self.pool.len() == m {
+            self.hint = self.pool[m - 1].0;
+        }
+    }
+
+    fn results(&mut self) -> (&[f32], &[u32]) {
+        self.best.results()
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 mod wide {
     use super::TopK;
@@ -643,6 +904,103 @@ mod wide {
                     out_id: [0; 8],
                 }
             }
+        }
+    }
+
+    impl Best8 {
+        /// The last active slot: its squared distance and id.
+        #[inline(always)]
+        fn last_slot(&self) -> (f32, u32) {
+            // SAFETY: AVX2 enabled in every caller (see `new`).
+            unsafe {
+                (
+                    _mm256_cvtss_f32(_mm256_permutevar8x32_ps(self.d, self.last)),
+                    _mm256_cvtsi256_si32(_mm256_permutevar8x32_epi32(self.id, self.last)) as u32,
+                )
+            }
+        }
+    }
+
+    /// The best 9 to 16 candidates on AVX2: two [`Best8`] lists, the first full (slots 0–7),
+    /// the second holding slots 8 and on; a candidate entering the first pushes that list's
+    /// last slot into the second.
+    pub(super) struct Best8x2 {
+        lo: Best8,
+        hi: Best8,
+        out_d: [f32; 16],
+        out_id: [u32; 16],
+    }
+
+    impl Best8x2 {
+        #[inline(always)]
+        pub(super) fn new(m: usize) -> Best8x2 {
+            debug_assert!((9..=16).contains(&m));
+            Best8x2 {
+                lo: Best8::new(8),
+                hi: Best8::new(m - 8),
+                out_d: [f32::INFINITY; 16],
+                out_id: [0; 16],
+            }
+        }
+    }
+
+    impl TopK for Best8x2 {
+        const BRANCH_FREE: bool = true;
+        #[inline(always)]
+        fn clear(&mut self) {
+            self.lo.clear();
+            self.hi.clear();
+        }
+
+        #[inline(always)]
+        fn worst(&self) -> f32 {
+            self.hi.worst()
+        }
+
+        #[inline(always)]
+        fn offer(&mut self, d2: f32, id: u32) {
+            let (lo_d, lo_id) = self.lo.last_slot();
+            let (carry_d, carry_id) = if d2 < lo_d {
+                self.lo.offer(d2, id);
+                (lo_d, lo_id)
+            } else {
+                (d2, id)
+            };
+            if carry_d < self.hi.worst() {
+                self.hi.offer(carry_d, carry_id);
+            }
+        }
+
+        #[inline(always)]
+        fn offer_slice(&mut self, d2: &[f32], id: &[u32]) {
+            let n = d2.len().min(id.len());
+            let mut t = 0;
+            while t + 8 <= n {
+                // SAFETY: AVX2 enabled in every caller; 8 values from `t` are in bounds.
+                let hits = unsafe {
+                    let v = _mm256_loadu_ps(d2.as_ptr().add(t));
+                    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(v, _mm256_set1_ps(self.worst())))
+                        as u32
+                };
+                self.offer_hits(t, hits, d2, id);
+                t += 8;
+            }
+            for u in t..n {
+                if d2[u] < self.worst() {
+                    self.offer(d2[u], id[u]);
+                }
+            }
+        }
+
+        #[inline(always)]
+        fn results(&mut self) -> (&[f32], &[u32]) {
+            let (ld, li) = self.lo.results();
+            self.out_d[..8].copy_from_slice(ld);
+            self.out_id[..8].copy_from_slice(li);
+            let (hd, hi) = self.hi.results();
+            self.out_d[8..].copy_from_slice(hd);
+            self.out_id[8..].copy_from_slice(hi);
+            (&self.out_d, &self.out_id)
         }
     }
 
