@@ -249,6 +249,8 @@ const UNIX_TO_GPS: f64 = -315_964_800.0 + 18.0;
 pub struct LasOutput {
     writer: Option<las::Writer<std::io::BufWriter<std::fs::File>>>,
     tmp: PathBuf,
+    /// Removes `tmp` if the process is interrupted before `finish`.
+    _registered: gpcd_core::util::cleanup::Registered,
     target: PathBuf,
     points: u64,
 }
@@ -285,11 +287,12 @@ impl LasOutput {
         };
         b.vlrs.push(extra_bytes_vlr());
         let header = b.into_header().map_err(las_err)?;
-        let (tmp, file) = create_temp_beside(path)?;
+        let (tmp, file, registered) = create_temp_beside(path)?;
         let writer = las::Writer::new(std::io::BufWriter::new(file), header).map_err(las_err)?;
         Ok(LasOutput {
             writer: Some(writer),
             tmp,
+            _registered: registered,
             target: path.to_path_buf(),
             points: 0,
         })

@@ -270,13 +270,14 @@ impl Scratch {
     pub fn new(parent: &Path) -> Result<Self> {
         std::fs::create_dir_all(parent).map_err(|e| Error::io(parent, e))?;
         let mut attempt = 0;
-        let dir = loop {
+        let (dir, registered) = loop {
             let dir = parent.join(format!(".gpcd-clean-{}", random_suffix()));
             let mut b = std::fs::DirBuilder::new();
             #[cfg(unix)]
             std::os::unix::fs::DirBuilderExt::mode(&mut b, 0o700);
-            match b.create(&dir) {
-                Ok(()) => break dir,
+            // Made and registered in one step: a signal in between cannot leave it behind.
+            match gpcd_core::util::cleanup::create_registered(&dir, |d| b.create(d)) {
+                Ok(((), registered)) => break (dir, registered),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && attempt < 8 => {
                     attempt += 1;
                 }
@@ -284,7 +285,7 @@ impl Scratch {
             }
         };
         Ok(Scratch {
-            _registered: gpcd_core::util::cleanup::register(&dir),
+            _registered: registered,
             dir,
             next: AtomicU64::new(0),
         })

@@ -2,6 +2,7 @@
 //! a crash or error never leaves a half-written output.
 
 use crate::error::{Error, Result};
+use crate::util::cleanup::Registered;
 use crate::util::unique::random_suffix;
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -10,7 +11,8 @@ use std::path::{Path, PathBuf};
 /// Opens a fresh temporary file beside `target` (same folder, hidden, random suffix) for
 /// writing. Created with `create_new` (O_EXCL): an existing file or symlink at that name is
 /// never opened, truncated or followed; a name collision retries with another suffix.
-pub fn create_temp_beside(target: &Path) -> Result<(PathBuf, File)> {
+/// Registered for removal on a signal (`util::cleanup`) until the returned guard drops.
+pub fn create_temp_beside(target: &Path) -> Result<(PathBuf, File, Registered)> {
     let name = target
         .file_name()
         .map(|n| n.to_string_lossy().into_owned())
@@ -22,12 +24,14 @@ pub fn create_temp_beside(target: &Path) -> Result<(PathBuf, File)> {
     let mut last = None;
     for _ in 0..8 {
         let tmp = dir.join(format!(".{name}.{}.tmp", random_suffix()));
-        match std::fs::OpenOptions::new()
-            .write(true)
-            .create_new(true)
-            .open(&tmp)
-        {
-            Ok(f) => return Ok((tmp, f)),
+        // Made and registered in one step: a signal in between cannot leave it behind.
+        match crate::util::cleanup::create_registered(&tmp, |p| {
+            std::fs::OpenOptions::new()
+                .write(true)
+                .create_new(true)
+                .open(p)
+        }) {
+            Ok((f, registered)) => return Ok((tmp, f, registered)),
             Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = Some((tmp, e)),
             Err(e) => return Err(Error::io(&tmp, e)),
         }
@@ -74,8 +78,7 @@ pub fn write_atomic<F>(target: &Path, write: F) -> Result<()>
 where
     F: FnOnce(&mut BufWriter<File>) -> Result<()>,
 {
-    let (tmp, file) = create_temp_beside(target)?;
-    let _registered = crate::util::cleanup::register(&tmp);
+    let (tmp, file, _registered) = create_temp_beside(target)?;
     let result = (|| {
         let mut w = BufWriter::new(file);
         write(&mut w)?;
@@ -163,8 +166,8 @@ mod tests {
         std::fs::write(&victim, b"keep me").unwrap();
         let old_name = dir.join(format!(".out.txt.{}.tmp", std::process::id()));
         std::os::unix::fs::symlink(&victim, &old_name).unwrap();
-        let (a, fa) = create_temp_beside(&target).unwrap();
-        let (b, fb) = create_temp_beside(&target).unwrap();
+        let (a, fa, _ga) = create_temp_beside(&target).unwrap();
+        let (b, fb, _gb) = create_temp_beside(&target).unwrap();
         assert_ne!(a, b);
         assert_ne!(a, old_name);
         drop((fa, fb));
