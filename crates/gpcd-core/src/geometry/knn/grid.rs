@@ -907,6 +907,29 @@ mod wide {
         }
     }
 
+    /// [`TopK::offer_slice`] for the AVX2 lists: 8 candidates at a time compared with the
+    /// current worst, only those below it offered.
+    #[inline(always)]
+    fn offer_slice_avx2<T: TopK>(best: &mut T, d2: &[f32], id: &[u32]) {
+        let n = d2.len().min(id.len());
+        let mut t = 0;
+        while t + 8 <= n {
+            // SAFETY: AVX2 enabled in every caller; reads d2[t..t + 8], in bounds.
+            let hits = unsafe {
+                let v = _mm256_loadu_ps(d2.as_ptr().add(t));
+                _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(v, _mm256_set1_ps(best.worst())))
+                    as u32
+            };
+            best.offer_hits(t, hits, d2, id);
+            t += 8;
+        }
+        for u in t..n {
+            if d2[u] < best.worst() {
+                best.offer(d2[u], id[u]);
+            }
+        }
+    }
+
     impl Best8 {
         /// The last active slot: its squared distance and id.
         #[inline(always)]
@@ -973,23 +996,7 @@ mod wide {
 
         #[inline(always)]
         fn offer_slice(&mut self, d2: &[f32], id: &[u32]) {
-            let n = d2.len().min(id.len());
-            let mut t = 0;
-            while t + 8 <= n {
-                // SAFETY: AVX2 enabled in every caller; 8 values from `t` are in bounds.
-                let hits = unsafe {
-                    let v = _mm256_loadu_ps(d2.as_ptr().add(t));
-                    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(v, _mm256_set1_ps(self.worst())))
-                        as u32
-                };
-                self.offer_hits(t, hits, d2, id);
-                t += 8;
-            }
-            for u in t..n {
-                if d2[u] < self.worst() {
-                    self.offer(d2[u], id[u]);
-                }
-            }
+            offer_slice_avx2(self, d2, id);
         }
 
         #[inline(always)]
@@ -1053,23 +1060,7 @@ mod wide {
 
         #[inline(always)]
         fn offer_slice(&mut self, d2: &[f32], id: &[u32]) {
-            let n = d2.len().min(id.len());
-            let mut t = 0;
-            while t + 8 <= n {
-                // SAFETY: AVX2 enabled in every caller; reads d2[t..t + 8], in bounds.
-                let hits = unsafe {
-                    let v = _mm256_loadu_ps(d2.as_ptr().add(t));
-                    _mm256_movemask_ps(_mm256_cmp_ps::<_CMP_LT_OQ>(v, _mm256_set1_ps(self.worst())))
-                        as u32
-                };
-                self.offer_hits(t, hits, d2, id);
-                t += 8;
-            }
-            for u in t..n {
-                if d2[u] < self.worst() {
-                    self.offer(d2[u], id[u]);
-                }
-            }
+            offer_slice_avx2(self, d2, id);
         }
 
         #[inline(always)]
