@@ -429,22 +429,16 @@ impl<'a> FitUniNetTrainer<'a> {
             .into_par_iter()
             .map(|j| self.train_patch(it * b as u64 + j))
             .collect::<Result<_>>()?;
-        let mut total = GradBuf::zeros(&self.net.params);
-        let mut loss = 0.0;
-        for (l, g) in &parts {
-            total.add_buf(g);
-            loss += l;
-        }
-        crate::trainer::descend(
+        let loss = crate::trainer::descend(
             &mut self.opt,
             &mut self.net.params,
-            total,
+            parts.iter().map(|(l, g)| (*l, g)),
             b,
             &self.cfg.optim,
             it,
         )?;
         self.state.iteration += 1;
-        Ok(loss / b as f64)
+        Ok(loss)
     }
 
     fn weights_metadata(&self, provenance: &BTreeMap<String, String>) -> BTreeMap<String, String> {

@@ -82,17 +82,23 @@ impl OptimConfig {
     }
 }
 
-/// One optimiser step on the mean of `batch` per-patch gradients summed in `total`: the mean
-/// is clipped to `optim.clip_norm` (when positive), refused when not finite, and applied at
-/// the learning rate of iteration `it`.
-pub fn descend(
+/// One optimiser step on the mean of `batch` per-patch `(loss, gradient)` parts: their
+/// gradients summed in order, the mean clipped to `optim.clip_norm` (when positive), refused
+/// when not finite, and applied at the learning rate of iteration `it`. Returns the mean loss.
+pub fn descend<'a>(
     opt: &mut Adam,
     params: &mut ParamSet,
-    mut total: crate::optim::GradBuf,
+    parts: impl IntoIterator<Item = (f64, &'a crate::optim::GradBuf)>,
     batch: usize,
     optim: &OptimConfig,
     it: u64,
-) -> Result<()> {
+) -> Result<f64> {
+    let mut total = crate::optim::GradBuf::zeros(params);
+    let mut loss = 0.0;
+    for (l, g) in parts {
+        total.add_buf(g);
+        loss += l;
+    }
     total.scale(1.0 / batch.max(1) as f32);
     let clip = optim.clip_norm;
     if clip > 0.0 {
@@ -107,7 +113,7 @@ pub fn descend(
         )));
     }
     opt.step(params, &total, optim.lr_at(it));
-    Ok(())
+    Ok(loss / batch.max(1) as f64)
 }
 
 /// Trainer state that is not parameters: where the run is.

@@ -367,23 +367,17 @@ impl<'a, B: GradientField> UniNetTrainer<'a, B> {
                 self.train_patch(&patch, &self.supervised_set(global))
             })
             .collect::<Result<_>>()?;
-        let mut total = GradBuf::zeros(&self.net.params);
-        let mut loss = 0.0;
-        for o in &outcomes {
-            total.add_buf(&o.grads);
-            loss += o.loss;
-            debug_assert!(o.supervised > 0);
-        }
-        crate::trainer::descend(
+        debug_assert!(outcomes.iter().all(|o| o.supervised > 0));
+        let loss = crate::trainer::descend(
             &mut self.opt,
             &mut self.net.params,
-            total,
+            outcomes.iter().map(|o| (o.loss, &o.grads)),
             b,
             &self.cfg.optim,
             it,
         )?;
         self.state.iteration += 1;
-        Ok(loss / b as f64)
+        Ok(loss)
     }
 
     /// GPCD++ with the current UniNet (or, with `uninet_off`, the backbone alone) on the
