@@ -40,7 +40,7 @@ use gpcd::geometry::bvh::Bvh;
 use gpcd::las::format::{LasLayout, classification, set_classification, xyz_raw};
 use gpcd::las::{CleanOptions, Trajectory, clean_file};
 use gpcd::metrics::p2m::point_to_mesh_dist2;
-use gpcd::model::registry::{MethodSpec, build};
+use gpcd::model::registry::{MethodSpec, build, for_surveys};
 use replay_data_gen::output::{Formats, run_to_dir};
 use replay_data_gen::{OutputFrame, SceneSpec, SensorSpec, SimOptions, Simulator};
 use std::path::Path;
@@ -310,7 +310,8 @@ fn main() -> anyhow::Result<()> {
                     )
                 }));
             for (name, spec, traj, lasers) in runs {
-                let method = build(&spec)?;
+                // As `gpcd clean --method` runs it (the method's survey defaults first).
+                let method = build(&for_surveys(&spec))?;
                 let out = dir.join("smoothed.las");
                 let opts = CleanOptions {
                     max_move_sigmas: max_move,

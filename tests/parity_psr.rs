@@ -412,6 +412,7 @@ fn sphere_self_consistency() {
         tile: TileSpec {
             max_owned: 500,
             halo: 0.25,
+            halo_neighbours: 0,
             min_points: 32,
         },
     };

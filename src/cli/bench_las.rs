@@ -6,7 +6,7 @@ use gpcd::denoise::Denoiser;
 use gpcd::las::memory::{mib, parse_size, peak_rss};
 use gpcd::las::synth::{SynthSpec, write_street_scan};
 use gpcd::las::{CleanOptions, clean_file};
-use gpcd::model::registry::{MethodSpec, build};
+use gpcd::model::registry::{MethodSpec, build, for_surveys};
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -51,11 +51,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.dir)
         .with_context(|| format!("creating {}", args.dir.display()))?;
     let budget = parse_size(&args.max_memory)?;
-    let spec = MethodSpec {
+    // As `gpcd clean` runs it: the method's survey defaults, then --param.
+    let spec = for_surveys(&MethodSpec {
         name: args.method.clone(),
         weights: None,
         params: crate::cli::denoise::parse_params(&args.params)?,
-    };
+    });
     let method: Box<dyn Denoiser> = if args.method == "io-only" {
         Box::new(gpcd::denoise::Identity)
     } else {

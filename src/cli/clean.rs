@@ -5,7 +5,7 @@ use gpcd::denoise::Denoiser;
 use gpcd::las::batch::{Batch, OutputFormat, Shard};
 use gpcd::las::memory::{mib, parse_size, peak_rss, planning_baseline};
 use gpcd::las::{CleanOptions, CleanSummary, Ignore, ModelFrame, NoiseMark};
-use gpcd::model::registry::{METHODS, MethodSpec, build};
+use gpcd::model::registry::{METHODS, MethodSpec, build, for_surveys};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -45,7 +45,9 @@ pub struct Args {
 
     /// Method (see `gpcd methods`). `auto` (default) classifies outliers and moves no point,
     /// as survey tools do: `outlier-stat` flags, --noise-class marks. Name a method to smooth
-    /// (moves points): laplacian, bilateral, jet, gpcd-psr, …
+    /// (moves points): laplacian, bilateral, jet, gpcd-fit, gpcd-psr, … Some run with survey
+    /// defaults here: gpcd-fit without its tangential UniNet passes (closer to the surface on
+    /// street surveys, twice as fast; `--param uninet=on` brings them back).
     #[arg(long, default_value = "auto")]
     pub method: String,
 
@@ -324,7 +326,11 @@ fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
         params: params.clone(),
     };
     if args.method != "auto" {
-        return Ok((args.method.clone(), build(&spec(&args.method))?));
+        // A method's survey defaults (registry::SURVEY_PARAMS) first; --param wins.
+        return Ok((
+            args.method.clone(),
+            build(&for_surveys(&spec(&args.method)))?,
+        ));
     }
     let (name, defaults) = CLASSIFY_ONLY;
     let mut s = spec(name);

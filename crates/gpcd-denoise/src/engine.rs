@@ -198,14 +198,73 @@ struct SubTree {
 /// more than the work).
 const PARALLEL_SPLIT_MIN: usize = 1 << 16;
 
+/// Points near a cut, as a fraction of the box's largest extent: the band [`cut_axis`] counts.
+const CUT_BAND: f32 = 0.01;
+
+/// Axes considered by [`cut_axis`]: their median of a sample of this many points.
+const CUT_SAMPLE: usize = 4096;
+
+/// The axis of a node's median cut: its largest extent, unless (`layer_aware`) the cut there would run
+/// through a dense layer — more than 1.5× as many points within [`CUT_BAND`] × the largest
+/// extent of the cut plane as another axis's cut (medians and counts over an even sample of
+/// at most [`CUT_SAMPLE`] points). A street survey's tile of road and façades is tallest in
+/// z, and half its points are road: the z median lies inside the road's noise, and both
+/// halves then need the whole road as halo.
+fn cut_axis(
+    points: &[Point3],
+    order: &[u32],
+    (lo, hi): (Point3, Point3),
+    layer_aware: bool,
+) -> usize {
+    let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
+    let largest = (0..3)
+        .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
+        .unwrap_or(0);
+    if !layer_aware {
+        return largest;
+    }
+    let step = order.len().div_ceil(CUT_SAMPLE).max(1);
+    let sample: Vec<Point3> = order
+        .iter()
+        .step_by(step)
+        .map(|&i| points[i as usize])
+        .collect();
+    let band = CUT_BAND * ext[largest];
+    if sample.len() < 16 || band.is_nan() || band <= 0.0 {
+        return largest;
+    }
+    let near_cut = |axis: usize| -> usize {
+        let mut v: Vec<f32> = sample.iter().map(|p| p[axis]).collect();
+        let mid = v.len() / 2;
+        let m = *v.select_nth_unstable_by(mid, f32::total_cmp).1;
+        v.iter().filter(|&&x| (x - m).abs() <= band).count()
+    };
+    let counts = [near_cut(0), near_cut(1), near_cut(2)];
+    let fewest = (0..3).min_by_key(|&a| (counts[a], a)).unwrap_or(largest);
+    if 2 * counts[largest] > 3 * counts[fewest] {
+        fewest
+    } else {
+        largest
+    }
+}
+
+/// How the split tree cuts: at most `max_owned` points per leaf; `layer_aware`: see
+/// [`cut_axis`] (methods with a reach cap, [`TileSpec::halo_neighbours`]).
+#[derive(Clone, Copy, Debug)]
+struct Cuts {
+    max_owned: usize,
+    layer_aware: bool,
+}
+
 /// Splits `order` (the points of the subtree starting at `start`, box `[lo, hi]`) by
-/// recursive median cuts, largest extent first, until at most `max_owned` remain.
+/// recursive median cuts, largest extent first (unless that cut runs through a dense layer:
+/// [`cut_axis`]), until at most `max_owned` remain.
 fn split_subtree(
     points: &[Point3],
     order: &mut [u32],
     start: usize,
     (lo, hi): (Point3, Point3),
-    max_owned: usize,
+    cuts: Cuts,
 ) -> SubTree {
     let len = order.len();
     let mut node = SubTree {
@@ -215,13 +274,10 @@ fn split_subtree(
         end: start + len,
         children: None,
     };
-    if len <= max_owned {
+    if len <= cuts.max_owned {
         return node;
     }
-    let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-    let axis = (0..3)
-        .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
-        .unwrap_or(0);
+    let axis = cut_axis(points, order, (lo, hi), cuts.layer_aware);
     let mid = len / 2;
     order.select_nth_unstable_by(mid, |&a, &b| {
         points[a as usize][axis].total_cmp(&points[b as usize][axis])
@@ -231,18 +287,18 @@ fn split_subtree(
         rayon::join(
             || {
                 let b = bounds(points, left);
-                split_subtree(points, left, start, b, max_owned)
+                split_subtree(points, left, start, b, cuts)
             },
             || {
                 let b = bounds(points, right);
-                split_subtree(points, right, start + mid, b, max_owned)
+                split_subtree(points, right, start + mid, b, cuts)
             },
         )
     } else {
         let (bl, br) = (bounds(points, left), bounds(points, right));
         (
-            split_subtree(points, left, start, bl, max_owned),
-            split_subtree(points, right, start + mid, br, max_owned),
+            split_subtree(points, left, start, bl, cuts),
+            split_subtree(points, right, start + mid, br, cuts),
         )
     };
     node.children = Some(Box::new(children));
@@ -254,9 +310,9 @@ fn split_subtree(
 /// points are `order[start..end]`. Node 0 is the root; the numbering (children appended in
 /// pairs, right subtree expanded first) is that of a depth-first stack, which the halo
 /// collection's traversal order, hence each patch's member order, follows.
-fn build_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<SplitNode> {
+fn build_splits(points: &[Point3], order: &mut [u32], cuts: Cuts) -> Vec<SplitNode> {
     let root_box = bounds(points, order);
-    let root = split_subtree(points, order, 0, root_box, max_owned);
+    let root = split_subtree(points, order, 0, root_box, cuts);
     let node_of = |t: &SubTree| SplitNode {
         lo: t.lo,
         hi: t.hi,
@@ -280,19 +336,46 @@ fn build_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<S
     nodes
 }
 
-/// Collects the points of leaves other than `own` that fall inside the box `[lo, hi]`: their
-/// input indices into `out` and their positions into `out_pts` (`sorted` holds the position of
-/// `order[j]` at `j`, so the scan reads memory in order).
+/// Halo points of a leaf further from the own tile's box than the leaf's reach are left out
+/// ([`TileSpec::halo_neighbours`]): a sparse tile's wide halo must not take in all of a dense
+/// surface beside it (a façade tile over the road of a street survey).
+struct ReachLimit<'a> {
+    /// Per node: its reach (cloud units; ∞ = no limit).
+    per_node: &'a [f32],
+    /// The own tile's box (before growing).
+    lo: Point3,
+    hi: Point3,
+}
+
+/// Chebyshev distance from `p` to the box `[lo, hi]` (0 inside).
+fn outside(p: &Point3, lo: Point3, hi: Point3) -> f32 {
+    (0..3)
+        .map(|a| (lo[a] - p[a]).max(p[a] - hi[a]))
+        .fold(0.0f32, f32::max)
+}
+
+/// Collects the points of leaves other than `own` that fall inside the box `[lo, hi]` (and
+/// within their leaf's reach of the own box, with `limit`): their input indices into `out`
+/// and their positions into `out_pts` (`sorted` holds the position of `order[j]` at `j`, so
+/// the scan reads memory in order).
+#[allow(clippy::too_many_arguments)]
 fn collect_halo(
     nodes: &[SplitNode],
     order: &[u32],
     sorted: &[Point3],
     own: usize,
     (lo, hi): (Point3, Point3),
+    limit: Option<&ReachLimit<'_>>,
     out: &mut Vec<u32>,
     out_pts: &mut Vec<Point3>,
 ) {
     let inside = |p: &Point3| (0..3).all(|a| p[a] >= lo[a] && p[a] <= hi[a]);
+    // The grown box's margin: a leaf reaching at least that far needs no distance test.
+    let margin = limit.map_or(0.0, |l| {
+        (0..3)
+            .map(|a| (l.lo[a] - lo[a]).min(hi[a] - l.hi[a]))
+            .fold(f32::INFINITY, f32::min)
+    });
     let mut stack = vec![0usize];
     while let Some(ni) = stack.pop() {
         let n = &nodes[ni];
@@ -306,6 +389,17 @@ fn collect_halo(
             }
             None => {
                 let (ids, pts) = (&order[n.start..n.end], &sorted[n.start..n.end]);
+                let within = limit.filter(|l| l.per_node[ni] < margin);
+                if let Some(l) = within {
+                    let r = l.per_node[ni];
+                    for (&i, p) in ids.iter().zip(pts) {
+                        if inside(p) && outside(p, l.lo, l.hi) <= r {
+                            out.push(i);
+                            out_pts.push(*p);
+                        }
+                    }
+                    continue;
+                }
                 if (0..3).all(|a| n.lo[a] >= lo[a] && n.hi[a] <= hi[a]) {
                     // The whole leaf lies inside.
                     out.extend_from_slice(ids);
@@ -331,6 +425,9 @@ struct Layout<'a> {
     /// `points[order[j]]` at `j`: each leaf's positions contiguous.
     sorted: &'a [Point3],
     halo: f32,
+    /// Per node, the reach of [`TileSpec::halo_neighbours`] neighbours among a leaf's points
+    /// ([`reach`]; ∞ for inner nodes and where not estimated); empty = no cap.
+    leaf_reach: Vec<f32>,
     frame_mode: FrameMode,
     cloud_norm: Option<Normalization>,
 }
@@ -349,14 +446,24 @@ struct PatchInput {
 
 impl Layout<'_> {
     /// The patch of leaf `li`: its owned points plus every other point inside its box grown
-    /// by `halo × largest extent`, and the patch frame.
+    /// by `halo × largest extent` — with a reach cap ([`TileSpec::halo_neighbours`]) at most
+    /// the leaf's reach, and of each other leaf only the points within that leaf's reach of
+    /// the box — and the patch frame.
     fn patch(&self, li: usize) -> Result<PatchInput> {
         let leaf = &self.nodes[li];
         let owned: Vec<u32> = self.order[leaf.start..leaf.end].to_vec();
         let ext = (0..3)
             .map(|a| leaf.hi[a] - leaf.lo[a])
             .fold(0.0f32, f32::max);
-        let m = self.halo * ext;
+        let mut m = self.halo * ext;
+        let limit = (!self.leaf_reach.is_empty()).then(|| ReachLimit {
+            per_node: &self.leaf_reach,
+            lo: leaf.lo,
+            hi: leaf.hi,
+        });
+        if limit.is_some() {
+            m = m.min(self.leaf_reach[li]);
+        }
         let lo = [leaf.lo[0] - m, leaf.lo[1] - m, leaf.lo[2] - m];
         let hi = [leaf.hi[0] + m, leaf.hi[1] + m, leaf.hi[2] + m];
         let mut members = owned.clone();
@@ -368,6 +475,7 @@ impl Layout<'_> {
                 self.sorted,
                 li,
                 (lo, hi),
+                limit.as_ref(),
                 &mut members,
                 &mut raw,
             );
@@ -396,6 +504,39 @@ impl Layout<'_> {
             hi,
         })
     }
+}
+
+/// Owned points sampled by [`reach`].
+const REACH_SAMPLES: usize = 64;
+
+/// The distance within which a typical point of `pts` has `k` other points of `pts`: the
+/// 90th percentile, over [`REACH_SAMPLES`] points spread through `pts`, of the distance to
+/// their `k`-th nearest (cloud units). `None` when `pts` has no more than `k` points or the
+/// distance is not finite and positive. Brute force: `REACH_SAMPLES × pts.len()` distances.
+fn reach(pts: &[Point3], k: usize) -> Option<f32> {
+    let n = pts.len();
+    if n <= k {
+        return None;
+    }
+    let samples = REACH_SAMPLES.min(n);
+    let mut kth: Vec<f32> = (0..samples)
+        .into_par_iter()
+        .map(|j| {
+            let q = pts[j * n / samples];
+            let mut d2: Vec<f32> = pts
+                .iter()
+                .map(|p| {
+                    let (dx, dy, dz) = (p[0] - q[0], p[1] - q[1], p[2] - q[2]);
+                    dx * dx + dy * dy + dz * dz
+                })
+                .collect();
+            // Index 0 is the point itself (distance 0): the k-th other point is at index k.
+            *d2.select_nth_unstable_by(k, f32::total_cmp).1
+        })
+        .collect();
+    kth.sort_unstable_by(f32::total_cmp);
+    let r = kth[(samples - 1) * 9 / 10].sqrt();
+    (r.is_finite() && r > 0.0).then_some(r)
 }
 
 /// Points per task of the engine's parallel per-point loops: small frames (a VLP-16's
@@ -771,7 +912,14 @@ impl Engine {
 
         let nodes = {
             let _s = tracing::debug_span!("tiling").entered();
-            build_splits(points, &mut order, max_owned)
+            build_splits(
+                points,
+                &mut order,
+                Cuts {
+                    max_owned,
+                    layer_aware: spec.halo_neighbours > 0,
+                },
+            )
         };
         let leaves: Vec<usize> = (0..nodes.len())
             .filter(|&i| nodes[i].children.is_none())
@@ -779,12 +927,31 @@ impl Engine {
         tracing::debug!(tiles = leaves.len(), max_owned, halo, "tiled");
 
         let sorted: Vec<Point3> = order.par_iter().map(|&i| points[i as usize]).collect();
+        // Scored flaggers reuse scores across patches on the premise that every point inside
+        // a patch's grown box is a member: no reach cap for them.
+        let leaf_reach: Vec<f32> = if spec.halo_neighbours > 0 && denoiser.scored().is_none() {
+            let _s = tracing::debug_span!("halo_reach").entered();
+            (0..nodes.len())
+                .into_par_iter()
+                .map(|i| {
+                    let n = &nodes[i];
+                    match n.children {
+                        Some(_) => f32::INFINITY,
+                        None => reach(&sorted[n.start..n.end], spec.halo_neighbours)
+                            .unwrap_or(f32::INFINITY),
+                    }
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         let layout = Layout {
             nodes: &nodes,
             order: &order,
             points,
             sorted: &sorted,
             halo,
+            leaf_reach,
             frame_mode,
             cloud_norm,
         };
@@ -932,7 +1099,7 @@ mod tests {
     }
 
     /// The split tree as first written: one stack, each node split on the calling thread.
-    fn sequential_splits(points: &[Point3], order: &mut [u32], max_owned: usize) -> Vec<SplitNode> {
+    fn sequential_splits(points: &[Point3], order: &mut [u32], cuts: Cuts) -> Vec<SplitNode> {
         let (lo, hi) = bounds(points, order);
         let mut nodes = vec![SplitNode {
             lo,
@@ -947,13 +1114,10 @@ mod tests {
                 let n = &nodes[ni];
                 (n.start, n.end, n.lo, n.hi)
             };
-            if end - start <= max_owned {
+            if end - start <= cuts.max_owned {
                 continue;
             }
-            let ext = [hi[0] - lo[0], hi[1] - lo[1], hi[2] - lo[2]];
-            let axis = (0..3)
-                .max_by(|&a, &b| ext[a].total_cmp(&ext[b]))
-                .unwrap_or(0);
+            let axis = cut_axis(points, &order[start..end], (lo, hi), cuts.layer_aware);
             let mid = (end - start) / 2;
             order[start..end].select_nth_unstable_by(mid, |&a, &b| {
                 points[a as usize][axis].total_cmp(&points[b as usize][axis])
@@ -992,11 +1156,22 @@ mod tests {
                 ]
             })
             .collect();
-        for max_owned in [1000, 4096, 70_000, 200_000] {
+        for (max_owned, layer_aware) in [
+            (1000, false),
+            (4096, false),
+            (70_000, false),
+            (200_000, false),
+            (1000, true),
+            (70_000, true),
+        ] {
             let finite: Vec<u32> = (0..pts.len() as u32).collect();
             let (mut a, mut b) = (finite.clone(), finite);
-            let fast = build_splits(&pts, &mut a, max_owned);
-            let slow = sequential_splits(&pts, &mut b, max_owned);
+            let cuts = Cuts {
+                max_owned,
+                layer_aware,
+            };
+            let fast = build_splits(&pts, &mut a, cuts);
+            let slow = sequential_splits(&pts, &mut b, cuts);
             assert_eq!(a, b, "max_owned {max_owned}: order");
             assert_eq!(fast.len(), slow.len(), "max_owned {max_owned}: nodes");
             for (x, y) in fast.iter().zip(&slow) {
@@ -1017,7 +1192,7 @@ mod tests {
                 let lo = leaf.lo.map(|v| v - m);
                 let hi = leaf.hi.map(|v| v + m);
                 let (mut ids, mut got) = (Vec::new(), Vec::new());
-                collect_halo(&fast, &a, &sorted, li, (lo, hi), &mut ids, &mut got);
+                collect_halo(&fast, &a, &sorted, li, (lo, hi), None, &mut ids, &mut got);
                 let mut want = Vec::new();
                 let mut stack = vec![0usize];
                 while let Some(ni) = stack.pop() {
@@ -1041,6 +1216,137 @@ mod tests {
         }
     }
 
+    /// Replaces every owned point by the mean of its 16 nearest patch members (itself
+    /// included) and counts the patch members handed over.
+    struct MeanOf16 {
+        halo_neighbours: usize,
+        members: AtomicUsize,
+    }
+    impl Denoiser for MeanOf16 {
+        fn name(&self) -> &str {
+            "mean-of-16"
+        }
+        fn tile_spec(&self) -> TileSpec {
+            TileSpec {
+                max_owned: 4000,
+                halo: 0.3,
+                halo_neighbours: self.halo_neighbours,
+                min_points: 16,
+            }
+        }
+        fn denoise_patch(&self, p: &mut Patch<'_>, _c: &StepControl) -> Result<PatchReport> {
+            self.members.fetch_add(p.points.len(), Ordering::Relaxed);
+            let nb = gpcd_core::geometry::knn::knn_self_rows(p.points, p.n_owned, 16, true);
+            let means: Vec<Point3> = (0..p.n_owned)
+                .map(|i| {
+                    let mut m = [0.0f64; 3];
+                    for &j in &nb.idx[i * 16..(i + 1) * 16] {
+                        for a in 0..3 {
+                            m[a] += p.points[j as usize][a] as f64 / 16.0;
+                        }
+                    }
+                    m.map(|v| v as f32)
+                })
+                .collect();
+            p.points[..p.n_owned].copy_from_slice(&means);
+            Ok(PatchReport {
+                steps_done: 1,
+                steps_planned: 1,
+            })
+        }
+    }
+
+    /// A street: a dense noisy road (z ≈ 0, most points), a sparser façade along y = 10 and a
+    /// few returns in the air above, in metres.
+    fn street(seed: u64) -> Vec<Point3> {
+        let mut r = Rng::new(seed);
+        let mut pts = Vec::new();
+        for _ in 0..24_000 {
+            pts.push([
+                r.range(0.0, 20.0) as f32,
+                r.range(0.0, 10.0) as f32,
+                (0.01 * r.normal()) as f32,
+            ]);
+        }
+        for _ in 0..6_000 {
+            pts.push([
+                r.range(0.0, 20.0) as f32,
+                (10.0 + 0.01 * r.normal()) as f32,
+                r.range(0.0, 8.0) as f32,
+            ]);
+        }
+        for _ in 0..30 {
+            pts.push([
+                r.range(0.0, 20.0) as f32,
+                r.range(0.0, 10.0) as f32,
+                r.range(8.0, 14.0) as f32,
+            ]);
+        }
+        pts
+    }
+
+    #[test]
+    fn tiles_do_not_slice_a_dense_layer_and_the_reach_cap_keeps_every_neighbourhood() {
+        let pts = street(41);
+        // The tiling: no tile boundary runs inside the road's noise (the z median of the
+        // tallest axis lies there; without the layer test every road tile is sliced).
+        let mut order: Vec<u32> = (0..pts.len() as u32).collect();
+        let nodes = build_splits(
+            &pts,
+            &mut order,
+            Cuts {
+                max_owned: 4000,
+                layer_aware: true,
+            },
+        );
+        let sliced = nodes
+            .iter()
+            .filter(|n| n.children.is_none())
+            .filter(|n| (n.lo[2] > -0.03 && n.lo[2] < 0.03) || (n.hi[2] > -0.03 && n.hi[2] < 0.03))
+            .count();
+        assert_eq!(sliced, 0, "tiles with a z boundary inside the road layer");
+        // Every surface point's 16 nearest of the whole cloud are in its patch, with and
+        // without the cap, and the cap hands over fewer points (the returns in the air have
+        // their neighbours metres away, beyond any halo).
+        let cfg = EngineConfig {
+            frame: FrameMode::Sensor,
+            ..EngineConfig::default()
+        };
+        let nb = gpcd_core::geometry::knn::knn_self(&pts, 16, true);
+        let want: Vec<Point3> = (0..pts.len())
+            .map(|i| {
+                let mut m = [0.0f64; 3];
+                for &j in &nb.idx[i * 16..(i + 1) * 16] {
+                    for a in 0..3 {
+                        m[a] += pts[j as usize][a] as f64 / 16.0;
+                    }
+                }
+                m.map(|v| v as f32)
+            })
+            .collect();
+        let mut members = Vec::new();
+        for halo_neighbours in [0, 64] {
+            let d = MeanOf16 {
+                halo_neighbours,
+                members: AtomicUsize::new(0),
+            };
+            let out = Engine::run(&d, &pts, &cfg).unwrap();
+            let off = (0..30_000)
+                .filter(|&i| (0..3).any(|a| (out.points[i][a] - want[i][a]).abs() > 1e-5))
+                .count();
+            assert_eq!(
+                off, 0,
+                "halo_neighbours {halo_neighbours}: points off the reference"
+            );
+            members.push(d.members.load(Ordering::Relaxed));
+        }
+        assert!(
+            members[1] * 2 < members[0],
+            "members handed over: {members:?} (the cap should cut the halo)"
+        );
+        assert!(members[1] < pts.len() * 3 / 2, "members {members:?}");
+    }
+
     /// Shifts owned points by +1 in x (model frame) and counts owned points seen.
     struct Shift {
         seen: AtomicUsize,
@@ -1053,6 +1359,7 @@ mod tests {
             TileSpec {
                 max_owned: 100,
                 halo: 0.2,
+                halo_neighbours: 0,
                 min_points: 1,
             }
         }
@@ -1119,6 +1426,7 @@ mod tests {
             TileSpec {
                 max_owned: 300,
                 halo: 0.1,
+                halo_neighbours: 0,
                 min_points: 1,
             }
         }
@@ -1189,6 +1497,7 @@ mod tests {
             TileSpec {
                 max_owned: usize::MAX / 2,
                 halo: 0.0,
+                halo_neighbours: 0,
                 min_points: 1,
             }
         }

@@ -113,6 +113,14 @@ pub struct TileSpec {
     pub max_owned: usize,
     /// Halo width as a fraction of the tile's largest box extent.
     pub halo: f32,
+    /// Caps the halo width at the method's reach where nonzero: the distance within which a
+    /// typical owned point has this many owned neighbours (the 90th percentile over a sample
+    /// of the tile's points; cloud units). The fraction alone grows with a tile's longest
+    /// side, so an elongated tile (a street survey's strip) carried several times its own
+    /// points as halo; a method whose receptive field is a neighbour count says it here.
+    /// Nonzero also keeps tile cuts out of dense layers (a median cut through a road's noise
+    /// hands both halves the whole road as halo). 0 = the fraction only, largest-extent cuts.
+    pub halo_neighbours: usize,
     /// Fewest points (owned + halo) the method can work with; smaller patches pass through.
     pub min_points: usize,
 }
@@ -122,6 +130,7 @@ impl Default for TileSpec {
         TileSpec {
             max_owned: 4096,
             halo: 0.15,
+            halo_neighbours: 0,
             min_points: 8,
         }
     }

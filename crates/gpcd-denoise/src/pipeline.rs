@@ -465,6 +465,7 @@ mod tests {
             crate::TileSpec {
                 max_owned: 40,
                 halo: 0.5,
+                halo_neighbours: 0,
                 min_points: 1,
             }
         }

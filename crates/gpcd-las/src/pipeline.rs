@@ -331,6 +331,12 @@ impl Denoiser for Staged<'_> {
         TileSpec {
             min_points: a.min_points.max(b.min_points),
             halo: a.halo.max(b.halo),
+            // A cap only where both have one: the flagger's context must fit too.
+            halo_neighbours: if a.halo_neighbours == 0 || b.halo_neighbours == 0 {
+                0
+            } else {
+                a.halo_neighbours.max(b.halo_neighbours)
+            },
             ..b
         }
     }

@@ -29,11 +29,13 @@ pub fn default_tile(name: &str) -> TileSpec {
         "psr" => TileSpec {
             max_owned: 10_000,
             halo: 0.1,
+            halo_neighbours: 0,
             min_points: 32,
         },
         _ => TileSpec {
             max_owned: 2_000,
             halo: 0.1,
+            halo_neighbours: 0,
             min_points: 32,
         },
     }

@@ -898,6 +898,7 @@ mod tests {
             tile: TileSpec {
                 max_owned: 1000,
                 halo: 0.1,
+                halo_neighbours: 0,
                 min_points: 4,
             },
         };

@@ -58,7 +58,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-fit",
-        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.3 [no further step once a step's mean move is below this many local spacings; 0 = no stop rule], bound=2 [x the RMS distance to 16 neighbours], precision, tile=20000, halo=0.1, uninet=on|off [tangential UniNet passes after the steps, on by default; uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes])",
+        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.3 [no further step once a step's mean move is below this many local spacings; 0 = no stop rule], bound=2 [x the RMS distance to 16 neighbours], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes])",
     ),
     (
         "gpcd-scan",
@@ -94,6 +94,29 @@ pub fn auto() -> Result<(String, Vec<String>)> {
         "no method of {AUTO:?} could be built: {}",
         passed.join("; ")
     )))
+}
+
+/// Parameters a method runs with on surveys (`gpcd clean`, `gpcd bench-las`) unless the
+/// user gives them, per method name. `gpcd-fit` runs without its tangential UniNet passes:
+/// on simulated street surveys (validation seeds 2001 and 2002, `examples/las_street_quality.rs`)
+/// the passes raised the distance to the true surface (RMS × input 0.816 → 0.915 on VLP-16 at
+/// σ 1 cm, 0.725 → 0.807 at 3 cm; BENCHMARKS.md "gpcd-fit on surveys") — a ring scanner's
+/// spacing is uneven by design, and evening it out is not what a survey needs — and took half
+/// of the method's time.
+pub const SURVEY_PARAMS: &[(&str, &[(&str, &str)])] = &[("gpcd-fit", &[("uninet", "off")])];
+
+/// `spec` with its method's [`SURVEY_PARAMS`] first, so a parameter given in `spec` (which
+/// comes later: the last occurrence wins) overrides them.
+pub fn for_surveys(spec: &MethodSpec) -> MethodSpec {
+    let defaults = SURVEY_PARAMS
+        .iter()
+        .filter(|(name, _)| *name == spec.name)
+        .flat_map(|(_, params)| params.iter())
+        .map(|(k, v)| (k.to_string(), v.to_string()));
+    MethodSpec {
+        params: defaults.chain(spec.params.iter().cloned()).collect(),
+        ..spec.clone()
+    }
 }
 
 /// Builds the denoiser named by `spec`.
@@ -144,4 +167,25 @@ pub fn build_cloud(spec: &MethodSpec, protocol: Protocol) -> Result<Box<dyn Clou
         denoiser: build(spec)?,
         cfg: gpcd_denoise::EngineConfig::default(),
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn survey_defaults_apply_to_their_method_and_a_given_parameter_wins() {
+        let fit = for_surveys(&MethodSpec::named("gpcd-fit"));
+        assert_eq!(fit.param("uninet", String::new()).unwrap(), "off");
+        let on = for_surveys(&MethodSpec::parse("gpcd-fit:uninet=on").unwrap());
+        assert_eq!(on.param("uninet", String::new()).unwrap(), "on");
+        let lap = MethodSpec::parse("laplacian:k=12").unwrap();
+        assert_eq!(for_surveys(&lap), lap);
+        // Every survey default is a parameter its method knows.
+        for (name, params) in SURVEY_PARAMS {
+            assert!(METHODS.iter().any(|m| m.0 == *name), "{name}");
+            build(&for_surveys(&MethodSpec::named(name))).unwrap();
+            assert!(!params.is_empty());
+        }
+    }
 }

@@ -147,6 +147,7 @@ impl Denoiser for StatisticalOutliers {
         TileSpec {
             max_owned: 16_384,
             halo: 0.1,
+            halo_neighbours: 0,
             min_points: self.k + 2,
         }
     }

@@ -40,6 +40,7 @@ pub const PARAMS: &[&str] = &[
     "precision",
     "tile",
     "halo",
+    "halo_neighbours",
     "uninet",
     "uninet_weights",
     "uninet_step",
@@ -68,6 +69,12 @@ pub const UNINET_PASSES: usize = 3;
 /// up to 4 steps 1.522 against 1.622 for at most 2; BENCHMARKS.md).
 pub const STOP_BELOW: f64 = 0.3;
 
+/// Default of `halo_neighbours`: the halo reaches no farther than the distance at which a
+/// typical point has this many neighbours. One step's widest view is the coarse scale, the
+/// [`K_MAX`] nearest points of a 1-in-[`features::COARSE_STRIDE`] subsample (about 512
+/// points' area).
+pub const HALO_NEIGHBOURS: usize = 512;
+
 /// The surface-fit field as a [`Denoiser`].
 pub struct FitDenoiser {
     pub net: FitNet,
@@ -81,6 +88,8 @@ pub struct FitDenoiser {
     pub tile: usize,
     /// Halo width as a fraction of the tile's largest extent.
     pub halo: f32,
+    /// The halo's cap in neighbours ([`TileSpec::halo_neighbours`]; 0 = none).
+    pub halo_neighbours: usize,
     /// Where the weights came from (for `gpcd methods` and logs).
     pub source: String,
     /// The tangential UniNet pass after the steps (`uninet=on`, the default; measured
@@ -149,6 +158,7 @@ impl FitDenoiser {
         };
         let tile: usize = spec.param("tile", 20_000usize)?;
         let halo: f32 = spec.param("halo", 0.1f32)?;
+        let halo_neighbours: usize = spec.param("halo_neighbours", HALO_NEIGHBOURS)?;
         if tile < 100 || !(halo.is_finite() && (0.0..=1.0).contains(&halo)) {
             return Err(Error::invalid(
                 "tile/halo",
@@ -175,6 +185,7 @@ impl FitDenoiser {
             precision,
             tile,
             halo,
+            halo_neighbours,
             source,
         })
     }
@@ -238,6 +249,7 @@ impl Denoiser for FitDenoiser {
         TileSpec {
             max_owned: self.tile,
             halo: self.halo,
+            halo_neighbours: self.halo_neighbours,
             min_points: K_MAX,
         }
     }

@@ -705,6 +705,7 @@ impl Denoiser for ScanDenoiser {
         TileSpec {
             max_owned: usize::MAX / 2,
             halo: 0.0,
+            halo_neighbours: 0,
             min_points: 8,
         }
     }
