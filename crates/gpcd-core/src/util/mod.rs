@@ -4,6 +4,7 @@ pub mod cleanup;
 pub mod cpu;
 pub mod guard;
 pub mod heap;
+pub mod order;
 pub mod paths;
 pub mod progress;
 pub mod rng;

@@ -212,7 +212,7 @@ fn two_modes(v: &mut [f64]) -> ([f64; 2], f64, f64) {
     if k < 2 {
         return ([0.0; 2], 0.0, 0.0);
     }
-    v.sort_unstable_by(f64::total_cmp);
+    gpcd_core::util::order::sort_f64(v);
     let total: f64 = v.iter().sum();
     let mean = total / k as f64;
     let tss: f64 = v.iter().map(|x| (x - mean) * (x - mean)).sum();

@@ -17,6 +17,7 @@
 //! duplicates) — are refused (`None`) and the caller uses the k-d tree.
 
 use crate::geometry::Point3;
+use crate::util::order::{f32_from_key, f32_key};
 use rayon::prelude::*;
 
 /// Most neighbours a grid query keeps (larger `k` goes to the k-d tree). Up to 16 the top-k
@@ -756,9 +757,18 @@ impl TopK for Best {
     }
 }
 
-/// The wide top-k lists: AVX-512 (`Best16`, one 16-lane register pair) and AVX2 (`Best8`,
-/// one 8-lane pair); a candidate is merged branch-free (each slot becomes the median of its
-/// left neighbour, itself and the new value).
+/// `(d2, id)` as one integer ordered by `d2` (`f32::total_cmp`), then `id`.
+#[inline(always)]
+fn sort_key(d2: f32, id: u32) -> u64 {
+    (f32_key(d2) as u64) << 32 | id as u64
+}
+
+/// The inverse of [`sort_key`].
+#[inline(always)]
+fn from_sort_key(key: u64) -> (f32, u32) {
+    (f32_from_key((key >> 32) as u32), key as u32)
+}
+
 /// The `m` best candidates for larger `m` (above [`INSERT_MAX_K`]): a whole candidate block
 /// is offered at once and selected (the candidates under a threshold, sorted by distance
 /// then id, the first `m` kept) instead of inserted one by one; later single offers (the
@@ -767,8 +777,8 @@ impl TopK for Best {
 /// ones), widened until `m` candidates pass.
 struct Select {
     best: Best,
-    /// Candidates under the threshold (scratch).
-    pool: Vec<(f32, u32)>,
+    /// Candidates under the threshold (scratch), as [`sort_key`]s.
+    pool: Vec<u64>,
     /// The last query's m-th squared distance (`+∞`: none yet).
     hint: f32,
 }
@@ -810,11 +820,12 @@ impl TopK for Select {
                     .iter()
                     .copied()
                     .zip(self.best.id[..kept].iter().copied())
-                    .filter(|&(d, _)| d < tau),
+                    .filter(|&(d, _)| d < tau)
+                    .map(|(d, i)| sort_key(d, i)),
             );
             for (&d, &i) in d2.iter().zip(id) {
                 if d < tau {
-                    self.pool.push((d, i));
+                    self.pool.push(sort_key(d, i));
                 }
             }
             if self.pool.len() >= m || tau == f32::INFINITY || tau >= self.worst() {
@@ -827,19 +838,18 @@ impl TopK for Select {
             };
             tau = tau.min(self.worst());
         }
-        let by_distance = |a: &(f32, u32), b: &(f32, u32)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        // By distance, then id: one integer comparison per pair.
         if self.pool.len() > m {
-            self.pool.select_nth_unstable_by(m - 1, by_distance);
+            self.pool.select_nth_unstable(m - 1);
             self.pool.truncate(m);
         }
-        self.pool.sort_unstable_by(by_distance);
+        self.pool.sort_unstable();
         self.best.d2.fill(f32::INFINITY);
-        for (j, &(d, i)) in self.pool.iter().enumerate() {
-            self.best.d2[j] = d;
-            self.best.id[j] = i;
+        for (j, &key) in self.pool.iter().enumerate() {
+            (self.best.d2[j], self.best.id[j]) = from_sort_key(key);
         }
         if self.pool.len() == m {
-            self.hint = self.pool[m - 1].0;
+            self.hint = from_sort_key(self.pool[m - 1]).0;
         }
     }
 
