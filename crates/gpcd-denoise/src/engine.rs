@@ -1216,6 +1216,17 @@ mod tests {
         }
     }
 
+    /// The mean of `points[idx[..]]` (summed in f64, in `idx` order).
+    fn mean_of(points: &[Point3], idx: &[u32]) -> Point3 {
+        let mut m = [0.0f64; 3];
+        for &j in idx {
+            for a in 0..3 {
+                m[a] += points[j as usize][a] as f64 / idx.len() as f64;
+            }
+        }
+        m.map(|v| v as f32)
+    }
+
     /// Replaces every owned point by the mean of its 16 nearest patch members (itself
     /// included) and counts the patch members handed over.
     struct MeanOf16 {
@@ -1238,15 +1249,7 @@ mod tests {
             self.members.fetch_add(p.points.len(), Ordering::Relaxed);
             let nb = gpcd_core::geometry::knn::knn_self_rows(p.points, p.n_owned, 16, true);
             let means: Vec<Point3> = (0..p.n_owned)
-                .map(|i| {
-                    let mut m = [0.0f64; 3];
-                    for &j in &nb.idx[i * 16..(i + 1) * 16] {
-                        for a in 0..3 {
-                            m[a] += p.points[j as usize][a] as f64 / 16.0;
-                        }
-                    }
-                    m.map(|v| v as f32)
-                })
+                .map(|i| mean_of(p.points, &nb.idx[i * 16..(i + 1) * 16]))
                 .collect();
             p.points[..p.n_owned].copy_from_slice(&means);
             Ok(PatchReport {
@@ -1314,15 +1317,7 @@ mod tests {
         };
         let nb = gpcd_core::geometry::knn::knn_self(&pts, 16, true);
         let want: Vec<Point3> = (0..pts.len())
-            .map(|i| {
-                let mut m = [0.0f64; 3];
-                for &j in &nb.idx[i * 16..(i + 1) * 16] {
-                    for a in 0..3 {
-                        m[a] += pts[j as usize][a] as f64 / 16.0;
-                    }
-                }
-                m.map(|v| v as f32)
-            })
+            .map(|i| mean_of(&pts, &nb.idx[i * 16..(i + 1) * 16]))
             .collect();
         let mut members = Vec::new();
         for halo_neighbours in [0, 64] {
