@@ -333,14 +333,11 @@ fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
         ));
     }
     let (name, defaults) = CLASSIFY_ONLY;
-    let mut s = spec(name);
     // The defaults first: a --param of the same name comes later and wins.
-    s.params = defaults
-        .iter()
-        .map(|(k, v)| (k.to_string(), v.to_string()))
-        .chain(params.iter().cloned())
-        .collect();
-    Ok((name.to_string(), build(&s)?))
+    Ok((
+        name.to_string(),
+        build(&spec(name).with_defaults(defaults))?,
+    ))
 }
 
 /// What `--method auto` runs: outlier flags only, no point moved. k = 8, alpha = 4: on

@@ -31,6 +31,19 @@ impl MethodSpec {
         format!("{key}-{v}")
     }
 
+    /// This spec with `defaults` placed before its own parameters, so a parameter it already
+    /// gives (later: the last occurrence wins) overrides the default of the same key.
+    pub fn with_defaults(&self, defaults: &[(&str, &str)]) -> Self {
+        MethodSpec {
+            params: defaults
+                .iter()
+                .map(|(k, v)| (k.to_string(), v.to_string()))
+                .chain(self.params.iter().cloned())
+                .collect(),
+            ..self.clone()
+        }
+    }
+
     /// A spec with just a name.
     pub fn named(name: &str) -> Self {
         MethodSpec {

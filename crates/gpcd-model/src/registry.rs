@@ -110,13 +110,9 @@ pub const SURVEY_PARAMS: &[(&str, &[(&str, &str)])] = &[("gpcd-fit", &[("uninet"
 pub fn for_surveys(spec: &MethodSpec) -> MethodSpec {
     let defaults = SURVEY_PARAMS
         .iter()
-        .filter(|(name, _)| *name == spec.name)
-        .flat_map(|(_, params)| params.iter())
-        .map(|(k, v)| (k.to_string(), v.to_string()));
-    MethodSpec {
-        params: defaults.chain(spec.params.iter().cloned()).collect(),
-        ..spec.clone()
-    }
+        .find(|(name, _)| *name == spec.name)
+        .map_or(&[][..], |(_, params)| params);
+    spec.with_defaults(defaults)
 }
 
 /// Builds the denoiser named by `spec`.
