@@ -89,3 +89,48 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=-1")).is_err());
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=nan")).is_err());
 }
+
+#[test]
+fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() {
+    use gpcd_denoise::{Denoiser, Patch, StepControl};
+    let mut noisy = sphere(6000);
+    add_noise(&mut noisy, NoiseKind::Gaussian, 0.05, 4);
+    let owned = 4000;
+    let run = |method: &str| -> Vec<Point3> {
+        let m = FitDenoiser::from_spec(&spec(method)).unwrap();
+        let mut pts = noisy.clone();
+        let mut flags = vec![false; pts.len()];
+        let mut patch = Patch {
+            points: &mut pts,
+            n_owned: owned,
+            units_per_model_unit: 1.0,
+            flags: &mut flags,
+            grid: None,
+            origins: None,
+            lasers: None,
+        };
+        m.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
+        pts
+    };
+    // What every step on every point gives (the reference the halo skip must not change).
+    let full = |steps: usize| -> Vec<Point3> {
+        let m = FitDenoiser::from_spec(&spec("gpcd-fit:uninet=off")).unwrap();
+        let mut pts = noisy.clone();
+        let mut buf = gpcd_model::fit::StepBuffers::default();
+        for s in 0..steps {
+            m.step(s, &mut pts, &noisy, &mut buf);
+        }
+        pts
+    };
+    // The loud sphere's owned points run two steps (as in the test above): the first moves
+    // the halo too (the second step reads it), the last does not.
+    let two = run("gpcd-fit:uninet=off");
+    assert_eq!(&two[..owned], &full(2)[..owned], "owned points after two steps");
+    assert_eq!(&two[owned..], &full(1)[owned..], "halo after two steps: moved once");
+    let one = run("gpcd-fit:uninet=off,steps=1");
+    assert_eq!(&one[..owned], &full(1)[..owned], "owned points after one step");
+    assert_eq!(&one[owned..], &noisy[owned..], "halo after one step: not moved");
+    // The UniNet pass reads the halo: every step moves it.
+    let with_pass = run("gpcd-fit:steps=1");
+    assert_ne!(&with_pass[owned..], &noisy[owned..], "halo with the UniNet pass");
+}

@@ -190,16 +190,37 @@ pub fn knn_self(points: &[Point3], k: usize, include_self: bool) -> Neighbours {
 /// patch whose owned points come first and whose halo is only context (flag-only methods),
 /// this skips the halo's queries. `rows` is clamped to `points.len()`.
 pub fn knn_self_rows(points: &[Point3], rows: usize, k: usize, include_self: bool) -> Neighbours {
-    let rows = rows.min(points.len());
-    if k == 0 || k > grid::MAX_K || rows == 0 {
-        return knn_tree_rows(points, rows, k, include_self);
+    knn_self_range(points, 0..rows, k, include_self)
+}
+
+/// [`knn_self`] for the points of `range` only: row `r` holds the neighbours of point
+/// `range.start + r` among **all** of `points` (same conventions, neighbours and distances as
+/// that point's row of [`knn_self`]); the others are candidates, never queried. The range is
+/// clamped to `points.len()`.
+pub fn knn_self_range(
+    points: &[Point3],
+    range: std::ops::Range<usize>,
+    k: usize,
+    include_self: bool,
+) -> Neighbours {
+    let end = range.end.min(points.len());
+    let range = range.start.min(end)..end;
+    if k == 0 || k > grid::MAX_K || range.is_empty() {
+        return knn_tree_range(points, range, k, include_self);
     }
-    let _span = tracing::trace_span!("knn_self_grid", n = points.len(), rows, k).entered();
+    let _span = tracing::trace_span!(
+        "knn_self_grid",
+        n = points.len(),
+        rows = range.len(),
+        first = range.start,
+        k
+    )
+    .entered();
     // About half the asked neighbours per occupied cell (measured best at k = 8–16).
     let target = (0.5 * k as f32).max(2.0);
     match grid::Grid::new(points, target) {
-        Some(g) => g.knn_rows(rows, k, include_self),
-        None => knn_tree_rows(points, rows, k, include_self),
+        Some(g) => g.knn_range(range, k, include_self),
+        None => knn_tree_range(points, range, k, include_self),
     }
 }
 
@@ -229,11 +250,17 @@ pub fn knn_among(points: &[Point3], queries: &[Point3], k: usize) -> Neighbours 
 
 /// [`knn_self`] on the k-d tree (any `k`, same conventions).
 pub fn knn_self_tree(points: &[Point3], k: usize, include_self: bool) -> Neighbours {
-    knn_tree_rows(points, points.len(), k, include_self)
+    knn_tree_range(points, 0..points.len(), k, include_self)
 }
 
-/// [`knn_self_rows`] on the k-d tree (`rows ≤ points.len()`).
-fn knn_tree_rows(points: &[Point3], rows: usize, k: usize, include_self: bool) -> Neighbours {
+/// [`knn_self_range`] on the k-d tree (`range` within `points`).
+fn knn_tree_range(
+    points: &[Point3],
+    range: std::ops::Range<usize>,
+    k: usize,
+    include_self: bool,
+) -> Neighbours {
+    let rows = range.len();
     let mut idx = vec![0u32; rows * k];
     let mut dist2 = vec![0f32; rows * k];
     if k == 0 || rows == 0 {
@@ -244,7 +271,8 @@ fn knn_tree_rows(points: &[Point3], rows: usize, k: usize, include_self: bool) -
     idx.par_chunks_mut(k)
         .zip(dist2.par_chunks_mut(k))
         .enumerate()
-        .for_each(|(i, (ri, rd))| {
+        .for_each(|(r, (ri, rd))| {
+            let i = range.start + r;
             let mut hits = index.knn(&points[i], ask);
             // The point itself is among the hits unless more than `ask` points coincide
             // with it; then any one of those stands for it.
@@ -456,6 +484,23 @@ mod tests {
     }
 
     #[test]
+    fn a_range_of_rows_equals_those_rows_of_the_full_query() {
+        // Grid (k ≤ 64) and k-d tree (k > 64) paths; ranges at the start, inside, at the
+        // end, empty and running past the end (clamped).
+        let pts = crate::geometry::primitives::noisy_torus(3000, 12);
+        for (k, include_self) in [(8, false), (64, true), (70, true)] {
+            let all = knn_self(&pts, k, include_self);
+            for (lo, hi) in [(0, 700), (1000, 2345), (2900, 3000), (1500, 1500), (2990, 4000)] {
+                let part = knn_self_range(&pts, lo..hi, k, include_self);
+                let hi = hi.min(pts.len());
+                assert_eq!(part.rows(), hi - lo, "k {k} {lo}..{hi}: rows");
+                assert_eq!(&all.idx[lo * k..hi * k], &part.idx[..], "k {k} {lo}..{hi}");
+                assert_eq!(&all.dist2[lo * k..hi * k], &part.dist2[..], "k {k} {lo}..{hi}");
+            }
+        }
+    }
+
+    #[test]
     fn grid_top_k_paths_agree_with_brute_force() {
         // The wide top-k this CPU has (AVX-512 for up to 16, else AVX2 for up to 8
         // neighbours) and the portable one (where the grid accepts the input).
@@ -466,7 +511,7 @@ mod tests {
             for k in [1, 5, 8, 9, 16, 17, 40, 64] {
                 for include_self in [false, true] {
                     for wide in [false, true] {
-                        let nb = g.knn_rows_with(pts.len(), k, include_self, wide);
+                        let nb = g.knn_range_with(0..pts.len(), k, include_self, wide);
                         check_rows(&pts, &nb, k, include_self, what);
                     }
                 }

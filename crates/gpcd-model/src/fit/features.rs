@@ -30,7 +30,7 @@
 //! Layout: `features` is `n × N_FEATURES` row-major; `candidates` is `n × N_CANDIDATES × 3`.
 
 use gpcd_core::geometry::Point3;
-use gpcd_core::geometry::knn::{Neighbours, knn_among, knn_self};
+use gpcd_core::geometry::knn::{Neighbours, knn_among, knn_self_range};
 use gpcd_denoise::classical::local::{Moments, solve_spd};
 use rayon::prelude::*;
 
@@ -245,9 +245,10 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
-/// Features and candidates of point `i` (its rows of the outputs).
+/// Features and candidates of point `i` (its rows of the outputs), whose k-NN rows are row
+/// `r` of `nb`.
 fn point_inputs(
-    i: usize,
+    (i, r): (usize, usize),
     points: &[Point3],
     noisy: &[Point3],
     nb: &Neighbourhoods,
@@ -255,15 +256,15 @@ fn point_inputs(
     cand: &mut [f32],
 ) {
     let p = points[i];
-    let row = nb.fine.row(i);
-    let d2 = nb.fine.row_dist2(i);
+    let row = nb.fine.row(r);
+    let d2 = nb.fine.row_dist2(r);
     let fits: [ScaleFit; N_SCALES] = std::array::from_fn(|s| match SCALES.get(s) {
         Some(&k) => fit_scale(p, points, &row[..k], &d2[..k]),
         None => fit_scale(
             p,
             &nb.coarse_points,
-            nb.coarse.row(i),
-            nb.coarse.row_dist2(i),
+            nb.coarse.row(r),
+            nb.coarse.row_dist2(r),
         ),
     });
     let big = fits[REF_SCALE];
@@ -348,16 +349,19 @@ fn point_inputs(
     }
 }
 
-/// The k-NN tables the features read: every point's [`K_MAX`] nearest points (self
-/// first) and its [`K_MAX`] nearest points of the coarse subsample.
+/// The k-NN tables the features read: for each point of a range (`first..first + rows`),
+/// its [`K_MAX`] nearest points (self first) and its [`K_MAX`] nearest points of the coarse
+/// subsample, among all the points.
 pub struct Neighbourhoods {
-    /// `n × K_MAX`, indices into the points, self first.
+    /// The first point the rows belong to (row `r` is point `first + r`).
+    pub first: usize,
+    /// `rows × K_MAX`, indices into the points, self first.
     pub fine: Neighbours,
     /// The coarse subsample (every point whose index hashes into one bucket of
     /// [`COARSE_STRIDE`], at least [`COARSE_MIN`] of them; all points when that leaves fewer
     /// than [`K_MAX`]).
     pub coarse_points: Vec<Point3>,
-    /// `n × K_MAX`, indices into `coarse_points`.
+    /// `rows × K_MAX`, indices into `coarse_points`.
     pub coarse: Neighbours,
 }
 
@@ -391,9 +395,17 @@ fn in_coarse(i: usize, threshold: u64) -> bool {
     (z ^ (z >> 31)) >> 32 < threshold
 }
 
-/// Both k-NN tables of `points` (see [`Neighbourhoods`]).
+/// Both k-NN tables of every point of `points` (see [`Neighbourhoods`]).
 pub fn neighbourhoods(points: &[Point3]) -> Neighbourhoods {
-    let fine = knn_self(points, K_MAX, true);
+    neighbourhoods_of(points, 0..points.len())
+}
+
+/// Both k-NN tables of the points of `range` among all of `points`: the same rows as those
+/// of [`neighbourhoods`] (the coarse subsample is drawn from all the points either way).
+pub fn neighbourhoods_of(points: &[Point3], range: std::ops::Range<usize>) -> Neighbourhoods {
+    let end = range.end.min(points.len());
+    let range = range.start.min(end)..end;
+    let fine = knn_self_range(points, range.clone(), K_MAX, true);
     let threshold = coarse_threshold(points.len());
     let mut coarse_points: Vec<Point3> = points
         .iter()
@@ -404,8 +416,9 @@ pub fn neighbourhoods(points: &[Point3]) -> Neighbourhoods {
     if coarse_points.len() < K_MAX {
         coarse_points = points.to_vec();
     }
-    let coarse = knn_among(&coarse_points, points, K_MAX);
+    let coarse = knn_among(&coarse_points, &points[range.clone()], K_MAX);
     Neighbourhoods {
+        first: range.start,
         fine,
         coarse_points,
         coarse,
@@ -425,9 +438,10 @@ pub fn unit_lengths(nb: &Neighbours) -> Vec<f32> {
         .collect()
 }
 
-/// Features (`n × N_FEATURES`) and candidate moves (`n × N_CANDIDATES × 3`) of every point
-/// of `points`, given its [`neighbourhoods`] and the noisy input it started from (same
-/// length). Buffers are resized as needed.
+/// Features (`rows × N_FEATURES`) and candidate moves (`rows × N_CANDIDATES × 3`) of the
+/// points whose rows `nb` holds (all of `points` for [`neighbourhoods`], a range for
+/// [`neighbourhoods_of`]), given the noisy input every point started from (same length as
+/// `points`). Buffers are resized as needed.
 pub fn inputs(
     points: &[Point3],
     noisy: &[Point3],
@@ -440,19 +454,20 @@ pub fn inputs(
         nb.fine.k == K_MAX && nb.coarse.k == K_MAX,
         "fit features need {K_MAX}-NN rows"
     );
+    let rows = nb.fine.rows();
     assert!(
-        nb.fine.rows() == n && nb.coarse.rows() == n,
-        "one k-NN row per point"
+        nb.coarse.rows() == rows && nb.first + rows <= n,
+        "one k-NN row per point of the range"
     );
     assert_eq!(noisy.len(), n, "one noisy position per point");
-    features.resize(n * N_FEATURES, 0.0);
-    candidates.resize(n * N_CANDIDATES * 3, 0.0);
+    features.resize(rows * N_FEATURES, 0.0);
+    candidates.resize(rows * N_CANDIDATES * 3, 0.0);
     features
         .par_chunks_mut(N_FEATURES)
         .zip(candidates.par_chunks_mut(N_CANDIDATES * 3))
         .enumerate()
         .with_min_len(256)
-        .for_each(|(i, (f, c))| point_inputs(i, points, noisy, nb, f, c));
+        .for_each(|(r, (f, c))| point_inputs((nb.first + r, r), points, noisy, nb, f, c));
 }
 
 /// The move `Σ_c α_c · candidate_c` of one point, limited to `bound` (cloud units).

@@ -26,7 +26,7 @@ pub mod net;
 
 use crate::kernels::Precision;
 use crate::weights::WeightFile;
-use features::{K_MAX, N_CANDIDATES, N_FEATURES};
+use features::{K_MAX, N_CANDIDATES};
 use gpcd_core::error::{Error, Result};
 use gpcd_core::geometry::Point3;
 use gpcd_denoise::{Denoiser, MethodSpec, Patch, PatchReport, StepControl, TileSpec};
@@ -190,8 +190,8 @@ impl FitDenoiser {
         })
     }
 
-    /// Runs step `s` on `points` in place (all of them: owned and halo), given the noisy
-    /// positions they started from. Returns the mean move relative to the local spacing.
+    /// Runs step `s` on all of `points` in place, given the noisy positions they started
+    /// from. Returns the mean move relative to the local spacing.
     pub fn step(
         &self,
         s: usize,
@@ -199,36 +199,58 @@ impl FitDenoiser {
         noisy: &[Point3],
         buf: &mut StepBuffers,
     ) -> f64 {
-        let n = points.len();
-        let nb = features::neighbourhoods(points);
+        let mut moves = Vec::with_capacity(points.len());
+        let moved = self.moves(s, points, noisy, 0..points.len(), buf, &mut moves);
+        for (p, d) in points.iter_mut().zip(&moves) {
+            for a in 0..3 {
+                p[a] += d[a];
+            }
+        }
+        moved / points.len().max(1) as f64
+    }
+
+    /// The moves of step `s` for the points of `range`, from the positions before the step
+    /// (all of `points` are neighbours) and the noisy positions they started from (same
+    /// length): appended to `moves` (cloud units). Returns the sum over the range of each
+    /// move's length relative to the point's local spacing.
+    pub fn moves(
+        &self,
+        s: usize,
+        points: &[Point3],
+        noisy: &[Point3],
+        range: std::ops::Range<usize>,
+        buf: &mut StepBuffers,
+        moves: &mut Vec<[f32; 3]>,
+    ) -> f64 {
+        if range.is_empty() {
+            return 0.0;
+        }
+        let nb = features::neighbourhoods_of(points, range);
         features::inputs(points, noisy, &nb, &mut buf.features, &mut buf.candidates);
         self.net
             .forward(s, &buf.features, self.precision, &mut buf.alpha);
         let unit = features::unit_lengths(&nb.fine);
         let bound = self.bound;
         let (alpha, cand) = (&buf.alpha, &buf.candidates);
-        let moved: f64 = points
+        let start = moves.len();
+        moves.resize(start + unit.len(), [0.0; 3]);
+        moves[start..]
             .par_iter_mut()
             .enumerate()
             .with_min_len(1024)
-            .map(|(i, p)| {
-                let d = features::mix(
-                    &alpha[i * N_CANDIDATES..(i + 1) * N_CANDIDATES],
-                    &cand[i * N_CANDIDATES * 3..(i + 1) * N_CANDIDATES * 3],
-                    bound * unit[i],
+            .map(|(r, d)| {
+                *d = features::mix(
+                    &alpha[r * N_CANDIDATES..(r + 1) * N_CANDIDATES],
+                    &cand[r * N_CANDIDATES * 3..(r + 1) * N_CANDIDATES * 3],
+                    bound * unit[r],
                 );
-                for a in 0..3 {
-                    p[a] += d[a];
-                }
-                if unit[i] > 0.0 {
-                    ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() / unit[i]) as f64
+                if unit[r] > 0.0 {
+                    ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() / unit[r]) as f64
                 } else {
                     0.0
                 }
             })
-            .sum();
-        debug_assert_eq!(buf.features.len(), n * N_FEATURES);
-        moved / n.max(1) as f64
+            .sum()
     }
 }
 
@@ -266,13 +288,31 @@ impl Denoiser for FitDenoiser {
             });
         }
         let noisy = patch.points.to_vec();
+        let owned = patch.n_owned.min(n);
         let mut buf = StepBuffers::default();
+        let mut moves = Vec::with_capacity(n);
         while done < planned && control.may_start(done) {
             let t = std::time::Instant::now();
-            let moved = self.step(done as usize, patch.points, &noisy, &mut buf);
+            // The owned points' moves decide whether another step runs; the halo's are
+            // needed only by that step and by the UniNet pass, so a tile's last step
+            // without the pass skips them.
+            moves.clear();
+            let s = done as usize;
+            let moved = self.moves(s, patch.points, &noisy, 0..owned, &mut buf, &mut moves)
+                / owned.max(1) as f64;
+            let last = moved < self.stop_below || done + 1 >= planned;
+            if !last || self.uniform.is_some() {
+                self.moves(s, patch.points, &noisy, owned..n, &mut buf, &mut moves);
+            }
+            for (p, d) in patch.points.iter_mut().zip(&moves) {
+                for a in 0..3 {
+                    p[a] += d[a];
+                }
+            }
             tracing::debug!(
                 step = done,
                 mean_move_per_spacing = moved,
+                moved_points = moves.len(),
                 ms = t.elapsed().as_secs_f64() * 1e3,
                 "gpcd-fit step"
             );

@@ -425,22 +425,28 @@ impl Grid {
         self.row(q, block, &mut best, include_self, ri, rd);
     }
 
-    /// k-NN rows (input order) of the first `rows` input points (`rows ≤ n`) among all the
-    /// points; see [`super::knn_self_rows`] for the conventions.
-    pub(super) fn knn_rows(&self, rows: usize, k: usize, include_self: bool) -> super::Neighbours {
-        self.knn_rows_with(rows, k, include_self, true)
+    /// k-NN rows (input order) of the input points of `range` (within `0..n`) among all
+    /// the points; see [`super::knn_self_range`] for the conventions.
+    pub(super) fn knn_range(
+        &self,
+        range: std::ops::Range<usize>,
+        k: usize,
+        include_self: bool,
+    ) -> super::Neighbours {
+        self.knn_range_with(range, k, include_self, true)
     }
 
-    /// [`Grid::knn_rows`]; `allow_wide = false` forces the portable top-k (tests).
-    pub(super) fn knn_rows_with(
+    /// [`Grid::knn_range`]; `allow_wide = false` forces the portable top-k (tests).
+    pub(super) fn knn_range_with(
         &self,
-        rows: usize,
+        range: std::ops::Range<usize>,
         k: usize,
         include_self: bool,
         allow_wide: bool,
     ) -> super::Neighbours {
         let n = self.pts.len();
-        let rows = rows.min(n);
+        let end = range.end.min(n);
+        let (first, rows) = (range.start.min(end), end - range.start.min(end));
         let m = k - usize::from(include_self);
         #[cfg(target_arch = "x86_64")]
         let wide = allow_wide && m <= 16 && crate::util::cpu::has_avx512();
@@ -466,8 +472,8 @@ impl Grid {
         );
         // Rows are computed in cell order (neighbouring queries share their candidate block)
         // and written straight to their input-order slots (`ids` is a permutation of 0..n).
-        // Points with an input index ≥ `rows` are skipped (candidates only).
-        let slots = |q: usize| Some(self.ids[q] as usize).filter(|&row| row < rows);
+        // Points outside the range are skipped (candidates only).
+        let slots = |q: usize| (self.ids[q] as usize).checked_sub(first).filter(|&r| r < rows);
         if m > INSERT_MAX_K {
             return write_rows(
                 n,
