@@ -9,8 +9,10 @@
 //! weights `α` of eighteen candidate moves (per scale onto the jet, onto the PCA plane,
 //! towards the centroid within the tangent plane and onto the nearer residual mode; back
 //! towards the noisy input; towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
-//! point's RMS distance to its 16 nearest neighbours. Steps run until one's mean move is below
-//! [`STOP_BELOW`] local spacings (one step at low noise, up to all at thick noise). After the steps, tangential UniNet
+//! point's RMS distance to its 16 nearest neighbours. Steps run until one's mean move over the
+//! tile's owned points is below [`STOP_BELOW`] local spacings (one step at low noise, up to all
+//! at thick noise); the last step moves no halo point unless the passes follow. After the
+//! steps, tangential UniNet
 //! passes (`uninet=on`; [`UNINET_WEIGHTS`], trained on these steps' outputs, run as its file
 //! says: 4 passes) slide the points along the surface towards even spacing.
 //!
@@ -59,8 +61,8 @@ pub const UNINET_WEIGHTS: &str = "embedded:uninet-fit.safetensors";
 /// (the earlier default with `uninet-psr`: 3 passes beat 1 on held-out shapes).
 pub const UNINET_PASSES: usize = 3;
 
-/// Default of `stop_below`: no further step runs once a step's mean move is below this
-/// many local spacings (RMS distance to the 16 nearest neighbours), and with it every
+/// Default of `stop_below`: no further step runs once a step's mean move over the tile's
+/// owned points is below this many local spacings (RMS distance to the 16 nearest neighbours), and with it every
 /// trained step may run (4 for the shipped weights). Low noise against the spacing moves
 /// points little and a further step there costs more CD than it gains; thick noise in a
 /// dense cloud (50K points, 3 %) still moves them 0.26–0.36 spacings in the second step and
@@ -96,8 +98,8 @@ pub struct FitDenoiser {
     /// better in CD, P2M and uniformity on held-out shapes, models/gpcd-fit.md): GPCD++'s
     /// uniformity step on this field, points slide along the surface towards even spacing.
     pub uniform: Option<crate::scan::uniform::TangentialUniNet>,
-    /// No further step runs once a step's mean move over the patch is below this many
-    /// local spacings ([`STOP_BELOW`]; 0 = always run `steps`).
+    /// No further step runs once a step's mean move over the owned points is below this
+    /// many local spacings ([`STOP_BELOW`]; 0 = always run `steps`).
     pub stop_below: f64,
 }
 
