@@ -109,7 +109,8 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
             origins: None,
             lasers: None,
         };
-        m.denoise_patch(&mut patch, &StepControl::UNLIMITED).unwrap();
+        m.denoise_patch(&mut patch, &StepControl::UNLIMITED)
+            .unwrap();
         pts
     };
     // What every step on every point gives (the reference the halo skip must not change).
@@ -125,12 +126,32 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
     // The loud sphere's owned points run two steps (as in the test above): the first moves
     // the halo too (the second step reads it), the last does not.
     let two = run("gpcd-fit:uninet=off");
-    assert_eq!(&two[..owned], &full(2)[..owned], "owned points after two steps");
-    assert_eq!(&two[owned..], &full(1)[owned..], "halo after two steps: moved once");
+    assert_eq!(
+        &two[..owned],
+        &full(2)[..owned],
+        "owned points after two steps"
+    );
+    assert_eq!(
+        &two[owned..],
+        &full(1)[owned..],
+        "halo after two steps: moved once"
+    );
     let one = run("gpcd-fit:uninet=off,steps=1");
-    assert_eq!(&one[..owned], &full(1)[..owned], "owned points after one step");
-    assert_eq!(&one[owned..], &noisy[owned..], "halo after one step: not moved");
+    assert_eq!(
+        &one[..owned],
+        &full(1)[..owned],
+        "owned points after one step"
+    );
+    assert_eq!(
+        &one[owned..],
+        &noisy[owned..],
+        "halo after one step: not moved"
+    );
     // The UniNet pass reads the halo: every step moves it.
     let with_pass = run("gpcd-fit:steps=1");
-    assert_ne!(&with_pass[owned..], &noisy[owned..], "halo with the UniNet pass");
+    assert_ne!(
+        &with_pass[owned..],
+        &noisy[owned..],
+        "halo with the UniNet pass"
+    );
 }

@@ -490,12 +490,22 @@ mod tests {
         let pts = crate::geometry::primitives::noisy_torus(3000, 12);
         for (k, include_self) in [(8, false), (64, true), (70, true)] {
             let all = knn_self(&pts, k, include_self);
-            for (lo, hi) in [(0, 700), (1000, 2345), (2900, 3000), (1500, 1500), (2990, 4000)] {
+            for (lo, hi) in [
+                (0, 700),
+                (1000, 2345),
+                (2900, 3000),
+                (1500, 1500),
+                (2990, 4000),
+            ] {
                 let part = knn_self_range(&pts, lo..hi, k, include_self);
                 let hi = hi.min(pts.len());
                 assert_eq!(part.rows(), hi - lo, "k {k} {lo}..{hi}: rows");
                 assert_eq!(&all.idx[lo * k..hi * k], &part.idx[..], "k {k} {lo}..{hi}");
-                assert_eq!(&all.dist2[lo * k..hi * k], &part.dist2[..], "k {k} {lo}..{hi}");
+                assert_eq!(
+                    &all.dist2[lo * k..hi * k],
+                    &part.dist2[..],
+                    "k {k} {lo}..{hi}"
+                );
             }
         }
     }

@@ -473,7 +473,11 @@ impl Grid {
         // Rows are computed in cell order (neighbouring queries share their candidate block)
         // and written straight to their input-order slots (`ids` is a permutation of 0..n).
         // Points outside the range are skipped (candidates only).
-        let slots = |q: usize| (self.ids[q] as usize).checked_sub(first).filter(|&r| r < rows);
+        let slots = |q: usize| {
+            (self.ids[q] as usize)
+                .checked_sub(first)
+                .filter(|&r| r < rows)
+        };
         if m > INSERT_MAX_K {
             return write_rows(
                 n,
