@@ -833,11 +833,15 @@ impl TopK for Select {
                     .filter(|&(d, _)| d < tau)
                     .map(|(d, i)| sort_key(d, i)),
             );
+            // Branch-free filter (about a third of a block passes, at random): every
+            // candidate's key is written, and the length advances only under the threshold.
+            let mut len = self.pool.len();
+            self.pool.resize(len + d2.len(), 0);
             for (&d, &i) in d2.iter().zip(id) {
-                if d < tau {
-                    self.pool.push(sort_key(d, i));
-                }
+                self.pool[len] = sort_key(d, i);
+                len += usize::from(d < tau);
             }
+            self.pool.truncate(len);
             if self.pool.len() >= m || tau == f32::INFINITY || tau >= self.worst() {
                 break;
             }
