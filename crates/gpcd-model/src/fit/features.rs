@@ -103,7 +103,29 @@ struct ScaleFit {
     mode_balance: f64,
 }
 
-fn fit_scale(p: Point3, pts: &[Point3], row: &[u32], d2: &[f32]) -> ScaleFit {
+/// Scratch of [`fit_scale`], one per worker: a neighbourhood's frame coordinates and jet
+/// residuals (written before they are read; not zeroed per fit).
+struct Scratch {
+    local: [[f64; 3]; K_MAX],
+    res: [f64; K_MAX],
+}
+
+impl Scratch {
+    fn new() -> Box<Scratch> {
+        Box::new(Scratch {
+            local: [[0.0; 3]; K_MAX],
+            res: [0.0; K_MAX],
+        })
+    }
+}
+
+fn fit_scale(
+    p: Point3,
+    pts: &[Point3],
+    row: &[u32],
+    d2: &[f32],
+    scratch: &mut Scratch,
+) -> ScaleFit {
     let k = row.len();
     let r = (d2.iter().map(|&d| d as f64).sum::<f64>() / k as f64).sqrt();
     if !(r.is_finite() && r > 0.0) {
@@ -120,7 +142,7 @@ fn fit_scale(p: Point3, pts: &[Point3], row: &[u32], d2: &[f32]) -> ScaleFit {
     let inv = 1.0 / r;
     let mut ata = [[0.0f64; 6]; 6];
     let mut atb = [0.0f64; 6];
-    let mut local = [[0.0f64; 3]; super::features::K_MAX];
+    let Scratch { local, res } = scratch;
     for (slot, &j) in local.iter_mut().zip(row) {
         let l = frame.to_local(pts[j as usize]);
         *slot = l;
@@ -156,7 +178,6 @@ fn fit_scale(p: Point3, pts: &[Point3], row: &[u32], d2: &[f32]) -> ScaleFit {
     }
     let h_jet: f64 = (0..6).map(|t| coef[t] * phi_p[t]).sum();
     let (mut ss, mut s4, mut near) = (0.0, 0.0, 0.0);
-    let mut res = [0.0f64; K_MAX];
     for (j, l) in local[..k].iter().enumerate() {
         let phi = basis(l[0] * inv, l[1] * inv);
         let e = l[2] - (0..6).map(|t| coef[t] * phi[t]).sum::<f64>();
@@ -254,17 +275,19 @@ fn point_inputs(
     nb: &Neighbourhoods,
     feat: &mut [f32],
     cand: &mut [f32],
+    scratch: &mut Scratch,
 ) {
     let p = points[i];
     let row = nb.fine.row(r);
     let d2 = nb.fine.row_dist2(r);
     let fits: [ScaleFit; N_SCALES] = std::array::from_fn(|s| match SCALES.get(s) {
-        Some(&k) => fit_scale(p, points, &row[..k], &d2[..k]),
+        Some(&k) => fit_scale(p, points, &row[..k], &d2[..k], scratch),
         None => fit_scale(
             p,
             &nb.coarse_points,
             nb.coarse.row(r),
             nb.coarse.row_dist2(r),
+            scratch,
         ),
     });
     let big = fits[REF_SCALE];
@@ -467,7 +490,9 @@ pub fn inputs(
         .zip(candidates.par_chunks_mut(N_CANDIDATES * 3))
         .enumerate()
         .with_min_len(256)
-        .for_each(|(r, (f, c))| point_inputs((nb.first + r, r), points, noisy, nb, f, c));
+        .for_each_init(Scratch::new, |scratch, (r, (f, c))| {
+            point_inputs((nb.first + r, r), points, noisy, nb, f, c, scratch)
+        });
 }
 
 /// The move `Σ_c α_c · candidate_c` of one point, limited to `bound` (cloud units).
@@ -582,13 +607,21 @@ mod tests {
         let tilt = |n: [f64; 3]| n[2].abs().clamp(0.0, 1.0).acos().to_degrees();
         let (mut fine, mut coarse) = (0.0, 0.0);
         let probe: Vec<usize> = (0..pts.len()).step_by(97).collect();
+        let mut scratch = Scratch::new();
         for &i in &probe {
-            let f = fit_scale(pts[i], &pts, nb.fine.row(i), nb.fine.row_dist2(i));
+            let f = fit_scale(
+                pts[i],
+                &pts,
+                nb.fine.row(i),
+                nb.fine.row_dist2(i),
+                &mut scratch,
+            );
             let c = fit_scale(
                 pts[i],
                 &nb.coarse_points,
                 nb.coarse.row(i),
                 nb.coarse.row_dist2(i),
+                &mut scratch,
             );
             fine += tilt(f.n) / probe.len() as f64;
             coarse += tilt(c.n) / probe.len() as f64;
