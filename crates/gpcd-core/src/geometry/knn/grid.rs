@@ -834,14 +834,19 @@ impl TopK for Select {
                     .map(|(d, i)| sort_key(d, i)),
             );
             // Branch-free filter (about a third of a block passes, at random): every
-            // candidate's key is written, and the length advances only under the threshold.
-            let mut len = self.pool.len();
-            self.pool.resize(len + d2.len(), 0);
+            // candidate's key is written to the next free slot, which is taken only under
+            // the threshold.
+            self.pool.reserve(d2.len());
+            let spare = &mut self.pool.spare_capacity_mut()[..d2.len()];
+            let mut taken = 0;
             for (&d, &i) in d2.iter().zip(id) {
-                self.pool[len] = sort_key(d, i);
-                len += usize::from(d < tau);
+                spare[taken].write(sort_key(d, i));
+                taken += usize::from(d < tau);
             }
-            self.pool.truncate(len);
+            let len = self.pool.len() + taken;
+            // SAFETY: the `taken` slots after the old length were each written above (a
+            // slot is taken only after its write) and lie within the reserved capacity.
+            unsafe { self.pool.set_len(len) };
             if self.pool.len() >= m || tau == f32::INFINITY || tau >= self.worst() {
                 break;
             }
