@@ -47,7 +47,7 @@ pub struct Args {
     /// as survey tools do: `outlier-stat` flags, --noise-class marks. Name a method to smooth
     /// (moves points): laplacian, bilateral, jet, gpcd-fit, gpcd-psr, … Some run with survey
     /// defaults here: gpcd-fit without its tangential UniNet passes (closer to the surface on
-    /// street surveys, 1.7× as fast; `--param uninet=on` brings them back).
+    /// street surveys, 2.7× as fast; `--param uninet=on` brings them back).
     #[arg(long, default_value = "auto")]
     pub method: String,
 
