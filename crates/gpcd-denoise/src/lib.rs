@@ -56,6 +56,23 @@ pub struct Patch<'a> {
     pub lasers: Option<&'a [u32]>,
 }
 
+impl<'a> Patch<'a> {
+    /// A patch of bare positions: `n_owned` of `points` owned, the cloud's units as the
+    /// model's (`units_per_model_unit` 1), no range-image grid, beam origins or lasers.
+    /// `flags` must have one entry per point.
+    pub fn new(points: &'a mut [Point3], n_owned: usize, flags: &'a mut [bool]) -> Patch<'a> {
+        Patch {
+            points,
+            n_owned,
+            units_per_model_unit: 1.0,
+            flags,
+            grid: None,
+            origins: None,
+            lasers: None,
+        }
+    }
+}
+
 /// A [`Patch::lasers`] entry for a point whose calibration group is not known.
 pub const LASER_UNKNOWN: u32 = u32::MAX;
 

@@ -624,15 +624,7 @@ pub(crate) mod tests {
         };
         let mut c = noisy.clone();
         let mut flags = vec![false; c.len()];
-        let mut patch = Patch {
-            points: &mut c,
-            n_owned: 400,
-            units_per_model_unit: 1.0,
-            flags: &mut flags,
-            grid: None,
-            origins: None,
-            lasers: None,
-        };
+        let mut patch = Patch::new(&mut c, 400, &mut flags);
         let rep = d.denoise_patch(&mut patch, &cap).unwrap();
         assert_eq!((rep.steps_done, rep.steps_planned), (7, 30));
     }

@@ -870,15 +870,7 @@ mod tests {
         let want = shrunk_about(&patch, [c[0] as f32, c[1] as f32, c[2] as f32], 10);
         let mut points = patch.clone();
         let mut flags = vec![false; points.len()];
-        let mut tile = Patch {
-            points: &mut points,
-            n_owned: owned,
-            units_per_model_unit: 1.0,
-            flags: &mut flags,
-            grid: None,
-            origins: None,
-            lasers: None,
-        };
+        let mut tile = Patch::new(&mut points, owned, &mut flags);
         d.denoise_patch(&mut tile, &StepControl::UNLIMITED).unwrap();
         assert!(
             max_gap(&points, &want) < 1e-5,

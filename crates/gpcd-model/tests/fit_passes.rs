@@ -100,15 +100,7 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         let m = FitDenoiser::from_spec(&spec(method)).unwrap();
         let mut pts = noisy.clone();
         let mut flags = vec![false; pts.len()];
-        let mut patch = Patch {
-            points: &mut pts,
-            n_owned: owned,
-            units_per_model_unit: 1.0,
-            flags: &mut flags,
-            grid: None,
-            origins: None,
-            lasers: None,
-        };
+        let mut patch = Patch::new(&mut pts, owned, &mut flags);
         m.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();
         pts

@@ -668,14 +668,10 @@ mod tests {
 
     fn run(m: &BeamSmooth, pts: &mut [Point3], origins: &[Point3]) -> Vec<bool> {
         let mut flags = vec![false; pts.len()];
+        let n = pts.len();
         let mut patch = Patch {
-            n_owned: pts.len(),
-            points: pts,
-            units_per_model_unit: 1.0,
-            flags: &mut flags,
-            grid: None,
             origins: Some(origins),
-            lasers: None,
+            ..Patch::new(pts, n, &mut flags)
         };
         m.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();

@@ -235,15 +235,7 @@ mod tests {
     fn run_jet(jet: Jet, pts: &[Point3]) -> Vec<Point3> {
         let mut moved = pts.to_vec();
         let mut flags = vec![false; pts.len()];
-        let mut patch = Patch {
-            points: &mut moved,
-            n_owned: pts.len(),
-            units_per_model_unit: 1.0,
-            flags: &mut flags,
-            grid: None,
-            origins: None,
-            lasers: None,
-        };
+        let mut patch = Patch::new(&mut moved, pts.len(), &mut flags);
         jet.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();
         moved

@@ -316,15 +316,7 @@ pub(crate) mod tests {
     fn run(d: &dyn Denoiser, pts: &[Point3], owned: usize) -> Vec<bool> {
         let mut points = pts.to_vec();
         let mut flags = vec![false; pts.len()];
-        let mut patch = Patch {
-            points: &mut points,
-            n_owned: owned,
-            units_per_model_unit: 1.0,
-            flags: &mut flags,
-            grid: None,
-            origins: None,
-            lasers: None,
-        };
+        let mut patch = Patch::new(&mut points, owned, &mut flags);
         d.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();
         assert_eq!(points, pts, "flaggers move nothing");
