@@ -203,11 +203,7 @@ impl FitDenoiser {
     ) -> f64 {
         let mut moves = Vec::with_capacity(points.len());
         let moved = self.moves(s, points, noisy, 0..points.len(), buf, &mut moves);
-        for (p, d) in points.iter_mut().zip(&moves) {
-            for a in 0..3 {
-                p[a] += d[a];
-            }
-        }
+        apply(points, &moves);
         moved / points.len().max(1) as f64
     }
 
@@ -253,6 +249,15 @@ impl FitDenoiser {
                 }
             })
             .sum()
+    }
+}
+
+/// Adds `moves[i]` to `points[i]` (the first `moves.len()` points).
+fn apply(points: &mut [Point3], moves: &[[f32; 3]]) {
+    for (p, d) in points.iter_mut().zip(moves) {
+        for a in 0..3 {
+            p[a] += d[a];
+        }
     }
 }
 
@@ -306,11 +311,7 @@ impl Denoiser for FitDenoiser {
             if !last || self.uniform.is_some() {
                 self.moves(s, patch.points, &noisy, owned..n, &mut buf, &mut moves);
             }
-            for (p, d) in patch.points.iter_mut().zip(&moves) {
-                for a in 0..3 {
-                    p[a] += d[a];
-                }
-            }
+            apply(patch.points, &moves);
             tracing::debug!(
                 step = done,
                 mean_move_per_spacing = moved,
