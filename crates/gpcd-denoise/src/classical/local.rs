@@ -75,6 +75,91 @@ pub fn sym3_eigen(m: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
     (values, [e0, e1, e2])
 }
 
+/// Eigenvalues of a symmetric 3×3 matrix and its least eigenvalue's unit eigenvector,
+/// in closed form where that is well conditioned (about three times as fast as
+/// [`sym3_eigen`]; the per-point fits need only the normal and the spreads).
+///
+/// Returns the eigenvalues ascending and a right-handed orthonormal basis whose first
+/// vector is the least eigenvalue's eigenvector; the other two span its orthogonal plane
+/// in **no particular orientation** (they are not the other eigenvectors). The values come
+/// from the trigonometric solution of the characteristic cubic, the vector from the
+/// largest cross product of two rows of `m − λ₀ I`. Where the two least eigenvalues lie
+/// within [`LEAST_GAP`] of the spread (a line-like neighbourhood, whose normal is
+/// ill-conditioned), or the matrix is isotropic or not finite, it returns [`sym3_eigen`]'s
+/// decomposition instead.
+pub fn sym3_least(m: [[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]) {
+    sym3_least_closed(m).unwrap_or_else(|| sym3_eigen(m))
+}
+
+/// The relative gap `(λ₁ − λ₀) / (λ₂ − λ₀)` under which [`sym3_least`] falls back to
+/// Jacobi: the closed-form eigenvector's error grows as (rounding × spread) / gap, about
+/// 1e-13 here.
+pub const LEAST_GAP: f64 = 1e-3;
+
+fn sym3_least_closed(m: [[f64; 3]; 3]) -> Option<([f64; 3], [[f64; 3]; 3])> {
+    let off = m[0][1] * m[0][1] + m[0][2] * m[0][2] + m[1][2] * m[1][2];
+    let q = (m[0][0] + m[1][1] + m[2][2]) / 3.0;
+    let d = [m[0][0] - q, m[1][1] - q, m[2][2] - q];
+    let p2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 2.0 * off;
+    if !(p2.is_finite() && p2 > 0.0) {
+        return None;
+    }
+    let p = (p2 / 6.0).sqrt();
+    // B = (m − q I) / p; its eigenvalues are 2 cos(φ + 2πj/3) with cos(3φ) = det(B) / 2.
+    let inv = 1.0 / p;
+    let b = [
+        [d[0] * inv, m[0][1] * inv, m[0][2] * inv],
+        [m[0][1] * inv, d[1] * inv, m[1][2] * inv],
+        [m[0][2] * inv, m[1][2] * inv, d[2] * inv],
+    ];
+    let det = b[0][0] * (b[1][1] * b[2][2] - b[1][2] * b[2][1])
+        - b[0][1] * (b[1][0] * b[2][2] - b[1][2] * b[2][0])
+        + b[0][2] * (b[1][0] * b[2][1] - b[1][1] * b[2][0]);
+    let phi = (0.5 * det).clamp(-1.0, 1.0).acos() / 3.0;
+    let largest = q + 2.0 * p * phi.cos();
+    let least = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    let middle = 3.0 * q - largest - least;
+    let spread = largest - least;
+    // Also false for NaN.
+    let separated = middle - least > LEAST_GAP * spread;
+    if !separated {
+        return None;
+    }
+    let rows = [
+        [m[0][0] - least, m[0][1], m[0][2]],
+        [m[1][0], m[1][1] - least, m[1][2]],
+        [m[2][0], m[2][1], m[2][2] - least],
+    ];
+    let crosses = [
+        cross64(rows[0], rows[1]),
+        cross64(rows[0], rows[2]),
+        cross64(rows[1], rows[2]),
+    ];
+    let (mut best, mut best_len2) = (crosses[0], dot64(crosses[0], crosses[0]));
+    for c in &crosses[1..] {
+        let len2 = dot64(*c, *c);
+        if len2 > best_len2 {
+            (best, best_len2) = (*c, len2);
+        }
+    }
+    if !(best_len2.is_finite() && best_len2 > 0.0) {
+        return None;
+    }
+    let n = best.map(|x| x / best_len2.sqrt());
+    // A unit tangent: n crossed with the axis it is least aligned with.
+    let axis = if n[0].abs() <= n[1].abs() && n[0].abs() <= n[2].abs() {
+        [1.0, 0.0, 0.0]
+    } else if n[1].abs() <= n[2].abs() {
+        [0.0, 1.0, 0.0]
+    } else {
+        [0.0, 0.0, 1.0]
+    };
+    let t = cross64(n, axis);
+    let u = t.map(|x| x / dot64(t, t).sqrt());
+    let v = cross64(n, u);
+    Some(([least, middle, largest], [n, u, v]))
+}
+
 #[inline]
 pub(crate) fn cross64(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [
@@ -189,6 +274,22 @@ impl Moments {
 
     /// The PCA frame, or `None` when no weight was added.
     pub fn frame(&self) -> Option<LocalFrame> {
+        self.frame_with(sym3_eigen)
+    }
+
+    /// The PCA normal and spreads, or `None` when no weight was added: like
+    /// [`Moments::frame`], but `u` and `v` are an orthonormal tangent basis in no particular
+    /// orientation (not the spread's axes) and `lambda` the variances along the normal and
+    /// the two tangent axes of spread ([`sym3_least`]; about three times as fast). For fits
+    /// that do not depend on how the tangent basis turns (a full quadric, a plane).
+    pub fn normal_frame(&self) -> Option<LocalFrame> {
+        self.frame_with(sym3_least)
+    }
+
+    fn frame_with(
+        &self,
+        eigen: impl Fn([[f64; 3]; 3]) -> ([f64; 3], [[f64; 3]; 3]),
+    ) -> Option<LocalFrame> {
         if self.w <= 0.0 || !self.w.is_finite() {
             return None;
         }
@@ -200,7 +301,7 @@ impl Moments {
                 c[b][a] = c[a][b];
             }
         }
-        let (lambda, e) = sym3_eigen(c);
+        let (lambda, e) = eigen(c);
         Some(LocalFrame {
             origin: [
                 self.reference[0] as f64 + m[0],
@@ -373,6 +474,81 @@ mod tests {
             }
             matmul_check(m);
         }
+    }
+
+    /// Checks `sym3_least(m)` against `sym3_eigen(m)`: the same eigenvalues and least
+    /// eigenvector (to rounding), an orthonormal right-handed basis.
+    fn least_matches_jacobi(m: [[f64; 3]; 3]) {
+        let (lj, ej) = sym3_eigen(m);
+        let (lc, ec) = sym3_least(m);
+        let scale = lj[0].abs().max(lj[2].abs()).max(f64::MIN_POSITIVE);
+        for i in 0..3 {
+            assert!(
+                (lj[i] - lc[i]).abs() <= 1e-12 * scale,
+                "{m:?}: {lj:?} vs {lc:?}"
+            );
+        }
+        let gap = (lj[1] - lj[0]) / (lj[2] - lj[0]).max(f64::MIN_POSITIVE);
+        if gap > 2.0 * LEAST_GAP {
+            assert!(
+                dot64(ej[0], ec[0]).abs() > 1.0 - 1e-12,
+                "{m:?}: {ej:?} vs {ec:?}"
+            );
+        }
+        for i in 0..3 {
+            assert!((dot64(ec[i], ec[i]) - 1.0).abs() < 1e-12, "{ec:?}");
+            for j in 0..i {
+                assert!(dot64(ec[i], ec[j]).abs() < 1e-12, "{ec:?}");
+            }
+        }
+        assert!((dot64(cross64(ec[0], ec[1]), ec[2]) - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn closed_form_least_eigenvector_matches_jacobi() {
+        let mut r = Rng::new(3);
+        for trial in 0..2000 {
+            // Random rotations of spreads from isotropic to flat and line-like.
+            let spread: [f64; 3] = match trial % 4 {
+                0 => [r.uniform(), r.uniform(), r.uniform()],
+                1 => [1e-3 * r.uniform(), 1.0, r.uniform()],
+                2 => [1e-6, 0.5, 1.0],
+                _ => [0.01, 0.01 * (1.0 + 1e-4 * r.normal()), 1.0],
+            };
+            let q = {
+                let a = [r.normal(), r.normal(), r.normal()];
+                let n = a.map(|x| x / dot64(a, a).sqrt());
+                let t = if n[0].abs() < 0.9 {
+                    [1.0, 0.0, 0.0]
+                } else {
+                    [0.0, 1.0, 0.0]
+                };
+                let c = cross64(n, t);
+                let u = c.map(|x| x / dot64(c, c).sqrt());
+                [n, u, cross64(n, u)]
+            };
+            let mut m = [[0.0; 3]; 3];
+            for a in 0..3 {
+                for b in 0..3 {
+                    m[a][b] = (0..3).map(|k| q[k][a] * spread[k] * q[k][b]).sum();
+                }
+            }
+            least_matches_jacobi(m);
+        }
+        // Exact cases: diagonal, repeated, isotropic, zero; not finite falls back to
+        // Jacobi (whatever it makes of it, the same).
+        least_matches_jacobi([[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 3.0]]);
+        least_matches_jacobi([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]);
+        for m in [
+            [[0.0; 3]; 3],
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]],
+        ] {
+            assert_eq!(sym3_least(m), sym3_eigen(m));
+        }
+        let mut bad = [[1.0, 0.2, 0.0], [0.2, 2.0, 0.0], [0.0, 0.0, 3.0]];
+        bad[2][2] = f64::NAN;
+        let (a, b) = (sym3_least(bad), sym3_eigen(bad));
+        assert_eq!(format!("{a:?}"), format!("{b:?}"));
     }
 
     #[test]

@@ -135,7 +135,7 @@ fn fit_scale(
     for &j in row {
         mom.add(pts[j as usize], 1.0);
     }
-    let Some(frame) = mom.frame() else {
+    let Some(frame) = mom.normal_frame() else {
         return ScaleFit::default();
     };
     let lp = frame.to_local(p);
