@@ -136,6 +136,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let _ = std::fs::remove_file(&output);
         pdal_row(&input, s.points_in, &args.dir, ext);
     }
+    println!(
+        "(short sorts of the fits and k-NN selections: {})",
+        gpcd::util::order::sort_path()
+    );
     Ok(())
 }
 

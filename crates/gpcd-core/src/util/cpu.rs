@@ -12,6 +12,18 @@ pub fn has_avx512() -> bool {
     }
 }
 
+/// True when the CPU has AVX2 (checked at run time).
+pub fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// True when the CPU has AVX2 and FMA (checked at run time); the fallback SIMD level of
 /// x86-64 CPUs without AVX-512 (e.g. AMD Zen 2/3).
 pub fn has_avx2_fma() -> bool {

@@ -468,6 +468,7 @@ impl Grid {
             } else {
                 "portable"
             },
+            sort = crate::util::order::sort_path(),
             "knn grid"
         );
         // Rows are computed in cell order (neighbouring queries share their candidate block)
@@ -862,7 +863,7 @@ impl TopK for Select {
             self.pool.select_nth_unstable(m - 1);
             self.pool.truncate(m);
         }
-        self.pool.sort_unstable();
+        crate::util::order::sort_u64(&mut self.pool);
         self.best.d2.fill(f32::INFINITY);
         for (j, &key) in self.pool.iter().enumerate() {
             (self.best.d2[j], self.best.id[j]) = from_sort_key(key);
