@@ -196,6 +196,17 @@ pub struct Moments {
 /// Solves the `m × m` leading block (`m ≤ 6`) of `a x = b` for symmetric positive-definite
 /// `a` by Cholesky (the jets' normal equations); `None` when it is (numerically) not positive definite.
 pub fn solve_spd(a: &[[f64; 6]; 6], b: &[f64; 6], m: usize) -> Option<[f64; 6]> {
+    // The jets' sizes as constants, so that each gets its own unrolled copy (the same
+    // operations in the same order: the same bits).
+    match m {
+        6 => cholesky_solve(a, b, 6),
+        3 => cholesky_solve(a, b, 3),
+        _ => cholesky_solve(a, b, m),
+    }
+}
+
+#[inline(always)]
+fn cholesky_solve(a: &[[f64; 6]; 6], b: &[f64; 6], m: usize) -> Option<[f64; 6]> {
     let mut l = [[0.0f64; 6]; 6];
     let tr: f64 = (0..m).map(|i| a[i][i]).sum();
     let eps = 1e-12 * tr.max(f64::MIN_POSITIVE);
