@@ -732,3 +732,67 @@ fn remove_noise_leaves_out_noise_points_and_fixes_the_header_counts() {
         assert_eq!(raw_records(&once).1.len() as u64, 20_000 - s1.flagged);
     }
 }
+
+#[test]
+fn classify_only_laz_recodes_the_class_layer_alone_and_matches_a_full_recompression() {
+    use gpcd::denoise::classical::outlier::StatisticalOutliers;
+    let dir = scratch("las-relabel");
+    // (format, minor, extra bytes, COPC records): 130,000 points = three LAZ chunks.
+    for (fmt, extra, copc) in [(6u8, 0u16, false), (7, 4, false), (8, 0, true)] {
+        let input = dir.join(format!("in{fmt}.laz"));
+        write_street_scan(
+            &input,
+            &SynthSpec {
+                points: 130_000,
+                outlier_fraction: 0.01,
+                copc,
+                ..spec(fmt, 4, extra, true, 1)
+            },
+        )
+        .unwrap();
+        let method = StatisticalOutliers::default();
+        let run = |relabel: bool| {
+            let output = dir.join(format!("out{fmt}-{relabel}.laz"));
+            let o = CleanOptions {
+                classify_noise: true,
+                relabel_layers: relabel,
+                ..opts(64)
+            };
+            let s = clean_file(&input, &output, &method, None, &o).unwrap();
+            assert_eq!(s.laz_relabelled, relabel, "format {fmt}");
+            (s, output)
+        };
+        let (relabelled, a) = run(true);
+        let (full, b) = run(false);
+        assert!(relabelled.flagged > 500, "{} flagged", relabelled.flagged);
+        assert_eq!(relabelled.class_changes, full.class_changes);
+        // The input's chunks are LASzip's default 50,000 points, the full recompression's
+        // too: the two files are the same bytes.
+        assert!(
+            std::fs::read(&a).unwrap() == std::fs::read(&b).unwrap(),
+            "format {fmt}: relabelled output differs from the full recompression"
+        );
+        if copc {
+            // Its COPC records are left out (as for any clean), the rest as from any input.
+            assert!(relabelled.dropped_copc > 0);
+            continue;
+        }
+        let d = check_roundtrip(&input, &a, false);
+        assert_eq!(d.moved, 0);
+        let changed: u64 = relabelled.class_changes.iter().map(|c| c.2).sum();
+        assert_eq!(changed as usize, d.reclassified);
+    }
+    // Not relabelled: point formats without layers, and methods that move points.
+    let input = dir.join("in1.laz");
+    write_street_scan(&input, &spec(1, 2, 0, true, 0)).unwrap();
+    let o = CleanOptions {
+        classify_noise: true,
+        ..opts(64)
+    };
+    let out = dir.join("out1.laz");
+    let s = clean_file(&input, &out, &StatisticalOutliers::default(), None, &o).unwrap();
+    assert!(!s.laz_relabelled);
+    let input = dir.join("in7.laz");
+    let s = clean_file(&input, &out, &Laplacian::default(), None, &o).unwrap();
+    assert!(!s.laz_relabelled && s.moved > 0);
+}

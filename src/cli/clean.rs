@@ -180,6 +180,14 @@ pub struct Args {
     #[arg(long, value_name = "NAME", requires = "trajectory")]
     pub laser_field: Option<String>,
 
+    /// LAZ to LAZ: compress every record again even when only classes change. By default a
+    /// classify-only clean of LAS 1.4 LAZ (point formats 6-8) codes the classification layer
+    /// alone and copies every other layer of the input's chunks (the same points, the
+    /// input's chunking, about 2x faster end to end); this option re-chunks the output with
+    /// LASzip's default chunks instead.
+    #[arg(long)]
+    pub full_recompress: bool,
+
     /// Also write the summary (all files) as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -297,6 +305,11 @@ fn print_summary(s: &CleanSummary) {
             } else {
                 changes.join(", ")
             }
+        );
+    }
+    if s.laz_relabelled {
+        report!(
+            "  LAZ: classification layer coded again, every other layer copied from the input's chunks"
         );
     }
     let pps = if s.wall > 0.0 {
@@ -492,6 +505,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .then_some(args.max_move_sigmas),
         trajectory,
         laser_field: args.laser_field.clone(),
+        relabel_layers: !args.full_recompress,
         ..CleanOptions::default()
     };
     let halos = if batch.folder && !args.no_folder_halos && batch.all_inputs.len() > 1 {

@@ -448,6 +448,14 @@ impl LasLayout {
         Ok(layout)
     }
 
+    /// The LASzip VLR's data (compressed input).
+    pub fn laszip_vlr(&self) -> Option<&[u8]> {
+        self.vlrs
+            .iter()
+            .find(|v| v.is(LASZIP_USER_ID, LASZIP_RECORD_ID))
+            .map(Vlr::data)
+    }
+
     /// End of the uncompressed point records (LAS only).
     fn end_of_points(&self) -> u64 {
         self.offset_to_points + self.n_points * self.record_len as u64
@@ -998,8 +1006,15 @@ fn descriptor_size(d: &[u8]) -> usize {
 }
 
 impl OutputLayout {
-    /// Plans the output: compression on or off, an optional f32 displacement dimension.
-    pub fn plan(input: &LasLayout, compressed: bool, displacement_field: bool) -> Result<Self> {
+    /// Plans the output: compression on or off, an optional f32 displacement dimension, and
+    /// the LASzip VLR (`laszip`: the input's, when its chunks are copied with their chunking;
+    /// `None`: a fresh one for the point format, LASzip's default chunks).
+    pub fn plan(
+        input: &LasLayout,
+        compressed: bool,
+        displacement_field: bool,
+        laszip: Option<&[u8]>,
+    ) -> Result<Self> {
         let add = if displacement_field { 4u16 } else { 0 };
         let record_len = input
             .record_len
@@ -1068,13 +1083,23 @@ impl OutputLayout {
             }
         }
         let laz_vlr = if compressed {
-            let extra = record_len - FORMAT_LEN[input.format as usize];
-            let v = laz::LazVlrBuilder::default()
-                .with_point_format(input.format, extra)
-                .map_err(|e| Error::invalid("LAZ point format", e.to_string()))?
-                .build();
-            let mut data = Vec::new();
-            v.write_to(&mut data).map_err(Error::IoPlain)?;
+            let (v, data) = match laszip {
+                Some(data) => (
+                    laz::LazVlr::from_buffer(data)
+                        .map_err(|e| Error::invalid("LASzip VLR", e.to_string()))?,
+                    data.to_vec(),
+                ),
+                None => {
+                    let extra = record_len - FORMAT_LEN[input.format as usize];
+                    let v = laz::LazVlrBuilder::default()
+                        .with_point_format(input.format, extra)
+                        .map_err(|e| Error::invalid("LAZ point format", e.to_string()))?
+                        .build();
+                    let mut data = Vec::new();
+                    v.write_to(&mut data).map_err(Error::IoPlain)?;
+                    (v, data)
+                }
+            };
             vlrs.push(Vlr::new(
                 LASZIP_USER_ID,
                 LASZIP_RECORD_ID,

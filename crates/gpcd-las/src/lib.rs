@@ -21,6 +21,7 @@ pub mod memory;
 pub mod neighbours;
 pub mod pipeline;
 pub mod records;
+pub mod relabel;
 pub mod spill;
 pub mod synth;
 pub mod tiling;

@@ -15,7 +15,7 @@
 
 use crate::crs::Units;
 use crate::format::LasLayout;
-use crate::records::{Ignore, for_each_chunk};
+use crate::records::{Fields, Ignore, for_each_chunk};
 use crate::spill::Scratch;
 use gpcd_core::error::{Error, Result};
 use rayon::prelude::*;
@@ -191,7 +191,7 @@ fn write_ring(input: &Path, foot: &Footprint, w: f64, ignore: &Ignore, dest: &Pa
     let mut out = BufWriter::new(File::create(dest).map_err(|e| Error::io(dest, e))?);
     let rl = layout.record_len as usize;
     let mut n = 0u64;
-    for_each_chunk(&layout, 1 << 16, |_, raw| {
+    for_each_chunk(&layout, 1 << 16, Fields::Geometry, |_, raw| {
         for rec in raw.chunks_exact(rl) {
             if ignore.skips(layout.format, rec) {
                 continue;

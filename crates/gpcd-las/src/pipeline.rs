@@ -28,8 +28,9 @@
 
 use crate::format::{self, LasLayout, OutputLayout};
 use crate::memory;
+use crate::records::{Fields, for_each_chunk, las_err};
 pub use crate::records::{HIGH_NOISE_CLASS, Ignore, NOISE_CLASS};
-use crate::records::{for_each_chunk, las_err};
+use crate::relabel::{self, ClassKey, RelabelPlan};
 use crate::spill::{
     PointResult, RES_NOISE, RES_WRITTEN, Rec, RecReader, RecWriter, ResultFile, Scratch,
 };
@@ -188,6 +189,11 @@ pub struct CleanOptions {
     /// beams also estimate and remove each laser's range offset, per point source ID (a
     /// sweep or pass): [`Patch::lasers`](gpcd_denoise::Patch::lasers).
     pub laser_field: Option<String>,
+    /// LAZ in and out with a flag-only method (nothing moves) marking noise by class: code
+    /// only the classification layer again and copy every other layer of the input's chunks
+    /// ([`crate::relabel`]; the same points, the input's chunking). `false`: compress every
+    /// record again (LASzip's default chunks).
+    pub relabel_layers: bool,
 }
 
 /// The default [`CleanOptions::max_move_sigmas`]: a point is never moved by more than three
@@ -213,6 +219,7 @@ impl Default for CleanOptions {
             remove_noise: false,
             trajectory: None,
             laser_field: None,
+            relabel_layers: true,
         }
     }
 }
@@ -311,6 +318,9 @@ pub struct CleanSummary {
     pub memory_budget: u64,
     /// Process peak RSS (VmHWM) at the end, bytes.
     pub peak_rss: Option<u64>,
+    /// LAZ: only the classification layer was coded again, every other layer copied from
+    /// the input's chunks ([`CleanOptions::relabel_layers`]).
+    pub laz_relabelled: bool,
 }
 
 /// A point-preserving denoiser run after an outlier flagger on the same patch: the flagger
@@ -572,7 +582,21 @@ pub fn clean_file_in(
         }
     };
     let compressed = opts.compress.unwrap_or_else(|| wants_laz(output));
-    let out_layout = OutputLayout::plan(&layout, compressed, opts.displacement_field)?;
+    let mut out_layout = OutputLayout::plan(&layout, compressed, opts.displacement_field, None)?;
+    let plan = plan(opts.memory_budget, layout.record_len, out_layout.record_len)?;
+    // Classes are all that can change (a flag-only method, noise marked by class, no points
+    // removed, no dimension added): LAZ to LAZ re-codes the classification layer alone.
+    let relabel = (opts.relabel_layers
+        && compressed
+        && method.scored().is_some()
+        && !opts.remove_noise
+        && !opts.displacement_field
+        && matches!(opts.noise_mark, NoiseMark::Class(_)))
+    .then(|| RelabelPlan::of(&layout, plan.chunk as u64))
+    .flatten();
+    if let Some(r) = &relabel {
+        out_layout = OutputLayout::plan(&layout, true, false, Some(&r.laszip))?;
+    }
     if out_layout.dropped_copc > 0 {
         tracing::warn!(
             input = %input.display(),
@@ -581,7 +605,6 @@ pub fn clean_file_in(
              its COPC records are left out (the output is plain LAZ/LAS)"
         );
     }
-    let plan = plan(opts.memory_budget, layout.record_len, out_layout.record_len)?;
     let scratch_parent = opts
         .temp_dir
         .clone()
@@ -607,6 +630,7 @@ pub fn clean_file_in(
         frame: Some(opts.frame),
         dropped_copc: out_layout.dropped_copc,
         units: Some(units.clone()),
+        laz_relabelled: relabel.is_some(),
         ..CleanSummary::default()
     };
     let n = layout.n_points;
@@ -616,8 +640,11 @@ pub fn clean_file_in(
     let t = Instant::now();
     let spill_path = scratch.file("spill");
     // LAZ input: keep the decoded records so the write pass need not decode again (trades
-    // `record_len` bytes of scratch disk per point for one full decompression).
-    let raw_spill_path = layout.compressed.then(|| scratch.file("records"));
+    // `record_len` bytes of scratch disk per point for one full decompression); when
+    // relabelling, only each record's class key (3 bytes).
+    let raw_spill_path = layout
+        .compressed
+        .then(|| scratch.file(if relabel.is_some() { "keys" } else { "records" }));
     let mut ignored_points = 0u64;
     // With a trajectory: every record's GPS time, by index.
     let mut times = match (&opts.trajectory, time_offset) {
@@ -630,6 +657,13 @@ pub fn clean_file_in(
         None => None,
     };
     let mut outside = 0u64;
+    // Relabelling without beams or lasers needs X/Y/Z, classes and flags only.
+    let fields = if relabel.is_some() && times.is_none() && groups.is_none() {
+        Fields::Geometry
+    } else {
+        Fields::All
+    };
+    let owned_bounds;
     let (lo, hi) = {
         let _s = tracing::info_span!("scan").entered();
         let pb = bar(opts, n, "scan");
@@ -646,7 +680,8 @@ pub fn clean_file_in(
         let rl = layout.record_len as usize;
         let fmt = layout.format;
         let mut context_points = 0u64;
-        for_each_chunk(&layout, plan.chunk, |first, raw| {
+        let mut keys = Vec::new();
+        for_each_chunk(&layout, plan.chunk, fields, |first, raw| {
             for (k, rec) in raw.chunks_exact(rl).enumerate() {
                 let xyz = format::xyz_raw(rec);
                 for a in 0..3 {
@@ -673,11 +708,19 @@ pub fn clean_file_in(
                 })?;
             }
             if let (Some(rs), Some(p)) = (raw_spill.as_mut(), raw_spill_path.as_ref()) {
-                rs.write_all(raw).map_err(|e| Error::io(p, e))?;
+                let bytes = if relabel.is_some() {
+                    keys.clear();
+                    keys.extend(raw.chunks_exact(rl).flat_map(relabel::class_key));
+                    &keys[..]
+                } else {
+                    raw
+                };
+                rs.write_all(bytes).map_err(|e| Error::io(p, e))?;
             }
             pb.inc((raw.len() / rl) as u64);
             Ok(())
         })?;
+        owned_bounds = (lo, hi);
         // Neighbouring files' border points: halo context only (not owned, so never
         // written); the tiler's grid covers them.
         if let Some(ctx) = context.filter(|_| n > 0) {
@@ -818,12 +861,20 @@ pub fn clean_file_in(
     {
         let _s = tracing::info_span!("write").entered();
         memory::release_freed_heap();
+        let points = match (&relabel, raw_spill_path.as_deref()) {
+            (Some(plan), Some(keys)) => Points::Relabel {
+                plan,
+                keys,
+                bounds: owned_bounds,
+            },
+            (_, raw) => Points::Patch { raw_spill: raw },
+        };
         write_output(
             &layout,
             &out_layout,
             output,
             &results,
-            raw_spill_path.as_deref(),
+            points,
             opts,
             plan.chunk,
             scale.metres,
@@ -1307,12 +1358,62 @@ enum Sink<'w, W: Write + Seek + Send + Sync> {
     Laz(laz::ParLasZipCompressor<&'w mut W>),
 }
 
+/// How the write pass produces the point records.
+enum Points<'a> {
+    /// Every record patched (coordinates, class or flag, removal, added dimension) and
+    /// written or compressed again; LAZ input's records from the scan's spill when given.
+    Patch { raw_spill: Option<&'a Path> },
+    /// LAZ chunks copied with only their classification layer coded again
+    /// ([`crate::relabel`]): the class keys the scan spilled, the owned points' raw bounds.
+    Relabel {
+        plan: &'a RelabelPlan,
+        keys: &'a Path,
+        bounds: ([i32; 3], [i32; 3]),
+    },
+}
+
+/// What the write pass counted.
+struct WriteStats {
+    /// Raw bounds of the written points.
+    lo: [i32; 3],
+    hi: [i32; 3],
+    moved: u64,
+    sum_disp: f64,
+    max_disp: f64,
+    hist: DisplacementHistogram,
+    withheld: u64,
+    /// Points whose class changed, by old class.
+    changes: Vec<u64>,
+    written: u64,
+    counts: format::PointCounts,
+    removed: u64,
+}
+
+impl WriteStats {
+    fn new() -> Self {
+        WriteStats {
+            lo: [i32::MAX; 3],
+            hi: [i32::MIN; 3],
+            moved: 0,
+            sum_disp: 0.0,
+            max_disp: 0.0,
+            hist: DisplacementHistogram::new(),
+            withheld: 0,
+            changes: vec![0; 256],
+            written: 0,
+            counts: format::PointCounts::default(),
+            removed: 0,
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 fn write_output(
     layout: &LasLayout,
     ol: &OutputLayout,
     output: &Path,
     results: &ResultFile,
-    raw_spill: Option<&Path>,
+    points: Points<'_>,
     opts: &CleanOptions,
     chunk: usize,
     metres: [f64; 3],
@@ -1320,22 +1421,7 @@ fn write_output(
 ) -> Result<()> {
     let n = layout.n_points;
     let pb = bar(opts, n, "write");
-    let rl = layout.record_len as usize;
-    let orl = ol.record_len as usize;
-    let fmt = layout.format;
-    let mut res_reader = results.reader()?;
-    let mut res = Vec::new();
-    let mut lo = [i32::MAX; 3];
-    let mut hi = [i32::MIN; 3];
-    let mut moved = 0u64;
-    let mut sum_disp = 0f64;
-    let mut max_disp = 0f64;
-    let mut hist = DisplacementHistogram::new();
-    let mut withheld = 0u64;
-    let mut changes = vec![0u64; 256];
-    let mut written = 0u64;
-    let mut counts = format::PointCounts::default();
-    let mut removed = 0u64;
+    let mut st = WriteStats::new();
     write_atomic(output, |w| {
         let io = |e| Error::io(output, e);
         w.write_all(&ol.header).map_err(io)?;
@@ -1343,121 +1429,16 @@ fn write_output(
             w.write_all(&v.bytes).map_err(io)?;
         }
         w.write_all(&ol.vlr_padding).map_err(io)?;
-        let sink = match &ol.laz_vlr {
-            Some(v) => Sink::Laz(
-                laz::ParLasZipCompressor::new(&mut *w, v.clone())
-                    .map_err(|e| Error::invalid("LAZ", e.to_string()))?,
-            ),
-            None => Sink::Las(&mut *w),
-        };
-        // Records are read and patched on this thread while the previous chunk is written
-        // (or compressed) on another: at most two output chunks exist at a time.
-        let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(0);
-        let (back_tx, back_rx) = std::sync::mpsc::channel::<Vec<u8>>();
-        let sink = std::thread::scope(|scope| -> Result<_> {
-            let writer = scope.spawn(move || -> Result<_> {
-                let io = |e| Error::io(output, e);
-                let mut sink = sink;
-                for buf in rx {
-                    match &mut sink {
-                        Sink::Las(w) => w.write_all(&buf).map_err(io)?,
-                        Sink::Laz(c) => c.compress_many(&buf).map_err(io)?,
-                    }
-                    // The reader may have finished and gone: nothing to recycle then.
-                    let _ = back_tx.send(buf);
-                }
-                Ok(sink)
-            });
-            let patch_chunk = |first: u64, raw: &[u8]| -> Result<()> {
-                let m = raw.len() / rl;
-                res_reader.read(m, &mut res)?;
-                // A buffer the writer is done with, or a new one.
-                let mut out = back_rx.try_recv().unwrap_or_default();
-                out.clear();
-                out.reserve(m * orl);
-                for (k, rec) in raw.chunks_exact(rl).enumerate() {
-                    let (new, flags) = res[k];
-                    if flags & RES_WRITTEN == 0 {
-                        return Err(Error::Other(format!(
-                            "internal error: point {} was not processed by any tile",
-                            first + k as u64
-                        )));
-                    }
-                    if opts.remove_noise {
-                        let class = format::classification(fmt, rec);
-                        let noise = (opts.classify_noise && flags & RES_NOISE != 0)
-                            || class == NOISE_CLASS
-                            || class == HIGH_NOISE_CLASS;
-                        if noise {
-                            removed += 1;
-                            continue;
-                        }
-                        counts.add(fmt, rec);
-                    }
-                    let start = out.len();
-                    out.extend_from_slice(rec);
-                    let o = &mut out[start..start + rl];
-                    let old = format::xyz_raw(rec);
-                    let mut disp = 0.0f64;
-                    if opts.classify_noise && flags & RES_NOISE != 0 {
-                        match opts.noise_mark {
-                            NoiseMark::Class(class) => {
-                                let from = format::classification(fmt, rec);
-                                if from != class {
-                                    changes[from as usize] += 1;
-                                    format::set_classification(fmt, o, class);
-                                }
-                            }
-                            NoiseMark::Withheld => {
-                                if !format::withheld(fmt, rec) {
-                                    withheld += 1;
-                                    format::set_withheld(fmt, o);
-                                }
-                            }
-                        }
-                    } else if new != old {
-                        format::set_xyz_raw(o, new);
-                        let mut d2 = 0.0;
-                        for a in 0..3 {
-                            let d = (new[a] as f64 - old[a] as f64) * layout.scale[a] * metres[a];
-                            d2 += d * d;
-                        }
-                        disp = d2.sqrt();
-                        moved += 1;
-                        sum_disp += disp;
-                        max_disp = max_disp.max(disp);
-                        hist.add(disp);
-                    }
-                    let fin = format::xyz_raw(o);
-                    for a in 0..3 {
-                        lo[a] = lo[a].min(fin[a]);
-                        hi[a] = hi[a].max(fin[a]);
-                    }
-                    if orl > rl {
-                        out.extend_from_slice(&(disp as f32).to_le_bytes());
-                    }
-                }
-                written += (out.len() / orl) as u64;
-                pb.inc(m as u64);
-                // A send fails only when the writer stopped on an error (reported below).
-                tx.send(out)
-                    .map_err(|_| Error::Other("output writer stopped".into()))
-            };
-            let read = match raw_spill {
-                Some(p) => for_each_spilled_chunk(p, rl, n, chunk, patch_chunk),
-                None => for_each_chunk(layout, chunk, patch_chunk),
-            };
-            drop(tx);
-            let wrote = writer
-                .join()
-                .map_err(|_| Error::Other("output writer panicked".into()))?;
-            // The writer's own error explains a failed send better than the send does.
-            let sink = wrote?;
-            read?;
-            Ok(sink)
-        })?;
-        if let Sink::Laz(mut c) = sink {
-            c.done().map_err(|e| Error::invalid("LAZ", e.to_string()))?;
+        match &points {
+            Points::Patch { raw_spill } => patch_points(
+                w, layout, ol, output, results, *raw_spill, opts, chunk, metres, &pb, &mut st,
+            )?,
+            Points::Relabel { plan, keys, bounds } => {
+                relabel_points(
+                    w, layout, output, plan, keys, results, opts, chunk, &pb, &mut st,
+                )?;
+                (st.lo, st.hi) = *bounds;
+            }
         }
         // EVLRs, streamed from the input.
         let evlr_start = w.stream_position().map_err(io)?;
@@ -1472,7 +1453,7 @@ fn write_output(
                 }
             }
         }
-        let bounds = (written > 0).then(|| {
+        let bounds = (st.written > 0).then(|| {
             let to_file = |v: [i32; 3]| {
                 [
                     v[0] as f64 * layout.scale[0] + layout.offset[0],
@@ -1480,13 +1461,13 @@ fn write_output(
                     v[2] as f64 * layout.scale[2] + layout.offset[2],
                 ]
             };
-            (to_file(lo), to_file(hi))
+            (to_file(st.lo), to_file(st.hi))
         });
         let header = ol.finish_header(
             layout,
             bounds,
             evlr_start,
-            opts.remove_noise.then_some(&counts),
+            opts.remove_noise.then_some(&st.counts),
         );
         w.seek(SeekFrom::Start(0)).map_err(io)?;
         w.write_all(&header).map_err(io)?;
@@ -1494,27 +1475,287 @@ fn write_output(
         Ok(())
     })?;
     pb.finish_and_clear();
-    summary.points_out = written;
-    summary.removed = removed;
-    summary.moved = moved;
-    summary.mean_displacement = if written > 0 {
-        sum_disp / written as f64
+    summary.points_out = st.written;
+    summary.removed = st.removed;
+    summary.moved = st.moved;
+    summary.mean_displacement = if st.written > 0 {
+        st.sum_disp / st.written as f64
     } else {
         0.0
     };
-    summary.max_displacement = max_disp;
-    summary.p99_displacement = hist.quantile(0.99).min(max_disp);
-    summary.withheld = withheld;
+    summary.max_displacement = st.max_disp;
+    summary.p99_displacement = st.hist.quantile(0.99).min(st.max_disp);
+    summary.withheld = st.withheld;
     let to = match opts.noise_mark {
         NoiseMark::Class(c) => c,
         NoiseMark::Withheld => 0,
     };
-    summary.class_changes = changes
+    summary.class_changes = st
+        .changes
         .iter()
         .enumerate()
         .filter(|(_, c)| **c > 0)
         .map(|(from, c)| (from as u8, to, *c))
         .collect();
+    Ok(())
+}
+
+fn unprocessed(index: u64) -> Error {
+    Error::Other(format!(
+        "internal error: point {index} was not processed by any tile"
+    ))
+}
+
+/// [`Points::Patch`]: every record read (from `raw_spill` or the input), patched with its
+/// result, and written or compressed on a second thread.
+#[allow(clippy::too_many_arguments)]
+fn patch_points<W: Write + Seek + Send + Sync>(
+    w: &mut W,
+    layout: &LasLayout,
+    ol: &OutputLayout,
+    output: &Path,
+    results: &ResultFile,
+    raw_spill: Option<&Path>,
+    opts: &CleanOptions,
+    chunk: usize,
+    metres: [f64; 3],
+    pb: &ProgressBar,
+    st: &mut WriteStats,
+) -> Result<()> {
+    let n = layout.n_points;
+    let rl = layout.record_len as usize;
+    let orl = ol.record_len as usize;
+    let fmt = layout.format;
+    let mut res_reader = results.reader()?;
+    let mut res = Vec::new();
+    let sink = match &ol.laz_vlr {
+        Some(v) => Sink::Laz(
+            laz::ParLasZipCompressor::new(&mut *w, v.clone())
+                .map_err(|e| Error::invalid("LAZ", e.to_string()))?,
+        ),
+        None => Sink::Las(&mut *w),
+    };
+    // Records are read and patched on this thread while the previous chunk is written
+    // (or compressed) on another: at most two output chunks exist at a time.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Vec<u8>>(0);
+    let (back_tx, back_rx) = std::sync::mpsc::channel::<Vec<u8>>();
+    let sink = std::thread::scope(|scope| -> Result<_> {
+        let writer = scope.spawn(move || -> Result<_> {
+            let io = |e| Error::io(output, e);
+            let mut sink = sink;
+            for buf in rx {
+                match &mut sink {
+                    Sink::Las(w) => w.write_all(&buf).map_err(io)?,
+                    Sink::Laz(c) => c.compress_many(&buf).map_err(io)?,
+                }
+                // The reader may have finished and gone: nothing to recycle then.
+                let _ = back_tx.send(buf);
+            }
+            Ok(sink)
+        });
+        let patch_chunk = |first: u64, raw: &[u8]| -> Result<()> {
+            let m = raw.len() / rl;
+            res_reader.read(m, &mut res)?;
+            // A buffer the writer is done with, or a new one.
+            let mut out = back_rx.try_recv().unwrap_or_default();
+            out.clear();
+            out.reserve(m * orl);
+            for (k, rec) in raw.chunks_exact(rl).enumerate() {
+                let (new, flags) = res[k];
+                if flags & RES_WRITTEN == 0 {
+                    return Err(unprocessed(first + k as u64));
+                }
+                if opts.remove_noise {
+                    let class = format::classification(fmt, rec);
+                    let noise = (opts.classify_noise && flags & RES_NOISE != 0)
+                        || class == NOISE_CLASS
+                        || class == HIGH_NOISE_CLASS;
+                    if noise {
+                        st.removed += 1;
+                        continue;
+                    }
+                    st.counts.add(fmt, rec);
+                }
+                let start = out.len();
+                out.extend_from_slice(rec);
+                let o = &mut out[start..start + rl];
+                let old = format::xyz_raw(rec);
+                let mut disp = 0.0f64;
+                if opts.classify_noise && flags & RES_NOISE != 0 {
+                    match opts.noise_mark {
+                        NoiseMark::Class(class) => {
+                            let from = format::classification(fmt, rec);
+                            if from != class {
+                                st.changes[from as usize] += 1;
+                                format::set_classification(fmt, o, class);
+                            }
+                        }
+                        NoiseMark::Withheld => {
+                            if !format::withheld(fmt, rec) {
+                                st.withheld += 1;
+                                format::set_withheld(fmt, o);
+                            }
+                        }
+                    }
+                } else if new != old {
+                    format::set_xyz_raw(o, new);
+                    let mut d2 = 0.0;
+                    for a in 0..3 {
+                        let d = (new[a] as f64 - old[a] as f64) * layout.scale[a] * metres[a];
+                        d2 += d * d;
+                    }
+                    disp = d2.sqrt();
+                    st.moved += 1;
+                    st.sum_disp += disp;
+                    st.max_disp = st.max_disp.max(disp);
+                    st.hist.add(disp);
+                }
+                let fin = format::xyz_raw(o);
+                for a in 0..3 {
+                    st.lo[a] = st.lo[a].min(fin[a]);
+                    st.hi[a] = st.hi[a].max(fin[a]);
+                }
+                if orl > rl {
+                    out.extend_from_slice(&(disp as f32).to_le_bytes());
+                }
+            }
+            st.written += (out.len() / orl) as u64;
+            pb.inc(m as u64);
+            // A send fails only when the writer stopped on an error (reported below).
+            tx.send(out)
+                .map_err(|_| Error::Other("output writer stopped".into()))
+        };
+        let read = match raw_spill {
+            Some(p) => for_each_spilled_chunk(p, rl, n, chunk, patch_chunk),
+            None => for_each_chunk(layout, chunk, Fields::All, patch_chunk),
+        };
+        drop(tx);
+        let wrote = writer
+            .join()
+            .map_err(|_| Error::Other("output writer panicked".into()))?;
+        // The writer's own error explains a failed send better than the send does.
+        let sink = wrote?;
+        read?;
+        Ok(sink)
+    })?;
+    if let Sink::Laz(mut c) = sink {
+        c.done().map_err(|e| Error::invalid("LAZ", e.to_string()))?;
+    }
+    Ok(())
+}
+
+/// [`Points::Relabel`]: the input's chunks read in order, relabelled in parallel batches of
+/// at most `batch_points` points (one chunk at least), written with a new chunk table.
+#[allow(clippy::too_many_arguments)]
+fn relabel_points<W: Write + Seek>(
+    w: &mut W,
+    layout: &LasLayout,
+    output: &Path,
+    plan: &RelabelPlan,
+    keys_path: &Path,
+    results: &ResultFile,
+    opts: &CleanOptions,
+    batch_points: usize,
+    pb: &ProgressBar,
+    st: &mut WriteStats,
+) -> Result<()> {
+    use rayon::prelude::*;
+    let NoiseMark::Class(mark) = opts.noise_mark else {
+        return Err(Error::Other(
+            "internal error: relabelling marks noise by class".into(),
+        ));
+    };
+    let io = |e| Error::io(output, e);
+    let path = &layout.path;
+    let open = |p: &Path| -> Result<BufReader<File>> {
+        Ok(BufReader::with_capacity(
+            1 << 20,
+            File::open(p).map_err(|e| Error::io(p, e))?,
+        ))
+    };
+    let mut input = open(path)?;
+    input
+        .seek(SeekFrom::Start(plan.data_start))
+        .map_err(|e| Error::io(path, e))?;
+    let mut keys_in = open(keys_path)?;
+    let mut res_reader = results.reader()?;
+    let mut res = Vec::new();
+    // The chunk-table pointer, set once the table is written.
+    let start = w.stream_position().map_err(io)?;
+    w.write_all(&(-1i64).to_le_bytes()).map_err(io)?;
+    let mut table = laz::laszip::ChunkTable::with_capacity(plan.chunks.len());
+    let mut first = 0u64;
+    let mut at = 0usize;
+    while at < plan.chunks.len() {
+        let mut end = at;
+        let mut points = 0u64;
+        while end < plan.chunks.len()
+            && (end == at || points + plan.chunks[end].0 <= batch_points as u64)
+        {
+            points += plan.chunks[end].0;
+            end += 1;
+        }
+        let mut jobs = Vec::with_capacity(end - at);
+        for &(m, bytes) in &plan.chunks[at..end] {
+            let m = m as usize;
+            let mut data = vec![0u8; bytes as usize];
+            input.read_exact(&mut data).map_err(|e| {
+                las_err(
+                    path,
+                    format!("truncated LAZ chunk after {first} points: {e}"),
+                )
+            })?;
+            let mut raw = vec![0u8; 3 * m];
+            keys_in
+                .read_exact(&mut raw)
+                .map_err(|e| Error::io(keys_path, e))?;
+            let keys: Vec<ClassKey> = raw.chunks_exact(3).map(|k| [k[0], k[1], k[2]]).collect();
+            res_reader.read(m, &mut res)?;
+            let mut classes = Vec::with_capacity(m);
+            for (k, (key, &(_, flags))) in keys.iter().zip(&res).enumerate() {
+                if flags & RES_WRITTEN == 0 {
+                    return Err(unprocessed(first + k as u64));
+                }
+                let from = key[2];
+                let noise = opts.classify_noise && flags & RES_NOISE != 0;
+                classes.push(if noise && from != mark {
+                    st.changes[from as usize] += 1;
+                    mark
+                } else {
+                    from
+                });
+            }
+            jobs.push((data, keys, classes));
+            first += m as u64;
+        }
+        let chunks: Vec<Result<Vec<u8>>> = jobs
+            .par_iter()
+            .map(|(data, keys, classes)| {
+                let mut out = Vec::new();
+                plan.items
+                    .relabel_chunk(data, keys, classes, &mut out)
+                    .map_err(|e| las_err(path, format!("corrupt LAZ chunk: {e}")))?;
+                Ok(out)
+            })
+            .collect();
+        for (chunk, &(m, _)) in chunks.into_iter().zip(&plan.chunks[at..end]) {
+            let chunk = chunk?;
+            w.write_all(&chunk).map_err(io)?;
+            table.push(laz::laszip::ChunkTableEntry {
+                point_count: m,
+                byte_count: chunk.len() as u64,
+            });
+        }
+        pb.inc(points);
+        at = end;
+    }
+    let table_at = w.stream_position().map_err(io)?;
+    table.write_to(&mut *w, &plan.vlr).map_err(io)?;
+    let end = w.stream_position().map_err(io)?;
+    w.seek(SeekFrom::Start(start)).map_err(io)?;
+    w.write_all(&(table_at as i64).to_le_bytes()).map_err(io)?;
+    w.seek(SeekFrom::Start(end)).map_err(io)?;
+    st.written = first;
     Ok(())
 }
 

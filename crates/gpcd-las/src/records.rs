@@ -7,7 +7,7 @@
 use crate::format::{self, LasLayout};
 use gpcd_core::error::{Error, Result};
 use std::fs::File;
-use std::io::BufReader;
+use std::io::{BufReader, Seek, SeekFrom};
 use std::path::Path;
 
 /// ASPRS class 7: low point (noise), the PDAL/LAStools convention for flagged outliers.
@@ -66,13 +66,29 @@ fn guarded<T>(path: &Path, what: &str, f: impl FnOnce() -> Result<T>) -> Result<
     })
 }
 
+/// The attributes a pass needs decoded.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Fields {
+    /// Every byte of every record.
+    All,
+    /// X, Y, Z, the returns, the scanner channel, the classification and its flags: the
+    /// other bytes of the records are unspecified where the file allows skipping them (LAZ
+    /// 1.4 layered chunks read in parallel decode only those layers, ~2.4× faster on point
+    /// format 7), and exact otherwise.
+    Geometry,
+}
+
 /// Streams the raw records of `layout` in chunks of at most `chunk` points:
-/// `f(first_index, records)`.
+/// `f(first_index, records)`; `fields` says which bytes of them must be exact.
 pub(crate) fn for_each_chunk(
     layout: &LasLayout,
     chunk: usize,
+    fields: Fields,
     mut f: impl FnMut(u64, &[u8]) -> Result<()>,
 ) -> Result<()> {
+    if fields == Fields::Geometry && layout.compressed && layout.laz_parallel {
+        return for_each_geometry_chunk(layout, chunk, f);
+    }
     let path = &layout.path;
     let file = File::open(path).map_err(|e| Error::io(path, e))?;
     // Parallel LAZ decoding needs a chunk table whose sizes the file bounds (checked when
@@ -128,6 +144,63 @@ pub(crate) fn for_each_chunk(
         }
         f(done, pd.raw_bytes())?;
         done += got;
+    }
+    Ok(())
+}
+
+/// [`for_each_chunk`] for [`Fields::Geometry`] of a LAZ file with a trusted chunk table:
+/// the chunk-parallel decoder asked for the Z, classification and flags layers only (X, Y,
+/// returns and channel are always decoded).
+fn for_each_geometry_chunk(
+    layout: &LasLayout,
+    chunk: usize,
+    mut f: impl FnMut(u64, &[u8]) -> Result<()>,
+) -> Result<()> {
+    use laz::DecompressionSelection as S;
+    let path = &layout.path;
+    let Some(data) = layout.laszip_vlr() else {
+        return Err(las_err(path, "compressed but no LASzip VLR"));
+    };
+    let vlr = laz::LazVlr::from_buffer(data).map_err(|e| las_err(path, e))?;
+    if vlr.items_size() != u64::from(layout.record_len) {
+        return Err(las_err(
+            path,
+            format!(
+                "the LASzip VLR describes {}-byte records, the header {}",
+                vlr.items_size(),
+                layout.record_len
+            ),
+        ));
+    }
+    let mut file = File::open(path).map_err(|e| Error::io(path, e))?;
+    file.seek(SeekFrom::Start(layout.offset_to_points))
+        .map_err(|e| Error::io(path, e))?;
+    let selection = S(S::Z | S::CLASSIFICATION | S::FLAGS);
+    let mut reader = guarded(path, "chunk table", || {
+        laz::ParLasZipDecompressor::selective(
+            BufReader::with_capacity(1 << 20, file),
+            vlr,
+            selection,
+        )
+        .map_err(|e| las_err(path, e))
+    })?;
+    let n = layout.n_points;
+    let rl = layout.record_len as usize;
+    let mut buf = Vec::new();
+    let mut done = 0u64;
+    while done < n {
+        let want = (chunk as u64).min(n - done) as usize;
+        buf.resize(want * rl, 0);
+        guarded(path, "point data", || {
+            reader.decompress_many(&mut buf).map_err(|e| {
+                las_err(
+                    path,
+                    format!("truncated or corrupt point data after {done} of {n} points: {e}"),
+                )
+            })
+        })?;
+        f(done, &buf)?;
+        done += want as u64;
     }
     Ok(())
 }
