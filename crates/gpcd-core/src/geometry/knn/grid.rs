@@ -39,11 +39,13 @@ pub(super) struct Grid {
     /// Cell edge (model units).
     cell: f32,
     dims: [usize; 3],
-    /// Per cell (x fastest), the first position in `pts` of its points; `cells + 1` values.
+    /// Per cell (x fastest), the first position (in cell order) of its points; `cells + 1` values.
     start: Vec<u32>,
-    /// The points in cell order.
-    pts: Vec<Point3>,
-    /// Input index of every entry of `pts`.
+    /// The points' coordinates in cell order, by axis (a candidate block copies whole runs).
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    zs: Vec<f32>,
+    /// Input index of every position.
     ids: Vec<u32>,
     /// Slack (model units) subtracted from the distance to the unscanned region, covering
     /// rounding in the cell assignment.
@@ -125,13 +127,13 @@ impl Grid {
             *c = acc;
             acc += count;
         }
-        let mut pts = vec![[0f32; 3]; n];
+        let (mut xs, mut ys, mut zs) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
         let mut ids = vec![0u32; n];
         for (i, (p, &key)) in points.iter().zip(&keys).enumerate() {
-            let s = start[key as usize];
+            let s = start[key as usize] as usize;
             start[key as usize] += 1;
-            pts[s as usize] = *p;
-            ids[s as usize] = i as u32;
+            (xs[s], ys[s], zs[s]) = (p[0], p[1], p[2]);
+            ids[s] = i as u32;
         }
         drop(keys);
         start.insert(0, 0);
@@ -141,7 +143,9 @@ impl Grid {
             cell,
             dims,
             start,
-            pts,
+            xs,
+            ys,
+            zs,
             ids,
             margin: 4e-6 * (mag + big) + f32::MIN_POSITIVE,
         })
@@ -193,8 +197,7 @@ impl Grid {
             if t == q {
                 continue;
             }
-            let r = self.pts[t];
-            let (dx, dy, dz) = (r[0] - p[0], r[1] - p[1], r[2] - p[2]);
+            let (dx, dy, dz) = (self.xs[t] - p[0], self.ys[t] - p[1], self.zs[t] - p[2]);
             let d2 = dx * dx + dy * dy + dz * dz;
             if !T::BRANCH_FREE || d2 < worst {
                 best.offer(d2, self.ids[t]);
@@ -202,21 +205,24 @@ impl Grid {
         }
     }
 
+    /// The point at position `t` (cell order).
+    #[inline(always)]
+    fn point(&self, t: usize) -> Point3 {
+        [self.xs[t], self.ys[t], self.zs[t]]
+    }
+
     /// Fills `block` with the points of the 3 × 3 × 3 block of cells around cell `c`
-    /// (the own cell first).
+    /// (the own cell first), copying runs of consecutive cells.
     fn gather(&self, c: [usize; 3], block: &mut Block) {
         block.clear();
         let own = c[0] + self.dims[0] * (c[1] + self.dims[1] * c[2]);
         let push = |block: &mut Block, a: usize, b: usize| {
-            for t in a..b {
-                let p = self.pts[t];
-                block.xs.push(p[0]);
-                block.ys.push(p[1]);
-                block.zs.push(p[2]);
-                block.pos.push(t as u32);
-                block.id.push(self.ids[t]);
-            }
+            block.xs.extend_from_slice(&self.xs[a..b]);
+            block.ys.extend_from_slice(&self.ys[a..b]);
+            block.zs.extend_from_slice(&self.zs[a..b]);
+            block.id.extend_from_slice(&self.ids[a..b]);
         };
+        block.own_first = self.start[own] as usize;
         push(
             block,
             self.start[own] as usize,
@@ -249,17 +255,18 @@ impl Grid {
             }
         }
         block.d2.resize(block.xs.len(), 0.0);
+        block.own_len = self.start[own + 1] as usize - block.own_first;
         block.cell = own;
     }
 
-    /// The `best.len()` nearest other points of the point at position `q` of `pts`; `block`
+    /// The `best.len()` nearest other points of the point at position `q` (cell order); `block`
     /// caches the candidates of the last cell asked about.
     #[inline(always)]
     fn query<T: TopK>(&self, q: usize, block: &mut Block, best: &mut T) {
-        self.query_point(self.pts[q], q, block, best)
+        self.query_point(self.point(q), q, block, best)
     }
 
-    /// The `best.len()` nearest points to `p` other than the one at position `me` of `pts`
+    /// The `best.len()` nearest points to `p` other than the one at position `me` (cell order)
     /// (`usize::MAX`: none, a query from outside the indexed set); `block` as in
     /// [`Grid::query`].
     #[inline(always)]
@@ -272,16 +279,17 @@ impl Grid {
             self.gather(c, block);
         }
         let n = block.xs.len();
-        let d2 = &mut block.d2[..];
+        // Sliced to `n`, the loop below is vectorised (8 candidates per AVX2 step).
+        let d2 = &mut block.d2[..n];
         let (xs, ys, zs) = (&block.xs[..n], &block.ys[..n], &block.zs[..n]);
         for t in 0..n {
             let (dx, dy, dz) = (xs[t] - p[0], ys[t] - p[1], zs[t] - p[2]);
             d2[t] = dx * dx + dy * dy + dz * dz;
         }
-        // The own cell comes first: find and drop the point itself.
-        if let Some(me) = (q != usize::MAX)
-            .then(|| block.pos.iter().position(|&t| t as usize == q))
-            .flatten()
+        // The own cell comes first: drop the point itself.
+        if let Some(me) = q
+            .checked_sub(block.own_first)
+            .filter(|&t| t < block.own_len)
         {
             d2[me] = f32::INFINITY;
         }
@@ -444,7 +452,7 @@ impl Grid {
         include_self: bool,
         allow_wide: bool,
     ) -> super::Neighbours {
-        let n = self.pts.len();
+        let n = self.xs.len();
         let end = range.end.min(n);
         let (first, rows) = (range.start.min(end), end - range.start.min(end));
         let m = k - usize::from(include_self);
@@ -665,8 +673,9 @@ struct Block {
     xs: Vec<f32>,
     ys: Vec<f32>,
     zs: Vec<f32>,
-    /// Positions in `Grid::pts`.
-    pos: Vec<u32>,
+    /// Position (cell order) of the own cell's first point, and its number of points.
+    own_first: usize,
+    own_len: usize,
     /// Input indices.
     id: Vec<u32>,
     /// Squared distances to the current query (scratch, `xs.len()` used).
@@ -685,7 +694,6 @@ impl Block {
         self.xs.clear();
         self.ys.clear();
         self.zs.clear();
-        self.pos.clear();
         self.id.clear();
         self.cell = usize::MAX;
     }
