@@ -796,3 +796,103 @@ fn classify_only_laz_recodes_the_class_layer_alone_and_matches_a_full_recompress
     let s = clean_file(&input, &out, &Laplacian::default(), None, &o).unwrap();
     assert!(!s.laz_relabelled && s.moved > 0);
 }
+
+/// `input` (LAZ, no EVLRs) written again with variable-size chunks of `sizes` points (the
+/// last one takes the rest), as COPC and other writers store them.
+fn rechunk_variable(input: &std::path::Path, output: &std::path::Path, sizes: &[usize]) {
+    use gpcd::las::LasLayout;
+    let layout = LasLayout::open(input).unwrap();
+    assert!(layout.evlrs.is_empty());
+    let (_, recs) = records(input);
+    let extra = layout.extra_bytes();
+    let vlr = laz::LazVlrBuilder::default()
+        .with_point_format(layout.format, extra)
+        .unwrap()
+        .with_variable_chunk_size()
+        .build();
+    let mut data = Vec::new();
+    vlr.write_to(&mut data).unwrap();
+    let mut file = layout.header.clone();
+    for v in &layout.vlrs {
+        let mut bytes = v.bytes.clone();
+        if v.user_id() == "laszip encoded" {
+            // Same length: only the chunk size field differs.
+            assert_eq!(bytes.len(), 54 + data.len());
+            bytes[54..].copy_from_slice(&data);
+        }
+        file.extend_from_slice(&bytes);
+    }
+    file.extend_from_slice(&layout.vlr_padding);
+    assert_eq!(file.len() as u64, layout.offset_to_points);
+    let mut cursor = std::io::Cursor::new(file);
+    cursor.set_position(layout.offset_to_points);
+    let mut c = laz::LasZipCompressor::new(cursor, vlr).unwrap();
+    let rl = layout.record_len as usize;
+    let mut at = 0;
+    for &s in sizes {
+        let end = (at + s).min(recs.len() / rl);
+        c.compress_many(&recs[at * rl..end * rl]).unwrap();
+        c.finish_current_chunk().unwrap();
+        at = end;
+    }
+    c.compress_many(&recs[at * rl..]).unwrap();
+    c.done().unwrap();
+    std::fs::write(output, c.into_inner().into_inner()).unwrap();
+}
+
+#[test]
+fn classify_only_laz_with_variable_chunks_keeps_them() {
+    use gpcd::denoise::classical::outlier::StatisticalOutliers;
+    let dir = scratch("las-relabel-var");
+    let fixed = dir.join("fixed.laz");
+    write_street_scan(
+        &fixed,
+        &SynthSpec {
+            points: 100_000,
+            outlier_fraction: 0.01,
+            ..spec(7, 4, 2, true, 0)
+        },
+    )
+    .unwrap();
+    let input = dir.join("variable.laz");
+    rechunk_variable(&fixed, &input, &[7_000, 41_000, 1, 30_000]);
+    let o = CleanOptions {
+        classify_noise: true,
+        ..opts(64)
+    };
+    let method = StatisticalOutliers::default();
+    let a = dir.join("relabelled.laz");
+    let s = clean_file(&input, &a, &method, None, &o).unwrap();
+    assert!(s.laz_relabelled && s.flagged > 300);
+    let b = dir.join("full.laz");
+    let full = CleanOptions {
+        relabel_layers: false,
+        ..o.clone()
+    };
+    let t = clean_file(&input, &b, &method, None, &full).unwrap();
+    assert!(!t.laz_relabelled);
+    assert_eq!(s.class_changes, t.class_changes);
+    // The same records; the relabelled file keeps the input's five variable chunks.
+    assert!(records(&a).1 == records(&b).1);
+    let d = check_roundtrip(&input, &a, false);
+    let changed: u64 = s.class_changes.iter().map(|c| c.2).sum();
+    assert_eq!((d.moved, d.reclassified), (0, changed as usize));
+    let chunks = |p: &std::path::Path| {
+        let l = gpcd::las::LasLayout::open(p).unwrap();
+        let vlr = laz::LazVlr::from_buffer(l.laszip_vlr().unwrap()).unwrap();
+        let mut f = std::fs::File::open(p).unwrap();
+        use std::io::{Seek, SeekFrom};
+        f.seek(SeekFrom::Start(l.offset_to_points)).unwrap();
+        let t = laz::laszip::ChunkTable::read_from(&mut f, &vlr).unwrap();
+        (
+            vlr.uses_variable_size_chunks(),
+            t.as_ref().iter().map(|e| e.point_count).collect::<Vec<_>>(),
+        )
+    };
+    assert_eq!(
+        chunks(&input),
+        (true, vec![7_000, 41_000, 1, 30_000, 21_999])
+    );
+    assert_eq!(chunks(&a), chunks(&input));
+    assert_eq!(chunks(&b).0, false);
+}
