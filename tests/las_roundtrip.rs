@@ -894,5 +894,5 @@ fn classify_only_laz_with_variable_chunks_keeps_them() {
         (true, vec![7_000, 41_000, 1, 30_000, 21_999])
     );
     assert_eq!(chunks(&a), chunks(&input));
-    assert_eq!(chunks(&b).0, false);
+    assert!(!chunks(&b).0);
 }
