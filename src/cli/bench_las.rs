@@ -66,6 +66,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "| input | points | MB | method | wall s | points/s | scan | partition | denoise | write | peak RSS |"
     );
     println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    let mut relabelled = false;
     for ext in args.formats.split(',').map(str::trim) {
         let compress = match ext {
             "las" => false,
@@ -118,6 +119,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             ..CleanOptions::default()
         };
         let s = clean_file(&input, &output, method.as_ref(), None, &opts)?;
+        relabelled |= s.laz_relabelled;
         let mb = std::fs::metadata(&input).map(|m| m.len()).unwrap_or(0) as f64 / 1e6;
         println!(
             "| {} | {} | {:.0} | {} | {:.2} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {} |",
@@ -140,6 +142,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "(short sorts of the fits and k-NN selections: {})",
         gpcd::util::order::sort_path()
     );
+    if relabelled {
+        println!(
+            "(LAZ write: only the classification layer coded again, every other layer copied from the input's chunks)"
+        );
+    }
     Ok(())
 }
 
