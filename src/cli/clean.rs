@@ -183,7 +183,7 @@ pub struct Args {
     /// LAZ to LAZ: compress every record again even when only classes change. By default a
     /// classify-only clean of LAS 1.4 LAZ (point formats 6-8) codes the classification layer
     /// alone and copies every other layer of the input's chunks (the same points, the
-    /// input's chunking, about 2x faster end to end); this option re-chunks the output with
+    /// input's chunking, about 1.6x faster end to end); this option re-chunks the output with
     /// LASzip's default chunks instead.
     #[arg(long)]
     pub full_recompress: bool,
