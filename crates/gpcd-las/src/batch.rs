@@ -1,5 +1,5 @@
 //! Many files at once: which outputs a file or folder argument names, how the memory limit
-//! is shared between parallel jobs, and the job pool that cleans them with [`clean_file`].
+//! is shared between parallel jobs, and the job pool that cleans them with [`clean_file`](crate::pipeline::clean_file).
 
 use crate::memory::mib;
 use crate::neighbours::FolderHalos;

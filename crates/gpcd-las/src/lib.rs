@@ -10,8 +10,9 @@
 //! are its source, the result file its sink), and a second streaming pass that rewrites
 //! the records in input order. Only X/Y/Z (and, with `--classify-noise`, the classification
 //! of flagged points) change; every other byte of every record, all VLRs and EVLRs, the point
-//! format and the version are kept. See [`pipeline`] for the passes and [`format`] for the
-//! byte-level handling.
+//! format and the version are kept. See [`pipeline`] for the passes, [`format`](mod@format) for the
+//! byte-level handling and [`relabel`] for classify-only LAZ (only the classification layer of
+//! each chunk coded again).
 
 pub mod batch;
 /// Coordinate units from the file's CRS records (metres, feet, US survey feet, degrees).

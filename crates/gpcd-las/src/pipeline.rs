@@ -4,7 +4,7 @@
 //!    X/Y/Z bounds and a compact spill of every point (`index, X, Y, Z`, 20 B) in input order;
 //!    points of an ignored class or withheld ([`Ignore`]) are marked in the spill and later
 //!    left out of every tile's frame (never neighbours, written back unchanged).
-//! 2. **Partition** ([`tiling`](crate::tiling)): a grid histogram over the spill, tiles cut so
+//! 2. **Partition** ([`tiling`]): a grid histogram over the spill, tiles cut so
 //!    that owned + halo points fit the budget, and one pass that writes every point into its owner
 //!    tile's spill file and into the spill files of the tiles whose halo ring covers it. (Reading
 //!    the 20-byte spill is much cheaper than decoding LAZ again, and a spill per tile is read
@@ -23,6 +23,13 @@
 //!    The header is the input's with bounds, offsets and record length patched; VLRs are copied
 //!    byte for byte (the LASzip VLR is regenerated for LAZ output) and EVLRs are streamed after
 //!    the points. The output is written to a temporary file and renamed.
+//!
+//! LAZ to LAZ when only classes can change (a flag-only method marking noise by class, no
+//! removal, no added dimension, layered point formats 6–8): the scan decodes only the X/Y, Z,
+//! class and flag layers and spills 3 bytes per point (`Fields::Geometry`,
+//! [`relabel::class_key`]), and the write copies the input's chunks with only their
+//! classification layer coded again ([`crate::relabel`]; the input's LASzip VLR and chunking
+//! are kept). [`CleanOptions::relabel_layers`] turns it off.
 //!
 //! Output order is the input order, so every point is written exactly once, where it was.
 

@@ -1,6 +1,6 @@
 //! A file's raw point records as the passes read them, and which records take part.
 //!
-//! [`for_each_chunk`] streams the records of a [`LasLayout`] in chunks (LAZ decoded in
+//! `for_each_chunk` streams the records of a [`LasLayout`] in chunks (LAZ decoded in
 //! parallel where the chunk table allows), with a third-party decoder's panics turned into
 //! errors; [`Ignore`] says which records are left out of denoising.
 
