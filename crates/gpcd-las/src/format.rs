@@ -19,7 +19,7 @@ pub const FORMAT_LEN: [u16; 11] = [20, 28, 26, 34, 57, 63, 30, 36, 38, 59, 67];
 /// Byte offset of the classification inside a record: the low 5 bits of byte 15 for point
 /// formats 0–5 (bits 5–7 are the synthetic/key-point/withheld flags), the whole byte 16 for
 /// formats 6–10.
-pub fn class_offset(format: u8) -> usize {
+pub const fn class_offset(format: u8) -> usize {
     if format <= 5 { 15 } else { 16 }
 }
 

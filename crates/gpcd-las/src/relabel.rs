@@ -22,8 +22,8 @@ use std::io::{Cursor, Seek, SeekFrom};
 pub const RETURNS_BYTE: usize = 14;
 /// Byte of the classification flags (low 4 bits) and scanner channel (bits 4–5).
 pub const FLAGS_BYTE: usize = 15;
-/// Byte of the classification.
-pub const CLASS_BYTE: usize = 16;
+/// Byte of the classification ([`crate::format::class_offset`] of formats 6–10).
+pub const CLASS_BYTE: usize = crate::format::class_offset(6);
 
 /// Layers of the point format 6–10 base item (LASzip `POINT14`, version 3), in chunk order:
 /// X/Y + returns + channel, Z, classification, flags, intensity, scan angle, user data,
