@@ -823,6 +823,8 @@ pub fn clean_file_in(
             progress: &pb,
             beams: times.as_ref().map(|(tf, traj, _)| (tf, traj.as_ref())),
             lasers: groups.as_ref().map(|(gf, _)| gf),
+            // A scored flagger never moves a point: no bound, so no noise estimate for it.
+            bounds_moves: opts.max_move_sigmas.is_some() && method.scored().is_none(),
         };
         let mut sink = ResultSink {
             layout: &layout,
@@ -1096,6 +1098,9 @@ struct TileSource<'a> {
     beams: Option<(&'a TimeFile, &'a Trajectory)>,
     /// With a laser field: the records' calibration groups (as f64).
     lasers: Option<&'a TimeFile>,
+    /// Whether displacements are bounded and the method may move points: then each tile's
+    /// noise σ is estimated for the bound.
+    bounds_moves: bool,
 }
 
 impl FrameSource for TileSource<'_> {
@@ -1114,7 +1119,7 @@ impl FrameSource for TileSource<'_> {
                 self.results.write(&mut res)?;
                 continue;
             }
-            let mut frame = tile_frame(self.layout, recs, self.opts, self.scale);
+            let mut frame = tile_frame(self.layout, recs, self.opts, self.scale, self.bounds_moves);
             if let Some((tf, traj)) = self.beams {
                 let origins = tile_origins(self.layout, &frame, tf, traj, self.scale)?;
                 // Points move along their beams: the bound is in σ of the noise along them.
@@ -1154,12 +1159,14 @@ impl FrameSource for TileSource<'_> {
 }
 
 /// Centres a tile (f64, file units relative to the offset, then narrowed to f32; Z in
-/// horizontal units) and picks its patch frame.
+/// horizontal units) and picks its patch frame; estimates its noise σ when `bounds_moves`
+/// (displacements bounded, a method that may move points).
 fn tile_frame(
     layout: &LasLayout,
     recs: Vec<Rec>,
     opts: &CleanOptions,
     scale: &FileScale,
+    bounds_moves: bool,
 ) -> TileFrame {
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
@@ -1197,7 +1204,7 @@ fn tile_frame(
         scale.noise_scale.is_none() && matches!(opts.frame, ModelFrame::Model { .. });
     // One k-d tree for both estimates, built only if one is needed and dropped before the
     // engine runs.
-    let index = (wants_spacing || opts.max_move_sigmas.is_some()).then(|| KnnIndex::new(&local));
+    let index = (wants_spacing || bounds_moves).then(|| KnnIndex::new(&local));
     let noise_scale = match (scale.noise_scale, &index) {
         (Some(s), _) => Some(s),
         (None, Some(ix)) if wants_spacing => {
@@ -1214,8 +1221,8 @@ fn tile_frame(
         },
     };
     // Estimated before the engine runs, only when bounding.
-    let noise_sigma = match (opts.max_move_sigmas, &index) {
-        (Some(_), Some(ix)) => Some(noise_in(ix, &local, 4000, 16).unwrap_or(0.0)),
+    let noise_sigma = match (bounds_moves, &index) {
+        (true, Some(ix)) => Some(noise_in(ix, &local, 4000, 16).unwrap_or(0.0)),
         _ => None,
     };
     drop(index);
