@@ -1111,7 +1111,10 @@ impl FrameSource for TileSource<'_> {
         let trim = memory::release_freed_heap();
         tracing::trace!(secs = trim.as_secs_f64(), "heap trimmed");
         for tile in self.tiles.by_ref() {
-            let recs = RecReader::open(&tile.path, 1 << 14)?.read_all()?;
+            let recs = {
+                let _s = tracing::debug_span!("tile_read", points = tile.total).entered();
+                RecReader::open(&tile.path, 1 << 14)?.read_all()?
+            };
             let _ = std::fs::remove_file(&tile.path);
             if recs.iter().all(|r| r.ignored) {
                 let mut res = kept_results(&recs);
@@ -1168,6 +1171,7 @@ fn tile_frame(
     scale: &FileScale,
     bounds_moves: bool,
 ) -> TileFrame {
+    let _s = tracing::debug_span!("tile_frame", points = recs.len()).entered();
     let mut lo = [f64::INFINITY; 3];
     let mut hi = [f64::NEG_INFINITY; 3];
     for r in recs.iter().filter(|r| !r.ignored) {
@@ -1282,6 +1286,7 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
             noise_scale = tile.noise_scale,
             "tile denoised"
         );
+        let _s = tracing::debug_span!("tile_results", points = tile.local.len()).entered();
         let scale = self.layout.scale;
         let moves = out.points.iter().zip(&tile.local).any(|(a, b)| a != b);
         // The bound in the tile's local units, for tiles that moved.
@@ -1292,27 +1297,29 @@ impl FrameSink<TileFrame> for ResultSink<'_> {
             }
             _ => None,
         };
-        let mut res = kept_results(&tile.recs);
-        if !moves {
-            // Flag-only (nothing moved): every owned point keeps its integers; in parallel.
-            use rayon::prelude::*;
-            let flagged: Vec<PointResult> = tile
-                .of
-                .par_iter()
-                .zip(out.flags.par_iter())
-                .filter(|(k, _)| tile.recs[**k as usize].owned)
-                .map(|(&k, &noise)| {
-                    let r = &tile.recs[k as usize];
-                    PointResult {
+        let mut res = if moves {
+            kept_results(&tile.recs)
+        } else {
+            // Flag-only (nothing moved): every owned point keeps its integers. One pass in
+            // record order: `tile.of` lists the records that take part, in that order, so
+            // the engine's flags follow the records.
+            debug_assert_eq!(out.flags.len(), tile.of.len());
+            let owned = tile.recs.iter().filter(|r| r.owned).count();
+            let mut res = Vec::with_capacity(owned);
+            let mut flags = out.flags.iter();
+            for r in &tile.recs {
+                let noise = !r.ignored && flags.next().copied().unwrap_or(false);
+                if r.owned {
+                    self.flagged += u64::from(noise);
+                    res.push(PointResult {
                         idx: r.idx,
                         xyz: r.xyz,
                         flags: RES_WRITTEN | if noise { RES_NOISE } else { 0 },
-                    }
-                })
-                .collect();
-            self.flagged += flagged.iter().filter(|p| p.flags & RES_NOISE != 0).count() as u64;
-            res.extend(flagged);
-        }
+                    });
+                }
+            }
+            res
+        };
         for (j, &k) in tile.of.iter().enumerate().filter(|_| moves) {
             let r = &tile.recs[k as usize];
             if !r.owned {
