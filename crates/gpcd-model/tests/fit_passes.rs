@@ -147,3 +147,37 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         "halo with the UniNet pass"
     );
 }
+
+#[test]
+fn thin_noise_takes_fewer_uninet_passes() {
+    let fit = |method: &str| FitDenoiser::from_spec(&spec(method)).unwrap();
+    let low = |method: &str| fit(method).uniform_low.map(|u| u.passes);
+    assert_eq!(low("gpcd-fit"), Some(2));
+    // An explicit pass count holds for every run unless the low one is given too.
+    assert_eq!(low("gpcd-fit:uninet_passes=3"), Some(3));
+    assert_eq!(low("gpcd-fit:uninet_passes=3,uninet_passes_low=1"), Some(1));
+    assert_eq!(low("gpcd-fit:uninet=off"), None);
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:uninet_passes_low=9")).is_err());
+    let run = |points: &[Point3], method: &str| -> Vec<Point3> {
+        Engine::run(&fit(method), points, &EngineConfig::default())
+            .unwrap()
+            .points
+    };
+    let clean = sphere(6000);
+    // The quiet sphere stops after its first step (test above): two passes, not four.
+    let mut quiet = clean.clone();
+    add_noise(&mut quiet, NoiseKind::Gaussian, 0.003, 1);
+    let default = run(&quiet, "gpcd-fit");
+    assert_eq!(default, run(&quiet, "gpcd-fit:uninet_passes=2"));
+    let four = run(&quiet, "gpcd-fit:uninet_passes_low=4");
+    assert_ne!(default, four);
+    // Only below `uninet_low_below` spacings (its first step moves it about 0.04).
+    assert_eq!(four, run(&quiet, "gpcd-fit:uninet_low_below=0.01"));
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:uninet_low_below=-1")).is_err());
+    // The loud one runs two steps: the file's four passes, the low count unused.
+    let mut loud = clean;
+    add_noise(&mut loud, NoiseKind::Gaussian, 0.05, 2);
+    let default = run(&loud, "gpcd-fit");
+    assert_eq!(default, run(&loud, "gpcd-fit:uninet_passes_low=1"));
+    assert_ne!(default, run(&loud, "gpcd-fit:uninet_passes=2"));
+}

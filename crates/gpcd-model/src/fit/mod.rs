@@ -47,6 +47,8 @@ pub const PARAMS: &[&str] = &[
     "uninet_weights",
     "uninet_step",
     "uninet_passes",
+    "uninet_passes_low",
+    "uninet_low_below",
     "uninet_bound",
     "stop_below",
 ];
@@ -60,6 +62,20 @@ pub const UNINET_WEIGHTS: &str = "embedded:uninet-fit.safetensors";
 /// Passes of the tangential UniNet after the steps for a UniNet file that does not say
 /// (the earlier default with `uninet-psr`: 3 passes beat 1 on held-out shapes).
 pub const UNINET_PASSES: usize = 3;
+
+/// Default of `uninet_passes_low`: UniNet passes after a run the stop rule ended after its
+/// first step, that step having moved the points less than [`UNINET_LOW_BELOW`] local
+/// spacings (noise thin against the spacing: the points are nearly even already, and the
+/// passes trained for thick noise overshoot). Chosen on the held-out shapes (10K, 1 %, four
+/// passes / three / two / one: CD 2.382 / 2.341 / 2.310 / 2.312, uniformity 2.685 / 2.463 /
+/// 2.356 / 2.487 ×1e3; BENCHMARKS.md, "Fewer UniNet passes where the noise is thin").
+pub const UNINET_PASSES_LOW: usize = 2;
+
+/// Default of `uninet_low_below` (local spacings): below the stop rule's 0.3, so that clouds
+/// at 2 % whose first step already stops keep the full passes (held-out shapes, 10K: 0.3 /
+/// 0.25 / 0.2 / 0.15 gave CD 2.310 / 2.319 / 2.317 / 2.365 at 1 % and 3.359 / 3.344 / 3.344 /
+/// 3.344 at 2 %, where four passes everywhere give 3.344).
+pub const UNINET_LOW_BELOW: f64 = 0.25;
 
 /// Default of `stop_below`: no further step runs once a step's mean move over the tile's
 /// owned points is below this many local spacings (RMS distance to the 16 nearest neighbours), and with it every
@@ -98,9 +114,16 @@ pub struct FitDenoiser {
     /// better in CD, P2M and uniformity on held-out shapes, models/gpcd-fit.md): GPCD++'s
     /// uniformity step on this field, points slide along the surface towards even spacing.
     pub uniform: Option<crate::scan::uniform::TangentialUniNet>,
+    /// The same UniNet with `uninet_passes_low` passes ([`UNINET_PASSES_LOW`]), run instead
+    /// when the stop rule ends a patch's run after a first step that moved less than
+    /// `low_below` spacings.
+    pub uniform_low: Option<crate::scan::uniform::TangentialUniNet>,
     /// No further step runs once a step's mean move over the owned points is below this
     /// many local spacings ([`STOP_BELOW`]; 0 = always run `steps`).
     pub stop_below: f64,
+    /// `uniform_low` runs when the first step's mean move was below this (and the stop
+    /// rule ended the run there).
+    pub low_below: f64,
 }
 
 impl FitDenoiser {
@@ -178,9 +201,44 @@ impl FitDenoiser {
                 return Err(Error::invalid("uninet", format!("{other:?}: on or off")));
             }
         };
+        // An explicit `uninet_passes` holds for every run unless `uninet_passes_low` says
+        // otherwise.
+        let passes_given = spec.params.iter().any(|(k, _)| k == "uninet_passes");
+        let uniform_low = match &uniform {
+            Some(u) => {
+                let low: usize = spec.param(
+                    "uninet_passes_low",
+                    if passes_given {
+                        u.passes
+                    } else {
+                        UNINET_PASSES_LOW.min(u.passes)
+                    },
+                )?;
+                if low > 8 {
+                    return Err(Error::invalid(
+                        "uninet_passes_low",
+                        format!("{low}: at most 8"),
+                    ));
+                }
+                Some(crate::scan::uniform::TangentialUniNet {
+                    passes: low,
+                    ..u.clone()
+                })
+            }
+            None => None,
+        };
+        let low_below: f64 = spec.param("uninet_low_below", UNINET_LOW_BELOW.min(stop_below))?;
+        if !(low_below.is_finite() && low_below >= 0.0) {
+            return Err(Error::invalid(
+                "uninet_low_below",
+                format!("{low_below}: must be ≥ 0"),
+            ));
+        }
         Ok(FitDenoiser {
             stop_below,
+            low_below,
             uniform,
+            uniform_low,
             net,
             steps,
             bound,
@@ -298,6 +356,7 @@ impl Denoiser for FitDenoiser {
         let owned = patch.n_owned.min(n);
         let mut buf = StepBuffers::default();
         let mut moves = Vec::with_capacity(n);
+        let mut stopped_first = false;
         while done < planned && control.may_start(done) {
             let t = std::time::Instant::now();
             // The owned points' moves decide whether another step runs; the halo's are
@@ -321,10 +380,17 @@ impl Denoiser for FitDenoiser {
             );
             done += 1;
             if moved < self.stop_below {
+                stopped_first = done == 1 && moved < self.low_below;
                 break;
             }
         }
-        if let Some(u) = &self.uniform
+        // Thin noise (the rule stopped the run after a small first step) takes fewer passes.
+        let uniform = if stopped_first {
+            self.uniform_low.as_ref()
+        } else {
+            self.uniform.as_ref()
+        };
+        if let Some(u) = uniform
             && done > 0
         {
             u.apply(patch.points, None, control)?;
