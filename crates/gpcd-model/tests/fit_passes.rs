@@ -82,12 +82,31 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     let mut loud = clean.clone();
     add_noise(&mut loud, NoiseKind::Gaussian, 0.05, 2);
     assert_eq!(steps_run(&quiet, "gpcd-fit"), (1, 1));
-    // Without the rule: the trainer's `default_steps` (2), whatever the noise.
-    assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (2, 2));
+    // Without the rule: the trainer's `default_steps` (3), whatever the noise.
+    assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (3, 3));
     // With it the loud sphere runs until a step moves less than 0.3 spacings (its second).
     assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=-1")).is_err());
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=nan")).is_err());
+}
+
+#[test]
+fn a_later_step_stops_the_run_only_when_its_move_also_shrank_fast() {
+    let rule = |method: &str| FitDenoiser::from_spec(&spec(method)).unwrap();
+    let default = rule("gpcd-fit");
+    // The first step: its move alone decides.
+    assert!(default.stops_after(0.2, None));
+    assert!(!default.stops_after(0.45, None));
+    // A dense cloud at thick noise halves its moves step by step and goes on; a field that
+    // has converged shrinks them fourfold and stops.
+    assert!(!default.stops_after(0.27, Some(0.58)));
+    assert!(default.stops_after(0.116, Some(0.46)));
+    assert!(!default.stops_after(0.31, Some(2.0)));
+    // `stop_ratio=0` is the rule before the ratio: the move alone.
+    assert!(rule("gpcd-fit:stop_ratio=0").stops_after(0.27, Some(0.58)));
+    assert!(!rule("gpcd-fit:stop_below=0").stops_after(0.0, Some(1.0)));
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_ratio=-1")).is_err());
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_ratio=nan")).is_err());
 }
 
 #[test]

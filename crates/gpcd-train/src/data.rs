@@ -336,11 +336,47 @@ pub const CGAL_TEST_SHAPES: &[&str] = &[
     "cylinder",
 ];
 
-/// True when a CGAL mesh file stem is an evaluation shape ([`CGAL_TEST_SHAPES`], plus any
-/// `fandisk*` variant), compared case-insensitively.
+/// The other PU-Net and PCNet test shapes by name (none of them is a CGAL mesh). A training
+/// mesh of the same name is dropped even where it is a different model: PU-Net's training
+/// split has its own `star`.
+pub const OTHER_TEST_SHAPES: &[&str] = &[
+    "casting",
+    "chair",
+    "coverrear_lp",
+    "duck",
+    "genus3",
+    "horse",
+    "kitten",
+    "moai",
+    "quadric",
+    "sculpt",
+    "star",
+    "box_push",
+    "boxunion",
+    "column_head",
+    "dragon",
+    "galera",
+    "happy",
+    "netsuke",
+    "star_smooth",
+];
+
+/// True when a mesh file stem names an evaluation shape ([`CGAL_TEST_SHAPES`],
+/// [`OTHER_TEST_SHAPES`], plus any `fandisk*` variant), compared case-insensitively.
 pub fn is_test_shape(stem: &str) -> bool {
     let s = stem.to_ascii_lowercase();
-    s.starts_with("fandisk") || CGAL_TEST_SHAPES.contains(&s.as_str())
+    s.starts_with("fandisk")
+        || CGAL_TEST_SHAPES.contains(&s.as_str())
+        || OTHER_TEST_SHAPES.contains(&s.as_str())
+}
+
+/// The PU-Net training meshes: `$GPCD_PUNET_DIR/PUNet/meshes/train` (default
+/// `/work/data/PointCloudDenoise-data`, the score-denoise layout).
+pub fn punet_train_dir() -> std::path::PathBuf {
+    std::env::var_os("GPCD_PUNET_DIR")
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::path::PathBuf::from("/work/data/PointCloudDenoise-data"))
+        .join("PUNet/meshes/train")
 }
 
 /// Where the clean clouds come from.
@@ -356,6 +392,11 @@ pub struct DataConfig {
     pub families: Vec<Family>,
     /// Use the CGAL meshes of ../shared/data/cgal-meshes (test shapes excluded).
     pub cgal: bool,
+    /// Use PU-Net's training split ([`punet_train_dir`]; never its test shapes: every mesh
+    /// named like a PU-Net or PCNet test shape is dropped, [`is_test_shape`]). Absent from the
+    /// serialised config when false, so older runs and dataset caches still match.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub punet_train: bool,
     /// Further meshes (paths) to sample, e.g. the user's own data.
     pub meshes: Vec<std::path::PathBuf>,
     /// Poisson-disk sample size range per shape, drawn uniformly per shape.
@@ -375,11 +416,30 @@ impl Default for DataConfig {
             procedural: 35,
             families: Family::DEFAULT_SET.to_vec(),
             cgal: true,
+            punet_train: false,
             meshes: Vec::new(),
             points: [10_000, 50_000],
             val_every: 5,
         }
     }
+}
+
+/// The `.off` meshes of `dir` that are not named like a test shape ([`is_test_shape`]), as
+/// (`prefix/stem`, path) in file-name order.
+fn training_meshes(dir: &Path, prefix: &str) -> Result<Vec<(String, std::path::PathBuf)>> {
+    let mut kept = Vec::new();
+    for p in gpcd_core::io::files_with_extension(dir, &["off"])? {
+        let stem = p
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        if is_test_shape(&stem) {
+            tracing::debug!(mesh = %p.display(), "named like a test shape: not trained on");
+        } else {
+            kept.push((format!("{prefix}/{stem}"), p));
+        }
+    }
+    Ok(kept)
 }
 
 /// Lists the mesh sources of `cfg` (procedural shapes generated, meshes read) with their
@@ -415,16 +475,20 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
                 "../shared/data/cgal-meshes not found (set GPCD_SHARED_DIR or cgal = false)",
             )
         })?;
-        let entries = gpcd_core::io::files_with_extension(&dir, &["off"])?;
-        for p in entries {
-            let stem = p
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            if !is_test_shape(&stem) {
-                files.push((format!("cgal/{stem}"), p));
-            }
+        files.extend(training_meshes(&dir, "cgal")?);
+    }
+    if cfg.punet_train {
+        let dir = punet_train_dir();
+        if !dir.is_dir() {
+            return Err(Error::invalid(
+                "data.punet_train",
+                format!(
+                    "{} not found (set GPCD_PUNET_DIR to the score-denoise data folder, or punet_train = false)",
+                    dir.display()
+                ),
+            ));
         }
+        files.extend(training_meshes(&dir, "punet-train")?);
     }
     for p in &cfg.meshes {
         let stem = p
@@ -734,5 +798,35 @@ mod tests {
         assert_ne!(t.noisy, v.noisy);
         assert!(Dataset::default().patch(Split::Val, &cfg, 9, 0).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn training_meshes_drop_every_file_named_like_a_test_shape() {
+        let dir = std::env::temp_dir().join(format!("gpcd-meshdir-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        for stem in ["star", "Kitten", "bunny", "cad", "fandisk_large", "notes"] {
+            let ext = if stem == "notes" { "txt" } else { "off" };
+            std::fs::write(dir.join(format!("{stem}.{ext}")), "OFF\n0 0 0\n").unwrap();
+        }
+        let kept: Vec<String> = training_meshes(&dir, "punet-train")
+            .unwrap()
+            .into_iter()
+            .map(|(name, _)| name)
+            .collect();
+        std::fs::remove_dir_all(&dir).ok();
+        assert_eq!(kept, ["punet-train/bunny", "punet-train/cad"]);
+        for s in [
+            "camel",
+            "star",
+            "STAR_smooth",
+            "genus3",
+            "dragon",
+            "coverrear_Lp",
+        ] {
+            assert!(is_test_shape(s), "{s}");
+        }
+        for s in ["ChineseDragon-10kv", "star-1", "bunny", "pyramid-1"] {
+            assert!(!is_test_shape(s), "{s}");
+        }
     }
 }

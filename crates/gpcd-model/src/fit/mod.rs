@@ -51,6 +51,7 @@ pub const PARAMS: &[&str] = &[
     "uninet_low_below",
     "uninet_bound",
     "stop_below",
+    "stop_ratio",
 ];
 
 /// The UniNet of the tangential passes unless `uninet_weights` names another: ours, trained
@@ -82,10 +83,22 @@ pub const UNINET_LOW_BELOW: f64 = 0.25;
 /// trained step may run (4 for the shipped weights). Low noise against the spacing moves
 /// points little and a further step there costs more CD than it gains; thick noise in a
 /// dense cloud (50K points, 3 %) still moves them 0.26–0.36 spacings in the second step and
-/// gains from a third. Chosen on the held-out shapes for the shipped weights (10K: 0.25 /
+/// gains from a third. Chosen on the held-out shapes for run f's weights (10K: 0.25 /
 /// 0.3 / 0.35 gave CD 2.397 / 2.382 / 2.382 at 1 %, 3.458 / 3.344 / 3.344 at 2 %; 50K at 3 %:
-/// up to 4 steps 1.522 against 1.622 for at most 2; BENCHMARKS.md).
+/// up to 4 steps 1.522 against 1.622 for at most 2; BENCHMARKS.md); for run h (shipped since
+/// 2026-12-24) 0.25 / 0.2 gave 10K CD 2.137 / 2.157, 3.104 / 3.132, 4.161 / 4.175 against
+/// 2.139 / 3.150 / 4.146, kept with [`STOP_RATIO`].
 pub const STOP_BELOW: f64 = 0.3;
+
+/// Default of `stop_ratio`: a step after the first that moved less than `stop_below` ends the
+/// run only if it also moved less than this fraction of the step before it. A field that
+/// converges in one or two steps shrinks its moves four- to eightfold per step; one whose
+/// moves are cut by its bound (thick noise in a dense cloud) halves them and still gains
+/// from the next step. 0 = the move alone decides (the rule before this parameter). Chosen
+/// on the held-out shapes for run h (50K, 3 %: CD 1.769 without, 1.658 with 0.35, 1.675 with
+/// 0.45, 1.648 with every step; 10K 1 / 2 / 3 %: 2.139 / 3.150 / 4.146 without, 2.139 /
+/// 3.129 / 4.158 with 0.35; BENCHMARKS.md, "Run h").
+pub const STOP_RATIO: f64 = 0.35;
 
 /// Default of `halo_neighbours`: the halo reaches no farther than the distance at which a
 /// typical point has this many neighbours. One step's widest view is the coarse scale, the
@@ -121,6 +134,9 @@ pub struct FitDenoiser {
     /// No further step runs once a step's mean move over the owned points is below this
     /// many local spacings ([`STOP_BELOW`]; 0 = always run `steps`).
     pub stop_below: f64,
+    /// A later step below `stop_below` stops the run only when it moved less than this
+    /// fraction of the previous step ([`STOP_RATIO`]; 0 = the move alone decides).
+    pub stop_ratio: f64,
     /// `uniform_low` runs when the first step's mean move was below this (and the stop
     /// rule ended the run there).
     pub low_below: f64,
@@ -227,6 +243,13 @@ impl FitDenoiser {
             }
             None => None,
         };
+        let stop_ratio: f64 = spec.param("stop_ratio", STOP_RATIO)?;
+        if !(stop_ratio.is_finite() && stop_ratio >= 0.0) {
+            return Err(Error::invalid(
+                "stop_ratio",
+                format!("{stop_ratio}: must be ≥ 0 (0 = the move alone decides)"),
+            ));
+        }
         let low_below: f64 = spec.param("uninet_low_below", UNINET_LOW_BELOW.min(stop_below))?;
         if !(low_below.is_finite() && low_below >= 0.0) {
             return Err(Error::invalid(
@@ -236,6 +259,7 @@ impl FitDenoiser {
         }
         Ok(FitDenoiser {
             stop_below,
+            stop_ratio,
             low_below,
             uniform,
             uniform_low,
@@ -310,6 +334,15 @@ impl FitDenoiser {
     }
 }
 
+impl FitDenoiser {
+    /// The stop rule: no further step after one whose mean move over the owned points was
+    /// `moved` local spacings, the step before it `previous`.
+    pub fn stops_after(&self, moved: f64, previous: Option<f64>) -> bool {
+        moved < self.stop_below
+            && (self.stop_ratio <= 0.0 || previous.is_none_or(|p| moved < self.stop_ratio * p))
+    }
+}
+
 /// Adds `moves[i]` to `points[i]` (the first `moves.len()` points).
 fn apply(points: &mut [Point3], moves: &[[f32; 3]]) {
     for (p, d) in points.iter_mut().zip(moves) {
@@ -357,6 +390,7 @@ impl Denoiser for FitDenoiser {
         let mut buf = StepBuffers::default();
         let mut moves = Vec::with_capacity(n);
         let mut stopped_first = false;
+        let mut previous: Option<f64> = None;
         while done < planned && control.may_start(done) {
             let t = std::time::Instant::now();
             // The owned points' moves decide whether another step runs; the halo's are
@@ -366,7 +400,8 @@ impl Denoiser for FitDenoiser {
             let s = done as usize;
             let moved = self.moves(s, patch.points, &noisy, 0..owned, &mut buf, &mut moves)
                 / owned.max(1) as f64;
-            let last = moved < self.stop_below || done + 1 >= planned;
+            let stop = self.stops_after(moved, previous);
+            let last = stop || done + 1 >= planned;
             if !last || self.uniform.is_some() {
                 self.moves(s, patch.points, &noisy, owned..n, &mut buf, &mut moves);
             }
@@ -379,7 +414,8 @@ impl Denoiser for FitDenoiser {
                 "gpcd-fit step"
             );
             done += 1;
-            if moved < self.stop_below {
+            previous = Some(moved);
+            if stop {
                 stopped_first = done == 1 && moved < self.low_below;
                 break;
             }
