@@ -59,10 +59,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         if let Some(bf) = speed::dpbf16_peak(args.reps) {
             println!(
-                "AVX512_BF16 vdpbf16ps peak (64 FLOP/instr): {bf:.1} GFLOP/s on 1 thread ({:.2}x the fp32 FMA peak; AMX tiles are the bf16 path here)",
+                "AVX512_BF16 vdpbf16ps peak (64 FLOP/instr): {bf:.1} GFLOP/s on 1 thread ({:.2}x the fp32 FMA peak)",
                 bf / peak.per_core
             );
         }
+        println!("bf16 requests run: {}", gpcd::model::kernels::bf16_path());
         println!("dense 128->128 + bias + ReLU, 1 thread:");
         for k in &kernels {
             println!(

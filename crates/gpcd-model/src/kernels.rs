@@ -148,6 +148,17 @@ pub struct Dense {
     amx: OnceLock<Option<super::amx::AmxWeights>>,
 }
 
+/// What a [`Precision::Bf16`] request runs on this CPU: `"amx bf16"`, or `"f32 (no AMX-BF16)"`
+/// (the f32 kernels: a `vdpbf16ps` kernel for AVX512_BF16 without AMX was slower than the f32
+/// one on Zen 4, BENCHMARKS.md).
+pub fn bf16_path() -> &'static str {
+    if super::amx::available() {
+        "amx bf16"
+    } else {
+        "f32 (no AMX-BF16)"
+    }
+}
+
 impl Dense {
     /// A layer from `W` `(n_out, n_in)` row-major and an optional bias (`n_out`).
     pub fn new(n_in: usize, n_out: usize, weight: Vec<f32>, bias: Option<Vec<f32>>) -> Dense {
