@@ -92,9 +92,9 @@ pub const STOP_BELOW: f64 = 0.3;
 
 /// Default of `stop_ratio`: a step after the first that moved less than `stop_below` ends the
 /// run only if it also moved less than this fraction of the step before it. A field that
-/// converges in one or two steps shrinks its moves four- to eightfold per step; one whose
-/// moves are cut by its bound (thick noise in a dense cloud) halves them and still gains
-/// from the next step. 0 = the move alone decides (the rule before this parameter). Chosen
+/// converges in one or two steps shrinks its moves four- to eightfold per step; one still
+/// working through thick noise in a dense cloud (not cut by its bound: `bound=3` changes
+/// nothing there) halves them and still gains from the next step. 0 = the move alone decides (the rule before this parameter). Chosen
 /// on the held-out shapes for run h (50K, 3 %: CD 1.769 without, 1.658 with 0.35, 1.675 with
 /// 0.45, 1.648 with every step; 10K 1 / 2 / 3 %: 2.139 / 3.150 / 4.146 without, 2.139 /
 /// 3.129 / 4.158 with 0.35; BENCHMARKS.md, "Run h").
