@@ -59,6 +59,16 @@ pub(crate) fn positive(spec: &MethodSpec, key: &str, default: u32) -> Result<u32
     Ok(v)
 }
 
+/// Parameter `key` (default `default`) of `spec`, which must be finite and at least 0;
+/// `zero` (e.g. `" (0 = no stop rule)"`) is added to the error to say what 0 means.
+pub(crate) fn non_negative(spec: &MethodSpec, key: &str, default: f64, zero: &str) -> Result<f64> {
+    let v: f64 = spec.param(key, default)?;
+    if !(v.is_finite() && v >= 0.0) {
+        return Err(Error::invalid(key, format!("{v}: must be ≥ 0{zero}")));
+    }
+    Ok(v)
+}
+
 /// The engine tiles of `backbone`'s methods with `spec`'s `tile` / `halo` parameters.
 pub(crate) fn tile_spec(spec: &MethodSpec, backbone: &str) -> Result<TileSpec> {
     let mut tile = default_tile(backbone);

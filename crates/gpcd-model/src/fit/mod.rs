@@ -27,6 +27,7 @@ pub mod features;
 pub mod net;
 
 use crate::kernels::Precision;
+use crate::methods::non_negative;
 use crate::weights::WeightFile;
 use features::{K_MAX, N_CANDIDATES};
 use gpcd_core::error::{Error, Result};
@@ -94,8 +95,8 @@ pub const STOP_BELOW: f64 = 0.3;
 /// run only if it also moved less than this fraction of the step before it. A field that
 /// converges in one or two steps shrinks its moves four- to eightfold per step; one still
 /// working through thick noise in a dense cloud (not cut by its bound: `bound=3` changes
-/// nothing there) halves them and still gains from the next step. 0 = the move alone decides (the rule before this parameter). Chosen
-/// on the held-out shapes for run h (50K, 3 %: CD 1.769 without, 1.658 with 0.35, 1.675 with
+/// nothing there) halves them and still gains from the next step. 0 = the move alone decides
+/// (the rule before this parameter). Chosen on the held-out shapes for run h (50K, 3 %: CD 1.769 without, 1.658 with 0.35, 1.675 with
 /// 0.45, 1.648 with every step; 10K 1 / 2 / 3 %: 2.139 / 3.150 / 4.146 without, 2.139 /
 /// 3.129 / 4.158 with 0.35; BENCHMARKS.md, "Run h").
 pub const STOP_RATIO: f64 = 0.35;
@@ -160,13 +161,12 @@ impl FitDenoiser {
     /// Builds from an opened weight file with the parameters of `spec`.
     pub fn from_file(file: WeightFile, source: String, spec: &MethodSpec) -> Result<FitDenoiser> {
         let net = FitNet::load(file)?;
-        let stop_below: f64 = spec.param("stop_below", STOP_BELOW)?;
-        if !(stop_below.is_finite() && stop_below >= 0.0) {
-            return Err(Error::invalid(
-                "stop_below",
-                format!("{stop_below}: must be ≥ 0 (0 = always run every step)"),
-            ));
-        }
+        let stop_below = non_negative(
+            spec,
+            "stop_below",
+            STOP_BELOW,
+            " (0 = always run every step)",
+        )?;
         // With the stop rule every trained step may run (the rule ends the run); without
         // it, the trainer's choice (`default_steps`: the lowest mean validation CD).
         let default_steps = if stop_below > 0.0 {
@@ -243,20 +243,18 @@ impl FitDenoiser {
             }
             None => None,
         };
-        let stop_ratio: f64 = spec.param("stop_ratio", STOP_RATIO)?;
-        if !(stop_ratio.is_finite() && stop_ratio >= 0.0) {
-            return Err(Error::invalid(
-                "stop_ratio",
-                format!("{stop_ratio}: must be ≥ 0 (0 = the move alone decides)"),
-            ));
-        }
-        let low_below: f64 = spec.param("uninet_low_below", UNINET_LOW_BELOW.min(stop_below))?;
-        if !(low_below.is_finite() && low_below >= 0.0) {
-            return Err(Error::invalid(
-                "uninet_low_below",
-                format!("{low_below}: must be ≥ 0"),
-            ));
-        }
+        let stop_ratio = non_negative(
+            spec,
+            "stop_ratio",
+            STOP_RATIO,
+            " (0 = the move alone decides)",
+        )?;
+        let low_below = non_negative(
+            spec,
+            "uninet_low_below",
+            UNINET_LOW_BELOW.min(stop_below),
+            "",
+        )?;
         Ok(FitDenoiser {
             stop_below,
             stop_ratio,
@@ -332,9 +330,7 @@ impl FitDenoiser {
             })
             .sum()
     }
-}
 
-impl FitDenoiser {
     /// The stop rule: no further step after one whose mean move over the owned points was
     /// `moved` local spacings, the step before it `previous`.
     pub fn stops_after(&self, moved: f64, previous: Option<f64>) -> bool {
