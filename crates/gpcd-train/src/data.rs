@@ -397,13 +397,24 @@ pub struct DataConfig {
     /// serialised config when false, so older runs and dataset caches still match.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub punet_train: bool,
-    /// Further meshes (paths) to sample, e.g. the user's own data.
+    /// Samples drawn of each PU-Net training mesh (with `punet_train`), each of its own size
+    /// in `points`; every copy is held out when the first is (a mesh is never on both sides
+    /// of the split), and the copies follow all other sources, so the sources before them
+    /// keep their sizes and split. Absent from the serialised config when 1 (the default).
+    #[serde(skip_serializing_if = "is_one")]
+    pub punet_copies: usize,
+    /// Further meshes (paths) to sample, e.g. the user's own data; a file named like a
+    /// PU-Net or PCNet test shape ([`is_test_shape`]) is refused.
     pub meshes: Vec<std::path::PathBuf>,
     /// Poisson-disk sample size range per shape, drawn uniformly per shape.
     pub points: [usize; 2],
     /// Every `val_every`-th source (1-based positions val_every, 2·val_every, …) is held out
     /// for validation; 0 = no validation split.
     pub val_every: usize,
+}
+
+fn is_one(n: &usize) -> bool {
+    *n == 1
 }
 
 fn is_default_families(f: &[Family]) -> bool {
@@ -417,6 +428,7 @@ impl Default for DataConfig {
             families: Family::DEFAULT_SET.to_vec(),
             cgal: true,
             punet_train: false,
+            punet_copies: 1,
             meshes: Vec::new(),
             points: [10_000, 50_000],
             val_every: 5,
@@ -449,6 +461,12 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
         return Err(Error::invalid(
             "data.points",
             format!("bad range {:?} (at least 100 points)", cfg.points),
+        ));
+    }
+    if cfg.punet_copies == 0 {
+        return Err(Error::invalid(
+            "data.punet_copies",
+            "0 (at least 1: the number of samples drawn of each PU-Net training mesh)",
         ));
     }
     if cfg.procedural > 0 && cfg.families.is_empty() {
@@ -495,26 +513,66 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
             .file_stem()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
+        // A folder's test-named files are skipped; a file the user names is refused, so a
+        // config cannot train on a test shape without anyone noticing.
+        if is_test_shape(&stem) {
+            return Err(Error::invalid(
+                "data.meshes",
+                format!(
+                    "{} is named like a PU-Net or PCNet test shape; the trainer never trains on test shapes (rename it if it is another mesh)",
+                    p.display()
+                ),
+            ));
+        }
         files.push((format!("mesh/{stem}"), p.clone()));
     }
     for (name, path) in files {
         named.push((name, gpcd_core::io::read_mesh(&path)?));
     }
     let mut rng = Rng::stream(seed, 0x5053_4f55_5243_4553);
-    Ok(named
+    let mut size = || cfg.points[0] + rng.below(cfg.points[1] - cfg.points[0] + 1);
+    let mut sources: Vec<MeshSource> = named
         .into_iter()
         .enumerate()
-        .map(|(i, (name, mesh))| {
-            let points = cfg.points[0] + rng.below(cfg.points[1] - cfg.points[0] + 1);
-            let val = cfg.val_every > 0 && (i + 1) % cfg.val_every == 0;
-            MeshSource {
-                name,
-                mesh,
-                points,
-                val,
-            }
+        .map(|(i, (name, mesh))| MeshSource {
+            name,
+            mesh,
+            points: size(),
+            val: cfg.val_every > 0 && (i + 1) % cfg.val_every == 0,
+            copy: 1,
         })
-        .collect())
+        .collect();
+    if cfg.punet_train {
+        append_copies(&mut sources, "punet-train/", cfg.punet_copies, size);
+    }
+    Ok(sources)
+}
+
+/// Appends `copies − 1` further samples of every source named `prefix…`, in rounds (copy 2
+/// of each, then copy 3, …), named `name#copy`, each sized by `size`, on its original's side
+/// of the split.
+fn append_copies(
+    sources: &mut Vec<MeshSource>,
+    prefix: &str,
+    copies: usize,
+    mut size: impl FnMut() -> usize,
+) {
+    let originals: Vec<usize> = (0..sources.len())
+        .filter(|&i| sources[i].name.starts_with(prefix))
+        .collect();
+    for copy in 2..=copies {
+        for &i in &originals {
+            let s = &sources[i];
+            let extra = MeshSource {
+                name: format!("{}#{copy}", s.name),
+                mesh: s.mesh.clone(),
+                points: size(),
+                val: s.val,
+                copy,
+            };
+            sources.push(extra);
+        }
+    }
 }
 
 /// One source mesh of the dataset and how many points to sample from it.
@@ -527,6 +585,8 @@ pub struct MeshSource {
     pub points: usize,
     /// Validation (held out) or training.
     pub val: bool,
+    /// Which sample of its mesh this is (1 = the first; `data.punet_copies`).
+    pub copy: usize,
 }
 
 /// Poisson-disk samples every source (in parallel) into a [`Dataset`].
@@ -798,6 +858,70 @@ mod tests {
         assert_ne!(t.noisy, v.noisy);
         assert!(Dataset::default().patch(Split::Val, &cfg, 9, 0).is_err());
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn copies_of_a_mesh_stay_on_its_side_of_the_split() {
+        let source = |name: &str, val: bool| MeshSource {
+            name: name.into(),
+            mesh: TriMesh::default(),
+            points: 10,
+            val,
+            copy: 1,
+        };
+        let mut sources = vec![
+            source("proc/a", false),
+            source("punet-train/b", false),
+            source("punet-train/c", true),
+        ];
+        let mut next = 100;
+        append_copies(&mut sources, "punet-train/", 3, || {
+            next += 1;
+            next
+        });
+        let got: Vec<(&str, usize, bool, usize)> = sources
+            .iter()
+            .map(|s| (s.name.as_str(), s.points, s.val, s.copy))
+            .collect();
+        assert_eq!(
+            got,
+            [
+                ("proc/a", 10, false, 1),
+                ("punet-train/b", 10, false, 1),
+                ("punet-train/c", 10, true, 1),
+                ("punet-train/b#2", 101, false, 2),
+                ("punet-train/c#2", 102, true, 2),
+                ("punet-train/b#3", 103, false, 3),
+                ("punet-train/c#3", 104, true, 3),
+            ]
+        );
+        let cfg = DataConfig {
+            punet_copies: 0,
+            ..DataConfig::default()
+        };
+        assert!(mesh_sources(&cfg, 1).is_err());
+    }
+
+    #[test]
+    fn a_mesh_the_config_names_like_a_test_shape_is_refused() {
+        let dir = std::env::temp_dir().join(format!("gpcd-meshcfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let off = "OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n";
+        for stem in ["camel", "tri"] {
+            std::fs::write(dir.join(format!("{stem}.off")), off).unwrap();
+        }
+        let cfg = |stem: &str| DataConfig {
+            procedural: 0,
+            cgal: false,
+            meshes: vec![dir.join(format!("{stem}.off"))],
+            ..DataConfig::default()
+        };
+        let refused = mesh_sources(&cfg("camel"), 1).err().map(|e| e.to_string());
+        let kept = mesh_sources(&cfg("tri"), 1).map(|s| s.len());
+        std::fs::remove_dir_all(&dir).ok();
+        let refused = refused.expect("camel.off is a PU-Net test shape");
+        assert!(refused.contains("test shape"), "{refused}");
+        assert_eq!(kept.unwrap(), 1);
     }
 
     #[test]

@@ -26,7 +26,7 @@ pub fn shape_stem(source: &str) -> String {
     source.replace(['/', '\\', ' '], "-")
 }
 
-/// Writes the validation sources (`val == true`) of `sources` under `out` at every
+/// Writes the validation sources (`val == true`, first samples only) of `sources` under `out` at every
 /// resolution (points per cloud) and noise level (fraction of the unit-sphere radius, as
 /// the strings `bench-quality --noise` takes). Returns the shape stems written. Every file
 /// is written atomically; existing files are replaced.
@@ -38,8 +38,12 @@ pub fn write_val_layout(
     seed: u64,
 ) -> Result<Vec<String>> {
     let _span = tracing::info_span!("val_layout", out = %out.display()).entered();
-    let val: Vec<(usize, &MeshSource)> =
-        sources.iter().enumerate().filter(|(_, s)| s.val).collect();
+    // A mesh's further samples (`data.punet_copies`) would write the same shape again.
+    let val: Vec<(usize, &MeshSource)> = sources
+        .iter()
+        .enumerate()
+        .filter(|(_, s)| s.val && s.copy == 1)
+        .collect();
     let mesh_dir = out.join("PUNet/meshes/test");
     mkdir(&mesh_dir)?;
     for &res in resolutions {
@@ -107,8 +111,11 @@ mod tests {
             mesh: primitives::icosphere(r, 3),
             points: 500,
             val,
+            copy: 1,
         };
-        let sources = vec![mk("proc/a", false, 1.0), mk("proc/b", true, 3.0)];
+        let mut copy = mk("proc/b#2", true, 3.0);
+        copy.copy = 2;
+        let sources = vec![mk("proc/a", false, 1.0), mk("proc/b", true, 3.0), copy];
         let noises = vec!["0.02".to_string()];
         let stems = write_val_layout(&sources, &dir, &[400], &noises, 7).unwrap();
         assert_eq!(stems, vec!["proc-b".to_string()]);
