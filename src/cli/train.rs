@@ -37,6 +37,9 @@ pub enum What {
     /// Train the tangential UniNet that runs after `gpcd-fit`'s steps (`uninet=on`), on the
     /// frozen field's own outputs (EMD to the clean points after every pass).
     FitUninet(FitUninetArgs),
+    /// Average several trained `gpcd-fit` fields into one file of the same format (hidden
+    /// width the sum of theirs): its candidate weights are the mean of the inputs'.
+    FitAverage(FitAverageArgs),
     /// Time the trainer's pieces side by side: EMD (auction vs Hungarian), UniNet forward /
     /// training step, backbone steps (inference port vs the trainer's tape form).
     Bench(BenchArgs),
@@ -108,6 +111,23 @@ pub struct FitArgs {
     /// JSON-lines log (default: next to --out as <stem>.log.jsonl).
     #[arg(long)]
     pub log_file: Option<PathBuf>,
+}
+
+/// Averages trained `gpcd-fit` fields (the same step count) into one: step by step, the
+/// inputs' hidden units side by side, each input's share of the output 1 / inputs, so the
+/// result's moves are the mean of the inputs' moves (before the per-step bound).
+///
+/// Example: `gpcd train fit-average runs/fit-a.safetensors runs/fit-b.safetensors --out
+/// runs/fit-ab.safetensors`, then `gpcd denoise in.xyz -o out.xyz --method
+/// gpcd-fit:weights=runs/fit-ab.safetensors`
+#[derive(clap::Args, Debug)]
+pub struct FitAverageArgs {
+    /// The fields to average (at least two `gpcd train fit` outputs).
+    #[arg(required = true, num_args = 2..)]
+    pub inputs: Vec<PathBuf>,
+    /// The averaged field (written whole or not at all).
+    #[arg(long)]
+    pub out: PathBuf,
 }
 
 /// Trains the UniNet of `gpcd-fit`'s tangential passes on the frozen field's outputs; a
@@ -284,6 +304,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         What::Scan(a) => scan(a),
         What::Fit(a) => fit(a),
         What::FitUninet(a) => fit_uninet(a),
+        What::FitAverage(a) => fit_average(a),
         What::Bench(a) => bench(a),
         What::ValSet(a) => val_set(a),
     }
@@ -371,6 +392,17 @@ fn fit(a: FitArgs) -> anyhow::Result<()> {
         a.out.display(),
         meta.get("default_steps").map_or("?", String::as_str),
         log_path.display()
+    );
+    Ok(())
+}
+
+fn fit_average(a: FitAverageArgs) -> anyhow::Result<()> {
+    let inputs: Vec<&std::path::Path> = a.inputs.iter().map(PathBuf::as_path).collect();
+    let hidden = gpcd::train::fit_average::average(&inputs, &a.out)?;
+    eprintln!(
+        "wrote {} (the average of {} fields, hidden {hidden})",
+        a.out.display(),
+        inputs.len()
     );
     Ok(())
 }

@@ -403,6 +403,16 @@ pub struct DataConfig {
     /// keep their sizes and split. Absent from the serialised config when 1 (the default).
     #[serde(skip_serializing_if = "is_one")]
     pub punet_copies: usize,
+    /// Further procedural shapes, cycling through `extra_families`, after every other source
+    /// (so the sources before them keep their sizes and split; named `proc-extra/…`, every
+    /// `val_every`-th of them held out): more of the families a run must not lose (thin
+    /// plates) without changing which shapes an earlier config held out. Absent from the
+    /// serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub extra_procedural: usize,
+    /// The families of `extra_procedural` (lower-case names). Absent when empty.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub extra_families: Vec<Family>,
     /// Further meshes (paths) to sample, e.g. the user's own data; a file named like a
     /// PU-Net or PCNet test shape ([`is_test_shape`]) is refused.
     pub meshes: Vec<std::path::PathBuf>,
@@ -411,6 +421,10 @@ pub struct DataConfig {
     /// Every `val_every`-th source (1-based positions val_every, 2·val_every, …) is held out
     /// for validation; 0 = no validation split.
     pub val_every: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
 }
 
 fn is_one(n: &usize) -> bool {
@@ -429,6 +443,8 @@ impl Default for DataConfig {
             cgal: true,
             punet_train: false,
             punet_copies: 1,
+            extra_procedural: 0,
+            extra_families: Vec::new(),
             meshes: Vec::new(),
             points: [10_000, 50_000],
             val_every: 5,
@@ -467,6 +483,15 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
         return Err(Error::invalid(
             "data.punet_copies",
             "0 (at least 1: the number of samples drawn of each PU-Net training mesh)",
+        ));
+    }
+    if cfg.extra_procedural > 0 && cfg.extra_families.is_empty() {
+        return Err(Error::invalid(
+            "data.extra_families",
+            format!(
+                "empty, but data.extra_procedural = {} shapes asked for",
+                cfg.extra_procedural
+            ),
         ));
     }
     if cfg.procedural > 0 && cfg.families.is_empty() {
@@ -543,7 +568,25 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
         })
         .collect();
     if cfg.punet_train {
-        append_copies(&mut sources, "punet-train/", cfg.punet_copies, size);
+        append_copies(&mut sources, "punet-train/", cfg.punet_copies, &mut size);
+    }
+    let extras = crate::shapes::procedural_set(
+        cfg.extra_procedural,
+        &cfg.extra_families,
+        seed ^ 0x4558_5452_4153,
+    );
+    let meshes: Vec<TriMesh> = extras
+        .par_iter()
+        .map(|(_, fam, s)| crate::shapes::generate(*fam, *s))
+        .collect::<Result<_>>()?;
+    for (k, ((name, _, _), mesh)) in extras.into_iter().zip(meshes).enumerate() {
+        sources.push(MeshSource {
+            name: name.replacen("proc/", "proc-extra/", 1),
+            mesh,
+            points: size(),
+            val: cfg.val_every > 0 && (k + 1) % cfg.val_every == 0,
+            copy: 1,
+        });
     }
     Ok(sources)
 }
@@ -900,6 +943,47 @@ mod tests {
             ..DataConfig::default()
         };
         assert!(mesh_sources(&cfg, 1).is_err());
+    }
+
+    #[test]
+    fn extra_shapes_follow_the_others_and_leave_their_sizes_and_split_alone() {
+        let base = DataConfig {
+            procedural: 6,
+            families: vec![Family::Blob, Family::Thin],
+            cgal: false,
+            val_every: 3,
+            ..DataConfig::default()
+        };
+        let more = DataConfig {
+            extra_procedural: 4,
+            extra_families: vec![Family::Thin],
+            ..base.clone()
+        };
+        let view = |c: &DataConfig| -> Vec<(String, usize, bool)> {
+            mesh_sources(c, 5)
+                .unwrap()
+                .into_iter()
+                .map(|s| (s.name, s.points, s.val))
+                .collect()
+        };
+        let (a, b) = (view(&base), view(&more));
+        assert_eq!(b.len(), 10);
+        assert_eq!(a[..], b[..6]);
+        let extra: Vec<(&str, bool)> = b[6..].iter().map(|(n, _, v)| (n.as_str(), *v)).collect();
+        assert_eq!(
+            extra,
+            [
+                ("proc-extra/thin-0", false),
+                ("proc-extra/thin-1", false),
+                ("proc-extra/thin-2", true),
+                ("proc-extra/thin-3", false),
+            ]
+        );
+        let no_families = DataConfig {
+            extra_families: Vec::new(),
+            ..more
+        };
+        assert!(mesh_sources(&no_families, 5).is_err());
     }
 
     #[test]

@@ -11,6 +11,7 @@ pub mod chamfer;
 pub mod data;
 pub mod distill;
 pub mod emd;
+pub mod fit_average;
 pub mod fit_backbone;
 pub mod fit_field;
 pub mod fit_uninet;

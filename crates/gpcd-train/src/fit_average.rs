@@ -1,0 +1,237 @@
+//! The average of several trained surface-fit fields as one field (`gpcd train fit-average`).
+//!
+//! Independently trained runs of `gpcd train fit` differ by a few per cent per cell (seed,
+//! data, width), more than the gap one wants to read from a table. Their average is one
+//! wider [`FitNet`] of the same format, so nothing at inference changes: step `s` of the
+//! result stacks the inputs' first layers, puts their second layers on the diagonal of one
+//! block matrix (no weight between two inputs' units) and weights their last layers by
+//! `1 / inputs`, so its candidate weights are exactly the mean of the inputs' (and the move,
+//! linear in them, the mean move before the bound). Hidden width is the sum of the inputs'.
+
+use gpcd_core::error::{Error, Result};
+use gpcd_model::fit::net::FORMAT;
+use gpcd_model::params::{ParamSet, TensorFile};
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// One input: its step count, hidden width and tensors.
+struct Input {
+    steps: usize,
+    hidden: usize,
+    file: TensorFile,
+}
+
+fn read_input(path: &Path) -> Result<Input> {
+    let file = TensorFile::read(path)?;
+    let what = format!("fit weights {}", path.display());
+    if file.metadata.get("format").map(String::as_str) != Some(FORMAT) {
+        return Err(Error::invalid(what, format!("not a {FORMAT} file")));
+    }
+    let num = |k: &str| -> Result<usize> {
+        file.metadata
+            .get(k)
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| Error::invalid(what.clone(), format!("metadata {k} missing")))
+    };
+    Ok(Input {
+        steps: num("steps")?,
+        hidden: num("hidden")?,
+        file,
+    })
+}
+
+/// Writes to `out` the average of the fields in `inputs` (at least two, all with the same
+/// step count). Metadata: the first input's `default_steps`, `averaged_from` (the inputs'
+/// paths) and each input's `train_config` as `train_config.{i}`. Returns the hidden width.
+pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
+    if inputs.len() < 2 {
+        return Err(Error::invalid(
+            "fit-average",
+            "needs at least two weight files",
+        ));
+    }
+    let nets: Vec<Input> = inputs
+        .iter()
+        .map(|p| read_input(p))
+        .collect::<Result<_>>()?;
+    let steps = nets[0].steps;
+    if let Some((p, n)) = inputs.iter().zip(&nets).find(|(_, n)| n.steps != steps) {
+        return Err(Error::invalid(
+            "fit-average",
+            format!(
+                "{} has {} steps, {} has {steps}",
+                p.display(),
+                n.steps,
+                inputs[0].display()
+            ),
+        ));
+    }
+    let hidden: usize = nets.iter().map(|n| n.hidden).sum();
+    let share = 1.0 / nets.len() as f32;
+    let tensor = |n: &Input, name: &str| -> Result<(Vec<usize>, Vec<f32>)> {
+        n.file
+            .get(name)
+            .ok_or_else(|| Error::invalid("fit-average", format!("tensor {name} missing")))
+    };
+    let mut params = ParamSet::new();
+    for s in 0..steps {
+        // fc1: rows (units) stacked; its bias concatenated.
+        let (mut w1, mut b1) = (Vec::new(), Vec::new());
+        let mut n_in = 0;
+        for n in &nets {
+            let (shape, w) = tensor(n, &format!("step.{s}.fc1.weight"))?;
+            n_in = shape[1];
+            w1.extend(w);
+            b1.extend(tensor(n, &format!("step.{s}.fc1.bias"))?.1);
+        }
+        params.add(&format!("step.{s}.fc1.weight"), &[hidden, n_in], w1, true)?;
+        params.add(&format!("step.{s}.fc1.bias"), &[hidden], b1, true)?;
+        // fc2: the inputs' matrices on the diagonal.
+        let mut w2 = vec![0f32; hidden * hidden];
+        let mut b2 = Vec::new();
+        let mut at = 0;
+        for n in &nets {
+            let (_, w) = tensor(n, &format!("step.{s}.fc2.weight"))?;
+            for r in 0..n.hidden {
+                let row = &w[r * n.hidden..(r + 1) * n.hidden];
+                w2[(at + r) * hidden + at..(at + r) * hidden + at + n.hidden].copy_from_slice(row);
+            }
+            b2.extend(tensor(n, &format!("step.{s}.fc2.bias"))?.1);
+            at += n.hidden;
+        }
+        params.add(&format!("step.{s}.fc2.weight"), &[hidden, hidden], w2, true)?;
+        params.add(&format!("step.{s}.fc2.bias"), &[hidden], b2, true)?;
+        // fc3: columns side by side, each input's share of the output.
+        let n_out = tensor(&nets[0], &format!("step.{s}.fc3.bias"))?.1.len();
+        let mut w3 = vec![0f32; n_out * hidden];
+        let mut b3 = vec![0f32; n_out];
+        let mut at = 0;
+        for n in &nets {
+            let (_, w) = tensor(n, &format!("step.{s}.fc3.weight"))?;
+            for o in 0..n_out {
+                for c in 0..n.hidden {
+                    w3[o * hidden + at + c] = share * w[o * n.hidden + c];
+                }
+            }
+            for (b, v) in b3
+                .iter_mut()
+                .zip(tensor(n, &format!("step.{s}.fc3.bias"))?.1)
+            {
+                *b += share * v;
+            }
+            at += n.hidden;
+        }
+        params.add(&format!("step.{s}.fc3.weight"), &[n_out, hidden], w3, true)?;
+        params.add(&format!("step.{s}.fc3.bias"), &[n_out], b3, true)?;
+    }
+    let first = &nets[0].file.metadata;
+    let mut meta = BTreeMap::new();
+    for k in ["format", "features", "candidates", "default_steps"] {
+        if let Some(v) = first.get(k) {
+            meta.insert(k.to_string(), v.clone());
+        }
+    }
+    meta.insert("steps".into(), steps.to_string());
+    meta.insert("hidden".into(), hidden.to_string());
+    meta.insert("trainer".into(), "gpcd train fit-average".into());
+    meta.insert(
+        "averaged_from".into(),
+        inputs
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(","),
+    );
+    for (i, n) in nets.iter().enumerate() {
+        if let Some(c) = n.file.metadata.get("train_config") {
+            meta.insert(format!("train_config.{i}"), c.clone());
+        }
+    }
+    params.save(out, &meta)?;
+    Ok(hidden)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use gpcd_model::fit::features::{N_CANDIDATES, N_FEATURES};
+    use gpcd_model::fit::net::FitNet;
+    use gpcd_model::kernels::Precision;
+    use gpcd_model::weights::WeightFile;
+
+    /// A random field of `steps` steps and width `hidden` written to `path`.
+    fn random_field(path: &Path, steps: usize, hidden: usize, seed: u64) {
+        let mut rng = gpcd_core::util::Rng::new(seed);
+        let mut p = ParamSet::new();
+        let mut add = |name: String, shape: &[usize]| {
+            let n = shape.iter().product();
+            let v = (0..n).map(|_| rng.range(-0.5, 0.5) as f32).collect();
+            p.add(&name, shape, v, true).unwrap();
+        };
+        for s in 0..steps {
+            add(format!("step.{s}.fc1.weight"), &[hidden, N_FEATURES]);
+            add(format!("step.{s}.fc1.bias"), &[hidden]);
+            add(format!("step.{s}.fc2.weight"), &[hidden, hidden]);
+            add(format!("step.{s}.fc2.bias"), &[hidden]);
+            add(format!("step.{s}.fc3.weight"), &[N_CANDIDATES, hidden]);
+            add(format!("step.{s}.fc3.bias"), &[N_CANDIDATES]);
+        }
+        let mut meta = BTreeMap::new();
+        for (k, v) in [
+            ("format", FORMAT.to_string()),
+            ("steps", steps.to_string()),
+            ("hidden", hidden.to_string()),
+            ("features", N_FEATURES.to_string()),
+            ("candidates", N_CANDIDATES.to_string()),
+        ] {
+            meta.insert(k.to_string(), v);
+        }
+        p.save(path, &meta).unwrap();
+    }
+
+    fn load(path: &Path) -> FitNet {
+        FitNet::load(WeightFile::open(path).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn the_averaged_field_outputs_the_mean_of_its_inputs_candidate_weights() {
+        let dir = std::env::temp_dir().join(format!("gpcd-fitavg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (a, b, c, out) = (
+            dir.join("a.safetensors"),
+            dir.join("b.safetensors"),
+            dir.join("c.safetensors"),
+            dir.join("avg.safetensors"),
+        );
+        random_field(&a, 2, 8, 1);
+        random_field(&b, 2, 5, 2);
+        random_field(&c, 3, 8, 3);
+        assert_eq!(average(&[&a, &b], &out).unwrap(), 13);
+        let refused = average(&[&a, &c], &dir.join("never.safetensors")).unwrap_err();
+        assert!(!dir.join("never.safetensors").exists());
+        let (na, nb, navg) = (load(&a), load(&b), load(&out));
+        std::fs::remove_dir_all(&dir).ok();
+        assert!(refused.to_string().contains("steps"), "{refused}");
+        assert!(average(&[&out], &dir.join("one.safetensors")).is_err());
+        let mut rng = gpcd_core::util::Rng::new(9);
+        let rows = 37;
+        let x: Vec<f32> = (0..rows * N_FEATURES)
+            .map(|_| rng.range(-2.0, 2.0) as f32)
+            .collect();
+        let (mut ya, mut yb, mut y) = (Vec::new(), Vec::new(), Vec::new());
+        for s in 0..2 {
+            na.forward(s, &x, Precision::F32, &mut ya);
+            nb.forward(s, &x, Precision::F32, &mut yb);
+            navg.forward(s, &x, Precision::F32, &mut y);
+            assert_eq!(y.len(), rows * N_CANDIDATES);
+            let worst = y
+                .iter()
+                .zip(ya.iter().zip(&yb))
+                .map(|(v, (p, q))| (v - 0.5 * (p + q)).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 1e-4, "step {s}: {worst}");
+            // Not trivially equal to either input.
+            assert!(y.iter().zip(&ya).any(|(v, p)| (v - p).abs() > 1e-2));
+        }
+    }
+}
