@@ -485,23 +485,21 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
             "0 (at least 1: the number of samples drawn of each PU-Net training mesh)",
         ));
     }
-    if cfg.extra_procedural > 0 && cfg.extra_families.is_empty() {
-        return Err(Error::invalid(
-            "data.extra_families",
-            format!(
-                "empty, but data.extra_procedural = {} shapes asked for",
-                cfg.extra_procedural
-            ),
-        ));
-    }
-    if cfg.procedural > 0 && cfg.families.is_empty() {
-        return Err(Error::invalid(
-            "data.families",
-            format!(
-                "empty, but data.procedural = {} shapes asked for",
-                cfg.procedural
-            ),
-        ));
+    for (count, families, key) in [
+        (cfg.procedural, &cfg.families, "procedural"),
+        (
+            cfg.extra_procedural,
+            &cfg.extra_families,
+            "extra_procedural",
+        ),
+    ] {
+        if count > 0 && families.is_empty() {
+            let families_key = key.replace("procedural", "families");
+            return Err(Error::invalid(
+                format!("data.{families_key}"),
+                format!("empty, but data.{key} = {count} shapes asked for"),
+            ));
+        }
     }
     let mut named: Vec<(String, TriMesh)> = Vec::new();
     let procs = crate::shapes::procedural_set(cfg.procedural, &cfg.families, seed);
