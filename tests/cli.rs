@@ -409,6 +409,18 @@ fn demo_runs_and_improves_p2m() {
     assert_eq!(o.code, 0, "{}", o.stderr);
     assert!(o.stdout.contains("procedural torus"), "{}", o.stdout);
     assert!(o.stdout.contains("method:  gpcd-fit"), "{}", o.stdout);
+    // One note says which method `auto` took and why the published ones were passed over.
+    let notes: Vec<&str> = o
+        .stderr
+        .lines()
+        .filter(|l| l.starts_with("note:"))
+        .collect();
+    assert_eq!(notes.len(), 1, "{}", o.stderr);
+    assert!(
+        notes[0].contains("auto uses gpcd-fit") && notes[0].contains("gpcd-psr unavailable"),
+        "{}",
+        notes[0]
+    );
     for f in ["mesh.off", "gt.xyz", "noisy.xyz", "denoised.xyz"] {
         assert!(d.join("out").join(f).exists(), "{f}");
     }

@@ -53,6 +53,19 @@ pub fn cloud_grid(cloud: &PointCloud) -> Option<gpcd::geometry::GridLayout> {
 }
 
 /// Reads a mesh and rejects one without faces, with NaN/inf vertices or with zero area.
+/// Resolves `--method auto` ([`gpcd::model::registry::auto`]): the first method that builds
+/// here, with one stderr note naming it and why the ones before it were passed over.
+pub fn auto_method() -> anyhow::Result<String> {
+    let (name, passed) = gpcd::model::registry::auto()?;
+    if !passed.is_empty() {
+        eprintln!(
+            "note: --method auto uses {name}; {} (pass --method to choose)",
+            passed.join("; ")
+        );
+    }
+    Ok(name)
+}
+
 pub fn load_mesh(path: &Path, role: &str) -> anyhow::Result<TriMesh> {
     let mesh = gpcd::io::read_mesh(path)?;
     let what = format!("{} ({role})", path.display());

@@ -53,10 +53,7 @@ fn pick_method(requested: Option<&str>) -> anyhow::Result<Box<dyn gpcd::denoise:
         return Ok(registry::build(&MethodSpec::named(name))?);
     }
     // Without --method: the first of registry::AUTO that builds here.
-    let (name, passed) = registry::auto()?;
-    for p in passed {
-        eprintln!("note: {p}; trying the next method");
-    }
+    let name = crate::cli::common::auto_method()?;
     Ok(registry::build(&MethodSpec::named(&name))?)
 }
 

@@ -127,7 +127,7 @@ pub fn with_progress<T: Send>(
     })
 }
 
-/// The method `--method` names, resolving `auto` ([`registry::auto`]).
+/// The method `--method` names, resolving `auto` ([`crate::cli::common::auto_method`]).
 fn chosen_method(args: &Args) -> anyhow::Result<String> {
     if args.method != "auto" {
         return Ok(args.method.clone());
@@ -135,14 +135,7 @@ fn chosen_method(args: &Args) -> anyhow::Result<String> {
     if args.weights.is_some() {
         return Ok("gpcd-psr".into());
     }
-    let (name, passed) = registry::auto()?;
-    if !passed.is_empty() {
-        eprintln!(
-            "note: --method auto uses {name}; {} (pass --method to choose)",
-            passed.join("; ")
-        );
-    }
-    Ok(name)
+    crate::cli::common::auto_method()
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
