@@ -235,7 +235,8 @@ impl TensorFile {
         Self::from_weights(WeightFile::from_bytes(path, bytes)?)
     }
 
-    fn from_weights(file: WeightFile) -> Result<Self> {
+    /// The tensors of an opened weight file (after its metadata was checked, say).
+    pub fn from_weights(file: WeightFile) -> Result<Self> {
         let (tensors, metadata) = file.into_parts()?;
         Ok(TensorFile { tensors, metadata })
     }

@@ -9,8 +9,10 @@
 //! linear in them, the mean move before the bound). Hidden width is the sum of the inputs'.
 
 use gpcd_core::error::{Error, Result};
+use gpcd_model::fit::features::{N_CANDIDATES, N_FEATURES};
 use gpcd_model::fit::net::FORMAT;
 use gpcd_model::params::{ParamSet, TensorFile};
+use gpcd_model::weights::WeightFile;
 use std::collections::BTreeMap;
 use std::path::Path;
 
@@ -22,21 +24,17 @@ struct Input {
 }
 
 fn read_input(path: &Path) -> Result<Input> {
-    let file = TensorFile::read(path)?;
+    let w = WeightFile::open(path)?;
     let what = format!("fit weights {}", path.display());
-    if file.metadata.get("format").map(String::as_str) != Some(FORMAT) {
-        return Err(Error::invalid(what, format!("not a {FORMAT} file")));
-    }
-    let num = |k: &str| -> Result<usize> {
-        file.metadata
-            .get(k)
-            .and_then(|v| v.parse().ok())
-            .ok_or_else(|| Error::invalid(what.clone(), format!("metadata {k} missing")))
-    };
+    w.require_format(FORMAT, &what)?;
+    let (steps, hidden) = (
+        w.metadata_number("steps", &what)?,
+        w.metadata_number("hidden", &what)?,
+    );
     Ok(Input {
-        steps: num("steps")?,
-        hidden: num("hidden")?,
-        file,
+        steps,
+        hidden,
+        file: TensorFile::from_weights(w)?,
     })
 }
 
@@ -68,61 +66,82 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
     }
     let hidden: usize = nets.iter().map(|n| n.hidden).sum();
     let share = 1.0 / nets.len() as f32;
-    let tensor = |n: &Input, name: &str| -> Result<(Vec<usize>, Vec<f32>)> {
-        n.file
-            .get(name)
-            .ok_or_else(|| Error::invalid("fit-average", format!("tensor {name} missing")))
+    // Every tensor with the shape its step needs, so a malformed file is an error, not a
+    // slice out of range.
+    let tensor = |n: &Input, name: &str, shape: &[usize]| -> Result<Vec<f32>> {
+        match n.file.get(name) {
+            Some((s, v)) if s == shape => Ok(v),
+            Some((s, _)) => Err(Error::invalid(
+                "fit-average",
+                format!("tensor {name} has shape {s:?}, want {shape:?}"),
+            )),
+            None => Err(Error::invalid(
+                "fit-average",
+                format!("tensor {name} missing"),
+            )),
+        }
     };
     let mut params = ParamSet::new();
     for s in 0..steps {
         // fc1: rows (units) stacked; its bias concatenated.
         let (mut w1, mut b1) = (Vec::new(), Vec::new());
-        let mut n_in = 0;
         for n in &nets {
-            let (shape, w) = tensor(n, &format!("step.{s}.fc1.weight"))?;
-            n_in = shape[1];
-            w1.extend(w);
-            b1.extend(tensor(n, &format!("step.{s}.fc1.bias"))?.1);
+            let h = n.hidden;
+            w1.extend(tensor(
+                n,
+                &format!("step.{s}.fc1.weight"),
+                &[h, N_FEATURES],
+            )?);
+            b1.extend(tensor(n, &format!("step.{s}.fc1.bias"), &[h])?);
         }
-        params.add(&format!("step.{s}.fc1.weight"), &[hidden, n_in], w1, true)?;
+        params.add(
+            &format!("step.{s}.fc1.weight"),
+            &[hidden, N_FEATURES],
+            w1,
+            true,
+        )?;
         params.add(&format!("step.{s}.fc1.bias"), &[hidden], b1, true)?;
         // fc2: the inputs' matrices on the diagonal.
         let mut w2 = vec![0f32; hidden * hidden];
         let mut b2 = Vec::new();
         let mut at = 0;
         for n in &nets {
-            let (_, w) = tensor(n, &format!("step.{s}.fc2.weight"))?;
-            for r in 0..n.hidden {
-                let row = &w[r * n.hidden..(r + 1) * n.hidden];
-                w2[(at + r) * hidden + at..(at + r) * hidden + at + n.hidden].copy_from_slice(row);
+            let h = n.hidden;
+            let w = tensor(n, &format!("step.{s}.fc2.weight"), &[h, h])?;
+            for (r, row) in w.chunks_exact(h).enumerate() {
+                let start = (at + r) * hidden + at;
+                w2[start..start + h].copy_from_slice(row);
             }
-            b2.extend(tensor(n, &format!("step.{s}.fc2.bias"))?.1);
-            at += n.hidden;
+            b2.extend(tensor(n, &format!("step.{s}.fc2.bias"), &[h])?);
+            at += h;
         }
         params.add(&format!("step.{s}.fc2.weight"), &[hidden, hidden], w2, true)?;
         params.add(&format!("step.{s}.fc2.bias"), &[hidden], b2, true)?;
         // fc3: columns side by side, each input's share of the output.
-        let n_out = tensor(&nets[0], &format!("step.{s}.fc3.bias"))?.1.len();
-        let mut w3 = vec![0f32; n_out * hidden];
-        let mut b3 = vec![0f32; n_out];
+        let mut w3 = vec![0f32; N_CANDIDATES * hidden];
+        let mut b3 = vec![0f32; N_CANDIDATES];
         let mut at = 0;
         for n in &nets {
-            let (_, w) = tensor(n, &format!("step.{s}.fc3.weight"))?;
-            for o in 0..n_out {
-                for c in 0..n.hidden {
-                    w3[o * hidden + at + c] = share * w[o * n.hidden + c];
+            let h = n.hidden;
+            let w = tensor(n, &format!("step.{s}.fc3.weight"), &[N_CANDIDATES, h])?;
+            for (o, row) in w.chunks_exact(h).enumerate() {
+                for (c, v) in row.iter().enumerate() {
+                    w3[o * hidden + at + c] = share * v;
                 }
             }
-            for (b, v) in b3
-                .iter_mut()
-                .zip(tensor(n, &format!("step.{s}.fc3.bias"))?.1)
-            {
-                *b += share * v;
+            let b = tensor(n, &format!("step.{s}.fc3.bias"), &[N_CANDIDATES])?;
+            for (acc, v) in b3.iter_mut().zip(b) {
+                *acc += share * v;
             }
-            at += n.hidden;
+            at += h;
         }
-        params.add(&format!("step.{s}.fc3.weight"), &[n_out, hidden], w3, true)?;
-        params.add(&format!("step.{s}.fc3.bias"), &[n_out], b3, true)?;
+        params.add(
+            &format!("step.{s}.fc3.weight"),
+            &[N_CANDIDATES, hidden],
+            w3,
+            true,
+        )?;
+        params.add(&format!("step.{s}.fc3.bias"), &[N_CANDIDATES], b3, true)?;
     }
     let first = &nets[0].file.metadata;
     let mut meta = BTreeMap::new();
@@ -154,13 +173,12 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use gpcd_model::fit::features::{N_CANDIDATES, N_FEATURES};
     use gpcd_model::fit::net::FitNet;
     use gpcd_model::kernels::Precision;
-    use gpcd_model::weights::WeightFile;
 
-    /// A random field of `steps` steps and width `hidden` written to `path`.
-    fn random_field(path: &Path, steps: usize, hidden: usize, seed: u64) {
+    /// A random field of `steps` steps and width `hidden` written to `path`, its metadata
+    /// claiming width `claimed`.
+    fn random_field(path: &Path, steps: usize, hidden: usize, claimed: usize, seed: u64) {
         let mut rng = gpcd_core::util::Rng::new(seed);
         let mut p = ParamSet::new();
         let mut add = |name: String, shape: &[usize]| {
@@ -180,7 +198,7 @@ mod tests {
         for (k, v) in [
             ("format", FORMAT.to_string()),
             ("steps", steps.to_string()),
-            ("hidden", hidden.to_string()),
+            ("hidden", claimed.to_string()),
             ("features", N_FEATURES.to_string()),
             ("candidates", N_CANDIDATES.to_string()),
         ] {
@@ -203,12 +221,16 @@ mod tests {
             dir.join("c.safetensors"),
             dir.join("avg.safetensors"),
         );
-        random_field(&a, 2, 8, 1);
-        random_field(&b, 2, 5, 2);
-        random_field(&c, 3, 8, 3);
+        let lying = dir.join("lying.safetensors");
+        random_field(&a, 2, 8, 8, 1);
+        random_field(&b, 2, 5, 5, 2);
+        random_field(&c, 3, 8, 8, 3);
+        random_field(&lying, 2, 5, 9, 4);
         assert_eq!(average(&[&a, &b], &out).unwrap(), 13);
         let refused = average(&[&a, &c], &dir.join("never.safetensors")).unwrap_err();
+        let shape = average(&[&a, &lying], &dir.join("never.safetensors")).unwrap_err();
         assert!(!dir.join("never.safetensors").exists());
+        assert!(shape.to_string().contains("shape"), "{shape}");
         let (na, nb, navg) = (load(&a), load(&b), load(&out));
         std::fs::remove_dir_all(&dir).ok();
         assert!(refused.to_string().contains("steps"), "{refused}");
