@@ -416,8 +416,11 @@ fn demo_runs_and_improves_p2m() {
         .filter(|l| l.starts_with("note:"))
         .collect();
     assert_eq!(notes.len(), 1, "{}", o.stderr);
+    // The four methods on the published weights miss them for one reason: said once.
     assert!(
-        notes[0].contains("auto uses gpcd-fit") && notes[0].contains("gpcd-psr unavailable"),
+        notes[0].contains("auto uses gpcd-fit")
+            && notes[0].contains("gpcd-psr, gpcd-score, psr, score unavailable")
+            && notes[0].matches("not shipped").count() == 1,
         "{}",
         notes[0]
     );

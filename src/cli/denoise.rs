@@ -206,7 +206,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!("{line}");
     } else {
         eprintln!(
-            "{} ({}): {} points in {:.2} s, {} patches, steps {}..{} of {}, {flagged} flagged ({})",
+            "{} ({}): {} points in {:.2} s, {} patches, steps {}..{} of {}, {flagged} flagged (--flagged {})",
             method.name(),
             method.protocol(),
             result.len(),

@@ -63,10 +63,21 @@ pub(crate) fn positive(spec: &MethodSpec, key: &str, default: u32) -> Result<u32
 /// `zero` (e.g. `" (0 = no stop rule)"`) is added to the error to say what 0 means.
 pub(crate) fn non_negative(spec: &MethodSpec, key: &str, default: f64, zero: &str) -> Result<f64> {
     let v: f64 = spec.param(key, default)?;
-    if !(v.is_finite() && v >= 0.0) {
-        return Err(Error::invalid(key, format!("{v}: must be ≥ 0{zero}")));
-    }
+    check_non_negative(key, v, zero)?;
     Ok(v)
+}
+
+/// `value` of parameter `key` must be finite and at least 0; `zero` as in [`non_negative`].
+pub(crate) fn check_non_negative<T>(key: &str, value: T, zero: &str) -> Result<()>
+where
+    T: Into<f64> + Copy + std::fmt::Display,
+{
+    let v: f64 = value.into();
+    if v.is_finite() && v >= 0.0 {
+        Ok(())
+    } else {
+        Err(Error::invalid(key, format!("{value}: must be ≥ 0{zero}")))
+    }
 }
 
 /// The engine tiles of `backbone`'s methods with `spec`'s `tile` / `halo` parameters.

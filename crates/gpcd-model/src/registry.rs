@@ -58,7 +58,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-fit",
-        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.3 [no further step once a step's mean move over a tile's own points is below this many local spacings; 0 = no stop rule], stop_ratio=0.35 [a step after the first stops the run only if it also moved less than this fraction of the step before; 0 = the move alone decides], bound=2 [x the RMS distance to 16 neighbours], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes; uninet_passes_low=2 [passes instead when the stop rule ends a tile after a first step that moved its points less than uninet_low_below=0.25 local spacings: thin noise; default uninet_passes where that is given]])",
+        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.3 [no further step once a step's mean move over a tile's own points is below this many local spacings; 0 = no stop rule], stop_ratio=0.35 [a step after the first stops the run only if it also moved less than this fraction of the step before; 0 = the move alone decides], bound=2 [x the RMS distance to 16 neighbours], draws=1 [average each step's move over this many draws of the 1-in-8 subsample, 1-16; each draw adds about a step's cost], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes; uninet_passes_low=2 [passes instead when the stop rule ends a tile after a first step that moved its points less than uninet_low_below=0.25 local spacings: thin noise; default uninet_passes where that is given]])",
     ),
     (
         "gpcd-scan",
@@ -80,20 +80,62 @@ pub const AUTO: &[&str] = &[
     "bilateral",
 ];
 
-/// The first method of [`AUTO`] that builds here (its weights found), and a line for each one
-/// passed over saying why.
+/// The first method of [`AUTO`] that builds here (its weights found), and lines saying why
+/// the ones before it were passed over: one line per reason (methods whose weights are
+/// missing for the same reason, as the published ones are without ../shared, share a line
+/// that names each file once).
 pub fn auto() -> Result<(String, Vec<String>)> {
-    let mut passed = Vec::new();
+    let mut failed = Vec::new();
     for name in AUTO {
         match build(&MethodSpec::named(name)) {
-            Ok(_) => return Ok((name.to_string(), passed)),
-            Err(e) => passed.push(format!("{name} unavailable ({e})")),
+            Ok(_) => return Ok((name.to_string(), passed_over(&failed))),
+            Err(e) => failed.push((*name, e)),
         }
     }
     Err(Error::Other(format!(
         "no method of {AUTO:?} could be built: {}",
-        passed.join("; ")
+        passed_over(&failed).join("; ")
     )))
+}
+
+/// One line per distinct reason in `failed` (method, its build error), in first-seen order.
+fn passed_over(failed: &[(&str, Error)]) -> Vec<String> {
+    // (reason, methods, weight files)
+    let mut groups: Vec<(String, Vec<&str>, Vec<String>)> = Vec::new();
+    for (name, e) in failed {
+        let (reason, file) = match e {
+            Error::Weights { path, reason } => (reason.clone(), Some(path.display().to_string())),
+            other => (other.to_string(), None),
+        };
+        let at = match groups.iter().position(|g| g.0 == reason) {
+            Some(i) => i,
+            None => {
+                groups.push((reason, Vec::new(), Vec::new()));
+                groups.len() - 1
+            }
+        };
+        let g = &mut groups[at];
+        g.1.push(name);
+        if let Some(f) = file
+            && !g.2.contains(&f)
+        {
+            g.2.push(f);
+        }
+    }
+    groups
+        .into_iter()
+        .map(|(reason, names, files)| {
+            let names = names.join(", ");
+            if files.is_empty() {
+                format!("{names} unavailable ({reason})")
+            } else {
+                format!(
+                    "{names} unavailable (weights {}: {reason})",
+                    files.join(", ")
+                )
+            }
+        })
+        .collect()
 }
 
 /// Parameters a method runs with on surveys (`gpcd clean`, `gpcd bench-las`) unless the
@@ -183,5 +225,27 @@ mod tests {
             build(&for_surveys(&MethodSpec::named(name))).unwrap();
             assert!(!params.is_empty());
         }
+    }
+
+    #[test]
+    fn methods_passed_over_for_one_reason_share_one_line_naming_each_file_once() {
+        let missing = |file: &str| Error::Weights {
+            path: file.into(),
+            reason: "not found (hint)".into(),
+        };
+        let failed = [
+            ("gpcd-psr", missing("m/psr.safetensors")),
+            ("gpcd-score", missing("m/score.safetensors")),
+            ("psr", missing("m/psr.safetensors")),
+            ("other", Error::Other("broken".into())),
+        ];
+        assert_eq!(
+            passed_over(&failed),
+            [
+                "gpcd-psr, gpcd-score, psr unavailable (weights m/psr.safetensors, \
+                 m/score.safetensors: not found (hint))",
+                "other unavailable (broken)",
+            ]
+        );
     }
 }

@@ -200,3 +200,49 @@ fn thin_noise_takes_fewer_uninet_passes() {
     assert_eq!(default, run(&loud, "gpcd-fit:uninet_passes_low=1"));
     assert_ne!(default, run(&loud, "gpcd-fit:uninet_passes=2"));
 }
+
+#[test]
+fn draws_average_each_steps_move_over_coarse_subsamples() {
+    use gpcd_model::fit::StepBuffers;
+    let mut noisy = sphere(12_000);
+    add_noise(&mut noisy, NoiseKind::Gaussian, 0.03, 5);
+    let moves = |method: &str| -> Vec<[f32; 3]> {
+        let m = FitDenoiser::from_spec(&spec(method)).unwrap();
+        let mut out = Vec::new();
+        m.moves(
+            0,
+            &noisy,
+            &noisy,
+            0..noisy.len(),
+            &mut StepBuffers::default(),
+            &mut out,
+        );
+        out
+    };
+    let one = moves("gpcd-fit");
+    assert_eq!(moves("gpcd-fit:draws=1"), one);
+    let two = moves("gpcd-fit:draws=2");
+    // Draw 1 alone is not a parameter, so recover it: two = (one + d1) / 2, and draw 1's
+    // move must be a move of the same size as draw 0's, not a different field.
+    let (mut differ, mut size0, mut size1) = (0usize, 0.0f64, 0.0f64);
+    for (a, b) in one.iter().zip(&two) {
+        let d1: Vec<f64> = (0..3).map(|k| 2.0 * b[k] as f64 - a[k] as f64).collect();
+        size0 += (0..3).map(|k| (a[k] as f64).powi(2)).sum::<f64>().sqrt();
+        size1 += d1.iter().map(|v| v * v).sum::<f64>().sqrt();
+        if (0..3).any(|k| (a[k] - b[k]).abs() > 1e-6) {
+            differ += 1;
+        }
+    }
+    assert!(
+        differ > one.len() / 2,
+        "{differ} of {} moves changed",
+        one.len()
+    );
+    assert!(
+        (size1 / size0 - 1.0).abs() < 0.1,
+        "mean move draw 0 {size0}, draw 1 {size1}"
+    );
+    for bad in ["gpcd-fit:draws=0", "gpcd-fit:draws=17", "gpcd-fit:draws=x"] {
+        assert!(FitDenoiser::from_spec(&spec(bad)).is_err(), "{bad}");
+    }
+}

@@ -262,10 +262,16 @@ fn clouds_get_the_pass_only_when_asked() {
     assert!(
         ScanDenoiser::from_spec(&MethodSpec::parse("gpcd-scan:uninet=sweep").unwrap()).is_err()
     );
-    assert!(
-        ScanDenoiser::from_spec(
-            &MethodSpec::parse("gpcd-scan:uninet=cloud,uninet_step=-1").unwrap()
-        )
-        .is_err()
-    );
+    for bad in [
+        "gpcd-scan:uninet=cloud,uninet_step=-1",
+        "gpcd-scan:uninet=cloud,uninet_bound=nan",
+        "gpcd-scan:bias_bound=-0.01",
+        "gpcd-scan:bias_bound=inf",
+        "gpcd-scan:mixed_sigmas=-2",
+    ] {
+        let e = ScanDenoiser::from_spec(&MethodSpec::parse(bad).unwrap())
+            .err()
+            .unwrap_or_else(|| panic!("{bad} accepted"));
+        assert!(e.to_string().contains("must be ≥ 0"), "{bad}: {e}");
+    }
 }

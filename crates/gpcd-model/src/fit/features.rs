@@ -410,9 +410,13 @@ fn coarse_threshold(n: usize) -> u64 {
 /// order. A multiplicative (Fibonacci) hash is not enough: on a golden-spiral sphere, whose
 /// point `i` sits at `i` × the golden angle, it picks a wedge of the sphere, and the field
 /// then pushed the points off it (radial spread ×4 at 6,000 points).
+/// `draw` picks another fixed subsample of the same share (draw 0 is the one the field was
+/// trained on).
 #[inline]
-fn in_coarse(i: usize, threshold: u64) -> bool {
-    let mut z = (i as u64).wrapping_add(0x9E37_79B9_7F4A_7C15);
+fn in_coarse(i: usize, threshold: u64, draw: u64) -> bool {
+    let mut z = (i as u64)
+        .wrapping_add(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(draw.wrapping_mul(0xD1B5_4A32_D192_ED03));
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
     (z ^ (z >> 31)) >> 32 < threshold
@@ -429,23 +433,43 @@ pub fn neighbourhoods_of(points: &[Point3], range: std::ops::Range<usize>) -> Ne
     let end = range.end.min(points.len());
     let range = range.start.min(end)..end;
     let fine = knn_self_range(points, range.clone(), K_MAX, true);
-    let threshold = coarse_threshold(points.len());
-    let mut coarse_points: Vec<Point3> = points
-        .iter()
-        .enumerate()
-        .filter(|&(i, _)| in_coarse(i, threshold))
-        .map(|(_, p)| *p)
-        .collect();
-    if coarse_points.len() < K_MAX {
-        coarse_points = points.to_vec();
-    }
-    let coarse = knn_among(&coarse_points, &points[range.clone()], K_MAX);
+    let (coarse_points, coarse) = coarse_of(points, range.clone(), 0);
     Neighbourhoods {
         first: range.start,
         fine,
         coarse_points,
         coarse,
     }
+}
+
+impl Neighbourhoods {
+    /// Replaces the coarse table by that of subsample `draw` of the same `points` (the fine
+    /// table stays): draw 0 is [`neighbourhoods_of`]'s.
+    pub fn redraw_coarse(&mut self, points: &[Point3], draw: u64) {
+        let range = self.first..self.first + self.fine.rows();
+        (self.coarse_points, self.coarse) = coarse_of(points, range, draw);
+    }
+}
+
+/// The coarse subsample `draw` of `points` and the [`K_MAX`] nearest of its points to each
+/// point of `range`.
+fn coarse_of(
+    points: &[Point3],
+    range: std::ops::Range<usize>,
+    draw: u64,
+) -> (Vec<Point3>, Neighbours) {
+    let threshold = coarse_threshold(points.len());
+    let mut coarse_points: Vec<Point3> = points
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| in_coarse(i, threshold, draw))
+        .map(|(_, p)| *p)
+        .collect();
+    if coarse_points.len() < K_MAX {
+        coarse_points = points.to_vec();
+    }
+    let coarse = knn_among(&coarse_points, &points[range], K_MAX);
+    (coarse_points, coarse)
 }
 
 /// The RMS neighbour distance of the smallest scale per point (the length unit of the
@@ -560,12 +584,49 @@ mod tests {
         assert_eq!(coarse_threshold(1_000), 1u64 << 32);
         for n in [1_500usize, 4_000, 9_000] {
             let t = coarse_threshold(n);
-            let kept = (0..n).filter(|&i| in_coarse(i, t)).count() as f64;
+            let kept = (0..n).filter(|&i| in_coarse(i, t, 0)).count() as f64;
             assert!(
                 (kept / COARSE_MIN as f64 - 1.0).abs() < 0.1,
                 "{n} points: {kept} kept"
             );
         }
+    }
+
+    #[test]
+    fn another_draw_is_another_subsample_of_the_same_share_and_draw_zero_is_the_trained_one() {
+        let n = 20_000;
+        let t = coarse_threshold(n);
+        let pick = |draw| -> Vec<usize> { (0..n).filter(|&i| in_coarse(i, t, draw)).collect() };
+        let (d0, d1) = (pick(0), pick(1));
+        for d in [&d0, &d1] {
+            let share = d.len() as f64 / n as f64;
+            assert!(
+                (share * COARSE_STRIDE as f64 - 1.0).abs() < 0.1,
+                "share {share}"
+            );
+        }
+        let common = d0.iter().filter(|i| d1.binary_search(i).is_ok()).count() as f64;
+        // Independent draws of one in eight share about one in eight of their points.
+        assert!(
+            common / (d0.len() as f64) < 0.25,
+            "{common} of {} shared",
+            d0.len()
+        );
+        // Redrawing 0 restores the table `neighbourhoods_of` builds; draw 1 changes it.
+        let pts: Vec<Point3> = (0..2_000)
+            .map(|i| {
+                let a = i as f32 * 0.37;
+                [a.cos(), a.sin(), (i as f32 / 2_000.0)]
+            })
+            .collect();
+        let mut nb = neighbourhoods_of(&pts, 100..400);
+        let trained = (nb.coarse_points.clone(), nb.coarse.row_dist2(7).to_vec());
+        nb.redraw_coarse(&pts, 1);
+        assert_ne!(nb.coarse_points, trained.0);
+        assert_eq!(nb.coarse.rows(), 300);
+        nb.redraw_coarse(&pts, 0);
+        assert_eq!(nb.coarse_points, trained.0);
+        assert_eq!(nb.coarse.row_dist2(7), &trained.1[..]);
     }
 
     #[test]

@@ -53,6 +53,7 @@ pub const PARAMS: &[&str] = &[
     "uninet_bound",
     "stop_below",
     "stop_ratio",
+    "draws",
 ];
 
 /// The UniNet of the tangential passes unless `uninet_weights` names another: ours, trained
@@ -141,6 +142,9 @@ pub struct FitDenoiser {
     /// `uniform_low` runs when the first step's mean move was below this (and the stop
     /// rule ended the run there).
     pub low_below: f64,
+    /// Coarse subsamples each step's move is averaged over (`draws`, default 1: the one
+    /// the field was trained on; more cost one coarse k-NN, feature pass and forward each).
+    pub draws: usize,
 }
 
 impl FitDenoiser {
@@ -255,7 +259,12 @@ impl FitDenoiser {
             UNINET_LOW_BELOW.min(stop_below),
             "",
         )?;
+        let draws: usize = spec.param("draws", 1usize)?;
+        if !(1..=16).contains(&draws) {
+            return Err(Error::invalid("draws", format!("{draws}: 1 to 16")));
+        }
         Ok(FitDenoiser {
+            draws,
             stop_below,
             stop_ratio,
             low_below,
@@ -303,25 +312,40 @@ impl FitDenoiser {
         if range.is_empty() {
             return 0.0;
         }
-        let nb = features::neighbourhoods_of(points, range);
-        features::inputs(points, noisy, &nb, &mut buf.features, &mut buf.candidates);
-        self.net
-            .forward(s, &buf.features, self.precision, &mut buf.alpha);
+        let mut nb = features::neighbourhoods_of(points, range);
         let unit = features::unit_lengths(&nb.fine);
         let bound = self.bound;
-        let (alpha, cand) = (&buf.alpha, &buf.candidates);
         let start = moves.len();
         moves.resize(start + unit.len(), [0.0; 3]);
+        let share = 1.0 / self.draws as f32;
+        for draw in 0..self.draws {
+            if draw > 0 {
+                nb.redraw_coarse(points, draw as u64);
+            }
+            features::inputs(points, noisy, &nb, &mut buf.features, &mut buf.candidates);
+            self.net
+                .forward(s, &buf.features, self.precision, &mut buf.alpha);
+            let (alpha, cand) = (&buf.alpha, &buf.candidates);
+            moves[start..]
+                .par_iter_mut()
+                .enumerate()
+                .with_min_len(1024)
+                .for_each(|(r, d)| {
+                    let m = features::mix(
+                        &alpha[r * N_CANDIDATES..(r + 1) * N_CANDIDATES],
+                        &cand[r * N_CANDIDATES * 3..(r + 1) * N_CANDIDATES * 3],
+                        bound * unit[r],
+                    );
+                    for a in 0..3 {
+                        d[a] += share * m[a];
+                    }
+                });
+        }
         moves[start..]
-            .par_iter_mut()
+            .par_iter()
             .enumerate()
             .with_min_len(1024)
             .map(|(r, d)| {
-                *d = features::mix(
-                    &alpha[r * N_CANDIDATES..(r + 1) * N_CANDIDATES],
-                    &cand[r * N_CANDIDATES * 3..(r + 1) * N_CANDIDATES * 3],
-                    bound * unit[r],
-                );
                 if unit[r] > 0.0 {
                     ((d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt() / unit[r]) as f64
                 } else {

@@ -459,12 +459,7 @@ impl ScanDenoiser {
             mixed: MixedConfig::default(),
         };
         let bias_bound = spec.param("bias_bound", features::BIAS_BOUND_M)?;
-        if !(bias_bound.is_finite() && bias_bound >= 0.0) {
-            return Err(Error::invalid(
-                "bias_bound",
-                format!("{bias_bound}: must be ≥ 0"),
-            ));
-        }
+        crate::methods::check_non_negative("bias_bound", bias_bound, "")?;
         let uninet_classes = UniNetClasses::parse(&spec.param("uninet", "off".to_string())?)?;
         let uninet = if uninet_classes == UniNetClasses::Off {
             None
@@ -480,13 +475,8 @@ impl ScanDenoiser {
         // and HDL-64E validation frames precision, models/gpcd-scan.md); with
         // `mixed_columns=true` its threshold there is at least `mixed_column_floor` × range.
         let given: Option<f32> = spec.param_opt("mixed_sigmas")?;
-        if let Some(s) = given
-            && !(s.is_finite() && s >= 0.0)
-        {
-            return Err(Error::invalid(
-                "mixed_sigmas",
-                format!("{s}: must be ≥ 0 (0 = no mixed-pixel flags)"),
-            ));
+        if let Some(s) = given {
+            crate::methods::check_non_negative("mixed_sigmas", s, " (0 = no mixed-pixel flags)")?;
         }
         let columns: Option<bool> = spec.param_opt("mixed_columns")?;
         // Sweeps are tested only on request (`mixed_sweeps=true`): there the detector

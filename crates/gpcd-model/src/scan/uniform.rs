@@ -68,18 +68,8 @@ pub struct UniformReport {
 impl TangentialUniNet {
     /// Checks the settings: `step` finite and ≥ 0, `bound` finite and ≥ 0, `passes` ≤ 8.
     pub fn new(net: Arc<UniNet>, step: f32, passes: usize, bound: f32) -> Result<Self> {
-        if !(step.is_finite() && step >= 0.0) {
-            return Err(Error::invalid(
-                "uninet_step",
-                format!("{step}: must be ≥ 0"),
-            ));
-        }
-        if !(bound.is_finite() && bound >= 0.0) {
-            return Err(Error::invalid(
-                "uninet_bound",
-                format!("{bound}: must be ≥ 0"),
-            ));
-        }
+        crate::methods::check_non_negative("uninet_step", step, "")?;
+        crate::methods::check_non_negative("uninet_bound", bound, "")?;
         if passes > 8 {
             return Err(Error::invalid(
                 "uninet_passes",
