@@ -386,7 +386,11 @@ pub fn train(
         let bytes = params.to_bytes(&[], &meta)?;
         let file = gpcd_model::weights::WeightFile::from_bytes(Path::new("in-training"), &bytes)?;
         let spec = gpcd_model::registry::MethodSpec {
-            params: vec![("bound".into(), cfg.bound.to_string())],
+            // One draw of the coarse subsample: the one the next step's features see.
+            params: vec![
+                ("bound".into(), cfg.bound.to_string()),
+                ("coarse_draws".into(), "1".into()),
+            ],
             ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
         };
         let model = FitDenoiser::from_file(file, "in-training".into(), &spec)?;

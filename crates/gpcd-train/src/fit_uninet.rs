@@ -203,6 +203,8 @@ impl<'a> FitUniNetTrainer<'a> {
         let started = std::time::Instant::now();
         let mut spec = MethodSpec::named("gpcd-fit");
         spec.params.push(("uninet".into(), "off".into()));
+        // The steps as the UniNet stages so far were trained on (one coarse draw).
+        spec.params.push(("coarse_draws".into(), "1".into()));
         spec.weights = cfg.field.clone();
         let field = gpcd_model::fit::FitDenoiser::from_spec(&spec)?;
         let field_source = field.source.clone();

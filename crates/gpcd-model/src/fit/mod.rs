@@ -53,7 +53,7 @@ pub const PARAMS: &[&str] = &[
     "uninet_bound",
     "stop_below",
     "stop_ratio",
-    "draws",
+    "coarse_draws",
 ];
 
 /// The UniNet of the tangential passes unless `uninet_weights` names another: ours, trained
@@ -102,6 +102,15 @@ pub const STOP_BELOW: f64 = 0.3;
 /// 3.129 / 4.158 with 0.35; BENCHMARKS.md, "Run h").
 pub const STOP_RATIO: f64 = 0.35;
 
+/// Default of `coarse_draws`: each step's move is the mean of the moves the field gives with this
+/// many draws of its coarse subsample (draw 0 the one it was trained on). Chosen on held-out
+/// shapes (valset-h, preserve; CD ×1e4): 10K 1 / 2 / 3 % 2.099 / 3.034 / 4.003 with one draw,
+/// 2.090 / 2.991 / 3.950 with 4, 2.088 / 2.983 / 3.961 with 8; 50K 0.550 / 0.854 / 1.464 →
+/// 0.544 / 0.832 / 1.404 with 4 (BENCHMARKS.md, "Four draws of the coarse subsample"). Each
+/// draw costs about one more feature pass and forward per step; surveys keep one
+/// ([`crate::registry::SURVEY_PARAMS`]).
+pub const COARSE_DRAWS: usize = 4;
+
 /// Default of `halo_neighbours`: the halo reaches no farther than the distance at which a
 /// typical point has this many neighbours. One step's widest view is the coarse scale, the
 /// [`K_MAX`] nearest points of a 1-in-[`features::COARSE_STRIDE`] subsample (about 512
@@ -142,9 +151,9 @@ pub struct FitDenoiser {
     /// `uniform_low` runs when the first step's mean move was below this (and the stop
     /// rule ended the run there).
     pub low_below: f64,
-    /// Coarse subsamples each step's move is averaged over (`draws`, default 1: the one
-    /// the field was trained on; more cost one coarse k-NN, feature pass and forward each).
-    pub draws: usize,
+    /// Coarse subsamples each step's move is averaged over (`coarse_draws`, [`COARSE_DRAWS`]; 1 = the one
+    /// the field was trained on; each costs one coarse k-NN, feature pass and forward).
+    pub coarse_draws: usize,
 }
 
 impl FitDenoiser {
@@ -259,12 +268,12 @@ impl FitDenoiser {
             UNINET_LOW_BELOW.min(stop_below),
             "",
         )?;
-        let draws: usize = spec.param("draws", 1usize)?;
-        if !(1..=16).contains(&draws) {
-            return Err(Error::invalid("draws", format!("{draws}: 1 to 16")));
+        let coarse_draws: usize = spec.param("coarse_draws", COARSE_DRAWS)?;
+        if !(1..=16).contains(&coarse_draws) {
+            return Err(Error::invalid("coarse_draws", format!("{coarse_draws}: 1 to 16")));
         }
         Ok(FitDenoiser {
-            draws,
+            coarse_draws,
             stop_below,
             stop_ratio,
             low_below,
@@ -317,8 +326,8 @@ impl FitDenoiser {
         let bound = self.bound;
         let start = moves.len();
         moves.resize(start + unit.len(), [0.0; 3]);
-        let share = 1.0 / self.draws as f32;
-        for draw in 0..self.draws {
+        let share = 1.0 / self.coarse_draws as f32;
+        for draw in 0..self.coarse_draws {
             if draw > 0 {
                 nb.redraw_coarse(points, draw as u64);
             }
