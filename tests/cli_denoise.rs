@@ -164,7 +164,8 @@ fn the_default_method_is_learned_and_runs_without_files() {
     assert_eq!(summary["method"], "gpcd-fit");
     assert!(
         o.stderr.contains("auto uses gpcd-fit")
-            && o.stderr.contains("gpcd-psr, gpcd-score, psr, score unavailable"),
+            && o.stderr
+                .contains("gpcd-psr, gpcd-score, psr, score unavailable"),
         "{}",
         o.stderr
     );

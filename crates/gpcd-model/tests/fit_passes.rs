@@ -221,7 +221,12 @@ fn draws_average_each_steps_move_over_coarse_subsamples() {
     };
     let one = moves("gpcd-fit:coarse_draws=1");
     let two = moves("gpcd-fit:coarse_draws=2");
-    assert_eq!(FitDenoiser::from_spec(&spec("gpcd-fit")).unwrap().coarse_draws, 4);
+    assert_eq!(
+        FitDenoiser::from_spec(&spec("gpcd-fit"))
+            .unwrap()
+            .coarse_draws,
+        4
+    );
     // Draw 1 alone is not a parameter, so recover it: two = (one + d1) / 2, and draw 1's
     // move must be a move of the same size as draw 0's, not a different field.
     let (mut differ, mut size0, mut size1) = (0usize, 0.0f64, 0.0f64);
@@ -242,7 +247,11 @@ fn draws_average_each_steps_move_over_coarse_subsamples() {
         (size1 / size0 - 1.0).abs() < 0.1,
         "mean move draw 0 {size0}, draw 1 {size1}"
     );
-    for bad in ["gpcd-fit:coarse_draws=0", "gpcd-fit:coarse_draws=17", "gpcd-fit:coarse_draws=x"] {
+    for bad in [
+        "gpcd-fit:coarse_draws=0",
+        "gpcd-fit:coarse_draws=17",
+        "gpcd-fit:coarse_draws=x",
+    ] {
         assert!(FitDenoiser::from_spec(&spec(bad)).is_err(), "{bad}");
     }
 }

@@ -270,7 +270,10 @@ impl FitDenoiser {
         )?;
         let coarse_draws: usize = spec.param("coarse_draws", COARSE_DRAWS)?;
         if !(1..=16).contains(&coarse_draws) {
-            return Err(Error::invalid("coarse_draws", format!("{coarse_draws}: 1 to 16")));
+            return Err(Error::invalid(
+                "coarse_draws",
+                format!("{coarse_draws}: 1 to 16"),
+            ));
         }
         Ok(FitDenoiser {
             coarse_draws,
