@@ -5,7 +5,11 @@ mod cli;
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
-    match cli::run() {
+    let result = cli::run();
+    // A signal being handled decides the exit (its code, its message), whatever the run
+    // ended with.
+    cli::wait_if_interrupted();
+    match result {
         Ok(()) => ExitCode::SUCCESS,
         Err(err) => {
             // One clear line (with its causes), exit code 2, never a panic for bad input.

@@ -25,6 +25,7 @@ mod noise;
 mod render;
 mod sample;
 mod signals;
+pub use signals::wait_if_interrupted;
 mod train;
 mod weights;
 

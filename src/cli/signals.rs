@@ -42,6 +42,18 @@ pub fn clean_up_on_signal() {
     }
 }
 
+/// Called by `main` before it exits on its own: if a signal is being handled, parks the
+/// thread so the signal thread alone exits (with 128 + the signal). Without this, an error
+/// that the removal itself caused (a worker's spill file vanished) could win the race and
+/// exit with 2 and a misleading message.
+pub fn wait_if_interrupted() {
+    if gpcd::util::cleanup::exiting() {
+        loop {
+            std::thread::park();
+        }
+    }
+}
+
 /// Without unix signals there is nothing to install.
 #[cfg(not(unix))]
 pub fn clean_up_on_signal() {}

@@ -88,6 +88,10 @@ impl Registry {
         Ok((made, Registered { id, registry: self }))
     }
 
+    fn exiting(&self) -> bool {
+        self.live.lock().map_or(true, |live| live.exiting)
+    }
+
     fn remove_all(&self) -> usize {
         let paths: Vec<PathBuf> = match self.live.lock() {
             Ok(mut live) => {
@@ -153,6 +157,14 @@ pub fn remove_all() -> usize {
     GLOBAL.remove_all()
 }
 
+/// Whether [`remove_all`] has started: the process is exiting for a signal. Work that fails
+/// from then on most likely failed because its scratch was removed under it, so the binary
+/// leaves the exit (and its code, 128 + signal) to the signal thread instead of reporting
+/// that error.
+pub fn exiting() -> bool {
+    GLOBAL.exiting()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -172,6 +184,7 @@ mod tests {
         let g1 = registry.register(&dir.join("sub"));
         let g2 = registry.register(&kept);
         drop(g2); // released: the owner kept it
+        assert!(!registry.exiting());
         // Created and registered in one step.
         let made = dir.join("made");
         let ((), g3) = registry
@@ -182,6 +195,7 @@ mod tests {
         let again = registry.create_registered(&made, |p| std::fs::create_dir(p));
         assert_eq!(again.unwrap_err().kind(), std::io::ErrorKind::AlreadyExists);
         assert_eq!(registry.remove_all(), 2);
+        assert!(registry.exiting());
         assert!(!dir.join("sub").exists());
         assert!(!made.exists());
         assert!(kept.exists());
