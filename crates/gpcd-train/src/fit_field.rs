@@ -272,6 +272,7 @@ pub fn train(
                 &nb,
                 &mut bufs.features,
                 &mut bufs.candidates,
+                &mut bufs.references,
             );
             let unit = features::unit_lengths(&nb.fine);
             let n = inst.current.len();

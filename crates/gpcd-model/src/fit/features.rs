@@ -266,8 +266,97 @@ fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
     a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 }
 
+/// What a point's coarse block needs from its other scales: the reference scale's normal,
+/// oriented from the point towards its jet, and its RMS neighbour distance. [`inputs`] keeps
+/// one per row so that [`redraw_coarse_inputs`] can rewrite the coarse block alone.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Reference {
+    /// Oriented unit normal of the [`K_MAX`]-NN scale.
+    n: [f64; 3],
+    /// That scale's RMS neighbour distance (cloud units; 0 when degenerate).
+    r: f64,
+}
+
+/// `v` as a feature: clipped to `±FEATURE_CLIP`, 0 when not finite.
+#[inline]
+fn clip(v: f64) -> f32 {
+    if v.is_finite() {
+        (v as f32).clamp(-FEATURE_CLIP, FEATURE_CLIP)
+    } else {
+        0.0
+    }
+}
+
+/// One scale's [`PER_SCALE`] features (`o`) and [`CAND_PER_SCALE`] candidates (`c`, 3 each)
+/// from its fit, signed along the reference normal.
+fn scale_inputs(f: &ScaleFit, reference: &Reference, o: &mut [f32], c: &mut [f32]) {
+    if f.r <= 0.0 {
+        o.iter_mut().for_each(|v| *v = 0.0);
+        c.iter_mut().for_each(|v| *v = 0.0);
+        return;
+    }
+    let inv = 1.0 / f.r;
+    // The point's own residual is −jet: the height of its nearer residual mode above it.
+    let e_p = -f.jet;
+    let to_mode = if (e_p - f.modes[0]).abs() <= (e_p - f.modes[1]).abs() {
+        f.modes[0] - e_p
+    } else {
+        f.modes[1] - e_p
+    };
+    let agree = dot(f.n, reference.n);
+    let s_or = if agree < 0.0 { -1.0 } else { 1.0 };
+    o[0] = clip(f.jet * s_or * inv);
+    o[1] = clip(f.plane * s_or * inv);
+    o[2] = clip((dot(f.tangent, f.tangent)).sqrt() * inv);
+    o[3] = clip(f.normal_share * 3.0);
+    o[4] = clip(f.anisotropy);
+    o[5] = clip(f.residual * inv * 4.0);
+    o[6] = clip(f.curvature * s_or);
+    o[7] = clip(if reference.r > 0.0 {
+        f.r / reference.r
+    } else {
+        0.0
+    });
+    o[8] = clip(agree.abs());
+    o[9] = clip(f.kurtosis);
+    o[10] = clip(f.near_side * s_or * inv);
+    o[11] = clip((f.modes[1] - f.modes[0]) * inv);
+    o[12] = clip(f.mode_share);
+    o[13] = clip(f.mode_balance * 2.0);
+    o[14] = clip(to_mode * s_or * inv);
+    for a in 0..3 {
+        c[a] = (f.jet * f.n[a]) as f32;
+        c[3 + a] = (f.plane * f.n[a]) as f32;
+        c[6 + a] = f.tangent[a] as f32;
+        c[9 + a] = (to_mode * f.n[a]) as f32;
+    }
+}
+
+/// The coarse scale's fit around the point of row `r` of `nb`.
+fn coarse_fit(p: Point3, nb: &Neighbourhoods, r: usize, scratch: &mut Scratch) -> ScaleFit {
+    fit_scale(
+        p,
+        &nb.coarse_points,
+        nb.coarse.row(r),
+        nb.coarse.row_dist2(r),
+        scratch,
+    )
+}
+
+/// Scale `s`'s block of a row's features and candidates.
+fn scale_block<'a>(
+    s: usize,
+    feat: &'a mut [f32],
+    cand: &'a mut [f32],
+) -> (&'a mut [f32], &'a mut [f32]) {
+    (
+        &mut feat[s * PER_SCALE..(s + 1) * PER_SCALE],
+        &mut cand[s * 3 * CAND_PER_SCALE..(s + 1) * 3 * CAND_PER_SCALE],
+    )
+}
+
 /// Features and candidates of point `i` (its rows of the outputs), whose k-NN rows are row
-/// `r` of `nb`.
+/// `r` of `nb`; returns the point's [`Reference`].
 fn point_inputs(
     (i, r): (usize, usize),
     points: &[Point3],
@@ -276,70 +365,25 @@ fn point_inputs(
     feat: &mut [f32],
     cand: &mut [f32],
     scratch: &mut Scratch,
-) {
+) -> Reference {
     let p = points[i];
     let row = nb.fine.row(r);
     let d2 = nb.fine.row_dist2(r);
     let fits: [ScaleFit; N_SCALES] = std::array::from_fn(|s| match SCALES.get(s) {
         Some(&k) => fit_scale(p, points, &row[..k], &d2[..k], scratch),
-        None => fit_scale(
-            p,
-            &nb.coarse_points,
-            nb.coarse.row(r),
-            nb.coarse.row_dist2(r),
-            scratch,
-        ),
+        None => coarse_fit(p, nb, r, scratch),
     });
     let big = fits[REF_SCALE];
     // Orient the reference normal from the point towards the largest scale's jet.
     let sign = if big.jet < 0.0 { -1.0 } else { 1.0 };
-    let n_ref = [big.n[0] * sign, big.n[1] * sign, big.n[2] * sign];
-    let clip = |v: f64| -> f32 {
-        if v.is_finite() {
-            (v as f32).clamp(-FEATURE_CLIP, FEATURE_CLIP)
-        } else {
-            0.0
-        }
+    let reference = Reference {
+        n: [big.n[0] * sign, big.n[1] * sign, big.n[2] * sign],
+        r: big.r,
     };
+    let n_ref = reference.n;
     for (s, f) in fits.iter().enumerate() {
-        let o = &mut feat[s * PER_SCALE..(s + 1) * PER_SCALE];
-        let c = &mut cand[s * 3 * CAND_PER_SCALE..(s + 1) * 3 * CAND_PER_SCALE];
-        if f.r <= 0.0 {
-            o.iter_mut().for_each(|v| *v = 0.0);
-            c.iter_mut().for_each(|v| *v = 0.0);
-            continue;
-        }
-        let inv = 1.0 / f.r;
-        // The point's own residual is −jet: the height of its nearer residual mode above it.
-        let e_p = -f.jet;
-        let to_mode = if (e_p - f.modes[0]).abs() <= (e_p - f.modes[1]).abs() {
-            f.modes[0] - e_p
-        } else {
-            f.modes[1] - e_p
-        };
-        let agree = dot(f.n, n_ref);
-        let s_or = if agree < 0.0 { -1.0 } else { 1.0 };
-        o[0] = clip(f.jet * s_or * inv);
-        o[1] = clip(f.plane * s_or * inv);
-        o[2] = clip((dot(f.tangent, f.tangent)).sqrt() * inv);
-        o[3] = clip(f.normal_share * 3.0);
-        o[4] = clip(f.anisotropy);
-        o[5] = clip(f.residual * inv * 4.0);
-        o[6] = clip(f.curvature * s_or);
-        o[7] = clip(if big.r > 0.0 { f.r / big.r } else { 0.0 });
-        o[8] = clip(agree.abs());
-        o[9] = clip(f.kurtosis);
-        o[10] = clip(f.near_side * s_or * inv);
-        o[11] = clip((f.modes[1] - f.modes[0]) * inv);
-        o[12] = clip(f.mode_share);
-        o[13] = clip(f.mode_balance * 2.0);
-        o[14] = clip(to_mode * s_or * inv);
-        for a in 0..3 {
-            c[a] = (f.jet * f.n[a]) as f32;
-            c[3 + a] = (f.plane * f.n[a]) as f32;
-            c[6 + a] = f.tangent[a] as f32;
-            c[9 + a] = (to_mode * f.n[a]) as f32;
-        }
+        let (o, c) = scale_block(s, feat, cand);
+        scale_inputs(f, &reference, o, c);
     }
     // How far the point already is from its noisy input, in the smallest scale's r.
     let r0 = fits[0].r;
@@ -370,6 +414,7 @@ fn point_inputs(
         cand[c + a] = back[a] as f32;
         cand[c + 3 + a] = near[a] as f32;
     }
+    reference
 }
 
 /// The k-NN tables the features read: for each point of a range (`first..first + rows`),
@@ -488,35 +533,75 @@ pub fn unit_lengths(nb: &Neighbours) -> Vec<f32> {
 /// Features (`rows × N_FEATURES`) and candidate moves (`rows × N_CANDIDATES × 3`) of the
 /// points whose rows `nb` holds (all of `points` for [`neighbourhoods`], a range for
 /// [`neighbourhoods_of`]), given the noisy input every point started from (same length as
-/// `points`). Buffers are resized as needed.
+/// `points`), and each row's [`Reference`] (for [`redraw_coarse_inputs`]). Buffers are
+/// resized as needed.
 pub fn inputs(
     points: &[Point3],
     noisy: &[Point3],
     nb: &Neighbourhoods,
     features: &mut Vec<f32>,
     candidates: &mut Vec<f32>,
+    references: &mut Vec<Reference>,
 ) {
-    let n = points.len();
+    let rows = check_rows(points, nb);
+    assert_eq!(noisy.len(), points.len(), "one noisy position per point");
+    features.resize(rows * N_FEATURES, 0.0);
+    candidates.resize(rows * N_CANDIDATES * 3, 0.0);
+    references.resize(rows, Reference::default());
+    features
+        .par_chunks_mut(N_FEATURES)
+        .zip(candidates.par_chunks_mut(N_CANDIDATES * 3))
+        .zip(references.par_iter_mut())
+        .enumerate()
+        .with_min_len(256)
+        .for_each_init(Scratch::new, |scratch, (r, ((f, c), reference))| {
+            *reference = point_inputs((nb.first + r, r), points, noisy, nb, f, c, scratch)
+        });
+}
+
+/// Rewrites only the coarse block of the features and candidates that [`inputs`] wrote for
+/// the same points and fine table, after [`Neighbourhoods::redraw_coarse`]: the other
+/// scales and the global inputs do not depend on the coarse subsample, and `references` are
+/// those [`inputs`] returned. The result is exactly what [`inputs`] gives with the new table.
+pub fn redraw_coarse_inputs(
+    points: &[Point3],
+    nb: &Neighbourhoods,
+    references: &[Reference],
+    features: &mut [f32],
+    candidates: &mut [f32],
+) {
+    let rows = check_rows(points, nb);
+    assert!(
+        references.len() == rows
+            && features.len() == rows * N_FEATURES
+            && candidates.len() == rows * N_CANDIDATES * 3,
+        "the inputs of the same rows"
+    );
+    features
+        .par_chunks_mut(N_FEATURES)
+        .zip(candidates.par_chunks_mut(N_CANDIDATES * 3))
+        .zip(references.par_iter())
+        .enumerate()
+        .with_min_len(256)
+        .for_each_init(Scratch::new, |scratch, (r, ((f, c), reference))| {
+            let fit = coarse_fit(points[nb.first + r], nb, r, scratch);
+            let (o, c) = scale_block(N_SCALES - 1, f, c);
+            scale_inputs(&fit, reference, o, c);
+        });
+}
+
+/// Checks that `nb` holds [`K_MAX`]-NN rows of points of `points`; returns the row count.
+fn check_rows(points: &[Point3], nb: &Neighbourhoods) -> usize {
     assert!(
         nb.fine.k == K_MAX && nb.coarse.k == K_MAX,
         "fit features need {K_MAX}-NN rows"
     );
     let rows = nb.fine.rows();
     assert!(
-        nb.coarse.rows() == rows && nb.first + rows <= n,
+        nb.coarse.rows() == rows && nb.first + rows <= points.len(),
         "one k-NN row per point of the range"
     );
-    assert_eq!(noisy.len(), n, "one noisy position per point");
-    features.resize(rows * N_FEATURES, 0.0);
-    candidates.resize(rows * N_CANDIDATES * 3, 0.0);
-    features
-        .par_chunks_mut(N_FEATURES)
-        .zip(candidates.par_chunks_mut(N_CANDIDATES * 3))
-        .enumerate()
-        .with_min_len(256)
-        .for_each_init(Scratch::new, |scratch, (r, (f, c))| {
-            point_inputs((nb.first + r, r), points, noisy, nb, f, c, scratch)
-        });
+    rows
 }
 
 /// The move `Σ_c α_c · candidate_c` of one point, limited to `bound` (cloud units).
@@ -573,7 +658,7 @@ mod tests {
     fn all_inputs(pts: &[Point3]) -> (Vec<f32>, Vec<f32>) {
         let nb = neighbourhoods(pts);
         let (mut f, mut c) = (Vec::new(), Vec::new());
-        inputs(pts, pts, &nb, &mut f, &mut c);
+        inputs(pts, pts, &nb, &mut f, &mut c, &mut Vec::new());
         (f, c)
     }
 
@@ -627,6 +712,69 @@ mod tests {
         nb.redraw_coarse(&pts, 0);
         assert_eq!(nb.coarse_points, trained.0);
         assert_eq!(nb.coarse.row_dist2(7), &trained.1[..]);
+    }
+
+    #[test]
+    fn redrawing_the_coarse_block_alone_gives_exactly_the_inputs_of_the_new_draw() {
+        let mut pts = noisy_plane(3_000, 0.05, 4);
+        // Curved, so that every scale's fit and the reference normal matter.
+        for p in pts.iter_mut() {
+            p[2] += 0.2 * (p[0] * 3.0).sin();
+        }
+        let noisy = noisy_plane(3_000, 0.05, 5);
+        let range = 500..2_100;
+        let full = |draw: u64| {
+            let mut nb = neighbourhoods_of(&pts, range.clone());
+            if draw > 0 {
+                nb.redraw_coarse(&pts, draw);
+            }
+            let (mut f, mut c, mut r) = (Vec::new(), Vec::new(), Vec::new());
+            inputs(&pts, &noisy, &nb, &mut f, &mut c, &mut r);
+            (f, c)
+        };
+        let mut nb = neighbourhoods_of(&pts, range.clone());
+        let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
+        inputs(&pts, &noisy, &nb, &mut f, &mut c, &mut refs);
+        let draw0 = (f.clone(), c.clone());
+        for draw in [3u64, 1] {
+            nb.redraw_coarse(&pts, draw);
+            redraw_coarse_inputs(&pts, &nb, &refs, &mut f, &mut c);
+            let (want_f, want_c) = full(draw);
+            assert!(
+                f.iter()
+                    .zip(&want_f)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "features of draw {draw}"
+            );
+            assert!(
+                c.iter()
+                    .zip(&want_c)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()),
+                "candidates of draw {draw}"
+            );
+        }
+        // Only the coarse block changed, and it did change.
+        let coarse = (N_SCALES - 1) * PER_SCALE..N_SCALES * PER_SCALE;
+        let (mut same_outside, mut changed_inside) = (true, 0usize);
+        for (row, (a, b)) in f
+            .chunks(N_FEATURES)
+            .zip(draw0.0.chunks(N_FEATURES))
+            .enumerate()
+        {
+            for j in 0..N_FEATURES {
+                if coarse.contains(&j) {
+                    changed_inside += usize::from(a[j] != b[j]);
+                } else if a[j].to_bits() != b[j].to_bits() {
+                    same_outside = false;
+                    eprintln!("row {row} feature {j}: {} vs {}", a[j], b[j]);
+                }
+            }
+        }
+        assert!(same_outside);
+        assert!(
+            changed_inside > range.len(),
+            "{changed_inside} coarse features changed"
+        );
     }
 
     #[test]

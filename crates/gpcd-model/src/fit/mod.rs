@@ -107,7 +107,8 @@ pub const STOP_RATIO: f64 = 0.35;
 /// shapes (valset-h, preserve; CD ×1e4): 10K 1 / 2 / 3 % 2.099 / 3.034 / 4.003 with one draw,
 /// 2.090 / 2.991 / 3.950 with 4, 2.088 / 2.983 / 3.961 with 8; 50K 0.550 / 0.854 / 1.464 →
 /// 0.544 / 0.832 / 1.404 with 4 (BENCHMARKS.md, "Four draws of the coarse subsample"). Each
-/// draw costs about one more feature pass and forward per step; surveys keep one
+/// further draw costs one coarse k-NN, the coarse scale's fit
+/// ([`features::redraw_coarse_inputs`]) and a forward pass per step; surveys keep one
 /// ([`crate::registry::SURVEY_PARAMS`]).
 pub const COARSE_DRAWS: usize = 4;
 
@@ -152,7 +153,8 @@ pub struct FitDenoiser {
     /// rule ended the run there).
     pub low_below: f64,
     /// Coarse subsamples each step's move is averaged over (`coarse_draws`, [`COARSE_DRAWS`]; 1 = the one
-    /// the field was trained on; each costs one coarse k-NN, feature pass and forward).
+    /// the field was trained on; each further one costs a coarse k-NN, the coarse fit and a forward
+    /// pass).
     pub coarse_draws: usize,
 }
 
@@ -331,10 +333,25 @@ impl FitDenoiser {
         moves.resize(start + unit.len(), [0.0; 3]);
         let share = 1.0 / self.coarse_draws as f32;
         for draw in 0..self.coarse_draws {
-            if draw > 0 {
+            if draw == 0 {
+                features::inputs(
+                    points,
+                    noisy,
+                    &nb,
+                    &mut buf.features,
+                    &mut buf.candidates,
+                    &mut buf.references,
+                );
+            } else {
                 nb.redraw_coarse(points, draw as u64);
+                features::redraw_coarse_inputs(
+                    points,
+                    &nb,
+                    &buf.references,
+                    &mut buf.features,
+                    &mut buf.candidates,
+                );
             }
-            features::inputs(points, noisy, &nb, &mut buf.features, &mut buf.candidates);
             self.net
                 .forward(s, &buf.features, self.precision, &mut buf.alpha);
             let (alpha, cand) = (&buf.alpha, &buf.candidates);
@@ -384,11 +401,13 @@ fn apply(points: &mut [Point3], moves: &[[f32; 3]]) {
     }
 }
 
-/// Buffers reused between steps.
+/// Buffers reused between steps: the rows' features, candidates and references
+/// ([`features::inputs`]) and the network's candidate weights.
 #[derive(Default)]
 pub struct StepBuffers {
     pub features: Vec<f32>,
     pub candidates: Vec<f32>,
+    pub references: Vec<features::Reference>,
     pub alpha: Vec<f32>,
 }
 
