@@ -104,7 +104,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             println!("{}", serde_json::json!({"pipeline": r}));
         } else {
             println!(
-                "  {:<6} {:<8} {:<5} {:>6.2} s / {:>6.2} s per cloud, {:>3} patches, MLP {:>6.1} GFLOP; kernels {:>6.1} GFLOP/s per core ({:>3.0} % of peak) over {:.2} CPU-s; whole run {:.2} CPU-s ({:.1} GFLOP/s per core), {:.2} s waiting for a core",
+                "  {:<24} {:<8} {:<5} {:>6.2} s / {:>6.2} s per cloud, {:>3} patches, MLP {:>6.1} GFLOP; kernels {:>6.1} GFLOP/s per core ({:>3.0} % of peak) over {:.2} CPU-s; whole run {:.2} CPU-s ({:.1} GFLOP/s per core), {:.2} s waiting for a core",
                 r.method,
                 r.protocol,
                 r.precision,

@@ -301,6 +301,14 @@ pub fn process_sched_ns() -> Option<(u64, u64)> {
     Some((cpu, wait))
 }
 
+/// A run's method as `bench-scan` names it (`gpcd-fit coarse_draws=1`: parameters included, so
+/// two runs of one method tell apart), without the precision, which has its own column.
+fn method_label(spec: &MethodSpec) -> String {
+    let mut s = spec.clone();
+    s.params.retain(|(k, _)| k != "precision");
+    crate::scan::label(&s)
+}
+
 /// Runs each (method, protocol, precision) `reps` times on `cloud` (after one warm-up run).
 pub fn pipeline_bench(
     cloud: &[Point3],
@@ -343,7 +351,7 @@ pub fn pipeline_bench(
         runs.sort_by(|a, b| a.0.total_cmp(&b.0));
         let (_, flops, kern, cpu, wait) = runs[runs.len() / 2];
         let rec = PipelineRecord {
-            method: method.name().to_string(),
+            method: method_label(spec),
             protocol: method.protocol().to_string(),
             precision: prec,
             points: cloud.len(),
@@ -371,4 +379,26 @@ pub fn pipeline_bench(
         out.push(rec);
     }
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_runs_label_names_its_parameters_but_not_its_precision() {
+        let spec = MethodSpec::parse("gpcd-fit:coarse_draws=1,precision=bf16").unwrap();
+        let label = method_label(&spec);
+        assert!(label.starts_with("gpcd-fit"), "{label}");
+        assert!(label.contains("coarse_draws"), "{label}");
+        assert!(
+            !label.contains("precision") && !label.contains("bf16"),
+            "{label}"
+        );
+        assert_ne!(
+            label,
+            method_label(&MethodSpec::parse("gpcd-fit").unwrap()),
+            "two runs of one method must tell apart"
+        );
+    }
 }
