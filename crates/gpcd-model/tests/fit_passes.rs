@@ -84,8 +84,14 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     assert_eq!(steps_run(&quiet, "gpcd-fit"), (1, 1));
     // Without the rule: the trainer's `default_steps` (3), whatever the noise.
     assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (3, 3));
-    // With it the loud sphere runs until a step moves less than 0.3 spacings (its second).
-    assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
+    // With it the loud sphere runs until a step moves less than 0.2 spacings and a tenth of
+    // the step before: none of its steps does, so all four trained steps run.
+    assert_eq!(steps_run(&loud, "gpcd-fit"), (4, 4));
+    // The survey rule (0.3, 0.35) stops it after its second step.
+    assert_eq!(
+        steps_run(&loud, "gpcd-fit:stop_below=0.3,stop_ratio=0.35"),
+        (2, 2)
+    );
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=-1")).is_err());
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_below=nan")).is_err());
 }
@@ -95,15 +101,18 @@ fn a_later_step_stops_the_run_only_when_its_move_also_shrank_fast() {
     let rule = |method: &str| FitDenoiser::from_spec(&spec(method)).unwrap();
     let default = rule("gpcd-fit");
     // The first step: its move alone decides.
-    assert!(default.stops_after(0.2, None));
+    assert!(default.stops_after(0.15, None));
     assert!(!default.stops_after(0.45, None));
-    // A dense cloud at thick noise halves its moves step by step and goes on; a field that
-    // has converged shrinks them fourfold and stops.
+    // A dense cloud at thick noise halves its moves step by step and goes on; so does one
+    // that shrinks them fourfold (the survey rule stops that one); a field that has converged
+    // shrinks them more than tenfold and stops.
     assert!(!default.stops_after(0.27, Some(0.58)));
-    assert!(default.stops_after(0.116, Some(0.46)));
+    assert!(!default.stops_after(0.116, Some(0.46)));
+    assert!(rule("gpcd-fit:stop_below=0.3,stop_ratio=0.35").stops_after(0.116, Some(0.46)));
+    assert!(default.stops_after(0.03, Some(0.46)));
     assert!(!default.stops_after(0.31, Some(2.0)));
     // `stop_ratio=0` is the rule before the ratio: the move alone.
-    assert!(rule("gpcd-fit:stop_ratio=0").stops_after(0.27, Some(0.58)));
+    assert!(rule("gpcd-fit:stop_ratio=0").stops_after(0.17, Some(0.58)));
     assert!(!rule("gpcd-fit:stop_below=0").stops_after(0.0, Some(1.0)));
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_ratio=-1")).is_err());
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_ratio=nan")).is_err());
@@ -134,9 +143,9 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         }
         pts
     };
-    // The loud sphere's owned points run two steps (as in the test above): the first moves
-    // the halo too (the second step reads it), the last does not.
-    let two = run("gpcd-fit:uninet=off");
+    // Under the survey rule the loud sphere's owned points run two steps (as in the test
+    // above): the first moves the halo too (the second step reads it), the last does not.
+    let two = run("gpcd-fit:uninet=off,stop_below=0.3,stop_ratio=0.35");
     assert_eq!(
         &two[..owned],
         &full(2)[..owned],

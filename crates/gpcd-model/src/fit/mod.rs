@@ -77,7 +77,9 @@ pub const UNINET_PASSES_LOW: usize = 2;
 /// Default of `uninet_low_below` (local spacings): below the stop rule's 0.3, so that clouds
 /// at 2 % whose first step already stops keep the full passes (held-out shapes, 10K: 0.3 /
 /// 0.25 / 0.2 / 0.15 gave CD 2.310 / 2.319 / 2.317 / 2.365 at 1 % and 3.359 / 3.344 / 3.344 /
-/// 3.344 at 2 %, where four passes everywhere give 3.344).
+/// 3.344 at 2 %, where four passes everywhere give 3.344). Its default is capped at
+/// `stop_below` (a run that a first step of that size does not stop is not thin noise): with
+/// the default stop rule since the twenty-second sitting (0.2) it is 0.2.
 pub const UNINET_LOW_BELOW: f64 = 0.25;
 
 /// Default of `stop_below`: no further step runs once a step's mean move over the tile's
@@ -89,8 +91,12 @@ pub const UNINET_LOW_BELOW: f64 = 0.25;
 /// 0.3 / 0.35 gave CD 2.397 / 2.382 / 2.382 at 1 %, 3.458 / 3.344 / 3.344 at 2 %; 50K at 3 %:
 /// up to 4 steps 1.522 against 1.622 for at most 2; BENCHMARKS.md); for run h (shipped since
 /// 2026-12-24) 0.25 / 0.2 gave 10K CD 2.137 / 2.157, 3.104 / 3.132, 4.161 / 4.175 against
-/// 2.139 / 3.150 / 4.146, kept with [`STOP_RATIO`].
-pub const STOP_BELOW: f64 = 0.3;
+/// 2.139 / 3.150 / 4.146, kept with [`STOP_RATIO`]. For run k with four coarse draws
+/// (twenty-second sitting) 0.2 with a [`STOP_RATIO`] of 0.1: held-out 10K CD 2.085 / 2.912 /
+/// 3.898 against 2.090 / 2.991 / 3.950 with 0.3 and 0.35 (0.25: 2.087 / 2.937 / 3.898; 0.15:
+/// 2.156 / 2.912 / 3.898), 50K 0.529 / 0.816 / 1.386 against 0.544 / 0.832 / 1.404 (BENCHMARKS.md,
+/// "A stop rule for run k"). Surveys keep 0.3 and 0.35 ([`crate::registry::SURVEY_PARAMS`]).
+pub const STOP_BELOW: f64 = 0.2;
 
 /// Default of `stop_ratio`: a step after the first that moved less than `stop_below` ends the
 /// run only if it also moved less than this fraction of the step before it. A field that
@@ -99,8 +105,11 @@ pub const STOP_BELOW: f64 = 0.3;
 /// nothing there) halves them and still gains from the next step. 0 = the move alone decides
 /// (the rule before this parameter). Chosen on the held-out shapes for run h (50K, 3 %: CD 1.769 without, 1.658 with 0.35, 1.675 with
 /// 0.45, 1.648 with every step; 10K 1 / 2 / 3 %: 2.139 / 3.150 / 4.146 without, 2.139 /
-/// 3.129 / 4.158 with 0.35; BENCHMARKS.md, "Run h").
-pub const STOP_RATIO: f64 = 0.35;
+/// 3.129 / 4.158 with 0.35; BENCHMARKS.md, "Run h"). For run k, 0.1 with a [`STOP_BELOW`]
+/// of 0.2 (its wider steps still gain from a third and fourth step at 2 and 3 %: held-out 10K
+/// with 0.3 as before, ratio 0.35 / 0.2 / 0.1 / 0.01 gave 2 % CD 2.991 / 2.983 / 2.973 /
+/// 2.973, 3 % 3.950 / 3.904 / 3.898 / 3.898).
+pub const STOP_RATIO: f64 = 0.1;
 
 /// Default of `coarse_draws`: each step's move is the mean of the moves the field gives with this
 /// many draws of its coarse subsample (draw 0 the one it was trained on). Chosen on held-out
