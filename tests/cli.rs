@@ -399,6 +399,32 @@ fn sample_noise_eval_end_to_end() {
 /// The demo runs on the procedural fallback with the learned default of our own weights
 /// (`gpcd-fit`, no ../shared), writes its files, and denoising brings the cloud closer to
 /// the surface (CD and P2M of the denoised cloud below those of the noisy one).
+/// `gpcd demo -p key=value` passes parameters to the method it runs; a bad one is a clear
+/// error (exit 2) before anything is written.
+#[test]
+fn demo_parameters_reach_the_method() {
+    let d = tmp("demo-params");
+    let args = |extra: &[&'static str]| -> Vec<&'static str> {
+        let mut a = vec!["demo", "--points", "2000", "--out", "out", "--seed", "3"];
+        a.extend_from_slice(extra);
+        a
+    };
+    let o = gpcd(&args(&["--method", "gpcd-fit", "-p", "coarse_draws=1"]), &d);
+    assert_eq!(o.code, 0, "{}", o.stderr);
+    assert!(o.stdout.contains("method:  gpcd-fit"), "{}", o.stdout);
+    let bad = tmp("demo-params-bad");
+    let o = gpcd(
+        &args(&["--method", "gpcd-fit", "-p", "coarse_draws=0"]),
+        &bad,
+    );
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("coarse_draws"), "{}", o.stderr);
+    assert!(!bad.join("out").join("denoised.xyz").exists());
+    let o = gpcd(&args(&["-p", "coarse_draws"]), &bad);
+    assert_eq!(o.code, 2, "{}", o.stderr);
+    assert!(o.stderr.contains("expected key=value"), "{}", o.stderr);
+}
+
 #[test]
 fn demo_runs_and_improves_p2m() {
     let d = tmp("demo");

@@ -43,18 +43,27 @@ pub struct Args {
     /// Denoising method (see `gpcd methods`). Default: the best available.
     #[arg(long)]
     pub method: Option<String>,
+    /// Extra method parameters as key=value (repeatable), e.g. -p coarse_draws=1; they apply
+    /// to the method run, chosen or default.
+    #[arg(short = 'p', long = "param")]
+    pub params: Vec<String>,
     /// Folder for mesh.off, gt.xyz, noisy.xyz and denoised.xyz (created if missing).
     #[arg(long, default_value = "demo-out")]
     pub out: PathBuf,
 }
 
-fn pick_method(requested: Option<&str>) -> anyhow::Result<Box<dyn gpcd::denoise::Denoiser>> {
-    if let Some(name) = requested {
-        return Ok(registry::build(&MethodSpec::named(name))?);
-    }
+fn pick_method(
+    requested: Option<&str>,
+    params: &[String],
+) -> anyhow::Result<Box<dyn gpcd::denoise::Denoiser>> {
     // Without --method: the first of registry::AUTO that builds here.
-    let name = crate::cli::common::auto_method()?;
-    Ok(registry::build(&MethodSpec::named(&name))?)
+    let name = match requested {
+        Some(name) => name.to_string(),
+        None => crate::cli::common::auto_method()?,
+    };
+    let mut spec = MethodSpec::named(&name);
+    spec.params = super::denoise::parse_params(params)?;
+    Ok(registry::build(&spec)?)
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -78,7 +87,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         },
     };
     // Inputs are checked before any method is built, so bad input gives one error line.
-    let denoiser = pick_method(args.method.as_deref())?;
+    let denoiser = pick_method(args.method.as_deref(), &args.params)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("cannot create {}", args.out.display()))?;
 
