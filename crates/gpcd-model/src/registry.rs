@@ -149,9 +149,10 @@ fn passed_over(failed: &[(&str, Error)]) -> Vec<String> {
 /// It also runs with one draw of its coarse subsample (`coarse_draws=1`, not [`crate::fit::COARSE_DRAWS`]):
 /// four draws would cost the learned survey rate about 2× (issue 21 asks ≥ 100 K points/s; one
 /// draw gives 184 K on 2 cores). And with the stop rule chosen before run k's
-/// (`stop_below=0.3`, `stop_ratio=0.35`): the later rule ([`crate::fit::STOP_BELOW`]) was
-/// chosen on object clouds and runs more steps; on surveys it is unmeasured, and more steps
-/// would cost the same rate.
+/// (`stop_below=0.3`, `stop_ratio=0.35`): the later rule ([`crate::fit::STOP_BELOW`]) runs more
+/// steps, which on the simulated street surveys (validation seeds 2001, 2002) lowered RMS ×
+/// input by at most 0.025 (0.717 → 0.694 on VLP-16 at σ 3 cm) and cut the 10M-point street
+/// LAZ from 161 K to 54 K points/s (BENCHMARKS.md, "A stop rule for run k").
 pub const SURVEY_PARAMS: &[(&str, &[(&str, &str)])] = &[(
     "gpcd-fit",
     &[
