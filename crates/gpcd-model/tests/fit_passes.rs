@@ -84,9 +84,10 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     assert_eq!(steps_run(&quiet, "gpcd-fit"), (1, 1));
     // Without the rule: the trainer's `default_steps` (3), whatever the noise.
     assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (3, 3));
-    // With it the loud sphere runs until a step moves less than 0.2 spacings and a tenth of
-    // the step before: none of its steps does, so all four trained steps run.
-    assert_eq!(steps_run(&loud, "gpcd-fit"), (4, 4));
+    // With it the loud sphere runs until a step moves less than 0.2 spacings and either a
+    // tenth of the step before or 0.05 spacings (its third); the ratio alone runs all four.
+    assert_eq!(steps_run(&loud, "gpcd-fit"), (3, 3));
+    assert_eq!(steps_run(&loud, "gpcd-fit:stop_floor=0"), (4, 4));
     // The survey rule (0.3, 0.35) stops it after its second step.
     assert_eq!(
         steps_run(&loud, "gpcd-fit:stop_below=0.3,stop_ratio=0.35"),
@@ -110,6 +111,12 @@ fn a_later_step_stops_the_run_only_when_its_move_also_shrank_fast() {
     assert!(!default.stops_after(0.116, Some(0.46)));
     assert!(rule("gpcd-fit:stop_below=0.3,stop_ratio=0.35").stops_after(0.116, Some(0.46)));
     assert!(default.stops_after(0.03, Some(0.46)));
+    // A later step of a few hundredths of a spacing stops the run even where its move shrank
+    // less than tenfold (`stop_floor`); without the floor the ratio alone decides.
+    assert!(default.stops_after(0.03, Some(0.2)));
+    assert!(!rule("gpcd-fit:stop_floor=0").stops_after(0.03, Some(0.2)));
+    assert!(!default.stops_after(0.06, Some(0.2)));
+    assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_floor=-1")).is_err());
     assert!(!default.stops_after(0.31, Some(2.0)));
     // `stop_ratio=0` is the rule before the ratio: the move alone.
     assert!(rule("gpcd-fit:stop_ratio=0").stops_after(0.17, Some(0.58)));

@@ -53,6 +53,7 @@ pub const PARAMS: &[&str] = &[
     "uninet_bound",
     "stop_below",
     "stop_ratio",
+    "stop_floor",
     "coarse_draws",
 ];
 
@@ -111,6 +112,17 @@ pub const STOP_BELOW: f64 = 0.2;
 /// 2.973, 3 % 3.950 / 3.904 / 3.898 / 3.898).
 pub const STOP_RATIO: f64 = 0.1;
 
+/// Default of `stop_floor` (local spacings): a step after the first that moved less than this
+/// ends the run, however little its move shrank against the step before. With [`STOP_RATIO`]
+/// 0.1 alone, thin noise (a first step of 0.20–0.26 spacings, then 0.02–0.05 per step: 13 of
+/// the 24 held-out clouds at 10K 1 %) ran all four steps for moves of a few hundredths of a
+/// spacing. Chosen on the held-out shapes (10K 1 / 2 / 3 %, CD ×1e4: 0 / 0.05 / 0.1 gave 2.085 /
+/// 2.912 / 3.898, 2.082 / 2.917 / 3.899, 2.081 / 2.944 / 3.913; uniformity ×1e3 at 0.05 2.24 /
+/// 4.97 / 9.00 against 2.30 / 5.11 / 9.10; 20K 1 / 1.5 % 1.217 / 1.423 against 1.213 / 1.419),
+/// and for speed: a 10K torus at 2 % runs two steps instead of four (BENCHMARKS.md, "A stop rule
+/// for run k").
+pub const STOP_FLOOR: f64 = 0.05;
+
 /// Default of `coarse_draws`: each step's move is the mean of the moves the field gives with this
 /// many draws of its coarse subsample (draw 0 the one it was trained on). Chosen on held-out
 /// shapes (valset-h, preserve; CD ×1e4): 10K 1 / 2 / 3 % 2.099 / 3.034 / 4.003 with one draw,
@@ -156,8 +168,12 @@ pub struct FitDenoiser {
     /// many local spacings ([`STOP_BELOW`]; 0 = always run `steps`).
     pub stop_below: f64,
     /// A later step below `stop_below` stops the run only when it moved less than this
-    /// fraction of the previous step ([`STOP_RATIO`]; 0 = the move alone decides).
+    /// fraction of the previous step ([`STOP_RATIO`]; 0 = the move alone decides), or less
+    /// than `stop_floor` spacings ([`STOP_FLOOR`]).
     pub stop_ratio: f64,
+    /// A later step that moved less than this many local spacings stops the run whatever
+    /// the step before it moved ([`STOP_FLOOR`]; 0 = the ratio alone decides).
+    pub stop_floor: f64,
     /// `uniform_low` runs when the first step's mean move was below this (and the stop
     /// rule ended the run there).
     pub low_below: f64,
@@ -286,10 +302,12 @@ impl FitDenoiser {
                 format!("{coarse_draws}: 1 to 16"),
             ));
         }
+        let stop_floor = non_negative(spec, "stop_floor", STOP_FLOOR, "")?;
         Ok(FitDenoiser {
             coarse_draws,
             stop_below,
             stop_ratio,
+            stop_floor,
             low_below,
             uniform,
             uniform_low,
@@ -397,7 +415,8 @@ impl FitDenoiser {
     /// `moved` local spacings, the step before it `previous`.
     pub fn stops_after(&self, moved: f64, previous: Option<f64>) -> bool {
         moved < self.stop_below
-            && (self.stop_ratio <= 0.0 || previous.is_none_or(|p| moved < self.stop_ratio * p))
+            && (self.stop_ratio <= 0.0
+                || previous.is_none_or(|p| moved < self.stop_ratio * p || moved < self.stop_floor))
     }
 }
 
