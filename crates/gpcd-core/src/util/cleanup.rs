@@ -89,7 +89,9 @@ impl Registry {
     }
 
     fn exiting(&self) -> bool {
-        self.live.lock().map_or(true, |live| live.exiting)
+        // A poisoned lock (a creation that panicked) is not a signal: reading `true` there
+        // would park `main` for ever. `remove_all` sets the flag only through a good lock.
+        self.live.lock().is_ok_and(|live| live.exiting)
     }
 
     fn remove_all(&self) -> usize {
