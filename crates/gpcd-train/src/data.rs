@@ -427,7 +427,7 @@ fn is_zero(n: &usize) -> bool {
     *n == 0
 }
 
-fn is_one(n: &usize) -> bool {
+pub(crate) fn is_one(n: &usize) -> bool {
     *n == 1
 }
 

@@ -55,6 +55,12 @@ pub struct FitTrainConfig {
     pub lr: f32,
     /// Huber δ, in unit lengths.
     pub huber: f32,
+    /// Weight of the error's component along the clean surface (tangential) against its
+    /// component along the clean normal (PCA of the 16 clean points nearest the target):
+    /// the loss is Huber on `|e_n + w · e_t|`. 1 (the default, every run before this key) is
+    /// the plain error vector. Absent from the serialised config when 1.
+    #[serde(skip_serializing_if = "is_one_f32")]
+    pub tangent_weight: f32,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -75,10 +81,15 @@ impl Default for FitTrainConfig {
             batch: 1024,
             lr: 2e-3,
             huber: 0.5,
+            tangent_weight: 1.0,
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
     }
+}
+
+fn is_one_f32(v: &f32) -> bool {
+    *v == 1.0
 }
 
 /// One noisy copy of a clean cloud, moving through the steps.
@@ -111,18 +122,42 @@ fn make_instances(clouds: &[CleanCloud], sigmas: &[(usize, f32)], seed: u64) -> 
         .collect()
 }
 
-/// Huber loss (on the error vector's length) summed over the rows, and its gradients added
-/// into `g` (aligned with the parameters). `x`: rows × F features; `v`: rows × C × 3
-/// candidates and `t`: rows × 3 targets, both in unit lengths.
+/// How [`mix_loss_grad`] weighs an error vector: Huber δ and the tangential weight `w`, with
+/// one clean unit normal per row (`rows × 3`; empty when `w` is 1).
+struct LossShape<'a> {
+    huber: f32,
+    tangent_weight: f32,
+    normals: &'a [f32],
+}
+
+impl LossShape<'_> {
+    /// `e_n + w · e_t` of row `r`'s error (the same map takes the gradient back: it is
+    /// symmetric).
+    #[inline]
+    fn weigh(&self, r: usize, e: [f32; 3]) -> [f32; 3] {
+        if self.tangent_weight == 1.0 {
+            return e;
+        }
+        let n = &self.normals[r * 3..r * 3 + 3];
+        let along = e[0] * n[0] + e[1] * n[1] + e[2] * n[2];
+        let w = self.tangent_weight;
+        std::array::from_fn(|a| along * n[a] + w * (e[a] - along * n[a]))
+    }
+}
+
+/// Huber loss (on the length of the weighted error vector, [`LossShape`]) summed over the
+/// rows, and its gradients added into `g` (aligned with the parameters). `x`: rows × F
+/// features; `v`: rows × C × 3 candidates and `t`: rows × 3 targets, both in unit lengths.
 fn mix_loss_grad(
     mlp: &StepMlp,
     params: &ParamSet,
     x: &[f32],
     v: &[f32],
     t: &[f32],
-    huber: f32,
+    shape: &LossShape<'_>,
     g: &mut [Vec<f32>],
 ) -> f64 {
+    let huber = shape.huber;
     let (f, c) = (N_FEATURES, N_CANDIDATES);
     let mut s = mlp.scratch();
     let mut dy = vec![0f32; c];
@@ -137,6 +172,7 @@ fn mix_loss_grad(
                 e[a] += s.y[j] * vr[j * 3 + a];
             }
         }
+        let e = shape.weigh(r, e);
         let len = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
         let (l, ge) = if len <= huber {
             (0.5 * len * len, e)
@@ -144,6 +180,7 @@ fn mix_loss_grad(
             let k = huber / len;
             (huber * (len - 0.5 * huber), [e[0] * k, e[1] * k, e[2] * k])
         };
+        let ge = shape.weigh(r, ge);
         loss += l as f64;
         for j in 0..c {
             dy[j] = ge[0] * vr[j * 3] + ge[1] * vr[j * 3 + 1] + ge[2] * vr[j * 3 + 2];
@@ -163,6 +200,41 @@ pub struct StepReport {
     /// Mean validation Chamfer distance (×1e4) per validation σ after this step.
     pub val_cd: Vec<f64>,
     pub seconds: f64,
+}
+
+/// Clean points whose PCA gives a target's normal ([`normal_at`]).
+const NORMAL_K: usize = 16;
+
+/// Unit normal of the clean surface at `q`: the smallest-variance axis of its
+/// [`NORMAL_K`] nearest clean points (zero where they are degenerate).
+fn normal_at(cloud: &CleanCloud, q: Point3) -> Point3 {
+    let hits = cloud.index().knn(&q, NORMAL_K);
+    let m = hits.len().max(1) as f64;
+    let mut c = [0f64; 3];
+    for &(j, _) in &hits {
+        let p = cloud.points[j as usize];
+        for a in 0..3 {
+            c[a] += p[a] as f64 / m;
+        }
+    }
+    let mut cov = [[0f64; 3]; 3];
+    for &(j, _) in &hits {
+        let p = cloud.points[j as usize];
+        let d: [f64; 3] = std::array::from_fn(|a| p[a] as f64 - c[a]);
+        for a in 0..3 {
+            for b in 0..3 {
+                cov[a][b] += d[a] * d[b];
+            }
+        }
+    }
+    let (_, v) = gpcd_denoise::classical::local::sym3_eigen(cov);
+    let n = v[0];
+    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+    if len > 0.0 && len.is_finite() {
+        n.map(|x| (x / len) as f32)
+    } else {
+        [0.0; 3]
+    }
 }
 
 /// Mean of the 4 nearest clean points of `q`.
@@ -220,6 +292,12 @@ pub fn train(
             format!("{:?}: need 0 < lo ≤ hi", cfg.sigma),
         ));
     }
+    if !(cfg.tangent_weight.is_finite() && cfg.tangent_weight >= 0.0) {
+        return Err(Error::invalid(
+            "tangent_weight",
+            format!("{}: need a finite number ≥ 0", cfg.tangent_weight),
+        ));
+    }
     let ds: Dataset = match cache {
         Some(p) => crate::data::load_or_build(&cfg.data, cfg.seed, p)?,
         None => {
@@ -264,6 +342,7 @@ pub fn train(
         )?;
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
+        let mut normals: Vec<f32> = Vec::new();
         for inst in &train {
             let nb = features::neighbourhoods(&inst.current);
             features::inputs(
@@ -298,6 +377,9 @@ pub fn train(
                 let tg = target_of(cloud, p);
                 for a in 0..3 {
                     t.push(((tg[a] - p[a]) / u).clamp(-4.0, 4.0));
+                }
+                if cfg.tangent_weight != 1.0 {
+                    normals.extend_from_slice(&normal_at(cloud, tg));
                 }
             }
         }
@@ -348,7 +430,19 @@ pub fn train(
                             .iter()
                             .flat_map(|&i| t[i * 3..i * 3 + 3].iter().copied())
                             .collect();
-                        let l = mix_loss_grad(&mlp, &params, &xb, &vb, &tb, cfg.huber, &mut g);
+                        let nb: Vec<f32> = if cfg.tangent_weight == 1.0 {
+                            Vec::new()
+                        } else {
+                            rows.iter()
+                                .flat_map(|&i| normals[i * 3..i * 3 + 3].iter().copied())
+                                .collect()
+                        };
+                        let shape = LossShape {
+                            huber: cfg.huber,
+                            tangent_weight: cfg.tangent_weight,
+                            normals: &nb,
+                        };
+                        let l = mix_loss_grad(&mlp, &params, &xb, &vb, &tb, &shape, &mut g);
                         (l, g)
                     })
                     .collect();
@@ -535,9 +629,72 @@ mod tests {
                 sigma: [0.0, 0.01],
                 ..FitTrainConfig::default()
             },
+            FitTrainConfig {
+                tangent_weight: -0.5,
+                ..FitTrainConfig::default()
+            },
+            FitTrainConfig {
+                tangent_weight: f32::NAN,
+                ..FitTrainConfig::default()
+            },
         ] {
             let e = train(&cfg, &dir.join("never.safetensors"), None, None, |_| {});
             assert!(e.is_err());
         }
+    }
+
+    /// The tangential weight scales only the error's component off the normal; 1 leaves the
+    /// error as it is and is absent from the serialised config (earlier runs' identity).
+    #[test]
+    fn the_tangential_weight_scales_only_the_component_along_the_surface() {
+        let n = [0.0f32, 0.0, 1.0];
+        let e = [0.3f32, -0.4, 0.5];
+        let plain = LossShape {
+            huber: 0.5,
+            tangent_weight: 1.0,
+            normals: &[],
+        };
+        assert_eq!(plain.weigh(0, e), e);
+        let half = LossShape {
+            huber: 0.5,
+            tangent_weight: 0.5,
+            normals: &[1.0, 0.0, 0.0, n[0], n[1], n[2]],
+        };
+        let w = half.weigh(1, e);
+        assert!(
+            (w[0] - 0.15).abs() < 1e-6 && (w[1] + 0.2).abs() < 1e-6 && (w[2] - 0.5).abs() < 1e-6
+        );
+        // Along another normal (row 0: x) the x part stays and the rest halves.
+        let w0 = half.weigh(0, e);
+        assert!(
+            (w0[0] - 0.3).abs() < 1e-6 && (w0[1] + 0.2).abs() < 1e-6 && (w0[2] - 0.25).abs() < 1e-6
+        );
+        assert!(
+            !serde_json::to_string(&FitTrainConfig::default())
+                .unwrap()
+                .contains("tangent_weight")
+        );
+        let c: FitTrainConfig = toml::from_str("tangent_weight = 0.5").unwrap();
+        assert_eq!(c.tangent_weight, 0.5);
+        assert!(serde_json::to_string(&c).unwrap().contains("tangent_weight"));
+    }
+
+    /// The clean normal of a plane's points is the plane's normal.
+    #[test]
+    fn the_clean_normal_of_a_plane_is_its_normal() {
+        let mut pts = Vec::new();
+        for i in 0..20 {
+            for j in 0..20 {
+                let (u, v) = (i as f32 * 0.05 - 0.5, j as f32 * 0.05 - 0.5);
+                // The plane x + y + z = 0 through a grid.
+                pts.push([u, v, -u - v]);
+            }
+        }
+        let cloud = CleanCloud::new("plane", pts).unwrap();
+        let q = cloud.points[210];
+        let nrm = normal_at(&cloud, q);
+        let s = 1.0 / 3f32.sqrt();
+        let dot = (nrm[0] * s + nrm[1] * s + nrm[2] * s).abs();
+        assert!(dot > 0.999, "normal {nrm:?}");
     }
 }

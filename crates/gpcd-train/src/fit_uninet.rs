@@ -50,6 +50,11 @@ pub struct FitUniNetConfig {
     /// The frozen `gpcd-fit` weights whose steps the UniNet follows (default: the shipped
     /// models/gpcd-fit.safetensors, embedded).
     pub field: Option<PathBuf>,
+    /// Coarse draws the field's steps average over (`coarse_draws`; 1, the default, is what
+    /// stages 1–4 were trained on; the shipped inference default is
+    /// [`gpcd_model::fit::COARSE_DRAWS`]). Absent from the serialised config when 1.
+    #[serde(skip_serializing_if = "crate::data::is_one")]
+    pub coarse_draws: usize,
     /// Noisy copies of every training cloud.
     pub draws: usize,
     /// Noise σ range (unit-sphere units), drawn log-uniformly per copy.
@@ -85,6 +90,7 @@ impl Default for FitUniNetConfig {
             seed: 1,
             data: DataConfig::default(),
             field: None,
+            coarse_draws: 1,
             draws: 2,
             sigma: [0.003, 0.035],
             uninet: UniNetConfig::default(),
@@ -203,8 +209,9 @@ impl<'a> FitUniNetTrainer<'a> {
         let started = std::time::Instant::now();
         let mut spec = MethodSpec::named("gpcd-fit");
         spec.params.push(("uninet".into(), "off".into()));
-        // The steps as the UniNet stages so far were trained on (one coarse draw).
-        spec.params.push(("coarse_draws".into(), "1".into()));
+        // One coarse draw unless the config asks for the inference default's.
+        spec.params
+            .push(("coarse_draws".into(), cfg.coarse_draws.to_string()));
         spec.weights = cfg.field.clone();
         let field = gpcd_model::fit::FitDenoiser::from_spec(&spec)?;
         let field_source = field.source.clone();
@@ -447,6 +454,10 @@ impl<'a> FitUniNetTrainer<'a> {
         let mut meta = provenance.clone();
         meta.insert("trained_on".into(), "gpcd-fit steps (uninet=off)".into());
         meta.insert("field".into(), self.field_source.clone());
+        meta.insert(
+            "field_coarse_draws".into(),
+            self.cfg.coarse_draws.to_string(),
+        );
         meta.insert("passes".into(), self.cfg.passes.to_string());
         meta.insert("step".into(), self.cfg.step.to_string());
         meta.insert("bound".into(), self.cfg.bound.to_string());
@@ -646,8 +657,37 @@ mod tests {
                 init: "/no/such/uninet.safetensors".into(),
                 ..tiny()
             },
+            FitUniNetConfig {
+                coarse_draws: 0,
+                ..tiny()
+            },
         ] {
             assert!(FitUniNetTrainer::new(&data, bad, |_| {}).is_err());
         }
+    }
+
+    #[test]
+    fn the_fields_coarse_draws_are_configurable_and_old_configs_keep_their_identity() {
+        // A config without the key (every stage so far) serialises as before, so its
+        // checkpoints still resume; a config with it records it.
+        let plain = FitUniNetConfig::default();
+        assert_eq!(plain.coarse_draws, 1);
+        assert!(!plain.identity_json().contains("coarse_draws"));
+        let four: FitUniNetConfig = toml::from_str("coarse_draws = 4").unwrap();
+        assert_eq!(four.coarse_draws, 4);
+        assert!(four.identity_json().contains("\"coarse_draws\":4"));
+        // The field runs with them: four draws give other steps than one.
+        let data = spheres();
+        let one = FitUniNetTrainer::new(&data, tiny(), |_| {}).unwrap();
+        let many = FitUniNetTrainer::new(
+            &data,
+            FitUniNetConfig {
+                coarse_draws: 4,
+                ..tiny()
+            },
+            |_| {},
+        )
+        .unwrap();
+        assert_ne!(one.steps_only.cd, many.steps_only.cd);
     }
 }
