@@ -676,7 +676,11 @@ mod tests {
         );
         let c: FitTrainConfig = toml::from_str("tangent_weight = 0.5").unwrap();
         assert_eq!(c.tangent_weight, 0.5);
-        assert!(serde_json::to_string(&c).unwrap().contains("tangent_weight"));
+        assert!(
+            serde_json::to_string(&c)
+                .unwrap()
+                .contains("tangent_weight")
+        );
     }
 
     /// The clean normal of a plane's points is the plane's normal.
