@@ -61,6 +61,10 @@ pub struct FitTrainConfig {
     /// the plain error vector. Absent from the serialised config when 1.
     #[serde(skip_serializing_if = "is_one_f32")]
     pub tangent_weight: f32,
+    /// `tangent_weight` holds for the first this many steps, 1 for the others (default: all
+    /// steps; absent from the serialised config then).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tangent_steps: Option<usize>,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -82,6 +86,7 @@ impl Default for FitTrainConfig {
             lr: 2e-3,
             huber: 0.5,
             tangent_weight: 1.0,
+            tangent_steps: None,
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
@@ -90,6 +95,16 @@ impl Default for FitTrainConfig {
 
 fn is_one_f32(v: &f32) -> bool {
     *v == 1.0
+}
+
+impl FitTrainConfig {
+    /// The tangential weight of step `s` (0-based).
+    fn tangent_weight_of(&self, s: usize) -> f32 {
+        match self.tangent_steps {
+            Some(n) if s >= n => 1.0,
+            _ => self.tangent_weight,
+        }
+    }
 }
 
 /// One noisy copy of a clean cloud, moving through the steps.
@@ -340,6 +355,7 @@ pub fn train(
             N_CANDIDATES,
             &mut rng,
         )?;
+        let tangent_weight = cfg.tangent_weight_of(s);
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
         let mut normals: Vec<f32> = Vec::new();
@@ -378,7 +394,7 @@ pub fn train(
                 for a in 0..3 {
                     t.push(((tg[a] - p[a]) / u).clamp(-4.0, 4.0));
                 }
-                if cfg.tangent_weight != 1.0 {
+                if tangent_weight != 1.0 {
                     normals.extend_from_slice(&normal_at(cloud, tg));
                 }
             }
@@ -430,7 +446,7 @@ pub fn train(
                             .iter()
                             .flat_map(|&i| t[i * 3..i * 3 + 3].iter().copied())
                             .collect();
-                        let nb: Vec<f32> = if cfg.tangent_weight == 1.0 {
+                        let nb: Vec<f32> = if tangent_weight == 1.0 {
                             Vec::new()
                         } else {
                             rows.iter()
@@ -439,7 +455,7 @@ pub fn train(
                         };
                         let shape = LossShape {
                             huber: cfg.huber,
-                            tangent_weight: cfg.tangent_weight,
+                            tangent_weight,
                             normals: &nb,
                         };
                         let l = mix_loss_grad(&mlp, &params, &xb, &vb, &tb, &shape, &mut g);
@@ -676,6 +692,13 @@ mod tests {
         );
         let c: FitTrainConfig = toml::from_str("tangent_weight = 0.5").unwrap();
         assert_eq!(c.tangent_weight, 0.5);
+        assert_eq!((c.tangent_weight_of(0), c.tangent_weight_of(3)), (0.5, 0.5));
+        let first: FitTrainConfig =
+            toml::from_str("tangent_weight = 0.5\ntangent_steps = 1").unwrap();
+        assert_eq!(
+            (first.tangent_weight_of(0), first.tangent_weight_of(1)),
+            (0.5, 1.0)
+        );
         assert!(
             serde_json::to_string(&c)
                 .unwrap()
