@@ -9,7 +9,9 @@
 //! Target of a point: the mean of its 4 nearest clean points minus its current position
 //! (shared/spec/backbones.md's target), divided by the point's unit length (RMS distance
 //! to its 16 nearest current points); prediction: the mixed candidate moves in the same
-//! unit. Loss: Huber on the length of the error vector.
+//! unit. Loss: Huber on the length of the error vector (`tangent_weight` < 1 shrinks its part
+//! along the clean surface, for the first `tangent_steps` steps or all; runs m and n, not
+//! shipped, BENCHMARKS.md).
 //!
 //! Validation: the held-out clouds of the data split at fixed σ (`val_sigmas`), Chamfer
 //! distance to the clean cloud before and after every step; the shipped `default_steps` is
