@@ -225,32 +225,13 @@ const NORMAL_K: usize = 16;
 /// Unit normal of the clean surface at `q`: the smallest-variance axis of its
 /// [`NORMAL_K`] nearest clean points (zero where they are degenerate).
 fn normal_at(cloud: &CleanCloud, q: Point3) -> Point3 {
-    let hits = cloud.index().knn(&q, NORMAL_K);
-    let m = hits.len().max(1) as f64;
-    let mut c = [0f64; 3];
-    for &(j, _) in &hits {
-        let p = cloud.points[j as usize];
-        for a in 0..3 {
-            c[a] += p[a] as f64 / m;
-        }
+    let mut m = gpcd_denoise::classical::local::Moments::new(q);
+    for (j, _) in cloud.index().knn(&q, NORMAL_K) {
+        m.add(cloud.points[j as usize], 1.0);
     }
-    let mut cov = [[0f64; 3]; 3];
-    for &(j, _) in &hits {
-        let p = cloud.points[j as usize];
-        let d: [f64; 3] = std::array::from_fn(|a| p[a] as f64 - c[a]);
-        for a in 0..3 {
-            for b in 0..3 {
-                cov[a][b] += d[a] * d[b];
-            }
-        }
-    }
-    let (_, v) = gpcd_denoise::classical::local::sym3_eigen(cov);
-    let n = v[0];
-    let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
-    if len > 0.0 && len.is_finite() {
-        n.map(|x| (x / len) as f32)
-    } else {
-        [0.0; 3]
+    match m.normal_frame() {
+        Some(f) if f.n.iter().all(|v| v.is_finite()) => f.n.map(|x| x as f32),
+        _ => [0.0; 3],
     }
 }
 
