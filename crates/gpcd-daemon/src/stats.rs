@@ -311,7 +311,8 @@ pub struct StreamSnapshot {
 pub struct BuildInfo {
     /// The crate version (`CARGO_PKG_VERSION`).
     pub version: &'static str,
-    /// `GPCD_GIT_SHA` at build time (the Dockerfile passes it), else `unknown`.
+    /// `GPCD_GIT_SHA` at build time (the Dockerfile passes it), else the checkout's commit
+    /// (`git rev-parse --short=12 HEAD`, from build.rs), else `unknown` (no git checkout).
     pub git_sha: &'static str,
     /// The SIMD level the kernels run at on this CPU
     /// ([`gpcd_core::util::cpu::simd_level`]: `avx512`, `avx2+fma` or `portable`).
@@ -512,6 +513,31 @@ impl SeqGaps {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn build_info_names_the_commit_of_a_git_checkout() {
+        let sha = BuildInfo::current().git_sha;
+        if std::env::var_os("GPCD_GIT_SHA").is_some() {
+            eprintln!("GPCD_GIT_SHA is given from outside ({sha}); build.rs does not ask git");
+            return;
+        }
+        let head = std::process::Command::new("git")
+            .args(["-C", env!("CARGO_MANIFEST_DIR"), "rev-parse", "HEAD"])
+            .output()
+            .ok()
+            .filter(|o| o.status.success())
+            .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_owned());
+        match head {
+            Some(head) => assert!(
+                sha.len() >= 7 && head.starts_with(sha),
+                "build info git_sha {sha:?}, checkout at {head}"
+            ),
+            None => {
+                eprintln!("not a git checkout (or no git): build info says {sha:?}");
+                assert_eq!(sha, "unknown");
+            }
+        }
+    }
 
     #[test]
     fn sequence_gaps_are_counted_per_publisher() {
