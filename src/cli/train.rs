@@ -91,6 +91,11 @@ pub struct ScanArgs {
 
 /// Trains `gpcd-fit` from scratch (minutes on 2 cores with the default config).
 ///
+/// After every step the run so far is kept beside --out as `<stem>.partial.safetensors`;
+/// running the same command again continues from the step after the last completed one
+/// (the completed steps are replayed on the data, bit for bit), and the file is removed once
+/// --out is written. A checkpoint of another config is refused: delete it to start over.
+///
 /// Example: `gpcd train fit --out models/gpcd-fit.safetensors --cache runs/fit-data.safetensors`
 #[derive(clap::Args, Debug)]
 pub struct FitArgs {
@@ -105,7 +110,7 @@ pub struct FitArgs {
     /// seed match (Poisson-disk sampling of every mesh takes a while).
     #[arg(long)]
     pub cache: Option<PathBuf>,
-    /// Wall-clock budget for the whole run, minutes (epochs are cut evenly when short).
+    /// Wall-clock budget for this sitting, minutes (epochs are cut evenly when short).
     #[arg(long)]
     pub minutes: Option<f64>,
     /// JSON-lines log (default: next to --out as <stem>.log.jsonl).
@@ -351,6 +356,7 @@ fn start_run_log(
     log_file: Option<&Path>,
     minutes: Option<f64>,
     cfg: &impl serde::Serialize,
+    append: bool,
 ) -> anyhow::Result<(std::fs::File, PathBuf)> {
     use std::io::Write;
     if let Some(m) = minutes
@@ -359,7 +365,13 @@ fn start_run_log(
         bail!("--minutes must be a positive number");
     }
     let log_path = log_file.map_or_else(|| out.with_extension("log.jsonl"), Path::to_path_buf);
-    let mut log = std::fs::File::create(&log_path)
+    // A run that continues from a checkpoint adds to its earlier sittings' log.
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .write(true)
+        .append(append)
+        .truncate(!append)
+        .open(&log_path)
         .with_context(|| format!("cannot create {}", log_path.display()))?;
     let command = std::env::args().collect::<Vec<_>>().join(" ");
     writeln!(
@@ -373,7 +385,9 @@ fn start_run_log(
 fn fit(a: FitArgs) -> anyhow::Result<()> {
     use std::io::Write;
     let cfg: gpcd::train::fit_field::FitTrainConfig = read_config(a.config.as_deref())?;
-    let (mut log, log_path) = start_run_log(&a.out, a.log_file.as_deref(), a.minutes, &cfg)?;
+    let resumes = gpcd::train::fit_field::partial_path(&a.out).exists();
+    let (mut log, log_path) =
+        start_run_log(&a.out, a.log_file.as_deref(), a.minutes, &cfg, resumes)?;
     let (reports, meta) =
         gpcd::train::fit_field::train(&cfg, &a.out, a.cache.as_deref(), a.minutes, |v| {
             let _ = writeln!(log, "{v}");
@@ -466,7 +480,7 @@ fn fit_uninet(a: FitUninetArgs) -> anyhow::Result<()> {
 fn scan(a: ScanArgs) -> anyhow::Result<()> {
     use std::io::Write;
     let cfg: gpcd::train::scan::ScanTrainConfig = read_config(a.config.as_deref())?;
-    let (mut log, log_path) = start_run_log(&a.out, a.log_file.as_deref(), a.minutes, &cfg)?;
+    let (mut log, log_path) = start_run_log(&a.out, a.log_file.as_deref(), a.minutes, &cfg, false)?;
     let (reports, _) = gpcd::train::scan::train(&cfg, &a.out, a.minutes, |v| {
         let _ = writeln!(log, "{v}");
         if v["event"] == "step" || v["event"] == "data" {

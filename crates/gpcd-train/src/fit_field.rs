@@ -16,6 +16,10 @@
 //! Validation: the held-out clouds of the data split at fixed σ (`val_sigmas`), Chamfer
 //! distance to the clean cloud before and after every step; the shipped `default_steps` is
 //! the step count with the lowest mean validation CD.
+//!
+//! Sittings: after every step the run so far is saved beside the output
+//! ([`partial_path`]: the steps' weights, the generator's state, the step reports); the next
+//! run of the same config replays those steps on the data and continues with the next.
 
 use crate::data::{CleanCloud, DataConfig, Dataset};
 use crate::optim::{Adam, GradBuf};
@@ -31,7 +35,7 @@ use gpcd_model::params::ParamSet;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Training configuration (TOML; every key optional).
@@ -208,7 +212,7 @@ fn mix_loss_grad(
 }
 
 /// Per-step summary of a training run.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepReport {
     pub step: usize,
     pub samples: usize,
@@ -267,14 +271,128 @@ fn val_cd(val: &[Instance], clouds: &[CleanCloud], sigmas: &[f32]) -> Vec<f64> {
         .collect()
 }
 
-/// Trains every step; `minutes` bounds the whole run (epochs are cut evenly when short).
+/// Value of the `checkpoint` metadata key of [`partial_path`]'s file.
+const CHECKPOINT: &str = "gpcd-fit-train/1";
+
+/// Where a run writes its checkpoint after every completed step: beside `out`, as
+/// `<out stem>.partial.safetensors` (removed once `out` is written). A run of the same
+/// config that finds it continues from the step after the last completed one.
+pub fn partial_path(out: &Path) -> PathBuf {
+    out.with_extension("partial.safetensors")
+}
+
+/// What a checkpoint holds beyond its steps' weights.
+struct Resume {
+    /// The file (the completed steps' weights, as a `gpcd-fit` model).
+    bytes: Vec<u8>,
+    completed: usize,
+    /// The generator as the next step begins.
+    rng: Rng,
+    reports: Vec<StepReport>,
+    /// Training seconds of the earlier sittings.
+    seconds: f64,
+}
+
+/// Reads `path` if it exists: a checkpoint of exactly `cfg` (another config's is an error,
+/// not silently dropped: its steps took an hour).
+fn read_partial(path: &Path, cfg: &FitTrainConfig) -> Result<Option<Resume>> {
+    let bytes = match std::fs::read(path) {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(Error::io(path, e)),
+    };
+    let meta = gpcd_model::params::TensorFile::parse(&bytes, path)?.metadata;
+    let bad = |m: String| Error::invalid(path.display().to_string(), m);
+    let get = |k: &str| {
+        meta.get(k).ok_or_else(|| {
+            bad(format!(
+                "not a `gpcd train fit` checkpoint (no {k:?} metadata)"
+            ))
+        })
+    };
+    if get("checkpoint")? != CHECKPOINT {
+        return Err(bad(format!("not a {CHECKPOINT} checkpoint")));
+    }
+    let want = serde_json::to_string(cfg).map_err(|e| Error::Other(e.to_string()))?;
+    if *get("train_config")? != want {
+        return Err(bad(
+            "a checkpoint of another training config: run the config that wrote it to continue, or delete the file to start this one from its first step".into(),
+        ));
+    }
+    let completed: usize = get("completed_steps")?
+        .parse()
+        .ok()
+        .filter(|&c| (1..=cfg.steps).contains(&c))
+        .ok_or_else(|| bad(format!("completed_steps must be 1..={}", cfg.steps)))?;
+    let rng = Rng::from_state(get("rng")?).ok_or_else(|| bad("bad rng state".into()))?;
+    let reports: Vec<StepReport> =
+        serde_json::from_str(get("reports")?).map_err(|e| bad(format!("reports: {e}")))?;
+    if reports.len() != completed {
+        return Err(bad(format!(
+            "{} step reports for {completed} completed steps",
+            reports.len()
+        )));
+    }
+    let seconds = get("train_seconds")?.parse().unwrap_or(0.0);
+    Ok(Some(Resume {
+        bytes,
+        completed,
+        rng,
+        reports,
+        seconds,
+    }))
+}
+
+/// The model a trainer's weights run as while training: the config's bound and one draw of
+/// the coarse subsample (the one the next step's features see).
+fn training_model(bytes: &[u8], cfg: &FitTrainConfig) -> Result<FitDenoiser> {
+    let file = gpcd_model::weights::WeightFile::from_bytes(Path::new("in-training"), bytes)?;
+    let spec = gpcd_model::registry::MethodSpec {
+        params: vec![
+            ("bound".into(), cfg.bound.to_string()),
+            ("coarse_draws".into(), "1".into()),
+        ],
+        ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
+    };
+    FitDenoiser::from_file(file, "in-training".into(), &spec)
+}
+
+/// Moves every training and validation cloud by step `s` of `model`, as inference does.
+fn apply_step(
+    model: &FitDenoiser,
+    s: usize,
+    instances: &mut [&mut Vec<Instance>],
+    bufs: &mut gpcd_model::fit::StepBuffers,
+) {
+    for inst in instances.iter_mut().flat_map(|v| v.iter_mut()) {
+        model.step(s, &mut inst.current, &inst.noisy, bufs);
+    }
+}
+
+/// Trains every step; `minutes` bounds this sitting (epochs are cut evenly when short).
 /// Writes the weights to `out`; `cache` (optional) keeps the sampled clean clouds between
-/// runs. `log` sees one JSON line per event.
+/// runs. After every step the run so far is saved to [`partial_path`]; a run of the same
+/// config that finds that file replays its steps on the data (bit for bit what they gave)
+/// and continues with the next one, so an interrupted run loses at most one step.
+/// `log` sees one JSON line per event.
 pub fn train(
     cfg: &FitTrainConfig,
     out: &Path,
     cache: Option<&Path>,
     minutes: Option<f64>,
+    log: impl FnMut(serde_json::Value),
+) -> Result<(Vec<StepReport>, BTreeMap<String, String>)> {
+    train_steps(cfg, out, cache, minutes, None, log)
+}
+
+/// [`train`], stopping after `stop_after` steps of the run (counted from its first step)
+/// with only the checkpoint written: an interrupted run, for the resume test.
+fn train_steps(
+    cfg: &FitTrainConfig,
+    out: &Path,
+    cache: Option<&Path>,
+    minutes: Option<f64>,
+    stop_after: Option<usize>,
     mut log: impl FnMut(serde_json::Value),
 ) -> Result<(Vec<StepReport>, BTreeMap<String, String>)> {
     let started = Instant::now();
@@ -328,7 +446,37 @@ pub fn train(
     let mut reports: Vec<StepReport> = Vec::new();
     let budget_s = minutes.map(|m| m * 60.0);
     let mut bufs = gpcd_model::fit::StepBuffers::default();
-    for s in 0..cfg.steps {
+    let partial = partial_path(out);
+    let mut earlier_s = 0.0;
+    let mut first = 0;
+    if let Some(r) = read_partial(&partial, cfg)? {
+        // The completed steps' tensors (their initial values are overwritten by the file's).
+        let mut init = Rng::new(0);
+        for s in 0..r.completed {
+            StepMlp::add(
+                &mut params,
+                s,
+                N_FEATURES,
+                cfg.hidden,
+                N_CANDIDATES,
+                &mut init,
+            )?;
+        }
+        params.load_from_bytes(&r.bytes, &partial, true)?;
+        let model = training_model(&r.bytes, cfg)?;
+        for s in 0..r.completed {
+            apply_step(&model, s, &mut [&mut train, &mut val], &mut bufs);
+        }
+        log(serde_json::json!({
+            "event": "resume", "checkpoint": partial.display().to_string(),
+            "completed_steps": r.completed, "val_cd": val_cd(&val, &ds.val, &cfg.val_sigmas),
+            "val_cd_checkpoint": r.reports.last().map(|x| x.val_cd.clone()),
+            "seconds": started.elapsed().as_secs_f64(),
+        }));
+        (rng, reports, earlier_s, first) = (r.rng, r.reports, r.seconds, r.completed);
+    }
+    let last = stop_after.map_or(cfg.steps, |n| (first + n).min(cfg.steps));
+    for s in first..last {
         let t_step = Instant::now();
         let mlp = StepMlp::add(
             &mut params,
@@ -476,21 +624,9 @@ pub fn train(
             }
         }
         // Apply the step as inference will (the saved-and-loaded model, same code).
-        let meta = metadata(cfg, s + 1, None);
-        let bytes = params.to_bytes(&[], &meta)?;
-        let file = gpcd_model::weights::WeightFile::from_bytes(Path::new("in-training"), &bytes)?;
-        let spec = gpcd_model::registry::MethodSpec {
-            // One draw of the coarse subsample: the one the next step's features see.
-            params: vec![
-                ("bound".into(), cfg.bound.to_string()),
-                ("coarse_draws".into(), "1".into()),
-            ],
-            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
-        };
-        let model = FitDenoiser::from_file(file, "in-training".into(), &spec)?;
-        for inst in train.iter_mut().chain(val.iter_mut()) {
-            model.step(s, &mut inst.current, &inst.noisy, &mut bufs);
-        }
+        let mut meta = metadata(cfg, s + 1, None);
+        let model = training_model(&params.to_bytes(&[], &meta)?, cfg)?;
+        apply_step(&model, s, &mut [&mut train, &mut val], &mut bufs);
         let rep = StepReport {
             step: s,
             samples: n,
@@ -501,6 +637,21 @@ pub fn train(
         };
         log(serde_json::json!({"event": "step", "report": &rep}));
         reports.push(rep);
+        meta.insert("checkpoint".into(), CHECKPOINT.into());
+        meta.insert("completed_steps".into(), (s + 1).to_string());
+        meta.insert("rng".into(), rng.state());
+        meta.insert(
+            "reports".into(),
+            serde_json::to_string(&reports).map_err(|e| Error::Other(e.to_string()))?,
+        );
+        meta.insert(
+            "train_seconds".into(),
+            format!("{:.1}", earlier_s + started.elapsed().as_secs_f64()),
+        );
+        params.save(&partial, &meta)?;
+    }
+    if last < cfg.steps {
+        return Ok((reports, BTreeMap::new()));
     }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let best = reports
@@ -519,9 +670,15 @@ pub fn train(
     );
     meta.insert(
         "train_seconds".into(),
-        format!("{:.1}", started.elapsed().as_secs_f64()),
+        format!("{:.1}", earlier_s + started.elapsed().as_secs_f64()),
     );
     params.save(out, &meta)?;
+    match std::fs::remove_file(&partial) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            tracing::warn!(path = %partial.display(), error = %e, "cannot remove the run's checkpoint")
+        }
+        _ => {}
+    }
     Ok((reports, meta))
 }
 
@@ -609,6 +766,83 @@ mod tests {
             ..spec.clone()
         };
         assert_eq!(FitDenoiser::from_spec(&no_rule).unwrap().steps, best);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A run stopped after its first step leaves only its checkpoint; the next run of the
+    /// same config replays that step, continues, and ends with the weights, reports and
+    /// metadata of a run never stopped (training seconds aside), and removes the checkpoint.
+    /// Another config's checkpoint is refused, not silently dropped.
+    #[test]
+    fn an_interrupted_run_resumes_from_its_checkpoint_to_the_same_weights() {
+        let cfg = FitTrainConfig {
+            data: DataConfig {
+                procedural: 6,
+                cgal: false,
+                points: [3000, 4000],
+                val_every: 3,
+                ..DataConfig::default()
+            },
+            steps: 3,
+            hidden: 16,
+            draws: 1,
+            points_per_cloud: 1000,
+            epochs: 2,
+            ..FitTrainConfig::default()
+        };
+        let dir = std::env::temp_dir().join(format!("gpcd-fit-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let (whole, cut) = (dir.join("whole.safetensors"), dir.join("cut.safetensors"));
+        let (reports_a, meta_a) = train(&cfg, &whole, None, None, |_| {}).unwrap();
+        assert!(
+            !partial_path(&whole).exists(),
+            "a finished run leaves no checkpoint"
+        );
+
+        let (first, _) = train_steps(&cfg, &cut, None, None, Some(1), |_| {}).unwrap();
+        assert_eq!(first.len(), 1);
+        assert!(!cut.exists() && partial_path(&cut).exists());
+        let mut events = Vec::new();
+        let (reports_b, meta_b) = train(&cfg, &cut, None, None, |v| events.push(v)).unwrap();
+        let resume = events
+            .iter()
+            .find(|e| e["event"] == "resume")
+            .expect("resumed");
+        assert_eq!(resume["completed_steps"], 1);
+        assert_eq!(
+            resume["val_cd"], resume["val_cd_checkpoint"],
+            "replay = the step"
+        );
+        assert!(!partial_path(&cut).exists());
+
+        let key = |r: &StepReport| (r.step, r.samples, r.epochs, r.final_loss, r.val_cd.clone());
+        assert_eq!(
+            reports_a.iter().map(key).collect::<Vec<_>>(),
+            reports_b.iter().map(key).collect::<Vec<_>>()
+        );
+        let strip = |mut m: BTreeMap<String, String>| {
+            m.remove("train_seconds");
+            m
+        };
+        assert_eq!(strip(meta_a), strip(meta_b));
+        let (a, b) = (
+            gpcd_model::params::TensorFile::read(&whole).unwrap(),
+            gpcd_model::params::TensorFile::read(&cut).unwrap(),
+        );
+        assert_eq!(a.names(), b.names());
+        for n in a.names() {
+            assert_eq!(a.get(&n), b.get(&n), "tensor {n}");
+        }
+
+        let other = dir.join("other.safetensors");
+        train_steps(&cfg, &other, None, None, Some(1), |_| {}).unwrap();
+        let changed = FitTrainConfig {
+            lr: cfg.lr * 0.5,
+            ..cfg.clone()
+        };
+        let err = train(&changed, &other, None, None, |_| {}).unwrap_err();
+        assert!(err.to_string().contains("another training config"), "{err}");
+        assert!(partial_path(&other).exists(), "the checkpoint is kept");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

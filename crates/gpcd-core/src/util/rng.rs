@@ -43,6 +43,33 @@ impl Rng {
         Rng::new(mixed)
     }
 
+    /// The generator's whole state as text (four words and the spare normal, hex), so a
+    /// checkpointed run can continue exactly where it stopped ([`Rng::from_state`]).
+    pub fn state(&self) -> String {
+        let spare = self
+            .spare_normal
+            .map_or_else(|| "-".to_owned(), |z| format!("{:016x}", z.to_bits()));
+        format!(
+            "{:016x} {:016x} {:016x} {:016x} {spare}",
+            self.s[0], self.s[1], self.s[2], self.s[3]
+        )
+    }
+
+    /// The generator [`Rng::state`] wrote; `None` for any other text.
+    pub fn from_state(text: &str) -> Option<Rng> {
+        let parts: Vec<&str> = text.split_whitespace().collect();
+        let [a, b, c, d, spare] = parts.as_slice() else {
+            return None;
+        };
+        let word = |w: &str| u64::from_str_radix(w, 16).ok();
+        let s = [word(a)?, word(b)?, word(c)?, word(d)?];
+        let spare_normal = match *spare {
+            "-" => None,
+            w => Some(f64::from_bits(word(w)?)),
+        };
+        Some(Rng { s, spare_normal })
+    }
+
     /// Next raw 64 bits.
     #[inline]
     pub fn next_u64(&mut self) -> u64 {
@@ -141,6 +168,24 @@ impl Rng {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_saved_state_continues_the_same_sequence() {
+        for draws in [0usize, 1, 2, 7] {
+            let mut a = Rng::new(42);
+            for _ in 0..draws {
+                a.normal(); // odd counts leave a spare normal in the state
+            }
+            let mut b = Rng::from_state(&a.state()).expect("own state parses");
+            let next = |r: &mut Rng| (r.normal().to_bits(), r.next_u64(), r.below(1000));
+            for _ in 0..5 {
+                assert_eq!(next(&mut a), next(&mut b), "after {draws} normals");
+            }
+        }
+        for bad in ["", "1 2 3 4", "1 2 3 4 5 6", "x 2 3 4 -", "1 2 3 4 zz"] {
+            assert!(Rng::from_state(bad).is_none(), "{bad:?}");
+        }
+    }
 
     #[test]
     fn same_seed_same_sequence_and_streams_differ() {
