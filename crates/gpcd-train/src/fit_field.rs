@@ -71,6 +71,14 @@ pub struct FitTrainConfig {
     /// steps; absent from the serialised config then).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub tangent_steps: Option<usize>,
+    /// Take a point's target on the sheet of its nearest clean point: the mean of the 4
+    /// clean points nearest *that* point, not of the 4 nearest the noisy one. Where two
+    /// sheets of a thin part lie closer than the noise, the 4 nearest of a point between
+    /// them mix both sheets and their mean lies between them, which teaches the later steps
+    /// to leave points there (the sheets merge). Absent from the serialised config when
+    /// false (the target of every earlier run).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub target_on_sheet: bool,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -93,6 +101,7 @@ impl Default for FitTrainConfig {
             huber: 0.5,
             tangent_weight: 1.0,
             tangent_steps: None,
+            target_on_sheet: false,
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
@@ -239,9 +248,14 @@ fn normal_at(cloud: &CleanCloud, q: Point3) -> Point3 {
     }
 }
 
-/// Mean of the 4 nearest clean points of `q`.
-fn target_of(cloud: &CleanCloud, q: Point3) -> Point3 {
-    let hits = cloud.index().knn(&q, 4);
+/// Mean of the 4 nearest clean points of `q`, or with `on_sheet` of the 4 nearest clean
+/// points of `q`'s nearest clean point (the nearest point itself among them).
+fn target_of(cloud: &CleanCloud, q: Point3, on_sheet: bool) -> Point3 {
+    let from = match cloud.index().knn(&q, 1).first() {
+        Some(&(j, _)) if on_sheet => cloud.points[j as usize],
+        _ => q,
+    };
+    let hits = cloud.index().knn(&from, 4);
     let mut m = [0f32; 3];
     for &(j, _) in &hits {
         let p = cloud.points[j as usize];
@@ -521,7 +535,7 @@ fn train_steps(
                         .map(|c| c / u),
                 );
                 let p = inst.current[i];
-                let tg = target_of(cloud, p);
+                let tg = target_of(cloud, p, cfg.target_on_sheet);
                 for a in 0..3 {
                     t.push(((tg[a] - p[a]) / u).clamp(-4.0, 4.0));
                 }
@@ -940,5 +954,33 @@ mod tests {
         let s = 1.0 / 3f32.sqrt();
         let dot = (nrm[0] * s + nrm[1] * s + nrm[2] * s).abs();
         assert!(dot > 0.999, "normal {nrm:?}");
+    }
+
+    /// Two sheets 0.05 apart, each sampled every 0.02: the 4 clean points nearest a point
+    /// just below the middle between them mix both sheets (their mean lies between them);
+    /// `target_on_sheet` keeps the target on the nearer sheet.
+    #[test]
+    fn a_target_on_the_sheet_stays_on_the_nearer_of_two_close_sheets() {
+        let mut pts = Vec::new();
+        for z in [0.0f32, 0.05] {
+            for i in 0..20 {
+                for j in 0..20 {
+                    pts.push([i as f32 * 0.02, j as f32 * 0.02, z]);
+                }
+            }
+        }
+        let cloud = CleanCloud::new("two sheets", pts).unwrap();
+        // The cloud is normalised (same order): a point 48 % of the way from a lower-sheet
+        // point to the upper-sheet point above it.
+        let (lower, upper) = (cloud.points[210], cloud.points[610]);
+        let q: Point3 = std::array::from_fn(|a| lower[a] + 0.48 * (upper[a] - lower[a]));
+        let gap = upper[2] - lower[2];
+        let mixed = target_of(&cloud, q, false);
+        let sheet = target_of(&cloud, q, true);
+        assert!(mixed[2] - lower[2] > 0.1 * gap, "mixed target {mixed:?}");
+        assert!(
+            (sheet[2] - lower[2]).abs() < 1e-6 * gap.abs().max(1.0),
+            "on-sheet target {sheet:?}"
+        );
     }
 }
