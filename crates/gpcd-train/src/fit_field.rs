@@ -251,9 +251,13 @@ fn normal_at(cloud: &CleanCloud, q: Point3) -> Point3 {
 /// Mean of the 4 nearest clean points of `q`, or with `on_sheet` of the 4 nearest clean
 /// points of `q`'s nearest clean point (the nearest point itself among them).
 fn target_of(cloud: &CleanCloud, q: Point3, on_sheet: bool) -> Point3 {
-    let from = match cloud.index().knn(&q, 1).first() {
-        Some(&(j, _)) if on_sheet => cloud.points[j as usize],
-        _ => q,
+    let from = if on_sheet {
+        let nearest = cloud.index().knn(&q, 1);
+        nearest
+            .first()
+            .map_or(q, |&(j, _)| cloud.points[j as usize])
+    } else {
+        q
     };
     let hits = cloud.index().knn(&from, 4);
     let mut m = [0f32; 3];
