@@ -29,7 +29,7 @@ use gpcd_core::geometry::Point3;
 use gpcd_core::noise::{NoiseKind, add_noise};
 use gpcd_core::util::Rng;
 use gpcd_model::fit::FitDenoiser;
-use gpcd_model::fit::features::{self, N_CANDIDATES, N_FEATURES};
+use gpcd_model::fit::features::{self, N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED};
 use gpcd_model::fit::net::FORMAT;
 use gpcd_model::params::ParamSet;
 use rayon::prelude::*;
@@ -79,6 +79,12 @@ pub struct FitTrainConfig {
     /// false (the target of every earlier run).
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub target_on_sheet: bool,
+    /// Give every step its neighbours' features too ([`features::pool`]: the mean of the
+    /// features of the point's 16 nearest neighbours beside its own), so that a point between
+    /// two close sheets sees whether its neighbours find two sheets as well. Absent from the
+    /// serialised config when false (every earlier run).
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub pooled: bool,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -102,6 +108,7 @@ impl Default for FitTrainConfig {
             tangent_weight: 1.0,
             tangent_steps: None,
             target_on_sheet: false,
+            pooled: false,
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
@@ -113,6 +120,15 @@ fn is_one_f32(v: &f32) -> bool {
 }
 
 impl FitTrainConfig {
+    /// Features per training row.
+    fn width(&self) -> usize {
+        if self.pooled {
+            N_FEATURES_POOLED
+        } else {
+            N_FEATURES
+        }
+    }
+
     /// The tangential weight of step `s` (0-based).
     fn tangent_weight_of(&self, s: usize) -> f32 {
         match self.tangent_steps {
@@ -176,8 +192,8 @@ impl LossShape<'_> {
 }
 
 /// Huber loss (on the length of the weighted error vector, [`LossShape`]) summed over the
-/// rows, and its gradients added into `g` (aligned with the parameters). `x`: rows × F
-/// features; `v`: rows × C × 3 candidates and `t`: rows × 3 targets, both in unit lengths.
+/// rows, and its gradients added into `g` (aligned with the parameters). `x`: rows × the
+/// MLP's input features; `v`: rows × C × 3 candidates and `t`: rows × 3 targets, both in unit lengths.
 fn mix_loss_grad(
     mlp: &StepMlp,
     params: &ParamSet,
@@ -188,7 +204,7 @@ fn mix_loss_grad(
     g: &mut [Vec<f32>],
 ) -> f64 {
     let huber = shape.huber;
-    let (f, c) = (N_FEATURES, N_CANDIDATES);
+    let (f, c) = (mlp.n_in, N_CANDIDATES);
     let mut s = mlp.scratch();
     let mut dy = vec![0f32; c];
     let mut loss = 0f64;
@@ -474,7 +490,7 @@ fn train_steps(
             StepMlp::add(
                 &mut params,
                 s,
-                N_FEATURES,
+                cfg.width(),
                 cfg.hidden,
                 N_CANDIDATES,
                 &mut init,
@@ -499,12 +515,13 @@ fn train_steps(
         let mlp = StepMlp::add(
             &mut params,
             s,
-            N_FEATURES,
+            cfg.width(),
             cfg.hidden,
             N_CANDIDATES,
             &mut rng,
         )?;
         let tangent_weight = cfg.tangent_weight_of(s);
+        let width = cfg.width();
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
         let mut normals: Vec<f32> = Vec::new();
@@ -518,6 +535,14 @@ fn train_steps(
                 &mut bufs.candidates,
                 &mut bufs.references,
             );
+            if cfg.pooled {
+                features::pool(&nb, &bufs.references, &bufs.features, &mut bufs.pooled);
+            }
+            let rows = if cfg.pooled {
+                &bufs.pooled
+            } else {
+                &bufs.features
+            };
             let unit = features::unit_lengths(&nb.fine);
             let n = inst.current.len();
             let take = cfg.points_per_cloud.min(n);
@@ -532,7 +557,7 @@ fn train_steps(
                 if u.is_nan() || u <= 0.0 {
                     continue;
                 }
-                x.extend_from_slice(&bufs.features[i * N_FEATURES..(i + 1) * N_FEATURES]);
+                x.extend_from_slice(&rows[i * width..(i + 1) * width]);
                 v.extend(
                     bufs.candidates[i * N_CANDIDATES * 3..(i + 1) * N_CANDIDATES * 3]
                         .iter()
@@ -581,7 +606,7 @@ fn train_steps(
                             .collect();
                         let xb: Vec<f32> = rows
                             .iter()
-                            .flat_map(|&i| x[i * N_FEATURES..(i + 1) * N_FEATURES].iter().copied())
+                            .flat_map(|&i| x[i * width..(i + 1) * width].iter().copied())
                             .collect();
                         let vb: Vec<f32> = rows
                             .iter()
@@ -709,7 +734,7 @@ fn metadata(
     m.insert("format".into(), FORMAT.into());
     m.insert("steps".into(), steps.to_string());
     m.insert("hidden".into(), cfg.hidden.to_string());
-    m.insert("features".into(), N_FEATURES.to_string());
+    m.insert("features".into(), cfg.width().to_string());
     m.insert("candidates".into(), N_CANDIDATES.to_string());
     if let Some(d) = default_steps {
         m.insert("default_steps".into(), d.to_string());
@@ -784,6 +809,54 @@ mod tests {
             ..spec.clone()
         };
         assert_eq!(FitDenoiser::from_spec(&no_rule).unwrap().steps, best);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// With `pooled` the steps read their neighbours' features too: the file says 124
+    /// features, loads as a pooled `gpcd-fit`, and its step lowers the validation CD.
+    #[test]
+    fn a_pooled_run_writes_a_model_that_reads_its_neighbours() {
+        let cfg = FitTrainConfig {
+            data: DataConfig {
+                procedural: 6,
+                cgal: false,
+                points: [3000, 4000],
+                val_every: 3,
+                ..DataConfig::default()
+            },
+            steps: 1,
+            hidden: 16,
+            draws: 2,
+            points_per_cloud: 1500,
+            epochs: 6,
+            pooled: true,
+            ..FitTrainConfig::default()
+        };
+        let dir = std::env::temp_dir().join(format!("gpcd-fit-pooled-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("fit.safetensors");
+        let mut events = Vec::new();
+        let (reports, meta) = train(&cfg, &out, None, None, |v| events.push(v)).unwrap();
+        assert_eq!(meta["features"], N_FEATURES_POOLED.to_string());
+        let noisy: Vec<f64> = events
+            .iter()
+            .find(|e| e["event"] == "data")
+            .and_then(|e| serde_json::from_value(e["val_cd_noisy"].clone()).ok())
+            .unwrap();
+        for (after, before) in reports[0].val_cd.iter().zip(&noisy).skip(1) {
+            assert!(*after < 0.9 * before, "CD {before} -> {after}");
+        }
+        let spec = gpcd_model::registry::MethodSpec {
+            weights: Some(out.clone()),
+            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
+        };
+        let model = FitDenoiser::from_spec(&spec).unwrap();
+        assert!(model.net.pooled());
+        assert_eq!(model.net.features, N_FEATURES_POOLED);
+        // The config round-trips with the key; the unpooled default leaves it out.
+        assert!(meta["train_config"].contains("\"pooled\":true"));
+        let plain = serde_json::to_string(&FitTrainConfig::default()).unwrap();
+        assert!(!plain.contains("pooled"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -604,6 +604,75 @@ fn check_rows(points: &[Point3], nb: &Neighbourhoods) -> usize {
     rows
 }
 
+/// Neighbours (the point itself not counted) whose features [`pool`] averages.
+pub const POOL_K: usize = 16;
+/// Features per point of a model with pooled features: the point's own [`N_FEATURES`],
+/// then the mean of its [`POOL_K`] nearest neighbours' ([`pool`]).
+pub const N_FEATURES_POOLED: usize = 2 * N_FEATURES;
+
+/// Whether feature `j` of a row (`j < N_FEATURES`) is signed along the row's reference
+/// normal (offsets, curvature, near side, the move to the nearer mode; the global offset
+/// along the normal), so that a neighbour's value must be read along the point's normal.
+#[inline]
+fn signed_feature(j: usize) -> bool {
+    if j >= N_SCALES * PER_SCALE {
+        return j == N_SCALES * PER_SCALE;
+    }
+    matches!(j % PER_SCALE, 0 | 1 | 6 | 10 | 14)
+}
+
+/// One graph hop over the fits: each row's [`N_FEATURES`] features (`features`, as
+/// [`inputs`] wrote them, with its `references`) followed by the mean of those of its
+/// [`POOL_K`] nearest neighbours, a signed feature of a neighbour whose reference normal
+/// points the other way negated: `rows × N_FEATURES_POOLED` into `pooled` (resized). A point
+/// between two sheets of a thin part sees whether its neighbours also find two modes and on
+/// which side of their fits they lie, which its own fits cannot tell from one thick noisy
+/// sheet. Neighbours outside the rows' range (a tile's halo when the owned points' rows are
+/// computed alone) are left out; a point with none repeats its own features.
+pub fn pool(
+    nb: &Neighbourhoods,
+    references: &[Reference],
+    features: &[f32],
+    pooled: &mut Vec<f32>,
+) {
+    let rows = nb.fine.rows();
+    assert!(
+        references.len() == rows && features.len() == rows * N_FEATURES,
+        "the inputs of the table's rows"
+    );
+    pooled.resize(rows * N_FEATURES_POOLED, 0.0);
+    let signed: [bool; N_FEATURES] = std::array::from_fn(signed_feature);
+    pooled
+        .par_chunks_mut(N_FEATURES_POOLED)
+        .enumerate()
+        .with_min_len(256)
+        .for_each(|(r, out)| {
+            let own = &features[r * N_FEATURES..(r + 1) * N_FEATURES];
+            let (head, mean) = out.split_at_mut(N_FEATURES);
+            head.copy_from_slice(own);
+            mean.iter_mut().for_each(|v| *v = 0.0);
+            let n_own = references[r].n;
+            let mut count = 0usize;
+            for &j in nb.fine.row(r).iter().skip(1).take(POOL_K) {
+                let Some(q) = (j as usize).checked_sub(nb.first).filter(|&q| q < rows) else {
+                    continue;
+                };
+                let flip = dot(references[q].n, n_own) < 0.0;
+                let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES];
+                for ((m, &v), &s) in mean.iter_mut().zip(theirs).zip(&signed) {
+                    *m += if s && flip { -v } else { v };
+                }
+                count += 1;
+            }
+            if count == 0 {
+                mean.copy_from_slice(own);
+            } else {
+                let inv = 1.0 / count as f32;
+                mean.iter_mut().for_each(|v| *v *= inv);
+            }
+        });
+}
+
 /// The move `Σ_c α_c · candidate_c` of one point, limited to `bound` (cloud units).
 #[inline]
 pub fn mix(alpha: &[f32], candidates: &[f32], bound: f32) -> [f32; 3] {
@@ -924,6 +993,80 @@ mod tests {
         assert!((share - 2.0 / std::f64::consts::PI).abs() < 0.03, "{share}");
         assert_eq!(two_modes(&mut [0.5; 8]), ([0.5; 2], 0.0, 0.0));
         assert_eq!(two_modes(&mut []), ([0.0; 2], 0.0, 0.0));
+    }
+
+    #[test]
+    fn pooling_averages_the_neighbours_read_along_the_points_own_normal() {
+        let mut pts = noisy_plane(3_000, 0.03, 11);
+        for p in pts.iter_mut() {
+            p[2] += 0.3 * (p[0] * 2.0).sin();
+        }
+        let nb = neighbourhoods(&pts);
+        let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
+        inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        let mut pooled = Vec::new();
+        pool(&nb, &refs, &f, &mut pooled);
+        let rows = pts.len();
+        assert_eq!(pooled.len(), rows * N_FEATURES_POOLED);
+        let row =
+            |v: &[f32], r: usize| v[r * N_FEATURES_POOLED..(r + 1) * N_FEATURES_POOLED].to_vec();
+        // The first block is the point's own features; the second, for an unsigned feature
+        // (the 64-NN scale's residual), the plain mean of its 16 nearest neighbours'.
+        let res = REF_SCALE * PER_SCALE + 5;
+        assert!(!signed_feature(res) && signed_feature(REF_SCALE * PER_SCALE));
+        for r in [0usize, 777, 2_999] {
+            let p = row(&pooled, r);
+            assert_eq!(&p[..N_FEATURES], &f[r * N_FEATURES..(r + 1) * N_FEATURES]);
+            let want: f32 = nb.fine.row(r)[1..=POOL_K]
+                .iter()
+                .map(|&j| f[j as usize * N_FEATURES + res])
+                .sum::<f32>()
+                / POOL_K as f32;
+            assert!(
+                (p[N_FEATURES + res] - want).abs() < 1e-5,
+                "{} vs {want}",
+                p[N_FEATURES + res]
+            );
+        }
+        // Re-orienting every third row (its normal and its signed features negated: the same
+        // geometry) leaves every other row's pooled features as they were and negates the
+        // re-oriented rows' signed ones: a neighbour is read along the point's own normal,
+        // whichever way the neighbour's points.
+        let (mut f2, mut refs2) = (f.clone(), refs.clone());
+        for r in (0..rows).step_by(3) {
+            refs2[r].n = refs2[r].n.map(|v| -v);
+            for j in 0..N_FEATURES {
+                if signed_feature(j) {
+                    f2[r * N_FEATURES + j] = -f2[r * N_FEATURES + j];
+                }
+            }
+        }
+        let mut pooled2 = Vec::new();
+        pool(&nb, &refs2, &f2, &mut pooled2);
+        let mut flips = 0;
+        for r in 0..rows {
+            let (a, b) = (row(&pooled, r), row(&pooled2, r));
+            for j in 0..N_FEATURES {
+                let sign = if r % 3 == 0 && signed_feature(j) {
+                    -1.0
+                } else {
+                    1.0
+                };
+                let (x, y) = (a[N_FEATURES + j], b[N_FEATURES + j]);
+                assert!(
+                    (sign * x - y).abs() < 1e-5,
+                    "row {r} feature {j}: {x} vs {y}"
+                );
+                flips += usize::from(sign < 0.0 && x.abs() > 1e-3);
+            }
+        }
+        assert!(flips > rows / 3, "{flips} signed means checked");
+        // Neighbours outside the rows' range are left out: a one-row range repeats its own.
+        let one = neighbourhoods_of(&pts, 5..6);
+        let (mut f1, mut r1) = (Vec::new(), Vec::new());
+        inputs(&pts, &pts, &one, &mut f1, &mut c, &mut r1);
+        pool(&one, &r1, &f1, &mut pooled);
+        assert_eq!(&pooled[..N_FEATURES], &pooled[N_FEATURES..]);
     }
 
     #[test]

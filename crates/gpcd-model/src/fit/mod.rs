@@ -5,13 +5,16 @@
 //! [`features`] fits jets (quadric height functions over PCA frames) to its 16, 32 and 64
 //! nearest current points and to its 64 nearest points of a 1-in-8 subsample (the coarse
 //! scale, which sees past noise that is thick against the spacing), and one small MLP per
-//! step ([`net::FitNet`]) maps the fits' dimensionless, rotation-invariant features to
+//! step ([`net::FitNet`]) maps the fits' dimensionless, rotation-invariant features (for a
+//! model trained with `pooled`, also the mean of its 16 nearest neighbours' features,
+//! [`features::pool`]) to
 //! weights `α` of eighteen candidate moves (per scale onto the jet, onto the PCA plane,
 //! towards the centroid within the tangent plane and onto the nearer residual mode; back
 //! towards the noisy input; towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
 //! point's RMS distance to its 16 nearest neighbours. Steps run until one's mean move over the
 //! tile's owned points is below [`STOP_BELOW`] local spacings (one step at low noise, up to all
-//! at thick noise); the last step moves no halo point unless the passes follow. After the
+//! at thick noise); the last step moves no halo point unless the passes follow (or the model
+//! pools its neighbours' features: its tables hold owned and halo points together). After the
 //! steps, tangential UniNet
 //! passes (`uninet=on`; [`UNINET_WEIGHTS`], trained on these steps' outputs, run as its file
 //! says: 4 passes) slide the points along the surface towards even spacing.
@@ -350,6 +353,22 @@ impl FitDenoiser {
         buf: &mut StepBuffers,
         moves: &mut Vec<[f32; 3]>,
     ) -> f64 {
+        let counted = range.len();
+        self.moves_counting(s, points, noisy, range, counted, buf, moves)
+    }
+
+    /// [`Self::moves`], returning the sum over the range's first `counted` points only.
+    #[allow(clippy::too_many_arguments)]
+    fn moves_counting(
+        &self,
+        s: usize,
+        points: &[Point3],
+        noisy: &[Point3],
+        range: std::ops::Range<usize>,
+        counted: usize,
+        buf: &mut StepBuffers,
+        moves: &mut Vec<[f32; 3]>,
+    ) -> f64 {
         if range.is_empty() {
             return 0.0;
         }
@@ -379,8 +398,13 @@ impl FitDenoiser {
                     &mut buf.candidates,
                 );
             }
-            self.net
-                .forward(s, &buf.features, self.precision, &mut buf.alpha);
+            let x = if self.net.pooled() {
+                features::pool(&nb, &buf.references, &buf.features, &mut buf.pooled);
+                &buf.pooled
+            } else {
+                &buf.features
+            };
+            self.net.forward(s, x, self.precision, &mut buf.alpha);
             let (alpha, cand) = (&buf.alpha, &buf.candidates);
             moves[start..]
                 .par_iter_mut()
@@ -397,7 +421,7 @@ impl FitDenoiser {
                     }
                 });
         }
-        moves[start..]
+        moves[start..start + counted.min(unit.len())]
             .par_iter()
             .enumerate()
             .with_min_len(1024)
@@ -430,10 +454,12 @@ fn apply(points: &mut [Point3], moves: &[[f32; 3]]) {
 }
 
 /// Buffers reused between steps: the rows' features, candidates and references
-/// ([`features::inputs`]) and the network's candidate weights.
+/// ([`features::inputs`]), their pooled features for a model that reads them
+/// ([`features::pool`]) and the network's candidate weights.
 #[derive(Default)]
 pub struct StepBuffers {
     pub features: Vec<f32>,
+    pub pooled: Vec<f32>,
     pub candidates: Vec<f32>,
     pub references: Vec<features::Reference>,
     pub alpha: Vec<f32>,
@@ -477,11 +503,16 @@ impl Denoiser for FitDenoiser {
             // without the pass skips them.
             moves.clear();
             let s = done as usize;
-            let moved = self.moves(s, patch.points, &noisy, 0..owned, &mut buf, &mut moves)
-                / owned.max(1) as f64;
+            let moved = if self.net.pooled() {
+                // One table over owned and halo points: an owned point's pooled features read
+                // its neighbours in the halo too, as in training, where a cloud is one table.
+                self.moves_counting(s, patch.points, &noisy, 0..n, owned, &mut buf, &mut moves)
+            } else {
+                self.moves(s, patch.points, &noisy, 0..owned, &mut buf, &mut moves)
+            } / owned.max(1) as f64;
             let stop = self.stops_after(moved, previous);
             let last = stop || done + 1 >= planned;
-            if !last || self.uniform.is_some() {
+            if moves.len() < n && (!last || self.uniform.is_some()) {
                 self.moves(s, patch.points, &noisy, owned..n, &mut buf, &mut moves);
             }
             apply(patch.points, &moves);

@@ -1,12 +1,13 @@
 //! [`FitNet`]: the surface-fit field's steps, one small MLP per step.
 //!
-//! Step `s` maps a point's [`N_FEATURES`] features to the [`N_CANDIDATES`] weights of its
-//! candidate moves: `fc1 (F→H) → ReLU → fc2 (H→H) → ReLU → fc3 (H→C)`. Weight names in the
+//! Step `s` maps a point's features (its own [`N_FEATURES`], or with them its neighbours'
+//! mean, [`N_FEATURES_POOLED`]: the file's `features` says which) to the [`N_CANDIDATES`]
+//! weights of its candidate moves: `fc1 (F→H) → ReLU → fc2 (H→H) → ReLU → fc3 (H→C)`. Weight names in the
 //! safetensors file: `step.{s}.fc{1,2,3}.{weight,bias}` (PyTorch layout, weight
 //! `(out, in)`); metadata `format = "gpcd-fit/1"`, `steps`, `hidden`, `features`,
 //! `candidates`.
 
-use super::features::{N_CANDIDATES, N_FEATURES};
+use super::features::{N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED};
 use crate::epilogue::Epilogue;
 use crate::kernels::{Dense, Precision};
 use crate::weights::WeightFile;
@@ -30,6 +31,9 @@ pub struct FitStep {
 pub struct FitNet {
     pub steps: Vec<FitStep>,
     pub hidden: usize,
+    /// Features per point: [`N_FEATURES`], or [`N_FEATURES_POOLED`] for a model that reads
+    /// its neighbours' too ([`super::features::pool`]).
+    pub features: usize,
     /// The file's metadata (training command, seed, data, metrics).
     pub metadata: BTreeMap<String, String>,
 }
@@ -47,20 +51,20 @@ impl FitNet {
         let num = |k: &str| w.metadata_number(k, what);
         let (steps, hidden) = (num("steps")?, num("hidden")?);
         let (features, candidates) = (num("features")?, num("candidates")?);
-        if features != N_FEATURES
+        if !(features == N_FEATURES || features == N_FEATURES_POOLED)
             || candidates != N_CANDIDATES
             || !(1..=16).contains(&steps)
             || !(1..=512).contains(&hidden)
         {
             return Err(bad(format!(
-                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, candidates {candidates} (this build reads {N_FEATURES} features, {N_CANDIDATES} candidates, 1–16 steps)"
+                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, candidates {candidates} (this build reads {N_FEATURES} or {N_FEATURES_POOLED} features, {N_CANDIDATES} candidates, 1–16 steps)"
             )));
         }
         let mut layer = |name: String, n_in: usize, n_out: usize| w.take_linear(&name, n_in, n_out);
         let mut out = Vec::with_capacity(steps);
         for s in 0..steps {
             out.push(FitStep {
-                fc1: layer(format!("step.{s}.fc1"), N_FEATURES, hidden)?,
+                fc1: layer(format!("step.{s}.fc1"), features, hidden)?,
                 fc2: layer(format!("step.{s}.fc2"), hidden, hidden)?,
                 fc3: layer(format!("step.{s}.fc3"), hidden, N_CANDIDATES)?,
             });
@@ -69,26 +73,33 @@ impl FitNet {
         Ok(FitNet {
             steps: out,
             hidden,
+            features,
             metadata: meta,
         })
     }
 
-    /// Runs step `s` on `features` (`n × N_FEATURES`) into `alpha` (`n × N_CANDIDATES`,
+    /// Whether the model reads pooled features ([`super::features::pool`]).
+    pub fn pooled(&self) -> bool {
+        self.features == N_FEATURES_POOLED
+    }
+
+    /// Runs step `s` on `features` (`n × self.features`) into `alpha` (`n × N_CANDIDATES`,
     /// resized): the weights of each point's candidate moves.
     pub fn forward(&self, s: usize, features: &[f32], prec: Precision, alpha: &mut Vec<f32>) {
         let net = &self.steps[s];
-        let n = features.len() / N_FEATURES;
+        let f = self.features;
+        let n = features.len() / f;
         let h = self.hidden;
         alpha.resize(n * N_CANDIDATES, 0.0);
         alpha
             .par_chunks_mut(BLOCK * N_CANDIDATES)
-            .zip(features.par_chunks(BLOCK * N_FEATURES))
+            .zip(features.par_chunks(BLOCK * f))
             .for_each(|(y, x)| {
-                let rows = x.len() / N_FEATURES;
+                let rows = x.len() / f;
                 let mut h1 = vec![0f32; rows * h];
                 let mut h2 = vec![0f32; rows * h];
                 net.fc1
-                    .forward_prec(prec, x, N_FEATURES, rows, &mut h1, h, Epilogue::RELU);
+                    .forward_prec(prec, x, f, rows, &mut h1, h, Epilogue::RELU);
                 net.fc2
                     .forward_prec(prec, &h1, h, rows, &mut h2, h, Epilogue::RELU);
                 net.fc3
