@@ -58,7 +58,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-fit",
-        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.2 [no further step once a step's mean move over a tile's own points is below this many local spacings; 0 = no stop rule], stop_ratio=0.1 [a step after the first stops the run only if it also moved less than this fraction of the step before; 0 = the move alone decides], stop_floor=0.05 [a step after the first that moved less than this many local spacings stops the run whatever the ratio; 0 = the ratio alone], bound=2 [x the RMS distance to 16 neighbours], coarse_draws=4 [average each step's move over this many draws of the 1-in-8 subsample, 1-16; 1 = the trained draw alone; each further draw adds about a fifth of a one-draw run's time; 1 under gpcd clean], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes; uninet_passes_low=2 [passes instead when the stop rule ends a tile after a first step that moved its points less than uninet_low_below=0.25 (at most stop_below) local spacings: thin noise; default uninet_passes where that is given]])",
+        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.2 [no further step once a step's mean move over a tile's own points is below this many local spacings; 0 = no stop rule], stop_ratio=0.1 [a step after the first stops the run only if it also moved less than this fraction of the step before; 0 = the move alone decides], stop_floor=0.05 [a step after the first that moved less than this many local spacings stops the run whatever the ratio; 0 = the ratio alone], bound=2 [x the RMS distance to 16 neighbours], coarse_draws=4 [average each step's move over this many draws of the 1-in-8 subsample, 1-16; 1 = the trained draw alone; each further draw adds about a fifth of a one-draw run's time; 1 under gpcd clean], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], pool_halo=on|off [a model with pooled neighbour features computes a tile's owned and halo points in one table; off: the owned points alone, their halo neighbours left out of the pooling, the last step skipping the halo; off under gpcd clean], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes; uninet_passes_low=2 [passes instead when the stop rule ends a tile after a first step that moved its points less than uninet_low_below=0.25 (at most stop_below) local spacings: thin noise; default uninet_passes where that is given]])",
     ),
     (
         "gpcd-scan",
@@ -154,6 +154,9 @@ fn passed_over(failed: &[(&str, Error)]) -> Vec<String> {
 /// input by at most 0.025 (0.717 → 0.694 on VLP-16 at σ 3 cm) and cut the 10M-point street
 /// LAZ from 161 K to 54 K points/s (BENCHMARKS.md, "A stop rule for run k"); the rule's
 /// `stop_floor` is off there too (`stop_floor=0`), so survey output stays as measured.
+/// Since run q (pooled features), `pool_halo=off`: a tile's owned points are computed alone
+/// and its last step skips the halo (with one table for both, the 10M-point street LAZ ran at
+/// 89 K points/s against 123 K for run k on the same VM; BENCHMARKS.md, "Pooled features: run q").
 pub const SURVEY_PARAMS: &[(&str, &[(&str, &str)])] = &[(
     "gpcd-fit",
     &[
@@ -162,6 +165,7 @@ pub const SURVEY_PARAMS: &[(&str, &[(&str, &str)])] = &[(
         ("stop_below", "0.3"),
         ("stop_ratio", "0.35"),
         ("stop_floor", "0"),
+        ("pool_halo", "off"),
     ],
 )];
 

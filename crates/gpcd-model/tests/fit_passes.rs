@@ -125,12 +125,44 @@ fn a_later_step_stops_the_run_only_when_its_move_also_shrank_fast() {
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_ratio=nan")).is_err());
 }
 
+/// A model without pooled features: the shipped steps on the point's own 62 features (the
+/// first 62 columns of each fc1; a valid field, not a trained one), written to `dir`.
+fn unpooled_fit(dir: &std::path::Path) -> String {
+    use gpcd_model::fit::features::N_FEATURES;
+    let shipped = gpcd_model::shipped::default_file("gpcd-fit.safetensors").unwrap();
+    let (tensors, mut meta) = gpcd_model::weights::WeightFile::open(&shipped)
+        .unwrap()
+        .into_parts()
+        .unwrap();
+    let mut params = gpcd_model::params::ParamSet::new();
+    for (name, t) in tensors {
+        let (shape, data) = if name.ends_with("fc1.weight") {
+            let cols = t.shape[1];
+            let data = t
+                .data
+                .chunks(cols)
+                .flat_map(|row| row[..N_FEATURES].iter().copied());
+            (vec![t.shape[0], N_FEATURES], data.collect())
+        } else {
+            (t.shape, t.data)
+        };
+        params.add(&name, &shape, data, false).unwrap();
+    }
+    meta.insert("features".into(), N_FEATURES.to_string());
+    std::fs::create_dir_all(dir).unwrap();
+    let path = dir.join("unpooled.safetensors");
+    params.save(&path, &meta).unwrap();
+    path.display().to_string()
+}
+
 #[test]
 fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() {
     use gpcd_denoise::{Denoiser, Patch, StepControl};
     let mut noisy = sphere(6000);
     add_noise(&mut noisy, NoiseKind::Gaussian, 0.05, 4);
     let owned = 4000;
+    let dir = std::env::temp_dir().join(format!("gpcd-fit-halo-{}", std::process::id()));
+    let unpooled = unpooled_fit(&dir);
     let run = |method: &str| -> Vec<Point3> {
         let m = FitDenoiser::from_spec(&spec(method)).unwrap();
         let mut pts = noisy.clone();
@@ -141,8 +173,8 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         pts
     };
     // What every step on every point gives (the reference the halo skip must not change).
-    let full = |steps: usize| -> Vec<Point3> {
-        let m = FitDenoiser::from_spec(&spec("gpcd-fit:uninet=off")).unwrap();
+    let full = |method: &str, steps: usize| -> Vec<Point3> {
+        let m = FitDenoiser::from_spec(&spec(method)).unwrap();
         let mut pts = noisy.clone();
         let mut buf = gpcd_model::fit::StepBuffers::default();
         for s in 0..steps {
@@ -150,23 +182,27 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         }
         pts
     };
-    // Under the survey rule the loud sphere's owned points run two steps (as in the test
-    // above): the first moves the halo too (the second step reads it), the last does not.
-    let two = run("gpcd-fit:uninet=off,stop_below=0.3,stop_ratio=0.35");
+    let survey = "uninet=off,stop_below=0.3,stop_ratio=0.35";
+    // A model without pooled features, two steps: the first moves the halo too (the second
+    // step reads it), the last does not.
+    let plain = format!("gpcd-fit:weights={unpooled},uninet=off");
+    assert!(!FitDenoiser::from_spec(&spec(&plain)).unwrap().net.pooled());
+    let two = run(&format!("{plain},stop_below=0,steps=2"));
+    let full_two = full(&plain, 2);
     assert_eq!(
         &two[..owned],
-        &full(2)[..owned],
+        &full_two[..owned],
         "owned points after two steps"
     );
     assert_eq!(
         &two[owned..],
-        &full(1)[owned..],
+        &full(&plain, 1)[owned..],
         "halo after two steps: moved once"
     );
-    let one = run("gpcd-fit:uninet=off,steps=1");
+    let one = run(&format!("{plain},steps=1"));
     assert_eq!(
         &one[..owned],
-        &full(1)[..owned],
+        &full(&plain, 1)[..owned],
         "owned points after one step"
     );
     assert_eq!(
@@ -175,12 +211,47 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         "halo after one step: not moved"
     );
     // The UniNet pass reads the halo: every step moves it.
-    let with_pass = run("gpcd-fit:steps=1");
+    let with_pass = run(&format!("gpcd-fit:weights={unpooled},steps=1"));
     assert_ne!(
         &with_pass[owned..],
         &noisy[owned..],
         "halo with the UniNet pass"
     );
+    // The shipped model pools its neighbours' features: one table holds owned and halo points,
+    // so its owned points move exactly as in a step over the whole cloud, halo neighbours
+    // included, and the halo moves with every step.
+    assert!(
+        FitDenoiser::from_spec(&spec("gpcd-fit"))
+            .unwrap()
+            .net
+            .pooled()
+    );
+    let pooled = run(&format!("gpcd-fit:{survey}"));
+    let steps = (1..=4)
+        .find(|&k| pooled[..owned] == full("gpcd-fit:uninet=off", k)[..owned])
+        .expect("the owned points after some whole-cloud steps");
+    assert_eq!(
+        &pooled[owned..],
+        &full("gpcd-fit:uninet=off", steps)[owned..]
+    );
+    // `pool_halo=off` (surveys): the owned points alone, so those beside the halo pool fewer
+    // neighbours than in a whole-cloud step, and the last step skips the halo.
+    let alone = run("gpcd-fit:uninet=off,steps=1,pool_halo=off");
+    assert_eq!(
+        &alone[owned..],
+        &noisy[owned..],
+        "pool_halo=off: halo not moved"
+    );
+    let whole = full("gpcd-fit:uninet=off", 1);
+    // `sphere` shuffles its points, so the halo is a random third of the sphere: nearly every
+    // owned point has halo points among its 16 nearest and moves differently; one without any
+    // moves exactly as in the whole-cloud step.
+    let nb = gpcd_model::fit::features::neighbourhoods(&noisy);
+    let beside_halo = |i: usize| nb.fine.row(i)[..17].iter().any(|&j| j as usize >= owned);
+    let differ = (0..owned).filter(|&i| alone[i] != whole[i]).count();
+    assert!(differ > owned / 2, "{differ} owned points differ");
+    assert!((0..owned).all(|i| beside_halo(i) || alone[i] == whole[i]));
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

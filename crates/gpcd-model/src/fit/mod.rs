@@ -58,6 +58,7 @@ pub const PARAMS: &[&str] = &[
     "stop_ratio",
     "stop_floor",
     "coarse_draws",
+    "pool_halo",
 ];
 
 /// The UniNet of the tangential passes unless `uninet_weights` names another: ours, trained
@@ -184,6 +185,13 @@ pub struct FitDenoiser {
     /// the field was trained on; each further one costs a coarse k-NN, the coarse fit and a forward
     /// pass).
     pub coarse_draws: usize,
+    /// For a model with pooled features: compute a tile's owned and halo points in one table
+    /// (`pool_halo=on`, the default), so an owned point's pooled features read its halo
+    /// neighbours as in training, at the cost of the halo's moves in the last step too; `off`
+    /// computes the owned points alone (halo neighbours left out of their pooling) and lets
+    /// the last step skip the halo, as for a model without pooling (surveys,
+    /// [`crate::registry::SURVEY_PARAMS`]).
+    pub pool_halo: bool,
 }
 
 impl FitDenoiser {
@@ -306,7 +314,15 @@ impl FitDenoiser {
             ));
         }
         let stop_floor = non_negative(spec, "stop_floor", STOP_FLOOR, "")?;
+        let pool_halo = match spec.param("pool_halo", "on".to_string())?.as_str() {
+            "on" => true,
+            "off" => false,
+            other => {
+                return Err(Error::invalid("pool_halo", format!("{other:?}: on or off")));
+            }
+        };
         Ok(FitDenoiser {
+            pool_halo,
             coarse_draws,
             stop_below,
             stop_ratio,
@@ -503,7 +519,7 @@ impl Denoiser for FitDenoiser {
             // without the pass skips them.
             moves.clear();
             let s = done as usize;
-            let moved = if self.net.pooled() {
+            let moved = if self.net.pooled() && self.pool_halo {
                 // One table over owned and halo points: an owned point's pooled features read
                 // its neighbours in the halo too, as in training, where a cloud is one table.
                 self.moves_counting(s, patch.points, &noisy, 0..n, owned, &mut buf, &mut moves)
