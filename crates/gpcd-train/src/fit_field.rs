@@ -752,19 +752,24 @@ mod tests {
     use super::*;
     use gpcd_denoise::Denoiser;
 
+    /// Procedural shapes only (no ../shared), every third held out.
+    fn procedural_only(procedural: usize, points: [usize; 2]) -> DataConfig {
+        DataConfig {
+            procedural,
+            cgal: false,
+            points,
+            val_every: 3,
+            ..DataConfig::default()
+        }
+    }
+
     /// A small run on procedural shapes only (no ../shared, ~10 s): its first step lowers the
     /// validation CD at every σ (clearly at 2 and 3 %), `default_steps` is the step count
     /// with the lowest mean validation CD, and the file it writes runs as `gpcd-fit`.
     #[test]
     fn a_short_run_denoises_held_out_shapes_and_writes_a_loadable_model() {
         let cfg = FitTrainConfig {
-            data: DataConfig {
-                procedural: 9,
-                cgal: false,
-                points: [4000, 6000],
-                val_every: 3,
-                ..DataConfig::default()
-            },
+            data: procedural_only(9, [4000, 6000]),
             steps: 2,
             hidden: 32,
             draws: 2,
@@ -817,13 +822,7 @@ mod tests {
     #[test]
     fn a_pooled_run_writes_a_model_that_reads_its_neighbours() {
         let cfg = FitTrainConfig {
-            data: DataConfig {
-                procedural: 6,
-                cgal: false,
-                points: [3000, 4000],
-                val_every: 3,
-                ..DataConfig::default()
-            },
+            data: procedural_only(6, [3000, 4000]),
             steps: 1,
             hidden: 16,
             draws: 2,
@@ -867,13 +866,7 @@ mod tests {
     #[test]
     fn an_interrupted_run_resumes_from_its_checkpoint_to_the_same_weights() {
         let cfg = FitTrainConfig {
-            data: DataConfig {
-                procedural: 6,
-                cgal: false,
-                points: [3000, 4000],
-                val_every: 3,
-                ..DataConfig::default()
-            },
+            data: procedural_only(6, [3000, 4000]),
             steps: 3,
             hidden: 16,
             draws: 1,
