@@ -9,17 +9,19 @@
 //! linear in them, the mean move before the bound). Hidden width is the sum of the inputs'.
 
 use gpcd_core::error::{Error, Result};
-use gpcd_model::fit::features::{N_CANDIDATES, N_FEATURES};
+use gpcd_model::fit::features::N_CANDIDATES;
 use gpcd_model::fit::net::FORMAT;
 use gpcd_model::params::{ParamSet, TensorFile};
 use gpcd_model::weights::WeightFile;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// One input: its step count, hidden width and tensors.
+/// One input: its step count, hidden width, features per point (62, or 124 for a model with
+/// pooled features) and tensors.
 struct Input {
     steps: usize,
     hidden: usize,
+    features: usize,
     file: TensorFile,
 }
 
@@ -27,13 +29,15 @@ fn read_input(path: &Path) -> Result<Input> {
     let w = WeightFile::open(path)?;
     let what = format!("fit weights {}", path.display());
     w.require_format(FORMAT, &what)?;
-    let (steps, hidden) = (
+    let (steps, hidden, features) = (
         w.metadata_number("steps", &what)?,
         w.metadata_number("hidden", &what)?,
+        w.metadata_number("features", &what)?,
     );
     Ok(Input {
         steps,
         hidden,
+        features,
         file: TensorFile::from_weights(w)?,
     })
 }
@@ -64,6 +68,22 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
             ),
         ));
     }
+    let features = nets[0].features;
+    if let Some((p, n)) = inputs
+        .iter()
+        .zip(&nets)
+        .find(|(_, n)| n.features != features)
+    {
+        return Err(Error::invalid(
+            "fit-average",
+            format!(
+                "{} reads {} features per point, {} reads {features}",
+                p.display(),
+                n.features,
+                inputs[0].display()
+            ),
+        ));
+    }
     let hidden: usize = nets.iter().map(|n| n.hidden).sum();
     let share = 1.0 / nets.len() as f32;
     // Every tensor with the shape its step needs, so a malformed file is an error, not a
@@ -87,16 +107,12 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
         let (mut w1, mut b1) = (Vec::new(), Vec::new());
         for n in &nets {
             let h = n.hidden;
-            w1.extend(tensor(
-                n,
-                &format!("step.{s}.fc1.weight"),
-                &[h, N_FEATURES],
-            )?);
+            w1.extend(tensor(n, &format!("step.{s}.fc1.weight"), &[h, features])?);
             b1.extend(tensor(n, &format!("step.{s}.fc1.bias"), &[h])?);
         }
         params.add(
             &format!("step.{s}.fc1.weight"),
-            &[hidden, N_FEATURES],
+            &[hidden, features],
             w1,
             true,
         )?;
@@ -173,12 +189,18 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use gpcd_model::fit::features::{N_FEATURES, N_FEATURES_POOLED};
     use gpcd_model::fit::net::FitNet;
     use gpcd_model::kernels::Precision;
 
     /// A random field of `steps` steps and width `hidden` written to `path`, its metadata
-    /// claiming width `claimed`.
-    fn random_field(path: &Path, steps: usize, hidden: usize, claimed: usize, seed: u64) {
+    /// claiming width `claimed`; it reads `features` per point.
+    fn random_field(
+        path: &Path,
+        (steps, hidden, claimed): (usize, usize, usize),
+        features: usize,
+        seed: u64,
+    ) {
         let mut rng = gpcd_core::util::Rng::new(seed);
         let mut p = ParamSet::new();
         let mut add = |name: String, shape: &[usize]| {
@@ -187,7 +209,7 @@ mod tests {
             p.add(&name, shape, v, true).unwrap();
         };
         for s in 0..steps {
-            add(format!("step.{s}.fc1.weight"), &[hidden, N_FEATURES]);
+            add(format!("step.{s}.fc1.weight"), &[hidden, features]);
             add(format!("step.{s}.fc1.bias"), &[hidden]);
             add(format!("step.{s}.fc2.weight"), &[hidden, hidden]);
             add(format!("step.{s}.fc2.bias"), &[hidden]);
@@ -199,7 +221,7 @@ mod tests {
             ("format", FORMAT.to_string()),
             ("steps", steps.to_string()),
             ("hidden", claimed.to_string()),
-            ("features", N_FEATURES.to_string()),
+            ("features", features.to_string()),
             ("candidates", N_CANDIDATES.to_string()),
         ] {
             meta.insert(k.to_string(), v);
@@ -222,10 +244,22 @@ mod tests {
             dir.join("avg.safetensors"),
         );
         let lying = dir.join("lying.safetensors");
-        random_field(&a, 2, 8, 8, 1);
-        random_field(&b, 2, 5, 5, 2);
-        random_field(&c, 3, 8, 8, 3);
-        random_field(&lying, 2, 5, 9, 4);
+        random_field(&a, (2, 8, 8), N_FEATURES, 1);
+        random_field(&b, (2, 5, 5), N_FEATURES, 2);
+        random_field(&c, (3, 8, 8), N_FEATURES, 3);
+        random_field(&lying, (2, 5, 9), N_FEATURES, 4);
+        // Fields with pooled features average the same way; a pooled and a plain one do not.
+        let (p, q, pq) = (
+            dir.join("p.safetensors"),
+            dir.join("q.safetensors"),
+            dir.join("pq.safetensors"),
+        );
+        random_field(&p, (2, 6, 6), N_FEATURES_POOLED, 5);
+        random_field(&q, (2, 4, 4), N_FEATURES_POOLED, 6);
+        assert_eq!(average(&[&p, &q], &pq).unwrap(), 10);
+        assert!(load(&pq).pooled());
+        let mixed = average(&[&a, &p], &dir.join("never.safetensors")).unwrap_err();
+        assert!(mixed.to_string().contains("features"), "{mixed}");
         assert_eq!(average(&[&a, &b], &out).unwrap(), 13);
         let refused = average(&[&a, &c], &dir.join("never.safetensors")).unwrap_err();
         let shape = average(&[&a, &lying], &dir.join("never.safetensors")).unwrap_err();
