@@ -100,7 +100,9 @@ pub const UNINET_LOW_BELOW: f64 = 0.25;
 /// (twenty-second sitting) 0.2 with a [`STOP_RATIO`] of 0.1: held-out 10K CD 2.085 / 2.912 /
 /// 3.898 against 2.090 / 2.991 / 3.950 with 0.3 and 0.35 (0.25: 2.087 / 2.937 / 3.898; 0.15:
 /// 2.156 / 2.912 / 3.898), 50K 0.529 / 0.816 / 1.386 against 0.544 / 0.832 / 1.404 (BENCHMARKS.md,
-/// "A stop rule for run k"). Surveys keep 0.3 and 0.35 ([`crate::registry::SURVEY_PARAMS`]).
+/// "A stop rule for run k"); re-checked for run q (pooled features, shipped 2026-12-25) on the same
+/// shapes: 0.25 gave 2.072 / 2.908 / 3.679 against 2.065 / 2.880 / 3.679. Surveys keep 0.3 and 0.35
+/// ([`crate::registry::SURVEY_PARAMS`]).
 pub const STOP_BELOW: f64 = 0.2;
 
 /// Default of `stop_ratio`: a step after the first that moved less than `stop_below` ends the
