@@ -67,6 +67,16 @@ pub(crate) fn non_negative(spec: &MethodSpec, key: &str, default: f64, zero: &st
     Ok(v)
 }
 
+/// Switch `key` of `spec`: `on` or `off` (default `default`).
+pub(crate) fn on_off(spec: &MethodSpec, key: &str, default: bool) -> Result<bool> {
+    let given = spec.param(key, if default { "on" } else { "off" }.to_string())?;
+    match given.as_str() {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        other => Err(Error::invalid(key, format!("{other:?}: on or off"))),
+    }
+}
+
 /// `value` of parameter `key` must be finite and at least 0; `zero` as in [`non_negative`].
 pub(crate) fn check_non_negative<T>(key: &str, value: T, zero: &str) -> Result<()>
 where

@@ -264,6 +264,13 @@ fn thin_noise_takes_fewer_uninet_passes() {
     assert_eq!(low("gpcd-fit:uninet_passes=3,uninet_passes_low=1"), Some(1));
     assert_eq!(low("gpcd-fit:uninet=off"), None);
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:uninet_passes_low=9")).is_err());
+    for bad in ["gpcd-fit:uninet=maybe", "gpcd-fit:pool_halo=1"] {
+        let e = FitDenoiser::from_spec(&spec(bad))
+            .err()
+            .expect(bad)
+            .to_string();
+        assert!(e.contains("on or off"), "{bad}: {e}");
+    }
     let run = |points: &[Point3], method: &str| -> Vec<Point3> {
         Engine::run(&fit(method), points, &EngineConfig::default())
             .unwrap()

@@ -30,7 +30,7 @@ pub mod features;
 pub mod net;
 
 use crate::kernels::Precision;
-use crate::methods::non_negative;
+use crate::methods::{non_negative, on_off};
 use crate::weights::WeightFile;
 use features::{K_MAX, N_CANDIDATES};
 use gpcd_core::error::{Error, Result};
@@ -259,16 +259,14 @@ impl FitDenoiser {
                 format!("tile {tile} (≥ 100), halo {halo} (0–1)"),
             ));
         }
-        let uniform = match spec.param("uninet", "on".to_string())?.as_str() {
-            "off" => None,
-            "on" => Some(crate::scan::uniform::TangentialUniNet::from_spec(
+        let uniform = if on_off(spec, "uninet", true)? {
+            Some(crate::scan::uniform::TangentialUniNet::from_spec(
                 spec,
                 UNINET_WEIGHTS,
                 UNINET_PASSES,
-            )?),
-            other => {
-                return Err(Error::invalid("uninet", format!("{other:?}: on or off")));
-            }
+            )?)
+        } else {
+            None
         };
         // An explicit `uninet_passes` holds for every run unless `uninet_passes_low` says
         // otherwise.
@@ -316,13 +314,7 @@ impl FitDenoiser {
             ));
         }
         let stop_floor = non_negative(spec, "stop_floor", STOP_FLOOR, "")?;
-        let pool_halo = match spec.param("pool_halo", "on".to_string())?.as_str() {
-            "on" => true,
-            "off" => false,
-            other => {
-                return Err(Error::invalid("pool_halo", format!("{other:?}: on or off")));
-            }
-        };
+        let pool_halo = on_off(spec, "pool_halo", true)?;
         Ok(FitDenoiser {
             pool_halo,
             coarse_draws,
