@@ -149,10 +149,43 @@ fn unpooled_fit(dir: &std::path::Path) -> String {
         params.add(&name, &shape, data, false).unwrap();
     }
     meta.insert("features".into(), N_FEATURES.to_string());
+    meta.remove("pool");
     std::fs::create_dir_all(dir).unwrap();
     let path = dir.join("unpooled.safetensors");
     params.save(&path, &meta).unwrap();
     path.display().to_string()
+}
+
+/// A file's `pool` must match its width: pooling scales it does not read, unparsable or
+/// out-of-range scales are a clear error naming them.
+#[test]
+fn a_fit_file_whose_pooling_scales_lie_is_refused() {
+    let dir = std::env::temp_dir().join(format!("gpcd-fit-pool-lie-{}", std::process::id()));
+    let unpooled = unpooled_fit(&dir);
+    let (tensors, meta) = gpcd_model::weights::WeightFile::open(std::path::Path::new(&unpooled))
+        .unwrap()
+        .into_parts()
+        .unwrap();
+    let mut params = gpcd_model::params::ParamSet::new();
+    for (name, t) in tensors {
+        params.add(&name, &t.shape, t.data, false).unwrap();
+    }
+    for (pool, says) in [
+        ("16", "pooling scales [16]"),
+        ("16,x", "pool"),
+        ("0", "pooling scales"),
+    ] {
+        let mut lying = meta.clone();
+        lying.insert("pool".into(), pool.into());
+        let path = dir.join("lying.safetensors");
+        params.save(&path, &lying).unwrap();
+        let e = FitDenoiser::from_spec(&spec(&format!("gpcd-fit:weights={}", path.display())))
+            .err()
+            .expect("a lying pool key")
+            .to_string();
+        assert!(e.contains(says), "{pool}: {e}");
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]

@@ -16,12 +16,14 @@ use gpcd_model::weights::WeightFile;
 use std::collections::BTreeMap;
 use std::path::Path;
 
-/// One input: its step count, hidden width, features per point (62, or 124 for a model with
-/// pooled features) and tensors.
+/// One input: its step count, hidden width, features per point (62, or 62 more per pooling
+/// scale), pooling scales as its file writes them (`pool`, absent for run q's one scale and
+/// for an unpooled model) and tensors.
 struct Input {
     steps: usize,
     hidden: usize,
     features: usize,
+    pool: Option<String>,
     file: TensorFile,
 }
 
@@ -38,6 +40,7 @@ fn read_input(path: &Path) -> Result<Input> {
         steps,
         hidden,
         features,
+        pool: w.metadata().get("pool").cloned(),
         file: TensorFile::from_weights(w)?,
     })
 }
@@ -68,18 +71,19 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
             ),
         ));
     }
-    let features = nets[0].features;
+    let (features, pool) = (nets[0].features, &nets[0].pool);
     if let Some((p, n)) = inputs
         .iter()
         .zip(&nets)
-        .find(|(_, n)| n.features != features)
+        .find(|(_, n)| n.features != features || &n.pool != pool)
     {
         return Err(Error::invalid(
             "fit-average",
             format!(
-                "{} reads {} features per point, {} reads {features}",
+                "{} reads {} features per point (pooling {:?}), {} reads {features} (pooling {pool:?})",
                 p.display(),
                 n.features,
+                n.pool,
                 inputs[0].display()
             ),
         ));
@@ -161,7 +165,7 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
     }
     let first = &nets[0].file.metadata;
     let mut meta = BTreeMap::new();
-    for k in ["format", "features", "candidates", "default_steps"] {
+    for k in ["format", "features", "pool", "candidates", "default_steps"] {
         if let Some(v) = first.get(k) {
             meta.insert(k.to_string(), v.clone());
         }
@@ -189,16 +193,17 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use gpcd_model::fit::features::{N_FEATURES, N_FEATURES_POOLED};
+    use gpcd_model::fit::features::{N_FEATURES, N_FEATURES_POOLED, pooled_width};
     use gpcd_model::fit::net::FitNet;
     use gpcd_model::kernels::Precision;
 
     /// A random field of `steps` steps and width `hidden` written to `path`, its metadata
-    /// claiming width `claimed`; it reads `features` per point.
+    /// claiming width `claimed`; it reads `features` per point, pooling over `pool` (its
+    /// metadata value, if any).
     fn random_field(
         path: &Path,
         (steps, hidden, claimed): (usize, usize, usize),
-        features: usize,
+        (features, pool): (usize, Option<&str>),
         seed: u64,
     ) {
         let mut rng = gpcd_core::util::Rng::new(seed);
@@ -226,6 +231,9 @@ mod tests {
         ] {
             meta.insert(k.to_string(), v);
         }
+        if let Some(pool) = pool {
+            meta.insert("pool".into(), pool.into());
+        }
         p.save(path, &meta).unwrap();
     }
 
@@ -244,22 +252,36 @@ mod tests {
             dir.join("avg.safetensors"),
         );
         let lying = dir.join("lying.safetensors");
-        random_field(&a, (2, 8, 8), N_FEATURES, 1);
-        random_field(&b, (2, 5, 5), N_FEATURES, 2);
-        random_field(&c, (3, 8, 8), N_FEATURES, 3);
-        random_field(&lying, (2, 5, 9), N_FEATURES, 4);
+        random_field(&a, (2, 8, 8), (N_FEATURES, None), 1);
+        random_field(&b, (2, 5, 5), (N_FEATURES, None), 2);
+        random_field(&c, (3, 8, 8), (N_FEATURES, None), 3);
+        random_field(&lying, (2, 5, 9), (N_FEATURES, None), 4);
         // Fields with pooled features average the same way; a pooled and a plain one do not.
         let (p, q, pq) = (
             dir.join("p.safetensors"),
             dir.join("q.safetensors"),
             dir.join("pq.safetensors"),
         );
-        random_field(&p, (2, 6, 6), N_FEATURES_POOLED, 5);
-        random_field(&q, (2, 4, 4), N_FEATURES_POOLED, 6);
+        random_field(&p, (2, 6, 6), (N_FEATURES_POOLED, None), 5);
+        random_field(&q, (2, 4, 4), (N_FEATURES_POOLED, None), 6);
         assert_eq!(average(&[&p, &q], &pq).unwrap(), 10);
         assert!(load(&pq).pooled());
         let mixed = average(&[&a, &p], &dir.join("never.safetensors")).unwrap_err();
         assert!(mixed.to_string().contains("features"), "{mixed}");
+        // Two scales each: the same width, but other scales are another input.
+        let (w1, w2, w3) = (
+            dir.join("w1.safetensors"),
+            dir.join("w2.safetensors"),
+            dir.join("w3.safetensors"),
+        );
+        let wide = pooled_width(2);
+        random_field(&w1, (2, 4, 4), (wide, Some("16,63")), 7);
+        random_field(&w2, (2, 4, 4), (wide, Some("16,63")), 8);
+        random_field(&w3, (2, 4, 4), (wide, Some("16,32")), 9);
+        assert_eq!(average(&[&w1, &w2], &pq).unwrap(), 8);
+        assert_eq!(load(&pq).pool, [16, 63]);
+        let scales = average(&[&w1, &w3], &dir.join("never.safetensors")).unwrap_err();
+        assert!(scales.to_string().contains("pooling"), "{scales}");
         assert_eq!(average(&[&a, &b], &out).unwrap(), 13);
         let refused = average(&[&a, &c], &dir.join("never.safetensors")).unwrap_err();
         let shape = average(&[&a, &lying], &dir.join("never.safetensors")).unwrap_err();

@@ -29,7 +29,7 @@ use gpcd_core::geometry::Point3;
 use gpcd_core::noise::{NoiseKind, add_noise};
 use gpcd_core::util::Rng;
 use gpcd_model::fit::FitDenoiser;
-use gpcd_model::fit::features::{self, N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED};
+use gpcd_model::fit::features::{self, N_CANDIDATES, POOL_K};
 use gpcd_model::fit::net::FORMAT;
 use gpcd_model::params::ParamSet;
 use rayon::prelude::*;
@@ -85,6 +85,12 @@ pub struct FitTrainConfig {
     /// serialised config when false (every earlier run).
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub pooled: bool,
+    /// Pool over these neighbour counts (increasing, each below 64; at most three): the
+    /// means of the features of the point's 16 and, say, 63 nearest neighbours beside its
+    /// own, the wider scale seeing how the fits agree over a larger patch. `pooled = true` is
+    /// `pool = [16]`; set one of the two. Absent from the serialised config when empty.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub pool: Vec<usize>,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -109,6 +115,7 @@ impl Default for FitTrainConfig {
             tangent_steps: None,
             target_on_sheet: false,
             pooled: false,
+            pool: Vec::new(),
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
@@ -120,13 +127,18 @@ fn is_one_f32(v: &f32) -> bool {
 }
 
 impl FitTrainConfig {
+    /// The pooling scales the steps read (`pool`, or `[16]` for `pooled`; empty: none).
+    fn pool_scales(&self) -> Vec<usize> {
+        if self.pooled && self.pool.is_empty() {
+            vec![POOL_K]
+        } else {
+            self.pool.clone()
+        }
+    }
+
     /// Features per training row.
     fn width(&self) -> usize {
-        if self.pooled {
-            N_FEATURES_POOLED
-        } else {
-            N_FEATURES
-        }
+        features::pooled_width(self.pool_scales().len())
     }
 
     /// The tangential weight of step `s` (0-based).
@@ -442,6 +454,13 @@ fn train_steps(
             format!("{:?}: need 0 < lo ≤ hi", cfg.sigma),
         ));
     }
+    if cfg.pooled && !cfg.pool.is_empty() {
+        return Err(Error::invalid(
+            "pool",
+            "set `pooled = true` (one scale of 16) or `pool = [...]`, not both",
+        ));
+    }
+    features::check_pool_scales(&cfg.pool).map_err(|m| Error::invalid("pool", m))?;
     if !(cfg.tangent_weight.is_finite() && cfg.tangent_weight >= 0.0) {
         return Err(Error::invalid(
             "tangent_weight",
@@ -522,6 +541,7 @@ fn train_steps(
         )?;
         let tangent_weight = cfg.tangent_weight_of(s);
         let width = cfg.width();
+        let scales = cfg.pool_scales();
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
         let mut normals: Vec<f32> = Vec::new();
@@ -535,10 +555,16 @@ fn train_steps(
                 &mut bufs.candidates,
                 &mut bufs.references,
             );
-            if cfg.pooled {
-                features::pool(&nb, &bufs.references, &bufs.features, &mut bufs.pooled);
+            if !scales.is_empty() {
+                features::pool(
+                    &nb,
+                    &bufs.references,
+                    &bufs.features,
+                    &scales,
+                    &mut bufs.pooled,
+                );
             }
-            let rows = if cfg.pooled {
+            let rows = if !scales.is_empty() {
                 &bufs.pooled
             } else {
                 &bufs.features
@@ -736,6 +762,11 @@ fn metadata(
     m.insert("hidden".into(), cfg.hidden.to_string());
     m.insert("features".into(), cfg.width().to_string());
     m.insert("candidates".into(), N_CANDIDATES.to_string());
+    let scales = cfg.pool_scales();
+    if !scales.is_empty() {
+        let list: Vec<String> = scales.iter().map(usize::to_string).collect();
+        m.insert("pool".into(), list.join(","));
+    }
     if let Some(d) = default_steps {
         m.insert("default_steps".into(), d.to_string());
     }
@@ -817,8 +848,10 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    /// With `pooled` the steps read their neighbours' features too: the file says 124
-    /// features, loads as a pooled `gpcd-fit`, and its step lowers the validation CD.
+    /// With `pool` the steps read their neighbours' features too: over two scales the file
+    /// says 186 features and `pool = 16,32`, loads as a gpcd-fit pooling over both, and its
+    /// step lowers the validation CD at 2 and 3 % (by ≥ 5 %: this tiny net, 16 wide, on
+    /// 186 inputs gains less in six epochs than one on 124, 0.93× against 0.86× at 2 %).
     #[test]
     fn a_pooled_run_writes_a_model_that_reads_its_neighbours() {
         let cfg = FitTrainConfig {
@@ -828,7 +861,7 @@ mod tests {
             draws: 2,
             points_per_cloud: 1500,
             epochs: 6,
-            pooled: true,
+            pool: vec![POOL_K, 32],
             ..FitTrainConfig::default()
         };
         let dir = std::env::temp_dir().join(format!("gpcd-fit-pooled-{}", std::process::id()));
@@ -836,14 +869,15 @@ mod tests {
         let out = dir.join("fit.safetensors");
         let mut events = Vec::new();
         let (reports, meta) = train(&cfg, &out, None, None, |v| events.push(v)).unwrap();
-        assert_eq!(meta["features"], N_FEATURES_POOLED.to_string());
+        assert_eq!(meta["features"], features::pooled_width(2).to_string());
+        assert_eq!(meta["pool"], "16,32");
         let noisy: Vec<f64> = events
             .iter()
             .find(|e| e["event"] == "data")
             .and_then(|e| serde_json::from_value(e["val_cd_noisy"].clone()).ok())
             .unwrap();
         for (after, before) in reports[0].val_cd.iter().zip(&noisy).skip(1) {
-            assert!(*after < 0.9 * before, "CD {before} -> {after}");
+            assert!(*after < 0.95 * before, "CD {before} -> {after}");
         }
         let spec = gpcd_model::registry::MethodSpec {
             weights: Some(out.clone()),
@@ -851,12 +885,43 @@ mod tests {
         };
         let model = FitDenoiser::from_spec(&spec).unwrap();
         assert!(model.net.pooled());
-        assert_eq!(model.net.features, N_FEATURES_POOLED);
+        assert_eq!(model.net.pool, [POOL_K, 32]);
+        assert_eq!(model.net.features, 3 * features::N_FEATURES);
         // The config round-trips with the key; the unpooled default leaves it out.
-        assert!(meta["train_config"].contains("\"pooled\":true"));
+        assert!(meta["train_config"].contains("\"pool\":[16,32]"));
         let plain = serde_json::to_string(&FitTrainConfig::default()).unwrap();
-        assert!(!plain.contains("pooled"));
+        assert!(!plain.contains("pool"));
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// `pooled = true` is one scale of 16 (run q's config reads as it did); setting it with
+    /// `pool`, or scales the fine neighbourhood cannot hold, is refused before any data is read.
+    #[test]
+    fn pooling_keys_are_checked() {
+        let q = FitTrainConfig {
+            pooled: true,
+            ..FitTrainConfig::default()
+        };
+        assert_eq!(q.pool_scales(), [POOL_K]);
+        assert_eq!(q.width(), features::N_FEATURES_POOLED);
+        assert_eq!(FitTrainConfig::default().width(), features::N_FEATURES);
+        let out = std::env::temp_dir().join("gpcd-fit-never-written.safetensors");
+        for (pooled, pool) in [
+            (true, vec![16]),
+            (false, vec![16, 64]),
+            (false, vec![32, 16]),
+        ] {
+            let cfg = FitTrainConfig {
+                pooled,
+                pool: pool.clone(),
+                ..FitTrainConfig::default()
+            };
+            let e = train(&cfg, &out, None, None, |_| {})
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("pool"), "{pooled} {pool:?}: {e}");
+        }
+        assert!(!out.exists());
     }
 
     /// A run stopped after its first step leaves only its checkpoint; the next run of the

@@ -604,11 +604,38 @@ fn check_rows(points: &[Point3], nb: &Neighbourhoods) -> usize {
     rows
 }
 
-/// Neighbours (the point itself not counted) whose features [`pool`] averages.
+/// Neighbours (the point itself not counted) whose features a model trained with `pooled`
+/// averages: its one pooling scale ([`pool`] with `[POOL_K]`).
 pub const POOL_K: usize = 16;
-/// Features per point of a model with pooled features: the point's own [`N_FEATURES`],
-/// then the mean of its [`POOL_K`] nearest neighbours' ([`pool`]).
-pub const N_FEATURES_POOLED: usize = 2 * N_FEATURES;
+/// Features per point of a model with pooled features over one scale: the point's own
+/// [`N_FEATURES`], then the mean of its [`POOL_K`] nearest neighbours' ([`pool`]).
+pub const N_FEATURES_POOLED: usize = pooled_width(1);
+/// Most pooling scales a model may read.
+pub const MAX_POOL_SCALES: usize = 3;
+
+/// Features per point of a model pooling over `scales` neighbourhoods: its own
+/// [`N_FEATURES`], then one mean of as many per scale.
+pub const fn pooled_width(scales: usize) -> usize {
+    N_FEATURES * (1 + scales)
+}
+
+/// Checks pooling scales: at most [`MAX_POOL_SCALES`], strictly increasing, each between 1
+/// and `K_MAX − 1` (a point's fine neighbourhood holds [`K_MAX`] points, itself first).
+pub fn check_pool_scales(scales: &[usize]) -> std::result::Result<(), String> {
+    if scales.len() > MAX_POOL_SCALES {
+        return Err(format!(
+            "{} pooling scales (at most {MAX_POOL_SCALES})",
+            scales.len()
+        ));
+    }
+    if scales.iter().any(|&k| !(1..K_MAX).contains(&k)) || scales.windows(2).any(|w| w[0] >= w[1]) {
+        return Err(format!(
+            "pooling scales {scales:?}: each 1..{} neighbours, strictly increasing",
+            K_MAX - 1
+        ));
+    }
+    Ok(())
+}
 
 /// Whether feature `j` of a row (`j < N_FEATURES`) is signed along the row's reference
 /// normal (offsets, curvature, near side, the move to the nearer mode; the global offset
@@ -621,18 +648,21 @@ fn signed_feature(j: usize) -> bool {
     matches!(j % PER_SCALE, 0 | 1 | 6 | 10 | 14)
 }
 
-/// One graph hop over the fits: each row's [`N_FEATURES`] features (`features`, as
-/// [`inputs`] wrote them, with its `references`) followed by the mean of those of its
-/// [`POOL_K`] nearest neighbours, a signed feature of a neighbour whose reference normal
-/// points the other way negated: `rows × N_FEATURES_POOLED` into `pooled` (resized). A point
-/// between two sheets of a thin part sees whether its neighbours also find two modes and on
-/// which side of their fits they lie, which its own fits cannot tell from one thick noisy
-/// sheet. Neighbours outside the rows' range (a tile's halo when the owned points' rows are
-/// computed alone) are left out; a point with none repeats its own features.
+/// Graph hops over the fits: each row's [`N_FEATURES`] features (`features`, as [`inputs`]
+/// wrote them, with its `references`) followed, for each of the `scales` (increasing
+/// neighbour counts, [`check_pool_scales`]), by the mean of those of its that many nearest
+/// neighbours, a signed feature of a neighbour whose reference normal points the other way
+/// negated: `rows × pooled_width(scales.len())` into `pooled` (resized). A point between two
+/// sheets of a thin part sees whether its neighbours also find two modes and on which side of
+/// their fits they lie, which its own fits cannot tell from one thick noisy sheet; a wider
+/// scale sees how the fits agree over a larger patch. Neighbours outside the rows' range (a
+/// tile's halo when the owned points' rows are computed alone) are left out; a scale with
+/// none repeats the point's own features.
 pub fn pool(
     nb: &Neighbourhoods,
     references: &[Reference],
     features: &[f32],
+    scales: &[usize],
     pooled: &mut Vec<f32>,
 ) {
     let rows = nb.fine.rows();
@@ -640,37 +670,57 @@ pub fn pool(
         references.len() == rows && features.len() == rows * N_FEATURES,
         "the inputs of the table's rows"
     );
-    pooled.resize(rows * N_FEATURES_POOLED, 0.0);
+    assert!(
+        check_pool_scales(scales).is_ok(),
+        "pooling scales {scales:?}"
+    );
+    let width = pooled_width(scales.len());
+    let widest = scales.last().copied().unwrap_or(0);
+    pooled.resize(rows * width, 0.0);
     let signed: [bool; N_FEATURES] = std::array::from_fn(signed_feature);
     pooled
-        .par_chunks_mut(N_FEATURES_POOLED)
+        .par_chunks_mut(width)
         .enumerate()
         .with_min_len(256)
         .for_each(|(r, out)| {
             let own = &features[r * N_FEATURES..(r + 1) * N_FEATURES];
-            let (head, mean) = out.split_at_mut(N_FEATURES);
+            let (head, means) = out.split_at_mut(N_FEATURES);
             head.copy_from_slice(own);
-            mean.iter_mut().for_each(|v| *v = 0.0);
             let n_own = references[r].n;
-            let mut count = 0usize;
-            for &j in nb.fine.row(r).iter().skip(1).take(POOL_K) {
-                let Some(q) = (j as usize).checked_sub(nb.first).filter(|&q| q < rows) else {
-                    continue;
-                };
-                let flip = dot(references[q].n, n_own) < 0.0;
-                let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES];
-                for ((m, &v), &s) in mean.iter_mut().zip(theirs).zip(&signed) {
-                    *m += if s && flip { -v } else { v };
+            // One running sum over the neighbours, nearest first, read off at each scale.
+            let mut sum = [0f32; N_FEATURES];
+            let (mut count, mut next) = (0usize, 0usize);
+            let neighbours = nb.fine.row(r).iter().skip(1).take(widest);
+            for (rank, &j) in neighbours.enumerate() {
+                if let Some(q) = (j as usize).checked_sub(nb.first).filter(|&q| q < rows) {
+                    let flip = dot(references[q].n, n_own) < 0.0;
+                    let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES];
+                    for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(&signed) {
+                        *m += if s && flip { -v } else { v };
+                    }
+                    count += 1;
                 }
-                count += 1;
+                while next < scales.len() && rank + 1 == scales[next] {
+                    write_mean(&sum, count, own, &mut means[next * N_FEATURES..]);
+                    next += 1;
+                }
             }
-            if count == 0 {
-                mean.copy_from_slice(own);
-            } else {
-                let inv = 1.0 / count as f32;
-                mean.iter_mut().for_each(|v| *v *= inv);
+            // Scales past the row's length (a short row) take every neighbour it has.
+            for s in next..scales.len() {
+                write_mean(&sum, count, own, &mut means[s * N_FEATURES..]);
             }
         });
+}
+
+/// `sum / count` into `out`'s first [`N_FEATURES`], or `own` where no neighbour counted.
+fn write_mean(sum: &[f32; N_FEATURES], count: usize, own: &[f32], out: &mut [f32]) {
+    let out = &mut out[..N_FEATURES];
+    if count == 0 {
+        out.copy_from_slice(own);
+    } else {
+        let inv = 1.0 / count as f32;
+        out.iter_mut().zip(sum).for_each(|(o, &v)| *o = v * inv);
+    }
 }
 
 /// The move `Σ_c α_c · candidate_c` of one point, limited to `bound` (cloud units).
@@ -1004,28 +1054,40 @@ mod tests {
         let nb = neighbourhoods(&pts);
         let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
         inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        // Two scales: the 16 and the 48 nearest neighbours.
+        let scales = [POOL_K, 48];
+        let width = pooled_width(scales.len());
         let mut pooled = Vec::new();
-        pool(&nb, &refs, &f, &mut pooled);
+        pool(&nb, &refs, &f, &scales, &mut pooled);
         let rows = pts.len();
-        assert_eq!(pooled.len(), rows * N_FEATURES_POOLED);
-        let row =
-            |v: &[f32], r: usize| v[r * N_FEATURES_POOLED..(r + 1) * N_FEATURES_POOLED].to_vec();
-        // The first block is the point's own features; the second, for an unsigned feature
-        // (the 64-NN scale's residual), the plain mean of its 16 nearest neighbours'.
+        assert_eq!(pooled.len(), rows * width);
+        let row = |v: &[f32], r: usize| v[r * width..(r + 1) * width].to_vec();
+        // The first block is the point's own features; the next, for an unsigned feature
+        // (the 64-NN scale's residual), the plain mean of its 16 nearest neighbours', the
+        // last that of its 48 nearest.
         let res = REF_SCALE * PER_SCALE + 5;
         assert!(!signed_feature(res) && signed_feature(REF_SCALE * PER_SCALE));
         for r in [0usize, 777, 2_999] {
             let p = row(&pooled, r);
             assert_eq!(&p[..N_FEATURES], &f[r * N_FEATURES..(r + 1) * N_FEATURES]);
-            let want: f32 = nb.fine.row(r)[1..=POOL_K]
-                .iter()
-                .map(|&j| f[j as usize * N_FEATURES + res])
-                .sum::<f32>()
-                / POOL_K as f32;
-            assert!(
-                (p[N_FEATURES + res] - want).abs() < 1e-5,
-                "{} vs {want}",
-                p[N_FEATURES + res]
+            for (block, &k) in scales.iter().enumerate() {
+                let want: f32 = nb.fine.row(r)[1..=k]
+                    .iter()
+                    .map(|&j| f[j as usize * N_FEATURES + res])
+                    .sum::<f32>()
+                    / k as f32;
+                let got = p[(1 + block) * N_FEATURES + res];
+                assert!((got - want).abs() < 1e-5, "scale {k}: {got} vs {want}");
+            }
+        }
+        // One scale alone gives the two scales' first two blocks.
+        let mut one_scale = Vec::new();
+        pool(&nb, &refs, &f, &[POOL_K], &mut one_scale);
+        assert_eq!(one_scale.len(), rows * N_FEATURES_POOLED);
+        for r in [3usize, 1_500] {
+            assert_eq!(
+                &one_scale[r * N_FEATURES_POOLED..(r + 1) * N_FEATURES_POOLED],
+                &pooled[r * width..r * width + N_FEATURES_POOLED]
             );
         }
         // Re-orienting every third row (its normal and its signed features negated: the same
@@ -1042,17 +1104,17 @@ mod tests {
             }
         }
         let mut pooled2 = Vec::new();
-        pool(&nb, &refs2, &f2, &mut pooled2);
+        pool(&nb, &refs2, &f2, &scales, &mut pooled2);
         let mut flips = 0;
         for r in 0..rows {
             let (a, b) = (row(&pooled, r), row(&pooled2, r));
-            for j in 0..N_FEATURES {
-                let sign = if r % 3 == 0 && signed_feature(j) {
+            for j in N_FEATURES..width {
+                let sign = if r % 3 == 0 && signed_feature(j % N_FEATURES) {
                     -1.0
                 } else {
                     1.0
                 };
-                let (x, y) = (a[N_FEATURES + j], b[N_FEATURES + j]);
+                let (x, y) = (a[j], b[j]);
                 assert!(
                     (sign * x - y).abs() < 1e-5,
                     "row {r} feature {j}: {x} vs {y}"
@@ -1061,12 +1123,24 @@ mod tests {
             }
         }
         assert!(flips > rows / 3, "{flips} signed means checked");
-        // Neighbours outside the rows' range are left out: a one-row range repeats its own.
+        // Neighbours outside the rows' range are left out: a one-row range repeats its own
+        // in every scale.
         let one = neighbourhoods_of(&pts, 5..6);
         let (mut f1, mut r1) = (Vec::new(), Vec::new());
         inputs(&pts, &pts, &one, &mut f1, &mut c, &mut r1);
-        pool(&one, &r1, &f1, &mut pooled);
-        assert_eq!(&pooled[..N_FEATURES], &pooled[N_FEATURES..]);
+        pool(&one, &r1, &f1, &scales, &mut pooled);
+        assert_eq!(&pooled[..N_FEATURES], &pooled[N_FEATURES..2 * N_FEATURES]);
+        assert_eq!(&pooled[..N_FEATURES], &pooled[2 * N_FEATURES..]);
+    }
+
+    #[test]
+    fn pooling_scales_are_checked() {
+        assert!(check_pool_scales(&[]).is_ok());
+        assert!(check_pool_scales(&[16, 63]).is_ok());
+        for bad in [&[0][..], &[64], &[16, 16], &[32, 16], &[4, 8, 16, 32]] {
+            let e = check_pool_scales(bad).unwrap_err();
+            assert!(e.contains("pooling scales"), "{bad:?}: {e}");
+        }
     }
 
     #[test]

@@ -6,8 +6,8 @@
 //! nearest current points and to its 64 nearest points of a 1-in-8 subsample (the coarse
 //! scale, which sees past noise that is thick against the spacing), and one small MLP per
 //! step ([`net::FitNet`]) maps the fits' dimensionless, rotation-invariant features (for a
-//! model trained with `pooled`, also the mean of its 16 nearest neighbours' features,
-//! [`features::pool`]) to
+//! model trained with pooling, also the mean of its 16 (and, with more scales, more)
+//! nearest neighbours' features, [`features::pool`]) to
 //! weights `α` of eighteen candidate moves (per scale onto the jet, onto the PCA plane,
 //! towards the centroid within the tangent plane and onto the nearer residual mode; back
 //! towards the noisy input; towards the centroid of the 8 nearest points). The move `Σ α_c · candidate_c` is bounded by `bound` times the
@@ -409,7 +409,13 @@ impl FitDenoiser {
                 );
             }
             let x = if self.net.pooled() {
-                features::pool(&nb, &buf.references, &buf.features, &mut buf.pooled);
+                features::pool(
+                    &nb,
+                    &buf.references,
+                    &buf.features,
+                    &self.net.pool,
+                    &mut buf.pooled,
+                );
                 &buf.pooled
             } else {
                 &buf.features

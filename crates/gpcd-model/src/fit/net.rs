@@ -1,13 +1,17 @@
 //! [`FitNet`]: the surface-fit field's steps, one small MLP per step.
 //!
 //! Step `s` maps a point's features (its own [`N_FEATURES`], or with them its neighbours'
-//! mean, [`N_FEATURES_POOLED`]: the file's `features` says which) to the [`N_CANDIDATES`]
+//! means over each pooling scale, [`pooled_width`]: the file's `features` and `pool` say
+//! which) to the [`N_CANDIDATES`]
 //! weights of its candidate moves: `fc1 (F→H) → ReLU → fc2 (H→H) → ReLU → fc3 (H→C)`. Weight names in the
 //! safetensors file: `step.{s}.fc{1,2,3}.{weight,bias}` (PyTorch layout, weight
 //! `(out, in)`); metadata `format = "gpcd-fit/1"`, `steps`, `hidden`, `features`,
-//! `candidates`.
+//! `candidates` and, for a pooled model, `pool` (its scales, e.g. `16,63`; a file with
+//! [`N_FEATURES_POOLED`] features and no `pool` pools over [`POOL_K`], as run q's).
 
-use super::features::{N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED};
+use super::features::{
+    N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED, POOL_K, check_pool_scales, pooled_width,
+};
 use crate::epilogue::Epilogue;
 use crate::kernels::{Dense, Precision};
 use crate::weights::WeightFile;
@@ -31,9 +35,11 @@ pub struct FitStep {
 pub struct FitNet {
     pub steps: Vec<FitStep>,
     pub hidden: usize,
-    /// Features per point: [`N_FEATURES`], or [`N_FEATURES_POOLED`] for a model that reads
-    /// its neighbours' too ([`super::features::pool`]).
+    /// Features per point: `pooled_width(pool.len())`.
     pub features: usize,
+    /// Neighbour counts of the pooling scales, increasing ([`super::features::pool`]);
+    /// empty for a model that reads a point's own features only.
+    pub pool: Vec<usize>,
     /// The file's metadata (training command, seed, data, metrics).
     pub metadata: BTreeMap<String, String>,
 }
@@ -51,13 +57,23 @@ impl FitNet {
         let num = |k: &str| w.metadata_number(k, what);
         let (steps, hidden) = (num("steps")?, num("hidden")?);
         let (features, candidates) = (num("features")?, num("candidates")?);
-        if !(features == N_FEATURES || features == N_FEATURES_POOLED)
+        let pool = match meta.get("pool") {
+            Some(v) => v
+                .split(',')
+                .map(|k| k.trim().parse::<usize>())
+                .collect::<std::result::Result<Vec<_>, _>>()
+                .map_err(|e| bad(format!("pool {v:?}: {e}")))?,
+            None if features == N_FEATURES_POOLED => vec![POOL_K],
+            None => Vec::new(),
+        };
+        check_pool_scales(&pool).map_err(bad)?;
+        if features != pooled_width(pool.len())
             || candidates != N_CANDIDATES
             || !(1..=16).contains(&steps)
             || !(1..=512).contains(&hidden)
         {
             return Err(bad(format!(
-                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, candidates {candidates} (this build reads {N_FEATURES} or {N_FEATURES_POOLED} features, {N_CANDIDATES} candidates, 1–16 steps)"
+                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, pooling scales {pool:?}, candidates {candidates} (this build reads {N_FEATURES} features per point and as many per pooling scale, {N_CANDIDATES} candidates, 1–16 steps)"
             )));
         }
         let mut layer = |name: String, n_in: usize, n_out: usize| w.take_linear(&name, n_in, n_out);
@@ -74,13 +90,14 @@ impl FitNet {
             steps: out,
             hidden,
             features,
+            pool,
             metadata: meta,
         })
     }
 
     /// Whether the model reads pooled features ([`super::features::pool`]).
     pub fn pooled(&self) -> bool {
-        self.features == N_FEATURES_POOLED
+        !self.pool.is_empty()
     }
 
     /// Runs step `s` on `features` (`n × self.features`) into `alpha` (`n × N_CANDIDATES`,
