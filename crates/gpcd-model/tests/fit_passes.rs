@@ -85,10 +85,11 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     // Without the rule: the trainer's `default_steps` (3), whatever the noise.
     assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (3, 3));
     // With it the loud sphere runs until a step moves less than 0.2 spacings and either a
-    // tenth of the step before or 0.05 spacings (its third); the ratio alone runs all four.
-    assert_eq!(steps_run(&loud, "gpcd-fit"), (3, 3));
+    // tenth of the step before or 0.05 spacings (for run r, shipped 2026-12-25, its second;
+    // run q's was its third); the ratio alone runs all four.
+    assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
     assert_eq!(steps_run(&loud, "gpcd-fit:stop_floor=0"), (4, 4));
-    // The survey rule (0.3, 0.35) stops it after its second step.
+    // The survey rule (0.3, 0.35) stops it after its second step too.
     assert_eq!(
         steps_run(&loud, "gpcd-fit:stop_below=0.3,stop_ratio=0.35"),
         (2, 2)
@@ -196,15 +197,17 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
     let owned = 4000;
     let dir = std::env::temp_dir().join(format!("gpcd-fit-halo-{}", std::process::id()));
     let unpooled = unpooled_fit(&dir);
-    let run = |method: &str| -> Vec<Point3> {
+    // One tile of `cloud`: its first `owned` points owned, the rest its halo.
+    let run_on = |cloud: &[Point3], method: &str| -> Vec<Point3> {
         let m = FitDenoiser::from_spec(&spec(method)).unwrap();
-        let mut pts = noisy.clone();
+        let mut pts = cloud.to_vec();
         let mut flags = vec![false; pts.len()];
         let mut patch = Patch::new(&mut pts, owned, &mut flags);
         m.denoise_patch(&mut patch, &StepControl::UNLIMITED)
             .unwrap();
         pts
     };
+    let run = |method: &str| run_on(&noisy, method);
     // What every step on every point gives (the reference the halo skip must not change).
     let full = |method: &str, steps: usize| -> Vec<Point3> {
         let m = FitDenoiser::from_spec(&spec(method)).unwrap();
@@ -267,23 +270,62 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         &pooled[owned..],
         &full("gpcd-fit:uninet=off", steps)[owned..]
     );
-    // `pool_halo=off` (surveys): the owned points alone, so those beside the halo pool fewer
-    // neighbours than in a whole-cloud step, and the last step skips the halo.
-    let alone = run("gpcd-fit:uninet=off,steps=1,pool_halo=off");
+    // `pool_halo=off` (surveys): the owned points alone, so those whose pooling reaches halo
+    // points move differently from a whole-cloud step, the others exactly as in it, and the
+    // last step skips the halo. Here the halo is the sphere's top cap (the points sorted by
+    // height), so many owned points lie beyond the reach of the widest pooling scale (63
+    // nearest for the shipped run r).
+    let widest = *FitDenoiser::from_spec(&spec("gpcd-fit"))
+        .unwrap()
+        .net
+        .pool
+        .last()
+        .unwrap();
+    let mut capped = noisy.clone();
+    capped.sort_by(|a, b| a[2].total_cmp(&b[2]));
+    let alone_spec = "gpcd-fit:uninet=off,steps=1,pool_halo=off";
+    let alone = run_on(&capped, alone_spec);
     assert_eq!(
         &alone[owned..],
-        &noisy[owned..],
+        &capped[owned..],
         "pool_halo=off: halo not moved"
     );
-    let whole = full("gpcd-fit:uninet=off", 1);
-    // `sphere` shuffles its points, so the halo is a random third of the sphere: nearly every
-    // owned point has halo points among its 16 nearest and moves differently; one without any
-    // moves exactly as in the whole-cloud step.
-    let nb = gpcd_model::fit::features::neighbourhoods(&noisy);
-    let beside_halo = |i: usize| nb.fine.row(i)[..17].iter().any(|&j| j as usize >= owned);
-    let differ = (0..owned).filter(|&i| alone[i] != whole[i]).count();
+    let mut whole = capped.clone();
+    FitDenoiser::from_spec(&spec("gpcd-fit:uninet=off"))
+        .unwrap()
+        .step(
+            0,
+            &mut whole,
+            &capped,
+            &mut gpcd_model::fit::StepBuffers::default(),
+        );
+    let nb = gpcd_model::fit::features::neighbourhoods(&capped);
+    let (near, far): (Vec<usize>, Vec<usize>) = (0..owned).partition(|&i| {
+        nb.fine.row(i)[..=widest]
+            .iter()
+            .any(|&j| j as usize >= owned)
+    });
+    assert!(
+        near.len() > 100 && far.len() > owned / 2,
+        "{} near, {} far",
+        near.len(),
+        far.len()
+    );
+    let differ = near.iter().filter(|&&i| alone[i] != whole[i]).count();
+    assert!(
+        differ > near.len() / 2,
+        "{differ} of {} near the halo differ",
+        near.len()
+    );
+    assert!(
+        far.iter().all(|&i| alone[i] == whole[i]),
+        "points beyond the halo's reach"
+    );
+    // The random halo of the runs above: nearly every owned point is beside it.
+    let random = run(alone_spec);
+    let whole_random = full("gpcd-fit:uninet=off", 1);
+    let differ = (0..owned).filter(|&i| random[i] != whole_random[i]).count();
     assert!(differ > owned / 2, "{differ} owned points differ");
-    assert!((0..owned).all(|i| beside_halo(i) || alone[i] == whole[i]));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
