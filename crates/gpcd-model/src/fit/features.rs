@@ -33,6 +33,7 @@ use gpcd_core::geometry::Point3;
 use gpcd_core::geometry::knn::{Neighbours, knn_among, knn_self_range};
 use gpcd_denoise::classical::local::{Moments, solve_spd};
 use rayon::prelude::*;
+use std::ops::Range;
 
 /// Neighbourhood sizes (points, the point itself included), smallest first.
 pub const SCALES: [usize; 3] = [16, 32, 64];
@@ -665,6 +666,41 @@ pub fn pool(
     scales: &[usize],
     pooled: &mut Vec<f32>,
 ) {
+    pooled.resize(nb.fine.rows() * pooled_width(scales.len()), 0.0);
+    pool_columns(nb, references, features, scales, 0..N_FEATURES, pooled);
+}
+
+/// The columns of a row's features that [`redraw_coarse_inputs`] rewrites: the coarse
+/// scale's block.
+pub const COARSE_COLUMNS: Range<usize> = (N_SCALES - 1) * PER_SCALE..N_SCALES * PER_SCALE;
+
+/// [`pool`] again after [`redraw_coarse_inputs`]: only the [`COARSE_COLUMNS`] of every block
+/// of `pooled` (as [`pool`] wrote it for the same rows and scales) are recomputed, the same
+/// sums in the same order, so the table equals a full [`pool`] of the redrawn features.
+pub fn repool_coarse(
+    nb: &Neighbourhoods,
+    references: &[Reference],
+    features: &[f32],
+    scales: &[usize],
+    pooled: &mut [f32],
+) {
+    assert_eq!(
+        pooled.len(),
+        nb.fine.rows() * pooled_width(scales.len()),
+        "a pooled table of these rows and scales"
+    );
+    pool_columns(nb, references, features, scales, COARSE_COLUMNS, pooled);
+}
+
+/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized).
+fn pool_columns(
+    nb: &Neighbourhoods,
+    references: &[Reference],
+    features: &[f32],
+    scales: &[usize],
+    cols: Range<usize>,
+    pooled: &mut [f32],
+) {
     let rows = nb.fine.rows();
     assert!(
         references.len() == rows && features.len() == rows * N_FEATURES,
@@ -676,45 +712,46 @@ pub fn pool(
     );
     let width = pooled_width(scales.len());
     let widest = scales.last().copied().unwrap_or(0);
-    pooled.resize(rows * width, 0.0);
     let signed: [bool; N_FEATURES] = std::array::from_fn(signed_feature);
+    let signed = &signed[cols.clone()];
     pooled
         .par_chunks_mut(width)
         .enumerate()
         .with_min_len(256)
         .for_each(|(r, out)| {
-            let own = &features[r * N_FEATURES..(r + 1) * N_FEATURES];
-            let (head, means) = out.split_at_mut(N_FEATURES);
-            head.copy_from_slice(own);
+            let own = &features[r * N_FEATURES..(r + 1) * N_FEATURES][cols.clone()];
+            out[cols.clone()].copy_from_slice(own);
             let n_own = references[r].n;
             // One running sum over the neighbours, nearest first, read off at each scale.
             let mut sum = [0f32; N_FEATURES];
+            let sum = &mut sum[..cols.len()];
             let (mut count, mut next) = (0usize, 0usize);
+            let block =
+                |s: usize| (1 + s) * N_FEATURES + cols.start..(1 + s) * N_FEATURES + cols.end;
             let neighbours = nb.fine.row(r).iter().skip(1).take(widest);
             for (rank, &j) in neighbours.enumerate() {
                 if let Some(q) = (j as usize).checked_sub(nb.first).filter(|&q| q < rows) {
                     let flip = dot(references[q].n, n_own) < 0.0;
-                    let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES];
-                    for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(&signed) {
+                    let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES][cols.clone()];
+                    for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(signed) {
                         *m += if s && flip { -v } else { v };
                     }
                     count += 1;
                 }
                 while next < scales.len() && rank + 1 == scales[next] {
-                    write_mean(&sum, count, own, &mut means[next * N_FEATURES..]);
+                    write_mean(sum, count, own, &mut out[block(next)]);
                     next += 1;
                 }
             }
             // Scales past the row's length (a short row) take every neighbour it has.
             for s in next..scales.len() {
-                write_mean(&sum, count, own, &mut means[s * N_FEATURES..]);
+                write_mean(sum, count, own, &mut out[block(s)]);
             }
         });
 }
 
-/// `sum / count` into `out`'s first [`N_FEATURES`], or `own` where no neighbour counted.
-fn write_mean(sum: &[f32; N_FEATURES], count: usize, own: &[f32], out: &mut [f32]) {
-    let out = &mut out[..N_FEATURES];
+/// `sum / count` into `out` (as long), or `own` where no neighbour counted.
+fn write_mean(sum: &[f32], count: usize, own: &[f32], out: &mut [f32]) {
     if count == 0 {
         out.copy_from_slice(own);
     } else {
@@ -1131,6 +1168,39 @@ mod tests {
         pool(&one, &r1, &f1, &scales, &mut pooled);
         assert_eq!(&pooled[..N_FEATURES], &pooled[N_FEATURES..2 * N_FEATURES]);
         assert_eq!(&pooled[..N_FEATURES], &pooled[2 * N_FEATURES..]);
+    }
+
+    /// After a redraw of the coarse subsample, re-pooling its columns gives exactly the
+    /// table a full pool of the redrawn features gives.
+    #[test]
+    fn repooling_the_coarse_columns_equals_a_full_pool() {
+        let mut pts = noisy_plane(3_000, 0.03, 12);
+        for p in pts.iter_mut() {
+            p[2] += 0.3 * (p[1] * 2.0).cos();
+        }
+        let mut nb = neighbourhoods(&pts);
+        let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
+        inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        let scales = [POOL_K, 63];
+        let mut table = Vec::new();
+        pool(&nb, &refs, &f, &scales, &mut table);
+        let before = f.clone();
+        nb.redraw_coarse(&pts, 1);
+        redraw_coarse_inputs(&pts, &nb, &refs, &mut f, &mut c);
+        // The redraw rewrote the coarse columns and only those.
+        let changed: Vec<usize> = (0..N_FEATURES)
+            .filter(|&j| {
+                (0..pts.len()).any(|r| f[r * N_FEATURES + j] != before[r * N_FEATURES + j])
+            })
+            .collect();
+        assert!(
+            !changed.is_empty() && changed.iter().all(|j| COARSE_COLUMNS.contains(j)),
+            "{changed:?}"
+        );
+        repool_coarse(&nb, &refs, &f, &scales, &mut table);
+        let mut full = Vec::new();
+        pool(&nb, &refs, &f, &scales, &mut full);
+        assert_eq!(table, full);
     }
 
     #[test]

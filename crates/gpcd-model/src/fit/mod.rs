@@ -409,13 +409,13 @@ impl FitDenoiser {
                 );
             }
             let x = if self.net.pooled() {
-                features::pool(
-                    &nb,
-                    &buf.references,
-                    &buf.features,
-                    &self.net.pool,
-                    &mut buf.pooled,
-                );
+                let (refs, f, scales) = (&buf.references, &buf.features, &self.net.pool);
+                if draw == 0 {
+                    features::pool(&nb, refs, f, scales, &mut buf.pooled);
+                } else {
+                    // A redraw changes the coarse scale's columns only.
+                    features::repool_coarse(&nb, refs, f, scales, &mut buf.pooled);
+                }
                 &buf.pooled
             } else {
                 &buf.features
