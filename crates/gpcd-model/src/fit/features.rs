@@ -712,8 +712,10 @@ fn pool_columns(
     );
     let width = pooled_width(scales.len());
     let widest = scales.last().copied().unwrap_or(0);
-    let signed: [bool; N_FEATURES] = std::array::from_fn(signed_feature);
-    let signed = &signed[cols.clone()];
+    // −1 for a signed feature, read along a flipped neighbour's normal; 1 for the others.
+    let signs: [f32; N_FEATURES] =
+        std::array::from_fn(|j| if signed_feature(j) { -1.0 } else { 1.0 });
+    let signs = &signs[cols.clone()];
     pooled
         .par_chunks_mut(width)
         .enumerate()
@@ -733,8 +735,15 @@ fn pool_columns(
                 if let Some(q) = (j as usize).checked_sub(nb.first).filter(|&q| q < rows) {
                     let flip = dot(references[q].n, n_own) < 0.0;
                     let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES][cols.clone()];
-                    for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(signed) {
-                        *m += if s && flip { -v } else { v };
+                    // Two plain loops (each vectorises), not a select per feature.
+                    if flip {
+                        for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(signs) {
+                            *m += v * s;
+                        }
+                    } else {
+                        for (m, &v) in sum.iter_mut().zip(theirs) {
+                            *m += v;
+                        }
                     }
                     count += 1;
                 }
