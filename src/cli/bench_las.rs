@@ -139,8 +139,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         pdal_row(&input, s.points_in, &args.dir, ext);
     }
     println!(
-        "(short sorts of the fits and k-NN selections: {})",
-        gpcd::util::order::sort_path()
+        "(short sorts of the fits and k-NN selections: {}; gpcd-fit's feature pooling: {})",
+        gpcd::util::order::sort_path(),
+        gpcd::model::fit::features::pool_path()
     );
     if relabelled {
         println!(

@@ -667,7 +667,16 @@ pub fn pool(
     pooled: &mut Vec<f32>,
 ) {
     pooled.resize(nb.fine.rows() * pooled_width(scales.len()), 0.0);
-    pool_columns(nb, references, features, scales, 0..N_FEATURES, pooled);
+    let wide = pool_path() == "avx2";
+    pool_columns(
+        nb,
+        references,
+        features,
+        scales,
+        0..N_FEATURES,
+        wide,
+        pooled,
+    );
 }
 
 /// The columns of a row's features that [`redraw_coarse_inputs`] rewrites: the coarse
@@ -689,16 +698,27 @@ pub fn repool_coarse(
         nb.fine.rows() * pooled_width(scales.len()),
         "a pooled table of these rows and scales"
     );
-    pool_columns(nb, references, features, scales, COARSE_COLUMNS, pooled);
+    let wide = pool_path() == "avx2";
+    pool_columns(
+        nb,
+        references,
+        features,
+        scales,
+        COARSE_COLUMNS,
+        wide,
+        pooled,
+    );
 }
 
-/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized).
+/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized); `wide`:
+/// through [`PoolRows::row_avx2`] (only where the CPU has AVX2).
 fn pool_columns(
     nb: &Neighbourhoods,
     references: &[Reference],
     features: &[f32],
     scales: &[usize],
     cols: Range<usize>,
+    wide: bool,
     pooled: &mut [f32],
 ) {
     let rows = nb.fine.rows();
@@ -710,56 +730,109 @@ fn pool_columns(
         check_pool_scales(scales).is_ok(),
         "pooling scales {scales:?}"
     );
-    let width = pooled_width(scales.len());
-    let widest = scales.last().copied().unwrap_or(0);
     // −1 for a signed feature, read along a flipped neighbour's normal; 1 for the others.
     let signs: [f32; N_FEATURES] =
         std::array::from_fn(|j| if signed_feature(j) { -1.0 } else { 1.0 });
-    let signs = &signs[cols.clone()];
+    let table = PoolRows {
+        nb,
+        references,
+        features,
+        scales,
+        cols: cols.clone(),
+        signs: &signs[cols],
+        widest: scales.last().copied().unwrap_or(0),
+    };
     pooled
-        .par_chunks_mut(width)
+        .par_chunks_mut(pooled_width(scales.len()))
         .enumerate()
         .with_min_len(256)
         .for_each(|(r, out)| {
-            let own = &features[r * N_FEATURES..(r + 1) * N_FEATURES][cols.clone()];
-            out[cols.clone()].copy_from_slice(own);
-            let n_own = references[r].n;
-            // One running sum over the neighbours, nearest first, read off at each scale.
-            let mut sum = [0f32; N_FEATURES];
-            let sum = &mut sum[..cols.len()];
-            let (mut count, mut next) = (0usize, 0usize);
-            let block =
-                |s: usize| (1 + s) * N_FEATURES + cols.start..(1 + s) * N_FEATURES + cols.end;
-            let neighbours = nb.fine.row(r).iter().skip(1).take(widest);
-            for (rank, &j) in neighbours.enumerate() {
-                if let Some(q) = (j as usize).checked_sub(nb.first).filter(|&q| q < rows) {
-                    let flip = dot(references[q].n, n_own) < 0.0;
-                    let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES][cols.clone()];
-                    // Two plain loops (each vectorises), not a select per feature.
-                    if flip {
-                        for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(signs) {
-                            *m += v * s;
-                        }
-                    } else {
-                        for (m, &v) in sum.iter_mut().zip(theirs) {
-                            *m += v;
-                        }
-                    }
-                    count += 1;
+            if wide {
+                // SAFETY: AVX2 was detected at run time (`pool_path`).
+                #[cfg(target_arch = "x86_64")]
+                unsafe {
+                    table.row_avx2(r, out)
                 }
-                while next < scales.len() && rank + 1 == scales[next] {
-                    write_mean(sum, count, own, &mut out[block(next)]);
-                    next += 1;
-                }
-            }
-            // Scales past the row's length (a short row) take every neighbour it has.
-            for s in next..scales.len() {
-                write_mean(sum, count, own, &mut out[block(s)]);
+            } else {
+                table.row(r, out)
             }
         });
 }
 
+/// Which path [`pool`] takes on this CPU: `"avx2"` (the same code compiled for AVX2, the
+/// same values) or `"baseline"`.
+pub fn pool_path() -> &'static str {
+    if gpcd_core::util::cpu::has_avx2() {
+        "avx2"
+    } else {
+        "baseline"
+    }
+}
+
+/// What [`pool_columns`] reads for every row.
+struct PoolRows<'a> {
+    nb: &'a Neighbourhoods,
+    references: &'a [Reference],
+    features: &'a [f32],
+    scales: &'a [usize],
+    cols: Range<usize>,
+    signs: &'a [f32],
+    widest: usize,
+}
+
+impl PoolRows<'_> {
+    /// Row `r`'s columns `cols` of every block, into `out` (the row's pooled features).
+    #[inline(always)]
+    fn row(&self, r: usize, out: &mut [f32]) {
+        let (features, cols, scales) = (self.features, &self.cols, self.scales);
+        let rows = self.nb.fine.rows();
+        let own = &features[r * N_FEATURES..(r + 1) * N_FEATURES][cols.clone()];
+        out[cols.clone()].copy_from_slice(own);
+        let n_own = self.references[r].n;
+        // One running sum over the neighbours, nearest first, read off at each scale.
+        let mut sum = [0f32; N_FEATURES];
+        let sum = &mut sum[..cols.len()];
+        let (mut count, mut next) = (0usize, 0usize);
+        let block = |s: usize| (1 + s) * N_FEATURES + cols.start..(1 + s) * N_FEATURES + cols.end;
+        let neighbours = self.nb.fine.row(r).iter().skip(1).take(self.widest);
+        for (rank, &j) in neighbours.enumerate() {
+            let first = self.nb.first;
+            if let Some(q) = (j as usize).checked_sub(first).filter(|&q| q < rows) {
+                let flip = dot(self.references[q].n, n_own) < 0.0;
+                let theirs = &features[q * N_FEATURES..(q + 1) * N_FEATURES][cols.clone()];
+                // Two plain loops (each vectorises), not a select per feature.
+                if flip {
+                    for ((m, &v), &s) in sum.iter_mut().zip(theirs).zip(self.signs) {
+                        *m += v * s;
+                    }
+                } else {
+                    for (m, &v) in sum.iter_mut().zip(theirs) {
+                        *m += v;
+                    }
+                }
+                count += 1;
+            }
+            while next < scales.len() && rank + 1 == scales[next] {
+                write_mean(sum, count, own, &mut out[block(next)]);
+                next += 1;
+            }
+        }
+        // Scales past the row's length (a short row) take every neighbour it has.
+        for s in next..scales.len() {
+            write_mean(sum, count, own, &mut out[block(s)]);
+        }
+    }
+
+    /// [`PoolRows::row`] compiled for AVX2 (no FMA: every sum and product as in the baseline).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn row_avx2(&self, r: usize, out: &mut [f32]) {
+        self.row(r, out)
+    }
+}
+
 /// `sum / count` into `out` (as long), or `own` where no neighbour counted.
+#[inline(always)]
 fn write_mean(sum: &[f32], count: usize, own: &[f32], out: &mut [f32]) {
     if count == 0 {
         out.copy_from_slice(own);
@@ -1210,6 +1283,35 @@ mod tests {
         let mut full = Vec::new();
         pool(&nb, &refs, &f, &scales, &mut full);
         assert_eq!(table, full);
+    }
+
+    /// The AVX2 path (where this CPU has it) gives the baseline path's table bit for bit.
+    #[test]
+    fn the_avx2_pooling_path_gives_the_baseline_table() {
+        if pool_path() != "avx2" {
+            eprintln!(
+                "skipped: this CPU has no AVX2 (pooling path {})",
+                pool_path()
+            );
+            return;
+        }
+        let mut pts = noisy_plane(2_000, 0.03, 13);
+        for p in pts.iter_mut() {
+            p[2] += 0.4 * (p[0] * 3.0).sin();
+        }
+        let nb = neighbourhoods(&pts);
+        let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
+        inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        let scales = [POOL_K, 63];
+        let run = |wide: bool, cols: Range<usize>| {
+            let mut t = vec![0f32; pts.len() * pooled_width(2)];
+            pool_columns(&nb, &refs, &f, &scales, cols, wide, &mut t);
+            t
+        };
+        let full = run(false, 0..N_FEATURES);
+        assert!(full.iter().any(|&v| v != 0.0));
+        assert_eq!(full, run(true, 0..N_FEATURES));
+        assert_eq!(run(false, COARSE_COLUMNS), run(true, COARSE_COLUMNS));
     }
 
     #[test]
