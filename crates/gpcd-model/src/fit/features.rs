@@ -1164,15 +1164,32 @@ mod tests {
         assert_eq!(two_modes(&mut []), ([0.0; 2], 0.0, 0.0));
     }
 
-    #[test]
-    fn pooling_averages_the_neighbours_read_along_the_points_own_normal() {
-        let mut pts = noisy_plane(3_000, 0.03, 11);
+    /// A noisy plane (σ 0.03) lifted by `wave`, its neighbourhoods and inputs: features,
+    /// candidates and references.
+    fn wavy_inputs(
+        n: usize,
+        seed: u64,
+        wave: fn(Point3) -> f32,
+    ) -> (
+        Vec<Point3>,
+        Neighbourhoods,
+        Vec<f32>,
+        Vec<f32>,
+        Vec<Reference>,
+    ) {
+        let mut pts = noisy_plane(n, 0.03, seed);
         for p in pts.iter_mut() {
-            p[2] += 0.3 * (p[0] * 2.0).sin();
+            p[2] += wave(*p);
         }
         let nb = neighbourhoods(&pts);
         let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
         inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        (pts, nb, f, c, refs)
+    }
+
+    #[test]
+    fn pooling_averages_the_neighbours_read_along_the_points_own_normal() {
+        let (pts, nb, f, mut c, refs) = wavy_inputs(3_000, 11, |p| 0.3 * (p[0] * 2.0).sin());
         // Two scales: the 16 and the 48 nearest neighbours.
         let scales = [POOL_K, 48];
         let width = pooled_width(scales.len());
@@ -1256,13 +1273,8 @@ mod tests {
     /// table a full pool of the redrawn features gives.
     #[test]
     fn repooling_the_coarse_columns_equals_a_full_pool() {
-        let mut pts = noisy_plane(3_000, 0.03, 12);
-        for p in pts.iter_mut() {
-            p[2] += 0.3 * (p[1] * 2.0).cos();
-        }
-        let mut nb = neighbourhoods(&pts);
-        let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
-        inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        let (pts, mut nb, mut f, mut c, refs) =
+            wavy_inputs(3_000, 12, |p| 0.3 * (p[1] * 2.0).cos());
         let scales = [POOL_K, 63];
         let mut table = Vec::new();
         pool(&nb, &refs, &f, &scales, &mut table);
@@ -1295,13 +1307,7 @@ mod tests {
             );
             return;
         }
-        let mut pts = noisy_plane(2_000, 0.03, 13);
-        for p in pts.iter_mut() {
-            p[2] += 0.4 * (p[0] * 3.0).sin();
-        }
-        let nb = neighbourhoods(&pts);
-        let (mut f, mut c, mut refs) = (Vec::new(), Vec::new(), Vec::new());
-        inputs(&pts, &pts, &nb, &mut f, &mut c, &mut refs);
+        let (pts, nb, f, _, refs) = wavy_inputs(2_000, 13, |p| 0.4 * (p[0] * 3.0).sin());
         let scales = [POOL_K, 63];
         let run = |wide: bool, cols: Range<usize>| {
             let mut t = vec![0f32; pts.len() * pooled_width(2)];
