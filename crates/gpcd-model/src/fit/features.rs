@@ -667,16 +667,7 @@ pub fn pool(
     pooled: &mut Vec<f32>,
 ) {
     pooled.resize(nb.fine.rows() * pooled_width(scales.len()), 0.0);
-    let wide = pool_path() == "avx2";
-    pool_columns(
-        nb,
-        references,
-        features,
-        scales,
-        0..N_FEATURES,
-        wide,
-        pooled,
-    );
+    pool_columns(nb, references, features, scales, 0..N_FEATURES, pooled);
 }
 
 /// The columns of a row's features that [`redraw_coarse_inputs`] rewrites: the coarse
@@ -698,27 +689,32 @@ pub fn repool_coarse(
         nb.fine.rows() * pooled_width(scales.len()),
         "a pooled table of these rows and scales"
     );
-    let wide = pool_path() == "avx2";
-    pool_columns(
-        nb,
-        references,
-        features,
-        scales,
-        COARSE_COLUMNS,
-        wide,
-        pooled,
-    );
+    pool_columns(nb, references, features, scales, COARSE_COLUMNS, pooled);
 }
 
-/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized); `wide`:
-/// through [`PoolRows::row_avx2`] (only where the CPU has AVX2).
+/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized), on the
+/// path [`pool_path`] names.
 fn pool_columns(
     nb: &Neighbourhoods,
     references: &[Reference],
     features: &[f32],
     scales: &[usize],
     cols: Range<usize>,
+    pooled: &mut [f32],
+) {
+    let wide = pool_path() == "avx2";
+    pool_columns_on(wide, nb, references, features, scales, cols, pooled);
+}
+
+/// [`pool_columns`] with the path chosen: `wide` runs [`PoolRows::row_avx2`] (only where the
+/// CPU has AVX2).
+fn pool_columns_on(
     wide: bool,
+    nb: &Neighbourhoods,
+    references: &[Reference],
+    features: &[f32],
+    scales: &[usize],
+    cols: Range<usize>,
     pooled: &mut [f32],
 ) {
     let rows = nb.fine.rows();
@@ -1311,7 +1307,7 @@ mod tests {
         let scales = [POOL_K, 63];
         let run = |wide: bool, cols: Range<usize>| {
             let mut t = vec![0f32; pts.len() * pooled_width(2)];
-            pool_columns(&nb, &refs, &f, &scales, cols, wide, &mut t);
+            pool_columns_on(wide, &nb, &refs, &f, &scales, cols, &mut t);
             t
         };
         let full = run(false, 0..N_FEATURES);
