@@ -157,8 +157,8 @@ fn unpooled_fit(dir: &std::path::Path) -> String {
     path.display().to_string()
 }
 
-/// A file's `pool` must match its width: pooling scales it does not read, unparsable or
-/// out-of-range scales are a clear error naming them.
+/// A file's `pool` and `pool_hop2` must match its width: pooling it does not read,
+/// unparsable or out-of-range scales and hops are a clear error naming them.
 #[test]
 fn a_fit_file_whose_pooling_scales_lie_is_refused() {
     let dir = std::env::temp_dir().join(format!("gpcd-fit-pool-lie-{}", std::process::id()));
@@ -171,20 +171,26 @@ fn a_fit_file_whose_pooling_scales_lie_is_refused() {
     for (name, t) in tensors {
         params.add(&name, &t.shape, t.data, false).unwrap();
     }
-    for (pool, says) in [
-        ("16", "pooling scales [16]"),
-        ("16,x", "pool"),
-        ("0", "pooling scales"),
+    for (pool, hop2, says) in [
+        ("16", None, "pooling scales [16]"),
+        ("16,x", None, "pool"),
+        ("0", None, "pooling scales"),
+        ("16", Some("16"), "second hop over 16"),
+        ("16", Some("64"), "second pooling hop"),
+        ("16", Some("-1"), "pool_hop2"),
     ] {
         let mut lying = meta.clone();
         lying.insert("pool".into(), pool.into());
+        if let Some(h) = hop2 {
+            lying.insert("pool_hop2".into(), h.into());
+        }
         let path = dir.join("lying.safetensors");
         params.save(&path, &lying).unwrap();
         let e = FitDenoiser::from_spec(&spec(&format!("gpcd-fit:weights={}", path.display())))
             .err()
             .expect("a lying pool key")
             .to_string();
-        assert!(e.contains(says), "{pool}: {e}");
+        assert!(e.contains(says), "{pool} {hop2:?}: {e}");
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -279,6 +285,7 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
         .unwrap()
         .net
         .pool
+        .scales
         .last()
         .unwrap();
     let mut capped = noisy.clone();

@@ -17,13 +17,13 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 /// One input: its step count, hidden width, features per point (62, or 62 more per pooling
-/// scale), pooling scales as its file writes them (`pool`, absent for run q's one scale and
-/// for an unpooled model) and tensors.
+/// scale and second hop), pooling as its file writes it (`pool`, absent for run q's one
+/// scale and for an unpooled model; `pool_hop2`) and tensors.
 struct Input {
     steps: usize,
     hidden: usize,
     features: usize,
-    pool: Option<String>,
+    pool: [Option<String>; 2],
     file: TensorFile,
 }
 
@@ -40,7 +40,7 @@ fn read_input(path: &Path) -> Result<Input> {
         steps,
         hidden,
         features,
-        pool: w.metadata().get("pool").cloned(),
+        pool: ["pool", "pool_hop2"].map(|k| w.metadata().get(k).cloned()),
         file: TensorFile::from_weights(w)?,
     })
 }
@@ -165,7 +165,14 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
     }
     let first = &nets[0].file.metadata;
     let mut meta = BTreeMap::new();
-    for k in ["format", "features", "pool", "candidates", "default_steps"] {
+    for k in [
+        "format",
+        "features",
+        "pool",
+        "pool_hop2",
+        "candidates",
+        "default_steps",
+    ] {
         if let Some(v) = first.get(k) {
             meta.insert(k.to_string(), v.clone());
         }
@@ -279,7 +286,7 @@ mod tests {
         random_field(&w2, (2, 4, 4), (wide, Some("16,63")), 8);
         random_field(&w3, (2, 4, 4), (wide, Some("16,32")), 9);
         assert_eq!(average(&[&w1, &w2], &pq).unwrap(), 8);
-        assert_eq!(load(&pq).pool, [16, 63]);
+        assert_eq!(load(&pq).pool.scales, [16, 63]);
         let scales = average(&[&w1, &w3], &dir.join("never.safetensors")).unwrap_err();
         assert!(scales.to_string().contains("pooling"), "{scales}");
         assert_eq!(average(&[&a, &b], &out).unwrap(), 13);

@@ -29,7 +29,7 @@ use gpcd_core::geometry::Point3;
 use gpcd_core::noise::{NoiseKind, add_noise};
 use gpcd_core::util::Rng;
 use gpcd_model::fit::FitDenoiser;
-use gpcd_model::fit::features::{self, N_CANDIDATES, POOL_K};
+use gpcd_model::fit::features::{self, N_CANDIDATES, POOL_K, Pooling};
 use gpcd_model::fit::net::FORMAT;
 use gpcd_model::params::ParamSet;
 use rayon::prelude::*;
@@ -91,6 +91,11 @@ pub struct FitTrainConfig {
     /// `pool = [16]`; set one of the two. Absent from the serialised config when empty.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub pool: Vec<usize>,
+    /// A second pooling hop over this many nearest neighbours (0: none; needs `pool` or
+    /// `pooled`): the mean of their widest-scale means, so a point sees how the fits agree
+    /// about twice as far. Absent from the serialised config when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pool_hop2: usize,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -116,6 +121,7 @@ impl Default for FitTrainConfig {
             target_on_sheet: false,
             pooled: false,
             pool: Vec::new(),
+            pool_hop2: 0,
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
@@ -126,19 +132,28 @@ fn is_one_f32(v: &f32) -> bool {
     *v == 1.0
 }
 
+fn is_zero(v: &usize) -> bool {
+    *v == 0
+}
+
 impl FitTrainConfig {
-    /// The pooling scales the steps read (`pool`, or `[16]` for `pooled`; empty: none).
-    fn pool_scales(&self) -> Vec<usize> {
-        if self.pooled && self.pool.is_empty() {
+    /// What the steps read beside a point's own features: the scales `pool` (or `[16]`
+    /// for `pooled`; none: no pooling) and the second hop `pool_hop2`.
+    fn pooling(&self) -> Pooling {
+        let scales = if self.pooled && self.pool.is_empty() {
             vec![POOL_K]
         } else {
             self.pool.clone()
+        };
+        Pooling {
+            scales,
+            hop2: self.pool_hop2,
         }
     }
 
     /// Features per training row.
     fn width(&self) -> usize {
-        features::pooled_width(self.pool_scales().len())
+        self.pooling().width()
     }
 
     /// The tangential weight of step `s` (0-based).
@@ -461,6 +476,9 @@ fn train_steps(
         ));
     }
     features::check_pool_scales(&cfg.pool).map_err(|m| Error::invalid("pool", m))?;
+    cfg.pooling()
+        .check()
+        .map_err(|m| Error::invalid("pool_hop2", m))?;
     if !(cfg.tangent_weight.is_finite() && cfg.tangent_weight >= 0.0) {
         return Err(Error::invalid(
             "tangent_weight",
@@ -541,7 +559,7 @@ fn train_steps(
         )?;
         let tangent_weight = cfg.tangent_weight_of(s);
         let width = cfg.width();
-        let scales = cfg.pool_scales();
+        let pooling = cfg.pooling();
         // Samples at the current positions.
         let (mut x, mut v, mut t) = (Vec::new(), Vec::new(), Vec::new());
         let mut normals: Vec<f32> = Vec::new();
@@ -555,16 +573,16 @@ fn train_steps(
                 &mut bufs.candidates,
                 &mut bufs.references,
             );
-            if !scales.is_empty() {
+            if pooling.is_pooled() {
                 features::pool(
                     &nb,
                     &bufs.references,
                     &bufs.features,
-                    &scales,
+                    &pooling,
                     &mut bufs.pooled,
                 );
             }
-            let rows = if !scales.is_empty() {
+            let rows = if pooling.is_pooled() {
                 &bufs.pooled
             } else {
                 &bufs.features
@@ -762,10 +780,13 @@ fn metadata(
     m.insert("hidden".into(), cfg.hidden.to_string());
     m.insert("features".into(), cfg.width().to_string());
     m.insert("candidates".into(), N_CANDIDATES.to_string());
-    let scales = cfg.pool_scales();
-    if !scales.is_empty() {
-        let list: Vec<String> = scales.iter().map(usize::to_string).collect();
+    let pooling = cfg.pooling();
+    if pooling.is_pooled() {
+        let list: Vec<String> = pooling.scales.iter().map(usize::to_string).collect();
         m.insert("pool".into(), list.join(","));
+    }
+    if pooling.hop2 > 0 {
+        m.insert("pool_hop2".into(), pooling.hop2.to_string());
     }
     if let Some(d) = default_steps {
         m.insert("default_steps".into(), d.to_string());
@@ -794,6 +815,45 @@ mod tests {
         }
     }
 
+    /// A finished training run of a test: its temporary folder, weights, step reports,
+    /// metadata and the validation CD of the noisy clouds.
+    struct TestRun {
+        dir: PathBuf,
+        out: PathBuf,
+        reports: Vec<StepReport>,
+        meta: BTreeMap<String, String>,
+        noisy_cd: Vec<f64>,
+    }
+
+    /// Trains `cfg` into a fresh temporary folder named after `tag`.
+    fn train_in_temp(cfg: &FitTrainConfig, tag: &str) -> TestRun {
+        let dir = std::env::temp_dir().join(format!("gpcd-fit-{tag}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let out = dir.join("fit.safetensors");
+        let mut events = Vec::new();
+        let (reports, meta) = train(cfg, &out, None, None, |v| events.push(v)).unwrap();
+        let noisy_cd = events
+            .iter()
+            .find(|e| e["event"] == "data")
+            .and_then(|e| serde_json::from_value(e["val_cd_noisy"].clone()).ok())
+            .unwrap();
+        TestRun {
+            dir,
+            out,
+            reports,
+            meta,
+            noisy_cd,
+        }
+    }
+
+    /// `gpcd-fit` on the weights at `path`.
+    fn fit_spec(path: &Path) -> gpcd_model::registry::MethodSpec {
+        gpcd_model::registry::MethodSpec {
+            weights: Some(path.to_path_buf()),
+            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
+        }
+    }
+
     /// A small run on procedural shapes only (no ../shared, ~10 s): its first step lowers the
     /// validation CD at every σ (clearly at 2 and 3 %), `default_steps` is the step count
     /// with the lowest mean validation CD, and the file it writes runs as `gpcd-fit`.
@@ -808,18 +868,15 @@ mod tests {
             epochs: 12,
             ..FitTrainConfig::default()
         };
-        let dir = std::env::temp_dir().join(format!("gpcd-fit-train-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let out = dir.join("fit.safetensors");
-        let mut events = Vec::new();
-        let (reports, meta) = train(&cfg, &out, None, None, |v| events.push(v)).unwrap();
+        let TestRun {
+            dir,
+            out,
+            reports,
+            meta,
+            noisy_cd,
+        } = train_in_temp(&cfg, "train");
         assert_eq!(reports.len(), 2);
-        let noisy: Vec<f64> = events
-            .iter()
-            .find(|e| e["event"] == "data")
-            .and_then(|e| serde_json::from_value(e["val_cd_noisy"].clone()).ok())
-            .unwrap();
-        for (s, (after, before)) in reports[0].val_cd.iter().zip(&noisy).enumerate() {
+        for (s, (after, before)) in reports[0].val_cd.iter().zip(&noisy_cd).enumerate() {
             let limit = if s == 0 { 0.98 } else { 0.85 };
             assert!(*after < limit * before, "σ #{s}: CD {before} -> {after}");
         }
@@ -831,10 +888,7 @@ mod tests {
             1
         };
         assert_eq!(meta["default_steps"], best.to_string());
-        let spec = gpcd_model::registry::MethodSpec {
-            weights: Some(out.clone()),
-            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
-        };
+        let spec = fit_spec(&out);
         // Under the stop rule (the default) every trained step may run; without it the
         // trainer's choice does.
         let model = FitDenoiser::from_spec(&spec).unwrap();
@@ -864,33 +918,60 @@ mod tests {
             pool: vec![POOL_K, 32],
             ..FitTrainConfig::default()
         };
-        let dir = std::env::temp_dir().join(format!("gpcd-fit-pooled-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let out = dir.join("fit.safetensors");
-        let mut events = Vec::new();
-        let (reports, meta) = train(&cfg, &out, None, None, |v| events.push(v)).unwrap();
+        let TestRun {
+            dir,
+            out,
+            reports,
+            meta,
+            noisy_cd,
+        } = train_in_temp(&cfg, "pooled");
         assert_eq!(meta["features"], features::pooled_width(2).to_string());
         assert_eq!(meta["pool"], "16,32");
-        let noisy: Vec<f64> = events
-            .iter()
-            .find(|e| e["event"] == "data")
-            .and_then(|e| serde_json::from_value(e["val_cd_noisy"].clone()).ok())
-            .unwrap();
-        for (after, before) in reports[0].val_cd.iter().zip(&noisy).skip(1) {
+        for (after, before) in reports[0].val_cd.iter().zip(&noisy_cd).skip(1) {
             assert!(*after < 0.95 * before, "CD {before} -> {after}");
         }
-        let spec = gpcd_model::registry::MethodSpec {
-            weights: Some(out.clone()),
-            ..gpcd_model::registry::MethodSpec::named("gpcd-fit")
-        };
-        let model = FitDenoiser::from_spec(&spec).unwrap();
+        let model = FitDenoiser::from_spec(&fit_spec(&out)).unwrap();
         assert!(model.net.pooled());
-        assert_eq!(model.net.pool, [POOL_K, 32]);
+        assert_eq!(model.net.pool, Pooling::scales(&[POOL_K, 32]));
         assert_eq!(model.net.features, 3 * features::N_FEATURES);
         // The config round-trips with the key; the unpooled default leaves it out.
         assert!(meta["train_config"].contains("\"pool\":[16,32]"));
         let plain = serde_json::to_string(&FitTrainConfig::default()).unwrap();
         assert!(!plain.contains("pool"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// `pool_hop2` adds the second hop's block: the file says 248 features and `pool_hop2 =
+    /// 40`, and loads as a gpcd-fit reading both hops.
+    #[test]
+    fn a_second_pooling_hop_is_written_and_read_back() {
+        let cfg = FitTrainConfig {
+            data: procedural_only(2, [2000, 2000]),
+            steps: 1,
+            hidden: 8,
+            draws: 1,
+            points_per_cloud: 500,
+            epochs: 1,
+            pool: vec![POOL_K, 63],
+            pool_hop2: 40,
+            ..FitTrainConfig::default()
+        };
+        let TestRun { dir, out, meta, .. } = train_in_temp(&cfg, "hop2");
+        assert_eq!(meta["features"], features::pooled_width(3).to_string());
+        assert_eq!(
+            (meta["pool"].as_str(), meta["pool_hop2"].as_str()),
+            ("16,63", "40")
+        );
+        let model = FitDenoiser::from_spec(&fit_spec(&out)).unwrap();
+        let want = Pooling {
+            scales: vec![POOL_K, 63],
+            hop2: 40,
+        };
+        assert_eq!(
+            (model.net.pool, model.net.features),
+            (want, 4 * features::N_FEATURES)
+        );
+        assert!(meta["train_config"].contains("\"pool_hop2\":40"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -902,7 +983,7 @@ mod tests {
             pooled: true,
             ..FitTrainConfig::default()
         };
-        assert_eq!(q.pool_scales(), [POOL_K]);
+        assert_eq!(q.pooling(), Pooling::scales(&[POOL_K]));
         assert_eq!(q.width(), features::N_FEATURES_POOLED);
         assert_eq!(FitTrainConfig::default().width(), features::N_FEATURES);
         let out = std::env::temp_dir().join("gpcd-fit-never-written.safetensors");
@@ -921,6 +1002,13 @@ mod tests {
                 .to_string();
             assert!(e.contains("pool"), "{pooled} {pool:?}: {e}");
         }
+        // A second hop needs first-hop scales.
+        let hop_alone = FitTrainConfig {
+            pool_hop2: 16,
+            ..FitTrainConfig::default()
+        };
+        let e = train(&hop_alone, &out, None, None, |_| {}).unwrap_err();
+        assert!(e.to_string().contains("second pooling hop"), "{e}");
         assert!(!out.exists());
     }
 

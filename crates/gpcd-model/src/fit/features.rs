@@ -614,7 +614,7 @@ pub const N_FEATURES_POOLED: usize = pooled_width(1);
 /// Most pooling scales a model may read.
 pub const MAX_POOL_SCALES: usize = 3;
 
-/// Features per point of a model pooling over `scales` neighbourhoods: its own
+/// Features per point of a model pooling over `scales` neighbourhoods in one hop: its own
 /// [`N_FEATURES`], then one mean of as many per scale.
 pub const fn pooled_width(scales: usize) -> usize {
     N_FEATURES * (1 + scales)
@@ -638,6 +638,62 @@ pub fn check_pool_scales(scales: &[usize]) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// What a model's steps read beside a point's own features ([`pool`]).
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub struct Pooling {
+    /// Neighbour counts of the first hop's scales, increasing ([`check_pool_scales`]);
+    /// empty: the point's own features only.
+    pub scales: Vec<usize>,
+    /// Neighbours of a second hop (0: none): the mean, over this many nearest neighbours,
+    /// of their widest-scale means, so a point sees how the fits agree about twice as far.
+    pub hop2: usize,
+}
+
+impl Pooling {
+    /// One hop over `scales`.
+    pub fn scales(scales: &[usize]) -> Pooling {
+        Pooling {
+            scales: scales.to_vec(),
+            hop2: 0,
+        }
+    }
+
+    /// Whether a point reads more than its own features.
+    pub fn is_pooled(&self) -> bool {
+        !self.scales.is_empty()
+    }
+
+    /// Features per point: its own [`N_FEATURES`], one block per scale, one for the second
+    /// hop.
+    pub fn width(&self) -> usize {
+        pooled_width(self.scales.len() + usize::from(self.hop2 > 0))
+    }
+
+    /// Checks the scales ([`check_pool_scales`]) and that a second hop, if any, has first-hop
+    /// means to average over 1..`K_MAX − 1` neighbours.
+    pub fn check(&self) -> std::result::Result<(), String> {
+        check_pool_scales(&self.scales)?;
+        if self.hop2 > 0 && (self.scales.is_empty() || self.hop2 >= K_MAX) {
+            return Err(format!(
+                "second pooling hop over {} neighbours: needs pooling scales and 1..{} neighbours",
+                self.hop2,
+                K_MAX - 1
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl std::fmt::Display for Pooling {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "pooling scales {:?}", self.scales)?;
+        if self.hop2 > 0 {
+            write!(f, ", second hop over {}", self.hop2)?;
+        }
+        Ok(())
+    }
+}
+
 /// Whether feature `j` of a row (`j < N_FEATURES`) is signed along the row's reference
 /// normal (offsets, curvature, near side, the move to the nearer mode; the global offset
 /// along the normal), so that a neighbour's value must be read along the point's normal.
@@ -650,24 +706,25 @@ fn signed_feature(j: usize) -> bool {
 }
 
 /// Graph hops over the fits: each row's [`N_FEATURES`] features (`features`, as [`inputs`]
-/// wrote them, with its `references`) followed, for each of the `scales` (increasing
-/// neighbour counts, [`check_pool_scales`]), by the mean of those of its that many nearest
-/// neighbours, a signed feature of a neighbour whose reference normal points the other way
-/// negated: `rows × pooled_width(scales.len())` into `pooled` (resized). A point between two
-/// sheets of a thin part sees whether its neighbours also find two modes and on which side of
-/// their fits they lie, which its own fits cannot tell from one thick noisy sheet; a wider
-/// scale sees how the fits agree over a larger patch. Neighbours outside the rows' range (a
-/// tile's halo when the owned points' rows are computed alone) are left out; a scale with
-/// none repeats the point's own features.
+/// wrote them, with its `references`) followed, for each of the pooling's scales (increasing
+/// neighbour counts), by the mean of those of its that many nearest neighbours, a signed
+/// feature of a neighbour whose reference normal points the other way negated; with a second
+/// hop, then the mean of its `hop2` nearest neighbours' widest-scale means (read the same
+/// way): `rows × pooling.width()` into `pooled` (resized). A point between two sheets of a
+/// thin part sees whether its neighbours also find two modes and on which side of their fits
+/// they lie, which its own fits cannot tell from one thick noisy sheet; a wider scale sees
+/// how the fits agree over a larger patch. Neighbours outside the rows' range (a tile's halo
+/// when the owned points' rows are computed alone) are left out; a scale with none repeats
+/// the point's own features.
 pub fn pool(
     nb: &Neighbourhoods,
     references: &[Reference],
     features: &[f32],
-    scales: &[usize],
+    pooling: &Pooling,
     pooled: &mut Vec<f32>,
 ) {
-    pooled.resize(nb.fine.rows() * pooled_width(scales.len()), 0.0);
-    pool_columns(nb, references, features, scales, 0..N_FEATURES, pooled);
+    pooled.resize(nb.fine.rows() * pooling.width(), 0.0);
+    pool_hops(nb, references, features, pooling, 0..N_FEATURES, pooled);
 }
 
 /// The columns of a row's features that [`redraw_coarse_inputs`] rewrites: the coarse
@@ -675,39 +732,84 @@ pub fn pool(
 pub const COARSE_COLUMNS: Range<usize> = (N_SCALES - 1) * PER_SCALE..N_SCALES * PER_SCALE;
 
 /// [`pool`] again after [`redraw_coarse_inputs`]: only the [`COARSE_COLUMNS`] of every block
-/// of `pooled` (as [`pool`] wrote it for the same rows and scales) are recomputed, the same
+/// of `pooled` (as [`pool`] wrote it for the same rows and pooling) are recomputed, the same
 /// sums in the same order, so the table equals a full [`pool`] of the redrawn features.
 pub fn repool_coarse(
     nb: &Neighbourhoods,
     references: &[Reference],
     features: &[f32],
-    scales: &[usize],
+    pooling: &Pooling,
     pooled: &mut [f32],
 ) {
     assert_eq!(
         pooled.len(),
-        nb.fine.rows() * pooled_width(scales.len()),
-        "a pooled table of these rows and scales"
+        nb.fine.rows() * pooling.width(),
+        "a pooled table of these rows and pooling"
     );
-    pool_columns(nb, references, features, scales, COARSE_COLUMNS, pooled);
+    pool_hops(nb, references, features, pooling, COARSE_COLUMNS, pooled);
 }
 
-/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized), on the
-/// path [`pool_path`] names.
-fn pool_columns(
+/// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized): the
+/// first hop from `features`, then the second from a copy of the first's widest blocks.
+fn pool_hops(
     nb: &Neighbourhoods,
     references: &[Reference],
     features: &[f32],
-    scales: &[usize],
+    pooling: &Pooling,
     cols: Range<usize>,
     pooled: &mut [f32],
 ) {
+    assert!(pooling.check().is_ok(), "pooling {pooling:?}");
     let wide = pool_path() == "avx2";
-    pool_columns_on(wide, nb, references, features, scales, cols, pooled);
+    let width = pooling.width();
+    let first = Layout { width, offset: 0 };
+    pool_columns_on(
+        wide,
+        nb,
+        references,
+        features,
+        &pooling.scales,
+        cols.clone(),
+        first,
+        pooled,
+    );
+    if pooling.hop2 > 0 {
+        let widest = pooling.scales.len() * N_FEATURES;
+        let hop1: Vec<f32> = pooled
+            .chunks(width)
+            .flat_map(|row| &row[widest..widest + N_FEATURES])
+            .copied()
+            .collect();
+        // The own block of the second hop's rows lands on the widest block (the same
+        // values), its mean on the block after it.
+        let second = Layout {
+            width,
+            offset: widest,
+        };
+        pool_columns_on(
+            wide,
+            nb,
+            references,
+            &hop1,
+            &[pooling.hop2],
+            cols,
+            second,
+            pooled,
+        );
+    }
 }
 
-/// [`pool_columns`] with the path chosen: `wide` runs [`PoolRows::row_avx2`] (only where the
-/// CPU has AVX2).
+/// Where one hop's rows (own block, then one per scale) lie in the table: every `width`
+/// floats a row, its blocks from `offset`.
+#[derive(Clone, Copy)]
+struct Layout {
+    width: usize,
+    offset: usize,
+}
+
+/// One hop over `scales` on the columns `cols`, with the path chosen: `wide` runs
+/// [`PoolRows::row_avx2`] (only where the CPU has AVX2).
+#[allow(clippy::too_many_arguments)]
 fn pool_columns_on(
     wide: bool,
     nb: &Neighbourhoods,
@@ -715,6 +817,7 @@ fn pool_columns_on(
     features: &[f32],
     scales: &[usize],
     cols: Range<usize>,
+    layout: Layout,
     pooled: &mut [f32],
 ) {
     let rows = nb.fine.rows();
@@ -723,8 +826,10 @@ fn pool_columns_on(
         "the inputs of the table's rows"
     );
     assert!(
-        check_pool_scales(scales).is_ok(),
-        "pooling scales {scales:?}"
+        check_pool_scales(scales).is_ok()
+            && layout.offset + pooled_width(scales.len()) <= layout.width,
+        "pooling scales {scales:?} in rows of {}",
+        layout.width
     );
     // −1 for a signed feature, read along a flipped neighbour's normal; 1 for the others.
     let signs: [f32; N_FEATURES] =
@@ -739,10 +844,11 @@ fn pool_columns_on(
         widest: scales.last().copied().unwrap_or(0),
     };
     pooled
-        .par_chunks_mut(pooled_width(scales.len()))
+        .par_chunks_mut(layout.width)
         .enumerate()
         .with_min_len(256)
-        .for_each(|(r, out)| {
+        .for_each(|(r, row)| {
+            let out = &mut row[layout.offset..];
             if wide {
                 // SAFETY: AVX2 was detected at run time (`pool_path`).
                 #[cfg(target_arch = "x86_64")]
@@ -765,7 +871,7 @@ pub fn pool_path() -> &'static str {
     }
 }
 
-/// What [`pool_columns`] reads for every row.
+/// What [`pool_columns_on`] reads for every row.
 struct PoolRows<'a> {
     nb: &'a Neighbourhoods,
     references: &'a [Reference],
@@ -1190,7 +1296,7 @@ mod tests {
         let scales = [POOL_K, 48];
         let width = pooled_width(scales.len());
         let mut pooled = Vec::new();
-        pool(&nb, &refs, &f, &scales, &mut pooled);
+        pool(&nb, &refs, &f, &Pooling::scales(&scales), &mut pooled);
         let rows = pts.len();
         assert_eq!(pooled.len(), rows * width);
         let row = |v: &[f32], r: usize| v[r * width..(r + 1) * width].to_vec();
@@ -1214,7 +1320,7 @@ mod tests {
         }
         // One scale alone gives the two scales' first two blocks.
         let mut one_scale = Vec::new();
-        pool(&nb, &refs, &f, &[POOL_K], &mut one_scale);
+        pool(&nb, &refs, &f, &Pooling::scales(&[POOL_K]), &mut one_scale);
         assert_eq!(one_scale.len(), rows * N_FEATURES_POOLED);
         for r in [3usize, 1_500] {
             assert_eq!(
@@ -1236,7 +1342,7 @@ mod tests {
             }
         }
         let mut pooled2 = Vec::new();
-        pool(&nb, &refs2, &f2, &scales, &mut pooled2);
+        pool(&nb, &refs2, &f2, &Pooling::scales(&scales), &mut pooled2);
         let mut flips = 0;
         for r in 0..rows {
             let (a, b) = (row(&pooled, r), row(&pooled2, r));
@@ -1260,20 +1366,25 @@ mod tests {
         let one = neighbourhoods_of(&pts, 5..6);
         let (mut f1, mut r1) = (Vec::new(), Vec::new());
         inputs(&pts, &pts, &one, &mut f1, &mut c, &mut r1);
-        pool(&one, &r1, &f1, &scales, &mut pooled);
+        pool(&one, &r1, &f1, &Pooling::scales(&scales), &mut pooled);
         assert_eq!(&pooled[..N_FEATURES], &pooled[N_FEATURES..2 * N_FEATURES]);
         assert_eq!(&pooled[..N_FEATURES], &pooled[2 * N_FEATURES..]);
     }
 
     /// After a redraw of the coarse subsample, re-pooling its columns gives exactly the
-    /// table a full pool of the redrawn features gives.
+    /// table a full pool of the redrawn features gives, with and without a second hop.
     #[test]
     fn repooling_the_coarse_columns_equals_a_full_pool() {
         let (pts, mut nb, mut f, mut c, refs) =
             wavy_inputs(3_000, 12, |p| 0.3 * (p[1] * 2.0).cos());
-        let scales = [POOL_K, 63];
-        let mut table = Vec::new();
-        pool(&nb, &refs, &f, &scales, &mut table);
+        let one_hop = Pooling::scales(&[POOL_K, 63]);
+        let two_hops = Pooling {
+            hop2: 63,
+            ..one_hop.clone()
+        };
+        let (mut table, mut table2) = (Vec::new(), Vec::new());
+        pool(&nb, &refs, &f, &one_hop, &mut table);
+        pool(&nb, &refs, &f, &two_hops, &mut table2);
         let before = f.clone();
         nb.redraw_coarse(&pts, 1);
         redraw_coarse_inputs(&pts, &nb, &refs, &mut f, &mut c);
@@ -1287,10 +1398,74 @@ mod tests {
             !changed.is_empty() && changed.iter().all(|j| COARSE_COLUMNS.contains(j)),
             "{changed:?}"
         );
-        repool_coarse(&nb, &refs, &f, &scales, &mut table);
-        let mut full = Vec::new();
-        pool(&nb, &refs, &f, &scales, &mut full);
-        assert_eq!(table, full);
+        for (pooling, table) in [(&one_hop, &mut table), (&two_hops, &mut table2)] {
+            let stale = table.clone();
+            repool_coarse(&nb, &refs, &f, pooling, table);
+            let mut full = Vec::new();
+            pool(&nb, &refs, &f, pooling, &mut full);
+            assert_eq!(*table, full, "{pooling:?}");
+            assert_ne!(stale, full, "{pooling:?}");
+        }
+    }
+
+    /// A second hop: the one-hop table, then per row the mean of its `hop2` nearest
+    /// neighbours' widest-scale means, a flipped neighbour's signed ones negated.
+    #[test]
+    fn a_second_hop_averages_the_neighbours_widest_means() {
+        let (pts, nb, f, _, mut refs) = wavy_inputs(3_000, 14, |p| 0.3 * (p[0] * 2.5).sin());
+        // Flip every fifth reference so that the signs matter.
+        for r in (0..pts.len()).step_by(5) {
+            refs[r].n = refs[r].n.map(|v| -v);
+        }
+        let one_hop = Pooling::scales(&[POOL_K, 63]);
+        let two_hops = Pooling {
+            hop2: 40,
+            ..one_hop.clone()
+        };
+        assert_eq!(two_hops.width(), pooled_width(3));
+        let (mut first, mut both) = (Vec::new(), Vec::new());
+        pool(&nb, &refs, &f, &one_hop, &mut first);
+        pool(&nb, &refs, &f, &two_hops, &mut both);
+        let (w1, w2) = (one_hop.width(), two_hops.width());
+        let widest = 2 * N_FEATURES;
+        let mut checked = 0;
+        for r in [0usize, 5, 1_234, 2_999] {
+            assert_eq!(&both[r * w2..r * w2 + w1], &first[r * w1..(r + 1) * w1]);
+            for j in [REF_SCALE * PER_SCALE, REF_SCALE * PER_SCALE + 5] {
+                let want = nb.fine.row(r)[1..=40]
+                    .iter()
+                    .map(|&q| {
+                        let q = q as usize;
+                        let flip = dot(refs[q].n, refs[r].n) < 0.0 && signed_feature(j);
+                        let v = first[q * w1 + widest + j];
+                        if flip { -v } else { v }
+                    })
+                    .sum::<f32>()
+                    / 40.0;
+                let got = both[r * w2 + 3 * N_FEATURES + j];
+                assert!(
+                    (got - want).abs() < 1e-5,
+                    "row {r} feature {j}: {got} vs {want}"
+                );
+                checked += usize::from(want.abs() > 1e-4);
+            }
+        }
+        assert!(checked > 2, "{checked} non-zero means");
+        for bad in [
+            Pooling {
+                scales: vec![],
+                hop2: 16,
+            },
+            Pooling {
+                scales: vec![16],
+                hop2: 64,
+            },
+        ] {
+            assert!(
+                bad.check().unwrap_err().contains("second pooling hop"),
+                "{bad:?}"
+            );
+        }
     }
 
     /// The AVX2 path (where this CPU has it) gives the baseline path's table bit for bit.
@@ -1305,9 +1480,13 @@ mod tests {
         }
         let (pts, nb, f, _, refs) = wavy_inputs(2_000, 13, |p| 0.4 * (p[0] * 3.0).sin());
         let scales = [POOL_K, 63];
+        let layout = Layout {
+            width: pooled_width(2),
+            offset: 0,
+        };
         let run = |wide: bool, cols: Range<usize>| {
             let mut t = vec![0f32; pts.len() * pooled_width(2)];
-            pool_columns_on(wide, &nb, &refs, &f, &scales, cols, &mut t);
+            pool_columns_on(wide, &nb, &refs, &f, &scales, cols, layout, &mut t);
             t
         };
         let full = run(false, 0..N_FEATURES);

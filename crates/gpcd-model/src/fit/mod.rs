@@ -409,12 +409,12 @@ impl FitDenoiser {
                 );
             }
             let x = if self.net.pooled() {
-                let (refs, f, scales) = (&buf.references, &buf.features, &self.net.pool);
+                let (refs, f, pooling) = (&buf.references, &buf.features, &self.net.pool);
                 if draw == 0 {
-                    features::pool(&nb, refs, f, scales, &mut buf.pooled);
+                    features::pool(&nb, refs, f, pooling, &mut buf.pooled);
                 } else {
                     // A redraw changes the coarse scale's columns only.
-                    features::repool_coarse(&nb, refs, f, scales, &mut buf.pooled);
+                    features::repool_coarse(&nb, refs, f, pooling, &mut buf.pooled);
                 }
                 &buf.pooled
             } else {

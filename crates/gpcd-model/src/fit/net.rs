@@ -7,11 +7,10 @@
 //! safetensors file: `step.{s}.fc{1,2,3}.{weight,bias}` (PyTorch layout, weight
 //! `(out, in)`); metadata `format = "gpcd-fit/1"`, `steps`, `hidden`, `features`,
 //! `candidates` and, for a pooled model, `pool` (its scales, e.g. `16,63`; a file with
-//! [`N_FEATURES_POOLED`] features and no `pool` pools over [`POOL_K`], as run q's).
+//! [`N_FEATURES_POOLED`] features and no `pool` pools over [`POOL_K`], as run q's) and, with a
+//! second hop, `pool_hop2` (its neighbour count).
 
-use super::features::{
-    N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED, POOL_K, check_pool_scales, pooled_width,
-};
+use super::features::{N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED, POOL_K, Pooling};
 use crate::epilogue::Epilogue;
 use crate::kernels::{Dense, Precision};
 use crate::weights::WeightFile;
@@ -35,11 +34,11 @@ pub struct FitStep {
 pub struct FitNet {
     pub steps: Vec<FitStep>,
     pub hidden: usize,
-    /// Features per point: `pooled_width(pool.len())`.
+    /// Features per point: `pool.width()`.
     pub features: usize,
-    /// Neighbour counts of the pooling scales, increasing ([`super::features::pool`]);
-    /// empty for a model that reads a point's own features only.
-    pub pool: Vec<usize>,
+    /// What the steps read beside a point's own features ([`super::features::pool`]): no
+    /// scales for a model that reads a point's own features only.
+    pub pool: Pooling,
     /// The file's metadata (training command, seed, data, metrics).
     pub metadata: BTreeMap<String, String>,
 }
@@ -57,7 +56,7 @@ impl FitNet {
         let num = |k: &str| w.metadata_number(k, what);
         let (steps, hidden) = (num("steps")?, num("hidden")?);
         let (features, candidates) = (num("features")?, num("candidates")?);
-        let pool = match meta.get("pool") {
+        let scales = match meta.get("pool") {
             Some(v) => v
                 .split(',')
                 .map(|k| k.trim().parse::<usize>())
@@ -66,14 +65,22 @@ impl FitNet {
             None if features == N_FEATURES_POOLED => vec![POOL_K],
             None => Vec::new(),
         };
-        check_pool_scales(&pool).map_err(bad)?;
-        if features != pooled_width(pool.len())
+        let hop2 = match meta.get("pool_hop2") {
+            Some(v) => v
+                .trim()
+                .parse::<usize>()
+                .map_err(|e| bad(format!("pool_hop2 {v:?}: {e}")))?,
+            None => 0,
+        };
+        let pool = Pooling { scales, hop2 };
+        pool.check().map_err(bad)?;
+        if features != pool.width()
             || candidates != N_CANDIDATES
             || !(1..=16).contains(&steps)
             || !(1..=512).contains(&hidden)
         {
             return Err(bad(format!(
-                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, pooling scales {pool:?}, candidates {candidates} (this build reads {N_FEATURES} features per point and as many per pooling scale, {N_CANDIDATES} candidates, 1–16 steps)"
+                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, {pool}, candidates {candidates} (this build reads {N_FEATURES} features per point and as many per pooling scale and second hop, {N_CANDIDATES} candidates, 1–16 steps)"
             )));
         }
         let mut layer = |name: String, n_in: usize, n_out: usize| w.take_linear(&name, n_in, n_out);
@@ -97,7 +104,7 @@ impl FitNet {
 
     /// Whether the model reads pooled features ([`super::features::pool`]).
     pub fn pooled(&self) -> bool {
-        !self.pool.is_empty()
+        self.pool.is_pooled()
     }
 
     /// Runs step `s` on `features` (`n × self.features`) into `alpha` (`n × N_CANDIDATES`,
