@@ -311,7 +311,7 @@ fn main() -> anyhow::Result<()> {
                 }));
             for (name, spec, traj, lasers) in runs {
                 // As `gpcd clean --method` runs it (the method's survey defaults first).
-                let method = build(&for_surveys(&spec))?;
+                let method = build(&for_surveys(&spec)?)?;
                 let out = dir.join("smoothed.las");
                 let opts = CleanOptions {
                     max_move_sigmas: max_move,

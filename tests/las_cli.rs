@@ -243,3 +243,55 @@ fn stdin_and_stdout_carry_a_whole_file_through_a_pipeline() {
         .unwrap();
     assert_eq!(folder.status.code(), Some(2));
 }
+
+/// `gpcd clean --method gpcd-fit` runs the survey weights (run k, embedded) and says so;
+/// `--weights` wins, and other weights move the points otherwise.
+#[test]
+fn gpcd_fit_on_a_survey_runs_its_survey_weights_unless_weights_are_given() {
+    let dir = las_support::scratch("las-survey-weights");
+    let input = dir.join("street.las");
+    write_street_scan(
+        &input,
+        &SynthSpec {
+            points: 12_000,
+            seed: 9,
+            ..SynthSpec::default()
+        },
+    )
+    .unwrap();
+    let run = |out: &str, extra: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
+            .env_remove("GPCD_MODELS_DIR")
+            .arg("clean")
+            .arg(&input)
+            .arg("-o")
+            .arg(dir.join(out))
+            .args(["--method", "gpcd-fit"])
+            .args(extra)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+        assert!(
+            o.status.success(),
+            "{stdout}{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(!stdout.contains("moved 0 points"), "{stdout}");
+        (stdout, las_support::records(&dir.join(out)).1)
+    };
+    let (survey, survey_records) = run("survey.las", &[]);
+    assert!(
+        survey.contains("method gpcd-fit: weights embedded:gpcd-fit-survey.safetensors"),
+        "{survey}"
+    );
+    let (objects, object_records) = run(
+        "objects.las",
+        &["--weights", "embedded:gpcd-fit.safetensors"],
+    );
+    assert!(
+        objects.contains("method gpcd-fit: weights embedded:gpcd-fit.safetensors"),
+        "{objects}"
+    );
+    assert_ne!(survey_records, object_records);
+    std::fs::remove_dir_all(&dir).ok();
+}

@@ -56,7 +56,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         name: args.method.clone(),
         weights: None,
         params: crate::cli::denoise::parse_params(&args.params)?,
-    });
+    })?;
     let method: Box<dyn Denoiser> = if args.method == "io-only" {
         Box::new(gpcd::denoise::Identity)
     } else {

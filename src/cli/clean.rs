@@ -56,7 +56,8 @@ pub struct Args {
     #[arg(long = "param", value_name = "K=V")]
     pub params: Vec<String>,
 
-    /// Weights file for learned methods.
+    /// Weights file for learned methods (default: the method's survey weights where it has
+    /// some, for gpcd-fit embedded:gpcd-fit-survey.safetensors, else its own default).
     #[arg(long)]
     pub weights: Option<PathBuf>,
 
@@ -330,8 +331,9 @@ fn print_summary(s: &CleanSummary) {
     );
 }
 
-/// The main method: `--method auto` is the outlier classifier (nothing moves).
-fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
+/// The main method, the weights it loads (where it names some) and the method:
+/// `--method auto` is the outlier classifier (nothing moves).
+fn main_method(args: &Args) -> anyhow::Result<(String, Option<PathBuf>, Box<dyn Denoiser>)> {
     let params = crate::cli::denoise::parse_params(&args.params)?;
     let spec = |name: &str| MethodSpec {
         name: name.into(),
@@ -339,16 +341,16 @@ fn main_method(args: &Args) -> anyhow::Result<(String, Box<dyn Denoiser>)> {
         params: params.clone(),
     };
     if args.method != "auto" {
-        // A method's survey defaults (registry::SURVEY_PARAMS) first; --param wins.
-        return Ok((
-            args.method.clone(),
-            build(&for_surveys(&spec(&args.method)))?,
-        ));
+        // A method's survey defaults (registry::SURVEY_PARAMS, SURVEY_WEIGHTS) first;
+        // --param and --weights win.
+        let survey = for_surveys(&spec(&args.method))?;
+        return Ok((args.method.clone(), survey.weights.clone(), build(&survey)?));
     }
     let (name, defaults) = CLASSIFY_ONLY;
     // The defaults first: a --param of the same name comes later and wins.
     Ok((
         name.to_string(),
+        None,
         build(&spec(name).with_defaults(defaults))?,
     ))
 }
@@ -423,7 +425,7 @@ fn ignore_set(list: &str) -> anyhow::Result<Ignore> {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (method_name, method) = main_method(&args)?;
+    let (method_name, weights, method) = main_method(&args)?;
     let flagger = noise_flagger(&args, &method_name)?;
     let frame = match args.frame.as_str() {
         "metres" | "meters" => ModelFrame::Metres,
@@ -459,6 +461,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let limit = parse_size(&args.max_memory)?;
     let baseline = planning_baseline();
     let piped = Piped::open(&args)?;
+    if let Some(w) = &weights {
+        report!("method {method_name}: weights {}", w.display());
+    }
     let mut batch = match &piped {
         Some(p) => Batch::plan(&p.input, &p.output, OutputFormat::Same)?,
         None => Batch::plan(&args.input, &args.output, args.format)?,

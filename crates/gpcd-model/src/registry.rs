@@ -58,7 +58,7 @@ pub const METHODS: &[(&str, &str)] = &[
     ),
     (
         "gpcd-fit",
-        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.2 [no further step once a step's mean move over a tile's own points is below this many local spacings; 0 = no stop rule], stop_ratio=0.1 [a step after the first stops the run only if it also moved less than this fraction of the step before; 0 = the move alone decides], stop_floor=0.05 [a step after the first that moved less than this many local spacings stops the run whatever the ratio; 0 = the ratio alone], bound=2 [x the RMS distance to 16 neighbours], coarse_draws=4 [average each step's move over this many draws of the 1-in-8 subsample, 1-16; 1 = the trained draw alone; each further draw adds about a fifth of a one-draw run's time; 1 under gpcd clean], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], pool_halo=on|off [a model with pooled neighbour features computes a tile's owned and halo points in one table; off: the owned points alone, their halo neighbours left out of the pooling, the last step skipping the halo; off under gpcd clean], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes; uninet_passes_low=2 [passes instead when the stop rule ends a tile after a first step that moved its points less than uninet_low_below=0.25 (at most stop_below) local spacings: thin noise; default uninet_passes where that is given]])",
+        "our learned few-step gradient field for clouds in any unit (the default without ../shared): each step moves every point by an MLP's mix of multi-scale jet, plane, centroid and two-sheet moves (16/32/64 neighbours and a 1-in-8 subsample), invariant to rotation and scale (--weights, default: embedded gpcd-fit.safetensors, trained by us; under gpcd clean embedded gpcd-fit-survey.safetensors, also ours; steps= [default: all of the model's under the stop rule, the trainer's choice without it], stop_below=0.2 [no further step once a step's mean move over a tile's own points is below this many local spacings; 0 = no stop rule], stop_ratio=0.1 [a step after the first stops the run only if it also moved less than this fraction of the step before; 0 = the move alone decides], stop_floor=0.05 [a step after the first that moved less than this many local spacings stops the run whatever the ratio; 0 = the ratio alone], bound=2 [x the RMS distance to 16 neighbours], coarse_draws=4 [average each step's move over this many draws of the 1-in-8 subsample, 1-16; 1 = the trained draw alone; each further draw adds about a fifth of a one-draw run's time; 1 under gpcd clean], precision, tile=20000, halo=0.1 [x the tile's largest extent], halo_neighbours=512 [but no farther than a typical point's 512th nearest; 0 = the fraction alone], pool_halo=on|off [a model with pooled neighbour features computes a tile's owned and halo points in one table; off: the owned points alone, their halo neighbours left out of the pooling, the last step skipping the halo; off under gpcd clean], uninet=on|off [tangential UniNet passes after the steps, on by default (off under gpcd clean); uninet_weights=embedded:uninet-fit.safetensors (ours, trained on this field's steps), uninet_step, uninet_passes, uninet_bound: default what the UniNet file was trained with, for uninet-fit 1, 4 and 0.75 x the local spacing over all passes; uninet_passes_low=2 [passes instead when the stop rule ends a tile after a first step that moved its points less than uninet_low_below=0.25 (at most stop_below) local spacings: thin noise; default uninet_passes where that is given]])",
     ),
     (
         "gpcd-scan",
@@ -169,14 +169,30 @@ pub const SURVEY_PARAMS: &[(&str, &[(&str, &str)])] = &[(
     ],
 )];
 
-/// `spec` with its method's [`SURVEY_PARAMS`] first, so a parameter given in `spec` (which
-/// comes later: the last occurrence wins) overrides them.
-pub fn for_surveys(spec: &MethodSpec) -> MethodSpec {
+/// Weights a method loads on surveys unless `spec` names some, per method name: files of
+/// ours, found as every default is ([`crate::shipped::default_file`]: embedded, or
+/// `$GPCD_MODELS_DIR`). `gpcd-fit` runs run k ([`crate::shipped::GPCD_FIT_SURVEY`]), not the
+/// object default: on the simulated street surveys (`examples/las_street_quality.rs`,
+/// validation seed 2001) its RMS × input is at most that of the pooled runs q and r in every
+/// row (0.817 / 0.717 / 0.795 / 0.924 against run r's 0.817 / 0.728 / 0.815 / 0.930), and it
+/// needs no pooling pass (BENCHMARKS.md, "Survey weights of their own").
+pub const SURVEY_WEIGHTS: &[(&str, &str)] = &[("gpcd-fit", crate::shipped::GPCD_FIT_SURVEY.name)];
+
+/// `spec` as surveys run it: its method's [`SURVEY_PARAMS`] first, so a parameter given in
+/// `spec` (which comes later: the last occurrence wins) overrides them, and its
+/// [`SURVEY_WEIGHTS`] unless `spec` names weights. An error only where `$GPCD_MODELS_DIR`
+/// is set and lacks the survey weights.
+pub fn for_surveys(spec: &MethodSpec) -> Result<MethodSpec> {
     let defaults = SURVEY_PARAMS
         .iter()
         .find(|(name, _)| *name == spec.name)
         .map_or(&[][..], |(_, params)| params);
-    spec.with_defaults(defaults)
+    let mut out = spec.with_defaults(defaults);
+    let file = SURVEY_WEIGHTS.iter().find(|(name, _)| *name == spec.name);
+    if let (None, Some((_, file))) = (&out.weights, file) {
+        out.weights = Some(crate::shipped::default_file(file)?);
+    }
+    Ok(out)
 }
 
 /// Builds the denoiser named by `spec`.
@@ -235,8 +251,16 @@ mod tests {
 
     #[test]
     fn survey_defaults_apply_to_their_method_and_a_given_parameter_wins() {
-        let fit = for_surveys(&MethodSpec::named("gpcd-fit"));
+        let fit = for_surveys(&MethodSpec::named("gpcd-fit")).unwrap();
         assert_eq!(fit.param("uninet", String::new()).unwrap(), "off");
+        // Surveys run their own weights (run k, unpooled); weights that are given win.
+        let survey_file = crate::shipped::default_file(crate::shipped::GPCD_FIT_SURVEY.name);
+        assert_eq!(fit.weights, Some(survey_file.unwrap()));
+        let given = MethodSpec {
+            weights: Some("embedded:gpcd-fit.safetensors".into()),
+            ..MethodSpec::named("gpcd-fit")
+        };
+        assert_eq!(for_surveys(&given).unwrap().weights, given.weights);
         assert_eq!(fit.param("coarse_draws", 0usize).unwrap(), 1);
         // Surveys keep the stop rule measured on them, not the objects' later one.
         let rule = crate::fit::FitDenoiser::from_spec(&fit).unwrap();
@@ -254,14 +278,15 @@ mod tests {
             )
         );
         assert_ne!(objects.stop_below, rule.stop_below);
-        let on = for_surveys(&MethodSpec::parse("gpcd-fit:uninet=on").unwrap());
+        assert!(objects.net.pooled() && !rule.net.pooled());
+        let on = for_surveys(&MethodSpec::parse("gpcd-fit:uninet=on").unwrap()).unwrap();
         assert_eq!(on.param("uninet", String::new()).unwrap(), "on");
         let lap = MethodSpec::parse("laplacian:k=12").unwrap();
-        assert_eq!(for_surveys(&lap), lap);
+        assert_eq!(for_surveys(&lap).unwrap(), lap);
         // Every survey default is a parameter its method knows.
         for (name, params) in SURVEY_PARAMS {
             assert!(METHODS.iter().any(|m| m.0 == *name), "{name}");
-            build(&for_surveys(&MethodSpec::named(name))).unwrap();
+            build(&for_surveys(&MethodSpec::named(name)).unwrap()).unwrap();
             assert!(!params.is_empty());
         }
     }

@@ -42,10 +42,18 @@ pub const GPCD_FIT: Shipped = shipped!(
     "few-step field of learned mixes of multi-scale jet moves, for clouds in any unit (gpcd-fit)"
 );
 
+/// The surface-fit field `gpcd-fit` runs on surveys (`gpcd clean`, `gpcd bench-las`) unless
+/// weights are given: run k, unpooled ([`crate::registry::SURVEY_WEIGHTS`]).
+pub const GPCD_FIT_SURVEY: Shipped = shipped!(
+    "gpcd-fit-survey.safetensors",
+    "gpcd-fit's field on surveys (gpcd clean): run k, without pooled features"
+);
+
 /// Every embedded file.
 pub const FILES: &[Shipped] = &[
     GPCD_SCAN,
     GPCD_FIT,
+    GPCD_FIT_SURVEY,
     shipped!(
         "uninet-fit.safetensors",
         "UniNet of gpcd-fit's tangential passes, trained on gpcd-fit's own steps (gpcd-fit's default)"
