@@ -126,35 +126,11 @@ fn a_later_step_stops_the_run_only_when_its_move_also_shrank_fast() {
     assert!(FitDenoiser::from_spec(&spec("gpcd-fit:stop_ratio=nan")).is_err());
 }
 
-/// A model without pooled features: the shipped steps on the point's own 62 features (the
-/// first 62 columns of each fc1; a valid field, not a trained one), written to `dir`.
-fn unpooled_fit(dir: &std::path::Path) -> String {
-    use gpcd_model::fit::features::N_FEATURES;
-    let shipped = gpcd_model::shipped::default_file("gpcd-fit.safetensors").unwrap();
-    let (tensors, mut meta) = gpcd_model::weights::WeightFile::open(&shipped)
-        .unwrap()
-        .into_parts()
-        .unwrap();
-    let mut params = gpcd_model::params::ParamSet::new();
-    for (name, t) in tensors {
-        let (shape, data) = if name.ends_with("fc1.weight") {
-            let cols = t.shape[1];
-            let data = t
-                .data
-                .chunks(cols)
-                .flat_map(|row| row[..N_FEATURES].iter().copied());
-            (vec![t.shape[0], N_FEATURES], data.collect())
-        } else {
-            (t.shape, t.data)
-        };
-        params.add(&name, &shape, data, false).unwrap();
-    }
-    meta.insert("features".into(), N_FEATURES.to_string());
-    meta.remove("pool");
-    std::fs::create_dir_all(dir).unwrap();
-    let path = dir.join("unpooled.safetensors");
-    params.save(&path, &meta).unwrap();
-    path.display().to_string()
+/// A model without pooled features: the shipped survey weights (run k, 62 features per
+/// point; `gpcd clean`'s gpcd-fit).
+fn unpooled_fit() -> String {
+    let path = gpcd_model::shipped::default_file(gpcd_model::shipped::GPCD_FIT_SURVEY.name);
+    path.unwrap().display().to_string()
 }
 
 /// A file's `pool` and `pool_hop2` must match its width: pooling it does not read,
@@ -162,7 +138,8 @@ fn unpooled_fit(dir: &std::path::Path) -> String {
 #[test]
 fn a_fit_file_whose_pooling_scales_lie_is_refused() {
     let dir = std::env::temp_dir().join(format!("gpcd-fit-pool-lie-{}", std::process::id()));
-    let unpooled = unpooled_fit(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    let unpooled = unpooled_fit();
     let (tensors, meta) = gpcd_model::weights::WeightFile::open(std::path::Path::new(&unpooled))
         .unwrap()
         .into_parts()
@@ -201,8 +178,7 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
     let mut noisy = sphere(6000);
     add_noise(&mut noisy, NoiseKind::Gaussian, 0.05, 4);
     let owned = 4000;
-    let dir = std::env::temp_dir().join(format!("gpcd-fit-halo-{}", std::process::id()));
-    let unpooled = unpooled_fit(&dir);
+    let unpooled = unpooled_fit();
     // One tile of `cloud`: its first `owned` points owned, the rest its halo.
     let run_on = |cloud: &[Point3], method: &str| -> Vec<Point3> {
         let m = FitDenoiser::from_spec(&spec(method)).unwrap();
@@ -279,15 +255,14 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
     // `pool_halo=off` (surveys): the owned points alone, so those whose pooling reaches halo
     // points move differently from a whole-cloud step, the others exactly as in it, and the
     // last step skips the halo. Here the halo is the sphere's top cap (the points sorted by
-    // height), so many owned points lie beyond the reach of the widest pooling scale (63
-    // nearest for the shipped run r).
-    let widest = *FitDenoiser::from_spec(&spec("gpcd-fit"))
+    // height), so many owned points lie beyond the reach of the pooling (for the shipped run
+    // t the 63 nearest, and their 63 nearest: the second hop).
+    let pooling = FitDenoiser::from_spec(&spec("gpcd-fit"))
         .unwrap()
         .net
         .pool
-        .scales
-        .last()
-        .unwrap();
+        .clone();
+    let widest = *pooling.scales.last().unwrap();
     let mut capped = noisy.clone();
     capped.sort_by(|a, b| a[2].total_cmp(&b[2]));
     let alone_spec = "gpcd-fit:uninet=off,steps=1,pool_halo=off";
@@ -307,10 +282,15 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
             &mut gpcd_model::fit::StepBuffers::default(),
         );
     let nb = gpcd_model::fit::features::neighbourhoods(&capped);
+    // Within one hop of the halo, then within the second hop's reach of such a point.
+    let reaches = |i: usize, k: usize, hit: &dyn Fn(usize) -> bool| {
+        nb.fine.row(i)[..=k].iter().any(|&j| hit(j as usize))
+    };
+    let one_hop: Vec<bool> = (0..capped.len())
+        .map(|i| reaches(i, widest, &|j| j >= owned))
+        .collect();
     let (near, far): (Vec<usize>, Vec<usize>) = (0..owned).partition(|&i| {
-        nb.fine.row(i)[..=widest]
-            .iter()
-            .any(|&j| j as usize >= owned)
+        one_hop[i] || (pooling.hop2 > 0 && reaches(i, pooling.hop2, &|j| one_hop[j]))
     });
     assert!(
         near.len() > 100 && far.len() > owned / 2,
@@ -333,7 +313,6 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
     let whole_random = full("gpcd-fit:uninet=off", 1);
     let differ = (0..owned).filter(|&i| random[i] != whole_random[i]).count();
     assert!(differ > owned / 2, "{differ} owned points differ");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
