@@ -106,20 +106,7 @@ fn the_default_classifies_noise_and_moves_nothing() {
     )
     .unwrap();
     let run = |out: &str, extra: &[&str]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
-            .arg("clean")
-            .arg(&input)
-            .arg("-o")
-            .arg(dir.join(out))
-            .args(extra)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
-        assert!(
-            o.status.success(),
-            "{stdout}{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        let stdout = las_support::clean_ok(&input, &dir.join(out), extra);
         assert!(stdout.contains("moved 0 points"), "{stdout}");
         las_support::records(&dir.join(out)).1
     };
@@ -260,22 +247,8 @@ fn gpcd_fit_on_a_survey_runs_its_survey_weights_unless_weights_are_given() {
     )
     .unwrap();
     let run = |out: &str, extra: &[&str]| {
-        let o = Command::new(env!("CARGO_BIN_EXE_gpcd"))
-            .env_remove("GPCD_MODELS_DIR")
-            .arg("clean")
-            .arg(&input)
-            .arg("-o")
-            .arg(dir.join(out))
-            .args(["--method", "gpcd-fit"])
-            .args(extra)
-            .output()
-            .unwrap();
-        let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
-        assert!(
-            o.status.success(),
-            "{stdout}{}",
-            String::from_utf8_lossy(&o.stderr)
-        );
+        let args = [&["--method", "gpcd-fit"], extra].concat();
+        let stdout = las_support::clean_ok(&input, &dir.join(out), &args);
         assert!(!stdout.contains("moved 0 points"), "{stdout}");
         (stdout, las_support::records(&dir.join(out)).1)
     };

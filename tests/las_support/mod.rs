@@ -249,3 +249,24 @@ pub fn check_roundtrip(input: &Path, output: &Path, displacement: bool) -> Diff 
     let _ = hi_in;
     diff
 }
+
+/// Runs `gpcd clean INPUT -o OUTPUT EXTRA…` (the embedded defaults: `GPCD_MODELS_DIR`
+/// unset), asserts it succeeded and returns its stdout, the per-file report.
+pub fn clean_ok(input: &Path, output: &Path, extra: &[&str]) -> String {
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_gpcd"))
+        .env_remove("GPCD_MODELS_DIR")
+        .arg("clean")
+        .arg(input)
+        .arg("-o")
+        .arg(output)
+        .args(extra)
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    stdout
+}
