@@ -85,7 +85,7 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     // Without the rule: the trainer's `default_steps` (3), whatever the noise.
     assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (3, 3));
     // With it the loud sphere runs until a step moves less than 0.2 spacings and either a
-    // tenth of the step before or 0.05 spacings (for runs t and r, shipped 2026-12-25, its second;
+    // tenth of the step before or 0.05 spacings (for run r, shipped 2026-12-25, its second;
     // run q's was its third); the ratio alone runs all four.
     assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
     assert_eq!(steps_run(&loud, "gpcd-fit:stop_floor=0"), (4, 4));
@@ -256,7 +256,7 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
     // points move differently from a whole-cloud step, the others exactly as in it, and the
     // last step skips the halo. Here the halo is the sphere's top cap (the points sorted by
     // height), so many owned points lie beyond the reach of the pooling (for the shipped run
-    // t the 63 nearest, and their 63 nearest: the second hop).
+    // r its 63 nearest; with a second hop, also their 63 nearest).
     let pooling = FitDenoiser::from_spec(&spec("gpcd-fit"))
         .unwrap()
         .net
