@@ -418,6 +418,16 @@ pub struct DataConfig {
     pub meshes: Vec<std::path::PathBuf>,
     /// Poisson-disk sample size range per shape, drawn uniformly per shape.
     pub points: [usize; 2],
+    /// Further small samples of every source (each mesh, procedural shape and extra shape
+    /// once per round), sized uniformly in `small_points`, after every other source (so the
+    /// sources before them keep their sizes and split), named `name#sK`, each on its
+    /// original's side of the split: clouds of a few thousand points, where a wide pooling
+    /// reach covers a large part of the shape. Absent from the serialised config when 0.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub small_copies: usize,
+    /// Sample size range of the `small_copies` (points). Absent when the default.
+    #[serde(skip_serializing_if = "is_default_small_points")]
+    pub small_points: [usize; 2],
     /// Every `val_every`-th source (1-based positions val_every, 2·val_every, …) is held out
     /// for validation; 0 = no validation split.
     pub val_every: usize,
@@ -429,6 +439,13 @@ fn is_zero(n: &usize) -> bool {
 
 pub(crate) fn is_one(n: &usize) -> bool {
     *n == 1
+}
+
+/// [`DataConfig::small_points`]'s default: 1,500–5,000 points.
+const DEFAULT_SMALL_POINTS: [usize; 2] = [1_500, 5_000];
+
+fn is_default_small_points(p: &[usize; 2]) -> bool {
+    *p == DEFAULT_SMALL_POINTS
 }
 
 fn is_default_families(f: &[Family]) -> bool {
@@ -447,6 +464,8 @@ impl Default for DataConfig {
             extra_families: Vec::new(),
             meshes: Vec::new(),
             points: [10_000, 50_000],
+            small_copies: 0,
+            small_points: DEFAULT_SMALL_POINTS,
             val_every: 5,
         }
     }
@@ -473,11 +492,16 @@ fn training_meshes(dir: &Path, prefix: &str) -> Result<Vec<(String, std::path::P
 /// Lists the mesh sources of `cfg` (procedural shapes generated, meshes read) with their
 /// sample sizes and split, deterministically from `seed`.
 pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
-    if cfg.points[0] < 100 || cfg.points[0] > cfg.points[1] {
-        return Err(Error::invalid(
-            "data.points",
-            format!("bad range {:?} (at least 100 points)", cfg.points),
-        ));
+    for (range, key) in [
+        (cfg.points, "data.points"),
+        (cfg.small_points, "data.small_points"),
+    ] {
+        if range[0] < 100 || range[0] > range[1] {
+            return Err(Error::invalid(
+                key,
+                format!("bad range {range:?} (at least 100 points)"),
+            ));
+        }
     }
     if cfg.punet_copies == 0 {
         return Err(Error::invalid(
@@ -586,7 +610,47 @@ pub fn mesh_sources(cfg: &DataConfig, seed: u64) -> Result<Vec<MeshSource>> {
             copy: 1,
         });
     }
+    if cfg.small_copies > 0 {
+        let mut rng = Rng::stream(seed, 0x0053_4d41_4c4c);
+        let [lo, hi] = cfg.small_points;
+        append_small(&mut sources, cfg.small_copies, || {
+            lo + rng.below(hi - lo + 1)
+        });
+    }
     Ok(sources)
+}
+
+/// Appends `rounds` further samples of every first sample (`copy == 1`), in rounds (round 1
+/// of each, then round 2, …), named `name#sK`, each sized by `size`, on its original's side
+/// of the split and numbered after the samples its mesh already has.
+fn append_small(sources: &mut Vec<MeshSource>, rounds: usize, mut size: impl FnMut() -> usize) {
+    let originals: Vec<usize> = (0..sources.len())
+        .filter(|&i| sources[i].copy == 1)
+        .collect();
+    let mut samples: Vec<usize> = originals
+        .iter()
+        .map(|&i| {
+            let stem = format!("{}#", sources[i].name);
+            sources
+                .iter()
+                .filter(|s| s.name == sources[i].name || s.name.starts_with(&stem))
+                .count()
+        })
+        .collect();
+    for round in 1..=rounds {
+        for (k, &i) in originals.iter().enumerate() {
+            samples[k] += 1;
+            let s = &sources[i];
+            let extra = MeshSource {
+                name: format!("{}#s{round}", s.name),
+                mesh: s.mesh.clone(),
+                points: size(),
+                val: s.val,
+                copy: samples[k],
+            };
+            sources.push(extra);
+        }
+    }
 }
 
 /// Appends `copies − 1` further samples of every source named `prefix…`, in rounds (copy 2
@@ -982,6 +1046,57 @@ mod tests {
             ..more
         };
         assert!(mesh_sources(&no_families, 5).is_err());
+    }
+
+    #[test]
+    fn small_samples_follow_every_source_on_its_side_of_the_split() {
+        let base = DataConfig {
+            procedural: 3,
+            families: vec![Family::Blob],
+            cgal: false,
+            val_every: 3,
+            points: [10_000, 20_000],
+            ..DataConfig::default()
+        };
+        let small = DataConfig {
+            small_copies: 2,
+            small_points: [1_500, 2_000],
+            ..base.clone()
+        };
+        let view = |c: &DataConfig| -> Vec<(String, usize, bool, usize)> {
+            mesh_sources(c, 5)
+                .unwrap()
+                .into_iter()
+                .map(|s| (s.name, s.points, s.val, s.copy))
+                .collect()
+        };
+        let (a, b) = (view(&base), view(&small));
+        assert_eq!(b.len(), 9);
+        assert_eq!(
+            a[..],
+            b[..3],
+            "the sources before keep their sizes and split"
+        );
+        for (k, (name, points, val, copy)) in b[3..].iter().enumerate() {
+            let (orig, round) = (&a[k % 3], 1 + k / 3);
+            assert_eq!(*name, format!("{}#s{round}", orig.0));
+            assert!((1_500..=2_000).contains(points), "{name}: {points}");
+            assert_eq!(*val, orig.2, "{name} on its original's side");
+            assert_eq!(*copy, 1 + round);
+        }
+        // Serialised only when asked for, so older configs and their caches still match.
+        let key = serde_json::to_string(&base).unwrap();
+        assert!(!key.contains("small"), "{key}");
+        assert!(
+            serde_json::to_string(&small)
+                .unwrap()
+                .contains("small_copies")
+        );
+        let bad = DataConfig {
+            small_points: [2_000, 1_500],
+            ..small
+        };
+        assert!(mesh_sources(&bad, 5).is_err());
     }
 
     #[test]
