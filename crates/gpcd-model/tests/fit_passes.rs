@@ -82,11 +82,22 @@ fn no_further_step_runs_after_a_step_that_moved_little() {
     let mut loud = clean.clone();
     add_noise(&mut loud, NoiseKind::Gaussian, 0.05, 2);
     assert_eq!(steps_run(&quiet, "gpcd-fit"), (1, 1));
-    // Without the rule: the trainer's `default_steps` (3), whatever the noise.
-    assert_eq!(steps_run(&quiet, "gpcd-fit:stop_below=0"), (3, 3));
+    // Without the rule: the trainer's `default_steps` (the shipped file's metadata: 2 for run
+    // u, 3 for run r), whatever the noise.
+    let shipped = gpcd_model::shipped::default_file("gpcd-fit.safetensors").unwrap();
+    let (_, meta) = gpcd_model::weights::WeightFile::open(&shipped)
+        .unwrap()
+        .into_parts()
+        .unwrap();
+    let default_steps: u32 = meta["default_steps"].parse().unwrap();
+    assert!(default_steps > 1, "default_steps {default_steps}");
+    assert_eq!(
+        steps_run(&quiet, "gpcd-fit:stop_below=0"),
+        (default_steps, default_steps)
+    );
     // With it the loud sphere runs until a step moves less than 0.2 spacings and either a
-    // tenth of the step before or 0.05 spacings (for run r, shipped 2026-12-25, its second;
-    // run q's was its third); the ratio alone runs all four.
+    // tenth of the step before or 0.05 spacings (for runs r and u, shipped 2026-12-25, its
+    // second; run q's was its third); the ratio alone runs all four.
     assert_eq!(steps_run(&loud, "gpcd-fit"), (2, 2));
     assert_eq!(steps_run(&loud, "gpcd-fit:stop_floor=0"), (4, 4));
     // The survey rule (0.3, 0.35) stops it after its second step too.

@@ -640,14 +640,7 @@ fn append_small(sources: &mut Vec<MeshSource>, rounds: usize, mut size: impl FnM
     for round in 1..=rounds {
         for (k, &i) in originals.iter().enumerate() {
             samples[k] += 1;
-            let s = &sources[i];
-            let extra = MeshSource {
-                name: format!("{}#s{round}", s.name),
-                mesh: s.mesh.clone(),
-                points: size(),
-                val: s.val,
-                copy: samples[k],
-            };
+            let extra = sources[i].resampled(format!("#s{round}"), size(), samples[k]);
             sources.push(extra);
         }
     }
@@ -667,14 +660,7 @@ fn append_copies(
         .collect();
     for copy in 2..=copies {
         for &i in &originals {
-            let s = &sources[i];
-            let extra = MeshSource {
-                name: format!("{}#{copy}", s.name),
-                mesh: s.mesh.clone(),
-                points: size(),
-                val: s.val,
-                copy,
-            };
+            let extra = sources[i].resampled(format!("#{copy}"), size(), copy);
             sources.push(extra);
         }
     }
@@ -692,6 +678,20 @@ pub struct MeshSource {
     pub val: bool,
     /// Which sample of its mesh this is (1 = the first; `data.punet_copies`).
     pub copy: usize,
+}
+
+impl MeshSource {
+    /// A further sample of this source's mesh: named `name` + `suffix`, `points` points,
+    /// sample number `copy`, on this source's side of the split.
+    fn resampled(&self, suffix: String, points: usize, copy: usize) -> MeshSource {
+        MeshSource {
+            name: self.name.clone() + &suffix,
+            mesh: self.mesh.clone(),
+            points,
+            val: self.val,
+            copy,
+        }
+    }
 }
 
 /// Poisson-disk samples every source (in parallel) into a [`Dataset`].
