@@ -144,7 +144,7 @@ fn unpooled_fit() -> String {
     path.unwrap().display().to_string()
 }
 
-/// A file's `pool` and `pool_hop2` must match its width: pooling it does not read,
+/// A file's `pool`, `pool_hop2` and `pool_hop3` must match its width: pooling it does not read,
 /// unparsable or out-of-range scales and hops are a clear error naming them.
 #[test]
 fn a_fit_file_whose_pooling_scales_lie_is_refused() {
@@ -159,18 +159,23 @@ fn a_fit_file_whose_pooling_scales_lie_is_refused() {
     for (name, t) in tensors {
         params.add(&name, &t.shape, t.data, false).unwrap();
     }
-    for (pool, hop2, says) in [
-        ("16", None, "pooling scales [16]"),
-        ("16,x", None, "pool"),
-        ("0", None, "pooling scales"),
-        ("16", Some("16"), "second hop over 16"),
-        ("16", Some("64"), "second pooling hop"),
-        ("16", Some("-1"), "pool_hop2"),
+    for (pool, hops, says) in [
+        ("16", [None, None], "pooling scales [16]"),
+        ("16,x", [None, None], "pool"),
+        ("0", [None, None], "pooling scales"),
+        ("16", [Some("16"), None], "second hop over 16"),
+        ("16", [Some("64"), None], "further pooling hops"),
+        ("16", [Some("-1"), None], "pool_hop2"),
+        ("16", [Some("16"), Some("16")], "third hop over 16"),
+        ("16", [None, Some("16")], "without a second hop"),
+        ("16", [Some("16"), Some("x")], "pool_hop3"),
     ] {
         let mut lying = meta.clone();
         lying.insert("pool".into(), pool.into());
-        if let Some(h) = hop2 {
-            lying.insert("pool_hop2".into(), h.into());
+        for (key, h) in ["pool_hop2", "pool_hop3"].into_iter().zip(hops) {
+            if let Some(h) = h {
+                lying.insert(key.into(), h.into());
+            }
         }
         let path = dir.join("lying.safetensors");
         params.save(&path, &lying).unwrap();
@@ -178,7 +183,7 @@ fn a_fit_file_whose_pooling_scales_lie_is_refused() {
             .err()
             .expect("a lying pool key")
             .to_string();
-        assert!(e.contains(says), "{pool} {hop2:?}: {e}");
+        assert!(e.contains(says), "{pool} {hops:?}: {e}");
     }
     std::fs::remove_dir_all(&dir).ok();
 }
@@ -293,16 +298,19 @@ fn a_tiles_last_step_moves_its_owned_points_as_a_full_step_and_skips_the_halo() 
             &mut gpcd_model::fit::StepBuffers::default(),
         );
     let nb = gpcd_model::fit::features::neighbourhoods(&capped);
-    // Within one hop of the halo, then within the second hop's reach of such a point.
+    // Within one hop of the halo, then within each further hop's reach of such a point.
     let reaches = |i: usize, k: usize, hit: &dyn Fn(usize) -> bool| {
         nb.fine.row(i)[..=k].iter().any(|&j| hit(j as usize))
     };
-    let one_hop: Vec<bool> = (0..capped.len())
+    let mut reached: Vec<bool> = (0..capped.len())
         .map(|i| reaches(i, widest, &|j| j >= owned))
         .collect();
-    let (near, far): (Vec<usize>, Vec<usize>) = (0..owned).partition(|&i| {
-        one_hop[i] || (pooling.hop2 > 0 && reaches(i, pooling.hop2, &|j| one_hop[j]))
-    });
+    for &k in &pooling.hops {
+        reached = (0..capped.len())
+            .map(|i| reached[i] || reaches(i, k, &|j| reached[j]))
+            .collect();
+    }
+    let (near, far): (Vec<usize>, Vec<usize>) = (0..owned).partition(|&i| reached[i]);
     assert!(
         near.len() > 100 && far.len() > owned / 2,
         "{} near, {} far",

@@ -18,12 +18,12 @@ use std::path::Path;
 
 /// One input: its step count, hidden width, features per point (62, or 62 more per pooling
 /// scale and second hop), pooling as its file writes it (`pool`, absent for run q's one
-/// scale and for an unpooled model; `pool_hop2`) and tensors.
+/// scale and for an unpooled model; `pool_hop2`, `pool_hop3`) and tensors.
 struct Input {
     steps: usize,
     hidden: usize,
     features: usize,
-    pool: [Option<String>; 2],
+    pool: [Option<String>; 3],
     file: TensorFile,
 }
 
@@ -40,7 +40,7 @@ fn read_input(path: &Path) -> Result<Input> {
         steps,
         hidden,
         features,
-        pool: ["pool", "pool_hop2"].map(|k| w.metadata().get(k).cloned()),
+        pool: ["pool", "pool_hop2", "pool_hop3"].map(|k| w.metadata().get(k).cloned()),
         file: TensorFile::from_weights(w)?,
     })
 }
@@ -170,6 +170,7 @@ pub fn average(inputs: &[&Path], out: &Path) -> Result<usize> {
         "features",
         "pool",
         "pool_hop2",
+        "pool_hop3",
         "candidates",
         "default_steps",
     ] {

@@ -96,6 +96,11 @@ pub struct FitTrainConfig {
     /// about twice as far. Absent from the serialised config when 0.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub pool_hop2: usize,
+    /// A third pooling hop over this many nearest neighbours (0: none; needs `pool_hop2`):
+    /// the mean of their second-hop means, about three times as far. Absent from the
+    /// serialised config when 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub pool_hop3: usize,
     /// Move bound per step, in unit lengths (as at inference).
     pub bound: f32,
     /// Validation σ (unit-sphere units).
@@ -122,6 +127,7 @@ impl Default for FitTrainConfig {
             pooled: false,
             pool: Vec::new(),
             pool_hop2: 0,
+            pool_hop3: 0,
             bound: 2.0,
             val_sigmas: vec![0.01, 0.02, 0.03],
         }
@@ -138,17 +144,14 @@ fn is_zero(v: &usize) -> bool {
 
 impl FitTrainConfig {
     /// What the steps read beside a point's own features: the scales `pool` (or `[16]`
-    /// for `pooled`; none: no pooling) and the second hop `pool_hop2`.
+    /// for `pooled`; none: no pooling) and the further hops `pool_hop2`, `pool_hop3`.
     fn pooling(&self) -> Pooling {
         let scales = if self.pooled && self.pool.is_empty() {
             vec![POOL_K]
         } else {
             self.pool.clone()
         };
-        Pooling {
-            scales,
-            hop2: self.pool_hop2,
-        }
+        Pooling::with_hops(&scales, &[self.pool_hop2, self.pool_hop3])
     }
 
     /// Features per training row.
@@ -476,6 +479,12 @@ fn train_steps(
         ));
     }
     features::check_pool_scales(&cfg.pool).map_err(|m| Error::invalid("pool", m))?;
+    if cfg.pool_hop3 > 0 && cfg.pool_hop2 == 0 {
+        return Err(Error::invalid(
+            "pool_hop3",
+            "a third pooling hop needs a second (`pool_hop2`)",
+        ));
+    }
     cfg.pooling()
         .check()
         .map_err(|m| Error::invalid("pool_hop2", m))?;
@@ -785,8 +794,8 @@ fn metadata(
         let list: Vec<String> = pooling.scales.iter().map(usize::to_string).collect();
         m.insert("pool".into(), list.join(","));
     }
-    if pooling.hop2 > 0 {
-        m.insert("pool_hop2".into(), pooling.hop2.to_string());
+    for (key, k) in ["pool_hop2", "pool_hop3"].into_iter().zip(&pooling.hops) {
+        m.insert(key.into(), k.to_string());
     }
     if let Some(d) = default_steps {
         m.insert("default_steps".into(), d.to_string());
@@ -941,38 +950,46 @@ mod tests {
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
-    /// `pool_hop2` adds the second hop's block: the file says 248 features and `pool_hop2 =
-    /// 40`, and loads as a gpcd-fit reading both hops.
+    /// `pool_hop2` adds the second hop's block, `pool_hop3` the third's: the files say 248
+    /// and 310 features and their hops, and load as a gpcd-fit reading every hop.
     #[test]
-    fn a_second_pooling_hop_is_written_and_read_back() {
-        let cfg = FitTrainConfig {
-            data: procedural_only(2, [2000, 2000]),
-            steps: 1,
-            hidden: 8,
-            draws: 1,
-            points_per_cloud: 500,
-            epochs: 1,
-            pool: vec![POOL_K, 63],
-            pool_hop2: 40,
-            ..FitTrainConfig::default()
-        };
-        let TestRun { dir, out, meta, .. } = train_in_temp(&cfg, "hop2");
-        assert_eq!(meta["features"], features::pooled_width(3).to_string());
-        assert_eq!(
-            (meta["pool"].as_str(), meta["pool_hop2"].as_str()),
-            ("16,63", "40")
-        );
-        let model = FitDenoiser::from_spec(&fit_spec(&out)).unwrap();
-        let want = Pooling {
-            scales: vec![POOL_K, 63],
-            hop2: 40,
-        };
-        assert_eq!(
-            (model.net.pool, model.net.features),
-            (want, 4 * features::N_FEATURES)
-        );
-        assert!(meta["train_config"].contains("\"pool_hop2\":40"));
-        std::fs::remove_dir_all(&dir).unwrap();
+    fn further_pooling_hops_are_written_and_read_back() {
+        for (hop3, blocks) in [(0, 4), (24, 5)] {
+            let cfg = FitTrainConfig {
+                data: procedural_only(2, [2000, 2000]),
+                steps: 1,
+                hidden: 8,
+                draws: 1,
+                points_per_cloud: 500,
+                epochs: 1,
+                pool: vec![POOL_K, 63],
+                pool_hop2: 40,
+                pool_hop3: hop3,
+                ..FitTrainConfig::default()
+            };
+            let TestRun { dir, out, meta, .. } = train_in_temp(&cfg, &format!("hop3-{hop3}"));
+            assert_eq!(
+                meta["features"],
+                (blocks * features::N_FEATURES).to_string()
+            );
+            assert_eq!(
+                (meta["pool"].as_str(), meta["pool_hop2"].as_str()),
+                ("16,63", "40")
+            );
+            assert_eq!(
+                meta.get("pool_hop3").map(String::as_str),
+                (hop3 > 0).then_some("24")
+            );
+            let model = FitDenoiser::from_spec(&fit_spec(&out)).unwrap();
+            let want = Pooling::with_hops(&[POOL_K, 63], &[40, hop3]);
+            assert_eq!(
+                (model.net.pool, model.net.features),
+                (want, blocks * features::N_FEATURES)
+            );
+            assert!(meta["train_config"].contains("\"pool_hop2\":40"));
+            assert_eq!(meta["train_config"].contains("pool_hop3"), hop3 > 0);
+            std::fs::remove_dir_all(&dir).unwrap();
+        }
     }
 
     /// `pooled = true` is one scale of 16 (run q's config reads as it did); setting it with
@@ -1008,7 +1025,15 @@ mod tests {
             ..FitTrainConfig::default()
         };
         let e = train(&hop_alone, &out, None, None, |_| {}).unwrap_err();
-        assert!(e.to_string().contains("second pooling hop"), "{e}");
+        assert!(e.to_string().contains("further pooling hops"), "{e}");
+        // A third hop needs a second.
+        let third_alone = FitTrainConfig {
+            pool: vec![16],
+            pool_hop3: 16,
+            ..FitTrainConfig::default()
+        };
+        let e = train(&third_alone, &out, None, None, |_| {}).unwrap_err();
+        assert!(e.to_string().contains("pool_hop3"), "{e}");
         assert!(!out.exists());
     }
 

@@ -638,15 +638,20 @@ pub fn check_pool_scales(scales: &[usize]) -> std::result::Result<(), String> {
     Ok(())
 }
 
+/// Most further pooling hops (after the first) a model may read.
+pub const MAX_POOL_HOPS: usize = 2;
+
 /// What a model's steps read beside a point's own features ([`pool`]).
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 pub struct Pooling {
     /// Neighbour counts of the first hop's scales, increasing ([`check_pool_scales`]);
     /// empty: the point's own features only.
     pub scales: Vec<usize>,
-    /// Neighbours of a second hop (0: none): the mean, over this many nearest neighbours,
-    /// of their widest-scale means, so a point sees how the fits agree about twice as far.
-    pub hop2: usize,
+    /// Neighbour counts of the further hops, in order (empty: none; at most
+    /// [`MAX_POOL_HOPS`]): the second hop is the mean, over that many nearest neighbours, of
+    /// their widest-scale means, so a point sees how the fits agree about twice as far; a
+    /// third averages the second's means again, about three times as far.
+    pub hops: Vec<usize>,
 }
 
 impl Pooling {
@@ -654,7 +659,16 @@ impl Pooling {
     pub fn scales(scales: &[usize]) -> Pooling {
         Pooling {
             scales: scales.to_vec(),
-            hop2: 0,
+            hops: Vec::new(),
+        }
+    }
+
+    /// `scales`, then the further hops `hops` in order, a 0 ending them (as a file's
+    /// `pool_hop2` / `pool_hop3` or a training config's keys say them: 0 = none).
+    pub fn with_hops(scales: &[usize], hops: &[usize]) -> Pooling {
+        Pooling {
+            scales: scales.to_vec(),
+            hops: hops.iter().copied().take_while(|&k| k > 0).collect(),
         }
     }
 
@@ -663,20 +677,26 @@ impl Pooling {
         !self.scales.is_empty()
     }
 
-    /// Features per point: its own [`N_FEATURES`], one block per scale, one for the second
+    /// Features per point: its own [`N_FEATURES`], one block per scale, one per further
     /// hop.
     pub fn width(&self) -> usize {
-        pooled_width(self.scales.len() + usize::from(self.hop2 > 0))
+        pooled_width(self.scales.len() + self.hops.len())
     }
 
-    /// Checks the scales ([`check_pool_scales`]) and that a second hop, if any, has first-hop
-    /// means to average over 1..`K_MAX − 1` neighbours.
+    /// Checks the scales ([`check_pool_scales`]) and that further hops, if any, have
+    /// first-hop means to average, are at most [`MAX_POOL_HOPS`] and each over 1..`K_MAX − 1`
+    /// neighbours.
     pub fn check(&self) -> std::result::Result<(), String> {
         check_pool_scales(&self.scales)?;
-        if self.hop2 > 0 && (self.scales.is_empty() || self.hop2 >= K_MAX) {
+        let bad = |k: usize| !(1..K_MAX).contains(&k);
+        if !self.hops.is_empty()
+            && (self.scales.is_empty()
+                || self.hops.len() > MAX_POOL_HOPS
+                || self.hops.iter().any(|&k| bad(k)))
+        {
             return Err(format!(
-                "second pooling hop over {} neighbours: needs pooling scales and 1..{} neighbours",
-                self.hop2,
+                "further pooling hops over {:?} neighbours: need pooling scales, at most {MAX_POOL_HOPS} hops, each 1..{} neighbours",
+                self.hops,
                 K_MAX - 1
             ));
         }
@@ -687,8 +707,9 @@ impl Pooling {
 impl std::fmt::Display for Pooling {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(f, "pooling scales {:?}", self.scales)?;
-        if self.hop2 > 0 {
-            write!(f, ", second hop over {}", self.hop2)?;
+        for (i, k) in self.hops.iter().enumerate() {
+            let nth = ["second", "third"].get(i).copied().unwrap_or("further");
+            write!(f, ", {nth} hop over {k}")?;
         }
         Ok(())
     }
@@ -708,9 +729,9 @@ fn signed_feature(j: usize) -> bool {
 /// Graph hops over the fits: each row's [`N_FEATURES`] features (`features`, as [`inputs`]
 /// wrote them, with its `references`) followed, for each of the pooling's scales (increasing
 /// neighbour counts), by the mean of those of its that many nearest neighbours, a signed
-/// feature of a neighbour whose reference normal points the other way negated; with a second
-/// hop, then the mean of its `hop2` nearest neighbours' widest-scale means (read the same
-/// way): `rows × pooling.width()` into `pooled` (resized). A point between two sheets of a
+/// feature of a neighbour whose reference normal points the other way negated; with further
+/// hops, then the mean of its `hops[0]` nearest neighbours' widest-scale means (read the same
+/// way), then of its `hops[1]` nearest neighbours' second-hop means: `rows × pooling.width()` into `pooled` (resized). A point between two sheets of a
 /// thin part sees whether its neighbours also find two modes and on which side of their fits
 /// they lie, which its own fits cannot tell from one thick noisy sheet; a wider scale sees
 /// how the fits agree over a larger patch. Neighbours outside the rows' range (a tile's halo
@@ -750,7 +771,8 @@ pub fn repool_coarse(
 }
 
 /// [`pool`]'s work on the feature columns `cols` of every block of `pooled` (sized): the
-/// first hop from `features`, then the second from a copy of the first's widest blocks.
+/// first hop from `features`, then each further hop from a copy of the previous hop's widest
+/// blocks.
 fn pool_hops(
     nb: &Neighbourhoods,
     references: &[Reference],
@@ -773,16 +795,16 @@ fn pool_hops(
         first,
         pooled,
     );
-    if pooling.hop2 > 0 {
-        let widest = pooling.scales.len() * N_FEATURES;
-        let hop1: Vec<f32> = pooled
+    // Each further hop averages the previous hop's widest block: its rows' own block lands
+    // on that block (the same values), its mean on the block after it.
+    for (i, &k) in pooling.hops.iter().enumerate() {
+        let widest = (pooling.scales.len() + i) * N_FEATURES;
+        let previous: Vec<f32> = pooled
             .chunks(width)
             .flat_map(|row| &row[widest..widest + N_FEATURES])
             .copied()
             .collect();
-        // The own block of the second hop's rows lands on the widest block (the same
-        // values), its mean on the block after it.
-        let second = Layout {
+        let next = Layout {
             width,
             offset: widest,
         };
@@ -790,10 +812,10 @@ fn pool_hops(
             wide,
             nb,
             references,
-            &hop1,
-            &[pooling.hop2],
-            cols,
-            second,
+            &previous,
+            &[k],
+            cols.clone(),
+            next,
             pooled,
         );
     }
@@ -1372,19 +1394,18 @@ mod tests {
     }
 
     /// After a redraw of the coarse subsample, re-pooling its columns gives exactly the
-    /// table a full pool of the redrawn features gives, with and without a second hop.
+    /// table a full pool of the redrawn features gives, with one, two and three hops.
     #[test]
     fn repooling_the_coarse_columns_equals_a_full_pool() {
         let (pts, mut nb, mut f, mut c, refs) =
             wavy_inputs(3_000, 12, |p| 0.3 * (p[1] * 2.0).cos());
         let one_hop = Pooling::scales(&[POOL_K, 63]);
-        let two_hops = Pooling {
-            hop2: 63,
-            ..one_hop.clone()
-        };
-        let (mut table, mut table2) = (Vec::new(), Vec::new());
+        let two_hops = Pooling::with_hops(&[POOL_K, 63], &[63]);
+        let three_hops = Pooling::with_hops(&[POOL_K, 63], &[63, 40]);
+        let (mut table, mut table2, mut table3) = (Vec::new(), Vec::new(), Vec::new());
         pool(&nb, &refs, &f, &one_hop, &mut table);
         pool(&nb, &refs, &f, &two_hops, &mut table2);
+        pool(&nb, &refs, &f, &three_hops, &mut table3);
         let before = f.clone();
         nb.redraw_coarse(&pts, 1);
         redraw_coarse_inputs(&pts, &nb, &refs, &mut f, &mut c);
@@ -1398,7 +1419,11 @@ mod tests {
             !changed.is_empty() && changed.iter().all(|j| COARSE_COLUMNS.contains(j)),
             "{changed:?}"
         );
-        for (pooling, table) in [(&one_hop, &mut table), (&two_hops, &mut table2)] {
+        for (pooling, table) in [
+            (&one_hop, &mut table),
+            (&two_hops, &mut table2),
+            (&three_hops, &mut table3),
+        ] {
             let stale = table.clone();
             repool_coarse(&nb, &refs, &f, pooling, table);
             let mut full = Vec::new();
@@ -1408,64 +1433,67 @@ mod tests {
         }
     }
 
-    /// A second hop: the one-hop table, then per row the mean of its `hop2` nearest
-    /// neighbours' widest-scale means, a flipped neighbour's signed ones negated.
+    /// Further hops: each table is the one with a hop fewer, then per row the mean of its
+    /// `k` nearest neighbours' means of the previous hop (its last block), a flipped
+    /// neighbour's signed ones negated; the second hop over 40, the third over 24.
     #[test]
-    fn a_second_hop_averages_the_neighbours_widest_means() {
+    fn each_further_hop_averages_the_neighbours_previous_means() {
         let (pts, nb, f, _, mut refs) = wavy_inputs(3_000, 14, |p| 0.3 * (p[0] * 2.5).sin());
         // Flip every fifth reference so that the signs matter.
         for r in (0..pts.len()).step_by(5) {
             refs[r].n = refs[r].n.map(|v| -v);
         }
-        let one_hop = Pooling::scales(&[POOL_K, 63]);
-        let two_hops = Pooling {
-            hop2: 40,
-            ..one_hop.clone()
-        };
-        assert_eq!(two_hops.width(), pooled_width(3));
-        let (mut first, mut both) = (Vec::new(), Vec::new());
-        pool(&nb, &refs, &f, &one_hop, &mut first);
-        pool(&nb, &refs, &f, &two_hops, &mut both);
-        let (w1, w2) = (one_hop.width(), two_hops.width());
-        let widest = 2 * N_FEATURES;
-        let mut checked = 0;
-        for r in [0usize, 5, 1_234, 2_999] {
-            assert_eq!(&both[r * w2..r * w2 + w1], &first[r * w1..(r + 1) * w1]);
-            for j in [REF_SCALE * PER_SCALE, REF_SCALE * PER_SCALE + 5] {
-                let want = nb.fine.row(r)[1..=40]
-                    .iter()
-                    .map(|&q| {
-                        let q = q as usize;
-                        let flip = dot(refs[q].n, refs[r].n) < 0.0 && signed_feature(j);
-                        let v = first[q * w1 + widest + j];
-                        if flip { -v } else { v }
-                    })
-                    .sum::<f32>()
-                    / 40.0;
-                let got = both[r * w2 + 3 * N_FEATURES + j];
-                assert!(
-                    (got - want).abs() < 1e-5,
-                    "row {r} feature {j}: {got} vs {want}"
-                );
-                checked += usize::from(want.abs() > 1e-4);
+        let hops = [40usize, 24];
+        for level in 1..=hops.len() {
+            let fewer = Pooling::with_hops(&[POOL_K, 63], &hops[..level - 1]);
+            let more = Pooling::with_hops(&[POOL_K, 63], &hops[..level]);
+            assert_eq!(more.width(), pooled_width(2 + level));
+            let (mut before, mut after) = (Vec::new(), Vec::new());
+            pool(&nb, &refs, &f, &fewer, &mut before);
+            pool(&nb, &refs, &f, &more, &mut after);
+            let (w1, w2, k) = (fewer.width(), more.width(), hops[level - 1]);
+            let last = w1 - N_FEATURES;
+            let mut checked = 0;
+            for r in [0usize, 5, 1_234, 2_999] {
+                assert_eq!(&after[r * w2..r * w2 + w1], &before[r * w1..(r + 1) * w1]);
+                for j in [REF_SCALE * PER_SCALE, REF_SCALE * PER_SCALE + 5] {
+                    let want = nb.fine.row(r)[1..=k]
+                        .iter()
+                        .map(|&q| {
+                            let q = q as usize;
+                            let flip = dot(refs[q].n, refs[r].n) < 0.0 && signed_feature(j);
+                            let v = before[q * w1 + last + j];
+                            if flip { -v } else { v }
+                        })
+                        .sum::<f32>()
+                        / k as f32;
+                    let got = after[r * w2 + w1 + j];
+                    assert!(
+                        (got - want).abs() < 1e-5,
+                        "hop {} row {r} feature {j}: {got} vs {want}",
+                        level + 1
+                    );
+                    checked += usize::from(want.abs() > 1e-4);
+                }
             }
+            assert!(checked > 2, "hop {}: {checked} non-zero means", level + 1);
         }
-        assert!(checked > 2, "{checked} non-zero means");
         for bad in [
-            Pooling {
-                scales: vec![],
-                hop2: 16,
-            },
-            Pooling {
-                scales: vec![16],
-                hop2: 64,
-            },
+            Pooling::with_hops(&[], &[16]),
+            Pooling::with_hops(&[16], &[64]),
+            Pooling::with_hops(&[16], &[16, 16, 16]),
         ] {
             assert!(
-                bad.check().unwrap_err().contains("second pooling hop"),
+                bad.check().unwrap_err().contains("further pooling hops"),
                 "{bad:?}"
             );
         }
+        // A 0 ends the hops, as a file's absent or zero `pool_hop3` does.
+        assert_eq!(Pooling::with_hops(&[16], &[40, 0]).hops, vec![40]);
+        assert_eq!(
+            Pooling::with_hops(&[16], &[0, 40]).hops,
+            Vec::<usize>::new()
+        );
     }
 
     /// The AVX2 path (where this CPU has it) gives the baseline path's table bit for bit.

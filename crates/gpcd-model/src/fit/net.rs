@@ -8,7 +8,7 @@
 //! `(out, in)`); metadata `format = "gpcd-fit/1"`, `steps`, `hidden`, `features`,
 //! `candidates` and, for a pooled model, `pool` (its scales, e.g. `16,63`; a file with
 //! [`N_FEATURES_POOLED`] features and no `pool` pools over [`POOL_K`], as run q's) and, with a
-//! second hop, `pool_hop2` (its neighbour count).
+//! second hop, `pool_hop2` (its neighbour count), with a third, `pool_hop3`.
 
 use super::features::{N_CANDIDATES, N_FEATURES, N_FEATURES_POOLED, POOL_K, Pooling};
 use crate::epilogue::Epilogue;
@@ -65,14 +65,20 @@ impl FitNet {
             None if features == N_FEATURES_POOLED => vec![POOL_K],
             None => Vec::new(),
         };
-        let hop2 = match meta.get("pool_hop2") {
+        let hop = |key: &str| match meta.get(key) {
             Some(v) => v
                 .trim()
                 .parse::<usize>()
-                .map_err(|e| bad(format!("pool_hop2 {v:?}: {e}")))?,
-            None => 0,
+                .map_err(|e| bad(format!("{key} {v:?}: {e}"))),
+            None => Ok(0),
         };
-        let pool = Pooling { scales, hop2 };
+        let (hop2, hop3) = (hop("pool_hop2")?, hop("pool_hop3")?);
+        if hop3 > 0 && hop2 == 0 {
+            return Err(bad(format!(
+                "pool_hop3 {hop3} without a second hop (pool_hop2)"
+            )));
+        }
+        let pool = Pooling::with_hops(&scales, &[hop2, hop3]);
         pool.check().map_err(bad)?;
         if features != pool.width()
             || candidates != N_CANDIDATES
@@ -80,7 +86,7 @@ impl FitNet {
             || !(1..=512).contains(&hidden)
         {
             return Err(bad(format!(
-                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, {pool}, candidates {candidates} (this build reads {N_FEATURES} features per point and as many per pooling scale and second hop, {N_CANDIDATES} candidates, 1–16 steps)"
+                "unsupported shape: steps {steps}, hidden {hidden}, features {features}, {pool}, candidates {candidates} (this build reads {N_FEATURES} features per point and as many per pooling scale and further hop, {N_CANDIDATES} candidates, 1–16 steps)"
             )));
         }
         let mut layer = |name: String, n_in: usize, n_out: usize| w.take_linear(&name, n_in, n_out);
