@@ -731,10 +731,11 @@ fn signed_feature(j: usize) -> bool {
 /// neighbour counts), by the mean of those of its that many nearest neighbours, a signed
 /// feature of a neighbour whose reference normal points the other way negated; with further
 /// hops, then the mean of its `hops[0]` nearest neighbours' widest-scale means (read the same
-/// way), then of its `hops[1]` nearest neighbours' second-hop means: `rows × pooling.width()` into `pooled` (resized). A point between two sheets of a
-/// thin part sees whether its neighbours also find two modes and on which side of their fits
-/// they lie, which its own fits cannot tell from one thick noisy sheet; a wider scale sees
-/// how the fits agree over a larger patch. Neighbours outside the rows' range (a tile's halo
+/// way), then of its `hops[1]` nearest neighbours' second-hop means: `rows ×
+/// pooling.width()` into `pooled` (resized). A point between two sheets of a thin part sees
+/// whether its neighbours also find two modes and on which side of their fits they lie,
+/// which its own fits cannot tell from one thick noisy sheet; a wider scale sees how the fits
+/// agree over a larger patch. Neighbours outside the rows' range (a tile's halo
 /// when the owned points' rows are computed alone) are left out; a scale with none repeats
 /// the point's own features.
 pub fn pool(
